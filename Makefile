@@ -1,0 +1,37 @@
+# The README's two commands are `make demo` (main job) and `make test` (test suite).
+# Both install everything first, so they work on a fresh machine.
+PYTHON ?= python3
+PIP := $(PYTHON) -m pip
+# Headless MuJoCo rendering through EGL (Mesa llvmpipe on a machine without a GPU).
+export MUJOCO_GL ?= egl
+export PYOPENGL_PLATFORM ?= egl
+APT_PACKAGES := libegl1 libegl-mesa0 libgl1-mesa-dri libgbm1
+
+.PHONY: install system-deps demo test lint bench
+
+system-deps:
+	@if command -v dpkg-query >/dev/null 2>&1; then \
+	  missing=""; for p in $(APT_PACKAGES); do dpkg-query -W -f='$${Status}' $$p 2>/dev/null | grep -q "ok installed" || missing="$$missing $$p"; done; \
+	  if [ -n "$$missing" ]; then \
+	    echo "installing$$missing (headless rendering)"; \
+	    SUDO=""; [ "$$(id -u)" = 0 ] || SUDO=sudo; \
+	    $$SUDO apt-get update -qq && $$SUDO apt-get install -y -qq $$missing; \
+	  fi; \
+	fi
+
+# torch is pinned to a release that exists for every platform on PyPI; any torch>=2.2 works.
+install: system-deps
+	$(PIP) install -q "torch==2.13.0"
+	$(PIP) install -q -e ".[dev]"
+
+demo: install
+	roa-gym evaluate
+
+test: install
+	$(PYTHON) -m pytest -q -n 2 --dist loadgroup
+
+lint:
+	ruff check .
+
+bench: install
+	$(PYTHON) evaluations/benchmarks/cubic_scaling.py

@@ -1,0 +1,225 @@
+"""Inner problem: maximise the loss over the ball ``||z||_p <= r`` (C-coordinates).
+
+Pure functions on arrays (shape contract: z and g are (B, n), one row per restart), plus
+:func:`attack_level`, which runs the restarts as one batch and stops at the first failure.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from roa_gym.specs import norm, parse_norm
+
+UPDATES = ("boundary", "pgd")
+
+
+# ---- sampling ---------------------------------------------------------------------------------
+def sample_sphere(rng: np.random.Generator, k: int, n: int, p: float, r: float = 1.0) -> np.ndarray:
+    """k points uniform on the p-sphere of radius r in R^n, (k, n)."""
+    p = parse_norm(p)
+    if p == 2:
+        g = rng.standard_normal((k, n))
+        return r * g / np.linalg.norm(g, axis=1, keepdims=True)
+    if p == 1:
+        e = rng.exponential(size=(k, n))
+        s = rng.choice([-1.0, 1.0], size=(k, n))
+        return r * s * e / e.sum(axis=1, keepdims=True)
+    z = rng.uniform(-r, r, size=(k, n))
+    face = rng.integers(0, n, size=k)
+    z[np.arange(k), face] = r * rng.choice([-1.0, 1.0], size=k)
+    return z
+
+
+def sample_ball(rng: np.random.Generator, k: int, n: int, p: float, r: float = 1.0) -> np.ndarray:
+    """k points uniform inside the p-ball of radius r in R^n, (k, n)."""
+    p = parse_norm(p)
+    if p == math.inf:
+        return rng.uniform(-r, r, size=(k, n))
+    if p == 1:
+        e = rng.exponential(size=(k, n + 1))
+        s = rng.choice([-1.0, 1.0], size=(k, n))
+        return r * s * e[:, :n] / e.sum(axis=1, keepdims=True)
+    u = rng.uniform(size=(k, 1)) ** (1.0 / n)
+    return sample_sphere(rng, k, n, 2, r) * u
+
+
+# ---- projections ------------------------------------------------------------------------------
+def project_l1(v: np.ndarray, r: float) -> np.ndarray:
+    """Euclidean projection of each row of v onto the l1 ball of radius r (Duchi et al. 2008)."""
+    v = np.atleast_2d(np.asarray(v, dtype=np.float64))
+    a = np.abs(v)
+    inside = a.sum(axis=1) <= r
+    u = -np.sort(-a, axis=1)
+    css = np.cumsum(u, axis=1)
+    j = np.arange(1, v.shape[1] + 1)
+    cond = u - (css - r) / j > 0
+    rho = v.shape[1] - 1 - np.argmax(cond[:, ::-1], axis=1)  # last index where cond holds
+    theta = (css[np.arange(v.shape[0]), rho] - r) / (rho + 1)
+    w = np.sign(v) * np.maximum(a - theta[:, None], 0.0)
+    return np.where(inside[:, None], v, w)
+
+
+def project_l2(v: np.ndarray, r: float) -> np.ndarray:
+    """Projection of each row onto the l2 ball of radius r (scaling)."""
+    v = np.atleast_2d(np.asarray(v, dtype=np.float64))
+    nv = np.linalg.norm(v, axis=1, keepdims=True)
+    return v * np.minimum(1.0, r / np.maximum(nv, 1e-300))
+
+
+def project_linf(v: np.ndarray, r: float) -> np.ndarray:
+    """Projection of each row onto the linf ball of radius r (clipping)."""
+    return np.clip(np.atleast_2d(np.asarray(v, dtype=np.float64)), -r, r)
+
+
+def project(v: np.ndarray, r: float, p: float) -> np.ndarray:
+    """Projection onto the p-ball of radius r, p in {1, 2, inf}."""
+    p = parse_norm(p)
+    return {1: project_l1, 2: project_l2, math.inf: project_linf}[p](v, r)
+
+
+def to_sphere(z: np.ndarray, r: float, p: float) -> np.ndarray:
+    """Radially rescale rows of z onto the p-sphere of radius r (zero rows are left at zero)."""
+    nz = norm(z, parse_norm(p), axis=1)[:, None]
+    return np.where(nz > 0, z * (r / np.maximum(nz, 1e-300)), z)
+
+
+# ---- updates ----------------------------------------------------------------------------------
+def boundary_update(g: np.ndarray, r: float, p: float) -> np.ndarray:
+    """The maximiser of the linearised loss ``<g, z>`` over ``||z||_p <= r`` (C-coordinates).
+
+    - p = 2: ``r g / ||g||_2``;
+    - p = 1: magnitude r on the coordinate where ``|g|`` is largest, with its sign;
+    - p = inf: ``r sign(g)``.
+
+    A zero gradient row leaves no preferred direction; it is returned as zero (the caller keeps
+    the previous point).
+    """
+    p = parse_norm(p)
+    g = np.atleast_2d(np.asarray(g, dtype=np.float64))
+    if p == 2:
+        ng = np.linalg.norm(g, axis=1, keepdims=True)
+        return np.where(ng > 0, r * g / np.maximum(ng, 1e-300), 0.0)
+    if p == math.inf:
+        return r * np.sign(g)
+    z = np.zeros_like(g)
+    j = np.argmax(np.abs(g), axis=1)
+    rows = np.arange(g.shape[0])
+    z[rows, j] = r * np.sign(g[rows, j])
+    return z
+
+
+def pgd_update(z: np.ndarray, g: np.ndarray, r: float, p: float, alpha: float) -> np.ndarray:
+    """Projected gradient ascent ``Proj_B(r)(z + alpha r g / ||g||_2)``.
+
+    The step is normalised (its length is ``alpha r``): the raw gradient of ``L_T`` spans orders of
+    magnitude across T and r, so an unnormalised alpha would need retuning per problem.
+    """
+    ng = np.linalg.norm(g, axis=1, keepdims=True)
+    step = np.where(ng > 0, g / np.maximum(ng, 1e-300), 0.0)
+    return project(z + alpha * r * step, r, p)
+
+
+# ---- one radius level -------------------------------------------------------------------------
+@dataclass(frozen=True)
+class LevelResult:
+    """Outcome of the attack at one radius.
+
+    Attributes:
+        r: the radius.
+        found: a failing point was found in the ball.
+        z_fail: the failing point (C-coordinates), or None.
+        fail_loss: its loss.
+        z_best: the highest-loss point seen (C-coordinates).
+        best_loss: its loss.
+        n_rollouts: rollouts spent at this level.
+        iterations: gradient steps taken.
+        losses: per-iteration best loss (the convergence curve).
+    """
+
+    r: float
+    found: bool
+    z_fail: np.ndarray | None
+    fail_loss: float
+    z_best: np.ndarray
+    best_loss: float
+    n_rollouts: int
+    iterations: int
+    losses: tuple[float, ...]
+
+
+def attack_level(objective, r: float, p: float, rng: np.random.Generator, *, restarts: int = 4,
+                 steps: int = 20, update: str = "boundary", alpha: float = 0.25,
+                 warm_starts: list[np.ndarray] | None = None, patience: int = 3,
+                 stall_rtol: float = 1e-6, stop_on_failure: bool = True) -> LevelResult:
+    """Search ``{||z||_p <= r}`` for a failing initial state.
+
+    All starts (warm starts first, then ``restarts`` uniform on the sphere) run as one batch:
+    each iteration is one :meth:`~roa_gym.gradients.Objective.evaluate` call. The attack stops as
+    soon as any start (or, for finite differences, any probe inside the ball) fails, or when the
+    best loss of every start has not grown by more than ``stall_rtol`` (relative) for ``patience``
+    iterations.
+    """
+    if update not in UPDATES:
+        raise ValueError(f"expected update in {UPDATES}, actual value: {update!r}")
+    p = parse_norm(p)
+    n = objective.spec.n
+    start_rollouts = objective.n_rollouts
+    starts = [to_sphere(np.atleast_2d(w), r, p) for w in (warm_starts or []) if w is not None
+              and np.any(w != 0)]
+    if restarts > 0:
+        starts.append(sample_sphere(rng, restarts, n, p, r))
+    if not starts:
+        starts.append(sample_sphere(rng, 1, n, p, r))
+    Z = np.concatenate(starts, axis=0)
+    best = np.full(Z.shape[0], -np.inf)
+    best_z = Z.copy()
+    stall = np.zeros(Z.shape[0], dtype=int)
+    curve: list[float] = []
+    it = 0
+    while True:
+        need_grad = it < steps
+        if need_grad:
+            ev = objective.evaluate(Z)
+            out = ev.outcome
+        else:
+            out = objective.value(Z)
+            ev = None
+        loss = out.loss
+        improved = loss > best * (1 + stall_rtol) + 1e-300
+        stall = np.where(improved, 0, stall + 1)
+        best_z = np.where((loss > best)[:, None], Z, best_z)
+        best = np.maximum(best, loss)
+        curve.append(float(best.max()))
+        fail_z, fail_l = _first_failure(Z, out.failed, loss, ev, r, p)
+        if fail_z is not None and stop_on_failure:
+            return LevelResult(r, True, fail_z, fail_l, fail_z, float(max(best.max(), fail_l)),
+                               objective.n_rollouts - start_rollouts, it, tuple(curve))
+        if not need_grad or (it >= 1 and np.all(stall >= patience)):
+            break
+        g = ev.grad
+        if update == "boundary":
+            Znew = boundary_update(g, r, p)
+            Znew = np.where(np.any(Znew != 0, axis=1, keepdims=True), Znew, Z)
+        else:
+            Znew = pgd_update(Z, g, r, p, alpha)
+        Z = Znew
+        it += 1
+    k = int(np.argmax(best))
+    return LevelResult(r, False, None, float("nan"), best_z[k].copy(), float(best[k]),
+                       objective.n_rollouts - start_rollouts, it, tuple(curve))
+
+
+def _first_failure(Z, failed, loss, ev, r, p):
+    if np.any(failed):
+        k = int(np.argmax(np.where(failed, loss, -np.inf)))
+        return Z[k].copy(), float(loss[k])
+    if ev is not None and ev.probe_z.shape[0] and np.any(ev.probe_failed):
+        inside = norm(ev.probe_z, p, axis=1) <= r * (1 + 1e-12)
+        ok = ev.probe_failed & inside
+        if np.any(ok):
+            k = int(np.argmax(np.where(ok, ev.probe_loss, -np.inf)))
+            return ev.probe_z[k].copy(), float(ev.probe_loss[k])
+    return None, float("nan")

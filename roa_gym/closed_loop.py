@@ -1,0 +1,181 @@
+"""The closed-loop interface the search talks to.
+
+A closed loop maps a batch of initial states to outcomes after T steps. Two kinds implement it:
+
+- :class:`TorchClosedLoop` (here): dynamics and policy in torch, so the loss is differentiable
+  (``grad="autodiff"``) and also available as a black box.
+- ``roa_gym.rollout.GymClosedLoop``: B real environment copies in lockstep with a black-box
+  policy (``grad="fd-forward" | "fd-central"``).
+
+Both score trajectories through :func:`score`, so "failure" means the same thing everywhere.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Protocol, runtime_checkable
+
+import numpy as np
+
+from roa_gym.specs import StateSpec
+
+#: Loss assigned to a failed-by-divergence or failed-by-termination rollout: large but finite, so
+#: a search never sees NaN or inf.
+FAIL_LOSS = 1e6
+
+
+@dataclass(frozen=True)
+class Outcome:
+    """Result of a batch of rollouts.
+
+    Attributes:
+        loss: (B,) finite float64, ``L_T`` (or the tail loss); ``FAIL_LOSS`` where diverged/terminated.
+        failed: (B,) bool, the failure flag of DESIGN §1 (loss > delta, diverged, or terminated
+            where termination is failure).
+        final: (B, n) final states (last finite state for diverged rollouts).
+        steps: (B,) int, steps simulated before the rollout ended or froze.
+        diverged: (B,) bool.
+        terminated: (B,) bool, the env terminated before T.
+    """
+
+    loss: np.ndarray
+    failed: np.ndarray
+    final: np.ndarray
+    steps: np.ndarray
+    diverged: np.ndarray
+    terminated: np.ndarray
+
+    def __len__(self) -> int:
+        return int(self.loss.shape[0])
+
+
+def score(
+    spec: StateSpec,
+    delta: float,
+    loss: np.ndarray,
+    final: np.ndarray,
+    *,
+    diverged: np.ndarray | None = None,
+    terminated: np.ndarray | None = None,
+    steps: np.ndarray | None = None,
+    horizon: int | None = None,
+) -> Outcome:
+    """Turn raw rollout results into an :class:`Outcome` with DESIGN §1's failure rule."""
+    loss = np.asarray(loss, dtype=np.float64).reshape(-1)
+    B = loss.shape[0]
+    final = np.asarray(final, dtype=np.float64).reshape(B, spec.n)
+    div = np.zeros(B, bool) if diverged is None else np.asarray(diverged, bool).copy()
+    div |= ~np.isfinite(loss) | ~np.all(np.isfinite(final), axis=1)
+    with np.errstate(invalid="ignore"):
+        div |= np.max(np.abs(np.nan_to_num(spec.diff(final), nan=np.inf)), axis=1) > spec.divergence_bound
+    term = np.zeros(B, bool) if terminated is None else np.asarray(terminated, bool)
+    term_fail = term & spec.termination_is_failure
+    hard = div | term_fail
+    loss = np.where(hard, FAIL_LOSS, np.minimum(np.nan_to_num(loss, nan=FAIL_LOSS), FAIL_LOSS))
+    failed = hard | (loss > delta)
+    if steps is None:
+        steps = np.full(B, horizon if horizon is not None else spec.horizon, dtype=np.int64)
+    return Outcome(loss=loss, failed=failed, final=final, steps=np.asarray(steps, np.int64),
+                   diverged=div, terminated=term)
+
+
+@runtime_checkable
+class ClosedLoop(Protocol):
+    """What :func:`roa_gym.search.estimate_roa` needs from a closed loop."""
+
+    spec: StateSpec
+
+    def simulate(self, x0: np.ndarray, horizon: int, *, delta: float, tail_from: int | None = None) -> Outcome:
+        """Roll out a batch (B, n) of initial states for ``horizon`` steps, all in one batch."""
+        ...
+
+
+@runtime_checkable
+class DifferentiableClosedLoop(ClosedLoop, Protocol):
+    """A closed loop whose loss can be back-propagated (``grad="autodiff"``)."""
+
+    def torch_loss(self, x0, horizon: int, *, tail_from: int | None = None):
+        """``(loss, final)`` torch tensors for a batch x0 (torch, requires_grad), differentiable."""
+        ...
+
+
+class TorchClosedLoop:
+    """A closed loop ``x_{t+1} = f(x_t, pi(x_t))`` written in torch.
+
+    Args:
+        step: ``step(x) -> x_next`` for a (B, n) torch tensor, the *closed-loop* map (policy
+            included), differentiable.
+        spec: the state spec.
+        dtype: torch dtype of the rollout (float64 by default: gradients are compared with
+            finite differences).
+        name: a label for scorecards.
+
+    Example:
+        >>> import torch
+        >>> from roa_gym.specs import StateSpec
+        >>> loop = TorchClosedLoop(lambda x: 0.5 * x, StateSpec(names=("x",), equilibrium=(0.0,)))
+        >>> out = loop.simulate(np.array([[1.0]]), 3, delta=1e-2)
+        >>> float(out.final[0, 0]), bool(out.failed[0])
+        (0.125, True)
+    """
+
+    def __init__(self, step: Callable, spec: StateSpec, *, dtype=None, name: str = "torch-system",
+                 terminated: Callable | None = None) -> None:
+        import torch
+
+        self.step = step
+        self.terminated = terminated
+        self.spec = spec
+        self.dtype = dtype or torch.float64
+        self.name = name
+        self._xe = torch.as_tensor(spec.xe, dtype=self.dtype)
+        self._periodic = list(spec.periodic)
+
+    def _diff(self, x):
+        import torch
+
+        d = x - self._xe
+        if self._periodic:
+            idx = self._periodic
+            w = torch.remainder(d[:, idx] + torch.pi, 2 * torch.pi) - torch.pi
+            d = d.clone()
+            d[:, idx] = w
+        return d
+
+    def torch_loss(self, x0, horizon: int, *, tail_from: int | None = None):
+        """Differentiable loss (B,) and final state (B, n)."""
+        import torch
+
+        x = x0.to(self.dtype)
+        run = None
+        bound = self.spec.divergence_bound
+        done = torch.zeros(x.shape[0], dtype=torch.bool)
+        for t in range(1, horizon + 1):
+            nxt = self.step(x)
+            if self.terminated is not None:
+                # Terminated rollouts freeze (as a finished env copy does).
+                x = torch.where(done[:, None], x, nxt)
+                done = done | self.terminated(x)
+            else:
+                x = nxt
+            # Keep the graph finite: clamp diverging states (their loss is FAIL_LOSS anyway).
+            x = torch.clamp(x, -1e3 * bound, 1e3 * bound)
+            if tail_from is not None and t >= tail_from:
+                d = self._diff(x)
+                cur = (d * d).sum(dim=1)
+                run = cur if run is None else torch.maximum(run, cur)
+        if run is None:
+            d = self._diff(x)
+            run = (d * d).sum(dim=1)
+        self._last_terminated = done
+        return run, x
+
+    def simulate(self, x0: np.ndarray, horizon: int, *, delta: float, tail_from: int | None = None) -> Outcome:
+        import torch
+
+        with torch.no_grad():
+            loss, x = self.torch_loss(torch.as_tensor(np.asarray(x0), dtype=self.dtype), horizon,
+                                      tail_from=tail_from)
+        term = self._last_terminated.cpu().numpy()
+        return score(self.spec, delta, loss.cpu().numpy(), x.cpu().numpy(), horizon=horizon, terminated=term)

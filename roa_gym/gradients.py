@@ -1,0 +1,176 @@
+"""Gradients of the attack loss in C-coordinates, behind one interface.
+
+The attack works on ``z = C (x - x_e)``; the loss is ``L(z) = L_T(x_e + C^-1 z)``. Its gradient
+in z is ``C^-T`` times the gradient in x, which is what the boundary update needs.
+
+Modes:
+    - ``"autodiff"``: back-propagation through a :class:`~roa_gym.closed_loop.DifferentiableClosedLoop`.
+    - ``"fd-forward"``: ``(L(z + eps e_j) - L(z)) / eps``; n + 1 rollouts per point.
+    - ``"fd-central"``: ``(L(z + eps e_j) - L(z - eps e_j)) / (2 eps)``; 2n rollouts per point,
+      plus the base point (its loss and failure flag are needed anyway).
+
+In both finite-difference modes every rollout of a call (all points, all perturbations) goes
+out in one batched ``simulate`` call; eps is taken in C-coordinates.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from roa_gym.closed_loop import ClosedLoop, Outcome, score
+
+GRAD_MODES = ("autodiff", "fd-forward", "fd-central")
+
+
+def check_grad_mode(mode: str) -> str:
+    """Validate a gradient mode name."""
+    if mode not in GRAD_MODES:
+        raise ValueError(f"expected grad in {GRAD_MODES}, actual value: {mode!r}")
+    return mode
+
+
+@dataclass(frozen=True)
+class Evaluation:
+    """Loss, failure flags and gradient at a batch of points z (B, n).
+
+    Attributes:
+        outcome: the rollouts at z itself.
+        grad: (B, n) gradient of the loss in C-coordinates (None for value-only calls).
+        probe_z: (M, n) the perturbed points the finite differences rolled out (empty for autodiff).
+        probe_failed: (M,) their failure flags; a failing probe inside the ball is a counterexample.
+        n_rollouts: rollouts spent by this call.
+    """
+
+    outcome: Outcome
+    grad: np.ndarray | None
+    probe_z: np.ndarray
+    probe_failed: np.ndarray
+    probe_loss: np.ndarray
+    n_rollouts: int
+
+
+class Objective:
+    """``L(z)`` of a closed loop in C-coordinates, with its gradient.
+
+    Args:
+        loop: the closed loop (differentiable for ``grad="autodiff"``).
+        C: (n, n) invertible scaling.
+        horizon: T.
+        delta: failure threshold.
+        grad: gradient mode, one of :data:`GRAD_MODES`.
+        eps: finite-difference step in C-coordinates.
+        tail_from: if set, the tail loss ``max_{t >= tail_from} ||d(x_t, x_e)||^2``.
+    """
+
+    def __init__(self, loop: ClosedLoop, C: np.ndarray, horizon: int, delta: float, *,
+                 grad: str = "autodiff", eps: float = 1e-4, tail_from: int | None = None) -> None:
+        self.loop = loop
+        self.spec = loop.spec
+        self.C = np.asarray(C, dtype=np.float64)
+        self.Cinv = np.linalg.inv(self.C)
+        self.horizon = int(horizon)
+        self.delta = float(delta)
+        self.grad_mode = check_grad_mode(grad)
+        if grad == "autodiff" and not hasattr(loop, "torch_loss"):
+            raise ValueError(
+                f"grad='autodiff' needs a differentiable torch closed loop; {type(loop).__name__} is a "
+                f"black box: use grad='fd-forward' or 'fd-central'"
+            )
+        if not eps > 0:
+            raise ValueError(f"expected eps > 0, actual value: {eps!r}")
+        self.eps = float(eps)
+        self.tail_from = tail_from
+        self.n_rollouts = 0
+        self.n_calls = 0
+
+    def to_x(self, z: np.ndarray) -> np.ndarray:
+        """``x = x_e + C^-1 z`` for a batch."""
+        return self.spec.xe + z @ self.Cinv.T
+
+    def to_z(self, x: np.ndarray) -> np.ndarray:
+        """``z = C d(x, x_e)`` for a batch (angles wrapped)."""
+        return self.spec.diff(x) @ self.C.T
+
+    def value(self, z: np.ndarray) -> Outcome:
+        """Roll out the points z (B, n) in one batch."""
+        z = np.atleast_2d(np.asarray(z, dtype=np.float64))
+        out = self.loop.simulate(self.to_x(z), self.horizon, delta=self.delta, tail_from=self.tail_from)
+        self.n_rollouts += z.shape[0]
+        self.n_calls += 1
+        return out
+
+    def evaluate(self, z: np.ndarray) -> Evaluation:
+        """Loss, failures and gradient at z (B, n)."""
+        z = np.atleast_2d(np.asarray(z, dtype=np.float64))
+        if self.grad_mode == "autodiff":
+            return self._autodiff(z)
+        return self._finite_differences(z, central=self.grad_mode == "fd-central")
+
+    def _autodiff(self, z: np.ndarray) -> Evaluation:
+        import torch
+
+        dtype = getattr(self.loop, "dtype", torch.float64)
+        zt = torch.as_tensor(z, dtype=dtype).requires_grad_(True)
+        xe = torch.as_tensor(self.spec.xe, dtype=dtype)
+        Cinv_t = torch.as_tensor(self.Cinv.T, dtype=dtype)
+        x0 = xe + zt @ Cinv_t
+        loss, final = self.loop.torch_loss(x0, self.horizon, tail_from=self.tail_from)
+        (g,) = torch.autograd.grad(loss.sum(), zt)
+        g = g.detach().cpu().numpy().astype(np.float64)
+        term = getattr(self.loop, "_last_terminated", None)
+        out = score(self.spec, self.delta, loss.detach().cpu().numpy(), final.detach().cpu().numpy(),
+                    horizon=self.horizon, terminated=None if term is None else term.cpu().numpy())
+        g = np.where(np.isfinite(g), g, 0.0)
+        self.n_rollouts += z.shape[0]
+        self.n_calls += 1
+        empty = np.zeros((0, z.shape[1]))
+        return Evaluation(out, g, empty, np.zeros(0, bool), np.zeros(0), z.shape[0])
+
+    def _finite_differences(self, z: np.ndarray, *, central: bool) -> Evaluation:
+        B, n = z.shape
+        E = self.eps * np.eye(n)
+        plus = (z[:, None, :] + E[None]).reshape(B * n, n)
+        parts = [z, plus]
+        if central:
+            parts.append((z[:, None, :] - E[None]).reshape(B * n, n))
+        pts = np.concatenate(parts, axis=0)
+        out_all = self.value(pts)  # one batched call for every rollout
+        base = _take(out_all, slice(0, B))
+        Lp = out_all.loss[B:B + B * n].reshape(B, n)
+        if central:
+            Lm = out_all.loss[B + B * n:].reshape(B, n)
+            g = (Lp - Lm) / (2 * self.eps)
+        else:
+            g = (Lp - base.loss[:, None]) / self.eps
+        probes = pts[B:]
+        return Evaluation(base, g, probes, out_all.failed[B:], out_all.loss[B:], pts.shape[0])
+
+
+def _take(out: Outcome, idx) -> Outcome:
+    return Outcome(loss=out.loss[idx], failed=out.failed[idx], final=out.final[idx], steps=out.steps[idx],
+                   diverged=out.diverged[idx], terminated=out.terminated[idx])
+
+
+def gradient(loop: ClosedLoop, x0: np.ndarray, *, mode: str = "autodiff", C: np.ndarray | None = None,
+             horizon: int | None = None, delta: float | None = None, eps: float = 1e-4,
+             tail_from: int | None = None) -> np.ndarray:
+    """Gradient of ``L_T`` with respect to the initial state x0 (B, n), in *x*-coordinates.
+
+    A convenience for tests and users; the attack itself uses :class:`Objective` in C-coordinates.
+
+    Example:
+        >>> from roa_gym.systems import linear_loop
+        >>> loop = linear_loop(0.5 * np.eye(2), horizon=1)
+        >>> gradient(loop, np.array([[1.0, 2.0]]), horizon=1).round(6).tolist()
+        [[0.5, 1.0]]
+    """
+    spec = loop.spec
+    Cm = spec.check_C(C)
+    obj = Objective(loop, Cm, horizon or spec.horizon, delta or spec.delta, grad=mode, eps=eps,
+                    tail_from=tail_from)
+    x0 = np.atleast_2d(np.asarray(x0, dtype=np.float64))
+    gz = obj.evaluate((x0 - spec.xe) @ Cm.T).grad
+    # dL/dx = C^T dL/dz
+    return gz @ Cm

@@ -1,0 +1,321 @@
+"""Outer problem: bisection on the radius, and the sampling check.
+
+:func:`estimate_roa` returns one frozen :class:`ROAEstimate`. The estimate is the largest radius
+at which the attack found no failing initial state; it is an estimate, not a certificate. The
+bracket ``[r_lo, r_hi]`` and the counterexample found at ``r_hi`` are part of the result.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field
+from typing import Any
+
+import numpy as np
+
+from roa_gym.attack import UPDATES, attack_level, sample_ball, to_sphere
+from roa_gym.closed_loop import ClosedLoop
+from roa_gym.gradients import Objective, check_grad_mode
+from roa_gym.specs import norm, parse_norm
+
+
+@dataclass(frozen=True)
+class Level:
+    """One bisection level: the radius tried and what the attack found there."""
+
+    r: float
+    found: bool
+    best_loss: float
+    n_rollouts: int
+    iterations: int
+    wall_s: float
+
+
+@dataclass(frozen=True)
+class ROAEstimate:
+    """An ROA radius estimate (DESIGN §4). All arrays are stored as tuples: the object is frozen.
+
+    Attributes:
+        radius: the estimate, equal to ``r_lo``.
+        r_lo: largest radius where the attack found nothing.
+        r_hi: smallest radius with a counterexample in hand (``inf`` if none: radius is the cap).
+        r_max: the cap (largest ball inside the admissible box).
+        at_cap: True when no counterexample was found up to ``r_max`` ("the whole admissible box").
+        counterexample: failing initial state x0* (absolute coordinates) at ``r_hi``, or None.
+        counterexample_loss: its loss.
+        p, C, horizon, delta, grad, update, restarts, steps, rtol, eps, alpha, tail_from, seed:
+            the settings.
+        n_rollouts: rollouts spent (the unit of cost), check included.
+        wall_s: wall time of the whole estimate.
+        history: per-level :class:`Level` records, in order.
+        check_n, check_failures, check_upper95: the sampling check inside ``B(radius)``: number of
+            uniform samples, how many failed, and the one-sided 95% Clopper-Pearson upper bound on
+            the failing fraction.
+        best_z: the highest-loss point of the last level in C-coordinates (warm start for the next
+            estimate).
+    """
+
+    radius: float
+    r_lo: float
+    r_hi: float
+    r_max: float
+    at_cap: bool
+    counterexample: tuple[float, ...] | None
+    counterexample_loss: float
+    p: float
+    C: tuple[tuple[float, ...], ...]
+    horizon: int
+    delta: float
+    grad: str
+    update: str
+    restarts: int
+    steps: int
+    rtol: float
+    eps: float
+    alpha: float
+    tail_from: int | None
+    seed: int
+    n_rollouts: int
+    wall_s: float
+    history: tuple[Level, ...] = ()
+    check_n: int = 0
+    check_failures: int = 0
+    check_upper95: float = float("nan")
+    best_z: tuple[float, ...] | None = None
+    extra: dict = field(default_factory=dict, compare=False)
+
+    @property
+    def bracket(self) -> tuple[float, float]:
+        """``(r_lo, r_hi)``."""
+        return (self.r_lo, self.r_hi)
+
+    @property
+    def norm_label(self) -> str:
+        """``"1"``, ``"2"`` or ``"inf"``."""
+        return "inf" if self.p == math.inf else str(int(self.p))
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-friendly dict (infinities as the string "inf")."""
+        d = asdict(self)
+        d["p"] = self.norm_label
+        d["history"] = [asdict(h) for h in self.history]
+        return _jsonable(d)
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> ROAEstimate:
+        """Inverse of :meth:`to_dict`."""
+        d = dict(d)
+        d["p"] = parse_norm(d["p"])
+        d["history"] = tuple(Level(**h) for h in d.get("history", ()))
+        d["C"] = tuple(tuple(float(v) for v in row) for row in d["C"])
+        for k in ("r_hi", "r_lo", "radius", "r_max", "counterexample_loss", "check_upper95"):
+            d[k] = float(d[k]) if d.get(k) is not None else float("nan")
+        for k in ("counterexample", "best_z"):
+            if d.get(k) is not None:
+                d[k] = tuple(float(v) for v in d[k])
+        return cls(**d)
+
+    def summary(self) -> str:
+        """One line: radius, bracket, cost."""
+        cap = " (the whole admissible box)" if self.at_cap else ""
+        return (f"radius {self.radius:.4g}{cap}  [r_lo {self.r_lo:.4g}, r_hi {self.r_hi:.4g}]  "
+                f"l{self.norm_label}, T={self.horizon}, delta={self.delta:g}, grad={self.grad}; "
+                f"{self.n_rollouts} rollouts, {self.wall_s:.2f} s; check: {self.check_failures}/"
+                f"{self.check_n} fail, <= {self.check_upper95:.3g} at 95%")
+
+
+def _jsonable(v):
+    if isinstance(v, dict):
+        return {k: _jsonable(x) for k, x in v.items()}
+    if isinstance(v, (list, tuple)):
+        return [_jsonable(x) for x in v]
+    if isinstance(v, (np.floating, float)):
+        v = float(v)
+        if math.isnan(v):
+            return None
+        if math.isinf(v):
+            return "inf" if v > 0 else "-inf"
+        return v
+    if isinstance(v, np.integer):
+        return int(v)
+    if isinstance(v, np.bool_):
+        return bool(v)
+    return v
+
+
+def clopper_pearson_upper(failures: int, n: int, confidence: float = 0.95) -> float:
+    """One-sided upper confidence bound on a binomial proportion (Clopper-Pearson).
+
+    Example:
+        >>> round(clopper_pearson_upper(0, 1000), 5)   # the "rule of three": about 3/n
+        0.00299
+    """
+    if n <= 0:
+        return float("nan")
+    if failures >= n:
+        return 1.0
+    from scipy.stats import beta
+
+    return float(beta.ppf(confidence, failures + 1, n - failures))
+
+
+def estimate_roa(
+    loop: ClosedLoop,
+    *,
+    p: Any = 2,
+    C: Any = None,
+    horizon: int | None = None,
+    delta: float | None = None,
+    grad: str = "autodiff",
+    update: str = "boundary",
+    restarts: int = 4,
+    steps: int = 20,
+    rtol: float = 2e-3,
+    eps: float = 1e-4,
+    alpha: float = 0.25,
+    patience: int = 3,
+    tail_from: int | None = None,
+    r_max: float | None = None,
+    n_check: int = 1000,
+    seed: int = 0,
+    warm_start: Any = None,
+    max_levels: int = 60,
+    progress: Callable[[Level], None] | None = None,
+) -> ROAEstimate:
+    """Estimate the ROA radius of a closed loop by PGD attacks and bisection on r.
+
+    Args:
+        loop: the closed loop (:class:`~roa_gym.closed_loop.TorchClosedLoop` for autodiff, or any
+            black-box :class:`~roa_gym.closed_loop.ClosedLoop` for finite differences).
+        p: norm of the candidate ball, 1, 2 or inf.
+        C: invertible scaling (n x n, or its diagonal); default from the spec.
+        horizon, delta: T and the failure threshold (defaults from the spec).
+        grad: ``"autodiff"``, ``"fd-forward"`` or ``"fd-central"``.
+        update: ``"boundary"`` (closed-form step to the sphere) or ``"pgd"``.
+        restarts: random starts per level (uniform on the sphere), beside the warm starts.
+        steps: gradient steps per level (the attack also stops early, see ``patience``).
+        rtol: relative tolerance of the bracket: stop when ``r_hi - r_lo <= rtol * r_hi``.
+        eps: finite-difference step, in C-coordinates.
+        alpha: pgd step length as a fraction of r.
+        patience: stop a level after this many iterations without improvement.
+        tail_from: if set, the tail loss ``max_{t >= tail_from} ||d(x_t, x_e)||^2``.
+        r_max: the cap; default the largest ball inside the spec's admissible box.
+        n_check: uniform samples inside the final ball for the sampling check (0 to skip).
+        seed: seeds every random draw.
+        warm_start: a previous :class:`ROAEstimate` or a state x0 to start the search from.
+        max_levels: a hard bound on bisection levels.
+        progress: called with each :class:`Level` as it finishes.
+
+    Returns:
+        The frozen :class:`ROAEstimate`.
+
+    Example:
+        >>> from roa_gym.systems import CubicSystem
+        >>> sys = CubicSystem.random(2, seed=0)
+        >>> est = estimate_roa(sys.closed_loop(), n_check=0)
+        >>> abs(est.radius / sys.r_star - 1) < 0.01
+        True
+    """
+    t0 = time.perf_counter()
+    spec = loop.spec
+    p = parse_norm(p)
+    Cm = spec.check_C(C)
+    T = spec.horizon if horizon is None else horizon
+    if isinstance(T, bool) or int(T) != T or int(T) < 1:
+        raise ValueError(f"expected horizon T >= 1, actual value: {horizon!r}")
+    T = int(T)
+    dl = spec.delta if delta is None else float(delta)
+    if not (dl > 0 and math.isfinite(dl)):
+        raise ValueError(f"expected delta > 0, actual value: {delta!r}")
+    check_grad_mode(grad)
+    if update not in UPDATES:
+        raise ValueError(f"expected update in {UPDATES}, actual value: {update!r}")
+    if int(restarts) < 0:
+        raise ValueError(f"expected restarts >= 0, actual value: {restarts!r}")
+    if int(steps) < 0:
+        raise ValueError(f"expected steps >= 0, actual value: {steps!r}")
+    if not 0 < rtol < 1:
+        raise ValueError(f"expected 0 < rtol < 1, actual value: {rtol!r}")
+    tail_from = spec.tail_from if tail_from is None else tail_from
+    if tail_from is not None and not 1 <= int(tail_from) <= T:
+        raise ValueError(f"expected 1 <= tail_from <= T={T}, actual value: {tail_from!r}")
+    cap = spec.r_max(Cm, p) if r_max is None else float(r_max)
+    if not (cap > 0 and math.isfinite(cap)):
+        raise ValueError(f"expected a finite r_max > 0 (give the spec an admissible box or pass r_max), "
+                         f"actual value: {cap!r}")
+    rng = np.random.default_rng(seed)
+    obj = Objective(loop, Cm, T, dl, grad=grad, eps=eps, tail_from=tail_from)
+
+    warm: list[np.ndarray] = []
+    if isinstance(warm_start, ROAEstimate):
+        for v in (warm_start.counterexample, None):
+            if v is not None:
+                warm.append(obj.to_z(np.atleast_2d(np.asarray(v, float))))
+        if warm_start.best_z is not None:
+            warm.append(np.atleast_2d(np.asarray(warm_start.best_z, float)))
+    elif warm_start is not None:
+        x = spec.validate_state(warm_start)
+        warm.append(obj.to_z(x[None]))
+
+    history: list[Level] = []
+    r_lo, r_hi = 0.0, math.inf
+    cex_z: np.ndarray | None = None
+    cex_loss = float("nan")
+    best_z: np.ndarray | None = None
+    r_floor = cap * 1e-6
+    r = cap
+    for _ in range(max_levels):
+        lt = time.perf_counter()
+        starts = list(warm)
+        if cex_z is not None:
+            starts.insert(0, cex_z[None])
+        if best_z is not None:
+            starts.append(best_z[None])
+        res = attack_level(obj, r, p, rng, restarts=restarts, steps=steps, update=update, alpha=alpha,
+                           warm_starts=starts, patience=patience)
+        lvl = Level(r=float(r), found=res.found, best_loss=float(res.best_loss), n_rollouts=res.n_rollouts,
+                    iterations=res.iterations, wall_s=time.perf_counter() - lt)
+        history.append(lvl)
+        if progress is not None:
+            progress(lvl)
+        best_z = res.z_best
+        if res.found:
+            r_hi, cex_z, cex_loss = r, res.z_fail, res.fail_loss
+        else:
+            r_lo = r
+        if r_hi == math.inf:  # no counterexample up to the cap
+            break
+        if r_hi - r_lo <= rtol * r_hi or r_hi <= r_floor:
+            break
+        # halve while nothing is known below; then bisect geometrically (relative tolerance)
+        r = r_hi / 2 if r_lo == 0 else math.sqrt(r_lo * r_hi)
+
+    radius = r_lo
+    check_n = check_fail = 0
+    upper = float("nan")
+    if n_check and radius > 0:
+        zs = sample_ball(rng, int(n_check), spec.n, p, radius)
+        out = obj.value(zs)
+        check_n, check_fail = int(n_check), int(out.failed.sum())
+        upper = clopper_pearson_upper(check_fail, check_n)
+    cex = None if cex_z is None else tuple(float(v) for v in obj.to_x(cex_z[None])[0])
+    return ROAEstimate(
+        radius=float(radius), r_lo=float(r_lo), r_hi=float(r_hi), r_max=float(cap), at_cap=r_hi == math.inf,
+        counterexample=cex, counterexample_loss=float(cex_loss), p=p,
+        C=tuple(tuple(float(v) for v in row) for row in Cm), horizon=T, delta=dl, grad=grad, update=update,
+        restarts=int(restarts), steps=int(steps), rtol=float(rtol), eps=float(eps), alpha=float(alpha),
+        tail_from=tail_from, seed=int(seed), n_rollouts=int(obj.n_rollouts),
+        wall_s=time.perf_counter() - t0, history=tuple(history), check_n=check_n,
+        check_failures=check_fail, check_upper95=upper,
+        best_z=None if best_z is None else tuple(float(v) for v in best_z),
+    )
+
+
+def ball_norm(z: np.ndarray, p: Any) -> np.ndarray:
+    """p-norm of rows (re-exported for plots)."""
+    return norm(z, parse_norm(p), axis=1)
+
+
+__all__ = ["ROAEstimate", "Level", "estimate_roa", "clopper_pearson_upper", "to_sphere", "ball_norm"]

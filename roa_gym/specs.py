@@ -1,0 +1,338 @@
+"""State specifications: what "the state", "the equilibrium" and "failure" mean for an env.
+
+A :class:`StateSpec` is pure data plus a few pure functions on batched numpy arrays. The
+attack works in *C-coordinates* ``z = C (x - x_e)`` (angles wrapped), where the candidate set
+``B(r)`` is the plain p-norm ball of radius ``r``.
+
+Example:
+    >>> import numpy as np
+    >>> spec = StateSpec(names=("theta", "theta_dot"), equilibrium=(0.0, 0.0), periodic=(0,),
+    ...                  low=(-np.pi, -8.0), high=(np.pi, 8.0))
+    >>> float(spec.loss(np.array([[2 * np.pi + 0.1, 0.0]]))[0].round(6))
+    0.01
+    >>> round(spec.r_max(p=2), 4)
+    3.1416
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from roa_gym.errors import SpecError
+
+NORMS = (1, 2, math.inf)
+
+
+def parse_norm(p: Any) -> float:
+    """Return p as one of ``1, 2, inf``; accepts ``"1"``, ``"2"``, ``"inf"``, ``"linf"``."""
+    if isinstance(p, str):
+        key = p.strip().lower().lstrip("l")
+        table = {"1": 1, "2": 2, "inf": math.inf, "infinity": math.inf}
+        if key not in table:
+            raise ValueError(f"expected norm p in {{1, 2, inf}}, actual value: {p!r}")
+        return table[key]
+    if isinstance(p, bool) or not isinstance(p, (int, float)) or p not in NORMS:
+        raise ValueError(f"expected norm p in {{1, 2, inf}}, actual value: {p!r}")
+    return math.inf if p == math.inf else int(p)
+
+
+def dual_norm(p: float) -> float:
+    """The dual exponent q with 1/p + 1/q = 1."""
+    return {1: math.inf, 2: 2, math.inf: 1}[p]
+
+
+def norm(z: np.ndarray, p: float, axis: int = -1) -> np.ndarray:
+    """p-norm along ``axis`` for p in {1, 2, inf}."""
+    if p == math.inf:
+        return np.max(np.abs(z), axis=axis)
+    if p == 1:
+        return np.sum(np.abs(z), axis=axis)
+    return np.sqrt(np.sum(z * z, axis=axis))
+
+
+def wrap_angle(a: np.ndarray) -> np.ndarray:
+    """Wrap angles into (-pi, pi]."""
+    w = np.mod(a + np.pi, 2 * np.pi) - np.pi
+    return np.where(w == -np.pi, np.pi, w)
+
+
+def _as_tuple(x: Any, name: str, n: int | None = None) -> tuple[float, ...]:
+    arr = np.asarray(x, dtype=float).reshape(-1)
+    if n is not None and arr.shape[0] != n:
+        raise SpecError(f"expected {name} of length {n}, actual length: {arr.shape[0]} ({x!r})")
+    return tuple(float(v) for v in arr)
+
+
+@dataclass(frozen=True)
+class StateSpec:
+    """Coordinates, equilibrium and failure semantics of a closed loop's state.
+
+    Args:
+        names: one name per state coordinate.
+        equilibrium: the equilibrium x_e.
+        periodic: indices of angle coordinates (period 2 pi); differences to x_e are wrapped.
+        low, high: the admissible box (absolute coordinates); ``r_max`` is the largest ball in it.
+        scale: diagonal of the default C (``None``: identity).
+        horizon: default horizon T.
+        delta: default failure threshold on ``L_T = ||d(x_T, x_e)||^2``.
+        termination_is_failure: an episode that terminates before T is a failure (CartPole).
+        divergence_bound: a state with ``max |d(x, x_e)| >`` this bound has diverged.
+        slice_axes: the two coordinates of the default 2-D ground-truth slice.
+        tail_from: if set, the loss is ``max_{t in [tail_from, T]} ||d(x_t, x_e)||^2`` (tail loss).
+        description: free text.
+    """
+
+    names: tuple[str, ...]
+    equilibrium: tuple[float, ...]
+    periodic: tuple[int, ...] = ()
+    low: tuple[float, ...] | None = None
+    high: tuple[float, ...] | None = None
+    scale: tuple[float, ...] | None = None
+    horizon: int = 100
+    delta: float = 1e-2
+    termination_is_failure: bool = False
+    divergence_bound: float = 1e3
+    slice_axes: tuple[int, int] = (0, 1)
+    tail_from: int | None = None
+    description: str = ""
+    _cache: dict = field(default_factory=dict, repr=False, compare=False, hash=False)
+
+    def __post_init__(self) -> None:
+        names = tuple(str(s) for s in self.names)
+        n = len(names)
+        if n == 0:
+            raise SpecError("expected at least one state coordinate, actual value: names=()")
+        set_ = object.__setattr__
+        set_(self, "names", names)
+        set_(self, "equilibrium", _as_tuple(self.equilibrium, "equilibrium", n))
+        periodic = tuple(int(i) for i in self.periodic)
+        for i in periodic:
+            if not 0 <= i < n:
+                raise SpecError(f"expected periodic indices in [0, {n}), actual value: {periodic!r}")
+        set_(self, "periodic", periodic)
+        low = _as_tuple(self.low, "low", n) if self.low is not None else (-math.inf,) * n
+        high = _as_tuple(self.high, "high", n) if self.high is not None else (math.inf,) * n
+        xe = self.equilibrium
+        if any(not (lo < e < hi) for lo, e, hi in zip(low, xe, high)):
+            raise SpecError(
+                f"expected low < equilibrium < high, actual value: low={low}, equilibrium={xe}, high={high}"
+            )
+        set_(self, "low", low)
+        set_(self, "high", high)
+        if self.scale is not None:
+            scale = _as_tuple(self.scale, "scale", n)
+            if any(not (s > 0 and math.isfinite(s)) for s in scale):
+                raise SpecError(f"expected positive finite scale, actual value: {scale!r}")
+            set_(self, "scale", scale)
+        if int(self.horizon) < 1:
+            raise ValueError(f"expected horizon T >= 1, actual value: {self.horizon!r}")
+        set_(self, "horizon", int(self.horizon))
+        if not (float(self.delta) > 0 and math.isfinite(self.delta)):
+            raise ValueError(f"expected delta > 0, actual value: {self.delta!r}")
+        set_(self, "delta", float(self.delta))
+        if not float(self.divergence_bound) > 0:
+            raise SpecError(f"expected divergence_bound > 0, actual value: {self.divergence_bound!r}")
+        set_(self, "divergence_bound", float(self.divergence_bound))
+        axes = tuple(int(a) for a in self.slice_axes)
+        if len(axes) != 2 or axes[0] == axes[1] or not all(0 <= a < n for a in axes):
+            if n == 1:
+                axes = (0, 0)
+            else:
+                raise SpecError(f"expected two distinct slice axes in [0, {n}), actual value: {axes!r}")
+        set_(self, "slice_axes", axes)
+        if self.tail_from is not None:
+            set_(self, "tail_from", int(self.tail_from))
+
+    # ---- basic properties -------------------------------------------------------------------
+    @property
+    def n(self) -> int:
+        """State dimension."""
+        return len(self.names)
+
+    @property
+    def xe(self) -> np.ndarray:
+        """The equilibrium as a float64 array."""
+        return np.asarray(self.equilibrium, dtype=np.float64)
+
+    def default_C(self) -> np.ndarray:
+        """The default scaling C = diag(scale) (identity where no scale is given)."""
+        if self.scale is None:
+            return np.eye(self.n)
+        return np.diag(np.asarray(self.scale, dtype=np.float64))
+
+    def replace(self, **changes: Any) -> StateSpec:
+        """A copy with some fields changed (validated again)."""
+        changes.pop("_cache", None)
+        return dataclasses.replace(self, **changes)
+
+    # ---- geometry ---------------------------------------------------------------------------
+    def diff(self, x: np.ndarray) -> np.ndarray:
+        """``d(x, x_e)``: x - x_e with periodic coordinates wrapped into (-pi, pi]. Batched."""
+        d = np.asarray(x, dtype=np.float64) - self.xe
+        if self.periodic:
+            d = d.copy()
+            idx = list(self.periodic)
+            d[..., idx] = wrap_angle(d[..., idx])
+        return d
+
+    def loss(self, x: np.ndarray) -> np.ndarray:
+        """``||d(x, x_e)||_2^2`` for a batch of states, shape (..., n) -> (...)."""
+        d = self.diff(x)
+        return np.sum(d * d, axis=-1)
+
+    def validate_state(self, x0: Any, *, batch: bool = False) -> np.ndarray:
+        """Return x0 as float64, raising a clear ValueError for a wrong length or non-finite values."""
+        arr = np.asarray(x0, dtype=np.float64)
+        if batch:
+            if arr.ndim != 2 or arr.shape[1] != self.n:
+                raise ValueError(
+                    f"expected a batch of states of shape (B, {self.n}) for coordinates {self.names}, "
+                    f"actual shape: {arr.shape}"
+                )
+        elif arr.shape != (self.n,):
+            raise ValueError(
+                f"expected a state of length {self.n} ({', '.join(self.names)}), actual shape: {arr.shape}"
+            )
+        if not np.all(np.isfinite(arr)):
+            raise ValueError(f"expected a finite initial state, actual value: {arr.tolist()!r}")
+        return arr
+
+    def check_C(self, C: Any | None) -> np.ndarray:
+        """Validate a scaling matrix C (n x n, invertible) or a diagonal given as a vector."""
+        if C is None:
+            return self.default_C()
+        Cm = np.asarray(C, dtype=np.float64)
+        if Cm.ndim == 1:
+            Cm = np.diag(Cm)
+        if Cm.shape != (self.n, self.n):
+            raise ValueError(
+                f"expected C of shape ({self.n}, {self.n}) or a diagonal of length {self.n}, "
+                f"actual shape: {np.asarray(C).shape}"
+            )
+        if not np.all(np.isfinite(Cm)):
+            raise ValueError("expected a finite C, actual value contains inf or nan")
+        cond = np.linalg.cond(Cm)
+        if not math.isfinite(cond) or cond > 1e12:
+            raise ValueError(f"expected an invertible C, actual condition number: {cond:.3g}; pass a non-singular C")
+        return Cm
+
+    def r_max(self, C: Any | None = None, p: Any = 2) -> float:
+        """Largest r such that ``{x : ||C (x - x_e)||_p <= r}`` lies in the admissible box.
+
+        For ``x - x_e = C^-1 z`` with ``||z||_p <= r``, coordinate i reaches at most
+        ``r * ||row_i(C^-1)||_q`` (q the dual of p), so ``r_max = min_i h_i / ||row_i(C^-1)||_q``
+        with ``h_i`` the distance from x_e to the nearer box face. Periodic coordinates are also
+        capped at pi (beyond it the wrapped distance decreases again).
+        """
+        p = parse_norm(p)
+        Cm = self.check_C(C)
+        Cinv = np.linalg.inv(Cm)
+        xe = self.xe
+        h = np.minimum(xe - np.asarray(self.low), np.asarray(self.high) - xe)
+        for i in self.periodic:
+            h[i] = min(h[i], math.pi)
+        rows = norm(Cinv, dual_norm(p), axis=1)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            caps = np.where(rows > 0, h / rows, np.inf)
+        r = float(np.min(caps))
+        return r
+
+
+# ---- registry -------------------------------------------------------------------------------
+_REGISTRY: dict[str, StateSpec] = {}
+
+
+def register_spec(name: str, spec: StateSpec, *, overwrite: bool = False) -> None:
+    """Register a spec under ``name`` (usually an env id)."""
+    if name in _REGISTRY and not overwrite:
+        raise SpecError(f"a state spec named {name!r} is already registered; pass overwrite=True")
+    _REGISTRY[name] = spec
+
+
+def get_spec(name: str) -> StateSpec:
+    """The registered spec for ``name``; the error lists the known names."""
+    _ensure_builtin()
+    if name not in _REGISTRY:
+        known = ", ".join(sorted(_REGISTRY))
+        raise SpecError(f"no state spec registered for {name!r}; known: {known}. Register one with "
+                        f"roa_gym.specs.register_spec or give [spec] in the task file")
+    return _REGISTRY[name]
+
+
+def registered_specs() -> dict[str, StateSpec]:
+    """A copy of the registry."""
+    _ensure_builtin()
+    return dict(_REGISTRY)
+
+
+_SPEC_KEYS = {f.name for f in dataclasses.fields(StateSpec) if not f.name.startswith("_")}
+
+
+def spec_from_dict(d: Mapping[str, Any], base: StateSpec | None = None) -> StateSpec:
+    """Build a spec from a mapping (a task file's ``[spec]`` table), optionally overriding ``base``.
+
+    Unknown keys raise a :class:`SpecError` naming the valid ones.
+    """
+    unknown = set(d) - _SPEC_KEYS
+    if unknown:
+        raise SpecError(f"unknown spec keys {sorted(unknown)}; valid keys: {sorted(_SPEC_KEYS)}")
+    kw: dict[str, Any] = {}
+    for k, v in d.items():
+        if k in ("low", "high", "scale", "equilibrium") and v is not None:
+            v = [_parse_float(e) for e in v]
+        kw[k] = tuple(v) if isinstance(v, list) else v
+    if base is None:
+        return StateSpec(**kw)
+    return base.replace(**kw)
+
+
+def spec_to_dict(spec: StateSpec) -> dict[str, Any]:
+    """A JSON-friendly dict of the spec (infinities as strings)."""
+    out: dict[str, Any] = {}
+    for k in sorted(_SPEC_KEYS):
+        v = getattr(spec, k)
+        if isinstance(v, tuple):
+            v = [_jsonable_float(e) for e in v]
+        out[k] = v
+    return out
+
+
+def _parse_float(v: Any) -> float:
+    if isinstance(v, str):
+        s = v.strip().lower()
+        if s in ("inf", "+inf", "infinity"):
+            return math.inf
+        if s in ("-inf", "-infinity"):
+            return -math.inf
+        if s in ("pi",):
+            return math.pi
+        if s in ("-pi",):
+            return -math.pi
+    return float(v)
+
+
+def _jsonable_float(v: Any) -> Any:
+    if isinstance(v, float) and math.isinf(v):
+        return "inf" if v > 0 else "-inf"
+    return v
+
+
+_BUILTIN_LOADED = False
+
+
+def _ensure_builtin() -> None:
+    global _BUILTIN_LOADED
+    if not _BUILTIN_LOADED:
+        _BUILTIN_LOADED = True
+        from roa_gym import builtin_specs  # noqa: F401  (registers on import)
+
+
+def as_sequence(x: Sequence[float] | np.ndarray) -> tuple[float, ...]:
+    """Tuple of floats (helper for frozen dataclasses)."""
+    return tuple(float(v) for v in np.asarray(x, dtype=float).reshape(-1))

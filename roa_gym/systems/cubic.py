@@ -1,0 +1,106 @@
+"""The cubic system of any dimension n (Havens et al. 2022, §5.1).
+
+``x' = (1 - x^T M x)(-x)``, integrated by RK4 with dt = 0.1. Trajectories stay on the ray of x0;
+``s = x^T M x`` obeys ``s' = -2 s (1 - s)``, so x0 converges iff ``x0^T M x0 < 1``: the ROA is
+the ellipsoid ``{x^T M x < 1}`` and the largest l2 ball inside it has ``r* = lambda_max(M)^(-1/2)``.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from roa_gym.closed_loop import TorchClosedLoop
+from roa_gym.specs import StateSpec
+
+
+def random_pd_matrix(n: int, seed: int, *, eig_low: float = 0.5, eig_high: float = 2.0) -> np.ndarray:
+    """A random symmetric positive-definite n x n matrix: ``Q diag(l) Q^T``, Q Haar-orthogonal,
+    eigenvalues uniform in [eig_low, eig_high]. Seeded."""
+    rng = np.random.default_rng(seed)
+    A = rng.standard_normal((n, n))
+    Q, R = np.linalg.qr(A)
+    Q = Q * np.sign(np.diag(R))
+    lam = rng.uniform(eig_low, eig_high, size=n)
+    M = (Q * lam) @ Q.T
+    return (M + M.T) / 2
+
+
+def cubic_spec(n: int, *, box: float = 10.0, horizon: int = 100, delta: float = 1e-2) -> StateSpec:
+    """State spec of the cubic system: equilibrium 0, admissible box [-box, box]^n."""
+    return StateSpec(
+        names=tuple(f"x{i}" for i in range(n)),
+        equilibrium=(0.0,) * n,
+        low=(-box,) * n,
+        high=(box,) * n,
+        horizon=horizon,
+        delta=delta,
+        divergence_bound=1e3,
+        description=f"cubic system x' = (1 - x^T M x)(-x), n={n}, RK4 dt=0.1",
+    )
+
+
+class CubicSystem:
+    """The cubic system with a fixed M.
+
+    Args:
+        M: symmetric positive-definite (n, n).
+        dt: RK4 step.
+
+    Example:
+        >>> sys = CubicSystem.random(3, seed=0)
+        >>> round(sys.r_star, 6) == round(float(np.linalg.eigvalsh(sys.M).max() ** -0.5), 6)
+        True
+    """
+
+    def __init__(self, M: np.ndarray, dt: float = 0.1) -> None:
+        M = np.asarray(M, dtype=np.float64)
+        if M.ndim != 2 or M.shape[0] != M.shape[1]:
+            raise ValueError(f"expected a square matrix M, actual shape: {M.shape}")
+        self.M = M
+        self.n = M.shape[0]
+        self.dt = float(dt)
+
+    @classmethod
+    def random(cls, n: int, seed: int, **kw) -> CubicSystem:
+        """The system with ``M = random_pd_matrix(n, seed)``."""
+        return cls(random_pd_matrix(n, seed), **kw)
+
+    @property
+    def r_star(self) -> float:
+        """True l2 ROA radius, ``lambda_max(M)^(-1/2)``."""
+        return float(np.linalg.eigvalsh(self.M).max() ** -0.5)
+
+    def step_numpy(self, x: np.ndarray) -> np.ndarray:
+        """One RK4 step for a (B, n) numpy batch."""
+        M, h = self.M, self.dt
+
+        def f(y):
+            return -(1.0 - np.einsum("bi,bi->b", y @ M, y))[:, None] * y
+
+        k1 = f(x)
+        k2 = f(x + 0.5 * h * k1)
+        k3 = f(x + 0.5 * h * k2)
+        k4 = f(x + h * k3)
+        return x + h / 6.0 * (k1 + 2 * k2 + 2 * k3 + k4)
+
+    def closed_loop(self, *, dtype=None, horizon: int = 100, delta: float = 1e-2,
+                    box: float = 10.0) -> TorchClosedLoop:
+        """A :class:`TorchClosedLoop` of this system (float64 unless ``dtype`` is given)."""
+        import torch
+
+        dtype = dtype or torch.float64
+        Mt = torch.as_tensor(self.M, dtype=dtype)
+        h = self.dt
+
+        def f(y):
+            return -(1.0 - ((y @ Mt) * y).sum(dim=1, keepdim=True)) * y
+
+        def step(x):
+            k1 = f(x)
+            k2 = f(x + 0.5 * h * k1)
+            k3 = f(x + 0.5 * h * k2)
+            k4 = f(x + h * k3)
+            return x + h / 6.0 * (k1 + 2 * k2 + 2 * k3 + k4)
+
+        spec = cubic_spec(self.n, box=box, horizon=horizon, delta=delta)
+        return TorchClosedLoop(step, spec, dtype=dtype, name=f"cubic-{self.n}")
