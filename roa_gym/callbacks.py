@@ -1,0 +1,329 @@
+"""ROACallback: track the region-of-attraction radius of the policy being trained (SB3).
+
+The callback has the shape of SB3's ``EvalCallback``: every ``eval_freq`` calls it estimates the
+ROA radius of the *current* policy (``model.predict(obs_batch, deterministic=True)``, batched) on an
+eval task, logs ``roa/radius``, ``roa/r_lo``, ``roa/r_hi``, ``roa/n_rollouts`` and ``roa/wall_s``
+through ``self.logger.record``, appends the estimate to a history saved as ``roa_evaluations.npz``
+and ``roa_history.csv`` in ``log_path``, optionally saves the best-ROA model and stops training at a
+target radius. Each estimate warm-starts from the previous one (its counterexample and best point).
+
+Gradients: ``grad="auto"`` (default) uses ``"autodiff"`` when the task has a torch closed loop and
+the actor is differentiable (SB3 SAC/TD3/DDPG actors on state observations), and ``"fd-forward"``
+through :class:`roa_gym.rollout.GymClosedLoop` otherwise (any env whose state can be set, pixels
+included).
+
+Example:
+    >>> from stable_baselines3 import SAC                                  # doctest: +SKIP
+    >>> from roa_gym.callbacks import ROACallback                          # doctest: +SKIP
+    >>> cb = ROACallback("pendulum-yin-state", eval_freq=1000, log_path="runs/roa")  # doctest: +SKIP
+    >>> SAC("MlpPolicy", env).learn(10_000, callback=cb)                  # doctest: +SKIP
+"""
+
+from __future__ import annotations
+
+import csv
+import math
+import os
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+from stable_baselines3.common.callbacks import BaseCallback
+
+from roa_gym.search import ROAEstimate, estimate_roa
+
+#: The cheap default budget of one estimate during training.
+DEFAULT_BUDGET: dict[str, Any] = {"restarts": 2, "steps": 5, "rtol": 0.05, "n_check": 64, "patience": 2}
+_BUDGET_KEYS = ("p", "C", "horizon", "delta", "restarts", "steps", "rtol", "eps", "alpha", "patience",
+                "tail_from", "r_max", "n_check", "update", "max_levels")
+GRAD_MODES = ("auto", "autodiff", "fd-forward", "fd-central")
+HISTORY_FIELDS = ("timesteps", "radius", "r_lo", "r_hi", "at_cap", "n_rollouts", "wall_s", "grad",
+                  "warm", "check_failures", "check_n")
+
+
+class ModelPredictPolicy:
+    """The current SB3 model as a batched deterministic black-box policy.
+
+    ``act(obs_batch)`` is ``model.predict(obs_batch, deterministic=True)[0]`` on the whole batch,
+    with the training env's VecNormalize (if any) applied first, frozen. It holds a reference to the
+    model, so it always acts with the current weights.
+
+    Args:
+        model: an SB3 ``BaseAlgorithm``.
+    """
+
+    algo = "sb3-current"
+    source = "<training model>"
+    sha256 = ""
+
+    def __init__(self, model) -> None:
+        self.model = model
+        self.observation_space = _raw_obs_space(model)
+        self.action_space = model.action_space
+
+    def act(self, obs_batch):
+        """Deterministic actions for a batch of raw env observations."""
+        vn = self.model.get_vec_normalize_env()
+        obs = vn.normalize_obs(obs_batch) if vn is not None else obs_batch
+        actions, _ = self.model.predict(obs, deterministic=True)
+        return actions
+
+    __call__ = act
+
+    @property
+    def differentiable(self) -> bool:
+        """True where :meth:`torch_act` works: a deterministic squashed/tanh actor on Box observations."""
+        return _torch_actor(self.model) is not None
+
+    def torch_act(self, obs):
+        """Differentiable action (in the env's action space) of a torch observation batch."""
+        fn = _torch_actor(self.model)
+        if fn is None:
+            raise TypeError(f"expected an SB3 model with a deterministic continuous actor (SAC, TD3, DDPG) on "
+                            f"Box observations, actual value: {type(self.model).__name__}")
+        return fn(obs)
+
+
+def _raw_obs_space(model):
+    env = model.get_env()
+    if env is not None:
+        try:  # the space before VecTransposeImage (the raw env's)
+            from stable_baselines3.common.vec_env import VecTransposeImage
+
+            e = env
+            while hasattr(e, "venv"):
+                if isinstance(e, VecTransposeImage):
+                    return e.venv.observation_space
+                e = e.venv
+        except ImportError:  # pragma: no cover
+            pass
+    return model.observation_space
+
+
+def _torch_actor(model) -> Callable | None:
+    import torch
+    from gymnasium import spaces
+
+    policy = getattr(model, "policy", None)
+    actor = getattr(policy, "actor", None)
+    if actor is None or not isinstance(model.action_space, spaces.Box):
+        return None
+    if not isinstance(model.observation_space, spaces.Box) or len(model.observation_space.shape) != 1:
+        return None
+    if model.get_vec_normalize_env() is not None:
+        return None
+    low = torch.as_tensor(model.action_space.low, dtype=torch.float32)
+    high = torch.as_tensor(model.action_space.high, dtype=torch.float32)
+    squash = bool(getattr(policy, "squash_output", True))
+
+    def fn(obs):
+        x = obs.to(torch.float32)
+        a = actor(x, deterministic=True) if _takes_deterministic(actor) else actor(x)
+        if squash:
+            a = low + 0.5 * (a + 1.0) * (high - low)
+        a = torch.maximum(torch.minimum(a, high), low)
+        return a.to(obs.dtype)
+
+    return fn
+
+
+def _takes_deterministic(actor) -> bool:
+    import inspect
+
+    return "deterministic" in inspect.signature(actor.forward).parameters
+
+
+@dataclass
+class ROAHistory:
+    """The estimates so far, one row per evaluation (columns :data:`HISTORY_FIELDS`)."""
+
+    rows: list[dict[str, Any]] = field(default_factory=list)
+    counterexamples: list[np.ndarray] = field(default_factory=list)
+
+    def add(self, timesteps: int, est: ROAEstimate, grad: str, warm: bool, n: int) -> None:
+        self.rows.append({"timesteps": int(timesteps), "radius": est.radius, "r_lo": est.r_lo, "r_hi": est.r_hi,
+                          "at_cap": bool(est.at_cap), "n_rollouts": int(est.n_rollouts), "wall_s": est.wall_s,
+                          "grad": grad, "warm": bool(warm), "check_failures": est.check_failures,
+                          "check_n": est.check_n})
+        cex = est.counterexample
+        self.counterexamples.append(np.full(n, np.nan) if cex is None else np.asarray(cex, float))
+
+    def column(self, name: str) -> np.ndarray:
+        """One column as an array."""
+        return np.asarray([r[name] for r in self.rows])
+
+    def save(self, log_path: str) -> None:
+        """Write ``roa_evaluations.npz`` and ``roa_history.csv`` into ``log_path``."""
+        os.makedirs(log_path, exist_ok=True)
+        arrays = {k: self.column(k) for k in HISTORY_FIELDS if k != "grad"}
+        np.savez(os.path.join(log_path, "roa_evaluations.npz"), counterexamples=np.asarray(self.counterexamples),
+                 **arrays)
+        with open(os.path.join(log_path, "roa_history.csv"), "w", newline="") as f:
+            w = csv.DictWriter(f, fieldnames=list(HISTORY_FIELDS))
+            w.writeheader()
+            w.writerows(self.rows)
+
+
+class ROACallback(BaseCallback):
+    """Estimate the ROA radius of the current policy every ``eval_freq`` calls (SB3 callback).
+
+    Args:
+        eval_task: a task name or file (``roa_gym.tasks.load_task``), a ``Task``, or a callable
+            ``loop_factory(policy, grad) -> ClosedLoop`` for full control.
+        eval_freq: evaluate every this many calls of the callback (one call per ``env.step`` of the
+            vectorised training env, as in ``EvalCallback``).
+        budget: ``estimate_roa`` settings (restarts, steps, rtol, horizon, n_check, p, delta, eps,
+            patience, ...). Defaults: the task's attack defaults, overridden by
+            :data:`DEFAULT_BUDGET`, overridden by ``budget``.
+        grad: ``"auto"`` (autodiff where a torch loop and a differentiable actor exist, else
+            fd-forward), ``"autodiff"``, ``"fd-forward"`` or ``"fd-central"``.
+        n_envs: env copies of the black-box rollout engine.
+        warm_start: warm-start each estimate from the previous one.
+        log_path: folder for ``roa_evaluations.npz`` and ``roa_history.csv`` (None: not saved).
+        best_model_save_path: folder for ``best_roa_model.zip`` (saved when the radius improves).
+        target_radius: stop training (``_on_step`` returns False) once the radius reaches it.
+        seed: seed of the estimates (the same for every call, so successive estimates differ by
+            the policy and the warm start only).
+        verbose: 0 silent, 1 one line per estimate.
+
+    Attributes:
+        last_estimate: the latest :class:`~roa_gym.search.ROAEstimate` (None before the first).
+        estimates: every estimate, in order.
+        history: :class:`ROAHistory`.
+        best_radius: the largest radius so far.
+    """
+
+    def __init__(self, eval_task: Any, *, eval_freq: int = 10_000, budget: dict[str, Any] | None = None,
+                 grad: str = "auto", n_envs: int = 32, warm_start: bool = True, log_path: str | None = None,
+                 best_model_save_path: str | None = None, target_radius: float | None = None, seed: int = 0,
+                 verbose: int = 1) -> None:
+        super().__init__(verbose=verbose)
+        if isinstance(eval_freq, bool) or int(eval_freq) != eval_freq or int(eval_freq) < 1:
+            raise ValueError(f"expected eval_freq an int >= 1, actual value: {eval_freq!r}")
+        if grad not in GRAD_MODES:
+            raise ValueError(f"expected grad in {GRAD_MODES}, actual value: {grad!r}")
+        budget = dict(budget or {})
+        unknown = sorted(set(budget) - set(_BUDGET_KEYS))
+        if unknown:
+            raise ValueError(f"expected budget keys among {_BUDGET_KEYS}, actual value: {unknown!r}")
+        if target_radius is not None and not (float(target_radius) > 0):
+            raise ValueError(f"expected target_radius > 0 or None, actual value: {target_radius!r}")
+        self.eval_task = eval_task
+        self.eval_freq = int(eval_freq)
+        self.user_budget = budget
+        self.grad = grad
+        self.n_envs = int(n_envs)
+        self.warm_start = bool(warm_start)
+        self.log_path = log_path
+        self.best_model_save_path = best_model_save_path
+        self.target_radius = None if target_radius is None else float(target_radius)
+        self.seed = int(seed)
+        self.last_estimate: ROAEstimate | None = None
+        self.estimates: list[ROAEstimate] = []
+        self.history = ROAHistory()
+        self.best_radius = -math.inf
+        self._loop = None
+        self._grad_used: str | None = None
+        self._task = None
+
+    # -- construction of the closed loop ------------------------------------------------------------
+    def _resolve_task(self):
+        if self._task is None and not self._is_factory():
+            t = self.eval_task
+            if isinstance(t, (str, os.PathLike)):
+                from roa_gym.tasks import load_task
+
+                t = load_task(str(t))
+            self._task = t
+        return self._task
+
+    def _is_factory(self) -> bool:
+        t = self.eval_task
+        return callable(t) and not isinstance(t, (str, os.PathLike)) and not hasattr(t, "make_env")
+
+    def budget(self) -> dict[str, Any]:
+        """The settings passed to ``estimate_roa`` (task defaults < DEFAULT_BUDGET < user budget)."""
+        b: dict[str, Any] = {}
+        task = self._task
+        if task is not None:
+            for k, v in dict(getattr(task, "attack", {}) or {}).items():
+                if k in _BUDGET_KEYS:
+                    b[k] = v
+        b.update(DEFAULT_BUDGET)
+        b.update(self.user_budget)
+        return b
+
+    def _build_loop(self):
+        policy = ModelPredictPolicy(self.model)
+        if self._is_factory():
+            grad = "fd-forward" if self.grad == "auto" else self.grad
+            return self.eval_task(policy, grad), grad
+        task = self._resolve_task()
+        if self.grad in ("auto", "autodiff"):
+            loop = None
+            if policy.differentiable and getattr(task, "obs", "state") == "state":
+                try:
+                    loop = task.torch_loop(policy.torch_act)
+                except (TypeError, NotImplementedError, ValueError):
+                    loop = None
+            if loop is not None:
+                return loop, "autodiff"
+            if self.grad == "autodiff":
+                raise ValueError(f"expected a task with a torch closed loop and a differentiable actor for "
+                                 f"grad='autodiff', actual value: task {getattr(task, 'name', task)!r} with "
+                                 f"{type(self.model).__name__}; use grad='fd-forward'")
+        from roa_gym.rollout import GymClosedLoop
+
+        grad = "fd-forward" if self.grad in ("auto", "autodiff") else self.grad
+        return GymClosedLoop(task, policy, n_envs=self.n_envs), grad
+
+    # -- SB3 hooks -----------------------------------------------------------------------------------
+    def _init_callback(self) -> None:
+        for path in (self.log_path, self.best_model_save_path):
+            if path is not None:
+                os.makedirs(path, exist_ok=True)
+
+    def _on_step(self) -> bool:
+        if self.n_calls % self.eval_freq != 0:
+            return True
+        est = self.evaluate()
+        if self.target_radius is not None and est.radius >= self.target_radius:
+            if self.verbose:
+                print(f"ROACallback: radius {est.radius:.4g} >= target {self.target_radius:.4g}; stopping training")
+            return False
+        return True
+
+    def evaluate(self) -> ROAEstimate:
+        """Estimate now (also usable outside ``learn``), log, save, and return the estimate."""
+        if self._loop is None:
+            self._resolve_task()
+            self._loop, self._grad_used = self._build_loop()
+        warm = self.last_estimate if self.warm_start else None
+        t0 = time.perf_counter()
+        est = estimate_roa(self._loop, grad=self._grad_used, seed=self.seed, warm_start=warm, **self.budget())
+        wall = time.perf_counter() - t0
+        self.last_estimate = est
+        self.estimates.append(est)
+        self.history.add(self.num_timesteps, est, self._grad_used, warm is not None, self._loop.spec.n)
+        rec = self.logger.record
+        rec("roa/radius", float(est.radius))
+        rec("roa/r_lo", float(est.r_lo))
+        rec("roa/r_hi", float(est.r_hi))  # inf when no counterexample up to the cap
+        rec("roa/n_rollouts", int(est.n_rollouts))
+        rec("roa/wall_s", float(wall))
+        rec("roa/at_cap", int(est.at_cap))
+        if self.log_path is not None:
+            self.history.save(self.log_path)
+        if est.radius > self.best_radius:
+            self.best_radius = est.radius
+            if self.best_model_save_path is not None:
+                self.model.save(os.path.join(self.best_model_save_path, "best_roa_model"))
+        if self.verbose:
+            print(f"ROACallback @ {self.num_timesteps} steps: {est.summary()}")
+        self.logger.dump(self.num_timesteps)
+        return est
+
+
+__all__ = ["ROACallback", "ModelPredictPolicy", "ROAHistory", "DEFAULT_BUDGET"]
