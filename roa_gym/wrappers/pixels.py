@@ -1,0 +1,207 @@
+"""Pixel observations and frame stacking.
+
+``PixelObservation`` replaces the observation by the env's RGB render (``render_mode="rgb_array"``),
+resized to H x W where the renderer gives another size. For MuJoCo-rendered envs, make the env at
+the target size (gymnasium MuJoCo: ``width``/``height``/``camera_id`` kwargs; dm_control through
+shimmy: ``render_kwargs={"width":..., "height":..., "camera_id":...}``); the shadow map size is
+``model.vis.quality.shadowsize`` and must be set before the first render, which
+:func:`set_shadowsize` does (256 instead of the default 2048 renders 84 x 84 frames about twice as
+fast; see evaluations/ for the measurement).
+
+``FrameStack`` keeps the last N observations. Padding at reset is part of what an agent was trained
+with: ``"reset"`` repeats the first observation (gymnasium ``FrameStackObservation``), ``"zero"``
+pads with zeros (SB3 ``VecFrameStack``). Every reset, a reset to a state included, refills the stack.
+"""
+
+from __future__ import annotations
+
+from collections import deque
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+from gymnasium import spaces
+
+from roa_gym.wrappers.reset_to_state import _fold_state
+
+CHANNEL_ORDERS = ("hwc", "chw")
+PADDINGS = ("reset", "zero")
+LAYOUTS = ("channels", "stack")
+
+
+def find_mujoco_model(env: gym.Env) -> Any | None:
+    """The ``mujoco.MjModel`` that renders ``env``, or None (gymnasium MuJoCo, dm_control, roa_gym envs)."""
+    base = env.unwrapped
+    inner = base.__dict__.get("_env")
+    if inner is not None and hasattr(inner, "physics"):
+        return inner.physics.model.ptr if hasattr(inner.physics.model, "ptr") else inner.physics.model
+    model = getattr(base, "model", None)
+    if model is not None and hasattr(model, "vis"):
+        return model
+    return None
+
+
+def set_shadowsize(env: gym.Env, shadowsize: int | None) -> bool:
+    """Set ``model.vis.quality.shadowsize`` of a MuJoCo-rendered env; True where it applied.
+
+    Must run before the first render (the shadow map is allocated with the render context).
+    """
+    if shadowsize is None:
+        return False
+    if int(shadowsize) < 0:
+        raise ValueError(f"expected shadowsize >= 0, actual value: {shadowsize!r}")
+    model = find_mujoco_model(env)
+    if model is None:
+        return False
+    model.vis.quality.shadowsize = int(shadowsize)
+    return True
+
+
+class _StateKwarg:
+    """Mixin: ``reset(state=x0)`` works on the outer wrappers too."""
+
+    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None, state: Any = None):
+        return self._reset(seed=seed, options=_fold_state(options, state))
+
+
+class PixelObservation(_StateKwarg, gym.ObservationWrapper, gym.utils.RecordConstructorArgs):
+    """Observation = the env's RGB render, H x W x 3 (``"hwc"``) or 3 x H x W (``"chw"``), uint8.
+
+    Args:
+        env: an env made with ``render_mode="rgb_array"``.
+        width, height: frame size; a render of another size is resized (cv2, area interpolation).
+        channel_order: ``"hwc"`` or ``"chw"``.
+        shadowsize: optional MuJoCo shadow map size (see :func:`set_shadowsize`).
+
+    Raises:
+        ValueError: wrong render mode, size or channel order.
+    """
+
+    def __init__(self, env: gym.Env, width: int = 84, height: int = 84, channel_order: str = "hwc",
+                 shadowsize: int | None = None) -> None:
+        gym.utils.RecordConstructorArgs.__init__(self, width=width, height=height, channel_order=channel_order,
+                                                 shadowsize=shadowsize)
+        gym.ObservationWrapper.__init__(self, env)
+        if env.render_mode != "rgb_array":
+            raise ValueError(
+                f"expected an env made with render_mode='rgb_array', actual value: {env.render_mode!r}; "
+                f"use gym.make(env_id, render_mode='rgb_array')"
+            )
+        if channel_order not in CHANNEL_ORDERS:
+            raise ValueError(f"expected channel_order in {CHANNEL_ORDERS}, actual value: {channel_order!r}")
+        for name, v in (("width", width), ("height", height)):
+            if not isinstance(v, (int, np.integer)) or v < 1:
+                raise ValueError(f"expected a positive integer {name}, actual value: {v!r}")
+        self.width, self.height, self.channel_order = int(width), int(height), channel_order
+        set_shadowsize(env, shadowsize)
+        shape = (self.height, self.width, 3) if channel_order == "hwc" else (3, self.height, self.width)
+        self.observation_space = spaces.Box(0, 255, shape=shape, dtype=np.uint8)
+
+    def _reset(self, *, seed=None, options=None):
+        obs, info = self.env.reset(seed=seed, options=options)
+        return self.observation(obs), info
+
+    def render_frame(self) -> np.ndarray:
+        """The current frame, H x W x 3 uint8 (before channel reordering)."""
+        frame = np.asarray(self.env.render())
+        if frame.ndim != 3 or frame.shape[2] < 3:
+            raise ValueError(f"expected an RGB render of shape (H, W, 3), actual shape: {frame.shape}")
+        frame = frame[:, :, :3]
+        if frame.shape[:2] != (self.height, self.width):
+            import cv2
+
+            frame = cv2.resize(frame, (self.width, self.height), interpolation=cv2.INTER_AREA)
+        return np.ascontiguousarray(frame, dtype=np.uint8)
+
+    def observation(self, observation: Any) -> np.ndarray:
+        frame = self.render_frame()
+        if self.channel_order == "chw":
+            frame = np.ascontiguousarray(frame.transpose(2, 0, 1))
+        return frame
+
+
+class FrameStack(_StateKwarg, gym.Wrapper, gym.utils.RecordConstructorArgs):
+    """Stack the last ``n`` observations, refilled on every reset.
+
+    Layout ``"channels"`` (default) concatenates along the channel axis, oldest first: the last axis
+    for H x W x C frames and 1-D vectors, the first for C x H x W frames. This is SB3
+    ``VecFrameStack``'s layout, the one CNN policies take. Layout ``"stack"`` adds a new leading
+    axis of length n (gymnasium ``FrameStackObservation``).
+
+    Args:
+        env: the env (a Box observation space).
+        n: number of frames (1 = no stacking, the observation is unchanged in shape).
+        padding: ``"reset"`` (repeat the reset observation) or ``"zero"`` (zeros).
+        layout: ``"channels"`` or ``"stack"``.
+        channel_order: ``"hwc"`` | ``"chw"`` for 3-D observations (default: read from an inner
+            PixelObservation, else ``"hwc"``).
+    """
+
+    def __init__(self, env: gym.Env, n: int, padding: str = "reset", layout: str = "channels",
+                 channel_order: str | None = None) -> None:
+        gym.utils.RecordConstructorArgs.__init__(self, n=n, padding=padding, layout=layout,
+                                                 channel_order=channel_order)
+        gym.Wrapper.__init__(self, env)
+        if not isinstance(n, (int, np.integer)) or isinstance(n, bool) or n < 1:
+            raise ValueError(f"expected frame stack n >= 1, actual value: {n!r}")
+        if padding not in PADDINGS:
+            raise ValueError(f"expected padding in {PADDINGS}, actual value: {padding!r}")
+        if layout not in LAYOUTS:
+            raise ValueError(f"expected layout in {LAYOUTS}, actual value: {layout!r}")
+        space = env.observation_space
+        if not isinstance(space, spaces.Box):
+            raise ValueError(f"expected a Box observation space to stack, actual value: {space!r}")
+        if channel_order is None:
+            try:
+                channel_order = env.get_wrapper_attr("channel_order")
+            except AttributeError:
+                channel_order = "hwc"
+        if channel_order not in CHANNEL_ORDERS:
+            raise ValueError(f"expected channel_order in {CHANNEL_ORDERS}, actual value: {channel_order!r}")
+        self.n, self.padding, self.layout = int(n), padding, layout
+        if layout == "stack":
+            self.axis = 0
+        elif len(space.shape) == 3 and channel_order == "chw":
+            self.axis = 0
+        else:
+            self.axis = len(space.shape) - 1
+        self.observation_space = self._stack_space(space)
+        self._frames: deque = deque(maxlen=self.n)
+        self._pad = np.zeros(space.shape, dtype=space.dtype)
+
+    def _stack_space(self, space: spaces.Box) -> spaces.Box:
+        lows = [space.low] * self.n
+        highs = [space.high] * self.n
+        if self.padding == "zero":
+            lows[0] = np.minimum(space.low, 0)
+            highs[0] = np.maximum(space.high, 0)
+            lows = [lows[0]] * (self.n - 1) + [space.low]
+            highs = [highs[0]] * (self.n - 1) + [space.high]
+        return spaces.Box(low=self._join(lows), high=self._join(highs), dtype=space.dtype)
+
+    def _join(self, frames: list[np.ndarray]) -> np.ndarray:
+        if self.layout == "stack":
+            return np.stack(frames, axis=0)
+        return np.concatenate(frames, axis=self.axis)
+
+    def _obs(self) -> np.ndarray:
+        return self._join(list(self._frames))
+
+    def _reset(self, *, seed=None, options=None):
+        obs, info = self.env.reset(seed=seed, options=options)
+        obs = np.asarray(obs)
+        fill = obs if self.padding == "reset" else self._pad
+        self._frames.clear()
+        for _ in range(self.n - 1):
+            self._frames.append(fill)
+        self._frames.append(obs)
+        return self._obs(), info
+
+    def step(self, action):
+        obs, reward, terminated, truncated, info = self.env.step(action)
+        self._frames.append(np.asarray(obs))
+        return self._obs(), reward, terminated, truncated, info
+
+    def frames(self) -> list[np.ndarray]:
+        """The stacked observations, oldest first (copies)."""
+        return [np.array(f) for f in self._frames]
