@@ -1,0 +1,607 @@
+"""Batched black-box rollouts: B environment copies in lockstep, one batched policy call per step.
+
+:class:`GymClosedLoop` is the simulator behind the finite-difference gradients
+(``grad="fd-forward" | "fd-central"``): it implements the
+:class:`~roa_gym.closed_loop.ClosedLoop` protocol over any gymnasium env whose state can be
+set (``reset(options={"state": x0})`` and ``get_state()``, as
+:class:`roa_gym.wrappers.ResetToState` provides) and any black-box policy with a batched
+``act(obs_batch) -> action_batch``.
+
+How a batch of initial states is rolled out:
+
+- The pool holds ``n_envs`` env copies. A batch larger than the pool is cut into chunks of at
+  most ``n_envs`` rows, rolled out one after the other (or spread over ``workers`` processes).
+- Every copy is reset to its row of x0. Each step, the observations of the copies still running
+  are stacked (dict observations per key) and go to the policy in **one** ``act`` call; each
+  running copy then steps once with its row of the action batch.
+- A copy that terminates stops stepping and keeps its last state ("frozen"); so does a copy
+  that diverges (non-finite state, a state beyond the spec's divergence bound, or a physics
+  error raised by the simulator).
+- Truncation never ends a rollout early: the pool lifts gymnasium ``TimeLimit`` wrappers and
+  dm_control step limits on every copy it builds, and ignores the ``truncated`` flag. The
+  horizon T alone decides how long a rollout lasts. ``OrderEnforcing`` is satisfied (every copy
+  is reset before it steps) and ``PassiveEnvChecker`` only inspects the first step, so both stay.
+- The engine itself never renders: pixel observations are rendered by the env's own wrapper,
+  once per ``step`` (and per reset) of a running copy. Frozen copies are not stepped, hence not
+  rendered either.
+
+Every reset of a copy to row ``i`` of a batch is seeded with ``seed + i`` (the row's index in the
+batch, not the copy's slot in the pool), so outcomes do not depend on ``n_envs`` or ``workers``,
+for stochastic envs too.
+
+Example:
+    >>> import gymnasium as gym
+    >>> from roa_gym.tasks import load_task                      # doctest: +SKIP
+    >>> loop = GymClosedLoop(load_task("pendulum-v1"), policy)   # doctest: +SKIP
+    >>> out = loop.simulate(x0, 200, delta=1e-2)                 # doctest: +SKIP
+"""
+
+from __future__ import annotations
+
+import math
+import multiprocessing as mp
+import os
+import pickle
+import sys
+import traceback
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from roa_gym.closed_loop import Outcome, score
+from roa_gym.errors import StateNotSettable
+from roa_gym.specs import StateSpec
+
+__all__ = ["GymClosedLoop", "PolicyLoader", "Rollout", "lift_time_limits"]
+
+
+# ---- results ----------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class Rollout:
+    """Raw result of a batch of rollouts (before scoring).
+
+    Attributes:
+        final: (B, n) state at the end (the frozen state for terminated or diverged copies; the last
+            finite state where the state became non-finite).
+        terminated: (B,) bool, the env reported ``terminated`` before or at step T.
+        diverged: (B,) bool, non-finite state, beyond the divergence bound, or a physics error.
+        steps: (B,) int, steps each copy took (T for copies that ran to the end).
+        returns: (B,) float, sum of rewards over the steps taken.
+        tail: (B,) running max of ``||d(x_t, x_e)||^2`` over ``t >= tail_from`` (None without
+            ``tail_from``).
+        states: (B, T + 1, n) states x_0..x_T (frozen copies repeat their last state), or None.
+        actions: (B, T, *action_shape) float64 actions, NaN after a copy stopped, or None.
+    """
+
+    final: np.ndarray
+    terminated: np.ndarray
+    diverged: np.ndarray
+    steps: np.ndarray
+    returns: np.ndarray
+    tail: np.ndarray | None = None
+    states: np.ndarray | None = None
+    actions: np.ndarray | None = None
+
+    def __len__(self) -> int:
+        return int(self.final.shape[0])
+
+
+@dataclass(frozen=True)
+class PolicyLoader:
+    """A recipe that builds the policy inside each process: ``fn(*args, **kwargs)``.
+
+    Use it for ``workers > 1`` when the policy object itself cannot be pickled (or is costly to
+    pickle): only ``fn`` (a module-level function), ``args`` and ``kwargs`` travel to the workers.
+
+    Example:
+        >>> from roa_gym.policies import load_policy                               # doctest: +SKIP
+        >>> PolicyLoader(load_policy, ("agents/rl-zoo/sac/Pendulum-v1_1",))        # doctest: +SKIP
+    """
+
+    fn: Callable[..., Any]
+    args: tuple = ()
+    kwargs: dict = field(default_factory=dict)
+
+    def load(self) -> Any:
+        """Build the policy."""
+        return self.fn(*self.args, **self.kwargs)
+
+
+def _load_policy_source(source: Any) -> Any:
+    from roa_gym.policies import load_policy
+
+    return load_policy(source)
+
+
+def _resolve_policy(policy: Any) -> Any:
+    """A policy object, a :class:`PolicyLoader`, a path/str for ``load_policy``, or None."""
+    if isinstance(policy, PolicyLoader):
+        return policy.load()
+    if isinstance(policy, (str, os.PathLike)):
+        return _load_policy_source(policy)
+    return policy
+
+
+def _act_fn(policy: Any) -> Callable[[Any], Any] | None:
+    if policy is None:
+        return None
+    if hasattr(policy, "act"):
+        return policy.act
+    if callable(policy):
+        return policy
+    raise TypeError(
+        f"expected a policy with a batched act(obs_batch) method, a callable, a PolicyLoader or None, "
+        f"actual value: {type(policy).__name__}"
+    )
+
+
+# ---- env helpers ------------------------------------------------------------------------------------
+def lift_time_limits(env: Any) -> Any:
+    """Disable step limits in a wrapper stack so that only the rollout horizon ends a rollout.
+
+    Raises the limit of every gymnasium ``TimeLimit`` wrapper to ``sys.maxsize`` and that of a
+    dm_control environment under shimmy (``env.unwrapped._env._step_limit``) to infinity. The
+    env is changed in place and returned.
+    """
+    import gymnasium as gym
+
+    e = env
+    seen = 0
+    while e is not None and seen < 100:
+        if isinstance(e, gym.wrappers.TimeLimit):
+            e._max_episode_steps = sys.maxsize
+        e = getattr(e, "env", None)
+        seen += 1
+    inner = getattr(getattr(env, "unwrapped", None), "_env", None)
+    if inner is not None and hasattr(inner, "_step_limit"):
+        inner._step_limit = math.inf
+    return env
+
+
+def _divergence_errors() -> tuple[type[BaseException], ...]:
+    errs: list[type[BaseException]] = [FloatingPointError]
+    if "dm_control" in sys.modules:
+        try:
+            from dm_control.rl.control import PhysicsError
+
+            errs.append(PhysicsError)
+        except ImportError:  # pragma: no cover
+            pass
+    return tuple(errs)
+
+
+def _stack_obs(obs: Sequence[Any]) -> Any:
+    first = obs[0]
+    if isinstance(first, dict):
+        return {k: np.stack([o[k] for o in obs]) for k in first}
+    return np.stack([np.asarray(o) for o in obs])
+
+
+def _zero_action(space: Any) -> Any:
+    shape = getattr(space, "shape", None)
+    if shape is not None and getattr(space, "dtype", None) is not None and len(shape) > 0:
+        return np.zeros(shape, dtype=space.dtype)
+    if hasattr(space, "n"):  # Discrete: an autonomous env ignores it
+        return int(getattr(space, "start", 0))
+    return np.zeros(shape or (0,), dtype=np.float32)
+
+
+class _EnvPool:
+    """The env copies of one process, rolled out in lockstep (used in-process and by workers)."""
+
+    def __init__(self, env_fn: Callable[[], Any], policy: Any, spec: StateSpec, n_envs: int, seed: int,
+                 first_env: Any = None) -> None:
+        self.env_fn = env_fn
+        self.policy = policy
+        self.act = _act_fn(policy)
+        self.spec = spec
+        self.n_envs = int(n_envs)
+        self.seed = int(seed)
+        self.envs: list[Any] = []
+        self._get_state: list[Callable[[], np.ndarray]] = []
+        self._div_errors: tuple[type[BaseException], ...] | None = None
+        self.env_steps = 0
+        if first_env is not None:
+            self._add(first_env)
+
+    def _add(self, env: Any) -> None:
+        lift_time_limits(env)
+        self.envs.append(env)
+        self._get_state.append(_state_getter(env))
+
+    def _grow(self, k: int) -> None:
+        while len(self.envs) < k:
+            self._add(self.env_fn())
+
+    def close(self) -> None:
+        for env in self.envs:
+            try:
+                env.close()
+            except Exception:  # pragma: no cover  (closing is best effort)
+                pass
+        self.envs.clear()
+        self._get_state.clear()
+
+    def run(self, x0: np.ndarray, horizon: int, *, tail_from: int | None, record: bool,
+            row0: int = 0) -> Rollout:
+        """Roll out x0 (B, n) in chunks of at most ``n_envs`` rows; row i is seeded ``seed + row0 + i``."""
+        parts = [self._run_chunk(x0[s:s + self.n_envs], horizon, tail_from=tail_from, record=record,
+                                 row0=row0 + s) for s in range(0, x0.shape[0], self.n_envs)]
+        return _concat(parts)
+
+    def _run_chunk(self, x0: np.ndarray, horizon: int, *, tail_from: int | None, record: bool,
+                   row0: int) -> Rollout:
+        b, n = x0.shape
+        self._grow(b)
+        if self._div_errors is None:
+            self._div_errors = _divergence_errors()
+        envs, getters, spec = self.envs[:b], self._get_state[:b], self.spec
+        obs: list[Any] = [None] * b
+        state = np.empty((b, n))
+        for i, env in enumerate(envs):
+            obs[i], _ = env.reset(seed=self.seed + row0 + i, options={"state": x0[i]})
+            state[i] = _checked_state(getters[i](), n)
+        active = np.ones(b, bool)
+        term = np.zeros(b, bool)
+        div = np.zeros(b, bool)
+        steps = np.zeros(b, np.int64)
+        ret = np.zeros(b)
+        tail = np.full(b, -np.inf) if tail_from is not None else None
+        states = actions = None
+        if record:
+            states = np.empty((b, horizon + 1, n))
+            states[:, 0] = state
+        zero = None if self.act is not None else _zero_action(envs[0].action_space)
+        bound = spec.divergence_bound
+        for t in range(1, horizon + 1):
+            idx = np.flatnonzero(active)
+            if idx.size == 0:  # everyone frozen: the state stays put until T
+                if record:
+                    states[:, t:] = state[:, None]
+                if tail is not None:
+                    np.maximum(tail, spec.loss(state), out=tail)
+                break
+            if self.act is not None:
+                a = self.act(_stack_obs([obs[i] for i in idx]))
+                if len(a) != idx.size:
+                    raise ValueError(
+                        f"expected the policy to return one action per observation ({idx.size}), "
+                        f"actual value: {len(a)} actions; act() must be batched"
+                    )
+            else:
+                a = [zero] * idx.size
+            if record:
+                if actions is None:
+                    shape = np.shape(a[0])
+                    actions = np.full((b, horizon, *shape), np.nan)
+                actions[idx, t - 1] = np.asarray(a, dtype=np.float64).reshape(idx.size, *actions.shape[2:])
+            for j, i in enumerate(idx):
+                try:
+                    o, r, terminated, _truncated, _ = envs[i].step(a[j])
+                except self._div_errors:
+                    div[i] = True
+                    active[i] = False
+                    steps[i] = t
+                    continue
+                obs[i] = o
+                ret[i] += float(r)
+                steps[i] = t
+                s = np.asarray(getters[i](), dtype=np.float64).reshape(-1)
+                if not np.all(np.isfinite(s)):
+                    div[i] = True
+                    active[i] = False
+                    continue
+                state[i] = s
+                if np.max(np.abs(spec.diff(s))) > bound:
+                    div[i] = True
+                    active[i] = False
+                elif terminated:
+                    term[i] = True
+                    active[i] = False
+            self.env_steps += int(idx.size)
+            if tail is not None and t >= tail_from:
+                np.maximum(tail, spec.loss(state), out=tail)
+            if record:
+                states[:, t] = state
+        return Rollout(final=state, terminated=term, diverged=div, steps=steps, returns=ret, tail=tail,
+                       states=states, actions=actions)
+
+
+def _state_getter(env: Any) -> Callable[[], np.ndarray]:
+    getter = None
+    if hasattr(env, "get_wrapper_attr"):
+        try:
+            getter = env.get_wrapper_attr("get_state")
+        except AttributeError:
+            getter = None
+    if getter is None:
+        getter = getattr(env, "get_state", None)
+    if getter is None:
+        raise StateNotSettable(
+            f"expected an env with get_state() and reset(options={{'state': x0}}), actual value: "
+            f"{env!r}; wrap it with roa_gym.wrappers.ResetToState or give a roa_gym Task"
+        )
+    return getter
+
+
+def _checked_state(s: Any, n: int) -> np.ndarray:
+    s = np.asarray(s, dtype=np.float64).reshape(-1)
+    if s.shape[0] != n:
+        raise ValueError(
+            f"expected get_state() of length {n} (the spec's coordinates), actual length: {s.shape[0]}; "
+            f"give GymClosedLoop the spec of this env"
+        )
+    return s
+
+
+def _concat(parts: Sequence[Rollout]) -> Rollout:
+    if len(parts) == 1:
+        return parts[0]
+
+    def cat(name: str) -> np.ndarray | None:
+        vals = [getattr(p, name) for p in parts]
+        if any(v is None for v in vals):
+            return None
+        return np.concatenate(vals, axis=0)
+
+    return Rollout(**{k: cat(k) for k in ("final", "terminated", "diverged", "steps", "returns", "tail",
+                                          "states", "actions")})
+
+
+def _empty(n: int, horizon: int, tail: bool, record: bool) -> Rollout:
+    return Rollout(final=np.zeros((0, n)), terminated=np.zeros(0, bool), diverged=np.zeros(0, bool),
+                   steps=np.zeros(0, np.int64), returns=np.zeros(0), tail=np.zeros(0) if tail else None,
+                   states=np.zeros((0, horizon + 1, n)) if record else None,
+                   actions=np.zeros((0, horizon)) if record else None)
+
+
+# ---- worker processes -------------------------------------------------------------------------------
+def _worker_main(conn: Any, payload: bytes) -> None:
+    """Worker loop: build the pool, then serve ``(x0, horizon, tail_from, record, row0s)`` requests."""
+    try:
+        env_fn, policy_src, spec, n_envs, seed = pickle.loads(payload)
+        policy = _resolve_policy(policy_src)
+        if "torch" in sys.modules:
+            sys.modules["torch"].set_num_threads(1)
+        pool = _EnvPool(env_fn, policy, spec, n_envs, seed)
+    except BaseException:
+        conn.send(("error", traceback.format_exc()))
+        conn.close()
+        return
+    conn.send(("ready", None))
+    while True:
+        try:
+            msg = conn.recv()
+        except EOFError:
+            break
+        if msg is None:
+            break
+        try:
+            pieces, horizon, tail_from, record = msg
+            outs = [pool.run(x0, horizon, tail_from=tail_from, record=record, row0=row0) for row0, x0 in pieces]
+            conn.send(("ok", (outs, pool.env_steps)))
+        except BaseException:
+            conn.send(("error", traceback.format_exc()))
+    pool.close()
+    conn.close()
+
+
+# ---- the closed loop --------------------------------------------------------------------------------
+class GymClosedLoop:
+    """A black-box closed loop: B gymnasium env copies in lockstep under one batched policy.
+
+    Args:
+        env_fn_or_task: a :class:`roa_gym.tasks.Task` (its ``make_env`` builds each copy and its
+            ``spec`` is the default spec) or a zero-argument callable returning an env that offers
+            ``reset(options={"state": x0})`` and ``get_state()`` (e.g. wrapped with
+            :class:`roa_gym.wrappers.ResetToState`).
+        policy: the black box, deterministic and batched: an object with ``act(obs_batch) ->
+            action_batch`` (a :class:`roa_gym.policies.Policy`), a plain callable with the same
+            signature, a :class:`PolicyLoader`, a path for ``roa_gym.policies.load_policy``, or
+            ``None`` for an autonomous env (each copy then steps with a zero or zero-size action,
+            which such an env ignores). The observation batch is ``np.stack`` of the copies'
+            observations (per key for dict observations), actions come back with one row per copy.
+        spec: the state spec; default the task's spec, else the registered spec of the env id.
+        n_envs: env copies per process; larger batches are chunked.
+        workers: processes. ``1`` rolls out in this process. ``> 1`` starts that many worker
+            processes (``start_method``, "spawn" by default), each with its own pool of ``n_envs``
+            copies and its own copy of the policy, and spreads every batch over them. The env
+            factory and the policy then travel by pickle: give a Task or a module-level function
+            (or ``functools.partial``), and a picklable policy or a :class:`PolicyLoader` / path.
+            Call :meth:`close` (or use ``with``) to stop the workers.
+        seed: reset seeds are ``seed + row`` for each row of a batch.
+        start_method: multiprocessing start method for ``workers > 1`` ("spawn" or "forkserver";
+            "fork" is unsafe with torch threads and EGL contexts).
+
+    Attributes:
+        spec: the state spec.
+        env_steps: env steps taken so far, all processes together.
+
+    Raises:
+        StateNotSettable: the env offers no ``get_state()``.
+        SpecError: no spec given and none registered for the env id.
+    """
+
+    def __init__(self, env_fn_or_task: Any, policy: Any, spec: StateSpec | None = None, n_envs: int = 64,
+                 workers: int = 1, seed: int = 0, *, start_method: str = "spawn") -> None:
+        if isinstance(n_envs, bool) or int(n_envs) != n_envs or int(n_envs) < 1:
+            raise ValueError(f"expected n_envs >= 1, actual value: {n_envs!r}")
+        if isinstance(workers, bool) or int(workers) != workers or int(workers) < 1:
+            raise ValueError(f"expected workers >= 1, actual value: {workers!r}")
+        self.task = None
+        if hasattr(env_fn_or_task, "make_env") and hasattr(env_fn_or_task, "spec"):
+            self.task = env_fn_or_task
+            env_fn = env_fn_or_task.make_env
+            spec = spec or env_fn_or_task.spec
+        elif callable(env_fn_or_task):
+            env_fn = env_fn_or_task
+        else:
+            raise TypeError(
+                f"expected a roa_gym Task or a zero-argument env factory, actual value: "
+                f"{type(env_fn_or_task).__name__}; e.g. GymClosedLoop(load_task('pendulum-v1'), policy)"
+            )
+        self.env_fn = env_fn
+        self.n_envs = int(n_envs)
+        self.workers = int(workers)
+        self.seed = int(seed)
+        self.start_method = start_method
+        self._policy_src = policy
+        first_env = None
+        if spec is None:
+            first_env = env_fn()
+            spec = _spec_of(first_env)
+        self.spec: StateSpec = spec
+        self._procs: list[Any] = []
+        self._conns: list[Any] = []
+        self._worker_steps: list[int] = []
+        self._pool: _EnvPool | None = None
+        if self.workers == 1:
+            self._pool = _EnvPool(env_fn, _resolve_policy(policy), spec, self.n_envs, self.seed, first_env)
+        else:
+            if first_env is not None:
+                _state_getter(first_env)  # fail early, here, rather than in a worker
+                first_env.close()
+            self._start_workers()
+
+    # ---- ClosedLoop -----------------------------------------------------------------------------
+    def simulate(self, x0: np.ndarray, horizon: int, *, delta: float, tail_from: int | None = None) -> Outcome:
+        """Roll out x0 (B, n) for ``horizon`` steps and score it (DESIGN §1's failure rule).
+
+        The loss is ``||d(x_T, x_e)||^2`` or, with ``tail_from``, the running max of
+        ``||d(x_t, x_e)||^2`` over ``t >= tail_from`` (computed from ``get_state()`` each step).
+        """
+        ro = self.rollout(x0, horizon, tail_from=tail_from)
+        loss = ro.tail if tail_from is not None else self.spec.loss(ro.final)
+        return score(self.spec, delta, loss, ro.final, diverged=ro.diverged, terminated=ro.terminated,
+                     steps=ro.steps, horizon=horizon)
+
+    def rollout(self, x0: np.ndarray, horizon: int, *, tail_from: int | None = None,
+                return_trajectories: bool = False) -> Rollout:
+        """Roll out x0 (B, n) for ``horizon`` steps; trajectories on request.
+
+        Returns:
+            A :class:`Rollout` (``states`` (B, T+1, n) and ``actions`` only with
+            ``return_trajectories=True``).
+        """
+        if isinstance(horizon, bool) or int(horizon) != horizon or int(horizon) < 1:
+            raise ValueError(f"expected horizon T >= 1, actual value: {horizon!r}")
+        horizon = int(horizon)
+        if tail_from is not None and not 1 <= int(tail_from) <= horizon:
+            raise ValueError(f"expected 1 <= tail_from <= T={horizon}, actual value: {tail_from!r}")
+        x0 = np.asarray(x0, dtype=np.float64)
+        if x0.ndim == 2 and x0.shape[0] == 0 and x0.shape[1] == self.spec.n:
+            return _empty(self.spec.n, horizon, tail_from is not None, return_trajectories)
+        x0 = self.spec.validate_state(x0, batch=True)
+        if self._pool is not None:
+            return self._pool.run(x0, horizon, tail_from=tail_from, record=return_trajectories)
+        return self._run_workers(x0, horizon, tail_from, return_trajectories)
+
+    @property
+    def env_steps(self) -> int:
+        """Env steps taken so far (all processes)."""
+        if self._pool is not None:
+            return self._pool.env_steps
+        return int(sum(self._worker_steps))
+
+    # ---- workers --------------------------------------------------------------------------------
+    def _start_workers(self) -> None:
+        try:
+            payload = pickle.dumps((self.env_fn, self._policy_src, self.spec, self.n_envs, self.seed))
+        except Exception as exc:
+            raise TypeError(
+                f"expected a picklable env factory and policy for workers={self.workers} (a Task or a "
+                f"module-level function, and a picklable policy, a PolicyLoader or a path), actual error: "
+                f"{exc}; or use workers=1"
+            ) from exc
+        ctx = mp.get_context(self.start_method)
+        for _ in range(self.workers):
+            parent, child = ctx.Pipe()
+            proc = ctx.Process(target=_worker_main, args=(child, payload), daemon=True)
+            proc.start()
+            child.close()
+            self._procs.append(proc)
+            self._conns.append(parent)
+            self._worker_steps.append(0)
+        for k, conn in enumerate(self._conns):
+            status, info = conn.recv()
+            if status != "ready":
+                self.close()
+                raise RuntimeError(f"rollout worker {k} failed to start:\n{info}")
+
+    def _run_workers(self, x0: np.ndarray, horizon: int, tail_from: int | None, record: bool) -> Rollout:
+        B = x0.shape[0]
+        k = max(math.ceil(B / self.n_envs), min(self.workers, B))
+        bounds = np.linspace(0, B, k + 1).round().astype(int)
+        pieces = [(int(bounds[j]), x0[bounds[j]:bounds[j + 1]]) for j in range(k) if bounds[j + 1] > bounds[j]]
+        per_worker: list[list[int]] = [[] for _ in self._conns]
+        for j in range(len(pieces)):
+            per_worker[j * len(self._conns) // len(pieces)].append(j)  # contiguous, balanced
+        busy = []
+        for w, js in enumerate(per_worker):
+            if js:
+                self._conns[w].send(([pieces[j] for j in js], horizon, tail_from, record))
+                busy.append(w)
+        results: dict[int, Rollout] = {}
+        error = None
+        for w in busy:
+            status, info = self._conns[w].recv()
+            if status != "ok":
+                error = error or f"rollout worker {w} failed:\n{info}"
+                continue
+            outs, steps = info
+            self._worker_steps[w] = steps
+            for j, out in zip(per_worker[w], outs):
+                results[j] = out
+        if error:
+            raise RuntimeError(error)
+        return _concat([results[j] for j in range(len(pieces))])
+
+    # ---- lifetime -------------------------------------------------------------------------------
+    def close(self) -> None:
+        """Close the env copies and stop the worker processes."""
+        if self._pool is not None:
+            self._pool.close()
+        for conn in self._conns:
+            try:
+                conn.send(None)
+                conn.close()
+            except (OSError, BrokenPipeError):
+                pass
+        for proc in self._procs:
+            proc.join(timeout=5)
+            if proc.is_alive():  # pragma: no cover
+                proc.terminate()
+        self._procs.clear()
+        self._conns.clear()
+
+    def __enter__(self) -> GymClosedLoop:
+        return self
+
+    def __exit__(self, *exc: Any) -> None:
+        self.close()
+
+    def __del__(self) -> None:  # pragma: no cover  (best effort at interpreter exit)
+        try:
+            if self._procs:
+                self.close()
+        except Exception:
+            pass
+
+    def __repr__(self) -> str:
+        name = getattr(self.task, "name", None) or getattr(self.env_fn, "__name__", type(self.env_fn).__name__)
+        return f"GymClosedLoop({name!r}, n_envs={self.n_envs}, workers={self.workers})"
+
+
+def _spec_of(env: Any) -> StateSpec:
+    from roa_gym.specs import get_spec
+
+    env_spec = getattr(getattr(env, "unwrapped", env), "spec", None) or getattr(env, "spec", None)
+    env_id = getattr(env_spec, "id", None)
+    if env_id is None:
+        from roa_gym.errors import SpecError
+
+        raise SpecError(f"expected a spec= for an env without a registered id, actual value: {env!r}; "
+                        f"pass GymClosedLoop(..., spec=StateSpec(...))")
+    return get_spec(env_id)
