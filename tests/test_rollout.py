@@ -1,0 +1,235 @@
+"""GymClosedLoop: batched black-box rollouts on real envs, fd gradients, and the estimator on each env family.
+
+Tolerances stated here:
+
+- Pendulum-v1 through gymnasium vs roa_gym's torch Pendulum-v1 (same policy): final states agree to
+  1e-6 (gymnasium hands the policy float32 observations; the torch loop stays in float64).
+- fd-central through the gym rollouts (eps = 1e-5 in C-coordinates) vs autodiff through the torch
+  loop: max abs difference <= 1e-3 * max |grad| (measured: ~2e-5).
+"""
+
+from __future__ import annotations
+
+import math
+
+import gymnasium as gym
+import numpy as np
+import pytest
+
+from roa_gym.closed_loop import FAIL_LOSS, ClosedLoop
+from roa_gym.errors import StateNotSettable
+from roa_gym.rollout import GymClosedLoop, PolicyLoader, lift_time_limits
+from roa_gym.specs import get_spec
+from roa_gym.wrappers import ResetToState
+
+
+# ---- policies (module level: picklable for the worker tests) -----------------------------------------
+class TorchPendulumPolicy:
+    """A differentiable Pendulum-v1 policy: a PD law on (sin, theta_dot) plus a small fixed-seed tanh MLP.
+
+    ``act`` is the black box the gym rollouts call (numpy in, numpy out, float64); ``torch_act`` is the
+    same function in torch for the autodiff loop.
+    """
+
+    def __init__(self, seed: int = 0, scale: float = 0.3) -> None:
+        import torch
+
+        g = torch.Generator().manual_seed(seed)
+        self.W1 = torch.randn(8, 3, generator=g, dtype=torch.float64) * 0.5
+        self.W2 = torch.randn(1, 8, generator=g, dtype=torch.float64) * scale
+        self.K = torch.tensor([[0.0, -6.0, -1.5]], dtype=torch.float64)
+
+    def torch_act(self, obs):
+        return obs @ self.K.T + (obs @ self.W1.T).tanh() @ self.W2.T
+
+    def act(self, obs: np.ndarray) -> np.ndarray:
+        import torch
+
+        with torch.no_grad():
+            return self.torch_act(torch.as_tensor(np.asarray(obs, dtype=np.float64))).numpy()
+
+
+class PendulumPD:
+    """u = -(kp sin(theta) + kd theta_dot) from Pendulum-v1's observation (cos, sin, theta_dot)."""
+
+    def __init__(self, kp: float = 10.0, kd: float = 2.0) -> None:
+        self.kp, self.kd = kp, kd
+
+    def act(self, obs: np.ndarray) -> np.ndarray:
+        obs = np.asarray(obs, dtype=np.float64)
+        return np.clip(-(self.kp * obs[:, 1:2] + self.kd * obs[:, 2:3]), -2.0, 2.0)
+
+
+class AlwaysPush:
+    """CartPole-v1: always push right (the pole falls, episodes terminate)."""
+
+    def act(self, obs: np.ndarray) -> np.ndarray:
+        return np.ones(len(obs), dtype=np.int64)
+
+
+def make_pendulum() -> gym.Env:
+    return ResetToState(gym.make("Pendulum-v1"))
+
+
+def make_cartpole() -> gym.Env:
+    return ResetToState(gym.make("CartPole-v1"))
+
+
+# ---- Pendulum-v1: gym rollouts vs the torch model ----------------------------------------------------
+@pytest.fixture(scope="module")
+def torch_policy():
+    return TorchPendulumPolicy()
+
+
+def test_is_a_closed_loop():
+    loop = GymClosedLoop(make_pendulum, PendulumPD(), n_envs=2)
+    assert isinstance(loop, ClosedLoop)
+    assert loop.spec == get_spec("Pendulum-v1")
+
+
+def test_final_states_match_torch_pendulum(torch_policy):
+    from roa_gym.systems import pendulum_v1_loop
+
+    rng = np.random.default_rng(0)
+    x0 = rng.uniform([-0.6, -1.5], [0.6, 1.5], size=(6, 2))
+    T = 60
+    gym_loop = GymClosedLoop(make_pendulum, torch_policy, n_envs=4)
+    torch_loop = pendulum_v1_loop(torch_policy.torch_act)
+    out = gym_loop.simulate(x0, T, delta=1e-2)
+    ref = torch_loop.simulate(x0, T, delta=1e-2)
+    np.testing.assert_allclose(out.final, ref.final, rtol=0, atol=1e-6)
+    np.testing.assert_allclose(out.loss, ref.loss, rtol=0, atol=1e-6)
+    np.testing.assert_array_equal(out.failed, ref.failed)
+    assert np.all(out.steps == T) and not out.terminated.any()
+
+
+def test_fd_through_gym_matches_autodiff(torch_policy):
+    from roa_gym.gradients import gradient
+    from roa_gym.systems import pendulum_v1_loop
+
+    rng = np.random.default_rng(1)
+    x0 = rng.uniform([-0.4, -1.0], [0.4, 1.0], size=(4, 2))
+    T = 25  # not yet converged: the gradient is far from zero
+    gym_loop = GymClosedLoop(make_pendulum, torch_policy, n_envs=16)
+    torch_loop = pendulum_v1_loop(torch_policy.torch_act)
+    g_ad = gradient(torch_loop, x0, mode="autodiff", horizon=T)
+    g_fd = gradient(gym_loop, x0, mode="fd-central", horizon=T, eps=1e-5)
+    scale = np.abs(g_ad).max()
+    assert scale > 1e-3
+    assert np.abs(g_fd - g_ad).max() <= 1e-3 * scale
+
+
+def test_time_limit_does_not_end_rollouts(torch_policy):
+    """Pendulum-v1's TimeLimit is 200 steps; a 260-step rollout runs 260 steps and matches the model."""
+    from roa_gym.systems import pendulum_v1_loop
+
+    x0 = np.array([[0.3, -0.5], [-0.2, 0.4]])
+    out = GymClosedLoop(make_pendulum, torch_policy, n_envs=2).simulate(x0, 260, delta=1e-2)
+    ref = pendulum_v1_loop(torch_policy.torch_act).simulate(x0, 260, delta=1e-2)
+    assert np.all(out.steps == 260)
+    np.testing.assert_allclose(out.final, ref.final, atol=1e-6)
+
+
+def test_lift_time_limits_dm_control():
+    import shimmy  # noqa: F401  (registers dm_control/*)
+
+    env = gym.make("dm_control/cartpole-balance-v0")
+    lift_time_limits(env)
+    assert env.unwrapped._env._step_limit == math.inf
+    env.close()
+
+
+def test_tail_loss_matches_torch_tail(torch_policy):
+    from roa_gym.systems import pendulum_v1_loop
+
+    x0 = np.array([[0.5, 0.0], [-0.3, 1.0], [2.9, 0.0]])
+    T, t0 = 40, 10
+    out = GymClosedLoop(make_pendulum, torch_policy, n_envs=3).simulate(x0, T, delta=1e-2, tail_from=t0)
+    ref = pendulum_v1_loop(torch_policy.torch_act).simulate(x0, T, delta=1e-2, tail_from=t0)
+    np.testing.assert_allclose(out.loss, ref.loss, atol=1e-6)
+    plain = GymClosedLoop(make_pendulum, torch_policy, n_envs=3).simulate(x0, T, delta=1e-2)
+    assert np.all(out.loss >= plain.loss - 1e-12)
+
+
+# ---- batching, freezing, workers ----------------------------------------------------------------------
+def test_one_policy_call_per_step():
+    calls = []
+
+    class Counting(PendulumPD):
+        def act(self, obs):
+            calls.append(len(obs))
+            return super().act(obs)
+
+    loop = GymClosedLoop(make_pendulum, Counting(), n_envs=8)
+    loop.simulate(np.zeros((8, 2)) + [0.1, 0.0], 15, delta=1e-2)
+    assert calls == [8] * 15
+
+
+def test_chunking_matches_one_big_pool():
+    rng = np.random.default_rng(2)
+    x0 = rng.uniform([-3.0, -8.0], [3.0, 8.0], size=(23, 2))
+    big = GymClosedLoop(make_pendulum, PendulumPD(), n_envs=64).rollout(x0, 80, tail_from=40,
+                                                                        return_trajectories=True)
+    small = GymClosedLoop(make_pendulum, PendulumPD(), n_envs=5).rollout(x0, 80, tail_from=40,
+                                                                         return_trajectories=True)
+    for name in ("final", "tail", "states", "actions", "steps", "terminated", "diverged", "returns"):
+        np.testing.assert_array_equal(getattr(big, name), getattr(small, name), err_msg=name)
+    assert big.states.shape == (23, 81, 2) and big.actions.shape == (23, 80, 1)
+    np.testing.assert_array_equal(big.states[:, 0], get_spec("Pendulum-v1").diff(x0))  # angles in (-pi, pi]
+
+
+def test_terminated_copies_freeze_and_fail():
+    x0 = np.array([[0.0, 0.0, 0.0, 0.0], [0.0, 0.0, 0.15, 0.0], [0.0, 0.0, -0.15, 0.0]])
+    loop = GymClosedLoop(make_cartpole, AlwaysPush(), n_envs=4)
+    T = 100
+    ro = loop.rollout(x0, T, return_trajectories=True)
+    assert ro.terminated.all() and np.all(ro.steps < T)
+    for i in range(len(x0)):
+        k = int(ro.steps[i])
+        # frozen: the state stays at its last value, no action is taken after the copy stopped
+        assert np.all(ro.states[i, k:] == ro.states[i, k])
+        assert np.all(np.isnan(ro.actions[i, k:])) and not np.isnan(ro.actions[i, :k]).any()
+    out = loop.simulate(x0, T, delta=0.25)
+    assert out.failed.all() and np.all(out.loss == FAIL_LOSS)  # CartPole-v1: termination is failure
+    assert np.array_equal(out.steps, ro.steps)
+
+
+def test_divergence_freezes_and_fails():
+    spec = get_spec("Pendulum-v1").replace(divergence_bound=1.0)  # |theta_dot| > 1 counts as diverged here
+    loop = GymClosedLoop(make_pendulum, PendulumPD(kp=-5.0, kd=0.0), spec=spec, n_envs=2)
+    x0 = np.array([[0.5, 0.0], [0.0, 0.0]])
+    ro = loop.rollout(x0, 50, return_trajectories=True)
+    assert ro.diverged.tolist() == [True, False]
+    k = int(ro.steps[0])
+    assert k < 50 and np.all(ro.states[0, k:] == ro.states[0, k])
+    out = loop.simulate(x0, 50, delta=1e-2)
+    assert out.failed.tolist() == [True, False] and out.loss[0] == FAIL_LOSS
+
+
+def test_workers_match_one_process():
+    rng = np.random.default_rng(3)
+    x0 = rng.uniform([-3.0, -8.0], [3.0, 8.0], size=(13, 2))
+    ref = GymClosedLoop(make_pendulum, PendulumPD(), n_envs=4).rollout(x0, 60, return_trajectories=True)
+    with GymClosedLoop(make_pendulum, PolicyLoader(PendulumPD, (10.0, 2.0)), n_envs=4, workers=2) as loop:
+        got = loop.rollout(x0, 60, return_trajectories=True)
+        out = loop.simulate(x0, 60, delta=1e-2)
+        assert loop.env_steps == 2 * 13 * 60
+    for name in ("final", "states", "actions", "steps", "returns"):
+        np.testing.assert_array_equal(getattr(ref, name), getattr(got, name), err_msg=name)
+    assert out.failed.any() and not out.failed.all()
+
+
+# ---- bad input ---------------------------------------------------------------------------------------
+def test_bad_input_is_a_clear_error():
+    loop = GymClosedLoop(make_pendulum, PendulumPD(), n_envs=2)
+    with pytest.raises(ValueError, match=r"expected a batch of states of shape \(B, 2\)"):
+        loop.simulate(np.zeros((3, 3)), 10, delta=1e-2)
+    with pytest.raises(ValueError, match="expected a finite initial state"):
+        loop.simulate(np.array([[np.nan, 0.0]]), 10, delta=1e-2)
+    with pytest.raises(ValueError, match="expected n_envs >= 1"):
+        GymClosedLoop(make_pendulum, PendulumPD(), n_envs=0)
+    with pytest.raises(StateNotSettable, match="wrap it with roa_gym.wrappers.ResetToState"):
+        GymClosedLoop(lambda: gym.make("Pendulum-v1"), PendulumPD())
+    with pytest.raises(TypeError, match="expected a picklable env factory"):
+        GymClosedLoop(lambda: make_pendulum(), PendulumPD(), workers=2)
+    assert len(loop.simulate(np.zeros((0, 2)), 10, delta=1e-2)) == 0
