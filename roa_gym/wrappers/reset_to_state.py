@@ -4,7 +4,7 @@ Example:
     >>> import gymnasium as gym, numpy as np
     >>> env = ResetToState(gym.make("Pendulum-v1"))
     >>> obs, info = env.reset(seed=0, options={"state": [0.5, -1.0]})
-    >>> env.get_state().tolist(), np.round(obs, 4).tolist()
+    >>> env.get_state().tolist(), [round(float(v), 4) for v in obs]
     ([0.5, -1.0], [0.8776, 0.4794, -1.0])
     >>> obs2, _ = env.reset(state=[0.5 + 2 * np.pi, -1.0])  # angles may be unwrapped
     >>> bool(np.allclose(obs2, obs))
