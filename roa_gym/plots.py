@@ -1,0 +1,401 @@
+"""Figures: the ROA slice, the attack's convergence, and the leaderboard.
+
+All figures are drawn with matplotlib's Agg backend (no display needed) and saved as PNG.
+
+- :func:`plot_roa_slice`: on a 2-D slice through the equilibrium (the spec's ``slice_axes``, other
+  coordinates at x_e), the dense-grid true (T, delta) ROA map, the estimated ball or ellipse in
+  the C-metric, the largest such ball inside the grid truth, the counterexample, and a few
+  trajectories from it and from inside the ball.
+- :func:`plot_convergence`: loss against PGD iteration, for the boundary and the pgd update at
+  several horizons T (the appendix comparison of Havens et al. 2022).
+- :func:`plot_leaderboard`: seaborn figures of a leaderboard frame: the radius per agent with its
+  [r_lo, r_hi] bracket, and radius against return.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from roa_gym.specs import norm, parse_norm
+
+DPI = 100
+
+
+def _plt():
+    import matplotlib
+
+    matplotlib.use("Agg", force=True)
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+# ---- ground truth on a slice ----------------------------------------------------------------
+@dataclass(frozen=True)
+class SliceGrid:
+    """The dense-grid (T, delta) ROA map on a 2-D slice.
+
+    Attributes:
+        axes: the two state coordinates of the slice.
+        u, v: 1-D grid values of the two slice coordinates (absolute coordinates).
+        failed: (len(v), len(u)) bool, True where the initial state fails.
+        loss: (len(v), len(u)) the loss there.
+        cnorm: (len(v), len(u)) ``||C (x - x_e)||_p`` of each grid point.
+        r_inscribed: the largest C-ball radius on the slice containing no failing grid point (an
+            upper bound on the true radius, up to grid resolution: the slice is a subset).
+        horizon, delta: the (T, delta) of the map.
+        n_rollouts: rollouts spent.
+    """
+
+    axes: tuple[int, int]
+    u: np.ndarray
+    v: np.ndarray
+    failed: np.ndarray
+    loss: np.ndarray
+    cnorm: np.ndarray
+    r_inscribed: float
+    horizon: int
+    delta: float
+    n_rollouts: int
+
+
+def slice_extent(spec: Any, axes: Sequence[int], radius: float | None = None, C: Any = None, p: Any = 2,
+                 margin: float = 1.6) -> list[tuple[float, float]]:
+    """Plot limits per slice axis: the admissible box, or ``margin`` times the ball's extent where
+    the box is unbounded (or much larger than the ball)."""
+    xe = spec.xe
+    Cm = spec.check_C(C)
+    Cinv = np.linalg.inv(Cm)
+    q = {1: math.inf, 2: 2, math.inf: 1}[parse_norm(p)]
+    out = []
+    for a in axes:
+        lo, hi = spec.low[a], spec.high[a]
+        if a in spec.periodic:
+            lo, hi = max(lo, xe[a] - math.pi), min(hi, xe[a] + math.pi)
+        if radius is not None and radius > 0 and math.isfinite(radius):
+            reach = radius * float(norm(Cinv[a], q))
+            lo = max(lo, xe[a] - margin * reach) if math.isfinite(lo) else xe[a] - margin * reach
+            hi = min(hi, xe[a] + margin * reach) if math.isfinite(hi) else xe[a] + margin * reach
+        if not (math.isfinite(lo) and math.isfinite(hi)):
+            lo, hi = xe[a] - 1.0, xe[a] + 1.0
+        out.append((float(lo), float(hi)))
+    return out
+
+
+def roa_slice_grid(loop: Any, *, horizon: int | None = None, delta: float | None = None, axes: Sequence[int] | None
+                   = None, extent: Sequence[tuple[float, float]] | None = None, resolution: int = 81, C: Any = None,
+                   p: Any = 2, tail_from: int | None = None, batch: int = 4096) -> SliceGrid:
+    """Roll out a dense grid of initial states on a 2-D slice through x_e (other coordinates at x_e).
+
+    Args:
+        loop: any closed loop (``simulate`` in batches: torch model or real env copies).
+        horizon, delta: the (T, delta) of the map (spec defaults).
+        axes: the slice coordinates (the spec's ``slice_axes``).
+        extent: ``[(lo, hi), (lo, hi)]`` per axis (default :func:`slice_extent` of the box).
+        resolution: grid points per axis.
+        C, p: the metric of ``cnorm`` and ``r_inscribed``.
+        tail_from: tail loss, as in the estimator.
+        batch: states per ``simulate`` call.
+    """
+    spec = loop.spec
+    T = int(horizon or spec.horizon)
+    dl = float(delta or spec.delta)
+    axes = tuple(axes or spec.slice_axes)
+    if len(axes) != 2 or axes[0] == axes[1]:
+        raise ValueError(f"expected two distinct slice axes, actual value: {axes!r}")
+    extent = list(extent or slice_extent(spec, axes))
+    u = np.linspace(*extent[0], resolution)
+    v = np.linspace(*extent[1], resolution)
+    U, V = np.meshgrid(u, v)
+    X = np.tile(spec.xe, (U.size, 1))
+    X[:, axes[0]] = U.ravel()
+    X[:, axes[1]] = V.ravel()
+    failed = np.zeros(U.size, bool)
+    loss = np.zeros(U.size)
+    for s in range(0, U.size, batch):
+        out = loop.simulate(X[s:s + batch], T, delta=dl, tail_from=tail_from)
+        failed[s:s + batch] = out.failed
+        loss[s:s + batch] = out.loss
+    Cm = spec.check_C(C)
+    cn = norm(spec.diff(X) @ Cm.T, parse_norm(p), axis=1)
+    r_in = float(cn[failed].min()) if failed.any() else math.inf
+    return SliceGrid(axes=axes, u=u, v=v, failed=failed.reshape(U.shape), loss=loss.reshape(U.shape),
+                     cnorm=cn.reshape(U.shape), r_inscribed=r_in, horizon=T, delta=dl, n_rollouts=int(U.size))
+
+
+def trajectories(loop: Any, x0: np.ndarray, horizon: int) -> np.ndarray:
+    """States (B, T+1, n) of a batch of rollouts, from a torch closed loop (its ``step``) or a
+    black-box one (its ``rollout(..., return_trajectories=True)``)."""
+    x0 = np.atleast_2d(np.asarray(x0, dtype=np.float64))
+    if hasattr(loop, "step") and hasattr(loop, "torch_loss"):
+        import torch
+
+        with torch.no_grad():
+            x = torch.as_tensor(x0, dtype=loop.dtype)
+            out = [x.numpy().copy()]
+            for _ in range(horizon):
+                x = loop.step(x)
+                out.append(x.numpy().copy())
+        return np.stack(out, axis=1)
+    if hasattr(loop, "rollout"):
+        res = loop.rollout(x0, horizon, return_trajectories=True)
+        states = getattr(res, "states", None)
+        if states is None and isinstance(res, dict):
+            states = res["states"]
+        if states is None and isinstance(res, tuple):
+            states = res[0]
+        return np.asarray(states, dtype=np.float64)
+    raise TypeError(f"expected a closed loop with step/torch_loss or rollout(), actual type: {type(loop).__name__}")
+
+
+def _wrapped_path(spec: Any, traj: np.ndarray, axes: Sequence[int]) -> tuple[np.ndarray, np.ndarray]:
+    """Slice coordinates of a trajectory with angles wrapped around x_e; NaN breaks at wrap jumps."""
+    d = spec.diff(traj)
+    pts = spec.xe[list(axes)] + d[:, list(axes)]
+    jumps = np.any(np.abs(np.diff(pts, axis=0)) > np.pi, axis=1) & np.array(
+        [any(a in spec.periodic for a in axes)] * (len(pts) - 1))
+    if jumps.any():
+        idx = np.nonzero(jumps)[0] + 1
+        pts = np.insert(pts, idx, np.nan, axis=0)
+    return pts[:, 0], pts[:, 1]
+
+
+def plot_roa_slice(loop: Any, estimate: Any = None, path: str | os.PathLike | None = None, *,
+                   grid: SliceGrid | None = None, resolution: int = 81, n_traj: int = 4, seed: int = 0,
+                   title: str | None = None, figsize: tuple[float, float] = (6.4, 5.6)) -> tuple[Any, SliceGrid]:
+    """The ROA slice figure.
+
+    Args:
+        loop: the closed loop the estimate was made on.
+        estimate: an :class:`~roa_gym.search.ROAEstimate` (its p, C, T, delta, radius and
+            counterexample are drawn); None draws the grid truth only.
+        path: PNG file to write (None: just return the figure).
+        grid: a precomputed :class:`SliceGrid` (else it is computed at ``resolution``).
+        n_traj: trajectories from inside the ball (beside the one from the counterexample).
+        seed: seeds the inside-ball trajectory starts.
+        title: figure title.
+        figsize: inches (at 100 dpi).
+
+    Returns:
+        ``(figure, grid)``.
+    """
+    plt = _plt()
+    spec = loop.spec
+    p = parse_norm(estimate.p) if estimate is not None else 2
+    C = np.asarray(estimate.C) if estimate is not None else spec.default_C()
+    T = estimate.horizon if estimate is not None else spec.horizon
+    dl = estimate.delta if estimate is not None else spec.delta
+    tail = getattr(estimate, "tail_from", None)
+    axes = spec.slice_axes
+    if grid is None:
+        ext = slice_extent(spec, axes, None if estimate is None else max(estimate.radius, 1e-9) * 2.5, C, p)
+        grid = roa_slice_grid(loop, horizon=T, delta=dl, axes=axes, extent=ext, resolution=resolution, C=C, p=p,
+                              tail_from=tail)
+    fig, ax = plt.subplots(figsize=figsize, dpi=DPI)
+    from matplotlib.colors import ListedColormap
+    from matplotlib.lines import Line2D
+    from matplotlib.patches import Patch
+
+    ax.pcolormesh(grid.u, grid.v, (~grid.failed).astype(float), cmap=ListedColormap(["#f4c7c3", "#cfe8cf"]),
+                  shading="auto", vmin=0, vmax=1, rasterized=True)
+    handles = [Patch(color="#cfe8cf", label=f"converges (grid, T={grid.horizon}, delta={grid.delta:g})"),
+               Patch(color="#f4c7c3", label="fails")]
+    if math.isfinite(grid.r_inscribed):
+        ax.contour(grid.u, grid.v, grid.cnorm, levels=[grid.r_inscribed], colors="#2a7a2a", linestyles="--",
+                   linewidths=1.2)
+        handles.append(Line2D([], [], color="#2a7a2a", ls="--",
+                              label=f"largest ball in grid truth, r={grid.r_inscribed:.3g}"))
+    if estimate is not None and estimate.radius > 0:
+        ax.contour(grid.u, grid.v, grid.cnorm, levels=[estimate.radius], colors="#1f3f99", linewidths=2)
+        handles.append(Line2D([], [], color="#1f3f99", lw=2,
+                              label=f"estimate l{estimate.norm_label}, r={estimate.radius:.3g}"))
+    starts = []
+    if estimate is not None and estimate.radius > 0 and n_traj > 0:
+        from roa_gym.attack import sample_sphere
+
+        rng = np.random.default_rng(seed)
+        z = sample_sphere(rng, n_traj, spec.n, p, 0.9 * estimate.radius)
+        starts.append(("inside", spec.xe + z @ np.linalg.inv(C).T))
+    if estimate is not None and estimate.counterexample is not None:
+        starts.append(("cex", np.asarray(estimate.counterexample)[None]))
+    for kind, x0 in starts:
+        traj = trajectories(loop, x0, T)
+        for i in range(traj.shape[0]):
+            xs, ys = _wrapped_path(spec, traj[i], axes)
+            color = "#c0392b" if kind == "cex" else "#333333"
+            ax.plot(xs, ys, color=color, lw=1.0 if kind == "inside" else 1.4, alpha=0.85)
+            ax.plot(xs[0], ys[0], "o", color=color, ms=3)
+    if estimate is not None and estimate.counterexample is not None:
+        cx = spec.xe + spec.diff(np.asarray(estimate.counterexample)[None])[0]
+        ax.plot(cx[axes[0]], cx[axes[1]], marker="X", color="#c0392b", ms=11, mec="white", ls="none")
+        off = np.delete(spec.diff(np.asarray(estimate.counterexample)[None])[0], list(axes)) if spec.n > 2 else []
+        note = " (off-slice coordinates projected)" if len(off) and np.max(np.abs(off)) > 1e-9 else ""
+        handles.append(Line2D([], [], color="#c0392b", marker="X", ls="-", lw=1.4,
+                              label=f"counterexample x0*, loss {estimate.counterexample_loss:.3g}{note}"))
+    if starts and starts[0][0] == "inside":
+        handles.append(Line2D([], [], color="#333333", lw=1, label="trajectories from inside the ball"))
+    ax.plot(spec.xe[axes[0]], spec.xe[axes[1]], "k+", ms=10)
+    ax.set_xlim(grid.u[0], grid.u[-1])
+    ax.set_ylim(grid.v[0], grid.v[-1])
+    ax.set_xlabel(spec.names[axes[0]])
+    ax.set_ylabel(spec.names[axes[1]])
+    ax.set_title(title or "ROA slice", fontsize=10)
+    ax.legend(handles=handles, loc="upper center", bbox_to_anchor=(0.5, -0.12), fontsize=7, ncol=2, frameon=False)
+    fig.tight_layout()
+    if path is not None:
+        _save(fig, path)
+    return fig, grid
+
+
+# ---- convergence ----------------------------------------------------------------------------
+def convergence_curves(system: str = "yin", *, horizons: Sequence[int] | None = None, r: float | None = None,
+                       p: Any = 2, restarts: int = 1, steps: int = 25, alpha: float = 0.1, seed: int = 0,
+                       n: int = 2) -> dict[str, Any]:
+    """Loss against attack iteration for the boundary and pgd updates at several horizons.
+
+    Each curve is :attr:`roa_gym.attack.LevelResult.losses` (best loss over all starts after each
+    iteration) of one :func:`~roa_gym.attack.attack_level` at a fixed radius ``r``, with the same
+    random starts for both updates, autodiff gradients, and no early stop.
+
+    Args:
+        system: ``"yin"`` (the Yin et al. NN-controlled pendulum) or ``"cubic"`` (random n-D cubic).
+        horizons: the Ts (default 50, 150, 500 for yin; 10, 30, 100 for cubic).
+        r: the radius (default: just outside the ROA: 1.2 for yin, whose l2 radius at T=500 is about
+            1.16; 0.95 r* for cubic, inside its ROA: beyond it a start diverges at once).
+        p, restarts, steps, alpha, seed: attack settings.
+        n: dimension of the cubic system.
+
+    Returns:
+        ``{"system", "r", "p", "delta", "curves": {(update, T): np.ndarray}}``.
+    """
+    from roa_gym.attack import attack_level
+    from roa_gym.gradients import Objective
+
+    if system == "yin":
+        from roa_gym.systems import yin_pendulum_loop
+
+        loop = yin_pendulum_loop()
+        horizons = horizons or (50, 150, 500)
+        r = 1.2 if r is None else r
+    elif system == "cubic":
+        from roa_gym.systems import CubicSystem
+
+        sysm = CubicSystem.random(n, seed=seed)
+        loop = sysm.closed_loop()
+        horizons = horizons or (10, 30, 100)
+        r = 0.95 * float(sysm.r_star) if r is None else r
+    else:
+        raise ValueError(f"expected system 'yin' or 'cubic', actual value: {system!r}")
+    spec = loop.spec
+    curves = {}
+    for T in horizons:
+        for update in ("boundary", "pgd"):
+            obj = Objective(loop, spec.default_C(), int(T), spec.delta, grad="autodiff")
+            rng = np.random.default_rng(seed)
+            res = attack_level(obj, r, p, rng, restarts=restarts, steps=steps, update=update, alpha=alpha,
+                               patience=steps + 1, stall_rtol=0.0, stop_on_failure=False)
+            curves[(update, int(T))] = np.asarray(res.losses, dtype=float)
+    return {"system": system, "r": float(r), "p": parse_norm(p), "delta": spec.delta, "curves": curves}
+
+
+def plot_convergence(path: str | os.PathLike | None = None, *, data: dict | None = None,
+                     figsize: tuple[float, float] = (7.2, 4.2), **kw: Any):
+    """Plot :func:`convergence_curves` (computed from ``kw`` unless ``data`` is given)."""
+    plt = _plt()
+    data = data or convergence_curves(**kw)
+    fig, ax = plt.subplots(figsize=figsize, dpi=DPI)
+    Ts = sorted({T for _, T in data["curves"]})
+    colors = dict(zip(Ts, ["#1f77b4", "#ff7f0e", "#2ca02c", "#d62728", "#9467bd", "#8c564b"]))
+    for (update, T), c in sorted(data["curves"].items(), key=lambda kv: (kv[0][1], kv[0][0])):
+        ax.plot(np.arange(len(c)), np.maximum(c, 1e-12), color=colors[T], ls="-" if update == "boundary" else "--",
+                marker="o" if update == "boundary" else None, ms=3, label=f"{update}, T={T}")
+    ax.axhline(data["delta"], color="k", lw=0.8, ls=":", label=f"delta = {data['delta']:g}")
+    ax.set_yscale("log")
+    ax.set_xlabel("attack iteration")
+    ax.set_ylabel("best loss L_T over starts")
+    pl = "inf" if data["p"] == math.inf else int(data["p"])
+    ax.set_title(f"{data['system']}: boundary vs pgd update at r = {data['r']:.3g} (l{pl})", fontsize=10)
+    ax.legend(fontsize=7, ncol=2)
+    fig.tight_layout()
+    if path is not None:
+        _save(fig, path)
+    return fig, data
+
+
+# ---- leaderboard ----------------------------------------------------------------------------
+def plot_leaderboard(df: Any, outdir: str | os.PathLike, *, prefix: str = "leaderboard") -> list[Path]:
+    """Write ``<prefix>-radius.png`` (radius per agent, [r_lo, r_hi] as error bars, one panel per
+    (task, norm, T, delta)) and ``<prefix>-radius-vs-return.png``. Returns the paths written."""
+    plt = _plt()
+    import seaborn as sns
+
+    if df is None or len(df) == 0:
+        raise ValueError("expected a leaderboard with at least one row, actual value: an empty leaderboard; "
+                         "run `roa-gym leaderboard run SUITE.toml` first")
+    outdir = Path(outdir)
+    outdir.mkdir(parents=True, exist_ok=True)
+    sns.set_theme(style="whitegrid", context="notebook", font_scale=0.8)
+    df = df.copy()
+    df["panel"] = (df["task"].astype(str) + "  l" + df["norm"].astype(str) + "  T=" + df["T"].map("{:g}".format)
+                   + "  delta=" + df["delta"].map("{:g}".format))
+    panels = list(dict.fromkeys(df["panel"]))
+    agents = list(dict.fromkeys(df["agent"]))
+    palette = dict(zip(agents, sns.color_palette("deep", len(agents))))
+    fig, axs = plt.subplots(len(panels), 1, figsize=(7.5, 1.2 + 0.45 * len(agents) * len(panels) + 0.6),
+                            dpi=DPI, squeeze=False)
+    for ax, panel in zip(axs[:, 0], panels):
+        sub = df[df["panel"] == panel].groupby("agent", sort=False).agg(
+            radius=("radius", "mean"), r_lo=("r_lo", "min"), r_hi=("r_hi", "max"), r_max=("r_max", "max")
+        ).reset_index()
+        sub = sub.sort_values("radius", ascending=True)
+        ys = np.arange(len(sub))
+        for y, (_, row) in zip(ys, sub.iterrows()):
+            hi = row["r_hi"] if math.isfinite(row["r_hi"]) else row["r_max"]
+            ax.barh(y, row["radius"], color=palette[row["agent"]], alpha=0.85, height=0.6)
+            ax.errorbar(row["radius"], y, xerr=[[row["radius"] - row["r_lo"]], [max(hi - row["radius"], 0)]],
+                        fmt="none", ecolor="k", capsize=3, lw=1)
+            cap = " (whole box)" if not math.isfinite(row["r_hi"]) else ""
+            ax.text(row["radius"], y, f" {row['radius']:.3g}{cap}", va="center", fontsize=7)
+        ax.set_yticks(ys, list(sub["agent"]))
+        ax.set_xlabel("ROA radius (bar: estimate; whiskers: [r_lo, r_hi])")
+        ax.set_title(panel, fontsize=9)
+        ax.set_xlim(0, max(float(np.nanmax(sub["r_max"])) if len(sub) else 1.0, float(sub["radius"].max()) * 1.25))
+    fig.tight_layout()
+    p1 = outdir / f"{prefix}-radius.png"
+    _save(fig, p1)
+
+    fig, ax = plt.subplots(figsize=(6.4, 4.4), dpi=DPI)
+    sns.scatterplot(data=df, x="mean_return", y="radius", hue="agent", style="panel", s=70, ax=ax, palette=palette)
+    ax.errorbar(df["mean_return"], df["radius"], xerr=df["std_return"].fillna(0), fmt="none", ecolor="0.6", lw=0.8,
+                zorder=0)
+    ax.set_xlabel("mean episode return (+/- std)")
+    ax.set_ylabel("ROA radius")
+    ax.set_title("ROA radius vs return", fontsize=10)
+    ax.legend(fontsize=6, loc="best")
+    fig.tight_layout()
+    p2 = outdir / f"{prefix}-radius-vs-return.png"
+    _save(fig, p2)
+    sns.reset_orig()
+    return [p1, p2]
+
+
+def _save(fig: Any, path: str | os.PathLike) -> Path:
+    plt = _plt()
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.stem}.{os.getpid()}.tmp.png")
+    fig.savefig(tmp, dpi=DPI)
+    plt.close(fig)
+    os.replace(tmp, path)
+    return path
+
+
+__all__ = ["SliceGrid", "roa_slice_grid", "slice_extent", "trajectories", "plot_roa_slice", "convergence_curves",
+           "plot_convergence", "plot_leaderboard"]
