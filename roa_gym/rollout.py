@@ -13,7 +13,9 @@ How a batch of initial states is rolled out:
   most ``n_envs`` rows, rolled out one after the other (or spread over ``workers`` processes).
 - Every copy is reset to its row of x0. Each step, the observations of the copies still running
   are stacked (dict observations per key) and go to the policy in **one** ``act`` call; each
-  running copy then steps once with its row of the action batch.
+  running copy then steps once with its row of the action batch. A *stateful* policy
+  (``policy.stateful``: internal frame stack, recurrent state) is ``reset()`` at the start of each
+  chunk and sees the whole chunk every step in a fixed row order, frozen copies included.
 - A copy that terminates stops stepping and keeps its last state ("frozen"); so does a copy
   that diverges (non-finite state, a state beyond the spec's divergence bound, or a physics
   error raised by the simulator).
@@ -254,6 +256,13 @@ class _EnvPool:
             states = np.empty((b, horizon + 1, n))
             states[:, 0] = state
         zero = None if self.act is not None else _zero_action(envs[0].action_space)
+        # A stateful policy (internal frame stack, recurrent state) starts new episodes here and sees the
+        # whole chunk every step, in a fixed row order (frozen copies repeat their last observation, and
+        # their actions are dropped); a stateless one sees the running copies only.
+        stateful = bool(getattr(self.policy, "stateful", False))
+        if self.act is not None and callable(getattr(self.policy, "reset", None)):
+            self.policy.reset()
+        all_rows = np.arange(b)
         bound = spec.divergence_bound
         for t in range(1, horizon + 1):
             idx = np.flatnonzero(active)
@@ -264,12 +273,15 @@ class _EnvPool:
                     np.maximum(tail, spec.loss(state), out=tail)
                 break
             if self.act is not None:
-                a = self.act(_stack_obs([obs[i] for i in idx]))
-                if len(a) != idx.size:
+                rows = all_rows if stateful else idx
+                a = self.act(_stack_obs([obs[i] for i in rows]))
+                if len(a) != rows.size:
                     raise ValueError(
-                        f"expected the policy to return one action per observation ({idx.size}), "
+                        f"expected the policy to return one action per observation ({rows.size}), "
                         f"actual value: {len(a)} actions; act() must be batched"
                     )
+                if stateful:
+                    a = a[idx]
             else:
                 a = [zero] * idx.size
             if record:

@@ -233,3 +233,32 @@ def test_bad_input_is_a_clear_error():
     with pytest.raises(TypeError, match="expected a picklable env factory"):
         GymClosedLoop(lambda: make_pendulum(), PendulumPD(), workers=2)
     assert len(loop.simulate(np.zeros((0, 2)), 10, delta=1e-2)) == 0
+
+
+class StatefulPush(AlwaysPush):
+    """A stateful policy (as one with an internal frame stack): it must see a fixed batch every step."""
+
+    stateful = True
+
+    def __init__(self) -> None:
+        self.sizes: list[int] = []
+        self.resets = 0
+
+    def reset(self) -> None:
+        self.resets += 1
+        self.sizes.append(-1)
+
+    def act(self, obs: np.ndarray) -> np.ndarray:
+        self.sizes.append(len(obs))
+        return super().act(obs)
+
+
+def test_stateful_policy_sees_a_fixed_batch():
+    pol = StatefulPush()
+    x0 = np.array([[0.0, 0.0, 0.0, 0.0], [0.0, 0.0, -0.19, 0.0], [0.0, 0.0, 0.1, 0.0]])
+    ro = GymClosedLoop(make_cartpole, pol, n_envs=2).rollout(x0, 100)
+    assert pol.resets == 2  # one per chunk
+    first, second = np.split(np.array(pol.sizes), np.flatnonzero(np.array(pol.sizes) == -1)[1:])
+    assert set(first[1:]) == {2} and len(first) - 1 == max(ro.steps[:2])
+    assert set(second[1:]) == {1} and len(second) - 1 == ro.steps[2]
+    assert ro.steps[1] < ro.steps[0]  # the copy that fell first froze while the other one ran on
