@@ -50,6 +50,8 @@ COLUMNS: tuple[str, ...] = (
 KEY_FIELDS: tuple[str, ...] = ("agent_sha256", "task", "norm", "scale", "T", "delta", "grad", "update",
                                "restarts", "steps", "rtol", "eps", "seed", "episodes")
 
+_NUMERIC_KEY = ("T", "delta", "restarts", "steps", "rtol", "eps", "seed", "episodes")
+
 #: Columns read back as numbers by :meth:`Leaderboard.to_frame`.
 NUMERIC = ("T", "delta", "radius", "r_lo", "r_hi", "mean_return", "std_return", "n_rollouts", "wall_s", "seed",
            "restarts", "steps", "rtol", "eps", "r_max", "check_n", "check_failures", "check_upper95", "episodes")
@@ -80,7 +82,7 @@ def row_key(row: Mapping[str, Any]) -> str:
         v = row.get(k, "")
         if k == "agent_sha256" and not v:
             v = "path:" + str(row.get("agent", ""))
-        parts.append(f"{k}={_canon(v)}")
+        parts.append(f"{k}={_canon(v) if k in _NUMERIC_KEY else str(v)}")
     return hashlib.sha256("|".join(parts).encode()).hexdigest()[:16]
 
 

@@ -195,7 +195,8 @@ class Scorecard:
             f"- agent: `{a.path}` ({a.algorithm}, sha256 {sha})",
             f"- env: {e.id}, task {task}, obs {e.obs}" + (f" x{e.frame_stack} frames" if e.frame_stack > 1 else ""),
             f"- return: {r.mean:.2f} +/- {r.std:.2f} over {r.episodes} episodes "
-            f"(reset seeds {r.seed}..{r.seed + r.episodes - 1})" if r.episodes else "- return: not measured (0 episodes)",
+            f"(reset seeds {r.seed}..{r.seed + r.episodes - 1})" if r.episodes
+            else "- return: not measured (0 episodes)",
             f"- seed {self.seed}; created {self.created_at}; {self.wall_s:.1f} s",
             f"- versions: {vers}",
             "",

@@ -1,0 +1,121 @@
+"""Leaderboard CSV: schema, dedupe by key, concurrent writers, atomic writes, bad files left untouched."""
+
+from __future__ import annotations
+
+import csv
+import math
+import re
+import subprocess
+import sys
+
+import pytest
+
+from roa_gym.errors import LeaderboardError
+from roa_gym.leaderboard import COLUMNS, Leaderboard, markdown_table, row_key
+
+
+def _row(i: int, **kw) -> dict:
+    r = {"agent": f"agent-{i}", "algo": "sac", "env": "Pendulum-v1", "obs": "state", "norm": "2", "T": 200,
+         "delta": 0.01, "radius": 0.1 * i, "r_lo": 0.1 * i, "r_hi": 0.1 * i + 0.01, "mean_return": -150.0 - i,
+         "std_return": 10.0, "n_rollouts": 100 + i, "wall_s": 1.5, "seed": 0, "created_at": "2024-01-01T00:00:00",
+         "agent_sha256": f"{i:064x}", "task": "pendulum-v1", "grad": "autodiff", "restarts": 4, "steps": 20,
+         "rtol": 0.002, "eps": 1e-4, "scale": "spec", "episodes": 5}
+    r.update(kw)
+    return r
+
+
+def test_upsert_dedupes_by_key_and_round_trips_floats(tmp_path):
+    lb = Leaderboard(tmp_path / "lb.csv")
+    lb.upsert([_row(1), _row(2)])
+    lb.upsert([_row(1, radius=0.123456789012345, created_at="later")])
+    rows = lb.rows()
+    assert [r["agent"] for r in rows] == ["agent-1", "agent-2"]  # replaced in place, file order kept
+    assert float(rows[0]["radius"]) == 0.123456789012345
+    assert rows[0]["created_at"] == "later"
+    # another setting (seed, norm, T ...) is another row
+    lb.upsert([_row(1, seed=1), _row(1, norm="inf")])
+    assert len(lb) == 4
+    with open(lb.path, newline="") as f:
+        assert tuple(next(csv.reader(f))) == COLUMNS
+
+
+def test_key_is_canonical_and_needs_agent_identity():
+    a = row_key(_row(1, T=200, delta=0.01))
+    assert a == row_key(_row(1, T="200", delta="0.01")) == row_key(_row(1, T=200.0))
+    assert a != row_key(_row(1, T=100))
+    assert a != row_key(_row(2))
+    # hashes made only of digits are text, not numbers
+    assert row_key(_row(1, agent_sha256="1" * 64)) != row_key(_row(1, agent_sha256="1" * 63 + "2"))
+    # an agent without a file is keyed by its path
+    assert row_key(_row(1, agent_sha256="", agent="x")) != row_key(_row(1, agent_sha256="", agent="y"))
+
+
+def test_to_frame_ranking_markdown(tmp_path):
+    lb = Leaderboard(tmp_path / "lb.csv")
+    lb.upsert([_row(1), _row(3), _row(2, r_hi=math.inf, at_cap=True)])
+    df = lb.to_frame()
+    assert df["radius"].dtype.kind == "f" and math.isinf(df.loc[df.agent == "agent-2", "r_hi"].item())
+    assert bool(df.loc[df.agent == "agent-2", "at_cap"].item()) is True
+    rk = lb.ranking()
+    assert list(rk["agent"]) == ["agent-3", "agent-2", "agent-1"]
+    assert list(rk["rank"]) == [1, 2, 3]
+    assert list(lb.ranking("n_rollouts")["agent"]) == ["agent-1", "agent-2", "agent-3"]  # cheaper first
+    md = markdown_table(rk, ["rank", "agent", "radius", "r_hi"])
+    assert md.splitlines()[0] == "| rank | agent | radius | r_hi |"
+    assert "| 2 | agent-2 | 0.2 | inf |" in md
+    with pytest.raises(LeaderboardError, match=re.escape("expected a sort column")):
+        lb.ranking("nope")
+
+
+def test_wrong_schema_is_refused_and_left_untouched(tmp_path):
+    p = tmp_path / "other.csv"
+    p.write_bytes(b"name,score\nfoo,1\n")
+    before = p.read_bytes()
+    lb = Leaderboard(p)
+    with pytest.raises(LeaderboardError, match=r"^expected a roa_gym leaderboard CSV with header .*name,score") as e:
+        lb.upsert([_row(1)])
+    assert "\n" not in str(e.value)
+    with pytest.raises(LeaderboardError):
+        lb.to_frame()
+    assert p.read_bytes() == before
+    assert not list(tmp_path.glob(".other.csv.*"))  # no temp file left behind
+
+
+def test_ragged_row_and_unknown_column_are_errors(tmp_path):
+    p = tmp_path / "lb.csv"
+    lb = Leaderboard(p)
+    lb.upsert([_row(1)])
+    with pytest.raises(LeaderboardError, match="actual extra columns"):
+        lb.upsert([dict(_row(2), colour="red")])
+    p.write_text(p.read_text() + "a,b,c\n")
+    before = p.read_bytes()
+    with pytest.raises(LeaderboardError, match="cells per row"):
+        lb.upsert([_row(3)])
+    assert p.read_bytes() == before
+
+
+_WRITER = r"""
+import sys
+from roa_gym.leaderboard import Leaderboard
+path, w = sys.argv[1], int(sys.argv[2])
+lb = Leaderboard(path)
+for i in range(25):
+    lb.upsert([{"agent": f"w{w}-{i}", "agent_sha256": f"{w:02d}{i:062d}", "task": "cubic", "norm": "2", "T": 50,
+                "delta": 0.01, "radius": w + i / 100, "r_lo": w + i / 100, "r_hi": w + i / 100 + 0.001, "seed": 0}])
+"""
+
+
+def test_concurrent_writers_4x25(tmp_path):
+    p = tmp_path / "lb.csv"
+    procs = [subprocess.Popen([sys.executable, "-c", _WRITER, str(p), str(w)]) for w in range(4)]
+    assert [pr.wait(timeout=120) for pr in procs] == [0, 0, 0, 0]
+    lb = Leaderboard(p)
+    df = lb.to_frame()
+    assert len(df) == 100
+    assert df["key"].is_unique and df["agent"].is_unique
+    assert set(df["agent"]) == {f"w{w}-{i}" for w in range(4) for i in range(25)}
+    # a rerun of the same key replaces its row
+    lb.upsert([{"agent": "w0-0", "agent_sha256": "00" + "0" * 62, "task": "cubic", "norm": "2", "T": 50,
+                "delta": 0.01, "radius": 9.0, "r_lo": 9.0, "r_hi": 9.1, "seed": 0}])
+    df = lb.to_frame()
+    assert len(df) == 100 and df.loc[df.agent == "w0-0", "radius"].item() == 9.0
