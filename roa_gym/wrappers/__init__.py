@@ -18,11 +18,18 @@ from roa_gym.wrappers.adapters import (
     StateAdapter,
     adapter_for,
 )
-from roa_gym.wrappers.pixels import FrameStack, PixelObservation, find_mujoco_model, set_shadowsize
+from roa_gym.wrappers.pixels import (
+    FlattenDictObservation,
+    FrameStack,
+    PixelObservation,
+    find_mujoco_model,
+    set_shadowsize,
+)
 from roa_gym.wrappers.reset_to_state import ResetToState, box_sampler, near_equilibrium_sampler, resolve_spec
 
 __all__ = [
-    "ResetToState", "PixelObservation", "FrameStack", "box_sampler", "near_equilibrium_sampler", "resolve_spec",
+    "ResetToState", "PixelObservation", "FrameStack", "FlattenDictObservation",
+    "box_sampler", "near_equilibrium_sampler", "resolve_spec",
     "set_shadowsize", "find_mujoco_model", "adapter_for", "StateAdapter", "ProtocolAdapter", "DmControlAdapter",
     "MujocoAdapter", "ClassicControlAdapter",
 ]

@@ -205,3 +205,12 @@ class FrameStack(_StateKwarg, gym.Wrapper, gym.utils.RecordConstructorArgs):
     def frames(self) -> list[np.ndarray]:
         """The stacked observations, oldest first (copies)."""
         return [np.array(f) for f in self._frames]
+
+
+class FlattenDictObservation(_StateKwarg, gym.wrappers.FlattenObservation):
+    """gymnasium's ``FlattenObservation`` (a Dict observation as one vector) that also takes
+    ``reset(state=x0)``. dm_control's observations are dicts; flattened, MLP policies take them."""
+
+    def _reset(self, *, seed=None, options=None):
+        obs, info = self.env.reset(seed=seed, options=options)
+        return self.observation(obs), info

@@ -1,0 +1,452 @@
+"""Benchmark tasks: a TOML file per task, loaded into a :class:`Task`.
+
+A task names an env and everything that changes what an agent sees or what "stable" means: env
+kwargs, observation mode (state or pixels), frame stack and its padding, render settings, state-spec
+overrides and attack defaults. Task files live in the repository's ``envs/`` folder::
+
+    [task]
+    name = "cartpole-balance-pixels"
+    description = "..."
+
+    [env]
+    id = "dm_control/cartpole-balance-v0"
+    kwargs = {}
+
+    [observation]
+    mode = "pixels"          # "state" | "pixels"
+    frame_stack = 3          # 1 = none
+    padding = "reset"        # "reset" (repeat the first frame) | "zero" (SB3 VecFrameStack)
+    flatten = false          # state mode: flatten a Dict observation into one vector
+
+    [render]                 # pixels: part of what the agent sees
+    width = 84
+    height = 84
+    camera_id = 0
+    shadowsize = 256
+    channel_order = "hwc"
+
+    [reset]                  # optional: default resets near the equilibrium (x_e +/- half_width)
+    half_width = [0.1, 0.1, 0.1, 0.1]
+
+    [params]                 # optional named parameters, passed to the env as kwargs (cubic: n)
+    n = 2
+
+    [spec]                   # overrides of the env's built-in StateSpec (roa_gym.specs.spec_from_dict)
+    horizon = 500
+
+    [attack]                 # defaults for roa_gym.estimate_roa
+    p = 2
+    grad = "fd-forward"
+
+Where names are looked up (:func:`task_dirs`): the folders in ``$ROA_GYM_TASK_PATH``
+(``os.pathsep``-separated), then the checkout's ``envs/`` folder, found relative to the package
+(``roa_gym/../envs``; an editable install or a checkout). A path to a ``.toml`` file works too.
+
+Example:
+    >>> from roa_gym.tasks import load_task
+    >>> task = load_task("cubic:n=5")
+    >>> task.params["n"], task.spec.n, task.env_id
+    (5, 5, 'roa_gym/Cubic-v0')
+    >>> load_task("cubic", n=3).spec.n
+    3
+"""
+
+from __future__ import annotations
+
+import ast
+import copy
+import os
+import sys
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from roa_gym.errors import SpecError, TaskError
+from roa_gym.specs import StateSpec, get_spec, spec_from_dict
+
+if sys.version_info >= (3, 11):
+    import tomllib
+else:  # pragma: no cover
+    import tomli as tomllib
+
+ENV_VAR = "ROA_GYM_TASK_PATH"
+REPO_TASK_DIR = Path(__file__).resolve().parent.parent / "envs"
+OBS_MODES = ("state", "pixels")
+RENDER_DEFAULTS = {"width": 84, "height": 84, "camera_id": 0, "shadowsize": None, "channel_order": "hwc"}
+_TABLES = {"task", "env", "observation", "render", "reset", "params", "spec", "attack"}
+_DICT_OVERRIDES = ("env_kwargs", "render", "spec", "attack", "reset")
+_FIELD_OVERRIDES = ("obs", "frame_stack", "frame_pad", "flatten")
+
+
+@dataclass
+class Task:
+    """One benchmark task (see the module docstring for the file format).
+
+    Attributes:
+        name: task name (the file stem unless ``[task] name`` says otherwise).
+        env_id: gymnasium id.
+        env_kwargs: kwargs for ``gym.make`` (``params`` included).
+        obs: ``"state"`` or ``"pixels"``.
+        frame_stack: frames stacked (1 = none).
+        frame_pad: ``"reset"`` or ``"zero"``.
+        render: width, height, camera_id, shadowsize, channel_order.
+        spec: the state spec (built-in spec of the env with the file's overrides).
+        attack: defaults for :func:`roa_gym.estimate_roa`.
+        path: the task file.
+        params: named parameters (cubic: ``n``, ``m_seed``).
+        reset: default-reset settings (``half_width``: resets uniform in x_e +/- half_width).
+        flatten: state mode: flatten a Dict observation (dm_control) into one float vector.
+        description: free text.
+    """
+
+    name: str
+    env_id: str
+    env_kwargs: dict[str, Any] = field(default_factory=dict)
+    obs: str = "state"
+    frame_stack: int = 1
+    frame_pad: str = "reset"
+    render: dict[str, Any] = field(default_factory=lambda: dict(RENDER_DEFAULTS))
+    spec: StateSpec | None = None
+    attack: dict[str, Any] = field(default_factory=dict)
+    path: str = ""
+    params: dict[str, Any] = field(default_factory=dict)
+    reset: dict[str, Any] = field(default_factory=dict)
+    flatten: bool = False
+    description: str = ""
+
+    # ---- envs -------------------------------------------------------------------------------
+    def _gym_kwargs(self, render_mode: str | None) -> dict[str, Any]:
+        kw = dict(self.env_kwargs)
+        family = env_family(self.env_id)
+        r = self.render
+        pixels = self.obs == "pixels"
+        if pixels or render_mode is not None:
+            mode = "rgb_array" if pixels else render_mode
+            if family == "roa_gym":
+                kw.update(width=r["width"], height=r["height"], camera_id=r["camera_id"],
+                          shadowsize=r["shadowsize"])
+                if _native_pixels(self.env_id):
+                    kw["channel_order"] = r["channel_order"]
+                else:
+                    kw["render_mode"] = mode
+            elif family == "dm_control":
+                kw["render_mode"] = mode
+                kw["render_kwargs"] = {"width": r["width"], "height": r["height"], "camera_id": r["camera_id"]}
+            elif family == "mujoco":
+                kw.update(render_mode=mode, width=r["width"], height=r["height"], camera_id=r["camera_id"])
+            else:
+                kw["render_mode"] = mode
+        return kw
+
+    def make_env(self, render_mode: str | None = None):
+        """The env, wrapped: ``ResetToState`` (+ ``PixelObservation`` + ``FrameStack`` for pixels).
+
+        Args:
+            render_mode: for state tasks, e.g. ``"rgb_array"`` for videos (pixel tasks always render).
+        """
+        import gymnasium as gym
+
+        from roa_gym.wrappers import (
+            FlattenDictObservation,
+            FrameStack,
+            PixelObservation,
+            ResetToState,
+            near_equilibrium_sampler,
+        )
+        from roa_gym.wrappers.pixels import set_shadowsize
+
+        _ensure_env_registries(self.env_id)
+        env = gym.make(self.env_id, **self._gym_kwargs(render_mode))
+        sampler = None
+        if self.reset.get("half_width") is not None:
+            sampler = near_equilibrium_sampler(self.spec, self.reset["half_width"])
+        env = ResetToState(env, spec=self.spec, state_sampler=sampler)
+        r = self.render
+        if self.obs == "pixels":
+            if not getattr(env.unwrapped, "pixel_observation", False):
+                env = PixelObservation(env, width=r["width"], height=r["height"], channel_order=r["channel_order"],
+                                       shadowsize=r["shadowsize"])
+        else:
+            if render_mode is not None:
+                set_shadowsize(env, r["shadowsize"])
+            if self.flatten and isinstance(env.observation_space, gym.spaces.Dict):
+                env = FlattenDictObservation(env)
+        if self.frame_stack > 1:
+            env = FrameStack(env, self.frame_stack, padding=self.frame_pad, channel_order=r["channel_order"])
+        return env
+
+    def torch_loop(self, policy: Any = None):
+        """The differentiable torch closed loop of this task, or None where there is none.
+
+        Args:
+            policy: None (Yin pendulum: the shipped Yin controller; cubic: autonomous), a
+                :class:`roa_gym.policies.Policy` with a differentiable ``torch_act``, or a torch
+                callable ``obs -> action`` (CartPole-v1: ``state -> force`` in newtons).
+
+        Returns:
+            A :class:`roa_gym.closed_loop.TorchClosedLoop` with this task's spec, or None (pixel
+            tasks, MuJoCo and dm_control envs, no usable policy).
+        """
+        if self.obs != "state":
+            return None
+        fn = _torch_fn(policy)
+        if policy is not None and fn is None:
+            return None
+        if self.env_id == "roa_gym/YinPendulum-v0":
+            from roa_gym.systems.pendulum import yin_pendulum_loop
+
+            return yin_pendulum_loop(fn, spec=self.spec)
+        if self.env_id == "roa_gym/Cubic-v0":
+            from roa_gym.closed_loop import TorchClosedLoop
+            from roa_gym.systems.cubic import CubicSystem
+
+            sysm = CubicSystem.random(int(self.env_kwargs.get("n", 2)), int(self.env_kwargs.get("m_seed", 0)))
+            base = sysm.closed_loop()
+            return TorchClosedLoop(base.step, self.spec, dtype=base.dtype, name=f"cubic-{sysm.n}")
+        if fn is None:
+            return None
+        if self.env_id == "Pendulum-v1":
+            from roa_gym.systems.pendulum import pendulum_v1_loop
+
+            return pendulum_v1_loop(fn, spec=self.spec)
+        if self.env_id == "CartPole-v1" and not hasattr(policy, "action_space"):
+            from roa_gym.systems.cartpole import cartpole_v1_loop
+
+            return cartpole_v1_loop(fn, spec=self.spec)
+        return None
+
+    def summary(self) -> str:
+        """One line: name, env, observation pipeline, state dimension."""
+        pipe = self.obs
+        if self.obs == "pixels":
+            r = self.render
+            pipe += f" {r['width']}x{r['height']} {r['channel_order']}"
+        if self.frame_stack > 1:
+            pipe += f" x{self.frame_stack} ({self.frame_pad})"
+        n = self.spec.n if self.spec is not None else "?"
+        return f"{self.name}: {self.env_id} [{pipe}] n={n}"
+
+
+def _torch_fn(policy: Any) -> Callable | None:
+    if policy is None:
+        return None
+    if hasattr(policy, "torch_act"):
+        if not getattr(policy, "differentiable", False):
+            return None
+        return policy.torch_act
+    if callable(policy):
+        return policy
+    raise TypeError(f"expected None, a Policy or a torch callable obs -> action, actual value: {policy!r}")
+
+
+# ---- families and registries -----------------------------------------------------------------
+def env_family(env_id: str) -> str:
+    """``"roa_gym"``, ``"dm_control"``, ``"mujoco"`` (gymnasium MuJoCo) or ``"gymnasium"``."""
+    if env_id.startswith("roa_gym/"):
+        return "roa_gym"
+    if env_id.startswith("dm_control/"):
+        return "dm_control"
+    import gymnasium as gym
+
+    try:
+        entry = str(gym.spec(env_id).entry_point)
+    except Exception:  # unknown id: gym.make will say so
+        return "gymnasium"
+    return "mujoco" if "mujoco" in entry else "gymnasium"
+
+
+def _native_pixels(env_id: str) -> bool:
+    return env_id == "roa_gym/YinPendulumPixels-v0"
+
+
+def _ensure_env_registries(env_id: str) -> None:
+    if env_id.startswith("roa_gym/"):
+        import roa_gym.envs  # noqa: F401
+    elif env_id.startswith("dm_control/"):
+        import gymnasium as gym
+        import shimmy
+
+        gym.register_envs(shimmy)
+
+
+def _base_spec(env_id: str, env_kwargs: dict[str, Any]) -> StateSpec | None:
+    if env_id.startswith("roa_gym/"):
+        import gymnasium as gym
+
+        import roa_gym.envs  # noqa: F401
+
+        try:
+            cls = gym.spec(env_id).entry_point
+        except Exception as e:
+            raise TaskError(f"expected a roa_gym env id in {roa_gym.envs.ENV_IDS}, actual value: {env_id!r}") from e
+        if isinstance(cls, str):
+            mod, _, attr = cls.partition(":")
+            cls = getattr(__import__(mod, fromlist=[attr]), attr)
+        kw = {k: v for k, v in env_kwargs.items() if k in ("n", "m_seed", "box")}
+        if env_id == "roa_gym/Cubic-v0":
+            return cls(**kw).state_spec
+        return get_spec(env_id)
+    try:
+        return get_spec(env_id)
+    except SpecError:
+        return None
+
+
+# ---- loading ---------------------------------------------------------------------------------
+def task_dirs() -> list[Path]:
+    """Folders searched for task names, in order: ``$ROA_GYM_TASK_PATH``, then the checkout's ``envs/``."""
+    dirs = [Path(p) for p in os.environ.get(ENV_VAR, "").split(os.pathsep) if p]
+    dirs.append(REPO_TASK_DIR)
+    return dirs
+
+
+def _task_files() -> dict[str, Path]:
+    found: dict[str, Path] = {}
+    for d in task_dirs():
+        if d.is_dir():
+            for p in sorted(d.glob("*.toml")):
+                found.setdefault(p.stem.lower(), p)
+    return found
+
+
+def list_tasks() -> list[str]:
+    """Names of the tasks found in :func:`task_dirs`, sorted."""
+    return sorted(_task_files())
+
+
+def _parse_value(text: str) -> Any:
+    s = text.strip()
+    if s.lower() in ("true", "false"):
+        return s.lower() == "true"
+    try:
+        return ast.literal_eval(s)
+    except (ValueError, SyntaxError):
+        return s
+
+
+def parse_task_name(name: str) -> tuple[str, dict[str, Any]]:
+    """``"cubic:n=10,m_seed=1"`` -> ``("cubic", {"n": 10, "m_seed": 1})``."""
+    base, sep, rest = name.partition(":")
+    over: dict[str, Any] = {}
+    if sep:
+        for item in filter(None, (s.strip() for s in rest.split(","))):
+            key, eq, val = item.partition("=")
+            if not eq or not key.strip():
+                raise TaskError(f"expected task overrides as name:key=value,key=value, actual value: {name!r}")
+            over[key.strip()] = _parse_value(val)
+    return base.strip(), over
+
+
+def _resolve_path(name_or_path: str) -> tuple[Path, dict[str, Any]]:
+    p = Path(name_or_path).expanduser()
+    if p.suffix == ".toml" or os.sep in name_or_path:
+        if not p.is_file():
+            raise TaskError(f"expected an existing task file, actual value: {name_or_path!r} (no such file)")
+        return p, {}
+    base, over = parse_task_name(name_or_path)
+    files = _task_files()
+    key = base.lower()
+    if key not in files:
+        known = ", ".join(sorted(files)) or "(none found)"
+        raise TaskError(
+            f"unknown task {base!r}; known tasks: {known}. Give a task name, a path to a .toml file, or add a "
+            f"folder with task files to ${ENV_VAR}"
+        )
+    return files[key], over
+
+
+def _require_table(d: dict[str, Any], key: str, path: Path) -> dict[str, Any]:
+    v = d.get(key, {})
+    if not isinstance(v, dict):
+        raise TaskError(f"expected [{key}] to be a table in {path}, actual value: {v!r}")
+    return v
+
+
+def load_task(name_or_path: str, **overrides: Any) -> Task:
+    """Load a task by name (``"pendulum-yin-state"``, ``"cubic:n=10"``) or path, with overrides.
+
+    Args:
+        name_or_path: a task name from :func:`list_tasks`, optionally with ``:key=value,...``
+            overrides, or a path to a ``.toml`` task file.
+        **overrides: ``params`` keys (e.g. ``n=10``), ``obs``, ``frame_stack``, ``frame_pad``,
+            ``flatten``, or the dicts ``env_kwargs``, ``render``, ``spec``, ``attack``, ``reset``
+            (merged into the file's tables).
+
+    Raises:
+        TaskError: unknown task, unreadable file, invalid values or unknown override keys.
+        SpecError: invalid ``[spec]`` overrides.
+    """
+    if isinstance(name_or_path, Task):
+        return name_or_path if not overrides else _apply(name_or_path, overrides)
+    path, name_over = _resolve_path(str(name_or_path))
+    try:
+        data = tomllib.loads(path.read_text())
+    except (OSError, tomllib.TOMLDecodeError) as e:
+        raise TaskError(f"expected a readable TOML task file, actual value: {path} ({e})") from e
+    unknown = set(data) - _TABLES
+    if unknown:
+        raise TaskError(f"unknown tables {sorted(unknown)} in {path}; valid tables: {sorted(_TABLES)}")
+    raw = {k: copy.deepcopy(_require_table(data, k, path)) for k in _TABLES}
+    return _build(raw, path, {**name_over, **overrides})
+
+
+def _apply(task: Task, overrides: dict[str, Any]) -> Task:
+    if not task.path:
+        raise TaskError("expected a task loaded from a file to apply overrides to, actual value: no path")
+    return load_task(task.path, **overrides)
+
+
+def _build(raw: dict[str, dict[str, Any]], path: Path, overrides: dict[str, Any]) -> Task:
+    params = dict(raw["params"])
+    env = raw["env"]
+    obs_t = raw["observation"]
+    fields: dict[str, Any] = {
+        "obs": obs_t.get("mode", "state"),
+        "frame_stack": obs_t.get("frame_stack", 1),
+        "frame_pad": obs_t.get("padding", "reset"),
+        "flatten": obs_t.get("flatten", False),
+    }
+    dicts = {"env_kwargs": dict(env.get("kwargs", {})), "render": {**RENDER_DEFAULTS, **raw["render"]},
+             "spec": dict(raw["spec"]), "attack": dict(raw["attack"]), "reset": dict(raw["reset"])}
+    valid = sorted(set(params) | set(_FIELD_OVERRIDES) | set(_DICT_OVERRIDES))
+    for k, v in overrides.items():
+        if k in params:
+            params[k] = v
+        elif k in _FIELD_OVERRIDES:
+            fields[k] = v
+        elif k in _DICT_OVERRIDES:
+            if not isinstance(v, dict):
+                raise TaskError(f"expected a dict for override {k!r}, actual value: {v!r}")
+            dicts[k].update(v)
+        else:
+            raise TaskError(f"unknown task override {k!r} for {path.stem}; valid keys: {valid}")
+    if "id" not in env or not isinstance(env["id"], str):
+        raise TaskError(f"expected [env] id = \"<gymnasium id>\" in {path}, actual value: {env.get('id')!r}")
+    env_id = env["id"]
+    if fields["obs"] not in OBS_MODES:
+        raise TaskError(f"expected observation mode in {OBS_MODES}, actual value: {fields['obs']!r} ({path})")
+    fs = fields["frame_stack"]
+    if isinstance(fs, bool) or not isinstance(fs, int) or fs < 1:
+        raise TaskError(f"expected frame_stack >= 1, actual value: {fs!r} ({path})")
+    if fields["frame_pad"] not in ("reset", "zero"):
+        raise TaskError(f"expected padding in ('reset', 'zero'), actual value: {fields['frame_pad']!r} ({path})")
+    render = dicts["render"]
+    unknown = set(render) - set(RENDER_DEFAULTS)
+    if unknown:
+        raise TaskError(f"unknown render keys {sorted(unknown)} in {path}; valid keys: {sorted(RENDER_DEFAULTS)}")
+    if render["channel_order"] not in ("hwc", "chw"):
+        raise TaskError(f"expected channel_order in ('hwc', 'chw'), actual value: {render['channel_order']!r}")
+    env_kwargs = {**dicts["env_kwargs"], **params}
+    base = _base_spec(env_id, env_kwargs)
+    if base is None and not dicts["spec"]:
+        raise TaskError(f"no built-in state spec for {env_id!r}; give a full [spec] table in {path} "
+                        f"(names, equilibrium, low, high, ...)")
+    spec = spec_from_dict(dicts["spec"], base) if dicts["spec"] else base
+    name = raw["task"].get("name", path.stem)
+    return Task(
+        name=name, env_id=env_id, env_kwargs=env_kwargs, obs=fields["obs"], frame_stack=fs,
+        frame_pad=fields["frame_pad"], render=render, spec=spec, attack=dicts["attack"], path=str(path),
+        params=params, reset=dicts["reset"], flatten=bool(fields["flatten"]),
+        description=str(raw["task"].get("description", "")),
+    )
