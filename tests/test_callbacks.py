@@ -1,0 +1,128 @@
+"""ROACallback in real SB3 training runs (tiny budgets), read back from the logger's CSV files."""
+
+from __future__ import annotations
+
+import re
+
+import gymnasium as gym
+import numpy as np
+import pandas as pd
+import pytest
+from stable_baselines3 import SAC
+from stable_baselines3.common.logger import configure
+
+from roa_gym.callbacks import ModelPredictPolicy, ROACallback
+from roa_gym.rollout import GymClosedLoop
+from roa_gym.systems import pendulum_v1_loop
+from roa_gym.wrappers import ResetToState
+
+ROA_KEYS = ("roa/radius", "roa/r_lo", "roa/r_hi", "roa/n_rollouts", "roa/wall_s")
+TINY = {"restarts": 1, "steps": 2, "rtol": 0.2, "n_check": 8, "horizon": 40, "patience": 1}
+
+
+def _sac(seed: int = 0) -> SAC:
+    return SAC("MlpPolicy", gym.make("Pendulum-v1"), learning_starts=50, batch_size=32, buffer_size=1000,
+               policy_kwargs={"net_arch": [32, 32]}, seed=seed, verbose=0)
+
+
+def _pendulum_env():
+    return ResetToState(gym.make("Pendulum-v1"))
+
+
+def _gym_loop(policy, grad):
+    return GymClosedLoop(_pendulum_env, policy, n_envs=8)
+
+
+def test_callback_in_real_sac_training_logs_roa_keys_to_csv(tmp_path):
+    model = _sac()
+    model.set_logger(configure(str(tmp_path / "log"), ["csv"]))
+    cb = ROACallback(_gym_loop, eval_freq=100, budget=TINY, log_path=str(tmp_path / "roa"), verbose=0)
+    model.learn(300, callback=cb)
+
+    progress = pd.read_csv(tmp_path / "log" / "progress.csv")
+    for key in ROA_KEYS:
+        assert key in progress.columns, key
+    rows = progress.dropna(subset=["roa/n_rollouts"])
+    assert len(rows) == 3
+    assert (rows["roa/n_rollouts"] > 0).all()
+    assert (rows["roa/wall_s"] > 0).all()
+    assert (rows["roa/r_lo"] <= rows["roa/r_hi"]).all()
+    assert cb._grad_used == "fd-forward"
+
+    hist = pd.read_csv(tmp_path / "roa" / "roa_history.csv")
+    assert hist["timesteps"].tolist() == [100, 200, 300]
+    assert hist["warm"].tolist() == [False, True, True]
+    npz = np.load(tmp_path / "roa" / "roa_evaluations.npz")
+    np.testing.assert_allclose(npz["radius"], rows["roa/radius"].to_numpy())
+    assert npz["counterexamples"].shape == (3, 2)
+
+
+def test_autodiff_path_uses_the_current_actor_and_matches_predict(tmp_path):
+    model = _sac(seed=1)
+    model.set_logger(configure(str(tmp_path / "log"), ["csv"]))
+    cb = ROACallback(lambda pol, grad: pendulum_v1_loop(pol.torch_act), grad="autodiff", eval_freq=150,
+                     budget=TINY, verbose=0)
+    model.learn(300, callback=cb)
+    assert cb._grad_used == "autodiff" and len(cb.estimates) == 2
+    # the differentiable action equals the black-box deterministic predict, batched
+    import torch
+
+    pol = ModelPredictPolicy(model)
+    obs = np.random.default_rng(0).uniform(-1, 1, (16, 3)).astype(np.float32)
+    np.testing.assert_allclose(pol.torch_act(torch.as_tensor(obs)).detach().numpy(), pol.act(obs), atol=1e-6)
+    assert pol.act(obs).shape == (16, 1)
+
+
+def _pd_pretrained_sac() -> SAC:
+    """A SAC whose actor is set to a stabilising PD law (so the radius is > 0 at the first call)."""
+    import torch
+
+    model = SAC("MlpPolicy", gym.make("Pendulum-v1"), learning_starts=10_000, policy_kwargs={"net_arch": []},
+                seed=0, verbose=0)
+    with torch.no_grad():
+        mu = model.policy.actor.mu
+        mu.weight.zero_()
+        mu.bias.zero_()
+        # squashed action a = tanh(w . obs) * 2; obs = (cos, sin, theta_dot): u ~ -(10 sin + 2 theta_dot) / 2
+        mu.weight[0, 1] = -5.0 / 2
+        mu.weight[0, 2] = -1.0 / 2
+    return model
+
+
+def test_best_model_and_stop_at_target_radius(tmp_path):
+    model = _pd_pretrained_sac()
+    model.set_logger(configure(str(tmp_path / "log"), ["csv"]))
+    cb = ROACallback(lambda pol, grad: pendulum_v1_loop(pol.torch_act), grad="autodiff", eval_freq=50,
+                     budget={**TINY, "horizon": 100}, target_radius=1e-3, best_model_save_path=str(tmp_path / "best"),
+                     verbose=0)
+    model.learn(500, callback=cb)
+    assert cb.last_estimate.radius >= 1e-3
+    assert model.num_timesteps == 50  # stopped at the first evaluation
+    assert (tmp_path / "best" / "best_roa_model.zip").is_file()
+    reloaded = SAC.load(tmp_path / "best" / "best_roa_model.zip")
+    obs = np.array([[1.0, 0.1, 0.0]], np.float32)
+    np.testing.assert_allclose(reloaded.predict(obs, deterministic=True)[0], model.predict(obs, deterministic=True)[0])
+
+
+def test_warm_start_reuses_the_previous_estimate(tmp_path):
+    model = _pd_pretrained_sac()
+    model.set_logger(configure(str(tmp_path / "log"), ["csv"]))
+    cb = ROACallback(lambda pol, grad: pendulum_v1_loop(pol.torch_act), grad="autodiff", eval_freq=1,
+                     budget={**TINY, "horizon": 100}, verbose=0)
+    cb.init_callback(model)
+    first = cb.evaluate()
+    second = cb.evaluate()  # same policy: warm-started from `first`
+    assert first.counterexample is not None
+    assert second.radius == pytest.approx(first.radius, rel=0.25)
+    assert cb.history.column("warm").tolist() == [False, True]
+
+
+@pytest.mark.parametrize(("kwargs", "msg"), [
+    ({"eval_freq": 0}, "expected eval_freq an int >= 1, actual value: 0"),
+    ({"grad": "spsa"}, "expected grad in ('auto', 'autodiff', 'fd-forward', 'fd-central'), actual value: 'spsa'"),
+    ({"budget": {"restart": 2}}, "actual value: ['restart']"),
+    ({"target_radius": -1.0}, "expected target_radius > 0 or None, actual value: -1.0"),
+])
+def test_bad_arguments_give_one_line_errors(kwargs, msg):
+    with pytest.raises(ValueError, match=re.escape(msg)):
+        ROACallback(_gym_loop, **kwargs)
