@@ -289,30 +289,32 @@ class _EnvPool:
                     shape = np.shape(a[0])
                     actions = np.full((b, horizon, *shape), np.nan)
                 actions[idx, t - 1] = np.asarray(a, dtype=np.float64).reshape(idx.size, *actions.shape[2:])
+            new = state[idx]  # a copy: rows stay at the old state where a step raised
+            done_now = np.zeros(idx.size, bool)
+            raised = np.zeros(idx.size, bool)
             for j, i in enumerate(idx):
                 try:
                     o, r, terminated, _truncated, _ = envs[i].step(a[j])
                 except self._div_errors:
-                    div[i] = True
-                    active[i] = False
-                    steps[i] = t
+                    raised[j] = True
                     continue
                 obs[i] = o
                 ret[i] += float(r)
-                steps[i] = t
-                s = np.asarray(getters[i](), dtype=np.float64).reshape(-1)
-                if not np.all(np.isfinite(s)):
-                    div[i] = True
-                    active[i] = False
-                    continue
-                state[i] = s
-                if np.max(np.abs(spec.diff(s))) > bound:
-                    div[i] = True
-                    active[i] = False
-                elif terminated:
-                    term[i] = True
-                    active[i] = False
+                new[j] = getters[i]()
+                done_now[j] = terminated
+            steps[idx] = t
             self.env_steps += int(idx.size)
+            # divergence, vectorised over the running copies: a physics error, a non-finite state (the
+            # copy keeps its last finite state), or a state beyond the divergence bound
+            finite = np.all(np.isfinite(new), axis=1)
+            with np.errstate(invalid="ignore"):
+                far = np.max(np.abs(spec.diff(np.where(finite[:, None], new, 0.0))), axis=1) > bound
+            bad = raised | ~finite | far
+            ok_rows = idx[finite & ~raised]
+            state[ok_rows] = new[finite & ~raised]
+            div[idx[bad]] = True
+            term[idx[~bad & done_now]] = True
+            active[idx[bad | done_now]] = False
             if tail is not None and t >= tail_from:
                 np.maximum(tail, spec.loss(state), out=tail)
             if record:
