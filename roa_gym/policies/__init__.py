@@ -1,0 +1,217 @@
+"""Load any trained policy as one deterministic, batched black box: :func:`load_policy` -> :class:`Policy`.
+
+Sources :func:`load_policy` takes:
+
+- an SB3 / sb3-contrib ``.zip`` (SAC, TD3, DDPG, PPO, A2C, DQN, TQC, TRPO, ARS, QRDQN, CrossQ, RecurrentPPO,
+  MaskablePPO); the algorithm is read from the zip (see :mod:`roa_gym.policies.sb3`). A zip inside an rl-zoo
+  run folder is loaded as that run (with its normalisation);
+- an rl-zoo run folder ``<algo>/<EnvId>_1/`` (``config.yml`` read by a safe YAML loader, ``vecnormalize.pkl``
+  obs statistics frozen, ``frame_stack`` applied, ``env_wrapper`` refused);
+- an agent bundle folder or its ``agent.toml`` (:mod:`roa_gym.bundles`): SB3 zip, TorchScript ``.pt`` or
+  ``module:callable`` with the declared observation pipeline;
+- a TorchScript file (``.pt`` / ``.ts``; spaces from ``env=``);
+- ``"pkg.module:callable"``: a function ``fn(obs_batch) -> actions``, a torch module, a Policy, or a zero-argument
+  factory returning one of those;
+- an in-memory SB3 model, torch module, Policy or callable;
+- ``None``: an autonomous system (no action).
+
+Example:
+    >>> from roa_gym.policies import load_policy
+    >>> policy = load_policy("agents/rl-zoo/sac/Pendulum-v1_1")        # doctest: +SKIP
+    >>> policy.act(obs_batch)                                          # (B, 1) torques in [-2, 2]
+"""
+
+from __future__ import annotations
+
+import os
+import pathlib
+import re
+from typing import Any
+
+from roa_gym.errors import PolicyLoadError
+from roa_gym.policies.base import AutonomousPolicy, Policy, describe_space, file_sha256, spaces_match
+from roa_gym.policies.preprocess import FrameStacker, ObsNormalizer, load_vecnormalize
+
+__all__ = [
+    "AutonomousPolicy",
+    "FrameStacker",
+    "ObsNormalizer",
+    "Policy",
+    "PolicyLoadError",
+    "file_sha256",
+    "load_bundle",
+    "load_policy",
+    "load_vecnormalize",
+    "save_bundle",
+]
+
+_CALLABLE_SPEC = re.compile(r"^[A-Za-z_][\w.]*:[A-Za-z_][\w.]*$")
+_TORCHSCRIPT_SUFFIXES = (".pt", ".ts", ".pth", ".jit")
+
+
+def __getattr__(name: str) -> Any:
+    if name in ("load_bundle", "save_bundle", "AgentCard"):
+        from roa_gym import bundles
+
+        return getattr(bundles, name)
+    raise AttributeError(f"module 'roa_gym.policies' has no attribute {name!r}")
+
+
+def _env_spaces(env: Any) -> tuple[Any, Any]:
+    if env is None:
+        return None, None
+    try:
+        from gymnasium import spaces
+    except ImportError:  # pragma: no cover
+        spaces = None
+    if spaces is not None and isinstance(env, spaces.Space):
+        return env, None
+    if hasattr(env, "observation_space"):
+        return env.observation_space, getattr(env, "action_space", None)
+    if hasattr(env, "make_env"):  # a roa_gym Task
+        e = env.make_env()
+        try:
+            return e.observation_space, e.action_space
+        finally:
+            e.close()
+    raise PolicyLoadError(
+        f"expected env to be a gymnasium Env, Space or roa_gym Task, actual value: {type(env).__name__}; pass the env"
+    )
+
+
+def _check_env(policy: Policy, env: Any) -> Policy:
+    obs_space, act_space = _env_spaces(env)
+    if obs_space is not None:
+        if policy.observation_space is None:
+            policy.observation_space = obs_space
+            if policy.model_observation_space is None:
+                policy.model_observation_space = obs_space
+        elif not (
+            spaces_match(policy.observation_space, obs_space) or spaces_match(policy.model_observation_space, obs_space)
+        ):
+            raise PolicyLoadError(
+                f"expected an env observation space matching the policy's {describe_space(policy.observation_space)}"
+                f", actual value: {describe_space(obs_space)}; evaluate the agent on the task it was trained on"
+            )
+    if act_space is not None:
+        if policy.action_space is None and not isinstance(policy, AutonomousPolicy):
+            policy.action_space = act_space
+        elif policy.action_space is not None and not spaces_match(policy.action_space, act_space):
+            raise PolicyLoadError(
+                f"expected an env action space matching the policy's {describe_space(policy.action_space)}, "
+                f"actual value: {describe_space(act_space)}; evaluate the agent on the task it was trained on"
+            )
+    return policy
+
+
+def _load_bundle_policy(path: pathlib.Path, env: Any, *, algo: str | None, trusted: bool) -> Policy:
+    from roa_gym.bundles import load_bundle
+    from roa_gym.policies.sb3 import canonical_algo, sb3_policy_from_zip
+    from roa_gym.policies.sources import load_torchscript, resolve_callable, wrap_object
+
+    card = load_bundle(path)
+    kind = (algo or card.algorithm).strip()
+    if kind.lower() == "callable":
+        obj = resolve_callable(card.checkpoint)
+        policy = wrap_object(obj, source=card.checkpoint, card=card, env_spaces=_env_spaces(env))
+        policy.card = card
+        return policy
+    if kind.lower() in ("torchscript", "torch"):
+        return load_torchscript(card.checkpoint_path, card=card, env_spaces=_env_spaces(env))
+    name = canonical_algo(kind)
+    policy = sb3_policy_from_zip(
+        card.checkpoint_path,
+        algo=name,
+        normalizer=card.normalizer(),
+        frame_stack=card.frame_stack,
+        frame_pad=card.frame_pad,
+        stack_axis=card.stack_axis,
+        card=card,
+        trusted=trusted,
+        source=str(card.folder),
+    )
+    if card.observation_space() is not None and card.frame_stack == 1:
+        if not spaces_match(card.observation_space(), policy.model_observation_space):
+            raise PolicyLoadError(
+                f"expected the checkpoint's observation space to match agent.toml's "
+                f"{describe_space(card.observation_space())}, actual value: "
+                f"{describe_space(policy.model_observation_space)}; fix [spaces] in {card.folder / 'agent.toml'}"
+            )
+    return policy
+
+
+def load_policy(source: Any, env: Any = None, *, algo: str | None = None, trusted: bool = False) -> Policy:
+    """Load a trained policy as a deterministic batched :class:`Policy`.
+
+    Args:
+        source: path (SB3 zip, rl-zoo run folder, agent bundle folder / ``agent.toml``, TorchScript file),
+            ``"pkg.mod:callable"``, an in-memory SB3 model / torch module / callable / Policy, or None
+            (autonomous system).
+        env: optional gymnasium Env, observation Space or roa_gym Task: its spaces are checked against the
+            policy's (and fill them in for sources that do not declare spaces).
+        algo: optional algorithm name; needed only to tell apart algorithms that share a checkpoint layout
+            beyond what the zip records. Checked against the checkpoint.
+        trusted: let the SB3 unpickler resolve any global (custom feature extractors / policies). Only for files
+            you trust: an SB3 zip or pickle can then run arbitrary code.
+
+    Returns:
+        The policy (see :class:`Policy` for ``act``, ``torch_act``, ``reset`` and metadata).
+
+    Raises:
+        PolicyLoadError: one line naming the problem and the fix: missing file, corrupt / truncated zip,
+            observation space mismatch, unknown algorithm, YAML tag that would run code, unreproducible
+            env wrapper, unsafe pickle.
+    """
+    from roa_gym.policies.sources import (
+        load_torchscript,
+        load_zoo_run,
+        resolve_callable,
+        wrap_object,
+        zoo_run_paths,
+    )
+
+    if source is None:
+        return _check_env(AutonomousPolicy(), env)
+    if isinstance(source, Policy):
+        return _check_env(source, env)
+    if isinstance(source, str) and _CALLABLE_SPEC.match(source) and not os.path.exists(source):
+        obj = resolve_callable(source)
+        return _check_env(wrap_object(obj, source=source, env_spaces=_env_spaces(env)), env)
+    if not isinstance(source, (str, os.PathLike)):
+        return _check_env(
+            wrap_object(source, source=f"<in-memory {type(source).__name__}>", env_spaces=_env_spaces(env)), env
+        )
+
+    path = pathlib.Path(source).expanduser()
+    if not path.exists():
+        raise PolicyLoadError(
+            f"expected a policy file or folder at {path}, actual value: no such file or folder; check the path "
+            "(SB3 .zip, rl-zoo run folder, agent bundle, TorchScript .pt, or pkg.mod:callable)"
+        )
+    from roa_gym.bundles import CARD_NAME
+
+    if path.is_dir():
+        if (path / CARD_NAME).is_file():
+            policy = _load_bundle_policy(path, env, algo=algo, trusted=trusted)
+        else:
+            policy = load_zoo_run(path, algo=algo, trusted=trusted)
+    elif path.suffix == ".toml":
+        policy = _load_bundle_policy(path, env, algo=algo, trusted=trusted)
+    elif path.suffix == ".zip":
+        run = zoo_run_paths(path.parent)
+        if run is not None and run[0].resolve() == path.resolve():
+            policy = load_zoo_run(path.parent, algo=algo, trusted=trusted)
+        else:
+            from roa_gym.policies.sb3 import sb3_policy_from_zip
+
+            policy = sb3_policy_from_zip(path, algo=algo, trusted=trusted)
+    elif path.suffix in _TORCHSCRIPT_SUFFIXES:
+        policy = load_torchscript(path, env_spaces=_env_spaces(env))
+    elif path.suffix in (".yml", ".yaml") and path.name == "config.yml":
+        policy = load_zoo_run(path.parent.parent, algo=algo, trusted=trusted)
+    else:
+        raise PolicyLoadError(
+            f"expected an SB3 .zip, agent.toml, TorchScript .pt or run folder, actual value: {path.name!r}; "
+            "point at a checkpoint or its folder"
+        )
+    return _check_env(policy, env)

@@ -1,0 +1,430 @@
+"""SB3 / sb3-contrib checkpoints (``.zip``): algorithm detection, safe decoding, deterministic acting.
+
+How a zip is loaded (:func:`load_sb3_zip`):
+
+1. The archive is opened and CRC-checked; its ``data`` entry (JSON) is parsed.
+2. The algorithm is read from the zip itself: the module / class of the pickled ``policy_class`` is read from
+   the pickle's opcodes (nothing is executed) and mapped to SAC, TD3, DDPG, PPO, A2C, DQN, TQC, TRPO, ARS,
+   QRDQN, CrossQ, RecurrentPPO or MaskablePPO. Classes SB3 shares between algorithms are told apart by the
+   hyper-parameters in ``data`` (PPO has ``clip_range``, TRPO ``cg_damping``, DDPG is TD3 with
+   ``policy_delay == 1`` and ``target_noise_clip == 0``).
+3. Every serialized entry of ``data`` is decoded by roa_gym's allow-list unpickler (old ``gym`` spaces become
+   ``gymnasium`` spaces) and handed to SB3 through ``custom_objects``, so SB3 itself unpickles nothing.
+   Entries that cannot be decoded safely are replaced as the zoo's ``enjoy.py`` does: ``learning_rate`` by
+   0.0 and other schedules (``lr_schedule``, ``clip_range``, ``exploration_schedule`` ...) by a constant-zero
+   schedule; training-only state (``_last_obs``, ``ep_info_buffer`` ...) by None; off-policy replay buffers
+   are created with size 1. What was replaced is listed in ``Policy.notes``; SB3's load warnings are
+   collected there too instead of being printed.
+4. SB3 reads the weights (``*.pth``) with ``torch.load(weights_only=True)``.
+"""
+
+from __future__ import annotations
+
+import base64
+import json
+import pathlib
+import warnings
+import zipfile
+from typing import Any
+
+import numpy as np
+
+from roa_gym.errors import PolicyLoadError
+from roa_gym.policies.base import Policy, file_sha256
+from roa_gym.policies.preprocess import ObsNormalizer
+
+# canonical name -> (package, class)
+ALGOS: dict[str, tuple[str, str]] = {
+    "SAC": ("stable_baselines3", "SAC"),
+    "TD3": ("stable_baselines3", "TD3"),
+    "DDPG": ("stable_baselines3", "DDPG"),
+    "PPO": ("stable_baselines3", "PPO"),
+    "A2C": ("stable_baselines3", "A2C"),
+    "DQN": ("stable_baselines3", "DQN"),
+    "TQC": ("sb3_contrib", "TQC"),
+    "TRPO": ("sb3_contrib", "TRPO"),
+    "ARS": ("sb3_contrib", "ARS"),
+    "QRDQN": ("sb3_contrib", "QRDQN"),
+    "CrossQ": ("sb3_contrib", "CrossQ"),
+    "RecurrentPPO": ("sb3_contrib", "RecurrentPPO"),
+    "MaskablePPO": ("sb3_contrib", "MaskablePPO"),
+}
+_ALIASES = {k.lower(): k for k in ALGOS} | {"qr-dqn": "QRDQN", "qr_dqn": "QRDQN", "ppo_lstm": "RecurrentPPO"}
+_POLICY_MODULES = {
+    "stable_baselines3.sac.policies": "SAC",
+    "stable_baselines3.td3.policies": "TD3",
+    "stable_baselines3.ddpg.policies": "DDPG",
+    "stable_baselines3.dqn.policies": "DQN",
+    "stable_baselines3.common.policies": "on-policy",
+    "sb3_contrib.tqc.policies": "TQC",
+    "sb3_contrib.qrdqn.policies": "QRDQN",
+    "sb3_contrib.ars.policies": "ARS",
+    "sb3_contrib.crossq.policies": "CrossQ",
+    "sb3_contrib.common.recurrent.policies": "RecurrentPPO",
+    "sb3_contrib.common.maskable.policies": "MaskablePPO",
+    "sb3_contrib.trpo.policies": "on-policy",
+    "sb3_contrib.ppo_recurrent.policies": "RecurrentPPO",
+    "sb3_contrib.ppo_mask.policies": "MaskablePPO",
+}
+_OFF_POLICY = {"SAC", "TD3", "DDPG", "DQN", "TQC", "QRDQN", "CrossQ"}
+_CRITICAL = {"policy_class", "observation_space", "action_space", "policy_kwargs"}
+_TRAINING_STATE = {
+    "_last_obs",
+    "_last_original_obs",
+    "_last_episode_starts",
+    "_last_dones",
+    "_last_lstm_states",
+    "ep_info_buffer",
+    "ep_success_buffer",
+}
+
+
+def _zero_schedule(_progress_remaining: float) -> float:
+    """Constant-zero schedule that replaces cloudpickled schedules (only training uses them)."""
+    return 0.0
+
+
+def canonical_algo(name: str) -> str:
+    """``"sac"`` / ``"qr-dqn"`` / ``"ppo_lstm"`` -> ``"SAC"`` / ``"QRDQN"`` / ``"RecurrentPPO"``.
+
+    Raises:
+        PolicyLoadError: a name outside SB3 / sb3-contrib.
+    """
+    key = str(name).strip().lower()
+    if key not in _ALIASES:
+        raise PolicyLoadError(
+            f"expected an SB3 / sb3-contrib algorithm ({', '.join(ALGOS)}), actual value: {name!r}; "
+            "fix the algorithm name, or load the policy as a module:callable"
+        )
+    return _ALIASES[key]
+
+
+def algo_class(name: str) -> type:
+    """The SB3 / sb3-contrib class of an algorithm name."""
+    import importlib
+
+    pkg, cls = ALGOS[canonical_algo(name)]
+    return getattr(importlib.import_module(pkg), cls)
+
+
+def read_zip_data(path: pathlib.Path) -> dict:
+    """The parsed ``data`` JSON of an SB3 zip, with clear errors for missing / corrupt / truncated files."""
+    if not path.exists():
+        raise PolicyLoadError(f"expected an SB3 checkpoint at {path}, actual value: no such file; check the path")
+    try:
+        with zipfile.ZipFile(path) as archive:
+            bad = archive.testzip()
+            if bad is not None:
+                raise PolicyLoadError(
+                    f"expected an intact SB3 .zip, actual value: {path} has a corrupt member {bad!r}; "
+                    "download or copy the checkpoint again"
+                )
+            if "data" not in archive.namelist():
+                raise PolicyLoadError(
+                    f"expected an SB3 .zip with a 'data' entry, actual value: {path} holds "
+                    f"{archive.namelist()[:6]}; save the model with model.save()"
+                )
+            raw = archive.read("data")
+    except (zipfile.BadZipFile, EOFError, OSError, ValueError) as e:
+        if isinstance(e, PolicyLoadError):
+            raise
+        raise PolicyLoadError(
+            f"expected an SB3 .zip checkpoint, actual value: {path} is not a readable zip "
+            f"(corrupt or truncated: {e}); download or copy the checkpoint again"
+        ) from None
+    try:
+        data = json.loads(raw.decode())
+    except (UnicodeDecodeError, json.JSONDecodeError) as e:
+        raise PolicyLoadError(
+            f"expected JSON in the 'data' entry of {path}, actual value: unparsable ({e}); "
+            "download or copy the checkpoint again"
+        ) from None
+    if not isinstance(data, dict):
+        raise PolicyLoadError(f"expected a JSON object in the 'data' entry of {path}, actual value: {type(data)}")
+    return data
+
+
+def _policy_class_name(data: dict) -> tuple[str, str]:
+    from roa_gym.policies._safe import pickle_globals
+
+    item = data.get("policy_class")
+    if not isinstance(item, dict) or ":serialized:" not in item:
+        return "", ""
+    try:
+        globs = pickle_globals(base64.b64decode(item[":serialized:"]))
+    except (ValueError, TypeError):
+        globs = []
+    if globs:
+        return globs[-1]
+    return str(item.get("__module__", "")), ""
+
+
+def detect_algo(data: dict, hint: str | None = None, where: str = "") -> str:
+    """The algorithm of a checkpoint, from its ``data`` JSON (see the module docstring).
+
+    Args:
+        data: parsed ``data`` entry of the zip.
+        hint: algorithm named by a run folder or agent bundle; used to choose between algorithms that share a
+            policy class, and checked against the checkpoint otherwise.
+        where: file name for error messages.
+
+    Raises:
+        PolicyLoadError: the policy class is not from SB3 / sb3-contrib, or contradicts ``hint``.
+    """
+    module, name = _policy_class_name(data)
+    family = _POLICY_MODULES.get(module)
+    if family is None:
+        raise PolicyLoadError(
+            f"expected an SB3 / sb3-contrib policy class in {where or 'the checkpoint'}, actual value: "
+            f"{module}.{name} (unknown algorithm); load it as a module:callable or a TorchScript agent bundle"
+        )
+    hinted = canonical_algo(hint) if hint else None
+    if family == "on-policy":
+        if hinted in ("PPO", "A2C", "TRPO"):
+            return hinted
+        if "cg_damping" in data or "cg_max_steps" in data:
+            algo = "TRPO"
+        elif "clip_range" in data or "n_epochs" in data:
+            algo = "PPO"
+        else:
+            algo = "A2C"
+    elif family in ("TD3", "DDPG"):
+        if hinted in ("TD3", "DDPG"):
+            return hinted
+        ddpg = data.get("policy_delay") == 1 and float(data.get("target_noise_clip", 0.5) or 0.0) == 0.0
+        algo = "DDPG" if ddpg else "TD3"
+    else:
+        algo = family
+    if hinted is not None and hinted != algo:
+        raise PolicyLoadError(
+            f"expected a {hinted} checkpoint (as named by its folder / agent.toml), actual value: {where} holds a "
+            f"{algo} policy ({module}.{name}); fix the algorithm name"
+        )
+    return algo
+
+
+def _decode_entries(data: dict, algo: str, where: str, trusted: bool) -> tuple[dict, list[str]]:
+    from roa_gym.policies._safe import UnsafeGlobal, pickle_globals, restricted_loads
+
+    custom: dict[str, Any] = {}
+    notes: list[str] = []
+    for key, item in data.items():
+        if not (isinstance(item, dict) and ":serialized:" in item):
+            continue
+        if key in _TRAINING_STATE:
+            custom[key] = None
+            continue
+        try:
+            raw = base64.b64decode(item[":serialized:"].encode())
+        except (ValueError, TypeError, AttributeError) as e:
+            raise PolicyLoadError(
+                f"expected base64 data for {key!r} in {where}, actual value: {e}; copy the checkpoint again"
+            ) from None
+        try:
+            custom[key] = restricted_loads(raw, trusted=trusted)
+            continue
+        except UnsafeGlobal as e:
+            problem = f"{e.module}.{e.name}"
+        except Exception as e:  # noqa: BLE001 - old pickles fail in many ways (ImportError, TypeError, ...)
+            problem = f"{type(e).__name__}: {e}"
+        is_function = any(m.startswith("cloudpickle") for m, _ in pickle_globals(raw)) or item.get(
+            ":type:", ""
+        ).startswith("<class 'function")
+        if is_function and key not in _CRITICAL:
+            custom[key] = 0.0 if key == "learning_rate" else _zero_schedule
+            notes.append(f"{key}: replaced (schedule)")
+        elif key in _CRITICAL:
+            raise PolicyLoadError(
+                f"expected {key!r} in {where} to hold only plain data, SB3 classes and spaces, actual value: it "
+                f"refers to {problem}, which roa_gym does not unpickle; pass trusted=True if you trust the file"
+            )
+        else:
+            custom[key] = None
+            notes.append(f"{key}: dropped ({problem})")
+    if algo in _OFF_POLICY:
+        custom["buffer_size"] = 1
+        custom["optimize_memory_usage"] = False
+    return custom, notes
+
+
+def load_sb3_zip(path: str | pathlib.Path, *, algo: str | None = None, trusted: bool = False) -> tuple[Any, str, list]:
+    """Load an SB3 / sb3-contrib zip for prediction, without SB3 unpickling anything.
+
+    Args:
+        path: the ``.zip``.
+        algo: optional algorithm hint (see :func:`detect_algo`).
+        trusted: let the unpickler resolve any global (custom feature extractors); only for files you trust.
+
+    Returns:
+        (model, algorithm name, notes).
+    """
+    path = pathlib.Path(path)
+    data = read_zip_data(path)
+    algo = detect_algo(data, algo, where=str(path))
+    custom, notes = _decode_entries(data, algo, str(path), trusted)
+    cls = algo_class(algo)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        try:
+            model = cls.load(path, device="cpu", custom_objects=custom, print_system_info=False)
+        except PolicyLoadError:
+            raise
+        except Exception as e:  # noqa: BLE001 - SB3 raises many kinds for damaged / mismatched files
+            msg = " ".join(str(e).split())[:300]
+            raise PolicyLoadError(
+                f"expected a loadable {algo} checkpoint at {path}, actual value: {type(e).__name__}: {msg}; "
+                "check that it was saved by SB3 / sb3-contrib and copy it again"
+            ) from None
+    for w in caught:
+        text = " ".join(str(w.message).split())
+        notes.append(f"sb3: {text[:160]}")
+    return model, algo, notes
+
+
+def _single_frame_space(space: Any, n: int, axis: int) -> Any:
+    """Space of one frame inside an SB3 ``VecFrameStack`` space (which repeats bounds ``n`` times)."""
+    from gymnasium import spaces
+
+    if n <= 1 or not isinstance(space, spaces.Box):
+        return space
+    size = space.shape[axis]
+    if size % n:
+        raise PolicyLoadError(
+            f"expected an observation axis divisible by frame_stack={n}, actual value: shape {space.shape}; "
+            "fix frame_stack in the agent's config"
+        )
+    idx = np.arange(0, size, n)
+    return spaces.Box(np.take(space.low, idx, axis=axis), np.take(space.high, idx, axis=axis), dtype=space.dtype)
+
+
+class SB3Policy(Policy):
+    """An SB3 / sb3-contrib model behind :class:`Policy` (``act`` is ``model.predict(..., deterministic=True)``).
+
+    Recurrent policies (RecurrentPPO) keep their LSTM state between ``act`` calls, with SB3's episode-start
+    semantics: the first call after :meth:`reset` (or after a change of batch size) passes
+    ``episode_start=True`` for every entry, which zeroes the state, and later calls pass False.
+    """
+
+    def __init__(
+        self,
+        model: Any,
+        *,
+        algo: str,
+        source: str,
+        sha256: str = "",
+        normalizer: ObsNormalizer | None = None,
+        frame_stack: int = 1,
+        frame_pad: str = "zero",
+        stack_axis: int = -1,
+        observation_space: Any = None,
+        card: Any = None,
+        notes: tuple[str, ...] = (),
+    ):
+        model_space = model.observation_space
+        single = (
+            observation_space
+            if observation_space is not None
+            else _single_frame_space(model_space, int(frame_stack), stack_axis)
+        )
+        super().__init__(
+            observation_space=single,
+            action_space=model.action_space,
+            source=source,
+            sha256=sha256,
+            normalizer=normalizer,
+            frame_stack=frame_stack,
+            frame_pad=frame_pad,
+            stack_axis=stack_axis,
+            model_observation_space=model_space,
+            card=card,
+            notes=notes,
+        )
+        self.model = model
+        self.algo = algo
+        self._recurrent = algo == "RecurrentPPO"
+        self._rstate: Any = None
+        self._rbatch = -1
+
+    @property
+    def differentiable(self) -> bool:  # noqa: D102
+        from gymnasium import spaces
+
+        return isinstance(self.action_space, spaces.Box) and not self._recurrent
+
+    @property
+    def stateful(self) -> bool:  # noqa: D102
+        return self._recurrent or super().stateful
+
+    def reset(self) -> None:  # noqa: D102
+        super().reset()
+        self._rstate, self._rbatch = None, -1
+
+    def _act_model(self, obs: Any) -> np.ndarray:
+        if self._recurrent:
+            n = len(next(iter(obs.values()))) if isinstance(obs, dict) else len(obs)
+            start = np.ones(n, dtype=bool) if (self._rstate is None or n != self._rbatch) else np.zeros(n, bool)
+            if start.all():
+                self._rstate = None
+            actions, self._rstate = self.model.predict(obs, state=self._rstate, episode_start=start, deterministic=True)
+            self._rbatch = n
+            return actions
+        actions, _ = self.model.predict(obs, deterministic=True)
+        return actions
+
+    def torch_act(self, obs: Any) -> Any:
+        """Differentiable deterministic action: normalisation op, actor, then unsquash or clip as ``predict``.
+
+        Args:
+            obs: torch tensor (B, *model_obs_shape), any float dtype; the network runs in float32 (as
+                ``predict``) and the result comes back in ``obs.dtype``.
+
+        Returns:
+            (B, *action_shape) tensor. Clipping (PPO / A2C Gaussian means) has zero gradient outside the bounds.
+        """
+        if not self.differentiable:
+            return super().torch_act(obs)
+        import torch
+
+        policy = self.model.policy
+        policy.set_training_mode(False)
+        dtype = obs.dtype if not isinstance(obs, dict) else next(iter(obs.values())).dtype
+        x = self.normalizer.torch(obs) if self.normalizer is not None else obs
+        x = {k: v.float() for k, v in x.items()} if isinstance(x, dict) else x.float()
+        a = policy._predict(x, deterministic=True)
+        low = torch.as_tensor(self.action_space.low, dtype=a.dtype, device=a.device)
+        high = torch.as_tensor(self.action_space.high, dtype=a.dtype, device=a.device)
+        a = a.reshape((-1, *self.action_space.shape))
+        if policy.squash_output:
+            a = low + 0.5 * (a + 1.0) * (high - low)
+        else:
+            a = torch.maximum(torch.minimum(a, high), low)
+        return a.to(dtype)
+
+
+def sb3_policy_from_zip(
+    path: str | pathlib.Path,
+    *,
+    algo: str | None = None,
+    normalizer: ObsNormalizer | None = None,
+    frame_stack: int = 1,
+    frame_pad: str = "zero",
+    stack_axis: int = -1,
+    card: Any = None,
+    trusted: bool = False,
+    source: str | None = None,
+) -> SB3Policy:
+    """Load a zip into an :class:`SB3Policy` with the given observation pipeline."""
+    path = pathlib.Path(path)
+    model, algo, notes = load_sb3_zip(path, algo=algo, trusted=trusted)
+    return SB3Policy(
+        model,
+        algo=algo,
+        source=source or str(path),
+        sha256=file_sha256(path),
+        normalizer=normalizer,
+        frame_stack=frame_stack,
+        frame_pad=frame_pad,
+        stack_axis=stack_axis,
+        card=card,
+        notes=tuple(notes),
+    )
