@@ -21,7 +21,7 @@ overrides and attack defaults. Task files live in the repository's ``envs/`` fol
     [render]                 # pixels: part of what the agent sees
     width = 84
     height = 84
-    camera_id = 0
+    camera_id = 0            # omitted: the env's default camera
     shadowsize = 256
     channel_order = "hwc"
 
@@ -73,7 +73,7 @@ else:  # pragma: no cover
 ENV_VAR = "ROA_GYM_TASK_PATH"
 REPO_TASK_DIR = Path(__file__).resolve().parent.parent / "envs"
 OBS_MODES = ("state", "pixels")
-RENDER_DEFAULTS = {"width": 84, "height": 84, "camera_id": 0, "shadowsize": None, "channel_order": "hwc"}
+RENDER_DEFAULTS = {"width": 84, "height": 84, "camera_id": None, "shadowsize": None, "channel_order": "hwc"}
 _TABLES = {"task", "env", "observation", "render", "reset", "params", "spec", "attack"}
 _DICT_OVERRIDES = ("env_kwargs", "render", "spec", "attack", "reset")
 _FIELD_OVERRIDES = ("obs", "frame_stack", "frame_pad", "flatten")
@@ -90,7 +90,8 @@ class Task:
         obs: ``"state"`` or ``"pixels"``.
         frame_stack: frames stacked (1 = none).
         frame_pad: ``"reset"`` or ``"zero"``.
-        render: width, height, camera_id, shadowsize, channel_order.
+        render: width, height, camera_id (None: the env's default camera), shadowsize (None: the
+            model's own), channel_order.
         spec: the state spec (built-in spec of the env with the file's overrides).
         attack: defaults for :func:`roa_gym.estimate_roa`.
         path: the task file.
@@ -123,18 +124,18 @@ class Task:
         pixels = self.obs == "pixels"
         if pixels or render_mode is not None:
             mode = "rgb_array" if pixels else render_mode
+            cam = {} if r["camera_id"] is None else {"camera_id": r["camera_id"]}
             if family == "roa_gym":
-                kw.update(width=r["width"], height=r["height"], camera_id=r["camera_id"],
-                          shadowsize=r["shadowsize"])
+                kw.update(width=r["width"], height=r["height"], shadowsize=r["shadowsize"], **cam)
                 if _native_pixels(self.env_id):
                     kw["channel_order"] = r["channel_order"]
                 else:
                     kw["render_mode"] = mode
             elif family == "dm_control":
                 kw["render_mode"] = mode
-                kw["render_kwargs"] = {"width": r["width"], "height": r["height"], "camera_id": r["camera_id"]}
+                kw["render_kwargs"] = {"width": r["width"], "height": r["height"], **cam}
             elif family == "mujoco":
-                kw.update(render_mode=mode, width=r["width"], height=r["height"], camera_id=r["camera_id"])
+                kw.update(render_mode=mode, width=r["width"], height=r["height"], **cam)
             else:
                 kw["render_mode"] = mode
         return kw
