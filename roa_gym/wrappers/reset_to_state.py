@@ -64,8 +64,8 @@ class ResetToState(gym.Wrapper, gym.utils.RecordConstructorArgs):
     The inner env is reset first (with ``seed`` and the remaining options: this clears time limits,
     episode statistics and solver warm starts), then x0 is written through the env's adapter
     (:mod:`roa_gym.wrappers.adapters`) and the observation *at x0* is returned. Periodic
-    coordinates (from the spec) are wrapped into (-pi, pi] before they are written, so angles may
-    be given unwrapped.
+    coordinates (from the spec) outside (-pi, pi] are wrapped into it before they are written, so
+    angles may be given unwrapped; a state inside is written bit for bit.
 
     Without a state, ``reset`` draws x0 from ``state_sampler(rng)`` when one is given (training
     resets near the equilibrium, say; ``rng`` is a ``np.random.Generator`` seeded by ``seed``),
@@ -143,7 +143,9 @@ class ResetToState(gym.Wrapper, gym.utils.RecordConstructorArgs):
         if self.state_spec is not None and self.state_spec.periodic:
             x = x.copy()
             idx = list(self.state_spec.periodic)
-            x[idx] = wrap_angle(x[idx])
+            a = x[idx]
+            # only angles outside (-pi, pi] are wrapped: inside, x0 is written bit for bit
+            x[idx] = np.where((a > -np.pi) & (a <= np.pi), a, wrap_angle(a))
         return x
 
     def set_state(self, x0: Any) -> Any:
