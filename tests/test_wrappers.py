@@ -132,7 +132,8 @@ def test_wrong_length_and_non_finite():
     with pytest.raises(ValueError, match=re.escape(
             "expected a state of length 4 (x, x_dot, theta, theta_dot), actual shape: (3,)")):
         env.reset(options={"state": [0.0, 0.0, 0.0]})
-    with pytest.raises(ValueError, match=re.escape("expected a finite initial state, actual value: [0.0, nan, 0.0, 0.0]")):
+    msg = "expected a finite initial state, actual value: [0.0, nan, 0.0, 0.0]"
+    with pytest.raises(ValueError, match=re.escape(msg)):
         env.reset(state=[0.0, np.nan, 0.0, 0.0])
     with pytest.raises(ValueError, match=re.escape("expected the state once")):
         env.reset(state=[0.0] * 4, options={"state": [0.0] * 4})
