@@ -18,6 +18,7 @@ import hashlib
 import json
 import math
 import os
+import re
 import time
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field, replace
@@ -407,8 +408,8 @@ def _norm_label(p: float) -> str:
     return "inf" if p == math.inf else str(int(p))
 
 
-def build_loop(task: Any, policy: Any, grad: str | None, *, n_envs: int = 64, workers: int = 1) -> tuple[Any, str]:
-    """The closed loop for a gradient mode, and the mode actually used.
+def choose_loop(task: Any, policy: Any, grad: str | None) -> tuple[Any | None, str]:
+    """The torch closed loop (or None) and the gradient mode to use.
 
     ``grad="autodiff"`` needs the task's torch model and a differentiable policy; ``None`` picks
     autodiff when both exist and ``"fd-forward"`` through real env copies otherwise.
@@ -416,23 +417,30 @@ def build_loop(task: Any, policy: Any, grad: str | None, *, n_envs: int = 64, wo
     Raises:
         ValueError: autodiff was asked for but is not available (the message names the fd modes).
     """
-    want = grad
-    if grad in (None, "autodiff"):
-        differentiable = policy is None or bool(getattr(policy, "differentiable", False))
-        loop = None
-        why = ""
-        if differentiable:
-            loop = task.torch_loop(policy)
-            if loop is None:
-                why = f"task {task.name!r} has no torch model"
-        else:
-            why = f"the policy ({getattr(policy, 'algo', type(policy).__name__)}) is not differentiable"
-        if loop is not None:
-            return loop, "autodiff"
-        if want == "autodiff":
-            raise ValueError(f"expected a differentiable closed loop for --grad autodiff, actual value: {why}; "
-                             f"use --grad fd-forward or fd-central (model-free)")
-        grad = "fd-forward"
+    if grad not in (None, "autodiff"):
+        return None, grad
+    why = ""
+    loop = None
+    if policy is not None and hasattr(policy, "torch_act") and not getattr(policy, "differentiable", False):
+        why = f"the policy ({getattr(policy, 'algo', type(policy).__name__)}) has no differentiable torch path"
+    else:
+        loop = task.torch_loop(policy)
+        if loop is None:
+            why = f"task {task.name!r} ({task.env_id}, obs {task.obs}) has no torch model"
+    if loop is not None:
+        return loop, "autodiff"
+    if grad == "autodiff":
+        raise ValueError(f"expected a differentiable closed loop for --grad autodiff, actual value: {why}; "
+                         f"use --grad fd-forward or fd-central (model-free)")
+    return None, "fd-forward"
+
+
+def build_loop(task: Any, policy: Any, grad: str | None, *, n_envs: int = 64, workers: int = 1) -> tuple[Any, str]:
+    """The closed loop for a gradient mode, and the mode actually used (see :func:`choose_loop`);
+    the finite-difference modes roll out real env copies (:class:`roa_gym.rollout.GymClosedLoop`)."""
+    loop, grad = choose_loop(task, policy, grad)
+    if loop is not None:
+        return loop, grad
     from roa_gym.rollout import GymClosedLoop
 
     return GymClosedLoop(task, policy, n_envs=n_envs, workers=workers), grad
@@ -442,6 +450,8 @@ def describe_agent(agent: Any, policy: Any) -> AgentInfo:
     """AgentInfo from the source as given and the loaded policy."""
     path = "" if agent is None else (Path(agent).as_posix() if isinstance(agent, (str, os.PathLike)) else str(agent))
     name = Path(path.rstrip("/")).name if path else "autonomous"
+    if re.match(r"^[A-Za-z_][\w.]*:[A-Za-z_][\w.]*$", path) and not os.path.exists(path):
+        name = path.split(":", 1)[1]  # module:callable
     if name.endswith(".zip") or name.endswith(".pt"):
         name = name.rsplit(".", 1)[0]
     sha = str(getattr(policy, "sha256", "") or "")
@@ -450,6 +460,160 @@ def describe_agent(agent: Any, policy: Any) -> AgentInfo:
     if name.endswith("_1") and Path(path).parent.name:
         name = f"{Path(path).parent.name}/{name}"
     return AgentInfo(path=path, sha256=sha, algorithm=algo, name=name)
+
+
+def _estimator_defaults() -> dict[str, Any]:
+    import inspect
+
+    from roa_gym.search import estimate_roa
+
+    sig = inspect.signature(estimate_roa)
+    return {k: v.default for k, v in sig.parameters.items() if v.default is not inspect.Parameter.empty}
+
+
+@dataclass
+class EvaluationPlan:
+    """Everything an evaluation will do, resolved but not run: the task, the loaded policy, the
+    concrete estimator settings and the gradient mode. :meth:`row_keys` gives the leaderboard keys
+    the evaluation will produce, so a suite can skip work already done.
+
+    Build one with :func:`plan_evaluation`; :meth:`run` returns the :class:`Scorecard`.
+    """
+
+    agent: Any
+    task: Any
+    policy: Any
+    info: AgentInfo
+    settings: dict
+    grad: str
+    seed: int
+    episodes: int
+    n_envs: int = 64
+    workers: int = 1
+    torch_loop: Any = None
+
+    def jobs(self) -> list[tuple[str, tuple[float, ...] | None]]:
+        """(norm, scale) pairs, one estimate each."""
+        return [(p, sc) for p in self.settings["norms"] for sc in self.settings["scales"]]
+
+    def row_keys(self) -> list[str]:
+        """Leaderboard keys of the rows this evaluation produces (see :mod:`roa_gym.leaderboard`)."""
+        from roa_gym.leaderboard import row_key, scale_label
+
+        s = self.settings
+        keys = []
+        for p, sc in self.jobs():
+            keys.append(row_key({
+                "agent": self.info.name, "agent_sha256": self.info.sha256, "task": self.task.name, "norm": p,
+                "scale": scale_label(sc), "T": s["horizon"], "delta": s["delta"], "grad": self.grad,
+                "update": s["update"], "restarts": s["restarts"], "steps": s["steps"], "rtol": s["rtol"],
+                "eps": s["eps"], "seed": self.seed, "episodes": self.episodes,
+            }))
+        return keys
+
+    def run(self, *, progress: bool = False) -> Scorecard:
+        """Run the episodes and the estimates."""
+        from roa_gym.search import estimate_roa
+        from roa_gym.specs import spec_to_dict
+
+        t0 = time.perf_counter()
+        task, s = self.task, self.settings
+        bar = _bar(progress, total=self.episodes, desc="return episodes", unit="ep")
+        returns = run_episodes(task.make_env, self.policy.act, self.episodes, seed=self.seed,
+                               n_envs=min(self.n_envs, 16), progress=bar)
+        if bar is not None:
+            bar.close()
+        loop = self.torch_loop
+        if loop is None:
+            loop, _ = build_loop(task, self.policy, self.grad, n_envs=self.n_envs, workers=self.workers)
+        kw = {k: s[k] for k in ("update", "restarts", "steps", "rtol", "eps", "alpha", "patience", "tail_from",
+                                "n_check")}
+        estimates = []
+        try:
+            for p, sc in self.jobs():
+                C = None if sc is None else np.diag(np.asarray(sc, dtype=float))
+                label = f"ROA l{p}" + ("" if sc is None else " " + _scale_text(sc)) + f" ({self.grad})"
+                bar = _bar(progress, total=None, desc=label, unit="level")
+
+                def on_level(lvl, bar=bar):
+                    if bar is not None:
+                        bar.set_postfix_str(f"r={lvl.r:.4g} {'counterexample' if lvl.found else 'none found'}",
+                                            refresh=False)
+                        bar.update(1)
+
+                estimates.append(estimate_roa(loop, p=p, C=C, horizon=s["horizon"], delta=s["delta"],
+                                              grad=self.grad, seed=self.seed, progress=on_level, **kw))
+                if bar is not None:
+                    bar.close()
+        finally:
+            if loop is not self.torch_loop and callable(getattr(loop, "close", None)):
+                loop.close()
+        task_path = str(getattr(task, "path", "") or "")
+        task_sha = file_sha256(task_path) if task_path and os.path.isfile(task_path) else ""
+        env = EnvInfo(id=str(task.env_id), task=str(task.name), spec=spec_to_dict(task.spec), obs=str(task.obs),
+                      frame_stack=int(getattr(task, "frame_stack", 1) or 1))
+        resolved = {**{k: s[k] for k in _ATTACK_KEYS}, "grad": self.grad, "norms": list(s["norms"]),
+                    "scales": [None if x is None else list(x) for x in s["scales"]], "episodes": self.episodes}
+        return Scorecard(agent=self.info, env=env, returns=returns, estimates=tuple(estimates),
+                         versions=package_versions(), seed=self.seed, created_at=utc_now(), task_path=_rel(task_path),
+                         task_sha256=task_sha, scales=tuple(sc for _, sc in self.jobs()), settings=resolved,
+                         wall_s=time.perf_counter() - t0)
+
+
+def plan_evaluation(
+    agent: Any,
+    task: Any,
+    *,
+    norms: Sequence[Any] | None = None,
+    scales: Sequence[Any] | None = None,
+    horizon: int | None = None,
+    delta: float | None = None,
+    grad: str | None = None,
+    restarts: int | None = None,
+    steps: int | None = None,
+    rtol: float | None = None,
+    n_check: int | None = None,
+    seed: int = 0,
+    episodes: int = 10,
+    n_envs: int = 64,
+    workers: int = 1,
+    policy: Any = None,
+) -> EvaluationPlan:
+    """Resolve an evaluation (arguments as :func:`evaluate_agent`): validate every setting, load the
+    task and the policy, pick the gradient mode. Nothing is rolled out yet."""
+    if isinstance(task, (str, os.PathLike)):
+        from roa_gym.tasks import load_task
+
+        task = load_task(str(task))
+    for name, v, lo in (("seed", seed, 0), ("episodes", episodes, 0), ("n_envs", n_envs, 1), ("workers", workers, 1)):
+        if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < lo:
+            raise ValueError(f"expected {name} >= {lo} (an integer), actual value: {v!r}")
+    settings = resolve_settings(task, norms=norms, scales=scales, horizon=horizon, delta=delta, grad=grad,
+                                restarts=restarts, steps=steps, rtol=rtol, n_check=n_check)
+    defaults = _estimator_defaults()
+    for k in _ATTACK_KEYS:
+        if settings[k] is None and k not in ("grad", "tail_from"):
+            settings[k] = defaults[k]
+    for k in ("restarts", "steps", "n_check", "patience"):
+        settings[k] = int(settings[k])
+    for k in ("rtol", "eps", "alpha"):
+        settings[k] = float(settings[k])
+    if policy is None:
+        from roa_gym.policies import load_policy
+
+        if agent is None:
+            policy = load_policy(None)
+        else:
+            env = task.make_env()
+            try:
+                policy = load_policy(agent, env=env)
+            finally:
+                env.close()
+    info = describe_agent(agent, policy)
+    loop, grad_used = choose_loop(task, policy, settings["grad"])
+    return EvaluationPlan(agent=agent, task=task, policy=policy, info=info, settings=settings, grad=grad_used,
+                          seed=int(seed), episodes=int(episodes), n_envs=int(n_envs), workers=int(workers),
+                          torch_loop=loop)
 
 
 def evaluate_agent(
@@ -481,7 +645,9 @@ def evaluate_agent(
         norms: norms of the candidate ball, e.g. ``["2", "inf"]`` (default: the task's ``p``).
         scales: scalings C, each None/"spec" (the spec's C), "identity", or a diagonal.
         horizon, delta, grad, restarts, steps, rtol, n_check: estimator settings; None takes the
-            task's ``[attack]`` default (then :func:`~roa_gym.search.estimate_roa`'s).
+            task's ``[attack]`` default (then :func:`~roa_gym.search.estimate_roa`'s). ``grad=None``
+            picks autodiff where the task has a torch model and the policy is differentiable, else
+            ``"fd-forward"`` through real env copies.
         seed: seeds the episodes (episode i resets with seed + i) and every estimate.
         episodes: number of return episodes.
         n_envs, workers: env copies / worker processes of the black-box rollout engine.
@@ -491,75 +657,10 @@ def evaluate_agent(
     Returns:
         The :class:`Scorecard`.
     """
-    from roa_gym.search import estimate_roa
-
-    t0 = time.perf_counter()
-    if isinstance(task, (str, os.PathLike)):
-        from roa_gym.tasks import load_task
-
-        task = load_task(str(task))
-    if isinstance(seed, bool) or int(seed) != seed or seed < 0:
-        raise ValueError(f"expected seed >= 0 (an integer), actual value: {seed!r}")
-    if isinstance(episodes, bool) or int(episodes) != episodes or episodes < 0:
-        raise ValueError(f"expected episodes >= 0 (an integer), actual value: {episodes!r}")
-    settings = resolve_settings(task, norms=norms, scales=scales, horizon=horizon, delta=delta, grad=grad,
-                                restarts=restarts, steps=steps, rtol=rtol, n_check=n_check)
-    if policy is None and agent is not None:
-        from roa_gym.policies import load_policy
-
-        policy = load_policy(agent, env=task.make_env())
-    elif agent is None and policy is None:
-        from roa_gym.policies import load_policy
-
-        policy = load_policy(None)
-    info = describe_agent(agent, policy)
-    spec = task.spec
-
-    bar = _bar(progress, total=episodes, desc="episodes")
-    act = policy.act
-    returns = run_episodes(task.make_env, act, int(episodes), seed=int(seed), n_envs=min(int(n_envs), 16),
-                           progress=bar)
-    if bar is not None:
-        bar.close()
-
-    loop, grad_used = build_loop(task, policy, settings["grad"], n_envs=n_envs, workers=workers)
-    kw = {k: settings[k] for k in ("update", "restarts", "steps", "rtol", "eps", "alpha", "patience", "tail_from",
-                                   "n_check") if settings[k] is not None}
-    estimates = []
-    est_scales = []
-    for p in settings["norms"]:
-        for sc in settings["scales"]:
-            C = None if sc is None else np.diag(np.asarray(sc, dtype=float))
-            label = f"l{p}" + ("" if sc is None else " " + _scale_text(sc))
-            bar = _bar(progress, total=None, desc=f"ROA {label}", unit="level")
-
-            def on_level(lvl, bar=bar):
-                if bar is not None:
-                    bar.set_postfix_str(f"r={lvl.r:.4g} {'fail' if lvl.found else 'ok'}", refresh=False)
-                    bar.update(1)
-
-            est = estimate_roa(loop, p=p, C=C, horizon=settings["horizon"], delta=settings["delta"], grad=grad_used,
-                               seed=int(seed), progress=on_level, **kw)
-            if bar is not None:
-                bar.close()
-            estimates.append(est)
-            est_scales.append(sc)
-    close = getattr(loop, "close", None)
-    if callable(close):
-        close()
-
-    from roa_gym.specs import spec_to_dict
-
-    task_path = str(getattr(task, "path", "") or "")
-    task_sha = file_sha256(task_path) if task_path and os.path.isfile(task_path) else ""
-    env = EnvInfo(id=str(task.env_id), task=str(task.name), spec=spec_to_dict(spec), obs=str(task.obs),
-                  frame_stack=int(getattr(task, "frame_stack", 1) or 1))
-    resolved = {**{k: settings[k] for k in _ATTACK_KEYS}, "grad": grad_used, "norms": settings["norms"],
-                "scales": [None if s is None else list(s) for s in settings["scales"]], "episodes": int(episodes),
-                "n_envs": int(n_envs)}
-    return Scorecard(agent=info, env=env, returns=returns, estimates=tuple(estimates), versions=package_versions(),
-                     seed=int(seed), created_at=utc_now(), task_path=_rel(task_path), task_sha256=task_sha,
-                     scales=tuple(est_scales), settings=resolved, wall_s=time.perf_counter() - t0)
+    plan = plan_evaluation(agent, task, norms=norms, scales=scales, horizon=horizon, delta=delta, grad=grad,
+                           restarts=restarts, steps=steps, rtol=rtol, n_check=n_check, seed=seed, episodes=episodes,
+                           n_envs=n_envs, workers=workers, policy=policy)
+    return plan.run(progress=progress)
 
 
 def _rel(path: str) -> str:
@@ -586,5 +687,6 @@ def with_estimates(card: Scorecard, estimates: Sequence[ROAEstimate]) -> Scoreca
     return replace(card, estimates=tuple(estimates))
 
 
-__all__ = ["Scorecard", "AgentInfo", "EnvInfo", "ReturnStats", "evaluate_agent", "run_episodes", "package_versions",
-           "file_sha256", "parse_scale", "resolve_settings", "build_loop", "SCHEMA"]
+__all__ = ["Scorecard", "AgentInfo", "EnvInfo", "ReturnStats", "EvaluationPlan", "plan_evaluation", "evaluate_agent",
+           "run_episodes", "package_versions", "file_sha256", "parse_scale", "resolve_settings", "build_loop",
+           "choose_loop", "SCHEMA"]

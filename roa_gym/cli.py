@@ -1,0 +1,537 @@
+"""The ``roa-gym`` command.
+
+Subcommands::
+
+    roa-gym evaluate [--agent PATH] [--task TASK] [--norm 2 inf] [--scale spec] [--horizon T] [--delta D]
+                     [--grad autodiff|fd-forward|fd-central] [--restarts K] [--seed S] [--out FILE.json]
+                     [--leaderboard FILE.csv]
+    roa-gym leaderboard run SUITE.toml | show [--sort radius] [--markdown] | plot
+    roa-gym plot TASK --agent PATH      ROA slice: grid truth, estimated ball, counterexample, trajectories
+    roa-gym plot convergence            loss vs attack iteration, boundary vs pgd update, several T
+    roa-gym envs                        the task files
+    roa-gym check-env TASK              reset-to-state round trips, determinism, stale observations
+    roa-gym train RECIPE                train an agent bundle from a recipe
+
+``roa-gym evaluate`` with no options evaluates the shipped default agent on its task (the
+embedded main job). Bad input gets a one-line error on stderr and exit status 2; nothing is
+written then (an existing leaderboard CSV stays byte for byte as it was).
+
+Set ``ROA_GYM_DEBUG=1`` to get the traceback instead of the one-line error.
+
+Global options (before or after the subcommand): ``--quiet`` (no progress bars or info lines),
+``--threads N`` (torch threads; 1 by default, measured faster for small nets on 2 cores).
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import os
+import re
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+#: The embedded default main job: a shipped agent on its shipped task.
+DEFAULT_TASK = "pendulum-yin-state"
+#: Agent bundles tried in order for the default job (relative to the checkout); when none exists,
+#: the Yin et al. (2021) NN controller that ships inside the package is used.
+DEFAULT_AGENTS = ("agents/yin2021-nn", "agents/yin-nn", "agents/yin2021-nn-controller", "agents/yin-controller")
+DEFAULT_CALLABLE = "roa_gym.cli:yin_nn_controller"
+#: Norms of the default main job (``roa-gym evaluate`` with no options).
+DEFAULT_NORMS = ("2", "inf")
+DEFAULT_OUT_DIR = Path("roa-gym-out")
+DEFAULT_LEADERBOARD = Path("evaluations/leaderboard.csv")
+
+
+class CLIError(Exception):
+    """A user error: printed as one line, exit status 2."""
+
+
+class _Parser(argparse.ArgumentParser):
+    """argparse with one-line errors (``roa-gym evaluate: error: ...``) and exit status 2."""
+
+    def error(self, message: str) -> None:  # type: ignore[override]
+        message = " ".join(message.split())
+        sys.stderr.write(f"{self.prog}: error: {message} (see {self.prog} --help)\n")
+        raise SystemExit(2)
+
+
+# ---- argument types -------------------------------------------------------------------------
+def _int_at_least(lo: int, what: str):
+    def conv(s: str) -> int:
+        try:
+            v = float(s)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected {what} >= {lo} (an integer), actual value: {s!r}") from None
+        if not math.isfinite(v) or v != int(v) or v < lo:
+            raise argparse.ArgumentTypeError(f"expected {what} >= {lo} (an integer), actual value: {s!r}")
+        return int(v)
+
+    return conv
+
+
+def _positive_float(what: str):
+    def conv(s: str) -> float:
+        try:
+            v = float(s)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected {what} > 0, actual value: {s!r}") from None
+        if not (math.isfinite(v) and v > 0):
+            raise argparse.ArgumentTypeError(f"expected {what} > 0, actual value: {s!r}")
+        return v
+
+    return conv
+
+
+def _norm(s: str) -> str:
+    from roa_gym.specs import parse_norm
+
+    try:
+        p = parse_norm(s)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a norm in {{1, 2, inf}}, actual value: {s!r}") from None
+    return "inf" if p == math.inf else str(int(p))
+
+
+# ---- parser ---------------------------------------------------------------------------------
+def _common(suppress: bool) -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(add_help=False)
+    d = argparse.SUPPRESS
+    p.add_argument("--quiet", "-q", action="store_true", default=d if suppress else False,
+                   help="no progress bars or info lines")
+    p.add_argument("--threads", type=_int_at_least(1, "--threads"), default=d if suppress else 1,
+                   help="torch threads (default 1: faster for small nets on 2 cores)")
+    return p
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The argument parser of ``roa-gym``."""
+    common = _common(suppress=True)
+    ap = _Parser(prog="roa-gym", parents=[_common(suppress=False)],
+                 description="Region-of-attraction radii of trained RL policies, by PGD attacks over initial states.")
+    sub = ap.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
+    sub.required = True
+
+    ev = sub.add_parser("evaluate", parents=[common], help="evaluate one agent on one task, print + save its scorecard",
+                        description="Evaluate one agent on one task: return, ROA radius per norm, provenance. With "
+                                    "no options: the shipped default agent on its task.")
+    ev.add_argument("--agent", help="agent bundle, SB3 zip, rl-zoo run folder, TorchScript file, module:callable, or "
+                                    "'none' (autonomous). Default: the shipped Yin NN controller")
+    ev.add_argument("--task", help=f"envs/NAME.toml, a task NAME (see `roa-gym envs`) or an env id "
+                                   f"(default {DEFAULT_TASK}, or the agent bundle's task)")
+    _add_estimator_args(ev)
+    ev.add_argument("--out", help="scorecard JSON path (default roa-gym-out/scorecards/<agent>__<task>__<time>.json)")
+    ev.add_argument("--overwrite", action="store_true", help="allow --out to replace an existing file")
+    ev.add_argument("--leaderboard", help="also upsert the rows into this leaderboard CSV")
+    ev.add_argument("--json", action="store_true", help="print the scorecard as JSON instead of markdown")
+
+    lb = sub.add_parser("leaderboard", parents=[common], help="run a suite, show or plot the leaderboard")
+    lbs = lb.add_subparsers(dest="lb_command", metavar="ACTION", parser_class=_Parser)
+    lbs.required = True
+    run = lbs.add_parser("run", parents=[common], help="evaluate a suite (agents x tasks x settings); resumes")
+    run.add_argument("suite", help="suite TOML, e.g. evaluations/suites/zoo-pendulum.toml")
+    run.add_argument("--leaderboard", help="CSV (default: the suite's [suite] leaderboard)")
+    run.add_argument("--scorecards", help="folder for the scorecards (default: the suite's)")
+    run.add_argument("--figures", help="folder for the figures (default: the suite's; 'none' to skip)")
+    run.add_argument("--limit", type=_int_at_least(0, "--limit"), help="evaluate at most this many new jobs")
+    run.add_argument("--dry-run", action="store_true", help="list the jobs and whether each is done; run nothing")
+    show = lbs.add_parser("show", parents=[common], help="print the leaderboard, ranked")
+    show.add_argument("--leaderboard", default=None, help=f"CSV (default {DEFAULT_LEADERBOARD})")
+    show.add_argument("--sort", default="radius", help="column to rank by (default radius)")
+    show.add_argument("--task", help="only this task")
+    show.add_argument("--markdown", action="store_true", help="markdown table with a protocol header (README)")
+    plot = lbs.add_parser("plot", parents=[common], help="seaborn figures of the leaderboard")
+    plot.add_argument("--leaderboard", default=None, help=f"CSV (default {DEFAULT_LEADERBOARD})")
+    plot.add_argument("--out", default=None, help="folder (default: evaluations/figures beside the CSV)")
+
+    pl = sub.add_parser("plot", parents=[common], help="ROA slice of an agent on a task, or `plot convergence`",
+                        description="`roa-gym plot TASK --agent PATH`: the ROA slice figure. `roa-gym plot "
+                                    "convergence`: loss vs attack iteration for the boundary and pgd updates.")
+    pl.add_argument("target", help="a task (envs/NAME.toml, NAME, env id) or the word 'convergence'")
+    pl.add_argument("--agent", help="the agent (default: the task's default: Yin NN controller / autonomous)")
+    pl.add_argument("--system", default="yin", choices=("yin", "cubic"), help="convergence: which system")
+    pl.add_argument("--horizons", type=_int_at_least(1, "--horizons"), nargs="+", help="convergence: the Ts")
+    pl.add_argument("--radius", type=_positive_float("--radius"), help="convergence: the attack radius")
+    pl.add_argument("--resolution", type=_int_at_least(5, "--resolution"), default=81, help="grid points per axis")
+    pl.add_argument("--no-estimate", action="store_true", help="slice: draw the grid truth only")
+    pl.add_argument("--out", help="PNG path (default roa-gym-out/figures/...)")
+    _add_estimator_args(pl, norms=False)
+    pl.add_argument("--norm", type=_norm, default=None, help="norm of the estimated ball (default: task's)")
+
+    sub.add_parser("envs", parents=[common], help="list the tasks (name, env id, obs, n, T, delta)")
+    ce = sub.add_parser("check-env", parents=[common], help="verify reset-to-state round trips of a task")
+    ce.add_argument("task")
+    tr = sub.add_parser("train", parents=[common], help="train an agent bundle from a recipe")
+    tr.add_argument("recipe", help="agents/recipes/NAME.toml or NAME")
+    tr.add_argument("--timesteps", type=_int_at_least(1, "--timesteps"), help="override the recipe's budget")
+    tr.add_argument("--out", help="bundle folder (default: the recipe's)")
+    tr.add_argument("--seed", type=_int_at_least(0, "--seed"))
+    return ap
+
+
+def _add_estimator_args(p: argparse.ArgumentParser, *, norms: bool = True) -> None:
+    if norms:
+        p.add_argument("--norm", type=_norm, nargs="+", default=None, help="norms: 1, 2, inf (default: task's)")
+        p.add_argument("--scale", nargs="+", default=None,
+                       help="scalings C: 'spec' (the spec's diag), 'identity', or a diagonal 'a,b,...'")
+        p.add_argument("--episodes", type=_int_at_least(0, "--episodes"), default=10, help="return episodes")
+    p.add_argument("--horizon", "-T", type=_int_at_least(1, "--horizon T"), help="horizon T (default: task's)")
+    p.add_argument("--delta", type=_positive_float("--delta"), help="failure threshold on L_T (default: task's)")
+    p.add_argument("--grad", choices=("autodiff", "fd-forward", "fd-central"),
+                   help="gradient mode (default: autodiff where a torch model exists, else fd-forward)")
+    p.add_argument("--restarts", type=_int_at_least(0, "--restarts"), help="random starts per level")
+    p.add_argument("--steps", type=_int_at_least(0, "--steps"), help="gradient steps per level")
+    p.add_argument("--rtol", type=_positive_float("--rtol"), help="relative bracket tolerance")
+    p.add_argument("--n-check", type=_int_at_least(0, "--n-check"), help="sampling-check states (0: skip)")
+    p.add_argument("--seed", type=_int_at_least(0, "--seed"), default=0, help="seed (default 0)")
+    p.add_argument("--n-envs", type=_int_at_least(1, "--n-envs"), default=64, help="env copies in lockstep")
+    p.add_argument("--workers", type=_int_at_least(1, "--workers"), default=1, help="rollout worker processes")
+
+
+def yin_nn_controller():
+    """The Yin et al. (2021) NN controller ``u = W3 tanh(W2 tanh(W1 x))`` as a float64 torch module.
+
+    The fallback default agent (``roa_gym.cli:yin_nn_controller``, a zero-argument factory for
+    :func:`roa_gym.policies.load_policy`) where no Yin controller bundle is shipped: the weights come
+    with the package (``roa_gym/data/yin2021``), so ``roa-gym evaluate`` works on any install. Its
+    action is clipped to the env's bounds, which is the plant's saturation.
+    """
+    import torch
+
+    from roa_gym.systems.pendulum import yin_weights
+
+    W1, W2, W3 = yin_weights()
+    net = torch.nn.Sequential(torch.nn.Linear(2, 32, bias=False), torch.nn.Tanh(), torch.nn.Linear(32, 32, bias=False),
+                              torch.nn.Tanh(), torch.nn.Linear(32, 1, bias=False)).double()
+    with torch.no_grad():
+        for layer, W in zip((net[0], net[2], net[4]), (W1, W2, W3)):
+            layer.weight.copy_(torch.as_tensor(W, dtype=torch.float64))
+    return net
+
+
+# ---- helpers --------------------------------------------------------------------------------
+def _info(args: argparse.Namespace, msg: str) -> None:
+    if not args.quiet:
+        print(msg, file=sys.stderr)
+
+
+def repo_root() -> Path:
+    """The checkout holding the package (for the shipped agents and envs/)."""
+    return Path(__file__).resolve().parents[1]
+
+
+def default_agent() -> str:
+    """The shipped default agent: a Yin NN controller bundle if shipped, else the in-package callable."""
+    for rel in DEFAULT_AGENTS:
+        for base in (Path.cwd(), repo_root()):
+            if (base / rel / "agent.toml").is_file():
+                return _display_path(base / rel)
+    return DEFAULT_CALLABLE
+
+
+def _display_path(p: Path) -> str:
+    try:
+        return p.resolve().relative_to(Path.cwd().resolve()).as_posix()
+    except ValueError:
+        return p.resolve().as_posix()
+
+
+def _load_task(name: str):
+    from roa_gym.tasks import load_task
+
+    return load_task(name)
+
+
+def _agent_task(agent: str | None) -> str | None:
+    """The task an agent bundle names in its agent.toml, if any."""
+    if not agent or ":" in agent and not os.path.exists(agent):
+        return None
+    try:
+        from roa_gym.bundles import is_bundle, load_bundle
+
+        if is_bundle(agent):
+            return load_bundle(agent, verify=False).task
+    except Exception:  # noqa: BLE001  (the loader reports problems with the agent itself later)
+        return None
+    return None
+
+
+def _check_agent_exists(agent: str | None) -> None:
+    if agent is None:
+        return
+    looks_like_path = ("/" in agent or os.sep in agent or agent.endswith((".zip", ".pt", ".ts", ".toml"))
+                       or not re.match(r"^[A-Za-z_][\w.]*:[A-Za-z_][\w.]*$", agent))
+    if looks_like_path and not os.path.exists(agent):
+        raise CLIError(f"expected --agent to be an existing bundle folder, SB3 zip, rl-zoo run folder, TorchScript "
+                       f"file or module:callable, actual value: {agent!r} (no such file or folder)")
+
+
+def _safe_name(s: str) -> str:
+    return re.sub(r"[^A-Za-z0-9._-]+", "-", s).strip("-") or "agent"
+
+
+def _unique_path(p: Path) -> Path:
+    if not p.exists():
+        return p
+    for i in range(2, 10_000):
+        q = p.with_name(f"{p.stem}-{i}{p.suffix}")
+        if not q.exists():
+            return q
+    raise CLIError(f"expected a free file name near {str(p)!r}, actual value: 10000 taken")
+
+
+def _check_leaderboard(path: str | os.PathLike | None) -> None:
+    if path is None:
+        return
+    from roa_gym.leaderboard import Leaderboard
+
+    Leaderboard(path).validate()
+
+
+def _estimator_kwargs(a: argparse.Namespace) -> dict[str, Any]:
+    return dict(horizon=a.horizon, delta=a.delta, grad=a.grad, restarts=a.restarts, steps=a.steps, rtol=a.rtol,
+                n_check=a.n_check, seed=a.seed, n_envs=a.n_envs, workers=a.workers)
+
+
+# ---- commands -------------------------------------------------------------------------------
+def cmd_evaluate(a: argparse.Namespace) -> int:
+    from roa_gym.scorecard import plan_evaluation
+
+    agent = a.agent
+    norms = a.norm
+    if agent is None:
+        agent = default_agent()
+        if a.task is None and norms is None:
+            norms = list(DEFAULT_NORMS)  # the embedded default main job
+    elif agent.lower() in ("none", "autonomous"):
+        agent = None
+    _check_agent_exists(agent)
+    task_name = a.task or _agent_task(agent) or DEFAULT_TASK
+    if a.out is not None:
+        out = Path(a.out)
+        if out.exists() and not a.overwrite:
+            raise CLIError(f"expected a new --out path, actual value: {a.out!r} exists; pass --overwrite or another "
+                           f"--out")
+        if out.is_dir():
+            raise CLIError(f"expected --out to be a file path, actual value: {a.out!r} is a folder")
+    _check_leaderboard(a.leaderboard)
+    task = _load_task(task_name)
+    t0 = time.perf_counter()
+    plan = plan_evaluation(agent, task, norms=norms, scales=a.scale, episodes=a.episodes, **_estimator_kwargs(a))
+    _info(a, f"roa-gym: evaluating {plan.info.name} ({plan.info.algorithm}) on {task.name} [{task.env_id}]: "
+             f"l{', l'.join(plan.settings['norms'])}, T={plan.settings['horizon']}, delta={plan.settings['delta']:g}, "
+             f"grad={plan.grad}, restarts={plan.settings['restarts']}, seed={plan.seed}, {plan.episodes} episodes")
+    card = plan.run(progress=not a.quiet)
+    if a.out is not None:
+        out = Path(a.out)
+    else:
+        stamp = time.strftime("%Y%m%dT%H%M%S", time.gmtime())
+        out = _unique_path(DEFAULT_OUT_DIR / "scorecards" /
+                           f"{_safe_name(card.agent.name)}__{_safe_name(task.name)}__{stamp}.json")
+    print(card.to_json() if a.json else card.to_markdown())
+    card.save(out, overwrite=True if a.out is None else a.overwrite)
+    _info(a, f"saved scorecard: {out}")
+    if a.leaderboard:
+        from roa_gym.leaderboard import Leaderboard, rows_from_scorecard
+
+        keys = Leaderboard(a.leaderboard).upsert(rows_from_scorecard(card, out))
+        _info(a, f"leaderboard {a.leaderboard}: upserted {len(keys)} row(s) ({', '.join(keys)})")
+    _info(a, f"done in {time.perf_counter() - t0:.1f} s")
+    return 0
+
+
+def cmd_leaderboard(a: argparse.Namespace) -> int:
+    from roa_gym.leaderboard import Leaderboard
+
+    if a.lb_command == "run":
+        from roa_gym.leaderboard import load_suite, run_suite
+
+        suite = load_suite(a.suite)
+        lb_path = a.leaderboard or suite.leaderboard
+        _check_leaderboard(lb_path)
+        figures = a.figures if a.figures is not None else suite.figures
+        if figures is not None and str(figures).lower() == "none":
+            figures = None
+        summary = run_suite(suite, leaderboard=lb_path, scorecards=a.scorecards or suite.scorecards, figures=figures,
+                            limit=a.limit, dry_run=a.dry_run, progress=not a.quiet,
+                            log=(lambda m: None) if a.quiet else (lambda m: print(m, file=sys.stderr)))
+        print(summary)
+        return 0
+    path = a.leaderboard or DEFAULT_LEADERBOARD
+    lb = Leaderboard(path)
+    if not Path(path).exists():
+        raise CLIError(f"expected an existing leaderboard CSV, actual value: {str(path)!r} does not exist; run "
+                       f"`roa-gym leaderboard run SUITE.toml` or pass --leaderboard")
+    if a.lb_command == "show":
+        from roa_gym.leaderboard import render_table
+
+        print(render_table(lb, sort=a.sort, task=a.task, markdown=a.markdown))
+        return 0
+    outdir = Path(a.out) if a.out else Path(path).resolve().parent / "figures"
+    for p in lb.plot(outdir):
+        print(p)
+    return 0
+
+
+def cmd_plot(a: argparse.Namespace) -> int:
+    from roa_gym import plots
+
+    if a.target == "convergence":
+        out = Path(a.out) if a.out else DEFAULT_OUT_DIR / "figures" / f"convergence-{a.system}.png"
+        _info(a, f"roa-gym: convergence of the boundary vs pgd update on {a.system} ...")
+        kw: dict[str, Any] = {"system": a.system, "seed": a.seed}
+        if a.horizons:
+            kw["horizons"] = a.horizons
+        if a.radius:
+            kw["r"] = a.radius
+        if a.restarts is not None:
+            kw["restarts"] = a.restarts
+        if a.steps is not None:
+            kw["steps"] = a.steps
+        _, data = plots.plot_convergence(out, **kw)
+        for (update, T), c in sorted(data["curves"].items(), key=lambda kv: (kv[0][1], kv[0][0])):
+            hit = next((i for i, v in enumerate(c) if v > data["delta"]), None)
+            print(f"{update:8s} T={T:<4d} loss {c[0]:.3g} -> {c[-1]:.3g}; exceeds delta={data['delta']:g} at "
+                  f"iteration {hit if hit is not None else '-'}")
+        print(out)
+        return 0
+    from roa_gym.scorecard import plan_evaluation
+
+    agent = a.agent
+    if agent is not None and agent.lower() in ("none", "autonomous"):
+        agent = None
+    elif agent is None:
+        agent = default_agent() if a.target in (DEFAULT_TASK, "roa_gym/YinPendulum-v0") else None
+    _check_agent_exists(agent)
+    task = _load_task(a.target)
+    plan = plan_evaluation(agent, task, norms=[a.norm] if a.norm else None, episodes=0, **_estimator_kwargs(a))
+    from roa_gym.scorecard import build_loop
+
+    loop, grad = (plan.torch_loop, plan.grad) if plan.torch_loop is not None else build_loop(
+        task, plan.policy, plan.grad, n_envs=a.n_envs, workers=a.workers)
+    try:
+        est = None
+        if not a.no_estimate:
+            from roa_gym.search import estimate_roa
+
+            s = plan.settings
+            _info(a, f"roa-gym: estimating the ROA of {plan.info.name} on {task.name} (l{s['norms'][0]}, T="
+                     f"{s['horizon']}, delta={s['delta']:g}, {grad}) ...")
+            est = estimate_roa(loop, p=s["norms"][0], horizon=s["horizon"], delta=s["delta"], grad=grad,
+                               restarts=s["restarts"], steps=s["steps"], rtol=s["rtol"], eps=s["eps"],
+                               n_check=s["n_check"], seed=plan.seed, update=s["update"], tail_from=s["tail_from"])
+            print(est.summary())
+        _info(a, f"roa-gym: dense grid {a.resolution}x{a.resolution} on the slice "
+                 f"{task.spec.names[task.spec.slice_axes[0]]} x {task.spec.names[task.spec.slice_axes[1]]} ...")
+        out = Path(a.out) if a.out else DEFAULT_OUT_DIR / "figures" / (
+            f"slice-{_safe_name(plan.info.name)}__{_safe_name(task.name)}.png")
+        _, grid = plots.plot_roa_slice(loop, est, out, resolution=a.resolution, seed=plan.seed,
+                                       title=f"{plan.info.name} on {task.name}")
+        frac = float(grid.failed.mean())
+        print(f"grid truth: {grid.failed.size} states, {frac:.1%} fail at T={grid.horizon}, delta={grid.delta:g}; "
+              f"largest ball on the slice r={grid.r_inscribed:.4g}")
+        print(out)
+    finally:
+        if loop is not plan.torch_loop and callable(getattr(loop, "close", None)):
+            loop.close()
+    return 0
+
+
+def cmd_envs(a: argparse.Namespace) -> int:
+    from roa_gym.leaderboard import markdown_table
+    from roa_gym.tasks import list_tasks, load_task
+
+    rows = []
+    for name in list_tasks():
+        try:
+            t = load_task(name)
+        except Exception as e:  # noqa: BLE001  (list the others; name the broken one)
+            rows.append({"task": name, "env id": f"(error: {type(e).__name__}: {str(e).splitlines()[0][:60]})",
+                         "obs": "", "n": "", "T": "", "delta": "", "grad": ""})
+            continue
+        obs = t.obs + (f" x{t.frame_stack}" if t.frame_stack > 1 else "")
+        rows.append({"task": t.name, "env id": t.env_id, "obs": obs, "n": t.spec.n, "T": t.spec.horizon,
+                     "delta": f"{t.spec.delta:g}", "grad": t.attack.get("grad", "-")})
+    import pandas as pd
+
+    df = pd.DataFrame(rows)
+    if a.quiet:
+        print(df.to_string(index=False))
+    else:
+        print(markdown_table(df))
+    return 0
+
+
+def cmd_check_env(a: argparse.Namespace) -> int:
+    try:
+        from roa_gym.check_env import check_task
+    except ImportError:
+        raise CLIError("expected roa_gym.check_env.check_task (helper 'envs'), actual value: the module is not "
+                       "installed in this checkout yet") from None
+    task = _load_task(a.task)
+    report = check_task(task)
+    text = report.summary() if hasattr(report, "summary") else str(report)
+    print(text)
+    ok = getattr(report, "ok", getattr(report, "passed", True))
+    return 0 if ok else 1
+
+
+def cmd_train(a: argparse.Namespace) -> int:
+    try:
+        from roa_gym.train import train
+    except ImportError as e:
+        raise CLIError(f"expected roa_gym.train.train (helper 'agents'), actual value: it cannot be imported ({e})"
+                       ) from None
+    kw: dict[str, Any] = {}
+    if a.timesteps is not None:
+        kw["total_timesteps"] = a.timesteps
+    if a.out is not None:
+        kw["out_dir"] = a.out
+    if a.seed is not None:
+        kw["seed"] = a.seed
+    if a.quiet:
+        kw["verbose"] = 0
+    out = train(a.recipe, **kw)
+    print(out)
+    return 0
+
+
+COMMANDS = {"evaluate": cmd_evaluate, "leaderboard": cmd_leaderboard, "plot": cmd_plot, "envs": cmd_envs,
+            "check-env": cmd_check_env, "train": cmd_train}
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry point of the ``roa-gym`` console script. Returns the exit status."""
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    prog = f"roa-gym {args.command}" + (f" {args.lb_command}" if args.command == "leaderboard" else "")
+    try:
+        import torch
+
+        torch.set_num_threads(int(args.threads))
+    except ImportError:  # pragma: no cover
+        pass
+    from roa_gym.errors import Error
+
+    try:
+        return COMMANDS[args.command](args)
+    except (CLIError, Error, ValueError, TypeError, FileNotFoundError, FileExistsError, KeyError,
+            ModuleNotFoundError) as e:
+        if os.environ.get("ROA_GYM_DEBUG"):
+            raise
+        msg = " ".join(str(e).split()) or type(e).__name__
+        if isinstance(e, KeyError):
+            msg = f"missing key {msg}"
+        sys.stderr.write(f"{prog}: error: {msg}\n")
+        return 2
+    except KeyboardInterrupt:
+        sys.stderr.write(f"{prog}: interrupted\n")
+        return 130
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())
