@@ -1,0 +1,143 @@
+"""Task files: loading, overrides, the wrapped envs they build, and their torch loops."""
+
+import re
+
+import numpy as np
+import pytest
+import torch
+
+from roa_gym.errors import SpecError, TaskError
+from roa_gym.tasks import list_tasks, load_task, parse_task_name
+
+TASKS = ["cartpole-balance-pixels", "cartpole-balance-state", "cartpole-double-pixels", "cartpole-double-state",
+         "cartpole-v1", "cubic", "inverteddoublependulum-v5", "invertedpendulum-v5", "pendulum-v1",
+         "pendulum-yin-pixels", "pendulum-yin-state"]
+
+
+def test_list_tasks():
+    assert list_tasks() == TASKS
+
+
+@pytest.mark.parametrize("name", TASKS)
+def test_every_task_loads(name):
+    task = load_task(name)
+    assert task.name == name and task.path.endswith(f"envs/{name}.toml")
+    assert task.spec is not None and task.obs in ("state", "pixels")
+    assert task.attack["p"] == 2
+    if task.obs == "pixels":
+        assert task.frame_stack == 3 and task.frame_pad == "reset"
+        assert task.render["width"] == task.render["height"] == 84 and task.render["shadowsize"] == 256
+
+
+STATE_SHAPES = {"cartpole-balance-state": (5,), "cartpole-double-state": (8,), "cartpole-v1": (4,), "cubic": (2,),
+                "inverteddoublependulum-v5": (9,), "invertedpendulum-v5": (4,), "pendulum-v1": (3,),
+                "pendulum-yin-state": (2,)}
+
+
+@pytest.mark.parametrize("name", sorted(STATE_SHAPES))
+def test_state_task_envs(name):
+    task = load_task(name)
+    env = task.make_env()
+    assert env.observation_space.shape == STATE_SHAPES[name]
+    x0 = task.spec.xe + 0.01
+    obs, _ = env.reset(seed=0, state=x0)  # reset(state=...) works on the outermost wrapper
+    assert env.observation_space.contains(obs)
+    np.testing.assert_array_equal(env.get_wrapper_attr("get_state")(), x0)
+    env.close()
+
+
+def test_pixel_task_env():
+    task = load_task("pendulum-yin-pixels")
+    env = task.make_env()
+    assert env.observation_space.shape == (84, 84, 9)
+    obs, _ = env.reset(state=[0.4, 0.0])
+    np.testing.assert_array_equal(obs[..., :3], obs[..., 6:])
+    np.testing.assert_array_equal(env.get_wrapper_attr("get_state")(), [0.4, 0.0])
+    chw = load_task("pendulum-yin-pixels", render={"channel_order": "chw"}, frame_stack=2).make_env()
+    assert chw.observation_space.shape == (6, 84, 84)
+    env.close()
+    chw.close()
+
+
+def test_double_cartpole_resets_near_upright():
+    task = load_task("cartpole-double-state")
+    env = task.make_env()
+    hw = np.asarray(task.reset["half_width"])
+    for seed in range(3):
+        env.reset(seed=seed)
+        assert np.all(np.abs(env.get_wrapper_attr("get_state")()) <= hw)
+    env.close()
+
+
+def test_cubic_parameter_n():
+    assert parse_task_name("cubic:n=10,m_seed=3") == ("cubic", {"n": 10, "m_seed": 3})
+    t = load_task("cubic:n=10")
+    assert t.params == {"n": 10, "m_seed": 0} and t.env_kwargs["n"] == 10 and t.spec.n == 10
+    t = load_task("cubic", n=4, m_seed=2)
+    env = t.make_env()
+    assert env.observation_space.shape == (4,)
+    loop = t.torch_loop()
+    x0 = np.full((1, 4), 0.2)
+    env.reset(state=x0[0])
+    for _ in range(30):
+        env.step(np.zeros(0))
+    out = loop.simulate(x0, 30, delta=1e-2)
+    np.testing.assert_allclose(env.get_wrapper_attr("get_state")(), out.final[0], atol=1e-12)
+
+
+def test_torch_loops():
+    assert load_task("pendulum-yin-state").torch_loop() is not None
+    assert load_task("pendulum-yin-pixels").torch_loop() is None
+    assert load_task("pendulum-v1").torch_loop() is None  # no shipped policy
+    lin = torch.nn.Linear(3, 1).double()
+    loop = load_task("pendulum-v1").torch_loop(lin)
+    assert loop is not None and loop.spec.n == 2
+    assert load_task("cartpole-v1").torch_loop(lambda x: -10.0 * x[:, 2:3]) is not None
+    assert load_task("invertedpendulum-v5").torch_loop(lin) is None
+
+
+def test_spec_and_attack_overrides():
+    t = load_task("pendulum-v1", spec={"horizon": 50, "delta": 0.5}, attack={"restarts": 1})
+    assert t.spec.horizon == 50 and t.spec.delta == 0.5 and t.attack["restarts"] == 1
+    assert t.attack["steps"] == 20  # the rest of the table stays
+    with pytest.raises(SpecError, match=re.escape("unknown spec keys ['horizn']")):
+        load_task("pendulum-v1", spec={"horizn": 5})
+
+
+def test_unknown_task_and_override():
+    with pytest.raises(TaskError, match=re.escape("unknown task 'nope'; known tasks: cartpole-balance-pixels, "
+                                                  "cartpole-balance-state")):
+        load_task("nope")
+    with pytest.raises(TaskError, match=re.escape("unknown task override 'm' for cubic; valid keys: ['attack'")):
+        load_task("cubic", m=3)
+    with pytest.raises(TaskError, match=re.escape("expected an existing task file, actual value: 'no/such.toml'")):
+        load_task("no/such.toml")
+    with pytest.raises(TaskError, match=re.escape("expected task overrides as name:key=value")):
+        load_task("cubic:n")
+
+
+def test_task_file_from_path_and_search_path(tmp_path, monkeypatch):
+    f = tmp_path / "my-pendulum.toml"
+    f.write_text('[env]\nid = "Pendulum-v1"\n[observation]\nmode = "state"\n[spec]\nhorizon = 30\n')
+    t = load_task(str(f))
+    assert t.name == "my-pendulum" and t.spec.horizon == 30 and t.env_id == "Pendulum-v1"
+    monkeypatch.setenv("ROA_GYM_TASK_PATH", str(tmp_path))
+    assert "my-pendulum" in list_tasks()
+    assert load_task("my-pendulum").path == str(f)
+
+
+def test_bad_task_files(tmp_path):
+    bad = tmp_path / "bad.toml"
+    bad.write_text('[env]\nid = "Pendulum-v1"\n[observation]\nmode = "rgb"\n')
+    with pytest.raises(TaskError, match=re.escape("expected observation mode in ('state', 'pixels'), actual value: "
+                                                  "'rgb'")):
+        load_task(str(bad))
+    bad.write_text('[observation]\nmode = "state"\n')
+    with pytest.raises(TaskError, match=re.escape('expected [env] id = "<gymnasium id>"')):
+        load_task(str(bad))
+    bad.write_text('[env]\nid = "Acrobot-v1"\n')
+    with pytest.raises(TaskError, match=re.escape("no built-in state spec for 'Acrobot-v1'; give a full [spec]")):
+        load_task(str(bad))
+    bad.write_text('[env]\nid = "Pendulum-v1"\n[envv]\nx = 1\n')
+    with pytest.raises(TaskError, match=re.escape("unknown tables ['envv']")):
+        load_task(str(bad))
