@@ -1,0 +1,285 @@
+"""Pixel agents by distillation: DAgger from a state agent onto rendered frames.
+
+SAC-DrQ from pixels needs far more compute than two shared CPU cores give. This module makes a
+pixel agent in the *same checkpoint format* (an SB3 ``SAC`` zip with :class:`roa_gym.drq.DrQSACPolicy`
+and the DrQ encoder) by imitation instead: the student's actor (encoder + MLP) is trained by
+behaviour cloning on the teacher's actions, with DAgger (Ross, Gordon & Bagnell, 2011) to fix the
+covariate shift.
+
+Each DAgger iteration ``k``:
+
+1. roll out ``n_envs`` pixel-env copies for ``episodes`` episodes from training resets; each step
+   the *teacher* acts with probability ``beta_k = beta0 ** k`` (``beta_0 = 1``: the first round is
+   pure teacher), otherwise the student acts (its deterministic action);
+2. label every visited frame stack with the teacher's action at that state: the state comes from
+   the pixel env's ``get_state()``, and the teacher sees the observation its own (state) task gives
+   at that state (``teacher_env.reset(options={"state": x})``);
+3. aggregate, and fit the student's deterministic action to the labels (MSE in the squashed
+   [-1, 1] action space) for ``epochs`` passes, with DrQ random shifts on the frames.
+
+The critic of the saved model is untrained (it is never used to act); the model card says so.
+"""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+#: Default student architecture for shipped distilled agents: the DrQ encoder shape (4 conv 3x3, 32
+#: channels, LayerNorm+tanh to 50 features) with strides (2, 2, 2, 1) instead of (2, 1, 1, 1), and a
+#: 2 x 256 actor MLP, so a bundle stays ~1 MB (the DrQ 84 x 84 encoder's Linear alone is 2M params).
+SMALL_STUDENT: dict[str, Any] = {"strides": (2, 2, 2, 1), "net_arch": {"pi": [256, 256], "qf": [64, 64]}}
+
+
+class _Teacher:
+    """Teacher actions at given states: the teacher policy on its own task's observation there."""
+
+    def __init__(self, policy, task) -> None:
+        self.policy = policy
+        self.env = task.make_env()
+        self.env.reset(seed=0)
+
+    def obs_at(self, x: np.ndarray):
+        obs, _ = self.env.reset(options={"state": np.asarray(x, float)})
+        return obs
+
+    def act(self, states: np.ndarray) -> np.ndarray:
+        obs = [self.obs_at(x) for x in states]
+        if isinstance(obs[0], dict):
+            batch = {k: np.stack([o[k] for o in obs]) for k in obs[0]}
+        else:
+            batch = np.stack(obs)
+        return np.asarray(self.policy.act(batch), dtype=np.float32).reshape(len(states), -1)
+
+
+def _teacher_policy(teacher: Any):
+    if hasattr(teacher, "act"):
+        return teacher
+    from roa_gym.policies import load_policy
+
+    return load_policy(teacher)
+
+
+def make_student(env, *, seed: int = 0, device: str = "cpu", student: dict[str, Any] | None = None):
+    """An SB3 SAC model with the DrQ policy, for the pixel env (only its actor gets trained here)."""
+    from stable_baselines3 import SAC
+
+    from roa_gym.drq import DrQReplayBuffer, DrQSACPolicy, drq_policy_kwargs
+
+    cfg = dict(SMALL_STUDENT if student is None else student)
+    pk = drq_policy_kwargs(**cfg)
+    return SAC(DrQSACPolicy, env, replay_buffer_class=DrQReplayBuffer, buffer_size=1, learning_starts=0,
+               policy_kwargs=pk, seed=seed, device=device, verbose=0)
+
+
+def _state_getter(env):
+    return env.get_wrapper_attr("get_state")
+
+
+def collect(envs, student, teacher: _Teacher, *, beta: float, episodes: int, episode_steps: int, sampler,
+            rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, dict[str, float]]:
+    """Roll out ``episodes`` episodes over the env copies in lockstep; return (frames, teacher actions, stats)."""
+    frames: list[np.ndarray] = []
+    labels: list[np.ndarray] = []
+    low, high = envs[0].action_space.low, envs[0].action_space.high
+    rets: list[float] = []
+    done_eps = 0
+    while done_eps < episodes:
+        k = min(len(envs), episodes - done_eps)
+        obs = [envs[i].reset(options={"state": sampler(rng)})[0] for i in range(k)]
+        ret = np.zeros(k)
+        alive = np.ones(k, bool)
+        for _ in range(episode_steps):
+            idx = np.flatnonzero(alive)
+            if idx.size == 0:
+                break
+            states = np.stack([_state_getter(envs[i])() for i in idx])
+            ta = teacher.act(states)
+            ob = np.stack([obs[i] for i in idx])
+            frames.append(ob)
+            labels.append(ta)
+            use_teacher = rng.random(idx.size) < beta
+            if np.all(use_teacher):
+                act = ta
+            else:
+                sa, _ = student.predict(ob, deterministic=True)
+                act = np.where(use_teacher[:, None], ta, np.asarray(sa, np.float32).reshape(idx.size, -1))
+            act = np.clip(act, low, high)
+            for j, i in enumerate(idx):
+                o, rwd, term, trunc, _ = envs[i].step(act[j])
+                obs[i] = o
+                ret[i] += float(rwd)
+                if term:
+                    alive[i] = False
+        rets += list(ret)
+        done_eps += k
+    return np.concatenate(frames), np.concatenate(labels), {"mean_return": float(np.mean(rets))}
+
+
+def fit(student, frames: np.ndarray, labels: np.ndarray, *, epochs: int, batch_size: int = 64, lr: float = 1e-3,
+        pad: int = 4, rng: np.random.Generator, optimizer=None) -> tuple[float, Any]:
+    """Behaviour cloning of the student's actor on (frames, teacher actions); returns (last loss, optimizer)."""
+    import torch as th
+
+    from roa_gym.drq import random_shift
+
+    pol = student.policy
+    actor = pol.actor
+    low = th.as_tensor(student.action_space.low, dtype=th.float32)
+    high = th.as_tensor(student.action_space.high, dtype=th.float32)
+    y_all = th.as_tensor(labels, dtype=th.float32)
+    y_all = th.clamp(2 * (y_all - low) / (high - low) - 1, -0.97, 0.97)  # squashed target, away from tanh's flats
+    opt = optimizer or th.optim.Adam(actor.parameters(), lr=lr)
+    pol.set_training_mode(True)
+    n = len(frames)
+    last = float("nan")
+    for _ in range(int(epochs)):
+        perm = rng.permutation(n)
+        losses = []
+        for s in range(0, n, batch_size):
+            b = perm[s:s + batch_size]
+            obs, _ = pol.obs_to_tensor(frames[b])
+            obs = random_shift(obs, pad)
+            features = actor.extract_features(obs, actor.features_extractor)  # attached: BC trains the encoder
+            mean = th.tanh(actor.mu(actor.latent_pi(features)))
+            loss = ((mean - y_all[b]) ** 2).mean()
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+            losses.append(float(loss))
+        last = float(np.mean(losses))
+    pol.set_training_mode(False)
+    return last, opt
+
+
+def distill(teacher: Any, teacher_task, student_task, *, iterations: int = 6, episodes: int = 8,
+            episode_steps: int = 150, n_envs: int = 8, epochs: int = 4, beta0: float = 0.5, batch_size: int = 64,
+            lr: float = 1e-3, pad: int = 4, reset_half_width: Any = None, max_samples: int = 20_000,
+            student: dict[str, Any] | None = None, seed: int = 0, device: str = "cpu", verbose: int = 1,
+            log_csv: str | Path | None = None):
+    """DAgger distillation of a state agent into a pixel agent (an SB3 SAC zip with the DrQ policy).
+
+    Args:
+        teacher: the state agent: a ``Policy`` (``act``) or a source for ``load_policy``.
+        teacher_task: the teacher's (state) task, used to turn states into its observations.
+        student_task: the pixel task.
+        iterations: DAgger rounds (round 0 is pure teacher).
+        episodes: episodes collected per round.
+        episode_steps: steps per episode.
+        n_envs: pixel-env copies stepped in lockstep.
+        epochs: BC passes over the aggregated data per round.
+        beta0: teacher-mixing base; round k uses ``beta0 ** k``.
+        batch_size, lr, pad: BC settings (pad: DrQ random-shift pixels).
+        reset_half_width: training resets uniform in ``x_e +/- reset_half_width`` (default 0.5 * the
+            spec's admissible half-box).
+        max_samples: cap on the aggregated dataset (oldest samples dropped first).
+        student: architecture override for :func:`make_student` (default :data:`SMALL_STUDENT`).
+        seed, device, verbose: as usual.
+        log_csv: per-round CSV (round, beta, samples, bc_loss, rollout mean return, wall_s).
+
+    Returns:
+        ``(model, rounds)``: the SB3 SAC student and the per-round records.
+    """
+    import torch as th
+
+    from roa_gym.wrappers import near_equilibrium_sampler
+
+    th.manual_seed(seed)
+    rng = np.random.default_rng(seed)
+    teacher_pol = _teacher_policy(teacher)
+    tch = _Teacher(teacher_pol, teacher_task)
+    envs = [student_task.make_env() for _ in range(int(n_envs))]
+    for i, e in enumerate(envs):
+        e.reset(seed=seed + i)
+    spec = student_task.spec
+    if reset_half_width is None:
+        reset_half_width = 0.5 * (np.asarray(spec.high, float) - np.asarray(spec.low, float)) / 2
+    sampler = near_equilibrium_sampler(spec, reset_half_width)
+    model = make_student(envs[0], seed=seed, device=device, student=student)
+    F: np.ndarray | None = None
+    Y: np.ndarray | None = None
+    opt = None
+    rounds: list[dict[str, float]] = []
+    t0 = time.perf_counter()
+    for k in range(int(iterations)):
+        beta = 1.0 if k == 0 else float(beta0) ** k
+        fr, lab, st = collect(envs, model, tch, beta=beta, episodes=int(episodes), episode_steps=int(episode_steps),
+                              sampler=sampler, rng=rng)
+        F = fr if F is None else np.concatenate([F, fr])[-int(max_samples):]
+        Y = lab if Y is None else np.concatenate([Y, lab])[-int(max_samples):]
+        loss, opt = fit(model, F, Y, epochs=epochs, batch_size=batch_size, lr=lr, pad=pad, rng=rng, optimizer=opt)
+        rec = {"round": k, "beta": beta, "samples": int(len(F)), "bc_loss": loss,
+               "rollout_mean_return": st["mean_return"], "wall_s": time.perf_counter() - t0}
+        rounds.append(rec)
+        if verbose:
+            print(f"distill round {k}: beta {beta:.3f}, {len(F)} samples, bc loss {loss:.4g}, "
+                  f"rollout return {st['mean_return']:.2f} ({rec['wall_s']:.0f} s)", flush=True)
+        if log_csv is not None:
+            _write_csv(log_csv, rounds)
+    for e in envs:
+        e.close()
+    return model, rounds
+
+
+def _write_csv(path, rows) -> None:
+    import csv
+
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
+    with open(path, "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=list(rows[0]))
+        w.writeheader()
+        w.writerows(rows)
+
+
+def distill_from_recipe(r: dict[str, Any], task, *, out: Path, steps: int, seed: int, device: str, command: str,
+                        log_dir: Path, verbose: int = 1) -> Path:
+    """``roa_gym.train.train`` for ``algorithm = "distill"`` recipes.
+
+    Recipe keys: ``[distill] teacher`` (a bundle / load_policy source, relative to the repo),
+    ``teacher_task``, and :func:`distill`'s keyword arguments; ``total_timesteps`` caps the
+    frames collected (``iterations * episodes * episode_steps`` is scaled down to fit).
+    """
+    from roa_gym.tasks import load_task
+    from roa_gym.train import REPO_ROOT, evaluate_return, save_bundle
+
+    d = dict(r.get("distill", {}))
+    teacher_src = d.pop("teacher")
+    tp = Path(teacher_src)
+    if not tp.is_absolute() and (REPO_ROOT / tp).exists():
+        teacher_src = str(REPO_ROOT / tp)
+    teacher_task = load_task(d.pop("teacher_task"))
+    if "student" in d and "strides" in d["student"]:
+        d["student"]["strides"] = tuple(d["student"]["strides"])
+    it, ep, es = int(d.get("iterations", 6)), int(d.get("episodes", 8)), int(d.get("episode_steps", 150))
+    if it * ep * es > steps:  # a smaller budget (smoke tests): shrink episodes, then rounds
+        es = max(10, min(es, steps // max(1, it * ep)))
+        while it * ep * es > steps and ep > 1:
+            ep -= 1
+        while it * ep * es > steps and it > 1:
+            it -= 1
+        d.update(iterations=it, episodes=ep, episode_steps=es)
+    log_dir.mkdir(parents=True, exist_ok=True)
+    t0 = time.perf_counter()
+    model, rounds = distill(teacher_src, teacher_task, task, seed=seed, device=device, verbose=verbose,
+                            log_csv=log_dir / "distill.csv", **d)
+    wall = time.perf_counter() - t0
+    frames = int(rounds[-1]["samples"])
+    tr = r.get("train", {})
+    n_ep = int(tr.get("n_eval_episodes", 10))
+    ret = evaluate_return(model, task, n_ep, max_episode_steps=tr.get("max_episode_steps"))
+    if verbose:
+        print(f"roa_gym.train (distill): {frames} frames, {len(rounds)} rounds in {wall:.0f} s; "
+              f"return {ret[0]:.2f} +/- {ret[1]:.2f}")
+    training = {"path": "distillation (DAgger, behaviour cloning of the teacher's actions)",
+                "teacher": str(r["distill"]["teacher"]), "teacher_task": teacher_task.name,
+                "dagger_rounds": len(rounds), "frames": frames, "final_bc_loss": rounds[-1]["bc_loss"],
+                "critic": "untrained (never used to act)",
+                "student": {k: str(v) for k, v in (d.get("student") or SMALL_STUDENT).items()}}
+    return save_bundle(model, out, task=task, algorithm="distill", command=command, steps=frames, eval_return=ret,
+                       n_eval_episodes=n_ep, recipe_path=r["_path"], seed=seed, wall_s=wall, training=training)
+
+
+__all__ = ["distill", "distill_from_recipe", "make_student", "collect", "fit", "SMALL_STUDENT"]

@@ -1,0 +1,350 @@
+"""Train an agent from a recipe file and write an agent bundle (checkpoint + agent.toml model card).
+
+A recipe (``agents/recipes/*.toml``) is data: the task, the algorithm, its hyperparameters, the
+budget, optional ROA-callback settings and where the bundle goes::
+
+    [recipe]
+    name = "sac-pendulum-yin-state"
+    task = "pendulum-yin-state"          # roa_gym.tasks.load_task name or file
+    algorithm = "SAC"                    # any SB3 / sb3-contrib algorithm, "SAC-DrQ", or "distill"
+    total_timesteps = 20000
+    seed = 0
+
+    [train]                              # optional
+    reset_half_width = [0.5, 1.0]        # training resets uniform in x_e +/- this (default: the env's)
+    max_episode_steps = 200              # optional TimeLimit for training episodes
+    n_eval_episodes = 10                 # episodes of the evaluation return on the model card
+
+    [hyperparams]                        # keyword arguments of the algorithm's constructor
+    learning_rate = 1e-3
+    policy_kwargs = { net_arch = [64, 64] }
+
+    [drq]                                # SAC-DrQ only: encoder, MLP and augmentation settings
+    pad = 4
+
+    [roa]                                # optional: ROACallback settings
+    eval_freq = 5000
+    budget = { restarts = 2, steps = 5, rtol = 0.05, n_check = 64 }
+
+    [output]
+    bundle = "agents/sac-pendulum-yin-state"
+
+``train(recipe)`` returns the bundle folder. The CLI wires ``roa-gym train RECIPE [--timesteps N]
+[--out DIR]`` to it.
+"""
+
+from __future__ import annotations
+
+import os
+import shlex
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+try:
+    import tomllib
+except ModuleNotFoundError:  # pragma: no cover  (python < 3.11)
+    import tomli as tomllib  # type: ignore[no-redef]
+
+import gymnasium as gym
+
+REPO_ROOT = Path(__file__).resolve().parents[1]
+RECIPE_DIR = REPO_ROOT / "agents" / "recipes"
+_SECTIONS = ("recipe", "train", "hyperparams", "drq", "roa", "output", "distill")
+
+
+# ---- recipes ---------------------------------------------------------------------------------------
+def find_recipe(recipe: str | os.PathLike) -> Path:
+    """A recipe path, or a name looked up in ``agents/recipes/`` (with or without ``.toml``)."""
+    p = Path(recipe)
+    for cand in (p, RECIPE_DIR / p, RECIPE_DIR / f"{p}.toml"):
+        if cand.is_file():
+            return cand
+    known = sorted(q.stem for q in RECIPE_DIR.glob("*.toml")) if RECIPE_DIR.is_dir() else []
+    raise FileNotFoundError(f"expected a recipe file or one of {known}, actual value: {str(recipe)!r}")
+
+
+def load_recipe(recipe: str | os.PathLike) -> dict[str, Any]:
+    """Read and check a recipe (see the module docstring); ``_path`` holds its file."""
+    path = find_recipe(recipe)
+    with open(path, "rb") as f:
+        try:
+            r = tomllib.load(f)
+        except tomllib.TOMLDecodeError as e:
+            raise ValueError(f"expected a valid TOML recipe, actual value: {path} ({e})") from None
+    unknown = sorted(set(r) - set(_SECTIONS))
+    if unknown:
+        raise ValueError(f"expected recipe sections among {_SECTIONS}, actual value: {unknown!r} in {path}")
+    head = r.get("recipe", {})
+    for key in ("task", "algorithm"):
+        if key not in head:
+            raise ValueError(f"expected [recipe] {key} = ..., actual value: missing in {path}")
+    r["_path"] = str(path)
+    return r
+
+
+# ---- environments ----------------------------------------------------------------------------------
+class SampledReset(gym.Wrapper):
+    """Training-time resets: a plain ``reset()`` starts at a state drawn by ``sampler(rng)``.
+
+    ``reset(options={"state": x0})`` still goes to the given state.
+    """
+
+    def __init__(self, env: gym.Env, sampler, seed: int | None = None) -> None:
+        super().__init__(env)
+        self.sampler = sampler
+        self._rng = np.random.default_rng(seed)
+
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        if seed is not None:
+            self._rng = np.random.default_rng(seed)
+        options = dict(options or {})
+        if "state" not in options:
+            options["state"] = self.sampler(self._rng)
+        return self.env.reset(seed=seed, options=options)
+
+
+def make_train_env(task, recipe: dict[str, Any], seed: int, *, monitor_dir: str | None = None):
+    """The task's env with the recipe's training reset distribution and episode limit."""
+    from stable_baselines3.common.monitor import Monitor
+
+    tr = recipe.get("train", {})
+    env = task.make_env()
+    if "max_episode_steps" in tr:
+        env = gym.wrappers.TimeLimit(env, int(tr["max_episode_steps"]))
+    if "reset_half_width" in tr:
+        from roa_gym.wrappers import near_equilibrium_sampler
+
+        env = SampledReset(env, near_equilibrium_sampler(task.spec, tr["reset_half_width"]), seed=seed)
+    return Monitor(env, None if monitor_dir is None else os.path.join(monitor_dir, "monitor.csv"))
+
+
+def _algo_class(name: str):
+    import sb3_contrib
+    import stable_baselines3
+
+    for mod in (stable_baselines3, sb3_contrib):
+        if hasattr(mod, name.upper()):
+            return getattr(mod, name.upper())
+        if hasattr(mod, name):
+            return getattr(mod, name)
+    raise ValueError(f"expected an SB3 or sb3-contrib algorithm name (SAC, TD3, PPO, TQC, ...), "
+                     f"'SAC-DrQ' or 'distill', actual value: {name!r}")
+
+
+def _policy_kwargs(hp: dict[str, Any]) -> dict[str, Any]:
+    pk = dict(hp.get("policy_kwargs", {}))
+    if "activation_fn" in pk and isinstance(pk["activation_fn"], str):
+        import torch.nn as nn
+
+        pk["activation_fn"] = getattr(nn, pk["activation_fn"])
+    return pk
+
+
+def build_model(algorithm: str, env, hyperparams: dict[str, Any], drq: dict[str, Any], seed: int, device: str):
+    """The SB3 model of a recipe (``"SAC-DrQ"``: SB3 SAC with roa_gym.drq's policy and buffer)."""
+    hp = dict(hyperparams)
+    hp["policy_kwargs"] = _policy_kwargs(hp)
+    if algorithm.upper() == "SAC-DRQ":
+        from stable_baselines3 import SAC
+
+        from roa_gym.drq import DrQReplayBuffer, DrQSACPolicy, drq_policy_kwargs
+
+        d = dict(drq)
+        pad = int(d.pop("pad", 4))
+        pk = drq_policy_kwargs(**d)
+        pk.update(hp.pop("policy_kwargs"))
+        return SAC(DrQSACPolicy, env, replay_buffer_class=DrQReplayBuffer, replay_buffer_kwargs={"pad": pad},
+                   policy_kwargs=pk, seed=seed, device=device, verbose=0, **hp)
+    cls = _algo_class(algorithm)
+    policy = hp.pop("policy", "CnnPolicy" if len(env.observation_space.shape or ()) == 3 else "MlpPolicy")
+    return cls(policy, env, seed=seed, device=device, verbose=0, **hp)
+
+
+# ---- evaluation ------------------------------------------------------------------------------------
+def evaluate_return(model, task, n_episodes: int = 10, seed: int = 1000,
+                    max_episode_steps: int | None = None) -> tuple[float, float]:
+    """Mean and std of the deterministic episode return on the task's own env (its default resets)."""
+    from stable_baselines3.common.evaluation import evaluate_policy
+
+    env = task.make_env()
+    if max_episode_steps is not None:
+        env = gym.wrappers.TimeLimit(env, int(max_episode_steps))
+    env.reset(seed=seed)
+    mean, std = evaluate_policy(model, env, n_eval_episodes=int(n_episodes), deterministic=True, warn=False)
+    env.close()
+    return float(mean), float(std)
+
+
+def policy_return(policy, task, n_episodes: int = 10, seed: int = 1000,
+                  max_episode_steps: int | None = None) -> tuple[float, float]:
+    """Mean and std episode return of any batched black-box policy (``act(obs_batch)``) on the task env.
+
+    Same protocol as :func:`evaluate_return`: the task env's default resets, episode ``i`` seeded
+    with ``seed + i``, until termination or truncation (or ``max_episode_steps``).
+    """
+    env = task.make_env()
+    if max_episode_steps is not None:
+        env = gym.wrappers.TimeLimit(env, int(max_episode_steps))
+    rets = []
+    for i in range(int(n_episodes)):
+        obs, _ = env.reset(seed=seed + i)
+        total, done = 0.0, False
+        while not done:
+            batch = {k: v[None] for k, v in obs.items()} if isinstance(obs, dict) else np.asarray(obs)[None]
+            a = np.asarray(policy.act(batch))[0]
+            obs, r, term, trunc, _ = env.step(a)
+            total += float(r)
+            done = term or trunc
+        rets.append(total)
+    env.close()
+    return float(np.mean(rets)), float(np.std(rets))
+
+
+# ---- bundles ---------------------------------------------------------------------------------------
+def _rel(p: str | os.PathLike) -> str:
+    try:
+        return str(Path(p).resolve().relative_to(REPO_ROOT))
+    except ValueError:
+        return str(p)
+
+
+def save_bundle(model, out: str | os.PathLike, *, task, algorithm: str, command: str, steps: int,
+                eval_return: tuple[float, float], n_eval_episodes: int, recipe_path: str | None, seed: int,
+                wall_s: float, training: dict[str, Any] | None = None, provenance: dict[str, Any] | None = None,
+                observation_space=None) -> Path:
+    """Save the model (no replay buffer) as an agent bundle (``roa_gym.bundles`` format); return the folder.
+
+    The card's observation is the task env's observation as the policy receives it: pixel tasks stack
+    frames inside the env (``Task.make_env``), so the card says ``frame_stack = 1`` and records the
+    task's render and stacking settings under ``[training] task_pixels``.
+    """
+    from roa_gym.bundles import save_bundle as _save
+
+    out = Path(out)
+    pixels = getattr(task, "obs", "state") == "pixels"
+    if observation_space is None:
+        env = task.make_env()
+        observation_space = env.observation_space
+        env.close()
+    tr = {"command": command, "recipe": _rel(recipe_path) if recipe_path else None, "algorithm": algorithm,
+          "steps": int(steps), "seed": int(seed), "wall_s": round(float(wall_s), 1), "device": str(model.device),
+          "policy_class": f"{type(model.policy).__module__}.{type(model.policy).__name__}"}
+    if pixels:
+        r = dict(getattr(task, "render", {}) or {})
+        tr["task_pixels"] = {"width": r.get("width"), "height": r.get("height"), "camera_id": r.get("camera_id"),
+                             "frame_stack": int(task.frame_stack), "frame_pad": task.frame_pad}
+    tr.update(training or {})
+    order = task.render.get("channel_order", "hwc") if pixels else None
+    _save(out, model, task=getattr(task, "name", None), env_id=getattr(task, "env_id", None),
+          obs_mode="pixels" if pixels else "state", channel_order=order, observation_space=observation_space,
+          action_space=model.action_space, training=tr,
+          evaluation={"mean_return": eval_return[0], "std_return": eval_return[1], "episodes": int(n_eval_episodes),
+                      "protocol": "deterministic actions; the task env's default resets"},
+          provenance={"source": "trained by roa_gym.train", "license": "MIT", **(provenance or {})}, overwrite=True)
+    return out
+
+
+# ---- the entry point -------------------------------------------------------------------------------
+def train(recipe_path: str | os.PathLike, *, total_timesteps: int | None = None,
+          out_dir: str | os.PathLike | None = None, seed: int | None = None, device: str = "cpu",
+          log_dir: str | os.PathLike | None = None, overrides: dict[str, dict[str, Any]] | None = None,
+          verbose: int = 1) -> Path:
+    """Train the recipe's agent and write its bundle.
+
+    Args:
+        recipe_path: a recipe file, or a recipe name in ``agents/recipes/``.
+        total_timesteps: override the recipe's budget (e.g. a few hundred steps for a smoke test).
+        out_dir: bundle folder (default: the recipe's ``[output] bundle``, relative to the repo).
+        seed: override the recipe's seed.
+        device: torch device.
+        log_dir: SB3 logger output (CSV) and monitor files; default ``<out_dir>/logs``.
+        overrides: recipe values to replace, by section, e.g. ``{"hyperparams": {"learning_starts": 100}}``
+            (smoke tests); recorded on the model card.
+        verbose: 0 silent, 1 progress lines.
+
+    Returns:
+        The bundle folder (with ``model.zip`` and ``agent.toml``).
+
+    Example:
+        >>> from roa_gym.train import train                                               # doctest: +SKIP
+        >>> train("sac-pendulum-yin-state", total_timesteps=300, out_dir="/tmp/agent")  # doctest: +SKIP
+    """
+    os.environ.setdefault("MUJOCO_GL", "egl")  # headless rendering for pixel tasks, unless the user chose
+    import torch
+    from stable_baselines3.common.logger import configure
+
+    from roa_gym.tasks import load_task
+
+    r = load_recipe(recipe_path)
+    for section, table in (overrides or {}).items():
+        if section not in _SECTIONS:
+            raise ValueError(f"expected override sections among {_SECTIONS}, actual value: {section!r}")
+        r.setdefault(section, {}).update(table)
+    head = r["recipe"]
+    algo = str(head["algorithm"])
+    steps = int(total_timesteps if total_timesteps is not None else head.get("total_timesteps", 10_000))
+    if steps < 1:
+        raise ValueError(f"expected total_timesteps >= 1, actual value: {steps!r}")
+    seed = int(head.get("seed", 0) if seed is None else seed)
+    out = Path(out_dir) if out_dir is not None else REPO_ROOT / r.get("output", {}).get(
+        "bundle", f"agents/{head.get('name', Path(r['_path']).stem)}")
+    out.mkdir(parents=True, exist_ok=True)
+    logs = Path(log_dir) if log_dir is not None else out / "logs"
+    cmd = _command(r["_path"], total_timesteps, out_dir, seed if seed != head.get("seed", 0) else None)
+    torch.manual_seed(seed)
+    task = load_task(head["task"], **dict(head.get("task_overrides", {})))
+    if algo.lower() == "distill":
+        from roa_gym.distill import distill_from_recipe
+
+        return distill_from_recipe(r, task, out=out, steps=steps, seed=seed, device=device, command=cmd,
+                                   log_dir=logs, verbose=verbose)
+    t0 = time.perf_counter()
+    env = make_train_env(task, r, seed, monitor_dir=str(logs))
+    model = build_model(algo, env, r.get("hyperparams", {}), r.get("drq", {}), seed, device)
+    model.set_logger(configure(str(logs), ["csv"] + (["stdout"] if verbose > 1 else [])))
+    callbacks = []
+    if "roa" in r:
+        from roa_gym.callbacks import ROACallback
+
+        roa = dict(r["roa"])
+        callbacks.append(ROACallback(roa.pop("task", task), log_path=str(logs), verbose=verbose,
+                                     best_model_save_path=roa.pop("best_model_save_path", None), **roa))
+    model.learn(steps, callback=callbacks or None, log_interval=int(r.get("train", {}).get("log_interval", 4)))
+    wall = time.perf_counter() - t0
+    tr = r.get("train", {})
+    n_ep = int(tr.get("n_eval_episodes", 10))
+    ret = evaluate_return(model, task, n_ep, max_episode_steps=tr.get("max_episode_steps"))
+    if verbose:
+        print(f"roa_gym.train: {head.get('name', algo)}: {steps} steps in {wall:.0f} s; "
+              f"return {ret[0]:.2f} +/- {ret[1]:.2f} over {n_ep} episodes -> {_rel(out)}")
+    extra = {"hyperparams": _flat_hp(r.get("hyperparams", {})), "log_dir": _rel(logs),
+             "overrides": {k: str(v) for k, v in (overrides or {}).items()} or None}
+    if algo.upper() == "SAC-DRQ":
+        extra["drq"] = {k: str(v) for k, v in r.get("drq", {}).items()}
+        extra["path"] = "SAC-DrQ (reinforcement learning from pixels)"
+    save_bundle(model, out, task=task, algorithm=algo, command=cmd, steps=steps, eval_return=ret, n_eval_episodes=n_ep,
+                recipe_path=r["_path"], seed=seed, wall_s=wall, training=extra)
+    env.close()
+    return out
+
+
+def _flat_hp(hp: dict[str, Any]) -> dict[str, Any]:
+    return {k: (v if not isinstance(v, dict) else {kk: str(vv) for kk, vv in v.items()}) for k, v in hp.items()}
+
+
+def _command(recipe: str, steps: int | None, out: Any, seed: int | None) -> str:
+    parts = ["roa-gym", "train", _rel(recipe)]
+    if steps is not None:
+        parts += ["--timesteps", str(int(steps))]
+    if out is not None:
+        parts += ["--out", _rel(out)]
+    if seed is not None:
+        parts += ["--seed", str(seed)]
+    return shlex.join(parts)
+
+
+__all__ = ["train", "load_recipe", "find_recipe", "build_model", "make_train_env", "save_bundle", "evaluate_return",
+           "policy_return", "SampledReset"]
