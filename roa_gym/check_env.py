@@ -115,12 +115,13 @@ class _Ctx:
         return obs
 
     def sample_states(self, k: int) -> np.ndarray:
-        """k states near the equilibrium: x_e + U(-1, 1) * 10 % of the box half-width (0.1 if unbounded)."""
+        """k states near the equilibrium: x_e + U(-1, 1) * w, w = 5 % of the box half-width, at most 0.2
+        (0.1 where unbounded), so that rollouts stay inside the ROA of a reasonable closed loop."""
         spec = self.spec
         lo, hi = np.asarray(spec.low), np.asarray(spec.high)
         xe = spec.xe
         h = np.minimum(xe - lo, hi - xe)
-        w = np.where(np.isfinite(h), 0.1 * h, 0.1)
+        w = np.where(np.isfinite(h), np.minimum(0.05 * h, 0.2), 0.1)
         return xe + self.rng.uniform(-1.0, 1.0, size=(k, spec.n)) * w
 
     def actions(self, k: int) -> list[Any]:
