@@ -169,6 +169,15 @@ def space_to_dict(space: Any) -> dict:
     from gymnasium import spaces
 
     if isinstance(space, spaces.Box):
+        low, high = np.asarray(space.low, dtype=np.float64), np.asarray(space.high, dtype=np.float64)
+        if low.size > 8 and np.all(low == low.flat[0]) and np.all(high == high.flat[0]):  # images: compact form
+            return {
+                "type": "Box",
+                "shape": list(space.shape),
+                "low": float(low.flat[0]),
+                "high": float(high.flat[0]),
+                "dtype": str(space.dtype),
+            }
         return {
             "type": "Box",
             "low": np.asarray(space.low, dtype=np.float64).tolist(),
@@ -256,8 +265,8 @@ def dumps_toml(data: dict, header: str = "") -> str:
     lines: list[str] = [header] if header else []
 
     def table(d: dict, prefix: tuple[str, ...]) -> None:
-        scalars = {k: v for k, v in d.items() if v is not None and not (isinstance(v, dict) and _is_table(v))}
-        subs = {k: v for k, v in d.items() if isinstance(v, dict) and _is_table(v)}
+        scalars = {k: v for k, v in d.items() if v is not None and not (isinstance(v, dict) and _is_table(k, v))}
+        subs = {k: v for k, v in d.items() if isinstance(v, dict) and _is_table(k, v)}
         if prefix and (scalars or not subs):
             lines.append("")
             lines.append("[" + ".".join(_toml_key(p) for p in prefix) + "]")
@@ -270,8 +279,10 @@ def dumps_toml(data: dict, header: str = "") -> str:
     return "\n".join(lines) + "\n"
 
 
-def _is_table(d: dict) -> bool:
-    # dicts holding dicts or many keys read better as [tables]; small leaf dicts (spaces, versions) stay inline
+def _is_table(key: str, d: dict) -> bool:
+    # the card's sections and dicts holding dicts or many keys are [tables]; small leaf dicts stay inline
+    if key in ("normalize", "training", "evaluation", "provenance", "observation", "action", "spaces"):
+        return True
     return (
         any(isinstance(v, dict) for v in d.values())
         or len(d) > 4
@@ -543,8 +554,12 @@ def _write_checkpoint(folder: pathlib.Path, model: Any, algorithm: str | None) -
     import torch
 
     if isinstance(model, torch.nn.Module):
-        script = model if isinstance(model, torch.jit.ScriptModule) else torch.jit.script(model)
-        torch.jit.save(script, str(folder / "model.pt"))
+        import warnings
+
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", DeprecationWarning)  # torch >= 2.10 deprecates TorchScript
+            script = model if isinstance(model, torch.jit.ScriptModule) else torch.jit.script(model)
+            torch.jit.save(script, str(folder / "model.pt"))
         return "model.pt", "TorchScript"
     raise PolicyLoadError(
         f"expected an SB3 model, a checkpoint path, a torch module or 'pkg.mod:fn', actual value: "

@@ -44,6 +44,8 @@ _ALLOWED_EXACT = {
     ("numpy.random._pickle", "__randomstate_ctor"),
     ("numpy.random._pickle", "__generator_ctor"),
     ("numpy.random._pickle", "__bit_generator_ctor"),
+    ("numpy.random.bit_generator", "__pyx_unpickle_SeedSequence"),
+    ("numpy.random._common", "__pyx_unpickle_SeedSequence"),
     ("collections", "OrderedDict"),
     ("collections", "deque"),
     ("builtins", "float"),
@@ -58,6 +60,9 @@ _ALLOWED_EXACT = {
     ("builtins", "object"),
     ("copyreg", "_reconstructor"),
     ("torch", "device"),
+    ("stable_baselines3.common.utils", "FloatSchedule"),
+    ("stable_baselines3.common.utils", "ConstantSchedule"),
+    ("stable_baselines3.common.utils", "LinearSchedule"),
     ("torch", "float32"),
     ("torch", "float64"),
 }
@@ -66,6 +71,7 @@ _NUMPY_CORE = re.compile(r"^numpy\.core(\.|$)")
 _CLASS_MODULES = re.compile(
     r"^("
     r"gymnasium\.spaces(\.\w+)?"
+    r"|numpy\.random\.(_pcg64|_mt19937|_philox|_sfc64|_generator|mtrand|bit_generator)"
     r"|torch\.nn\.modules\.(activation|linear|conv|normalization|batchnorm|flatten|container|dropout)"
     r"|torch\.optim(\.\w+)?"
     r"|stable_baselines3(\.\w+)?\.policies"

@@ -163,7 +163,8 @@ class Policy:
 
     def __repr__(self) -> str:
         return (
-            f"{type(self).__name__}(algo={self.algo!r}, source={self.source!r}, obs={describe_space(self.observation_space)}, "
+            f"{type(self).__name__}(algo={self.algo!r}, source={self.source!r}, "
+            f"obs={describe_space(self.observation_space)}, "
             f"action={describe_space(self.action_space)}, normalize={self.normalizer is not None}, "
             f"frame_stack={self.frame_stack})"
         )

@@ -68,6 +68,7 @@ _POLICY_MODULES = {
 }
 _OFF_POLICY = {"SAC", "TD3", "DDPG", "DQN", "TQC", "QRDQN", "CrossQ"}
 _CRITICAL = {"policy_class", "observation_space", "action_space", "policy_kwargs"}
+_SCHEDULES = {"learning_rate", "lr_schedule", "clip_range", "clip_range_vf", "exploration_schedule", "sde_schedule"}
 _TRAINING_STATE = {
     "_last_obs",
     "_last_original_obs",
@@ -107,11 +108,27 @@ def algo_class(name: str) -> type:
     return getattr(importlib.import_module(pkg), cls)
 
 
+def _zip_end_ok(path: pathlib.Path) -> bool:
+    """Whether the zip's end-of-central-directory record ends the file (a truncated SB3 zip can still open:
+    zipfile then finds the record of a torch archive stored inside it)."""
+    size = path.stat().st_size
+    with open(path, "rb") as f:
+        f.seek(max(0, size - 65557))
+        tail = f.read()
+    pos = tail.rfind(b"PK\x05\x06")
+    if pos < 0 or pos + 22 > len(tail):
+        return False
+    comment = int.from_bytes(tail[pos + 20 : pos + 22], "little")
+    return pos + 22 + comment == len(tail)
+
+
 def read_zip_data(path: pathlib.Path) -> dict:
     """The parsed ``data`` JSON of an SB3 zip, with clear errors for missing / corrupt / truncated files."""
     if not path.exists():
         raise PolicyLoadError(f"expected an SB3 checkpoint at {path}, actual value: no such file; check the path")
     try:
+        if not _zip_end_ok(path):
+            raise zipfile.BadZipFile("no end-of-archive record at the end of the file")
         with zipfile.ZipFile(path) as archive:
             bad = archive.testzip()
             if bad is not None:
@@ -230,7 +247,7 @@ def _decode_entries(data: dict, algo: str, where: str, trusted: bool) -> tuple[d
         is_function = any(m.startswith("cloudpickle") for m, _ in pickle_globals(raw)) or item.get(
             ":type:", ""
         ).startswith("<class 'function")
-        if is_function and key not in _CRITICAL:
+        if (is_function or key in _SCHEDULES) and key not in _CRITICAL:
             custom[key] = 0.0 if key == "learning_rate" else _zero_schedule
             notes.append(f"{key}: replaced (schedule)")
         elif key in _CRITICAL:

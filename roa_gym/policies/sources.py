@@ -209,8 +209,12 @@ def load_torchscript(path: pathlib.Path, *, card: Any = None, env_spaces: tuple 
 
     if not path.is_file():
         raise PolicyLoadError(f"expected a TorchScript file at {path}, actual value: no such file; check the path")
+    import warnings
+
     try:
-        module = torch.jit.load(str(path), map_location="cpu")
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", DeprecationWarning)  # torch >= 2.10 deprecates TorchScript
+            module = torch.jit.load(str(path), map_location="cpu")
     except Exception as e:  # noqa: BLE001 - torch raises RuntimeError / ValueError for damaged archives
         msg = " ".join(str(e).split())[:200]
         raise PolicyLoadError(
