@@ -262,3 +262,164 @@ def test_stateful_policy_sees_a_fixed_batch():
     assert set(first[1:]) == {2} and len(first) - 1 == max(ro.steps[:2])
     assert set(second[1:]) == {1} and len(second) - 1 == ro.steps[2]
     assert ro.steps[1] < ro.steps[0]  # the copy that fell first froze while the other one ran on
+
+
+# ---- the estimator end to end, one env of each family ------------------------------------------------
+FD_BUDGET = dict(grad="fd-forward", restarts=1, steps=3, rtol=0.05, n_check=50)
+
+
+def _check_estimate(est, loop) -> None:
+    """A finite radius inside the cap, a clean sampling check, and a counterexample that really fails."""
+    assert 0 < est.radius <= est.r_max and est.r_lo <= est.r_hi
+    assert est.grad == "fd-forward" and est.n_rollouts > 0
+    assert est.check_n == 50 and est.check_failures <= 2
+    if est.counterexample is not None:
+        out = loop.simulate(np.array([est.counterexample]), est.horizon, delta=est.delta)
+        assert out.failed[0]
+
+
+@pytest.mark.slow
+def test_estimator_classic_pendulum_v1():
+    from roa_gym.search import estimate_roa
+    from roa_gym.tasks import load_task
+
+    loop = GymClosedLoop(load_task("pendulum-v1"), PendulumPD(), n_envs=32)
+    est = estimate_roa(loop, horizon=100, **FD_BUDGET)
+    _check_estimate(est, loop)
+
+
+class InvertedPendulumLQR:
+    """InvertedPendulum-v5: a = -K obs (obs = cart x, pole angle, their velocities), K from a discrete LQR
+    (Q = diag(1, 10, 1, 1), R = 1) on MuJoCo's finite-difference linearisation at the upright state."""
+
+    K = np.array([[-0.58975449, -7.59247424, -1.04817617, -1.36199213]])
+
+    def act(self, obs: np.ndarray) -> np.ndarray:
+        return np.clip(-np.asarray(obs, dtype=np.float64) @ self.K.T, -3.0, 3.0)
+
+
+@pytest.mark.slow
+def test_estimator_gymnasium_mujoco_inverted_pendulum():
+    from roa_gym.search import estimate_roa
+    from roa_gym.tasks import load_task
+
+    loop = GymClosedLoop(load_task("invertedpendulum-v5"), InvertedPendulumLQR(), n_envs=32)
+    est = estimate_roa(loop, horizon=100, **FD_BUDGET)
+    _check_estimate(est, loop)
+
+
+class DmCartpoleLQR:
+    """dm_control cartpole (flattened obs: cart x, cos, sin of the pole angle, cart and pole velocities):
+    a = -K (x, theta, x_dot, theta_dot) with theta = atan2(sin, cos), K a discrete LQR (Q = diag(1, 10, 1, 1),
+    R = 1) on the physics' finite-difference linearisation at the upright state."""
+
+    K = np.array([[-0.88661579, -9.77191534, -1.5354259, -2.6153806]])
+
+    def act(self, obs: np.ndarray) -> np.ndarray:
+        o = np.asarray(obs, dtype=np.float64)
+        x = np.stack([o[:, 0], np.arctan2(o[:, 2], o[:, 1]), o[:, 3], o[:, 4]], axis=1)
+        return np.clip(-x @ self.K.T, -1.0, 1.0)
+
+
+@pytest.mark.slow
+def test_estimator_dm_control_cartpole_balance():
+    from roa_gym.search import estimate_roa
+    from roa_gym.tasks import load_task
+
+    loop = GymClosedLoop(load_task("cartpole-balance-state"), DmCartpoleLQR(), n_envs=32)
+    est = estimate_roa(loop, horizon=150, **FD_BUDGET)
+    _check_estimate(est, loop)
+
+
+class YinNumpyController:
+    """The shipped Yin et al. (2021) NN controller as a numpy black box (the env saturates the torque)."""
+
+    def __init__(self) -> None:
+        from roa_gym.systems import yin_weights
+
+        self.W1, self.W2, self.W3 = yin_weights()
+
+    def act(self, obs: np.ndarray) -> np.ndarray:
+        x = np.asarray(obs, dtype=np.float64)
+        return np.tanh(np.tanh(x @ self.W1.T) @ self.W2.T) @ self.W3.T
+
+
+@pytest.mark.slow
+def test_estimator_own_env_yin_fd_matches_autodiff():
+    """fd through the gym env and autodiff through the torch model find the same radius (same budgets)."""
+    from roa_gym.search import estimate_roa
+    from roa_gym.tasks import load_task
+
+    task = load_task("pendulum-yin-state")
+    loop = GymClosedLoop(task, YinNumpyController(), n_envs=32)
+    est_fd = estimate_roa(loop, **FD_BUDGET)
+    est_ad = estimate_roa(task.torch_loop(), **{**FD_BUDGET, "grad": "autodiff"})
+    _check_estimate(est_fd, loop)
+    assert abs(est_fd.radius - est_ad.radius) <= 0.05 * est_ad.radius
+    assert est_fd.counterexample is not None
+    out = task.torch_loop().simulate(np.array([est_fd.counterexample]), est_fd.horizon, delta=est_fd.delta)
+    assert out.failed[0]  # the gym counterexample fails in the model too
+
+
+class PixelPendulumPD:
+    """A pixel-only controller for ``pendulum-yin-pixels`` (84 x 84 RGB, 3 frames stacked on channels).
+
+    It never sees the state. From each frame it segments the red bob (``R - (G + B)/2 > 0``) and the blue
+    pole (``B - (R + G)/2 > 0``) and takes their intensity-weighted centroids (image moments); the pole
+    angle is the direction from the pole's centroid (the pole's middle) to the bob's,
+    ``theta = atan2(dx, -dy)`` (image y points down; theta = 0 upright, measured error < 0.015 rad).
+    theta_dot is the wrapped difference of the angles in the last two stacked frames over dt = 0.02 s.
+    The action is the PD law ``u = clip(-(kp theta + kd theta_dot), -0.7, 0.7)``.
+    """
+
+    def __init__(self, kp: float = 2.0, kd: float = 0.3, dt: float = 0.02, u_max: float = 0.7) -> None:
+        self.kp, self.kd, self.dt, self.u_max = kp, kd, dt, u_max
+
+    @staticmethod
+    def angle(frames: np.ndarray) -> np.ndarray:
+        """Pole angle of a batch of (B, H, W, 3) RGB frames."""
+        f = frames.astype(np.float32)
+        r, g, b = f[..., 0], f[..., 1], f[..., 2]
+        ys, xs = np.mgrid[0:f.shape[1], 0:f.shape[2]].astype(np.float32)
+
+        def centroid(w):
+            m = w.sum(axis=(1, 2)) + 1e-6
+            return (w * xs).sum(axis=(1, 2)) / m, (w * ys).sum(axis=(1, 2)) / m
+
+        bob_x, bob_y = centroid(np.clip(r - 0.5 * (g + b), 0, None))
+        pole_x, pole_y = centroid(np.clip(b - 0.5 * (r + g), 0, None))
+        return np.arctan2(bob_x - pole_x, pole_y - bob_y)
+
+    def act(self, obs: np.ndarray) -> np.ndarray:
+        obs = np.asarray(obs)
+        th = self.angle(obs[..., -3:])
+        th_prev = self.angle(obs[..., -6:-3])
+        thd = (np.mod(th - th_prev + np.pi, 2 * np.pi) - np.pi) / self.dt
+        return np.clip(-(self.kp * th + self.kd * thd), -self.u_max, self.u_max)[:, None]
+
+
+@pytest.mark.slow
+def test_estimator_pixel_task_with_frame_stack():
+    """The estimator on pendulum-yin-pixels (84x84, 3 frames) with a controller that acts from pixels only.
+
+    Its radius is close to the radius of the same PD law on the true state (torch model, autodiff).
+    Rendering costs ~10 ms per frame here, so the budget is tiny (T = 40, one restart, 2 steps, rtol 0.25).
+    """
+    from roa_gym.search import estimate_roa
+    from roa_gym.systems import yin_pendulum_loop
+    from roa_gym.tasks import load_task
+
+    task = load_task("pendulum-yin-pixels")
+    assert task.obs == "pixels" and task.frame_stack == 3
+    pol = PixelPendulumPD()
+    loop = GymClosedLoop(task, pol, n_envs=32)
+    x0 = np.array([[0.4, 0.0], [-0.3, 1.0], [2.5, 0.0]])
+    ro = loop.rollout(x0, 40)
+    assert task.spec.loss(ro.final)[:2].max() < 1e-2 and task.spec.loss(ro.final)[2] > 1.0  # real control
+    budget = dict(grad="fd-forward", restarts=1, steps=2, rtol=0.25, n_check=8, horizon=40, r_max=1.5)
+    est = estimate_roa(loop, **budget)
+    assert 0 < est.radius < 1.5 and est.check_failures <= 1 and est.counterexample is not None
+    assert loop.simulate(np.array([est.counterexample]), 40, delta=est.delta).failed[0]
+    state_pd = yin_pendulum_loop(lambda x: -(pol.kp * x[:, :1] + pol.kd * x[:, 1:2]))
+    ref = estimate_roa(state_pd, **{**budget, "grad": "autodiff", "rtol": 0.05})
+    assert abs(est.radius - ref.radius) <= 0.3 * ref.radius
