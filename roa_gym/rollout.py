@@ -281,7 +281,7 @@ class _EnvPool:
                         f"actual value: {len(a)} actions; act() must be batched"
                     )
                 if stateful:
-                    a = a[idx]
+                    a = np.asarray(a)[idx]
             else:
                 a = [zero] * idx.size
             if record:

@@ -219,6 +219,18 @@ def test_workers_match_one_process():
     assert out.failed.any() and not out.failed.all()
 
 
+def test_autonomous_cubic_matches_torch_model():
+    """policy=None: the cubic env (empty action space) steps on its own, exactly as the torch model."""
+    from roa_gym.tasks import load_task
+
+    task = load_task("cubic")
+    x0 = np.random.default_rng(4).uniform(-0.5, 0.5, size=(5, task.spec.n))
+    out = GymClosedLoop(task, None, n_envs=2).simulate(x0, 50, delta=task.spec.delta)
+    ref = task.torch_loop().simulate(x0, 50, delta=task.spec.delta)
+    np.testing.assert_allclose(out.final, ref.final, rtol=0, atol=1e-12)
+    np.testing.assert_array_equal(out.failed, ref.failed)
+
+
 # ---- bad input ---------------------------------------------------------------------------------------
 def test_bad_input_is_a_clear_error():
     loop = GymClosedLoop(make_pendulum, PendulumPD(), n_envs=2)
