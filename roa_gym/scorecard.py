@@ -284,8 +284,8 @@ def run_episodes(make_env: Callable[[], Any], act: Callable[[Any], np.ndarray], 
 
     ``min(episodes, n_envs)`` env copies step in lockstep, with one ``act(obs_batch)`` per step over
     the copies still running; episode ``i`` resets with ``seed + i``, so results do not depend on
-    ``n_envs``. An episode ends when the env terminates or truncates (its ``TimeLimit``), or after
-    ``max_steps``.
+    ``n_envs`` (up to the last bits of a float32 network evaluated at another batch size). An episode
+    ends when the env terminates or truncates (its ``TimeLimit``), or after ``max_steps``.
 
     Args:
         make_env: builds one env (e.g. ``task.make_env``).
