@@ -213,6 +213,11 @@ def test_round_trip_every_algorithm(case, tmp_path):
         np.testing.assert_array_equal(policy.act(obs[:1]), one)
         assert policy.act(obs[:1]).shape == (1, *env.action_space.shape)
         assert policy.differentiable == isinstance(env.action_space, gym.spaces.Box)
+        if policy.differentiable:  # the torch path gives the same actions (SAC/TD3/TQC/CrossQ squash, PPO clip)
+            import torch
+
+            a = policy.torch_act(torch.as_tensor(obs, dtype=torch.float64))
+            np.testing.assert_allclose(a.detach().numpy(), expected, rtol=0, atol=1e-6)
     # and through an agent bundle
     save_bundle(tmp_path / "bundle", model, task=env_id, evaluation={"mean_return": -1.0, "episodes": 1})
     again = load_policy(tmp_path / "bundle", env=env)
@@ -540,6 +545,19 @@ def test_error_unsafe_pickles_never_run(tmp_path, tiny_zip):
     with pytest.raises(PolicyLoadError, match=r"refers to (posix|os)\.system"):
         load_policy(run)
     assert not marker.exists()
+
+
+def test_sb3_zips_load_without_cloudpickle(monkeypatch, tiny_zip):
+    """SB3 never unpickles the zip's data itself: every entry reaches it through custom_objects."""
+    from stable_baselines3.common import save_util
+
+    def refuse(*args, **kwargs):
+        raise AssertionError("cloudpickle.loads was called")
+
+    monkeypatch.setattr(save_util.cloudpickle, "loads", refuse)
+    for algo, env_id, _ in ZOO_AGENTS:
+        assert load_policy(_run(algo, env_id)).act(_obs_batch(env_id, 2)).shape[0] == 2
+    assert load_policy(tiny_zip).act(_obs_batch("Pendulum-v1", 2)).shape == (2, 1)
 
 
 def test_old_gym_pickles_and_schedules_load_quietly(recwarn):

@@ -433,6 +433,8 @@ def sb3_policy_from_zip(
     """Load a zip into an :class:`SB3Policy` with the given observation pipeline."""
     path = pathlib.Path(path)
     model, algo, notes = load_sb3_zip(path, algo=algo, trusted=trusted)
+    # evaluation only: no parameter gradients (autodiff attacks differentiate w.r.t. observations)
+    model.policy.requires_grad_(False)
     return SB3Policy(
         model,
         algo=algo,

@@ -221,7 +221,11 @@ def load_torchscript(path: pathlib.Path, *, card: Any = None, env_spaces: tuple 
             f"expected a TorchScript archive (torch.jit.save) at {path}, actual value: {type(e).__name__}: {msg}; "
             "save the model with torch.jit.save, or copy it again"
         ) from None
-    policy = wrap_object(module, source=str(path), card=card, env_spaces=env_spaces)
+    for param in module.parameters():  # evaluation only: no parameter gradients
+        param.requires_grad_(False)
+    policy = wrap_object(
+        module, source=str(card.folder) if card is not None else str(path), card=card, env_spaces=env_spaces
+    )
     policy.sha256 = file_sha256(path)
     return policy
 
