@@ -333,6 +333,35 @@ def test_torchscript_bundle_with_normalisation(tmp_path):
     assert bare.normalizer is None and bare.action_space == env.action_space
 
 
+class _ImageEnv(gym.Env):
+    """A 36x36 RGB (channel-last) observation env, the smallest NatureCNN accepts."""
+
+    observation_space = gym.spaces.Box(0, 255, (36, 36, 3), np.uint8)
+    action_space = gym.spaces.Box(-1, 1, (1,), np.float32)
+
+    def reset(self, *, seed=None, options=None):
+        super().reset(seed=seed)
+        return self.observation_space.sample(), {}
+
+    def step(self, action):
+        return self.observation_space.sample(), 0.0, False, False, {}
+
+
+def test_pixel_cnn_policy_channel_last(tmp_path):
+    """CnnPolicy trained behind VecTransposeImage: act and torch_act take the env's HWC frames, as predict."""
+    import torch
+    from stable_baselines3 import SAC
+
+    model = SAC("CnnPolicy", _ImageEnv(), buffer_size=10, learning_starts=100, device="cpu", seed=0)
+    model.save(tmp_path / "cnn.zip")
+    policy = load_policy(tmp_path / "cnn.zip", env=_ImageEnv())
+    obs = np.stack([_ImageEnv.observation_space.sample() for _ in range(4)])
+    expected, _ = model.predict(obs, deterministic=True)
+    np.testing.assert_array_equal(policy.act(obs), expected)
+    a = policy.torch_act(torch.as_tensor(obs, dtype=torch.float64))
+    np.testing.assert_allclose(a.detach().numpy(), expected, rtol=0, atol=1e-6)
+
+
 def test_callable_spec_and_autonomous(tmp_path, monkeypatch):
     (tmp_path / "my_controllers.py").write_text(
         textwrap.dedent(

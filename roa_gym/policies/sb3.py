@@ -407,6 +407,9 @@ class SB3Policy(Policy):
         dtype = obs.dtype if not isinstance(obs, dict) else next(iter(obs.values())).dtype
         x = self.normalizer.torch(obs) if self.normalizer is not None else obs
         x = {k: v.float() for k, v in x.items()} if isinstance(x, dict) else x.float()
+        ms = tuple(getattr(self.model_observation_space, "shape", ()) or ())
+        if not isinstance(x, dict) and len(ms) == 3 and tuple(x.shape[1:]) == (ms[1], ms[2], ms[0]) != ms:
+            x = x.permute(0, 3, 1, 2)  # channel-last images, transposed as predict does (VecTransposeImage)
         a = policy._predict(x, deterministic=True)
         low = torch.as_tensor(self.action_space.low, dtype=a.dtype, device=a.device)
         high = torch.as_tensor(self.action_space.high, dtype=a.dtype, device=a.device)
