@@ -616,6 +616,12 @@ def run_suite(suite: Suite | str | os.PathLike, *, leaderboard: str | os.PathLik
         from tqdm.auto import tqdm
 
         bar = tqdm(total=len(suite.jobs), desc=f"suite {suite.name}", unit="job", dynamic_ncols=True)
+        plain_log = log
+
+        def log(m: str) -> None:
+            bar.clear()
+            plain_log(m)
+            bar.refresh()
     for i, job in enumerate(suite.jobs, start=1):
         plan = _job_plan(job, suite.root, tasks_cache)
         keys = plan.row_keys()
