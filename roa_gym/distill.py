@@ -149,7 +149,7 @@ def fit(student, frames: np.ndarray, labels: np.ndarray, *, epochs: int, batch_s
             opt.zero_grad()
             loss.backward()
             opt.step()
-            losses.append(float(loss))
+            losses.append(loss.item())
         last = float(np.mean(losses))
     pol.set_training_mode(False)
     return last, opt

@@ -244,7 +244,30 @@ def save_bundle(model, out: str | os.PathLike, *, task, algorithm: str, command:
           evaluation={"mean_return": eval_return[0], "std_return": eval_return[1], "episodes": int(n_eval_episodes),
                       "protocol": "deterministic actions; the task env's default resets"},
           provenance={"source": "trained by roa_gym.train", "license": "MIT", **(provenance or {})}, overwrite=True)
+    compact_card_spaces(out / "agent.toml")
     return out
+
+
+def compact_card_spaces(card: str | os.PathLike) -> None:
+    """Rewrite uniform Box bounds in ``[spaces]`` as scalars plus ``shape`` (an image Box would otherwise be
+    written element by element: ~800 kB for 84 x 84 x 9). ``roa_gym.bundles.space_from_dict`` broadcasts them."""
+    from roa_gym.bundles import dumps_toml
+
+    path = Path(card)
+    raw = tomllib.loads(path.read_text(encoding="utf-8"))
+    changed = False
+    for key, sp in dict(raw.get("spaces", {})).items():
+        if isinstance(sp, dict) and sp.get("type") == "Box":
+            lo, hi = np.asarray(sp["low"], float), np.asarray(sp["high"], float)
+            if lo.ndim > 1 and np.all(lo == lo.flat[0]) and np.all(hi == hi.flat[0]):
+                raw["spaces"][key] = {"type": "Box", "low": float(lo.flat[0]), "high": float(hi.flat[0]),
+                                      "shape": list(lo.shape), "dtype": sp.get("dtype", "float32")}
+                changed = True
+    if changed:
+        header = "# roa_gym agent bundle: model card. Format: see roa_gym/bundles.py"
+        tmp = path.with_suffix(".toml.tmp")
+        tmp.write_text(dumps_toml(raw, header), encoding="utf-8")
+        os.replace(tmp, path)
 
 
 # ---- the entry point -------------------------------------------------------------------------------

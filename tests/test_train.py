@@ -1,0 +1,87 @@
+"""roa_gym.train: recipes -> agent bundles, smoke-tested with the real recipes at a few hundred steps."""
+
+from __future__ import annotations
+
+import os
+import re
+import shutil
+import subprocess
+import sys
+
+import numpy as np
+import pandas as pd
+import pytest
+import tomllib
+
+from roa_gym.train import load_recipe, train
+
+TINY_ROA = {"restarts": 1, "steps": 2, "rtol": 0.2, "n_check": 8, "horizon": 100}
+
+
+def _card(folder):
+    return tomllib.loads((folder / "agent.toml").read_text())
+
+
+def test_state_recipe_trains_with_the_roa_callback_and_writes_a_loadable_bundle(tmp_path):
+    from roa_gym.policies import load_policy
+
+    out = train("sac-pendulum-yin-state", total_timesteps=300, out_dir=tmp_path / "agent", verbose=0,
+                overrides={"hyperparams": {"learning_starts": 100}, "train": {"n_eval_episodes": 2},
+                           "roa": {"eval_freq": 150, "budget": TINY_ROA}})
+    assert (out / "model.zip").is_file()
+    card = _card(out)
+    assert card["task"] == "pendulum-yin-state" and card["algorithm"] == "SAC"
+    assert card["training"]["steps"] == 300
+    assert card["training"]["command"].startswith("roa-gym train agents/recipes/sac-pendulum-yin-state.toml")
+    assert card["evaluation"]["episodes"] == 2 and np.isfinite(card["evaluation"]["mean_return"])
+    progress = pd.read_csv(out / "logs" / "progress.csv")
+    assert progress["roa/radius"].notna().sum() == 2  # the recipe's [roa] callback ran at 150 and 300
+    assert (out / "logs" / "roa_history.csv").is_file()
+    policy = load_policy(out)
+    assert policy.act(np.zeros((4, 2))).shape == (4, 1)
+
+
+def test_sac_drq_recipe_trains_on_pixels_with_augmented_replay(tmp_path):
+    from stable_baselines3 import SAC
+
+    from roa_gym.drq import DetachedActor, DrQEncoder, DrQSACPolicy
+
+    out = train("sac-drq-pendulum-yin-pixels-cpu", total_timesteps=160, out_dir=tmp_path / "drq", verbose=0,
+                overrides={"hyperparams": {"learning_starts": 100, "batch_size": 16, "buffer_size": 500},
+                           "train": {"n_eval_episodes": 1, "max_episode_steps": 40}})
+    card = _card(out)
+    assert card["observation"]["mode"] == "pixels"
+    assert card["training"]["algorithm"] == "SAC-DrQ"
+    assert card["spaces"]["observation"]["shape"] == [42, 42, 9]  # the recipe's 42x42 override, 3 frames
+    model = SAC.load(out / "model.zip")
+    assert isinstance(model.policy, DrQSACPolicy) and isinstance(model.policy.actor, DetachedActor)
+    assert isinstance(model.policy.actor.features_extractor, DrQEncoder)
+    assert model.policy.critic.features_extractor is model.policy.actor.features_extractor
+    progress = pd.read_csv(out / "logs" / "progress.csv")
+    assert progress["train/n_updates"].dropna().iloc[-1] > 0
+
+
+def test_cli_train_runs_a_recipe(tmp_path):
+    env = {**os.environ, "MUJOCO_GL": "egl", "OMP_NUM_THREADS": "1"}
+    exe = [shutil.which("roa-gym")] if shutil.which("roa-gym") else [sys.executable, "-m", "roa_gym.cli"]
+    cmd = [*exe, "train", "sac-pendulum-yin-state", "--timesteps", "200", "--out", str(tmp_path / "cli")]
+    res = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=600)
+    assert res.returncode == 0, res.stderr[-2000:]
+    card = _card(tmp_path / "cli")
+    assert card["training"]["steps"] == 200
+    assert "--timesteps 200" in card["training"]["command"]
+
+
+def test_bad_recipes_give_one_line_errors(tmp_path):
+    with pytest.raises(FileNotFoundError, match=re.escape("expected a recipe file or one of [")):
+        load_recipe("no-such-recipe")
+    bad = tmp_path / "bad.toml"
+    bad.write_text('[recipe]\ntask = "pendulum-yin-state"\n')
+    with pytest.raises(ValueError, match=re.escape("expected [recipe] algorithm = ..., actual value: missing in")):
+        load_recipe(bad)
+    bad.write_text('[recipe]\ntask = "pendulum-yin-state"\nalgorithm = "SAC"\n[hyperparmas]\n')
+    with pytest.raises(ValueError, match=re.escape("actual value: ['hyperparmas']")):
+        load_recipe(bad)
+    bad.write_text('[recipe]\ntask = "pendulum-yin-state"\nalgorithm = "NOPE"\n')
+    with pytest.raises(ValueError, match=re.escape("expected an SB3 or sb3-contrib algorithm name")):
+        train(bad, total_timesteps=10, out_dir=tmp_path / "x", verbose=0)
