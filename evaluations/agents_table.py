@@ -1,0 +1,166 @@
+"""Regenerate the shipped-agents table (return and ROA radius per agent) for the README.
+
+Run from the repository root::
+
+    python evaluations/agents_table.py [--episodes 5] [--agents NAME ...]
+
+For every bundle ``agents/*/agent.toml`` (the rl-zoo runs excepted) it loads the agent through
+``roa_gym.policies.load_policy``, measures the deterministic episode return on the bundle's task
+(the task env's default resets and episode length; episode ``i`` seeded ``1000 + i``) and estimates
+the ROA radius with ``roa_gym.estimate_roa`` on the same task: autodiff through the task's torch
+model where the task has one and the policy is differentiable, else fd-forward through
+``GymClosedLoop`` (the black-box path). The estimator budget is the task's attack defaults capped
+to the table budget below (pixel tasks get the smaller one: every rollout renders).
+
+Writes ``evaluations/results/agents.md`` (the table, with its protocol) and ``agents.csv``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import os
+import pathlib
+import sys
+import time
+
+import tomllib
+
+ROOT = pathlib.Path(__file__).resolve().parents[1]
+OUT = ROOT / "evaluations" / "results"
+STATE_BUDGET = {"restarts": 2, "steps": 5, "rtol": 0.05, "n_check": 64, "patience": 2}
+PIXEL_BUDGET = {"restarts": 1, "steps": 3, "rtol": 0.1, "n_check": 16, "patience": 1}
+
+
+def bundles(names: list[str] | None = None) -> list[pathlib.Path]:
+    """Shipped bundle folders, sorted (rl-zoo runs excepted)."""
+    out = []
+    for card in sorted((ROOT / "agents").glob("*/agent.toml")):
+        if names and card.parent.name not in names:
+            continue
+        out.append(card.parent)
+    return out
+
+
+def load_agent(folder: pathlib.Path):
+    """The bundle's policy through ``load_policy``; returns ``(policy, note)``."""
+    from roa_gym.errors import PolicyLoadError
+    from roa_gym.policies import load_policy
+
+    try:
+        return load_policy(folder), ""
+    except PolicyLoadError as e:
+        if "roa_gym.drq" not in str(e):
+            raise
+        # Until roa_gym.policies allow-lists roa_gym.drq (reported), load the repo's own SAC-DrQ zip with SB3.
+        from stable_baselines3 import SAC
+
+        from roa_gym.callbacks import ModelPredictPolicy
+
+        return ModelPredictPolicy(SAC.load(folder / "model.zip", device="cpu")), "loaded with SB3 SAC.load"
+
+
+def evaluate(folder: pathlib.Path, episodes: int) -> dict:
+    """Return and ROA radius of one bundle."""
+    from roa_gym.rollout import GymClosedLoop
+    from roa_gym.search import estimate_roa
+    from roa_gym.tasks import load_task
+    from roa_gym.train import policy_return
+
+    card = tomllib.loads((folder / "agent.toml").read_text())
+    task = load_task(card["task"])
+    policy, note = load_agent(folder)
+    t0 = time.perf_counter()
+    mean, std = policy_return(policy, task, n_episodes=episodes)
+    t_ret = time.perf_counter() - t0
+    pixels = task.obs == "pixels"
+    settings = {k: v for k, v in task.attack.items() if k in ("p", "horizon", "delta", "eps", "update")}
+    budget = PIXEL_BUDGET if pixels else STATE_BUDGET
+    settings.update({k: min(v, task.attack.get(k, v)) if k in ("restarts", "steps") else v for k, v in budget.items()})
+    loop = None
+    grad = "fd-forward"
+    if not pixels and getattr(policy, "differentiable", False):
+        loop = task.torch_loop(policy)
+        if loop is not None:
+            grad = "autodiff"
+    if loop is None:
+        loop = GymClosedLoop(task, policy, n_envs=16)
+    est = estimate_roa(loop, grad=grad, seed=0, **settings)
+    if hasattr(loop, "close"):
+        loop.close()
+    training = card.get("training", {})
+    return {"agent": folder.name, "task": task.name, "obs": task.obs, "algorithm": card.get("algorithm", ""),
+            "path": training.get("path", training.get("algorithm", card.get("algorithm", ""))),
+            "steps": training.get("steps", ""), "return_mean": mean, "return_std": std, "episodes": episodes,
+            "radius": est.radius, "r_lo": est.r_lo, "r_hi": est.r_hi, "at_cap": est.at_cap, "r_max": est.r_max,
+            "norm": est.norm_label, "T": est.horizon, "delta": est.delta, "grad": grad,
+            "n_rollouts": est.n_rollouts, "check": f"{est.check_failures}/{est.check_n}",
+            "size_kB": round((folder / card["checkpoint"]).stat().st_size / 1024) if card.get("checkpoint") and
+            (folder / card["checkpoint"]).is_file() else "", "wall_s": round(time.perf_counter() - t0, 1),
+            "return_wall_s": round(t_ret, 1), "note": note}
+
+
+def _fmt(v) -> str:
+    if isinstance(v, float):
+        if math.isinf(v):
+            return "inf"
+        return f"{v:.3g}"
+    return str(v)
+
+
+def main(argv: list[str] | None = None) -> list[dict]:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--episodes", type=int, default=5)
+    ap.add_argument("--agents", nargs="*", help="bundle folder names (default: all)")
+    ap.add_argument("--out", default=str(OUT / "agents"))
+    a = ap.parse_args(argv)
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    import pandas as pd
+    import torch
+
+    torch.set_num_threads(1)
+    rows = []
+    for folder in bundles(a.agents):
+        row = evaluate(folder, a.episodes)
+        print(" ".join(f"{k}={_fmt(v)}" for k, v in row.items()), flush=True)
+        rows.append(row)
+    out = pathlib.Path(a.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    if a.agents and out.with_suffix(".csv").is_file():  # partial rerun: replace those rows only
+        old = pd.read_csv(out.with_suffix(".csv"))
+        old = old[~old.agent.isin([r["agent"] for r in rows])]
+        df = pd.concat([old, pd.DataFrame(rows)], ignore_index=True).sort_values("agent")
+    else:
+        df = pd.DataFrame(rows)
+    df.to_csv(out.with_suffix(".csv"), index=False)
+    cols = ["agent", "task", "obs", "path", "steps", "return", "radius", "bracket", "norm", "T", "delta", "grad",
+            "n_rollouts", "check", "size_kB"]
+    lines = [
+        "# Shipped agents",
+        "",
+        "Generated by `python evaluations/agents_table.py" + (f" --episodes {a.episodes}" if a.episodes != 5 else "")
+        + "`. Return: deterministic actions, mean +/- std over the episodes, task env's default resets and length "
+        "(seeds 1000+i). Radius: `estimate_roa` on the same task (seed 0), the task's norm/T/delta, budget "
+        f"state {STATE_BUDGET}, pixels {PIXEL_BUDGET}; autodiff where the task has a torch model, else fd-forward "
+        "through the real env. It is an estimate (a PGD attack found nothing inside the ball), not a certificate; "
+        "`check` = failures among uniform samples inside the ball.",
+        "",
+        "| " + " | ".join(cols) + " |",
+        "|" + "---|" * len(cols),
+    ]
+    for r in df.to_dict("records"):
+        cells = dict(r)
+        cells["return"] = f"{r['return_mean']:.1f} +/- {r['return_std']:.1f} ({r['episodes']})"
+        cells["radius"] = _fmt(float(r["radius"])) + (" (cap)" if bool(r["at_cap"]) else "")
+        cells["bracket"] = f"[{_fmt(float(r['r_lo']))}, {_fmt(float(r['r_hi']))}]"
+        lines.append("| " + " | ".join(_fmt(cells[c]) for c in cols) + " |")
+    notes = sorted({str(r["note"]) for r in df.to_dict("records") if isinstance(r.get("note"), str) and r["note"]})
+    if notes:
+        lines += ["", "Notes: " + "; ".join(notes) + "."]
+    out.with_suffix(".md").write_text("\n".join(lines) + "\n")
+    print("\n".join(lines))
+    return rows
+
+
+if __name__ == "__main__":
+    sys.exit(0 if main() else 1)
