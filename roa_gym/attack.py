@@ -153,14 +153,14 @@ class LevelResult:
 def attack_level(objective, r: float, p: float, rng: np.random.Generator, *, restarts: int = 4,
                  steps: int = 20, update: str = "boundary", alpha: float = 0.25,
                  warm_starts: list[np.ndarray] | None = None, patience: int = 3,
-                 stall_rtol: float = 1e-6, stop_on_failure: bool = True) -> LevelResult:
+                 stall_rtol: float = 1e-6, move_tol: float = 1e-3, stop_on_failure: bool = True) -> LevelResult:
     """Search ``{||z||_p <= r}`` for a failing initial state.
 
     All starts (warm starts first, then ``restarts`` uniform on the sphere) run as one batch:
     each iteration is one :meth:`~roa_gym.gradients.Objective.evaluate` call. The attack stops as
-    soon as any start (or, for finite differences, any probe inside the ball) fails, or when the
-    best loss of every start has not grown by more than ``stall_rtol`` (relative) for ``patience``
-    iterations.
+    soon as any start (or, for finite differences, any probe inside the ball) fails, or when every
+    start has stalled for ``patience`` iterations: its best loss grew by less than ``stall_rtol``
+    (relative), or the update moved it by less than ``move_tol * r`` (a fixed point).
     """
     if update not in UPDATES:
         raise ValueError(f"expected update in {UPDATES}, actual value: {update!r}")
@@ -177,6 +177,7 @@ def attack_level(objective, r: float, p: float, rng: np.random.Generator, *, res
     best = np.full(Z.shape[0], -np.inf)
     best_z = Z.copy()
     stall = np.zeros(Z.shape[0], dtype=int)
+    moved_little = np.zeros(Z.shape[0], dtype=bool)
     curve: list[float] = []
     it = 0
     while True:
@@ -188,7 +189,7 @@ def attack_level(objective, r: float, p: float, rng: np.random.Generator, *, res
             out = objective.value(Z)
             ev = None
         loss = out.loss
-        improved = loss > best * (1 + stall_rtol) + 1e-300
+        improved = (loss > best * (1 + stall_rtol) + 1e-300) & ~moved_little
         stall = np.where(improved, 0, stall + 1)
         best_z = np.where((loss > best)[:, None], Z, best_z)
         best = np.maximum(best, loss)
@@ -205,6 +206,7 @@ def attack_level(objective, r: float, p: float, rng: np.random.Generator, *, res
             Znew = np.where(np.any(Znew != 0, axis=1, keepdims=True), Znew, Z)
         else:
             Znew = pgd_update(Z, g, r, p, alpha)
+        moved_little = np.linalg.norm(Znew - Z, axis=1) < move_tol * r
         Z = Znew
         it += 1
     k = int(np.argmax(best))

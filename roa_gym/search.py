@@ -182,6 +182,7 @@ def estimate_roa(
     seed: int = 0,
     warm_start: Any = None,
     max_levels: int = 60,
+    refine: int = 2,
     progress: Callable[[Level], None] | None = None,
 ) -> ROAEstimate:
     """Estimate the ROA radius of a closed loop by PGD attacks and bisection on r.
@@ -205,7 +206,9 @@ def estimate_roa(
         n_check: uniform samples inside the final ball for the sampling check (0 to skip).
         seed: seeds every random draw.
         warm_start: a previous :class:`ROAEstimate` or a state x0 to start the search from.
-        max_levels: a hard bound on bisection levels.
+        max_levels: a hard bound on bisection levels (per refinement round).
+        refine: how many times a failure found by the sampling check may reopen the bisection below
+            it (the check then reruns); 0 reports the check as is.
         progress: called with each :class:`Level` as it finishes.
 
     Returns:
@@ -266,40 +269,63 @@ def estimate_roa(
     best_z: np.ndarray | None = None
     r_floor = cap * 1e-6
     r = cap
-    for _ in range(max_levels):
-        lt = time.perf_counter()
-        starts = list(warm)
-        if cex_z is not None:
-            starts.insert(0, cex_z[None])
-        if best_z is not None:
-            starts.append(best_z[None])
-        res = attack_level(obj, r, p, rng, restarts=restarts, steps=steps, update=update, alpha=alpha,
-                           warm_starts=starts, patience=patience)
-        lvl = Level(r=float(r), found=res.found, best_loss=float(res.best_loss), n_rollouts=res.n_rollouts,
-                    iterations=res.iterations, wall_s=time.perf_counter() - lt)
-        history.append(lvl)
-        if progress is not None:
-            progress(lvl)
-        best_z = res.z_best
-        if res.found:
-            r_hi, cex_z, cex_loss = r, res.z_fail, res.fail_loss
-        else:
-            r_lo = r
-        if r_hi == math.inf:  # no counterexample up to the cap
-            break
-        if r_hi - r_lo <= rtol * r_hi or r_hi <= r_floor:
-            break
-        # halve while nothing is known below; then bisect geometrically (relative tolerance)
-        r = r_hi / 2 if r_lo == 0 else math.sqrt(r_lo * r_hi)
-
-    radius = r_lo
     check_n = check_fail = 0
     upper = float("nan")
-    if n_check and radius > 0:
+    rounds = 0
+    levels = 0
+    while True:
+        while levels < max_levels:
+            levels += 1
+            lt = time.perf_counter()
+            starts = list(warm)
+            if cex_z is not None:
+                starts.insert(0, cex_z[None])
+            if best_z is not None:
+                starts.append(best_z[None])
+            res = attack_level(obj, r, p, rng, restarts=restarts, steps=steps, update=update, alpha=alpha,
+                               warm_starts=starts, patience=patience)
+            lvl = Level(r=float(r), found=res.found, best_loss=float(res.best_loss), n_rollouts=res.n_rollouts,
+                        iterations=res.iterations, wall_s=time.perf_counter() - lt)
+            history.append(lvl)
+            if progress is not None:
+                progress(lvl)
+            best_z = res.z_best
+            if res.found:
+                r_hi, cex_z, cex_loss = r, res.z_fail, res.fail_loss
+            else:
+                r_lo = r
+            if r_hi == math.inf:  # no counterexample up to the cap
+                break
+            if r_hi - r_lo <= rtol * r_hi or r_hi <= r_floor:
+                break
+            r = _next_radius(r_lo, r_hi)
+        radius = r_lo
+        check_n = check_fail = 0
+        upper = float("nan")
+        if not (n_check and radius > 0):
+            break
+        # Sampling check: uniform draws inside B(radius). A failing draw is a counterexample the
+        # attack missed; with refine > 0 it becomes the new r_hi and the bisection resumes below it.
         zs = sample_ball(rng, int(n_check), spec.n, p, radius)
         out = obj.value(zs)
         check_n, check_fail = int(n_check), int(out.failed.sum())
         upper = clopper_pearson_upper(check_fail, check_n)
+        if check_fail == 0 or rounds >= refine:
+            break
+        rounds += 1
+        nz = norm(zs, p, axis=1)
+        k = int(np.argmin(np.where(out.failed, nz, np.inf)))
+        r_hi, cex_z, cex_loss = float(nz[k]), zs[k].copy(), float(out.loss[k])
+        history.append(Level(r=r_hi, found=True, best_loss=cex_loss, n_rollouts=int(n_check), iterations=0,
+                             wall_s=0.0))
+        below = [h.r for h in history if not h.found and h.r < r_hi]
+        r_lo = max(below, default=0.0)
+        if r_hi - r_lo <= rtol * r_hi or r_hi <= r_floor:
+            radius = r_lo
+            break
+        r = _next_radius(r_lo, r_hi)
+        levels = 0
+
     cex = None if cex_z is None else tuple(float(v) for v in obj.to_x(cex_z[None])[0])
     return ROAEstimate(
         radius=float(radius), r_lo=float(r_lo), r_hi=float(r_hi), r_max=float(cap), at_cap=r_hi == math.inf,
@@ -311,6 +337,11 @@ def estimate_roa(
         check_failures=check_fail, check_upper95=upper,
         best_z=None if best_z is None else tuple(float(v) for v in best_z),
     )
+
+
+def _next_radius(r_lo: float, r_hi: float) -> float:
+    """Halve while nothing is known below; then bisect geometrically (relative tolerance)."""
+    return r_hi / 2 if r_lo == 0 else math.sqrt(r_lo * r_hi)
 
 
 def ball_norm(z: np.ndarray, p: Any) -> np.ndarray:

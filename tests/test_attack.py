@@ -1,0 +1,106 @@
+"""Projections, boundary updates and sampling, against brute-force references."""
+
+import math
+
+import numpy as np
+import pytest
+from scipy.optimize import minimize
+
+from roa_gym.attack import (
+    boundary_update,
+    project,
+    project_l1,
+    sample_ball,
+    sample_sphere,
+    to_sphere,
+)
+from roa_gym.specs import norm
+
+NORMS = [1, 2, math.inf]
+
+
+def _reference_projection(v, r, p):
+    """argmin ||w - v||_2 s.t. ||w||_p <= r, by a generic constrained optimiser (split w = a - b for l1)."""
+    n = v.size
+    if p == 1:
+        # variables (a, b) >= 0, w = a - b, sum(a + b) <= r: smooth QP
+        def f(ab):
+            w = ab[:n] - ab[n:]
+            return 0.5 * np.sum((w - v) ** 2)
+        cons = [{"type": "ineq", "fun": lambda ab: r - ab.sum()}]
+        x0 = np.concatenate([np.maximum(v, 0), np.maximum(-v, 0)]) * 0.5
+        res = minimize(f, x0, bounds=[(0, None)] * (2 * n), constraints=cons, method="SLSQP",
+                       options={"ftol": 1e-14, "maxiter": 500})
+        return res.x[:n] - res.x[n:]
+    if p == 2:
+        cons = [{"type": "ineq", "fun": lambda w: r**2 - w @ w}]
+        res = minimize(lambda w: 0.5 * np.sum((w - v) ** 2), np.zeros(n), constraints=cons, method="SLSQP",
+                       options={"ftol": 1e-14, "maxiter": 500})
+        return res.x
+    res = minimize(lambda w: 0.5 * np.sum((w - v) ** 2), np.zeros(n), bounds=[(-r, r)] * n, method="L-BFGS-B",
+                   options={"ftol": 1e-15, "gtol": 1e-12})
+    return res.x
+
+
+@pytest.mark.parametrize("p", NORMS)
+def test_projection_matches_optimiser(p):
+    rng = np.random.default_rng(1)
+    for _ in range(25):
+        n = int(rng.integers(1, 8))
+        v = rng.standard_normal(n) * rng.uniform(0.1, 3)
+        r = float(rng.uniform(0.2, 2))
+        w = project(v[None], r, p)[0]
+        ref = _reference_projection(v, r, p)
+        assert norm(w, p) <= r * (1 + 1e-9)
+        np.testing.assert_allclose(w, ref, atol=2e-5)
+        # optimality: the projection is at least as close as the (feasible up to 1e-8) reference
+        assert np.sum((w - v) ** 2) <= np.sum((ref - v) ** 2) * (1 + 1e-7) + 1e-9
+
+
+def test_l1_projection_brute_force_2d():
+    # brute force on a fine grid of the l1 ball in 2-D
+    rng = np.random.default_rng(2)
+    t = np.linspace(-1, 1, 801)
+    X, Y = np.meshgrid(t, t)
+    pts = np.stack([X.ravel(), Y.ravel()], 1)
+    pts = pts[np.abs(pts).sum(1) <= 1]
+    for _ in range(10):
+        v = rng.standard_normal(2) * 2
+        w = project_l1(v[None], 1.0)[0]
+        best = pts[np.argmin(((pts - v) ** 2).sum(1))]
+        np.testing.assert_allclose(w, best, atol=4e-3)
+
+
+def test_projection_keeps_inside_points():
+    rng = np.random.default_rng(3)
+    for p in NORMS:
+        z = sample_ball(rng, 50, 5, p, 0.7)
+        np.testing.assert_array_equal(project(z, 0.7, p), z)
+
+
+@pytest.mark.parametrize("p", NORMS)
+def test_boundary_update_maximises_linear_loss(p):
+    rng = np.random.default_rng(4)
+    n, r = 4, 1.3
+    g = rng.standard_normal((20, n))
+    z = boundary_update(g, r, p)
+    np.testing.assert_allclose(norm(z, p, axis=1), r, rtol=1e-12)
+    cand = sample_sphere(rng, 20000, n, p, r)
+    # <g, z*> >= <g, z> for every sampled point of the ball
+    assert np.all((g * z).sum(1) >= (g @ cand.T).max(1) - 1e-9)
+    # and the maximum equals r ||g||_q (dual norm)
+    q = {1: math.inf, 2: 2, math.inf: 1}[p]
+    np.testing.assert_allclose((g * z).sum(1), r * norm(g, q, axis=1), rtol=1e-12)
+
+
+@pytest.mark.parametrize("p", NORMS)
+def test_sphere_and_ball_samples(p):
+    rng = np.random.default_rng(5)
+    s = sample_sphere(rng, 2000, 3, p, 2.0)
+    np.testing.assert_allclose(norm(s, p, axis=1), 2.0, rtol=1e-12)
+    b = sample_ball(rng, 20000, 3, p, 2.0)
+    nb = norm(b, p, axis=1)
+    assert nb.max() <= 2.0
+    # uniform in a 3-D ball: P(||z|| <= r/2) = 1/8
+    assert abs(np.mean(nb <= 1.0) - 1 / 8) < 0.01
+    np.testing.assert_allclose(norm(to_sphere(b, 0.5, p), p, axis=1), 0.5, rtol=1e-12)
