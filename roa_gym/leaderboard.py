@@ -259,11 +259,12 @@ class Leaderboard:
         """
         return ranking(self.to_frame(), sort=sort, ascending=ascending)
 
-    def plot(self, outdir: str | os.PathLike, *, prefix: str = "leaderboard") -> list[Path]:
-        """Write the seaborn figures (radius per agent with [r_lo, r_hi] bars; radius vs return)."""
+    def plot(self, outdir: str | os.PathLike, *, prefix: str | None = None) -> list[Path]:
+        """Write the seaborn figures (radius per agent with [r_lo, r_hi] bars; radius vs return) as
+        ``<prefix>-radius.png`` and ``<prefix>-radius-vs-return.png``; prefix: the CSV's stem."""
         from roa_gym.plots import plot_leaderboard
 
-        return plot_leaderboard(self.to_frame(), outdir, prefix=prefix)
+        return plot_leaderboard(self.to_frame(), outdir, prefix=prefix or self.path.stem)
 
 
 def _merge(old: list[dict[str, str]], new: list[dict[str, str]]) -> list[dict[str, str]]:
@@ -652,7 +653,7 @@ def run_suite(suite: Suite | str | os.PathLike, *, leaderboard: str | os.PathLik
         bar.close()
     written = []
     if fig_dir is not None and not dry_run and len(lb) > 0:
-        written += lb.plot(fig_dir, prefix=_safe(suite.name))
+        written += lb.plot(fig_dir, prefix=_safe(lb.path.stem))
         if suite.slices and remaining == 0:
             written += _suite_slices(suite, lb, fig_dir, tasks_cache, log)
     parts = [f"suite {suite.name}: {len(suite.jobs)} jobs; {done_before} done before, {ran} evaluated now, "
@@ -715,8 +716,9 @@ def protocol_header(df) -> str:
         f"{fmt('rtol')}; grad = {vals('grad')}; seeds = {fmt('seed')}; return over {fmt('episodes')} episodes.",
         "Radius: the largest r with no failing x0 found by the attack in {x : ||C (x - x_e)||_p <= r}: an estimate, "
         "not a certificate; [r_lo, r_hi] brackets it (r_hi: a counterexample in hand; inf: none up to r_max, the "
-        "whole admissible box). check: failures among uniform samples in the ball, and the one-sided 95% upper "
-        "bound on the failing fraction.",
+        "whole admissible box). check: failures among uniform samples in the ball (and the one-sided 95% upper "
+        "bound on the failing fraction); a nonzero count means the attack missed failing states inside the ball, "
+        "so that radius overestimates.",
     ]
     return "\n\n".join(lines)
 

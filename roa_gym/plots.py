@@ -332,7 +332,7 @@ def plot_convergence(path: str | os.PathLike | None = None, *, data: dict | None
 # ---- leaderboard ----------------------------------------------------------------------------
 def plot_leaderboard(df: Any, outdir: str | os.PathLike, *, prefix: str = "leaderboard") -> list[Path]:
     """Write ``<prefix>-radius.png`` (radius per agent, [r_lo, r_hi] as error bars, one panel per
-    (task, norm, T, delta)) and ``<prefix>-radius-vs-return.png``. Returns the paths written."""
+    (task, norm, T, delta, grad)) and ``<prefix>-radius-vs-return.png``. Returns the paths written."""
     plt = _plt()
     import seaborn as sns
 
@@ -344,7 +344,7 @@ def plot_leaderboard(df: Any, outdir: str | os.PathLike, *, prefix: str = "leade
     sns.set_theme(style="whitegrid", context="notebook", font_scale=0.8)
     df = df.copy()
     df["panel"] = (df["task"].astype(str) + "  l" + df["norm"].astype(str) + "  T=" + df["T"].map("{:g}".format)
-                   + "  delta=" + df["delta"].map("{:g}".format))
+                   + "  delta=" + df["delta"].map("{:g}".format) + "  " + df["grad"].fillna("").astype(str))
     panels = list(dict.fromkeys(df["panel"]))
     agents = list(dict.fromkeys(df["agent"]))
     palette = dict(zip(agents, sns.color_palette("deep", len(agents))))

@@ -1,0 +1,75 @@
+"""Print the README's results table from the leaderboard CSV: a protocol header, then one row per agent
+with its return and its ROA radius under each (norm, T, delta, grad) setting.
+
+    python evaluations/make_readme_tables.py [evaluations/leaderboard.csv] [--task pendulum-v1]
+
+Every number comes from the CSV, which `roa-gym leaderboard run evaluations/suites/zoo-pendulum.toml`
+writes; rerun both to regenerate the table.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import sys
+from pathlib import Path
+
+from roa_gym.leaderboard import Leaderboard, markdown_table, protocol_header
+
+HERE = Path(__file__).resolve().parent
+
+
+def _cell(radius: float, r_hi: float, fails: float, n: float) -> str:
+    txt = "1 (box)" if math.isinf(r_hi) else f"{radius:.3f}"
+    if n == n and n > 0 and fails > 0:
+        txt += f" ({int(fails)}/{int(n)})"
+    return txt
+
+
+def readme_table(csv: str | Path, task: str | None = None) -> str:
+    """The markdown: protocol header and the per-agent table of each task in the CSV."""
+    df = Leaderboard(csv).to_frame()
+    if df.empty:
+        raise SystemExit(f"expected rows in {csv}, actual value: an empty leaderboard; run the suite first")
+    if task is not None:
+        df = df[df["task"] == task]
+    out = []
+    for tname, sub in df.groupby("task", sort=True):
+        sub = sub.copy()
+        sub["setting"] = ("l" + sub["norm"].astype(str) + ", T=" + sub["T"].map("{:g}".format) + ", "
+                          + sub["grad"].astype(str))
+        order = sub.drop_duplicates("setting").assign(fd=lambda d: d["grad"] != "autodiff")
+        order = order.sort_values(["fd", "T", "norm"], kind="mergesort")
+        settings = list(order["setting"])
+        rows = []
+        for agent, a in sub.groupby("agent", sort=False):
+            row = {"agent": agent, "algo": a["algo"].iloc[0],
+                   "return (mean +/- std)": f"{a['mean_return'].iloc[0]:.1f} +/- {a['std_return'].iloc[0]:.1f}"}
+            for s in settings:
+                hit = a[a["setting"] == s]
+                row[s] = "" if hit.empty else _cell(*hit[["radius", "r_hi", "check_failures", "check_n"]].iloc[0])
+            rows.append(row)
+        import pandas as pd
+
+        table = pd.DataFrame(rows)
+        first = settings[0]
+        table = table.sort_values(first, ascending=False, key=lambda c: c.str.split().str[0].astype(float))
+        out.append(f"**{tname}** ({sub['env'].iloc[0]}), radius in the task's C-metric (r_max = "
+                   f"{sub['r_max'].max():g}; 1 (box) = no counterexample in the whole admissible box):")
+        out.append(markdown_table(table))
+    header = protocol_header(df)
+    note = "(a/b) after a radius: a of b uniform samples inside the estimated ball fail (the check)."
+    return header + "\n\n" + note + "\n\n" + "\n\n".join(out)
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("csv", nargs="?", default=str(HERE / "leaderboard.csv"))
+    ap.add_argument("--task", default=None)
+    a = ap.parse_args(argv)
+    print(readme_table(a.csv, a.task))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

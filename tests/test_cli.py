@@ -1,0 +1,245 @@
+"""The ``roa-gym`` command end to end, as a user runs it: subprocesses on real agents and real envs,
+with small budgets. Bad input: one line on stderr, exit status 2, nothing written."""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from roa_gym.leaderboard import COLUMNS, Leaderboard
+from roa_gym.scorecard import Scorecard
+
+REPO = Path(__file__).resolve().parents[1]
+SAC = str(REPO / "agents/rl-zoo/sac/Pendulum-v1_1")
+A2C = str(REPO / "agents/rl-zoo/a2c/Pendulum-v1_1")
+TINY = ["--horizon", "40", "--delta", "0.05", "--restarts", "1", "--steps", "2", "--rtol", "0.1", "--n-check", "20",
+        "--episodes", "2"]
+
+
+def roa_gym(*args: str, cwd: Path | None = None, timeout: float = 300) -> subprocess.CompletedProcess:
+    exe = shutil.which("roa-gym")
+    cmd = [exe] if exe else [sys.executable, "-m", "roa_gym.cli"]
+    env = dict(os.environ, MUJOCO_GL="egl", PYOPENGL_PLATFORM="egl")
+    env.pop("ROA_GYM_DEBUG", None)
+    return subprocess.run([*cmd, *args], cwd=cwd or REPO, capture_output=True, text=True, timeout=timeout, env=env)
+
+
+def test_envs_lists_the_tasks():
+    r = roa_gym("envs")
+    assert r.returncode == 0, r.stderr
+    lines = r.stdout.splitlines()
+    assert lines[0] == "| task | env id | obs | n | T | delta | grad |"
+    assert "| pendulum-v1 | Pendulum-v1 | state | 2 | 200 | 0.01 |" in r.stdout
+    assert any(line.startswith("| pendulum-yin-pixels | roa_gym/YinPendulumPixels-v0 | pixels") for line in lines)
+
+
+@pytest.mark.slow
+def test_evaluate_with_no_options_runs_the_default_job(tmp_path):
+    r = roa_gym("evaluate", "--quiet", cwd=tmp_path)
+    assert r.returncode == 0, r.stderr
+    out = r.stdout
+    assert out.startswith("## Scorecard: ")
+    assert " on pendulum-yin-state" in out.splitlines()[0]
+    assert "| l2 | spec | 500 | 0.1 | autodiff |" in out and "| linf | spec | 500 | 0.1 | autodiff |" in out
+    saved = list((tmp_path / "roa-gym-out" / "scorecards").glob("*.json"))
+    assert len(saved) == 1
+    card = Scorecard.load(saved[0])
+    assert card.env.task == "pendulum-yin-state" and card.returns.episodes == 10
+    l2 = card.estimates[0]
+    assert 1.0 < l2.radius < 1.3  # the Yin controller's l2 radius at T=500 (Havens et al. 2022 report ~1.16)
+
+
+def test_evaluate_a_zoo_agent_into_a_leaderboard(tmp_path):
+    lb, out = tmp_path / "lb.csv", tmp_path / "card.json"
+    args = ["evaluate", "--agent", SAC, "--task", "pendulum-v1", "--norm", "2", "inf", *TINY, "--out", str(out),
+            "--leaderboard", str(lb), "--quiet"]
+    r = roa_gym(*args)
+    assert r.returncode == 0, r.stderr
+    assert "## Scorecard: sac/Pendulum-v1_1 on pendulum-v1" in r.stdout
+    card = Scorecard.load(out)
+    assert [e.norm_label for e in card.estimates] == ["2", "inf"] and card.estimates[0].grad == "fd-forward"
+    rows = Leaderboard(lb).rows()
+    assert len(rows) == 2 and {r["norm"] for r in rows} == {"2", "inf"}
+    assert rows[0]["agent_sha256"] == card.agent.sha256 and rows[0]["task"] == "pendulum-v1"
+    # the same key again: the rows are replaced, not duplicated (--overwrite for the existing --out)
+    r = roa_gym(*args, "--overwrite", "--json")
+    assert r.returncode == 0, r.stderr
+    assert json.loads(r.stdout)["agent"]["algorithm"] == card.agent.algorithm
+    again = Leaderboard(lb).rows()
+    assert len(again) == 2 and [a["key"] for a in again] == [b["key"] for b in rows]
+
+
+@pytest.fixture
+def csvs(tmp_path):
+    good = tmp_path / "good.csv"
+    Leaderboard(good).upsert([{"agent": "x", "agent_sha256": "ab", "task": "pendulum-v1", "norm": "2", "T": 40,
+                               "delta": 0.05, "radius": 0.5, "r_lo": 0.5, "r_hi": 0.51, "seed": 0}])
+    wrong = tmp_path / "wrong.csv"
+    wrong.write_text("name,score\nfoo,1\n")
+    return good, wrong
+
+
+BAD = {
+    "missing agent": (["--agent", "agents/no-such-agent.zip"], "expected --agent to be an existing"),
+    "unknown task": (["--task", "no-such-task"], "no-such-task"),
+    "horizon 0": (["--horizon", "0"], "expected --horizon T >= 1 (an integer), actual value: '0'"),
+    "delta -1": (["--delta", "-1"], "expected --delta > 0, actual value: '-1'"),
+    "delta nan": (["--delta", "nan"], "expected --delta > 0, actual value: 'nan'"),
+    "restarts -2": (["--restarts", "-2"], "expected --restarts >= 0"),
+    "norm 3": (["--norm", "3"], "expected a norm in {1, 2, inf}, actual value: '3'"),
+    "scale": (["--scale", "1,2,3"], "expected --scale 'spec', 'identity' or 2 comma-separated"),
+    "autodiff impossible": (["--agent", str(REPO / "agents/rl-zoo/dqn/CartPole-v1_1"), "--task", "cartpole-v1",
+                             "--grad", "autodiff"], "use --grad fd-forward or fd-central"),
+}
+
+
+@pytest.mark.parametrize("case", list(BAD))
+def test_bad_input_is_one_line_and_writes_nothing(case, csvs, tmp_path):
+    good, _ = csvs
+    before = good.read_bytes()
+    args, msg = BAD[case]
+    out = tmp_path / "out.json"
+    r = roa_gym("evaluate", *args, "--leaderboard", str(good), "--out", str(out), "--quiet", cwd=tmp_path)
+    assert r.returncode == 2, (r.stdout, r.stderr)
+    lines = r.stderr.strip().splitlines()
+    assert len(lines) == 1, r.stderr
+    assert lines[0].startswith("roa-gym evaluate: error: ") and msg in lines[0], lines[0]
+    assert r.stdout == ""
+    assert good.read_bytes() == before and not out.exists() and not (tmp_path / "roa-gym-out").exists()
+
+
+def test_wrong_schema_csv_is_refused_untouched_everywhere(csvs, tmp_path):
+    _, wrong = csvs
+    before = wrong.read_bytes()
+    suite = _write_suite(tmp_path, seeds=[0], leaderboard=wrong)
+    for args in (["evaluate", "--agent", SAC, "--task", "pendulum-v1", *TINY, "--leaderboard", str(wrong)],
+                 ["leaderboard", "show", "--leaderboard", str(wrong)],
+                 ["leaderboard", "plot", "--leaderboard", str(wrong), "--out", str(tmp_path / "f")],
+                 ["leaderboard", "run", str(suite)]):
+        r = roa_gym(*args, "--quiet", cwd=tmp_path)
+        assert r.returncode == 2, (args, r.stderr)
+        line, = r.stderr.strip().splitlines()
+        assert "expected a roa_gym leaderboard CSV with header agent,algo,env,obs" in line
+        assert "'name,score'" in line and "left untouched" in line
+        assert wrong.read_bytes() == before
+    assert not (tmp_path / "f").exists() and not (tmp_path / "roa-gym-out").exists()
+
+
+def _write_suite(tmp_path: Path, *, seeds, leaderboard: Path, extra_agent: bool = False, n_check: int = 20) -> Path:
+    agents = '[[agents]]\npath = "roa_gym.cli:yin_nn_controller"\ntask = "pendulum-yin-state"\n'
+    if extra_agent:
+        agents += f'\n[[agents]]\npath = "{A2C}"\ntask = "pendulum-v1"\n'
+    text = f"""
+[suite]
+name = "tiny"
+root = "{REPO}"
+leaderboard = "{leaderboard}"
+scorecards = "{tmp_path / 'scorecards'}"
+figures = "{tmp_path / 'figures'}"
+
+[protocol]
+episodes = 2
+seeds = {seeds}
+restarts = 1
+steps = 3
+rtol = 0.05
+n_check = {n_check}
+horizon = 60
+delta = 0.1
+
+{agents}
+[[settings]]
+norm = ["2"]
+"""
+    p = tmp_path / "suite.toml"
+    p.write_text(text)
+    return p
+
+
+def test_leaderboard_run_show_plot_and_resume(tmp_path):
+    lb = tmp_path / "lb.csv"
+    suite = _write_suite(tmp_path, seeds=[0], leaderboard=lb, extra_agent=True)
+    r = roa_gym("leaderboard", "run", str(suite), "--quiet")
+    assert r.returncode == 0, r.stderr
+    assert "2 jobs; 0 done before, 2 evaluated now, 0 remaining" in r.stdout
+    assert (tmp_path / "figures" / "lb-radius.png").is_file()
+    rows = Leaderboard(lb).rows()
+    assert {row["agent"] for row in rows} == {"yin_nn_controller", "a2c/Pendulum-v1_1"}
+    for row in rows:
+        assert (REPO / row["scorecard"]).is_file() or Path(row["scorecard"]).is_file()
+    # resume: nothing left to do
+    r = roa_gym("leaderboard", "run", str(suite), "--quiet", "--figures", "none")
+    assert r.returncode == 0 and "2 done before, 0 evaluated now" in r.stdout, r.stderr
+    assert Leaderboard(lb).rows() == rows
+
+    r = roa_gym("leaderboard", "show", "--leaderboard", str(lb), "--sort", "radius")
+    assert r.returncode == 0, r.stderr
+    head = r.stdout.splitlines()[0].split()
+    assert head[:4] == ["rank", "agent", "algo", "task"] and "yin_nn_controller" in r.stdout
+    r = roa_gym("leaderboard", "show", "--leaderboard", str(lb), "--markdown")
+    assert r.stdout.startswith("Protocol: T = 60; delta = 0.1") and "seeds = 0" in r.stdout
+    assert "| rank | agent | algo | task | norm | T | delta | grad | radius | [r_lo, r_hi] |" in r.stdout
+    r = roa_gym("leaderboard", "plot", "--leaderboard", str(lb), "--out", str(tmp_path / "figs"))
+    assert r.returncode == 0, r.stderr
+    made = sorted(p.name for p in (tmp_path / "figs").glob("*.png"))
+    assert made == ["lb-radius-vs-return.png", "lb-radius.png"]
+
+
+def test_killed_leaderboard_run_leaves_a_valid_csv_and_resumes(tmp_path):
+    lb = tmp_path / "lb.csv"
+    seeds = list(range(10))
+    suite = _write_suite(tmp_path, seeds=seeds, leaderboard=lb, n_check=300)
+    exe = shutil.which("roa-gym")
+    cmd = [exe] if exe else [sys.executable, "-m", "roa_gym.cli"]
+    proc = subprocess.Popen([*cmd, "leaderboard", "run", str(suite), "--quiet", "--figures", "none"],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    deadline = time.time() + 240
+    try:
+        while time.time() < deadline and proc.poll() is None:
+            if lb.exists() and len(Leaderboard(lb).rows()) >= 2:
+                break
+            time.sleep(0.05)
+    finally:
+        proc.send_signal(signal.SIGKILL)
+        proc.wait()
+    rows = Leaderboard(lb).rows()  # parses: the header and every row are whole
+    assert 2 <= len(rows) < len(seeds), f"{len(rows)} rows when killed"
+    with open(lb) as f:
+        assert f.readline().rstrip("\n").split(",") == list(COLUMNS)
+    r = roa_gym("leaderboard", "run", str(suite), "--quiet", "--figures", "none")
+    assert r.returncode == 0, r.stderr
+    assert f"{len(seeds)} jobs; {len(rows)} done before, {len(seeds) - len(rows)} evaluated now" in r.stdout
+    after = Leaderboard(lb).rows()
+    assert len(after) == len(seeds) and len({a["key"] for a in after}) == len(seeds)
+    assert after[:len(rows)] == rows  # finished rows were not redone
+    assert sorted(int(a["seed"]) for a in after) == seeds
+
+
+def test_plot_slice_and_convergence(tmp_path):
+    out = tmp_path / "slice.png"
+    r = roa_gym("plot", "pendulum-v1", "--agent", SAC, *TINY[:-2], "--resolution", "15", "--out", str(out), "--quiet")
+    assert r.returncode == 0, r.stderr
+    assert "grid truth: 225 states" in r.stdout and out.is_file()
+    out = tmp_path / "conv.png"
+    r = roa_gym("plot", "convergence", "--horizons", "20", "50", "--steps", "3", "--out", str(out), "--quiet")
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.splitlines()[0].startswith("boundary T=20") and out.is_file()
+
+
+def test_check_env_and_train_are_wired(tmp_path):
+    r = roa_gym("check-env", "pendulum-v1", "--quiet")
+    assert r.returncode == 0, r.stderr
+    assert "all checks passed" in r.stdout
+    r = roa_gym("check-env", "no-such-task")
+    assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1
+    r = roa_gym("train", str(tmp_path / "missing.toml"))
+    assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1, r.stderr
+    assert r.stderr.startswith("roa-gym train: error: ")
