@@ -85,3 +85,23 @@ def test_bad_recipes_give_one_line_errors(tmp_path):
     bad.write_text('[recipe]\ntask = "pendulum-yin-state"\nalgorithm = "NOPE"\n')
     with pytest.raises(ValueError, match=re.escape("expected an SB3 or sb3-contrib algorithm name")):
         train(bad, total_timesteps=10, out_dir=tmp_path / "x", verbose=0)
+
+
+def test_distill_recipe_makes_a_pixel_student_in_the_drq_checkpoint_format(tmp_path):
+    from stable_baselines3 import SAC
+
+    from roa_gym.drq import DrQEncoder, DrQSACPolicy
+
+    out = train("distill-pendulum-yin-pixels", total_timesteps=60, out_dir=tmp_path / "student", verbose=0,
+                overrides={"distill": {"teacher": "agents/yin-nn-controller", "iterations": 2, "episodes": 2,
+                                       "n_envs": 2, "epochs": 1},
+                           "train": {"n_eval_episodes": 1}})
+    card = _card(out)
+    assert card["observation"]["mode"] == "pixels"
+    assert card["training"]["path"].startswith("distillation (DAgger")
+    assert card["training"]["dagger_rounds"] == 2
+    rounds = pd.read_csv(out / "logs" / "distill.csv")
+    assert rounds["beta"].tolist() == [1.0, 0.5]
+    model = SAC.load(out / "model.zip")
+    assert isinstance(model.policy, DrQSACPolicy)
+    assert isinstance(model.policy.actor.features_extractor, DrQEncoder)

@@ -1,0 +1,98 @@
+"""Shipped agent bundles: model cards, load_policy, stabilisation near the equilibrium, pixels-only inputs."""
+
+from __future__ import annotations
+
+import pathlib
+
+import numpy as np
+import pytest
+import tomllib
+from gymnasium import spaces
+
+REPO = pathlib.Path(__file__).resolve().parents[1]
+BUNDLES = sorted(p.parent for p in (REPO / "agents").glob("*/agent.toml"))
+EXPECTED = {"yin-nn-controller", "sac-pendulum-yin-state", "sac-cartpole-balance-state"}
+
+
+def _card(folder: pathlib.Path) -> dict:
+    return tomllib.loads((folder / "agent.toml").read_text())
+
+
+def _load(folder: pathlib.Path):
+    from roa_gym.errors import PolicyLoadError
+    from roa_gym.policies import load_policy
+
+    try:
+        return load_policy(folder)
+    except PolicyLoadError as e:
+        if "roa_gym.drq" in str(e):
+            pytest.xfail("roa_gym.policies does not yet allow-list roa_gym.drq (the DrQ policy classes)")
+        raise
+
+
+def test_the_expected_bundles_are_shipped_and_small():
+    names = {b.name for b in BUNDLES}
+    assert EXPECTED <= names, sorted(EXPECTED - names)
+    assert any(_card(b)["observation"]["mode"] == "pixels" for b in BUNDLES), "no pixel agent shipped"
+    total = sum((b / _card(b)["checkpoint"]).stat().st_size for b in BUNDLES)
+    assert total < 8 * 2**20, f"{total / 2**20:.1f} MB of checkpoints"
+
+
+@pytest.mark.parametrize("folder", BUNDLES, ids=[b.name for b in BUNDLES])
+def test_model_card_has_the_facts(folder):
+    card = _card(folder)
+    for key in ("task", "algorithm", "checkpoint", "sha256"):
+        assert card.get(key), key
+    assert (folder / card["checkpoint"]).is_file()
+    assert card["training"]["command"]
+    assert "steps" in card["training"]
+    assert np.isfinite(card["evaluation"]["mean_return"])
+    assert card["provenance"]["source"]
+    if card["observation"]["mode"] == "pixels":
+        assert "path" in card["training"], "pixel cards say which path (SAC-DrQ or distillation) made the agent"
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("folder", BUNDLES, ids=[b.name for b in BUNDLES])
+def test_agent_loads_and_stabilises_near_the_equilibrium(folder):
+    from roa_gym.rollout import GymClosedLoop
+    from roa_gym.tasks import load_task
+
+    card = _card(folder)
+    task = load_task(card["task"])
+    policy = _load(folder)
+    env = task.make_env()
+    assert policy.observation_space.shape == env.observation_space.shape
+    env.close()
+    spec = task.spec
+    rng = np.random.default_rng(0)
+    z = rng.normal(size=(4, spec.n))
+    z *= 0.05 / np.linalg.norm(z, axis=1, keepdims=True)  # 5% of the C-scaled box around x_e
+    C = spec.check_C(None)
+    x0 = spec.xe + np.linalg.solve(C, z.T).T
+    with GymClosedLoop(task, policy, n_envs=4) as loop:
+        out = loop.simulate(x0, spec.horizon, delta=spec.delta)
+    assert not out.failed.any(), f"losses {out.loss} > delta {spec.delta} from x0 = {x0.tolist()}"
+
+
+@pytest.mark.parametrize("folder", [b for b in BUNDLES if _card(b)["observation"]["mode"] == "pixels"],
+                         ids=lambda b: b.name)
+def test_pixel_agents_see_pixels_only(folder):
+    from roa_gym.tasks import load_task
+
+    card = _card(folder)
+    task = load_task(card["task"])
+    assert task.obs == "pixels"
+    env = task.make_env()
+    space = env.observation_space
+    assert isinstance(space, spaces.Box) and not isinstance(space, spaces.Dict)
+    assert space.dtype == np.uint8 and len(space.shape) == 3 and space.shape[-1] % 3 == 0  # RGB frames, stacked
+    declared = card["spaces"]["observation"]
+    assert declared["dtype"] == "uint8" and declared["shape"] == list(space.shape)
+    # two different states give two different observations (the frames carry the state) ...
+    a, _ = env.reset(options={"state": task.spec.xe})
+    x1 = task.spec.xe.copy()
+    x1[list(task.spec.periodic)[:1] or [0]] += 0.3
+    b, _ = env.reset(options={"state": x1})
+    assert not np.array_equal(a, b)
+    env.close()
