@@ -9,9 +9,10 @@ The pieces plug into SB3's own ``SAC``, so a SAC-DrQ agent is a normal SB3 SAC z
     model = SAC(DrQSACPolicy, env, replay_buffer_class=DrQReplayBuffer,
                 replay_buffer_kwargs={"pad": 4}, policy_kwargs=drq_policy_kwargs())
 
-Loading: the zip refers to ``roa_gym.drq.DrQSACPolicy`` / ``DrQReplayBuffer`` by import path,
-so ``SAC.load(path)`` (and ``roa_gym.policies.load_policy``) works wherever ``roa_gym`` is
-importable; nothing else has to be passed.
+Loading: the zip refers to ``roa_gym.drq.DrQSACPolicy``, ``DrQEncoder`` and ``DrQReplayBuffer`` by
+import path, so ``stable_baselines3.SAC.load(path)`` works wherever ``roa_gym`` is importable, with no
+``custom_objects``. ``roa_gym.policies.load_policy`` decodes zips with an allow-list unpickler, which must
+list the ``roa_gym.drq`` classes (and map the ``roa_gym.drq`` policy module to SAC) to accept them.
 
 Gradient flow, and how it differs from SB3's ``share_features_extractor=True``:
 
