@@ -37,7 +37,7 @@ from typing import Any
 DEFAULT_TASK = "pendulum-yin-state"
 #: Agent bundles tried in order for the default job (relative to the checkout); when none exists,
 #: the Yin et al. (2021) NN controller that ships inside the package is used.
-DEFAULT_AGENTS = ("agents/yin2021-nn", "agents/yin-nn", "agents/yin2021-nn-controller", "agents/yin-controller")
+DEFAULT_AGENTS = ("agents/yin-nn-controller",)
 DEFAULT_CALLABLE = "roa_gym.cli:yin_nn_controller"
 #: Norms of the default main job (``roa-gym evaluate`` with no options).
 DEFAULT_NORMS = ("2", "inf")
@@ -137,6 +137,8 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--figures", help="folder for the figures (default: the suite's; 'none' to skip)")
     run.add_argument("--limit", type=_int_at_least(0, "--limit"), help="evaluate at most this many new jobs")
     run.add_argument("--dry-run", action="store_true", help="list the jobs and whether each is done; run nothing")
+    run.add_argument("--rerun", action="store_true",
+                     help="evaluate every job again (its rows are replaced), e.g. after an estimator change")
     show = lbs.add_parser("show", parents=[common], help="print the leaderboard, ranked")
     show.add_argument("--leaderboard", default=None, help=f"CSV (default {DEFAULT_LEADERBOARD})")
     show.add_argument("--sort", default="radius", help="column to rank by (default radius)")
@@ -282,6 +284,14 @@ def _unique_path(p: Path) -> Path:
     raise CLIError(f"expected a free file name near {str(p)!r}, actual value: 10000 taken")
 
 
+def _default_leaderboard() -> Path:
+    """evaluations/leaderboard.csv here, else the checkout's."""
+    if DEFAULT_LEADERBOARD.exists():
+        return DEFAULT_LEADERBOARD
+    theirs = repo_root() / DEFAULT_LEADERBOARD
+    return theirs if theirs.exists() else DEFAULT_LEADERBOARD
+
+
 def _check_leaderboard(path: str | os.PathLike | None) -> None:
     if path is None:
         return
@@ -355,11 +365,11 @@ def cmd_leaderboard(a: argparse.Namespace) -> int:
         if figures is not None and str(figures).lower() == "none":
             figures = None
         summary = run_suite(suite, leaderboard=lb_path, scorecards=a.scorecards or suite.scorecards, figures=figures,
-                            limit=a.limit, dry_run=a.dry_run, progress=not a.quiet,
+                            limit=a.limit, dry_run=a.dry_run, rerun=a.rerun, progress=not a.quiet,
                             log=(lambda m: None) if a.quiet else (lambda m: print(m, file=sys.stderr)))
         print(summary)
         return 0
-    path = a.leaderboard or DEFAULT_LEADERBOARD
+    path = a.leaderboard or _default_leaderboard()
     lb = Leaderboard(path)
     if not Path(path).exists():
         raise CLIError(f"expected an existing leaderboard CSV, actual value: {str(path)!r} does not exist; run "
@@ -400,12 +410,16 @@ def cmd_plot(a: argparse.Namespace) -> int:
     from roa_gym.scorecard import plan_evaluation
 
     agent = a.agent
+    task = _load_task(a.target)
     if agent is not None and agent.lower() in ("none", "autonomous"):
         agent = None
     elif agent is None:
-        agent = default_agent() if a.target in (DEFAULT_TASK, "roa_gym/YinPendulum-v0") else None
+        if task.env_id == "roa_gym/YinPendulum-v0" and task.obs == "state":
+            agent = default_agent()
+        elif task.env_id != "roa_gym/Cubic-v0":
+            raise CLIError(f"expected --agent PATH for task {task.name!r} (only pendulum-yin-state and cubic have "
+                           f"a default), actual value: none given")
     _check_agent_exists(agent)
-    task = _load_task(a.target)
     plan = plan_evaluation(agent, task, norms=[a.norm] if a.norm else None, episodes=0, **_estimator_kwargs(a))
     from roa_gym.scorecard import build_loop
 

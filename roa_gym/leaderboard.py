@@ -437,7 +437,7 @@ def load_suite(path: str | os.PathLike) -> Suite:
 
         [[agents]]
         glob = "agents/*"                               # every bundle whose agent.toml names a task below
-        tasks = ["pendulum-v1"]
+        tasks = ["pendulum-v1"]                         # (no tasks: each bundle on its own task)
 
         [[settings]]
         norm = ["2", "inf"]
@@ -482,7 +482,9 @@ def load_suite(path: str | os.PathLike) -> Suite:
     agents: list[tuple[str | None, list[str]]] = []
     for entry in raw.get("agents", []):
         tasks = entry.get("tasks") or ([entry["task"]] if "task" in entry else list(default_tasks))
-        if not tasks:
+        if not tasks and "glob" in entry:
+            tasks = None  # each bundle on its own task
+        elif not tasks:
             raise LeaderboardError(f"expected a task (task = ... or tasks = [...]) for agent entry {entry!r} in "
                                    f"{str(path)!r}")
         if "glob" in entry:
@@ -492,6 +494,10 @@ def load_suite(path: str | os.PathLike) -> Suite:
                 if not is_bundle(folder):
                     continue
                 card = load_bundle(folder, verify=False)
+                if tasks is None:
+                    if card.task:
+                        agents.append((_rel_to(folder, root), [card.task]))
+                    continue
                 mine = [t for t in tasks if _same_task(card.task, t)]
                 if mine:
                     agents.append((_rel_to(folder, root), mine))
@@ -581,7 +587,8 @@ def _job_plan(job: SuiteJob, root: Path, tasks_cache: dict):
 
 def run_suite(suite: Suite | str | os.PathLike, *, leaderboard: str | os.PathLike | None = None,
               scorecards: str | os.PathLike | None = None, figures: str | os.PathLike | None = "suite",
-              limit: int | None = None, dry_run: bool = False, progress: bool = False, log=None) -> str:
+              limit: int | None = None, dry_run: bool = False, rerun: bool = False, progress: bool = False,
+              log=None) -> str:
     """Evaluate every job of a suite not yet on the leaderboard; resumable and crash-safe.
 
     A job is skipped when all its rows' keys are already in the CSV. Each finished job's rows are
@@ -595,6 +602,7 @@ def run_suite(suite: Suite | str | os.PathLike, *, leaderboard: str | os.PathLik
             for the suite's own, None to skip.
         limit: evaluate at most this many new jobs.
         dry_run: only report which jobs are done.
+        rerun: evaluate every job again, replacing its rows (after an estimator change, say).
         progress: tqdm progress bars.
         log: ``log(str)`` for one line per job (default: silent).
 
@@ -627,7 +635,7 @@ def run_suite(suite: Suite | str | os.PathLike, *, leaderboard: str | os.PathLik
         plan = _job_plan(job, suite.root, tasks_cache)
         keys = plan.row_keys()
         have = lb.keys()
-        if all(k in have for k in keys):
+        if not rerun and all(k in have for k in keys):
             done_before += 1
             log(f"[{i}/{len(suite.jobs)}] done already: {job.label()}")
             if bar is not None:
