@@ -5,7 +5,7 @@ Tolerances stated here:
 - Pendulum-v1 through gymnasium vs roa_gym's torch Pendulum-v1 (same policy): final states agree to
   1e-6 (gymnasium hands the policy float32 observations; the torch loop stays in float64).
 - fd-central through the gym rollouts (eps = 1e-5 in C-coordinates) vs autodiff through the torch
-  loop: max abs difference <= 1e-3 * max |grad| (measured: ~2e-5).
+  loop: max abs difference <= 1e-3 * max |grad| (measured: 2.0e-4; final states: 3.4e-8).
 """
 
 from __future__ import annotations
