@@ -17,8 +17,9 @@ How a batch of initial states is rolled out:
   (``policy.stateful``: internal frame stack, recurrent state) is ``reset()`` at the start of each
   chunk and sees the whole chunk every step in a fixed row order, frozen copies included.
 - A copy that terminates stops stepping and keeps its last state ("frozen"); so does a copy
-  that diverges (non-finite state, a state beyond the spec's divergence bound, or a physics
-  error raised by the simulator).
+  that diverges (non-finite state, a state beyond the spec's divergence bound, a physics
+  error raised by the simulator, or a MuJoCo instability warning: gymnasium MuJoCo envs silently
+  reset the simulation after blowing up, which would otherwise look like convergence).
 - Truncation never ends a rollout early: the pool lifts gymnasium ``TimeLimit`` wrappers and
   dm_control step limits on every copy it builds, and ignores the ``truncated`` flag. The
   horizon T alone decides how long a rollout lasts. ``OrderEnforcing`` is satisfied (every copy
@@ -174,6 +175,31 @@ def _divergence_errors() -> tuple[type[BaseException], ...]:
     return tuple(errs)
 
 
+def _instability_probe(env: Any) -> Callable[[], bool] | None:
+    """For a gymnasium MuJoCo env: ``probe() -> True`` once MuJoCo flagged the simulation unstable.
+
+    On a non-finite or huge qpos / qvel / qacc, ``mj_step`` warns and *silently resets* the data to
+    the model's initial pose, so the next state looks perfectly upright. The warning counters (cleared
+    by every reset) are the only trace; a copy with a non-zero count has diverged. dm_control raises
+    ``PhysicsError`` instead (caught in the step loop).
+    """
+    if "mujoco" not in sys.modules:
+        return None
+    import mujoco
+
+    data = getattr(getattr(env, "unwrapped", env), "__dict__", {}).get("data")
+    if not isinstance(data, mujoco.MjData):
+        return None
+    kinds = [int(w) for w in (mujoco.mjtWarning.mjWARN_BADQPOS, mujoco.mjtWarning.mjWARN_BADQVEL,
+                              mujoco.mjtWarning.mjWARN_BADQACC)]
+
+    def unstable() -> bool:
+        warning = data.warning
+        return any(warning[k].number > 0 for k in kinds)
+
+    return unstable
+
+
 def _stack_obs(obs: Sequence[Any]) -> Any:
     first = obs[0]
     if isinstance(first, dict):
@@ -203,6 +229,7 @@ class _EnvPool:
         self.seed = int(seed)
         self.envs: list[Any] = []
         self._get_state: list[Callable[[], np.ndarray]] = []
+        self._unstable: list[Callable[[], bool] | None] = []
         self._div_errors: tuple[type[BaseException], ...] | None = None
         self.env_steps = 0
         if first_env is not None:
@@ -212,6 +239,7 @@ class _EnvPool:
         lift_time_limits(env)
         self.envs.append(env)
         self._get_state.append(_state_getter(env))
+        self._unstable.append(_instability_probe(env))
 
     def _grow(self, k: int) -> None:
         while len(self.envs) < k:
@@ -225,6 +253,7 @@ class _EnvPool:
                 pass
         self.envs.clear()
         self._get_state.clear()
+        self._unstable.clear()
 
     def run(self, x0: np.ndarray, horizon: int, *, tail_from: int | None, record: bool,
             row0: int = 0) -> Rollout:
@@ -239,7 +268,7 @@ class _EnvPool:
         self._grow(b)
         if self._div_errors is None:
             self._div_errors = _divergence_errors()
-        envs, getters, spec = self.envs[:b], self._get_state[:b], self.spec
+        envs, getters, unstable, spec = self.envs[:b], self._get_state[:b], self._unstable[:b], self.spec
         obs: list[Any] = [None] * b
         state = np.empty((b, n))
         for i, env in enumerate(envs):
@@ -296,6 +325,9 @@ class _EnvPool:
                 try:
                     o, r, terminated, _truncated, _ = envs[i].step(a[j])
                 except self._div_errors:
+                    raised[j] = True
+                    continue
+                if unstable[i] is not None and unstable[i]():  # MuJoCo reset itself after blowing up
                     raised[j] = True
                     continue
                 obs[i] = o

@@ -206,6 +206,22 @@ def test_divergence_freezes_and_fails():
     assert out.failed.tolist() == [True, False] and out.loss[0] == FAIL_LOSS
 
 
+def test_mujoco_silent_reset_after_blow_up_is_divergence():
+    """MuJoCo resets the data to qpos0 after an unstable step (the state then looks upright); it must fail."""
+    from roa_gym.tasks import load_task
+
+    loop = GymClosedLoop(load_task("invertedpendulum-v5"), InvertedPendulumLQR(), n_envs=2)
+    x0 = np.array([[0.0, 0.0, 0.0, 1e9], [0.0, 0.05, 0.0, 0.0]])
+    ro = loop.rollout(x0, 20, return_trajectories=True)
+    assert ro.diverged.tolist() == [True, False] and ro.steps.tolist() == [1, 20]
+    assert np.all(ro.states[0] == ro.states[0, 0])  # frozen at x0, not at the reset pose
+    out = loop.simulate(x0, 20, delta=0.25)
+    assert out.failed.tolist() == [True, False] and out.loss[0] == FAIL_LOSS
+    # dm_control raises PhysicsError instead; the copy is frozen as diverged as well
+    dm = GymClosedLoop(load_task("cartpole-balance-state"), DmCartpoleLQR(), n_envs=2).rollout(x0, 20)
+    assert dm.diverged.tolist() == [True, False] and dm.steps.tolist() == [1, 20]
+
+
 def test_workers_match_one_process():
     rng = np.random.default_rng(3)
     x0 = rng.uniform([-3.0, -8.0], [3.0, 8.0], size=(13, 2))
