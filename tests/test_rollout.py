@@ -247,6 +247,29 @@ def test_autonomous_cubic_matches_torch_model():
     np.testing.assert_array_equal(out.failed, ref.failed)
 
 
+def test_pixel_rollouts_render_once_per_step_per_copy():
+    """The engine never renders itself: 5 more steps of 3 copies cost exactly 15 more frames."""
+    from roa_gym.tasks import load_task
+
+    loop = GymClosedLoop(load_task("pendulum-yin-pixels"), PixelPendulumPD(), n_envs=3)
+    x0 = np.array([[0.1, 0.0], [-0.2, 0.5], [0.3, -0.5]])
+    loop.rollout(x0, 1)  # builds the copies
+    counts = []
+    for env in loop._pool.envs:
+        base = env.unwrapped
+        real = base.render_frame
+
+        def counted(real=real):
+            counts.append(1)
+            return real()
+
+        base.render_frame = counted
+    loop.rollout(x0, 1)
+    n1 = len(counts)
+    loop.rollout(x0, 6)
+    assert len(counts) - n1 - n1 == 5 * len(x0)
+
+
 # ---- bad input ---------------------------------------------------------------------------------------
 def test_bad_input_is_a_clear_error():
     loop = GymClosedLoop(make_pendulum, PendulumPD(), n_envs=2)
