@@ -716,7 +716,7 @@ def protocol_header(df) -> str:
         v = sorted({str(x) for x in df[col].dropna()}, key=str)
         return ", ".join(v) if v else "-"
 
-    fmt = lambda col: ", ".join(sorted({f"{x:g}" for x in df[col].dropna()}))  # noqa: E731
+    fmt = lambda col: ", ".join(f"{x:g}" for x in sorted(set(df[col].dropna())))  # noqa: E731
     lines = [
         f"Protocol: T = {fmt('T')}; delta = {fmt('delta')} (x0 fails when ||d(x_T, x_e)||^2 > delta, on divergence, "
         f"or on termination where that is failure); norm = l{vals('norm').replace(', ', ', l')}; C = {vals('scale')} "
