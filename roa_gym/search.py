@@ -251,16 +251,7 @@ def estimate_roa(
     rng = np.random.default_rng(seed)
     obj = Objective(loop, Cm, T, dl, grad=grad, eps=eps, tail_from=tail_from)
 
-    warm: list[np.ndarray] = []
-    if isinstance(warm_start, ROAEstimate):
-        for v in (warm_start.counterexample, None):
-            if v is not None:
-                warm.append(obj.to_z(np.atleast_2d(np.asarray(v, float))))
-        if warm_start.best_z is not None:
-            warm.append(np.atleast_2d(np.asarray(warm_start.best_z, float)))
-    elif warm_start is not None:
-        x = spec.validate_state(warm_start)
-        warm.append(obj.to_z(x[None]))
+    warm, hints = _warm_starts(warm_start, obj, Cm, p, cap)
 
     history: list[Level] = []
     r_lo, r_hi = 0.0, math.inf
@@ -268,7 +259,7 @@ def estimate_roa(
     cex_loss = float("nan")
     best_z: np.ndarray | None = None
     r_floor = cap * 1e-6
-    r = cap
+    r = hints.pop(0) if hints else cap
     check_n = check_fail = 0
     upper = float("nan")
     rounds = 0
@@ -294,11 +285,11 @@ def estimate_roa(
                 r_hi, cex_z, cex_loss = r, res.z_fail, res.fail_loss
             else:
                 r_lo = r
-            if r_hi == math.inf:  # no counterexample up to the cap
+            if r_hi == math.inf and r_lo >= cap:  # no counterexample up to the cap
                 break
             if r_hi - r_lo <= rtol * r_hi or r_hi <= r_floor:
                 break
-            r = _next_radius(r_lo, r_hi)
+            r = _next_radius(r_lo, r_hi, cap, hints)
         radius = r_lo
         check_n = check_fail = 0
         upper = float("nan")
@@ -323,7 +314,7 @@ def estimate_roa(
         if r_hi - r_lo <= rtol * r_hi or r_hi <= r_floor:
             radius = r_lo
             break
-        r = _next_radius(r_lo, r_hi)
+        r = _next_radius(r_lo, r_hi, cap, hints)
         levels = 0
 
     cex = None if cex_z is None else tuple(float(v) for v in obj.to_x(cex_z[None])[0])
@@ -339,9 +330,57 @@ def estimate_roa(
     )
 
 
-def _next_radius(r_lo: float, r_hi: float) -> float:
-    """Halve while nothing is known below; then bisect geometrically (relative tolerance)."""
+def _next_radius(r_lo: float, r_hi: float, cap: float, hints: list[float]) -> float:
+    """The next radius to attack.
+
+    Hints (radii from a warm-start estimate) inside the open bracket come first; then: double up to
+    the cap while no counterexample is known, halve while nothing is known below, and otherwise
+    bisect geometrically (the tolerance is relative).
+    """
+    while hints:
+        h = hints.pop(0)
+        if r_lo < h < r_hi:
+            return h
+    if r_hi == math.inf:
+        return min(2 * r_lo, cap)
     return r_hi / 2 if r_lo == 0 else math.sqrt(r_lo * r_hi)
+
+
+def _warm_starts(warm_start: Any, obj: Objective, Cm: np.ndarray, p: float,
+                 cap: float) -> tuple[list[np.ndarray], list[float]]:
+    """Starting points (C-coordinates) and radius hints from a warm start.
+
+    ``warm_start`` may be an :class:`ROAEstimate`, a list of them (for example the same agent's
+    estimate under another norm), or an initial state x0. From an estimate come its counterexample
+    and best point as starting points, and as radius hints (tried first, descending) the norm of its
+    counterexample in the current metric and, when its norm and C match, its bracket. The closed loop
+    may have changed since (a callback during training), so nothing is taken as known: each hint is
+    attacked like any other radius, and a still-valid counterexample fails at once.
+    """
+    spec = obj.spec
+    warm: list[np.ndarray] = []
+    hints: list[float] = []
+    items = warm_start if isinstance(warm_start, (list, tuple)) and warm_start and all(
+        isinstance(e, ROAEstimate) for e in warm_start) else [warm_start]
+    for e in items:
+        if e is None:
+            continue
+        if not isinstance(e, ROAEstimate):
+            warm.append(obj.to_z(spec.validate_state(e)[None]))
+            continue
+        if e.counterexample is not None:
+            zc = obj.to_z(np.asarray(e.counterexample, float)[None])
+            warm.append(zc)
+            hints.append(float(norm(zc, p, axis=1)[0]))
+        if e.best_z is not None:
+            Cp = np.asarray(e.C, float)
+            if Cp.shape == Cm.shape:
+                xb = spec.xe + np.linalg.solve(Cp, np.asarray(e.best_z, float))
+                warm.append(obj.to_z(xb[None]))
+        if e.p == p and np.allclose(np.asarray(e.C, float), Cm):
+            hints += [v for v in (e.r_hi, e.r_lo) if math.isfinite(v)]
+    hints = sorted({h for h in hints if 0 < h <= cap}, reverse=True)
+    return warm, hints
 
 
 def ball_norm(z: np.ndarray, p: Any) -> np.ndarray:

@@ -1,0 +1,176 @@
+"""The estimator on systems with known ROA: cubic (any n), Yin pendulum vs a dense grid, linear systems."""
+
+import math
+import re
+
+import numpy as np
+import pytest
+import scipy.linalg
+
+from roa_gym.search import ROAEstimate, clopper_pearson_upper, estimate_roa
+from roa_gym.specs import wrap_angle
+from roa_gym.systems import CubicSystem, linear_loop, yin_pendulum_loop
+from roa_gym.systems.pendulum import yin_plant_step, yin_weights
+
+CUBIC_N = [2, 5, 10, 20, 50, 100]
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("grad", ["autodiff", "fd-forward"])
+@pytest.mark.parametrize("n", CUBIC_N)
+def test_cubic_radius_within_one_percent(n, grad):
+    """Issue 2, item 1: 10 random M per n, T = 100, delta = 1e-2: |r_hat / r* - 1| <= 1%."""
+    ratios = []
+    for seed in range(10):
+        sys = CubicSystem.random(n, seed=seed)
+        est = estimate_roa(sys.closed_loop(horizon=100, delta=1e-2), grad=grad, seed=seed, n_check=200)
+        ratios.append(est.radius / sys.r_star)
+        assert est.counterexample is not None
+        x = np.asarray(est.counterexample)
+        assert x @ sys.M @ x >= 0.98  # the counterexample lies (about) outside the true ROA
+    ratios = np.array(ratios)
+    assert np.all(np.abs(ratios - 1) <= 0.01), ratios
+
+
+def _yin_grid_inscribed_radius(T=500, delta=0.1):
+    """Largest l2 ball free of failures on a dense polar grid (coarse grid, then refined along each ray)."""
+    W1, W2, W3 = yin_weights()
+
+    def fails(x):
+        for _ in range(T):
+            x = yin_plant_step(x, np.tanh(np.tanh(x @ W1.T) @ W2.T) @ W3.T)
+        d0 = wrap_angle(x[:, 0])
+        return ~np.isfinite(x).all(1) | (d0**2 + x[:, 1] ** 2 > delta)
+
+    ang = np.linspace(0, 2 * np.pi, 360, endpoint=False)
+    u = np.stack([np.cos(ang), np.sin(ang)], 1)
+    h = 0.01
+    radii = np.arange(1, 181) * h
+    f = fails((radii[:, None, None] * u[None]).reshape(-1, 2)).reshape(len(radii), len(ang))
+    assert f.any(axis=0).all(), "grid too small: some ray never fails"
+    first = radii[np.argmax(f, axis=0)]
+    fine = np.linspace(-h, 0, 21)[1:]
+    rr = first[None, :] + fine[:, None]
+    ff = fails((rr[:, :, None] * u[None]).reshape(-1, 2)).reshape(rr.shape)
+    refined = np.where(ff.any(0), rr[np.argmax(ff, axis=0), np.arange(len(ang))], first)
+    return float(refined.min())
+
+
+@pytest.mark.slow
+def test_yin_pendulum_matches_grid_truth():
+    """Issue 2, item 5: l2 ball, C = I, T = 500, delta = 0.1: within 2% of the grid's inscribed ball."""
+    truth = _yin_grid_inscribed_radius()
+    est = estimate_roa(yin_pendulum_loop(), C=np.eye(2), horizon=500, delta=0.1, grad="fd-forward", seed=0)
+    assert abs(est.radius / truth - 1) <= 0.02, (est.radius, truth)
+    assert est.check_failures == 0
+    ad = estimate_roa(yin_pendulum_loop(), C=np.eye(2), horizon=500, delta=0.1, grad="autodiff", seed=0,
+                      n_check=0)
+    assert abs(ad.radius / truth - 1) <= 0.02, (ad.radius, truth)
+
+
+@pytest.mark.slow
+def test_yin_pendulum_lmi_ellipse():
+    """The LMI ellipse x^T P x <= 1 is an inner estimate, so in C = P^(1/2) coordinates the PGD radius is >= 1."""
+    P = np.array([[2.7358, 0.5736], [0.5736, 1.4734]])
+    C = scipy.linalg.sqrtm(P).real
+    est = estimate_roa(yin_pendulum_loop(), C=C, horizon=500, delta=0.1, grad="fd-forward", seed=0, n_check=500)
+    assert est.radius >= 1.0
+    x = np.asarray(est.counterexample)
+    assert x @ P @ x > 1.0
+
+
+def test_stable_linear_is_whole_box():
+    A = np.array([[0.9, 0.1], [0.0, 0.8]])
+    est = estimate_roa(linear_loop(A, horizon=200), n_check=100)
+    assert est.at_cap and est.radius == est.r_max == 1.0 and math.isinf(est.r_hi)
+    assert est.counterexample is None and est.check_failures == 0
+
+
+def test_unstable_linear_is_about_zero_with_counterexample():
+    A = np.array([[1.2, 0.0], [0.0, 0.5]])
+    est = estimate_roa(linear_loop(A, horizon=100), n_check=100)
+    assert est.radius < 1e-5 and not est.at_cap
+    assert est.counterexample is not None and abs(est.counterexample[0]) > 0
+    assert est.counterexample_loss > est.delta
+
+
+def test_divergence_is_failure_not_crash():
+    # x+ = 10 x overflows to inf within the horizon: large finite loss, no NaN in the result
+    est = estimate_roa(linear_loop(10 * np.eye(3), horizon=400), n_check=50)
+    assert est.radius < 1e-5 and np.isfinite(est.counterexample_loss)
+    assert all(np.isfinite(v) for v in est.counterexample)
+    assert all(np.isfinite(h.best_loss) for h in est.history)
+
+
+@pytest.mark.parametrize("p", [1, 2, "inf"])
+def test_norms_on_cubic(p):
+    sys = CubicSystem.random(3, seed=7)
+    est = estimate_roa(sys.closed_loop(), p=p, seed=0, n_check=300)
+    assert est.norm_label == str(p)
+    assert est.check_failures == 0 and est.r_lo < est.r_hi
+    # the true radius for norm p: min over the ellipsoid boundary of ||x||_p, sampled
+    from roa_gym.attack import sample_sphere
+    u = sample_sphere(np.random.default_rng(0), 200000, 3, p, 1.0)
+    true = np.min(1 / np.sqrt(np.einsum("bi,ij,bj->b", u, sys.M, u)))
+    assert est.radius == pytest.approx(true, rel=0.01)
+
+
+def test_pgd_update_agrees_with_boundary():
+    sys = CubicSystem.random(4, seed=3)
+    e1 = estimate_roa(sys.closed_loop(), update="pgd", seed=0, n_check=0, steps=40)
+    assert e1.radius / sys.r_star == pytest.approx(1.0, abs=0.01)
+
+
+def test_same_seed_same_estimate_and_dict_round_trip():
+    sys = CubicSystem.random(5, seed=2)
+    a = estimate_roa(sys.closed_loop(), seed=3, n_check=100)
+    b = estimate_roa(sys.closed_loop(), seed=3, n_check=100)
+    strip = {"wall_s", "history"}
+    da, db = ({k: v for k, v in e.to_dict().items() if k not in strip} for e in (a, b))
+    assert da == db
+    back = ROAEstimate.from_dict(a.to_dict())
+    assert back.radius == a.radius and back.counterexample == a.counterexample and back.p == a.p
+    assert [h.r for h in back.history] == [h.r for h in a.history]
+
+
+def test_warm_start_from_previous_estimate_is_cheaper():
+    sys = CubicSystem.random(20, seed=4)
+    cold = estimate_roa(sys.closed_loop(), seed=0, n_check=0)
+    warm = estimate_roa(sys.closed_loop(), seed=1, n_check=0, warm_start=cold)
+    assert warm.radius / sys.r_star == pytest.approx(1.0, abs=0.01)
+    assert warm.n_rollouts < cold.n_rollouts
+
+
+def test_clopper_pearson():
+    assert clopper_pearson_upper(0, 1000) == pytest.approx(1 - 0.05 ** (1 / 1000), rel=1e-9)
+    assert clopper_pearson_upper(5, 5) == 1.0
+    from scipy.stats import binom
+    u = clopper_pearson_upper(3, 100)
+    assert binom.cdf(3, 100, u) == pytest.approx(0.05, rel=1e-6)
+
+
+BAD = [
+    (dict(C=np.eye(3)), "expected C of shape (2, 2) or a diagonal of length 2"),
+    (dict(C=np.zeros((2, 2))), "expected an invertible C"),
+    (dict(p=3), "expected norm p in {1, 2, inf}, actual value: 3"),
+    (dict(delta=0.0), "expected delta > 0, actual value: 0.0"),
+    (dict(delta=-1), "expected delta > 0, actual value: -1"),
+    (dict(horizon=0), "expected horizon T >= 1, actual value: 0"),
+    (dict(grad="sgd"), "expected grad in ('autodiff', 'fd-forward', 'fd-central'), actual value: 'sgd'"),
+    (dict(update="adam"), "expected update in ('boundary', 'pgd'), actual value: 'adam'"),
+    (dict(warm_start=[0.1, float("nan")]), "expected a finite initial state, actual value: [0.1, nan]"),
+    (dict(warm_start=[0.1, 0.2, 0.3]), "expected a state of length 2 (x0, x1), actual shape: (3,)"),
+]
+
+
+@pytest.mark.parametrize("kwargs,msg", BAD, ids=[m[:30] for _, m in BAD])
+def test_bad_input_clear_error(kwargs, msg):
+    loop = CubicSystem.random(2, seed=0).closed_loop()
+    with pytest.raises(ValueError, match=re.escape(msg)):
+        estimate_roa(loop, **kwargs)
+
+
+def test_bad_equilibrium_length():
+    from roa_gym.specs import StateSpec
+    with pytest.raises(ValueError, match=re.escape("expected equilibrium of length 2, actual length: 3")):
+        StateSpec(names=("a", "b"), equilibrium=(0.0, 0.0, 0.0))
