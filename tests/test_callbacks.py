@@ -126,3 +126,21 @@ def test_warm_start_reuses_the_previous_estimate(tmp_path):
 def test_bad_arguments_give_one_line_errors(kwargs, msg):
     with pytest.raises(ValueError, match=re.escape(msg)):
         ROACallback(_gym_loop, **kwargs)
+
+
+def test_warm_start_costs_no_more_rollouts_than_cold_on_a_fixed_policy(tmp_path):
+    """Same policy, same seed: the warm-started estimate reuses the previous bracket and counterexample."""
+    model = _pd_pretrained_sac()
+    model.set_logger(configure(str(tmp_path / "log"), ["csv"]))
+    budget = {"restarts": 2, "steps": 5, "rtol": 0.05, "n_check": 64, "patience": 2, "horizon": 100}
+    warm = ROACallback(lambda pol, grad: pendulum_v1_loop(pol.torch_act), grad="autodiff", eval_freq=1,
+                       budget=budget, verbose=0)
+    cold = ROACallback(lambda pol, grad: pendulum_v1_loop(pol.torch_act), grad="autodiff", eval_freq=1,
+                       budget=budget, warm_start=False, verbose=0)
+    for cb in (warm, cold):
+        cb.init_callback(model)
+        cb.evaluate()
+        cb.evaluate()
+    assert cold.estimates[1].n_rollouts == cold.estimates[0].n_rollouts  # cold: same work twice
+    assert warm.estimates[1].n_rollouts <= cold.estimates[1].n_rollouts
+    assert warm.estimates[1].radius == pytest.approx(cold.estimates[1].radius, rel=0.05)
