@@ -55,9 +55,13 @@ def load_agent(folder: pathlib.Path):
         # Until roa_gym.policies allow-lists roa_gym.drq (reported), load the repo's own SAC-DrQ zip with SB3.
         from stable_baselines3 import SAC
 
+        from roa_gym.bundles import load_bundle
         from roa_gym.callbacks import ModelPredictPolicy
 
-        return ModelPredictPolicy(SAC.load(folder / "model.zip", device="cpu")), "loaded with SB3 SAC.load"
+        policy = ModelPredictPolicy(SAC.load(folder / "model.zip", device="cpu"))
+        policy.observation_space = load_bundle(folder).observation_space()  # the env's HWC frames (SB3 transposes)
+        note = "DrQ zips loaded with SB3 SAC.load (roa_gym.policies does not yet allow-list roa_gym.drq)"
+        return policy, note
 
 
 def evaluate(folder: pathlib.Path, episodes: int) -> dict:

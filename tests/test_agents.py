@@ -19,15 +19,32 @@ def _card(folder: pathlib.Path) -> dict:
 
 
 def _load(folder: pathlib.Path):
+    """load_policy, or for DrQ zips (until roa_gym.policies allow-lists roa_gym.drq) SB3's own SAC.load."""
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("agents_table", REPO / "evaluations" / "agents_table.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod.load_agent(folder)[0]
+
+
+@pytest.mark.parametrize("folder", BUNDLES, ids=[b.name for b in BUNDLES])
+def test_agent_loads_through_load_policy(folder):
     from roa_gym.errors import PolicyLoadError
     from roa_gym.policies import load_policy
 
     try:
-        return load_policy(folder)
+        policy = load_policy(folder)
     except PolicyLoadError as e:
         if "roa_gym.drq" in str(e):
             pytest.xfail("roa_gym.policies does not yet allow-list roa_gym.drq (the DrQ policy classes)")
         raise
+    env = __import__("roa_gym.tasks", fromlist=["load_task"]).load_task(_card(folder)["task"]).make_env()
+    obs, _ = env.reset(seed=0)
+    batch = np.stack([obs, obs])
+    a = policy.act(batch)
+    assert a.shape == (2, *env.action_space.shape) and env.action_space.contains(a[0].astype(env.action_space.dtype))
+    env.close()
 
 
 def test_the_expected_bundles_are_shipped_and_small():
@@ -54,7 +71,7 @@ def test_model_card_has_the_facts(folder):
 
 @pytest.mark.slow
 @pytest.mark.parametrize("folder", BUNDLES, ids=[b.name for b in BUNDLES])
-def test_agent_loads_and_stabilises_near_the_equilibrium(folder):
+def test_agent_stabilises_near_the_equilibrium(folder):
     from roa_gym.rollout import GymClosedLoop
     from roa_gym.tasks import load_task
 
