@@ -541,8 +541,11 @@ class EvaluationPlan:
                                             refresh=False)
                         bar.update(1)
 
+                # Earlier estimates (other norms / scalings) warm-start this one: a counterexample of
+                # the l2 search is a candidate for the linf search too, which keeps the radii consistent.
                 estimates.append(estimate_roa(loop, p=p, C=C, horizon=s["horizon"], delta=s["delta"],
-                                              grad=self.grad, seed=self.seed, progress=on_level, **kw))
+                                              grad=self.grad, seed=self.seed, progress=on_level,
+                                              warm_start=list(estimates) or None, **kw))
                 if bar is not None:
                     bar.close()
         finally:

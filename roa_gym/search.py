@@ -72,6 +72,8 @@ class ROAEstimate:
     update: str
     restarts: int
     steps: int
+    probes: int
+    ray_points: int
     rtol: float
     eps: float
     alpha: float
@@ -176,6 +178,8 @@ def estimate_roa(
     eps: float = 1e-4,
     alpha: float = 0.25,
     patience: int = 3,
+    probes: int = 32,
+    ray_points: int = 0,
     tail_from: int | None = None,
     r_max: float | None = None,
     n_check: int = 1000,
@@ -201,6 +205,11 @@ def estimate_roa(
         eps: finite-difference step, in C-coordinates.
         alpha: pgd step length as a fraction of r.
         patience: stop a level after this many iterations without improvement.
+        probes: random points (on the sphere and inside the ball) rolled out per level before the
+            gradient steps; the best of them seed the restarts (0: plain random starts on the sphere).
+        ray_points: after a level that found a counterexample, roll out 2 x this many points along
+            its ray, between r_lo and its radius, in two value-only batches; the nearest failing one
+            tightens r_hi (0 to skip).
         tail_from: if set, the tail loss ``max_{t >= tail_from} ||d(x_t, x_e)||^2``.
         r_max: the cap; default the largest ball inside the spec's admissible box.
         n_check: uniform samples inside the final ball for the sampling check (0 to skip).
@@ -237,6 +246,8 @@ def estimate_roa(
         raise ValueError(f"expected update in {UPDATES}, actual value: {update!r}")
     if int(restarts) < 0:
         raise ValueError(f"expected restarts >= 0, actual value: {restarts!r}")
+    if int(probes) < 0:
+        raise ValueError(f"expected probes >= 0, actual value: {probes!r}")
     if int(steps) < 0:
         raise ValueError(f"expected steps >= 0, actual value: {steps!r}")
     if not 0 < rtol < 1:
@@ -274,7 +285,7 @@ def estimate_roa(
             if best_z is not None:
                 starts.append(best_z[None])
             res = attack_level(obj, r, p, rng, restarts=restarts, steps=steps, update=update, alpha=alpha,
-                               warm_starts=starts, patience=patience)
+                               warm_starts=starts, patience=patience, probes=probes)
             lvl = Level(r=float(r), found=res.found, best_loss=float(res.best_loss), n_rollouts=res.n_rollouts,
                         iterations=res.iterations, wall_s=time.perf_counter() - lt)
             history.append(lvl)
@@ -282,7 +293,13 @@ def estimate_roa(
                 progress(lvl)
             best_z = res.z_best
             if res.found:
-                r_hi, cex_z, cex_loss = r, res.z_fail, res.fail_loss
+                r_hi, cex_z, cex_loss = float(norm(res.z_fail[None], p, axis=1)[0]), res.z_fail, res.fail_loss
+                if ray_points:
+                    hit = _ray_search(obj, res.z_fail, r_lo, r_hi, p, ray_points)
+                    if hit is not None and hit[0] < r_hi:
+                        r_hi, cex_z, cex_loss = hit
+                        history.append(Level(r=float(r_hi), found=True, best_loss=cex_loss,
+                                             n_rollouts=2 * ray_points, iterations=0, wall_s=0.0))
             else:
                 r_lo = r
             if r_hi == math.inf and r_lo >= cap:  # no counterexample up to the cap
@@ -322,12 +339,35 @@ def estimate_roa(
         radius=float(radius), r_lo=float(r_lo), r_hi=float(r_hi), r_max=float(cap), at_cap=r_hi == math.inf,
         counterexample=cex, counterexample_loss=float(cex_loss), p=p,
         C=tuple(tuple(float(v) for v in row) for row in Cm), horizon=T, delta=dl, grad=grad, update=update,
-        restarts=int(restarts), steps=int(steps), rtol=float(rtol), eps=float(eps), alpha=float(alpha),
+        restarts=int(restarts), steps=int(steps), probes=int(probes), ray_points=int(ray_points), rtol=float(rtol), eps=float(eps), alpha=float(alpha),
         tail_from=tail_from, seed=int(seed), n_rollouts=int(obj.n_rollouts),
         wall_s=time.perf_counter() - t0, history=tuple(history), check_n=check_n,
         check_failures=check_fail, check_upper95=upper,
         best_z=None if best_z is None else tuple(float(v) for v in best_z),
     )
+
+
+def _ray_search(obj: Objective, z_fail: np.ndarray, r_lo: float, r_up: float, p: float,
+                k: int) -> tuple[float, np.ndarray, float] | None:
+    """The nearest failing point on the ray through a counterexample, between r_lo and its radius r_up.
+
+    Two value-only batches of k points each: a uniform grid on (r_lo, r_up], then a uniform grid
+    between the first failing radius and the grid point below it (resolution (r_up - r_lo) / k^2).
+    """
+    nz = float(norm(z_fail[None], p, axis=1)[0])
+    if nz <= 0 or not r_up > r_lo:
+        return None
+    u = z_fail / nz
+    lo, hi, best = r_lo, r_up, None
+    for _ in range(2):
+        radii = lo + (hi - lo) * np.arange(1, k + 1) / k
+        out = obj.value(radii[:, None] * u[None])
+        if not np.any(out.failed):
+            break
+        j = int(np.argmax(out.failed))
+        best = (float(radii[j]), radii[j] * u, float(out.loss[j]))
+        lo, hi = (radii[j - 1] if j > 0 else lo), radii[j]
+    return best
 
 
 def _next_radius(r_lo: float, r_hi: float, cap: float, hints: list[float]) -> float:

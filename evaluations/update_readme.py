@@ -1,0 +1,53 @@
+"""Paste the generated results tables into README.md (between <!-- BEGIN name --> / <!-- END name --> markers).
+
+Each table is produced by its own command (named in the README above the table); this script only
+copies the current results files in, so the README never holds a number no command produced.
+
+    python evaluations/update_readme.py
+"""
+
+from __future__ import annotations
+
+import re
+import subprocess
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+RESULTS = ROOT / "evaluations" / "results"
+
+
+def _tables(md: str) -> str:
+    """The markdown tables and bullet lines of a results file, without its title."""
+    lines = md.strip().splitlines()
+    if lines and lines[0].startswith("# "):
+        lines = lines[1:]
+    return "\n".join(lines).strip()
+
+
+def sections() -> dict[str, str]:
+    out: dict[str, str] = {}
+    for name, fname in (("cubic", "cubic_scaling.md"), ("agents", "agents.md"), ("rollout", "rollout_batching.md"),
+                        ("render", "render_cost.md"), ("callback", "callback_warm_start.md")):
+        p = RESULTS / fname
+        out[name] = _tables(p.read_text()) if p.exists() else f"(not generated yet: `{fname}` is missing)"
+    lb = subprocess.run([sys.executable, str(ROOT / "evaluations" / "make_readme_tables.py")], capture_output=True,
+                        text=True, cwd=ROOT)
+    out["leaderboard"] = lb.stdout.strip() if lb.returncode == 0 else "(leaderboard not generated yet)"
+    return out
+
+
+def main() -> None:
+    readme = ROOT / "README.md"
+    text = readme.read_text()
+    for name, body in sections().items():
+        pat = re.compile(rf"(<!-- BEGIN {name} -->\n).*?(<!-- END {name} -->)", re.S)
+        if not pat.search(text):
+            raise SystemExit(f"README.md has no <!-- BEGIN {name} --> ... <!-- END {name} --> markers")
+        text = pat.sub(lambda m, body=body: m.group(1) + body + "\n" + m.group(2), text)
+    readme.write_text(text)
+    print("README.md tables updated")
+
+
+if __name__ == "__main__":
+    main()
