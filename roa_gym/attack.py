@@ -153,7 +153,8 @@ class LevelResult:
 def attack_level(objective, r: float, p: float, rng: np.random.Generator, *, restarts: int = 4,
                  steps: int = 20, update: str = "boundary", alpha: float = 0.25,
                  warm_starts: list[np.ndarray] | None = None, patience: int = 3,
-                 stall_rtol: float = 1e-6, move_tol: float = 1e-3, stop_on_failure: bool = True) -> LevelResult:
+                 stall_rtol: float = 1e-6, move_tol: float = 1e-3, probes: int = 0,
+                 stop_on_failure: bool = True) -> LevelResult:
     """Search ``{||z||_p <= r}`` for a failing initial state.
 
     All starts (warm starts first, then ``restarts`` uniform on the sphere) run as one batch:
@@ -161,6 +162,11 @@ def attack_level(objective, r: float, p: float, rng: np.random.Generator, *, res
     soon as any start (or, for finite differences, any probe inside the ball) fails, or when every
     start has stalled for ``patience`` iterations: its best loss grew by less than ``stall_rtol``
     (relative), or the update moved it by less than ``move_tol * r`` (a fixed point).
+
+    With ``probes > 0``, that many random points (half uniform on the sphere, half uniform inside
+    the ball: a (T, delta) ROA need not be star-shaped, so failures can hide inside) are rolled out
+    first in one value-only batch; a failing probe ends the level, and otherwise the ``restarts``
+    highest-loss probes replace the plain random starts.
     """
     if update not in UPDATES:
         raise ValueError(f"expected update in {UPDATES}, actual value: {update!r}")
@@ -169,7 +175,17 @@ def attack_level(objective, r: float, p: float, rng: np.random.Generator, *, res
     start_rollouts = objective.n_rollouts
     starts = [to_sphere(np.atleast_2d(w), r, p) for w in (warm_starts or []) if w is not None
               and np.any(w != 0)]
-    if restarts > 0:
+    if probes > 0:
+        k_s = (probes + 1) // 2
+        P = np.concatenate([sample_sphere(rng, k_s, n, p, r), sample_ball(rng, probes - k_s, n, p, r)])
+        pout = objective.value(P)
+        if np.any(pout.failed) and stop_on_failure:
+            k = int(np.argmax(np.where(pout.failed, pout.loss, -np.inf)))
+            return LevelResult(r, True, P[k].copy(), float(pout.loss[k]), P[k].copy(), float(pout.loss[k]),
+                               objective.n_rollouts - start_rollouts, 0, (float(pout.loss.max()),))
+        if restarts > 0:
+            starts.append(P[np.argsort(-pout.loss)[:restarts]])
+    elif restarts > 0:
         starts.append(sample_sphere(rng, restarts, n, p, r))
     if not starts:
         starts.append(sample_sphere(rng, 1, n, p, r))

@@ -59,7 +59,8 @@ def test_parse_norm():
 
 def test_validation_messages():
     s = pend()
-    with pytest.raises(ValueError, match=re.escape("expected a state of length 2 (theta, theta_dot), actual shape: (3,)")):
+    msg = "expected a state of length 2 (theta, theta_dot), actual shape: (3,)"
+    with pytest.raises(ValueError, match=re.escape(msg)):
         s.validate_state([0, 0, 0])
     with pytest.raises(ValueError, match=re.escape("expected a finite initial state")):
         s.validate_state([0, float("nan")])

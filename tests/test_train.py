@@ -48,7 +48,9 @@ def test_sac_drq_recipe_trains_on_pixels_with_augmented_replay(tmp_path):
 
     out = train("sac-drq-pendulum-yin-pixels-cpu", total_timesteps=160, out_dir=tmp_path / "drq", verbose=0,
                 overrides={"hyperparams": {"learning_starts": 100, "batch_size": 16, "buffer_size": 500},
-                           "train": {"n_eval_episodes": 1, "max_episode_steps": 40}})
+                           "train": {"n_eval_episodes": 1, "max_episode_steps": 40},
+                           "roa": {"eval_freq": 160, "n_envs": 4,
+                                   "budget": {"restarts": 1, "steps": 1, "rtol": 0.5, "n_check": 4, "horizon": 20}}})
     card = _card(out)
     assert card["observation"]["mode"] == "pixels"
     assert card["training"]["algorithm"] == "SAC-DrQ"
@@ -59,6 +61,8 @@ def test_sac_drq_recipe_trains_on_pixels_with_augmented_replay(tmp_path):
     assert model.policy.critic.features_extractor is model.policy.actor.features_extractor
     progress = pd.read_csv(out / "logs" / "progress.csv")
     assert progress["train/n_updates"].dropna().iloc[-1] > 0
+    hist = pd.read_csv(out / "logs" / "roa_history.csv")  # the ROA callback ran black-box, from pixels
+    assert hist["grad"].tolist() == ["fd-forward"] and hist["n_rollouts"].iloc[0] > 0
 
 
 def test_cli_train_runs_a_recipe(tmp_path):
