@@ -13,6 +13,7 @@ budget, optional ROA-callback settings and where the bundle goes::
     [train]                              # optional
     reset_half_width = [0.5, 1.0]        # training resets uniform in x_e +/- this (default: the env's)
     max_episode_steps = 200              # optional TimeLimit for training episodes
+    state_cost = [0.2, 0.5, 0.05, 0.01]  # optional shaping: reward - sum_i w_i (x_i - x_e,i)^2 (training only)
     n_eval_episodes = 10                 # episodes of the evaluation return on the model card
 
     [hyperparams]                        # keyword arguments of the algorithm's constructor
@@ -106,8 +107,28 @@ class SampledReset(gym.Wrapper):
         return self.env.reset(seed=seed, options=options)
 
 
+class StateCostReward(gym.Wrapper):
+    """Training-time reward shaping: ``r - sum_i w_i d_i^2`` with ``d = spec.diff(get_state())``.
+
+    dm_control's balance reward barely penalises an off-centre cart, so a SAC agent learns to keep
+    the pole up while the cart wanders; the ROA spec asks for convergence to the equilibrium. The
+    Monitor (and the model card's evaluation return) records the env's own reward, not this one.
+    """
+
+    def __init__(self, env: gym.Env, spec, weights) -> None:
+        super().__init__(env)
+        self.spec = spec
+        self.w = np.broadcast_to(np.asarray(weights, dtype=np.float64), (spec.n,)).copy()
+        self._get_state = env.get_wrapper_attr("get_state")
+
+    def step(self, action):
+        obs, r, term, trunc, info = self.env.step(action)
+        d = self.spec.diff(np.asarray(self._get_state(), dtype=np.float64))
+        return obs, float(r) - float(np.sum(self.w * d * d)), term, trunc, info
+
+
 def make_train_env(task, recipe: dict[str, Any], seed: int, *, monitor_dir: str | None = None):
-    """The task's env with the recipe's training reset distribution and episode limit."""
+    """The task's env with the recipe's training reset distribution, episode limit and reward shaping."""
     from stable_baselines3.common.monitor import Monitor
 
     tr = recipe.get("train", {})
@@ -118,7 +139,10 @@ def make_train_env(task, recipe: dict[str, Any], seed: int, *, monitor_dir: str 
         from roa_gym.wrappers import near_equilibrium_sampler
 
         env = SampledReset(env, near_equilibrium_sampler(task.spec, tr["reset_half_width"]), seed=seed)
-    return Monitor(env, None if monitor_dir is None else os.path.join(monitor_dir, "monitor.csv"))
+    env = Monitor(env, None if monitor_dir is None else os.path.join(monitor_dir, "monitor.csv"))
+    if "state_cost" in tr:  # outside the Monitor: logged returns stay the env's own reward
+        env = StateCostReward(env, task.spec, tr["state_cost"])
+    return env
 
 
 def _algo_class(name: str):
@@ -370,4 +394,4 @@ def _command(recipe: str, steps: int | None, out: Any, seed: int | None) -> str:
 
 
 __all__ = ["train", "load_recipe", "find_recipe", "build_model", "make_train_env", "save_bundle", "evaluate_return",
-           "policy_return", "SampledReset"]
+           "policy_return", "SampledReset", "StateCostReward"]
