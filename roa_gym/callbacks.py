@@ -5,7 +5,11 @@ ROA radius of the *current* policy (``model.predict(obs_batch, deterministic=Tru
 eval task, logs ``roa/radius``, ``roa/r_lo``, ``roa/r_hi``, ``roa/n_rollouts`` and ``roa/wall_s``
 through ``self.logger.record``, appends the estimate to a history saved as ``roa_evaluations.npz``
 and ``roa_history.csv`` in ``log_path``, optionally saves the best-ROA model and stops training at a
-target radius. Each estimate warm-starts from the previous one (its counterexample and best point).
+target radius. Each estimate warm-starts from the previous one: ``estimate_roa(warm_start=previous)``
+attacks the previous bracket's radii first and starts from its counterexample and best point. Measured
+in ``evaluations/benchmarks/callback_warm_start.py`` (SAC on pendulum-yin-state, 8 calls): 0.31x the
+rollouts of cold estimates at the same radii; the one call where the radius jumped (0 -> 1.08) cost
+1.8x cold, since the search climbs from the stale bracket.
 
 Gradients: ``grad="auto"`` (default) uses ``"autodiff"`` when the task has a torch closed loop and
 the actor is differentiable (SB3 SAC/TD3/DDPG actors on state observations), and ``"fd-forward"``
