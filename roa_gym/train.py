@@ -117,13 +117,13 @@ class StateCostReward(gym.Wrapper):
 
     def __init__(self, env: gym.Env, spec, weights) -> None:
         super().__init__(env)
-        self.spec = spec
+        self.state_spec = spec
         self.w = np.broadcast_to(np.asarray(weights, dtype=np.float64), (spec.n,)).copy()
         self._get_state = env.get_wrapper_attr("get_state")
 
     def step(self, action):
         obs, r, term, trunc, info = self.env.step(action)
-        d = self.spec.diff(np.asarray(self._get_state(), dtype=np.float64))
+        d = self.state_spec.diff(np.asarray(self._get_state(), dtype=np.float64))
         return obs, float(r) - float(np.sum(self.w * d * d)), term, trunc, info
 
 
