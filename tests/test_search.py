@@ -45,9 +45,12 @@ def _yin_grid_inscribed_radius(T=500, delta=0.1):
     ang = np.linspace(0, 2 * np.pi, 360, endpoint=False)
     u = np.stack([np.cos(ang), np.sin(ang)], 1)
     h = 0.01
-    radii = np.arange(1, 181) * h
+    radii = np.arange(1, 241) * h  # up to 2.4, about twice the radius sought
     f = fails((radii[:, None, None] * u[None]).reshape(-1, 2)).reshape(len(radii), len(ang))
-    assert f.any(axis=0).all(), "grid too small: some ray never fails"
+    assert f.any(), "grid too small: no ray fails"
+    hit = f.any(axis=0)
+    u, f = u[hit], f[:, hit]  # rays that never fail within the grid do not bound the inscribed ball
+    ang = ang[hit]
     first = radii[np.argmax(f, axis=0)]
     fine = np.linspace(-h, 0, 21)[1:]
     rr = first[None, :] + fine[:, None]
