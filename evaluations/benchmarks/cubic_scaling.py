@@ -45,7 +45,7 @@ class SequentialLoop:
         return Outcome(**cat)
 
 
-def run_case(n: int, mode: str, seeds: int, *, sequential: bool = False, restarts: int = 4,
+def run_case(n: int, mode: str, seeds: int, *, sequential: bool = False, restarts: int = 4, probes: int = 32,
              dtype=torch.float64) -> dict:
     ratios, walls, rolls = [], [], []
     for seed in range(seeds):
@@ -54,11 +54,12 @@ def run_case(n: int, mode: str, seeds: int, *, sequential: bool = False, restart
         if sequential:
             loop = SequentialLoop(loop)
         t0 = time.perf_counter()
-        est = estimate_roa(loop, grad=mode, seed=seed, restarts=restarts, n_check=0)
+        est = estimate_roa(loop, grad=mode, seed=seed, restarts=restarts, probes=probes, n_check=0)
         walls.append(time.perf_counter() - t0)
         ratios.append(est.radius / sys.r_star)
         rolls.append(est.n_rollouts)
     return {"n": n, "mode": mode + (", sequential" if sequential else ""), "seeds": seeds, "restarts": restarts,
+            "probes": probes,
             "dtype": str(dtype).replace("torch.", ""),
             "ratio_mean": float(np.mean(ratios)), "ratio_std": float(np.std(ratios)),
             "max_abs_err": float(np.max(np.abs(np.array(ratios) - 1))),
@@ -70,15 +71,16 @@ def to_markdown(rows: list[dict], speedups: list[dict], meta: dict) -> str:
         "# Cubic system scaling (roa_gym)",
         "",
         f"Protocol: x' = (1 - x^T M x)(-x), RK4 dt = 0.1, M = Q diag(U[0.5, 2]) Q^T seeded; T = 100, delta = 1e-2, "
-        f"l2 ball, C = I, boundary update, probes 32, rtol 2e-3, no sampling check. {meta['machine']}; "
+        f"l2 ball, C = I, boundary update, steps 20, rtol 2e-3, no sampling check. {meta['machine']}; "
         f"torch threads {meta['threads']}. Regenerate: `{meta['command']}`.",
         "",
-        "| n | gradient | restarts | M per n | r_hat / r* (mean +/- std) | max abs err | wall per estimate (median, s) "
-        "| rollouts per estimate (median) |",
-        "|---|---|---|---|---|---|---|---|",
+        "| n | gradient | dtype | restarts | probes | M per n | r_hat / r* (mean +/- std) | max abs err "
+        "| wall per estimate (median, s) | rollouts per estimate (median) |",
+        "|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in rows:
-        lines.append(f"| {r['n']} | {r['mode']} | {r['restarts']} | {r['seeds']} | {r['ratio_mean']:.4f} +/- "
+        lines.append(f"| {r['n']} | {r['mode']} | {r['dtype']} | {r['restarts']} | {r['probes']} | {r['seeds']} "
+                     f"| {r['ratio_mean']:.4f} +/- "
                      f"{r['ratio_std']:.4f} | {r['max_abs_err']:.4f} | {r['wall_median_s']:.2f} | "
                      f"{r['rollouts_median']} |")
     if speedups:
@@ -104,13 +106,15 @@ def main(argv=None) -> None:
     torch.set_num_threads(args.threads)
     rows, speedups = [], []
     for n in args.ns:
-        seeds = args.seeds if n <= 100 else args.big_seeds
-        restarts = 4 if n <= 100 else 1
-        rows.append(run_case(n, "autodiff", seeds, restarts=restarts))
+        small = n <= 100
+        seeds = args.seeds if small else args.big_seeds
+        # large n: one restart, no probes, float32 (the budget the paper's scaling study implies)
+        budget = dict(restarts=4 if small else 1, probes=32 if small else 0,
+                      dtype=torch.float64 if small else torch.float32)
+        rows.append(run_case(n, "autodiff", seeds, **budget))
         print(rows[-1], flush=True)
         if n <= args.fd_max_n:
-            rows.append(run_case(n, "fd-forward", seeds, restarts=restarts,
-                                 dtype=torch.float64 if n <= 100 else torch.float32))
+            rows.append(run_case(n, "fd-forward", seeds, **budget))
             print(rows[-1], flush=True)
         if n in args.seq_ns:
             seq = run_case(n, "fd-forward", seeds, sequential=True)
@@ -120,7 +124,7 @@ def main(argv=None) -> None:
             speedups.append({"n": n, "sequential_s": seq["wall_median_s"], "batched_s": bat["wall_median_s"],
                              "speedup": seq["wall_median_s"] / bat["wall_median_s"]})
     if args.big:
-        rows.append(run_case(args.big, "autodiff", 1, restarts=1, dtype=torch.float32))
+        rows.append(run_case(args.big, "autodiff", 1, restarts=1, probes=0, dtype=torch.float32))
         print(rows[-1], flush=True)
     meta = {"machine": f"{platform.machine()}, {__import__('os').cpu_count()} cores",
             "threads": args.threads, "command": "python evaluations/benchmarks/cubic_scaling.py"}
