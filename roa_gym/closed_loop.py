@@ -149,7 +149,8 @@ class TorchClosedLoop:
 
         x = x0.to(self.dtype)
         run = None
-        bound = self.spec.divergence_bound
+        # Diverging states may overflow to inf/nan: score() counts them as failures (FAIL_LOSS) and the
+        # gradient's non-finite entries are zeroed, so the graph needs no clamping.
         done = torch.zeros(x.shape[0], dtype=torch.bool)
         for t in range(1, horizon + 1):
             nxt = self.step(x)
@@ -159,8 +160,6 @@ class TorchClosedLoop:
                 done = done | self.terminated(x)
             else:
                 x = nxt
-            # Keep the graph finite: clamp diverging states (their loss is FAIL_LOSS anyway).
-            x = torch.clamp(x, -1e3 * bound, 1e3 * bound)
             if tail_from is not None and t >= tail_from:
                 d = self._diff(x)
                 cur = (d * d).sum(dim=1)
