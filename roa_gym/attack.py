@@ -196,26 +196,31 @@ def attack_level(objective, r: float, p: float, rng: np.random.Generator, *, res
     moved_little = np.zeros(Z.shape[0], dtype=bool)
     curve: list[float] = []
     it = 0
+    fused = getattr(objective, "grad_mode", "") == "autodiff"  # value and gradient in one pass
     while True:
         need_grad = it < steps
-        if need_grad:
-            ev = objective.evaluate(Z)
-            out = ev.outcome
-        else:
-            out = objective.value(Z)
-            ev = None
+        ev = objective.evaluate(Z) if need_grad and fused else None
+        out = ev.outcome if ev is not None else objective.value(Z)
         loss = out.loss
         improved = (loss > best * (1 + stall_rtol) + 1e-300) & ~moved_little
         stall = np.where(improved, 0, stall + 1)
         best_z = np.where((loss > best)[:, None], Z, best_z)
         best = np.maximum(best, loss)
         curve.append(float(best.max()))
-        fail_z, fail_l = _first_failure(Z, out.failed, loss, ev, r, p)
+        fail_z, fail_l = _first_failure(Z, out.failed, loss, None, r, p)
         if fail_z is not None and stop_on_failure:
             return LevelResult(r, True, fail_z, fail_l, fail_z, float(max(best.max(), fail_l)),
                                objective.n_rollouts - start_rollouts, it, tuple(curve))
         if not need_grad or (it >= 1 and np.all(stall >= patience)):
             break
+        if ev is None:
+            # finite differences: the perturbed rollouts only now, once the base points are known
+            # not to fail (a failing level then costs B rollouts, not B (n + 1))
+            ev = objective.evaluate(Z, base=out)
+            fail_z, fail_l = _first_failure(Z, np.zeros(len(Z), bool), loss, ev, r, p)
+            if fail_z is not None and stop_on_failure:
+                return LevelResult(r, True, fail_z, fail_l, fail_z, float(max(best.max(), fail_l)),
+                                   objective.n_rollouts - start_rollouts, it, tuple(curve))
         g = ev.grad
         if update == "boundary":
             Znew = boundary_update(g, r, p)

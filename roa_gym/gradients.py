@@ -101,12 +101,16 @@ class Objective:
         self.n_calls += 1
         return out
 
-    def evaluate(self, z: np.ndarray) -> Evaluation:
-        """Loss, failures and gradient at z (B, n)."""
+    def evaluate(self, z: np.ndarray, base: Outcome | None = None) -> Evaluation:
+        """Loss, failures and gradient at z (B, n).
+
+        ``base``: the outcome at z, if already rolled out; finite differences then roll out only the
+        perturbed points (still all in one batch).
+        """
         z = np.atleast_2d(np.asarray(z, dtype=np.float64))
         if self.grad_mode == "autodiff":
             return self._autodiff(z)
-        return self._finite_differences(z, central=self.grad_mode == "fd-central")
+        return self._finite_differences(z, central=self.grad_mode == "fd-central", base=base)
 
     def _autodiff(self, z: np.ndarray) -> Evaluation:
         import torch
@@ -128,24 +132,27 @@ class Objective:
         empty = np.zeros((0, z.shape[1]))
         return Evaluation(out, g, empty, np.zeros(0, bool), np.zeros(0), z.shape[0])
 
-    def _finite_differences(self, z: np.ndarray, *, central: bool) -> Evaluation:
+    def _finite_differences(self, z: np.ndarray, *, central: bool, base: Outcome | None = None) -> Evaluation:
         B, n = z.shape
         E = self.eps * np.eye(n)
         plus = (z[:, None, :] + E[None]).reshape(B * n, n)
-        parts = [z, plus]
+        parts = [plus]
         if central:
             parts.append((z[:, None, :] - E[None]).reshape(B * n, n))
+        if base is None:
+            parts.insert(0, z)
         pts = np.concatenate(parts, axis=0)
         out_all = self.value(pts)  # one batched call for every rollout
-        base = _take(out_all, slice(0, B))
-        Lp = out_all.loss[B:B + B * n].reshape(B, n)
+        k = 0 if base is not None else B
+        if base is None:
+            base = _take(out_all, slice(0, B))
+        Lp = out_all.loss[k:k + B * n].reshape(B, n)
         if central:
-            Lm = out_all.loss[B + B * n:].reshape(B, n)
+            Lm = out_all.loss[k + B * n:].reshape(B, n)
             g = (Lp - Lm) / (2 * self.eps)
         else:
             g = (Lp - base.loss[:, None]) / self.eps
-        probes = pts[B:]
-        return Evaluation(base, g, probes, out_all.failed[B:], out_all.loss[B:], pts.shape[0])
+        return Evaluation(base, g, pts[k:], out_all.failed[k:], out_all.loss[k:], pts.shape[0])
 
 
 def _take(out: Outcome, idx) -> Outcome:
