@@ -46,7 +46,7 @@ class SequentialLoop:
 
 
 def run_case(n: int, mode: str, seeds: int, *, sequential: bool = False, restarts: int = 4, probes: int = 32,
-             dtype=torch.float64) -> dict:
+             steps: int = 20, dtype=torch.float64) -> dict:
     ratios, walls, rolls = [], [], []
     for seed in range(seeds):
         sys = CubicSystem.random(n, seed=seed)
@@ -54,12 +54,13 @@ def run_case(n: int, mode: str, seeds: int, *, sequential: bool = False, restart
         if sequential:
             loop = SequentialLoop(loop)
         t0 = time.perf_counter()
-        est = estimate_roa(loop, grad=mode, seed=seed, restarts=restarts, probes=probes, n_check=0)
+        est = estimate_roa(loop, grad=mode, seed=seed, restarts=restarts, probes=probes, steps=steps,
+                           n_check=0)
         walls.append(time.perf_counter() - t0)
         ratios.append(est.radius / sys.r_star)
         rolls.append(est.n_rollouts)
     return {"n": n, "mode": mode + (", sequential" if sequential else ""), "seeds": seeds, "restarts": restarts,
-            "probes": probes,
+            "probes": probes, "steps": steps,
             "dtype": str(dtype).replace("torch.", ""),
             "ratio_mean": float(np.mean(ratios)), "ratio_std": float(np.std(ratios)),
             "max_abs_err": float(np.max(np.abs(np.array(ratios) - 1))),
@@ -71,15 +72,16 @@ def to_markdown(rows: list[dict], speedups: list[dict], meta: dict) -> str:
         "# Cubic system scaling (roa_gym)",
         "",
         f"Protocol: x' = (1 - x^T M x)(-x), RK4 dt = 0.1, M = Q diag(U[0.5, 2]) Q^T seeded; T = 100, delta = 1e-2, "
-        f"l2 ball, C = I, boundary update, steps 20, rtol 2e-3, no sampling check. {meta['machine']}; "
+        f"l2 ball, C = I, boundary update, rtol 2e-3, no sampling check. {meta['machine']}; "
         f"torch threads {meta['threads']}. Regenerate: `{meta['command']}`.",
         "",
-        "| n | gradient | dtype | restarts | probes | M per n | r_hat / r* (mean +/- std) | max abs err "
+        "| n | gradient | dtype | restarts | probes | steps | M per n | r_hat / r* (mean +/- std) | max abs err "
         "| wall per estimate (median, s) | rollouts per estimate (median) |",
-        "|---|---|---|---|---|---|---|---|---|---|",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in rows:
-        lines.append(f"| {r['n']} | {r['mode']} | {r['dtype']} | {r['restarts']} | {r['probes']} | {r['seeds']} "
+        lines.append(f"| {r['n']} | {r['mode']} | {r['dtype']} | {r['restarts']} | {r['probes']} | {r['steps']} "
+                     f"| {r['seeds']} "
                      f"| {r['ratio_mean']:.4f} +/- "
                      f"{r['ratio_std']:.4f} | {r['max_abs_err']:.4f} | {r['wall_median_s']:.2f} | "
                      f"{r['rollouts_median']} |")
@@ -96,7 +98,7 @@ def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--ns", type=int, nargs="+", default=[2, 5, 10, 20, 50, 100, 500, 1000])
     ap.add_argument("--seeds", type=int, default=5, help="random M per n (n <= 100)")
-    ap.add_argument("--big-seeds", type=int, default=2, help="random M per n for n >= 500")
+    ap.add_argument("--big-seeds", type=int, default=1, help="random M per n for n >= 500")
     ap.add_argument("--fd-max-n", type=int, default=1000, help="largest n for batched fd")
     ap.add_argument("--seq-ns", type=int, nargs="*", default=[2, 5, 10], help="n for the sequential baseline")
     ap.add_argument("--big", type=int, default=10000, help="also n = BIG by autodiff (0 to skip)")
@@ -108,8 +110,8 @@ def main(argv=None) -> None:
     for n in args.ns:
         small = n <= 100
         seeds = args.seeds if small else args.big_seeds
-        # large n: one restart, no probes, float32 (the budget the paper's scaling study implies)
-        budget = dict(restarts=4 if small else 1, probes=32 if small else 0,
+        # large n: one restart (beside the warm starts), no probes, 10 steps per level, float32
+        budget = dict(restarts=4 if small else 1, probes=32 if small else 0, steps=20 if small else 10,
                       dtype=torch.float64 if small else torch.float32)
         rows.append(run_case(n, "autodiff", seeds, **budget))
         print(rows[-1], flush=True)
@@ -124,7 +126,7 @@ def main(argv=None) -> None:
             speedups.append({"n": n, "sequential_s": seq["wall_median_s"], "batched_s": bat["wall_median_s"],
                              "speedup": seq["wall_median_s"] / bat["wall_median_s"]})
     if args.big:
-        rows.append(run_case(args.big, "autodiff", 1, restarts=1, probes=0, dtype=torch.float32))
+        rows.append(run_case(args.big, "autodiff", 1, restarts=1, probes=0, steps=10, dtype=torch.float32))
         print(rows[-1], flush=True)
     meta = {"machine": f"{platform.machine()}, {__import__('os').cpu_count()} cores",
             "threads": args.threads, "command": "python evaluations/benchmarks/cubic_scaling.py"}
