@@ -511,6 +511,31 @@ class EvaluationPlan:
             }))
         return keys
 
+    def _reconcile(self, loop, estimates: list, kw: dict) -> list:
+        """Make the estimates of one agent consistent across norms and scalings.
+
+        A counterexample found under one metric fails under every metric; if it lies inside another
+        estimate's ball (its norm there is below that estimate's r_lo), that estimate is rerun once,
+        warm-started from all the others, so the table never shows a radius that another column's
+        counterexample refutes.
+        """
+        from roa_gym.search import estimate_roa
+        from roa_gym.specs import norm
+
+        spec = loop.spec
+        out = list(estimates)
+        for i, (e, (p, sc)) in enumerate(zip(estimates, self.jobs())):
+            C = np.asarray(e.C, dtype=float)
+            cex = [np.asarray(o.counterexample, float) for j, o in enumerate(estimates)
+                   if j != i and o.counterexample is not None]
+            if not cex or min(float(norm(C @ spec.diff(x), e.p)) for x in cex) >= e.r_lo:
+                continue
+            s = self.settings
+            out[i] = estimate_roa(loop, p=p, C=None if sc is None else np.diag(np.asarray(sc, dtype=float)),
+                                  horizon=s["horizon"], delta=s["delta"], grad=self.grad, seed=self.seed,
+                                  warm_start=[o for j, o in enumerate(estimates) if j != i], **kw)
+        return out
+
     def run(self, *, progress: bool = False) -> Scorecard:
         """Run the episodes and the estimates."""
         from roa_gym.search import estimate_roa
@@ -548,6 +573,7 @@ class EvaluationPlan:
                                               warm_start=list(estimates) or None, **kw))
                 if bar is not None:
                     bar.close()
+            estimates = self._reconcile(loop, estimates, kw)
         finally:
             if loop is not self.torch_loop and callable(getattr(loop, "close", None)):
                 loop.close()
