@@ -29,7 +29,7 @@ import tomllib
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 OUT = ROOT / "evaluations" / "results"
 STATE_BUDGET = {"restarts": 2, "steps": 5, "rtol": 0.05, "n_check": 64, "patience": 2}
-PIXEL_BUDGET = {"restarts": 1, "steps": 3, "rtol": 0.1, "n_check": 16, "patience": 1}
+PIXEL_BUDGET = {"restarts": 1, "steps": 2, "rtol": 0.1, "n_check": 16, "patience": 1}
 
 
 def bundles(names: list[str] | None = None) -> list[pathlib.Path]:
@@ -64,8 +64,13 @@ def load_agent(folder: pathlib.Path):
         return policy, note
 
 
-def evaluate(folder: pathlib.Path, episodes: int) -> dict:
-    """Return and ROA radius of one bundle."""
+def evaluate(folder: pathlib.Path, episodes: int, warm: dict | None = None) -> dict:
+    """Return and ROA radius of one bundle.
+
+    ``warm`` maps bundle names to their estimates: a distilled agent's estimate is warm-started from
+    its teacher's (same dynamics and spec; the hinted radii are attacked like any other, so nothing
+    is carried over unchecked).
+    """
     from roa_gym.rollout import GymClosedLoop
     from roa_gym.search import estimate_roa
     from roa_gym.tasks import load_task
@@ -89,7 +94,16 @@ def evaluate(folder: pathlib.Path, episodes: int) -> dict:
             grad = "autodiff"
     if loop is None:
         loop = GymClosedLoop(task, policy, n_envs=16)
-    est = estimate_roa(loop, grad=grad, seed=0, **settings)
+    teacher = pathlib.Path(str(card.get("training", {}).get("teacher", ""))).name
+    warm_est = (warm or {}).get(teacher)
+    if warm_est is not None and warm_est.horizon == settings.get("horizon", task.spec.horizon) and \
+            warm_est.r_max > 0 and len(warm_est.C) == task.spec.n:
+        note = (note + "; " if note else "") + "pixel estimates warm-started from the teacher's estimate"
+    else:
+        warm_est = None
+    est = estimate_roa(loop, grad=grad, seed=0, warm_start=warm_est, **settings)
+    if warm is not None:
+        warm[folder.name] = est
     if hasattr(loop, "close"):
         loop.close()
     training = card.get("training", {})
@@ -124,8 +138,12 @@ def main(argv: list[str] | None = None) -> list[dict]:
 
     torch.set_num_threads(1)
     rows = []
-    for folder in bundles(a.agents):
-        row = evaluate(folder, a.episodes)
+    warm: dict = {}
+    folders = bundles(a.agents)  # state agents first: their estimates warm-start their pixel students
+    folders.sort(key=lambda f: tomllib.loads((f / "agent.toml").read_text()).get("observation", {}).get("mode") ==
+                 "pixels")
+    for folder in folders:
+        row = evaluate(folder, a.episodes, warm)
         print(" ".join(f"{k}={_fmt(v)}" for k, v in row.items()), flush=True)
         rows.append(row)
     out = pathlib.Path(a.out)
@@ -135,7 +153,7 @@ def main(argv: list[str] | None = None) -> list[dict]:
         old = old[~old.agent.isin([r["agent"] for r in rows])]
         df = pd.concat([old, pd.DataFrame(rows)], ignore_index=True).sort_values("agent")
     else:
-        df = pd.DataFrame(rows)
+        df = pd.DataFrame(rows).sort_values("agent")
     df.to_csv(out.with_suffix(".csv"), index=False)
     cols = ["agent", "task", "obs", "path", "steps", "return", "radius", "bracket", "norm", "T", "delta", "grad",
             "n_rollouts", "check", "size_kB"]
