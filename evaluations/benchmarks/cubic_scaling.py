@@ -104,8 +104,20 @@ def main(argv=None) -> None:
     ap.add_argument("--big", type=int, default=10000, help="also n = BIG by autodiff (0 to skip)")
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--out", type=Path, default=RESULTS)
+    ap.add_argument("--merge", type=Path, nargs="+", default=None,
+                    help="only merge these cubic_scaling.json files (runs split over processes) into --out")
     args = ap.parse_args(argv)
     torch.set_num_threads(args.threads)
+    meta = {"machine": f"{platform.machine()}, {__import__('os').cpu_count()} cores",
+            "threads": args.threads, "command": "python evaluations/benchmarks/cubic_scaling.py"}
+    if args.merge:
+        parts = [json.loads(p.read_text()) for p in args.merge]
+        rows = sorted((r for d in parts for r in d["rows"]), key=lambda r: (r["n"], r["mode"]))
+        speedups = sorted((s for d in parts for s in d["speedups"]), key=lambda s: s["n"])
+        meta["command"] = " ; ".join(d["meta"]["command"] for d in parts)
+        _write(args.out, meta, rows, speedups)
+        return
+    meta["command"] = "python evaluations/benchmarks/cubic_scaling.py " + " ".join(argv or __import__("sys").argv[1:])
     rows, speedups = [], []
     for n in args.ns:
         small = n <= 100
@@ -115,9 +127,11 @@ def main(argv=None) -> None:
                       dtype=torch.float64 if small else torch.float32)
         rows.append(run_case(n, "autodiff", seeds, **budget))
         print(rows[-1], flush=True)
+        _write(args.out, meta, rows, speedups)
         if n <= args.fd_max_n:
             rows.append(run_case(n, "fd-forward", seeds, **budget))
             print(rows[-1], flush=True)
+            _write(args.out, meta, rows, speedups)
         if n in args.seq_ns:
             seq = run_case(n, "fd-forward", seeds, sequential=True)
             rows.append(seq)
@@ -125,17 +139,20 @@ def main(argv=None) -> None:
             bat = next(r for r in rows if r["n"] == n and r["mode"] == "fd-forward")
             speedups.append({"n": n, "sequential_s": seq["wall_median_s"], "batched_s": bat["wall_median_s"],
                              "speedup": seq["wall_median_s"] / bat["wall_median_s"]})
+            _write(args.out, meta, rows, speedups)
     if args.big:
         rows.append(run_case(args.big, "autodiff", 1, restarts=1, probes=0, steps=10, dtype=torch.float32))
         print(rows[-1], flush=True)
-    meta = {"machine": f"{platform.machine()}, {__import__('os').cpu_count()} cores",
-            "threads": args.threads, "command": "python evaluations/benchmarks/cubic_scaling.py"}
-    args.out.mkdir(parents=True, exist_ok=True)
-    (args.out / "cubic_scaling.json").write_text(json.dumps({"meta": meta, "rows": rows, "speedups": speedups},
-                                                            indent=2))
+    print(_write(args.out, meta, rows, speedups))
+
+
+def _write(out: Path, meta: dict, rows: list[dict], speedups: list[dict]) -> str:
+    """Write the JSON and markdown results (after every case, so a long run leaves partial results)."""
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "cubic_scaling.json").write_text(json.dumps({"meta": meta, "rows": rows, "speedups": speedups}, indent=2))
     md = to_markdown(rows, speedups, meta)
-    (args.out / "cubic_scaling.md").write_text(md)
-    print(md)
+    (out / "cubic_scaling.md").write_text(md)
+    return md
 
 
 if __name__ == "__main__":
