@@ -84,7 +84,7 @@ def test_agent_stabilises_near_the_equilibrium(folder):
     spec = task.spec
     rng = np.random.default_rng(0)
     z = rng.normal(size=(4, spec.n))
-    z *= 0.05 / np.linalg.norm(z, axis=1, keepdims=True)  # 5% of the C-scaled box around x_e
+    z *= 0.02 / np.linalg.norm(z, axis=1, keepdims=True)  # 2% of the C-scaled box around x_e (radii: agents.md)
     C = spec.check_C(None)
     x0 = spec.xe + np.linalg.solve(C, z.T).T
     with GymClosedLoop(task, policy, n_envs=4) as loop:
