@@ -21,7 +21,6 @@ import argparse
 import math
 import os
 import pathlib
-import sys
 import time
 
 import tomllib
@@ -103,7 +102,7 @@ def evaluate(folder: pathlib.Path, episodes: int, warm: dict | None = None, roa:
         warm_est = None
     if not roa:
         training = card.get("training", {})
-        note = (note + "; " if note else "") + f"{folder.name}: ROA not estimated in this run (--no-roa)"
+        note = (note + "; " if note else "") + "ROA not estimated in this run (--no-roa: pixel fd-forward at T=500 did not fit the session budget)"
         nan = float("nan")
         return {"agent": folder.name, "task": task.name, "obs": task.obs, "algorithm": card.get("algorithm", ""),
                 "path": training.get("path", training.get("algorithm", card.get("algorithm", ""))),
@@ -143,6 +142,7 @@ def main(argv: list[str] | None = None) -> list[dict]:
     ap.add_argument("--episodes", type=int, default=5)
     ap.add_argument("--agents", nargs="*", help="bundle folder names (default: all)")
     ap.add_argument("--out", default=str(OUT / "agents"))
+    ap.add_argument("--render-only", action="store_true", help="rewrite agents.md from agents.csv, evaluate nothing")
     ap.add_argument("--no-roa", nargs="*", default=[], help="bundle names to measure the return of only")
     ap.add_argument("--pixel-budget", default="", help="override PIXEL_BUDGET, e.g. 'steps=1,rtol=0.25,n_check=8'")
     a = ap.parse_args(argv)
@@ -158,7 +158,7 @@ def main(argv: list[str] | None = None) -> list[dict]:
     torch.set_num_threads(1)
     rows = []
     warm: dict = {}
-    folders = bundles(a.agents)  # state agents first: their estimates warm-start their pixel students
+    folders = [] if a.render_only else bundles(a.agents)  # state agents first: their estimates warm-start their pixel students
     folders.sort(key=lambda f: tomllib.loads((f / "agent.toml").read_text()).get("observation", {}).get("mode") ==
                  "pixels")
     for folder in folders:
@@ -167,7 +167,9 @@ def main(argv: list[str] | None = None) -> list[dict]:
         rows.append(row)
     out = pathlib.Path(a.out)
     out.parent.mkdir(parents=True, exist_ok=True)
-    if a.agents and out.with_suffix(".csv").is_file():  # partial rerun: replace those rows only
+    if a.render_only:
+        df = pd.read_csv(out.with_suffix(".csv")).sort_values("agent")
+    elif a.agents and out.with_suffix(".csv").is_file():  # partial rerun: replace those rows only
         old = pd.read_csv(out.with_suffix(".csv"))
         old = old[~old.agent.isin([r["agent"] for r in rows])]
         df = pd.concat([old, pd.DataFrame(rows)], ignore_index=True).sort_values("agent")
@@ -197,13 +199,13 @@ def main(argv: list[str] | None = None) -> list[dict]:
         cells["radius"] = _fmt(float(r["radius"])) + (" (cap)" if bool(r["at_cap"]) else "")
         cells["bracket"] = f"[{_fmt(float(r['r_lo']))}, {_fmt(float(r['r_hi']))}]"
         lines.append("| " + " | ".join(_fmt(cells[c]) for c in cols) + " |")
-    notes = sorted({str(r["note"]) for r in df.to_dict("records") if isinstance(r.get("note"), str) and r["note"]})
+    notes = [f"`{r['agent']}`: {r['note']}" for r in df.to_dict("records") if isinstance(r.get("note"), str) and r["note"]]
     if notes:
-        lines += ["", "Notes: " + "; ".join(notes) + "."]
+        lines += ["", "Notes:", ""] + [f"- {n}" for n in notes]
     out.with_suffix(".md").write_text("\n".join(lines) + "\n")
     print("\n".join(lines))
     return rows
 
 
 if __name__ == "__main__":
-    sys.exit(0 if main() else 1)
+    main()
