@@ -102,7 +102,8 @@ def evaluate(folder: pathlib.Path, episodes: int, warm: dict | None = None, roa:
         warm_est = None
     if not roa:
         training = card.get("training", {})
-        note = (note + "; " if note else "") + "ROA not estimated in this run (--no-roa: pixel fd-forward at T=500 did not fit the session budget)"
+        note = (note + "; " if note else "") + ("ROA not estimated in this run (--no-roa: pixel fd-forward at "
+                                                "T=500 did not fit the session budget)")
         nan = float("nan")
         return {"agent": folder.name, "task": task.name, "obs": task.obs, "algorithm": card.get("algorithm", ""),
                 "path": training.get("path", training.get("algorithm", card.get("algorithm", ""))),
@@ -158,7 +159,8 @@ def main(argv: list[str] | None = None) -> list[dict]:
     torch.set_num_threads(1)
     rows = []
     warm: dict = {}
-    folders = [] if a.render_only else bundles(a.agents)  # state agents first: their estimates warm-start their pixel students
+    # state agents first: their estimates warm-start their pixel students
+    folders = [] if a.render_only else bundles(a.agents)
     folders.sort(key=lambda f: tomllib.loads((f / "agent.toml").read_text()).get("observation", {}).get("mode") ==
                  "pixels")
     for folder in folders:
@@ -199,7 +201,8 @@ def main(argv: list[str] | None = None) -> list[dict]:
         cells["radius"] = _fmt(float(r["radius"])) + (" (cap)" if bool(r["at_cap"]) else "")
         cells["bracket"] = f"[{_fmt(float(r['r_lo']))}, {_fmt(float(r['r_hi']))}]"
         lines.append("| " + " | ".join(_fmt(cells[c]) for c in cols) + " |")
-    notes = [f"`{r['agent']}`: {r['note']}" for r in df.to_dict("records") if isinstance(r.get("note"), str) and r["note"]]
+    notes = [f"`{r['agent']}`: {r['note']}" for r in df.to_dict("records")
+             if isinstance(r.get("note"), str) and r["note"]]
     if notes:
         lines += ["", "Notes:", ""] + [f"- {n}" for n in notes]
     out.with_suffix(".md").write_text("\n".join(lines) + "\n")
