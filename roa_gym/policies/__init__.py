@@ -104,6 +104,14 @@ def _check_env(policy: Policy, env: Any) -> Policy:
     return policy
 
 
+def _is_channel_transpose(declared, model_space) -> bool:
+    """SB3 stores image policies channel-first (VecTransposeImage) and ``predict`` transposes channel-last
+    frames itself: a bundle may declare the env's (H, W, C) space for a (C, H, W) checkpoint."""
+    ds, ms = getattr(declared, "shape", None), getattr(model_space, "shape", None)
+    return (ds is not None and ms is not None and len(ds) == 3 and len(ms) == 3
+            and tuple(ds) == (ms[1], ms[2], ms[0]))
+
+
 def _load_bundle_policy(path: pathlib.Path, env: Any, *, algo: str | None, trusted: bool) -> Policy:
     from roa_gym.bundles import load_bundle
     from roa_gym.policies.sb3 import canonical_algo, sb3_policy_from_zip
@@ -131,12 +139,16 @@ def _load_bundle_policy(path: pathlib.Path, env: Any, *, algo: str | None, trust
         source=str(card.folder),
     )
     if card.observation_space() is not None and card.frame_stack == 1:
-        if not spaces_match(card.observation_space(), policy.model_observation_space):
+        declared = card.observation_space()
+        if not (spaces_match(declared, policy.model_observation_space)
+                or _is_channel_transpose(declared, policy.model_observation_space)):
             raise PolicyLoadError(
                 f"expected the checkpoint's observation space to match agent.toml's "
                 f"{describe_space(card.observation_space())}, actual value: "
                 f"{describe_space(policy.model_observation_space)}; fix [spaces] in {card.folder / 'agent.toml'}"
             )
+        if _is_channel_transpose(declared, policy.model_observation_space):
+            policy.observation_space = declared  # the env emits (H, W, C); predict transposes
     return policy
 
 

@@ -80,6 +80,7 @@ _CLASS_MODULES = re.compile(
     r"|sb3_contrib(\.\w+)*\.policies"
     r"|sb3_contrib\.common\.(torch_layers|type_aliases)"
     r"|sb3_contrib\.common\.recurrent\.(buffers|type_aliases)"
+    r"|roa_gym\.drq"  # roa_gym's own SAC-DrQ policy / encoder classes
     r")$"
 )
 

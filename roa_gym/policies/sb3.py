@@ -65,6 +65,7 @@ _POLICY_MODULES = {
     "sb3_contrib.trpo.policies": "on-policy",
     "sb3_contrib.ppo_recurrent.policies": "RecurrentPPO",
     "sb3_contrib.ppo_mask.policies": "MaskablePPO",
+    "roa_gym.drq": "SAC",  # SAC-DrQ / distilled pixel agents: SB3 SAC with roa_gym's DrQ policy
 }
 _OFF_POLICY = {"SAC", "TD3", "DDPG", "DQN", "TQC", "QRDQN", "CrossQ"}
 _CRITICAL = {"policy_class", "observation_space", "action_space", "policy_kwargs"}
