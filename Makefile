@@ -28,7 +28,7 @@ demo: install
 	roa-gym evaluate
 
 test: install
-	$(PYTHON) -m pytest -q -n 2 --dist loadgroup
+	$(PYTHON) -m pytest -q -n 2 --dist loadgroup --durations=15
 
 lint:
 	ruff check .
