@@ -117,7 +117,11 @@ def main(argv=None) -> None:
         meta["command"] = " ; ".join(d["meta"]["command"] for d in parts)
         _write(args.out, meta, rows, speedups)
         return
-    meta["command"] = "python evaluations/benchmarks/cubic_scaling.py " + " ".join(argv or __import__("sys").argv[1:])
+    raw = list(argv if argv is not None else __import__("sys").argv[1:])
+    if "--out" in raw:  # the output folder is not part of what to rerun
+        k = raw.index("--out")
+        del raw[k:k + 2]
+    meta["command"] = " ".join(["python evaluations/benchmarks/cubic_scaling.py", *raw])
     rows, speedups = [], []
     for n in args.ns:
         small = n <= 100
