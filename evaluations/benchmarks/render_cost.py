@@ -39,6 +39,8 @@ os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
 
 import numpy as np  # noqa: E402
 
+from roa_gym.wrappers.pixels import gl_renderer
+
 REPO = pathlib.Path(__file__).resolve().parents[2]
 RESULTS = REPO / "evaluations" / "results"
 TASKS = ("cartpole-balance-pixels", "pendulum-yin-pixels")
@@ -104,21 +106,6 @@ def bench(task_name: str, k: int, rounds: int, seed: int) -> dict[str, Any]:
         "frac_values_differ": float((diff > 0).mean()), "mean_abs_diff": float(diff.mean()),
         "deterministic": deterministic,
     }
-
-
-def gl_renderer() -> str:
-    """The OpenGL renderer MuJoCo gets here (e.g. llvmpipe: software; a GPU name: hardware)."""
-    try:
-        import mujoco
-        from OpenGL import GL
-
-        ctx = mujoco.GLContext(16, 16)
-        ctx.make_current()
-        name = GL.glGetString(GL.GL_RENDERER).decode()
-        ctx.free()
-        return name
-    except Exception as exc:  # pragma: no cover
-        return f"unknown ({type(exc).__name__})"
 
 
 def to_markdown(results: list[dict[str, Any]], meta: dict[str, Any]) -> str:

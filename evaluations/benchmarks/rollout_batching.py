@@ -45,6 +45,8 @@ os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
 
 import numpy as np  # noqa: E402
 
+from roa_gym.wrappers.pixels import gl_renderer
+
 REPO = pathlib.Path(__file__).resolve().parents[2]
 RESULTS = REPO / "evaluations" / "results"
 SAC_RUN = REPO / "agents" / "rl-zoo" / "sac" / "Pendulum-v1_1"
@@ -234,21 +236,6 @@ def pixel_task(quick: bool) -> tuple[Any, ...]:
 
 def _make_pixel_policy(shape: tuple[int, ...], act_dim: int, high: float) -> PixelAdapter:
     return PixelAdapter(TorchCNN(shape, act_dim, high))
-
-
-def gl_renderer() -> str:
-    """The OpenGL renderer MuJoCo gets here (e.g. llvmpipe: software; a GPU name: hardware)."""
-    try:
-        import mujoco
-        from OpenGL import GL
-
-        ctx = mujoco.GLContext(16, 16)
-        ctx.make_current()
-        name = GL.glGetString(GL.GL_RENDERER).decode()
-        ctx.free()
-        return name
-    except Exception as exc:  # pragma: no cover
-        return f"unknown ({type(exc).__name__})"
 
 
 def to_markdown(results: list[dict[str, Any]], meta: dict[str, Any]) -> str:

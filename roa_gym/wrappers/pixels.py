@@ -214,3 +214,18 @@ class FlattenDictObservation(_StateKwarg, gym.wrappers.FlattenObservation):
     def _reset(self, *, seed=None, options=None):
         obs, info = self.env.reset(seed=seed, options=options)
         return self.observation(obs), info
+
+
+def gl_renderer() -> str:
+    """The OpenGL renderer MuJoCo gets here (e.g. llvmpipe: software; a GPU name: hardware)."""
+    try:
+        import mujoco
+        from OpenGL import GL
+
+        ctx = mujoco.GLContext(16, 16)
+        ctx.make_current()
+        name = GL.glGetString(GL.GL_RENDERER).decode()
+        ctx.free()
+        return name
+    except Exception as exc:  # pragma: no cover
+        return f"unknown ({type(exc).__name__})"
