@@ -424,9 +424,4 @@ def _warm_starts(warm_start: Any, obj: Objective, Cm: np.ndarray, p: float,
     return warm, hints
 
 
-def ball_norm(z: np.ndarray, p: Any) -> np.ndarray:
-    """p-norm of rows (re-exported for plots)."""
-    return norm(z, parse_norm(p), axis=1)
-
-
-__all__ = ["ROAEstimate", "Level", "estimate_roa", "clopper_pearson_upper", "to_sphere", "ball_norm"]
+__all__ = ["ROAEstimate", "Level", "estimate_roa", "clopper_pearson_upper", "to_sphere"]

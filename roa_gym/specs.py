@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from collections.abc import Mapping, Sequence
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -331,8 +331,3 @@ def _ensure_builtin() -> None:
     if not _BUILTIN_LOADED:
         _BUILTIN_LOADED = True
         from roa_gym import builtin_specs  # noqa: F401  (registers on import)
-
-
-def as_sequence(x: Sequence[float] | np.ndarray) -> tuple[float, ...]:
-    """Tuple of floats (helper for frozen dataclasses)."""
-    return tuple(float(v) for v in np.asarray(x, dtype=float).reshape(-1))
