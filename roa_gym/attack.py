@@ -189,16 +189,21 @@ def attack_level(objective, r: float, p: float, rng: np.random.Generator, *, res
         starts.append(sample_sphere(rng, restarts, n, p, r))
     if not starts:
         starts.append(sample_sphere(rng, 1, n, p, r))
-    Z = np.concatenate(starts, axis=0)
+    Z = _distinct_rows(np.concatenate(starts, axis=0), move_tol * r)
     best = np.full(Z.shape[0], -np.inf)
     best_z = Z.copy()
     stall = np.zeros(Z.shape[0], dtype=int)
     moved_little = np.zeros(Z.shape[0], dtype=bool)
     curve: list[float] = []
     it = 0
-    fused = getattr(objective, "grad_mode", "") == "autodiff"  # value and gradient in one pass
+    autodiff = getattr(objective, "grad_mode", "") == "autodiff"
+    warm = bool(warm_starts) and any(w is not None for w in warm_starts)
     while True:
         need_grad = it < steps
+        # autodiff: value and gradient in one pass, except that warm starts (a previous
+        # counterexample, most often still failing) are first rolled out value-only: a failing level
+        # then costs one forward pass, not a forward and a backward
+        fused = autodiff and not (it == 0 and warm)
         ev = objective.evaluate(Z) if need_grad and fused else None
         out = ev.outcome if ev is not None else objective.value(Z)
         loss = out.loss
@@ -215,7 +220,8 @@ def attack_level(objective, r: float, p: float, rng: np.random.Generator, *, res
             break
         if ev is None:
             # finite differences: the perturbed rollouts only now, once the base points are known
-            # not to fail (a failing level then costs B rollouts, not B (n + 1))
+            # not to fail (a failing level then costs B rollouts, not B (n + 1)); autodiff after a
+            # value-only first pass: the forward pass again, with the backward
             ev = objective.evaluate(Z, base=out)
             fail_z, fail_l = _first_failure(Z, np.zeros(len(Z), bool), loss, ev, r, p)
             if fail_z is not None and stop_on_failure:
@@ -233,6 +239,16 @@ def attack_level(objective, r: float, p: float, rng: np.random.Generator, *, res
     k = int(np.argmax(best))
     return LevelResult(r, False, None, float("nan"), best_z[k].copy(), float(best[k]),
                        objective.n_rollouts - start_rollouts, it, tuple(curve))
+
+
+def _distinct_rows(Z: np.ndarray, tol: float) -> np.ndarray:
+    """Drop rows within ``tol`` (l2) of an earlier row: a warm start that repeats another (the
+    counterexample is often also the best point) would double the cost of every iteration."""
+    keep: list[int] = []
+    for i in range(Z.shape[0]):
+        if all(np.linalg.norm(Z[i] - Z[k]) > tol for k in keep):
+            keep.append(i)
+    return Z[keep]
 
 
 def _first_failure(Z, failed, loss, ev, r, p):

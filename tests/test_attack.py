@@ -104,3 +104,51 @@ def test_sphere_and_ball_samples(p):
     # uniform in a 3-D ball: P(||z|| <= r/2) = 1/8
     assert abs(np.mean(nb <= 1.0) - 1 / 8) < 0.01
     np.testing.assert_allclose(norm(to_sphere(b, 0.5, p), p, axis=1), 0.5, rtol=1e-12)
+
+
+def _objective(A, grad="autodiff", horizon=20):
+    from roa_gym.gradients import Objective
+    from roa_gym.systems import linear_loop
+
+    loop = linear_loop(np.asarray(A, float), horizon=horizon)
+    return Objective(loop, np.eye(len(A)), horizon, 1e-2, grad=grad)
+
+
+@pytest.mark.parametrize("grad", ["autodiff", "fd-forward"])
+def test_duplicate_warm_starts_cost_one_row(grad):
+    from roa_gym.attack import attack_level
+
+    z = np.array([[0.3, -0.2]])
+    costs = []
+    for starts in ([z], [z, z.copy(), 1.0000001 * z]):
+        obj = _objective(0.5 * np.eye(2), grad)  # stable: nothing fails, every step is taken
+        res = attack_level(obj, 0.5, 2, np.random.default_rng(0), restarts=0, steps=4, warm_starts=starts)
+        assert not res.found
+        costs.append(res.n_rollouts)
+    assert costs[0] == costs[1] > 0
+
+
+def test_failing_warm_start_needs_no_backward_pass():
+    import torch
+
+    from roa_gym.attack import attack_level
+    from roa_gym.closed_loop import TorchClosedLoop
+    from roa_gym.gradients import Objective
+    from roa_gym.specs import StateSpec
+
+    grad_passes = []
+
+    def step(x):  # unstable x+ = 2x; records whether autograd is recording this rollout
+        grad_passes.append(torch.is_grad_enabled() and x.requires_grad)
+        return 2.0 * x
+
+    spec = StateSpec(names=("a", "b"), equilibrium=(0.0, 0.0), low=(-1, -1), high=(1, 1), horizon=10, delta=1e-2)
+    obj = Objective(TorchClosedLoop(step, spec), np.eye(2), 10, 1e-2, grad="autodiff")
+    res = attack_level(obj, 0.5, 2, np.random.default_rng(0), restarts=0, steps=5,
+                       warm_starts=[np.array([[0.1, 0.1]])])
+    assert res.found and res.n_rollouts == 1
+    assert grad_passes and not any(grad_passes)
+    # without a warm start the first pass is fused (value and gradient): autograd records it
+    grad_passes.clear()
+    attack_level(obj, 0.5, 2, np.random.default_rng(0), restarts=1, steps=5)
+    assert any(grad_passes)

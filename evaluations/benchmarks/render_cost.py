@@ -26,7 +26,6 @@ Usage::
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import pathlib
 import platform
@@ -38,6 +37,7 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
 
 import numpy as np  # noqa: E402
+from _results import write_results  # noqa: E402
 
 from roa_gym.wrappers.pixels import gl_renderer
 
@@ -152,12 +152,7 @@ def main(argv: list[str] | None = None) -> int:
             "cpus": os.cpu_count(), "mujoco_gl": os.environ.get("MUJOCO_GL"), "mujoco": mujoco.__version__,
             "gl_renderer": gl_renderer(),
             "states": k, "rounds": rounds, "quick": args.quick}
-    out = pathlib.Path(args.out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.with_suffix(".json").write_text(json.dumps({"meta": meta, "results": results}, indent=2) + "\n")
-    md = to_markdown(results, meta)
-    out.with_suffix(".md").write_text(md)
-    print(md)
+    print(write_results(args.out, {"meta": meta, "results": results}, to_markdown(results, meta)))
     return 0
 
 

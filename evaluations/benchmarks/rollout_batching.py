@@ -44,6 +44,7 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
 
 import numpy as np  # noqa: E402
+from _results import write_results  # noqa: E402
 
 from roa_gym.wrappers.pixels import gl_renderer
 
@@ -301,12 +302,7 @@ def main(argv: list[str] | None = None) -> int:
     meta = {"created_at": time.strftime("%Y-%m-%d %H:%M:%S"), "machine": platform.platform(),
             "cpus": os.cpu_count(), "repeats": repeats, "workers": args.workers, "quick": args.quick,
             "python": platform.python_version(), "gl_renderer": gl_renderer()}
-    out = pathlib.Path(args.out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.with_suffix(".json").write_text(json.dumps({"meta": meta, "results": results}, indent=2) + "\n")
-    md = to_markdown(results, meta)
-    out.with_suffix(".md").write_text(md)
-    print(md)
+    print(write_results(args.out, {"meta": meta, "results": results}, to_markdown(results, meta)))
     return 0
 
 
