@@ -14,6 +14,7 @@ budget, optional ROA-callback settings and where the bundle goes::
     reset_half_width = [0.5, 1.0]        # training resets uniform in x_e +/- this (default: the env's)
     max_episode_steps = 200              # optional TimeLimit for training episodes
     state_cost = [0.2, 0.5, 0.05, 0.01]  # optional shaping: reward - sum_i w_i (x_i - x_e,i)^2 (training only)
+    terminate_half_width = [1.0, 0.5]    # optional: end a training episode once |x - x_e| > this (any coordinate)
     n_eval_episodes = 10                 # episodes of the evaluation return on the model card
 
     [hyperparams]                        # keyword arguments of the algorithm's constructor
@@ -127,8 +128,35 @@ class StateCostReward(gym.Wrapper):
         return obs, float(r) - float(np.sum(self.w * d * d)), term, trunc, info
 
 
+class TerminateOutside(gym.Wrapper):
+    """Training-time early termination: ``terminated=True`` once any coordinate of
+    ``spec.diff(get_state())`` leaves ``[-half_width, half_width]``.
+
+    A balance task that never terminates (dm_control's cartpole) fills the replay buffer with
+    fallen-pole steps that teach nothing about balancing; ending the episode there (as gymnasium's
+    InvertedDoublePendulum does) keeps the data near the equilibrium and makes falling cost the
+    rest of the episode's reward. The evaluation env and the ROA are unchanged.
+    """
+
+    def __init__(self, env: gym.Env, spec, half_width) -> None:
+        super().__init__(env)
+        self.state_spec = spec
+        hw = np.broadcast_to(np.asarray(half_width, dtype=np.float64), (spec.n,)).copy()
+        if not np.all(hw > 0):
+            raise ValueError(f"expected terminate_half_width > 0 (one value or {spec.n}), actual value: "
+                             f"{half_width!r}")
+        self.half_width = hw
+        self._get_state = env.get_wrapper_attr("get_state")
+
+    def step(self, action):
+        obs, r, term, trunc, info = self.env.step(action)
+        d = self.state_spec.diff(np.asarray(self._get_state(), dtype=np.float64))
+        return obs, r, bool(term) or bool(np.any(np.abs(d) > self.half_width)), trunc, info
+
+
 def make_train_env(task, recipe: dict[str, Any], seed: int, *, monitor_dir: str | None = None):
-    """The task's env with the recipe's training reset distribution, episode limit and reward shaping."""
+    """The task's env with the recipe's training reset distribution, episode limit, early termination
+    and reward shaping."""
     from stable_baselines3.common.monitor import Monitor
 
     tr = recipe.get("train", {})
@@ -139,6 +167,8 @@ def make_train_env(task, recipe: dict[str, Any], seed: int, *, monitor_dir: str 
         from roa_gym.wrappers import near_equilibrium_sampler
 
         env = SampledReset(env, near_equilibrium_sampler(task.spec, tr["reset_half_width"]), seed=seed)
+    if "terminate_half_width" in tr:  # inside the Monitor: its episodes end where training's do
+        env = TerminateOutside(env, task.spec, tr["terminate_half_width"])
     env = Monitor(env, None if monitor_dir is None else os.path.join(monitor_dir, "monitor.csv"))
     if "state_cost" in tr:  # outside the Monitor: logged returns stay the env's own reward
         env = StateCostReward(env, task.spec, tr["state_cost"])

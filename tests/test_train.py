@@ -109,3 +109,30 @@ def test_distill_recipe_makes_a_pixel_student_in_the_drq_checkpoint_format(tmp_p
     model = SAC.load(out / "model.zip")
     assert isinstance(model.policy, DrQSACPolicy)
     assert isinstance(model.policy.actor.features_extractor, DrQEncoder)
+
+
+def test_training_env_terminates_outside_the_box_and_monitor_ends_the_episode(tmp_path):
+    from roa_gym.tasks import load_task
+    from roa_gym.train import make_train_env
+
+    task = load_task("pendulum-yin-state")
+    recipe = {"train": {"terminate_half_width": [0.3, 5.0], "max_episode_steps": 100}}
+    env = make_train_env(task, recipe, seed=0, monitor_dir=str(tmp_path))
+    env.reset(options={"state": [0.25, 0.0]})  # inside the box; with no torque the pendulum falls out of it
+    steps, term, trunc = 0, False, False
+    while not (term or trunc):
+        _, _, term, trunc, _ = env.step(np.zeros(1))
+        steps += 1
+    assert term and not trunc and steps < 100
+    angle = env.get_wrapper_attr("get_state")()[0]
+    assert abs(angle) > 0.3
+    env.reset(options={"state": [0.0, 0.0]})  # the equilibrium stays inside: the TimeLimit ends it
+    for _ in range(100):
+        _, _, term, trunc, _ = env.step(np.zeros(1))
+        assert not term
+    assert trunc
+    env.close()
+    monitor = pd.read_csv(tmp_path / "monitor.csv", skiprows=1)
+    assert list(monitor["l"]) == [steps, 100]
+    with pytest.raises(ValueError, match="terminate_half_width > 0"):
+        make_train_env(task, {"train": {"terminate_half_width": [0.0, 1.0]}}, seed=0)
