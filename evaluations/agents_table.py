@@ -42,25 +42,10 @@ def bundles(names: list[str] | None = None) -> list[pathlib.Path]:
 
 
 def load_agent(folder: pathlib.Path):
-    """The bundle's policy through ``load_policy``; returns ``(policy, note)``."""
-    from roa_gym.errors import PolicyLoadError
+    """The bundle's policy through ``load_policy`` (SAC-DrQ zips included); returns ``(policy, note)``."""
     from roa_gym.policies import load_policy
 
-    try:
-        return load_policy(folder), ""
-    except PolicyLoadError as e:
-        if "roa_gym.drq" not in str(e):
-            raise
-        # Until roa_gym.policies allow-lists roa_gym.drq (reported), load the repo's own SAC-DrQ zip with SB3.
-        from stable_baselines3 import SAC
-
-        from roa_gym.bundles import load_bundle
-        from roa_gym.callbacks import ModelPredictPolicy
-
-        policy = ModelPredictPolicy(SAC.load(folder / "model.zip", device="cpu"))
-        policy.observation_space = load_bundle(folder).observation_space()  # the env's HWC frames (SB3 transposes)
-        note = "DrQ zips loaded with SB3 SAC.load (roa_gym.policies does not yet allow-list roa_gym.drq)"
-        return policy, note
+    return load_policy(folder), ""
 
 
 def evaluate(folder: pathlib.Path, episodes: int, warm: dict | None = None, roa: bool = True) -> dict:

@@ -30,26 +30,16 @@ def _card(folder: pathlib.Path) -> dict:
 
 
 def _load(folder: pathlib.Path):
-    """load_policy, or for DrQ zips (until roa_gym.policies allow-lists roa_gym.drq) SB3's own SAC.load."""
-    import importlib.util
+    from roa_gym.policies import load_policy
 
-    spec = importlib.util.spec_from_file_location("agents_table", REPO / "evaluations" / "agents_table.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod.load_agent(folder)[0]
+    return load_policy(folder)
 
 
 @pytest.mark.parametrize("folder", BUNDLES, ids=[b.name for b in BUNDLES])
 def test_agent_loads_through_load_policy(folder):
-    from roa_gym.errors import PolicyLoadError
     from roa_gym.policies import load_policy
 
-    try:
-        policy = load_policy(folder)
-    except PolicyLoadError as e:
-        if "roa_gym.drq" in str(e):
-            pytest.xfail("roa_gym.policies does not yet allow-list roa_gym.drq (the DrQ policy classes)")
-        raise
+    policy = load_policy(folder)
     env = __import__("roa_gym.tasks", fromlist=["load_task"]).load_task(_card(folder)["task"]).make_env()
     obs, _ = env.reset(seed=0)
     batch = np.stack([obs, obs])
