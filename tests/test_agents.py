@@ -11,7 +11,8 @@ from gymnasium import spaces
 
 REPO = pathlib.Path(__file__).resolve().parents[1]
 BUNDLES = sorted(p.parent for p in (REPO / "agents").glob("*/agent.toml"))
-EXPECTED = {"yin-nn-controller", "sac-pendulum-yin-state", "sac-cartpole-balance-state", "distill-pendulum-yin-pixels"}
+EXPECTED = {"yin-nn-controller", "sac-pendulum-yin-state", "sac-cartpole-balance-state", "sac-cartpole-double-state",
+            "distill-pendulum-yin-pixels"}
 #: Shipped, but known not to stabilise yet (see their model cards' [evaluation] note).
 KNOWN_UNSTABLE = {"distill-cartpole-balance-pixels": "distilled cartpole pixel student balances ~half an episode "
                                                      "(return 483/1000) and does not converge from 2% of the box"}
