@@ -85,13 +85,15 @@ def run_case(n: int, mode: str, seeds: int, *, sequential: bool = False, restart
 
 
 def to_markdown(rows: list[dict], speedups: list[dict], meta: dict) -> str:
+    parts = meta.get("parts") or [meta]
     lines = [
         "# Cubic system scaling (roa_gym)",
         "",
         f"Protocol: x' = (1 - x^T M x)(-x), RK4 dt = 0.1, M = Q diag(U[0.5, 2]) Q^T seeded; T = 100, delta = 1e-2, "
-        f"l2 ball, C = I, boundary update, rtol 2e-3, no sampling check. {meta['machine']}, {meta['cpus']} cores; "
-        f"load average {meta.get('load_avg_start')} at the start, {meta.get('load_avg_end')} at the end. "
-        f"Regenerate: `{meta['command']}`.",
+        f"l2 ball, C = I, boundary update, rtol 2e-3, no sampling check. {meta['machine']}, {meta['cpus']} cores. "
+        + " ".join(f"Regenerate{f' (part {i + 1})' if len(parts) > 1 else ''}: `{q['command']}` (load average "
+                   f"{q.get('load_avg_start')} at the start, {q.get('load_avg_end')} at the end)."
+                   for i, q in enumerate(parts)),
         "",
         "Wall time is per estimate (median over M and repeats; min-max in brackets), without making M.",
         "",
@@ -116,8 +118,8 @@ def to_markdown(rows: list[dict], speedups: list[dict], meta: dict) -> str:
     big = [r for r in rows if r["n"] >= 500]
     if big:
         lines += ["", "Making M for n >= 500 (QR of an n x n Gaussian, float64; not in the wall times): "
-                  + ", ".join(f"n = {r['n']}: {r['make_M_s']:.1f} s" for r in big
-                              if r["mode"] == "autodiff" and "make_M_s" in r) + "."]
+                  + ", ".join(f"n = {n}: {s:.1f} s" for n, s in
+                              {r["n"]: r["make_M_s"] for r in big if "make_M_s" in r}.items()) + "."]
     lines += ["", "The paper (Havens et al. 2022) reports about 4 hours on a laptop for n = 1000.", ""]
     return "\n".join(lines)
 
@@ -143,8 +145,9 @@ def main(argv=None) -> None:
         speedups = sorted((s for d in parts for s in d["speedups"]), key=lambda s: s["n"])
         meta = dict(parts[0]["meta"])
         meta["command"] = " ; ".join(d["meta"]["command"] for d in parts)
-        meta["load_avg_end"] = parts[-1]["meta"].get("load_avg_end")
-        _write(args.out, meta, rows, speedups)
+        meta["parts"] = [{k: d["meta"].get(k) for k in ("command", "created_at", "load_avg_start", "load_avg_end")}
+                         for d in parts]
+        _write(args.out, meta, rows, speedups, running=False)
         return
     raw = list(argv if argv is not None else __import__("sys").argv[1:])
     if "--out" in raw:  # the output folder is not part of what to rerun
@@ -184,9 +187,10 @@ def main(argv=None) -> None:
     print(_write(args.out, meta, rows, speedups))
 
 
-def _write(out: Path, meta: dict, rows: list[dict], speedups: list[dict]) -> str:
+def _write(out: Path, meta: dict, rows: list[dict], speedups: list[dict], running: bool = True) -> str:
     """Write the JSON and markdown results (after every case, so a long run leaves partial results)."""
-    meta = {**meta, "load_avg_end": round(os.getloadavg()[0], 2)}
+    if running:
+        meta = {**meta, "load_avg_end": round(os.getloadavg()[0], 2)}
     return write_results(out / "cubic_scaling", {"meta": meta, "rows": rows, "speedups": speedups},
                          to_markdown(rows, speedups, meta))
 
