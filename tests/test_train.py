@@ -12,6 +12,7 @@ import numpy as np
 import pandas as pd
 import pytest
 import tomllib
+import torch
 
 from roa_gym.train import load_recipe, train
 
@@ -41,12 +42,14 @@ def test_state_recipe_trains_with_the_roa_callback_and_writes_a_loadable_bundle(
     assert policy.act(np.zeros((4, 2))).shape == (4, 1)
 
 
-def test_sac_drq_recipe_trains_on_pixels_with_augmented_replay(tmp_path):
+@pytest.mark.parametrize("recipe, frame, strides", [("sac-drq-pendulum-yin-pixels-cpu84", 84, (2, 2, 2, 1)),
+                                                     ("sac-drq-pendulum-yin-pixels-cpu", 42, (2, 1, 1, 1))])
+def test_sac_drq_recipe_trains_on_pixels_with_augmented_replay(tmp_path, recipe, frame, strides):
     from stable_baselines3 import SAC
 
     from roa_gym.drq import DetachedActor, DrQEncoder, DrQSACPolicy
 
-    out = train("sac-drq-pendulum-yin-pixels-cpu", total_timesteps=160, out_dir=tmp_path / "drq", verbose=0,
+    out = train(recipe, total_timesteps=160, out_dir=tmp_path / "drq", verbose=0,
                 overrides={"hyperparams": {"learning_starts": 100, "batch_size": 16, "buffer_size": 500},
                            "train": {"n_eval_episodes": 1, "max_episode_steps": 40},
                            "roa": {"eval_freq": 160, "n_envs": 4,
@@ -54,10 +57,13 @@ def test_sac_drq_recipe_trains_on_pixels_with_augmented_replay(tmp_path):
     card = _card(out)
     assert card["observation"]["mode"] == "pixels"
     assert card["training"]["algorithm"] == "SAC-DrQ"
-    assert card["spaces"]["observation"]["shape"] == [42, 42, 9]  # the recipe's 42x42 override, 3 frames
+    assert card["spaces"]["observation"]["shape"] == [frame, frame, 9]  # the recipe's frames, 3 stacked
     model = SAC.load(out / "model.zip")
     assert isinstance(model.policy, DrQSACPolicy) and isinstance(model.policy.actor, DetachedActor)
-    assert isinstance(model.policy.actor.features_extractor, DrQEncoder)
+    enc = model.policy.actor.features_extractor
+    assert isinstance(enc, DrQEncoder)
+    convs = [m for m in enc.convs if isinstance(m, torch.nn.Conv2d)]
+    assert [c.stride[0] for c in convs] == list(strides) and all(c.out_channels == 32 for c in convs)
     assert model.policy.critic.features_extractor is model.policy.actor.features_extractor
     progress = pd.read_csv(out / "logs" / "progress.csv")
     assert progress["train/n_updates"].dropna().iloc[-1] > 0

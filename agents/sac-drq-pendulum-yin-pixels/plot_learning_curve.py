@@ -1,13 +1,20 @@
-"""Learning curve of the CPU SAC-DrQ run on pendulum-yin-pixels, beside the state SAC run.
+"""Learning curves of the CPU SAC-DrQ runs on pendulum-yin-pixels, beside a state SAC reference.
 
-Run from the repository root after the training run::
+Run from the repository root after the training runs (each writes ``<out>/logs/monitor.csv``)::
 
-    roa-gym train agents/recipes/sac-drq-pendulum-yin-pixels-cpu.toml --out /tmp/drq-cpu-run
-    python agents/sac-drq-pendulum-yin-pixels/plot_learning_curve.py /tmp/drq-cpu-run/logs/monitor.csv
+    roa-gym train agents/recipes/sac-drq-pendulum-yin-pixels-cpu84.toml --out /tmp/drq84
+    roa-gym train agents/recipes/sac-drq-pendulum-yin-pixels-cpu.toml --out /tmp/drq42
+    roa-gym train agents/sac-drq-pendulum-yin-pixels/state-reference.toml --out /tmp/drq-state-reference
+    python agents/sac-drq-pendulum-yin-pixels/plot_learning_curve.py \\
+        "SAC-DrQ, pixels 84x84=/tmp/drq84/logs/monitor.csv" \\
+        "SAC-DrQ, pixels 42x42=/tmp/drq42/logs/monitor.csv" \\
+        "SAC, state (reference)=/tmp/drq-state-reference/logs/monitor.csv"
 
-Reads SB3 Monitor files (one row per training episode: return r, length l, wall time t; returns are
-of the *stochastic* training policy, 200-step episodes from the Yin env's default resets, the same
-reward as the state run) and writes ``learning_curve.csv`` and ``learning_curve.png`` here.
+Each argument is ``LABEL=MONITOR_CSV`` (SB3 Monitor files: one row per training episode, return r,
+length l, wall time t; returns of the *stochastic* training policy on 100-step episodes from near
+upright, the same reward for every run). With no arguments the monitor files kept in this folder
+are used. Writes ``learning_curve.csv`` and ``learning_curve.png`` here, and prints, per run, the
+random-action level (the episodes before ``learning_starts``) and the best 10-episode rolling mean.
 """
 
 from __future__ import annotations
@@ -18,8 +25,10 @@ import sys
 import pandas as pd
 
 HERE = pathlib.Path(__file__).resolve().parent
-ROOT = HERE.parents[1]
-STATE = ROOT / "agents" / "sac-pendulum-yin-state" / "logs" / "monitor.csv"
+DEFAULT = (("SAC-DrQ, pixels 84x84 (cpu84 recipe)", HERE / "cpu-run" / "logs" / "monitor.csv"),
+           ("SAC-DrQ, pixels 42x42 (cpu recipe)", HERE / "cpu-run-42" / "logs" / "monitor.csv"),
+           ("SAC, state (reference)", HERE / "state-reference" / "monitor.csv"))
+RANDOM_EPISODES = 5  # learning_starts = 500 steps of 100-step episodes: uniform random actions
 
 
 def load_monitor(path: pathlib.Path, label: str) -> pd.DataFrame:
@@ -38,25 +47,25 @@ def main(argv: list[str]) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    pix = load_monitor(pathlib.Path(argv[0]) if argv else HERE / "cpu-run" / "logs" / "monitor.csv",
-                       "SAC-DrQ, pixels (42x42 x3, CPU recipe)")
-    runs = [pix]
-    if STATE.is_file():
-        runs.append(load_monitor(STATE, "SAC, state (reference)"))
-    df = pd.concat(runs, ignore_index=True)
+    runs = [tuple(a.split("=", 1)) for a in argv] if argv else [(k, v) for k, v in DEFAULT if v.is_file()]
+    df = pd.concat([load_monitor(pathlib.Path(p), label) for label, p in runs], ignore_index=True)
     df.to_csv(HERE / "learning_curve.csv", index=False)
     fig, ax = plt.subplots(figsize=(6.4, 4.0))
     for label, g in df.groupby("run", sort=False):
         ax.plot(g.timesteps, g["return"], ".", alpha=0.3)
         ax.plot(g.timesteps, g.return_rolling10, "-", label=label, color=ax.lines[-1].get_color())
-    ax.set_xlim(0, max(pix.timesteps.max() * 1.05, 1000))
+        rand = g["return"].iloc[:RANDOM_EPISODES].mean()
+        later = g.iloc[RANDOM_EPISODES:]
+        best = later.return_rolling10.max() if len(later) else float("nan")
+        at = int(later.timesteps[later.return_rolling10.idxmax()]) if len(later) else 0
+        print(f"{label}: random actions {rand:.0f}; best rolling-10 mean {best:.0f} at {at} steps; "
+              f"{int(g.timesteps.max())} steps in {g.wall_s.max():.0f} s")
     ax.set_xlabel("environment steps")
-    ax.set_ylabel("training episode return (200 steps)")
-    ax.set_title("pendulum-yin: SAC-DrQ from pixels on one shared CPU core")
+    ax.set_ylabel("training episode return (100 steps)")
+    ax.set_title("pendulum-yin from near upright: SAC-DrQ from pixels, one CPU core", fontsize=10)
     ax.legend(loc="lower right", fontsize=8)
     fig.tight_layout()
     fig.savefig(HERE / "learning_curve.png", dpi=120)
-    print(df.groupby("run").tail(3).to_string(index=False))
 
 
 if __name__ == "__main__":
