@@ -198,6 +198,11 @@ def attack_level(objective, r: float, p: float, rng: np.random.Generator, *, res
     it = 0
     autodiff = getattr(objective, "grad_mode", "") == "autodiff"
     warm = bool(warm_starts) and any(w is not None for w in warm_starts)
+
+    def found(fail_z: np.ndarray, fail_l: float) -> LevelResult:
+        return LevelResult(r, True, fail_z, fail_l, fail_z, float(max(best.max(), fail_l)),
+                           objective.n_rollouts - start_rollouts, it, tuple(curve))
+
     while True:
         need_grad = it < steps
         # autodiff: value and gradient in one pass, except that warm starts (a previous
@@ -214,8 +219,7 @@ def attack_level(objective, r: float, p: float, rng: np.random.Generator, *, res
         curve.append(float(best.max()))
         fail_z, fail_l = _first_failure(Z, out.failed, loss, None, r, p)
         if fail_z is not None and stop_on_failure:
-            return LevelResult(r, True, fail_z, fail_l, fail_z, float(max(best.max(), fail_l)),
-                               objective.n_rollouts - start_rollouts, it, tuple(curve))
+            return found(fail_z, fail_l)
         if not need_grad or (it >= 1 and np.all(stall >= patience)):
             break
         if ev is None:
@@ -225,8 +229,7 @@ def attack_level(objective, r: float, p: float, rng: np.random.Generator, *, res
             ev = objective.evaluate(Z, base=out)
             fail_z, fail_l = _first_failure(Z, np.zeros(len(Z), bool), loss, ev, r, p)
             if fail_z is not None and stop_on_failure:
-                return LevelResult(r, True, fail_z, fail_l, fail_z, float(max(best.max(), fail_l)),
-                                   objective.n_rollouts - start_rollouts, it, tuple(curve))
+                return found(fail_z, fail_l)
         g = ev.grad
         if update == "boundary":
             Znew = boundary_update(g, r, p)
