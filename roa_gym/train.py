@@ -108,7 +108,21 @@ class SampledReset(gym.Wrapper):
         return self.env.reset(seed=seed, options=options)
 
 
-class StateCostReward(gym.Wrapper):
+class _DeviationWrapper(gym.Wrapper):
+    """Base of the training wrappers that look at ``d = spec.diff(get_state())`` after each step, with
+    a per-coordinate parameter broadcast to the state dimension."""
+
+    def __init__(self, env: gym.Env, spec, values) -> None:
+        super().__init__(env)
+        self.state_spec = spec
+        self._per_coordinate = np.broadcast_to(np.asarray(values, dtype=np.float64), (spec.n,)).copy()
+        self._get_state = env.get_wrapper_attr("get_state")
+
+    def deviation(self) -> np.ndarray:
+        return self.state_spec.diff(np.asarray(self._get_state(), dtype=np.float64))
+
+
+class StateCostReward(_DeviationWrapper):
     """Training-time reward shaping: ``r - sum_i w_i d_i^2`` with ``d = spec.diff(get_state())``.
 
     dm_control's balance reward barely penalises an off-centre cart, so a SAC agent learns to keep
@@ -117,18 +131,16 @@ class StateCostReward(gym.Wrapper):
     """
 
     def __init__(self, env: gym.Env, spec, weights) -> None:
-        super().__init__(env)
-        self.state_spec = spec
-        self.w = np.broadcast_to(np.asarray(weights, dtype=np.float64), (spec.n,)).copy()
-        self._get_state = env.get_wrapper_attr("get_state")
+        super().__init__(env, spec, weights)
+        self.w = self._per_coordinate
 
     def step(self, action):
         obs, r, term, trunc, info = self.env.step(action)
-        d = self.state_spec.diff(np.asarray(self._get_state(), dtype=np.float64))
+        d = self.deviation()
         return obs, float(r) - float(np.sum(self.w * d * d)), term, trunc, info
 
 
-class TerminateOutside(gym.Wrapper):
+class TerminateOutside(_DeviationWrapper):
     """Training-time early termination: ``terminated=True`` once any coordinate of
     ``spec.diff(get_state())`` leaves ``[-half_width, half_width]``.
 
@@ -139,19 +151,16 @@ class TerminateOutside(gym.Wrapper):
     """
 
     def __init__(self, env: gym.Env, spec, half_width) -> None:
-        super().__init__(env)
-        self.state_spec = spec
-        hw = np.broadcast_to(np.asarray(half_width, dtype=np.float64), (spec.n,)).copy()
-        if not np.all(hw > 0):
+        super().__init__(env, spec, half_width)
+        if not np.all(self._per_coordinate > 0):
             raise ValueError(f"expected terminate_half_width > 0 (one value or {spec.n}), actual value: "
                              f"{half_width!r}")
-        self.half_width = hw
-        self._get_state = env.get_wrapper_attr("get_state")
+        self.half_width = self._per_coordinate
 
     def step(self, action):
         obs, r, term, trunc, info = self.env.step(action)
-        d = self.state_spec.diff(np.asarray(self._get_state(), dtype=np.float64))
-        return obs, r, bool(term) or bool(np.any(np.abs(d) > self.half_width)), trunc, info
+        outside = bool(np.any(np.abs(self.deviation()) > self.half_width))
+        return obs, r, bool(term) or outside, trunc, info
 
 
 def make_train_env(task, recipe: dict[str, Any], seed: int, *, monitor_dir: str | None = None):
