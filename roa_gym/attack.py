@@ -175,6 +175,7 @@ def attack_level(objective, r: float, p: float, rng: np.random.Generator, *, res
     start_rollouts = objective.n_rollouts
     starts = [to_sphere(np.atleast_2d(w), r, p) for w in (warm_starts or []) if w is not None
               and np.any(w != 0)]
+    warm = bool(starts)  # usable warm starts (zero rows carry no direction and are dropped)
     if probes > 0:
         k_s = (probes + 1) // 2
         P = np.concatenate([sample_sphere(rng, k_s, n, p, r), sample_ball(rng, probes - k_s, n, p, r)])
@@ -197,7 +198,6 @@ def attack_level(objective, r: float, p: float, rng: np.random.Generator, *, res
     curve: list[float] = []
     it = 0
     autodiff = getattr(objective, "grad_mode", "") == "autodiff"
-    warm = bool(warm_starts) and any(w is not None for w in warm_starts)
 
     def found(fail_z: np.ndarray, fail_l: float) -> LevelResult:
         return LevelResult(r, True, fail_z, fail_l, fail_z, float(max(best.max(), fail_l)),
