@@ -41,13 +41,6 @@ def bundles(names: list[str] | None = None) -> list[pathlib.Path]:
     return out
 
 
-def load_agent(folder: pathlib.Path):
-    """The bundle's policy through ``load_policy`` (SAC-DrQ zips included); returns ``(policy, note)``."""
-    from roa_gym.policies import load_policy
-
-    return load_policy(folder), ""
-
-
 def evaluate(folder: pathlib.Path, episodes: int, warm: dict | None = None, roa: bool = True) -> dict:
     """Return and ROA radius of one bundle.
 
@@ -55,6 +48,7 @@ def evaluate(folder: pathlib.Path, episodes: int, warm: dict | None = None, roa:
     its teacher's (same dynamics and spec; the hinted radii are attacked like any other, so nothing
     is carried over unchecked). ``roa=False`` measures the return only (radius NaN, said in the note).
     """
+    from roa_gym.policies import load_policy
     from roa_gym.rollout import GymClosedLoop
     from roa_gym.search import estimate_roa
     from roa_gym.tasks import load_task
@@ -62,7 +56,7 @@ def evaluate(folder: pathlib.Path, episodes: int, warm: dict | None = None, roa:
 
     card = tomllib.loads((folder / "agent.toml").read_text())
     task = load_task(card["task"])
-    policy, note = load_agent(folder)
+    policy, note = load_policy(folder), ""
     t0 = time.perf_counter()
     mean, std = policy_return(policy, task, n_episodes=episodes)
     t_ret = time.perf_counter() - t0

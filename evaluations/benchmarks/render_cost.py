@@ -28,7 +28,6 @@ from __future__ import annotations
 import argparse
 import os
 import pathlib
-import platform
 import statistics
 import time
 from typing import Any
@@ -37,7 +36,7 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
 
 import numpy as np  # noqa: E402
-from _results import write_results  # noqa: E402
+from _results import machine_meta, write_results  # noqa: E402
 
 from roa_gym.wrappers.pixels import gl_renderer
 
@@ -148,10 +147,8 @@ def main(argv: list[str] | None = None) -> int:
     k = args.states or (10 if args.quick else 30)
     rounds = args.rounds or (3 if args.quick else 7)
     results = [bench(name, k, rounds, args.seed) for name in TASKS]
-    meta = {"created_at": time.strftime("%Y-%m-%d %H:%M:%S"), "machine": platform.platform(),
-            "cpus": os.cpu_count(), "mujoco_gl": os.environ.get("MUJOCO_GL"), "mujoco": mujoco.__version__,
-            "gl_renderer": gl_renderer(),
-            "states": k, "rounds": rounds, "quick": args.quick}
+    meta = machine_meta(mujoco_gl=os.environ.get("MUJOCO_GL"), mujoco=mujoco.__version__, gl_renderer=gl_renderer(),
+                        states=k, rounds=rounds, quick=args.quick)
     print(write_results(args.out, {"meta": meta, "results": results}, to_markdown(results, meta)))
     return 0
 

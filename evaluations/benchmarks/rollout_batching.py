@@ -34,7 +34,6 @@ import argparse
 import json
 import os
 import pathlib
-import platform
 import statistics
 import sys
 import time
@@ -44,7 +43,7 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
 
 import numpy as np  # noqa: E402
-from _results import write_results  # noqa: E402
+from _results import machine_meta, write_results  # noqa: E402
 
 from roa_gym.wrappers.pixels import gl_renderer
 
@@ -299,9 +298,7 @@ def main(argv: list[str] | None = None) -> int:
         res = bench_task(label, env_fn, policy, loader, x0, T, repeats, args.workers)
         print(json.dumps(res["median_s"]), file=sys.stderr)
         results.append(res)
-    meta = {"created_at": time.strftime("%Y-%m-%d %H:%M:%S"), "machine": platform.platform(),
-            "cpus": os.cpu_count(), "repeats": repeats, "workers": args.workers, "quick": args.quick,
-            "python": platform.python_version(), "gl_renderer": gl_renderer()}
+    meta = machine_meta(repeats=repeats, workers=args.workers, quick=args.quick, gl_renderer=gl_renderer())
     print(write_results(args.out, {"meta": meta, "results": results}, to_markdown(results, meta)))
     return 0
 
