@@ -155,12 +155,11 @@ def main(argv=None) -> None:
         del raw[k:k + 2]
     meta["command"] = " ".join(["python evaluations/benchmarks/cubic_scaling.py", *raw])
     rows, speedups = [], []
+    small_budget = dict(seeds=args.seeds, restarts=4, probes=32, steps=20, dtype=torch.float64, threads=args.threads)
+    large_budget = dict(seeds=1, restarts=0, probes=0, steps=10, dtype=torch.float32, threads=args.big_threads,
+                        repeats=args.repeats)
     for n in args.ns:
-        small = n <= 100
-        budget = dict(seeds=args.seeds, restarts=4, probes=32, steps=20, dtype=torch.float64,
-                      threads=args.threads) if small else \
-            dict(seeds=1, restarts=0, probes=0, steps=10, dtype=torch.float32, threads=args.big_threads,
-                 repeats=args.repeats)
+        budget = small_budget if n <= 100 else large_budget
         rows.append(run_case(n, "autodiff", **budget))
         _write(args.out, meta, rows, speedups)
         if n == 1000 and args.big_threads != 1:  # the threads ratio, side by side
@@ -182,8 +181,7 @@ def main(argv=None) -> None:
                              "speedup": seq["wall_median_s"] / bat["wall_median_s"]})
             _write(args.out, meta, rows, speedups)
     if args.big:
-        rows.append(run_case(args.big, "autodiff", seeds=1, restarts=0, probes=0, steps=10, dtype=torch.float32,
-                             threads=args.big_threads))
+        rows.append(run_case(args.big, "autodiff", **{**large_budget, "repeats": 1}))
     print(_write(args.out, meta, rows, speedups))
 
 
