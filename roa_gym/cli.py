@@ -465,7 +465,8 @@ def cmd_envs(a: argparse.Namespace) -> int:
             rows.append({"task": name, "env id": f"(error: {type(e).__name__}: {str(e).splitlines()[0][:60]})",
                          "obs": "", "n": "", "T": "", "delta": "", "grad": ""})
             continue
-        obs = t.obs + (f" x{t.frame_stack}" if t.frame_stack > 1 else "")
+        obs = t.obs + (f" x{t.frame_stack}" if t.frame_stack > 1 else "") + (
+            f", repeat {t.action_repeat}" if t.action_repeat > 1 else "")
         rows.append({"task": t.name, "env id": t.env_id, "obs": obs, "n": t.spec.n, "T": t.spec.horizon,
                      "delta": f"{t.spec.delta:g}", "grad": t.attack.get("grad", "-")})
     import pandas as pd

@@ -55,6 +55,7 @@ class EnvInfo:
     spec: dict
     obs: str = "state"
     frame_stack: int = 1
+    action_repeat: int = 1
 
 
 @dataclass(frozen=True)
@@ -194,7 +195,8 @@ class Scorecard:
             f"## Scorecard: {a.name or a.path} on {e.task}",
             "",
             f"- agent: `{a.path}` ({a.algorithm}, sha256 {sha})",
-            f"- env: {e.id}, task {task}, obs {e.obs}" + (f" x{e.frame_stack} frames" if e.frame_stack > 1 else ""),
+            f"- env: {e.id}, task {task}, obs {e.obs}" + (f" x{e.frame_stack} frames" if e.frame_stack > 1 else "")
+            + (f", action repeat {e.action_repeat}" if e.action_repeat > 1 else ""),
             f"- return: {r.mean:.2f} +/- {r.std:.2f} over {r.episodes} episodes "
             f"(reset seeds {r.seed}..{r.seed + r.episodes - 1})" if r.episodes
             else "- return: not measured (0 episodes)",
@@ -580,7 +582,8 @@ class EvaluationPlan:
         task_path = str(getattr(task, "path", "") or "")
         task_sha = file_sha256(task_path) if task_path and os.path.isfile(task_path) else ""
         env = EnvInfo(id=str(task.env_id), task=str(task.name), spec=spec_to_dict(task.spec), obs=str(task.obs),
-                      frame_stack=int(getattr(task, "frame_stack", 1) or 1))
+                      frame_stack=int(getattr(task, "frame_stack", 1) or 1),
+                      action_repeat=int(getattr(task, "action_repeat", 1) or 1))
         resolved = {**{k: s[k] for k in _ATTACK_KEYS}, "grad": self.grad, "norms": list(s["norms"]),
                     "scales": [None if x is None else list(x) for x in s["scales"]], "episodes": self.episodes}
         return Scorecard(agent=self.info, env=env, returns=returns, estimates=tuple(estimates),

@@ -11,6 +11,7 @@ overrides and attack defaults. Task files live in the repository's ``envs/`` fol
     [env]
     id = "dm_control/cartpole-balance-v0"
     kwargs = {}
+    action_repeat = 4        # optional: hold each action 4 env steps (roa_gym.wrappers.ActionRepeat)
 
     [observation]
     mode = "pixels"          # "state" | "pixels"
@@ -33,6 +34,10 @@ overrides and attack defaults. Task files live in the repository's ``envs/`` fol
 
     [spec]                   # overrides of the env's built-in StateSpec (roa_gym.specs.spec_from_dict)
     horizon = 500
+
+With ``action_repeat = k`` the closed loop is the held-action loop: x_t is the state after t agent
+steps (k t env steps), and the horizon counts agent steps. A built-in spec's horizon is in env steps,
+so without a ``[spec] horizon`` it becomes ceil(T / k) agent steps: the same simulated time.
 
     [attack]                 # defaults for roa_gym.estimate_roa
     p = 2
@@ -76,7 +81,8 @@ OBS_MODES = ("state", "pixels")
 RENDER_DEFAULTS = {"width": 84, "height": 84, "camera_id": None, "shadowsize": None, "channel_order": "hwc"}
 _TABLES = {"task", "env", "observation", "render", "reset", "params", "spec", "attack"}
 _DICT_OVERRIDES = ("env_kwargs", "render", "spec", "attack", "reset")
-_FIELD_OVERRIDES = ("obs", "frame_stack", "frame_pad", "flatten")
+_ENV_KEYS = ("id", "kwargs", "action_repeat")
+_FIELD_OVERRIDES = ("obs", "frame_stack", "frame_pad", "flatten", "action_repeat")
 
 
 @dataclass
@@ -99,6 +105,7 @@ class Task:
         reset: default-reset settings (``half_width``: resets uniform in x_e +/- half_width).
         flatten: state mode: flatten a Dict observation (dm_control) into one float vector.
         description: free text.
+        action_repeat: env steps per agent step (1 = none); the horizon counts agent steps.
     """
 
     name: str
@@ -115,6 +122,7 @@ class Task:
     reset: dict[str, Any] = field(default_factory=dict)
     flatten: bool = False
     description: str = ""
+    action_repeat: int = 1
 
     # ---- envs -------------------------------------------------------------------------------
     def _gym_kwargs(self, render_mode: str | None) -> dict[str, Any]:
@@ -141,7 +149,7 @@ class Task:
         return kw
 
     def make_env(self, render_mode: str | None = None):
-        """The env, wrapped: ``ResetToState`` (+ ``PixelObservation`` + ``FrameStack`` for pixels).
+        """The env, wrapped: ``ResetToState`` (+ ``ActionRepeat``; + ``PixelObservation`` + ``FrameStack`` for pixels).
 
         Args:
             render_mode: for state tasks, e.g. ``"rgb_array"`` for videos (pixel tasks always render).
@@ -149,6 +157,7 @@ class Task:
         import gymnasium as gym
 
         from roa_gym.wrappers import (
+            ActionRepeat,
             FlattenDictObservation,
             FrameStack,
             PixelObservation,
@@ -163,6 +172,8 @@ class Task:
         if self.reset.get("half_width") is not None:
             sampler = near_equilibrium_sampler(self.spec, self.reset["half_width"])
         env = ResetToState(env, spec=self.spec, state_sampler=sampler)
+        if self.action_repeat > 1:
+            env = ActionRepeat(env, self.action_repeat)
         r = self.render
         if self.obs == "pixels":
             if not getattr(env.unwrapped, "pixel_observation", False):
@@ -189,7 +200,7 @@ class Task:
             A :class:`roa_gym.closed_loop.TorchClosedLoop` with this task's spec, or None (pixel
             tasks, MuJoCo and dm_control envs, no usable policy).
         """
-        if self.obs != "state":
+        if self.obs != "state" or self.action_repeat != 1:
             return None
         fn = _torch_fn(policy)
         if policy is not None and fn is None:
@@ -225,6 +236,8 @@ class Task:
             pipe += f" {r['width']}x{r['height']} {r['channel_order']}"
         if self.frame_stack > 1:
             pipe += f" x{self.frame_stack} ({self.frame_pad})"
+        if self.action_repeat > 1:
+            pipe += f", action repeat {self.action_repeat}"
         n = self.spec.n if self.spec is not None else "?"
         return f"{self.name}: {self.env_id} [{pipe}] n={n}"
 
@@ -407,6 +420,7 @@ def _build(raw: dict[str, dict[str, Any]], path: Path, overrides: dict[str, Any]
         "frame_stack": obs_t.get("frame_stack", 1),
         "frame_pad": obs_t.get("padding", "reset"),
         "flatten": obs_t.get("flatten", False),
+        "action_repeat": env.get("action_repeat", 1),
     }
     dicts = {"env_kwargs": dict(env.get("kwargs", {})), "render": {**RENDER_DEFAULTS, **raw["render"]},
              "spec": dict(raw["spec"]), "attack": dict(raw["attack"]), "reset": dict(raw["reset"])}
@@ -432,6 +446,12 @@ def _build(raw: dict[str, dict[str, Any]], path: Path, overrides: dict[str, Any]
         raise TaskError(f"expected frame_stack >= 1, actual value: {fs!r} ({path})")
     if fields["frame_pad"] not in ("reset", "zero"):
         raise TaskError(f"expected padding in ('reset', 'zero'), actual value: {fields['frame_pad']!r} ({path})")
+    ar = fields["action_repeat"]
+    if isinstance(ar, bool) or not isinstance(ar, int) or ar < 1:
+        raise TaskError(f"expected [env] action_repeat to be an integer >= 1, actual value: {ar!r} ({path})")
+    unknown = set(env) - set(_ENV_KEYS)
+    if unknown:
+        raise TaskError(f"unknown [env] keys {sorted(unknown)} in {path}; valid keys: {sorted(_ENV_KEYS)}")
     render = dicts["render"]
     unknown = set(render) - set(RENDER_DEFAULTS)
     if unknown:
@@ -443,11 +463,13 @@ def _build(raw: dict[str, dict[str, Any]], path: Path, overrides: dict[str, Any]
     if base is None and not dicts["spec"]:
         raise TaskError(f"no built-in state spec for {env_id!r}; give a full [spec] table in {path} "
                         f"(names, equilibrium, low, high, ...)")
+    if ar > 1 and base is not None and "horizon" not in dicts["spec"]:
+        dicts["spec"]["horizon"] = -(-int(base.horizon) // ar)  # same simulated time, in agent steps
     spec = spec_from_dict(dicts["spec"], base) if dicts["spec"] else base
     name = raw["task"].get("name", path.stem)
     return Task(
         name=name, env_id=env_id, env_kwargs=env_kwargs, obs=fields["obs"], frame_stack=fs,
         frame_pad=fields["frame_pad"], render=render, spec=spec, attack=dicts["attack"], path=str(path),
         params=params, reset=dicts["reset"], flatten=bool(fields["flatten"]),
-        description=str(raw["task"].get("description", "")),
+        description=str(raw["task"].get("description", "")), action_repeat=ar,
     )

@@ -295,6 +295,8 @@ def save_bundle(model, out: str | os.PathLike, *, task, algorithm: str, command:
     tr = {"command": command, "recipe": _rel(recipe_path) if recipe_path else None, "algorithm": algorithm,
           "steps": int(steps), "seed": int(seed), "wall_s": round(float(wall_s), 1), "device": str(model.device),
           "policy_class": f"{type(model.policy).__module__}.{type(model.policy).__name__}"}
+    if int(getattr(task, "action_repeat", 1) or 1) > 1:
+        tr["action_repeat"] = int(task.action_repeat)
     if pixels:
         r = dict(getattr(task, "render", {}) or {})
         tr["task_pixels"] = {"width": r.get("width"), "height": r.get("height"), "camera_id": r.get("camera_id"),

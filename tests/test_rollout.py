@@ -474,3 +474,24 @@ def test_estimator_pixel_task_with_frame_stack():
     state_pd = yin_pendulum_loop(lambda x: -(pol.kp * x[:, :1] + pol.kd * x[:, 1:2]))
     ref = estimate_roa(state_pd, **{**budget, "grad": "autodiff", "rtol": 0.05})
     assert abs(est.radius - ref.radius) <= 0.3 * ref.radius
+
+
+def test_action_repeat_rollout_is_the_held_action_loop():
+    """With [env] action_repeat = k, x_t is the state after t agent steps, each holding its action k env steps."""
+    from roa_gym.policies import load_policy
+    from roa_gym.tasks import load_task
+
+    policy = load_policy("agents/sac-cartpole-balance-state")
+    task = load_task("cartpole-balance-state", action_repeat=4, spec={"horizon": 20})
+    x0 = np.array([[0.2, 0.1, 0.0, -0.3], [-0.3, -0.2, 0.5, 0.0]])
+    with GymClosedLoop(task, policy, n_envs=2) as loop:
+        out = loop.rollout(x0, 20, return_trajectories=True)
+    plain = load_task("cartpole-balance-state").make_env()
+    for b in range(2):
+        obs, _ = plain.reset(options={"state": x0[b]})
+        for t in range(20):
+            a = policy.act(obs[None])[0]
+            np.testing.assert_allclose(out.actions[b, t], a, atol=1e-4)  # batched vs single predict
+            for _ in range(4):
+                obs, *_ = plain.step(a)
+        np.testing.assert_allclose(out.states[b, -1], plain.get_wrapper_attr("get_state")(), atol=1e-4)

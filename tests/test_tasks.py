@@ -108,7 +108,8 @@ def test_unknown_task_and_override():
     with pytest.raises(TaskError, match=re.escape("unknown task 'nope'; known tasks: cartpole-balance-pixels, "
                                                   "cartpole-balance-state")):
         load_task("nope")
-    with pytest.raises(TaskError, match=re.escape("unknown task override 'm' for cubic; valid keys: ['attack'")):
+    with pytest.raises(TaskError, match=re.escape("unknown task override 'm' for cubic; valid keys: "
+                                                  "['action_repeat', 'attack'")):
         load_task("cubic", m=3)
     with pytest.raises(TaskError, match=re.escape("expected an existing task file, actual value: 'no/such.toml'")):
         load_task("no/such.toml")
@@ -140,4 +141,36 @@ def test_bad_task_files(tmp_path):
         load_task(str(bad))
     bad.write_text('[env]\nid = "Pendulum-v1"\n[envv]\nx = 1\n')
     with pytest.raises(TaskError, match=re.escape("unknown tables ['envv']")):
+        load_task(str(bad))
+
+
+def test_action_repeat_holds_the_action_and_scales_the_horizon(tmp_path):
+    t = load_task("cartpole-balance-pixels")
+    assert t.action_repeat == 4 and t.spec.horizon == 125  # ceil(500 / 4): the built-in 5 s, in agent steps
+    assert "action repeat 4" in t.summary()
+    held = load_task("cartpole-balance-state", action_repeat=3)
+    assert held.spec.horizon == 167 and held.torch_loop(None) is None
+    assert load_task("cartpole-balance-state", action_repeat=3, spec={"horizon": 40}).spec.horizon == 40
+    # one agent step of the held-action env == three env steps of the plain env, from the same state
+    plain = load_task("cartpole-balance-state").make_env()
+    env = held.make_env()
+    x0 = np.array([0.1, 0.05, -0.2, 0.3])
+    env.reset(options={"state": x0})
+    plain.reset(options={"state": x0})
+    a = np.array([0.4])
+    obs, r, *_ , info = env.step(a)
+    total = 0.0
+    for _ in range(3):
+        obs1, r1, *_ = plain.step(a)
+        total += r1
+    assert info["env_steps"] == 3 and r == pytest.approx(total)
+    np.testing.assert_array_equal(obs, obs1)
+    np.testing.assert_array_equal(env.get_wrapper_attr("get_state")(), plain.get_wrapper_attr("get_state")())
+    bad = tmp_path / "bad.toml"
+    bad.write_text('[env]\nid = "Pendulum-v1"\naction_repeat = 0\n')
+    with pytest.raises(TaskError, match=re.escape("expected [env] action_repeat to be an integer >= 1, "
+                                                  "actual value: 0")):
+        load_task(str(bad))
+    bad.write_text('[env]\nid = "Pendulum-v1"\naction_repat = 2\n')
+    with pytest.raises(TaskError, match=re.escape("unknown [env] keys ['action_repat']")):
         load_task(str(bad))

@@ -11,7 +11,7 @@ from gymnasium.utils.env_checker import check_env
 import roa_gym.envs  # noqa: F401  (registers roa_gym/*)
 from roa_gym.errors import SpecError, StateNotSettable
 from roa_gym.specs import StateSpec
-from roa_gym.wrappers import FrameStack, PixelObservation, ResetToState, near_equilibrium_sampler
+from roa_gym.wrappers import ActionRepeat, FrameStack, PixelObservation, ResetToState, near_equilibrium_sampler
 
 
 def _make(env_id, **kw):
@@ -258,3 +258,22 @@ def test_shadowsize_is_part_of_the_pixels():
     fb, _ = b.reset(state=[0.7, 0.0])
     # Nearly the same picture, not the same pixels: the render setting belongs to the task.
     assert (fa != fb).any(axis=-1).mean() < 0.02
+
+
+def test_action_repeat_sums_rewards_and_stops_at_the_episode_end():
+    env = ActionRepeat(gym.make("Pendulum-v1", max_episode_steps=5), 3)
+    plain = gym.make("Pendulum-v1", max_episode_steps=5)
+    env.reset(seed=3)
+    plain.reset(seed=3)
+    a = np.array([1.5], np.float32)
+    _, r, term, trunc, info = env.step(a)
+    rs = [plain.step(a)[1] for _ in range(3)]
+    assert info["env_steps"] == 3 and r == pytest.approx(sum(rs)) and not (term or trunc)
+    _, r, term, trunc, info = env.step(a)  # env steps 4 and 5: the time limit ends the agent step early
+    rs = [plain.step(a)[1] for _ in range(2)]
+    assert trunc and info["env_steps"] == 2 and r == pytest.approx(sum(rs))
+    np.testing.assert_array_equal(env.unwrapped.state, plain.unwrapped.state)
+    for k in (0, 1.5, True):
+        msg = f"expected action_repeat k to be an integer >= 1, actual value: {k!r}"
+        with pytest.raises(ValueError, match=re.escape(msg)):
+            ActionRepeat(gym.make("Pendulum-v1"), k)
