@@ -86,11 +86,13 @@ def collect(envs, student, teacher: _Teacher, *, beta: float, episodes: int, epi
     labels: list[np.ndarray] = []
     low, high = envs[0].action_space.low, envs[0].action_space.high
     rets: list[float] = []
+    lengths: list[int] = []
     done_eps = 0
     while done_eps < episodes:
         k = min(len(envs), episodes - done_eps)
         obs = [envs[i].reset(options={"state": sampler(rng)})[0] for i in range(k)]
         ret = np.zeros(k)
+        length = np.zeros(k, int)
         alive = np.ones(k, bool)
         for _ in range(episode_steps):
             idx = np.flatnonzero(alive)
@@ -112,11 +114,14 @@ def collect(envs, student, teacher: _Teacher, *, beta: float, episodes: int, epi
                 o, rwd, term, trunc, _ = envs[i].step(act[j])
                 obs[i] = o
                 ret[i] += float(rwd)
+                length[i] += 1
                 if term:
                     alive[i] = False
         rets += list(ret)
+        lengths += list(length)
         done_eps += k
-    return np.concatenate(frames), np.concatenate(labels), {"mean_return": float(np.mean(rets))}
+    return np.concatenate(frames), np.concatenate(labels), {"mean_return": float(np.mean(rets)),
+                                                           "mean_steps": float(np.mean(lengths))}
 
 
 def fit(student, frames: np.ndarray, labels: np.ndarray, *, epochs: int, batch_size: int = 64, lr: float = 1e-3,
@@ -157,7 +162,8 @@ def fit(student, frames: np.ndarray, labels: np.ndarray, *, epochs: int, batch_s
 
 def distill(teacher: Any, teacher_task, student_task, *, iterations: int = 6, episodes: int = 8,
             episode_steps: int = 150, n_envs: int = 8, epochs: int = 4, beta0: float = 0.5, batch_size: int = 64,
-            lr: float = 1e-3, pad: int = 4, reset_half_width: Any = None, max_samples: int = 20_000,
+            lr: float = 1e-3, pad: int = 4, reset_half_width: Any = None, terminate_half_width: Any = None,
+            max_samples: int = 20_000,
             student: dict[str, Any] | None = None, seed: int = 0, device: str = "cpu", verbose: int = 1,
             log_csv: str | Path | None = None):
     """DAgger distillation of a state agent into a pixel agent (an SB3 SAC zip with the DrQ policy).
@@ -175,10 +181,14 @@ def distill(teacher: Any, teacher_task, student_task, *, iterations: int = 6, ep
         batch_size, lr, pad: BC settings (pad: DrQ random-shift pixels).
         reset_half_width: training resets uniform in ``x_e +/- reset_half_width`` (default 0.5 * the
             spec's admissible half-box).
+        terminate_half_width: optional; an episode ends once the state leaves ``x_e +/-`` this
+            (:class:`roa_gym.train.TerminateOutside`). An early student drops the pole in its first
+            second; without this the rest of its episodes is hanging- or spinning-pole frames, which
+            fill the dataset with labels that teach nothing about balancing.
         max_samples: cap on the aggregated dataset (oldest samples dropped first).
         student: architecture override for :func:`make_student` (default :data:`SMALL_STUDENT`).
         seed, device, verbose: as usual.
-        log_csv: per-round CSV (round, beta, samples, bc_loss, rollout mean return, wall_s).
+        log_csv: per-round CSV (round, beta, samples, bc_loss, rollout mean return and steps, wall_s).
 
     Returns:
         ``(model, rounds)``: the SB3 SAC student and the per-round records.
@@ -191,10 +201,14 @@ def distill(teacher: Any, teacher_task, student_task, *, iterations: int = 6, ep
     rng = np.random.default_rng(seed)
     teacher_pol = _teacher_policy(teacher)
     tch = _Teacher(teacher_pol, teacher_task)
+    spec = student_task.spec
     envs = [student_task.make_env() for _ in range(int(n_envs))]
+    if terminate_half_width is not None:
+        from roa_gym.train import TerminateOutside
+
+        envs = [TerminateOutside(e, spec, terminate_half_width) for e in envs]
     for i, e in enumerate(envs):
         e.reset(seed=seed + i)
-    spec = student_task.spec
     if reset_half_width is None:
         reset_half_width = 0.5 * (np.asarray(spec.high, float) - np.asarray(spec.low, float)) / 2
     sampler = near_equilibrium_sampler(spec, reset_half_width)
@@ -212,11 +226,13 @@ def distill(teacher: Any, teacher_task, student_task, *, iterations: int = 6, ep
         Y = lab if Y is None else np.concatenate([Y, lab])[-int(max_samples):]
         loss, opt = fit(model, F, Y, epochs=epochs, batch_size=batch_size, lr=lr, pad=pad, rng=rng, optimizer=opt)
         rec = {"round": k, "beta": beta, "samples": int(len(F)), "bc_loss": loss,
-               "rollout_mean_return": st["mean_return"], "wall_s": time.perf_counter() - t0}
+               "rollout_mean_return": st["mean_return"], "rollout_mean_steps": st["mean_steps"],
+               "wall_s": time.perf_counter() - t0}
         rounds.append(rec)
         if verbose:
             print(f"distill round {k}: beta {beta:.3f}, {len(F)} samples, bc loss {loss:.4g}, "
-                  f"rollout return {st['mean_return']:.2f} ({rec['wall_s']:.0f} s)", flush=True)
+                  f"rollout return {st['mean_return']:.2f} over {st['mean_steps']:.0f} steps ({rec['wall_s']:.0f} s)",
+                  flush=True)
         if log_csv is not None:
             _write_csv(log_csv, rounds)
     for e in envs:

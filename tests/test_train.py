@@ -117,6 +117,21 @@ def test_distill_recipe_makes_a_pixel_student_in_the_drq_checkpoint_format(tmp_p
     assert isinstance(model.policy.actor.features_extractor, DrQEncoder)
 
 
+def test_distill_episodes_end_outside_terminate_half_width():
+    """DAgger keeps no frames of a fallen pole: an episode ends once the state leaves the box."""
+    from roa_gym.distill import distill
+    from roa_gym.tasks import load_task
+
+    kw = dict(iterations=1, episodes=2, episode_steps=15, n_envs=2, epochs=1, reset_half_width=[0.5, 0.3, 0.5, 0.5],
+              verbose=0)
+    teacher, tt, st = "agents/sac-cartpole-balance-state", load_task("cartpole-balance-state"), load_task(
+        "cartpole-balance-pixels")
+    _, full = distill(teacher, tt, st, **kw)
+    _, cut = distill(teacher, tt, st, terminate_half_width=[0.01, 0.01, 0.01, 0.01], **kw)
+    assert full[0]["samples"] == 30 and full[0]["rollout_mean_steps"] == 15
+    assert cut[0]["samples"] == 2 and cut[0]["rollout_mean_steps"] == 1  # the first step leaves the box
+
+
 def test_training_env_terminates_outside_the_box_and_monitor_ends_the_episode(tmp_path):
     from roa_gym.tasks import load_task
     from roa_gym.train import make_train_env
