@@ -12,18 +12,11 @@ from gymnasium import spaces
 REPO = pathlib.Path(__file__).resolve().parents[1]
 BUNDLES = sorted(p.parent for p in (REPO / "agents").glob("*/agent.toml"))
 EXPECTED = {"yin-nn-controller", "sac-pendulum-yin-state", "sac-cartpole-balance-state", "sac-cartpole-double-state",
-            "distill-pendulum-yin-pixels"}
-#: Shipped, but known not to stabilise yet (see their model cards' [evaluation] note).
-KNOWN_UNSTABLE = {"distill-cartpole-balance-pixels": "distilled cartpole pixel student balances ~half an episode "
-                                                     "(return 483/1000) and does not converge from 2% of the box"}
+            "distill-pendulum-yin-pixels", "distill-cartpole-balance-pixels"}
 
 
 def _stab_params():
-    out = []
-    for b in BUNDLES:
-        marks = [pytest.mark.xfail(reason=KNOWN_UNSTABLE[b.name], strict=False)] if b.name in KNOWN_UNSTABLE else []
-        out.append(pytest.param(b, id=b.name, marks=marks))
-    return out
+    return [pytest.param(b, id=b.name) for b in BUNDLES]
 
 
 def _card(folder: pathlib.Path) -> dict:
@@ -69,6 +62,8 @@ def test_model_card_has_the_facts(folder):
     assert card["provenance"]["source"]
     if card["observation"]["mode"] == "pixels":
         assert "path" in card["training"], "pixel cards say which path (SAC-DrQ or distillation) made the agent"
+    task = __import__("roa_gym.tasks", fromlist=["load_task"]).load_task(card["task"])
+    assert int(card["training"].get("action_repeat", 1)) == task.action_repeat, "trained at the task's action rate"
 
 
 @pytest.mark.slow
