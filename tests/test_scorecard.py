@@ -108,6 +108,17 @@ def test_black_box_fd_path_on_a_real_zoo_agent():
     assert card.returns.lengths == (200, 200)
 
 
+def test_action_repeat_is_on_the_scorecard(tmp_path):
+    card = evaluate_agent(SAC, "pendulum-v1:action_repeat=2", grad="fd-forward", horizon=20, delta=0.05, restarts=1,
+                          steps=1, rtol=0.2, n_check=8, episodes=2, n_envs=8)
+    assert card.env.action_repeat == 2 and card.estimates[0].horizon == 20
+    assert card.returns.lengths == (100, 100)  # Pendulum-v1's 200-step limit, in held-action steps
+    assert "action repeat 2" in card.to_markdown()
+    path = tmp_path / "card.json"
+    card.save(path)
+    assert Scorecard.load(path).env.action_repeat == 2
+
+
 def test_plan_keys_match_the_rows_it_produces(tmp_path):
     from roa_gym.leaderboard import Leaderboard, rows_from_scorecard
 
