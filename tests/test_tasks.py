@@ -142,9 +142,16 @@ def test_bad_task_files(tmp_path):
     bad.write_text('[env]\nid = "Pendulum-v1"\n[envv]\nx = 1\n')
     with pytest.raises(TaskError, match=re.escape("unknown tables ['envv']")):
         load_task(str(bad))
+    bad.write_text('[env]\nid = "Pendulum-v1"\naction_repeat = 0\n')
+    with pytest.raises(TaskError, match=re.escape("expected [env] action_repeat to be an integer >= 1, "
+                                                  "actual value: 0")):
+        load_task(str(bad))
+    bad.write_text('[env]\nid = "Pendulum-v1"\naction_repat = 2\n')
+    with pytest.raises(TaskError, match=re.escape("unknown [env] keys ['action_repat']")):
+        load_task(str(bad))
 
 
-def test_action_repeat_holds_the_action_and_scales_the_horizon(tmp_path):
+def test_action_repeat_holds_the_action_and_scales_the_horizon():
     t = load_task("cartpole-balance-pixels")
     assert t.action_repeat == 4 and t.spec.horizon == 125  # ceil(500 / 4): the built-in 5 s, in agent steps
     assert "action repeat 4" in t.summary()
@@ -166,11 +173,3 @@ def test_action_repeat_holds_the_action_and_scales_the_horizon(tmp_path):
     assert info["env_steps"] == 3 and r == pytest.approx(total)
     np.testing.assert_array_equal(obs, obs1)
     np.testing.assert_array_equal(env.get_wrapper_attr("get_state")(), plain.get_wrapper_attr("get_state")())
-    bad = tmp_path / "bad.toml"
-    bad.write_text('[env]\nid = "Pendulum-v1"\naction_repeat = 0\n')
-    with pytest.raises(TaskError, match=re.escape("expected [env] action_repeat to be an integer >= 1, "
-                                                  "actual value: 0")):
-        load_task(str(bad))
-    bad.write_text('[env]\nid = "Pendulum-v1"\naction_repat = 2\n')
-    with pytest.raises(TaskError, match=re.escape("unknown [env] keys ['action_repat']")):
-        load_task(str(bad))
