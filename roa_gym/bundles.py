@@ -43,6 +43,7 @@ observations into the agent's actions exactly as in training, plus the facts a s
     command = "roa-gym train agents/recipes/sac_pendulum.toml"
     steps = 20000
     seed = 0
+    action_repeat = 4                 # present where the task holds actions: the rate the agent acts at
 
     [evaluation]
     mean_return = -152.3
