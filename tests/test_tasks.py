@@ -127,27 +127,23 @@ def test_task_file_from_path_and_search_path(tmp_path, monkeypatch):
     assert load_task("my-pendulum").path == str(f)
 
 
-def test_bad_task_files(tmp_path):
+BAD_TASK_FILES = [
+    ('[env]\nid = "Pendulum-v1"\n[observation]\nmode = "rgb"\n',
+     "expected observation mode in ('state', 'pixels'), actual value: 'rgb'"),
+    ('[observation]\nmode = "state"\n', 'expected [env] id = "<gymnasium id>"'),
+    ('[env]\nid = "Acrobot-v1"\n', "no built-in state spec for 'Acrobot-v1'; give a full [spec]"),
+    ('[env]\nid = "Pendulum-v1"\n[envv]\nx = 1\n', "unknown tables ['envv']"),
+    ('[env]\nid = "Pendulum-v1"\naction_repeat = 0\n',
+     "expected [env] action_repeat to be an integer >= 1, actual value: 0"),
+    ('[env]\nid = "Pendulum-v1"\naction_repat = 2\n', "unknown [env] keys ['action_repat']"),
+]
+
+
+@pytest.mark.parametrize(("text", "message"), BAD_TASK_FILES, ids=range(len(BAD_TASK_FILES)))
+def test_bad_task_files(tmp_path, text, message):
     bad = tmp_path / "bad.toml"
-    bad.write_text('[env]\nid = "Pendulum-v1"\n[observation]\nmode = "rgb"\n')
-    with pytest.raises(TaskError, match=re.escape("expected observation mode in ('state', 'pixels'), actual value: "
-                                                  "'rgb'")):
-        load_task(str(bad))
-    bad.write_text('[observation]\nmode = "state"\n')
-    with pytest.raises(TaskError, match=re.escape('expected [env] id = "<gymnasium id>"')):
-        load_task(str(bad))
-    bad.write_text('[env]\nid = "Acrobot-v1"\n')
-    with pytest.raises(TaskError, match=re.escape("no built-in state spec for 'Acrobot-v1'; give a full [spec]")):
-        load_task(str(bad))
-    bad.write_text('[env]\nid = "Pendulum-v1"\n[envv]\nx = 1\n')
-    with pytest.raises(TaskError, match=re.escape("unknown tables ['envv']")):
-        load_task(str(bad))
-    bad.write_text('[env]\nid = "Pendulum-v1"\naction_repeat = 0\n')
-    with pytest.raises(TaskError, match=re.escape("expected [env] action_repeat to be an integer >= 1, "
-                                                  "actual value: 0")):
-        load_task(str(bad))
-    bad.write_text('[env]\nid = "Pendulum-v1"\naction_repat = 2\n')
-    with pytest.raises(TaskError, match=re.escape("unknown [env] keys ['action_repat']")):
+    bad.write_text(text)
+    with pytest.raises(TaskError, match=re.escape(message)):
         load_task(str(bad))
 
 
