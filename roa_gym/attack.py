@@ -137,6 +137,12 @@ class LevelResult:
         n_rollouts: rollouts spent at this level.
         iterations: gradient steps taken.
         losses: per-iteration best loss (the convergence curve).
+        grad_max: the largest ``||g||_2`` of any start at any iteration (C-coordinates); ``grad_max * r``
+            is the first-order loss change the attack could see across the ball (0 when no gradient
+            was taken).
+        source: where the failing point came from: ``"probe"`` (the random probes) or ``"gradient"``
+            (the starts and their gradient steps, finite-difference perturbations included); ``""``
+            when nothing failed.
     """
 
     r: float
@@ -148,6 +154,8 @@ class LevelResult:
     n_rollouts: int
     iterations: int
     losses: tuple[float, ...]
+    grad_max: float = 0.0
+    source: str = ""
 
 
 def attack_level(objective, r: float, p: float, rng: np.random.Generator, *, restarts: int = 4,
@@ -179,17 +187,20 @@ def attack_level(objective, r: float, p: float, rng: np.random.Generator, *, res
     if probes > 0:
         k_s = (probes + 1) // 2
         P = np.concatenate([sample_sphere(rng, k_s, n, p, r), sample_ball(rng, probes - k_s, n, p, r)])
+        objective.phase = "probe"
         pout = objective.value(P)
+        objective.phase = "gradient"
         if np.any(pout.failed) and stop_on_failure:
             k = int(np.argmax(np.where(pout.failed, pout.loss, -np.inf)))
             return LevelResult(r, True, P[k].copy(), float(pout.loss[k]), P[k].copy(), float(pout.loss[k]),
-                               objective.n_rollouts - start_rollouts, 0, (float(pout.loss.max()),))
+                               objective.n_rollouts - start_rollouts, 0, (float(pout.loss.max()),), 0.0, "probe")
         if restarts > 0:
             starts.append(P[np.argsort(-pout.loss)[:restarts]])
     elif restarts > 0:
         starts.append(sample_sphere(rng, restarts, n, p, r))
     if not starts:
         starts.append(sample_sphere(rng, 1, n, p, r))
+    objective.phase = "gradient"
     Z = _distinct_rows(np.concatenate(starts, axis=0), move_tol * r)
     best = np.full(Z.shape[0], -np.inf)
     best_z = Z.copy()
@@ -198,10 +209,11 @@ def attack_level(objective, r: float, p: float, rng: np.random.Generator, *, res
     curve: list[float] = []
     it = 0
     autodiff = getattr(objective, "grad_mode", "") == "autodiff"
+    grad_max = 0.0
 
     def found(fail_z: np.ndarray, fail_l: float) -> LevelResult:
         return LevelResult(r, True, fail_z, fail_l, fail_z, float(max(best.max(), fail_l)),
-                           objective.n_rollouts - start_rollouts, it, tuple(curve))
+                           objective.n_rollouts - start_rollouts, it, tuple(curve), grad_max, "gradient")
 
     while True:
         need_grad = it < steps
@@ -231,6 +243,7 @@ def attack_level(objective, r: float, p: float, rng: np.random.Generator, *, res
             if fail_z is not None and stop_on_failure:
                 return found(fail_z, fail_l)
         g = ev.grad
+        grad_max = max(grad_max, float(np.max(np.linalg.norm(g, axis=1))))
         if update == "boundary":
             Znew = boundary_update(g, r, p)
             Znew = np.where(np.any(Znew != 0, axis=1, keepdims=True), Znew, Z)
@@ -241,7 +254,7 @@ def attack_level(objective, r: float, p: float, rng: np.random.Generator, *, res
         it += 1
     k = int(np.argmax(best))
     return LevelResult(r, False, None, float("nan"), best_z[k].copy(), float(best[k]),
-                       objective.n_rollouts - start_rollouts, it, tuple(curve))
+                       objective.n_rollouts - start_rollouts, it, tuple(curve), grad_max, "")
 
 
 def _distinct_rows(Z: np.ndarray, tol: float) -> np.ndarray:

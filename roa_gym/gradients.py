@@ -84,6 +84,35 @@ class Objective:
         self.tail_from = tail_from
         self.n_rollouts = 0
         self.n_calls = 0
+        #: what the caller is doing (``"probe"``, ``"gradient"``, ``"check"``, ...), recorded with failures
+        self.phase = ""
+        self._track_p: float | None = None
+        #: phase -> (norm, z, loss) of the nearest failing point seen in that phase (see :meth:`track`)
+        self.failures: dict[str, tuple[float, np.ndarray, float]] = {}
+
+    def track(self, p: float) -> None:
+        """Record, from now on, the nearest failing point (in the p-norm of z) of every rollout, per phase.
+
+        Every rollout goes through :meth:`value` or :meth:`evaluate`, so nothing that failed escapes:
+        probes, finite-difference perturbations, line points and check samples alike.
+        """
+        self._track_p = float(p)
+
+    def nearest_failure(self, phases: tuple[str, ...] | None = None) -> tuple[float, np.ndarray, float, str] | None:
+        """``(norm, z, loss, phase)`` of the nearest failing point seen (in the given phases), or None."""
+        items = [(v[0], v[1], v[2], k) for k, v in self.failures.items() if phases is None or k in phases]
+        return min(items, key=lambda t: t[0], default=None)
+
+    def _record(self, z: np.ndarray, out: Outcome) -> None:
+        if self._track_p is None or not np.any(out.failed):
+            return
+        from roa_gym.specs import norm
+
+        nz = np.where(out.failed, norm(z, self._track_p, axis=1), np.inf)
+        k = int(np.argmin(nz))
+        cur = self.failures.get(self.phase)
+        if cur is None or nz[k] < cur[0]:
+            self.failures[self.phase] = (float(nz[k]), z[k].copy(), float(out.loss[k]))
 
     def to_x(self, z: np.ndarray) -> np.ndarray:
         """``x = x_e + C^-1 z`` for a batch."""
@@ -99,6 +128,7 @@ class Objective:
         out = self.loop.simulate(self.to_x(z), self.horizon, delta=self.delta, tail_from=self.tail_from)
         self.n_rollouts += z.shape[0]
         self.n_calls += 1
+        self._record(z, out)
         return out
 
     def evaluate(self, z: np.ndarray, base: Outcome | None = None) -> Evaluation:
@@ -129,6 +159,7 @@ class Objective:
         g = np.where(np.isfinite(g), g, 0.0)
         self.n_rollouts += z.shape[0]
         self.n_calls += 1
+        self._record(z, out)
         empty = np.zeros((0, z.shape[1]))
         return Evaluation(out, g, empty, np.zeros(0, bool), np.zeros(0), z.shape[0])
 

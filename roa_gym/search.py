@@ -10,7 +10,7 @@ from __future__ import annotations
 import math
 import time
 from collections.abc import Callable
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from typing import Any
 
 import numpy as np
@@ -31,6 +31,8 @@ class Level:
     n_rollouts: int
     iterations: int
     wall_s: float
+    grad_max: float = 0.0
+    source: str = ""
 
 
 @dataclass(frozen=True)
@@ -55,6 +57,16 @@ class ROAEstimate:
             the failing fraction.
         best_z: the highest-loss point of the last level in C-coordinates (warm start for the next
             estimate).
+        check_r: the radius of the ball the last check sampled (above ``radius`` when the check found
+            failures and its budget ran out).
+        check_budget, n_check: the check's settings.
+        flags: reliability flags, names from :data:`FLAGS` (empty for a clean estimate).
+        counterexample_source: what found the counterexample: ``"gradient"``, ``"probe"``, ``"check"``,
+            ``"ray"``, ``"invariant"`` (a failing invariant set) or ``"precheck"`` (x_e itself).
+        invariant_sets: the failing fixed points and periodic orbits found
+            (:class:`roa_gym.invariant.InvariantSet`), nearest first.
+        invariant_rollouts, invariant_steps: what their search cost, in k-step rollouts and in steps (not
+            in ``n_rollouts``, which counts T-step rollouts).
     """
 
     radius: float
@@ -86,6 +98,14 @@ class ROAEstimate:
     check_failures: int = 0
     check_upper95: float = float("nan")
     best_z: tuple[float, ...] | None = None
+    check_r: float = 0.0
+    check_budget: int = 0
+    n_check: int = 0
+    flags: tuple[str, ...] = ()
+    counterexample_source: str = ""
+    invariant_sets: tuple = ()
+    invariant_rollouts: int = 0
+    invariant_steps: int = 0
     extra: dict = field(default_factory=dict, compare=False)
 
     @property
@@ -103,6 +123,7 @@ class ROAEstimate:
         d = asdict(self)
         d["p"] = self.norm_label
         d["history"] = [asdict(h) for h in self.history]
+        d["invariant_sets"] = [s.to_dict() for s in self.invariant_sets]
         return _jsonable(d)
 
     @classmethod
@@ -111,6 +132,10 @@ class ROAEstimate:
         d = dict(d)
         d["p"] = parse_norm(d["p"])
         d["history"] = tuple(Level(**h) for h in d.get("history", ()))
+        from roa_gym.invariant import InvariantSet
+
+        d["invariant_sets"] = tuple(InvariantSet.from_dict(s) for s in d.get("invariant_sets", ()))
+        d["flags"] = tuple(d.get("flags", ()))
         d["C"] = tuple(tuple(float(v) for v in row) for row in d["C"])
         for k in ("r_hi", "r_lo", "radius", "r_max", "counterexample_loss", "check_upper95"):
             d[k] = float(d[k]) if d.get(k) is not None else float("nan")
@@ -120,12 +145,20 @@ class ROAEstimate:
         return cls(**d)
 
     def summary(self) -> str:
-        """One line: radius, bracket, cost."""
+        """One line: radius, bracket, cost, check, flags."""
         cap = " (the whole admissible box)" if self.at_cap else ""
+        check = (f"check: {self.check_failures}/{self.check_n} fail, <= {self.check_upper95:.3g} at 95%"
+                 if self.check_n else "no check")
+        flags = f"; flags: {', '.join(self.flags)}" if self.flags else ""
         return (f"radius {self.radius:.4g}{cap}  [r_lo {self.r_lo:.4g}, r_hi {self.r_hi:.4g}]  "
                 f"l{self.norm_label}, T={self.horizon}, delta={self.delta:g}, grad={self.grad}; "
-                f"{self.n_rollouts} rollouts, {self.wall_s:.2f} s; check: {self.check_failures}/"
-                f"{self.check_n} fail, <= {self.check_upper95:.3g} at 95%")
+                f"{self.n_rollouts} rollouts, {self.wall_s:.2f} s; {check}{flags}")
+
+    def explain_flags(self) -> list[str]:
+        """``"name: meaning"`` for each flag, with the invariant sets found."""
+        out = [f"{f}: {FLAGS.get(f, '')}" for f in self.flags]
+        out += [f"  {s.describe()}" for s in self.invariant_sets]
+        return out
 
 
 def _jsonable(v):
@@ -163,6 +196,26 @@ def clopper_pearson_upper(failures: int, n: int, confidence: float = 0.95) -> fl
     return float(beta.ppf(confidence, failures + 1, n - failures))
 
 
+#: Reliability flags an estimate may carry, each with its one-line meaning (see ``docs/method.md``). A clean
+#: estimate carries none.
+FLAGS: dict[str, str] = {
+    "equilibrium-fails": "x_e itself fails the criterion: radius 0 means 'not stabilised at x_e', not 'a tiny ROA'",
+    "invariant-set-found": "a fixed point or periodic orbit away from x_e fails at every T; it bounds r_hi",
+    "check-failures": "the sampling check still found failures inside the ball when its rollout budget ran out; "
+                      "the radius was lowered below them without a new check",
+    "probes-beat-gradients": "random points (probes or check samples) found failures inside a ball the gradient "
+                             "attack had cleared: failures there are hard for gradients to reach",
+    "flat-loss": "the gradient vanished on the last clean levels (the loss moves by < 1e-3 delta across the ball): "
+                 "the horizon may be too long for a gradient attack",
+    "stochastic-loop": "the same x0 rolled out twice gave different outcomes: the closed loop is not deterministic",
+    "grad-modes-disagree": "autodiff and finite differences ran for the same cell, and one's counterexample lies "
+                           "inside the other's ball",
+}
+
+#: ``grad_max * r < FLAT_LOSS * delta`` on a clean level counts as a vanished gradient.
+FLAT_LOSS = 1e-3
+
+
 def estimate_roa(
     loop: ClosedLoop,
     *,
@@ -183,13 +236,20 @@ def estimate_roa(
     tail_from: int | None = None,
     r_max: float | None = None,
     n_check: int = 1000,
+    check_budget: int | None = None,
+    invariant: Any = "auto",
     seed: int = 0,
     warm_start: Any = None,
     max_levels: int = 60,
-    refine: int = 2,
     progress: Callable[[Level], None] | None = None,
 ) -> ROAEstimate:
     """Estimate the ROA radius of a closed loop by PGD attacks and bisection on r.
+
+    The bracket invariant holds throughout: ``r_lo < r_hi``, and the reported radius lies below the norm
+    of every failing point any rollout of the estimate saw (probes, finite-difference perturbations, line
+    points, check samples, invariant sets). A failure found below ``r_lo`` sends ``r_lo`` down to the
+    largest clean level below it, and the bisection goes on. The one exception is a failing x_e: then
+    radius, ``r_lo`` and ``r_hi`` are all 0 and the estimate carries the ``equilibrium-fails`` flag.
 
     Args:
         loop: the closed loop (:class:`~roa_gym.closed_loop.TorchClosedLoop` for autodiff, or any
@@ -213,11 +273,17 @@ def estimate_roa(
         tail_from: if set, the tail loss ``max_{t >= tail_from} ||d(x_t, x_e)||^2``.
         r_max: the cap; default the largest ball inside the spec's admissible box.
         n_check: uniform samples inside the final ball for the sampling check (0 to skip).
+        check_budget: rollouts the search may spend after the first check, while checks keep finding
+            failures: each failing sample becomes the new ``r_hi``, the bisection resumes below it and the
+            check reruns. Default ``4 * n_check``; 0 reports the first check as is. When the budget runs
+            out with failures still inside, the radius drops below them and the estimate carries the
+            ``check-failures`` flag.
+        invariant: the invariant-set search (:func:`roa_gym.invariant.find_invariant_sets`) for failing
+            fixed points and period-2 orbits before the bisection: ``"auto"`` (on for n <= 100), True,
+            False, or a dict of that function's keyword arguments (on).
         seed: seeds every random draw.
         warm_start: a previous :class:`ROAEstimate` or a state x0 to start the search from.
-        max_levels: a hard bound on bisection levels (per refinement round).
-        refine: how many times a failure found by the sampling check may reopen the bisection below
-            it (the check then reruns); 0 reports the check as is.
+        max_levels: a hard bound on bisection levels (per round of the check).
         progress: called with each :class:`Level` as it finishes.
 
     Returns:
@@ -239,17 +305,16 @@ def estimate_roa(
         raise ValueError(f"expected horizon T >= 1, actual value: {horizon!r}")
     T = int(T)
     dl = spec.delta if delta is None else float(delta)
-    if not (dl > 0 and math.isfinite(dl)):
+    if not dl > 0:
         raise ValueError(f"expected delta > 0, actual value: {delta!r}")
     check_grad_mode(grad)
     if update not in UPDATES:
         raise ValueError(f"expected update in {UPDATES}, actual value: {update!r}")
-    if int(restarts) < 0:
-        raise ValueError(f"expected restarts >= 0, actual value: {restarts!r}")
-    if int(probes) < 0:
-        raise ValueError(f"expected probes >= 0, actual value: {probes!r}")
-    if int(steps) < 0:
-        raise ValueError(f"expected steps >= 0, actual value: {steps!r}")
+    restarts, probes, steps, n_check, ray_points = (
+        _count(restarts, "restarts"), _count(probes, "probes"), _count(steps, "steps"), _count(n_check, "n_check"),
+        _count(ray_points, "ray_points"))
+    patience, max_levels = _count(patience, "patience", 1), _count(max_levels, "max_levels", 1)
+    check_budget = 4 * n_check if check_budget is None else _count(check_budget, "check_budget")
     if not 0 < rtol < 1:
         raise ValueError(f"expected 0 < rtol < 1, actual value: {rtol!r}")
     tail_from = spec.tail_from if tail_from is None else tail_from
@@ -259,24 +324,85 @@ def estimate_roa(
     if not (cap > 0 and math.isfinite(cap)):
         raise ValueError(f"expected a finite r_max > 0 (give the spec an admissible box or pass r_max), "
                          f"actual value: {cap!r}")
+    inv_opts = _invariant_options(invariant, spec.n)
     rng = np.random.default_rng(seed)
     obj = Objective(loop, Cm, T, dl, grad=grad, eps=eps, tail_from=tail_from)
-
-    warm, hints = _warm_starts(warm_start, obj, Cm, p, cap)
+    obj.track(p)
 
     history: list[Level] = []
+    flags: list[str] = []
     r_lo, r_hi = 0.0, math.inf
     cex_z: np.ndarray | None = None
     cex_loss = float("nan")
+    cex_phase = ""
     best_z: np.ndarray | None = None
+    reopened: set[str] = set()
+
+    def absorb(extra: tuple[float, np.ndarray, float, str] | None = None) -> None:
+        """Take the nearest failing point seen as r_hi; a failure at or below r_lo reopens the bracket."""
+        nonlocal r_lo, r_hi, cex_z, cex_loss, cex_phase
+        for f in (obj.nearest_failure(), extra):
+            if f is not None and f[0] < r_hi:
+                r_hi, cex_z, cex_loss, cex_phase = f[0], f[1].copy(), f[2], f[3]
+        if r_hi <= r_lo:
+            reopened.add(cex_phase)
+            r_lo = max((h.r for h in history if not h.found and h.r < r_hi), default=0.0)
+
+    # x_e itself, and the same two starts twice: is the loop deterministic, and does x_e hold?
+    obj.phase = "precheck"
+    zq = sample_ball(rng, 2, spec.n, p, cap)
+    pre = obj.value(np.concatenate([np.zeros((1, spec.n)), zq, zq]))
+    if _differs(pre.loss[1:3], pre.loss[3:5]) or np.any(pre.failed[1:3] != pre.failed[3:5]):
+        flags.append("stochastic-loop")
+    inv_sets: tuple = ()
+    inv_rollouts = inv_steps = 0
+    warm: list[np.ndarray] = []
+    hints: list[float] = []
+    if pre.failed[0]:
+        flags.append("equilibrium-fails")
+        r_hi, cex_z, cex_loss, cex_phase = 0.0, np.zeros(spec.n), float(pre.loss[0]), "precheck"
+    else:
+        warm, hints = _warm_starts(warm_start, obj, Cm, p, cap)
+        if inv_opts is not None:
+            from roa_gym.invariant import find_invariant_sets
+
+            found = find_invariant_sets(loop, Cm, p, cap, dl, rng, **inv_opts)
+            inv_rollouts, inv_steps = found.n_rollouts, found.n_steps
+            if found.sets:
+                obj.phase = "invariant"
+                zs = obj.to_z(np.asarray([s.x for s in found.sets]))
+                out = obj.value(zs)  # does each still fail when rolled out for T? (a saddle may drift off)
+                inv_sets = tuple(replace(s, fails_at_T=bool(f)) for s, f in zip(found.sets, out.failed))
+                flags.append("invariant-set-found")
+                s0 = inv_sets[0]
+                absorb((s0.norm, zs[0], s0.loss, "invariant"))
+                # seeds for the levels below the nearest set: the set itself and, for a saddle, two
+                # steps along its stable manifold (starts there are drawn in towards it)
+                warm.append(zs[0][None])
+                if s0.kind == "saddle":
+                    for sgn in (1.0, -1.0):
+                        warm.append((zs[0] + sgn * 0.05 * s0.norm * np.asarray(s0.stable_dirs[0]))[None])
+        absorb()
     r_floor = cap * 1e-6
-    r = hints.pop(0) if hints else cap
     check_n = check_fail = 0
+    check_r = 0.0
     upper = float("nan")
-    rounds = 0
-    levels = 0
-    while True:
-        while levels < max_levels:
+    first_check_at: int | None = None
+
+    def over_budget() -> bool:
+        return first_check_at is not None and obj.n_rollouts - first_check_at >= check_budget
+
+    def done() -> bool:
+        if r_hi == math.inf:
+            return r_lo >= cap
+        return r_hi - r_lo <= rtol * r_hi or r_hi <= r_floor
+
+    r = hints.pop(0) if hints else None
+    while not (r_hi == 0.0):
+        levels = 0
+        while not done() and levels < max_levels and not over_budget():
+            if r is None or not r_lo < r < r_hi:
+                r = _next_radius(r_lo, r_hi, cap, hints)
             levels += 1
             lt = time.perf_counter()
             starts = list(warm)
@@ -287,52 +413,51 @@ def estimate_roa(
             res = attack_level(obj, r, p, rng, restarts=restarts, steps=steps, update=update, alpha=alpha,
                                warm_starts=starts, patience=patience, probes=probes)
             lvl = Level(r=float(r), found=res.found, best_loss=float(res.best_loss), n_rollouts=res.n_rollouts,
-                        iterations=res.iterations, wall_s=time.perf_counter() - lt)
+                        iterations=res.iterations, wall_s=time.perf_counter() - lt, grad_max=res.grad_max,
+                        source=res.source)
             history.append(lvl)
             if progress is not None:
                 progress(lvl)
             best_z = res.z_best
-            if res.found:
-                r_hi, cex_z, cex_loss = float(norm(res.z_fail[None], p, axis=1)[0]), res.z_fail, res.fail_loss
-                if ray_points:
-                    hit = _ray_search(obj, res.z_fail, r_lo, r_hi, p, ray_points)
-                    if hit is not None and hit[0] < r_hi:
-                        r_hi, cex_z, cex_loss = hit
-                        history.append(Level(r=float(r_hi), found=True, best_loss=cex_loss,
-                                             n_rollouts=2 * ray_points, iterations=0, wall_s=0.0))
-            else:
-                r_lo = r
-            if r_hi == math.inf and r_lo >= cap:  # no counterexample up to the cap
-                break
-            if r_hi - r_lo <= rtol * r_hi or r_hi <= r_floor:
-                break
-            r = _next_radius(r_lo, r_hi, cap, hints)
+            if not res.found:
+                r_lo = max(r_lo, r)
+            absorb()
+            if res.found and ray_points and cex_z is not None:
+                obj.phase = "ray"
+                before = obj.n_rollouts
+                hit = _ray_search(obj, cex_z, r_lo, r_hi, p, ray_points)
+                absorb()
+                if hit is not None:
+                    history.append(Level(r=float(r_hi), found=True, best_loss=cex_loss,
+                                         n_rollouts=obj.n_rollouts - before, iterations=0, wall_s=0.0, source="ray"))
+            r = None
         radius = r_lo
-        check_n = check_fail = 0
-        upper = float("nan")
-        if not (n_check and radius > 0):
+        if not (n_check and radius > 0) or over_budget():
             break
-        # Sampling check: uniform draws inside B(radius). A failing draw is a counterexample the
-        # attack missed; with refine > 0 it becomes the new r_hi and the bisection resumes below it.
+        # Sampling check: uniform draws inside B(radius). A failing draw is a counterexample the attack
+        # missed: it becomes r_hi, and (while the budget lasts) the bisection resumes below it.
+        obj.phase = "check"
         zs = sample_ball(rng, int(n_check), spec.n, p, radius)
         out = obj.value(zs)
-        check_n, check_fail = int(n_check), int(out.failed.sum())
+        check_n, check_fail, check_r = int(n_check), int(out.failed.sum()), float(radius)
         upper = clopper_pearson_upper(check_fail, check_n)
-        if check_fail == 0 or rounds >= refine:
+        if first_check_at is None:
+            first_check_at = obj.n_rollouts
+        if check_fail == 0:
             break
-        rounds += 1
-        nz = norm(zs, p, axis=1)
-        k = int(np.argmin(np.where(out.failed, nz, np.inf)))
-        r_hi, cex_z, cex_loss = float(nz[k]), zs[k].copy(), float(out.loss[k])
-        history.append(Level(r=r_hi, found=True, best_loss=cex_loss, n_rollouts=int(n_check), iterations=0,
-                             wall_s=0.0))
-        below = [h.r for h in history if not h.found and h.r < r_hi]
-        r_lo = max(below, default=0.0)
-        if r_hi - r_lo <= rtol * r_hi or r_hi <= r_floor:
-            radius = r_lo
-            break
-        r = _next_radius(r_lo, r_hi, cap, hints)
-        levels = 0
+        absorb()
+        history.append(Level(r=float(r_hi), found=True, best_loss=cex_loss, n_rollouts=int(n_check), iterations=0,
+                             wall_s=0.0, source="check"))
+        if obj.n_rollouts - first_check_at + n_check > check_budget:
+            break  # no budget for another check: report this one, below its failures
+    radius = r_lo
+    if check_fail:
+        flags.append("check-failures")
+    if reopened & {"probe", "check"}:
+        flags.append("probes-beat-gradients")
+    clean = [h for h in history if not h.found and h.iterations > 0][-2:]
+    if clean and all(h.grad_max * h.r < FLAT_LOSS * dl for h in clean):
+        flags.append("flat-loss")
 
     cex = None if cex_z is None else tuple(float(v) for v in obj.to_x(cex_z[None])[0])
     return ROAEstimate(
@@ -343,9 +468,38 @@ def estimate_roa(
         rtol=float(rtol), eps=float(eps), alpha=float(alpha),
         tail_from=tail_from, seed=int(seed), n_rollouts=int(obj.n_rollouts),
         wall_s=time.perf_counter() - t0, history=tuple(history), check_n=check_n,
-        check_failures=check_fail, check_upper95=upper,
+        check_failures=check_fail, check_upper95=upper, check_r=check_r,
         best_z=None if best_z is None else tuple(float(v) for v in best_z),
+        flags=tuple(f for f in FLAGS if f in flags), counterexample_source=cex_phase,
+        invariant_sets=inv_sets, invariant_rollouts=int(inv_rollouts), invariant_steps=int(inv_steps),
+        check_budget=int(check_budget), n_check=int(n_check),
     )
+
+
+def _count(v: Any, name: str, lo: int = 0) -> int:
+    """An integer setting >= lo, or a one-line ValueError (``2.5``, ``"2"``, ``True`` and ``-1`` are refused)."""
+    if isinstance(v, bool) or not isinstance(v, (int, np.integer, float)) or int(v) != v or int(v) < lo:
+        raise ValueError(f"expected {name} >= {lo} (an integer), actual value: {v!r}")
+    return int(v)
+
+
+def _differs(a: np.ndarray, b: np.ndarray) -> bool:
+    """Two rollouts of the same starts disagree beyond float noise (relative 1e-3)."""
+    return bool(np.any(np.abs(a - b) > 1e-3 * np.maximum(np.abs(a), np.abs(b)) + 1e-12))
+
+
+def _invariant_options(invariant: Any, n: int) -> dict | None:
+    """Keyword arguments for the invariant-set search, or None when it is off."""
+    if isinstance(invariant, dict):
+        return dict(invariant)
+    if invariant == "auto":
+        return {} if n <= 100 else None
+    if invariant is True:
+        return {}
+    if invariant is False or invariant is None:
+        return None
+    raise ValueError(f"expected invariant 'auto', True, False or a dict of find_invariant_sets options, "
+                     f"actual value: {invariant!r}")
 
 
 def _ray_search(obj: Objective, z_fail: np.ndarray, r_lo: float, r_up: float, p: float,
@@ -374,16 +528,16 @@ def _ray_search(obj: Objective, z_fail: np.ndarray, r_lo: float, r_up: float, p:
 def _next_radius(r_lo: float, r_hi: float, cap: float, hints: list[float]) -> float:
     """The next radius to attack.
 
-    Hints (radii from a warm-start estimate) inside the open bracket come first; then: double up to
-    the cap while no counterexample is known, halve while nothing is known below, and otherwise
-    bisect geometrically (the tolerance is relative).
+    Hints (radii from a warm-start estimate) inside the open bracket come first; then: the cap while
+    no counterexample is known, halve while nothing is known below, and otherwise bisect geometrically
+    (the tolerance is relative).
     """
     while hints:
         h = hints.pop(0)
         if r_lo < h < r_hi:
             return h
     if r_hi == math.inf:
-        return min(2 * r_lo, cap)
+        return cap  # nothing fails up to r_lo: is the whole box clean? (then done at once)
     return r_hi / 2 if r_lo == 0 else math.sqrt(r_lo * r_hi)
 
 
@@ -424,4 +578,23 @@ def _warm_starts(warm_start: Any, obj: Objective, Cm: np.ndarray, p: float,
     return warm, hints
 
 
-__all__ = ["ROAEstimate", "Level", "estimate_roa", "clopper_pearson_upper", "to_sphere"]
+__all__ = ["ROAEstimate", "Level", "FLAGS", "estimate_roa", "clopper_pearson_upper", "to_sphere", "flag_disagreement"]
+
+
+def flag_disagreement(estimates: list[ROAEstimate]) -> list[ROAEstimate]:
+    """Add ``grad-modes-disagree`` to estimates of the same cell (norm, C, T, delta, tail) under different
+    gradient modes whose brackets conflict: one's ``r_lo`` exceeds the other's ``r_hi`` (beyond rtol), so
+    one mode cleared a ball in which the other holds a counterexample."""
+    out = list(estimates)
+    for i, a in enumerate(estimates):
+        for j, b in enumerate(estimates):
+            if j <= i or a.grad == b.grad or (a.p, a.C, a.horizon, a.delta, a.tail_from) != (
+                    b.p, b.C, b.horizon, b.delta, b.tail_from):
+                continue
+            tol = 1 + max(a.rtol, b.rtol)
+            if a.r_lo > b.r_hi * tol or b.r_lo > a.r_hi * tol:
+                for k in (i, j):
+                    if "grad-modes-disagree" not in out[k].flags:
+                        fl = set(out[k].flags) | {"grad-modes-disagree"}
+                        out[k] = replace(out[k], flags=tuple(f for f in FLAGS if f in fl))
+    return out
