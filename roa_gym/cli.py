@@ -187,6 +187,9 @@ def _add_estimator_args(p: argparse.ArgumentParser, *, norms: bool = True) -> No
     p.add_argument("--steps", type=_int_at_least(0, "--steps"), help="gradient steps per level")
     p.add_argument("--rtol", type=_positive_float("--rtol"), help="relative bracket tolerance")
     p.add_argument("--n-check", type=_int_at_least(0, "--n-check"), help="sampling-check states (0: skip)")
+    p.add_argument("--check-budget", type=_int_at_least(0, "--check-budget"),
+                   help="rollouts the check may spend reopening the bisection while it finds failures "
+                        "(default 4 x n-check; 0: report the first check as is)")
     p.add_argument("--seed", type=_int_at_least(0, "--seed"), default=0, help="seed (default 0)")
     p.add_argument("--n-envs", type=_int_at_least(1, "--n-envs"), default=64, help="env copies in lockstep")
     p.add_argument("--workers", type=_int_at_least(1, "--workers"), default=1, help="rollout worker processes")
@@ -302,7 +305,7 @@ def _check_leaderboard(path: str | os.PathLike | None) -> None:
 
 def _estimator_kwargs(a: argparse.Namespace) -> dict[str, Any]:
     return dict(horizon=a.horizon, delta=a.delta, grad=a.grad, restarts=a.restarts, steps=a.steps, rtol=a.rtol,
-                n_check=a.n_check, seed=a.seed, n_envs=a.n_envs, workers=a.workers)
+                n_check=a.n_check, check_budget=a.check_budget, seed=a.seed, n_envs=a.n_envs, workers=a.workers)
 
 
 # ---- commands -------------------------------------------------------------------------------
@@ -435,7 +438,8 @@ def cmd_plot(a: argparse.Namespace) -> int:
                      f"{s['horizon']}, delta={s['delta']:g}, {grad}) ...")
             est = estimate_roa(loop, p=s["norms"][0], horizon=s["horizon"], delta=s["delta"], grad=grad,
                                restarts=s["restarts"], steps=s["steps"], rtol=s["rtol"], eps=s["eps"],
-                               n_check=s["n_check"], seed=plan.seed, update=s["update"], tail_from=s["tail_from"])
+                               n_check=s["n_check"], check_budget=s["check_budget"], seed=plan.seed,
+                               update=s["update"], tail_from=s["tail_from"])
             print(est.summary())
         _info(a, f"roa-gym: dense grid {a.resolution}x{a.resolution} on the slice "
                  f"{task.spec.names[task.spec.slice_axes[0]]} x {task.spec.names[task.spec.slice_axes[1]]} ...")

@@ -44,9 +44,13 @@ COLUMNS: tuple[str, ...] = (
     "agent", "algo", "env", "obs", "norm", "T", "delta", "radius", "r_lo", "r_hi",
     "mean_return", "std_return", "n_rollouts", "wall_s", "seed", "created_at",
     "agent_sha256", "task", "task_sha256", "grad", "update", "restarts", "steps", "rtol", "eps", "scale",
-    "r_max", "at_cap", "check_n", "check_failures", "check_upper95", "episodes", "roa_gym_version",
+    "r_max", "at_cap", "check_n", "check_failures", "check_upper95", "flags", "episodes", "roa_gym_version",
     "scorecard", "key",
 )
+
+#: The schema before the ``flags`` column (roa_gym <= 0.1.0 at 7450553): read as if ``flags`` were empty;
+#: the next write brings the file to :data:`COLUMNS`.
+_LEGACY_COLUMNS: tuple[str, ...] = tuple(c for c in COLUMNS if c != "flags")
 
 #: The settings that, with the agent's sha256 and the task, identify a row.
 KEY_FIELDS: tuple[str, ...] = ("agent_sha256", "task", "norm", "scale", "T", "delta", "grad", "update",
@@ -150,6 +154,10 @@ class Leaderboard:
             body = list(reader)
         except csv.Error as e:
             raise LeaderboardError(f"expected a valid CSV at {str(self.path)!r}, actual error: {e}") from None
+        legacy = tuple(header) == _LEGACY_COLUMNS
+        if legacy:
+            header = list(COLUMNS)
+            body = [c[:COLUMNS.index("flags")] + [""] + c[COLUMNS.index("flags"):] if c else c for c in body]
         if tuple(header) != COLUMNS:
             shown = ",".join(header)
             if len(shown) > 80:
@@ -344,7 +352,7 @@ def rows_from_scorecard(card, scorecard_path: str | os.PathLike | None = None) -
             "steps": est.steps, "rtol": est.rtol, "eps": est.eps, "scale": scale_label(scale),
             "r_max": est.r_max, "at_cap": bool(est.at_cap), "check_n": est.check_n,
             "check_failures": est.check_failures, "check_upper95": est.check_upper95,
-            "episodes": card.returns.episodes, "roa_gym_version": card.versions.get("roa_gym", ""),
+            "flags": ";".join(est.flags), "episodes": card.returns.episodes, "roa_gym_version": card.versions.get("roa_gym", ""),
             "scorecard": "" if scorecard_path is None else Path(scorecard_path).as_posix(),
         })
     return rows
@@ -731,6 +739,26 @@ def protocol_header(df) -> str:
     return "\n\n".join(lines)
 
 
+def flags_with_disagreement(df) -> list[str]:
+    """Each row's ``flags`` cell, with ``grad-modes-disagree`` added where another row of the same cell
+    (agent sha256, task, norm, scale, T, delta) ran under another gradient mode and their brackets conflict
+    (one's r_lo above the other's r_hi beyond rtol: one mode cleared a ball holding the other's
+    counterexample)."""
+    out = [str(f) if isinstance(f, str) else "" for f in df["flags"]]
+    cell = ["agent_sha256", "task", "norm", "scale", "T", "delta"]
+    recs = df[cell + ["grad", "r_lo", "r_hi", "rtol"]].to_dict("records")
+    for i, a in enumerate(recs):
+        for j, b in enumerate(recs):
+            if j == i or a["grad"] == b["grad"] or any(a[c] != b[c] for c in cell):
+                continue
+            tol = 1 + max(a["rtol"] if a["rtol"] == a["rtol"] else 0, b["rtol"] if b["rtol"] == b["rtol"] else 0)
+            if a["r_lo"] > b["r_hi"] * tol or b["r_lo"] > a["r_hi"] * tol:
+                parts = [f for f in out[i].split(";") if f]
+                if "grad-modes-disagree" not in parts:
+                    out[i] = ";".join(parts + ["grad-modes-disagree"])
+    return [f.replace(";", ", ") or "-" for f in out]
+
+
 def render_table(lb: Leaderboard, *, sort: str = "radius", task: str | None = None, markdown: bool = False) -> str:
     """The ranked leaderboard as text (or markdown with the protocol header, for the README)."""
     df = lb.to_frame()
@@ -742,6 +770,7 @@ def render_table(lb: Leaderboard, *, sort: str = "radius", task: str | None = No
     if df.empty:
         return f"(leaderboard {lb.path} is empty)"
     rk = ranking(df, sort=sort)
+    rk = rk.assign(flags=flags_with_disagreement(rk))
     rk = rk.assign(bracket=[f"[{lo:.3g}, {'inf' if math.isinf(hi) else format(hi, '.3g')}]"
                             for lo, hi in zip(rk["r_lo"], rk["r_hi"])],
                    ret=[f"{m:.1f} +/- {s:.1f}" for m, s in zip(rk["mean_return"], rk["std_return"])],
@@ -751,7 +780,7 @@ def render_table(lb: Leaderboard, *, sort: str = "radius", task: str | None = No
                    n_rollouts_=rk["n_rollouts"].map(lambda v: "" if v != v else f"{int(v)}"),
                    rank_=rk["rank"].map(lambda v: f"{int(v)}"))
     cols = ["rank_", "agent", "algo", "task", "norm", "T_", "delta_", "grad", "radius", "bracket", "ret", "check",
-            "n_rollouts_", "wall_s"]
+            "n_rollouts_", "wall_s", "flags"]
     view = rk[cols].rename(columns={"rank_": "rank", "T_": "T", "delta_": "delta", "ret": "return",
                                     "n_rollouts_": "rollouts", "bracket": "[r_lo, r_hi]"})
     if markdown:

@@ -204,8 +204,8 @@ class Scorecard:
             f"- versions: {vers}",
             "",
             "| norm | C | T | delta | grad | radius | [r_lo, r_hi] | r_max | counterexample x0* | rollouts | "
-            "wall s | check (fail/n, 95% upper) |",
-            "|---|---|---|---|---|---|---|---|---|---|---|---|",
+            "wall s | check (fail/n, 95% upper) | flags |",
+            "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
         ]
         scales = self.scales or (None,) * len(self.estimates)
         for est, sc in zip(self.estimates, scales):
@@ -214,17 +214,38 @@ class Scorecard:
             lines.append(
                 f"| l{est.norm_label} | {_scale_text(sc)} | {est.horizon} | {est.delta:g} | {est.grad} | "
                 f"**{est.radius:.4g}**{cap} | [{est.r_lo:.4g}, {_g(est.r_hi)}] | {est.r_max:.4g} | {cex} | "
-                f"{est.n_rollouts} | {est.wall_s:.1f} | {est.check_failures}/{est.check_n}, "
-                f"{_g(est.check_upper95, '.2g')} |"
+                f"{est.n_rollouts} | {est.wall_s:.1f} | "
+                + (f"{est.check_failures}/{est.check_n}, {_g(est.check_upper95, '.2g')}" if est.check_n else "-")
+                + f" | {', '.join(est.flags) or '-'} |"
             )
         lines += ["", "Radius: the largest r with no failing x0 found in {x : ||C (x - x_e)||_p <= r}; an estimate, "
                   "not a certificate. r_hi: the smallest r with a counterexample in hand."]
+        lines += _flag_notes(self.estimates)
         return "\n".join(lines)
 
     def summary(self) -> str:
         """One line per estimate."""
         head = f"{self.agent.name or self.agent.path} on {self.env.task}: return {self.returns.mean:.2f}"
         return "\n".join([head] + ["  " + e.summary() for e in self.estimates])
+
+
+def _flag_notes(estimates: Sequence[Any]) -> list[str]:
+    """The flags the estimates carry, one line each, and the failing invariant sets found."""
+    from roa_gym.search import FLAGS
+
+    used = [f for f in FLAGS if any(f in e.flags for e in estimates)]
+    if not used:
+        return []
+    out = ["", "Flags:"] + [f"- `{f}`: {FLAGS[f]}." for f in used]
+    seen: set = set()
+    for e in estimates:
+        for s in e.invariant_sets:
+            key = (s.period, tuple(round(v, 4) for v in s.x))
+            if key not in seen:
+                seen.add(key)
+                out.append(f"  - {s.describe()}" + ("" if s.fails_at_T else
+                                                    " (the rollout from it drifted off within T)"))
+    return out
 
 
 def _scale_text(sc: Any) -> str:
@@ -361,7 +382,7 @@ def parse_scale(scale: Any, n: int) -> tuple[float, ...] | None:
 
 #: estimate_roa settings a task's ``[attack]`` table may set, besides the norm.
 _ATTACK_KEYS = ("horizon", "delta", "grad", "update", "restarts", "steps", "rtol", "eps", "alpha", "patience",
-                "tail_from", "n_check")
+                "tail_from", "n_check", "check_budget")
 
 
 def resolve_settings(task: Any, **given: Any) -> dict[str, Any]:
@@ -389,7 +410,7 @@ def resolve_settings(task: Any, **given: Any) -> dict[str, Any]:
     if not (isinstance(d, (int, float)) and math.isfinite(d) and d > 0):
         raise ValueError(f"expected delta > 0, actual value: {d!r}")
     out["delta"] = float(d)
-    for k, lo in (("restarts", 0), ("steps", 0), ("n_check", 0), ("patience", 1)):
+    for k, lo in (("restarts", 0), ("steps", 0), ("n_check", 0), ("patience", 1), ("check_budget", 0)):
         if out[k] is not None and (int(out[k]) != out[k] or int(out[k]) < lo):
             raise ValueError(f"expected {k} >= {lo} (an integer), actual value: {out[k]!r}")
     for k in ("rtol", "eps", "alpha"):
@@ -540,7 +561,7 @@ class EvaluationPlan:
 
     def run(self, *, progress: bool = False) -> Scorecard:
         """Run the episodes and the estimates."""
-        from roa_gym.search import estimate_roa
+        from roa_gym.search import estimate_roa, flag_disagreement
         from roa_gym.specs import spec_to_dict
 
         t0 = time.perf_counter()
@@ -554,7 +575,7 @@ class EvaluationPlan:
         if loop is None:
             loop, _ = build_loop(task, self.policy, self.grad, n_envs=self.n_envs, workers=self.workers)
         kw = {k: s[k] for k in ("update", "restarts", "steps", "rtol", "eps", "alpha", "patience", "tail_from",
-                                "n_check")}
+                                "n_check", "check_budget")}
         estimates = []
         try:
             for p, sc in self.jobs():
@@ -575,7 +596,7 @@ class EvaluationPlan:
                                               warm_start=list(estimates) or None, **kw))
                 if bar is not None:
                     bar.close()
-            estimates = self._reconcile(loop, estimates, kw)
+            estimates = flag_disagreement(self._reconcile(loop, estimates, kw))
         finally:
             if loop is not self.torch_loop and callable(getattr(loop, "close", None)):
                 loop.close()
@@ -605,6 +626,7 @@ def plan_evaluation(
     steps: int | None = None,
     rtol: float | None = None,
     n_check: int | None = None,
+    check_budget: int | None = None,
     seed: int = 0,
     episodes: int = 10,
     n_envs: int = 64,
@@ -621,10 +643,10 @@ def plan_evaluation(
         if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < lo:
             raise ValueError(f"expected {name} >= {lo} (an integer), actual value: {v!r}")
     settings = resolve_settings(task, norms=norms, scales=scales, horizon=horizon, delta=delta, grad=grad,
-                                restarts=restarts, steps=steps, rtol=rtol, n_check=n_check)
+                                restarts=restarts, steps=steps, rtol=rtol, n_check=n_check, check_budget=check_budget)
     defaults = _estimator_defaults()
     for k in _ATTACK_KEYS:
-        if settings[k] is None and k not in ("grad", "tail_from"):
+        if settings[k] is None and k not in ("grad", "tail_from", "check_budget"):
             settings[k] = defaults[k]
     for k in ("restarts", "steps", "n_check", "patience"):
         settings[k] = int(settings[k])
@@ -661,6 +683,7 @@ def evaluate_agent(
     steps: int | None = None,
     rtol: float | None = None,
     n_check: int | None = None,
+    check_budget: int | None = None,
     seed: int = 0,
     episodes: int = 10,
     n_envs: int = 64,
@@ -676,7 +699,7 @@ def evaluate_agent(
         task: a :class:`roa_gym.tasks.Task`, or its name / file / env id.
         norms: norms of the candidate ball, e.g. ``["2", "inf"]`` (default: the task's ``p``).
         scales: scalings C, each None/"spec" (the spec's C), "identity", or a diagonal.
-        horizon, delta, grad, restarts, steps, rtol, n_check: estimator settings; None takes the
+        horizon, delta, grad, restarts, steps, rtol, n_check, check_budget: estimator settings; None takes the
             task's ``[attack]`` default (then :func:`~roa_gym.search.estimate_roa`'s). ``grad=None``
             picks autodiff where the task has a torch model and the policy is differentiable, else
             ``"fd-forward"`` through real env copies.
@@ -690,7 +713,8 @@ def evaluate_agent(
         The :class:`Scorecard`.
     """
     plan = plan_evaluation(agent, task, norms=norms, scales=scales, horizon=horizon, delta=delta, grad=grad,
-                           restarts=restarts, steps=steps, rtol=rtol, n_check=n_check, seed=seed, episodes=episodes,
+                           restarts=restarts, steps=steps, rtol=rtol, n_check=n_check, check_budget=check_budget,
+                           seed=seed, episodes=episodes,
                            n_envs=n_envs, workers=workers, policy=policy)
     return plan.run(progress=progress)
 

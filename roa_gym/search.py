@@ -23,7 +23,12 @@ from roa_gym.specs import norm, parse_norm
 
 @dataclass(frozen=True)
 class Level:
-    """One bisection level: the radius tried and what the attack found there."""
+    """One bisection level: the radius tried, what the attack found there, and the bracket after it.
+
+    ``source`` says what found the failure (``"probe"``, ``"gradient"``; ``"ray"`` and ``"check"`` for the
+    line search and the sampling check, recorded as levels of their own); ``grad_max`` is the largest
+    gradient norm the level saw (C-coordinates).
+    """
 
     r: float
     found: bool
@@ -33,6 +38,8 @@ class Level:
     wall_s: float
     grad_max: float = 0.0
     source: str = ""
+    r_lo: float = float("nan")
+    r_hi: float = float("nan")
 
 
 @dataclass(frozen=True)
@@ -131,14 +138,15 @@ class ROAEstimate:
         """Inverse of :meth:`to_dict`."""
         d = dict(d)
         d["p"] = parse_norm(d["p"])
-        d["history"] = tuple(Level(**h) for h in d.get("history", ()))
+        d["history"] = tuple(Level(**{k: _from_json_float(v) if k in _LEVEL_FLOATS else v for k, v in h.items()})
+                             for h in d.get("history", ()))
         from roa_gym.invariant import InvariantSet
 
         d["invariant_sets"] = tuple(InvariantSet.from_dict(s) for s in d.get("invariant_sets", ()))
         d["flags"] = tuple(d.get("flags", ()))
         d["C"] = tuple(tuple(float(v) for v in row) for row in d["C"])
         for k in ("r_hi", "r_lo", "radius", "r_max", "counterexample_loss", "check_upper95"):
-            d[k] = float(d[k]) if d.get(k) is not None else float("nan")
+            d[k] = _from_json_float(d.get(k))
         for k in ("counterexample", "best_z"):
             if d.get(k) is not None:
                 d[k] = tuple(float(v) for v in d[k])
@@ -159,6 +167,14 @@ class ROAEstimate:
         out = [f"{f}: {FLAGS.get(f, '')}" for f in self.flags]
         out += [f"  {s.describe()}" for s in self.invariant_sets]
         return out
+
+
+_LEVEL_FLOATS = ("r", "best_loss", "wall_s", "grad_max", "r_lo", "r_hi")
+
+
+def _from_json_float(v: Any) -> float:
+    """Inverse of :func:`_jsonable` for one float (None is NaN, "inf" is infinity)."""
+    return float("nan") if v is None else float(v)
 
 
 def _jsonable(v):
@@ -412,16 +428,16 @@ def estimate_roa(
                 starts.append(best_z[None])
             res = attack_level(obj, r, p, rng, restarts=restarts, steps=steps, update=update, alpha=alpha,
                                warm_starts=starts, patience=patience, probes=probes)
-            lvl = Level(r=float(r), found=res.found, best_loss=float(res.best_loss), n_rollouts=res.n_rollouts,
-                        iterations=res.iterations, wall_s=time.perf_counter() - lt, grad_max=res.grad_max,
-                        source=res.source)
-            history.append(lvl)
-            if progress is not None:
-                progress(lvl)
             best_z = res.z_best
             if not res.found:
                 r_lo = max(r_lo, r)
             absorb()
+            lvl = Level(r=float(r), found=res.found, best_loss=float(res.best_loss), n_rollouts=res.n_rollouts,
+                        iterations=res.iterations, wall_s=time.perf_counter() - lt, grad_max=res.grad_max,
+                        source=res.source, r_lo=float(r_lo), r_hi=float(r_hi))
+            history.append(lvl)
+            if progress is not None:
+                progress(lvl)
             if res.found and ray_points and cex_z is not None:
                 obj.phase = "ray"
                 before = obj.n_rollouts
@@ -429,7 +445,8 @@ def estimate_roa(
                 absorb()
                 if hit is not None:
                     history.append(Level(r=float(r_hi), found=True, best_loss=cex_loss,
-                                         n_rollouts=obj.n_rollouts - before, iterations=0, wall_s=0.0, source="ray"))
+                                         n_rollouts=obj.n_rollouts - before, iterations=0, wall_s=0.0, source="ray",
+                                         r_lo=float(r_lo), r_hi=float(r_hi)))
             r = None
         radius = r_lo
         if not (n_check and radius > 0) or over_budget():
@@ -447,7 +464,7 @@ def estimate_roa(
             break
         absorb()
         history.append(Level(r=float(r_hi), found=True, best_loss=cex_loss, n_rollouts=int(n_check), iterations=0,
-                             wall_s=0.0, source="check"))
+                             wall_s=0.0, source="check", r_lo=float(r_lo), r_hi=float(r_hi)))
         if obj.n_rollouts - first_check_at + n_check > check_budget:
             break  # no budget for another check: report this one, below its failures
     radius = r_lo
