@@ -352,7 +352,8 @@ def rows_from_scorecard(card, scorecard_path: str | os.PathLike | None = None) -
             "steps": est.steps, "rtol": est.rtol, "eps": est.eps, "scale": scale_label(scale),
             "r_max": est.r_max, "at_cap": bool(est.at_cap), "check_n": est.check_n,
             "check_failures": est.check_failures, "check_upper95": est.check_upper95,
-            "flags": ";".join(est.flags), "episodes": card.returns.episodes, "roa_gym_version": card.versions.get("roa_gym", ""),
+            "flags": ";".join(est.flags), "episodes": card.returns.episodes,
+            "roa_gym_version": card.versions.get("roa_gym", ""),
             "scorecard": "" if scorecard_path is None else Path(scorecard_path).as_posix(),
         })
     return rows
