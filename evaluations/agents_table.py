@@ -29,6 +29,7 @@ ROOT = pathlib.Path(__file__).resolve().parents[1]
 OUT = ROOT / "evaluations" / "results"
 STATE_BUDGET = {"restarts": 2, "steps": 5, "rtol": 0.05, "n_check": 64, "patience": 2}
 PIXEL_BUDGET = {"restarts": 1, "steps": 2, "rtol": 0.1, "n_check": 16, "patience": 1}
+_PIXEL_DEFAULT = dict(PIXEL_BUDGET)
 
 
 def bundles(names: list[str] | None = None) -> list[pathlib.Path]:
@@ -63,6 +64,8 @@ def evaluate(folder: pathlib.Path, episodes: int, warm: dict | None = None, roa:
     pixels = task.obs == "pixels"
     settings = {k: v for k, v in task.attack.items() if k in ("p", "horizon", "delta", "eps", "update")}
     budget = PIXEL_BUDGET if pixels else STATE_BUDGET
+    if pixels and PIXEL_BUDGET != _PIXEL_DEFAULT:
+        note = f"ROA at the budget {PIXEL_BUDGET} (--pixel-budget), not the pixel default"
     settings.update({k: min(v, task.attack.get(k, v)) if k in ("restarts", "steps") else v for k, v in budget.items()})
     loop = None
     grad = "fd-forward"
@@ -106,7 +109,9 @@ def evaluate(folder: pathlib.Path, episodes: int, warm: dict | None = None, roa:
             "n_rollouts": est.n_rollouts, "check": f"{est.check_failures}/{est.check_n}",
             "size_kB": round((folder / card["checkpoint"]).stat().st_size / 1024) if card.get("checkpoint") and
             (folder / card["checkpoint"]).is_file() else "", "wall_s": round(time.perf_counter() - t0, 1),
-            "return_wall_s": round(t_ret, 1), "budget": str(budget), "note": note}
+            "return_wall_s": round(t_ret, 1), "budget": str(budget),
+            "flags": ", ".join(est.flags) or "-",
+            "note": "; ".join([note] * bool(note) + [s.describe() for s in est.invariant_sets[:2]])}
 
 
 def _fmt(v) -> str:
@@ -158,7 +163,7 @@ def main(argv: list[str] | None = None) -> list[dict]:
         df = pd.DataFrame(rows).sort_values("agent")
     df.to_csv(out.with_suffix(".csv"), index=False)
     cols = ["agent", "task", "obs", "path", "steps", "return", "radius", "bracket", "norm", "T", "delta", "grad",
-            "n_rollouts", "check", "size_kB"]
+            "n_rollouts", "check", "flags", "size_kB"]
     lines = [
         "# Shipped agents",
         "",
@@ -169,7 +174,8 @@ def main(argv: list[str] | None = None) -> list[dict]:
         "(seeds 1000+i). Radius: `estimate_roa` on the same task (seed 0), the task's norm/T/delta, budget "
         f"state {STATE_BUDGET}, pixels {PIXEL_BUDGET}; autodiff where the task has a torch model, else fd-forward "
         "through the real env. It is an estimate (a PGD attack found nothing inside the ball), not a certificate; "
-        "`check` = failures among uniform samples inside the ball.",
+        "`check` = failures among uniform samples inside the ball; `flags`: the estimate's reliability flags "
+        "(the README's flags table), with the nearest failing invariant sets in the notes.",
         "",
         "| " + " | ".join(cols) + " |",
         "|" + "---|" * len(cols),
@@ -179,6 +185,7 @@ def main(argv: list[str] | None = None) -> list[dict]:
         cells["return"] = f"{r['return_mean']:.1f} +/- {r['return_std']:.1f} ({r['episodes']})"
         cells["radius"] = _fmt(float(r["radius"])) + (" (cap)" if bool(r["at_cap"]) else "")
         cells["bracket"] = f"[{_fmt(float(r['r_lo']))}, {_fmt(float(r['r_hi']))}]"
+        cells["flags"] = r.get("flags") if isinstance(r.get("flags"), str) else "-"
         lines.append("| " + " | ".join(_fmt(cells[c]) for c in cols) + " |")
     notes = [f"`{r['agent']}`: {r['note']}" for r in df.to_dict("records")
              if isinstance(r.get("note"), str) and r["note"]]

@@ -162,7 +162,7 @@ def attack_level(objective, r: float, p: float, rng: np.random.Generator, *, res
                  steps: int = 20, update: str = "boundary", alpha: float = 0.25,
                  warm_starts: list[np.ndarray] | None = None, patience: int = 3,
                  stall_rtol: float = 1e-6, move_tol: float = 1e-3, probes: int = 0,
-                 stop_on_failure: bool = True) -> LevelResult:
+                 stop_on_failure: bool = True, line_points: int = 0) -> LevelResult:
     """Search ``{||z||_p <= r}`` for a failing initial state.
 
     All starts (warm starts first, then ``restarts`` uniform on the sphere) run as one batch:
@@ -206,6 +206,7 @@ def attack_level(objective, r: float, p: float, rng: np.random.Generator, *, res
     best_z = Z.copy()
     stall = np.zeros(Z.shape[0], dtype=int)
     moved_little = np.zeros(Z.shape[0], dtype=bool)
+    line_done = np.zeros(Z.shape[0], dtype=bool)
     curve: list[float] = []
     it = 0
     autodiff = getattr(objective, "grad_mode", "") == "autodiff"
@@ -250,11 +251,40 @@ def attack_level(objective, r: float, p: float, rng: np.random.Generator, *, res
         else:
             Znew = pgd_update(Z, g, r, p, alpha)
         moved_little = np.linalg.norm(Znew - Z, axis=1) < move_tol * r
+        stuck = moved_little & ~line_done
+        if line_points and np.any(stuck):
+            # the update is stuck (the gradient is almost normal to the sphere: the failing set is a
+            # thin cone the linearisation cannot aim at): search along the sphere, uphill, once per
+            # stuck point (a row whose line search gains nothing is at a local maximum: not again)
+            Zl, ll, fl = _sphere_line(objective, Z[stuck], g[stuck], r, p, line_points)
+            fail_z, fail_l = _first_failure(Zl, fl, ll, None, r, p)
+            if fail_z is not None and stop_on_failure:
+                return found(fail_z, fail_l)
+            k = ll.reshape(-1, line_points).argmax(axis=1)
+            rows = np.flatnonzero(stuck)
+            cand = Zl.reshape(len(rows), line_points, -1)[np.arange(len(rows)), k]
+            better = ll.reshape(-1, line_points)[np.arange(len(rows)), k] > loss[rows] * (1 + stall_rtol)
+            Znew[rows[better]] = cand[better]
+            moved_little[rows[better]] = False
+            line_done[rows[~better]] = True
         Z = Znew
         it += 1
     k = int(np.argmax(best))
     return LevelResult(r, False, None, float("nan"), best_z[k].copy(), float(best[k]),
                        objective.n_rollouts - start_rollouts, it, tuple(curve), grad_max, "")
+
+
+def _sphere_line(objective, Z: np.ndarray, g: np.ndarray, r: float, p: float, k: int):
+    """k points uphill along the sphere from each row of Z: ``Z + s t`` rescaled onto ``||z||_p = r``, with t
+    the gradient's component tangent to the (l2) sphere and s = r / 4^j, j = k-1 .. 0. One value-only batch;
+    returns the (B k, n) points, their losses and failure flags."""
+    u = Z / np.maximum(np.linalg.norm(Z, axis=1, keepdims=True), 1e-300)
+    t = g - np.sum(g * u, axis=1, keepdims=True) * u
+    t = t / np.maximum(np.linalg.norm(t, axis=1, keepdims=True), 1e-300)
+    steps = r / 4.0 ** np.arange(k - 1, -1, -1)
+    pts = to_sphere((Z[:, None, :] + steps[None, :, None] * t[:, None, :]).reshape(-1, Z.shape[1]), r, p)
+    out = objective.value(pts)
+    return pts, out.loss, out.failed
 
 
 def _distinct_rows(Z: np.ndarray, tol: float) -> np.ndarray:

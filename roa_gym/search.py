@@ -212,8 +212,8 @@ def clopper_pearson_upper(failures: int, n: int, confidence: float = 0.95) -> fl
     return float(beta.ppf(confidence, failures + 1, n - failures))
 
 
-#: Reliability flags an estimate may carry, each with its one-line meaning (see ``docs/method.md``). A clean
-#: estimate carries none.
+#: Reliability flags an estimate may carry, each with its one-line meaning (the README, "Trust: invariant sets
+#: and flags"). A clean estimate carries none.
 FLAGS: dict[str, str] = {
     "equilibrium-fails": "x_e itself fails the criterion: radius 0 means 'not stabilised at x_e', not 'a tiny ROA'",
     "invariant-set-found": "a fixed point or periodic orbit away from x_e fails at every T; it bounds r_hi",
@@ -249,6 +249,7 @@ def estimate_roa(
     patience: int = 3,
     probes: int = 32,
     ray_points: int = 0,
+    line_points: int = 4,
     tail_from: int | None = None,
     r_max: float | None = None,
     n_check: int = 1000,
@@ -286,6 +287,9 @@ def estimate_roa(
         ray_points: after a level that found a counterexample, roll out 2 x this many points along
             its ray, between r_lo and its radius, in two value-only batches; the nearest failing one
             tightens r_hi (0 to skip).
+        line_points: where the update is stuck at a point of the sphere that does not fail, roll out this
+            many points uphill along the sphere from it (tangent to the gradient, steps r/4^j) and move to
+            the best (0 to skip).
         tail_from: if set, the tail loss ``max_{t >= tail_from} ||d(x_t, x_e)||^2``.
         r_max: the cap; default the largest ball inside the spec's admissible box.
         n_check: uniform samples inside the final ball for the sampling check (0 to skip).
@@ -326,9 +330,9 @@ def estimate_roa(
     check_grad_mode(grad)
     if update not in UPDATES:
         raise ValueError(f"expected update in {UPDATES}, actual value: {update!r}")
-    restarts, probes, steps, n_check, ray_points = (
+    restarts, probes, steps, n_check, ray_points, line_points = (
         _count(restarts, "restarts"), _count(probes, "probes"), _count(steps, "steps"), _count(n_check, "n_check"),
-        _count(ray_points, "ray_points"))
+        _count(ray_points, "ray_points"), _count(line_points, "line_points"))
     patience, max_levels = _count(patience, "patience", 1), _count(max_levels, "max_levels", 1)
     check_budget = 4 * n_check if check_budget is None else _count(check_budget, "check_budget")
     if not 0 < rtol < 1:
@@ -427,7 +431,8 @@ def estimate_roa(
             if best_z is not None:
                 starts.append(best_z[None])
             res = attack_level(obj, r, p, rng, restarts=restarts, steps=steps, update=update, alpha=alpha,
-                               warm_starts=starts, patience=patience, probes=probes)
+                               warm_starts=starts, patience=patience, probes=probes,
+                               line_points=line_points)
             best_z = res.z_best
             if not res.found:
                 r_lo = max(r_lo, r)

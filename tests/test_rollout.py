@@ -320,13 +320,22 @@ FD_BUDGET = dict(grad="fd-forward", restarts=1, steps=3, rtol=0.05, n_check=50)
 
 
 def _check_estimate(est, loop) -> None:
-    """A finite radius inside the cap, a clean sampling check, and a counterexample that really fails."""
-    assert 0 < est.radius <= est.r_max and est.r_lo <= est.r_hi
+    """A finite radius inside the cap, a clean sampling check, and a counterexample that really fails: a
+    rollout from it fails, or it is a failing fixed point (a saddle, whose rollout may drift off it within T
+    from a rounding error, and then fail or not: the exact point fails at every T)."""
+    assert 0 < est.radius <= est.r_max and est.r_lo < est.r_hi
     assert est.grad == "fd-forward" and est.n_rollouts > 0
     assert est.check_n == 50 and est.check_failures <= 2
-    if est.counterexample is not None:
-        out = loop.simulate(np.array([est.counterexample]), est.horizon, delta=est.delta)
-        assert out.failed[0]
+    if est.counterexample is None:
+        return
+    x = np.array([est.counterexample])
+    if est.counterexample_source == "invariant":
+        fp = est.invariant_sets[0]
+        assert fp.period == 1 and np.allclose(fp.x, est.counterexample) and fp.loss > est.delta
+        step = loop.simulate(x, 1, delta=est.delta).final
+        np.testing.assert_allclose(step, x, atol=1e-6)
+    else:
+        assert loop.simulate(x, est.horizon, delta=est.delta).failed[0]
 
 
 @pytest.mark.slow
