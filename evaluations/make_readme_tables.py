@@ -14,16 +14,23 @@ import math
 import sys
 from pathlib import Path
 
-from roa_gym.leaderboard import Leaderboard, markdown_table, protocol_header
+from roa_gym.leaderboard import Leaderboard, flags_with_disagreement, markdown_table, protocol_header
+from roa_gym.search import FLAGS
 
 HERE = Path(__file__).resolve().parent
 
 
-def _cell(radius: float, r_hi: float, fails: float, n: float) -> str:
+#: one-letter marks for the flags in a cell (the legend under the table)
+MARKS = {"equilibrium-fails": "E", "invariant-set-found": "I", "check-failures": "C", "probes-beat-gradients": "P",
+         "flat-loss": "F", "stochastic-loop": "S", "grad-modes-disagree": "G"}
+
+
+def _cell(radius: float, r_hi: float, fails: float, n: float, flags: str) -> str:
     txt = "1 (box)" if math.isinf(r_hi) else f"{radius:.3f}"
     if n == n and n > 0 and fails > 0:
         txt += f" ({int(fails)}/{int(n)})"
-    return txt
+    marks = "".join(MARKS[f] for f in MARKS if f in str(flags))
+    return txt + (f" [{marks}]" if marks else "")
 
 
 def readme_table(csv: str | Path, task: str | None = None) -> str:
@@ -33,6 +40,7 @@ def readme_table(csv: str | Path, task: str | None = None) -> str:
         raise SystemExit(f"expected rows in {csv}, actual value: an empty leaderboard; run the suite first")
     if task is not None:
         df = df[df["task"] == task]
+    df = df.assign(flags=flags_with_disagreement(df))
     out = []
     for tname, sub in df.groupby("task", sort=True):
         sub = sub.copy()
@@ -47,7 +55,8 @@ def readme_table(csv: str | Path, task: str | None = None) -> str:
                    "return (mean +/- std)": f"{a['mean_return'].iloc[0]:.1f} +/- {a['std_return'].iloc[0]:.1f}"}
             for s in settings:
                 hit = a[a["setting"] == s]
-                row[s] = "" if hit.empty else _cell(*hit[["radius", "r_hi", "check_failures", "check_n"]].iloc[0])
+                cols = ["radius", "r_hi", "check_failures", "check_n", "flags"]
+                row[s] = "" if hit.empty else _cell(*hit[cols].iloc[0])
             rows.append(row)
         import pandas as pd
 
@@ -58,7 +67,10 @@ def readme_table(csv: str | Path, task: str | None = None) -> str:
                    f"{sub['r_max'].max():g}; 1 (box) = no counterexample in the whole admissible box):")
         out.append(markdown_table(table))
     header = protocol_header(df)
-    note = "(a/b) after a radius: a of b uniform samples inside the estimated ball fail (the check)."
+    note = ("(a/b) after a radius: a of b uniform samples inside the estimated ball fail (the check). [..]: the "
+            "estimate's flags: " + "; ".join(f"{m} `{f}`" for f, m in MARKS.items()) + " (meanings: the flags table "
+            "above).")
+    assert set(MARKS) == set(FLAGS)
     return header + "\n\n" + note + "\n\n" + "\n\n".join(out)
 
 

@@ -417,8 +417,12 @@ def test_estimator_own_env_yin_fd_matches_autodiff():
     _check_estimate(est_fd, loop)
     assert abs(est_fd.radius - est_ad.radius) <= 0.05 * est_ad.radius
     assert est_fd.counterexample is not None
-    out = task.torch_loop().simulate(np.array([est_fd.counterexample]), est_fd.horizon, delta=est_fd.delta)
-    assert out.failed[0]  # the gym counterexample fails in the model too
+    x = np.array([est_fd.counterexample])
+    model = task.torch_loop()
+    if est_fd.counterexample_source == "invariant":  # the gym env's saddle is the model's saddle too
+        np.testing.assert_allclose(model.simulate(x, 1, delta=est_fd.delta).final, x, atol=1e-6)
+    else:
+        assert model.simulate(x, est_fd.horizon, delta=est_fd.delta).failed[0]  # fails in the model too
 
 
 class PixelPendulumPD:
