@@ -10,7 +10,8 @@ The search (the README, "Trust: invariant sets and flags") is batched Levenberg-
 ``F(z) = C d(g_k(x(z)), x(z)) = 0`` in C-coordinates, ``x(z) = x_e + C^-1 z``:
 
 1. ``starts`` points uniform in the ball ``B(r_max)`` are mapped once (k-step rollouts, value only);
-2. the ``newton_starts`` lowest-residual ones take up to ``iters`` damped Newton steps, the Jacobian by
+2. the ``newton_starts`` with the lowest residuals (half by ``||F||``, half by ``||F|| / ||z||``, since near a
+   stable x_e the residual shrinks with the distance) take up to ``iters`` damped Newton steps, the Jacobian by
    autodiff where the loop is torch (n backward passes), else by forward differences of k-step rollouts;
 3. converged points (``||F|| <= tol``) that fail the criterion, are not an orbit of a smaller period and
    are not a duplicate are classified from the eigenvalues of ``dg_k/dx`` at the point: ``stable``
@@ -167,7 +168,7 @@ class _Map:
 
 def find_invariant_sets(loop: Any, C: np.ndarray, p: float, r_max: float, delta: float,
                         rng: np.random.Generator, *, periods: tuple[int, ...] = (1, 2), starts: int = 256,
-                        newton_starts: int = 16, iters: int = 30, tol: float = 1e-7, h: float = 1e-6,
+                        newton_starts: int = 32, iters: int = 30, tol: float = 1e-7, h: float = 1e-6,
                         jacobian: str = "auto") -> InvariantSearch:
     """Failing fixed points and periodic orbits (of the given periods) of a closed loop in ``B(r_max)``.
 
@@ -204,7 +205,15 @@ def _search(loop, C, p, r_max, delta, rng, periods, starts, newton_starts, iters
         Z0 = sample_ball(rng, int(starts), n, p, r_max)
         F0, ok0 = m.F(Z0, k)
         res0 = np.where(ok0, np.linalg.norm(F0, axis=1), np.inf)
-        order = np.argsort(res0)[: int(newton_starts)]
+        # rank by the residual relative to the distance from x_e: near a stable x_e the residual shrinks
+        # with the distance (g_k(x) - x ~ (A - I) x), which would draw every Newton start into x_e
+        # (half the starts by each ranking: the absolute one finds saddles that the relative one ranks
+        # behind slow regions far out)
+        rel = res0 / np.maximum(np.linalg.norm(Z0, axis=1), 1e-12)
+        half = int(newton_starts) // 2
+        order = list(np.argsort(res0)[: int(newton_starts) - half])
+        order += [i for i in np.argsort(rel) if i not in order][:half]
+        order = np.asarray(order, dtype=int)
         order = order[np.isfinite(res0[order])]
         z, Fz = Z0[order], F0[order]
         lam = np.full(len(z), 1e-3)

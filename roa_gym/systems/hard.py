@@ -33,15 +33,19 @@ rule of :func:`roa_gym.closed_loop.score`). C = I throughout.
    The origin is stable; its ROA is bounded by an unstable limit cycle (outside it, trajectories blow
    up). Truth: dense polar scan at the horizon.
 
-4. :func:`island_loop` (box [-1.5, 1.5]^2): the gradient flow ``x' = -grad V`` by RK4, with::
+4. :func:`island_loop` (box [-1.5, 1.5]^2): the gradient flow ``x' = -grad V`` by RK4 with step dt, where
+   V is the bowl ``|x|^2 / 2`` with a crater at c (a narrow well inside a wider hill)::
 
-       V(x) = |x|^2 / 2 - A exp(-|x - c|^2 / (2 sigma^2)),
-       -grad V = -x - (A / sigma^2) exp(-|x - c|^2 / (2 sigma^2)) (x - c)
+       V(x) = |x|^2 / 2 - A exp(-|x - c|^2 / (2 sigma^2)) + B exp(-|x - c|^2 / (2 tau^2))
+       -grad V = -x - ((A / sigma^2) exp(-|x - c|^2 / (2 sigma^2)) - (B / tau^2) exp(-|x - c|^2 / (2 tau^2))) (x - c)
 
-   With c = (0.6, 0.3), sigma = 0.1, A = 0.15 a second local minimum (a stable equilibrium) sits near c
-   with a small basin, bounded by the stable manifold of a saddle between it and the origin. The ROA of
-   the origin is everything else: not star-shaped (rays through the island re-enter the ROA behind it).
-   Truth: dense polar scan.
+   With c = (0.6, 0.3), A = 0.3, sigma = 0.06, B = 0.45, tau = 0.1 the critical points on the line through c
+   are: the origin (sink), a saddle at norm 0.6045 (the crater's rim, near side), a second sink at 0.6523
+   (the island), a source at 0.7742 (the rim, far side) and a saddle at 0.8887 (behind the crater). The
+   island's basin is the inside of the rim, bounded (about 0.17 across): the ROA of the origin is
+   everything else, not star-shaped (rays through the island re-enter the ROA behind it). A well alone
+   (B = 0) is not enough: its basin is then a shadow that reaches out to the box (the saddle's stable
+   manifold has no source to end at), and the ROA is star-shaped again. Truth: dense polar scan.
 
 The scans (:func:`polar_scan_radius`) roll out many rays at coarse radii, refine each ray that fails to a
 resolution of 1e-4 after its first coarse failure, bisect the nearest one further, and return the smallest
@@ -283,22 +287,26 @@ def reversed_vdp_truth(mu: float = 1.0, dt: float = 0.05, *, horizon: int = 200,
 ISLAND_CENTER = (0.6, 0.3)
 
 
-def island_step_numpy(x: np.ndarray, *, A: float = 0.15, sigma: float = 0.1,
+def _island_rate(q, A, sigma, B, tau, exp):
+    """The factor k(|x - c|^2) of ``-grad V = -x - k (x - c)``."""
+    return (A / sigma**2) * exp(-q / (2 * sigma**2)) - (B / tau**2) * exp(-q / (2 * tau**2))
+
+
+def island_step_numpy(x: np.ndarray, *, A: float = 0.3, sigma: float = 0.06, B: float = 0.45, tau: float = 0.1,
                       center: tuple[float, float] = ISLAND_CENTER, dt: float = 0.05) -> np.ndarray:
     """One RK4 step of the island gradient flow for a (B, 2) numpy batch."""
     cc = np.asarray(center, dtype=np.float64)
 
     def f(z):
         d = z - cc
-        e = np.exp(-np.sum(d * d, axis=1) / (2 * sigma**2))
-        return -z - (A / sigma**2) * e[:, None] * d
+        return -z - _island_rate(np.sum(d * d, axis=1), A, sigma, B, tau, np.exp)[:, None] * d
 
     return _rk4(f, x, dt)
 
 
-def island_loop(A: float = 0.15, sigma: float = 0.1, center: tuple[float, float] = ISLAND_CENTER,
-                dt: float = 0.05, *, horizon: int = 200, delta: float = 0.01,
-                divergence_bound: float = 1e3) -> TorchClosedLoop:
+def island_loop(A: float = 0.3, sigma: float = 0.06, B: float = 0.45, tau: float = 0.1,
+                center: tuple[float, float] = ISLAND_CENTER, dt: float = 0.05, *, horizon: int = 200,
+                delta: float = 0.01, divergence_bound: float = 1e3) -> TorchClosedLoop:
     """The island loop (module docstring, system 4); box [-1.5, 1.5]^2."""
     import torch
 
@@ -306,22 +314,21 @@ def island_loop(A: float = 0.15, sigma: float = 0.1, center: tuple[float, float]
 
     def f(z):
         d = z - cc.to(z.dtype)
-        e = torch.exp(-(d * d).sum(dim=1) / (2 * sigma**2))
-        return -z - (A / sigma**2) * e[:, None] * d
+        return -z - _island_rate((d * d).sum(dim=1), A, sigma, B, tau, torch.exp)[:, None] * d
 
     spec = _spec(1.5, horizon, delta, divergence_bound,
-                 f"island: x' = -grad(|x|^2/2 - {A:g} exp(-|x - c|^2 / (2 {sigma:g}^2))), c={tuple(center)}, "
-                 f"RK4 dt={dt:g}")
+                 f"island: x' = -grad(|x|^2/2 - {A:g} exp(-|x - c|^2 / (2 {sigma:g}^2)) "
+                 f"+ {B:g} exp(-|x - c|^2 / (2 {tau:g}^2))), c={tuple(center)}, RK4 dt={dt:g}")
     return TorchClosedLoop(lambda x: _rk4(f, x, dt), spec, name="island")
 
 
-def island_truth(A: float = 0.15, sigma: float = 0.1, center: tuple[float, float] = ISLAND_CENTER,
-                 dt: float = 0.05, *, horizon: int = 200, delta: float = 0.01, divergence_bound: float = 1e3,
-                 **scan) -> float:
+def island_truth(A: float = 0.3, sigma: float = 0.06, B: float = 0.45, tau: float = 0.1,
+                 center: tuple[float, float] = ISLAND_CENTER, dt: float = 0.05, *, horizon: int = 200,
+                 delta: float = 0.01, divergence_bound: float = 1e3, **scan) -> float:
     """True finite-T radius of :func:`island_loop` by a dense polar scan of the box's inscribed ball."""
     return polar_scan_radius(
-        lambda x: fails_numpy(lambda z: island_step_numpy(z, A=A, sigma=sigma, center=center, dt=dt), x, horizon,
-                              delta, divergence_bound), 1.5, **scan)
+        lambda x: fails_numpy(lambda z: island_step_numpy(z, A=A, sigma=sigma, B=B, tau=tau, center=center, dt=dt),
+                              x, horizon, delta, divergence_bound), 1.5, **scan)
 
 
 __all__ = [
