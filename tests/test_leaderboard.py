@@ -119,3 +119,34 @@ def test_concurrent_writers_4x25(tmp_path):
                 "delta": 0.01, "radius": 9.0, "r_lo": 9.0, "r_hi": 9.1, "seed": 0}])
     df = lb.to_frame()
     assert len(df) == 100 and df.loc[df.agent == "w0-0", "radius"].item() == 9.0
+
+
+def test_flags_column_and_a_csv_from_before_it(tmp_path):
+    """A CSV written before the flags column existed is read (flags empty) and upgraded by the next write."""
+    from roa_gym.leaderboard import _LEGACY_COLUMNS, render_table
+
+    path = tmp_path / "old.csv"
+    lb = Leaderboard(path)
+    lb.upsert([_row(1, flags="invariant-set-found;flat-loss")])
+    row = lb.rows()[0]
+    with open(path, "w", newline="") as f:  # the same row in the old 35-column schema
+        w = csv.writer(f)
+        w.writerow(_LEGACY_COLUMNS)
+        w.writerow([row[c] for c in _LEGACY_COLUMNS])
+    assert Leaderboard(path).rows()[0]["flags"] == "" and Leaderboard(path).rows()[0]["key"] == row["key"]
+    lb.upsert([_row(2, flags="check-failures")])
+    with open(path, newline="") as f:
+        assert tuple(next(csv.reader(f))) == COLUMNS
+    assert [r["flags"] for r in lb.rows()] == ["", "check-failures"]
+    assert "check-failures" in render_table(lb)
+
+
+def test_grad_modes_disagree_is_flagged_across_rows(tmp_path):
+    """Same agent and cell, autodiff and fd-forward: fd's counterexample at 0.21 lies inside autodiff's 0.5."""
+    from roa_gym.leaderboard import flags_with_disagreement
+
+    lb = Leaderboard(tmp_path / "lb.csv")
+    lb.upsert([_row(5, grad="autodiff"), _row(1, grad="fd-forward", agent_sha256=f"{5:064x}", r_hi=0.21),
+               _row(3, grad="fd-forward")])
+    flags = flags_with_disagreement(lb.to_frame())
+    assert flags == ["grad-modes-disagree", "grad-modes-disagree", "-"]
