@@ -294,3 +294,24 @@ def test_estimate_with_flags_and_invariant_sets_round_trips():
     est = estimate_roa(_saddle_loop(), C=np.eye(2), seed=0, **TINY)
     back = ROAEstimate.from_dict(est.to_dict())
     assert back == est and back.invariant_sets[0].kind == "saddle"
+
+
+def test_check_budget_from_a_task_file_and_the_cli(tmp_path):
+    """``[attack] check_budget`` reaches the estimate; ``--check-budget`` overrides it; a bad value is one line."""
+    import subprocess
+    import sys
+
+    from roa_gym.scorecard import plan_evaluation
+    from roa_gym.tasks import load_task
+
+    path = tmp_path / "yin-budget.toml"
+    path.write_text('[env]\nid = "roa_gym/YinPendulum-v0"\n[observation]\nmode = "state"\n'
+                    '[attack]\np = 2\ncheck_budget = 0\nn_check = 20\nrestarts = 1\nsteps = 2\nrtol = 0.1\n')
+    task = load_task(str(path))
+    card = plan_evaluation("agents/yin-nn-controller", task, episodes=0, horizon=50).run()
+    assert card.estimates[0].check_budget == 0 and card.settings["check_budget"] == 0
+    card = plan_evaluation("agents/yin-nn-controller", task, episodes=0, horizon=50, check_budget=40).run()
+    assert card.estimates[0].check_budget == 40
+    out = subprocess.run([sys.executable, "-m", "roa_gym.cli", "evaluate", "--task", str(path), "--check-budget", "-1"],
+                         capture_output=True, text=True)
+    assert out.returncode == 2 and "--check-budget" in out.stderr.strip().splitlines()[-1]
