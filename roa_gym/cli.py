@@ -300,7 +300,9 @@ def _check_leaderboard(path: str | os.PathLike | None) -> None:
         return
     from roa_gym.leaderboard import Leaderboard
 
-    Leaderboard(path).validate()
+    lb = Leaderboard(path)
+    lb.validate()
+    lb.check_writable()
 
 
 def _estimator_kwargs(a: argparse.Namespace) -> dict[str, Any]:

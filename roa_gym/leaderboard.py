@@ -4,7 +4,9 @@ Writes are safe for concurrent writers and for crashes:
 
 - every write holds an inter-process lock (``filelock``, a ``<file>.lock`` beside the CSV);
 - the new file is written to a temporary file in the same folder and moved over the old one with
-  ``os.replace``, so a reader (or a crash) only ever sees the old file or the new one;
+  ``os.replace``, so a reader (or a crash) only ever sees the old file or the new one; the file keeps
+  its mode (and, where allowed, its owner), a symlink is written through to its target, and a path that
+  is not a regular file, or a read-only file, is refused before anything is written;
 - a row whose key is already present replaces that row: a rerun never duplicates.
 
 A CSV whose header is not :data:`COLUMNS` is refused with a one-line :class:`LeaderboardError`
@@ -29,6 +31,7 @@ import hashlib
 import io
 import math
 import os
+import stat
 import tempfile
 import time
 from collections.abc import Iterable, Mapping, Sequence
@@ -136,11 +139,45 @@ class Leaderboard:
         """Check the file's schema without changing it (no-op when the file does not exist)."""
         self._read()
 
+    def check_writable(self) -> None:
+        """Refuse, before any work, a path a write would damage or cannot complete: a folder, a FIFO,
+        socket or device, a read-only file (by its mode bits, which root ignores but the owner meant), or
+        a new file in a folder that cannot be written. A symlink is judged by its target, which a write
+        goes through to."""
+        t = self._target()
+        if os.path.lexists(t):
+            st = os.stat(t)
+            if stat.S_ISDIR(st.st_mode):
+                raise LeaderboardError(f"expected a leaderboard CSV file, actual value: {str(self.path)!r} is a "
+                                       f"folder")
+            if not stat.S_ISREG(st.st_mode):
+                raise LeaderboardError(f"expected a regular file for the leaderboard, actual value: "
+                                       f"{str(self.path)!r} is a FIFO, socket or device; pass a .csv file path")
+            if not st.st_mode & 0o222:
+                raise LeaderboardError(f"expected a writable leaderboard, actual value: {str(self.path)!r} is "
+                                       f"read-only (mode {stat.S_IMODE(st.st_mode):04o}); chmod u+w it or pass "
+                                       f"another --leaderboard (it was left untouched)")
+            return
+        folder = t.parent
+        while not folder.exists() and folder != folder.parent:
+            folder = folder.parent
+        if not folder.is_dir() or not os.access(folder, os.W_OK | os.X_OK):
+            raise LeaderboardError(f"expected a writable folder for the new leaderboard {str(self.path)!r}, "
+                                   f"actual value: {str(folder)!r} is not a writable folder")
+
+    def _target(self) -> Path:
+        """Where a write lands: a symlink's final target (so a link to a shared CSV stays a link), else
+        the path itself."""
+        return Path(os.path.realpath(self.path)) if self.path.is_symlink() else self.path
+
     def _read(self) -> list[dict[str, str]]:
         if not self.path.exists():
             return []
         if self.path.is_dir():
             raise LeaderboardError(f"expected a leaderboard CSV file, actual value: {str(self.path)!r} is a folder")
+        if not self.path.is_file():  # a FIFO would block the read
+            raise LeaderboardError(f"expected a regular file for the leaderboard, actual value: "
+                                   f"{str(self.path)!r} is a FIFO, socket or device; pass a .csv file path")
         try:
             text = self.path.read_text(encoding="utf-8")
         except (OSError, UnicodeDecodeError) as e:
@@ -195,8 +232,9 @@ class Leaderboard:
     def _lock(self):
         from filelock import FileLock
 
-        self.path.parent.mkdir(parents=True, exist_ok=True)
-        return FileLock(str(self.path) + ".lock", timeout=self.timeout)
+        target = self._target()
+        target.parent.mkdir(parents=True, exist_ok=True)
+        return FileLock(str(target) + ".lock", timeout=self.timeout)
 
     def upsert(self, rows: Iterable[Mapping[str, Any]]) -> list[str]:
         """Add rows, replacing any row with the same key. Locked and atomic.
@@ -211,6 +249,7 @@ class Leaderboard:
         new = [normalise_row(r) for r in rows]
         if not new:
             return []
+        self.check_writable()
         from filelock import Timeout
 
         try:
@@ -241,13 +280,27 @@ class Leaderboard:
         w = csv.DictWriter(buf, fieldnames=list(COLUMNS), lineterminator="\n")
         w.writeheader()
         w.writerows(rows)
-        fd, tmp = tempfile.mkstemp(prefix=f".{self.path.name}.", suffix=".tmp", dir=str(self.path.parent))
+        target = self._target()
+        st = os.stat(target) if target.exists() else None
+        if st is None:
+            umask = os.umask(0)
+            os.umask(umask)
+            mode = 0o666 & ~umask
+        else:
+            mode = stat.S_IMODE(st.st_mode)
+        fd, tmp = tempfile.mkstemp(prefix=f".{target.name}.", suffix=".tmp", dir=str(target.parent))
         try:
             with os.fdopen(fd, "w", encoding="utf-8", newline="") as f:
                 f.write(buf.getvalue())
                 f.flush()
                 os.fsync(f.fileno())
-            os.replace(tmp, self.path)
+            os.chmod(tmp, mode)  # mkstemp makes 0600: keep the file's mode (a new file gets the umask's)
+            if st is not None and hasattr(os, "chown"):
+                try:
+                    os.chown(tmp, st.st_uid, st.st_gid)
+                except PermissionError:
+                    pass  # only root may give a file away; the writer then owns the new version
+            os.replace(tmp, target)
         except BaseException:
             if os.path.exists(tmp):
                 os.unlink(tmp)
@@ -623,6 +676,7 @@ def run_suite(suite: Suite | str | os.PathLike, *, leaderboard: str | os.PathLik
     log = log or (lambda m: None)
     lb = Leaderboard(leaderboard or suite.leaderboard)
     lb.validate()
+    lb.check_writable()
     sc_dir = Path(scorecards or suite.scorecards)
     fig_dir = suite.figures if figures == "suite" else (Path(figures) if figures else None)
     tasks_cache: dict = {}

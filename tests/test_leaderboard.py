@@ -150,3 +150,64 @@ def test_grad_modes_disagree_is_flagged_across_rows(tmp_path):
                _row(3, grad="fd-forward")])
     flags = flags_with_disagreement(lb.to_frame())
     assert flags == ["grad-modes-disagree", "grad-modes-disagree", "-"]
+
+
+def test_write_goes_through_a_symlink_to_a_shared_csv(tmp_path):
+    shared = tmp_path / "shared" / "lb.csv"
+    shared.parent.mkdir()
+    Leaderboard(shared).upsert([_row(1)])
+    link = tmp_path / "mine.csv"
+    link.symlink_to(shared)
+    Leaderboard(link).upsert([_row(2)])
+    assert link.is_symlink() and link.resolve() == shared.resolve()  # still a link
+    assert [r["agent"] for r in Leaderboard(shared).rows()] == ["agent-1", "agent-2"]  # the shared file got it
+
+
+def test_write_keeps_the_file_mode(tmp_path):
+    import os
+    import stat
+
+    path = tmp_path / "lb.csv"
+    Leaderboard(path).upsert([_row(1)])
+    os.chmod(path, 0o640)
+    Leaderboard(path).upsert([_row(2)])
+    assert stat.S_IMODE(os.stat(path).st_mode) == 0o640  # not mkstemp's 0600
+    new = tmp_path / "new.csv"
+    Leaderboard(new).upsert([_row(1)])
+    umask = os.umask(0)
+    os.umask(umask)
+    assert stat.S_IMODE(os.stat(new).st_mode) == 0o666 & ~umask
+
+
+def test_read_only_csv_and_fifo_are_refused_untouched(tmp_path):
+    import os
+
+    ro = tmp_path / "ro.csv"
+    Leaderboard(ro).upsert([_row(1)])
+    before = ro.read_bytes()
+    os.chmod(ro, 0o444)
+    with pytest.raises(LeaderboardError, match=r"read-only \(mode 0444\); chmod u\+w it"):
+        Leaderboard(ro).upsert([_row(2)])  # refused by its mode bits, even for root
+    assert ro.read_bytes() == before
+    fifo = tmp_path / "lb.fifo"
+    os.mkfifo(fifo)
+    for call in (lambda lb: lb.upsert([_row(1)]), lambda lb: lb.rows(), lambda lb: lb.check_writable()):
+        with pytest.raises(LeaderboardError, match="is a FIFO, socket or device"):
+            call(Leaderboard(fifo))
+    assert fifo.is_fifo()
+    link = tmp_path / "to-fifo.csv"
+    link.symlink_to(fifo)
+    with pytest.raises(LeaderboardError, match="is a FIFO, socket or device"):
+        Leaderboard(link).check_writable()
+
+
+def test_cli_refuses_a_read_only_leaderboard_before_any_work(tmp_path):
+    import os
+
+    ro = tmp_path / "ro.csv"
+    Leaderboard(ro).upsert([_row(1)])
+    os.chmod(ro, 0o444)
+    out = subprocess.run([sys.executable, "-m", "roa_gym.cli", "evaluate", "--task", "pendulum-yin-state",
+                          "--leaderboard", str(ro), "--out", str(tmp_path / "sc")], capture_output=True, text=True)
+    assert out.returncode == 2 and "read-only" in out.stderr.strip().splitlines()[-1]
+    assert not (tmp_path / "sc").exists()  # nothing was computed or written
