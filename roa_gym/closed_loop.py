@@ -64,7 +64,12 @@ def score(
     """Turn raw rollout results into an :class:`Outcome` with DESIGN §1's failure rule."""
     loss = np.asarray(loss, dtype=np.float64).reshape(-1)
     B = loss.shape[0]
-    final = np.asarray(final, dtype=np.float64).reshape(B, spec.n)
+    final = np.asarray(final, dtype=np.float64)
+    if final.size != B * spec.n:
+        raise ValueError(f"expected the closed loop's final states of shape ({B}, {spec.n}) (one row of the spec's "
+                         f"{spec.n} coordinates per start), actual shape: {final.shape}; check the loop's step "
+                         f"function or the spec")
+    final = final.reshape(B, spec.n)
     div = np.zeros(B, bool) if diverged is None else np.asarray(diverged, bool).copy()
     div |= ~np.isfinite(loss) | ~np.all(np.isfinite(final), axis=1)
     with np.errstate(invalid="ignore"):

@@ -163,6 +163,14 @@ BAD = [
     (dict(update="adam"), "expected update in ('boundary', 'pgd'), actual value: 'adam'"),
     (dict(warm_start=[0.1, float("nan")]), "expected a finite initial state, actual value: [0.1, nan]"),
     (dict(warm_start=[0.1, 0.2, 0.3]), "expected a state of length 2 (x0, x1), actual shape: (3,)"),
+    (dict(n_check=-5), "expected n_check >= 0 (an integer), actual value: -5"),
+    (dict(n_check=2.5), "expected n_check >= 0 (an integer), actual value: 2.5"),
+    (dict(restarts=1.7), "expected restarts >= 0 (an integer), actual value: 1.7"),
+    (dict(steps="2"), "expected steps >= 0 (an integer), actual value: '2'"),
+    (dict(max_levels=0), "expected max_levels >= 1 (an integer), actual value: 0"),
+    (dict(check_budget=-1), "expected check_budget >= 0 (an integer), actual value: -1"),
+    (dict(line_points=True), "expected line_points >= 0 (an integer), actual value: True"),
+    (dict(invariant="yes"), "expected invariant 'auto', True, False or a dict"),
 ]
 
 
@@ -171,6 +179,21 @@ def test_bad_input_clear_error(kwargs, msg):
     loop = CubicSystem.random(2, seed=0).closed_loop()
     with pytest.raises(ValueError, match=re.escape(msg)):
         estimate_roa(loop, **kwargs)
+
+
+def test_loop_with_the_wrong_number_of_columns_is_one_clear_error():
+    from roa_gym.closed_loop import score
+
+    class ThreeColumns:  # a user's black-box loop that returns 3 coordinates for a 2-D spec
+        spec = CubicSystem.random(2, seed=0).closed_loop().spec
+
+        def simulate(self, x0, horizon, *, delta, tail_from=None):
+            x0 = np.asarray(x0)
+            return score(self.spec, delta, np.zeros(len(x0)), np.zeros((len(x0), 3)), horizon=horizon)
+
+    loop = ThreeColumns()
+    with pytest.raises(ValueError, match=re.escape("expected the closed loop's final states of shape (5, 2)")):
+        estimate_roa(loop, grad="fd-forward", invariant=False)
 
 
 def test_bad_equilibrium_length():
