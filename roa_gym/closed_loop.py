@@ -31,7 +31,7 @@ class Outcome:
 
     Attributes:
         loss: (B,) finite float64, ``L_T`` (or the tail loss); ``FAIL_LOSS`` where diverged/terminated.
-        failed: (B,) bool, the failure flag of DESIGN §1 (loss > delta, diverged, or terminated
+        failed: (B,) bool, the failure flag of docs/method.md §1 (loss > delta, diverged, or terminated
             where termination is failure).
         final: (B, n) final states (last finite state for diverged rollouts).
         steps: (B,) int, steps simulated before the rollout ended or froze.
@@ -61,7 +61,7 @@ def score(
     steps: np.ndarray | None = None,
     horizon: int | None = None,
 ) -> Outcome:
-    """Turn raw rollout results into an :class:`Outcome` with DESIGN §1's failure rule."""
+    """Turn raw rollout results into an :class:`Outcome` with the failure rule of docs/method.md §1."""
     loss = np.asarray(loss, dtype=np.float64).reshape(-1)
     B = loss.shape[0]
     final = np.asarray(final, dtype=np.float64)

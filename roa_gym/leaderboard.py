@@ -41,7 +41,7 @@ from typing import Any
 
 from roa_gym.errors import LeaderboardError
 
-#: The fixed schema, in order. The first 16 are DESIGN §4's columns; the rest make a row's key and
+#: The fixed schema, in order. The first 16 are the columns of docs/method.md §3; the rest make a row's key and
 #: provenance explicit.
 COLUMNS: tuple[str, ...] = (
     "agent", "algo", "env", "obs", "norm", "T", "delta", "radius", "r_lo", "r_hi",

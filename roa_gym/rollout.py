@@ -513,7 +513,7 @@ class GymClosedLoop:
 
     # ---- ClosedLoop -----------------------------------------------------------------------------
     def simulate(self, x0: np.ndarray, horizon: int, *, delta: float, tail_from: int | None = None) -> Outcome:
-        """Roll out x0 (B, n) for ``horizon`` steps and score it (DESIGN §1's failure rule).
+        """Roll out x0 (B, n) for ``horizon`` steps and score it (the failure rule of docs/method.md §1).
 
         The loss is ``||d(x_T, x_e)||^2`` or, with ``tail_from``, the running max of
         ``||d(x_t, x_e)||^2`` over ``t >= tail_from`` (computed from ``get_state()`` each step).

@@ -79,7 +79,7 @@ class ReturnStats:
 
 @dataclass(frozen=True)
 class Scorecard:
-    """One agent on one task: return, ROA estimates, provenance (DESIGN §4).
+    """One agent on one task: return, ROA estimates, provenance (docs/method.md §3).
 
     Attributes:
         agent: :class:`AgentInfo`.

@@ -44,7 +44,7 @@ class Level:
 
 @dataclass(frozen=True)
 class ROAEstimate:
-    """An ROA radius estimate (DESIGN §4). All arrays are stored as tuples: the object is frozen.
+    """An ROA radius estimate (docs/method.md §3). All arrays are stored as tuples: the object is frozen.
 
     Attributes:
         radius: the estimate, equal to ``r_lo``.
