@@ -799,6 +799,8 @@ def flags_with_disagreement(df) -> list[str]:
     (agent sha256, task, norm, scale, T, delta) ran under another gradient mode and their brackets conflict
     (one's r_lo above the other's r_hi beyond rtol: one mode cleared a ball holding the other's
     counterexample)."""
+    from roa_gym.search import brackets_conflict
+
     out = [str(f) if isinstance(f, str) else "" for f in df["flags"]]
     cell = ["agent_sha256", "task", "norm", "scale", "T", "delta"]
     recs = df[cell + ["grad", "r_lo", "r_hi", "rtol"]].to_dict("records")
@@ -806,8 +808,8 @@ def flags_with_disagreement(df) -> list[str]:
         for j, b in enumerate(recs):
             if j == i or a["grad"] == b["grad"] or any(a[c] != b[c] for c in cell):
                 continue
-            tol = 1 + max(a["rtol"] if a["rtol"] == a["rtol"] else 0, b["rtol"] if b["rtol"] == b["rtol"] else 0)
-            if a["r_lo"] > b["r_hi"] * tol or b["r_lo"] > a["r_hi"] * tol:
+            rtol = max(a["rtol"] if a["rtol"] == a["rtol"] else 0, b["rtol"] if b["rtol"] == b["rtol"] else 0)
+            if brackets_conflict(a["r_lo"], a["r_hi"], b["r_lo"], b["r_hi"], rtol):
                 parts = [f for f in out[i].split(";") if f]
                 if "grad-modes-disagree" not in parts:
                     out[i] = ";".join(parts + ["grad-modes-disagree"])

@@ -600,7 +600,14 @@ def _warm_starts(warm_start: Any, obj: Objective, Cm: np.ndarray, p: float,
     return warm, hints
 
 
-__all__ = ["ROAEstimate", "Level", "FLAGS", "estimate_roa", "clopper_pearson_upper", "to_sphere", "flag_disagreement"]
+__all__ = ["ROAEstimate", "Level", "FLAGS", "estimate_roa", "clopper_pearson_upper", "to_sphere", "flag_disagreement",
+           "brackets_conflict"]
+
+
+def brackets_conflict(lo_a: float, hi_a: float, lo_b: float, hi_b: float, rtol: float) -> bool:
+    """Two brackets of the same cell conflict when one's r_lo exceeds the other's r_hi beyond rtol: one
+    estimate cleared a ball that holds the other's counterexample."""
+    return lo_a > hi_b * (1 + rtol) or lo_b > hi_a * (1 + rtol)
 
 
 def flag_disagreement(estimates: list[ROAEstimate]) -> list[ROAEstimate]:
@@ -613,8 +620,7 @@ def flag_disagreement(estimates: list[ROAEstimate]) -> list[ROAEstimate]:
             if j <= i or a.grad == b.grad or (a.p, a.C, a.horizon, a.delta, a.tail_from) != (
                     b.p, b.C, b.horizon, b.delta, b.tail_from):
                 continue
-            tol = 1 + max(a.rtol, b.rtol)
-            if a.r_lo > b.r_hi * tol or b.r_lo > a.r_hi * tol:
+            if brackets_conflict(a.r_lo, a.r_hi, b.r_lo, b.r_hi, max(a.rtol, b.rtol)):
                 for k in (i, j):
                     if "grad-modes-disagree" not in out[k].flags:
                         fl = set(out[k].flags) | {"grad-modes-disagree"}
