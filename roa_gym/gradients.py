@@ -98,9 +98,9 @@ class Objective:
         """
         self._track_p = float(p)
 
-    def nearest_failure(self, phases: tuple[str, ...] | None = None) -> tuple[float, np.ndarray, float, str] | None:
-        """``(norm, z, loss, phase)`` of the nearest failing point seen (in the given phases), or None."""
-        items = [(v[0], v[1], v[2], k) for k, v in self.failures.items() if phases is None or k in phases]
+    def nearest_failure(self) -> tuple[float, np.ndarray, float, str] | None:
+        """``(norm, z, loss, phase)`` of the nearest failing point seen, or None."""
+        items = [(v[0], v[1], v[2], k) for k, v in self.failures.items()]
         return min(items, key=lambda t: t[0], default=None)
 
     def _record(self, z: np.ndarray, out: Outcome) -> None:
