@@ -151,8 +151,7 @@ class Leaderboard:
                 raise LeaderboardError(f"expected a leaderboard CSV file, actual value: {str(self.path)!r} is a "
                                        f"folder")
             if not stat.S_ISREG(st.st_mode):
-                raise LeaderboardError(f"expected a regular file for the leaderboard, actual value: "
-                                       f"{str(self.path)!r} is a FIFO, socket or device; pass a .csv file path")
+                raise self._not_a_regular_file()
             if not st.st_mode & 0o222:
                 raise LeaderboardError(f"expected a writable leaderboard, actual value: {str(self.path)!r} is "
                                        f"read-only (mode {stat.S_IMODE(st.st_mode):04o}); chmod u+w it or pass "
@@ -165,6 +164,10 @@ class Leaderboard:
             raise LeaderboardError(f"expected a writable folder for the new leaderboard {str(self.path)!r}, "
                                    f"actual value: {str(folder)!r} is not a writable folder")
 
+    def _not_a_regular_file(self) -> LeaderboardError:
+        return LeaderboardError(f"expected a regular file for the leaderboard, actual value: {str(self.path)!r} "
+                                f"is a FIFO, socket or device; pass a .csv file path")
+
     def _target(self) -> Path:
         """Where a write lands: a symlink's final target (so a link to a shared CSV stays a link), else
         the path itself."""
@@ -176,8 +179,7 @@ class Leaderboard:
         if self.path.is_dir():
             raise LeaderboardError(f"expected a leaderboard CSV file, actual value: {str(self.path)!r} is a folder")
         if not self.path.is_file():  # a FIFO would block the read
-            raise LeaderboardError(f"expected a regular file for the leaderboard, actual value: "
-                                   f"{str(self.path)!r} is a FIFO, socket or device; pass a .csv file path")
+            raise self._not_a_regular_file()
         try:
             text = self.path.read_text(encoding="utf-8")
         except (OSError, UnicodeDecodeError) as e:
@@ -268,6 +270,7 @@ class Leaderboard:
     def remove(self, keys: Iterable[str]) -> int:
         """Remove rows by key; returns how many were removed."""
         keys = set(keys)
+        self.check_writable()
         with self._lock():
             old = self._read()
             kept = [r for r in old if r["key"] not in keys]
