@@ -7,7 +7,7 @@ Pure functions on arrays (shape contract: z and g are (B, n), one row per restar
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -216,58 +216,74 @@ def attack_level(objective, r: float, p: float, rng: np.random.Generator, *, res
         return LevelResult(r, True, fail_z, fail_l, fail_z, float(max(best.max(), fail_l)),
                            objective.n_rollouts - start_rollouts, it, tuple(curve), grad_max, "gradient")
 
+    active = np.ones(Z.shape[0], dtype=bool)
     while True:
         need_grad = it < steps
+        # only the starts still climbing are rolled out: a start stalled for ``patience`` iterations
+        # is done (it sits at a local maximum of the loss on the sphere) and costs nothing more
+        rows = np.flatnonzero(active)
+        Za = Z[rows]
         # autodiff: value and gradient in one pass, except that warm starts (a previous
         # counterexample, most often still failing) are first rolled out value-only: a failing level
         # then costs one forward pass, not a forward and a backward
         fused = autodiff and not (it == 0 and warm)
-        ev = objective.evaluate(Z) if need_grad and fused else None
-        out = ev.outcome if ev is not None else objective.value(Z)
+        ev = objective.evaluate(Za) if need_grad and fused else None
+        out = ev.outcome if ev is not None else objective.value(Za)
         loss = out.loss
-        improved = (loss > best * (1 + stall_rtol) + 1e-300) & ~moved_little
-        stall = np.where(improved, 0, stall + 1)
-        best_z = np.where((loss > best)[:, None], Z, best_z)
-        best = np.maximum(best, loss)
+        improved = (loss > best[rows] * (1 + stall_rtol) + 1e-300) & ~moved_little[rows]
+        stall[rows] = np.where(improved, 0, stall[rows] + 1)
+        up = loss > best[rows]
+        best_z[rows[up]] = Za[up]
+        best[rows] = np.maximum(best[rows], loss)
         curve.append(float(best.max()))
-        fail_z, fail_l = _first_failure(Z, out.failed, loss, None, r, p)
+        fail_z, fail_l = _first_failure(Za, out.failed, loss, None, r, p)
         if fail_z is not None and stop_on_failure:
             return found(fail_z, fail_l)
-        if not need_grad or (it >= 1 and np.all(stall >= patience)):
+        if it >= 1:
+            keep = stall[rows] < patience
+            rows, Za, loss = rows[keep], Za[keep], loss[keep]
+            active[:] = False
+            active[rows] = True
+            if ev is not None:
+                ev = replace(ev, outcome=ev.outcome.take(keep), grad=ev.grad[keep])
+            else:
+                out = out.take(keep)
+        if not need_grad or not rows.size:
             break
         if ev is None:
             # finite differences: the perturbed rollouts only now, once the base points are known
             # not to fail (a failing level then costs B rollouts, not B (n + 1)); autodiff after a
             # value-only first pass: the forward pass again, with the backward
-            ev = objective.evaluate(Z, base=out)
-            fail_z, fail_l = _first_failure(Z, np.zeros(len(Z), bool), loss, ev, r, p)
+            ev = objective.evaluate(Za, base=out)
+            fail_z, fail_l = _first_failure(Za, np.zeros(len(Za), bool), loss, ev, r, p)
             if fail_z is not None and stop_on_failure:
                 return found(fail_z, fail_l)
         g = ev.grad
         grad_max = max(grad_max, float(np.max(np.linalg.norm(g, axis=1))))
         if update == "boundary":
             Znew = boundary_update(g, r, p)
-            Znew = np.where(np.any(Znew != 0, axis=1, keepdims=True), Znew, Z)
+            Znew = np.where(np.any(Znew != 0, axis=1, keepdims=True), Znew, Za)
         else:
-            Znew = pgd_update(Z, g, r, p, alpha)
-        moved_little = np.linalg.norm(Znew - Z, axis=1) < move_tol * r
-        stuck = moved_little & ~line_done
+            Znew = pgd_update(Za, g, r, p, alpha)
+        little = np.linalg.norm(Znew - Za, axis=1) < move_tol * r
+        moved_little[rows] = little
+        stuck = little & ~line_done[rows]
         if line_points and np.any(stuck):
             # the update is stuck (the gradient is almost normal to the sphere: the failing set is a
             # thin cone the linearisation cannot aim at): search along the sphere, uphill, once per
             # stuck point (a row whose line search gains nothing is at a local maximum: not again)
-            Zl, ll, fl = _sphere_line(objective, Z[stuck], g[stuck], r, p, line_points)
+            Zl, ll, fl = _sphere_line(objective, Za[stuck], g[stuck], r, p, line_points)
             fail_z, fail_l = _first_failure(Zl, fl, ll, None, r, p)
             if fail_z is not None and stop_on_failure:
                 return found(fail_z, fail_l)
             k = ll.reshape(-1, line_points).argmax(axis=1)
-            rows = np.flatnonzero(stuck)
-            cand = Zl.reshape(len(rows), line_points, -1)[np.arange(len(rows)), k]
-            better = ll.reshape(-1, line_points)[np.arange(len(rows)), k] > loss[rows] * (1 + stall_rtol)
-            Znew[rows[better]] = cand[better]
-            moved_little[rows[better]] = False
-            line_done[rows[~better]] = True
-        Z = Znew
+            srow = np.flatnonzero(stuck)
+            cand = Zl.reshape(len(srow), line_points, -1)[np.arange(len(srow)), k]
+            better = ll.reshape(-1, line_points)[np.arange(len(srow)), k] > loss[srow] * (1 + stall_rtol)
+            Znew[srow[better]] = cand[better]
+            moved_little[rows[srow[better]]] = False
+            line_done[rows[srow[~better]]] = True
+        Z[rows] = Znew
         it += 1
     k = int(np.argmax(best))
     return LevelResult(r, False, None, float("nan"), best_z[k].copy(), float(best[k]),

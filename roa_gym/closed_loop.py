@@ -49,6 +49,11 @@ class Outcome:
     def __len__(self) -> int:
         return int(self.loss.shape[0])
 
+    def take(self, idx) -> Outcome:
+        """The rollouts ``idx`` (an index, slice or mask) of the batch."""
+        return Outcome(loss=self.loss[idx], failed=self.failed[idx], final=self.final[idx], steps=self.steps[idx],
+                       diverged=self.diverged[idx], terminated=self.terminated[idx])
+
 
 def score(
     spec: StateSpec,

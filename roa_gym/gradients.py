@@ -176,7 +176,7 @@ class Objective:
         out_all = self.value(pts)  # one batched call for every rollout
         k = 0 if base is not None else B
         if base is None:
-            base = _take(out_all, slice(0, B))
+            base = out_all.take(slice(0, B))
         Lp = out_all.loss[k:k + B * n].reshape(B, n)
         if central:
             Lm = out_all.loss[k + B * n:].reshape(B, n)
@@ -184,11 +184,6 @@ class Objective:
         else:
             g = (Lp - base.loss[:, None]) / self.eps
         return Evaluation(base, g, pts[k:], out_all.failed[k:], out_all.loss[k:], pts.shape[0])
-
-
-def _take(out: Outcome, idx) -> Outcome:
-    return Outcome(loss=out.loss[idx], failed=out.failed[idx], final=out.final[idx], steps=out.steps[idx],
-                   diverged=out.diverged[idx], terminated=out.terminated[idx])
 
 
 def gradient(loop: ClosedLoop, x0: np.ndarray, *, mode: str = "autodiff", C: np.ndarray | None = None,

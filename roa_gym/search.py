@@ -547,12 +547,22 @@ def _ray_search(obj: Objective, z_fail: np.ndarray, r_lo: float, r_up: float, p:
     return best
 
 
+# Where the bisection splits the bracket. A clean level runs every start for all its steps (and, for finite
+# differences, n + 1 rollouts per step), while a failing level stops at its first failure, most often at once
+# from the counterexample rescaled: on the smooth benchmarks a clean level costs 10-60x a failing one. So the
+# split sits nearer r_hi: fewer expensive clean levels, more cheap failing ones (measured on the cubic,
+# n = 2 ... 50, and Yin: SPLIT = 0.65, FIRST_STEP = 0.8 cut the rollouts by a third at fd, with the radius
+# within 0.2% of plain bisection; see docs/method.md §2).
+SPLIT = 0.65  # the split's position in the log-bracket: r_lo^(1 - SPLIT) * r_hi^SPLIT (0.5 = geometric bisection)
+FIRST_STEP = 0.8  # with nothing clean known below (r_lo = 0), the next radius is FIRST_STEP * r_hi
+
+
 def _next_radius(r_lo: float, r_hi: float, cap: float, hints: list[float]) -> float:
     """The next radius to attack.
 
     Hints (radii from a warm-start estimate) inside the open bracket come first; then: the cap while
-    no counterexample is known, halve while nothing is known below, and otherwise bisect geometrically
-    (the tolerance is relative).
+    no counterexample is known, ``FIRST_STEP * r_hi`` while nothing clean is known below, and otherwise
+    the split ``r_lo^(1 - SPLIT) * r_hi^SPLIT`` (geometric: the tolerance is relative).
     """
     while hints:
         h = hints.pop(0)
@@ -560,7 +570,7 @@ def _next_radius(r_lo: float, r_hi: float, cap: float, hints: list[float]) -> fl
             return h
     if r_hi == math.inf:
         return cap  # nothing fails up to r_lo: is the whole box clean? (then done at once)
-    return r_hi / 2 if r_lo == 0 else math.sqrt(r_lo * r_hi)
+    return FIRST_STEP * r_hi if r_lo == 0 else r_lo ** (1 - SPLIT) * r_hi ** SPLIT
 
 
 def _warm_starts(warm_start: Any, obj: Objective, Cm: np.ndarray, p: float,
