@@ -35,8 +35,9 @@ from typing import Any
 
 #: The embedded default main job: a shipped agent on its shipped task.
 DEFAULT_TASK = "pendulum-yin-state"
-#: Agent bundles tried in order for the default job (relative to the checkout); when none exists,
-#: the Yin et al. (2021) NN controller that ships inside the package is used.
+#: Agent bundles tried in order for the default job (in the working folder, then among the shipped
+#: agents: the checkout's ``agents/`` or the installed package's copy); when none exists, the Yin et al.
+#: (2021) NN controller whose weights ship inside the package is used.
 DEFAULT_AGENTS = ("agents/yin-nn-controller",)
 DEFAULT_CALLABLE = "roa_gym.cli:yin_nn_controller"
 #: Norms of the default main job (``roa-gym evaluate`` with no options).
@@ -222,17 +223,14 @@ def _info(args: argparse.Namespace, msg: str) -> None:
         print(msg, file=sys.stderr)
 
 
-def repo_root() -> Path:
-    """The checkout holding the package (for the shipped agents and envs/)."""
-    return Path(__file__).resolve().parents[1]
-
-
 def default_agent() -> str:
     """The shipped default agent: a Yin NN controller bundle if shipped, else the in-package callable."""
+    from roa_gym.paths import shipped_dir
+
     for rel in DEFAULT_AGENTS:
-        for base in (Path.cwd(), repo_root()):
-            if (base / rel / "agent.toml").is_file():
-                return _display_path(base / rel)
+        for folder in (Path.cwd() / rel, shipped_dir("agents") / Path(rel).relative_to("agents")):
+            if (folder / "agent.toml").is_file():
+                return _display_path(folder)
     return DEFAULT_CALLABLE
 
 
@@ -288,10 +286,13 @@ def _unique_path(p: Path) -> Path:
 
 
 def _default_leaderboard() -> Path:
-    """evaluations/leaderboard.csv here, else the checkout's."""
+    """evaluations/leaderboard.csv here, else the checkout's (when roa_gym runs from one)."""
+    from roa_gym.paths import checkout_root
+
     if DEFAULT_LEADERBOARD.exists():
         return DEFAULT_LEADERBOARD
-    theirs = repo_root() / DEFAULT_LEADERBOARD
+    root = checkout_root()
+    theirs = root / DEFAULT_LEADERBOARD if root is not None else DEFAULT_LEADERBOARD
     return theirs if theirs.exists() else DEFAULT_LEADERBOARD
 
 

@@ -254,18 +254,18 @@ def distill_from_recipe(r: dict[str, Any], task, *, out: Path, steps: int, seed:
                         log_dir: Path, verbose: int = 1) -> Path:
     """``roa_gym.train.train`` for ``algorithm = "distill"`` recipes.
 
-    Recipe keys: ``[distill] teacher`` (a bundle / load_policy source, relative to the repo),
-    ``teacher_task``, and :func:`distill`'s keyword arguments; ``total_timesteps`` caps the
-    frames collected (``iterations * episodes * episode_steps`` is scaled down to fit).
+    Recipe keys: ``[distill] teacher`` (a bundle / load_policy source, relative to
+    :func:`roa_gym.train.project_root`), ``teacher_task``, and :func:`distill`'s keyword arguments;
+    ``total_timesteps`` caps the frames collected (``iterations * episodes * episode_steps`` is scaled down to fit).
     """
     from roa_gym.tasks import load_task
-    from roa_gym.train import REPO_ROOT, evaluate_return, save_bundle
+    from roa_gym.train import evaluate_return, project_root, save_bundle
 
     d = dict(r.get("distill", {}))
     teacher_src = d.pop("teacher")
     tp = Path(teacher_src)
-    if not tp.is_absolute() and (REPO_ROOT / tp).exists():
-        teacher_src = str(REPO_ROOT / tp)
+    if not tp.is_absolute() and (project_root() / tp).exists():
+        teacher_src = str(project_root() / tp)
     teacher_task = load_task(d.pop("teacher_task"))
     if "student" in d and "strides" in d["student"]:
         d["student"]["strides"] = tuple(d["student"]["strides"])

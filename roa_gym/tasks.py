@@ -44,8 +44,8 @@ so without a ``[spec] horizon`` it becomes ceil(T / k) agent steps: the same sim
     grad = "fd-forward"
 
 Where names are looked up (:func:`task_dirs`): the folders in ``$ROA_GYM_TASK_PATH``
-(``os.pathsep``-separated), then the checkout's ``envs/`` folder, found relative to the package
-(``roa_gym/../envs``; an editable install or a checkout). A path to a ``.toml`` file works too.
+(``os.pathsep``-separated), then the shipped tasks: the repository's ``envs/`` folder, which a wheel
+carries as ``roa_gym/data/envs`` (:mod:`roa_gym.paths`). A path to a ``.toml`` file works too.
 
 Example:
     >>> from roa_gym.tasks import load_task
@@ -68,6 +68,7 @@ from pathlib import Path
 from typing import Any
 
 from roa_gym.errors import SpecError, TaskError
+from roa_gym.paths import shipped_dir
 from roa_gym.specs import StateSpec, get_spec, spec_from_dict
 
 if sys.version_info >= (3, 11):
@@ -76,7 +77,6 @@ else:  # pragma: no cover
     import tomli as tomllib
 
 ENV_VAR = "ROA_GYM_TASK_PATH"
-REPO_TASK_DIR = Path(__file__).resolve().parent.parent / "envs"
 OBS_MODES = ("state", "pixels")
 RENDER_DEFAULTS = {"width": 84, "height": 84, "camera_id": None, "shadowsize": None, "channel_order": "hwc"}
 _TABLES = {"task", "env", "observation", "render", "reset", "params", "spec", "attack"}
@@ -309,9 +309,9 @@ def _base_spec(env_id: str, env_kwargs: dict[str, Any]) -> StateSpec | None:
 
 # ---- loading ---------------------------------------------------------------------------------
 def task_dirs() -> list[Path]:
-    """Folders searched for task names, in order: ``$ROA_GYM_TASK_PATH``, then the checkout's ``envs/``."""
+    """Folders searched for task names, in order: ``$ROA_GYM_TASK_PATH``, then the shipped tasks."""
     dirs = [Path(p) for p in os.environ.get(ENV_VAR, "").split(os.pathsep) if p]
-    dirs.append(REPO_TASK_DIR)
+    dirs.append(shipped_dir("envs"))
     return dirs
 
 

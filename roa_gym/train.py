@@ -52,9 +52,17 @@ except ModuleNotFoundError:  # pragma: no cover  (python < 3.11)
 
 import gymnasium as gym
 
-REPO_ROOT = Path(__file__).resolve().parents[1]
-RECIPE_DIR = REPO_ROOT / "agents" / "recipes"
+from roa_gym.paths import checkout_root, shipped_dir
+
+#: The shipped recipes: the checkout's ``agents/recipes``, or the installed package's copy of it.
+RECIPE_DIR = shipped_dir("agents") / "recipes"
 _SECTIONS = ("recipe", "train", "hyperparams", "drq", "roa", "output", "distill")
+
+
+def project_root() -> Path:
+    """The folder recipe paths (``[output] bundle``, ``[distill] teacher``) and model-card paths are
+    relative to: the checkout, or the working folder when roa_gym is installed from a wheel."""
+    return checkout_root() or Path.cwd()
 
 
 # ---- recipes ---------------------------------------------------------------------------------------
@@ -269,7 +277,7 @@ def policy_return(policy, task, n_episodes: int = 10, seed: int = 1000,
 # ---- bundles ---------------------------------------------------------------------------------------
 def _rel(p: str | os.PathLike) -> str:
     try:
-        return str(Path(p).resolve().relative_to(REPO_ROOT))
+        return str(Path(p).resolve().relative_to(project_root()))
     except ValueError:
         return str(p)
 
@@ -345,7 +353,7 @@ def train(recipe_path: str | os.PathLike, *, total_timesteps: int | None = None,
     Args:
         recipe_path: a recipe file, or a recipe name in ``agents/recipes/``.
         total_timesteps: override the recipe's budget (e.g. a few hundred steps for a smoke test).
-        out_dir: bundle folder (default: the recipe's ``[output] bundle``, relative to the repo).
+        out_dir: bundle folder (default: the recipe's ``[output] bundle``, relative to :func:`project_root`).
         seed: override the recipe's seed.
         device: torch device.
         log_dir: SB3 logger output (CSV) and monitor files; default ``<out_dir>/logs``.
@@ -377,7 +385,7 @@ def train(recipe_path: str | os.PathLike, *, total_timesteps: int | None = None,
     if steps < 1:
         raise ValueError(f"expected total_timesteps >= 1, actual value: {steps!r}")
     seed = int(head.get("seed", 0) if seed is None else seed)
-    out = Path(out_dir) if out_dir is not None else REPO_ROOT / r.get("output", {}).get(
+    out = Path(out_dir) if out_dir is not None else project_root() / r.get("output", {}).get(
         "bundle", f"agents/{head.get('name', Path(r['_path']).stem)}")
     out.mkdir(parents=True, exist_ok=True)
     logs = Path(log_dir) if log_dir is not None else out / "logs"

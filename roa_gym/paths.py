@@ -1,0 +1,35 @@
+"""Where the shipped task files and agent bundles are, in a checkout and in an installed wheel.
+
+The repository keeps them in its top-level folders ``envs/`` (task files) and ``agents/`` (agent
+bundles and training recipes). The build ships them inside the package as ``roa_gym/data/envs`` and
+``roa_gym/data/agents`` (``[tool.setuptools.package-dir]`` in pyproject.toml; only the bundles the
+tasks and the CLI name, not every checkpoint). A regular install finds them there; a checkout and an
+editable install find the top-level folders.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+PACKAGE_DIR = Path(__file__).resolve().parent
+SHIPPED = ("envs", "agents")
+
+
+def checkout_root() -> Path | None:
+    """The repository this package runs from (a checkout or an editable install), or None when installed."""
+    root = PACKAGE_DIR.parent
+    return root if (root / "pyproject.toml").is_file() and (root / "envs").is_dir() else None
+
+
+def shipped_dir(name: str) -> Path:
+    """The shipped ``"envs"`` or ``"agents"`` folder: the package's copy if installed, else the checkout's.
+
+    The path may not exist (a checkout without the folder); callers check.
+    """
+    if name not in SHIPPED:
+        raise ValueError(f"expected one of {SHIPPED}, actual value: {name!r}")
+    packaged = PACKAGE_DIR / "data" / name
+    if packaged.is_dir():
+        return packaged
+    root = checkout_root()
+    return root / name if root is not None else packaged
