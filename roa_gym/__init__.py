@@ -22,6 +22,7 @@ _LAZY = {
     "TorchClosedLoop": "roa_gym.closed_loop",
     "load_policy": "roa_gym.policies",
     "load_task": "roa_gym.tasks",
+    "register_task": "roa_gym.tasks",
     "ResetToState": "roa_gym.wrappers",
     "GymClosedLoop": "roa_gym.rollout",
     "Scorecard": "roa_gym.scorecard",

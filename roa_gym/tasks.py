@@ -43,9 +43,14 @@ so without a ``[spec] horizon`` it becomes ceil(T / k) agent steps: the same sim
     p = 2
     grad = "fd-forward"
 
-Where names are looked up (:func:`task_dirs`): the folders in ``$ROA_GYM_TASK_PATH``
-(``os.pathsep``-separated), then the shipped tasks: the repository's ``envs/`` folder, which a wheel
-carries as ``roa_gym/data/envs`` (:mod:`roa_gym.paths`). A path to a ``.toml`` file works too.
+Where names are looked up, in order (:func:`list_tasks` shows them all):
+
+1. names registered with :func:`register_task` (in code, or by a package's ``roa_gym.tasks`` entry point);
+2. the folders in ``$ROA_GYM_TASK_PATH`` (``os.pathsep``-separated, see :func:`task_dirs`);
+3. the shipped tasks: the repository's ``envs/`` folder, which a wheel carries as ``roa_gym/data/envs``
+   (:mod:`roa_gym.paths`).
+
+A path to a ``.toml`` file works too.
 
 Example:
     >>> from roa_gym.tasks import load_task
@@ -62,6 +67,7 @@ import ast
 import copy
 import os
 import sys
+import warnings
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -77,6 +83,8 @@ else:  # pragma: no cover
     import tomli as tomllib
 
 ENV_VAR = "ROA_GYM_TASK_PATH"
+#: Entry-point group of packages that register tasks (a zero-argument callable calling register_task).
+ENTRY_POINT_GROUP = "roa_gym.tasks"
 OBS_MODES = ("state", "pixels")
 RENDER_DEFAULTS = {"width": 84, "height": 84, "camera_id": None, "shadowsize": None, "channel_order": "hwc"}
 _TABLES = {"task", "env", "observation", "render", "reset", "params", "spec", "attack"}
@@ -308,6 +316,10 @@ def _base_spec(env_id: str, env_kwargs: dict[str, Any]) -> StateSpec | None:
 
 
 # ---- loading ---------------------------------------------------------------------------------
+_REGISTRY: dict[str, Path] = {}
+_plugins_loaded = False
+
+
 def task_dirs() -> list[Path]:
     """Folders searched for task names, in order: ``$ROA_GYM_TASK_PATH``, then the shipped tasks."""
     dirs = [Path(p) for p in os.environ.get(ENV_VAR, "").split(os.pathsep) if p]
@@ -315,7 +327,54 @@ def task_dirs() -> list[Path]:
     return dirs
 
 
-def _task_files() -> dict[str, Path]:
+def register_task(name: str, path: str | os.PathLike, *, overwrite: bool = False) -> None:
+    """Register a task file under a name, as gymnasium's ``register`` does for env ids.
+
+    ``load_task(name)`` (with ``name:key=value`` overrides), :func:`list_tasks` and ``roa-gym envs``
+    then know it; a registered name comes before the folders of :func:`task_dirs`. The task's own
+    name (``Task.name``) stays the file's: its ``[task] name``, else its stem. The file is read on
+    load, not here. A package registers its tasks on import, or, so that the CLI sees them too,
+    through an entry point that is called once, on the first lookup::
+
+        [project.entry-points."roa_gym.tasks"]
+        my_tasks = "my_package.tasks:register"    # a zero-argument callable that calls register_task
+
+    Args:
+        name: the task name (case-insensitive; no ``:``, which starts overrides, and no path separator).
+        path: the task file (see the module docstring for the format).
+        overwrite: replace a task of that name (registered, or found in a folder) instead of raising.
+
+    Raises:
+        TaskError: a bad name, no such file, or a name already taken by another file without ``overwrite``.
+    """
+    key = str(name).strip().lower()
+    if not key or ":" in key or "/" in key or os.sep in key or key.endswith(".toml"):
+        raise TaskError(f"expected a task name without ':', '/' or '.toml', actual value: {name!r}")
+    p = Path(path).expanduser().resolve()
+    if not p.is_file():
+        raise TaskError(f"expected an existing task file for {name!r}, actual value: {str(path)!r} (no such file)")
+    taken = _REGISTRY.get(key) or _folder_task_files().get(key)
+    if not overwrite and taken is not None and taken.resolve() != p:
+        raise TaskError(f"a task named {key!r} is already known ({taken}); pass overwrite=True or pick another name")
+    _REGISTRY[key] = p
+
+
+def _load_plugins() -> None:
+    global _plugins_loaded
+    if _plugins_loaded:
+        return
+    _plugins_loaded = True
+    from importlib.metadata import entry_points
+
+    for ep in entry_points(group=ENTRY_POINT_GROUP):
+        try:
+            ep.load()()
+        except Exception as e:  # noqa: BLE001  (one broken plugin must not hide the other tasks)
+            warnings.warn(f"roa_gym: task plugin {ep.name!r} ({ep.value}) failed: {type(e).__name__}: {e}",
+                          stacklevel=2)
+
+
+def _folder_task_files() -> dict[str, Path]:
     found: dict[str, Path] = {}
     for d in task_dirs():
         if d.is_dir():
@@ -324,8 +383,16 @@ def _task_files() -> dict[str, Path]:
     return found
 
 
+def _task_files() -> dict[str, Path]:
+    _load_plugins()
+    found = dict(_REGISTRY)
+    for k, p in _folder_task_files().items():
+        found.setdefault(k, p)
+    return found
+
+
 def list_tasks() -> list[str]:
-    """Names of the tasks found in :func:`task_dirs`, sorted."""
+    """Names of every known task, sorted: the registered ones and those in the folders of :func:`task_dirs`."""
     return sorted(_task_files())
 
 
@@ -364,8 +431,8 @@ def _resolve_path(name_or_path: str) -> tuple[Path, dict[str, Any]]:
     if key not in files:
         known = ", ".join(sorted(files)) or "(none found)"
         raise TaskError(
-            f"unknown task {base!r}; known tasks: {known}. Give a task name, a path to a .toml file, or add a "
-            f"folder with task files to ${ENV_VAR}"
+            f"unknown task {base!r}; known tasks: {known}. Give a task name, a path to a .toml file, add a "
+            f"folder with task files to ${ENV_VAR}, or register one with roa_gym.tasks.register_task"
         )
     return files[key], over
 

@@ -6,8 +6,9 @@ import numpy as np
 import pytest
 import torch
 
+from roa_gym import tasks
 from roa_gym.errors import SpecError, TaskError
-from roa_gym.tasks import list_tasks, load_task, parse_task_name
+from roa_gym.tasks import list_tasks, load_task, parse_task_name, register_task
 
 TASKS = ["cartpole-balance-pixels", "cartpole-balance-state", "cartpole-double-pixels", "cartpole-double-state",
          "cartpole-v1", "cubic", "inverteddoublependulum-v5", "invertedpendulum-v5", "pendulum-v1",
@@ -125,6 +126,80 @@ def test_task_file_from_path_and_search_path(tmp_path, monkeypatch):
     monkeypatch.setenv("ROA_GYM_TASK_PATH", str(tmp_path))
     assert "my-pendulum" in list_tasks()
     assert load_task("my-pendulum").path == str(f)
+
+
+@pytest.fixture
+def registry(monkeypatch):
+    """An empty task registry for one test (entry points not loaded)."""
+    monkeypatch.setattr(tasks, "_REGISTRY", {})
+    monkeypatch.setattr(tasks, "_plugins_loaded", True)
+    return tasks._REGISTRY
+
+
+def test_register_task(tmp_path, registry):
+    f = tmp_path / "short-pendulum.toml"
+    f.write_text('[env]\nid = "Pendulum-v1"\n[spec]\nhorizon = 30\n')
+    register_task("My-Pendulum", f)
+    assert "my-pendulum" in list_tasks() and set(TASKS) < set(list_tasks())
+    t = load_task("my-pendulum", spec={"delta": 0.5})
+    assert t.path == str(f.resolve()) and t.name == "short-pendulum"  # the file's name, as for folder tasks
+    assert t.spec.horizon == 30 and t.spec.delta == 0.5
+    register_task("my-pendulum", f)  # the same file again (a module imported twice): fine
+    other = tmp_path / "other.toml"
+    other.write_text('[env]\nid = "Pendulum-v1"\n')
+    with pytest.raises(TaskError, match=re.escape("a task named 'my-pendulum' is already known")):
+        register_task("my-pendulum", other)
+    with pytest.raises(TaskError, match=re.escape("a task named 'pendulum-v1' is already known")):
+        register_task("pendulum-v1", other)  # a shipped task is taken too
+    register_task("pendulum-v1", other, overwrite=True)
+    assert load_task("pendulum-v1").path == str(other.resolve())
+    for bad in ("cubic:n=2", "a/b", "x.toml", " "):
+        with pytest.raises(TaskError, match="expected a task name without"):
+            register_task(bad, f)
+    with pytest.raises(TaskError, match="expected an existing task file"):
+        register_task("nope", tmp_path / "missing.toml")
+
+
+class _EntryPoint:
+    def __init__(self, name, fn):
+        self.name, self.value, self._fn = name, f"plugin:{name}", fn
+
+    def load(self):
+        return self._fn
+
+
+def test_entry_point_plugins_register_tasks(tmp_path, registry, monkeypatch):
+    import importlib.metadata
+
+    f = tmp_path / "plugged.toml"
+    f.write_text('[env]\nid = "Pendulum-v1"\n')
+
+    def broken():
+        raise RuntimeError("boom")
+
+    eps = [_EntryPoint("good", lambda: register_task("plugged", f)), _EntryPoint("bad", broken)]
+    monkeypatch.setattr(importlib.metadata, "entry_points",
+                        lambda group: eps if group == tasks.ENTRY_POINT_GROUP else [])
+    monkeypatch.setattr(tasks, "_plugins_loaded", False)
+    with pytest.warns(UserWarning, match=re.escape("task plugin 'bad' (plugin:bad) failed: RuntimeError: boom")):
+        assert "plugged" in list_tasks()
+    assert load_task("plugged").path == str(f.resolve())
+
+
+def test_envs_command_lists_registered_and_path_tasks(tmp_path, registry, monkeypatch, capsys):
+    from roa_gym.cli import main
+
+    (tmp_path / "from-path.toml").write_text('[env]\nid = "Pendulum-v1"\n[spec]\nhorizon = 7\n')
+    monkeypatch.setenv("ROA_GYM_TASK_PATH", str(tmp_path))
+    reg = tmp_path / "reg" / "registered.toml"
+    reg.parent.mkdir()
+    reg.write_text('[env]\nid = "CartPole-v1"\n')
+    register_task("registered", reg)
+    assert main(["envs"]) == 0
+    out = capsys.readouterr().out
+    assert "| from-path | Pendulum-v1 | state | 2 | 7 |" in out
+    assert "| registered | CartPole-v1 | state | 4 | 200 |" in out
+    assert "| pendulum-yin-state | roa_gym/YinPendulum-v0 | state | 2 | 500 |" in out
 
 
 BAD_TASK_FILES = [
