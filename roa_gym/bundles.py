@@ -56,8 +56,8 @@ observations into the agent's actions exactly as in training, plus the facts a s
     created_at = "2025-01-01T00:00:00+00:00"
     versions = { roa_gym = "0.1.0", stable_baselines3 = "2.9.2", torch = "2.13.0" }
 
-Normalisation is applied before frame stacking (the rl-zoo order). ``agent.toml`` is read with ``tomllib``:
-reading a card runs no code.
+Normalisation is applied before frame stacking (the rl-zoo order). ``agent.toml`` is read with ``tomllib``
+(reading a card runs no code) and written with ``tomli_w``.
 
 Example:
     >>> from roa_gym.bundles import save_bundle, load_bundle      # doctest: +SKIP
@@ -71,8 +71,6 @@ from __future__ import annotations
 
 import dataclasses
 import datetime
-import json
-import math
 import os
 import pathlib
 import shutil
@@ -80,6 +78,7 @@ import sys
 from typing import Any
 
 import numpy as np
+import tomli_w
 
 from roa_gym.errors import PolicyLoadError
 
@@ -231,64 +230,30 @@ def space_from_dict(d: dict) -> Any:
 # ------------------------------------------------------------------ TOML writing (tomllib only reads)
 
 
-def _toml_key(k: str) -> str:
-    k = str(k)
-    return k if k and all(c.isalnum() or c in "-_" for c in k) else json.dumps(k)
-
-
-def _toml_value(v: Any) -> str:
-    if isinstance(v, (bool, np.bool_)):
-        return "true" if v else "false"
-    if isinstance(v, (int, np.integer)):
-        return str(int(v))
-    if isinstance(v, (float, np.floating)):
-        v = float(v)
-        if math.isnan(v):
-            return "nan"
-        if math.isinf(v):
-            return "inf" if v > 0 else "-inf"
-        return repr(v)
-    if isinstance(v, str):
-        return json.dumps(v, ensure_ascii=True)
-    if isinstance(v, (pathlib.PurePath,)):
-        return json.dumps(str(v))
-    if isinstance(v, np.ndarray):
-        return _toml_value(v.tolist())
-    if isinstance(v, (list, tuple)):
-        return "[" + ", ".join(_toml_value(x) for x in v if x is not None) + "]"
+def _toml_data(v: Any) -> Any:
+    """Card data as what tomli-w writes: numpy values as Python ones, paths as strings, and None left out
+    (TOML has no null; a missing key reads back as the default)."""
     if isinstance(v, dict):
-        return "{ " + ", ".join(f"{_toml_key(k)} = {_toml_value(x)}" for k, x in v.items() if x is not None) + " }"
+        return {str(k): _toml_data(x) for k, x in v.items() if x is not None}
+    if isinstance(v, np.ndarray):
+        return _toml_data(v.tolist())
+    if isinstance(v, (list, tuple)):
+        return [_toml_data(x) for x in v if x is not None]
+    if isinstance(v, (bool, np.bool_)):
+        return bool(v)
+    if isinstance(v, (int, np.integer)):
+        return int(v)
+    if isinstance(v, (float, np.floating)):
+        return float(v)
+    if isinstance(v, (str, pathlib.PurePath)):
+        return str(v)
     raise PolicyLoadError(f"expected TOML-able data (str, number, bool, list, dict), actual value: {v!r}")
 
 
 def dumps_toml(data: dict, header: str = "") -> str:
-    """Serialise nested dicts to TOML (tables for dicts of dicts, inline values otherwise)."""
-    lines: list[str] = [header] if header else []
-
-    def table(d: dict, prefix: tuple[str, ...]) -> None:
-        scalars = {k: v for k, v in d.items() if v is not None and not (isinstance(v, dict) and _is_table(k, v))}
-        subs = {k: v for k, v in d.items() if isinstance(v, dict) and _is_table(k, v)}
-        if prefix and (scalars or not subs):
-            lines.append("")
-            lines.append("[" + ".".join(_toml_key(p) for p in prefix) + "]")
-        for k, v in scalars.items():
-            lines.append(f"{_toml_key(k)} = {_toml_value(v)}")
-        for k, v in subs.items():
-            table(v, (*prefix, k))
-
-    table(data, ())
-    return "\n".join(lines) + "\n"
-
-
-def _is_table(key: str, d: dict) -> bool:
-    # the card's sections and dicts holding dicts or many keys are [tables]; small leaf dicts stay inline
-    if key in ("normalize", "training", "evaluation", "provenance", "observation", "action", "spaces"):
-        return True
-    return (
-        any(isinstance(v, dict) for v in d.values())
-        or len(d) > 4
-        or any(isinstance(v, (list, tuple, np.ndarray)) and len(v) > 8 for v in d.values())
-    )
+    """Serialise a card (nested dicts) to TOML with tomli-w, after an optional comment line ``header``."""
+    text = tomli_w.dumps(_toml_data(data))
+    return f"{header}\n{text}" if header else text
 
 
 # ------------------------------------------------------------------ load / save

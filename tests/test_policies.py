@@ -250,6 +250,30 @@ def test_in_memory_model_with_vecnormalize_and_bundle(tmp_path):
     np.testing.assert_array_equal(load_policy(tmp_path / "b" / "agent.toml").act(obs), expected)
 
 
+def test_card_toml_writer_round_trips_numpy_paths_and_none():
+    import math
+
+    import tomllib
+
+    from roa_gym.bundles import dumps_toml
+
+    data = {"format": 1, "name": "x", "skip": None, "path": pathlib.Path("a/b"),
+            "observation": {"mode": "state", "frame_stack": np.int64(3), "flag": np.bool_(True),
+                            "normalize": {"mean": np.array([0.5, -1.25]), "var": (np.float32(2.0), 1e-8)}},
+            "spaces": {"observation": {"type": "Box", "low": [-math.inf, None, 0.0], "high": [math.inf, 1.0]}},
+            "training": {}, "evaluation": {"rows": [{"a": 1}, {"b": "é\n\"q\""}]}}
+    text = dumps_toml(data, "# a header")
+    assert text.startswith("# a header\n")
+    back = tomllib.loads(text)
+    assert back == {"format": 1, "name": "x", "path": "a/b",
+                    "observation": {"mode": "state", "frame_stack": 3, "flag": True,
+                                    "normalize": {"mean": [0.5, -1.25], "var": [2.0, 1e-8]}},
+                    "spaces": {"observation": {"type": "Box", "low": [-math.inf, 0.0], "high": [math.inf, 1.0]}},
+                    "training": {}, "evaluation": {"rows": [{"a": 1}, {"b": "é\n\"q\""}]}}
+    with pytest.raises(PolicyLoadError, match="expected TOML-able data"):
+        dumps_toml({"x": object()})
+
+
 def test_zoo_run_converted_to_bundle(tmp_path):
     run = _run("a2c", "Pendulum-v1")
     save_bundle(
