@@ -487,25 +487,16 @@ def cmd_envs(a: argparse.Namespace) -> int:
 
 
 def cmd_check_env(a: argparse.Namespace) -> int:
-    try:
-        from roa_gym.check_env import check_task
-    except ImportError:
-        raise CLIError("expected roa_gym.check_env.check_task (helper 'envs'), actual value: the module is not "
-                       "installed in this checkout yet") from None
-    task = _load_task(a.task)
-    report = check_task(task)
-    text = report.summary() if hasattr(report, "summary") else str(report)
-    print(text)
-    ok = getattr(report, "ok", getattr(report, "passed", True))
-    return 0 if ok else 1
+    from roa_gym.check_env import check_task
+
+    report = check_task(_load_task(a.task))
+    print(report)
+    return 0 if report.ok else 1
 
 
 def cmd_train(a: argparse.Namespace) -> int:
-    try:
-        from roa_gym.train import train
-    except ImportError as e:
-        raise CLIError(f"expected roa_gym.train.train (helper 'agents'), actual value: it cannot be imported ({e})"
-                       ) from None
+    from roa_gym.train import train
+
     kw: dict[str, Any] = {}
     if a.timesteps is not None:
         kw["total_timesteps"] = a.timesteps

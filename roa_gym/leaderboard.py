@@ -265,8 +265,6 @@ class Leaderboard:
                                    f"if no writer is running") from None
         return [r["key"] for r in new]
 
-    append = upsert
-
     def remove(self, keys: Iterable[str]) -> int:
         """Remove rows by key; returns how many were removed."""
         keys = set(keys)

@@ -237,7 +237,12 @@ def build_model(algorithm: str, env, hyperparams: dict[str, Any], drq: dict[str,
 # ---- evaluation ------------------------------------------------------------------------------------
 def evaluate_return(model, task, n_episodes: int = 10, seed: int = 1000,
                     max_episode_steps: int | None = None) -> tuple[float, float]:
-    """Mean and std of the deterministic episode return on the task's own env (its default resets)."""
+    """Mean and std of the deterministic episode return on the task's own env (its default resets).
+
+    The env is seeded once (``env.reset(seed=seed)``); SB3's ``evaluate_policy`` then resets it
+    unseeded for every episode, so the episodes continue from that random state (episode ``i`` is
+    not seeded with ``seed + i``).
+    """
     from stable_baselines3.common.evaluation import evaluate_policy
 
     env = task.make_env()
@@ -253,8 +258,9 @@ def policy_return(policy, task, n_episodes: int = 10, seed: int = 1000,
                   max_episode_steps: int | None = None) -> tuple[float, float]:
     """Mean and std episode return of any batched black-box policy (``act(obs_batch)``) on the task env.
 
-    Same protocol as :func:`evaluate_return`: the task env's default resets, episode ``i`` seeded
-    with ``seed + i``, until termination or truncation (or ``max_episode_steps``).
+    The task env's default resets, episode ``i`` seeded with ``seed + i``, until termination or
+    truncation (or ``max_episode_steps``). :func:`evaluate_return` seeds the env once instead, so
+    the two do not draw the same initial states.
     """
     env = task.make_env()
     if max_episode_steps is not None:
