@@ -99,7 +99,7 @@ def test_bracket_invariant_on_random_systems_with_cones_and_islands(n, p, seed, 
 
 
 def test_a_failure_found_below_r_lo_reopens_the_bracket():
-    """The issue's cone case: a level's probes (or the check) find a failure inside a ball a lower level
+    """A failure cone: a level's probes (or the check) find a failure inside a ball a lower level
     cleared. The bracket goes back below it, r_lo < r_hi holds, and the flag says random points did it."""
     loop = _bumpy_loop(2, (1.0, 0.0), 0.9, 0.05, (0.05, 0.45), 0.04, horizon=15)
     rec = Recording(loop, 15)
@@ -174,8 +174,9 @@ def test_failing_fixed_point_bounds_the_radius_at_every_horizon():
 
 @pytest.mark.parametrize("grad", ["autodiff", "fd-forward"])
 def test_zoo_sac_pendulum_saddle_bounds_the_radius(grad):
-    """The issue's case: the zoo SAC saturates its torque at -1.928 near theta = 0.4, so (0.396, 0) is a
-    failing saddle. At C = I, delta = 0.1 the radius is at most 0.396 (it was 'the whole box')."""
+    """A saddle the bisection missed: the zoo SAC saturates its torque at -1.928 near theta = 0.4, so
+    (0.396, 0) is a failing saddle. At C = I, delta = 0.1 the radius is at most 0.396 (it was 'the whole
+    box')."""
     from roa_gym import load_policy, load_task
     from roa_gym.rollout import GymClosedLoop
 

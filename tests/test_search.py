@@ -19,7 +19,7 @@ CUBIC_N = [2, 5, 10, 20, 50, 100]
 @pytest.mark.parametrize("grad", ["autodiff", "fd-forward"])
 @pytest.mark.parametrize("n", CUBIC_N)
 def test_cubic_radius_within_one_percent(n, grad):
-    """Issue 2, item 1: 10 random M per n, T = 100, delta = 1e-2: |r_hat / r* - 1| <= 1%."""
+    """Cubic systems with a known r*: 10 random M per n, T = 100, delta = 1e-2: |r_hat / r* - 1| <= 1%."""
     ratios = []
     for seed in range(10):
         sys = CubicSystem.random(n, seed=seed)
@@ -61,7 +61,8 @@ def _yin_grid_inscribed_radius(T=500, delta=0.1):
 
 @pytest.mark.slow
 def test_yin_pendulum_matches_grid_truth():
-    """Issue 2, item 5: l2 ball, C = I, T = 500, delta = 0.1: within 2% of the grid's inscribed ball."""
+    """Yin pendulum against a dense grid: l2 ball, C = I, T = 500, delta = 0.1: within 2% of the grid's
+    inscribed ball."""
     truth = _yin_grid_inscribed_radius()
     est = estimate_roa(yin_pendulum_loop(), C=np.eye(2), horizon=500, delta=0.1, grad="fd-forward", seed=0)
     assert abs(est.radius / truth - 1) <= 0.02, (est.radius, truth)
