@@ -35,8 +35,9 @@ from typing import Any
 
 #: The embedded default main job: a shipped agent on its shipped task.
 DEFAULT_TASK = "pendulum-yin-state"
-#: Agent bundles tried in order for the default job (relative to the checkout); when none exists,
-#: the Yin et al. (2021) NN controller that ships inside the package is used.
+#: Agent bundles tried in order for the default job (in the working folder, then among the shipped
+#: agents: the checkout's ``agents/`` or the installed package's copy); when none exists, the Yin et al.
+#: (2021) NN controller whose weights ship inside the package is used.
 DEFAULT_AGENTS = ("agents/yin-nn-controller",)
 DEFAULT_CALLABLE = "roa_gym.cli:yin_nn_controller"
 #: Norms of the default main job (``roa-gym evaluate`` with no options).
@@ -222,17 +223,14 @@ def _info(args: argparse.Namespace, msg: str) -> None:
         print(msg, file=sys.stderr)
 
 
-def repo_root() -> Path:
-    """The checkout holding the package (for the shipped agents and envs/)."""
-    return Path(__file__).resolve().parents[1]
-
-
 def default_agent() -> str:
     """The shipped default agent: a Yin NN controller bundle if shipped, else the in-package callable."""
+    from roa_gym.paths import shipped_dir
+
     for rel in DEFAULT_AGENTS:
-        for base in (Path.cwd(), repo_root()):
-            if (base / rel / "agent.toml").is_file():
-                return _display_path(base / rel)
+        for folder in (Path.cwd() / rel, shipped_dir("agents") / Path(rel).relative_to("agents")):
+            if (folder / "agent.toml").is_file():
+                return _display_path(folder)
     return DEFAULT_CALLABLE
 
 
@@ -288,10 +286,13 @@ def _unique_path(p: Path) -> Path:
 
 
 def _default_leaderboard() -> Path:
-    """evaluations/leaderboard.csv here, else the checkout's."""
+    """evaluations/leaderboard.csv here, else the checkout's (when roa_gym runs from one)."""
+    from roa_gym.paths import checkout_root
+
     if DEFAULT_LEADERBOARD.exists():
         return DEFAULT_LEADERBOARD
-    theirs = repo_root() / DEFAULT_LEADERBOARD
+    root = checkout_root()
+    theirs = root / DEFAULT_LEADERBOARD if root is not None else DEFAULT_LEADERBOARD
     return theirs if theirs.exists() else DEFAULT_LEADERBOARD
 
 
@@ -486,25 +487,16 @@ def cmd_envs(a: argparse.Namespace) -> int:
 
 
 def cmd_check_env(a: argparse.Namespace) -> int:
-    try:
-        from roa_gym.check_env import check_task
-    except ImportError:
-        raise CLIError("expected roa_gym.check_env.check_task (helper 'envs'), actual value: the module is not "
-                       "installed in this checkout yet") from None
-    task = _load_task(a.task)
-    report = check_task(task)
-    text = report.summary() if hasattr(report, "summary") else str(report)
-    print(text)
-    ok = getattr(report, "ok", getattr(report, "passed", True))
-    return 0 if ok else 1
+    from roa_gym.check_env import check_task
+
+    report = check_task(_load_task(a.task))
+    print(report)
+    return 0 if report.ok else 1
 
 
 def cmd_train(a: argparse.Namespace) -> int:
-    try:
-        from roa_gym.train import train
-    except ImportError as e:
-        raise CLIError(f"expected roa_gym.train.train (helper 'agents'), actual value: it cannot be imported ({e})"
-                       ) from None
+    from roa_gym.train import train
+
     kw: dict[str, Any] = {}
     if a.timesteps is not None:
         kw["total_timesteps"] = a.timesteps
