@@ -92,6 +92,14 @@ else:  # pragma: no cover
     import tomli as tomllib
 
 
+#: Keys of ``[observation]``, ``[spaces]``, ``[action]`` and an inline ``[observation.normalize]`` that the
+#: loaders read (``[training]``, ``[evaluation]`` and ``[provenance]`` are free-form).
+OBSERVATION_KEYS = ("mode", "frame_stack", "frame_pad", "stack_axis", "channel_order", "normalize")
+SPACES_KEYS = ("observation", "action")
+ACTION_KEYS = ("postprocess",)
+NORMALIZE_KEYS = ("mean", "var", "clip_obs", "epsilon", "keys")
+
+
 @dataclasses.dataclass(frozen=True)
 class AgentCard:
     """A parsed ``agent.toml`` (see the module docstring for the format).
@@ -328,6 +336,7 @@ def load_bundle(path: str | os.PathLike, *, verify: bool = True) -> AgentCard:
         raw = tomllib.loads(cp.read_text(encoding="utf-8"))
     except (tomllib.TOMLDecodeError, UnicodeDecodeError) as e:
         raise PolicyLoadError(f"expected valid TOML in {cp}, actual value: {e}; fix the file") from None
+    _check_card_keys(raw, cp)
     fmt = raw.get("format", FORMAT)
     if fmt != FORMAT:
         raise PolicyLoadError(f"expected agent.toml format = {FORMAT}, actual value: {fmt!r} in {cp}; upgrade roa_gym")
@@ -374,6 +383,18 @@ def load_bundle(path: str | os.PathLike, *, verify: bool = True) -> AgentCard:
         provenance=dict(raw.get("provenance", {}) or {}),
         raw=raw,
     )
+
+
+def _check_card_keys(raw: dict, cp: pathlib.Path) -> None:
+    """Refuse keys no loader reads (a typo such as ``frame_stak`` would silently mean 1)."""
+    from roa_gym.errors import check_keys
+
+    top = {"format"} | {f.name for f in dataclasses.fields(AgentCard)} - {"folder", "checkpoint_path", "raw"}
+    check_keys(raw, top, where="the top level", file=cp, error=PolicyLoadError)
+    for key, known in (("observation", OBSERVATION_KEYS), ("spaces", SPACES_KEYS), ("action", ACTION_KEYS)):
+        check_keys(raw.get(key), known, where=f"[{key}]", file=cp, error=PolicyLoadError)
+    norm = (raw.get("observation") or {}).get("normalize") if isinstance(raw.get("observation"), dict) else None
+    check_keys(norm, NORMALIZE_KEYS, where="[observation.normalize]", file=cp, error=PolicyLoadError)
 
 
 def _versions() -> dict:

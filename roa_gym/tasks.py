@@ -67,7 +67,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from roa_gym.errors import SpecError, TaskError
+from roa_gym.errors import SpecError, TaskError, check_keys
 from roa_gym.specs import StateSpec, get_spec, spec_from_dict
 
 if sys.version_info >= (3, 11):
@@ -82,6 +82,10 @@ RENDER_DEFAULTS = {"width": 84, "height": 84, "camera_id": None, "shadowsize": N
 _TABLES = {"task", "env", "observation", "render", "reset", "params", "spec", "attack"}
 _DICT_OVERRIDES = ("env_kwargs", "render", "spec", "attack", "reset")
 _ENV_KEYS = ("id", "kwargs", "action_repeat")
+_TASK_KEYS = ("name", "description")
+#: [observation] keys and the Task fields (and override names) they set.
+_OBS_KEYS = {"mode": "obs", "frame_stack": "frame_stack", "padding": "frame_pad", "flatten": "flatten"}
+_RESET_KEYS = ("half_width",)
 _FIELD_OVERRIDES = ("obs", "frame_stack", "frame_pad", "flatten", "action_repeat")
 
 
@@ -396,13 +400,24 @@ def load_task(name_or_path: str, **overrides: Any) -> Task:
     path, name_over = _resolve_path(str(name_or_path))
     try:
         data = tomllib.loads(path.read_text())
-    except (OSError, tomllib.TOMLDecodeError) as e:
-        raise TaskError(f"expected a readable TOML task file, actual value: {path} ({e})") from e
-    unknown = set(data) - _TABLES
-    if unknown:
-        raise TaskError(f"unknown tables {sorted(unknown)} in {path}; valid tables: {sorted(_TABLES)}")
+    except (OSError, tomllib.TOMLDecodeError, UnicodeDecodeError) as e:
+        raise TaskError(f"expected a readable UTF-8 TOML task file, actual value: {path} ({type(e).__name__}: {e})"
+                        ) from e
+    check_keys(data, _TABLES, where="the top level (tables)", file=path, error=TaskError)
     raw = {k: copy.deepcopy(_require_table(data, k, path)) for k in _TABLES}
+    _check_task_keys(raw, path)
     return _build(raw, path, {**name_over, **overrides})
+
+
+def _check_task_keys(raw: dict[str, dict[str, Any]], path: Path) -> None:
+    """Every table of a task file against the keys the code reads ([params] is free: env kwargs)."""
+    from roa_gym.scorecard import _ATTACK_KEYS
+    from roa_gym.specs import _SPEC_KEYS
+
+    known = {"task": _TASK_KEYS, "env": _ENV_KEYS, "observation": _OBS_KEYS, "render": RENDER_DEFAULTS,
+             "reset": _RESET_KEYS, "spec": _SPEC_KEYS, "attack": ("p", *_ATTACK_KEYS)}
+    for table, keys in known.items():
+        check_keys(raw[table], keys, where=f"[{table}]", file=path, error=TaskError)
 
 
 def _apply(task: Task, overrides: dict[str, Any]) -> Task:
@@ -411,17 +426,28 @@ def _apply(task: Task, overrides: dict[str, Any]) -> Task:
     return load_task(task.path, **overrides)
 
 
+def _check_render(render: dict[str, Any], path: Path) -> None:
+    """Render sizes are part of what a pixel agent sees: positive integers (a 0 or negative size would
+    only fail later, in the renderer, with a misleading message)."""
+    for k in ("width", "height"):
+        v = render[k]
+        if isinstance(v, bool) or not isinstance(v, int) or not 1 <= v <= 8192:
+            raise TaskError(f"expected [render] {k} to be an integer in [1, 8192] (pixels), actual value: {v!r} "
+                            f"({path})")
+    for k, lo in (("camera_id", -1), ("shadowsize", 0)):
+        v = render[k]
+        if v is not None and (isinstance(v, bool) or not isinstance(v, int) or v < lo):
+            raise TaskError(f"expected [render] {k} to be omitted or an integer >= {lo}, actual value: {v!r} "
+                            f"({path})")
+
+
 def _build(raw: dict[str, dict[str, Any]], path: Path, overrides: dict[str, Any]) -> Task:
     params = dict(raw["params"])
     env = raw["env"]
     obs_t = raw["observation"]
-    fields: dict[str, Any] = {
-        "obs": obs_t.get("mode", "state"),
-        "frame_stack": obs_t.get("frame_stack", 1),
-        "frame_pad": obs_t.get("padding", "reset"),
-        "flatten": obs_t.get("flatten", False),
-        "action_repeat": env.get("action_repeat", 1),
-    }
+    defaults = {"obs": "state", "frame_stack": 1, "frame_pad": "reset", "flatten": False}
+    fields: dict[str, Any] = {f: obs_t.get(k, defaults[f]) for k, f in _OBS_KEYS.items()}
+    fields["action_repeat"] = env.get("action_repeat", 1)
     dicts = {"env_kwargs": dict(env.get("kwargs", {})), "render": {**RENDER_DEFAULTS, **raw["render"]},
              "spec": dict(raw["spec"]), "attack": dict(raw["attack"]), "reset": dict(raw["reset"])}
     valid = sorted(set(params) | set(_FIELD_OVERRIDES) | set(_DICT_OVERRIDES))
@@ -449,15 +475,16 @@ def _build(raw: dict[str, dict[str, Any]], path: Path, overrides: dict[str, Any]
     ar = fields["action_repeat"]
     if isinstance(ar, bool) or not isinstance(ar, int) or ar < 1:
         raise TaskError(f"expected [env] action_repeat to be an integer >= 1, actual value: {ar!r} ({path})")
-    unknown = set(env) - set(_ENV_KEYS)
-    if unknown:
-        raise TaskError(f"unknown [env] keys {sorted(unknown)} in {path}; valid keys: {sorted(_ENV_KEYS)}")
     render = dicts["render"]
-    unknown = set(render) - set(RENDER_DEFAULTS)
-    if unknown:
-        raise TaskError(f"unknown render keys {sorted(unknown)} in {path}; valid keys: {sorted(RENDER_DEFAULTS)}")
+    check_keys(render, RENDER_DEFAULTS, where="[render] (or the render override)", file=path, error=TaskError)
+    check_keys(dicts["reset"], _RESET_KEYS, where="[reset] (or the reset override)", file=path, error=TaskError)
     if render["channel_order"] not in ("hwc", "chw"):
         raise TaskError(f"expected channel_order in ('hwc', 'chw'), actual value: {render['channel_order']!r}")
+    _check_render(render, path)
+    from roa_gym.scorecard import _ATTACK_KEYS
+
+    check_keys(dicts["attack"], ("p", *_ATTACK_KEYS), where="[attack] (or the attack override)", file=path,
+               error=TaskError)
     env_kwargs = {**dicts["env_kwargs"], **params}
     base = _base_spec(env_id, env_kwargs)
     if base is None and not dicts["spec"]:

@@ -132,10 +132,28 @@ BAD_TASK_FILES = [
      "expected observation mode in ('state', 'pixels'), actual value: 'rgb'"),
     ('[observation]\nmode = "state"\n', 'expected [env] id = "<gymnasium id>"'),
     ('[env]\nid = "Acrobot-v1"\n', "no built-in state spec for 'Acrobot-v1'; give a full [spec]"),
-    ('[env]\nid = "Pendulum-v1"\n[envv]\nx = 1\n', "unknown tables ['envv']"),
+    ('[env]\nid = "Pendulum-v1"\n[envv]\nx = 1\n', "unknown key 'envv' in the top level (tables) of"),
     ('[env]\nid = "Pendulum-v1"\naction_repeat = 0\n',
      "expected [env] action_repeat to be an integer >= 1, actual value: 0"),
-    ('[env]\nid = "Pendulum-v1"\naction_repat = 2\n', "unknown [env] keys ['action_repat']"),
+    ('[env]\nid = "Pendulum-v1"\naction_repat = 2\n', "unknown key 'action_repat' in [env] of"),
+    # every table is strict (issue 13 item 2): the file, the table and the nearest known key
+    ('[env]\nid = "Pendulum-v1"\n[attack]\nrestart = 8\n', "unknown key 'restart' in [attack] of"),
+    ('[env]\nid = "Pendulum-v1"\n[attack]\nrestart = 8\n', "did you mean 'restarts'?"),
+    ('[env]\nid = "Pendulum-v1"\n[attack]\nstepz = 8\nhorizn = 9\n',
+     "unknown keys ['horizn', 'stepz'] in [attack] of"),
+    ('[env]\nid = "Pendulum-v1"\n[attack]\nstepz = 8\nhorizn = 9\n', "did you mean 'horizon' for 'horizn'?"),
+    ('[env]\nid = "Pendulum-v1"\n[observation]\nframestack = 3\n', "did you mean 'frame_stack'?"),
+    ('[task]\nnmae = "x"\n[env]\nid = "Pendulum-v1"\n', "unknown key 'nmae' in [task]"),
+    ('[env]\nid = "Pendulum-v1"\n[reset]\nhalf_widht = [0.1, 0.1]\n', "did you mean 'half_width'?"),
+    ('[env]\nid = "Pendulum-v1"\n[spec]\nhorizn = 9\n', "unknown key 'horizn' in [spec] of"),
+    ('[env]\nid = "Pendulum-v1"\n[render]\nwidht = 9\n', "did you mean 'width'?"),
+    # render sizes are checked when the task loads (issue 13 item 6)
+    ('[env]\nid = "Pendulum-v1"\n[render]\nwidth = 0\n',
+     "expected [render] width to be an integer in [1, 8192] (pixels), actual value: 0"),
+    ('[env]\nid = "Pendulum-v1"\n[render]\nheight = -84\n',
+     "expected [render] height to be an integer in [1, 8192] (pixels), actual value: -84"),
+    ('[env]\nid = "Pendulum-v1"\n[render]\nwidth = 84.5\n', "expected [render] width to be an integer"),
+    ('[env]\nid = "Pendulum-v1"\n[render]\nshadowsize = -1\n', "expected [render] shadowsize to be omitted"),
 ]
 
 
@@ -143,8 +161,23 @@ BAD_TASK_FILES = [
 def test_bad_task_files(tmp_path, text, message):
     bad = tmp_path / "bad.toml"
     bad.write_text(text)
-    with pytest.raises(TaskError, match=re.escape(message)):
+    with pytest.raises(TaskError, match=re.escape(message)) as info:
         load_task(str(bad))
+    assert str(bad) in str(info.value) and "\n" not in str(info.value)
+
+
+def test_binary_task_file_names_the_file(tmp_path):
+    bad = tmp_path / "binary.toml"
+    bad.write_bytes(b"\x89PNG\r\n\x1a\n\x00\xff\xfe")
+    with pytest.raises(TaskError, match=re.escape(f"expected a readable UTF-8 TOML task file, actual value: {bad}")):
+        load_task(str(bad))
+
+
+def test_render_override_is_checked_too():
+    with pytest.raises(TaskError, match="expected \\[render\\] width to be an integer in \\[1, 8192\\]"):
+        load_task("pendulum-yin-pixels", render={"width": 0})
+    with pytest.raises(TaskError, match="did you mean 'restarts'"):
+        load_task("pendulum-v1", attack={"restart": 2})
 
 
 def test_action_repeat_holds_the_action_and_scales_the_horizon():
