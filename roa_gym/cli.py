@@ -33,6 +33,8 @@ import time
 from pathlib import Path
 from typing import Any
 
+from roa_gym.errors import LeaderboardError
+
 #: The embedded default main job: a shipped agent on its shipped task.
 DEFAULT_TASK = "pendulum-yin-state"
 #: Agent bundles tried in order for the default job (relative to the checkout); when none exists,
@@ -78,6 +80,9 @@ def _positive_float(what: str):
             v = float(s)
         except ValueError:
             raise argparse.ArgumentTypeError(f"expected {what} > 0, actual value: {s!r}") from None
+        if math.isinf(v) and v > 0:
+            raise argparse.ArgumentTypeError(f"expected {what} to be a finite number > 0, actual value: {s!r} "
+                                             f"(infinite)")
         if not (math.isfinite(v) and v > 0):
             raise argparse.ArgumentTypeError(f"expected {what} > 0, actual value: {s!r}")
         return v
@@ -331,30 +336,119 @@ def cmd_evaluate(a: argparse.Namespace) -> int:
                            f"--out")
         if out.is_dir():
             raise CLIError(f"expected --out to be a file path, actual value: {a.out!r} is a folder")
+        _check_out(out, "--out")
+    else:
+        _check_out(DEFAULT_OUT_DIR / "scorecards" / "scorecard.json", "default scorecard")
     _check_leaderboard(a.leaderboard)
+    _warn_workers(a)
     task = _load_task(task_name)
     t0 = time.perf_counter()
     plan = plan_evaluation(agent, task, norms=norms, scales=a.scale, episodes=a.episodes, **_estimator_kwargs(a))
     _info(a, f"roa-gym: evaluating {plan.info.name} ({plan.info.algorithm}) on {task.name} [{task.env_id}]: "
              f"l{', l'.join(plan.settings['norms'])}, T={plan.settings['horizon']}, delta={plan.settings['delta']:g}, "
              f"grad={plan.grad}, restarts={plan.settings['restarts']}, seed={plan.seed}, {plan.episodes} episodes")
-    card = plan.run(progress=not a.quiet)
-    if a.out is not None:
-        out = Path(a.out)
-    else:
-        stamp = time.strftime("%Y%m%dT%H%M%S", time.gmtime())
-        out = _unique_path(DEFAULT_OUT_DIR / "scorecards" /
-                           f"{_safe_name(card.agent.name)}__{_safe_name(task.name)}__{stamp}.json")
+    # a new --out is claimed before the first rollout, so a second run given the same path stops here
+    reserved = _reserve(Path(a.out)) if a.out is not None and not Path(a.out).exists() else None
+    try:
+        card = plan.run(progress=not a.quiet)
+    except BaseException:
+        _release(reserved)
+        raise
     print(card.to_json() if a.json else card.to_markdown())
-    card.save(out, overwrite=True if a.out is None else a.overwrite)
+    out, problems = _save_card(a, card, task, reserved)
     _info(a, f"saved scorecard: {out}")
     if a.leaderboard:
         from roa_gym.leaderboard import Leaderboard, rows_from_scorecard
 
-        keys = Leaderboard(a.leaderboard).upsert(rows_from_scorecard(card, out))
-        _info(a, f"leaderboard {a.leaderboard}: upserted {len(keys)} row(s) ({', '.join(keys)})")
+        try:
+            keys = Leaderboard(a.leaderboard).upsert(rows_from_scorecard(card, out))
+        except (LeaderboardError, OSError) as e:
+            problems.append(f"the leaderboard {a.leaderboard!r} was not updated ({' '.join(str(e).split())}); fix "
+                            f"it and rerun to add the rows")
+        else:
+            _info(a, f"leaderboard {a.leaderboard}: upserted {len(keys)} row(s) ({', '.join(keys)})")
     _info(a, f"done in {time.perf_counter() - t0:.1f} s")
+    if problems:
+        raise CLIError(f"{'; '.join(problems)}; the computed scorecard is saved at {out}")
     return 0
+
+
+def _check_out(path: Path, what: str) -> None:
+    from roa_gym.scorecard import check_out_path
+
+    try:
+        check_out_path(path, what=what)
+    except OSError as e:
+        raise CLIError(str(e)) from None
+
+
+def _reserve(path: Path) -> tuple[Path, list[Path]]:
+    """Claim a new --out path (an empty file, created exclusively) and the folders made for it."""
+    made = []
+    folder = path.parent
+    while not folder.exists():
+        made.append(folder)
+        folder = folder.parent
+    for d in reversed(made):
+        d.mkdir(exist_ok=True)
+    try:
+        os.close(os.open(path, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o666))
+    except FileExistsError:
+        _release((None, made))
+        raise CLIError(f"expected a new --out path, actual value: {str(path)!r} was created meanwhile (another run "
+                       f"with the same --out?); pass another --out") from None
+    return path, made
+
+
+def _release(reserved: tuple[Path | None, list[Path]] | None) -> None:
+    """Undo :func:`_reserve` (the run failed): remove the still-empty claim and the folders made for it."""
+    if reserved is None:
+        return
+    path, made = reserved
+    try:
+        if path is not None and path.is_file() and path.stat().st_size == 0:
+            path.unlink()
+        for d in made:
+            d.rmdir()
+    except OSError:
+        pass
+
+
+def _save_card(a: argparse.Namespace, card: Any, task: Any, reserved: Any) -> tuple[Path, list[str]]:
+    """Save the scorecard where asked; if that fails now, in the temp folder, and say so."""
+    import tempfile
+
+    problems: list[str] = []
+    try:
+        if a.out is not None:
+            out = Path(a.out)
+            card.save(out, overwrite=a.overwrite or reserved is not None)
+            return out, problems
+        stamp = time.strftime("%Y%m%dT%H%M%S", time.gmtime())
+        base = DEFAULT_OUT_DIR / "scorecards" / f"{_safe_name(card.agent.name)}__{_safe_name(task.name)}__{stamp}.json"
+        for _ in range(100):
+            out = _unique_path(base)
+            try:
+                card.save(out)  # exclusive: a run saving the same name meanwhile makes this one pick the next
+                return out, problems
+            except FileExistsError:
+                continue
+        raise FileExistsError(f"expected a free scorecard name near {str(base)!r}, actual value: all taken")
+    except OSError as e:
+        _release(reserved)
+        fd, rescue = tempfile.mkstemp(prefix=f"roa-gym-scorecard-{_safe_name(card.agent.name)}-", suffix=".json")
+        with os.fdopen(fd, "w", encoding="utf-8") as f:
+            f.write(card.to_json() + "\n")
+        problems.append(f"could not write the scorecard to {a.out or DEFAULT_OUT_DIR} ({' '.join(str(e).split())})")
+        return Path(rescue), problems
+
+
+def _warn_workers(a: argparse.Namespace) -> None:
+    cores = os.cpu_count() or 1
+    if getattr(a, "workers", 1) > cores:
+        print(f"roa-gym: warning: --workers {a.workers} is more than the {cores} CPU cores here; the workers will "
+              f"share them (and each holds its own env copies and policy): use --workers {cores} or fewer",
+              file=sys.stderr)
 
 
 def cmd_leaderboard(a: argparse.Namespace) -> int:
@@ -366,6 +460,8 @@ def cmd_leaderboard(a: argparse.Namespace) -> int:
         suite = load_suite(a.suite)
         lb_path = a.leaderboard or suite.leaderboard
         _check_leaderboard(lb_path)
+        _warn_workers(argparse.Namespace(workers=max(
+            [w for j in suite.jobs if isinstance(w := j.settings.get("workers", 1), int)], default=1)))
         figures = a.figures if a.figures is not None else suite.figures
         if figures is not None and str(figures).lower() == "none":
             figures = None
@@ -425,6 +521,7 @@ def cmd_plot(a: argparse.Namespace) -> int:
             raise CLIError(f"expected --agent PATH for task {task.name!r} (only pendulum-yin-state and cubic have "
                            f"a default), actual value: none given")
     _check_agent_exists(agent)
+    _warn_workers(a)
     plan = plan_evaluation(agent, task, norms=[a.norm] if a.norm else None, episodes=0, **_estimator_kwargs(a))
     from roa_gym.scorecard import build_loop
 
@@ -538,15 +635,15 @@ def main(argv: list[str] | None = None) -> int:
         pass
     from roa_gym.errors import Error
 
+    # User errors: the project's own error classes, the ValueErrors of the API's argument checks, and the
+    # OSErrors of the paths given. A TypeError or KeyError is a bug in roa_gym: its traceback is shown.
     try:
         return COMMANDS[args.command](args)
-    except (CLIError, Error, ValueError, TypeError, FileNotFoundError, FileExistsError, KeyError,
-            ModuleNotFoundError) as e:
+    except (CLIError, Error, ValueError, FileNotFoundError, FileExistsError, NotADirectoryError, IsADirectoryError,
+            PermissionError, ModuleNotFoundError) as e:
         if os.environ.get("ROA_GYM_DEBUG"):
             raise
         msg = " ".join(str(e).split()) or type(e).__name__
-        if isinstance(e, KeyError):
-            msg = f"missing key {msg}"
         sys.stderr.write(f"{prog}: error: {msg}\n")
         return 2
     except KeyboardInterrupt:

@@ -39,7 +39,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from roa_gym.errors import LeaderboardError
+from roa_gym.errors import LeaderboardError, check_keys
 
 #: The fixed schema, in order. The first 16 are the columns of docs/method.md §3; the rest make a row's key and
 #: provenance explicit.
@@ -156,13 +156,34 @@ class Leaderboard:
                 raise LeaderboardError(f"expected a writable leaderboard, actual value: {str(self.path)!r} is "
                                        f"read-only (mode {stat.S_IMODE(st.st_mode):04o}); chmod u+w it or pass "
                                        f"another --leaderboard (it was left untouched)")
+            if not os.access(t, os.W_OK):  # e.g. immutable (chattr +i), which even root cannot replace
+                raise LeaderboardError(f"expected a writable leaderboard, actual value: {str(self.path)!r} cannot "
+                                       f"be written (immutable, or not yours); fix its permissions or attributes "
+                                       f"or pass another --leaderboard (it was left untouched)")
+            # the write makes a temporary file and the .lock beside the CSV, then renames: the folder must be
+            # writable too (judged by its mode bits as well, which root ignores but the owner meant)
+            self._check_folder(t.parent, what="the leaderboard's folder")
+            lock = Path(str(t) + ".lock")
+            if os.path.lexists(lock) and (not os.path.isfile(lock) or not os.stat(lock).st_mode & 0o222
+                                          or not os.access(lock, os.W_OK)):
+                raise LeaderboardError(f"expected a writable lock file {str(lock)!r} beside the leaderboard, "
+                                       f"actual value: it is read-only or not a file; remove it (no writer holds "
+                                       f"it then) or pass another --leaderboard")
             return
         folder = t.parent
         while not folder.exists() and folder != folder.parent:
             folder = folder.parent
-        if not folder.is_dir() or not os.access(folder, os.W_OK | os.X_OK):
-            raise LeaderboardError(f"expected a writable folder for the new leaderboard {str(self.path)!r}, "
-                                   f"actual value: {str(folder)!r} is not a writable folder")
+        self._check_folder(folder, what=f"the new leaderboard {str(self.path)!r}")
+
+    @staticmethod
+    def _check_folder(folder: Path, *, what: str) -> None:
+        if not folder.is_dir():
+            raise LeaderboardError(f"expected a writable folder for {what}, actual value: {str(folder)!r} is not a "
+                                   f"folder")
+        mode = stat.S_IMODE(os.stat(folder).st_mode)
+        if not mode & 0o222 or not os.access(folder, os.W_OK | os.X_OK):
+            raise LeaderboardError(f"expected a writable folder for {what}, actual value: {str(folder)!r} is "
+                                   f"read-only (mode {mode:04o}); chmod u+w it or pass another --leaderboard")
 
     def _not_a_regular_file(self) -> LeaderboardError:
         return LeaderboardError(f"expected a regular file for the leaderboard, actual value: {str(self.path)!r} "
@@ -213,7 +234,13 @@ class Leaderboard:
             if len(cells) != len(COLUMNS):
                 raise LeaderboardError(f"expected {len(COLUMNS)} cells per row in {str(self.path)!r}, "
                                        f"actual value: {len(cells)} cells on line {i}")
-            rows.append(dict(zip(COLUMNS, cells)))
+            row = dict(zip(COLUMNS, cells))
+            want = row_key(row)
+            if row["key"] != want:  # a cut or hand-edited line: a rerun would add its row again
+                raise LeaderboardError(f"expected line {i} of {str(self.path)!r} to carry the key of its fields "
+                                       f"({want}), actual key: {row['key']!r}; the line was cut or edited: delete "
+                                       f"it (its job is rerun) or restore it (the file was left untouched)")
+            rows.append(row)
         return rows
 
     def rows(self) -> list[dict[str, str]]:
@@ -430,6 +457,12 @@ SETTING_KEYS = ("norm", "scale", "horizon", "delta", "grad", "restarts", "steps"
                 "seeds", "n_envs", "workers")
 
 
+#: The tables of a suite file, and the keys of ``[suite]`` and of an ``[[agents]]`` entry, as load_suite reads them.
+_SUITE_TABLES = ("suite", "protocol", "agents", "settings", "tasks")
+_SUITE_KEYS = ("name", "description", "root", "leaderboard", "scorecards", "figures", "slices")
+_AGENT_ENTRY_KEYS = ("path", "glob", "task", "tasks")
+
+
 @dataclass(frozen=True)
 class SuiteJob:
     """One evaluation of a suite: an agent on a task with one settings entry and one seed."""
@@ -520,12 +553,23 @@ def load_suite(path: str | os.PathLike) -> Suite:
         raise LeaderboardError(f"expected a suite TOML file, actual value: {str(path)!r} does not exist")
     try:
         raw = tomllib.loads(path.read_text(encoding="utf-8"))
-    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as e:
+    except (tomllib.TOMLDecodeError, UnicodeDecodeError, OSError) as e:
         raise LeaderboardError(f"expected a valid TOML suite file, actual error in {str(path)!r}: {e}") from None
-    unknown = set(raw) - {"suite", "protocol", "agents", "settings", "tasks"}
-    if unknown:
-        raise LeaderboardError(f"expected suite tables [suite], [protocol], [[agents]], [[settings]], actual extra "
-                               f"keys in {str(path)!r}: {sorted(unknown)}")
+    check_keys(raw, _SUITE_TABLES, where="the top level (tables)", file=path, error=LeaderboardError)
+    for key, kind in (("suite", dict), ("protocol", dict), ("agents", list), ("settings", list), ("tasks", list)):
+        if key in raw and not isinstance(raw[key], kind):
+            raise LeaderboardError(f"expected {'[' + key + ']' if kind is dict else '[[' + key + ']]'} to be a "
+                                   f"{'table' if kind is dict else 'list'} in {str(path)!r}, actual value: "
+                                   f"{raw[key]!r}")
+    check_keys(raw.get("suite", {}), _SUITE_KEYS, where="[suite]", file=path, error=LeaderboardError)
+    check_keys(raw.get("protocol", {}), SETTING_KEYS, where="[protocol]", file=path, error=LeaderboardError)
+    for i, s in enumerate(raw.get("settings", []), start=1):
+        check_keys(s, SETTING_KEYS, where=f"[[settings]] entry {i}", file=path, error=LeaderboardError)
+    for i, a in enumerate(raw.get("agents", []), start=1):
+        if not isinstance(a, dict):
+            raise LeaderboardError(f"expected [[agents]] entry {i} to be a table in {str(path)!r}, actual value: "
+                                   f"{a!r}")
+        check_keys(a, _AGENT_ENTRY_KEYS, where=f"[[agents]] entry {i}", file=path, error=LeaderboardError)
     head = dict(raw.get("suite", {}))
     root = (path.parent / head["root"]).resolve() if "root" in head else _find_root(path.resolve().parent)
 
@@ -534,15 +578,7 @@ def load_suite(path: str | os.PathLike) -> Suite:
         return p if p.is_absolute() else root / p
 
     protocol = dict(raw.get("protocol", {}))
-    bad = set(protocol) - set(SETTING_KEYS)
-    if bad:
-        raise LeaderboardError(f"expected [protocol] keys from {list(SETTING_KEYS)}, actual extra keys: {sorted(bad)}")
     settings_list = [dict(s) for s in raw.get("settings", [{}])] or [{}]
-    for s in settings_list:
-        bad = set(s) - set(SETTING_KEYS)
-        if bad:
-            raise LeaderboardError(f"expected [[settings]] keys from {list(SETTING_KEYS)}, actual extra keys: "
-                                   f"{sorted(bad)}")
     default_tasks = raw.get("tasks", [])
     agents: list[tuple[str | None, list[str]]] = []
     for entry in raw.get("agents", []):
@@ -682,6 +718,16 @@ def run_suite(suite: Suite | str | os.PathLike, *, leaderboard: str | os.PathLik
     lb.check_writable()
     sc_dir = Path(scorecards or suite.scorecards)
     fig_dir = suite.figures if figures == "suite" else (Path(figures) if figures else None)
+    from roa_gym.scorecard import check_out_path
+
+    for folder, what in ((sc_dir, "suite's scorecards"), (fig_dir, "suite's figures")):
+        if folder is not None and not dry_run:
+            if folder.exists() and not folder.is_dir():
+                raise LeaderboardError(f"expected a folder for the {what}, actual value: {str(folder)!r} is a file")
+            try:
+                check_out_path(folder / "x", what=what)  # before the first job, not after it
+            except OSError as e:
+                raise LeaderboardError(str(e)) from None
     tasks_cache: dict = {}
     done_before = ran = 0
     remaining = 0
@@ -717,7 +763,11 @@ def run_suite(suite: Suite | str | os.PathLike, *, leaderboard: str | os.PathLik
         card = plan.run(progress=progress)
         out = sc_dir / f"{_safe(card.agent.name)}__{_safe(card.env.task)}__{keys[0][:10]}.json"
         card.save(out, overwrite=True)
-        lb.upsert(rows_from_scorecard(card, _rel_to(out, suite.root)))
+        try:
+            lb.upsert(rows_from_scorecard(card, _rel_to(out, suite.root)))
+        except (LeaderboardError, OSError) as e:
+            raise LeaderboardError(f"{' '.join(str(e).split())}; the computed scorecard of {job.label()} is saved "
+                                   f"at {out}") from None
         ran += 1
         log("    -> " + "; ".join(f"l{e.norm_label} radius {e.radius:.4g} [{e.r_lo:.4g}, {e.r_hi:.4g}]"
                                   for e in card.estimates) + f"; return {card.returns.mean:.1f}; {card.wall_s:.1f} s")

@@ -32,6 +32,17 @@ Every reset of a copy to row ``i`` of a batch is seeded with ``seed + i`` (the r
 batch, not the copy's slot in the pool), so outcomes do not depend on ``n_envs`` or ``workers``,
 for stochastic envs too.
 
+The policy's arithmetic must not depend on them either. A float32 network's output for one row
+changes in its last bits with the size of the batch it is evaluated in (the BLAS kernels pick another
+reduction order for another number of rows: the zoo's SAC actor gives 21 of 64 actions different at
+batch 1 than at batch 64), and chunks, worker shares and the set of running copies all change that
+size; a bisection carried such bits into the 6th significant digit of a radius (issue 13: the linf
+radius 0.05561077 with one worker, 0.05561056 with two). So a stateless policy is always called on
+blocks of exactly ``act_batch`` rows (64 by default), the last block padded with copies of its last
+observation whose actions are dropped: one row's action is then the same wherever it runs. A stateful
+policy keeps its state per batch row, so it sees the whole chunk every step, unpadded; its outcomes
+can still differ in the last bits between ``n_envs`` and ``workers`` settings.
+
 Example:
     >>> import gymnasium as gym
     >>> from roa_gym.tasks import load_task                      # doctest: +SKIP
@@ -220,10 +231,11 @@ class _EnvPool:
     """The env copies of one process, rolled out in lockstep (used in-process and by workers)."""
 
     def __init__(self, env_fn: Callable[[], Any], policy: Any, spec: StateSpec, n_envs: int, seed: int,
-                 first_env: Any = None) -> None:
+                 first_env: Any = None, act_batch: int | None = 64) -> None:
         self.env_fn = env_fn
         self.policy = policy
         self.act = _act_fn(policy)
+        self.act_batch = act_batch
         self.spec = spec
         self.n_envs = int(n_envs)
         self.seed = int(seed)
@@ -302,15 +314,10 @@ class _EnvPool:
                     np.maximum(tail, spec.loss(state), out=tail)
                 break
             if self.act is not None:
-                rows = all_rows if stateful else idx
-                a = self.act(_stack_obs([obs[i] for i in rows]))
-                if len(a) != rows.size:
-                    raise ValueError(
-                        f"expected the policy to return one action per observation ({rows.size}), "
-                        f"actual value: {len(a)} actions; act() must be batched"
-                    )
                 if stateful:
-                    a = np.asarray(a)[idx]
+                    a = np.asarray(self._act([obs[i] for i in all_rows]))[idx]
+                else:
+                    a = self._act_blocks([obs[i] for i in idx])
             else:
                 a = [zero] * idx.size
             if record:
@@ -353,6 +360,29 @@ class _EnvPool:
                 states[:, t] = state
         return Rollout(final=state, terminated=term, diverged=div, steps=steps, returns=ret, tail=tail,
                        states=states, actions=actions)
+
+
+    def _act(self, obs: list[Any]) -> Any:
+        a = self.act(_stack_obs(obs))
+        if len(a) != len(obs):
+            raise ValueError(
+                f"expected the policy to return one action per observation ({len(obs)}), "
+                f"actual value: {len(a)} actions; act() must be batched"
+            )
+        return a
+
+    def _act_blocks(self, obs: list[Any]) -> Any:
+        """Actions of a stateless policy, evaluated in blocks of exactly ``act_batch`` rows (padded), so that
+        a row's action does not depend on how many rows share its call."""
+        m = self.act_batch
+        if not m:
+            return self._act(obs)
+        out = []
+        for s in range(0, len(obs), m):
+            block = obs[s:s + m]
+            k = len(block)
+            out.append(np.asarray(self._act(block + [block[-1]] * (m - k)))[:k])
+        return out[0] if len(out) == 1 else np.concatenate(out, axis=0)
 
 
 def _state_getter(env: Any) -> Callable[[], np.ndarray]:
@@ -407,11 +437,11 @@ def _empty(n: int, horizon: int, tail: bool, record: bool) -> Rollout:
 def _worker_main(conn: Any, payload: bytes) -> None:
     """Worker loop: build the pool, then serve ``(x0, horizon, tail_from, record, row0s)`` requests."""
     try:
-        env_fn, policy_src, spec, n_envs, seed = pickle.loads(payload)
+        env_fn, policy_src, spec, n_envs, seed, act_batch = pickle.loads(payload)
         policy = _resolve_policy(policy_src)
         if "torch" in sys.modules:
             sys.modules["torch"].set_num_threads(1)
-        pool = _EnvPool(env_fn, policy, spec, n_envs, seed)
+        pool = _EnvPool(env_fn, policy, spec, n_envs, seed, act_batch=act_batch)
     except BaseException:
         conn.send(("error", traceback.format_exc()))
         conn.close()
@@ -460,6 +490,9 @@ class GymClosedLoop:
         seed: reset seeds are ``seed + row`` for each row of a batch.
         start_method: multiprocessing start method for ``workers > 1`` ("spawn" or "forkserver";
             "fork" is unsafe with torch threads and EGL contexts).
+        act_batch: rows per call of a stateless policy (the last block padded), so that its actions do not
+            depend on ``n_envs`` or ``workers`` (see the module docstring); None: one call per step on the
+            running copies, whatever their number (faster for a costly policy on few copies, not exact).
 
     Attributes:
         spec: the state spec.
@@ -471,9 +504,12 @@ class GymClosedLoop:
     """
 
     def __init__(self, env_fn_or_task: Any, policy: Any, spec: StateSpec | None = None, n_envs: int = 64,
-                 workers: int = 1, seed: int = 0, *, start_method: str = "spawn") -> None:
+                 workers: int = 1, seed: int = 0, *, start_method: str = "spawn", act_batch: int | None = 64) -> None:
         if isinstance(n_envs, bool) or int(n_envs) != n_envs or int(n_envs) < 1:
             raise ValueError(f"expected n_envs >= 1, actual value: {n_envs!r}")
+        if act_batch is not None and (isinstance(act_batch, bool) or not isinstance(act_batch, int) or act_batch < 1):
+            raise ValueError(f"expected act_batch >= 1 (an integer) or None, actual value: {act_batch!r}")
+        self.act_batch = act_batch
         if isinstance(workers, bool) or int(workers) != workers or int(workers) < 1:
             raise ValueError(f"expected workers >= 1, actual value: {workers!r}")
         self.task = None
@@ -504,7 +540,8 @@ class GymClosedLoop:
         self._worker_steps: list[int] = []
         self._pool: _EnvPool | None = None
         if self.workers == 1:
-            self._pool = _EnvPool(env_fn, _resolve_policy(policy), spec, self.n_envs, self.seed, first_env)
+            self._pool = _EnvPool(env_fn, _resolve_policy(policy), spec, self.n_envs, self.seed, first_env,
+                                  act_batch=self.act_batch)
         else:
             if first_env is not None:
                 _state_getter(first_env)  # fail early, here, rather than in a worker
@@ -554,7 +591,7 @@ class GymClosedLoop:
     # ---- workers --------------------------------------------------------------------------------
     def _start_workers(self) -> None:
         try:
-            payload = pickle.dumps((self.env_fn, self._policy_src, self.spec, self.n_envs, self.seed))
+            payload = pickle.dumps((self.env_fn, self._policy_src, self.spec, self.n_envs, self.seed, self.act_batch))
         except Exception as exc:
             raise TypeError(
                 f"expected a picklable env factory and policy for workers={self.workers} (a Task or a "

@@ -156,15 +156,31 @@ class Scorecard:
         return cls.from_dict(json.loads(text))
 
     def save(self, path: str | os.PathLike, *, overwrite: bool = False) -> Path:
-        """Write the JSON atomically. Refuses to replace an existing file unless ``overwrite``."""
+        """Write the JSON atomically. Refuses to replace an existing file unless ``overwrite``; the
+        refusal is atomic too (the file is linked into place, which fails if the path exists), so of two
+        saves to one new path exactly one succeeds."""
         path = Path(path)
+        check_out_path(path)
         if path.exists() and not overwrite:
             raise FileExistsError(f"expected a new scorecard path, actual value: {str(path)!r} exists; "
                                   f"pass another --out or remove it")
         path.parent.mkdir(parents=True, exist_ok=True)
         tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
         tmp.write_text(self.to_json() + "\n", encoding="utf-8")
-        os.replace(tmp, path)
+        try:
+            if overwrite:
+                os.replace(tmp, path)
+                return path
+            try:
+                os.link(tmp, path)
+            except FileExistsError:
+                raise FileExistsError(f"expected a new scorecard path, actual value: {str(path)!r} exists (written "
+                                      f"meanwhile by another run); pass another --out or remove it") from None
+            except OSError:  # a filesystem without hard links: replace, after the check above
+                os.replace(tmp, path)
+        finally:
+            if tmp.exists():
+                tmp.unlink()
         return path
 
     @classmethod
@@ -227,6 +243,28 @@ class Scorecard:
         """One line per estimate."""
         head = f"{self.agent.name or self.agent.path} on {self.env.task}: return {self.returns.mean:.2f}"
         return "\n".join([head] + ["  " + e.summary() for e in self.estimates])
+
+
+def check_out_path(path: str | os.PathLike, *, what: str = "scorecard") -> None:
+    """Refuse, before any work, an output path that cannot be written: a folder, a path below a file, or
+    below a folder that cannot be written (judged by its mode bits as well, which root ignores).
+
+    Raises:
+        NotADirectoryError, IsADirectoryError, PermissionError: with a one-line message.
+    """
+    path = Path(path)
+    if path.is_dir():
+        raise IsADirectoryError(f"expected the {what} path to be a file, actual value: {str(path)!r} is a folder")
+    folder = path.parent
+    while not folder.exists() and folder != folder.parent:
+        folder = folder.parent
+    if not folder.is_dir():
+        raise NotADirectoryError(f"expected the {what} path {str(path)!r} inside a folder, actual value: "
+                                 f"{str(folder)!r} is a file; pass another path")
+    mode = os.stat(folder).st_mode & 0o777
+    if not mode & 0o222 or not os.access(folder, os.W_OK | os.X_OK):
+        raise PermissionError(f"expected a writable folder for the {what} {str(path)!r}, actual value: "
+                              f"{str(folder)!r} is read-only (mode {mode:04o}); chmod u+w it or pass another path")
 
 
 def _flag_notes(estimates: Sequence[Any]) -> list[str]:
@@ -363,8 +401,11 @@ def parse_scale(scale: Any, n: int) -> tuple[float, ...] | None:
         return None
     if isinstance(scale, str):
         s = scale.strip().lower()
-        if s in ("", "spec", "default"):
+        if s in ("spec", "default"):
             return None
+        if not s:  # an empty --scale "" is a mistake (say spec), not a quiet default
+            raise ValueError(f"expected --scale 'spec', 'identity' or {n} comma-separated positive numbers, "
+                             f"actual value: {scale!r} (empty)")
         if s in ("identity", "i", "eye", "none", "1"):
             return (1.0,) * n
         try:
@@ -655,14 +696,11 @@ def plan_evaluation(
     if policy is None:
         from roa_gym.policies import load_policy
 
-        if agent is None:
-            policy = load_policy(None)
-        else:
-            env = task.make_env()
-            try:
-                policy = load_policy(agent, env=env)
-            finally:
-                env.close()
+        env = task.make_env()
+        try:
+            policy = load_policy(agent, env=env)  # None: autonomous, refused where the env needs an action
+        finally:
+            env.close()
     info = describe_agent(agent, policy)
     loop, grad_used = choose_loop(task, policy, settings["grad"])
     return EvaluationPlan(agent=agent, task=task, policy=policy, info=info, settings=settings, grad=grad_used,

@@ -162,6 +162,10 @@ def test_one_policy_call_per_step():
 
     loop = GymClosedLoop(make_pendulum, Counting(), n_envs=8)
     loop.simulate(np.zeros((8, 2)) + [0.1, 0.0], 15, delta=1e-2)
+    assert calls == [64] * 15  # one block of act_batch rows (8 copies, padded): batch-size-independent actions
+    calls.clear()
+    loop = GymClosedLoop(make_pendulum, Counting(), n_envs=8, act_batch=None)
+    loop.simulate(np.zeros((8, 2)) + [0.1, 0.0], 15, delta=1e-2)
     assert calls == [8] * 15
 
 

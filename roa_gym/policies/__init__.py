@@ -23,6 +23,7 @@ Example:
 
 from __future__ import annotations
 
+import math
 import os
 import pathlib
 import re
@@ -183,6 +184,13 @@ def load_policy(source: Any, env: Any = None, *, algo: str | None = None, truste
     )
 
     if source is None:
+        _, act_space = _env_spaces(env)
+        if act_space is not None and not (getattr(act_space, "shape", None) is not None
+                                          and math.prod(act_space.shape) == 0 and not hasattr(act_space, "n")):
+            raise PolicyLoadError(
+                f"expected an env that takes no action for an autonomous run (no policy, --agent none), actual "
+                f"value: its action space is {describe_space(act_space)}; give a policy (--agent PATH)"
+            )
         return _check_env(AutonomousPolicy(), env)
     if isinstance(source, Policy):
         return _check_env(source, env)

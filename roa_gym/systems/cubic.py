@@ -7,15 +7,24 @@ the ellipsoid ``{x^T M x < 1}`` and the largest l2 ball inside it has ``r* = lam
 
 from __future__ import annotations
 
+import os
+
 import numpy as np
 
 from roa_gym.closed_loop import TorchClosedLoop
+from roa_gym.errors import SpecError
 from roa_gym.specs import StateSpec
 
 
 def random_pd_matrix(n: int, seed: int, *, eig_low: float = 0.5, eig_high: float = 2.0) -> np.ndarray:
     """A random symmetric positive-definite n x n matrix: ``Q diag(l) Q^T``, Q Haar-orthogonal,
-    eigenvalues uniform in [eig_low, eig_high]. Seeded."""
+    eigenvalues uniform in [eig_low, eig_high]. Seeded.
+
+    Raises:
+        SpecError: n so large that its n x n matrices cannot fit in this machine's memory (checked before
+            anything is allocated: n = 100000 would try to allocate 74.5 GiB per matrix).
+    """
+    check_dimension_fits(n)
     rng = np.random.default_rng(seed)
     A = rng.standard_normal((n, n))
     Q, R = np.linalg.qr(A)
@@ -23,6 +32,36 @@ def random_pd_matrix(n: int, seed: int, *, eig_low: float = 0.5, eig_high: float
     lam = rng.uniform(eig_low, eig_high, size=n)
     M = (Q * lam) @ Q.T
     return (M + M.T) / 2
+
+
+#: n x n float64 arrays alive at once while M is built (A, Q, R and the product).
+_MATRICES = 4
+
+
+def _available_bytes() -> int | None:
+    try:
+        with open("/proc/meminfo") as f:
+            for line in f:
+                if line.startswith("MemAvailable:"):
+                    return int(line.split()[1]) * 1024
+    except OSError:
+        pass
+    try:
+        return int(os.sysconf("SC_AVPHYS_PAGES")) * int(os.sysconf("SC_PAGE_SIZE"))
+    except (ValueError, OSError, AttributeError):
+        return None
+
+
+def check_dimension_fits(n: int) -> None:
+    """Refuse, before allocating, a cubic dimension whose matrices need more memory than is available."""
+    need = _MATRICES * 8 * int(n) ** 2
+    have = _available_bytes()
+    if have is not None and need > have:
+        n_max = int((have / (_MATRICES * 8)) ** 0.5)
+        raise SpecError(f"expected a cubic dimension n whose n x n matrices fit in memory, actual value: n={n} "
+                        f"needs about {need / 2**30:.1f} GiB ({_MATRICES} n x n float64 arrays, "
+                        f"{8 * n * n / 2**30:.1f} GiB each) and {have / 2**30:.1f} GiB is available; use n <= "
+                        f"{n_max}")
 
 
 def cubic_spec(n: int, *, box: float = 10.0, horizon: int = 100, delta: float = 1e-2) -> StateSpec:

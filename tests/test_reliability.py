@@ -1,0 +1,358 @@
+"""Issue 13: strict config files, errors before the work, keys checked on read, exact worker results.
+
+Real files only (tmp_path, symlinks, chmod, chattr where the filesystem allows it), real envs and agents,
+small budgets. Mode bits are what the checks read, so the read-only cases hold when the tests run as root.
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import roa_gym  # noqa: E402
+from roa_gym.errors import LeaderboardError, PolicyLoadError, SpecError
+from roa_gym.leaderboard import Leaderboard, load_suite
+
+REPO = Path(__file__).resolve().parents[1]
+#: the checkout of the roa_gym under test (subprocesses import the same one)
+CODE = Path(roa_gym.__file__).resolve().parents[1]
+SAC = str(REPO / "agents/rl-zoo/sac/Pendulum-v1_1")
+TINY = ["--horizon", "5", "--n-check", "0", "--restarts", "1", "--steps", "1", "--episodes", "1", "--quiet"]
+
+
+def _row(i: int, **kw) -> dict:
+    r = {"agent": f"agent-{i}", "agent_sha256": f"{i:064x}", "task": "pendulum-v1", "norm": "2", "T": 200,
+         "delta": 0.01, "radius": 0.1 * i, "r_lo": 0.1 * i, "r_hi": 0.1 * i + 0.01, "seed": 0}
+    r.update(kw)
+    return r
+
+
+def _cli(*args: str, cwd: Path, timeout: float = 300) -> subprocess.CompletedProcess:
+    env = dict(os.environ, MUJOCO_GL="egl", PYOPENGL_PLATFORM="egl", PYTHONPATH=str(CODE))
+    env.pop("ROA_GYM_DEBUG", None)
+    return subprocess.run([sys.executable, "-m", "roa_gym.cli", *args], cwd=cwd, capture_output=True, text=True,
+                          timeout=timeout, env=env)
+
+
+def _tree(root: Path) -> dict:
+    return {str(p.relative_to(root)): (p.stat().st_mode, p.read_bytes() if p.is_file() else b"")
+            for p in sorted(root.rglob("*")) if not p.is_fifo()}
+
+
+# ---- item 2: strict suite files and agent cards ------------------------------------------------------
+SUITE = """
+[suite]
+name = "s"
+root = "{root}"
+{suite_extra}
+[protocol]
+episodes = 1
+{protocol_extra}
+[[agents]]
+path = "roa_gym.cli:yin_nn_controller"
+task = "pendulum-yin-state"
+{agent_extra}
+[[settings]]
+norm = "2"
+{settings_extra}
+"""
+
+
+@pytest.mark.parametrize(("where", "line", "message"), [
+    ("suite_extra", 'leaderbord = "x.csv"', "unknown key 'leaderbord' in [suite] of"),
+    ("suite_extra", 'leaderbord = "x.csv"', "did you mean 'leaderboard'?"),
+    ("protocol_extra", "restart = 2", "unknown key 'restart' in [protocol] of"),
+    ("protocol_extra", "restart = 2", "did you mean 'restarts'?"),
+    ("settings_extra", "horizn = 5", "unknown key 'horizn' in [[settings]] entry 1 of"),
+    ("agent_extra", 'taks = "x"', "unknown key 'taks' in [[agents]] entry 1 of"),
+])
+def test_suite_typos_name_the_file_table_and_nearest_key(tmp_path, where, line, message):
+    fields = dict(root=REPO, suite_extra="", protocol_extra="", agent_extra="", settings_extra="")
+    fields[where] = line
+    p = tmp_path / "suite.toml"
+    p.write_text(SUITE.format(**fields))
+    with pytest.raises(LeaderboardError) as info:
+        load_suite(p)
+    msg = str(info.value)
+    assert message in msg and str(p) in msg and "\n" not in msg
+
+
+def test_suite_typo_is_refused_by_the_cli_before_any_work(tmp_path):
+    p = tmp_path / "suite.toml"
+    p.write_text(SUITE.format(root=REPO, suite_extra=f'leaderbord = "{tmp_path / "lb.csv"}"', protocol_extra="",
+                              agent_extra="", settings_extra=""))
+    before = _tree(tmp_path)
+    r = _cli("leaderboard", "run", str(p), "--quiet", cwd=tmp_path)
+    assert r.returncode == 2 and "did you mean 'leaderboard'?" in r.stderr.strip().splitlines()[-1]
+    assert _tree(tmp_path) == before
+
+
+def test_agent_card_typos_are_refused(tmp_path):
+    from roa_gym.bundles import load_bundle
+
+    src = REPO / "agents/yin-nn-controller"
+    for text_from, text_to, message in [
+        ("frame_stack = 1", "frame_stak = 1", "unknown key 'frame_stak' in [observation] of"),
+        ('postprocess = "clip"', 'postproces = "clip"', "did you mean 'postprocess'?"),
+        ('algorithm = "TorchScript"', 'algorithm = "TorchScript"\nalgoritm = "x"', "did you mean 'algorithm'?"),
+    ]:
+        b = tmp_path / "bundle"
+        shutil.rmtree(b, ignore_errors=True)
+        shutil.copytree(src, b)
+        card = b / "agent.toml"
+        card.write_text(card.read_text().replace(text_from, text_to, 1))
+        with pytest.raises(PolicyLoadError, match=message.replace("[", r"\[").replace("]", r"\]")):
+            load_bundle(b)
+
+
+# ---- item 3: checks before the first rollout; a late failure keeps the scorecard ---------------------
+def test_read_only_folder_and_lock_file_are_refused_before_any_work(tmp_path):
+    folder = tmp_path / "shared"
+    folder.mkdir()
+    lb = folder / "lb.csv"
+    Leaderboard(lb).upsert([_row(1)])
+    os.chmod(folder, 0o555)  # the write makes a temp file and the .lock in the folder
+    try:
+        with pytest.raises(LeaderboardError, match=r"is read-only \(mode 0555\); chmod u\+w it"):
+            Leaderboard(lb).check_writable()
+        with pytest.raises(LeaderboardError, match="read-only"):
+            Leaderboard(lb).upsert([_row(2)])
+    finally:
+        os.chmod(folder, 0o755)
+    lock = Path(str(lb) + ".lock")
+    lock.touch()
+    os.chmod(lock, 0o444)
+    with pytest.raises(LeaderboardError, match="expected a writable lock file"):
+        Leaderboard(lb).check_writable()
+    assert len(Leaderboard(lb).rows()) == 1
+
+
+def test_immutable_csv_is_refused_up_front(tmp_path):
+    lb = tmp_path / "lb.csv"
+    Leaderboard(lb).upsert([_row(1)])
+    chattr = shutil.which("chattr")
+    if chattr is None or subprocess.run([chattr, "+i", str(lb)], capture_output=True).returncode != 0:
+        pytest.skip("chattr +i is not available here (needs root and a filesystem with the attribute)")
+    try:
+        with pytest.raises(LeaderboardError, match="cannot be written"):
+            Leaderboard(lb).check_writable()
+    finally:
+        subprocess.run([chattr, "-i", str(lb)], check=True)
+
+
+def test_out_below_a_file_is_one_line_before_any_work(tmp_path):
+    (tmp_path / "afile").write_text("x")
+    before = _tree(tmp_path)
+    r = _cli("evaluate", "--out", "afile/card.json", *TINY, cwd=tmp_path)
+    assert r.returncode == 2, r.stderr
+    line, = r.stderr.strip().splitlines()
+    assert "expected the --out path 'afile/card.json' inside a folder, actual value: 'afile' is a file" in line
+    assert _tree(tmp_path) == before
+
+
+def test_a_second_run_with_the_same_new_out_stops_before_computing(tmp_path):
+    out = tmp_path / "card.json"
+    env = dict(os.environ, MUJOCO_GL="egl", PYTHONPATH=str(CODE))
+    first = subprocess.Popen([sys.executable, "-m", "roa_gym.cli", "evaluate", "--out", str(out), "--horizon", "100",
+                              "--n-check", "3000", "--episodes", "1", "--quiet"], cwd=tmp_path, env=env,
+                             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    try:
+        deadline = time.time() + 120
+        while not out.exists() and first.poll() is None and time.time() < deadline:
+            time.sleep(0.05)
+        assert first.poll() is None and out.exists() and out.stat().st_size == 0  # claimed while it runs
+        t0 = time.time()
+        second = _cli("evaluate", "--out", str(out), *TINY, cwd=tmp_path)
+        assert second.returncode == 2 and "exists" in second.stderr and time.time() - t0 < 60
+        assert first.poll() is None  # the second run gave up while the first was still computing
+    finally:
+        _, err = first.communicate(timeout=300)
+    assert first.returncode == 0, err
+    from roa_gym.scorecard import Scorecard
+
+    assert Scorecard.load(out).env.task == "pendulum-yin-state"
+
+
+def test_scorecard_save_is_exclusive(tmp_path):
+    from roa_gym.scorecard import Scorecard
+
+    card = Scorecard.load(next((REPO / "evaluations/scorecards/zoo-pendulum").glob("*.json")))
+    p = card.save(tmp_path / "a.json")
+    with pytest.raises(FileExistsError, match="exists"):
+        card.save(p)
+    with pytest.raises(NotADirectoryError, match="is a file"):
+        card.save(p / "b.json")
+    assert sorted(x.name for x in tmp_path.iterdir()) == ["a.json"]  # no temporary file left behind
+
+
+def make_controller_and_lock_the_leaderboard():
+    """An agent factory (module:callable) that makes the leaderboard read-only while the run goes on:
+    the up-front check passed, the write at the end fails."""
+    os.chmod(os.environ["ROA_GYM_TEST_LOCK"], 0o444)
+    from roa_gym.cli import yin_nn_controller
+
+    return yin_nn_controller()
+
+
+def test_a_write_failing_at_the_end_keeps_the_scorecard_and_says_where(tmp_path, monkeypatch, capsys):
+    from roa_gym.cli import main
+    from roa_gym.scorecard import Scorecard
+
+    lb = tmp_path / "lb.csv"
+    Leaderboard(lb).upsert([_row(1)])
+    before = lb.read_bytes()
+    monkeypatch.setenv("ROA_GYM_TEST_LOCK", str(lb))
+    monkeypatch.syspath_prepend(str(Path(__file__).parent))
+    out = tmp_path / "card.json"
+    rc = main(["evaluate", "--agent", "test_reliability:make_controller_and_lock_the_leaderboard", "--task",
+               "pendulum-yin-state", "--leaderboard", str(lb), "--out", str(out), *TINY])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert rc == 2 and len(err) == 1
+    assert "was not updated" in err[0] and f"the computed scorecard is saved at {out}" in err[0]
+    assert Scorecard.load(out).estimates and lb.read_bytes() == before
+
+
+def test_a_scorecard_that_cannot_be_saved_at_the_end_is_rescued(tmp_path):
+    import argparse
+
+    from roa_gym.cli import _save_card
+    from roa_gym.scorecard import Scorecard
+
+    card = Scorecard.load(next((REPO / "evaluations/scorecards/zoo-pendulum").glob("*.json")))
+    (tmp_path / "afile").write_text("x")  # --out's folder became a file meanwhile
+    a = argparse.Namespace(out=str(tmp_path / "afile" / "card.json"), overwrite=False)
+    out, problems = _save_card(a, card, None, None)
+    try:
+        assert problems and "could not write the scorecard" in problems[0]
+        assert Scorecard.load(out).comparable() == card.comparable()
+    finally:
+        out.unlink()
+
+
+def test_suite_scorecards_below_a_file_are_refused_before_the_first_job(tmp_path):
+    (tmp_path / "afile").write_text("x")
+    p = tmp_path / "suite.toml"
+    p.write_text(SUITE.format(root=REPO, suite_extra=f'leaderboard = "{tmp_path / "lb.csv"}"\n'
+                                                     f'scorecards = "{tmp_path / "afile" / "sc"}"',
+                              protocol_extra="", agent_extra="", settings_extra=""))
+    before = _tree(tmp_path)
+    r = _cli("leaderboard", "run", str(p), "--quiet", "--figures", "none", cwd=tmp_path)
+    assert r.returncode == 2 and "is a file" in r.stderr.strip().splitlines()[-1], r.stderr
+    assert _tree(tmp_path) == before
+
+
+# ---- item 4: keys recomputed on read ------------------------------------------------------------------
+def test_a_cut_key_is_an_error_naming_the_line(tmp_path):
+    lb = tmp_path / "lb.csv"
+    Leaderboard(lb).upsert([_row(1), _row(2)])
+    text = lb.read_text()
+    lb.write_text(text.rstrip("\n")[:-5] + "\n")  # the last line cut inside its key cell
+    before = lb.read_bytes()
+    with pytest.raises(LeaderboardError, match=r"expected line 3 of .* to carry the key of its fields"):
+        Leaderboard(lb).upsert([_row(2)])  # before: passed validation and added row 2 a second time
+    assert lb.read_bytes() == before
+
+
+# ---- item 5: --agent none where the env needs an action -----------------------------------------------
+def test_agent_none_on_an_env_with_actions_is_one_line(tmp_path):
+    r = _cli("evaluate", "--agent", "none", "--task", "pendulum-v1", *TINY, cwd=tmp_path)
+    assert r.returncode == 2, r.stderr
+    line, = r.stderr.strip().splitlines()
+    assert "expected an env that takes no action for an autonomous run" in line and "Box(1,)" in line
+    assert not any(tmp_path.iterdir())
+
+
+# ---- item 6: render sizes -----------------------------------------------------------------------------
+def test_check_env_names_a_zero_render_size(tmp_path):
+    t = tmp_path / "zero.toml"
+    t.write_text((REPO / "envs/pendulum-yin-pixels.toml").read_text().replace("width = 84", "width = 0"))
+    r = _cli("check-env", str(t), cwd=tmp_path)
+    assert r.returncode == 2 and "expected [render] width to be an integer in [1, 8192]" in r.stderr, r.stderr
+
+
+# ---- item 7: API inputs -------------------------------------------------------------------------------
+def test_cubic_dimension_too_large_for_memory_is_refused_before_allocating():
+    from roa_gym.tasks import load_task
+
+    t0 = time.perf_counter()
+    with pytest.raises(SpecError, match=r"n=100000 needs about .* GiB .* use n <= \d+"):
+        load_task("cubic:n=100000")
+    assert time.perf_counter() - t0 < 5
+    assert load_task("cubic:n=50").spec.n == 50
+
+
+@pytest.mark.parametrize(("kw", "message"), [
+    ({"max_levels": 0}, "expected max_levels >= 1"),
+    ({"n_check": 2.5}, "expected n_check >= 0 (an integer), actual value: 2.5"),
+    ({"restarts": 1.7}, "expected restarts >= 0 (an integer)"),
+])
+def test_estimate_roa_counts_are_checked(kw, message):
+    from roa_gym.search import estimate_roa
+    from roa_gym.tasks import load_task
+
+    loop = load_task("cubic").torch_loop()
+    with pytest.raises(ValueError, match=message.replace("(", r"\(").replace(")", r"\)")):
+        estimate_roa(loop, **kw)
+
+
+# ---- item 8: --workers and n_envs do not change an outcome --------------------------------------------
+def test_float32_policy_outcomes_do_not_depend_on_n_envs_or_workers():
+    """The zoo's float32 SAC actor rounds differently at other batch sizes; the engine evaluates it on
+    fixed-size blocks, so chunking (n_envs) and worker shares give the same bits."""
+    from roa_gym.policies import load_policy
+    from roa_gym.rollout import GymClosedLoop, PolicyLoader
+    from roa_gym.tasks import load_task
+
+    task = load_task("pendulum-v1")
+    pol = load_policy(SAC, env=task.make_env())
+    x0 = np.random.default_rng(0).uniform([-1.0, -2.0], [1.0, 2.0], size=(30, 2))
+    ref = GymClosedLoop(task, pol, n_envs=64).rollout(x0, 20, return_trajectories=True)
+    small = GymClosedLoop(task, pol, n_envs=7).rollout(x0, 20, return_trajectories=True)
+    with GymClosedLoop(task, PolicyLoader(load_policy, (SAC,)), n_envs=64, workers=2) as loop:
+        two = loop.rollout(x0, 20, return_trajectories=True)
+    for got in (small, two):
+        np.testing.assert_array_equal(ref.actions, got.actions)
+        np.testing.assert_array_equal(ref.final, got.final)
+
+
+# ---- item 9: minor --------------------------------------------------------------------------------------
+@pytest.mark.parametrize(("args", "message"), [
+    (["--scale", ""], "expected --scale 'spec', 'identity' or 2 comma-separated positive numbers, actual value: ''"),
+    (["--delta", "inf"], "expected --delta to be a finite number > 0, actual value: 'inf' (infinite)"),
+])
+def test_minor_flags(tmp_path, args, message):
+    r = _cli("evaluate", *args, *TINY, cwd=tmp_path)
+    assert r.returncode == 2 and message in r.stderr, r.stderr
+    assert not any(tmp_path.iterdir())
+
+
+def test_more_workers_than_cores_warns(tmp_path, capsys):
+    from roa_gym.cli import main
+
+    n = (os.cpu_count() or 1) + 1
+    rc = main(["evaluate", "--workers", str(n), "--out", str(tmp_path / "c.json"), *TINY])
+    assert rc == 0
+    assert f"warning: --workers {n} is more than the {n - 1} CPU cores" in capsys.readouterr().err
+
+
+def test_cli_shows_a_bug_as_a_traceback_not_a_user_error():
+    """A TypeError inside roa_gym is a bug: the CLI no longer turns it into a one-line 'user error'."""
+    from roa_gym import cli
+
+    def broken(a):
+        raise TypeError("a bug")
+
+    old = cli.COMMANDS["envs"]
+    cli.COMMANDS["envs"] = broken
+    try:
+        with pytest.raises(TypeError, match="a bug"):
+            cli.main(["envs"])
+    finally:
+        cli.COMMANDS["envs"] = old
