@@ -159,6 +159,11 @@ class TorchClosedLoop:
         done = torch.zeros(x.shape[0], dtype=torch.bool)
         for t in range(1, horizon + 1):
             nxt = self.step(x)
+            if getattr(nxt, "shape", None) != x.shape:  # checked each step: a growing output would exhaust memory
+                raise ValueError(f"expected the closed loop's step(x) to return a tensor of the input's shape "
+                                 f"{tuple(x.shape)} (B starts x the spec's {self.spec.n} coordinates), actual "
+                                 f"value: {tuple(getattr(nxt, 'shape', ())) or type(nxt).__name__} at step {t}; "
+                                 f"check the step function or the spec")
             if self.terminated is not None:
                 # Terminated rollouts freeze (as a finished env copy does).
                 x = torch.where(done[:, None], x, nxt)

@@ -302,6 +302,22 @@ def test_estimate_roa_counts_are_checked(kw, message):
         estimate_roa(loop, **kw)
 
 
+@pytest.mark.parametrize("step", ["grows", "shrinks"])
+def test_a_torch_loop_of_the_wrong_width_is_named_at_its_first_step(step):
+    """A step doubling its columns used to run until the machine ran out of memory (2^T columns)."""
+    import torch
+
+    from roa_gym.closed_loop import TorchClosedLoop
+    from roa_gym.search import estimate_roa
+    from roa_gym.tasks import load_task
+
+    f = (lambda x: torch.cat([x, x], 1)) if step == "grows" else (lambda x: 0.5 * x[:, :1])
+    loop = TorchClosedLoop(f, load_task("cubic").spec)
+    with pytest.raises(ValueError, match=r"expected the closed loop's step\(x\) to return a tensor of the input's "
+                                         r"shape \(\d+, 2\) .* at step 1"):
+        estimate_roa(loop, horizon=5, n_check=0, max_levels=2)  # T = 5: before the check, 64 columns, not 2^100
+
+
 # ---- item 8: --workers and n_envs do not change an outcome --------------------------------------------
 def test_float32_policy_outcomes_do_not_depend_on_n_envs_or_workers():
     """The zoo's float32 SAC actor rounds differently at other batch sizes; the engine evaluates it on
