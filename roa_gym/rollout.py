@@ -39,9 +39,12 @@ batch 1 than at batch 64), and chunks, worker shares and the set of running copi
 size; a bisection carried such bits into the 6th significant digit of a radius (issue 13: the linf
 radius 0.05561077 with one worker, 0.05561056 with two). So a stateless policy is always called on
 blocks of exactly ``act_batch`` rows (64 by default), the last block padded with copies of its last
-observation whose actions are dropped: one row's action is then the same wherever it runs. A stateful
-policy keeps its state per batch row, so it sees the whole chunk every step, unpadded; its outcomes
-can still differ in the last bits between ``n_envs`` and ``workers`` settings.
+observation whose actions are dropped. For the MLP policies measured (the zoo's SAC, PPO and A2C
+actors) a row's action is then the same bits wherever it runs, so ``n_envs`` and ``workers`` give
+identical outcomes (tests/test_reliability.py). Not promised: a CNN's output can also depend on a
+row's place within its block (the pixel students carry the ``stochastic-loop`` flag for this), and a
+stateful policy keeps its state per batch row, so it sees the whole chunk every step, unpadded; for
+these, outcomes can differ in the last bits between ``n_envs`` and ``workers`` settings.
 
 Example:
     >>> import gymnasium as gym
