@@ -36,7 +36,7 @@ The policy's arithmetic must not depend on them either. A float32 network's outp
 changes in its last bits with the size of the batch it is evaluated in (the BLAS kernels pick another
 reduction order for another number of rows: the zoo's SAC actor gives 21 of 64 actions different at
 batch 1 than at batch 64), and chunks, worker shares and the set of running copies all change that
-size; a bisection carried such bits into the 6th significant digit of a radius (issue 13: the linf
+size; a bisection carried such bits into the 6th significant digit of a radius (measured: the linf
 radius 0.05561077 with one worker, 0.05561056 with two). So a stateless policy is always called on
 blocks of exactly ``act_batch`` rows (64 by default), the last block padded with copies of its last
 observation whose actions are dropped. For the MLP policies measured (the zoo's SAC, PPO and A2C

@@ -1,4 +1,4 @@
-"""Issue 13: strict config files, errors before the work, keys checked on read, exact worker results.
+"""Reliability: strict config files, errors before the work, keys checked on read, exact worker results.
 
 Real files only (tmp_path, symlinks, chmod, chattr where the filesystem allows it), real envs and agents,
 small budgets. Mode bits are what the checks read, so the read-only cases hold when the tests run as root.

@@ -211,7 +211,7 @@ BAD_TASK_FILES = [
     ('[env]\nid = "Pendulum-v1"\naction_repeat = 0\n',
      "expected [env] action_repeat to be an integer >= 1, actual value: 0"),
     ('[env]\nid = "Pendulum-v1"\naction_repat = 2\n', "unknown key 'action_repat' in [env] of"),
-    # every table is strict (issue 13 item 2): the file, the table and the nearest known key
+    # every table is strict: the file, the table and the nearest known key
     ('[env]\nid = "Pendulum-v1"\n[attack]\nrestart = 8\n', "unknown key 'restart' in [attack] of"),
     ('[env]\nid = "Pendulum-v1"\n[attack]\nrestart = 8\n', "did you mean 'restarts'?"),
     ('[env]\nid = "Pendulum-v1"\n[attack]\nstepz = 8\nhorizn = 9\n',
@@ -222,7 +222,7 @@ BAD_TASK_FILES = [
     ('[env]\nid = "Pendulum-v1"\n[reset]\nhalf_widht = [0.1, 0.1]\n', "did you mean 'half_width'?"),
     ('[env]\nid = "Pendulum-v1"\n[spec]\nhorizn = 9\n', "unknown key 'horizn' in [spec] of"),
     ('[env]\nid = "Pendulum-v1"\n[render]\nwidht = 9\n', "did you mean 'width'?"),
-    # render sizes are checked when the task loads (issue 13 item 6)
+    # render sizes are checked when the task loads
     ('[env]\nid = "Pendulum-v1"\n[render]\nwidth = 0\n',
      "expected [render] width to be an integer in [1, 8192] (pixels), actual value: 0"),
     ('[env]\nid = "Pendulum-v1"\n[render]\nheight = -84\n',
