@@ -162,7 +162,7 @@ def attack_level(objective, r: float, p: float, rng: np.random.Generator, *, res
                  steps: int = 20, update: str = "boundary", alpha: float = 0.25,
                  warm_starts: list[np.ndarray] | None = None, patience: int = 3,
                  stall_rtol: float = 1e-6, move_tol: float = 1e-3, probes: int = 0,
-                 stop_on_failure: bool = True, line_points: int = 0) -> LevelResult:
+                 stop_on_failure: bool = True, line_points: int = 0, extend: int = 0) -> LevelResult:
     """Search ``{||z||_p <= r}`` for a failing initial state.
 
     All starts (warm starts first, then ``restarts`` uniform on the sphere) run as one batch:
@@ -217,8 +217,11 @@ def attack_level(objective, r: float, p: float, rng: np.random.Generator, *, res
                            objective.n_rollouts - start_rollouts, it, tuple(curve), grad_max, "gradient")
 
     active = np.ones(Z.shape[0], dtype=bool)
+    limit = steps
     while True:
-        need_grad = it < steps
+        if it == limit and extend > (limit - steps) // max(steps, 1) and _accelerating(curve):
+            limit += steps  # out of steps while the loss still accelerates: this level may yet fail
+        need_grad = it < limit
         # only the starts still climbing are rolled out: a start stalled for ``patience`` iterations
         # is done (it sits at a local maximum of the loss on the sphere) and costs nothing more
         rows = np.flatnonzero(active)
@@ -288,6 +291,19 @@ def attack_level(objective, r: float, p: float, rng: np.random.Generator, *, res
     k = int(np.argmax(best))
     return LevelResult(r, False, None, float("nan"), best_z[k].copy(), float(best[k]),
                        objective.n_rollouts - start_rollouts, it, tuple(curve), grad_max, "")
+
+
+def _accelerating(curve: list[float], k: int = 3, factor: float = 1.1) -> bool:
+    """Whether the best loss still climbs faster and faster, on a log scale: each of its last k steps gained,
+    and the last gained more than ``factor`` times the one k - 1 steps before (a failing set the attack is
+    closing in on; below the boundary the log-loss flattens out instead)."""
+    if len(curve) < k + 1:
+        return False
+    c = np.asarray(curve[-(k + 1):], dtype=np.float64)
+    if not np.all(np.isfinite(c)) or np.any(c <= 0):
+        return False
+    d = np.diff(np.log(c))
+    return bool(np.all(d > 0) and d[-1] > factor * d[0])
 
 
 def _sphere_line(objective, Z: np.ndarray, g: np.ndarray, r: float, p: float, k: int):

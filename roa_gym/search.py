@@ -432,7 +432,7 @@ def estimate_roa(
                 starts.append(best_z[None])
             res = attack_level(obj, r, p, rng, restarts=restarts, steps=steps, update=update, alpha=alpha,
                                warm_starts=starts, patience=patience, probes=probes,
-                               line_points=line_points)
+                               line_points=line_points, extend=EXTEND)
             best_z = res.z_best
             if not res.found:
                 r_lo = max(r_lo, r)
@@ -554,6 +554,7 @@ def _ray_search(obj: Objective, z_fail: np.ndarray, r_lo: float, r_up: float, p:
 # n = 2 ... 50, and Yin: SPLIT = 0.65, FIRST_STEP = 0.8 cut the rollouts by a third at fd, with the radius
 # within 0.2% of plain bisection; see docs/method.md §2).
 SPLIT = 0.65  # the split's position in the log-bracket: r_lo^(1 - SPLIT) * r_hi^SPLIT (0.5 = geometric bisection)
+EXTEND = 2  # a level out of steps while its log-loss still accelerates gets up to this many more rounds of steps
 FIRST_STEP = 0.8  # with nothing clean known below (r_lo = 0), the next radius is FIRST_STEP * r_hi
 
 

@@ -7,6 +7,7 @@ import pytest
 from scipy.optimize import minimize
 
 from roa_gym.attack import (
+    attack_level,
     boundary_update,
     project,
     project_l1,
@@ -152,3 +153,37 @@ def test_failing_warm_start_needs_no_backward_pass():
     grad_passes.clear()
     attack_level(obj, 0.5, 2, np.random.default_rng(0), restarts=1, steps=5)
     assert any(grad_passes)
+
+
+def test_accelerating_log_loss_is_the_extension_signal():
+    from roa_gym.attack import _accelerating
+
+    assert _accelerating([1e-8, 2e-8, 5e-8, 2e-7])  # gains grow on a log scale
+    assert not _accelerating([1e-8, 2e-8, 4e-8, 8e-8])  # steady: below the boundary the log-loss flattens
+    assert not _accelerating([1e-8, 3e-8, 5e-8, 6e-8])  # slowing down
+    assert not _accelerating([1e-8, 2e-8, 2e-8, 5e-8])  # one step gained nothing
+    assert not _accelerating([0.0, 1e-8, 3e-8, 1e-7])  # a zero loss has no log
+    assert not _accelerating([1e-8, 3e-8])  # too short to tell
+
+
+def test_a_level_still_accelerating_at_its_last_step_gets_more_steps():
+    # cubic n = 100 (seed 1), 0.57% above r*: 20 steps of the boundary update end still climbing (the
+    # failing cap is a thin one around the top eigenvector); the extension finds the failure
+    import torch
+
+    from roa_gym.gradients import Objective
+    from roa_gym.systems import CubicSystem
+
+    torch.set_num_threads(1)
+    s = CubicSystem.random(100, seed=1)
+    obj = Objective(s.closed_loop(horizon=100, delta=1e-2), np.eye(100), 100, 1e-2)
+    r = 1.0057 * s.r_star
+    plain = attack_level(obj, r, 2, np.random.default_rng(0), restarts=4, steps=20, probes=32, line_points=4)
+    assert not plain.found and plain.iterations == 20
+    ext = attack_level(obj, r, 2, np.random.default_rng(0), restarts=4, steps=20, probes=32, line_points=4,
+                       extend=2)
+    assert ext.found and 20 < ext.iterations <= 60
+    # below r* the log-loss flattens: no extension, the same cost as without
+    below = attack_level(obj, 0.95 * s.r_star, 2, np.random.default_rng(0), restarts=4, steps=20, probes=32,
+                         line_points=4, extend=2)
+    assert not below.found and below.iterations == 20
