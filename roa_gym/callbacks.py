@@ -36,12 +36,15 @@ from typing import Any
 import numpy as np
 from stable_baselines3.common.callbacks import BaseCallback
 
+from roa_gym.config import FIELDS, AttackConfig, ConfigError
+from roa_gym.errors import check_keys
 from roa_gym.search import ROAEstimate, estimate_roa
 
 #: The cheap default budget of one estimate during training.
 DEFAULT_BUDGET: dict[str, Any] = {"restarts": 2, "steps": 5, "rtol": 0.05, "n_check": 64, "patience": 2}
-_BUDGET_KEYS = ("p", "C", "horizon", "delta", "restarts", "steps", "rtol", "eps", "alpha", "patience",
-                "tail_from", "r_max", "n_check", "update", "max_levels")
+#: Keys of ``budget``: the estimator's settings (AttackConfig's fields; the gradient mode and the seed are the
+#: callback's own arguments) and the scaling C.
+_BUDGET_KEYS = ("C", *(k for k in FIELDS if k not in ("grad", "seed")))
 GRAD_MODES = ("auto", "autodiff", "fd-forward", "fd-central")
 HISTORY_FIELDS = ("timesteps", "radius", "r_lo", "r_hi", "at_cap", "n_rollouts", "wall_s", "grad",
                   "warm", "check_failures", "check_n")
@@ -209,9 +212,9 @@ class ROACallback(BaseCallback):
         if grad not in GRAD_MODES:
             raise ValueError(f"expected grad in {GRAD_MODES}, actual value: {grad!r}")
         budget = dict(budget or {})
-        unknown = sorted(set(budget) - set(_BUDGET_KEYS))
-        if unknown:
-            raise ValueError(f"expected budget keys among {_BUDGET_KEYS}, actual value: {unknown!r}")
+        check_keys(budget, _BUDGET_KEYS, where="the budget", file="ROACallback", error=ConfigError)
+        AttackConfig.from_mapping({k: v for k, v in budget.items() if k != "C"}, where="the budget",
+                                  file="ROACallback")  # every value checked now, not at the first estimate
         if target_radius is not None and not (float(target_radius) > 0):
             raise ValueError(f"expected target_radius > 0 or None, actual value: {target_radius!r}")
         self.eval_task = eval_task

@@ -47,17 +47,27 @@ COLUMNS: tuple[str, ...] = (
     "agent", "algo", "env", "obs", "norm", "T", "delta", "radius", "r_lo", "r_hi",
     "mean_return", "std_return", "n_rollouts", "wall_s", "seed", "created_at",
     "agent_sha256", "task", "task_sha256", "grad", "update", "restarts", "steps", "rtol", "eps", "scale",
-    "r_max", "at_cap", "check_n", "check_failures", "check_upper95", "flags", "episodes", "roa_gym_version",
+    "r_max", "at_cap", "check_n", "check_failures", "check_upper95", "flags", "settings", "episodes",
+    "roa_gym_version",
     "scorecard", "key",
 )
 
-#: The schema before the ``flags`` column (roa_gym <= 0.1.0 at 7450553): read as if ``flags`` were empty;
-#: the next write brings the file to :data:`COLUMNS`.
-_LEGACY_COLUMNS: tuple[str, ...] = tuple(c for c in COLUMNS if c != "flags")
+#: The settings that, with the agent's sha256, the task and its file's sha256, identify a row: the norm, the
+#: scaling, every estimator setting (:class:`~roa_gym.config.AttackConfig`: those with a column of their own, and
+#: the rest in ``settings``), the seed and the episodes. Derived from AttackConfig, so a new setting is in the key.
+KEY_FIELDS: tuple[str, ...] = ("agent_sha256", "task", "task_sha256", "norm", "scale", "T", "delta", "grad",
+                               "update", "restarts", "steps", "rtol", "eps", "seed", "episodes", "settings")
 
-#: The settings that, with the agent's sha256 and the task, identify a row.
-KEY_FIELDS: tuple[str, ...] = ("agent_sha256", "task", "norm", "scale", "T", "delta", "grad", "update",
-                               "restarts", "steps", "rtol", "eps", "seed", "episodes")
+#: Earlier schemas, read and upgraded on the next write: (columns, the key fields their keys were made of).
+#: Before roa_gym 0.2 the key left out the task file's sha256 and the settings without a column of their own
+#: (n_check, check_budget, probes, ...), so runs that differed only there overwrote each other's row; their
+#: ``settings`` cell reads as "" (unknown), so a rerun under today's key adds a row beside them.
+_KEY_FIELDS_V0 = ("agent_sha256", "task", "norm", "scale", "T", "delta", "grad", "update", "restarts", "steps",
+                  "rtol", "eps", "seed", "episodes")
+_LEGACY_SCHEMAS: tuple[tuple[tuple[str, ...], tuple[str, ...]], ...] = (
+    (tuple(c for c in COLUMNS if c not in ("flags", "settings")), _KEY_FIELDS_V0),  # 0.1.0 at 7450553
+    (tuple(c for c in COLUMNS if c != "settings"), _KEY_FIELDS_V0),  # 0.1.x: with flags
+)
 
 _NUMERIC_KEY = ("T", "delta", "restarts", "steps", "rtol", "eps", "seed", "episodes")
 
@@ -81,13 +91,13 @@ def _fmt(v: Any) -> str:
     return str(v)
 
 
-def row_key(row: Mapping[str, Any]) -> str:
-    """The dedupe key of a row: a short hash of (agent sha256, task, settings).
+def row_key(row: Mapping[str, Any], fields: Sequence[str] = KEY_FIELDS) -> str:
+    """The dedupe key of a row: a short hash of its :data:`KEY_FIELDS` (agent sha256, task, settings).
 
     An agent without a file (sha256 "") is keyed by its path instead.
     """
     parts = []
-    for k in KEY_FIELDS:
+    for k in fields:
         v = row.get(k, "")
         if k == "agent_sha256" and not v:
             v = "path:" + str(row.get("agent", ""))
@@ -105,6 +115,23 @@ def _canon(v: Any) -> str:
     if math.isfinite(f) and f == int(f) and abs(f) < 1e15:
         return str(int(f))
     return repr(f) if math.isfinite(f) else s
+
+
+def row_identity(*, agent: str, agent_sha256: str, task: str, task_sha256: str, config: Any, scale: Any,
+                 episodes: int) -> dict[str, Any]:
+    """The key fields of the row of one estimate: the one place a row's identity is made, for the row written
+    from a scorecard and for the row an evaluation plan will write (a suite's "done?" test).
+
+    Args:
+        config: the estimate's :class:`~roa_gym.config.AttackConfig` (norm, T, delta, gradient mode and seed set).
+    """
+    from roa_gym.config import ROW_FIELDS
+
+    return {"agent": agent, "agent_sha256": agent_sha256, "task": task, "task_sha256": task_sha256,
+            "norm": config.norm_label, "scale": scale_label(scale), "T": config.horizon, "delta": config.delta,
+            "grad": config.grad, "update": config.update, "restarts": config.restarts, "steps": config.steps,
+            "rtol": config.rtol, "eps": config.eps, "seed": config.seed, "episodes": episodes,
+            "settings": config.key_text(exclude=ROW_FIELDS)}
 
 
 def normalise_row(row: Mapping[str, Any]) -> dict[str, str]:
@@ -214,11 +241,12 @@ class Leaderboard:
             body = list(reader)
         except csv.Error as e:
             raise LeaderboardError(f"expected a valid CSV at {str(self.path)!r}, actual error: {e}") from None
-        legacy = tuple(header) == _LEGACY_COLUMNS
-        if legacy:
-            header = list(COLUMNS)
-            body = [c[:COLUMNS.index("flags")] + [""] + c[COLUMNS.index("flags"):] if c else c for c in body]
-        if tuple(header) != COLUMNS:
+        key_fields: Sequence[str] = KEY_FIELDS
+        for cols, fields in _LEGACY_SCHEMAS:
+            if tuple(header) == cols:
+                key_fields = fields
+                break
+        if tuple(header) != COLUMNS and key_fields is KEY_FIELDS:
             shown = ",".join(header)
             if len(shown) > 80:
                 shown = shown[:77] + "..."
@@ -231,15 +259,18 @@ class Leaderboard:
         for i, cells in enumerate(body, start=2):
             if not cells:
                 continue
-            if len(cells) != len(COLUMNS):
-                raise LeaderboardError(f"expected {len(COLUMNS)} cells per row in {str(self.path)!r}, "
+            if len(cells) != len(header):
+                raise LeaderboardError(f"expected {len(header)} cells per row in {str(self.path)!r}, "
                                        f"actual value: {len(cells)} cells on line {i}")
-            row = dict(zip(COLUMNS, cells))
-            want = row_key(row)
+            row = dict(zip(header, cells))
+            want = row_key(row, key_fields)
             if row["key"] != want:  # a cut or hand-edited line: a rerun would add its row again
                 raise LeaderboardError(f"expected line {i} of {str(self.path)!r} to carry the key of its fields "
                                        f"({want}), actual key: {row['key']!r}; the line was cut or edited: delete "
                                        f"it (its job is rerun) or restore it (the file was left untouched)")
+            if key_fields is not KEY_FIELDS:  # an earlier schema: today's columns, today's key
+                row = {c: row.get(c, "") for c in COLUMNS}
+                row["key"] = row_key(row)
             rows.append(row)
         return rows
 
@@ -384,7 +415,15 @@ def to_frame(rows: Sequence[Mapping[str, str]]):
     return df
 
 
-GROUP = ("task", "norm", "T", "delta", "grad")
+#: Rows ranked against each other: the same task, scaling C and :data:`roa_gym.config.GROUP_FIELDS` (norm, T,
+#: delta, gradient mode), as columns.
+def _group() -> tuple[str, ...]:
+    from roa_gym.config import COLUMN_OF, GROUP_FIELDS
+
+    return ("task", "scale", *(COLUMN_OF.get(f, f) for f in GROUP_FIELDS))
+
+
+GROUP = _group()
 
 
 def ranking(df, sort: str = "radius", ascending: bool | None = None):
@@ -424,20 +463,31 @@ def rows_from_scorecard(card, scorecard_path: str | os.PathLike | None = None) -
     rows = []
     for est, scale in zip(card.estimates, card.scales or [None] * len(card.estimates)):
         rows.append({
-            "agent": card.agent.name, "algo": card.agent.algorithm, "env": card.env.id, "obs": card.env.obs,
-            "norm": est.norm_label, "T": est.horizon, "delta": est.delta, "radius": est.radius, "r_lo": est.r_lo,
-            "r_hi": est.r_hi, "mean_return": card.returns.mean, "std_return": card.returns.std,
-            "n_rollouts": est.n_rollouts, "wall_s": round(est.wall_s, 3), "seed": card.seed,
-            "created_at": card.created_at, "agent_sha256": card.agent.sha256, "task": card.env.task,
-            "task_sha256": card.task_sha256, "grad": est.grad, "update": est.update, "restarts": est.restarts,
-            "steps": est.steps, "rtol": est.rtol, "eps": est.eps, "scale": scale_label(scale),
-            "r_max": est.r_max, "at_cap": bool(est.at_cap), "check_n": est.check_n,
+            **row_identity(agent=card.agent.name, agent_sha256=card.agent.sha256, task=card.env.task,
+                           task_sha256=card.task_sha256, config=estimate_config(est), scale=scale,
+                           episodes=card.returns.episodes),
+            "algo": card.agent.algorithm, "env": card.env.id, "obs": card.env.obs,
+            "radius": est.radius, "r_lo": est.r_lo, "r_hi": est.r_hi, "mean_return": card.returns.mean,
+            "std_return": card.returns.std, "n_rollouts": est.n_rollouts, "wall_s": round(est.wall_s, 3),
+            "created_at": card.created_at, "r_max": est.r_max, "at_cap": bool(est.at_cap), "check_n": est.check_n,
             "check_failures": est.check_failures, "check_upper95": est.check_upper95,
-            "flags": ";".join(est.flags), "episodes": card.returns.episodes,
-            "roa_gym_version": card.versions.get("roa_gym", ""),
+            "flags": ";".join(est.flags), "roa_gym_version": card.versions.get("roa_gym", ""),
             "scorecard": "" if scorecard_path is None else Path(scorecard_path).as_posix(),
         })
     return rows
+
+
+def estimate_config(est: Any) -> Any:
+    """The :class:`~roa_gym.config.AttackConfig` of an estimate (rebuilt from its fields for an estimate written
+    before estimates carried it)."""
+    if getattr(est, "config", None) is not None:
+        return est.config
+    from roa_gym.config import AttackConfig
+
+    return AttackConfig(p=est.p, horizon=est.horizon, delta=est.delta, grad=est.grad, update=est.update,
+                        restarts=est.restarts, steps=est.steps, rtol=est.rtol, eps=est.eps, alpha=est.alpha,
+                        probes=est.probes, ray_points=est.ray_points, tail_from=est.tail_from, n_check=est.n_check,
+                        check_budget=est.check_budget, seed=est.seed)
 
 
 def scale_label(scale: Any) -> str:
@@ -450,9 +500,16 @@ def scale_label(scale: Any) -> str:
 
 
 # ---- suites ----------------------------------------------------------------------------------
-#: Keys a ``[[settings]]`` entry (or ``[protocol]``) may set.
-SETTING_KEYS = ("norm", "scale", "horizon", "delta", "grad", "restarts", "steps", "rtol", "n_check", "episodes",
-                "seeds", "n_envs", "workers")
+def _setting_keys() -> tuple[str, ...]:
+    from roa_gym.config import FIELDS
+
+    return ("norm", "scale", *(k for k in FIELDS if k not in ("p", "seed")), "episodes", "seeds", "n_envs", "workers")
+
+
+#: Keys a ``[[settings]]`` entry (or ``[protocol]``) may set: the norms and scalings, every estimator setting
+#: (:class:`~roa_gym.config.AttackConfig`'s fields; the seeds as a list), and the evaluation's own.
+SETTING_KEYS = _setting_keys()
+_EVALUATION_KEYS = ("norm", "scale", "episodes", "seeds", "n_envs", "workers")
 
 
 #: The tables of a suite file, and the keys of ``[suite]`` and of an ``[[agents]]`` entry, as load_suite reads them.
@@ -672,11 +729,10 @@ def _job_plan(job: SuiteJob, root: Path, tasks_cache: dict):
     scales = s.get("scale")
     scales = scales if isinstance(scales, list) and (not scales or isinstance(scales[0], (list, str))) else (
         [scales] if scales is not None else None)
-    plan = plan_evaluation(agent_path, tasks_cache[task_ref], norms=norms, scales=scales, horizon=s.get("horizon"),
-                           delta=s.get("delta"), grad=s.get("grad"), restarts=s.get("restarts"), steps=s.get("steps"),
-                           rtol=s.get("rtol"), n_check=s.get("n_check"), seed=job.seed,
+    attack = {k: v for k, v in s.items() if k not in _EVALUATION_KEYS}
+    plan = plan_evaluation(agent_path, tasks_cache[task_ref], norms=norms, scales=scales, seed=job.seed,
                            episodes=int(s.get("episodes", 10)), n_envs=int(s.get("n_envs", 64)),
-                           workers=int(s.get("workers", 1)))
+                           workers=int(s.get("workers", 1)), **attack)
     # name and path the agent as the suite does (relative to the root), whatever the cwd
     from roa_gym.scorecard import describe_agent
 

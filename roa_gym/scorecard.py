@@ -28,6 +28,7 @@ from typing import Any
 
 import numpy as np
 
+from roa_gym.config import FIELDS, AttackConfig
 from roa_gym.search import ROAEstimate, _jsonable
 
 SCHEMA = "roa_gym.scorecard/1"
@@ -327,6 +328,12 @@ def file_sha256(path: str | os.PathLike) -> str:
     return h.hexdigest()
 
 
+def task_file_sha256(task: Any) -> str:
+    """The sha256 of a task's file ("" for a task given by env id only)."""
+    path = str(getattr(task, "path", "") or "")
+    return file_sha256(path) if path and os.path.isfile(path) else ""
+
+
 def utc_now() -> str:
     """Current UTC time, ISO 8601, seconds precision."""
     return _dt.datetime.now(_dt.timezone.utc).replace(microsecond=0).isoformat()
@@ -421,50 +428,41 @@ def parse_scale(scale: Any, n: int) -> tuple[float, ...] | None:
     return tuple(vals)
 
 
-#: estimate_roa settings a task's ``[attack]`` table may set, besides the norm.
-_ATTACK_KEYS = ("horizon", "delta", "grad", "update", "restarts", "steps", "rtol", "eps", "alpha", "patience",
-                "tail_from", "n_check", "check_budget")
+#: The estimator settings a scorecard records (every AttackConfig field but the norm, recorded per estimate, and the
+#: seed, the evaluation's own).
+_ATTACK_KEYS = tuple(k for k in FIELDS if k not in ("p", "seed"))
+
+
+def resolve_config(task: Any, **given: Any) -> AttackConfig:
+    """The estimator settings of an evaluation: explicit settings over the task's ``[attack]`` defaults over
+    :class:`~roa_gym.config.AttackConfig`'s, horizon and delta from the spec; None means "the default". The
+    norm ``p`` is the task's (an evaluation's norms come separately), the gradient mode None (auto) unless set.
+
+    Raises:
+        ConfigError: an invalid or unknown setting (one line, the nearest known key).
+    """
+    defaults = dict(getattr(task, "attack", None) or {})
+    where = getattr(task, "path", None) or getattr(task, "name", "the task")
+    base = AttackConfig.from_mapping(defaults, where="[attack]", file=where, base=AttackConfig(grad=None))
+    return base.merged(**given).resolved(task.spec)
 
 
 def resolve_settings(task: Any, **given: Any) -> dict[str, Any]:
-    """Merge explicit settings over the task's attack defaults; None means "the task's default".
+    """:func:`resolve_config` as the dict a scorecard records (``settings``), with the norms and scales lists.
 
-    Validates numbers eagerly with one-line errors (horizon >= 1, delta > 0, restarts >= 0, ...).
+    ``norms`` (default the task's ``p``) and ``scales`` (default the spec's C) are lists; every other keyword is
+    an :class:`~roa_gym.config.AttackConfig` field.
     """
-    defaults = dict(getattr(task, "attack", None) or {})
-    out: dict[str, Any] = {}
-    for k in _ATTACK_KEYS:
-        v = given.get(k)
-        out[k] = defaults.get(k) if v is None else v
-    norms = given.get("norms")
+    norms = given.pop("norms", None)
+    scales = given.pop("scales", None)
+    cfg = resolve_config(task, **given)
+    out = {k: v for k, v in cfg.to_dict().items() if k not in ("p", "seed")}
     if norms is None or len(norms) == 0:
-        norms = [defaults.get("p", 2)]
+        norms = [cfg.p]
     from roa_gym.specs import parse_norm
 
     out["norms"] = [_norm_label(parse_norm(p)) for p in norms]
-    spec = task.spec
-    T = out["horizon"] if out["horizon"] is not None else spec.horizon
-    if isinstance(T, bool) or not isinstance(T, (int, np.integer, float)) or int(T) != T or int(T) < 1:
-        raise ValueError(f"expected horizon T >= 1 (an integer), actual value: {T!r}")
-    out["horizon"] = int(T)
-    d = out["delta"] if out["delta"] is not None else spec.delta
-    if not (isinstance(d, (int, float)) and math.isfinite(d) and d > 0):
-        raise ValueError(f"expected delta > 0, actual value: {d!r}")
-    out["delta"] = float(d)
-    for k, lo in (("restarts", 0), ("steps", 0), ("n_check", 0), ("patience", 1), ("check_budget", 0)):
-        if out[k] is not None and (int(out[k]) != out[k] or int(out[k]) < lo):
-            raise ValueError(f"expected {k} >= {lo} (an integer), actual value: {out[k]!r}")
-    for k in ("rtol", "eps", "alpha"):
-        if out[k] is not None and not (math.isfinite(float(out[k])) and float(out[k]) > 0):
-            raise ValueError(f"expected {k} > 0, actual value: {out[k]!r}")
-    if out["rtol"] is not None and not float(out["rtol"]) < 1:
-        raise ValueError(f"expected 0 < rtol < 1, actual value: {out['rtol']!r}")
-    if out["grad"] is not None:
-        from roa_gym.gradients import check_grad_mode
-
-        check_grad_mode(out["grad"])
-    scales = given.get("scales") or [None]
-    out["scales"] = [parse_scale(s, spec.n) for s in scales]
+    out["scales"] = [parse_scale(s, task.spec.n) for s in (scales or [None])]
     return out
 
 
@@ -526,15 +524,6 @@ def describe_agent(agent: Any, policy: Any) -> AgentInfo:
     return AgentInfo(path=path, sha256=sha, algorithm=algo, name=name)
 
 
-def _estimator_defaults() -> dict[str, Any]:
-    import inspect
-
-    from roa_gym.search import estimate_roa
-
-    sig = inspect.signature(estimate_roa)
-    return {k: v.default for k, v in sig.parameters.items() if v.default is not inspect.Parameter.empty}
-
-
 @dataclass
 class EvaluationPlan:
     """Everything an evaluation will do, resolved but not run: the task, the loaded policy, the
@@ -555,6 +544,12 @@ class EvaluationPlan:
     n_envs: int = 64
     workers: int = 1
     torch_loop: Any = None
+    config: AttackConfig | None = None
+
+    def job_config(self, p: Any) -> AttackConfig:
+        """The settings of the estimate under norm p: the plan's, with its gradient mode and seed."""
+        cfg = self.config if self.config is not None else resolve_config(self.task)
+        return cfg.merged(p=p, grad=self.grad, seed=self.seed)
 
     def jobs(self) -> list[tuple[str, tuple[float, ...] | None]]:
         """(norm, scale) pairs, one estimate each."""
@@ -562,20 +557,14 @@ class EvaluationPlan:
 
     def row_keys(self) -> list[str]:
         """Leaderboard keys of the rows this evaluation produces (see :mod:`roa_gym.leaderboard`)."""
-        from roa_gym.leaderboard import row_key, scale_label
+        from roa_gym.leaderboard import row_identity, row_key
 
-        s = self.settings
-        keys = []
-        for p, sc in self.jobs():
-            keys.append(row_key({
-                "agent": self.info.name, "agent_sha256": self.info.sha256, "task": self.task.name, "norm": p,
-                "scale": scale_label(sc), "T": s["horizon"], "delta": s["delta"], "grad": self.grad,
-                "update": s["update"], "restarts": s["restarts"], "steps": s["steps"], "rtol": s["rtol"],
-                "eps": s["eps"], "seed": self.seed, "episodes": self.episodes,
-            }))
-        return keys
+        return [row_key(row_identity(agent=self.info.name, agent_sha256=self.info.sha256, task=self.task.name,
+                                     task_sha256=task_file_sha256(self.task), config=self.job_config(p), scale=sc,
+                                     episodes=self.episodes))
+                for p, sc in self.jobs()]
 
-    def _reconcile(self, loop, estimates: list, kw: dict) -> list:
+    def _reconcile(self, loop, estimates: list) -> list:
         """Make the estimates of one agent consistent across norms and scalings.
 
         A counterexample found under one metric fails under every metric; if it lies inside another
@@ -594,10 +583,9 @@ class EvaluationPlan:
                    if j != i and o.counterexample is not None]
             if not cex or min(float(norm(C @ spec.diff(x), e.p)) for x in cex) >= e.r_lo:
                 continue
-            s = self.settings
-            out[i] = estimate_roa(loop, p=p, C=None if sc is None else np.diag(np.asarray(sc, dtype=float)),
-                                  horizon=s["horizon"], delta=s["delta"], grad=self.grad, seed=self.seed,
-                                  warm_start=[o for j, o in enumerate(estimates) if j != i], **kw)
+            out[i] = estimate_roa(loop, self.job_config(p),
+                                  C=None if sc is None else np.diag(np.asarray(sc, dtype=float)),
+                                  warm_start=[o for j, o in enumerate(estimates) if j != i])
         return out
 
     def run(self, *, progress: bool = False) -> Scorecard:
@@ -615,8 +603,6 @@ class EvaluationPlan:
         loop = self.torch_loop
         if loop is None:
             loop, _ = build_loop(task, self.policy, self.grad, n_envs=self.n_envs, workers=self.workers)
-        kw = {k: s[k] for k in ("update", "restarts", "steps", "rtol", "eps", "alpha", "patience", "tail_from",
-                                "n_check", "check_budget")}
         estimates = []
         try:
             for p, sc in self.jobs():
@@ -632,21 +618,20 @@ class EvaluationPlan:
 
                 # Earlier estimates (other norms / scalings) warm-start this one: a counterexample of
                 # the l2 search is a candidate for the linf search too, which keeps the radii consistent.
-                estimates.append(estimate_roa(loop, p=p, C=C, horizon=s["horizon"], delta=s["delta"],
-                                              grad=self.grad, seed=self.seed, progress=on_level,
-                                              warm_start=list(estimates) or None, **kw))
+                estimates.append(estimate_roa(loop, self.job_config(p), C=C, progress=on_level,
+                                              warm_start=list(estimates) or None))
                 if bar is not None:
                     bar.close()
-            estimates = flag_disagreement(self._reconcile(loop, estimates, kw))
+            estimates = flag_disagreement(self._reconcile(loop, estimates))
         finally:
             if loop is not self.torch_loop and callable(getattr(loop, "close", None)):
                 loop.close()
         task_path = str(getattr(task, "path", "") or "")
-        task_sha = file_sha256(task_path) if task_path and os.path.isfile(task_path) else ""
+        task_sha = task_file_sha256(task)
         env = EnvInfo(id=str(task.env_id), task=str(task.name), spec=spec_to_dict(task.spec), obs=str(task.obs),
                       frame_stack=int(getattr(task, "frame_stack", 1) or 1),
                       action_repeat=int(getattr(task, "action_repeat", 1) or 1))
-        resolved = {**{k: s[k] for k in _ATTACK_KEYS}, "grad": self.grad, "norms": list(s["norms"]),
+        resolved = {**{k: s[k] for k in _ATTACK_KEYS if k in s}, "grad": self.grad, "norms": list(s["norms"]),
                     "scales": [None if x is None else list(x) for x in s["scales"]], "episodes": self.episodes}
         return Scorecard(agent=self.info, env=env, returns=returns, estimates=tuple(estimates),
                          versions=package_versions(), seed=self.seed, created_at=utc_now(), task_path=_rel(task_path),
@@ -660,19 +645,12 @@ def plan_evaluation(
     *,
     norms: Sequence[Any] | None = None,
     scales: Sequence[Any] | None = None,
-    horizon: int | None = None,
-    delta: float | None = None,
-    grad: str | None = None,
-    restarts: int | None = None,
-    steps: int | None = None,
-    rtol: float | None = None,
-    n_check: int | None = None,
-    check_budget: int | None = None,
     seed: int = 0,
     episodes: int = 10,
     n_envs: int = 64,
     workers: int = 1,
     policy: Any = None,
+    **settings: Any,
 ) -> EvaluationPlan:
     """Resolve an evaluation (arguments as :func:`evaluate_agent`): validate every setting, load the
     task and the policy, pick the gradient mode. Nothing is rolled out yet."""
@@ -683,16 +661,11 @@ def plan_evaluation(
     for name, v, lo in (("seed", seed, 0), ("episodes", episodes, 0), ("n_envs", n_envs, 1), ("workers", workers, 1)):
         if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < lo:
             raise ValueError(f"expected {name} >= {lo} (an integer), actual value: {v!r}")
-    settings = resolve_settings(task, norms=norms, scales=scales, horizon=horizon, delta=delta, grad=grad,
-                                restarts=restarts, steps=steps, rtol=rtol, n_check=n_check, check_budget=check_budget)
-    defaults = _estimator_defaults()
-    for k in _ATTACK_KEYS:
-        if settings[k] is None and k not in ("grad", "tail_from", "check_budget"):
-            settings[k] = defaults[k]
-    for k in ("restarts", "steps", "n_check", "patience"):
-        settings[k] = int(settings[k])
-    for k in ("rtol", "eps", "alpha"):
-        settings[k] = float(settings[k])
+    if "p" in settings or "seed" in settings:
+        raise ValueError("expected the norms as norms=[...] and the seed as seed=..., actual value: "
+                         f"{sorted({'p', 'seed'} & set(settings))} among the estimator settings")
+    config = resolve_config(task, **settings)
+    settings = resolve_settings(task, norms=norms, scales=scales, **settings)
     if policy is None:
         from roa_gym.policies import load_policy
 
@@ -702,10 +675,10 @@ def plan_evaluation(
         finally:
             env.close()
     info = describe_agent(agent, policy)
-    loop, grad_used = choose_loop(task, policy, settings["grad"])
+    loop, grad_used = choose_loop(task, policy, config.grad)
     return EvaluationPlan(agent=agent, task=task, policy=policy, info=info, settings=settings, grad=grad_used,
                           seed=int(seed), episodes=int(episodes), n_envs=int(n_envs), workers=int(workers),
-                          torch_loop=loop)
+                          torch_loop=loop, config=config)
 
 
 def evaluate_agent(
@@ -714,20 +687,13 @@ def evaluate_agent(
     *,
     norms: Sequence[Any] | None = None,
     scales: Sequence[Any] | None = None,
-    horizon: int | None = None,
-    delta: float | None = None,
-    grad: str | None = None,
-    restarts: int | None = None,
-    steps: int | None = None,
-    rtol: float | None = None,
-    n_check: int | None = None,
-    check_budget: int | None = None,
     seed: int = 0,
     episodes: int = 10,
     n_envs: int = 64,
     workers: int = 1,
     policy: Any = None,
     progress: bool = False,
+    **settings: Any,
 ) -> Scorecard:
     """Evaluate one agent on one task: return statistics, ROA estimates, provenance.
 
@@ -737,10 +703,10 @@ def evaluate_agent(
         task: a :class:`roa_gym.tasks.Task`, or its name / file / env id.
         norms: norms of the candidate ball, e.g. ``["2", "inf"]`` (default: the task's ``p``).
         scales: scalings C, each None/"spec" (the spec's C), "identity", or a diagonal.
-        horizon, delta, grad, restarts, steps, rtol, n_check, check_budget: estimator settings; None takes the
-            task's ``[attack]`` default (then :func:`~roa_gym.search.estimate_roa`'s). ``grad=None``
-            picks autodiff where the task has a torch model and the policy is differentiable, else
-            ``"fd-forward"`` through real env copies.
+        **settings: estimator settings, fields of :class:`~roa_gym.config.AttackConfig` (horizon, delta, grad,
+            restarts, steps, rtol, n_check, check_budget, ...); None takes the task's ``[attack]`` default (then
+            AttackConfig's). ``grad=None`` picks autodiff where the task has a torch model and the policy is
+            differentiable, else ``"fd-forward"`` through real env copies.
         seed: seeds the episodes (episode i resets with seed + i) and every estimate.
         episodes: number of return episodes.
         n_envs, workers: env copies / worker processes of the black-box rollout engine.
@@ -750,10 +716,8 @@ def evaluate_agent(
     Returns:
         The :class:`Scorecard`.
     """
-    plan = plan_evaluation(agent, task, norms=norms, scales=scales, horizon=horizon, delta=delta, grad=grad,
-                           restarts=restarts, steps=steps, rtol=rtol, n_check=n_check, check_budget=check_budget,
-                           seed=seed, episodes=episodes,
-                           n_envs=n_envs, workers=workers, policy=policy)
+    plan = plan_evaluation(agent, task, norms=norms, scales=scales, seed=seed, episodes=episodes, n_envs=n_envs,
+                           workers=workers, policy=policy, **settings)
     return plan.run(progress=progress)
 
 

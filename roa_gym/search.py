@@ -15,9 +15,10 @@ from typing import Any
 
 import numpy as np
 
-from roa_gym.attack import UPDATES, attack_level, sample_ball, to_sphere
+from roa_gym.attack import attack_level, sample_ball, to_sphere
 from roa_gym.closed_loop import ClosedLoop
-from roa_gym.gradients import Objective, check_grad_mode
+from roa_gym.config import AttackConfig, ConfigError
+from roa_gym.gradients import Objective
 from roa_gym.specs import norm, parse_norm
 
 
@@ -113,6 +114,7 @@ class ROAEstimate:
     invariant_sets: tuple = ()
     invariant_rollouts: int = 0
     invariant_steps: int = 0
+    config: AttackConfig | None = None
     extra: dict = field(default_factory=dict, compare=False)
 
     @property
@@ -131,6 +133,7 @@ class ROAEstimate:
         d["p"] = self.norm_label
         d["history"] = [asdict(h) for h in self.history]
         d["invariant_sets"] = [s.to_dict() for s in self.invariant_sets]
+        d["config"] = None if self.config is None else self.config.to_dict()
         return _jsonable(d)
 
     @classmethod
@@ -144,6 +147,9 @@ class ROAEstimate:
 
         d["invariant_sets"] = tuple(InvariantSet.from_dict(s) for s in d.get("invariant_sets", ()))
         d["flags"] = tuple(d.get("flags", ()))
+        if d.get("config") is not None:  # absent in estimates written before roa_gym 0.2
+            d["config"] = AttackConfig(**{k: _from_json_float(v) if k in ("delta", "r_max") and v is not None else v
+                                          for k, v in d["config"].items()})
         d["C"] = tuple(tuple(float(v) for v in row) for row in d["C"])
         for k in ("r_hi", "r_lo", "radius", "r_max", "counterexample_loss", "check_upper95"):
             d[k] = _from_json_float(d.get(k))
@@ -234,31 +240,12 @@ FLAT_LOSS = 1e-3
 
 def estimate_roa(
     loop: ClosedLoop,
+    config: AttackConfig | None = None,
     *,
-    p: Any = 2,
     C: Any = None,
-    horizon: int | None = None,
-    delta: float | None = None,
-    grad: str = "autodiff",
-    update: str = "boundary",
-    restarts: int = 4,
-    steps: int = 20,
-    rtol: float = 2e-3,
-    eps: float = 1e-4,
-    alpha: float = 0.25,
-    patience: int = 3,
-    probes: int = 32,
-    ray_points: int = 0,
-    line_points: int = 4,
-    tail_from: int | None = None,
-    r_max: float | None = None,
-    n_check: int = 1000,
-    check_budget: int | None = None,
-    invariant: Any = "auto",
-    seed: int = 0,
     warm_start: Any = None,
-    max_levels: int = 60,
     progress: Callable[[Level], None] | None = None,
+    **settings: Any,
 ) -> ROAEstimate:
     """Estimate the ROA radius of a closed loop by PGD attacks and bisection on r.
 
@@ -271,10 +258,17 @@ def estimate_roa(
     Args:
         loop: the closed loop (:class:`~roa_gym.closed_loop.TorchClosedLoop` for autodiff, or any
             black-box :class:`~roa_gym.closed_loop.ClosedLoop` for finite differences).
-        p: norm of the candidate ball, 1, 2 or inf.
+        config: the settings (:class:`~roa_gym.config.AttackConfig`; default its defaults). Keyword settings
+            below override it, and are checked there (an unknown one names the nearest known setting).
         C: invertible scaling (n x n, or its diagonal); default from the spec.
+        warm_start: a previous :class:`ROAEstimate` or a state x0 to start the search from.
+        progress: called with each :class:`Level` as it finishes.
+
+    Settings (fields of :class:`~roa_gym.config.AttackConfig`):
+        p: norm of the candidate ball, 1, 2 or inf.
         horizon, delta: T and the failure threshold (defaults from the spec).
-        grad: ``"autodiff"``, ``"fd-forward"`` or ``"fd-central"``.
+        grad: ``"autodiff"``, ``"fd-forward"`` or ``"fd-central"`` (None: autodiff where the loop is
+            differentiable, else fd-forward).
         update: ``"boundary"`` (closed-form step to the sphere) or ``"pgd"``.
         restarts: random starts per level (uniform on the sphere), beside the warm starts.
         steps: gradient steps per level (the attack also stops early, see ``patience``).
@@ -302,9 +296,7 @@ def estimate_roa(
             fixed points and period-2 orbits before the bisection: ``"auto"`` (on for n <= 100), True,
             False, or a dict of that function's keyword arguments (on).
         seed: seeds every random draw.
-        warm_start: a previous :class:`ROAEstimate` or a state x0 to start the search from.
         max_levels: a hard bound on bisection levels (per round of the check).
-        progress: called with each :class:`Level` as it finishes.
 
     Returns:
         The frozen :class:`ROAEstimate`.
@@ -318,33 +310,23 @@ def estimate_roa(
     """
     t0 = time.perf_counter()
     spec = loop.spec
-    p = parse_norm(p)
+    cfg = (config if config is not None else AttackConfig()).merged(**settings)
+    if cfg.grad is None:
+        cfg = cfg.merged(grad="autodiff" if hasattr(loop, "torch_loss") else "fd-forward")
+    cfg = cfg.resolved(spec)
+    p, T, dl, grad, update = cfg.p, cfg.horizon, cfg.delta, cfg.grad, cfg.update
+    restarts, probes, steps, n_check = cfg.restarts, cfg.probes, cfg.steps, cfg.n_check
+    ray_points, line_points, patience, max_levels = cfg.ray_points, cfg.line_points, cfg.patience, cfg.max_levels
+    rtol, eps, alpha, tail_from, seed = cfg.rtol, cfg.eps, cfg.alpha, cfg.tail_from, cfg.seed
+    check_budget = cfg.effective_check_budget
+    if tail_from is not None and tail_from > T:
+        raise ConfigError(f"expected 1 <= tail_from <= T={T}, actual value: {tail_from!r}")
     Cm = spec.check_C(C)
-    T = spec.horizon if horizon is None else horizon
-    if isinstance(T, bool) or int(T) != T or int(T) < 1:
-        raise ValueError(f"expected horizon T >= 1, actual value: {horizon!r}")
-    T = int(T)
-    dl = spec.delta if delta is None else float(delta)
-    if not dl > 0:
-        raise ValueError(f"expected delta > 0, actual value: {delta!r}")
-    check_grad_mode(grad)
-    if update not in UPDATES:
-        raise ValueError(f"expected update in {UPDATES}, actual value: {update!r}")
-    restarts, probes, steps, n_check, ray_points, line_points = (
-        _count(restarts, "restarts"), _count(probes, "probes"), _count(steps, "steps"), _count(n_check, "n_check"),
-        _count(ray_points, "ray_points"), _count(line_points, "line_points"))
-    patience, max_levels = _count(patience, "patience", 1), _count(max_levels, "max_levels", 1)
-    check_budget = 4 * n_check if check_budget is None else _count(check_budget, "check_budget")
-    if not 0 < rtol < 1:
-        raise ValueError(f"expected 0 < rtol < 1, actual value: {rtol!r}")
-    tail_from = spec.tail_from if tail_from is None else tail_from
-    if tail_from is not None and not 1 <= int(tail_from) <= T:
-        raise ValueError(f"expected 1 <= tail_from <= T={T}, actual value: {tail_from!r}")
-    cap = spec.r_max(Cm, p) if r_max is None else float(r_max)
+    cap = spec.r_max(Cm, p) if cfg.r_max is None else cfg.r_max
     if not (cap > 0 and math.isfinite(cap)):
         raise ValueError(f"expected a finite r_max > 0 (give the spec an admissible box or pass r_max), "
                          f"actual value: {cap!r}")
-    inv_opts = _invariant_options(invariant, spec.n)
+    inv_opts = _invariant_options(cfg.invariant, spec.n)
     rng = np.random.default_rng(seed)
     obj = Objective(loop, Cm, T, dl, grad=grad, eps=eps, tail_from=tail_from)
     obj.track(p)
@@ -494,15 +476,8 @@ def estimate_roa(
         best_z=None if best_z is None else tuple(float(v) for v in best_z),
         flags=tuple(f for f in FLAGS if f in flags), counterexample_source=cex_phase,
         invariant_sets=inv_sets, invariant_rollouts=int(inv_rollouts), invariant_steps=int(inv_steps),
-        check_budget=int(check_budget), n_check=int(n_check),
+        check_budget=int(check_budget), n_check=int(n_check), config=cfg,
     )
-
-
-def _count(v: Any, name: str, lo: int = 0) -> int:
-    """An integer setting >= lo, or a one-line ValueError (``2.5``, ``"2"``, ``True`` and ``-1`` are refused)."""
-    if isinstance(v, bool) or not isinstance(v, (int, np.integer, float)) or int(v) != v or int(v) < lo:
-        raise ValueError(f"expected {name} >= {lo} (an integer), actual value: {v!r}")
-    return int(v)
 
 
 def _differs(a: np.ndarray, b: np.ndarray) -> bool:

@@ -73,6 +73,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from roa_gym.config import FIELDS
 from roa_gym.errors import SpecError, TaskError, check_keys
 from roa_gym.paths import shipped_dir
 from roa_gym.specs import StateSpec, get_spec, spec_from_dict
@@ -476,13 +477,17 @@ def load_task(name_or_path: str, **overrides: Any) -> Task:
     return _build(raw, path, {**name_over, **overrides})
 
 
+#: Keys of a task's ``[attack]`` table: every estimator setting (:class:`~roa_gym.config.AttackConfig`) but the seed,
+#: which belongs to an evaluation.
+ATTACK_KEYS = tuple(k for k in FIELDS if k != "seed")
+
+
 def _check_task_keys(raw: dict[str, dict[str, Any]], path: Path) -> None:
     """Every table of a task file against the keys the code reads ([params] is free: env kwargs)."""
-    from roa_gym.scorecard import _ATTACK_KEYS
     from roa_gym.specs import _SPEC_KEYS
 
     known = {"task": _TASK_KEYS, "env": _ENV_KEYS, "observation": _OBS_KEYS, "render": RENDER_DEFAULTS,
-             "reset": _RESET_KEYS, "spec": _SPEC_KEYS, "attack": ("p", *_ATTACK_KEYS)}
+             "reset": _RESET_KEYS, "spec": _SPEC_KEYS, "attack": ATTACK_KEYS}
     for table, keys in known.items():
         check_keys(raw[table], keys, where=f"[{table}]", file=path, error=TaskError)
 
@@ -548,10 +553,14 @@ def _build(raw: dict[str, dict[str, Any]], path: Path, overrides: dict[str, Any]
     if render["channel_order"] not in ("hwc", "chw"):
         raise TaskError(f"expected channel_order in ('hwc', 'chw'), actual value: {render['channel_order']!r}")
     _check_render(render, path)
-    from roa_gym.scorecard import _ATTACK_KEYS
-
-    check_keys(dicts["attack"], ("p", *_ATTACK_KEYS), where="[attack] (or the attack override)", file=path,
+    check_keys(dicts["attack"], ATTACK_KEYS, where="[attack] (or the attack override)", file=path,
                error=TaskError)
+    from roa_gym.config import AttackConfig, ConfigError
+
+    try:  # every value checked when the task loads, not at the first estimate
+        AttackConfig.from_mapping(dicts["attack"], where="[attack]", file=path)
+    except ConfigError as e:
+        raise TaskError(str(e)) from None
     env_kwargs = {**dicts["env_kwargs"], **params}
     base = _base_spec(env_id, env_kwargs)
     if base is None and not dicts["spec"]:

@@ -121,24 +121,37 @@ def test_concurrent_writers_4x25(tmp_path):
     assert len(df) == 100 and df.loc[df.agent == "w0-0", "radius"].item() == 9.0
 
 
-def test_flags_column_and_a_csv_from_before_it(tmp_path):
-    """A CSV written before the flags column existed is read (flags empty) and upgraded by the next write."""
-    from roa_gym.leaderboard import _LEGACY_COLUMNS, render_table
+@pytest.mark.parametrize("schema", [0, 1], ids=["before-flags", "before-settings"])
+def test_a_csv_in_an_earlier_schema_is_read_and_upgraded(tmp_path, schema):
+    """A CSV written before the flags or the settings column existed is read (those cells empty, the key
+    checked by the key recipe of its time) and upgraded by the next write."""
+    from roa_gym.leaderboard import _LEGACY_SCHEMAS, render_table, row_key
 
+    columns, key_fields = _LEGACY_SCHEMAS[schema]
     path = tmp_path / "old.csv"
     lb = Leaderboard(path)
     lb.upsert([_row(1, flags="invariant-set-found;flat-loss")])
-    row = lb.rows()[0]
-    with open(path, "w", newline="") as f:  # the same row in the old 35-column schema
+    row = dict(lb.rows()[0])
+    row["key"] = row_key(row, key_fields)
+    with open(path, "w", newline="") as f:  # the same row in the old schema, keyed as then
         w = csv.writer(f)
-        w.writerow(_LEGACY_COLUMNS)
-        w.writerow([row[c] for c in _LEGACY_COLUMNS])
-    assert Leaderboard(path).rows()[0]["flags"] == "" and Leaderboard(path).rows()[0]["key"] == row["key"]
+        w.writerow(columns)
+        w.writerow([row[c] for c in columns])
+    old = Leaderboard(path).rows()[0]
+    assert old["settings"] == "" and old["key"] == row_key(old)
+    assert old["flags"] == ("" if schema == 0 else "invariant-set-found;flat-loss")
     lb.upsert([_row(2, flags="check-failures")])
     with open(path, newline="") as f:
         assert tuple(next(csv.reader(f))) == COLUMNS
-    assert [r["flags"] for r in lb.rows()] == ["", "check-failures"]
+    assert [r["flags"] for r in lb.rows()][-1] == "check-failures" and len(lb.rows()) == 2
     assert "check-failures" in render_table(lb)
+    # a cut key in the old schema is still caught, by the old recipe
+    with open(path, "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(columns)
+        w.writerow([row[c] if c != "key" else row[c][:7] for c in columns])
+    with pytest.raises(LeaderboardError, match="expected line 2 of"):
+        Leaderboard(path).rows()
 
 
 def test_grad_modes_disagree_is_flagged_across_rows(tmp_path):
