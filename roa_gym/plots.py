@@ -156,20 +156,84 @@ def trajectories(loop: Any, x0: np.ndarray, horizon: int) -> np.ndarray:
 
 
 def _wrapped_path(spec: Any, traj: np.ndarray, axes: Sequence[int]) -> tuple[np.ndarray, np.ndarray]:
-    """Slice coordinates of a trajectory with angles wrapped around x_e; NaN breaks at wrap jumps."""
-    d = spec.diff(traj)
-    pts = spec.xe[list(axes)] + d[:, list(axes)]
-    jumps = np.any(np.abs(np.diff(pts, axis=0)) > np.pi, axis=1) & np.array(
-        [any(a in spec.periodic for a in axes)] * (len(pts) - 1))
-    if jumps.any():
-        idx = np.nonzero(jumps)[0] + 1
-        pts = np.insert(pts, idx, np.nan, axis=0)
+    """Slice coordinates of a trajectory, angles wrapped into x_e +/- pi, split where it wraps.
+
+    A step that crosses the seam at x_e +/- pi of a periodic coordinate is cut there: the path runs on
+    to the edge (the other coordinate interpolated linearly along the step), breaks (a NaN row, which
+    matplotlib draws as a gap), and resumes at the same point on the opposite edge. So no segment jumps
+    across the plot, and the path stays continuous on the cylinder (or torus). Each step is taken the
+    short way round (a step of more than pi in an angle is ambiguous in discrete time anyway).
+
+    Returns:
+        ``(xs, ys)``, with NaN rows between the segments.
+    """
+    axes = list(axes)
+    d = spec.diff(np.asarray(traj, dtype=np.float64))[:, axes]
+    per = [k for k, a in enumerate(axes) if a in spec.periodic]
+    xe = spec.xe[axes]
+    if not per or len(d) < 2:
+        return xe[0] + d[:, 0], xe[1] + d[:, 1]
+    steps = np.diff(d, axis=0)
+    for k in per:
+        steps[:, k] = np.mod(steps[:, k] + np.pi, 2 * np.pi) - np.pi  # the short way round
+    two_pi = 2 * np.pi
+    out = [d[0]]
+    for i, step in enumerate(steps):
+        a = d[i]
+        cuts = []
+        for k in per:
+            b = a[k] + step[k]
+            if step[k] != 0 and abs(b - d[i + 1, k]) > np.pi:  # the step leaves (-pi, pi]: it wraps
+                edge = np.pi if step[k] > 0 else -np.pi
+                cuts.append((float(np.clip((edge - a[k]) / step[k], 0.0, 1.0)), k, edge))
+        shift = np.zeros(2)
+        for t, k, edge in sorted(cuts):
+            p = a + t * step + shift
+            p[k] = edge
+            out.append(p)
+            out.append(np.full(2, np.nan))
+            shift[k] -= math.copysign(two_pi, edge)
+            q = p.copy()
+            q[k] = -edge
+            out.append(q)
+        out.append(d[i + 1])
+    pts = xe + np.asarray(out)
     return pts[:, 0], pts[:, 1]
+
+
+def coordinate_unit(spec: Any, i: int, units: Any = None) -> str | None:
+    """The unit of state coordinate ``i``, where it is known or can be derived, else None.
+
+    In order: ``units`` (a sequence, one entry per coordinate, or a mapping from coordinate name),
+    a ``units`` attribute of the spec where one carries it, then what the spec implies: a periodic
+    coordinate is an angle of period 2 pi, so in rad, and ``<angle>_dot`` is its rate in rad/s (the
+    time derivative, in seconds as gymnasium and MuJoCo report velocities). Other coordinates: None
+    (the spec does not say).
+    """
+    name = spec.names[i]
+    for given in (units, getattr(spec, "units", None)):
+        if given is None:
+            continue
+        u = given.get(name) if hasattr(given, "get") else (given[i] if i < len(given) else None)
+        if u:
+            return str(u)
+    if i in spec.periodic:
+        return "rad"
+    if name.endswith("_dot") and name[:-4] in spec.names and spec.names.index(name[:-4]) in spec.periodic:
+        return "rad/s"
+    return None
+
+
+def coordinate_label(spec: Any, i: int, units: Any = None) -> str:
+    """An axis label for state coordinate ``i``: its name, with its unit in brackets where known."""
+    u = coordinate_unit(spec, i, units)
+    return f"{spec.names[i]} [{u}]" if u else spec.names[i]
 
 
 def plot_roa_slice(loop: Any, estimate: Any = None, path: str | os.PathLike | None = None, *,
                    grid: SliceGrid | None = None, resolution: int = 81, n_traj: int = 4, seed: int = 0,
-                   title: str | None = None, figsize: tuple[float, float] = (6.4, 5.6)) -> tuple[Any, SliceGrid]:
+                   title: str | None = None, figsize: tuple[float, float] = (6.4, 5.6),
+                   units: Any = None) -> tuple[Any, SliceGrid]:
     """The ROA slice figure.
 
     Args:
@@ -182,9 +246,11 @@ def plot_roa_slice(loop: Any, estimate: Any = None, path: str | os.PathLike | No
         seed: seeds the inside-ball trajectory starts.
         title: figure title.
         figsize: inches (at 100 dpi).
+        units: the axes' units, one per state coordinate (or a mapping from coordinate name), for
+            coordinates whose unit :func:`coordinate_unit` cannot derive from the spec.
 
     Returns:
-        ``(figure, grid)``.
+        ``(figure, grid)``; the counterexample's path is the line with gid ``"counterexample-path"``.
     """
     plt = _plt()
     spec = loop.spec
@@ -230,7 +296,8 @@ def plot_roa_slice(loop: Any, estimate: Any = None, path: str | os.PathLike | No
         for i in range(traj.shape[0]):
             xs, ys = _wrapped_path(spec, traj[i], axes)
             color = "#c0392b" if kind == "cex" else "#333333"
-            ax.plot(xs, ys, color=color, lw=1.0 if kind == "inside" else 1.4, alpha=0.85)
+            ax.plot(xs, ys, color=color, lw=1.0 if kind == "inside" else 1.4, alpha=0.85,
+                    gid="counterexample-path" if kind == "cex" else "inside-path")
             ax.plot(xs[0], ys[0], "o", color=color, ms=3)
     if estimate is not None and estimate.counterexample is not None:
         cx = spec.xe + spec.diff(np.asarray(estimate.counterexample)[None])[0]
@@ -244,8 +311,8 @@ def plot_roa_slice(loop: Any, estimate: Any = None, path: str | os.PathLike | No
     ax.plot(spec.xe[axes[0]], spec.xe[axes[1]], "k+", ms=10)
     ax.set_xlim(grid.u[0], grid.u[-1])
     ax.set_ylim(grid.v[0], grid.v[-1])
-    ax.set_xlabel(spec.names[axes[0]])
-    ax.set_ylabel(spec.names[axes[1]])
+    ax.set_xlabel(coordinate_label(spec, axes[0], units))
+    ax.set_ylabel(coordinate_label(spec, axes[1], units))
     ax.set_title(title or "ROA slice", fontsize=10)
     ax.legend(handles=handles, loc="upper center", bbox_to_anchor=(0.5, -0.12), fontsize=7, ncol=2, frameon=False)
     fig.tight_layout()
@@ -398,4 +465,4 @@ def _save(fig: Any, path: str | os.PathLike) -> Path:
 
 
 __all__ = ["SliceGrid", "roa_slice_grid", "slice_extent", "trajectories", "plot_roa_slice", "convergence_curves",
-           "plot_convergence", "plot_leaderboard"]
+           "plot_convergence", "plot_leaderboard", "coordinate_unit", "coordinate_label"]

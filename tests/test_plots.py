@@ -95,6 +95,74 @@ def test_convergence_figure(tmp_path):
     assert data["curves"][("boundary", 150)][1] >= data["curves"][("pgd", 150)][1]
 
 
+def _slice_lines(fig, gid):
+    return [ln for ln in fig.axes[0].lines if ln.get_gid() == gid]
+
+
+def _segments(xs, ys):
+    """The NaN-separated pieces of a plotted path."""
+    cut = np.isnan(xs) | np.isnan(ys)
+    idx = np.nonzero(cut)[0]
+    bounds = zip(np.r_[0, idx + 1], np.r_[idx, len(xs)])
+    return [(xs[a:b], ys[a:b]) for a, b in bounds if b > a]
+
+
+def test_wrapped_path_is_cut_at_the_seam_and_meets_itself_there():
+    from roa_gym.specs import StateSpec
+
+    spec = StateSpec(names=("theta", "theta_dot"), equilibrium=(0.0, 0.0), periodic=(0,), low=(-np.pi, -8.0),
+                     high=(np.pi, 8.0))
+    th = np.linspace(2.5, 4.0 + 2 * np.pi, 40)  # twice over the seam at +pi, unwrapped as an env reports it
+    xs, ys = plots._wrapped_path(spec, np.stack([th, np.linspace(1.0, -1.0, 40)], 1), (0, 1))
+    segs = _segments(xs, ys)
+    assert len(segs) == 3
+    for sx, _ in segs:
+        assert np.all(np.abs(np.diff(sx)) < np.pi) and np.all(np.abs(sx) <= np.pi + 1e-12)
+    for (ax_, ay), (bx, by) in zip(segs, segs[1:]):  # each piece ends on one edge, the next starts on the other
+        assert ax_[-1] == pytest.approx(np.pi) and bx[0] == pytest.approx(-np.pi)
+        assert ay[-1] == pytest.approx(by[0])  # at the same height: continuous on the cylinder
+    # a non-angle coordinate moving fast is not cut (only periodic coordinates wrap)
+    xs, ys = plots._wrapped_path(spec, np.array([[0.1, -7.0], [0.2, 7.0], [0.1, -7.0]]), (0, 1))
+    assert not np.isnan(xs).any() and list(ys) == [-7.0, 7.0, -7.0]
+
+
+def test_slice_of_a_path_that_wraps_in_theta_and_units_on_the_axes(yin, tmp_path):
+    """A real closed loop (the Yin pendulum) whose counterexample swings over theta = -pi: the drawn path is
+    cut there into pieces that each stay on the plot, and the axes carry the angle's units."""
+    import dataclasses
+
+    loop, est = yin
+    x0 = np.array([-2.0, -6.0])
+    traj = plots.trajectories(loop, x0[None], est.horizon)[0]
+    assert traj[:, 0].min() < -np.pi  # it does cross the seam
+    fig, _ = plots.plot_roa_slice(loop, dataclasses.replace(est, counterexample=x0), tmp_path / "wrap.png",
+                                  resolution=15, n_traj=1)
+    assert_png(tmp_path / "wrap.png", (640, 560))
+    (line,) = _slice_lines(fig, "counterexample-path")
+    xs, ys = line.get_xdata(), line.get_ydata()
+    segs = _segments(xs, ys)
+    assert len(segs) >= 2
+    for sx, _ in segs:
+        assert np.max(np.abs(np.diff(sx))) < np.pi  # no line across the plot
+    ends = [(s[0][-1], s[1][-1]) for s in segs[:-1]]
+    starts = [(s[0][0], s[1][0]) for s in segs[1:]]
+    for (xa, ya), (xb, yb) in zip(ends, starts):
+        assert abs(xa) == pytest.approx(np.pi) and xb == pytest.approx(-xa) and ya == pytest.approx(yb)
+    ax = fig.axes[0]
+    assert ax.get_xlabel() == "theta [rad]" and ax.get_ylabel() == "theta_dot [rad/s]"
+
+
+def test_axis_units_from_the_spec_or_given():
+    from roa_gym.specs import get_spec
+
+    cart = get_spec("dm_control/cartpole-balance-v0")
+    assert [plots.coordinate_unit(cart, i) for i in range(4)] == [None, "rad", None, "rad/s"]
+    cubic = get_spec("roa_gym/Cubic-v0")
+    assert plots.coordinate_label(cubic, 0) == "x0"  # not derivable: the name alone, no invented unit
+    assert plots.coordinate_label(cart, 0, units={"cart_x": "m"}) == "cart_x [m]"
+    assert plots.coordinate_label(cart, 2, units=("m", "rad", "m/s", "rad/s")) == "cart_x_dot [m/s]"
+
+
 def test_leaderboard_figures(tmp_path):
     lb = Leaderboard(tmp_path / "lb.csv")
     rows = []
