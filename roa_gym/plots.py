@@ -397,10 +397,347 @@ def plot_convergence(path: str | os.PathLike | None = None, *, data: dict | None
 
 
 # ---- leaderboard ----------------------------------------------------------------------------
-def plot_leaderboard(df: Any, outdir: str | os.PathLike, *, prefix: str = "leaderboard") -> list[Path]:
-    """Write ``<prefix>-radius.png`` (radius per agent, [r_lo, r_hi] as error bars, one panel per
-    (task, norm, T, delta, grad)) and ``<prefix>-radius-vs-return.png``. Returns the paths written."""
+#: Short codes of the reliability flags (roa_gym.search.FLAGS) beside a leaderboard bar; the figure's
+#: legend spells each used one out. A flag without a code is written in full.
+FLAG_CODES = {"equilibrium-fails": "E", "invariant-set-found": "I", "check-failures": "C",
+              "probes-beat-gradients": "P", "flat-loss": "F", "stochastic-loop": "S", "grad-modes-disagree": "G"}
+
+#: The smallest drawn width of a finite [r_lo, r_hi] bracket, as a fraction of the radius axis.
+MIN_BRACKET_FRAC = 0.015
+
+
+def _is_spec_scale(v: Any) -> bool:
+    return v is None or (isinstance(v, float) and math.isnan(v)) or str(v) in ("", "spec", "default")
+
+
+def radius_unit(task: str, scales: Sequence[Any] = ("spec",)) -> str:
+    """What a leaderboard radius on ``task`` measures, for an axis label.
+
+    The radius is the l_p norm of ``C (x - x_e)``. With the spec's C (scale "spec") that C is known: where
+    it scales the task's box to the unit cube (``C = diag(1 / half-range)``) the radius is a fraction of the
+    box's half-range; where the spec has no scale (C = I) it is in the state's own units. Any other C, a
+    mix of them, or a task that cannot be loaded: "C-scaled units".
+    """
+    if not all(_is_spec_scale(s) for s in scales):
+        return "C-scaled units"
+    try:
+        from roa_gym.tasks import load_task
+
+        spec = load_task(str(task)).spec
+    except Exception:  # a task file that moved or a user's env: the label falls back, the plot goes on
+        return "C-scaled units"
+    xe = spec.xe
+    half = np.minimum(xe - np.asarray(spec.low), np.asarray(spec.high) - xe)
+    if spec.scale is None:
+        units = [coordinate_unit(spec, i) for i in range(spec.n)]
+        return "state units, C = I" + (f": {', '.join(units)}" if all(units) else "")
+    if np.all(np.isfinite(half)) and np.allclose(np.asarray(spec.scale) * half, 1.0, rtol=1e-6):
+        return "fraction of the task box's half-range"
+    return "C-scaled units"
+
+
+def _flag_list(v: Any) -> list[str]:
+    if not isinstance(v, str):
+        return []
+    return [f.strip() for f in v.replace(";", ",").split(",") if f.strip() and f.strip() != "-"]
+
+
+def _bracket_text(lo: float, hi: float) -> str:
+    """``[r_lo, r_hi]`` with enough digits to tell the ends apart."""
+    if not math.isfinite(hi):
+        return f"[{lo:.3g}, inf]"
+    big = max(abs(lo), abs(hi))
+    d0 = max(0, 2 - math.floor(math.log10(big))) if big > 0 else 3
+    for d in range(d0, d0 + 4):  # the same decimals on both ends
+        a, b = format(lo, f".{d}f"), format(hi, f".{d}f")
+        if a != b:
+            break
+    return f"[{a}, {b}]"
+
+
+def _leaderboard_frame(df: Any) -> Any:
+    """The frame with a ``panel`` (task, norm, T, delta, grad, and C where not the spec's) and a
+    ``setting`` (the panel without the task) column, and the flags (with grad-mode disagreements)."""
+    df = df.copy()
+    for c, default in (("scale", "spec"), ("flags", ""), ("check_failures", math.nan), ("check_n", math.nan),
+                       ("at_cap", False), ("std_return", math.nan), ("r_max", math.nan)):
+        if c not in df.columns:
+            df[c] = default
+    try:
+        from roa_gym.leaderboard import flags_with_disagreement
+
+        df["flags"] = flags_with_disagreement(df)
+    except (KeyError, TypeError, ValueError):  # a hand-made frame without the cell's columns
+        pass
+    scale = ["" if _is_spec_scale(s) else f"  C=diag({s})" for s in df["scale"]]
+    df["setting"] = ("l" + df["norm"].astype(str) + "  T=" + df["T"].map("{:g}".format) + "  delta="
+                     + df["delta"].map("{:g}".format) + "  " + df["grad"].fillna("").astype(str) + scale)
+    df["panel"] = df["task"].astype(str) + "  " + df["setting"]
+    return df
+
+
+def _aggregate(sub: Any) -> Any:
+    """One row per agent of a panel (several seeds: mean radius, the union of their brackets)."""
+    import pandas as pd
+
+    rows = []
+    for agent, g in sub.groupby("agent", sort=False):
+        flags: list[str] = []
+        for v in g["flags"]:
+            flags += [f for f in _flag_list(v) if f not in flags]
+        cf = pd.to_numeric(g["check_failures"], errors="coerce")
+        cn = pd.to_numeric(g["check_n"], errors="coerce")
+        rows.append({"agent": agent, "radius": float(g["radius"].mean()), "r_lo": float(g["r_lo"].min()),
+                     "r_hi": float(g["r_hi"].max()), "r_max": float(g["r_max"].max()),
+                     "at_cap": bool(g["at_cap"].fillna(False).astype(bool).any()),
+                     "check_failures": float(cf.sum()) if cf.notna().any() else math.nan,
+                     "check_n": float(cn.sum()) if cn.notna().any() else math.nan, "flags": flags})
+    return pd.DataFrame(rows)
+
+
+def _radius_axis_right(sub: Any) -> tuple[float, float]:
+    """(right end of the radius axis, r_max or nan when it lies off the axis)."""
+    finite_hi = sub["r_hi"][np.isfinite(sub["r_hi"])]
+    top = max([float(sub["radius"].max()), float(sub["r_lo"].max())] + [float(v) for v in finite_hi])
+    r_max = float(np.nanmax(sub["r_max"])) if sub["r_max"].notna().any() else math.nan
+    capped = bool((~np.isfinite(sub["r_hi"])).any() or sub["at_cap"].any())
+    if math.isfinite(r_max) and (capped or r_max <= 1.6 * top):
+        return 1.12 * r_max, r_max
+    return (1.3 * top if top > 0 else 1.0), math.nan
+
+
+def _plot_radius_bars(df: Any, palette: dict, path: Path) -> Any:
     plt = _plt()
+    from matplotlib.lines import Line2D
+    from matplotlib.patches import FancyArrowPatch, Patch
+    from matplotlib.transforms import blended_transform_factory
+
+    panels = list(dict.fromkeys(df["panel"]))
+    aggs = [_aggregate(df[df["panel"] == p]).sort_values("radius", ascending=True) for p in panels]
+    heights = [0.55 + 0.42 * len(a) for a in aggs]
+    fig, axs = plt.subplots(len(panels), 1, figsize=(9.0, sum(heights) + 0.9 * len(panels) + 1.1), dpi=DPI,
+                            squeeze=False, layout="constrained", gridspec_kw={"height_ratios": heights})
+    used_flags: list[str] = []
+    any_inf = any_check = any_band = any_min = False
+    for ax, panel, sub in zip(axs[:, 0], panels, aggs):
+        task = df.loc[df["panel"] == panel, "task"].iloc[0]
+        right, r_max = _radius_axis_right(sub)
+        ys = np.arange(len(sub))
+        w_min = MIN_BRACKET_FRAC * right
+        side = blended_transform_factory(ax.transAxes, ax.transData)
+        if math.isfinite(r_max):
+            ax.axvspan(r_max, right, color="0.85", zorder=0, lw=0, gid="cap-band")
+            ax.axvline(r_max, color="0.45", lw=0.9, ls=":", zorder=1)
+            any_band = True
+        for y, (_, row) in zip(ys, sub.iterrows()):
+            failed = row["check_failures"] == row["check_failures"] and row["check_failures"] > 0
+            ax.barh(y, row["radius"], color=palette[row["agent"]], alpha=0.8, height=0.6, zorder=2,
+                    hatch="///" if failed else None, edgecolor="#b00020" if failed else "none",
+                    lw=1.4 if failed else 0)
+            lo, hi = float(row["r_lo"]), float(row["r_hi"])
+            if math.isfinite(hi):
+                a, b = lo, hi
+                if b - a < w_min:  # too narrow to see: drawn at the minimum width, centred on the bracket
+                    c = 0.5 * (a + b)
+                    a, b = c - 0.5 * w_min, c + 0.5 * w_min
+                    any_min = True
+                ax.plot([a, b], [y, y], color="k", lw=1.6, solid_capstyle="butt", zorder=4, gid="bracket")
+                ax.plot([a, b], [y, y], ls="none", marker="|", ms=11, mew=1.6, color="k", zorder=4)
+            else:  # no counterexample up to r_max: the bracket is open to the right
+                ax.plot([lo], [y], ls="none", marker="|", ms=11, mew=1.6, color="k", zorder=4)
+                ax.add_patch(FancyArrowPatch((lo, y), (right, y), arrowstyle="-|>", mutation_scale=12, color="k",
+                                             lw=1.6, zorder=4, gid="r_hi-inf", clip_on=False))
+                any_inf = True
+            codes = [FLAG_CODES.get(f, f) for f in row["flags"]]
+            used_flags += [f for f in row["flags"] if f not in used_flags]
+            note = f"{row['radius']:.3g}  {_bracket_text(lo, hi)}"
+            if codes:
+                note += "  " + ",".join(codes)
+            if failed:
+                note += f"  check: {int(row['check_failures'])}/{int(row['check_n'])} fail"
+                any_check = True
+            ax.text(1.01, y, note, transform=side, va="center", ha="left", fontsize=7,
+                    color="#b00020" if failed else "0.1", gid="bar-note")
+        ax.set_yticks(ys, list(sub["agent"]))
+        ax.set_ylim(-0.6, len(sub) - 0.4)
+        ax.set_xlim(0, right)
+        ax.set_xlabel(f"ROA radius ({radius_unit(task, df.loc[df['panel'] == panel, 'scale'])})")
+        off_axis = ""
+        if not math.isfinite(r_max) and sub["r_max"].notna().any():
+            off_axis = f"    (r_max = {float(np.nanmax(sub['r_max'])):.3g}, the whole box: off the axis)"
+        ax.set_title(panel + off_axis, fontsize=9)
+    handles = [Patch(color="0.5", alpha=0.8, label="bar: radius estimate"),
+               Line2D([], [], color="k", lw=1.6, marker="|", ms=9, mew=1.6,
+                      label="[r_lo, r_hi]" + (f" (drawn >= {MIN_BRACKET_FRAC:.1%} of the axis)" if any_min else ""))]
+    if any_inf:
+        handles.append(Line2D([], [], color="k", lw=1.6, marker=">", ms=6,
+                              label="r_hi = inf: no counterexample up to r_max"))
+    if any_band:
+        handles.append(Patch(color="0.85", label="beyond r_max (the whole box)"))
+    if any_check:
+        handles.append(Patch(facecolor="0.8", edgecolor="#b00020", hatch="///",
+                             label="check found failures inside the ball (radius overestimates)"))
+    for f in used_flags:
+        code = FLAG_CODES.get(f)
+        if code:
+            handles.append(Line2D([], [], ls="none", label=f"{code}: {f}"))
+    fig.legend(handles=handles, loc="outside lower center", ncol=2, fontsize=7, frameon=False,
+               title="right of each bar: radius  [r_lo, r_hi]  flags", title_fontsize=7)
+    _save(fig, path)
+    return fig
+
+
+def _gap_functions(y1: float, y2: float, gap: float):
+    """A y-scale linear on [0, y1] and beyond y2, with (y1, y2) squeezed into ``gap`` data units."""
+    g = gap / (y2 - y1)
+    t2 = y1 + gap
+
+    def fwd(y):
+        y = np.asarray(y, dtype=float)
+        return np.where(y <= y1, y, np.where(y < y2, y1 + (y - y1) * g, t2 + (y - y2)))
+
+    def inv(t):
+        t = np.asarray(t, dtype=float)
+        return np.where(t <= y1, t, np.where(t < t2, y1 + (t - y1) / g, y2 + (t - t2)))
+
+    return fwd, inv
+
+
+def _dodge(xn: np.ndarray, yn: np.ndarray, tol: float = 0.025) -> np.ndarray:
+    """Horizontal offsets (in marker widths) that spread points closer than ``tol`` (axis fractions)
+    apart, so that no marker hides another."""
+    n = len(xn)
+    cluster = -np.ones(n, int)
+    k = 0
+    for i in range(n):
+        if cluster[i] >= 0:
+            continue
+        cluster[i] = k
+        grow = True
+        while grow:  # join everything within tol of any member
+            grow = False
+            for j in np.nonzero(cluster < 0)[0]:
+                mem = cluster == k
+                if np.any((np.abs(xn[mem] - xn[j]) < tol) & (np.abs(yn[mem] - yn[j]) < tol)):
+                    cluster[j] = k
+                    grow = True
+        k += 1
+    off = np.zeros(n)
+    for c in range(k):
+        idx = np.nonzero(cluster == c)[0]
+        off[idx] = np.arange(len(idx)) - 0.5 * (len(idx) - 1)
+    return off
+
+
+def _plot_radius_vs_return(df: Any, palette: dict, path: Path) -> Any:
+    """One panel per task (radii of different tasks are different units); colour: agent, marker: setting."""
+    plt = _plt()
+    import pandas as pd
+    from matplotlib.lines import Line2D
+    from matplotlib.patches import Patch
+    from matplotlib.transforms import ScaledTranslation
+
+    tasks = list(dict.fromkeys(df["task"].astype(str)))
+    settings = list(dict.fromkeys(df["setting"]))
+    markers = dict(zip(settings, ["o", "s", "D", "^", "v", "P", "X", "<", ">", "h", "*", "p"] * 4))
+    ncols = min(len(tasks), 3)
+    nrows = math.ceil(len(tasks) / ncols)
+    fig, axs = plt.subplots(nrows, ncols, figsize=(3.9 * ncols + 3.2, 3.9 * nrows + 0.5), dpi=DPI, squeeze=False,
+                            layout="constrained")
+    step_pt = 8.0  # the dodge step, points
+    any_check = False
+    for ax in axs.ravel()[len(tasks):]:
+        ax.set_visible(False)
+    for ax, task in zip(axs.ravel(), tasks):
+        sub = df[df["task"].astype(str) == task].reset_index(drop=True)
+        x = sub["mean_return"].to_numpy(float)
+        sd = np.nan_to_num(sub["std_return"].to_numpy(float))
+        rad = sub["radius"].to_numpy(float)
+        lo = sub["r_lo"].to_numpy(float)
+        hi = sub["r_hi"].to_numpy(float)
+        r_max = float(np.nanmax(sub["r_max"])) if sub["r_max"].notna().any() else math.nan
+        capped = (~np.isfinite(hi)) | sub["at_cap"].fillna(False).astype(bool).to_numpy()
+        if math.isfinite(r_max):
+            capped |= rad >= r_max * (1 - 1e-9)
+        top_data = max(float(np.max(np.where(np.isfinite(hi), hi, rad))), float(np.max(rad)))
+        if math.isfinite(r_max):
+            y1 = 1.2 * float(np.max(np.where(capped, 0.0, np.where(np.isfinite(hi), hi, rad)), initial=0.0))
+            band = 0.08 * (y1 if y1 > 0 and r_max > 2 * y1 else r_max)
+            if y1 > 0 and r_max > 2 * y1:  # the data lie far below the cap: squeeze the gap between them
+                fwd, inv = _gap_functions(y1, r_max, 0.06 * y1)
+                ax.set_yscale("function", functions=(fwd, inv))
+                ticks = [t for t in _nice_ticks(0, y1) if t <= y1] + [r_max]
+                ax.set_yticks(ticks, [f"{t:g}" for t in ticks[:-1]] + [f"r_max={r_max:.3g}"])
+                ax.axhspan(y1, r_max, color="white", zorder=0.5, lw=0)
+                for yy in (y1, r_max):
+                    ax.axhline(yy, color="0.6", lw=0.6, ls=(0, (2, 2)), zorder=0.6)
+            ylim = (0, r_max + band)
+            ax.axhspan(r_max, r_max + band, color="0.82", zorder=0.4, lw=0, gid="cap-band")
+            ax.axhline(r_max, color="0.4", lw=0.9, ls=":", zorder=0.7)
+        else:
+            ylim = (0, 1.15 * top_data if top_data > 0 else 1.0)
+        xl = float(np.min(x - sd)), float(np.max(x + sd))
+        pad = 0.06 * (xl[1] - xl[0] or max(1.0, abs(xl[0])))
+        xlim = (xl[0] - pad, xl[1] + pad)
+        ax.set_xlim(*xlim)
+        ax.set_ylim(*ylim)
+        fwd_y = ax.yaxis.get_transform().transform
+        ty = fwd_y(np.asarray(ylim, float))
+        xn = (x - xlim[0]) / (xlim[1] - xlim[0])
+        yn = (fwd_y(rad) - ty[0]) / (ty[1] - ty[0])
+        off = _dodge(xn, yn)
+        cf = pd.to_numeric(sub["check_failures"], errors="coerce").fillna(0).to_numpy()
+        any_check |= bool(np.any(cf > 0))
+        for i, row in sub.iterrows():
+            col = palette[row["agent"]]
+            tr = ax.transData + ScaledTranslation(off[i] * step_pt / 72.0, 0, fig.dpi_scale_trans)
+            yerr = [[max(rad[i] - lo[i], 0.0)], [max(hi[i] - rad[i], 0.0) if np.isfinite(hi[i]) else 0.0]]
+            ax.errorbar([x[i]], [rad[i]], xerr=[[sd[i]], [sd[i]]], yerr=yerr, fmt="none", ecolor=col, elinewidth=0.9,
+                        capsize=2.5, alpha=0.55, transform=tr, zorder=2)
+            ax.plot([x[i]], [rad[i]], ls="none", marker=markers[row["setting"]], ms=7, color=col,
+                    mec="#b00020" if cf[i] > 0 else "white", mew=1.4 if cf[i] > 0 else 0.7, transform=tr, zorder=3,
+                    gid=f"point:{row['agent']}|{row['setting']}")
+        ax.set_title(task, fontsize=9)
+        ax.set_xlabel("mean episode return (bars: +/- 1 std)")
+        ax.set_ylabel(f"ROA radius ({radius_unit(task, sub['scale'])})", fontsize=8)
+    handles = [Line2D([], [], ls="none", label="agent")]
+    handles += [Line2D([], [], ls="none", marker="o", ms=7, color=palette[a], label=str(a)) for a in palette]
+    handles.append(Line2D([], [], ls="none", label="setting"))
+    handles += [Line2D([], [], ls="none", marker=markers[s], ms=7, color="0.35", label=s) for s in settings]
+    handles.append(Patch(color="0.82", label="cap: r_max (whole box)"))
+    handles.append(Line2D([], [], ls="none", label="coinciding points are\ndodged sideways"))
+    if any_check:
+        handles.append(Line2D([], [], ls="none", marker="o", ms=7, color="0.8", mec="#b00020", mew=1.4,
+                              label="check found failures\ninside the ball"))
+    fig.legend(handles=handles, loc="outside right upper", fontsize=7, frameon=False)
+    fig.suptitle("ROA radius vs return", fontsize=10)
+    _save(fig, path)
+    return fig
+
+
+def _nice_ticks(lo: float, hi: float, n: int = 5) -> list[float]:
+    from matplotlib.ticker import MaxNLocator
+
+    return [float(t) for t in MaxNLocator(n).tick_values(lo, hi) if lo - 1e-12 <= t <= hi + 1e-12]
+
+
+def plot_leaderboard(df: Any, outdir: str | os.PathLike, *, prefix: str = "leaderboard",
+                     return_figures: bool = False) -> list[Path] | tuple[list[Path], list[Any]]:
+    """Write ``<prefix>-radius.png`` and ``<prefix>-radius-vs-return.png``; return the paths written.
+
+    ``<prefix>-radius.png``: one panel per (task, norm, T, delta, grad[, C]); per agent a bar (the
+    radius; several seeds: their mean), its [r_lo, r_hi] bracket with caps (drawn at least
+    :data:`MIN_BRACKET_FRAC` of the axis wide, so that a narrow one stays visible), an arrow to the
+    axis' end where r_hi is infinite, the band beyond r_max, and beside each bar the numbers, the
+    flags' codes and, in red with a hatched bar, any check failures. The axis states the radius' unit.
+
+    ``<prefix>-radius-vs-return.png``: one panel per task; a point per row (colour: agent, marker:
+    setting) with the return's std and the radius' bracket as error bars, the cap r_max drawn as a
+    band, coinciding points dodged sideways, and the legend outside the axes.
+
+    With ``return_figures``, ``(paths, figures)``: the two (closed) matplotlib figures, to inspect.
+    """
+    _plt()
     import seaborn as sns
 
     if df is None or len(df) == 0:
@@ -409,48 +746,17 @@ def plot_leaderboard(df: Any, outdir: str | os.PathLike, *, prefix: str = "leade
     outdir = Path(outdir)
     outdir.mkdir(parents=True, exist_ok=True)
     sns.set_theme(style="whitegrid", context="notebook", font_scale=0.8)
-    df = df.copy()
-    df["panel"] = (df["task"].astype(str) + "  l" + df["norm"].astype(str) + "  T=" + df["T"].map("{:g}".format)
-                   + "  delta=" + df["delta"].map("{:g}".format) + "  " + df["grad"].fillna("").astype(str))
-    panels = list(dict.fromkeys(df["panel"]))
-    agents = list(dict.fromkeys(df["agent"]))
-    palette = dict(zip(agents, sns.color_palette("deep", len(agents))))
-    fig, axs = plt.subplots(len(panels), 1, figsize=(7.5, 1.2 + 0.45 * len(agents) * len(panels) + 0.6),
-                            dpi=DPI, squeeze=False)
-    for ax, panel in zip(axs[:, 0], panels):
-        sub = df[df["panel"] == panel].groupby("agent", sort=False).agg(
-            radius=("radius", "mean"), r_lo=("r_lo", "min"), r_hi=("r_hi", "max"), r_max=("r_max", "max")
-        ).reset_index()
-        sub = sub.sort_values("radius", ascending=True)
-        ys = np.arange(len(sub))
-        for y, (_, row) in zip(ys, sub.iterrows()):
-            hi = row["r_hi"] if math.isfinite(row["r_hi"]) else row["r_max"]
-            ax.barh(y, row["radius"], color=palette[row["agent"]], alpha=0.85, height=0.6)
-            ax.errorbar(row["radius"], y, xerr=[[row["radius"] - row["r_lo"]], [max(hi - row["radius"], 0)]],
-                        fmt="none", ecolor="k", capsize=3, lw=1)
-            cap = " (whole box)" if not math.isfinite(row["r_hi"]) else ""
-            ax.text(row["radius"], y, f" {row['radius']:.3g}{cap}", va="center", fontsize=7)
-        ax.set_yticks(ys, list(sub["agent"]))
-        ax.set_xlabel("ROA radius (bar: estimate; whiskers: [r_lo, r_hi])")
-        ax.set_title(panel, fontsize=9)
-        ax.set_xlim(0, max(float(np.nanmax(sub["r_max"])) if len(sub) else 1.0, float(sub["radius"].max()) * 1.25))
-    fig.tight_layout()
-    p1 = outdir / f"{prefix}-radius.png"
-    _save(fig, p1)
-
-    fig, ax = plt.subplots(figsize=(6.4, 4.4), dpi=DPI)
-    sns.scatterplot(data=df, x="mean_return", y="radius", hue="agent", style="panel", s=70, ax=ax, palette=palette)
-    ax.errorbar(df["mean_return"], df["radius"], xerr=df["std_return"].fillna(0), fmt="none", ecolor="0.6", lw=0.8,
-                zorder=0)
-    ax.set_xlabel("mean episode return (+/- std)")
-    ax.set_ylabel("ROA radius")
-    ax.set_title("ROA radius vs return", fontsize=10)
-    ax.legend(fontsize=6, loc="best")
-    fig.tight_layout()
-    p2 = outdir / f"{prefix}-radius-vs-return.png"
-    _save(fig, p2)
-    sns.reset_orig()
-    return [p1, p2]
+    try:
+        df = _leaderboard_frame(df)
+        agents = list(dict.fromkeys(df["agent"]))
+        palette = dict(zip(agents, sns.color_palette("deep" if len(agents) <= 10 else "husl", len(agents))))
+        p1 = outdir / f"{prefix}-radius.png"
+        f1 = _plot_radius_bars(df, palette, p1)
+        p2 = outdir / f"{prefix}-radius-vs-return.png"
+        f2 = _plot_radius_vs_return(df, palette, p2)
+    finally:
+        sns.reset_orig()
+    return ([p1, p2], [f1, f2]) if return_figures else [p1, p2]
 
 
 def _save(fig: Any, path: str | os.PathLike) -> Path:
@@ -465,4 +771,4 @@ def _save(fig: Any, path: str | os.PathLike) -> Path:
 
 
 __all__ = ["SliceGrid", "roa_slice_grid", "slice_extent", "trajectories", "plot_roa_slice", "convergence_curves",
-           "plot_convergence", "plot_leaderboard", "coordinate_unit", "coordinate_label"]
+           "plot_convergence", "plot_leaderboard", "coordinate_unit", "coordinate_label", "radius_unit"]

@@ -163,21 +163,104 @@ def test_axis_units_from_the_spec_or_given():
     assert plots.coordinate_label(cart, 2, units=("m", "rad", "m/s", "rad/s")) == "cart_x_dot [m/s]"
 
 
-def test_leaderboard_figures(tmp_path):
-    lb = Leaderboard(tmp_path / "lb.csv")
+def _leaderboard_rows():
+    """Three pendulum agents over three settings, plus one on the Yin task: sac's l2 rows at the cap with no
+    counterexample (r_hi inf), a2c's with check failures and flags, brackets 0.2% wide."""
     rows = []
-    for i, (agent, ret) in enumerate([("sac", -150.0), ("ppo", -180.0), ("a2c", -170.0)]):
+    for i, (agent, ret) in enumerate([("sac", -150.0), ("ppo", -152.0), ("a2c", -170.0)]):
         for norm, T in (("2", 60), ("inf", 60), ("2", 100)):
-            r = 0.3 + 0.1 * i + (0.2 if T == 100 else 0)
+            capped = agent == "sac" and norm == "2"
+            r = 1.0 if capped else 0.3 + 0.1 * i + (0.2 if T == 100 else 0)
             rows.append({"agent": agent, "algo": agent.upper(), "env": "Pendulum-v1", "task": "pendulum-v1",
                          "agent_sha256": f"{i:064x}", "norm": norm, "T": T, "delta": 0.05, "radius": r, "r_lo": r,
-                         "r_hi": r * 1.01 if i else float("inf"), "r_max": 1.0, "mean_return": ret,
-                         "std_return": 20.0, "seed": 0, "grad": "autodiff"})
-    lb.upsert(rows)
+                         "r_hi": float("inf") if capped else r * 1.002, "r_max": 1.0, "at_cap": capped,
+                         "mean_return": ret, "std_return": 20.0, "seed": 0, "grad": "autodiff", "check_n": 200,
+                         "check_failures": 3 if agent == "a2c" else 0,
+                         "flags": "check-failures;probes-beat-gradients" if agent == "a2c" else ""})
+    rows.append({"agent": "yin", "algo": "TorchScript", "env": "roa_gym/YinPendulum-v0", "task": "pendulum-yin-state",
+                 "agent_sha256": f"{9:064x}", "norm": "2", "T": 500, "delta": 0.1, "radius": 1.157, "r_lo": 1.157,
+                 "r_hi": 1.159, "r_max": np.pi, "at_cap": False, "mean_return": -18.0, "std_return": 14.0, "seed": 0,
+                 "grad": "autodiff", "check_n": 200, "check_failures": 0, "flags": "invariant-set-found"})
+    return rows
+
+
+def test_leaderboard_figures(tmp_path):
+    from matplotlib.patches import FancyArrowPatch
+
+    lb = Leaderboard(tmp_path / "lb.csv")
+    lb.upsert(_leaderboard_rows())
     paths = lb.plot(tmp_path / "figs", prefix="t")
     assert [p.name for p in paths] == ["t-radius.png", "t-radius-vs-return.png"]
-    img = assert_png(paths[0], (750, int(100 * (1.2 + 0.45 * 3 * 3 + 0.6))))
-    assert img.shape[0] > img.shape[1] / 2
-    assert_png(paths[1], (640, 440))
+    df = lb.to_frame()
+    _, (bars, scatter) = plots.plot_leaderboard(df, tmp_path / "figs2", prefix="t", return_figures=True)
+    for p, fig in zip(paths, (bars, scatter)):
+        w, h = (fig.get_size_inches() * plots.DPI).round().astype(int)
+        assert_png(p, (w, h))
+
+    # -- bars: one panel per setting; brackets visible, inf r_hi as an arrow, failures and flags marked, unit
+    axes = [ax for ax in bars.axes if ax.get_title()]
+    assert len(axes) == 4
+    for ax in axes:
+        left, right = ax.get_xlim()
+        labels = [t.get_text() for t in ax.get_yticklabels()]
+        brackets = [ln for ln in ax.lines if ln.get_gid() == "bracket"]
+        arrows = [p for p in ax.patches if isinstance(p, FancyArrowPatch) and p.get_gid() == "r_hi-inf"]
+        n_inf = int(sum(ax.get_title().startswith("pendulum-v1  l2") and a == "sac" for a in labels))
+        assert len(arrows) == n_inf and len(brackets) == len(labels) - n_inf
+        for ln in brackets:  # a bracket 0.2% of the radius wide is drawn at least the minimum width
+            assert np.ptp(ln.get_xdata()) >= plots.MIN_BRACKET_FRAC * (right - left) - 1e-12
+        if n_inf:  # the arrow runs to the axis' end, over the band beyond r_max
+            assert max(v[0] for v in arrows[0].get_path().vertices) > 0  # drawn
+            assert any(p.get_gid() == "cap-band" for p in ax.patches)
+        notes = {t.get_text().split()[0]: t for t in ax.texts if t.get_gid() == "bar-note"}
+        assert len(notes) == len(labels)
+        if "pendulum-v1" in ax.get_title():
+            assert ax.get_xlabel() == "ROA radius (fraction of the task box's half-range)"
+            a2c = [t for t in ax.texts if t.get_gid() == "bar-note" and "check" in t.get_text()]
+            assert len(a2c) == 1 and "3/200 fail" in a2c[0].get_text() and "C,P" in a2c[0].get_text()
+            assert a2c[0].get_color() == "#b00020"
+        else:
+            assert ax.get_xlabel().startswith("ROA radius (state units, C = I")
+    legend_text = " ".join(t.get_text() for lg in bars.legends for t in lg.get_texts())
+    for f in ("C: check-failures", "P: probes-beat-gradients", "I: invariant-set-found", "r_hi = inf"):
+        assert f in legend_text
+
+    # -- radius vs return: a panel per task, legend outside every panel, every agent visible and labelled
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+
+    renderer = FigureCanvasAgg(scatter).get_renderer()  # the figure is closed once saved: a canvas to measure on
+    scatter.draw(renderer)
+    axes = [ax for ax in scatter.axes if ax.get_visible()]
+    assert [ax.get_title() for ax in axes] == ["pendulum-v1", "pendulum-yin-state"]
+    (legend,) = scatter.legends
+    lbox = legend.get_window_extent(renderer)
+    for ax in axes:
+        assert not lbox.overlaps(ax.get_window_extent(renderer))
+    labels = [t.get_text() for t in legend.get_texts()]
+    assert {"sac", "ppo", "a2c", "yin"} <= set(labels)
+    ax = axes[0]
+    pts = [ln for ln in ax.lines if str(ln.get_gid()).startswith("point:")]
+    assert len(pts) == 9
+    xy = np.array([ln.get_transform().transform(np.c_[ln.get_xdata(), ln.get_ydata()])[0] for ln in pts])
+    dist = np.linalg.norm(xy[:, None] - xy[None], axis=-1) + np.eye(len(xy)) * 1e9
+    assert dist.min() > 5.0  # pixels: the two capped sac points (and a2c's equal radii) do not hide each other
+    band = [p for p in ax.patches if p.get_gid() == "cap-band"]
+    assert len(band) == 1 and band[0].get_y() == pytest.approx(1.0)  # the cap r_max drawn as a band
+    # the return's std as error bars on the points: each horizontal bar is mean +/- std, well inside the axis
+    from matplotlib.container import ErrorbarContainer
+
+    bars_ = [c for c in ax.containers if isinstance(c, ErrorbarContainer)]
+    assert len(bars_) == 9 and all(c.has_xerr and c.has_yerr for c in bars_)
+    spans = [np.ptp(np.asarray(c.lines[2][0].get_segments()[0])[:, 0]) for c in bars_]  # lines[2][0]: the xerr
+    assert np.allclose(spans, 40.0) and 40.0 < 0.8 * np.ptp(ax.get_xlim())
+    assert "fraction of the task box's half-range" in ax.get_ylabel()
+
     with pytest.raises(ValueError, match="expected a leaderboard with at least one row"):
         Leaderboard(tmp_path / "empty.csv").plot(tmp_path / "figs")
+
+
+def test_radius_unit_of_a_custom_scale_or_an_unknown_task():
+    assert plots.radius_unit("pendulum-v1", ["spec"]) == "fraction of the task box's half-range"
+    assert plots.radius_unit("pendulum-v1", ["1;0.5"]) == "C-scaled units"
+    assert plots.radius_unit("no-such-task", ["spec"]) == "C-scaled units"
+    assert plots.radius_unit("pendulum-yin-state") == "state units, C = I: rad, rad/s"
