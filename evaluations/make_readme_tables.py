@@ -14,7 +14,8 @@ import math
 import sys
 from pathlib import Path
 
-from roa_gym.leaderboard import Leaderboard, flags_with_disagreement, markdown_table, protocol_header
+from roa_gym.leaderboard import Leaderboard
+from roa_gym.report import flags_with_disagreement, markdown_table, protocol_header
 from roa_gym.search import FLAGS
 
 HERE = Path(__file__).resolve().parent

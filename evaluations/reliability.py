@@ -400,9 +400,9 @@ for name, code, what in [
      "GymClosedLoop(load_task('pendulum-v1'), None, n_envs=0)", "no env copies"),
     ("GymClosedLoop act_batch=0", "from roa_gym import GymClosedLoop, load_task\n"
      "GymClosedLoop(load_task('cubic'), None, act_batch=0)", "an empty policy block"),
-    ("evaluate_agent episodes=-1", "from roa_gym.scorecard import evaluate_agent\n"
+    ("evaluate_agent episodes=-1", "from roa_gym.evaluate import evaluate_agent\n"
      "evaluate_agent(None, 'cubic', episodes=-1)", "negative episodes"),
-    ("plan_evaluation seed=1.5", "from roa_gym.scorecard import plan_evaluation\n"
+    ("plan_evaluation seed=1.5", "from roa_gym.evaluate import plan_evaluation\n"
      "plan_evaluation(None, 'cubic', seed=1.5)", "a fractional seed"),
     ("Leaderboard.upsert unknown column", "from roa_gym import Leaderboard\n"
      "Leaderboard('lb.csv').upsert([{'agent': 'a', 'radiuss': 1}])", "a row with a column outside the schema"),

@@ -26,6 +26,8 @@ _LAZY = {
     "ResetToState": "roa_gym.wrappers",
     "GymClosedLoop": "roa_gym.rollout",
     "Scorecard": "roa_gym.scorecard",
+    "evaluate_agent": "roa_gym.evaluate",
+    "AttackConfig": "roa_gym.config",
     "Leaderboard": "roa_gym.leaderboard",
     "ROACallback": "roa_gym.callbacks",
 }

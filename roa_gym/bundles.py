@@ -145,8 +145,8 @@ class AgentCard:
         return int(self.observation.get("stack_axis", -1))
 
     def normalizer(self):
-        """The frozen :class:`~roa_gym.policies.preprocess.ObsNormalizer`, or None."""
-        from roa_gym.policies.preprocess import ObsNormalizer, load_vecnormalize
+        """The frozen :class:`~roa_gym.preprocess.ObsNormalizer`, or None."""
+        from roa_gym.preprocess import ObsNormalizer, load_vecnormalize
 
         norm = self.observation.get("normalize")
         if norm is None or norm is False:
@@ -289,7 +289,7 @@ def load_bundle(path: str | os.PathLike, *, verify: bool = True) -> AgentCard:
     Raises:
         PolicyLoadError: missing / unparsable card, missing keys, missing checkpoint, hash mismatch.
     """
-    from roa_gym.policies.base import file_sha256
+    from roa_gym.paths import file_sha256
 
     cp = card_path(path)
     if not cp.is_file():
@@ -428,7 +428,7 @@ def save_bundle(
     Raises:
         PolicyLoadError: existing bundle without ``overwrite``, unsupported model, missing spaces.
     """
-    from roa_gym.policies.base import file_sha256
+    from roa_gym.paths import file_sha256
 
     folder = pathlib.Path(folder)
     cp = folder / CARD_NAME
@@ -497,7 +497,7 @@ def save_bundle(
 
 
 def _normalizer_of(vecnormalize: Any):
-    from roa_gym.policies.preprocess import ObsNormalizer, load_vecnormalize
+    from roa_gym.preprocess import ObsNormalizer, load_vecnormalize
 
     if vecnormalize is None:
         return None
@@ -520,7 +520,7 @@ def _write_checkpoint(folder: pathlib.Path, model: Any, algorithm: str | None) -
         if not src.is_file():
             raise PolicyLoadError(f"expected a checkpoint file at {src}, actual value: no such file; check the path")
         if src.suffix == ".zip":
-            from roa_gym.policies.sb3 import detect_algo, read_zip_data
+            from roa_gym.sb3_zip import detect_algo, read_zip_data
 
             algo = detect_algo(read_zip_data(src), algorithm, where=str(src))
             dst = folder / "model.zip"
@@ -534,7 +534,7 @@ def _write_checkpoint(folder: pathlib.Path, model: Any, algorithm: str | None) -
     except ImportError:  # pragma: no cover
         BaseAlgorithm = ()  # noqa: N806
     if BaseAlgorithm and isinstance(model, BaseAlgorithm):
-        from roa_gym.policies.sb3 import canonical_algo
+        from roa_gym.sb3_zip import canonical_algo
 
         model.save(folder / "model.zip")
         return "model.zip", canonical_algo(algorithm or type(model).__name__)

@@ -318,7 +318,7 @@ def _estimator_kwargs(a: argparse.Namespace) -> dict[str, Any]:
 
 # ---- commands -------------------------------------------------------------------------------
 def cmd_evaluate(a: argparse.Namespace) -> int:
-    from roa_gym.scorecard import plan_evaluation
+    from roa_gym.evaluate import plan_evaluation
 
     agent = a.agent
     norms = a.norm
@@ -456,7 +456,7 @@ def cmd_leaderboard(a: argparse.Namespace) -> int:
     from roa_gym.leaderboard import Leaderboard
 
     if a.lb_command == "run":
-        from roa_gym.leaderboard import load_suite, run_suite
+        from roa_gym.suites import load_suite, run_suite
 
         suite = load_suite(a.suite)
         lb_path = a.leaderboard or suite.leaderboard
@@ -477,7 +477,7 @@ def cmd_leaderboard(a: argparse.Namespace) -> int:
         raise CLIError(f"expected an existing leaderboard CSV, actual value: {str(path)!r} does not exist; run "
                        f"`roa-gym leaderboard run SUITE.toml` or pass --leaderboard")
     if a.lb_command == "show":
-        from roa_gym.leaderboard import render_table
+        from roa_gym.report import render_table
 
         print(render_table(lb, sort=a.sort, task=a.task, markdown=a.markdown))
         return 0
@@ -509,7 +509,7 @@ def cmd_plot(a: argparse.Namespace) -> int:
                   f"iteration {hit if hit is not None else '-'}")
         print(out)
         return 0
-    from roa_gym.scorecard import plan_evaluation
+    from roa_gym.evaluate import plan_evaluation
 
     agent = a.agent
     task = _load_task(a.target)
@@ -524,7 +524,7 @@ def cmd_plot(a: argparse.Namespace) -> int:
     _check_agent_exists(agent)
     _warn_workers(a)
     plan = plan_evaluation(agent, task, norms=[a.norm] if a.norm else None, episodes=0, **_estimator_kwargs(a))
-    from roa_gym.scorecard import build_loop
+    from roa_gym.evaluate import build_loop
 
     loop, grad = (plan.torch_loop, plan.grad) if plan.torch_loop is not None else build_loop(
         task, plan.policy, plan.grad, n_envs=a.n_envs, workers=a.workers)
@@ -558,7 +558,7 @@ def cmd_plot(a: argparse.Namespace) -> int:
 
 
 def cmd_envs(a: argparse.Namespace) -> int:
-    from roa_gym.leaderboard import markdown_table
+    from roa_gym.report import markdown_table
     from roa_gym.tasks import list_tasks, load_task
 
     rows = []

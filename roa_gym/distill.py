@@ -204,7 +204,7 @@ def distill(teacher: Any, teacher_task, student_task, *, iterations: int = 6, ep
     spec = student_task.spec
     envs = [student_task.make_env() for _ in range(int(n_envs))]
     if terminate_half_width is not None:
-        from roa_gym.train import TerminateOutside
+        from roa_gym.recipes import TerminateOutside
 
         envs = [TerminateOutside(e, spec, terminate_half_width) for e in envs]
     for i, e in enumerate(envs):
@@ -258,8 +258,8 @@ def distill_from_recipe(r: dict[str, Any], task, *, out: Path, steps: int, seed:
     :func:`roa_gym.train.project_root`), ``teacher_task``, and :func:`distill`'s keyword arguments;
     ``total_timesteps`` caps the frames collected (``iterations * episodes * episode_steps`` is scaled down to fit).
     """
+    from roa_gym.recipes import card_return, project_root, save_bundle
     from roa_gym.tasks import load_task
-    from roa_gym.train import evaluate_return, project_root, save_bundle
 
     d = dict(r.get("distill", {}))
     teacher_src = d.pop("teacher")
@@ -283,9 +283,8 @@ def distill_from_recipe(r: dict[str, Any], task, *, out: Path, steps: int, seed:
                             log_csv=log_dir / "distill.csv", **d)
     wall = time.perf_counter() - t0
     frames = int(rounds[-1]["samples"])
-    tr = r.get("train", {})
-    n_ep = int(tr.get("n_eval_episodes", 10))
-    ret = evaluate_return(model, task, n_ep, max_episode_steps=tr.get("max_episode_steps"))
+    mean, std, n_ep = card_return(model, task, r)
+    ret = (mean, std)
     if verbose:
         print(f"roa_gym.train (distill): {frames} frames, {len(rounds)} rounds in {wall:.0f} s; "
               f"return {ret[0]:.2f} +/- {ret[1]:.2f}")

@@ -9,6 +9,8 @@ editable install find the top-level folders.
 
 from __future__ import annotations
 
+import hashlib
+import os
 from pathlib import Path
 
 PACKAGE_DIR = Path(__file__).resolve().parent
@@ -33,3 +35,14 @@ def shipped_dir(name: str) -> Path:
         return packaged
     root = checkout_root()
     return root / name if root is not None else packaged
+
+
+def file_sha256(path: str | os.PathLike | None) -> str:
+    """SHA-256 hex digest of a file's bytes, ``""`` for None."""
+    if path is None:
+        return ""
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()

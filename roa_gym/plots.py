@@ -464,7 +464,7 @@ def _leaderboard_frame(df: Any) -> Any:
         if c not in df.columns:
             df[c] = default
     try:
-        from roa_gym.leaderboard import flags_with_disagreement
+        from roa_gym.report import flags_with_disagreement
 
         df["flags"] = flags_with_disagreement(df)
     except (KeyError, TypeError, ValueError):  # a hand-made frame without the cell's columns

@@ -24,6 +24,7 @@ from typing import Any
 
 import numpy as np
 
+from roa_gym.builtin_specs import SPECS
 from roa_gym.errors import SpecError
 
 NORMS = (1, 2, math.inf)
@@ -330,4 +331,6 @@ def _ensure_builtin() -> None:
     global _BUILTIN_LOADED
     if not _BUILTIN_LOADED:
         _BUILTIN_LOADED = True
-        from roa_gym import builtin_specs  # noqa: F401  (registers on import)
+        for env_id, kw in SPECS.items():
+            if env_id not in _REGISTRY:
+                _REGISTRY[env_id] = StateSpec(**kw)

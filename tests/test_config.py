@@ -8,8 +8,9 @@ import shutil
 import pytest
 
 from roa_gym.config import FIELDS, AttackConfig, ConfigError
-from roa_gym.leaderboard import Leaderboard, ranking, rows_from_scorecard
-from roa_gym.scorecard import evaluate_agent, plan_evaluation
+from roa_gym.evaluate import evaluate_agent, plan_evaluation
+from roa_gym.leaderboard import Leaderboard, rows_from_scorecard
+from roa_gym.report import ranking
 from roa_gym.search import ROAEstimate, estimate_roa
 from roa_gym.systems import CubicSystem
 from roa_gym.tasks import load_task

@@ -302,7 +302,7 @@ def test_check_budget_from_a_task_file_and_the_cli(tmp_path):
     import subprocess
     import sys
 
-    from roa_gym.scorecard import plan_evaluation
+    from roa_gym.evaluate import plan_evaluation
     from roa_gym.tasks import load_task
 
     path = tmp_path / "yin-budget.toml"

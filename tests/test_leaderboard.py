@@ -11,7 +11,8 @@ import sys
 import pytest
 
 from roa_gym.errors import LeaderboardError
-from roa_gym.leaderboard import COLUMNS, Leaderboard, markdown_table, row_key
+from roa_gym.leaderboard import COLUMNS, Leaderboard, row_key
+from roa_gym.report import markdown_table
 
 
 def _row(i: int, **kw) -> dict:
@@ -125,7 +126,8 @@ def test_concurrent_writers_4x25(tmp_path):
 def test_a_csv_in_an_earlier_schema_is_read_and_upgraded(tmp_path, schema):
     """A CSV written before the flags or the settings column existed is read (those cells empty, the key
     checked by the key recipe of its time) and upgraded by the next write."""
-    from roa_gym.leaderboard import _LEGACY_SCHEMAS, render_table, row_key
+    from roa_gym.leaderboard import _LEGACY_SCHEMAS, row_key
+    from roa_gym.report import render_table
 
     columns, key_fields = _LEGACY_SCHEMAS[schema]
     path = tmp_path / "old.csv"
@@ -156,7 +158,7 @@ def test_a_csv_in_an_earlier_schema_is_read_and_upgraded(tmp_path, schema):
 
 def test_grad_modes_disagree_is_flagged_across_rows(tmp_path):
     """Same agent and cell, autodiff and fd-forward: fd's counterexample at 0.21 lies inside autodiff's 0.5."""
-    from roa_gym.leaderboard import flags_with_disagreement
+    from roa_gym.report import flags_with_disagreement
 
     lb = Leaderboard(tmp_path / "lb.csv")
     lb.upsert([_row(5, grad="autodiff"), _row(1, grad="fd-forward", agent_sha256=f"{5:064x}", r_hi=0.21),

@@ -18,7 +18,8 @@ import pytest
 
 import roa_gym  # noqa: E402
 from roa_gym.errors import LeaderboardError, PolicyLoadError, SpecError
-from roa_gym.leaderboard import Leaderboard, load_suite
+from roa_gym.leaderboard import Leaderboard
+from roa_gym.suites import load_suite
 
 REPO = Path(__file__).resolve().parents[1]
 #: the checkout of the roa_gym under test (subprocesses import the same one)

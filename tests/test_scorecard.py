@@ -10,14 +10,8 @@ import gymnasium as gym
 import numpy as np
 import pytest
 
-from roa_gym.scorecard import (
-    SCHEMA,
-    Scorecard,
-    evaluate_agent,
-    file_sha256,
-    plan_evaluation,
-    run_episodes,
-)
+from roa_gym.evaluate import evaluate_agent, plan_evaluation, run_episodes
+from roa_gym.scorecard import SCHEMA, Scorecard, file_sha256
 
 YIN = "roa_gym.cli:yin_nn_controller"
 SAC = "agents/rl-zoo/sac/Pendulum-v1_1"

@@ -31,7 +31,7 @@ from typing import Any
 
 from roa_gym.errors import PolicyLoadError
 from roa_gym.policies.base import AutonomousPolicy, Policy, describe_space, file_sha256, spaces_match
-from roa_gym.policies.preprocess import FrameStacker, ObsNormalizer, load_vecnormalize
+from roa_gym.preprocess import FrameStacker, ObsNormalizer, load_vecnormalize
 
 __all__ = [
     "AutonomousPolicy",

@@ -2,25 +2,13 @@
 
 from __future__ import annotations
 
-import hashlib
-import pathlib
 from typing import Any
 
 import numpy as np
 
 from roa_gym.errors import PolicyLoadError
-from roa_gym.policies.preprocess import FrameStacker, ObsNormalizer
-
-
-def file_sha256(path: str | pathlib.Path | None) -> str:
-    """SHA-256 hex digest of a file, ``""`` for None."""
-    if path is None:
-        return ""
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
+from roa_gym.paths import file_sha256  # noqa: F401  (re-exported)
+from roa_gym.preprocess import FrameStacker, ObsNormalizer
 
 
 def _is_image_shape(shape: tuple[int, ...]) -> bool:

@@ -21,52 +21,17 @@ How a zip is loaded (:func:`load_sb3_zip`):
 from __future__ import annotations
 
 import base64
-import json
 import pathlib
 import warnings
-import zipfile
 from typing import Any
 
 import numpy as np
 
 from roa_gym.errors import PolicyLoadError
 from roa_gym.policies.base import Policy, file_sha256
-from roa_gym.policies.preprocess import ObsNormalizer
+from roa_gym.preprocess import ObsNormalizer
+from roa_gym.sb3_zip import ALGOS, canonical_algo, detect_algo, read_zip_data  # noqa: F401  (re-exported)
 
-# canonical name -> (package, class)
-ALGOS: dict[str, tuple[str, str]] = {
-    "SAC": ("stable_baselines3", "SAC"),
-    "TD3": ("stable_baselines3", "TD3"),
-    "DDPG": ("stable_baselines3", "DDPG"),
-    "PPO": ("stable_baselines3", "PPO"),
-    "A2C": ("stable_baselines3", "A2C"),
-    "DQN": ("stable_baselines3", "DQN"),
-    "TQC": ("sb3_contrib", "TQC"),
-    "TRPO": ("sb3_contrib", "TRPO"),
-    "ARS": ("sb3_contrib", "ARS"),
-    "QRDQN": ("sb3_contrib", "QRDQN"),
-    "CrossQ": ("sb3_contrib", "CrossQ"),
-    "RecurrentPPO": ("sb3_contrib", "RecurrentPPO"),
-    "MaskablePPO": ("sb3_contrib", "MaskablePPO"),
-}
-_ALIASES = {k.lower(): k for k in ALGOS} | {"qr-dqn": "QRDQN", "qr_dqn": "QRDQN", "ppo_lstm": "RecurrentPPO"}
-_POLICY_MODULES = {
-    "stable_baselines3.sac.policies": "SAC",
-    "stable_baselines3.td3.policies": "TD3",
-    "stable_baselines3.ddpg.policies": "DDPG",
-    "stable_baselines3.dqn.policies": "DQN",
-    "stable_baselines3.common.policies": "on-policy",
-    "sb3_contrib.tqc.policies": "TQC",
-    "sb3_contrib.qrdqn.policies": "QRDQN",
-    "sb3_contrib.ars.policies": "ARS",
-    "sb3_contrib.crossq.policies": "CrossQ",
-    "sb3_contrib.common.recurrent.policies": "RecurrentPPO",
-    "sb3_contrib.common.maskable.policies": "MaskablePPO",
-    "sb3_contrib.trpo.policies": "on-policy",
-    "sb3_contrib.ppo_recurrent.policies": "RecurrentPPO",
-    "sb3_contrib.ppo_mask.policies": "MaskablePPO",
-    "roa_gym.drq": "SAC",  # SAC-DrQ / distilled pixel agents: SB3 SAC with roa_gym's DrQ policy
-}
 _OFF_POLICY = {"SAC", "TD3", "DDPG", "DQN", "TQC", "QRDQN", "CrossQ"}
 _CRITICAL = {"policy_class", "observation_space", "action_space", "policy_kwargs"}
 _SCHEDULES = {"learning_rate", "lr_schedule", "clip_range", "clip_range_vf", "exploration_schedule", "sde_schedule"}
@@ -86,21 +51,6 @@ def _zero_schedule(_progress_remaining: float) -> float:
     return 0.0
 
 
-def canonical_algo(name: str) -> str:
-    """``"sac"`` / ``"qr-dqn"`` / ``"ppo_lstm"`` -> ``"SAC"`` / ``"QRDQN"`` / ``"RecurrentPPO"``.
-
-    Raises:
-        PolicyLoadError: a name outside SB3 / sb3-contrib.
-    """
-    key = str(name).strip().lower()
-    if key not in _ALIASES:
-        raise PolicyLoadError(
-            f"expected an SB3 / sb3-contrib algorithm ({', '.join(ALGOS)}), actual value: {name!r}; "
-            "fix the algorithm name, or load the policy as a module:callable"
-        )
-    return _ALIASES[key]
-
-
 def algo_class(name: str) -> type:
     """The SB3 / sb3-contrib class of an algorithm name."""
     import importlib
@@ -109,120 +59,8 @@ def algo_class(name: str) -> type:
     return getattr(importlib.import_module(pkg), cls)
 
 
-def _zip_end_ok(path: pathlib.Path) -> bool:
-    """Whether the zip's end-of-central-directory record ends the file (a truncated SB3 zip can still open:
-    zipfile then finds the record of a torch archive stored inside it)."""
-    size = path.stat().st_size
-    with open(path, "rb") as f:
-        f.seek(max(0, size - 65557))
-        tail = f.read()
-    pos = tail.rfind(b"PK\x05\x06")
-    if pos < 0 or pos + 22 > len(tail):
-        return False
-    comment = int.from_bytes(tail[pos + 20 : pos + 22], "little")
-    return pos + 22 + comment == len(tail)
-
-
-def read_zip_data(path: pathlib.Path) -> dict:
-    """The parsed ``data`` JSON of an SB3 zip, with clear errors for missing / corrupt / truncated files."""
-    if not path.exists():
-        raise PolicyLoadError(f"expected an SB3 checkpoint at {path}, actual value: no such file; check the path")
-    try:
-        if not _zip_end_ok(path):
-            raise zipfile.BadZipFile("no end-of-archive record at the end of the file")
-        with zipfile.ZipFile(path) as archive:
-            bad = archive.testzip()
-            if bad is not None:
-                raise PolicyLoadError(
-                    f"expected an intact SB3 .zip, actual value: {path} has a corrupt member {bad!r}; "
-                    "download or copy the checkpoint again"
-                )
-            if "data" not in archive.namelist():
-                raise PolicyLoadError(
-                    f"expected an SB3 .zip with a 'data' entry, actual value: {path} holds "
-                    f"{archive.namelist()[:6]}; save the model with model.save()"
-                )
-            raw = archive.read("data")
-    except (zipfile.BadZipFile, EOFError, OSError, ValueError) as e:
-        if isinstance(e, PolicyLoadError):
-            raise
-        raise PolicyLoadError(
-            f"expected an SB3 .zip checkpoint, actual value: {path} is not a readable zip "
-            f"(corrupt or truncated: {e}); download or copy the checkpoint again"
-        ) from None
-    try:
-        data = json.loads(raw.decode())
-    except (UnicodeDecodeError, json.JSONDecodeError) as e:
-        raise PolicyLoadError(
-            f"expected JSON in the 'data' entry of {path}, actual value: unparsable ({e}); "
-            "download or copy the checkpoint again"
-        ) from None
-    if not isinstance(data, dict):
-        raise PolicyLoadError(f"expected a JSON object in the 'data' entry of {path}, actual value: {type(data)}")
-    return data
-
-
-def _policy_class_name(data: dict) -> tuple[str, str]:
-    from roa_gym.policies._safe import pickle_globals
-
-    item = data.get("policy_class")
-    if not isinstance(item, dict) or ":serialized:" not in item:
-        return "", ""
-    try:
-        globs = pickle_globals(base64.b64decode(item[":serialized:"]))
-    except (ValueError, TypeError):
-        globs = []
-    if globs:
-        return globs[-1]
-    return str(item.get("__module__", "")), ""
-
-
-def detect_algo(data: dict, hint: str | None = None, where: str = "") -> str:
-    """The algorithm of a checkpoint, from its ``data`` JSON (see the module docstring).
-
-    Args:
-        data: parsed ``data`` entry of the zip.
-        hint: algorithm named by a run folder or agent bundle; used to choose between algorithms that share a
-            policy class, and checked against the checkpoint otherwise.
-        where: file name for error messages.
-
-    Raises:
-        PolicyLoadError: the policy class is not from SB3 / sb3-contrib, or contradicts ``hint``.
-    """
-    module, name = _policy_class_name(data)
-    family = _POLICY_MODULES.get(module)
-    if family is None:
-        raise PolicyLoadError(
-            f"expected an SB3 / sb3-contrib policy class in {where or 'the checkpoint'}, actual value: "
-            f"{module}.{name} (unknown algorithm); load it as a module:callable or a TorchScript agent bundle"
-        )
-    hinted = canonical_algo(hint) if hint else None
-    if family == "on-policy":
-        if hinted in ("PPO", "A2C", "TRPO"):
-            return hinted
-        if "cg_damping" in data or "cg_max_steps" in data:
-            algo = "TRPO"
-        elif "clip_range" in data or "n_epochs" in data:
-            algo = "PPO"
-        else:
-            algo = "A2C"
-    elif family in ("TD3", "DDPG"):
-        if hinted in ("TD3", "DDPG"):
-            return hinted
-        ddpg = data.get("policy_delay") == 1 and float(data.get("target_noise_clip", 0.5) or 0.0) == 0.0
-        algo = "DDPG" if ddpg else "TD3"
-    else:
-        algo = family
-    if hinted is not None and hinted != algo:
-        raise PolicyLoadError(
-            f"expected a {hinted} checkpoint (as named by its folder / agent.toml), actual value: {where} holds a "
-            f"{algo} policy ({module}.{name}); fix the algorithm name"
-        )
-    return algo
-
-
 def _decode_entries(data: dict, algo: str, where: str, trusted: bool) -> tuple[dict, list[str]]:
-    from roa_gym.policies._safe import UnsafeGlobal, pickle_globals, restricted_loads
+    from roa_gym.safe_pickle import UnsafeGlobal, pickle_globals, restricted_loads
 
     custom: dict[str, Any] = {}
     notes: list[str] = []

@@ -12,7 +12,7 @@ import numpy as np
 
 from roa_gym.errors import PolicyLoadError
 from roa_gym.policies.base import Policy, file_sha256
-from roa_gym.policies.preprocess import ObsNormalizer, load_vecnormalize
+from roa_gym.preprocess import ObsNormalizer, load_vecnormalize
 
 _POSTPROCESS = ("clip", "unscale", "argmax", "none")
 
@@ -258,8 +258,8 @@ def load_zoo_run(folder: pathlib.Path, *, algo: str | None = None, trusted: bool
         PolicyLoadError: not a run folder, a wrapper roa_gym cannot reproduce, unsafe YAML tags, bad files.
     """
     from roa_gym.bundles import AgentCard
-    from roa_gym.policies._safe import load_zoo_yaml
     from roa_gym.policies.sb3 import canonical_algo, sb3_policy_from_zip
+    from roa_gym.safe_pickle import load_zoo_yaml
 
     found = zoo_run_paths(folder)
     if found is None:

@@ -155,14 +155,14 @@ class _StateBag:
 def load_vecnormalize(path: str | pathlib.Path) -> ObsNormalizer | None:
     """Read the observation statistics of a ``vecnormalize.pkl`` without running code from it.
 
-    The pickle is decoded by :class:`~roa_gym.policies._safe.RestrictedUnpickler`, with the VecNormalize and
+    The pickle is decoded by :class:`~roa_gym.safe_pickle.RestrictedUnpickler`, with the VecNormalize and
     RunningMeanStd classes replaced by plain state holders (so a missing ``gym`` module or a changed SB3
     does not matter, and no constructor or ``__setstate__`` of theirs runs).
 
     Raises:
         PolicyLoadError: missing / unreadable file, or a pickle referring to a global outside the allow-list.
     """
-    from roa_gym.policies._safe import UnsafeGlobal, restricted_loads
+    from roa_gym.safe_pickle import UnsafeGlobal, restricted_loads
 
     path = pathlib.Path(path)
     if not path.is_file():

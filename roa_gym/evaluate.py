@@ -1,0 +1,424 @@
+"""Evaluations: resolve an agent, a task and the settings into a plan, then run its episodes and estimates.
+
+:func:`plan_evaluation` validates every setting (one :class:`~roa_gym.config.AttackConfig`), loads the task and
+the policy and picks the gradient mode (:func:`choose_loop`: autodiff through the task's torch model where the
+policy is differentiable, else finite differences through real env copies); nothing is rolled out yet, and
+:meth:`EvaluationPlan.row_keys` gives the leaderboard keys it will write. :meth:`EvaluationPlan.run` returns the
+:class:`~roa_gym.scorecard.Scorecard`. :func:`evaluate_agent` does both.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import re
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from roa_gym.config import FIELDS, AttackConfig
+from roa_gym.scorecard import (
+    AgentInfo,
+    EnvInfo,
+    ReturnStats,
+    Scorecard,
+    _scale_text,
+    package_versions,
+    task_file_sha256,
+    utc_now,
+)
+
+
+def _stack_obs(obs: Sequence[Any]) -> Any:
+    if isinstance(obs[0], dict):
+        return {k: np.stack([o[k] for o in obs]) for k in obs[0]}
+    return np.stack([np.asarray(o) for o in obs])
+
+
+def run_episodes(make_env: Callable[[], Any], act: Callable[[Any], np.ndarray], episodes: int, *, seed: int = 0,
+                 n_envs: int = 8, max_steps: int = 10_000, progress: Any = None) -> ReturnStats:
+    """Undiscounted returns of ``episodes`` real episodes, with any batched ``act``.
+
+    ``min(episodes, n_envs)`` env copies step in lockstep, with one ``act(obs_batch)`` per step over
+    the copies still running; episode ``i`` resets with ``seed + i``, so results do not depend on
+    ``n_envs`` (up to the last bits of a float32 network evaluated at another batch size). An episode
+    ends when the env terminates or truncates (its ``TimeLimit``), or after ``max_steps``.
+
+    Args:
+        make_env: builds one env (e.g. ``task.make_env``).
+        act: ``act(obs_batch) -> action_batch``, as :class:`roa_gym.policies.Policy.act`.
+        episodes: number of episodes (0 gives an empty result).
+        seed: reset seed of the first episode.
+        n_envs: env copies in lockstep.
+        max_steps: a cap on episode length for envs without a time limit.
+        progress: optional tqdm-like object with ``update(n)`` (called once per finished episode).
+    """
+    if episodes <= 0:
+        return ReturnStats(mean=float("nan"), std=float("nan"), episodes=0, seed=seed)
+    k = max(1, min(int(n_envs), int(episodes)))
+    envs = [make_env() for _ in range(k)]
+    returns = np.zeros(episodes)
+    lengths = np.zeros(episodes, dtype=int)
+    try:
+        for start in range(0, episodes, k):
+            ids = list(range(start, min(start + k, episodes)))
+            obs = [envs[j].reset(seed=seed + i)[0] for j, i in enumerate(ids)]
+            running = list(range(len(ids)))
+            t = 0
+            while running and t < max_steps:
+                actions = np.asarray(act(_stack_obs([obs[j] for j in running])))
+                still = []
+                for a, j in zip(actions, running):
+                    o, rew, term, trunc, _ = envs[j].step(a)
+                    returns[ids[j]] += float(rew)
+                    lengths[ids[j]] += 1
+                    obs[j] = o
+                    if term or trunc:
+                        if progress is not None:
+                            progress.update(1)
+                    else:
+                        still.append(j)
+                running = still
+                t += 1
+            if progress is not None and running:
+                progress.update(len(running))
+    finally:
+        for env in envs:
+            env.close()
+    return ReturnStats(mean=float(np.mean(returns)), std=float(np.std(returns)), episodes=int(episodes),
+                       returns=tuple(float(v) for v in returns), lengths=tuple(int(v) for v in lengths), seed=seed)
+
+
+def parse_scale(scale: Any, n: int) -> tuple[float, ...] | None:
+    """A scaling choice as the diagonal of C: None/"spec" -> the spec's C, "identity"/"I" -> ones,
+    "a,b,..." or a sequence -> that diagonal (length n, positive, finite)."""
+    if scale is None:
+        return None
+    if isinstance(scale, str):
+        s = scale.strip().lower()
+        if s in ("spec", "default"):
+            return None
+        if not s:  # an empty --scale "" is a mistake (say spec), not a quiet default
+            raise ValueError(f"expected --scale 'spec', 'identity' or {n} comma-separated positive numbers, "
+                             f"actual value: {scale!r} (empty)")
+        if s in ("identity", "i", "eye", "none", "1"):
+            return (1.0,) * n
+        try:
+            vals = [float(v) for v in s.replace(";", ",").split(",") if v.strip()]
+        except ValueError:
+            raise ValueError(f"expected --scale 'spec', 'identity' or {n} comma-separated positive numbers, "
+                             f"actual value: {scale!r}") from None
+    else:
+        vals = [float(v) for v in scale]
+    if len(vals) != n or not all(math.isfinite(v) and v > 0 for v in vals):
+        raise ValueError(f"expected --scale 'spec', 'identity' or {n} comma-separated positive numbers "
+                         f"(the diagonal of C), actual value: {scale!r}")
+    return tuple(vals)
+
+
+#: The estimator settings a scorecard records (every AttackConfig field but the norm, recorded per estimate, and the
+#: seed, the evaluation's own).
+_ATTACK_KEYS = tuple(k for k in FIELDS if k not in ("p", "seed"))
+
+
+def resolve_config(task: Any, **given: Any) -> AttackConfig:
+    """The estimator settings of an evaluation: explicit settings over the task's ``[attack]`` defaults over
+    :class:`~roa_gym.config.AttackConfig`'s, horizon and delta from the spec; None means "the default". The
+    norm ``p`` is the task's (an evaluation's norms come separately), the gradient mode None (auto) unless set.
+
+    Raises:
+        ConfigError: an invalid or unknown setting (one line, the nearest known key).
+    """
+    defaults = dict(getattr(task, "attack", None) or {})
+    where = getattr(task, "path", None) or getattr(task, "name", "the task")
+    base = AttackConfig.from_mapping(defaults, where="[attack]", file=where, base=AttackConfig(grad=None))
+    return base.merged(**given).resolved(task.spec)
+
+
+def resolve_settings(task: Any, **given: Any) -> dict[str, Any]:
+    """:func:`resolve_config` as the dict a scorecard records (``settings``), with the norms and scales lists.
+
+    ``norms`` (default the task's ``p``) and ``scales`` (default the spec's C) are lists; every other keyword is
+    an :class:`~roa_gym.config.AttackConfig` field.
+    """
+    norms = given.pop("norms", None)
+    scales = given.pop("scales", None)
+    cfg = resolve_config(task, **given)
+    out = {k: v for k, v in cfg.to_dict().items() if k not in ("p", "seed")}
+    if norms is None or len(norms) == 0:
+        norms = [cfg.p]
+    from roa_gym.specs import parse_norm
+
+    out["norms"] = [_norm_label(parse_norm(p)) for p in norms]
+    out["scales"] = [parse_scale(s, task.spec.n) for s in (scales or [None])]
+    return out
+
+
+def _norm_label(p: float) -> str:
+    return "inf" if p == math.inf else str(int(p))
+
+
+def choose_loop(task: Any, policy: Any, grad: str | None) -> tuple[Any | None, str]:
+    """The torch closed loop (or None) and the gradient mode to use.
+
+    ``grad="autodiff"`` needs the task's torch model and a differentiable policy; ``None`` picks
+    autodiff when both exist and ``"fd-forward"`` through real env copies otherwise.
+
+    Raises:
+        ValueError: autodiff was asked for but is not available (the message names the fd modes).
+    """
+    if grad not in (None, "autodiff"):
+        return None, grad
+    why = ""
+    loop = None
+    if policy is not None and hasattr(policy, "torch_act") and not getattr(policy, "differentiable", False):
+        why = f"the policy ({getattr(policy, 'algo', type(policy).__name__)}) has no differentiable torch path"
+    else:
+        loop = task.torch_loop(policy)
+        if loop is None:
+            why = f"task {task.name!r} ({task.env_id}, obs {task.obs}) has no torch model"
+    if loop is not None:
+        return loop, "autodiff"
+    if grad == "autodiff":
+        raise ValueError(f"expected a differentiable closed loop for --grad autodiff, actual value: {why}; "
+                         f"use --grad fd-forward or fd-central (model-free)")
+    return None, "fd-forward"
+
+
+def build_loop(task: Any, policy: Any, grad: str | None, *, n_envs: int = 64, workers: int = 1) -> tuple[Any, str]:
+    """The closed loop for a gradient mode, and the mode actually used (see :func:`choose_loop`);
+    the finite-difference modes roll out real env copies (:class:`roa_gym.rollout.GymClosedLoop`)."""
+    loop, grad = choose_loop(task, policy, grad)
+    if loop is not None:
+        return loop, grad
+    from roa_gym.rollout import GymClosedLoop
+
+    return GymClosedLoop(task, policy, n_envs=n_envs, workers=workers), grad
+
+
+def describe_agent(agent: Any, policy: Any) -> AgentInfo:
+    """AgentInfo from the source as given and the loaded policy."""
+    path = "" if agent is None else (Path(agent).as_posix() if isinstance(agent, (str, os.PathLike)) else str(agent))
+    name = Path(path.rstrip("/")).name if path else "autonomous"
+    if re.match(r"^[A-Za-z_][\w.]*:[A-Za-z_][\w.]*$", path) and not os.path.exists(path):
+        name = path.split(":", 1)[1]  # module:callable
+    if name.endswith(".zip") or name.endswith(".pt"):
+        name = name.rsplit(".", 1)[0]
+    sha = str(getattr(policy, "sha256", "") or "")
+    algo = str(getattr(policy, "algo", "") or ("none" if policy is None else type(policy).__name__))
+    # an rl-zoo run folder "<algo>/<EnvId>_1": name it after the algorithm too
+    if name.endswith("_1") and Path(path).parent.name:
+        name = f"{Path(path).parent.name}/{name}"
+    return AgentInfo(path=path, sha256=sha, algorithm=algo, name=name)
+
+
+@dataclass
+class EvaluationPlan:
+    """Everything an evaluation will do, resolved but not run: the task, the loaded policy, the
+    concrete estimator settings and the gradient mode. :meth:`row_keys` gives the leaderboard keys
+    the evaluation will produce, so a suite can skip work already done.
+
+    Build one with :func:`plan_evaluation`; :meth:`run` returns the :class:`Scorecard`.
+    """
+
+    agent: Any
+    task: Any
+    policy: Any
+    info: AgentInfo
+    settings: dict
+    grad: str
+    seed: int
+    episodes: int
+    n_envs: int = 64
+    workers: int = 1
+    torch_loop: Any = None
+    config: AttackConfig | None = None
+
+    def job_config(self, p: Any) -> AttackConfig:
+        """The settings of the estimate under norm p: the plan's, with its gradient mode and seed."""
+        cfg = self.config if self.config is not None else resolve_config(self.task)
+        return cfg.merged(p=p, grad=self.grad, seed=self.seed)
+
+    def jobs(self) -> list[tuple[str, tuple[float, ...] | None]]:
+        """(norm, scale) pairs, one estimate each."""
+        return [(p, sc) for p in self.settings["norms"] for sc in self.settings["scales"]]
+
+    def row_keys(self) -> list[str]:
+        """Leaderboard keys of the rows this evaluation produces (see :mod:`roa_gym.leaderboard`)."""
+        from roa_gym.leaderboard import row_identity, row_key
+
+        return [row_key(row_identity(agent=self.info.name, agent_sha256=self.info.sha256, task=self.task.name,
+                                     task_sha256=task_file_sha256(self.task), config=self.job_config(p), scale=sc,
+                                     episodes=self.episodes))
+                for p, sc in self.jobs()]
+
+    def _reconcile(self, loop, estimates: list) -> list:
+        """Make the estimates of one agent consistent across norms and scalings.
+
+        A counterexample found under one metric fails under every metric; if it lies inside another
+        estimate's ball (its norm there is below that estimate's r_lo), that estimate is rerun once,
+        warm-started from all the others, so the table never shows a radius that another column's
+        counterexample refutes.
+        """
+        from roa_gym.search import estimate_roa
+        from roa_gym.specs import norm
+
+        spec = loop.spec
+        out = list(estimates)
+        for i, (e, (p, sc)) in enumerate(zip(estimates, self.jobs())):
+            C = np.asarray(e.C, dtype=float)
+            cex = [np.asarray(o.counterexample, float) for j, o in enumerate(estimates)
+                   if j != i and o.counterexample is not None]
+            if not cex or min(float(norm(C @ spec.diff(x), e.p)) for x in cex) >= e.r_lo:
+                continue
+            out[i] = estimate_roa(loop, self.job_config(p),
+                                  C=None if sc is None else np.diag(np.asarray(sc, dtype=float)),
+                                  warm_start=[o for j, o in enumerate(estimates) if j != i])
+        return out
+
+    def run(self, *, progress: bool = False) -> Scorecard:
+        """Run the episodes and the estimates."""
+        from roa_gym.search import estimate_roa, flag_disagreement
+        from roa_gym.specs import spec_to_dict
+
+        t0 = time.perf_counter()
+        task, s = self.task, self.settings
+        bar = _bar(progress, total=self.episodes, desc="return episodes", unit="ep")
+        returns = run_episodes(task.make_env, self.policy.act, self.episodes, seed=self.seed,
+                               n_envs=min(self.n_envs, 16), progress=bar)
+        if bar is not None:
+            bar.close()
+        loop = self.torch_loop
+        if loop is None:
+            loop, _ = build_loop(task, self.policy, self.grad, n_envs=self.n_envs, workers=self.workers)
+        estimates = []
+        try:
+            for p, sc in self.jobs():
+                C = None if sc is None else np.diag(np.asarray(sc, dtype=float))
+                label = f"ROA l{p}" + ("" if sc is None else " " + _scale_text(sc)) + f" ({self.grad})"
+                bar = _bar(progress, total=None, desc=label, unit="level")
+
+                def on_level(lvl, bar=bar):
+                    if bar is not None:
+                        bar.set_postfix_str(f"r={lvl.r:.4g} {'counterexample' if lvl.found else 'none found'}",
+                                            refresh=False)
+                        bar.update(1)
+
+                # Earlier estimates (other norms / scalings) warm-start this one: a counterexample of
+                # the l2 search is a candidate for the linf search too, which keeps the radii consistent.
+                estimates.append(estimate_roa(loop, self.job_config(p), C=C, progress=on_level,
+                                              warm_start=list(estimates) or None))
+                if bar is not None:
+                    bar.close()
+            estimates = flag_disagreement(self._reconcile(loop, estimates))
+        finally:
+            if loop is not self.torch_loop and callable(getattr(loop, "close", None)):
+                loop.close()
+        task_path = str(getattr(task, "path", "") or "")
+        task_sha = task_file_sha256(task)
+        env = EnvInfo(id=str(task.env_id), task=str(task.name), spec=spec_to_dict(task.spec), obs=str(task.obs),
+                      frame_stack=int(getattr(task, "frame_stack", 1) or 1),
+                      action_repeat=int(getattr(task, "action_repeat", 1) or 1))
+        resolved = {**{k: s[k] for k in _ATTACK_KEYS if k in s}, "grad": self.grad, "norms": list(s["norms"]),
+                    "scales": [None if x is None else list(x) for x in s["scales"]], "episodes": self.episodes}
+        return Scorecard(agent=self.info, env=env, returns=returns, estimates=tuple(estimates),
+                         versions=package_versions(), seed=self.seed, created_at=utc_now(), task_path=_rel(task_path),
+                         task_sha256=task_sha, scales=tuple(sc for _, sc in self.jobs()), settings=resolved,
+                         wall_s=time.perf_counter() - t0)
+
+
+def plan_evaluation(
+    agent: Any,
+    task: Any,
+    *,
+    norms: Sequence[Any] | None = None,
+    scales: Sequence[Any] | None = None,
+    seed: int = 0,
+    episodes: int = 10,
+    n_envs: int = 64,
+    workers: int = 1,
+    policy: Any = None,
+    **settings: Any,
+) -> EvaluationPlan:
+    """Resolve an evaluation (arguments as :func:`evaluate_agent`): validate every setting, load the
+    task and the policy, pick the gradient mode. Nothing is rolled out yet."""
+    if isinstance(task, (str, os.PathLike)):
+        from roa_gym.tasks import load_task
+
+        task = load_task(str(task))
+    for name, v, lo in (("seed", seed, 0), ("episodes", episodes, 0), ("n_envs", n_envs, 1), ("workers", workers, 1)):
+        if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < lo:
+            raise ValueError(f"expected {name} >= {lo} (an integer), actual value: {v!r}")
+    if "p" in settings or "seed" in settings:
+        raise ValueError("expected the norms as norms=[...] and the seed as seed=..., actual value: "
+                         f"{sorted({'p', 'seed'} & set(settings))} among the estimator settings")
+    config = resolve_config(task, **settings)
+    settings = resolve_settings(task, norms=norms, scales=scales, **settings)
+    if policy is None:
+        from roa_gym.policies import load_policy
+
+        env = task.make_env()
+        try:
+            policy = load_policy(agent, env=env)  # None: autonomous, refused where the env needs an action
+        finally:
+            env.close()
+    info = describe_agent(agent, policy)
+    loop, grad_used = choose_loop(task, policy, config.grad)
+    return EvaluationPlan(agent=agent, task=task, policy=policy, info=info, settings=settings, grad=grad_used,
+                          seed=int(seed), episodes=int(episodes), n_envs=int(n_envs), workers=int(workers),
+                          torch_loop=loop, config=config)
+
+
+def evaluate_agent(agent: Any, task: Any, *, progress: bool = False, **kwargs: Any) -> Scorecard:
+    """Evaluate one agent on one task: return statistics, ROA estimates, provenance.
+
+    ``plan_evaluation(agent, task, **kwargs).run(progress=progress)``: the arguments are
+    :func:`plan_evaluation`'s, and ``progress``.
+
+    Args:
+        agent: the policy source (bundle folder, SB3 zip, rl-zoo run folder, TorchScript file,
+            ``module:callable``), or None for an autonomous system.
+        task: a :class:`roa_gym.tasks.Task`, or its name / file / env id.
+        norms: norms of the candidate ball, e.g. ``["2", "inf"]`` (default: the task's ``p``).
+        scales: scalings C, each None/"spec" (the spec's C), "identity", or a diagonal.
+        **settings: estimator settings, fields of :class:`~roa_gym.config.AttackConfig` (horizon, delta, grad,
+            restarts, steps, rtol, n_check, check_budget, ...); None takes the task's ``[attack]`` default (then
+            AttackConfig's). ``grad=None`` picks autodiff where the task has a torch model and the policy is
+            differentiable, else ``"fd-forward"`` through real env copies.
+        seed: seeds the episodes (episode i resets with seed + i) and every estimate.
+        episodes: number of return episodes.
+        n_envs, workers: env copies / worker processes of the black-box rollout engine.
+        policy: an already loaded policy (skips :func:`~roa_gym.policies.load_policy`).
+        progress: show tqdm progress bars on stderr.
+
+    Returns:
+        The :class:`Scorecard`.
+    """
+    return plan_evaluation(agent, task, **kwargs).run(progress=progress)
+
+
+def _rel(path: str) -> str:
+    """A task path relative to the working directory where it lies below it (portable scorecards)."""
+    if not path:
+        return ""
+    p = Path(path).resolve()
+    try:
+        return p.relative_to(Path.cwd().resolve()).as_posix()
+    except ValueError:
+        return p.as_posix()
+
+
+def _bar(progress: bool, **kw: Any):
+    if not progress:
+        return None
+    from tqdm.auto import tqdm
+
+    return tqdm(leave=False, dynamic_ncols=True, **kw)
+
+
+__all__ = ["EvaluationPlan", "plan_evaluation", "evaluate_agent", "run_episodes", "parse_scale", "resolve_config",
+           "resolve_settings", "build_loop", "choose_loop", "describe_agent"]

@@ -1,0 +1,406 @@
+"""Suites: agents x tasks x settings x seeds, evaluated into a leaderboard, resumably.
+
+A suite file (TOML) names the agents, the tasks and the settings (:func:`load_suite`); :func:`run_suite`
+evaluates every job whose rows are not yet on the leaderboard, one job at a time, writing each job's rows and
+scorecard as it finishes, so a killed run resumes where it stopped.
+"""
+
+from __future__ import annotations
+
+import os
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+from roa_gym.errors import LeaderboardError, check_keys
+from roa_gym.leaderboard import Leaderboard, rows_from_scorecard
+
+
+def _setting_keys() -> tuple[str, ...]:
+    from roa_gym.config import FIELDS
+
+    return ("norm", "scale", *(k for k in FIELDS if k not in ("p", "seed")), "episodes", "seeds", "n_envs", "workers")
+
+
+#: Keys a ``[[settings]]`` entry (or ``[protocol]``) may set: the norms and scalings, every estimator setting
+#: (:class:`~roa_gym.config.AttackConfig`'s fields; the seeds as a list), and the evaluation's own.
+SETTING_KEYS = _setting_keys()
+
+
+_EVALUATION_KEYS = ("norm", "scale", "episodes", "seeds", "n_envs", "workers")
+
+
+#: The tables of a suite file, and the keys of ``[suite]`` and of an ``[[agents]]`` entry, as load_suite reads them.
+_SUITE_TABLES = ("suite", "protocol", "agents", "settings", "tasks")
+
+
+_SUITE_KEYS = ("name", "description", "root", "leaderboard", "scorecards", "figures", "slices")
+
+
+_AGENT_ENTRY_KEYS = ("path", "glob", "task", "tasks")
+
+
+@dataclass(frozen=True)
+class SuiteJob:
+    """One evaluation of a suite: an agent on a task with one settings entry and one seed."""
+
+    agent: str | None
+    task: str
+    settings: dict
+    seed: int
+
+    def label(self) -> str:
+        """Short text for logs."""
+        s = self.settings
+        extra = ", ".join(f"{k}={s[k]}" for k in ("norm", "horizon", "delta", "grad") if s.get(k) is not None)
+        return f"{self.agent or 'autonomous'} on {self.task} [{extra}] seed {self.seed}"
+
+
+@dataclass(frozen=True)
+class Suite:
+    """A parsed suite file (agents x tasks x settings x seeds).
+
+    Attributes:
+        path: the suite file.
+        name, description: from ``[suite]``.
+        root: the folder relative paths in the suite are resolved against (``[suite] root``,
+            relative to the suite file; default: the checkout holding the file, found by walking up to
+            a ``pyproject.toml``; else the suite's folder).
+        leaderboard, scorecards, figures: output paths (absolute).
+        protocol: the defaults every settings entry starts from.
+        jobs: the expanded jobs, in order.
+        slices: draw an ROA slice figure per (agent, task) after the run.
+    """
+
+    path: Path
+    name: str
+    description: str
+    root: Path
+    leaderboard: Path
+    scorecards: Path
+    figures: Path | None
+    protocol: dict
+    jobs: tuple[SuiteJob, ...]
+    slices: bool = False
+
+
+def _find_root(start: Path) -> Path:
+    for d in [start, *start.parents]:
+        if (d / "pyproject.toml").is_file():
+            return d
+    return start
+
+
+def load_suite(path: str | os.PathLike) -> Suite:
+    """Read a suite TOML file::
+
+        [suite]
+        name = "zoo-pendulum"
+        leaderboard = "evaluations/leaderboard.csv"     # paths relative to the root (the checkout)
+        scorecards = "evaluations/scorecards/zoo-pendulum"
+        figures = "evaluations/figures"
+        slices = true                                   # also an ROA slice figure per agent and task
+
+        [protocol]                                      # defaults of every [[settings]] entry
+        episodes = 10
+        seeds = [0]
+        restarts = 4
+
+        [[agents]]
+        path = "agents/rl-zoo/sac/Pendulum-v1_1"        # one agent ...
+        task = "pendulum-v1"                            # ... on one task (or tasks = [...])
+
+        [[agents]]
+        glob = "agents/*"                               # every bundle whose agent.toml names a task below
+        tasks = ["pendulum-v1"]                         # (no tasks: each bundle on its own task)
+
+        [[settings]]
+        norm = ["2", "inf"]
+        horizon = 200
+        delta = 0.05
+        grad = "autodiff"
+
+    Raises:
+        LeaderboardError: a missing file, invalid TOML, unknown keys, or no jobs.
+    """
+    import tomllib
+
+    path = Path(path)
+    if not path.is_file():
+        raise LeaderboardError(f"expected a suite TOML file, actual value: {str(path)!r} does not exist")
+    try:
+        raw = tomllib.loads(path.read_text(encoding="utf-8"))
+    except (tomllib.TOMLDecodeError, UnicodeDecodeError, OSError) as e:
+        raise LeaderboardError(f"expected a valid TOML suite file, actual error in {str(path)!r}: {e}") from None
+    check_keys(raw, _SUITE_TABLES, where="the top level (tables)", file=path, error=LeaderboardError)
+    for key, kind in (("suite", dict), ("protocol", dict), ("agents", list), ("settings", list), ("tasks", list)):
+        if key in raw and not isinstance(raw[key], kind):
+            raise LeaderboardError(f"expected {'[' + key + ']' if kind is dict else '[[' + key + ']]'} to be a "
+                                   f"{'table' if kind is dict else 'list'} in {str(path)!r}, actual value: "
+                                   f"{raw[key]!r}")
+    check_keys(raw.get("suite", {}), _SUITE_KEYS, where="[suite]", file=path, error=LeaderboardError)
+    check_keys(raw.get("protocol", {}), SETTING_KEYS, where="[protocol]", file=path, error=LeaderboardError)
+    for i, s in enumerate(raw.get("settings", []), start=1):
+        check_keys(s, SETTING_KEYS, where=f"[[settings]] entry {i}", file=path, error=LeaderboardError)
+    for i, a in enumerate(raw.get("agents", []), start=1):
+        if not isinstance(a, dict):
+            raise LeaderboardError(f"expected [[agents]] entry {i} to be a table in {str(path)!r}, actual value: "
+                                   f"{a!r}")
+        check_keys(a, _AGENT_ENTRY_KEYS, where=f"[[agents]] entry {i}", file=path, error=LeaderboardError)
+    head = dict(raw.get("suite", {}))
+    root = (path.parent / head["root"]).resolve() if "root" in head else _find_root(path.resolve().parent)
+
+    def at_root(v: str) -> Path:
+        p = Path(v)
+        return p if p.is_absolute() else root / p
+
+    protocol = dict(raw.get("protocol", {}))
+    settings_list = [dict(s) for s in raw.get("settings", [{}])] or [{}]
+    default_tasks = raw.get("tasks", [])
+    agents: list[tuple[str | None, list[str]]] = []
+    for entry in raw.get("agents", []):
+        tasks = entry.get("tasks") or ([entry["task"]] if "task" in entry else list(default_tasks))
+        if not tasks and "glob" in entry:
+            tasks = None  # each bundle on its own task
+        elif not tasks:
+            raise LeaderboardError(f"expected a task (task = ... or tasks = [...]) for agent entry {entry!r} in "
+                                   f"{str(path)!r}")
+        if "glob" in entry:
+            from roa_gym.bundles import is_bundle, load_bundle
+
+            for folder in sorted(root.glob(entry["glob"])):
+                if not is_bundle(folder):
+                    continue
+                card = load_bundle(folder, verify=False)
+                if tasks is None:
+                    if card.task:
+                        agents.append((_rel_to(folder, root), [card.task]))
+                    continue
+                mine = [t for t in tasks if _same_task(card.task, t)]
+                if mine:
+                    agents.append((_rel_to(folder, root), mine))
+        elif "path" in entry:
+            p = entry["path"]
+            agents.append((None if p in ("none", None) else p, list(tasks)))
+        else:
+            raise LeaderboardError(f"expected path = ... or glob = ... in agent entry {entry!r} of {str(path)!r}")
+    jobs = []
+    seen = set()
+    for agent, tasks in agents:
+        for task in tasks:
+            for s in settings_list:
+                merged = {**protocol, **s}
+                seeds = merged.pop("seeds", [0])
+                for seed in (seeds if isinstance(seeds, list) else [seeds]):
+                    sig = (agent, task, repr(sorted(merged.items())), int(seed))
+                    if sig in seen:
+                        continue
+                    seen.add(sig)
+                    jobs.append(SuiteJob(agent=agent, task=task, settings=merged, seed=int(seed)))
+    if not jobs:
+        raise LeaderboardError(f"expected at least one agent x task x settings job, actual value: none in "
+                               f"{str(path)!r}")
+    name = str(head.get("name", path.stem))
+    figures = head.get("figures", "evaluations/figures")
+    return Suite(path=path, name=name, description=str(head.get("description", "")), root=root,
+                 leaderboard=at_root(head.get("leaderboard", "evaluations/leaderboard.csv")),
+                 scorecards=at_root(head.get("scorecards", f"evaluations/scorecards/{name}")),
+                 figures=None if figures in (None, "", "none") else at_root(figures), protocol=protocol,
+                 jobs=tuple(jobs), slices=bool(head.get("slices", False)))
+
+
+def _same_task(card_task: str | None, task: str) -> bool:
+    if not card_task:
+        return False
+    stem = lambda s: Path(s).stem if s.endswith(".toml") else s  # noqa: E731
+    if stem(card_task) == stem(task):
+        return True
+    try:
+        from roa_gym.tasks import load_task
+
+        a, b = load_task(card_task), load_task(task)
+        return a.name == b.name
+    except Exception:  # noqa: BLE001
+        return False
+
+
+def _rel_to(p: Path, root: Path) -> str:
+    try:
+        return p.resolve().relative_to(root.resolve()).as_posix()
+    except ValueError:
+        return p.as_posix()
+
+
+def _job_plan(job: SuiteJob, root: Path, tasks_cache: dict):
+    from roa_gym.evaluate import plan_evaluation
+    from roa_gym.tasks import load_task
+
+    s = job.settings
+    task_ref = job.task
+    if task_ref.endswith(".toml") and not Path(task_ref).is_absolute():
+        task_ref = str(root / task_ref)
+    if task_ref not in tasks_cache:
+        tasks_cache[task_ref] = load_task(task_ref)
+    agent = job.agent
+    if agent is not None and not Path(agent).is_absolute() and (root / agent).exists():
+        agent_path = str(root / agent)
+    else:
+        agent_path = agent
+    norms = s.get("norm")
+    norms = norms if isinstance(norms, list) else ([norms] if norms is not None else None)
+    scales = s.get("scale")
+    scales = scales if isinstance(scales, list) and (not scales or isinstance(scales[0], (list, str))) else (
+        [scales] if scales is not None else None)
+    attack = {k: v for k, v in s.items() if k not in _EVALUATION_KEYS}
+    plan = plan_evaluation(agent_path, tasks_cache[task_ref], norms=norms, scales=scales, seed=job.seed,
+                           episodes=int(s.get("episodes", 10)), n_envs=int(s.get("n_envs", 64)),
+                           workers=int(s.get("workers", 1)), **attack)
+    # name and path the agent as the suite does (relative to the root), whatever the cwd
+    from roa_gym.evaluate import describe_agent
+
+    plan.info = describe_agent(agent, plan.policy)
+    return plan
+
+
+def run_suite(suite: Suite | str | os.PathLike, *, leaderboard: str | os.PathLike | None = None,
+              scorecards: str | os.PathLike | None = None, figures: str | os.PathLike | None = "suite",
+              limit: int | None = None, dry_run: bool = False, rerun: bool = False, progress: bool = False,
+              log=None) -> str:
+    """Evaluate every job of a suite not yet on the leaderboard; resumable and crash-safe.
+
+    A job is skipped when all its rows' keys are already in the CSV. Each finished job's rows are
+    upserted at once (locked, atomic), and its scorecard is written beside them, so a run killed
+    midway leaves a valid CSV with the finished jobs, and the next run starts where it stopped.
+
+    Args:
+        suite: a :class:`Suite` or a suite file.
+        leaderboard, scorecards: override the suite's output paths.
+        figures: folder for the leaderboard figures (and ROA slices if the suite asks); ``"suite"``
+            for the suite's own, None to skip.
+        limit: evaluate at most this many new jobs.
+        dry_run: only report which jobs are done.
+        rerun: evaluate every job again, replacing its rows (after an estimator change, say).
+        progress: tqdm progress bars.
+        log: ``log(str)`` for one line per job (default: silent).
+
+    Returns:
+        A summary line: jobs done before, evaluated now, remaining.
+    """
+    if not isinstance(suite, Suite):
+        suite = load_suite(suite)
+    log = log or (lambda m: None)
+    lb = Leaderboard(leaderboard or suite.leaderboard)
+    lb.validate()
+    lb.check_writable()
+    sc_dir = Path(scorecards or suite.scorecards)
+    fig_dir = suite.figures if figures == "suite" else (Path(figures) if figures else None)
+    from roa_gym.scorecard import check_out_path
+
+    for folder, what in ((sc_dir, "suite's scorecards"), (fig_dir, "suite's figures")):
+        if folder is not None and not dry_run:
+            if folder.exists() and not folder.is_dir():
+                raise LeaderboardError(f"expected a folder for the {what}, actual value: {str(folder)!r} is a file")
+            try:
+                check_out_path(folder / "x", what=what)  # before the first job, not after it
+            except OSError as e:
+                raise LeaderboardError(str(e)) from None
+    tasks_cache: dict = {}
+    done_before = ran = 0
+    remaining = 0
+    t0 = time.perf_counter()
+    bar = None
+    if progress:
+        from tqdm.auto import tqdm
+
+        bar = tqdm(total=len(suite.jobs), desc=f"suite {suite.name}", unit="job", dynamic_ncols=True)
+        plain_log = log
+
+        def log(m: str) -> None:
+            bar.clear()
+            plain_log(m)
+            bar.refresh()
+    for i, job in enumerate(suite.jobs, start=1):
+        plan = _job_plan(job, suite.root, tasks_cache)
+        keys = plan.row_keys()
+        have = lb.keys()
+        if not rerun and all(k in have for k in keys):
+            done_before += 1
+            log(f"[{i}/{len(suite.jobs)}] done already: {job.label()}")
+            if bar is not None:
+                bar.update(1)
+            continue
+        if dry_run or (limit is not None and ran >= limit):
+            remaining += 1
+            log(f"[{i}/{len(suite.jobs)}] to do: {job.label()}")
+            if bar is not None:
+                bar.update(1)
+            continue
+        log(f"[{i}/{len(suite.jobs)}] evaluating: {job.label()} ({plan.grad})")
+        card = plan.run(progress=progress)
+        out = sc_dir / f"{_safe(card.agent.name)}__{_safe(card.env.task)}__{keys[0][:10]}.json"
+        card.save(out, overwrite=True)
+        try:
+            lb.upsert(rows_from_scorecard(card, _rel_to(out, suite.root)))
+        except (LeaderboardError, OSError) as e:
+            raise LeaderboardError(f"{' '.join(str(e).split())}; the computed scorecard of {job.label()} is saved "
+                                   f"at {out}") from None
+        ran += 1
+        log("    -> " + "; ".join(f"l{e.norm_label} radius {e.radius:.4g} [{e.r_lo:.4g}, {e.r_hi:.4g}]"
+                                  for e in card.estimates) + f"; return {card.returns.mean:.1f}; {card.wall_s:.1f} s")
+        if bar is not None:
+            bar.update(1)
+    if bar is not None:
+        bar.close()
+    written = []
+    if fig_dir is not None and not dry_run and len(lb) > 0:
+        written += lb.plot(fig_dir, prefix=_safe(lb.path.stem))
+        if suite.slices and remaining == 0:
+            written += _suite_slices(suite, lb, fig_dir, tasks_cache, log)
+    parts = [f"suite {suite.name}: {len(suite.jobs)} jobs; {done_before} done before, {ran} evaluated now, "
+             f"{remaining} remaining; {time.perf_counter() - t0:.1f} s; leaderboard {lb.path}"]
+    parts += [f"figure {p}" for p in written]
+    return "\n".join(parts)
+
+
+def _safe(s: str) -> str:
+    import re
+
+    return re.sub(r"[^A-Za-z0-9._-]+", "-", s).strip("-") or "x"
+
+
+def _suite_slices(suite: Suite, lb: Leaderboard, fig_dir: Path, tasks_cache: dict, log) -> list[Path]:
+    """One ROA slice per (agent, task) of the suite, for the first job's first estimate (from its
+    scorecard: no new search)."""
+    from roa_gym.evaluate import build_loop
+    from roa_gym.plots import plot_roa_slice
+    from roa_gym.scorecard import Scorecard
+
+    out = []
+    seen = set()
+    rows = lb.rows()
+    for job in suite.jobs:
+        if (job.agent, job.task) in seen:
+            continue
+        seen.add((job.agent, job.task))
+        plan = _job_plan(job, suite.root, tasks_cache)
+        key = plan.row_keys()[0]
+        row = next((r for r in rows if r["key"] == key), None)
+        if row is None or not row["scorecard"]:
+            continue
+        sc_path = Path(row["scorecard"])
+        sc_path = sc_path if sc_path.is_absolute() else suite.root / sc_path
+        if not sc_path.is_file():
+            continue
+        card = Scorecard.load(sc_path)
+        est = card.estimates[0]
+        loop, _ = build_loop(plan.task, plan.policy, est.grad if est.grad == "autodiff" else "fd-forward")
+        path = fig_dir / f"slice-{_safe(card.agent.name)}__{_safe(card.env.task)}.png"
+        log(f"slice figure: {path}")
+        plot_roa_slice(loop, est, path, resolution=61, title=f"{card.agent.name} on {card.env.task}")
+        if callable(getattr(loop, "close", None)) and loop is not plan.torch_loop:
+            loop.close()
+        out.append(path)
+    return out
+
+
+__all__ = ["SETTING_KEYS", "Suite", "SuiteJob", "load_suite", "run_suite"]
