@@ -120,7 +120,8 @@ def test_warm_start_reuses_the_previous_estimate(tmp_path):
 @pytest.mark.parametrize(("kwargs", "msg"), [
     ({"eval_freq": 0}, "expected eval_freq an int >= 1, actual value: 0"),
     ({"grad": "spsa"}, "expected grad in ('auto', 'autodiff', 'fd-forward', 'fd-central'), actual value: 'spsa'"),
-    ({"budget": {"restart": 2}}, "actual value: ['restart']"),
+    ({"budget": {"restart": 2}}, "unknown key 'restart' in the budget of ROACallback; did you mean 'restarts'?"),
+    ({"budget": {"rtol": 2.0}}, "expected 0 < rtol < 1, actual value: 2.0"),
     ({"target_radius": -1.0}, "expected target_radius > 0 or None, actual value: -1.0"),
 ])
 def test_bad_arguments_give_one_line_errors(kwargs, msg):
