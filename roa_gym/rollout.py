@@ -42,7 +42,7 @@ blocks of exactly ``act_batch`` rows (64 by default), the last block padded with
 observation whose actions are dropped. For the MLP policies measured (the zoo's SAC, PPO and A2C
 actors) a row's action is then the same bits wherever it runs, so ``n_envs`` and ``workers`` give
 identical outcomes (tests/test_reliability.py). Not promised: a CNN's output can also depend on a
-row's place within its block (the pixel students carry the ``stochastic-loop`` flag for this), and a
+row's place within its block (the shipped pixel students, measured, do not: their repeated starts agree), and a
 stateful policy keeps its state per batch row, so it sees the whole chunk every step, unpadded; for
 these, outcomes can differ in the last bits between ``n_envs`` and ``workers`` settings.
 
