@@ -29,7 +29,6 @@ import csv
 import math
 import os
 import time
-from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -79,18 +78,25 @@ class ModelPredictPolicy:
 
     __call__ = act
 
+    def _sb3_view(self):
+        """The current model as a loaded agent would be (:class:`~roa_gym.policies.sb3.SB3Policy`, the training
+        env's VecNormalize frozen as it stands now): its ``torch_act`` is the one differentiable SB3 actor."""
+        from roa_gym.policies.sb3 import SB3Policy
+        from roa_gym.preprocess import ObsNormalizer
+
+        vn = self.model.get_vec_normalize_env()
+        return SB3Policy(self.model, algo=type(self.model).__name__, source=self.source,
+                         normalizer=ObsNormalizer.from_vecnormalize(vn) if vn is not None else None,
+                         observation_space=self.observation_space)
+
     @property
     def differentiable(self) -> bool:
-        """True where :meth:`torch_act` works: a deterministic squashed/tanh actor on Box observations."""
-        return _torch_actor(self.model) is not None
+        """True where :meth:`torch_act` works (a continuous, non-recurrent actor)."""
+        return self._sb3_view().differentiable
 
     def torch_act(self, obs):
         """Differentiable action (in the env's action space) of a torch observation batch."""
-        fn = _torch_actor(self.model)
-        if fn is None:
-            raise TypeError(f"expected an SB3 model with a deterministic continuous actor (SAC, TD3, DDPG) on "
-                            f"Box observations, actual value: {type(self.model).__name__}")
-        return fn(obs)
+        return self._sb3_view().torch_act(obs)
 
 
 def _raw_obs_space(model):
@@ -107,39 +113,6 @@ def _raw_obs_space(model):
         except ImportError:  # pragma: no cover
             pass
     return model.observation_space
-
-
-def _torch_actor(model) -> Callable | None:
-    import torch
-    from gymnasium import spaces
-
-    policy = getattr(model, "policy", None)
-    actor = getattr(policy, "actor", None)
-    if actor is None or not isinstance(model.action_space, spaces.Box):
-        return None
-    if not isinstance(model.observation_space, spaces.Box) or len(model.observation_space.shape) != 1:
-        return None
-    if model.get_vec_normalize_env() is not None:
-        return None
-    low = torch.as_tensor(model.action_space.low, dtype=torch.float32)
-    high = torch.as_tensor(model.action_space.high, dtype=torch.float32)
-    squash = bool(getattr(policy, "squash_output", True))
-
-    def fn(obs):
-        x = obs.to(torch.float32)
-        a = actor(x, deterministic=True) if _takes_deterministic(actor) else actor(x)
-        if squash:
-            a = low + 0.5 * (a + 1.0) * (high - low)
-        a = torch.maximum(torch.minimum(a, high), low)
-        return a.to(obs.dtype)
-
-    return fn
-
-
-def _takes_deterministic(actor) -> bool:
-    import inspect
-
-    return "deterministic" in inspect.signature(actor.forward).parameters
 
 
 @dataclass
@@ -267,24 +240,9 @@ class ROACallback(BaseCallback):
         if self._is_factory():
             grad = "fd-forward" if self.grad == "auto" else self.grad
             return self.eval_task(policy, grad), grad
-        task = self._resolve_task()
-        if self.grad in ("auto", "autodiff"):
-            loop = None
-            if policy.differentiable and getattr(task, "obs", "state") == "state":
-                try:
-                    loop = task.torch_loop(policy.torch_act)
-                except (TypeError, NotImplementedError, ValueError):
-                    loop = None
-            if loop is not None:
-                return loop, "autodiff"
-            if self.grad == "autodiff":
-                raise ValueError(f"expected a task with a torch closed loop and a differentiable actor for "
-                                 f"grad='autodiff', actual value: task {getattr(task, 'name', task)!r} with "
-                                 f"{type(self.model).__name__}; use grad='fd-forward'")
-        from roa_gym.rollout import GymClosedLoop
+        from roa_gym.evaluate import build_loop
 
-        grad = "fd-forward" if self.grad in ("auto", "autodiff") else self.grad
-        return GymClosedLoop(task, policy, n_envs=self.n_envs), grad
+        return build_loop(self._resolve_task(), policy, None if self.grad == "auto" else self.grad, n_envs=self.n_envs)
 
     # -- SB3 hooks -----------------------------------------------------------------------------------
     def _init_callback(self) -> None:

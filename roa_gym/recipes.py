@@ -159,49 +159,35 @@ def make_train_env(task, recipe: dict[str, Any], seed: int, *, monitor_dir: str 
     return env
 
 
+def episode_return(act, task, n_episodes: int = 10, seed: int = 1000,
+                   max_episode_steps: int | None = None) -> tuple[float, float]:
+    """Mean and std of the undiscounted episode return of a batched ``act(obs_batch)`` on the task's own env.
+
+    The one return protocol of roa_gym (:func:`roa_gym.evaluate.run_episodes`, which scorecards use too):
+    deterministic actions, the task env's default resets, episode ``i`` reset with ``seed + i``, until
+    termination or truncation (or ``max_episode_steps``). Model cards and the agents table use seed 1000.
+    """
+    from roa_gym.evaluate import run_episodes
+
+    def make_env():
+        env = task.make_env()
+        return gym.wrappers.TimeLimit(env, int(max_episode_steps)) if max_episode_steps is not None else env
+
+    stats = run_episodes(make_env, act, int(n_episodes), seed=int(seed), n_envs=min(8, max(1, int(n_episodes))))
+    return stats.mean, stats.std
+
+
 def evaluate_return(model, task, n_episodes: int = 10, seed: int = 1000,
                     max_episode_steps: int | None = None) -> tuple[float, float]:
-    """Mean and std of the deterministic episode return on the task's own env (its default resets).
-
-    The env is seeded once (``env.reset(seed=seed)``); SB3's ``evaluate_policy`` then resets it
-    unseeded for every episode, so the episodes continue from that random state (episode ``i`` is
-    not seeded with ``seed + i``).
-    """
-    from stable_baselines3.common.evaluation import evaluate_policy
-
-    env = task.make_env()
-    if max_episode_steps is not None:
-        env = gym.wrappers.TimeLimit(env, int(max_episode_steps))
-    env.reset(seed=seed)
-    mean, std = evaluate_policy(model, env, n_eval_episodes=int(n_episodes), deterministic=True, warn=False)
-    env.close()
-    return float(mean), float(std)
+    """:func:`episode_return` of an SB3 model's deterministic actions (``model.predict``, batched)."""
+    return episode_return(lambda obs: model.predict(obs, deterministic=True)[0], task, n_episodes, seed,
+                          max_episode_steps)
 
 
 def policy_return(policy, task, n_episodes: int = 10, seed: int = 1000,
                   max_episode_steps: int | None = None) -> tuple[float, float]:
-    """Mean and std episode return of any batched black-box policy (``act(obs_batch)``) on the task env.
-
-    The task env's default resets, episode ``i`` seeded with ``seed + i``, until termination or
-    truncation (or ``max_episode_steps``). :func:`evaluate_return` seeds the env once instead, so
-    the two do not draw the same initial states.
-    """
-    env = task.make_env()
-    if max_episode_steps is not None:
-        env = gym.wrappers.TimeLimit(env, int(max_episode_steps))
-    rets = []
-    for i in range(int(n_episodes)):
-        obs, _ = env.reset(seed=seed + i)
-        total, done = 0.0, False
-        while not done:
-            batch = {k: v[None] for k, v in obs.items()} if isinstance(obs, dict) else np.asarray(obs)[None]
-            a = np.asarray(policy.act(batch))[0]
-            obs, r, term, trunc, _ = env.step(a)
-            total += float(r)
-            done = term or trunc
-        rets.append(total)
-    env.close()
-    return float(np.mean(rets)), float(np.std(rets))
+    """:func:`episode_return` of any batched black-box policy (``policy.act``)."""
+    return episode_return(policy.act, task, n_episodes, seed, max_episode_steps)
 
 
 def _rel(p: str | os.PathLike) -> str:

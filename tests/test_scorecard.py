@@ -135,3 +135,23 @@ def test_bad_settings_are_one_line_errors():
     # DQN is discrete: no differentiable path, autodiff refused with the fix named
     with pytest.raises(ValueError, match="use --grad fd-forward or fd-central"):
         plan_evaluation("agents/rl-zoo/dqn/CartPole-v1_1", "cartpole-v1", grad="autodiff")
+
+
+def test_one_return_protocol_for_scorecards_model_cards_and_the_agents_table():
+    """A scorecard's return, a model card's (recipes.evaluate_return of an SB3 model) and the agents table's
+    (recipes.policy_return) are the same episodes: task env's default resets, episode i reset with seed + i."""
+    from stable_baselines3 import SAC
+
+    from roa_gym.policies import load_policy
+    from roa_gym.recipes import evaluate_return, policy_return
+    from roa_gym.tasks import load_task
+
+    task = load_task("pendulum-v1")
+    policy = load_policy("agents/rl-zoo/sac/Pendulum-v1_1")
+    card = evaluate_agent(policy=policy, agent="agents/rl-zoo/sac/Pendulum-v1_1", task=task, episodes=3, seed=1000,
+                          n_check=0, restarts=0, steps=1, rtol=0.5, horizon=5, invariant=False, probes=0)
+    mean, std = policy_return(policy, task, n_episodes=3, seed=1000)
+    assert (card.returns.mean, card.returns.std) == pytest.approx((mean, std), rel=1e-6)
+    model = SAC("MlpPolicy", task.make_env(), seed=0)  # an untrained model: the protocol, not the skill
+    direct = run_episodes(task.make_env, lambda o: model.predict(o, deterministic=True)[0], 2, seed=1000)
+    assert evaluate_return(model, task, n_episodes=2, seed=1000) == pytest.approx((direct.mean, direct.std))
