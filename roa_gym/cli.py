@@ -145,6 +145,9 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--dry-run", action="store_true", help="list the jobs and whether each is done; run nothing")
     run.add_argument("--rerun", action="store_true",
                      help="evaluate every job again (its rows are replaced), e.g. after an estimator change")
+    run.add_argument("--ray", nargs="?", const="", default=None, metavar="ADDRESS",
+                     help="run the jobs as Ray tasks: no ADDRESS joins $RAY_ADDRESS if set, else starts a local Ray; "
+                          "'auto' or host:port joins a cluster (pip install 'roa-gym[ray]')")
     show = lbs.add_parser("show", parents=[common], help="print the leaderboard, ranked")
     show.add_argument("--leaderboard", default=None, help=f"CSV (default {DEFAULT_LEADERBOARD})")
     show.add_argument("--sort", default="radius", help="column to rank by (default radius)")
@@ -468,7 +471,8 @@ def cmd_leaderboard(a: argparse.Namespace) -> int:
             figures = None
         summary = run_suite(suite, leaderboard=lb_path, scorecards=a.scorecards or suite.scorecards, figures=figures,
                             limit=a.limit, dry_run=a.dry_run, rerun=a.rerun, progress=not a.quiet,
-                            log=(lambda m: None) if a.quiet else (lambda m: print(m, file=sys.stderr)))
+                            log=(lambda m: None) if a.quiet else (lambda m: print(m, file=sys.stderr)),
+                            ray=None if a.ray is None else (a.ray or os.environ.get("RAY_ADDRESS") or "local"))
         print(summary)
         return 0
     path = a.leaderboard or _default_leaderboard()

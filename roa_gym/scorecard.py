@@ -89,6 +89,7 @@ class Scorecard:
         task_sha256: sha256 of the task file ("" if none).
         settings: the resolved evaluation settings (norms, horizon, delta, grad, ...).
         wall_s: wall time of the whole evaluation.
+        provenance: where it ran, when not in the driver's process (a Ray suite: ``ray_node_id``, ``host``).
     """
 
     agent: AgentInfo
@@ -103,6 +104,7 @@ class Scorecard:
     scales: tuple = ()
     settings: dict = field(default_factory=dict)
     wall_s: float = 0.0
+    provenance: dict = field(default_factory=dict)
 
     # ---- serialisation ------------------------------------------------------------------------
     def to_dict(self) -> dict[str, Any]:
@@ -121,6 +123,7 @@ class Scorecard:
             "task": {"path": self.task_path, "sha256": self.task_sha256},
             "settings": dict(self.settings),
             "wall_s": self.wall_s,
+            **({"provenance": dict(self.provenance)} if self.provenance else {}),
         })
 
     def to_json(self, indent: int | None = 2) -> str:
@@ -143,6 +146,7 @@ class Scorecard:
             versions=dict(d["versions"]), seed=int(d["seed"]), created_at=str(d["created_at"]),
             task_path=d.get("task", {}).get("path", ""), task_sha256=d.get("task", {}).get("sha256", ""),
             settings=dict(d.get("settings", {})), wall_s=float(d.get("wall_s", 0.0)),
+            provenance=dict(d.get("provenance", {})),
         )
 
     @classmethod
@@ -189,6 +193,7 @@ class Scorecard:
         d = self.to_dict()
         d.pop("created_at")
         d.pop("wall_s")
+        d.pop("provenance", None)
         for e in d["estimates"]:
             e.pop("wall_s")
             for h in e["history"]:

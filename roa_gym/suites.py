@@ -11,6 +11,7 @@ import os
 import time
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 from roa_gym.errors import LeaderboardError, check_keys
 from roa_gym.leaderboard import Leaderboard, rows_from_scorecard
@@ -265,7 +266,7 @@ def _job_plan(job: SuiteJob, root: Path, tasks_cache: dict):
 def run_suite(suite: Suite | str | os.PathLike, *, leaderboard: str | os.PathLike | None = None,
               scorecards: str | os.PathLike | None = None, figures: str | os.PathLike | None = "suite",
               limit: int | None = None, dry_run: bool = False, rerun: bool = False, progress: bool = False,
-              log=None) -> str:
+              log=None, ray: str | None = None) -> str:
     """Evaluate every job of a suite not yet on the leaderboard; resumable and crash-safe.
 
     A job is skipped when all its rows' keys are already in the CSV. Each finished job's rows are
@@ -282,9 +283,13 @@ def run_suite(suite: Suite | str | os.PathLike, *, leaderboard: str | os.PathLik
         rerun: evaluate every job again, replacing its rows (after an estimator change, say).
         progress: tqdm progress bars.
         log: ``log(str)`` for one line per job (default: silent).
+        ray: run the jobs as Ray tasks (:func:`_ray_jobs`): ``"local"`` starts a local Ray (unless one is
+            running in this process), ``"auto"`` or an address joins a cluster. The driver alone writes the
+            leaderboard and the scorecards, in finishing order; a job that raises is reported in the summary and
+            the others go on; a worker lost mid-job is retried by Ray. None (default): in this process.
 
     Returns:
-        A summary line: jobs done before, evaluated now, remaining.
+        A summary line: jobs done before, evaluated now, remaining (and failed, on Ray).
     """
     if not isinstance(suite, Suite):
         suite = load_suite(suite)
@@ -319,6 +324,21 @@ def run_suite(suite: Suite | str | os.PathLike, *, leaderboard: str | os.PathLik
             bar.clear()
             plain_log(m)
             bar.refresh()
+
+    def write(job: SuiteJob, card: Any, keys: list[str]) -> None:
+        out = sc_dir / f"{_safe(card.agent.name)}__{_safe(card.env.task)}__{keys[0][:10]}.json"
+        card.save(out, overwrite=True)
+        try:
+            lb.upsert(rows_from_scorecard(card, _rel_to(out, suite.root)))
+        except (LeaderboardError, OSError) as e:
+            raise LeaderboardError(f"{' '.join(str(e).split())}; the computed scorecard of {job.label()} is saved "
+                                   f"at {out}") from None
+        log("    -> " + "; ".join(f"l{e.norm_label} radius {e.radius:.4g} [{e.r_lo:.4g}, {e.r_hi:.4g}]"
+                                  for e in card.estimates) + f"; return {card.returns.mean:.1f}; {card.wall_s:.1f} s"
+            + (f"; node {card.provenance['ray_node_id'][:8]}" if card.provenance.get("ray_node_id") else ""))
+
+    todo: list[tuple[int, SuiteJob, list[str]]] = []
+    failed: list[str] = []
     for i, job in enumerate(suite.jobs, start=1):
         plan = _job_plan(job, suite.root, tasks_cache)
         keys = plan.row_keys()
@@ -329,26 +349,30 @@ def run_suite(suite: Suite | str | os.PathLike, *, leaderboard: str | os.PathLik
             if bar is not None:
                 bar.update(1)
             continue
-        if dry_run or (limit is not None and ran >= limit):
+        if dry_run or (limit is not None and ran + len(todo) >= limit):
             remaining += 1
             log(f"[{i}/{len(suite.jobs)}] to do: {job.label()}")
             if bar is not None:
                 bar.update(1)
             continue
+        if ray is not None:
+            todo.append((i, job, keys))
+            continue
         log(f"[{i}/{len(suite.jobs)}] evaluating: {job.label()} ({plan.grad})")
-        card = plan.run(progress=progress)
-        out = sc_dir / f"{_safe(card.agent.name)}__{_safe(card.env.task)}__{keys[0][:10]}.json"
-        card.save(out, overwrite=True)
-        try:
-            lb.upsert(rows_from_scorecard(card, _rel_to(out, suite.root)))
-        except (LeaderboardError, OSError) as e:
-            raise LeaderboardError(f"{' '.join(str(e).split())}; the computed scorecard of {job.label()} is saved "
-                                   f"at {out}") from None
+        write(job, plan.run(progress=progress), keys)
         ran += 1
-        log("    -> " + "; ".join(f"l{e.norm_label} radius {e.radius:.4g} [{e.r_lo:.4g}, {e.r_hi:.4g}]"
-                                  for e in card.estimates) + f"; return {card.returns.mean:.1f}; {card.wall_s:.1f} s")
         if bar is not None:
             bar.update(1)
+    if todo:
+        for (i, job, keys), card, err in _ray_jobs(todo, suite.root, ray, log, len(suite.jobs)):
+            if err is not None:
+                failed.append(f"{job.label()}: {err}")
+                log(f"[{i}/{len(suite.jobs)}] failed: {job.label()}: {err}")
+            else:
+                write(job, card, keys)
+                ran += 1
+            if bar is not None:
+                bar.update(1)
     if bar is not None:
         bar.close()
     written = []
@@ -357,9 +381,62 @@ def run_suite(suite: Suite | str | os.PathLike, *, leaderboard: str | os.PathLik
         if suite.slices and remaining == 0:
             written += _suite_slices(suite, lb, fig_dir, tasks_cache, log)
     parts = [f"suite {suite.name}: {len(suite.jobs)} jobs; {done_before} done before, {ran} evaluated now, "
-             f"{remaining} remaining; {time.perf_counter() - t0:.1f} s; leaderboard {lb.path}"]
+             f"{remaining} remaining" + (f", {len(failed)} failed" if ray is not None else "")
+             + f"; {time.perf_counter() - t0:.1f} s; leaderboard {lb.path}"]
+    parts += [f"failed: {f}" for f in failed]
     parts += [f"figure {p}" for p in written]
     return "\n".join(parts)
+
+
+def _ray_job(job: SuiteJob, root: Path) -> dict:
+    """One suite job in a Ray worker: plan, run, and the scorecard as a dict (with where it ran)."""
+    import dataclasses
+    import socket
+
+    import ray
+    import torch
+
+    torch.set_num_threads(1)
+    card = _job_plan(job, root, {}).run()
+    where = {"ray_node_id": ray.get_runtime_context().get_node_id(), "host": socket.gethostname(), "pid": os.getpid()}
+    return dataclasses.replace(card, provenance=where).to_dict()
+
+
+def _ray_jobs(todo: list, root: Path, address: str, log, total: int):
+    """Submit the jobs as Ray tasks (one CPU each, ``workers`` CPUs where a job asks for rollout workers) and
+    yield ``(item, scorecard, None)`` or ``(item, None, error)`` as they finish."""
+    try:
+        import ray
+    except ImportError:
+        raise LeaderboardError("expected Ray for --ray, actual value: not installed; pip install 'roa-gym[ray]'") \
+            from None
+    from roa_gym.scorecard import Scorecard
+
+    if not ray.is_initialized():
+        env = {k: os.environ[k] for k in ("MUJOCO_GL", "PYOPENGL_PLATFORM", "ROA_GYM_TASK_PATH") if k in os.environ}
+        ray.init(address=None if address in ("", "local") else address, include_dashboard=False,
+                 log_to_driver=False, runtime_env={"env_vars": env} if env else None)
+    remote = ray.remote(max_retries=2, retry_exceptions=False)(_ray_job)
+    pending = {}
+    for item in todo:
+        _, job, _ = item
+        cpus = max(1, int(job.settings.get("workers", 1)))
+        pending[remote.options(num_cpus=cpus).remote(job, root)] = item
+    log(f"ray: {len(pending)} jobs submitted ({ray.cluster_resources().get('CPU', 0):g} CPUs in the cluster)")
+    done = 0
+    while pending:
+        ready, _ = ray.wait(list(pending), num_returns=1)
+        item = pending.pop(ready[0])
+        done += 1
+        try:
+            card = Scorecard.from_dict(ray.get(ready[0]))
+        except Exception as e:  # noqa: BLE001  (a job's own error: reported, the others go on)
+            msg = str(e).strip().splitlines()
+            yield item, None, (msg[-1] if msg else type(e).__name__)
+        else:
+            log(f"[{item[0]}/{total}] done on Ray ({done} of {done + len(pending)}, {len(pending)} running or queued): "
+                f"{item[1].label()}")
+            yield item, card, None
 
 
 def _safe(s: str) -> str:
