@@ -80,3 +80,45 @@ def test_a_job_that_raises_is_reported_and_the_others_go_on(tmp_path, local_ray)
     cards = {item[0]: card for item, card, err in out}
     assert errors[2] is None and cards[2].estimates[0].radius > 0
     assert "unknown task 'no-such-task'" in errors[1]
+
+
+def _job_pids() -> list[int]:
+    """Ray worker processes running a suite job (Ray titles them ``ray::_ray_job`` while they do)."""
+    import os
+
+    pids = []
+    for d in os.listdir("/proc"):
+        if d.isdigit():
+            try:
+                with open(f"/proc/{d}/cmdline", "rb") as f:
+                    if f.read().startswith(b"ray::_ray_job"):
+                        pids.append(int(d))
+            except OSError:
+                continue
+    return pids
+
+
+def test_a_worker_killed_mid_job_is_retried_and_no_row_is_lost_or_doubled(tmp_path, local_ray):
+    import os
+    import signal
+    import threading
+    import time
+
+    (tmp_path / "tiny.toml").write_text(SUITE.replace("n_check = 16", "n_check = 3000").replace("steps = 3",
+                                                                                               "steps = 20"))
+    out: list[str] = []
+    t = threading.Thread(target=lambda: out.append(run_suite(load_suite(tmp_path / "tiny.toml"), ray="local")))
+    t.start()
+    killed = None
+    deadline = time.monotonic() + 120
+    while killed is None and time.monotonic() < deadline and t.is_alive():
+        pids = _job_pids()
+        if pids:
+            killed = pids[0]
+            os.kill(killed, signal.SIGKILL)
+        time.sleep(0.05)
+    t.join(timeout=600)
+    assert killed is not None, "no job process seen to kill"
+    assert out and "4 evaluated now, 0 remaining, 0 failed" in out[0]
+    rows = Leaderboard(tmp_path / "lb.csv").rows()
+    assert len(rows) == 4 and len({r["key"] for r in rows}) == 4
