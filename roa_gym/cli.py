@@ -132,6 +132,9 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--overwrite", action="store_true", help="allow --out to replace an existing file")
     ev.add_argument("--leaderboard", help="also upsert the rows into this leaderboard CSV")
     ev.add_argument("--json", action="store_true", help="print the scorecard as JSON instead of markdown")
+    ev.add_argument("--search-scale", type=_int_at_least(2, "--search-scale"), metavar="N",
+                    help="also estimate under the diagonal C of largest ball volume, found by CMA-ES over N candidate "
+                         "estimates (roa_gym.scaling.search_scaling; the first norm)")
 
     lb = sub.add_parser("leaderboard", parents=[common], help="run a suite, show or plot the leaderboard")
     lbs = lb.add_subparsers(dest="lb_command", metavar="ACTION", parser_class=_Parser)
@@ -348,6 +351,8 @@ def cmd_evaluate(a: argparse.Namespace) -> int:
     task = _load_task(task_name)
     t0 = time.perf_counter()
     plan = plan_evaluation(agent, task, norms=norms, scales=a.scale, episodes=a.episodes, **_estimator_kwargs(a))
+    if a.search_scale:
+        plan = _with_searched_scale(a, plan, agent, task, norms)
     _info(a, f"roa-gym: evaluating {plan.info.name} ({plan.info.algorithm}) on {task.name} [{task.env_id}]: "
              f"l{', l'.join(plan.settings['norms'])}, T={plan.settings['horizon']}, delta={plan.settings['delta']:g}, "
              f"grad={plan.grad}, restarts={plan.settings['restarts']}, seed={plan.seed}, {plan.episodes} episodes")
@@ -375,6 +380,27 @@ def cmd_evaluate(a: argparse.Namespace) -> int:
     if problems:
         raise CLIError(f"{'; '.join(problems)}; the computed scorecard is saved at {out}")
     return 0
+
+
+def _with_searched_scale(a: argparse.Namespace, plan: Any, agent: Any, task: Any, norms: Any) -> Any:
+    """The plan with one more scaling: the diagonal C of largest ball volume (``--search-scale N``)."""
+    from roa_gym.evaluate import build_loop, plan_evaluation
+    from roa_gym.scaling import search_scaling
+
+    loop = plan.torch_loop
+    if loop is None:
+        loop, _ = build_loop(task, plan.policy, plan.grad, n_envs=a.n_envs, workers=a.workers)
+    cfg = plan.job_config(plan.settings["norms"][0])
+    try:
+        res = search_scaling(loop, p=cfg.p, budget=a.search_scale, seed=plan.seed,
+                             **{k: v for k, v in cfg.to_dict().items() if k not in ("p", "seed")})
+    finally:
+        if loop is not plan.torch_loop and callable(getattr(loop, "close", None)):
+            loop.close()
+    _info(a, f"roa-gym: scaling search (l{cfg.norm_label}): {res.summary()}")
+    scales = list(a.scale or ["spec"]) + [",".join(repr(v) for v in res.C_diag)]
+    return plan_evaluation(agent, task, norms=norms, scales=scales, episodes=a.episodes, policy=plan.policy,
+                           **_estimator_kwargs(a))
 
 
 def _check_out(path: Path, what: str) -> None:

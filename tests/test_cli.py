@@ -12,6 +12,7 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from roa_gym.leaderboard import COLUMNS, Leaderboard
@@ -243,3 +244,18 @@ def test_check_env_and_train_are_wired(tmp_path):
     r = roa_gym("train", str(tmp_path / "missing.toml"))
     assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1, r.stderr
     assert r.stderr.startswith("roa-gym train: error: ")
+
+
+def test_evaluate_with_search_scale_adds_the_searched_scaling(tmp_path):
+    out = tmp_path / "c.json"
+    r = roa_gym("evaluate", "--agent", "none", "--task", "cubic", "--search-scale", "8", "--n-check", "0",
+                "--restarts", "1", "--steps", "5", "--episodes", "0", "--out", str(out), "--quiet")
+    assert r.returncode == 0, r.stderr
+    card = Scorecard.load(out)
+    assert [sc is None for sc in card.scales] == [True, False]  # the spec's C, then the searched one
+    c = np.asarray(card.scales[1])
+    assert c.shape == (2,) and np.prod(c) == pytest.approx(1.0)  # a diagonal with geometric mean 1
+    assert card.estimates[1].C == ((c[0], 0.0), (0.0, c[1]))
+    bad = roa_gym("evaluate", "--agent", "none", "--task", "cubic", "--search-scale", "1", "--out",
+                  str(tmp_path / "d.json"))
+    assert bad.returncode == 2 and "--search-scale" in bad.stderr and not (tmp_path / "d.json").exists()
