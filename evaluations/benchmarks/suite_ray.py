@@ -53,6 +53,7 @@ def main() -> None:
     ap.add_argument("--repeats", type=int, default=1)
     a = ap.parse_args()
     torch.set_num_threads(1)
+    start = machine_meta()
     walls: dict[str, list[float]] = {"serial": [], "ray": []}
     same = True
     n_rows = 0
@@ -68,8 +69,8 @@ def main() -> None:
             same &= got["serial"] == got["ray"]
             n_rows = len(got["serial"])
     med = {m: statistics.median(v) for m, v in walls.items()}
-    meta = machine_meta(command="python evaluations/benchmarks/suite_ray.py", repeats=a.repeats,
-                        load_avg_end=round(os.getloadavg()[0], 2))
+    meta = {**start, "command": "python evaluations/benchmarks/suite_ray.py", "repeats": a.repeats,
+            "load_avg_end": round(os.getloadavg()[0], 2)}
     md = "\n".join([
         "# The zoo-pendulum suite: serial against Ray (2 CPUs)",
         "",
