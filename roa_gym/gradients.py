@@ -15,6 +15,7 @@ out in one batched ``simulate`` call; eps is taken in C-coordinates.
 
 from __future__ import annotations
 
+import time
 from dataclasses import dataclass
 
 import numpy as np
@@ -84,6 +85,11 @@ class Objective:
         self.tail_from = tail_from
         self.n_rollouts = 0
         self.n_calls = 0
+        #: where the time goes: seconds inside the closed loop (rollouts, and the backward pass for autodiff), and
+        #: how many batched passes of each size (see :meth:`profile`)
+        self.sim_s = 0.0
+        self.grad_calls = 0
+        self.batch_sizes: dict[int, int] = {}
         #: what the caller is doing (``"probe"``, ``"gradient"``, ``"check"``, ...), recorded with failures
         self.phase = ""
         self._track_p: float | None = None
@@ -125,11 +131,24 @@ class Objective:
     def value(self, z: np.ndarray) -> Outcome:
         """Roll out the points z (B, n) in one batch."""
         z = np.atleast_2d(np.asarray(z, dtype=np.float64))
+        t = time.perf_counter()
         out = self.loop.simulate(self.to_x(z), self.horizon, delta=self.delta, tail_from=self.tail_from)
-        self.n_rollouts += z.shape[0]
-        self.n_calls += 1
+        self._count(z.shape[0], time.perf_counter() - t)
         self._record(z, out)
         return out
+
+    def _count(self, b: int, seconds: float) -> None:
+        self.n_rollouts += b
+        self.n_calls += 1
+        self.sim_s += seconds
+        self.batch_sizes[b] = self.batch_sizes.get(b, 0) + 1
+
+    def profile(self) -> dict:
+        """Rollouts, batched passes (with autodiff, those with a backward pass), the batch sizes used
+        (``{size: passes}``) and the seconds spent inside the closed loop."""
+        return {"rollouts": int(self.n_rollouts), "passes": int(self.n_calls), "gradient_passes": int(self.grad_calls),
+                "batch_sizes": {int(k): int(v) for k, v in sorted(self.batch_sizes.items())},
+                "simulate_s": float(self.sim_s)}
 
     def evaluate(self, z: np.ndarray, base: Outcome | None = None) -> Evaluation:
         """Loss, failures and gradient at z (B, n).
@@ -146,6 +165,7 @@ class Objective:
         import torch
 
         dtype = getattr(self.loop, "dtype", torch.float64)
+        t = time.perf_counter()
         zt = torch.as_tensor(z, dtype=dtype).requires_grad_(True)
         xe = torch.as_tensor(self.spec.xe, dtype=dtype)
         Cinv_t = torch.as_tensor(self.Cinv.T, dtype=dtype)
@@ -157,8 +177,8 @@ class Objective:
         out = score(self.spec, self.delta, loss.detach().cpu().numpy(), final.detach().cpu().numpy(),
                     horizon=self.horizon, terminated=None if term is None else term.cpu().numpy())
         g = np.where(np.isfinite(g), g, 0.0)
-        self.n_rollouts += z.shape[0]
-        self.n_calls += 1
+        self._count(z.shape[0], time.perf_counter() - t)
+        self.grad_calls += 1
         self._record(z, out)
         empty = np.zeros((0, z.shape[1]))
         return Evaluation(out, g, empty, np.zeros(0, bool), np.zeros(0), z.shape[0])

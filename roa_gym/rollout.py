@@ -60,6 +60,7 @@ import multiprocessing as mp
 import os
 import pickle
 import sys
+import time
 import traceback
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
@@ -247,6 +248,9 @@ class _EnvPool:
         self._unstable: list[Callable[[], bool] | None] = []
         self._div_errors: tuple[type[BaseException], ...] | None = None
         self.env_steps = 0
+        #: seconds in the policy's act calls, and in env.step (which renders, for pixel observations)
+        self.policy_s = 0.0
+        self.env_s = 0.0
         if first_env is not None:
             self._add(first_env)
 
@@ -316,6 +320,7 @@ class _EnvPool:
                 if tail is not None:
                     np.maximum(tail, spec.loss(state), out=tail)
                 break
+            t_act = time.perf_counter()
             if self.act is not None:
                 if stateful:
                     a = np.asarray(self._act([obs[i] for i in all_rows]))[idx]
@@ -323,6 +328,8 @@ class _EnvPool:
                     a = self._act_blocks([obs[i] for i in idx])
             else:
                 a = [zero] * idx.size
+            t_env = time.perf_counter()
+            self.policy_s += t_env - t_act
             if record:
                 if actions is None:
                     shape = np.shape(a[0])
@@ -344,6 +351,7 @@ class _EnvPool:
                 ret[i] += float(r)
                 new[j] = getters[i]()
                 done_now[j] = terminated
+            self.env_s += time.perf_counter() - t_env
             steps[idx] = t
             self.env_steps += int(idx.size)
             # divergence, vectorised over the running copies: a physics error, a non-finite state (the
@@ -583,6 +591,13 @@ class GymClosedLoop:
         if self._pool is not None:
             return self._pool.run(x0, horizon, tail_from=tail_from, record=return_trajectories)
         return self._run_workers(x0, horizon, tail_from, return_trajectories)
+
+    def timing(self) -> dict | None:
+        """Seconds so far in the policy (``policy_s``) and in env steps, rendering included (``env_s``), for the
+        in-process engine; None with worker processes (their clocks stay there)."""
+        if self._pool is None:
+            return None
+        return {"policy_s": float(self._pool.policy_s), "env_s": float(self._pool.env_s)}
 
     @property
     def env_steps(self) -> int:

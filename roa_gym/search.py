@@ -115,6 +115,7 @@ class ROAEstimate:
     invariant_rollouts: int = 0
     invariant_steps: int = 0
     config: AttackConfig | None = None
+    profile: dict = field(default_factory=dict, compare=False)
     extra: dict = field(default_factory=dict, compare=False)
 
     @property
@@ -146,6 +147,10 @@ class ROAEstimate:
         from roa_gym.invariant import InvariantSet
 
         d["invariant_sets"] = tuple(InvariantSet.from_dict(s) for s in d.get("invariant_sets", ()))
+        prof = dict(d.get("profile") or {})
+        if "batch_sizes" in prof:  # JSON object keys are text
+            prof["batch_sizes"] = {int(k): int(v) for k, v in prof["batch_sizes"].items()}
+        d["profile"] = prof
         d["flags"] = tuple(d.get("flags", ()))
         if d.get("config") is not None:  # absent in estimates written before roa_gym 0.2
             d["config"] = AttackConfig(**{k: _from_json_float(v) if k in ("delta", "r_max") and v is not None else v
@@ -330,6 +335,7 @@ def estimate_roa(
     rng = np.random.default_rng(seed)
     obj = Objective(loop, Cm, T, dl, grad=grad, eps=eps, tail_from=tail_from)
     obj.track(p)
+    timing0 = loop.timing() if callable(getattr(loop, "timing", None)) else None
 
     history: list[Level] = []
     flags: list[str] = []
@@ -464,6 +470,11 @@ def estimate_roa(
         flags.append("flat-loss")
 
     cex = None if cex_z is None else tuple(float(v) for v in obj.to_x(cex_z[None])[0])
+    wall = time.perf_counter() - t0
+    profile = {**obj.profile(), "invariant_rollouts": int(inv_rollouts), "wall_s": wall}
+    timing1 = loop.timing() if timing0 is not None else None
+    if timing1 is not None:  # the black-box engine's own split of the simulate time
+        profile.update({k: timing1[k] - timing0[k] for k in ("policy_s", "env_s")})
     return ROAEstimate(
         radius=float(radius), r_lo=float(r_lo), r_hi=float(r_hi), r_max=float(cap), at_cap=r_hi == math.inf,
         counterexample=cex, counterexample_loss=float(cex_loss), p=p,
@@ -471,12 +482,12 @@ def estimate_roa(
         restarts=int(restarts), steps=int(steps), probes=int(probes), ray_points=int(ray_points),
         rtol=float(rtol), eps=float(eps), alpha=float(alpha),
         tail_from=tail_from, seed=int(seed), n_rollouts=int(obj.n_rollouts),
-        wall_s=time.perf_counter() - t0, history=tuple(history), check_n=check_n,
+        wall_s=wall, history=tuple(history), check_n=check_n,
         check_failures=check_fail, check_upper95=upper, check_r=check_r,
         best_z=None if best_z is None else tuple(float(v) for v in best_z),
         flags=tuple(f for f in FLAGS if f in flags), counterexample_source=cex_phase,
         invariant_sets=inv_sets, invariant_rollouts=int(inv_rollouts), invariant_steps=int(inv_steps),
-        check_budget=int(check_budget), n_check=int(n_check), config=cfg,
+        check_budget=int(check_budget), n_check=int(n_check), config=cfg, profile=profile,
     )
 
 

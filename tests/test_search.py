@@ -203,3 +203,34 @@ def test_bad_equilibrium_length():
     from roa_gym.specs import StateSpec
     with pytest.raises(ValueError, match=re.escape("expected equilibrium of length 2, actual length: 3")):
         StateSpec(names=("a", "b"), equilibrium=(0.0, 0.0, 0.0))
+
+
+def test_every_estimate_says_where_its_rollouts_and_time_went():
+    from roa_gym.search import ROAEstimate
+
+    loop = CubicSystem.random(2, seed=0).closed_loop()
+    est = estimate_roa(loop, restarts=2, steps=5, n_check=50)
+    prof = est.profile
+    assert prof["rollouts"] == est.n_rollouts
+    assert sum(prof["batch_sizes"].values()) == prof["passes"] and prof["gradient_passes"] >= 1
+    assert sum(b * k for b, k in prof["batch_sizes"].items()) == est.n_rollouts
+    assert 50 in prof["batch_sizes"]  # the sampling check is one pass of n_check rollouts
+    assert 0 < prof["simulate_s"] <= prof["wall_s"] and prof["wall_s"] == est.wall_s
+    assert ROAEstimate.from_dict(est.to_dict()).profile == prof
+
+
+def test_the_black_box_engine_splits_simulate_time_into_policy_and_env():
+    from roa_gym.rollout import GymClosedLoop
+    from roa_gym.tasks import load_task
+
+    task = load_task("pendulum-v1")
+    loop = GymClosedLoop(task, lambda obs: np.zeros((len(obs), 1)), n_envs=8)
+    try:
+        est = estimate_roa(loop, grad="fd-forward", restarts=1, steps=1, n_check=8, rtol=0.2, horizon=10,
+                           invariant=False, probes=4)
+    finally:
+        loop.close()
+    prof = est.profile
+    assert prof["policy_s"] > 0 and prof["env_s"] > 0
+    assert prof["policy_s"] + prof["env_s"] <= prof["simulate_s"] * 1.05
+    assert prof["gradient_passes"] == 0  # finite differences: every pass is a plain rollout batch
