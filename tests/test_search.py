@@ -129,9 +129,12 @@ def test_same_seed_same_estimate_and_dict_round_trip():
     sys = CubicSystem.random(5, seed=2)
     a = estimate_roa(sys.closed_loop(), seed=3, n_check=100)
     b = estimate_roa(sys.closed_loop(), seed=3, n_check=100)
-    strip = {"wall_s", "history"}
+    strip = {"wall_s", "history", "profile"}
     da, db = ({k: v for k, v in e.to_dict().items() if k not in strip} for e in (a, b))
     assert da == db
+    timings = {"wall_s", "simulate_s"}
+    assert {k: v for k, v in a.profile.items() if k not in timings} == \
+        {k: v for k, v in b.profile.items() if k not in timings}
     back = ROAEstimate.from_dict(a.to_dict())
     assert back.radius == a.radius and back.counterexample == a.counterexample and back.p == a.p
     assert [h.r for h in back.history] == [h.r for h in a.history]
