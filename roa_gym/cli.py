@@ -132,6 +132,8 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--overwrite", action="store_true", help="allow --out to replace an existing file")
     ev.add_argument("--leaderboard", help="also upsert the rows into this leaderboard CSV")
     ev.add_argument("--json", action="store_true", help="print the scorecard as JSON instead of markdown")
+    ev.add_argument("--name", help="the agent's name on the scorecard and leaderboard (default: the bundle's "
+                                   "model-card name, else the checkpoint's file or folder name)")
     ev.add_argument("--search-scale", type=_int_at_least(2, "--search-scale"), metavar="N",
                     help="also estimate under the diagonal C of largest ball volume, found by CMA-ES over N candidate "
                          "estimates (roa_gym.scaling.search_scaling; the first norm)")
@@ -350,7 +352,8 @@ def cmd_evaluate(a: argparse.Namespace) -> int:
     _warn_workers(a)
     task = _load_task(task_name)
     t0 = time.perf_counter()
-    plan = plan_evaluation(agent, task, norms=norms, scales=a.scale, episodes=a.episodes, **_estimator_kwargs(a))
+    plan = plan_evaluation(agent, task, norms=norms, scales=a.scale, episodes=a.episodes, name=a.name,
+                           **_estimator_kwargs(a))
     if a.search_scale:
         plan = _with_searched_scale(a, plan, agent, task, norms)
     _info(a, f"roa-gym: evaluating {plan.info.name} ({plan.info.algorithm}) on {task.name} [{task.env_id}]: "
@@ -400,7 +403,7 @@ def _with_searched_scale(a: argparse.Namespace, plan: Any, agent: Any, task: Any
     _info(a, f"roa-gym: scaling search (l{cfg.norm_label}): {res.summary()}")
     scales = list(a.scale or ["spec"]) + [",".join(repr(v) for v in res.C_diag)]
     return plan_evaluation(agent, task, norms=norms, scales=scales, episodes=a.episodes, policy=plan.policy,
-                           **_estimator_kwargs(a))
+                           name=a.name, **_estimator_kwargs(a))
 
 
 def _check_out(path: Path, what: str) -> None:
@@ -597,12 +600,12 @@ def cmd_envs(a: argparse.Namespace) -> int:
             t = load_task(name)
         except Exception as e:  # noqa: BLE001  (list the others; name the broken one)
             rows.append({"task": name, "env id": f"(error: {type(e).__name__}: {str(e).splitlines()[0][:60]})",
-                         "obs": "", "n": "", "T": "", "delta": "", "grad": ""})
+                         "obs": "", "n": "", "T": "", "delta": "", "grad": "", "box": "", "C": ""})
             continue
         obs = t.obs + (f" x{t.frame_stack}" if t.frame_stack > 1 else "") + (
             f", repeat {t.action_repeat}" if t.action_repeat > 1 else "")
         rows.append({"task": t.name, "env id": t.env_id, "obs": obs, "n": t.spec.n, "T": t.spec.horizon,
-                     "delta": f"{t.spec.delta:g}", "grad": t.attack.get("grad", "-")})
+                     "delta": f"{t.spec.delta:g}", "grad": t.attack.get("grad", "-"), **_box_and_C(t.spec)})
     import pandas as pd
 
     df = pd.DataFrame(rows)
@@ -611,6 +614,22 @@ def cmd_envs(a: argparse.Namespace) -> int:
     else:
         print(markdown_table(df))
     return 0
+
+
+def _box_and_C(spec) -> dict[str, str]:
+    """The admissible box as ``name in [lo, hi]`` per coordinate, and the default C in words."""
+    if spec.low is None or spec.high is None:
+        box = "(none)"
+    else:
+        box = ", ".join(f"{n} in [{lo:.3g}, {hi:.3g}]" for n, lo, hi in zip(spec.names, spec.low, spec.high))
+    if spec.scale is None:
+        c = "I"
+    elif spec.low is not None and all(abs(s * (hi - lo) / 2 - 1) < 1e-6
+                                      for s, lo, hi in zip(spec.scale, spec.low, spec.high)):
+        c = "box to unit cube"
+    else:
+        c = "diag(" + ", ".join(f"{s:.3g}" for s in spec.scale) + ")"
+    return {"box": box, "C": c}
 
 
 def cmd_check_env(a: argparse.Namespace) -> int:

@@ -9,6 +9,7 @@ policy is differentiable, else finite differences through real env copies); noth
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import os
 import re
@@ -208,6 +209,9 @@ def describe_agent(agent: Any, policy: Any) -> AgentInfo:
         name = path.split(":", 1)[1]  # module:callable
     if name.endswith(".zip") or name.endswith(".pt"):
         name = name.rsplit(".", 1)[0]
+    card_name = getattr(getattr(policy, "card", None), "name", None)
+    if isinstance(card_name, str) and card_name.strip() and path and (Path(path) / "agent.toml").is_file():
+        name = card_name.strip()  # a bundle is named by its model card
     sha = str(getattr(policy, "sha256", "") or "")
     algo = str(getattr(policy, "algo", "") or ("none" if policy is None else type(policy).__name__))
     # an rl-zoo run folder "<algo>/<EnvId>_1": name it after the algorithm too
@@ -342,6 +346,7 @@ def plan_evaluation(
     n_envs: int = 64,
     workers: int = 1,
     policy: Any = None,
+    name: str | None = None,
     **settings: Any,
 ) -> EvaluationPlan:
     """Resolve an evaluation (arguments as :func:`evaluate_agent`): validate every setting, load the
@@ -350,9 +355,9 @@ def plan_evaluation(
         from roa_gym.tasks import load_task
 
         task = load_task(str(task))
-    for name, v, lo in (("seed", seed, 0), ("episodes", episodes, 0), ("n_envs", n_envs, 1), ("workers", workers, 1)):
+    for what, v, lo in (("seed", seed, 0), ("episodes", episodes, 0), ("n_envs", n_envs, 1), ("workers", workers, 1)):
         if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < lo:
-            raise ValueError(f"expected {name} >= {lo} (an integer), actual value: {v!r}")
+            raise ValueError(f"expected {what} >= {lo} (an integer), actual value: {v!r}")
     if "p" in settings or "seed" in settings:
         raise ValueError("expected the norms as norms=[...] and the seed as seed=..., actual value: "
                          f"{sorted({'p', 'seed'} & set(settings))} among the estimator settings")
@@ -367,6 +372,10 @@ def plan_evaluation(
         finally:
             env.close()
     info = describe_agent(agent, policy)
+    if name is not None:
+        if not isinstance(name, str) or not name.strip() or "\n" in name:
+            raise ValueError(f"expected a one-line agent name, actual value: {name!r}")
+        info = dataclasses.replace(info, name=name.strip())
     loop, grad_used = choose_loop(task, policy, config.grad)
     return EvaluationPlan(agent=agent, task=task, policy=policy, info=info, settings=settings, grad=grad_used,
                           seed=int(seed), episodes=int(episodes), n_envs=int(n_envs), workers=int(workers),
@@ -393,6 +402,8 @@ def evaluate_agent(agent: Any, task: Any, *, progress: bool = False, **kwargs: A
         episodes: number of return episodes.
         n_envs, workers: env copies / worker processes of the black-box rollout engine.
         policy: an already loaded policy (skips :func:`~roa_gym.policies.load_policy`).
+        name: the agent's name on the scorecard and the leaderboard (default: the bundle's model-card name, else
+            the checkpoint's file or folder name).
         progress: show tqdm progress bars on stderr.
 
     Returns:

@@ -110,3 +110,8 @@ def test_pixel_agents_see_pixels_only(folder):
     b, _ = env.reset(options={"state": x1})
     assert not np.array_equal(a, b)
     env.close()
+
+
+@pytest.mark.parametrize("folder", _stab_params())
+def test_a_model_card_is_named_after_its_bundle(folder):
+    assert _card(folder)["name"] == folder.name

@@ -37,7 +37,8 @@ def test_envs_lists_the_tasks():
     r = roa_gym("envs")
     assert r.returncode == 0, r.stderr
     lines = r.stdout.splitlines()
-    assert lines[0] == "| task | env id | obs | n | T | delta | grad |"
+    assert lines[0] == "| task | env id | obs | n | T | delta | grad | box | C |"
+    assert "theta in [-3.14, 3.14], theta_dot in [-8, 8] | box to unit cube |" in r.stdout
     assert "| pendulum-v1 | Pendulum-v1 | state | 2 | 200 | 0.01 |" in r.stdout
     assert any(line.startswith("| pendulum-yin-pixels | roa_gym/YinPendulumPixels-v0 | pixels") for line in lines)
 
@@ -259,3 +260,19 @@ def test_evaluate_with_search_scale_adds_the_searched_scaling(tmp_path):
     bad = roa_gym("evaluate", "--agent", "none", "--task", "cubic", "--search-scale", "1", "--out",
                   str(tmp_path / "d.json"))
     assert bad.returncode == 2 and "--search-scale" in bad.stderr and not (tmp_path / "d.json").exists()
+
+
+def test_evaluate_names_the_agent_as_asked_and_a_bundle_by_its_card(tmp_path):
+    lb = tmp_path / "lb.csv"
+    r = roa_gym("evaluate", "--agent", "agents/rl-zoo/sac/Pendulum-v1_1", "--task", "pendulum-v1", "--name",
+                "my-sac", "--horizon", "5", "--n-check", "0", "--restarts", "0", "--steps", "1", "--episodes", "1",
+                "--norm", "2", "--out", str(tmp_path / "c.json"), "--leaderboard", str(lb), "--quiet")
+    assert r.returncode == 0, r.stderr
+    assert Scorecard.load(tmp_path / "c.json").agent.name == "my-sac"
+    assert [row["agent"] for row in Leaderboard(lb).rows()] == ["my-sac"]
+    from roa_gym.evaluate import plan_evaluation
+
+    assert plan_evaluation("agents/yin-nn-controller", "pendulum-yin-state", episodes=0).info.name == \
+        "yin-nn-controller"
+    with pytest.raises(ValueError, match="one-line agent name"):
+        plan_evaluation(None, "cubic", episodes=0, name="a\nb")
