@@ -126,7 +126,7 @@ def test_wheel_installs_and_runs_the_cli_outside_the_checkout(tmp_path):
 
     exe = str(bindir / "roa-gym")
     r = _run([exe, "envs"], cwd=work)
-    assert r.stdout.splitlines()[0] == "| task | env id | obs | n | T | delta | grad |"
+    assert r.stdout.splitlines()[0] == "| task | env id | obs | n | T | delta | grad | box | C |"
     listed = [line.split("|")[1].strip() for line in r.stdout.splitlines()[2:]]
     assert listed == TASKS
     assert "(error" not in r.stdout
