@@ -2,8 +2,8 @@
 
 The callback has the shape of SB3's ``EvalCallback``: every ``eval_freq`` calls it estimates the
 ROA radius of the *current* policy (``model.predict(obs_batch, deterministic=True)``, batched) on an
-eval task, logs ``roa/radius``, ``roa/r_lo``, ``roa/r_hi``, ``roa/n_rollouts`` and ``roa/wall_s``
-through ``self.logger.record``, appends the estimate to a history saved as ``roa_evaluations.npz``
+eval task, logs ``roa/radius``, ``roa/r_lo``, ``roa/r_hi`` (when finite), ``roa/n_rollouts``, ``roa/wall_s``
+and ``roa/at_cap`` through ``self.logger.record``, appends the estimate to a history saved as ``roa_evaluations.npz``
 and ``roa_history.csv`` in ``log_path``, optionally saves the best-ROA model and stops training at a
 target radius. Each estimate warm-starts from the previous one: ``estimate_roa(warm_start=previous)``
 attacks the previous bracket's radii first and starts from its counterexample and best point. Measured
@@ -260,8 +260,18 @@ class ROACallback(BaseCallback):
             return False
         return True
 
-    def evaluate(self) -> ROAEstimate:
-        """Estimate now (also usable outside ``learn``), log, save, and return the estimate."""
+    def evaluate(self, model: Any = None) -> ROAEstimate:
+        """Estimate now, log, save, and return the estimate.
+
+        Outside ``learn`` pass the model (``cb.evaluate(model)``, a loaded or fresh SB3 model): the scalars go to
+        its logger only once it has one (``learn`` or ``model.set_logger`` gives it one).
+        """
+        if model is not None and model is not getattr(self, "model", None):
+            self.init_callback(model)
+            self._loop = None
+        if getattr(self, "model", None) is None:
+            raise ValueError("expected a model: call cb.evaluate(model) outside learn, or pass the callback to "
+                             "model.learn(callback=cb)")
         if self._loop is None:
             self._resolve_task()
             self._loop, self._grad_used = self._build_loop()
@@ -272,13 +282,15 @@ class ROACallback(BaseCallback):
         self.last_estimate = est
         self.estimates.append(est)
         self.history.add(self.num_timesteps, est, self._grad_used, warm is not None, self._loop.spec.n)
-        rec = self.logger.record
-        rec("roa/radius", float(est.radius))
-        rec("roa/r_lo", float(est.r_lo))
-        rec("roa/r_hi", float(est.r_hi))  # inf when no counterexample up to the cap
-        rec("roa/n_rollouts", int(est.n_rollouts))
-        rec("roa/wall_s", float(wall))
-        rec("roa/at_cap", int(est.at_cap))
+        logger = getattr(self.model, "_logger", None)  # none before learn() or set_logger()
+        if logger is not None:
+            logger.record("roa/radius", float(est.radius))
+            logger.record("roa/r_lo", float(est.r_lo))
+            if math.isfinite(est.r_hi):  # no counterexample up to the cap: roa/at_cap says so, no inf scalar
+                logger.record("roa/r_hi", float(est.r_hi))
+            logger.record("roa/n_rollouts", int(est.n_rollouts))
+            logger.record("roa/wall_s", float(wall))
+            logger.record("roa/at_cap", int(est.at_cap))
         if self.log_path is not None:
             self.history.save(self.log_path)
         if est.radius > self.best_radius:
@@ -287,7 +299,8 @@ class ROACallback(BaseCallback):
                 self.model.save(os.path.join(self.best_model_save_path, "best_roa_model"))
         if self.verbose:
             print(f"ROACallback @ {self.num_timesteps} steps: {est.summary()}")
-        self.logger.dump(self.num_timesteps)
+        if logger is not None:
+            logger.dump(self.num_timesteps)
         return est
 
 

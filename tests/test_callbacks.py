@@ -163,3 +163,23 @@ def test_logged_radius_rises_as_the_policy_learns(tmp_path):
     assert radii[0] == 0.0 and "equilibrium-fails" in cb.estimates[0].flags
     assert radii[-1] > 0.05 and radii[-1] >= radii[1] > 0
     assert not any(e.at_cap for e in cb.estimates)  # the saturated-torque saddle bounds it
+
+
+def test_evaluate_outside_learn_on_a_model_without_a_logger(tmp_path):
+    model = _sac()  # never trained: no logger yet
+    cb = ROACallback(lambda pol, grad: pendulum_v1_loop(pol.torch_act), grad="autodiff", budget=TINY, verbose=0)
+    with pytest.raises(ValueError, match="expected a model: call cb.evaluate"):
+        cb.evaluate()
+    est = cb.evaluate(model)
+    assert est.n_rollouts > 0 and cb.last_estimate is est and len(cb.history.rows) == 1
+    # with a logger, the scalars are finite: an infinite r_hi (no counterexample up to the cap) is left out
+    from stable_baselines3.common.logger import configure
+
+    model.set_logger(configure(str(tmp_path / "log"), ["csv"]))
+    est = cb.evaluate()
+    import pandas as pd
+
+    df = pd.read_csv(tmp_path / "log" / "progress.csv")
+    vals = df.select_dtypes("number").to_numpy(dtype=float)
+    assert np.isfinite(vals[~np.isnan(vals)]).all()
+    assert ("roa/r_hi" in df.columns) == np.isfinite(est.r_hi)
