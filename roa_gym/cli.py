@@ -92,13 +92,12 @@ def _positive_float(what: str):
 
 
 def _norm(s: str) -> str:
-    from roa_gym.specs import parse_norm
+    from roa_gym.specs import norm_label
 
     try:
-        p = parse_norm(s)
+        return norm_label(s)
     except ValueError:
         raise argparse.ArgumentTypeError(f"expected a norm in {{1, 2, inf}}, actual value: {s!r}") from None
-    return "inf" if p == math.inf else str(int(p))
 
 
 # ---- parser ---------------------------------------------------------------------------------

@@ -20,6 +20,7 @@ import numpy as np
 from roa_gym.attack import UPDATES
 from roa_gym.errors import Error, check_keys
 from roa_gym.gradients import GRAD_MODES
+from roa_gym.specs import norm_label, parse_norm
 
 
 class ConfigError(Error, ValueError):
@@ -94,8 +95,6 @@ class AttackConfig:
     max_levels: int = 60
 
     def __post_init__(self) -> None:
-        from roa_gym.specs import parse_norm
-
         set_ = object.__setattr__
         try:
             set_(self, "p", parse_norm(self.p))
@@ -138,9 +137,7 @@ class AttackConfig:
 
     def merged(self, **given: Any) -> AttackConfig:
         """This config with the given settings replaced; None means "keep this one's"."""
-        unknown = sorted(set(given) - set(FIELDS))
-        if unknown:
-            check_keys(given, FIELDS, where="the estimator settings", file="(arguments)", error=ConfigError)
+        check_keys(given, FIELDS, where="the estimator settings", file="(arguments)", error=ConfigError)
         return dataclasses.replace(self, **{k: v for k, v in given.items() if v is not None})
 
     def resolved(self, spec: Any) -> AttackConfig:
@@ -152,7 +149,7 @@ class AttackConfig:
     # ---- views -----------------------------------------------------------------------------------
     @property
     def norm_label(self) -> str:
-        return "inf" if self.p == math.inf else str(int(self.p))
+        return norm_label(self.p)
 
     @property
     def effective_check_budget(self) -> int:

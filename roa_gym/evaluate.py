@@ -22,6 +22,7 @@ from typing import Any
 import numpy as np
 
 from roa_gym.config import FIELDS, AttackConfig
+from roa_gym.rollout import stack_obs
 from roa_gym.scorecard import (
     AgentInfo,
     EnvInfo,
@@ -32,12 +33,7 @@ from roa_gym.scorecard import (
     task_file_sha256,
     utc_now,
 )
-
-
-def _stack_obs(obs: Sequence[Any]) -> Any:
-    if isinstance(obs[0], dict):
-        return {k: np.stack([o[k] for o in obs]) for k in obs[0]}
-    return np.stack([np.asarray(o) for o in obs])
+from roa_gym.specs import norm_label
 
 
 def run_episodes(make_env: Callable[[], Any], act: Callable[[Any], np.ndarray], episodes: int, *, seed: int = 0,
@@ -71,7 +67,7 @@ def run_episodes(make_env: Callable[[], Any], act: Callable[[Any], np.ndarray], 
             running = list(range(len(ids)))
             t = 0
             while running and t < max_steps:
-                actions = np.asarray(act(_stack_obs([obs[j] for j in running])))
+                actions = np.asarray(act(stack_obs([obs[j] for j in running])))
                 still = []
                 for a, j in zip(actions, running):
                     o, rew, term, trunc, _ = envs[j].step(a)
@@ -148,19 +144,17 @@ def resolve_settings(task: Any, **given: Any) -> dict[str, Any]:
     """
     norms = given.pop("norms", None)
     scales = given.pop("scales", None)
-    cfg = resolve_config(task, **given)
+    return _settings_view(task, resolve_config(task, **given), norms, scales)
+
+
+def _settings_view(task: Any, cfg: AttackConfig, norms: Sequence[Any] | None, scales: Sequence[Any] | None) -> dict:
     out = {k: v for k, v in cfg.to_dict().items() if k not in ("p", "seed")}
     if norms is None or len(norms) == 0:
         norms = [cfg.p]
-    from roa_gym.specs import parse_norm
-
-    out["norms"] = [_norm_label(parse_norm(p)) for p in norms]
+    out["norms"] = [norm_label(p) for p in norms]
     out["scales"] = [parse_scale(s, task.spec.n) for s in (scales or [None])]
     return out
 
-
-def _norm_label(p: float) -> str:
-    return "inf" if p == math.inf else str(int(p))
 
 
 def choose_loop(task: Any, policy: Any, grad: str | None) -> tuple[Any | None, str]:
@@ -362,7 +356,7 @@ def plan_evaluation(
         raise ValueError("expected the norms as norms=[...] and the seed as seed=..., actual value: "
                          f"{sorted({'p', 'seed'} & set(settings))} among the estimator settings")
     config = resolve_config(task, **settings)
-    settings = resolve_settings(task, norms=norms, scales=scales, **settings)
+    settings = _settings_view(task, config, norms, scales)
     if policy is None:
         from roa_gym.policies import load_policy
 

@@ -215,7 +215,8 @@ def _instability_probe(env: Any) -> Callable[[], bool] | None:
     return unstable
 
 
-def _stack_obs(obs: Sequence[Any]) -> Any:
+def stack_obs(obs: Sequence[Any]) -> Any:
+    """One batch of observations (a dict of stacked arrays for dict observations), as ``act`` takes it."""
     first = obs[0]
     if isinstance(first, dict):
         return {k: np.stack([o[k] for o in obs]) for k in first}
@@ -374,7 +375,7 @@ class _EnvPool:
 
 
     def _act(self, obs: list[Any]) -> Any:
-        a = self.act(_stack_obs(obs))
+        a = self.act(stack_obs(obs))
         if len(a) != len(obs):
             raise ValueError(
                 f"expected the policy to return one action per observation ({len(obs)}), "

@@ -17,9 +17,9 @@ import numpy as np
 
 from roa_gym.attack import attack_level, sample_ball, to_sphere
 from roa_gym.closed_loop import ClosedLoop
-from roa_gym.config import AttackConfig, ConfigError
+from roa_gym.config import AttackConfig
 from roa_gym.gradients import Objective
-from roa_gym.specs import norm, parse_norm
+from roa_gym.specs import norm, norm_label, parse_norm
 
 
 @dataclass(frozen=True)
@@ -126,7 +126,7 @@ class ROAEstimate:
     @property
     def norm_label(self) -> str:
         """``"1"``, ``"2"`` or ``"inf"``."""
-        return "inf" if self.p == math.inf else str(int(self.p))
+        return norm_label(self.p)
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-friendly dict (infinities as the string "inf")."""
@@ -153,8 +153,7 @@ class ROAEstimate:
         d["profile"] = prof
         d["flags"] = tuple(d.get("flags", ()))
         if d.get("config") is not None:  # absent in estimates written before roa_gym 0.2
-            d["config"] = AttackConfig(**{k: _from_json_float(v) if k in ("delta", "r_max") and v is not None else v
-                                          for k, v in d["config"].items()})
+            d["config"] = AttackConfig(**d["config"])
         d["C"] = tuple(tuple(float(v) for v in row) for row in d["C"])
         for k in ("r_hi", "r_lo", "radius", "r_max", "counterexample_loss", "check_upper95"):
             d[k] = _from_json_float(d.get(k))
@@ -324,8 +323,6 @@ def estimate_roa(
     ray_points, line_points, patience, max_levels = cfg.ray_points, cfg.line_points, cfg.patience, cfg.max_levels
     rtol, eps, alpha, tail_from, seed = cfg.rtol, cfg.eps, cfg.alpha, cfg.tail_from, cfg.seed
     check_budget = cfg.effective_check_budget
-    if tail_from is not None and tail_from > T:
-        raise ConfigError(f"expected 1 <= tail_from <= T={T}, actual value: {tail_from!r}")
     Cm = spec.check_C(C)
     cap = spec.r_max(Cm, p) if cfg.r_max is None else cfg.r_max
     if not (cap > 0 and math.isfinite(cap)):

@@ -43,6 +43,12 @@ def parse_norm(p: Any) -> float:
     return math.inf if p == math.inf else int(p)
 
 
+def norm_label(p: Any) -> str:
+    """The text of a norm: ``"1"``, ``"2"`` or ``"inf"`` (p as :func:`parse_norm` accepts it)."""
+    p = parse_norm(p)
+    return "inf" if p == math.inf else str(int(p))
+
+
 def dual_norm(p: float) -> float:
     """The dual exponent q with 1/p + 1/q = 1."""
     return {1: math.inf, 2: 2, math.inf: 1}[p]
