@@ -68,6 +68,7 @@ class ModelPredictPolicy:
         self.model = model
         self.observation_space = _raw_obs_space(model)
         self.action_space = model.action_space
+        self._view = None
 
     def act(self, obs_batch):
         """Deterministic actions for a batch of raw env observations."""
@@ -78,16 +79,24 @@ class ModelPredictPolicy:
 
     __call__ = act
 
+    def refresh(self) -> None:
+        """Take the training env's VecNormalize statistics as they stand now (the callback does, once per
+        estimate: within one estimate the policy is fixed)."""
+        self._view = None
+
     def _sb3_view(self):
         """The current model as a loaded agent would be (:class:`~roa_gym.policies.sb3.SB3Policy`, the training
-        env's VecNormalize frozen as it stands now): its ``torch_act`` is the one differentiable SB3 actor."""
-        from roa_gym.policies.sb3 import SB3Policy
-        from roa_gym.preprocess import ObsNormalizer
+        env's VecNormalize frozen at the last :meth:`refresh`): its ``torch_act`` is the one differentiable SB3
+        actor. Built once per refresh, not per call: ``torch_act`` runs at every step of every rollout."""
+        if self._view is None:
+            from roa_gym.policies.sb3 import SB3Policy
+            from roa_gym.preprocess import ObsNormalizer
 
-        vn = self.model.get_vec_normalize_env()
-        return SB3Policy(self.model, algo=type(self.model).__name__, source=self.source,
-                         normalizer=ObsNormalizer.from_vecnormalize(vn) if vn is not None else None,
-                         observation_space=self.observation_space)
+            vn = self.model.get_vec_normalize_env()
+            self._view = SB3Policy(self.model, algo=type(self.model).__name__, source=self.source,
+                                   normalizer=ObsNormalizer.from_vecnormalize(vn) if vn is not None else None,
+                                   observation_space=self.observation_space)
+        return self._view
 
     @property
     def differentiable(self) -> bool:
@@ -205,6 +214,7 @@ class ROACallback(BaseCallback):
         self.history = ROAHistory()
         self.best_radius = -math.inf
         self._loop = None
+        self._policy: ModelPredictPolicy | None = None
         self._grad_used: str | None = None
         self._task = None
 
@@ -236,7 +246,7 @@ class ROACallback(BaseCallback):
         return b
 
     def _build_loop(self):
-        policy = ModelPredictPolicy(self.model)
+        policy = self._policy = ModelPredictPolicy(self.model)
         if self._is_factory():
             grad = "fd-forward" if self.grad == "auto" else self.grad
             return self.eval_task(policy, grad), grad
@@ -275,6 +285,7 @@ class ROACallback(BaseCallback):
         if self._loop is None:
             self._resolve_task()
             self._loop, self._grad_used = self._build_loop()
+        self._policy.refresh()  # this estimate's VecNormalize statistics
         warm = self.last_estimate if self.warm_start else None
         t0 = time.perf_counter()
         est = estimate_roa(self._loop, grad=self._grad_used, seed=self.seed, warm_start=warm, **self.budget())
