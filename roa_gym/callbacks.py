@@ -26,6 +26,7 @@ Example:
 from __future__ import annotations
 
 import csv
+import logging
 import math
 import os
 import time
@@ -38,6 +39,8 @@ from stable_baselines3.common.callbacks import BaseCallback
 from roa_gym.config import FIELDS, AttackConfig, ConfigError
 from roa_gym.errors import check_keys
 from roa_gym.search import ROAEstimate, estimate_roa
+
+_log = logging.getLogger(__name__)
 
 #: The cheap default budget of one estimate during training.
 DEFAULT_BUDGET: dict[str, Any] = {"restarts": 2, "steps": 5, "rtol": 0.05, "n_check": 64, "patience": 2}
@@ -189,6 +192,10 @@ class ROACallback(BaseCallback):
                  best_model_save_path: str | None = None, target_radius: float | None = None, seed: int = 0,
                  verbose: int = 1) -> None:
         super().__init__(verbose=verbose)
+        if verbose:
+            from roa_gym.log import enable
+
+            enable()  # SB3's verbose=1 prints; the lines go through the roa_gym.callbacks logger
         if isinstance(eval_freq, bool) or int(eval_freq) != eval_freq or int(eval_freq) < 1:
             raise ValueError(f"expected eval_freq an int >= 1, actual value: {eval_freq!r}")
         if grad not in GRAD_MODES:
@@ -266,7 +273,7 @@ class ROACallback(BaseCallback):
         est = self.evaluate()
         if self.target_radius is not None and est.radius >= self.target_radius:
             if self.verbose:
-                print(f"ROACallback: radius {est.radius:.4g} >= target {self.target_radius:.4g}; stopping training")
+                _log.info(f"ROACallback: radius {est.radius:.4g} >= target {self.target_radius:.4g}; stopping training")
             return False
         return True
 
@@ -309,7 +316,7 @@ class ROACallback(BaseCallback):
             if self.best_model_save_path is not None:
                 self.model.save(os.path.join(self.best_model_save_path, "best_roa_model"))
         if self.verbose:
-            print(f"ROACallback @ {self.num_timesteps} steps: {est.summary()}")
+            _log.info(f"ROACallback @ {self.num_timesteps} steps: {est.summary()}")
         if logger is not None:
             logger.dump(self.num_timesteps)
         return est

@@ -22,6 +22,7 @@ The critic of the saved model is untrained (it is never used to act); the model 
 
 from __future__ import annotations
 
+import logging
 import time
 from pathlib import Path
 from typing import Any
@@ -32,6 +33,8 @@ import numpy as np
 #: channels, LayerNorm+tanh to 50 features) with strides (2, 2, 2, 1) instead of (2, 1, 1, 1), and a
 #: 2 x 256 actor MLP, so a bundle stays ~1 MB (the DrQ 84 x 84 encoder's Linear alone is 2M params).
 SMALL_STUDENT: dict[str, Any] = {"strides": (2, 2, 2, 1), "net_arch": {"pi": [256, 256], "qf": [64, 64]}}
+
+_log = logging.getLogger(__name__)
 
 
 class _Teacher:
@@ -193,6 +196,10 @@ def distill(teacher: Any, teacher_task, student_task, *, iterations: int = 6, ep
     Returns:
         ``(model, rounds)``: the SB3 SAC student and the per-round records.
     """
+    if verbose:
+        from roa_gym.log import enable
+
+        enable()
     import torch as th
 
     from roa_gym.wrappers import near_equilibrium_sampler
@@ -230,9 +237,8 @@ def distill(teacher: Any, teacher_task, student_task, *, iterations: int = 6, ep
                "wall_s": time.perf_counter() - t0}
         rounds.append(rec)
         if verbose:
-            print(f"distill round {k}: beta {beta:.3f}, {len(F)} samples, bc loss {loss:.4g}, "
-                  f"rollout return {st['mean_return']:.2f} over {st['mean_steps']:.0f} steps ({rec['wall_s']:.0f} s)",
-                  flush=True)
+            _log.info(f"distill round {k}: beta {beta:.3f}, {len(F)} samples, bc loss {loss:.4g}, rollout return "
+                      f"{st['mean_return']:.2f} over {st['mean_steps']:.0f} steps ({rec['wall_s']:.0f} s)")
         if log_csv is not None:
             _write_csv(log_csv, rounds)
     for e in envs:
@@ -286,8 +292,8 @@ def distill_from_recipe(r: dict[str, Any], task, *, out: Path, steps: int, seed:
     mean, std, n_ep = card_return(model, task, r)
     ret = (mean, std)
     if verbose:
-        print(f"roa_gym.train (distill): {frames} frames, {len(rounds)} rounds in {wall:.0f} s; "
-              f"return {ret[0]:.2f} +/- {ret[1]:.2f}")
+        _log.info(f"roa_gym.train (distill): {frames} frames, {len(rounds)} rounds in {wall:.0f} s; "
+                  f"return {ret[0]:.2f} +/- {ret[1]:.2f}")
     training = {"path": "distillation (DAgger, behaviour cloning of the teacher's actions)",
                 "teacher": str(r["distill"]["teacher"]), "teacher_task": teacher_task.name,
                 "dagger_rounds": len(rounds), "frames": frames, "final_bc_loss": rounds[-1]["bc_loss"],

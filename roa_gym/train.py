@@ -37,6 +37,7 @@ budget, optional ROA-callback settings and where the bundle goes::
 
 from __future__ import annotations
 
+import logging
 import os
 import time
 from pathlib import Path
@@ -61,6 +62,8 @@ from roa_gym.recipes import (  # noqa: F401  (re-exported: the training API live
     project_root,
     save_bundle,
 )
+
+_log = logging.getLogger(__name__)
 
 # ---- recipes ---------------------------------------------------------------------------------------
 
@@ -132,7 +135,8 @@ def train(recipe_path: str | os.PathLike, *, total_timesteps: int | None = None,
         log_dir: SB3 logger output (CSV) and monitor files; default ``<out_dir>/logs``.
         overrides: recipe values to replace, by section, e.g. ``{"hyperparams": {"learning_starts": 100}}``
             (smoke tests); recorded on the model card.
-        verbose: 0 silent, 1 progress lines.
+        verbose: 0 silent, 1 progress lines (the ``roa_gym.train`` logger at INFO; 1 also shows them on stdout
+            through :func:`roa_gym.log.enable`).
 
     Returns:
         The bundle folder (with ``model.zip`` and ``agent.toml``).
@@ -141,6 +145,10 @@ def train(recipe_path: str | os.PathLike, *, total_timesteps: int | None = None,
         >>> from roa_gym.train import train                                               # doctest: +SKIP
         >>> train("sac-pendulum-yin-state", total_timesteps=300, out_dir="/tmp/agent")  # doctest: +SKIP
     """
+    if verbose:
+        from roa_gym.log import enable
+
+        enable()
     os.environ.setdefault("MUJOCO_GL", "egl")  # headless rendering for pixel tasks, unless the user chose
     import torch
     from stable_baselines3.common.logger import configure
@@ -186,8 +194,8 @@ def train(recipe_path: str | os.PathLike, *, total_timesteps: int | None = None,
     mean, std, n_ep = card_return(model, task, r)
     ret = (mean, std)
     if verbose:
-        print(f"roa_gym.train: {head.get('name', algo)}: {steps} steps in {wall:.0f} s; "
-              f"return {ret[0]:.2f} +/- {ret[1]:.2f} over {n_ep} episodes -> {_rel(out)}")
+        _log.info(f"roa_gym.train: {head.get('name', algo)}: {steps} steps in {wall:.0f} s; "
+                  f"return {ret[0]:.2f} +/- {ret[1]:.2f} over {n_ep} episodes -> {_rel(out)}")
     extra = {"hyperparams": _flat_hp(r.get("hyperparams", {})), "log_dir": _rel(logs),
              "overrides": {k: str(v) for k, v in (overrides or {}).items()} or None}
     if algo.upper() == "SAC-DRQ":
