@@ -195,23 +195,57 @@ def build_loop(task: Any, policy: Any, grad: str | None, *, n_envs: int = 64, wo
     return GymClosedLoop(task, policy, n_envs=n_envs, workers=workers), grad
 
 
-def describe_agent(agent: Any, policy: Any) -> AgentInfo:
-    """AgentInfo from the source as given and the loaded policy."""
-    path = "" if agent is None else (Path(agent).as_posix() if isinstance(agent, (str, os.PathLike)) else str(agent))
+def _agent_name(path: str, card: Any) -> str:
+    """The agent's default name: a bundle's model-card name, an rl-zoo run as ``<algo>/<EnvId>_1``, else the
+    checkpoint's file or folder name."""
     name = Path(path.rstrip("/")).name if path else "autonomous"
     if re.match(r"^[A-Za-z_][\w.]*:[A-Za-z_][\w.]*$", path) and not os.path.exists(path):
         name = path.split(":", 1)[1]  # module:callable
     if name.endswith(".zip") or name.endswith(".pt"):
         name = name.rsplit(".", 1)[0]
-    card_name = getattr(getattr(policy, "card", None), "name", None)
-    if isinstance(card_name, str) and card_name.strip() and path and (Path(path) / "agent.toml").is_file():
-        name = card_name.strip()  # a bundle is named by its model card
-    sha = str(getattr(policy, "sha256", "") or "")
-    algo = str(getattr(policy, "algo", "") or ("none" if policy is None else type(policy).__name__))
+    card_name = getattr(card, "name", None)
+    folder = getattr(card, "folder", None)
+    is_bundle = folder is not None and (Path(folder) / "agent.toml").is_file()
+    if isinstance(card_name, str) and card_name.strip() and is_bundle:
+        name = card_name.strip()  # a bundle is named by its model card (an rl-zoo run's made-up card is not one)
     # an rl-zoo run folder "<algo>/<EnvId>_1": name it after the algorithm too
     if name.endswith("_1") and Path(path).parent.name:
         name = f"{Path(path).parent.name}/{name}"
-    return AgentInfo(path=path, sha256=sha, algorithm=algo, name=name)
+    return name
+
+
+def _source_text(agent: Any) -> str:
+    return "" if agent is None else (Path(agent).as_posix() if isinstance(agent, (str, os.PathLike)) else str(agent))
+
+
+def describe_agent(agent: Any, policy: Any) -> AgentInfo:
+    """AgentInfo from the source as given and the loaded policy."""
+    path = _source_text(agent)
+    sha = str(getattr(policy, "sha256", "") or "")
+    algo = str(getattr(policy, "algo", "") or ("none" if policy is None else type(policy).__name__))
+    return AgentInfo(path=path, sha256=sha, algorithm=algo, name=_agent_name(path, getattr(policy, "card", None)))
+
+
+def identify_agent(agent: Any) -> AgentInfo:
+    """The name and checkpoint sha256 :func:`describe_agent` gives the loaded policy, without loading it: hashes
+    the checkpoint file and reads a bundle's model card (a suite's "done?" test). ``algorithm`` is the card's,
+    else ""."""
+    from roa_gym.paths import file_sha256
+    from roa_gym.policies import checkpoint_of
+
+    path = _source_text(agent)
+    ck, card = checkpoint_of(agent)
+    return AgentInfo(path=path, sha256=file_sha256(ck) if ck is not None else "",
+                     algorithm=str(getattr(card, "algorithm", "") or ""), name=_agent_name(path, card))
+
+
+def row_keys(info: AgentInfo, task: Any, estimates: Sequence[tuple[AttackConfig, Any]], episodes: int) -> list[str]:
+    """The leaderboard keys of an agent's rows on a task: one per (estimate settings, scaling C)."""
+    from roa_gym.leaderboard import row_identity, row_key
+
+    sha = task_file_sha256(task)
+    return [row_key(row_identity(agent=info.name, agent_sha256=info.sha256, task=task.name, task_sha256=sha,
+                                 config=cfg, scale=sc, episodes=episodes)) for cfg, sc in estimates]
 
 
 @dataclass
@@ -247,12 +281,7 @@ class EvaluationPlan:
 
     def row_keys(self) -> list[str]:
         """Leaderboard keys of the rows this evaluation produces (see :mod:`roa_gym.leaderboard`)."""
-        from roa_gym.leaderboard import row_identity, row_key
-
-        return [row_key(row_identity(agent=self.info.name, agent_sha256=self.info.sha256, task=self.task.name,
-                                     task_sha256=task_file_sha256(self.task), config=self.job_config(p), scale=sc,
-                                     episodes=self.episodes))
-                for p, sc in self.jobs()]
+        return row_keys(self.info, self.task, [(self.job_config(p), sc) for p, sc in self.jobs()], self.episodes)
 
     def _reconcile(self, loop, estimates: list) -> list:
         """Make the estimates of one agent consistent across norms and scalings.

@@ -29,6 +29,8 @@ SETTING_KEYS = _setting_keys()
 
 
 _EVALUATION_KEYS = ("norm", "scale", "episodes", "seeds", "n_envs", "workers")
+#: plan_evaluation's own keywords, beside the estimator settings.
+_PLAN_KEYS = ("norms", "scales", "seed", "episodes", "n_envs", "workers")
 
 
 #: The tables of a suite file, and the keys of ``[suite]`` and of an ``[[agents]]`` entry, as load_suite reads them.
@@ -232,8 +234,8 @@ def _rel_to(p: Path, root: Path) -> str:
         return p.as_posix()
 
 
-def _job_plan(job: SuiteJob, root: Path, tasks_cache: dict):
-    from roa_gym.evaluate import plan_evaluation
+def _job_inputs(job: SuiteJob, root: Path, tasks_cache: dict) -> tuple[Any, Any, dict]:
+    """(task, agent source, plan_evaluation keywords) of a job; task files load once per run."""
     from roa_gym.tasks import load_task
 
     s = job.settings
@@ -252,15 +254,37 @@ def _job_plan(job: SuiteJob, root: Path, tasks_cache: dict):
     scales = s.get("scale")
     scales = scales if isinstance(scales, list) and (not scales or isinstance(scales[0], (list, str))) else (
         [scales] if scales is not None else None)
-    attack = {k: v for k, v in s.items() if k not in _EVALUATION_KEYS}
-    plan = plan_evaluation(agent_path, tasks_cache[task_ref], norms=norms, scales=scales, seed=job.seed,
-                           episodes=int(s.get("episodes", 10)), n_envs=int(s.get("n_envs", 64)),
-                           workers=int(s.get("workers", 1)), **attack)
-    # name and path the agent as the suite does (relative to the root), whatever the cwd
-    from roa_gym.evaluate import describe_agent
+    kwargs = {k: v for k, v in s.items() if k not in _EVALUATION_KEYS}  # the estimator settings
+    kwargs.update(norms=norms, scales=scales, seed=job.seed, episodes=int(s.get("episodes", 10)),
+                  n_envs=int(s.get("n_envs", 64)), workers=int(s.get("workers", 1)))
+    return tasks_cache[task_ref], agent_path, kwargs
 
-    plan.info = describe_agent(agent, plan.policy)
+
+def _job_plan(job: SuiteJob, root: Path, tasks_cache: dict):
+    from roa_gym.evaluate import describe_agent, plan_evaluation
+
+    task, agent_path, kwargs = _job_inputs(job, root, tasks_cache)
+    plan = plan_evaluation(agent_path, task, **kwargs)
+    plan.info = describe_agent(job.agent, plan.policy)  # named and pathed as the suite does, whatever the cwd
     return plan
+
+
+def _job_keys(job: SuiteJob, root: Path, tasks_cache: dict) -> list[str] | None:
+    """The leaderboard keys a job will write, from its settings, the task file and the checkpoint's sha256, without
+    loading the policy or building an env; None where only the loaded policy can tell the gradient mode (``grad``
+    unset on a task with a torch model: autodiff if the policy is differentiable)."""
+    from roa_gym.evaluate import identify_agent, resolve_config, resolve_settings, row_keys
+
+    task, agent_path, kwargs = _job_inputs(job, root, tasks_cache)
+    attack = {k: v for k, v in kwargs.items() if k not in _PLAN_KEYS}
+    settings = resolve_settings(task, norms=kwargs["norms"], scales=kwargs["scales"], **attack)
+    config = resolve_config(task, **attack)
+    if config.grad is None:
+        if task.autodiff_possible():
+            return None
+        config = config.merged(grad="fd-forward")
+    configs = [(config.merged(p=p, seed=job.seed), sc) for p in settings["norms"] for sc in settings["scales"]]
+    return row_keys(identify_agent(agent_path), task, configs, kwargs["episodes"])
 
 
 def run_suite(suite: Suite | str | os.PathLike, *, leaderboard: str | os.PathLike | None = None,
@@ -340,8 +364,13 @@ def run_suite(suite: Suite | str | os.PathLike, *, leaderboard: str | os.PathLik
     todo: list[tuple[int, SuiteJob, list[str]]] = []
     failed: list[str] = []
     for i, job in enumerate(suite.jobs, start=1):
-        plan = _job_plan(job, suite.root, tasks_cache)
-        keys = plan.row_keys()
+        # "done?" from the keys alone (settings, task file, checkpoint hash); a policy is loaded only to run a job,
+        # or where the gradient mode depends on it
+        keys = _job_keys(job, suite.root, tasks_cache)
+        plan = None
+        if keys is None:
+            plan = _job_plan(job, suite.root, tasks_cache)
+            keys = plan.row_keys()
         have = lb.keys()
         if not rerun and all(k in have for k in keys):
             done_before += 1
@@ -358,6 +387,10 @@ def run_suite(suite: Suite | str | os.PathLike, *, leaderboard: str | os.PathLik
         if ray is not None:
             todo.append((i, job, keys))
             continue
+        plan = plan or _job_plan(job, suite.root, tasks_cache)
+        if plan.row_keys() != keys:  # the cheap keys must be the plan's, or "done?" would skip the wrong jobs
+            raise LeaderboardError(f"expected the keys of {job.label()} from its settings to match its plan's, actual "
+                                   f"value: {keys} != {plan.row_keys()}; report this as a roa_gym bug")
         log(f"[{i}/{len(suite.jobs)}] evaluating: {job.label()} ({plan.grad})")
         write(job, plan.run(progress=progress), keys)
         ran += 1

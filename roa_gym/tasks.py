@@ -201,6 +201,11 @@ class Task:
             env = FrameStack(env, self.frame_stack, padding=self.frame_pad, channel_order=r["channel_order"])
         return env
 
+    def autodiff_possible(self) -> bool:
+        """Whether :meth:`torch_loop` can give a loop for a policy loaded from a source; False means it gives None
+        for every one, so ``grad=None`` resolves to fd-forward whatever the agent (a suite's cheap "done?" test)."""
+        return self.obs == "state" and self.action_repeat == 1 and self.env_id in _TORCH_MODEL_ENVS
+
     def torch_loop(self, policy: Any = None):
         """The differentiable torch closed loop of this task, or None where there is none.
 
@@ -253,6 +258,10 @@ class Task:
             pipe += f", action repeat {self.action_repeat}"
         n = self.spec.n if self.spec is not None else "?"
         return f"{self.name}: {self.env_id} [{pipe}] n={n}"
+
+
+#: Envs with a torch model that a loaded policy can drive (CartPole-v1's takes raw callables only: see torch_loop).
+_TORCH_MODEL_ENVS = ("roa_gym/YinPendulum-v0", "roa_gym/Cubic-v0", "Pendulum-v1")
 
 
 def _torch_fn(policy: Any) -> Callable | None:

@@ -153,6 +153,49 @@ def _load_bundle_policy(path: pathlib.Path, env: Any, *, algo: str | None, trust
     return policy
 
 
+def checkpoint_of(source: Any) -> tuple[pathlib.Path | None, Any]:
+    """The checkpoint file a policy source loads (the file whose sha256 the loaded policy records) and its model
+    card, without loading anything: the dispatch of :func:`load_policy`, for callers that need an agent's
+    identity cheaply (a suite's "done?" test).
+
+    Returns:
+        ``(path, card)``: path None for a source without a file (None, ``module:callable``, in-memory objects, a
+        bundle of algorithm ``callable``); card the bundle's :class:`~roa_gym.bundles.ModelCard` or None.
+
+    Raises:
+        PolicyLoadError: as :func:`load_policy` for a path that is no policy source.
+    """
+    from roa_gym.bundles import CARD_NAME, load_bundle
+    from roa_gym.policies.sources import zoo_run_paths
+
+    if source is None or not isinstance(source, (str, os.PathLike)):
+        return None, None
+    if isinstance(source, str) and _CALLABLE_SPEC.match(source) and not os.path.exists(source):
+        return None, None
+    path = pathlib.Path(source).expanduser()
+    bundle = path if path.is_dir() and (path / CARD_NAME).is_file() else (path if path.suffix == ".toml" else None)
+    if bundle is not None:
+        card = load_bundle(bundle)
+        if card.algorithm.strip().lower() == "callable":
+            return None, card
+        return card.checkpoint_path, card
+    if path.is_dir():
+        run = zoo_run_paths(path)
+        if run is None:
+            raise PolicyLoadError(f"expected an rl-zoo run folder (<EnvId>.zip and <EnvId>/config.yml) or an agent "
+                                  f"bundle at {path}, actual value: neither; point at a checkpoint or its folder")
+        return run[0], None
+    if path.suffix in (".yml", ".yaml") and path.name == "config.yml":
+        run = zoo_run_paths(path.parent.parent)
+        return (run[0] if run is not None else None), None
+    if not path.exists():
+        raise PolicyLoadError(
+            f"expected a policy file or folder at {path}, actual value: no such file or folder; check the path "
+            "(SB3 .zip, rl-zoo run folder, agent bundle, TorchScript .pt, or pkg.mod:callable)"
+        )
+    return path, None
+
+
 def load_policy(source: Any, env: Any = None, *, algo: str | None = None, trusted: bool = False) -> Policy:
     """Load a trained policy as a deterministic batched :class:`Policy`.
 
