@@ -13,21 +13,12 @@ import zipfile
 
 from roa_gym.errors import PolicyLoadError
 
-# canonical name -> (package, class)
+#: canonical name -> (package, class); each class is named as its algorithm.
 ALGOS: dict[str, tuple[str, str]] = {
-    "SAC": ("stable_baselines3", "SAC"),
-    "TD3": ("stable_baselines3", "TD3"),
-    "DDPG": ("stable_baselines3", "DDPG"),
-    "PPO": ("stable_baselines3", "PPO"),
-    "A2C": ("stable_baselines3", "A2C"),
-    "DQN": ("stable_baselines3", "DQN"),
-    "TQC": ("sb3_contrib", "TQC"),
-    "TRPO": ("sb3_contrib", "TRPO"),
-    "ARS": ("sb3_contrib", "ARS"),
-    "QRDQN": ("sb3_contrib", "QRDQN"),
-    "CrossQ": ("sb3_contrib", "CrossQ"),
-    "RecurrentPPO": ("sb3_contrib", "RecurrentPPO"),
-    "MaskablePPO": ("sb3_contrib", "MaskablePPO"),
+    name: (package, name)
+    for package, names in (("stable_baselines3", ("SAC", "TD3", "DDPG", "PPO", "A2C", "DQN")),
+                           ("sb3_contrib", ("TQC", "TRPO", "ARS", "QRDQN", "CrossQ", "RecurrentPPO", "MaskablePPO")))
+    for name in names
 }
 
 

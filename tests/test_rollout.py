@@ -342,16 +342,6 @@ def _check_estimate(est, loop) -> None:
         assert loop.simulate(x, est.horizon, delta=est.delta).failed[0]
 
 
-@pytest.mark.slow
-def test_estimator_classic_pendulum_v1():
-    from roa_gym.search import estimate_roa
-    from roa_gym.tasks import load_task
-
-    loop = GymClosedLoop(load_task("pendulum-v1"), PendulumPD(), n_envs=32)
-    est = estimate_roa(loop, horizon=100, **FD_BUDGET)
-    _check_estimate(est, loop)
-
-
 class InvertedPendulumLQR:
     """InvertedPendulum-v5: a = -K obs (obs = cart x, pole angle, their velocities), K from a discrete LQR
     (Q = diag(1, 10, 1, 1), R = 1) on MuJoCo's finite-difference linearisation at the upright state."""
@@ -360,16 +350,6 @@ class InvertedPendulumLQR:
 
     def act(self, obs: np.ndarray) -> np.ndarray:
         return np.clip(-np.asarray(obs, dtype=np.float64) @ self.K.T, -3.0, 3.0)
-
-
-@pytest.mark.slow
-def test_estimator_gymnasium_mujoco_inverted_pendulum():
-    from roa_gym.search import estimate_roa
-    from roa_gym.tasks import load_task
-
-    loop = GymClosedLoop(load_task("invertedpendulum-v5"), InvertedPendulumLQR(), n_envs=32)
-    est = estimate_roa(loop, horizon=100, **FD_BUDGET)
-    _check_estimate(est, loop)
 
 
 class DmCartpoleLQR:
@@ -386,12 +366,17 @@ class DmCartpoleLQR:
 
 
 @pytest.mark.slow
-def test_estimator_dm_control_cartpole_balance():
+@pytest.mark.parametrize("task, controller, horizon", [
+    ("pendulum-v1", PendulumPD, 100),                    # classic gymnasium
+    ("invertedpendulum-v5", InvertedPendulumLQR, 100),   # gymnasium MuJoCo
+    ("cartpole-balance-state", DmCartpoleLQR, 150),      # dm_control through shimmy
+])
+def test_estimator_through_each_env_family(task, controller, horizon):
     from roa_gym.search import estimate_roa
     from roa_gym.tasks import load_task
 
-    loop = GymClosedLoop(load_task("cartpole-balance-state"), DmCartpoleLQR(), n_envs=32)
-    est = estimate_roa(loop, horizon=150, **FD_BUDGET)
+    loop = GymClosedLoop(load_task(task), controller(), n_envs=32)
+    est = estimate_roa(loop, horizon=horizon, **FD_BUDGET)
     _check_estimate(est, loop)
 
 

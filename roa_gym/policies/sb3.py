@@ -161,40 +161,15 @@ class SB3Policy(Policy):
     ``episode_start=True`` for every entry, which zeroes the state, and later calls pass False.
     """
 
-    def __init__(
-        self,
-        model: Any,
-        *,
-        algo: str,
-        source: str,
-        sha256: str = "",
-        normalizer: ObsNormalizer | None = None,
-        frame_stack: int = 1,
-        frame_pad: str = "zero",
-        stack_axis: int = -1,
-        observation_space: Any = None,
-        card: Any = None,
-        notes: tuple[str, ...] = (),
-    ):
+    def __init__(self, model: Any, *, algo: str, frame_stack: int = 1, stack_axis: int = -1,
+                 observation_space: Any = None, **kw: Any):
+        """``kw``: :class:`Policy`'s other keywords (source, sha256, normalizer, frame_pad, card, notes); the spaces
+        come from the model (``observation_space``: the env's single frame, when the model's stacks frames)."""
         model_space = model.observation_space
-        single = (
-            observation_space
-            if observation_space is not None
-            else _single_frame_space(model_space, int(frame_stack), stack_axis)
-        )
-        super().__init__(
-            observation_space=single,
-            action_space=model.action_space,
-            source=source,
-            sha256=sha256,
-            normalizer=normalizer,
-            frame_stack=frame_stack,
-            frame_pad=frame_pad,
-            stack_axis=stack_axis,
-            model_observation_space=model_space,
-            card=card,
-            notes=notes,
-        )
+        single = observation_space if observation_space is not None else _single_frame_space(
+            model_space, int(frame_stack), stack_axis)
+        super().__init__(observation_space=single, action_space=model.action_space, frame_stack=frame_stack,
+                         stack_axis=stack_axis, model_observation_space=model_space, **kw)
         self.model = model
         self.algo = algo
         self._recurrent = algo == "RecurrentPPO"
@@ -277,15 +252,6 @@ def sb3_policy_from_zip(
     model, algo, notes = load_sb3_zip(path, algo=algo, trusted=trusted)
     # evaluation only: no parameter gradients (autodiff attacks differentiate w.r.t. observations)
     model.policy.requires_grad_(False)
-    return SB3Policy(
-        model,
-        algo=algo,
-        source=source or str(path),
-        sha256=file_sha256(path),
-        normalizer=normalizer,
-        frame_stack=frame_stack,
-        frame_pad=frame_pad,
-        stack_axis=stack_axis,
-        card=card,
-        notes=tuple(notes),
-    )
+    return SB3Policy(model, algo=algo, source=source or str(path), sha256=file_sha256(path), normalizer=normalizer,
+                     frame_stack=frame_stack, frame_pad=frame_pad, stack_axis=stack_axis, card=card,
+                     notes=tuple(notes))

@@ -87,7 +87,21 @@ class ProtocolAdapter(StateAdapter):
         return self.env.set_state_vector(np.array(x, dtype=np.float64))
 
 
-class DmControlAdapter(StateAdapter):
+class _QposQvelAdapter(StateAdapter):
+    """MuJoCo-backed envs: the state is ``(qpos, qvel)`` of ``self.sim.model`` / ``self.sim.data``, where ``sim``
+    is dm_control's physics or gymnasium's ``MujocoEnv``."""
+
+    sim: Any
+
+    @property
+    def n(self) -> int:
+        return int(self.sim.model.nq + self.sim.model.nv)
+
+    def get(self) -> np.ndarray:
+        return np.concatenate([self.sim.data.qpos, self.sim.data.qvel]).astype(np.float64)
+
+
+class DmControlAdapter(_QposQvelAdapter):
     """dm_control ``control.Environment`` behind ``shimmy.DmControlCompatibilityV0``."""
 
     kind = "dm_control (shimmy)"
@@ -95,22 +109,14 @@ class DmControlAdapter(StateAdapter):
     def __init__(self, env: Any) -> None:
         super().__init__(env)
         self.dm_env = env._env
-        self.physics = self.dm_env.physics
-
-    @property
-    def n(self) -> int:
-        return int(self.physics.model.nq + self.physics.model.nv)
-
-    def get(self) -> np.ndarray:
-        d = self.physics.data
-        return np.concatenate([d.qpos, d.qvel]).astype(np.float64)
+        self.physics = self.sim = self.dm_env.physics
 
     def set(self, x: np.ndarray) -> None:
-        nq = self.physics.model.nq
-        d = self.physics.data
+        nq = self.sim.model.nq
+        d = self.sim.data
         d.qpos[:] = x[:nq]
         d.qvel[:] = x[nq:]
-        if self.physics.model.na:
+        if self.sim.model.na:
             d.act[:] = 0.0
         self.physics.forward()
 
@@ -124,18 +130,14 @@ class DmControlAdapter(StateAdapter):
         return dm_obs2gym_obs(obs)
 
 
-class MujocoAdapter(StateAdapter):
+class MujocoAdapter(_QposQvelAdapter):
     """gymnasium ``MujocoEnv``: ``set_state(qpos, qvel)``, ``_get_obs()``."""
 
     kind = "gymnasium MuJoCo"
 
     @property
-    def n(self) -> int:
-        return int(self.env.model.nq + self.env.model.nv)
-
-    def get(self) -> np.ndarray:
-        d = self.env.data
-        return np.concatenate([d.qpos, d.qvel]).astype(np.float64)
+    def sim(self) -> Any:
+        return self.env
 
     def set(self, x: np.ndarray) -> None:
         nq = self.env.model.nq
