@@ -22,7 +22,7 @@ system-deps:
 # torch is pinned to a release that exists for every platform on PyPI; any torch>=2.2 works.
 install: system-deps
 	$(PIP) install -q "torch==2.13.0"
-	$(PIP) install -q -e ".[dev,ray]"
+	$(PIP) install -q -e ".[dev,ray,tensorboard,video]"
 
 demo: install
 	roa-gym evaluate

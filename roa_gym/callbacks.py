@@ -1,11 +1,15 @@
 """ROACallback: track the region-of-attraction radius of the policy being trained (SB3).
 
-The callback has the shape of SB3's ``EvalCallback``: every ``eval_freq`` calls it estimates the
-ROA radius of the *current* policy (``model.predict(obs_batch, deterministic=True)``, batched) on an
+The callback has the shape of SB3's ``EvalCallback`` (an ``EventCallback``): every ``eval_freq`` calls it
+estimates the ROA radius of the *current* policy (``model.predict(obs_batch, deterministic=True)``, batched) on an
 eval task, logs ``roa/radius``, ``roa/r_lo``, ``roa/r_hi`` (when finite), ``roa/n_rollouts``, ``roa/wall_s``
 and ``roa/at_cap`` through ``self.logger.record``, appends the estimate to a history saved as ``roa_evaluations.npz``
 and ``roa_history.csv`` in ``log_path``, optionally saves the best-ROA model and stops training at a
-target radius. Each estimate warm-starts from the previous one: ``estimate_roa(warm_start=previous)``
+target radius. With ``n_eval_episodes > 0`` it also logs the return (``roa/mean_return``, ``roa/std_return``,
+``roa/mean_ep_length``), with ``figure_every = k`` the ROA slice figure (``roa/slice``, an SB3 ``Figure``, written
+by the tensorboard output format), and like ``EvalCallback`` it runs ``callback_on_new_best`` when the radius
+improves and ``callback_after_eval`` after every evaluation. Each estimate warm-starts from the previous one:
+``estimate_roa(warm_start=previous)``
 attacks the previous bracket's radii first and starts from its counterexample and best point. Measured
 in ``evaluations/benchmarks/callback_warm_start.py`` (SAC on pendulum-yin-state, 8 calls): 0.31x the
 rollouts of cold estimates at the same radii; the one call where the radius jumped (0 -> 1.08) cost
@@ -16,11 +20,21 @@ the actor is differentiable (SB3 SAC/TD3/DDPG actors on state observations), and
 through :class:`roa_gym.rollout.GymClosedLoop` otherwise (any env whose state can be set, pixels
 included).
 
+The return: the project's one return protocol (:func:`roa_gym.evaluate.run_episodes`: deterministic actions, the
+eval task's own env and default resets, episode ``i`` reset with ``seed + i``), so the logged
+``roa/mean_return`` is the return a scorecard (``roa-gym evaluate --seed S --episodes N``) gives the same policy.
+It is logged under ``roa/`` and not as ``eval/mean_reward`` on purpose: SB3's ``EvalCallback`` logs that key with
+its own protocol (its eval env, its seeding), and both callbacks compose; pass them together in a list (SB3 wraps
+it in a ``CallbackList``) and each logs its own keys, dumping at its own evaluations.
+
 Example:
     >>> from stable_baselines3 import SAC                                  # doctest: +SKIP
+    >>> from stable_baselines3.common.callbacks import EvalCallback, StopTrainingOnMaxEpisodes  # doctest: +SKIP
     >>> from roa_gym.callbacks import ROACallback                          # doctest: +SKIP
-    >>> cb = ROACallback("pendulum-yin-state", eval_freq=1000, log_path="runs/roa")  # doctest: +SKIP
-    >>> SAC("MlpPolicy", env).learn(10_000, callback=cb)                  # doctest: +SKIP
+    >>> cb = ROACallback("pendulum-yin-state", eval_freq=1000, log_path="runs/roa", n_eval_episodes=5,
+    ...                  figure_every=4)                                   # doctest: +SKIP
+    >>> model = SAC("MlpPolicy", env, tensorboard_log="runs/tb")           # doctest: +SKIP
+    >>> model.learn(10_000, callback=[cb, EvalCallback(eval_env, eval_freq=1000)])  # doctest: +SKIP
 """
 
 from __future__ import annotations
@@ -34,7 +48,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
-from stable_baselines3.common.callbacks import BaseCallback
+from stable_baselines3.common.callbacks import BaseCallback, EventCallback
 
 from roa_gym.config import FIELDS, AttackConfig, ConfigError
 from roa_gym.errors import check_keys
@@ -49,7 +63,9 @@ DEFAULT_BUDGET: dict[str, Any] = {"restarts": 2, "steps": 5, "rtol": 0.05, "n_ch
 _BUDGET_KEYS = ("C", *(k for k in FIELDS if k not in ("grad", "seed")))
 GRAD_MODES = ("auto", "autodiff", "fd-forward", "fd-central")
 HISTORY_FIELDS = ("timesteps", "radius", "r_lo", "r_hi", "at_cap", "n_rollouts", "wall_s", "grad",
-                  "warm", "check_failures", "check_n")
+                  "warm", "check_failures", "check_n", "mean_return", "std_return")
+#: What the figure's scalars and image skip: the text and table outputs cannot show a figure.
+_FIGURE_EXCLUDE = ("stdout", "log", "json", "csv")
 
 
 class ModelPredictPolicy:
@@ -134,11 +150,12 @@ class ROAHistory:
     rows: list[dict[str, Any]] = field(default_factory=list)
     counterexamples: list[np.ndarray] = field(default_factory=list)
 
-    def add(self, timesteps: int, est: ROAEstimate, grad: str, warm: bool, n: int) -> None:
+    def add(self, timesteps: int, est: ROAEstimate, grad: str, warm: bool, n: int,
+            returns: tuple[float, float] = (math.nan, math.nan)) -> None:
         self.rows.append({"timesteps": int(timesteps), "radius": est.radius, "r_lo": est.r_lo, "r_hi": est.r_hi,
                           "at_cap": bool(est.at_cap), "n_rollouts": int(est.n_rollouts), "wall_s": est.wall_s,
                           "grad": grad, "warm": bool(warm), "check_failures": est.check_failures,
-                          "check_n": est.check_n})
+                          "check_n": est.check_n, "mean_return": float(returns[0]), "std_return": float(returns[1])})
         cex = est.counterexample
         self.counterexamples.append(np.full(n, np.nan) if cex is None else np.asarray(cex, float))
 
@@ -158,7 +175,7 @@ class ROAHistory:
             w.writerows(self.rows)
 
 
-class ROACallback(BaseCallback):
+class ROACallback(EventCallback):
     """Estimate the ROA radius of the current policy every ``eval_freq`` calls (SB3 callback).
 
     Args:
@@ -177,7 +194,25 @@ class ROACallback(BaseCallback):
         best_model_save_path: folder for ``best_roa_model.zip`` (saved when the radius improves).
         target_radius: stop training (``_on_step`` returns False) once the radius reaches it.
         seed: seed of the estimates (the same for every call, so successive estimates differ by
-            the policy and the warm start only).
+            the policy and the warm start only) and first reset seed of the return episodes.
+        callback_on_new_best: an SB3 callback run when the radius improves on the best so far (the first
+            evaluation always does, as in ``EvalCallback``); its ``parent`` is this callback, so it can read
+            ``parent.last_estimate`` and ``parent.best_radius``. Training stops when it returns False.
+        callback_after_eval: an SB3 callback run after every evaluation (``EventCallback``'s ``callback``), not
+            when the evaluation already stopped training; training stops when it returns False. Both are
+            initialised with the model (``init_callback``), and run during ``learn`` only, not from a direct
+            :meth:`evaluate` call.
+        n_eval_episodes: also log the return of the deterministic policy over this many episodes of the eval
+            task's env (0: no return), with :func:`roa_gym.evaluate.run_episodes`: ``roa/mean_return``,
+            ``roa/std_return``, ``roa/mean_ep_length``; the history gains ``mean_return`` and ``std_return``.
+        eval_env: where the return episodes run when ``eval_task`` is a loop factory: a task (name, file,
+            ``Task``) or a zero-argument env factory. Default: ``eval_task`` itself.
+        figure_every: log the ROA slice figure (:func:`roa_gym.plots.plot_roa_slice`: a grid of
+            ``figure_resolution`` x ``figure_resolution`` rollouts, the estimated ball, the counterexample) at the
+            first evaluation and every ``figure_every``-th after it, as ``roa/slice`` (an SB3 ``Figure``; only the
+            tensorboard output format writes it), with ``roa/grid_r`` (the largest ball the grid allows, where
+            finite). 0: no figure. On a black-box (fd) loop each figure costs ``figure_resolution**2`` env rollouts.
+        figure_resolution: grid points per slice axis.
         verbose: 0 silent, 1 one line per estimate.
 
     Attributes:
@@ -185,13 +220,22 @@ class ROACallback(BaseCallback):
         estimates: every estimate, in order.
         history: :class:`ROAHistory`.
         best_radius: the largest radius so far.
+        last_return: ``(mean, std)`` of the latest return episodes (NaNs without them).
+        last_improved: whether the latest evaluation improved on ``best_radius``.
+        n_evaluations: evaluations so far.
     """
 
     def __init__(self, eval_task: Any, *, eval_freq: int = 10_000, budget: dict[str, Any] | None = None,
                  grad: str = "auto", n_envs: int = 32, warm_start: bool = True, log_path: str | None = None,
                  best_model_save_path: str | None = None, target_radius: float | None = None, seed: int = 0,
+                 callback_on_new_best: BaseCallback | None = None, callback_after_eval: BaseCallback | None = None,
+                 n_eval_episodes: int = 0, eval_env: Any = None, figure_every: int = 0, figure_resolution: int = 41,
                  verbose: int = 1) -> None:
-        super().__init__(verbose=verbose)
+        for name, cb in (("callback_on_new_best", callback_on_new_best), ("callback_after_eval", callback_after_eval)):
+            if cb is not None and not isinstance(cb, BaseCallback):
+                raise ValueError(f"expected {name} an SB3 BaseCallback or None, actual value: {type(cb).__name__}; "
+                                 f"wrap a function in stable_baselines3.common.callbacks.ConvertCallback")
+        super().__init__(callback_after_eval, verbose=verbose)
         if verbose:
             from roa_gym.log import enable
 
@@ -200,6 +244,10 @@ class ROACallback(BaseCallback):
             raise ValueError(f"expected eval_freq an int >= 1, actual value: {eval_freq!r}")
         if grad not in GRAD_MODES:
             raise ValueError(f"expected grad in {GRAD_MODES}, actual value: {grad!r}")
+        for name, v, lo in (("n_eval_episodes", n_eval_episodes, 0), ("figure_every", figure_every, 0),
+                            ("figure_resolution", figure_resolution, 3)):
+            if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < lo:
+                raise ValueError(f"expected {name} an int >= {lo}, actual value: {v!r}")
         budget = dict(budget or {})
         check_keys(budget, _BUDGET_KEYS, where="the budget", file="ROACallback", error=ConfigError)
         AttackConfig.from_mapping({k: v for k, v in budget.items() if k != "C"}, where="the budget",
@@ -207,6 +255,10 @@ class ROACallback(BaseCallback):
         if target_radius is not None and not (float(target_radius) > 0):
             raise ValueError(f"expected target_radius > 0 or None, actual value: {target_radius!r}")
         self.eval_task = eval_task
+        if n_eval_episodes and eval_env is None and self._is_factory():
+            raise ValueError("expected eval_env= (a task or a zero-argument env factory) for the return episodes, "
+                             "actual value: none, and eval_task is a loop factory; pass eval_env='TASK' or "
+                             "n_eval_episodes=0")
         self.eval_freq = int(eval_freq)
         self.user_budget = budget
         self.grad = grad
@@ -216,10 +268,20 @@ class ROACallback(BaseCallback):
         self.best_model_save_path = best_model_save_path
         self.target_radius = None if target_radius is None else float(target_radius)
         self.seed = int(seed)
+        self.callback_on_new_best = callback_on_new_best
+        if callback_on_new_best is not None:
+            callback_on_new_best.parent = self  # as EvalCallback does: the child reads the estimate from its parent
+        self.n_eval_episodes = int(n_eval_episodes)
+        self.eval_env = eval_env
+        self.figure_every = int(figure_every)
+        self.figure_resolution = int(figure_resolution)
         self.last_estimate: ROAEstimate | None = None
         self.estimates: list[ROAEstimate] = []
         self.history = ROAHistory()
         self.best_radius = -math.inf
+        self.last_return: tuple[float, float] = (math.nan, math.nan)
+        self.last_improved = False
+        self.n_evaluations = 0
         self._loop = None
         self._policy: ModelPredictPolicy | None = None
         self._grad_used: str | None = None
@@ -266,22 +328,70 @@ class ROACallback(BaseCallback):
         for path in (self.log_path, self.best_model_save_path):
             if path is not None:
                 os.makedirs(path, exist_ok=True)
+        if self.callback_on_new_best is not None:
+            self.callback_on_new_best.init_callback(self.model)
 
     def _on_step(self) -> bool:
         if self.n_calls % self.eval_freq != 0:
             return True
         est = self.evaluate()
+        continue_training = True
         if self.target_radius is not None and est.radius >= self.target_radius:
             if self.verbose:
                 _log.info(f"ROACallback: radius {est.radius:.4g} >= target {self.target_radius:.4g}; stopping training")
-            return False
-        return True
+            continue_training = False
+        if self.last_improved and self.callback_on_new_best is not None:
+            continue_training = self.callback_on_new_best.on_step() and continue_training
+        if continue_training and self.callback is not None:  # EvalCallback's order: after_eval last, if going on
+            continue_training = self._on_event()
+        return continue_training
+
+    def update_child_locals(self, locals_: dict[str, Any]) -> None:
+        """Pass the training loop's locals on to both child callbacks."""
+        for cb in (self.callback, self.callback_on_new_best):
+            if cb is not None:
+                cb.update_locals(locals_)
+
+    # -- one evaluation ------------------------------------------------------------------------------
+    def _return_env_factory(self):
+        src = self.eval_env if self.eval_env is not None else self._task
+        if isinstance(src, (str, os.PathLike)):
+            from roa_gym.tasks import load_task
+
+            src = self.eval_env = load_task(str(src))
+        if hasattr(src, "make_env"):
+            return src.make_env
+        if callable(src):
+            return src
+        raise ValueError(f"expected eval_env a task or a zero-argument env factory, actual value: {src!r}")
+
+    def _episodes(self) -> tuple[float, float, float]:
+        """(mean, std, mean length) of the return episodes, through the one episode loop."""
+        from roa_gym.evaluate import run_episodes
+
+        stats = run_episodes(self._return_env_factory(), self._policy.act, self.n_eval_episodes, seed=self.seed,
+                             n_envs=min(8, self.n_eval_episodes))
+        return stats.mean, stats.std, float(np.mean(stats.lengths))
+
+    def _figure(self, est: ROAEstimate, logger: Any) -> Any:
+        """Record the slice figure; return it (to close after the dump)."""
+        from stable_baselines3.common.logger import Figure
+
+        from roa_gym.plots import plot_roa_slice
+
+        fig, grid = plot_roa_slice(self._loop, est, None, resolution=self.figure_resolution, seed=self.seed,
+                                   title=f"ROA slice at {self.num_timesteps} steps (radius {est.radius:.3g})")
+        logger.record("roa/slice", Figure(fig, close=True), exclude=_FIGURE_EXCLUDE)
+        if math.isfinite(grid.r_inscribed):
+            logger.record("roa/grid_r", float(grid.r_inscribed))
+        return fig
 
     def evaluate(self, model: Any = None) -> ROAEstimate:
         """Estimate now, log, save, and return the estimate.
 
         Outside ``learn`` pass the model (``cb.evaluate(model)``, a loaded or fresh SB3 model): the scalars go to
-        its logger only once it has one (``learn`` or ``model.set_logger`` gives it one).
+        its logger only once it has one (``learn`` or ``model.set_logger`` gives it one). The child callbacks
+        run from ``_on_step`` (during ``learn``), not from here.
         """
         if model is not None and model is not getattr(self, "model", None):
             self.init_callback(model)
@@ -297,10 +407,14 @@ class ROACallback(BaseCallback):
         t0 = time.perf_counter()
         est = estimate_roa(self._loop, grad=self._grad_used, seed=self.seed, warm_start=warm, **self.budget())
         wall = time.perf_counter() - t0
+        self.n_evaluations += 1
+        ep = self._episodes() if self.n_eval_episodes else (math.nan, math.nan, math.nan)
+        self.last_return = (ep[0], ep[1])
         self.last_estimate = est
         self.estimates.append(est)
-        self.history.add(self.num_timesteps, est, self._grad_used, warm is not None, self._loop.spec.n)
+        self.history.add(self.num_timesteps, est, self._grad_used, warm is not None, self._loop.spec.n, ep[:2])
         logger = getattr(self.model, "_logger", None)  # none before learn() or set_logger()
+        fig = None
         if logger is not None:
             logger.record("roa/radius", float(est.radius))
             logger.record("roa/r_lo", float(est.r_lo))
@@ -309,16 +423,29 @@ class ROACallback(BaseCallback):
             logger.record("roa/n_rollouts", int(est.n_rollouts))
             logger.record("roa/wall_s", float(wall))
             logger.record("roa/at_cap", int(est.at_cap))
+            if self.n_eval_episodes:
+                logger.record("roa/mean_return", float(ep[0]))
+                logger.record("roa/std_return", float(ep[1]))
+                logger.record("roa/mean_ep_length", float(ep[2]))
+            if self.figure_every and (self.n_evaluations - 1) % self.figure_every == 0:
+                fig = self._figure(est, logger)
         if self.log_path is not None:
             self.history.save(self.log_path)
-        if est.radius > self.best_radius:
+        self.last_improved = est.radius > self.best_radius
+        if self.last_improved:
             self.best_radius = est.radius
             if self.best_model_save_path is not None:
                 self.model.save(os.path.join(self.best_model_save_path, "best_roa_model"))
         if self.verbose:
-            _log.info(f"ROACallback @ {self.num_timesteps} steps: {est.summary()}")
+            ret = (f"; return {ep[0]:.2f} +/- {ep[1]:.2f} ({self.n_eval_episodes} episodes)"
+                   if self.n_eval_episodes else "")
+            _log.info(f"ROACallback @ {self.num_timesteps} steps: {est.summary()}{ret}")
         if logger is not None:
             logger.dump(self.num_timesteps)
+        if fig is not None:  # the tensorboard format closes it; without one, nothing else would
+            from roa_gym.plots import _plt
+
+            _plt().close(fig)
         return est
 
 

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import logging
+import math
 import re
 
 import gymnasium as gym
@@ -9,6 +11,7 @@ import numpy as np
 import pandas as pd
 import pytest
 from stable_baselines3 import SAC
+from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.logger import configure
 
 from roa_gym.callbacks import ModelPredictPolicy, ROACallback
@@ -73,12 +76,12 @@ def test_autodiff_path_uses_the_current_actor_and_matches_predict(tmp_path):
     assert pol.act(obs).shape == (16, 1)
 
 
-def _pd_pretrained_sac() -> SAC:
+def _pd_pretrained_sac(**kwargs) -> SAC:
     """A SAC whose actor is set to a stabilising PD law (so the radius is > 0 at the first call)."""
     import torch
 
     model = SAC("MlpPolicy", gym.make("Pendulum-v1"), learning_starts=10_000, policy_kwargs={"net_arch": []},
-                seed=0, verbose=0)
+                seed=0, verbose=0, **kwargs)
     with torch.no_grad():
         mu = model.policy.actor.mu
         mu.weight.zero_()
@@ -183,3 +186,126 @@ def test_evaluate_outside_learn_on_a_model_without_a_logger(tmp_path):
     vals = df.select_dtypes("number").to_numpy(dtype=float)
     assert np.isfinite(vals[~np.isnan(vals)]).all()
     assert ("roa/r_hi" in df.columns) == np.isfinite(est.r_hi)
+
+
+class _Recorder(BaseCallback):
+    """A child callback that records what its parent had just estimated, and stops training at call ``stop_at``."""
+
+    def __init__(self, stop_at: int | None = None) -> None:
+        super().__init__()
+        self.stop_at = stop_at
+        self.seen: list[tuple[int, float]] = []
+
+    def _on_step(self) -> bool:
+        self.seen.append((self.num_timesteps, self.parent.last_estimate.radius if self.parent else math.nan))
+        return self.stop_at is None or self.n_calls < self.stop_at
+
+
+def _chained(tmp_path, **kwargs):
+    model = _pd_pretrained_sac()
+    model.set_logger(configure(str(tmp_path / "log"), ["csv"]))
+    cb = ROACallback(lambda pol, grad: pendulum_v1_loop(pol.torch_act), grad="autodiff", eval_freq=50,
+                     budget={**TINY, "horizon": 100}, verbose=0, **kwargs)
+    return model, cb
+
+
+def test_new_best_and_after_eval_children_run_as_in_eval_callback(tmp_path):
+    best, after = _Recorder(), _Recorder()
+    model, cb = _chained(tmp_path, callback_on_new_best=best, callback_after_eval=after, warm_start=False)
+    assert best.parent is cb and after.parent is cb
+    model.learn(250, callback=cb)
+    radii = cb.history.column("radius").tolist()
+    assert len(radii) == 5 and after.seen == list(zip([50, 100, 150, 200, 250], radii))
+    # new best: strictly above every earlier radius, the first evaluation included (best starts at -inf)
+    improved = [(t, r) for i, (t, r) in enumerate(after.seen) if r > max(radii[:i], default=-math.inf)]
+    assert best.seen == improved and len(improved) >= 1
+    assert best.model is model and after.model is model  # init_callback reached both children
+
+
+def test_a_child_returning_false_stops_training(tmp_path):
+    after = _Recorder()
+    model, cb = _chained(tmp_path, callback_on_new_best=_Recorder(stop_at=1), callback_after_eval=after)
+    model.learn(500, callback=cb)
+    assert model.num_timesteps == 50 and after.seen == []  # as EvalCallback: after_eval is skipped once stopping
+    model, cb = _chained(tmp_path, callback_after_eval=_Recorder(stop_at=2))
+    model.learn(500, callback=cb)
+    assert model.num_timesteps == 100 and len(cb.estimates) == 2
+
+
+def test_tensorboard_run_logs_finite_roa_scalars_the_return_and_the_slice_figure(tmp_path):
+    """A real SB3 run with the tensorboard logger, composed with SB3's EvalCallback; the event file read back."""
+    from stable_baselines3.common.callbacks import EvalCallback
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    model = _pd_pretrained_sac(tensorboard_log=str(tmp_path / "tb"))
+    cb = ROACallback("pendulum-v1", eval_freq=100, budget={**TINY, "horizon": 100}, n_eval_episodes=2,
+                     figure_every=2, figure_resolution=15, verbose=0)
+    ev = EvalCallback(gym.make("Pendulum-v1"), eval_freq=150, n_eval_episodes=1, verbose=0, warn=False)
+    model.learn(300, callback=[cb, ev], tb_log_name="run")
+    assert cb._grad_used == "autodiff"
+    events = list((tmp_path / "tb" / "run_1").glob("events.out.tfevents.*"))
+    assert len(events) == 1
+    acc = EventAccumulator(str(events[0]), size_guidance={"images": 0, "scalars": 0})
+    acc.Reload()
+    scalars = acc.Tags()["scalars"]
+    roa = [t for t in scalars if t.startswith("roa/")]
+    for key in (*ROA_KEYS, "roa/at_cap", "roa/mean_return", "roa/std_return", "roa/mean_ep_length"):
+        assert key in roa, key
+    for key in roa:
+        vals = [e.value for e in acc.Scalars(key)]
+        assert vals and np.isfinite(vals).all(), (key, vals)
+    assert [e.step for e in acc.Scalars("roa/radius")] == [100, 200, 300]
+    assert [e.value for e in acc.Scalars("roa/radius")] == pytest.approx(cb.history.column("radius").tolist())
+    assert [e.value for e in acc.Scalars("roa/mean_return")] == pytest.approx(cb.history.column("mean_return"))
+    assert [e.value for e in acc.Scalars("roa/mean_ep_length")] == [200.0] * 3  # Pendulum-v1's time limit
+    assert "eval/mean_reward" in scalars  # EvalCallback's own key, beside ours
+    # the figure: at the first evaluation and every 2nd after it, a 640 x 560 PNG (6.4 x 5.6 in at 100 dpi)
+    images = acc.Images("roa/slice")
+    assert [e.step for e in images] == [100, 300]
+    assert all((e.width, e.height) == (640, 560) and e.encoded_image_string[:8] == b"\x89PNG\r\n\x1a\n"
+               for e in images)
+
+
+def test_logged_return_is_the_return_of_the_one_episode_loop(tmp_path):
+    """roa/mean_return equals a plain gymnasium loop of model.predict over the same reset seeds."""
+    model = _pd_pretrained_sac()
+    model.set_logger(configure(str(tmp_path / "log"), ["csv"]))
+    cb = ROACallback("pendulum-v1", budget={**TINY, "horizon": 100}, n_eval_episodes=1, seed=3, verbose=0)
+    cb.evaluate(model)
+    env = gym.make("Pendulum-v1")
+    obs, _ = env.reset(seed=3)
+    total, done = 0.0, False
+    while not done:
+        obs, r, term, trunc, _ = env.step(model.predict(obs[None], deterministic=True)[0][0])
+        total += float(r)
+        done = term or trunc
+    assert cb.last_return[0] == pytest.approx(total, rel=1e-9)
+    df = pd.read_csv(tmp_path / "log" / "progress.csv")
+    assert df["roa/mean_return"].iloc[-1] == pytest.approx(total, rel=1e-6)
+    assert cb.history.rows[-1]["mean_return"] == pytest.approx(total, rel=1e-9)
+
+
+def test_summary_says_no_check_when_none_ran(tmp_path, caplog):
+    model = _pd_pretrained_sac()
+    cb = ROACallback(lambda pol, grad: pendulum_v1_loop(pol.torch_act), grad="autodiff",
+                     budget={**TINY, "horizon": 100, "n_check": 0}, verbose=1)
+    with caplog.at_level(logging.INFO, logger="roa_gym.callbacks"):
+        logging.getLogger("roa_gym").propagate = True  # enable() stops propagation; caplog listens at the root
+        try:
+            est = cb.evaluate(model)
+        finally:
+            logging.getLogger("roa_gym").propagate = False
+    assert est.check_n == 0
+    line = next(r.getMessage() for r in caplog.records if r.name == "roa_gym.callbacks")
+    assert "no check" in line and "0/0" not in line and "nan" not in line
+
+
+@pytest.mark.parametrize(("kwargs", "msg"), [
+    ({"n_eval_episodes": -1}, "expected n_eval_episodes an int >= 0, actual value: -1"),
+    ({"figure_every": 1.5}, "expected figure_every an int >= 0, actual value: 1.5"),
+    ({"n_eval_episodes": 2}, "expected eval_env= (a task or a zero-argument env factory) for the return episodes"),
+    ({"callback_after_eval": print}, "expected callback_after_eval an SB3 BaseCallback or None"),
+])
+def test_bad_child_and_return_arguments_give_one_line_errors(kwargs, msg):
+    with pytest.raises(ValueError, match=re.escape(msg)):
+        ROACallback(_gym_loop, **kwargs)
