@@ -8,6 +8,7 @@ Subcommands::
     roa-gym leaderboard run SUITE.toml | show [--sort radius] [--markdown] | plot
     roa-gym plot TASK --agent PATH      ROA slice: grid truth, estimated ball, counterexample, trajectories
     roa-gym plot convergence            loss vs attack iteration, boundary vs pgd update, several T
+    roa-gym plot counterexample --scorecard FILE.json [--video]   the failing rollout beside one from inside
     roa-gym envs                        the task files
     roa-gym check-env TASK              reset-to-state round trips, determinism, stale observations
     roa-gym train RECIPE                train an agent bundle from a recipe
@@ -161,19 +162,39 @@ def build_parser() -> argparse.ArgumentParser:
     plot.add_argument("--leaderboard", default=None, help=f"CSV (default {DEFAULT_LEADERBOARD})")
     plot.add_argument("--out", default=None, help="folder (default: evaluations/figures beside the CSV)")
 
-    pl = sub.add_parser("plot", parents=[common], help="ROA slice of an agent on a task, or `plot convergence`",
+    pl = sub.add_parser("plot", parents=[common], help="ROA slice of an agent on a task, `plot convergence`, or "
+                                                       "`plot counterexample`",
                         description="`roa-gym plot TASK --agent PATH`: the ROA slice figure. `roa-gym plot "
-                                    "convergence`: loss vs attack iteration for the boundary and pgd updates.")
-    pl.add_argument("target", help="a task (envs/NAME.toml, NAME, env id) or the word 'convergence'")
+                                    "convergence`: loss vs attack iteration for the boundary and pgd updates. "
+                                    "`roa-gym plot counterexample --scorecard FILE.json` (or --task TASK --agent "
+                                    "PATH: estimate now): the counterexample's rollout beside one from inside the "
+                                    "ball, as the agent sees it (pixel tasks) or from the task's camera; a PNG of "
+                                    "frames, or with --video a GIF / MP4.")
+    pl.add_argument("target", help="a task (envs/NAME.toml, NAME, env id), or the word 'convergence' or "
+                                   "'counterexample'")
     pl.add_argument("--agent", help="the agent (default: the task's default: Yin NN controller / autonomous)")
     pl.add_argument("--system", default="yin", choices=("yin", "cubic"), help="convergence: which system")
     pl.add_argument("--horizons", type=_int_at_least(1, "--horizons"), nargs="+", help="convergence: the Ts")
     pl.add_argument("--radius", type=_positive_float("--radius"), help="convergence: the attack radius")
     pl.add_argument("--resolution", type=_int_at_least(5, "--resolution"), default=81, help="grid points per axis")
     pl.add_argument("--no-estimate", action="store_true", help="slice: draw the grid truth only")
-    pl.add_argument("--out", help="PNG path (default roa-gym-out/figures/...)")
+    pl.add_argument("--out", help="PNG path (default roa-gym-out/figures/...); counterexample --video: .gif or .mp4")
     _add_estimator_args(pl, norms=False)
     pl.add_argument("--norm", type=_norm, default=None, help="norm of the estimated ball (default: task's)")
+    cx = pl.add_argument_group("counterexample")
+    cx.add_argument("--scorecard", help="counterexample: a scorecard JSON (its agent, task and estimate)")
+    cx.add_argument("--task", help="counterexample without --scorecard: the task to estimate on now")
+    cx.add_argument("--estimate", type=_int_at_least(0, "--estimate"), default=0,
+                    help="counterexample: which of the scorecard's estimates (default 0, the first)")
+    cx.add_argument("--video", action="store_true", help="counterexample: write a GIF or MP4 (by --out's extension; "
+                                                         "default GIF) instead of a PNG of frames")
+    cx.add_argument("--inside", type=float, default=0.9,
+                    help="counterexample: the inside start, as a fraction of r_lo along x0*'s ray (default 0.9)")
+    cx.add_argument("--size", type=_int_at_least(84, "--size"), default=160,
+                    help="counterexample: panel height in pixels, 84 to 240 (default 160)")
+    cx.add_argument("--frame-every", type=_int_at_least(1, "--frame-every"), default=None,
+                    help="counterexample: show every k-th agent step (default: at most 150 frames)")
+    cx.add_argument("--fps", type=_positive_float("--fps"), default=25.0, help="counterexample: frames per second")
 
     sub.add_parser("envs", parents=[common], help="list the tasks (name, env id, obs, n, T, delta)")
     ce = sub.add_parser("check-env", parents=[common], help="verify reset-to-state round trips of a task")
@@ -541,6 +562,8 @@ def cmd_plot(a: argparse.Namespace) -> int:
                   f"iteration {hit if hit is not None else '-'}")
         print(out)
         return 0
+    if a.target == "counterexample":
+        return _plot_counterexample(a)
     from roa_gym.evaluate import plan_evaluation
 
     agent = a.agent
@@ -587,6 +610,108 @@ def cmd_plot(a: argparse.Namespace) -> int:
         if loop is not plan.torch_loop and callable(getattr(loop, "close", None)):
             loop.close()
     return 0
+
+
+def _plot_counterexample(a: argparse.Namespace) -> int:
+    """``roa-gym plot counterexample``: the estimate's failing rollout beside one from inside the ball."""
+    from roa_gym import video
+
+    if not 0 <= a.inside < 1:
+        raise CLIError(f"expected 0 <= --inside < 1 (a fraction of r_lo), actual value: {a.inside!r}")
+    if not video.MIN_SIZE <= a.size <= video.MAX_SIZE:
+        raise CLIError(f"expected --size in [{video.MIN_SIZE}, {video.MAX_SIZE}] pixels, actual value: {a.size}")
+    out = Path(a.out) if a.out else None
+    if out is not None:
+        want = (".gif", ".mp4") if a.video else (".png",)
+        if out.suffix.lower() not in want:
+            raise CLIError(f"expected --out ending in {' or '.join(want)}" + (" (--video)" if a.video else
+                           " (a PNG of frames; pass --video for a GIF or MP4)") + f", actual value: {a.out!r}")
+        _check_out(out, "figure")
+    if a.scorecard:
+        task, policy, est, name = _scorecard_counterexample(a)
+    elif a.task:
+        task, policy, est, name = _estimate_counterexample(a)
+    else:
+        raise CLIError("expected --scorecard FILE.json, or --task TASK with --agent PATH (estimate now), actual "
+                       "value: neither given")
+    if est.counterexample is None:
+        raise CLIError(f"expected an estimate with a counterexample, actual value: none found up to r_max "
+                       f"{est.r_max:.4g} (r_hi = inf); estimate with a larger budget, horizon or --norm")
+    view = "the agent's frames" if task.obs == "pixels" else "the task's camera"
+    _info(a, f"roa-gym: rolling out x0* and {a.inside:g} r_lo on {task.name} ({view}, T={est.horizon}) ...")
+    ro = video.counterexample_rollouts(task, policy, est, inside=a.inside, render_size=a.size, seed=0)
+    frames = video.compose_frames(ro, size=a.size, every=a.frame_every, inside=a.inside, p=est.p,
+                                  title=f"{name} on {task.name}", note=f"r in [{est.r_lo:.3g}, {est.r_hi:.3g}]")
+    for i, (title, what) in enumerate(video.panel_captions(ro, a.inside, est.p)):
+        x0 = ", ".join(f"{v:.4g}" for v in ro.x0[i])
+        print(f"{title}: x0 = ({x0}); {what}")
+    if not ro.failed[0]:
+        print("roa-gym: warning: the counterexample did not fail in this rollout (another checkpoint, or a "
+              "stochastic env?)", file=sys.stderr)
+    if out is None:
+        stem = f"counterexample-{_safe_name(name)}__{_safe_name(task.name)}"
+        out = DEFAULT_OUT_DIR / "figures" / (stem + (".gif" if a.video else ".png"))
+    if a.video:
+        video.write_video(out, frames, fps=a.fps)
+    else:
+        video.contact_sheet(frames, out)
+    print(f"{len(frames)} frames" + (f" at {a.fps:g} fps" if a.video else "") + f", {out.stat().st_size / 1e3:.0f} kB")
+    print(out)
+    return 0
+
+
+def _scorecard_counterexample(a: argparse.Namespace) -> tuple[Any, Any, Any, str]:
+    from roa_gym.policies import load_policy
+    from roa_gym.scorecard import Scorecard
+
+    path = Path(a.scorecard)
+    if not path.is_file():
+        raise CLIError(f"expected --scorecard to be a scorecard JSON file, actual value: {a.scorecard!r} (no such "
+                       f"file)")
+    card = Scorecard.load(path)
+    if not a.estimate < len(card.estimates):
+        raise CLIError(f"expected --estimate in 0..{len(card.estimates) - 1} (the scorecard has {len(card.estimates)} "
+                       f"estimates), actual value: {a.estimate}")
+    est = card.estimates[a.estimate]
+    task = _load_task(card.task_path if card.task_path and Path(card.task_path).is_file() else card.env.task)
+    agent = a.agent or card.agent.path or None
+    _check_agent_exists(agent)
+    env = task.make_env()
+    try:
+        policy = load_policy(agent, env=env)
+    finally:
+        env.close()
+    sha = str(getattr(policy, "sha256", "") or "")
+    if card.agent.sha256 and sha and sha != card.agent.sha256:
+        raise CLIError(f"expected the scorecard's checkpoint (sha256 {card.agent.sha256[:12]}), actual value: "
+                       f"{agent!r} has sha256 {sha[:12]}; pass --agent with the checkpoint the scorecard evaluated")
+    return task, policy, est, card.agent.name or Path(str(agent)).name
+
+
+def _estimate_counterexample(a: argparse.Namespace) -> tuple[Any, Any, Any, str]:
+    from roa_gym.evaluate import build_loop, plan_evaluation
+    from roa_gym.search import estimate_roa
+
+    task = _load_task(a.task)
+    agent = a.agent
+    if agent is not None and agent.lower() in ("none", "autonomous"):
+        agent = None
+    elif agent is None:
+        raise CLIError(f"expected --agent PATH with --task {a.task!r}, actual value: none given")
+    _check_agent_exists(agent)
+    plan = plan_evaluation(agent, task, norms=[a.norm] if a.norm else None, episodes=0, **_estimator_kwargs(a))
+    loop, grad = (plan.torch_loop, plan.grad) if plan.torch_loop is not None else build_loop(
+        task, plan.policy, plan.grad, n_envs=a.n_envs, workers=a.workers)
+    try:
+        cfg = plan.job_config(plan.settings["norms"][0])
+        _info(a, f"roa-gym: estimating the ROA of {plan.info.name} on {task.name} (l{cfg.norm_label}, T={cfg.horizon}, "
+                 f"delta={cfg.delta:g}, {grad}) ...")
+        est = estimate_roa(loop, cfg)
+        print(est.summary())
+    finally:
+        if loop is not plan.torch_loop and callable(getattr(loop, "close", None)):
+            loop.close()
+    return task, plan.policy, est, plan.info.name
 
 
 def cmd_envs(a: argparse.Namespace) -> int:
