@@ -3,7 +3,8 @@
 :func:`~roa_gym.specs.get_spec` (this module imports nothing of roa_gym, so the dependency runs one way).
 
 Keys are gymnasium env ids. Each spec states the coordinates in the order ``get_state()``
-returns them, the equilibrium, periodic (angle) coordinates, the admissible box, the default
+returns them with their physical units (SI, as the env reports them; "" = unitless), the equilibrium,
+periodic (angle) coordinates, the admissible box, the default
 scaling C = diag(scale), the default (T, delta) and whether termination is failure.
 """
 
@@ -18,7 +19,7 @@ SPECS: dict[str, dict] = {}
 
 # gymnasium classic control --------------------------------------------------------------------
 SPECS["Pendulum-v1"] = dict(
-    names=("theta", "theta_dot"), equilibrium=(0.0, 0.0), periodic=(0,),
+    names=("theta", "theta_dot"), units=("rad", "rad/s"), equilibrium=(0.0, 0.0), periodic=(0,),
     low=(-PI, -8.0), high=(PI, 8.0), scale=(1 / PI, 1 / 8.0),
     horizon=200, delta=1e-2, slice_axes=(0, 1),
     description="Pendulum-v1 upright (theta=0). C scales the box [-pi,pi]x[-8,8] to the unit square, "
@@ -27,7 +28,8 @@ SPECS["Pendulum-v1"] = dict(
 
 _CP_THETA = 12 * 2 * PI / 360
 SPECS["CartPole-v1"] = dict(
-    names=("x", "x_dot", "theta", "theta_dot"), equilibrium=(0.0, 0.0, 0.0, 0.0), periodic=(),
+    names=("x", "x_dot", "theta", "theta_dot"), units=("m", "m/s", "rad", "rad/s"),
+    equilibrium=(0.0, 0.0, 0.0, 0.0), periodic=(),
     low=(-2.4, -2.0, -_CP_THETA, -2.0), high=(2.4, 2.0, _CP_THETA, 2.0),
     scale=(1 / 2.4, 1 / 2.0, 1 / _CP_THETA, 1 / 2.0),
     horizon=200, delta=0.25, termination_is_failure=True, slice_axes=(2, 3),
@@ -37,14 +39,14 @@ SPECS["CartPole-v1"] = dict(
 
 # roa_gym's own envs ---------------------------------------------------------------------------
 SPECS["roa_gym/YinPendulum-v0"] = dict(
-    names=("theta", "theta_dot"), equilibrium=(0.0, 0.0), periodic=(0,),
+    names=("theta", "theta_dot"), units=("rad", "rad/s"), equilibrium=(0.0, 0.0), periodic=(0,),
     low=(-PI, -8.0), high=(PI, 8.0), scale=None,
     horizon=500, delta=0.1, slice_axes=(0, 1),
     description="Yin et al. (2021) pendulum, theta=0 upright; C = I as in Havens et al. (2022).",
 )
 
 SPECS["roa_gym/YinPendulumPixels-v0"] = dict(
-    names=("theta", "theta_dot"), equilibrium=(0.0, 0.0), periodic=(0,),
+    names=("theta", "theta_dot"), units=("rad", "rad/s"), equilibrium=(0.0, 0.0), periodic=(0,),
     low=(-PI, -8.0), high=(PI, 8.0), scale=None,
     horizon=500, delta=0.1, slice_axes=(0, 1),
     description="Yin et al. (2021) pendulum observed through MuJoCo-rendered pixels; same dynamics and spec as "
@@ -53,7 +55,7 @@ SPECS["roa_gym/YinPendulumPixels-v0"] = dict(
 
 # The default n = 2 of roa_gym/Cubic-v0; tasks and the env itself use cubic_spec(n) for other n.
 SPECS["roa_gym/Cubic-v0"] = dict(
-    names=("x0", "x1"), equilibrium=(0.0, 0.0), low=(-10.0, -10.0), high=(10.0, 10.0),
+    names=("x0", "x1"), units=("", ""), equilibrium=(0.0, 0.0), low=(-10.0, -10.0), high=(10.0, 10.0),
     horizon=100, delta=1e-2, divergence_bound=1e3, slice_axes=(0, 1),
     description="cubic system x' = (1 - x^T M x)(-x), n=2 (other n: roa_gym.systems.cubic_spec(n)), RK4 dt=0.1; "
                 "autonomous. The env terminates once the state leaves the divergence bound.",
@@ -62,7 +64,8 @@ SPECS["roa_gym/Cubic-v0"] = dict(
 # gymnasium MuJoCo ---------------------------------------------------------------------------
 # State = concat(qpos, qvel) as ResetToState's MuJoCo adapter reads it.
 SPECS["InvertedPendulum-v5"] = dict(
-    names=("cart_x", "pole_angle", "cart_x_dot", "pole_angle_dot"), equilibrium=(0.0, 0.0, 0.0, 0.0),
+    names=("cart_x", "pole_angle", "cart_x_dot", "pole_angle_dot"), units=("m", "rad", "m/s", "rad/s"),
+    equilibrium=(0.0, 0.0, 0.0, 0.0),
     periodic=(), low=(-1.0, -0.2, -2.0, -2.0), high=(1.0, 0.2, 2.0, 2.0),
     scale=(1.0, 1 / 0.2, 1 / 2.0, 1 / 2.0),
     horizon=200, delta=0.25, termination_is_failure=True, slice_axes=(1, 3),
@@ -73,6 +76,7 @@ SPECS["InvertedPendulum-v5"] = dict(
 
 SPECS["InvertedDoublePendulum-v5"] = dict(
     names=("cart_x", "hinge1", "hinge2", "cart_x_dot", "hinge1_dot", "hinge2_dot"),
+    units=("m", "rad", "rad", "m/s", "rad/s", "rad/s"),
     equilibrium=(0.0,) * 6, periodic=(1, 2),
     low=(-1.0, -0.5, -0.5, -2.0, -3.0, -3.0), high=(1.0, 0.5, 0.5, 2.0, 3.0, 3.0),
     scale=(1.0, 2.0, 2.0, 0.5, 1 / 3.0, 1 / 3.0),
@@ -85,7 +89,7 @@ SPECS["InvertedDoublePendulum-v5"] = dict(
 # State = concat(physics qpos, qvel). In dm_control's pendulum and cartpole, hinge angle 0 is
 # upright (the pole's z axis along world z: observation cos = 1).
 SPECS["dm_control/pendulum-swingup-v0"] = dict(
-    names=("theta", "theta_dot"), equilibrium=(0.0, 0.0), periodic=(0,),
+    names=("theta", "theta_dot"), units=("rad", "rad/s"), equilibrium=(0.0, 0.0), periodic=(0,),
     low=(-PI, -8.0), high=(PI, 8.0), scale=(1 / PI, 1 / 8.0),
     horizon=250, delta=0.1, slice_axes=(0, 1),
     description="dm_control pendulum upright (hinge 0). No termination; T = 250 steps (5 s). C scales "
@@ -93,7 +97,8 @@ SPECS["dm_control/pendulum-swingup-v0"] = dict(
 )
 
 SPECS["dm_control/cartpole-balance-v0"] = dict(
-    names=("cart_x", "pole_angle", "cart_x_dot", "pole_angle_dot"), equilibrium=(0.0, 0.0, 0.0, 0.0),
+    names=("cart_x", "pole_angle", "cart_x_dot", "pole_angle_dot"), units=("m", "rad", "m/s", "rad/s"),
+    equilibrium=(0.0, 0.0, 0.0, 0.0),
     periodic=(1,), low=(-1.8, -PI, -3.0, -2 * PI), high=(1.8, PI, 3.0, 2 * PI),
     scale=(1 / 1.8, 1 / PI, 1 / 3.0, 1 / (2 * PI)),
     horizon=500, delta=0.25, slice_axes=(1, 3),
@@ -103,6 +108,7 @@ SPECS["dm_control/cartpole-balance-v0"] = dict(
 
 SPECS["dm_control/cartpole-two_poles-v0"] = dict(
     names=("cart_x", "hinge1", "hinge2", "cart_x_dot", "hinge1_dot", "hinge2_dot"),
+    units=("m", "rad", "rad", "m/s", "rad/s", "rad/s"),
     equilibrium=(0.0,) * 6, periodic=(1, 2),
     low=(-1.8, -PI, -PI, -3.0, -2 * PI, -2 * PI), high=(1.8, PI, PI, 3.0, 2 * PI, 2 * PI),
     scale=(1 / 1.8, 1 / PI, 1 / PI, 1 / 3.0, 1 / (2 * PI), 1 / (2 * PI)),

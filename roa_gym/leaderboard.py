@@ -49,7 +49,7 @@ COLUMNS: tuple[str, ...] = (
     "mean_return", "std_return", "n_rollouts", "wall_s", "seed", "created_at",
     "agent_sha256", "task", "task_sha256", "grad", "update", "restarts", "steps", "rtol", "eps", "scale",
     "r_max", "at_cap", "check_n", "check_failures", "check_upper95", "flags", "settings", "episodes",
-    "roa_gym_version",
+    "roa_gym_version", "group",
     "scorecard", "key",
 )
 
@@ -65,9 +65,12 @@ KEY_FIELDS: tuple[str, ...] = ("agent_sha256", "task", "task_sha256", "norm", "s
 #: ``settings`` cell reads as "" (unknown), so a rerun under today's key adds a row beside them.
 _KEY_FIELDS_V0 = ("agent_sha256", "task", "norm", "scale", "T", "delta", "grad", "update", "restarts", "steps",
                   "rtol", "eps", "seed", "episodes")
+#: The ``group`` column (the agent family of a training seed, from a suite's ``[[agents]] group``) came later and is
+#: not part of the key, so a file without it reads with every key unchanged and its group as "" (none).
 _LEGACY_SCHEMAS: tuple[tuple[tuple[str, ...], tuple[str, ...]], ...] = (
-    (tuple(c for c in COLUMNS if c not in ("flags", "settings")), _KEY_FIELDS_V0),  # 0.1.0 at 7450553
-    (tuple(c for c in COLUMNS if c != "settings"), _KEY_FIELDS_V0),  # 0.1.x: with flags
+    (tuple(c for c in COLUMNS if c not in ("flags", "settings", "group")), _KEY_FIELDS_V0),  # 0.1.0 at 7450553
+    (tuple(c for c in COLUMNS if c not in ("settings", "group")), _KEY_FIELDS_V0),  # 0.1.x: with flags
+    (tuple(c for c in COLUMNS if c != "group"), KEY_FIELDS),  # 0.1.x: with settings, before groups
 )
 
 _NUMERIC_KEY = ("T", "delta", "restarts", "steps", "rtol", "eps", "seed", "episodes")
@@ -75,6 +78,12 @@ _NUMERIC_KEY = ("T", "delta", "restarts", "steps", "rtol", "eps", "seed", "episo
 #: Columns read back as numbers by :meth:`Leaderboard.to_frame`.
 NUMERIC = ("T", "delta", "radius", "r_lo", "r_hi", "mean_return", "std_return", "n_rollouts", "wall_s", "seed",
            "restarts", "steps", "rtol", "eps", "r_max", "check_n", "check_failures", "check_upper95", "episodes")
+
+#: ``dtype=`` for reading a leaderboard with ``pandas.read_csv`` yourself: text columns stay text (without it the
+#: norm column "2", "inf" is read as the floats 2.0, inf, a group "1" as an int, an empty flags cell as NaN); use
+#: with ``keep_default_na=False`` and convert :data:`NUMERIC` with ``pd.to_numeric``. :meth:`Leaderboard.to_frame`
+#: does all of that.
+CSV_DTYPES: dict[str, type] = {c: str for c in COLUMNS if c not in NUMERIC}
 
 
 def _fmt(v: Any) -> str:
@@ -243,11 +252,12 @@ class Leaderboard:
         except csv.Error as e:
             raise LeaderboardError(f"expected a valid CSV at {str(self.path)!r}, actual error: {e}") from None
         key_fields: Sequence[str] = KEY_FIELDS
+        legacy = False
         for cols, fields in _LEGACY_SCHEMAS:
             if tuple(header) == cols:
-                key_fields = fields
+                key_fields, legacy = fields, True
                 break
-        if tuple(header) != COLUMNS and key_fields is KEY_FIELDS:
+        if tuple(header) != COLUMNS and not legacy:
             shown = ",".join(header)
             if len(shown) > 80:
                 shown = shown[:77] + "..."
@@ -269,7 +279,7 @@ class Leaderboard:
                 raise LeaderboardError(f"expected line {i} of {str(self.path)!r} to carry the key of its fields "
                                        f"({want}), actual key: {row['key']!r}; the line was cut or edited: delete "
                                        f"it (its job is rerun) or restore it (the file was left untouched)")
-            if key_fields is not KEY_FIELDS:  # an earlier schema: today's columns, today's key
+            if legacy:  # an earlier schema: today's columns, today's key
                 row = {c: row.get(c, "") for c in COLUMNS}
                 row["key"] = row_key(row)
             rows.append(row)
@@ -368,7 +378,9 @@ class Leaderboard:
 
     # ---- analysis -----------------------------------------------------------------------------
     def to_frame(self):
-        """The rows as a pandas DataFrame, numeric columns as floats (``inf`` kept)."""
+        """The rows as a pandas DataFrame: the :data:`NUMERIC` columns as floats (``inf`` kept, an empty cell NaN),
+        ``at_cap`` as bool, every other column as text (``norm`` "1", "2", "inf"; ``scale`` "spec" or the diagonal;
+        ``flags``, ``settings``, ``group`` "" where empty)."""
         return to_frame(self._read())
 
     def ranking(self, sort: str = "radius", ascending: bool | None = None):
@@ -432,6 +444,7 @@ def rows_from_scorecard(card, scorecard_path: str | os.PathLike | None = None) -
             "created_at": card.created_at, "r_max": est.r_max, "at_cap": bool(est.at_cap), "check_n": est.check_n,
             "check_failures": est.check_failures, "check_upper95": est.check_upper95,
             "flags": ";".join(est.flags), "roa_gym_version": card.versions.get("roa_gym", ""),
+            "group": getattr(card.agent, "group", ""),
             "scorecard": "" if scorecard_path is None else Path(scorecard_path).as_posix(),
         })
     return rows
@@ -459,5 +472,5 @@ def scale_label(scale: Any) -> str:
     return ";".join(_fmt(float(v)) for v in scale)
 
 
-__all__ = ["COLUMNS", "KEY_FIELDS", "Leaderboard", "row_key", "row_identity", "normalise_row", "to_frame",
-           "rows_from_scorecard", "estimate_config", "scale_label"]
+__all__ = ["COLUMNS", "KEY_FIELDS", "NUMERIC", "CSV_DTYPES", "Leaderboard", "row_key", "row_identity", "normalise_row",
+           "to_frame", "rows_from_scorecard", "estimate_config", "scale_label"]

@@ -72,7 +72,9 @@ def protocol_header(df) -> str:
         "not a certificate; [r_lo, r_hi] brackets it (r_hi: a counterexample in hand; inf: none up to r_max, the "
         "whole admissible box). check: failures among uniform samples in the ball (and the one-sided 95% upper "
         "bound on the failing fraction); a nonzero count means the attack missed failing states inside the ball, "
-        "so that radius overestimates.",
+        "so that radius overestimates. In state units: how far the ball reaches from x_e along each coordinate "
+        "(r / C_ii, each alone in l1 and l2, all at once in linf) and the fraction of the admissible box's volume "
+        "it covers.",
     ]
     return "\n\n".join(lines)
 
@@ -99,6 +101,150 @@ def flags_with_disagreement(df) -> list[str]:
     return [f.replace(";", ", ") or "-" for f in out]
 
 
+# ---- physical units ---------------------------------------------------------------------------
+def _find_file(path: str, near: Any) -> Any:
+    """A scorecard path as a row records it (relative to the working folder, or to the checkout the suite ran in):
+    the existing file, trying the folders above the leaderboard too; None if none exists."""
+    from pathlib import Path
+
+    p = Path(path)
+    if p.is_absolute():
+        return p if p.is_file() else None
+    if p.is_file():
+        return p
+    if near is not None:
+        for d in [Path(near).resolve().parent, *Path(near).resolve().parents]:
+            if (d / p).is_file():
+                return d / p
+    return None
+
+
+def row_specs(df, near: Any = None) -> list[Any]:
+    """Each row's :class:`~roa_gym.specs.StateSpec` (None where unknown): from the row's scorecard where that file
+    exists (it records the spec it ran under, overrides such as ``cubic:n=5`` included), else the task as loaded now;
+    units the scorecard predates are taken from the task where the coordinates agree.
+
+    Args:
+        near: the leaderboard file: scorecard paths are also tried relative to the folders above it.
+    """
+    from roa_gym.specs import spec_from_dict
+
+    cache: dict = {}
+
+    def task_spec(task: str):
+        if ("task", task) not in cache:
+            try:
+                from roa_gym.tasks import load_task
+
+                cache[("task", task)] = load_task(str(task)).spec
+            except Exception:  # noqa: BLE001  (a task file that moved, a user's env: the cell stays empty)
+                cache[("task", task)] = None
+        return cache[("task", task)]
+
+    def card_spec(path: str):
+        if ("card", path) not in cache:
+            spec = None
+            f = _find_file(path, near) if path else None
+            if f is not None:
+                import json
+
+                try:
+                    spec = spec_from_dict(json.loads(f.read_text(encoding="utf-8"))["env"]["spec"])
+                except (OSError, ValueError, KeyError, TypeError):
+                    spec = None
+            cache[("card", path)] = spec
+        return cache[("card", path)]
+
+    out = []
+    for task, card in zip(df["task"], df["scorecard"] if "scorecard" in df.columns else [""] * len(df)):
+        spec = card_spec(str(card) if isinstance(card, str) else "")
+        now = task_spec(task)
+        if spec is None:
+            spec = now
+        elif spec.units is None and now is not None and now.names == spec.names and now.units is not None:
+            spec = spec.replace(units=now.units)
+        out.append(spec)
+    return out
+
+
+def _scale_C(spec: Any, scale: Any) -> Any:
+    import numpy as np
+
+    if not isinstance(scale, str) or scale in ("", "spec", "default"):
+        return spec.default_C()
+    return np.diag([float(v) for v in scale.split(";")])
+
+
+def physical_cells(df, near: Any = None) -> list[str]:
+    """Each row's radius in the state's own units (:meth:`~roa_gym.specs.StateSpec.describe_ball`, compact): the
+    ball's reach from x_e along each coordinate and the fraction of the box's volume it covers; "" where the spec
+    is unknown."""
+    out = []
+    for spec, r, p, scale in zip(row_specs(df, near), df["radius"], df["norm"], df["scale"]):
+        try:
+            out.append("" if spec is None or r != r else spec.describe_ball(float(r), _scale_C(spec, scale), p,
+                                                                           compact=True))
+        except (ValueError, TypeError):  # a diagonal of another length, a norm the spec cannot use
+            out.append("")
+    return out
+
+
+# ---- seeds of one agent family ----------------------------------------------------------------------
+#: The interval over training seeds: scipy.stats.bootstrap of the mean radius, percentile method, 95%, seeded.
+CI_LEVEL = 0.95
+CI_RESAMPLES = 9999
+
+
+def seed_interval(radii: Sequence[float], *, seed: int = 0) -> tuple[float, float, float]:
+    """(mean, low, high): the mean of the seeds' radii and its 95% bootstrap interval (``scipy.stats.bootstrap``,
+    percentile method, 9999 resamples, seeded; equal radii give a zero-width interval).
+
+    Raises:
+        ValueError: fewer than two radii.
+    """
+    import numpy as np
+
+    x = np.asarray([float(v) for v in radii], dtype=float)
+    if x.size < 2:
+        raise ValueError(f"expected the radii of at least 2 seeds for an interval, actual value: {x.size}")
+    mean = float(x.mean())
+    if np.ptp(x) == 0:
+        return mean, mean, mean
+    from scipy.stats import bootstrap
+
+    res = bootstrap((x,), np.mean, confidence_level=CI_LEVEL, n_resamples=CI_RESAMPLES, method="percentile",
+                    random_state=np.random.default_rng(seed))
+    return mean, float(res.confidence_interval.low), float(res.confidence_interval.high)
+
+
+def seed_groups(df) -> list[tuple[Any, list[int], tuple[float, float, float] | None, int]]:
+    """The agent families of a leaderboard frame: per (``group``, ranking cell: task, C, norm, T, delta, grad), the
+    row indices, the seed interval (:func:`seed_interval` over the agents' radii; an agent evaluated under several
+    evaluation seeds counts once, with its mean radius), or None with one agent, and the number of agents."""
+    if "group" not in df.columns:
+        return []
+    out = []
+    sub = df[df["group"].fillna("").astype(str) != ""]
+    for key, g in sub.groupby(["group", *GROUP], dropna=False, sort=True):
+        who = g["agent_sha256"].where(g["agent_sha256"].astype(str) != "", "path:" + g["agent"].astype(str))
+        per_agent = g.groupby(who, sort=False)["radius"].mean()
+        ci = seed_interval(per_agent.to_numpy()) if len(per_agent) >= 2 else None
+        out.append((key, list(g.index), ci, len(per_agent)))
+    return out
+
+
+def seed_cells(df) -> list[str]:
+    """Per row, its family's interval: ``mean [low, high] (k seeds)``; "" for rows without a group or alone in
+    theirs."""
+    cells = [""] * len(df)
+    pos = {ix: i for i, ix in enumerate(df.index)}
+    for _, rows, ci, k in seed_groups(df):
+        text = "" if ci is None else f"{ci[0]:.3g} [{ci[1]:.3g}, {ci[2]:.3g}] ({k} seeds)"
+        for ix in rows:
+            cells[pos[ix]] = text
+    return cells
+
+
 def render_table(lb: Any, *, sort: str = "radius", task: str | None = None, markdown: bool = False) -> str:
     """The ranked leaderboard (a :class:`~roa_gym.leaderboard.Leaderboard`) as text (or markdown with the protocol
     header, for the README)."""
@@ -120,13 +266,26 @@ def render_table(lb: Any, *, sort: str = "radius", task: str | None = None, mark
                    T_=rk["T"].map("{:g}".format), delta_=rk["delta"].map("{:g}".format),
                    n_rollouts_=rk["n_rollouts"].map(lambda v: "" if v != v else f"{int(v)}"),
                    rank_=rk["rank"].map(lambda v: f"{int(v)}"))
-    cols = ["rank_", "agent", "algo", "task", "norm", "T_", "delta_", "grad", "radius", "bracket", "ret", "check",
-            "n_rollouts_", "wall_s", "flags"]
+    rk = rk.assign(physical=physical_cells(rk, lb.path))
+    cols = ["rank_", "agent", "algo", "task", "norm", "T_", "delta_", "grad", "radius", "bracket", "physical", "ret",
+            "check", "n_rollouts_", "wall_s", "flags"]
+    groups = "group" in rk.columns and bool((rk["group"].fillna("").astype(str) != "").any())
+    if groups:
+        rk = rk.assign(seeds=seed_cells(rk), group_=rk["group"].fillna("").astype(str))
+        cols[cols.index("bracket") + 1:cols.index("bracket") + 1] = ["group_", "seeds"]
     view = rk[cols].rename(columns={"rank_": "rank", "T_": "T", "delta_": "delta", "ret": "return",
-                                    "n_rollouts_": "rollouts", "bracket": "[r_lo, r_hi]"})
+                                    "n_rollouts_": "rollouts", "bracket": "[r_lo, r_hi]",
+                                    "physical": "in state units (reach; box volume)", "group_": "group",
+                                    "seeds": "group mean [95% CI]"})
     if markdown:
-        return protocol_header(df) + "\n\n" + markdown_table(view, floatfmt=".3g")
+        head = protocol_header(df)
+        if groups:
+            head += ("\n\ngroup mean [95% CI]: the mean radius of a group's training seeds (the agents of one "
+                     "[[agents]] group, in the same task, C, norm, T, delta and grad) and its 95% bootstrap interval "
+                     "(scipy.stats.bootstrap, percentile, 9999 resamples), beside each seed's own row.")
+        return head + "\n\n" + markdown_table(view, floatfmt=".3g")
     return view.to_string(index=False)
 
 
-__all__ = ["GROUP", "ranking", "markdown_table", "protocol_header", "flags_with_disagreement", "render_table"]
+__all__ = ["GROUP", "ranking", "markdown_table", "protocol_header", "flags_with_disagreement", "render_table",
+           "row_specs", "physical_cells", "seed_interval", "seed_groups", "seed_cells"]

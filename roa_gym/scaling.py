@@ -23,17 +23,9 @@ import numpy as np
 
 from roa_gym.closed_loop import ClosedLoop
 from roa_gym.search import ROAEstimate, estimate_roa
-from roa_gym.specs import parse_norm
+from roa_gym.specs import log_unit_ball_volume, parse_norm
 
 METHODS = ("cma", "random")
-
-
-def log_unit_ball_volume(n: int, p: Any) -> float:
-    """``log V_p(n)``, the log-volume of the unit p-ball in R^n (p in {1, 2, inf})."""
-    p = parse_norm(p)
-    if p == math.inf:
-        return n * math.log(2.0)
-    return n * math.log(2.0 * math.gamma(1.0 + 1.0 / p)) - math.lgamma(1.0 + n / p)
 
 
 def log_volume(radius: float, C_diag: np.ndarray, p: Any) -> float:

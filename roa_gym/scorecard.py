@@ -33,12 +33,14 @@ _VERSION_PACKAGES = {"roa_gym": "roa-gym", "gymnasium": "gymnasium", "stable-bas
 
 @dataclass(frozen=True)
 class AgentInfo:
-    """Which agent: its path as given, the sha256 of its checkpoint file ("" if none), its algorithm."""
+    """Which agent: its path as given, the sha256 of its checkpoint file ("" if none), its algorithm, its name, and
+    its group (the agent family its training seed belongs to, "" for none: the leaderboard's seed intervals)."""
 
     path: str
     sha256: str
     algorithm: str
     name: str = ""
+    group: str = ""
 
 
 @dataclass(frozen=True)
@@ -90,6 +92,9 @@ class Scorecard:
         settings: the resolved evaluation settings (norms, horizon, delta, grad, ...).
         wall_s: wall time of the whole evaluation.
         provenance: where it ran, when not in the driver's process (a Ray suite: ``ray_node_id``, ``host``).
+        env_check: the reset-to-state check of the task before the run (``roa-gym evaluate``): ``"passed"``,
+            ``"passed (cached)"``, ``"skipped"`` (``--skip-env-check``: the env's state protocol was not verified), or
+            "" (not run: the Python API and suites).
     """
 
     agent: AgentInfo
@@ -105,6 +110,36 @@ class Scorecard:
     settings: dict = field(default_factory=dict)
     wall_s: float = 0.0
     provenance: dict = field(default_factory=dict)
+    env_check: str = ""
+
+    # ---- physical units ------------------------------------------------------------------------
+    def spec(self) -> Any:
+        """The task's :class:`~roa_gym.specs.StateSpec`, rebuilt from the scorecard (None if it cannot be)."""
+        from roa_gym.specs import spec_from_dict
+
+        try:
+            return spec_from_dict(self.env.spec)
+        except (ValueError, TypeError, KeyError):
+            return None
+
+    def radius_meanings(self) -> list[dict[str, Any]]:
+        """Per estimate, what its radius means in the state's own units: each coordinate's reach from x_e
+        (``extent``, with ``units``), the fraction of the box's volume the ball covers (``box_fraction``, with
+        ``box_fraction_how``: inside / covers / partial / unbounded) and the one-line ``text``
+        (:meth:`roa_gym.specs.StateSpec.describe_ball`)."""
+        spec = self.spec()
+        out = []
+        for est in self.estimates:
+            if spec is None or est.C is None or spec.n != len(est.C):
+                out.append({})
+                continue
+            C = [list(row) for row in est.C]
+            frac, how = spec.ball_box_fraction(est.radius, C, est.p)
+            out.append({"extent": dict(zip(spec.names, (float(v) for v in spec.ball_extent(est.radius, C, est.p)))),
+                        "units": dict(zip(spec.names, (spec.unit(i) or "" for i in range(spec.n)))),
+                        "box_fraction": frac, "box_fraction_how": how,
+                        "text": spec.describe_ball(est.radius, C, est.p)})
+        return out
 
     # ---- serialisation ------------------------------------------------------------------------
     def to_dict(self) -> dict[str, Any]:
@@ -124,6 +159,8 @@ class Scorecard:
             "settings": dict(self.settings),
             "wall_s": self.wall_s,
             **({"provenance": dict(self.provenance)} if self.provenance else {}),
+            **({"env_check": self.env_check} if self.env_check else {}),
+            "radius_meanings": self.radius_meanings(),
         })
 
     def to_json(self, indent: int | None = 2) -> str:
@@ -146,7 +183,7 @@ class Scorecard:
             versions=dict(d["versions"]), seed=int(d["seed"]), created_at=str(d["created_at"]),
             task_path=d.get("task", {}).get("path", ""), task_sha256=d.get("task", {}).get("sha256", ""),
             settings=dict(d.get("settings", {})), wall_s=float(d.get("wall_s", 0.0)),
-            provenance=dict(d.get("provenance", {})),
+            provenance=dict(d.get("provenance", {})), env_check=str(d.get("env_check", "")),
         )
 
     @classmethod
@@ -220,6 +257,7 @@ class Scorecard:
             else "- return: not measured (0 episodes)",
             f"- seed {self.seed}; created {self.created_at}; {self.wall_s:.1f} s",
             f"- versions: {vers}",
+            *([f"- env check: {_ENV_CHECK_TEXT.get(self.env_check, self.env_check)}"] if self.env_check else []),
             "",
             "| norm | C | T | delta | grad | radius | [r_lo, r_hi] | r_max | counterexample x0* | rollouts | "
             "wall s | check (fail/n, 95% upper) | flags |",
@@ -238,6 +276,11 @@ class Scorecard:
             )
         lines += ["", "Radius: the largest r with no failing x0 found in {x : ||C (x - x_e)||_p <= r}; an estimate, "
                   "not a certificate. r_hi: the smallest r with a counterexample in hand."]
+        meanings = self.radius_meanings()
+        if any(meanings):
+            lines += ["", "In the state's units (reach from x_e along each coordinate; volume of the box covered):"]
+            lines += [f"- l{est.norm_label}, r = {est.radius:.4g}: {m['text']}"
+                      for est, m in zip(self.estimates, meanings) if m]
         lines += _flag_notes(self.estimates)
         return "\n".join(lines)
 
@@ -245,6 +288,13 @@ class Scorecard:
         """One line per estimate."""
         head = f"{self.agent.name or self.agent.path} on {self.env.task}: return {self.returns.mean:.2f}"
         return "\n".join([head] + ["  " + e.summary() for e in self.estimates])
+
+
+_ENV_CHECK_TEXT = {"passed": "passed (roa-gym check-env: reset-to-state round trips, fresh observations, "
+                             "determinism)",
+                   "passed (cached)": "passed earlier for this task file (cached; roa-gym check-env TASK reruns it)",
+                   "skipped": "SKIPPED (--skip-env-check): the env's reset-to-state was not verified; the radius is "
+                              "only as good as the env's set_state"}
 
 
 def check_out_path(path: str | os.PathLike, *, what: str = "scorecard") -> None:

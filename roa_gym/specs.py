@@ -63,6 +63,24 @@ def norm(z: np.ndarray, p: float, axis: int = -1) -> np.ndarray:
     return np.sqrt(np.sum(z * z, axis=axis))
 
 
+def log_unit_ball_volume(n: int, p: Any) -> float:
+    """``log V_p(n)``, the log-volume of the unit p-ball in R^n (p in {1, 2, inf}):
+    ``n log(2 Gamma(1 + 1/p)) - log Gamma(1 + n/p)``; ``n log 2`` for p = inf."""
+    p = parse_norm(p)
+    if p == math.inf:
+        return n * math.log(2.0)
+    return n * math.log(2.0 * math.gamma(1.0 + 1.0 / p)) - math.lgamma(1.0 + n / p)
+
+
+def _percent(frac: float) -> str:
+    """A fraction as a percentage with 2 significant digits (tiny ones in powers of ten)."""
+    if frac >= 1e-6:
+        return f"{100 * frac:.2g}%"
+    if frac <= 0:
+        return "0%"
+    return f"{100 * frac:.1e}%"
+
+
 def wrap_angle(a: np.ndarray) -> np.ndarray:
     """Wrap angles into (-pi, pi]."""
     w = np.mod(a + np.pi, 2 * np.pi) - np.pi
@@ -93,6 +111,8 @@ class StateSpec:
         slice_axes: the two coordinates of the default 2-D ground-truth slice.
         tail_from: if set, the loss is ``max_{t in [tail_from, T]} ||d(x_t, x_e)||^2`` (tail loss).
         description: free text.
+        units: one physical unit per coordinate (``"rad"``, ``"m/s"``; ``""`` = unitless), or None (not stated:
+            :meth:`unit` derives rad and rad/s for angles and their rates).
     """
 
     names: tuple[str, ...]
@@ -108,6 +128,7 @@ class StateSpec:
     slice_axes: tuple[int, int] = (0, 1)
     tail_from: int | None = None
     description: str = ""
+    units: tuple[str, ...] | None = None
     _cache: dict = field(default_factory=dict, repr=False, compare=False, hash=False)
 
     def __post_init__(self) -> None:
@@ -155,6 +176,12 @@ class StateSpec:
         set_(self, "slice_axes", axes)
         if self.tail_from is not None:
             set_(self, "tail_from", int(self.tail_from))
+        if self.units is not None:
+            units = self.units
+            if isinstance(units, str) or len(tuple(units)) != n or not all(isinstance(u, str) for u in units):
+                raise SpecError(f"expected units as a list of {n} strings, one per coordinate ({', '.join(names)}; "
+                                f"\"\" for a unitless one), actual value: {units!r}")
+            set_(self, "units", tuple(u.strip() for u in units))
 
     # ---- basic properties -------------------------------------------------------------------
     @property
@@ -249,6 +276,88 @@ class StateSpec:
             caps = np.where(rows > 0, h / rows, np.inf)
         r = float(np.min(caps))
         return r
+
+    # ---- physical units -------------------------------------------------------------------------
+    def unit(self, i: int) -> str | None:
+        """The unit of coordinate ``i``: the spec's ``units`` entry ("" = unitless), else derived (a periodic
+        coordinate is an angle, rad; ``<angle>_dot`` its rate, rad/s), else None (not stated)."""
+        if self.units is not None:
+            return self.units[i]
+        name = self.names[i]
+        if i in self.periodic:
+            return "rad"
+        if name.endswith("_dot") and name[:-4] in self.names and self.names.index(name[:-4]) in self.periodic:
+            return "rad/s"
+        return None
+
+    def ball_extent(self, r: float, C: Any | None = None, p: Any = 2) -> np.ndarray:
+        """How far the ball ``{x : ||C (x - x_e)||_p <= r}`` reaches along each coordinate, in the state's own units:
+        ``r ||row_i(C^-1)||_q`` (q the dual of p), which is ``r / C_ii`` for a diagonal C, in every norm. With
+        p = inf every coordinate reaches its extent at once (the ball is a box); with p = 1, 2 each alone."""
+        p = parse_norm(p)
+        Cinv = np.linalg.inv(self.check_C(C))
+        return float(r) * norm(Cinv, dual_norm(p), axis=1)
+
+    def ball_box_fraction(self, r: float, C: Any | None = None, p: Any = 2) -> tuple[float, str]:
+        """The fraction of the admissible box's volume that the ball ``{x : ||C (x - x_e)||_p <= r}`` covers.
+
+        Returns ``(fraction, how)``: ``how`` is ``"inside"`` (the ball lies in the box: ``V_p(n) r^n / |det C|``
+        over the box's volume, exact), ``"covers"`` (every corner of the box is in the ball: 1), ``"partial"`` (the
+        ball crosses the box's faces: the fraction of 200,000 uniform points of the box inside it, seeded) or
+        ``"unbounded"`` (the box is infinite: nan).
+        """
+        p = parse_norm(p)
+        Cm = self.check_C(C)
+        lo, hi = np.asarray(self.low, dtype=float), np.asarray(self.high, dtype=float)
+        if not (np.all(np.isfinite(lo)) and np.all(np.isfinite(hi))):
+            return math.nan, "unbounded"
+        r = float(r)
+        if r <= 0:
+            return 0.0, "inside"
+        if r <= self.r_max(Cm, p) * (1 + 1e-12):
+            n = self.n
+            log_frac = (log_unit_ball_volume(n, p) + n * math.log(r) - float(np.linalg.slogdet(Cm)[1])
+                        - float(np.sum(np.log(hi - lo))))
+            return float(math.exp(min(log_frac, 0.0))), "inside"
+        xe = self.xe
+        far = np.maximum(np.abs(lo - xe), np.abs(hi - xe))
+        if np.allclose(Cm, np.diag(np.diag(Cm))):
+            corner = float(norm(np.abs(np.diag(Cm)) * far, p))
+        elif self.n <= 16:
+            signs = np.array(np.meshgrid(*[[0, 1]] * self.n, indexing="ij")).reshape(self.n, -1).T
+            corners = np.where(signs == 1, hi, lo) - xe
+            corner = float(np.max(norm(corners @ Cm.T, p)))
+        else:
+            corner = math.inf
+        if corner <= r:
+            return 1.0, "covers"
+        rng = np.random.default_rng(0)
+        x = rng.uniform(lo, hi, size=(200_000, self.n))
+        inside = norm(self.diff(x) @ Cm.T, p) <= r
+        return float(np.mean(inside)), "partial"
+
+    def describe_ball(self, r: float, C: Any | None = None, p: Any = 2, *, digits: int = 3,
+                      compact: bool = False) -> str:
+        """The ball ``{x : ||C (x - x_e)||_p <= r}`` in physical units, one line: each coordinate's reach from x_e
+        with its unit, and the fraction of the box's volume it covers, e.g. ``theta +-0.351 rad, theta_dot +-2.81
+        rad/s (each alone; l2 ball); 3.1% of the box's volume``. ``compact``: ``theta 0.351 rad, theta_dot 2.81
+        rad/s; 3.1% of box`` (a table cell)."""
+        p = parse_norm(p)
+        ext = self.ball_extent(r, C, p)
+        parts = []
+        for i, (name, e) in enumerate(zip(self.names, ext)):
+            u = self.unit(i)
+            parts.append(f"{name} {'' if compact else '+-'}{e:.{digits}g}" + (f" {u}" if u else ""))
+        how = "at once, a box" if p == math.inf else "each alone"
+        text = ", ".join(parts) + ("" if compact else f" ({how}; l{norm_label(p)} ball)")
+        frac, kind = self.ball_box_fraction(r, C, p)
+        box = "box" if compact else "the box's volume"
+        if kind == "covers":
+            return text + "; covers the box"
+        if kind == "unbounded":
+            return text + ("; box unbounded" if compact else "; the box is unbounded (no volume fraction)")
+        approx = ("~" if compact else "about ") if kind == "partial" else ""
+        return text + f"; {approx}{_percent(frac)} of {box}"
 
 
 # ---- registry -------------------------------------------------------------------------------

@@ -68,6 +68,7 @@ def cubic_spec(n: int, *, box: float = 10.0, horizon: int = 100, delta: float = 
     """State spec of the cubic system: equilibrium 0, admissible box [-box, box]^n."""
     return StateSpec(
         names=tuple(f"x{i}" for i in range(n)),
+        units=("",) * n,
         equilibrium=(0.0,) * n,
         low=(-box,) * n,
         high=(box,) * n,
