@@ -15,6 +15,8 @@ a :class:`CheckResult` whose message names the likely cause of a failure. The ch
   sequence, even with another rollout in between;
 - ``gymnasium_env_checker``: ``gymnasium.utils.env_checker.check_env`` passes on the wrapped env.
 
+:func:`ensure_checked` runs them once per task file before ``roa-gym evaluate`` (cached under :func:`cache_dir`).
+
 Example:
     >>> from roa_gym.tasks import load_task
     >>> report = check_task(load_task("pendulum-v1"))
@@ -24,13 +26,19 @@ Example:
 
 from __future__ import annotations
 
+import hashlib
+import json
+import os
 import time
 import warnings
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
 import numpy as np
+
+from roa_gym.paths import file_sha256
 
 STATE_ATOL = 1e-9
 OBS_ATOL = 1e-6
@@ -351,3 +359,115 @@ def check_task(task: Any, *, n_states: int = 3, steps: int = 20, seed: int = 0,
     finally:
         env.close()
     return report
+
+
+# ---- the cached check before an evaluation ----------------------------------------------------
+#: Environment variable naming the cache folder (default ``$XDG_CACHE_HOME/roa_gym``, else ``~/.cache/roa_gym``).
+CACHE_ENV_VAR = "ROA_GYM_CACHE_DIR"
+#: The quick checks' budget: states per round trip, steps per determinism rollout.
+QUICK = {"n_states": 2, "steps": 10}
+
+
+def cache_dir() -> Path:
+    """roa_gym's cache folder: ``$ROA_GYM_CACHE_DIR``, else ``$XDG_CACHE_HOME/roa_gym``, else ``~/.cache/roa_gym``."""
+    if os.environ.get(CACHE_ENV_VAR):
+        return Path(os.environ[CACHE_ENV_VAR]).expanduser()
+    base = os.environ.get("XDG_CACHE_HOME") or str(Path.home() / ".cache")
+    return Path(base).expanduser() / "roa_gym"
+
+
+def _module_sha256(env_id: str) -> str:
+    """The sha256 of the source file of an env's entry point ("" where it cannot be found): a changed env module
+    is checked again."""
+    try:
+        import importlib
+        import inspect
+
+        import gymnasium as gym
+
+        from roa_gym.tasks import _ensure_env_registries
+
+        mod_name, _, env_name = env_id.rpartition(":")
+        if mod_name:
+            importlib.import_module(mod_name)
+        _ensure_env_registries(env_name)
+        entry = gym.spec(env_name).entry_point
+        if isinstance(entry, str):
+            module = importlib.import_module(entry.partition(":")[0])
+        else:
+            module = inspect.getmodule(entry)
+        path = inspect.getsourcefile(module) if module is not None else None
+        return file_sha256(path) if path else ""
+    except Exception:  # noqa: BLE001  (no cache key part then; the check still runs)
+        return ""
+
+
+def task_check_key(task: Any) -> str:
+    """The cache key of a task's check: the sha256 of its file, of what the loaded task adds to it (overrides such
+    as ``cubic:n=5``, the spec), of its env's module file, and of the roa_gym and gymnasium versions."""
+    from importlib import metadata
+
+    from roa_gym.specs import spec_to_dict
+
+    path = str(getattr(task, "path", "") or "")
+    parts = {
+        "file": file_sha256(path) if path and os.path.isfile(path) else "", "env_id": task.env_id,
+        "env_kwargs": task.env_kwargs, "obs": task.obs, "frame_stack": task.frame_stack, "frame_pad": task.frame_pad,
+        "flatten": task.flatten, "action_repeat": task.action_repeat, "render": task.render, "reset": task.reset,
+        "spec": spec_to_dict(task.spec), "module": _module_sha256(task.env_id), "quick": QUICK,
+        "versions": [metadata.version(d) for d in ("roa-gym", "gymnasium")],
+    }
+    return hashlib.sha256(json.dumps(parts, sort_keys=True, default=str).encode()).hexdigest()
+
+
+@dataclass(frozen=True)
+class CachedCheck:
+    """The outcome of :func:`ensure_checked`: the report (None when the cache answered), whether it came from the
+    cache, and the cache file."""
+
+    ok: bool
+    cached: bool
+    report: CheckReport | None
+    path: Path
+
+    def error_line(self) -> str:
+        """One line naming the first failed check and its fix (for a failed report)."""
+        if self.report is None or self.ok:
+            return ""
+        f = self.report.failures[0]
+        more = f" (and {len(self.report.failures) - 1} more)" if len(self.report.failures) > 1 else ""
+        return (f"expected task {self.report.task!r} to pass the env check before an evaluation, actual value: check "
+                f"{f.name!r} failed{more}: {f.message}; fix: {f.cause or 'see the check'}; "
+                f"`roa-gym check-env {self.report.task}` shows every check, and --skip-env-check evaluates anyway "
+                f"(the scorecard says so)")
+
+
+def ensure_checked(task: Any, *, log: Callable[[str], None] | None = None) -> CachedCheck:
+    """The quick checks (:func:`check_task` at :data:`QUICK`) on a task not checked before; a pass is cached under
+    :func:`cache_dir` by :func:`task_check_key`, so the next evaluation of the same task file is not slowed.
+
+    Args:
+        task: a :class:`roa_gym.tasks.Task`.
+        log: ``log(str)`` for one line before a check runs and one after (default: silent).
+    """
+    key = task_check_key(task)
+    path = cache_dir() / "env-checks" / f"{key}.json"
+    if path.is_file():
+        return CachedCheck(ok=True, cached=True, report=None, path=path)
+    if log is not None:
+        log(f"roa-gym: task {task.name} has not been checked here before: running the quick env checks "
+            f"(reset-to-state round trips, fresh observations, determinism; cached in {path.parent})")
+    report = check_task(task, **QUICK)
+    if log is not None:
+        log(f"roa-gym: env check: {str(report).splitlines()[0]}")
+    if report.ok:
+        try:
+            path.parent.mkdir(parents=True, exist_ok=True)
+            tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+            tmp.write_text(json.dumps(report.to_dict(), indent=1, default=str) + "\n", encoding="utf-8")
+            os.replace(tmp, path)
+        except OSError as e:
+            if log is not None:
+                log(f"roa-gym: warning: the env check's pass was not cached ({e}); set ${CACHE_ENV_VAR} to a "
+                    f"writable folder")
+    return CachedCheck(ok=report.ok, cached=False, report=report, path=path)

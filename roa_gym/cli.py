@@ -25,6 +25,7 @@ Global options (before or after the subcommand): ``--quiet`` (no progress bars o
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import math
 import os
 import re
@@ -133,6 +134,15 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--json", action="store_true", help="print the scorecard as JSON instead of markdown")
     ev.add_argument("--name", help="the agent's name on the scorecard and leaderboard (default: the bundle's "
                                    "model-card name, else the checkpoint's file or folder name)")
+    ev.add_argument("--protocol", metavar="SUITE",
+                    help="take the settings of a suite's cells (its [protocol] and each [[settings]] entry, seeds "
+                         "included), e.g. evaluations/suites/zoo-pendulum.toml, so the rows match the suite's rows on "
+                         "the leaderboard; one evaluation per cell and seed; flags given explicitly override it")
+    ev.add_argument("--group", help="the agent family this training seed belongs to: the leaderboard gives the "
+                                    "group's interval over its seeds beside each row")
+    ev.add_argument("--skip-env-check", action="store_true",
+                    help="do not run the quick env checks (roa-gym check-env) on a task not checked before; the "
+                         "scorecard then says the env's reset-to-state was not verified")
     ev.add_argument("--search-scale", type=_int_at_least(2, "--search-scale"), metavar="N",
                     help="also estimate under the diagonal C of largest ball volume, found by CMA-ES over N candidate "
                          "estimates (roa_gym.scaling.search_scaling; the first norm)")
@@ -191,7 +201,8 @@ def _add_estimator_args(p: argparse.ArgumentParser, *, norms: bool = True) -> No
         p.add_argument("--norm", type=_norm, nargs="+", default=None, help="norms: 1, 2, inf (default: task's)")
         p.add_argument("--scale", nargs="+", default=None,
                        help="scalings C: 'spec' (the spec's diag), 'identity', or a diagonal 'a,b,...'")
-        p.add_argument("--episodes", type=_int_at_least(0, "--episodes"), default=10, help="return episodes")
+        p.add_argument("--episodes", type=_int_at_least(0, "--episodes"), default=None,
+                       help="return episodes (default 10)")
     p.add_argument("--horizon", "-T", type=_int_at_least(1, "--horizon T"), help="horizon T (default: task's)")
     p.add_argument("--delta", type=_positive_float("--delta"), help="failure threshold on L_T (default: task's)")
     p.add_argument("--grad", choices=("autodiff", "fd-forward", "fd-central"),
@@ -203,9 +214,11 @@ def _add_estimator_args(p: argparse.ArgumentParser, *, norms: bool = True) -> No
     p.add_argument("--check-budget", type=_int_at_least(0, "--check-budget"),
                    help="rollouts the check may spend reopening the bisection while it finds failures "
                         "(default 4 x n-check; 0: report the first check as is)")
-    p.add_argument("--seed", type=_int_at_least(0, "--seed"), default=0, help="seed (default 0)")
-    p.add_argument("--n-envs", type=_int_at_least(1, "--n-envs"), default=64, help="env copies in lockstep")
-    p.add_argument("--workers", type=_int_at_least(1, "--workers"), default=1, help="rollout worker processes")
+    p.add_argument("--seed", type=_int_at_least(0, "--seed"), default=None, help="seed (default 0)")
+    p.add_argument("--n-envs", type=_int_at_least(1, "--n-envs"), default=None,
+                   help="env copies in lockstep (default 64)")
+    p.add_argument("--workers", type=_int_at_least(1, "--workers"), default=None,
+                   help="rollout worker processes (default 1)")
 
 
 def yin_nn_controller():
@@ -331,7 +344,7 @@ def cmd_evaluate(a: argparse.Namespace) -> int:
     norms = a.norm
     if agent is None:
         agent = default_agent()
-        if a.task is None and norms is None:
+        if a.task is None and norms is None and a.protocol is None:
             norms = list(DEFAULT_NORMS)  # the embedded default main job
     elif agent.lower() in ("none", "autonomous"):
         agent = None
@@ -350,38 +363,95 @@ def cmd_evaluate(a: argparse.Namespace) -> int:
     _check_leaderboard(a.leaderboard)
     _warn_workers(a)
     task = _load_task(task_name)
+    cells = _protocol_cells(a, task)
+    if a.search_scale and len(cells) > 1:
+        raise CLIError(f"expected --search-scale with one evaluation, actual value: --protocol {a.protocol} gives "
+                       f"{len(cells)} (cells x seeds); pass --seed and a protocol of one cell, or drop --search-scale")
+    if a.out is not None and len(cells) > 1:
+        raise CLIError(f"expected one evaluation for --out (one file), actual value: --protocol {a.protocol} gives "
+                       f"{len(cells)} (cells x seeds); drop --out (the scorecards go to {DEFAULT_OUT_DIR}/scorecards)")
     t0 = time.perf_counter()
-    plan = plan_evaluation(agent, task, norms=norms, scales=a.scale, episodes=a.episodes, name=a.name,
-                           **_estimator_kwargs(a))
+    plans = [plan_evaluation(agent, task, norms=norms, scales=a.scale, episodes=a.episodes, name=a.name, group=a.group,
+                             protocol=cell, **_estimator_kwargs(a)) for cell in cells]
     if a.search_scale:
-        plan = _with_searched_scale(a, plan, agent, task, norms)
-    _info(a, f"roa-gym: evaluating {plan.info.name} ({plan.info.algorithm}) on {task.name} [{task.env_id}]: "
-             f"l{', l'.join(plan.settings['norms'])}, T={plan.settings['horizon']}, delta={plan.settings['delta']:g}, "
-             f"grad={plan.grad}, restarts={plan.settings['restarts']}, seed={plan.seed}, {plan.episodes} episodes")
-    # a new --out is claimed before the first rollout, so a second run given the same path stops here
-    reserved = _reserve(Path(a.out)) if a.out is not None and not Path(a.out).exists() else None
-    try:
-        card = plan.run(progress=not a.quiet)
-    except BaseException:
-        _release(reserved)
-        raise
-    print(card.to_json() if a.json else card.to_markdown())
-    out, problems = _save_card(a, card, task, reserved)
-    _info(a, f"saved scorecard: {out}")
-    if a.leaderboard:
-        from roa_gym.leaderboard import Leaderboard, rows_from_scorecard
-
+        plans = [_with_searched_scale(a, plans[0], agent, task, norms)]
+    env_check = _env_check(a, task)
+    problems: list[str] = []
+    saved = []
+    for k, plan in enumerate(plans, start=1):
+        of = f" ({k} of {len(plans)}, --protocol {a.protocol})" if a.protocol else ""
+        st = plan.settings
+        _info(a, f"roa-gym: evaluating {plan.info.name} ({plan.info.algorithm}) on {task.name} [{task.env_id}]{of}: "
+                 f"l{', l'.join(st['norms'])}, T={st['horizon']}, delta={st['delta']:g}, grad={plan.grad}, "
+                 f"restarts={st['restarts']}, seed={plan.seed}, {plan.episodes} episodes")
+        # a new --out is claimed before the first rollout, so a second run given the same path stops here
+        reserved = _reserve(Path(a.out)) if a.out is not None and not Path(a.out).exists() else None
         try:
-            keys = Leaderboard(a.leaderboard).upsert(rows_from_scorecard(card, out))
-        except (LeaderboardError, OSError) as e:
-            problems.append(f"the leaderboard {a.leaderboard!r} was not updated ({' '.join(str(e).split())}); fix "
-                            f"it and rerun to add the rows")
-        else:
-            _info(a, f"leaderboard {a.leaderboard}: upserted {len(keys)} row(s) ({', '.join(keys)})")
+            card = dataclasses.replace(plan.run(progress=not a.quiet), env_check=env_check)
+        except BaseException:
+            _release(reserved)
+            raise
+        print(card.to_json() if a.json else card.to_markdown())
+        out, failed = _save_card(a, card, task, reserved)
+        problems += failed
+        saved.append(out)
+        _info(a, f"saved scorecard: {out}")
+        if a.leaderboard:
+            from roa_gym.leaderboard import Leaderboard, rows_from_scorecard
+
+            try:
+                keys = Leaderboard(a.leaderboard).upsert(rows_from_scorecard(card, out))
+            except (LeaderboardError, OSError) as e:
+                problems.append(f"the leaderboard {a.leaderboard!r} was not updated ({' '.join(str(e).split())}); "
+                                f"fix it and rerun to add the rows")
+            else:
+                _info(a, f"leaderboard {a.leaderboard}: upserted {len(keys)} row(s) ({', '.join(keys)})")
     _info(a, f"done in {time.perf_counter() - t0:.1f} s")
     if problems:
-        raise CLIError(f"{'; '.join(problems)}; the computed scorecard is saved at {out}")
+        raise CLIError(f"{'; '.join(problems)}; the computed scorecards are saved at {', '.join(map(str, saved))}")
     return 0
+
+
+def _protocol_cells(a: argparse.Namespace, task: Any) -> list[dict | None]:
+    """``--protocol SUITE``: one protocol cell per (settings entry, seed) of the suite, the seed fixed in each (an
+    explicit --seed gives one cell per entry); without --protocol: [None]."""
+    if a.protocol is None:
+        return [None]
+    from roa_gym.suites import protocol_cells
+    from roa_gym.tasks import load_task
+
+    cells, tasks = protocol_cells(a.protocol)
+    names = set()
+    for t in tasks:
+        try:
+            names.add(load_task(t).name)
+        except Exception:  # noqa: BLE001  (a suite task that does not load here: compared by name only)
+            names.add(t)
+    if tasks and task.name not in names:
+        print(f"roa-gym: warning: task {task.name!r} is not among the tasks of {a.protocol} ({', '.join(sorted(names))}"
+              f"); its settings are applied as given, but no row of that suite shares this task", file=sys.stderr)
+    out: list[dict | None] = []
+    for cell in cells:
+        seeds = cell.pop("seeds", [0])
+        seeds = seeds if isinstance(seeds, list) else [seeds]
+        for seed in ([a.seed] if a.seed is not None else seeds):
+            out.append({**cell, "seeds": [seed]})
+    return out
+
+
+def _env_check(a: argparse.Namespace, task: Any) -> str:
+    """The quick env checks on a task not checked before (cached; :func:`roa_gym.check_env.ensure_checked`): the
+    scorecard's ``env_check``, or a one-line error naming the fix."""
+    if a.skip_env_check:
+        print(f"roa-gym: warning: --skip-env-check: the reset-to-state of task {task.name!r} is not verified; the "
+              f"scorecard says so", file=sys.stderr)
+        return "skipped"
+    from roa_gym.check_env import ensure_checked
+
+    res = ensure_checked(task, log=None if a.quiet else (lambda m: print(m, file=sys.stderr)))
+    if not res.ok:
+        raise CLIError(res.error_line())
+    return "passed (cached)" if res.cached else "passed"
 
 
 def _with_searched_scale(a: argparse.Namespace, plan: Any, agent: Any, task: Any, norms: Any) -> Any:
@@ -391,7 +461,7 @@ def _with_searched_scale(a: argparse.Namespace, plan: Any, agent: Any, task: Any
 
     loop = plan.torch_loop
     if loop is None:
-        loop, _ = build_loop(task, plan.policy, plan.grad, n_envs=a.n_envs, workers=a.workers)
+        loop, _ = build_loop(task, plan.policy, plan.grad, n_envs=plan.n_envs, workers=plan.workers)
     cfg = plan.job_config(plan.settings["norms"][0])
     try:
         res = search_scaling(loop, p=cfg.p, budget=a.search_scale, seed=plan.seed,
@@ -402,7 +472,7 @@ def _with_searched_scale(a: argparse.Namespace, plan: Any, agent: Any, task: Any
     _info(a, f"roa-gym: scaling search (l{cfg.norm_label}): {res.summary()}")
     scales = list(a.scale or ["spec"]) + [",".join(repr(v) for v in res.C_diag)]
     return plan_evaluation(agent, task, norms=norms, scales=scales, episodes=a.episodes, policy=plan.policy,
-                           name=a.name, **_estimator_kwargs(a))
+                           name=a.name, group=a.group, **_estimator_kwargs(a))
 
 
 def _check_out(path: Path, what: str) -> None:
@@ -477,7 +547,7 @@ def _save_card(a: argparse.Namespace, card: Any, task: Any, reserved: Any) -> tu
 
 def _warn_workers(a: argparse.Namespace) -> None:
     cores = os.cpu_count() or 1
-    if getattr(a, "workers", 1) > cores:
+    if (getattr(a, "workers", 1) or 1) > cores:
         print(f"roa-gym: warning: --workers {a.workers} is more than the {cores} CPU cores here; the workers will "
               f"share them (and each holds its own env copies and policy): use --workers {cores} or fewer",
               file=sys.stderr)
@@ -525,7 +595,7 @@ def cmd_plot(a: argparse.Namespace) -> int:
     if a.target == "convergence":
         out = Path(a.out) if a.out else DEFAULT_OUT_DIR / "figures" / f"convergence-{a.system}.png"
         _info(a, f"roa-gym: convergence of the boundary vs pgd update on {a.system} ...")
-        kw: dict[str, Any] = {"system": a.system, "seed": a.seed}
+        kw: dict[str, Any] = {"system": a.system, "seed": a.seed or 0}
         if a.horizons:
             kw["horizons"] = a.horizons
         if a.radius:
@@ -559,7 +629,7 @@ def cmd_plot(a: argparse.Namespace) -> int:
     from roa_gym.evaluate import build_loop
 
     loop, grad = (plan.torch_loop, plan.grad) if plan.torch_loop is not None else build_loop(
-        task, plan.policy, plan.grad, n_envs=a.n_envs, workers=a.workers)
+        task, plan.policy, plan.grad, n_envs=plan.n_envs, workers=plan.workers)
     try:
         est = None
         if not a.no_estimate:

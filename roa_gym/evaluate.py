@@ -329,18 +329,69 @@ class EvaluationPlan:
                          wall_s=time.perf_counter() - t0)
 
 
+#: Keys of a protocol cell (a suite's ``[protocol]`` merged with one ``[[settings]]`` entry; :func:`plan_evaluation`'s
+#: ``protocol``): the norms and scalings, every estimator setting (:class:`~roa_gym.config.AttackConfig`'s fields but
+#: the norm and the seed), the evaluation's own, and the seeds as a list.
+PROTOCOL_KEYS = ("norm", "scale", *(k for k in FIELDS if k not in ("p", "seed")), "episodes", "seeds", "n_envs",
+                 "workers")
+#: The protocol keys that are the evaluation's own, not estimator settings.
+_EVALUATION_KEYS = ("norm", "scale", "episodes", "seeds", "n_envs", "workers")
+_DEFAULTS = {"seed": 0, "episodes": 10, "n_envs": 64, "workers": 1}
+
+
+def _as_list(v: Any, *, nested: bool = False) -> list | None:
+    """A protocol's norm or scale as a list (a scale is itself a list or a string: a list of them is a list of
+    scales)."""
+    if v is None:
+        return None
+    if nested:
+        return list(v) if isinstance(v, list) and (not v or isinstance(v[0], (list, str))) else [v]
+    return list(v) if isinstance(v, list) else [v]
+
+
+def protocol_arguments(protocol: Any, *, where: str = "protocol") -> dict[str, Any]:
+    """A protocol cell as :func:`plan_evaluation`'s keyword arguments (norms, scales, seed, episodes, n_envs,
+    workers and the estimator settings).
+
+    Raises:
+        ConfigError: an unknown key (naming the nearest known one), or several seeds (one evaluation per seed:
+            pass ``seed=`` for each).
+    """
+    from roa_gym.config import ConfigError
+    from roa_gym.errors import check_keys
+
+    if not isinstance(protocol, dict):
+        protocol = dict(protocol)
+    check_keys(protocol, PROTOCOL_KEYS, where=where, file="(arguments)", error=ConfigError)
+    out: dict[str, Any] = {k: v for k, v in protocol.items() if k not in _EVALUATION_KEYS}
+    out["norms"] = _as_list(protocol.get("norm"))
+    out["scales"] = _as_list(protocol.get("scale"), nested=True)
+    for k in ("episodes", "n_envs", "workers"):
+        out[k] = protocol.get(k)
+    seeds = protocol.get("seeds")
+    if seeds is not None:
+        seeds = seeds if isinstance(seeds, list) else [seeds]
+        if len(seeds) != 1:
+            raise ConfigError(f"expected one seed in a protocol cell, actual value: seeds = {seeds!r}; evaluate once "
+                              f"per seed (pass seed=...)")
+        out["seed"] = seeds[0]
+    return out
+
+
 def plan_evaluation(
     agent: Any,
     task: Any,
     *,
     norms: Sequence[Any] | None = None,
     scales: Sequence[Any] | None = None,
-    seed: int = 0,
-    episodes: int = 10,
-    n_envs: int = 64,
-    workers: int = 1,
+    seed: int | None = None,
+    episodes: int | None = None,
+    n_envs: int | None = None,
+    workers: int | None = None,
     policy: Any = None,
     name: str | None = None,
+    group: str | None = None,
+    protocol: Any = None,
     **settings: Any,
 ) -> EvaluationPlan:
     """Resolve an evaluation (arguments as :func:`evaluate_agent`): validate every setting, load the
@@ -349,6 +400,19 @@ def plan_evaluation(
         from roa_gym.tasks import load_task
 
         task = load_task(str(task))
+    if protocol is not None:  # explicit arguments (not None) over the protocol's cell
+        cell = protocol_arguments(protocol)
+        given = {"norms": norms, "scales": scales, "seed": seed, "episodes": episodes, "n_envs": n_envs,
+                 "workers": workers, **settings}
+        merged = {**cell, **{k: v for k, v in given.items() if v is not None}}
+        norms, scales = merged.pop("norms", None), merged.pop("scales", None)
+        seed, episodes = merged.pop("seed", None), merged.pop("episodes", None)
+        n_envs, workers = merged.pop("n_envs", None), merged.pop("workers", None)
+        settings = merged
+    seed = _DEFAULTS["seed"] if seed is None else seed
+    episodes = _DEFAULTS["episodes"] if episodes is None else episodes
+    n_envs = _DEFAULTS["n_envs"] if n_envs is None else n_envs
+    workers = _DEFAULTS["workers"] if workers is None else workers
     for what, v, lo in (("seed", seed, 0), ("episodes", episodes, 0), ("n_envs", n_envs, 1), ("workers", workers, 1)):
         if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < lo:
             raise ValueError(f"expected {what} >= {lo} (an integer), actual value: {v!r}")
@@ -370,6 +434,10 @@ def plan_evaluation(
         if not isinstance(name, str) or not name.strip() or "\n" in name:
             raise ValueError(f"expected a one-line agent name, actual value: {name!r}")
         info = dataclasses.replace(info, name=name.strip())
+    if group is not None:
+        if not isinstance(group, str) or "\n" in group:
+            raise ValueError(f"expected a one-line group name, actual value: {group!r}")
+        info = dataclasses.replace(info, group=group.strip())
     loop, grad_used = choose_loop(task, policy, config.grad)
     return EvaluationPlan(agent=agent, task=task, policy=policy, info=info, settings=settings, grad=grad_used,
                           seed=int(seed), episodes=int(episodes), n_envs=int(n_envs), workers=int(workers),
@@ -392,12 +460,18 @@ def evaluate_agent(agent: Any, task: Any, *, progress: bool = False, **kwargs: A
             restarts, steps, rtol, n_check, check_budget, ...); None takes the task's ``[attack]`` default (then
             AttackConfig's). ``grad=None`` picks autodiff where the task has a torch model and the policy is
             differentiable, else ``"fd-forward"`` through real env copies.
-        seed: seeds the episodes (episode i resets with seed + i) and every estimate.
-        episodes: number of return episodes.
-        n_envs, workers: env copies / worker processes of the black-box rollout engine.
+        seed: seeds the episodes (episode i resets with seed + i) and every estimate (default 0).
+        episodes: number of return episodes (default 10).
+        n_envs, workers: env copies / worker processes of the black-box rollout engine (default 64, 1).
         policy: an already loaded policy (skips :func:`~roa_gym.policies.load_policy`).
         name: the agent's name on the scorecard and the leaderboard (default: the bundle's model-card name, else
             the checkpoint's file or folder name).
+        group: the agent family this agent's training seed belongs to (the leaderboard reports an interval over a
+            group's seeds), "" or None for none.
+        protocol: a suite's cell, as a mapping (its ``[protocol]`` merged with one ``[[settings]]`` entry, keys
+            :data:`PROTOCOL_KEYS`; :func:`roa_gym.suites.protocol_cells` reads them from a suite file): its norms,
+            scalings, estimator settings, seed and episodes, so the rows match the suite's. Arguments given
+            explicitly (not None) override it.
         progress: show tqdm progress bars on stderr.
 
     Returns:
@@ -425,5 +499,6 @@ def _bar(progress: bool, **kw: Any):
     return tqdm(leave=False, dynamic_ncols=True, **kw)
 
 
-__all__ = ["EvaluationPlan", "plan_evaluation", "evaluate_agent", "run_episodes", "parse_scale", "resolve_config",
-           "resolve_settings", "build_loop", "choose_loop", "describe_agent"]
+__all__ = ["EvaluationPlan", "plan_evaluation", "evaluate_agent", "protocol_arguments", "PROTOCOL_KEYS",
+           "run_episodes", "parse_scale", "resolve_config", "resolve_settings", "build_loop", "choose_loop",
+           "describe_agent"]

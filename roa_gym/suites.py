@@ -14,21 +14,12 @@ from pathlib import Path
 from typing import Any
 
 from roa_gym.errors import LeaderboardError, check_keys
+from roa_gym.evaluate import PROTOCOL_KEYS
 from roa_gym.leaderboard import Leaderboard, rows_from_scorecard
-
-
-def _setting_keys() -> tuple[str, ...]:
-    from roa_gym.config import FIELDS
-
-    return ("norm", "scale", *(k for k in FIELDS if k not in ("p", "seed")), "episodes", "seeds", "n_envs", "workers")
-
 
 #: Keys a ``[[settings]]`` entry (or ``[protocol]``) may set: the norms and scalings, every estimator setting
 #: (:class:`~roa_gym.config.AttackConfig`'s fields; the seeds as a list), and the evaluation's own.
-SETTING_KEYS = _setting_keys()
-
-
-_EVALUATION_KEYS = ("norm", "scale", "episodes", "seeds", "n_envs", "workers")
+SETTING_KEYS = PROTOCOL_KEYS
 
 
 #: The tables of a suite file, and the keys of ``[suite]`` and of an ``[[agents]]`` entry, as load_suite reads them.
@@ -38,17 +29,19 @@ _SUITE_TABLES = ("suite", "protocol", "agents", "settings", "tasks")
 _SUITE_KEYS = ("name", "description", "root", "leaderboard", "scorecards", "figures", "slices")
 
 
-_AGENT_ENTRY_KEYS = ("path", "glob", "task", "tasks")
+_AGENT_ENTRY_KEYS = ("path", "glob", "task", "tasks", "group")
 
 
 @dataclass(frozen=True)
 class SuiteJob:
-    """One evaluation of a suite: an agent on a task with one settings entry and one seed."""
+    """One evaluation of a suite: an agent on a task with one settings entry and one seed; ``group``: the agent
+    family of its ``[[agents]]`` entry ("" for none)."""
 
     agent: str | None
     task: str
     settings: dict
     seed: int
+    group: str = ""
 
     def label(self) -> str:
         """Short text for logs."""
@@ -115,6 +108,10 @@ def load_suite(path: str | os.PathLike) -> Suite:
         glob = "agents/*"                               # every bundle whose agent.toml names a task below
         tasks = ["pendulum-v1"]                         # (no tasks: each bundle on its own task)
 
+        [[agents]]
+        glob = "agents/sac-pendulum-seed*"              # training seeds of one agent family: the leaderboard
+        group = "sac-pendulum"                          # gives the group's interval beside each seed's row
+
         [[settings]]
         norm = ["2", "inf"]
         horizon = 200
@@ -158,8 +155,12 @@ def load_suite(path: str | os.PathLike) -> Suite:
     protocol = dict(raw.get("protocol", {}))
     settings_list = [dict(s) for s in raw.get("settings", [{}])] or [{}]
     default_tasks = raw.get("tasks", [])
-    agents: list[tuple[str | None, list[str]]] = []
+    agents: list[tuple[str | None, list[str], str]] = []
     for entry in raw.get("agents", []):
+        group = entry.get("group", "")
+        if not isinstance(group, str) or "\n" in group:
+            raise LeaderboardError(f"expected group to be a one-line string in agent entry {entry!r} of "
+                                   f"{str(path)!r}, actual value: {group!r}")
         tasks = entry.get("tasks") or ([entry["task"]] if "task" in entry else list(default_tasks))
         if not tasks and "glob" in entry:
             tasks = None  # each bundle on its own task
@@ -175,29 +176,28 @@ def load_suite(path: str | os.PathLike) -> Suite:
                 card = load_bundle(folder, verify=False)
                 if tasks is None:
                     if card.task:
-                        agents.append((_rel_to(folder, root), [card.task]))
+                        agents.append((_rel_to(folder, root), [card.task], group))
                     continue
                 mine = [t for t in tasks if _same_task(card.task, t)]
                 if mine:
-                    agents.append((_rel_to(folder, root), mine))
+                    agents.append((_rel_to(folder, root), mine, group))
         elif "path" in entry:
             p = entry["path"]
-            agents.append((None if p in ("none", None) else p, list(tasks)))
+            agents.append((None if p in ("none", None) else p, list(tasks), group))
         else:
             raise LeaderboardError(f"expected path = ... or glob = ... in agent entry {entry!r} of {str(path)!r}")
     jobs = []
     seen = set()
-    for agent, tasks in agents:
+    for agent, tasks, group in agents:
         for task in tasks:
-            for s in settings_list:
-                merged = {**protocol, **s}
+            for merged in _cells(protocol, settings_list):
                 seeds = merged.pop("seeds", [0])
                 for seed in (seeds if isinstance(seeds, list) else [seeds]):
                     sig = (agent, task, repr(sorted(merged.items())), int(seed))
                     if sig in seen:
                         continue
                     seen.add(sig)
-                    jobs.append(SuiteJob(agent=agent, task=task, settings=merged, seed=int(seed)))
+                    jobs.append(SuiteJob(agent=agent, task=task, settings=merged, seed=int(seed), group=group))
     if not jobs:
         raise LeaderboardError(f"expected at least one agent x task x settings job, actual value: none in "
                                f"{str(path)!r}")
@@ -208,6 +208,41 @@ def load_suite(path: str | os.PathLike) -> Suite:
                  scorecards=at_root(head.get("scorecards", f"evaluations/scorecards/{name}")),
                  figures=None if figures in (None, "", "none") else at_root(figures), protocol=protocol,
                  jobs=tuple(jobs), slices=bool(head.get("slices", False)))
+
+
+def _cells(protocol: dict, settings_list: list[dict]) -> list[dict]:
+    """The suite's cells: ``[protocol]`` under each ``[[settings]]`` entry (one cell with none)."""
+    return [{**protocol, **s} for s in (settings_list or [{}])]
+
+
+def protocol_cells(path: str | os.PathLike) -> tuple[list[dict], list[str]]:
+    """The cells of a suite file (its ``[protocol]`` merged with each ``[[settings]]`` entry, seeds as a list),
+    for ``roa-gym evaluate --protocol SUITE`` (:func:`roa_gym.evaluate.plan_evaluation`'s ``protocol``), and the
+    tasks its jobs name ([] when it names no agents).
+
+    Raises:
+        LeaderboardError: as :func:`load_suite` (a missing file, invalid TOML, unknown keys).
+    """
+    import tomllib
+
+    path = Path(path)
+    if not path.is_file():
+        raise LeaderboardError(f"expected a suite TOML file for --protocol, actual value: {str(path)!r} does not "
+                               f"exist (the shipped ones: evaluations/suites/*.toml)")
+    try:
+        raw = tomllib.loads(path.read_text(encoding="utf-8"))
+    except (tomllib.TOMLDecodeError, UnicodeDecodeError, OSError) as e:
+        raise LeaderboardError(f"expected a valid TOML suite file, actual error in {str(path)!r}: {e}") from None
+    if raw.get("agents"):
+        suite = load_suite(path)  # every check of a suite file
+        tasks = list(dict.fromkeys(j.task for j in suite.jobs))
+    else:
+        check_keys(raw, _SUITE_TABLES, where="the top level (tables)", file=path, error=LeaderboardError)
+        check_keys(raw.get("protocol", {}), SETTING_KEYS, where="[protocol]", file=path, error=LeaderboardError)
+        for i, s in enumerate(raw.get("settings", []), start=1):
+            check_keys(s, SETTING_KEYS, where=f"[[settings]] entry {i}", file=path, error=LeaderboardError)
+        tasks = []
+    return _cells(dict(raw.get("protocol", {})), [dict(s) for s in raw.get("settings", [])]), tasks
 
 
 def _same_task(card_task: str | None, task: str) -> bool:
@@ -247,19 +282,13 @@ def _job_plan(job: SuiteJob, root: Path, tasks_cache: dict):
         agent_path = str(root / agent)
     else:
         agent_path = agent
-    norms = s.get("norm")
-    norms = norms if isinstance(norms, list) else ([norms] if norms is not None else None)
-    scales = s.get("scale")
-    scales = scales if isinstance(scales, list) and (not scales or isinstance(scales[0], (list, str))) else (
-        [scales] if scales is not None else None)
-    attack = {k: v for k, v in s.items() if k not in _EVALUATION_KEYS}
-    plan = plan_evaluation(agent_path, tasks_cache[task_ref], norms=norms, scales=scales, seed=job.seed,
-                           episodes=int(s.get("episodes", 10)), n_envs=int(s.get("n_envs", 64)),
-                           workers=int(s.get("workers", 1)), **attack)
+    plan = plan_evaluation(agent_path, tasks_cache[task_ref], protocol=s, seed=job.seed)
     # name and path the agent as the suite does (relative to the root), whatever the cwd
+    import dataclasses
+
     from roa_gym.evaluate import describe_agent
 
-    plan.info = describe_agent(agent, plan.policy)
+    plan.info = dataclasses.replace(describe_agent(agent, plan.policy), group=job.group)
     return plan
 
 
@@ -480,4 +509,4 @@ def _suite_slices(suite: Suite, lb: Leaderboard, fig_dir: Path, tasks_cache: dic
     return out
 
 
-__all__ = ["SETTING_KEYS", "Suite", "SuiteJob", "load_suite", "run_suite"]
+__all__ = ["SETTING_KEYS", "Suite", "SuiteJob", "load_suite", "protocol_cells", "run_suite"]
