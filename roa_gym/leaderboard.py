@@ -378,8 +378,8 @@ class Leaderboard:
 
     # ---- analysis -----------------------------------------------------------------------------
     def to_frame(self):
-        """The rows as a pandas DataFrame: the :data:`NUMERIC` columns as floats (``inf`` kept, an empty cell NaN),
-        ``at_cap`` as bool, every other column as text (``norm`` "1", "2", "inf"; ``scale`` "spec" or the diagonal;
+        """The rows as a pandas DataFrame: the :data:`NUMERIC` columns as numbers (``inf`` kept, an empty cell NaN),
+        ``at_cap`` as bool (False where not recorded), every other column as text (``norm`` "1", "2", "inf"; ``scale`` "spec" or the diagonal;
         ``flags``, ``settings``, ``group`` "" where empty)."""
         return to_frame(self._read())
 
@@ -426,7 +426,7 @@ def to_frame(rows: Sequence[Mapping[str, str]]):
     df = pd.DataFrame(list(rows), columns=list(COLUMNS))
     for c in NUMERIC:
         df[c] = pd.to_numeric(df[c].replace("", float("nan")), errors="coerce")
-    df["at_cap"] = df["at_cap"].map({"true": True, "false": False})
+    df["at_cap"] = (df["at_cap"] == "true").astype(bool)  # "" (not recorded): False
     return df
 
 

@@ -431,9 +431,11 @@ def radius_unit(task: str, scales: Sequence[Any] = ("spec",)) -> str:
     if spec.scale is None:
         units = [coordinate_unit(spec, i) for i in range(spec.n)]
         return "state units, C = I" + (f": {', '.join(units)}" if all(units) else "")
+    reach = ", ".join(f"{name} +-{e:.3g}" + (f" {u}" if (u := coordinate_unit(spec, i)) else "")
+                      for i, (name, e) in enumerate(zip(spec.names, spec.ball_extent(1.0, None, 2))))
     if np.all(np.isfinite(half)) and np.allclose(np.asarray(spec.scale) * half, 1.0, rtol=1e-6):
-        return "fraction of the task box's half-range"
-    return "C-scaled units"
+        return f"fraction of the task box's half-range; r = 1 reaches {reach}"
+    return f"C-scaled units; r = 1 reaches {reach}"
 
 
 def _flag_list(v: Any) -> list[str]:
@@ -474,6 +476,23 @@ def _leaderboard_frame(df: Any) -> Any:
                      + df["delta"].map("{:g}".format) + "  " + df["grad"].fillna("").astype(str) + scale)
     df["panel"] = df["task"].astype(str) + "  " + df["setting"]
     return df
+
+
+def _agent_labels(rows: Any, agents: Sequence[str]) -> list[str]:
+    """The agents' tick labels in a panel, each with its group's interval over training seeds where it has one
+    (:func:`roa_gym.report.seed_groups`): ``agent`` over ``group: mean [95% CI], k seeds``."""
+    from roa_gym.report import seed_groups
+
+    text: dict[str, str] = {}
+    try:
+        groups = seed_groups(rows)
+    except (KeyError, TypeError, ValueError):  # a hand-made frame without the columns
+        groups = []
+    for key, idx, ci, k in groups:
+        if ci is not None:
+            for agent in rows.loc[idx, "agent"]:
+                text[agent] = f"{key[0]}: {ci[0]:.3g} [{ci[1]:.3g}, {ci[2]:.3g}], {k} seeds (95% CI)"
+    return [f"{a}\n{text[a]}" if a in text else str(a) for a in agents]
 
 
 def _aggregate(sub: Any) -> Any:
@@ -558,7 +577,7 @@ def _plot_radius_bars(df: Any, palette: dict, path: Path) -> Any:
                 any_check = True
             ax.text(1.01, y, note, transform=side, va="center", ha="left", fontsize=7,
                     color="#b00020" if failed else "0.1", gid="bar-note")
-        ax.set_yticks(ys, list(sub["agent"]))
+        ax.set_yticks(ys, _agent_labels(df[df["panel"] == panel], sub["agent"]))
         ax.set_ylim(-0.6, len(sub) - 0.4)
         ax.set_xlim(0, right)
         ax.set_xlabel(f"ROA radius ({radius_unit(task, df.loc[df['panel'] == panel, 'scale'])})")

@@ -226,3 +226,75 @@ def test_cli_refuses_a_read_only_leaderboard_before_any_work(tmp_path):
                           "--leaderboard", str(ro), "--out", str(tmp_path / "sc")], capture_output=True, text=True)
     assert out.returncode == 2 and "read-only" in out.stderr.strip().splitlines()[-1]
     assert not (tmp_path / "sc").exists()  # nothing was computed or written
+
+
+def test_to_frame_keeps_text_text_and_numbers_numeric(tmp_path):
+    import pandas as pd
+
+    from roa_gym.leaderboard import CSV_DTYPES, NUMERIC
+
+    lb = Leaderboard(tmp_path / "lb.csv")
+    lb.upsert([_row(1), _row(2, norm="inf", group="1", r_hi=math.inf), _row(3, norm="1", flags="")])
+    df = lb.to_frame()
+    assert list(df["norm"]) == ["2", "inf", "1"] and all(isinstance(v, str) for v in df["norm"])
+    assert list(df["group"]) == ["", "1", ""] and list(df["flags"]) == ["", "", ""]
+    assert all(pd.api.types.is_numeric_dtype(df[c]) for c in NUMERIC)
+    assert math.isinf(df["r_hi"].iloc[1]) and df["T"].iloc[0] == 200
+    # what a plain read_csv does to the same file, and the dtype hint that undoes it
+    raw = pd.read_csv(lb.path)
+    assert pd.api.types.is_float_dtype(raw["norm"]) and math.isinf(raw["norm"].iloc[1])
+    hinted = pd.read_csv(lb.path, dtype=CSV_DTYPES, keep_default_na=False)
+    assert list(hinted["norm"]) == ["2", "inf", "1"] and list(hinted["group"]) == ["", "1", ""]
+
+
+def test_file_from_before_the_group_column_keeps_its_keys(tmp_path, repo):
+    shipped = (repo / "evaluations" / "leaderboard.csv").read_text()
+    header = shipped.splitlines()[0].split(",")
+    assert "group" not in header  # the shipped file predates the column
+    path = tmp_path / "lb.csv"
+    path.write_text(shipped)
+    lb = Leaderboard(path)
+    before = [r["key"] for r in csv.DictReader(shipped.splitlines())]
+    assert [r["key"] for r in lb.rows()] == before and all(r["group"] == "" for r in lb.rows())
+    lb.upsert([_row(9, group="sac")])  # the next write upgrades the file, keys unchanged
+    with open(path, newline="") as f:
+        rows = list(csv.DictReader(f))
+    assert tuple(rows[0]) == COLUMNS and [r["key"] for r in rows[:-1]] == before and rows[-1]["group"] == "sac"
+
+
+def test_seed_interval_of_a_group_in_show_and_plot(tmp_path):
+    import numpy as np
+
+    from roa_gym import plots
+    from roa_gym.report import render_table, seed_interval
+
+    lb = Leaderboard(tmp_path / "lb.csv")
+    radii = [0.10, 0.13, 0.115, 0.16]
+    lb.upsert([_row(i + 1, agent=f"sac-seed{i}", radius=r, r_lo=r, r_hi=r + 0.01, group="sac")
+               for i, r in enumerate(radii)]
+              + [_row(7, agent="ppo", radius=0.2, r_lo=0.2, r_hi=0.21),
+                 _row(1, agent="sac-seed0", norm="inf", radius=0.09, r_lo=0.09, r_hi=0.1, group="sac")])
+    mean, lo, hi = seed_interval(radii)
+    # an independent percentile bootstrap of the mean (numpy, another seed) agrees to resampling noise
+    rng = np.random.default_rng(99)
+    boots = np.asarray(radii)[rng.integers(0, 4, size=(100_000, 4))].mean(axis=1)
+    assert mean == pytest.approx(np.mean(radii))
+    assert lo == pytest.approx(np.percentile(boots, 2.5), abs=2e-3) and hi == pytest.approx(np.percentile(boots, 97.5),
+                                                                                            abs=2e-3)
+    assert min(radii) <= lo < mean < hi <= max(radii)
+    assert seed_interval([0.2, 0.2, 0.2]) == pytest.approx((0.2, 0.2, 0.2), abs=1e-15)
+    with pytest.raises(ValueError, match="at least 2 seeds"):
+        seed_interval([0.1])
+
+    text = render_table(lb)
+    cell = f"{mean:.3g} [{lo:.3g}, {hi:.3g}] (4 seeds)"
+    lines = text.splitlines()
+    assert sum(cell in ln for ln in lines) == 4  # beside each seed's row of the l2 cell
+    assert all(cell not in ln for ln in lines if " ppo " in ln or " inf " in ln)  # alone in its group / its cell
+    md = render_table(lb, markdown=True)
+    assert "| group | group mean [95% CI] |" in md and "scipy.stats.bootstrap" in md
+
+    _, (bars, _) = plots.plot_leaderboard(lb.to_frame(), tmp_path / "figs", return_figures=True)
+    labels = [t.get_text() for ax in bars.axes for t in ax.get_yticklabels()]
+    assert sum(f"sac: {mean:.3g} [{lo:.3g}, {hi:.3g}], 4 seeds (95% CI)" in t for t in labels) == 4
+    assert "ppo" in labels

@@ -260,7 +260,8 @@ def test_leaderboard_figures(tmp_path):
 
 
 def test_radius_unit_of_a_custom_scale_or_an_unknown_task():
-    assert plots.radius_unit("pendulum-v1", ["spec"]) == "fraction of the task box's half-range"
+    assert plots.radius_unit("pendulum-v1", ["spec"]) == ("fraction of the task box's half-range; r = 1 reaches "
+                                                          "theta +-3.14 rad, theta_dot +-8 rad/s")
     assert plots.radius_unit("pendulum-v1", ["1;0.5"]) == "C-scaled units"
     assert plots.radius_unit("no-such-task", ["spec"]) == "C-scaled units"
     assert plots.radius_unit("pendulum-yin-state") == "state units, C = I: rad, rad/s"
