@@ -1,4 +1,4 @@
-"""Shared test set-up: headless rendering and one torch thread (faster for small nets on 2 cores)."""
+"""Shared test set-up: headless rendering, one torch thread (faster for small nets on 2 cores), a temporary cache."""
 
 import os
 
@@ -21,6 +21,19 @@ def _one_torch_thread():
         return
     torch.set_num_threads(1)
     yield
+
+
+@pytest.fixture(autouse=True, scope="session")
+def _cache_folder(tmp_path_factory):
+    """roa_gym's cache (the env checks before an evaluation) in a temporary folder, for this process and the CLI
+    runs it starts, never the user's ~/.cache."""
+    old = os.environ.get("ROA_GYM_CACHE_DIR")
+    os.environ["ROA_GYM_CACHE_DIR"] = str(tmp_path_factory.mktemp("roa-gym-cache"))
+    yield
+    if old is None:
+        os.environ.pop("ROA_GYM_CACHE_DIR", None)
+    else:
+        os.environ["ROA_GYM_CACHE_DIR"] = old
 
 
 @pytest.fixture

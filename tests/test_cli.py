@@ -276,3 +276,114 @@ def test_evaluate_names_the_agent_as_asked_and_a_bundle_by_its_card(tmp_path):
         "yin-nn-controller"
     with pytest.raises(ValueError, match="one-line agent name"):
         plan_evaluation(None, "cubic", episodes=0, name="a\nb")
+
+
+DATA = Path(__file__).resolve().parent / "data"
+
+
+def _main(*args: str) -> int:
+    from roa_gym.cli import main
+
+    return main(list(args))
+
+
+def test_evaluate_with_a_suites_protocol_lands_on_the_suites_rows(tmp_path, monkeypatch, capsys, repo):
+    from roa_gym.suites import SuiteJob, _job_plan, protocol_cells
+
+    monkeypatch.syspath_prepend(str(DATA))
+    monkeypatch.chdir(tmp_path)
+    suite = repo / "evaluations" / "suites" / "zoo-pendulum.toml"
+    lb = tmp_path / "lb.csv"
+    agent = "pendulum_agents:constant_torque"
+    rc = _main("evaluate", "--agent", agent, "--task", "pendulum-v1", "--protocol", str(suite), "--leaderboard",
+               str(lb), "--quiet")
+    assert rc == 0, capsys.readouterr().err
+    rows = Leaderboard(lb).rows()
+    # the rows a suite job for this agent would write: same keys, so the same leaderboard rows
+    cells, tasks = protocol_cells(suite)
+    assert tasks == ["pendulum-v1"] and len(cells) == 3
+    want = []
+    for cell in cells:
+        job = SuiteJob(agent=agent, task="pendulum-v1", settings={k: v for k, v in cell.items() if k != "seeds"},
+                       seed=0)
+        want += _job_plan(job, repo, {}).row_keys()
+    assert sorted(r["key"] for r in rows) == sorted(want) and len(rows) == 5
+    # ... and every key field but the agent equals a shipped row of the same cell
+    fields = ["task", "task_sha256", "norm", "scale", "T", "delta", "grad", "update", "restarts", "steps", "rtol",
+              "eps", "seed", "episodes", "settings"]
+    shipped = {tuple(r[f] for f in fields) for r in Leaderboard(repo / "evaluations" / "leaderboard.csv").rows()}
+    assert {tuple(r[f] for f in fields) for r in rows} <= shipped
+    assert {(r["T"], r["grad"], r["norm"]) for r in rows} == {("60", "autodiff", "2"), ("60", "autodiff", "inf"),
+                                                              ("100", "autodiff", "2"), ("100", "autodiff", "inf"),
+                                                              ("60", "fd-forward", "2")}
+    assert all(r["episodes"] == "10" and "n_check=1000" in r["settings"] for r in rows)
+
+
+def test_explicit_settings_override_the_protocol(repo):
+    from roa_gym.evaluate import plan_evaluation
+    from roa_gym.suites import protocol_cells
+
+    cells, _ = protocol_cells(repo / "evaluations" / "suites" / "zoo-pendulum.toml")
+    plan = plan_evaluation("agents/rl-zoo/sac/Pendulum-v1_1", "pendulum-v1", protocol=cells[0], episodes=2,
+                           restarts=1, norms=["inf"])
+    assert (plan.episodes, plan.settings["restarts"], plan.settings["norms"]) == (2, 1, ["inf"])
+    assert (plan.settings["horizon"], plan.settings["delta"], plan.settings["steps"], plan.grad) == (60, 0.05, 20,
+                                                                                                     "autodiff")
+    # the task's defaults where neither says: pendulum-v1's own T = 200, delta = 0.01, fd-forward
+    plain = plan_evaluation("agents/rl-zoo/sac/Pendulum-v1_1", "pendulum-v1")
+    assert (plain.settings["horizon"], plain.settings["delta"]) == (200, 0.01)
+    with pytest.raises(ValueError, match="unknown key 'horizn' in protocol.*did you mean 'horizon'"):
+        plan_evaluation("agents/rl-zoo/sac/Pendulum-v1_1", "pendulum-v1", protocol={"horizn": 5})
+    with pytest.raises(ValueError, match=r"expected one seed in a protocol cell, actual value: seeds = \[0, 1\]"):
+        plan_evaluation("agents/rl-zoo/sac/Pendulum-v1_1", "pendulum-v1", protocol={"seeds": [0, 1]})
+
+
+def test_evaluate_checks_a_new_task_and_stops_on_a_stale_env(tmp_path, monkeypatch, capsys):
+    monkeypatch.syspath_prepend(str(DATA))
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.setenv("ROA_GYM_CACHE_DIR", str(tmp_path / "cache"))
+    lb = tmp_path / "lb.csv"
+    common = ["evaluate", "--agent", "stale_env:zero_action", "--task", str(DATA / "stale.toml"), "--episodes", "1",
+              "--restarts", "0", "--steps", "2", "--n-check", "10", "--leaderboard", str(lb), "--quiet"]
+    assert _main(*common) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1
+    assert err.startswith("roa-gym evaluate: error: expected task 'stale' to pass the env check before an "
+                          "evaluation, actual value: check 'fresh_observation' failed (and 1 more): expected different "
+                          "observations at two different states")
+    assert "fix: the observation was not recomputed after writing the state" in err
+    assert "--skip-env-check" in err and "roa-gym check-env stale" in err
+    assert not lb.exists() and not (tmp_path / "cache" / "env-checks").exists()  # a failure is not cached
+    # --skip-env-check runs it, and the scorecard says so
+    out = tmp_path / "card.json"
+    assert _main(*common, "--skip-env-check", "--out", str(out)) == 0
+    captured = capsys.readouterr()
+    assert "env check: SKIPPED (--skip-env-check)" in captured.out
+    assert "--skip-env-check: the reset-to-state of task 'stale' is not verified" in captured.err
+    assert Scorecard.load(out).env_check == "skipped" and len(Leaderboard(lb).rows()) == 1
+
+
+def test_evaluate_caches_a_passed_env_check(tmp_path, monkeypatch, capsys):
+    from roa_gym.check_env import cache_dir, task_check_key
+    from roa_gym.tasks import load_task
+
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.setenv("ROA_GYM_CACHE_DIR", str(tmp_path / "cache"))
+    assert cache_dir() == tmp_path / "cache"
+    args = ["evaluate", "--task", "cubic", "--agent", "none", "--episodes", "0", "--restarts", "0", "--steps", "2",
+            "--n-check", "0", "--horizon", "20"]
+    assert _main(*args, "--out", str(tmp_path / "a.json")) == 0
+    err = capsys.readouterr().err
+    assert "task cubic has not been checked here before: running the quick env checks" in err
+    assert "env check: check-env cubic (roa_gym/Cubic-v0): all checks passed" in err
+    key = task_check_key(load_task("cubic"))
+    assert (tmp_path / "cache" / "env-checks" / f"{key}.json").is_file()
+    assert Scorecard.load(tmp_path / "a.json").env_check == "passed"
+    assert _main(*args, "--out", str(tmp_path / "b.json")) == 0
+    assert "has not been checked" not in capsys.readouterr().err
+    assert Scorecard.load(tmp_path / "b.json").env_check == "passed (cached)"
+    # another task file (or override) is another key: checked again
+    assert task_check_key(load_task("cubic:n=3")) != key
+    monkeypatch.delenv("ROA_GYM_CACHE_DIR")
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "xdg"))
+    assert cache_dir() == tmp_path / "xdg" / "roa_gym"
