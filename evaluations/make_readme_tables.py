@@ -15,7 +15,7 @@ import sys
 from pathlib import Path
 
 from roa_gym.leaderboard import Leaderboard
-from roa_gym.report import flags_with_disagreement, markdown_table, protocol_header
+from roa_gym.report import flags_with_disagreement, markdown_table, physical_cells, protocol_header
 from roa_gym.search import FLAGS
 
 HERE = Path(__file__).resolve().parent
@@ -32,6 +32,19 @@ def _cell(radius: float, r_hi: float, fails: float, n: float, flags: str) -> str
         txt += f" ({int(fails)}/{int(n)})"
     marks = "".join(MARKS[f] for f in MARKS if f in str(flags))
     return txt + (f" [{marks}]" if marks else "")
+
+
+def _units_note(sub, csv) -> str:
+    """How the first column's best radius reads in the state's units (``roa-gym leaderboard show`` has every row's)."""
+    first = sub[sub["setting"] == sub["setting"].iloc[0]] if "setting" in sub else sub
+    best = first.loc[first["radius"].idxmax()]
+    cell = physical_cells(best.to_frame().T, csv)[0]
+    if not cell:
+        return ""
+    how = "at once" if best["norm"] == "inf" else "each alone"
+    reach = cell.replace("; ", f" from x_e ({how}), ").replace(" of box", " of the box's volume")
+    return (f"; in the state's units, {best['agent']}'s {best['radius']:.3f} (l{best['norm']}, T={best['T']:g}) "
+            f"reaches {reach}")
 
 
 def readme_table(csv: str | Path, task: str | None = None) -> str:
@@ -65,7 +78,8 @@ def readme_table(csv: str | Path, task: str | None = None) -> str:
         first = settings[0]
         table = table.sort_values(first, ascending=False, key=lambda c: c.str.split().str[0].astype(float))
         out.append(f"**{tname}** ({sub['env'].iloc[0]}), radius in the task's C-metric (r_max = "
-                   f"{sub['r_max'].max():g}; 1 (box) = no counterexample in the whole admissible box):")
+                   f"{sub['r_max'].max():g}; 1 (box) = no counterexample in the whole admissible box)"
+                   + _units_note(sub, csv) + ":")
         out.append(markdown_table(table))
     header = protocol_header(df)
     note = ("(a/b) after a radius: a of b uniform samples inside the estimated ball fail (the check). [..]: the "

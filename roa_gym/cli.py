@@ -690,7 +690,8 @@ def _box_and_C(spec) -> dict[str, str]:
     if spec.low is None or spec.high is None:
         box = "(none)"
     else:
-        box = ", ".join(f"{n} in [{lo:.3g}, {hi:.3g}]" for n, lo, hi in zip(spec.names, spec.low, spec.high))
+        box = ", ".join(f"{n} in [{lo:.3g}, {hi:.3g}]" + (f" {u}" if (u := spec.unit(i)) else "")
+                        for i, (n, lo, hi) in enumerate(zip(spec.names, spec.low, spec.high)))
     if spec.scale is None:
         c = "I"
     elif spec.low is not None and all(abs(s * (hi - lo) / 2 - 1) < 1e-6

@@ -378,9 +378,9 @@ class Leaderboard:
 
     # ---- analysis -----------------------------------------------------------------------------
     def to_frame(self):
-        """The rows as a pandas DataFrame: the :data:`NUMERIC` columns as numbers (``inf`` kept, an empty cell NaN),
-        ``at_cap`` as bool (False where not recorded), every other column as text (``norm`` "1", "2", "inf"; ``scale`` "spec" or the diagonal;
-        ``flags``, ``settings``, ``group`` "" where empty)."""
+        """The rows as a pandas DataFrame: the :data:`NUMERIC` columns as numbers (``inf`` kept, an empty cell
+        NaN), ``at_cap`` as bool (False where not recorded), every other column as text (``norm`` "1", "2", "inf";
+        ``scale`` "spec" or the diagonal; ``flags``, ``settings``, ``group`` "" where empty)."""
         return to_frame(self._read())
 
     def ranking(self, sort: str = "radius", ascending: bool | None = None):
