@@ -38,7 +38,7 @@ def test_envs_lists_the_tasks():
     assert r.returncode == 0, r.stderr
     lines = r.stdout.splitlines()
     assert lines[0] == "| task | env id | obs | n | T | delta | grad | box | C |"
-    assert "theta in [-3.14, 3.14], theta_dot in [-8, 8] | box to unit cube |" in r.stdout
+    assert "theta in [-3.14, 3.14] rad, theta_dot in [-8, 8] rad/s | box to unit cube |" in r.stdout
     assert "| pendulum-v1 | Pendulum-v1 | state | 2 | 200 | 0.01 |" in r.stdout
     assert any(line.startswith("| pendulum-yin-pixels | roa_gym/YinPendulumPixels-v0 | pixels") for line in lines)
 

@@ -156,9 +156,12 @@ def test_axis_units_from_the_spec_or_given():
     from roa_gym.specs import get_spec
 
     cart = get_spec("dm_control/cartpole-balance-v0")
+    assert [plots.coordinate_unit(cart, i) for i in range(4)] == ["m", "rad", "m/s", "rad/s"]  # the spec's units
+    assert plots.coordinate_label(cart, 0) == "cart_x [m]"
+    cart = cart.replace(units=None)  # a spec without units: angles and their rates derived, the rest unknown
     assert [plots.coordinate_unit(cart, i) for i in range(4)] == [None, "rad", None, "rad/s"]
     cubic = get_spec("roa_gym/Cubic-v0")
-    assert plots.coordinate_label(cubic, 0) == "x0"  # not derivable: the name alone, no invented unit
+    assert plots.coordinate_label(cubic, 0) == "x0"  # unitless: the name alone
     assert plots.coordinate_label(cart, 0, units={"cart_x": "m"}) == "cart_x [m]"
     assert plots.coordinate_label(cart, 2, units=("m", "rad", "m/s", "rad/s")) == "cart_x_dot [m/s]"
 
@@ -215,7 +218,8 @@ def test_leaderboard_figures(tmp_path):
         notes = {t.get_text().split()[0]: t for t in ax.texts if t.get_gid() == "bar-note"}
         assert len(notes) == len(labels)
         if "pendulum-v1" in ax.get_title():
-            assert ax.get_xlabel() == "ROA radius (fraction of the task box's half-range)"
+            assert ax.get_xlabel() == ("ROA radius (fraction of the task box's half-range; r = 1 reaches theta +-3.14 "
+                                       "rad, theta_dot +-8 rad/s)")
             a2c = [t for t in ax.texts if t.get_gid() == "bar-note" and "check" in t.get_text()]
             assert len(a2c) == 1 and "3/200 fail" in a2c[0].get_text() and "C,P" in a2c[0].get_text()
             assert a2c[0].get_color() == "#b00020"
