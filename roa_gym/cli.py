@@ -408,7 +408,9 @@ def cmd_evaluate(a: argparse.Namespace) -> int:
                 _info(a, f"leaderboard {a.leaderboard}: upserted {len(keys)} row(s) ({', '.join(keys)})")
     _info(a, f"done in {time.perf_counter() - t0:.1f} s")
     if problems:
-        raise CLIError(f"{'; '.join(problems)}; the computed scorecards are saved at {', '.join(map(str, saved))}")
+        where = (f"the computed scorecard is saved at {saved[0]}" if len(saved) == 1 else
+                 f"the computed scorecards are saved at {', '.join(map(str, saved))}")
+        raise CLIError(f"{'; '.join(problems)}; {where}")
     return 0
 
 

@@ -298,3 +298,27 @@ def test_seed_interval_of_a_group_in_show_and_plot(tmp_path):
     labels = [t.get_text() for ax in bars.axes for t in ax.get_yticklabels()]
     assert sum(f"sac: {mean:.3g} [{lo:.3g}, {hi:.3g}], 4 seeds (95% CI)" in t for t in labels) == 4
     assert "ppo" in labels
+
+
+def test_a_suites_agent_group_reaches_the_row(tmp_path, repo):
+    import dataclasses
+
+    from roa_gym.leaderboard import rows_from_scorecard
+    from roa_gym.scorecard import Scorecard
+    from roa_gym.suites import _job_plan, load_suite
+
+    suite = tmp_path / "s.toml"
+    suite.write_text(f'[suite]\nroot = "{repo}"\n[[agents]]\npath = "agents/rl-zoo/sac/Pendulum-v1_1"\n'
+                     f'task = "pendulum-v1"\ngroup = "sac-zoo"\n[[agents]]\npath = "agents/rl-zoo/ppo/Pendulum-v1_1"\n'
+                     f'task = "pendulum-v1"\n[[settings]]\nhorizon = 20\n')
+    jobs = load_suite(suite).jobs
+    assert [j.group for j in jobs] == ["sac-zoo", ""]
+    assert _job_plan(jobs[0], repo, {}).info.group == "sac-zoo"
+    card = Scorecard.load(next((repo / "evaluations/scorecards/zoo-pendulum").glob("sac-*.json")))
+    card = dataclasses.replace(card, agent=dataclasses.replace(card.agent, group="sac-zoo"))
+    assert Scorecard.from_json(card.to_json()).agent.group == "sac-zoo"
+    assert {r["group"] for r in rows_from_scorecard(card)} == {"sac-zoo"}
+    bad = tmp_path / "bad.toml"
+    bad.write_text('[[agents]]\npath = "x"\ntask = "pendulum-v1"\ngroup = 3\n')
+    with pytest.raises(LeaderboardError, match="expected group to be a one-line string"):
+        load_suite(bad)
