@@ -4,7 +4,7 @@ Subcommands::
 
     roa-gym evaluate [--agent PATH] [--task TASK] [--norm 2 inf] [--scale spec] [--horizon T] [--delta D]
                      [--grad autodiff|fd-forward|fd-central] [--restarts K] [--seed S] [--out FILE.json]
-                     [--leaderboard FILE.csv]
+                     [--leaderboard FILE.csv] [--protocol SUITE.toml] [--group NAME] [--skip-env-check]
     roa-gym leaderboard run SUITE.toml | show [--sort radius] [--markdown] | plot
     roa-gym plot TASK --agent PATH      ROA slice: grid truth, estimated ball, counterexample, trajectories
     roa-gym plot convergence            loss vs attack iteration, boundary vs pgd update, several T
@@ -13,8 +13,9 @@ Subcommands::
     roa-gym train RECIPE                train an agent bundle from a recipe
 
 ``roa-gym evaluate`` with no options evaluates the shipped default agent on its task (the
-embedded main job). Bad input gets a one-line error on stderr and exit status 2; nothing is
-written then (an existing leaderboard CSV stays byte for byte as it was).
+embedded main job). Before the first evaluation of a task file it runs the quick env checks
+(:func:`roa_gym.check_env.ensure_checked`, cached). Bad input gets a one-line error on stderr and exit
+status 2; nothing is written then (an existing leaderboard CSV stays byte for byte as it was).
 
 Set ``ROA_GYM_DEBUG=1`` to get the traceback instead of the one-line error.
 
