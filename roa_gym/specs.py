@@ -295,34 +295,62 @@ class StateSpec:
         ``r ||row_i(C^-1)||_q`` (q the dual of p), which is ``r / C_ii`` for a diagonal C, in every norm. With
         p = inf every coordinate reaches its extent at once (the ball is a box); with p = 1, 2 each alone."""
         p = parse_norm(p)
+        d = self._diagonal(C)
+        if d is not None:
+            return float(r) / d
         Cinv = np.linalg.inv(self.check_C(C))
         return float(r) * norm(Cinv, dual_norm(p), axis=1)
+
+    def _diagonal(self, C: Any | None) -> np.ndarray | None:
+        """|diag(C)| for the spec's C, a diagonal given as a vector or a diagonal matrix (positive, finite); None for
+        any other C (a large diagonal C then costs no n x n work)."""
+        if C is None:
+            return np.ones(self.n) if self.scale is None else np.asarray(self.scale, dtype=np.float64)
+        Cm = np.asarray(C, dtype=np.float64)
+        d = Cm if Cm.ndim == 1 else (np.diag(Cm) if Cm.ndim == 2 and Cm.shape == (self.n, self.n) else None)
+        if d is None or d.shape != (self.n,) or (Cm.ndim == 2 and np.count_nonzero(Cm - np.diag(d))):
+            return None
+        d = np.abs(d)
+        return d if np.all(np.isfinite(d)) and np.all(d > 0) else None
 
     def ball_box_fraction(self, r: float, C: Any | None = None, p: Any = 2) -> tuple[float, str]:
         """The fraction of the admissible box's volume that the ball ``{x : ||C (x - x_e)||_p <= r}`` covers.
 
         Returns ``(fraction, how)``: ``how`` is ``"inside"`` (the ball lies in the box: ``V_p(n) r^n / |det C|``
         over the box's volume, exact), ``"covers"`` (every corner of the box is in the ball: 1), ``"partial"`` (the
-        ball crosses the box's faces: the fraction of 200,000 uniform points of the box inside it, seeded) or
+        ball crosses the box's faces: the fraction of 200,000 uniform points of the box inside it, seeded; fewer
+        for n > 100) or
         ``"unbounded"`` (the box is infinite: nan).
         """
+        frac, how, _ = self._box_fraction(r, C, p)
+        return frac, how
+
+    def _box_fraction(self, r: float, C: Any | None, p: Any) -> tuple[float, str, float]:
+        """:meth:`ball_box_fraction` and the natural log of the fraction (nan where not computed exactly)."""
         p = parse_norm(p)
-        Cm = self.check_C(C)
+        d = self._diagonal(C)
+        Cm = np.diag(d) if d is not None and self.n <= 64 else (None if d is not None else self.check_C(C))
         lo, hi = np.asarray(self.low, dtype=float), np.asarray(self.high, dtype=float)
         if not (np.all(np.isfinite(lo)) and np.all(np.isfinite(hi))):
-            return math.nan, "unbounded"
+            return math.nan, "unbounded", math.nan
         r = float(r)
         if r <= 0:
-            return 0.0, "inside"
-        if r <= self.r_max(Cm, p) * (1 + 1e-12):
-            n = self.n
-            log_frac = (log_unit_ball_volume(n, p) + n * math.log(r) - float(np.linalg.slogdet(Cm)[1])
-                        - float(np.sum(np.log(hi - lo))))
-            return float(math.exp(min(log_frac, 0.0))), "inside"
+            return 0.0, "inside", -math.inf
         xe = self.xe
+        if d is not None:
+            h = np.minimum(xe - lo, hi - xe)
+            for i in self.periodic:
+                h[i] = min(h[i], math.pi)
+            r_in, logdet = float(np.min(h * d)), float(np.sum(np.log(d)))
+        else:
+            r_in, logdet = self.r_max(Cm, p), float(np.linalg.slogdet(Cm)[1])
+        if r <= r_in * (1 + 1e-12):
+            n = self.n
+            log_frac = log_unit_ball_volume(n, p) + n * math.log(r) - logdet - float(np.sum(np.log(hi - lo)))
+            return float(math.exp(min(log_frac, 0.0))), "inside", log_frac
         far = np.maximum(np.abs(lo - xe), np.abs(hi - xe))
-        if np.allclose(Cm, np.diag(np.diag(Cm))):
-            corner = float(norm(np.abs(np.diag(Cm)) * far, p))
+        if d is not None:
+            corner = float(norm(d * far, p))
         elif self.n <= 16:
             signs = np.array(np.meshgrid(*[[0, 1]] * self.n, indexing="ij")).reshape(self.n, -1).T
             corners = np.where(signs == 1, hi, lo) - xe
@@ -330,11 +358,11 @@ class StateSpec:
         else:
             corner = math.inf
         if corner <= r:
-            return 1.0, "covers"
+            return 1.0, "covers", 0.0
         rng = np.random.default_rng(0)
-        x = rng.uniform(lo, hi, size=(200_000, self.n))
-        inside = norm(self.diff(x) @ Cm.T, p) <= r
-        return float(np.mean(inside)), "partial"
+        x = rng.uniform(lo, hi, size=(max(2000, min(200_000, 20_000_000 // self.n)), self.n))
+        z = self.diff(x) * d if d is not None else self.diff(x) @ Cm.T
+        return float(np.mean(norm(z, p) <= r)), "partial", math.nan
 
     def describe_ball(self, r: float, C: Any | None = None, p: Any = 2, *, digits: int = 3,
                       compact: bool = False) -> str:
@@ -344,20 +372,32 @@ class StateSpec:
         rad/s; 3.1% of box`` (a table cell)."""
         p = parse_norm(p)
         ext = self.ball_extent(r, C, p)
+        pm = "" if compact else "+-"
         parts = []
-        for i, (name, e) in enumerate(zip(self.names, ext)):
-            u = self.unit(i)
-            parts.append(f"{name} {'' if compact else '+-'}{e:.{digits}g}" + (f" {u}" if u else ""))
+        units = [self.unit(i) or "" for i in range(self.n)]
+        if self.n > 8:  # a summary, not n entries
+            lo, hi = int(np.argmin(ext)), int(np.argmax(ext))
+            same = len(set(units)) == 1 and np.allclose(ext, ext[0], rtol=1e-9)
+            u = f" {units[0]}" if units[0] and len(set(units)) == 1 else ""
+            parts.append(f"every coordinate ({self.names[0]} .. {self.names[-1]}) {pm}{ext[0]:.{digits}g}{u}" if same
+                         else f"{self.names[lo]} {pm}{ext[lo]:.{digits}g}{(' ' + units[lo]) if units[lo] else ''} .. "
+                              f"{self.names[hi]} {pm}{ext[hi]:.{digits}g}{(' ' + units[hi]) if units[hi] else ''} "
+                              f"(least .. most of {self.n} coordinates)")
+        for i, (name, e) in enumerate(zip(self.names, ext) if self.n <= 8 else ()):
+            parts.append(f"{name} {pm}{e:.{digits}g}" + (f" {units[i]}" if units[i] else ""))
         how = "at once, a box" if p == math.inf else "each alone"
         text = ", ".join(parts) + ("" if compact else f" ({how}; l{norm_label(p)} ball)")
-        frac, kind = self.ball_box_fraction(r, C, p)
+        frac, kind, log_frac = self._box_fraction(r, C, p)
         box = "box" if compact else "the box's volume"
         if kind == "covers":
             return text + "; covers the box"
         if kind == "unbounded":
             return text + ("; box unbounded" if compact else "; the box is unbounded (no volume fraction)")
         approx = ("~" if compact else "about ") if kind == "partial" else ""
-        return text + f"; {approx}{_percent(frac)} of {box}"
+        pct = _percent(frac)
+        if kind == "inside" and frac < 1e-300:  # underflows as a float: the power of ten from the log
+            pct = f"10^{log_frac / math.log(10) + 2:.0f}%"
+        return text + f"; {approx}{pct} of {box}"
 
 
 # ---- registry -------------------------------------------------------------------------------

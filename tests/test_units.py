@@ -144,3 +144,15 @@ def test_scorecard_states_the_radius_in_units(repo):
     assert m["extent"]["theta"] == pytest.approx(est.radius * math.pi) and m["units"]["theta_dot"] == "rad/s"
     assert m["box_fraction_how"] == "inside"
     assert Scorecard.from_dict(d).to_dict() == d  # derived, not read back
+
+
+def test_large_n_is_summarised_and_tiny_fractions_keep_their_power_of_ten():
+    from roa_gym.systems.cubic import cubic_spec
+
+    spec = cubic_spec(10_000)  # box [-10, 10]^n: V_2(n) 0.7^n / 20^n underflows a float
+    text = spec.describe_ball(0.7, p=2)
+    n = 10_000  # log10 of pi^(n/2) / Gamma(n/2 + 1) (0.7 / 20)^n
+    log10 = (n / 2 * math.log(math.pi) - math.lgamma(n / 2 + 1) + n * math.log(0.7 / 20)) / math.log(10)
+    assert text == f"every coordinate (x0 .. x9999) +-0.7 (each alone; l2 ball); 10^{log10 + 2:.0f}% of the box's " \
+                   "volume"
+    assert spec.ball_box_fraction(0.7, None, 2) == (0.0, "inside")
