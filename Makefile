@@ -7,7 +7,7 @@ export MUJOCO_GL ?= egl
 export PYOPENGL_PLATFORM ?= egl
 APT_PACKAGES := libegl1 libegl-mesa0 libgl1-mesa-dri libgbm1
 
-.PHONY: install system-deps demo test lint bench
+.PHONY: install system-deps demo test lint bench reproduce reproduce-quick
 
 system-deps:
 	@if command -v dpkg-query >/dev/null 2>&1; then \
@@ -35,3 +35,12 @@ lint:
 
 bench: install
 	$(PYTHON) evaluations/benchmarks/cubic_scaling.py
+
+# The paper's experiments (Havens et al. 2022): evaluations/results/paper.md and evaluations/figures/paper/.
+# Hours on 2 cores (pixel rollouts render every frame); `roa-gym reproduce --only NAME ...` runs some.
+reproduce: install
+	roa-gym reproduce
+
+# The same at small budgets (a few minutes): a smoke run, written to roa-gym-out/reproduce-quick/.
+reproduce-quick: install
+	roa-gym reproduce --quick

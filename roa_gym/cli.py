@@ -12,6 +12,7 @@ Subcommands::
     roa-gym envs                        the task files
     roa-gym check-env TASK              reset-to-state round trips, determinism, stale observations
     roa-gym train RECIPE                train an agent bundle from a recipe
+    roa-gym reproduce [--quick] [--only NAME ...] [--out DIR]   the paper's experiments: results/paper.md + figures
 
 ``roa-gym evaluate`` with no options evaluates the shipped default agent on its task (the
 embedded main job). Before the first evaluation of a task file it runs the quick env checks
@@ -215,6 +216,29 @@ def build_parser() -> argparse.ArgumentParser:
     tr.add_argument("--timesteps", type=_int_at_least(1, "--timesteps"), help="override the recipe's budget")
     tr.add_argument("--out", help="bundle folder (default: the recipe's)")
     tr.add_argument("--seed", type=_int_at_least(0, "--seed"))
+    from roa_gym.reproduce import EXPERIMENTS
+
+    rp = sub.add_parser("reproduce", parents=[common], help="the experiments of Havens et al. (2022): one table "
+                                                            "(results/paper.md, .json) and the figures",
+                        description="Run the paper's experiments with roa_gym (each one row of results/paper.md: the "
+                                    "paper's number or claim, ours, the settings, rollouts, wall time, flags) and draw "
+                                    "its figures under figures/paper/. Experiments: " + ", ".join(EXPERIMENTS) + ". "
+                                    "Without --out the full run writes into the checkout's evaluations/ and --quick "
+                                    "into roa-gym-out/reproduce-quick/. Rows of an earlier run at the same budget that "
+                                    "this run does not redo are kept.")
+    rp.add_argument("--quick", action="store_true", help="small budgets (a few minutes on 2 cores): a smoke run, not "
+                                                         "the paper's numbers")
+    rp.add_argument("--only", nargs="+", metavar="NAME", help="run only these experiments")
+    rp.add_argument("--skip", nargs="+", metavar="NAME", help="run all but these (e.g. cubic-10000, ~30 min)")
+    rp.add_argument("--out", help="output folder (results/ and figures/paper/ inside it)")
+    rp.add_argument("--seed", type=_int_at_least(0, "--seed"), default=0, help="seed of every estimate (default 0)")
+    rp.add_argument("--n-envs", type=_int_at_least(1, "--n-envs"), default=16,
+                    help="env copies in lockstep for the black-box loops (default 16)")
+    rp.add_argument("--workers", type=_int_at_least(1, "--workers"), default=1,
+                    help="rollout worker processes for the pixel tasks (default 1)")
+    rp.add_argument("--pixel-grid", type=_int_at_least(3, "--pixel-grid"), default=None,
+                    help="grid points per axis of the pixel slices' truth (default: the budget's)")
+    rp.add_argument("--list", action="store_true", help="list the experiments with their budgets; run nothing")
     return ap
 
 
@@ -855,8 +879,39 @@ def cmd_train(a: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_reproduce(a: argparse.Namespace) -> int:
+    from roa_gym import reproduce
+
+    names = reproduce.select(a.only, a.skip)
+    mode = "quick" if a.quick else "full"
+    if a.list:
+        for name in names:
+            print(f"{name:18s} {reproduce.TITLES[name]}; {mode} budget {reproduce.BUDGETS[name][mode]}")
+        return 0
+    root = Path(a.out) if a.out else reproduce.default_root(a.quick)
+    _check_out(root / "results" / "paper.md", "reproduction table")
+    _warn_workers(a)
+    argv = ["roa-gym reproduce"] + (["--quick"] if a.quick else []) + (["--only", *a.only] if a.only else []) + (
+        ["--skip", *a.skip] if a.skip else []) + (["--out", a.out] if a.out else []) + (
+        [f"--seed {a.seed}"] if a.seed else []) + ([f"--workers {a.workers}"] if a.workers != 1 else []) + (
+        [f"--pixel-grid {a.pixel_grid}"] if a.pixel_grid else [])
+    t0 = time.perf_counter()
+    payload = reproduce.run_reproduction(quick=a.quick, only=a.only, skip=a.skip, out=root, seed=a.seed,
+                                         n_envs=a.n_envs, workers=a.workers, pixel_grid=a.pixel_grid,
+                                         command=" ".join(argv), log=(lambda m: None) if a.quiet else
+                                         (lambda m: print(m, file=sys.stderr, flush=True)))
+    for name in names:
+        row = payload["rows"][name]
+        print(f"{name}: {row['ours']} [{row['wall_s']:.1f} s]")
+    print(root / "results" / "paper.md")
+    _info(a, f"roa-gym reproduce: {len(names)} experiment(s) in {time.perf_counter() - t0:.1f} s; figures in "
+             f"{root / 'figures' / 'paper'}")
+    return 0
+
+
 COMMANDS = {"evaluate": cmd_evaluate, "leaderboard": cmd_leaderboard, "plot": cmd_plot, "envs": cmd_envs,
-            "check-env": cmd_check_env, "train": cmd_train}
+            "check-env": cmd_check_env, "train": cmd_train,
+            "reproduce": cmd_reproduce}
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -130,6 +130,19 @@ def roa_slice_grid(loop: Any, *, horizon: int | None = None, delta: float | None
                      cnorm=cn.reshape(U.shape), r_inscribed=r_in, horizon=T, delta=dl, n_rollouts=int(U.size))
 
 
+def slice_outline(spec: Any, C: Any, p: Any, r: float, axes: Sequence[int], k: int = 721) -> tuple[np.ndarray,
+                                                                                                   np.ndarray]:
+    """The boundary of the ball's slice ``{x : ||C (x - x_e)||_p <= r}``, the coordinates off ``axes`` at x_e, as
+    ``(xs, ys)`` on the two slice axes: exact (each direction u from x_e reaches ``r / ||C_axes u||_p``), however
+    coarse the grid beside it."""
+    Ca = np.asarray(spec.check_C(C), dtype=np.float64)[:, list(axes)]
+    ang = np.linspace(0.0, 2 * np.pi, k)
+    u = np.stack([np.cos(ang), np.sin(ang)], 1)
+    t = r / norm(u @ Ca.T, parse_norm(p), axis=1)
+    xe = np.asarray(spec.xe, dtype=np.float64)[list(axes)]
+    return xe[0] + t * u[:, 0], xe[1] + t * u[:, 1]
+
+
 def trajectories(loop: Any, x0: np.ndarray, horizon: int) -> np.ndarray:
     """States (B, T+1, n) of a batch of rollouts, from a torch closed loop (its ``step``) or a
     black-box one (its ``rollout(..., return_trajectories=True)``)."""
@@ -274,12 +287,13 @@ def plot_roa_slice(loop: Any, estimate: Any = None, path: str | os.PathLike | No
     handles = [Patch(color="#cfe8cf", label=f"converges (grid, T={grid.horizon}, delta={grid.delta:g})"),
                Patch(color="#f4c7c3", label="fails")]
     if math.isfinite(grid.r_inscribed):
-        ax.contour(grid.u, grid.v, grid.cnorm, levels=[grid.r_inscribed], colors="#2a7a2a", linestyles="--",
-                   linewidths=1.2)
+        xs, ys = slice_outline(spec, C, p, grid.r_inscribed, axes)
+        ax.plot(xs, ys, color="#2a7a2a", ls="--", lw=1.2, gid="grid-ball")
         handles.append(Line2D([], [], color="#2a7a2a", ls="--",
                               label=f"largest ball in grid truth, r={grid.r_inscribed:.3g}"))
     if estimate is not None and estimate.radius > 0:
-        ax.contour(grid.u, grid.v, grid.cnorm, levels=[estimate.radius], colors="#1f3f99", linewidths=2)
+        xs, ys = slice_outline(spec, C, p, estimate.radius, axes)
+        ax.plot(xs, ys, color="#1f3f99", lw=2, gid="estimate-ball")
         handles.append(Line2D([], [], color="#1f3f99", lw=2,
                               label=f"estimate l{estimate.norm_label}, r={estimate.radius:.3g}"))
     starts = []
@@ -389,7 +403,7 @@ def plot_convergence(path: str | os.PathLike | None = None, *, data: dict | None
     ax.set_ylabel("best loss L_T over starts")
     pl = "inf" if data["p"] == math.inf else int(data["p"])
     ax.set_title(f"{data['system']}: boundary vs pgd update at r = {data['r']:.3g} (l{pl})", fontsize=10)
-    ax.legend(fontsize=7, ncol=2)
+    ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0), frameon=False)  # outside the data
     fig.tight_layout()
     if path is not None:
         _save(fig, path)
@@ -789,5 +803,6 @@ def _save(fig: Any, path: str | os.PathLike) -> Path:
     return path
 
 
-__all__ = ["SliceGrid", "roa_slice_grid", "slice_extent", "trajectories", "plot_roa_slice", "convergence_curves",
+__all__ = ["SliceGrid", "roa_slice_grid", "slice_extent", "slice_outline", "trajectories", "plot_roa_slice",
+           "convergence_curves",
            "plot_convergence", "plot_leaderboard", "coordinate_unit", "coordinate_label", "radius_unit"]

@@ -8,6 +8,7 @@ from roa_gym.systems.cartpole import cartpole_v1_loop, cartpole_v1_step
 from roa_gym.systems.cubic import CubicSystem, cubic_spec, random_pd_matrix
 from roa_gym.systems.linear import linear_loop
 from roa_gym.systems.pendulum import (
+    YIN_LMI_P,
     YIN_PARAMS,
     pendulum_v1_loop,
     pendulum_v1_step,
@@ -19,6 +20,6 @@ from roa_gym.systems.pendulum import (
 
 __all__ = [
     "CubicSystem", "cubic_spec", "random_pd_matrix", "linear_loop",
-    "YIN_PARAMS", "yin_weights", "yin_controller", "yin_plant_step", "yin_pendulum_loop",
+    "YIN_PARAMS", "YIN_LMI_P", "yin_weights", "yin_controller", "yin_plant_step", "yin_pendulum_loop",
     "pendulum_v1_step", "pendulum_v1_loop", "cartpole_v1_step", "cartpole_v1_loop",
 ]

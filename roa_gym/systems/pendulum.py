@@ -29,6 +29,10 @@ from roa_gym.specs import StateSpec, get_spec
 
 YIN_PARAMS = {"g": 10.0, "m": 0.15, "l": 0.5, "mu": 0.05, "dt": 0.02, "u_max": 0.7}
 
+#: The published LMI (quadratic-constraint) inner estimate of the Yin controller's ROA, saturated case: the
+#: ellipse ``{x : x^T P x <= 1}`` (Yin, Seiler, Arcak 2021, Example IV.A; ``roa_gym/data/yin2021/PROVENANCE.md``).
+YIN_LMI_P = ((2.7358, 0.5736), (0.5736, 1.4734))
+
 
 def yin_weights() -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The shipped controller weights (W1 32x2, W2 32x32, W3 1x32)."""

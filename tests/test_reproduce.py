@@ -1,0 +1,96 @@
+"""`roa-gym reproduce`: the table's shape, its figures, its numbers against independent truths, and merging runs."""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from roa_gym import reproduce
+from roa_gym.systems import YIN_LMI_P
+
+
+def test_select_names_and_errors():
+    assert reproduce.select() == list(reproduce.EXPERIMENTS)
+    assert reproduce.select(["convergence", "yin-l2"]) == ["yin-l2", "convergence"]  # table order, not given order
+    assert "cubic-10000" not in reproduce.select(skip=["cubic-10000"])
+    with pytest.raises(reproduce.ReproduceError, match=r"expected --only names among .*actual value: 'yin'"):
+        reproduce.select(["yin"])
+    with pytest.raises(reproduce.ReproduceError, match="none left"):
+        reproduce.select(["cubic"], ["cubic"])
+    # every experiment has a runner, a title, the paper's claim with its section, and both budgets
+    for name in reproduce.EXPERIMENTS:
+        assert callable(reproduce.RUNNERS[name]) and reproduce.TITLES[name]
+        assert reproduce.PAPER[name]["claim"] and reproduce.PAPER[name]["source"]
+        assert set(reproduce.BUDGETS[name]) == {"quick", "full"}
+
+
+def test_cli_refuses_unknown_name_in_one_line(tmp_path):
+    r = subprocess.run([sys.executable, "-m", "roa_gym.cli", "reproduce", "--only", "pendulum", "--out",
+                        str(tmp_path)], capture_output=True, text=True)
+    assert r.returncode == 2
+    lines = r.stderr.strip().splitlines()
+    assert len(lines) == 1 and "expected --only names among" in lines[0] and "'pendulum'" in lines[0]
+    assert not any(tmp_path.iterdir())  # nothing written
+
+
+@pytest.mark.slow
+def test_quick_subset_table_figures_and_merge(tmp_path):
+    """--quick for the cheap experiments: one row per experiment with every column, each figure on disk, the
+    numbers against truths computed here, then a second run (the CLI) that keeps the first run's rows."""
+    out = tmp_path / "paper"
+    payload = reproduce.run_reproduction(quick=True, only=["yin-l2", "cartpole-double", "convergence"], out=out)
+    md = (out / "results" / "paper.md").read_text()
+    data = json.loads((out / "results" / "paper.json").read_text())
+    assert list(data["rows"]) == list(payload["rows"]) and data["runs"][-1]["id"] == payload["runs"][-1]["id"]
+    assert list(data["rows"]) == ["yin-l2", "cartpole-double", "convergence"]
+    table = reproduce.table_rows(data)
+    assert len(table) == 3 and all(list(r) == list(reproduce.COLUMNS) for r in table)
+    head = "| " + " | ".join(reproduce.COLUMNS) + " |"
+    body = md.split(head)[1].split("\n\n")[0].strip().splitlines()
+    assert len(body) == 1 + 3  # the separator, then one line per experiment
+    assert all(line.count(" | ") == len(reproduce.COLUMNS) - 1 for line in body[1:])
+    for name, row in data["rows"].items():
+        assert row["mode"] == "quick" and row["wall_s"] > 0 and row["rollouts"] > 0, name
+        for f in row["figures"]:
+            assert (out / "results" / f).resolve().is_file(), f
+            assert f"({f})" in md
+    assert [len(data["rows"][k]["figures"]) for k in data["rows"]] == [1, 0, 1]
+    # the header: when, where, which budget, how to regenerate
+    run = data["runs"][-1]
+    assert run["mode"] == "quick" and run["cpus"] == os.cpu_count() and run["finished"]
+    assert "Quick budget" in md and run["machine"] in md and "Regenerate: `roa-gym reproduce --quick`" in md
+    # yin-l2: the PGD ball against the grid's largest failure-free ball, areas from the published P
+    y = data["rows"]["yin-l2"]["data"]
+    r_ball, r_ell = y["ball"]["radius"], y["ellipse"]["radius"]
+    assert r_ball == pytest.approx(y["grid"]["r_ball"], rel=0.03)
+    assert r_ell >= 1.0 and y["contains_lmi"]["ellipse"]  # the LMI ellipse is an inner estimate
+    assert y["grid"]["lmi_points_failing"] == 0 and y["grid"]["lmi_points"] > 100
+    P = np.asarray(YIN_LMI_P)
+    assert y["ratio_to_lmi"]["ball"] == pytest.approx(r_ball**2 * math.sqrt(np.linalg.det(P)), rel=1e-9)
+    assert y["ratio_to_lmi"]["ellipse"] == pytest.approx(r_ell**2, rel=1e-9)
+    # cartpole-double: the state agent in both metrics, and the row says that no pixel agent is shipped
+    c = data["rows"]["cartpole-double"]
+    assert [(r["obs"], r["metric"], r["T"]) for r in c["data"]["rows"]] == [("state", "I", 200), ("state", "task", 200)]
+    assert "not run (no agent; paper 0.077)" in c["ours"] and "pixel agent: no agent" in c["flags"]
+    # convergence: the boundary update crosses delta at once at every T
+    conv = data["rows"]["convergence"]["data"]["first_above_delta"]
+    assert all(v is not None and v <= 1 for v in conv["boundary"].values())
+    # a second run adds its row and keeps the others (same budget); the figure of the cubic rows is drawn
+    r = subprocess.run([sys.executable, "-m", "roa_gym.cli", "reproduce", "--quick", "--only", "cubic-10000",
+                        "--out", str(out), "--quiet"], capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
+    assert "cubic-10000: n = 500: r_hat / r* = " in r.stdout
+    data2 = json.loads((out / "results" / "paper.json").read_text())
+    assert list(data2["rows"]) == ["yin-l2", "cartpole-double", "cubic-10000", "convergence"]
+    assert data2["rows"]["yin-l2"] == data["rows"]["yin-l2"] and len(data2["runs"]) == 2
+    cub = data2["rows"]["cubic-10000"]
+    assert abs(cub["data"]["cases"][0]["ratio"] - 1) <= 0.01  # r* = lambda_max(M)^(-1/2), known
+    assert "quick: n = 500 stands in for 10,000" in cub["flags"]
+    assert (out / "figures" / "paper" / "fig5-cubic.png").is_file()
+    assert "--only cubic-10000" in (out / "results" / "paper.md").read_text()
