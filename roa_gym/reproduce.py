@@ -44,34 +44,34 @@ PAPER: dict[str, dict[str, str]] = {
     "yin-l2": {
         "claim": "PGD ball (C = I) and PGD ellipse of the LMI's shape are both larger than the LMI inner estimate: "
                  "they \"subsume the LMI estimate with a volume several times larger\" (figure only, no number)",
-        "source": "§5.1, Fig. 3 left"},
+        "source": "Experiments, Inverted-Pendulum: the pendulum figure, left"},
     "yin-scaled": {
         "claim": "searched scalings give l1 and linf sets that \"significantly improve on the spherical and ellipsoid "
                  "estimates, especially in the case of the l1 norm\" (figure only, no number)",
-        "source": "Appendix A, Fig. 6"},
+        "source": "Appendix, Alternative Norm Projections: its figure"},
     "pendulum-pixels": {
         "claim": "SAC (DrQ architecture) from two 84x84 RGB frames \"performs similarly to the state-feedback case and "
                  "has a similar true ROA\"; \"very similar ROA estimates\" (figure only, no number)",
-        "source": "§5.1, Fig. 3 right"},
+        "source": "Experiments, Inverted-Pendulum: the pendulum figure, right"},
     "cartpole-balance": {
         "claim": "r_hat = 0.181 (state feedback), 0.283 (image-based); C = I, T = 200, delta = 0.1, finite "
                  "differences (units and C's coordinates not stated)",
-        "source": "§5.2, Fig. 4"},
+        "source": "Experiments, Cart-Pole, single link: text and figure"},
     "cartpole-double": {
         "claim": "r_hat = 0.034 (state feedback), 0.077 (image-based); same protocol, 6-D",
-        "source": "§5.2"},
+        "source": "Experiments, Cart-Pole, double link: text"},
     "cubic": {
         "claim": "r_hat / r* close to 1 for n = 2 ... 1000 (mean +/- std over 10 M per n up to 500, one M at 1000), "
                  "\"slight over-estimates\"; T = 100, delta = 1e-2, finite differences; n = 1000 \"within four hours\" "
                  "on a laptop",
-        "source": "§5.3, Fig. 5"},
+        "source": "Experiments, Cubic Systems: text and figure"},
     "cubic-10000": {
         "claim": "not in the paper (its largest n is 1000, about 4 h)",
-        "source": "§5.3"},
+        "source": "Experiments, Cubic Systems"},
     "convergence": {
         "claim": "the boundary (closed-form) update converges at about the same rate for every T and faster than "
                  "PGD; PGD needs more iterations as T grows (figure only)",
-        "source": "Appendix B, Fig. 7"},
+        "source": "Appendix, Comparison of Convergence: its figure"},
 }
 
 TITLES = {
@@ -87,6 +87,9 @@ TITLES = {
 
 _STATE_QUICK = {"restarts": 1, "steps": 3, "rtol": 0.05, "n_check": 16, "probes": 8, "patience": 1,
                 "invariant": False}
+#: Pixel estimates in the full run: every rollout renders each frame (about 10-30 ms per step on 2 cores), so a
+#: smaller budget than the state tasks' (fewer probes: each is a full T-step rollout), as the shipped agents' table.
+_PIXEL_FULL = {"restarts": 2, "steps": 5, "rtol": 0.02, "probes": 8, "patience": 2, "n_check": 64}
 _PIXEL_QUICK = {"restarts": 0, "steps": 2, "rtol": 0.25, "n_check": 4, "probes": 4, "patience": 1,
                 "invariant": False}
 
@@ -102,17 +105,15 @@ BUDGETS: dict[str, dict[str, dict[str, Any]]] = {
         "full": {"candidates": 30, "estimate": {"n_check": 200}, "grid": 401}},
     "pendulum-pixels": {
         "quick": {"horizon": 40, "estimate": _PIXEL_QUICK, "state_estimate": _STATE_QUICK, "grid": 5, "n_traj": 1},
-        "full": {"horizon": 500, "estimate": {"restarts": 2, "steps": 10, "rtol": 1e-2, "n_check": 100},
+        "full": {"horizon": 500, "estimate": _PIXEL_FULL,
                  "state_estimate": {"n_check": 200}, "grid": 21, "n_traj": 2}},
     "cartpole-balance": {
         "quick": {"state": _STATE_QUICK, "pixels": _PIXEL_QUICK, "grid_state": 11, "grid_pixels": 5, "n_traj": 1},
-        "full": {"state": {"restarts": 2, "steps": 10}, "pixels": {"restarts": 2, "steps": 10, "rtol": 1e-2,
-                                                                      "n_check": 100},
-                 "grid_state": 41, "grid_pixels": 25, "n_traj": 2}},
+        "full": {"state": {"restarts": 2, "steps": 10}, "pixels": _PIXEL_FULL, "grid_state": 41, "grid_pixels": 25,
+                 "n_traj": 2}},
     "cartpole-double": {
         "quick": {"state": _STATE_QUICK, "pixels": _PIXEL_QUICK},
-        "full": {"state": {"restarts": 2, "steps": 10},
-                 "pixels": {"restarts": 2, "steps": 10, "rtol": 1e-2, "n_check": 100}}},
+        "full": {"state": {"restarts": 2, "steps": 10}, "pixels": _PIXEL_FULL}},
     "cubic": {
         "quick": {"ns": [2, 5, 10], "M": 2, "modes": ["fd-forward", "autodiff"]},
         "full": {"ns": [2, 5, 10, 20, 50, 100, 500, 1000], "M": 10, "modes": ["fd-forward", "autodiff"]}},
@@ -368,7 +369,7 @@ def exp_yin_l2(ctx: Context) -> dict[str, Any]:
     ell_has_lmi = ell.radius >= 1.0
     # figure
     plt = _plt()
-    fig, ax = plt.subplots(figsize=(10.4, 5.4), dpi=100, layout="constrained")
+    fig, ax = plt.subplots(figsize=(7.4, 8.2), dpi=100, layout="constrained")
     handles = _yin_axes(ax, grid, truth)
     for pts, color, ls, lw, label in (
             (_outline(np.eye(2), 2, ball.radius, loop.spec.xe), "#1f3f99", "-", 2.0,
@@ -385,9 +386,9 @@ def exp_yin_l2(ctx: Context) -> dict[str, Any]:
             ax.plot(cx[0], cx[1], marker="X", color=color, ms=11, mec="white", ls="none")
             handles.append(Line2D([], [], color=color, marker="X", ms=9, mec="white", ls="none",
                                   label=f"counterexample of the {what}: ({cx[0]:.3f}, {cx[1]:.3f})"))
-    fig.suptitle("Yin et al. NN controller: PGD estimates vs the LMI inner estimate (l2, T = 500, delta = 0.1)",
-                 fontsize=10)
-    fig.legend(handles=handles, loc="outside right upper", fontsize=8, frameon=False)
+    ax.set_title("Yin et al. NN controller: PGD estimates vs the LMI inner estimate\n(l2, T = 500, delta = 0.1; "
+                 "axes to scale)", fontsize=10)
+    fig.legend(handles=handles, loc="outside lower center", ncol=2, fontsize=7.5, frameon=False)
     path = _save(fig, ctx.figure("fig3-left-yin.png"))
     ours = (f"ball r = {ball.radius:.4g} (grid's largest ball {grid.r_inscribed:.4g}), area {a_ball / a_lmi:.2f}x "
             f"the LMI ellipse's; ellipse r = {ell.radius:.4g} (grid {r_ell_grid:.4g}), area {a_ell / a_lmi:.2f}x; "
@@ -453,7 +454,7 @@ def exp_yin_scaled(ctx: Context) -> dict[str, Any]:
     grid = _yin_grid(ctx, b["grid"])
     truth = _truth_component(grid, loop.spec.xe)
     plt = _plt()
-    fig, ax = plt.subplots(figsize=(10.4, 5.4), dpi=100, layout="constrained")
+    fig, ax = plt.subplots(figsize=(7.4, 8.2), dpi=100, layout="constrained")
     handles = _yin_axes(ax, grid, truth)
     colors = {"1": "#d1495b", "2": "#1f3f99", "inf": "#edae49"}
     for p, res in out.items():
@@ -474,9 +475,9 @@ def exp_yin_scaled(ctx: Context) -> dict[str, Any]:
     pts = _outline((V * np.sqrt(lam)) @ V.T, 2, 1.0, loop.spec.xe)
     ax.plot(pts[:, 0], pts[:, 1], color="k", lw=1.4, ls="--")
     handles.append(Line2D([], [], color="k", lw=1.4, ls="--", label="LMI inner estimate x^T P x <= 1"))
-    fig.suptitle(f"Yin pendulum: l1, l2, linf balls with searched diagonal scalings ({b['candidates']} candidates "
-                 f"per norm, CMA-ES; T = {YIN_T}, delta = {YIN_DELTA})", fontsize=10)
-    fig.legend(handles=handles, loc="outside right upper", fontsize=8, frameon=False)
+    ax.set_title(f"Yin pendulum: l1, l2, linf balls with searched diagonal scalings\n({b['candidates']} candidates "
+                 f"per norm, CMA-ES; T = {YIN_T}, delta = {YIN_DELTA}; axes to scale)", fontsize=10)
+    fig.legend(handles=handles, loc="outside lower center", ncol=1, fontsize=7.5, frameon=False)
     path = _save(fig, ctx.figure("appendix-a-yin-l1-linf.png"))
     ours = "; ".join(f"l{p}: area {math.exp(r.log_volume) / a_l2_ball:.2f}x the l2 ball (C = I), gain {r.gain:.2f}x "
                      f"over its own C = I" for p, r in out.items())
@@ -557,8 +558,8 @@ def exp_pendulum_pixels(ctx: Context) -> dict[str, Any]:
             grid_rollouts += grid.n_rollouts
             name = "fig3-right-pendulum-pixels.png" if agent == student else "fig3-right-pendulum-pixels-drq.png"
             plot_roa_slice(loop, est, ctx.figure(name), grid=grid, n_traj=int(b["n_traj"]), seed=ctx.seed,
-                           title=f"{plan.info.name} on {task.name} (fd-forward through 84x84 frames, T = {T})",
-                           figsize=(7.6, 6.4))
+                           title=f"{plan.info.name} on {task.name}\nfd-forward through 84x84 frames, T = {T}, "
+                                 f"delta = {YIN_DELTA:g}", figsize=(7.6, 6.6))
             figures.append(ctx.figure(name))
         finally:
             _close(loop)
@@ -627,6 +628,9 @@ def _cartpole(ctx: Context, name: str, cases: list[tuple[str, str, str]],
             task, plan, loop, grad = _load(agent, task_name, horizon=T, delta=CARTPOLE_DELTA, grad="fd-forward",
                                            n_envs=ctx.n_envs, workers=ctx.workers if kind == "pixels" else 1)
             loops.append((label, task, plan, loop))
+            xe = np.asarray(task.spec.xe, dtype=float)[None]
+            loss_xe = float(loop.simulate(xe, T, delta=CARTPOLE_DELTA).loss[0])
+            rollouts += 1
             for cname, C in (("I", np.eye(task.spec.n)), ("task", task.spec.default_C())):
                 # this controller's C = I estimate and the state controller's estimate in the same C warm-start it
                 warm = [e for (lab, cn), e in ests.items() if lab == label or cn == cname] or None
@@ -637,7 +641,7 @@ def _cartpole(ctx: Context, name: str, cases: list[tuple[str, str, str]],
                 rollouts += est.n_rollouts
                 rows.append({"controller": label, "agent": folder, "task": task.name, "obs": kind,
                              "action_repeat": int(task.action_repeat), **_est_record(est), "metric": cname, "T": T,
-                             "budget": dict(b[kind])})
+                             "loss_at_xe": loss_xe, "budget": dict(b[kind])})
         r_all = [ests[(lab, "I")].radius for lab, *_ in loops]
         for label, task, plan, loop in loops if fig_names else []:
             kind = "pixels" if task.obs == "pixels" else "state"
@@ -654,8 +658,9 @@ def _cartpole(ctx: Context, name: str, cases: list[tuple[str, str, str]],
             ctx.log(f"  {label}: grid {res}x{res} in {time.perf_counter() - t0:.0f} s")
             path = ctx.figure(fig_names[kind])
             plot_roa_slice(loop, est, path, grid=grid, n_traj=int(b["n_traj"]), seed=ctx.seed,
-                           title=f"{plan.info.name}: C = I, T = {est.horizon} agent steps ({CARTPOLE_T_PHYSICS} "
-                                 f"physics steps), delta = {CARTPOLE_DELTA:g}; cart at rest", figsize=(7.6, 6.4))
+                           title=f"{plan.info.name} on {task.name}\nC = I, T = {est.horizon} agent steps "
+                                 f"({CARTPOLE_T_PHYSICS} physics steps), delta = {CARTPOLE_DELTA:g}; cart at rest",
+                           figsize=(7.6, 6.6))
             figures.append(path)
             for row in rows:
                 if row["controller"] == label and row["metric"] == "I":
@@ -676,8 +681,10 @@ def _cartpole_row(ctx: Context, name: str, res: dict[str, Any], paper_kinds: dic
         if not mine:
             parts.append(f"{kind}: not run (no agent; paper {paper_r})")
             continue
+        settle = mine["I"]["loss_at_xe"]
         parts.append(f"{kind}: r = {mine['I']['radius']:.3g} in C = I (paper {paper_r}), {mine['task']['radius']:.3g} "
-                     f"in the task's C")
+                     f"in the task's C" + (f" (L_T(x_e) = {settle:.2g} of delta {CARTPOLE_DELTA:g}: not settled within "
+                                           f"T)" if settle > 0.25 * CARTPOLE_DELTA else ""))
     ours = "; ".join(parts)
     if res["missing"]:
         ours += ". " + "; ".join(res["missing"])
@@ -688,7 +695,9 @@ def _cartpole_row(ctx: Context, name: str, res: dict[str, Any], paper_kinds: dic
     details += ["", "C = I: the radius in the state's own units (m, rad, m/s, rad/s together), as the paper's C = I; "
                     "the task's C scales the admissible box to the unit cube (radius = fraction of each half-range). "
                     f"T = {CARTPOLE_T_PHYSICS} physics steps (0.01 s each) is {CARTPOLE_T_PHYSICS} agent steps for "
-                    "state and fewer where the task holds each action for several physics steps."]
+                    "state and fewer where the task holds each action for several physics steps. L_T(x_e): the loss "
+                    f"of the rollout from x_e itself (x0 fails above delta = {CARTPOLE_DELTA:g}); near delta, small "
+                    "perturbations fail: the policy has not settled within T."]
     for r in rows:
         if "slice" in r:
             details.append(f"- slice of {r['controller']} (pole angle x angular velocity, cart at rest): grid "
@@ -706,11 +715,12 @@ def _cartpole_row(ctx: Context, name: str, res: dict[str, Any], paper_kinds: dic
 
 
 def _cartpole_table(rows: list[dict[str, Any]]) -> list[str]:
-    out = ["| controller | task | C | T (agent steps) | radius | [r_lo, r_hi] | counterexample x0* | check | "
-           "rollouts | wall (s) | flags |", "|---|---|---|---|---|---|---|---|---|---|---|"]
+    out = ["| controller | task | C | T (agent steps) | L_T(x_e) | radius | [r_lo, r_hi] | counterexample x0* | check "
+           "| rollouts | wall (s) | flags |", "|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
         cx = "-" if r["counterexample"] is None else "(" + ", ".join(f"{v:.3g}" for v in r["counterexample"]) + ")"
-        out.append(f"| {r['controller']} | {r['task']} | {r['metric']} | {r['T']} | {r['radius']:.4g} | "
+        out.append(f"| {r['controller']} | {r['task']} | {r['metric']} | {r['T']} | {r['loss_at_xe']:.3g} | "
+                   f"{r['radius']:.4g} | "
                    f"[{r['r_lo']:.4g}, {r['r_hi']:.4g}] | {cx} | {r['check']} | {r['n_rollouts']} | "
                    f"{r['wall_s']:.1f} | {', '.join(r['flags']) or '-'} |")
     return out
@@ -726,7 +736,7 @@ def exp_cartpole_balance(ctx: Context) -> dict[str, Any]:
 
 
 def exp_cartpole_double(ctx: Context) -> dict[str, Any]:
-    """§5.2, two poles: the shipped state agent (and a pixel agent, once one is shipped)."""
+    """The cartpole with two poles: the shipped state agent (and a pixel agent, once one is shipped)."""
     res = _cartpole(ctx, "cartpole-double",
                     [("state SAC", "sac-cartpole-double-state", "cartpole-double-state"),
                      ("pixel agent", "distill-cartpole-double-pixels", "cartpole-double-pixels")])
@@ -796,7 +806,7 @@ def exp_cubic(ctx: Context) -> dict[str, Any]:
     lo, hi = min(s["ratio_mean"] for s in fd), max(s["ratio_mean"] for s in fd)
     big = max(fd, key=lambda s: s["n"])
     ours = (f"fd-forward: mean r_hat / r* {lo:.4f} ... {hi:.4f} over n = {', '.join(str(s['n']) for s in fd)} "
-            f"(worst |r_hat / r* - 1| {max(s['max_abs_err'] for s in fd):.4f}); n = {big['n']}: "
+            f"(max abs(r_hat / r* - 1) {max(s['max_abs_err'] for s in fd):.4f}); n = {big['n']}: "
             f"{big['cpu_median_s']:.3g} s CPU per estimate (fd-forward)")
     ad = {s["n"]: s for s in summary if s["mode"] == "autodiff"}
     if big["n"] in ad:
@@ -929,7 +939,7 @@ def plot_convergence_panels(data: dict[str, Any], path: Path) -> Path:
     plt = _plt()
     Ts = sorted({T for _, T in data["curves"]})
     cmap = plt.get_cmap("viridis")
-    colors = {T: cmap(i / max(1, len(Ts) - 1) * 0.9) for i, T in enumerate(Ts)}
+    colors = {T: cmap(i / max(1, len(Ts) - 1) * 0.8) for i, T in enumerate(Ts)}
     fig, axs = plt.subplots(1, 2, figsize=(11.5, 4.2), dpi=100, sharey=True, layout="constrained")
     for ax, update, title in ((axs[0], "boundary", "boundary (closed-form) update"), (axs[1], "pgd", "PGD update")):
         for T in Ts:

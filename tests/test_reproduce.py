@@ -78,6 +78,8 @@ def test_quick_subset_table_figures_and_merge(tmp_path):
     c = data["rows"]["cartpole-double"]
     assert [(r["obs"], r["metric"], r["T"]) for r in c["data"]["rows"]] == [("state", "I", 200), ("state", "task", 200)]
     assert "not run (no agent; paper 0.077)" in c["ours"] and "pixel agent: no agent" in c["flags"]
+    for row in c["data"]["rows"]:  # the rollout from x_e converges (its loss is below delta), the ball lies around it
+        assert 0 <= row["loss_at_xe"] <= 0.1 and 0 < row["radius"] < row["r_hi"]
     # convergence: the boundary update crosses delta at once at every T
     conv = data["rows"]["convergence"]["data"]["first_above_delta"]
     assert all(v is not None and v <= 1 for v in conv["boundary"].values())
