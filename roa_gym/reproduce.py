@@ -55,7 +55,7 @@ PAPER: dict[str, dict[str, str]] = {
         "source": "Experiments, Inverted-Pendulum: the pendulum figure, right"},
     "cartpole-balance": {
         "claim": "r_hat = 0.181 (state feedback), 0.283 (image-based); C = I, T = 200, delta = 0.1, finite "
-                 "differences (units and C's coordinates not stated)",
+                 "differences (the paper states neither the radius' units nor the state's coordinates)",
         "source": "Experiments, Cart-Pole, single link: text and figure"},
     "cartpole-double": {
         "claim": "r_hat = 0.034 (state feedback), 0.077 (image-based); same protocol, 6-D",
@@ -120,7 +120,7 @@ BUDGETS: dict[str, dict[str, dict[str, Any]]] = {
     "cubic-10000": {"quick": {"n": 500}, "full": {"n": 10000}},
     "convergence": {
         "quick": {"horizons": [50, 150, 500], "steps": 25},
-        "full": {"horizons": [50, 100, 200, 500, 1000], "steps": 60}},
+        "full": {"horizons": [50, 100, 200, 500, 1000], "steps": 40}},
 }
 
 #: The paper's cartpole protocol: T in physics steps (divided by a task's action repeat), delta, norm, gradient.
@@ -316,15 +316,15 @@ def _yin_grid(ctx: Context, res: int) -> Any:
     return ctx.cache[key]
 
 
-def _yin_axes(ax: Any, grid: Any, truth: np.ndarray) -> list[Any]:
+def _yin_axes(ax: Any, grid: Any, truth: np.ndarray, view: Any = YIN_VIEW) -> list[Any]:
     """Draw the grid truth on ``ax``; the legend handles."""
     from matplotlib.colors import ListedColormap
     from matplotlib.patches import Patch
 
     ax.pcolormesh(grid.u, grid.v, truth.astype(float), cmap=ListedColormap(["#f4c7c3", "#cfe8cf"]), shading="auto",
                   vmin=0, vmax=1, rasterized=True)
-    ax.set_xlim(*YIN_VIEW[0])
-    ax.set_ylim(*YIN_VIEW[1])
+    ax.set_xlim(*view[0])
+    ax.set_ylim(*view[1])
     ax.set_aspect("equal")
     ax.set_xlabel("theta [rad]")
     ax.set_ylabel("theta_dot [rad/s]")
@@ -454,12 +454,14 @@ def exp_yin_scaled(ctx: Context) -> dict[str, Any]:
     grid = _yin_grid(ctx, b["grid"])
     truth = _truth_component(grid, loop.spec.xe)
     plt = _plt()
-    fig, ax = plt.subplots(figsize=(7.4, 8.2), dpi=100, layout="constrained")
-    handles = _yin_axes(ax, grid, truth)
+    outlines = {p: _outline(np.diag(res.C_diag), p, res.estimate.radius, loop.spec.xe) for p, res in out.items()}
+    reach = max(float(np.abs(pts[:, 1]).max()) for pts in outlines.values())
+    view = (YIN_VIEW[0], (-min(8.0, max(YIN_VIEW[1][1], 1.1 * reach)), min(8.0, max(YIN_VIEW[1][1], 1.1 * reach))))
+    fig, ax = plt.subplots(figsize=(7.4, 8.2 + 0.35 * (view[1][1] - YIN_VIEW[1][1])), dpi=100, layout="constrained")
+    handles = _yin_axes(ax, grid, truth, view)
     colors = {"1": "#d1495b", "2": "#1f3f99", "inf": "#edae49"}
     for p, res in out.items():
-        C = np.diag(res.C_diag)
-        pts = _outline(C, p, res.estimate.radius, loop.spec.xe)
+        pts = outlines[p]
         ax.plot(pts[:, 0], pts[:, 1], color=colors[p], lw=2)
         c = ", ".join(f"{v:.3g}" for v in res.C_diag)
         handles.append(Line2D([], [], color=colors[p], lw=2,
@@ -557,10 +559,11 @@ def exp_pendulum_pixels(ctx: Context) -> dict[str, Any]:
             rollouts += est.n_rollouts
             grid_rollouts += grid.n_rollouts
             name = "fig3-right-pendulum-pixels.png" if agent == student else "fig3-right-pendulum-pixels-drq.png"
-            plot_roa_slice(loop, est, ctx.figure(name), grid=grid, n_traj=int(b["n_traj"]), seed=ctx.seed,
-                           title=f"{plan.info.name} on {task.name}\nfd-forward through 84x84 frames, T = {T}, "
-                                 f"delta = {YIN_DELTA:g}", figsize=(7.6, 6.6))
-            figures.append(ctx.figure(name))
+            fig, _ = plot_roa_slice(loop, est, None, grid=grid, n_traj=int(b["n_traj"]), seed=ctx.seed,
+                                    title=f"{plan.info.name} on {task.name}\nfd-forward through 84x84 frames, T = {T}, "
+                                          f"delta = {YIN_DELTA:g}", figsize=(7.6, 6.9))
+            _add_truth_outlines(fig, [(lab, grids[lab]) for lab, *_ in state])
+            figures.append(_save(fig, ctx.figure(name)))
         finally:
             _close(loop)
     truth = {k: _truth_component(g, np.zeros(2)) for k, g in grids.items()}
@@ -600,6 +603,23 @@ def exp_pendulum_pixels(ctx: Context) -> dict[str, Any]:
                         f"{_budget_text(b['state_estimate'])}; grid {res}^2",
             "rollouts": rollouts, "grid_rollouts": grid_rollouts, "flags": flags, "figures": figures,
             "details": details, "data": {"rows": rows, "horizon": T, "grid": res}}
+
+
+def _add_truth_outlines(fig: Any, grids: list[tuple[str, Any]]) -> None:
+    """Beside a pixel agent's slice: the boundary of each state controller's grid truth (same grid), in the legend."""
+    from matplotlib.lines import Line2D
+
+    ax = fig.axes[0]
+    leg = ax.get_legend()
+    handles = list(leg.legend_handles) if leg is not None else []
+    labels = [t.get_text() for t in leg.get_texts()] if leg is not None else []
+    for (label, grid), (color, ls) in zip(grids, [("k", ":"), ("#555555", "-.")]):
+        truth = _truth_component(grid, np.zeros(2)).astype(float)
+        if truth.any() and not truth.all():
+            ax.contour(grid.u, grid.v, truth, levels=[0.5], colors=color, linestyles=ls, linewidths=1.4)
+            handles.append(Line2D([], [], color=color, ls=ls, lw=1.4))
+            labels.append(f"true ROA of the {label.split(',')[0]} (grid)")
+    ax.legend(handles, labels, loc="upper center", bbox_to_anchor=(0.5, -0.12), fontsize=7, ncol=2, frameon=False)
 
 
 def _cartpole(ctx: Context, name: str, cases: list[tuple[str, str, str]],
@@ -915,7 +935,8 @@ def exp_convergence(ctx: Context) -> dict[str, Any]:
         return ", ".join(f"T={T}: {'-' if hits[update][T] is None else hits[update][T]}"
                          for T in sorted(hits[update]))
 
-    ours = f"iteration at which the best loss first exceeds delta: boundary {text('boundary')}; pgd {text('pgd')}"
+    ours = (f"iteration at which the best loss first exceeds delta: boundary {text('boundary')}; pgd {text('pgd')} "
+            "(our pgd step is normalised, alpha r g / norm(g): see the details)")
     rollouts = sum(len(c) for c in data["curves"].values())
     details = ["| update | T | loss at start | loss at the end | first iteration above delta |",
                "|---|---|---|---|---|"]
@@ -924,7 +945,11 @@ def exp_convergence(ctx: Context) -> dict[str, Any]:
                        f"{'-' if hits[update][T] is None else hits[update][T]} |")
     details += ["", "The paper's y-axis is the distance from the current guess to the nearest failing start; ours is "
                     f"the loss L_T (the failing set's boundary is L_T = delta). r = {data['r']:g} (just outside the "
-                    "l2 radius 1.16 at T = 500), one random start plus the same start for both updates, autodiff."]
+                    "l2 radius 1.16 at T = 500), one random start plus the same start for both updates, autodiff.",
+                "", "Our PGD update is `Proj(z + alpha r g / ||g||_2)` (a normalised step; the README's design notes): "
+                    "the raw gradient of L_T shrinks by orders of magnitude as T grows, and the paper's PGD, which "
+                    "steps along it, slows down with T for that reason. With the normalised step the iteration count "
+                    "depends on T far less; the boundary update needs one step at every T, as in the paper."]
     return {"paper": PAPER["convergence"], "ours": ours,
             "settings": f"Yin pendulum; l2; r = {data['r']:g}; T in {list(b['horizons'])}; {b['steps']} iterations; "
                         f"pgd alpha 0.1; autodiff",
