@@ -210,6 +210,12 @@ def attack_level(objective, r: float, p: float, rng: np.random.Generator, *, res
     curve: list[float] = []
     it = 0
     autodiff = getattr(objective, "grad_mode", "") == "autodiff"
+    # fd-forward: a row whose loss fell after a gradient step (its forward differences were biased by the
+    # loss's curvature, as next to a failure boundary) is differenced centrally from then on
+    escalate = getattr(objective, "grad_mode", "") == "fd-forward"
+    extrapolate = escalate and n >= 8
+    central = np.zeros(Z.shape[0], dtype=bool)
+    last = np.full(Z.shape[0], np.nan)
     grad_max = 0.0
 
     def found(fail_z: np.ndarray, fail_l: float) -> LevelResult:
@@ -233,6 +239,9 @@ def attack_level(objective, r: float, p: float, rng: np.random.Generator, *, res
         ev = objective.evaluate(Za) if need_grad and fused else None
         out = ev.outcome if ev is not None else objective.value(Za)
         loss = out.loss
+        if escalate:
+            central[rows[loss < last[rows]]] = True
+            last[rows] = loss
         improved = (loss > best[rows] * (1 + stall_rtol) + 1e-300) & ~moved_little[rows]
         stall[rows] = np.where(improved, 0, stall[rows] + 1)
         up = loss > best[rows]
@@ -257,8 +266,10 @@ def attack_level(objective, r: float, p: float, rng: np.random.Generator, *, res
             # finite differences: the perturbed rollouts only now, once the base points are known
             # not to fail (a failing level then costs B rollouts, not B (n + 1)); autodiff after a
             # value-only first pass: the forward pass again, with the backward
-            ev = objective.evaluate(Za, base=out)
+            ev = objective.evaluate(Za, base=out, central=central[rows] if escalate else None)
             fail_z, fail_l = _first_failure(Za, np.zeros(len(Za), bool), loss, ev, r, p)
+            if fail_z is None and escalate:
+                fail_z, fail_l = _pulled_in(objective, ev, r, p)
             if fail_z is not None and stop_on_failure:
                 return found(fail_z, fail_l)
         g = ev.grad
@@ -286,11 +297,29 @@ def attack_level(objective, r: float, p: float, rng: np.random.Generator, *, res
             Znew[srow[better]] = cand[better]
             moved_little[rows[srow[better]]] = False
             line_done[rows[srow[~better]]] = True
+        if extrapolate and it >= 1:
+            # fd: a step costs n + 1 rollouts, a few value-only ones more are cheap. Where the iteration creeps
+            # (a linear fixed-point map converging at rate rho moves by (1 - rho) e per step), jump along the
+            # step: Znew + gamma (Znew - Za) for gamma = 3, 10, 30, back onto the sphere; the best of these and
+            # Znew is the next point (Aitken-like; only ever a higher loss than Znew's)
+            Zc = np.concatenate([Znew] + [to_sphere(Znew + gmm * (Znew - Za), r, p) for gmm in _EXTRAPOLATE])
+            cout = objective.value(Zc)
+            fail_z, fail_l = _first_failure(Zc, cout.failed, cout.loss, None, r, p)
+            if fail_z is not None and stop_on_failure:
+                return found(fail_z, fail_l)
+            m = len(Znew)
+            cl = cout.loss.reshape(len(_EXTRAPOLATE) + 1, m)
+            pick = np.argmax(cl, axis=0)
+            Znew = Zc.reshape(len(_EXTRAPOLATE) + 1, m, -1)[pick, np.arange(m)]
         Z[rows] = Znew
         it += 1
     k = int(np.argmax(best))
     return LevelResult(r, False, None, float("nan"), best_z[k].copy(), float(best[k]),
                        objective.n_rollouts - start_rollouts, it, tuple(curve), grad_max, "")
+
+
+#: Step multiples tried beyond the boundary update's point, finite differences only (see attack_level).
+_EXTRAPOLATE = (3.0, 10.0, 30.0)
 
 
 def _accelerating(curve: list[float], k: int = 3, factor: float = 1.1) -> bool:
@@ -327,6 +356,21 @@ def _distinct_rows(Z: np.ndarray, tol: float) -> np.ndarray:
         if all(np.linalg.norm(Z[i] - Z[k]) > tol for k in keep):
             keep.append(i)
     return Z[keep]
+
+
+def _pulled_in(objective, ev, r: float, p: float, k: int = 4):
+    """Finite-difference perturbations that failed just outside the ball (a start within eps of a failing set)
+    pulled back onto the sphere: up to k of them, highest loss first, rolled out value-only; the first that
+    fails there, or (None, nan)."""
+    if not ev.probe_z.shape[0] or not np.any(ev.probe_failed):
+        return None, float("nan")
+    out = ev.probe_failed & (norm(ev.probe_z, p, axis=1) > r * (1 + 1e-12))
+    if not np.any(out):
+        return None, float("nan")
+    idx = np.flatnonzero(out)[np.argsort(-ev.probe_loss[out])[:k]]
+    Zs = to_sphere(ev.probe_z[idx], r, p)
+    res = objective.value(Zs)
+    return _first_failure(Zs, res.failed, res.loss, None, r, p)
 
 
 def _first_failure(Z, failed, loss, ev, r, p):

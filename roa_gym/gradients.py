@@ -89,6 +89,8 @@ class Objective:
         #: how many batched passes of each size (see :meth:`profile`)
         self.sim_s = 0.0
         self.grad_calls = 0
+        #: fd-forward gradients taken centrally (see :meth:`evaluate`'s ``central``)
+        self.central_rows = 0
         self.batch_sizes: dict[int, int] = {}
         #: what the caller is doing (``"probe"``, ``"gradient"``, ``"check"``, ...), recorded with failures
         self.phase = ""
@@ -147,19 +149,23 @@ class Objective:
         """Rollouts, batched passes (with autodiff, those with a backward pass), the batch sizes used
         (``{size: passes}``) and the seconds spent inside the closed loop."""
         return {"rollouts": int(self.n_rollouts), "passes": int(self.n_calls), "gradient_passes": int(self.grad_calls),
+                "central_rows": int(self.central_rows),
                 "batch_sizes": {int(k): int(v) for k, v in sorted(self.batch_sizes.items())},
                 "simulate_s": float(self.sim_s)}
 
-    def evaluate(self, z: np.ndarray, base: Outcome | None = None) -> Evaluation:
+    def evaluate(self, z: np.ndarray, base: Outcome | None = None, central: np.ndarray | None = None) -> Evaluation:
         """Loss, failures and gradient at z (B, n).
 
         ``base``: the outcome at z, if already rolled out; finite differences then roll out only the
-        perturbed points (still all in one batch).
+        perturbed points (still all in one batch). ``central``: with ``fd-forward``, rows (a bool mask) to
+        difference centrally all the same (the attack's escalation where a forward step went downhill).
         """
         z = np.atleast_2d(np.asarray(z, dtype=np.float64))
         if self.grad_mode == "autodiff":
             return self._autodiff(z)
-        return self._finite_differences(z, central=self.grad_mode == "fd-central", base=base)
+        if self.grad_mode == "fd-central" or central is None:
+            central = np.full(z.shape[0], self.grad_mode == "fd-central")
+        return self._finite_differences(z, central=np.asarray(central, dtype=bool), base=base)
 
     def _autodiff(self, z: np.ndarray) -> Evaluation:
         import torch
@@ -183,13 +189,17 @@ class Objective:
         empty = np.zeros((0, z.shape[1]))
         return Evaluation(out, g, empty, np.zeros(0, bool), np.zeros(0), z.shape[0])
 
-    def _finite_differences(self, z: np.ndarray, *, central: bool, base: Outcome | None = None) -> Evaluation:
+    def _finite_differences(self, z: np.ndarray, *, central: np.ndarray, base: Outcome | None = None) -> Evaluation:
+        """Forward differences ``(L(z + eps e_i) - L(z)) / eps``, central ``(L(z + eps e_i) - L(z - eps e_i)) / 2 eps``
+        on the rows where ``central`` is set (no O(eps) bias from the curvature: near a failure boundary the
+        loss curves so sharply that the forward bias can outweigh the part of the gradient along the sphere)."""
         B, n = z.shape
         E = self.eps * np.eye(n)
         plus = (z[:, None, :] + E[None]).reshape(B * n, n)
         parts = [plus]
-        if central:
-            parts.append((z[:, None, :] - E[None]).reshape(B * n, n))
+        nc = int(np.count_nonzero(central))
+        if nc:
+            parts.append((z[central][:, None, :] - E[None]).reshape(nc * n, n))
         if base is None:
             parts.insert(0, z)
         pts = np.concatenate(parts, axis=0)
@@ -198,11 +208,11 @@ class Objective:
         if base is None:
             base = out_all.take(slice(0, B))
         Lp = out_all.loss[k:k + B * n].reshape(B, n)
-        if central:
-            Lm = out_all.loss[k + B * n:].reshape(B, n)
-            g = (Lp - Lm) / (2 * self.eps)
-        else:
-            g = (Lp - base.loss[:, None]) / self.eps
+        g = (Lp - base.loss[:, None]) / self.eps
+        if nc:
+            Lm = out_all.loss[k + B * n:].reshape(nc, n)
+            g[central] = (Lp[central] - Lm) / (2 * self.eps)
+        self.central_rows += nc
         return Evaluation(base, g, pts[k:], out_all.failed[k:], out_all.loss[k:], pts.shape[0])
 
 

@@ -187,3 +187,74 @@ def test_a_level_still_accelerating_at_its_last_step_gets_more_steps():
     below = attack_level(obj, 0.95 * s.r_star, 2, np.random.default_rng(0), restarts=4, steps=20, probes=32,
                          line_points=4, extend=2)
     assert not below.found and below.iterations == 20
+
+
+def test_central_rows_of_forward_differences_are_the_central_gradient():
+    from roa_gym.gradients import Objective
+    from roa_gym.systems import CubicSystem
+
+    s = CubicSystem.random(5, seed=0)
+    loop = s.closed_loop(horizon=30, delta=1e-2)
+    z = np.random.default_rng(0).normal(size=(3, 5)) * 0.2
+    fwd = Objective(loop, np.eye(5), 30, 1e-2, grad="fd-forward")
+    cen = Objective(loop, np.eye(5), 30, 1e-2, grad="fd-central")
+    mask = np.array([True, False, True])
+    mixed = fwd.evaluate(z, central=mask)
+    np.testing.assert_array_equal(mixed.grad[mask], cen.evaluate(z[mask]).grad)
+    np.testing.assert_array_equal(mixed.grad[~mask], fwd.evaluate(z[~mask]).grad)
+    assert mixed.n_rollouts == 3 + 3 * 5 + 2 * 5 and fwd.central_rows == 2
+
+
+def _dense_top_cubic(n=12):
+    """A cubic whose top eigenvalues crowd together (2.0, 1.98, ...): the boundary update is power iteration
+    on M, and creeps toward the top eigenvector."""
+    from roa_gym.systems import CubicSystem
+
+    rng = np.random.default_rng(3)
+    Q, R = np.linalg.qr(rng.standard_normal((n, n)))
+    lam = np.linspace(2.0, 2.0 - 0.02 * (n - 1), n)
+    return CubicSystem((Q * lam) @ Q.T)
+
+
+def test_forward_differences_jump_along_a_creeping_step(monkeypatch):
+    # just outside r* the failing cap is thin; 15 plain steps of the fd boundary update end short of it,
+    # the extrapolated steps (value-only, a few rollouts against n + 1 a step) reach it
+    import roa_gym.attack as attack
+    from roa_gym.gradients import Objective
+
+    s = _dense_top_cubic()
+    loop = s.closed_loop(horizon=100, delta=1e-2)
+    r = 1.002 * s.r_star
+    kw = dict(restarts=1, steps=15, probes=0, line_points=0)
+    with_jumps = attack.attack_level(Objective(loop, np.eye(s.n), 100, 1e-2, grad="fd-forward"), r, 2,
+                                     np.random.default_rng(0), **kw)
+    monkeypatch.setattr(attack, "_EXTRAPOLATE", ())
+    plain = attack.attack_level(Objective(loop, np.eye(s.n), 100, 1e-2, grad="fd-forward"), r, 2,
+                                np.random.default_rng(0), **kw)
+    assert with_jumps.found and not plain.found
+    # inside r* nothing fails, jumps or not
+    inside = attack.attack_level(Objective(loop, np.eye(s.n), 100, 1e-2, grad="fd-forward"), 0.995 * s.r_star, 2,
+                                 np.random.default_rng(0), **kw)
+    assert not inside.found
+
+
+def test_forward_differences_turn_central_where_a_step_went_downhill():
+    # near the failure boundary the loss curves so sharply that the O(eps) forward bias outweighs the part of
+    # the gradient along the sphere: the step from a near-optimal start goes downhill, and the row is then
+    # differenced centrally; far inside, forward differences are fine and nothing escalates
+    import roa_gym.attack as attack
+    from roa_gym.gradients import Objective
+
+    s = _dense_top_cubic()
+    loop = s.closed_loop(horizon=100, delta=1e-2)
+    _, V = np.linalg.eigh(s.M)
+    u = V[:, -1] + 0.05 * V[:, -2]
+    u = u[None] / np.linalg.norm(u)
+    central = {}
+    for fac in (0.5, 0.99):
+        obj = Objective(loop, np.eye(s.n), 100, 1e-2, grad="fd-forward")
+        res = attack.attack_level(obj, fac * s.r_star, 2, np.random.default_rng(0), restarts=0, steps=15, probes=0,
+                                  line_points=0, warm_starts=[u])
+        assert not res.found
+        central[fac] = obj.central_rows
+    assert central[0.5] == 0 and central[0.99] > 0
