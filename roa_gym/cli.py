@@ -203,6 +203,19 @@ def _add_estimator_args(p: argparse.ArgumentParser, *, norms: bool = True) -> No
     p.add_argument("--check-budget", type=_int_at_least(0, "--check-budget"),
                    help="rollouts the check may spend reopening the bisection while it finds failures "
                         "(default 4 x n-check; 0: report the first check as is)")
+    from roa_gym.criteria import CRITERIA
+
+    p.add_argument("--criterion", choices=CRITERIA,
+                   help="what 'x0 fails' means: terminal (x_T within delta; default), settle (within delta at each of "
+                        "the last --settle-steps steps), tail (each step from --tail-from on), survival (only "
+                        "termination, divergence, leaving --safe-box)")
+    p.add_argument("--settle-steps", type=_int_at_least(1, "--settle-steps"), metavar="K",
+                   help="settle: the last K steps (default ceil(T/10))")
+    p.add_argument("--tail-from", type=_int_at_least(1, "--tail-from"), metavar="T0",
+                   help="tail: from step T0 on (default ceil(T/2))")
+    p.add_argument("--safe-box", metavar="H1,H2,...",
+                   help="survival: per-coordinate half-widths around x_e, 'inf' where unbounded (default: the task's "
+                        "[attack] safe_box, else none)")
     p.add_argument("--seed", type=_int_at_least(0, "--seed"), default=0, help="seed (default 0)")
     p.add_argument("--n-envs", type=_int_at_least(1, "--n-envs"), default=64, help="env copies in lockstep")
     p.add_argument("--workers", type=_int_at_least(1, "--workers"), default=1, help="rollout worker processes")
@@ -320,7 +333,8 @@ def _check_leaderboard(path: str | os.PathLike | None) -> None:
 
 def _estimator_kwargs(a: argparse.Namespace) -> dict[str, Any]:
     return dict(horizon=a.horizon, delta=a.delta, grad=a.grad, restarts=a.restarts, steps=a.steps, rtol=a.rtol,
-                n_check=a.n_check, check_budget=a.check_budget, seed=a.seed, n_envs=a.n_envs, workers=a.workers)
+                n_check=a.n_check, check_budget=a.check_budget, seed=a.seed, n_envs=a.n_envs, workers=a.workers,
+                criterion=a.criterion, settle_steps=a.settle_steps, tail_from=a.tail_from, safe_box=a.safe_box)
 
 
 # ---- commands -------------------------------------------------------------------------------
@@ -571,7 +585,8 @@ def cmd_plot(a: argparse.Namespace) -> int:
             est = estimate_roa(loop, p=s["norms"][0], horizon=s["horizon"], delta=s["delta"], grad=grad,
                                restarts=s["restarts"], steps=s["steps"], rtol=s["rtol"], eps=s["eps"],
                                n_check=s["n_check"], check_budget=s["check_budget"], seed=plan.seed,
-                               update=s["update"], tail_from=s["tail_from"])
+                               update=s["update"], tail_from=s["tail_from"], criterion=s["criterion"],
+                               settle_steps=s["settle_steps"], safe_box=s["safe_box"])
             print(est.summary())
         _info(a, f"roa-gym: dense grid {a.resolution}x{a.resolution} on the slice "
                  f"{task.spec.names[task.spec.slice_axes[0]]} x {task.spec.names[task.spec.slice_axes[1]]} ...")

@@ -97,7 +97,11 @@ class ClosedLoop(Protocol):
     spec: StateSpec
 
     def simulate(self, x0: np.ndarray, horizon: int, *, delta: float, tail_from: int | None = None) -> Outcome:
-        """Roll out a batch (B, n) of initial states for ``horizon`` steps, all in one batch."""
+        """Roll out a batch (B, n) of initial states for ``horizon`` steps, all in one batch.
+
+        A loop that also takes ``criterion=`` (a :class:`roa_gym.criteria.Criterion`, which then replaces delta
+        and tail_from) can be estimated under every criterion; without it, under all but ``survival``.
+        """
         ...
 
 
@@ -106,7 +110,8 @@ class DifferentiableClosedLoop(ClosedLoop, Protocol):
     """A closed loop whose loss can be back-propagated (``grad="autodiff"``)."""
 
     def torch_loss(self, x0, horizon: int, *, tail_from: int | None = None):
-        """``(loss, final)`` torch tensors for a batch x0 (torch, requires_grad), differentiable."""
+        """``(loss, final)`` torch tensors for a batch x0 (torch, requires_grad), differentiable (``criterion=`` as
+        for ``simulate``, where the loop takes it)."""
         ...
 
 
@@ -153,12 +158,21 @@ class TorchClosedLoop:
             d[:, idx] = w
         return d
 
-    def torch_loss(self, x0, horizon: int, *, tail_from: int | None = None):
-        """Differentiable loss (B,) and final state (B, n)."""
+    def torch_loss(self, x0, horizon: int, *, tail_from: int | None = None, criterion=None):
+        """Differentiable loss (B,) and final state (B, n).
+
+        The loss is ``||d(x_T, x_e)||^2``, or its running max over ``t >= tail_from``; with a
+        :class:`~roa_gym.criteria.Criterion`, the running max of its per-state loss from its first step on.
+        """
         import torch
 
         x = x0.to(self.dtype)
         run = None
+        state_loss = None
+        if criterion is not None:
+            tail_from, state_loss = criterion.start, criterion.torch_state_loss
+            if tail_from == 0:
+                run = state_loss(self._diff(x))
         # Diverging states may overflow to inf/nan: score() counts them as failures (FAIL_LOSS) and the
         # gradient's non-finite entries are zeroed, so the graph needs no clamping.
         done = torch.zeros(x.shape[0], dtype=torch.bool)
@@ -177,19 +191,22 @@ class TorchClosedLoop:
                 x = nxt
             if tail_from is not None and t >= tail_from:
                 d = self._diff(x)
-                cur = (d * d).sum(dim=1)
+                cur = (d * d).sum(dim=1) if state_loss is None else state_loss(d)
                 run = cur if run is None else torch.maximum(run, cur)
         if run is None:
             d = self._diff(x)
-            run = (d * d).sum(dim=1)
+            run = (d * d).sum(dim=1) if state_loss is None else state_loss(d)
         self._last_terminated = done
         return run, x
 
-    def simulate(self, x0: np.ndarray, horizon: int, *, delta: float, tail_from: int | None = None) -> Outcome:
+    def simulate(self, x0: np.ndarray, horizon: int, *, delta: float, tail_from: int | None = None,
+                 criterion=None) -> Outcome:
         import torch
 
+        if criterion is not None:
+            delta = criterion.threshold
         with torch.no_grad():
             loss, x = self.torch_loss(torch.as_tensor(np.asarray(x0), dtype=self.dtype), horizon,
-                                      tail_from=tail_from)
+                                      tail_from=tail_from, criterion=criterion)
         term = self._last_terminated.cpu().numpy()
         return score(self.spec, delta, loss.cpu().numpy(), x.cpu().numpy(), horizon=horizon, terminated=term)

@@ -18,6 +18,7 @@ from typing import Any
 import numpy as np
 
 from roa_gym.attack import UPDATES
+from roa_gym.criteria import CRITERIA, box_text, default_settle_steps, default_tail_from
 from roa_gym.errors import Error, check_keys
 from roa_gym.gradients import GRAD_MODES
 from roa_gym.specs import norm_label, parse_norm
@@ -63,13 +64,23 @@ class AttackConfig:
         rtol: the bracket's relative tolerance, 0 < rtol < 1.
         eps: the finite-difference step (C-coordinates).
         alpha: the pgd step as a fraction of r.
-        tail_from: the tail loss from this step on (None: the loss at T).
+        tail_from: the first step t0 of the ``tail`` criterion (None: its default ``ceil(T / 2)``). Given alone it
+            selects ``tail`` (the spelling before criteria had names); with another criterion it is an error.
         r_max: the cap (None: the largest ball inside the spec's box).
         n_check: samples of the sampling check (0: none).
         check_budget: rollouts after the first check (None: 4 n_check).
         invariant: the invariant-set search: ``"auto"``, True, False or a dict of its options.
         seed: seeds every random draw.
         max_levels: bisection levels per round of the check.
+        criterion: what "x0 fails" means (:mod:`roa_gym.criteria`, docs/method.md §1): ``"terminal"`` (x_T within
+            delta), ``"settle"`` (within delta at each of the last ``settle_steps`` steps), ``"tail"`` (within
+            delta from step ``tail_from`` on) or ``"survival"`` (no termination, divergence or exit from
+            ``safe_box`` before T).
+        settle_steps: k of ``settle`` (None: ``ceil(T / 10)``); ignored by the other criteria.
+        safe_box: ``survival``'s box in state coordinates: per-coordinate half-widths around x_e (``inf`` where
+            unbounded), or ``{"low": [...], "high": [...]}``; a text ``"a,b,..."`` is read as half-widths. None:
+            no box (only termination and divergence fail; the spec's admissible box scales the surrogate).
+            Ignored by the other criteria.
     """
 
     p: Any = 2
@@ -93,6 +104,9 @@ class AttackConfig:
     invariant: Any = "auto"
     seed: int = 0
     max_levels: int = 60
+    criterion: str = "terminal"
+    settle_steps: int | None = None
+    safe_box: Any = None
 
     def __post_init__(self) -> None:
         set_ = object.__setattr__
@@ -118,12 +132,32 @@ class AttackConfig:
             set_(self, k, _positive(getattr(self, k), k))
         if self.r_max is not None:
             set_(self, "r_max", _positive(self.r_max, "r_max"))
+        if not isinstance(self.criterion, str) or self.criterion not in CRITERIA:
+            raise ConfigError(f"expected criterion one of {', '.join(map(repr, CRITERIA))}, actual value: "
+                              f"{self.criterion!r}")
         if self.tail_from is not None:
             set_(self, "tail_from", _int_at_least(self.tail_from, "tail_from", 1))
             if self.horizon is not None and self.tail_from > self.horizon:
                 raise ConfigError(f"expected 1 <= tail_from <= T={self.horizon}, actual value: {self.tail_from!r}")
+            if self.criterion == "terminal":
+                set_(self, "criterion", "tail")  # tail_from alone names the tail criterion (its older spelling)
+            elif self.criterion != "tail":
+                raise ConfigError(f"expected tail_from only with criterion 'tail' (it is that criterion's first "
+                                  f"step), actual value: tail_from={self.tail_from} with criterion "
+                                  f"{self.criterion!r}; drop tail_from or use criterion 'tail'")
+        if self.settle_steps is not None:
+            set_(self, "settle_steps", _int_at_least(self.settle_steps, "settle_steps", 1))
+            if self.horizon is not None and self.settle_steps > self.horizon:
+                raise ConfigError(f"expected 1 <= settle_steps <= T={self.horizon}, actual value: "
+                                  f"{self.settle_steps!r}")
+        if self.safe_box is not None:
+            set_(self, "safe_box", _safe_box(self.safe_box))
         if not (self.invariant in ("auto", True, False) or isinstance(self.invariant, Mapping)):
             raise ConfigError(f"expected invariant 'auto', True, False or a dict of options, actual value: "
+                              f"{self.invariant!r}")
+        if self.criterion == "survival" and (self.invariant is True or isinstance(self.invariant, Mapping)):
+            raise ConfigError(f"expected invariant 'auto' or False with criterion 'survival' (a fixed point or orbit "
+                              f"away from x_e survives: the search finds nothing that fails), actual value: "
                               f"{self.invariant!r}")
 
     # ---- construction ------------------------------------------------------------------------------
@@ -136,15 +170,30 @@ class AttackConfig:
         return (base or cls()).merged(**table)
 
     def merged(self, **given: Any) -> AttackConfig:
-        """This config with the given settings replaced; None means "keep this one's"."""
+        """This config with the given settings replaced; None means "keep this one's". A criterion given without
+        ``tail_from`` drops this config's ``tail_from`` unless it is ``"tail"`` (tail_from is that criterion's
+        parameter)."""
         check_keys(given, FIELDS, where="the estimator settings", file="(arguments)", error=ConfigError)
-        return dataclasses.replace(self, **{k: v for k, v in given.items() if v is not None})
+        given = {k: v for k, v in given.items() if v is not None}
+        if given.get("criterion", "tail") != "tail" and "tail_from" not in given:
+            given["tail_from"] = None
+        return dataclasses.replace(self, **given)
 
     def resolved(self, spec: Any) -> AttackConfig:
-        """Horizon, delta and the tail loss's start filled in from the spec (the values an estimate will use)."""
-        return dataclasses.replace(self, horizon=self.horizon if self.horizon is not None else spec.horizon,
-                                   delta=self.delta if self.delta is not None else spec.delta,
-                                   tail_from=self.tail_from if self.tail_from is not None else spec.tail_from)
+        """Horizon, delta and the criterion's parameter filled in from the spec and the defaults (the values an
+        estimate will use), the safe box checked against the spec."""
+        T = self.horizon if self.horizon is not None else spec.horizon
+        tail_from, settle = self.tail_from, self.settle_steps
+        if tail_from is None and self.criterion in ("terminal", "tail"):
+            tail_from = spec.tail_from  # a spec's own tail loss, as before criteria had names
+        if tail_from is None and self.criterion == "tail":
+            tail_from = default_tail_from(T)
+        if settle is None and self.criterion == "settle":
+            settle = default_settle_steps(T)
+        if self.safe_box is not None:
+            _check_box(self.safe_box, spec)
+        return dataclasses.replace(self, horizon=T, delta=self.delta if self.delta is not None else spec.delta,
+                                   tail_from=tail_from, settle_steps=settle)
 
     # ---- views -----------------------------------------------------------------------------------
     @property
@@ -161,13 +210,92 @@ class AttackConfig:
         d["p"] = self.norm_label
         if isinstance(d["invariant"], Mapping):
             d["invariant"] = dict(d["invariant"])
+        if isinstance(d["safe_box"], Mapping):
+            d["safe_box"] = {k: list(v) for k, v in d["safe_box"].items()}
+        elif d["safe_box"] is not None:
+            d["safe_box"] = list(d["safe_box"])
         return d
 
+    @property
+    def criterion_label(self) -> str:
+        """The criterion with its parameter, e.g. ``"settle(k=20)"`` (:func:`roa_gym.criteria.label`)."""
+        from roa_gym.criteria import label
+
+        return label(self.criterion, tail_from=self.tail_from, settle_steps=self.settle_steps,
+                     safe_box=self.safe_box)
+
     def key_text(self, exclude: tuple[str, ...] = ()) -> str:
-        """A canonical text of every setting (``name=value;...``), for keys: equal configs, equal texts."""
+        """A canonical text of every setting (``name=value;...``), for keys: equal configs, equal texts.
+
+        The criterion's settings appear only where they change what is measured, so the texts (and leaderboard
+        keys) of configs from before criteria had names stay what they were: ``criterion`` when it is not the one
+        ``tail_from`` implies (``terminal`` without it, ``tail`` with it), ``settle_steps`` under ``settle`` and
+        ``safe_box`` under ``survival`` only.
+        """
         d = self.to_dict()
         d["check_budget"] = self.effective_check_budget
-        return ";".join(f"{k}={_canon(d[k])}" for k in FIELDS if k not in exclude)
+        skip = set(exclude)
+        if self.criterion == ("tail" if self.tail_from is not None else "terminal"):
+            skip.add("criterion")
+        if self.criterion != "settle":
+            skip.add("settle_steps")
+        if self.criterion != "survival":
+            skip.add("safe_box")
+        if self.safe_box is not None:
+            d["safe_box"] = box_text(self.safe_box)
+        return ";".join(f"{k}={_canon(d[k])}" for k in FIELDS if k not in skip)
+
+
+def _safe_box(v: Any) -> Any:
+    """A safe box as a tuple of half-widths or ``{"low": (...), "high": (...)}``, or a one-line error."""
+    want = ("expected safe_box as per-coordinate half-widths > 0 ('inf' where unbounded, e.g. '2.4,inf,0.21,inf') or "
+            "a table {low = [...], high = [...]}")
+
+    def floats(seq: Any) -> tuple[float, ...]:
+        if isinstance(seq, str):
+            seq = [s for s in seq.replace(";", ",").split(",") if s.strip()]
+        out = []
+        for e in seq:
+            try:
+                f = float(e.strip()) if isinstance(e, str) else float(e)
+            except (TypeError, ValueError):
+                raise ConfigError(f"{want}, actual value: {v!r}") from None
+            if isinstance(e, bool) or math.isnan(f):
+                raise ConfigError(f"{want}, actual value: {v!r}")
+            out.append(f)
+        if not out:
+            raise ConfigError(f"{want}, actual value: {v!r} (empty)")
+        return tuple(out)
+
+    if isinstance(v, Mapping):
+        if set(v) != {"low", "high"}:
+            raise ConfigError(f"{want}, actual value: {dict(v)!r} (keys must be low and high)")
+        lo, hi = floats(v["low"]), floats(v["high"])
+        if len(lo) != len(hi) or not all(a < b for a, b in zip(lo, hi)):
+            raise ConfigError(f"{want}, actual value: {dict(v)!r} (low < high, as many of each)")
+        return {"low": lo, "high": hi}
+    if not isinstance(v, (str, list, tuple, np.ndarray)):
+        raise ConfigError(f"{want}, actual value: {v!r}")
+    h = floats(v)
+    if not all(x > 0 for x in h):
+        raise ConfigError(f"{want}, actual value: {v!r}")
+    return h
+
+
+def _check_box(box: Any, spec: Any) -> None:
+    """A safe box fits the spec: one entry per coordinate, x_e strictly inside."""
+    n = spec.n
+    if isinstance(box, Mapping):
+        lo, hi = box["low"], box["high"]
+        if len(lo) != n:
+            raise ConfigError(f"expected safe_box low and high of length {n} ({', '.join(spec.names)}), actual "
+                              f"length: {len(lo)}")
+        if not all(a < e < b for a, e, b in zip(lo, spec.xe, hi)):
+            raise ConfigError(f"expected safe_box low < x_e < high (x_e = {tuple(spec.xe)}), actual value: low={lo}, "
+                              f"high={hi}")
+    elif len(box) != n:
+        raise ConfigError(f"expected safe_box of {n} half-widths ({', '.join(spec.names)}), actual length: "
+                          f"{len(box)}: {box_text(box)}")
 
 
 def _canon(v: Any) -> str:
@@ -188,10 +316,13 @@ FIELDS: tuple[str, ...] = tuple(f.name for f in fields(AttackConfig))
 #: together they are the row key's settings part.
 ROW_FIELDS: tuple[str, ...] = ("p", "horizon", "delta", "grad", "update", "restarts", "steps", "rtol", "eps", "seed")
 #: The settings under which radii measure the same thing and may be ranked against each other (with the task and
-#: the scaling C).
-GROUP_FIELDS: tuple[str, ...] = ("p", "horizon", "delta", "grad")
+#: the scaling C). A leaderboard has no criterion column: its frame derives one from the ``settings`` text
+#: (:func:`roa_gym.leaderboard.to_frame`, ``terminal`` for rows from before criteria had names), with the
+#: criterion's parameter (:attr:`AttackConfig.criterion_label`).
+GROUP_FIELDS: tuple[str, ...] = ("p", "horizon", "delta", "grad", "criterion")
 #: The leaderboard column of a setting, where its name differs.
 COLUMN_OF: dict[str, str] = {"p": "norm", "horizon": "T"}
 
 
-__all__ = ["AttackConfig", "ConfigError", "FIELDS", "ROW_FIELDS", "GROUP_FIELDS", "COLUMN_OF", "GRAD_MODES", "UPDATES"]
+__all__ = ["AttackConfig", "ConfigError", "FIELDS", "ROW_FIELDS", "GROUP_FIELDS", "COLUMN_OF", "GRAD_MODES", "UPDATES",
+           "CRITERIA"]

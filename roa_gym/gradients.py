@@ -21,6 +21,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from roa_gym.closed_loop import ClosedLoop, Outcome, score
+from roa_gym.criteria import Criterion
 
 GRAD_MODES = ("autodiff", "fd-forward", "fd-central")
 
@@ -63,10 +64,14 @@ class Objective:
         grad: gradient mode, one of :data:`GRAD_MODES`.
         eps: finite-difference step in C-coordinates.
         tail_from: if set, the tail loss ``max_{t >= tail_from} ||d(x_t, x_e)||^2``.
+        criterion: a :class:`~roa_gym.criteria.Criterion` (replacing delta and tail_from): the one place the
+            failure criterion reaches the closed loop. The distance criteria go to the loop as its ``tail_from``
+            (so any closed loop takes them); ``survival`` as ``criterion=``, which the loop must accept.
     """
 
     def __init__(self, loop: ClosedLoop, C: np.ndarray, horizon: int, delta: float, *,
-                 grad: str = "autodiff", eps: float = 1e-4, tail_from: int | None = None) -> None:
+                 grad: str = "autodiff", eps: float = 1e-4, tail_from: int | None = None,
+                 criterion: Criterion | None = None) -> None:
         self.loop = loop
         self.spec = loop.spec
         self.C = np.asarray(C, dtype=np.float64)
@@ -82,7 +87,19 @@ class Objective:
         if not eps > 0:
             raise ValueError(f"expected eps > 0, actual value: {eps!r}")
         self.eps = float(eps)
-        self.tail_from = tail_from
+        if criterion is None:
+            criterion = Criterion("tail" if tail_from is not None else "terminal", float(delta), tail_from)
+        self.criterion = criterion
+        #: the criterion as the loop's arguments: ``tail_from`` for the distance criteria, ``criterion=`` else
+        self._by_name = criterion.name == "survival"
+        if self._by_name:
+            for what in ("simulate",) + (("torch_loss",) if grad == "autodiff" else ()):
+                if not _takes_criterion(getattr(loop, what)):
+                    raise ValueError(f"expected a closed loop whose {what} takes criterion= for criterion "
+                                     f"'survival' (TorchClosedLoop and GymClosedLoop do), actual value: "
+                                     f"{type(loop).__name__}; add the argument or use another criterion")
+        self.tail_from = criterion.tail_from
+        self.delta = float(criterion.threshold)
         self.n_rollouts = 0
         self.n_calls = 0
         #: where the time goes: seconds inside the closed loop (rollouts, and the backward pass for autodiff), and
@@ -132,7 +149,10 @@ class Objective:
         """Roll out the points z (B, n) in one batch."""
         z = np.atleast_2d(np.asarray(z, dtype=np.float64))
         t = time.perf_counter()
-        out = self.loop.simulate(self.to_x(z), self.horizon, delta=self.delta, tail_from=self.tail_from)
+        if self._by_name:
+            out = self.loop.simulate(self.to_x(z), self.horizon, delta=self.delta, criterion=self.criterion)
+        else:
+            out = self.loop.simulate(self.to_x(z), self.horizon, delta=self.delta, tail_from=self.tail_from)
         self._count(z.shape[0], time.perf_counter() - t)
         self._record(z, out)
         return out
@@ -170,7 +190,10 @@ class Objective:
         xe = torch.as_tensor(self.spec.xe, dtype=dtype)
         Cinv_t = torch.as_tensor(self.Cinv.T, dtype=dtype)
         x0 = xe + zt @ Cinv_t
-        loss, final = self.loop.torch_loss(x0, self.horizon, tail_from=self.tail_from)
+        if self._by_name:
+            loss, final = self.loop.torch_loss(x0, self.horizon, criterion=self.criterion)
+        else:
+            loss, final = self.loop.torch_loss(x0, self.horizon, tail_from=self.tail_from)
         (g,) = torch.autograd.grad(loss.sum(), zt)
         g = g.detach().cpu().numpy().astype(np.float64)
         term = getattr(self.loop, "_last_terminated", None)
@@ -206,9 +229,19 @@ class Objective:
         return Evaluation(base, g, pts[k:], out_all.failed[k:], out_all.loss[k:], pts.shape[0])
 
 
+def _takes_criterion(fn) -> bool:
+    import inspect
+
+    try:
+        params = inspect.signature(fn).parameters.values()
+    except (TypeError, ValueError):
+        return False
+    return any(p.name == "criterion" or p.kind is p.VAR_KEYWORD for p in params)
+
+
 def gradient(loop: ClosedLoop, x0: np.ndarray, *, mode: str = "autodiff", C: np.ndarray | None = None,
              horizon: int | None = None, delta: float | None = None, eps: float = 1e-4,
-             tail_from: int | None = None) -> np.ndarray:
+             tail_from: int | None = None, criterion: Criterion | None = None) -> np.ndarray:
     """Gradient of ``L_T`` with respect to the initial state x0 (B, n), in *x*-coordinates.
 
     A convenience for tests and users; the attack itself uses :class:`Objective` in C-coordinates.
@@ -222,7 +255,7 @@ def gradient(loop: ClosedLoop, x0: np.ndarray, *, mode: str = "autodiff", C: np.
     spec = loop.spec
     Cm = spec.check_C(C)
     obj = Objective(loop, Cm, horizon or spec.horizon, delta or spec.delta, grad=mode, eps=eps,
-                    tail_from=tail_from)
+                    tail_from=tail_from, criterion=criterion)
     x0 = np.atleast_2d(np.asarray(x0, dtype=np.float64))
     gz = obj.evaluate((x0 - spec.xe) @ Cm.T).grad
     # dL/dx = C^T dL/dz

@@ -415,7 +415,24 @@ def to_frame(rows: Sequence[Mapping[str, str]]):
     for c in NUMERIC:
         df[c] = pd.to_numeric(df[c].replace("", float("nan")), errors="coerce")
     df["at_cap"] = df["at_cap"].map({"true": True, "false": False})
+    df["criterion"] = [criterion_of_settings(t) for t in df["settings"]]
     return df
+
+
+def criterion_of_settings(text: Any) -> str:
+    """The criterion (with its parameter: :attr:`~roa_gym.config.AttackConfig.criterion_label`) of a row's
+    ``settings`` text. Texts leave the criterion out where ``tail_from`` implies it, so a row from before
+    criteria had names reads ``terminal`` (or ``tail(t0=...)`` where it had a tail_from)."""
+    from roa_gym.criteria import label
+
+    kv = dict(item.split("=", 1) for item in str(text or "").split(";") if "=" in item)
+    tail = kv.get("tail_from", "none")
+    tail = None if tail in ("", "none") else tail
+    name = kv.get("criterion", "tail" if tail is not None else "terminal")
+    box = kv.get("safe_box", "none")
+    if name == "survival" and box != "none":
+        return f"survival(box={box})"  # the text key_text wrote: roa_gym.criteria.box_text
+    return label(name, tail_from=tail, settle_steps=kv.get("settle_steps"))
 
 
 def rows_from_scorecard(card, scorecard_path: str | os.PathLike | None = None) -> list[dict[str, Any]]:
@@ -460,4 +477,4 @@ def scale_label(scale: Any) -> str:
 
 
 __all__ = ["COLUMNS", "KEY_FIELDS", "Leaderboard", "row_key", "row_identity", "normalise_row", "to_frame",
-           "rows_from_scorecard", "estimate_config", "scale_label"]
+           "rows_from_scorecard", "estimate_config", "scale_label", "criterion_of_settings"]

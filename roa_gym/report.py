@@ -14,7 +14,7 @@ from roa_gym.errors import LeaderboardError
 
 
 #: Rows ranked against each other: the same task, scaling C and :data:`roa_gym.config.GROUP_FIELDS` (norm, T,
-#: delta, gradient mode), as columns.
+#: delta, gradient mode, criterion), as columns (``criterion`` is derived from ``settings`` by the frame).
 def _group() -> tuple[str, ...]:
     from roa_gym.config import COLUMN_OF, GROUP_FIELDS
 
@@ -74,6 +74,11 @@ def protocol_header(df) -> str:
         "bound on the failing fraction); a nonzero count means the attack missed failing states inside the ball, "
         "so that radius overestimates.",
     ]
+    crits = sorted(set(df["criterion"])) if "criterion" in df else []
+    if any(c != "terminal" for c in crits):
+        lines.append(f"Criteria: {', '.join(crits)} (docs/method.md §1: terminal tests x_T; settle(k) each of the "
+                     f"last k steps; tail(t0) each step from t0 on; survival only termination, divergence and leaving "
+                     f"the safe box). Radii under different criteria are ranked apart.")
     return "\n\n".join(lines)
 
 
@@ -85,7 +90,7 @@ def flags_with_disagreement(df) -> list[str]:
     from roa_gym.search import brackets_conflict
 
     out = [str(f) if isinstance(f, str) else "" for f in df["flags"]]
-    cell = ["agent_sha256", "task", "norm", "scale", "T", "delta"]
+    cell = ["agent_sha256", "task", "norm", "scale", "T", "delta"] + (["criterion"] if "criterion" in df else [])
     recs = df[cell + ["grad", "r_lo", "r_hi", "rtol"]].to_dict("records")
     for i, a in enumerate(recs):
         for j, b in enumerate(recs):
@@ -122,6 +127,8 @@ def render_table(lb: Any, *, sort: str = "radius", task: str | None = None, mark
                    rank_=rk["rank"].map(lambda v: f"{int(v)}"))
     cols = ["rank_", "agent", "algo", "task", "norm", "T_", "delta_", "grad", "radius", "bracket", "ret", "check",
             "n_rollouts_", "wall_s", "flags"]
+    if "criterion" in rk and (rk["criterion"] != "terminal").any():
+        cols.insert(cols.index("grad") + 1, "criterion")
     view = rk[cols].rename(columns={"rank_": "rank", "T_": "T", "delta_": "delta", "ret": "return",
                                     "n_rollouts_": "rollouts", "bracket": "[r_lo, r_hi]"})
     if markdown:

@@ -87,8 +87,8 @@ class Rollout:
         diverged: (B,) bool, non-finite state, beyond the divergence bound, or a physics error.
         steps: (B,) int, steps each copy took (T for copies that ran to the end).
         returns: (B,) float, sum of rewards over the steps taken.
-        tail: (B,) running max of ``||d(x_t, x_e)||^2`` over ``t >= tail_from`` (None without
-            ``tail_from``).
+        tail: (B,) running max of ``||d(x_t, x_e)||^2`` over ``t >= tail_from`` (with a criterion: of its
+            per-state loss from its first step on; None without either).
         states: (B, T + 1, n) states x_0..x_T (frozen copies repeat their last state), or None.
         actions: (B, T, *action_shape) float64 actions, NaN after a copy stopped, or None.
     """
@@ -275,20 +275,28 @@ class _EnvPool:
         self._get_state.clear()
         self._unstable.clear()
 
-    def run(self, x0: np.ndarray, horizon: int, *, tail_from: int | None, record: bool,
+    def run(self, x0: np.ndarray, horizon: int, *, tail_from: Any, record: bool,
             row0: int = 0) -> Rollout:
-        """Roll out x0 (B, n) in chunks of at most ``n_envs`` rows; row i is seeded ``seed + row0 + i``."""
+        """Roll out x0 (B, n) in chunks of at most ``n_envs`` rows; row i is seeded ``seed + row0 + i``.
+
+        ``tail_from``: None, a step (the running max of ``||d(x_t, x_e)||^2`` from it on), or a
+        :class:`~roa_gym.criteria.Criterion` (the running max of its per-state loss from its first step on).
+        """
         parts = [self._run_chunk(x0[s:s + self.n_envs], horizon, tail_from=tail_from, record=record,
                                  row0=row0 + s) for s in range(0, x0.shape[0], self.n_envs)]
         return _concat(parts)
 
-    def _run_chunk(self, x0: np.ndarray, horizon: int, *, tail_from: int | None, record: bool,
+    def _run_chunk(self, x0: np.ndarray, horizon: int, *, tail_from: Any, record: bool,
                    row0: int) -> Rollout:
         b, n = x0.shape
         self._grow(b)
         if self._div_errors is None:
             self._div_errors = _divergence_errors()
         envs, getters, unstable, spec = self.envs[:b], self._get_state[:b], self._unstable[:b], self.spec
+        crit = None
+        if tail_from is not None and not isinstance(tail_from, (int, np.integer)):
+            crit, tail_from = tail_from, tail_from.start
+        loss_of = spec.loss if crit is None else (lambda s: crit.state_loss(spec, s))
         obs: list[Any] = [None] * b
         state = np.empty((b, n))
         for i, env in enumerate(envs):
@@ -300,6 +308,8 @@ class _EnvPool:
         steps = np.zeros(b, np.int64)
         ret = np.zeros(b)
         tail = np.full(b, -np.inf) if tail_from is not None else None
+        if tail_from == 0:
+            tail = loss_of(state)
         states = actions = None
         if record:
             states = np.empty((b, horizon + 1, n))
@@ -319,7 +329,7 @@ class _EnvPool:
                 if record:
                     states[:, t:] = state[:, None]
                 if tail is not None:
-                    np.maximum(tail, spec.loss(state), out=tail)
+                    np.maximum(tail, loss_of(state), out=tail)
                 break
             t_act = time.perf_counter()
             if self.act is not None:
@@ -367,7 +377,7 @@ class _EnvPool:
             term[idx[~bad & done_now]] = True
             active[idx[bad | done_now]] = False
             if tail is not None and t >= tail_from:
-                np.maximum(tail, spec.loss(state), out=tail)
+                np.maximum(tail, loss_of(state), out=tail)
             if record:
                 states[:, t] = state
         return Rollout(final=state, terminated=term, diverged=div, steps=steps, returns=ret, tail=tail,
@@ -561,20 +571,30 @@ class GymClosedLoop:
             self._start_workers()
 
     # ---- ClosedLoop -----------------------------------------------------------------------------
-    def simulate(self, x0: np.ndarray, horizon: int, *, delta: float, tail_from: int | None = None) -> Outcome:
+    def simulate(self, x0: np.ndarray, horizon: int, *, delta: float, tail_from: int | None = None,
+                 criterion: Any = None) -> Outcome:
         """Roll out x0 (B, n) for ``horizon`` steps and score it (the failure rule of docs/method.md §1).
 
         The loss is ``||d(x_T, x_e)||^2`` or, with ``tail_from``, the running max of
-        ``||d(x_t, x_e)||^2`` over ``t >= tail_from`` (computed from ``get_state()`` each step).
+        ``||d(x_t, x_e)||^2`` over ``t >= tail_from`` (computed from ``get_state()`` each step). A
+        :class:`~roa_gym.criteria.Criterion` replaces both, and delta: the running max of its per-state loss
+        from its first step on, against its threshold.
         """
-        ro = self.rollout(x0, horizon, tail_from=tail_from)
-        loss = ro.tail if tail_from is not None else self.spec.loss(ro.final)
+        ro = self.rollout(x0, horizon, tail_from=tail_from, criterion=criterion)
+        if criterion is not None:
+            delta = criterion.threshold
+            loss = ro.tail if criterion.start is not None else criterion.state_loss(self.spec, ro.final)
+        else:
+            loss = ro.tail if tail_from is not None else self.spec.loss(ro.final)
         return score(self.spec, delta, loss, ro.final, diverged=ro.diverged, terminated=ro.terminated,
                      steps=ro.steps, horizon=horizon)
 
     def rollout(self, x0: np.ndarray, horizon: int, *, tail_from: int | None = None,
-                return_trajectories: bool = False) -> Rollout:
+                return_trajectories: bool = False, criterion: Any = None) -> Rollout:
         """Roll out x0 (B, n) for ``horizon`` steps; trajectories on request.
+
+        ``criterion`` (a :class:`~roa_gym.criteria.Criterion`, replacing ``tail_from``): ``tail`` is the running
+        max of its per-state loss from its first step on.
 
         Returns:
             A :class:`Rollout` (``states`` (B, T+1, n) and ``actions`` only with
@@ -585,6 +605,11 @@ class GymClosedLoop:
         horizon = int(horizon)
         if tail_from is not None and not 1 <= int(tail_from) <= horizon:
             raise ValueError(f"expected 1 <= tail_from <= T={horizon}, actual value: {tail_from!r}")
+        if criterion is not None:
+            if criterion.start is not None and not 0 <= criterion.start <= horizon:
+                raise ValueError(f"expected the criterion's first step in [0, T={horizon}], actual value: "
+                                 f"{criterion.start!r}")
+            tail_from = criterion if criterion.start is not None else None
         x0 = np.asarray(x0, dtype=np.float64)
         if x0.ndim == 2 and x0.shape[0] == 0 and x0.shape[1] == self.spec.n:
             return _empty(self.spec.n, horizon, tail_from is not None, return_trajectories)

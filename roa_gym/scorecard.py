@@ -219,6 +219,7 @@ class Scorecard:
             f"(reset seeds {r.seed}..{r.seed + r.episodes - 1})" if r.episodes
             else "- return: not measured (0 episodes)",
             f"- seed {self.seed}; created {self.created_at}; {self.wall_s:.1f} s",
+            *_criterion_lines(self.estimates),
             f"- versions: {vers}",
             "",
             "| norm | C | T | delta | grad | radius | [r_lo, r_hi] | r_max | counterexample x0* | rollouts | "
@@ -271,12 +272,14 @@ def check_out_path(path: str | os.PathLike, *, what: str = "scorecard") -> None:
 
 def _flag_notes(estimates: Sequence[Any]) -> list[str]:
     """The flags the estimates carry, one line each, and the failing invariant sets found."""
+    from roa_gym.criteria import explain_equilibrium_failure
     from roa_gym.search import FLAGS
 
     used = [f for f in FLAGS if any(f in e.flags for e in estimates)]
     if not used:
         return []
     out = ["", "Flags:"] + [f"- `{f}`: {FLAGS[f]}." for f in used]
+    out += [f"  - {w}" for w in dict.fromkeys(explain_equilibrium_failure(e) for e in estimates) if w]
     seen: set = set()
     for e in estimates:
         for s in e.invariant_sets:
@@ -286,6 +289,13 @@ def _flag_notes(estimates: Sequence[Any]) -> list[str]:
                 out.append(f"  - {s.describe()}" + ("" if s.fails_at_T else
                                                     " (the rollout from it drifted off within T)"))
     return out
+
+
+def _criterion_lines(estimates: Sequence[Any]) -> list[str]:
+    """The failure criterion of the estimates, one line each distinct one."""
+    from roa_gym.criteria import describe_estimate
+
+    return [f"- criterion: {d}" for d in dict.fromkeys(describe_estimate(e) for e in estimates)]
 
 
 def _scale_text(sc: Any) -> str:

@@ -18,6 +18,7 @@ import numpy as np
 from roa_gym.attack import attack_level, sample_ball, to_sphere
 from roa_gym.closed_loop import ClosedLoop
 from roa_gym.config import AttackConfig
+from roa_gym.criteria import explain_equilibrium_failure, make_criterion
 from roa_gym.gradients import Objective
 from roa_gym.specs import norm, norm_label, parse_norm
 
@@ -128,6 +129,21 @@ class ROAEstimate:
         """``"1"``, ``"2"`` or ``"inf"``."""
         return norm_label(self.p)
 
+    @property
+    def criterion(self) -> str:
+        """The failure criterion (:mod:`roa_gym.criteria`): the config's; for an estimate written before estimates
+        carried their config, ``tail`` where it had a tail_from, else ``terminal``."""
+        if self.config is not None:
+            return self.config.criterion
+        return "tail" if self.tail_from is not None else "terminal"
+
+    @property
+    def criterion_label(self) -> str:
+        """The criterion with its parameter, e.g. ``"settle(k=20)"``."""
+        if self.config is not None:
+            return self.config.criterion_label
+        return f"tail(t0={self.tail_from})" if self.tail_from is not None else "terminal"
+
     def to_dict(self) -> dict[str, Any]:
         """JSON-friendly dict (infinities as the string "inf")."""
         d = asdict(self)
@@ -168,15 +184,17 @@ class ROAEstimate:
         check = (f"check: {self.check_failures}/{self.check_n} fail, <= {self.check_upper95:.3g} at 95%"
                  if self.check_n else "no check")
         flags = f"; flags: {', '.join(self.flags)}" if self.flags else ""
+        crit = "" if self.criterion == "terminal" else f", criterion={self.criterion_label}"
         return (f"radius {self.radius:.4g}{cap}  [r_lo {self.r_lo:.4g}, r_hi {self.r_hi:.4g}]  "
-                f"l{self.norm_label}, T={self.horizon}, delta={self.delta:g}, grad={self.grad}; "
+                f"l{self.norm_label}, T={self.horizon}, delta={self.delta:g}, grad={self.grad}{crit}; "
                 f"{self.n_rollouts} rollouts, {self.wall_s:.2f} s; {check}{flags}")
 
     def explain_flags(self) -> list[str]:
         """``"name: meaning"`` for each flag, with the invariant sets found."""
         out = [f"{f}: {FLAGS.get(f, '')}" for f in self.flags]
         out += [f"  {s.describe()}" for s in self.invariant_sets]
-        return out
+        why = explain_equilibrium_failure(self)
+        return out + ([f"  {why}"] if why else [])
 
 
 _LEVEL_FLOATS = ("r", "best_loss", "wall_s", "grad_max", "r_lo", "r_hi")
@@ -288,7 +306,9 @@ def estimate_roa(
         line_points: where the update is stuck at a point of the sphere that does not fail, roll out this
             many points uphill along the sphere from it (tangent to the gradient, steps r/4^j) and move to
             the best (0 to skip).
-        tail_from: if set, the tail loss ``max_{t >= tail_from} ||d(x_t, x_e)||^2``.
+        tail_from: if set, the tail loss ``max_{t >= tail_from} ||d(x_t, x_e)||^2`` (criterion ``tail``).
+        criterion, settle_steps, safe_box: the failure criterion and its parameters (:mod:`roa_gym.criteria`):
+            ``"terminal"`` (default), ``"settle"``, ``"tail"`` or ``"survival"``.
         r_max: the cap; default the largest ball inside the spec's admissible box.
         n_check: uniform samples inside the final ball for the sampling check (0 to skip).
         check_budget: rollouts the search may spend after the first check, while checks keep finding
@@ -297,8 +317,9 @@ def estimate_roa(
             out with failures still inside, the radius drops below them and the estimate carries the
             ``check-failures`` flag.
         invariant: the invariant-set search (:func:`roa_gym.invariant.find_invariant_sets`) for failing
-            fixed points and period-2 orbits before the bisection: ``"auto"`` (on for n <= 100), True,
-            False, or a dict of that function's keyword arguments (on).
+            fixed points and period-2 orbits before the bisection: ``"auto"`` (on for n <= 100, off under
+            ``survival``, where an orbit away from x_e does not fail), True, False, or a dict of that function's
+            keyword arguments (on).
         seed: seeds every random draw.
         max_levels: a hard bound on bisection levels (per round of the check).
 
@@ -328,9 +349,10 @@ def estimate_roa(
     if not (cap > 0 and math.isfinite(cap)):
         raise ValueError(f"expected a finite r_max > 0 (give the spec an admissible box or pass r_max), "
                          f"actual value: {cap!r}")
-    inv_opts = _invariant_options(cfg.invariant, spec.n)
+    inv_opts = _invariant_options(cfg.invariant, spec.n) if cfg.criterion != "survival" else None
     rng = np.random.default_rng(seed)
-    obj = Objective(loop, Cm, T, dl, grad=grad, eps=eps, tail_from=tail_from)
+    crit = make_criterion(cfg, spec)
+    obj = Objective(loop, Cm, T, dl, grad=grad, eps=eps, criterion=crit)
     obj.track(p)
     timing0 = loop.timing() if callable(getattr(loop, "timing", None)) else None
 
@@ -363,9 +385,13 @@ def estimate_roa(
     inv_rollouts = inv_steps = 0
     warm: list[np.ndarray] = []
     hints: list[float] = []
+    extra: dict = {}
     if pre.failed[0]:
         flags.append("equilibrium-fails")
         r_hi, cex_z, cex_loss, cex_phase = 0.0, np.zeros(spec.n), float(pre.loss[0]), "precheck"
+        # what the rollout from x_e did, so that the scorecard can say why (roa_gym.criteria.explain_...)
+        extra["equilibrium"] = {"loss": float(pre.loss[0]), "terminated": bool(pre.terminated[0]),
+                                "diverged": bool(pre.diverged[0]), "steps": int(pre.steps[0])}
     else:
         warm, hints = _warm_starts(warm_start, obj, Cm, p, cap)
         if inv_opts is not None:
@@ -463,7 +489,7 @@ def estimate_roa(
     if reopened & {"probe", "check"}:
         flags.append("probes-beat-gradients")
     clean = [h for h in history if not h.found and h.iterations > 0][-2:]
-    if clean and all(h.grad_max * h.r < FLAT_LOSS * dl for h in clean):
+    if clean and all(h.grad_max * h.r < FLAT_LOSS * crit.loss_scale for h in clean):
         flags.append("flat-loss")
 
     cex = None if cex_z is None else tuple(float(v) for v in obj.to_x(cex_z[None])[0])
@@ -484,7 +510,7 @@ def estimate_roa(
         best_z=None if best_z is None else tuple(float(v) for v in best_z),
         flags=tuple(f for f in FLAGS if f in flags), counterexample_source=cex_phase,
         invariant_sets=inv_sets, invariant_rollouts=int(inv_rollouts), invariant_steps=int(inv_steps),
-        check_budget=int(check_budget), n_check=int(n_check), config=cfg, profile=profile,
+        check_budget=int(check_budget), n_check=int(n_check), config=cfg, profile=profile, extra=extra,
     )
 
 
@@ -605,14 +631,14 @@ def brackets_conflict(lo_a: float, hi_a: float, lo_b: float, hi_b: float, rtol: 
 
 
 def flag_disagreement(estimates: list[ROAEstimate]) -> list[ROAEstimate]:
-    """Add ``grad-modes-disagree`` to estimates of the same cell (norm, C, T, delta, tail) under different
+    """Add ``grad-modes-disagree`` to estimates of the same cell (norm, C, T, delta, criterion) under different
     gradient modes whose brackets conflict: one's ``r_lo`` exceeds the other's ``r_hi`` (beyond rtol), so
     one mode cleared a ball in which the other holds a counterexample."""
     out = list(estimates)
     for i, a in enumerate(estimates):
         for j, b in enumerate(estimates):
-            if j <= i or a.grad == b.grad or (a.p, a.C, a.horizon, a.delta, a.tail_from) != (
-                    b.p, b.C, b.horizon, b.delta, b.tail_from):
+            if j <= i or a.grad == b.grad or (a.p, a.C, a.horizon, a.delta, a.criterion_label) != (
+                    b.p, b.C, b.horizon, b.delta, b.criterion_label):
                 continue
             if brackets_conflict(a.r_lo, a.r_hi, b.r_lo, b.r_hi, max(a.rtol, b.rtol)):
                 for k in (i, j):
