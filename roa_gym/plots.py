@@ -91,7 +91,7 @@ def slice_extent(spec: Any, axes: Sequence[int], radius: float | None = None, C:
 
 def roa_slice_grid(loop: Any, *, horizon: int | None = None, delta: float | None = None, axes: Sequence[int] | None
                    = None, extent: Sequence[tuple[float, float]] | None = None, resolution: int = 81, C: Any = None,
-                   p: Any = 2, tail_from: int | None = None, batch: int = 4096) -> SliceGrid:
+                   p: Any = 2, tail_from: int | None = None, batch: int = 4096, criterion: Any = None) -> SliceGrid:
     """Roll out a dense grid of initial states on a 2-D slice through x_e (other coordinates at x_e).
 
     Args:
@@ -103,6 +103,7 @@ def roa_slice_grid(loop: Any, *, horizon: int | None = None, delta: float | None
         C, p: the metric of ``cnorm`` and ``r_inscribed``.
         tail_from: tail loss, as in the estimator.
         batch: states per ``simulate`` call.
+        criterion: a :class:`~roa_gym.criteria.Criterion` (replacing delta and tail_from), as the estimate's.
     """
     spec = loop.spec
     T = int(horizon or spec.horizon)
@@ -120,7 +121,11 @@ def roa_slice_grid(loop: Any, *, horizon: int | None = None, delta: float | None
     failed = np.zeros(U.size, bool)
     loss = np.zeros(U.size)
     for s in range(0, U.size, batch):
-        out = loop.simulate(X[s:s + batch], T, delta=dl, tail_from=tail_from)
+        if criterion is not None and criterion.name == "survival":
+            out = loop.simulate(X[s:s + batch], T, delta=dl, criterion=criterion)
+        else:
+            out = loop.simulate(X[s:s + batch], T, delta=dl, tail_from=tail_from if criterion is None else
+                                criterion.tail_from)
         failed[s:s + batch] = out.failed
         loss[s:s + batch] = out.loss
     Cm = spec.check_C(C)
@@ -259,11 +264,16 @@ def plot_roa_slice(loop: Any, estimate: Any = None, path: str | os.PathLike | No
     T = estimate.horizon if estimate is not None else spec.horizon
     dl = estimate.delta if estimate is not None else spec.delta
     tail = getattr(estimate, "tail_from", None)
+    crit = None
+    if getattr(estimate, "config", None) is not None:
+        from roa_gym.criteria import make_criterion
+
+        crit = make_criterion(estimate.config, spec)
     axes = spec.slice_axes
     if grid is None:
         ext = slice_extent(spec, axes, None if estimate is None else max(estimate.radius, 1e-9) * 2.5, C, p)
         grid = roa_slice_grid(loop, horizon=T, delta=dl, axes=axes, extent=ext, resolution=resolution, C=C, p=p,
-                              tail_from=tail)
+                              tail_from=tail, criterion=crit)
     fig, ax = plt.subplots(figsize=figsize, dpi=DPI)
     from matplotlib.colors import ListedColormap
     from matplotlib.lines import Line2D
