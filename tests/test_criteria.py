@@ -198,6 +198,21 @@ def test_each_criterion_is_recorded_in_the_scorecard_and_the_key_and_ranked_apar
     assert "criterion" in render_table(lb)
 
 
+def test_every_way_in_takes_the_criterion_settings():
+    """Task files, suite entries and the training callback's budget accept exactly AttackConfig's fields; the CLI
+    has a flag for each criterion setting."""
+    from roa_gym.callbacks import _BUDGET_KEYS
+    from roa_gym.cli import build_parser
+    from roa_gym.suites import SETTING_KEYS
+    from roa_gym.tasks import ATTACK_KEYS
+
+    for keys in (ATTACK_KEYS, SETTING_KEYS, _BUDGET_KEYS):
+        assert {"criterion", "settle_steps", "tail_from", "safe_box"} <= set(keys)
+    a = build_parser().parse_args(["evaluate", "--task", "cartpole-v1", "--criterion", "survival", "--safe-box",
+                                   "1,inf,0.1,inf", "--settle-steps", "3", "--tail-from", "4"])
+    assert (a.criterion, a.safe_box, a.settle_steps, a.tail_from) == ("survival", "1,inf,0.1,inf", 3, 4)
+
+
 def test_tail_from_alone_is_the_tail_criterion_with_its_old_key_text():
     old = AttackConfig(tail_from=50)
     assert old.criterion == "tail" and old == AttackConfig(criterion="tail", tail_from=50)
