@@ -214,8 +214,6 @@ def explain_equilibrium_failure(estimate: Any) -> str:
     where = "at T" if crit == "terminal" else "in the criterion's window"
     tips = ["--criterion survival (the goal of stay-up tasks: no termination, no divergence)",
             f"a --delta above {loss:.3g}"]
-    if crit in ("settle", "tail"):
-        tips.insert(1, "--criterion terminal (only x_T counts)")
     return (f"Radius 0: the agent keeps the system going from x_e (no termination or divergence in T = {T} steps) "
             f"but never settles within delta there: ||d(x_t, x_e)||^2 reaches {loss:.3g} > delta = "
             f"{estimate.delta:g} {where}. Try " + ", or ".join(tips) + ".")

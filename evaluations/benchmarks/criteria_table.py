@@ -2,7 +2,7 @@
 
 One evaluation per agent and criterion through :func:`roa_gym.evaluate.evaluate_agent` (the path ``roa-gym
 evaluate`` takes: the task file's ``[attack]`` defaults, its gradient mode for discrete actions and its safe box),
-under a small budget so that it runs in minutes on a busy machine. Writes ``evaluations/results/criteria.{json,md}``
+under the task's budget (minutes on a busy machine). Writes ``evaluations/results/criteria.{json,md}``
 (radius, bracket, sampling check, flags, and why a radius is 0)::
 
     python evaluations/benchmarks/criteria_table.py
@@ -26,7 +26,9 @@ from roa_gym.tasks import load_task  # noqa: E402
 REPO = Path(__file__).resolve().parents[2]
 AGENTS = {"ppo": "agents/rl-zoo/ppo/CartPole-v1_1", "dqn": "agents/rl-zoo/dqn/CartPole-v1_1"}
 CRITERIA = ("terminal", "settle", "survival")
-BUDGET = {"restarts": 2, "steps": 5, "rtol": 0.02, "n_check": 200, "check_budget": 400, "invariant": False}
+#: the task's own budget (restarts 4, steps 20, rtol 0.002, n_check 1000), without the invariant-set search (a
+#: bang-bang closed loop has no fixed points for Newton to converge to)
+BUDGET = {"invariant": False}
 OUT = REPO / "evaluations" / "results" / "criteria"
 
 
