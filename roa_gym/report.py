@@ -14,7 +14,7 @@ from roa_gym.errors import LeaderboardError
 
 
 #: Rows ranked against each other: the same task, scaling C and :data:`roa_gym.config.GROUP_FIELDS` (norm, T,
-#: delta, gradient mode), as columns.
+#: delta, gradient mode, criterion), as columns (``criterion`` is derived from ``settings`` by the frame).
 def _group() -> tuple[str, ...]:
     from roa_gym.config import COLUMN_OF, GROUP_FIELDS
 
@@ -76,6 +76,11 @@ def protocol_header(df) -> str:
         "(r / C_ii, each alone in l1 and l2, all at once in linf) and the fraction of the admissible box's volume "
         "it covers.",
     ]
+    crits = sorted(set(df["criterion"])) if "criterion" in df else []
+    if any(c != "terminal" for c in crits):
+        lines.append(f"Criteria: {', '.join(crits)} (docs/method.md §1: terminal tests x_T; settle(k) each of the "
+                     f"last k steps; tail(t0) each step from t0 on; survival only termination, divergence and leaving "
+                     f"the safe box). Radii under different criteria are ranked apart.")
     return "\n\n".join(lines)
 
 
@@ -87,7 +92,7 @@ def flags_with_disagreement(df) -> list[str]:
     from roa_gym.search import brackets_conflict
 
     out = [str(f) if isinstance(f, str) else "" for f in df["flags"]]
-    cell = ["agent_sha256", "task", "norm", "scale", "T", "delta"]
+    cell = ["agent_sha256", "task", "norm", "scale", "T", "delta"] + (["criterion"] if "criterion" in df else [])
     recs = df[cell + ["grad", "r_lo", "r_hi", "rtol"]].to_dict("records")
     for i, a in enumerate(recs):
         for j, b in enumerate(recs):
@@ -269,6 +274,8 @@ def render_table(lb: Any, *, sort: str = "radius", task: str | None = None, mark
     rk = rk.assign(physical=physical_cells(rk, lb.path))
     cols = ["rank_", "agent", "algo", "task", "norm", "T_", "delta_", "grad", "radius", "bracket", "physical", "ret",
             "check", "n_rollouts_", "wall_s", "flags"]
+    if "criterion" in rk and (rk["criterion"] != "terminal").any():
+        cols.insert(cols.index("grad") + 1, "criterion")
     groups = "group" in rk.columns and bool((rk["group"].fillna("").astype(str) != "").any())
     if groups:
         rk = rk.assign(seeds=seed_cells(rk), group_=rk["group"].fillna("").astype(str))
