@@ -183,6 +183,8 @@ def build_parser() -> argparse.ArgumentParser:
     tr.add_argument("--timesteps", type=_int_at_least(1, "--timesteps"), help="override the recipe's budget")
     tr.add_argument("--out", help="bundle folder (default: the recipe's)")
     tr.add_argument("--seed", type=_int_at_least(0, "--seed"))
+    tr.add_argument("--resume", action="store_true",
+                    help="go on from the latest checkpoint ([train] checkpoint_freq) in the bundle's logs/checkpoints")
     return ap
 
 
@@ -651,6 +653,8 @@ def cmd_train(a: argparse.Namespace) -> int:
         kw["seed"] = a.seed
     if a.quiet:
         kw["verbose"] = 0
+    if a.resume:
+        kw["resume"] = True
     out = train(a.recipe, **kw)
     print(out)
     return 0

@@ -138,9 +138,9 @@ class TerminateOutside(_DeviationWrapper):
         return obs, r, bool(term) or outside, trunc, info
 
 
-def make_train_env(task, recipe: dict[str, Any], seed: int, *, monitor_dir: str | None = None):
+def make_train_env(task, recipe: dict[str, Any], seed: int, *, monitor_dir: str | None = None, append: bool = False):
     """The task's env with the recipe's training reset distribution, episode limit, early termination
-    and reward shaping."""
+    and reward shaping (``append``: the Monitor appends to an existing ``monitor.csv``, for a resumed run)."""
     from stable_baselines3.common.monitor import Monitor
 
     tr = recipe.get("train", {})
@@ -153,7 +153,8 @@ def make_train_env(task, recipe: dict[str, Any], seed: int, *, monitor_dir: str 
         env = SampledReset(env, near_equilibrium_sampler(task.spec, tr["reset_half_width"]), seed=seed)
     if "terminate_half_width" in tr:  # inside the Monitor: its episodes end where training's do
         env = TerminateOutside(env, task.spec, tr["terminate_half_width"])
-    env = Monitor(env, None if monitor_dir is None else os.path.join(monitor_dir, "monitor.csv"))
+    env = Monitor(env, None if monitor_dir is None else os.path.join(monitor_dir, "monitor.csv"),
+                  override_existing=not append)
     if "state_cost" in tr:  # outside the Monitor: logged returns stay the env's own reward
         env = StateCostReward(env, task.spec, tr["state_cost"])
     return env

@@ -16,6 +16,8 @@ budget, optional ROA-callback settings and where the bundle goes::
     state_cost = [0.2, 0.5, 0.05, 0.01]  # optional shaping: reward - sum_i w_i (x_i - x_e,i)^2 (training only)
     terminate_half_width = [1.0, 0.5]    # optional: end a training episode once |x - x_e| > this (any coordinate)
     n_eval_episodes = 10                 # episodes of the evaluation return on the model card
+    checkpoint_freq = 5000               # optional: every N env steps save the model (+ replay buffer) to
+                                         # <log_dir>/checkpoints, keeping the latest; train(resume=True) goes on from it
 
     [hyperparams]                        # keyword arguments of the algorithm's constructor
     learning_rate = 1e-3
@@ -32,7 +34,12 @@ budget, optional ROA-callback settings and where the bundle goes::
     bundle = "agents/sac-pendulum-yin-state"
 
 ``train(recipe)`` returns the bundle folder. The CLI wires ``roa-gym train RECIPE [--timesteps N]
-[--out DIR]`` to it.
+[--out DIR] [--resume]`` to it.
+
+With ``checkpoint_freq``, a killed run resumes with ``--resume`` (``train(..., resume=True)``): the latest
+checkpoint's model and replay buffer are loaded and training runs the remaining steps. The RNG streams are not
+restored, so a resumed run is not bit-identical to an uninterrupted one; its card records ``resumed_from``.
+Checkpoints are never part of a bundle (``.gitignore``: ``checkpoints/``).
 """
 
 from __future__ import annotations
@@ -113,6 +120,55 @@ def build_model(algorithm: str, env, hyperparams: dict[str, Any], drq: dict[str,
     return cls(policy, env, seed=seed, device=device, verbose=0, **hp)
 
 
+# ---- checkpoints -----------------------------------------------------------------------------------
+CHECKPOINT_PREFIX = "model"
+
+
+def _checkpoint_callback(save_freq: int, save_path: Path, wall_offset: float = 0.0):
+    """An SB3 ``CheckpointCallback`` (model + replay buffer) that keeps only the latest checkpoint and writes
+    ``latest.json`` (its step count and the run's wall time so far) once both files are complete."""
+    import json
+
+    from stable_baselines3.common.callbacks import CheckpointCallback
+
+    class LatestCheckpoint(CheckpointCallback):
+        def _init_callback(self) -> None:
+            super()._init_callback()
+            self._t0 = time.perf_counter() - wall_offset
+
+        def _on_step(self) -> bool:
+            if self.n_calls % self.save_freq != 0:
+                return True
+            old = sorted(save_path.glob(f"{CHECKPOINT_PREFIX}_*_steps.*"))
+            super()._on_step()
+            model = Path(self._checkpoint_path(extension="zip"))
+            buffer = Path(self._checkpoint_path("replay_buffer_", "pkl"))
+            info = {"steps": int(self.num_timesteps), "wall_s": round(time.perf_counter() - self._t0, 1),
+                    "model": model.name, "replay_buffer": buffer.name if buffer.is_file() else None}
+            tmp = save_path / "latest.json.tmp"
+            tmp.write_text(json.dumps(info))
+            os.replace(tmp, save_path / "latest.json")  # the pointer moves only once both files are written
+            for f in old:
+                if f not in (model, buffer):
+                    f.unlink(missing_ok=True)
+            return True
+
+    return LatestCheckpoint(int(save_freq), str(save_path), name_prefix=CHECKPOINT_PREFIX, save_replay_buffer=True)
+
+
+def latest_checkpoint(save_path: str | os.PathLike) -> dict[str, Any] | None:
+    """The latest complete checkpoint in a folder (``latest.json``: steps, wall_s, model, replay_buffer), or None."""
+    import json
+
+    p = Path(save_path) / "latest.json"
+    if not p.is_file():
+        return None
+    info = json.loads(p.read_text())
+    if not info.get("model") or not (Path(save_path) / info["model"]).is_file():
+        return None
+    return info
+
+
 # ---- evaluation ------------------------------------------------------------------------------------
 
 
@@ -123,7 +179,7 @@ def build_model(algorithm: str, env, hyperparams: dict[str, Any], drq: dict[str,
 def train(recipe_path: str | os.PathLike, *, total_timesteps: int | None = None,
           out_dir: str | os.PathLike | None = None, seed: int | None = None, device: str = "cpu",
           log_dir: str | os.PathLike | None = None, overrides: dict[str, dict[str, Any]] | None = None,
-          verbose: int = 1) -> Path:
+          verbose: int = 1, resume: bool = False) -> Path:
     """Train the recipe's agent and write its bundle.
 
     Args:
@@ -137,6 +193,8 @@ def train(recipe_path: str | os.PathLike, *, total_timesteps: int | None = None,
             (smoke tests); recorded on the model card.
         verbose: 0 silent, 1 progress lines (the ``roa_gym.train`` logger at INFO; 1 also shows them on stdout
             through :func:`roa_gym.log.enable`).
+        resume: go on from the latest checkpoint of ``[train] checkpoint_freq`` in ``<log_dir>/checkpoints``
+            (model and replay buffer) for the remaining steps; without one, train from scratch.
 
     Returns:
         The bundle folder (with ``model.zip`` and ``agent.toml``).
@@ -179,25 +237,50 @@ def train(recipe_path: str | os.PathLike, *, total_timesteps: int | None = None,
         return distill_from_recipe(r, task, out=out, steps=steps, seed=seed, device=device, command=cmd,
                                    log_dir=logs, verbose=verbose)
     t0 = time.perf_counter()
-    env = make_train_env(task, r, seed, monitor_dir=str(logs))
-    model = build_model(algo, env, r.get("hyperparams", {}), r.get("drq", {}), seed, device)
+    tr = r.get("train", {})
+    ckpt_dir = logs / "checkpoints"
+    ckpt = latest_checkpoint(ckpt_dir) if resume else None
+    if resume and "checkpoint_freq" not in tr:
+        raise ValueError(f"expected [train] checkpoint_freq in {r['_path']} to resume, actual value: none; "
+                         "add checkpoint_freq = N (env steps) and train again")
+    env = make_train_env(task, r, seed, monitor_dir=str(logs), append=ckpt is not None)
+    wall0, done = 0.0, 0
+    if ckpt is not None:
+        model = _algo_class(algo).load(ckpt_dir / ckpt["model"], env=env, device=device)
+        if ckpt.get("replay_buffer"):
+            model.load_replay_buffer(ckpt_dir / ckpt["replay_buffer"])
+        wall0, done = float(ckpt.get("wall_s", 0.0)), int(ckpt["steps"])
+        if (logs / "progress.csv").is_file():  # SB3's CSV logger truncates: keep the first part beside it
+            os.replace(logs / "progress.csv", logs / f"progress-to-{done}.csv")
+        if verbose:
+            _log.info(f"roa_gym.train: resuming from {_rel(ckpt_dir / ckpt['model'])} ({done} of {steps} steps)")
+    else:
+        model = build_model(algo, env, r.get("hyperparams", {}), r.get("drq", {}), seed, device)
     model.set_logger(configure(str(logs), ["csv"] + (["stdout"] if verbose > 1 else [])))
     callbacks = []
+    if "checkpoint_freq" in tr:
+        freq = int(tr["checkpoint_freq"])
+        if freq < 1:
+            raise ValueError(f"expected [train] checkpoint_freq >= 1 (env steps), actual value: {freq!r}")
+        callbacks.append(_checkpoint_callback(freq, ckpt_dir, wall_offset=wall0))
     if "roa" in r:
         from roa_gym.callbacks import ROACallback
 
         roa = dict(r["roa"])
         callbacks.append(ROACallback(roa.pop("task", task), log_path=str(logs), verbose=verbose,
                                      best_model_save_path=roa.pop("best_model_save_path", None), **roa))
-    model.learn(steps, callback=callbacks or None, log_interval=int(r.get("train", {}).get("log_interval", 4)))
-    wall = time.perf_counter() - t0
+    model.learn(max(0, steps - done), callback=callbacks or None, log_interval=int(tr.get("log_interval", 4)),
+                reset_num_timesteps=ckpt is None)
+    wall = time.perf_counter() - t0 + wall0
     mean, std, n_ep = card_return(model, task, r)
     ret = (mean, std)
     if verbose:
         _log.info(f"roa_gym.train: {head.get('name', algo)}: {steps} steps in {wall:.0f} s; "
                   f"return {ret[0]:.2f} +/- {ret[1]:.2f} over {n_ep} episodes -> {_rel(out)}")
-    extra = {"hyperparams": _flat_hp(r.get("hyperparams", {})), "log_dir": _rel(logs),
+    extra = {"hyperparams": _flat_hp(r.get("hyperparams", {})), "train": _flat_hp(tr) or None, "log_dir": _rel(logs),
              "overrides": {k: str(v) for k, v in (overrides or {}).items()} or None}
+    if ckpt is not None:
+        extra["resumed_from"] = done
     if algo.upper() == "SAC-DRQ":
         extra["drq"] = {k: str(v) for k, v in r.get("drq", {}).items()}
         extra["path"] = "SAC-DrQ (reinforcement learning from pixels)"
@@ -208,4 +291,4 @@ def train(recipe_path: str | os.PathLike, *, total_timesteps: int | None = None,
 
 
 __all__ = ["train", "load_recipe", "find_recipe", "build_model", "make_train_env", "save_bundle", "evaluate_return",
-           "policy_return", "SampledReset", "StateCostReward"]
+           "policy_return", "SampledReset", "StateCostReward", "latest_checkpoint"]

@@ -33,6 +33,7 @@ def test_state_recipe_trains_with_the_roa_callback_and_writes_a_loadable_bundle(
     card = _card(out)
     assert card["task"] == "pendulum-yin-state" and card["algorithm"] == "SAC"
     assert card["training"]["steps"] == 300
+    assert card["training"]["train"] == {"max_episode_steps": 200, "n_eval_episodes": 2}  # the recipe's [train]
     assert card["training"]["command"].startswith("roa-gym train agents/recipes/sac-pendulum-yin-state.toml")
     assert card["evaluation"]["episodes"] == 2 and np.isfinite(card["evaluation"]["mean_return"])
     progress = pd.read_csv(out / "logs" / "progress.csv")
@@ -157,3 +158,32 @@ def test_training_env_terminates_outside_the_box_and_monitor_ends_the_episode(tm
     assert list(monitor["l"]) == [steps, 100]
     with pytest.raises(ValueError, match="terminate_half_width > 0"):
         make_train_env(task, {"train": {"terminate_half_width": [0.0, 1.0]}}, seed=0)
+
+
+def test_checkpoints_keep_the_latest_and_a_resumed_run_finishes_the_budget(tmp_path):
+    from stable_baselines3 import SAC
+
+    from roa_gym.train import latest_checkpoint
+
+    out = tmp_path / "agent"
+    ov = {"hyperparams": {"learning_starts": 100}, "train": {"n_eval_episodes": 1, "checkpoint_freq": 100}}
+    train("sac-pendulum-yin-state", total_timesteps=300, out_dir=out, verbose=0, overrides=ov)
+    ckpt = out / "logs" / "checkpoints"
+    info = latest_checkpoint(ckpt)
+    assert info["steps"] == 300 and info["wall_s"] > 0
+    assert sorted(p.name for p in ckpt.iterdir()) == ["latest.json", "model_300_steps.zip",
+                                                      "model_replay_buffer_300_steps.pkl"]  # older ones deleted
+    assert SAC.load(ckpt / info["model"]).num_timesteps == 300
+    # a run "killed" at 300 of 500 steps goes on from its checkpoint: model, replay buffer and step count
+    train("sac-pendulum-yin-state", total_timesteps=500, out_dir=out, verbose=0, overrides=ov, resume=True)
+    card = _card(out)
+    assert card["training"]["steps"] == 500 and card["training"]["resumed_from"] == 300
+    assert card["training"]["train"]["checkpoint_freq"] == 100
+    model = SAC.load(out / "model.zip")
+    assert model.num_timesteps == 500
+    assert latest_checkpoint(ckpt)["steps"] == 500
+    assert (out / "logs" / "progress-to-300.csv").is_file() and (out / "logs" / "progress.csv").is_file()
+    monitor = pd.read_csv(out / "logs" / "monitor.csv", skiprows=1)
+    assert monitor["l"].sum() == 400  # 200-step episodes: the first run's and the resumed run's, appended
+    with pytest.raises(ValueError, match="checkpoint_freq"):
+        train("sac-pendulum-yin-state", total_timesteps=300, out_dir=tmp_path / "b", verbose=0, resume=True)
