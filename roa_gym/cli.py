@@ -460,7 +460,7 @@ def _protocol_cells(a: argparse.Namespace, task: Any) -> list[dict | None]:
     from roa_gym.suites import protocol_cells
     from roa_gym.tasks import load_task
 
-    cells, tasks = protocol_cells(a.protocol)
+    cells, tasks = protocol_cells(a.protocol, task.name)
     names = set()
     for t in tasks:
         try:

@@ -46,7 +46,8 @@ class SuiteJob:
     def label(self) -> str:
         """Short text for logs."""
         s = self.settings
-        extra = ", ".join(f"{k}={s[k]}" for k in ("norm", "horizon", "delta", "grad") if s.get(k) is not None)
+        shown = ("norm", "horizon", "delta", "grad", "criterion")
+        extra = ", ".join(f"{k}={s[k]}" for k in shown if s.get(k) is not None)
         return f"{self.agent or 'autonomous'} on {self.task} [{extra}] seed {self.seed}"
 
 
@@ -118,6 +119,10 @@ def load_suite(path: str | os.PathLike) -> Suite:
         delta = 0.05
         grad = "autodiff"
 
+        [[settings]]
+        tasks = ["cartpole-v1"]                         # this entry for these tasks only
+        criterion = "survival"
+
     Raises:
         LeaderboardError: a missing file, invalid TOML, unknown keys, or no jobs.
     """
@@ -138,8 +143,7 @@ def load_suite(path: str | os.PathLike) -> Suite:
                                    f"{raw[key]!r}")
     check_keys(raw.get("suite", {}), _SUITE_KEYS, where="[suite]", file=path, error=LeaderboardError)
     check_keys(raw.get("protocol", {}), SETTING_KEYS, where="[protocol]", file=path, error=LeaderboardError)
-    for i, s in enumerate(raw.get("settings", []), start=1):
-        check_keys(s, SETTING_KEYS, where=f"[[settings]] entry {i}", file=path, error=LeaderboardError)
+    _check_settings_entries(raw, path)
     for i, a in enumerate(raw.get("agents", []), start=1):
         if not isinstance(a, dict):
             raise LeaderboardError(f"expected [[agents]] entry {i} to be a table in {str(path)!r}, actual value: "
@@ -190,7 +194,7 @@ def load_suite(path: str | os.PathLike) -> Suite:
     seen = set()
     for agent, tasks, group in agents:
         for task in tasks:
-            for merged in _cells(protocol, settings_list):
+            for merged in _cells(protocol, settings_list, task):
                 seeds = merged.pop("seeds", [0])
                 for seed in (seeds if isinstance(seeds, list) else [seeds]):
                     sig = (agent, task, repr(sorted(merged.items())), int(seed))
@@ -210,15 +214,34 @@ def load_suite(path: str | os.PathLike) -> Suite:
                  jobs=tuple(jobs), slices=bool(head.get("slices", False)))
 
 
-def _cells(protocol: dict, settings_list: list[dict]) -> list[dict]:
-    """The suite's cells: ``[protocol]`` under each ``[[settings]]`` entry (one cell with none)."""
-    return [{**protocol, **s} for s in (settings_list or [{}])]
+def _cells(protocol: dict, settings_list: list[dict], task: str | None = None) -> list[dict]:
+    """The suite's cells: ``[protocol]`` under each ``[[settings]]`` entry (one cell with none); with ``task``, only
+    the entries whose ``tasks`` (if they have one) name it."""
+    out = []
+    for s in settings_list or [{}]:
+        s = dict(s)
+        only = s.pop("tasks", None)
+        if only is not None and task is not None and not any(_same_task(t, task) for t in only):
+            continue
+        out.append({**protocol, **s})
+    return out
 
 
-def protocol_cells(path: str | os.PathLike) -> tuple[list[dict], list[str]]:
+def _check_settings_entries(raw: dict, path: Path) -> None:
+    for i, s in enumerate(raw.get("settings", []), start=1):
+        where = f"[[settings]] entry {i}"
+        check_keys(s, (*SETTING_KEYS, "tasks"), where=where, file=path, error=LeaderboardError)
+        only = s.get("tasks")
+        if only is not None and not (isinstance(only, list) and only and all(isinstance(t, str) for t in only)):
+            raise LeaderboardError(f"expected tasks in {where} of {str(path)!r} to be a list of task names (the "
+                                   f"entry applies to those tasks only), actual value: {only!r}")
+
+
+def protocol_cells(path: str | os.PathLike, task: str | None = None) -> tuple[list[dict], list[str]]:
     """The cells of a suite file (its ``[protocol]`` merged with each ``[[settings]]`` entry, seeds as a list),
     for ``roa-gym evaluate --protocol SUITE`` (:func:`roa_gym.evaluate.plan_evaluation`'s ``protocol``), and the
-    tasks its jobs name ([] when it names no agents).
+    tasks its jobs name ([] when it names no agents). ``task``: only the cells of the entries that apply to it (an
+    entry's ``tasks`` limits it to those tasks).
 
     Raises:
         LeaderboardError: as :func:`load_suite` (a missing file, invalid TOML, unknown keys).
@@ -239,10 +262,9 @@ def protocol_cells(path: str | os.PathLike) -> tuple[list[dict], list[str]]:
     else:
         check_keys(raw, _SUITE_TABLES, where="the top level (tables)", file=path, error=LeaderboardError)
         check_keys(raw.get("protocol", {}), SETTING_KEYS, where="[protocol]", file=path, error=LeaderboardError)
-        for i, s in enumerate(raw.get("settings", []), start=1):
-            check_keys(s, SETTING_KEYS, where=f"[[settings]] entry {i}", file=path, error=LeaderboardError)
+        _check_settings_entries(raw, path)
         tasks = []
-    return _cells(dict(raw.get("protocol", {})), [dict(s) for s in raw.get("settings", [])]), tasks
+    return _cells(dict(raw.get("protocol", {})), [dict(s) for s in raw.get("settings", [])], task), tasks
 
 
 def _same_task(card_task: str | None, task: str) -> bool:

@@ -107,3 +107,36 @@ def test_an_unset_gradient_mode_is_cheap_only_where_no_torch_model_exists(tmp_pa
     assert keys is not None and len(keys) == 1
     explicit = SuiteJob(agent=fd_only.agent, task=fd_only.task, settings={"episodes": 0, "grad": "fd-forward"}, seed=0)
     assert _job_keys(explicit, ROOT, {}) == keys  # unset resolved to fd-forward: the same rows
+
+
+def test_a_settings_entry_with_tasks_applies_to_those_tasks_only(tmp_path):
+    suite_file = tmp_path / "suite.toml"
+    suite_file.write_text(f"""
+[suite]
+root = "{ROOT.as_posix()}"
+leaderboard = "{tmp_path.as_posix()}/lb.csv"
+
+[[agents]]
+path = "agents/rl-zoo/ppo/CartPole-v1_1"
+task = "cartpole-v1"
+
+[[agents]]
+path = "agents/rl-zoo/ppo/Pendulum-v1_1"
+task = "pendulum-v1"
+
+[[settings]]
+horizon = 50
+
+[[settings]]
+tasks = ["cartpole-v1"]
+criterion = "survival"
+""")
+    jobs = load_suite(suite_file).jobs
+    assert sorted((j.task, j.settings.get("criterion", "terminal")) for j in jobs) == [
+        ("cartpole-v1", "survival"), ("cartpole-v1", "terminal"), ("pendulum-v1", "terminal")]
+    bad = tmp_path / "bad.toml"
+    bad.write_text(suite_file.read_text().replace('tasks = ["cartpole-v1"]', 'tasks = "cartpole-v1"'))
+    from roa_gym.errors import LeaderboardError
+
+    with pytest.raises(LeaderboardError, match="to be a list of task names"):
+        load_suite(bad)
