@@ -59,7 +59,8 @@ def readme_table(csv: str | Path, task: str | None = None) -> str:
     for tname, sub in df.groupby("task", sort=True):
         sub = sub.copy()
         sub["setting"] = ("l" + sub["norm"].astype(str) + ", T=" + sub["T"].map("{:g}".format) + ", "
-                          + sub["grad"].astype(str))
+                          + sub["grad"].astype(str)
+                          + sub["criterion"].map(lambda c: "" if c == "terminal" else f", {c}"))
         order = sub.drop_duplicates("setting").assign(fd=lambda d: d["grad"] != "autodiff")
         order = order.sort_values(["fd", "T", "norm"], kind="mergesort")
         settings = list(order["setting"])

@@ -29,12 +29,18 @@ def sections() -> dict[str, str]:
     out: dict[str, str] = {}
     for name, fname in (("cubic", "cubic_scaling.md"), ("agents", "agents.md"), ("rollout", "rollout_batching.md"),
                         ("render", "render_cost.md"), ("callback", "callback_warm_start.md"),
-                        ("quality", "estimate_quality.md"), ("suite_ray", "suite_ray.md")):
+                        ("quality", "estimate_quality.md"), ("suite_ray", "suite_ray.md"), ("criteria", "criteria.md")):
         p = RESULTS / fname
         out[name] = _tables(p.read_text()) if p.exists() else f"(not generated yet: `{fname}` is missing)"
     lb = subprocess.run([sys.executable, str(ROOT / "evaluations" / "make_readme_tables.py")], capture_output=True,
                         text=True, cwd=ROOT)
     out["leaderboard"] = lb.stdout.strip() if lb.returncode == 0 else "(leaderboard not generated yet)"
+    from roa_gym.leaderboard import Leaderboard
+    from roa_gym.report import render_table
+
+    zm = ROOT / "evaluations" / "leaderboard-zoo-and-mujoco.csv"
+    out["zoo_mujoco"] = (render_table(Leaderboard(zm), markdown=True) if zm.exists()
+                         else "(not generated yet: run the zoo-and-mujoco suite)")
     return out
 
 

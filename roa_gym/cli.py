@@ -629,17 +629,46 @@ def cmd_leaderboard(a: argparse.Namespace) -> int:
     return 0
 
 
+def _convergence_loop(a: argparse.Namespace) -> dict[str, Any]:
+    """``plot convergence --task TASK [--agent PATH]``: the loop, gradient mode, C and radius to attack at."""
+    from roa_gym.evaluate import build_loop, identify_agent
+    from roa_gym.policies import load_policy
+    from roa_gym.search import estimate_roa
+
+    task = _load_task(a.task)
+    env = task.make_env()
+    try:
+        policy = load_policy(None if a.agent in (None, "none", "autonomous") else a.agent, env=env)
+    finally:
+        env.close()
+    loop, grad = build_loop(task, policy, a.grad, n_envs=a.n_envs or 16)
+    spec = loop.spec
+    kw: dict[str, Any] = {"loop": loop, "grad": grad, "C": spec.default_C(),
+                          "system": f"{identify_agent(a.agent).name if a.agent else 'autonomous'} on {task.name}"}
+    if not a.radius:
+        est = estimate_roa(loop, C=spec.default_C(), p=a.norm or 2, grad=grad, restarts=1, steps=5, rtol=0.05,
+                           n_check=0, invariant=False, seed=a.seed or 0)
+        kw["r"] = 1.1 * est.radius if est.radius > 0 else 0.05
+        _info(a, f"roa-gym: quick estimate radius {est.radius:.4g}; attacking at r = {kw['r']:.4g}")
+    return kw
+
+
 def cmd_plot(a: argparse.Namespace) -> int:
     from roa_gym import plots
 
     if a.target == "convergence":
-        out = Path(a.out) if a.out else DEFAULT_OUT_DIR / "figures" / f"convergence-{a.system}.png"
-        _info(a, f"roa-gym: convergence of the boundary vs pgd update on {a.system} ...")
         kw: dict[str, Any] = {"system": a.system, "seed": a.seed or 0}
+        if a.task is not None:  # any task and agent: its loop, at 1.1 x a quick estimate's radius unless --radius
+            kw.update(_convergence_loop(a))
+        label = kw["system"].replace("/", "-")
+        out = Path(a.out) if a.out else DEFAULT_OUT_DIR / "figures" / f"convergence-{label}.png"
+        _info(a, f"roa-gym: convergence of the boundary vs pgd update on {kw['system']} ...")
         if a.horizons:
             kw["horizons"] = a.horizons
         if a.radius:
             kw["r"] = a.radius
+        if a.norm is not None:
+            kw["p"] = a.norm
         if a.restarts is not None:
             kw["restarts"] = a.restarts
         if a.steps is not None:

@@ -334,7 +334,7 @@ def plot_roa_slice(loop: Any, estimate: Any = None, path: str | os.PathLike | No
 # ---- convergence ----------------------------------------------------------------------------
 def convergence_curves(system: str = "yin", *, horizons: Sequence[int] | None = None, r: float | None = None,
                        p: Any = 2, restarts: int = 1, steps: int = 25, alpha: float = 0.1, seed: int = 0,
-                       n: int = 2) -> dict[str, Any]:
+                       n: int = 2, loop: Any = None, grad: str = "autodiff", C: Any = None) -> dict[str, Any]:
     """Loss against attack iteration for the boundary and pgd updates at several horizons.
 
     Each curve is :attr:`roa_gym.attack.LevelResult.losses` (best loss over all starts after each
@@ -348,6 +348,11 @@ def convergence_curves(system: str = "yin", *, horizons: Sequence[int] | None = 
             1.16; 0.95 r* for cubic, inside its ROA: beyond it a start diverges at once).
         p, restarts, steps, alpha, seed: attack settings.
         n: dimension of the cubic system.
+        loop, grad, C: any closed loop instead of a built-in system (a task and an agent: ``roa-gym plot convergence
+            --task TASK --agent PATH``), its gradient mode (``fd-forward`` / ``fd-central`` for a black box) and
+            its scaling (default the spec's); ``system`` is then only its label, and ``r`` is required (the CLI
+            takes 1.1 x a quick estimate's radius: just outside the ball, where the updates must climb past
+            delta). Horizons default to T/4, T/2 and T of the spec.
 
     Returns:
         ``{"system", "r", "p", "delta", "curves": {(update, T): np.ndarray}}``.
@@ -355,7 +360,13 @@ def convergence_curves(system: str = "yin", *, horizons: Sequence[int] | None = 
     from roa_gym.attack import attack_level
     from roa_gym.gradients import Objective
 
-    if system == "yin":
+    if loop is not None:
+        if r is None:
+            raise ValueError("expected the attack radius r for a given loop, actual value: None; pass r= (e.g. "
+                             "just outside an estimate's radius)")
+        T0 = int(loop.spec.horizon)
+        horizons = horizons or tuple(sorted({max(1, T0 // 4), max(1, T0 // 2), T0}))
+    elif system == "yin":
         from roa_gym.systems import yin_pendulum_loop
 
         loop = yin_pendulum_loop()
@@ -374,12 +385,13 @@ def convergence_curves(system: str = "yin", *, horizons: Sequence[int] | None = 
     curves = {}
     for T in horizons:
         for update in ("boundary", "pgd"):
-            obj = Objective(loop, spec.default_C(), int(T), spec.delta, grad="autodiff")
+            obj = Objective(loop, spec.default_C() if C is None else np.asarray(C, float), int(T), spec.delta,
+                            grad=grad)
             rng = np.random.default_rng(seed)
             res = attack_level(obj, r, p, rng, restarts=restarts, steps=steps, update=update, alpha=alpha,
                                patience=steps + 1, stall_rtol=0.0, stop_on_failure=False)
             curves[(update, int(T))] = np.asarray(res.losses, dtype=float)
-    return {"system": system, "r": float(r), "p": parse_norm(p), "delta": spec.delta, "curves": curves}
+    return {"system": system, "r": float(r), "p": parse_norm(p), "delta": spec.delta, "curves": curves, "grad": grad}
 
 
 def plot_convergence(path: str | os.PathLike | None = None, *, data: dict | None = None,
@@ -398,7 +410,8 @@ def plot_convergence(path: str | os.PathLike | None = None, *, data: dict | None
     ax.set_xlabel("attack iteration")
     ax.set_ylabel("best loss L_T over starts")
     pl = "inf" if data["p"] == math.inf else int(data["p"])
-    ax.set_title(f"{data['system']}: boundary vs pgd update at r = {data['r']:.3g} (l{pl})", fontsize=10)
+    via = "" if data.get("grad", "autodiff") == "autodiff" else f", {data['grad']}"
+    ax.set_title(f"{data['system']}: boundary vs pgd update at r = {data['r']:.3g} (l{pl}{via})", fontsize=10)
     ax.legend(fontsize=7, ncol=2)
     fig.tight_layout()
     if path is not None:

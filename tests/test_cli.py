@@ -234,6 +234,12 @@ def test_plot_slice_and_convergence(tmp_path):
     r = roa_gym("plot", "convergence", "--horizons", "20", "50", "--steps", "3", "--out", str(out), "--quiet")
     assert r.returncode == 0, r.stderr
     assert r.stdout.splitlines()[0].startswith("boundary T=20") and out.is_file()
+    out = tmp_path / "conv-agent.png"  # any task and agent (at 1.1 x a quick estimate's radius)
+    r = roa_gym("plot", "convergence", "--task", "pendulum-yin-state", "--agent",
+                str(REPO / "agents/yin-nn-controller"), "--horizons", "50", "--steps", "3", "--out", str(out),
+                "--quiet")
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.splitlines()[0].startswith("boundary T=50") and out.is_file()
 
 
 def test_check_env_and_train_are_wired(tmp_path):

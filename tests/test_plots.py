@@ -3,6 +3,8 @@ with the estimate it is drawn beside."""
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 from matplotlib import image as mpimg
@@ -10,6 +12,8 @@ from matplotlib import image as mpimg
 from roa_gym import plots
 from roa_gym.leaderboard import Leaderboard
 from roa_gym.search import estimate_roa
+
+ROOT = Path(__file__).resolve().parents[1]
 
 
 def assert_png(path, size):
@@ -269,3 +273,22 @@ def test_radius_unit_of_a_custom_scale_or_an_unknown_task():
     assert plots.radius_unit("pendulum-v1", ["1;0.5"]) == "C-scaled units"
     assert plots.radius_unit("no-such-task", ["spec"]) == "C-scaled units"
     assert plots.radius_unit("pendulum-yin-state") == "state units, C = I: rad, rad/s"
+
+
+def test_convergence_for_any_task_and_agent(tmp_path):
+    # a black box (the zoo PPO through real Pendulum-v1 env copies, fd-forward), not a built-in system: curves at
+    # the spec's T/4, T/2, T by default, and the same two updates from the same starts
+    from roa_gym import load_policy, load_task
+    from roa_gym.rollout import GymClosedLoop
+
+    task = load_task("pendulum-v1")
+    loop = GymClosedLoop(task, load_policy(str(ROOT / "agents/rl-zoo/ppo/Pendulum-v1_1"), env=task), n_envs=8)
+    out = tmp_path / "conv.png"
+    _, data = plots.plot_convergence(out, loop=loop, grad="fd-forward", r=0.5, steps=3, system="ppo on pendulum-v1")
+    assert_png(out, (720, 420))
+    T = task.spec.horizon
+    assert {T_ for _, T_ in data["curves"]} == {T // 4, T // 2, T} and data["grad"] == "fd-forward"
+    for c in data["curves"].values():
+        assert len(c) == 4 and np.all(np.diff(c) >= 0)
+    with pytest.raises(ValueError, match="expected the attack radius r"):
+        plots.convergence_curves(loop=loop, grad="fd-forward")
