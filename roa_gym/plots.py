@@ -395,7 +395,7 @@ def convergence_curves(system: str = "yin", *, horizons: Sequence[int] | None = 
 
 
 def plot_convergence(path: str | os.PathLike | None = None, *, data: dict | None = None,
-                     figsize: tuple[float, float] = (7.2, 4.2), **kw: Any):
+                     figsize: tuple[float, float] = (8.4, 4.2), **kw: Any):
     """Plot :func:`convergence_curves` (computed from ``kw`` unless ``data`` is given)."""
     plt = _plt()
     data = data or convergence_curves(**kw)
@@ -412,7 +412,7 @@ def plot_convergence(path: str | os.PathLike | None = None, *, data: dict | None
     pl = "inf" if data["p"] == math.inf else int(data["p"])
     via = "" if data.get("grad", "autodiff") == "autodiff" else f", {data['grad']}"
     ax.set_title(f"{data['system']}: boundary vs pgd update at r = {data['r']:.3g} (l{pl}{via})", fontsize=10)
-    ax.legend(fontsize=7, ncol=2)
+    ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0), borderaxespad=0.0)  # outside the data
     fig.tight_layout()
     if path is not None:
         _save(fig, path)

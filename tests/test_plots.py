@@ -90,7 +90,7 @@ def test_slice_through_real_env_copies(tmp_path):
 def test_convergence_figure(tmp_path):
     out = tmp_path / "conv.png"
     _, data = plots.plot_convergence(out, system="yin", horizons=(50, 150), steps=6)
-    assert_png(out, (720, 420))
+    assert_png(out, (840, 420))
     assert set(data["curves"]) == {("boundary", 50), ("pgd", 50), ("boundary", 150), ("pgd", 150)}
     for c in data["curves"].values():
         assert len(c) == 7 and np.all(np.diff(c) >= 0)  # best loss so far: non-decreasing
@@ -285,7 +285,7 @@ def test_convergence_for_any_task_and_agent(tmp_path):
     loop = GymClosedLoop(task, load_policy(str(ROOT / "agents/rl-zoo/ppo/Pendulum-v1_1"), env=task), n_envs=8)
     out = tmp_path / "conv.png"
     _, data = plots.plot_convergence(out, loop=loop, grad="fd-forward", r=0.5, steps=3, system="ppo on pendulum-v1")
-    assert_png(out, (720, 420))
+    assert_png(out, (840, 420))
     T = task.spec.horizon
     assert {T_ for _, T_ in data["curves"]} == {T // 4, T // 2, T} and data["grad"] == "fd-forward"
     for c in data["curves"].values():
