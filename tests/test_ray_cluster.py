@@ -36,3 +36,49 @@ def test_a_suite_on_two_nodes_places_jobs_on_both_and_matches_the_serial_run(tmp
     finally:
         ray.shutdown()
         cluster.shutdown()
+
+
+def test_a_node_that_leaves_mid_suite_loses_no_row_and_the_rerun_completes(tmp_path):
+    # a worker node removed while the suite runs: its jobs are retried elsewhere by Ray or reported failed; the
+    # rest finish, the rerun evaluates only what is missing, and the rows end up those of the serial run
+    import threading
+    import time
+
+    from ray.cluster_utils import Cluster
+    from test_suites_ray import SUITE, _rows
+
+    suite_text = SUITE.replace("seeds = [0, 1]", "seeds = [0, 1, 2, 3]")
+    for sub in ("serial", "cluster"):
+        (tmp_path / sub).mkdir()
+        (tmp_path / sub / "tiny.toml").write_text(suite_text)
+    run_suite(load_suite(tmp_path / "serial" / "tiny.toml"))
+    if ray.is_initialized():
+        ray.shutdown()
+    cluster = Cluster(initialize_head=True, head_node_args={"num_cpus": 1, "include_dashboard": False})
+    try:
+        worker = cluster.add_node(num_cpus=1)
+        cluster.wait_for_nodes()
+        ray.init(address=cluster.address, log_to_driver=False)
+        lines: list[str] = []
+        out: dict = {}
+        suite = load_suite(tmp_path / "cluster" / "tiny.toml")
+        run = threading.Thread(target=lambda: out.setdefault("summary", run_suite(suite, ray=cluster.address,
+                                                                                   log=lines.append)))
+        run.start()
+        t0 = time.monotonic()
+        while not any("jobs submitted" in m for m in lines) and time.monotonic() - t0 < 120:
+            time.sleep(0.1)
+        time.sleep(1.0)  # jobs are running on both nodes
+        cluster.remove_node(worker)
+        run.join(timeout=600)
+        assert not run.is_alive()
+        first = out["summary"]
+        assert "8 jobs" in first and "0 remaining" in first
+        again = run_suite(load_suite(tmp_path / "cluster" / "tiny.toml"), ray=cluster.address)
+        assert "0 failed" in again
+        # none lost, none doubled
+        assert _rows(tmp_path / "serial" / "lb.csv") == _rows(tmp_path / "cluster" / "lb.csv")
+        assert len(_rows(tmp_path / "cluster" / "lb.csv")) == 8
+    finally:
+        ray.shutdown()
+        cluster.shutdown()
