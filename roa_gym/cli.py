@@ -240,7 +240,10 @@ def _add_estimator_args(p: argparse.ArgumentParser, *, norms: bool = True) -> No
     p.add_argument("--n-envs", type=_int_at_least(1, "--n-envs"), default=None,
                    help="env copies in lockstep (default 64)")
     p.add_argument("--workers", type=_int_at_least(1, "--workers"), default=None,
-                   help="rollout worker processes (default 1)")
+                   help="rollout workers (default 1: in this process)")
+    p.add_argument("--backend", choices=("process", "ray"), default=None,
+                   help="where the --workers run: 'process' (default: processes on this machine) or 'ray' (Ray actors "
+                        "on the cluster of $RAY_ADDRESS or `ray start`, else a local Ray; pip install 'roa-gym[ray]')")
 
 
 def yin_nn_controller():
@@ -355,7 +358,8 @@ def _check_leaderboard(path: str | os.PathLike | None) -> None:
 
 def _estimator_kwargs(a: argparse.Namespace) -> dict[str, Any]:
     return dict(horizon=a.horizon, delta=a.delta, grad=a.grad, restarts=a.restarts, steps=a.steps, rtol=a.rtol,
-                n_check=a.n_check, check_budget=a.check_budget, seed=a.seed, n_envs=a.n_envs, workers=a.workers)
+                n_check=a.n_check, check_budget=a.check_budget, seed=a.seed, n_envs=a.n_envs, workers=a.workers,
+                backend=a.backend)
 
 
 # ---- commands -------------------------------------------------------------------------------
@@ -480,12 +484,10 @@ def _env_check(a: argparse.Namespace, task: Any) -> str:
 
 def _with_searched_scale(a: argparse.Namespace, plan: Any, agent: Any, task: Any, norms: Any) -> Any:
     """The plan with one more scaling: the diagonal C of largest ball volume (``--search-scale N``)."""
-    from roa_gym.evaluate import build_loop, plan_evaluation
+    from roa_gym.evaluate import plan_evaluation
     from roa_gym.scaling import search_scaling
 
-    loop = plan.torch_loop
-    if loop is None:
-        loop, _ = build_loop(task, plan.policy, plan.grad, n_envs=plan.n_envs, workers=plan.workers)
+    loop = plan.loop()
     cfg = plan.job_config(plan.settings["norms"][0])
     try:
         res = search_scaling(loop, p=cfg.p, budget=a.search_scale, seed=plan.seed,
@@ -571,7 +573,7 @@ def _save_card(a: argparse.Namespace, card: Any, task: Any, reserved: Any) -> tu
 
 def _warn_workers(a: argparse.Namespace) -> None:
     cores = os.cpu_count() or 1
-    if (getattr(a, "workers", 1) or 1) > cores:
+    if (getattr(a, "workers", 1) or 1) > cores and getattr(a, "backend", None) != "ray":  # Ray: the cluster's CPUs
         print(f"roa-gym: warning: --workers {a.workers} is more than the {cores} CPU cores here; the workers will "
               f"share them (and each holds its own env copies and policy): use --workers {cores} or fewer",
               file=sys.stderr)
@@ -652,10 +654,7 @@ def cmd_plot(a: argparse.Namespace) -> int:
     _check_agent_exists(agent)
     _warn_workers(a)
     plan = plan_evaluation(agent, task, norms=[a.norm] if a.norm else None, episodes=0, **_estimator_kwargs(a))
-    from roa_gym.evaluate import build_loop
-
-    loop, grad = (plan.torch_loop, plan.grad) if plan.torch_loop is not None else build_loop(
-        task, plan.policy, plan.grad, n_envs=plan.n_envs, workers=plan.workers)
+    loop, grad = plan.loop(), plan.grad
     try:
         est = None
         if not a.no_estimate:
@@ -762,7 +761,7 @@ def _scorecard_counterexample(a: argparse.Namespace) -> tuple[Any, Any, Any, str
 
 
 def _estimate_counterexample(a: argparse.Namespace) -> tuple[Any, Any, Any, str]:
-    from roa_gym.evaluate import build_loop, plan_evaluation
+    from roa_gym.evaluate import plan_evaluation
     from roa_gym.search import estimate_roa
 
     task = _load_task(a.task)
@@ -773,8 +772,7 @@ def _estimate_counterexample(a: argparse.Namespace) -> tuple[Any, Any, Any, str]
         raise CLIError(f"expected --agent PATH with --task {a.task!r}, actual value: none given")
     _check_agent_exists(agent)
     plan = plan_evaluation(agent, task, norms=[a.norm] if a.norm else None, episodes=0, **_estimator_kwargs(a))
-    loop, grad = (plan.torch_loop, plan.grad) if plan.torch_loop is not None else build_loop(
-        task, plan.policy, plan.grad, n_envs=a.n_envs, workers=a.workers)
+    loop, grad = plan.loop(), plan.grad
     try:
         cfg = plan.job_config(plan.settings["norms"][0])
         _info(a, f"roa-gym: estimating the ROA of {plan.info.name} on {task.name} (l{cfg.norm_label}, T={cfg.horizon}, "

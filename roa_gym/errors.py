@@ -33,6 +33,10 @@ class DependencyNotInstalled(Error, ImportError):
     """An optional dependency is missing."""
 
 
+class RolloutWorkerDied(Error, RuntimeError):
+    """A rollout worker process (or a Ray actor, beyond its restarts) died while it held part of a batch."""
+
+
 def check_keys(table: object, known: Iterable[str], *, where: str, file: object, error: type[Error]) -> None:
     """Refuse keys of a config table that no code reads: one line naming the file, the table and the
     nearest known key (``did you mean 'restarts'?``).

@@ -184,15 +184,52 @@ def choose_loop(task: Any, policy: Any, grad: str | None) -> tuple[Any | None, s
     return None, "fd-forward"
 
 
-def build_loop(task: Any, policy: Any, grad: str | None, *, n_envs: int = 64, workers: int = 1) -> tuple[Any, str]:
+def build_loop(task: Any, policy: Any, grad: str | None, *, n_envs: int = 64, workers: int = 1,
+               backend: str | None = None, worker_policy: Any = None) -> tuple[Any, str]:
     """The closed loop for a gradient mode, and the mode actually used (see :func:`choose_loop`);
-    the finite-difference modes roll out real env copies (:class:`roa_gym.rollout.GymClosedLoop`)."""
+    the finite-difference modes roll out real env copies (:class:`roa_gym.rollout.GymClosedLoop`, with
+    ``workers`` rollout workers on ``backend``). ``worker_policy``: what the workers load the policy from (a
+    :class:`~roa_gym.rollout.PolicyLoader`), instead of a pickled copy of ``policy``."""
     loop, grad = choose_loop(task, policy, grad)
     if loop is not None:
         return loop, grad
+    from roa_gym.backends import check_backend
     from roa_gym.rollout import GymClosedLoop
 
-    return GymClosedLoop(task, policy, n_envs=n_envs, workers=workers), grad
+    inline = check_backend(backend, workers) == "inline"
+    source = policy if inline or worker_policy is None else worker_policy
+    return GymClosedLoop(task, source, n_envs=n_envs, workers=workers, backend=backend), grad
+
+
+def load_worker_policy(agent: Any, task: Any, sha256: str = "") -> Any:
+    """The policy as :func:`plan_evaluation` loads it (``load_policy(agent, env=task.make_env())``), in a rollout
+    worker; ``sha256``: the checkpoint the driver loaded, checked (a node with another file would roll out
+    another policy)."""
+    from roa_gym.errors import PolicyLoadError
+    from roa_gym.policies import load_policy
+
+    env = task.make_env()
+    try:
+        policy = load_policy(agent, env=env)
+    finally:
+        env.close()
+    got = str(getattr(policy, "sha256", "") or "")
+    if sha256 and got != sha256:
+        raise PolicyLoadError(f"expected the checkpoint of {agent} with sha256 {sha256[:12]} in this rollout worker "
+                              f"(pid {os.getpid()}), actual value: sha256 {got[:12]}; give every node the same files")
+    return policy
+
+
+def _worker_policy(agent: Any, task: Any, policy: Any) -> Any:
+    """A :class:`~roa_gym.rollout.PolicyLoader` that loads ``agent`` in each rollout worker (a file's absolute
+    path, the sha256 checked), or None where the source is no path or ``module:callable`` (the workers then get
+    a pickled copy of the loaded policy)."""
+    from roa_gym.rollout import PolicyLoader
+
+    if agent is None or not isinstance(agent, (str, os.PathLike)):
+        return None
+    src = os.path.abspath(agent) if os.path.exists(agent) else str(agent)
+    return PolicyLoader(load_worker_policy, (src, task, str(getattr(policy, "sha256", "") or "")))
 
 
 def _agent_name(path: str, card: Any) -> str:
@@ -269,6 +306,18 @@ class EvaluationPlan:
     workers: int = 1
     torch_loop: Any = None
     config: AttackConfig | None = None
+    backend: str | None = None
+    worker_policy: Any = None
+
+    def loop(self) -> Any:
+        """The closed loop the estimates run on: the task's torch loop (autodiff), else real env copies
+        (:class:`~roa_gym.rollout.GymClosedLoop`) with the plan's ``n_envs``, ``workers`` and ``backend``, the
+        workers loading the policy from its source. Close it after use unless it is ``torch_loop``."""
+        if self.torch_loop is not None:
+            return self.torch_loop
+        loop, _ = build_loop(self.task, self.policy, self.grad, n_envs=self.n_envs, workers=self.workers,
+                             backend=self.backend, worker_policy=self.worker_policy)
+        return loop
 
     def job_config(self, p: Any) -> AttackConfig:
         """The settings of the estimate under norm p: the plan's, with its gradient mode and seed."""
@@ -319,9 +368,7 @@ class EvaluationPlan:
                                n_envs=min(self.n_envs, 16), progress=bar)
         if bar is not None:
             bar.close()
-        loop = self.torch_loop
-        if loop is None:
-            loop, _ = build_loop(task, self.policy, self.grad, n_envs=self.n_envs, workers=self.workers)
+        loop = self.loop()
         estimates = []
         try:
             for p, sc in self.jobs():
@@ -362,9 +409,9 @@ class EvaluationPlan:
 #: ``protocol``): the norms and scalings, every estimator setting (:class:`~roa_gym.config.AttackConfig`'s fields but
 #: the norm and the seed), the evaluation's own, and the seeds as a list.
 PROTOCOL_KEYS = ("norm", "scale", *(k for k in FIELDS if k not in ("p", "seed")), "episodes", "seeds", "n_envs",
-                 "workers")
+                 "workers", "backend")
 #: The protocol keys that are the evaluation's own, not estimator settings.
-_EVALUATION_KEYS = ("norm", "scale", "episodes", "seeds", "n_envs", "workers")
+_EVALUATION_KEYS = ("norm", "scale", "episodes", "seeds", "n_envs", "workers", "backend")
 _DEFAULTS = {"seed": 0, "episodes": 10, "n_envs": 64, "workers": 1}
 
 
@@ -380,7 +427,7 @@ def _as_list(v: Any, *, nested: bool = False) -> list | None:
 
 def protocol_arguments(protocol: Any, *, where: str = "protocol") -> dict[str, Any]:
     """A protocol cell as :func:`plan_evaluation`'s keyword arguments (norms, scales, seed, episodes, n_envs,
-    workers and the estimator settings).
+    workers, backend and the estimator settings).
 
     Raises:
         ConfigError: an unknown key (naming the nearest known one), or several seeds (one evaluation per seed:
@@ -395,7 +442,7 @@ def protocol_arguments(protocol: Any, *, where: str = "protocol") -> dict[str, A
     out: dict[str, Any] = {k: v for k, v in protocol.items() if k not in _EVALUATION_KEYS}
     out["norms"] = _as_list(protocol.get("norm"))
     out["scales"] = _as_list(protocol.get("scale"), nested=True)
-    for k in ("episodes", "n_envs", "workers"):
+    for k in ("episodes", "n_envs", "workers", "backend"):
         out[k] = protocol.get(k)
     seeds = protocol.get("seeds")
     if seeds is not None:
@@ -417,6 +464,7 @@ def plan_evaluation(
     episodes: int | None = None,
     n_envs: int | None = None,
     workers: int | None = None,
+    backend: str | None = None,
     policy: Any = None,
     name: str | None = None,
     group: str | None = None,
@@ -432,11 +480,12 @@ def plan_evaluation(
     if protocol is not None:  # explicit arguments (not None) over the protocol's cell
         cell = protocol_arguments(protocol)
         given = {"norms": norms, "scales": scales, "seed": seed, "episodes": episodes, "n_envs": n_envs,
-                 "workers": workers, **settings}
+                 "workers": workers, "backend": backend, **settings}
         merged = {**cell, **{k: v for k, v in given.items() if v is not None}}
         norms, scales = merged.pop("norms", None), merged.pop("scales", None)
         seed, episodes = merged.pop("seed", None), merged.pop("episodes", None)
         n_envs, workers = merged.pop("n_envs", None), merged.pop("workers", None)
+        backend = merged.pop("backend", None)
         settings = merged
     seed = _DEFAULTS["seed"] if seed is None else seed
     episodes = _DEFAULTS["episodes"] if episodes is None else episodes
@@ -445,11 +494,15 @@ def plan_evaluation(
     for what, v, lo in (("seed", seed, 0), ("episodes", episodes, 0), ("n_envs", n_envs, 1), ("workers", workers, 1)):
         if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < lo:
             raise ValueError(f"expected {what} >= {lo} (an integer), actual value: {v!r}")
+    from roa_gym.backends import check_backend
+
+    check_backend(backend, int(workers))
     if "p" in settings or "seed" in settings:
         raise ValueError("expected the norms as norms=[...] and the seed as seed=..., actual value: "
                          f"{sorted({'p', 'seed'} & set(settings))} among the estimator settings")
     config = resolve_config(task, **settings)
     settings = _settings_view(task, config, norms, scales)
+    worker_policy = None
     if policy is None:
         from roa_gym.policies import load_policy
 
@@ -458,6 +511,7 @@ def plan_evaluation(
             policy = load_policy(agent, env=env)  # None: autonomous, refused where the env needs an action
         finally:
             env.close()
+        worker_policy = _worker_policy(agent, task, policy)
     info = describe_agent(agent, policy)
     if name is not None:
         if not isinstance(name, str) or not name.strip() or "\n" in name:
@@ -470,7 +524,7 @@ def plan_evaluation(
     loop, grad_used = choose_loop(task, policy, config.grad)
     return EvaluationPlan(agent=agent, task=task, policy=policy, info=info, settings=settings, grad=grad_used,
                           seed=int(seed), episodes=int(episodes), n_envs=int(n_envs), workers=int(workers),
-                          torch_loop=loop, config=config)
+                          torch_loop=loop, config=config, backend=backend, worker_policy=worker_policy)
 
 
 def evaluate_agent(agent: Any, task: Any, *, progress: bool = False, **kwargs: Any) -> Scorecard:
@@ -491,7 +545,9 @@ def evaluate_agent(agent: Any, task: Any, *, progress: bool = False, **kwargs: A
             differentiable, else ``"fd-forward"`` through real env copies.
         seed: seeds the episodes (episode i resets with seed + i) and every estimate (default 0).
         episodes: number of return episodes (default 10).
-        n_envs, workers: env copies / worker processes of the black-box rollout engine (default 64, 1).
+        n_envs, workers: env copies / rollout workers of the black-box rollout engine (default 64, 1).
+        backend: where the rollout workers run: ``"process"`` (default for ``workers > 1``), ``"ray"`` (``workers``
+            Ray actors; see :class:`~roa_gym.rollout.GymClosedLoop`) or ``"inline"`` (this process, one worker).
         policy: an already loaded policy (skips :func:`~roa_gym.policies.load_policy`).
         name: the agent's name on the scorecard and the leaderboard (default: the bundle's model-card name, else
             the checkpoint's file or folder name).

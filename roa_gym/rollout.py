@@ -10,7 +10,8 @@ set (``reset(options={"state": x0})`` and ``get_state()``, as
 How a batch of initial states is rolled out:
 
 - The pool holds ``n_envs`` env copies. A batch larger than the pool is cut into chunks of at
-  most ``n_envs`` rows, rolled out one after the other (or spread over ``workers`` processes).
+  most ``n_envs`` rows, rolled out one after the other (or spread over ``workers`` processes or
+  Ray actors: :mod:`roa_gym.backends`).
 - Every copy is reset to its row of x0. Each step, the observations of the copies still running
   are stacked (dict observations per key) and go to the policy in **one** ``act`` call; each
   running copy then steps once with its row of the action batch. A *stateful* policy
@@ -56,12 +57,9 @@ Example:
 from __future__ import annotations
 
 import math
-import multiprocessing as mp
 import os
-import pickle
 import sys
 import time
-import traceback
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import Any
@@ -446,34 +444,16 @@ def _empty(n: int, horizon: int, tail: bool, record: bool) -> Rollout:
 
 
 # ---- worker processes -------------------------------------------------------------------------------
-def _worker_main(conn: Any, payload: bytes) -> None:
-    """Worker loop: build the pool, then serve ``(x0, horizon, tail_from, record, row0s)`` requests."""
-    try:
-        env_fn, policy_src, spec, n_envs, seed, act_batch = pickle.loads(payload)
-        policy = _resolve_policy(policy_src)
-        if "torch" in sys.modules:
-            sys.modules["torch"].set_num_threads(1)
-        pool = _EnvPool(env_fn, policy, spec, n_envs, seed, act_batch=act_batch)
-    except BaseException:
-        conn.send(("error", traceback.format_exc()))
-        conn.close()
-        return
-    conn.send(("ready", None))
-    while True:
-        try:
-            msg = conn.recv()
-        except EOFError:
-            break
-        if msg is None:
-            break
-        try:
-            pieces, horizon, tail_from, record = msg
-            outs = [pool.run(x0, horizon, tail_from=tail_from, record=record, row0=row0) for row0, x0 in pieces]
-            conn.send(("ok", (outs, pool.env_steps)))
-        except BaseException:
-            conn.send(("error", traceback.format_exc()))
-    pool.close()
-    conn.close()
+def _worker_pool(env_fn: Callable[[], Any], policy_src: Any, spec: StateSpec, n_envs: int, seed: int,
+                 act_batch: int | None) -> _EnvPool:
+    """One worker's env copies and policy, built once when the worker starts (a process or a Ray actor, see
+    :mod:`roa_gym.backends`): the policy is loaded there from its source (a :class:`PolicyLoader` or a path)."""
+    if "torch" in sys.modules:
+        sys.modules["torch"].set_num_threads(1)
+    policy = _resolve_policy(policy_src)
+    if "torch" in sys.modules:
+        sys.modules["torch"].set_num_threads(1)
+    return _EnvPool(env_fn, policy, spec, n_envs, seed, act_batch=act_batch)
 
 
 # ---- the closed loop --------------------------------------------------------------------------------
@@ -493,18 +473,29 @@ class GymClosedLoop:
             observations (per key for dict observations), actions come back with one row per copy.
         spec: the state spec; default the task's spec, else the registered spec of the env id.
         n_envs: env copies per process; larger batches are chunked.
-        workers: processes. ``1`` rolls out in this process. ``> 1`` starts that many worker
-            processes (``start_method``, "spawn" by default), each with its own pool of ``n_envs``
-            copies and its own copy of the policy, and spreads every batch over them. The env
-            factory and the policy then travel by pickle: give a Task or a module-level function
-            (or ``functools.partial``), and a picklable policy or a :class:`PolicyLoader` / path.
-            Call :meth:`close` (or use ``with``) to stop the workers.
+        workers: rollout workers. ``1`` (with the default backend) rolls out in this process. Otherwise
+            that many workers start (see ``backend``), each with its own pool of ``n_envs`` copies and its
+            own policy, built once when the worker starts, and every batch is spread over them: cut into
+            pieces of at most ``n_envs`` rows, contiguous shares per worker, reassembled in row order (one
+            code path for every backend). The env factory and the policy travel to the workers once, by
+            pickle: give a Task or a module-level function (or ``functools.partial``), and a
+            :class:`PolicyLoader` or a path (the policy is then loaded in each worker) or a picklable
+            policy. Call :meth:`close` (or use ``with``) to stop the workers.
         seed: reset seeds are ``seed + row`` for each row of a batch.
-        start_method: multiprocessing start method for ``workers > 1`` ("spawn" or "forkserver";
+        start_method: multiprocessing start method of the process backend ("spawn" or "forkserver";
             "fork" is unsafe with torch threads and EGL contexts).
         act_batch: rows per call of a stateless policy (the last block padded), so that its actions do not
             depend on ``n_envs`` or ``workers`` (see the module docstring); None: one call per step on the
             running copies, whatever their number (faster for a costly policy on few copies, not exact).
+        backend: where the workers run (:mod:`roa_gym.backends`). ``"inline"``: this process (``workers=1``
+            only). ``"process"``: worker processes on this machine (a ``ProcessPoolExecutor``); a worker that
+            dies fails the call with :class:`~roa_gym.errors.RolloutWorkerDied`. ``"ray"``: ``workers`` Ray
+            actors (one CPU each) anywhere on the Ray cluster; an actor that dies is restarted and its share
+            rerun, with the same outcome. None (default): ``"inline"`` for one worker, else ``"process"``.
+            Outcomes are the same bits on every backend (the seeds and policy blocks above).
+        ray_address: for ``backend="ray"`` when this process has not joined Ray yet: None (``ray.init()``'s
+            choice: ``$RAY_ADDRESS``, the cluster ``ray start`` runs here, else a new local Ray), ``"auto"``
+            or ``"host:port"``.
 
     Attributes:
         spec: the state spec.
@@ -516,7 +507,8 @@ class GymClosedLoop:
     """
 
     def __init__(self, env_fn_or_task: Any, policy: Any, spec: StateSpec | None = None, n_envs: int = 64,
-                 workers: int = 1, seed: int = 0, *, start_method: str = "spawn", act_batch: int | None = 64) -> None:
+                 workers: int = 1, seed: int = 0, *, start_method: str = "spawn", act_batch: int | None = 64,
+                 backend: str | None = None, ray_address: str | None = None) -> None:
         if isinstance(n_envs, bool) or int(n_envs) != n_envs or int(n_envs) < 1:
             raise ValueError(f"expected n_envs >= 1, actual value: {n_envs!r}")
         if act_batch is not None and (isinstance(act_batch, bool) or not isinstance(act_batch, int) or act_batch < 1):
@@ -524,6 +516,10 @@ class GymClosedLoop:
         self.act_batch = act_batch
         if isinstance(workers, bool) or int(workers) != workers or int(workers) < 1:
             raise ValueError(f"expected workers >= 1, actual value: {workers!r}")
+        from roa_gym.backends import check_backend
+
+        self.backend = check_backend(backend, int(workers))
+        self.ray_address = ray_address
         self.task = None
         if hasattr(env_fn_or_task, "make_env") and hasattr(env_fn_or_task, "spec"):
             self.task = env_fn_or_task
@@ -547,11 +543,11 @@ class GymClosedLoop:
             first_env = env_fn()
             spec = _spec_of(first_env)
         self.spec: StateSpec = spec
-        self._procs: list[Any] = []
-        self._conns: list[Any] = []
-        self._worker_steps: list[int] = []
+        self._workers: Any = None  # a roa_gym.backends backend
+        self._worker_steps = 0
+        self._worker_clock = {"policy_s": 0.0, "env_s": 0.0}
         self._pool: _EnvPool | None = None
-        if self.workers == 1:
+        if self.backend == "inline":
             self._pool = _EnvPool(env_fn, _resolve_policy(policy), spec, self.n_envs, self.seed, first_env,
                                   act_batch=self.act_batch)
         else:
@@ -594,89 +590,56 @@ class GymClosedLoop:
         return self._run_workers(x0, horizon, tail_from, return_trajectories)
 
     def timing(self) -> dict | None:
-        """Seconds so far in the policy (``policy_s``) and in env steps, rendering included (``env_s``), for the
-        in-process engine; None with worker processes (their clocks stay there)."""
+        """Seconds so far in the policy (``policy_s``) and in env steps, rendering included (``env_s``); with
+        workers, their clocks summed (worker seconds, not wall time)."""
         if self._pool is None:
-            return None
+            return {k: float(v) for k, v in self._worker_clock.items()}
         return {"policy_s": float(self._pool.policy_s), "env_s": float(self._pool.env_s)}
 
     @property
     def env_steps(self) -> int:
-        """Env steps taken so far (all processes)."""
+        """Env steps taken so far (all workers; a share a Ray actor lost and reran counts once)."""
         if self._pool is not None:
             return self._pool.env_steps
-        return int(sum(self._worker_steps))
+        return int(self._worker_steps)
 
     # ---- workers --------------------------------------------------------------------------------
     def _start_workers(self) -> None:
-        try:
-            payload = pickle.dumps((self.env_fn, self._policy_src, self.spec, self.n_envs, self.seed, self.act_batch))
-        except Exception as exc:
-            raise TypeError(
-                f"expected a picklable env factory and policy for workers={self.workers} (a Task or a "
-                f"module-level function, and a picklable policy, a PolicyLoader or a path), actual error: "
-                f"{exc}; or use workers=1"
-            ) from exc
-        ctx = mp.get_context(self.start_method)
-        for _ in range(self.workers):
-            parent, child = ctx.Pipe()
-            proc = ctx.Process(target=_worker_main, args=(child, payload), daemon=True)
-            proc.start()
-            child.close()
-            self._procs.append(proc)
-            self._conns.append(parent)
-            self._worker_steps.append(0)
-        for k, conn in enumerate(self._conns):
-            status, info = conn.recv()
-            if status != "ready":
-                self.close()
-                raise RuntimeError(f"rollout worker {k} failed to start:\n{info}")
+        from roa_gym.backends import start_backend
+
+        args = (self.env_fn, self._policy_src, self.spec, self.n_envs, self.seed, self.act_batch)
+        self._workers = start_backend(self.backend, _worker_pool, args, self.workers, start_method=self.start_method,
+                                      address=self.ray_address)
 
     def _run_workers(self, x0: np.ndarray, horizon: int, tail_from: int | None, record: bool) -> Rollout:
+        """Cut the batch into pieces of at most ``n_envs`` rows, give each worker a contiguous share, and
+        reassemble the answers in row order (the one split of every backend)."""
+        if self._workers is None:
+            raise RuntimeError(f"expected an open {self!r}, actual value: closed; build a new one")
         B = x0.shape[0]
         k = max(math.ceil(B / self.n_envs), min(self.workers, B))
         bounds = np.linspace(0, B, k + 1).round().astype(int)
         pieces = [(int(bounds[j]), x0[bounds[j]:bounds[j + 1]]) for j in range(k) if bounds[j + 1] > bounds[j]]
-        per_worker: list[list[int]] = [[] for _ in self._conns]
+        shares: list[list[int]] = [[] for _ in range(self.workers)]
         for j in range(len(pieces)):
-            per_worker[j * len(self._conns) // len(pieces)].append(j)  # contiguous, balanced
-        busy = []
-        for w, js in enumerate(per_worker):
-            if js:
-                self._conns[w].send(([pieces[j] for j in js], horizon, tail_from, record))
-                busy.append(w)
-        results: dict[int, Rollout] = {}
-        error = None
-        for w in busy:
-            status, info = self._conns[w].recv()
-            if status != "ok":
-                error = error or f"rollout worker {w} failed:\n{info}"
-                continue
-            outs, steps = info
-            self._worker_steps[w] = steps
-            for j, out in zip(per_worker[w], outs):
-                results[j] = out
-        if error:
-            raise RuntimeError(error)
-        return _concat([results[j] for j in range(len(pieces))])
+            shares[j * self.workers // len(pieces)].append(j)  # contiguous, balanced
+        requests = [([pieces[j] for j in js], horizon, tail_from, record) for js in shares if js]
+        parts: list[Rollout] = []
+        for outs, steps, policy_s, env_s in self._workers.map(requests):  # in request order, hence row order
+            parts.extend(outs)
+            self._worker_steps += int(steps)
+            self._worker_clock["policy_s"] += float(policy_s)
+            self._worker_clock["env_s"] += float(env_s)
+        return _concat(parts)
 
     # ---- lifetime -------------------------------------------------------------------------------
     def close(self) -> None:
         """Close the env copies and stop the worker processes."""
         if self._pool is not None:
             self._pool.close()
-        for conn in self._conns:
-            try:
-                conn.send(None)
-                conn.close()
-            except (OSError, BrokenPipeError):
-                pass
-        for proc in self._procs:
-            proc.join(timeout=5)
-            if proc.is_alive():  # pragma: no cover
-                proc.terminate()
-        self._procs.clear()
-        self._conns.clear()
+        workers, self._workers = self._workers, None
+        if workers is not None:
+            workers.close()
 
     def __enter__(self) -> GymClosedLoop:
         return self
@@ -686,14 +649,15 @@ class GymClosedLoop:
 
     def __del__(self) -> None:  # pragma: no cover  (best effort at interpreter exit)
         try:
-            if self._procs:
+            if getattr(self, "_workers", None) is not None:
                 self.close()
         except Exception:
             pass
 
     def __repr__(self) -> str:
         name = getattr(self.task, "name", None) or getattr(self.env_fn, "__name__", type(self.env_fn).__name__)
-        return f"GymClosedLoop({name!r}, n_envs={self.n_envs}, workers={self.workers})"
+        backend = "" if self.backend in ("inline", "process") else f", backend={self.backend!r}"
+        return f"GymClosedLoop({name!r}, n_envs={self.n_envs}, workers={self.workers}{backend})"
 
 
 def _spec_of(env: Any) -> StateSpec:

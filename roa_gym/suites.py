@@ -306,7 +306,8 @@ def _job_keys(job: SuiteJob, root: Path, tasks_cache: dict) -> list[str] | None:
     from roa_gym.evaluate import _DEFAULTS, identify_agent, resolve_config, resolve_settings, row_keys
 
     task, agent_path, kwargs = _job_inputs(job, root, tasks_cache)
-    attack = {k: v for k, v in kwargs.items() if k not in ("norms", "scales", "seed", "episodes", "n_envs", "workers")}
+    attack = {k: v for k, v in kwargs.items() if k not in ("norms", "scales", "seed", "episodes", "n_envs", "workers",
+                                                          "backend")}
     settings = resolve_settings(task, norms=kwargs["norms"], scales=kwargs["scales"], **attack)
     config = resolve_config(task, **attack)
     if config.grad is None:
@@ -467,24 +468,23 @@ def _ray_job(job: SuiteJob, root: Path) -> dict:
 
 
 def _ray_jobs(todo: list, root: Path, address: str, log, total: int):
-    """Submit the jobs as Ray tasks (one CPU each, ``workers`` CPUs where a job asks for rollout workers) and
-    yield ``(item, scorecard, None)`` or ``(item, None, error)`` as they finish."""
+    """Submit the jobs as Ray tasks (one CPU each, ``workers`` CPUs where a job asks for rollout worker processes;
+    one where its workers are Ray actors, which take their own CPUs) and yield ``(item, scorecard, None)`` or
+    ``(item, None, error)`` as they finish."""
     try:
         import ray
     except ImportError:
         raise LeaderboardError("expected Ray for --ray, actual value: not installed; pip install 'roa-gym[ray]'") \
             from None
+    from roa_gym.backends import init_ray
     from roa_gym.scorecard import Scorecard
 
-    if not ray.is_initialized():
-        env = {k: os.environ[k] for k in ("MUJOCO_GL", "PYOPENGL_PLATFORM", "ROA_GYM_TASK_PATH") if k in os.environ}
-        ray.init(address=None if address in ("", "local") else address, include_dashboard=False,
-                 log_to_driver=False, runtime_env={"env_vars": env} if env else None)
+    init_ray(address)
     remote = ray.remote(max_retries=2, retry_exceptions=False)(_ray_job)
     pending = {}
     for item in todo:
         _, job, _ = item
-        cpus = max(1, int(job.settings.get("workers", 1)))
+        cpus = 1 if job.settings.get("backend") == "ray" else max(1, int(job.settings.get("workers", 1)))
         pending[remote.options(num_cpus=cpus).remote(job, root)] = item
     log(f"ray: {len(pending)} jobs submitted ({ray.cluster_resources().get('CPU', 0):g} CPUs in the cluster)")
     done = 0
