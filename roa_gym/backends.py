@@ -293,12 +293,15 @@ class RayBackend:
 
     def close(self) -> None:
         actors, self.actors = getattr(self, "actors", []), []
-        for a in actors:
-            try:
-                a.close.remote()
-                a.__ray_terminate__.remote()  # after close: ends the actor, no restart
-            except Exception:  # noqa: BLE001  (Ray already shut down: nothing left to end)
-                pass
+        if not actors:
+            return
+        try:
+            closing = [a.close.remote() for a in actors]  # the env copies first (GL contexts, files)
+            self._ray.wait(closing, num_returns=len(closing), timeout=30)
+            for a in actors:
+                self._ray.kill(a, no_restart=True)
+        except Exception:  # noqa: BLE001  (Ray already shut down: nothing left to end)
+            pass
 
 
 def _unwrap(ray: Any, e: BaseException) -> BaseException:

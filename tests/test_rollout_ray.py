@@ -201,3 +201,51 @@ def test_ray_is_imported_only_for_the_ray_backend():
                        env={**os.environ, "PYTHONPATH": str(REPO)})
     assert r.returncode == 0, r.stderr
     assert r.stdout.strip() == "False"
+
+
+def test_cli_evaluate_on_ray_actors_writes_the_in_process_radius(local_ray, tmp_path):
+    from roa_gym.cli import main
+    from roa_gym.scorecard import Scorecard
+
+    tiny = ["--agent", SAC, "--task", "pendulum-v1", "--grad", "fd-forward", "--horizon", "20", "--n-check", "0",
+            "--restarts", "1", "--steps", "1", "--episodes", "0", "--quiet"]
+    assert main(["evaluate", *tiny, "--out", str(tmp_path / "inline.json")]) == 0
+    assert main(["evaluate", *tiny, "--backend", "ray", "--workers", "2", "--out", str(tmp_path / "ray.json")]) == 0
+    a, b = (Scorecard.load(tmp_path / f"{n}.json").estimates[0] for n in ("inline", "ray"))
+    assert (a.radius, a.r_lo, a.r_hi, a.n_rollouts) == (b.radius, b.r_lo, b.r_hi, b.n_rollouts)
+
+
+def test_a_suite_cell_can_ask_for_ray_workers(local_ray, tmp_path):
+    """``backend = "ray"`` in a suite's settings: the rows (keys included) are those of the in-process run."""
+    from test_suites_ray import _rows
+
+    from roa_gym.suites import load_suite, run_suite
+
+    suite = f"""
+[suite]
+name = "tiny"
+leaderboard = "lb.csv"
+scorecards = "cards"
+figures = "none"
+
+[protocol]
+episodes = 0
+restarts = 1
+steps = 1
+n_check = 0
+invariant = false
+grad = "fd-forward"
+horizon = 20
+
+[[agents]]
+path = "{SAC}"
+task = "pendulum-v1"
+
+[[settings]]
+BACKEND
+"""
+    for sub, line in (("inline", ""), ("ray", 'backend = "ray"\nworkers = 2')):
+        (tmp_path / sub).mkdir()
+        (tmp_path / sub / "tiny.toml").write_text(suite.replace("BACKEND", line))
+        assert "1 evaluated now" in run_suite(load_suite(tmp_path / sub / "tiny.toml"))
+    assert _rows(tmp_path / "inline" / "lb.csv") == _rows(tmp_path / "ray" / "lb.csv")
