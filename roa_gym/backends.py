@@ -28,6 +28,7 @@ from __future__ import annotations
 import os
 import pickle
 import signal
+import time
 import traceback
 from collections.abc import Callable, Sequence
 from typing import Any
@@ -177,6 +178,10 @@ class ProcessBackend:
 
     def _dead(self) -> str:
         procs = dict(self._procs or getattr(self._ex, "_processes", None) or {})
+        # the broken pool stops the others and reaps them all from its own thread: wait until every exit code is in
+        deadline = time.monotonic() + 10
+        while any(getattr(p, "exitcode", 0) is None for p in procs.values()) and time.monotonic() < deadline:
+            time.sleep(0.02)
         died = []
         for pid, proc in sorted(procs.items()):
             code = getattr(proc, "exitcode", None)

@@ -451,7 +451,7 @@ def _worker_pool(env_fn: Callable[[], Any], policy_src: Any, spec: StateSpec, n_
     if "torch" in sys.modules:
         sys.modules["torch"].set_num_threads(1)
     policy = _resolve_policy(policy_src)
-    if "torch" in sys.modules:
+    if "torch" in sys.modules:  # again: loading the policy may have imported torch
         sys.modules["torch"].set_num_threads(1)
     return _EnvPool(env_fn, policy, spec, n_envs, seed, act_batch=act_batch)
 

@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import json
 import os
 import statistics
 import time
@@ -37,6 +38,7 @@ from roa_gym.evaluate import plan_evaluation  # noqa: E402
 from roa_gym.search import estimate_roa  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[2]
+OUT = ROOT / "evaluations" / "results" / "rollout_backends"
 AGENT = str(ROOT / "agents" / "distill-cartpole-balance-pixels")
 TASK = "cartpole-balance-pixels"
 BUDGET = {"restarts": 1, "steps": 2, "rtol": 0.2, "n_check": 0, "probes": 8, "invariant": False}
@@ -60,14 +62,21 @@ def one(plan, backend: str, workers: int) -> dict:
     prof = est.profile
     return {"wall_s": wall, "start_s": start_s, "rollouts": int(est.n_rollouts), "calls": int(prof["passes"]),
             "env_steps": steps, "frames": steps + int(est.n_rollouts), "policy_s": float(prof.get("policy_s", 0.0)),
-            "env_s": float(prof.get("env_s", 0.0)), "radius": est.radius, "r_lo": est.r_lo, "r_hi": est.r_hi}
+            "env_s": float(prof.get("env_s", 0.0)), "radius": est.radius, "r_lo": est.r_lo, "r_hi": est.r_hi,
+            "batch_sizes": {str(k): int(v) for k, v in prof.get("batch_sizes", {}).items()}}
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--horizon", type=int, default=None, help="a shorter T, for a smoke test of this script only")
+    ap.add_argument("--render-only", action="store_true",
+                    help=f"rewrite the table from the runs saved in {OUT.relative_to(ROOT)}.json, running nothing")
     a = ap.parse_args()
+    if a.render_only:
+        saved = json.loads(OUT.with_suffix(".json").read_text())
+        report(saved["meta"], saved["runs"])
+        return
     torch.set_num_threads(1)
     start = machine_meta()
     import ray
@@ -86,6 +95,17 @@ def main() -> None:
                       f"{got['rollouts']} rollouts, {got['frames']} frames, radius {got['radius']:.6g}", flush=True)
     finally:
         ray.shutdown()
+    meta = {**start, "command": "python evaluations/benchmarks/rollout_backends.py"
+            + (f" --repeats {a.repeats}" if a.repeats != 3 else "")
+            + (f" --horizon {a.horizon}" if a.horizon else ""), "repeats": a.repeats,
+            "horizon": plan.job_config(plan.settings["norms"][0]).horizon, "load_avg_end": round(os.getloadavg()[0], 2),
+            "agent": "agents/distill-cartpole-balance-pixels", "task": TASK, "budget": BUDGET, "ray_init_s": ray_init_s,
+            "ray": ray.__version__}
+    report(meta, runs)
+
+
+def report(meta: dict, runs: dict[str, list[dict]]) -> None:
+    """The medians, ratios and costs of the runs; writes the JSON (meta and runs included) and the table."""
     med = {label: {k: statistics.median(x[k] for x in rs) for k in ("wall_s", "start_s", "policy_s", "env_s")}
            for label, rs in runs.items()}
     first = {label: rs[0] for label, rs in runs.items()}
@@ -101,16 +121,15 @@ def main() -> None:
                         "wall_per_rollout_s": med[label]["wall_s"] / f["rollouts"],
                         "overhead_per_call_ms": 1e3 * (med[label]["wall_s"] - base) / f["calls"]}
     inline = med["in-process"]
+    T = int(meta["horizon"])
+    # every copy ran all T steps (no early stop) and every call had at most 64 rows: one policy block per step
+    full = ref["frames"] == ref["rollouts"] * (T + 1) and max(int(k) for k in ref.get("batch_sizes") or {"1": 1}) <= 64
     split = {"env_per_frame_ms": 1e3 * inline["env_s"] / ref["frames"],
-             "policy_per_step_ms": 1e3 * inline["policy_s"] / (ref["frames"] - ref["rollouts"]),
+             "policy_per_copy_step_ms": 1e3 * inline["policy_s"] / (ref["frames"] - ref["rollouts"]),
+             "policy_per_block_ms": 1e3 * inline["policy_s"] / (ref["calls"] * T) if full else None,
              "policy_per_rollout_s": inline["policy_s"] / ref["rollouts"],
-             "env_per_rollout_s": inline["env_s"] / ref["rollouts"]}
-    meta = {**start, "command": "python evaluations/benchmarks/rollout_backends.py"
-            + (f" --repeats {a.repeats}" if a.repeats != 3 else "")
-            + (f" --horizon {a.horizon}" if a.horizon else ""), "repeats": a.repeats, "horizon": plan.job_config(
-                plan.settings["norms"][0]).horizon,
-            "load_avg_end": round(os.getloadavg()[0], 2), "agent": "agents/distill-cartpole-balance-pixels",
-            "task": TASK, "budget": BUDGET, "ray_init_s": ray_init_s, "ray": ray.__version__}
+             "env_per_rollout_s": inline["env_s"] / ref["rollouts"], "rows_per_call": ref["rollouts"] / ref["calls"]}
+    ray_init_s, repeats = meta["ray_init_s"], meta["repeats"]
     rows = []
     for label, _, _ in MODES:
         f, m, c = first[label], med[label], costs[label]
@@ -126,7 +145,7 @@ def main() -> None:
         f"small budget ({', '.join(f'{k}={v}' for k, v in BUDGET.items())}). {meta['created_at']}, "
         f"{meta['cpus']} CPUs, load average {meta['load_avg_start']} at the start, {meta['load_avg_end']} at the end; "
         f"Ray {meta['ray']} "
-        f"(local, 2 CPUs, started in {ray_init_s:.1f} s, in no row); median of {a.repeats} run(s). "
+        f"(local, 2 CPUs, started in {ray_init_s:.1f} s, in no row); median of {repeats} run(s). "
         f"Regenerate: `{meta['command']}`.",
         "",
         "Wall: the estimate alone; start: building the loop (workers spawned, each loading the policy from its "
@@ -140,14 +159,17 @@ def main() -> None:
         "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
         *rows,
         "",
-        f"In-process costs: env (physics and rendering) {split['env_per_frame_ms']:.1f} ms per frame, policy "
-        f"{split['policy_per_step_ms']:.1f} ms per agent step of one copy (a padded 64-row CNN block per step shared "
-        f"by the running copies), {split['env_per_rollout_s']:.2f} s env and {split['policy_per_rollout_s']:.2f} s "
-        f"policy per rollout.",
+        f"In-process costs: env (physics and rendering) {split['env_per_frame_ms']:.1f} ms per frame and "
+        f"{split['env_per_rollout_s']:.2f} s per rollout; policy {split['policy_per_rollout_s']:.2f} s per rollout, "
+        f"{split['policy_per_copy_step_ms']:.1f} ms per step of one copy"
+        + (f", {split['policy_per_block_ms']:.1f} ms per call on its padded 64-row block (one per lockstep step; "
+           f"{split['rows_per_call']:.1f} rows per simulate call on average)" if split["policy_per_block_ms"] else "")
+        + ". Each worker calls the policy on its own padded block, so a call of B <= 64 rows on w workers costs "
+          "min(w, B) blocks per step: with few rows per call the policy seconds grow with the workers (the policy "
+          "column, summed over the workers).",
     ])
-    print(write_results(ROOT / "evaluations" / "results" / "rollout_backends",
-                        {"meta": meta, "runs": runs, "median": med, "same_as_in_process": same, "costs": costs,
-                         "in_process_split": split}, md))
+    print(write_results(OUT, {"meta": meta, "runs": runs, "median": med, "same_as_in_process": same, "costs": costs,
+                              "in_process_split": split}, md))
 
 
 if __name__ == "__main__":
