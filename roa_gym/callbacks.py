@@ -175,6 +175,35 @@ class ROAHistory:
             w.writerows(self.rows)
 
 
+def _protocol_budget(protocol: Any, eval_task: Any, index: int) -> tuple[dict[str, Any], str | None]:
+    """A suite cell for ``eval_task`` as a callback budget (AttackConfig fields, ``p`` and ``C``) and its grad."""
+    from roa_gym.evaluate import parse_scale, protocol_arguments
+    from roa_gym.suites import protocol_cells
+    from roa_gym.tasks import load_task
+
+    if callable(eval_task) and not isinstance(eval_task, (str, os.PathLike)) and not hasattr(eval_task, "make_env"):
+        raise ValueError("expected a task (name, file or Task) with protocol=, actual value: a loop factory; pass "
+                         "the task, or the cell's settings as budget=")
+    task = eval_task if hasattr(eval_task, "make_env") else load_task(str(eval_task))
+    cells, _ = protocol_cells(protocol, task.name)
+    if not cells:
+        raise ValueError(f"expected a suite with a cell for task {task.name!r}, actual value: none in {protocol}; "
+                         f"choose a suite whose [[settings]] apply to it")
+    if isinstance(index, bool) or not isinstance(index, (int, np.integer)) or not 0 <= index < len(cells):
+        raise ValueError(f"expected protocol_cell in 0..{len(cells) - 1} (the cells of {protocol} for "
+                         f"{task.name!r}), actual value: {index!r}")
+    cell = {k: v for k, v in cells[index].items() if k != "seeds"}
+    args = protocol_arguments(cell, where=f"cell {index} of {protocol}")
+    out = {k: v for k, v in args.items() if k in _BUDGET_KEYS and v is not None}
+    if args.get("norms"):
+        out["p"] = args["norms"][0]
+    if args.get("scales"):
+        diag = parse_scale(args["scales"][0], task.spec.n)
+        if diag is not None:
+            out["C"] = np.diag(diag)
+    return out, args.get("grad")
+
+
 class ROACallback(EventCallback):
     """Estimate the ROA radius of the current policy every ``eval_freq`` calls (SB3 callback).
 
@@ -213,6 +242,11 @@ class ROACallback(EventCallback):
             tensorboard output format writes it), with ``roa/grid_r`` (the largest ball the grid allows, where
             finite). 0: no figure. On a black-box (fd) loop each figure costs ``figure_resolution**2`` env rollouts.
         figure_resolution: grid points per slice axis.
+        protocol, protocol_cell: a suite file (``evaluations/suites/zoo-pendulum.toml``) and the index of one of its
+            cells for ``eval_task`` (its ``[protocol]`` merged with a ``[[settings]]`` entry that applies to the
+            task; ``roa-gym evaluate --protocol`` runs them all): its norm (the first), scaling, T, delta, gradient
+            mode and budget replace the defaults, so the logged radius is measured as the suite's rows are
+            (``budget`` and ``grad`` still override). Needs a task, not a loop factory.
         verbose: 0 silent, 1 one line per estimate.
 
     Attributes:
@@ -230,7 +264,7 @@ class ROACallback(EventCallback):
                  best_model_save_path: str | None = None, target_radius: float | None = None, seed: int = 0,
                  callback_on_new_best: BaseCallback | None = None, callback_after_eval: BaseCallback | None = None,
                  n_eval_episodes: int = 0, eval_env: Any = None, figure_every: int = 0, figure_resolution: int = 41,
-                 verbose: int = 1) -> None:
+                 protocol: str | os.PathLike | None = None, protocol_cell: int = 0, verbose: int = 1) -> None:
         for name, cb in (("callback_on_new_best", callback_on_new_best), ("callback_after_eval", callback_after_eval)):
             if cb is not None and not isinstance(cb, BaseCallback):
                 raise ValueError(f"expected {name} an SB3 BaseCallback or None, actual value: {type(cb).__name__}; "
@@ -250,6 +284,12 @@ class ROACallback(EventCallback):
                 raise ValueError(f"expected {name} an int >= {lo}, actual value: {v!r}")
         budget = dict(budget or {})
         check_keys(budget, _BUDGET_KEYS, where="the budget", file="ROACallback", error=ConfigError)
+        self.protocol_budget: dict[str, Any] = {}
+        self.protocol = protocol
+        if protocol is not None:  # a suite's cell for this task, under the explicit budget and grad
+            self.protocol_budget, cell_grad = _protocol_budget(protocol, eval_task, protocol_cell)
+            if grad == "auto" and cell_grad is not None:
+                grad = cell_grad
         AttackConfig.from_mapping({k: v for k, v in budget.items() if k != "C"}, where="the budget",
                                   file="ROACallback")  # every value checked now, not at the first estimate
         if target_radius is not None and not (float(target_radius) > 0):
@@ -303,14 +343,17 @@ class ROACallback(EventCallback):
         return callable(t) and not isinstance(t, (str, os.PathLike)) and not hasattr(t, "make_env")
 
     def budget(self) -> dict[str, Any]:
-        """The settings passed to ``estimate_roa`` (task defaults < DEFAULT_BUDGET < user budget)."""
+        """The settings passed to ``estimate_roa``: task defaults < DEFAULT_BUDGET < user budget, or with a protocol
+        task defaults < the protocol's cell < user budget (the suite's own budget, not the cheap default)."""
         b: dict[str, Any] = {}
         task = self._task
         if task is not None:
             for k, v in dict(getattr(task, "attack", {}) or {}).items():
                 if k in _BUDGET_KEYS:
                     b[k] = v
-        b.update(DEFAULT_BUDGET)
+        if self.protocol is None:
+            b.update(DEFAULT_BUDGET)  # the cheap training-time budget; a protocol's cell is the suite's budget
+        b.update(self.protocol_budget)
         b.update(self.user_budget)
         return b
 

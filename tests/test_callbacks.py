@@ -309,3 +309,22 @@ def test_summary_says_no_check_when_none_ran(tmp_path, caplog):
 def test_bad_child_and_return_arguments_give_one_line_errors(kwargs, msg):
     with pytest.raises(ValueError, match=re.escape(msg)):
         ROACallback(_gym_loop, **kwargs)
+
+
+def test_protocol_gives_the_suites_cell_for_the_task():
+    from pathlib import Path
+
+    from roa_gym.callbacks import ROACallback
+
+    suite = Path(__file__).resolve().parents[1] / "evaluations" / "suites" / "zoo-pendulum.toml"
+    cb = ROACallback("pendulum-v1", protocol=suite, protocol_cell=1, verbose=0)
+    # [protocol] under the second [[settings]] entry (l2 and linf, T = 100, autodiff); the first norm
+    assert cb.budget() == {"restarts": 4, "steps": 20, "rtol": 0.002, "n_check": 1000, "delta": 0.05, "horizon": 100,
+                           "p": "2"}
+    assert cb.grad == "autodiff"
+    over = ROACallback("pendulum-v1", protocol=suite, budget={"n_check": 0}, grad="fd-forward", verbose=0)
+    assert over.budget()["n_check"] == 0 and over.budget()["horizon"] == 60 and over.grad == "fd-forward"
+    with pytest.raises(ValueError, match=r"expected protocol_cell in 0\.\.2"):
+        ROACallback("pendulum-v1", protocol=suite, protocol_cell=3, verbose=0)
+    with pytest.raises(ValueError, match="expected a suite with a cell for task 'cubic'"):
+        ROACallback("cubic", protocol=suite.parent / "zoo-and-mujoco.toml", verbose=0)  # entries for other tasks only
