@@ -1,7 +1,6 @@
 """check_task: passes on the shipped tasks, and names the cause where an env is broken."""
 
 import gymnasium as gym
-import numpy as np
 import pytest
 
 from roa_gym.check_env import CHECKS, CheckReport, check_task
@@ -37,33 +36,22 @@ def test_pendulum_v1_pixels_depend_on_the_last_action():
     assert "likely cause:" in str(report)
 
 
-class StaleEnv(gym.Env):
-    """Implements the state protocol but returns the observation cached at reset."""
+def _stale_env_class():
+    """tests/data/stale_env.py's StaleEnv: the state protocol, but the observation cached at reset."""
+    import sys
+    from pathlib import Path
 
-    observation_space = gym.spaces.Box(-np.inf, np.inf, (2,), np.float64)
-    action_space = gym.spaces.Box(-1.0, 1.0, (1,), np.float64)
-
-    def reset(self, *, seed=None, options=None):
-        super().reset(seed=seed)
-        self.x = np.zeros(2)
-        self.cached = self.x.copy()
-        return self.cached.copy(), {}
-
-    def get_state_vector(self):
-        return self.x.copy()
-
-    def set_state_vector(self, x):
-        self.x = np.array(x, dtype=np.float64)
-        return self.cached.copy()  # bug: the observation is not recomputed
-
-    def step(self, action):
-        self.x = 0.9 * self.x
-        return self.x.copy(), 0.0, False, False, {}
+    sys.path.insert(0, str(Path(__file__).resolve().parent / "data"))
+    try:
+        from stale_env import StaleEnv
+    finally:
+        sys.path.pop(0)
+    return StaleEnv
 
 
 def test_stale_observation_is_caught(tmp_path):
     if "test/Stale-v0" not in gym.registry:
-        gym.register("test/Stale-v0", entry_point=StaleEnv, max_episode_steps=50)
+        gym.register("test/Stale-v0", entry_point=_stale_env_class(), max_episode_steps=50)
     f = tmp_path / "stale.toml"
     f.write_text('[env]\nid = "test/Stale-v0"\n[spec]\nnames = ["a", "b"]\nequilibrium = [0.0, 0.0]\n'
                  'low = [-1.0, -1.0]\nhigh = [1.0, 1.0]\n')

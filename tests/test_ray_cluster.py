@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import contextlib
+
 import pytest
 
 from roa_gym.suites import load_suite, run_suite
@@ -10,8 +12,25 @@ ray = pytest.importorskip("ray")
 pytestmark = pytest.mark.xdist_group("ray")
 
 
-def test_a_suite_on_two_nodes_places_jobs_on_both_and_matches_the_serial_run(tmp_path):
+@contextlib.contextmanager
+def two_nodes():
+    """A head and one worker node, 1 CPU each, this process connected; yields (cluster, worker node)."""
     from ray.cluster_utils import Cluster
+
+    if ray.is_initialized():
+        ray.shutdown()
+    cluster = Cluster(initialize_head=True, head_node_args={"num_cpus": 1, "include_dashboard": False})
+    try:
+        worker = cluster.add_node(num_cpus=1)
+        cluster.wait_for_nodes()
+        ray.init(address=cluster.address, log_to_driver=False)
+        yield cluster, worker
+    finally:
+        ray.shutdown()
+        cluster.shutdown()
+
+
+def test_a_suite_on_two_nodes_places_jobs_on_both_and_matches_the_serial_run(tmp_path):
     from test_suites_ray import SUITE, _rows
 
     from roa_gym.scorecard import Scorecard
@@ -20,22 +39,13 @@ def test_a_suite_on_two_nodes_places_jobs_on_both_and_matches_the_serial_run(tmp
         (tmp_path / sub).mkdir()
         (tmp_path / sub / "tiny.toml").write_text(SUITE)
     run_suite(load_suite(tmp_path / "serial" / "tiny.toml"))
-    if ray.is_initialized():
-        ray.shutdown()
-    cluster = Cluster(initialize_head=True, head_node_args={"num_cpus": 1, "include_dashboard": False})
-    try:
-        cluster.add_node(num_cpus=1)
-        cluster.wait_for_nodes()
-        ray.init(address=cluster.address, log_to_driver=False)
+    with two_nodes() as (cluster, _):
         assert len([n for n in ray.nodes() if n["Alive"]]) == 2
         summary = run_suite(load_suite(tmp_path / "cluster" / "tiny.toml"), ray=cluster.address)
         assert "4 evaluated now, 0 remaining, 0 failed" in summary
         nodes = {Scorecard.load(p).provenance["ray_node_id"] for p in (tmp_path / "cluster" / "cards").glob("*.json")}
         assert len(nodes) == 2  # one CPU per node, four jobs: both nodes took some
         assert _rows(tmp_path / "serial" / "lb.csv") == _rows(tmp_path / "cluster" / "lb.csv")
-    finally:
-        ray.shutdown()
-        cluster.shutdown()
 
 
 def test_a_node_that_leaves_mid_suite_loses_no_row_and_the_rerun_completes(tmp_path):
@@ -44,7 +54,6 @@ def test_a_node_that_leaves_mid_suite_loses_no_row_and_the_rerun_completes(tmp_p
     import threading
     import time
 
-    from ray.cluster_utils import Cluster
     from test_suites_ray import SUITE, _rows
 
     suite_text = SUITE.replace("seeds = [0, 1]", "seeds = [0, 1, 2, 3]")
@@ -52,13 +61,7 @@ def test_a_node_that_leaves_mid_suite_loses_no_row_and_the_rerun_completes(tmp_p
         (tmp_path / sub).mkdir()
         (tmp_path / sub / "tiny.toml").write_text(suite_text)
     run_suite(load_suite(tmp_path / "serial" / "tiny.toml"))
-    if ray.is_initialized():
-        ray.shutdown()
-    cluster = Cluster(initialize_head=True, head_node_args={"num_cpus": 1, "include_dashboard": False})
-    try:
-        worker = cluster.add_node(num_cpus=1)
-        cluster.wait_for_nodes()
-        ray.init(address=cluster.address, log_to_driver=False)
+    with two_nodes() as (cluster, worker):
         lines: list[str] = []
         out: dict = {}
         suite = load_suite(tmp_path / "cluster" / "tiny.toml")
@@ -79,6 +82,3 @@ def test_a_node_that_leaves_mid_suite_loses_no_row_and_the_rerun_completes(tmp_p
         # none lost, none doubled
         assert _rows(tmp_path / "serial" / "lb.csv") == _rows(tmp_path / "cluster" / "lb.csv")
         assert len(_rows(tmp_path / "cluster" / "lb.csv")) == 8
-    finally:
-        ray.shutdown()
-        cluster.shutdown()
