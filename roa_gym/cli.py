@@ -633,16 +633,11 @@ def cmd_leaderboard(a: argparse.Namespace) -> int:
 
 def _convergence_loop(a: argparse.Namespace) -> dict[str, Any]:
     """``plot convergence --task TASK [--agent PATH]``: the loop, gradient mode, C and radius to attack at."""
-    from roa_gym.evaluate import build_loop, identify_agent
-    from roa_gym.policies import load_policy
+    from roa_gym.evaluate import build_loop, identify_agent, load_agent
     from roa_gym.search import estimate_roa
 
     task = _load_task(a.task)
-    env = task.make_env()
-    try:
-        policy = load_policy(None if a.agent in (None, "none", "autonomous") else a.agent, env=env)
-    finally:
-        env.close()
+    policy = load_agent(None if a.agent in (None, "none", "autonomous") else a.agent, task)
     loop, grad = build_loop(task, policy, a.grad, n_envs=a.n_envs or 16)
     spec = loop.spec
     kw: dict[str, Any] = {"loop": loop, "grad": grad, "C": spec.default_C(),
@@ -665,16 +660,8 @@ def cmd_plot(a: argparse.Namespace) -> int:
         label = kw["system"].replace("/", "-")
         out = Path(a.out) if a.out else DEFAULT_OUT_DIR / "figures" / f"convergence-{label}.png"
         _info(a, f"roa-gym: convergence of the boundary vs pgd update on {kw['system']} ...")
-        if a.horizons:
-            kw["horizons"] = a.horizons
-        if a.radius:
-            kw["r"] = a.radius
-        if a.norm is not None:
-            kw["p"] = a.norm
-        if a.restarts is not None:
-            kw["restarts"] = a.restarts
-        if a.steps is not None:
-            kw["steps"] = a.steps
+        given = {"horizons": a.horizons, "r": a.radius, "p": a.norm, "restarts": a.restarts, "steps": a.steps}
+        kw.update({k: v for k, v in given.items() if v is not None})
         _, data = plots.plot_convergence(out, **kw)
         for (update, T), c in sorted(data["curves"].items(), key=lambda kv: (kv[0][1], kv[0][0])):
             hit = next((i for i, v in enumerate(c) if v > data["delta"]), None)
@@ -779,7 +766,7 @@ def _plot_counterexample(a: argparse.Namespace) -> int:
 
 
 def _scorecard_counterexample(a: argparse.Namespace) -> tuple[Any, Any, Any, str]:
-    from roa_gym.policies import load_policy
+    from roa_gym.evaluate import load_agent
     from roa_gym.scorecard import Scorecard
 
     path = Path(a.scorecard)
@@ -794,11 +781,7 @@ def _scorecard_counterexample(a: argparse.Namespace) -> tuple[Any, Any, Any, str
     task = _load_task(card.task_path if card.task_path and Path(card.task_path).is_file() else card.env.task)
     agent = a.agent or card.agent.path or None
     _check_agent_exists(agent)
-    env = task.make_env()
-    try:
-        policy = load_policy(agent, env=env)
-    finally:
-        env.close()
+    policy = load_agent(agent, task)
     sha = str(getattr(policy, "sha256", "") or "")
     if card.agent.sha256 and sha and sha != card.agent.sha256:
         raise CLIError(f"expected the scorecard's checkpoint (sha256 {card.agent.sha256[:12]}), actual value: "
@@ -885,18 +868,9 @@ def cmd_check_env(a: argparse.Namespace) -> int:
 def cmd_train(a: argparse.Namespace) -> int:
     from roa_gym.train import train
 
-    kw: dict[str, Any] = {}
-    if a.timesteps is not None:
-        kw["total_timesteps"] = a.timesteps
-    if a.out is not None:
-        kw["out_dir"] = a.out
-    if a.seed is not None:
-        kw["seed"] = a.seed
-    if a.quiet:
-        kw["verbose"] = 0
-    if a.resume:
-        kw["resume"] = True
-    out = train(a.recipe, **kw)
+    given = {"total_timesteps": a.timesteps, "out_dir": a.out, "seed": a.seed, "verbose": 0 if a.quiet else None,
+             "resume": True if a.resume else None}
+    out = train(a.recipe, **{k: v for k, v in given.items() if v is not None})
     print(out)
     return 0
 

@@ -201,18 +201,24 @@ def build_loop(task: Any, policy: Any, grad: str | None, *, n_envs: int = 64, wo
     return GymClosedLoop(task, source, n_envs=n_envs, workers=workers, backend=backend), grad
 
 
+def load_agent(agent: Any, task: Any) -> Any:
+    """``load_policy(agent, env=...)`` against a fresh env of the task (its spaces checked), the env closed after."""
+    from roa_gym.policies import load_policy
+
+    env = task.make_env()
+    try:
+        return load_policy(agent, env=env)  # None: autonomous, refused where the env needs an action
+    finally:
+        env.close()
+
+
 def load_worker_policy(agent: Any, task: Any, sha256: str = "") -> Any:
     """The policy as :func:`plan_evaluation` loads it (``load_policy(agent, env=task.make_env())``), in a rollout
     worker; ``sha256``: the checkpoint the driver loaded, checked (a node with another file would roll out
     another policy)."""
     from roa_gym.errors import PolicyLoadError
-    from roa_gym.policies import load_policy
 
-    env = task.make_env()
-    try:
-        policy = load_policy(agent, env=env)
-    finally:
-        env.close()
+    policy = load_agent(agent, task)
     got = str(getattr(policy, "sha256", "") or "")
     if sha256 and got != sha256:
         raise PolicyLoadError(f"expected the checkpoint of {agent} with sha256 {sha256[:12]} in this rollout worker "
@@ -504,13 +510,7 @@ def plan_evaluation(
     settings = _settings_view(task, config, norms, scales)
     worker_policy = None
     if policy is None:
-        from roa_gym.policies import load_policy
-
-        env = task.make_env()
-        try:
-            policy = load_policy(agent, env=env)  # None: autonomous, refused where the env needs an action
-        finally:
-            env.close()
+        policy = load_agent(agent, task)
         worker_policy = _worker_policy(agent, task, policy)
     info = describe_agent(agent, policy)
     if name is not None:
