@@ -216,6 +216,8 @@ def build_parser() -> argparse.ArgumentParser:
     tr.add_argument("--timesteps", type=_int_at_least(1, "--timesteps"), help="override the recipe's budget")
     tr.add_argument("--out", help="bundle folder (default: the recipe's)")
     tr.add_argument("--seed", type=_int_at_least(0, "--seed"))
+    tr.add_argument("--resume", action="store_true",
+                    help="go on from the latest checkpoint ([train] checkpoint_freq) in the bundle's logs/checkpoints")
     from roa_gym.reproduce import EXPERIMENTS
 
     rp = sub.add_parser("reproduce", parents=[common], help="the experiments of Havens et al. (2022): one table "
@@ -260,11 +262,27 @@ def _add_estimator_args(p: argparse.ArgumentParser, *, norms: bool = True) -> No
     p.add_argument("--check-budget", type=_int_at_least(0, "--check-budget"),
                    help="rollouts the check may spend reopening the bisection while it finds failures "
                         "(default 4 x n-check; 0: report the first check as is)")
+    from roa_gym.criteria import CRITERIA
+
+    p.add_argument("--criterion", choices=CRITERIA,
+                   help="what 'x0 fails' means: terminal (x_T within delta; default), settle (within delta at each of "
+                        "the last --settle-steps steps), tail (each step from --tail-from on), survival (only "
+                        "termination, divergence, leaving --safe-box)")
+    p.add_argument("--settle-steps", type=_int_at_least(1, "--settle-steps"), metavar="K",
+                   help="settle: the last K steps (default ceil(T/10))")
+    p.add_argument("--tail-from", type=_int_at_least(1, "--tail-from"), metavar="T0",
+                   help="tail: from step T0 on (default ceil(T/2))")
+    p.add_argument("--safe-box", metavar="H1,H2,...",
+                   help="survival: per-coordinate half-widths around x_e, 'inf' where unbounded (default: the task's "
+                        "[attack] safe_box, else none)")
     p.add_argument("--seed", type=_int_at_least(0, "--seed"), default=None, help="seed (default 0)")
     p.add_argument("--n-envs", type=_int_at_least(1, "--n-envs"), default=None,
                    help="env copies in lockstep (default 64)")
     p.add_argument("--workers", type=_int_at_least(1, "--workers"), default=None,
-                   help="rollout worker processes (default 1)")
+                   help="rollout workers (default 1: in this process)")
+    p.add_argument("--backend", choices=("process", "ray"), default=None,
+                   help="where the --workers run: 'process' (default: processes on this machine) or 'ray' (Ray actors "
+                        "on the cluster of $RAY_ADDRESS or `ray start`, else a local Ray; pip install 'roa-gym[ray]')")
 
 
 def yin_nn_controller():
@@ -379,7 +397,9 @@ def _check_leaderboard(path: str | os.PathLike | None) -> None:
 
 def _estimator_kwargs(a: argparse.Namespace) -> dict[str, Any]:
     return dict(horizon=a.horizon, delta=a.delta, grad=a.grad, restarts=a.restarts, steps=a.steps, rtol=a.rtol,
-                n_check=a.n_check, check_budget=a.check_budget, seed=a.seed, n_envs=a.n_envs, workers=a.workers)
+                n_check=a.n_check, check_budget=a.check_budget, seed=a.seed, n_envs=a.n_envs, workers=a.workers,
+                criterion=a.criterion, settle_steps=a.settle_steps, tail_from=a.tail_from, safe_box=a.safe_box,
+                backend=a.backend)
 
 
 # ---- commands -------------------------------------------------------------------------------
@@ -468,7 +488,7 @@ def _protocol_cells(a: argparse.Namespace, task: Any) -> list[dict | None]:
     from roa_gym.suites import protocol_cells
     from roa_gym.tasks import load_task
 
-    cells, tasks = protocol_cells(a.protocol)
+    cells, tasks = protocol_cells(a.protocol, task.name)
     names = set()
     for t in tasks:
         try:
@@ -504,12 +524,10 @@ def _env_check(a: argparse.Namespace, task: Any) -> str:
 
 def _with_searched_scale(a: argparse.Namespace, plan: Any, agent: Any, task: Any, norms: Any) -> Any:
     """The plan with one more scaling: the diagonal C of largest ball volume (``--search-scale N``)."""
-    from roa_gym.evaluate import build_loop, plan_evaluation
+    from roa_gym.evaluate import plan_evaluation
     from roa_gym.scaling import search_scaling
 
-    loop = plan.torch_loop
-    if loop is None:
-        loop, _ = build_loop(task, plan.policy, plan.grad, n_envs=plan.n_envs, workers=plan.workers)
+    loop = plan.loop()
     cfg = plan.job_config(plan.settings["norms"][0])
     try:
         res = search_scaling(loop, p=cfg.p, budget=a.search_scale, seed=plan.seed,
@@ -595,7 +613,7 @@ def _save_card(a: argparse.Namespace, card: Any, task: Any, reserved: Any) -> tu
 
 def _warn_workers(a: argparse.Namespace) -> None:
     cores = os.cpu_count() or 1
-    if (getattr(a, "workers", 1) or 1) > cores:
+    if (getattr(a, "workers", 1) or 1) > cores and getattr(a, "backend", None) != "ray":  # Ray: the cluster's CPUs
         print(f"roa-gym: warning: --workers {a.workers} is more than the {cores} CPU cores here; the workers will "
               f"share them (and each holds its own env copies and policy): use --workers {cores} or fewer",
               file=sys.stderr)
@@ -637,21 +655,37 @@ def cmd_leaderboard(a: argparse.Namespace) -> int:
     return 0
 
 
+def _convergence_loop(a: argparse.Namespace) -> dict[str, Any]:
+    """``plot convergence --task TASK [--agent PATH]``: the loop, gradient mode, C and radius to attack at."""
+    from roa_gym.evaluate import build_loop, identify_agent, load_agent
+    from roa_gym.search import estimate_roa
+
+    task = _load_task(a.task)
+    policy = load_agent(None if a.agent in (None, "none", "autonomous") else a.agent, task)
+    loop, grad = build_loop(task, policy, a.grad, n_envs=a.n_envs or 16)
+    spec = loop.spec
+    kw: dict[str, Any] = {"loop": loop, "grad": grad, "C": spec.default_C(),
+                          "system": f"{identify_agent(a.agent).name if a.agent else 'autonomous'} on {task.name}"}
+    if not a.radius:
+        est = estimate_roa(loop, C=spec.default_C(), p=a.norm or 2, grad=grad, restarts=1, steps=5, rtol=0.05,
+                           n_check=0, invariant=False, seed=a.seed or 0)
+        kw["r"] = 1.1 * est.radius if est.radius > 0 else 0.05
+        _info(a, f"roa-gym: quick estimate radius {est.radius:.4g}; attacking at r = {kw['r']:.4g}")
+    return kw
+
+
 def cmd_plot(a: argparse.Namespace) -> int:
     from roa_gym import plots
 
     if a.target == "convergence":
-        out = Path(a.out) if a.out else DEFAULT_OUT_DIR / "figures" / f"convergence-{a.system}.png"
-        _info(a, f"roa-gym: convergence of the boundary vs pgd update on {a.system} ...")
         kw: dict[str, Any] = {"system": a.system, "seed": a.seed or 0}
-        if a.horizons:
-            kw["horizons"] = a.horizons
-        if a.radius:
-            kw["r"] = a.radius
-        if a.restarts is not None:
-            kw["restarts"] = a.restarts
-        if a.steps is not None:
-            kw["steps"] = a.steps
+        if a.task is not None:  # any task and agent: its loop, at 1.1 x a quick estimate's radius unless --radius
+            kw.update(_convergence_loop(a))
+        label = kw["system"].replace("/", "-")
+        out = Path(a.out) if a.out else DEFAULT_OUT_DIR / "figures" / f"convergence-{label}.png"
+        _info(a, f"roa-gym: convergence of the boundary vs pgd update on {kw['system']} ...")
+        given = {"horizons": a.horizons, "r": a.radius, "p": a.norm, "restarts": a.restarts, "steps": a.steps}
+        kw.update({k: v for k, v in given.items() if v is not None})
         _, data = plots.plot_convergence(out, **kw)
         for (update, T), c in sorted(data["curves"].items(), key=lambda kv: (kv[0][1], kv[0][0])):
             hit = next((i for i, v in enumerate(c) if v > data["delta"]), None)
@@ -676,10 +710,7 @@ def cmd_plot(a: argparse.Namespace) -> int:
     _check_agent_exists(agent)
     _warn_workers(a)
     plan = plan_evaluation(agent, task, norms=[a.norm] if a.norm else None, episodes=0, **_estimator_kwargs(a))
-    from roa_gym.evaluate import build_loop
-
-    loop, grad = (plan.torch_loop, plan.grad) if plan.torch_loop is not None else build_loop(
-        task, plan.policy, plan.grad, n_envs=plan.n_envs, workers=plan.workers)
+    loop, grad = plan.loop(), plan.grad
     try:
         est = None
         if not a.no_estimate:
@@ -691,7 +722,8 @@ def cmd_plot(a: argparse.Namespace) -> int:
             est = estimate_roa(loop, p=s["norms"][0], horizon=s["horizon"], delta=s["delta"], grad=grad,
                                restarts=s["restarts"], steps=s["steps"], rtol=s["rtol"], eps=s["eps"],
                                n_check=s["n_check"], check_budget=s["check_budget"], seed=plan.seed,
-                               update=s["update"], tail_from=s["tail_from"])
+                               update=s["update"], tail_from=s["tail_from"], criterion=s["criterion"],
+                               settle_steps=s["settle_steps"], safe_box=s["safe_box"])
             print(est.summary())
         _info(a, f"roa-gym: dense grid {a.resolution}x{a.resolution} on the slice "
                  f"{task.spec.names[task.spec.slice_axes[0]]} x {task.spec.names[task.spec.slice_axes[1]]} ...")
@@ -758,7 +790,7 @@ def _plot_counterexample(a: argparse.Namespace) -> int:
 
 
 def _scorecard_counterexample(a: argparse.Namespace) -> tuple[Any, Any, Any, str]:
-    from roa_gym.policies import load_policy
+    from roa_gym.evaluate import load_agent
     from roa_gym.scorecard import Scorecard
 
     path = Path(a.scorecard)
@@ -773,11 +805,7 @@ def _scorecard_counterexample(a: argparse.Namespace) -> tuple[Any, Any, Any, str
     task = _load_task(card.task_path if card.task_path and Path(card.task_path).is_file() else card.env.task)
     agent = a.agent or card.agent.path or None
     _check_agent_exists(agent)
-    env = task.make_env()
-    try:
-        policy = load_policy(agent, env=env)
-    finally:
-        env.close()
+    policy = load_agent(agent, task)
     sha = str(getattr(policy, "sha256", "") or "")
     if card.agent.sha256 and sha and sha != card.agent.sha256:
         raise CLIError(f"expected the scorecard's checkpoint (sha256 {card.agent.sha256[:12]}), actual value: "
@@ -786,7 +814,7 @@ def _scorecard_counterexample(a: argparse.Namespace) -> tuple[Any, Any, Any, str
 
 
 def _estimate_counterexample(a: argparse.Namespace) -> tuple[Any, Any, Any, str]:
-    from roa_gym.evaluate import build_loop, plan_evaluation
+    from roa_gym.evaluate import plan_evaluation
     from roa_gym.search import estimate_roa
 
     task = _load_task(a.task)
@@ -797,8 +825,7 @@ def _estimate_counterexample(a: argparse.Namespace) -> tuple[Any, Any, Any, str]
         raise CLIError(f"expected --agent PATH with --task {a.task!r}, actual value: none given")
     _check_agent_exists(agent)
     plan = plan_evaluation(agent, task, norms=[a.norm] if a.norm else None, episodes=0, **_estimator_kwargs(a))
-    loop, grad = (plan.torch_loop, plan.grad) if plan.torch_loop is not None else build_loop(
-        task, plan.policy, plan.grad, n_envs=a.n_envs, workers=a.workers)
+    loop, grad = plan.loop(), plan.grad
     try:
         cfg = plan.job_config(plan.settings["norms"][0])
         _info(a, f"roa-gym: estimating the ROA of {plan.info.name} on {task.name} (l{cfg.norm_label}, T={cfg.horizon}, "
@@ -865,16 +892,9 @@ def cmd_check_env(a: argparse.Namespace) -> int:
 def cmd_train(a: argparse.Namespace) -> int:
     from roa_gym.train import train
 
-    kw: dict[str, Any] = {}
-    if a.timesteps is not None:
-        kw["total_timesteps"] = a.timesteps
-    if a.out is not None:
-        kw["out_dir"] = a.out
-    if a.seed is not None:
-        kw["seed"] = a.seed
-    if a.quiet:
-        kw["verbose"] = 0
-    out = train(a.recipe, **kw)
+    given = {"total_timesteps": a.timesteps, "out_dir": a.out, "seed": a.seed, "verbose": 0 if a.quiet else None,
+             "resume": True if a.resume else None}
+    out = train(a.recipe, **{k: v for k, v in given.items() if v is not None})
     print(out)
     return 0
 

@@ -21,6 +21,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from roa_gym.closed_loop import ClosedLoop, Outcome, score
+from roa_gym.criteria import Criterion
 
 GRAD_MODES = ("autodiff", "fd-forward", "fd-central")
 
@@ -63,10 +64,14 @@ class Objective:
         grad: gradient mode, one of :data:`GRAD_MODES`.
         eps: finite-difference step in C-coordinates.
         tail_from: if set, the tail loss ``max_{t >= tail_from} ||d(x_t, x_e)||^2``.
+        criterion: a :class:`~roa_gym.criteria.Criterion` (replacing delta and tail_from): the one place the
+            failure criterion reaches the closed loop. The distance criteria go to the loop as its ``tail_from``
+            (so any closed loop takes them); ``survival`` as ``criterion=``, which the loop must accept.
     """
 
     def __init__(self, loop: ClosedLoop, C: np.ndarray, horizon: int, delta: float, *,
-                 grad: str = "autodiff", eps: float = 1e-4, tail_from: int | None = None) -> None:
+                 grad: str = "autodiff", eps: float = 1e-4, tail_from: int | None = None,
+                 criterion: Criterion | None = None) -> None:
         self.loop = loop
         self.spec = loop.spec
         self.C = np.asarray(C, dtype=np.float64)
@@ -82,13 +87,27 @@ class Objective:
         if not eps > 0:
             raise ValueError(f"expected eps > 0, actual value: {eps!r}")
         self.eps = float(eps)
-        self.tail_from = tail_from
+        if criterion is None:
+            criterion = Criterion("tail" if tail_from is not None else "terminal", float(delta), tail_from)
+        self.criterion = criterion
+        #: the criterion as the loop's arguments: ``tail_from`` for the distance criteria, ``criterion=`` else
+        self._by_name = criterion.name == "survival"
+        if self._by_name:
+            for what in ("simulate",) + (("torch_loss",) if grad == "autodiff" else ()):
+                if not _takes_criterion(getattr(loop, what)):
+                    raise ValueError(f"expected a closed loop whose {what} takes criterion= for criterion "
+                                     f"'survival' (TorchClosedLoop and GymClosedLoop do), actual value: "
+                                     f"{type(loop).__name__}; add the argument or use another criterion")
+        self.tail_from = criterion.tail_from
+        self.delta = float(criterion.threshold)
         self.n_rollouts = 0
         self.n_calls = 0
         #: where the time goes: seconds inside the closed loop (rollouts, and the backward pass for autodiff), and
         #: how many batched passes of each size (see :meth:`profile`)
         self.sim_s = 0.0
         self.grad_calls = 0
+        #: fd-forward gradients taken centrally (see :meth:`evaluate`'s ``central``)
+        self.central_rows = 0
         self.batch_sizes: dict[int, int] = {}
         #: what the caller is doing (``"probe"``, ``"gradient"``, ``"check"``, ...), recorded with failures
         self.phase = ""
@@ -132,7 +151,10 @@ class Objective:
         """Roll out the points z (B, n) in one batch."""
         z = np.atleast_2d(np.asarray(z, dtype=np.float64))
         t = time.perf_counter()
-        out = self.loop.simulate(self.to_x(z), self.horizon, delta=self.delta, tail_from=self.tail_from)
+        if self._by_name:
+            out = self.loop.simulate(self.to_x(z), self.horizon, delta=self.delta, criterion=self.criterion)
+        else:
+            out = self.loop.simulate(self.to_x(z), self.horizon, delta=self.delta, tail_from=self.tail_from)
         self._count(z.shape[0], time.perf_counter() - t)
         self._record(z, out)
         return out
@@ -147,19 +169,23 @@ class Objective:
         """Rollouts, batched passes (with autodiff, those with a backward pass), the batch sizes used
         (``{size: passes}``) and the seconds spent inside the closed loop."""
         return {"rollouts": int(self.n_rollouts), "passes": int(self.n_calls), "gradient_passes": int(self.grad_calls),
+                "central_rows": int(self.central_rows),
                 "batch_sizes": {int(k): int(v) for k, v in sorted(self.batch_sizes.items())},
                 "simulate_s": float(self.sim_s)}
 
-    def evaluate(self, z: np.ndarray, base: Outcome | None = None) -> Evaluation:
+    def evaluate(self, z: np.ndarray, base: Outcome | None = None, central: np.ndarray | None = None) -> Evaluation:
         """Loss, failures and gradient at z (B, n).
 
         ``base``: the outcome at z, if already rolled out; finite differences then roll out only the
-        perturbed points (still all in one batch).
+        perturbed points (still all in one batch). ``central``: with ``fd-forward``, rows (a bool mask) to
+        difference centrally all the same (the attack's escalation where a forward step went downhill).
         """
         z = np.atleast_2d(np.asarray(z, dtype=np.float64))
         if self.grad_mode == "autodiff":
             return self._autodiff(z)
-        return self._finite_differences(z, central=self.grad_mode == "fd-central", base=base)
+        if self.grad_mode == "fd-central" or central is None:
+            central = np.full(z.shape[0], self.grad_mode == "fd-central")
+        return self._finite_differences(z, central=np.asarray(central, dtype=bool), base=base)
 
     def _autodiff(self, z: np.ndarray) -> Evaluation:
         import torch
@@ -170,7 +196,10 @@ class Objective:
         xe = torch.as_tensor(self.spec.xe, dtype=dtype)
         Cinv_t = torch.as_tensor(self.Cinv.T, dtype=dtype)
         x0 = xe + zt @ Cinv_t
-        loss, final = self.loop.torch_loss(x0, self.horizon, tail_from=self.tail_from)
+        if self._by_name:
+            loss, final = self.loop.torch_loss(x0, self.horizon, criterion=self.criterion)
+        else:
+            loss, final = self.loop.torch_loss(x0, self.horizon, tail_from=self.tail_from)
         (g,) = torch.autograd.grad(loss.sum(), zt)
         g = g.detach().cpu().numpy().astype(np.float64)
         term = getattr(self.loop, "_last_terminated", None)
@@ -183,13 +212,17 @@ class Objective:
         empty = np.zeros((0, z.shape[1]))
         return Evaluation(out, g, empty, np.zeros(0, bool), np.zeros(0), z.shape[0])
 
-    def _finite_differences(self, z: np.ndarray, *, central: bool, base: Outcome | None = None) -> Evaluation:
+    def _finite_differences(self, z: np.ndarray, *, central: np.ndarray, base: Outcome | None = None) -> Evaluation:
+        """Forward differences ``(L(z + eps e_i) - L(z)) / eps``, central ``(L(z + eps e_i) - L(z - eps e_i)) / 2 eps``
+        on the rows where ``central`` is set (no O(eps) bias from the curvature: near a failure boundary the
+        loss curves so sharply that the forward bias can outweigh the part of the gradient along the sphere)."""
         B, n = z.shape
         E = self.eps * np.eye(n)
         plus = (z[:, None, :] + E[None]).reshape(B * n, n)
         parts = [plus]
-        if central:
-            parts.append((z[:, None, :] - E[None]).reshape(B * n, n))
+        nc = int(np.count_nonzero(central))
+        if nc:
+            parts.append((z[central][:, None, :] - E[None]).reshape(nc * n, n))
         if base is None:
             parts.insert(0, z)
         pts = np.concatenate(parts, axis=0)
@@ -198,17 +231,27 @@ class Objective:
         if base is None:
             base = out_all.take(slice(0, B))
         Lp = out_all.loss[k:k + B * n].reshape(B, n)
-        if central:
-            Lm = out_all.loss[k + B * n:].reshape(B, n)
-            g = (Lp - Lm) / (2 * self.eps)
-        else:
-            g = (Lp - base.loss[:, None]) / self.eps
+        g = (Lp - base.loss[:, None]) / self.eps
+        if nc:
+            Lm = out_all.loss[k + B * n:].reshape(nc, n)
+            g[central] = (Lp[central] - Lm) / (2 * self.eps)
+        self.central_rows += nc
         return Evaluation(base, g, pts[k:], out_all.failed[k:], out_all.loss[k:], pts.shape[0])
+
+
+def _takes_criterion(fn) -> bool:
+    import inspect
+
+    try:
+        params = inspect.signature(fn).parameters.values()
+    except (TypeError, ValueError):
+        return False
+    return any(p.name == "criterion" or p.kind is p.VAR_KEYWORD for p in params)
 
 
 def gradient(loop: ClosedLoop, x0: np.ndarray, *, mode: str = "autodiff", C: np.ndarray | None = None,
              horizon: int | None = None, delta: float | None = None, eps: float = 1e-4,
-             tail_from: int | None = None) -> np.ndarray:
+             tail_from: int | None = None, criterion: Criterion | None = None) -> np.ndarray:
     """Gradient of ``L_T`` with respect to the initial state x0 (B, n), in *x*-coordinates.
 
     A convenience for tests and users; the attack itself uses :class:`Objective` in C-coordinates.
@@ -222,7 +265,7 @@ def gradient(loop: ClosedLoop, x0: np.ndarray, *, mode: str = "autodiff", C: np.
     spec = loop.spec
     Cm = spec.check_C(C)
     obj = Objective(loop, Cm, horizon or spec.horizon, delta or spec.delta, grad=mode, eps=eps,
-                    tail_from=tail_from)
+                    tail_from=tail_from, criterion=criterion)
     x0 = np.atleast_2d(np.asarray(x0, dtype=np.float64))
     gz = obj.evaluate((x0 - spec.xe) @ Cm.T).grad
     # dL/dx = C^T dL/dz

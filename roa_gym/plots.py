@@ -91,7 +91,7 @@ def slice_extent(spec: Any, axes: Sequence[int], radius: float | None = None, C:
 
 def roa_slice_grid(loop: Any, *, horizon: int | None = None, delta: float | None = None, axes: Sequence[int] | None
                    = None, extent: Sequence[tuple[float, float]] | None = None, resolution: int = 81, C: Any = None,
-                   p: Any = 2, tail_from: int | None = None, batch: int = 4096) -> SliceGrid:
+                   p: Any = 2, tail_from: int | None = None, batch: int = 4096, criterion: Any = None) -> SliceGrid:
     """Roll out a dense grid of initial states on a 2-D slice through x_e (other coordinates at x_e).
 
     Args:
@@ -103,6 +103,7 @@ def roa_slice_grid(loop: Any, *, horizon: int | None = None, delta: float | None
         C, p: the metric of ``cnorm`` and ``r_inscribed``.
         tail_from: tail loss, as in the estimator.
         batch: states per ``simulate`` call.
+        criterion: a :class:`~roa_gym.criteria.Criterion` (replacing delta and tail_from), as the estimate's.
     """
     spec = loop.spec
     T = int(horizon or spec.horizon)
@@ -120,7 +121,11 @@ def roa_slice_grid(loop: Any, *, horizon: int | None = None, delta: float | None
     failed = np.zeros(U.size, bool)
     loss = np.zeros(U.size)
     for s in range(0, U.size, batch):
-        out = loop.simulate(X[s:s + batch], T, delta=dl, tail_from=tail_from)
+        if criterion is not None and criterion.name == "survival":
+            out = loop.simulate(X[s:s + batch], T, delta=dl, criterion=criterion)
+        else:
+            out = loop.simulate(X[s:s + batch], T, delta=dl, tail_from=tail_from if criterion is None else
+                                criterion.tail_from)
         failed[s:s + batch] = out.failed
         loss[s:s + batch] = out.loss
     Cm = spec.check_C(C)
@@ -272,11 +277,16 @@ def plot_roa_slice(loop: Any, estimate: Any = None, path: str | os.PathLike | No
     T = estimate.horizon if estimate is not None else spec.horizon
     dl = estimate.delta if estimate is not None else spec.delta
     tail = getattr(estimate, "tail_from", None)
+    crit = None
+    if getattr(estimate, "config", None) is not None:
+        from roa_gym.criteria import make_criterion
+
+        crit = make_criterion(estimate.config, spec)
     axes = spec.slice_axes
     if grid is None:
         ext = slice_extent(spec, axes, None if estimate is None else max(estimate.radius, 1e-9) * 2.5, C, p)
         grid = roa_slice_grid(loop, horizon=T, delta=dl, axes=axes, extent=ext, resolution=resolution, C=C, p=p,
-                              tail_from=tail)
+                              tail_from=tail, criterion=crit)
     fig, ax = plt.subplots(figsize=figsize, dpi=DPI)
     from matplotlib.colors import ListedColormap
     from matplotlib.lines import Line2D
@@ -338,7 +348,7 @@ def plot_roa_slice(loop: Any, estimate: Any = None, path: str | os.PathLike | No
 # ---- convergence ----------------------------------------------------------------------------
 def convergence_curves(system: str = "yin", *, horizons: Sequence[int] | None = None, r: float | None = None,
                        p: Any = 2, restarts: int = 1, steps: int = 25, alpha: float = 0.1, seed: int = 0,
-                       n: int = 2) -> dict[str, Any]:
+                       n: int = 2, loop: Any = None, grad: str = "autodiff", C: Any = None) -> dict[str, Any]:
     """Loss against attack iteration for the boundary and pgd updates at several horizons.
 
     Each curve is :attr:`roa_gym.attack.LevelResult.losses` (best loss over all starts after each
@@ -352,6 +362,11 @@ def convergence_curves(system: str = "yin", *, horizons: Sequence[int] | None = 
             1.16; 0.95 r* for cubic, inside its ROA: beyond it a start diverges at once).
         p, restarts, steps, alpha, seed: attack settings.
         n: dimension of the cubic system.
+        loop, grad, C: any closed loop instead of a built-in system (a task and an agent: ``roa-gym plot convergence
+            --task TASK --agent PATH``), its gradient mode (``fd-forward`` / ``fd-central`` for a black box) and
+            its scaling (default the spec's); ``system`` is then only its label, and ``r`` is required (the CLI
+            takes 1.1 x a quick estimate's radius: just outside the ball, where the updates must climb past
+            delta). Horizons default to T/4, T/2 and T of the spec.
 
     Returns:
         ``{"system", "r", "p", "delta", "curves": {(update, T): np.ndarray}}``.
@@ -359,7 +374,13 @@ def convergence_curves(system: str = "yin", *, horizons: Sequence[int] | None = 
     from roa_gym.attack import attack_level
     from roa_gym.gradients import Objective
 
-    if system == "yin":
+    if loop is not None:
+        if r is None:
+            raise ValueError("expected the attack radius r for a given loop, actual value: None; pass r= (e.g. "
+                             "just outside an estimate's radius)")
+        T0 = int(loop.spec.horizon)
+        horizons = horizons or tuple(sorted({max(1, T0 // 4), max(1, T0 // 2), T0}))
+    elif system == "yin":
         from roa_gym.systems import yin_pendulum_loop
 
         loop = yin_pendulum_loop()
@@ -378,16 +399,17 @@ def convergence_curves(system: str = "yin", *, horizons: Sequence[int] | None = 
     curves = {}
     for T in horizons:
         for update in ("boundary", "pgd"):
-            obj = Objective(loop, spec.default_C(), int(T), spec.delta, grad="autodiff")
+            obj = Objective(loop, spec.default_C() if C is None else np.asarray(C, float), int(T), spec.delta,
+                            grad=grad)
             rng = np.random.default_rng(seed)
             res = attack_level(obj, r, p, rng, restarts=restarts, steps=steps, update=update, alpha=alpha,
                                patience=steps + 1, stall_rtol=0.0, stop_on_failure=False)
             curves[(update, int(T))] = np.asarray(res.losses, dtype=float)
-    return {"system": system, "r": float(r), "p": parse_norm(p), "delta": spec.delta, "curves": curves}
+    return {"system": system, "r": float(r), "p": parse_norm(p), "delta": spec.delta, "curves": curves, "grad": grad}
 
 
 def plot_convergence(path: str | os.PathLike | None = None, *, data: dict | None = None,
-                     figsize: tuple[float, float] = (7.2, 4.2), **kw: Any):
+                     figsize: tuple[float, float] = (8.4, 4.2), **kw: Any):
     """Plot :func:`convergence_curves` (computed from ``kw`` unless ``data`` is given)."""
     plt = _plt()
     data = data or convergence_curves(**kw)
@@ -402,8 +424,9 @@ def plot_convergence(path: str | os.PathLike | None = None, *, data: dict | None
     ax.set_xlabel("attack iteration")
     ax.set_ylabel("best loss L_T over starts")
     pl = "inf" if data["p"] == math.inf else int(data["p"])
-    ax.set_title(f"{data['system']}: boundary vs pgd update at r = {data['r']:.3g} (l{pl})", fontsize=10)
-    ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0), frameon=False)  # outside the data
+    via = "" if data.get("grad", "autodiff") == "autodiff" else f", {data['grad']}"
+    ax.set_title(f"{data['system']}: boundary vs pgd update at r = {data['r']:.3g} (l{pl}{via})", fontsize=10)
+    ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0), borderaxespad=0.0)  # outside the data
     fig.tight_layout()
     if path is not None:
         _save(fig, path)

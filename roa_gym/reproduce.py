@@ -237,15 +237,13 @@ def _close(loop: Any, keep: Any = None) -> None:
 def _load(agent: Path, task_name: str, *, horizon: int, delta: float, n_envs: int, workers: int,
           grad: str | None = None) -> tuple[Any, Any, Any, str]:
     """(task, plan, loop, grad) of a shipped agent on a task: the torch loop where autodiff applies, else real
-    env copies (:func:`roa_gym.evaluate.build_loop`)."""
-    from roa_gym.evaluate import build_loop, plan_evaluation
+    env copies (:meth:`roa_gym.evaluate.EvaluationPlan.loop`; close it after use unless it is the plan's torch
+    loop)."""
+    from roa_gym.evaluate import plan_evaluation
 
     plan = plan_evaluation(str(agent), task_name, episodes=0, horizon=horizon, delta=delta, grad=grad,
                            n_envs=n_envs, workers=workers)
-    if plan.torch_loop is not None:
-        return plan.task, plan, plan.torch_loop, plan.grad
-    loop, used = build_loop(plan.task, plan.policy, plan.grad, n_envs=n_envs, workers=workers)
-    return plan.task, plan, loop, used
+    return plan.task, plan, plan.loop(), plan.grad
 
 
 def _estimate(loop: Any, *, C: Any, horizon: int, delta: float, grad: str, seed: int, budget: dict[str, Any],

@@ -46,7 +46,8 @@ class SuiteJob:
     def label(self) -> str:
         """Short text for logs."""
         s = self.settings
-        extra = ", ".join(f"{k}={s[k]}" for k in ("norm", "horizon", "delta", "grad") if s.get(k) is not None)
+        shown = ("norm", "horizon", "delta", "grad", "criterion")
+        extra = ", ".join(f"{k}={s[k]}" for k in shown if s.get(k) is not None)
         return f"{self.agent or 'autonomous'} on {self.task} [{extra}] seed {self.seed}"
 
 
@@ -118,6 +119,10 @@ def load_suite(path: str | os.PathLike) -> Suite:
         delta = 0.05
         grad = "autodiff"
 
+        [[settings]]
+        tasks = ["cartpole-v1"]                         # this entry for these tasks only
+        criterion = "survival"
+
     Raises:
         LeaderboardError: a missing file, invalid TOML, unknown keys, or no jobs.
     """
@@ -138,8 +143,7 @@ def load_suite(path: str | os.PathLike) -> Suite:
                                    f"{raw[key]!r}")
     check_keys(raw.get("suite", {}), _SUITE_KEYS, where="[suite]", file=path, error=LeaderboardError)
     check_keys(raw.get("protocol", {}), SETTING_KEYS, where="[protocol]", file=path, error=LeaderboardError)
-    for i, s in enumerate(raw.get("settings", []), start=1):
-        check_keys(s, SETTING_KEYS, where=f"[[settings]] entry {i}", file=path, error=LeaderboardError)
+    _check_settings_entries(raw, path)
     for i, a in enumerate(raw.get("agents", []), start=1):
         if not isinstance(a, dict):
             raise LeaderboardError(f"expected [[agents]] entry {i} to be a table in {str(path)!r}, actual value: "
@@ -190,7 +194,7 @@ def load_suite(path: str | os.PathLike) -> Suite:
     seen = set()
     for agent, tasks, group in agents:
         for task in tasks:
-            for merged in _cells(protocol, settings_list):
+            for merged in _cells(protocol, settings_list, task):
                 seeds = merged.pop("seeds", [0])
                 for seed in (seeds if isinstance(seeds, list) else [seeds]):
                     sig = (agent, task, repr(sorted(merged.items())), int(seed))
@@ -210,15 +214,34 @@ def load_suite(path: str | os.PathLike) -> Suite:
                  jobs=tuple(jobs), slices=bool(head.get("slices", False)))
 
 
-def _cells(protocol: dict, settings_list: list[dict]) -> list[dict]:
-    """The suite's cells: ``[protocol]`` under each ``[[settings]]`` entry (one cell with none)."""
-    return [{**protocol, **s} for s in (settings_list or [{}])]
+def _cells(protocol: dict, settings_list: list[dict], task: str | None = None) -> list[dict]:
+    """The suite's cells: ``[protocol]`` under each ``[[settings]]`` entry (one cell with none); with ``task``, only
+    the entries whose ``tasks`` (if they have one) name it."""
+    out = []
+    for s in settings_list or [{}]:
+        s = dict(s)
+        only = s.pop("tasks", None)
+        if only is not None and task is not None and not any(_same_task(t, task) for t in only):
+            continue
+        out.append({**protocol, **s})
+    return out
 
 
-def protocol_cells(path: str | os.PathLike) -> tuple[list[dict], list[str]]:
+def _check_settings_entries(raw: dict, path: Path) -> None:
+    for i, s in enumerate(raw.get("settings", []), start=1):
+        where = f"[[settings]] entry {i}"
+        check_keys(s, (*SETTING_KEYS, "tasks"), where=where, file=path, error=LeaderboardError)
+        only = s.get("tasks")
+        if only is not None and not (isinstance(only, list) and only and all(isinstance(t, str) for t in only)):
+            raise LeaderboardError(f"expected tasks in {where} of {str(path)!r} to be a list of task names (the "
+                                   f"entry applies to those tasks only), actual value: {only!r}")
+
+
+def protocol_cells(path: str | os.PathLike, task: str | None = None) -> tuple[list[dict], list[str]]:
     """The cells of a suite file (its ``[protocol]`` merged with each ``[[settings]]`` entry, seeds as a list),
     for ``roa-gym evaluate --protocol SUITE`` (:func:`roa_gym.evaluate.plan_evaluation`'s ``protocol``), and the
-    tasks its jobs name ([] when it names no agents).
+    tasks its jobs name ([] when it names no agents). ``task``: only the cells of the entries that apply to it (an
+    entry's ``tasks`` limits it to those tasks).
 
     Raises:
         LeaderboardError: as :func:`load_suite` (a missing file, invalid TOML, unknown keys).
@@ -239,10 +262,9 @@ def protocol_cells(path: str | os.PathLike) -> tuple[list[dict], list[str]]:
     else:
         check_keys(raw, _SUITE_TABLES, where="the top level (tables)", file=path, error=LeaderboardError)
         check_keys(raw.get("protocol", {}), SETTING_KEYS, where="[protocol]", file=path, error=LeaderboardError)
-        for i, s in enumerate(raw.get("settings", []), start=1):
-            check_keys(s, SETTING_KEYS, where=f"[[settings]] entry {i}", file=path, error=LeaderboardError)
+        _check_settings_entries(raw, path)
         tasks = []
-    return _cells(dict(raw.get("protocol", {})), [dict(s) for s in raw.get("settings", [])]), tasks
+    return _cells(dict(raw.get("protocol", {})), [dict(s) for s in raw.get("settings", [])], task), tasks
 
 
 def _same_task(card_task: str | None, task: str) -> bool:
@@ -306,7 +328,8 @@ def _job_keys(job: SuiteJob, root: Path, tasks_cache: dict) -> list[str] | None:
     from roa_gym.evaluate import _DEFAULTS, identify_agent, resolve_config, resolve_settings, row_keys
 
     task, agent_path, kwargs = _job_inputs(job, root, tasks_cache)
-    attack = {k: v for k, v in kwargs.items() if k not in ("norms", "scales", "seed", "episodes", "n_envs", "workers")}
+    attack = {k: v for k, v in kwargs.items() if k not in ("norms", "scales", "seed", "episodes", "n_envs", "workers",
+                                                          "backend")}
     settings = resolve_settings(task, norms=kwargs["norms"], scales=kwargs["scales"], **attack)
     config = resolve_config(task, **attack)
     if config.grad is None:
@@ -467,24 +490,23 @@ def _ray_job(job: SuiteJob, root: Path) -> dict:
 
 
 def _ray_jobs(todo: list, root: Path, address: str, log, total: int):
-    """Submit the jobs as Ray tasks (one CPU each, ``workers`` CPUs where a job asks for rollout workers) and
-    yield ``(item, scorecard, None)`` or ``(item, None, error)`` as they finish."""
+    """Submit the jobs as Ray tasks (one CPU each, ``workers`` CPUs where a job asks for rollout worker processes;
+    one where its workers are Ray actors, which take their own CPUs) and yield ``(item, scorecard, None)`` or
+    ``(item, None, error)`` as they finish."""
     try:
         import ray
     except ImportError:
         raise LeaderboardError("expected Ray for --ray, actual value: not installed; pip install 'roa-gym[ray]'") \
             from None
+    from roa_gym.backends import init_ray
     from roa_gym.scorecard import Scorecard
 
-    if not ray.is_initialized():
-        env = {k: os.environ[k] for k in ("MUJOCO_GL", "PYOPENGL_PLATFORM", "ROA_GYM_TASK_PATH") if k in os.environ}
-        ray.init(address=None if address in ("", "local") else address, include_dashboard=False,
-                 log_to_driver=False, runtime_env={"env_vars": env} if env else None)
+    init_ray(address)
     remote = ray.remote(max_retries=2, retry_exceptions=False)(_ray_job)
     pending = {}
     for item in todo:
         _, job, _ = item
-        cpus = max(1, int(job.settings.get("workers", 1)))
+        cpus = 1 if job.settings.get("backend") == "ray" else max(1, int(job.settings.get("workers", 1)))
         pending[remote.options(num_cpus=cpus).remote(job, root)] = item
     log(f"ray: {len(pending)} jobs submitted ({ray.cluster_resources().get('CPU', 0):g} CPUs in the cluster)")
     done = 0
