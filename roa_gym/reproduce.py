@@ -582,12 +582,12 @@ def exp_pendulum_pixels(ctx: Context) -> dict[str, Any]:
             + (f", the teacher's by {r[state[1][0]]['iou_with_pixel_student']:.2f}" if len(state) > 1 else "")
             + ("" if drq is not None else ". No SAC-DrQ checkpoint exists yet (agents/sac-drq-pendulum-yin-pixels "
                "holds learning curves only): the pixel agent is distilled (DAgger) from the state SAC teacher"))
-    details = ["| controller | grad | radius | [r_lo, r_hi] | check | true ROA area on the grid (rad^2/s) | IoU of "
-               "true ROA with the pixel student's | rollouts | flags |", "|---|---|---|---|---|---|---|---|---|"]
-    for row in rows:
-        details.append(f"| {row['agent']} | {row['grad']} | {row['radius']:.4g} | [{row['r_lo']:.4g}, "
-                       f"{row['r_hi']:.4g}] | {row['check']} | {row['truth_area']:.3g} | "
-                       f"{row['iou_with_pixel_student']:.3f} | {row['rollouts']} | {', '.join(row['flags']) or '-'} |")
+    details = _md_table(
+        ("controller", "grad", "radius", "[r_lo, r_hi]", "check", "true ROA area on the grid (rad^2/s)",
+         "IoU of true ROA with the pixel student's", "rollouts", "flags"),
+        [(row["agent"], row["grad"], f"{row['radius']:.4g}", f"[{row['r_lo']:.4g}, {row['r_hi']:.4g}]", row["check"],
+          f"{row['truth_area']:.3g}", f"{row['iou_with_pixel_student']:.3f}", row["rollouts"],
+          ", ".join(row["flags"]) or "-") for row in rows])
     details += ["", f"Grid truths: {res}x{res} states on [-pi, pi] x [-4, 4] for every controller (the same grid), "
                     f"T = {T}, delta = {YIN_DELTA}; IoU = |A and B| / |A or B| of the cells connected to x_e."]
     flags = _flags_of(*ests.values())
@@ -798,14 +798,19 @@ def _cubic_summary(cases: list[dict[str, Any]]) -> list[dict[str, Any]]:
     return out
 
 
+def _md_table(columns: Sequence[str], rows: Any) -> list[str]:
+    """A markdown table's lines: the header, the rule, one line per row (cells already text or numbers)."""
+    return (["| " + " | ".join(columns) + " |", "|" + "---|" * len(columns)]
+            + ["| " + " | ".join(str(c) for c in row) + " |" for row in rows])
+
+
 def _cubic_table(summary: list[dict[str, Any]]) -> list[str]:
-    out = ["| n | gradient | dtype | M | r_hat / r* (mean +/- std) | max abs err | CPU per estimate (s, median) | "
-           "wall per estimate (s, median) | rollouts (median) |", "|---|---|---|---|---|---|---|---|---|"]
-    for s in summary:
-        out.append(f"| {s['n']} | {s['mode']} | {s['dtype']} | {s['M']} | {s['ratio_mean']:.4f} +/- "
-                   f"{s['ratio_std']:.4f} | {s['max_abs_err']:.4f} | {s['cpu_median_s']:.2f} | "
-                   f"{s['wall_median_s']:.2f} | {s['rollouts_median']} |")
-    return out
+    return _md_table(
+        ("n", "gradient", "dtype", "M", "r_hat / r* (mean +/- std)", "max abs err", "CPU per estimate (s, median)",
+         "wall per estimate (s, median)", "rollouts (median)"),
+        [(s["n"], s["mode"], s["dtype"], s["M"], f"{s['ratio_mean']:.4f} +/- {s['ratio_std']:.4f}",
+          f"{s['max_abs_err']:.4f}", f"{s['cpu_median_s']:.2f}", f"{s['wall_median_s']:.2f}", s["rollouts_median"])
+         for s in summary])
 
 
 def exp_cubic(ctx: Context) -> dict[str, Any]:
