@@ -266,8 +266,8 @@ def render_table(lb: Any, *, sort: str = "radius", task: str | None = None, mark
     rk = rk.assign(bracket=[f"[{lo:.3g}, {'inf' if math.isinf(hi) else format(hi, '.3g')}]"
                             for lo, hi in zip(rk["r_lo"], rk["r_hi"])],
                    ret=[f"{m:.1f} +/- {s:.1f}" for m, s in zip(rk["mean_return"], rk["std_return"])],
-                   check=[f"{int(f)}/{int(n)}" if n == n else "" for f, n in zip(rk["check_failures"],
-                                                                                   rk["check_n"])],
+                   check=[f"{int(f)}/{int(n)}" if n == n and n > 0 else "-" for f, n in zip(rk["check_failures"],
+                                                                                              rk["check_n"])],
                    T_=rk["T"].map("{:g}".format), delta_=rk["delta"].map("{:g}".format),
                    n_rollouts_=rk["n_rollouts"].map(lambda v: "" if v != v else f"{int(v)}"),
                    rank_=rk["rank"].map(lambda v: f"{int(v)}"))

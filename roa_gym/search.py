@@ -151,6 +151,8 @@ class ROAEstimate:
         d["history"] = [asdict(h) for h in self.history]
         d["invariant_sets"] = [s.to_dict() for s in self.invariant_sets]
         d["config"] = None if self.config is None else self.config.to_dict()
+        if "batch_sizes" in d["profile"]:  # as JSON writes them (object keys are text): to_dict round-trips
+            d["profile"]["batch_sizes"] = {str(k): v for k, v in d["profile"]["batch_sizes"].items()}
         return _jsonable(d)
 
     @classmethod

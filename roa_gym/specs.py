@@ -369,7 +369,9 @@ class StateSpec:
         """The ball ``{x : ||C (x - x_e)||_p <= r}`` in physical units, one line: each coordinate's reach from x_e
         with its unit, and the fraction of the box's volume it covers, e.g. ``theta +-0.351 rad, theta_dot +-2.81
         rad/s (each alone; l2 ball); 3.1% of the box's volume``. ``compact``: ``theta 0.351 rad, theta_dot 2.81
-        rad/s; 3.1% of box`` (a table cell)."""
+        rad/s; 3.1% of box`` (a table cell). Radius 0: ``x_e only``."""
+        if not r > 0:
+            return "x_e only (radius 0)"
         p = parse_norm(p)
         ext = self.ball_extent(r, C, p)
         pm = "" if compact else "+-"

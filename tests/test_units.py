@@ -100,6 +100,7 @@ def test_describe_ball_reads_in_units():
                                            "the box's volume")
     assert spec.describe_ball(0.1, p="inf").startswith("theta +-0.314 rad, theta_dot +-0.8 rad/s (at once, a box;")
     assert spec.describe_ball(0.1, p=2, compact=True) == "theta 0.314 rad, theta_dot 0.8 rad/s; 0.79% of box"
+    assert spec.describe_ball(0.0, p=2) == "x_e only (radius 0)"  # no reach, no 10^-inf of the box
     cubic = get_spec("roa_gym/Cubic-v0")  # unitless: no unit written
     assert cubic.describe_ball(1.0, p=2).startswith("x0 +-1, x1 +-1 (each alone; l2 ball)")
 
