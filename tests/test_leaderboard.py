@@ -248,13 +248,19 @@ def test_to_frame_keeps_text_text_and_numbers_numeric(tmp_path):
 
 
 def test_file_from_before_the_group_column_keeps_its_keys(tmp_path, repo):
-    shipped = (repo / "evaluations" / "leaderboard.csv").read_text()
-    header = shipped.splitlines()[0].split(",")
-    assert "group" not in header  # the shipped file predates the column
+    import io
+
+    # the shipped rows as a file of the schema before the column (every column but group, in order)
+    shipped = list(csv.DictReader((repo / "evaluations" / "leaderboard.csv").read_text().splitlines()))
+    old_cols = [c for c in COLUMNS if c != "group"]
+    buf = io.StringIO()
+    w = csv.DictWriter(buf, fieldnames=old_cols, extrasaction="ignore", lineterminator="\n")
+    w.writeheader()
+    w.writerows(shipped)
     path = tmp_path / "lb.csv"
-    path.write_text(shipped)
+    path.write_text(buf.getvalue())
     lb = Leaderboard(path)
-    before = [r["key"] for r in csv.DictReader(shipped.splitlines())]
+    before = [r["key"] for r in shipped]
     assert [r["key"] for r in lb.rows()] == before and all(r["group"] == "" for r in lb.rows())
     lb.upsert([_row(9, group="sac")])  # the next write upgrades the file, keys unchanged
     with open(path, newline="") as f:
