@@ -94,6 +94,8 @@ def main(argv: list[str] | None = None) -> dict:
     n_envs = 64
     pixel_job = frames * frame_s + n_envs * env_start
     upserts = {r: measure_upsert(r) for r in (100, 2000)}
+    med = backends["median"]
+    ray_ratio = med["2 Ray actors"]["wall_s"] / med["in-process"]["wall_s"]
     card_kb = max(p.stat().st_size for p in (ROOT / "evaluations/scorecards/zoo-pendulum").glob("*.json")) / 1e3
     rows = []
     for n in a.nodes:
@@ -135,9 +137,9 @@ def main(argv: list[str] | None = None) -> dict:
         f"- the longest job. From {len(jobs)} CPUs on, the zoo suite takes its longest job ({max(jobs):.1f} s) plus "
         f"the start-up ({overhead:.1f} s); from {a.agents} CPUs on, the pixel leaderboard takes one pixel estimate "
         f"({pixel_job / 60:.0f} min). Below that, a job would have to be split: rollouts on Ray actors "
-        "(`--backend ray`) split one estimate's batch, but every actor pays its own policy pass per step, so on "
-        "2 shared cores 2 actors were 1.29x slower (`rollout_backends.md`); on dedicated cores the gain is bounded "
-        "by the policy's share of a step.",
+        "(`--backend ray`) split one estimate's batch, but every actor pays its own policy pass per step: 2 actors "
+        f"took {ray_ratio:.2f}x the in-process time here (`rollout_backends.md`), so splitting a job gains less "
+        "than its CPUs.",
         f"- env start-up: {n_envs} env copies per job cost {n_envs * env_start:.0f} s of each pixel job; fewer copies "
         "(`n_envs`) trade start-up for lockstep batching.",
         f"- the driver: {a.agents} upserts cost {a.agents * upserts[100]:.1f} s in all; at thousands of rows each "
