@@ -325,13 +325,13 @@ def _job_keys(job: SuiteJob, root: Path, tasks_cache: dict) -> list[str] | None:
     """The leaderboard keys a job will write, from its settings, the task file and the checkpoint's sha256, without
     loading the policy or building an env; None where only the loaded policy can tell the gradient mode (``grad``
     unset on a task with a torch model: autodiff if the policy is differentiable)."""
-    from roa_gym.evaluate import _DEFAULTS, identify_agent, resolve_config, resolve_settings, row_keys
+    from roa_gym.evaluate import _DEFAULTS, _settings_view, identify_agent, resolve_config, row_keys
 
     task, agent_path, kwargs = _job_inputs(job, root, tasks_cache)
     attack = {k: v for k, v in kwargs.items() if k not in ("norms", "scales", "seed", "episodes", "n_envs", "workers",
                                                           "backend")}
-    settings = resolve_settings(task, norms=kwargs["norms"], scales=kwargs["scales"], **attack)
     config = resolve_config(task, **attack)
+    settings = _settings_view(task, config, kwargs["norms"], kwargs["scales"])  # the norms and scales, as the plan's
     if config.grad is None:
         if task.autodiff_possible():
             return None
@@ -442,9 +442,10 @@ def run_suite(suite: Suite | str | os.PathLike, *, leaderboard: str | os.PathLik
             todo.append((i, job, keys))
             continue
         plan = plan or _job_plan(job, suite.root, tasks_cache)
-        if plan.row_keys() != keys:  # the cheap keys must be the plan's, or "done?" would skip the wrong jobs
+        planned = plan.row_keys()
+        if planned != keys:  # the cheap keys must be the plan's, or "done?" would skip the wrong jobs
             raise LeaderboardError(f"expected the keys of {job.label()} from its settings to match its plan's, actual "
-                                   f"value: {keys} != {plan.row_keys()}; report this as a roa_gym bug")
+                                   f"value: {keys} != {planned}; report this as a roa_gym bug")
         log(f"[{i}/{len(suite.jobs)}] evaluating: {job.label()} ({plan.grad})")
         write(job, plan.run(progress=progress), keys)
         ran += 1
