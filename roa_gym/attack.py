@@ -50,12 +50,13 @@ def sample_ball(rng: np.random.Generator, k: int, n: int, p: float, r: float = 1
 def project_l1(v: np.ndarray, r: float) -> np.ndarray:
     """Euclidean projection of each row of v onto the l1 ball of radius r (Duchi et al. 2008)."""
     v = np.atleast_2d(np.asarray(v, dtype=np.float64))
+    r = np.broadcast_to(np.asarray(r, dtype=np.float64).reshape(-1), (v.shape[0],))  # a radius per row
     a = np.abs(v)
     inside = a.sum(axis=1) <= r
     u = -np.sort(-a, axis=1)
     css = np.cumsum(u, axis=1)
     j = np.arange(1, v.shape[1] + 1)
-    cond = u - (css - r) / j > 0
+    cond = u - (css - r[:, None]) / j > 0
     rho = v.shape[1] - 1 - np.argmax(cond[:, ::-1], axis=1)  # last index where cond holds
     theta = (css[np.arange(v.shape[0]), rho] - r) / (rho + 1)
     w = np.sign(v) * np.maximum(a - theta[:, None], 0.0)
@@ -87,8 +88,9 @@ def to_sphere(z: np.ndarray, r: float, p: float) -> np.ndarray:
 
 
 # ---- updates ----------------------------------------------------------------------------------
-def boundary_update(g: np.ndarray, r: float, p: float) -> np.ndarray:
-    """The maximiser of the linearised loss ``<g, z>`` over ``||z||_p <= r`` (C-coordinates).
+def boundary_update(g: np.ndarray, r, p: float) -> np.ndarray:
+    """The maximiser of the linearised loss ``<g, z>`` over ``||z||_p <= r`` (C-coordinates; r a scalar or a
+    (B, 1) column, one radius per row).
 
     - p = 2: ``r g / ||g||_2``;
     - p = 1: magnitude r on the coordinate where ``|g|`` is largest, with its sign;
@@ -107,7 +109,7 @@ def boundary_update(g: np.ndarray, r: float, p: float) -> np.ndarray:
     z = np.zeros_like(g)
     j = np.argmax(np.abs(g), axis=1)
     rows = np.arange(g.shape[0])
-    z[rows, j] = r * np.sign(g[rows, j])
+    z[rows, j] = np.broadcast_to(np.asarray(r, dtype=np.float64).reshape(-1), (g.shape[0],)) * np.sign(g[rows, j])
     return z
 
 
@@ -158,57 +160,163 @@ class LevelResult:
     source: str = ""
 
 
-def attack_level(objective, r: float, p: float, rng: np.random.Generator, *, restarts: int = 4,
+def attack_level(objective, r: float, p: float, rng: np.random.Generator, **kw) -> LevelResult:
+    """Search ``{||z||_p <= r}`` for a failing initial state: :func:`attack_radii` at one radius."""
+    return attack_radii(objective, [r], p, rng, **kw)[0]
+
+
+def attack_radii(objective, radii, p: float, rng: np.random.Generator, *, restarts: int = 4,
                  steps: int = 20, update: str = "boundary", alpha: float = 0.25,
                  warm_starts: list[np.ndarray] | None = None, patience: int = 3,
                  stall_rtol: float = 1e-6, move_tol: float = 1e-3, probes: int = 0,
-                 stop_on_failure: bool = True, line_points: int = 0, extend: int = 0) -> LevelResult:
-    """Search ``{||z||_p <= r}`` for a failing initial state.
+                 stop_on_failure: bool = True, line_points: int = 0, extend: int = 0,
+                 accelerate: bool = False) -> list[LevelResult]:
+    """Search the balls ``{||z||_p <= r}`` for ``r`` in ``radii`` (k-section: all of them in the same batches)
+    for failing initial states; one :class:`LevelResult` per radius, in ascending order of radius.
 
-    All starts (warm starts first, then ``restarts`` uniform on the sphere) run as one batch:
-    each iteration is one :meth:`~roa_gym.gradients.Objective.evaluate` call. The attack stops as
-    soon as any start (or, for finite differences, any probe inside the ball) fails, or when every
-    start has stalled for ``patience`` iterations: its best loss grew by less than ``stall_rtol``
-    (relative), or the update moved it by less than ``move_tol * r`` (a fixed point).
+    Every start direction (warm starts first, then ``restarts`` uniform on the sphere) runs at every radius, and
+    all rows run as one batch: each iteration is one :meth:`~roa_gym.gradients.Objective.evaluate` call. A failing
+    point of norm ``nu`` answers every radius ``>= nu`` (their balls hold it): their rows stop, the smaller radii
+    go on. A radius is clean when every start of it has stalled for ``patience`` iterations (its best loss grew
+    by less than ``stall_rtol``, relative, or the update moved it by less than ``move_tol * r``: a fixed point)
+    or run out of ``steps``.
 
-    With ``probes > 0``, that many random points (half uniform on the sphere, half uniform inside
-    the ball: a (T, delta) ROA need not be star-shaped, so failures can hide inside) are rolled out
-    first in one value-only batch; a failing probe ends the level, and otherwise the ``restarts``
-    highest-loss probes replace the plain random starts.
+    With ``probes > 0``, that many random points per radius (half uniform on the sphere, half uniform inside
+    the ball: a (T, delta) ROA need not be star-shaped, so failures can hide inside) are rolled out in the
+    first value-only batch, beside the warm starts; the ``restarts`` highest-loss probes then replace the plain
+    random starts. A radius answered by a probe while its warm starts held says so (``source="probe"``).
+
+    ``accelerate``: Anderson acceleration (depth :data:`ANDERSON_DEPTH`) of the boundary update's fixed-point
+    iteration ``z <- r g(z) / ||g(z)||`` (l2 only): the next point combines the last few steps; a combined
+    point whose loss falls below its predecessor's is dropped for the plain step.
     """
     if update not in UPDATES:
         raise ValueError(f"expected update in {UPDATES}, actual value: {update!r}")
     p = parse_norm(p)
     n = objective.spec.n
+    radii = np.sort(np.asarray([float(r) for r in np.atleast_1d(radii)], dtype=np.float64))
+    K = radii.size
+    r0 = float(radii[0])
     start_rollouts = objective.n_rollouts
-    starts = [to_sphere(np.atleast_2d(w), r, p) for w in (warm_starts or []) if w is not None
+    spent = np.zeros(K)
+    starts = [to_sphere(np.atleast_2d(w), r0, p) for w in (warm_starts or []) if w is not None
               and np.any(w != 0)]
     warm = bool(starts)  # usable warm starts (zero rows carry no direction and are dropped)
+    if not probes and restarts > 0:
+        starts.append(sample_sphere(rng, restarts, n, p, r0))
+    if not starts and not probes:
+        starts.append(sample_sphere(rng, 1, n, p, r0))
+    U = _distinct_rows(np.concatenate(starts, axis=0), move_tol * r0) if starts else np.zeros((0, n))
+    scale = radii / r0
+
+    def at_radii(V: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Rows V (at r0) at every radius, radius-major, and each row's radius index."""
+        if K == 1:
+            return V, np.zeros(V.shape[0], dtype=int)
+        return (np.concatenate([V * s for s in scale]), np.repeat(np.arange(K), V.shape[0]))
+
+    Z, grp = at_radii(U)
+    P = Pg = None
     if probes > 0:
         k_s = (probes + 1) // 2
-        P = np.concatenate([sample_sphere(rng, k_s, n, p, r), sample_ball(rng, probes - k_s, n, p, r)])
+        P, Pg = at_radii(np.concatenate([sample_sphere(rng, k_s, n, p, r0), sample_ball(rng, probes - k_s, n, p, r0)]))
+    found_z: list[np.ndarray | None] = [None] * K
+    found_l = np.full(K, np.nan)
+    found_src = [""] * K
+    found_it = np.zeros(K, dtype=int)
+    best_g = np.full(K, -np.inf)
+    bestz_g: list[np.ndarray | None] = [None] * K
+    curve: list[float] = []
+    it = 0
+    grad_max = 0.0
+
+    def charge(groups: np.ndarray, before: int) -> None:
+        """The rollouts of the last objective call, shared among the radii of its rows."""
+        d = objective.n_rollouts - before
+        if d and groups.size:
+            spent[:] += d * np.bincount(groups, minlength=K) / groups.size
+
+    def mark(z: np.ndarray, loss: float, src: str) -> None:
+        """A failing point: every radius whose ball holds it is answered."""
+        nu = float(norm(z[None], p, axis=1)[0])
+        for j in range(K):
+            if found_z[j] is None and radii[j] >= nu * (1 - 1e-9):
+                found_z[j], found_l[j], found_src[j], found_it[j] = z.copy(), float(loss), src, it
+
+    def settle(Zr, failed, loss, groups, src):
+        """Failing rows of one batch: the lowest radius with a failing row, its highest-loss failing row."""
+        if not np.any(failed):
+            return
+        g = int(groups[failed].min())
+        cand = failed & (groups == g)
+        k = int(np.argmax(np.where(cand, loss, -np.inf)))
+        mark(Zr[k], float(loss[k]), src)
+
+    def results() -> list[LevelResult]:
+        out = []
+        for j in range(K):
+            bl = float(best_g[j]) if np.isfinite(best_g[j]) else float("nan")
+            if found_z[j] is not None:
+                out.append(LevelResult(float(radii[j]), True, found_z[j], float(found_l[j]), found_z[j],
+                                       float(np.nanmax([bl, found_l[j]])), int(round(spent[j])), int(found_it[j]),
+                                       tuple(curve), grad_max, found_src[j]))
+            else:
+                zb = bestz_g[j] if bestz_g[j] is not None else Z[grp == j][0] if np.any(grp == j) else np.zeros(n)
+                out.append(LevelResult(float(radii[j]), False, None, float("nan"), np.array(zb, copy=True), bl,
+                                       int(round(spent[j])), it, tuple(curve), grad_max, ""))
+        total = objective.n_rollouts - start_rollouts
+        if K == 1:
+            out[0] = replace(out[0], n_rollouts=int(total))
+        return out
+
+    def done() -> bool:
+        return stop_on_failure and all(f is not None for f in found_z)
+
+    first = None  # the outcome of Z's rows from the first value-only batch (warm starts beside the probes)
+    if P is not None:
         objective.phase = "probe"
-        pout = objective.value(P)
+        pts = np.concatenate([Z, P])
+        before = objective.n_rollouts
+        pout = objective.value(pts)
+        charge(np.concatenate([grp, Pg]), before)
         objective.phase = "gradient"
-        if np.any(pout.failed) and stop_on_failure:
-            k = int(np.argmax(np.where(pout.failed, pout.loss, -np.inf)))
-            return LevelResult(r, True, P[k].copy(), float(pout.loss[k]), P[k].copy(), float(pout.loss[k]),
-                               objective.n_rollouts - start_rollouts, 0, (float(pout.loss.max()),), 0.0, "probe")
+        m0 = Z.shape[0]
+        zf = pout.failed[:m0]
+        settle(Z, zf, pout.loss[:m0], grp, "gradient")
+        settle(P, pout.failed[m0:] & np.array([found_z[j] is None for j in Pg], dtype=bool), pout.loss[m0:], Pg,
+               "probe")
+        for j in range(K):  # best points per radius so far
+            sel = np.concatenate([grp, Pg]) == j
+            if np.any(sel):
+                k = int(np.argmax(np.where(sel, pout.loss, -np.inf)))
+                if pout.loss[k] > best_g[j]:
+                    best_g[j], bestz_g[j] = float(pout.loss[k]), pts[k].copy()
+        curve.append(float(np.max(pout.loss)))
+        if done() or (K == 1 and found_z[0] is not None):
+            return results()
         if restarts > 0:
-            starts.append(P[np.argsort(-pout.loss)[:restarts]])
-    elif restarts > 0:
-        starts.append(sample_sphere(rng, restarts, n, p, r))
-    if not starts:
-        starts.append(sample_sphere(rng, 1, n, p, r))
+            picks = []
+            for j in range(K):
+                sel = np.flatnonzero(Pg == j)
+                picks.append(sel[np.argsort(-pout.loss[m0:][sel])[:restarts]])
+            pick = np.concatenate(picks)
+            Z = np.concatenate([Z, P[pick]])
+            grp = np.concatenate([grp, Pg[pick]])
+            first = pout.take(np.concatenate([np.arange(m0), m0 + pick]))
+        else:
+            first = pout.take(np.arange(m0))
+        if Z.shape[0] == 0:
+            return results()
+        order = np.argsort(grp, kind="stable")  # keep rows radius-major
+        Z, grp, first = Z[order], grp[order], first.take(order)
     objective.phase = "gradient"
-    Z = _distinct_rows(np.concatenate(starts, axis=0), move_tol * r)
+    R = radii[grp]
+    Rc = R[:, None]
     best = np.full(Z.shape[0], -np.inf)
     best_z = Z.copy()
     stall = np.zeros(Z.shape[0], dtype=int)
     moved_little = np.zeros(Z.shape[0], dtype=bool)
     line_done = np.zeros(Z.shape[0], dtype=bool)
-    curve: list[float] = []
-    it = 0
     autodiff = getattr(objective, "grad_mode", "") == "autodiff"
     # fd-forward: a row whose loss fell after a gradient step (its forward differences were biased by the
     # loss's curvature, as next to a failure boundary) is differenced centrally from then on
@@ -216,13 +324,11 @@ def attack_level(objective, r: float, p: float, rng: np.random.Generator, *, res
     extrapolate = escalate and n >= 8
     central = np.zeros(Z.shape[0], dtype=bool)
     last = np.full(Z.shape[0], np.nan)
-    grad_max = 0.0
+    # autodiff, and fd where the extrapolation batch can take the combined point as one more candidate
+    anderson = bool(accelerate) and update == "boundary" and p == 2 and (autodiff or extrapolate)
+    acc = _Anderson(Z.shape[0], n) if anderson else None
 
-    def found(fail_z: np.ndarray, fail_l: float) -> LevelResult:
-        return LevelResult(r, True, fail_z, fail_l, fail_z, float(max(best.max(), fail_l)),
-                           objective.n_rollouts - start_rollouts, it, tuple(curve), grad_max, "gradient")
-
-    active = np.ones(Z.shape[0], dtype=bool)
+    active = np.array([found_z[j] is None for j in grp], dtype=bool)
     limit = steps
     while True:
         if it == limit and extend > (limit - steps) // max(steps, 1) and _accelerating(curve):
@@ -231,28 +337,40 @@ def attack_level(objective, r: float, p: float, rng: np.random.Generator, *, res
         # only the starts still climbing are rolled out: a start stalled for ``patience`` iterations
         # is done (it sits at a local maximum of the loss on the sphere) and costs nothing more
         rows = np.flatnonzero(active)
+        if not rows.size:
+            break
         Za = Z[rows]
         # autodiff: value and gradient in one pass, except that warm starts (a previous
         # counterexample, most often still failing) are first rolled out value-only: a failing level
         # then costs one forward pass, not a forward and a backward
-        fused = autodiff and not (it == 0 and warm)
-        ev = objective.evaluate(Za) if need_grad and fused else None
-        out = ev.outcome if ev is not None else objective.value(Za)
+        before = objective.n_rollouts
+        if it == 0 and first is not None:
+            ev, out = None, first.take(rows)
+        else:
+            fused = autodiff and not (it == 0 and warm)
+            ev = objective.evaluate(Za) if need_grad and fused else None
+            out = ev.outcome if ev is not None else objective.value(Za)
+            charge(grp[rows], before)
         loss = out.loss
         if escalate:
             central[rows[loss < last[rows]]] = True
-            last[rows] = loss
+        # a combined (Anderson) point that lost loss against its predecessor: the plain step it stood in for
+        rejected = acc.reject(rows, loss, out.failed, last) if acc is not None and not extrapolate else None
+        last[rows] = loss
         improved = (loss > best[rows] * (1 + stall_rtol) + 1e-300) & ~moved_little[rows]
         stall[rows] = np.where(improved, 0, stall[rows] + 1)
         up = loss > best[rows]
         best_z[rows[up]] = Za[up]
         best[rows] = np.maximum(best[rows], loss)
         curve.append(float(best.max()))
-        fail_z, fail_l = _first_failure(Za, out.failed, loss, None, r, p)
-        if fail_z is not None and stop_on_failure:
-            return found(fail_z, fail_l)
+        settle(Za, out.failed, loss, grp[rows], "gradient")
+        if done():
+            break
+        # rows of answered radii stop; so do stalled ones
+        keep = np.array([found_z[j] is None for j in grp[rows]], dtype=bool)
         if it >= 1:
-            keep = stall[rows] < patience
+            keep &= stall[rows] < patience
+        if not np.all(keep):
             rows, Za, loss = rows[keep], Za[keep], loss[keep]
             active[:] = False
             active[rows] = True
@@ -262,34 +380,50 @@ def attack_level(objective, r: float, p: float, rng: np.random.Generator, *, res
                 out = out.take(keep)
         if not need_grad or not rows.size:
             break
+        Rr = Rc[rows]
         if ev is None:
             # finite differences: the perturbed rollouts only now, once the base points are known
             # not to fail (a failing level then costs B rollouts, not B (n + 1)); autodiff after a
             # value-only first pass: the forward pass again, with the backward
-            ev = objective.evaluate(Za, base=out, central=central[rows] if escalate else None)
-            fail_z, fail_l = _first_failure(Za, np.zeros(len(Za), bool), loss, ev, r, p)
-            if fail_z is None and escalate:
-                fail_z, fail_l = _pulled_in(objective, ev, r, p)
-            if fail_z is not None and stop_on_failure:
-                return found(fail_z, fail_l)
+            before = objective.n_rollouts
+            cmask = central[rows] if escalate else None
+            ev = objective.evaluate(Za, base=out, central=cmask)
+            charge(grp[rows], before)
+            if ev.probe_z.shape[0]:
+                pr = _probe_radii(Rr[:, 0], ev, n, cmask if cmask is not None else
+                                  np.full(len(rows), getattr(objective, "grad_mode", "") == "fd-central"))
+                inside = norm(ev.probe_z, p, axis=1) <= pr * (1 + 1e-12)
+                pg = np.searchsorted(radii, pr)
+                settle(ev.probe_z, ev.probe_failed & inside, ev.probe_loss, pg, "gradient")
+                if escalate and not done():
+                    before = objective.n_rollouts
+                    zp, lp = _pulled_in(objective, ev, pr, p, inside)
+                    charge(grp[rows], before)
+                    if zp is not None:
+                        mark(zp, lp, "gradient")
+            if done():
+                break
         g = ev.grad
         grad_max = max(grad_max, float(np.max(np.linalg.norm(g, axis=1))))
         if update == "boundary":
-            Znew = boundary_update(g, r, p)
+            Znew = boundary_update(g, Rr, p)
             Znew = np.where(np.any(Znew != 0, axis=1, keepdims=True), Znew, Za)
         else:
-            Znew = pgd_update(Za, g, r, p, alpha)
-        little = np.linalg.norm(Znew - Za, axis=1) < move_tol * r
+            Znew = pgd_update(Za, g, Rr, p, alpha)
+        little = np.linalg.norm(Znew - Za, axis=1) < move_tol * Rr[:, 0]
         moved_little[rows] = little
         stuck = little & ~line_done[rows]
         if line_points and np.any(stuck):
             # the update is stuck (the gradient is almost normal to the sphere: the failing set is a
             # thin cone the linearisation cannot aim at): search along the sphere, uphill, once per
             # stuck point (a row whose line search gains nothing is at a local maximum: not again)
-            Zl, ll, fl = _sphere_line(objective, Za[stuck], g[stuck], r, p, line_points)
-            fail_z, fail_l = _first_failure(Zl, fl, ll, None, r, p)
-            if fail_z is not None and stop_on_failure:
-                return found(fail_z, fail_l)
+            before = objective.n_rollouts
+            Zl, ll, fl = _sphere_line(objective, Za[stuck], g[stuck], Rr[stuck], p, line_points)
+            lg = np.repeat(grp[rows][stuck], line_points)
+            charge(lg, before)
+            settle(Zl, fl, ll, lg, "gradient")
+            if done():
+                break
             k = ll.reshape(-1, line_points).argmax(axis=1)
             srow = np.flatnonzero(stuck)
             cand = Zl.reshape(len(srow), line_points, -1)[np.arange(len(srow)), k]
@@ -297,25 +431,103 @@ def attack_level(objective, r: float, p: float, rng: np.random.Generator, *, res
             Znew[srow[better]] = cand[better]
             moved_little[rows[srow[better]]] = False
             line_done[rows[srow[~better]]] = True
+        plain = Znew
+        if acc is not None:
+            Znew = acc.step(rows, Za, Znew, Rr, p, rejected)
         if extrapolate and it >= 1:
             # fd: a step costs n + 1 rollouts, a few value-only ones more are cheap. Where the iteration creeps
             # (a linear fixed-point map converging at rate rho moves by (1 - rho) e per step), jump along the
             # step: Znew + gamma (Znew - Za) for gamma = 3, 10, 30, back onto the sphere; the best of these and
             # Znew is the next point (Aitken-like; only ever a higher loss than Znew's)
-            Zc = np.concatenate([Znew] + [to_sphere(Znew + gmm * (Znew - Za), r, p) for gmm in _EXTRAPOLATE])
+            cands = [Znew] + ([plain] if acc is not None and np.any(acc.combined[rows]) else []) + [
+                to_sphere(plain + gmm * (plain - Za), Rr, p) for gmm in _EXTRAPOLATE]
+            Zc = np.concatenate(cands)
+            before = objective.n_rollouts
             cout = objective.value(Zc)
-            fail_z, fail_l = _first_failure(Zc, cout.failed, cout.loss, None, r, p)
-            if fail_z is not None and stop_on_failure:
-                return found(fail_z, fail_l)
+            cg = np.tile(grp[rows], len(cands))
+            charge(cg, before)
+            settle(Zc, cout.failed, cout.loss, cg, "gradient")
+            if done():
+                break
             m = len(Znew)
-            cl = cout.loss.reshape(len(_EXTRAPOLATE) + 1, m)
+            cl = cout.loss.reshape(len(cands), m)
             pick = np.argmax(cl, axis=0)
-            Znew = Zc.reshape(len(_EXTRAPOLATE) + 1, m, -1)[pick, np.arange(m)]
+            Znew = Zc.reshape(len(cands), m, -1)[pick, np.arange(m)]
+            if acc is not None:
+                acc.picked(rows, pick == 0)
+        keep = np.array([found_z[j] is None for j in grp[rows]], dtype=bool)
         Z[rows] = Znew
+        active[rows[~keep]] = False
         it += 1
-    k = int(np.argmax(best))
-    return LevelResult(r, False, None, float("nan"), best_z[k].copy(), float(best[k]),
-                       objective.n_rollouts - start_rollouts, it, tuple(curve), grad_max, "")
+    for j in range(K):  # each radius's best point
+        sel = grp == j
+        if np.any(sel):
+            k = int(np.argmax(np.where(sel, best, -np.inf)))
+            if best[k] > best_g[j]:
+                best_g[j], bestz_g[j] = float(best[k]), best_z[k].copy()
+    return results()
+
+
+#: Steps of history the Anderson acceleration combines (see attack_radii).
+ANDERSON_DEPTH = 3
+
+
+class _Anderson:
+    """Anderson acceleration, per row, of the fixed-point map ``z -> G(z)`` (the boundary update).
+
+    ``step`` turns the plain next points G(z) into combined ones from the last few residuals ``G(z) - z``.
+    ``reject``, at the next evaluation, names the combined points whose loss fell below their predecessor's (and
+    did not fail): ``step`` then takes the plain point they stood in for, and forgets that row's history.
+    """
+
+    def __init__(self, m: int, n: int) -> None:
+        self.F: list[list[np.ndarray]] = [[] for _ in range(m)]
+        self.G: list[list[np.ndarray]] = [[] for _ in range(m)]
+        self.plain = np.full((m, n), np.nan)
+        self.combined = np.zeros(m, dtype=bool)
+        self.rejected = 0
+
+    def reject(self, rows, loss, failed, last) -> np.ndarray:
+        bad = self.combined[rows] & (loss < last[rows]) & ~np.asarray(failed, bool)
+        self.rejected += int(np.count_nonzero(bad))
+        return rows[bad]
+
+    def step(self, rows, Za, Gz, Rr, p, rejected=None):
+        out = Gz.copy()
+        for a, i in enumerate(rows):
+            if rejected is not None and i in rejected:
+                out[a] = self.plain[i]
+                self.F[i].clear()
+                self.G[i].clear()
+                self.combined[i] = False
+                continue
+            self.F[i].append(Gz[a] - Za[a])
+            self.G[i].append(Gz[a].copy())
+            del self.F[i][:-(ANDERSON_DEPTH + 1)], self.G[i][:-(ANDERSON_DEPTH + 1)]
+            self.plain[i] = Gz[a]
+            self.combined[i] = False
+            if len(self.F[i]) < 2:
+                continue
+            dF = np.diff(np.asarray(self.F[i]), axis=0).T
+            dG = np.diff(np.asarray(self.G[i]), axis=0).T
+            gam = np.linalg.lstsq(dF, self.F[i][-1], rcond=None)[0]
+            za = Gz[a] - dG @ gam
+            if np.all(np.isfinite(za)) and np.any(za != 0):
+                out[a] = to_sphere(za[None], float(Rr[a, 0]), p)[0]
+                self.combined[i] = True
+        return out
+
+    def picked(self, rows, combined_kept):
+        self.combined[rows] &= combined_kept
+
+
+def _probe_radii(Rrows: np.ndarray, ev, n: int, central: np.ndarray) -> np.ndarray:
+    """The radius of each finite-difference perturbation's row (plus points row by row, then minus points)."""
+    pr = [np.repeat(Rrows, n)]
+    if np.any(central):
+        pr.append(np.repeat(Rrows[np.asarray(central, bool)], n))
+    pr = np.concatenate(pr)
+    return pr[:ev.probe_z.shape[0]] if pr.size >= ev.probe_z.shape[0] else np.full(ev.probe_z.shape[0], Rrows.max())
 
 
 #: Step multiples tried beyond the boundary update's point, finite differences only (see attack_level).
@@ -335,15 +547,17 @@ def _accelerating(curve: list[float], k: int = 3, factor: float = 1.1) -> bool:
     return bool(np.all(d > 0) and d[-1] > factor * d[0])
 
 
-def _sphere_line(objective, Z: np.ndarray, g: np.ndarray, r: float, p: float, k: int):
-    """k points uphill along the sphere from each row of Z: ``Z + s t`` rescaled onto ``||z||_p = r``, with t
-    the gradient's component tangent to the (l2) sphere and s = r / 4^j, j = k-1 .. 0. One value-only batch;
-    returns the (B k, n) points, their losses and failure flags."""
+def _sphere_line(objective, Z: np.ndarray, g: np.ndarray, r, p: float, k: int):
+    """k points uphill along the sphere from each row of Z: ``Z + s t`` rescaled onto ``||z||_p = r`` (r a scalar or
+    one radius per row), with t the gradient's component tangent to the (l2) sphere and s = r / 4^j, j = k-1 .. 0.
+    One value-only batch; returns the (B k, n) points, their losses and failure flags."""
     u = Z / np.maximum(np.linalg.norm(Z, axis=1, keepdims=True), 1e-300)
     t = g - np.sum(g * u, axis=1, keepdims=True) * u
     t = t / np.maximum(np.linalg.norm(t, axis=1, keepdims=True), 1e-300)
-    steps = r / 4.0 ** np.arange(k - 1, -1, -1)
-    pts = to_sphere((Z[:, None, :] + steps[None, :, None] * t[:, None, :]).reshape(-1, Z.shape[1]), r, p)
+    rr = np.broadcast_to(np.asarray(r, dtype=np.float64).reshape(-1, 1), (Z.shape[0], 1))
+    steps = rr / 4.0 ** np.arange(k - 1, -1, -1)[None, :]
+    pts = (Z[:, None, :] + steps[:, :, None] * t[:, None, :]).reshape(-1, Z.shape[1])
+    pts = to_sphere(pts, np.repeat(rr, k, axis=0), p)
     out = objective.value(pts)
     return pts, out.loss, out.failed
 
@@ -358,29 +572,17 @@ def _distinct_rows(Z: np.ndarray, tol: float) -> np.ndarray:
     return Z[keep]
 
 
-def _pulled_in(objective, ev, r: float, p: float, k: int = 4):
-    """Finite-difference perturbations that failed just outside the ball (a start within eps of a failing set)
-    pulled back onto the sphere: up to k of them, highest loss first, rolled out value-only; the first that
-    fails there, or (None, nan)."""
-    if not ev.probe_z.shape[0] or not np.any(ev.probe_failed):
-        return None, float("nan")
-    out = ev.probe_failed & (norm(ev.probe_z, p, axis=1) > r * (1 + 1e-12))
+def _pulled_in(objective, ev, pr: np.ndarray, p: float, inside: np.ndarray, k: int = 4):
+    """Finite-difference perturbations that failed just outside their row's ball (radius ``pr``; a start within eps
+    of a failing set) pulled back onto its sphere: up to k of them, highest loss first, rolled out value-only; the
+    first that fails there, or (None, nan)."""
+    out = ev.probe_failed & ~inside
     if not np.any(out):
         return None, float("nan")
     idx = np.flatnonzero(out)[np.argsort(-ev.probe_loss[out])[:k]]
-    Zs = to_sphere(ev.probe_z[idx], r, p)
+    Zs = to_sphere(ev.probe_z[idx], pr[idx][:, None], p)
     res = objective.value(Zs)
-    return _first_failure(Zs, res.failed, res.loss, None, r, p)
-
-
-def _first_failure(Z, failed, loss, ev, r, p):
-    if np.any(failed):
-        k = int(np.argmax(np.where(failed, loss, -np.inf)))
-        return Z[k].copy(), float(loss[k])
-    if ev is not None and ev.probe_z.shape[0] and np.any(ev.probe_failed):
-        inside = norm(ev.probe_z, p, axis=1) <= r * (1 + 1e-12)
-        ok = ev.probe_failed & inside
-        if np.any(ok):
-            k = int(np.argmax(np.where(ok, ev.probe_loss, -np.inf)))
-            return ev.probe_z[k].copy(), float(ev.probe_loss[k])
+    if np.any(res.failed):
+        j = int(np.argmax(np.where(res.failed, res.loss, -np.inf)))
+        return Zs[j].copy(), float(res.loss[j])
     return None, float("nan")

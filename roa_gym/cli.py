@@ -135,6 +135,9 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--overwrite", action="store_true", help="allow --out to replace an existing file")
     ev.add_argument("--leaderboard", help="also upsert the rows into this leaderboard CSV")
     ev.add_argument("--json", action="store_true", help="print the scorecard as JSON instead of markdown")
+    ev.add_argument("--profile", action="store_true",
+                    help="also print where each estimate's time went: rollouts, batched passes, batch sizes, seconds "
+                         "in the closed loop (policy, env and rendering), levels, radii per pass, signals")
     ev.add_argument("--name", help="the agent's name on the scorecard and leaderboard (default: the bundle's "
                                    "model-card name, else the checkpoint's file or folder name)")
     ev.add_argument("--protocol", metavar="SUITE",
@@ -275,6 +278,11 @@ def _add_estimator_args(p: argparse.ArgumentParser, *, norms: bool = True) -> No
     p.add_argument("--safe-box", metavar="H1,H2,...",
                    help="survival: per-coordinate half-widths around x_e, 'inf' where unbounded (default: the task's "
                         "[attack] safe_box, else none)")
+    p.add_argument("--budget", choices=("adaptive", "full"), default=None,
+                   help="adaptive (default): cheap levels until a signal asks for the configured budget; full: the "
+                        "configured restarts, probes and check on every level")
+    p.add_argument("--ksection", type=_ksection, default=None, metavar="K|auto",
+                   help="radii per batched pass (default 1: bisection; 'auto': chosen from the measured batch cost)")
     p.add_argument("--seed", type=_int_at_least(0, "--seed"), default=None, help="seed (default 0)")
     p.add_argument("--n-envs", type=_int_at_least(1, "--n-envs"), default=None,
                    help="env copies in lockstep (default 64)")
@@ -395,8 +403,39 @@ def _check_leaderboard(path: str | os.PathLike | None) -> None:
     lb.check_writable()
 
 
+def _ksection(v: str) -> Any:
+    if v == "auto":
+        return v
+    try:
+        k = int(v)
+    except ValueError:
+        k = 0
+    if k < 1:
+        raise argparse.ArgumentTypeError(f"expected an integer >= 1 or 'auto', actual value: {v!r}")
+    return k
+
+
+def _profile_lines(card: Any) -> list[str]:
+    """Where each estimate's time went (``--profile``): one line per estimate."""
+    out = []
+    for e in card.estimates:
+        pr = e.profile
+        parts = [f"l{e.norm_label}: {pr.get('rollouts', e.n_rollouts)} rollouts in {pr.get('passes', '?')} batched "
+                 f"passes ({pr.get('gradient_passes', 0)} with a backward pass), {pr.get('levels', '?')} levels, "
+                 f"radii per pass {pr.get('radii_per_pass', {})}, budget {pr.get('budget', '?')}",
+                 f"{e.wall_s:.2f} s wall, {pr.get('simulate_s', 0.0):.2f} s in the closed loop"
+                 + (f" ({pr['policy_s']:.2f} s policy, {pr['env_s']:.2f} s env and rendering)"
+                    if "policy_s" in pr and "env_s" in pr else ""),
+                 "batch sizes " + ", ".join(f"{k} x{v}" for k, v in pr.get("batch_sizes", {}).items())]
+        if e.signals:
+            parts.append("full budget after " + ", ".join(f"{n} (r = {r:.4g})" for n, r in e.signals))
+        out.append("profile " + "; ".join(parts))
+    return out
+
+
 def _estimator_kwargs(a: argparse.Namespace) -> dict[str, Any]:
     return dict(horizon=a.horizon, delta=a.delta, grad=a.grad, restarts=a.restarts, steps=a.steps, rtol=a.rtol,
+                budget=getattr(a, "budget", None), ksection=getattr(a, "ksection", None),
                 n_check=a.n_check, check_budget=a.check_budget, seed=a.seed, n_envs=a.n_envs, workers=a.workers,
                 criterion=a.criterion, settle_steps=a.settle_steps, tail_from=a.tail_from, safe_box=a.safe_box,
                 backend=a.backend)
@@ -458,6 +497,9 @@ def cmd_evaluate(a: argparse.Namespace) -> int:
             _release(reserved)
             raise
         print(card.to_json() if a.json else card.to_markdown())
+        if getattr(a, "profile", False):
+            for line in _profile_lines(card):
+                print(line)
         out, failed = _save_card(a, card, task, reserved)
         problems += failed
         saved.append(out)

@@ -81,6 +81,20 @@ class AttackConfig:
             unbounded), or ``{"low": [...], "high": [...]}``; a text ``"a,b,..."`` is read as half-widths. None:
             no box (only termination and divergence fail; the spec's admissible box scales the surrogate).
             Ignored by the other criteria.
+        budget: ``"adaptive"`` (each level starts cheap: one restart beside the warm starts and the probes, a
+            first check of ``n_check // 10``; the configured restarts and check once a signal asks for them, see
+            :data:`roa_gym.search.SIGNALS`; the radius the cheap search closes on is attacked again at the
+            configured budget before it is reported) or ``"full"`` (the configured budget on every level).
+        ksection: radii per batched pass (k-section: the bracket shrinks by k + 1 per level); 1 (the default) is
+            bisection; ``"auto"`` chooses k before each pass from the measured cost of a batch against its size
+            (faster where batches are cheap, but timing-dependent: two runs may choose differently, so the
+            default stays 1 and estimates stay bit-reproducible).
+        accelerate: Anderson acceleration of the boundary update's fixed-point iteration (a few previous steps
+            combined; no extra rollouts, a step that loses loss falls back to the plain one).
+        bisection: where a level splits the bracket: ``"skewed"`` (nearer r_hi, the project's) or ``"plain"``
+            (the midpoint, the paper's).
+        warm_levels: start each level from the last counterexample and the previous level's best point (False:
+            fresh random starts only, as the paper).
     """
 
     p: Any = 2
@@ -107,6 +121,11 @@ class AttackConfig:
     criterion: str = "terminal"
     settle_steps: int | None = None
     safe_box: Any = None
+    budget: str = "adaptive"
+    ksection: Any = 1
+    accelerate: bool = True
+    bisection: str = "skewed"
+    warm_levels: bool = True
 
     def __post_init__(self) -> None:
         set_ = object.__setattr__
@@ -125,6 +144,22 @@ class AttackConfig:
         for k, lo in (("restarts", 0), ("steps", 0), ("patience", 1), ("probes", 0), ("ray_points", 0),
                       ("line_points", 0), ("n_check", 0), ("seed", 0), ("max_levels", 1)):
             set_(self, k, _int_at_least(getattr(self, k), k, lo))
+        if self.budget not in BUDGETS:
+            raise ConfigError(f"expected budget one of {', '.join(map(repr, BUDGETS))}, actual value: {self.budget!r}")
+        if self.bisection not in BISECTIONS:
+            raise ConfigError(f"expected bisection one of {', '.join(map(repr, BISECTIONS))}, actual value: "
+                              f"{self.bisection!r}")
+        if self.ksection != "auto":
+            if self.ksection is None or isinstance(self.ksection, str) and not self.ksection.isdigit():
+                raise ConfigError(f"expected ksection an integer >= 1 or 'auto', actual value: {self.ksection!r}")
+            set_(self, "ksection", _int_at_least(int(self.ksection), "ksection", 1))
+        for k in ("accelerate", "warm_levels"):
+            v = getattr(self, k)
+            if isinstance(v, str) and v.lower() in ("true", "false"):
+                v = v.lower() == "true"
+            if not isinstance(v, (bool, np.bool_)):
+                raise ConfigError(f"expected {k} true or false, actual value: {v!r}")
+            set_(self, k, bool(v))
         if self.check_budget is not None:
             set_(self, "check_budget", _int_at_least(self.check_budget, "check_budget", 0))
         set_(self, "rtol", _positive(self.rtol, "rtol", 1.0))
@@ -243,7 +278,17 @@ class AttackConfig:
             skip.add("safe_box")
         if self.safe_box is not None:
             d["safe_box"] = box_text(self.safe_box)
+        # the search's speed settings, where they keep the behaviour from before they existed: keys unchanged
+        skip |= {k for k, v in _LEGACY_SEARCH.items() if d[k] == v}
         return ";".join(f"{k}={_canon(d[k])}" for k in FIELDS if k not in skip)
+
+
+#: Budgets (see :class:`AttackConfig`'s ``budget``) and where a level splits the bracket.
+BUDGETS = ("adaptive", "full")
+BISECTIONS = ("skewed", "plain")
+#: The speed settings' values that reproduce the search from before they existed (full budget, bisection, no
+#: acceleration): a key text leaves them out, so rows computed then keep their keys.
+_LEGACY_SEARCH = {"budget": "full", "ksection": 1, "accelerate": False, "bisection": "skewed", "warm_levels": True}
 
 
 def _safe_box(v: Any) -> Any:

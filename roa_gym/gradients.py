@@ -109,6 +109,8 @@ class Objective:
         #: fd-forward gradients taken centrally (see :meth:`evaluate`'s ``central``)
         self.central_rows = 0
         self.batch_sizes: dict[int, int] = {}
+        #: (batch size, seconds) of every value-only batch: what k-section's choice of k is fitted to
+        self.value_times: list[tuple[int, float]] = []
         #: what the caller is doing (``"probe"``, ``"gradient"``, ``"check"``, ...), recorded with failures
         self.phase = ""
         self._track_p: float | None = None
@@ -156,6 +158,7 @@ class Objective:
         else:
             out = self.loop.simulate(self.to_x(z), self.horizon, delta=self.delta, tail_from=self.tail_from)
         self._count(z.shape[0], time.perf_counter() - t)
+        self.value_times.append((int(z.shape[0]), time.perf_counter() - t))
         self._record(z, out)
         return out
 

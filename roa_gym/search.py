@@ -15,7 +15,7 @@ from typing import Any
 
 import numpy as np
 
-from roa_gym.attack import attack_level, sample_ball, to_sphere
+from roa_gym.attack import attack_radii, sample_ball, to_sphere
 from roa_gym.closed_loop import ClosedLoop
 from roa_gym.config import AttackConfig
 from roa_gym.criteria import explain_equilibrium_failure, make_criterion
@@ -116,6 +116,7 @@ class ROAEstimate:
     invariant_rollouts: int = 0
     invariant_steps: int = 0
     config: AttackConfig | None = None
+    signals: tuple = ()
     profile: dict = field(default_factory=dict, compare=False)
     extra: dict = field(default_factory=dict, compare=False)
 
@@ -170,6 +171,7 @@ class ROAEstimate:
             prof["batch_sizes"] = {int(k): int(v) for k, v in prof["batch_sizes"].items()}
         d["profile"] = prof
         d["flags"] = tuple(d.get("flags", ()))
+        d["signals"] = tuple((str(a), _from_json_float(b)) for a, b in d.get("signals", ()))
         if d.get("config") is not None:  # absent in estimates written before roa_gym 0.2
             d["config"] = AttackConfig(**d["config"])
         d["C"] = tuple(tuple(float(v) for v in row) for row in d["C"])
@@ -186,6 +188,8 @@ class ROAEstimate:
         check = (f"check: {self.check_failures}/{self.check_n} fail, <= {self.check_upper95:.3g} at 95%"
                  if self.check_n else "no check")
         flags = f"; flags: {', '.join(self.flags)}" if self.flags else ""
+        if self.signals:
+            flags += f"; full budget after: {', '.join(a for a, _ in self.signals)}"
         crit = "" if self.criterion == "terminal" else f", criterion={self.criterion_label}"
         return (f"radius {self.radius:.4g}{cap}  [r_lo {self.r_lo:.4g}, r_hi {self.r_hi:.4g}]  "
                 f"l{self.norm_label}, T={self.horizon}, delta={self.delta:g}, grad={self.grad}{crit}; "
@@ -256,6 +260,16 @@ FLAGS: dict[str, str] = {
     "stochastic-loop": "the same x0 rolled out twice gave different outcomes: the closed loop is not deterministic",
     "grad-modes-disagree": "autodiff and finite differences ran for the same cell, and one's counterexample lies "
                            "inside the other's ball",
+}
+
+#: What makes the adaptive budget spend the configured one (AttackConfig.budget), each with its meaning; an
+#: estimate's ``signals`` name those that fired, with the radius where.
+SIGNALS: dict[str, str] = {
+    "stochastic-loop": "the same x0 rolled out twice gave different outcomes",
+    "probe-beat-warm-start": "a random probe failed at a radius where the last counterexample and best point held",
+    "bracket-reopened": "a failure turned up below a radius the attack had cleared",
+    "flat-loss": "a clean level's gradient was flat (grad_max * r < 1e-3 delta): gradients cannot see there",
+    "check-found": "the sampling check found a failure inside the ball",
 }
 
 #: ``grad_max * r < FLAT_LOSS * delta`` on a clean level counts as a vanished gradient.
@@ -360,12 +374,14 @@ def estimate_roa(
 
     history: list[Level] = []
     flags: list[str] = []
+    signals: list[tuple[str, float]] = []  # (signal, radius): what asked for the full budget, where
     r_lo, r_hi = 0.0, math.inf
     cex_z: np.ndarray | None = None
     cex_loss = float("nan")
     cex_phase = ""
     best_z: np.ndarray | None = None
     reopened: set[str] = set()
+    reopens = [0]  # how often a failure below r_lo reopened the bracket
 
     def absorb(extra: tuple[float, np.ndarray, float, str] | None = None) -> None:
         """Take the nearest failing point seen as r_hi; a failure at or below r_lo reopens the bracket."""
@@ -375,14 +391,17 @@ def estimate_roa(
                 r_hi, cex_z, cex_loss, cex_phase = f[0], f[1].copy(), f[2], f[3]
         if r_hi <= r_lo:
             reopened.add(cex_phase)
+            reopens[0] += 1
             r_lo = max((h.r for h in history if not h.found and h.r < r_hi), default=0.0)
 
     # x_e itself, and the same two starts twice: is the loop deterministic, and does x_e hold?
     obj.phase = "precheck"
     zq = sample_ball(rng, 2, spec.n, p, cap)
-    pre = obj.value(np.concatenate([np.zeros((1, spec.n)), zq, zq]))
-    if _differs(pre.loss[1:3], pre.loss[3:5]) or np.any(pre.failed[1:3] != pre.failed[3:5]):
+    pre = obj.value(np.zeros((1, spec.n)))  # two batches, of 1 and of 4: their costs calibrate k-section
+    pre4 = obj.value(np.concatenate([zq, zq]))
+    if _differs(pre4.loss[0:2], pre4.loss[2:4]) or np.any(pre4.failed[0:2] != pre4.failed[2:4]):
         flags.append("stochastic-loop")
+        signals.append(("stochastic-loop", 0.0))
     inv_sets: tuple = ()
     inv_rollouts = inv_steps = 0
     warm: list[np.ndarray] = []
@@ -430,33 +449,89 @@ def estimate_roa(
             return r_lo >= cap
         return r_hi - r_lo <= rtol * r_hi or r_hi <= r_floor
 
+    adaptive = cfg.budget == "adaptive"
+    full = not adaptive or bool(signals)
+    verified = 0.0  # the largest radius cleared at the full budget
+    verify: float | None = None  # a cleared radius to attack again at the full budget (after an escalation)
+    confirmed: float | None = None  # the radius the cheap search closed on, attacked again at the full budget
+    per_row = {"autodiff": 1, "fd-forward": spec.n + 1, "fd-central": 2 * spec.n + 1}[grad]
+    auto_k = cfg.ksection == "auto"
+    k_sec, k_cost = (1, None) if auto_k else (int(cfg.ksection), None)
+    k_used: dict[int, int] = {}
+
+    def pick_k() -> int:
+        """k for the next pass: the configured one, or chosen from the value batches measured so far."""
+        nonlocal k_sec, k_cost
+        if auto_k:
+            n_starts = (2 if cfg.warm_levels else 0) + max(1, restarts if full else min(restarts, 1))
+            k_sec, k_cost = choose_k(obj.value_times, n_starts * per_row)
+        return k_sec
+
+    def escalate(signal: str, at: float) -> None:
+        nonlocal full, verify
+        if not any(s_ == signal for s_, _ in signals):
+            signals.append((signal, float(at)))
+        if adaptive and not full:
+            full = True
+            if r_lo > verified and r_lo > 0:
+                verify = r_lo
+
     r = hints.pop(0) if hints else None
+    passes = 0
     while not (r_hi == 0.0):
         levels = 0
-        while not done() and levels < max_levels and not over_budget():
-            if r is None or not r_lo < r < r_hi:
-                r = _next_radius(r_lo, r_hi, cap, hints)
+        while (verify is not None or not done()) and levels < max_levels and not over_budget():
+            if verify is not None and verify < r_hi:
+                radii, verify = [verify], None
+            else:
+                verify = None
+                if r is None or not r_lo < r < r_hi:
+                    r = None
+                radii = _next_radii(r_lo, r_hi, cap, hints, pick_k(), r, cfg.bisection)
+            k_used[len(radii)] = k_used.get(len(radii), 0) + 1
             levels += 1
+            passes += 1
             lt = time.perf_counter()
-            starts = list(warm)
-            if cex_z is not None:
-                starts.insert(0, cex_z[None])
-            if best_z is not None:
-                starts.append(best_z[None])
-            res = attack_level(obj, r, p, rng, restarts=restarts, steps=steps, update=update, alpha=alpha,
-                               warm_starts=starts, patience=patience, probes=probes,
-                               line_points=line_points, extend=EXTEND)
-            best_z = res.z_best
-            if not res.found:
-                r_lo = max(r_lo, r)
+            starts = []
+            if cfg.warm_levels or not history:
+                starts = list(warm)
+                if cex_z is not None:
+                    starts.insert(0, cex_z[None])
+                if best_z is not None:
+                    starts.append(best_z[None])
+            res_all = attack_radii(obj, radii, p, rng, restarts=restarts if full else min(restarts, 1), steps=steps,
+                                   update=update, alpha=alpha, warm_starts=starts if cfg.warm_levels else None,
+                                   patience=patience, probes=probes,
+                                   line_points=line_points, extend=EXTEND, accelerate=cfg.accelerate)
+            reopens_before = reopens[0]
+            for res in res_all:
+                if not res.found:
+                    r_lo = max(r_lo, res.r)
+                    if full:
+                        verified = max(verified, res.r)
             absorb()
-            lvl = Level(r=float(r), found=res.found, best_loss=float(res.best_loss), n_rollouts=res.n_rollouts,
-                        iterations=res.iterations, wall_s=time.perf_counter() - lt, grad_max=res.grad_max,
-                        source=res.source, r_lo=float(r_lo), r_hi=float(r_hi))
-            history.append(lvl)
-            if progress is not None:
-                progress(lvl)
-            if res.found and ray_points and cex_z is not None:
+            wall = (time.perf_counter() - lt) / len(res_all)
+            for res in res_all:
+                lvl = Level(r=float(res.r), found=res.found, best_loss=float(res.best_loss),
+                            n_rollouts=res.n_rollouts, iterations=res.iterations, wall_s=wall, grad_max=res.grad_max,
+                            source=res.source, r_lo=float(r_lo), r_hi=float(r_hi))
+                history.append(lvl)
+                if progress is not None:
+                    progress(lvl)
+            clean = [x for x in res_all if not x.found]
+            found_ = [x for x in res_all if x.found]
+            best_z = (max(clean, key=lambda x: x.r).z_best if clean else min(found_, key=lambda x: x.r).z_best)
+            # signals that the cheap budget may miss what is there
+            if cfg.warm_levels and starts and any(x.source == "probe" for x in found_):
+                escalate("probe-beat-warm-start", min(x.r for x in found_ if x.source == "probe"))
+            if reopens[0] > reopens_before:
+                escalate("bracket-reopened", r_hi)
+            # the flat-loss flag's test (the last two clean levels flat), once the bracket has closed: deep inside
+            # the ROA a flat loss is what converging looks like, next to r_hi it means the gradients are blind
+            last2 = [h for h in history if not h.found and h.iterations > 0][-2:]
+            if done() and last2 and all(h.grad_max * h.r < FLAT_LOSS * crit.loss_scale for h in last2):
+                escalate("flat-loss", last2[-1].r)
+            if found_ and ray_points and cex_z is not None:
                 obj.phase = "ray"
                 before = obj.n_rollouts
                 hit = _ray_search(obj, cex_z, r_lo, r_hi, p, ray_points)
@@ -466,23 +541,30 @@ def estimate_roa(
                                          n_rollouts=obj.n_rollouts - before, iterations=0, wall_s=0.0, source="ray",
                                          r_lo=float(r_lo), r_hi=float(r_hi)))
             r = None
+            if adaptive and not full and done() and r_lo > 0 and verify is None:
+                # the cheap search has closed the bracket: attack its r_lo once at the configured budget before
+                # reporting it (a failure there reopens the bracket, a signal, and the search goes on at that budget)
+                full, verify, confirmed = True, r_lo, r_lo
         radius = r_lo
         if not (n_check and radius > 0) or over_budget():
             break
         # Sampling check: uniform draws inside B(radius). A failing draw is a counterexample the attack
-        # missed: it becomes r_hi, and (while the budget lasts) the bisection resumes below it.
+        # missed: it becomes r_hi, and (while the budget lasts) the bisection resumes below it. The adaptive
+        # budget's first check is n_check / CHEAP_CHECK draws, the full one once a signal has fired.
         obj.phase = "check"
-        zs = sample_ball(rng, int(n_check), spec.n, p, radius)
+        m_check = int(n_check) if not adaptive or signals else max(1, int(n_check) // CHEAP_CHECK)
+        zs = sample_ball(rng, m_check, spec.n, p, radius)
         out = obj.value(zs)
-        check_n, check_fail, check_r = int(n_check), int(out.failed.sum()), float(radius)
+        check_n, check_fail, check_r = m_check, int(out.failed.sum()), float(radius)
         upper = clopper_pearson_upper(check_fail, check_n)
         if first_check_at is None:
             first_check_at = obj.n_rollouts
         if check_fail == 0:
             break
         absorb()
-        history.append(Level(r=float(r_hi), found=True, best_loss=cex_loss, n_rollouts=int(n_check), iterations=0,
+        history.append(Level(r=float(r_hi), found=True, best_loss=cex_loss, n_rollouts=m_check, iterations=0,
                              wall_s=0.0, source="check", r_lo=float(r_lo), r_hi=float(r_hi)))
+        escalate("check-found", r_hi)
         if obj.n_rollouts - first_check_at + n_check > check_budget:
             break  # no budget for another check: report this one, below its failures
     radius = r_lo
@@ -496,7 +578,12 @@ def estimate_roa(
 
     cex = None if cex_z is None else tuple(float(v) for v in obj.to_x(cex_z[None])[0])
     wall = time.perf_counter() - t0
-    profile = {**obj.profile(), "invariant_rollouts": int(inv_rollouts), "wall_s": wall}
+    profile = {**obj.profile(), "invariant_rollouts": int(inv_rollouts), "wall_s": wall, "levels": int(passes),
+               "radii_per_pass": {str(k): int(v) for k, v in sorted(k_used.items())},
+               "budget": "full" if signals or not adaptive else "cheap, confirmed at the full budget"
+               if confirmed is not None else "cheap"}
+    if k_cost is not None:
+        profile["k_calibration"] = k_cost
     timing1 = loop.timing() if timing0 is not None else None
     if timing1 is not None:  # the black-box engine's own split of the simulate time
         profile.update({k: timing1[k] - timing0[k] for k in ("policy_s", "env_s")})
@@ -513,6 +600,7 @@ def estimate_roa(
         flags=tuple(f for f in FLAGS if f in flags), counterexample_source=cex_phase,
         invariant_sets=inv_sets, invariant_rollouts=int(inv_rollouts), invariant_steps=int(inv_steps),
         check_budget=int(check_budget), n_check=int(n_check), config=cfg, profile=profile, extra=extra,
+        signals=tuple((str(a), float(b)) for a, b in signals),
     )
 
 
@@ -569,12 +657,13 @@ EXTEND = 2  # a level out of steps while its log-loss still accelerates gets up 
 FIRST_STEP = 0.8  # with nothing clean known below (r_lo = 0), the next radius is FIRST_STEP * r_hi
 
 
-def _next_radius(r_lo: float, r_hi: float, cap: float, hints: list[float]) -> float:
-    """The next radius to attack.
+def _next_radius(r_lo: float, r_hi: float, cap: float, hints: list[float], bisection: str = "skewed") -> float:
+    """The next radius to attack (one per level: bisection).
 
     Hints (radii from a warm-start estimate) inside the open bracket come first; then: the cap while
     no counterexample is known, ``FIRST_STEP * r_hi`` while nothing clean is known below, and otherwise
-    the split ``r_lo^(1 - SPLIT) * r_hi^SPLIT`` (geometric: the tolerance is relative).
+    the split ``r_lo^(1 - SPLIT) * r_hi^SPLIT`` (geometric: the tolerance is relative). ``bisection="plain"``: the
+    midpoint ``(r_lo + r_hi) / 2`` (the paper's bisection).
     """
     while hints:
         h = hints.pop(0)
@@ -582,7 +671,91 @@ def _next_radius(r_lo: float, r_hi: float, cap: float, hints: list[float]) -> fl
             return h
     if r_hi == math.inf:
         return cap  # nothing fails up to r_lo: is the whole box clean? (then done at once)
+    if bisection == "plain":
+        return 0.5 * (r_lo + r_hi)
     return FIRST_STEP * r_hi if r_lo == 0 else r_lo ** (1 - SPLIT) * r_hi ** SPLIT
+
+
+def _next_radii(r_lo: float, r_hi: float, cap: float, hints: list[float], k: int, pending: float | None,
+                bisection: str = "skewed") -> list[float]:
+    """The radii of the next pass, ascending, all inside the open bracket ``(r_lo, r_hi)``.
+
+    k = 1: :func:`_next_radius` (a pending hint first). k > 1 (k-section): with no counterexample yet, k radii up
+    to the cap (``cap j / k``); with nothing clean below, ``r_hi j / (k + 1)``; otherwise k points evenly spaced in
+    the log-bracket, ``r_lo (r_hi / r_lo)^(j / (k + 1))``. The bracket then shrinks by a factor k + 1 per pass.
+    Hints inside the bracket replace the nearest of these.
+    """
+    if k <= 1:
+        if pending is not None and r_lo < pending < r_hi:
+            return [pending]
+        return [_next_radius(r_lo, r_hi, cap, hints, bisection)]
+    j = np.arange(1, k + 1)
+    if r_hi == math.inf:
+        lo = max(r_lo, 0.0)
+        radii = lo + (cap - lo) * j / k
+    elif r_lo <= 0:
+        radii = r_hi * j / (k + 1)
+    else:
+        radii = r_lo * (r_hi / r_lo) ** (j / (k + 1))
+    radii = list(radii)
+    extra = ([pending] if pending is not None else []) + hints
+    hints.clear()
+    for h in extra:
+        if r_lo < h < r_hi:
+            i = int(np.argmin([abs(math.log(h / x)) for x in radii]))
+            radii[i] = h
+    return sorted({float(x) for x in radii if r_lo < x < r_hi or (r_hi == math.inf and x == cap)})
+
+
+#: The adaptive budget's cheap level (see AttackConfig.budget): one restart beside the warm starts (the probes stay:
+#: value-only, one batch per level, and the narrow failing cone of the trust benchmark needs them: with 16 of the
+#: 32 the cheap search misses it at seed 0), and a first check of n_check // CHEAP_CHECK draws, until a signal
+#: (:data:`SIGNALS`) asks for the configured budget; the radius the cheap search closes on is attacked again at the
+#: configured budget before it is reported.
+CHEAP_CHECK = 10
+#: Radii per pass that k-section may choose, and the share of a bisection level's cost that a k-section level
+#: pays at its clean radii (the failing radii of a bisection are cheap, those of k-section ride along).
+K_CHOICES = (1, 2, 3, 4, 5, 7, 9, 11, 15)
+CLEAN_SHARE = 0.55
+
+
+def choose_k(samples: list[tuple[int, float]], rows: int) -> tuple[int, dict]:
+    """Radii per pass for k-section, from the measured cost of a batch against its size.
+
+    ``samples``: ``(batch size, seconds)`` of value-only batches so far (the estimate's first pass rolls out 1 and
+    then 4). A linear fit ``a + b B`` of their medians by size prices a pass of ``k * rows`` rollouts (``rows``:
+    rollouts per radius per pass), no further than twice the largest batch measured (the fit is not trusted
+    beyond what was seen; as larger batches are measured, k may grow). k radii shrink the bracket by k + 1 where
+    bisection's levels halve it, and a k-section level pays at its clean radii: the k that minimises
+    ``cost(k rows) / (CLEAN_SHARE * log2(k + 1))`` against bisection's ``cost(rows)``, where it gains at least
+    10%. Returns k and the fit (``a_s``, ``b_s``, the relative costs by k).
+
+    Example:
+        >>> choose_k([(1, 0.010), (4, 0.010), (64, 0.011)], 3)[0]   # a batch costs what one rollout does
+        15
+        >>> choose_k([(1, 0.010), (4, 0.040), (64, 0.640)], 3)[0]   # cost grows with the batch: bisection
+        1
+    """
+    by: dict[int, list[float]] = {}
+    for b_, t_ in samples:
+        by.setdefault(int(b_), []).append(float(t_))
+    if len(by) < 2 or rows < 1:
+        return 1, {"a_s": float("nan"), "b_s": float("nan"), "rows": int(rows), "relative_cost": {}}
+    B = np.array(sorted(by), dtype=float)
+    t = np.array([float(np.median(by[int(x)])) for x in B])
+    b, a = np.polyfit(B, t, 1)
+    b = max(float(b), 0.0)
+    a = max(float(np.mean(t - b * B)), 1e-9)
+    rel = {}
+    for k in K_CHOICES:
+        if k > 1 and k * rows > 2 * B.max():
+            break
+        c = a + b * k * rows
+        rel[k] = c / (a + b * rows) / (1.0 if k == 1 else CLEAN_SHARE * math.log2(k + 1))
+    best = min(rel, key=lambda k: (rel[k], k))
+    if rel[best] > 0.9:
+        best = 1
+    return best, {"a_s": a, "b_s": b, "rows": int(rows), "relative_cost": {str(k): float(v) for k, v in rel.items()}}
 
 
 def _warm_starts(warm_start: Any, obj: Objective, Cm: np.ndarray, p: float,
@@ -622,7 +795,8 @@ def _warm_starts(warm_start: Any, obj: Objective, Cm: np.ndarray, p: float,
     return warm, hints
 
 
-__all__ = ["ROAEstimate", "Level", "FLAGS", "estimate_roa", "clopper_pearson_upper", "to_sphere", "flag_disagreement",
+__all__ = ["ROAEstimate", "Level", "FLAGS", "SIGNALS", "choose_k", "estimate_roa", "clopper_pearson_upper", "to_sphere",
+           "flag_disagreement",
            "brackets_conflict"]
 
 

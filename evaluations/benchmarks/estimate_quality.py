@@ -62,8 +62,10 @@ from roa_gym.specs import wrap_angle  # noqa: E402
 from roa_gym.systems import hard  # noqa: E402
 
 RESULTS = Path(__file__).resolve().parents[1] / "results"
+#: The paper's attack as published: one random start per level (no warm starts between levels), central differences,
+#: the boundary update, plain bisection (the midpoint), no probes, no line search, no check, no invariant sets.
 PAPER = dict(restarts=1, probes=0, n_check=0, invariant=False, check_budget=0, line_points=0, grad="fd-central",
-             update="boundary")
+             update="boundary", bisection="plain", warm_levels=False, budget="full", ksection=1, accelerate=False)
 PASS_LO, PASS_HI = 0.95, 1.005
 SMOOTH_RADIUS_TOL, SMOOTH_ROLLOUT_MAX = 0.005, 1.5
 CUBIC_NS = (2, 5, 10, 20, 50, 100)
@@ -354,15 +356,51 @@ def _f(v, nd=4) -> str:
     return f"{v:.{nd}f}"
 
 
+def rollouts_against_paper(rows: list[dict], smooth: list[dict]) -> list[str]:
+    """The table of rollouts per estimate: the paper's attack as published against the default (autodiff, and
+    fd-forward, the model-free mode like the paper's), on the smooth cases, with each side's accuracy."""
+    cases = [c for c in dict.fromkeys(r["case"] for r in rows) if c.startswith(("cubic", "yin"))]
+    if not cases:
+        return []
+    out = ["## Rollouts: the paper's attack as published against the default", "",
+           "Median rollouts per estimate over the seeds (T-step rollouts, the default's sampling check included, the "
+           "invariant-set search not: it is in rollout-equivalents in the table above); accuracy as the worst "
+           "|r_hat / truth - 1| over the seeds. The goal: the default at most 1/3 of the paper's rollouts.", "",
+           "| case | seeds | paper rollouts | paper worst error | default autodiff | ratio | fd-forward | ratio "
+           "| default worst error |", "|---|---|---|---|---|---|---|---|---|"]
+    ratios = []
+    for c in cases:
+        pap = [r for r in rows if r["case"] == c and r["attack"] == "paper"]
+        ad = [r for r in rows if r["case"] == c and r["attack"] == "default" and r["grad"] == "autodiff"]
+        fd = [s_ for s_ in smooth if s_["case"] == c and s_["grad"] == "fd-forward"]
+        if not pap or not ad:
+            continue
+        mp = float(np.median([r["n_rollouts"] for r in pap]))
+        ma = float(np.median([r["n_rollouts"] for r in ad]))
+        mf = float(np.median([s_["n_rollouts"] for s_ in fd])) if fd else float("nan")
+        ep = max(abs(r["ratio"] - 1) for r in pap)
+        truth = {r.get("note", ""): r["truth"] for r in ad}
+        errs = [abs(r["ratio"] - 1) for r in ad] + [abs(s_["radius"] / truth.get(f"seed {s_['seed']}", ad[0]["truth"])
+                                                        - 1) for s_ in fd]
+        ratios.append((ma / mp, mf / mp))
+        out.append(f"| {c} | {len(pap)} | {mp:.0f} | {ep:.2%} | {ma:.0f} | {ma / mp:.2f} | "
+                   + (f"{mf:.0f} | {mf / mp:.2f}" if fd else "- | -") + f" | {max(errs):.2%} |")
+    if ratios:
+        out += ["", f"Ratio default / paper, median over the cases: autodiff {np.median([a for a, _ in ratios]):.2f}, "
+                f"fd-forward {np.nanmedian([b for _, b in ratios]):.2f}.", ""]
+    return out
+
+
 def to_markdown(rows: list[dict], truths: list[dict], smooth: list[dict], meta: dict) -> str:
     wall = meta.get("wall_s")
     lines = [
         "# Estimate quality: r_hat against known truths (roa_gym)",
         "",
-        f"Protocol: `estimate_roa` on each case, C = I; attacks side by side in one run: **paper** = "
-        f"`restarts=1, probes=0, n_check=0, invariant=False, check_budget=0, grad=\"fd-central\"`, boundary update, "
-        f"on the torch loop (`restarts=1` is one random start per level plus the project's warm starts: the last "
-        f"counterexample and the previous level's best point); **default** = estimate_roa's defaults, "
+        f"Protocol: `estimate_roa` on each case, C = I; attacks side by side in one run: **paper** = the paper's "
+        f"attack as published, on the torch loop: one random start per level and no warm starts between levels, "
+        f"central differences, the boundary update, plain bisection (the midpoint), no probes, line search, check or "
+        f"invariant-set search (`{', '.join(f'{k}={v!r}' for k, v in PAPER.items())}`); **default** = estimate_roa's "
+        f"defaults (the adaptive budget, k-section where a batch is cheap, Anderson acceleration), "
         f"`grad=\"autodiff\"` on the torch loop, and for the zoo agents also `grad=\"fd-forward\"` on GymClosedLoop "
         f"(64 gymnasium copies). Seed 0 unless noted. A case **passes** when truth x {PASS_LO} <= r_hat <= "
         f"truth x {PASS_HI}. Zoo truths are upper bounds (min of the saddle fixed point's norm and a polar grid "
@@ -392,6 +430,7 @@ def to_markdown(rows: list[dict], truths: list[dict], smooth: list[dict], meta: 
     n_pass = {a: (sum(r["pass"] for r in rows if r["attack"] == a), sum(r["attack"] == a for r in rows))
               for a in ("paper", "default")}
     lines += ["", "Passed: " + "; ".join(f"{a} {k} of {m}" for a, (k, m) in n_pass.items() if m) + ".", ""]
+    lines += rollouts_against_paper(rows, smooth)
     misses = [r for r in rows if not r["pass"] and r["attack"] == "default"]
     if misses:
         lines += ["Default-attack misses:", ""]

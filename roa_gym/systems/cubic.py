@@ -131,9 +131,10 @@ class CubicSystem:
         dtype = dtype or torch.float64
         Mt = torch.as_tensor(self.M, dtype=dtype)
         h = self.dt
+        My = _sym_matmul(Mt)
 
         def f(y):
-            return -(1.0 - ((y @ Mt) * y).sum(dim=1, keepdim=True)) * y
+            return -(1.0 - (My(y) * y).sum(dim=1, keepdim=True)) * y
 
         def step(x):
             k1 = f(x)
@@ -144,3 +145,28 @@ class CubicSystem:
 
         spec = cubic_spec(self.n, box=box, horizon=horizon, delta=delta)
         return TorchClosedLoop(step, spec, dtype=dtype, name=f"cubic-{self.n}")
+
+
+def _sym_matmul(M):
+    """``y -> y M`` for a batch y (B, n) and a symmetric M, as ``(M y^T)^T``, whose backward is the same product.
+
+    BLAS streams M once for a thin right-hand side, so a batch of a few rows costs about what one does (measured
+    at n = 10,000 in float32, MKL, 2 threads: 28 ms for 1 row and for 4), where ``y @ M`` packs M and costs about 3x
+    for 4 rows (one row stays ``y @ M``, a matrix-vector product); and the gradient ``g M^T = g M`` needs no
+    transposed pass over M.
+    """
+    import torch
+
+    class SymMatmul(torch.autograd.Function):
+        @staticmethod
+        def forward(ctx, y):
+            return product(y)
+
+        @staticmethod
+        def backward(ctx, g):
+            return product(g)
+
+    def product(y):
+        return y @ M if y.shape[0] == 1 else (M @ y.T).T  # one row: a plain matrix-vector product
+
+    return SymMatmul.apply

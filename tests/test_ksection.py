@@ -1,0 +1,158 @@
+"""k-section, the adaptive budget, Anderson acceleration and the profile (docs/method.md §2, "Wall time")."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from test_estimate_trust import Recording, _assert_bracket_invariant, _bumpy_loop
+
+from roa_gym import estimate_roa
+from roa_gym.attack import attack_level, attack_radii
+from roa_gym.config import AttackConfig, ConfigError
+from roa_gym.gradients import Objective
+from roa_gym.search import SIGNALS, ROAEstimate, choose_k
+from roa_gym.systems import CubicSystem
+from roa_gym.systems.ellipse import ellipse_loop
+
+LEGACY = dict(budget="full", ksection=1, accelerate=False)
+
+
+@pytest.mark.parametrize("n,seed", [(2, 0), (5, 1)])
+@pytest.mark.parametrize("grad", ["autodiff", "fd-forward"])
+def test_ksection_and_bisection_give_the_same_bracket_on_the_cubic(n, seed, grad):
+    s = CubicSystem.random(n, seed=seed)
+    rtol = 5e-3
+    bis = estimate_roa(s.closed_loop(), grad=grad, ksection=1, n_check=0, rtol=rtol, seed=seed)
+    kse = estimate_roa(s.closed_loop(), grad=grad, ksection=5, n_check=0, rtol=rtol, seed=seed)
+    assert kse.profile["radii_per_pass"].get("5", 0) >= 1  # five radii per pass did run
+    for e in (bis, kse):
+        assert e.r_hi - e.r_lo <= rtol * e.r_hi
+        assert e.r_lo <= s.r_star * (1 + rtol) and e.r_hi >= s.r_star * (1 - rtol)
+    assert abs(kse.radius - bis.radius) <= 2 * rtol * s.r_star
+    assert kse.profile["levels"] < bis.profile["levels"]  # fewer, wider passes
+
+
+def test_ksection_on_an_ellipse_with_known_radius():
+    loop = ellipse_loop(axes=(0.6, 1.5))  # the largest l2 ball inside the ellipse: radius 0.6, the short axis
+    for k in (1, 3, 9):
+        e = estimate_roa(loop, ksection=k, n_check=0, rtol=1e-2)
+        assert e.r_lo <= 0.6 * 1.01 and e.r_hi >= 0.6 * 0.99, k
+
+
+@pytest.mark.parametrize("k", [2, 4, 7])
+@pytest.mark.parametrize("grad", ["autodiff", "fd-forward"])
+@pytest.mark.parametrize("seed", [0, 3])
+def test_ksection_never_reports_a_radius_above_a_failing_point_it_rolled_out(k, grad, seed):
+    rng = np.random.default_rng(seed)
+    n = 2
+    loop = _bumpy_loop(n, rng.standard_normal(n), 0.4, 0.1, rng.uniform(-0.6, 0.6, n), 0.08, horizon=15)
+    C = np.eye(n)
+    rec = Recording(loop, 15)
+    est = estimate_roa(rec, grad=grad, ksection=k, seed=seed, restarts=2, steps=6, probes=8, n_check=100)
+    _assert_bracket_invariant(est, rec, C, 2)
+
+
+def test_attack_radii_answers_every_radius_above_a_failure():
+    s = CubicSystem.random(3, seed=0)
+    obj = Objective(s.closed_loop(), np.eye(3), 100, 1e-2)
+    radii = s.r_star * np.array([0.5, 0.9, 1.05, 1.3, 2.0])
+    res = attack_radii(obj, radii, 2, np.random.default_rng(0), restarts=2, steps=20, probes=4)
+    assert [r.r for r in res] == sorted(radii)
+    assert [r.found for r in res] == [False, False, True, True, True]
+    for r in res:
+        if r.found:
+            assert np.linalg.norm(r.z_fail) <= r.r * (1 + 1e-9)
+    assert sum(r.n_rollouts for r in res) == obj.n_rollouts
+
+
+def test_anderson_acceleration_reaches_the_failure_in_fewer_steps():
+    s = CubicSystem.random(200, seed=0)
+    r = 1.01 * s.r_star
+    z0 = np.random.default_rng(1).standard_normal((1, 200))
+    its = {}
+    for acc in (False, True):
+        obj = Objective(s.closed_loop(), np.eye(200), 100, 1e-2)
+        res = attack_level(obj, r, 2, np.random.default_rng(0), restarts=0, steps=60, warm_starts=[z0],
+                           accelerate=acc, patience=60)
+        assert res.found
+        its[acc] = res.iterations
+    assert its[True] < 0.75 * its[False], its
+
+
+def test_adaptive_budget_costs_less_on_a_smooth_system_at_the_same_radius():
+    s = CubicSystem.random(10, seed=0)
+    full = estimate_roa(s.closed_loop(), **LEGACY)
+    cheap = estimate_roa(s.closed_loop())
+    assert not cheap.signals and cheap.profile["budget"] == "cheap" and cheap.check_n == 100
+    assert abs(cheap.radius - full.radius) <= 2 * full.rtol * s.r_star
+    assert cheap.n_rollouts < full.n_rollouts / 3
+
+
+def test_a_probe_beating_the_warm_start_escalates_and_the_island_is_still_found():
+    # an island of failure off the ray of the first counterexample: cheap levels clear balls the island lies in,
+    # the check or a probe finds it, and the full budget takes over
+    from roa_gym.systems.hard import island_loop, island_truth
+
+    loop = island_loop()
+    truth = island_truth()
+    est = estimate_roa(loop, seed=0)
+    assert est.radius <= truth * 1.005 and est.radius >= 0.95 * truth
+    assert est.signals and all(name in SIGNALS for name, _ in est.signals)
+    assert est.profile["budget"] == "full" and est.check_n == est.n_check
+
+
+def test_narrow_cone_and_saddle_still_found_under_the_adaptive_budget():
+    from roa_gym.systems.hard import narrow_cone_loop, narrow_cone_truth, saddle_manifold_loop, saddle_manifold_truth
+
+    for loop, truth in ((narrow_cone_loop(), narrow_cone_truth()), (saddle_manifold_loop(), saddle_manifold_truth())):
+        est = estimate_roa(loop, seed=0)
+        assert 0.95 * truth <= est.radius <= 1.005 * truth, (loop, est.radius, truth)
+
+
+def test_choose_k_follows_the_measured_batch_cost():
+    flat = [(1, 0.01), (4, 0.01), (40, 0.0105)]
+    linear = [(1, 0.01), (4, 0.04), (40, 0.4)]
+    assert choose_k(flat, 3)[0] > 1
+    assert choose_k(linear, 3)[0] == 1
+    assert choose_k([(1, 0.01)], 3)[0] == 1  # one batch size: nothing to fit
+    k, fit = choose_k([(1, 0.01), (4, 0.01)], 3)
+    assert k * 3 <= 2 * 4 or k == 1  # no further than twice the largest batch measured
+    assert fit["b_s"] >= 0
+
+
+def test_profile_reports_where_the_time_goes_and_round_trips():
+    s = CubicSystem.random(3, seed=0)
+    est = estimate_roa(s.closed_loop(), n_check=50)
+    prof = est.profile
+    for key in ("rollouts", "passes", "gradient_passes", "batch_sizes", "simulate_s", "wall_s", "levels",
+                "radii_per_pass", "budget"):
+        assert key in prof, key
+    assert prof["rollouts"] == est.n_rollouts
+    assert sum(prof["batch_sizes"].values()) == prof["passes"]
+    assert sum(int(k) * v for k, v in prof["batch_sizes"].items()) == est.n_rollouts
+    assert 0 < prof["simulate_s"] <= prof["wall_s"]
+    back = ROAEstimate.from_dict(est.to_dict())
+    assert back == est and back.signals == est.signals
+
+
+def test_speed_settings_are_checked_and_legacy_keys_unchanged():
+    with pytest.raises(ConfigError, match="expected budget one of 'adaptive', 'full'"):
+        AttackConfig(budget="cheap")
+    with pytest.raises(ConfigError, match="expected ksection"):
+        AttackConfig(ksection=0)
+    with pytest.raises(ConfigError, match="expected bisection"):
+        AttackConfig(bisection="golden")
+    legacy = AttackConfig(**LEGACY).key_text()
+    assert "budget" not in legacy and "ksection" not in legacy and "accelerate" not in legacy
+    assert "budget=adaptive" in AttackConfig().key_text()
+
+
+def test_paper_attack_settings_run_plain_bisection_from_fresh_starts():
+    s = CubicSystem.random(2, seed=0)
+    est = estimate_roa(s.closed_loop(), grad="fd-central", restarts=1, probes=0, n_check=0, invariant=False,
+                       bisection="plain", warm_levels=False, line_points=0, **{**LEGACY})
+    assert abs(est.radius / s.r_star - 1) < 0.01
+    first = [h.r for h in est.history[:3]]
+    assert math.isclose(first[1], first[0] / 2, rel_tol=1e-9)  # the cap, then its half
