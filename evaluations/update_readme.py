@@ -30,7 +30,8 @@ def sections() -> dict[str, str]:
     for name, fname in (("cubic", "cubic_scaling.md"), ("agents", "agents.md"), ("rollout", "rollout_batching.md"),
                         ("render", "render_cost.md"), ("callback", "callback_warm_start.md"),
                         ("quality", "estimate_quality.md"), ("suite_ray", "suite_ray.md"), ("criteria", "criteria.md"),
-                        ("rollout_backends", "rollout_backends.md"), ("scaling_model", "scaling_model.md")):
+                        ("rollout_backends", "rollout_backends.md"), ("scaling_model", "scaling_model.md"),
+                        ("search_speed", "search_speed.md")):
         p = RESULTS / fname
         out[name] = _tables(p.read_text()) if p.exists() else f"(not generated yet: `{fname}` is missing)"
     lb = subprocess.run([sys.executable, str(ROOT / "evaluations" / "make_readme_tables.py")], capture_output=True,

@@ -449,7 +449,9 @@ def estimate_roa(
             return r_lo >= cap
         return r_hi - r_lo <= rtol * r_hi or r_hi <= r_floor
 
-    adaptive = cfg.budget == "adaptive"
+    # a configured budget of at most CHEAP_RESTARTS_MAX restarts is already cheap: the cheap levels would save less
+    # than the confirmation at the end costs (measured on the agents-table budget, restarts=2: 1.4x slower)
+    adaptive = cfg.budget == "adaptive" and restarts > CHEAP_RESTARTS_MAX
     full = not adaptive or bool(signals)
     verified = 0.0  # the largest radius cleared at the full budget
     verify: float | None = None  # a cleared radius to attack again at the full budget (after an escalation)
@@ -713,6 +715,7 @@ def _next_radii(r_lo: float, r_hi: float, cap: float, hints: list[float], k: int
 #: (:data:`SIGNALS`) asks for the configured budget; the radius the cheap search closes on is attacked again at the
 #: configured budget before it is reported.
 CHEAP_CHECK = 10
+CHEAP_RESTARTS_MAX = 2
 #: Radii per pass that k-section may choose, and the share of a bisection level's cost that a k-section level
 #: pays at its clean radii (the failing radii of a bisection are cheap, those of k-section ride along).
 K_CHOICES = (1, 2, 3, 4, 5, 7, 9, 11, 15)

@@ -107,13 +107,15 @@ def agents_part(args, rows: list) -> None:
 def big_part(args, rows: list) -> None:
     from roa_gym.systems import CubicSystem
 
-    torch.set_num_threads(2)
+    torch.set_num_threads(args.big_threads)
     t = time.perf_counter()
     s = CubicSystem.random(args.big, seed=0)
     make_s = time.perf_counter() - t
     r_star = s.r_star
     res = run(lambda: s.closed_loop(dtype=torch.float32), {**LARGE, "grad": "autodiff"})
-    rows.append({"case": f"cubic n={args.big} (float32, 2 threads)", "grad": "autodiff", "repeats": 1,
+    th = f"{args.big_threads} thread" + ("s" if args.big_threads > 1 else "")
+    rows.append({"case": f"cubic n={args.big} (float32, {th})",
+                 "grad": "autodiff", "repeats": 1,
                  "default": [res], "default_wall_s": res["wall_s"], "truth": r_star, "make_M_s": make_s,
                  "ratio_to_truth": res["radius"] / r_star})
     print(f"  n={args.big}: {res['wall_s']:.1f} s, r_hat / r* = {res['radius'] / r_star:.4f}", flush=True)
@@ -161,16 +163,24 @@ def write(args, rows: list, final: bool = False) -> str:
 
 def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--parts", nargs="+", default=["cubic", "agents", "big"], choices=["cubic", "agents", "big"])
+    ap.add_argument("--parts", nargs="*", default=["cubic", "agents", "big"], choices=["cubic", "agents", "big"])
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--agents", nargs="+", default=AGENTS)
     ap.add_argument("--big", type=int, default=10000)
+    ap.add_argument("--big-threads", type=int, default=2, help="torch threads for --big")
     ap.add_argument("--out", type=Path, default=OUT)
+    ap.add_argument("--merge", nargs="+", default=None, metavar="JSON",
+                    help="start from the rows of earlier runs' JSON files (parts run apart)")
     args = ap.parse_args(argv)
     raw = list(argv if argv is not None else sys.argv[1:])
     args.meta = machine_meta(repeats=args.repeats, command=" ".join(["python evaluations/benchmarks/search_speed.py",
                                                                        *raw]))
     rows: list = []
+    if args.merge:
+        import json
+
+        for f in args.merge:
+            rows += json.loads(Path(f).read_text())["rows"]
     for part in args.parts:
         {"cubic": cubic_part, "agents": agents_part, "big": big_part}[part](args, rows)
     print(write(args, rows, final=True))
