@@ -40,7 +40,7 @@ OUT = ROOT / "evaluations" / "results" / "search_speed"
 BEFORE = {"budget": "full", "ksection": 1, "accelerate": False}
 LARGE = {"restarts": 0, "probes": 0, "steps": 10, "n_check": 0}
 AGENT_BUDGET = {"restarts": 2, "steps": 5, "rtol": 0.05, "n_check": 64, "patience": 2}
-AGENTS = ["yin-nn-controller", "sac-pendulum-yin-state", "sac-cartpole-balance-state", "sac-invertedpendulum-v5"]
+AGENTS = ["yin-nn-controller", "sac-pendulum-yin-state", "sac-cartpole-balance-state"]
 
 
 def run(make_loop, kw: dict) -> dict:
@@ -100,7 +100,7 @@ def agents_part(args, rows: list) -> None:
         task = next(ln.split("=", 1)[1].strip().strip('"') for ln in card.splitlines() if ln.startswith("task"))
         plan = plan_evaluation(str(folder), task, **AGENT_BUDGET)
         kw = {"config": plan.job_config(plan.settings["norms"][0])}
-        rows.append(pair(f"{name} ({task})", plan.grad, plan.loop, kw, args.repeats))
+        rows.append(pair(f"{name} ({task})", plan.grad, plan.loop, kw, args.repeats if plan.grad == "autodiff" else 1))
         write(args, rows)
 
 
@@ -124,7 +124,7 @@ def big_part(args, rows: list) -> None:
 
 def to_markdown(rows: list, meta: dict) -> str:
     lines = ["# Wall time of an estimate: the search as it was against today's default (roa_gym)", "",
-             f"Side by side in one run, alternating, {meta['repeats']} repeats (medians; fd at n = 1000 once). **as it "
+             f"Side by side in one run, alternating, {meta['repeats']} repeats (medians; fd estimates once). **as it "
              "was** = `budget=\"full\", ksection=1, accelerate=False` (every level at the configured restarts and "
              "probes, the full sampling check, one radius per level, plain boundary steps); **default** = the "
              "adaptive budget, k chosen from the measured batch cost, Anderson acceleration. "

@@ -147,6 +147,10 @@ class CubicSystem:
         return TorchClosedLoop(step, spec, dtype=dtype, name=f"cubic-{self.n}")
 
 
+#: Batches up to this many rows take the thin-right-hand-side product ``(M y^T)^T`` (see _sym_matmul).
+THIN_BATCH = 16
+
+
 def _sym_matmul(M):
     """``y -> y M`` for a batch y (B, n) and a symmetric M, as ``(M y^T)^T``, whose backward is the same product.
 
@@ -167,6 +171,8 @@ def _sym_matmul(M):
             return product(g)
 
     def product(y):
-        return y @ M if y.shape[0] == 1 else (M @ y.T).T  # one row: a plain matrix-vector product
+        # one row: a plain matrix-vector product; many rows (finite differences: n + 1 per start): y @ M, whose
+        # result is contiguous for what follows (measured at n = 1000, 1001 rows: 43 ms against 73 ms)
+        return (M @ y.T).T if 1 < y.shape[0] <= THIN_BATCH else y @ M
 
     return SymMatmul.apply
