@@ -127,7 +127,7 @@ def to_markdown(rows: list, meta: dict) -> str:
              f"Side by side in one run, alternating, {meta['repeats']} repeats (medians; fd estimates once). **as it "
              "was** = `budget=\"full\", ksection=1, accelerate=False` (every level at the configured restarts and "
              "probes, the full sampling check, one radius per level, plain boundary steps); **default** = the "
-             "adaptive budget, k chosen from the measured batch cost, Anderson acceleration. "
+             "adaptive budget and Anderson acceleration, one radius per level (`ksection=1`; `auto` is opt-in). "
              f"{meta['machine']}, {meta['cpus']} cores; load average {meta.get('load_avg_start')} at the start, "
              f"{meta.get('load_avg_end')} at the end. Regenerate: `{meta['command']}`.", "",
              "| estimate | grad | as it was (s) | default (s) | speed-up | radius as it was | radius default | same "
