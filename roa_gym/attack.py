@@ -366,8 +366,8 @@ def attack_radii(objective, radii, p: float, rng: np.random.Generator, *, restar
         settle(Za, out.failed, loss, grp[rows], "gradient")
         if done():
             break
-        # rows of answered radii stop; so do stalled ones
-        keep = np.array([found_z[j] is None for j in grp[rows]], dtype=bool)
+        # rows of answered radii stop (unless the caller wants the whole curve); so do stalled ones
+        keep = np.array([found_z[j] is None or not stop_on_failure for j in grp[rows]], dtype=bool)
         if it >= 1:
             keep &= stall[rows] < patience
         if not np.all(keep):
@@ -455,7 +455,7 @@ def attack_radii(objective, radii, p: float, rng: np.random.Generator, *, restar
             Znew = Zc.reshape(len(cands), m, -1)[pick, np.arange(m)]
             if acc is not None:
                 acc.picked(rows, pick == 0)
-        keep = np.array([found_z[j] is None for j in grp[rows]], dtype=bool)
+        keep = np.array([found_z[j] is None or not stop_on_failure for j in grp[rows]], dtype=bool)
         Z[rows] = Znew
         active[rows[~keep]] = False
         it += 1

@@ -279,8 +279,8 @@ def _add_estimator_args(p: argparse.ArgumentParser, *, norms: bool = True) -> No
                    help="survival: per-coordinate half-widths around x_e, 'inf' where unbounded (default: the task's "
                         "[attack] safe_box, else none)")
     p.add_argument("--budget", choices=("adaptive", "full"), default=None,
-                   help="adaptive (default): cheap levels until a signal asks for the configured budget; full: the "
-                        "configured restarts, probes and check on every level")
+                   help="full (default): the configured restarts, probes and check on every level; adaptive: cheap "
+                        "levels until a signal asks for the configured budget, the closing radius confirmed at it")
     p.add_argument("--ksection", type=_ksection, default=None, metavar="K|auto",
                    help="radii per batched pass (default 1: bisection; 'auto': chosen from the measured batch cost)")
     p.add_argument("--seed", type=_int_at_least(0, "--seed"), default=None, help="seed (default 0)")
@@ -572,8 +572,7 @@ def _with_searched_scale(a: argparse.Namespace, plan: Any, agent: Any, task: Any
     loop = plan.loop()
     cfg = plan.job_config(plan.settings["norms"][0])
     try:
-        res = search_scaling(loop, p=cfg.p, budget=a.search_scale, seed=plan.seed,
-                             **{k: v for k, v in cfg.to_dict().items() if k not in ("p", "seed")})
+        res = search_scaling(loop, p=cfg.p, budget=a.search_scale, seed=plan.seed, config=cfg)
     finally:
         if loop is not plan.torch_loop and callable(getattr(loop, "close", None)):
             loop.close()

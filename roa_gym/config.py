@@ -81,16 +81,18 @@ class AttackConfig:
             unbounded), or ``{"low": [...], "high": [...]}``; a text ``"a,b,..."`` is read as half-widths. None:
             no box (only termination and divergence fail; the spec's admissible box scales the surrogate).
             Ignored by the other criteria.
-        budget: ``"adaptive"`` (each level starts cheap: one restart beside the warm starts and the probes, a
+        budget: ``"full"`` (the default: the configured budget on every level) or ``"adaptive"`` (each level starts
+            cheap: one restart beside the warm starts and the probes, a
             first check of ``n_check // 10``; the configured restarts and check once a signal asks for them, see
             :data:`roa_gym.search.SIGNALS`; the radius the cheap search closes on is attacked again at the
-            configured budget before it is reported) or ``"full"`` (the configured budget on every level).
+            configured budget before it is reported). Opt-in for now: the shipped leaderboards were computed with
+            ``"full"``, and a new default changes every row key.
         ksection: radii per batched pass (k-section: the bracket shrinks by k + 1 per level); 1 (the default) is
             bisection; ``"auto"`` chooses k before each pass from the measured cost of a batch against its size
             (faster where batches are cheap, but timing-dependent: two runs may choose differently, so the
             default stays 1 and estimates stay bit-reproducible).
         accelerate: Anderson acceleration of the boundary update's fixed-point iteration (a few previous steps
-            combined; no extra rollouts, a step that loses loss falls back to the plain one).
+            combined; no extra rollouts, a step that loses loss falls back to the plain one). Opt-in, as ``budget``.
         bisection: where a level splits the bracket: ``"skewed"`` (nearer r_hi, the project's) or ``"plain"``
             (the midpoint, the paper's).
         warm_levels: start each level from the last counterexample and the previous level's best point (False:
@@ -121,9 +123,9 @@ class AttackConfig:
     criterion: str = "terminal"
     settle_steps: int | None = None
     safe_box: Any = None
-    budget: str = "adaptive"
+    budget: str = "full"
     ksection: Any = 1
-    accelerate: bool = True
+    accelerate: bool = False
     bisection: str = "skewed"
     warm_levels: bool = True
 

@@ -17,6 +17,7 @@ from roa_gym.systems import CubicSystem
 from roa_gym.systems.ellipse import ellipse_loop
 
 LEGACY = dict(budget="full", ksection=1, accelerate=False)
+NEW = dict(budget="adaptive", accelerate=True)
 
 
 @pytest.mark.parametrize("n,seed", [(2, 0), (5, 1)])
@@ -24,8 +25,8 @@ LEGACY = dict(budget="full", ksection=1, accelerate=False)
 def test_ksection_and_bisection_give_the_same_bracket_on_the_cubic(n, seed, grad):
     s = CubicSystem.random(n, seed=seed)
     rtol = 5e-3
-    bis = estimate_roa(s.closed_loop(), grad=grad, ksection=1, n_check=0, rtol=rtol, seed=seed)
-    kse = estimate_roa(s.closed_loop(), grad=grad, ksection=5, n_check=0, rtol=rtol, seed=seed)
+    bis = estimate_roa(s.closed_loop(), grad=grad, ksection=1, n_check=0, rtol=rtol, seed=seed, **NEW)
+    kse = estimate_roa(s.closed_loop(), grad=grad, ksection=5, n_check=0, rtol=rtol, seed=seed, **NEW)
     assert kse.profile["radii_per_pass"].get("5", 0) >= 1  # five radii per pass did run
     for e in (bis, kse):
         assert e.r_hi - e.r_lo <= rtol * e.r_hi
@@ -84,7 +85,7 @@ def test_anderson_acceleration_reaches_the_failure_in_fewer_steps():
 def test_adaptive_budget_costs_less_on_a_smooth_system_at_the_same_radius():
     s = CubicSystem.random(10, seed=0)
     full = estimate_roa(s.closed_loop(), **LEGACY)
-    cheap = estimate_roa(s.closed_loop())
+    cheap = estimate_roa(s.closed_loop(), **NEW)
     assert not cheap.signals and cheap.profile["budget"].startswith("cheap") and cheap.check_n == 100
     assert abs(cheap.radius - full.radius) <= 2 * full.rtol * s.r_star
     assert cheap.n_rollouts < full.n_rollouts / 2
@@ -97,7 +98,7 @@ def test_a_probe_beating_the_warm_start_escalates_and_the_island_is_still_found(
 
     loop = island_loop()
     truth = island_truth()
-    est = estimate_roa(loop, seed=0)
+    est = estimate_roa(loop, seed=0, **NEW)
     assert est.radius <= truth * 1.005 and est.radius >= 0.95 * truth
     assert est.signals and all(name in SIGNALS for name, _ in est.signals)
     assert est.profile["budget"] == "full" and est.check_n == est.n_check
@@ -107,7 +108,7 @@ def test_narrow_cone_and_saddle_still_found_under_the_adaptive_budget():
     from roa_gym.systems.hard import narrow_cone_loop, narrow_cone_truth, saddle_manifold_loop, saddle_manifold_truth
 
     for loop, truth in ((narrow_cone_loop(), narrow_cone_truth()), (saddle_manifold_loop(), saddle_manifold_truth())):
-        est = estimate_roa(loop, seed=0)
+        est = estimate_roa(loop, seed=0, **NEW)
         assert 0.95 * truth <= est.radius <= 1.005 * truth, (loop, est.radius, truth)
 
 
@@ -146,7 +147,8 @@ def test_speed_settings_are_checked_and_legacy_keys_unchanged():
         AttackConfig(bisection="golden")
     legacy = AttackConfig(**LEGACY).key_text()
     assert ";budget=" not in legacy and "ksection" not in legacy and "accelerate" not in legacy
-    assert "budget=adaptive" in AttackConfig().key_text()
+    assert AttackConfig().key_text() == legacy  # the defaults are the search as it was
+    assert "budget=adaptive" in AttackConfig(budget="adaptive").key_text()
 
 
 def test_paper_attack_settings_run_plain_bisection_from_fresh_starts():

@@ -38,6 +38,7 @@ ROOT = Path(__file__).resolve().parents[2]
 OUT = ROOT / "evaluations" / "results" / "search_speed"
 #: the search as it was before the adaptive budget, k-section and the acceleration (same keys as then)
 BEFORE = {"budget": "full", "ksection": 1, "accelerate": False}
+NEW = {"budget": "adaptive", "accelerate": True}
 LARGE = {"restarts": 0, "probes": 0, "steps": 10, "n_check": 0}
 AGENT_BUDGET = {"restarts": 2, "steps": 5, "rtol": 0.05, "n_check": 64, "patience": 2}
 AGENTS = ["yin-nn-controller", "sac-pendulum-yin-state", "sac-cartpole-balance-state"]
@@ -65,7 +66,7 @@ def pair(name: str, grad: str, make_loop, kw: dict, repeats: int, truth: float |
     runs = {"before": [], "default": []}
     for _ in range(repeats):
         for side in ("before", "default"):
-            extra = BEFORE if side == "before" else {}
+            extra = BEFORE if side == "before" else NEW
             runs[side].append(run(make_loop, {**kw, **extra}))
             print(f"  {name:<34} {grad:<10} {side:<8} {runs[side][-1]['wall_s']:8.2f} s  radius "
                   f"{runs[side][-1]['radius']:.5f}  rollouts {runs[side][-1]['rollouts']}", flush=True)
