@@ -124,15 +124,15 @@ def big_part(args, rows: list) -> None:
 
 
 def to_markdown(rows: list, meta: dict) -> str:
-    lines = ["# Wall time of an estimate: the search as it was against today's default (roa_gym)", "",
+    lines = ["# Wall time of an estimate: the search as it was (the default) against the new search (roa_gym)", "",
              f"Side by side in one run, alternating, {meta['repeats']} repeats (medians; fd estimates once). **as it "
              "was** = `budget=\"full\", ksection=1, accelerate=False` (every level at the configured restarts and "
-             "probes, the full sampling check, one radius per level, plain boundary steps); **default** = the "
-             "adaptive budget and Anderson acceleration, one radius per level (`ksection=1`; `auto` is opt-in). "
+             "probes, the full sampling check, one radius per level, plain boundary steps); **new** = "
+             "`budget=\"adaptive\", accelerate=True` (opt-in settings; one radius per level, `ksection=1`). "
              f"{meta['machine']}, {meta['cpus']} cores; load average {meta.get('load_avg_start')} at the start, "
              f"{meta.get('load_avg_end')} at the end. Regenerate: `{meta['command']}`.", "",
-             "| estimate | grad | as it was (s) | default (s) | speed-up | radius as it was | radius default | same "
-             "within rtol | rollouts as it was | rollouts default | passes as it was | passes default | radii per pass "
+             "| estimate | grad | as it was (s) | new (s) | speed-up | radius as it was | radius new | same "
+             "within rtol | rollouts as it was | rollouts new | passes as it was | passes new | radii per pass "
              "| signals |", "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
         if "before" not in r:
