@@ -272,6 +272,10 @@ def attack_radii(objective, radii, p: float, rng: np.random.Generator, *, restar
     def done() -> bool:
         return stop_on_failure and all(f is not None for f in found_z)
 
+    def climbing(rows: np.ndarray) -> np.ndarray:
+        """Which of these rows go on: those of radii not answered yet (all of them if the caller wants the curve)."""
+        return np.array([found_z[j] is None or not stop_on_failure for j in grp[rows]], dtype=bool)
+
     first = None  # the outcome of Z's rows from the first value-only batch (warm starts beside the probes)
     if P is not None:
         objective.phase = "probe"
@@ -367,7 +371,7 @@ def attack_radii(objective, radii, p: float, rng: np.random.Generator, *, restar
         if done():
             break
         # rows of answered radii stop (unless the caller wants the whole curve); so do stalled ones
-        keep = np.array([found_z[j] is None or not stop_on_failure for j in grp[rows]], dtype=bool)
+        keep = climbing(rows)
         if it >= 1:
             keep &= stall[rows] < patience
         if not np.all(keep):
@@ -455,7 +459,7 @@ def attack_radii(objective, radii, p: float, rng: np.random.Generator, *, restar
             Znew = Zc.reshape(len(cands), m, -1)[pick, np.arange(m)]
             if acc is not None:
                 acc.picked(rows, pick == 0)
-        keep = np.array([found_z[j] is None or not stop_on_failure for j in grp[rows]], dtype=bool)
+        keep = climbing(rows)
         Z[rows] = Znew
         active[rows[~keep]] = False
         it += 1

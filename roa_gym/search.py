@@ -397,8 +397,12 @@ def estimate_roa(
     # x_e itself, and the same two starts twice: is the loop deterministic, and does x_e hold?
     obj.phase = "precheck"
     zq = sample_ball(rng, 2, spec.n, p, cap)
-    pre = obj.value(np.zeros((1, spec.n)))  # two batches, of 1 and of 4: their costs calibrate k-section
-    pre4 = obj.value(np.concatenate([zq, zq]))
+    if cfg.ksection == "auto":  # two batches, of 1 and of 4: their costs calibrate k-section
+        pre = obj.value(np.zeros((1, spec.n)))
+        pre4 = obj.value(np.concatenate([zq, zq]))
+    else:
+        both = obj.value(np.concatenate([np.zeros((1, spec.n)), zq, zq]))
+        pre, pre4 = both.take(slice(0, 1)), both.take(slice(1, 5))
     if _differs(pre4.loss[0:2], pre4.loss[2:4]) or np.any(pre4.failed[0:2] != pre4.failed[2:4]):
         flags.append("stochastic-loop")
         signals.append(("stochastic-loop", 0.0))
@@ -479,7 +483,6 @@ def estimate_roa(
                 verify = r_lo
 
     r = hints.pop(0) if hints else None
-    passes = 0
     while not (r_hi == 0.0):
         levels = 0
         while (verify is not None or not done()) and levels < max_levels and not over_budget():
@@ -487,12 +490,9 @@ def estimate_roa(
                 radii, verify = [verify], None
             else:
                 verify = None
-                if r is None or not r_lo < r < r_hi:
-                    r = None
                 radii = _next_radii(r_lo, r_hi, cap, hints, pick_k(), r, cfg.bisection)
             k_used[len(radii)] = k_used.get(len(radii), 0) + 1
             levels += 1
-            passes += 1
             lt = time.perf_counter()
             starts = []
             if cfg.warm_levels or not history:
@@ -530,9 +530,8 @@ def estimate_roa(
                 escalate("bracket-reopened", r_hi)
             # the flat-loss flag's test (the last two clean levels flat), once the bracket has closed: deep inside
             # the ROA a flat loss is what converging looks like, next to r_hi it means the gradients are blind
-            last2 = [h for h in history if not h.found and h.iterations > 0][-2:]
-            if done() and last2 and all(h.grad_max * h.r < FLAT_LOSS * crit.loss_scale for h in last2):
-                escalate("flat-loss", last2[-1].r)
+            if done() and _flat_last_levels(history, crit.loss_scale):
+                escalate("flat-loss", [h for h in history if not h.found and h.iterations > 0][-1].r)
             if found_ and ray_points and cex_z is not None:
                 obj.phase = "ray"
                 before = obj.n_rollouts
@@ -574,13 +573,13 @@ def estimate_roa(
         flags.append("check-failures")
     if reopened & {"probe", "check"}:
         flags.append("probes-beat-gradients")
-    clean = [h for h in history if not h.found and h.iterations > 0][-2:]
-    if clean and all(h.grad_max * h.r < FLAT_LOSS * crit.loss_scale for h in clean):
+    if _flat_last_levels(history, crit.loss_scale):
         flags.append("flat-loss")
 
     cex = None if cex_z is None else tuple(float(v) for v in obj.to_x(cex_z[None])[0])
     wall = time.perf_counter() - t0
-    profile = {**obj.profile(), "invariant_rollouts": int(inv_rollouts), "wall_s": wall, "levels": int(passes),
+    profile = {**obj.profile(), "invariant_rollouts": int(inv_rollouts), "wall_s": wall,
+               "levels": int(sum(k_used.values())),
                "radii_per_pass": {str(k): int(v) for k, v in sorted(k_used.items())},
                "budget": "full" if signals or not adaptive else "cheap, confirmed at the full budget"
                if confirmed is not None else "cheap"}
@@ -604,6 +603,12 @@ def estimate_roa(
         check_budget=int(check_budget), n_check=int(n_check), config=cfg, profile=profile, extra=extra,
         signals=tuple((str(a), float(b)) for a, b in signals),
     )
+
+
+def _flat_last_levels(history: list[Level], scale: float) -> bool:
+    """The flat-loss test: the last two clean levels with gradient steps saw ``grad_max * r < FLAT_LOSS * scale``."""
+    clean = [h for h in history if not h.found and h.iterations > 0][-2:]
+    return bool(clean) and all(h.grad_max * h.r < FLAT_LOSS * scale for h in clean)
 
 
 def _differs(a: np.ndarray, b: np.ndarray) -> bool:

@@ -198,7 +198,7 @@ def test_loop_with_the_wrong_number_of_columns_is_one_clear_error():
             return score(self.spec, delta, np.zeros(len(x0)), np.zeros((len(x0), 3)), horizon=horizon)
 
     loop = ThreeColumns()
-    with pytest.raises(ValueError, match=re.escape("expected the closed loop's final states of shape (1, 2)")):
+    with pytest.raises(ValueError, match=re.escape("expected the closed loop's final states of shape (5, 2)")):
         estimate_roa(loop, grad="fd-forward", invariant=False)
 
 
