@@ -75,7 +75,10 @@ class Objective:
         self.loop = loop
         self.spec = loop.spec
         self.C = np.asarray(C, dtype=np.float64)
-        self.Cinv = np.linalg.inv(self.C)
+        #: 1 / diag(C) where C is diagonal (the default): z <-> x then scale coordinate by coordinate, the same
+        #: numbers as the products with the n x n matrices, which at large n cost more than a rollout
+        self._cinv_diag = _inverse_diagonal(self.C)
+        self.Cinv = np.diag(self._cinv_diag) if self._cinv_diag is not None else np.linalg.inv(self.C)
         self.horizon = int(horizon)
         self.delta = float(delta)
         self.grad_mode = check_grad_mode(grad)
@@ -143,10 +146,14 @@ class Objective:
 
     def to_x(self, z: np.ndarray) -> np.ndarray:
         """``x = x_e + C^-1 z`` for a batch."""
+        if self._cinv_diag is not None:
+            return self.spec.xe + z * self._cinv_diag
         return self.spec.xe + z @ self.Cinv.T
 
     def to_z(self, x: np.ndarray) -> np.ndarray:
         """``z = C d(x, x_e)`` for a batch (angles wrapped)."""
+        if self._cinv_diag is not None:
+            return self.spec.diff(x) * np.diagonal(self.C)
         return self.spec.diff(x) @ self.C.T
 
     def value(self, z: np.ndarray) -> Outcome:
@@ -197,8 +204,10 @@ class Objective:
         t = time.perf_counter()
         zt = torch.as_tensor(z, dtype=dtype).requires_grad_(True)
         xe = torch.as_tensor(self.spec.xe, dtype=dtype)
-        Cinv_t = torch.as_tensor(self.Cinv.T, dtype=dtype)
-        x0 = xe + zt @ Cinv_t
+        if self._cinv_diag is not None:
+            x0 = xe + zt * torch.as_tensor(self._cinv_diag, dtype=dtype)
+        else:
+            x0 = xe + zt @ torch.as_tensor(self.Cinv.T, dtype=dtype)
         if self._by_name:
             loss, final = self.loop.torch_loss(x0, self.horizon, criterion=self.criterion)
         else:
@@ -273,3 +282,13 @@ def gradient(loop: ClosedLoop, x0: np.ndarray, *, mode: str = "autodiff", C: np.
     gz = obj.evaluate((x0 - spec.xe) @ Cm.T).grad
     # dL/dx = C^T dL/dz
     return gz @ Cm
+
+
+def _inverse_diagonal(C: np.ndarray) -> np.ndarray | None:
+    """``1 / diag(C)`` for a square C with a non-zero diagonal and nothing off it; None for any other C."""
+    if C.ndim != 2 or C.shape[0] != C.shape[1]:
+        return None
+    d = np.diagonal(C)
+    if not np.all(d != 0) or np.count_nonzero(C) != C.shape[0]:
+        return None
+    return 1.0 / d

@@ -591,7 +591,7 @@ def estimate_roa(
     return ROAEstimate(
         radius=float(radius), r_lo=float(r_lo), r_hi=float(r_hi), r_max=float(cap), at_cap=r_hi == math.inf,
         counterexample=cex, counterexample_loss=float(cex_loss), p=p,
-        C=tuple(tuple(float(v) for v in row) for row in Cm), horizon=T, delta=dl, grad=grad, update=update,
+        C=tuple(map(tuple, Cm.tolist())), horizon=T, delta=dl, grad=grad, update=update,
         restarts=int(restarts), steps=int(steps), probes=int(probes), ray_points=int(ray_points),
         rtol=float(rtol), eps=float(eps), alpha=float(alpha),
         tail_from=tail_from, seed=int(seed), n_rollouts=int(obj.n_rollouts),

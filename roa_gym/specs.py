@@ -251,7 +251,8 @@ class StateSpec:
             )
         if not np.all(np.isfinite(Cm)):
             raise ValueError("expected a finite C, actual value contains inf or nan")
-        cond = np.linalg.cond(Cm)
+        d = self._diagonal(Cm)  # a diagonal C (the default): its condition number without an SVD of n x n
+        cond = float(d.max() / d.min()) if d is not None else np.linalg.cond(Cm)
         if not math.isfinite(cond) or cond > 1e12:
             raise ValueError(f"expected an invertible C, actual condition number: {cond:.3g}; pass a non-singular C")
         return Cm
@@ -266,12 +267,13 @@ class StateSpec:
         """
         p = parse_norm(p)
         Cm = self.check_C(C)
-        Cinv = np.linalg.inv(Cm)
+        d = self._diagonal(Cm)
         xe = self.xe
         h = np.minimum(xe - np.asarray(self.low), np.asarray(self.high) - xe)
         for i in self.periodic:
             h[i] = min(h[i], math.pi)
-        rows = norm(Cinv, dual_norm(p), axis=1)
+        # row i of C^-1 is e_i / d_i for a diagonal C (no n x n inverse): its norm 1 / |d_i| in every norm
+        rows = 1.0 / d if d is not None else norm(np.linalg.inv(Cm), dual_norm(p), axis=1)
         with np.errstate(divide="ignore", invalid="ignore"):
             caps = np.where(rows > 0, h / rows, np.inf)
         r = float(np.min(caps))
@@ -308,10 +310,13 @@ class StateSpec:
             return np.ones(self.n) if self.scale is None else np.asarray(self.scale, dtype=np.float64)
         Cm = np.asarray(C, dtype=np.float64)
         d = Cm if Cm.ndim == 1 else (np.diag(Cm) if Cm.ndim == 2 and Cm.shape == (self.n, self.n) else None)
-        if d is None or d.shape != (self.n,) or (Cm.ndim == 2 and np.count_nonzero(Cm - np.diag(d))):
+        if d is None or d.shape != (self.n,):
             return None
         d = np.abs(d)
-        return d if np.all(np.isfinite(d)) and np.all(d > 0) else None
+        if not (np.all(np.isfinite(d)) and np.all(d > 0)):
+            return None
+        # every diagonal entry is non-zero: C is diagonal iff it has no other non-zero entry (no n x n temporaries)
+        return d if Cm.ndim == 1 or np.count_nonzero(Cm) == self.n else None
 
     def ball_box_fraction(self, r: float, C: Any | None = None, p: Any = 2) -> tuple[float, str]:
         """The fraction of the admissible box's volume that the ball ``{x : ||C (x - x_e)||_p <= r}`` covers.

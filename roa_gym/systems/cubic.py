@@ -149,17 +149,49 @@ class CubicSystem:
 
 #: Batches up to this many rows take the thin-right-hand-side product ``(M y^T)^T`` (see _sym_matmul).
 THIN_BATCH = 16
+#: Batches up to this many rows, on a CPU matrix of at least SYMV_MIN_N rows, take BLAS's symmetric product ?symv
+#: row by row (see _sym_matmul).
+SYMV_ROWS = 3
+SYMV_MIN_N = 256
+
+
+def _symv(M):
+    """``y -> y M`` row by row through BLAS's ``ssymv``/``dsymv`` (scipy's), for a CPU float32/float64 M; None where
+    that does not apply (another device or dtype, a small M, no scipy BLAS)."""
+    import torch
+
+    if M.device.type != "cpu" or M.dtype not in (torch.float32, torch.float64) or M.shape[0] < SYMV_MIN_N:
+        return None
+    try:
+        from scipy.linalg import blas
+    except ImportError:  # pragma: no cover - scipy is a dependency
+        return None
+    fn = blas.ssymv if M.dtype == torch.float32 else blas.dsymv
+    # M is symmetric, so its transpose is M itself, and the transpose of a C-ordered array is the Fortran-ordered
+    # array BLAS takes without a copy; lower=1 of that view is the upper triangle of M: read once, half the matrix
+    Mf = M.contiguous().numpy().T
+
+    def product(y):
+        rows = y.detach().to(M.dtype).contiguous().numpy()
+        return torch.from_numpy(np.stack([fn(1.0, Mf, row, lower=1) for row in rows]))
+
+    return product
 
 
 def _sym_matmul(M):
-    """``y -> y M`` for a batch y (B, n) and a symmetric M, as ``(M y^T)^T``, whose backward is the same product.
+    """``y -> y M`` for a batch y (B, n) and a symmetric M, whose backward is the same product.
 
-    BLAS streams M once for a thin right-hand side, so a batch of a few rows costs about what one does (measured
-    at n = 10,000 in float32, MKL, 2 threads: 28 ms for 1 row and for 4), where ``y @ M`` packs M and costs about 3x
-    for 4 rows (one row stays ``y @ M``, a matrix-vector product); and the gradient ``g M^T = g M`` needs no
-    transposed pass over M.
+    The product is memory-bound at large n: it streams M once per call. On a CPU, a batch of up to SYMV_ROWS rows
+    goes row by row through BLAS's symmetric matrix-vector product, which reads one triangle of M, half the matrix
+    (measured at n = 10,000 in float32, 2 threads: 8-10 ms per row, against 24 ms for torch's ``M @ y``, MKL); a few
+    rows more take ``(M y^T)^T``, for which BLAS streams M about once (34 ms for 4 rows, where ``y @ M`` packs M and
+    costs about 3x); many rows (finite differences: n + 1 per start) take ``y @ M``, whose result is contiguous for
+    what follows (measured at n = 1000, 1001 rows: 43 ms against 73 ms). The gradient ``g M^T = g M`` is the same
+    product: no transposed pass over M.
     """
     import torch
+
+    symv = _symv(M)
 
     class SymMatmul(torch.autograd.Function):
         @staticmethod
@@ -171,8 +203,9 @@ def _sym_matmul(M):
             return product(g)
 
     def product(y):
-        # one row: a plain matrix-vector product; many rows (finite differences: n + 1 per start): y @ M, whose
-        # result is contiguous for what follows (measured at n = 1000, 1001 rows: 43 ms against 73 ms)
-        return (M @ y.T).T if 1 < y.shape[0] <= THIN_BATCH else y @ M
+        b = y.shape[0]
+        if symv is not None and b <= SYMV_ROWS:
+            return symv(y)
+        return (M @ y.T).T if 1 < b <= THIN_BATCH else y @ M
 
     return SymMatmul.apply
