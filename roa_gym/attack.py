@@ -188,7 +188,9 @@ def attack_radii(objective, radii, p: float, rng: np.random.Generator, *, restar
 
     ``accelerate``: Anderson acceleration (depth :data:`ANDERSON_DEPTH`) of the boundary update's fixed-point
     iteration ``z <- r g(z) / ||g(z)||`` (l2 only): the next point combines the last few steps; a combined
-    point whose loss falls below its predecessor's is dropped for the plain step.
+    point whose loss falls below its predecessor's is dropped for the plain step. A level out of steps while its
+    loss still accelerates is then extended only where the climb, kept up, would reach the failure threshold within
+    another ``steps`` (see :func:`_accelerating`).
     """
     if update not in UPDATES:
         raise ValueError(f"expected update in {UPDATES}, actual value: {update!r}")
@@ -335,7 +337,8 @@ def attack_radii(objective, radii, p: float, rng: np.random.Generator, *, restar
     active = np.array([found_z[j] is None for j in grp], dtype=bool)
     limit = steps
     while True:
-        if it == limit and extend > (limit - steps) // max(steps, 1) and _accelerating(curve):
+        if it == limit and extend > (limit - steps) // max(steps, 1) and _accelerating(
+                curve, threshold=getattr(objective, "delta", None), ahead=steps if accelerate else 0):
             limit += steps  # out of steps while the loss still accelerates: this level may yet fail
         need_grad = it < limit
         # only the starts still climbing are rolled out: a start stalled for ``patience`` iterations
@@ -538,17 +541,31 @@ def _probe_radii(Rrows: np.ndarray, ev, n: int, central: np.ndarray) -> np.ndarr
 _EXTRAPOLATE = (3.0, 10.0, 30.0)
 
 
-def _accelerating(curve: list[float], k: int = 3, factor: float = 1.1) -> bool:
+def _accelerating(curve: list[float], k: int = 3, factor: float = 1.1, threshold: float | None = None,
+                  ahead: int = 0) -> bool:
     """Whether the best loss still climbs faster and faster, on a log scale: each of its last k steps gained,
     and the last gained more than ``factor`` times the one k - 1 steps before (a failing set the attack is
-    closing in on; below the boundary the log-loss flattens out instead)."""
+    closing in on; below the boundary the log-loss flattens out instead).
+
+    With a finite failure ``threshold`` (in loss units) and ``ahead`` steps: also whether the climb, kept up at its
+    current acceleration (each gain the last one times its measured growth per step) for ``ahead`` more steps,
+    would reach the threshold. Just below a failure boundary the log-loss also accelerates (on the cubic, log of
+    ``s / (1 - s)``), but so slowly that no number of steps of this kind would make the level fail: it then ends.
+    """
     if len(curve) < k + 1:
         return False
     c = np.asarray(curve[-(k + 1):], dtype=np.float64)
     if not np.all(np.isfinite(c)) or np.any(c <= 0):
         return False
     d = np.diff(np.log(c))
-    return bool(np.all(d > 0) and d[-1] > factor * d[0])
+    if not (np.all(d > 0) and d[-1] > factor * d[0]):
+        return False
+    if threshold is None or not np.isfinite(threshold) or threshold <= 0 or ahead <= 0:
+        return True
+    gap = math.log(threshold) - math.log(c[-1])
+    q = max(1.0, float(np.min(d[1:] / d[:-1])))  # growth of the gain per step: the slowest of the last k
+    reach = d[-1] * (ahead if q == 1 else q * (q ** ahead - 1) / (q - 1))
+    return bool(reach >= gap)
 
 
 def _sphere_line(objective, Z: np.ndarray, g: np.ndarray, r, p: float, k: int):

@@ -82,6 +82,76 @@ def test_anderson_acceleration_reaches_the_failure_in_fewer_steps():
     assert its[True] < 0.75 * its[False], its
 
 
+@pytest.mark.parametrize("dtype", ["float32", "float64"])
+def test_the_cubic_symmetric_product_is_y_m_and_its_own_gradient(dtype):
+    # every path of _sym_matmul (BLAS ?symv row by row, the thin product, y @ M) against the plain product
+    import torch
+
+    from roa_gym.systems.cubic import SYMV_MIN_N, SYMV_ROWS, THIN_BATCH, _sym_matmul, random_pd_matrix
+
+    dt = getattr(torch, dtype)
+    n = SYMV_MIN_N + 44
+    M = torch.as_tensor(random_pd_matrix(n, 0), dtype=dt)
+    prod = _sym_matmul(M)
+    tol = 1e-4 if dtype == "float32" else 1e-10
+    for b in (1, SYMV_ROWS, SYMV_ROWS + 1, THIN_BATCH + 3):
+        y = torch.randn(b, n, dtype=dt, generator=torch.Generator().manual_seed(b), requires_grad=True)
+        out = prod(y)
+        assert out.dtype == dt and out.shape == (b, n)
+        torch.testing.assert_close(out, y.detach() @ M, rtol=tol, atol=tol)
+        w = torch.randn(b, n, dtype=dt)
+        (out * w).sum().backward()
+        torch.testing.assert_close(y.grad, w @ M.T, rtol=tol, atol=tol)
+
+
+def test_a_diagonal_c_takes_no_n_by_n_work_and_gives_the_same_numbers():
+    # C diagonal (the default): the condition number, r_max and z <-> x from the diagonal, equal to the dense forms
+    import torch
+
+    from roa_gym.specs import StateSpec, dual_norm, norm
+
+    n = 7
+    spec = StateSpec(names=tuple(f"x{i}" for i in range(n)), equilibrium=(0.1,) * n, low=(-2.0,) * n,
+                     high=(3.0,) * n)
+    C = np.diag(np.linspace(-2.0, 5.0, n + 1)[np.arange(n + 1) != 2])  # signed, no zero
+    Cinv = np.linalg.inv(C)
+    assert spec._diagonal(C) is not None and spec._diagonal(C + 1e-9 * np.ones((n, n))) is None
+    assert spec.check_C(C) is not None
+    for p in (1, 2, math.inf):
+        dense = float(np.min(np.minimum(spec.xe + 2.0, 3.0 - spec.xe) / norm(Cinv, dual_norm(p), axis=1)))
+        assert spec.r_max(C, p) == pytest.approx(dense, rel=1e-12)
+    with pytest.raises(ValueError, match="invertible"):
+        spec.check_C(np.diag([1.0] * (n - 1) + [1e-13]))
+    s = CubicSystem.random(n, seed=0)
+    loop = s.closed_loop(horizon=20)
+    obj = Objective(loop, C, 20, 1e-2)
+    z = np.random.default_rng(0).standard_normal((3, n)) * 0.3
+    np.testing.assert_array_equal(obj.to_x(z), z @ Cinv.T)
+    np.testing.assert_allclose(obj.to_z(obj.to_x(z)), z, rtol=1e-12)
+    ev = obj.evaluate(z)
+    zt = torch.as_tensor(z, dtype=torch.float64).requires_grad_(True)
+    loss, _ = loop.torch_loss(zt @ torch.as_tensor(Cinv.T), 20)
+    (g,) = torch.autograd.grad(loss.sum(), zt)
+    np.testing.assert_allclose(ev.grad, g.numpy(), rtol=1e-10)
+
+
+def test_extension_only_where_the_climb_can_reach_the_threshold():
+    from roa_gym.attack import _accelerating
+
+    curve = [1e-8, 1.05e-8, 1.12e-8, 1.22e-8]  # accelerating on a log scale, 13 e-folds below delta = 1e-2
+    assert _accelerating(curve)
+    assert not _accelerating(curve, threshold=1e-2, ahead=10)  # at this pace 10 more steps gain about 5 of the 13
+    assert _accelerating(curve, threshold=2e-8, ahead=10)  # the threshold within reach
+    assert _accelerating(curve, threshold=float("inf"), ahead=10)  # no finite threshold: the plain rule
+    assert not _accelerating([1e-8, 2e-8, 4e-8, 8e-8], threshold=1.0, ahead=100)  # not accelerating at all
+    # the cubic level 0.57% above r* that the extension exists for still gets it under accelerate=True
+    s = CubicSystem.random(100, seed=1)
+    obj = Objective(s.closed_loop(horizon=100, delta=1e-2), np.eye(100), 100, 1e-2)
+    ext = attack_level(obj, 1.0057 * s.r_star, 2, np.random.default_rng(0), restarts=4, steps=20, probes=32,
+                       line_points=4, extend=2, accelerate=True)
+    assert ext.found
+
+
 def test_adaptive_budget_costs_less_on_a_smooth_system_at_the_same_radius():
     s = CubicSystem.random(10, seed=0)
     full = estimate_roa(s.closed_loop(), **LEGACY)
