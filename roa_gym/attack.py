@@ -547,9 +547,9 @@ def _accelerating(curve: list[float], k: int = 3, factor: float = 1.1, threshold
     and the last gained more than ``factor`` times the one k - 1 steps before (a failing set the attack is
     closing in on; below the boundary the log-loss flattens out instead).
 
-    With a finite failure ``threshold`` (in loss units) and ``ahead`` steps: also whether the climb, kept up at its
-    current acceleration (each gain the last one times its measured growth per step) for ``ahead`` more steps,
-    would reach the threshold. Just below a failure boundary the log-loss also accelerates (on the cubic, log of
+    With a finite failure ``threshold`` (in loss units) and ``ahead`` steps: also whether the climb, kept up for
+    ``ahead`` more steps at its current acceleration (each gain the one before times the slowest growth per step
+    of the last k gains), would reach the threshold. Just below a failure boundary the log-loss also accelerates (on the cubic, log of
     ``s / (1 - s)``), but so slowly that no number of steps of this kind would make the level fail: it then ends.
     """
     if len(curve) < k + 1:

@@ -11,8 +11,9 @@ Parts:
   budget of ``cubic_scaling.py`` (warm starts only, no probes, 10 steps per level, no sampling check).
 - ``agents``: the shipped state agents' estimates on their tasks (the agents-table budget), by the gradient mode the
   evaluation picks (autodiff through a torch model, fd-forward through the black-box env).
-- ``big``: the cubic at n = ``--big`` (10,000) by autodiff, today's default only (the search as it was took 31 min
-  there: ``cubic_scaling.md``); its r_hat / r* and its profile (rollouts, passes, batch sizes, simulate time).
+- ``big``: the cubic at n = ``--big`` (10,000) by autodiff, once each (the search as it was took 31 min there,
+  ``cubic_scaling.md``, before the cubic's product went through BLAS's symmetric ?symv and a diagonal C stopped
+  costing n x n work); r_hat / r* and the profile (rollouts, passes, simulate time).
 
 Each pair runs the two searches alternately, ``--repeats`` times; the table gives medians, the ratio of medians and
 the radii (the same within rtol is the requirement). Writes ``evaluations/results/search_speed.{json,md}``.
@@ -113,13 +114,13 @@ def big_part(args, rows: list) -> None:
     s = CubicSystem.random(args.big, seed=0)
     make_s = time.perf_counter() - t
     r_star = s.r_star
-    res = run(lambda: s.closed_loop(dtype=torch.float32), {**LARGE, "grad": "autodiff"})
     th = f"{args.big_threads} thread" + ("s" if args.big_threads > 1 else "")
-    rows.append({"case": f"cubic n={args.big} (float32, {th})",
-                 "grad": "autodiff", "repeats": 1,
-                 "default": [res], "default_wall_s": res["wall_s"], "truth": r_star, "make_M_s": make_s,
-                 "ratio_to_truth": res["radius"] / r_star})
-    print(f"  n={args.big}: {res['wall_s']:.1f} s, r_hat / r* = {res['radius'] / r_star:.4f}", flush=True)
+    row = pair(f"cubic n={args.big} (float32, {th})", "autodiff", lambda: s.closed_loop(dtype=torch.float32),
+               {**LARGE, "grad": "autodiff"}, 1, r_star)
+    row.update(big=True, make_M_s=make_s, ratio_to_truth=row["radius_default"] / r_star,
+               ratio_before=row["radius_before"] / r_star)
+    rows.append(row)
+    print(f"  n={args.big}: {row['default_wall_s']:.1f} s, r_hat / r* = {row['ratio_to_truth']:.4f}", flush=True)
     write(args, rows)
 
 
@@ -144,15 +145,19 @@ def to_markdown(rows: list, meta: dict) -> str:
                      f"| **{r['speedup']:.2f}x** | {r['radius_before']:.5f} | {r['radius_default']:.5f} "
                      f"| {'yes' if r['same_radius'] else '**no**'} | {b['rollouts']} | {d['rollouts']} "
                      f"| {b['passes']} | {d['passes']} | {k} | {sig} |")
-    big = [r for r in rows if "before" not in r]
-    for r in big:
-        d = r["default"][0]
-        lines += ["", f"**{r['case']}, autodiff, default search:** {d['wall_s']:.0f} s ({d['wall_s'] / 60:.1f} min; "
-                  f"making M, not included: {r['make_M_s']:.0f} s), r_hat / r* = {r['ratio_to_truth']:.4f}; "
-                  f"{d['rollouts']} rollouts in {d['passes']} batched passes ({d['gradient_passes']} with a backward "
-                  f"pass), {d['simulate_s']:.0f} s of it in the closed loop; batch sizes "
-                  + ", ".join(f"{k} x{v}" for k, v in d["batch_sizes"].items())
-                  + ". The search as it was took 1860 s (31 min) for 73 rollouts there (`cubic_scaling.md`)."]
+    for r in rows:
+        if not r.get("big"):
+            continue
+        b, d = r["before"][0], r["default"][0]
+        lines += ["", f"**{r['case']}, autodiff:** the new search {d['wall_s']:.0f} s ({d['wall_s'] / 60:.1f} min), "
+                  f"r_hat / r* = {r['ratio_to_truth']:.4f}, {d['rollouts']} rollouts in {d['passes']} batched passes "
+                  f"({d['gradient_passes']} with a backward pass), {d['simulate_s']:.0f} s of it in the closed loop; "
+                  f"the search as it was {b['wall_s']:.0f} s ({b['wall_s'] / 60:.1f} min), r_hat / r* = "
+                  f"{r['ratio_before']:.4f}, {b['rollouts']} rollouts (making M, not included: {r['make_M_s']:.0f} s). "
+                  "Before the cubic's product went through BLAS's symmetric `?symv` (24 ms per row at this n with "
+                  "torch's `M @ y`, 8-10 ms now: 27 s for a forward and backward pass of one row, 7.6 s now) and a "
+                  "diagonal C stopped costing n x n work (an SVD and two inverses, about 500 s), the search as it "
+                  "was took 1860 s (31 min) here for 73 rollouts (`cubic_scaling.md`)."]
     lines.append("")
     return "\n".join(lines)
 
