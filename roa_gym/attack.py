@@ -549,8 +549,9 @@ def _accelerating(curve: list[float], k: int = 3, factor: float = 1.1, threshold
 
     With a finite failure ``threshold`` (in loss units) and ``ahead`` steps: also whether the climb, kept up for
     ``ahead`` more steps at its current acceleration (each gain the one before times the slowest growth per step
-    of the last k gains), would reach the threshold. Just below a failure boundary the log-loss also accelerates (on the cubic, log of
-    ``s / (1 - s)``), but so slowly that no number of steps of this kind would make the level fail: it then ends.
+    of the last k gains), would reach the threshold. Just below a failure boundary the log-loss also accelerates
+    (on the cubic, log of ``s / (1 - s)``), but so slowly that no number of steps of this kind would make the level
+    fail: it then ends.
     """
     if len(curve) < k + 1:
         return False
