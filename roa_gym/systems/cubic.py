@@ -204,7 +204,7 @@ def _sym_matmul(M):
 
     def product(y):
         b = y.shape[0]
-        if symv is not None and b <= SYMV_ROWS:
+        if symv is not None and 0 < b <= SYMV_ROWS:
             return symv(y)
         return (M @ y.T).T if 1 < b <= THIN_BATCH else y @ M
 
