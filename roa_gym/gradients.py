@@ -77,7 +77,7 @@ class Objective:
         self.C = np.asarray(C, dtype=np.float64)
         #: 1 / diag(C) where C is diagonal (the default): z <-> x then scale coordinate by coordinate, the same
         #: numbers as the products with the n x n matrices, which at large n cost more than a rollout
-        self._cinv_diag = _inverse_diagonal(self.C)
+        self._cinv_diag = 1.0 / np.diagonal(self.C) if self.spec._diagonal(self.C) is not None else None
         self.Cinv = np.diag(self._cinv_diag) if self._cinv_diag is not None else np.linalg.inv(self.C)
         self.horizon = int(horizon)
         self.delta = float(delta)
@@ -282,13 +282,3 @@ def gradient(loop: ClosedLoop, x0: np.ndarray, *, mode: str = "autodiff", C: np.
     gz = obj.evaluate((x0 - spec.xe) @ Cm.T).grad
     # dL/dx = C^T dL/dz
     return gz @ Cm
-
-
-def _inverse_diagonal(C: np.ndarray) -> np.ndarray | None:
-    """``1 / diag(C)`` for a square C with a non-zero diagonal and nothing off it; None for any other C."""
-    if C.ndim != 2 or C.shape[0] != C.shape[1]:
-        return None
-    d = np.diagonal(C)
-    if not np.all(d != 0) or np.count_nonzero(C) != C.shape[0]:
-        return None
-    return 1.0 / d

@@ -530,8 +530,9 @@ def estimate_roa(
                 escalate("bracket-reopened", r_hi)
             # the flat-loss flag's test (the last two clean levels flat), once the bracket has closed: deep inside
             # the ROA a flat loss is what converging looks like, next to r_hi it means the gradients are blind
-            if done() and _flat_last_levels(history, crit.loss_scale):
-                escalate("flat-loss", [h for h in history if not h.found and h.iterations > 0][-1].r)
+            flat = _flat_last_levels(history, crit.loss_scale) if done() else []
+            if flat:
+                escalate("flat-loss", flat[-1].r)
             if found_ and ray_points and cex_z is not None:
                 obj.phase = "ray"
                 before = obj.n_rollouts
@@ -605,10 +606,11 @@ def estimate_roa(
     )
 
 
-def _flat_last_levels(history: list[Level], scale: float) -> bool:
-    """The flat-loss test: the last two clean levels with gradient steps saw ``grad_max * r < FLAT_LOSS * scale``."""
+def _flat_last_levels(history: list[Level], scale: float) -> list[Level]:
+    """The flat-loss test: the last two clean levels with gradient steps, where both saw
+    ``grad_max * r < FLAT_LOSS * scale``; else (or with none) an empty list."""
     clean = [h for h in history if not h.found and h.iterations > 0][-2:]
-    return bool(clean) and all(h.grad_max * h.r < FLAT_LOSS * scale for h in clean)
+    return clean if clean and all(h.grad_max * h.r < FLAT_LOSS * scale for h in clean) else []
 
 
 def _differs(a: np.ndarray, b: np.ndarray) -> bool:
