@@ -348,14 +348,20 @@ def attack_radii(objective, radii, p: float, rng: np.random.Generator, *, restar
             break
         Za = Z[rows]
         # autodiff: value and gradient in one pass, except that warm starts (a previous
-        # counterexample, most often still failing) are first rolled out value-only: a failing level
-        # then costs one forward pass, not a forward and a backward
+        # counterexample, most often still failing) get their backward pass only once the forward has
+        # shown they do not fail: a failing level then costs one forward pass, not a forward and a backward
         before = objective.n_rollouts
+        pending = None
         if it == 0 and first is not None:
             ev, out = None, first.take(rows)
+        elif autodiff and need_grad and it == 0 and warm and hasattr(objective, "forward"):
+            # the forward pass with its graph kept, the backward only for the rows that go on
+            ev = None
+            out, pending = objective.forward(Za)
+            pend = np.arange(len(rows))
+            charge(grp[rows], before)
         else:
-            fused = autodiff and not (it == 0 and warm)
-            ev = objective.evaluate(Za) if need_grad and fused else None
+            ev = objective.evaluate(Za) if need_grad and autodiff else None
             out = ev.outcome if ev is not None else objective.value(Za)
             charge(grp[rows], before)
         loss = out.loss
@@ -385,13 +391,17 @@ def attack_radii(objective, radii, p: float, rng: np.random.Generator, *, restar
                 ev = replace(ev, outcome=ev.outcome.take(keep), grad=ev.grad[keep])
             else:
                 out = out.take(keep)
+                if pending is not None:
+                    pend = pend[keep]
         if not need_grad or not rows.size:
             break
         Rr = Rc[rows]
-        if ev is None:
+        if ev is None and pending is not None:  # autodiff: the warm starts' backward, now they are known not to fail
+            ev, pending = pending(pend), None
+        elif ev is None:
             # finite differences: the perturbed rollouts only now, once the base points are known
             # not to fail (a failing level then costs B rollouts, not B (n + 1)); autodiff after a
-            # value-only first pass: the forward pass again, with the backward
+            # value-only first pass (the probes'): the forward pass again, with the backward
             before = objective.n_rollouts
             cmask = central[rows] if escalate else None
             ev = objective.evaluate(Za, base=out, central=cmask)

@@ -23,6 +23,8 @@ from roa_gym.specs import StateSpec
 #: Loss assigned to a failed-by-divergence or failed-by-termination rollout: large but finite, so
 #: a search never sees NaN or inf.
 FAIL_LOSS = 1e6
+#: TorchClosedLoop looks for rows gone non-finite every this many steps (each look costs a reduction and a sync)
+FINITE_EVERY = 4
 
 
 @dataclass(frozen=True)
@@ -174,8 +176,12 @@ class TorchClosedLoop:
             if tail_from == 0:
                 run = state_loss(self._diff(x))
         # Diverging states may overflow to inf/nan: score() counts them as failures (FAIL_LOSS) and the
-        # gradient's non-finite entries are zeroed, so the graph needs no clamping.
+        # gradient's non-finite entries are zeroed, so the graph needs no clamping. A row whose state is no
+        # longer finite is dropped from the batch (inf and nan stay non-finite through the step, so it fails
+        # at T as it does now, with a zero gradient): a diverging start costs the steps to its overflow, not T.
         done = torch.zeros(x.shape[0], dtype=torch.bool)
+        rows = torch.arange(x.shape[0])
+        dropped: list[tuple] = []  # (rows, run, x, done) of rows dropped once non-finite
         for t in range(1, horizon + 1):
             nxt = self.step(x)
             if getattr(nxt, "shape", None) != x.shape:  # checked each step: a growing output would exhaust memory
@@ -193,9 +199,29 @@ class TorchClosedLoop:
                 d = self._diff(x)
                 cur = (d * d).sum(dim=1) if state_loss is None else state_loss(d)
                 run = cur if run is None else torch.maximum(run, cur)
-        if run is None:
+            if t % FINITE_EVERY == 0 and t < horizon and not bool(torch.isfinite(x).all()):
+                bad = ~torch.isfinite(x).all(dim=1)
+                if bool(bad.any()):
+                    dropped.append((rows[bad], None if run is None else run[bad], x[bad], done[bad]))
+                    keep = ~bad
+                    rows, x, done = rows[keep], x[keep], done[keep]
+                    run = None if run is None else run[keep]
+                    if not x.shape[0]:
+                        break
+
+        def final_loss(x, run):
+            if run is not None:
+                return run
             d = self._diff(x)
-            run = (d * d).sum(dim=1) if state_loss is None else state_loss(d)
+            return (d * d).sum(dim=1) if state_loss is None else state_loss(d)
+
+        run = final_loss(x, run)
+        if dropped:  # back into the caller's row order
+            order = torch.cat([rows] + [d[0] for d in dropped])
+            inv = torch.argsort(order)
+            run = torch.cat([run] + [final_loss(d[2], d[1]) for d in dropped])[inv]
+            x = torch.cat([x] + [d[2] for d in dropped])[inv]
+            done = torch.cat([done] + [d[3] for d in dropped])[inv]
         self._last_terminated = done
         return run, x
 

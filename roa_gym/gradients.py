@@ -16,7 +16,8 @@ out in one batched ``simulate`` call; eps is taken in C-coordinates.
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass
+from collections.abc import Callable
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -198,6 +199,13 @@ class Objective:
         return self._finite_differences(z, central=np.asarray(central, dtype=bool), base=base)
 
     def _autodiff(self, z: np.ndarray) -> Evaluation:
+        out, backward = self.forward(z)
+        return replace(backward(), n_rollouts=z.shape[0])
+
+    def forward(self, z: np.ndarray) -> tuple[Outcome, Callable[..., Evaluation]]:
+        """Autodiff only: the rollouts at z (B, n) with their graph kept, and ``backward(rows=None)``, which
+        returns the :class:`Evaluation` of those rows (default all), gradient included. A start that fails
+        then costs the forward pass alone (no backward), and one that does not is not rolled out twice."""
         import torch
 
         dtype = getattr(self.loop, "dtype", torch.float64)
@@ -212,17 +220,25 @@ class Objective:
             loss, final = self.loop.torch_loss(x0, self.horizon, criterion=self.criterion)
         else:
             loss, final = self.loop.torch_loss(x0, self.horizon, tail_from=self.tail_from)
-        (g,) = torch.autograd.grad(loss.sum(), zt)
-        g = g.detach().cpu().numpy().astype(np.float64)
         term = getattr(self.loop, "_last_terminated", None)
         out = score(self.spec, self.delta, loss.detach().cpu().numpy(), final.detach().cpu().numpy(),
                     horizon=self.horizon, terminated=None if term is None else term.cpu().numpy())
-        g = np.where(np.isfinite(g), g, 0.0)
         self._count(z.shape[0], time.perf_counter() - t)
-        self.grad_calls += 1
         self._record(z, out)
-        empty = np.zeros((0, z.shape[1]))
-        return Evaluation(out, g, empty, np.zeros(0, bool), np.zeros(0), z.shape[0])
+
+        def backward(rows: np.ndarray | None = None) -> Evaluation:
+            t = time.perf_counter()
+            idx = np.arange(z.shape[0]) if rows is None else np.asarray(rows)
+            sel = loss if rows is None else loss[torch.as_tensor(idx, dtype=torch.long)]
+            (g,) = torch.autograd.grad(sel.sum(), zt)
+            g = g.detach().cpu().numpy().astype(np.float64)[idx]
+            g = np.where(np.isfinite(g), g, 0.0)
+            self.sim_s += time.perf_counter() - t
+            self.grad_calls += 1
+            empty = np.zeros((0, z.shape[1]))
+            return Evaluation(out.take(idx), g, empty, np.zeros(0, bool), np.zeros(0), 0)
+
+        return out, backward
 
     def _finite_differences(self, z: np.ndarray, *, central: np.ndarray, base: Outcome | None = None) -> Evaluation:
         """Forward differences ``(L(z + eps e_i) - L(z)) / eps``, central ``(L(z + eps e_i) - L(z - eps e_i)) / 2 eps``

@@ -148,11 +148,11 @@ def test_failing_warm_start_needs_no_backward_pass():
     res = attack_level(obj, 0.5, 2, np.random.default_rng(0), restarts=0, steps=5,
                        warm_starts=[np.array([[0.1, 0.1]])])
     assert res.found and res.n_rollouts == 1
-    assert grad_passes and not any(grad_passes)
-    # without a warm start the first pass is fused (value and gradient): autograd records it
+    assert grad_passes and (obj.n_calls, obj.grad_calls) == (1, 0)  # one forward pass, its backward never run
+    # without a warm start the first pass is fused (value and gradient): autograd records it, the backward runs
     grad_passes.clear()
     attack_level(obj, 0.5, 2, np.random.default_rng(0), restarts=1, steps=5)
-    assert any(grad_passes)
+    assert any(grad_passes) and obj.grad_calls >= 1
 
 
 def test_accelerating_log_loss_is_the_extension_signal():

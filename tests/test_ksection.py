@@ -228,3 +228,71 @@ def test_paper_attack_settings_run_plain_bisection_from_fresh_starts():
     assert abs(est.radius / s.r_star - 1) < 0.01
     first = [h.r for h in est.history[:3]]
     assert math.isclose(first[1], first[0] / 2, rel_tol=1e-9)  # the cap, then its half
+
+
+def _counting_cubic(n: int, seed: int):
+    """A cubic closed loop whose step records the batch size of every call."""
+    import torch
+
+    from roa_gym.closed_loop import TorchClosedLoop
+
+    s = CubicSystem.random(n, seed=seed)
+    loop = s.closed_loop()
+    sizes: list[int] = []
+
+    def step(x):
+        sizes.append(int(x.shape[0]))
+        return loop.step(x)
+
+    return s, TorchClosedLoop(step, loop.spec, dtype=torch.float64, name="counting"), sizes
+
+
+def test_a_diverging_row_leaves_the_batch_and_the_outcome_is_unchanged():
+    """Rows whose state overflows stop being stepped; every row's loss, flag and gradient are what it gets alone."""
+    s, loop, sizes = _counting_cubic(3, seed=0)
+    u = np.linalg.eigh(s.M)[1][:, -1]  # the top eigendirection: x^T M x = r^2 lambda_max along it
+    x0 = np.stack([0.5 * s.r_star * u, 30 * s.r_star * u, 0.9 * s.r_star * u, 3 * s.r_star * u])
+    out = loop.simulate(x0, 100, delta=1e-2)
+    assert list(out.failed) == [False, True, False, True] and out.diverged[[1, 3]].all()
+    assert sizes[0] == 4 and sizes[-1] == 2 and len(sizes) == 100  # the two diverging rows left early
+    for i in range(4):
+        alone = loop.simulate(x0[i:i + 1], 100, delta=1e-2)
+        assert alone.failed[0] == out.failed[i] and alone.loss[0] == out.loss[i]
+        assert np.array_equal(np.isfinite(alone.final[0]), np.isfinite(out.final[i]))
+    x = x0[[0, 2]]  # numpy reference of the clean rows
+    for _ in range(100):
+        x = s.step_numpy(x)
+    np.testing.assert_allclose(out.final[[0, 2]], x, rtol=1e-10, atol=1e-14)
+    # gradients: the batch's clean rows as alone, the diverged ones zero
+    obj = Objective(loop, np.eye(3), 100, 1e-2, grad="autodiff")
+    ev = obj.evaluate(x0)
+    for i in (0, 2):
+        np.testing.assert_allclose(ev.grad[i], obj.evaluate(x0[i:i + 1]).grad[0], rtol=1e-12)
+    assert np.all(ev.grad[[1, 3]] == 0) and np.all(np.abs(ev.grad[[0, 2]]).sum(1) > 0)
+
+
+def test_deferred_backward_gives_the_fused_gradient_and_rolls_out_once():
+    s, loop, sizes = _counting_cubic(4, seed=1)
+    z = np.random.default_rng(0).normal(size=(3, 4)) * 0.3 * s.r_star
+    obj = Objective(loop, np.eye(4), 50, 1e-2, grad="autodiff")
+    fused = obj.evaluate(z)
+    n_calls = obj.n_calls
+    out, backward = obj.forward(z)
+    late = backward(np.array([0, 2]))
+    assert obj.n_calls == n_calls + 1 and obj.grad_calls == 2  # one more pass, one more backward
+    np.testing.assert_array_equal(late.grad, fused.grad[[0, 2]])
+    np.testing.assert_array_equal(late.outcome.loss, fused.outcome.loss[[0, 2]])
+
+
+def test_a_failing_warm_start_costs_one_forward_and_a_clean_one_is_not_rolled_out_twice():
+    s = CubicSystem.random(3, seed=0)
+    u = np.linalg.eigh(s.M)[1][:, -1]
+    for r, fails in ((1.2 * s.r_star, True), (0.8 * s.r_star, False)):
+        obj = Objective(s.closed_loop(), np.eye(3), 100, 1e-2, grad="autodiff")
+        res = attack_level(obj, r, 2, np.random.default_rng(0), restarts=0, steps=3, probes=0,
+                           warm_starts=[u[None]], patience=3)
+        assert res.found == fails
+        if fails:
+            assert (obj.n_calls, obj.grad_calls) == (1, 0)
+        else:  # every pass but the last (value-only at the step budget's end) carries its backward
+            assert obj.grad_calls == obj.n_calls - 1 and obj.n_rollouts == obj.n_calls

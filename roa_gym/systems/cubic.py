@@ -131,7 +131,8 @@ class CubicSystem:
         dtype = dtype or torch.float64
         Mt = torch.as_tensor(self.M, dtype=dtype)
         h = self.dt
-        My = _sym_matmul(Mt)
+        # below SYMV_MIN_N the product is cheap and torch's own matmul (no custom autograd Function) costs least
+        My = _sym_matmul(Mt) if self.n >= SYMV_MIN_N else (lambda y: y @ Mt)
 
         def f(y):
             return -(1.0 - (My(y) * y).sum(dim=1, keepdim=True)) * y
