@@ -42,6 +42,8 @@ BEFORE = {"budget": "full", "ksection": 1, "accelerate": False}
 NEW = {"budget": "adaptive", "accelerate": True}
 LARGE = {"restarts": 0, "probes": 0, "steps": 10, "n_check": 0}
 AGENT_BUDGET = {"restarts": 2, "steps": 5, "rtol": 0.05, "n_check": 64, "patience": 2}
+#: what a row records of the run that measured it
+RUN_KEYS = ("created_at", "command", "load_avg_start")
 AGENTS = ["yin-nn-controller", "sac-pendulum-yin-state", "sac-cartpole-balance-state"]
 
 
@@ -126,12 +128,15 @@ def big_part(args, rows: list) -> None:
 
 def to_markdown(rows: list, meta: dict) -> str:
     lines = ["# Wall time of an estimate: the search as it was (the default) against the new search (roa_gym)", "",
-             f"Side by side in one run, alternating, {meta['repeats']} repeats (medians; fd estimates once). **as it "
-             "was** = `budget=\"full\", ksection=1, accelerate=False` (every level at the configured restarts and "
-             "probes, the full sampling check, one radius per level, plain boundary steps); **new** = "
+             f"Each row side by side in one run, alternating, {meta['repeats']} repeats (medians; fd estimates "
+             "once). **as it was** = `budget=\"full\", ksection=1, accelerate=False` (every level at the configured "
+             "restarts and probes, the full sampling check, one radius per level, plain boundary steps); **new** = "
              "`budget=\"adaptive\", accelerate=True` (opt-in settings; one radius per level, `ksection=1`). "
-             f"{meta['machine']}, {meta['cpus']} cores; load average {meta.get('load_avg_start')} at the start, "
-             f"{meta.get('load_avg_end')} at the end. Regenerate: `{meta['command']}`.", "",
+             f"{meta['machine']}, {meta['cpus']} cores; " + (
+                 f"load average {meta.get('load_avg_start')} at the start, {meta.get('load_avg_end')} at the end. "
+                 f"Regenerate: `{meta['command']}`." if not meta.get("merged") else
+                 "rows merged from the runs listed below the table. Regenerate all in one run: "
+                 "`python evaluations/benchmarks/search_speed.py`."), "",
              "| estimate | grad | as it was (s) | new (s) | speed-up | radius as it was | radius new | same "
              "within rtol | rollouts as it was | rollouts new | passes as it was | passes new | radii per pass "
              "| signals |", "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
@@ -158,6 +163,13 @@ def to_markdown(rows: list, meta: dict) -> str:
                   "torch's `M @ y`, 8-10 ms now: 27 s for a forward and backward pass of one row, 7.6 s now) and a "
                   "diagonal C stopped costing n x n work (an SVD and two inverses, about 500 s), the search as it "
                   "was took 1860 s (31 min) here for 73 rollouts (`cubic_scaling.md`)."]
+    runs = {}
+    for r in rows:
+        if "before" in r and r.get("run"):
+            runs.setdefault((r["run"]["created_at"], r["run"]["command"]), []).append(r["case"] + ", " + r["grad"])
+    if len(runs) > 1:  # rows merged from runs made apart (--merge): say which run measured which
+        lines += ["", "Rows measured in separate runs, each side by side within itself:"]
+        lines += [f"- {when}, `{cmd}`: {'; '.join(cases)}" for (when, cmd), cases in sorted(runs.items())]
     lines.append("")
     return "\n".join(lines)
 
@@ -182,13 +194,20 @@ def main(argv=None) -> None:
     args.meta = machine_meta(repeats=args.repeats, command=" ".join(["python evaluations/benchmarks/search_speed.py",
                                                                        *raw]))
     rows: list = []
+    args.meta["merged"] = bool(args.merge)
     if args.merge:
         import json
 
         for f in args.merge:
-            rows += json.loads(Path(f).read_text())["rows"]
+            d = json.loads(Path(f).read_text())
+            # each row keeps the run that measured it (rows merged from a file written before rows carried it
+            # take that file's run)
+            rows += [{**r, "run": r.get("run") or {k: d["meta"].get(k) for k in RUN_KEYS}} for r in d["rows"]]
     for part in args.parts:
+        n0 = len(rows)
         {"cubic": cubic_part, "agents": agents_part, "big": big_part}[part](args, rows)
+        for r in rows[n0:]:
+            r["run"] = {k: args.meta.get(k) for k in RUN_KEYS}
     print(write(args, rows, final=True))
 
 
