@@ -42,6 +42,14 @@ def bundles(names: list[str] | None = None) -> list[pathlib.Path]:
     return out
 
 
+def roa_settings(task, budget: dict) -> dict:
+    """The estimate's settings for a task at a budget: the task's norm, T, delta, eps and update, the budget's
+    search settings (restarts and steps no more than the task's own)."""
+    settings = {k: v for k, v in task.attack.items() if k in ("p", "horizon", "delta", "eps", "update")}
+    settings.update({k: min(v, task.attack.get(k, v)) if k in ("restarts", "steps") else v for k, v in budget.items()})
+    return settings
+
+
 def evaluate(folder: pathlib.Path, episodes: int, warm: dict | None = None, roa: bool = True) -> dict:
     """Return and ROA radius of one bundle.
 
@@ -62,11 +70,10 @@ def evaluate(folder: pathlib.Path, episodes: int, warm: dict | None = None, roa:
     mean, std = policy_return(policy, task, n_episodes=episodes)
     t_ret = time.perf_counter() - t0
     pixels = task.obs == "pixels"
-    settings = {k: v for k, v in task.attack.items() if k in ("p", "horizon", "delta", "eps", "update")}
     budget = PIXEL_BUDGET if pixels else STATE_BUDGET
     if pixels and PIXEL_BUDGET != _PIXEL_DEFAULT:
         note = f"ROA at the budget {PIXEL_BUDGET} (--pixel-budget), not the pixel default"
-    settings.update({k: min(v, task.attack.get(k, v)) if k in ("restarts", "steps") else v for k, v in budget.items()})
+    settings = roa_settings(task, budget)
     loop = None
     grad = "fd-forward"
     if not pixels and getattr(policy, "differentiable", False):

@@ -31,7 +31,7 @@ def sections() -> dict[str, str]:
                         ("render", "render_cost.md"), ("callback", "callback_warm_start.md"),
                         ("quality", "estimate_quality.md"), ("suite_ray", "suite_ray.md"), ("criteria", "criteria.md"),
                         ("rollout_backends", "rollout_backends.md"), ("scaling_model", "scaling_model.md"),
-                        ("search_speed", "search_speed.md")):
+                        ("search_speed", "search_speed.md"), ("pixel_agent_wall", "pixel_agent_wall.md")):
         p = RESULTS / fname
         out[name] = _tables(p.read_text()) if p.exists() else f"(not generated yet: `{fname}` is missing)"
     lb = subprocess.run([sys.executable, str(ROOT / "evaluations" / "make_readme_tables.py")], capture_output=True,
