@@ -65,7 +65,7 @@ def check_backend(backend: Any, workers: int) -> str:
 # ---- the host: one worker's state, in a process or an actor -------------------------------------------------
 class _Host:
     """What one worker holds: ``build(*args)``, an object with ``run(x0, horizon, tail_from=, record=, row0=)``,
-    ``env_steps``, ``policy_s``, ``env_s`` and ``close()`` (a ``roa_gym.rollout._EnvPool``)."""
+    ``env_steps``, ``policy_s``, ``env_s``, ``render_s`` and ``close()`` (a ``roa_gym.rollout._EnvPool``)."""
 
     def __init__(self, build: Callable[..., Any], args: tuple) -> None:
         self.pool = None
@@ -80,13 +80,14 @@ class _Host:
             raise RuntimeError(f"a rollout worker failed to start (pid {os.getpid()}):\n{self.error}")
         return os.getpid()
 
-    def handle(self, request: tuple) -> tuple[list, int, float, float]:
+    def handle(self, request: tuple) -> tuple[list, int, float, float, float]:
         self.ready()
         pieces, horizon, tail_from, record = request
         pool = self.pool
-        steps, policy_s, env_s = pool.env_steps, pool.policy_s, pool.env_s
+        steps, policy_s, env_s, render_s = pool.env_steps, pool.policy_s, pool.env_s, pool.render_s
         outs = [pool.run(x0, horizon, tail_from=tail_from, record=record, row0=row0) for row0, x0 in pieces]
-        return outs, pool.env_steps - steps, pool.policy_s - policy_s, pool.env_s - env_s
+        return (outs, pool.env_steps - steps, pool.policy_s - policy_s, pool.env_s - env_s,
+                pool.render_s - render_s)
 
     def close(self) -> None:
         if self.pool is not None:

@@ -424,7 +424,8 @@ def _profile_lines(card: Any) -> list[str]:
                  f"passes ({pr.get('gradient_passes', 0)} with a backward pass), {pr.get('levels', '?')} levels, "
                  f"radii per pass {pr.get('radii_per_pass', {})}, budget {pr.get('budget', '?')}",
                  f"{e.wall_s:.2f} s wall, {pr.get('simulate_s', 0.0):.2f} s in the closed loop"
-                 + (f" ({pr['policy_s']:.2f} s policy, {pr['env_s']:.2f} s env and rendering)"
+                 + (f" ({pr['policy_s']:.2f} s policy, {pr['env_s']:.2f} s env and rendering"
+                    + (f", of which {pr['render_s']:.2f} s rendering" if "render_s" in pr else "") + ")"
                     if "policy_s" in pr and "env_s" in pr else ""),
                  "batch sizes " + ", ".join(f"{k} x{v}" for k, v in pr.get("batch_sizes", {}).items())]
         if e.signals:

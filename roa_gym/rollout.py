@@ -250,6 +250,7 @@ class _EnvPool:
         #: seconds in the policy's act calls, and in env.step (which renders, for pixel observations)
         self.policy_s = 0.0
         self.env_s = 0.0
+        self.render_s = 0.0  # of which rendering (roa_gym.clock), resets included
         if first_env is not None:
             self._add(first_env)
 
@@ -280,8 +281,12 @@ class _EnvPool:
         ``tail_from``: None, a step (the running max of ``||d(x_t, x_e)||^2`` from it on), or a
         :class:`~roa_gym.criteria.Criterion` (the running max of its per-state loss from its first step on).
         """
+        from roa_gym.clock import render_seconds
+
+        r0 = render_seconds()
         parts = [self._run_chunk(x0[s:s + self.n_envs], horizon, tail_from=tail_from, record=record,
                                  row0=row0 + s) for s in range(0, x0.shape[0], self.n_envs)]
+        self.render_s += render_seconds() - r0
         return _concat(parts)
 
     def _run_chunk(self, x0: np.ndarray, horizon: int, *, tail_from: Any, record: bool,
@@ -555,7 +560,7 @@ class GymClosedLoop:
         self.spec: StateSpec = spec
         self._workers: Any = None  # a roa_gym.backends backend
         self._worker_steps = 0
-        self._worker_clock = {"policy_s": 0.0, "env_s": 0.0}
+        self._worker_clock = {"policy_s": 0.0, "env_s": 0.0, "render_s": 0.0}
         self._pool: _EnvPool | None = None
         if self.backend == "inline":
             self._pool = _EnvPool(env_fn, _resolve_policy(policy), spec, self.n_envs, self.seed, first_env,
@@ -615,11 +620,12 @@ class GymClosedLoop:
         return self._run_workers(x0, horizon, tail_from, return_trajectories)
 
     def timing(self) -> dict | None:
-        """Seconds so far in the policy (``policy_s``) and in env steps, rendering included (``env_s``); with
-        workers, their clocks summed (worker seconds, not wall time)."""
+        """Seconds so far in the policy (``policy_s``), in env steps, rendering included (``env_s``), and rendering
+        frames, resets included (``render_s``); with workers, their clocks summed (worker seconds, not wall time)."""
         if self._pool is None:
             return {k: float(v) for k, v in self._worker_clock.items()}
-        return {"policy_s": float(self._pool.policy_s), "env_s": float(self._pool.env_s)}
+        return {"policy_s": float(self._pool.policy_s), "env_s": float(self._pool.env_s),
+                "render_s": float(self._pool.render_s)}
 
     @property
     def env_steps(self) -> int:
@@ -650,11 +656,12 @@ class GymClosedLoop:
             shares[j * self.workers // len(pieces)].append(j)  # contiguous, balanced
         requests = [([pieces[j] for j in js], horizon, tail_from, record) for js in shares if js]
         parts: list[Rollout] = []
-        for outs, steps, policy_s, env_s in self._workers.map(requests):  # in request order, hence row order
+        for outs, steps, policy_s, env_s, render_s in self._workers.map(requests):  # in request order: row order
             parts.extend(outs)
             self._worker_steps += int(steps)
             self._worker_clock["policy_s"] += float(policy_s)
             self._worker_clock["env_s"] += float(env_s)
+            self._worker_clock["render_s"] += float(render_s)
         return _concat(parts)
 
     # ---- lifetime -------------------------------------------------------------------------------

@@ -233,7 +233,7 @@ class Scorecard:
         d.pop("provenance", None)
         for e in d["estimates"]:
             e.pop("wall_s")
-            for k in ("wall_s", "simulate_s", "policy_s", "env_s"):
+            for k in ("wall_s", "simulate_s", "policy_s", "env_s", "render_s"):
                 e.get("profile", {}).pop(k, None)
             for h in e["history"]:
                 h.pop("wall_s")

@@ -588,7 +588,7 @@ def estimate_roa(
         profile["k_calibration"] = k_cost
     timing1 = loop.timing() if timing0 is not None else None
     if timing1 is not None:  # the black-box engine's own split of the simulate time
-        profile.update({k: timing1[k] - timing0[k] for k in ("policy_s", "env_s")})
+        profile.update({k: timing1[k] - timing0[k] for k in ("policy_s", "env_s", "render_s") if k in timing1})
     return ROAEstimate(
         radius=float(radius), r_lo=float(r_lo), r_hi=float(r_hi), r_max=float(cap), at_cap=r_hi == math.inf,
         counterexample=cex, counterexample_loss=float(cex_loss), p=p,

@@ -497,3 +497,25 @@ def test_action_repeat_rollout_is_the_held_action_loop():
             for _ in range(4):
                 obs, *_ = plain.step(a)
         np.testing.assert_allclose(out.states[b, -1], plain.get_wrapper_attr("get_state")(), atol=1e-4)
+
+
+@pytest.mark.parametrize("workers", [1, 2])
+def test_the_profile_says_how_much_of_the_env_time_was_rendering(workers):
+    """Pixel rollouts: render_s counts every frame (resets included), in this process or summed over worker processes,
+    and is part of what the estimate's profile reports; a state task renders nothing."""
+    from roa_gym.search import estimate_roa
+    from roa_gym.tasks import load_task
+
+    task = load_task("pendulum-yin-pixels")
+    with GymClosedLoop(task, PixelPendulumPD(), n_envs=4, workers=workers) as loop:
+        loop.simulate(np.array([[0.3, 0.0], [0.0, 0.5]]), 5, delta=0.1)
+        t = loop.timing()
+        assert 0 < t["render_s"] and t["env_s"] > 0 and t["render_s"] < t["env_s"] + t["policy_s"] + 1.0
+        if workers == 1:
+            est = estimate_roa(loop, grad="fd-forward", restarts=0, probes=0, steps=1, rtol=0.5, n_check=0,
+                               horizon=5, r_max=0.5, invariant=False)
+            assert est.profile["render_s"] > 0 and est.profile["render_s"] <= est.profile["simulate_s"]
+    state = load_task("pendulum-yin-state")
+    loop = GymClosedLoop(state, lambda obs: np.zeros((len(obs), 1)), n_envs=2)
+    loop.simulate(np.array([[0.1, 0.0]]), 5, delta=0.1)
+    assert loop.timing()["render_s"] == 0

@@ -72,6 +72,7 @@ def test_ray_actors_give_the_in_process_bits(local_ray, task, x0, reference, act
         assert len(set(loop._workers.pids)) == actors and os.getpid() not in loop._workers.pids
         timing = loop.timing()
         assert timing["policy_s"] > 0 and timing["env_s"] > 0  # the actors' clocks come back
+        assert timing["render_s"] == 0  # a state task renders no frame
     _same(ro, got)
     np.testing.assert_array_equal(out.failed, sim.failed)
     np.testing.assert_array_equal(out.loss, sim.loss)

@@ -138,8 +138,11 @@ class YinPendulumEnv(gym.Env):
         self._data.qpos[0] = self._x[0]
         self._data.qvel[0] = self._x[1]
         mujoco.mj_forward(self._model, self._data)
-        self._renderer.update_scene(self._data, camera=self.camera_id)
-        return self._renderer.render().copy()
+        from roa_gym.clock import rendering
+
+        with rendering():
+            self._renderer.update_scene(self._data, camera=self.camera_id)
+            return self._renderer.render().copy()
 
     @property
     def model(self):

@@ -103,7 +103,10 @@ class PixelObservation(_StateKwarg, gym.ObservationWrapper, gym.utils.RecordCons
 
     def render_frame(self) -> np.ndarray:
         """The current frame, H x W x 3 uint8 (before channel reordering)."""
-        frame = np.asarray(self.env.render())
+        from roa_gym.clock import rendering
+
+        with rendering():
+            frame = np.asarray(self.env.render())
         if frame.ndim != 3 or frame.shape[2] < 3:
             raise ValueError(f"expected an RGB render of shape (H, W, 3), actual shape: {frame.shape}")
         frame = frame[:, :, :3]
