@@ -200,14 +200,13 @@ class TorchClosedLoop:
                 cur = (d * d).sum(dim=1) if state_loss is None else state_loss(d)
                 run = cur if run is None else torch.maximum(run, cur)
             if t % FINITE_EVERY == 0 and t < horizon and not bool(torch.isfinite(x).all()):
-                bad = ~torch.isfinite(x).all(dim=1)
-                if bool(bad.any()):
-                    dropped.append((rows[bad], None if run is None else run[bad], x[bad], done[bad]))
-                    keep = ~bad
-                    rows, x, done = rows[keep], x[keep], done[keep]
-                    run = None if run is None else run[keep]
-                    if not x.shape[0]:
-                        break
+                bad = ~torch.isfinite(x).all(dim=1)  # some row is non-finite: which
+                dropped.append((rows[bad], None if run is None else run[bad], x[bad], done[bad]))
+                keep = ~bad
+                rows, x, done = rows[keep], x[keep], done[keep]
+                run = None if run is None else run[keep]
+                if not x.shape[0]:
+                    break
 
         def final_loss(x, run):
             if run is not None:
