@@ -229,6 +229,29 @@ def test_pixels_not_stale(env_id, xa, xb):
     env.close()
 
 
+def test_dm_control_frames_from_the_kept_camera_are_physics_render_bit_for_bit():
+    # PixelObservation keeps one dm_control Camera per env instead of physics.render's camera per frame
+    envs = [_pixel_env("dm_control/cartpole-balance-v0", n=1) for _ in range(2)]
+    rng = np.random.default_rng(0)
+    seen = []
+    for t in range(12):
+        for i, env in enumerate(envs):  # interleaved: each env renders in its own GL context
+            if t % 6 == 0:
+                obs, _ = env.reset(seed=i, options={"state": rng.normal(size=4) * 0.3})
+            else:
+                obs, *_ = env.step(rng.uniform(-1, 1, size=1))
+            assert env.unwrapped.render_mode == "rgb_array"
+            np.testing.assert_array_equal(obs, env.unwrapped.render())  # dm_control's own, a fresh camera
+            seen.append((obs, obs.copy()))
+    kept = envs[0].env._dm_camera()
+    assert kept is not None and kept is envs[0].env._dm_camera() and kept is not envs[1].env._dm_camera()
+    assert len({o.tobytes() for o, _ in seen}) == len(seen)  # the frames move
+    for obs, first in seen:  # no frame is a view of the camera's buffer, overwritten by the next render
+        np.testing.assert_array_equal(obs, first)
+    for env in envs:
+        env.close()
+
+
 def test_zero_padding_and_chw():
     env = _pixel_env("roa_gym/YinPendulum-v0", padding="zero", channel_order="chw", n=4)
     assert env.observation_space.shape == (12, 84, 84)

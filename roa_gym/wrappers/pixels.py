@@ -106,7 +106,8 @@ class PixelObservation(_StateKwarg, gym.ObservationWrapper, gym.utils.RecordCons
         from roa_gym.clock import rendering
 
         with rendering():
-            frame = np.asarray(self.env.render())
+            camera = self._dm_camera()
+            frame = np.asarray(self.env.render()) if camera is None else camera.render().copy()
         if frame.ndim != 3 or frame.shape[2] < 3:
             raise ValueError(f"expected an RGB render of shape (H, W, 3), actual shape: {frame.shape}")
         frame = frame[:, :, :3]
@@ -115,6 +116,41 @@ class PixelObservation(_StateKwarg, gym.ObservationWrapper, gym.utils.RecordCons
 
             frame = cv2.resize(frame, (self.width, self.height), interpolation=cv2.INTER_AREA)
         return np.ascontiguousarray(frame, dtype=np.uint8)
+
+    def _dm_camera(self) -> Any | None:
+        """A dm_control ``Camera`` kept across frames, for a dm_control env behind shimmy; else None.
+
+        ``physics.render`` (what shimmy's ``render`` calls) builds a ``Camera``, and with it an ``MjvScene``
+        of ``max_geom`` geoms, for every frame and frees it after: about a third of an 84 x 84 frame's cost.
+        The kept camera renders the same pixels (``mjv_updateScene`` rebuilds the scene from the physics
+        each frame; the test compares frames bit for bit). It is rebuilt when the physics or its model
+        changes (a dm_control task that reloads its model).
+        """
+        base = self.env.unwrapped
+        inner = base.__dict__.get("_env")
+        physics = getattr(inner, "physics", None)
+        kwargs = base.__dict__.get("render_kwargs")
+        if physics is None or base.render_mode != "rgb_array" or not isinstance(kwargs, dict) or (
+                set(kwargs) - {"width", "height", "camera_id"}):
+            return None
+        key = (physics, physics.model.ptr)
+        cached = self.__dict__.get("_camera")
+        if cached is not None and cached[0][0] is key[0] and cached[0][1] is key[1]:
+            return cached[1]
+        from dm_control.mujoco.engine import Camera
+
+        camera = Camera(physics=physics, height=kwargs.get("height", 240), width=kwargs.get("width", 320),
+                        camera_id=kwargs.get("camera_id", -1))
+        if cached is not None:
+            cached[1]._scene.free()  # noqa: SLF001  (what physics.render does with its per-frame camera)
+        self._camera = (key, camera)
+        return camera
+
+    def close(self) -> None:
+        cached = self.__dict__.pop("_camera", None)
+        if cached is not None:
+            cached[1]._scene.free()  # noqa: SLF001
+        super().close()
 
     def observation(self, observation: Any) -> np.ndarray:
         frame = self.render_frame()
