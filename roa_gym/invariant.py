@@ -12,7 +12,8 @@ The search (the README, "Trust: invariant sets and flags") is batched Levenberg-
 1. ``starts`` points uniform in the ball ``B(r_max)`` are mapped once (k-step rollouts, value only);
 2. the ``newton_starts`` with the lowest residuals (half by ``||F||``, half by ``||F|| / ||z||``, since near a
    stable x_e the residual shrinks with the distance) take up to ``iters`` damped Newton steps, the Jacobian by
-   autodiff where the loop is torch (n backward passes), else by forward differences of k-step rollouts;
+   autodiff where the loop is torch (n backward passes), else by forward differences of k-step rollouts,
+   kept while a row's step is rejected (its z, so its Jacobian, unchanged: one rollout for the trial point);
 3. converged points (``||F|| <= tol``) that fail the criterion, are not an orbit of a smaller period and
    are not a duplicate are classified from the eigenvalues of ``dg_k/dx`` at the point: ``stable``
    (all moduli < 1), ``unstable`` (all > 1), ``saddle`` (some of each), ``non-hyperbolic`` (a modulus
@@ -219,11 +220,19 @@ def _search(loop, C, p, r_max, delta, rng, periods, starts, newton_starts, iters
         lam = np.full(len(z), 1e-3)
         res = np.linalg.norm(Fz, axis=1)
         active = res > tol
+        # the Jacobian of each row at its z, kept while the row stays put: a rejected step leaves z (and so
+        # J) as it was and only raises the damping, and is then one rollout (the trial point), not n + 1
+        Jz = np.zeros((len(z), n, n))
+        fresh = np.zeros(len(z), bool)
         for _ in range(int(iters)):
             if not np.any(active):
                 break
-            za, Fa = z[active], Fz[active]
-            J = m.jac(za, k, Fa)
+            idx = np.flatnonzero(active)
+            need = idx[~fresh[idx]]
+            if need.size:
+                Jz[need] = m.jac(z[need], k, Fz[need])
+                fresh[need] = True
+            za, Fa, J = z[idx], Fz[idx], Jz[idx]
             JT = J.transpose(0, 2, 1)
             A = JT @ J
             diag = np.einsum("bii->bi", A)
@@ -235,8 +244,8 @@ def _search(loop, C, p, r_max, delta, rng, periods, starts, newton_starts, iters
             Fn, okn = m.F(zn, k)
             rn = np.where(okn, np.linalg.norm(Fn, axis=1), np.inf)
             better = rn < res[active]
-            idx = np.flatnonzero(active)
             z[idx[better]], Fz[idx[better]], res[idx[better]] = zn[better], Fn[better], rn[better]
+            fresh[idx[better]] = False
             lam[idx] = np.where(better, np.maximum(la / 3, 1e-12), np.minimum(la * 4, 1e8))
             # stop rows that converged, left the region of interest, or whose damping blew up
             away = norm(z, p, axis=1) > 1.5 * r_max
