@@ -39,10 +39,14 @@ reduction order for another number of rows: the zoo's SAC actor gives 21 of 64 a
 batch 1 than at batch 64), and chunks, worker shares and the set of running copies all change that
 size; a bisection carried such bits into the 6th significant digit of a radius (measured: the linf
 radius 0.05561077 with one worker, 0.05561056 with two). So a stateless policy is always called on
-blocks of exactly ``act_batch`` rows (64 by default), the last block padded with copies of its last
-observation whose actions are dropped. For the MLP policies measured (the zoo's SAC, PPO and A2C
-actors) a row's action is then the same bits wherever it runs, so ``n_envs`` and ``workers`` give
-identical outcomes (tests/test_reliability.py). Not promised: a CNN's output can also depend on a
+blocks of exactly ``act_batch`` rows, the last block padded with copies of its last observation whose
+actions are dropped: 64 by default, 16 for image observations (a CNN row costs about 0.5 ms, and a
+finite-difference call has few rows: a 64-row block cost the shipped cartpole pixel agent 37 ms a step for
+5 rows, a 16-row block 10.5 ms). For the MLP policies measured (the zoo's SAC, PPO and A2C actors) a row's
+action is then the same bits wherever it runs, so ``n_envs`` and ``workers`` give identical outcomes
+(tests/test_reliability.py). Every shipped policy, measured on this CPU, gives the same bits in any block of
+4 rows or more as in a 64-row block (1 and 2 rows differ), so the smaller image block changed no shipped
+result. Not promised: a CNN's output can also depend on a
 row's place within its block (the shipped pixel students, measured, do not: their repeated starts agree), and a
 stateful policy keeps its state per batch row, so it sees the whole chunk every step, unpadded; for
 these, outcomes can differ in the last bits between ``n_envs`` and ``workers`` settings.
@@ -234,7 +238,7 @@ class _EnvPool:
     """The env copies of one process, rolled out in lockstep (used in-process and by workers)."""
 
     def __init__(self, env_fn: Callable[[], Any], policy: Any, spec: StateSpec, n_envs: int, seed: int,
-                 first_env: Any = None, act_batch: int | None = 64) -> None:
+                 first_env: Any = None, act_batch: int | str | None = "auto") -> None:
         self.env_fn = env_fn
         self.policy = policy
         self.act = _act_fn(policy)
@@ -400,6 +404,8 @@ class _EnvPool:
         """Actions of a stateless policy, evaluated in blocks of exactly ``act_batch`` rows (padded), so that
         a row's action does not depend on how many rows share its call."""
         m = self.act_batch
+        if m == "auto":
+            m = self.act_batch = auto_act_batch(obs[0])
         if not m:
             return self._act(obs)
         out = []
@@ -408,6 +414,19 @@ class _EnvPool:
             k = len(block)
             out.append(np.asarray(self._act(block + [block[-1]] * (m - k)))[:k])
         return out[0] if len(out) == 1 else np.concatenate(out, axis=0)
+
+
+#: policy block rows of ``act_batch="auto"``: image observations, others
+AUTO_ACT_BATCH = {"image": 16, "vector": 64}
+
+
+def auto_act_batch(obs: Any) -> int:
+    """The policy block of ``act_batch="auto"`` for one observation: 16 rows where it holds an image (a uint8
+    array of 2 or more axes, or a dict with one), else 64. The same kind of observation on every worker gives
+    the same block, so outcomes stay independent of ``n_envs`` and ``workers``."""
+    parts = obs.values() if isinstance(obs, dict) else (obs,)
+    image = any(np.asarray(v).dtype == np.uint8 and np.ndim(v) >= 2 for v in parts)
+    return AUTO_ACT_BATCH["image" if image else "vector"]
 
 
 def _state_getter(env: Any) -> Callable[[], np.ndarray]:
@@ -500,8 +519,10 @@ class GymClosedLoop:
         start_method: multiprocessing start method of the process backend ("spawn" or "forkserver";
             "fork" is unsafe with torch threads and EGL contexts).
         act_batch: rows per call of a stateless policy (the last block padded), so that its actions do not
-            depend on ``n_envs`` or ``workers`` (see the module docstring); None: one call per step on the
-            running copies, whatever their number (faster for a costly policy on few copies, not exact).
+            depend on ``n_envs`` or ``workers`` (see the module docstring). ``"auto"`` (default): 16 for image
+            observations (a CNN row costs about 0.5 ms, so a 64-row block for the few rows of a
+            finite-difference call was mostly padding), else 64 (an MLP row costs next to nothing, a call
+            does). None: one call per step on the running copies, whatever their number (not exact).
         backend: where the workers run (:mod:`roa_gym.backends`). ``"inline"``: this process (``workers=1``
             only). ``"process"``: worker processes on this machine (a ``ProcessPoolExecutor``); a worker that
             dies fails the call with :class:`~roa_gym.errors.RolloutWorkerDied`. ``"ray"``: ``workers`` Ray
@@ -522,12 +543,13 @@ class GymClosedLoop:
     """
 
     def __init__(self, env_fn_or_task: Any, policy: Any, spec: StateSpec | None = None, n_envs: int = 64,
-                 workers: int = 1, seed: int = 0, *, start_method: str = "spawn", act_batch: int | None = 64,
+                 workers: int = 1, seed: int = 0, *, start_method: str = "spawn", act_batch: int | str | None = "auto",
                  backend: str | None = None, ray_address: str | None = None) -> None:
         if isinstance(n_envs, bool) or int(n_envs) != n_envs or int(n_envs) < 1:
             raise ValueError(f"expected n_envs >= 1, actual value: {n_envs!r}")
-        if act_batch is not None and (isinstance(act_batch, bool) or not isinstance(act_batch, int) or act_batch < 1):
-            raise ValueError(f"expected act_batch >= 1 (an integer) or None, actual value: {act_batch!r}")
+        if act_batch is not None and act_batch != "auto" and (
+                isinstance(act_batch, bool) or not isinstance(act_batch, int) or act_batch < 1):
+            raise ValueError(f"expected act_batch >= 1 (an integer), 'auto' or None, actual value: {act_batch!r}")
         self.act_batch = act_batch
         if isinstance(workers, bool) or int(workers) != workers or int(workers) < 1:
             raise ValueError(f"expected workers >= 1, actual value: {workers!r}")

@@ -169,6 +169,34 @@ def test_one_policy_call_per_step():
     assert calls == [8] * 15
 
 
+def test_image_observations_get_16_row_policy_blocks_with_the_bits_of_64_row_blocks():
+    from pathlib import Path
+
+    from roa_gym.policies import load_policy
+    from roa_gym.rollout import auto_act_batch
+    from roa_gym.tasks import load_task
+
+    img = np.zeros((84, 84, 9), np.uint8)
+    assert auto_act_batch(img) == 16 and auto_act_batch({"pixels": img, "v": np.zeros(3)}) == 16
+    assert auto_act_batch(np.zeros(3, np.float32)) == 64 and auto_act_batch(np.zeros((3, 3), np.float32)) == 64
+    student = load_policy(Path(__file__).resolve().parents[1] / "agents" / "distill-pendulum-yin-pixels")
+    calls = []
+
+    class Counted:  # the shipped pixel student, its call sizes seen
+        def act(self, obs):
+            calls.append(len(obs))
+            return student.act(obs)
+
+    task = load_task("pendulum-yin-pixels")
+    x0 = np.random.default_rng(3).uniform(-0.6, 0.6, size=(5, 2))
+    auto = GymClosedLoop(task, Counted(), n_envs=8).rollout(x0, 12)
+    assert set(calls) == {16}  # 5 rows in one 16-row block, not a 64-row one
+    calls.clear()
+    wide = GymClosedLoop(task, Counted(), n_envs=8, act_batch=64).rollout(x0, 12)
+    assert set(calls) == {64}
+    np.testing.assert_array_equal(auto.final, wide.final)  # the same bits: the shipped results stand
+
+
 def test_chunking_matches_one_big_pool():
     rng = np.random.default_rng(2)
     x0 = rng.uniform([-3.0, -8.0], [3.0, 8.0], size=(23, 2))
