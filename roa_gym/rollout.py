@@ -670,7 +670,10 @@ class GymClosedLoop:
         if self._workers is None:
             raise RuntimeError(f"expected an open {self!r}, actual value: closed; build a new one")
         B = x0.shape[0]
-        k = max(math.ceil(B / self.n_envs), min(self.workers, B))
+        # pieces of at most n_envs rows, a multiple of the workers in number where the rows allow it, so that
+        # every worker gets the same number of rows (+-1 per piece): 33 rows on 2 workers of 16 copies are
+        # 4 pieces of 8-9, two each, not 3 pieces of 11 (22 rows against 11)
+        k = min(B, self.workers * math.ceil(math.ceil(B / self.n_envs) / self.workers))
         bounds = np.linspace(0, B, k + 1).round().astype(int)
         pieces = [(int(bounds[j]), x0[bounds[j]:bounds[j + 1]]) for j in range(k) if bounds[j + 1] > bounds[j]]
         shares: list[list[int]] = [[] for _ in range(self.workers)]

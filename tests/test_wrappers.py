@@ -230,8 +230,17 @@ def test_pixels_not_stale(env_id, xa, xb):
 
 
 def test_dm_control_frames_from_the_kept_camera_are_physics_render_bit_for_bit():
-    # PixelObservation keeps one dm_control Camera per env instead of physics.render's camera per frame
+    # PixelObservation keeps one dm_control Camera per env instead of physics.render's camera per frame, and
+    # shrinks the offscreen buffer to the frame size: the reference is dm_control's own render, default buffer
+    from roa_gym.wrappers import set_shadowsize
+
     envs = [_pixel_env("dm_control/cartpole-balance-v0", n=1) for _ in range(2)]
+    g = envs[0].unwrapped._env.physics.model.vis.global_
+    assert (g.offwidth, g.offheight) == (84, 84)
+    ref = ResetToState(_make("dm_control/cartpole-balance-v0", render_mode="rgb_array",
+                             render_kwargs={"width": 84, "height": 84, "camera_id": 0}))
+    set_shadowsize(ref, 256)
+    assert ref.unwrapped._env.physics.model.vis.global_.offwidth == 640
     rng = np.random.default_rng(0)
     seen = []
     for t in range(12):
@@ -242,13 +251,15 @@ def test_dm_control_frames_from_the_kept_camera_are_physics_render_bit_for_bit()
                 obs, *_ = env.step(rng.uniform(-1, 1, size=1))
             assert env.unwrapped.render_mode == "rgb_array"
             np.testing.assert_array_equal(obs, env.unwrapped.render())  # dm_control's own, a fresh camera
+            ref.reset(options={"state": env.get_wrapper_attr("get_state")()})
+            np.testing.assert_array_equal(obs, ref.render())  # ... and in the suite's 640 x 480 buffer
             seen.append((obs, obs.copy()))
     kept = envs[0].env._dm_camera()
     assert kept is not None and kept is envs[0].env._dm_camera() and kept is not envs[1].env._dm_camera()
     assert len({o.tobytes() for o, _ in seen}) == len(seen)  # the frames move
     for obs, first in seen:  # no frame is a view of the camera's buffer, overwritten by the next render
         np.testing.assert_array_equal(obs, first)
-    for env in envs:
+    for env in envs + [ref]:
         env.close()
 
 

@@ -25,6 +25,7 @@ from roa_gym.wrappers.pixels import (
     FrameStack,
     PixelObservation,
     find_mujoco_model,
+    fit_offscreen_buffer,
     set_shadowsize,
 )
 from roa_gym.wrappers.reset_to_state import ResetToState, box_sampler, near_equilibrium_sampler, resolve_spec
@@ -32,6 +33,6 @@ from roa_gym.wrappers.reset_to_state import ResetToState, box_sampler, near_equi
 __all__ = [
     "ResetToState", "ActionRepeat", "PixelObservation", "FrameStack", "FlattenDictObservation",
     "box_sampler", "near_equilibrium_sampler", "resolve_spec",
-    "set_shadowsize", "find_mujoco_model", "adapter_for", "StateAdapter", "ProtocolAdapter", "DmControlAdapter",
+    "set_shadowsize", "fit_offscreen_buffer", "find_mujoco_model", "adapter_for", "StateAdapter", "ProtocolAdapter", "DmControlAdapter",
     "MujocoAdapter", "ClassicControlAdapter",
 ]

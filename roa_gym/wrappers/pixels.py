@@ -6,7 +6,10 @@ the target size (gymnasium MuJoCo: ``width``/``height``/``camera_id`` kwargs; dm
 shimmy: ``render_kwargs={"width":..., "height":..., "camera_id":...}``); the shadow map size is
 ``model.vis.quality.shadowsize`` and must be set before the first render, which
 :func:`set_shadowsize` does (256 instead of the default 2048 renders 84 x 84 frames about twice as
-fast; see evaluations/ for the measurement).
+fast; see evaluations/ for the measurement). For dm_control envs two more savings render the same bits:
+one ``Camera`` kept per env (``physics.render`` builds one, and its scene, per frame) and the offscreen
+buffer shrunk to the frame size (:func:`fit_offscreen_buffer`); together about 13-15 -> 9-11 ms an 84 x 84
+cartpole frame here.
 
 ``FrameStack`` keeps the last N observations. Padding at reset is part of what an agent was trained
 with: ``"reset"`` repeats the first observation (gymnasium ``FrameStackObservation``), ``"zero"``
@@ -57,6 +60,29 @@ def set_shadowsize(env: gym.Env, shadowsize: int | None) -> bool:
     return True
 
 
+def fit_offscreen_buffer(env: gym.Env) -> bool:
+    """Shrink a dm_control env's offscreen framebuffer (``model.vis.global_.offwidth/offheight``, 640 x 480 in
+    dm_control's suite) to its render size; True where it applied.
+
+    Every frame clears and resolves the whole multisampled buffer, so an 84 x 84 frame in a 640 x 480 buffer
+    cost about 15% more (measured on llvmpipe). The pixels are the same bits (the viewport is the same 84 x 84
+    corner; the test compares them). Applies before the GL context exists (the buffer is allocated with it)
+    and only ever shrinks; a later ``physics.render`` larger than the render size then needs a new env.
+    """
+    base = env.unwrapped
+    inner = base.__dict__.get("_env")
+    physics = getattr(inner, "physics", None)
+    kwargs = base.__dict__.get("render_kwargs")
+    if physics is None or not isinstance(kwargs, dict) or physics.__dict__.get("_contexts") is not None:
+        return False
+    g = find_mujoco_model(env).vis.global_
+    w, h = int(kwargs.get("width", 320)), int(kwargs.get("height", 240))
+    if w > g.offwidth or h > g.offheight:
+        return False  # dm_control's Camera names the fix for a render larger than the buffer
+    g.offwidth, g.offheight = w, h
+    return True
+
+
 class _StateKwarg:
     """Mixin: ``reset(state=x0)`` works on the outer wrappers too."""
 
@@ -94,6 +120,7 @@ class PixelObservation(_StateKwarg, gym.ObservationWrapper, gym.utils.RecordCons
                 raise ValueError(f"expected a positive integer {name}, actual value: {v!r}")
         self.width, self.height, self.channel_order = int(width), int(height), channel_order
         set_shadowsize(env, shadowsize)
+        fit_offscreen_buffer(env)
         shape = (self.height, self.width, 3) if channel_order == "hwc" else (3, self.height, self.width)
         self.observation_space = spaces.Box(0, 255, shape=shape, dtype=np.uint8)
 
