@@ -4,8 +4,8 @@ Inputs (each written by its own benchmark or run):
 
 - ``evaluations/results/suite_ray.json``: the zoo-pendulum suite serial vs on Ray with 2 CPUs (wall times);
 - ``evaluations/scorecards/zoo-pendulum/*.json``: each job's own wall time (their shape: the suite's job sizes);
-- ``evaluations/results/rollout_backends.json``: per-frame and per-rollout costs of a pixel estimate;
-- ``evaluations/results/agents.csv``: the rollouts of the shipped pixel agent's estimate at the table's budget;
+- ``evaluations/results/pixel_agent_wall.json``: the shipped pixel agent's estimate at the agents table's budget,
+  in one process and on 2 Ray actors (wall times, rollouts; the invariant-set search included);
 - measured here: building one pixel env (start-up), one leaderboard upsert into a CSV of 100 and 2000 rows (the
   driver's single writer), the size of a scorecard (what a job sends through the object store).
 
@@ -75,10 +75,10 @@ def main(argv: list[str] | None = None) -> dict:
     a = ap.parse_args(argv)
     os.environ.setdefault("MUJOCO_GL", "egl")
     suite = json.loads((RESULTS / "suite_ray.json").read_text())
-    backends = json.loads((RESULTS / "rollout_backends.json").read_text())
-    import pandas as pd
-
-    agents = pd.read_csv(RESULTS / "agents.csv")
+    wall = {r["backend"]: r for r in json.loads((RESULTS / "pixel_agent_wall.json").read_text())["runs"]}
+    if "inline" not in wall or "ray" not in wall:
+        raise SystemExit("expected pixel_agent_wall.json with an inline and a ray row; run "
+                         "python evaluations/benchmarks/pixel_agent_wall.py --inline")
     # zoo suite: the jobs' shape from their scorecards, scaled to the quiet serial run's total
     walls = [json.loads(p.read_text())["wall_s"] for p in sorted((ROOT / "evaluations/scorecards/zoo-pendulum")
                                                                   .glob("*.json"))]
@@ -87,15 +87,13 @@ def main(argv: list[str] | None = None) -> dict:
     ray2 = float(suite["median"]["ray"])
     overhead = ray2 - lpt(jobs, 2)  # Ray start-up, task submission and the driver's writes, from the 2-CPU run
     # pixel leaderboard: one estimate of the shipped pixel agent at the agents table's budget per agent
-    pix = agents[agents["agent"] == "distill-cartpole-balance-pixels"].iloc[0]
-    frame_s = backends["costs"]["in-process"]["wall_per_frame_ms"] / 1e3
-    frames = int(pix["n_rollouts"]) * (int(pix["T"]) + 1)
+    inline, ray_row = wall["inline"], wall["ray"]
     env_start = measure_env_start("cartpole-balance-pixels")
-    n_envs = 64
-    pixel_job = frames * frame_s + n_envs * env_start
+    n_envs = 16  # the benchmark's copies per worker
+    pixel_job = float(inline["wall_s"]) + n_envs * env_start  # one CPU: the estimate, then its env copies' start
     upserts = {r: measure_upsert(r) for r in (100, 2000)}
-    med = backends["median"]
-    ray_ratio = med["2 Ray actors"]["wall_s"] / med["in-process"]["wall_s"]
+    ray_ratio = float(ray_row["wall_s"]) / float(inline["wall_s"])
+    frames = int(inline["rollouts"])  # T-step rollouts of the attack (the invariant search's short ones apart)
     card_kb = max(p.stat().st_size for p in (ROOT / "evaluations/scorecards/zoo-pendulum").glob("*.json")) / 1e3
     rows = []
     for n in a.nodes:
@@ -104,13 +102,16 @@ def main(argv: list[str] | None = None) -> dict:
         pixel = overhead + lpt([pixel_job] * a.agents, slots) + a.agents * upserts[100]
         rows.append({"nodes": n, "slots": slots, "zoo_s": zoo, "pixel_s": pixel})
     out = {"meta": {**machine_meta(), "command": "python evaluations/benchmarks/scaling_model.py", "cores": a.cores},
-           "zoo_jobs_s": jobs, "serial_s": serial, "ray2_s": ray2, "overhead_s": overhead, "frame_s": frame_s,
-           "pixel_frames_per_job": frames, "env_start_s": env_start, "pixel_job_s": pixel_job,
+           "zoo_jobs_s": jobs, "serial_s": serial, "ray2_s": ray2, "overhead_s": overhead,
+           "pixel_rollouts_per_job": frames, "pixel_ray2_ratio": ray_ratio, "env_start_s": env_start,
+           "pixel_job_s": pixel_job,
            "upsert_s": upserts, "scorecard_kb": card_kb, "rows": rows}
     md = [
         "# Scaling model: suites on Ray (roa_gym)",
         "",
-        f"Measured on this machine ({out['meta']['cpus']} CPUs); model: one job per CPU, {a.cores} CPUs a node, the "
+        f"Measured on this machine ({out['meta']['cpus']} CPUs, load average {out['meta'].get('load_avg_start', '-')} "
+        "at the start: the env start-up and upserts are measured here, the rest read from the files below); "
+        f"model: one job per CPU, {a.cores} CPUs a node, the "
         "wall time = start-up + the longest-first schedule of the jobs on the slots (+ the driver's writes). "
         f"Regenerate: `{out['meta']['command']}`.",
         "",
@@ -118,10 +119,10 @@ def main(argv: list[str] | None = None) -> dict:
         f"- zoo-pendulum suite: {len(jobs)} jobs, serial {serial:.1f} s, on Ray with 2 CPUs {ray2:.1f} s "
         f"(`suite_ray.json`); job sizes {min(jobs):.1f}-{max(jobs):.1f} s (their scorecards' shape); start-up and "
         f"submission overhead {overhead:.1f} s (the 2-CPU run minus its schedule).",
-        f"- pixel estimate (distill-cartpole-balance-pixels at the agents table's budget): {int(pix['n_rollouts'])} "
-        f"rollouts x {int(pix['T']) + 1} frames = {frames} frames at {frame_s * 1e3:.1f} ms a frame "
-        f"(`rollout_backends.json`, in-process: rendering, policy and physics) + {n_envs} env copies at "
-        f"{env_start:.2f} s each = {pixel_job:.0f} s a job.",
+        f"- pixel estimate (distill-cartpole-balance-pixels at the agents table's budget, {frames} T-step rollouts "
+        f"and the invariant-set search): {float(inline['wall_s']):.0f} s in one process (`pixel_agent_wall.json`) + "
+        f"{n_envs} env copies at {env_start:.2f} s each = {pixel_job:.0f} s a job on one CPU; on 2 Ray actors "
+        f"{float(ray_row['wall_s']):.0f} s ({ray_ratio:.2f}x).",
         f"- the driver (single writer): one upsert into a leaderboard of 100 rows {upserts[100] * 1e3:.0f} ms, of "
         f"2000 rows {upserts[2000] * 1e3:.0f} ms (the locked, atomic rewrite is linear in the rows); a scorecard "
         f"through the object store: at most {card_kb:.0f} kB.",
@@ -136,10 +137,9 @@ def main(argv: list[str] | None = None) -> dict:
         "What stops it scaling:",
         f"- the longest job. From {len(jobs)} CPUs on, the zoo suite takes its longest job ({max(jobs):.1f} s) plus "
         f"the start-up ({overhead:.1f} s); from {a.agents} CPUs on, the pixel leaderboard takes one pixel estimate "
-        f"({pixel_job / 60:.0f} min). Below that, a job would have to be split: rollouts on Ray actors "
-        "(`--backend ray`) split one estimate's batch, but every actor pays its own policy pass per step: 2 actors "
-        f"took {ray_ratio:.2f}x the in-process time here (`rollout_backends.md`), so splitting a job gains less "
-        "than its CPUs.",
+        f"({pixel_job / 60:.0f} min). Past that, rollouts on Ray actors (`--backend ray`) split one estimate: 2 "
+        f"actors took {ray_ratio:.2f}x the in-process time here (`pixel_agent_wall.md`); a finite-difference call "
+        "has B x (n + 1) rows (10 at this budget), so an estimate splits over about that many actors at most.",
         f"- env start-up: {n_envs} env copies per job cost {n_envs * env_start:.0f} s of each pixel job; fewer copies "
         "(`n_envs`) trade start-up for lockstep batching.",
         f"- the driver: {a.agents} upserts cost {a.agents * upserts[100]:.1f} s in all; at thousands of rows each "
