@@ -11,8 +11,8 @@ from roa_gym.errors import SpecError, TaskError
 from roa_gym.tasks import list_tasks, load_task, parse_task_name, register_task
 
 TASKS = ["cartpole-balance-pixels", "cartpole-balance-state", "cartpole-double-pixels", "cartpole-double-state",
-         "cartpole-v1", "cubic", "inverteddoublependulum-v5", "invertedpendulum-v5", "pendulum-v1",
-         "pendulum-yin-pixels", "pendulum-yin-state"]
+         "cartpole-double-state-r4", "cartpole-v1", "cubic", "inverteddoublependulum-v5", "invertedpendulum-v5",
+         "pendulum-v1", "pendulum-yin-pixels", "pendulum-yin-state"]
 
 
 def test_list_tasks():
