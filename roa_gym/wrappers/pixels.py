@@ -64,8 +64,8 @@ def fit_offscreen_buffer(env: gym.Env) -> bool:
     """Shrink a dm_control env's offscreen framebuffer (``model.vis.global_.offwidth/offheight``, 640 x 480 in
     dm_control's suite) to its render size; True where it applied.
 
-    Every frame clears and resolves the whole multisampled buffer, so an 84 x 84 frame in a 640 x 480 buffer
-    cost about 15% more (measured on llvmpipe). The pixels are the same bits (the viewport is the same 84 x 84
+    An 84 x 84 frame rendered in the 640 x 480 multisampled buffer cost about 15% more than in an 84 x 84 one
+    (measured on llvmpipe, median of 4 runs of 300 frames each). The pixels are the same bits (the viewport is the same 84 x 84
     corner; the test compares them). Applies before the GL context exists (the buffer is allocated with it)
     and only ever shrinks; a later ``physics.render`` larger than the render size then needs a new env.
     """
