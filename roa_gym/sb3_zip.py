@@ -169,3 +169,34 @@ def detect_algo(data: dict, hint: str | None = None, where: str = "") -> str:
             f"{algo} policy ({module}.{name}); fix the algorithm name"
         )
     return algo
+
+
+def slim_sb3_zip(src: str | pathlib.Path, dst: str | pathlib.Path) -> dict:
+    """Write a smaller copy of an SB3 zip that acts the same: optimizer moments dropped, entries deflated.
+
+    ``*.optimizer.pth`` / ``*_optimizer.pth`` keep their ``param_groups`` (SB3's loader restores every optimizer
+    and needs them) and lose their ``state`` (Adam's moments: needed to go on training, never to act); every entry
+    is written deflated (SB3 stores them uncompressed; the ``data`` entry's pickled spaces shrink most). The
+    policy weights are untouched, so ``predict`` gives the same bits (tests/test_agents.py). Returns the sizes
+    in bytes, ``{"before": ..., "after": ...}``.
+    """
+    import io
+
+    import torch
+
+    src, dst = pathlib.Path(src), pathlib.Path(dst)
+    if src.resolve() == dst.resolve():
+        raise ValueError(f"expected a destination other than the source, actual value: {dst}; write a new file")
+    with zipfile.ZipFile(src) as zin:
+        entries = [(i.filename, zin.read(i.filename)) for i in zin.infolist()]
+    tmp = dst.with_name(dst.name + ".tmp")
+    with zipfile.ZipFile(tmp, "w", zipfile.ZIP_DEFLATED, compresslevel=9) as zout:
+        for name, blob in entries:
+            if name.endswith("optimizer.pth"):
+                state = torch.load(io.BytesIO(blob), map_location="cpu", weights_only=True)
+                buf = io.BytesIO()
+                torch.save({"state": {}, "param_groups": state["param_groups"]}, buf)
+                blob = buf.getvalue()
+            zout.writestr(name, blob)
+    tmp.replace(dst)
+    return {"before": src.stat().st_size, "after": dst.stat().st_size}

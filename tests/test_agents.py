@@ -13,7 +13,7 @@ REPO = pathlib.Path(__file__).resolve().parents[1]
 BUNDLES = sorted(p.parent for p in (REPO / "agents").glob("*/agent.toml"))
 EXPECTED = {"yin-nn-controller", "sac-pendulum-yin-state", "sac-cartpole-balance-state", "sac-cartpole-double-state",
             "distill-pendulum-yin-pixels", "distill-cartpole-balance-pixels", "sac-invertedpendulum-v5",
-            "sac-inverteddoublependulum-v5"}
+            "sac-inverteddoublependulum-v5", "sac-cartpole-double-state-r4"}
 
 
 def _stab_params():
@@ -49,6 +49,31 @@ def test_the_expected_bundles_are_shipped_and_small():
     assert any(_card(b)["observation"]["mode"] == "pixels" for b in BUNDLES), "no pixel agent shipped"
     total = sum((b / _card(b)["checkpoint"]).stat().st_size for b in BUNDLES)
     assert total < 8 * 2**20, f"{total / 2**20:.1f} MB of checkpoints"
+
+
+def test_a_slimmed_sb3_zip_acts_the_same_and_is_smaller(tmp_path):
+    import io
+    import zipfile
+
+    import torch
+
+    from roa_gym.policies.sb3 import load_sb3_zip
+    from roa_gym.sb3_zip import slim_sb3_zip
+
+    src = REPO / "agents" / "sac-cartpole-double-state" / "model.zip"  # as SB3 saved it: stored, Adam moments
+    sizes = slim_sb3_zip(src, tmp_path / "slim.zip")
+    assert sizes["after"] < 0.5 * sizes["before"]
+    with zipfile.ZipFile(tmp_path / "slim.zip") as z:
+        assert {i.compress_type for i in z.infolist()} == {zipfile.ZIP_DEFLATED}
+        opt = torch.load(io.BytesIO(z.read("critic.optimizer.pth")), weights_only=True)
+    assert opt["state"] == {} and opt["param_groups"]
+    full, _, _ = load_sb3_zip(src)
+    slim, _, notes = load_sb3_zip(tmp_path / "slim.zip")  # SB3's own loader takes it, without a warning
+    assert notes == []
+    obs = np.random.default_rng(0).normal(size=(64, 8)).astype(np.float32)
+    np.testing.assert_array_equal(full.predict(obs, deterministic=True)[0], slim.predict(obs, deterministic=True)[0])
+    with pytest.raises(ValueError, match="other than the source"):
+        slim_sb3_zip(tmp_path / "slim.zip", tmp_path / "slim.zip")
 
 
 @pytest.mark.parametrize("folder", BUNDLES, ids=[b.name for b in BUNDLES])
