@@ -33,6 +33,7 @@ from roa_gym.wrappers.reset_to_state import ResetToState, box_sampler, near_equi
 __all__ = [
     "ResetToState", "ActionRepeat", "PixelObservation", "FrameStack", "FlattenDictObservation",
     "box_sampler", "near_equilibrium_sampler", "resolve_spec",
-    "set_shadowsize", "fit_offscreen_buffer", "find_mujoco_model", "adapter_for", "StateAdapter", "ProtocolAdapter", "DmControlAdapter",
+    "set_shadowsize", "fit_offscreen_buffer", "find_mujoco_model", "adapter_for", "StateAdapter", "ProtocolAdapter",
+    "DmControlAdapter",
     "MujocoAdapter", "ClassicControlAdapter",
 ]

@@ -65,9 +65,10 @@ def fit_offscreen_buffer(env: gym.Env) -> bool:
     dm_control's suite) to its render size; True where it applied.
 
     An 84 x 84 frame rendered in the 640 x 480 multisampled buffer cost about 15% more than in an 84 x 84 one
-    (measured on llvmpipe, median of 4 runs of 300 frames each). The pixels are the same bits (the viewport is the same 84 x 84
-    corner; the test compares them). Applies before the GL context exists (the buffer is allocated with it)
-    and only ever shrinks; a later ``physics.render`` larger than the render size then needs a new env.
+    (measured on llvmpipe, median of 4 runs of 300 frames each). The pixels are the same bits (the viewport is
+    the same 84 x 84 corner; the test compares them). Applies before the GL context exists (the buffer is
+    allocated with it) and only ever shrinks; a later ``physics.render`` larger than the render size then needs
+    a new env.
     """
     base = env.unwrapped
     inner = base.__dict__.get("_env")
