@@ -171,8 +171,13 @@ def detect_algo(data: dict, hint: str | None = None, where: str = "") -> str:
     return algo
 
 
-def slim_sb3_zip(src: str | pathlib.Path, dst: str | pathlib.Path) -> dict:
+def slim_sb3_zip(src: str | pathlib.Path, dst: str | pathlib.Path, *, drop_critic: bool = False) -> dict:
     """Write a smaller copy of an SB3 zip that acts the same: optimizer moments dropped, entries deflated.
+
+    ``drop_critic``: also zero the critic's Q heads and the whole target critic of an actor-critic policy (SAC,
+    TD3: ``critic.qf*``, ``critic_target.*``), which ``predict`` never reads; their shapes stay, so SB3's strict
+    loader takes the file, and zeros deflate to almost nothing. The critic's feature extractor is kept: a
+    SAC-DrQ actor reads the critic's encoder. The copy acts the same and can no longer be trained on.
 
     ``*.optimizer.pth`` / ``*_optimizer.pth`` keep their ``param_groups`` (SB3's loader restores every optimizer
     and needs them) and lose their ``state`` (Adam's moments: needed to go on training, never to act); every entry
@@ -196,6 +201,13 @@ def slim_sb3_zip(src: str | pathlib.Path, dst: str | pathlib.Path) -> dict:
                 state = torch.load(io.BytesIO(blob), map_location="cpu", weights_only=True)
                 buf = io.BytesIO()
                 torch.save({"state": {}, "param_groups": state["param_groups"]}, buf)
+                blob = buf.getvalue()
+            elif drop_critic and name == "policy.pth":
+                sd = torch.load(io.BytesIO(blob), map_location="cpu", weights_only=True)
+                sd = {k: (torch.zeros_like(v) if k.startswith(("critic.qf", "critic_target.")) else v)
+                      for k, v in sd.items()}
+                buf = io.BytesIO()
+                torch.save(sd, buf)
                 blob = buf.getvalue()
             zout.writestr(name, blob)
     tmp.replace(dst)

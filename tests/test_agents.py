@@ -74,6 +74,15 @@ def test_a_slimmed_sb3_zip_acts_the_same_and_is_smaller(tmp_path):
     np.testing.assert_array_equal(full.predict(obs, deterministic=True)[0], slim.predict(obs, deterministic=True)[0])
     with pytest.raises(ValueError, match="other than the source"):
         slim_sb3_zip(tmp_path / "slim.zip", tmp_path / "slim.zip")
+    # the critic dropped too, on a pixel student (its actor reads the critic's encoder, which stays)
+    pix = REPO / "agents" / "distill-pendulum-yin-pixels" / "model.zip"
+    lean = slim_sb3_zip(pix, tmp_path / "lean.zip", drop_critic=True)
+    assert lean["after"] < slim_sb3_zip(pix, tmp_path / "slim2.zip")["after"] < lean["before"]
+    a, _, _ = load_sb3_zip(pix)
+    b, _, _ = load_sb3_zip(tmp_path / "lean.zip")
+    img = np.random.default_rng(1).integers(0, 256, size=(8, *a.observation_space.shape), dtype=np.uint8)
+    np.testing.assert_array_equal(a.predict(img, deterministic=True)[0], b.predict(img, deterministic=True)[0])
+    assert not any(p.abs().sum() for p in b.critic_target.parameters())
 
 
 @pytest.mark.parametrize("folder", BUNDLES, ids=[b.name for b in BUNDLES])
