@@ -60,6 +60,16 @@ def set_shadowsize(env: gym.Env, shadowsize: int | None) -> bool:
     return True
 
 
+def _dm_render_target(env: gym.Env) -> tuple[Any, dict] | None:
+    """``(physics, render_kwargs)`` of a dm_control env behind shimmy in ``rgb_array`` mode, else None."""
+    base = env.unwrapped
+    physics = getattr(base.__dict__.get("_env"), "physics", None)
+    kwargs = base.__dict__.get("render_kwargs")
+    if physics is None or getattr(base, "render_mode", None) != "rgb_array" or not isinstance(kwargs, dict):
+        return None
+    return physics, kwargs
+
+
 def fit_offscreen_buffer(env: gym.Env) -> bool:
     """Shrink a dm_control env's offscreen framebuffer (``model.vis.global_.offwidth/offheight``, 640 x 480 in
     dm_control's suite) to its render size; True where it applied.
@@ -70,13 +80,11 @@ def fit_offscreen_buffer(env: gym.Env) -> bool:
     allocated with it) and only ever shrinks; a later ``physics.render`` larger than the render size then needs
     a new env.
     """
-    base = env.unwrapped
-    inner = base.__dict__.get("_env")
-    physics = getattr(inner, "physics", None)
-    kwargs = base.__dict__.get("render_kwargs")
-    if physics is None or not isinstance(kwargs, dict) or physics.__dict__.get("_contexts") is not None:
+    target = _dm_render_target(env)
+    if target is None or target[0].__dict__.get("_contexts") is not None:
         return False
-    g = find_mujoco_model(env).vis.global_
+    physics, kwargs = target
+    g = physics.model.vis.global_
     w, h = int(kwargs.get("width", 320)), int(kwargs.get("height", 240))
     if w > g.offwidth or h > g.offheight:
         return False  # dm_control's Camera names the fix for a render larger than the buffer
@@ -154,13 +162,10 @@ class PixelObservation(_StateKwarg, gym.ObservationWrapper, gym.utils.RecordCons
         each frame; the test compares frames bit for bit). It is rebuilt when the physics or its model
         changes (a dm_control task that reloads its model).
         """
-        base = self.env.unwrapped
-        inner = base.__dict__.get("_env")
-        physics = getattr(inner, "physics", None)
-        kwargs = base.__dict__.get("render_kwargs")
-        if physics is None or base.render_mode != "rgb_array" or not isinstance(kwargs, dict) or (
-                set(kwargs) - {"width", "height", "camera_id"}):
+        target = _dm_render_target(self.env)
+        if target is None or set(target[1]) - {"width", "height", "camera_id"}:
             return None
+        physics, kwargs = target
         key = (physics, physics.model.ptr)
         cached = self.__dict__.get("_camera")
         if cached is not None and cached[0][0] is key[0] and cached[0][1] is key[1]:
