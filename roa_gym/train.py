@@ -82,6 +82,8 @@ def _algo_class(name: str):
     import sb3_contrib
     import stable_baselines3
 
+    if name.upper() == "SAC-DRQ":  # SB3's SAC; the zip brings back roa_gym.drq's policy and buffer classes
+        return stable_baselines3.SAC
     for mod in (stable_baselines3, sb3_contrib):
         if hasattr(mod, name.upper()):
             return getattr(mod, name.upper())

@@ -72,6 +72,29 @@ def test_sac_drq_recipe_trains_on_pixels_with_augmented_replay(tmp_path, recipe,
     assert hist["grad"].tolist() == ["fd-forward"] and hist["n_rollouts"].iloc[0] > 0
 
 
+def test_a_sac_drq_run_resumes_from_its_checkpoint_with_its_pixel_policy_and_augmented_buffer(tmp_path):
+    from stable_baselines3 import SAC
+
+    from roa_gym.drq import DrQReplayBuffer, DrQSACPolicy
+    from roa_gym.train import latest_checkpoint
+
+    out = tmp_path / "drq"
+    ov = {"hyperparams": {"learning_starts": 40, "batch_size": 8, "buffer_size": 200},
+          "train": {"n_eval_episodes": 1, "max_episode_steps": 20, "checkpoint_freq": 50}}
+    train("sac-drq-pendulum-yin-pixels-cpu", total_timesteps=50, out_dir=out, verbose=0, overrides=ov)
+    assert latest_checkpoint(out / "logs" / "checkpoints")["steps"] == 50
+    train("sac-drq-pendulum-yin-pixels-cpu", total_timesteps=100, out_dir=out, verbose=0, overrides=ov, resume=True)
+    card = _card(out)
+    assert card["training"]["algorithm"] == "SAC-DrQ" and card["training"]["resumed_from"] == 50
+    model = SAC.load(out / "model.zip")
+    assert model.num_timesteps == 100 and isinstance(model.policy, DrQSACPolicy)
+    info = latest_checkpoint(out / "logs" / "checkpoints")
+    model.load_replay_buffer(out / "logs" / "checkpoints" / info["replay_buffer"])
+    assert info["steps"] == 100 and isinstance(model.replay_buffer, DrQReplayBuffer)
+    # SB3 calls the checkpoint callback before it stores that step's transition: each run's buffer holds 49
+    assert model.replay_buffer.size() == 49 + 49  # the first run's came back, and the resumed run added its own
+
+
 def test_cli_train_runs_a_recipe(tmp_path):
     env = {**os.environ, "MUJOCO_GL": "egl", "OMP_NUM_THREADS": "1"}
     exe = [shutil.which("roa-gym")] if shutil.which("roa-gym") else [sys.executable, "-m", "roa_gym.cli"]
