@@ -83,8 +83,12 @@ def _state_getter(env):
 
 
 def collect(envs, student, teacher: _Teacher, *, beta: float, episodes: int, episode_steps: int, sampler,
-            rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, dict[str, float]]:
-    """Roll out ``episodes`` episodes over the env copies in lockstep; return (frames, teacher actions, stats)."""
+            rng: np.random.Generator, teacher_noise: float = 0.0) -> tuple[np.ndarray, np.ndarray, dict[str, float]]:
+    """Roll out ``episodes`` episodes over the env copies in lockstep; return (frames, teacher actions, stats).
+
+    ``teacher_noise``: std of Gaussian noise, as a fraction of the action's half-range, added to the action
+    *executed* at the steps where the teacher acts (DART, Laskey et al. 2017); the label stays the teacher's
+    clean action, so the data shows how the teacher recovers from the small errors a student makes."""
     frames: list[np.ndarray] = []
     labels: list[np.ndarray] = []
     low, high = envs[0].action_space.low, envs[0].action_space.high
@@ -107,11 +111,14 @@ def collect(envs, student, teacher: _Teacher, *, beta: float, episodes: int, epi
             frames.append(ob)
             labels.append(ta)
             use_teacher = rng.random(idx.size) < beta
+            ex = ta
+            if teacher_noise > 0:
+                ex = ta + rng.normal(size=ta.shape).astype(np.float32) * float(teacher_noise) * (high - low) / 2
             if np.all(use_teacher):
-                act = ta
+                act = ex
             else:
                 sa, _ = student.predict(ob, deterministic=True)
-                act = np.where(use_teacher[:, None], ta, np.asarray(sa, np.float32).reshape(idx.size, -1))
+                act = np.where(use_teacher[:, None], ex, np.asarray(sa, np.float32).reshape(idx.size, -1))
             act = np.clip(act, low, high)
             for j, i in enumerate(idx):
                 o, rwd, term, trunc, _ = envs[i].step(act[j])
@@ -166,7 +173,7 @@ def fit(student, frames: np.ndarray, labels: np.ndarray, *, epochs: int, batch_s
 def distill(teacher: Any, teacher_task, student_task, *, iterations: int = 6, episodes: int = 8,
             episode_steps: int = 150, n_envs: int = 8, epochs: int = 4, beta0: float = 0.5, batch_size: int = 64,
             lr: float = 1e-3, pad: int = 4, reset_half_width: Any = None, terminate_half_width: Any = None,
-            max_samples: int = 20_000,
+            max_samples: int = 20_000, teacher_noise: float = 0.0, final_epochs: int = 0,
             student: dict[str, Any] | None = None, seed: int = 0, device: str = "cpu", verbose: int = 1,
             log_csv: str | Path | None = None):
     """DAgger distillation of a state agent into a pixel agent (an SB3 SAC zip with the DrQ policy).
@@ -189,6 +196,9 @@ def distill(teacher: Any, teacher_task, student_task, *, iterations: int = 6, ep
             second; without this the rest of its episodes is hanging- or spinning-pole frames, which
             fill the dataset with labels that teach nothing about balancing.
         max_samples: cap on the aggregated dataset (oldest samples dropped first).
+        teacher_noise: DART noise on the teacher's executed actions (see :func:`collect`); 0 = none.
+        final_epochs: extra BC passes over the final dataset after the last round (logged as one more row,
+            ``round = iterations``, no new data).
         student: architecture override for :func:`make_student` (default :data:`SMALL_STUDENT`).
         seed, device, verbose: as usual.
         log_csv: per-round CSV (round, beta, samples, bc_loss, rollout mean return and steps, wall_s).
@@ -228,7 +238,7 @@ def distill(teacher: Any, teacher_task, student_task, *, iterations: int = 6, ep
     for k in range(int(iterations)):
         beta = 1.0 if k == 0 else float(beta0) ** k
         fr, lab, st = collect(envs, model, tch, beta=beta, episodes=int(episodes), episode_steps=int(episode_steps),
-                              sampler=sampler, rng=rng)
+                              sampler=sampler, rng=rng, teacher_noise=float(teacher_noise))
         F = fr if F is None else np.concatenate([F, fr])[-int(max_samples):]
         Y = lab if Y is None else np.concatenate([Y, lab])[-int(max_samples):]
         loss, opt = fit(model, F, Y, epochs=epochs, batch_size=batch_size, lr=lr, pad=pad, rng=rng, optimizer=opt)
@@ -239,6 +249,15 @@ def distill(teacher: Any, teacher_task, student_task, *, iterations: int = 6, ep
         if verbose:
             _log.info(f"distill round {k}: beta {beta:.3f}, {len(F)} samples, bc loss {loss:.4g}, rollout return "
                       f"{st['mean_return']:.2f} over {st['mean_steps']:.0f} steps ({rec['wall_s']:.0f} s)")
+        if log_csv is not None:
+            _write_csv(log_csv, rounds)
+    if int(final_epochs) > 0 and F is not None:
+        loss, opt = fit(model, F, Y, epochs=int(final_epochs), batch_size=batch_size, lr=lr, pad=pad, rng=rng,
+                        optimizer=opt)
+        rounds.append({**rounds[-1], "round": int(iterations), "bc_loss": loss, "rollout_mean_return": float("nan"),
+                       "rollout_mean_steps": float("nan"), "wall_s": time.perf_counter() - t0})
+        if verbose:
+            _log.info(f"distill: {int(final_epochs)} final BC passes over {len(F)} samples, bc loss {loss:.4g}")
         if log_csv is not None:
             _write_csv(log_csv, rounds)
     for e in envs:
@@ -296,7 +315,7 @@ def distill_from_recipe(r: dict[str, Any], task, *, out: Path, steps: int, seed:
                   f"return {ret[0]:.2f} +/- {ret[1]:.2f}")
     training = {"path": "distillation (DAgger, behaviour cloning of the teacher's actions)",
                 "teacher": str(r["distill"]["teacher"]), "teacher_task": teacher_task.name,
-                "dagger_rounds": len(rounds), "frames": frames, "final_bc_loss": rounds[-1]["bc_loss"],
+                "dagger_rounds": int(d.get("iterations", 6)), "frames": frames, "final_bc_loss": rounds[-1]["bc_loss"],
                 "critic": "untrained (never used to act)",
                 "student": {k: str(v) for k, v in (d.get("student") or SMALL_STUDENT).items()}}
     return save_bundle(model, out, task=task, algorithm="distill", command=command, steps=frames, eval_return=ret,

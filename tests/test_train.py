@@ -156,6 +156,42 @@ def test_distill_episodes_end_outside_terminate_half_width():
     assert cut[0]["samples"] == 2 and cut[0]["rollout_mean_steps"] == 1  # the first step leaves the box
 
 
+def test_dart_noise_perturbs_the_executed_teacher_actions_and_keeps_the_labels_clean():
+    import gymnasium as gym
+
+    from roa_gym.distill import _Teacher, collect, make_student
+    from roa_gym.recipes import project_root
+    from roa_gym.policies import load_policy
+    from roa_gym.tasks import load_task
+    from roa_gym.wrappers import near_equilibrium_sampler
+
+    class Recorder(gym.Wrapper):  # the real pixel env, remembering what it was asked to do
+        def __init__(self, env):
+            super().__init__(env)
+            self.actions = []
+
+        def step(self, action):
+            self.actions.append(np.asarray(action, np.float32).copy())
+            return self.env.step(action)
+
+    tt, st = load_task("cartpole-balance-state"), load_task("cartpole-balance-pixels")
+    teacher = _Teacher(load_policy(project_root() / "agents" / "sac-cartpole-balance-state"), tt)
+    sampler = near_equilibrium_sampler(st.spec, [0.1, 0.05, 0.1, 0.1])
+    for noise in (0.0, 0.3):
+        envs = [Recorder(st.make_env()) for _ in range(2)]
+        student = make_student(envs[0])
+        _, labels, _ = collect(envs, student, teacher, beta=1.0, episodes=2, episode_steps=12, sampler=sampler,
+                               rng=np.random.default_rng(0), teacher_noise=noise)
+        executed = np.stack([envs[i].actions[t] for t in range(12) for i in range(2)])  # lockstep order
+        gap = executed - np.clip(labels, -1, 1)
+        if noise == 0:
+            np.testing.assert_allclose(gap, 0, atol=1e-6)
+        else:  # labels stay the teacher's own actions; what ran was off by ~0.3 of the half-range
+            assert 0.15 < np.std(gap) < 0.45 and np.all(np.abs(labels) <= 1 + 1e-6)
+        for e in envs:
+            e.close()
+
+
 def test_training_env_terminates_outside_the_box_and_monitor_ends_the_episode(tmp_path):
     from roa_gym.tasks import load_task
     from roa_gym.train import make_train_env
