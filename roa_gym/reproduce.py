@@ -580,8 +580,10 @@ def exp_pendulum_pixels(ctx: Context) -> dict[str, Any]:
             + "; true ROA on the grid overlaps the Yin controller's by IoU "
             + f"{r[state[0][0]]['iou_with_pixel_student']:.2f}"
             + (f", the teacher's by {r[state[1][0]]['iou_with_pixel_student']:.2f}" if len(state) > 1 else "")
-            + ("" if drq is not None else ". No SAC-DrQ checkpoint exists yet (agents/sac-drq-pendulum-yin-pixels "
-               "holds learning curves only): the pixel agent is distilled (DAgger) from the state SAC teacher"))
+            + (f"; SAC-DrQ (reinforcement learning from pixels) r = {r[pixel_agents[1][0]]['radius']:.3g}, IoU with "
+               f"the student's {r[pixel_agents[1][0]]['iou_with_pixel_student']:.2f}" if drq is not None else
+               ". No SAC-DrQ checkpoint exists yet (agents/sac-drq-pendulum-yin-pixels holds learning curves only): "
+               "the pixel agent is distilled (DAgger) from the state SAC teacher"))
     details = _md_table(
         ("controller", "grad", "radius", "[r_lo, r_hi]", "check", "true ROA area on the grid (rad^2/s)",
          "IoU of true ROA with the pixel student's", "rollouts", "flags"),
