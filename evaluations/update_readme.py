@@ -8,6 +8,7 @@ copies the current results files in, so the README never holds a number no comma
 
 from __future__ import annotations
 
+import json
 import re
 import subprocess
 import sys
@@ -25,6 +26,20 @@ def _tables(md: str) -> str:
     return "\n".join(lines).strip()
 
 
+def paper_summary(md: str, payload: dict | None = None) -> str:
+    """paper.md's header and one-row-per-experiment table (its per-experiment sections stay in the file), the
+    links made relative to the README, and each experiment's figures."""
+    head = md.split("\n## ", 1)[0]
+    body = _tables(head).replace("](../", "](evaluations/")
+    figs = []
+    for name, row in ((payload or {}).get("rows") or {}).items():
+        for f in row.get("figures") or []:
+            rel = "evaluations/" + f.removeprefix("../")
+            if (ROOT / rel).is_file():
+                figs.append(f"![{name}]({rel})")
+    return body + ("\n\n" + "\n".join(figs) if figs else "")
+
+
 def sections() -> dict[str, str]:
     out: dict[str, str] = {}
     for name, fname in (("cubic", "cubic_scaling.md"), ("agents", "agents.md"), ("rollout", "rollout_batching.md"),
@@ -34,6 +49,9 @@ def sections() -> dict[str, str]:
                         ("search_speed", "search_speed.md"), ("pixel_agent_wall", "pixel_agent_wall.md")):
         p = RESULTS / fname
         out[name] = _tables(p.read_text()) if p.exists() else f"(not generated yet: `{fname}` is missing)"
+    pm, pj = RESULTS / "paper.md", RESULTS / "paper.json"
+    out["paper"] = (paper_summary(pm.read_text(), json.loads(pj.read_text()) if pj.exists() else None)
+                    if pm.exists() else "(not generated yet: run `roa-gym reproduce`)")
     lb = subprocess.run([sys.executable, str(ROOT / "evaluations" / "make_readme_tables.py")], capture_output=True,
                         text=True, cwd=ROOT)
     out["leaderboard"] = lb.stdout.strip() if lb.returncode == 0 else "(leaderboard not generated yet)"
