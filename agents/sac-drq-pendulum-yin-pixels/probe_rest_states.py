@@ -1,0 +1,66 @@
+"""What a SAC-DrQ checkpoint does with the pendulum at rest: the lean it settles at, and why its critic keeps it.
+
+For each angle theta (pendulum at rest, the frame stack padded with that frame) it prints the deterministic
+torque, the policy's std (squashed space), the critic's Q of that action (mean of the two heads), and the
+torque that holds the pendulum still there, ``-m g l sin(theta)``; then where the closed loop is after T = 500
+steps from a few starts. A policy that stabilises x_e = 0 has Q highest at theta = 0 and ends there; one whose
+critic rates a lean above the upright state holds the pendulum at the angle where its torque equals the
+holding torque. Needs the full checkpoint (a training run's ``model.zip`` or ``logs/checkpoints/*.zip``: a
+slimmed one has no critic).
+
+    python agents/sac-drq-pendulum-yin-pixels/probe_rest_states.py runs/drq84/logs/checkpoints/model_12000_steps.zip
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+
+import numpy as np
+import torch
+
+from roa_gym.systems.pendulum import YIN_PARAMS
+from roa_gym.tasks import load_task
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("checkpoint", help="an SB3 SAC-DrQ zip with its critic")
+    ap.add_argument("--thetas", type=float, nargs="+", default=[-0.6, -0.4, -0.2, 0.0, 0.2, 0.4, 0.6])
+    ap.add_argument("--starts", type=float, nargs="+", default=[0.3, 0.3, -0.3, -0.3, 0.0, 0.0, 0.9, -0.9],
+                    help="closed-loop starts, as theta theta_dot pairs")
+    ap.add_argument("--horizon", type=int, default=500)
+    a = ap.parse_args()
+    torch.set_num_threads(1)
+    from stable_baselines3 import SAC
+
+    model = SAC.load(a.checkpoint, device="cpu")
+    task = load_task("pendulum-yin-pixels")
+    env = task.make_env()
+    p = YIN_PARAMS
+    u_max = float(env.action_space.high[0])
+    print(f"entropy coefficient {float(torch.exp(model.log_ent_coef.detach())):.3f}")
+    print("theta (rad) | torque | std | Q | holding torque")
+    for th in a.thetas:
+        obs, _ = env.reset(options={"state": np.array([th, 0.0])})
+        o = torch.as_tensor(obs.transpose(2, 0, 1)[None]).float()  # SB3 stores images channel-first
+        with torch.no_grad():
+            mean, log_std, _ = model.policy.actor.get_action_dist_params(o)
+            q = torch.cat(model.policy.critic(o, torch.tanh(mean)), 1).mean()
+        hold = -p["m"] * p["g"] * p["l"] * math.sin(th)
+        print(f"{th:+.2f} | {u_max * torch.tanh(mean).item():+.3f} | {log_std.exp().item():.3f} | {q.item():.2f} | "
+              f"{hold:+.3f}")
+    print(f"closed loop, T = {a.horizon}: start -> (theta wrapped to [-pi, pi), theta_dot)")
+    starts = np.asarray(a.starts, float).reshape(-1, 2)
+    for x0 in starts:
+        obs, _ = env.reset(options={"state": x0})
+        for _ in range(a.horizon):
+            act, _ = model.predict(obs.transpose(2, 0, 1)[None], deterministic=True)
+            obs, *_ = env.step(act[0])
+        th, thd = env.get_wrapper_attr("get_state")()
+        print(f"({x0[0]:+.2f}, {x0[1]:+.2f}) -> ({(th + math.pi) % (2 * math.pi) - math.pi:+.3f}, {thd:+.3f})")
+    env.close()
+
+
+if __name__ == "__main__":
+    main()
