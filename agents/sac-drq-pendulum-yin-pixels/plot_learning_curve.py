@@ -26,6 +26,7 @@ import pandas as pd
 
 HERE = pathlib.Path(__file__).resolve().parent
 DEFAULT = (("SAC-DrQ, pixels 84x84 (cpu84 recipe)", HERE / "cpu-run" / "logs" / "monitor.csv"),
+           ("SAC-DrQ, pixels 84x84, the shipped agent (3 phases)", HERE / "cpu-run-20k" / "logs" / "monitor.csv"),
            ("SAC-DrQ, pixels 42x42 (cpu recipe)", HERE / "cpu-run-42" / "logs" / "monitor.csv"),
            ("SAC, state (reference)", HERE / "state-reference" / "monitor.csv"))
 RANDOM_EPISODES = 5  # learning_starts = 500 steps of 100-step episodes: uniform random actions
