@@ -160,8 +160,8 @@ def test_dart_noise_perturbs_the_executed_teacher_actions_and_keeps_the_labels_c
     import gymnasium as gym
 
     from roa_gym.distill import _Teacher, collect, make_student
-    from roa_gym.recipes import project_root
     from roa_gym.policies import load_policy
+    from roa_gym.recipes import project_root
     from roa_gym.tasks import load_task
     from roa_gym.wrappers import near_equilibrium_sampler
 
