@@ -17,6 +17,12 @@ Each DAgger iteration ``k``:
 3. aggregate, and fit the student's deterministic action to the labels (MSE in the squashed
    [-1, 1] action space) for ``epochs`` passes, with DrQ random shifts on the frames.
 
+Optionally (``state_weight > 0``) the encoder also learns to read the state: a linear head on its
+features regresses the (standardised) state of each frame stack, an auxiliary loss added to the BC loss.
+The action labels of a precise balancing task are a steep function of the state and give the encoder
+one number per frame to learn from; the state gives it as many as the state has components, the
+geometry the actor needs. The head is dropped afterwards: the saved student is the same SB3 zip.
+
 The critic of the saved model is untrained (it is never used to act); the model card says so.
 """
 
@@ -83,14 +89,17 @@ def _state_getter(env):
 
 
 def collect(envs, student, teacher: _Teacher, *, beta: float, episodes: int, episode_steps: int, sampler,
-            rng: np.random.Generator, teacher_noise: float = 0.0) -> tuple[np.ndarray, np.ndarray, dict[str, float]]:
-    """Roll out ``episodes`` episodes over the env copies in lockstep; return (frames, teacher actions, stats).
+            rng: np.random.Generator, teacher_noise: float = 0.0
+            ) -> tuple[np.ndarray, np.ndarray, np.ndarray, dict[str, float]]:
+    """Roll out ``episodes`` episodes over the env copies in lockstep; return (frames, teacher actions, states,
+    stats): the states are those the frame stacks were rendered at.
 
     ``teacher_noise``: std of Gaussian noise, as a fraction of the action's half-range, added to the action
     *executed* at the steps where the teacher acts (DART, Laskey et al. 2017); the label stays the teacher's
     clean action, so the data shows how the teacher recovers from the small errors a student makes."""
     frames: list[np.ndarray] = []
     labels: list[np.ndarray] = []
+    visited: list[np.ndarray] = []
     low, high = envs[0].action_space.low, envs[0].action_space.high
     rets: list[float] = []
     lengths: list[int] = []
@@ -110,6 +119,7 @@ def collect(envs, student, teacher: _Teacher, *, beta: float, episodes: int, epi
             ob = np.stack([obs[i] for i in idx])
             frames.append(ob)
             labels.append(ta)
+            visited.append(states)
             use_teacher = rng.random(idx.size) < beta
             ex = ta
             if teacher_noise > 0:
@@ -130,13 +140,45 @@ def collect(envs, student, teacher: _Teacher, *, beta: float, episodes: int, epi
         rets += list(ret)
         lengths += list(length)
         done_eps += k
-    return np.concatenate(frames), np.concatenate(labels), {"mean_return": float(np.mean(rets)),
-                                                           "mean_steps": float(np.mean(lengths))}
+    stats = {"mean_return": float(np.mean(rets)), "mean_steps": float(np.mean(lengths))}
+    return np.concatenate(frames), np.concatenate(labels), np.concatenate(visited), stats
+
+
+class StateHead:
+    """The auxiliary state readout: a linear map from the student's encoder features to the standardised state.
+
+    ``scale`` (per component, e.g. the spread of the first round's states) fixes the standardisation, so the
+    targets do not move as the dataset grows."""
+
+    def __init__(self, features_dim: int, x_e: np.ndarray, scale: np.ndarray) -> None:
+        import torch as th
+
+        self.linear = th.nn.Linear(int(features_dim), len(x_e))
+        self.x_e = th.as_tensor(np.asarray(x_e, float), dtype=th.float32)
+        self.scale = th.as_tensor(np.maximum(np.asarray(scale, float), 1e-6), dtype=th.float32)
+
+    def loss(self, features, states):
+        target = (states - self.x_e) / self.scale
+        return ((self.linear(features) - target) ** 2).mean()
+
+    def explained(self, features, states) -> np.ndarray:
+        """Per state component, 1 - residual variance / variance of the standardised target (R^2)."""
+        import torch as th
+
+        with th.no_grad():
+            target = (states - self.x_e) / self.scale
+            res = ((self.linear(features) - target) ** 2).mean(0)
+            var = target.var(0).clamp_min(1e-12)
+        return (1 - res / var).numpy()
 
 
 def fit(student, frames: np.ndarray, labels: np.ndarray, *, epochs: int, batch_size: int = 64, lr: float = 1e-3,
-        pad: int = 4, rng: np.random.Generator, optimizer=None) -> tuple[float, Any]:
-    """Behaviour cloning of the student's actor on (frames, teacher actions); returns (last loss, optimizer)."""
+        pad: int = 4, rng: np.random.Generator, optimizer=None, states: np.ndarray | None = None,
+        state_head: StateHead | None = None, state_weight: float = 0.0) -> tuple[float, Any]:
+    """Behaviour cloning of the student's actor on (frames, teacher actions); returns (last BC loss, optimizer).
+
+    With ``state_head``, ``states`` and ``state_weight > 0`` the loss is BC + ``state_weight`` x the head's
+    state-regression loss (the returned loss is the BC part alone, comparable across settings)."""
     import torch as th
 
     from roa_gym.drq import random_shift
@@ -147,7 +189,14 @@ def fit(student, frames: np.ndarray, labels: np.ndarray, *, epochs: int, batch_s
     high = th.as_tensor(student.action_space.high, dtype=th.float32)
     y_all = th.as_tensor(labels, dtype=th.float32)
     y_all = th.clamp(2 * (y_all - low) / (high - low) - 1, -0.97, 0.97)  # squashed target, away from tanh's flats
-    opt = optimizer or th.optim.Adam(actor.parameters(), lr=lr)
+    aux = state_head is not None and states is not None and float(state_weight) > 0
+    if aux and len(states) != len(frames):
+        raise ValueError(f"fit: {len(states)} states for {len(frames)} frame stacks; pass one state per frame stack")
+    s_all = th.as_tensor(states, dtype=th.float32) if aux else None
+    if optimizer is None:
+        params = list(actor.parameters()) + (list(state_head.linear.parameters()) if aux else [])
+        optimizer = th.optim.Adam(params, lr=lr)
+    opt = optimizer
     pol.set_training_mode(True)
     n = len(frames)
     last = float("nan")
@@ -160,20 +209,35 @@ def fit(student, frames: np.ndarray, labels: np.ndarray, *, epochs: int, batch_s
             obs = random_shift(obs, pad)
             features = actor.extract_features(obs, actor.features_extractor)  # attached: BC trains the encoder
             mean = th.tanh(actor.mu(actor.latent_pi(features)))
-            loss = ((mean - y_all[b]) ** 2).mean()
+            bc = ((mean - y_all[b]) ** 2).mean()
+            loss = bc + float(state_weight) * state_head.loss(features, s_all[b]) if aux else bc
             opt.zero_grad()
             loss.backward()
             opt.step()
-            losses.append(loss.item())
+            losses.append(bc.item())
         last = float(np.mean(losses))
     pol.set_training_mode(False)
     return last, opt
 
 
+def state_readout(student, state_head: StateHead, frames: np.ndarray, states: np.ndarray,
+                  batch_size: int = 256) -> np.ndarray:
+    """R^2 per state component of the head's readout of ``states`` from ``frames`` (no shift augmentation)."""
+    import torch as th
+
+    actor = student.policy.actor
+    feats = []
+    with th.no_grad():
+        for s in range(0, len(frames), batch_size):
+            obs, _ = student.policy.obs_to_tensor(frames[s:s + batch_size])
+            feats.append(actor.extract_features(obs, actor.features_extractor))
+    return state_head.explained(th.cat(feats), th.as_tensor(states, dtype=th.float32))
+
+
 def distill(teacher: Any, teacher_task, student_task, *, iterations: int = 6, episodes: int = 8,
             episode_steps: int = 150, n_envs: int = 8, epochs: int = 4, beta0: float = 0.5, batch_size: int = 64,
             lr: float = 1e-3, pad: int = 4, reset_half_width: Any = None, terminate_half_width: Any = None,
-            max_samples: int = 20_000, teacher_noise: float = 0.0, final_epochs: int = 0,
+            max_samples: int = 20_000, teacher_noise: float = 0.0, final_epochs: int = 0, state_weight: float = 0.0,
             student: dict[str, Any] | None = None, seed: int = 0, device: str = "cpu", verbose: int = 1,
             log_csv: str | Path | None = None):
     """DAgger distillation of a state agent into a pixel agent (an SB3 SAC zip with the DrQ policy).
@@ -199,6 +263,9 @@ def distill(teacher: Any, teacher_task, student_task, *, iterations: int = 6, ep
         teacher_noise: DART noise on the teacher's executed actions (see :func:`collect`); 0 = none.
         final_epochs: extra BC passes over the final dataset after the last round (logged as one more row,
             ``round = iterations``, no new data).
+        state_weight: weight of the auxiliary state-regression loss (:class:`StateHead`; 0 = plain BC). The
+            log then also has ``state_r2_min`` / ``state_r2_mean``: how well the encoder reads each state
+            component off each round's *new* frames, before fitting them (NaN in round 0).
         student: architecture override for :func:`make_student` (default :data:`SMALL_STUDENT`).
         seed, device, verbose: as usual.
         log_csv: per-round CSV (round, beta, samples, bc_loss, rollout mean return and steps, wall_s).
@@ -232,28 +299,45 @@ def distill(teacher: Any, teacher_task, student_task, *, iterations: int = 6, ep
     model = make_student(envs[0], seed=seed, device=device, student=student)
     F: np.ndarray | None = None
     Y: np.ndarray | None = None
+    S: np.ndarray | None = None
+    head: StateHead | None = None
     opt = None
     rounds: list[dict[str, float]] = []
     t0 = time.perf_counter()
     for k in range(int(iterations)):
         beta = 1.0 if k == 0 else float(beta0) ** k
-        fr, lab, st = collect(envs, model, tch, beta=beta, episodes=int(episodes), episode_steps=int(episode_steps),
-                              sampler=sampler, rng=rng, teacher_noise=float(teacher_noise))
+        fr, lab, xs, st = collect(envs, model, tch, beta=beta, episodes=int(episodes),
+                                  episode_steps=int(episode_steps), sampler=sampler, rng=rng,
+                                  teacher_noise=float(teacher_noise))
+        r2 = None
+        if float(state_weight) > 0:
+            if head is None:
+                floor = 1e-3 * np.broadcast_to(np.asarray(reset_half_width, float), (spec.n,))
+                head = StateHead(model.policy.actor.features_extractor.features_dim, spec.xe,
+                                 np.std(xs, axis=0) + floor)
+                r2 = np.full(spec.n, np.nan)
+            else:
+                r2 = state_readout(model, head, fr, xs)
         F = fr if F is None else np.concatenate([F, fr])[-int(max_samples):]
         Y = lab if Y is None else np.concatenate([Y, lab])[-int(max_samples):]
-        loss, opt = fit(model, F, Y, epochs=epochs, batch_size=batch_size, lr=lr, pad=pad, rng=rng, optimizer=opt)
+        S = xs if S is None else np.concatenate([S, xs])[-int(max_samples):]
+        loss, opt = fit(model, F, Y, epochs=epochs, batch_size=batch_size, lr=lr, pad=pad, rng=rng, optimizer=opt,
+                        states=S, state_head=head, state_weight=float(state_weight))
         rec = {"round": k, "beta": beta, "samples": int(len(F)), "bc_loss": loss,
                "rollout_mean_return": st["mean_return"], "rollout_mean_steps": st["mean_steps"],
                "wall_s": time.perf_counter() - t0}
+        if r2 is not None:
+            rec.update(state_r2_min=float(np.min(r2)), state_r2_mean=float(np.mean(r2)))
         rounds.append(rec)
         if verbose:
+            extra = "" if r2 is None or np.isnan(r2).all() else f", state R^2 {np.array2string(r2, precision=2)}"
             _log.info(f"distill round {k}: beta {beta:.3f}, {len(F)} samples, bc loss {loss:.4g}, rollout return "
-                      f"{st['mean_return']:.2f} over {st['mean_steps']:.0f} steps ({rec['wall_s']:.0f} s)")
+                      f"{st['mean_return']:.2f} over {st['mean_steps']:.0f} steps ({rec['wall_s']:.0f} s){extra}")
         if log_csv is not None:
             _write_csv(log_csv, rounds)
     if int(final_epochs) > 0 and F is not None:
         loss, opt = fit(model, F, Y, epochs=int(final_epochs), batch_size=batch_size, lr=lr, pad=pad, rng=rng,
-                        optimizer=opt)
+                        optimizer=opt, states=S, state_head=head, state_weight=float(state_weight))
         rounds.append({**rounds[-1], "round": int(iterations), "bc_loss": loss, "rollout_mean_return": float("nan"),
                        "rollout_mean_steps": float("nan"), "wall_s": time.perf_counter() - t0})
         if verbose:
@@ -322,4 +406,5 @@ def distill_from_recipe(r: dict[str, Any], task, *, out: Path, steps: int, seed:
                        n_eval_episodes=n_ep, recipe_path=r["_path"], seed=seed, wall_s=wall, training=training)
 
 
-__all__ = ["distill", "distill_from_recipe", "make_student", "collect", "fit", "SMALL_STUDENT"]
+__all__ = ["distill", "distill_from_recipe", "make_student", "collect", "fit", "state_readout", "StateHead",
+           "SMALL_STUDENT"]

@@ -180,7 +180,7 @@ def test_dart_noise_perturbs_the_executed_teacher_actions_and_keeps_the_labels_c
     for noise in (0.0, 0.3):
         envs = [Recorder(st.make_env()) for _ in range(2)]
         student = make_student(envs[0])
-        _, labels, _ = collect(envs, student, teacher, beta=1.0, episodes=2, episode_steps=12, sampler=sampler,
+        _, labels, _, _ = collect(envs, student, teacher, beta=1.0, episodes=2, episode_steps=12, sampler=sampler,
                                rng=np.random.default_rng(0), teacher_noise=noise)
         executed = np.stack([envs[i].actions[t] for t in range(12) for i in range(2)])  # lockstep order
         gap = executed - np.clip(labels, -1, 1)
@@ -190,6 +190,40 @@ def test_dart_noise_perturbs_the_executed_teacher_actions_and_keeps_the_labels_c
             assert 0.15 < np.std(gap) < 0.45 and np.all(np.abs(labels) <= 1 + 1e-6)
         for e in envs:
             e.close()
+
+
+def test_the_state_head_teaches_the_encoder_to_read_the_state_off_frames_it_has_not_seen():
+    """state_weight > 0: the student's encoder learns the state (here the cart's position, the most visible
+    component of the one-pole frames); held-out frames are read with R^2 well above the untrained head's."""
+    from roa_gym.distill import StateHead, _Teacher, collect, fit, make_student, state_readout
+    from roa_gym.policies import load_policy
+    from roa_gym.recipes import project_root
+    from roa_gym.tasks import load_task
+    from roa_gym.wrappers import near_equilibrium_sampler
+
+    torch.manual_seed(0)
+    tt, st = load_task("cartpole-balance-state"), load_task("cartpole-balance-pixels")
+    teacher = _Teacher(load_policy(project_root() / "agents" / "sac-cartpole-balance-state"), tt)
+    envs = [st.make_env() for _ in range(4)]
+    for i, e in enumerate(envs):
+        e.reset(seed=i)
+    rng = np.random.default_rng(0)
+    sampler = near_equilibrium_sampler(st.spec, [0.6, 0.1, 0.3, 0.3])
+    frames, labels, states, _ = collect(envs, make_student(envs[0]), teacher, beta=1.0, episodes=12, episode_steps=40,
+                                        sampler=sampler, rng=rng)
+    assert frames.shape[0] == labels.shape[0] == states.shape[0] == 480 and states.shape[1] == st.spec.n
+    train_i, test_i = np.arange(400), np.arange(400, 480)  # the held-out frames are whole episodes
+    student = make_student(envs[0])
+    head = StateHead(50, st.spec.xe, states[train_i].std(0) + 1e-3)
+    before = state_readout(student, head, frames[test_i], states[test_i])
+    fit(student, frames[train_i], labels[train_i], epochs=8, rng=rng, states=states[train_i], state_head=head,
+        state_weight=1.0)
+    after = state_readout(student, head, frames[test_i], states[test_i])
+    assert before[0] < 0.2 and after[0] > 0.6, (before, after)
+    with pytest.raises(ValueError, match="one state per frame stack"):
+        fit(student, frames[:10], labels[:10], epochs=1, rng=rng, states=states[:9], state_head=head, state_weight=1.0)
+    for e in envs:
+        e.close()
 
 
 def test_training_env_terminates_outside_the_box_and_monitor_ends_the_episode(tmp_path):
