@@ -221,6 +221,9 @@ def build_parser() -> argparse.ArgumentParser:
     tr.add_argument("--seed", type=_int_at_least(0, "--seed"))
     tr.add_argument("--resume", action="store_true",
                     help="go on from the latest checkpoint ([train] checkpoint_freq) in the bundle's logs/checkpoints")
+    tr.add_argument("--fresh-buffer", action="store_true",
+                    help="with --resume: start an empty replay buffer instead of the checkpoint's (e.g. after "
+                         "changing the training reward)")
     from roa_gym.reproduce import EXPERIMENTS
 
     rp = sub.add_parser("reproduce", parents=[common], help="the experiments of Havens et al. (2022): one table "
@@ -935,7 +938,7 @@ def cmd_train(a: argparse.Namespace) -> int:
     from roa_gym.train import train
 
     given = {"total_timesteps": a.timesteps, "out_dir": a.out, "seed": a.seed, "verbose": 0 if a.quiet else None,
-             "resume": True if a.resume else None}
+             "resume": True if a.resume else None, "fresh_buffer": True if a.fresh_buffer else None}
     out = train(a.recipe, **{k: v for k, v in given.items() if v is not None})
     print(out)
     return 0

@@ -181,7 +181,7 @@ def latest_checkpoint(save_path: str | os.PathLike) -> dict[str, Any] | None:
 def train(recipe_path: str | os.PathLike, *, total_timesteps: int | None = None,
           out_dir: str | os.PathLike | None = None, seed: int | None = None, device: str = "cpu",
           log_dir: str | os.PathLike | None = None, overrides: dict[str, dict[str, Any]] | None = None,
-          verbose: int = 1, resume: bool = False) -> Path:
+          verbose: int = 1, resume: bool = False, fresh_buffer: bool = False) -> Path:
     """Train the recipe's agent and write its bundle.
 
     Args:
@@ -197,6 +197,9 @@ def train(recipe_path: str | os.PathLike, *, total_timesteps: int | None = None,
             through :func:`roa_gym.log.enable`).
         resume: go on from the latest checkpoint of ``[train] checkpoint_freq`` in ``<log_dir>/checkpoints``
             (model and replay buffer) for the remaining steps; without one, train from scratch.
+        fresh_buffer: with ``resume``, leave the checkpoint's replay buffer behind and start an empty one (e.g.
+            when the resumed recipe changes the training reward: the old transitions hold the old rewards).
+            The card records ``fresh_buffer = true``.
 
     Returns:
         The bundle folder (with ``model.zip`` and ``agent.toml``).
@@ -242,6 +245,9 @@ def train(recipe_path: str | os.PathLike, *, total_timesteps: int | None = None,
     tr = r.get("train", {})
     ckpt_dir = logs / "checkpoints"
     ckpt = latest_checkpoint(ckpt_dir) if resume else None
+    if fresh_buffer and not resume:
+        raise ValueError("expected fresh_buffer only with resume (it drops a checkpoint's replay buffer), actual "
+                         "value: resume=False; add --resume, or drop --fresh-buffer")
     if resume and "checkpoint_freq" not in tr:
         raise ValueError(f"expected [train] checkpoint_freq in {r['_path']} to resume, actual value: none; "
                          "add checkpoint_freq = N (env steps) and train again")
@@ -249,7 +255,7 @@ def train(recipe_path: str | os.PathLike, *, total_timesteps: int | None = None,
     wall0, done = 0.0, 0
     if ckpt is not None:
         model = _algo_class(algo).load(ckpt_dir / ckpt["model"], env=env, device=device)
-        if ckpt.get("replay_buffer"):
+        if ckpt.get("replay_buffer") and not fresh_buffer:
             model.load_replay_buffer(ckpt_dir / ckpt["replay_buffer"])
         wall0, done = float(ckpt.get("wall_s", 0.0)), int(ckpt["steps"])
         if (logs / "progress.csv").is_file():  # SB3's CSV logger truncates: keep the first part beside it
@@ -283,6 +289,8 @@ def train(recipe_path: str | os.PathLike, *, total_timesteps: int | None = None,
              "overrides": {k: str(v) for k, v in (overrides or {}).items()} or None}
     if ckpt is not None:
         extra["resumed_from"] = done
+        if fresh_buffer:
+            extra["fresh_buffer"] = True
     if algo.upper() == "SAC-DRQ":
         extra["drq"] = {k: str(v) for k, v in r.get("drq", {}).items()}
         extra["path"] = "SAC-DrQ (reinforcement learning from pixels)"

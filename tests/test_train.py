@@ -93,6 +93,15 @@ def test_a_sac_drq_run_resumes_from_its_checkpoint_with_its_pixel_policy_and_aug
     assert info["steps"] == 100 and isinstance(model.replay_buffer, DrQReplayBuffer)
     # SB3 calls the checkpoint callback before it stores that step's transition: each run's buffer holds 49
     assert model.replay_buffer.size() == 49 + 49  # the first run's came back, and the resumed run added its own
+    train("sac-drq-pendulum-yin-pixels-cpu", total_timesteps=150, out_dir=out, verbose=0, overrides=ov, resume=True,
+          fresh_buffer=True)
+    assert _card(out)["training"]["fresh_buffer"] is True and _card(out)["training"]["resumed_from"] == 100
+    info = latest_checkpoint(out / "logs" / "checkpoints")
+    model.load_replay_buffer(out / "logs" / "checkpoints" / info["replay_buffer"])
+    assert info["steps"] == 150 and model.replay_buffer.size() == 49  # only the third run's own transitions
+    with pytest.raises(ValueError, match="add --resume, or drop --fresh-buffer"):
+        train("sac-drq-pendulum-yin-pixels-cpu", total_timesteps=150, out_dir=out, verbose=0, overrides=ov,
+              fresh_buffer=True)
 
 
 def test_cli_train_runs_a_recipe(tmp_path):
