@@ -5,7 +5,9 @@ torque, the policy's std (squashed space), the critic's Q of that action (mean o
 torque that holds the pendulum still there, ``-m g l sin(theta)``; then where the closed loop is after T = 500
 steps from a few starts. A policy that stabilises x_e = 0 has Q highest at theta = 0 and ends there; one whose
 critic rates a lean above the upright state holds the pendulum at the angle where its torque equals the
-holding torque. Needs the full checkpoint (a training run's ``model.zip`` or ``logs/checkpoints/*.zip``: a
+holding torque. ``--resets N`` also runs N starts drawn uniformly from the env's own resets, [-1, 1]^2 (N env
+copies in lockstep, one batched ``predict`` per step), and counts those that end within the task's delta of
+x_e. Needs the full checkpoint (a training run's ``model.zip`` or ``logs/checkpoints/*.zip``: a
 slimmed one has no critic).
 
     python agents/sac-drq-pendulum-yin-pixels/probe_rest_states.py runs/drq84/logs/checkpoints/model_12000_steps.zip
@@ -30,6 +32,8 @@ def main() -> None:
     ap.add_argument("--starts", type=float, nargs="+", default=[0.3, 0.3, -0.3, -0.3, 0.0, 0.0, 0.9, -0.9],
                     help="closed-loop starts, as theta theta_dot pairs")
     ap.add_argument("--horizon", type=int, default=500)
+    ap.add_argument("--resets", type=int, default=0, help="also run this many of the env's resets, [-1, 1]^2")
+    ap.add_argument("--seed", type=int, default=0, help="seed of the --resets draws")
     a = ap.parse_args()
     torch.set_num_threads(1)
     from stable_baselines3 import SAC
@@ -60,6 +64,28 @@ def main() -> None:
         th, thd = env.get_wrapper_attr("get_state")()
         print(f"({x0[0]:+.2f}, {x0[1]:+.2f}) -> ({(th + math.pi) % (2 * math.pi) - math.pi:+.3f}, {thd:+.3f})")
     env.close()
+    if a.resets > 0:
+        recovered(model, task, a.resets, a.horizon, a.seed)
+
+
+def recovered(model, task, n: int, horizon: int, seed: int) -> None:
+    """Run n of the env's resets in lockstep; print how many end within delta of x_e, and where the others end."""
+    x0s = np.random.default_rng(seed).uniform(-1.0, 1.0, size=(n, 2))
+    envs = [task.make_env() for _ in range(n)]
+    obs = [e.reset(options={"state": x})[0] for e, x in zip(envs, x0s)]
+    for _ in range(horizon):
+        act, _ = model.predict(np.stack([o.transpose(2, 0, 1) for o in obs]), deterministic=True)
+        obs = [e.step(u)[0] for e, u in zip(envs, act)]
+    ends = np.array([e.get_wrapper_attr("get_state")() for e in envs], float)
+    ends[:, 0] = (ends[:, 0] + math.pi) % (2 * math.pi) - math.pi
+    dist = np.linalg.norm(ends, axis=1)
+    ok = dist <= task.spec.delta
+    print(f"the env's resets: {int(ok.sum())} of {n} end within delta = {task.spec.delta} of x_e after T = {horizon} "
+          f"(median end |theta| {np.median(np.abs(ends[:, 0])):.3f} rad)")
+    for x, end in zip(x0s[~ok], ends[~ok]):
+        print(f"  not recovered: ({x[0]:+.2f}, {x[1]:+.2f}) -> ({end[0]:+.3f}, {end[1]:+.3f})")
+    for e in envs:
+        e.close()
 
 
 if __name__ == "__main__":
