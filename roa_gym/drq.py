@@ -27,6 +27,14 @@ Gradient flow, and how it differs from SB3's ``share_features_extractor=True``:
 Augmentation: :class:`DrQReplayBuffer` applies an independent random shift of up to ``pad`` pixels
 (replicate padding, then a random crop back to H x W) to the sampled ``observations`` and
 ``next_observations``. Only replay samples are augmented; acting (``predict``) sees clean frames.
+
+Mirror augmentation (``mirror=True``, recipe ``[drq] mirror = true``): for a task whose scene and
+dynamics are symmetric under a left-right reflection that negates the action (a pendulum: theta,
+theta_dot, u -> -theta, -theta_dot, -u; a cartpole likewise), a random half of each sampled batch is
+flipped left-right (observations and next observations alike) with its actions negated; the reward is
+invariant. The critic then sees every transition and its mirror image, and the actor is pushed toward
+an odd policy, whose torque at the upright state is zero: a learned policy with a bias there rests at
+a lean instead of at x_e. Check the scene first: the reflected frame of x must match the frame of -x.
 """
 
 from __future__ import annotations
@@ -164,23 +172,48 @@ class DrQReplayBuffer(ReplayBuffer):
         **kwargs: ``ReplayBuffer`` keyword arguments.
     """
 
-    def __init__(self, *args: Any, pad: int = 4, **kwargs: Any) -> None:
+    def __init__(self, *args: Any, pad: int = 4, mirror: bool = False, **kwargs: Any) -> None:
         super().__init__(*args, **kwargs)
         if not is_image_space(self.observation_space, check_channels=False):
             raise ValueError(f"expected an image observation space for DrQ augmentation, actual value: "
                              f"{self.observation_space!r}")
         self.pad = int(pad)
+        self.set_mirror(mirror)
+
+    def set_mirror(self, mirror: bool) -> None:
+        """Turn mirror augmentation on or off (also on a buffer restored from a checkpoint)."""
+        if mirror and not np.allclose(self.action_space.low, -self.action_space.high):
+            raise ValueError(f"expected a symmetric action space for mirror augmentation (low = -high), actual "
+                             f"value: low {self.action_space.low}, high {self.action_space.high}; set mirror = false")
+        self.mirror = bool(mirror)
 
     def _get_samples(self, batch_inds: np.ndarray, env=None) -> ReplayBufferSamples:
         s = super()._get_samples(batch_inds, env)
+        obs, next_obs, actions = s.observations, s.next_observations, s.actions
+        if getattr(self, "mirror", False):  # buffers pickled before mirror existed have no attribute
+            obs, next_obs, actions = mirror_half(obs, next_obs, actions)
         return ReplayBufferSamples(
-            observations=random_shift(s.observations, self.pad),
-            actions=s.actions,
-            next_observations=random_shift(s.next_observations, self.pad),
+            observations=random_shift(obs, self.pad),
+            actions=actions,
+            next_observations=random_shift(next_obs, self.pad),
             dones=s.dones,
             rewards=s.rewards,
             discounts=s.discounts,
         )
+
+
+def mirror_half(obs: th.Tensor, next_obs: th.Tensor, actions: th.Tensor, generator: th.Generator | None = None
+                ) -> tuple[th.Tensor, th.Tensor, th.Tensor]:
+    """Flip a random half of a channel-first image batch left-right (obs and next_obs alike) and negate those
+    samples' actions (SB3 stores actions scaled to [-1, 1], so a symmetric space's mirror is ``-a``)."""
+    flip = th.rand(obs.shape[0], generator=generator, device=obs.device) < 0.5
+    if not bool(flip.any()):
+        return obs, next_obs, actions
+    obs, next_obs, actions = obs.clone(), next_obs.clone(), actions.clone()
+    obs[flip] = th.flip(obs[flip], dims=(-1,))
+    next_obs[flip] = th.flip(next_obs[flip], dims=(-1,))
+    actions[flip] = -actions[flip]
+    return obs, next_obs, actions
 
 
 def drq_policy_kwargs(*, features_dim: int = 50, channels: int = 32, n_layers: int = 4,

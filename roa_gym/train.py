@@ -113,9 +113,11 @@ def build_model(algorithm: str, env, hyperparams: dict[str, Any], drq: dict[str,
 
         d = dict(drq)
         pad = int(d.pop("pad", 4))
+        mirror = bool(d.pop("mirror", False))
         pk = drq_policy_kwargs(**d)
         pk.update(hp.pop("policy_kwargs"))
-        return SAC(DrQSACPolicy, env, replay_buffer_class=DrQReplayBuffer, replay_buffer_kwargs={"pad": pad},
+        return SAC(DrQSACPolicy, env, replay_buffer_class=DrQReplayBuffer,
+                   replay_buffer_kwargs={"pad": pad, "mirror": mirror},
                    policy_kwargs=pk, seed=seed, device=device, verbose=0, **hp)
     cls = _algo_class(algorithm)
     policy = hp.pop("policy", "CnnPolicy" if len(env.observation_space.shape or ()) == 3 else "MlpPolicy")
@@ -257,6 +259,12 @@ def train(recipe_path: str | os.PathLike, *, total_timesteps: int | None = None,
         model = _algo_class(algo).load(ckpt_dir / ckpt["model"], env=env, device=device)
         if ckpt.get("replay_buffer") and not fresh_buffer:
             model.load_replay_buffer(ckpt_dir / ckpt["replay_buffer"])
+        if algo.upper() == "SAC-DRQ":  # the recipe's augmentation, not the checkpoint's, from here on
+            drq = r.get("drq", {})
+            model.replay_buffer_kwargs = {**model.replay_buffer_kwargs, "pad": int(drq.get("pad", 4)),
+                                          "mirror": bool(drq.get("mirror", False))}
+            model.replay_buffer.pad = int(drq.get("pad", 4))
+            model.replay_buffer.set_mirror(bool(drq.get("mirror", False)))
         wall0, done = float(ckpt.get("wall_s", 0.0)), int(ckpt["steps"])
         if (logs / "progress.csv").is_file():  # SB3's CSV logger truncates: keep the first part beside it
             os.replace(logs / "progress.csv", logs / f"progress-to-{done}.csv")

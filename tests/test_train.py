@@ -93,15 +93,53 @@ def test_a_sac_drq_run_resumes_from_its_checkpoint_with_its_pixel_policy_and_aug
     assert info["steps"] == 100 and isinstance(model.replay_buffer, DrQReplayBuffer)
     # SB3 calls the checkpoint callback before it stores that step's transition: each run's buffer holds 49
     assert model.replay_buffer.size() == 49 + 49  # the first run's came back, and the resumed run added its own
-    train("sac-drq-pendulum-yin-pixels-cpu", total_timesteps=150, out_dir=out, verbose=0, overrides=ov, resume=True,
-          fresh_buffer=True)
+    assert not model.replay_buffer.mirror
+    ov_mirror = {**ov, "drq": {"mirror": True}}  # the resumed recipe turns mirror augmentation on
+    train("sac-drq-pendulum-yin-pixels-cpu", total_timesteps=150, out_dir=out, verbose=0, overrides=ov_mirror,
+          resume=True, fresh_buffer=True)
     assert _card(out)["training"]["fresh_buffer"] is True and _card(out)["training"]["resumed_from"] == 100
     info = latest_checkpoint(out / "logs" / "checkpoints")
     model.load_replay_buffer(out / "logs" / "checkpoints" / info["replay_buffer"])
     assert info["steps"] == 150 and model.replay_buffer.size() == 49  # only the third run's own transitions
+    assert model.replay_buffer.mirror and SAC.load(out / "model.zip").replay_buffer_kwargs["mirror"] is True
     with pytest.raises(ValueError, match="add --resume, or drop --fresh-buffer"):
         train("sac-drq-pendulum-yin-pixels-cpu", total_timesteps=150, out_dir=out, verbose=0, overrides=ov,
               fresh_buffer=True)
+
+
+def test_mirror_augmentation_flips_half_a_batch_of_real_frames_and_negates_their_actions():
+    """The pendulum scene is left-right symmetric (the reflected frame of theta is the frame of -theta), so a
+    mirrored sample is a real transition: DrQReplayBuffer(mirror=True) flips half of each batch, obs and
+    next_obs alike, and negates those actions; the rest pass through."""
+    from gymnasium import spaces
+
+    from roa_gym.drq import DrQReplayBuffer, mirror_half
+    from roa_gym.tasks import load_task
+
+    env = load_task("pendulum-yin-pixels").make_env()
+    env.reset(seed=0)
+    frame = {th: env.reset(options={"state": np.array([th, 0.0])})[0] for th in (0.3, -0.3, 0.5)}
+    env.close()
+    f = {k: v.astype(int) for k, v in frame.items()}
+    reflected_gap = np.abs(f[0.3] - f[-0.3][:, ::-1]).mean()
+    assert reflected_gap < 0.2 * np.abs(f[0.3] - f[-0.3]).mean()  # the mirror image of -0.3 is the frame of 0.3
+    chw = torch.as_tensor(np.stack([frame[0.3], frame[0.5]] * 16).transpose(0, 3, 1, 2)).float()
+    acts = torch.linspace(-1, 1, 32)[:, None]
+    o, no, a = mirror_half(chw, chw + 1, acts, generator=torch.Generator().manual_seed(0))
+    flipped = (a[:, 0] == -acts[:, 0]) & (acts[:, 0] != 0)
+    assert 6 <= int(flipped.sum()) <= 26
+    assert torch.equal(o[flipped], torch.flip(chw[flipped], dims=(-1,)))
+    assert torch.equal(no[flipped], torch.flip(chw[flipped] + 1, dims=(-1,)))
+    assert torch.equal(o[~flipped], chw[~flipped]) and torch.equal(a[~flipped], acts[~flipped])
+    img = spaces.Box(0, 255, (9, 84, 84), np.uint8)
+    with pytest.raises(ValueError, match="symmetric action space.*set mirror = false"):
+        DrQReplayBuffer(8, img, spaces.Box(np.array([0.0]), np.array([1.0])), mirror=True)
+    buf = DrQReplayBuffer(8, img, spaces.Box(-0.7, 0.7, (1,)), mirror=True, pad=0)
+    for i in range(8):
+        buf.add(chw[i % 2][None].numpy().astype(np.uint8), chw[1 - i % 2][None].numpy().astype(np.uint8),
+                np.array([[0.5]], np.float32), np.zeros(1), np.zeros(1), [{}])
+    signs = buf.sample(64).actions[:, 0]
+    assert set(np.round(signs.numpy(), 3)) == {-0.5, 0.5}  # a real sample: about half of it mirrored
 
 
 def test_cli_train_runs_a_recipe(tmp_path):
