@@ -898,8 +898,8 @@ def plot_cubic(rows: dict[str, dict[str, Any]], path: Path) -> Path:
     a1.set_title("accuracy: r_hat / r*", fontsize=10)
     a2.plot([1000], [PAPER_CUBIC_1000_S], marker="*", ms=16, color="#e69f00", ls="none", mec="k",
             label="paper: about 4 h on a laptop at n = 1000")
-    a2.annotate("paper: ~4 h, n = 1000", (1000, PAPER_CUBIC_1000_S), xytext=(-8, 0), textcoords="offset points",
-                 ha="right", va="center", fontsize=8)
+    a2.annotate("paper: ~4 h, n = 1000", (1000, PAPER_CUBIC_1000_S), xytext=(0, -11), textcoords="offset points",
+                 ha="center", va="top", fontsize=8)  # below the star: clear of the y label at any x range
     a2.set_xscale("log")
     a2.set_yscale("log")
     lo_y = min([x["cpu_median_s"] for x in summary] + [PAPER_CUBIC_1000_S])
