@@ -7,8 +7,9 @@ steps from a few starts. A policy that stabilises x_e = 0 has Q highest at theta
 critic rates a lean above the upright state holds the pendulum at the angle where its torque equals the
 holding torque. ``--resets N`` also runs N starts drawn uniformly from the env's own resets, [-1, 1]^2 (N env
 copies in lockstep, one batched ``predict`` per step), and counts those that end within the task's delta of
-x_e. Needs the full checkpoint (a training run's ``model.zip`` or ``logs/checkpoints/*.zip``: a
-slimmed one has no critic).
+x_e. ``--q-grid K`` prints the critic's Q over K torques at each rest angle: a critic nearly flat in the
+torque gives the actor no gradient to hold the pendulum upright with. Needs the full checkpoint (a
+training run's ``model.zip`` or ``logs/checkpoints/*.zip``: a slimmed one has no critic).
 
     python agents/sac-drq-pendulum-yin-pixels/probe_rest_states.py runs/drq84/logs/checkpoints/model_12000_steps.zip
 """
@@ -34,6 +35,9 @@ def main() -> None:
     ap.add_argument("--horizon", type=int, default=500)
     ap.add_argument("--resets", type=int, default=0, help="also run this many of the env's resets, [-1, 1]^2")
     ap.add_argument("--seed", type=int, default=0, help="seed of the --resets draws")
+    ap.add_argument("--q-grid", type=int, default=0, metavar="K",
+                    help="also print the critic's Q at each theta for K torques across the action range: how much "
+                         "the critic tells the actions apart")
     a = ap.parse_args()
     torch.set_num_threads(1)
     from stable_baselines3 import SAC
@@ -54,6 +58,16 @@ def main() -> None:
         hold = -p["m"] * p["g"] * p["l"] * math.sin(th)
         print(f"{th:+.2f} | {u_max * torch.tanh(mean).item():+.3f} | {log_std.exp().item():.3f} | {q.item():.2f} | "
               f"{hold:+.3f}")
+    if a.q_grid > 1:
+        acts = torch.linspace(-1, 1, a.q_grid)[:, None]
+        print("Q(theta at rest, torque): torques " + " ".join(f"{u_max * float(u):+.2f}" for u in acts[:, 0]))
+        for th in a.thetas:
+            obs, _ = env.reset(options={"state": np.array([th, 0.0])})
+            o = torch.as_tensor(obs.transpose(2, 0, 1)[None]).float().repeat(a.q_grid, 1, 1, 1)
+            with torch.no_grad():
+                q = torch.cat(model.policy.critic(o, acts), 1).mean(1)
+            row = " ".join(f"{float(v):.2f}" for v in q)
+            print(f"{th:+.2f} | {row} | spread {float(q.max() - q.min()):.2f}")
     print(f"closed loop, T = {a.horizon}: start -> (theta wrapped to [-pi, pi), theta_dot)")
     starts = np.asarray(a.starts, float).reshape(-1, 2)
     for x0 in starts:
