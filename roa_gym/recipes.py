@@ -138,9 +138,37 @@ class TerminateOutside(_DeviationWrapper):
         return obs, r, bool(term) or outside, trunc, info
 
 
+class RepeatAction(gym.Wrapper):
+    """Training-time action repeat: each agent action is held for ``k`` env steps, their rewards summed; the
+    observation is the last step's. It stops early at termination or truncation.
+
+    One env step of a finely discretised task (the Yin pendulum: dt = 0.02 s) changes the state by
+    O(dt), so a critic's Q barely depends on the action and its error hides the difference; holding the action
+    k steps makes each transition's action effect k times larger. The trained policy is evaluated (and its ROA
+    estimated) on the task itself, acting every step: the frames it sees are the same consecutive-step frame
+    stacks, only its decision rate differs."""
+
+    def __init__(self, env: gym.Env, k: int) -> None:
+        super().__init__(env)
+        if int(k) < 1:
+            raise ValueError(f"expected [train] action_repeat >= 1, actual value: {k!r}")
+        self.k = int(k)
+
+    def step(self, action):
+        total = 0.0
+        for _ in range(self.k):
+            obs, r, term, trunc, info = self.env.step(action)
+            total += float(r)
+            if term or trunc:
+                break
+        return obs, total, term, trunc, info
+
+
 def make_train_env(task, recipe: dict[str, Any], seed: int, *, monitor_dir: str | None = None, append: bool = False):
-    """The task's env with the recipe's training reset distribution, episode limit, early termination
-    and reward shaping (``append``: the Monitor appends to an existing ``monitor.csv``, for a resumed run)."""
+    """The task's env with the recipe's training reset distribution, episode limit, early termination,
+    reward shaping and action repeat (``append``: the Monitor appends to an existing ``monitor.csv``, for a
+    resumed run). The Monitor sits inside the shaping and the repeat: it logs the env's own reward per env
+    step, so episode lengths and returns compare across recipes."""
     from stable_baselines3.common.monitor import Monitor
 
     tr = recipe.get("train", {})
@@ -157,6 +185,8 @@ def make_train_env(task, recipe: dict[str, Any], seed: int, *, monitor_dir: str 
                   override_existing=not append)
     if "state_cost" in tr:  # outside the Monitor: logged returns stay the env's own reward
         env = StateCostReward(env, task.spec, tr["state_cost"])
+    if "action_repeat" in tr:  # outermost: the shaping above applies at every env step
+        env = RepeatAction(env, int(tr["action_repeat"]))
     return env
 
 

@@ -15,6 +15,8 @@ budget, optional ROA-callback settings and where the bundle goes::
     max_episode_steps = 200              # optional TimeLimit for training episodes
     state_cost = [0.2, 0.5, 0.05, 0.01]  # optional shaping: reward - sum_i w_i (x_i - x_e,i)^2 (training only)
     terminate_half_width = [1.0, 0.5]    # optional: end a training episode once |x - x_e| > this (any coordinate)
+    action_repeat = 4                    # optional: hold each action 4 env steps in training (rewards summed);
+                                         # total_timesteps and checkpoint_freq then count agent decisions
     n_eval_episodes = 10                 # episodes of the evaluation return on the model card
     checkpoint_freq = 5000               # optional: every N env steps save the model (+ replay buffer) to
                                          # <log_dir>/checkpoints, keeping the latest; train(resume=True) goes on from it

@@ -300,6 +300,34 @@ def test_training_env_terminates_outside_the_box_and_monitor_ends_the_episode(tm
         make_train_env(task, {"train": {"terminate_half_width": [0.0, 1.0]}}, seed=0)
 
 
+def test_training_action_repeat_holds_each_action_k_env_steps_with_shaping_at_every_step(tmp_path):
+    from roa_gym.tasks import load_task
+    from roa_gym.train import make_train_env
+
+    task = load_task("pendulum-yin-state")
+    shaped = {"state_cost": [1.0, 0.1], "max_episode_steps": 10}
+    plain = make_train_env(task, {"train": shaped}, seed=0)
+    held = make_train_env(task, {"train": {**shaped, "action_repeat": 4}}, seed=0, monitor_dir=str(tmp_path))
+    x0 = [0.3, -0.2]
+    plain.reset(options={"state": x0})
+    held.reset(options={"state": x0})
+    u = np.array([0.5])
+    rewards = [plain.step(u)[1] for _ in range(4)]  # four env steps, each shaped
+    _, r, term, trunc, _ = held.step(u)
+    np.testing.assert_allclose(held.get_wrapper_attr("get_state")(), plain.get_wrapper_attr("get_state")())
+    assert r == pytest.approx(sum(rewards)) and not (term or trunc)
+    for _ in range(3):  # 4 + 4 + 2 env steps: the TimeLimit (env steps) ends the third agent step early
+        _, _, term, trunc, _ = held.step(u)
+        if trunc:
+            break
+    assert trunc
+    held.close()
+    plain.close()
+    assert list(pd.read_csv(tmp_path / "monitor.csv", skiprows=1)["l"]) == [10]  # the Monitor counts env steps
+    with pytest.raises(ValueError, match="action_repeat >= 1"):
+        make_train_env(task, {"train": {"action_repeat": 0}}, seed=0)
+
+
 def test_checkpoints_keep_the_latest_and_a_resumed_run_finishes_the_budget(tmp_path):
     from stable_baselines3 import SAC
 
