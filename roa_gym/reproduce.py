@@ -172,6 +172,11 @@ class Context:
     def budget(self, name: str) -> dict[str, Any]:
         return BUDGETS[name][self.mode]
 
+    def partial(self, name: str) -> Path:
+        """Where an experiment keeps the cases it has finished, so a killed run resumes (``partial/``, git-ignored);
+        removed once its row is written."""
+        return self.root / "partial" / f"{name}-{self.mode}.jsonl"
+
     def figure(self, name: str) -> Path:
         self.figures.mkdir(parents=True, exist_ok=True)
         return self.figures / name
@@ -818,14 +823,24 @@ def _cubic_table(summary: list[dict[str, Any]]) -> list[str]:
 def exp_cubic(ctx: Context) -> dict[str, Any]:
     """Fig. 5: r_hat / r* (mean +/- std over M random M per n) and the cost per estimate, both gradient modes."""
     b = ctx.budget("cubic")
-    cases = []
+    partial = ctx.partial("cubic")
+    done = {(c["n"], c["mode"], c["seed"]): c for c in _read_partial(partial)}
+    cases, resumed = [], 0
     for n in b["ns"]:
         for mode in b["modes"]:
             for seed in range(int(b["M"])):
+                key = (n, mode, ctx.seed + seed)
+                if key in done:  # an interrupted run's case: reuse it (its own times are kept)
+                    cases.append(done[key])
+                    resumed += 1
+                    continue
                 c = _cubic_case(n, mode, ctx.seed + seed)
                 ctx.log(f"  n={n} {mode} seed={c['seed']}: r/r* = {c['ratio']:.4f}, {c['rollouts']} rollouts, "
                         f"{c['wall_s']:.1f} s wall, {c['cpu_s']:.1f} s CPU")
+                _append_partial(partial, c)
                 cases.append(c)
+    if resumed:
+        ctx.log(f"  cubic: {resumed} of {len(cases)} cases came from {partial} (an interrupted run)")
     summary = _cubic_summary(cases)
     fd = [s for s in summary if s["mode"] == "fd-forward"]
     lo, hi = min(s["ratio_mean"] for s in fd), max(s["ratio_mean"] for s in fd)
@@ -840,12 +855,35 @@ def exp_cubic(ctx: Context) -> dict[str, Any]:
     return {"paper": PAPER["cubic"], "ours": ours,
             "settings": f"x' = (1 - x^T M x)(-x), RK4 dt = 0.1; M = Q diag(U[0.5, 2]) Q^T, {b['M']} seeded M per n; "
                         f"T = {CUBIC_T}; delta = {CUBIC_DELTA:g}; l2; C = I; {', '.join(b['modes'])}; no sampling "
-                        f"check; n >= 500: float32, {_budget_text(CUBIC_LARGE)}",
+                        f"check; n >= 500: float32, {_budget_text(CUBIC_LARGE)}"
+                        + (f"; {resumed} of {len(cases)} cases resumed from an interrupted run (wall and CPU: this "
+                           f"run's part only; each case keeps its own times)" if resumed else ""),
             "rollouts": rollouts, "flags": _uniq(f for c in cases for f in c["flags"]), "figures": [],
             "details": _cubic_table(summary) + ["", "r* = lambda_max(M)^(-1/2), the largest l2 ball inside the true "
                                                     "ROA {x^T M x < 1}. CPU: this process's CPU time "
                                                     "(time.process_time), without making M."],
             "data": {"cases": cases, "summary": summary}}
+
+
+def _read_partial(path: Path) -> list[dict[str, Any]]:
+    """The cases an interrupted run wrote (one JSON object a line); a torn last line is skipped."""
+    if not path.is_file():
+        return []
+    out = []
+    for line in path.read_text().splitlines():
+        try:
+            out.append(json.loads(line))
+        except ValueError:
+            continue
+    return out
+
+
+def _append_partial(path: Path, case: dict[str, Any]) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with open(path, "a") as f:
+        f.write(json.dumps(case, default=_json_default) + "\n")
+        f.flush()
+        os.fsync(f.fileno())
 
 
 def _uniq(items: Any) -> list[str]:
@@ -1119,6 +1157,7 @@ def run_reproduction(*, quick: bool = False, only: Sequence[str] | None = None, 
                 if k in rows and ctx.rel(fig) not in rows[k]["figures"]:
                     rows[k]["figures"] = list(rows[k]["figures"]) + [ctx.rel(fig)]
         _write(ctx, meta, runs, rows, partial=True)
+        ctx.partial(name).unlink(missing_ok=True)  # the written row holds the cases now: a later run starts afresh
     meta["wall_s"] = time.perf_counter() - t_all
     meta["load_avg_end"] = round(os.getloadavg()[0], 2) if hasattr(os, "getloadavg") else None
     return _write(ctx, meta, runs, rows, partial=False)

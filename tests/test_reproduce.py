@@ -96,3 +96,26 @@ def test_quick_subset_table_figures_and_merge(tmp_path):
     assert "quick: n = 500 stands in for 10,000" in cub["flags"]
     assert (out / "figures" / "paper" / "fig5-cubic.png").is_file()
     assert "--only cubic-10000" in (out / "results" / "paper.md").read_text()
+
+
+def test_cubic_resumes_the_cases_an_interrupted_run_finished(tmp_path, monkeypatch):
+    """A killed `reproduce --only cubic` leaves its finished cases in partial/; the next run reuses them (their
+    own times kept), says so in the row, and removes the file once the row is written."""
+    monkeypatch.setitem(reproduce.BUDGETS["cubic"], "quick", {"ns": [2, 5], "M": 2, "modes": ["fd-forward"]})
+    out = tmp_path / "paper"
+    ctx = reproduce.Context(mode="quick", root=out)
+    first = reproduce._cubic_case(2, "fd-forward", 0)  # what the interrupted run had finished
+    first["wall_s"] = 4321.0  # marks the reused case apart from a recomputed one
+    reproduce._append_partial(ctx.partial("cubic"), first)
+    with open(ctx.partial("cubic"), "a") as f:
+        f.write('{"n": 5, "mode": "fd-forw')  # the line the kill tore
+    data = reproduce.run_reproduction(quick=True, only=["cubic"], out=out)
+    row = data["rows"]["cubic"]
+    cases = row["data"]["cases"]
+    b = reproduce.BUDGETS["cubic"]["quick"]
+    assert len(cases) == len(b["ns"]) * len(b["modes"]) * b["M"]
+    reused = [c for c in cases if (c["n"], c["mode"], c["seed"]) == (2, "fd-forward", 0)]
+    assert len(reused) == 1 and reused[0]["wall_s"] == 4321.0
+    assert all(c["wall_s"] < 4321.0 for c in cases if c is not reused[0])
+    assert f"1 of {len(cases)} cases resumed from an interrupted run" in row["settings"]
+    assert not ctx.partial("cubic").exists()
