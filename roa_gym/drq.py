@@ -45,7 +45,7 @@ import numpy as np
 import torch as th
 from gymnasium import spaces
 from stable_baselines3.common.buffers import ReplayBuffer
-from stable_baselines3.common.preprocessing import is_image_space
+from stable_baselines3.common.preprocessing import is_image_space, is_image_space_channels_first
 from stable_baselines3.common.torch_layers import BaseFeaturesExtractor
 from stable_baselines3.common.type_aliases import ReplayBufferSamples
 from stable_baselines3.sac.policies import Actor, SACPolicy
@@ -185,6 +185,10 @@ class DrQReplayBuffer(ReplayBuffer):
         if mirror and not np.allclose(self.action_space.low, -self.action_space.high):
             raise ValueError(f"expected a symmetric action space for mirror augmentation (low = -high), actual "
                              f"value: low {self.action_space.low}, high {self.action_space.high}; set mirror = false")
+        if mirror and not is_image_space_channels_first(self.observation_space):
+            raise ValueError(f"expected channel-first frames for mirror augmentation (SB3 transposes HWC images "
+                             f"before the buffer), actual value: shape {self.observation_space.shape}; set "
+                             f"mirror = false or store CHW frames")
         self.mirror = bool(mirror)
 
     def _get_samples(self, batch_inds: np.ndarray, env=None) -> ReplayBufferSamples:

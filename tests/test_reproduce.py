@@ -109,6 +109,9 @@ def test_cubic_resumes_the_cases_an_interrupted_run_finished(tmp_path, monkeypat
     reproduce._append_partial(ctx.partial("cubic"), first)
     with open(ctx.partial("cubic"), "a") as f:
         f.write('{"n": 5, "mode": "fd-forw')  # the line the kill tore
+    second = reproduce._cubic_case(2, "fd-forward", 1)
+    reproduce._append_partial(ctx.partial("cubic"), second)  # a run after the torn line: its case stays whole
+    assert [c["seed"] for c in reproduce._read_partial(ctx.partial("cubic"))] == [0, 1]
     data = reproduce.run_reproduction(quick=True, only=["cubic"], out=out)
     row = data["rows"]["cubic"]
     cases = row["data"]["cases"]
@@ -117,5 +120,5 @@ def test_cubic_resumes_the_cases_an_interrupted_run_finished(tmp_path, monkeypat
     reused = [c for c in cases if (c["n"], c["mode"], c["seed"]) == (2, "fd-forward", 0)]
     assert len(reused) == 1 and reused[0]["wall_s"] == 4321.0
     assert all(c["wall_s"] < 4321.0 for c in cases if c is not reused[0])
-    assert f"1 of {len(cases)} cases resumed from an interrupted run" in row["settings"]
+    assert f"2 of {len(cases)} cases resumed from an interrupted run" in row["settings"]
     assert not ctx.partial("cubic").exists()

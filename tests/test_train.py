@@ -134,6 +134,8 @@ def test_mirror_augmentation_flips_half_a_batch_of_real_frames_and_negates_their
     img = spaces.Box(0, 255, (9, 84, 84), np.uint8)
     with pytest.raises(ValueError, match="symmetric action space.*set mirror = false"):
         DrQReplayBuffer(8, img, spaces.Box(np.array([0.0]), np.array([1.0])), mirror=True)
+    with pytest.raises(ValueError, match="channel-first frames"):  # a flip along -1 would swap colours, not sides
+        DrQReplayBuffer(8, spaces.Box(0, 255, (84, 84, 9), np.uint8), spaces.Box(-1.0, 1.0, (1,)), mirror=True)
     buf = DrQReplayBuffer(8, img, spaces.Box(-0.7, 0.7, (1,)), mirror=True, pad=0)
     for i in range(8):
         buf.add(chw[i % 2][None].numpy().astype(np.uint8), chw[1 - i % 2][None].numpy().astype(np.uint8),
