@@ -881,7 +881,11 @@ def _read_partial(path: Path) -> list[dict[str, Any]]:
 def _append_partial(path: Path, case: dict[str, Any]) -> None:
     """Add one case as a line (fsynced); after a torn last line, start a new line so this one stays whole."""
     path.parent.mkdir(parents=True, exist_ok=True)
-    torn = path.is_file() and path.stat().st_size > 0 and not path.read_bytes().endswith(b"\n")
+    torn = False
+    if path.is_file() and path.stat().st_size > 0:
+        with open(path, "rb") as f:  # the last byte only: appends stay O(1) as the file grows
+            f.seek(-1, os.SEEK_END)
+            torn = f.read(1) != b"\n"
     with open(path, "a") as f:
         f.write(("\n" if torn else "") + json.dumps(case, default=_json_default) + "\n")
         f.flush()

@@ -104,6 +104,11 @@ def _policy_kwargs(hp: dict[str, Any]) -> dict[str, Any]:
     return pk
 
 
+def _drq_buffer_kwargs(drq: dict[str, Any]) -> dict[str, Any]:
+    """The DrQReplayBuffer settings of a recipe's ``[drq]`` table (shift pad, mirror), with their defaults."""
+    return {"pad": int(drq.get("pad", 4)), "mirror": bool(drq.get("mirror", False))}
+
+
 def build_model(algorithm: str, env, hyperparams: dict[str, Any], drq: dict[str, Any], seed: int, device: str):
     """The SB3 model of a recipe (``"SAC-DrQ"``: SB3 SAC with roa_gym.drq's policy and buffer)."""
     hp = dict(hyperparams)
@@ -113,13 +118,10 @@ def build_model(algorithm: str, env, hyperparams: dict[str, Any], drq: dict[str,
 
         from roa_gym.drq import DrQReplayBuffer, DrQSACPolicy, drq_policy_kwargs
 
-        d = dict(drq)
-        pad = int(d.pop("pad", 4))
-        mirror = bool(d.pop("mirror", False))
-        pk = drq_policy_kwargs(**d)
+        buffer_kwargs = _drq_buffer_kwargs(drq)
+        pk = drq_policy_kwargs(**{k: v for k, v in drq.items() if k not in buffer_kwargs})
         pk.update(hp.pop("policy_kwargs"))
-        return SAC(DrQSACPolicy, env, replay_buffer_class=DrQReplayBuffer,
-                   replay_buffer_kwargs={"pad": pad, "mirror": mirror},
+        return SAC(DrQSACPolicy, env, replay_buffer_class=DrQReplayBuffer, replay_buffer_kwargs=buffer_kwargs,
                    policy_kwargs=pk, seed=seed, device=device, verbose=0, **hp)
     cls = _algo_class(algorithm)
     policy = hp.pop("policy", "CnnPolicy" if len(env.observation_space.shape or ()) == 3 else "MlpPolicy")
@@ -262,11 +264,10 @@ def train(recipe_path: str | os.PathLike, *, total_timesteps: int | None = None,
         if ckpt.get("replay_buffer") and not fresh_buffer:
             model.load_replay_buffer(ckpt_dir / ckpt["replay_buffer"])
         if algo.upper() == "SAC-DRQ":  # the recipe's augmentation, not the checkpoint's, from here on
-            drq = r.get("drq", {})
-            model.replay_buffer_kwargs = {**model.replay_buffer_kwargs, "pad": int(drq.get("pad", 4)),
-                                          "mirror": bool(drq.get("mirror", False))}
-            model.replay_buffer.pad = int(drq.get("pad", 4))
-            model.replay_buffer.set_mirror(bool(drq.get("mirror", False)))
+            buffer_kwargs = _drq_buffer_kwargs(r.get("drq", {}))
+            model.replay_buffer_kwargs = {**model.replay_buffer_kwargs, **buffer_kwargs}
+            model.replay_buffer.pad = buffer_kwargs["pad"]
+            model.replay_buffer.set_mirror(buffer_kwargs["mirror"])
         wall0, done = float(ckpt.get("wall_s", 0.0)), int(ckpt["steps"])
         if (logs / "progress.csv").is_file():  # SB3's CSV logger truncates: keep the first part beside it
             os.replace(logs / "progress.csv", logs / f"progress-to-{done}.csv")
