@@ -161,6 +161,17 @@ class StateHead:
         target = (states - self.x_e) / self.scale
         return ((self.linear(features) - target) ** 2).mean()
 
+    def fit_lstsq(self, features, states) -> None:
+        """Set the readout to the least-squares fit of the standardised states on ``features``."""
+        import torch as th
+
+        target = (th.as_tensor(np.asarray(states), dtype=th.float32) - self.x_e) / self.scale
+        X = th.cat([features, th.ones(len(features), 1)], 1)
+        sol = th.linalg.lstsq(X.double(), target.double()).solution.float()
+        with th.no_grad():
+            self.linear.weight.copy_(sol[:-1].T)
+            self.linear.bias.copy_(sol[-1])
+
     def explained(self, features, states) -> np.ndarray:
         """Per state component, 1 - residual variance / variance of the standardised target (R^2)."""
         import torch as th
@@ -220,9 +231,8 @@ def fit(student, frames: np.ndarray, labels: np.ndarray, *, epochs: int, batch_s
     return last, opt
 
 
-def state_readout(student, state_head: StateHead, frames: np.ndarray, states: np.ndarray,
-                  batch_size: int = 256) -> np.ndarray:
-    """R^2 per state component of the head's readout of ``states`` from ``frames`` (no shift augmentation)."""
+def _features(student, frames: np.ndarray, batch_size: int = 256):
+    """The actor's encoder features of ``frames`` (no shift augmentation, no gradient)."""
     import torch as th
 
     actor = student.policy.actor
@@ -231,15 +241,41 @@ def state_readout(student, state_head: StateHead, frames: np.ndarray, states: np
         for s in range(0, len(frames), batch_size):
             obs, _ = student.policy.obs_to_tensor(frames[s:s + batch_size])
             feats.append(actor.extract_features(obs, actor.features_extractor))
-    return state_head.explained(th.cat(feats), th.as_tensor(states, dtype=th.float32))
+    return th.cat(feats)
+
+
+def state_readout(student, state_head: StateHead, frames: np.ndarray, states: np.ndarray,
+                  batch_size: int = 256) -> np.ndarray:
+    """R^2 per state component of the head's readout of ``states`` from ``frames`` (no shift augmentation)."""
+    import torch as th
+
+    return state_head.explained(_features(student, frames, batch_size), th.as_tensor(states, dtype=th.float32))
+
+
+def _warm_start(model, source: str | Path, device: str) -> None:
+    """Load a trained student's policy weights (a bundle folder or its SB3 zip) into ``model``."""
+    from stable_baselines3 import SAC
+
+    path = Path(source)
+    if path.is_dir():
+        path = path / "model.zip"
+    if not path.is_file():
+        raise FileNotFoundError(f"expected init_student to be a student bundle folder or its model.zip, actual "
+                                f"value: {str(source)!r} (no such file); train that student first or fix the path")
+    src = SAC.load(path, device=device).policy.actor.state_dict()  # only the actor is distilled (and shipped)
+    own = model.policy.actor.state_dict()
+    if own.keys() != src.keys() or any(own[k].shape != src[k].shape for k in own):
+        raise ValueError(f"expected init_student {str(source)!r} to have the student's architecture, actual value: "
+                         "different layers or shapes; use the same [distill] student settings as the run it came from")
+    model.policy.actor.load_state_dict(src)
 
 
 def distill(teacher: Any, teacher_task, student_task, *, iterations: int = 6, episodes: int = 8,
             episode_steps: int = 150, n_envs: int = 8, epochs: int = 4, beta0: float = 0.5, batch_size: int = 64,
             lr: float = 1e-3, pad: int = 4, reset_half_width: Any = None, terminate_half_width: Any = None,
             max_samples: int = 20_000, teacher_noise: float = 0.0, final_epochs: int = 0, state_weight: float = 0.0,
-            student: dict[str, Any] | None = None, seed: int = 0, device: str = "cpu", verbose: int = 1,
-            log_csv: str | Path | None = None):
+            student: dict[str, Any] | None = None, init_student: str | Path | None = None, first_round: int = 0,
+            seed: int = 0, device: str = "cpu", verbose: int = 1, log_csv: str | Path | None = None):
     """DAgger distillation of a state agent into a pixel agent (an SB3 SAC zip with the DrQ policy).
 
     Args:
@@ -267,6 +303,13 @@ def distill(teacher: Any, teacher_task, student_task, *, iterations: int = 6, ep
             log then also has ``state_r2_min`` / ``state_r2_mean``: how well the encoder reads each state
             component off each round's *new* frames, before fitting them (NaN in round 0).
         student: architecture override for :func:`make_student` (default :data:`SMALL_STUDENT`).
+        init_student: optional warm start: a student bundle folder or its SB3 zip (same architecture) whose
+            policy weights the student starts from, so a further run goes on where an earlier one stopped.
+            With ``state_weight > 0`` the state head is then fitted by least squares on the first round's
+            features before training, so the auxiliary loss does not start from a random readout.
+        first_round: the DAgger schedule starts at this round: round k mixes with ``beta0 ** (k + first_round)``
+            (0: round 0 is pure teacher). With a warm-started student, a later round's low beta puts the data
+            where the student itself goes.
         seed, device, verbose: as usual.
         log_csv: per-round CSV (round, beta, samples, bc_loss, rollout mean return and steps, wall_s).
 
@@ -297,6 +340,10 @@ def distill(teacher: Any, teacher_task, student_task, *, iterations: int = 6, ep
         reset_half_width = 0.5 * (np.asarray(spec.high, float) - np.asarray(spec.low, float)) / 2
     sampler = near_equilibrium_sampler(spec, reset_half_width)
     model = make_student(envs[0], seed=seed, device=device, student=student)
+    if init_student is not None:
+        _warm_start(model, init_student, device)
+    if int(first_round) < 0:
+        raise ValueError(f"expected first_round >= 0, actual value: {first_round!r}")
     F: np.ndarray | None = None
     Y: np.ndarray | None = None
     S: np.ndarray | None = None
@@ -305,7 +352,7 @@ def distill(teacher: Any, teacher_task, student_task, *, iterations: int = 6, ep
     rounds: list[dict[str, float]] = []
     t0 = time.perf_counter()
     for k in range(int(iterations)):
-        beta = 1.0 if k == 0 else float(beta0) ** k
+        beta = 1.0 if k + int(first_round) == 0 else float(beta0) ** (k + int(first_round))
         fr, lab, xs, st = collect(envs, model, tch, beta=beta, episodes=int(episodes),
                                   episode_steps=int(episode_steps), sampler=sampler, rng=rng,
                                   teacher_noise=float(teacher_noise))
@@ -315,7 +362,14 @@ def distill(teacher: Any, teacher_task, student_task, *, iterations: int = 6, ep
                 floor = 1e-3 * np.broadcast_to(np.asarray(reset_half_width, float), (spec.n,))
                 head = StateHead(model.policy.actor.features_extractor.features_dim, spec.xe,
                                  np.std(xs, axis=0) + floor)
-                r2 = np.full(spec.n, np.nan)
+                if init_student is not None:  # a trained encoder: start from its least-squares readout
+                    feats = _features(model, fr)
+                    half = len(fr) // 2  # R^2 held out: fit on the first half, score the second, then refit all
+                    head.fit_lstsq(feats[:half], xs[:half])
+                    r2 = head.explained(feats[half:], th.as_tensor(xs[half:], dtype=th.float32))
+                    head.fit_lstsq(feats, xs)
+                else:
+                    r2 = np.full(spec.n, np.nan)
             else:
                 r2 = state_readout(model, head, fr, xs)
         F = fr if F is None else np.concatenate([F, fr])[-int(max_samples):]
@@ -376,6 +430,8 @@ def distill_from_recipe(r: dict[str, Any], task, *, out: Path, steps: int, seed:
     if not tp.is_absolute() and (project_root() / tp).exists():
         teacher_src = str(project_root() / tp)
     teacher_task = load_task(d.pop("teacher_task"))
+    if "init_student" in d and not Path(d["init_student"]).is_absolute():
+        d["init_student"] = str(project_root() / d["init_student"])
     if "student" in d and "strides" in d["student"]:
         d["student"]["strides"] = tuple(d["student"]["strides"])
     it, ep, es = int(d.get("iterations", 6)), int(d.get("episodes", 8)), int(d.get("episode_steps", 150))
@@ -401,6 +457,8 @@ def distill_from_recipe(r: dict[str, Any], task, *, out: Path, steps: int, seed:
                 "teacher": str(r["distill"]["teacher"]), "teacher_task": teacher_task.name,
                 "dagger_rounds": int(d.get("iterations", 6)), "frames": frames, "final_bc_loss": rounds[-1]["bc_loss"],
                 "critic": "untrained (never used to act)",
+                **({"init_student": str(r["distill"]["init_student"]),
+                    "first_round": int(d.get("first_round", 0))} if "init_student" in d else {}),
                 "student": {k: str(v) for k, v in (d.get("student") or SMALL_STUDENT).items()}}
     return save_bundle(model, out, task=task, algorithm="distill", command=command, steps=frames, eval_return=ret,
                        n_eval_episodes=n_ep, recipe_path=r["_path"], seed=seed, wall_s=wall, training=training)

@@ -190,6 +190,37 @@ def test_distill_recipe_makes_a_pixel_student_in_the_drq_checkpoint_format(tmp_p
     assert isinstance(model.policy.actor.features_extractor, DrQEncoder)
 
 
+def test_a_warm_started_distillation_goes_on_from_the_earlier_student(tmp_path):
+    """init_student: the new student starts with the earlier one's actor (same actions before any fit);
+    first_round shifts the DAgger schedule; the state head starts from a least-squares readout (finite R^2 in
+    round 0); a missing or mismatched source is a one-line error naming the fix."""
+    from roa_gym.distill import SMALL_STUDENT, distill
+    from roa_gym.tasks import load_task
+
+    earlier = train("distill-pendulum-yin-pixels", total_timesteps=40, out_dir=tmp_path / "earlier", verbose=0,
+                    overrides={"distill": {"teacher": "agents/yin-nn-controller", "iterations": 1, "episodes": 2,
+                                           "n_envs": 2, "epochs": 2}, "train": {"n_eval_episodes": 1}})
+    teacher, tt, st = "agents/yin-nn-controller", load_task("pendulum-yin-state"), load_task("pendulum-yin-pixels")
+    kw = dict(iterations=2, episodes=2, episode_steps=10, n_envs=2, beta0=0.5, verbose=0)
+    warm, rounds = distill(teacher, tt, st, epochs=0, init_student=earlier, first_round=2, state_weight=1.0, **kw)
+    assert [r["beta"] for r in rounds] == [0.25, 0.125]
+    assert np.isfinite(rounds[0]["state_r2_mean"])
+    from stable_baselines3 import SAC
+
+    src = SAC.load(earlier / "model.zip", device="cpu")
+    env = st.make_env()
+    obs = np.stack([env.reset(options={"state": np.array([th, 0.0])})[0] for th in (-0.3, 0.0, 0.4)])
+    env.close()
+    chw = obs.transpose(0, 3, 1, 2)
+    np.testing.assert_allclose(warm.predict(chw, deterministic=True)[0], src.predict(chw, deterministic=True)[0])
+    fresh, _ = distill(teacher, tt, st, epochs=0, **kw)
+    assert not np.allclose(fresh.predict(chw, deterministic=True)[0], src.predict(chw, deterministic=True)[0])
+    with pytest.raises(FileNotFoundError, match="train that student first or fix the path"):
+        distill(teacher, tt, st, epochs=0, init_student=tmp_path / "nowhere", **kw)
+    with pytest.raises(ValueError, match="use the same \\[distill\\] student settings"):
+        distill(teacher, tt, st, epochs=0, init_student=earlier, student={**SMALL_STUDENT, "features_dim": 20}, **kw)
+
+
 def test_distill_episodes_end_outside_terminate_half_width():
     """DAgger keeps no frames of a fallen pole: an episode ends once the state leaves the box."""
     from roa_gym.distill import distill
