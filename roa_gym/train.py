@@ -128,6 +128,45 @@ def build_model(algorithm: str, env, hyperparams: dict[str, Any], drq: dict[str,
     return cls(policy, env, seed=seed, device=device, verbose=0, **hp)
 
 
+#: Hyperparameters a resumed run may change (read at every update, not baked into networks or the buffer).
+RESUMABLE_HYPERPARAMS = ("gamma", "tau", "batch_size", "gradient_steps", "learning_starts", "learning_rate",
+                         "target_entropy")
+
+
+def apply_resumed_hyperparams(model, hyperparams: dict[str, Any]) -> dict[str, tuple[Any, Any]]:
+    """Set a resumed model's hyperparameters to the recipe's where they differ; return ``{key: (old, new)}``.
+
+    Only :data:`RESUMABLE_HYPERPARAMS` may change on resume (a new discount, say, on the same replay buffer); any
+    other recipe value that differs from the checkpoint's is an error, since a resumed run would silently keep
+    the checkpoint's."""
+    from stable_baselines3.common.utils import ConstantSchedule
+
+    changed: dict[str, tuple[Any, Any]] = {}
+    for key, new in hyperparams.items():
+        if key in ("policy", "policy_kwargs") or not hasattr(model, key):
+            continue
+        old = getattr(model, key)
+        if key == "train_freq" and hasattr(old, "frequency") and isinstance(new, int):
+            old = old.frequency  # SB3 stores TrainFreq(frequency, unit); a recipe's int means steps
+        if isinstance(old, (int, float)) and isinstance(new, (int, float)) and not isinstance(new, bool):
+            same = float(old) == float(new)
+        else:
+            same = old == new
+        if same:
+            continue
+        if key not in RESUMABLE_HYPERPARAMS:
+            raise ValueError(f"expected [hyperparams] {key} to match the checkpoint's on --resume, actual value: "
+                             f"{new!r} (checkpoint: {old!r}); only {', '.join(RESUMABLE_HYPERPARAMS)} can change on "
+                             "resume: restore it, or train afresh")
+        if key == "learning_rate":
+            model.learning_rate = float(new)
+            model.lr_schedule = ConstantSchedule(float(new))
+        else:
+            setattr(model, key, type(old)(new) if isinstance(old, (int, float)) else new)
+        changed[key] = (old, new)
+    return changed
+
+
 # ---- checkpoints -----------------------------------------------------------------------------------
 CHECKPOINT_PREFIX = "model"
 
@@ -268,6 +307,10 @@ def train(recipe_path: str | os.PathLike, *, total_timesteps: int | None = None,
             model.replay_buffer_kwargs = {**model.replay_buffer_kwargs, **buffer_kwargs}
             model.replay_buffer.pad = buffer_kwargs["pad"]
             model.replay_buffer.set_mirror(buffer_kwargs["mirror"])
+        changed = apply_resumed_hyperparams(model, r.get("hyperparams", {}))
+        if changed and verbose:
+            _log.info("roa_gym.train: the recipe changes " + ", ".join(f"{k} {a!r} -> {b!r}" for k, (a, b) in
+                                                                      changed.items()) + " on resume")
         wall0, done = float(ckpt.get("wall_s", 0.0)), int(ckpt["steps"])
         if (logs / "progress.csv").is_file():  # SB3's CSV logger truncates: keep the first part beside it
             os.replace(logs / "progress.csv", logs / f"progress-to-{done}.csv")

@@ -388,3 +388,13 @@ def test_checkpoints_keep_the_latest_and_a_resumed_run_finishes_the_budget(tmp_p
     assert monitor["l"].sum() == 400  # 200-step episodes: the first run's and the resumed run's, appended
     with pytest.raises(ValueError, match="checkpoint_freq"):
         train("sac-pendulum-yin-state", total_timesteps=300, out_dir=tmp_path / "b", verbose=0, resume=True)
+    # a resumed run may change the discount (read at each update), not the buffer's size (baked in)
+    ov2 = {**ov, "hyperparams": {**ov["hyperparams"], "gamma": 0.9, "learning_rate": 3e-4}}
+    train("sac-pendulum-yin-state", total_timesteps=700, out_dir=out, verbose=0, overrides=ov2, resume=True)
+    model = SAC.load(out / "model.zip")
+    assert model.num_timesteps == 700 and model.gamma == 0.9 and model.lr_schedule(1.0) == 3e-4
+    assert model.actor.optimizer.param_groups[0]["lr"] == 3e-4
+    ov3 = {**ov, "hyperparams": {**ov2["hyperparams"], "buffer_size": 1234}}
+    with pytest.raises(ValueError, match=r"expected \[hyperparams\] buffer_size to match the checkpoint's"):
+        train("sac-pendulum-yin-state", total_timesteps=800, out_dir=out, verbose=0, overrides=ov3, resume=True)
+    assert latest_checkpoint(ckpt)["steps"] == 700  # the refused resume left the checkpoint as it was
