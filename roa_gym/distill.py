@@ -29,6 +29,7 @@ The critic of the saved model is untrained (it is never used to act); the model 
 from __future__ import annotations
 
 import logging
+import os
 import time
 from pathlib import Path
 from typing import Any
@@ -275,6 +276,7 @@ def distill(teacher: Any, teacher_task, student_task, *, iterations: int = 6, ep
             lr: float = 1e-3, pad: int = 4, reset_half_width: Any = None, terminate_half_width: Any = None,
             max_samples: int = 20_000, teacher_noise: float = 0.0, final_epochs: int = 0, state_weight: float = 0.0,
             student: dict[str, Any] | None = None, init_student: str | Path | None = None, first_round: int = 0,
+            checkpoint: str | Path | None = None,
             seed: int = 0, device: str = "cpu", verbose: int = 1, log_csv: str | Path | None = None):
     """DAgger distillation of a state agent into a pixel agent (an SB3 SAC zip with the DrQ policy).
 
@@ -311,6 +313,9 @@ def distill(teacher: Any, teacher_task, student_task, *, iterations: int = 6, ep
             (0: round 0 is pure teacher). With a warm-started student, a later round's low beta puts the data
             where the student itself goes.
         seed, device, verbose: as usual.
+        checkpoint: optional SB3 zip path, rewritten with the student after every round (and after the final
+            passes), so a killed run leaves its latest student: ``init_student`` takes it, with ``first_round`` the
+            next round's schedule.
         log_csv: per-round CSV (round, beta, samples, bc_loss, rollout mean return and steps, wall_s).
 
     Returns:
@@ -389,6 +394,7 @@ def distill(teacher: Any, teacher_task, student_task, *, iterations: int = 6, ep
                       f"{st['mean_return']:.2f} over {st['mean_steps']:.0f} steps ({rec['wall_s']:.0f} s){extra}")
         if log_csv is not None:
             _write_csv(log_csv, rounds)
+        _save_checkpoint(model, checkpoint)
     if int(final_epochs) > 0 and F is not None:
         loss, opt = fit(model, F, Y, epochs=int(final_epochs), batch_size=batch_size, lr=lr, pad=pad, rng=rng,
                         optimizer=opt, states=S, state_head=head, state_weight=float(state_weight))
@@ -398,9 +404,21 @@ def distill(teacher: Any, teacher_task, student_task, *, iterations: int = 6, ep
             _log.info(f"distill: {int(final_epochs)} final BC passes over {len(F)} samples, bc loss {loss:.4g}")
         if log_csv is not None:
             _write_csv(log_csv, rounds)
+        _save_checkpoint(model, checkpoint)
     for e in envs:
         e.close()
     return model, rounds
+
+
+def _save_checkpoint(model, path) -> None:
+    """Write the student to ``path`` through a temporary file, so a kill mid-write leaves the previous one."""
+    if path is None:
+        return
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".tmp.zip")
+    model.save(tmp)
+    os.replace(tmp, path)
 
 
 def _write_csv(path, rows) -> None:
@@ -445,7 +463,7 @@ def distill_from_recipe(r: dict[str, Any], task, *, out: Path, steps: int, seed:
     log_dir.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
     model, rounds = distill(teacher_src, teacher_task, task, seed=seed, device=device, verbose=verbose,
-                            log_csv=log_dir / "distill.csv", **d)
+                            log_csv=log_dir / "distill.csv", checkpoint=log_dir / "checkpoints" / "student.zip", **d)
     wall = time.perf_counter() - t0
     frames = int(rounds[-1]["samples"])
     mean, std, n_ep = card_return(model, task, r)

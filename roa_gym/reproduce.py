@@ -173,8 +173,9 @@ class Context:
         return BUDGETS[name][self.mode]
 
     def partial(self, name: str) -> Path:
-        """Where an experiment keeps the cases it has finished, so a killed run resumes (``partial/``, git-ignored);
-        removed once its row is written."""
+        """Where an experiment keeps the cases it has finished, so a killed run resumes (``partial/``);
+        removed once its row is written. It is tracked, not ignored: commit it as cases land and a later session or
+        machine resumes from a fresh checkout."""
         return self.root / "partial" / f"{name}-{self.mode}.jsonl"
 
     def figure(self, name: str) -> Path:

@@ -191,7 +191,8 @@ def test_distill_recipe_makes_a_pixel_student_in_the_drq_checkpoint_format(tmp_p
 
 
 def test_a_warm_started_distillation_goes_on_from_the_earlier_student(tmp_path):
-    """init_student: the new student starts with the earlier one's actor (same actions before any fit);
+    """checkpoint: the latest student after each round, usable as an init_student. init_student: the new
+    student starts with the earlier one's actor (same actions before any fit);
     first_round shifts the DAgger schedule; the state head starts from a least-squares readout (finite R^2 in
     round 0); a missing or mismatched source is a one-line error naming the fix."""
     from roa_gym.distill import SMALL_STUDENT, distill
@@ -213,8 +214,15 @@ def test_a_warm_started_distillation_goes_on_from_the_earlier_student(tmp_path):
     env.close()
     chw = obs.transpose(0, 3, 1, 2)
     np.testing.assert_allclose(warm.predict(chw, deterministic=True)[0], src.predict(chw, deterministic=True)[0])
-    fresh, _ = distill(teacher, tt, st, epochs=0, **kw)
+    ck = tmp_path / "ck" / "student.zip"  # the per-round checkpoint holds the latest student, and warm-starts one
+    fresh, _ = distill(teacher, tt, st, epochs=1, checkpoint=ck, **kw)
     assert not np.allclose(fresh.predict(chw, deterministic=True)[0], src.predict(chw, deterministic=True)[0])
+    assert sorted(p.name for p in ck.parent.iterdir()) == ["student.zip"]  # no temporary file left behind
+    np.testing.assert_allclose(SAC.load(ck, device="cpu").predict(chw, deterministic=True)[0],
+                               fresh.predict(chw, deterministic=True)[0], rtol=1e-6)
+    again, _ = distill(teacher, tt, st, epochs=0, init_student=ck, first_round=2, **kw)
+    np.testing.assert_allclose(again.predict(chw, deterministic=True)[0], fresh.predict(chw, deterministic=True)[0],
+                               rtol=1e-6)
     with pytest.raises(FileNotFoundError, match="train that student first or fix the path"):
         distill(teacher, tt, st, epochs=0, init_student=tmp_path / "nowhere", **kw)
     with pytest.raises(ValueError, match="use the same \\[distill\\] student settings"):
