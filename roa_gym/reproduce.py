@@ -32,6 +32,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import tomllib
 
 #: The experiments, in the order they run (and appear in the table).
 EXPERIMENTS = ("yin-l2", "yin-scaled", "pendulum-pixels", "cartpole-balance", "cartpole-double", "cubic",
@@ -633,7 +634,9 @@ def _cartpole(ctx: Context, name: str, cases: list[tuple[str, str, str]],
     """Cartpole experiments: each (label, agent folder, task) in C = I and in the task's C, T = 200 physics steps
     (divided by the task's action repeat), delta = 0.1, l2, fd-forward; the slice of each C = I estimate where
     ``fig_names`` names a figure for its observation kind ("state", "pixels")."""
+    from roa_gym.paths import file_sha256
     from roa_gym.plots import plot_roa_slice, roa_slice_grid, slice_extent
+    from roa_gym.search import ROAEstimate
     from roa_gym.tasks import load_task
 
     b = ctx.budget(name)
@@ -643,6 +646,9 @@ def _cartpole(ctx: Context, name: str, cases: list[tuple[str, str, str]],
     figures: list[Path] = []
     ests: dict[tuple[str, str], Any] = {}
     loops: list[tuple[str, Any, Any, Any]] = []
+    partial = ctx.partial(name)  # each finished estimate, so a killed run (hours for pixel agents) resumes
+    done = {c.get("key"): c for c in _read_partial(partial)}
+    resumed = 0
     try:
         for label, folder, task_name in cases:
             agent = _agent_path(folder)
@@ -654,16 +660,27 @@ def _cartpole(ctx: Context, name: str, cases: list[tuple[str, str, str]],
             task, plan, loop, grad = _load(agent, task_name, horizon=T, delta=CARTPOLE_DELTA, grad="fd-forward",
                                            n_envs=ctx.n_envs, workers=ctx.workers if kind == "pixels" else 1)
             loops.append((label, task, plan, loop))
-            xe = np.asarray(task.spec.xe, dtype=float)[None]
-            loss_xe = float(loop.simulate(xe, T, delta=CARTPOLE_DELTA).loss[0])
-            rollouts += 1
+            card = tomllib.loads((agent / "agent.toml").read_text())
+            sha = file_sha256(agent / card.get("checkpoint", "model.zip"))  # a retrained agent is not reused
+            loss_xe = None
             for cname, C in (("I", np.eye(task.spec.n)), ("task", task.spec.default_C())):
-                # this controller's C = I estimate and the state controller's estimate in the same C warm-start it
-                warm = [e for (lab, cn), e in ests.items() if lab == label or cn == cname] or None
-                est = _estimate(loop, C=C, horizon=T, delta=CARTPOLE_DELTA, grad=grad, seed=ctx.seed, budget=b[kind],
-                                warm_start=warm)
+                key = json.dumps([folder, sha, task_name, cname, T, ctx.seed, b[kind]], sort_keys=True)
+                if key in done:  # an interrupted run's estimate (its own wall time and rollouts kept)
+                    est, loss_xe = ROAEstimate.from_dict(done[key]["estimate"]), float(done[key]["loss_at_xe"])
+                    resumed += 1
+                    ctx.log(f"  {label}, C = {cname}: resumed from {partial}: {est.summary()}")
+                else:
+                    if loss_xe is None:
+                        xe = np.asarray(task.spec.xe, dtype=float)[None]
+                        loss_xe = float(loop.simulate(xe, T, delta=CARTPOLE_DELTA).loss[0])
+                        rollouts += 1
+                    # this controller's C = I estimate and the state controller's in the same C warm-start it
+                    warm = [e for (lab, cn), e in ests.items() if lab == label or cn == cname] or None
+                    est = _estimate(loop, C=C, horizon=T, delta=CARTPOLE_DELTA, grad=grad, seed=ctx.seed,
+                                    budget=b[kind], warm_start=warm)
+                    ctx.log(f"  {label}, C = {cname}: {est.summary()}")
+                    _append_partial(partial, {"key": key, "estimate": est.to_dict(), "loss_at_xe": loss_xe})
                 ests[(label, cname)] = est
-                ctx.log(f"  {label}, C = {cname}: {est.summary()}")
                 rollouts += est.n_rollouts
                 rows.append({"controller": label, "agent": folder, "task": task.name, "obs": kind,
                              "action_repeat": int(task.action_repeat), **_est_record(est), "metric": cname, "T": T,
@@ -695,8 +712,10 @@ def _cartpole(ctx: Context, name: str, cases: list[tuple[str, str, str]],
     finally:
         for _, _, plan, loop in loops:
             _close(loop, keep=plan.torch_loop)
+    if resumed:
+        ctx.log(f"  {name}: {resumed} of {len(ests)} estimates came from {partial} (an interrupted run)")
     return {"rows": rows, "missing": missing, "rollouts": rollouts, "grid_rollouts": grid_rollouts,
-            "figures": figures, "flags": _flags_of(*ests.values())}
+            "figures": figures, "flags": _flags_of(*ests.values()), "resumed": (resumed, len(ests))}
 
 
 def _cartpole_row(ctx: Context, name: str, res: dict[str, Any], paper_kinds: dict[str, float]) -> dict[str, Any]:
@@ -735,7 +754,9 @@ def _cartpole_row(ctx: Context, name: str, res: dict[str, Any], paper_kinds: dic
     flags += [m.split(":")[0] + ": no agent" for m in res["missing"]]
     return {"paper": PAPER[name], "ours": ours,
             "settings": f"l2; C = I and the task's C; {Ts}; delta = {CARTPOLE_DELTA}; fd-forward; "
-                        + "; ".join(f"{k} {_budget_text(v)}" for k, v in budgets.items()),
+                        + "; ".join(f"{k} {_budget_text(v)}" for k, v in budgets.items())
+                        + (f"; {res['resumed'][0]} of {res['resumed'][1]} estimates resumed from an interrupted run "
+                           "(wall: this run's part; each estimate keeps its own)" if res["resumed"][0] else ""),
             "rollouts": res["rollouts"], "grid_rollouts": res["grid_rollouts"], "flags": flags,
             "figures": res["figures"], "details": details, "data": {"rows": rows, "missing": res["missing"]}}
 

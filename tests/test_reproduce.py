@@ -122,3 +122,23 @@ def test_cubic_resumes_the_cases_an_interrupted_run_finished(tmp_path, monkeypat
     assert all(c["wall_s"] < 4321.0 for c in cases if c is not reused[0])
     assert f"2 of {len(cases)} cases resumed from an interrupted run" in row["settings"]
     assert not ctx.partial("cubic").exists()
+
+
+def test_a_cartpole_row_resumes_the_estimates_an_interrupted_run_finished(tmp_path):
+    """Each finished (agent, C) estimate lands in partial/ at once; a rerun reuses it (same radius, its own
+    wall time) and says so in the row's settings."""
+    ctx = reproduce.Context(mode="quick", root=tmp_path)
+    case = [("state SAC", "sac-cartpole-balance-state", "cartpole-balance-state")]
+    first = reproduce._cartpole(ctx, "cartpole-balance", case)
+    lines = reproduce._read_partial(ctx.partial("cartpole-balance"))
+    assert len(lines) == 2 and first["resumed"] == (0, 2)
+    lines[0]["estimate"]["wall_s"] = 4321.0  # marks the kept estimate apart from a recomputed one
+    ctx.partial("cartpole-balance").write_text("".join(json.dumps(c) + "\n" for c in lines[:1]))
+    again = reproduce._cartpole(ctx, "cartpole-balance", case)
+    assert again["resumed"] == (1, 2)
+    by_c = {r["metric"]: r for r in again["rows"]}
+    assert by_c["I"]["wall_s"] == 4321.0 and by_c["task"]["wall_s"] < 4321.0
+    assert [r["radius"] for r in again["rows"]] == [r["radius"] for r in first["rows"]]  # same seed, same budget
+    assert by_c["I"]["loss_at_xe"] == first["rows"][0]["loss_at_xe"]
+    row = reproduce._cartpole_row(ctx, "cartpole-balance", again, {"state": 0.181})
+    assert "1 of 2 estimates resumed from an interrupted run" in row["settings"]
