@@ -129,8 +129,9 @@ def build_model(algorithm: str, env, hyperparams: dict[str, Any], drq: dict[str,
 
 
 #: Hyperparameters a resumed run may change (read at every update, not baked into networks or the buffer).
+#: ``ent_coef`` may change to a fixed number (from a learned "auto" temperature too), not to "auto".
 RESUMABLE_HYPERPARAMS = ("gamma", "tau", "batch_size", "gradient_steps", "learning_starts", "learning_rate",
-                         "target_entropy")
+                         "target_entropy", "ent_coef")
 
 
 def apply_resumed_hyperparams(model, hyperparams: dict[str, Any]) -> dict[str, tuple[Any, Any]]:
@@ -161,6 +162,19 @@ def apply_resumed_hyperparams(model, hyperparams: dict[str, Any]) -> dict[str, t
         if key == "learning_rate":
             model.learning_rate = float(new)
             model.lr_schedule = ConstantSchedule(float(new))
+        elif key == "ent_coef":
+            if isinstance(new, bool) or not isinstance(new, (int, float)) or float(new) <= 0:
+                raise ValueError(f"expected [hyperparams] ent_coef on --resume to be a fixed number > 0, actual "
+                                 f"value: {new!r} (checkpoint: {old!r}); a learned temperature cannot restart "
+                                 "mid-run: give a number, or restore the checkpoint's value")
+            import torch as th
+
+            if getattr(model, "log_ent_coef", None) is not None:  # report the value it had learned
+                old = f"{old} (learned: {float(th.exp(model.log_ent_coef.detach()).item()):.4g})"
+            model.ent_coef = float(new)  # SB3's SAC reads ent_coef_tensor once ent_coef_optimizer is None
+            model.ent_coef_tensor = th.tensor(float(new), device=model.device)
+            model.ent_coef_optimizer = None
+            model.log_ent_coef = None
         else:
             setattr(model, key, type(old)(new) if isinstance(old, (int, float)) else new)
         changed[key] = (old, new)

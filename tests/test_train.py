@@ -402,7 +402,15 @@ def test_checkpoints_keep_the_latest_and_a_resumed_run_finishes_the_budget(tmp_p
     model = SAC.load(out / "model.zip")
     assert model.num_timesteps == 700 and model.gamma == 0.9 and model.lr_schedule(1.0) == 3e-4
     assert model.actor.optimizer.param_groups[0]["lr"] == 3e-4
-    ov3 = {**ov, "hyperparams": {**ov2["hyperparams"], "buffer_size": 1234}}
+    # and may fix the temperature that it had learned ("auto"): a number, not a new "auto"
+    ov4 = {**ov2, "hyperparams": {**ov2["hyperparams"], "ent_coef": 0.02}}
+    train("sac-pendulum-yin-state", total_timesteps=800, out_dir=out, verbose=0, overrides=ov4, resume=True)
+    model = SAC.load(out / "model.zip")
+    assert model.ent_coef_optimizer is None and float(model.ent_coef_tensor) == pytest.approx(0.02)
+    with pytest.raises(ValueError, match="expected \\[hyperparams\\] ent_coef on --resume to be a fixed number"):
+        train("sac-pendulum-yin-state", total_timesteps=900, out_dir=out, verbose=0,
+              overrides={**ov, "hyperparams": {**ov2["hyperparams"], "ent_coef": "auto_0.5"}}, resume=True)
+    ov3 = {**ov, "hyperparams": {**ov4["hyperparams"], "buffer_size": 1234}}
     with pytest.raises(ValueError, match=r"expected \[hyperparams\] buffer_size to match the checkpoint's"):
-        train("sac-pendulum-yin-state", total_timesteps=800, out_dir=out, verbose=0, overrides=ov3, resume=True)
-    assert latest_checkpoint(ckpt)["steps"] == 700  # the refused resume left the checkpoint as it was
+        train("sac-pendulum-yin-state", total_timesteps=900, out_dir=out, verbose=0, overrides=ov3, resume=True)
+    assert latest_checkpoint(ckpt)["steps"] == 800  # the refused resumes left the checkpoint as it was
