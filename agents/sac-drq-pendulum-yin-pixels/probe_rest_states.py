@@ -47,7 +47,9 @@ def main() -> None:
     env = task.make_env()
     p = YIN_PARAMS
     u_max = float(env.action_space.high[0])
-    print(f"entropy coefficient {float(torch.exp(model.log_ent_coef.detach())):.3f}")
+    learned = model.log_ent_coef is not None
+    alpha = torch.exp(model.log_ent_coef.detach()) if learned else model.ent_coef_tensor
+    print(f"entropy coefficient {float(alpha):.3f} ({'learned' if learned else 'fixed'})")
     print("theta (rad) | torque | std | Q | holding torque")
     for th in a.thetas:
         obs, _ = env.reset(options={"state": np.array([th, 0.0])})
