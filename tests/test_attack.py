@@ -29,10 +29,14 @@ def _reference_projection(v, r, p):
             w = ab[:n] - ab[n:]
             return 0.5 * np.sum((w - v) ** 2)
         cons = [{"type": "ineq", "fun": lambda ab: r - ab.sum()}]
-        x0 = np.concatenate([np.maximum(v, 0), np.maximum(-v, 0)]) * 0.5
-        res = minimize(f, x0, bounds=[(0, None)] * (2 * n), constraints=cons, method="SLSQP",
-                       options={"ftol": 1e-14, "maxiter": 500})
-        return res.x[:n] - res.x[n:]
+        split = np.concatenate([np.maximum(v, 0), np.maximum(-v, 0)])
+        best = None  # SLSQP can stop early at a degenerate vertex (seen once under pytest-xdist): best of 3 starts
+        for x0 in (0.5 * split, split * min(1.0, r / max(split.sum(), 1e-12)), np.zeros(2 * n)):
+            res = minimize(f, x0, bounds=[(0, None)] * (2 * n), constraints=cons, method="SLSQP",
+                           options={"ftol": 1e-14, "maxiter": 500})
+            if res.x.sum() <= r * (1 + 1e-9) and (best is None or res.fun < best.fun):
+                best = res
+        return best.x[:n] - best.x[n:]
     if p == 2:
         cons = [{"type": "ineq", "fun": lambda w: r**2 - w @ w}]
         res = minimize(lambda w: 0.5 * np.sum((w - v) ** 2), np.zeros(n), constraints=cons, method="SLSQP",
