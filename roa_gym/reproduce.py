@@ -32,7 +32,6 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-import tomllib
 
 #: The experiments, in the order they run (and appear in the table).
 EXPERIMENTS = ("yin-l2", "yin-scaled", "pendulum-pixels", "cartpole-balance", "cartpole-double", "cubic",
@@ -634,7 +633,6 @@ def _cartpole(ctx: Context, name: str, cases: list[tuple[str, str, str]],
     """Cartpole experiments: each (label, agent folder, task) in C = I and in the task's C, T = 200 physics steps
     (divided by the task's action repeat), delta = 0.1, l2, fd-forward; the slice of each C = I estimate where
     ``fig_names`` names a figure for its observation kind ("state", "pixels")."""
-    from roa_gym.paths import file_sha256
     from roa_gym.plots import plot_roa_slice, roa_slice_grid, slice_extent
     from roa_gym.search import ROAEstimate
     from roa_gym.tasks import load_task
@@ -660,8 +658,7 @@ def _cartpole(ctx: Context, name: str, cases: list[tuple[str, str, str]],
             task, plan, loop, grad = _load(agent, task_name, horizon=T, delta=CARTPOLE_DELTA, grad="fd-forward",
                                            n_envs=ctx.n_envs, workers=ctx.workers if kind == "pixels" else 1)
             loops.append((label, task, plan, loop))
-            card = tomllib.loads((agent / "agent.toml").read_text())
-            sha = file_sha256(agent / card.get("checkpoint", "model.zip"))  # a retrained agent is not reused
+            sha = plan.info.sha256  # the loaded checkpoint's hash: a retrained agent's estimates are not reused
             loss_xe = None
             for cname, C in (("I", np.eye(task.spec.n)), ("task", task.spec.default_C())):
                 key = json.dumps([folder, sha, task_name, cname, T, ctx.seed, b[kind]], sort_keys=True)
