@@ -8,7 +8,8 @@ critic rates a lean above the upright state holds the pendulum at the angle wher
 holding torque. ``--resets N`` also runs N starts drawn uniformly from the env's own resets, [-1, 1]^2 (N env
 copies in lockstep, one batched ``predict`` per step), and counts those that end within the task's delta of
 x_e. ``--q-grid K`` prints the critic's Q over K torques at each rest angle: a critic nearly flat in the
-torque gives the actor no gradient to hold the pendulum upright with. Needs the full checkpoint (a
+torque gives the actor no gradient to hold the pendulum upright with. ``--lqr HOLD GAMMA COST`` prints the
+gain an exact critic would lead to (the discounted LQR of the linearised plant). Needs the full checkpoint (a
 training run's ``model.zip`` or ``logs/checkpoints/*.zip``: a slimmed one has no critic).
 
     python agents/sac-drq-pendulum-yin-pixels/probe_rest_states.py runs/drq84/logs/checkpoints/model_12000_steps.zip
@@ -38,7 +39,13 @@ def main() -> None:
     ap.add_argument("--q-grid", type=int, default=0, metavar="K",
                     help="also print the critic's Q at each theta for K torques across the action range: how much "
                          "the critic tells the actions apart")
+    ap.add_argument("--lqr", type=float, nargs=3, metavar=("HOLD", "GAMMA", "COST"), default=None,
+                    help="also print the discounted LQR gain of the linearised plant for actions held HOLD steps, "
+                         "discount GAMMA per decision and the state cost scaled by COST: the gain an exact critic "
+                         "would lead the actor to (unsaturated), against gravity's m g l")
     a = ap.parse_args()
+    if a.lqr is not None:
+        lqr_gain(int(a.lqr[0]), a.lqr[1], a.lqr[2])
     torch.set_num_threads(1)
     from stable_baselines3 import SAC
 
@@ -82,6 +89,27 @@ def main() -> None:
     env.close()
     if a.resets > 0:
         recovered(model, task, a.resets, a.horizon, a.seed)
+
+
+def lqr_gain(hold: int, gamma: float, cost: float) -> None:
+    """The discounted LQR of the Yin plant linearised at upright, on the training reward
+    ``-(cost (theta^2 + 0.1 theta_dot^2) + 0.001 u^2)`` per step, each action held ``hold`` steps."""
+    import scipy.linalg
+
+    p = YIN_PARAMS
+    dt, ml2 = p["dt"], p["m"] * p["l"] ** 2
+    A = np.array([[1.0, dt], [dt * p["g"] / p["l"], 1.0 - dt * p["mu"] / ml2]])
+    B = np.array([[0.0], [dt / ml2]])
+    Ah = np.linalg.matrix_power(A, hold)
+    Bh = sum(np.linalg.matrix_power(A, k) for k in range(hold)) @ B
+    Q, R = cost * hold * np.diag([1.0, 0.1]), np.array([[0.001 * hold]])
+    As, Bs = math.sqrt(gamma) * Ah, math.sqrt(gamma) * Bh  # discounting = LQR of the sqrt(gamma)-scaled system
+    P = scipy.linalg.solve_discrete_are(As, Bs, Q, R)
+    K = -np.linalg.solve(R + Bs.T @ P @ Bs, Bs.T @ P @ As)
+    rho = np.abs(np.linalg.eigvals(Ah + Bh @ K)).max()
+    print(f"discounted LQR (hold {hold}, gamma {gamma} per decision, state cost x{cost:g}): u = {K[0, 0]:.2f} theta "
+          f"{K[0, 1]:+.2f} theta_dot (gain {-K[0, 0]:.2f} N m/rad against gravity's m g l = "
+          f"{p['m'] * p['g'] * p['l']:.2f}); closed-loop largest |eigenvalue| {rho:.3f} per decision")
 
 
 def recovered(model, task, n: int, horizon: int, seed: int) -> None:
