@@ -65,6 +65,20 @@ class SliceGrid:
     delta: float
     n_rollouts: int
 
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-friendly dict (arrays as nested lists; a diverged rollout's infinite loss stays a float)."""
+        return {"axes": list(self.axes), "u": self.u.tolist(), "v": self.v.tolist(), "failed": self.failed.tolist(),
+                "loss": self.loss.tolist(), "cnorm": self.cnorm.tolist(), "r_inscribed": float(self.r_inscribed),
+                "horizon": int(self.horizon), "delta": float(self.delta), "n_rollouts": int(self.n_rollouts)}
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> SliceGrid:
+        """Inverse of :meth:`to_dict`."""
+        return cls(axes=tuple(int(a) for a in d["axes"]), u=np.asarray(d["u"], float), v=np.asarray(d["v"], float),
+                   failed=np.asarray(d["failed"], bool), loss=np.asarray(d["loss"], float),
+                   cnorm=np.asarray(d["cnorm"], float), r_inscribed=float(d["r_inscribed"]),
+                   horizon=int(d["horizon"]), delta=float(d["delta"]), n_rollouts=int(d["n_rollouts"]))
+
 
 def slice_extent(spec: Any, axes: Sequence[int], radius: float | None = None, C: Any = None, p: Any = 2,
                  margin: float = 1.6) -> list[tuple[float, float]]:

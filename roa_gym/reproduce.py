@@ -513,7 +513,8 @@ def exp_yin_scaled(ctx: Context) -> dict[str, Any]:
 def exp_pendulum_pixels(ctx: Context) -> dict[str, Any]:
     """Fig. 3 right: the shipped pixel pendulum agent (fd-forward through rendered frames) beside its state
     teacher and the Yin controller, estimates and grid truths on the same grid."""
-    from roa_gym.plots import plot_roa_slice, roa_slice_grid
+    from roa_gym.plots import SliceGrid, plot_roa_slice, roa_slice_grid
+    from roa_gym.search import ROAEstimate
     from roa_gym.systems import yin_pendulum_loop
 
     b = ctx.budget("pendulum-pixels")
@@ -548,17 +549,37 @@ def exp_pendulum_pixels(ctx: Context) -> dict[str, Any]:
     if drq is not None:
         pixel_agents.append(("SAC-DrQ (pixels), agents/sac-drq-pendulum-yin-pixels", drq))
     figures = []
+    # each pixel agent's estimate and grid (about 80 min together at full budget) are kept as they finish, so a
+    # killed run resumes; keyed by the checkpoint's sha256 and everything the result depends on
+    partial = ctx.partial("pendulum-pixels")
+    done = {c.get("key"): c for c in _read_partial(partial)}
+    resumed = [0, 0]
     for label, agent in pixel_agents:
         task, plan, loop, grad = _load(agent, "pendulum-yin-pixels", horizon=T, delta=YIN_DELTA, n_envs=ctx.n_envs,
                                        workers=ctx.workers)
         try:
             t0 = time.perf_counter()
-            warm = [ests[lab] for lab, *_ in state[1:]] or list(ests.values())  # the teacher's, else Yin's
-            est = _estimate(loop, C=np.eye(2), horizon=T, delta=YIN_DELTA, grad=grad, seed=ctx.seed,
-                            budget=b["estimate"], warm_start=warm)
-            ctx.log(f"  {label}: {est.summary()}")
-            grid = roa_slice_grid(loop, horizon=T, delta=YIN_DELTA, extent=ext, resolution=res, C=np.eye(2))
-            ctx.log(f"  {label}: grid {res}x{res} in {time.perf_counter() - t0:.0f} s (with the estimate)")
+            key = [agent.name, plan.info.sha256, T, ctx.seed, b["estimate"], b["state_estimate"]]
+            est_key, grid_key = json.dumps(key + ["estimate"]), json.dumps(key + ["grid", res, ext])
+            resumed[1] += 2
+            if est_key in done:
+                est = ROAEstimate.from_dict(done[est_key]["estimate"])
+                resumed[0] += 1
+                ctx.log(f"  {label}: resumed from {partial}: {est.summary()}")
+            else:
+                warm = [ests[lab] for lab, *_ in state[1:]] or list(ests.values())  # the teacher's, else Yin's
+                est = _estimate(loop, C=np.eye(2), horizon=T, delta=YIN_DELTA, grad=grad, seed=ctx.seed,
+                                budget=b["estimate"], warm_start=warm)
+                ctx.log(f"  {label}: {est.summary()}")
+                _append_partial(partial, {"key": est_key, "estimate": est.to_dict()})
+            if grid_key in done:
+                grid = SliceGrid.from_dict(done[grid_key]["grid"])
+                resumed[0] += 1
+                ctx.log(f"  {label}: grid {res}x{res} resumed from {partial}")
+            else:
+                grid = roa_slice_grid(loop, horizon=T, delta=YIN_DELTA, extent=ext, resolution=res, C=np.eye(2))
+                ctx.log(f"  {label}: grid {res}x{res} in {time.perf_counter() - t0:.0f} s (with the estimate)")
+                _append_partial(partial, {"key": grid_key, "grid": grid.to_dict()})
             ests[label], grids[label] = est, grid
             rollouts += est.n_rollouts
             grid_rollouts += grid.n_rollouts
@@ -606,7 +627,9 @@ def exp_pendulum_pixels(ctx: Context) -> dict[str, Any]:
     return {"paper": PAPER["pendulum-pixels"], "ours": ours,
             "settings": f"l2; C = I; T = {T}; delta = {YIN_DELTA}; fd-forward through 84x84 RGB frames (3 stacked) "
                         f"for pixels, autodiff for the state controllers; pixels {_budget_text(b['estimate'])}; state "
-                        f"{_budget_text(b['state_estimate'])}; grid {res}^2",
+                        f"{_budget_text(b['state_estimate'])}; grid {res}^2"
+                        + (f"; {resumed[0]} of {resumed[1]} pixel estimates and grids resumed from an interrupted run "
+                           "(wall: this run's part)" if resumed[0] else ""),
             "rollouts": rollouts, "grid_rollouts": grid_rollouts, "flags": flags, "figures": figures,
             "details": details, "data": {"rows": rows, "horizon": T, "grid": res}}
 

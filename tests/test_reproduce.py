@@ -142,3 +142,23 @@ def test_a_cartpole_row_resumes_the_estimates_an_interrupted_run_finished(tmp_pa
     assert by_c["I"]["loss_at_xe"] == first["rows"][0]["loss_at_xe"]
     row = reproduce._cartpole_row(ctx, "cartpole-balance", again, {"state": 0.181})
     assert "1 of 2 estimates resumed from an interrupted run" in row["settings"]
+
+
+def test_the_pixel_pendulum_row_resumes_each_pixel_estimate_and_grid(tmp_path):
+    """Each pixel agent's estimate and grid truth land in partial/ as they finish; a rerun reuses what is there
+    (the kept estimate, not a recomputed one), recomputes the rest, draws the same figures and says so."""
+    ctx = reproduce.Context(mode="quick", root=tmp_path, pixel_grid=3)
+    first = reproduce.exp_pendulum_pixels(ctx)
+    lines = reproduce._read_partial(ctx.partial("pendulum-pixels"))
+    n_pixel = len([r for r in first["data"]["rows"] if "pixels" in r["agent"]])
+    assert n_pixel >= 1 and len(lines) == 2 * n_pixel  # an estimate and a grid per pixel agent
+    assert [json.loads(c["key"])[-1] for c in lines[:1]] == ["estimate"] and "grid" in lines[1]
+    lines[0]["estimate"]["n_rollouts"] = 4321  # marks the kept estimate apart from a recomputed one
+    ctx.partial("pendulum-pixels").write_text("".join(json.dumps(c) + "\n" for c in lines[:2]))  # the student's
+    again = reproduce.exp_pendulum_pixels(ctx)
+    student = again["data"]["rows"][-n_pixel]
+    assert student["rollouts"] == 4321 and student["agent"] == first["data"]["rows"][-n_pixel]["agent"]
+    assert [r["radius"] for r in again["data"]["rows"]] == [r["radius"] for r in first["data"]["rows"]]
+    assert [r["truth_area"] for r in again["data"]["rows"]] == [r["truth_area"] for r in first["data"]["rows"]]
+    assert f"2 of {2 * n_pixel} pixel estimates and grids resumed from an interrupted run" in again["settings"]
+    assert len(again["figures"]) == len(first["figures"]) and all(f.is_file() for f in again["figures"])
