@@ -164,11 +164,40 @@ class RepeatAction(gym.Wrapper):
         return obs, total, term, trunc, info
 
 
+class ObservationNoise(gym.ObservationWrapper):
+    """Training-time observation noise: each observation entry ``i`` gets Gaussian noise of std ``std[i]``
+    (one value broadcasts), drawn afresh every step, at resets too.
+
+    A state agent that is the teacher of a pixel student acts, through the student, on states read off frames,
+    and velocities read off a few stacked frames are the noisiest part. A teacher trained on such readings
+    learns a policy that tolerates them (``agents/warm-starts/teacher_velocity_noise.py`` measures it); the
+    evaluation env and the ROA see the clean observation."""
+
+    def __init__(self, env: gym.Env, std, seed: int | None = None) -> None:
+        super().__init__(env)
+        shape = env.observation_space.shape
+        if not isinstance(env.observation_space, gym.spaces.Box) or len(shape) != 1:
+            raise ValueError(f"expected [train] observation_noise on a flat Box observation, actual value: "
+                             f"{env.observation_space}")
+        try:
+            self.std = np.broadcast_to(np.asarray(std, dtype=np.float64), shape).copy()
+        except ValueError:
+            raise ValueError(f"expected [train] observation_noise as one std or {shape[0]} (one per observation "
+                             f"entry), actual value: {std!r}") from None
+        if not np.all(self.std >= 0):
+            raise ValueError(f"expected [train] observation_noise >= 0, actual value: {std!r}")
+        self._rng = np.random.default_rng(seed)
+
+    def observation(self, obs):
+        noisy = np.asarray(obs, dtype=np.float64) + self.std * self._rng.normal(size=self.std.shape)
+        return noisy.astype(self.observation_space.dtype)
+
+
 def make_train_env(task, recipe: dict[str, Any], seed: int, *, monitor_dir: str | None = None, append: bool = False):
     """The task's env with the recipe's training reset distribution, episode limit, early termination,
-    reward shaping and action repeat (``append``: the Monitor appends to an existing ``monitor.csv``, for a
-    resumed run). The Monitor sits inside the shaping and the repeat: it logs the env's own reward per env
-    step, so episode lengths and returns compare across recipes."""
+    reward shaping, action repeat and observation noise (``append``: the Monitor appends to an existing
+    ``monitor.csv``, for a resumed run). The Monitor sits inside the shaping and the repeat: it logs the env's
+    own reward per env step, so episode lengths and returns compare across recipes."""
     from stable_baselines3.common.monitor import Monitor
 
     tr = recipe.get("train", {})
@@ -185,8 +214,10 @@ def make_train_env(task, recipe: dict[str, Any], seed: int, *, monitor_dir: str 
                   override_existing=not append)
     if "state_cost" in tr:  # outside the Monitor: logged returns stay the env's own reward
         env = StateCostReward(env, task.spec, tr["state_cost"])
-    if "action_repeat" in tr:  # outermost: the shaping above applies at every env step
+    if "action_repeat" in tr:  # the shaping above applies at every env step
         env = RepeatAction(env, int(tr["action_repeat"]))
+    if "observation_noise" in tr:  # outermost: what the agent reads; rewards and terminations use the true state
+        env = ObservationNoise(env, tr["observation_noise"], seed=seed)
     return env
 
 

@@ -17,6 +17,7 @@ budget, optional ROA-callback settings and where the bundle goes::
     terminate_half_width = [1.0, 0.5]    # optional: end a training episode once |x - x_e| > this (any coordinate)
     action_repeat = 4                    # optional: hold each action 4 env steps in training (rewards summed);
                                          # total_timesteps and checkpoint_freq then count agent decisions
+    observation_noise = [0, 0, 0, 0.1]   # optional: Gaussian noise std per observation entry (training only)
     n_eval_episodes = 10                 # episodes of the evaluation return on the model card
     checkpoint_freq = 5000               # optional: every N env steps save the model (+ replay buffer) to
                                          # <log_dir>/checkpoints, keeping the latest; train(resume=True) goes on from it

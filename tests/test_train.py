@@ -369,6 +369,38 @@ def test_training_action_repeat_holds_each_action_k_env_steps_with_shaping_at_ev
         make_train_env(task, {"train": {"action_repeat": 0}}, seed=0)
 
 
+def test_training_observation_noise_perturbs_what_the_agent_reads_not_the_state(tmp_path):
+    """[train] observation_noise: the agent's observation is the clean one plus noise of the given std per entry
+    (seeded), while the state, the reward and the episode end come from the true state."""
+    from roa_gym.tasks import load_task
+    from roa_gym.train import make_train_env
+
+    task = load_task("pendulum-yin-state")
+    base = {"state_cost": [1.0, 0.1], "max_episode_steps": 400}
+    clean = make_train_env(task, {"train": base}, seed=0)
+    noisy = make_train_env(task, {"train": {**base, "observation_noise": [0.0, 0.5]}}, seed=0)
+    again = make_train_env(task, {"train": {**base, "observation_noise": [0.0, 0.5]}}, seed=0)
+    x0 = [0.1, 0.0]
+    obs_c, obs_n, obs_a = [clean.reset(options={"state": x0})[0]], [noisy.reset(options={"state": x0})[0]], \
+        [again.reset(options={"state": x0})[0]]
+    u = np.array([0.05])
+    for _ in range(300):
+        oc, rc, *_ = clean.step(u)
+        on, rn, *_ = noisy.step(u)
+        obs_c.append(oc), obs_n.append(on), obs_a.append(again.step(u)[0])
+        assert rn == rc  # the shaping reads the true state
+    np.testing.assert_allclose(noisy.get_wrapper_attr("get_state")(), clean.get_wrapper_attr("get_state")())
+    err = np.asarray(obs_n) - np.asarray(obs_c)
+    assert np.all(err[:, 0] == 0) and abs(err[:, 1].std() - 0.5) < 0.06 and abs(err[:, 1].mean()) < 0.08
+    np.testing.assert_array_equal(obs_n, obs_a)  # seeded: the same noise again
+    for e in (clean, noisy, again):
+        e.close()
+    with pytest.raises(ValueError, match="observation_noise as one std or 2"):
+        make_train_env(task, {"train": {"observation_noise": [0.1, 0.1, 0.1]}}, seed=0)
+    with pytest.raises(ValueError, match="observation_noise >= 0"):
+        make_train_env(task, {"train": {"observation_noise": -0.1}}, seed=0)
+
+
 def test_checkpoints_keep_the_latest_and_a_resumed_run_finishes_the_budget(tmp_path):
     from stable_baselines3 import SAC
 
