@@ -23,7 +23,7 @@ import math
 import numpy as np
 import torch
 
-from roa_gym.systems.pendulum import YIN_PARAMS
+from roa_gym.systems.pendulum import YIN_PARAMS, yin_plant_step
 from roa_gym.tasks import load_task
 
 
@@ -97,11 +97,16 @@ def lqr_gain(hold: int, gamma: float, cost: float) -> None:
     import scipy.linalg
 
     p = YIN_PARAMS
-    dt, ml2 = p["dt"], p["m"] * p["l"] ** 2
-    A = np.array([[1.0, dt], [dt * p["g"] / p["l"], 1.0 - dt * p["mu"] / ml2]])
-    B = np.array([[0.0], [dt / ml2]])
-    Ah = np.linalg.matrix_power(A, hold)
-    Bh = sum(np.linalg.matrix_power(A, k) for k in range(hold)) @ B
+
+    def held(x, u):  # the plant itself (roa_gym.systems.yin_plant_step), the action held ``hold`` steps
+        x = np.asarray(x, float)
+        for _ in range(hold):
+            x = yin_plant_step(x, np.array([u]))
+        return x
+
+    eps = 1e-6  # central differences at upright: the linearisation of the plant as the env steps it
+    Ah = np.stack([(held(eps * e, 0.0) - held(-eps * e, 0.0)) / (2 * eps) for e in np.eye(2)], axis=1)
+    Bh = ((held(np.zeros(2), eps) - held(np.zeros(2), -eps)) / (2 * eps))[:, None]
     Q, R = cost * hold * np.diag([1.0, 0.1]), np.array([[0.001 * hold]])
     As, Bs = math.sqrt(gamma) * Ah, math.sqrt(gamma) * Bh  # discounting = LQR of the sqrt(gamma)-scaled system
     P = scipy.linalg.solve_discrete_are(As, Bs, Q, R)
