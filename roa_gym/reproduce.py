@@ -553,7 +553,7 @@ def exp_pendulum_pixels(ctx: Context) -> dict[str, Any]:
     # killed run resumes; keyed by the checkpoint's sha256 and everything the result depends on
     partial = ctx.partial("pendulum-pixels")
     done = {c.get("key"): c for c in _read_partial(partial)}
-    resumed = [0, 0]
+    resumed = 0  # of 2 * len(pixel_agents) records: an estimate and a grid per pixel agent
     for label, agent in pixel_agents:
         task, plan, loop, grad = _load(agent, "pendulum-yin-pixels", horizon=T, delta=YIN_DELTA, n_envs=ctx.n_envs,
                                        workers=ctx.workers)
@@ -561,10 +561,9 @@ def exp_pendulum_pixels(ctx: Context) -> dict[str, Any]:
             t0 = time.perf_counter()
             key = [agent.name, plan.info.sha256, T, ctx.seed, b["estimate"], b["state_estimate"]]
             est_key, grid_key = json.dumps(key + ["estimate"]), json.dumps(key + ["grid", res, ext])
-            resumed[1] += 2
             if est_key in done:
                 est = ROAEstimate.from_dict(done[est_key]["estimate"])
-                resumed[0] += 1
+                resumed += 1
                 ctx.log(f"  {label}: resumed from {partial}: {est.summary()}")
             else:
                 warm = [ests[lab] for lab, *_ in state[1:]] or list(ests.values())  # the teacher's, else Yin's
@@ -574,7 +573,7 @@ def exp_pendulum_pixels(ctx: Context) -> dict[str, Any]:
                 _append_partial(partial, {"key": est_key, "estimate": est.to_dict()})
             if grid_key in done:
                 grid = SliceGrid.from_dict(done[grid_key]["grid"])
-                resumed[0] += 1
+                resumed += 1
                 ctx.log(f"  {label}: grid {res}x{res} resumed from {partial}")
             else:
                 grid = roa_slice_grid(loop, horizon=T, delta=YIN_DELTA, extent=ext, resolution=res, C=np.eye(2))
@@ -628,8 +627,8 @@ def exp_pendulum_pixels(ctx: Context) -> dict[str, Any]:
             "settings": f"l2; C = I; T = {T}; delta = {YIN_DELTA}; fd-forward through 84x84 RGB frames (3 stacked) "
                         f"for pixels, autodiff for the state controllers; pixels {_budget_text(b['estimate'])}; state "
                         f"{_budget_text(b['state_estimate'])}; grid {res}^2"
-                        + (f"; {resumed[0]} of {resumed[1]} pixel estimates and grids resumed from an interrupted run "
-                           "(wall: this run's part)" if resumed[0] else ""),
+                        + (f"; {resumed} of {2 * len(pixel_agents)} pixel estimates and grids resumed from an "
+                           "interrupted run (wall: this run's part)" if resumed else ""),
             "rollouts": rollouts, "grid_rollouts": grid_rollouts, "flags": flags, "figures": figures,
             "details": details, "data": {"rows": rows, "horizon": T, "grid": res}}
 
