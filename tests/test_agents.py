@@ -14,7 +14,7 @@ BUNDLES = sorted(p.parent for p in (REPO / "agents").glob("*/agent.toml"))
 EXPECTED = {"yin-nn-controller", "sac-pendulum-yin-state", "sac-cartpole-balance-state", "sac-cartpole-double-state",
             "distill-pendulum-yin-pixels", "distill-cartpole-balance-pixels", "sac-invertedpendulum-v5",
             "sac-inverteddoublependulum-v5", "sac-cartpole-double-state-r4",
-            "sac-drq-pendulum-yin-pixels"}
+            "sac-drq-pendulum-yin-pixels", "distill-cartpole-double-pixels"}
 
 
 def _stab_params():

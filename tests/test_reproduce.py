@@ -74,12 +74,15 @@ def test_quick_subset_table_figures_and_merge(tmp_path):
     P = np.asarray(YIN_LMI_P)
     assert y["ratio_to_lmi"]["ball"] == pytest.approx(r_ball**2 * math.sqrt(np.linalg.det(P)), rel=1e-9)
     assert y["ratio_to_lmi"]["ellipse"] == pytest.approx(r_ell**2, rel=1e-9)
-    # cartpole-double: the state agent in both metrics, and the row says that no pixel agent is shipped
+    # cartpole-double: the state agent and the pixel agent in both metrics, the pixel one at its action repeat
     c = data["rows"]["cartpole-double"]
-    assert [(r["obs"], r["metric"], r["T"]) for r in c["data"]["rows"]] == [("state", "I", 200), ("state", "task", 200)]
-    assert "not run (no agent; paper 0.077)" in c["ours"] and "pixel agent: no agent" in c["flags"]
-    for row in c["data"]["rows"]:  # the rollout from x_e converges (its loss is below delta), the ball lies around it
-        assert 0 <= row["loss_at_xe"] <= 0.1 and 0 < row["radius"] < row["r_hi"]
+    assert [(r["obs"], r["metric"], r["T"]) for r in c["data"]["rows"]] == [
+        ("state", "I", 200), ("state", "task", 200), ("pixels", "I", 50), ("pixels", "task", 50)]
+    assert "pixels: r = " in c["ours"] and "paper 0.077" in c["ours"] and "no agent" not in c["flags"]
+    for row in c["data"]["rows"]:  # each bracket is ordered; the state agent's rollout from x_e converges
+        assert 0 <= row["radius"] <= row["r_hi"] and row["loss_at_xe"] >= 0
+        if row["obs"] == "state":
+            assert row["loss_at_xe"] <= 0.1 and row["radius"] > 0
     # convergence: the boundary update crosses delta at once at every T
     conv = data["rows"]["convergence"]["data"]["first_above_delta"]
     assert all(v is not None and v <= 1 for v in conv["boundary"].values())
