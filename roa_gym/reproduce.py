@@ -26,6 +26,7 @@ import os
 import platform
 import subprocess
 import time
+import uuid
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -1183,7 +1184,8 @@ def run_reproduction(*, quick: bool = False, only: Sequence[str] | None = None, 
             f" --only {' '.join(names)}" if only else "") + (f" --skip {' '.join(skip)}" if skip else "") + (
             f" --out {out}" if out is not None else "")
     meta = machine_meta()
-    run_id = meta["created_at"]
+    # created_at is to the second, and two runs may start within one (the rows name their run by this id)
+    run_id = f"{meta['created_at']} {uuid.uuid4().hex[:8]}"
     meta.update({"id": run_id, "command": command, "mode": mode, "experiments": names, "seed": ctx.seed,
                  "n_envs": ctx.n_envs, "workers": ctx.workers})
     rows = dict(old_rows)
@@ -1212,17 +1214,35 @@ def run_reproduction(*, quick: bool = False, only: Sequence[str] | None = None, 
 
 def _write(ctx: Context, meta: dict[str, Any], runs: list[dict[str, Any]], rows: dict[str, Any], *,
            partial: bool) -> dict[str, Any]:
-    """Write paper.json and paper.md (after every experiment, so a long run leaves what it finished)."""
-    this = {**meta, "finished": not partial}
-    all_runs = [r for r in runs if r.get("id") != meta["id"]] + [this]
-    ordered = {k: rows[k] for k in EXPERIMENTS if k in rows}
-    payload = {"mode": ctx.mode, "runs": all_runs, "columns": list(COLUMNS), "rows": ordered}
-    tmp = ctx.results / ".paper.json.tmp"
-    tmp.write_text(json.dumps(payload, indent=2, default=_json_default) + "\n")
-    os.replace(tmp, ctx.results / "paper.json")
-    tmp = ctx.results / ".paper.md.tmp"
-    tmp.write_text(to_markdown(payload))
-    os.replace(tmp, ctx.results / "paper.md")
+    """Write paper.json and paper.md (after every experiment, so a long run leaves what it finished).
+
+    Under a lock (``paper.json.lock``), the rows of the experiments this run does not redo are read again from
+    disk, not kept from this run's start: two ``--only`` runs into one folder at once (two terminals, hours each)
+    then both keep their rows, whichever writes last. ``rows`` is updated in place with what was read."""
+    from filelock import FileLock
+
+    path = ctx.results / "paper.json"
+    with FileLock(str(path) + ".lock"):
+        try:
+            disk = json.loads(path.read_text()) if path.is_file() else {}
+        except (OSError, ValueError):
+            disk = {}
+        known = {r.get("id"): r for r in runs}
+        if disk.get("mode") == ctx.mode:
+            mine = set(meta["experiments"])
+            rows.update({k: v for k, v in disk.get("rows", {}).items() if k in EXPERIMENTS and k not in mine})
+            known.update({r.get("id"): r for r in disk.get("runs", [])})  # another run's own record is the newer
+        ordered = {k: rows[k] for k in EXPERIMENTS if k in rows}
+        used = {v.get("run") for v in ordered.values()}
+        this = {**meta, "finished": not partial}
+        all_runs = [r for i, r in known.items() if i != meta["id"] and i in used] + [this]
+        payload = {"mode": ctx.mode, "runs": all_runs, "columns": list(COLUMNS), "rows": ordered}
+        tmp = ctx.results / ".paper.json.tmp"
+        tmp.write_text(json.dumps(payload, indent=2, default=_json_default) + "\n")
+        os.replace(tmp, path)
+        tmp = ctx.results / ".paper.md.tmp"
+        tmp.write_text(to_markdown(payload))
+        os.replace(tmp, ctx.results / "paper.md")
     return payload
 
 

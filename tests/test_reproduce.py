@@ -101,6 +101,26 @@ def test_quick_subset_table_figures_and_merge(tmp_path):
     assert "--only cubic-10000" in (out / "results" / "paper.md").read_text()
 
 
+def test_two_runs_into_one_folder_at_once_keep_both_rows(tmp_path):
+    """Run B starts and finishes inside run A (A's log line before its experiment starts B): A read paper.json
+    before B wrote it, and A's write must still keep B's row and B's run record."""
+    out = tmp_path / "paper"
+    inner: dict = {}
+
+    def log_a(msg: str) -> None:
+        if msg.startswith("roa-gym reproduce: convergence") and not inner:
+            inner.update(reproduce.run_reproduction(quick=True, only=["cubic-10000"], out=out))
+
+    a = reproduce.run_reproduction(quick=True, only=["convergence"], out=out, log=log_a)
+    data = json.loads((out / "results" / "paper.json").read_text())
+    assert list(data["rows"]) == ["cubic-10000", "convergence"] == list(a["rows"])
+    assert data["rows"]["cubic-10000"] == json.loads(json.dumps(inner["rows"]["cubic-10000"]))
+    assert [r["id"] for r in data["runs"]] == [inner["runs"][-1]["id"], a["runs"][-1]["id"]]
+    assert all(r["finished"] for r in data["runs"])
+    md = (out / "results" / "paper.md").read_text()
+    assert "--only cubic-10000" in md and "--only convergence" in md
+
+
 def test_cubic_resumes_the_cases_an_interrupted_run_finished(tmp_path, monkeypatch):
     """A killed `reproduce --only cubic` leaves its finished cases in partial/; the next run reuses them (their
     own times kept), says so in the row, and removes the file once the row is written."""
