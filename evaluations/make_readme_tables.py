@@ -23,7 +23,8 @@ HERE = Path(__file__).resolve().parent
 
 #: one-letter marks for the flags in a cell (the legend under the table)
 MARKS = {"equilibrium-fails": "E", "invariant-set-found": "I", "check-failures": "C", "probes-beat-gradients": "P",
-         "flat-loss": "F", "stochastic-loop": "S", "grad-modes-disagree": "G"}
+         "flat-loss": "F", "stochastic-loop": "S", "grad-modes-disagree": "G",
+         "isolated-equilibrium": "Z"}
 
 
 def _cell(radius: float, r_hi: float, fails: float, n: float, flags: str) -> str:

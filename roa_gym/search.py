@@ -260,6 +260,9 @@ FLAGS: dict[str, str] = {
     "stochastic-loop": "the same x0 rolled out twice gave different outcomes: the closed loop is not deterministic",
     "grad-modes-disagree": "autodiff and finite differences ran for the same cell, and one's counterexample lies "
                            "inside the other's ball",
+    "isolated-equilibrium": "x_e holds, but a start within 1e-4 of the cap fails: the criterion holds at x_e and not "
+                            "around it (x_e's own loss near delta, an unstable x_e, or a loop that jumps with the "
+                            "state, as rendered frames do); radius 0 is 'not robust at x_e', not a measured ball",
 }
 
 #: What makes the adaptive budget spend the configured one (AttackConfig.budget), each with its meaning; an
@@ -274,6 +277,10 @@ SIGNALS: dict[str, str] = {
 
 #: ``grad_max * r < FLAT_LOSS * delta`` on a clean level counts as a vanished gradient.
 FLAT_LOSS = 1e-3
+
+#: x_e holds but ``r_hi <= ISOLATED * cap``: the ``isolated-equilibrium`` flag (a failure that close is no ball the
+#: search resolved, whatever the system's scale: the cap is the admissible box's).
+ISOLATED = 1e-4
 
 
 def estimate_roa(
@@ -576,6 +583,8 @@ def estimate_roa(
         flags.append("probes-beat-gradients")
     if _flat_last_levels(history, crit.loss_scale):
         flags.append("flat-loss")
+    if "equilibrium-fails" not in flags and r_hi <= ISOLATED * cap:
+        flags.append("isolated-equilibrium")
 
     cex = None if cex_z is None else tuple(float(v) for v in obj.to_x(cex_z[None])[0])
     wall = time.perf_counter() - t0

@@ -257,6 +257,19 @@ def test_equilibrium_fails_flag_and_radius_zero():
     assert est.n_rollouts <= 10  # x_e failing is known after the first batch
 
 
+def test_isolated_equilibrium_flag_when_x_e_holds_and_its_neighbours_fail():
+    """x' = 3 x: x_e = 0 holds (loss 0), any start grows 3^20-fold; the flag says radius 0 is no measured ball."""
+    est = estimate_roa(linear_loop(3.0 * np.eye(2), horizon=20), seed=0, **TINY)
+    assert "isolated-equilibrium" in est.flags and "equilibrium-fails" not in est.flags
+    assert est.radius == est.r_lo == 0.0 < est.r_hi <= 1e-4 * est.r_max
+    assert est.explain_flags()[0].startswith("isolated-equilibrium: x_e holds")
+    # a stable x_e with a small ROA: x' = x (0.5 + |x|^2 / s^2) contracts for |x| < s / sqrt(2), s = 1e-3
+    loop = TorchClosedLoop(lambda x: x * (0.5 + (x ** 2).sum(1, keepdim=True) / 1e-6), _spec(2), name="small")
+    small = estimate_roa(loop, seed=0, **TINY)
+    assert small.radius == pytest.approx(1e-3 / math.sqrt(2), rel=0.05) and "isolated-equilibrium" not in small.flags
+    assert "isolated-equilibrium" in estimate_roa(linear_loop(np.diag([0.5, 1.5]), horizon=20), seed=0, **TINY).flags
+
+
 def test_flat_loss_flag_on_a_long_horizon():
     est = estimate_roa(linear_loop(0.5 * np.eye(2), horizon=200), seed=0, **TINY)
     assert est.at_cap and "flat-loss" in est.flags
