@@ -15,16 +15,15 @@ import sys
 from pathlib import Path
 
 from roa_gym.leaderboard import Leaderboard
+from roa_gym.plots import FLAG_CODES
 from roa_gym.report import flags_with_disagreement, markdown_table, physical_cells, protocol_header
 from roa_gym.search import FLAGS
 
 HERE = Path(__file__).resolve().parent
 
 
-#: one-letter marks for the flags in a cell (the legend under the table)
-MARKS = {"equilibrium-fails": "E", "invariant-set-found": "I", "check-failures": "C", "probes-beat-gradients": "P",
-         "flat-loss": "F", "stochastic-loop": "S", "grad-modes-disagree": "G",
-         "isolated-equilibrium": "Z"}
+#: one-letter marks for the flags in a cell (the legend under the table): the leaderboard figure's codes
+MARKS = FLAG_CODES
 
 
 def _cell(radius: float, r_hi: float, fails: float, n: float, flags: str) -> str:
