@@ -1169,16 +1169,11 @@ def run_reproduction(*, quick: bool = False, only: Sequence[str] | None = None, 
     json_path = ctx.results / "paper.json"
     old_rows: dict[str, Any] = {}
     runs: list[dict[str, Any]] = []
-    if json_path.is_file():
-        try:
-            old = json.loads(json_path.read_text())
-        except (OSError, ValueError):
-            old = {}
-        if old.get("mode") == mode:
-            old_rows = {k: v for k, v in old.get("rows", {}).items() if k in EXPERIMENTS and k not in names}
-            runs = [r for r in old.get("runs", []) if any(v.get("run") == r.get("id") for v in old_rows.values())]
-        elif old:
-            ctx.log(f"roa-gym reproduce: {json_path} holds a {old.get('mode')} run; this {mode} run replaces it")
+    old = _read_paper(json_path)
+    if old.get("mode") == mode:
+        old_rows, runs = _kept(old, names)
+    elif old:
+        ctx.log(f"roa-gym reproduce: {json_path} holds a {old.get('mode')} run; this {mode} run replaces it")
     if command is None:
         command = "roa-gym reproduce" + (" --quick" if quick else "") + (
             f" --only {' '.join(names)}" if only else "") + (f" --skip {' '.join(skip)}" if skip else "") + (
@@ -1212,6 +1207,22 @@ def run_reproduction(*, quick: bool = False, only: Sequence[str] | None = None, 
     return _write(ctx, meta, runs, rows, partial=False)
 
 
+def _read_paper(path: Path) -> dict[str, Any]:
+    """paper.json's payload, or {} where there is none or it cannot be read."""
+    try:
+        return json.loads(path.read_text()) if path.is_file() else {}
+    except (OSError, ValueError):
+        return {}
+
+
+def _kept(old: dict[str, Any], names: Sequence[str]) -> tuple[dict[str, Any], list[dict[str, Any]]]:
+    """What a run of ``names`` at ``old``'s budget keeps of it: the other experiments' rows, and the records of
+    the runs that made them."""
+    rows = {k: v for k, v in old.get("rows", {}).items() if k in EXPERIMENTS and k not in names}
+    runs = [r for r in old.get("runs", []) if any(v.get("run") == r.get("id") for v in rows.values())]
+    return rows, runs
+
+
 def _write(ctx: Context, meta: dict[str, Any], runs: list[dict[str, Any]], rows: dict[str, Any], *,
            partial: bool) -> dict[str, Any]:
     """Write paper.json and paper.md (after every experiment, so a long run leaves what it finished).
@@ -1223,15 +1234,12 @@ def _write(ctx: Context, meta: dict[str, Any], runs: list[dict[str, Any]], rows:
 
     path = ctx.results / "paper.json"
     with FileLock(str(path) + ".lock"):
-        try:
-            disk = json.loads(path.read_text()) if path.is_file() else {}
-        except (OSError, ValueError):
-            disk = {}
+        disk = _read_paper(path)
         known = {r.get("id"): r for r in runs}
         if disk.get("mode") == ctx.mode:
-            mine = set(meta["experiments"])
-            rows.update({k: v for k, v in disk.get("rows", {}).items() if k in EXPERIMENTS and k not in mine})
-            known.update({r.get("id"): r for r in disk.get("runs", [])})  # another run's own record is the newer
+            kept_rows, kept_runs = _kept(disk, meta["experiments"])
+            rows.update(kept_rows)
+            known.update({r.get("id"): r for r in kept_runs})  # another run's own record is the newer
         ordered = {k: rows[k] for k in EXPERIMENTS if k in rows}
         used = {v.get("run") for v in ordered.values()}
         this = {**meta, "finished": not partial}
