@@ -182,13 +182,8 @@ class DrQReplayBuffer(ReplayBuffer):
 
     def set_mirror(self, mirror: bool) -> None:
         """Turn mirror augmentation on or off (also on a buffer restored from a checkpoint)."""
-        if mirror and not np.allclose(self.action_space.low, -self.action_space.high):
-            raise ValueError(f"expected a symmetric action space for mirror augmentation (low = -high), actual "
-                             f"value: low {self.action_space.low}, high {self.action_space.high}; set mirror = false")
-        if mirror and not is_image_space_channels_first(self.observation_space):
-            raise ValueError(f"expected channel-first frames for mirror augmentation (SB3 transposes HWC images "
-                             f"before the buffer), actual value: shape {self.observation_space.shape}; set "
-                             f"mirror = false or store CHW frames")
+        if mirror:
+            check_mirror(self.action_space, self.observation_space)
         self.mirror = bool(mirror)
 
     def _get_samples(self, batch_inds: np.ndarray, env=None) -> ReplayBufferSamples:
@@ -206,18 +201,35 @@ class DrQReplayBuffer(ReplayBuffer):
         )
 
 
-def mirror_half(obs: th.Tensor, next_obs: th.Tensor, actions: th.Tensor, generator: th.Generator | None = None
-                ) -> tuple[th.Tensor, th.Tensor, th.Tensor]:
+def check_mirror(action_space: spaces.Box, image_space: spaces.Box) -> None:
+    """Raise ValueError unless mirror augmentation applies: a symmetric action space, channel-first frames."""
+    if not np.allclose(action_space.low, -action_space.high):
+        raise ValueError(f"expected a symmetric action space for mirror augmentation (low = -high), actual "
+                         f"value: low {action_space.low}, high {action_space.high}; set mirror = false")
+    if not is_image_space_channels_first(image_space):
+        raise ValueError(f"expected channel-first frames for mirror augmentation (SB3 transposes HWC images "
+                         f"before the buffer), actual value: shape {image_space.shape}; set "
+                         f"mirror = false or store CHW frames")
+
+
+def mirror_half(obs: th.Tensor, next_obs: th.Tensor, actions: th.Tensor, generator: th.Generator | None = None,
+                *extra: th.Tensor) -> tuple[th.Tensor, ...]:
     """Flip a random half of a channel-first image batch left-right (obs and next_obs alike) and negate those
-    samples' actions (SB3 stores actions scaled to [-1, 1], so a symmetric space's mirror is ``-a``)."""
+    samples' actions (SB3 stores actions scaled to [-1, 1], so a symmetric space's mirror is ``-a``) and those
+    rows of each ``extra`` tensor (a state deviation, whose mirror image is its negative); returns
+    ``(obs, next_obs, actions, *extra)``."""
     flip = th.rand(obs.shape[0], generator=generator, device=obs.device) < 0.5
     if not bool(flip.any()):
-        return obs, next_obs, actions
-    obs, next_obs, actions = obs.clone(), next_obs.clone(), actions.clone()
+        return (obs, next_obs, actions, *extra)
+    obs, next_obs = obs.clone(), next_obs.clone()
     obs[flip] = th.flip(obs[flip], dims=(-1,))
     next_obs[flip] = th.flip(next_obs[flip], dims=(-1,))
-    actions[flip] = -actions[flip]
-    return obs, next_obs, actions
+    negated = []
+    for t in (actions, *extra):
+        t = t.clone()
+        t[flip] = -t[flip]
+        negated.append(t)
+    return (obs, next_obs, *negated)
 
 
 def drq_policy_kwargs(*, features_dim: int = 50, channels: int = 32, n_layers: int = 4,
@@ -243,4 +255,4 @@ def n_params(model) -> dict[str, int]:
 
 
 __all__ = ["DrQEncoder", "DetachedActor", "DrQSACPolicy", "DrQReplayBuffer", "random_shift", "drq_policy_kwargs",
-           "n_params"]
+           "n_params", "mirror_half", "check_mirror"]

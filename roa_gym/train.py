@@ -110,6 +110,15 @@ def _drq_buffer_kwargs(drq: dict[str, Any]) -> dict[str, Any]:
     return {"pad": int(drq.get("pad", 4)), "mirror": bool(drq.get("mirror", False))}
 
 
+def _state_critic(drq: dict[str, Any]) -> bool:
+    """Whether a recipe's ``[drq]`` table asks for the asymmetric critic (``critic = "state"``, roa_gym.asymmetric)."""
+    critic = str(drq.get("critic", "pixels"))
+    if critic not in ("pixels", "state"):
+        raise ValueError(f"expected [drq] critic = \"pixels\" (SAC-DrQ: the critic reads the frames) or \"state\" "
+                         f"(the critic reads the simulator's state, roa_gym.asymmetric), actual value: {critic!r}")
+    return critic == "state"
+
+
 def build_model(algorithm: str, env, hyperparams: dict[str, Any], drq: dict[str, Any], seed: int, device: str):
     """The SB3 model of a recipe (``"SAC-DrQ"``: SB3 SAC with roa_gym.drq's policy and buffer)."""
     hp = dict(hyperparams)
@@ -120,9 +129,15 @@ def build_model(algorithm: str, env, hyperparams: dict[str, Any], drq: dict[str,
         from roa_gym.drq import DrQReplayBuffer, DrQSACPolicy, drq_policy_kwargs
 
         buffer_kwargs = _drq_buffer_kwargs(drq)
-        pk = drq_policy_kwargs(**{k: v for k, v in drq.items() if k not in buffer_kwargs})
+        pk = drq_policy_kwargs(**{k: v for k, v in drq.items() if k not in buffer_kwargs and k != "critic"})
         pk.update(hp.pop("policy_kwargs"))
-        return SAC(DrQSACPolicy, env, replay_buffer_class=DrQReplayBuffer, replay_buffer_kwargs=buffer_kwargs,
+        policy, buffer = DrQSACPolicy, DrQReplayBuffer
+        if _state_critic(drq):  # the actor's encoder settings stay; the critics read the state
+            from roa_gym.asymmetric import AsymmetricReplayBuffer, AsymmetricSACPolicy
+
+            policy, buffer = AsymmetricSACPolicy, AsymmetricReplayBuffer
+            pk.pop("features_extractor_class")  # AsymmetricSACPolicy's own (the DrQ encoder on the frames)
+        return SAC(policy, env, replay_buffer_class=buffer, replay_buffer_kwargs=buffer_kwargs,
                    policy_kwargs=pk, seed=seed, device=device, verbose=0, **hp)
     cls = _algo_class(algorithm)
     policy = hp.pop("policy", "CnnPolicy" if len(env.observation_space.shape or ()) == 3 else "MlpPolicy")
@@ -312,6 +327,11 @@ def train(recipe_path: str | os.PathLike, *, total_timesteps: int | None = None,
         raise ValueError(f"expected [train] checkpoint_freq in {r['_path']} to resume, actual value: none; "
                          "add checkpoint_freq = N (env steps) and train again")
     env = make_train_env(task, r, seed, monitor_dir=str(logs), append=ckpt is not None)
+    state_critic = algo.upper() == "SAC-DRQ" and _state_critic(r.get("drq", {}))
+    if state_critic:  # the critic's state input, outermost: the frames the actor reads are the task's
+        from roa_gym.asymmetric import StateInObservation
+
+        env = StateInObservation(env, task.spec)
     wall0, done = 0.0, 0
     if ckpt is not None:
         model = _algo_class(algo).load(ckpt_dir / ckpt["model"], env=env, device=device)
@@ -349,6 +369,12 @@ def train(recipe_path: str | os.PathLike, *, total_timesteps: int | None = None,
     model.learn(max(0, steps - done), callback=callbacks or None, log_interval=int(tr.get("log_interval", 4)),
                 reset_num_timesteps=ckpt is None)
     wall = time.perf_counter() - t0 + wall0
+    if state_critic:  # ship the actor alone, as the pixel-observation SAC-DrQ model every pixel bundle is
+        from roa_gym.asymmetric import pixel_model
+
+        pix_env = task.make_env()
+        model = pixel_model(model, pix_env, device=device)
+        pix_env.close()
     mean, std, n_ep = card_return(model, task, r)
     ret = (mean, std)
     if verbose:
@@ -363,6 +389,10 @@ def train(recipe_path: str | os.PathLike, *, total_timesteps: int | None = None,
     if algo.upper() == "SAC-DRQ":
         extra["drq"] = {k: str(v) for k, v in r.get("drq", {}).items()}
         extra["path"] = "SAC-DrQ (reinforcement learning from pixels)"
+        if state_critic:
+            extra["path"] = ("SAC from pixels with an asymmetric critic (reinforcement learning; the actor reads "
+                             "the frames, the critic read the simulator's state in training: roa_gym.asymmetric)")
+            extra["critic"] = "untrained (the training critic read the state and is not shipped)"
     save_bundle(model, out, task=task, algorithm=algo, command=cmd, steps=steps, eval_return=ret, n_eval_episodes=n_ep,
                 recipe_path=r["_path"], seed=seed, wall_s=wall, training=extra)
     env.close()

@@ -144,6 +144,95 @@ def test_mirror_augmentation_flips_half_a_batch_of_real_frames_and_negates_their
     assert set(np.round(signs.numpy(), 3)) == {-0.5, 0.5}  # a real sample: about half of it mirrored
 
 
+def test_a_state_critic_recipe_trains_its_actor_on_frames_and_ships_it_as_a_pixel_policy(tmp_path):
+    """[drq] critic = "state" (roa_gym.asymmetric): the training model's critic reads the state and its actor the
+    frames; the bundle holds the actor alone as a pixel DrQSACPolicy that acts as the trained actor does, and the
+    run resumes from its checkpoint with its dict replay buffer."""
+    from stable_baselines3 import SAC
+
+    from roa_gym.asymmetric import (
+        PIXELS,
+        STATE,
+        AsymmetricReplayBuffer,
+        AsymmetricSACPolicy,
+        PixelsEncoder,
+        StateFeatures,
+        pixel_model,
+    )
+    from roa_gym.drq import DrQSACPolicy
+    from roa_gym.policies import load_policy
+    from roa_gym.tasks import load_task
+    from roa_gym.train import latest_checkpoint
+
+    recipe = "sac-drq-pendulum-yin-pixels-state-critic"
+    out = tmp_path / "asym"
+    ov = {"hyperparams": {"learning_starts": 30, "batch_size": 8, "buffer_size": 200},
+          "train": {"n_eval_episodes": 1, "max_episode_steps": 20, "checkpoint_freq": 60}}
+    train(recipe, total_timesteps=60, out_dir=out, verbose=0, overrides=ov)
+    ckpts = out / "logs" / "checkpoints"
+    m = SAC.load(ckpts / latest_checkpoint(ckpts)["model"], device="cpu")
+    assert isinstance(m.policy, AsymmetricSACPolicy)
+    assert isinstance(m.policy.actor.features_extractor, PixelsEncoder)
+    assert isinstance(m.policy.critic.features_extractor, StateFeatures)
+    assert isinstance(m.policy.critic_target.features_extractor, StateFeatures)
+    task = load_task("pendulum-yin-pixels")
+    env = task.make_env()
+    frames, states = [], []
+    for i, x in enumerate([[0.3, 0.0], [-0.5, 0.4], [0.05, -0.2]]):
+        frames.append(env.reset(seed=i, options={"state": np.array(x)})[0])
+        states.append(task.spec.diff(np.array(x)))
+    pm = pixel_model(m, env)
+    env.close()
+    frames = np.stack(frames)
+    dict_obs = {PIXELS: frames, STATE: np.asarray(states, np.float32)}
+    assert isinstance(pm.policy, DrQSACPolicy)
+    assert np.array_equal(pm.predict(frames, deterministic=True)[0], m.predict(dict_obs, deterministic=True)[0])
+    # the actor ignores the state: its action is the same whatever state rides along with the frames
+    assert np.array_equal(m.predict({**dict_obs, STATE: -dict_obs[STATE] + 5}, deterministic=True)[0],
+                          m.predict(dict_obs, deterministic=True)[0])
+    card = _card(out)
+    assert card["training"]["policy_class"] == "roa_gym.drq.DrQSACPolicy"
+    assert "asymmetric critic" in card["training"]["path"] and card["training"]["critic"].startswith("untrained")
+    assert card["observation"]["mode"] == "pixels" and card["spaces"]["observation"]["shape"] == [84, 84, 9]
+    assert load_policy(out).act(frames).shape == (3, 1)
+    train(recipe, total_timesteps=120, out_dir=out, verbose=0, overrides=ov, resume=True)
+    assert _card(out)["training"]["resumed_from"] == 60
+    info = latest_checkpoint(ckpts)
+    m2 = SAC.load(ckpts / info["model"], device="cpu")
+    m2.load_replay_buffer(ckpts / info["replay_buffer"])
+    assert isinstance(m2.replay_buffer, AsymmetricReplayBuffer) and m2.replay_buffer.mirror
+    assert info["steps"] == 120 and m2.replay_buffer.size() == 59 + 59  # both runs' (less each one's step in flight)
+
+
+def test_the_state_critic_buffer_mirrors_frames_states_and_actions_of_the_same_samples():
+    from gymnasium import spaces
+
+    from roa_gym.asymmetric import PIXELS, STATE, AsymmetricReplayBuffer
+
+    img = spaces.Box(0, 255, (9, 84, 84), np.uint8)
+    space = spaces.Dict({PIXELS: img, STATE: spaces.Box(-np.inf, np.inf, (2,), np.float32)})
+    buf = AsymmetricReplayBuffer(8, space, spaces.Box(-0.7, 0.7, (1,)), mirror=True, pad=0)
+    rng = np.random.default_rng(0)
+    frame = rng.integers(0, 255, (1, 9, 84, 84), dtype=np.uint8)
+    for _ in range(8):
+        buf.add({PIXELS: frame, STATE: np.array([[0.3, 0.1]], np.float32)},
+                {PIXELS: frame[..., ::-1].copy(), STATE: np.array([[0.4, 0.2]], np.float32)},
+                np.array([[0.5]], np.float32), np.zeros(1), np.zeros(1), [{}])
+    s = buf.sample(64)
+    flipped = s.actions[:, 0] < 0
+    assert 10 <= int(flipped.sum()) <= 54
+    f = torch.as_tensor(frame[0])
+    for i in range(64):
+        sign = -1.0 if flipped[i] else 1.0
+        assert torch.allclose(s.observations[STATE][i], sign * torch.tensor([0.3, 0.1]))
+        assert torch.allclose(s.next_observations[STATE][i], sign * torch.tensor([0.4, 0.2]))
+        assert torch.equal(s.observations[PIXELS][i].to(torch.uint8), torch.flip(f, (-1,)) if flipped[i] else f)
+    with pytest.raises(ValueError, match="expected a dict observation space with keys 'pixels' and 'state'"):
+        AsymmetricReplayBuffer(8, img, spaces.Box(-0.7, 0.7, (1,)))
+    with pytest.raises(ValueError, match="symmetric action space.*set mirror = false"):
+        AsymmetricReplayBuffer(8, space, spaces.Box(np.array([0.0]), np.array([1.0])), mirror=True)
+
+
 def test_cli_train_runs_a_recipe(tmp_path):
     env = {**os.environ, "MUJOCO_GL": "egl", "OMP_NUM_THREADS": "1"}
     exe = [shutil.which("roa-gym")] if shutil.which("roa-gym") else [sys.executable, "-m", "roa_gym.cli"]
@@ -165,6 +254,12 @@ def test_bad_recipes_give_one_line_errors(tmp_path):
     bad.write_text('[recipe]\ntask = "pendulum-yin-state"\nalgorithm = "SAC"\n[hyperparmas]\n')
     with pytest.raises(ValueError, match=re.escape("actual value: ['hyperparmas']")):
         load_recipe(bad)
+    bad.write_text('[recipe]\ntask = "pendulum-yin-pixels"\nalgorithm = "SAC-DrQ"\n[drq]\ncritic = "frames"\n')
+    with pytest.raises(ValueError, match=re.escape('expected [drq] critic = "pixels"')):
+        train(bad, total_timesteps=10, out_dir=tmp_path / "x", verbose=0)
+    bad.write_text('[recipe]\ntask = "pendulum-yin-state"\nalgorithm = "SAC-DrQ"\n[drq]\ncritic = "state"\n')
+    with pytest.raises(ValueError, match=re.escape('expected [drq] critic = "state" on a pixel task')):
+        train(bad, total_timesteps=10, out_dir=tmp_path / "x", verbose=0)
     bad.write_text('[recipe]\ntask = "pendulum-yin-state"\nalgorithm = "NOPE"\n')
     with pytest.raises(ValueError, match=re.escape("expected an SB3 or sb3-contrib algorithm name")):
         train(bad, total_timesteps=10, out_dir=tmp_path / "x", verbose=0)
