@@ -548,7 +548,8 @@ def exp_pendulum_pixels(ctx: Context) -> dict[str, Any]:
         ctx.log(f"  {label}: {est.summary()}")
     pixel_agents = [("pixel student (DAgger from the SAC teacher), agents/distill-pendulum-yin-pixels", student)]
     if drq is not None:
-        pixel_agents.append(("SAC-DrQ (pixels), agents/sac-drq-pendulum-yin-pixels", drq))
+        pixel_agents.append(("SAC from pixels (RL; DrQ encoder, state critic in training), "
+                             "agents/sac-drq-pendulum-yin-pixels", drq))
     figures = []
     # each pixel agent's estimate and grid (about 80 min together at full budget) are kept as they finish, so a
     # killed run resumes; keyed by the checkpoint's sha256 and everything the result depends on
@@ -607,7 +608,8 @@ def exp_pendulum_pixels(ctx: Context) -> dict[str, Any]:
             + "; true ROA on the grid overlaps the Yin controller's by IoU "
             + f"{r[state[0][0]]['iou_with_pixel_student']:.2f}"
             + (f", the teacher's by {r[state[1][0]]['iou_with_pixel_student']:.2f}" if len(state) > 1 else "")
-            + (f"; SAC-DrQ (reinforcement learning from pixels) r = {r[pixel_agents[1][0]]['radius']:.3g}, IoU with "
+            + (f"; SAC from pixels (reinforcement learning, an asymmetric state critic in training) r = "
+               f"{r[pixel_agents[1][0]]['radius']:.3g}, IoU with "
                f"the student's {r[pixel_agents[1][0]]['iou_with_pixel_student']:.2f}" if drq is not None else
                ". No SAC-DrQ checkpoint exists yet (agents/sac-drq-pendulum-yin-pixels holds learning curves only): "
                "the pixel agent is distilled (DAgger) from the state SAC teacher"))

@@ -28,6 +28,8 @@ budget, optional ROA-callback settings and where the bundle goes::
 
     [drq]                                # SAC-DrQ only: encoder, MLP and augmentation settings
     pad = 4
+    critic = "pixels"                    # or "state": an asymmetric critic that reads the simulator's state in
+                                         # training (roa_gym.asymmetric); the bundle ships the pixel actor alone
 
     [roa]                                # optional: ROACallback settings
     eval_freq = 5000

@@ -125,6 +125,25 @@ def test_agent_stabilises_near_the_equilibrium(folder):
     assert not out.failed.any(), f"losses {out.loss} > delta {spec.delta} from x0 = {x0.tolist()}"
 
 
+@pytest.mark.slow
+def test_the_reinforcement_learned_pixel_pendulum_stabilises_from_the_tasks_resets():
+    """The issue's bar for the SAC pixel pendulum: from the Yin env's own resets ([-1, 1]^2), not only near x_e, the
+    closed loop ends within delta, as its state-observation counterpart's does. 8 uniform starts (seed 0): the
+    state SAC agent holds all 8, the distilled student 7 (it loses (-0.92, -0.97)); the pixel-critic SAC-DrQ
+    checkpoint this one replaced (cpu-run-20k/) held none of 16 such starts."""
+    from roa_gym.policies import load_policy
+    from roa_gym.rollout import GymClosedLoop
+    from roa_gym.tasks import load_task
+
+    folder = REPO / "agents" / "sac-drq-pendulum-yin-pixels"
+    assert "reinforcement learning" in _card(folder)["training"]["path"]
+    task = load_task("pendulum-yin-pixels")
+    x0 = np.random.default_rng(0).uniform(-1, 1, size=(8, 2))
+    with GymClosedLoop(task, load_policy(folder), n_envs=8) as loop:
+        out = loop.simulate(x0, task.spec.horizon, delta=task.spec.delta)
+    assert not out.failed.any(), f"losses {out.loss} > delta {task.spec.delta} from x0 = {x0.tolist()}"
+
+
 @pytest.mark.parametrize("folder", [b for b in BUNDLES if _card(b)["observation"]["mode"] == "pixels"],
                          ids=lambda b: b.name)
 def test_pixel_agents_see_pixels_only(folder):
