@@ -5,6 +5,7 @@ Run from the repository root after the training runs (each writes ``<out>/logs/m
     roa-gym train agents/recipes/sac-drq-pendulum-yin-pixels-cpu84.toml --out /tmp/drq84
     roa-gym train agents/recipes/sac-drq-pendulum-yin-pixels-cpu.toml --out /tmp/drq42
     roa-gym train agents/sac-drq-pendulum-yin-pixels/state-reference.toml --out /tmp/drq-state-reference
+    roa-gym train agents/recipes/sac-drq-pendulum-yin-pixels-state-critic.toml --out /tmp/asym
     python agents/sac-drq-pendulum-yin-pixels/plot_learning_curve.py \\
         "SAC-DrQ, pixels 84x84=/tmp/drq84/logs/monitor.csv" \\
         "SAC-DrQ, pixels 42x42=/tmp/drq42/logs/monitor.csv" \\
