@@ -127,7 +127,7 @@ class AsymmetricReplayBuffer(DictReplayBuffer):
         obs, nxt, actions = dict(s.observations), dict(s.next_observations), s.actions
         if self.mirror:  # one coin per sample: its frames, next frames, action, state and next state together
             obs[PIXELS], nxt[PIXELS], actions, obs[STATE], nxt[STATE] = mirror_half(
-                obs[PIXELS], nxt[PIXELS], actions, None, obs[STATE], nxt[STATE])
+                obs[PIXELS], nxt[PIXELS], actions, extra=(obs[STATE], nxt[STATE]))
         obs[PIXELS] = random_shift(obs[PIXELS], self.pad)
         nxt[PIXELS] = random_shift(nxt[PIXELS], self.pad)
         return s._replace(observations=obs, next_observations=nxt, actions=actions)

@@ -213,7 +213,7 @@ def check_mirror(action_space: spaces.Box, image_space: spaces.Box) -> None:
 
 
 def mirror_half(obs: th.Tensor, next_obs: th.Tensor, actions: th.Tensor, generator: th.Generator | None = None,
-                *extra: th.Tensor) -> tuple[th.Tensor, ...]:
+                extra: tuple[th.Tensor, ...] = ()) -> tuple[th.Tensor, ...]:
     """Flip a random half of a channel-first image batch left-right (obs and next_obs alike) and negate those
     samples' actions (SB3 stores actions scaled to [-1, 1], so a symmetric space's mirror is ``-a``) and those
     rows of each ``extra`` tensor (a state deviation, whose mirror image is its negative); returns

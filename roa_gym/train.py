@@ -328,8 +328,12 @@ def train(recipe_path: str | os.PathLike, *, total_timesteps: int | None = None,
     if resume and "checkpoint_freq" not in tr:
         raise ValueError(f"expected [train] checkpoint_freq in {r['_path']} to resume, actual value: none; "
                          "add checkpoint_freq = N (env steps) and train again")
-    env = make_train_env(task, r, seed, monitor_dir=str(logs), append=ckpt is not None)
     state_critic = algo.upper() == "SAC-DRQ" and _state_critic(r.get("drq", {}))
+    if state_critic and "roa" in r:
+        raise ValueError(f"expected no [roa] section with [drq] critic = \"state\" in {r['_path']}, actual value: "
+                         "[roa] given; the ROA callback acts on the task's frames while the training model reads "
+                         "frames and state: drop [roa] and estimate the bundle's ROA after training (roa-gym evaluate)")
+    env = make_train_env(task, r, seed, monitor_dir=str(logs), append=ckpt is not None)
     if state_critic:  # the critic's state input, outermost: the frames the actor reads are the task's
         from roa_gym.asymmetric import StateInObservation
 

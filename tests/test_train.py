@@ -257,6 +257,9 @@ def test_bad_recipes_give_one_line_errors(tmp_path):
     bad.write_text('[recipe]\ntask = "pendulum-yin-pixels"\nalgorithm = "SAC-DrQ"\n[drq]\ncritic = "frames"\n')
     with pytest.raises(ValueError, match=re.escape('expected [drq] critic = "pixels"')):
         train(bad, total_timesteps=10, out_dir=tmp_path / "x", verbose=0)
+    bad.write_text('[recipe]\ntask = "pendulum-yin-pixels"\nalgorithm = "SAC-DrQ"\n[drq]\ncritic = "state"\n[roa]\n')
+    with pytest.raises(ValueError, match=re.escape("drop [roa] and estimate the bundle's ROA after training")):
+        train(bad, total_timesteps=10, out_dir=tmp_path / "x", verbose=0)
     bad.write_text('[recipe]\ntask = "pendulum-yin-state"\nalgorithm = "SAC-DrQ"\n[drq]\ncritic = "state"\n')
     with pytest.raises(ValueError, match=re.escape('expected [drq] critic = "state" on a pixel task')):
         train(bad, total_timesteps=10, out_dir=tmp_path / "x", verbose=0)
