@@ -254,18 +254,17 @@ def test_bad_recipes_give_one_line_errors(tmp_path):
     bad.write_text('[recipe]\ntask = "pendulum-yin-state"\nalgorithm = "SAC"\n[hyperparmas]\n')
     with pytest.raises(ValueError, match=re.escape("actual value: ['hyperparmas']")):
         load_recipe(bad)
-    bad.write_text('[recipe]\ntask = "pendulum-yin-pixels"\nalgorithm = "SAC-DrQ"\n[drq]\ncritic = "frames"\n')
-    with pytest.raises(ValueError, match=re.escape('expected [drq] critic = "pixels"')):
-        train(bad, total_timesteps=10, out_dir=tmp_path / "x", verbose=0)
-    bad.write_text('[recipe]\ntask = "pendulum-yin-pixels"\nalgorithm = "SAC-DrQ"\n[drq]\ncritic = "state"\n[roa]\n')
-    with pytest.raises(ValueError, match=re.escape("drop [roa] and estimate the bundle's ROA after training")):
-        train(bad, total_timesteps=10, out_dir=tmp_path / "x", verbose=0)
-    bad.write_text('[recipe]\ntask = "pendulum-yin-state"\nalgorithm = "SAC-DrQ"\n[drq]\ncritic = "state"\n')
-    with pytest.raises(ValueError, match=re.escape('expected [drq] critic = "state" on a pixel task')):
-        train(bad, total_timesteps=10, out_dir=tmp_path / "x", verbose=0)
-    bad.write_text('[recipe]\ntask = "pendulum-yin-state"\nalgorithm = "NOPE"\n')
-    with pytest.raises(ValueError, match=re.escape("expected an SB3 or sb3-contrib algorithm name")):
-        train(bad, total_timesteps=10, out_dir=tmp_path / "x", verbose=0)
+    drq = '[recipe]\ntask = "pendulum-yin-{}"\nalgorithm = "SAC-DrQ"\n[drq]\ncritic = "{}"\n'
+    for text, message in [
+        (drq.format("pixels", "frames"), 'expected [drq] critic = "pixels"'),
+        (drq.format("pixels", "state") + "[roa]\n", "drop [roa] and estimate the bundle's ROA after training"),
+        (drq.format("state", "state"), 'expected [drq] critic = "state" on a pixel task'),
+        ('[recipe]\ntask = "pendulum-yin-state"\nalgorithm = "NOPE"\n',
+         "expected an SB3 or sb3-contrib algorithm name"),
+    ]:
+        bad.write_text(text)
+        with pytest.raises(ValueError, match=re.escape(message)):
+            train(bad, total_timesteps=10, out_dir=tmp_path / "x", verbose=0)
 
 
 def test_distill_recipe_makes_a_pixel_student_in_the_drq_checkpoint_format(tmp_path):
