@@ -236,6 +236,13 @@ def _flags_of(*ests: Any) -> list[str]:
     return out
 
 
+def _cpu_time() -> float:
+    """CPU seconds of this process and of its finished children: ``--workers N`` rollout processes do the pixel
+    experiments' work, and their time counts once the loop that started them is closed (and they are reaped)."""
+    t = os.times()
+    return t.user + t.system + t.children_user + t.children_system
+
+
 def _close(loop: Any, keep: Any = None) -> None:
     if loop is not None and loop is not keep and callable(getattr(loop, "close", None)):
         loop.close()
@@ -1189,11 +1196,11 @@ def run_reproduction(*, quick: bool = False, only: Sequence[str] | None = None, 
     t_all = time.perf_counter()
     for name in names:
         ctx.log(f"roa-gym reproduce: {name} ({mode}) ...")
-        w0, c0 = time.perf_counter(), time.process_time()
+        w0, c0 = time.perf_counter(), _cpu_time()
         row = RUNNERS[name](ctx)
         row.update({"name": name, "title": TITLES[name], "mode": mode, "run": run_id,
                     "ran_at": time.strftime("%Y-%m-%d %H:%M:%S"), "wall_s": time.perf_counter() - w0,
-                    "cpu_s": time.process_time() - c0, "budget": BUDGETS[name][mode],
+                    "cpu_s": _cpu_time() - c0, "budget": BUDGETS[name][mode],
                     "figures": [ctx.rel(Path(p)) for p in row.get("figures", [])]})
         ctx.log(f"roa-gym reproduce: {name} done in {row['wall_s']:.1f} s")
         rows[name] = row

@@ -185,3 +185,13 @@ def test_the_pixel_pendulum_row_resumes_each_pixel_estimate_and_grid(tmp_path):
     assert [r["truth_area"] for r in again["data"]["rows"]] == [r["truth_area"] for r in first["data"]["rows"]]
     assert f"2 of {2 * n_pixel} pixel estimates and grids resumed from an interrupted run" in again["settings"]
     assert len(again["figures"]) == len(first["figures"]) and all(f.is_file() for f in again["figures"])
+
+
+def test_the_cpu_time_of_a_row_counts_its_finished_worker_processes():
+    """`--workers N` does a pixel experiment's rollouts in child processes; their CPU time counts once they end."""
+    from roa_gym.reproduce import _cpu_time
+
+    c0 = _cpu_time()
+    burn = "import time\nt = time.process_time()\nwhile time.process_time() - t < 0.5: pass"
+    subprocess.run([sys.executable, "-c", burn], check=True)
+    assert _cpu_time() - c0 >= 0.4
