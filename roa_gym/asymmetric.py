@@ -143,17 +143,13 @@ def pixel_model(model, pixel_env, *, critic_arch: tuple[int, ...] = (64, 64), de
         model: the trained SAC model (dict observations).
         pixel_env: an env with the task's pixel observation (``Task.make_env()``).
     """
-    from stable_baselines3 import SAC
-
-    from roa_gym.drq import DrQReplayBuffer, DrQSACPolicy, drq_policy_kwargs
+    from roa_gym.distill import make_student
 
     pol = model.policy
     if not isinstance(pol, AsymmetricSACPolicy):
         raise ValueError(f"expected a model with AsymmetricSACPolicy, actual value: {type(pol).__name__}")
-    pk = drq_policy_kwargs(**pol.features_extractor_kwargs,
-                           net_arch={"pi": list(pol.actor_kwargs["net_arch"]), "qf": list(critic_arch)})
-    out = SAC(DrQSACPolicy, pixel_env, replay_buffer_class=DrQReplayBuffer, buffer_size=1, learning_starts=0,
-              policy_kwargs=pk, device=device, verbose=0)
+    arch = {"pi": list(pol.actor_kwargs["net_arch"]), "qf": list(critic_arch)}
+    out = make_student(pixel_env, device=device, student={**pol.features_extractor_kwargs, "net_arch": arch})
     src = {k.replace("features_extractor.encoder.", "features_extractor."): v
            for k, v in pol.actor.state_dict().items()}
     out.policy.actor.load_state_dict(src)  # strict: every actor weight has its counterpart
