@@ -29,7 +29,14 @@ NEAR = [[0.05, 0.0], [-0.05, 0.0], [0.0, 0.1], [0.0, -0.1]]
 
 def _policy(source: Path, task, tmp: Path):
     if source.is_dir():
-        return load_policy(source)
+        policy = load_policy(source)
+        env = task.make_env()
+        expected = tuple(env.observation_space.shape)
+        env.close()
+        if tuple(policy.observation_space.shape) != expected:
+            raise SystemExit(f"expected a pendulum-yin-pixels agent, actual value: {source} observes "
+                             f"{policy.observation_space}; pass a pixel pendulum bundle")
+        return policy
     from stable_baselines3 import SAC
 
     from roa_gym.asymmetric import pixel_model
@@ -49,6 +56,10 @@ def main() -> None:
     ap.add_argument("source", type=Path, help="a bundle folder or a state-critic training checkpoint (.zip)")
     ap.add_argument("--n", type=int, default=16, help="starts drawn from the task's resets (default 16)")
     a = ap.parse_args()
+    if not (a.source.is_dir() and (a.source / "agent.toml").is_file()) and not (a.source.is_file()
+                                                                               and a.source.suffix == ".zip"):
+        ap.error(f"expected a bundle folder (with agent.toml) or a training checkpoint .zip, actual value: "
+                 f"{str(a.source)!r}")
     torch.set_num_threads(1)
     task = load_task("pendulum-yin-pixels")
     spec = task.spec
