@@ -9,9 +9,13 @@ points load lazily through module ``__getattr__``::
 from __future__ import annotations
 
 import importlib
+from importlib import metadata as _metadata
 from typing import Any
 
-__version__ = "0.1.0"
+try:  # the one source of the version is pyproject.toml's; the scorecards read the same installed metadata
+    __version__ = _metadata.version("roa-gym")
+except _metadata.PackageNotFoundError:  # pragma: no cover - a checkout on sys.path that was never installed
+    __version__ = "0+unknown"
 
 _LAZY = {
     "estimate_roa": "roa_gym.search",

@@ -28,13 +28,34 @@ SHIPPED_AGENT_FILES = {"yin-nn-controller/agent.toml", "yin-nn-controller/model.
 MAX_WHEEL_BYTES = 1_000_000
 
 
+def _shipped_data_packages(cfg: dict) -> set[str]:
+    """The data packages the envs/ and agents/ mapping ships: each mapped folder, and each subfolder of one
+    whose name Python could import and that holds a shipped file (setuptools warns about data in such a folder
+    unless it is listed as a package of its own)."""
+    out = set(cfg["package-dir"])
+    for pkg, folder in cfg["package-dir"].items():
+        for sub in (REPO / folder).iterdir():
+            if not (sub.is_dir() and sub.name.isidentifier()):
+                continue
+            name = f"{pkg}.{sub.name}"
+            patterns = [f"{sub.name}/{pat}" for pat in cfg["package-data"].get(name, [])]
+            patterns += [pat for pat in cfg["package-data"].get(pkg, []) if pat.startswith(sub.name + "/")]
+            if any(f.is_file() for pat in patterns for f in (REPO / folder).glob(pat)):
+                out.add(name)
+    return out
+
+
 def test_package_list_matches_the_source_tree():
     """pyproject lists the packages by hand (because of the envs/ and agents/ mapping): none is missing."""
     cfg = tomllib.loads((REPO / "pyproject.toml").read_text())["tool"]["setuptools"]
     found = {".".join(d.relative_to(REPO).parts) for d in [REPO / "roa_gym", *(REPO / "roa_gym").rglob("*")]
              if d.is_dir() and d.name != "__pycache__" and "__pycache__" not in d.parts}
-    assert set(cfg["packages"]) == found | set(cfg["package-dir"])
     assert cfg["package-dir"] == {"roa_gym.data.envs": "envs", "roa_gym.data.agents": "agents"}
+    assert set(cfg["packages"]) == found | _shipped_data_packages(cfg)
+    # a mapped package's own patterns stay in its folder: a subfolder's data is that subpackage's
+    for pkg in cfg["package-dir"]:
+        assert not [pat for pat in cfg["package-data"].get(pkg, []) if pat.split("/")[0].isidentifier()
+                    and "/" in pat], pkg
 
 
 def _clean_env() -> dict[str, str]:
@@ -57,26 +78,20 @@ def _setuptools_builds_wheels() -> bool:
     except ImportError:  # pragma: no cover
         return False
     version = tuple(int(x) for x in setuptools.__version__.split(".")[:2] if x.isdigit())
-    if version >= (70, 1):
-        return True
-    try:
-        import wheel  # noqa: F401
-    except ImportError:  # pragma: no cover
-        return False
-    return version >= (68, 0)
+    return version >= (77, 0)  # pyproject's build requirement: the SPDX license string, no wheel package
 
 
 def _build_wheel(tmp: Path) -> Path:
     """The wheel, built from a copy of the build's inputs (the checkout gets no build/ or egg-info)."""
     src = tmp / "src"
     src.mkdir()
-    for name in ("pyproject.toml", "README.md"):
+    for name in ("pyproject.toml", "README.md", "LICENSE"):
         shutil.copy2(REPO / name, src / name)
     ignore = shutil.ignore_patterns("__pycache__", "*.pyc", "*.egg-info")
     for name in ("roa_gym", "envs", "agents"):
         shutil.copytree(REPO / name, src / name, ignore=ignore)
-    # offline: build with the setuptools installed here (the dev extra brings it; >= 70.1 writes wheels
-    # without the wheel package); otherwise pip fetches the build requirements
+    # offline: build with the setuptools installed here (the dev extra brings it, >= 77 as pyproject's
+    # build requirement); otherwise pip fetches the build requirements
     isolation = ["--no-build-isolation"] if _setuptools_builds_wheels() else []
     dist = tmp / "dist"
     _run([sys.executable, "-m", "pip", "wheel", "--no-deps", *isolation, "-q", "-w", str(dist), str(src)], cwd=tmp)
