@@ -1,10 +1,13 @@
-"""README "Your own env": the files it shows are the example's files, and its two commands run."""
+"""README "Your own env": the files it shows are the example's files, its two commands run (route a: a gymnasium
+env with a task file), and its torch closed loop runs as shown (route b)."""
 
 from __future__ import annotations
 
 import re
 import shlex
 import sys
+
+import numpy as np
 
 from roa_gym.scorecard import Scorecard
 
@@ -45,3 +48,20 @@ def test_readme_commands_evaluate_the_own_env(repo, tmp_path, monkeypatch, capsy
     assert md.startswith("## Scorecard: controller on my-pendulum")
     assert re.search(r"- l2, r = [0-9.]+: theta \+-[0-9.]+ rad, theta_dot \+-[0-9.]+ rad/s \(each alone; l2 ball\); "
                      r"[0-9.]+% of the box's volume", md)
+
+
+def test_readme_torch_closed_loop_runs_as_shown(capsys):
+    """Route (b): StateSpec + TorchClosedLoop + estimate_roa from roa_gym, autodiff and fd-forward on one loop, the
+    radius the README states (0.134, route a's) both ways, C from the spec's scale."""
+    from pathlib import Path
+
+    runs = _blocks((Path(__file__).resolve().parents[1] / "README.md").read_text(), "run")
+    namespace: dict = {}
+    exec(compile(runs["torch"], "README.md", "exec"), namespace)
+    lines = capsys.readouterr().out.splitlines()
+    assert [line.split("grad=")[1].split(";")[0] for line in lines] == ["autodiff", "fd-forward"]
+    radii = [float(line.split()[1]) for line in lines]
+    assert all(round(r, 3) == 0.134 for r in radii), radii
+    loop = namespace["loop"]
+    est = namespace["estimate_roa"](loop, p=2, seed=0, restarts=1, steps=3, n_check=0)
+    assert np.allclose(np.asarray(est.C, float), np.diag([1 / np.pi, 1 / 8]))  # the spec's scale, not I

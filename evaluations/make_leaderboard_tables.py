@@ -1,10 +1,10 @@
-"""Print the README's results table from the leaderboard CSV: a protocol header, then one row per agent
+"""Print a leaderboard CSV as the results pages' tables: a protocol header, then per task one row per agent
 with its return and its ROA radius under each (norm, T, delta, grad) setting.
 
-    python evaluations/make_readme_tables.py [evaluations/leaderboard.csv] [--task pendulum-v1]
+    python evaluations/make_leaderboard_tables.py [evaluations/leaderboard.csv] [--task pendulum-v1]
 
 Every number comes from the CSV, which `roa-gym leaderboard run evaluations/suites/zoo-pendulum.toml`
-writes; rerun both to regenerate the table.
+writes; rerun both, then `python evaluations/update_docs.py`, to regenerate docs/results/leaderboards.md.
 """
 
 from __future__ import annotations
@@ -47,7 +47,7 @@ def _units_note(sub, csv) -> str:
             f"reaches {reach}")
 
 
-def readme_table(csv: str | Path, task: str | None = None) -> str:
+def leaderboard_tables(csv: str | Path, task: str | None = None) -> str:
     """The markdown: protocol header and the per-agent table of each task in the CSV."""
     df = Leaderboard(csv).to_frame()
     if df.empty:
@@ -85,7 +85,7 @@ def readme_table(csv: str | Path, task: str | None = None) -> str:
     header = protocol_header(df)
     note = ("(a/b) after a radius: a of b uniform samples inside the estimated ball fail (the check). [..]: the "
             "estimate's flags: " + "; ".join(f"{m} `{f}`" for f, m in MARKS.items()) + " (meanings: the flags table "
-            "above).")
+            "in the user guide).")
     assert set(MARKS) == set(FLAGS)
     return header + "\n\n" + note + "\n\n" + "\n\n".join(out)
 
@@ -95,7 +95,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("csv", nargs="?", default=str(HERE / "leaderboard.csv"))
     ap.add_argument("--task", default=None)
     a = ap.parse_args(argv)
-    print(readme_table(a.csv, a.task))
+    print(leaderboard_tables(a.csv, a.task))
     return 0
 
 
