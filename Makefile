@@ -19,10 +19,16 @@ system-deps:
 	  fi; \
 	fi
 
-# torch is pinned to a release that exists for every platform on PyPI; any torch>=2.2 works.
+# torch is pinned to the CPU build the tests run on, a release that exists for every platform on PyPI;
+# any torch>=2.2 works.
 install: system-deps
 	$(PIP) install -q "torch==2.13.0"
-	$(PIP) install -q -e ".[dev,ray,tensorboard,video]"
+	$(PIP) install -q -e ".[dev,docs,ray,tensorboard,video]"
+
+# The docs site (mkdocs.yml, docs/) into roa-gym-out/site/; --strict fails on a broken link or reference.
+.PHONY: docs
+docs: install
+	NO_MKDOCS_2_WARNING=1 $(PYTHON) -m mkdocs build --strict
 
 demo: install
 	roa-gym evaluate
