@@ -127,6 +127,13 @@ class TorchClosedLoop:
         dtype: torch dtype of the rollout (float64 by default: gradients are compared with
             finite differences).
         name: a label for scorecards.
+        terminated: ``terminated(x) -> (B,)`` bool tensor, or None (episodes never end). A row where it holds
+            freezes at that state for the rest of the rollout (as a finished env copy does); it fails only where
+            the spec says ``termination_is_failure=True``, and is otherwise scored by its loss like any row.
+
+    The ball's scaling C defaults to the spec's ``scale`` (identity only where the spec has none), and
+    ``estimate_roa(loop, grad="fd-forward")`` (or ``"fd-central"``) runs on this loop too: finite differences
+    need rollouts only.
 
     Example:
         >>> import torch
