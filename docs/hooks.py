@@ -26,7 +26,9 @@ def _home(readme: str) -> str:
             return m.group(0)
         if target.startswith("docs/"):
             return f"[{text}]({target.removeprefix('docs/')})"
-        return text if text.startswith("`") else f"{text} (`{target}`)"
+        if text.strip("`") == target or text.startswith("`"):
+            return f"`{target}`" if text.strip("`") == target else text
+        return f"{text} (`{target}`)"
 
     return _LINK.sub(link, readme)
 
