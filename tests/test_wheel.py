@@ -154,3 +154,32 @@ def test_wheel_installs_and_runs_the_cli_outside_the_checkout(tmp_path):
     assert "roa_gym/data/agents/yin-nn-controller" in agent_line  # the shipped bundle, not the fallback callable
     assert "| l2 | spec | 50 | 0.1 | autodiff |" in r.stdout and "| linf | spec | 50 | 0.1 | autodiff |" in r.stdout
     assert len(list((work / "roa-gym-out" / "scorecards").glob("*.json"))) == 1
+
+
+@pytest.mark.slow
+def test_sdist_and_wheel_build_without_warnings(tmp_path):
+    """`python -m build` and `twine check --strict` pass and print no warning (the SPDX license string, the recipes
+    as a package of their own); offline: build with the setuptools installed here."""
+    pytest.importorskip("build")
+    pytest.importorskip("twine")
+    if not _setuptools_builds_wheels():  # pragma: no cover
+        pytest.skip("setuptools < 77 here: python -m build would fetch the build requirements")
+    src = tmp_path / "src"
+    src.mkdir()
+    for name in ("pyproject.toml", "README.md", "LICENSE"):
+        shutil.copy2(REPO / name, src / name)
+    ignore = shutil.ignore_patterns("__pycache__", "*.pyc", "*.egg-info")
+    for name in ("roa_gym", "envs", "agents"):
+        shutil.copytree(REPO / name, src / name, ignore=ignore)
+    dist = tmp_path / "dist"
+    env = {k: v for k, v in _clean_env().items() if k != "PYTHONDONTWRITEBYTECODE"}  # its own "skipping" warning
+    r = subprocess.run([sys.executable, "-m", "build", "--no-isolation", "--outdir", str(dist), str(src)], cwd=tmp_path,
+                       env=env, capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-4000:]
+    warned = [line for line in (r.stdout + r.stderr).splitlines() if "warn" in line.lower()]
+    assert not warned, warned
+    files = sorted(str(f) for f in dist.iterdir())
+    assert sorted(Path(f).suffix for f in files) == [".gz", ".whl"], files
+    r = subprocess.run([sys.executable, "-m", "twine", "check", "--strict", *files], cwd=tmp_path, env=env,
+                       capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0 and "warn" not in (r.stdout + r.stderr).lower(), r.stdout + r.stderr
