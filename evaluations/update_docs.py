@@ -46,8 +46,13 @@ PAGES = {
 }
 #: the highest heading level a block may hold (the pages' sections are H2)
 TOP = 3
-#: words in a results file that name a past state of the code where a page means the stored baseline
-_HISTORY = [(re.compile(r"against main at [0-9a-f]{7,40}"), "against the stored baseline")]
+#: words in a results file that a page says otherwise: a past state of the code where it means the stored
+#: baseline, and the README where the manual's long form (the user guide) now holds what they point to
+_REWORD = [
+    (re.compile(r"against main at [0-9a-f]{7,40}"), "against the stored baseline"),
+    (re.compile(r"the README's (flags table|design notes)"), r"the user guide's \1"),
+    (re.compile(r"reliability flags \(README\)"), "reliability flags (user guide)"),
+]
 
 
 def block(md: str) -> str:
@@ -64,7 +69,7 @@ def block(md: str) -> str:
             fence = not fence
         if not fence and re.match(r"#+ ", line):
             line = "#" * shift + line
-        for pat, words in _HISTORY:
+        for pat, words in _REWORD:
             line = pat.sub(words, line)
         out.append(line)
     return "\n".join(out).strip()
