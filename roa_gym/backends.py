@@ -33,6 +33,7 @@ import traceback
 from collections.abc import Callable, Sequence
 from typing import Any
 
+from roa_gym.config import BACKENDS, check_backend
 from roa_gym.errors import DependencyNotInstalled, RolloutWorkerDied
 
 #: How often Ray restarts an actor that died, and reruns the request it was serving.
@@ -40,26 +41,8 @@ RAY_MAX_RESTARTS = 3
 #: Environment variables a Ray started here hands to its workers (rendering, own task files).
 RAY_ENV_VARS = ("MUJOCO_GL", "PYOPENGL_PLATFORM", "ROA_GYM_TASK_PATH")
 
-BACKENDS = ("inline", "process", "ray")
 
 __all__ = ["BACKENDS", "ProcessBackend", "RayBackend", "check_backend", "init_ray", "start_backend"]
-
-
-def check_backend(backend: Any, workers: int) -> str:
-    """The backend that runs ``workers`` rollout workers: ``None`` is ``"inline"`` (this process) for one worker
-    and ``"process"`` for more.
-
-    Raises:
-        ValueError: an unknown backend, or ``"inline"`` with more than one worker.
-    """
-    if backend is None:
-        return "inline" if workers == 1 else "process"
-    if backend not in BACKENDS:
-        raise ValueError(f"expected backend 'inline', 'process' or 'ray', actual value: {backend!r}")
-    if backend == "inline" and workers != 1:
-        raise ValueError(f"expected workers=1 for backend 'inline' (rollouts in this process), actual value: "
-                         f"workers={workers}; use backend='process' or 'ray' for more workers")
-    return backend
 
 
 # ---- the host: one worker's state, in a process or an actor -------------------------------------------------

@@ -50,9 +50,14 @@ from typing import Any
 import numpy as np
 from stable_baselines3.common.callbacks import BaseCallback, EventCallback
 
-from roa_gym.config import FIELDS, AttackConfig, ConfigError
+from roa_gym.closed_loop import resolve_grad
+from roa_gym.config import FIELDS, GRAD_MODES, AttackConfig, ConfigError, resolve
+from roa_gym.criteria import explain_equilibrium_failure
 from roa_gym.errors import check_keys
+from roa_gym.evaluate import build_loop, check_protocol, run_episodes
+from roa_gym.log import enable
 from roa_gym.search import ROAEstimate, estimate_roa
+from roa_gym.tasks import load_task
 
 _log = logging.getLogger(__name__)
 
@@ -61,7 +66,8 @@ DEFAULT_BUDGET: dict[str, Any] = {"restarts": 2, "steps": 5, "rtol": 0.05, "n_ch
 #: Keys of ``budget``: the estimator's settings (AttackConfig's fields; the gradient mode and the seed are the
 #: callback's own arguments) and the scaling C.
 _BUDGET_KEYS = ("C", *(k for k in FIELDS if k not in ("grad", "seed")))
-GRAD_MODES = ("auto", "autodiff", "fd-forward", "fd-central")
+#: ``grad``: "auto" (:func:`roa_gym.closed_loop.resolve_grad` decides) or a gradient mode.
+_GRAD_CHOICES = ("auto", *GRAD_MODES)
 HISTORY_FIELDS = ("timesteps", "radius", "r_lo", "r_hi", "at_cap", "n_rollouts", "wall_s", "grad",
                   "warm", "check_failures", "check_n", "mean_return", "std_return")
 #: What the figure's scalars and image skip: the text and table outputs cannot show a figure.
@@ -177,9 +183,7 @@ class ROAHistory:
 
 def _protocol_budget(protocol: Any, eval_task: Any, index: int) -> tuple[dict[str, Any], str | None]:
     """A suite cell for ``eval_task`` as a callback budget (AttackConfig fields, ``p`` and ``C``) and its grad."""
-    from roa_gym.evaluate import parse_scale, protocol_arguments
     from roa_gym.suites import protocol_cells
-    from roa_gym.tasks import load_task
 
     if callable(eval_task) and not isinstance(eval_task, (str, os.PathLike)) and not hasattr(eval_task, "make_env"):
         raise ValueError("expected a task (name, file or Task) with protocol=, actual value: a loop factory; pass "
@@ -192,16 +196,15 @@ def _protocol_budget(protocol: Any, eval_task: Any, index: int) -> tuple[dict[st
     if isinstance(index, bool) or not isinstance(index, (int, np.integer)) or not 0 <= index < len(cells):
         raise ValueError(f"expected protocol_cell in 0..{len(cells) - 1} (the cells of {protocol} for "
                          f"{task.name!r}), actual value: {index!r}")
-    cell = {k: v for k, v in cells[index].items() if k != "seeds"}
-    args = protocol_arguments(cell, where=f"cell {index} of {protocol}")
-    out = {k: v for k, v in args.items() if k in _BUDGET_KEYS and v is not None}
-    if args.get("norms"):
-        out["p"] = args["norms"][0]
-    if args.get("scales"):
-        diag = parse_scale(args["scales"][0], task.spec.n)
-        if diag is not None:
-            out["C"] = np.diag(diag)
-    return out, args.get("grad")
+    cell = check_protocol({k: v for k, v in cells[index].items() if k != "seeds"}, where=f"cell {index} of {protocol}")
+    res = resolve(task, cell)
+    out = {k: v for k, v in cell.items() if k in _BUDGET_KEYS and v is not None}
+    if res.evaluation.norms:
+        out["p"] = res.evaluation.norms[0]
+    diag = res.evaluation.scales_for(task.spec.n)[0]
+    if diag is not None:
+        out["C"] = np.diag(diag)
+    return out, cell.get("grad")
 
 
 class ROACallback(EventCallback):
@@ -271,13 +274,11 @@ class ROACallback(EventCallback):
                                  f"wrap a function in stable_baselines3.common.callbacks.ConvertCallback")
         super().__init__(callback_after_eval, verbose=verbose)
         if verbose:
-            from roa_gym.log import enable
-
             enable()  # SB3's verbose=1 prints; the lines go through the roa_gym.callbacks logger
         if isinstance(eval_freq, bool) or int(eval_freq) != eval_freq or int(eval_freq) < 1:
             raise ValueError(f"expected eval_freq an int >= 1, actual value: {eval_freq!r}")
-        if grad not in GRAD_MODES:
-            raise ValueError(f"expected grad in {GRAD_MODES}, actual value: {grad!r}")
+        if grad not in _GRAD_CHOICES:
+            raise ValueError(f"expected grad in {_GRAD_CHOICES}, actual value: {grad!r}")
         for name, v, lo in (("n_eval_episodes", n_eval_episodes, 0), ("figure_every", figure_every, 0),
                             ("figure_resolution", figure_resolution, 3)):
             if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < lo:
@@ -326,14 +327,24 @@ class ROACallback(EventCallback):
         self._policy: ModelPredictPolicy | None = None
         self._grad_used: str | None = None
         self._task = None
+        self._zero_explained = False
+
+    def _explain_zero(self, est: ROAEstimate) -> None:
+        """A radius 0 says why, as a warning (shown without any logging set up): every time with ``verbose``, else
+        the first time. A logged 0 is most often "x_e itself fails" (an agent that holds the pendulum off upright,
+        under a delta tighter than its lean), which a larger delta or another criterion fixes."""
+        if est.radius > 0 or (self._zero_explained and not self.verbose):
+            return
+        self._zero_explained = True
+        why = explain_equilibrium_failure(est) or (
+            "radius 0: " + "; ".join(est.explain_flags()) if est.flags else "radius 0: a failing start next to x_e")
+        _log.warning(f"ROACallback @ {self.num_timesteps} steps: {why}")
 
     # -- construction of the closed loop ------------------------------------------------------------
     def _resolve_task(self):
         if self._task is None and not self._is_factory():
             t = self.eval_task
             if isinstance(t, (str, os.PathLike)):
-                from roa_gym.tasks import load_task
-
                 t = load_task(str(t))
             self._task = t
         return self._task
@@ -343,7 +354,7 @@ class ROACallback(EventCallback):
         return callable(t) and not isinstance(t, (str, os.PathLike)) and not hasattr(t, "make_env")
 
     def budget(self) -> dict[str, Any]:
-        """The settings passed to ``estimate_roa``: task defaults < DEFAULT_BUDGET < user budget, or with a protocol
+        """The settings layers merged, as given: task defaults < DEFAULT_BUDGET < user budget, or with a protocol
         task defaults < the protocol's cell < user budget (the suite's own budget, not the cheap default)."""
         b: dict[str, Any] = {}
         task = self._task
@@ -351,20 +362,35 @@ class ROACallback(EventCallback):
             for k, v in dict(getattr(task, "attack", {}) or {}).items():
                 if k in _BUDGET_KEYS:
                     b[k] = v
-        if self.protocol is None:
-            b.update(DEFAULT_BUDGET)  # the cheap training-time budget; a protocol's cell is the suite's budget
-        b.update(self.protocol_budget)
-        b.update(self.user_budget)
+        for layer in self._layers():
+            b.update(layer or {})
+        if self._C() is not None:
+            b["C"] = self._C()
         return b
+
+    def _C(self) -> Any:
+        """The scaling: the budget's ``C``, else the protocol cell's, else None (the spec's)."""
+        return self.user_budget.get("C", self.protocol_budget.get("C"))
+
+    def _layers(self) -> list[dict[str, Any] | None]:
+        """defaults < protocol < user (the task's ``[attack]`` comes first, in :func:`~roa_gym.config.resolve`)."""
+        user = {k: v for k, v in self.user_budget.items() if k != "C"}
+        cell = {k: v for k, v in self.protocol_budget.items() if k != "C"}
+        return [None if self.protocol is not None else DEFAULT_BUDGET, cell, user]
+
+    def config(self) -> AttackConfig:
+        """The settings of each estimate, resolved once (:func:`roa_gym.config.resolve`) from :meth:`_layers`, with
+        the callback's seed and the gradient mode in use."""
+        res = resolve(self._task, *self._layers(), {"seed": self.seed}, where="the budget")
+        return res.job(res.evaluation.norms_for(res.attack.p)[0], self._grad_used)
 
     def _build_loop(self):
         policy = self._policy = ModelPredictPolicy(self.model)
+        requested = None if self.grad == "auto" else self.grad
         if self._is_factory():
-            grad = "fd-forward" if self.grad == "auto" else self.grad
+            grad = requested or resolve_grad(None)  # the factory builds its loop for the mode: auto is fd-forward
             return self.eval_task(policy, grad), grad
-        from roa_gym.evaluate import build_loop
-
-        return build_loop(self._resolve_task(), policy, None if self.grad == "auto" else self.grad, n_envs=self.n_envs)
+        return build_loop(self._resolve_task(), policy, requested, n_envs=self.n_envs)
 
     # -- SB3 hooks -----------------------------------------------------------------------------------
     def _init_callback(self) -> None:
@@ -399,8 +425,6 @@ class ROACallback(EventCallback):
     def _return_env_factory(self):
         src = self.eval_env if self.eval_env is not None else self._task
         if isinstance(src, (str, os.PathLike)):
-            from roa_gym.tasks import load_task
-
             src = self.eval_env = load_task(str(src))
         if hasattr(src, "make_env"):
             return src.make_env
@@ -410,8 +434,6 @@ class ROACallback(EventCallback):
 
     def _episodes(self) -> tuple[float, float, float]:
         """(mean, std, mean length) of the return episodes, through the one episode loop."""
-        from roa_gym.evaluate import run_episodes
-
         stats = run_episodes(self._return_env_factory(), self._policy.act, self.n_eval_episodes, seed=self.seed,
                              n_envs=min(8, self.n_eval_episodes))
         return stats.mean, stats.std, float(np.mean(stats.lengths))
@@ -448,7 +470,7 @@ class ROACallback(EventCallback):
         self._policy.refresh()  # this estimate's VecNormalize statistics
         warm = self.last_estimate if self.warm_start else None
         t0 = time.perf_counter()
-        est = estimate_roa(self._loop, grad=self._grad_used, seed=self.seed, warm_start=warm, **self.budget())
+        est = estimate_roa(self._loop, self.config(), C=self._C(), warm_start=warm)
         wall = time.perf_counter() - t0
         self.n_evaluations += 1
         ep = self._episodes() if self.n_eval_episodes else (math.nan, math.nan, math.nan)
@@ -483,6 +505,7 @@ class ROACallback(EventCallback):
             ret = (f"; return {ep[0]:.2f} +/- {ep[1]:.2f} ({self.n_eval_episodes} episodes)"
                    if self.n_eval_episodes else "")
             _log.info(f"ROACallback @ {self.num_timesteps} steps: {est.summary()}{ret}")
+        self._explain_zero(est)
         if logger is not None:
             logger.dump(self.num_timesteps)
         if fig is not None:  # the tensorboard format closes it; without one, nothing else would

@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import json
 import math
 import os
 import re
@@ -37,6 +38,7 @@ import time
 from pathlib import Path
 from typing import Any
 
+from roa_gym.config import CHOICES, FIELDS, HELP, AttackConfig
 from roa_gym.errors import LeaderboardError
 
 #: The embedded default main job: a shipped agent on its shipped task.
@@ -49,7 +51,10 @@ DEFAULT_CALLABLE = "roa_gym.cli:yin_nn_controller"
 #: Norms of the default main job (``roa-gym evaluate`` with no options).
 DEFAULT_NORMS = ("2", "inf")
 DEFAULT_OUT_DIR = Path("roa-gym-out")
-DEFAULT_LEADERBOARD = Path("evaluations/leaderboard.csv")
+#: A user's own leaderboard (``show`` and ``plot`` read it by default); the project's shipped tables are
+#: ``evaluations/*.csv``, written only by their suites.
+DEFAULT_LEADERBOARD = DEFAULT_OUT_DIR / "leaderboard.csv"
+SHIPPED_LEADERBOARD = Path("evaluations/leaderboard.csv")
 
 
 class CLIError(Exception):
@@ -175,7 +180,7 @@ def build_parser() -> argparse.ArgumentParser:
     show.add_argument("--markdown", action="store_true", help="markdown table with a protocol header (README)")
     plot = lbs.add_parser("plot", parents=[common], help="seaborn figures of the leaderboard")
     plot.add_argument("--leaderboard", default=None, help=f"CSV (default {DEFAULT_LEADERBOARD})")
-    plot.add_argument("--out", default=None, help="folder (default: evaluations/figures beside the CSV)")
+    plot.add_argument("--out", default=None, help="folder (default: figures/ beside the CSV, e.g. roa-gym-out/figures)")
 
     pl = sub.add_parser("plot", parents=[common], help="ROA slice of an agent on a task, `plot convergence`, or "
                                                        "`plot counterexample`",
@@ -250,42 +255,61 @@ def build_parser() -> argparse.ArgumentParser:
     return ap
 
 
+#: Flag labels where the error names more than the flag.
+_FLAG_LABELS = {"horizon": "--horizon T"}
+#: Integer settings that must be at least 1 (the others: at least 0).
+_INT_FROM_ONE = ("horizon", "patience", "max_levels", "tail_from", "settle_steps")
+_METAVARS = {"tail_from": "T0", "settle_steps": "K", "safe_box": "H1,H2,...", "ksection": "K|auto"}
+
+
+def _bool_text(what: str):
+    def conv(s: str) -> bool:
+        v = s.strip().lower()
+        if v in ("true", "yes", "on", "1"):
+            return True
+        if v in ("false", "no", "off", "0"):
+            return False
+        raise argparse.ArgumentTypeError(f"expected {what} true or false, actual value: {s!r}")
+
+    return conv
+
+
+def _invariant_text(s: str) -> Any:
+    return "auto" if s.strip().lower() == "auto" else _bool_text("--invariant (auto, true or false)")(s)
+
+
+def _field_type(name: str, annotation: str) -> dict[str, Any]:
+    """argparse keywords of one AttackConfig field's flag, from its type (the one list of settings: the fields)."""
+    flag = "--" + name.replace("_", "-")
+    what = _FLAG_LABELS.get(name, flag)
+    if name in CHOICES:
+        return {"choices": CHOICES[name]}
+    if annotation.startswith("int"):
+        return {"type": _int_at_least(1 if name in _INT_FROM_ONE else 0, what)}
+    if annotation.startswith("float"):
+        return {"type": _positive_float(what)}
+    if annotation.startswith("bool"):
+        return {"type": _bool_text(what), "metavar": "true|false"}
+    return {"type": {"ksection": _ksection, "invariant": _invariant_text}.get(name, str)}
+
+
 def _add_estimator_args(p: argparse.ArgumentParser, *, norms: bool = True) -> None:
+    """Every estimator setting as a flag (one per :class:`~roa_gym.config.AttackConfig` field; the norm and the seed
+    are the evaluation's), and the evaluation's own settings (:class:`~roa_gym.config.EvalSettings`)."""
     if norms:
         p.add_argument("--norm", type=_norm, nargs="+", default=None, help="norms: 1, 2, inf (default: task's)")
         p.add_argument("--scale", nargs="+", default=None,
                        help="scalings C: 'spec' (the spec's diag), 'identity', or a diagonal 'a,b,...'")
         p.add_argument("--episodes", type=_int_at_least(0, "--episodes"), default=None,
                        help="return episodes (default 10)")
-    p.add_argument("--horizon", "-T", type=_int_at_least(1, "--horizon T"), help="horizon T (default: task's)")
-    p.add_argument("--delta", type=_positive_float("--delta"), help="failure threshold on L_T (default: task's)")
-    p.add_argument("--grad", choices=("autodiff", "fd-forward", "fd-central"),
-                   help="gradient mode (default: autodiff where a torch model exists, else fd-forward)")
-    p.add_argument("--restarts", type=_int_at_least(0, "--restarts"), help="random starts per level")
-    p.add_argument("--steps", type=_int_at_least(0, "--steps"), help="gradient steps per level")
-    p.add_argument("--rtol", type=_positive_float("--rtol"), help="relative bracket tolerance")
-    p.add_argument("--n-check", type=_int_at_least(0, "--n-check"), help="sampling-check states (0: skip)")
-    p.add_argument("--check-budget", type=_int_at_least(0, "--check-budget"),
-                   help="rollouts the check may spend reopening the bisection while it finds failures "
-                        "(default 4 x n-check; 0: report the first check as is)")
-    from roa_gym.criteria import CRITERIA
-
-    p.add_argument("--criterion", choices=CRITERIA,
-                   help="what 'x0 fails' means: terminal (x_T within delta; default), settle (within delta at each of "
-                        "the last --settle-steps steps), tail (each step from --tail-from on), survival (only "
-                        "termination, divergence, leaving --safe-box)")
-    p.add_argument("--settle-steps", type=_int_at_least(1, "--settle-steps"), metavar="K",
-                   help="settle: the last K steps (default ceil(T/10))")
-    p.add_argument("--tail-from", type=_int_at_least(1, "--tail-from"), metavar="T0",
-                   help="tail: from step T0 on (default ceil(T/2))")
-    p.add_argument("--safe-box", metavar="H1,H2,...",
-                   help="survival: per-coordinate half-widths around x_e, 'inf' where unbounded (default: the task's "
-                        "[attack] safe_box, else none)")
-    p.add_argument("--budget", choices=("adaptive", "full"), default=None,
-                   help="full (default): the configured restarts, probes and check on every level; adaptive: cheap "
-                        "levels until a signal asks for the configured budget, the closing radius confirmed at it")
-    p.add_argument("--ksection", type=_ksection, default=None, metavar="K|auto",
-                   help="radii per batched pass (default 1: bisection; 'auto': chosen from the measured batch cost)")
+    for f in dataclasses.fields(AttackConfig):
+        if f.name in ("p", "seed"):
+            continue
+        flags = ["--" + f.name.replace("_", "-")] + (["-T"] if f.name == "horizon" else [])
+        kw = {"default": None, "help": HELP[f.name], "dest": f.name, **_field_type(f.name, str(f.type))}
+        if f.name in _METAVARS:
+            kw["metavar"] = _METAVARS[f.name]
+        p.add_argument(*flags, **kw)
     p.add_argument("--seed", type=_int_at_least(0, "--seed"), default=None, help="seed (default 0)")
     p.add_argument("--n-envs", type=_int_at_least(1, "--n-envs"), default=None,
                    help="env copies in lockstep (default 64)")
@@ -332,6 +356,19 @@ def default_agent() -> str:
             if (folder / "agent.toml").is_file():
                 return _display_path(folder)
     return DEFAULT_CALLABLE
+
+
+def _task_default_agent(task: Any) -> str | None:
+    """The agent a task runs with when no --agent is given: the shipped Yin controller on the Yin pendulum's state
+    task, none on an autonomous system (the cubic); any other task refuses, rather than guess an agent whose
+    spaces do not fit it."""
+    if task.env_id == "roa_gym/YinPendulum-v0" and task.obs == "state":
+        return default_agent()
+    if task.env_id == "roa_gym/Cubic-v0":
+        return None
+    raise CLIError(f"expected --agent PATH for task {task.name!r} (only {DEFAULT_TASK} has a default agent, and "
+                   f"cubic runs with none), actual value: none given; give --agent (an SB3 zip, a bundle, an rl-zoo "
+                   f"run folder, ...), or --agent none for a system with no policy")
 
 
 def _display_path(p: Path) -> str:
@@ -385,17 +422,6 @@ def _unique_path(p: Path) -> Path:
     raise CLIError(f"expected a free file name near {str(p)!r}, actual value: 10000 taken")
 
 
-def _default_leaderboard() -> Path:
-    """evaluations/leaderboard.csv here, else the checkout's (when roa_gym runs from one)."""
-    from roa_gym.paths import checkout_root
-
-    if DEFAULT_LEADERBOARD.exists():
-        return DEFAULT_LEADERBOARD
-    root = checkout_root()
-    theirs = root / DEFAULT_LEADERBOARD if root is not None else DEFAULT_LEADERBOARD
-    return theirs if theirs.exists() else DEFAULT_LEADERBOARD
-
-
 def _check_leaderboard(path: str | os.PathLike | None) -> None:
     if path is None:
         return
@@ -438,11 +464,10 @@ def _profile_lines(card: Any) -> list[str]:
 
 
 def _estimator_kwargs(a: argparse.Namespace) -> dict[str, Any]:
-    return dict(horizon=a.horizon, delta=a.delta, grad=a.grad, restarts=a.restarts, steps=a.steps, rtol=a.rtol,
-                budget=getattr(a, "budget", None), ksection=getattr(a, "ksection", None),
-                n_check=a.n_check, check_budget=a.check_budget, seed=a.seed, n_envs=a.n_envs, workers=a.workers,
-                criterion=a.criterion, settle_steps=a.settle_steps, tail_from=a.tail_from, safe_box=a.safe_box,
-                backend=a.backend)
+    """The settings given on the command line (None: not given): every AttackConfig field but the norm, and the
+    evaluation's seed, n_envs, workers and backend."""
+    keys = [k for k in FIELDS if k != "p"] + ["n_envs", "workers", "backend"]
+    return {k: getattr(a, k, None) for k in keys}
 
 
 # ---- commands -------------------------------------------------------------------------------
@@ -451,10 +476,12 @@ def cmd_evaluate(a: argparse.Namespace) -> int:
 
     agent = a.agent
     norms = a.norm
-    if agent is None:
+    if agent is None and a.task is None:
         agent = default_agent()
-        if a.task is None and norms is None and a.protocol is None:
+        if norms is None and a.protocol is None:
             norms = list(DEFAULT_NORMS)  # the embedded default main job
+    elif agent is None:
+        agent = _task_default_agent(_load_task(a.task))
     elif agent.lower() in ("none", "autonomous"):
         agent = None
     _check_agent_exists(agent)
@@ -574,7 +601,7 @@ def _with_searched_scale(a: argparse.Namespace, plan: Any, agent: Any, task: Any
     from roa_gym.scaling import search_scaling
 
     loop = plan.loop()
-    cfg = plan.job_config(plan.settings["norms"][0])
+    cfg = plan.job_config()
     try:
         res = search_scaling(loop, p=cfg.p, budget=a.search_scale, seed=plan.seed, config=cfg)
     finally:
@@ -684,11 +711,13 @@ def cmd_leaderboard(a: argparse.Namespace) -> int:
                             ray=None if a.ray is None else (a.ray or os.environ.get("RAY_ADDRESS") or "local"))
         print(summary)
         return 0
-    path = a.leaderboard or _default_leaderboard()
+    path = a.leaderboard or DEFAULT_LEADERBOARD
     lb = Leaderboard(path)
     if not Path(path).exists():
-        raise CLIError(f"expected an existing leaderboard CSV, actual value: {str(path)!r} does not exist; run "
-                       f"`roa-gym leaderboard run SUITE.toml` or pass --leaderboard")
+        raise CLIError(f"expected an existing leaderboard CSV, actual value: {str(path)!r} does not exist; write "
+                       f"rows with `roa-gym evaluate ... --leaderboard {DEFAULT_LEADERBOARD}` or `roa-gym leaderboard "
+                       f"run SUITE.toml`, or pass --leaderboard (the shipped table: --leaderboard "
+                       f"{SHIPPED_LEADERBOARD})")
     if a.lb_command == "show":
         from roa_gym.report import render_table
 
@@ -747,11 +776,7 @@ def cmd_plot(a: argparse.Namespace) -> int:
     if agent is not None and agent.lower() in ("none", "autonomous"):
         agent = None
     elif agent is None:
-        if task.env_id == "roa_gym/YinPendulum-v0" and task.obs == "state":
-            agent = default_agent()
-        elif task.env_id != "roa_gym/Cubic-v0":
-            raise CLIError(f"expected --agent PATH for task {task.name!r} (only pendulum-yin-state and cubic have "
-                           f"a default), actual value: none given")
+        agent = _task_default_agent(task)
     _check_agent_exists(agent)
     _warn_workers(a)
     plan = plan_evaluation(agent, task, norms=[a.norm] if a.norm else None, episodes=0, **_estimator_kwargs(a))
@@ -761,14 +786,10 @@ def cmd_plot(a: argparse.Namespace) -> int:
         if not a.no_estimate:
             from roa_gym.search import estimate_roa
 
-            s = plan.settings
-            _info(a, f"roa-gym: estimating the ROA of {plan.info.name} on {task.name} (l{s['norms'][0]}, T="
-                     f"{s['horizon']}, delta={s['delta']:g}, {grad}) ...")
-            est = estimate_roa(loop, p=s["norms"][0], horizon=s["horizon"], delta=s["delta"], grad=grad,
-                               restarts=s["restarts"], steps=s["steps"], rtol=s["rtol"], eps=s["eps"],
-                               n_check=s["n_check"], check_budget=s["check_budget"], seed=plan.seed,
-                               update=s["update"], tail_from=s["tail_from"], criterion=s["criterion"],
-                               settle_steps=s["settle_steps"], safe_box=s["safe_box"])
+            cfg = plan.job_config()
+            _info(a, f"roa-gym: estimating the ROA of {plan.info.name} on {task.name} (l{cfg.norm_label}, T="
+                     f"{cfg.horizon}, delta={cfg.delta:g}, {grad}, budget {cfg.budget}) ...")
+            est = estimate_roa(loop, cfg)
             print(est.summary())
         _info(a, f"roa-gym: dense grid {a.resolution}x{a.resolution} on the slice "
                  f"{task.spec.names[task.spec.slice_axes[0]]} x {task.spec.names[task.spec.slice_axes[1]]} ...")
@@ -779,11 +800,24 @@ def cmd_plot(a: argparse.Namespace) -> int:
         frac = float(grid.failed.mean())
         print(f"grid truth: {grid.failed.size} states, {frac:.1%} fail at T={grid.horizon}, delta={grid.delta:g}; "
               f"largest ball on the slice r={grid.r_inscribed:.4g}")
+        if est is not None:  # the figure's estimate, settings included, beside it
+            _write_json(out.with_suffix(".json"), est.to_dict())
+            print(out.with_suffix(".json"))
         print(out)
     finally:
         if loop is not plan.torch_loop and callable(getattr(loop, "close", None)):
             loop.close()
     return 0
+
+
+def _write_json(path: Path, payload: Any) -> None:
+    """A JSON file written whole or not at all (a temporary file beside it, then renamed)."""
+    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+    try:
+        tmp.write_text(json.dumps(payload, indent=1) + "\n", encoding="utf-8")
+        os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)
 
 
 def _plot_counterexample(a: argparse.Namespace) -> int:
@@ -872,7 +906,7 @@ def _estimate_counterexample(a: argparse.Namespace) -> tuple[Any, Any, Any, str]
     plan = plan_evaluation(agent, task, norms=[a.norm] if a.norm else None, episodes=0, **_estimator_kwargs(a))
     loop, grad = plan.loop(), plan.grad
     try:
-        cfg = plan.job_config(plan.settings["norms"][0])
+        cfg = plan.job_config()
         _info(a, f"roa-gym: estimating the ROA of {plan.info.name} on {task.name} (l{cfg.norm_label}, T={cfg.horizon}, "
                  f"delta={cfg.delta:g}, {grad}) ...")
         est = estimate_roa(loop, cfg)

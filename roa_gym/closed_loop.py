@@ -242,3 +242,34 @@ class TorchClosedLoop:
                                       tail_from=tail_from, criterion=criterion)
         term = self._last_terminated.cpu().numpy()
         return score(self.spec, delta, loss.cpu().numpy(), x.cpu().numpy(), horizon=horizon, terminated=term)
+
+
+def differentiable(loop: object) -> bool:
+    """Whether a closed loop's loss can be back-propagated (a :class:`DifferentiableClosedLoop`)."""
+    return loop is not None and hasattr(loop, "torch_loss")
+
+
+def resolve_grad(requested: str | None, loop: object = None, *, why: str = "") -> str:
+    """The gradient mode an estimate uses: the one decision, made here for every caller.
+
+    Args:
+        requested: ``"autodiff"``, ``"fd-forward"``, ``"fd-central"``, or None / ``"auto"``: autodiff where the loop
+            is differentiable, else fd-forward.
+        loop: the differentiable loop on offer (None: there is none).
+        why: for the error: why there is no differentiable loop.
+
+    Raises:
+        ValueError: autodiff was asked for and the loop is not differentiable (the message names the fd modes).
+
+    Example:
+        >>> resolve_grad(None), resolve_grad("fd-central")
+        ('fd-forward', 'fd-central')
+    """
+    if requested not in (None, "auto", "autodiff"):
+        return requested
+    if differentiable(loop):
+        return "autodiff"
+    if requested == "autodiff":
+        raise ValueError(f"expected a differentiable closed loop for --grad autodiff, actual value: "
+                         f"{why or 'a black-box loop'}; use --grad fd-forward or fd-central (model-free)")
+    return "fd-forward"

@@ -359,6 +359,226 @@ def _canon(v: Any) -> str:
 
 #: Every setting, in order.
 FIELDS: tuple[str, ...] = tuple(f.name for f in fields(AttackConfig))
+
+#: One line of help per setting: the CLI's flags (``--name-with-dashes``) are made from these and the fields'
+#: types, so every setting is a flag with no second list to keep (``tests/test_plan.py`` checks both).
+HELP: dict[str, str] = {
+    "p": "norm of the candidate ball: 1, 2 or inf (default: the task's)",
+    "horizon": "horizon T (default: the task's)",
+    "delta": "failure threshold on L_T (default: the task's)",
+    "grad": "gradient mode (default: autodiff where a torch model exists, else fd-forward)",
+    "update": "the attack's update: boundary (closed-form step to the sphere) or pgd",
+    "restarts": "random starts per level, beside the warm starts",
+    "steps": "gradient steps per level",
+    "rtol": "relative bracket tolerance: stop when r_hi - r_lo <= rtol r_hi",
+    "eps": "finite-difference step, in C-coordinates",
+    "alpha": "pgd step as a fraction of r",
+    "patience": "stop a level after this many iterations without improvement",
+    "probes": "random points rolled out per level before the gradient steps",
+    "ray_points": "after a failing level, points along the counterexample's ray (0: skip)",
+    "line_points": "points uphill along the sphere where the update is stuck (0: skip)",
+    "tail_from": "tail: from step T0 on (default ceil(T/2))",
+    "r_max": "the cap on the radius (default: the largest ball inside the spec's box)",
+    "n_check": "sampling-check states (0: skip)",
+    "check_budget": "rollouts the check may spend reopening the bisection while it finds failures (default 4 x "
+                    "n-check; 0: report the first check as is)",
+    "invariant": "the invariant-set search for failing fixed points and orbits: auto, true or false",
+    "seed": "seed (default 0)",
+    "max_levels": "a hard bound on bisection levels per round of the check",
+    "criterion": "what 'x0 fails' means: terminal (x_T within delta; default), settle (within delta at each of the "
+                 "last --settle-steps steps), tail (each step from --tail-from on), survival (only termination, "
+                 "divergence, leaving --safe-box)",
+    "settle_steps": "settle: the last K steps (default ceil(T/10))",
+    "safe_box": "survival: per-coordinate half-widths around x_e, 'inf' where unbounded (default: the task's "
+                "[attack] safe_box, else none)",
+    "budget": "full (default): the configured restarts, probes and check on every level; adaptive: cheap levels "
+              "until a signal asks for the configured budget, the closing radius confirmed at it",
+    "ksection": "radii per batched pass (default 1: bisection; 'auto': chosen from the measured batch cost)",
+    "accelerate": "Anderson acceleration of the boundary update: true or false",
+    "bisection": "where a level splits the bracket: skewed (nearer r_hi) or plain (the midpoint, the paper's)",
+    "warm_levels": "start each level from the last counterexample and best point: true or false",
+}
+#: The choices of the settings that take one of a few words (the CLI lists them).
+CHOICES: dict[str, tuple[str, ...]] = {"grad": GRAD_MODES, "update": UPDATES, "criterion": CRITERIA,
+                                       "budget": ("adaptive", "full"), "bisection": ("skewed", "plain")}
+
+
+def parse_scale(scale: Any, n: int) -> tuple[float, ...] | None:
+    """A scaling choice as the diagonal of C: None/"spec" -> the spec's C, "identity"/"I" -> ones,
+    "a,b,..." or a sequence -> that diagonal (length n, positive, finite).
+
+    Example:
+        >>> parse_scale("identity", 2), parse_scale("spec", 2), parse_scale("1,0.5", 2)
+        ((1.0, 1.0), None, (1.0, 0.5))
+    """
+    if scale is None:
+        return None
+    if isinstance(scale, str):
+        s = scale.strip().lower()
+        if s in ("spec", "default"):
+            return None
+        if not s:  # an empty --scale "" is a mistake (say spec), not a quiet default
+            raise ConfigError(f"expected --scale 'spec', 'identity' or {n} comma-separated positive numbers, "
+                              f"actual value: {scale!r} (empty)")
+        if s in ("identity", "i", "eye", "none", "1"):
+            return (1.0,) * n
+        try:
+            vals = [float(v) for v in s.replace(";", ",").split(",") if v.strip()]
+        except ValueError:
+            raise ConfigError(f"expected --scale 'spec', 'identity' or {n} comma-separated positive numbers, "
+                              f"actual value: {scale!r}") from None
+    else:
+        vals = [float(v) for v in scale]
+    if len(vals) != n or not all(math.isfinite(v) and v > 0 for v in vals):
+        raise ConfigError(f"expected --scale 'spec', 'identity' or {n} comma-separated positive numbers "
+                          f"(the diagonal of C), actual value: {scale!r}")
+    return tuple(vals)
+
+
+def _listed(v: Any, *, nested: bool = False) -> tuple | None:
+    """A norm or scale setting as a tuple (a scale is itself a list or a string: a list of them is several)."""
+    if v is None:
+        return None
+    if isinstance(v, tuple):
+        v = list(v)
+    if nested:
+        return tuple(v) if isinstance(v, list) and (not v or isinstance(v[0], (list, tuple, str))) else (v,)
+    return tuple(v) if isinstance(v, list) else (v,)
+
+
+@dataclass(frozen=True)
+class EvalSettings:
+    """An evaluation's own settings, beside the estimator's (:class:`AttackConfig`), validated when built.
+
+    Attributes:
+        norms: the norms of the candidate balls, one estimate each, as labels (``("2", "inf")``); None: the
+            task's ``p``.
+        scales: the scalings C, one estimate each per norm: None/"spec" (the spec's C), "identity", or a diagonal
+            (a list or ``"a,b,..."``); None: the spec's only.
+        seed: seeds the episodes (episode i resets with seed + i) and every estimate.
+        episodes: return episodes.
+        n_envs: env copies in lockstep of the black-box rollout engine.
+        workers: rollout workers.
+        backend: where the workers run: ``"process"``, ``"ray"``, ``"inline"`` or None (process for workers > 1).
+
+    Example:
+        >>> EvalSettings(norms=["2", "inf"], episodes=3).norms
+        ('2', 'inf')
+    """
+
+    norms: Any = None
+    scales: Any = None
+    seed: int = 0
+    episodes: int = 10
+    n_envs: int = 64
+    workers: int = 1
+    backend: str | None = None
+
+    def __post_init__(self) -> None:
+        set_ = object.__setattr__
+        for k, lo in (("seed", 0), ("episodes", 0), ("n_envs", 1), ("workers", 1)):
+            set_(self, k, _int_at_least(getattr(self, k), k, lo))
+        if self.norms is not None:
+            try:
+                labels = tuple(norm_label(parse_norm(p)) for p in _listed(self.norms))
+            except (ValueError, TypeError) as e:
+                raise ConfigError(str(e)) from None
+            set_(self, "norms", labels or None)
+        if self.scales is not None:
+            set_(self, "scales", _listed(self.scales, nested=True) or None)
+        check_backend(self.backend, self.workers)
+
+    def norms_for(self, task_p: Any) -> tuple[str, ...]:
+        """The norms to estimate under: these, else the task's."""
+        return self.norms if self.norms else (norm_label(task_p),)
+
+    def scales_for(self, n: int) -> tuple[tuple[float, ...] | None, ...]:
+        """The scalings as diagonals of C for an n-dimensional state (None: the spec's C)."""
+        return tuple(parse_scale(s, n) for s in (self.scales or (None,)))
+
+
+#: Where rollout workers may run (:mod:`roa_gym.backends`).
+BACKENDS = ("inline", "process", "ray")
+
+
+def check_backend(backend: Any, workers: int) -> str:
+    """The backend that runs ``workers`` rollout workers: ``None`` is ``"inline"`` (this process) for one worker
+    and ``"process"`` for more.
+
+    Raises:
+        ConfigError: an unknown backend, or ``"inline"`` with more than one worker.
+    """
+    if backend is None:
+        return "inline" if workers == 1 else "process"
+    if backend not in BACKENDS:
+        raise ConfigError(f"expected backend 'inline', 'process' or 'ray', actual value: {backend!r}")
+    if backend == "inline" and workers != 1:
+        raise ConfigError(f"expected workers=1 for backend 'inline' (rollouts in this process), actual value: "
+                          f"workers={workers}; use backend='process' or 'ray' for more workers")
+    return backend
+#: The evaluation's settings, in order.
+EVAL_FIELDS: tuple[str, ...] = tuple(f.name for f in fields(EvalSettings))
+#: Other spellings a settings layer may use: a suite's ``norm``/``scale`` (one or a list), its ``seeds`` (one of
+#: them: an evaluation runs one seed), and a callback budget's ``p`` (one norm).
+ALIASES: dict[str, str] = {"norm": "norms", "scale": "scales", "seeds": "seed", "p": "norms"}
+#: Every key a settings layer may hold.
+LAYER_KEYS: tuple[str, ...] = (*(k for k in FIELDS if k not in ("p", "seed")), *EVAL_FIELDS, *ALIASES)
+
+
+@dataclass(frozen=True)
+class Resolved:
+    """The settings of an evaluation, resolved once (:func:`resolve`): the estimator's and the evaluation's.
+
+    ``attack`` has horizon, delta and the criterion's parameter filled in from the task's spec; its ``grad`` is None
+    where the gradient mode is left to the loop (:func:`roa_gym.closed_loop.resolve_grad`); its ``p`` and ``seed``
+    are set per estimate (:meth:`job`).
+    """
+
+    attack: AttackConfig
+    evaluation: EvalSettings
+
+    def job(self, p: Any, grad: str | None = None) -> AttackConfig:
+        """The settings of one estimate: under norm p, with the evaluation's seed and the gradient mode used."""
+        return self.attack.merged(p=p, seed=self.evaluation.seed, grad=grad)
+
+
+def resolve(task: Any, *layers: Mapping[str, Any] | None, where: str = "the settings") -> Resolved:
+    """Every setting of an evaluation, resolved once: the task's ``[attack]`` table < each layer in turn (for
+    example a caller's defaults < a suite's protocol cell < what the user gave), horizon and delta from the spec.
+
+    A layer maps :data:`LAYER_KEYS` to values; None values (and None layers) mean "not given". A key neither an
+    :class:`AttackConfig` nor an :class:`EvalSettings` field is an error naming the nearest known key. ``task`` None
+    (a bare closed loop, e.g. a training callback's loop factory): no ``[attack]`` layer, and horizon and delta are
+    left for the estimate to take from the loop's spec.
+
+    Example:
+        >>> from roa_gym.tasks import load_task
+        >>> r = resolve(load_task("cubic"), {"restarts": 8}, {"norm": ["2", "inf"], "horizon": 30})
+        >>> r.attack.restarts, r.attack.horizon, r.evaluation.norms
+        (8, 30, ('2', 'inf'))
+
+    Raises:
+        ConfigError: an unknown key, an invalid value, or several seeds in one layer.
+    """
+    file = getattr(task, "path", None) or getattr(task, "name", "the task")
+    attack = AttackConfig.from_mapping(dict(getattr(task, "attack", None) or {}), where="[attack]", file=file,
+                                       base=AttackConfig(grad=None))
+    ev: dict[str, Any] = {}
+    for layer in layers:
+        if layer is None:
+            continue
+        layer = dict(layer)
+        check_keys(layer, LAYER_KEYS, where=where, file="(arguments)", error=ConfigError)
+        given = {ALIASES.get(k, k): v for k, v in layer.items() if v is not None}
+        if "seed" in given and isinstance(given["seed"], (list, tuple)):
+            seeds = list(given["seed"])
+            if len(seeds) != 1:
+                raise ConfigError(f"expected one seed in a protocol cell, actual value: seeds = {seeds!r}; evaluate "
+                                  f"once per seed (pass seed=...)")
+            given["seed"] = seeds[0]
+        ev.update({k: v for k, v in given.items() if k in EVAL_FIELDS})
+        attack = attack.merged(**{k: v for k, v in given.items() if k not in EVAL_FIELDS})
+    return Resolved(attack=attack if task is None else attack.resolved(task.spec), evaluation=EvalSettings(**ev))
 #: The settings a leaderboard row shows in its own columns (the rest go into its ``settings`` column);
 #: together they are the row key's settings part.
 ROW_FIELDS: tuple[str, ...] = ("p", "horizon", "delta", "grad", "update", "restarts", "steps", "rtol", "eps", "seed")
@@ -371,5 +591,6 @@ GROUP_FIELDS: tuple[str, ...] = ("p", "horizon", "delta", "grad", "criterion")
 COLUMN_OF: dict[str, str] = {"p": "norm", "horizon": "T"}
 
 
-__all__ = ["AttackConfig", "ConfigError", "FIELDS", "ROW_FIELDS", "GROUP_FIELDS", "COLUMN_OF", "GRAD_MODES", "UPDATES",
+__all__ = ["AttackConfig", "EvalSettings", "Resolved", "resolve", "parse_scale", "ConfigError", "FIELDS",
+           "EVAL_FIELDS", "LAYER_KEYS", "HELP", "ROW_FIELDS", "GROUP_FIELDS", "COLUMN_OF", "GRAD_MODES", "UPDATES",
            "CRITERIA"]

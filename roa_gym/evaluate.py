@@ -10,7 +10,6 @@ policy is differentiable, else finite differences through real env copies); noth
 from __future__ import annotations
 
 import dataclasses
-import math
 import os
 import re
 import time
@@ -21,8 +20,22 @@ from typing import Any
 
 import numpy as np
 
-from roa_gym.config import FIELDS, AttackConfig
-from roa_gym.rollout import stack_obs
+from roa_gym.closed_loop import resolve_grad
+from roa_gym.config import (
+    LAYER_KEYS,
+    AttackConfig,
+    ConfigError,
+    EvalSettings,
+    Resolved,
+    check_backend,
+    parse_scale,
+    resolve,
+)
+from roa_gym.errors import PolicyLoadError, check_keys
+from roa_gym.leaderboard import row_identity, row_key
+from roa_gym.paths import file_sha256
+from roa_gym.policies import checkpoint_of, load_policy
+from roa_gym.rollout import GymClosedLoop, PolicyLoader, stack_obs
 from roa_gym.scorecard import (
     AgentInfo,
     EnvInfo,
@@ -33,7 +46,9 @@ from roa_gym.scorecard import (
     task_file_sha256,
     utc_now,
 )
-from roa_gym.specs import norm_label
+from roa_gym.search import estimate_roa, flag_disagreement
+from roa_gym.specs import norm, spec_to_dict
+from roa_gym.tasks import load_task
 
 
 def run_episodes(make_env: Callable[[], Any], act: Callable[[Any], np.ndarray], episodes: int, *, seed: int = 0,
@@ -90,75 +105,31 @@ def run_episodes(make_env: Callable[[], Any], act: Callable[[Any], np.ndarray], 
                        returns=tuple(float(v) for v in returns), lengths=tuple(int(v) for v in lengths), seed=seed)
 
 
-def parse_scale(scale: Any, n: int) -> tuple[float, ...] | None:
-    """A scaling choice as the diagonal of C: None/"spec" -> the spec's C, "identity"/"I" -> ones,
-    "a,b,..." or a sequence -> that diagonal (length n, positive, finite)."""
-    if scale is None:
-        return None
-    if isinstance(scale, str):
-        s = scale.strip().lower()
-        if s in ("spec", "default"):
-            return None
-        if not s:  # an empty --scale "" is a mistake (say spec), not a quiet default
-            raise ValueError(f"expected --scale 'spec', 'identity' or {n} comma-separated positive numbers, "
-                             f"actual value: {scale!r} (empty)")
-        if s in ("identity", "i", "eye", "none", "1"):
-            return (1.0,) * n
-        try:
-            vals = [float(v) for v in s.replace(";", ",").split(",") if v.strip()]
-        except ValueError:
-            raise ValueError(f"expected --scale 'spec', 'identity' or {n} comma-separated positive numbers, "
-                             f"actual value: {scale!r}") from None
-    else:
-        vals = [float(v) for v in scale]
-    if len(vals) != n or not all(math.isfinite(v) and v > 0 for v in vals):
-        raise ValueError(f"expected --scale 'spec', 'identity' or {n} comma-separated positive numbers "
-                         f"(the diagonal of C), actual value: {scale!r}")
-    return tuple(vals)
-
-
-#: The estimator settings a scorecard records (every AttackConfig field but the norm, recorded per estimate, and the
-#: seed, the evaluation's own).
-_ATTACK_KEYS = tuple(k for k in FIELDS if k not in ("p", "seed"))
-
-
 def resolve_config(task: Any, **given: Any) -> AttackConfig:
-    """The estimator settings of an evaluation: explicit settings over the task's ``[attack]`` defaults over
-    :class:`~roa_gym.config.AttackConfig`'s, horizon and delta from the spec; None means "the default". The
-    norm ``p`` is the task's (an evaluation's norms come separately), the gradient mode None (auto) unless set.
+    """The estimator settings of an evaluation (``resolve(task, given).attack``): explicit settings over the task's
+    ``[attack]`` defaults over :class:`~roa_gym.config.AttackConfig`'s, horizon and delta from the spec; None means
+    "the default". The gradient mode is None (auto) unless set.
 
     Raises:
         ConfigError: an invalid or unknown setting (one line, the nearest known key).
     """
-    defaults = dict(getattr(task, "attack", None) or {})
-    where = getattr(task, "path", None) or getattr(task, "name", "the task")
-    base = AttackConfig.from_mapping(defaults, where="[attack]", file=where, base=AttackConfig(grad=None))
-    return base.merged(**given).resolved(task.spec)
+    return resolve(task, given).attack
 
 
-def resolve_settings(task: Any, **given: Any) -> dict[str, Any]:
-    """:func:`resolve_config` as the dict a scorecard records (``settings``), with the norms and scales lists.
-
-    ``norms`` (default the task's ``p``) and ``scales`` (default the spec's C) are lists; every other keyword is
-    an :class:`~roa_gym.config.AttackConfig` field.
-    """
-    norms = given.pop("norms", None)
-    scales = given.pop("scales", None)
-    return _settings_view(task, resolve_config(task, **given), norms, scales)
-
-
-def _settings_view(task: Any, cfg: AttackConfig, norms: Sequence[Any] | None, scales: Sequence[Any] | None) -> dict:
-    out = {k: v for k, v in cfg.to_dict().items() if k not in ("p", "seed")}
-    if norms is None or len(norms) == 0:
-        norms = [cfg.p]
-    out["norms"] = [norm_label(p) for p in norms]
-    out["scales"] = [parse_scale(s, task.spec.n) for s in (scales or [None])]
+def settings_record(resolved: Resolved, task: Any, grad: str | None = None) -> dict[str, Any]:
+    """The settings a scorecard records (``Scorecard.settings``): every estimator setting but the norm (recorded
+    per estimate) and the seed (the scorecard's own), the norms and the scalings."""
+    out = {k: v for k, v in resolved.attack.to_dict().items() if k not in ("p", "seed")}
+    if grad is not None:
+        out["grad"] = grad
+    ev = resolved.evaluation
+    out["norms"] = list(ev.norms_for(resolved.attack.p))
+    out["scales"] = [None if x is None else list(x) for x in ev.scales_for(task.spec.n)]
     return out
 
 
-
 def choose_loop(task: Any, policy: Any, grad: str | None) -> tuple[Any | None, str]:
-    """The torch closed loop (or None) and the gradient mode to use.
+    """The torch closed loop (or None) and the gradient mode to use (:func:`~roa_gym.closed_loop.resolve_grad`).
 
     ``grad="autodiff"`` needs the task's torch model and a differentiable policy; ``None`` picks
     autodiff when both exist and ``"fd-forward"`` through real env copies otherwise.
@@ -166,7 +137,7 @@ def choose_loop(task: Any, policy: Any, grad: str | None) -> tuple[Any | None, s
     Raises:
         ValueError: autodiff was asked for but is not available (the message names the fd modes).
     """
-    if grad not in (None, "autodiff"):
+    if grad not in (None, "auto", "autodiff"):
         return None, grad
     why = ""
     loop = None
@@ -176,12 +147,8 @@ def choose_loop(task: Any, policy: Any, grad: str | None) -> tuple[Any | None, s
         loop = task.torch_loop(policy)
         if loop is None:
             why = f"task {task.name!r} ({task.env_id}, obs {task.obs}) has no torch model"
-    if loop is not None:
-        return loop, "autodiff"
-    if grad == "autodiff":
-        raise ValueError(f"expected a differentiable closed loop for --grad autodiff, actual value: {why}; "
-                         f"use --grad fd-forward or fd-central (model-free)")
-    return None, "fd-forward"
+    mode = resolve_grad(grad, loop, why=why)
+    return (loop if mode == "autodiff" else None), mode
 
 
 def build_loop(task: Any, policy: Any, grad: str | None, *, n_envs: int = 64, workers: int = 1,
@@ -193,8 +160,6 @@ def build_loop(task: Any, policy: Any, grad: str | None, *, n_envs: int = 64, wo
     loop, grad = choose_loop(task, policy, grad)
     if loop is not None:
         return loop, grad
-    from roa_gym.backends import check_backend
-    from roa_gym.rollout import GymClosedLoop
 
     inline = check_backend(backend, workers) == "inline"
     source = policy if inline or worker_policy is None else worker_policy
@@ -203,8 +168,6 @@ def build_loop(task: Any, policy: Any, grad: str | None, *, n_envs: int = 64, wo
 
 def load_agent(agent: Any, task: Any) -> Any:
     """``load_policy(agent, env=...)`` against a fresh env of the task (its spaces checked), the env closed after."""
-    from roa_gym.policies import load_policy
-
     env = task.make_env()
     try:
         return load_policy(agent, env=env)  # None: autonomous, refused where the env needs an action
@@ -216,8 +179,6 @@ def load_worker_policy(agent: Any, task: Any, sha256: str = "") -> Any:
     """The policy as :func:`plan_evaluation` loads it (``load_policy(agent, env=task.make_env())``), in a rollout
     worker; ``sha256``: the checkpoint the driver loaded, checked (a node with another file would roll out
     another policy)."""
-    from roa_gym.errors import PolicyLoadError
-
     policy = load_agent(agent, task)
     got = str(getattr(policy, "sha256", "") or "")
     if sha256 and got != sha256:
@@ -230,8 +191,6 @@ def _worker_policy(agent: Any, task: Any, policy: Any) -> Any:
     """A :class:`~roa_gym.rollout.PolicyLoader` that loads ``agent`` in each rollout worker (a file's absolute
     path, the sha256 checked), or None where the source is no path or ``module:callable`` (the workers then get
     a pickled copy of the loaded policy)."""
-    from roa_gym.rollout import PolicyLoader
-
     if agent is None or not isinstance(agent, (str, os.PathLike)):
         return None
     src = os.path.abspath(agent) if os.path.exists(agent) else str(agent)
@@ -273,9 +232,6 @@ def identify_agent(agent: Any) -> AgentInfo:
     """The name and checkpoint sha256 :func:`describe_agent` gives the loaded policy, without loading it: hashes
     the checkpoint file and reads a bundle's model card (a suite's "done?" test). ``algorithm`` is the card's,
     else ""."""
-    from roa_gym.paths import file_sha256
-    from roa_gym.policies import checkpoint_of
-
     path = _source_text(agent)
     ck, card = checkpoint_of(agent)
     return AgentInfo(path=path, sha256=file_sha256(ck) if ck is not None else "",
@@ -284,8 +240,6 @@ def identify_agent(agent: Any) -> AgentInfo:
 
 def row_keys(info: AgentInfo, task: Any, estimates: Sequence[tuple[AttackConfig, Any]], episodes: int) -> list[str]:
     """The leaderboard keys of an agent's rows on a task: one per (estimate settings, scaling C)."""
-    from roa_gym.leaderboard import row_identity, row_key
-
     sha = task_file_sha256(task)
     return [row_key(row_identity(agent=info.name, agent_sha256=info.sha256, task=task.name, task_sha256=sha,
                                  config=cfg, scale=sc, episodes=episodes)) for cfg, sc in estimates]
@@ -294,26 +248,59 @@ def row_keys(info: AgentInfo, task: Any, estimates: Sequence[tuple[AttackConfig,
 @dataclass
 class EvaluationPlan:
     """Everything an evaluation will do, resolved but not run: the task, the loaded policy, the
-    concrete estimator settings and the gradient mode. :meth:`row_keys` gives the leaderboard keys
-    the evaluation will produce, so a suite can skip work already done.
+    settings (resolved once: :class:`~roa_gym.config.Resolved`) and the gradient mode. :meth:`row_keys` gives the
+    leaderboard keys the evaluation will produce, so a suite can skip work already done.
 
     Build one with :func:`plan_evaluation`; :meth:`run` returns the :class:`Scorecard`.
     """
-
     agent: Any
     task: Any
     policy: Any
     info: AgentInfo
-    settings: dict
+    resolved: Resolved
     grad: str
-    seed: int
-    episodes: int
-    n_envs: int = 64
-    workers: int = 1
     torch_loop: Any = None
-    config: AttackConfig | None = None
-    backend: str | None = None
     worker_policy: Any = None
+
+    # views of the one resolved store (nothing here is kept twice)
+    @property
+    def config(self) -> AttackConfig:
+        """The estimator settings (the norm and seed set per estimate by :meth:`job_config`)."""
+        return self.resolved.attack
+
+    @property
+    def evaluation(self) -> EvalSettings:
+        return self.resolved.evaluation
+
+    @property
+    def norms(self) -> tuple[str, ...]:
+        """The norms, one estimate each (default: the task's)."""
+        return self.evaluation.norms_for(self.config.p)
+
+    @property
+    def seed(self) -> int:
+        return self.evaluation.seed
+
+    @property
+    def episodes(self) -> int:
+        return self.evaluation.episodes
+
+    @property
+    def n_envs(self) -> int:
+        return self.evaluation.n_envs
+
+    @property
+    def workers(self) -> int:
+        return self.evaluation.workers
+
+    @property
+    def backend(self) -> str | None:
+        return self.evaluation.backend
+
+    @property
+    def settings(self) -> dict[str, Any]:
+        """The settings as the scorecard records them (:func:`settings_record`), the norms and scales included."""
+        return settings_record(self.resolved, self.task)
 
     def loop(self) -> Any:
         """The closed loop the estimates run on: the task's torch loop (autodiff), else real env copies
@@ -325,14 +312,14 @@ class EvaluationPlan:
                              backend=self.backend, worker_policy=self.worker_policy)
         return loop
 
-    def job_config(self, p: Any) -> AttackConfig:
-        """The settings of the estimate under norm p: the plan's, with its gradient mode and seed."""
-        cfg = self.config if self.config is not None else resolve_config(self.task)
-        return cfg.merged(p=p, grad=self.grad, seed=self.seed)
+    def job_config(self, p: Any = None) -> AttackConfig:
+        """The settings of the estimate under norm p (default the first): the plan's, with its gradient mode and
+        seed. Every estimate of every command is built from this."""
+        return self.resolved.job(self.norms[0] if p is None else p, self.grad)
 
     def jobs(self) -> list[tuple[str, tuple[float, ...] | None]]:
         """(norm, scale) pairs, one estimate each."""
-        return [(p, sc) for p in self.settings["norms"] for sc in self.settings["scales"]]
+        return [(p, sc) for p in self.norms for sc in self.evaluation.scales_for(self.task.spec.n)]
 
     def row_keys(self) -> list[str]:
         """Leaderboard keys of the rows this evaluation produces (see :mod:`roa_gym.leaderboard`)."""
@@ -346,8 +333,6 @@ class EvaluationPlan:
         warm-started from all the others, so the table never shows a radius that another column's
         counterexample refutes.
         """
-        from roa_gym.search import estimate_roa
-        from roa_gym.specs import norm
 
         spec = loop.spec
         out = list(estimates)
@@ -364,11 +349,9 @@ class EvaluationPlan:
 
     def run(self, *, progress: bool = False) -> Scorecard:
         """Run the episodes and the estimates."""
-        from roa_gym.search import estimate_roa, flag_disagreement
-        from roa_gym.specs import spec_to_dict
 
         t0 = time.perf_counter()
-        task, s = self.task, self.settings
+        task = self.task
         bar = _bar(progress, total=self.episodes, desc="return episodes", unit="ep")
         returns = run_episodes(task.make_env, self.policy.act, self.episodes, seed=self.seed,
                                n_envs=min(self.n_envs, 16), progress=bar)
@@ -403,8 +386,7 @@ class EvaluationPlan:
         env = EnvInfo(id=str(task.env_id), task=str(task.name), spec=spec_to_dict(task.spec), obs=str(task.obs),
                       frame_stack=int(getattr(task, "frame_stack", 1) or 1),
                       action_repeat=int(getattr(task, "action_repeat", 1) or 1))
-        resolved = {**{k: s[k] for k in _ATTACK_KEYS if k in s}, "grad": self.grad, "norms": list(s["norms"]),
-                    "scales": [None if x is None else list(x) for x in s["scales"]], "episodes": self.episodes}
+        resolved = {**settings_record(self.resolved, task, self.grad), "episodes": self.episodes}
         return Scorecard(agent=self.info, env=env, returns=returns, estimates=tuple(estimates),
                          versions=package_versions(), seed=self.seed, created_at=utc_now(), task_path=_rel(task_path),
                          task_sha256=task_sha, scales=tuple(sc for _, sc in self.jobs()), settings=resolved,
@@ -412,52 +394,20 @@ class EvaluationPlan:
 
 
 #: Keys of a protocol cell (a suite's ``[protocol]`` merged with one ``[[settings]]`` entry; :func:`plan_evaluation`'s
-#: ``protocol``): the norms and scalings, every estimator setting (:class:`~roa_gym.config.AttackConfig`'s fields but
-#: the norm and the seed), the evaluation's own, and the seeds as a list.
-PROTOCOL_KEYS = ("norm", "scale", *(k for k in FIELDS if k not in ("p", "seed")), "episodes", "seeds", "n_envs",
-                 "workers", "backend")
-#: The protocol keys that are the evaluation's own, not estimator settings.
-_EVALUATION_KEYS = ("norm", "scale", "episodes", "seeds", "n_envs", "workers", "backend")
-_DEFAULTS = {"seed": 0, "episodes": 10, "n_envs": 64, "workers": 1}
+#: ``protocol``): every key a settings layer may hold (:data:`roa_gym.config.LAYER_KEYS`: the estimator's settings,
+#: the evaluation's, and a suite's spellings ``norm``, ``scale`` and ``seeds``) but the callback's ``p``.
+PROTOCOL_KEYS = tuple(k for k in LAYER_KEYS if k != "p")
 
 
-def _as_list(v: Any, *, nested: bool = False) -> list | None:
-    """A protocol's norm or scale as a list (a scale is itself a list or a string: a list of them is a list of
-    scales)."""
-    if v is None:
-        return None
-    if nested:
-        return list(v) if isinstance(v, list) and (not v or isinstance(v[0], (list, str))) else [v]
-    return list(v) if isinstance(v, list) else [v]
-
-
-def protocol_arguments(protocol: Any, *, where: str = "protocol") -> dict[str, Any]:
-    """A protocol cell as :func:`plan_evaluation`'s keyword arguments (norms, scales, seed, episodes, n_envs,
-    workers, backend and the estimator settings).
+def check_protocol(protocol: Any, *, where: str = "protocol") -> dict[str, Any]:
+    """A protocol cell as a settings layer (:func:`roa_gym.config.resolve`), its keys checked.
 
     Raises:
-        ConfigError: an unknown key (naming the nearest known one), or several seeds (one evaluation per seed:
-            pass ``seed=`` for each).
+        ConfigError: an unknown key (naming the nearest known one).
     """
-    from roa_gym.config import ConfigError
-    from roa_gym.errors import check_keys
-
-    if not isinstance(protocol, dict):
-        protocol = dict(protocol)
-    check_keys(protocol, PROTOCOL_KEYS, where=where, file="(arguments)", error=ConfigError)
-    out: dict[str, Any] = {k: v for k, v in protocol.items() if k not in _EVALUATION_KEYS}
-    out["norms"] = _as_list(protocol.get("norm"))
-    out["scales"] = _as_list(protocol.get("scale"), nested=True)
-    for k in ("episodes", "n_envs", "workers", "backend"):
-        out[k] = protocol.get(k)
-    seeds = protocol.get("seeds")
-    if seeds is not None:
-        seeds = seeds if isinstance(seeds, list) else [seeds]
-        if len(seeds) != 1:
-            raise ConfigError(f"expected one seed in a protocol cell, actual value: seeds = {seeds!r}; evaluate once "
-                              f"per seed (pass seed=...)")
-        out["seed"] = seeds[0]
-    return out
+    cell = dict(protocol)
+    check_keys(cell, PROTOCOL_KEYS, where=where, file="(arguments)", error=ConfigError)
+    return cell
 
 
 def plan_evaluation(
@@ -475,39 +425,23 @@ def plan_evaluation(
     name: str | None = None,
     group: str | None = None,
     protocol: Any = None,
+    defaults: Any = None,
     **settings: Any,
 ) -> EvaluationPlan:
     """Resolve an evaluation (arguments as :func:`evaluate_agent`): validate every setting, load the
-    task and the policy, pick the gradient mode. Nothing is rolled out yet."""
+    task and the policy, pick the gradient mode. Nothing is rolled out yet.
+
+    The settings resolve once (:func:`roa_gym.config.resolve`), in the order task < ``defaults`` < ``protocol`` <
+    the explicit arguments (None: not given)."""
     if isinstance(task, (str, os.PathLike)):
-        from roa_gym.tasks import load_task
-
         task = load_task(str(task))
-    if protocol is not None:  # explicit arguments (not None) over the protocol's cell
-        cell = protocol_arguments(protocol)
-        given = {"norms": norms, "scales": scales, "seed": seed, "episodes": episodes, "n_envs": n_envs,
-                 "workers": workers, "backend": backend, **settings}
-        merged = {**cell, **{k: v for k, v in given.items() if v is not None}}
-        norms, scales = merged.pop("norms", None), merged.pop("scales", None)
-        seed, episodes = merged.pop("seed", None), merged.pop("episodes", None)
-        n_envs, workers = merged.pop("n_envs", None), merged.pop("workers", None)
-        backend = merged.pop("backend", None)
-        settings = merged
-    seed = _DEFAULTS["seed"] if seed is None else seed
-    episodes = _DEFAULTS["episodes"] if episodes is None else episodes
-    n_envs = _DEFAULTS["n_envs"] if n_envs is None else n_envs
-    workers = _DEFAULTS["workers"] if workers is None else workers
-    for what, v, lo in (("seed", seed, 0), ("episodes", episodes, 0), ("n_envs", n_envs, 1), ("workers", workers, 1)):
-        if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < lo:
-            raise ValueError(f"expected {what} >= {lo} (an integer), actual value: {v!r}")
-    from roa_gym.backends import check_backend
-
-    check_backend(backend, int(workers))
     if "p" in settings or "seed" in settings:
         raise ValueError("expected the norms as norms=[...] and the seed as seed=..., actual value: "
                          f"{sorted({'p', 'seed'} & set(settings))} among the estimator settings")
-    config = resolve_config(task, **settings)
-    settings = _settings_view(task, config, norms, scales)
+    given = {"norms": norms, "scales": scales, "seed": seed, "episodes": episodes, "n_envs": n_envs,
+             "workers": workers, "backend": backend, **settings}
+    resolved = resolve(task, defaults, None if protocol is None else check_protocol(protocol), given)
+    resolved.evaluation.scales_for(task.spec.n)  # a bad scale fails here, before anything loads
     worker_policy = None
     if policy is None:
         policy = load_agent(agent, task)
@@ -521,10 +455,9 @@ def plan_evaluation(
         if not isinstance(group, str) or "\n" in group:
             raise ValueError(f"expected a one-line group name, actual value: {group!r}")
         info = dataclasses.replace(info, group=group.strip())
-    loop, grad_used = choose_loop(task, policy, config.grad)
-    return EvaluationPlan(agent=agent, task=task, policy=policy, info=info, settings=settings, grad=grad_used,
-                          seed=int(seed), episodes=int(episodes), n_envs=int(n_envs), workers=int(workers),
-                          torch_loop=loop, config=config, backend=backend, worker_policy=worker_policy)
+    loop, grad_used = choose_loop(task, policy, resolved.attack.grad)
+    return EvaluationPlan(agent=agent, task=task, policy=policy, info=info, resolved=resolved, grad=grad_used,
+                          torch_loop=loop, worker_policy=worker_policy)
 
 
 def evaluate_agent(agent: Any, task: Any, *, progress: bool = False, **kwargs: Any) -> Scorecard:
@@ -584,6 +517,6 @@ def _bar(progress: bool, **kw: Any):
     return tqdm(leave=False, dynamic_ncols=True, **kw)
 
 
-__all__ = ["EvaluationPlan", "plan_evaluation", "evaluate_agent", "protocol_arguments", "PROTOCOL_KEYS",
-           "run_episodes", "parse_scale", "resolve_config", "resolve_settings", "build_loop", "choose_loop",
+__all__ = ["EvaluationPlan", "plan_evaluation", "evaluate_agent", "check_protocol", "PROTOCOL_KEYS",
+           "run_episodes", "parse_scale", "resolve_config", "settings_record", "build_loop", "choose_loop",
            "describe_agent"]

@@ -13,8 +13,9 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from roa_gym.config import resolve
 from roa_gym.errors import LeaderboardError, check_keys
-from roa_gym.evaluate import PROTOCOL_KEYS, protocol_arguments
+from roa_gym.evaluate import PROTOCOL_KEYS, check_protocol, identify_agent, row_keys
 from roa_gym.leaderboard import Leaderboard, rows_from_scorecard
 
 #: Keys a ``[[settings]]`` entry (or ``[protocol]``) may set: the norms and scalings, every estimator setting
@@ -290,7 +291,7 @@ def _rel_to(p: Path, root: Path) -> str:
 
 
 def _job_inputs(job: SuiteJob, root: Path, tasks_cache: dict) -> tuple[Any, Any, dict]:
-    """(task, agent source, plan_evaluation keywords) of a job; task files load once per run."""
+    """(task, agent source, protocol cell) of a job (the job's seed apart); task files load once per run."""
     from roa_gym.tasks import load_task
 
     s = job.settings
@@ -304,9 +305,8 @@ def _job_inputs(job: SuiteJob, root: Path, tasks_cache: dict) -> tuple[Any, Any,
         agent_path = str(root / agent)
     else:
         agent_path = agent
-    kwargs = protocol_arguments(s, where=f"the settings of {job.label()}")
-    kwargs["seed"] = job.seed
-    return tasks_cache[task_ref], agent_path, kwargs
+    cell = check_protocol({k: v for k, v in s.items() if k != "seeds"}, where=f"the settings of {job.label()}")
+    return tasks_cache[task_ref], agent_path, cell
 
 
 def _job_plan(job: SuiteJob, root: Path, tasks_cache: dict):
@@ -314,8 +314,8 @@ def _job_plan(job: SuiteJob, root: Path, tasks_cache: dict):
 
     from roa_gym.evaluate import describe_agent, plan_evaluation
 
-    task, agent_path, kwargs = _job_inputs(job, root, tasks_cache)
-    plan = plan_evaluation(agent_path, task, **kwargs)
+    task, agent_path, cell = _job_inputs(job, root, tasks_cache)
+    plan = plan_evaluation(agent_path, task, protocol=cell, seed=job.seed)
     # named and pathed as the suite does (relative to the root), whatever the cwd
     plan.info = dataclasses.replace(describe_agent(job.agent, plan.policy), group=job.group)
     return plan
@@ -325,20 +325,16 @@ def _job_keys(job: SuiteJob, root: Path, tasks_cache: dict) -> list[str] | None:
     """The leaderboard keys a job will write, from its settings, the task file and the checkpoint's sha256, without
     loading the policy or building an env; None where only the loaded policy can tell the gradient mode (``grad``
     unset on a task with a torch model: autodiff if the policy is differentiable)."""
-    from roa_gym.evaluate import _DEFAULTS, _settings_view, identify_agent, resolve_config, row_keys
-
-    task, agent_path, kwargs = _job_inputs(job, root, tasks_cache)
-    attack = {k: v for k, v in kwargs.items() if k not in ("norms", "scales", "seed", "episodes", "n_envs", "workers",
-                                                          "backend")}
-    config = resolve_config(task, **attack)
-    settings = _settings_view(task, config, kwargs["norms"], kwargs["scales"])  # the norms and scales, as the plan's
-    if config.grad is None:
+    task, agent_path, cell = _job_inputs(job, root, tasks_cache)
+    res = resolve(task, cell, {"seed": job.seed})  # as plan_evaluation resolves it
+    grad = res.attack.grad
+    if grad is None:
         if task.autodiff_possible():
             return None
-        config = config.merged(grad="fd-forward")
-    configs = [(config.merged(p=p, seed=job.seed), sc) for p in settings["norms"] for sc in settings["scales"]]
-    episodes = kwargs["episodes"] if kwargs.get("episodes") is not None else _DEFAULTS["episodes"]
-    return row_keys(identify_agent(agent_path), task, configs, episodes)
+        grad = "fd-forward"
+    configs = [(res.job(p, grad), sc) for p in res.evaluation.norms_for(res.attack.p)
+               for sc in res.evaluation.scales_for(task.spec.n)]
+    return row_keys(identify_agent(agent_path), task, configs, res.evaluation.episodes)
 
 
 def run_suite(suite: Suite | str | os.PathLike, *, leaderboard: str | os.PathLike | None = None,

@@ -65,6 +65,7 @@ from __future__ import annotations
 
 import ast
 import copy
+import difflib
 import os
 import sys
 import warnings
@@ -204,10 +205,13 @@ class Task:
     def autodiff_possible(self) -> bool:
         """Whether :meth:`torch_loop` can give a loop for a policy loaded from a source; False means it gives None
         for every one, so ``grad=None`` resolves to fd-forward whatever the agent (a suite's cheap "done?" test)."""
-        return self.obs == "state" and self.action_repeat == 1 and self.env_id in _TORCH_MODEL_ENVS
+        model = TORCH_MODELS.get(self.env_id)
+        return self.obs == "state" and self.action_repeat == 1 and model is not None and model.loaded_policies
 
     def torch_loop(self, policy: Any = None):
         """The differentiable torch closed loop of this task, or None where there is none.
+
+        The models come from :data:`TORCH_MODELS` (:func:`register_torch_model`).
 
         Args:
             policy: None (Yin pendulum: the shipped Yin controller; cubic: autonomous), a
@@ -218,33 +222,15 @@ class Task:
             A :class:`roa_gym.closed_loop.TorchClosedLoop` with this task's spec, or None (pixel
             tasks, MuJoCo and dm_control envs, no usable policy).
         """
-        if self.obs != "state" or self.action_repeat != 1:
+        model = TORCH_MODELS.get(self.env_id)
+        if model is None or self.obs != "state" or self.action_repeat != 1:
             return None
         fn = _torch_fn(policy)
-        if policy is not None and fn is None:
+        if fn is None and (policy is not None or not model.autonomous):
             return None
-        if self.env_id == "roa_gym/YinPendulum-v0":
-            from roa_gym.systems.pendulum import yin_pendulum_loop
-
-            return yin_pendulum_loop(fn, spec=self.spec)
-        if self.env_id == "roa_gym/Cubic-v0":
-            from roa_gym.closed_loop import TorchClosedLoop
-            from roa_gym.systems.cubic import CubicSystem
-
-            sysm = CubicSystem.random(int(self.env_kwargs.get("n", 2)), int(self.env_kwargs.get("m_seed", 0)))
-            base = sysm.closed_loop()
-            return TorchClosedLoop(base.step, self.spec, dtype=base.dtype, name=f"cubic-{sysm.n}")
-        if fn is None:
+        if policy is not None and hasattr(policy, "action_space") and not model.loaded_policies:
             return None
-        if self.env_id == "Pendulum-v1":
-            from roa_gym.systems.pendulum import pendulum_v1_loop
-
-            return pendulum_v1_loop(fn, spec=self.spec)
-        if self.env_id == "CartPole-v1" and not hasattr(policy, "action_space"):
-            from roa_gym.systems.cartpole import cartpole_v1_loop
-
-            return cartpole_v1_loop(fn, spec=self.spec)
-        return None
+        return model.factory(fn, self)
 
     def summary(self) -> str:
         """One line: name, env, observation pipeline, state dimension."""
@@ -260,8 +246,72 @@ class Task:
         return f"{self.name}: {self.env_id} [{pipe}] n={n}"
 
 
-#: Envs with a torch model that a loaded policy can drive (CartPole-v1's takes raw callables only: see torch_loop).
-_TORCH_MODEL_ENVS = ("roa_gym/YinPendulum-v0", "roa_gym/Cubic-v0", "Pendulum-v1")
+@dataclass(frozen=True)
+class TorchModel:
+    """A torch model of an env's dynamics, for autodiff (:func:`register_torch_model`).
+
+    Attributes:
+        factory: ``factory(fn, task) -> TorchClosedLoop``; ``fn`` is the policy's differentiable ``obs -> action``
+            (None for a model that runs without one).
+        loaded_policies: whether a policy loaded from a source (with an ``action_space``) may drive it; False where
+            the model takes raw torch callables only (CartPole-v1's: state -> force in newtons).
+        autonomous: whether the model runs with no policy (``fn`` None).
+    """
+
+    factory: Callable[[Callable | None, Any], Any]
+    loaded_policies: bool = True
+    autonomous: bool = False
+
+
+#: env id -> its torch model: read by :meth:`Task.torch_loop` and :meth:`Task.autodiff_possible` alike.
+TORCH_MODELS: dict[str, TorchModel] = {}
+
+
+def register_torch_model(env_id: str, factory: Callable[[Callable | None, Any], Any], *,
+                         loaded_policies: bool = True, autonomous: bool = False) -> None:
+    """Give an env id a torch model, so tasks on it get ``grad="autodiff"`` (:meth:`Task.torch_loop`).
+
+    Args:
+        env_id: the gymnasium id.
+        factory: ``factory(fn, task) -> TorchClosedLoop`` with ``task.spec``; ``fn`` is the policy's differentiable
+            ``obs -> action`` (None where the model is autonomous).
+        loaded_policies: whether a policy loaded from a checkpoint may drive it.
+        autonomous: whether it runs with no policy.
+    """
+    TORCH_MODELS[env_id] = TorchModel(factory, loaded_policies=loaded_policies, autonomous=autonomous)
+
+
+def _yin_model(fn: Callable | None, task: Any) -> Any:
+    from roa_gym.systems.pendulum import yin_pendulum_loop
+
+    return yin_pendulum_loop(fn, spec=task.spec)
+
+
+def _cubic_model(fn: Callable | None, task: Any) -> Any:
+    from roa_gym.closed_loop import TorchClosedLoop
+    from roa_gym.systems.cubic import CubicSystem
+
+    sysm = CubicSystem.random(int(task.env_kwargs.get("n", 2)), int(task.env_kwargs.get("m_seed", 0)))
+    base = sysm.closed_loop()
+    return TorchClosedLoop(base.step, task.spec, dtype=base.dtype, name=f"cubic-{sysm.n}")
+
+
+def _pendulum_v1_model(fn: Callable | None, task: Any) -> Any:
+    from roa_gym.systems.pendulum import pendulum_v1_loop
+
+    return pendulum_v1_loop(fn, spec=task.spec)
+
+
+def _cartpole_v1_model(fn: Callable | None, task: Any) -> Any:
+    from roa_gym.systems.cartpole import cartpole_v1_loop
+
+    return cartpole_v1_loop(fn, spec=task.spec)
+
+
+register_torch_model("roa_gym/YinPendulum-v0", _yin_model, autonomous=True)  # None: the shipped Yin controller
+register_torch_model("roa_gym/Cubic-v0", _cubic_model, autonomous=True)
+register_torch_model("Pendulum-v1", _pendulum_v1_model)
+register_torch_model("CartPole-v1", _cartpole_v1_model, loaded_policies=False)
 
 
 def _torch_fn(policy: Any) -> Callable | None:
@@ -443,6 +493,10 @@ def _resolve_path(name_or_path: str) -> tuple[Path, dict[str, Any]]:
     files = _task_files()
     key = base.lower()
     if key not in files:
+        close = difflib.get_close_matches(key, sorted(files), n=1, cutoff=0.6)
+        if close:
+            raise TaskError(f"unknown task {base!r}; did you mean {close[0]!r}? (`roa-gym envs` lists the "
+                            f"{len(files)} tasks)")
         known = ", ".join(sorted(files)) or "(none found)"
         raise TaskError(
             f"unknown task {base!r}; known tasks: {known}. Give a task name, a path to a .toml file, add a "

@@ -6,6 +6,7 @@ from pathlib import Path
 
 import pytest
 
+import roa_gym.evaluate
 import roa_gym.policies
 from roa_gym.evaluate import describe_agent, identify_agent, plan_evaluation
 from roa_gym.leaderboard import Leaderboard
@@ -59,6 +60,7 @@ def count_loads(monkeypatch):
         return real(source, *a, **kw)
 
     monkeypatch.setattr(roa_gym.policies, "load_policy", counting)
+    monkeypatch.setattr(roa_gym.evaluate, "load_policy", counting)  # evaluate's own name for it
     return calls
 
 

@@ -93,6 +93,7 @@ def _check_env(policy: Policy, env: Any) -> Policy:
             raise PolicyLoadError(
                 f"expected an env observation space matching the policy's {describe_space(policy.observation_space)}"
                 f", actual value: {describe_space(obs_space)}; evaluate the agent on the task it was trained on"
+                + _trained_on(policy)
             )
     if act_space is not None:
         if policy.action_space is None and not isinstance(policy, AutonomousPolicy):
@@ -101,8 +102,17 @@ def _check_env(policy: Policy, env: Any) -> Policy:
             raise PolicyLoadError(
                 f"expected an env action space matching the policy's {describe_space(policy.action_space)}, "
                 f"actual value: {describe_space(act_space)}; evaluate the agent on the task it was trained on"
+                + _trained_on(policy)
             )
     return policy
+
+
+def _trained_on(policy: Policy) -> str:
+    """`` (its card names TASK: --task TASK)`` where the agent's model card or run folder says what it was trained
+    on, else ""."""
+    card = getattr(policy, "card", None)
+    task = getattr(card, "task", None) or getattr(card, "env_id", None)
+    return f" (its card names {task}: --task {task})" if task else ""
 
 
 def _is_channel_transpose(declared, model_space) -> bool:
@@ -231,8 +241,9 @@ def load_policy(source: Any, env: Any = None, *, algo: str | None = None, truste
         if act_space is not None and not (getattr(act_space, "shape", None) is not None
                                           and math.prod(act_space.shape) == 0 and not hasattr(act_space, "n")):
             raise PolicyLoadError(
-                f"expected an env that takes no action for an autonomous run (no policy, --agent none), actual "
-                f"value: its action space is {describe_space(act_space)}; give a policy (--agent PATH)"
+                f"expected an env that takes no action for an autonomous run (no policy, --agent none): an action "
+                f"space of shape (0,), as the cubic task's, actual value: its action space is "
+                f"{describe_space(act_space)}; give a policy (--agent PATH)"
             )
         return _check_env(AutonomousPolicy(), env)
     if isinstance(source, Policy):
