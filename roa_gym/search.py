@@ -20,7 +20,8 @@ from roa_gym.closed_loop import ClosedLoop
 from roa_gym.config import AttackConfig
 from roa_gym.criteria import explain_equilibrium_failure, make_criterion
 from roa_gym.gradients import Objective
-from roa_gym.specs import norm, norm_label, parse_norm
+from roa_gym.invariant import InvariantSet, find_invariant_sets
+from roa_gym.specs import norm, norm_label
 
 
 @dataclass(frozen=True)
@@ -44,6 +45,20 @@ class Level:
     r_hi: float = float("nan")
 
 
+#: The settings an estimate exposes as attributes: read-only views of its :class:`~roa_gym.config.AttackConfig`
+#: (the names its JSON has always carried beside the config).
+SETTING_VIEWS = ("p", "horizon", "delta", "grad", "update", "restarts", "steps", "probes", "ray_points", "rtol", "eps",
+                 "alpha", "tail_from", "seed", "check_budget", "n_check")
+
+
+def _setting(name: str) -> property:
+    """A read-only attribute of :class:`ROAEstimate` that reads its config."""
+    if name == "check_budget":
+        return property(lambda self: self.config.effective_check_budget,
+                        doc="The check's budget (AttackConfig.effective_check_budget: 4 n_check unless set).")
+    return property(lambda self: getattr(self.config, name), doc=f"The config's ``{name}`` (AttackConfig.{name}).")
+
+
 @dataclass(frozen=True)
 class ROAEstimate:
     """An ROA radius estimate (docs/method.md §3). All arrays are stored as tuples: the object is frozen.
@@ -56,10 +71,15 @@ class ROAEstimate:
         at_cap: True when no counterexample was found up to ``r_max`` ("the whole admissible box").
         counterexample: failing initial state x0* (absolute coordinates) at ``r_hi``, or None.
         counterexample_loss: its loss.
-        p, C, horizon, delta, grad, update, restarts, steps, rtol, eps, alpha, tail_from, seed:
-            the settings.
+        C: the scaling (n x n, as rows).
         n_rollouts: rollouts spent (the unit of cost), check included.
         wall_s: wall time of the whole estimate.
+        config: the settings, the one place they are stored (:class:`~roa_gym.config.AttackConfig`, resolved:
+            horizon, delta, the gradient mode and the criterion's parameter filled in). ``p``, ``horizon``,
+            ``delta``, ``grad``, ``update``, ``restarts``, ``steps``, ``probes``, ``ray_points``, ``rtol``, ``eps``,
+            ``alpha``, ``tail_from``, ``seed``, ``n_check`` and ``check_budget`` (the effective one) read it
+            (:data:`SETTING_VIEWS`); to change one, replace the config:
+            ``dataclasses.replace(est, config=est.config.merged(horizon=10))``.
         history: per-level :class:`Level` records, in order.
         check_n, check_failures, check_upper95: the sampling check inside ``B(radius)``: number of
             uniform samples, how many failed, and the one-sided 95% Clopper-Pearson upper bound on
@@ -68,7 +88,6 @@ class ROAEstimate:
             estimate).
         check_r: the radius of the ball the last check sampled (above ``radius`` when the check found
             failures and its budget ran out).
-        check_budget, n_check: the check's settings.
         flags: reliability flags, names from :data:`FLAGS` (empty for a clean estimate).
         counterexample_source: what found the counterexample: ``"gradient"``, ``"probe"``, ``"check"``,
             ``"ray"``, ``"invariant"`` (a failing invariant set) or ``"precheck"`` (x_e itself).
@@ -76,6 +95,9 @@ class ROAEstimate:
             (:class:`roa_gym.invariant.InvariantSet`), nearest first.
         invariant_rollouts, invariant_steps: what their search cost, in k-step rollouts and in steps (not
             in ``n_rollouts``, which counts T-step rollouts).
+        signals: ``(signal, radius)`` for each :data:`SIGNALS` entry that fired, in order.
+        profile: where the rollouts and the time went (not compared).
+        extra: what else the estimate knows (``"equilibrium"``: the rollout from a failing x_e; not compared).
     """
 
     radius: float
@@ -85,40 +107,41 @@ class ROAEstimate:
     at_cap: bool
     counterexample: tuple[float, ...] | None
     counterexample_loss: float
-    p: float
     C: tuple[tuple[float, ...], ...]
-    horizon: int
-    delta: float
-    grad: str
-    update: str
-    restarts: int
-    steps: int
-    probes: int
-    ray_points: int
-    rtol: float
-    eps: float
-    alpha: float
-    tail_from: int | None
-    seed: int
     n_rollouts: int
     wall_s: float
+    config: AttackConfig
     history: tuple[Level, ...] = ()
     check_n: int = 0
     check_failures: int = 0
     check_upper95: float = float("nan")
     best_z: tuple[float, ...] | None = None
     check_r: float = 0.0
-    check_budget: int = 0
-    n_check: int = 0
     flags: tuple[str, ...] = ()
     counterexample_source: str = ""
     invariant_sets: tuple = ()
     invariant_rollouts: int = 0
     invariant_steps: int = 0
-    config: AttackConfig | None = None
     signals: tuple = ()
     profile: dict = field(default_factory=dict, compare=False)
     extra: dict = field(default_factory=dict, compare=False)
+
+    p = _setting("p")
+    horizon = _setting("horizon")
+    delta = _setting("delta")
+    grad = _setting("grad")
+    update = _setting("update")
+    restarts = _setting("restarts")
+    steps = _setting("steps")
+    probes = _setting("probes")
+    ray_points = _setting("ray_points")
+    rtol = _setting("rtol")
+    eps = _setting("eps")
+    alpha = _setting("alpha")
+    tail_from = _setting("tail_from")
+    seed = _setting("seed")
+    check_budget = _setting("check_budget")
+    n_check = _setting("n_check")
 
     @property
     def bracket(self) -> tuple[float, float]:
@@ -132,39 +155,37 @@ class ROAEstimate:
 
     @property
     def criterion(self) -> str:
-        """The failure criterion (:mod:`roa_gym.criteria`): the config's; for an estimate written before estimates
-        carried their config, ``tail`` where it had a tail_from, else ``terminal``."""
-        if self.config is not None:
-            return self.config.criterion
-        return "tail" if self.tail_from is not None else "terminal"
+        """The failure criterion (:mod:`roa_gym.criteria`): the config's (for an estimate written before estimates
+        carried their config, rebuilt from its fields: ``tail`` where it had a tail_from, else ``terminal``)."""
+        return self.config.criterion
 
     @property
     def criterion_label(self) -> str:
         """The criterion with its parameter, e.g. ``"settle(k=20)"``."""
-        if self.config is not None:
-            return self.config.criterion_label
-        return f"tail(t0={self.tail_from})" if self.tail_from is not None else "terminal"
+        return self.config.criterion_label
 
     def to_dict(self) -> dict[str, Any]:
-        """JSON-friendly dict (infinities as the string "inf")."""
+        """JSON-friendly dict (infinities as the string "inf"): the fields and, beside the config, the settings
+        of :data:`SETTING_VIEWS` (the keys this JSON has always had, in the same order: readers rely on them)."""
         d = asdict(self)
+        d.update({k: getattr(self, k) for k in SETTING_VIEWS})
         d["p"] = self.norm_label
         d["history"] = [asdict(h) for h in self.history]
         d["invariant_sets"] = [s.to_dict() for s in self.invariant_sets]
-        d["config"] = None if self.config is None else self.config.to_dict()
+        d["config"] = self.config.to_dict()
         if "batch_sizes" in d["profile"]:  # as JSON writes them (object keys are text): to_dict round-trips
             d["profile"]["batch_sizes"] = {str(k): v for k, v in d["profile"]["batch_sizes"].items()}
-        return _jsonable(d)
+        return _jsonable({k: d[k] for k in _JSON_KEYS})
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> ROAEstimate:
-        """Inverse of :meth:`to_dict`."""
+        """Inverse of :meth:`to_dict`; also reads estimates written before they carried a config (the config is
+        then rebuilt from their settings, as :func:`_legacy_config` says)."""
         d = dict(d)
-        d["p"] = parse_norm(d["p"])
+        flat = {k: d.pop(k) for k in SETTING_VIEWS if k in d}
+        d["config"] = AttackConfig(**d["config"]) if d.get("config") is not None else _legacy_config(flat)
         d["history"] = tuple(Level(**{k: _from_json_float(v) if k in _LEVEL_FLOATS else v for k, v in h.items()})
                              for h in d.get("history", ()))
-        from roa_gym.invariant import InvariantSet
-
         d["invariant_sets"] = tuple(InvariantSet.from_dict(s) for s in d.get("invariant_sets", ()))
         prof = dict(d.get("profile") or {})
         if "batch_sizes" in prof:  # JSON object keys are text
@@ -172,8 +193,6 @@ class ROAEstimate:
         d["profile"] = prof
         d["flags"] = tuple(d.get("flags", ()))
         d["signals"] = tuple((str(a), _from_json_float(b)) for a, b in d.get("signals", ()))
-        if d.get("config") is not None:  # absent in estimates written before roa_gym 0.2
-            d["config"] = AttackConfig(**d["config"])
         d["C"] = tuple(tuple(float(v) for v in row) for row in d["C"])
         for k in ("r_hi", "r_lo", "radius", "r_max", "counterexample_loss", "check_upper95"):
             d[k] = _from_json_float(d.get(k))
@@ -201,6 +220,22 @@ class ROAEstimate:
         out += [f"  {s.describe()}" for s in self.invariant_sets]
         why = explain_equilibrium_failure(self)
         return out + ([f"  {why}"] if why else [])
+
+
+#: The keys of :meth:`ROAEstimate.to_dict`, in their order (that of the fields before the settings became views of
+#: the config: a rewritten scorecard reads as before).
+_JSON_KEYS = ("radius", "r_lo", "r_hi", "r_max", "at_cap", "counterexample", "counterexample_loss", "p", "C",
+              "horizon", "delta", "grad", "update", "restarts", "steps", "probes", "ray_points", "rtol", "eps", "alpha",
+              "tail_from", "seed", "n_rollouts", "wall_s", "history", "check_n", "check_failures", "check_upper95",
+              "best_z", "check_r", "check_budget", "n_check", "flags", "counterexample_source", "invariant_sets",
+              "invariant_rollouts", "invariant_steps", "config", "signals", "profile", "extra")
+
+
+def _legacy_config(flat: dict[str, Any]) -> AttackConfig:
+    """The config of an estimate written before estimates carried one, from its settings (those it has; the
+    rest at their defaults, as :func:`roa_gym.leaderboard.estimate_config` rebuilds it): a ``tail_from`` names the
+    ``tail`` criterion, its ``check_budget`` is the effective one."""
+    return AttackConfig(**{k: v for k, v in flat.items() if k in SETTING_VIEWS})
 
 
 _LEVEL_FLOATS = ("r", "best_loss", "wall_s", "grad_max", "r_lo", "r_hi")
@@ -294,10 +329,11 @@ def estimate_roa(
 ) -> ROAEstimate:
     """Estimate the ROA radius of a closed loop by PGD attacks and bisection on r.
 
-    The bracket invariant holds throughout: ``r_lo < r_hi``, and the reported radius lies below the norm
-    of every failing point any rollout of the estimate saw (probes, finite-difference perturbations, line
-    points, check samples, invariant sets). A failure found below ``r_lo`` sends ``r_lo`` down to the
-    largest clean level below it, and the bisection goes on. The one exception is a failing x_e: then
+    The keyword convenience over :class:`ROASearch`: it builds the config (``config`` with the keyword settings
+    merged in) and runs the search. The bracket invariant holds throughout: ``r_lo < r_hi``, and the reported
+    radius lies below the norm of every failing point any rollout of the estimate saw (probes, finite-difference
+    perturbations, line points, check samples, invariant sets). A failure found below ``r_lo`` sends ``r_lo`` down
+    to the largest clean level below it, and the bisection goes on. The one exception is a failing x_e: then
     radius, ``r_lo`` and ``r_hi`` are all 0 and the estimate carries the ``equilibrium-fails`` flag.
 
     Args:
@@ -356,263 +392,451 @@ def estimate_roa(
         >>> abs(est.radius / sys.r_star - 1) < 0.01
         True
     """
-    t0 = time.perf_counter()
-    spec = loop.spec
     cfg = (config if config is not None else AttackConfig()).merged(**settings)
-    if cfg.grad is None:
-        cfg = cfg.merged(grad="autodiff" if hasattr(loop, "torch_loss") else "fd-forward")
-    cfg = cfg.resolved(spec)
-    p, T, dl, grad, update = cfg.p, cfg.horizon, cfg.delta, cfg.grad, cfg.update
-    restarts, probes, steps, n_check = cfg.restarts, cfg.probes, cfg.steps, cfg.n_check
-    ray_points, line_points, patience, max_levels = cfg.ray_points, cfg.line_points, cfg.patience, cfg.max_levels
-    rtol, eps, alpha, tail_from, seed = cfg.rtol, cfg.eps, cfg.alpha, cfg.tail_from, cfg.seed
-    check_budget = cfg.effective_check_budget
-    Cm = spec.check_C(C)
-    cap = spec.r_max(Cm, p) if cfg.r_max is None else cfg.r_max
-    if not (cap > 0 and math.isfinite(cap)):
-        raise ValueError(f"expected a finite r_max > 0 (give the spec an admissible box or pass r_max), "
-                         f"actual value: {cap!r}")
-    inv_opts = _invariant_options(cfg.invariant, spec.n) if cfg.criterion != "survival" else None
-    rng = np.random.default_rng(seed)
-    crit = make_criterion(cfg, spec)
-    obj = Objective(loop, Cm, T, dl, grad=grad, eps=eps, criterion=crit)
-    obj.track(p)
-    timing0 = loop.timing() if callable(getattr(loop, "timing", None)) else None
+    return ROASearch(loop, cfg, C=C, warm_start=warm_start, progress=progress).run()
 
-    history: list[Level] = []
-    flags: list[str] = []
-    signals: list[tuple[str, float]] = []  # (signal, radius): what asked for the full budget, where
-    r_lo, r_hi = 0.0, math.inf
+
+@dataclass
+class CheckState:
+    """The sampling check's state (the last check's draw, and where its budget started).
+
+    Attributes:
+        n, failures: samples of the last check and how many failed.
+        r: the radius of the ball it sampled.
+        upper95: the Clopper-Pearson bound of its failing fraction.
+        first_at: rollouts spent when the first check ended (the check budget counts from there), None before.
+    """
+
+    n: int = 0
+    failures: int = 0
+    r: float = 0.0
+    upper95: float = float("nan")
+    first_at: int | None = None
+
+
+@dataclass
+class BudgetState:
+    """The adaptive budget (AttackConfig.budget) and k-section (AttackConfig.ksection) as the search goes.
+
+    Attributes:
+        adaptive: the adaptive budget is on (and the configured restarts exceed :data:`CHEAP_RESTARTS_MAX`).
+        full: levels run at the configured budget (always, unless adaptive; after a signal, if adaptive).
+        verified: the largest radius cleared at the full budget.
+        verify: a cleared radius to attack again at the full budget (after an escalation), or None.
+        confirmed: the radius the cheap search closed on, attacked again at the full budget, or None.
+        k, k_cost: radii per pass, and :func:`choose_k`'s fit where ``ksection="auto"`` chose it.
+        k_used: passes by their number of radii.
+    """
+
+    adaptive: bool = False
+    full: bool = True
+    verified: float = 0.0
+    verify: float | None = None
+    confirmed: float | None = None
+    k: int = 1
+    k_cost: dict | None = None
+    k_used: dict[int, int] = field(default_factory=dict)
+
+
+@dataclass
+class SearchState:
+    """Everything one estimate changes as it runs (:class:`ROASearch`'s state), in one place.
+
+    Attributes:
+        r_lo, r_hi: the bracket (``r_lo < r_hi`` but for a failing x_e, where both are 0).
+        cex_z, cex_loss, cex_source: the counterexample at ``r_hi`` (C-coordinates), its loss, what found it.
+        best_z: the best point of the last level (C-coordinates).
+        history: the levels so far; flags, signals: what the estimate will carry (:data:`FLAGS`, :data:`SIGNALS`).
+        reopened, reopens: what found failures at or below ``r_lo``, and how often that reopened the bracket.
+        warm, hints, pending: starting points (C-coordinates) and radius hints from the warm start and the invariant
+            sets; the hint the first pass attacks.
+        invariant_sets, invariant_rollouts, invariant_steps: the failing invariant sets and what finding them cost.
+        extra: the estimate's ``extra``.
+        check, budget: the sampling check's state and the budget's.
+    """
+
+    r_lo: float = 0.0
+    r_hi: float = math.inf
     cex_z: np.ndarray | None = None
-    cex_loss = float("nan")
-    cex_phase = ""
+    cex_loss: float = float("nan")
+    cex_source: str = ""
     best_z: np.ndarray | None = None
-    reopened: set[str] = set()
-    reopens = [0]  # how often a failure below r_lo reopened the bracket
+    history: list[Level] = field(default_factory=list)
+    flags: list[str] = field(default_factory=list)
+    signals: list[tuple[str, float]] = field(default_factory=list)
+    reopened: set[str] = field(default_factory=set)
+    reopens: int = 0
+    warm: list[np.ndarray] = field(default_factory=list)
+    hints: list[float] = field(default_factory=list)
+    pending: float | None = None
+    invariant_sets: tuple = ()
+    invariant_rollouts: int = 0
+    invariant_steps: int = 0
+    extra: dict = field(default_factory=dict)
+    check: CheckState = field(default_factory=CheckState)
+    budget: BudgetState = field(default_factory=BudgetState)
 
-    def absorb(extra: tuple[float, np.ndarray, float, str] | None = None) -> None:
-        """Take the nearest failing point seen as r_hi; a failure at or below r_lo reopens the bracket."""
-        nonlocal r_lo, r_hi, cex_z, cex_loss, cex_phase
-        for f in (obj.nearest_failure(), extra):
-            if f is not None and f[0] < r_hi:
-                r_hi, cex_z, cex_loss, cex_phase = f[0], f[1].copy(), f[2], f[3]
-        if r_hi <= r_lo:
-            reopened.add(cex_phase)
-            reopens[0] += 1
-            r_lo = max((h.r for h in history if not h.found and h.r < r_hi), default=0.0)
+    def take(self, failure: tuple[float, np.ndarray, float, str] | None) -> None:
+        """A failing point ``(radius, z, loss, source)`` below ``r_hi`` becomes the counterexample."""
+        if failure is not None and failure[0] < self.r_hi:
+            r, z, loss, source = failure
+            self.r_hi, self.cex_z, self.cex_loss, self.cex_source = r, z.copy(), loss, source
 
-    # x_e itself, and the same two starts twice: is the loop deterministic, and does x_e hold?
-    obj.phase = "precheck"
-    zq = sample_ball(rng, 2, spec.n, p, cap)
-    if cfg.ksection == "auto":  # two batches, of 1 and of 4: their costs calibrate k-section
-        pre = obj.value(np.zeros((1, spec.n)))
-        pre4 = obj.value(np.concatenate([zq, zq]))
-    else:
-        both = obj.value(np.concatenate([np.zeros((1, spec.n)), zq, zq]))
-        pre, pre4 = both.take(slice(0, 1)), both.take(slice(1, 5))
-    if _differs(pre4.loss[0:2], pre4.loss[2:4]) or np.any(pre4.failed[0:2] != pre4.failed[2:4]):
-        flags.append("stochastic-loop")
-        signals.append(("stochastic-loop", 0.0))
-    inv_sets: tuple = ()
-    inv_rollouts = inv_steps = 0
-    warm: list[np.ndarray] = []
-    hints: list[float] = []
-    extra: dict = {}
-    if pre.failed[0]:
-        flags.append("equilibrium-fails")
-        r_hi, cex_z, cex_loss, cex_phase = 0.0, np.zeros(spec.n), float(pre.loss[0]), "precheck"
+    def reopen_if_crossed(self) -> None:
+        """A failure at or below ``r_lo`` sends ``r_lo`` down to the largest clean level below ``r_hi``."""
+        if self.r_hi <= self.r_lo:
+            self.reopened.add(self.cex_source)
+            self.reopens += 1
+            self.r_lo = max((h.r for h in self.history if not h.found and h.r < self.r_hi), default=0.0)
+
+
+class ROASearch:
+    """One ROA estimate: the search of :func:`estimate_roa` as named steps around an explicit :class:`SearchState`.
+
+    ``ROASearch(loop, config, C=..., warm_start=..., progress=...).run()`` is the core; :func:`estimate_roa` is its
+    keyword convenience. The constructor takes a whole :class:`~roa_gym.config.AttackConfig` and no loose settings;
+    it resolves it against the loop's spec (the gradient mode where it is None, then horizon, delta and the
+    criterion's parameter: resolving twice changes nothing), checks C and the cap, and builds the objective: an
+    invalid setting fails here, before any rollout. :meth:`run` then takes the steps, each a method:
+
+    1. :meth:`precheck`: x_e, and two starts rolled out twice (is the loop deterministic, does x_e hold?);
+    2. :meth:`seed`: the warm starts and radius hints, then the invariant-set search (:meth:`seed_invariant_sets`);
+    3. rounds of :meth:`bisect` (levels: :meth:`next_radii`, :meth:`level`, :meth:`take_levels`, :meth:`react`,
+       :meth:`ray`) and :meth:`check` (the sampling check), until a check is clean or its budget is spent;
+    4. :meth:`result`: the flags (:meth:`final_flags`), the profile (:meth:`profile`) and the :class:`ROAEstimate`.
+
+    A search runs once (its random generator and rollout counts are part of the state): build another for another
+    estimate.
+
+    Attributes:
+        loop, spec: the closed loop and its spec.
+        config: the resolved settings (the estimate's ``config``).
+        C: the scaling matrix; cap: the largest radius tried (``r_max``); r_floor: the bracket's absolute floor.
+        obj: the :class:`~roa_gym.gradients.Objective` every rollout goes through (it counts them).
+        rng: the random generator (``config.seed``).
+        state: the :class:`SearchState`.
+    """
+
+    def __init__(self, loop: ClosedLoop, config: AttackConfig, *, C: Any = None, warm_start: Any = None,
+                 progress: Callable[[Level], None] | None = None) -> None:
+        if not isinstance(config, AttackConfig):
+            raise TypeError(f"expected an AttackConfig (estimate_roa takes loose settings), actual value: {config!r}")
+        spec = loop.spec
+        if config.grad is None:
+            config = config.merged(grad="autodiff" if hasattr(loop, "torch_loss") else "fd-forward")
+        cfg = self.config = config.resolved(spec)
+        self.loop, self.spec, self.warm_start, self.progress = loop, spec, warm_start, progress
+        self.C = spec.check_C(C)
+        self.cap = spec.r_max(self.C, cfg.p) if cfg.r_max is None else cfg.r_max
+        if not (self.cap > 0 and math.isfinite(self.cap)):
+            raise ValueError(f"expected a finite r_max > 0 (give the spec an admissible box or pass r_max), "
+                             f"actual value: {self.cap!r}")
+        self.r_floor = self.cap * 1e-6
+        self.invariant_options = _invariant_options(cfg.invariant, spec.n) if cfg.criterion != "survival" else None
+        self.rng = np.random.default_rng(cfg.seed)
+        self.criterion = make_criterion(cfg, spec)
+        self.obj = Objective(loop, self.C, cfg.horizon, cfg.delta, grad=cfg.grad, eps=cfg.eps, criterion=self.criterion)
+        self.obj.track(cfg.p)
+        #: rollouts per start and gradient step (finite differences perturb each coordinate)
+        self.rows_per_start = {"autodiff": 1, "fd-forward": spec.n + 1, "fd-central": 2 * spec.n + 1}[cfg.grad]
+        # a configured budget of at most CHEAP_RESTARTS_MAX restarts is already cheap: the cheap levels would save
+        # less than the confirmation at the end costs (measured on the agents-table budget, restarts=2: 1.4x slower)
+        adaptive = cfg.budget == "adaptive" and cfg.restarts > CHEAP_RESTARTS_MAX
+        self.state = SearchState(budget=BudgetState(adaptive=adaptive, k=1 if cfg.ksection == "auto" else
+                                                    int(cfg.ksection)))
+        self._ran = False
+
+    # ---- the steps --------------------------------------------------------------------------------------------
+    def run(self) -> ROAEstimate:
+        """The estimate: precheck, seed, rounds of bisection and check, result."""
+        if self._ran:
+            raise RuntimeError("an ROASearch runs once (its random draws and counts are spent): build another")
+        self._ran = True
+        t0 = time.perf_counter()
+        timing0 = self.loop.timing() if callable(getattr(self.loop, "timing", None)) else None
+        s = self.state
+        if self.precheck():
+            self.seed()
+        s.budget.full = not s.budget.adaptive or bool(s.signals)
+        s.pending = s.hints.pop(0) if s.hints else None
+        while s.r_hi != 0.0:
+            self.bisect()
+            if not self.check():
+                break
+        return self.result(t0, timing0)
+
+    def precheck(self) -> bool:
+        """x_e itself, and the same two starts twice: is the loop deterministic (else the ``stochastic-loop`` flag),
+        and does x_e hold? A failing x_e closes the bracket at 0 (``equilibrium-fails``). Returns whether x_e holds."""
+        s, obj, n = self.state, self.obj, self.spec.n
+        obj.phase = "precheck"
+        zq = sample_ball(self.rng, 2, n, self.config.p, self.cap)
+        if self.config.ksection == "auto":  # two batches, of 1 and of 4: their costs calibrate k-section
+            pre = obj.value(np.zeros((1, n)))
+            pre4 = obj.value(np.concatenate([zq, zq]))
+        else:
+            both = obj.value(np.concatenate([np.zeros((1, n)), zq, zq]))
+            pre, pre4 = both.take(slice(0, 1)), both.take(slice(1, 5))
+        if _differs(pre4.loss[0:2], pre4.loss[2:4]) or np.any(pre4.failed[0:2] != pre4.failed[2:4]):
+            s.flags.append("stochastic-loop")
+            s.signals.append(("stochastic-loop", 0.0))
+        if not pre.failed[0]:
+            return True
+        s.flags.append("equilibrium-fails")
+        s.r_hi, s.cex_z, s.cex_loss, s.cex_source = 0.0, np.zeros(n), float(pre.loss[0]), "precheck"
         # what the rollout from x_e did, so that the scorecard can say why (roa_gym.criteria.explain_...)
-        extra["equilibrium"] = {"loss": float(pre.loss[0]), "terminated": bool(pre.terminated[0]),
-                                "diverged": bool(pre.diverged[0]), "steps": int(pre.steps[0])}
-    else:
-        warm, hints = _warm_starts(warm_start, obj, Cm, p, cap)
-        if inv_opts is not None:
-            from roa_gym.invariant import find_invariant_sets
+        s.extra["equilibrium"] = {"loss": float(pre.loss[0]), "terminated": bool(pre.terminated[0]),
+                                  "diverged": bool(pre.diverged[0]), "steps": int(pre.steps[0])}
+        return False
 
-            found = find_invariant_sets(loop, Cm, p, cap, dl, rng, **inv_opts)
-            inv_rollouts, inv_steps = found.n_rollouts, found.n_steps
-            if found.sets:
-                obj.phase = "invariant"
-                zs = obj.to_z(np.asarray([s.x for s in found.sets]))
-                out = obj.value(zs)  # does each still fail when rolled out for T? (a saddle may drift off)
-                inv_sets = tuple(replace(s, fails_at_T=bool(f)) for s, f in zip(found.sets, out.failed))
-                flags.append("invariant-set-found")
-                s0 = inv_sets[0]
-                absorb((s0.norm, zs[0], s0.loss, "invariant"))
-                # seeds for the levels below the nearest set: the set itself and, for a saddle, two
-                # steps along its stable manifold (starts there are drawn in towards it)
-                warm.append(zs[0][None])
-                if s0.kind == "saddle":
-                    for sgn in (1.0, -1.0):
-                        warm.append((zs[0] + sgn * 0.05 * s0.norm * np.asarray(s0.stable_dirs[0]))[None])
-        absorb()
-    r_floor = cap * 1e-6
-    check_n = check_fail = 0
-    check_r = 0.0
-    upper = float("nan")
-    first_check_at: int | None = None
+    def seed(self) -> None:
+        """Starting points and radius hints from the warm start, the failing invariant sets, and the nearest failure
+        seen so far as ``r_hi``."""
+        s = self.state
+        s.warm, s.hints = _warm_starts(self.warm_start, self.obj, self.C, self.config.p, self.cap)
+        if self.invariant_options is not None:
+            self.seed_invariant_sets()
+        self.absorb()
 
-    def over_budget() -> bool:
-        return first_check_at is not None and obj.n_rollouts - first_check_at >= check_budget
+    def seed_invariant_sets(self) -> None:
+        """Failing fixed points and orbits (:func:`~roa_gym.invariant.find_invariant_sets`): the nearest bounds
+        ``r_hi``, and seeds the levels below it: the set itself and, for a saddle, two steps along its stable
+        manifold (starts there are drawn in towards it)."""
+        s, obj, cfg = self.state, self.obj, self.config
+        found = find_invariant_sets(self.loop, self.C, cfg.p, self.cap, cfg.delta, self.rng, **self.invariant_options)
+        s.invariant_rollouts, s.invariant_steps = found.n_rollouts, found.n_steps
+        if not found.sets:
+            return
+        obj.phase = "invariant"
+        zs = obj.to_z(np.asarray([x.x for x in found.sets]))
+        out = obj.value(zs)  # does each still fail when rolled out for T? (a saddle may drift off)
+        s.invariant_sets = tuple(replace(x, fails_at_T=bool(f)) for x, f in zip(found.sets, out.failed))
+        s.flags.append("invariant-set-found")
+        s0 = s.invariant_sets[0]
+        self.absorb((s0.norm, zs[0], s0.loss, "invariant"))
+        s.warm.append(zs[0][None])
+        if s0.kind == "saddle":
+            for sgn in (1.0, -1.0):
+                s.warm.append((zs[0] + sgn * 0.05 * s0.norm * np.asarray(s0.stable_dirs[0]))[None])
 
-    def done() -> bool:
-        if r_hi == math.inf:
-            return r_lo >= cap
-        return r_hi - r_lo <= rtol * r_hi or r_hi <= r_floor
-
-    # a configured budget of at most CHEAP_RESTARTS_MAX restarts is already cheap: the cheap levels would save less
-    # than the confirmation at the end costs (measured on the agents-table budget, restarts=2: 1.4x slower)
-    adaptive = cfg.budget == "adaptive" and restarts > CHEAP_RESTARTS_MAX
-    full = not adaptive or bool(signals)
-    verified = 0.0  # the largest radius cleared at the full budget
-    verify: float | None = None  # a cleared radius to attack again at the full budget (after an escalation)
-    confirmed: float | None = None  # the radius the cheap search closed on, attacked again at the full budget
-    per_row = {"autodiff": 1, "fd-forward": spec.n + 1, "fd-central": 2 * spec.n + 1}[grad]
-    auto_k = cfg.ksection == "auto"
-    k_sec, k_cost = (1, None) if auto_k else (int(cfg.ksection), None)
-    k_used: dict[int, int] = {}
-
-    def pick_k() -> int:
-        """k for the next pass: the configured one, or chosen from the value batches measured so far."""
-        nonlocal k_sec, k_cost
-        if auto_k:
-            n_starts = (2 if cfg.warm_levels else 0) + max(1, restarts if full else min(restarts, 1))
-            k_sec, k_cost = choose_k(obj.value_times, n_starts * per_row)
-        return k_sec
-
-    def escalate(signal: str, at: float) -> None:
-        nonlocal full, verify
-        if not any(s_ == signal for s_, _ in signals):
-            signals.append((signal, float(at)))
-        if adaptive and not full:
-            full = True
-            if r_lo > verified and r_lo > 0:
-                verify = r_lo
-
-    r = hints.pop(0) if hints else None
-    while not (r_hi == 0.0):
+    def bisect(self) -> None:
+        """One round of levels: until the bracket closes (and no cleared radius awaits its full-budget attack), or
+        ``max_levels`` levels, or the check's budget is spent."""
         levels = 0
-        while (verify is not None or not done()) and levels < max_levels and not over_budget():
-            if verify is not None and verify < r_hi:
-                radii, verify = [verify], None
-            else:
-                verify = None
-                radii = _next_radii(r_lo, r_hi, cap, hints, pick_k(), r, cfg.bisection)
-            k_used[len(radii)] = k_used.get(len(radii), 0) + 1
+        while ((self.state.budget.verify is not None or not self.done()) and levels < self.config.max_levels
+               and not self.over_budget()):
+            self.level(self.next_radii())
             levels += 1
-            lt = time.perf_counter()
-            starts = []
-            if cfg.warm_levels or not history:
-                starts = list(warm)
-                if cex_z is not None:
-                    starts.insert(0, cex_z[None])
-                if best_z is not None:
-                    starts.append(best_z[None])
-            res_all = attack_radii(obj, radii, p, rng, restarts=restarts if full else min(restarts, 1), steps=steps,
-                                   update=update, alpha=alpha, warm_starts=starts if cfg.warm_levels else None,
-                                   patience=patience, probes=probes,
-                                   line_points=line_points, extend=EXTEND, accelerate=cfg.accelerate)
-            reopens_before = reopens[0]
-            for res in res_all:
-                if not res.found:
-                    r_lo = max(r_lo, res.r)
-                    if full:
-                        verified = max(verified, res.r)
-            absorb()
-            wall = (time.perf_counter() - lt) / len(res_all)
-            for res in res_all:
-                lvl = Level(r=float(res.r), found=res.found, best_loss=float(res.best_loss),
-                            n_rollouts=res.n_rollouts, iterations=res.iterations, wall_s=wall, grad_max=res.grad_max,
-                            source=res.source, r_lo=float(r_lo), r_hi=float(r_hi))
-                history.append(lvl)
-                if progress is not None:
-                    progress(lvl)
-            clean = [x for x in res_all if not x.found]
-            found_ = [x for x in res_all if x.found]
-            best_z = (max(clean, key=lambda x: x.r).z_best if clean else min(found_, key=lambda x: x.r).z_best)
-            # signals that the cheap budget may miss what is there
-            if cfg.warm_levels and starts and any(x.source == "probe" for x in found_):
-                escalate("probe-beat-warm-start", min(x.r for x in found_ if x.source == "probe"))
-            if reopens[0] > reopens_before:
-                escalate("bracket-reopened", r_hi)
-            # the flat-loss flag's test (the last two clean levels flat), once the bracket has closed: deep inside
-            # the ROA a flat loss is what converging looks like, next to r_hi it means the gradients are blind
-            flat = _flat_last_levels(history, crit.loss_scale) if done() else []
-            if flat:
-                escalate("flat-loss", flat[-1].r)
-            if found_ and ray_points and cex_z is not None:
-                obj.phase = "ray"
-                before = obj.n_rollouts
-                hit = _ray_search(obj, cex_z, r_lo, r_hi, p, ray_points)
-                absorb()
-                if hit is not None:
-                    history.append(Level(r=float(r_hi), found=True, best_loss=cex_loss,
-                                         n_rollouts=obj.n_rollouts - before, iterations=0, wall_s=0.0, source="ray",
-                                         r_lo=float(r_lo), r_hi=float(r_hi)))
-            r = None
-            if adaptive and not full and done() and r_lo > 0 and verify is None:
-                # the cheap search has closed the bracket: attack its r_lo once at the configured budget before
-                # reporting it (a failure there reopens the bracket, a signal, and the search goes on at that budget)
-                full, verify, confirmed = True, r_lo, r_lo
-        radius = r_lo
-        if not (n_check and radius > 0) or over_budget():
-            break
-        # Sampling check: uniform draws inside B(radius). A failing draw is a counterexample the attack
-        # missed: it becomes r_hi, and (while the budget lasts) the bisection resumes below it. The adaptive
-        # budget's first check is n_check / CHEAP_CHECK draws, the full one once a signal has fired.
-        obj.phase = "check"
-        m_check = int(n_check) if not adaptive or signals else max(1, int(n_check) // CHEAP_CHECK)
-        zs = sample_ball(rng, m_check, spec.n, p, radius)
-        out = obj.value(zs)
-        check_n, check_fail, check_r = m_check, int(out.failed.sum()), float(radius)
-        upper = clopper_pearson_upper(check_fail, check_n)
-        if first_check_at is None:
-            first_check_at = obj.n_rollouts
-        if check_fail == 0:
-            break
-        absorb()
-        history.append(Level(r=float(r_hi), found=True, best_loss=cex_loss, n_rollouts=m_check, iterations=0,
-                             wall_s=0.0, source="check", r_lo=float(r_lo), r_hi=float(r_hi)))
-        escalate("check-found", r_hi)
-        if obj.n_rollouts - first_check_at + n_check > check_budget:
-            break  # no budget for another check: report this one, below its failures
-    radius = r_lo
-    if check_fail:
-        flags.append("check-failures")
-    if reopened & {"probe", "check"}:
-        flags.append("probes-beat-gradients")
-    if _flat_last_levels(history, crit.loss_scale):
-        flags.append("flat-loss")
-    if "equilibrium-fails" not in flags and r_hi <= ISOLATED * cap:
-        flags.append("isolated-equilibrium")
 
-    cex = None if cex_z is None else tuple(float(v) for v in obj.to_x(cex_z[None])[0])
-    wall = time.perf_counter() - t0
-    profile = {**obj.profile(), "invariant_rollouts": int(inv_rollouts), "wall_s": wall,
-               "levels": int(sum(k_used.values())),
-               "radii_per_pass": {str(k): int(v) for k, v in sorted(k_used.items())},
-               "budget": "full" if signals or not adaptive else "cheap, confirmed at the full budget"
-               if confirmed is not None else "cheap"}
-    if k_cost is not None:
-        profile["k_calibration"] = k_cost
-    timing1 = loop.timing() if timing0 is not None else None
-    if timing1 is not None:  # the black-box engine's own split of the simulate time
-        profile.update({k: timing1[k] - timing0[k] for k in ("policy_s", "env_s", "render_s") if k in timing1})
-    return ROAEstimate(
-        radius=float(radius), r_lo=float(r_lo), r_hi=float(r_hi), r_max=float(cap), at_cap=r_hi == math.inf,
-        counterexample=cex, counterexample_loss=float(cex_loss), p=p,
-        C=tuple(map(tuple, Cm.tolist())), horizon=T, delta=dl, grad=grad, update=update,
-        restarts=int(restarts), steps=int(steps), probes=int(probes), ray_points=int(ray_points),
-        rtol=float(rtol), eps=float(eps), alpha=float(alpha),
-        tail_from=tail_from, seed=int(seed), n_rollouts=int(obj.n_rollouts),
-        wall_s=wall, history=tuple(history), check_n=check_n,
-        check_failures=check_fail, check_upper95=upper, check_r=check_r,
-        best_z=None if best_z is None else tuple(float(v) for v in best_z),
-        flags=tuple(f for f in FLAGS if f in flags), counterexample_source=cex_phase,
-        invariant_sets=inv_sets, invariant_rollouts=int(inv_rollouts), invariant_steps=int(inv_steps),
-        check_budget=int(check_budget), n_check=int(n_check), config=cfg, profile=profile, extra=extra,
-        signals=tuple((str(a), float(b)) for a, b in signals),
-    )
+    def next_radii(self) -> list[float]:
+        """The radii of the next pass: a cleared radius awaiting its full-budget attack, else :func:`_next_radii`
+        (the pending hint first, k from :meth:`pick_k`)."""
+        s, b = self.state, self.state.budget
+        if b.verify is not None and b.verify < s.r_hi:
+            radii, b.verify = [b.verify], None
+        else:
+            b.verify = None
+            radii = _next_radii(s.r_lo, s.r_hi, self.cap, s.hints, self.pick_k(), s.pending, self.config.bisection)
+        b.k_used[len(radii)] = b.k_used.get(len(radii), 0) + 1
+        return radii
+
+    def level(self, radii: list[float]) -> None:
+        """One level (a pass of k radii): attack them, take what they found, react to it; after a failure, the line
+        search along the counterexample's ray; once the cheap search has closed the bracket, its ``r_lo`` is
+        attacked again at the configured budget before it is reported (a failure there reopens the bracket, a
+        signal, and the search goes on at that budget)."""
+        s, b, cfg = self.state, self.state.budget, self.config
+        lt = time.perf_counter()
+        starts = self.level_starts()
+        res_all = attack_radii(self.obj, radii, cfg.p, self.rng, restarts=cfg.restarts if b.full else
+                               min(cfg.restarts, 1), steps=cfg.steps, update=cfg.update, alpha=cfg.alpha,
+                               warm_starts=starts if cfg.warm_levels else None, patience=cfg.patience,
+                               probes=cfg.probes, line_points=cfg.line_points, extend=EXTEND,
+                               accelerate=cfg.accelerate)
+        reopens_before = s.reopens
+        self.take_levels(res_all, lt)
+        found = [x for x in res_all if x.found]
+        self.react(found, starts, reopens_before)
+        if found and cfg.ray_points and s.cex_z is not None:
+            self.ray()
+        s.pending = None
+        if b.adaptive and not b.full and self.done() and s.r_lo > 0 and b.verify is None:
+            b.full, b.verify, b.confirmed = True, s.r_lo, s.r_lo
+
+    def level_starts(self) -> list[np.ndarray]:
+        """The warm starts of a level (the counterexample, the warm-start points, the last best point): every
+        level's with ``warm_levels``, else the first level's only (where they only mark that warm starts exist)."""
+        s = self.state
+        starts = []
+        if self.config.warm_levels or not s.history:
+            starts = list(s.warm)
+            if s.cex_z is not None:
+                starts.insert(0, s.cex_z[None])
+            if s.best_z is not None:
+                starts.append(s.best_z[None])
+        return starts
+
+    def take_levels(self, res_all: list, t_start: float) -> None:
+        """A pass's results: clean radii raise ``r_lo``, failures lower ``r_hi`` (:meth:`absorb`), one
+        :class:`Level` each in the history (and to ``progress``), and the pass's best point."""
+        s, b = self.state, self.state.budget
+        for res in res_all:
+            if not res.found:
+                s.r_lo = max(s.r_lo, res.r)
+                if b.full:
+                    b.verified = max(b.verified, res.r)
+        self.absorb()
+        wall = (time.perf_counter() - t_start) / len(res_all)
+        for res in res_all:
+            lvl = Level(r=float(res.r), found=res.found, best_loss=float(res.best_loss), n_rollouts=res.n_rollouts,
+                        iterations=res.iterations, wall_s=wall, grad_max=res.grad_max, source=res.source,
+                        r_lo=float(s.r_lo), r_hi=float(s.r_hi))
+            s.history.append(lvl)
+            if self.progress is not None:
+                self.progress(lvl)
+        clean = [x for x in res_all if not x.found]
+        s.best_z = (max(clean, key=lambda x: x.r).z_best if clean else
+                    min((x for x in res_all if x.found), key=lambda x: x.r).z_best)
+
+    def react(self, found: list, starts: list[np.ndarray], reopens_before: int) -> None:
+        """The signals of a level that the cheap budget may miss what is there (:data:`SIGNALS`): a probe beat the
+        warm starts, the bracket reopened, or (once the bracket has closed) the last clean levels were flat: deep
+        inside the ROA a flat loss is what converging looks like, next to ``r_hi`` it means the gradients are
+        blind."""
+        s = self.state
+        if self.config.warm_levels and starts and any(x.source == "probe" for x in found):
+            self.escalate("probe-beat-warm-start", min(x.r for x in found if x.source == "probe"))
+        if s.reopens > reopens_before:
+            self.escalate("bracket-reopened", s.r_hi)
+        flat = _flat_last_levels(s.history, self.criterion.loss_scale) if self.done() else []
+        if flat:
+            self.escalate("flat-loss", flat[-1].r)
+
+    def ray(self) -> None:
+        """The line search along the counterexample's ray (:func:`_ray_search`), recorded as a level of its own
+        where it found a nearer failure."""
+        s, obj = self.state, self.obj
+        obj.phase = "ray"
+        before = obj.n_rollouts
+        hit = _ray_search(obj, s.cex_z, s.r_lo, s.r_hi, self.config.p, self.config.ray_points)
+        self.absorb()
+        if hit is not None:
+            s.history.append(Level(r=float(s.r_hi), found=True, best_loss=s.cex_loss,
+                                   n_rollouts=obj.n_rollouts - before, iterations=0, wall_s=0.0, source="ray",
+                                   r_lo=float(s.r_lo), r_hi=float(s.r_hi)))
+
+    def check(self) -> bool:
+        """The sampling check: uniform draws inside ``B(r_lo)``. A failing draw is a counterexample the attack
+        missed: it becomes ``r_hi``, and (while the budget lasts) the bisection resumes below it. The adaptive
+        budget's first check is ``n_check / CHEAP_CHECK`` draws, the full one once a signal has fired.
+
+        Returns:
+            True when the bisection should resume (the check found failures, budget is left for another check).
+        """
+        s, c, cfg = self.state, self.state.check, self.config
+        if not (cfg.n_check and s.r_lo > 0) or self.over_budget():
+            return False
+        self.obj.phase = "check"
+        m = int(cfg.n_check) if not s.budget.adaptive or s.signals else max(1, int(cfg.n_check) // CHEAP_CHECK)
+        out = self.obj.value(sample_ball(self.rng, m, self.spec.n, cfg.p, s.r_lo))
+        c.n, c.failures, c.r = m, int(out.failed.sum()), float(s.r_lo)
+        c.upper95 = clopper_pearson_upper(c.failures, c.n)
+        if c.first_at is None:
+            c.first_at = self.obj.n_rollouts
+        if c.failures == 0:
+            return False
+        self.absorb()
+        s.history.append(Level(r=float(s.r_hi), found=True, best_loss=s.cex_loss, n_rollouts=m, iterations=0,
+                               wall_s=0.0, source="check", r_lo=float(s.r_lo), r_hi=float(s.r_hi)))
+        self.escalate("check-found", s.r_hi)
+        # no budget for another check: report this one, below its failures
+        return self.obj.n_rollouts - c.first_at + cfg.n_check <= cfg.effective_check_budget
+
+    def result(self, t0: float, timing0: dict | None) -> ROAEstimate:
+        """The frozen :class:`ROAEstimate` (``t0``: when the run started; ``timing0``: the loop's own timing then)."""
+        s, c = self.state, self.state.check
+        self.final_flags()
+        cex = None if s.cex_z is None else tuple(float(v) for v in self.obj.to_x(s.cex_z[None])[0])
+        wall = time.perf_counter() - t0
+        return ROAEstimate(
+            radius=float(s.r_lo), r_lo=float(s.r_lo), r_hi=float(s.r_hi), r_max=float(self.cap),
+            at_cap=s.r_hi == math.inf, counterexample=cex, counterexample_loss=float(s.cex_loss),
+            C=tuple(map(tuple, self.C.tolist())), n_rollouts=int(self.obj.n_rollouts), wall_s=wall, config=self.config,
+            history=tuple(s.history), check_n=c.n, check_failures=c.failures, check_upper95=c.upper95, check_r=c.r,
+            best_z=None if s.best_z is None else tuple(float(v) for v in s.best_z),
+            flags=tuple(f for f in FLAGS if f in s.flags), counterexample_source=s.cex_source,
+            invariant_sets=s.invariant_sets, invariant_rollouts=int(s.invariant_rollouts),
+            invariant_steps=int(s.invariant_steps), profile=self.profile(wall, timing0), extra=s.extra,
+            signals=tuple((str(a), float(b)) for a, b in s.signals),
+        )
+
+    # ---- the state's bookkeeping --------------------------------------------------------------------------------
+    def absorb(self, extra: tuple[float, np.ndarray, float, str] | None = None) -> None:
+        """Take the nearest failing point seen (the objective's, then ``extra``) as ``r_hi``; a failure at or below
+        ``r_lo`` reopens the bracket."""
+        self.state.take(self.obj.nearest_failure())
+        self.state.take(extra)
+        self.state.reopen_if_crossed()
+
+    def done(self) -> bool:
+        """The bracket has closed: within rtol (or below the floor), or the cap cleared with no failure known."""
+        s = self.state
+        if s.r_hi == math.inf:
+            return s.r_lo >= self.cap
+        return s.r_hi - s.r_lo <= self.config.rtol * s.r_hi or s.r_hi <= self.r_floor
+
+    def over_budget(self) -> bool:
+        """The check's budget (rollouts after the first check) is spent."""
+        c = self.state.check
+        return c.first_at is not None and self.obj.n_rollouts - c.first_at >= self.config.effective_check_budget
+
+    def pick_k(self) -> int:
+        """k for the next pass: the configured one, or chosen from the value batches measured so far."""
+        b, cfg = self.state.budget, self.config
+        if cfg.ksection == "auto":
+            n_starts = (2 if cfg.warm_levels else 0) + max(1, cfg.restarts if b.full else min(cfg.restarts, 1))
+            b.k, b.k_cost = choose_k(self.obj.value_times, n_starts * self.rows_per_start)
+        return b.k
+
+    def escalate(self, signal: str, at: float) -> None:
+        """Record a signal (once, with the radius where it fired); under the cheap budget, switch to the full one
+        and attack ``r_lo`` again at it unless it was cleared there already."""
+        s, b = self.state, self.state.budget
+        if not any(name == signal for name, _ in s.signals):
+            s.signals.append((signal, float(at)))
+        if b.adaptive and not b.full:
+            b.full = True
+            if s.r_lo > b.verified and s.r_lo > 0:
+                b.verify = s.r_lo
+
+    def final_flags(self) -> None:
+        """The flags known only at the end: check failures left, failures that random points found below cleared
+        levels, a flat loss on the last clean levels, and an isolated equilibrium."""
+        s = self.state
+        if s.check.failures:
+            s.flags.append("check-failures")
+        if s.reopened & {"probe", "check"}:
+            s.flags.append("probes-beat-gradients")
+        if _flat_last_levels(s.history, self.criterion.loss_scale):
+            s.flags.append("flat-loss")
+        if "equilibrium-fails" not in s.flags and s.r_hi <= ISOLATED * self.cap:
+            s.flags.append("isolated-equilibrium")
+
+    def profile(self, wall: float, timing0: dict | None) -> dict:
+        """Where the rollouts and the time went: the objective's counts, the levels, k-section's passes, the budget,
+        and the black-box engine's own split of the simulate time."""
+        s, b = self.state, self.state.budget
+        budget = ("full" if s.signals or not b.adaptive else
+                  "cheap, confirmed at the full budget" if b.confirmed is not None else "cheap")
+        prof = {**self.obj.profile(), "invariant_rollouts": int(s.invariant_rollouts), "wall_s": wall,
+                "levels": int(sum(b.k_used.values())),
+                "radii_per_pass": {str(k): int(v) for k, v in sorted(b.k_used.items())}, "budget": budget}
+        if b.k_cost is not None:
+            prof["k_calibration"] = b.k_cost
+        timing1 = self.loop.timing() if timing0 is not None else None
+        if timing1 is not None:
+            prof.update({k: timing1[k] - timing0[k] for k in ("policy_s", "env_s", "render_s") if k in timing1})
+        return prof
 
 
 def _flat_last_levels(history: list[Level], scale: float) -> list[Level]:
@@ -814,8 +1038,8 @@ def _warm_starts(warm_start: Any, obj: Objective, Cm: np.ndarray, p: float,
     return warm, hints
 
 
-__all__ = ["ROAEstimate", "Level", "FLAGS", "SIGNALS", "choose_k", "estimate_roa", "clopper_pearson_upper", "to_sphere",
-           "flag_disagreement",
+__all__ = ["ROAEstimate", "Level", "FLAGS", "SIGNALS", "SETTING_VIEWS", "choose_k", "estimate_roa", "ROASearch",
+           "SearchState", "CheckState", "BudgetState", "clopper_pearson_upper", "to_sphere", "flag_disagreement",
            "brackets_conflict"]
 
 
