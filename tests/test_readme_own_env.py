@@ -65,3 +65,12 @@ def test_readme_torch_closed_loop_runs_as_shown(capsys):
     loop = namespace["loop"]
     est = namespace["estimate_roa"](loop, p=2, seed=0, restarts=1, steps=3, n_check=0)
     assert np.allclose(np.asarray(est.C, float), np.diag([1 / np.pi, 1 / 8]))  # the spec's scale, not I
+
+
+def test_readme_stays_a_manual(repo):
+    """At most 400 lines, results on the docs pages: no generated block, and every docs link it has resolves."""
+    text = (repo / "README.md").read_text()
+    assert len(text.splitlines()) <= 400
+    assert "<!-- BEGIN" not in text
+    links = re.findall(r"\]\(((?:docs|agents)/[^)#]+)(?:#[^)]*)?\)", text)
+    assert links and [link for link in links if not (repo / link).is_file()] == []
