@@ -59,12 +59,15 @@ observations into the agent's actions exactly as in training, plus the facts a s
 Normalisation is applied before frame stacking (the rl-zoo order). ``agent.toml`` is read with ``tomllib``
 (reading a card runs no code) and written with ``tomli_w``.
 
-Example:
-    >>> from roa_gym.bundles import save_bundle, load_bundle      # doctest: +SKIP
-    >>> save_bundle("agents/sac-pendulum", model, task="Pendulum-v1",
-    ...             evaluation={"mean_return": -150.0, "episodes": 10})
-    >>> card = load_bundle("agents/sac-pendulum"); card.algorithm
-    'SAC'
+Example (an SB3 model is saved the same way, as ``model.zip`` with ``algorithm = "SAC"`` and so on):
+    >>> import os, tempfile, gymnasium as gym, torch
+    >>> from roa_gym.bundles import save_bundle, load_bundle
+    >>> env = gym.make("Pendulum-v1")
+    >>> folder = save_bundle(os.path.join(tempfile.mkdtemp(), "linear-pendulum"), torch.nn.Linear(3, 1),
+    ...                      task="Pendulum-v1", observation_space=env.observation_space,
+    ...                      action_space=env.action_space, evaluation={"mean_return": -150.0, "episodes": 10})
+    >>> card = load_bundle(folder); card.algorithm, card.checkpoint
+    ('TorchScript', 'model.pt')
 """
 
 from __future__ import annotations
@@ -80,7 +83,10 @@ from typing import Any
 import numpy as np
 import tomli_w
 
-from roa_gym.errors import PolicyLoadError
+from roa_gym.errors import PolicyLoadError, check_keys
+from roa_gym.paths import file_sha256
+from roa_gym.preprocess import ObsNormalizer, load_vecnormalize
+from roa_gym.sb3_zip import canonical_algo, detect_algo, read_zip_data
 
 CARD_NAME = "agent.toml"
 FORMAT = 1
@@ -146,7 +152,6 @@ class AgentCard:
 
     def normalizer(self):
         """The frozen :class:`~roa_gym.preprocess.ObsNormalizer`, or None."""
-        from roa_gym.preprocess import ObsNormalizer, load_vecnormalize
 
         norm = self.observation.get("normalize")
         if norm is None or norm is False:
@@ -289,7 +294,6 @@ def load_bundle(path: str | os.PathLike, *, verify: bool = True) -> AgentCard:
     Raises:
         PolicyLoadError: missing / unparsable card, missing keys, missing checkpoint, hash mismatch.
     """
-    from roa_gym.paths import file_sha256
 
     cp = card_path(path)
     if not cp.is_file():
@@ -352,7 +356,6 @@ def load_bundle(path: str | os.PathLike, *, verify: bool = True) -> AgentCard:
 
 def _check_card_keys(raw: dict, cp: pathlib.Path) -> None:
     """Refuse keys no loader reads (a typo such as ``frame_stak`` would silently mean 1)."""
-    from roa_gym.errors import check_keys
 
     top = {"format"} | {f.name for f in dataclasses.fields(AgentCard)} - {"folder", "checkpoint_path", "raw"}
     check_keys(raw, top, where="the top level", file=cp, error=PolicyLoadError)
@@ -428,7 +431,6 @@ def save_bundle(
     Raises:
         PolicyLoadError: existing bundle without ``overwrite``, unsupported model, missing spaces.
     """
-    from roa_gym.paths import file_sha256
 
     folder = pathlib.Path(folder)
     cp = folder / CARD_NAME
@@ -497,7 +499,6 @@ def save_bundle(
 
 
 def _normalizer_of(vecnormalize: Any):
-    from roa_gym.preprocess import ObsNormalizer, load_vecnormalize
 
     if vecnormalize is None:
         return None
@@ -520,7 +521,6 @@ def _write_checkpoint(folder: pathlib.Path, model: Any, algorithm: str | None) -
         if not src.is_file():
             raise PolicyLoadError(f"expected a checkpoint file at {src}, actual value: no such file; check the path")
         if src.suffix == ".zip":
-            from roa_gym.sb3_zip import detect_algo, read_zip_data
 
             algo = detect_algo(read_zip_data(src), algorithm, where=str(src))
             dst = folder / "model.zip"
@@ -534,7 +534,6 @@ def _write_checkpoint(folder: pathlib.Path, model: Any, algorithm: str | None) -
     except ImportError:  # pragma: no cover
         BaseAlgorithm = ()  # noqa: N806
     if BaseAlgorithm and isinstance(model, BaseAlgorithm):
-        from roa_gym.sb3_zip import canonical_algo
 
         model.save(folder / "model.zip")
         return "model.zip", canonical_algo(algorithm or type(model).__name__)

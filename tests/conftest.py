@@ -11,6 +11,10 @@ import pytest  # noqa: E402
 
 REPO = pathlib.Path(__file__).resolve().parents[1]
 
+#: helper modules that tests import by name (agents, a broken env), not test modules: `--doctest-modules` (pyproject
+#: addopts) would import them a second time under another name
+collect_ignore = ["data"]
+
 
 @pytest.fixture(autouse=True, scope="session")
 def _one_torch_thread():

@@ -15,10 +15,14 @@ Sources :func:`load_policy` takes:
 - an in-memory SB3 model, torch module, Policy or callable;
 - ``None``: an autonomous system (no action).
 
-Example:
+Example (``project_root()`` is the checkout; ``load_policy("agents/rl-zoo/sac/Pendulum-v1_1")`` from inside it):
+    >>> import numpy as np
     >>> from roa_gym.policies import load_policy
-    >>> policy = load_policy("agents/rl-zoo/sac/Pendulum-v1_1")        # doctest: +SKIP
-    >>> policy.act(obs_batch)                                          # (B, 1) torques in [-2, 2]
+    >>> from roa_gym.recipes import project_root
+    >>> policy = load_policy(project_root() / "agents/rl-zoo/sac/Pendulum-v1_1")
+    >>> obs_batch = np.array([[1.0, 0.0, 0.0], [0.0, 1.0, 0.0]], np.float32)   # (cos, sin, theta_dot)
+    >>> a = policy.act(obs_batch); a.shape, bool(np.all(np.abs(a) <= 2.0))     # (B, 1) torques in [-2, 2]
+    ((2, 1), True)
 """
 
 from __future__ import annotations
@@ -29,11 +33,15 @@ import pathlib
 import re
 from typing import Any
 
+from roa_gym.bundles import CARD_NAME, AgentCard, load_bundle, save_bundle
 from roa_gym.errors import PolicyLoadError
 from roa_gym.policies.base import AutonomousPolicy, Policy, describe_space, file_sha256, spaces_match
+from roa_gym.policies.sb3 import canonical_algo, sb3_policy_from_zip
+from roa_gym.policies.sources import load_torchscript, load_zoo_run, resolve_callable, wrap_object, zoo_run_paths
 from roa_gym.preprocess import FrameStacker, ObsNormalizer, load_vecnormalize
 
 __all__ = [
+    "AgentCard",
     "AutonomousPolicy",
     "FrameStacker",
     "ObsNormalizer",
@@ -48,14 +56,6 @@ __all__ = [
 
 _CALLABLE_SPEC = re.compile(r"^[A-Za-z_][\w.]*:[A-Za-z_][\w.]*$")
 _TORCHSCRIPT_SUFFIXES = (".pt", ".ts", ".pth", ".jit")
-
-
-def __getattr__(name: str) -> Any:
-    if name in ("load_bundle", "save_bundle", "AgentCard"):
-        from roa_gym import bundles
-
-        return getattr(bundles, name)
-    raise AttributeError(f"module 'roa_gym.policies' has no attribute {name!r}")
 
 
 def _env_spaces(env: Any) -> tuple[Any, Any]:
@@ -124,9 +124,6 @@ def _is_channel_transpose(declared, model_space) -> bool:
 
 
 def _load_bundle_policy(path: pathlib.Path, env: Any, *, algo: str | None, trusted: bool) -> Policy:
-    from roa_gym.bundles import load_bundle
-    from roa_gym.policies.sb3 import canonical_algo, sb3_policy_from_zip
-    from roa_gym.policies.sources import load_torchscript, resolve_callable, wrap_object
 
     card = load_bundle(path)
     kind = (algo or card.algorithm).strip()
@@ -175,8 +172,6 @@ def checkpoint_of(source: Any) -> tuple[pathlib.Path | None, Any]:
     Raises:
         PolicyLoadError: as :func:`load_policy` for a path that is no policy source.
     """
-    from roa_gym.bundles import CARD_NAME, load_bundle
-    from roa_gym.policies.sources import zoo_run_paths
 
     if source is None or not isinstance(source, (str, os.PathLike)):
         return None, None
@@ -228,13 +223,6 @@ def load_policy(source: Any, env: Any = None, *, algo: str | None = None, truste
             observation space mismatch, unknown algorithm, YAML tag that would run code, unreproducible
             env wrapper, unsafe pickle.
     """
-    from roa_gym.policies.sources import (
-        load_torchscript,
-        load_zoo_run,
-        resolve_callable,
-        wrap_object,
-        zoo_run_paths,
-    )
 
     if source is None:
         _, act_space = _env_spaces(env)
@@ -262,7 +250,6 @@ def load_policy(source: Any, env: Any = None, *, algo: str | None = None, truste
             f"expected a policy file or folder at {path}, actual value: no such file or folder; check the path "
             "(SB3 .zip, rl-zoo run folder, agent bundle, TorchScript .pt, or pkg.mod:callable)"
         )
-    from roa_gym.bundles import CARD_NAME
 
     if path.is_dir():
         if (path / CARD_NAME).is_file():
@@ -276,7 +263,6 @@ def load_policy(source: Any, env: Any = None, *, algo: str | None = None, truste
         if run is not None and run[0].resolve() == path.resolve():
             policy = load_zoo_run(path.parent, algo=algo, trusted=trusted)
         else:
-            from roa_gym.policies.sb3 import sb3_policy_from_zip
 
             policy = sb3_policy_from_zip(path, algo=algo, trusted=trusted)
     elif path.suffix in _TORCHSCRIPT_SUFFIXES:
