@@ -33,8 +33,15 @@ docs: install
 demo: install
 	roa-gym evaluate
 
+# The whole suite (the tests marked slow included) and the docstring examples of roa_gym/ (pyproject's addopts).
 test: install
 	$(PYTHON) -m pytest -q -n 2 --dist loadgroup --durations=15
+
+# The edit loop (about 2 minutes on 2 cores): everything but the tests marked slow. It skips the install step, so
+# run `make install` (or `make test`) once first.
+.PHONY: test-fast
+test-fast:
+	$(PYTHON) -m pytest -q -n 2 --dist loadgroup -m "not slow" --durations=10
 
 lint:
 	ruff check .
