@@ -32,6 +32,7 @@ _LAZY = {
     "Scorecard": "roa_gym.scorecard",
     "evaluate_agent": "roa_gym.evaluate",
     "AttackConfig": "roa_gym.config",
+    "EvalSettings": "roa_gym.config",
     "Leaderboard": "roa_gym.leaderboard",
     "ROACallback": "roa_gym.callbacks",
 }
