@@ -56,7 +56,7 @@ def test_frame_indices_cap_the_default_frame_count():
 def test_state_task_frames_are_the_task_camera_at_each_state(yin_estimate):
     """The first frame of each panel is what the task's camera shows at that start, rendered independently."""
     task, pol, est = yin_estimate
-    est = dataclasses.replace(est, horizon=10)
+    est = dataclasses.replace(est, config=est.config.merged(horizon=10))  # the settings live in the config
     ro = video.counterexample_rollouts(task, pol, est, render_size=96)
     assert ro.source == "render" and [len(f) for f in ro.frames] == [11, 11] and ro.frames[0][0].shape == (96, 96, 3)
     env = dataclasses.replace(task, render={**task.render, "width": 96, "height": 96}).make_env(render_mode="rgb_array")
