@@ -7,7 +7,8 @@ Pure functions on arrays (shape contract: z and g are (B, n), one row per restar
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
+from typing import Any
 
 import numpy as np
 
@@ -191,298 +192,467 @@ def attack_radii(objective, radii, p: float, rng: np.random.Generator, *, restar
     point whose loss falls below its predecessor's is dropped for the plain step. A level out of steps while its
     loss still accelerates is then extended only where the climb, kept up, would reach the failure threshold within
     another ``steps`` (see :func:`_accelerating`).
+
+    The steps (:class:`_Attack`): the starts (:meth:`_Attack.start`), the probes' value-only batch
+    (:meth:`_Attack.probe`), then gradient iterations (:meth:`_Attack.iterate`) until every row has stopped.
     """
     if update not in UPDATES:
         raise ValueError(f"expected update in {UPDATES}, actual value: {update!r}")
-    p = parse_norm(p)
-    n = objective.spec.n
-    radii = np.sort(np.asarray([float(r) for r in np.atleast_1d(radii)], dtype=np.float64))
-    K = radii.size
-    r0 = float(radii[0])
-    start_rollouts = objective.n_rollouts
-    spent = np.zeros(K)
-    starts = [to_sphere(np.atleast_2d(w), r0, p) for w in (warm_starts or []) if w is not None
-              and np.any(w != 0)]
-    warm = bool(starts)  # usable warm starts (zero rows carry no direction and are dropped)
-    if not probes and restarts > 0:
-        starts.append(sample_sphere(rng, restarts, n, p, r0))
-    if not starts and not probes:
-        starts.append(sample_sphere(rng, 1, n, p, r0))
-    U = _distinct_rows(np.concatenate(starts, axis=0), move_tol * r0) if starts else np.zeros((0, n))
-    scale = radii / r0
+    cfg = _Settings(restarts=restarts, steps=steps, update=update, alpha=alpha, patience=patience,
+                    stall_rtol=stall_rtol, move_tol=move_tol, probes=probes, stop_on_failure=stop_on_failure,
+                    line_points=line_points, extend=extend, accelerate=accelerate)
+    st, P, Pg = _Attack.start(objective, radii, parse_norm(p), rng, cfg, warm_starts)
+    if P is not None and not st.probe(P, Pg):
+        return st.results()
+    st.begin_climb()
+    while st.iterate():
+        pass
+    st.keep_best(st.grp, st.best, st.best_z)  # each radius's best point
+    return st.results()
 
-    def at_radii(V: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Rows V (at r0) at every radius, radius-major, and each row's radius index."""
-        if K == 1:
-            return V, np.zeros(V.shape[0], dtype=int)
-        return (np.concatenate([V * s for s in scale]), np.repeat(np.arange(K), V.shape[0]))
 
-    Z, grp = at_radii(U)
-    P = Pg = None
-    if probes > 0:
-        k_s = (probes + 1) // 2
-        P, Pg = at_radii(np.concatenate([sample_sphere(rng, k_s, n, p, r0), sample_ball(rng, probes - k_s, n, p, r0)]))
-    found_z: list[np.ndarray | None] = [None] * K
-    found_l = np.full(K, np.nan)
-    found_src = [""] * K
-    found_it = np.zeros(K, dtype=int)
-    best_g = np.full(K, -np.inf)
-    bestz_g: list[np.ndarray | None] = [None] * K
-    curve: list[float] = []
-    it = 0
-    grad_max = 0.0
+@dataclass(frozen=True)
+class _Settings:
+    """The keyword settings of one :func:`attack_radii` call (see there)."""
 
-    def charge(groups: np.ndarray, before: int) -> None:
+    restarts: int
+    steps: int
+    update: str
+    alpha: float
+    patience: int
+    stall_rtol: float
+    move_tol: float
+    probes: int
+    stop_on_failure: bool
+    line_points: int
+    extend: int
+    accelerate: bool
+
+
+@dataclass
+class _Batch:
+    """The rows of one gradient iteration: their indices into the batch, points, outcome and (once known) gradient.
+
+    ``pending`` (autodiff warm starts): the backward pass still to run, on the rows ``pend`` of the forward's.
+    ``rejected``: the rows whose combined (Anderson) point lost loss against its predecessor.
+    """
+
+    rows: np.ndarray
+    Za: np.ndarray
+    out: Any
+    ev: Any = None
+    pending: Any = None
+    pend: np.ndarray | None = None
+    loss: np.ndarray | None = None
+    rejected: np.ndarray | None = None
+
+
+@dataclass
+class _Attack:
+    """The state of one :func:`attack_radii` call, and its steps.
+
+    The batch: ``Z`` (one row per start and radius, radius-major), ``grp`` (each row's radius index). Per radius:
+    the rollouts ``spent`` on it, its failing point (``found_z``, ``found_l``, ``found_src``, ``found_it``) and its
+    best point so far (``best_g``, ``bestz_g``). The gradient phase (:meth:`begin_climb`) adds per row: the radius
+    column ``Rc``, the best loss and point, the stall counter, the fixed-point and line-search marks, the central
+    differencing marks, the last loss, which rows still climb, and the Anderson history ``acc``.
+    """
+
+    objective: Any
+    radii: np.ndarray
+    p: float
+    n: int
+    cfg: _Settings
+    warm: bool
+    start_rollouts: int
+    Z: np.ndarray
+    grp: np.ndarray
+    spent: np.ndarray
+    found_z: list[np.ndarray | None]
+    found_l: np.ndarray
+    found_src: list[str]
+    found_it: np.ndarray
+    best_g: np.ndarray
+    bestz_g: list[np.ndarray | None]
+    curve: list[float] = field(default_factory=list)
+    it: int = 0
+    grad_max: float = 0.0
+    first: Any = None  # the outcome of Z's rows from the first value-only batch (warm starts beside the probes)
+    # the gradient phase (begin_climb)
+    Rc: np.ndarray = field(init=False)
+    best: np.ndarray = field(init=False)
+    best_z: np.ndarray = field(init=False)
+    stall: np.ndarray = field(init=False)
+    moved_little: np.ndarray = field(init=False)
+    line_done: np.ndarray = field(init=False)
+    central: np.ndarray = field(init=False)
+    last: np.ndarray = field(init=False)
+    active: np.ndarray = field(init=False)
+    acc: _Anderson | None = field(init=False)
+    autodiff: bool = field(init=False)
+    escalate: bool = field(init=False)
+    extrapolate: bool = field(init=False)
+    limit: int = field(init=False)
+
+    @property
+    def K(self) -> int:
+        """The number of radii."""
+        return self.radii.size
+
+    # ---- the starts ----------------------------------------------------------------------------
+    @classmethod
+    def start(cls, objective, radii, p: float, rng: np.random.Generator, cfg: _Settings,
+              warm_starts: list[np.ndarray] | None) -> tuple[_Attack, np.ndarray | None, np.ndarray | None]:
+        """The state before the first batch, and the probes (points, radius index; None without probes)."""
+        n = objective.spec.n
+        radii = np.sort(np.asarray([float(r) for r in np.atleast_1d(radii)], dtype=np.float64))
+        K = radii.size
+        r0 = float(radii[0])
+        start_rollouts = objective.n_rollouts
+        starts = [to_sphere(np.atleast_2d(w), r0, p) for w in (warm_starts or []) if w is not None
+                  and np.any(w != 0)]
+        warm = bool(starts)  # usable warm starts (zero rows carry no direction and are dropped)
+        if not cfg.probes and cfg.restarts > 0:
+            starts.append(sample_sphere(rng, cfg.restarts, n, p, r0))
+        if not starts and not cfg.probes:
+            starts.append(sample_sphere(rng, 1, n, p, r0))
+        U = _distinct_rows(np.concatenate(starts, axis=0), cfg.move_tol * r0) if starts else np.zeros((0, n))
+        Z, grp = _at_radii(U, radii)
+        P = Pg = None
+        if cfg.probes > 0:
+            k_s = (cfg.probes + 1) // 2
+            P, Pg = _at_radii(np.concatenate([sample_sphere(rng, k_s, n, p, r0),
+                                              sample_ball(rng, cfg.probes - k_s, n, p, r0)]), radii)
+        st = cls(objective, radii, p, n, cfg, warm, start_rollouts, Z, grp, spent=np.zeros(K), found_z=[None] * K,
+                 found_l=np.full(K, np.nan), found_src=[""] * K, found_it=np.zeros(K, dtype=int),
+                 best_g=np.full(K, -np.inf), bestz_g=[None] * K)
+        return st, P, Pg
+
+    # ---- bookkeeping ---------------------------------------------------------------------------
+    def charge(self, groups: np.ndarray, before: int) -> None:
         """The rollouts of the last objective call, shared among the radii of its rows."""
-        d = objective.n_rollouts - before
+        d = self.objective.n_rollouts - before
         if d and groups.size:
-            spent[:] += d * np.bincount(groups, minlength=K) / groups.size
+            self.spent[:] += d * np.bincount(groups, minlength=self.K) / groups.size
 
-    def mark(z: np.ndarray, loss: float, src: str) -> None:
+    def mark(self, z: np.ndarray, loss: float, src: str) -> None:
         """A failing point: every radius whose ball holds it is answered."""
-        nu = float(norm(z[None], p, axis=1)[0])
-        for j in range(K):
-            if found_z[j] is None and radii[j] >= nu * (1 - 1e-9):
-                found_z[j], found_l[j], found_src[j], found_it[j] = z.copy(), float(loss), src, it
+        nu = float(norm(z[None], self.p, axis=1)[0])
+        for j in range(self.K):
+            if self.found_z[j] is None and self.radii[j] >= nu * (1 - 1e-9):
+                self.found_z[j], self.found_l[j] = z.copy(), float(loss)
+                self.found_src[j], self.found_it[j] = src, self.it
 
-    def settle(Zr, failed, loss, groups, src):
+    def settle(self, Zr, failed, loss, groups, src) -> None:
         """Failing rows of one batch: the lowest radius with a failing row, its highest-loss failing row."""
         if not np.any(failed):
             return
         g = int(groups[failed].min())
         cand = failed & (groups == g)
         k = int(np.argmax(np.where(cand, loss, -np.inf)))
-        mark(Zr[k], float(loss[k]), src)
+        self.mark(Zr[k], float(loss[k]), src)
 
-    def results() -> list[LevelResult]:
+    def keep_best(self, groups: np.ndarray, loss: np.ndarray, points: np.ndarray) -> None:
+        """Each radius's best point so far: the highest-loss row of its group, where it beats the one kept."""
+        for j in range(self.K):
+            sel = groups == j
+            if np.any(sel):
+                k = int(np.argmax(np.where(sel, loss, -np.inf)))
+                if loss[k] > self.best_g[j]:
+                    self.best_g[j], self.bestz_g[j] = float(loss[k]), points[k].copy()
+
+    def done(self) -> bool:
+        """Whether the attack ends now: every radius answered (with ``stop_on_failure``)."""
+        return self.cfg.stop_on_failure and all(f is not None for f in self.found_z)
+
+    def climbing(self, rows: np.ndarray) -> np.ndarray:
+        """Which of these rows go on: those of radii not answered yet (all of them if the caller wants the curve)."""
+        return np.array([self.found_z[j] is None or not self.cfg.stop_on_failure for j in self.grp[rows]],
+                        dtype=bool)
+
+    def results(self) -> list[LevelResult]:
+        """One :class:`LevelResult` per radius, ascending."""
         out = []
-        for j in range(K):
-            bl = float(best_g[j]) if np.isfinite(best_g[j]) else float("nan")
-            if found_z[j] is not None:
-                out.append(LevelResult(float(radii[j]), True, found_z[j], float(found_l[j]), found_z[j],
-                                       float(np.nanmax([bl, found_l[j]])), int(round(spent[j])), int(found_it[j]),
-                                       tuple(curve), grad_max, found_src[j]))
+        for j in range(self.K):
+            bl = float(self.best_g[j]) if np.isfinite(self.best_g[j]) else float("nan")
+            if self.found_z[j] is not None:
+                out.append(LevelResult(float(self.radii[j]), True, self.found_z[j], float(self.found_l[j]),
+                                       self.found_z[j], float(np.nanmax([bl, self.found_l[j]])),
+                                       int(round(self.spent[j])), int(self.found_it[j]), tuple(self.curve),
+                                       self.grad_max, self.found_src[j]))
             else:
-                zb = bestz_g[j] if bestz_g[j] is not None else Z[grp == j][0] if np.any(grp == j) else np.zeros(n)
-                out.append(LevelResult(float(radii[j]), False, None, float("nan"), np.array(zb, copy=True), bl,
-                                       int(round(spent[j])), it, tuple(curve), grad_max, ""))
-        total = objective.n_rollouts - start_rollouts
-        if K == 1:
+                sel = self.grp == j
+                zb = self.bestz_g[j]
+                if zb is None:
+                    zb = self.Z[sel][0] if np.any(sel) else np.zeros(self.n)
+                out.append(LevelResult(float(self.radii[j]), False, None, float("nan"), np.array(zb, copy=True), bl,
+                                       int(round(self.spent[j])), self.it, tuple(self.curve), self.grad_max, ""))
+        total = self.objective.n_rollouts - self.start_rollouts
+        if self.K == 1:
             out[0] = replace(out[0], n_rollouts=int(total))
         return out
 
-    def done() -> bool:
-        return stop_on_failure and all(f is not None for f in found_z)
-
-    def climbing(rows: np.ndarray) -> np.ndarray:
-        """Which of these rows go on: those of radii not answered yet (all of them if the caller wants the curve)."""
-        return np.array([found_z[j] is None or not stop_on_failure for j in grp[rows]], dtype=bool)
-
-    first = None  # the outcome of Z's rows from the first value-only batch (warm starts beside the probes)
-    if P is not None:
-        objective.phase = "probe"
-        pts = np.concatenate([Z, P])
-        before = objective.n_rollouts
-        pout = objective.value(pts)
-        charge(np.concatenate([grp, Pg]), before)
-        objective.phase = "gradient"
-        m0 = Z.shape[0]
-        zf = pout.failed[:m0]
-        settle(Z, zf, pout.loss[:m0], grp, "gradient")
-        settle(P, pout.failed[m0:] & np.array([found_z[j] is None for j in Pg], dtype=bool), pout.loss[m0:], Pg,
-               "probe")
-        for j in range(K):  # best points per radius so far
-            sel = np.concatenate([grp, Pg]) == j
-            if np.any(sel):
-                k = int(np.argmax(np.where(sel, pout.loss, -np.inf)))
-                if pout.loss[k] > best_g[j]:
-                    best_g[j], bestz_g[j] = float(pout.loss[k]), pts[k].copy()
-        curve.append(float(np.max(pout.loss)))
-        if done() or (K == 1 and found_z[0] is not None):
-            return results()
-        if restarts > 0:
+    # ---- the probes ----------------------------------------------------------------------------
+    def probe(self, P: np.ndarray, Pg: np.ndarray) -> bool:
+        """The first, value-only batch: the starts beside the probes ``P`` (radius index ``Pg``). The highest-loss
+        probes join the starts (``first`` keeps their outcome); False when the attack ends here."""
+        obj = self.objective
+        obj.phase = "probe"
+        pts = np.concatenate([self.Z, P])
+        before = obj.n_rollouts
+        pout = obj.value(pts)
+        self.charge(np.concatenate([self.grp, Pg]), before)
+        obj.phase = "gradient"
+        m0 = self.Z.shape[0]
+        self.settle(self.Z, pout.failed[:m0], pout.loss[:m0], self.grp, "gradient")
+        self.settle(P, pout.failed[m0:] & np.array([self.found_z[j] is None for j in Pg], dtype=bool),
+                    pout.loss[m0:], Pg, "probe")
+        self.keep_best(np.concatenate([self.grp, Pg]), pout.loss, pts)  # best points per radius so far
+        self.curve.append(float(np.max(pout.loss)))
+        if self.done() or (self.K == 1 and self.found_z[0] is not None):
+            return False
+        if self.cfg.restarts > 0:
             picks = []
-            for j in range(K):
+            for j in range(self.K):
                 sel = np.flatnonzero(Pg == j)
-                picks.append(sel[np.argsort(-pout.loss[m0:][sel])[:restarts]])
+                picks.append(sel[np.argsort(-pout.loss[m0:][sel])[:self.cfg.restarts]])
             pick = np.concatenate(picks)
-            Z = np.concatenate([Z, P[pick]])
-            grp = np.concatenate([grp, Pg[pick]])
-            first = pout.take(np.concatenate([np.arange(m0), m0 + pick]))
+            self.Z = np.concatenate([self.Z, P[pick]])
+            self.grp = np.concatenate([self.grp, Pg[pick]])
+            self.first = pout.take(np.concatenate([np.arange(m0), m0 + pick]))
         else:
-            first = pout.take(np.arange(m0))
-        if Z.shape[0] == 0:
-            return results()
-        order = np.argsort(grp, kind="stable")  # keep rows radius-major
-        Z, grp, first = Z[order], grp[order], first.take(order)
-    objective.phase = "gradient"
-    R = radii[grp]
-    Rc = R[:, None]
-    best = np.full(Z.shape[0], -np.inf)
-    best_z = Z.copy()
-    stall = np.zeros(Z.shape[0], dtype=int)
-    moved_little = np.zeros(Z.shape[0], dtype=bool)
-    line_done = np.zeros(Z.shape[0], dtype=bool)
-    autodiff = getattr(objective, "grad_mode", "") == "autodiff"
-    # fd-forward: a row whose loss fell after a gradient step (its forward differences were biased by the
-    # loss's curvature, as next to a failure boundary) is differenced centrally from then on
-    escalate = getattr(objective, "grad_mode", "") == "fd-forward"
-    extrapolate = escalate and n >= 8
-    central = np.zeros(Z.shape[0], dtype=bool)
-    last = np.full(Z.shape[0], np.nan)
-    # autodiff, and fd where the extrapolation batch can take the combined point as one more candidate
-    anderson = bool(accelerate) and update == "boundary" and p == 2 and (autodiff or extrapolate)
-    acc = _Anderson(Z.shape[0], n) if anderson else None
+            self.first = pout.take(np.arange(m0))
+        if self.Z.shape[0] == 0:
+            return False
+        order = np.argsort(self.grp, kind="stable")  # keep rows radius-major
+        self.Z, self.grp, self.first = self.Z[order], self.grp[order], self.first.take(order)
+        return True
 
-    active = np.array([found_z[j] is None for j in grp], dtype=bool)
-    limit = steps
-    while True:
-        if it == limit and extend > (limit - steps) // max(steps, 1) and _accelerating(
-                curve, threshold=getattr(objective, "delta", None), ahead=steps if accelerate else 0):
-            limit += steps  # out of steps while the loss still accelerates: this level may yet fail
-        need_grad = it < limit
+    # ---- the gradient phase --------------------------------------------------------------------
+    def begin_climb(self) -> None:
+        """The per-row state of the gradient iterations."""
+        obj, cfg, m = self.objective, self.cfg, self.Z.shape[0]
+        obj.phase = "gradient"
+        self.Rc = self.radii[self.grp][:, None]
+        self.best = np.full(m, -np.inf)
+        self.best_z = self.Z.copy()
+        self.stall = np.zeros(m, dtype=int)
+        self.moved_little = np.zeros(m, dtype=bool)
+        self.line_done = np.zeros(m, dtype=bool)
+        self.autodiff = getattr(obj, "grad_mode", "") == "autodiff"
+        # fd-forward: a row whose loss fell after a gradient step (its forward differences were biased by the
+        # loss's curvature, as next to a failure boundary) is differenced centrally from then on
+        self.escalate = getattr(obj, "grad_mode", "") == "fd-forward"
+        self.extrapolate = self.escalate and self.n >= 8
+        self.central = np.zeros(m, dtype=bool)
+        self.last = np.full(m, np.nan)
+        # autodiff, and fd where the extrapolation batch can take the combined point as one more candidate
+        anderson = bool(cfg.accelerate) and cfg.update == "boundary" and self.p == 2 and (
+            self.autodiff or self.extrapolate)
+        self.acc = _Anderson(m, self.n) if anderson else None
+        self.active = np.array([self.found_z[j] is None for j in self.grp], dtype=bool)
+        self.limit = cfg.steps
+
+    def iterate(self) -> bool:
+        """One gradient iteration of the rows still climbing; False once the attack ends."""
+        cfg = self.cfg
+        if self.it == self.limit and cfg.extend > (self.limit - cfg.steps) // max(cfg.steps, 1) and _accelerating(
+                self.curve, threshold=getattr(self.objective, "delta", None),
+                ahead=cfg.steps if cfg.accelerate else 0):
+            self.limit += cfg.steps  # out of steps while the loss still accelerates: this level may yet fail
+        need_grad = self.it < self.limit
         # only the starts still climbing are rolled out: a start stalled for ``patience`` iterations
         # is done (it sits at a local maximum of the loss on the sphere) and costs nothing more
-        rows = np.flatnonzero(active)
+        rows = np.flatnonzero(self.active)
         if not rows.size:
-            break
-        Za = Z[rows]
+            return False
+        b = self.roll_out(rows, need_grad)
+        self.record(b)
+        if self.done():
+            return False
+        self.drop_stopped(b)
+        if not need_grad or not b.rows.size:
+            return False
+        if not self.gradient(b):
+            return False
+        Znew = self.next_points(b)
+        if Znew is None:
+            return False
+        keep = self.climbing(b.rows)
+        self.Z[b.rows] = Znew
+        self.active[b.rows[~keep]] = False
+        self.it += 1
+        return True
+
+    def roll_out(self, rows: np.ndarray, need_grad: bool) -> _Batch:
+        """The outcome of the rows (autodiff: with their gradient where one is needed)."""
+        obj = self.objective
+        Za = self.Z[rows]
         # autodiff: value and gradient in one pass, except that warm starts (a previous
         # counterexample, most often still failing) get their backward pass only once the forward has
         # shown they do not fail: a failing level then costs one forward pass, not a forward and a backward
-        before = objective.n_rollouts
-        pending = None
-        if it == 0 and first is not None:
-            ev, out = None, first.take(rows)
-        elif autodiff and need_grad and it == 0 and warm and hasattr(objective, "forward"):
+        before = obj.n_rollouts
+        if self.it == 0 and self.first is not None:
+            return _Batch(rows, Za, self.first.take(rows))
+        if self.autodiff and need_grad and self.it == 0 and self.warm and hasattr(obj, "forward"):
             # the forward pass with its graph kept, the backward only for the rows that go on
-            ev = None
-            out, pending = objective.forward(Za)
-            pend = np.arange(len(rows))
-            charge(grp[rows], before)
-        else:
-            ev = objective.evaluate(Za) if need_grad and autodiff else None
-            out = ev.outcome if ev is not None else objective.value(Za)
-            charge(grp[rows], before)
-        loss = out.loss
-        if escalate:
-            central[rows[loss < last[rows]]] = True
+            out, pending = obj.forward(Za)
+            self.charge(self.grp[rows], before)
+            return _Batch(rows, Za, out, None, pending, np.arange(len(rows)))
+        ev = obj.evaluate(Za) if need_grad and self.autodiff else None
+        out = ev.outcome if ev is not None else obj.value(Za)
+        self.charge(self.grp[rows], before)
+        return _Batch(rows, Za, out, ev)
+
+    def record(self, b: _Batch) -> None:
+        """The batch's losses: stall counters, best points, the curve, failures."""
+        rows = b.rows
+        loss = b.loss = b.out.loss
+        if self.escalate:
+            self.central[rows[loss < self.last[rows]]] = True
         # a combined (Anderson) point that lost loss against its predecessor: the plain step it stood in for
-        rejected = acc.reject(rows, loss, out.failed, last) if acc is not None and not extrapolate else None
-        last[rows] = loss
-        improved = (loss > best[rows] * (1 + stall_rtol) + 1e-300) & ~moved_little[rows]
-        stall[rows] = np.where(improved, 0, stall[rows] + 1)
-        up = loss > best[rows]
-        best_z[rows[up]] = Za[up]
-        best[rows] = np.maximum(best[rows], loss)
-        curve.append(float(best.max()))
-        settle(Za, out.failed, loss, grp[rows], "gradient")
-        if done():
-            break
-        # rows of answered radii stop (unless the caller wants the whole curve); so do stalled ones
-        keep = climbing(rows)
-        if it >= 1:
-            keep &= stall[rows] < patience
-        if not np.all(keep):
-            rows, Za, loss = rows[keep], Za[keep], loss[keep]
-            active[:] = False
-            active[rows] = True
-            if ev is not None:
-                ev = replace(ev, outcome=ev.outcome.take(keep), grad=ev.grad[keep])
-            else:
-                out = out.take(keep)
-                if pending is not None:
-                    pend = pend[keep]
-        if not need_grad or not rows.size:
-            break
-        Rr = Rc[rows]
-        if ev is None and pending is not None:  # autodiff: the warm starts' backward, now they are known not to fail
-            ev, pending = pending(pend), None
-        elif ev is None:
+        b.rejected = None
+        if self.acc is not None and not self.extrapolate:
+            b.rejected = self.acc.reject(rows, loss, b.out.failed, self.last)
+        self.last[rows] = loss
+        improved = (loss > self.best[rows] * (1 + self.cfg.stall_rtol) + 1e-300) & ~self.moved_little[rows]
+        self.stall[rows] = np.where(improved, 0, self.stall[rows] + 1)
+        up = loss > self.best[rows]
+        self.best_z[rows[up]] = b.Za[up]
+        self.best[rows] = np.maximum(self.best[rows], loss)
+        self.curve.append(float(self.best.max()))
+        self.settle(b.Za, b.out.failed, loss, self.grp[rows], "gradient")
+
+    def drop_stopped(self, b: _Batch) -> None:
+        """Rows of answered radii stop (unless the caller wants the whole curve); so do stalled ones."""
+        keep = self.climbing(b.rows)
+        if self.it >= 1:
+            keep &= self.stall[b.rows] < self.cfg.patience
+        if np.all(keep):
+            return
+        b.rows, b.Za, b.loss = b.rows[keep], b.Za[keep], b.loss[keep]
+        self.active[:] = False
+        self.active[b.rows] = True
+        if b.ev is not None:
+            b.ev = replace(b.ev, outcome=b.ev.outcome.take(keep), grad=b.ev.grad[keep])
+        else:
+            b.out = b.out.take(keep)
+            if b.pending is not None:
+                b.pend = b.pend[keep]
+
+    def gradient(self, b: _Batch) -> bool:
+        """The batch's gradient, where the roll-out did not take it; False once the attack ends."""
+        if b.ev is None and b.pending is not None:  # autodiff: the warm starts' backward, now known not to fail
+            b.ev, b.pending = b.pending(b.pend), None
+        elif b.ev is None:
             # finite differences: the perturbed rollouts only now, once the base points are known
             # not to fail (a failing level then costs B rollouts, not B (n + 1)); autodiff after a
             # value-only first pass (the probes'): the forward pass again, with the backward
-            before = objective.n_rollouts
-            cmask = central[rows] if escalate else None
-            ev = objective.evaluate(Za, base=out, central=cmask)
-            charge(grp[rows], before)
-            if ev.probe_z.shape[0]:
-                pr = _probe_radii(Rr[:, 0], ev, n, cmask if cmask is not None else
-                                  np.full(len(rows), getattr(objective, "grad_mode", "") == "fd-central"))
-                inside = norm(ev.probe_z, p, axis=1) <= pr * (1 + 1e-12)
-                pg = np.searchsorted(radii, pr)
-                settle(ev.probe_z, ev.probe_failed & inside, ev.probe_loss, pg, "gradient")
-                if escalate and not done():
-                    before = objective.n_rollouts
-                    zp, lp = _pulled_in(objective, ev, pr, p, inside)
-                    charge(grp[rows], before)
-                    if zp is not None:
-                        mark(zp, lp, "gradient")
-            if done():
-                break
-        g = ev.grad
-        grad_max = max(grad_max, float(np.max(np.linalg.norm(g, axis=1))))
-        if update == "boundary":
-            Znew = boundary_update(g, Rr, p)
+            obj = self.objective
+            before = obj.n_rollouts
+            cmask = self.central[b.rows] if self.escalate else None
+            b.ev = obj.evaluate(b.Za, base=b.out, central=cmask)
+            self.charge(self.grp[b.rows], before)
+            if b.ev.probe_z.shape[0]:
+                self.fd_probes(b, cmask)
+            if self.done():
+                return False
+        return True
+
+    def fd_probes(self, b: _Batch, cmask: np.ndarray | None) -> None:
+        """The finite-difference perturbations: those that failed inside their row's ball answer it; fd-forward,
+        those just outside it are pulled back onto its sphere (:func:`_pulled_in`)."""
+        obj, ev = self.objective, b.ev
+        pr = _probe_radii(self.Rc[b.rows][:, 0], ev, self.n, cmask if cmask is not None else
+                          np.full(len(b.rows), getattr(obj, "grad_mode", "") == "fd-central"))
+        inside = norm(ev.probe_z, self.p, axis=1) <= pr * (1 + 1e-12)
+        pg = np.searchsorted(self.radii, pr)
+        self.settle(ev.probe_z, ev.probe_failed & inside, ev.probe_loss, pg, "gradient")
+        if self.escalate and not self.done():
+            before = obj.n_rollouts
+            zp, lp = _pulled_in(obj, ev, pr, self.p, inside)
+            self.charge(self.grp[b.rows], before)
+            if zp is not None:
+                self.mark(zp, lp, "gradient")
+
+    def next_points(self, b: _Batch) -> np.ndarray | None:
+        """The rows' next points: the update, the line search where it is stuck, Anderson's combination and the
+        extrapolation; None once the attack ends."""
+        cfg, rows, Za = self.cfg, b.rows, b.Za
+        Rr = self.Rc[rows]
+        g = b.ev.grad
+        self.grad_max = max(self.grad_max, float(np.max(np.linalg.norm(g, axis=1))))
+        if cfg.update == "boundary":
+            Znew = boundary_update(g, Rr, self.p)
             Znew = np.where(np.any(Znew != 0, axis=1, keepdims=True), Znew, Za)
         else:
-            Znew = pgd_update(Za, g, Rr, p, alpha)
-        little = np.linalg.norm(Znew - Za, axis=1) < move_tol * Rr[:, 0]
-        moved_little[rows] = little
-        stuck = little & ~line_done[rows]
-        if line_points and np.any(stuck):
-            # the update is stuck (the gradient is almost normal to the sphere: the failing set is a
-            # thin cone the linearisation cannot aim at): search along the sphere, uphill, once per
-            # stuck point (a row whose line search gains nothing is at a local maximum: not again)
-            before = objective.n_rollouts
-            Zl, ll, fl = _sphere_line(objective, Za[stuck], g[stuck], Rr[stuck], p, line_points)
-            lg = np.repeat(grp[rows][stuck], line_points)
-            charge(lg, before)
-            settle(Zl, fl, ll, lg, "gradient")
-            if done():
-                break
-            k = ll.reshape(-1, line_points).argmax(axis=1)
-            srow = np.flatnonzero(stuck)
-            cand = Zl.reshape(len(srow), line_points, -1)[np.arange(len(srow)), k]
-            better = ll.reshape(-1, line_points)[np.arange(len(srow)), k] > loss[srow] * (1 + stall_rtol)
-            Znew[srow[better]] = cand[better]
-            moved_little[rows[srow[better]]] = False
-            line_done[rows[srow[~better]]] = True
+            Znew = pgd_update(Za, g, Rr, self.p, cfg.alpha)
+        little = np.linalg.norm(Znew - Za, axis=1) < cfg.move_tol * Rr[:, 0]
+        self.moved_little[rows] = little
+        stuck = little & ~self.line_done[rows]
+        if cfg.line_points and np.any(stuck) and not self.line_search(b, Znew, g, stuck):
+            return None
         plain = Znew
+        if self.acc is not None:
+            Znew = self.acc.step(rows, Za, Znew, Rr, self.p, b.rejected)
+        if self.extrapolate and self.it >= 1:
+            Znew = self.extrapolate_step(b, Znew, plain)
+        return Znew
+
+    def line_search(self, b: _Batch, Znew: np.ndarray, g: np.ndarray, stuck: np.ndarray) -> bool:
+        """Stuck rows (the gradient is almost normal to the sphere: the failing set is a thin cone the
+        linearisation cannot aim at) search along the sphere, uphill, once per stuck point (a row whose line search
+        gains nothing is at a local maximum: not again); a better point replaces the row's in ``Znew``, in place.
+        False once the attack ends."""
+        obj, lp, rows = self.objective, self.cfg.line_points, b.rows
+        before = obj.n_rollouts
+        Zl, ll, fl = _sphere_line(obj, b.Za[stuck], g[stuck], self.Rc[rows][stuck], self.p, lp)
+        lg = np.repeat(self.grp[rows][stuck], lp)
+        self.charge(lg, before)
+        self.settle(Zl, fl, ll, lg, "gradient")
+        if self.done():
+            return False
+        k = ll.reshape(-1, lp).argmax(axis=1)
+        srow = np.flatnonzero(stuck)
+        cand = Zl.reshape(len(srow), lp, -1)[np.arange(len(srow)), k]
+        better = ll.reshape(-1, lp)[np.arange(len(srow)), k] > b.loss[srow] * (1 + self.cfg.stall_rtol)
+        Znew[srow[better]] = cand[better]
+        self.moved_little[rows[srow[better]]] = False
+        self.line_done[rows[srow[~better]]] = True
+        return True
+
+    def extrapolate_step(self, b: _Batch, Znew: np.ndarray, plain: np.ndarray) -> np.ndarray | None:
+        """fd: a step costs n + 1 rollouts, a few value-only ones more are cheap. Where the iteration creeps (a
+        linear fixed-point map converging at rate rho moves by (1 - rho) e per step), jump along the step:
+        ``Znew + gamma (Znew - Za)`` for gamma in :data:`_EXTRAPOLATE`, back onto the sphere; the best of these and
+        ``Znew`` is the next point (Aitken-like; only ever a higher loss than Znew's). None once the attack ends."""
+        obj, rows, acc = self.objective, b.rows, self.acc
+        Rr = self.Rc[rows]
+        cands = [Znew] + ([plain] if acc is not None and np.any(acc.combined[rows]) else []) + [
+            to_sphere(plain + gmm * (plain - b.Za), Rr, self.p) for gmm in _EXTRAPOLATE]
+        Zc = np.concatenate(cands)
+        before = obj.n_rollouts
+        cout = obj.value(Zc)
+        cg = np.tile(self.grp[rows], len(cands))
+        self.charge(cg, before)
+        self.settle(Zc, cout.failed, cout.loss, cg, "gradient")
+        if self.done():
+            return None
+        m = len(Znew)
+        cl = cout.loss.reshape(len(cands), m)
+        pick = np.argmax(cl, axis=0)
+        Znew = Zc.reshape(len(cands), m, -1)[pick, np.arange(m)]
         if acc is not None:
-            Znew = acc.step(rows, Za, Znew, Rr, p, rejected)
-        if extrapolate and it >= 1:
-            # fd: a step costs n + 1 rollouts, a few value-only ones more are cheap. Where the iteration creeps
-            # (a linear fixed-point map converging at rate rho moves by (1 - rho) e per step), jump along the
-            # step: Znew + gamma (Znew - Za) for gamma = 3, 10, 30, back onto the sphere; the best of these and
-            # Znew is the next point (Aitken-like; only ever a higher loss than Znew's)
-            cands = [Znew] + ([plain] if acc is not None and np.any(acc.combined[rows]) else []) + [
-                to_sphere(plain + gmm * (plain - Za), Rr, p) for gmm in _EXTRAPOLATE]
-            Zc = np.concatenate(cands)
-            before = objective.n_rollouts
-            cout = objective.value(Zc)
-            cg = np.tile(grp[rows], len(cands))
-            charge(cg, before)
-            settle(Zc, cout.failed, cout.loss, cg, "gradient")
-            if done():
-                break
-            m = len(Znew)
-            cl = cout.loss.reshape(len(cands), m)
-            pick = np.argmax(cl, axis=0)
-            Znew = Zc.reshape(len(cands), m, -1)[pick, np.arange(m)]
-            if acc is not None:
-                acc.picked(rows, pick == 0)
-        keep = climbing(rows)
-        Z[rows] = Znew
-        active[rows[~keep]] = False
-        it += 1
-    for j in range(K):  # each radius's best point
-        sel = grp == j
-        if np.any(sel):
-            k = int(np.argmax(np.where(sel, best, -np.inf)))
-            if best[k] > best_g[j]:
-                best_g[j], bestz_g[j] = float(best[k]), best_z[k].copy()
-    return results()
+            acc.picked(rows, pick == 0)
+        return Znew
+
+
+def _at_radii(V: np.ndarray, radii: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Rows V (at ``radii[0]``) at every radius, radius-major, and each row's radius index."""
+    if radii.size == 1:
+        return V, np.zeros(V.shape[0], dtype=int)
+    scale = radii / float(radii[0])
+    return (np.concatenate([V * s for s in scale]), np.repeat(np.arange(radii.size), V.shape[0]))
 
 
 #: Steps of history the Anderson acceleration combines (see attack_radii).
