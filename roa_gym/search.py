@@ -3,6 +3,12 @@
 :func:`estimate_roa` returns one frozen :class:`ROAEstimate`. The estimate is the largest radius
 at which the attack found no failing initial state; it is an estimate, not a certificate. The
 bracket ``[r_lo, r_hi]`` and the counterexample found at ``r_hi`` are part of the result.
+
+:func:`estimate_roa` is the keyword convenience: it builds the :class:`~roa_gym.config.AttackConfig` and runs
+:class:`ROASearch`, the search itself, whose named steps (precheck, seed, bisect, level, check, result) read and
+change one explicit :class:`SearchState` (the bracket, the counterexample, the history, flags and signals, and the
+check's and the budget's state). ``evaluations/benchmarks/estimate_identity.py`` checks that a change to the search
+leaves every estimate's bits where they were.
 """
 
 from __future__ import annotations

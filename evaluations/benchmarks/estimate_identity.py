@@ -415,7 +415,6 @@ def main(argv: list[str] | None = None) -> int:
     if unknown:
         ap.error(f"unknown case(s) {unknown}; --list names them")
     names = with_dependencies(a.only) if a.only else list(CASES)
-    torch.set_num_threads(1)
     t0 = time.perf_counter()
     cases = run_cases(names)
     a.out.parent.mkdir(parents=True, exist_ok=True)
@@ -425,4 +424,5 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
+    torch.set_num_threads(1)  # the timings do not matter, and one thread leaves the other cores to others
     sys.exit(main())
