@@ -56,8 +56,13 @@ from roa_gym.criteria import explain_equilibrium_failure
 from roa_gym.errors import check_keys
 from roa_gym.evaluate import build_loop, check_protocol, run_episodes
 from roa_gym.log import enable
+from roa_gym.plots import plot_roa_slice
+from roa_gym.policies.sb3 import SB3Policy
+from roa_gym.preprocess import ObsNormalizer
 from roa_gym.search import ROAEstimate, estimate_roa
+from roa_gym.suite_file import protocol_cells
 from roa_gym.tasks import load_task
+from roa_gym.threads import DEFAULT_THREADS, torch_threads
 
 _log = logging.getLogger(__name__)
 
@@ -114,9 +119,6 @@ class ModelPredictPolicy:
         env's VecNormalize frozen at the last :meth:`refresh`): its ``torch_act`` is the one differentiable SB3
         actor. Built once per refresh, not per call: ``torch_act`` runs at every step of every rollout."""
         if self._view is None:
-            from roa_gym.policies.sb3 import SB3Policy
-            from roa_gym.preprocess import ObsNormalizer
-
             vn = self.model.get_vec_normalize_env()
             self._view = SB3Policy(self.model, algo=type(self.model).__name__, source=self.source,
                                    normalizer=ObsNormalizer.from_vecnormalize(vn) if vn is not None else None,
@@ -183,7 +185,6 @@ class ROAHistory:
 
 def _protocol_budget(protocol: Any, eval_task: Any, index: int) -> tuple[dict[str, Any], str | None]:
     """A suite cell for ``eval_task`` as a callback budget (AttackConfig fields, ``p`` and ``C``) and its grad."""
-    from roa_gym.suites import protocol_cells
 
     if callable(eval_task) and not isinstance(eval_task, (str, os.PathLike)) and not hasattr(eval_task, "make_env"):
         raise ValueError("expected a task (name, file or Task) with protocol=, actual value: a loop factory; pass "
@@ -250,7 +251,10 @@ class ROACallback(EventCallback):
             task; ``roa-gym evaluate --protocol`` runs them all): its norm (the first), scaling, T, delta, gradient
             mode and budget replace the defaults, so the logged radius is measured as the suite's rows are
             (``budget`` and ``grad`` still override). Needs a task, not a loop factory.
-        verbose: 0 silent, 1 one line per estimate.
+        verbose: 0 silent, 1 one line per estimate. A radius 0 is explained in a warning either way (the first time
+            with ``verbose=0``): most often x_e itself fails under the task's delta.
+        threads: torch threads during each estimate, restored after, so training keeps its own (default 1:
+            :mod:`roa_gym.threads`; None: as they are).
 
     Attributes:
         last_estimate: the latest :class:`~roa_gym.search.ROAEstimate` (None before the first).
@@ -267,7 +271,8 @@ class ROACallback(EventCallback):
                  best_model_save_path: str | None = None, target_radius: float | None = None, seed: int = 0,
                  callback_on_new_best: BaseCallback | None = None, callback_after_eval: BaseCallback | None = None,
                  n_eval_episodes: int = 0, eval_env: Any = None, figure_every: int = 0, figure_resolution: int = 41,
-                 protocol: str | os.PathLike | None = None, protocol_cell: int = 0, verbose: int = 1) -> None:
+                 protocol: str | os.PathLike | None = None, protocol_cell: int = 0, verbose: int = 1,
+                 threads: int | None = DEFAULT_THREADS) -> None:
         for name, cb in (("callback_on_new_best", callback_on_new_best), ("callback_after_eval", callback_after_eval)):
             if cb is not None and not isinstance(cb, BaseCallback):
                 raise ValueError(f"expected {name} an SB3 BaseCallback or None, actual value: {type(cb).__name__}; "
@@ -309,6 +314,9 @@ class ROACallback(EventCallback):
         self.best_model_save_path = best_model_save_path
         self.target_radius = None if target_radius is None else float(target_radius)
         self.seed = int(seed)
+        if threads is not None and (isinstance(threads, bool) or not isinstance(threads, int) or threads < 1):
+            raise ValueError(f"expected threads an int >= 1 or None, actual value: {threads!r}")
+        self.threads = threads
         self.callback_on_new_best = callback_on_new_best
         if callback_on_new_best is not None:
             callback_on_new_best.parent = self  # as EvalCallback does: the child reads the estimate from its parent
@@ -442,8 +450,6 @@ class ROACallback(EventCallback):
         """Record the slice figure; return it (to close after the dump)."""
         from stable_baselines3.common.logger import Figure
 
-        from roa_gym.plots import plot_roa_slice
-
         fig, grid = plot_roa_slice(self._loop, est, None, resolution=self.figure_resolution, seed=self.seed,
                                    title=f"ROA slice at {self.num_timesteps} steps (radius {est.radius:.3g})")
         logger.record("roa/slice", Figure(fig, close=True), exclude=_FIGURE_EXCLUDE)
@@ -470,7 +476,8 @@ class ROACallback(EventCallback):
         self._policy.refresh()  # this estimate's VecNormalize statistics
         warm = self.last_estimate if self.warm_start else None
         t0 = time.perf_counter()
-        est = estimate_roa(self._loop, self.config(), C=self._C(), warm_start=warm)
+        with torch_threads(self.threads):
+            est = estimate_roa(self._loop, self.config(), C=self._C(), warm_start=warm)
         wall = time.perf_counter() - t0
         self.n_evaluations += 1
         ep = self._episodes() if self.n_eval_episodes else (math.nan, math.nan, math.nan)
@@ -509,9 +516,9 @@ class ROACallback(EventCallback):
         if logger is not None:
             logger.dump(self.num_timesteps)
         if fig is not None:  # the tensorboard format closes it; without one, nothing else would
-            from roa_gym.plots import _plt
+            import matplotlib.pyplot as plt  # deferred: matplotlib only where a figure is drawn
 
-            _plt().close(fig)
+            plt.close(fig)
         return est
 
 

@@ -34,12 +34,34 @@ import math
 import os
 import re
 import sys
+import tempfile
 import time
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
+from roa_gym import plots, reproduce, video
+from roa_gym.bundles import is_bundle, load_bundle
+from roa_gym.check_env import check_task, ensure_checked
 from roa_gym.config import CHOICES, FIELDS, HELP, AttackConfig
-from roa_gym.errors import LeaderboardError
+from roa_gym.criteria import make_criterion
+from roa_gym.errors import Error, LeaderboardError
+from roa_gym.evaluate import build_loop, identify_agent, load_agent, plan_evaluation
+from roa_gym.leaderboard import Leaderboard, rows_from_scorecard
+from roa_gym.paths import shipped_dir
+from roa_gym.report import markdown_table, render_table
+from roa_gym.reproduce import EXPERIMENTS
+from roa_gym.rollout import GymClosedLoop
+from roa_gym.scaling import search_scaling
+from roa_gym.scorecard import Scorecard, check_out_path
+from roa_gym.search import estimate_roa
+from roa_gym.specs import norm_label
+from roa_gym.suite_file import load_suite, protocol_cells
+from roa_gym.suites import run_suite
+from roa_gym.systems.pendulum import yin_weights
+from roa_gym.tasks import list_tasks, load_task
+from roa_gym.train import train
 
 #: The embedded default main job: a shipped agent on its shipped task.
 DEFAULT_TASK = "pendulum-yin-state"
@@ -101,7 +123,6 @@ def _positive_float(what: str):
 
 
 def _norm(s: str) -> str:
-    from roa_gym.specs import norm_label
 
     try:
         return norm_label(s)
@@ -229,7 +250,6 @@ def build_parser() -> argparse.ArgumentParser:
     tr.add_argument("--fresh-buffer", action="store_true",
                     help="with --resume: start an empty replay buffer instead of the checkpoint's (e.g. after "
                          "changing the training reward)")
-    from roa_gym.reproduce import EXPERIMENTS
 
     rp = sub.add_parser("reproduce", parents=[common], help="the experiments of Havens et al. (2022): one table "
                                                             "(results/paper.md, .json) and the figures",
@@ -330,7 +350,6 @@ def yin_nn_controller():
     """
     import torch
 
-    from roa_gym.systems.pendulum import yin_weights
 
     W1, W2, W3 = yin_weights()
     net = torch.nn.Sequential(torch.nn.Linear(2, 32, bias=False), torch.nn.Tanh(), torch.nn.Linear(32, 32, bias=False),
@@ -349,7 +368,6 @@ def _info(args: argparse.Namespace, msg: str) -> None:
 
 def default_agent() -> str:
     """The shipped default agent: a Yin NN controller bundle if shipped, else the in-package callable."""
-    from roa_gym.paths import shipped_dir
 
     for rel in DEFAULT_AGENTS:
         for folder in (Path.cwd() / rel, shipped_dir("agents") / Path(rel).relative_to("agents")):
@@ -379,7 +397,6 @@ def _display_path(p: Path) -> str:
 
 
 def _load_task(name: str):
-    from roa_gym.tasks import load_task
 
     return load_task(name)
 
@@ -389,7 +406,6 @@ def _agent_task(agent: str | None) -> str | None:
     if not agent or ":" in agent and not os.path.exists(agent):
         return None
     try:
-        from roa_gym.bundles import is_bundle, load_bundle
 
         if is_bundle(agent):
             return load_bundle(agent, verify=False).task
@@ -425,7 +441,6 @@ def _unique_path(p: Path) -> Path:
 def _check_leaderboard(path: str | os.PathLike | None) -> None:
     if path is None:
         return
-    from roa_gym.leaderboard import Leaderboard
 
     lb = Leaderboard(path)
     lb.validate()
@@ -472,7 +487,6 @@ def _estimator_kwargs(a: argparse.Namespace) -> dict[str, Any]:
 
 # ---- commands -------------------------------------------------------------------------------
 def cmd_evaluate(a: argparse.Namespace) -> int:
-    from roa_gym.evaluate import plan_evaluation
 
     agent = a.agent
     norms = a.norm
@@ -536,7 +550,6 @@ def cmd_evaluate(a: argparse.Namespace) -> int:
         saved.append(out)
         _info(a, f"saved scorecard: {out}")
         if a.leaderboard:
-            from roa_gym.leaderboard import Leaderboard, rows_from_scorecard
 
             try:
                 keys = Leaderboard(a.leaderboard).upsert(rows_from_scorecard(card, out))
@@ -558,8 +571,6 @@ def _protocol_cells(a: argparse.Namespace, task: Any) -> list[dict | None]:
     explicit --seed gives one cell per entry); without --protocol: [None]."""
     if a.protocol is None:
         return [None]
-    from roa_gym.suites import protocol_cells
-    from roa_gym.tasks import load_task
 
     cells, tasks = protocol_cells(a.protocol, task.name)
     names = set()
@@ -587,7 +598,6 @@ def _env_check(a: argparse.Namespace, task: Any) -> str:
         print(f"roa-gym: warning: --skip-env-check: the reset-to-state of task {task.name!r} is not verified; the "
               f"scorecard says so", file=sys.stderr)
         return "skipped"
-    from roa_gym.check_env import ensure_checked
 
     res = ensure_checked(task, log=None if a.quiet else (lambda m: print(m, file=sys.stderr)))
     if not res.ok:
@@ -597,8 +607,6 @@ def _env_check(a: argparse.Namespace, task: Any) -> str:
 
 def _with_searched_scale(a: argparse.Namespace, plan: Any, agent: Any, task: Any, norms: Any) -> Any:
     """The plan with one more scaling: the diagonal C of largest ball volume (``--search-scale N``)."""
-    from roa_gym.evaluate import plan_evaluation
-    from roa_gym.scaling import search_scaling
 
     loop = plan.loop()
     cfg = plan.job_config()
@@ -614,7 +622,6 @@ def _with_searched_scale(a: argparse.Namespace, plan: Any, agent: Any, task: Any
 
 
 def _check_out(path: Path, what: str) -> None:
-    from roa_gym.scorecard import check_out_path
 
     try:
         check_out_path(path, what=what)
@@ -656,7 +663,6 @@ def _release(reserved: tuple[Path | None, list[Path]] | None) -> None:
 
 def _save_card(a: argparse.Namespace, card: Any, task: Any, reserved: Any) -> tuple[Path, list[str]]:
     """Save the scorecard where asked; if that fails now, in the temp folder, and say so."""
-    import tempfile
 
     problems: list[str] = []
     try:
@@ -692,10 +698,8 @@ def _warn_workers(a: argparse.Namespace) -> None:
 
 
 def cmd_leaderboard(a: argparse.Namespace) -> int:
-    from roa_gym.leaderboard import Leaderboard
 
     if a.lb_command == "run":
-        from roa_gym.suites import load_suite, run_suite
 
         suite = load_suite(a.suite)
         lb_path = a.leaderboard or suite.leaderboard
@@ -719,7 +723,6 @@ def cmd_leaderboard(a: argparse.Namespace) -> int:
                        f"run SUITE.toml`, or pass --leaderboard (the shipped table: --leaderboard "
                        f"{SHIPPED_LEADERBOARD})")
     if a.lb_command == "show":
-        from roa_gym.report import render_table
 
         print(render_table(lb, sort=a.sort, task=a.task, markdown=a.markdown))
         return 0
@@ -731,8 +734,6 @@ def cmd_leaderboard(a: argparse.Namespace) -> int:
 
 def _convergence_loop(a: argparse.Namespace) -> dict[str, Any]:
     """``plot convergence --task TASK [--agent PATH]``: the loop, gradient mode, C and radius to attack at."""
-    from roa_gym.evaluate import build_loop, identify_agent, load_agent
-    from roa_gym.search import estimate_roa
 
     task = _load_task(a.task)
     policy = load_agent(None if a.agent in (None, "none", "autonomous") else a.agent, task)
@@ -749,7 +750,6 @@ def _convergence_loop(a: argparse.Namespace) -> dict[str, Any]:
 
 
 def cmd_plot(a: argparse.Namespace) -> int:
-    from roa_gym import plots
 
     if a.target == "convergence":
         kw: dict[str, Any] = {"system": a.system, "seed": a.seed or 0}
@@ -769,7 +769,6 @@ def cmd_plot(a: argparse.Namespace) -> int:
         return 0
     if a.target == "counterexample":
         return _plot_counterexample(a)
-    from roa_gym.evaluate import plan_evaluation
 
     agent = a.agent
     task = _load_task(a.target)
@@ -784,7 +783,6 @@ def cmd_plot(a: argparse.Namespace) -> int:
     try:
         est = None
         if not a.no_estimate:
-            from roa_gym.search import estimate_roa
 
             cfg = plan.job_config()
             _info(a, f"roa-gym: estimating the ROA of {plan.info.name} on {task.name} (l{cfg.norm_label}, T="
@@ -822,7 +820,6 @@ def _write_json(path: Path, payload: Any) -> None:
 
 def _plot_counterexample(a: argparse.Namespace) -> int:
     """``roa-gym plot counterexample``: the estimate's failing rollout beside one from inside the ball."""
-    from roa_gym import video
 
     if not 0 <= a.inside < 1:
         raise CLIError(f"expected 0 <= --inside < 1 (a fraction of r_lo), actual value: {a.inside!r}")
@@ -845,6 +842,9 @@ def _plot_counterexample(a: argparse.Namespace) -> int:
     if est.counterexample is None:
         raise CLIError(f"expected an estimate with a counterexample, actual value: none found up to r_max "
                        f"{est.r_max:.4g} (r_hi = inf); estimate with a larger budget, horizon or --norm")
+    est, note = _failing_start(task, policy, est)
+    if note:
+        _info(a, f"roa-gym: {note}")
     view = "the agent's frames" if task.obs == "pixels" else "the task's camera"
     _info(a, f"roa-gym: rolling out x0* and {a.inside:g} r_lo on {task.name} ({view}, T={est.horizon}) ...")
     ro = video.counterexample_rollouts(task, policy, est, inside=a.inside, render_size=a.size, seed=0)
@@ -854,8 +854,9 @@ def _plot_counterexample(a: argparse.Namespace) -> int:
         x0 = ", ".join(f"{v:.4g}" for v in ro.x0[i])
         print(f"{title}: x0 = ({x0}); {what}")
     if not ro.failed[0]:
-        print("roa-gym: warning: the counterexample did not fail in this rollout (another checkpoint, or a "
-              "stochastic env?)", file=sys.stderr)
+        why = ("x0* is a saddle fixed point that fails as the exact point only; see above" if note else
+               "another checkpoint, or a stochastic env?")
+        print(f"roa-gym: warning: the counterexample did not fail in this rollout ({why})", file=sys.stderr)
     if out is None:
         stem = f"counterexample-{_safe_name(name)}__{_safe_name(task.name)}"
         out = DEFAULT_OUT_DIR / "figures" / (stem + (".gif" if a.video else ".png"))
@@ -868,9 +869,50 @@ def _plot_counterexample(a: argparse.Namespace) -> int:
     return 0
 
 
+#: How far beside a saddle counterexample (a fraction of its distance from x_e), along its ray and its stable
+#: manifold, the video may start: the nearest of these that fails.
+SADDLE_STEPS = (1e-4, 1e-3, 3e-3, 1e-2, 3e-2, 0.1, 0.3)
+
+
+def _failing_start(task: Any, policy: Any, est: Any) -> tuple[Any, str]:
+    """The estimate whose counterexample the video rolls out, and a note.
+
+    Where x0* is a fixed point the invariant-set search found (a saddle that bounds r_hi), a rollout from it drifts
+    off it (it is known to 1e-12, and the map is unstable along one direction), and need not fail within T. The
+    video then starts at the nearest failing point beside it, along its ray or its stable manifold
+    (:data:`SADDLE_STEPS`), and the note says so (or that none fails at T); elsewhere the estimate is unchanged and
+    the note is "".
+    """
+    if est.counterexample_source != "invariant" or est.config is None:
+        return est, ""
+    spec = task.spec
+    x = np.asarray(est.counterexample, dtype=np.float64)
+    d = spec.diff(x)
+    cinv = np.linalg.inv(np.asarray(est.C, dtype=np.float64))
+    dirs = [d] + [cinv @ np.asarray(v, dtype=np.float64) * np.linalg.norm(d) / max(
+        np.linalg.norm(cinv @ np.asarray(v, dtype=np.float64)), 1e-300) for s in est.invariant_sets[:1]
+        for v in s.stable_dirs]
+    steps = [(f, sign, k) for f in SADDLE_STEPS for k in range(len(dirs)) for sign in (1.0, -1.0)]
+    starts = np.stack([x + sign * f * dirs[k] for f, sign, k in steps])
+    loop = GymClosedLoop(task, policy, n_envs=min(len(starts), 32))
+    try:
+        out = loop.simulate(starts, est.horizon, delta=est.delta, criterion=make_criterion(est.config, spec))
+    finally:
+        loop.close()
+    hit = np.flatnonzero(out.failed)
+    if hit.size == 0:
+        return est, (f"x0* is a saddle fixed point: it bounds r_hi and fails as the exact point, but a rollout from "
+                     f"it drifts off it and no start beside it (up to {SADDLE_STEPS[-1]:g} x its distance from x_e, "
+                     f"along its ray and its stable manifold) fails at T={est.horizon}; showing x0* itself")
+    f, sign, k = steps[int(hit[0])]
+    where = ("further out along its ray" if sign > 0 else "further in along its ray") if k == 0 else \
+        "along its stable manifold"
+    return dataclasses.replace(est, counterexample=tuple(float(v) for v in starts[int(hit[0])])), (
+        f"x0* is a saddle fixed point (it bounds r_hi; a rollout from it drifts off it): the video starts beside "
+        f"it, {f:g} x its distance {where}, where the rollout fails")
+
+
 def _scorecard_counterexample(a: argparse.Namespace) -> tuple[Any, Any, Any, str]:
-    from roa_gym.evaluate import load_agent
-    from roa_gym.scorecard import Scorecard
 
     path = Path(a.scorecard)
     if not path.is_file():
@@ -893,8 +935,6 @@ def _scorecard_counterexample(a: argparse.Namespace) -> tuple[Any, Any, Any, str
 
 
 def _estimate_counterexample(a: argparse.Namespace) -> tuple[Any, Any, Any, str]:
-    from roa_gym.evaluate import plan_evaluation
-    from roa_gym.search import estimate_roa
 
     task = _load_task(a.task)
     agent = a.agent
@@ -918,8 +958,6 @@ def _estimate_counterexample(a: argparse.Namespace) -> tuple[Any, Any, Any, str]
 
 
 def cmd_envs(a: argparse.Namespace) -> int:
-    from roa_gym.report import markdown_table
-    from roa_gym.tasks import list_tasks, load_task
 
     rows = []
     for name in list_tasks():
@@ -961,7 +999,6 @@ def _box_and_C(spec) -> dict[str, str]:
 
 
 def cmd_check_env(a: argparse.Namespace) -> int:
-    from roa_gym.check_env import check_task
 
     report = check_task(_load_task(a.task))
     print(report)
@@ -969,7 +1006,6 @@ def cmd_check_env(a: argparse.Namespace) -> int:
 
 
 def cmd_train(a: argparse.Namespace) -> int:
-    from roa_gym.train import train
 
     given = {"total_timesteps": a.timesteps, "out_dir": a.out, "seed": a.seed, "verbose": 0 if a.quiet else None,
              "resume": True if a.resume else None, "fresh_buffer": True if a.fresh_buffer else None}
@@ -979,7 +1015,6 @@ def cmd_train(a: argparse.Namespace) -> int:
 
 
 def cmd_reproduce(a: argparse.Namespace) -> int:
-    from roa_gym import reproduce
 
     names = reproduce.select(a.only, a.skip)
     mode = "quick" if a.quick else "full"
@@ -1026,7 +1061,6 @@ def main(argv: list[str] | None = None) -> int:
         torch.set_num_threads(int(args.threads))
     except ImportError:  # pragma: no cover
         pass
-    from roa_gym.errors import Error
 
     # User errors: the project's own error classes, the ValueErrors of the API's argument checks, and the
     # OSErrors of the paths given. A TypeError or KeyError is a bug in roa_gym: its traceback is shown.

@@ -19,6 +19,7 @@ import numpy as np
 
 from roa_gym.attack import UPDATES
 from roa_gym.criteria import CRITERIA, box_text, default_settle_steps, default_tail_from
+from roa_gym.criteria import label as criterion_label
 from roa_gym.errors import Error, check_keys
 from roa_gym.gradients import GRAD_MODES
 from roa_gym.specs import norm_label, parse_norm
@@ -256,9 +257,7 @@ class AttackConfig:
     @property
     def criterion_label(self) -> str:
         """The criterion with its parameter, e.g. ``"settle(k=20)"`` (:func:`roa_gym.criteria.label`)."""
-        from roa_gym.criteria import label
-
-        return label(self.criterion, tail_from=self.tail_from, settle_steps=self.settle_steps,
+        return criterion_label(self.criterion, tail_from=self.tail_from, settle_steps=self.settle_steps,
                      safe_box=self.safe_box)
 
     def key_text(self, exclude: tuple[str, ...] = ()) -> str:
@@ -523,6 +522,9 @@ EVAL_FIELDS: tuple[str, ...] = tuple(f.name for f in fields(EvalSettings))
 ALIASES: dict[str, str] = {"norm": "norms", "scale": "scales", "seeds": "seed", "p": "norms"}
 #: Every key a settings layer may hold.
 LAYER_KEYS: tuple[str, ...] = (*(k for k in FIELDS if k not in ("p", "seed")), *EVAL_FIELDS, *ALIASES)
+#: Keys of a suite's protocol cell (its ``[protocol]`` merged with one ``[[settings]]`` entry): every layer key but
+#: the callback's ``p`` (a suite names its norms ``norm``).
+PROTOCOL_KEYS: tuple[str, ...] = tuple(k for k in LAYER_KEYS if k != "p")
 
 
 @dataclass(frozen=True)
@@ -592,5 +594,6 @@ COLUMN_OF: dict[str, str] = {"p": "norm", "horizon": "T"}
 
 
 __all__ = ["AttackConfig", "EvalSettings", "Resolved", "resolve", "parse_scale", "ConfigError", "FIELDS",
-           "EVAL_FIELDS", "LAYER_KEYS", "HELP", "ROW_FIELDS", "GROUP_FIELDS", "COLUMN_OF", "GRAD_MODES", "UPDATES",
+           "EVAL_FIELDS", "LAYER_KEYS", "PROTOCOL_KEYS", "HELP", "ROW_FIELDS", "GROUP_FIELDS", "COLUMN_OF",
+           "GRAD_MODES", "UPDATES",
            "CRITERIA"]

@@ -10,8 +10,10 @@ policy is differentiable, else finite differences through real env copies); noth
 from __future__ import annotations
 
 import dataclasses
+import logging
 import os
 import re
+import sys
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
@@ -22,7 +24,7 @@ import numpy as np
 
 from roa_gym.closed_loop import resolve_grad
 from roa_gym.config import (
-    LAYER_KEYS,
+    PROTOCOL_KEYS,
     AttackConfig,
     ConfigError,
     EvalSettings,
@@ -49,6 +51,9 @@ from roa_gym.scorecard import (
 from roa_gym.search import estimate_roa, flag_disagreement
 from roa_gym.specs import norm, spec_to_dict
 from roa_gym.tasks import load_task
+from roa_gym.threads import DEFAULT_THREADS, torch_threads
+
+_log = logging.getLogger(__name__)
 
 
 def run_episodes(make_env: Callable[[], Any], act: Callable[[Any], np.ndarray], episodes: int, *, seed: int = 0,
@@ -347,56 +352,70 @@ class EvaluationPlan:
                                   warm_start=[o for j, o in enumerate(estimates) if j != i])
         return out
 
-    def run(self, *, progress: bool = False) -> Scorecard:
-        """Run the episodes and the estimates."""
+    def run(self, *, progress: bool | None = None, threads: int | None = DEFAULT_THREADS) -> Scorecard:
+        """Run the episodes and the estimates.
 
+        Args:
+            progress: tqdm bars on stderr; None (default): where stderr is a terminal. Each estimate also logs a
+                line when it starts and ends (logger ``roa_gym.evaluate``; ``roa_gym.log.enable()`` shows them).
+            threads: torch threads for the run, restored after (:func:`roa_gym.threads.torch_threads`; None: as
+                they are).
+        """
+        progress = sys.stderr.isatty() if progress is None else bool(progress)
         t0 = time.perf_counter()
-        task = self.task
-        bar = _bar(progress, total=self.episodes, desc="return episodes", unit="ep")
-        returns = run_episodes(task.make_env, self.policy.act, self.episodes, seed=self.seed,
-                               n_envs=min(self.n_envs, 16), progress=bar)
-        if bar is not None:
-            bar.close()
+        with torch_threads(threads):
+            bar = _bar(progress, total=self.episodes, desc="return episodes", unit="ep")
+            returns = run_episodes(self.task.make_env, self.policy.act, self.episodes, seed=self.seed,
+                                   n_envs=min(self.n_envs, 16), progress=bar)
+            if bar is not None:
+                bar.close()
+            estimates = self._estimates(progress)
+        return self._scorecard(returns, estimates, time.perf_counter() - t0)
+
+    def _estimates(self, progress: bool) -> list:
+        """One estimate per (norm, scale), each warm-started from the ones before, then made consistent."""
         loop = self.loop()
-        estimates = []
+        estimates: list = []
         try:
             for p, sc in self.jobs():
                 C = None if sc is None else np.diag(np.asarray(sc, dtype=float))
                 label = f"ROA l{p}" + ("" if sc is None else " " + _scale_text(sc)) + f" ({self.grad})"
+                _log.info(f"{self.info.name} on {self.task.name}: {label} ...")
                 bar = _bar(progress, total=None, desc=label, unit="level")
-
-                def on_level(lvl, bar=bar):
-                    if bar is not None:
-                        bar.set_postfix_str(f"r={lvl.r:.4g} {'counterexample' if lvl.found else 'none found'}",
-                                            refresh=False)
-                        bar.update(1)
-
                 # Earlier estimates (other norms / scalings) warm-start this one: a counterexample of
                 # the l2 search is a candidate for the linf search too, which keeps the radii consistent.
-                estimates.append(estimate_roa(loop, self.job_config(p), C=C, progress=on_level,
+                estimates.append(estimate_roa(loop, self.job_config(p), C=C, progress=_level_reporter(bar),
                                               warm_start=list(estimates) or None))
                 if bar is not None:
                     bar.close()
-            estimates = flag_disagreement(self._reconcile(loop, estimates))
+                _log.info(f"{self.info.name} on {self.task.name}: {label}: {estimates[-1].summary()}")
+            return flag_disagreement(self._reconcile(loop, estimates))
         finally:
             if loop is not self.torch_loop and callable(getattr(loop, "close", None)):
                 loop.close()
-        task_path = str(getattr(task, "path", "") or "")
-        task_sha = task_file_sha256(task)
+
+    def _scorecard(self, returns: ReturnStats, estimates: list, wall_s: float) -> Scorecard:
+        task = self.task
         env = EnvInfo(id=str(task.env_id), task=str(task.name), spec=spec_to_dict(task.spec), obs=str(task.obs),
                       frame_stack=int(getattr(task, "frame_stack", 1) or 1),
                       action_repeat=int(getattr(task, "action_repeat", 1) or 1))
         resolved = {**settings_record(self.resolved, task, self.grad), "episodes": self.episodes}
         return Scorecard(agent=self.info, env=env, returns=returns, estimates=tuple(estimates),
-                         versions=package_versions(), seed=self.seed, created_at=utc_now(), task_path=_rel(task_path),
-                         task_sha256=task_sha, scales=tuple(sc for _, sc in self.jobs()), settings=resolved,
-                         wall_s=time.perf_counter() - t0)
+                         versions=package_versions(), seed=self.seed, created_at=utc_now(),
+                         task_path=_rel(str(getattr(task, "path", "") or "")), task_sha256=task_file_sha256(task),
+                         scales=tuple(sc for _, sc in self.jobs()), settings=resolved, wall_s=wall_s)
 
 
-#: Keys of a protocol cell (a suite's ``[protocol]`` merged with one ``[[settings]]`` entry; :func:`plan_evaluation`'s
-#: ``protocol``): every key a settings layer may hold (:data:`roa_gym.config.LAYER_KEYS`: the estimator's settings,
-#: the evaluation's, and a suite's spellings ``norm``, ``scale`` and ``seeds``) but the callback's ``p``.
-PROTOCOL_KEYS = tuple(k for k in LAYER_KEYS if k != "p")
+def _level_reporter(bar: Any) -> Callable[[Any], None]:
+    """``estimate_roa``'s ``progress``: each level to the bar (if any) and, at debug level, to the log."""
+    def on_level(lvl: Any) -> None:
+        _log.debug(f"level r={lvl.r:.4g}: {'counterexample' if lvl.found else 'none found'} "
+                   f"({lvl.n_rollouts} rollouts)")
+        if bar is not None:
+            bar.set_postfix_str(f"r={lvl.r:.4g} {'counterexample' if lvl.found else 'none found'}", refresh=False)
+            bar.update(1)
+
+    return on_level
 
 
 def check_protocol(protocol: Any, *, where: str = "protocol") -> dict[str, Any]:
@@ -460,11 +479,12 @@ def plan_evaluation(
                           torch_loop=loop, worker_policy=worker_policy)
 
 
-def evaluate_agent(agent: Any, task: Any, *, progress: bool = False, **kwargs: Any) -> Scorecard:
+def evaluate_agent(agent: Any, task: Any, *, progress: bool | None = None, threads: int | None = DEFAULT_THREADS,
+                   **kwargs: Any) -> Scorecard:
     """Evaluate one agent on one task: return statistics, ROA estimates, provenance.
 
-    ``plan_evaluation(agent, task, **kwargs).run(progress=progress)``: the arguments are
-    :func:`plan_evaluation`'s, and ``progress``.
+    ``plan_evaluation(agent, task, **kwargs).run(progress=progress, threads=threads)``: the arguments are
+    :func:`plan_evaluation`'s, and ``progress`` and ``threads``.
 
     Args:
         agent: the policy source (bundle folder, SB3 zip, rl-zoo run folder, TorchScript file,
@@ -490,12 +510,20 @@ def evaluate_agent(agent: Any, task: Any, *, progress: bool = False, **kwargs: A
             :data:`PROTOCOL_KEYS`; :func:`roa_gym.suites.protocol_cells` reads them from a suite file): its norms,
             scalings, estimator settings, seed and episodes, so the rows match the suite's. Arguments given
             explicitly (not None) override it.
-        progress: show tqdm progress bars on stderr.
+        progress: tqdm progress bars on stderr (default: where stderr is a terminal); each estimate also logs its
+            start and its one-line summary (``roa_gym.log.enable()`` shows them).
+        threads: torch threads during the run, restored after (default 1, as the CLI: two threads ran ~10x slower
+            for these small networks on a busy 2-core machine; None leaves torch's setting).
 
     Returns:
         The :class:`Scorecard`.
+
+    Example:
+        >>> card = evaluate_agent(None, "cubic", horizon=20, restarts=1, steps=2, n_check=0, episodes=0)
+        >>> card.estimates[0].radius > 0
+        True
     """
-    return plan_evaluation(agent, task, **kwargs).run(progress=progress)
+    return plan_evaluation(agent, task, **kwargs).run(progress=progress, threads=threads)
 
 
 def _rel(path: str) -> str:

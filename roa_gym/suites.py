@@ -7,293 +7,25 @@ scorecard as it finishes, so a killed run resumes where it stopped.
 
 from __future__ import annotations
 
+import dataclasses
 import os
 import time
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from roa_gym.backends import init_ray
 from roa_gym.config import resolve
-from roa_gym.errors import LeaderboardError, check_keys
-from roa_gym.evaluate import PROTOCOL_KEYS, check_protocol, identify_agent, row_keys
+from roa_gym.errors import LeaderboardError
+from roa_gym.evaluate import build_loop, check_protocol, describe_agent, identify_agent, plan_evaluation, row_keys
 from roa_gym.leaderboard import Leaderboard, rows_from_scorecard
-
-#: Keys a ``[[settings]]`` entry (or ``[protocol]``) may set: the norms and scalings, every estimator setting
-#: (:class:`~roa_gym.config.AttackConfig`'s fields; the seeds as a list), and the evaluation's own.
-SETTING_KEYS = PROTOCOL_KEYS
-
-
-#: The tables of a suite file, and the keys of ``[suite]`` and of an ``[[agents]]`` entry, as load_suite reads them.
-_SUITE_TABLES = ("suite", "protocol", "agents", "settings", "tasks")
-
-
-_SUITE_KEYS = ("name", "description", "root", "leaderboard", "scorecards", "figures", "slices")
-
-
-_AGENT_ENTRY_KEYS = ("path", "glob", "task", "tasks", "group")
-
-
-@dataclass(frozen=True)
-class SuiteJob:
-    """One evaluation of a suite: an agent on a task with one settings entry and one seed; ``group``: the agent
-    family of its ``[[agents]]`` entry ("" for none)."""
-
-    agent: str | None
-    task: str
-    settings: dict
-    seed: int
-    group: str = ""
-
-    def label(self) -> str:
-        """Short text for logs."""
-        s = self.settings
-        shown = ("norm", "horizon", "delta", "grad", "criterion")
-        extra = ", ".join(f"{k}={s[k]}" for k in shown if s.get(k) is not None)
-        return f"{self.agent or 'autonomous'} on {self.task} [{extra}] seed {self.seed}"
-
-
-@dataclass(frozen=True)
-class Suite:
-    """A parsed suite file (agents x tasks x settings x seeds).
-
-    Attributes:
-        path: the suite file.
-        name, description: from ``[suite]``.
-        root: the folder relative paths in the suite are resolved against (``[suite] root``,
-            relative to the suite file; default: the checkout holding the file, found by walking up to
-            a ``pyproject.toml``; else the suite's folder).
-        leaderboard, scorecards, figures: output paths (absolute).
-        protocol: the defaults every settings entry starts from.
-        jobs: the expanded jobs, in order.
-        slices: draw an ROA slice figure per (agent, task) after the run.
-    """
-
-    path: Path
-    name: str
-    description: str
-    root: Path
-    leaderboard: Path
-    scorecards: Path
-    figures: Path | None
-    protocol: dict
-    jobs: tuple[SuiteJob, ...]
-    slices: bool = False
-
-
-def _find_root(start: Path) -> Path:
-    for d in [start, *start.parents]:
-        if (d / "pyproject.toml").is_file():
-            return d
-    return start
-
-
-def load_suite(path: str | os.PathLike) -> Suite:
-    """Read a suite TOML file::
-
-        [suite]
-        name = "zoo-pendulum"
-        leaderboard = "evaluations/leaderboard.csv"     # paths relative to the root (the checkout)
-        scorecards = "evaluations/scorecards/zoo-pendulum"
-        figures = "evaluations/figures"
-        slices = true                                   # also an ROA slice figure per agent and task
-
-        [protocol]                                      # defaults of every [[settings]] entry
-        episodes = 10
-        seeds = [0]
-        restarts = 4
-
-        [[agents]]
-        path = "agents/rl-zoo/sac/Pendulum-v1_1"        # one agent ...
-        task = "pendulum-v1"                            # ... on one task (or tasks = [...])
-
-        [[agents]]
-        glob = "agents/*"                               # every bundle whose agent.toml names a task below
-        tasks = ["pendulum-v1"]                         # (no tasks: each bundle on its own task)
-
-        [[agents]]
-        glob = "agents/sac-pendulum-seed*"              # training seeds of one agent family: the leaderboard
-        group = "sac-pendulum"                          # gives the group's interval beside each seed's row
-
-        [[settings]]
-        norm = ["2", "inf"]
-        horizon = 200
-        delta = 0.05
-        grad = "autodiff"
-
-        [[settings]]
-        tasks = ["cartpole-v1"]                         # this entry for these tasks only
-        criterion = "survival"
-
-    Raises:
-        LeaderboardError: a missing file, invalid TOML, unknown keys, or no jobs.
-    """
-    import tomllib
-
-    path = Path(path)
-    if not path.is_file():
-        raise LeaderboardError(f"expected a suite TOML file, actual value: {str(path)!r} does not exist")
-    try:
-        raw = tomllib.loads(path.read_text(encoding="utf-8"))
-    except (tomllib.TOMLDecodeError, UnicodeDecodeError, OSError) as e:
-        raise LeaderboardError(f"expected a valid TOML suite file, actual error in {str(path)!r}: {e}") from None
-    check_keys(raw, _SUITE_TABLES, where="the top level (tables)", file=path, error=LeaderboardError)
-    for key, kind in (("suite", dict), ("protocol", dict), ("agents", list), ("settings", list), ("tasks", list)):
-        if key in raw and not isinstance(raw[key], kind):
-            raise LeaderboardError(f"expected {'[' + key + ']' if kind is dict else '[[' + key + ']]'} to be a "
-                                   f"{'table' if kind is dict else 'list'} in {str(path)!r}, actual value: "
-                                   f"{raw[key]!r}")
-    check_keys(raw.get("suite", {}), _SUITE_KEYS, where="[suite]", file=path, error=LeaderboardError)
-    check_keys(raw.get("protocol", {}), SETTING_KEYS, where="[protocol]", file=path, error=LeaderboardError)
-    _check_settings_entries(raw, path)
-    for i, a in enumerate(raw.get("agents", []), start=1):
-        if not isinstance(a, dict):
-            raise LeaderboardError(f"expected [[agents]] entry {i} to be a table in {str(path)!r}, actual value: "
-                                   f"{a!r}")
-        check_keys(a, _AGENT_ENTRY_KEYS, where=f"[[agents]] entry {i}", file=path, error=LeaderboardError)
-    head = dict(raw.get("suite", {}))
-    root = (path.parent / head["root"]).resolve() if "root" in head else _find_root(path.resolve().parent)
-
-    def at_root(v: str) -> Path:
-        p = Path(v)
-        return p if p.is_absolute() else root / p
-
-    protocol = dict(raw.get("protocol", {}))
-    settings_list = [dict(s) for s in raw.get("settings", [{}])] or [{}]
-    default_tasks = raw.get("tasks", [])
-    agents: list[tuple[str | None, list[str], str]] = []
-    for entry in raw.get("agents", []):
-        group = entry.get("group", "")
-        if not isinstance(group, str) or "\n" in group:
-            raise LeaderboardError(f"expected group to be a one-line string in agent entry {entry!r} of "
-                                   f"{str(path)!r}, actual value: {group!r}")
-        tasks = entry.get("tasks") or ([entry["task"]] if "task" in entry else list(default_tasks))
-        if not tasks and "glob" in entry:
-            tasks = None  # each bundle on its own task
-        elif not tasks:
-            raise LeaderboardError(f"expected a task (task = ... or tasks = [...]) for agent entry {entry!r} in "
-                                   f"{str(path)!r}")
-        if "glob" in entry:
-            from roa_gym.bundles import is_bundle, load_bundle
-
-            for folder in sorted(root.glob(entry["glob"])):
-                if not is_bundle(folder):
-                    continue
-                card = load_bundle(folder, verify=False)
-                if tasks is None:
-                    if card.task:
-                        agents.append((_rel_to(folder, root), [card.task], group))
-                    continue
-                mine = [t for t in tasks if _same_task(card.task, t)]
-                if mine:
-                    agents.append((_rel_to(folder, root), mine, group))
-        elif "path" in entry:
-            p = entry["path"]
-            agents.append((None if p in ("none", None) else p, list(tasks), group))
-        else:
-            raise LeaderboardError(f"expected path = ... or glob = ... in agent entry {entry!r} of {str(path)!r}")
-    jobs = []
-    seen = set()
-    for agent, tasks, group in agents:
-        for task in tasks:
-            for merged in _cells(protocol, settings_list, task):
-                seeds = merged.pop("seeds", [0])
-                for seed in (seeds if isinstance(seeds, list) else [seeds]):
-                    sig = (agent, task, repr(sorted(merged.items())), int(seed))
-                    if sig in seen:
-                        continue
-                    seen.add(sig)
-                    jobs.append(SuiteJob(agent=agent, task=task, settings=merged, seed=int(seed), group=group))
-    if not jobs:
-        raise LeaderboardError(f"expected at least one agent x task x settings job, actual value: none in "
-                               f"{str(path)!r}")
-    name = str(head.get("name", path.stem))
-    figures = head.get("figures", "evaluations/figures")
-    return Suite(path=path, name=name, description=str(head.get("description", "")), root=root,
-                 leaderboard=at_root(head.get("leaderboard", "evaluations/leaderboard.csv")),
-                 scorecards=at_root(head.get("scorecards", f"evaluations/scorecards/{name}")),
-                 figures=None if figures in (None, "", "none") else at_root(figures), protocol=protocol,
-                 jobs=tuple(jobs), slices=bool(head.get("slices", False)))
-
-
-def _cells(protocol: dict, settings_list: list[dict], task: str | None = None) -> list[dict]:
-    """The suite's cells: ``[protocol]`` under each ``[[settings]]`` entry (one cell with none); with ``task``, only
-    the entries whose ``tasks`` (if they have one) name it."""
-    out = []
-    for s in settings_list or [{}]:
-        s = dict(s)
-        only = s.pop("tasks", None)
-        if only is not None and task is not None and not any(_same_task(t, task) for t in only):
-            continue
-        out.append({**protocol, **s})
-    return out
-
-
-def _check_settings_entries(raw: dict, path: Path) -> None:
-    for i, s in enumerate(raw.get("settings", []), start=1):
-        where = f"[[settings]] entry {i}"
-        check_keys(s, (*SETTING_KEYS, "tasks"), where=where, file=path, error=LeaderboardError)
-        only = s.get("tasks")
-        if only is not None and not (isinstance(only, list) and only and all(isinstance(t, str) for t in only)):
-            raise LeaderboardError(f"expected tasks in {where} of {str(path)!r} to be a list of task names (the "
-                                   f"entry applies to those tasks only), actual value: {only!r}")
-
-
-def protocol_cells(path: str | os.PathLike, task: str | None = None) -> tuple[list[dict], list[str]]:
-    """The cells of a suite file (its ``[protocol]`` merged with each ``[[settings]]`` entry, seeds as a list),
-    for ``roa-gym evaluate --protocol SUITE`` (:func:`roa_gym.evaluate.plan_evaluation`'s ``protocol``), and the
-    tasks its jobs name ([] when it names no agents). ``task``: only the cells of the entries that apply to it (an
-    entry's ``tasks`` limits it to those tasks).
-
-    Raises:
-        LeaderboardError: as :func:`load_suite` (a missing file, invalid TOML, unknown keys).
-    """
-    import tomllib
-
-    path = Path(path)
-    if not path.is_file():
-        raise LeaderboardError(f"expected a suite TOML file for --protocol, actual value: {str(path)!r} does not "
-                               f"exist (the shipped ones: evaluations/suites/*.toml)")
-    try:
-        raw = tomllib.loads(path.read_text(encoding="utf-8"))
-    except (tomllib.TOMLDecodeError, UnicodeDecodeError, OSError) as e:
-        raise LeaderboardError(f"expected a valid TOML suite file, actual error in {str(path)!r}: {e}") from None
-    if raw.get("agents"):
-        suite = load_suite(path)  # every check of a suite file
-        tasks = list(dict.fromkeys(j.task for j in suite.jobs))
-    else:
-        check_keys(raw, _SUITE_TABLES, where="the top level (tables)", file=path, error=LeaderboardError)
-        check_keys(raw.get("protocol", {}), SETTING_KEYS, where="[protocol]", file=path, error=LeaderboardError)
-        _check_settings_entries(raw, path)
-        tasks = []
-    return _cells(dict(raw.get("protocol", {})), [dict(s) for s in raw.get("settings", [])], task), tasks
-
-
-def _same_task(card_task: str | None, task: str) -> bool:
-    if not card_task:
-        return False
-    stem = lambda s: Path(s).stem if s.endswith(".toml") else s  # noqa: E731
-    if stem(card_task) == stem(task):
-        return True
-    try:
-        from roa_gym.tasks import load_task
-
-        a, b = load_task(card_task), load_task(task)
-        return a.name == b.name
-    except Exception:  # noqa: BLE001
-        return False
-
-
-def _rel_to(p: Path, root: Path) -> str:
-    try:
-        return p.resolve().relative_to(root.resolve()).as_posix()
-    except ValueError:
-        return p.as_posix()
+from roa_gym.plots import plot_roa_slice
+from roa_gym.scorecard import Scorecard, check_out_path
+from roa_gym.suite_file import SETTING_KEYS, Suite, SuiteJob, load_suite, protocol_cells, relative_to_root
+from roa_gym.tasks import load_task
 
 
 def _job_inputs(job: SuiteJob, root: Path, tasks_cache: dict) -> tuple[Any, Any, dict]:
     """(task, agent source, protocol cell) of a job (the job's seed apart); task files load once per run."""
-    from roa_gym.tasks import load_task
-
     s = job.settings
     task_ref = job.task
     if task_ref.endswith(".toml") and not Path(task_ref).is_absolute():
@@ -310,10 +42,6 @@ def _job_inputs(job: SuiteJob, root: Path, tasks_cache: dict) -> tuple[Any, Any,
 
 
 def _job_plan(job: SuiteJob, root: Path, tasks_cache: dict):
-    import dataclasses
-
-    from roa_gym.evaluate import describe_agent, plan_evaluation
-
     task, agent_path, cell = _job_inputs(job, root, tasks_cache)
     plan = plan_evaluation(agent_path, task, protocol=cell, seed=job.seed)
     # named and pathed as the suite does (relative to the root), whatever the cwd
@@ -367,114 +95,143 @@ def run_suite(suite: Suite | str | os.PathLike, *, leaderboard: str | os.PathLik
     """
     if not isinstance(suite, Suite):
         suite = load_suite(suite)
-    log = log or (lambda m: None)
     lb = Leaderboard(leaderboard or suite.leaderboard)
     lb.validate()
     lb.check_writable()
     sc_dir = Path(scorecards or suite.scorecards)
     fig_dir = suite.figures if figures == "suite" else (Path(figures) if figures else None)
-    from roa_gym.scorecard import check_out_path
+    if not dry_run:
+        _check_folders(((sc_dir, "suite's scorecards"), (fig_dir, "suite's figures")))
+    run = _SuiteRun(suite, lb, sc_dir, log or (lambda m: None), progress)
+    todo = run.inline(limit=limit, dry_run=dry_run, rerun=rerun, defer=ray is not None)
+    if todo:
+        run.on_ray(todo, ray)
+    run.close()
+    written = []
+    if fig_dir is not None and not dry_run and len(lb) > 0:
+        written += lb.plot(fig_dir, prefix=_safe(lb.path.stem))
+        if suite.slices and run.remaining == 0:
+            written += _suite_slices(suite, lb, fig_dir, run.tasks_cache, run.log)
+    return run.summary(on_ray=ray is not None, figures=written)
 
-    for folder, what in ((sc_dir, "suite's scorecards"), (fig_dir, "suite's figures")):
-        if folder is not None and not dry_run:
-            if folder.exists() and not folder.is_dir():
-                raise LeaderboardError(f"expected a folder for the {what}, actual value: {str(folder)!r} is a file")
-            try:
-                check_out_path(folder / "x", what=what)  # before the first job, not after it
-            except OSError as e:
-                raise LeaderboardError(str(e)) from None
-    tasks_cache: dict = {}
-    done_before = ran = 0
-    remaining = 0
-    t0 = time.perf_counter()
-    bar = None
-    if progress:
-        from tqdm.auto import tqdm
 
-        bar = tqdm(total=len(suite.jobs), desc=f"suite {suite.name}", unit="job", dynamic_ncols=True)
-        plain_log = log
+def _check_folders(folders) -> None:
+    """The output folders can be written, before the first job rather than after it."""
+    for folder, what in folders:
+        if folder is None:
+            continue
+        if folder.exists() and not folder.is_dir():
+            raise LeaderboardError(f"expected a folder for the {what}, actual value: {str(folder)!r} is a file")
+        try:
+            check_out_path(folder / "x", what=what)
+        except OSError as e:
+            raise LeaderboardError(str(e)) from None
 
-        def log(m: str) -> None:
-            bar.clear()
-            plain_log(m)
-            bar.refresh()
 
-    def write(job: SuiteJob, card: Any, keys: list[str]) -> None:
-        out = sc_dir / f"{_safe(card.agent.name)}__{_safe(card.env.task)}__{keys[0][:10]}.json"
+class _SuiteRun:
+    """One run of a suite: its counters, its progress bar, and the writing of each finished job."""
+
+    def __init__(self, suite: Suite, lb: Leaderboard, sc_dir: Path, log, progress: bool) -> None:
+        self.suite, self.lb, self.sc_dir, self.progress = suite, lb, sc_dir, progress
+        self.tasks_cache: dict = {}
+        self.done_before = self.ran = self.remaining = 0
+        self.failed: list[str] = []
+        self.t0 = time.perf_counter()
+        self.bar = None
+        self.log = log
+        if progress:
+            from tqdm.auto import tqdm
+
+            self.bar = tqdm(total=len(suite.jobs), desc=f"suite {suite.name}", unit="job", dynamic_ncols=True)
+
+            def bar_log(m: str) -> None:
+                self.bar.clear()
+                log(m)
+                self.bar.refresh()
+
+            self.log = bar_log
+
+    def tick(self) -> None:
+        if self.bar is not None:
+            self.bar.update(1)
+
+    def close(self) -> None:
+        if self.bar is not None:
+            self.bar.close()
+
+    def write(self, job: SuiteJob, card: Any, keys: list[str]) -> None:
+        """A finished job's scorecard, then its rows (locked, atomic); the scorecard's path in any error."""
+        out = self.sc_dir / f"{_safe(card.agent.name)}__{_safe(card.env.task)}__{keys[0][:10]}.json"
         card.save(out, overwrite=True)
         try:
-            lb.upsert(rows_from_scorecard(card, _rel_to(out, suite.root)))
+            self.lb.upsert(rows_from_scorecard(card, relative_to_root(out, self.suite.root)))
         except (LeaderboardError, OSError) as e:
             raise LeaderboardError(f"{' '.join(str(e).split())}; the computed scorecard of {job.label()} is saved "
                                    f"at {out}") from None
-        log("    -> " + "; ".join(f"l{e.norm_label} radius {e.radius:.4g} [{e.r_lo:.4g}, {e.r_hi:.4g}]"
-                                  for e in card.estimates) + f"; return {card.returns.mean:.1f}; {card.wall_s:.1f} s"
-            + (f"; node {card.provenance['ray_node_id'][:8]}" if card.provenance.get("ray_node_id") else ""))
+        self.log("    -> " + "; ".join(f"l{e.norm_label} radius {e.radius:.4g} [{e.r_lo:.4g}, {e.r_hi:.4g}]"
+                                       for e in card.estimates)
+                 + f"; return {card.returns.mean:.1f}; {card.wall_s:.1f} s"
+                 + (f"; node {card.provenance['ray_node_id'][:8]}" if card.provenance.get("ray_node_id") else ""))
 
-    todo: list[tuple[int, SuiteJob, list[str]]] = []
-    failed: list[str] = []
-    for i, job in enumerate(suite.jobs, start=1):
-        # "done?" from the keys alone (settings, task file, checkpoint hash); a policy is loaded only to run a job,
-        # or where the gradient mode depends on it
-        keys = _job_keys(job, suite.root, tasks_cache)
-        plan = None
-        if keys is None:
-            plan = _job_plan(job, suite.root, tasks_cache)
-            keys = plan.row_keys()
-        have = lb.keys()
-        if not rerun and all(k in have for k in keys):
-            done_before += 1
-            log(f"[{i}/{len(suite.jobs)}] done already: {job.label()}")
-            if bar is not None:
-                bar.update(1)
-            continue
-        if dry_run or (limit is not None and ran + len(todo) >= limit):
-            remaining += 1
-            log(f"[{i}/{len(suite.jobs)}] to do: {job.label()}")
-            if bar is not None:
-                bar.update(1)
-            continue
-        if ray is not None:
-            todo.append((i, job, keys))
-            continue
-        plan = plan or _job_plan(job, suite.root, tasks_cache)
+    def inline(self, *, limit: int | None, dry_run: bool, rerun: bool, defer: bool) -> list:
+        """Every job in order: skipped when done, counted when not to run now, else run here (or, with ``defer``,
+        returned to run on Ray)."""
+        todo: list[tuple[int, SuiteJob, list[str]]] = []
+        n = len(self.suite.jobs)
+        for i, job in enumerate(self.suite.jobs, start=1):
+            # "done?" from the keys alone (settings, task file, checkpoint hash); a policy is loaded only to run a
+            # job, or where the gradient mode depends on it
+            keys = _job_keys(job, self.suite.root, self.tasks_cache)
+            plan = None
+            if keys is None:
+                plan = _job_plan(job, self.suite.root, self.tasks_cache)
+                keys = plan.row_keys()
+            have = self.lb.keys()
+            if not rerun and all(k in have for k in keys):
+                self.done_before += 1
+                self.log(f"[{i}/{n}] done already: {job.label()}")
+            elif dry_run or (limit is not None and self.ran + len(todo) >= limit):
+                self.remaining += 1
+                self.log(f"[{i}/{n}] to do: {job.label()}")
+            elif defer:
+                todo.append((i, job, keys))
+                continue
+            else:
+                self._run_one(i, job, keys, plan)
+            self.tick()
+        return todo
+
+    def _run_one(self, i: int, job: SuiteJob, keys: list[str], plan: Any) -> None:
+        plan = plan or _job_plan(job, self.suite.root, self.tasks_cache)
         planned = plan.row_keys()
         if planned != keys:  # the cheap keys must be the plan's, or "done?" would skip the wrong jobs
             raise LeaderboardError(f"expected the keys of {job.label()} from its settings to match its plan's, actual "
                                    f"value: {keys} != {planned}; report this as a roa_gym bug")
-        log(f"[{i}/{len(suite.jobs)}] evaluating: {job.label()} ({plan.grad})")
-        write(job, plan.run(progress=progress), keys)
-        ran += 1
-        if bar is not None:
-            bar.update(1)
-    if todo:
-        for (i, job, keys), card, err in _ray_jobs(todo, suite.root, ray, log, len(suite.jobs)):
+        self.log(f"[{i}/{len(self.suite.jobs)}] evaluating: {job.label()} ({plan.grad})")
+        self.write(job, plan.run(progress=self.progress), keys)
+        self.ran += 1
+
+    def on_ray(self, todo: list, address: str) -> None:
+        for (i, job, keys), card, err in _ray_jobs(todo, self.suite.root, address, self.log, len(self.suite.jobs)):
             if err is not None:
-                failed.append(f"{job.label()}: {err}")
-                log(f"[{i}/{len(suite.jobs)}] failed: {job.label()}: {err}")
+                self.failed.append(f"{job.label()}: {err}")
+                self.log(f"[{i}/{len(self.suite.jobs)}] failed: {job.label()}: {err}")
             else:
-                write(job, card, keys)
-                ran += 1
-            if bar is not None:
-                bar.update(1)
-    if bar is not None:
-        bar.close()
-    written = []
-    if fig_dir is not None and not dry_run and len(lb) > 0:
-        written += lb.plot(fig_dir, prefix=_safe(lb.path.stem))
-        if suite.slices and remaining == 0:
-            written += _suite_slices(suite, lb, fig_dir, tasks_cache, log)
-    parts = [f"suite {suite.name}: {len(suite.jobs)} jobs; {done_before} done before, {ran} evaluated now, "
-             f"{remaining} remaining" + (f", {len(failed)} failed" if ray is not None else "")
-             + f"; {time.perf_counter() - t0:.1f} s; leaderboard {lb.path}"]
-    parts += [f"failed: {f}" for f in failed]
-    parts += [f"figure {p}" for p in written]
-    return "\n".join(parts)
+                self.write(job, card, keys)
+                self.ran += 1
+            self.tick()
+
+    def summary(self, *, on_ray: bool, figures: list) -> str:
+        parts = [f"suite {self.suite.name}: {len(self.suite.jobs)} jobs; {self.done_before} done before, {self.ran} "
+                 f"evaluated now, {self.remaining} remaining" + (f", {len(self.failed)} failed" if on_ray else "")
+                 + f"; {time.perf_counter() - self.t0:.1f} s; leaderboard {self.lb.path}"]
+        parts += [f"failed: {f}" for f in self.failed]
+        parts += [f"figure {p}" for p in figures]
+        return "\n".join(parts)
 
 
 def _ray_job(job: SuiteJob, root: Path) -> dict:
     """One suite job in a Ray worker: plan, run, and the scorecard as a dict (with where it ran)."""
-    import dataclasses
     import socket
 
     import ray
@@ -495,8 +252,6 @@ def _ray_jobs(todo: list, root: Path, address: str, log, total: int):
     except ImportError:
         raise LeaderboardError("expected Ray for --ray, actual value: not installed; pip install 'roa-gym[ray]'") \
             from None
-    from roa_gym.backends import init_ray
-    from roa_gym.scorecard import Scorecard
 
     init_ray(address)
     remote = ray.remote(max_retries=2, retry_exceptions=False)(_ray_job)
@@ -531,9 +286,6 @@ def _safe(s: str) -> str:
 def _suite_slices(suite: Suite, lb: Leaderboard, fig_dir: Path, tasks_cache: dict, log) -> list[Path]:
     """One ROA slice per (agent, task) of the suite, for the first job's first estimate (from its
     scorecard: no new search)."""
-    from roa_gym.evaluate import build_loop
-    from roa_gym.plots import plot_roa_slice
-    from roa_gym.scorecard import Scorecard
 
     out = []
     seen = set()

@@ -74,10 +74,19 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from roa_gym.config import FIELDS
+from roa_gym.config import FIELDS, AttackConfig, ConfigError
 from roa_gym.errors import SpecError, TaskError, check_keys
 from roa_gym.paths import shipped_dir
 from roa_gym.specs import StateSpec, get_spec, spec_from_dict
+from roa_gym.wrappers import (
+    ActionRepeat,
+    FlattenDictObservation,
+    FrameStack,
+    PixelObservation,
+    ResetToState,
+    near_equilibrium_sampler,
+)
+from roa_gym.wrappers.pixels import set_shadowsize
 
 if sys.version_info >= (3, 11):
     import tomllib
@@ -168,17 +177,7 @@ class Task:
         Args:
             render_mode: for state tasks, e.g. ``"rgb_array"`` for videos (pixel tasks always render).
         """
-        import gymnasium as gym
-
-        from roa_gym.wrappers import (
-            ActionRepeat,
-            FlattenDictObservation,
-            FrameStack,
-            PixelObservation,
-            ResetToState,
-            near_equilibrium_sampler,
-        )
-        from roa_gym.wrappers.pixels import set_shadowsize
+        import gymnasium as gym  # deferred: listing and loading tasks needs no simulator
 
         _ensure_env_registries(self.env_id)
         env = gym.make(self.env_id, **self._gym_kwargs(render_mode))
@@ -618,8 +617,6 @@ def _build(raw: dict[str, dict[str, Any]], path: Path, overrides: dict[str, Any]
     _check_render(render, path)
     check_keys(dicts["attack"], ATTACK_KEYS, where="[attack] (or the attack override)", file=path,
                error=TaskError)
-    from roa_gym.config import AttackConfig, ConfigError
-
     try:  # every value checked when the task loads, not at the first estimate
         AttackConfig.from_mapping(dicts["attack"], where="[attack]", file=path)
     except ConfigError as e:

@@ -51,3 +51,14 @@ def test_the_leaderboard_commands_default_to_the_users_own_file(capsys, tmp_path
     capsys.readouterr()
     assert main(["leaderboard", "show"]) == 0
     assert "cubic" in capsys.readouterr().out
+
+
+def test_a_saddle_counterexample_says_why_its_rollout_does_not_fail(capsys, tmp_path, repo):
+    """The zoo SAC's counterexample on pendulum-v1 is a saddle fixed point (it bounds r_hi): replayed, it drifts off
+    and settles. The command looks beside it for a failing start, and says what it found, not "another
+    checkpoint, or a stochastic env?"."""
+    card = repo / "evaluations" / "scorecards" / "zoo-pendulum" / "sac-Pendulum-v1_1__pendulum-v1__6881e53f5f.json"
+    assert main(["plot", "counterexample", "--scorecard", str(card), "--out", str(tmp_path / "cx.png")]) == 0
+    err = capsys.readouterr().err
+    assert "x0* is a saddle fixed point" in err and "another checkpoint" not in err
+    assert (tmp_path / "cx.png").is_file()
