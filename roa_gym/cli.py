@@ -149,6 +149,14 @@ def build_parser() -> argparse.ArgumentParser:
     sub = ap.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
     sub.required = True
 
+    _add_evaluate(sub, common)
+    _add_leaderboard(sub, common)
+    _add_plot(sub, common)
+    _add_others(sub, common)
+    return ap
+
+
+def _add_evaluate(sub: Any, common: argparse.ArgumentParser) -> None:
     ev = sub.add_parser("evaluate", parents=[common], help="evaluate one agent on one task, print + save its scorecard",
                         description="Evaluate one agent on one task: return, ROA radius per norm, provenance. With "
                                     "no options: the shipped default agent on its task.")
@@ -179,6 +187,8 @@ def build_parser() -> argparse.ArgumentParser:
                     help="also estimate under the diagonal C of largest ball volume, found by CMA-ES over N candidate "
                          "estimates (roa_gym.scaling.search_scaling; the first norm)")
 
+
+def _add_leaderboard(sub: Any, common: argparse.ArgumentParser) -> None:
     lb = sub.add_parser("leaderboard", parents=[common], help="run a suite, show or plot the leaderboard")
     lbs = lb.add_subparsers(dest="lb_command", metavar="ACTION", parser_class=_Parser)
     lbs.required = True
@@ -203,6 +213,8 @@ def build_parser() -> argparse.ArgumentParser:
     plot.add_argument("--leaderboard", default=None, help=f"CSV (default {DEFAULT_LEADERBOARD})")
     plot.add_argument("--out", default=None, help="folder (default: figures/ beside the CSV, e.g. roa-gym-out/figures)")
 
+
+def _add_plot(sub: Any, common: argparse.ArgumentParser) -> None:
     pl = sub.add_parser("plot", parents=[common], help="ROA slice of an agent on a task, `plot convergence`, or "
                                                        "`plot counterexample`",
                         description="`roa-gym plot TASK --agent PATH`: the ROA slice figure. `roa-gym plot "
@@ -237,6 +249,8 @@ def build_parser() -> argparse.ArgumentParser:
                     help="counterexample: show every k-th agent step (default: at most 150 frames)")
     cx.add_argument("--fps", type=_positive_float("--fps"), default=25.0, help="counterexample: frames per second")
 
+
+def _add_others(sub: Any, common: argparse.ArgumentParser) -> None:
     sub.add_parser("envs", parents=[common], help="list the tasks (name, env id, obs, n, T, delta)")
     ce = sub.add_parser("check-env", parents=[common], help="verify reset-to-state round trips of a task")
     ce.add_argument("task")
@@ -272,7 +286,6 @@ def build_parser() -> argparse.ArgumentParser:
     rp.add_argument("--pixel-grid", type=_int_at_least(3, "--pixel-grid"), default=None,
                     help="grid points per axis of the pixel slices' truth (default: the budget's)")
     rp.add_argument("--list", action="store_true", help="list the experiments with their budgets; run nothing")
-    return ap
 
 
 #: Flag labels where the error names more than the flag.
