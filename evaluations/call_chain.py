@@ -2,9 +2,9 @@
 
 A profile hook (``sys.setprofile``) records the call stack at the moment the search starts (``ROASearch.run``), for
 each way in: ``roa-gym evaluate``, ``roa-gym plot``, ``roa-gym leaderboard run`` (tiny budgets on the cubic
-system) and the training callback (a fresh SAC on the Yin pendulum). It prints the roa_gym modules of each stack, outermost first, and checks that
-the walk visits each module at most once, without going back (a module that appears, is left, and is entered again
-means the settings or the control pass back and forth between layers).
+system) and the training callback (a fresh SAC on the Yin pendulum). It prints the roa_gym modules of each
+stack, outermost first, and checks that the walk visits each module at most once, without going back (a module
+that appears, is left, and is entered again means the settings or the control pass back and forth between layers).
 
     python evaluations/call_chain.py
 """
