@@ -48,8 +48,10 @@ class SliceGrid:
         failed: (len(v), len(u)) bool, True where the initial state fails.
         loss: (len(v), len(u)) the loss there.
         cnorm: (len(v), len(u)) ``||C (x - x_e)||_p`` of each grid point.
-        r_inscribed: the largest C-ball radius on the slice containing no failing grid point (an
-            upper bound on the true radius, up to grid resolution: the slice is a subset).
+        r_inscribed: the largest C-ball radius whose slice meets no failing grid cell (each grid
+            point's cell is the rectangle half a grid step to each side, as the figure draws it), so
+            the ball drawn on the grid truth crosses no failing cell. Up to grid resolution, an upper
+            bound on the true radius (the slice is a subset).
         horizon, delta: the (T, delta) of the map.
         n_rollouts: rollouts spent.
     """
@@ -144,9 +146,56 @@ def roa_slice_grid(loop: Any, *, horizon: int | None = None, delta: float | None
         loss[s:s + batch] = out.loss
     Cm = spec.check_C(C)
     cn = norm(spec.diff(X) @ Cm.T, parse_norm(p), axis=1)
-    r_in = float(cn[failed].min()) if failed.any() else math.inf
+    steps = (u[1] - u[0] if len(u) > 1 else 0.0, v[1] - v[0] if len(v) > 1 else 0.0)
+    r_in = cell_free_radius(spec.diff(X[failed])[:, list(axes)], steps, Cm[:, list(axes)], p)
     return SliceGrid(axes=axes, u=u, v=v, failed=failed.reshape(U.shape), loss=loss.reshape(U.shape),
                      cnorm=cn.reshape(U.shape), r_inscribed=r_in, horizon=T, delta=dl, n_rollouts=int(U.size))
+
+
+def cell_free_radius(centres: np.ndarray, steps: Sequence[float], C_axes: np.ndarray, p: Any = 2) -> float:
+    """The largest r such that the C-ball ``{x : ||C (x - x_e)||_p <= r}`` meets none of the given grid cells.
+
+    Each cell is the rectangle of half a grid step to each side of its centre (as ``pcolormesh`` draws it), in
+    the two slice coordinates, the others at x_e. The radius is the smallest distance, in the C-metric, from x_e
+    to any cell: 0 where a cell holds x_e, else the minimum over the cell's four edges of a convex function of
+    the position along the edge (a golden-section search, to ~1e-12 of the edge's length), over the cells that
+    can be nearest.
+
+    Args:
+        centres: (m, 2) the cells' centres minus x_e on the slice axes (periodic coordinates wrapped).
+        steps: the grid steps (du, dv) on the two axes.
+        C_axes: (n, 2) the columns of C of the slice axes.
+        p: the norm.
+
+    Returns:
+        The radius (inf without cells).
+    """
+    if len(centres) == 0:
+        return math.inf
+    q = parse_norm(p)
+    A = np.asarray(C_axes, dtype=np.float64)
+    c = np.asarray(centres, dtype=np.float64)
+    h = 0.5 * np.abs(np.asarray(steps, dtype=np.float64))
+    if np.any(np.all(np.abs(c) <= h, axis=1)):
+        return 0.0
+    corners = np.array([[-1, -1], [1, -1], [1, 1], [-1, 1]], dtype=np.float64) * h
+    reach = float(norm(corners @ A.T, q, axis=1).max())  # no point of a cell is further from its centre
+    upper = float(norm((c[:, None, :] + corners[None]) @ A.T, q, axis=2).min())  # a corner's distance bounds it
+    c = c[norm(c @ A.T, q, axis=1) - reach <= upper + 1e-12]
+    best = upper
+    for k in range(4):
+        a, b = c + corners[k], c + corners[(k + 1) % 4]
+        lo, hi = np.zeros(len(c)), np.ones(len(c))
+        g = (math.sqrt(5) - 1) / 2
+        for _ in range(60):
+            t1, t2 = hi - g * (hi - lo), lo + g * (hi - lo)
+            f1 = norm((a + t1[:, None] * (b - a)) @ A.T, q, axis=1)
+            f2 = norm((a + t2[:, None] * (b - a)) @ A.T, q, axis=1)
+            left = f1 <= f2
+            hi, lo = np.where(left, t2, hi), np.where(left, lo, t1)
+        t = 0.5 * (lo + hi)
+        best = min(best, float(norm((a + t[:, None] * (b - a)) @ A.T, q, axis=1).min()))
+    return best
 
 
 def slice_outline(spec: Any, C: Any, p: Any, r: float, axes: Sequence[int], k: int = 721) -> tuple[np.ndarray,
@@ -288,24 +337,47 @@ def plot_roa_slice(loop: Any, estimate: Any = None, path: str | os.PathLike | No
     spec = loop.spec
     p = parse_norm(estimate.p) if estimate is not None else 2
     C = np.asarray(estimate.C) if estimate is not None else spec.default_C()
+    if grid is None:
+        grid = _estimate_grid(loop, estimate, resolution, C, p)
+    fig, ax = plt.subplots(figsize=figsize, dpi=DPI)
+    handles = _draw_truth_and_balls(ax, spec, grid, estimate, C, p)
+    ax.set_xlim(grid.u[0], grid.u[-1])
+    ax.set_ylim(grid.v[0], grid.v[-1])
+    handles += _draw_paths(ax, loop, estimate, grid, C, p, n_traj, seed)
+    ax.plot(spec.xe[spec.slice_axes[0]], spec.xe[spec.slice_axes[1]], "k+", ms=10)
+    ax.set_xlabel(coordinate_label(spec, spec.slice_axes[0], units))
+    ax.set_ylabel(coordinate_label(spec, spec.slice_axes[1], units))
+    ax.set_title(title or "ROA slice", fontsize=10)
+    ax.legend(handles=handles, loc="upper center", bbox_to_anchor=(0.5, -0.12), fontsize=7, ncol=2, frameon=False)
+    fig.tight_layout()
+    if path is not None:
+        _save(fig, path)
+    return fig, grid
+
+
+def _estimate_grid(loop: Any, estimate: Any, resolution: int, C: np.ndarray, p: Any) -> SliceGrid:
+    """The grid truth of a slice figure: around the estimate's ball (2.5 radii), at its (T, delta, criterion)."""
+    spec = loop.spec
     T = estimate.horizon if estimate is not None else spec.horizon
     dl = estimate.delta if estimate is not None else spec.delta
-    tail = getattr(estimate, "tail_from", None)
     crit = None
     if getattr(estimate, "config", None) is not None:
         from roa_gym.criteria import make_criterion
 
         crit = make_criterion(estimate.config, spec)
     axes = spec.slice_axes
-    if grid is None:
-        ext = slice_extent(spec, axes, None if estimate is None else max(estimate.radius, 1e-9) * 2.5, C, p)
-        grid = roa_slice_grid(loop, horizon=T, delta=dl, axes=axes, extent=ext, resolution=resolution, C=C, p=p,
-                              tail_from=tail, criterion=crit)
-    fig, ax = plt.subplots(figsize=figsize, dpi=DPI)
+    ext = slice_extent(spec, axes, None if estimate is None else max(estimate.radius, 1e-9) * 2.5, C, p)
+    return roa_slice_grid(loop, horizon=T, delta=dl, axes=axes, extent=ext, resolution=resolution, C=C, p=p,
+                          tail_from=getattr(estimate, "tail_from", None), criterion=crit)
+
+
+def _draw_truth_and_balls(ax: Any, spec: Any, grid: SliceGrid, estimate: Any, C: np.ndarray, p: Any) -> list[Any]:
+    """The grid truth's cells, its largest failure-free ball and the estimate's ball; their legend handles."""
     from matplotlib.colors import ListedColormap
     from matplotlib.lines import Line2D
     from matplotlib.patches import Patch
 
+    axes = spec.slice_axes
     ax.pcolormesh(grid.u, grid.v, (~grid.failed).astype(float), cmap=ListedColormap(["#f4c7c3", "#cfe8cf"]),
                   shading="auto", vmin=0, vmax=1, rasterized=True)
     handles = [Patch(color="#cfe8cf", label=f"converges (grid, T={grid.horizon}, delta={grid.delta:g})"),
@@ -320,6 +392,40 @@ def plot_roa_slice(loop: Any, estimate: Any = None, path: str | os.PathLike | No
         ax.plot(xs, ys, color="#1f3f99", lw=2, gid="estimate-ball")
         handles.append(Line2D([], [], color="#1f3f99", lw=2,
                               label=f"estimate l{estimate.norm_label}, r={estimate.radius:.3g}"))
+    return handles
+
+
+def view_exit(xs: np.ndarray, ys: np.ndarray, xlim: Sequence[float],
+              ylim: Sequence[float]) -> tuple[float, float] | None:
+    """Where a path drawn from ``(xs[0], ys[0])`` first leaves the view ``xlim x ylim`` (the point on the view's
+    edge, interpolated along the step that leaves), or None where it stays inside (NaN rows, the breaks of a
+    wrapped path, are skipped)."""
+    pts = np.c_[xs, ys]
+    lo, hi = np.array([min(xlim), min(ylim)]), np.array([max(xlim), max(ylim)])
+    ok = ~np.isnan(pts).any(axis=1)
+    inside = np.all((pts >= lo) & (pts <= hi), axis=1)
+    out = np.nonzero(ok & ~inside)[0]
+    if not len(out) or not inside[0]:
+        return None
+    k = int(out[0])
+    a = pts[k - 1] if ok[k - 1] else pts[k]
+    b = pts[k]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        ts = np.concatenate([(lo - a) / (b - a), (hi - a) / (b - a)])
+    ts = ts[np.isfinite(ts) & (ts >= 0) & (ts <= 1)]
+    t = float(ts.min()) if len(ts) else 1.0
+    e = np.clip(a + t * (b - a), lo, hi)
+    return float(e[0]), float(e[1])
+
+
+def _draw_paths(ax: Any, loop: Any, estimate: Any, grid: SliceGrid, C: np.ndarray, p: Any, n_traj: int,
+                seed: int) -> list[Any]:
+    """Trajectories from inside the ball and from the counterexample, cut at the view's edge (the grid's extent;
+    where the counterexample's path leaves it, an open circle marks the exit); the legend handles."""
+    from matplotlib.lines import Line2D
+
+    spec = loop.spec
+    axes = spec.slice_axes
     starts = []
     if estimate is not None and estimate.radius > 0 and n_traj > 0:
         from roa_gym.attack import sample_sphere
@@ -329,34 +435,43 @@ def plot_roa_slice(loop: Any, estimate: Any = None, path: str | os.PathLike | No
         starts.append(("inside", spec.xe + z @ np.linalg.inv(C).T))
     if estimate is not None and estimate.counterexample is not None:
         starts.append(("cex", np.asarray(estimate.counterexample)[None]))
+    exits = []
+    T = estimate.horizon if estimate is not None else spec.horizon
     for kind, x0 in starts:
         traj = trajectories(loop, x0, T)
         for i in range(traj.shape[0]):
             xs, ys = _wrapped_path(spec, traj[i], axes)
             color = "#c0392b" if kind == "cex" else "#333333"
-            ax.plot(xs, ys, color=color, lw=1.0 if kind == "inside" else 1.4, alpha=0.85,
+            ax.plot(xs, ys, color=color, lw=1.0 if kind == "inside" else 1.4, alpha=0.85, clip_on=True,
                     gid="counterexample-path" if kind == "cex" else "inside-path")
             ax.plot(xs[0], ys[0], "o", color=color, ms=3)
+            exit_ = view_exit(xs, ys, ax.get_xlim(), ax.get_ylim()) if kind == "cex" else None
+            if exit_ is not None:
+                ax.plot(*exit_, "o", mfc="white", mec=color, mew=1.4, ms=7, clip_on=False, zorder=5, gid="path-exit")
+                exits.append(exit_)
+    handles = []
     if estimate is not None and estimate.counterexample is not None:
-        cx = spec.xe + spec.diff(np.asarray(estimate.counterexample)[None])[0]
-        ax.plot(cx[axes[0]], cx[axes[1]], marker="X", color="#c0392b", ms=11, mec="white", ls="none")
-        off = np.delete(spec.diff(np.asarray(estimate.counterexample)[None])[0], list(axes)) if spec.n > 2 else []
-        note = " (off-slice coordinates projected)" if len(off) and np.max(np.abs(off)) > 1e-9 else ""
-        handles.append(Line2D([], [], color="#c0392b", marker="X", ls="-", lw=1.4,
-                              label=f"counterexample x0*, loss {estimate.counterexample_loss:.3g}{note}"))
+        handles.append(_draw_counterexample(ax, spec, estimate))
+    if exits:
+        handles.append(Line2D([], [], ls="none", marker="o", mfc="white", mec="#c0392b", mew=1.4, ms=7,
+                              label="its path leaves the view here (cut at the axes)"))
     if starts and starts[0][0] == "inside":
         handles.append(Line2D([], [], color="#333333", lw=1, label="trajectories from inside the ball"))
-    ax.plot(spec.xe[axes[0]], spec.xe[axes[1]], "k+", ms=10)
-    ax.set_xlim(grid.u[0], grid.u[-1])
-    ax.set_ylim(grid.v[0], grid.v[-1])
-    ax.set_xlabel(coordinate_label(spec, axes[0], units))
-    ax.set_ylabel(coordinate_label(spec, axes[1], units))
-    ax.set_title(title or "ROA slice", fontsize=10)
-    ax.legend(handles=handles, loc="upper center", bbox_to_anchor=(0.5, -0.12), fontsize=7, ncol=2, frameon=False)
-    fig.tight_layout()
-    if path is not None:
-        _save(fig, path)
-    return fig, grid
+    return handles
+
+
+def _draw_counterexample(ax: Any, spec: Any, estimate: Any) -> Any:
+    """The counterexample's marker on the slice; its legend handle."""
+    from matplotlib.lines import Line2D
+
+    axes = spec.slice_axes
+    d = spec.diff(np.asarray(estimate.counterexample)[None])[0]
+    cx = spec.xe + d
+    ax.plot(cx[axes[0]], cx[axes[1]], marker="X", color="#c0392b", ms=11, mec="white", ls="none")
+    off = np.delete(d, list(axes)) if spec.n > 2 else []
+    note = " (off-slice coordinates projected)" if len(off) and np.max(np.abs(off)) > 1e-9 else ""
+    return Line2D([], [], color="#c0392b", marker="X", ls="-", lw=1.4,
+                  label=f"counterexample x0*, loss {estimate.counterexample_loss:.3g}{note}")
 
 
 # ---- convergence ----------------------------------------------------------------------------
@@ -703,11 +818,6 @@ def _dodge(xn: np.ndarray, yn: np.ndarray, tol: float = 0.025) -> np.ndarray:
 def _plot_radius_vs_return(df: Any, palette: dict, path: Path) -> Any:
     """One panel per task (radii of different tasks are different units); colour: agent, marker: setting."""
     plt = _plt()
-    import pandas as pd
-    from matplotlib.lines import Line2D
-    from matplotlib.patches import Patch
-    from matplotlib.transforms import ScaledTranslation
-
     tasks = list(dict.fromkeys(df["task"].astype(str)))
     settings = list(dict.fromkeys(df["setting"]))
     markers = dict(zip(settings, ["o", "s", "D", "^", "v", "P", "X", "<", ">", "h", "*", "p"] * 4))
@@ -715,75 +825,130 @@ def _plot_radius_vs_return(df: Any, palette: dict, path: Path) -> Any:
     nrows = math.ceil(len(tasks) / ncols)
     fig, axs = plt.subplots(nrows, ncols, figsize=(3.9 * ncols + 3.2, 3.9 * nrows + 0.5), dpi=DPI, squeeze=False,
                             layout="constrained")
-    step_pt = 8.0  # the dodge step, points
-    any_check = False
+    any_check = any_band = False
     for ax in axs.ravel()[len(tasks):]:
         ax.set_visible(False)
     for ax, task in zip(axs.ravel(), tasks):
         sub = df[df["task"].astype(str) == task].reset_index(drop=True)
-        x = sub["mean_return"].to_numpy(float)
-        sd = np.nan_to_num(sub["std_return"].to_numpy(float))
-        rad = sub["radius"].to_numpy(float)
-        lo = sub["r_lo"].to_numpy(float)
-        hi = sub["r_hi"].to_numpy(float)
-        r_max = float(np.nanmax(sub["r_max"])) if sub["r_max"].notna().any() else math.nan
-        capped = (~np.isfinite(hi)) | sub["at_cap"].fillna(False).astype(bool).to_numpy()
-        if math.isfinite(r_max):
-            capped |= rad >= r_max * (1 - 1e-9)
-        top_data = max(float(np.max(np.where(np.isfinite(hi), hi, rad))), float(np.max(rad)))
-        if math.isfinite(r_max):
-            y1 = 1.2 * float(np.max(np.where(capped, 0.0, np.where(np.isfinite(hi), hi, rad)), initial=0.0))
-            band = 0.08 * (y1 if y1 > 0 and r_max > 2 * y1 else r_max)
-            if y1 > 0 and r_max > 2 * y1:  # the data lie far below the cap: squeeze the gap between them
-                fwd, inv = _gap_functions(y1, r_max, 0.06 * y1)
-                ax.set_yscale("function", functions=(fwd, inv))
-                ticks = [t for t in _nice_ticks(0, y1) if t <= y1] + [r_max]
-                ax.set_yticks(ticks, [f"{t:g}" for t in ticks[:-1]] + [f"r_max={r_max:.3g}"])
-                ax.axhspan(y1, r_max, color="white", zorder=0.5, lw=0)
-                for yy in (y1, r_max):
-                    ax.axhline(yy, color="0.6", lw=0.6, ls=(0, (2, 2)), zorder=0.6)
-            ylim = (0, r_max + band)
-            ax.axhspan(r_max, r_max + band, color="0.82", zorder=0.4, lw=0, gid="cap-band")
-            ax.axhline(r_max, color="0.4", lw=0.9, ls=":", zorder=0.7)
-        else:
-            ylim = (0, 1.15 * top_data if top_data > 0 else 1.0)
-        xl = float(np.min(x - sd)), float(np.max(x + sd))
-        pad = 0.06 * (xl[1] - xl[0] or max(1.0, abs(xl[0])))
-        xlim = (xl[0] - pad, xl[1] + pad)
-        ax.set_xlim(*xlim)
-        ax.set_ylim(*ylim)
-        fwd_y = ax.yaxis.get_transform().transform
-        ty = fwd_y(np.asarray(ylim, float))
-        xn = (x - xlim[0]) / (xlim[1] - xlim[0])
-        yn = (fwd_y(rad) - ty[0]) / (ty[1] - ty[0])
-        off = _dodge(xn, yn)
-        cf = pd.to_numeric(sub["check_failures"], errors="coerce").fillna(0).to_numpy()
-        any_check |= bool(np.any(cf > 0))
-        for i, row in sub.iterrows():
-            col = palette[row["agent"]]
-            tr = ax.transData + ScaledTranslation(off[i] * step_pt / 72.0, 0, fig.dpi_scale_trans)
-            yerr = [[max(rad[i] - lo[i], 0.0)], [max(hi[i] - rad[i], 0.0) if np.isfinite(hi[i]) else 0.0]]
-            ax.errorbar([x[i]], [rad[i]], xerr=[[sd[i]], [sd[i]]], yerr=yerr, fmt="none", ecolor=col, elinewidth=0.9,
-                        capsize=2.5, alpha=0.55, transform=tr, zorder=2)
-            ax.plot([x[i]], [rad[i]], ls="none", marker=markers[row["setting"]], ms=7, color=col,
-                    mec="#b00020" if cf[i] > 0 else "white", mew=1.4 if cf[i] > 0 else 0.7, transform=tr, zorder=3,
-                    gid=f"point:{row['agent']}|{row['setting']}")
-        ax.set_title(task, fontsize=9)
-        ax.set_xlabel("mean episode return (bars: +/- 1 std)")
-        ax.set_ylabel(f"ROA radius ({radius_unit(task, sub['scale'])})", fontsize=8)
+        check, band = _radius_return_panel(fig, ax, task, sub, palette, markers)
+        any_check, any_band = any_check or check, any_band or band
+    fig.legend(handles=_radius_return_legend(palette, markers, settings, any_check, any_band),
+               loc="outside right upper", fontsize=7, frameon=False)
+    fig.suptitle("ROA radius vs return", fontsize=10)
+    _save(fig, path)
+    return fig
+
+
+def _radius_return_legend(palette: dict, markers: dict, settings: Sequence[str], any_check: bool,
+                          any_band: bool) -> list[Any]:
+    from matplotlib.lines import Line2D
+    from matplotlib.patches import Patch
+
     handles = [Line2D([], [], ls="none", label="agent")]
     handles += [Line2D([], [], ls="none", marker="o", ms=7, color=palette[a], label=str(a)) for a in palette]
     handles.append(Line2D([], [], ls="none", label="setting"))
     handles += [Line2D([], [], ls="none", marker=markers[s], ms=7, color="0.35", label=s) for s in settings]
-    handles.append(Patch(color="0.82", label="cap: r_max (whole box)"))
+    if any_band:
+        handles.append(Patch(color="0.82", label="cap: r_max (whole box)"))
     handles.append(Line2D([], [], ls="none", label="coinciding points are\ndodged sideways"))
     if any_check:
         handles.append(Line2D([], [], ls="none", marker="o", ms=7, color="0.8", mec="#b00020", mew=1.4,
                               label="check found failures\ninside the ball"))
-    fig.legend(handles=handles, loc="outside right upper", fontsize=7, frameon=False)
-    fig.suptitle("ROA radius vs return", fontsize=10)
-    _save(fig, path)
-    return fig
+    return handles
+
+
+def _wrapped_label(text: str, width: int = 44) -> str:
+    """An axis label in lines of at most ``width`` characters, broken after its clauses ("; ") first, so that a
+    long unit fits beside a panel instead of running off the figure."""
+    import textwrap
+
+    head, _, unit = text.partition(" (")
+    if not unit:
+        return "\n".join(textwrap.wrap(text, width))
+    parts = ("(" + unit).split("; ")
+    lines = [head]
+    for k, part in enumerate(parts):
+        lines += textwrap.wrap(part + (";" if k < len(parts) - 1 else ""), width)
+    return "\n".join(lines)
+
+
+def _mark_break(ax: Any, y1: float, y2: float) -> None:
+    """The conventional break marks (short diagonals) on both vertical spines where the axis skips (y1, y2)."""
+    from matplotlib.transforms import blended_transform_factory
+
+    side = blended_transform_factory(ax.transAxes, ax.transData)
+    for x in (0.0, 1.0):
+        ax.plot([x, x], [y1, y2], transform=side, color="white", lw=3, clip_on=False, zorder=5, solid_capstyle="butt")
+        ax.plot([x, x], [y1, y2], transform=side, ls="none", marker=[(-1, -0.5), (1, 0.5)], ms=9, mew=1.1,
+                color="0.3", clip_on=False, zorder=6, gid="axis-break")
+
+
+def _radius_return_yaxis(ax: Any, rad: np.ndarray, hi: np.ndarray, r_max: float,
+                         capped: np.ndarray) -> tuple[tuple[float, float], str, bool]:
+    """The radius axis of a panel: ``(ylim, title note, cap band drawn)``.
+
+    Without a finite r_max, or with every point far below it and none at it, a plain linear axis over the data
+    (r_max then named in the title, off the axis). Where points sit at the cap far above the rest, the gap
+    between them is squeezed and marked as a break on the axis; the cap r_max is a band either way."""
+    top_data = max(float(np.max(np.where(np.isfinite(hi), hi, rad))), float(np.max(rad)))
+    if not math.isfinite(r_max):
+        return (0, 1.15 * top_data if top_data > 0 else 1.0), "", False
+    y1 = 1.2 * float(np.max(np.where(capped, 0.0, np.where(np.isfinite(hi), hi, rad)), initial=0.0))
+    far = y1 > 0 and r_max > 2 * y1
+    if far and not capped.any():
+        return (0, 1.15 * top_data), f"\n(r_max = {r_max:.3g}, the whole box: above the axis)", False
+    band = 0.08 * (y1 if far else r_max)
+    if far:  # the capped points lie far above the rest: squeeze the gap between them, marked as a break
+        fwd, inv = _gap_functions(y1, r_max, 0.06 * y1)
+        ax.set_yscale("function", functions=(fwd, inv))
+        ticks = [t for t in _nice_ticks(0, y1) if t <= y1] + [r_max]
+        ax.set_yticks(ticks, [f"{t:g}" for t in ticks[:-1]] + [f"r_max={r_max:.3g}"])
+        ax.axhspan(y1, r_max, color="white", zorder=0.5, lw=0)
+        for yy in (y1, r_max):
+            ax.axhline(yy, color="0.6", lw=0.6, ls=(0, (2, 2)), zorder=0.6)
+        _mark_break(ax, y1, r_max)
+    ax.axhspan(r_max, r_max + band, color="0.82", zorder=0.4, lw=0, gid="cap-band")
+    ax.axhline(r_max, color="0.4", lw=0.9, ls=":", zorder=0.7)
+    return (0, r_max + band), "", True
+
+
+def _radius_return_panel(fig: Any, ax: Any, task: str, sub: Any, palette: dict, markers: dict) -> tuple[bool, bool]:
+    """One task's panel: a point per row with the return's std and the radius' bracket as error bars, coinciding
+    points dodged sideways; ``(any check failures, cap band drawn)``."""
+    import pandas as pd
+    from matplotlib.transforms import ScaledTranslation
+
+    x = sub["mean_return"].to_numpy(float)
+    sd = np.nan_to_num(sub["std_return"].to_numpy(float))
+    rad, lo, hi = (sub[c].to_numpy(float) for c in ("radius", "r_lo", "r_hi"))
+    r_max = float(np.nanmax(sub["r_max"])) if sub["r_max"].notna().any() else math.nan
+    capped = (~np.isfinite(hi)) | sub["at_cap"].fillna(False).astype(bool).to_numpy()
+    if math.isfinite(r_max):
+        capped |= rad >= r_max * (1 - 1e-9)
+    ylim, note, band = _radius_return_yaxis(ax, rad, hi, r_max, capped)
+    xl = float(np.min(x - sd)), float(np.max(x + sd))
+    pad = 0.06 * (xl[1] - xl[0] or max(1.0, abs(xl[0])))
+    xlim = (xl[0] - pad, xl[1] + pad)
+    ax.set_xlim(*xlim)
+    ax.set_ylim(*ylim)
+    fwd_y = ax.yaxis.get_transform().transform
+    ty = fwd_y(np.asarray(ylim, float))
+    off = _dodge((x - xlim[0]) / (xlim[1] - xlim[0]), (fwd_y(rad) - ty[0]) / (ty[1] - ty[0]))
+    cf = pd.to_numeric(sub["check_failures"], errors="coerce").fillna(0).to_numpy()
+    step_pt = 8.0  # the dodge step, points
+    for i, row in sub.iterrows():
+        col = palette[row["agent"]]
+        tr = ax.transData + ScaledTranslation(off[i] * step_pt / 72.0, 0, fig.dpi_scale_trans)
+        yerr = [[max(rad[i] - lo[i], 0.0)], [max(hi[i] - rad[i], 0.0) if np.isfinite(hi[i]) else 0.0]]
+        ax.errorbar([x[i]], [rad[i]], xerr=[[sd[i]], [sd[i]]], yerr=yerr, fmt="none", ecolor=col, elinewidth=0.9,
+                    capsize=2.5, alpha=0.55, transform=tr, zorder=2)
+        ax.plot([x[i]], [rad[i]], ls="none", marker=markers[row["setting"]], ms=7, color=col,
+                mec="#b00020" if cf[i] > 0 else "white", mew=1.4 if cf[i] > 0 else 0.7, transform=tr, zorder=3,
+                gid=f"point:{row['agent']}|{row['setting']}")
+    ax.set_title(task + note, fontsize=9)
+    ax.set_xlabel("mean episode return (bars: +/- 1 std)")
+    ax.set_ylabel(_wrapped_label(f"ROA radius ({radius_unit(task, sub['scale'])})"), fontsize=8)
+    return bool(np.any(cf > 0)), band
 
 
 def _nice_ticks(lo: float, hi: float, n: int = 5) -> list[float]:
@@ -841,6 +1006,244 @@ def _save(fig: Any, path: str | os.PathLike) -> Path:
     return path
 
 
+# ---- the reproduction's figures (roa_gym.reproduce) -----------------------------------------------------------
+def ball_outline(C: np.ndarray, p: Any, r: float, xe: np.ndarray, k: int = 721) -> np.ndarray:
+    """Points (k, 2) on the boundary of ``{x : ||C (x - x_e)||_p <= r}`` in 2-D.
+
+    Args:
+        C: the (2, 2) metric.
+        p: the norm.
+        r: the radius.
+        xe: the centre.
+        k: points on the outline.
+    """
+    ang = np.linspace(0, 2 * np.pi, k)
+    u = np.stack([np.cos(ang), np.sin(ang)], 1)
+    z = r * u / norm(u, parse_norm(p), axis=1)[:, None]
+    return xe[None, :] + z @ np.linalg.inv(C).T
+
+
+def truth_component(grid: SliceGrid, xe: np.ndarray) -> np.ndarray:
+    """The grid's converging states connected to x_e (the true ROA's cells on the grid), a bool (len(v), len(u)).
+
+    Args:
+        grid: the slice's grid truth.
+        xe: the equilibrium (its coordinates on the grid's axes pick the component).
+    """
+    from scipy import ndimage
+
+    ok = ~grid.failed
+    lab, _ = ndimage.label(ok)
+    i = int(np.argmin(np.abs(grid.v - xe[grid.axes[1]])))
+    j = int(np.argmin(np.abs(grid.u - xe[grid.axes[0]])))
+    return lab == lab[i, j] if lab[i, j] > 0 else np.zeros_like(ok)
+
+
+def draw_grid_truth(ax: Any, grid: SliceGrid, truth: np.ndarray, view: Any) -> list[Any]:
+    """Draw a pendulum's grid truth (``truth``: the cells of the true ROA) on ``ax``, to scale in ``view``
+    ((theta range), (theta_dot range)); the legend handles.
+
+    Args:
+        ax: the matplotlib axes.
+        grid: the grid truth (its axes' values, T and delta).
+        truth: bool (len(v), len(u)), e.g. :func:`truth_component`.
+        view: the axes' limits.
+    """
+    from matplotlib.colors import ListedColormap
+    from matplotlib.patches import Patch
+
+    ax.pcolormesh(grid.u, grid.v, truth.astype(float), cmap=ListedColormap(["#f4c7c3", "#cfe8cf"]), shading="auto",
+                  vmin=0, vmax=1, rasterized=True)
+    ax.set_xlim(*view[0])
+    ax.set_ylim(*view[1])
+    ax.set_aspect("equal")
+    ax.set_xlabel("theta [rad]")
+    ax.set_ylabel("theta_dot [rad/s]")
+    ax.plot(0, 0, "k+", ms=9)
+    return [Patch(color="#cfe8cf", label=f"true ROA (grid {len(grid.u)}x{len(grid.v)}, T={grid.horizon}, "
+                                         f"delta={grid.delta:g})"),
+            Patch(color="#f4c7c3", label="fails")]
+
+
+def plot_truth_outlines(grid: SliceGrid, truth: np.ndarray, curves: Sequence[tuple[np.ndarray, dict, str]],
+                        path: str | os.PathLike, *, markers: Sequence[tuple[Any, str, str]] = (), title: str,
+                        view: Any, figsize: tuple[float, float], ncol: int = 2) -> Path:
+    """A pendulum's grid truth with sets' outlines and points on it (the Yin figures of ``roa-gym reproduce``).
+
+    Args:
+        grid, truth, view: as :func:`draw_grid_truth`.
+        curves: ``(points (k, 2), line style (color, ls, lw), label)`` per outline, e.g. :func:`ball_outline`.
+        path: the PNG to write.
+        markers: ``((x, y), color, label)`` per point (drawn as an X), e.g. counterexamples.
+        title: the axes' title.
+        figsize: inches.
+        ncol: the legend's columns (below the axes).
+
+    Returns:
+        ``path``.
+    """
+    plt = _plt()
+    from matplotlib.lines import Line2D
+
+    fig, ax = plt.subplots(figsize=figsize, dpi=DPI, layout="constrained")
+    handles = draw_grid_truth(ax, grid, truth, view)
+    for pts, style, label in curves:
+        ax.plot(pts[:, 0], pts[:, 1], **style)
+        handles.append(Line2D([], [], label=label, **style))
+    for xy, color, label in markers:
+        ax.plot(xy[0], xy[1], marker="X", color=color, ms=11, mec="white", ls="none")
+        handles.append(Line2D([], [], color=color, marker="X", ms=9, mec="white", ls="none", label=label))
+    ax.set_title(title, fontsize=10)
+    fig.legend(handles=handles, loc="outside lower center", ncol=ncol, fontsize=7.5, frameon=False)
+    return _save(fig, path)
+
+
+def add_truth_outlines(fig: Any, grids: Sequence[tuple[str, SliceGrid]]) -> None:
+    """Beside a pixel agent's slice (:func:`plot_roa_slice`'s figure): the boundary of each state controller's grid
+    truth (same grid), in the legend.
+
+    Args:
+        fig: the slice figure.
+        grids: ``(label, grid truth)`` per controller (the label up to its first comma names it).
+    """
+    from matplotlib.lines import Line2D
+
+    ax = fig.axes[0]
+    leg = ax.get_legend()
+    handles = list(leg.legend_handles) if leg is not None else []
+    labels = [t.get_text() for t in leg.get_texts()] if leg is not None else []
+    for (label, grid), (color, ls) in zip(grids, [("k", ":"), ("#555555", "-.")]):
+        truth = truth_component(grid, np.zeros(2)).astype(float)
+        if truth.any() and not truth.all():
+            ax.contour(grid.u, grid.v, truth, levels=[0.5], colors=color, linestyles=ls, linewidths=1.4)
+            handles.append(Line2D([], [], color=color, ls=ls, lw=1.4))
+            labels.append(f"true ROA of the {label.split(',')[0]} (grid)")
+    ax.legend(handles, labels, loc="upper center", bbox_to_anchor=(0.5, -0.12), fontsize=7, ncol=2, frameon=False)
+
+
+def _runs(ns: Sequence[float], joined: Any) -> list[list[int]]:
+    """Indices of ``ns`` (sorted) split into the runs a line may join: consecutive entries both in ``joined``
+    (None: all); an entry outside it stands alone."""
+    runs: list[list[int]] = []
+    for i, n in enumerate(ns):
+        linked = joined is None or n in joined
+        if runs and linked and (joined is None or ns[runs[-1][-1]] in joined):
+            runs[-1].append(i)
+        else:
+            runs.append([i])
+    return runs
+
+
+def _cubic_lines(a1: Any, a2: Any, summary: Sequence[dict[str, Any]], joined: Any) -> None:
+    """Both modes' points (a1: r_hat / r* with its std; a2: CPU per estimate); a line only between the points of
+    one sweep (``joined``: its n), never across an n it did not run."""
+    style = {"fd-forward": ("#c0392b", "o", "fd-forward (the paper's)", 0.95),
+             "autodiff": ("#1f3f99", "s", "autodiff", 1.05)}
+    for mode, (color, marker, label, dodge) in style.items():
+        s = [x for x in summary if x["mode"] == mode]
+        if not s:
+            continue
+        ns = [x["n"] for x in s]
+        n = np.array(ns, float) * dodge  # side by side, not on top of each other
+        ratio, std, cpu = (np.array([x[k] for x in s], float) for k in ("ratio_mean", "ratio_std", "cpu_median_s"))
+        for k, idx in enumerate(_runs(ns, joined)):  # the legend names the first run of each mode
+            a1.errorbar(n[idx], ratio[idx], yerr=std[idx], color=color, marker=marker, ms=5, capsize=3, lw=1.2,
+                        label=label + " (mean +/- std over M)" if k == 0 else "_nolegend_")
+            a2.plot(n[idx], cpu[idx], color=color, marker=marker, ms=5, lw=1.2,
+                    label=label + ", median per estimate" if k == 0 else "_nolegend_")
+
+
+def plot_cubic(summary: Sequence[dict[str, Any]], path: str | os.PathLike, *, horizon: int, delta: float,
+               joined: Sequence[int] | None = None, paper_s: float = 4 * 3600.0, note: str = "") -> Path:
+    """Fig. 5 of Havens et al.: r_hat / r* (mean +/- std) against n, and CPU time per estimate against n (log-log)
+    with the paper's ~4 h at n = 1000 marked.
+
+    Args:
+        summary: one dict per (n, mode): ``n``, ``mode`` ("fd-forward", "autodiff"), ``ratio_mean``, ``ratio_std``,
+            ``cpu_median_s``.
+        path: the PNG to write.
+        horizon, delta: the protocol's (T, delta), for the title.
+        joined: the n of the sweep: a line joins neighbouring points only where both are in it (a point beyond it,
+            e.g. one long run at n = 10,000, stands alone; None: every point joined).
+        paper_s: the paper's CPU time at n = 1000.
+        note: added to the title (e.g. the budget of a quick run).
+
+    Returns:
+        ``path``.
+    """
+    plt = _plt()
+    fig, (a1, a2) = plt.subplots(1, 2, figsize=(11.5, 4.4), dpi=DPI, layout="constrained")
+    _cubic_lines(a1, a2, summary, None if joined is None else set(joined))
+    a1.axhline(1.0, color="k", lw=0.8, ls=":")
+    a1.set_xscale("log")
+    a1.set_xlabel("state dimension n")
+    a1.set_ylabel("r_hat / r*")
+    a1.set_title("accuracy: r_hat / r*", fontsize=10)
+    a2.plot([1000], [paper_s], marker="*", ms=16, color="#e69f00", ls="none", mec="k",
+            label="paper: about 4 h on a laptop at n = 1000")
+    a2.annotate("paper: ~4 h, n = 1000", (1000, paper_s), xytext=(0, -11), textcoords="offset points",
+                ha="center", va="top", fontsize=8)  # below the star: clear of the y label at any x range
+    a2.set_xscale("log")
+    a2.set_yscale("log")
+    a2.set_ylim(min([x["cpu_median_s"] for x in summary] + [paper_s]) / 3, paper_s * 4)
+    a2.set_xlabel("state dimension n")
+    a2.set_ylabel("CPU time per estimate [s]")
+    a2.set_title("cost per estimate (CPU, this machine)", fontsize=10)
+    ns = [x["n"] for x in summary] + [1000]
+    for ax in (a1, a2):
+        ax.grid(True, which="both", alpha=0.3)
+        ax.set_xlim(min(ns) / 1.6, max(ns) * 1.6)
+    handles, labels = [], []
+    for ax in (a1, a2):
+        for hh, ll in zip(*ax.get_legend_handles_labels()):
+            if ll not in labels:
+                handles.append(hh)
+                labels.append(ll)
+    fig.legend(handles, labels, loc="outside lower center", ncol=3, fontsize=8, frameon=False)
+    fig.suptitle(f"Cubic system x' = (1 - x^T M x)(-x): T = {horizon}, delta = {delta:g}, l2, C = I"
+                 + (f"\n{note}" if note else ""), fontsize=10)
+    return _save(fig, path)
+
+
+def plot_convergence_panels(data: dict[str, Any], path: str | os.PathLike, *, note: str = "") -> Path:
+    """Appendix B's layout of :func:`convergence_curves`: the boundary update (left) and PGD (right) at each T,
+    the same y-axis.
+
+    Args:
+        data: :func:`convergence_curves`' result.
+        path: the PNG to write.
+        note: added to the title (e.g. the budget of a quick run).
+
+    Returns:
+        ``path``.
+    """
+    plt = _plt()
+    Ts = sorted({T for _, T in data["curves"]})
+    cmap = plt.get_cmap("viridis")
+    colors = {T: cmap(i / max(1, len(Ts) - 1) * 0.8) for i, T in enumerate(Ts)}
+    fig, axs = plt.subplots(1, 2, figsize=(11.5, 4.2), dpi=DPI, sharey=True, layout="constrained")
+    for ax, update, title in ((axs[0], "boundary", "boundary (closed-form) update"), (axs[1], "pgd", "PGD update")):
+        for T in Ts:
+            c = data["curves"].get((update, T))
+            if c is None:
+                continue
+            ax.plot(np.arange(len(c)), np.maximum(c, 1e-12), color=colors[T], marker="o", ms=2.5, lw=1.4,
+                    label=f"T = {T}")
+        ax.axhline(data["delta"], color="k", lw=0.9, ls=":", label=f"delta = {data['delta']:g} (fails above)")
+        ax.set_yscale("log")
+        ax.set_xlabel("attack iteration")
+        ax.set_title(title, fontsize=10)
+        ax.grid(True, which="major", alpha=0.3)
+    axs[0].set_ylabel("best loss L_T over the starts")
+    handles, labels = axs[1].get_legend_handles_labels()
+    fig.legend(handles, labels, loc="outside right upper", fontsize=8, frameon=False)
+    fig.suptitle(f"Yin pendulum, l2 sphere r = {data['r']:g}: the same random start for both updates"
+                 + (f"\n{note}" if note else ""), fontsize=10)
+    return _save(fig, path)
+
+
 __all__ = ["SliceGrid", "roa_slice_grid", "slice_extent", "slice_outline", "trajectories", "plot_roa_slice",
            "convergence_curves",
-           "plot_convergence", "plot_leaderboard", "coordinate_unit", "coordinate_label", "radius_unit"]
+           "plot_convergence", "plot_leaderboard", "coordinate_unit", "coordinate_label", "radius_unit",
+           "cell_free_radius", "view_exit", "ball_outline", "truth_component", "draw_grid_truth",
+           "plot_truth_outlines", "add_truth_outlines", "plot_cubic", "plot_convergence_panels"]

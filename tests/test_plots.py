@@ -239,7 +239,7 @@ def test_leaderboard_figures(tmp_path):
     renderer = FigureCanvasAgg(scatter).get_renderer()  # the figure is closed once saved: a canvas to measure on
     scatter.draw(renderer)
     axes = [ax for ax in scatter.axes if ax.get_visible()]
-    assert [ax.get_title() for ax in axes] == ["pendulum-v1", "pendulum-yin-state"]
+    assert [ax.get_title().split("\n")[0] for ax in axes] == ["pendulum-v1", "pendulum-yin-state"]
     (legend,) = scatter.legends
     lbox = legend.get_window_extent(renderer)
     for ax in axes:
@@ -261,7 +261,18 @@ def test_leaderboard_figures(tmp_path):
     assert len(bars_) == 9 and all(c.has_xerr and c.has_yerr for c in bars_)
     spans = [np.ptp(np.asarray(c.lines[2][0].get_segments()[0])[:, 0]) for c in bars_]  # lines[2][0]: the xerr
     assert np.allclose(spans, 40.0) and 40.0 < 0.8 * np.ptp(ax.get_xlim())
-    assert "fraction of the task box's half-range" in ax.get_ylabel()
+    assert "fraction of the task box's half-range" in " ".join(ax.get_ylabel().split())
+    # every y label fits inside the figure (a long unit is wrapped, not clipped at the figure's edge)
+    fig_box = scatter.bbox
+    for a in axes:
+        box = a.yaxis.label.get_window_extent(renderer)
+        assert box.y0 >= fig_box.y0 - 0.5 and box.y1 <= fig_box.y1 + 0.5 and box.x0 >= fig_box.x0 - 0.5, box
+    # the yin panel's points lie far below its r_max and none at it: a plain linear axis up to the data, r_max named
+    # in the title (no band, no broken axis); pendulum-v1's capped points keep the band
+    yin_ax = axes[1]
+    assert "r_max = 3.14" in yin_ax.get_title() and yin_ax.get_yscale() == "linear"
+    assert not any(p.get_gid() == "cap-band" for p in yin_ax.patches) and yin_ax.get_ylim()[1] < 3.0
+    assert not any(ln.get_gid() == "axis-break" for a in axes for ln in a.lines)
 
     with pytest.raises(ValueError, match="expected a leaderboard with at least one row"):
         Leaderboard(tmp_path / "empty.csv").plot(tmp_path / "figs")
@@ -292,3 +303,80 @@ def test_convergence_for_any_task_and_agent(tmp_path):
         assert len(c) == 4 and np.all(np.diff(c) >= 0)
     with pytest.raises(ValueError, match="expected the attack radius r"):
         plots.convergence_curves(loop=loop, grad="fd-forward")
+
+
+def test_radius_vs_return_marks_a_squeezed_gap_as_a_break(tmp_path):
+    """Capped points far above the rest: the gap between them is squeezed and the axis shows break marks."""
+    lb = Leaderboard(tmp_path / "lb.csv")
+    lb.upsert(_leaderboard_rows())
+    df = lb.to_frame()
+    low = (df["task"] == "pendulum-v1") & (df["agent"] != "sac")
+    for c in ("radius", "r_lo", "r_hi"):
+        df.loc[low, c] = df.loc[low, c] * 0.25  # at most 0.09: far below the cap r_max = 1 of sac's l2 rows
+    _, (_, scatter) = plots.plot_leaderboard(df, tmp_path / "figs", prefix="t", return_figures=True)
+    ax = [a for a in scatter.axes if a.get_visible() and a.get_title().startswith("pendulum-v1")][0]
+    assert ax.get_yscale() == "function"
+    assert len([ln for ln in ax.lines if ln.get_gid() == "axis-break"]) == 2  # both spines
+    assert any(p.get_gid() == "cap-band" for p in ax.patches)
+
+
+class _CellLoop:
+    """A stand-in closed loop on the Yin pendulum's spec: x0 fails where theta > 0.4 or theta_dot < -1.3."""
+
+    def __init__(self):
+        from roa_gym.systems import yin_pendulum_loop
+
+        self.spec = yin_pendulum_loop().spec
+
+    def simulate(self, x0, T, delta=None, tail_from=None, criterion=None):
+        from types import SimpleNamespace
+
+        failed = (x0[:, 0] > 0.4) | (x0[:, 1] < -1.3)
+        return SimpleNamespace(failed=failed, loss=failed.astype(float))
+
+
+def test_grid_ball_meets_no_failing_cell():
+    """The largest ball in the grid truth is inscribed in the drawn cells: no point of its outline lies inside a
+    failing cell (the rectangle half a grid step to each side of a failing grid point), and it touches one."""
+    loop = _CellLoop()
+    for p, res in ((2, 5), (2, 11), ("inf", 7), (1, 9)):
+        grid = plots.roa_slice_grid(loop, horizon=10, delta=0.1, extent=[(-2, 2), (-3, 3)], resolution=res, p=p)
+        h = np.array([grid.u[1] - grid.u[0], grid.v[1] - grid.v[0]]) / 2
+        centres = np.c_[np.meshgrid(grid.u, grid.v)[0][grid.failed], np.meshgrid(grid.u, grid.v)[1][grid.failed]]
+        point_r = float(grid.cnorm[grid.failed].min())
+        assert 0 < grid.r_inscribed <= point_r
+        for scale, inside_any in ((1 - 1e-6, False), (1 + 1e-3, True)):
+            xs, ys = plots.slice_outline(loop.spec, None, p, scale * grid.r_inscribed, (0, 1), k=4001)
+            d = np.abs(np.c_[xs, ys][:, None, :] - centres[None])
+            inside = np.all(d < h - 1e-12, axis=2).any()
+            assert inside == inside_any, (p, res, scale)
+
+
+def test_view_exit_of_a_path():
+    xs, ys = np.array([0.0, 0.5, 0.5, 3.0]), np.array([0.0, 0.5, 0.9, 0.9])
+    assert plots.view_exit(xs, ys, (-1, 1), (-1, 1)) == pytest.approx((1.0, 0.9))
+    assert plots.view_exit(xs[:3], ys[:3], (-1, 1), (-1, 1)) is None
+    assert plots.view_exit(np.array([0.0, np.nan, 0.0, 0.0]), np.array([0.0, np.nan, 0.5, 2.0]),
+                           (-1, 1), (-1, 1)) == pytest.approx((0.0, 1.0))
+
+
+def test_cubic_figure_draws_no_line_across_a_missing_n(tmp_path):
+    """A sweep over n = 2, 5, 10 and one long run at n = 500: the line joins the sweep's points only."""
+    summary = [{"n": n, "mode": mode, "ratio_mean": 1.0, "ratio_std": 0.01, "cpu_median_s": 0.1 * n}
+               for mode in ("fd-forward", "autodiff") for n in (2, 5, 10)]
+    summary.append({"n": 500, "mode": "autodiff", "ratio_mean": 0.99, "ratio_std": 0.0, "cpu_median_s": 30.0})
+    out = plots.plot_cubic(summary, tmp_path / "cubic.png", horizon=100, delta=0.01, joined=[2, 5, 10],
+                           note="quick budget: n = 2, 5, 10, 500")
+    assert out.is_file()
+    import matplotlib.pyplot as plt
+
+    fig = plt.figure()  # plot_cubic closes its figure: draw again on the same summary to inspect the lines
+    plt.close(fig)
+    a1, a2 = plt.subplots(1, 2)[1]
+    plots._cubic_lines(a1, a2, summary, {2, 5, 10})
+    for ax in (a1, a2):
+        for ln in ax.lines:
+            x = np.asarray(ln.get_xdata(), float)
+            if len(x) > 1 and ln.get_linestyle() not in ("None", "none", ""):
+                assert x.max() < 100, x  # no segment reaches the lone n = 500 point
+    plt.close("all")
