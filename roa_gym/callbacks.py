@@ -51,7 +51,7 @@ import numpy as np
 from stable_baselines3.common.callbacks import BaseCallback, EventCallback
 
 from roa_gym.closed_loop import resolve_grad
-from roa_gym.config import FIELDS, GRAD_MODES, AttackConfig, ConfigError, resolve
+from roa_gym.config import FIELDS, GRAD_MODES, PRESETS, AttackConfig, ConfigError, resolve
 from roa_gym.criteria import explain_equilibrium_failure
 from roa_gym.errors import check_keys
 from roa_gym.evaluate import build_loop, check_protocol, run_episodes
@@ -67,7 +67,7 @@ from roa_gym.threads import DEFAULT_THREADS, torch_threads
 _log = logging.getLogger(__name__)
 
 #: The cheap default budget of one estimate during training.
-DEFAULT_BUDGET: dict[str, Any] = {"restarts": 2, "steps": 5, "rtol": 0.05, "n_check": 64, "patience": 2}
+DEFAULT_BUDGET: dict[str, Any] = PRESETS["training"]
 #: Keys of ``budget``: the estimator's settings (AttackConfig's fields; the gradient mode and the seed are the
 #: callback's own arguments) and the scaling C.
 _BUDGET_KEYS = ("C", *(k for k in FIELDS if k not in ("grad", "seed")))

@@ -44,7 +44,7 @@ import numpy as np
 from roa_gym import plots, reproduce, video
 from roa_gym.bundles import is_bundle, load_bundle
 from roa_gym.check_env import check_task, ensure_checked
-from roa_gym.config import CHOICES, FIELDS, HELP, AttackConfig
+from roa_gym.config import CHOICES, FIELDS, HELP, PRESETS, AttackConfig, EvalSettings
 from roa_gym.criteria import make_criterion
 from roa_gym.errors import Error, LeaderboardError
 from roa_gym.evaluate import build_loop, identify_agent, load_agent, plan_evaluation
@@ -57,7 +57,7 @@ from roa_gym.scaling import search_scaling
 from roa_gym.scorecard import Scorecard, check_out_path
 from roa_gym.search import estimate_roa
 from roa_gym.specs import norm_label
-from roa_gym.suite_file import load_suite, protocol_cells
+from roa_gym.suite_file import cell_seeds, load_suite, protocol_cells
 from roa_gym.suites import run_suite
 from roa_gym.systems.pendulum import yin_weights
 from roa_gym.tasks import list_tasks, load_task
@@ -288,6 +288,8 @@ def _add_others(sub: Any, common: argparse.ArgumentParser) -> None:
     rp.add_argument("--list", action="store_true", help="list the experiments with their budgets; run nothing")
 
 
+#: The evaluation's defaults, as the help states them.
+_EVAL = EvalSettings()
 #: Flag labels where the error names more than the flag.
 _FLAG_LABELS = {"horizon": "--horizon T"}
 #: Integer settings that must be at least 1 (the others: at least 0).
@@ -334,7 +336,7 @@ def _add_estimator_args(p: argparse.ArgumentParser, *, norms: bool = True) -> No
         p.add_argument("--scale", nargs="+", default=None,
                        help="scalings C: 'spec' (the spec's diag), 'identity', or a diagonal 'a,b,...'")
         p.add_argument("--episodes", type=_int_at_least(0, "--episodes"), default=None,
-                       help="return episodes (default 10)")
+                       help=f"return episodes (default {_EVAL.episodes})")
     for f in dataclasses.fields(AttackConfig):
         if f.name in ("p", "seed"):
             continue
@@ -343,11 +345,11 @@ def _add_estimator_args(p: argparse.ArgumentParser, *, norms: bool = True) -> No
         if f.name in _METAVARS:
             kw["metavar"] = _METAVARS[f.name]
         p.add_argument(*flags, **kw)
-    p.add_argument("--seed", type=_int_at_least(0, "--seed"), default=None, help="seed (default 0)")
+    p.add_argument("--seed", type=_int_at_least(0, "--seed"), default=None, help=f"seed (default {_EVAL.seed})")
     p.add_argument("--n-envs", type=_int_at_least(1, "--n-envs"), default=None,
-                   help="env copies in lockstep (default 64)")
+                   help=f"env copies in lockstep (default {_EVAL.n_envs})")
     p.add_argument("--workers", type=_int_at_least(1, "--workers"), default=None,
-                   help="rollout workers (default 1: in this process)")
+                   help=f"rollout workers (default {_EVAL.workers}: in this process)")
     p.add_argument("--backend", choices=("process", "ray"), default=None,
                    help="where the --workers run: 'process' (default: processes on this machine) or 'ray' (Ray actors "
                         "on the cluster of $RAY_ADDRESS or `ray start`, else a local Ray; pip install 'roa-gym[ray]')")
@@ -597,8 +599,7 @@ def _protocol_cells(a: argparse.Namespace, task: Any) -> list[dict | None]:
               f"); its settings are applied as given, but no row of that suite shares this task", file=sys.stderr)
     out: list[dict | None] = []
     for cell in cells:
-        seeds = cell.pop("seeds", [0])
-        seeds = seeds if isinstance(seeds, list) else [seeds]
+        seeds = cell_seeds(cell)
         for seed in ([a.seed] if a.seed is not None else seeds):
             out.append({**cell, "seeds": [seed]})
     return out
@@ -755,8 +756,8 @@ def _convergence_loop(a: argparse.Namespace) -> dict[str, Any]:
     kw: dict[str, Any] = {"loop": loop, "grad": grad, "C": spec.default_C(),
                           "system": f"{identify_agent(a.agent).name if a.agent else 'autonomous'} on {task.name}"}
     if not a.radius:
-        est = estimate_roa(loop, C=spec.default_C(), p=a.norm or 2, grad=grad, restarts=1, steps=5, rtol=0.05,
-                           n_check=0, invariant=False, seed=a.seed or 0)
+        cfg = AttackConfig.from_mapping(PRESETS["quick"]).merged(p=a.norm or 2, grad=grad, seed=a.seed or 0)
+        est = estimate_roa(loop, cfg, C=spec.default_C())
         kw["r"] = 1.1 * est.radius if est.radius > 0 else 0.05
         _info(a, f"roa-gym: quick estimate radius {est.radius:.4g}; attacking at r = {kw['r']:.4g}")
     return kw

@@ -11,9 +11,16 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import sys
 from collections.abc import Mapping
 from dataclasses import dataclass, fields
+from pathlib import Path
 from typing import Any
+
+if sys.version_info >= (3, 11):
+    import tomllib
+else:  # pragma: no cover
+    import tomli as tomllib
 
 import numpy as np
 
@@ -358,6 +365,20 @@ def _canon(v: Any) -> str:
 
 #: Every setting, in order.
 FIELDS: tuple[str, ...] = tuple(f.name for f in fields(AttackConfig))
+
+
+def _load_presets() -> dict[str, dict[str, Any]]:
+    """``roa_gym/data/presets.toml``: named budgets, each checked as AttackConfig settings."""
+    path = Path(__file__).with_name("data") / "presets.toml"
+    presets = tomllib.loads(path.read_text(encoding="utf-8"))
+    for name, table in presets.items():
+        AttackConfig.from_mapping(table, where=f"[{name}]", file=path)
+    return presets
+
+
+#: Named budgets roa_gym uses (``training``: :class:`~roa_gym.callbacks.ROACallback`'s; ``quick``: the quick
+#: estimate of ``roa-gym plot convergence``), from ``roa_gym/data/presets.toml``.
+PRESETS: dict[str, dict[str, Any]] = _load_presets()
 
 #: One line of help per setting: the CLI's flags (``--name-with-dashes``) are made from these and the fields'
 #: types, so every setting is a flag with no second list to keep (``tests/test_plan.py`` checks both).

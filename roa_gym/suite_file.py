@@ -9,10 +9,15 @@ take a suite's settings without the runner.
 from __future__ import annotations
 
 import os
+import sys
 from dataclasses import dataclass
 from pathlib import Path
 
-import tomllib
+if sys.version_info >= (3, 11):
+    import tomllib
+else:  # pragma: no cover
+    import tomli as tomllib
+
 
 from roa_gym.bundles import is_bundle, load_bundle
 from roa_gym.config import PROTOCOL_KEYS
@@ -220,14 +225,19 @@ def _entry_agents(entry: dict, default_tasks: list, root: Path, path: Path) -> l
     return out
 
 
+def cell_seeds(cell: dict) -> list[int]:
+    """The seeds of a cell, taken out of it (``seeds``: one or a list; default ``[0]``): one evaluation each."""
+    seeds = cell.pop("seeds", [0])
+    return [int(s) for s in (seeds if isinstance(seeds, list) else [seeds])]
+
+
 def _expand_jobs(agents: list, protocol: dict, settings_list: list[dict]) -> list[SuiteJob]:
     """agents x their tasks x the cells that apply x each cell's seeds, each job once."""
     jobs, seen = [], set()
     for agent, tasks, group in agents:
         for task in tasks:
             for merged in _cells(protocol, settings_list, task):
-                seeds = merged.pop("seeds", [0])
-                for seed in (seeds if isinstance(seeds, list) else [seeds]):
+                for seed in cell_seeds(merged):
                     sig = (agent, task, repr(sorted(merged.items())), int(seed))
                     if sig in seen:
                         continue
@@ -302,4 +312,4 @@ def relative_to_root(p: Path, root: Path) -> str:
         return p.as_posix()
 
 
-__all__ = ["SETTING_KEYS", "Suite", "SuiteJob", "load_suite", "protocol_cells", "suite_from_raw"]
+__all__ = ["SETTING_KEYS", "Suite", "SuiteJob", "cell_seeds", "load_suite", "protocol_cells", "suite_from_raw"]
