@@ -37,6 +37,7 @@ from stable_baselines3.common.buffers import DictReplayBuffer
 from stable_baselines3.common.torch_layers import BaseFeaturesExtractor
 from stable_baselines3.sac.policies import Actor, ContinuousCritic, SACPolicy
 
+from roa_gym.distill import make_student
 from roa_gym.drq import DrQEncoder, check_mirror, mirror_half, random_shift
 
 PIXELS, STATE = "pixels", "state"
@@ -143,8 +144,6 @@ def pixel_model(model, pixel_env, *, critic_arch: tuple[int, ...] = (64, 64), de
         model: the trained SAC model (dict observations).
         pixel_env: an env with the task's pixel observation (``Task.make_env()``).
     """
-    from roa_gym.distill import make_student
-
     pol = model.policy
     if not isinstance(pol, AsymmetricSACPolicy):
         raise ValueError(f"expected a model with AsymmetricSACPolicy, actual value: {type(pol).__name__}")

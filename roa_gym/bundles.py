@@ -152,7 +152,6 @@ class AgentCard:
 
     def normalizer(self):
         """The frozen :class:`~roa_gym.preprocess.ObsNormalizer`, or None."""
-
         norm = self.observation.get("normalize")
         if norm is None or norm is False:
             return None
@@ -294,7 +293,6 @@ def load_bundle(path: str | os.PathLike, *, verify: bool = True) -> AgentCard:
     Raises:
         PolicyLoadError: missing / unparsable card, missing keys, missing checkpoint, hash mismatch.
     """
-
     cp = card_path(path)
     if not cp.is_file():
         raise PolicyLoadError(
@@ -356,7 +354,6 @@ def load_bundle(path: str | os.PathLike, *, verify: bool = True) -> AgentCard:
 
 def _check_card_keys(raw: dict, cp: pathlib.Path) -> None:
     """Refuse keys no loader reads (a typo such as ``frame_stak`` would silently mean 1)."""
-
     top = {"format"} | {f.name for f in dataclasses.fields(AgentCard)} - {"folder", "checkpoint_path", "raw"}
     check_keys(raw, top, where="the top level", file=cp, error=PolicyLoadError)
     for key, known in (("observation", OBSERVATION_KEYS), ("spaces", SPACES_KEYS), ("action", ACTION_KEYS)):
@@ -431,7 +428,6 @@ def save_bundle(
     Raises:
         PolicyLoadError: existing bundle without ``overwrite``, unsupported model, missing spaces.
     """
-
     folder = pathlib.Path(folder)
     cp = folder / CARD_NAME
     if cp.exists() and not overwrite:
@@ -499,7 +495,6 @@ def save_bundle(
 
 
 def _normalizer_of(vecnormalize: Any):
-
     if vecnormalize is None:
         return None
     if isinstance(vecnormalize, ObsNormalizer):
@@ -521,7 +516,6 @@ def _write_checkpoint(folder: pathlib.Path, model: Any, algorithm: str | None) -
         if not src.is_file():
             raise PolicyLoadError(f"expected a checkpoint file at {src}, actual value: no such file; check the path")
         if src.suffix == ".zip":
-
             algo = detect_algo(read_zip_data(src), algorithm, where=str(src))
             dst = folder / "model.zip"
         else:
@@ -534,7 +528,6 @@ def _write_checkpoint(folder: pathlib.Path, model: Any, algorithm: str | None) -
     except ImportError:  # pragma: no cover
         BaseAlgorithm = ()  # noqa: N806
     if BaseAlgorithm and isinstance(model, BaseAlgorithm):
-
         model.save(folder / "model.zip")
         return "model.zip", canonical_algo(algorithm or type(model).__name__)
     import torch

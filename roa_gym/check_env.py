@@ -39,6 +39,8 @@ from typing import Any
 import numpy as np
 
 from roa_gym.paths import file_sha256
+from roa_gym.specs import spec_to_dict
+from roa_gym.tasks import _ensure_env_registries, load_task
 
 STATE_ATOL = 1e-9
 OBS_ATOL = 1e-6
@@ -326,8 +328,6 @@ def check_task(task: Any, *, n_states: int = 3, steps: int = 20, seed: int = 0,
         A :class:`CheckReport`; ``report.ok`` is True when all checks passed, ``str(report)`` prints them.
     """
     if not hasattr(task, "make_env"):
-        from roa_gym.tasks import load_task
-
         task = load_task(str(task))
     report = CheckReport(task=str(task.name), env_id=str(task.env_id))
     t0 = time.perf_counter()
@@ -385,8 +385,6 @@ def _module_sha256(env_id: str) -> str:
 
         import gymnasium as gym
 
-        from roa_gym.tasks import _ensure_env_registries
-
         mod_name, _, env_name = env_id.rpartition(":")
         if mod_name:
             importlib.import_module(mod_name)
@@ -406,8 +404,6 @@ def task_check_key(task: Any) -> str:
     """The cache key of a task's check: the sha256 of its file, of what the loaded task adds to it (overrides such
     as ``cubic:n=5``, the spec), of its env's module file, and of the roa_gym and gymnasium versions."""
     from importlib import metadata
-
-    from roa_gym.specs import spec_to_dict
 
     path = str(getattr(task, "path", "") or "")
     parts = {

@@ -23,6 +23,7 @@ import numpy as np
 
 from roa_gym.closed_loop import ClosedLoop, Outcome, score
 from roa_gym.criteria import Criterion
+from roa_gym.specs import norm
 
 GRAD_MODES = ("autodiff", "fd-forward", "fd-central")
 
@@ -137,7 +138,6 @@ class Objective:
     def _record(self, z: np.ndarray, out: Outcome) -> None:
         if self._track_p is None or not np.any(out.failed):
             return
-        from roa_gym.specs import norm
 
         nz = np.where(out.failed, norm(z, self._track_p, axis=1), np.inf)
         k = int(np.argmin(nz))

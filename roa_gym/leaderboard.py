@@ -40,7 +40,11 @@ from collections.abc import Iterable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
+from roa_gym.config import ROW_FIELDS, AttackConfig
+from roa_gym.criteria import label
 from roa_gym.errors import LeaderboardError
+from roa_gym.plots import plot_leaderboard
+from roa_gym.report import ranking
 
 #: The fixed schema, in order. The first 16 are the columns of docs/method.md §3; the rest make a row's key and
 #: provenance explicit.
@@ -135,8 +139,6 @@ def row_identity(*, agent: str, agent_sha256: str, task: str, task_sha256: str, 
     Args:
         config: the estimate's :class:`~roa_gym.config.AttackConfig` (norm, T, delta, gradient mode and seed set).
     """
-    from roa_gym.config import ROW_FIELDS
-
     return {"agent": agent, "agent_sha256": agent_sha256, "task": task, "task_sha256": task_sha256,
             "norm": config.norm_label, "scale": scale_label(scale), "T": config.horizon, "delta": config.delta,
             "grad": config.grad, "update": config.update, "restarts": config.restarts, "steps": config.steps,
@@ -390,15 +392,11 @@ class Leaderboard:
             sort: the column to rank by (``radius`` by default; ``mean_return`` etc. also work).
             ascending: sort order; default descending for radius/returns, ascending for costs.
         """
-        from roa_gym.report import ranking
-
         return ranking(self.to_frame(), sort=sort, ascending=ascending)
 
     def plot(self, outdir: str | os.PathLike, *, prefix: str | None = None) -> list[Path]:
         """Write the seaborn figures (radius per agent with [r_lo, r_hi] bars; radius vs return) as
         ``<prefix>-radius.png`` and ``<prefix>-radius-vs-return.png``; prefix: the CSV's stem."""
-        from roa_gym.plots import plot_leaderboard
-
         return plot_leaderboard(self.to_frame(), outdir, prefix=prefix or self.path.stem)
 
 
@@ -435,8 +433,6 @@ def criterion_of_settings(text: Any) -> str:
     """The criterion (with its parameter: :attr:`~roa_gym.config.AttackConfig.criterion_label`) of a row's
     ``settings`` text. Texts leave the criterion out where ``tail_from`` implies it, so a row from before
     criteria had names reads ``terminal`` (or ``tail(t0=...)`` where it had a tail_from)."""
-    from roa_gym.criteria import label
-
     kv = dict(item.split("=", 1) for item in str(text or "").split(";") if "=" in item)
     tail = kv.get("tail_from", "none")
     tail = None if tail in ("", "none") else tail
@@ -472,7 +468,6 @@ def estimate_config(est: Any) -> Any:
     before estimates carried it)."""
     if getattr(est, "config", None) is not None:
         return est.config
-    from roa_gym.config import AttackConfig
 
     return AttackConfig(p=est.p, horizon=est.horizon, delta=est.delta, grad=est.grad, update=est.update,
                         restarts=est.restarts, steps=est.steps, rtol=est.rtol, eps=est.eps, alpha=est.alpha,

@@ -13,6 +13,7 @@ from typing import Any
 import numpy as np
 
 from roa_gym.errors import PolicyLoadError
+from roa_gym.safe_pickle import UnsafeGlobal, restricted_loads
 
 
 @dataclasses.dataclass
@@ -162,8 +163,6 @@ def load_vecnormalize(path: str | pathlib.Path) -> ObsNormalizer | None:
     Raises:
         PolicyLoadError: missing / unreadable file, or a pickle referring to a global outside the allow-list.
     """
-    from roa_gym.safe_pickle import UnsafeGlobal, restricted_loads
-
     path = pathlib.Path(path)
     if not path.is_file():
         raise PolicyLoadError(f"expected a vecnormalize.pkl at {path}, actual value: missing; copy it from the run")

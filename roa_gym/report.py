@@ -10,14 +10,16 @@ import math
 from collections.abc import Sequence
 from typing import Any
 
+from roa_gym.config import COLUMN_OF, GROUP_FIELDS
 from roa_gym.errors import LeaderboardError
+from roa_gym.search import brackets_conflict
+from roa_gym.specs import spec_from_dict
+from roa_gym.tasks import load_task
 
 
 #: Rows ranked against each other: the same task, scaling C and :data:`roa_gym.config.GROUP_FIELDS` (norm, T,
 #: delta, gradient mode, criterion), as columns (``criterion`` is derived from ``settings`` by the frame).
 def _group() -> tuple[str, ...]:
-    from roa_gym.config import COLUMN_OF, GROUP_FIELDS
-
     return ("task", "scale", *(COLUMN_OF.get(f, f) for f in GROUP_FIELDS))
 
 
@@ -89,8 +91,6 @@ def flags_with_disagreement(df) -> list[str]:
     (agent sha256, task, norm, scale, T, delta) ran under another gradient mode and their brackets conflict
     (one's r_lo above the other's r_hi beyond rtol: one mode cleared a ball holding the other's
     counterexample)."""
-    from roa_gym.search import brackets_conflict
-
     out = [str(f) if isinstance(f, str) else "" for f in df["flags"]]
     cell = ["agent_sha256", "task", "norm", "scale", "T", "delta"] + (["criterion"] if "criterion" in df else [])
     recs = df[cell + ["grad", "r_lo", "r_hi", "rtol"]].to_dict("records")
@@ -132,15 +132,11 @@ def row_specs(df, near: Any = None) -> list[Any]:
     Args:
         near: the leaderboard file: scorecard paths are also tried relative to the folders above it.
     """
-    from roa_gym.specs import spec_from_dict
-
     cache: dict = {}
 
     def task_spec(task: str):
         if ("task", task) not in cache:
             try:
-                from roa_gym.tasks import load_task
-
                 cache[("task", task)] = load_task(str(task)).spec
             except Exception:  # noqa: BLE001  (a task file that moved, a user's env: the cell stays empty)
                 cache[("task", task)] = None

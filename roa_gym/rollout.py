@@ -70,9 +70,12 @@ from typing import Any
 
 import numpy as np
 
+from roa_gym.backends import check_backend, start_backend
+from roa_gym.clock import render_seconds
 from roa_gym.closed_loop import Outcome, score
-from roa_gym.errors import StateNotSettable
-from roa_gym.specs import StateSpec
+from roa_gym.errors import SpecError, StateNotSettable
+from roa_gym.policies import load_policy
+from roa_gym.specs import StateSpec, get_spec
 
 __all__ = ["GymClosedLoop", "PolicyLoader", "Rollout", "lift_time_limits"]
 
@@ -130,8 +133,6 @@ class PolicyLoader:
 
 
 def _load_policy_source(source: Any) -> Any:
-    from roa_gym.policies import load_policy
-
     return load_policy(source)
 
 
@@ -285,8 +286,6 @@ class _EnvPool:
         ``tail_from``: None, a step (the running max of ``||d(x_t, x_e)||^2`` from it on), or a
         :class:`~roa_gym.criteria.Criterion` (the running max of its per-state loss from its first step on).
         """
-        from roa_gym.clock import render_seconds
-
         r0 = render_seconds()
         parts = [self._run_chunk(x0[s:s + self.n_envs], horizon, tail_from=tail_from, record=record,
                                  row0=row0 + s) for s in range(0, x0.shape[0], self.n_envs)]
@@ -553,7 +552,6 @@ class GymClosedLoop:
         self.act_batch = act_batch
         if isinstance(workers, bool) or int(workers) != workers or int(workers) < 1:
             raise ValueError(f"expected workers >= 1, actual value: {workers!r}")
-        from roa_gym.backends import check_backend
 
         self.backend = check_backend(backend, int(workers))
         self.ray_address = ray_address
@@ -658,8 +656,6 @@ class GymClosedLoop:
 
     # ---- workers --------------------------------------------------------------------------------
     def _start_workers(self) -> None:
-        from roa_gym.backends import start_backend
-
         args = (self.env_fn, self._policy_src, self.spec, self.n_envs, self.seed, self.act_batch)
         self._workers = start_backend(self.backend, _worker_pool, args, self.workers, start_method=self.start_method,
                                       address=self.ray_address)
@@ -718,13 +714,9 @@ class GymClosedLoop:
 
 
 def _spec_of(env: Any) -> StateSpec:
-    from roa_gym.specs import get_spec
-
     env_spec = getattr(getattr(env, "unwrapped", env), "spec", None) or getattr(env, "spec", None)
     env_id = getattr(env_spec, "id", None)
     if env_id is None:
-        from roa_gym.errors import SpecError
-
         raise SpecError(f"expected a spec= for an env without a registered id, actual value: {env!r}; "
                         f"pass GymClosedLoop(..., spec=StateSpec(...))")
     return get_spec(env_id)

@@ -12,6 +12,7 @@ import pathlib
 import zipfile
 
 from roa_gym.errors import PolicyLoadError
+from roa_gym.safe_pickle import pickle_globals
 
 #: canonical name -> (package, class); each class is named as its algorithm.
 ALGOS: dict[str, tuple[str, str]] = {
@@ -113,8 +114,6 @@ def read_zip_data(path: pathlib.Path) -> dict:
 
 
 def _policy_class_name(data: dict) -> tuple[str, str]:
-    from roa_gym.safe_pickle import pickle_globals
-
     item = data.get("policy_class")
     if not isinstance(item, dict) or ":serialized:" not in item:
         return "", ""

@@ -27,6 +27,8 @@ from typing import Any
 
 import numpy as np
 
+from roa_gym.closed_loop import FAIL_LOSS, score
+from roa_gym.rollout import GymClosedLoop
 from roa_gym.specs import norm, parse_norm
 
 #: At most this many frames by default (the frame stride grows with T): keeps a GIF small.
@@ -147,9 +149,6 @@ def counterexample_rollouts(task: Any, policy: Any, estimate: Any, *, inside: fl
         render_size: state tasks: the camera's width and height (pixel tasks keep the agent's own view).
         seed: reset seed of the first row (the engine's ``seed + row``).
     """
-    from roa_gym.closed_loop import score
-    from roa_gym.rollout import GymClosedLoop
-
     if estimate.counterexample is None:
         raise ValueError(f"expected an estimate with a counterexample, actual value: none found up to r_max "
                          f"{estimate.r_max:.4g} (r_hi = inf); nothing fails to show")
@@ -228,8 +227,6 @@ def _panel(img: np.ndarray, size: int):
 
 def panel_captions(ro: RolloutFrames, inside: float, p: Any) -> list[tuple[str, str]]:
     """(title, outcome) per panel."""
-    from roa_gym.closed_loop import FAIL_LOSS
-
     pl = "inf" if parse_norm(p) == math.inf else int(parse_norm(p))
     out = []
     titles = (f"x0*: |x0|_{pl} = {ro.cnorm[0]:.3g}", f"{inside:g} r_lo: |x0|_{pl} = {ro.cnorm[1]:.3g}")

@@ -35,7 +35,8 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
-from roa_gym.specs import StateSpec, wrap_angle
+from roa_gym.clock import rendering
+from roa_gym.specs import StateSpec, get_spec, wrap_angle
 from roa_gym.systems.pendulum import YIN_PARAMS, yin_plant_step
 
 ASSET = "yin_pendulum.xml"
@@ -90,8 +91,6 @@ class YinPendulumEnv(gym.Env):
     @property
     def state_spec(self) -> StateSpec:
         """The built-in spec of ``roa_gym/YinPendulum-v0``."""
-        from roa_gym.specs import get_spec
-
         return get_spec("roa_gym/YinPendulum-v0")
 
     # ---- roa_gym state protocol -------------------------------------------------------------
@@ -138,7 +137,6 @@ class YinPendulumEnv(gym.Env):
         self._data.qpos[0] = self._x[0]
         self._data.qvel[0] = self._x[1]
         mujoco.mj_forward(self._model, self._data)
-        from roa_gym.clock import rendering
 
         with rendering():
             self._renderer.update_scene(self._data, camera=self.camera_id)
@@ -186,8 +184,6 @@ class YinPendulumPixelsEnv(YinPendulumEnv):
 
     @property
     def state_spec(self) -> StateSpec:
-        from roa_gym.specs import get_spec
-
         return get_spec("roa_gym/YinPendulumPixels-v0")
 
     def observe(self) -> np.ndarray:

@@ -124,7 +124,6 @@ def _is_channel_transpose(declared, model_space) -> bool:
 
 
 def _load_bundle_policy(path: pathlib.Path, env: Any, *, algo: str | None, trusted: bool) -> Policy:
-
     card = load_bundle(path)
     kind = (algo or card.algorithm).strip()
     if kind.lower() == "callable":
@@ -172,7 +171,6 @@ def checkpoint_of(source: Any) -> tuple[pathlib.Path | None, Any]:
     Raises:
         PolicyLoadError: as :func:`load_policy` for a path that is no policy source.
     """
-
     if source is None or not isinstance(source, (str, os.PathLike)):
         return None, None
     if isinstance(source, str) and _CALLABLE_SPEC.match(source) and not os.path.exists(source):
@@ -223,7 +221,6 @@ def load_policy(source: Any, env: Any = None, *, algo: str | None = None, truste
             observation space mismatch, unknown algorithm, YAML tag that would run code, unreproducible
             env wrapper, unsafe pickle.
     """
-
     if source is None:
         _, act_space = _env_spaces(env)
         if act_space is not None and not (getattr(act_space, "shape", None) is not None
@@ -263,7 +260,6 @@ def load_policy(source: Any, env: Any = None, *, algo: str | None = None, truste
         if run is not None and run[0].resolve() == path.resolve():
             policy = load_zoo_run(path.parent, algo=algo, trusted=trusted)
         else:
-
             policy = sb3_policy_from_zip(path, algo=algo, trusted=trusted)
     elif path.suffix in _TORCHSCRIPT_SUFFIXES:
         policy = load_torchscript(path, env_spaces=_env_spaces(env))

@@ -30,6 +30,7 @@ import numpy as np
 from roa_gym.errors import PolicyLoadError
 from roa_gym.policies.base import Policy, file_sha256
 from roa_gym.preprocess import ObsNormalizer
+from roa_gym.safe_pickle import UnsafeGlobal, pickle_globals, restricted_loads
 from roa_gym.sb3_zip import ALGOS, canonical_algo, detect_algo, read_zip_data  # noqa: F401  (re-exported)
 
 _OFF_POLICY = {"SAC", "TD3", "DDPG", "DQN", "TQC", "QRDQN", "CrossQ"}
@@ -60,8 +61,6 @@ def algo_class(name: str) -> type:
 
 
 def _decode_entries(data: dict, algo: str, where: str, trusted: bool) -> tuple[dict, list[str]]:
-    from roa_gym.safe_pickle import UnsafeGlobal, pickle_globals, restricted_loads
-
     custom: dict[str, Any] = {}
     notes: list[str] = []
     for key, item in data.items():

@@ -10,9 +10,12 @@ from typing import Any
 
 import numpy as np
 
+from roa_gym.bundles import AgentCard
 from roa_gym.errors import PolicyLoadError
 from roa_gym.policies.base import Policy, file_sha256
+from roa_gym.policies.sb3 import SB3Policy, canonical_algo, sb3_policy_from_zip
 from roa_gym.preprocess import ObsNormalizer, load_vecnormalize
+from roa_gym.safe_pickle import load_zoo_yaml
 
 _POSTPROCESS = ("clip", "unscale", "argmax", "none")
 
@@ -167,8 +170,6 @@ def wrap_object(obj: Any, *, source: str, card: Any = None, env_spaces: tuple = 
     except ImportError:  # pragma: no cover
         BaseAlgorithm = None  # noqa: N806
     if BaseAlgorithm is not None and isinstance(obj, BaseAlgorithm):
-        from roa_gym.policies.sb3 import SB3Policy, canonical_algo
-
         venv = obj.get_vec_normalize_env()
         norm = ObsNormalizer.from_vecnormalize(venv) if venv is not None else common["normalizer"]
         return SB3Policy(
@@ -257,10 +258,6 @@ def load_zoo_run(folder: pathlib.Path, *, algo: str | None = None, trusted: bool
     Raises:
         PolicyLoadError: not a run folder, a wrapper roa_gym cannot reproduce, unsafe YAML tags, bad files.
     """
-    from roa_gym.bundles import AgentCard
-    from roa_gym.policies.sb3 import canonical_algo, sb3_policy_from_zip
-    from roa_gym.safe_pickle import load_zoo_yaml
-
     found = zoo_run_paths(folder)
     if found is None:
         raise PolicyLoadError(

@@ -25,6 +25,7 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
+from roa_gym.clock import rendering
 from roa_gym.wrappers.reset_to_state import _fold_state
 
 CHANNEL_ORDERS = ("hwc", "chw")
@@ -139,8 +140,6 @@ class PixelObservation(_StateKwarg, gym.ObservationWrapper, gym.utils.RecordCons
 
     def render_frame(self) -> np.ndarray:
         """The current frame, H x W x 3 uint8 (before channel reordering)."""
-        from roa_gym.clock import rendering
-
         with rendering():
             camera = self._dm_camera()
             frame = np.asarray(self.env.render()) if camera is None else camera.render().copy()

@@ -20,7 +20,7 @@ import gymnasium as gym
 import numpy as np
 
 from roa_gym.errors import SpecError, StateNotSettable
-from roa_gym.specs import StateSpec, wrap_angle
+from roa_gym.specs import StateSpec, get_spec, wrap_angle
 from roa_gym.wrappers.adapters import StateAdapter, adapter_for
 
 # Wrappers between ResetToState and the base env that never change observations.
@@ -49,8 +49,6 @@ def resolve_spec(env: gym.Env, spec: StateSpec | None = None) -> StateSpec | Non
         return own
     env_id = getattr(getattr(env, "spec", None), "id", None)
     if env_id:
-        from roa_gym.specs import get_spec
-
         try:
             return get_spec(env_id)
         except SpecError:
