@@ -28,13 +28,21 @@ The critic of the saved model is untrained (it is never used to act); the model 
 
 from __future__ import annotations
 
+import csv
 import logging
 import os
 import time
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+
+from roa_gym.log import enable
+from roa_gym.policies import load_policy
+from roa_gym.recipes import TerminateOutside, card_return, project_root, save_bundle
+from roa_gym.tasks import load_task
+from roa_gym.wrappers import near_equilibrium_sampler
 
 #: Default student architecture for shipped distilled agents: the DrQ encoder shape (4 conv 3x3, 32
 #: channels, LayerNorm+tanh to 50 features) with strides (2, 2, 2, 1) instead of (2, 1, 1, 1), and a
@@ -68,8 +76,6 @@ class _Teacher:
 def _teacher_policy(teacher: Any):
     if hasattr(teacher, "act"):
         return teacher
-    from roa_gym.policies import load_policy
-
     return load_policy(teacher)
 
 
@@ -322,25 +328,14 @@ def distill(teacher: Any, teacher_task, student_task, *, iterations: int = 6, ep
         ``(model, rounds)``: the SB3 SAC student and the per-round records.
     """
     if verbose:
-        from roa_gym.log import enable
-
         enable()
-    import torch as th
-
-    from roa_gym.wrappers import near_equilibrium_sampler
+    import torch as th  # deferred: torch comes with SB3, the training extra
 
     th.manual_seed(seed)
     rng = np.random.default_rng(seed)
-    teacher_pol = _teacher_policy(teacher)
-    tch = _Teacher(teacher_pol, teacher_task)
+    tch = _Teacher(_teacher_policy(teacher), teacher_task)
     spec = student_task.spec
-    envs = [student_task.make_env() for _ in range(int(n_envs))]
-    if terminate_half_width is not None:
-        from roa_gym.recipes import TerminateOutside
-
-        envs = [TerminateOutside(e, spec, terminate_half_width) for e in envs]
-    for i, e in enumerate(envs):
-        e.reset(seed=seed + i)
+    envs = _student_envs(student_task, n_envs, terminate_half_width, seed)
     if reset_half_width is None:
         reset_half_width = 0.5 * (np.asarray(spec.high, float) - np.asarray(spec.low, float)) / 2
     sampler = near_equilibrium_sampler(spec, reset_half_width)
@@ -349,65 +344,125 @@ def distill(teacher: Any, teacher_task, student_task, *, iterations: int = 6, ep
         _warm_start(model, init_student, device)
     if int(first_round) < 0:
         raise ValueError(f"expected first_round >= 0, actual value: {first_round!r}")
+    run = _Dagger(model, envs, tch, sampler, rng, spec, reset_half_width, warm=init_student is not None,
+                  fit_kw={"batch_size": batch_size, "lr": lr, "pad": pad}, state_weight=float(state_weight),
+                  max_samples=int(max_samples), verbose=verbose, log_csv=log_csv, checkpoint=checkpoint)
+    for k in range(int(iterations)):
+        beta = 1.0 if k + int(first_round) == 0 else float(beta0) ** (k + int(first_round))
+        run.round(k, beta, episodes=int(episodes), episode_steps=int(episode_steps),
+                  teacher_noise=float(teacher_noise), epochs=epochs)
+    if int(final_epochs) > 0 and run.F is not None:
+        run.final_passes(int(final_epochs), round_no=int(iterations))
+    for e in envs:
+        e.close()
+    return model, run.rounds
+
+
+def _student_envs(student_task, n_envs: int, terminate_half_width: Any, seed: int) -> list:
+    """The pixel-env copies the rounds step in lockstep (ending outside ``terminate_half_width``), seeded."""
+    envs = [student_task.make_env() for _ in range(int(n_envs))]
+    if terminate_half_width is not None:
+        envs = [TerminateOutside(e, student_task.spec, terminate_half_width) for e in envs]
+    for i, e in enumerate(envs):
+        e.reset(seed=seed + i)
+    return envs
+
+
+@dataclass
+class _Dagger:
+    """The state of one :func:`distill` run between its rounds: the student, the envs, the teacher, the reset
+    sampler and the RNG; the aggregated dataset (frames ``F``, teacher actions ``Y``, states ``S``), the state head,
+    the optimizer and the per-round records."""
+
+    model: Any
+    envs: list
+    teacher: _Teacher
+    sampler: Any
+    rng: np.random.Generator
+    spec: Any
+    reset_half_width: Any
+    warm: bool
+    fit_kw: dict[str, Any]
+    state_weight: float
+    max_samples: int
+    verbose: int
+    log_csv: str | Path | None
+    checkpoint: str | Path | None
     F: np.ndarray | None = None
     Y: np.ndarray | None = None
     S: np.ndarray | None = None
     head: StateHead | None = None
-    opt = None
-    rounds: list[dict[str, float]] = []
-    t0 = time.perf_counter()
-    for k in range(int(iterations)):
-        beta = 1.0 if k + int(first_round) == 0 else float(beta0) ** (k + int(first_round))
-        fr, lab, xs, st = collect(envs, model, tch, beta=beta, episodes=int(episodes),
-                                  episode_steps=int(episode_steps), sampler=sampler, rng=rng,
-                                  teacher_noise=float(teacher_noise))
-        r2 = None
-        if float(state_weight) > 0:
-            if head is None:
-                floor = 1e-3 * np.broadcast_to(np.asarray(reset_half_width, float), (spec.n,))
-                head = StateHead(model.policy.actor.features_extractor.features_dim, spec.xe,
-                                 np.std(xs, axis=0) + floor)
-                if init_student is not None:  # a trained encoder: start from its least-squares readout
-                    feats = _features(model, fr)
-                    half = len(fr) // 2  # R^2 held out: fit on the first half, score the second, then refit all
-                    head.fit_lstsq(feats[:half], xs[:half])
-                    r2 = head.explained(feats[half:], th.as_tensor(xs[half:], dtype=th.float32))
-                    head.fit_lstsq(feats, xs)
-                else:
-                    r2 = np.full(spec.n, np.nan)
-            else:
-                r2 = state_readout(model, head, fr, xs)
-        F = fr if F is None else np.concatenate([F, fr])[-int(max_samples):]
-        Y = lab if Y is None else np.concatenate([Y, lab])[-int(max_samples):]
-        S = xs if S is None else np.concatenate([S, xs])[-int(max_samples):]
-        loss, opt = fit(model, F, Y, epochs=epochs, batch_size=batch_size, lr=lr, pad=pad, rng=rng, optimizer=opt,
-                        states=S, state_head=head, state_weight=float(state_weight))
-        rec = {"round": k, "beta": beta, "samples": int(len(F)), "bc_loss": loss,
+    opt: Any = None
+    rounds: list[dict[str, float]] = field(default_factory=list)
+    t0: float = field(default_factory=time.perf_counter)
+
+    def round(self, k: int, beta: float, *, episodes: int, episode_steps: int, teacher_noise: float,
+              epochs: int) -> None:
+        """One DAgger round: collect with teacher share ``beta``, aggregate, fit, log."""
+        fr, lab, xs, st = collect(self.envs, self.model, self.teacher, beta=beta, episodes=episodes,
+                                  episode_steps=episode_steps, sampler=self.sampler, rng=self.rng,
+                                  teacher_noise=teacher_noise)
+        r2 = self.state_r2(fr, xs)
+        cap = self.max_samples
+        self.F = fr if self.F is None else np.concatenate([self.F, fr])[-cap:]
+        self.Y = lab if self.Y is None else np.concatenate([self.Y, lab])[-cap:]
+        self.S = xs if self.S is None else np.concatenate([self.S, xs])[-cap:]
+        loss = self.fit(epochs)
+        rec = {"round": k, "beta": beta, "samples": int(len(self.F)), "bc_loss": loss,
                "rollout_mean_return": st["mean_return"], "rollout_mean_steps": st["mean_steps"],
-               "wall_s": time.perf_counter() - t0}
+               "wall_s": time.perf_counter() - self.t0}
         if r2 is not None:
             rec.update(state_r2_min=float(np.min(r2)), state_r2_mean=float(np.mean(r2)))
-        rounds.append(rec)
-        if verbose:
+        self.rounds.append(rec)
+        if self.verbose:
             extra = "" if r2 is None or np.isnan(r2).all() else f", state R^2 {np.array2string(r2, precision=2)}"
-            _log.info(f"distill round {k}: beta {beta:.3f}, {len(F)} samples, bc loss {loss:.4g}, rollout return "
-                      f"{st['mean_return']:.2f} over {st['mean_steps']:.0f} steps ({rec['wall_s']:.0f} s){extra}")
-        if log_csv is not None:
-            _write_csv(log_csv, rounds)
-        _save_checkpoint(model, checkpoint)
-    if int(final_epochs) > 0 and F is not None:
-        loss, opt = fit(model, F, Y, epochs=int(final_epochs), batch_size=batch_size, lr=lr, pad=pad, rng=rng,
-                        optimizer=opt, states=S, state_head=head, state_weight=float(state_weight))
-        rounds.append({**rounds[-1], "round": int(iterations), "bc_loss": loss, "rollout_mean_return": float("nan"),
-                       "rollout_mean_steps": float("nan"), "wall_s": time.perf_counter() - t0})
-        if verbose:
-            _log.info(f"distill: {int(final_epochs)} final BC passes over {len(F)} samples, bc loss {loss:.4g}")
-        if log_csv is not None:
-            _write_csv(log_csv, rounds)
-        _save_checkpoint(model, checkpoint)
-    for e in envs:
-        e.close()
-    return model, rounds
+            _log.info(f"distill round {k}: beta {beta:.3f}, {len(self.F)} samples, bc loss {loss:.4g}, rollout "
+                      f"return {st['mean_return']:.2f} over {st['mean_steps']:.0f} steps ({rec['wall_s']:.0f} s)"
+                      f"{extra}")
+        self.save()
+
+    def state_r2(self, fr: np.ndarray, xs: np.ndarray) -> np.ndarray | None:
+        """With the state loss: R^2 per state component of the head's readout of this round's new frames, before
+        fitting them (the first round makes the head: NaN, or held out from its least-squares fit when warm)."""
+        if not self.state_weight > 0:
+            return None
+        if self.head is not None:
+            return state_readout(self.model, self.head, fr, xs)
+        import torch as th  # deferred: torch comes with SB3, the training extra
+
+        floor = 1e-3 * np.broadcast_to(np.asarray(self.reset_half_width, float), (self.spec.n,))
+        self.head = StateHead(self.model.policy.actor.features_extractor.features_dim, self.spec.xe,
+                              np.std(xs, axis=0) + floor)
+        if not self.warm:
+            return np.full(self.spec.n, np.nan)
+        feats = _features(self.model, fr)  # a trained encoder: start from its least-squares readout
+        half = len(fr) // 2  # R^2 held out: fit on the first half, score the second, then refit all
+        self.head.fit_lstsq(feats[:half], xs[:half])
+        r2 = self.head.explained(feats[half:], th.as_tensor(xs[half:], dtype=th.float32))
+        self.head.fit_lstsq(feats, xs)
+        return r2
+
+    def fit(self, epochs: int) -> float:
+        """BC passes over the aggregated dataset (the optimizer carries over); the last BC loss."""
+        loss, self.opt = fit(self.model, self.F, self.Y, epochs=epochs, rng=self.rng, optimizer=self.opt,
+                             states=self.S, state_head=self.head, state_weight=self.state_weight, **self.fit_kw)
+        return loss
+
+    def final_passes(self, epochs: int, round_no: int) -> None:
+        """Extra BC passes over the final dataset, logged as one more row (no new data)."""
+        loss = self.fit(epochs)
+        self.rounds.append({**self.rounds[-1], "round": round_no, "bc_loss": loss,
+                            "rollout_mean_return": float("nan"), "rollout_mean_steps": float("nan"),
+                            "wall_s": time.perf_counter() - self.t0})
+        if self.verbose:
+            _log.info(f"distill: {epochs} final BC passes over {len(self.F)} samples, bc loss {loss:.4g}")
+        self.save()
+
+    def save(self) -> None:
+        """The per-round CSV and the student checkpoint, rewritten."""
+        if self.log_csv is not None:
+            _write_csv(self.log_csv, self.rounds)
+        _save_checkpoint(self.model, self.checkpoint)
 
 
 def _save_checkpoint(model, path) -> None:
@@ -422,8 +477,6 @@ def _save_checkpoint(model, path) -> None:
 
 
 def _write_csv(path, rows) -> None:
-    import csv
-
     Path(path).parent.mkdir(parents=True, exist_ok=True)
     with open(path, "w", newline="") as f:
         w = csv.DictWriter(f, fieldnames=list(rows[0]))
@@ -439,9 +492,6 @@ def distill_from_recipe(r: dict[str, Any], task, *, out: Path, steps: int, seed:
     :func:`roa_gym.train.project_root`), ``teacher_task``, and :func:`distill`'s keyword arguments;
     ``total_timesteps`` caps the frames collected (``iterations * episodes * episode_steps`` is scaled down to fit).
     """
-    from roa_gym.recipes import card_return, project_root, save_bundle
-    from roa_gym.tasks import load_task
-
     d = dict(r.get("distill", {}))
     teacher_src = d.pop("teacher")
     tp = Path(teacher_src)
