@@ -49,12 +49,16 @@ Checkpoints are never part of a bundle (``.gitignore``: ``checkpoints/``).
 
 from __future__ import annotations
 
+import json
 import logging
 import os
 import time
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from roa_gym.distill import distill_from_recipe
+from roa_gym.log import enable
 from roa_gym.recipes import (  # noqa: F401  (re-exported: the training API lives here)
     _SECTIONS,
     RECIPE_DIR,
@@ -74,6 +78,7 @@ from roa_gym.recipes import (  # noqa: F401  (re-exported: the training API live
     project_root,
     save_bundle,
 )
+from roa_gym.tasks import load_task
 
 _log = logging.getLogger(__name__)
 
@@ -206,8 +211,6 @@ CHECKPOINT_PREFIX = "model"
 def _checkpoint_callback(save_freq: int, save_path: Path, wall_offset: float = 0.0):
     """An SB3 ``CheckpointCallback`` (model + replay buffer) that keeps only the latest checkpoint and writes
     ``latest.json`` (its step count and the run's wall time so far) once both files are complete."""
-    import json
-
     from stable_baselines3.common.callbacks import CheckpointCallback
 
     class LatestCheckpoint(CheckpointCallback):
@@ -237,8 +240,6 @@ def _checkpoint_callback(save_freq: int, save_path: Path, wall_offset: float = 0
 
 def latest_checkpoint(save_path: str | os.PathLike) -> dict[str, Any] | None:
     """The latest complete checkpoint in a folder (``latest.json``: steps, wall_s, model, replay_buffer), or None."""
-    import json
-
     p = Path(save_path) / "latest.json"
     if not p.is_file():
         return None
@@ -286,123 +287,193 @@ def train(recipe_path: str | os.PathLike, *, total_timesteps: int | None = None,
         >>> train("sac-pendulum-yin-state", total_timesteps=300, out_dir="/tmp/agent")  # doctest: +SKIP
     """
     if verbose:
-        from roa_gym.log import enable
-
         enable()
     os.environ.setdefault("MUJOCO_GL", "egl")  # headless rendering for pixel tasks, unless the user chose
-    import torch
+    import torch  # deferred: SB3 and torch are the training extra's, not the package's
     from stable_baselines3.common.logger import configure
 
-    from roa_gym.tasks import load_task
-
-    r = load_recipe(recipe_path)
-    for section, table in (overrides or {}).items():
-        if section not in _SECTIONS:
-            raise ValueError(f"expected override sections among {_SECTIONS}, actual value: {section!r}")
-        r.setdefault(section, {}).update(table)
-    head = r["recipe"]
-    algo = str(head["algorithm"])
-    steps = int(total_timesteps if total_timesteps is not None else head.get("total_timesteps", 10_000))
-    if steps < 1:
-        raise ValueError(f"expected total_timesteps >= 1, actual value: {steps!r}")
-    seed = int(head.get("seed", 0) if seed is None else seed)
-    out = Path(out_dir) if out_dir is not None else project_root() / r.get("output", {}).get(
-        "bundle", f"agents/{head.get('name', Path(r['_path']).stem)}")
-    out.mkdir(parents=True, exist_ok=True)
-    logs = Path(log_dir) if log_dir is not None else out / "logs"
-    cmd = _command(r["_path"], total_timesteps, out_dir, seed if seed != head.get("seed", 0) else None)
-    torch.manual_seed(seed)
-    task = load_task(head["task"], **dict(head.get("task_overrides", {})))
-    if algo.lower() == "distill":
-        from roa_gym.distill import distill_from_recipe
-
-        return distill_from_recipe(r, task, out=out, steps=steps, seed=seed, device=device, command=cmd,
-                                   log_dir=logs, verbose=verbose)
+    run = _TrainRun.resolve(recipe_path, total_timesteps=total_timesteps, out_dir=out_dir, seed=seed,
+                            log_dir=log_dir, overrides=overrides)
+    torch.manual_seed(run.seed)
+    task = load_task(run.head["task"], **dict(run.head.get("task_overrides", {})))
+    if run.algo.lower() == "distill":
+        return distill_from_recipe(run.r, task, out=run.out, steps=run.steps, seed=run.seed, device=device,
+                                   command=run.cmd, log_dir=run.logs, verbose=verbose)
     t0 = time.perf_counter()
-    tr = r.get("train", {})
-    ckpt_dir = logs / "checkpoints"
-    ckpt = latest_checkpoint(ckpt_dir) if resume else None
+    ckpt = latest_checkpoint(run.ckpt_dir) if resume else None
+    state_critic = _check_training(run, resume=resume, fresh_buffer=fresh_buffer)
+    env = _train_env(task, run, append=ckpt is not None, state_critic=state_critic)
+    if ckpt is not None:
+        model, wall0, done = _resumed_model(run, ckpt, env, device, fresh_buffer=fresh_buffer, verbose=verbose)
+    else:
+        wall0, done = 0.0, 0
+        model = build_model(run.algo, env, run.r.get("hyperparams", {}), run.r.get("drq", {}), run.seed, device)
+    model.set_logger(configure(str(run.logs), ["csv"] + (["stdout"] if verbose > 1 else [])))
+    callbacks = _callbacks(run, task, wall0=wall0, verbose=verbose)
+    model.learn(max(0, run.steps - done), callback=callbacks or None, log_interval=int(run.tr.get("log_interval", 4)),
+                reset_num_timesteps=ckpt is None)
+    wall = time.perf_counter() - t0 + wall0
+    if state_critic:  # ship the actor alone, as the pixel-observation SAC-DrQ model every pixel bundle is
+        model = _pixel_actor(model, task, device)
+    mean, std, n_ep = card_return(model, task, run.r)
+    ret = (mean, std)
+    if verbose:
+        _log.info(f"roa_gym.train: {run.head.get('name', run.algo)}: {run.steps} steps in {wall:.0f} s; "
+                  f"return {ret[0]:.2f} +/- {ret[1]:.2f} over {n_ep} episodes -> {_rel(run.out)}")
+    extra = _card_training(run, overrides, resumed_from=done if ckpt is not None else None,
+                           fresh_buffer=fresh_buffer, state_critic=state_critic)
+    save_bundle(model, run.out, task=task, algorithm=run.algo, command=run.cmd, steps=run.steps, eval_return=ret,
+                n_eval_episodes=n_ep, recipe_path=run.r["_path"], seed=run.seed, wall_s=wall, training=extra)
+    env.close()
+    return run.out
+
+
+@dataclass(frozen=True)
+class _TrainRun:
+    """A recipe resolved for one :func:`train` call: the recipe with its overrides, its head, the algorithm, the
+    budget, the seed, the bundle and log folders and the command line recorded on the card."""
+
+    r: dict[str, Any]
+    head: dict[str, Any]
+    algo: str
+    steps: int
+    seed: int
+    out: Path
+    logs: Path
+    cmd: str
+
+    @property
+    def tr(self) -> dict[str, Any]:
+        """The recipe's ``[train]`` table."""
+        return self.r.get("train", {})
+
+    @property
+    def ckpt_dir(self) -> Path:
+        """Where ``[train] checkpoint_freq`` checkpoints go."""
+        return self.logs / "checkpoints"
+
+    @classmethod
+    def resolve(cls, recipe_path, *, total_timesteps, out_dir, seed, log_dir, overrides) -> _TrainRun:
+        """Load the recipe, apply the overrides and the call's settings, and make the bundle folder."""
+        r = load_recipe(recipe_path)
+        for section, table in (overrides or {}).items():
+            if section not in _SECTIONS:
+                raise ValueError(f"expected override sections among {_SECTIONS}, actual value: {section!r}")
+            r.setdefault(section, {}).update(table)
+        head = r["recipe"]
+        algo = str(head["algorithm"])
+        steps = int(total_timesteps if total_timesteps is not None else head.get("total_timesteps", 10_000))
+        if steps < 1:
+            raise ValueError(f"expected total_timesteps >= 1, actual value: {steps!r}")
+        seed = int(head.get("seed", 0) if seed is None else seed)
+        out = Path(out_dir) if out_dir is not None else project_root() / r.get("output", {}).get(
+            "bundle", f"agents/{head.get('name', Path(r['_path']).stem)}")
+        out.mkdir(parents=True, exist_ok=True)
+        logs = Path(log_dir) if log_dir is not None else out / "logs"
+        cmd = _command(r["_path"], total_timesteps, out_dir, seed if seed != head.get("seed", 0) else None)
+        return cls(r, head, algo, steps, seed, out, logs, cmd)
+
+
+def _check_training(run: _TrainRun, *, resume: bool, fresh_buffer: bool) -> bool:
+    """One-line errors for settings that cannot train, before anything is written; whether the recipe asks for
+    the asymmetric (state) critic."""
+    r = run.r
     if fresh_buffer and not resume:
         raise ValueError("expected fresh_buffer only with resume (it drops a checkpoint's replay buffer), actual "
                          "value: resume=False; add --resume, or drop --fresh-buffer")
-    if resume and "checkpoint_freq" not in tr:
+    if resume and "checkpoint_freq" not in run.tr:
         raise ValueError(f"expected [train] checkpoint_freq in {r['_path']} to resume, actual value: none; "
                          "add checkpoint_freq = N (env steps) and train again")
-    state_critic = algo.upper() == "SAC-DRQ" and _state_critic(r.get("drq", {}))
+    state_critic = run.algo.upper() == "SAC-DRQ" and _state_critic(r.get("drq", {}))
     if state_critic and "roa" in r:
         raise ValueError(f"expected no [roa] section with [drq] critic = \"state\" in {r['_path']}, actual value: "
                          "[roa] given; the ROA callback acts on the task's frames while the training model reads "
                          "frames and state: drop [roa] and estimate the bundle's ROA after training (roa-gym evaluate)")
-    env = make_train_env(task, r, seed, monitor_dir=str(logs), append=ckpt is not None)
+    return state_critic
+
+
+def _train_env(task, run: _TrainRun, *, append: bool, state_critic: bool):
+    """The training env (monitor files in the log folder, appended to on resume); with the state critic, the
+    simulator's state beside the frames."""
+    env = make_train_env(task, run.r, run.seed, monitor_dir=str(run.logs), append=append)
     if state_critic:  # the critic's state input, outermost: the frames the actor reads are the task's
-        from roa_gym.asymmetric import StateInObservation
+        from roa_gym.asymmetric import StateInObservation  # deferred: imports SB3 and torch
 
         env = StateInObservation(env, task.spec)
-    wall0, done = 0.0, 0
-    if ckpt is not None:
-        model = _algo_class(algo).load(ckpt_dir / ckpt["model"], env=env, device=device)
-        if ckpt.get("replay_buffer") and not fresh_buffer:
-            model.load_replay_buffer(ckpt_dir / ckpt["replay_buffer"])
-        if algo.upper() == "SAC-DRQ":  # the recipe's augmentation, not the checkpoint's, from here on
-            buffer_kwargs = _drq_buffer_kwargs(r.get("drq", {}))
-            model.replay_buffer_kwargs = {**model.replay_buffer_kwargs, **buffer_kwargs}
-            model.replay_buffer.pad = buffer_kwargs["pad"]
-            model.replay_buffer.set_mirror(buffer_kwargs["mirror"])
-        changed = apply_resumed_hyperparams(model, r.get("hyperparams", {}))
-        if changed and verbose:
-            _log.info("roa_gym.train: the recipe changes " + ", ".join(f"{k} {a!r} -> {b!r}" for k, (a, b) in
-                                                                      changed.items()) + " on resume")
-        wall0, done = float(ckpt.get("wall_s", 0.0)), int(ckpt["steps"])
-        if (logs / "progress.csv").is_file():  # SB3's CSV logger truncates: keep the first part beside it
-            os.replace(logs / "progress.csv", logs / f"progress-to-{done}.csv")
-        if verbose:
-            _log.info(f"roa_gym.train: resuming from {_rel(ckpt_dir / ckpt['model'])} ({done} of {steps} steps)")
-    else:
-        model = build_model(algo, env, r.get("hyperparams", {}), r.get("drq", {}), seed, device)
-    model.set_logger(configure(str(logs), ["csv"] + (["stdout"] if verbose > 1 else [])))
+    return env
+
+
+def _resumed_model(run: _TrainRun, ckpt: dict[str, Any], env, device: str, *, fresh_buffer: bool,
+                   verbose: int) -> tuple[Any, float, int]:
+    """The latest checkpoint's model (and replay buffer, unless ``fresh_buffer``) with the recipe's resumable
+    settings; returns (model, wall seconds so far, steps done)."""
+    ckpt_dir, logs = run.ckpt_dir, run.logs
+    model = _algo_class(run.algo).load(ckpt_dir / ckpt["model"], env=env, device=device)
+    if ckpt.get("replay_buffer") and not fresh_buffer:
+        model.load_replay_buffer(ckpt_dir / ckpt["replay_buffer"])
+    if run.algo.upper() == "SAC-DRQ":  # the recipe's augmentation, not the checkpoint's, from here on
+        buffer_kwargs = _drq_buffer_kwargs(run.r.get("drq", {}))
+        model.replay_buffer_kwargs = {**model.replay_buffer_kwargs, **buffer_kwargs}
+        model.replay_buffer.pad = buffer_kwargs["pad"]
+        model.replay_buffer.set_mirror(buffer_kwargs["mirror"])
+    changed = apply_resumed_hyperparams(model, run.r.get("hyperparams", {}))
+    if changed and verbose:
+        _log.info("roa_gym.train: the recipe changes " + ", ".join(f"{k} {a!r} -> {b!r}" for k, (a, b) in
+                                                                  changed.items()) + " on resume")
+    wall0, done = float(ckpt.get("wall_s", 0.0)), int(ckpt["steps"])
+    if (logs / "progress.csv").is_file():  # SB3's CSV logger truncates: keep the first part beside it
+        os.replace(logs / "progress.csv", logs / f"progress-to-{done}.csv")
+    if verbose:
+        _log.info(f"roa_gym.train: resuming from {_rel(ckpt_dir / ckpt['model'])} ({done} of {run.steps} steps)")
+    return model, wall0, done
+
+
+def _callbacks(run: _TrainRun, task, *, wall0: float, verbose: int) -> list:
+    """The training callbacks: checkpoints (``[train] checkpoint_freq``) and the ROA callback (``[roa]``)."""
     callbacks = []
-    if "checkpoint_freq" in tr:
-        freq = int(tr["checkpoint_freq"])
+    if "checkpoint_freq" in run.tr:
+        freq = int(run.tr["checkpoint_freq"])
         if freq < 1:
             raise ValueError(f"expected [train] checkpoint_freq >= 1 (env steps), actual value: {freq!r}")
-        callbacks.append(_checkpoint_callback(freq, ckpt_dir, wall_offset=wall0))
-    if "roa" in r:
-        from roa_gym.callbacks import ROACallback
+        callbacks.append(_checkpoint_callback(freq, run.ckpt_dir, wall_offset=wall0))
+    if "roa" in run.r:
+        from roa_gym.callbacks import ROACallback  # deferred: imports SB3
 
-        roa = dict(r["roa"])
-        callbacks.append(ROACallback(roa.pop("task", task), log_path=str(logs), verbose=verbose,
+        roa = dict(run.r["roa"])
+        callbacks.append(ROACallback(roa.pop("task", task), log_path=str(run.logs), verbose=verbose,
                                      best_model_save_path=roa.pop("best_model_save_path", None), **roa))
-    model.learn(max(0, steps - done), callback=callbacks or None, log_interval=int(tr.get("log_interval", 4)),
-                reset_num_timesteps=ckpt is None)
-    wall = time.perf_counter() - t0 + wall0
-    if state_critic:  # ship the actor alone, as the pixel-observation SAC-DrQ model every pixel bundle is
-        from roa_gym.asymmetric import pixel_model
+    return callbacks
 
-        pix_env = task.make_env()
-        model = pixel_model(model, pix_env, device=device)
-        pix_env.close()
-    mean, std, n_ep = card_return(model, task, r)
-    ret = (mean, std)
-    if verbose:
-        _log.info(f"roa_gym.train: {head.get('name', algo)}: {steps} steps in {wall:.0f} s; "
-                  f"return {ret[0]:.2f} +/- {ret[1]:.2f} over {n_ep} episodes -> {_rel(out)}")
-    extra = {"hyperparams": _flat_hp(r.get("hyperparams", {})), "train": _flat_hp(tr) or None, "log_dir": _rel(logs),
-             "overrides": {k: str(v) for k, v in (overrides or {}).items()} or None}
-    if ckpt is not None:
-        extra["resumed_from"] = done
+
+def _pixel_actor(model, task, device: str):
+    """A state-critic model's actor alone, as the pixel-observation SAC-DrQ model every pixel bundle is."""
+    from roa_gym.asymmetric import pixel_model  # deferred: imports SB3 and torch
+
+    pix_env = task.make_env()
+    model = pixel_model(model, pix_env, device=device)
+    pix_env.close()
+    return model
+
+
+def _card_training(run: _TrainRun, overrides: dict[str, dict[str, Any]] | None, *, resumed_from: int | None,
+                   fresh_buffer: bool, state_critic: bool) -> dict[str, Any]:
+    """The model card's training details beyond :func:`save_bundle`'s own: the hyperparameters, ``[train]``,
+    the log folder, the overrides, the resume and the SAC-DrQ settings."""
+    r = run.r
+    extra = {"hyperparams": _flat_hp(r.get("hyperparams", {})), "train": _flat_hp(run.tr) or None,
+             "log_dir": _rel(run.logs), "overrides": {k: str(v) for k, v in (overrides or {}).items()} or None}
+    if resumed_from is not None:
+        extra["resumed_from"] = resumed_from
         if fresh_buffer:
             extra["fresh_buffer"] = True
-    if algo.upper() == "SAC-DRQ":
+    if run.algo.upper() == "SAC-DRQ":
         extra["drq"] = {k: str(v) for k, v in r.get("drq", {}).items()}
         extra["path"] = "SAC-DrQ (reinforcement learning from pixels)"
         if state_critic:
             extra["path"] = ("SAC from pixels with an asymmetric critic (reinforcement learning; the actor reads "
                              "the frames, the critic read the simulator's state in training: roa_gym.asymmetric)")
             extra["critic"] = "untrained (the training critic read the state and is not shipped)"
-    save_bundle(model, out, task=task, algorithm=algo, command=cmd, steps=steps, eval_return=ret, n_eval_episodes=n_ep,
-                recipe_path=r["_path"], seed=seed, wall_s=wall, training=extra)
-    env.close()
-    return out
+    return extra
 
 
 __all__ = ["train", "load_recipe", "find_recipe", "build_model", "make_train_env", "save_bundle", "evaluate_return",
