@@ -19,13 +19,18 @@ except ModuleNotFoundError:  # pragma: no cover  (python < 3.11)
 
 import gymnasium as gym
 
+from roa_gym import bundles
+from roa_gym.bundles import dumps_toml
+from roa_gym.evaluate import run_episodes
 from roa_gym.paths import checkout_root, shipped_dir
+from roa_gym.wrappers import near_equilibrium_sampler
 
 #: The shipped recipes: the checkout's ``agents/recipes``, or the installed package's copy of it.
 RECIPE_DIR = shipped_dir("agents") / "recipes"
 
 
-_SECTIONS = ("recipe", "train", "hyperparams", "drq", "roa", "output", "distill")
+#: The sections a recipe file may hold.
+SECTIONS = ("recipe", "train", "hyperparams", "drq", "roa", "output", "distill")
 
 
 def project_root() -> Path:
@@ -52,9 +57,9 @@ def load_recipe(recipe: str | os.PathLike) -> dict[str, Any]:
             r = tomllib.load(f)
         except tomllib.TOMLDecodeError as e:
             raise ValueError(f"expected a valid TOML recipe, actual value: {path} ({e})") from None
-    unknown = sorted(set(r) - set(_SECTIONS))
+    unknown = sorted(set(r) - set(SECTIONS))
     if unknown:
-        raise ValueError(f"expected recipe sections among {_SECTIONS}, actual value: {unknown!r} in {path}")
+        raise ValueError(f"expected recipe sections among {SECTIONS}, actual value: {unknown!r} in {path}")
     head = r.get("recipe", {})
     for key in ("task", "algorithm"):
         if key not in head:
@@ -205,8 +210,6 @@ def make_train_env(task, recipe: dict[str, Any], seed: int, *, monitor_dir: str 
     if "max_episode_steps" in tr:
         env = gym.wrappers.TimeLimit(env, int(tr["max_episode_steps"]))
     if "reset_half_width" in tr:
-        from roa_gym.wrappers import near_equilibrium_sampler
-
         env = SampledReset(env, near_equilibrium_sampler(task.spec, tr["reset_half_width"]), seed=seed)
     if "terminate_half_width" in tr:  # inside the Monitor: its episodes end where training's do
         env = TerminateOutside(env, task.spec, tr["terminate_half_width"])
@@ -229,8 +232,6 @@ def episode_return(act, task, n_episodes: int = 10, seed: int = 1000,
     deterministic actions, the task env's default resets, episode ``i`` reset with ``seed + i``, until
     termination or truncation (or ``max_episode_steps``). Model cards and the agents table use seed 1000.
     """
-    from roa_gym.evaluate import run_episodes
-
     def make_env():
         env = task.make_env()
         return gym.wrappers.TimeLimit(env, int(max_episode_steps)) if max_episode_steps is not None else env
@@ -252,7 +253,8 @@ def policy_return(policy, task, n_episodes: int = 10, seed: int = 1000,
     return episode_return(policy.act, task, n_episodes, seed, max_episode_steps)
 
 
-def _rel(p: str | os.PathLike) -> str:
+def relative_to_project(p: str | os.PathLike) -> str:
+    """``p`` relative to the checkout (:func:`project_root`) where it lies inside it, else as given."""
     try:
         return str(Path(p).resolve().relative_to(project_root()))
     except ValueError:
@@ -269,17 +271,15 @@ def save_bundle(model, out: str | os.PathLike, *, task, algorithm: str, command:
     frames inside the env (``Task.make_env``), so the card says ``frame_stack = 1`` and records the
     task's render and stacking settings under ``[training] task_pixels``.
     """
-    from roa_gym.bundles import save_bundle as _save
-
     out = Path(out)
     pixels = getattr(task, "obs", "state") == "pixels"
     if observation_space is None:
         env = task.make_env()
         observation_space = env.observation_space
         env.close()
-    tr = {"command": command, "recipe": _rel(recipe_path) if recipe_path else None, "algorithm": algorithm,
-          "steps": int(steps), "seed": int(seed), "wall_s": round(float(wall_s), 1), "device": str(model.device),
-          "policy_class": f"{type(model.policy).__module__}.{type(model.policy).__name__}"}
+    tr = {"command": command, "recipe": relative_to_project(recipe_path) if recipe_path else None,
+          "algorithm": algorithm, "steps": int(steps), "seed": int(seed), "wall_s": round(float(wall_s), 1),
+          "device": str(model.device), "policy_class": f"{type(model.policy).__module__}.{type(model.policy).__name__}"}
     if int(getattr(task, "action_repeat", 1) or 1) > 1:
         tr["action_repeat"] = int(task.action_repeat)
     if pixels:
@@ -288,12 +288,13 @@ def save_bundle(model, out: str | os.PathLike, *, task, algorithm: str, command:
                              "frame_stack": int(task.frame_stack), "frame_pad": task.frame_pad}
     tr.update(training or {})
     order = task.render.get("channel_order", "hwc") if pixels else None
-    _save(out, model, task=getattr(task, "name", None), env_id=getattr(task, "env_id", None),
-          obs_mode="pixels" if pixels else "state", channel_order=order, observation_space=observation_space,
-          action_space=model.action_space, training=tr,
-          evaluation={"mean_return": eval_return[0], "std_return": eval_return[1], "episodes": int(n_eval_episodes),
-                      "protocol": "deterministic actions; the task env's default resets"},
-          provenance={"source": "trained by roa_gym.train", "license": "MIT", **(provenance or {})}, overwrite=True)
+    bundles.save_bundle(
+        out, model, task=getattr(task, "name", None), env_id=getattr(task, "env_id", None),
+        obs_mode="pixels" if pixels else "state", channel_order=order, observation_space=observation_space,
+        action_space=model.action_space, training=tr,
+        evaluation={"mean_return": eval_return[0], "std_return": eval_return[1], "episodes": int(n_eval_episodes),
+                    "protocol": "deterministic actions; the task env's default resets"},
+        provenance={"source": "trained by roa_gym.train", "license": "MIT", **(provenance or {})}, overwrite=True)
     compact_card_spaces(out / "agent.toml")
     return out
 
@@ -301,8 +302,6 @@ def save_bundle(model, out: str | os.PathLike, *, task, algorithm: str, command:
 def compact_card_spaces(card: str | os.PathLike) -> None:
     """Rewrite uniform Box bounds in ``[spaces]`` as scalars plus ``shape`` (an image Box would otherwise be
     written element by element: ~800 kB for 84 x 84 x 9). ``roa_gym.bundles.space_from_dict`` broadcasts them."""
-    from roa_gym.bundles import dumps_toml
-
     path = Path(card)
     raw = tomllib.loads(path.read_text(encoding="utf-8"))
     changed = False
@@ -320,16 +319,18 @@ def compact_card_spaces(card: str | os.PathLike) -> None:
         os.replace(tmp, path)
 
 
-def _flat_hp(hp: dict[str, Any]) -> dict[str, Any]:
+def flat_hyperparams(hp: dict[str, Any]) -> dict[str, Any]:
+    """Hyperparameters for a model card: a nested table's values as text (a schedule, a policy_kwargs entry)."""
     return {k: (v if not isinstance(v, dict) else {kk: str(vv) for kk, vv in v.items()}) for k, v in hp.items()}
 
 
-def _command(recipe: str, steps: int | None, out: Any, seed: int | None) -> str:
-    parts = ["roa-gym", "train", _rel(recipe)]
+def train_command(recipe: str, steps: int | None, out: Any, seed: int | None) -> str:
+    """The ``roa-gym train`` command line that reruns a recipe (an option that is None is left out)."""
+    parts = ["roa-gym", "train", relative_to_project(recipe)]
     if steps is not None:
         parts += ["--timesteps", str(int(steps))]
     if out is not None:
-        parts += ["--out", _rel(out)]
+        parts += ["--out", relative_to_project(out)]
     if seed is not None:
         parts += ["--seed", str(seed)]
     return shlex.join(parts)
@@ -342,3 +343,7 @@ def card_return(model, task, recipe: dict[str, Any]) -> tuple[float, float, int]
     n_ep = int(tr.get("n_eval_episodes", 10))
     mean, std = evaluate_return(model, task, n_ep, max_episode_steps=tr.get("max_episode_steps"))[:2]
     return mean, std, n_ep
+
+
+# The names before they were public, for importers that have not switched yet (roa_gym/train.py).
+_SECTIONS, _rel, _flat_hp, _command = SECTIONS, relative_to_project, flat_hyperparams, train_command

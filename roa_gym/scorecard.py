@@ -22,8 +22,10 @@ from importlib import metadata
 from pathlib import Path
 from typing import Any
 
+from roa_gym.criteria import describe_estimate, explain_equilibrium_failure
 from roa_gym.paths import file_sha256
-from roa_gym.search import ROAEstimate, _jsonable
+from roa_gym.search import FLAGS, ROAEstimate, _jsonable
+from roa_gym.specs import spec_from_dict
 
 SCHEMA = "roa_gym.scorecard/1"
 
@@ -115,8 +117,6 @@ class Scorecard:
     # ---- physical units ------------------------------------------------------------------------
     def spec(self) -> Any:
         """The task's :class:`~roa_gym.specs.StateSpec`, rebuilt from the scorecard (None if it cannot be)."""
-        from roa_gym.specs import spec_from_dict
-
         try:
             return spec_from_dict(self.env.spec)
         except (ValueError, TypeError, KeyError):
@@ -269,7 +269,7 @@ class Scorecard:
             cap = " (whole box)" if est.at_cap else ""
             cex = "-" if est.counterexample is None else "(" + ", ".join(f"{v:.3f}" for v in est.counterexample) + ")"
             lines.append(
-                f"| l{est.norm_label} | {_scale_text(sc)} | {est.horizon} | {est.delta:g} | {est.grad} | "
+                f"| l{est.norm_label} | {scale_text(sc)} | {est.horizon} | {est.delta:g} | {est.grad} | "
                 f"**{est.radius:.4g}**{cap} | [{est.r_lo:.4g}, {_g(est.r_hi)}] | {est.r_max:.4g} | {cex} | "
                 f"{est.n_rollouts} | {est.wall_s:.1f} | "
                 + (f"{est.check_failures}/{est.check_n}, {_g(est.check_upper95, '.2g')}" if est.check_n else "-")
@@ -322,9 +322,6 @@ def check_out_path(path: str | os.PathLike, *, what: str = "scorecard") -> None:
 
 def _flag_notes(estimates: Sequence[Any]) -> list[str]:
     """The flags the estimates carry, one line each, and the failing invariant sets found."""
-    from roa_gym.criteria import explain_equilibrium_failure
-    from roa_gym.search import FLAGS
-
     used = [f for f in FLAGS if any(f in e.flags for e in estimates)]
     if not used:
         return []
@@ -343,15 +340,17 @@ def _flag_notes(estimates: Sequence[Any]) -> list[str]:
 
 def _criterion_lines(estimates: Sequence[Any]) -> list[str]:
     """The failure criterion of the estimates, one line each distinct one."""
-    from roa_gym.criteria import describe_estimate
-
     return [f"- criterion: {d}" for d in dict.fromkeys(describe_estimate(e) for e in estimates)]
 
 
-def _scale_text(sc: Any) -> str:
+def scale_text(sc: Any) -> str:
+    """A scaling C as a table cell: ``spec`` (the spec's own box) or ``diag(c1, c2, ...)``."""
     if sc is None:
         return "spec"
     return "diag(" + ", ".join(f"{v:.3g}" for v in sc) + ")"
+
+
+_scale_text = scale_text  # the name before it was public, for roa_gym/evaluate.py until it switches
 
 
 def _g(v: float, fmt: str = ".4g") -> str:

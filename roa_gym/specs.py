@@ -434,7 +434,9 @@ def registered_specs() -> dict[str, StateSpec]:
     return dict(_REGISTRY)
 
 
-_SPEC_KEYS = {f.name for f in dataclasses.fields(StateSpec) if not f.name.startswith("_")}
+#: The keys a spec table (a task file's ``[spec]``, :func:`spec_from_dict`) may hold: the StateSpec fields.
+SPEC_KEYS = {f.name for f in dataclasses.fields(StateSpec) if not f.name.startswith("_")}
+_SPEC_KEYS = SPEC_KEYS  # the name before it was public, for roa_gym/tasks.py until it switches
 
 
 def spec_from_dict(d: Mapping[str, Any], base: StateSpec | None = None) -> StateSpec:
@@ -442,9 +444,9 @@ def spec_from_dict(d: Mapping[str, Any], base: StateSpec | None = None) -> State
 
     Unknown keys raise a :class:`SpecError` naming the valid ones.
     """
-    unknown = set(d) - _SPEC_KEYS
+    unknown = set(d) - SPEC_KEYS
     if unknown:
-        raise SpecError(f"unknown spec keys {sorted(unknown)}; valid keys: {sorted(_SPEC_KEYS)}")
+        raise SpecError(f"unknown spec keys {sorted(unknown)}; valid keys: {sorted(SPEC_KEYS)}")
     kw: dict[str, Any] = {}
     for k, v in d.items():
         if k in ("low", "high", "scale", "equilibrium") and v is not None:
@@ -458,7 +460,7 @@ def spec_from_dict(d: Mapping[str, Any], base: StateSpec | None = None) -> State
 def spec_to_dict(spec: StateSpec) -> dict[str, Any]:
     """A JSON-friendly dict of the spec (infinities as strings)."""
     out: dict[str, Any] = {}
-    for k in sorted(_SPEC_KEYS):
+    for k in sorted(SPEC_KEYS):
         v = getattr(spec, k)
         if isinstance(v, tuple):
             v = [_jsonable_float(e) for e in v]
