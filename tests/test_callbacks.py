@@ -330,7 +330,7 @@ def test_protocol_gives_the_suites_cell_for_the_task():
         ROACallback("cubic", protocol=suite.parent / "zoo-and-mujoco.toml", verbose=0)  # entries for other tasks only
 
 
-def test_a_zero_radius_says_why_in_the_callbacks_log(caplog, repo):
+def test_a_zero_radius_says_why_in_the_callbacks_log(repo):
     """The shipped zoo SAC holds Pendulum-v1 about 0.18 rad off upright: under the task's delta = 0.01, x_e itself
     fails, and the callback logs radius 0. It says why, with the delta that would do, even with verbose=0."""
     from roa_gym.policies import load_policy
@@ -338,11 +338,18 @@ def test_a_zero_radius_says_why_in_the_callbacks_log(caplog, repo):
     model = load_policy(str(repo / "agents" / "rl-zoo" / "sac" / "Pendulum-v1_1")).model  # the safe loader's SB3 SAC
     cb = ROACallback("pendulum-v1", budget={"horizon": 60, "restarts": 1, "steps": 1, "n_check": 0}, grad="fd-forward",
                      n_envs=8, verbose=0)
-    with caplog.at_level(logging.WARNING, logger="roa_gym.callbacks"):
+    records: list[logging.LogRecord] = []
+    handler = logging.Handler(logging.WARNING)
+    handler.emit = records.append  # the callback's own logger, whatever roa_gym.log.enable() did to propagation
+    logger = logging.getLogger("roa_gym.callbacks")
+    logger.addHandler(handler)
+    try:
         est = cb.evaluate(model)
         again = cb.evaluate(model)
+    finally:
+        logger.removeHandler(handler)
     assert est.radius == 0 and "equilibrium-fails" in est.flags and again.radius == 0
-    lines = [r.getMessage() for r in caplog.records if "Radius 0" in r.getMessage()]
+    lines = [r.getMessage() for r in records if "Radius 0" in r.getMessage()]
     assert len(lines) == 1  # once without verbose
     loss = est.extra["equilibrium"]["loss"]
     assert f"a --delta above {loss:.3g}" in lines[0] and loss > 0.01
