@@ -22,7 +22,7 @@ from typing import Any
 import numpy as np
 
 from roa_gym.attack import attack_radii, sample_ball, to_sphere
-from roa_gym.closed_loop import ClosedLoop
+from roa_gym.closed_loop import ClosedLoop, resolve_grad
 from roa_gym.config import AttackConfig
 from roa_gym.criteria import explain_equilibrium_failure, make_criterion
 from roa_gym.gradients import Objective
@@ -529,7 +529,7 @@ class ROASearch:
             raise TypeError(f"expected an AttackConfig (estimate_roa takes loose settings), actual value: {config!r}")
         spec = loop.spec
         if config.grad is None:
-            config = config.merged(grad="autodiff" if hasattr(loop, "torch_loss") else "fd-forward")
+            config = config.merged(grad=resolve_grad(None, loop))
         cfg = self.config = config.resolved(spec)
         self.loop, self.spec, self.warm_start, self.progress = loop, spec, warm_start, progress
         self.C = spec.check_C(C)
