@@ -40,7 +40,7 @@ import numpy as np
 
 from roa_gym.paths import file_sha256
 from roa_gym.specs import spec_to_dict
-from roa_gym.tasks import _ensure_env_registries, load_task
+from roa_gym.tasks import ensure_env_registries, load_task
 
 STATE_ATOL = 1e-9
 OBS_ATOL = 1e-6
@@ -388,7 +388,7 @@ def _module_sha256(env_id: str) -> str:
         mod_name, _, env_name = env_id.rpartition(":")
         if mod_name:
             importlib.import_module(mod_name)
-        _ensure_env_registries(env_name)
+        ensure_env_registries(env_name)
         entry = gym.spec(env_name).entry_point
         if isinstance(entry, str):
             module = importlib.import_module(entry.partition(":")[0])

@@ -43,8 +43,8 @@ from roa_gym.scorecard import (
     EnvInfo,
     ReturnStats,
     Scorecard,
-    _scale_text,
     package_versions,
+    scale_text,
     task_file_sha256,
     utc_now,
 )
@@ -379,7 +379,7 @@ class EvaluationPlan:
         try:
             for p, sc in self.jobs():
                 C = None if sc is None else np.diag(np.asarray(sc, dtype=float))
-                label = f"ROA l{p}" + ("" if sc is None else " " + _scale_text(sc)) + f" ({self.grad})"
+                label = f"ROA l{p}" + ("" if sc is None else " " + scale_text(sc)) + f" ({self.grad})"
                 _log.info(f"{self.info.name} on {self.task.name}: {label} ...")
                 bar = _bar(progress, total=None, desc=label, unit="level")
                 # Earlier estimates (other norms / scalings) warm-start this one: a counterexample of

@@ -346,4 +346,3 @@ def card_return(model, task, recipe: dict[str, Any]) -> tuple[float, float, int]
 
 
 # The names before they were public, for importers that have not switched yet (roa_gym/train.py).
-_SECTIONS, _rel, _flat_hp, _command = SECTIONS, relative_to_project, flat_hyperparams, train_command

@@ -24,7 +24,7 @@ from typing import Any
 
 from roa_gym.criteria import describe_estimate, explain_equilibrium_failure
 from roa_gym.paths import file_sha256
-from roa_gym.search import FLAGS, ROAEstimate, _jsonable
+from roa_gym.search import FLAGS, ROAEstimate, jsonable
 from roa_gym.specs import spec_from_dict
 
 SCHEMA = "roa_gym.scorecard/1"
@@ -144,7 +144,7 @@ class Scorecard:
     # ---- serialisation ------------------------------------------------------------------------
     def to_dict(self) -> dict[str, Any]:
         """JSON-friendly dict; infinities as "inf", NaN as null."""
-        return _jsonable({
+        return jsonable({
             "schema": SCHEMA,
             "agent": vars(self.agent).copy(),
             "env": vars(self.env).copy(),
@@ -350,7 +350,6 @@ def scale_text(sc: Any) -> str:
     return "diag(" + ", ".join(f"{v:.3g}" for v in sc) + ")"
 
 
-_scale_text = scale_text  # the name before it was public, for roa_gym/evaluate.py until it switches
 
 
 def _g(v: float, fmt: str = ".4g") -> str:

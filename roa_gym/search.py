@@ -181,7 +181,7 @@ class ROAEstimate:
         d["config"] = self.config.to_dict()
         if "batch_sizes" in d["profile"]:  # as JSON writes them (object keys are text): to_dict round-trips
             d["profile"]["batch_sizes"] = {str(k): v for k, v in d["profile"]["batch_sizes"].items()}
-        return _jsonable({k: d[k] for k in _JSON_KEYS})
+        return jsonable({k: d[k] for k in _JSON_KEYS})
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> ROAEstimate:
@@ -248,15 +248,15 @@ _LEVEL_FLOATS = ("r", "best_loss", "wall_s", "grad_max", "r_lo", "r_hi")
 
 
 def _from_json_float(v: Any) -> float:
-    """Inverse of :func:`_jsonable` for one float (None is NaN, "inf" is infinity)."""
+    """Inverse of :func:`jsonable` for one float (None is NaN, "inf" is infinity)."""
     return float("nan") if v is None else float(v)
 
 
-def _jsonable(v):
+def jsonable(v):
     if isinstance(v, dict):
-        return {k: _jsonable(x) for k, x in v.items()}
+        return {k: jsonable(x) for k, x in v.items()}
     if isinstance(v, (list, tuple)):
-        return [_jsonable(x) for x in v]
+        return [jsonable(x) for x in v]
     if isinstance(v, (np.floating, float)):
         v = float(v)
         if math.isnan(v):

@@ -436,7 +436,6 @@ def registered_specs() -> dict[str, StateSpec]:
 
 #: The keys a spec table (a task file's ``[spec]``, :func:`spec_from_dict`) may hold: the StateSpec fields.
 SPEC_KEYS = {f.name for f in dataclasses.fields(StateSpec) if not f.name.startswith("_")}
-_SPEC_KEYS = SPEC_KEYS  # the name before it was public, for roa_gym/tasks.py until it switches
 
 
 def spec_from_dict(d: Mapping[str, Any], base: StateSpec | None = None) -> StateSpec:

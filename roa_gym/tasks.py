@@ -179,7 +179,7 @@ class Task:
         """
         import gymnasium as gym  # deferred: listing and loading tasks needs no simulator
 
-        _ensure_env_registries(self.env_id)
+        ensure_env_registries(self.env_id)
         env = gym.make(self.env_id, **self._gym_kwargs(render_mode))
         sampler = None
         if self.reset.get("half_width") is not None:
@@ -345,7 +345,7 @@ def _native_pixels(env_id: str) -> bool:
     return env_id == "roa_gym/YinPendulumPixels-v0"
 
 
-def _ensure_env_registries(env_id: str) -> None:
+def ensure_env_registries(env_id: str) -> None:
     if env_id.startswith("roa_gym/"):
         import roa_gym.envs  # noqa: F401
     elif env_id.startswith("dm_control/"):
@@ -546,10 +546,10 @@ ATTACK_KEYS = tuple(k for k in FIELDS if k != "seed")
 
 def _check_task_keys(raw: dict[str, dict[str, Any]], path: Path) -> None:
     """Every table of a task file against the keys the code reads ([params] is free: env kwargs)."""
-    from roa_gym.specs import _SPEC_KEYS
+    from roa_gym.specs import SPEC_KEYS
 
     known = {"task": _TASK_KEYS, "env": _ENV_KEYS, "observation": _OBS_KEYS, "render": RENDER_DEFAULTS,
-             "reset": _RESET_KEYS, "spec": _SPEC_KEYS, "attack": ATTACK_KEYS}
+             "reset": _RESET_KEYS, "spec": SPEC_KEYS, "attack": ATTACK_KEYS}
     for table, keys in known.items():
         check_keys(raw[table], keys, where=f"[{table}]", file=path, error=TaskError)
 

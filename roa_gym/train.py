@@ -60,23 +60,23 @@ from typing import Any
 from roa_gym.distill import distill_from_recipe
 from roa_gym.log import enable
 from roa_gym.recipes import (  # noqa: F401  (re-exported: the training API lives here)
-    _SECTIONS,
     RECIPE_DIR,
+    SECTIONS,
     SampledReset,
     StateCostReward,
     TerminateOutside,
-    _command,
-    _flat_hp,
-    _rel,
     card_return,
     compact_card_spaces,
     evaluate_return,
     find_recipe,
+    flat_hyperparams,
     load_recipe,
     make_train_env,
     policy_return,
     project_root,
+    relative_to_project,
     save_bundle,
+    train_command,
 )
 from roa_gym.tasks import load_task
 
@@ -319,7 +319,7 @@ def train(recipe_path: str | os.PathLike, *, total_timesteps: int | None = None,
     ret = (mean, std)
     if verbose:
         _log.info(f"roa_gym.train: {run.head.get('name', run.algo)}: {run.steps} steps in {wall:.0f} s; "
-                  f"return {ret[0]:.2f} +/- {ret[1]:.2f} over {n_ep} episodes -> {_rel(run.out)}")
+                  f"return {ret[0]:.2f} +/- {ret[1]:.2f} over {n_ep} episodes -> {relative_to_project(run.out)}")
     extra = _card_training(run, overrides, resumed_from=done if ckpt is not None else None,
                            fresh_buffer=fresh_buffer, state_critic=state_critic)
     save_bundle(model, run.out, task=task, algorithm=run.algo, command=run.cmd, steps=run.steps, eval_return=ret,
@@ -357,8 +357,8 @@ class _TrainRun:
         """Load the recipe, apply the overrides and the call's settings, and make the bundle folder."""
         r = load_recipe(recipe_path)
         for section, table in (overrides or {}).items():
-            if section not in _SECTIONS:
-                raise ValueError(f"expected override sections among {_SECTIONS}, actual value: {section!r}")
+            if section not in SECTIONS:
+                raise ValueError(f"expected override sections among {SECTIONS}, actual value: {section!r}")
             r.setdefault(section, {}).update(table)
         head = r["recipe"]
         algo = str(head["algorithm"])
@@ -370,7 +370,7 @@ class _TrainRun:
             "bundle", f"agents/{head.get('name', Path(r['_path']).stem)}")
         out.mkdir(parents=True, exist_ok=True)
         logs = Path(log_dir) if log_dir is not None else out / "logs"
-        cmd = _command(r["_path"], total_timesteps, out_dir, seed if seed != head.get("seed", 0) else None)
+        cmd = train_command(r["_path"], total_timesteps, out_dir, seed if seed != head.get("seed", 0) else None)
         return cls(r, head, algo, steps, seed, out, logs, cmd)
 
 
@@ -424,7 +424,8 @@ def _resumed_model(run: _TrainRun, ckpt: dict[str, Any], env, device: str, *, fr
     if (logs / "progress.csv").is_file():  # SB3's CSV logger truncates: keep the first part beside it
         os.replace(logs / "progress.csv", logs / f"progress-to-{done}.csv")
     if verbose:
-        _log.info(f"roa_gym.train: resuming from {_rel(ckpt_dir / ckpt['model'])} ({done} of {run.steps} steps)")
+        _log.info(f"roa_gym.train: resuming from {relative_to_project(ckpt_dir / ckpt['model'])} ({done} of "
+                  f"{run.steps} steps)")
     return model, wall0, done
 
 
@@ -460,8 +461,9 @@ def _card_training(run: _TrainRun, overrides: dict[str, dict[str, Any]] | None, 
     """The model card's training details beyond :func:`save_bundle`'s own: the hyperparameters, ``[train]``,
     the log folder, the overrides, the resume and the SAC-DrQ settings."""
     r = run.r
-    extra = {"hyperparams": _flat_hp(r.get("hyperparams", {})), "train": _flat_hp(run.tr) or None,
-             "log_dir": _rel(run.logs), "overrides": {k: str(v) for k, v in (overrides or {}).items()} or None}
+    extra = {"hyperparams": flat_hyperparams(r.get("hyperparams", {})), "train": flat_hyperparams(run.tr) or None,
+             "log_dir": relative_to_project(run.logs),
+             "overrides": {k: str(v) for k, v in (overrides or {}).items()} or None}
     if resumed_from is not None:
         extra["resumed_from"] = resumed_from
         if fresh_buffer:

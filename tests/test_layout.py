@@ -56,24 +56,8 @@ UPWARD_EXCEPTIONS: dict[tuple[str, str], str] = {}
 #: Private names still imported across units: (importing module, "module.name") -> the file that must change.
 #: Where the defining module is public now, the old name is kept there as an alias until the importer switches.
 PRIVATE_EXCEPTIONS: dict[tuple[str, str], str] = {
-    ("roa_gym.check_env", "roa_gym.tasks._ensure_env_registries"):
-        "tasks.py: make it public (ensure_env_registries); then check_env.py imports that",
-    ("roa_gym.scorecard", "roa_gym.search._jsonable"):
-        "search.py: make it public (jsonable); then scorecard.py imports that",
     ("roa_gym.reproduce.pendulum_pixels", "roa_gym.plots._save"):
         "plots.py: make it public (save_figure or the like); then reproduce/pendulum_pixels.py imports that",
-    ("roa_gym.evaluate", "roa_gym.scorecard._scale_text"):
-        "evaluate.py: import scorecard.scale_text (public; _scale_text is its alias until evaluate switches)",
-    ("roa_gym.tasks", "roa_gym.specs._SPEC_KEYS"):
-        "tasks.py: import specs.SPEC_KEYS (public; _SPEC_KEYS is its alias until tasks switches)",
-    ("roa_gym.train", "roa_gym.recipes._SECTIONS"):
-        "train.py: import recipes.SECTIONS (public; the old name is its alias until train switches)",
-    ("roa_gym.train", "roa_gym.recipes._command"):
-        "train.py: import recipes.train_command (public; the old name is its alias until train switches)",
-    ("roa_gym.train", "roa_gym.recipes._flat_hp"):
-        "train.py: import recipes.flat_hyperparams (public; the old name is its alias until train switches)",
-    ("roa_gym.train", "roa_gym.recipes._rel"):
-        "train.py: import recipes.relative_to_project (public; the old name is its alias until train switches)",
 }
 
 

@@ -74,7 +74,7 @@ def test_pixel_task_frames_are_the_newest_frame_the_agent_saw(yin_estimate):
     task = load_task("pendulum-yin-pixels")
     env = task.make_env()
     pol = load_policy("agents/distill-pendulum-yin-pixels", env=env)
-    est = dataclasses.replace(est, horizon=3)
+    est = dataclasses.replace(est, config=est.config.merged(horizon=3))
     ro = video.counterexample_rollouts(task, pol, est)
     assert ro.source == "observation" and [len(f) for f in ro.frames] == [4, 4] and ro.frames[0][0].shape == (84, 84, 3)
     obs, _ = env.reset(options={"state": ro.x0[0]})
@@ -85,6 +85,7 @@ def test_pixel_task_frames_are_the_newest_frame_the_agent_saw(yin_estimate):
     env.close()
 
 
+@pytest.mark.slow
 def test_plot_counterexample_video_writes_a_gif_with_one_frame_per_shown_step(tmp_path, capsys):
     gif = tmp_path / "cex.gif"
     rc = main(["-q", "plot", "counterexample", "--task", "pendulum-yin-state", "--agent", YIN, *TINY, "--video",
@@ -102,6 +103,7 @@ def test_plot_counterexample_video_writes_a_gif_with_one_frame_per_shown_step(tm
     assert gif.stat().st_size < 2_000_000
 
 
+@pytest.mark.slow
 def test_plot_counterexample_from_a_scorecard_writes_a_sheet_of_frames(tmp_path, capsys):
     card = tmp_path / "card.json"
     assert main(["-q", "evaluate", "--agent", YIN, "--task", "pendulum-yin-state", "--norm", "2", "--episodes", "0",
