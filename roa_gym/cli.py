@@ -34,7 +34,6 @@ import math
 import os
 import re
 import sys
-import tempfile
 import time
 from pathlib import Path
 from typing import Any
@@ -54,12 +53,12 @@ from roa_gym.report import markdown_table, render_table
 from roa_gym.reproduce import EXPERIMENTS
 from roa_gym.rollout import GymClosedLoop
 from roa_gym.scaling import search_scaling
-from roa_gym.scorecard import Scorecard, check_out_path
+from roa_gym.scorecard import Claim, Scorecard, check_out_path, claim_path, rescue, save_new
 from roa_gym.search import estimate_roa
 from roa_gym.specs import norm_label
 from roa_gym.suite_file import cell_seeds, load_suite, protocol_cells
 from roa_gym.suites import run_suite
-from roa_gym.systems.pendulum import yin_weights
+from roa_gym.systems.pendulum import yin_nn_controller  # noqa: F401  (the name older sources give: roa_gym.cli:...)
 from roa_gym.tasks import list_tasks, load_task
 from roa_gym.train import train
 
@@ -69,7 +68,7 @@ DEFAULT_TASK = "pendulum-yin-state"
 #: agents: the checkout's ``agents/`` or the installed package's copy); when none exists, the Yin et al.
 #: (2021) NN controller whose weights ship inside the package is used.
 DEFAULT_AGENTS = ("agents/yin-nn-controller",)
-DEFAULT_CALLABLE = "roa_gym.cli:yin_nn_controller"
+DEFAULT_CALLABLE = "roa_gym.systems.pendulum:yin_nn_controller"
 #: Norms of the default main job (``roa-gym evaluate`` with no options).
 DEFAULT_NORMS = ("2", "inf")
 DEFAULT_OUT_DIR = Path("roa-gym-out")
@@ -355,26 +354,6 @@ def _add_estimator_args(p: argparse.ArgumentParser, *, norms: bool = True) -> No
                         "on the cluster of $RAY_ADDRESS or `ray start`, else a local Ray; pip install 'roa-gym[ray]')")
 
 
-def yin_nn_controller():
-    """The Yin et al. (2021) NN controller ``u = W3 tanh(W2 tanh(W1 x))`` as a float64 torch module.
-
-    The fallback default agent (``roa_gym.cli:yin_nn_controller``, a zero-argument factory for
-    :func:`roa_gym.policies.load_policy`) where no Yin controller bundle is shipped: the weights come
-    with the package (``roa_gym/data/yin2021``), so ``roa-gym evaluate`` works on any install. Its
-    action is clipped to the env's bounds, which is the plant's saturation.
-    """
-    import torch
-
-
-    W1, W2, W3 = yin_weights()
-    net = torch.nn.Sequential(torch.nn.Linear(2, 32, bias=False), torch.nn.Tanh(), torch.nn.Linear(32, 32, bias=False),
-                              torch.nn.Tanh(), torch.nn.Linear(32, 1, bias=False)).double()
-    with torch.no_grad():
-        for layer, W in zip((net[0], net[2], net[4]), (W1, W2, W3)):
-            layer.weight.copy_(torch.as_tensor(W, dtype=torch.float64))
-    return net
-
-
 # ---- helpers --------------------------------------------------------------------------------
 def _info(args: argparse.Namespace, msg: str) -> None:
     if not args.quiet:
@@ -441,16 +420,6 @@ def _check_agent_exists(agent: str | None) -> None:
 
 def _safe_name(s: str) -> str:
     return re.sub(r"[^A-Za-z0-9._-]+", "-", s).strip("-") or "agent"
-
-
-def _unique_path(p: Path) -> Path:
-    if not p.exists():
-        return p
-    for i in range(2, 10_000):
-        q = p.with_name(f"{p.stem}-{i}{p.suffix}")
-        if not q.exists():
-            return q
-    raise CLIError(f"expected a free file name near {str(p)!r}, actual value: 10000 taken")
 
 
 def _check_leaderboard(path: str | os.PathLike | None) -> None:
@@ -550,17 +519,21 @@ def cmd_evaluate(a: argparse.Namespace) -> int:
                  f"l{', l'.join(st['norms'])}, T={st['horizon']}, delta={st['delta']:g}, grad={plan.grad}, "
                  f"restarts={st['restarts']}, seed={plan.seed}, {plan.episodes} episodes")
         # a new --out is claimed before the first rollout, so a second run given the same path stops here
-        reserved = _reserve(Path(a.out)) if a.out is not None and not Path(a.out).exists() else None
+        try:
+            claim = claim_path(a.out) if a.out is not None and not Path(a.out).exists() else None
+        except FileExistsError as e:
+            raise CLIError(str(e)) from None
         try:
             card = dataclasses.replace(plan.run(progress=not a.quiet), env_check=env_check)
         except BaseException:
-            _release(reserved)
+            if claim is not None:
+                claim.release()
             raise
         print(card.to_json() if a.json else card.to_markdown())
         if getattr(a, "profile", False):
             for line in _profile_lines(card):
                 print(line)
-        out, failed = _save_card(a, card, task, reserved)
+        out, failed = _save_card(a, card, task, claim)
         problems += failed
         saved.append(out)
         _info(a, f"saved scorecard: {out}")
@@ -643,64 +616,22 @@ def _check_out(path: Path, what: str) -> None:
         raise CLIError(str(e)) from None
 
 
-def _reserve(path: Path) -> tuple[Path, list[Path]]:
-    """Claim a new --out path (an empty file, created exclusively) and the folders made for it."""
-    made = []
-    folder = path.parent
-    while not folder.exists():
-        made.append(folder)
-        folder = folder.parent
-    for d in reversed(made):
-        d.mkdir(exist_ok=True)
-    try:
-        os.close(os.open(path, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o666))
-    except FileExistsError:
-        _release((None, made))
-        raise CLIError(f"expected a new --out path, actual value: {str(path)!r} was created meanwhile (another run "
-                       f"with the same --out?); pass another --out") from None
-    return path, made
-
-
-def _release(reserved: tuple[Path | None, list[Path]] | None) -> None:
-    """Undo :func:`_reserve` (the run failed): remove the still-empty claim and the folders made for it."""
-    if reserved is None:
-        return
-    path, made = reserved
-    try:
-        if path is not None and path.is_file() and path.stat().st_size == 0:
-            path.unlink()
-        for d in made:
-            d.rmdir()
-    except OSError:
-        pass
-
-
-def _save_card(a: argparse.Namespace, card: Any, task: Any, reserved: Any) -> tuple[Path, list[str]]:
-    """Save the scorecard where asked; if that fails now, in the temp folder, and say so."""
-
-    problems: list[str] = []
+def _save_card(a: argparse.Namespace, card: Any, task: Any, claim: Claim | None) -> tuple[Path, list[str]]:
+    """Save the scorecard where asked (the claimed --out, else a new name under roa-gym-out/scorecards); if that
+    fails now, in the temporary folder, and say so."""
     try:
         if a.out is not None:
             out = Path(a.out)
-            card.save(out, overwrite=a.overwrite or reserved is not None)
-            return out, problems
+            card.save(out, overwrite=a.overwrite or claim is not None)
+            return out, []
         stamp = time.strftime("%Y%m%dT%H%M%S", time.gmtime())
-        base = DEFAULT_OUT_DIR / "scorecards" / f"{_safe_name(card.agent.name)}__{_safe_name(task.name)}__{stamp}.json"
-        for _ in range(100):
-            out = _unique_path(base)
-            try:
-                card.save(out)  # exclusive: a run saving the same name meanwhile makes this one pick the next
-                return out, problems
-            except FileExistsError:
-                continue
-        raise FileExistsError(f"expected a free scorecard name near {str(base)!r}, actual value: all taken")
+        return save_new(card, DEFAULT_OUT_DIR / "scorecards" / (
+            f"{_safe_name(card.agent.name)}__{_safe_name(task.name)}__{stamp}.json")), []
     except OSError as e:
-        _release(reserved)
-        fd, rescue = tempfile.mkstemp(prefix=f"roa-gym-scorecard-{_safe_name(card.agent.name)}-", suffix=".json")
-        with os.fdopen(fd, "w", encoding="utf-8") as f:
-            f.write(card.to_json() + "\n")
-        problems.append(f"could not write the scorecard to {a.out or DEFAULT_OUT_DIR} ({' '.join(str(e).split())})")
-        return Path(rescue), problems
+        if claim is not None:
+            claim.release()
+        return rescue(card), [f"could not write the scorecard to {a.out or DEFAULT_OUT_DIR} "
+                              f"({' '.join(str(e).split())})"]
 
 
 def _warn_workers(a: argparse.Namespace) -> None:

@@ -16,6 +16,7 @@ import datetime as _dt
 import json
 import math
 import os
+import tempfile
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field, replace
 from importlib import metadata
@@ -318,6 +319,81 @@ def check_out_path(path: str | os.PathLike, *, what: str = "scorecard") -> None:
     if not mode & 0o222 or not os.access(folder, os.W_OK | os.X_OK):
         raise PermissionError(f"expected a writable folder for the {what} {str(path)!r}, actual value: "
                               f"{str(folder)!r} is read-only (mode {mode:04o}); chmod u+w it or pass another path")
+
+
+@dataclass
+class Claim:
+    """A new output path claimed before the work that fills it: an empty file created exclusively (so a second run
+    given the same path stops at once), and the folders made for it. :meth:`release` undoes it if the run fails."""
+
+    path: Path
+    made: list[Path] = field(default_factory=list)
+
+    def release(self) -> None:
+        """Remove the claim while it is still empty, and the folders made for it (the run failed)."""
+        try:
+            if self.path.is_file() and self.path.stat().st_size == 0:
+                self.path.unlink()
+        except OSError:
+            pass
+        _remove_folders(self.made)
+
+
+def _remove_folders(made: list[Path]) -> None:
+    """Remove folders a claim made, innermost first, while they are empty."""
+    try:
+        for d in made:
+            d.rmdir()
+    except OSError:
+        pass
+
+
+def claim_path(path: str | os.PathLike) -> Claim:
+    """Claim a new output path (:class:`Claim`).
+
+    Raises:
+        FileExistsError: the path exists (created meanwhile by another run), with a one-line message.
+    """
+    path = Path(path)
+    made = []
+    folder = path.parent
+    while not folder.exists():
+        made.append(folder)
+        folder = folder.parent
+    for d in reversed(made):
+        d.mkdir(exist_ok=True)
+    try:
+        os.close(os.open(path, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o666))
+    except FileExistsError:
+        _remove_folders(made)
+        raise FileExistsError(f"expected a new --out path, actual value: {str(path)!r} was created meanwhile "
+                              f"(another run with the same --out?); pass another --out") from None
+    return Claim(path, made)
+
+
+def save_new(card: Scorecard, base: str | os.PathLike, *, tries: int = 100) -> Path:
+    """Save a scorecard under a new name: ``base``, else ``base-2``, ``base-3``, ... (each written exclusively, so
+    two runs saving the same name meanwhile take two names)."""
+    base = Path(base)
+    for i in range(1, tries + 1):
+        out = base if i == 1 else base.with_name(f"{base.stem}-{i}{base.suffix}")
+        if out.exists():
+            continue
+        try:
+            card.save(out)
+            return out
+        except FileExistsError:
+            continue
+    raise FileExistsError(f"expected a free scorecard name near {str(base)!r}, actual value: all {tries} taken")
+
+
+def rescue(card: Scorecard) -> Path:
+    """Write a scorecard that could not be saved where asked into the temporary folder; its path (say it)."""
+    name = "".join(c if c.isalnum() or c in "-_." else "_" for c in card.agent.name)
+    fd, path = tempfile.mkstemp(prefix=f"roa-gym-scorecard-{name}-", suffix=".json")
+    with os.fdopen(fd, "w", encoding="utf-8") as f:
+        f.write(card.to_json() + "\n")
+    return Path(path)
 
 
 def _flag_notes(estimates: Sequence[Any]) -> list[str]:

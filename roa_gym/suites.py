@@ -19,7 +19,7 @@ from roa_gym.errors import LeaderboardError
 from roa_gym.evaluate import build_loop, check_protocol, describe_agent, identify_agent, plan_evaluation, row_keys
 from roa_gym.leaderboard import Leaderboard, rows_from_scorecard
 from roa_gym.plots import plot_roa_slice
-from roa_gym.scorecard import Scorecard, check_out_path
+from roa_gym.scorecard import Scorecard, check_out_path, rescue
 from roa_gym.suite_file import SETTING_KEYS, Suite, SuiteJob, load_suite, protocol_cells, relative_to_root
 from roa_gym.tasks import load_task
 
@@ -162,7 +162,12 @@ class _SuiteRun:
     def write(self, job: SuiteJob, card: Any, keys: list[str]) -> None:
         """A finished job's scorecard, then its rows (locked, atomic); the scorecard's path in any error."""
         out = self.sc_dir / f"{_safe(card.agent.name)}__{_safe(card.env.task)}__{keys[0][:10]}.json"
-        card.save(out, overwrite=True)
+        try:
+            card.save(out, overwrite=True)
+        except OSError as e:  # the computed result is kept, as the CLI keeps a scorecard it cannot write
+            raise LeaderboardError(f"could not write the scorecard of {job.label()} to {out} "
+                                   f"({' '.join(str(e).split())}); it is saved at {rescue(card)}; rerun the suite to "
+                                   f"add its rows") from None
         try:
             self.lb.upsert(rows_from_scorecard(card, relative_to_root(out, self.suite.root)))
         except (LeaderboardError, OSError) as e:

@@ -123,3 +123,22 @@ def _module_of(x):
         stack = staticmethod(torch.stack)
 
     return _T
+
+
+def yin_nn_controller():
+    """The Yin et al. (2021) NN controller ``u = W3 tanh(W2 tanh(W1 x))`` as a float64 torch module.
+
+    The fallback default agent (``roa_gym.systems.pendulum:yin_nn_controller``, a zero-argument factory for
+    :func:`roa_gym.policies.load_policy`) where no Yin controller bundle is shipped: the weights come
+    with the package (``roa_gym/data/yin2021``), so ``roa-gym evaluate`` works on any install. Its
+    action is clipped to the env's bounds, which is the plant's saturation.
+    """
+    import torch
+
+    W1, W2, W3 = yin_weights()
+    net = torch.nn.Sequential(torch.nn.Linear(2, 32, bias=False), torch.nn.Tanh(), torch.nn.Linear(32, 32, bias=False),
+                              torch.nn.Tanh(), torch.nn.Linear(32, 1, bias=False)).double()
+    with torch.no_grad():
+        for layer, W in zip((net[0], net[2], net[4]), (W1, W2, W3)):
+            layer.weight.copy_(torch.as_tensor(W, dtype=torch.float64))
+    return net
