@@ -31,6 +31,7 @@ from typing import Any
 import numpy as np
 
 from roa_gym.attack import sample_ball
+from roa_gym.closed_loop import differentiable
 from roa_gym.specs import norm, wrap_angle
 
 #: Kinds of invariant set, from the moduli of the eigenvalues of the k-step Jacobian.
@@ -191,7 +192,7 @@ def find_invariant_sets(loop: Any, C: np.ndarray, p: float, r_max: float, delta:
     Returns:
         :class:`InvariantSearch`, sets sorted by the radius they bound.
     """
-    use_ad = {"auto": hasattr(loop, "torch_loss") and hasattr(loop, "step"), "autodiff": True,
+    use_ad = {"auto": differentiable(loop) and hasattr(loop, "step"), "autodiff": True,
               "fd": False}[jacobian]
     with np.errstate(over="ignore", invalid="ignore", divide="ignore"):  # starts that diverge are dropped
         return _search(loop, C, p, r_max, delta, rng, periods, starts, newton_starts, iters, tol, h, use_ad)

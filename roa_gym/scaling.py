@@ -14,6 +14,7 @@ cheap failing levels.
 
 from __future__ import annotations
 
+import logging
 import math
 import time
 from dataclasses import dataclass
@@ -24,6 +25,8 @@ import numpy as np
 from roa_gym.closed_loop import ClosedLoop
 from roa_gym.search import ROAEstimate, estimate_roa
 from roa_gym.specs import log_unit_ball_volume, parse_norm
+
+_log = logging.getLogger(__name__)
 
 METHODS = ("cma", "random")
 
@@ -121,6 +124,9 @@ def search_scaling(loop: ClosedLoop, *, p: Any = 2, method: str = "cma", budget:
         est = estimate_roa(loop, p=p, C=c, seed=seed, warm_start=best.get("estimate"), **estimate_kwargs)
         lv = log_volume(est.radius, c, p)
         candidates.append(Candidate(tuple(float(v) for v in c), float(est.radius), lv, int(est.n_rollouts)))
+        diag = ", ".join(f"{v:.3g}" for v in c)
+        _log.info(f"search_scaling: candidate {len(candidates)} of {budget}: C = diag({diag}), radius "
+                  f"{est.radius:.4g}, log volume {lv:.4g} ({est.n_rollouts} rollouts)")
         if not best or lv > best["log_volume"]:
             best.update(estimate=est, log_volume=lv, C_diag=c)
         return lv
