@@ -30,6 +30,29 @@ def test_select_names_and_errors():
         assert set(reproduce.BUDGETS[name]) == {"quick", "full"}
 
 
+def test_budgets_are_data_read_once_into_shared_sets():
+    """budgets.toml holds both modes of every experiment; "@NAME" entries are one shared dict, as the code used."""
+    from roa_gym.reproduce import budgets
+
+    again, sets, large = budgets.load_budgets()
+    assert again == reproduce.BUDGETS and large == reproduce.CUBIC_LARGE == {"restarts": 0, "probes": 0, "steps": 10}
+    b = reproduce.BUDGETS
+    assert b["cartpole-balance"]["quick"]["state"] is b["pendulum-pixels"]["quick"]["state_estimate"] is \
+        reproduce._STATE_QUICK
+    assert b["cartpole-double"]["full"]["pixels"] is b["pendulum-pixels"]["full"]["estimate"] is reproduce._PIXEL_FULL
+    assert reproduce._PIXEL_QUICK == {"restarts": 0, "steps": 2, "rtol": 0.25, "n_check": 4, "probes": 4,
+                                      "patience": 1, "invariant": False}
+    assert list(b["yin-l2"]["quick"]) == ["estimate", "grid"] and b["yin-l2"]["quick"]["estimate"]["rtol"] == 5e-3
+    assert b["cubic"]["full"]["ns"] == [2, 5, 10, 20, 50, 100, 500, 1000] and b["cubic-10000"]["full"] == {"n": 10000}
+
+
+def test_importing_the_package_for_the_names_does_not_import_torch():
+    """The CLI's parser imports EXPERIMENTS: the package loads its heavy modules on first use only."""
+    code = ("import sys; from roa_gym.reproduce import EXPERIMENTS, BUDGETS, TITLES; "
+            "assert 'torch' not in sys.modules, 'torch'; from roa_gym.reproduce import run_reproduction, _cubic_case")
+    subprocess.run([sys.executable, "-c", code], check=True)
+
+
 def test_cli_refuses_unknown_name_in_one_line(tmp_path):
     r = subprocess.run([sys.executable, "-m", "roa_gym.cli", "reproduce", "--only", "pendulum", "--out",
                         str(tmp_path)], capture_output=True, text=True)
@@ -40,9 +63,20 @@ def test_cli_refuses_unknown_name_in_one_line(tmp_path):
 
 
 @pytest.mark.slow
-def test_quick_subset_table_figures_and_merge(tmp_path):
+def test_quick_subset_table_figures_and_merge(tmp_path, monkeypatch):
     """--quick for the cheap experiments: one row per experiment with every column, each figure on disk, the
     numbers against truths computed here, then a second run (the CLI) that keeps the first run's rows."""
+    from roa_gym import plots
+
+    titles: dict[str, str] = {}
+    save = plots._save
+
+    def keep_titles(fig, path):
+        sup = fig._suptitle.get_text() if fig._suptitle is not None else ""
+        titles[os.path.basename(path)] = " ".join([sup] + [ax.get_title() for ax in fig.axes])
+        return save(fig, path)
+
+    monkeypatch.setattr(plots, "_save", keep_titles)
     out = tmp_path / "paper"
     payload = reproduce.run_reproduction(quick=True, only=["yin-l2", "cartpole-double", "convergence"], out=out)
     md = (out / "results" / "paper.md").read_text()
@@ -61,6 +95,9 @@ def test_quick_subset_table_figures_and_merge(tmp_path):
             assert (out / "results" / f).resolve().is_file(), f
             assert f"({f})" in md
     assert [len(data["rows"][k]["figures"]) for k in data["rows"]] == [1, 0, 1]
+    # a quick run's figures say so in their titles, with the grid truth's size where there is one
+    assert "quick budget; grid truth 121x121" in titles["fig3-left-yin.png"]
+    assert "quick budget: 25 iterations" in titles["appendix-b-convergence-yin.png"]
     # the header: when, where, which budget, how to regenerate
     run = data["runs"][-1]
     assert run["mode"] == "quick" and run["cpus"] == os.cpu_count() and run["finished"]
@@ -68,7 +105,9 @@ def test_quick_subset_table_figures_and_merge(tmp_path):
     # yin-l2: the PGD ball against the grid's largest failure-free ball, areas from the published P
     y = data["rows"]["yin-l2"]["data"]
     r_ball, r_ell = y["ball"]["radius"], y["ellipse"]["radius"]
-    assert r_ball == pytest.approx(y["grid"]["r_ball"], rel=0.03)
+    # the grid's largest ball crosses no failing cell of the drawn grid (up to half a cell below the distance to the
+    # nearest failing grid point): the estimate lies just above it
+    assert y["grid"]["r_ball"] <= r_ball and r_ball == pytest.approx(y["grid"]["r_ball"], rel=0.05)
     assert r_ell >= 1.0 and y["contains_lmi"]["ellipse"]  # the LMI ellipse is an inner estimate
     assert y["grid"]["lmi_points_failing"] == 0 and y["grid"]["lmi_points"] > 100
     P = np.asarray(YIN_LMI_P)

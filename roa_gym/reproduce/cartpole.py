@@ -1,0 +1,228 @@
+"""cartpole-balance (Fig. 4) and cartpole-double: the shipped cartpole agents on the paper's protocol (C = I and the
+task's C, T = 200 physics steps, delta = 0.1, l2, fd-forward), slices of the single pole's."""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+
+from roa_gym.plots import plot_roa_slice, roa_slice_grid, slice_extent
+from roa_gym.reproduce.common import (
+    _agent_path,
+    _budget_text,
+    _close,
+    _est_record,
+    _estimate,
+    _flags_of,
+    _load,
+    _odd,
+    _quick_note,
+)
+from roa_gym.reproduce.paper import CARTPOLE_DELTA, CARTPOLE_T_PHYSICS, PAPER
+from roa_gym.reproduce.store import _append_partial, _read_partial
+from roa_gym.search import ROAEstimate
+from roa_gym.tasks import load_task
+
+if TYPE_CHECKING:
+    from roa_gym.reproduce.driver import Context
+
+
+def _one_estimate(ctx: Context, run: dict[str, Any], case: tuple[str, str, str], loaded: tuple[Any, ...],
+                  metric: tuple[str, np.ndarray], loss_xe: float | None) -> tuple[Any, float]:
+    """One (controller, C) estimate, kept from an interrupted run (``partial/``, its own wall time and rollouts
+    kept) or made and kept; with the loss of the rollout from x_e (made once per controller)."""
+    (label, folder, task_name), (task, plan, loop, grad, kind, T), (cname, C) = case, loaded, metric
+    key = json.dumps([folder, plan.info.sha256, task_name, cname, T, ctx.seed, run["budget"][kind]], sort_keys=True)
+    if key in run["done"]:
+        est, loss_xe = ROAEstimate.from_dict(run["done"][key]["estimate"]), float(run["done"][key]["loss_at_xe"])
+        run["resumed"] += 1
+        ctx.log(f"  {label}, C = {cname}: resumed from {run['partial']}: {est.summary()}")
+        return est, loss_xe
+    if loss_xe is None:
+        xe = np.asarray(task.spec.xe, dtype=float)[None]
+        loss_xe = float(loop.simulate(xe, T, delta=CARTPOLE_DELTA).loss[0])
+        run["rollouts"] += 1
+    # this controller's C = I estimate and the state controller's in the same C warm-start it
+    warm = [e for (lab, cn), e in run["ests"].items() if lab == label or cn == cname] or None
+    est = _estimate(loop, C=C, horizon=T, delta=CARTPOLE_DELTA, grad=grad, seed=ctx.seed, budget=run["budget"][kind],
+                    warm_start=warm)
+    ctx.log(f"  {label}, C = {cname}: {est.summary()}")
+    _append_partial(run["partial"], {"key": key, "estimate": est.to_dict(), "loss_at_xe": loss_xe})
+    return est, loss_xe
+
+
+def _estimates(ctx: Context, run: dict[str, Any], case: tuple[str, str, str]) -> None:
+    """A controller's estimates in C = I and in the task's C (rows, and its loop kept for the slices)."""
+    label, folder, task_name = case
+    agent = _agent_path(folder)
+    if agent is None:
+        run["missing"].append(f"{label}: no agent bundle agents/{folder}")
+        return
+    kind = "pixels" if load_task(task_name).obs == "pixels" else "state"
+    T = math.ceil(CARTPOLE_T_PHYSICS / max(1, int(load_task(task_name).action_repeat)))
+    task, plan, loop, grad = _load(agent, task_name, horizon=T, delta=CARTPOLE_DELTA, grad="fd-forward",
+                                   n_envs=ctx.n_envs, workers=ctx.workers if kind == "pixels" else 1)
+    run["loops"].append((label, task, plan, loop))
+    loss_xe = None
+    for cname, C in (("I", np.eye(task.spec.n)), ("task", task.spec.default_C())):
+        est, loss_xe = _one_estimate(ctx, run, case, (task, plan, loop, grad, kind, T), (cname, C), loss_xe)
+        run["ests"][(label, cname)] = est
+        run["rollouts"] += est.n_rollouts
+        run["rows"].append({"controller": label, "agent": folder, "task": task.name, "obs": kind,
+                            "action_repeat": int(task.action_repeat), **_est_record(est), "metric": cname, "T": T,
+                            "loss_at_xe": loss_xe, "budget": dict(run["budget"][kind])})
+
+
+def _slices(ctx: Context, run: dict[str, Any], fig_names: dict[str, str]) -> None:
+    """The slice figure of each C = I estimate whose observation kind ``fig_names`` names a figure for."""
+    b = run["budget"]
+    r_all = [run["ests"][(lab, "I")].radius for lab, *_ in run["loops"]]
+    for label, task, plan, loop in run["loops"]:
+        kind = "pixels" if task.obs == "pixels" else "state"
+        if kind not in fig_names:
+            continue
+        est = run["ests"][(label, "I")]
+        res = _odd(int(ctx.pixel_grid or b["grid_pixels"]) if kind == "pixels" else int(b["grid_state"]))
+        n = task.spec.n
+        ext = slice_extent(task.spec, task.spec.slice_axes, 2.5 * max(r_all + [1e-3]), np.eye(n), 2)
+        t0 = time.perf_counter()
+        grid = roa_slice_grid(loop, horizon=est.horizon, delta=est.delta, extent=ext, resolution=res, C=np.eye(n),
+                              p=2)
+        run["grid_rollouts"] += grid.n_rollouts
+        ctx.log(f"  {label}: grid {res}x{res} in {time.perf_counter() - t0:.0f} s")
+        path = ctx.figure(fig_names[kind])
+        note = _quick_note(ctx, grid)
+        plot_roa_slice(loop, est, path, grid=grid, n_traj=int(b["n_traj"]), seed=ctx.seed,
+                       title=f"{plan.info.name} on {task.name}\nC = I, T = {est.horizon} agent steps "
+                             f"({CARTPOLE_T_PHYSICS} physics steps), delta = {CARTPOLE_DELTA:g}; cart at rest"
+                             + (f"\n{note}" if note else ""), figsize=(7.6, 6.6))
+        run["figures"].append(path)
+        for row in run["rows"]:
+            if row["controller"] == label and row["metric"] == "I":
+                row["slice"] = {"resolution": res, "r_inscribed": grid.r_inscribed,
+                                "fail_fraction": float(grid.failed.mean())}
+
+
+def _cartpole(ctx: Context, name: str, cases: list[tuple[str, str, str]],
+              fig_names: dict[str, str] | None = None) -> dict[str, Any]:
+    """Cartpole experiments: each (label, agent folder, task) in C = I and in the task's C, T = 200 physics steps
+    (divided by the task's action repeat), delta = 0.1, l2, fd-forward; the slice of each C = I estimate where
+    ``fig_names`` names a figure for its observation kind ("state", "pixels")."""
+    partial = ctx.partial(name)  # each finished estimate, so a killed run (hours for pixel agents) resumes
+    run: dict[str, Any] = {"budget": ctx.budget(name), "rows": [], "missing": [], "rollouts": 0, "grid_rollouts": 0,
+                           "figures": [], "ests": {}, "loops": [], "partial": partial, "resumed": 0,
+                           "done": {c.get("key"): c for c in _read_partial(partial)}}
+    try:
+        for case in cases:
+            _estimates(ctx, run, case)
+        if fig_names:
+            _slices(ctx, run, fig_names)
+    finally:
+        for _, _, plan, loop in run["loops"]:
+            _close(loop, keep=plan.torch_loop)
+    ests, resumed = run["ests"], run["resumed"]
+    if resumed:
+        ctx.log(f"  {name}: {resumed} of {len(ests)} estimates came from {partial} (an interrupted run)")
+    return {"rows": run["rows"], "missing": run["missing"], "rollouts": run["rollouts"],
+            "grid_rollouts": run["grid_rollouts"], "figures": run["figures"], "flags": _flags_of(*ests.values()),
+            "resumed": (resumed, len(ests))}
+
+
+def _cartpole_table(rows: list[dict[str, Any]]) -> list[str]:
+    out = ["| controller | task | C | T (agent steps) | L_T(x_e) | radius | [r_lo, r_hi] | counterexample x0* | check "
+           "| rollouts | wall (s) | flags |", "|---|---|---|---|---|---|---|---|---|---|---|---|"]
+    for r in rows:
+        cx = "-" if r["counterexample"] is None else "(" + ", ".join(f"{v:.3g}" for v in r["counterexample"]) + ")"
+        out.append(f"| {r['controller']} | {r['task']} | {r['metric']} | {r['T']} | {r['loss_at_xe']:.3g} | "
+                   f"{r['radius']:.4g} | "
+                   f"[{r['r_lo']:.4g}, {r['r_hi']:.4g}] | {cx} | {r['check']} | {r['n_rollouts']} | "
+                   f"{r['wall_s']:.1f} | {', '.join(r['flags']) or '-'} |")
+    return out
+
+
+def _ours(res: dict[str, Any], paper_kinds: dict[str, float]) -> str:
+    parts = []
+    for kind, paper_r in paper_kinds.items():
+        mine = {r["metric"]: r for r in res["rows"] if r["obs"] == kind}
+        if not mine:
+            parts.append(f"{kind}: not run (no agent; paper {paper_r})")
+            continue
+        settle = mine["I"]["loss_at_xe"]
+        parts.append(f"{kind}: r = {mine['I']['radius']:.3g} in C = I (paper {paper_r}), {mine['task']['radius']:.3g} "
+                     f"in the task's C" + (f" (L_T(x_e) = {settle:.2g} of delta {CARTPOLE_DELTA:g}: not settled within "
+                                           f"T)" if settle > 0.25 * CARTPOLE_DELTA else ""))
+    ours = "; ".join(parts)
+    if res["missing"]:
+        ours += ". " + "; ".join(res["missing"])
+    return ours
+
+
+def _details(rows: list[dict[str, Any]]) -> list[str]:
+    details = _cartpole_table(rows)
+    details += ["", "C = I: the radius in the state's own units (m, rad, m/s, rad/s together), as the paper's C = I; "
+                    "the task's C scales the admissible box to the unit cube (radius = fraction of each half-range). "
+                    f"T = {CARTPOLE_T_PHYSICS} physics steps (0.01 s each) is {CARTPOLE_T_PHYSICS} agent steps for "
+                    "state and fewer where the task holds each action for several physics steps. L_T(x_e): the loss "
+                    f"of the rollout from x_e itself (x0 fails above delta = {CARTPOLE_DELTA:g}); near delta, small "
+                    "perturbations fail: the policy has not settled within T."]
+    for r in rows:
+        if "slice" in r:
+            details.append(f"- slice of {r['controller']} (pole angle x angular velocity, cart at rest): grid "
+                           f"{r['slice']['resolution']}^2, {r['slice']['fail_fraction']:.0%} fail, largest C = I disc "
+                           f"on the slice r = {r['slice']['r_inscribed']:.3g}")
+    return details
+
+
+def _cartpole_row(ctx: Context, name: str, res: dict[str, Any], paper_kinds: dict[str, float]) -> dict[str, Any]:
+    """The table row of a cartpole experiment from :func:`_cartpole`'s result (``paper_kinds``: the paper's radius
+    per observation kind)."""
+    rows = res["rows"]
+    budgets = {r["obs"]: r["budget"] for r in rows}
+    Ts = ", ".join(sorted({f"{r['obs']} T = {r['T']}" + (f" (action repeat {r['action_repeat']})"
+                                                         if r["action_repeat"] > 1 else "") for r in rows}))
+    flags = list(res["flags"])
+    if ctx.quick:
+        flags.append("quick: invariant-set search off")
+    flags += [m.split(":")[0] + ": no agent" for m in res["missing"]]
+    return {"paper": PAPER[name], "ours": _ours(res, paper_kinds),
+            "settings": f"l2; C = I and the task's C; {Ts}; delta = {CARTPOLE_DELTA}; fd-forward; "
+                        + "; ".join(f"{k} {_budget_text(v)}" for k, v in budgets.items())
+                        + (f"; {res['resumed'][0]} of {res['resumed'][1]} estimates resumed from an interrupted run "
+                           "(wall: this run's part; each estimate keeps its own)" if res["resumed"][0] else ""),
+            "rollouts": res["rollouts"], "grid_rollouts": res["grid_rollouts"], "flags": flags,
+            "figures": res["figures"], "details": _details(rows), "data": {"rows": rows, "missing": res["missing"]}}
+
+
+def exp_cartpole_balance(ctx: Context) -> dict[str, Any]:
+    """Fig. 4: the shipped state and pixel cartpole agents on the paper's protocol, slices of both.
+
+    Args:
+        ctx: the run's context.
+
+    Returns:
+        The experiment's row.
+    """
+    res = _cartpole(ctx, "cartpole-balance",
+                    [("state SAC", "sac-cartpole-balance-state", "cartpole-balance-state"),
+                     ("pixel student", "distill-cartpole-balance-pixels", "cartpole-balance-pixels")],
+                    fig_names={"state": "fig4-left-cartpole-state.png", "pixels": "fig4-right-cartpole-pixels.png"})
+    return _cartpole_row(ctx, "cartpole-balance", res, {"state": 0.181, "pixels": 0.283})
+
+
+def exp_cartpole_double(ctx: Context) -> dict[str, Any]:
+    """The cartpole with two poles: the shipped state agent (and a pixel agent, once one is shipped).
+
+    Args:
+        ctx: the run's context.
+
+    Returns:
+        The experiment's row.
+    """
+    res = _cartpole(ctx, "cartpole-double",
+                    [("state SAC", "sac-cartpole-double-state", "cartpole-double-state"),
+                     ("pixel agent", "distill-cartpole-double-pixels", "cartpole-double-pixels")])
+    return _cartpole_row(ctx, "cartpole-double", res, {"state": 0.034, "pixels": 0.077})
