@@ -76,9 +76,13 @@ def plot_cubic(rows: dict[str, dict[str, Any]], path: Path, quick: bool = False)
     """
     cases = [c for name in ("cubic", "cubic-10000") if name in rows for c in rows[name]["data"]["cases"]]
     sweep = sorted({c["n"] for c in rows["cubic"]["data"]["cases"]}) if "cubic" in rows else []
-    note = ""
-    if quick:
-        note = "quick budget: n = " + ", ".join(str(n) for n in sorted({c["n"] for c in cases}))
+    parts = []
+    if sweep:
+        M = rows["cubic"].get("budget", {}).get("M")
+        parts.append("n = " + ", ".join(map(str, sweep)) + (f" ({M} M each)" if M else ""))
+    if "cubic-10000" in rows:
+        parts.append(f"n = {rows['cubic-10000']['data']['cases'][0]['n']} stands in for 10,000")
+    note = "quick budget: " + "; ".join(parts) if quick else ""
     return plots.plot_cubic(_cubic_summary(cases), path, horizon=CUBIC_T, delta=CUBIC_DELTA, joined=sweep,
                             paper_s=PAPER_CUBIC_1000_S, note=note)
 

@@ -55,7 +55,7 @@ def _figure(ctx: Context, ball: Any, ell: Any, grid: Any, truth: np.ndarray, C_P
                if est.counterexample is not None]
     note = _quick_note(ctx, grid)
     title = ("Yin et al. NN controller: PGD estimates vs the LMI inner estimate\n(l2, T = 500, delta = 0.1; "
-             "axes to scale" + (f"; {note})" if note else ")"))
+             "axes to scale)" + (f"\n{note}" if note else ""))
     return plot_truth_outlines(grid, truth, curves, ctx.figure("fig3-left-yin.png"), markers=markers, title=title,
                                view=YIN_VIEW, figsize=(7.4, 8.2), ncol=2)
 

@@ -40,7 +40,7 @@ def _figure(ctx: Context, out: dict[str, Any], grid: Any, xe: np.ndarray, candid
                    {"color": "k", "lw": 1.4, "ls": "--"}, "LMI inner estimate x^T P x <= 1"))
     note = _quick_note(ctx, grid)
     title = (f"Yin pendulum: l1, l2, linf balls with searched diagonal scalings\n({candidates} candidates "
-             f"per norm, CMA-ES; T = {YIN_T}, delta = {YIN_DELTA}; axes to scale" + (f"; {note})" if note else ")"))
+             f"per norm, CMA-ES; T = {YIN_T}, delta = {YIN_DELTA}; axes to scale)" + (f"\n{note}" if note else ""))
     return plot_truth_outlines(grid, truth_component(grid, xe), curves, ctx.figure("appendix-a-yin-l1-linf.png"),
                                title=title, view=view, figsize=(7.4, 8.2 + 0.35 * (top - YIN_VIEW[1][1])), ncol=1)
 
