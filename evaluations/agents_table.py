@@ -1,4 +1,4 @@
-"""Regenerate the shipped-agents table (return and ROA radius per agent) for the README.
+"""Regenerate the shipped-agents table (return and ROA radius per agent) for docs/results/agents.md.
 
 Run from the repository root::
 
@@ -182,7 +182,7 @@ def main(argv: list[str] | None = None) -> list[dict]:
         f"state {STATE_BUDGET}, pixels {PIXEL_BUDGET}; autodiff where the task has a torch model, else fd-forward "
         "through the real env. It is an estimate (a PGD attack found nothing inside the ball), not a certificate; "
         "`check` = failures among uniform samples inside the ball; `flags`: the estimate's reliability flags "
-        "(the README's flags table), with the nearest failing invariant sets in the notes.",
+        "(the user guide's flags table), with the nearest failing invariant sets in the notes.",
         "",
         "| " + " | ".join(cols) + " |",
         "|" + "---|" * len(cols),

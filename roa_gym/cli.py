@@ -207,7 +207,7 @@ def _add_leaderboard(sub: Any, common: argparse.ArgumentParser) -> None:
     show.add_argument("--leaderboard", default=None, help=f"CSV (default {DEFAULT_LEADERBOARD})")
     show.add_argument("--sort", default="radius", help="column to rank by (default radius)")
     show.add_argument("--task", help="only this task")
-    show.add_argument("--markdown", action="store_true", help="markdown table with a protocol header (README)")
+    show.add_argument("--markdown", action="store_true", help="markdown table with a protocol header (a results page)")
     plot = lbs.add_parser("plot", parents=[common], help="seaborn figures of the leaderboard")
     plot.add_argument("--leaderboard", default=None, help=f"CSV (default {DEFAULT_LEADERBOARD})")
     plot.add_argument("--out", default=None, help="folder (default: figures/ beside the CSV, e.g. roa-gym-out/figures)")

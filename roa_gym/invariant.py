@@ -6,7 +6,7 @@ at *every* horizon T, however long, so ``r_hi <= min_orbit ||C d(x, x_e)||_p``. 
 bisection misses on swing-up agents: a saturated-torque saddle (Pendulum-v1, theta ~ 0.4) holds still, but
 at finite T only a band around its stable manifold fails, and that band is exponentially thin in T.
 
-The search (the README, "Trust: invariant sets and flags") is batched Levenberg-Marquardt on
+The search (the user guide, docs/guide.md, "Trust: invariant sets and flags") is batched Levenberg-Marquardt on
 ``F(z) = C d(g_k(x(z)), x(z)) = 0`` in C-coordinates, ``x(z) = x_e + C^-1 z``:
 
 1. ``starts`` points uniform in the ball ``B(r_max)`` are mapped once (k-step rollouts, value only);

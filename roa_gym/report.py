@@ -248,7 +248,7 @@ def seed_cells(df) -> list[str]:
 
 def render_table(lb: Any, *, sort: str = "radius", task: str | None = None, markdown: bool = False) -> str:
     """The ranked leaderboard (a :class:`~roa_gym.leaderboard.Leaderboard`) as text (or markdown with the protocol
-    header, for the README)."""
+    header, for a results page)."""
     df = lb.to_frame()
     if task is not None:
         df = df[df["task"] == task]

@@ -287,8 +287,8 @@ def clopper_pearson_upper(failures: int, n: int, confidence: float = 0.95) -> fl
     return float(beta.ppf(confidence, failures + 1, n - failures))
 
 
-#: Reliability flags an estimate may carry, each with its one-line meaning (the README, "Trust: invariant sets
-#: and flags"). A clean estimate carries none.
+#: Reliability flags an estimate may carry, each with its one-line meaning (the user guide, docs/guide.md, "Trust:
+#: invariant sets and flags"). A clean estimate carries none.
 FLAGS: dict[str, str] = {
     "equilibrium-fails": "x_e itself fails the criterion: radius 0 means 'not stabilised at x_e', not 'a tiny ROA'",
     "invariant-set-found": "a fixed point or periodic orbit away from x_e fails at every T; it bounds r_hi",

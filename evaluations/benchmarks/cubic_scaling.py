@@ -15,7 +15,7 @@ by autodiff is also timed on 1 thread beside it, so the threads ratio comes from
 
 Writes ``evaluations/results/cubic_scaling.{json,md}``.
 
-    python evaluations/benchmarks/cubic_scaling.py                 # the README table (~35 min on 2 quiet cores)
+    python evaluations/benchmarks/cubic_scaling.py                 # the results page's table (~35 min on 2 quiet cores)
     python evaluations/benchmarks/cubic_scaling.py --ns 2 5 --seeds 2 --big 0   # a quick look
 """
 
