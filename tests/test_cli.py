@@ -33,6 +33,7 @@ def roa_gym(*args: str, cwd: Path | None = None, timeout: float = 300) -> subpro
     return subprocess.run([*cmd, *args], cwd=cwd or REPO, capture_output=True, text=True, timeout=timeout, env=env)
 
 
+@pytest.mark.slow
 def test_envs_lists_the_tasks():
     r = roa_gym("envs")
     assert r.returncode == 0, r.stderr
@@ -59,6 +60,7 @@ def test_evaluate_with_no_options_runs_the_default_job(tmp_path):
     assert 1.0 < l2.radius < 1.3  # the Yin controller's l2 radius at T=500 (Havens et al. 2022 report ~1.16)
 
 
+@pytest.mark.slow
 def test_evaluate_a_zoo_agent_into_a_leaderboard(tmp_path):
     lb, out = tmp_path / "lb.csv", tmp_path / "card.json"
     args = ["evaluate", "--agent", SAC, "--task", "pendulum-v1", "--norm", "2", "inf", *TINY, "--out", str(out),
@@ -103,21 +105,43 @@ BAD = {
 }
 
 
+def _main_in_process(args, capsys) -> tuple[int, str, str]:
+    """``roa-gym ARGS`` in this process: (exit status, stdout, stderr); argparse's errors exit with status 2."""
+    from roa_gym.cli import main
+
+    try:
+        rc = main(list(args))
+    except SystemExit as e:
+        rc = e.code
+    captured = capsys.readouterr()
+    return rc, captured.out, captured.err
+
+
 @pytest.mark.parametrize("case", list(BAD))
-def test_bad_input_is_one_line_and_writes_nothing(case, csvs, tmp_path):
+def test_bad_input_is_one_line_and_writes_nothing(case, csvs, tmp_path, monkeypatch, capsys):
+    """Each bad input's message, through main() in this process; the first case also as a user runs it (a
+    subprocess: the same exit status and the same one line, and no warning or traceback printed on the way)."""
     good, _ = csvs
     before = good.read_bytes()
     args, msg = BAD[case]
     out = tmp_path / "out.json"
-    r = roa_gym("evaluate", *args, "--leaderboard", str(good), "--out", str(out), "--quiet", cwd=tmp_path)
-    assert r.returncode == 2, (r.stdout, r.stderr)
-    lines = r.stderr.strip().splitlines()
-    assert len(lines) == 1, r.stderr
-    assert lines[0].startswith("roa-gym evaluate: error: ") and msg in lines[0], lines[0]
-    assert r.stdout == ""
-    assert good.read_bytes() == before and not out.exists() and not (tmp_path / "roa-gym-out").exists()
+    argv = ["evaluate", *args, "--leaderboard", str(good), "--out", str(out), "--quiet"]
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.delenv("ROA_GYM_DEBUG", raising=False)
+    runs = [_main_in_process(argv, capsys)]
+    if case == next(iter(BAD)):
+        r = roa_gym(*argv, cwd=tmp_path)
+        runs.append((r.returncode, r.stdout, r.stderr))
+    for rc, stdout, stderr in runs:
+        assert rc == 2, (stdout, stderr)
+        lines = stderr.strip().splitlines()
+        assert len(lines) == 1, stderr
+        assert lines[0].startswith("roa-gym evaluate: error: ") and msg in lines[0], lines[0]
+        assert stdout == ""
+        assert good.read_bytes() == before and not out.exists() and not (tmp_path / "roa-gym-out").exists()
 
 
+@pytest.mark.slow
 def test_wrong_schema_csv_is_refused_untouched_everywhere(csvs, tmp_path):
     _, wrong = csvs
     before = wrong.read_bytes()
@@ -166,6 +190,7 @@ norm = ["2"]
     return p
 
 
+@pytest.mark.slow
 def test_leaderboard_run_show_plot_and_resume(tmp_path):
     lb = tmp_path / "lb.csv"
     suite = _write_suite(tmp_path, seeds=[0], leaderboard=lb, extra_agent=True)
@@ -195,9 +220,10 @@ def test_leaderboard_run_show_plot_and_resume(tmp_path):
     assert made == ["lb-radius-vs-return.png", "lb-radius.png"]
 
 
+@pytest.mark.slow
 def test_killed_leaderboard_run_leaves_a_valid_csv_and_resumes(tmp_path):
     lb = tmp_path / "lb.csv"
-    seeds = list(range(10))
+    seeds = list(range(5))  # killed at 2 rows (each job takes seconds, the poll 50 ms): 3 left for the resume
     suite = _write_suite(tmp_path, seeds=seeds, leaderboard=lb, n_check=300)
     exe = shutil.which("roa-gym")
     cmd = [exe] if exe else [sys.executable, "-m", "roa_gym.cli"]
@@ -225,6 +251,7 @@ def test_killed_leaderboard_run_leaves_a_valid_csv_and_resumes(tmp_path):
     assert sorted(int(a["seed"]) for a in after) == seeds
 
 
+@pytest.mark.slow
 def test_plot_slice_and_convergence(tmp_path):
     out = tmp_path / "slice.png"
     r = roa_gym("plot", "pendulum-v1", "--agent", SAC, *TINY[:-2], "--resolution", "15", "--out", str(out), "--quiet")
@@ -242,6 +269,7 @@ def test_plot_slice_and_convergence(tmp_path):
     assert r.stdout.splitlines()[0].startswith("boundary T=50") and out.is_file()
 
 
+@pytest.mark.slow
 def test_check_env_and_train_are_wired(tmp_path):
     r = roa_gym("check-env", "pendulum-v1", "--quiet")
     assert r.returncode == 0, r.stderr
@@ -253,6 +281,7 @@ def test_check_env_and_train_are_wired(tmp_path):
     assert r.stderr.startswith("roa-gym train: error: ")
 
 
+@pytest.mark.slow
 def test_evaluate_with_search_scale_adds_the_searched_scaling(tmp_path):
     out = tmp_path / "c.json"
     r = roa_gym("evaluate", "--agent", "none", "--task", "cubic", "--search-scale", "8", "--n-check", "0",
@@ -268,6 +297,7 @@ def test_evaluate_with_search_scale_adds_the_searched_scaling(tmp_path):
     assert bad.returncode == 2 and "--search-scale" in bad.stderr and not (tmp_path / "d.json").exists()
 
 
+@pytest.mark.slow
 def test_evaluate_names_the_agent_as_asked_and_a_bundle_by_its_card(tmp_path):
     lb = tmp_path / "lb.csv"
     r = roa_gym("evaluate", "--agent", "agents/rl-zoo/sac/Pendulum-v1_1", "--task", "pendulum-v1", "--name",
@@ -293,6 +323,7 @@ def _main(*args: str) -> int:
     return main(list(args))
 
 
+@pytest.mark.slow
 def test_evaluate_with_a_suites_protocol_lands_on_the_suites_rows(tmp_path, monkeypatch, capsys, repo):
     from roa_gym.suites import SuiteJob, _job_plan, protocol_cells
 
