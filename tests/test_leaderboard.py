@@ -106,6 +106,7 @@ for i in range(25):
 """
 
 
+@pytest.mark.slow
 def test_concurrent_writers_4x25(tmp_path):
     p = tmp_path / "lb.csv"
     procs = [subprocess.Popen([sys.executable, "-c", _WRITER, str(p), str(w)]) for w in range(4)]
@@ -216,6 +217,7 @@ def test_read_only_csv_and_fifo_are_refused_untouched(tmp_path):
         Leaderboard(link).check_writable()
 
 
+@pytest.mark.slow
 def test_cli_refuses_a_read_only_leaderboard_before_any_work(tmp_path):
     import os
 

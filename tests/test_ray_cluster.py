@@ -9,7 +9,7 @@ import pytest
 from roa_gym.suites import load_suite, run_suite
 
 ray = pytest.importorskip("ray")
-pytestmark = pytest.mark.xdist_group("ray")
+pytestmark = [pytest.mark.xdist_group("ray"), pytest.mark.slow]  # Ray clusters take seconds to start
 
 
 @contextlib.contextmanager

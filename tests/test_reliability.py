@@ -85,6 +85,7 @@ def test_suite_typos_name_the_file_table_and_nearest_key(tmp_path, where, line, 
     assert message in msg and str(p) in msg and "\n" not in msg
 
 
+@pytest.mark.slow
 def test_suite_typo_is_refused_by_the_cli_before_any_work(tmp_path):
     p = tmp_path / "suite.toml"
     p.write_text(SUITE.format(root=REPO, suite_extra=f'leaderbord = "{tmp_path / "lb.csv"}"', protocol_extra="",
@@ -148,6 +149,7 @@ def test_immutable_csv_is_refused_up_front(tmp_path):
         subprocess.run([chattr, "-i", str(lb)], check=True)
 
 
+@pytest.mark.slow
 def test_out_below_a_file_is_one_line_before_any_work(tmp_path):
     (tmp_path / "afile").write_text("x")
     before = _tree(tmp_path)
@@ -158,6 +160,7 @@ def test_out_below_a_file_is_one_line_before_any_work(tmp_path):
     assert _tree(tmp_path) == before
 
 
+@pytest.mark.slow
 def test_a_second_run_with_the_same_new_out_stops_before_computing(tmp_path):
     out = tmp_path / "card.json"
     env = dict(os.environ, MUJOCO_GL="egl", PYTHONPATH=str(CODE))
@@ -237,6 +240,7 @@ def test_a_scorecard_that_cannot_be_saved_at_the_end_is_rescued(tmp_path):
         out.unlink()
 
 
+@pytest.mark.slow
 def test_suite_scorecards_below_a_file_are_refused_before_the_first_job(tmp_path):
     (tmp_path / "afile").write_text("x")
     p = tmp_path / "suite.toml"
@@ -262,6 +266,7 @@ def test_a_cut_key_is_an_error_naming_the_line(tmp_path):
 
 
 # ---- item 5: --agent none where the env needs an action -----------------------------------------------
+@pytest.mark.slow
 def test_agent_none_on_an_env_with_actions_is_one_line(tmp_path):
     r = _cli("evaluate", "--agent", "none", "--task", "pendulum-v1", *TINY, cwd=tmp_path)
     assert r.returncode == 2, r.stderr
@@ -271,6 +276,7 @@ def test_agent_none_on_an_env_with_actions_is_one_line(tmp_path):
 
 
 # ---- item 6: render sizes -----------------------------------------------------------------------------
+@pytest.mark.slow
 def test_check_env_names_a_zero_render_size(tmp_path):
     t = tmp_path / "zero.toml"
     t.write_text((REPO / "envs/pendulum-yin-pixels.toml").read_text().replace("width = 84", "width = 0"))
@@ -320,6 +326,7 @@ def test_a_torch_loop_of_the_wrong_width_is_named_at_its_first_step(step):
 
 
 # ---- item 8: --workers and n_envs do not change an outcome --------------------------------------------
+@pytest.mark.slow
 def test_float32_policy_outcomes_do_not_depend_on_n_envs_or_workers():
     """The zoo's float32 SAC actor rounds differently at other batch sizes; the engine evaluates it on
     fixed-size blocks, so chunking (n_envs) and worker shares give the same bits."""
@@ -344,12 +351,14 @@ def test_float32_policy_outcomes_do_not_depend_on_n_envs_or_workers():
     (["--scale", ""], "expected --scale 'spec', 'identity' or 2 comma-separated positive numbers, actual value: ''"),
     (["--delta", "inf"], "expected --delta to be a finite number > 0, actual value: 'inf' (infinite)"),
 ])
+@pytest.mark.slow
 def test_minor_flags(tmp_path, args, message):
     r = _cli("evaluate", *args, *TINY, cwd=tmp_path)
     assert r.returncode == 2 and message in r.stderr, r.stderr
     assert not any(tmp_path.iterdir())
 
 
+@pytest.mark.slow
 def test_more_workers_than_cores_warns(tmp_path, capsys):
     from roa_gym.cli import main
 

@@ -254,6 +254,7 @@ def test_mujoco_silent_reset_after_blow_up_is_divergence():
     assert dm.diverged.tolist() == [True, False] and dm.steps.tolist() == [1, 20]
 
 
+@pytest.mark.slow
 def test_workers_match_one_process():
     rng = np.random.default_rng(3)
     x0 = rng.uniform([-3.0, -8.0], [3.0, 8.0], size=(13, 2))
@@ -527,7 +528,7 @@ def test_action_repeat_rollout_is_the_held_action_loop():
         np.testing.assert_allclose(out.states[b, -1], plain.get_wrapper_attr("get_state")(), atol=1e-4)
 
 
-@pytest.mark.parametrize("workers", [1, 2])
+@pytest.mark.parametrize("workers", [1, pytest.param(2, marks=pytest.mark.slow)])  # 2: worker processes start
 def test_the_profile_says_how_much_of_the_env_time_was_rendering(workers):
     """Pixel rollouts: render_s counts every frame (resets included), in this process or summed over worker processes,
     and is part of what the estimate's profile reports; a state task renders nothing."""

@@ -63,6 +63,7 @@ def _same(a, b):
 
 
 @pytest.mark.parametrize("actors", [1, 2])
+@pytest.mark.slow
 def test_ray_actors_give_the_in_process_bits(local_ray, task, x0, reference, actors):
     ro, out, steps, delta = reference
     with GymClosedLoop(task, PolicyLoader(load_policy, (SAC,)), n_envs=16, workers=actors, backend="ray") as loop:
@@ -79,6 +80,7 @@ def test_ray_actors_give_the_in_process_bits(local_ray, task, x0, reference, act
     assert 0 < out.failed.sum() < len(x0)
 
 
+@pytest.mark.slow
 def test_process_pool_gives_the_in_process_bits(task, x0, reference):
     ro, out, steps, delta = reference
     with GymClosedLoop(task, SAC, n_envs=16, workers=2) as loop:  # a path: loaded in each worker process
@@ -110,6 +112,7 @@ def _kill_when_busy(pid: int, running: threading.Thread, ticks: int = 30) -> boo
     return False
 
 
+@pytest.mark.slow
 def test_an_actor_killed_mid_call_is_restarted_and_the_outcome_is_unchanged(local_ray, task):
     x0 = np.random.default_rng(1).uniform([-3.0, -6.0], [3.0, 6.0], size=(48, 2))
     T = 1000
@@ -132,6 +135,7 @@ def test_an_actor_killed_mid_call_is_restarted_and_the_outcome_is_unchanged(loca
     np.testing.assert_array_equal(ref.final, got[0].final)
 
 
+@pytest.mark.slow
 def test_a_killed_worker_process_is_one_clear_error_and_the_next_call_starts_afresh(task):
     x0 = np.random.default_rng(2).uniform([-3.0, -6.0], [3.0, 6.0], size=(32, 2))
     with GymClosedLoop(task, PolicyLoader(load_policy, (SAC,)), n_envs=16, workers=2) as loop:
@@ -156,6 +160,7 @@ def test_a_killed_worker_process_is_one_clear_error_and_the_next_call_starts_afr
         assert len(out.failed) == 4 and victim not in loop._workers.pids
 
 
+@pytest.mark.slow
 def test_fd_estimate_on_ray_matches_in_process(local_ray):
     """An fd-forward estimate (B x (n + 1) rollouts per gradient) through plan_evaluation: the same radius,
     bracket and rollout count on two Ray actors as in this process."""
@@ -181,6 +186,7 @@ def test_bad_backend_is_a_clear_error(task):
         GymClosedLoop(task, None, workers=2, backend="inline")
 
 
+@pytest.mark.slow
 def test_a_worker_that_cannot_load_its_policy_says_so_at_start(local_ray, task, tmp_path):
     missing = str(tmp_path / "no-such-agent.zip")
     for backend in ("ray", "process"):
@@ -189,6 +195,7 @@ def test_a_worker_that_cannot_load_its_policy_says_so_at_start(local_ray, task, 
         assert "expected a policy file or folder at" in str(e.value)
 
 
+@pytest.mark.slow
 def test_ray_is_imported_only_for_the_ray_backend():
     code = ("import sys, numpy as np\n"
             "from roa_gym.rollout import GymClosedLoop\n"
@@ -204,6 +211,7 @@ def test_ray_is_imported_only_for_the_ray_backend():
     assert r.stdout.strip() == "False"
 
 
+@pytest.mark.slow
 def test_cli_evaluate_on_ray_actors_writes_the_in_process_radius(local_ray, tmp_path):
     from roa_gym.cli import main
     from roa_gym.scorecard import Scorecard
@@ -216,6 +224,7 @@ def test_cli_evaluate_on_ray_actors_writes_the_in_process_radius(local_ray, tmp_
     assert (a.radius, a.r_lo, a.r_hi, a.n_rollouts) == (b.radius, b.r_lo, b.r_hi, b.n_rollouts)
 
 
+@pytest.mark.slow
 def test_a_suite_cell_can_ask_for_ray_workers(local_ray, tmp_path):
     """``backend = "ray"`` in a suite's settings: the rows (keys included) are those of the in-process run."""
     from test_suites_ray import _rows

@@ -8,7 +8,7 @@ from roa_gym.leaderboard import Leaderboard
 from roa_gym.suites import SuiteJob, _ray_jobs, load_suite, run_suite
 
 ray = pytest.importorskip("ray")
-pytestmark = pytest.mark.xdist_group("ray")
+pytestmark = [pytest.mark.xdist_group("ray"), pytest.mark.slow]  # Ray clusters take seconds to start
 
 SUITE = """
 [suite]
