@@ -36,6 +36,7 @@ def _gym_loop(policy, grad):
     return GymClosedLoop(_pendulum_env, policy, n_envs=8)
 
 
+@pytest.mark.slow
 def test_callback_in_real_sac_training_logs_roa_keys_to_csv(tmp_path):
     model = _sac()
     model.set_logger(configure(str(tmp_path / "log"), ["csv"]))
@@ -60,6 +61,7 @@ def test_callback_in_real_sac_training_logs_roa_keys_to_csv(tmp_path):
     assert npz["counterexamples"].shape == (3, 2)
 
 
+@pytest.mark.slow
 def test_autodiff_path_uses_the_current_actor_and_matches_predict(tmp_path):
     model = _sac(seed=1)
     model.set_logger(configure(str(tmp_path / "log"), ["csv"]))
@@ -107,6 +109,7 @@ def test_best_model_and_stop_at_target_radius(tmp_path):
     np.testing.assert_allclose(reloaded.predict(obs, deterministic=True)[0], model.predict(obs, deterministic=True)[0])
 
 
+@pytest.mark.slow
 def test_warm_start_reuses_the_previous_estimate(tmp_path):
     model = _pd_pretrained_sac()
     model.set_logger(configure(str(tmp_path / "log"), ["csv"]))
@@ -132,6 +135,7 @@ def test_bad_arguments_give_one_line_errors(kwargs, msg):
         ROACallback(_gym_loop, **kwargs)
 
 
+@pytest.mark.slow
 def test_warm_start_costs_no_more_rollouts_than_cold_on_a_fixed_policy(tmp_path):
     """Same policy, same seed: the warm-started estimate reuses the previous bracket and counterexample."""
     model = _pd_pretrained_sac()
@@ -209,6 +213,7 @@ def _chained(tmp_path, **kwargs):
     return model, cb
 
 
+@pytest.mark.slow
 def test_new_best_and_after_eval_children_run_as_in_eval_callback(tmp_path):
     best, after = _Recorder(), _Recorder()
     model, cb = _chained(tmp_path, callback_on_new_best=best, callback_after_eval=after, warm_start=False)
@@ -222,6 +227,7 @@ def test_new_best_and_after_eval_children_run_as_in_eval_callback(tmp_path):
     assert best.model is model and after.model is model  # init_callback reached both children
 
 
+@pytest.mark.slow
 def test_a_child_returning_false_stops_training(tmp_path):
     after = _Recorder()
     model, cb = _chained(tmp_path, callback_on_new_best=_Recorder(stop_at=1), callback_after_eval=after)
@@ -232,6 +238,7 @@ def test_a_child_returning_false_stops_training(tmp_path):
     assert model.num_timesteps == 100 and len(cb.estimates) == 2
 
 
+@pytest.mark.slow
 def test_tensorboard_run_logs_finite_roa_scalars_the_return_and_the_slice_figure(tmp_path):
     """A real SB3 run with the tensorboard logger, composed with SB3's EvalCallback; the event file read back."""
     from stable_baselines3.common.callbacks import EvalCallback

@@ -165,22 +165,13 @@ def _make(name: str):
     }[name]
 
 
+#: the cases whose policy class (and so load_policy's act / torch_act path) another case already covers: DDPG is
+#: SB3's TD3Policy, A2C the ActorCriticPolicy of PPO (continuous and discrete); slow, so `make test-fast` skips them
+_SAME_PATH = {"DDPG", "A2C", "A2C-discrete"}
 ROUND_TRIPS = [
-    "SAC",
-    "SAC-gSDE",
-    "TD3",
-    "DDPG",
-    "TQC",
-    "CrossQ",
-    "PPO",
-    "A2C",
-    "TRPO",
-    "ARS",
-    "RecurrentPPO",
-    "DQN",
-    "QRDQN",
-    "PPO-discrete",
-    "A2C-discrete",
+    pytest.param(case, marks=pytest.mark.slow) if case in _SAME_PATH else case
+    for case in ("SAC", "SAC-gSDE", "TD3", "DDPG", "TQC", "CrossQ", "PPO", "A2C", "TRPO", "ARS", "RecurrentPPO", "DQN",
+                 "QRDQN", "PPO-discrete", "A2C-discrete")
 ]
 
 

@@ -45,6 +45,7 @@ def test_state_recipe_trains_with_the_roa_callback_and_writes_a_loadable_bundle(
 
 @pytest.mark.parametrize("recipe, frame, strides", [("sac-drq-pendulum-yin-pixels-cpu84", 84, (2, 2, 2, 1)),
                                                      ("sac-drq-pendulum-yin-pixels-cpu", 42, (2, 1, 1, 1))])
+@pytest.mark.slow
 def test_sac_drq_recipe_trains_on_pixels_with_augmented_replay(tmp_path, recipe, frame, strides):
     from stable_baselines3 import SAC
 
@@ -72,6 +73,7 @@ def test_sac_drq_recipe_trains_on_pixels_with_augmented_replay(tmp_path, recipe,
     assert hist["grad"].tolist() == ["fd-forward"] and hist["n_rollouts"].iloc[0] > 0
 
 
+@pytest.mark.slow
 def test_a_sac_drq_run_resumes_from_its_checkpoint_with_its_pixel_policy_and_augmented_buffer(tmp_path):
     from stable_baselines3 import SAC
 
@@ -144,6 +146,7 @@ def test_mirror_augmentation_flips_half_a_batch_of_real_frames_and_negates_their
     assert set(np.round(signs.numpy(), 3)) == {-0.5, 0.5}  # a real sample: about half of it mirrored
 
 
+@pytest.mark.slow
 def test_a_state_critic_recipe_trains_its_actor_on_frames_and_ships_it_as_a_pixel_policy(tmp_path):
     """[drq] critic = "state" (roa_gym.asymmetric): the training model's critic reads the state and its actor the
     frames; the bundle holds the actor alone as a pixel DrQSACPolicy that acts as the trained actor does, and the
@@ -233,6 +236,7 @@ def test_the_state_critic_buffer_mirrors_frames_states_and_actions_of_the_same_s
         AsymmetricReplayBuffer(8, space, spaces.Box(np.array([0.0]), np.array([1.0])), mirror=True)
 
 
+@pytest.mark.slow
 def test_cli_train_runs_a_recipe(tmp_path):
     env = {**os.environ, "MUJOCO_GL": "egl", "OMP_NUM_THREADS": "1"}
     exe = [shutil.which("roa-gym")] if shutil.which("roa-gym") else [sys.executable, "-m", "roa_gym.cli"]
@@ -267,6 +271,7 @@ def test_bad_recipes_give_one_line_errors(tmp_path):
             train(bad, total_timesteps=10, out_dir=tmp_path / "x", verbose=0)
 
 
+@pytest.mark.slow
 def test_distill_recipe_makes_a_pixel_student_in_the_drq_checkpoint_format(tmp_path):
     from stable_baselines3 import SAC
 
@@ -287,6 +292,7 @@ def test_distill_recipe_makes_a_pixel_student_in_the_drq_checkpoint_format(tmp_p
     assert isinstance(model.policy.actor.features_extractor, DrQEncoder)
 
 
+@pytest.mark.slow
 def test_a_warm_started_distillation_goes_on_from_the_earlier_student(tmp_path):
     """checkpoint: the latest student after each round, usable as an init_student. init_student: the new
     student starts with the earlier one's actor (same actions before any fit);
@@ -326,6 +332,7 @@ def test_a_warm_started_distillation_goes_on_from_the_earlier_student(tmp_path):
         distill(teacher, tt, st, epochs=0, init_student=earlier, student={**SMALL_STUDENT, "features_dim": 20}, **kw)
 
 
+@pytest.mark.slow
 def test_distill_episodes_end_outside_terminate_half_width():
     """DAgger keeps no frames of a fallen pole: an episode ends once the state leaves the box."""
     from roa_gym.distill import distill
@@ -341,6 +348,7 @@ def test_distill_episodes_end_outside_terminate_half_width():
     assert cut[0]["samples"] == 2 and cut[0]["rollout_mean_steps"] == 1  # the first step leaves the box
 
 
+@pytest.mark.slow
 def test_dart_noise_perturbs_the_executed_teacher_actions_and_keeps_the_labels_clean():
     import gymnasium as gym
 
@@ -377,6 +385,7 @@ def test_dart_noise_perturbs_the_executed_teacher_actions_and_keeps_the_labels_c
             e.close()
 
 
+@pytest.mark.slow
 def test_the_state_head_teaches_the_encoder_to_read_the_state_off_frames_it_has_not_seen():
     """state_weight > 0: the student's encoder learns the state (here the cart's position, the most visible
     component of the one-pole frames); held-out frames are read with R^2 well above the untrained head's."""
@@ -498,6 +507,7 @@ def test_training_observation_noise_perturbs_what_the_agent_reads_not_the_state(
         make_train_env(task, {"train": {"observation_noise": -0.1}}, seed=0)
 
 
+@pytest.mark.slow
 def test_checkpoints_keep_the_latest_and_a_resumed_run_finishes_the_budget(tmp_path):
     from stable_baselines3 import SAC
 
