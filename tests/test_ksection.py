@@ -42,7 +42,7 @@ def test_ksection_on_an_ellipse_with_known_radius():
         assert e.r_lo <= 0.6 * 1.01 and e.r_hi >= 0.6 * 0.99, k
 
 
-@pytest.mark.parametrize("k", [2, 4, 7])
+@pytest.mark.parametrize("k", [2, 7])  # k = 2 and a k > 2 (4 and 7 ran the same pass code)
 @pytest.mark.parametrize("grad", ["autodiff", "fd-forward"])
 @pytest.mark.parametrize("seed", [0, 3])
 def test_ksection_never_reports_a_radius_above_a_failing_point_it_rolled_out(k, grad, seed):
