@@ -694,83 +694,100 @@ def _radius_axis_right(sub: Any) -> tuple[float, float]:
 
 def _plot_radius_bars(df: Any, palette: dict, path: Path) -> Any:
     plt = _plt()
-    from matplotlib.lines import Line2D
-    from matplotlib.patches import FancyArrowPatch, Patch
-    from matplotlib.transforms import blended_transform_factory
-
     panels = list(dict.fromkeys(df["panel"]))
     aggs = [_aggregate(df[df["panel"] == p]).sort_values("radius", ascending=True) for p in panels]
     heights = [0.55 + 0.42 * len(a) for a in aggs]
     fig, axs = plt.subplots(len(panels), 1, figsize=(9.0, sum(heights) + 0.9 * len(panels) + 1.1), dpi=DPI,
                             squeeze=False, layout="constrained", gridspec_kw={"height_ratios": heights})
-    used_flags: list[str] = []
-    any_inf = any_check = any_band = any_min = False
+    seen = {"flags": [], "inf": False, "check": False, "band": False, "min": False}
     for ax, panel, sub in zip(axs[:, 0], panels, aggs):
-        task = df.loc[df["panel"] == panel, "task"].iloc[0]
-        right, r_max = _radius_axis_right(sub)
-        ys = np.arange(len(sub))
-        w_min = MIN_BRACKET_FRAC * right
-        side = blended_transform_factory(ax.transAxes, ax.transData)
-        if math.isfinite(r_max):
-            ax.axvspan(r_max, right, color="0.85", zorder=0, lw=0, gid="cap-band")
-            ax.axvline(r_max, color="0.45", lw=0.9, ls=":", zorder=1)
-            any_band = True
-        for y, (_, row) in zip(ys, sub.iterrows()):
-            failed = row["check_failures"] == row["check_failures"] and row["check_failures"] > 0
-            ax.barh(y, row["radius"], color=palette[row["agent"]], alpha=0.8, height=0.6, zorder=2,
-                    hatch="///" if failed else None, edgecolor="#b00020" if failed else "none",
-                    lw=1.4 if failed else 0)
-            lo, hi = float(row["r_lo"]), float(row["r_hi"])
-            if math.isfinite(hi):
-                a, b = lo, hi
-                if b - a < w_min:  # too narrow to see: drawn at the minimum width, centred on the bracket
-                    c = 0.5 * (a + b)
-                    a, b = c - 0.5 * w_min, c + 0.5 * w_min
-                    any_min = True
-                ax.plot([a, b], [y, y], color="k", lw=1.6, solid_capstyle="butt", zorder=4, gid="bracket")
-                ax.plot([a, b], [y, y], ls="none", marker="|", ms=11, mew=1.6, color="k", zorder=4)
-            else:  # no counterexample up to r_max: the bracket is open to the right
-                ax.plot([lo], [y], ls="none", marker="|", ms=11, mew=1.6, color="k", zorder=4)
-                ax.add_patch(FancyArrowPatch((lo, y), (right, y), arrowstyle="-|>", mutation_scale=12, color="k",
-                                             lw=1.6, zorder=4, gid="r_hi-inf", clip_on=False))
-                any_inf = True
-            codes = [FLAG_CODES.get(f, f) for f in row["flags"]]
-            used_flags += [f for f in row["flags"] if f not in used_flags]
-            note = f"{row['radius']:.3g}  {_bracket_text(lo, hi)}"
-            if codes:
-                note += "  " + ",".join(codes)
-            if failed:
-                note += f"  check: {int(row['check_failures'])}/{int(row['check_n'])} fail"
-                any_check = True
-            ax.text(1.01, y, note, transform=side, va="center", ha="left", fontsize=7,
-                    color="#b00020" if failed else "0.1", gid="bar-note")
-        ax.set_yticks(ys, _agent_labels(df[df["panel"] == panel], sub["agent"]))
-        ax.set_ylim(-0.6, len(sub) - 0.4)
-        ax.set_xlim(0, right)
-        ax.set_xlabel(f"ROA radius ({radius_unit(task, df.loc[df['panel'] == panel, 'scale'])})")
-        off_axis = ""
-        if not math.isfinite(r_max) and sub["r_max"].notna().any():
-            off_axis = f"    (r_max = {float(np.nanmax(sub['r_max'])):.3g}, the whole box: off the axis)"
-        ax.set_title(panel + off_axis, fontsize=9)
-    handles = [Patch(color="0.5", alpha=0.8, label="bar: radius estimate"),
-               Line2D([], [], color="k", lw=1.6, marker="|", ms=9, mew=1.6,
-                      label="[r_lo, r_hi]" + (f" (drawn >= {MIN_BRACKET_FRAC:.1%} of the axis)" if any_min else ""))]
-    if any_inf:
-        handles.append(Line2D([], [], color="k", lw=1.6, marker=">", ms=6,
-                              label="r_hi = inf: no counterexample up to r_max"))
-    if any_band:
-        handles.append(Patch(color="0.85", label="beyond r_max (the whole box)"))
-    if any_check:
-        handles.append(Patch(facecolor="0.8", edgecolor="#b00020", hatch="///",
-                             label="check found failures inside the ball (radius overestimates)"))
-    for f in used_flags:
-        code = FLAG_CODES.get(f)
-        if code:
-            handles.append(Line2D([], [], ls="none", label=f"{code}: {f}"))
-    fig.legend(handles=handles, loc="outside lower center", ncol=2, fontsize=7, frameon=False,
+        _radius_bars_panel(ax, df, panel, sub, palette, seen)
+    fig.legend(handles=_radius_bars_legend(seen), loc="outside lower center", ncol=2, fontsize=7, frameon=False,
                title="right of each bar: radius  [r_lo, r_hi]  flags", title_fontsize=7)
     _save(fig, path)
     return fig
+
+
+def _radius_bars_panel(ax: Any, df: Any, panel: str, sub: Any, palette: dict, seen: dict) -> None:
+    """One panel of the radius figure: a bar per agent with its bracket and its note; ``seen`` collects what the
+    legend must explain (flags used, open brackets, check failures, the band beyond r_max, widened brackets)."""
+    from matplotlib.transforms import blended_transform_factory
+
+    task = df.loc[df["panel"] == panel, "task"].iloc[0]
+    right, r_max = _radius_axis_right(sub)
+    ys = np.arange(len(sub))
+    side = blended_transform_factory(ax.transAxes, ax.transData)
+    if math.isfinite(r_max):
+        ax.axvspan(r_max, right, color="0.85", zorder=0, lw=0, gid="cap-band")
+        ax.axvline(r_max, color="0.45", lw=0.9, ls=":", zorder=1)
+        seen["band"] = True
+    for y, (_, row) in zip(ys, sub.iterrows()):
+        _radius_bar(ax, y, row, palette, MIN_BRACKET_FRAC * right, right, side, seen)
+    ax.set_yticks(ys, _agent_labels(df[df["panel"] == panel], sub["agent"]))
+    ax.set_ylim(-0.6, len(sub) - 0.4)
+    ax.set_xlim(0, right)
+    ax.set_xlabel(f"ROA radius ({radius_unit(task, df.loc[df['panel'] == panel, 'scale'])})")
+    off_axis = ""
+    if not math.isfinite(r_max) and sub["r_max"].notna().any():
+        off_axis = f"    (r_max = {float(np.nanmax(sub['r_max'])):.3g}, the whole box: off the axis)"
+    ax.set_title(panel + off_axis, fontsize=9)
+
+
+def _radius_bar(ax: Any, y: float, row: Any, palette: dict, w_min: float, right: float, side: Any,
+                seen: dict) -> None:
+    """One agent's bar, its [r_lo, r_hi] bracket (at least ``w_min`` wide; an arrow to the axis' end where r_hi is
+    infinite) and the note right of the axes."""
+    from matplotlib.patches import FancyArrowPatch
+
+    failed = row["check_failures"] == row["check_failures"] and row["check_failures"] > 0
+    ax.barh(y, row["radius"], color=palette[row["agent"]], alpha=0.8, height=0.6, zorder=2,
+            hatch="///" if failed else None, edgecolor="#b00020" if failed else "none", lw=1.4 if failed else 0)
+    lo, hi = float(row["r_lo"]), float(row["r_hi"])
+    if math.isfinite(hi):
+        a, b = lo, hi
+        if b - a < w_min:  # too narrow to see: drawn at the minimum width, centred on the bracket
+            c = 0.5 * (a + b)
+            a, b = c - 0.5 * w_min, c + 0.5 * w_min
+            seen["min"] = True
+        ax.plot([a, b], [y, y], color="k", lw=1.6, solid_capstyle="butt", zorder=4, gid="bracket")
+        ax.plot([a, b], [y, y], ls="none", marker="|", ms=11, mew=1.6, color="k", zorder=4)
+    else:  # no counterexample up to r_max: the bracket is open to the right
+        ax.plot([lo], [y], ls="none", marker="|", ms=11, mew=1.6, color="k", zorder=4)
+        ax.add_patch(FancyArrowPatch((lo, y), (right, y), arrowstyle="-|>", mutation_scale=12, color="k",
+                                     lw=1.6, zorder=4, gid="r_hi-inf", clip_on=False))
+        seen["inf"] = True
+    codes = [FLAG_CODES.get(f, f) for f in row["flags"]]
+    seen["flags"] += [f for f in row["flags"] if f not in seen["flags"]]
+    note = f"{row['radius']:.3g}  {_bracket_text(lo, hi)}"
+    if codes:
+        note += "  " + ",".join(codes)
+    if failed:
+        note += f"  check: {int(row['check_failures'])}/{int(row['check_n'])} fail"
+        seen["check"] = True
+    ax.text(1.01, y, note, transform=side, va="center", ha="left", fontsize=7, color="#b00020" if failed else "0.1",
+            gid="bar-note")
+
+
+def _radius_bars_legend(seen: dict) -> list[Any]:
+    from matplotlib.lines import Line2D
+    from matplotlib.patches import Patch
+
+    widened = f" (drawn >= {MIN_BRACKET_FRAC:.1%} of the axis)" if seen["min"] else ""
+    handles = [Patch(color="0.5", alpha=0.8, label="bar: radius estimate"),
+               Line2D([], [], color="k", lw=1.6, marker="|", ms=9, mew=1.6, label="[r_lo, r_hi]" + widened)]
+    if seen["inf"]:
+        handles.append(Line2D([], [], color="k", lw=1.6, marker=">", ms=6,
+                              label="r_hi = inf: no counterexample up to r_max"))
+    if seen["band"]:
+        handles.append(Patch(color="0.85", label="beyond r_max (the whole box)"))
+    if seen["check"]:
+        handles.append(Patch(facecolor="0.8", edgecolor="#b00020", hatch="///",
+                             label="check found failures inside the ball (radius overestimates)"))
+    for f in seen["flags"]:
+        code = FLAG_CODES.get(f)
+        if code:
+            handles.append(Line2D([], [], ls="none", label=f"{code}: {f}"))
+    return handles
 
 
 def _gap_functions(y1: float, y2: float, gap: float):
