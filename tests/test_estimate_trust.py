@@ -172,18 +172,19 @@ def test_failing_fixed_point_bounds_the_radius_at_every_horizon():
         assert off.radius >= est.radius * (1 - TINY["rtol"])  # the search alone agrees here (a simple saddle)
 
 
-@pytest.mark.parametrize("grad", ["autodiff", "fd-forward"])
+@pytest.mark.parametrize("grad", ["autodiff", pytest.param("fd-forward", marks=pytest.mark.slow)])
 def test_zoo_sac_pendulum_saddle_bounds_the_radius(grad):
     """A saddle the bisection missed: the zoo SAC saturates its torque at -1.928 near theta = 0.4, so
     (0.396, 0) is a failing saddle. At C = I, delta = 0.1 the radius is at most 0.396 (it was 'the whole
-    box')."""
+    box'). A fixed point fails at every T, so T = 60 (not the task's 200) shows it at 1/3.6 of the cost: the same
+    saddle is found (fd-forward: radius 0.366 at T = 60, 0.385 at T = 200)."""
     from roa_gym import load_policy, load_task
     from roa_gym.rollout import GymClosedLoop
 
     task = load_task("pendulum-v1")
     pol = load_policy("agents/rl-zoo/sac/Pendulum-v1_1")
     loop = task.torch_loop(pol) if grad == "autodiff" else GymClosedLoop(task, pol, n_envs=16)
-    est = estimate_roa(loop, p=2, C=np.eye(2), horizon=200, delta=0.1, grad=grad, seed=0, restarts=1, steps=3,
+    est = estimate_roa(loop, p=2, C=np.eye(2), horizon=60, delta=0.1, grad=grad, seed=0, restarts=1, steps=3,
                        probes=4, rtol=0.05, n_check=0)
     saddle = est.invariant_sets[0]
     assert saddle.kind == "saddle" and abs(abs(saddle.x[0]) - 0.3959) < 1e-3 and abs(saddle.x[1]) < 1e-5
@@ -310,6 +311,7 @@ def test_estimate_with_flags_and_invariant_sets_round_trips():
     assert back == est and back.invariant_sets[0].kind == "saddle"
 
 
+@pytest.mark.slow
 def test_check_budget_from_a_task_file_and_the_cli(tmp_path):
     """``[attack] check_budget`` reaches the estimate; ``--check-budget`` overrides it; a bad value is one line."""
     import subprocess
