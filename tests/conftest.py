@@ -40,6 +40,21 @@ def _cache_folder(tmp_path_factory):
         os.environ["ROA_GYM_CACHE_DIR"] = old
 
 
+@pytest.fixture(autouse=True)
+def _roa_gym_logger_restored():
+    """A test that turns roa_gym's log on (an in-process CLI run calls ``roa_gym.log.enable()``) leaves the logger
+    as it found it: later tests, and the docstring examples that run after them on the same worker (their expected
+    output has no log lines), see only their own output."""
+    import logging
+
+    logger = logging.getLogger("roa_gym")
+    handlers, level, propagate = list(logger.handlers), logger.level, logger.propagate
+    yield
+    logger.handlers[:] = handlers
+    logger.setLevel(level)
+    logger.propagate = propagate
+
+
 @pytest.fixture
 def repo() -> pathlib.Path:
     """The repository root."""
