@@ -31,7 +31,14 @@ def _load(folder: pathlib.Path):
     return load_policy(folder)
 
 
-@pytest.mark.parametrize("folder", BUNDLES, ids=[b.name for b in BUNDLES])
+def _load_params():
+    """Every bundle; the dm_control pixel students slow (a rendering env each, the slowest loads here): their frames
+    are checked in test-fast by test_pixel_agents_see_pixels_only."""
+    return [pytest.param(b, id=b.name, marks=[pytest.mark.slow] if b.name.startswith("distill-cartpole-") else [])
+            for b in BUNDLES]
+
+
+@pytest.mark.parametrize("folder", _load_params())
 def test_agent_loads_through_load_policy(folder):
     from roa_gym.policies import load_policy
 

@@ -170,6 +170,7 @@ def test_accelerating_log_loss_is_the_extension_signal():
     assert not _accelerating([1e-8, 3e-8])  # too short to tell
 
 
+@pytest.mark.slow
 def test_a_level_still_accelerating_at_its_last_step_gets_more_steps():
     # cubic n = 100 (seed 1), 0.57% above r*: 20 steps of the boundary update end still climbing (the
     # failing cap is a thin one around the top eigenvector); the extension finds the failure
@@ -220,6 +221,7 @@ def _dense_top_cubic(n=12):
     return CubicSystem((Q * lam) @ Q.T)
 
 
+@pytest.mark.slow
 def test_forward_differences_jump_along_a_creeping_step(monkeypatch):
     # just outside r* the failing cap is thin; 15 plain steps of the fd boundary update end short of it,
     # the extrapolated steps (value-only, a few rollouts against n + 1 a step) reach it

@@ -94,6 +94,7 @@ def _pd_pretrained_sac(**kwargs) -> SAC:
     return model
 
 
+@pytest.mark.slow
 def test_best_model_and_stop_at_target_radius(tmp_path):
     model = _pd_pretrained_sac()
     model.set_logger(configure(str(tmp_path / "log"), ["csv"]))
@@ -273,6 +274,7 @@ def test_tensorboard_run_logs_finite_roa_scalars_the_return_and_the_slice_figure
                for e in images)
 
 
+@pytest.mark.slow
 def test_logged_return_is_the_return_of_the_one_episode_loop(tmp_path):
     """roa/mean_return equals a plain gymnasium loop of model.predict over the same reset seeds."""
     model = _pd_pretrained_sac()
@@ -292,6 +294,7 @@ def test_logged_return_is_the_return_of_the_one_episode_loop(tmp_path):
     assert cb.history.rows[-1]["mean_return"] == pytest.approx(total, rel=1e-9)
 
 
+@pytest.mark.slow
 def test_summary_says_no_check_when_none_ran(tmp_path, caplog):
     model = _pd_pretrained_sac()
     cb = ROACallback(lambda pol, grad: pendulum_v1_loop(pol.torch_act), grad="autodiff",

@@ -86,6 +86,7 @@ def _assert_bracket_invariant(est, rec: Recording, C: np.ndarray, p: float) -> N
 @given(n=st.sampled_from([2, 3]), p=st.sampled_from([1, 2, math.inf]), seed=st.integers(0, 10_000),
        cone_r=st.floats(0.2, 0.8), cone_w=st.floats(0.02, 0.3), island_s=st.floats(0.03, 0.15),
        grad=st.sampled_from(["autodiff", "fd-forward"]), data=st.data())
+@pytest.mark.slow
 def test_bracket_invariant_on_random_systems_with_cones_and_islands(n, p, seed, cone_r, cone_w, island_s, grad,
                                                                      data):
     rng = np.random.default_rng(seed)
@@ -161,6 +162,7 @@ def test_period_two_orbit_is_found(jacobian):
     np.testing.assert_allclose(res.sets[0].moduli, (4.0, 0.25), rtol=1e-4)  # (f^2)' = f'(1) f'(-1) = 4
 
 
+@pytest.mark.slow
 def test_failing_fixed_point_bounds_the_radius_at_every_horizon():
     """Started on the saddle, the loop never moves, so it fails at every T: r_hi <= 0.6 however long T."""
     for T in (50, 400):

@@ -22,6 +22,7 @@ NEW = dict(budget="adaptive", accelerate=True)
 
 @pytest.mark.parametrize("n,seed", [(2, 0), (5, 1)])
 @pytest.mark.parametrize("grad", ["autodiff", "fd-forward"])
+@pytest.mark.slow
 def test_ksection_and_bisection_give_the_same_bracket_on_the_cubic(n, seed, grad):
     s = CubicSystem.random(n, seed=seed)
     rtol = 5e-3
@@ -35,6 +36,7 @@ def test_ksection_and_bisection_give_the_same_bracket_on_the_cubic(n, seed, grad
     assert kse.profile["levels"] < bis.profile["levels"]  # fewer, wider passes
 
 
+@pytest.mark.slow
 def test_ksection_on_an_ellipse_with_known_radius():
     loop = ellipse_loop(axes=(0.6, 1.5))  # the largest l2 ball inside the ellipse: radius 0.6, the short axis
     for k in (1, 3, 9):
@@ -55,6 +57,7 @@ def test_ksection_never_reports_a_radius_above_a_failing_point_it_rolled_out(k, 
     _assert_bracket_invariant(est, rec, C, 2)
 
 
+@pytest.mark.slow
 def test_attack_radii_answers_every_radius_above_a_failure():
     s = CubicSystem.random(3, seed=0)
     obj = Objective(s.closed_loop(), np.eye(3), 100, 1e-2)
@@ -68,6 +71,7 @@ def test_attack_radii_answers_every_radius_above_a_failure():
     assert sum(r.n_rollouts for r in res) == obj.n_rollouts
 
 
+@pytest.mark.slow
 def test_anderson_acceleration_reaches_the_failure_in_fewer_steps():
     s = CubicSystem.random(200, seed=0)
     r = 1.01 * s.r_star
@@ -152,6 +156,7 @@ def test_extension_only_where_the_climb_can_reach_the_threshold():
     assert ext.found
 
 
+@pytest.mark.slow
 def test_adaptive_budget_costs_less_on_a_smooth_system_at_the_same_radius():
     s = CubicSystem.random(10, seed=0)
     full = estimate_roa(s.closed_loop(), **LEGACY)
@@ -161,6 +166,7 @@ def test_adaptive_budget_costs_less_on_a_smooth_system_at_the_same_radius():
     assert cheap.n_rollouts < full.n_rollouts / 2
 
 
+@pytest.mark.slow
 def test_a_probe_beating_the_warm_start_escalates_and_the_island_is_still_found():
     # an island of failure off the ray of the first counterexample: cheap levels clear balls the island lies in,
     # the check or a probe finds it, and the full budget takes over
@@ -174,6 +180,7 @@ def test_a_probe_beating_the_warm_start_escalates_and_the_island_is_still_found(
     assert est.profile["budget"] == "full" and est.check_n == est.n_check
 
 
+@pytest.mark.slow
 def test_narrow_cone_and_saddle_still_found_under_the_adaptive_budget():
     from roa_gym.systems.hard import narrow_cone_loop, narrow_cone_truth, saddle_manifold_loop, saddle_manifold_truth
 
@@ -193,6 +200,7 @@ def test_choose_k_follows_the_measured_batch_cost():
     assert fit["b_s"] >= 0
 
 
+@pytest.mark.slow
 def test_profile_reports_where_the_time_goes_and_round_trips():
     s = CubicSystem.random(3, seed=0)
     est = estimate_roa(s.closed_loop(), n_check=50)
@@ -221,6 +229,7 @@ def test_speed_settings_are_checked_and_legacy_keys_unchanged():
     assert "budget=adaptive" in AttackConfig(budget="adaptive").key_text()
 
 
+@pytest.mark.slow
 def test_paper_attack_settings_run_plain_bisection_from_fresh_starts():
     s = CubicSystem.random(2, seed=0)
     est = estimate_roa(s.closed_loop(), grad="fd-central", restarts=1, probes=0, n_check=0, invariant=False,

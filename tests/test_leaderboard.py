@@ -270,6 +270,7 @@ def test_file_from_before_the_group_column_keeps_its_keys(tmp_path, repo):
     assert tuple(rows[0]) == COLUMNS and [r["key"] for r in rows[:-1]] == before and rows[-1]["group"] == "sac"
 
 
+@pytest.mark.slow
 def test_seed_interval_of_a_group_in_show_and_plot(tmp_path):
     import numpy as np
 

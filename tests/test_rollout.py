@@ -169,6 +169,7 @@ def test_one_policy_call_per_step():
     assert calls == [8] * 15
 
 
+@pytest.mark.slow
 def test_image_observations_get_16_row_policy_blocks_with_the_bits_of_64_row_blocks():
     from pathlib import Path
 
@@ -280,6 +281,7 @@ def test_autonomous_cubic_matches_torch_model():
     np.testing.assert_array_equal(out.failed, ref.failed)
 
 
+@pytest.mark.slow
 def test_pixel_rollouts_render_once_per_step_per_copy():
     """The engine never renders itself: 5 more steps of 3 copies cost exactly 15 more frames."""
     from roa_gym.tasks import load_task

@@ -23,6 +23,7 @@ def test_unit_ball_volumes_match_the_closed_forms():
     assert math.exp(log_volume(2.0, np.array([0.5, 4.0]), 2)) == pytest.approx(math.pi * 4 / 2)
 
 
+@pytest.mark.slow
 def test_the_ellipse_loop_has_the_ellipse_as_its_roa():
     # with C = diag(1/a) the ellipse is the unit ball: the radius is 1 (to the attack's tolerance)
     est = estimate_roa(ellipse_loop((2.0, 0.5)), C=[0.5, 2.0], **FAST)
@@ -50,6 +51,7 @@ def test_cma_finds_the_scaling_that_fills_the_ellipse():
     assert len(res.candidates) <= 30
 
 
+@pytest.mark.slow
 def test_random_proposals_respect_the_budget_and_never_lose_volume():
     res = search_scaling(ellipse_loop((2.0, 0.5)), p="inf", method="random", budget=4, seed=0, **FAST)
     assert len(res.candidates) == 4

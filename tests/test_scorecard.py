@@ -65,6 +65,7 @@ def test_markdown(yin_card):
     assert f"over {yin_card.returns.episodes} episodes" in md
 
 
+@pytest.mark.slow
 def test_same_seed_same_scorecard_except_wall_time(yin_card):
     again = evaluate_agent(YIN, "pendulum-yin-state", norms=["2", "inf"], seed=3, **TINY)
     assert again.comparable() == yin_card.comparable()
@@ -73,6 +74,7 @@ def test_same_seed_same_scorecard_except_wall_time(yin_card):
     assert other.returns.returns != yin_card.returns.returns  # episode seeds follow the seed
 
 
+@pytest.mark.slow
 def test_run_episodes_matches_a_plain_gymnasium_loop():
     from roa_gym.policies import load_policy
 
@@ -92,6 +94,7 @@ def test_run_episodes_matches_a_plain_gymnasium_loop():
     assert one.returns[1] == pytest.approx(total, rel=1e-12)
 
 
+@pytest.mark.slow
 def test_black_box_fd_path_on_a_real_zoo_agent():
     card = evaluate_agent(SAC, "pendulum-v1", grad="fd-forward", horizon=40, delta=0.05, restarts=1, steps=2,
                           rtol=0.1, n_check=20, episodes=2, n_envs=16)
@@ -102,6 +105,7 @@ def test_black_box_fd_path_on_a_real_zoo_agent():
     assert card.returns.lengths == (200, 200)
 
 
+@pytest.mark.slow
 def test_action_repeat_is_on_the_scorecard(tmp_path):
     card = evaluate_agent(SAC, "pendulum-v1:action_repeat=2", grad="fd-forward", horizon=20, delta=0.05, restarts=1,
                           steps=1, rtol=0.2, n_check=8, episodes=2, n_envs=8)
@@ -113,6 +117,7 @@ def test_action_repeat_is_on_the_scorecard(tmp_path):
     assert Scorecard.load(path).env.action_repeat == 2
 
 
+@pytest.mark.slow
 def test_plan_keys_match_the_rows_it_produces(tmp_path):
     from roa_gym.leaderboard import Leaderboard, rows_from_scorecard
 

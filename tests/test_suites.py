@@ -64,6 +64,7 @@ def count_loads(monkeypatch):
     return calls
 
 
+@pytest.mark.slow
 def test_finished_jobs_are_skipped_without_loading_a_policy(tmp_path, count_loads):
     suite_file = tmp_path / "suite.toml"
     suite_file.write_text(SUITE.format(root=ROOT.as_posix(), out=tmp_path.as_posix()))

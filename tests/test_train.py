@@ -23,6 +23,7 @@ def _card(folder):
     return tomllib.loads((folder / "agent.toml").read_text())
 
 
+@pytest.mark.slow
 def test_state_recipe_trains_with_the_roa_callback_and_writes_a_loadable_bundle(tmp_path):
     from roa_gym.policies import load_policy
 

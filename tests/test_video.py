@@ -53,6 +53,7 @@ def test_frame_indices_cap_the_default_frame_count():
     assert video.frame_indices(125) == list(range(126))
 
 
+@pytest.mark.slow
 def test_state_task_frames_are_the_task_camera_at_each_state(yin_estimate):
     """The first frame of each panel is what the task's camera shows at that start, rendered independently."""
     task, pol, est = yin_estimate
@@ -68,6 +69,7 @@ def test_state_task_frames_are_the_task_camera_at_each_state(yin_estimate):
     assert not np.array_equal(ro.frames[0][0], ro.frames[1][0])  # two different starts, two different pictures
 
 
+@pytest.mark.slow
 def test_pixel_task_frames_are_the_newest_frame_the_agent_saw(yin_estimate):
     """Pixel task: a panel's frame at step t is the last RGB frame of the stacked observation at step t."""
     _, _, est = yin_estimate

@@ -229,6 +229,7 @@ def test_pixels_not_stale(env_id, xa, xb):
     env.close()
 
 
+@pytest.mark.slow
 def test_dm_control_frames_from_the_kept_camera_are_physics_render_bit_for_bit():
     # PixelObservation keeps one dm_control Camera per env instead of physics.render's camera per frame, and
     # shrinks the offscreen buffer to the frame size: the reference is dm_control's own render, default buffer
