@@ -13,7 +13,7 @@ if TYPE_CHECKING:
 _NOTES = ["", "The paper's y-axis is the distance from the current guess to the nearest failing start; ours is "
               "the loss L_T (the failing set's boundary is L_T = delta). r = {r:g} (just outside the "
               "l2 radius 1.16 at T = 500), one random start plus the same start for both updates, autodiff.",
-          "", "Our PGD update is `Proj(z + alpha r g / ||g||_2)` (a normalised step; the README's design notes): "
+          "", "Our PGD update is `Proj(z + alpha r g / ||g||_2)` (a normalised step; the user guide's design notes): "
               "the raw gradient of L_T shrinks by orders of magnitude as T grows, and the paper's PGD, which "
               "steps along it, slows down with T for that reason. With the normalised step the iteration count "
               "depends on T far less; the boundary update needs one step at every T, as in the paper."]

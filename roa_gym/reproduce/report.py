@@ -141,7 +141,7 @@ def to_markdown(payload: dict[str, Any]) -> str:
     lines += ["", "Radius: the largest r with no failing x0 found in {x : ||C (x - x_e)||_p <= r}: an estimate, not a "
                   "certificate. Rollouts: the estimates' T-step rollouts (sampling checks included; invariant-set "
                   "searches apart), plus the grid truths'. Wall: this experiment's wall time (CPU: this process's). "
-                  "Flags: the estimates' reliability flags (README) and where this run departs from the paper.", ""]
+                  "Flags: the estimates' flags (docs/guide.md) and where this run departs from the paper.", ""]
     for name, r in payload["rows"].items():
         lines += [f"## {name}: {r['title']}", "",
                   f"Ran {r['ran_at']} ({r['mode']} budget: `{json.dumps(r['budget'], default=str)}`), "
