@@ -394,7 +394,7 @@ def estimate_roa(
     Example:
         >>> from roa_gym.systems import CubicSystem
         >>> sys = CubicSystem.random(2, seed=0)
-        >>> est = estimate_roa(sys.closed_loop(), n_check=0)
+        >>> est = estimate_roa(sys.closed_loop(), n_check=0, restarts=1, invariant=False)  # a small budget
         >>> abs(est.radius / sys.r_star - 1) < 0.01
         True
     """

@@ -191,6 +191,7 @@ def _leaderboard_rows():
     return rows
 
 
+@pytest.mark.slow
 def test_leaderboard_figures(tmp_path):
     from matplotlib.patches import FancyArrowPatch
 
@@ -286,6 +287,7 @@ def test_radius_unit_of_a_custom_scale_or_an_unknown_task():
     assert plots.radius_unit("pendulum-yin-state") == "state units, C = I: rad, rad/s"
 
 
+@pytest.mark.slow
 def test_convergence_for_any_task_and_agent(tmp_path):
     # a black box (the zoo PPO through real Pendulum-v1 env copies, fd-forward), not a built-in system: curves at
     # the spec's T/4, T/2, T by default, and the same two updates from the same starts

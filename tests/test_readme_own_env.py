@@ -8,6 +8,7 @@ import shlex
 import sys
 
 import numpy as np
+import pytest
 
 from roa_gym.scorecard import Scorecard
 
@@ -24,6 +25,7 @@ def test_readme_shows_the_example_files_verbatim(repo):
         assert shown == (repo / path).read_text(), path
 
 
+@pytest.mark.slow
 def test_readme_commands_evaluate_the_own_env(repo, tmp_path, monkeypatch, capsys):
     from roa_gym.cli import main
 

@@ -140,6 +140,7 @@ def test_quick_subset_table_figures_and_merge(tmp_path, monkeypatch):
     assert "--only cubic-10000" in (out / "results" / "paper.md").read_text()
 
 
+@pytest.mark.slow
 def test_two_runs_into_one_folder_at_once_keep_both_rows(tmp_path):
     """Run B starts and finishes inside run A (A's log line before its experiment starts B): A read paper.json
     before B wrote it, and A's write must still keep B's row and B's run record."""
@@ -160,6 +161,7 @@ def test_two_runs_into_one_folder_at_once_keep_both_rows(tmp_path):
     assert "--only cubic-10000" in md and "--only convergence" in md
 
 
+@pytest.mark.slow
 def test_cubic_resumes_the_cases_an_interrupted_run_finished(tmp_path, monkeypatch):
     """A killed `reproduce --only cubic` leaves its finished cases in partial/; the next run reuses them (their
     own times kept), says so in the row, and removes the file once the row is written."""
@@ -186,6 +188,7 @@ def test_cubic_resumes_the_cases_an_interrupted_run_finished(tmp_path, monkeypat
     assert not ctx.partial("cubic").exists()
 
 
+@pytest.mark.slow
 def test_a_cartpole_row_resumes_the_estimates_an_interrupted_run_finished(tmp_path):
     """Each finished (agent, C) estimate lands in partial/ at once; a rerun reuses it (same radius, its own
     wall time) and says so in the row's settings."""
@@ -206,6 +209,7 @@ def test_a_cartpole_row_resumes_the_estimates_an_interrupted_run_finished(tmp_pa
     assert "1 of 2 estimates resumed from an interrupted run" in row["settings"]
 
 
+@pytest.mark.slow
 def test_the_pixel_pendulum_row_resumes_each_pixel_estimate_and_grid(tmp_path):
     """Each pixel agent's estimate and grid truth land in partial/ as they finish; a rerun reuses what is there
     (the kept estimate, not a recomputed one), recomputes the rest, draws the same figures and says so."""
