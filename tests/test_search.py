@@ -121,12 +121,14 @@ def test_norms_on_cubic(p):
     assert est.radius == pytest.approx(true, rel=0.01)
 
 
+@pytest.mark.slow
 def test_pgd_update_agrees_with_boundary():
     sys = CubicSystem.random(4, seed=3)
     e1 = estimate_roa(sys.closed_loop(), update="pgd", seed=0, n_check=0, steps=40)
     assert e1.radius / sys.r_star == pytest.approx(1.0, abs=0.01)
 
 
+@pytest.mark.slow
 def test_same_seed_same_estimate_and_dict_round_trip():
     sys = CubicSystem.random(5, seed=2)
     a = estimate_roa(sys.closed_loop(), seed=3, n_check=100)
@@ -142,6 +144,7 @@ def test_same_seed_same_estimate_and_dict_round_trip():
     assert [h.r for h in back.history] == [h.r for h in a.history]
 
 
+@pytest.mark.slow
 def test_warm_start_from_previous_estimate_is_cheaper():
     sys = CubicSystem.random(20, seed=4)
     cold = estimate_roa(sys.closed_loop(), seed=0, n_check=0)
