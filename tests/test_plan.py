@@ -35,6 +35,9 @@ VALUES: dict[str, tuple[str, object]] = {
     "warm_levels": ("false", False),
 }
 SETTINGS = sorted(VALUES) + ["p", "seed"]
+#: TINY as values (a suite file's, a callback budget's).
+TINY_VALUES = {k: v == "true" if v in ("true", "false") else int(v) if v.isdigit() else float(v)
+               for k, v in TINY.items()}
 EXPECT = {**{k: v[1] for k, v in VALUES.items()}, "p": "inf", "seed": 3}
 
 
@@ -105,8 +108,8 @@ def test_plot_runs_the_adaptive_budget_on_the_yin_controller(tmp_path, capsys, r
     assert "budget adaptive" in capsys.readouterr().err
 
 
-def _toml_value(field: str) -> str:
-    v = EXPECT[field]
+def _toml(v: object) -> str:
+    """A value as TOML writes it."""
     if isinstance(v, bool):
         return "true" if v else "false"
     if isinstance(v, str):
@@ -117,16 +120,14 @@ def _toml_value(field: str) -> str:
 @pytest.mark.slow
 @pytest.mark.parametrize("field", SETTINGS)
 def test_leaderboard_run_passes_every_suite_setting_to_the_estimate(field, tmp_path):
-    base = {k: (json.dumps(int(v)) if v.isdigit() else (v if v in ("true", "false") else json.dumps(float(v))
-                                                         if v.replace(".", "").isdigit() else f'"{v}"'))
-            for k, v in TINY.items()}
+    base = {k: _toml(v) for k, v in TINY_VALUES.items()}
     base["episodes"] = "0"
     if field == "p":
         base["norm"] = '"inf"'
     elif field == "seed":
         base["seeds"] = "[3]"
     else:
-        base[field] = _toml_value(field)
+        base[field] = _toml(EXPECT[field])
     suite = tmp_path / "suite.toml"
     suite.write_text("\n".join([
         "[suite]", f'name = "plan-{field}"', f'leaderboard = "{(tmp_path / "lb.csv").as_posix()}"',
@@ -154,8 +155,7 @@ def _budget_value(field: str) -> object:
 @pytest.mark.slow
 @pytest.mark.parametrize("field", [f for f in SETTINGS if f != "grad"] + ["grad"])
 def test_the_callback_passes_every_budget_setting_to_the_estimate(field, sac_on_yin):
-    budget = {k: (int(v) if v.isdigit() else (v == "true" if v in ("true", "false") else float(v)))
-              for k, v in TINY.items()}
+    budget = dict(TINY_VALUES)
     kw: dict = {}
     if field == "seed":
         kw["seed"] = 3
