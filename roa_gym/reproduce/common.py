@@ -10,6 +10,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from roa_gym.config import resolve
 from roa_gym.evaluate import plan_evaluation
 from roa_gym.paths import checkout_root
 from roa_gym.plots import roa_slice_grid
@@ -95,8 +96,10 @@ def _load(agent: Path, task_name: str, *, horizon: int, delta: float, n_envs: in
 
 def _estimate(loop: Any, *, C: Any, horizon: int, delta: float, grad: str, seed: int, budget: dict[str, Any],
               p: Any = 2, warm_start: Any = None) -> Any:
-    return estimate_roa(loop, p=p, C=C, horizon=horizon, delta=delta, grad=grad, seed=seed, warm_start=warm_start,
-                        **budget)
+    """One estimate of an experiment: its budget < the experiment's protocol (T, delta, grad, seed), resolved once
+    (:func:`roa_gym.config.resolve`; the loop's spec fills in the rest)."""
+    res = resolve(None, budget, {"horizon": horizon, "delta": delta, "seed": seed}, where="the experiment's budget")
+    return estimate_roa(loop, res.job(p, grad), C=C, warm_start=warm_start)
 
 
 def _odd(res: int) -> int:

@@ -12,10 +12,9 @@ import torch
 
 from roa_gym import plots
 from roa_gym.reproduce.budgets import CUBIC_LARGE
-from roa_gym.reproduce.common import _budget_text, _md_table, _uniq
+from roa_gym.reproduce.common import _budget_text, _estimate, _md_table, _uniq
 from roa_gym.reproduce.paper import CUBIC_DELTA, CUBIC_T, PAPER, PAPER_CUBIC_1000_S
 from roa_gym.reproduce.store import _append_partial, _read_partial
-from roa_gym.search import estimate_roa
 from roa_gym.systems import CubicSystem
 
 if TYPE_CHECKING:
@@ -32,7 +31,8 @@ def _cubic_case(n: int, mode: str, seed: int) -> dict[str, Any]:
     loop = sysm.closed_loop(dtype=torch.float32 if large else torch.float64)
     budget = CUBIC_LARGE if large else {}
     w0, c0 = time.perf_counter(), time.process_time()
-    est = estimate_roa(loop, grad=mode, seed=seed, n_check=0, horizon=CUBIC_T, delta=CUBIC_DELTA, **budget)
+    est = _estimate(loop, C=None, horizon=CUBIC_T, delta=CUBIC_DELTA, grad=mode, seed=seed,
+                    budget={"n_check": 0, **budget})
     return {"n": n, "mode": mode, "seed": seed, "r_hat": float(est.radius), "r_star": r_star,
             "ratio": float(est.radius) / r_star, "wall_s": time.perf_counter() - w0,
             "cpu_s": time.process_time() - c0, "rollouts": int(est.n_rollouts), "make_M_s": make_s,
