@@ -38,20 +38,16 @@ import time
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-
 from roa_gym import plots, reproduce, video
 from roa_gym.bundles import is_bundle, load_bundle
 from roa_gym.check_env import check_task, ensure_checked
 from roa_gym.config import CHOICES, FIELDS, HELP, PRESETS, AttackConfig, EvalSettings
-from roa_gym.criteria import make_criterion
 from roa_gym.errors import Error, LeaderboardError
 from roa_gym.evaluate import build_loop, identify_agent, load_agent, plan_evaluation
 from roa_gym.leaderboard import Leaderboard, rows_from_scorecard
 from roa_gym.paths import shipped_dir
 from roa_gym.report import markdown_table, render_table
 from roa_gym.reproduce import EXPERIMENTS
-from roa_gym.rollout import GymClosedLoop
 from roa_gym.scaling import search_scaling
 from roa_gym.scorecard import Claim, Scorecard, check_out_path, claim_path, rescue, save_new
 from roa_gym.search import estimate_roa
@@ -787,7 +783,7 @@ def _plot_counterexample(a: argparse.Namespace) -> int:
     if est.counterexample is None:
         raise CLIError(f"expected an estimate with a counterexample, actual value: none found up to r_max "
                        f"{est.r_max:.4g} (r_hi = inf); estimate with a larger budget, horizon or --norm")
-    est, note = _failing_start(task, policy, est)
+    est, note = video.failing_start(task, policy, est)
     if note:
         _info(a, f"roa-gym: {note}")
     view = "the agent's frames" if task.obs == "pixels" else "the task's camera"
@@ -812,49 +808,6 @@ def _plot_counterexample(a: argparse.Namespace) -> int:
     print(f"{len(frames)} frames" + (f" at {a.fps:g} fps" if a.video else "") + f", {out.stat().st_size / 1e3:.0f} kB")
     print(out)
     return 0
-
-
-#: How far beside a saddle counterexample (a fraction of its distance from x_e), along its ray and its stable
-#: manifold, the video may start: the nearest of these that fails.
-SADDLE_STEPS = (1e-4, 1e-3, 3e-3, 1e-2, 3e-2, 0.1, 0.3)
-
-
-def _failing_start(task: Any, policy: Any, est: Any) -> tuple[Any, str]:
-    """The estimate whose counterexample the video rolls out, and a note.
-
-    Where x0* is a fixed point the invariant-set search found (a saddle that bounds r_hi), a rollout from it drifts
-    off it (it is known to 1e-12, and the map is unstable along one direction), and need not fail within T. The
-    video then starts at the nearest failing point beside it, along its ray or its stable manifold
-    (:data:`SADDLE_STEPS`), and the note says so (or that none fails at T); elsewhere the estimate is unchanged and
-    the note is "".
-    """
-    if est.counterexample_source != "invariant" or est.config is None:
-        return est, ""
-    spec = task.spec
-    x = np.asarray(est.counterexample, dtype=np.float64)
-    d = spec.diff(x)
-    cinv = np.linalg.inv(np.asarray(est.C, dtype=np.float64))
-    dirs = [d] + [cinv @ np.asarray(v, dtype=np.float64) * np.linalg.norm(d) / max(
-        np.linalg.norm(cinv @ np.asarray(v, dtype=np.float64)), 1e-300) for s in est.invariant_sets[:1]
-        for v in s.stable_dirs]
-    steps = [(f, sign, k) for f in SADDLE_STEPS for k in range(len(dirs)) for sign in (1.0, -1.0)]
-    starts = np.stack([x + sign * f * dirs[k] for f, sign, k in steps])
-    loop = GymClosedLoop(task, policy, n_envs=min(len(starts), 32))
-    try:
-        out = loop.simulate(starts, est.horizon, delta=est.delta, criterion=make_criterion(est.config, spec))
-    finally:
-        loop.close()
-    hit = np.flatnonzero(out.failed)
-    if hit.size == 0:
-        return est, (f"x0* is a saddle fixed point: it bounds r_hi and fails as the exact point, but a rollout from "
-                     f"it drifts off it and no start beside it (up to {SADDLE_STEPS[-1]:g} x its distance from x_e, "
-                     f"along its ray and its stable manifold) fails at T={est.horizon}; showing x0* itself")
-    f, sign, k = steps[int(hit[0])]
-    where = ("further out along its ray" if sign > 0 else "further in along its ray") if k == 0 else \
-        "along its stable manifold"
-    return dataclasses.replace(est, counterexample=tuple(float(v) for v in starts[int(hit[0])])), (
-        f"x0* is a saddle fixed point (it bounds r_hi; a rollout from it drifts off it): the video starts beside "
-        f"it, {f:g} x its distance {where}, where the rollout fails")
 
 
 def _scorecard_counterexample(a: argparse.Namespace) -> tuple[Any, Any, Any, str]:

@@ -28,6 +28,7 @@ from typing import Any
 import numpy as np
 
 from roa_gym.closed_loop import FAIL_LOSS, score
+from roa_gym.criteria import make_criterion
 from roa_gym.rollout import GymClosedLoop
 from roa_gym.specs import norm, parse_norm
 
@@ -186,6 +187,49 @@ def counterexample_rollouts(task: Any, policy: Any, estimate: Any, *, inside: fl
                          delta=float(estimate.delta), source="observation" if pixels else "render")
 
 
+#: How far beside a saddle counterexample (a fraction of its distance from x_e), along its ray and its stable
+#: manifold, the video may start: the nearest of these that fails.
+SADDLE_STEPS = (1e-4, 1e-3, 3e-3, 1e-2, 3e-2, 0.1, 0.3)
+
+
+def failing_start(task: Any, policy: Any, est: Any) -> tuple[Any, str]:
+    """The estimate whose counterexample the video rolls out, and a note.
+
+    Where x0* is a fixed point the invariant-set search found (a saddle that bounds r_hi), a rollout from it drifts
+    off it (it is known to 1e-12, and the map is unstable along one direction), and need not fail within T. The
+    video then starts at the nearest failing point beside it, along its ray or its stable manifold
+    (:data:`SADDLE_STEPS`), and the note says so (or that none fails at T); elsewhere the estimate is unchanged and
+    the note is "".
+    """
+    if est.counterexample_source != "invariant" or est.config is None:
+        return est, ""
+    spec = task.spec
+    x = np.asarray(est.counterexample, dtype=np.float64)
+    d = spec.diff(x)
+    cinv = np.linalg.inv(np.asarray(est.C, dtype=np.float64))
+    dirs = [d] + [cinv @ np.asarray(v, dtype=np.float64) * np.linalg.norm(d) / max(
+        np.linalg.norm(cinv @ np.asarray(v, dtype=np.float64)), 1e-300) for s in est.invariant_sets[:1]
+        for v in s.stable_dirs]
+    steps = [(f, sign, k) for f in SADDLE_STEPS for k in range(len(dirs)) for sign in (1.0, -1.0)]
+    starts = np.stack([x + sign * f * dirs[k] for f, sign, k in steps])
+    loop = GymClosedLoop(task, policy, n_envs=min(len(starts), 32))
+    try:
+        out = loop.simulate(starts, est.horizon, delta=est.delta, criterion=make_criterion(est.config, spec))
+    finally:
+        loop.close()
+    hit = np.flatnonzero(out.failed)
+    if hit.size == 0:
+        return est, (f"x0* is a saddle fixed point: it bounds r_hi and fails as the exact point, but a rollout from "
+                     f"it drifts off it and no start beside it (up to {SADDLE_STEPS[-1]:g} x its distance from x_e, "
+                     f"along its ray and its stable manifold) fails at T={est.horizon}; showing x0* itself")
+    f, sign, k = steps[int(hit[0])]
+    where = ("further out along its ray" if sign > 0 else "further in along its ray") if k == 0 else \
+        "along its stable manifold"
+    return replace(est, counterexample=tuple(float(v) for v in starts[int(hit[0])])), (
+        f"x0* is a saddle fixed point (it bounds r_hi; a rollout from it drifts off it): the video starts beside "
+        f"it, {f:g} x its distance {where}, where the rollout fails")
+
+
 def frame_indices(horizon: int, every: int | None = None) -> list[int]:
     """The agent steps shown: 0, k, 2k, ... <= T, with ``k = every`` or the smallest stride giving at most
     :data:`MAX_FRAMES` frames."""
@@ -338,5 +382,5 @@ def contact_sheet(frames: Sequence[np.ndarray], path: str | os.PathLike, n: int 
     return path
 
 
-__all__ = ["RolloutFrames", "counterexample_rollouts", "inside_start", "frame_indices", "compose_frames",
-           "write_video", "contact_sheet", "panel_captions", "MAX_FRAMES"]
+__all__ = ["RolloutFrames", "counterexample_rollouts", "failing_start", "inside_start", "frame_indices",
+           "compose_frames", "write_video", "contact_sheet", "panel_captions", "MAX_FRAMES"]
