@@ -41,7 +41,7 @@ from typing import Any
 from roa_gym import plots, reproduce, video
 from roa_gym.bundles import is_bundle, load_bundle
 from roa_gym.check_env import check_task, ensure_checked
-from roa_gym.config import CHOICES, FIELDS, HELP, PRESETS, AttackConfig, EvalSettings
+from roa_gym.config import CHOICES, FIELDS, HELP, INT_AT_LEAST, PRESETS, AttackConfig, EvalSettings
 from roa_gym.errors import Error, LeaderboardError
 from roa_gym.evaluate import build_loop, identify_agent, load_agent, plan_evaluation
 from roa_gym.leaderboard import Leaderboard, rows_from_scorecard
@@ -287,8 +287,6 @@ def _add_others(sub: Any, common: argparse.ArgumentParser) -> None:
 _EVAL = EvalSettings()
 #: Flag labels where the error names more than the flag.
 _FLAG_LABELS = {"horizon": "--horizon T"}
-#: Integer settings that must be at least 1 (the others: at least 0).
-_INT_FROM_ONE = ("horizon", "patience", "max_levels", "tail_from", "settle_steps")
 _METAVARS = {"tail_from": "T0", "settle_steps": "K", "safe_box": "H1,H2,...", "ksection": "K|auto"}
 
 
@@ -315,7 +313,7 @@ def _field_type(name: str, annotation: str) -> dict[str, Any]:
     if name in CHOICES:
         return {"choices": CHOICES[name]}
     if annotation.startswith("int"):
-        return {"type": _int_at_least(1 if name in _INT_FROM_ONE else 0, what)}
+        return {"type": _int_at_least(INT_AT_LEAST[name], what)}
     if annotation.startswith("float"):
         return {"type": _positive_float(what)}
     if annotation.startswith("bool"):

@@ -144,16 +144,16 @@ class AttackConfig:
         except (ValueError, TypeError) as e:
             raise ConfigError(str(e)) from None
         if self.horizon is not None:
-            set_(self, "horizon", _int_at_least(self.horizon, "horizon T", 1))
+            set_(self, "horizon", _int_at_least(self.horizon, "horizon T", INT_AT_LEAST["horizon"]))
         if self.delta is not None:
             set_(self, "delta", _positive(self.delta, "delta"))
         if self.grad is not None and self.grad not in GRAD_MODES:
             raise ConfigError(f"expected grad in {GRAD_MODES}, actual value: {self.grad!r}")
         if self.update not in UPDATES:
             raise ConfigError(f"expected update in {UPDATES}, actual value: {self.update!r}")
-        for k, lo in (("restarts", 0), ("steps", 0), ("patience", 1), ("probes", 0), ("ray_points", 0),
-                      ("line_points", 0), ("n_check", 0), ("seed", 0), ("max_levels", 1)):
-            set_(self, k, _int_at_least(getattr(self, k), k, lo))
+        for k in ("restarts", "steps", "patience", "probes", "ray_points", "line_points", "n_check", "seed",
+                  "max_levels"):
+            set_(self, k, _int_at_least(getattr(self, k), k, INT_AT_LEAST[k]))
         if self.budget not in BUDGETS:
             raise ConfigError(f"expected budget one of {', '.join(map(repr, BUDGETS))}, actual value: {self.budget!r}")
         if self.bisection not in BISECTIONS:
@@ -171,7 +171,7 @@ class AttackConfig:
                 raise ConfigError(f"expected {k} true or false, actual value: {v!r}")
             set_(self, k, bool(v))
         if self.check_budget is not None:
-            set_(self, "check_budget", _int_at_least(self.check_budget, "check_budget", 0))
+            set_(self, "check_budget", _int_at_least(self.check_budget, "check_budget", INT_AT_LEAST["check_budget"]))
         set_(self, "rtol", _positive(self.rtol, "rtol", 1.0))
         for k in ("eps", "alpha"):
             set_(self, k, _positive(getattr(self, k), k))
@@ -181,7 +181,7 @@ class AttackConfig:
             raise ConfigError(f"expected criterion one of {', '.join(map(repr, CRITERIA))}, actual value: "
                               f"{self.criterion!r}")
         if self.tail_from is not None:
-            set_(self, "tail_from", _int_at_least(self.tail_from, "tail_from", 1))
+            set_(self, "tail_from", _int_at_least(self.tail_from, "tail_from", INT_AT_LEAST["tail_from"]))
             if self.horizon is not None and self.tail_from > self.horizon:
                 raise ConfigError(f"expected 1 <= tail_from <= T={self.horizon}, actual value: {self.tail_from!r}")
             if self.criterion == "terminal":
@@ -191,7 +191,7 @@ class AttackConfig:
                                   f"step), actual value: tail_from={self.tail_from} with criterion "
                                   f"{self.criterion!r}; drop tail_from or use criterion 'tail'")
         if self.settle_steps is not None:
-            set_(self, "settle_steps", _int_at_least(self.settle_steps, "settle_steps", 1))
+            set_(self, "settle_steps", _int_at_least(self.settle_steps, "settle_steps", INT_AT_LEAST["settle_steps"]))
             if self.horizon is not None and self.settle_steps > self.horizon:
                 raise ConfigError(f"expected 1 <= settle_steps <= T={self.horizon}, actual value: "
                                   f"{self.settle_steps!r}")
@@ -294,6 +294,10 @@ class AttackConfig:
 #: Budgets (see :class:`AttackConfig`'s ``budget``) and where a level splits the bracket.
 BUDGETS = ("adaptive", "full")
 BISECTIONS = ("skewed", "plain")
+#: The least value of each integer setting (checked when a config is built; the CLI's flags check the same).
+INT_AT_LEAST: dict[str, int] = {"horizon": 1, "restarts": 0, "steps": 0, "patience": 1, "probes": 0, "ray_points": 0,
+                                "line_points": 0, "tail_from": 1, "n_check": 0, "check_budget": 0, "seed": 0,
+                                "max_levels": 1, "settle_steps": 1}
 #: The speed settings' values that reproduce the search from before they existed (full budget, bisection, no
 #: acceleration): a key text leaves them out, so rows computed then keep their keys.
 _LEGACY_SEARCH = {"budget": "full", "ksection": 1, "accelerate": False, "bisection": "skewed", "warm_levels": True}
@@ -420,7 +424,7 @@ HELP: dict[str, str] = {
 }
 #: The choices of the settings that take one of a few words (the CLI lists them).
 CHOICES: dict[str, tuple[str, ...]] = {"grad": GRAD_MODES, "update": UPDATES, "criterion": CRITERIA,
-                                       "budget": ("adaptive", "full"), "bisection": ("skewed", "plain")}
+                                       "budget": BUDGETS, "bisection": BISECTIONS}
 
 
 def parse_scale(scale: Any, n: int) -> tuple[float, ...] | None:
@@ -615,6 +619,6 @@ COLUMN_OF: dict[str, str] = {"p": "norm", "horizon": "T"}
 
 
 __all__ = ["AttackConfig", "EvalSettings", "Resolved", "resolve", "parse_scale", "ConfigError", "FIELDS",
-           "EVAL_FIELDS", "LAYER_KEYS", "PROTOCOL_KEYS", "HELP", "ROW_FIELDS", "GROUP_FIELDS", "COLUMN_OF",
-           "GRAD_MODES", "UPDATES",
+           "EVAL_FIELDS", "LAYER_KEYS", "PROTOCOL_KEYS", "HELP", "INT_AT_LEAST", "ROW_FIELDS", "GROUP_FIELDS",
+           "COLUMN_OF", "GRAD_MODES", "UPDATES",
            "CRITERIA"]

@@ -16,7 +16,7 @@ import pytest
 
 from roa_gym.callbacks import ROACallback
 from roa_gym.cli import build_parser, main
-from roa_gym.config import EVAL_FIELDS, FIELDS, HELP, AttackConfig, EvalSettings, resolve
+from roa_gym.config import EVAL_FIELDS, FIELDS, HELP, INT_AT_LEAST, AttackConfig, EvalSettings, resolve
 from roa_gym.tasks import load_task
 
 #: The shared small budget (CLI flags); the setting under test is given after it, so it wins.
@@ -48,6 +48,16 @@ def test_every_setting_is_covered_has_help_and_differs_from_the_defaults():
     for k in VALUES:
         assert defaults[k] != EXPECT[k], k
         assert TINY.get(k) != VALUES[k][0], k
+
+
+def test_every_integer_setting_has_one_lower_bound_for_the_config_and_its_flag():
+    ints = {f.name for f in dataclasses.fields(AttackConfig) if str(f.type).startswith("int")}
+    assert set(INT_AT_LEAST) == ints
+    for k, lo in INT_AT_LEAST.items():
+        with pytest.raises(ValueError, match=f"expected {k}.* >= {lo}"):
+            AttackConfig(**{k: lo - 1})
+        with pytest.raises(SystemExit):
+            build_parser().parse_args(["evaluate", "--" + k.replace("_", "-"), str(lo - 1)])
 
 
 def test_every_setting_is_a_flag_of_evaluate_and_plot():
