@@ -38,7 +38,7 @@ from typing import Any
 
 import numpy as np
 
-from roa_gym.paths import file_sha256
+from roa_gym.paths import file_sha256, write_text_atomic
 from roa_gym.specs import spec_to_dict
 from roa_gym.tasks import ensure_env_registries, load_task
 
@@ -458,10 +458,7 @@ def ensure_checked(task: Any, *, log: Callable[[str], None] | None = None) -> Ca
         log(f"roa-gym: env check: {str(report).splitlines()[0]}")
     if report.ok:
         try:
-            path.parent.mkdir(parents=True, exist_ok=True)
-            tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-            tmp.write_text(json.dumps(report.to_dict(), indent=1, default=str) + "\n", encoding="utf-8")
-            os.replace(tmp, path)
+            write_text_atomic(path, json.dumps(report.to_dict(), indent=1, default=str) + "\n")
         except OSError as e:
             if log is not None:
                 log(f"roa-gym: warning: the env check's pass was not cached ({e}); set ${CACHE_ENV_VAR} to a "

@@ -45,7 +45,7 @@ from roa_gym.config import CHOICES, FIELDS, HELP, INT_AT_LEAST, PRESETS, AttackC
 from roa_gym.errors import Error, LeaderboardError
 from roa_gym.evaluate import build_loop, identify_agent, load_agent, plan_evaluation
 from roa_gym.leaderboard import Leaderboard, rows_from_scorecard
-from roa_gym.paths import shipped_dir
+from roa_gym.paths import shipped_dir, write_text_atomic
 from roa_gym.report import markdown_table, render_table
 from roa_gym.reproduce import EXPERIMENTS
 from roa_gym.scaling import search_scaling
@@ -738,23 +738,13 @@ def cmd_plot(a: argparse.Namespace) -> int:
         print(f"grid truth: {grid.failed.size} states, {frac:.1%} fail at T={grid.horizon}, delta={grid.delta:g}; "
               f"largest ball on the slice r={grid.r_inscribed:.4g}")
         if est is not None:  # the figure's estimate, settings included, beside it
-            _write_json(out.with_suffix(".json"), est.to_dict())
+            write_text_atomic(out.with_suffix(".json"), json.dumps(est.to_dict(), indent=1) + "\n")
             print(out.with_suffix(".json"))
         print(out)
     finally:
         if loop is not plan.torch_loop and callable(getattr(loop, "close", None)):
             loop.close()
     return 0
-
-
-def _write_json(path: Path, payload: Any) -> None:
-    """A JSON file written whole or not at all (a temporary file beside it, then renamed)."""
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    try:
-        tmp.write_text(json.dumps(payload, indent=1) + "\n", encoding="utf-8")
-        os.replace(tmp, path)
-    finally:
-        tmp.unlink(missing_ok=True)
 
 
 def _plot_counterexample(a: argparse.Namespace) -> int:
