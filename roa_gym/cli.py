@@ -55,7 +55,7 @@ from roa_gym.specs import norm_label
 from roa_gym.suite_file import cell_seeds, load_suite, protocol_cells
 from roa_gym.suites import run_suite
 from roa_gym.systems.pendulum import yin_nn_controller  # noqa: F401  (the name older sources give: roa_gym.cli:...)
-from roa_gym.tasks import list_tasks, load_task
+from roa_gym.tasks import BARE_FAMILIES, bare_env_ids, list_tasks, load_task
 from roa_gym.train import train
 
 #: The embedded default main job: a shipped agent on its shipped task.
@@ -246,7 +246,8 @@ def _add_plot(sub: Any, common: argparse.ArgumentParser) -> None:
 
 
 def _add_others(sub: Any, common: argparse.ArgumentParser) -> None:
-    sub.add_parser("envs", parents=[common], help="list the tasks (name, env id, obs, n, T, delta)")
+    sub.add_parser("envs", parents=[common], help="list the tasks (name, env id, obs, n, T, delta) and the gymnasium "
+                                                  "ids that work without a task file")
     ce = sub.add_parser("check-env", parents=[common], help="verify reset-to-state round trips of a task")
     ce.add_argument("task")
     tr = sub.add_parser("train", parents=[common], help="train an agent bundle from a recipe")
@@ -491,6 +492,8 @@ def cmd_evaluate(a: argparse.Namespace) -> int:
     _check_leaderboard(a.leaderboard)
     _warn_workers(a)
     task = _load_task(task_name)
+    if task.origin:  # a bare gymnasium id: say where its defaults came from (the scorecard's spec says it too)
+        print(f"roa-gym: note: {task.origin}", file=sys.stderr)
     cells = _protocol_cells(a, task)
     if a.search_scale and len(cells) > 1:
         raise CLIError(f"expected --search-scale with one evaluation, actual value: --protocol {a.protocol} gives "
@@ -524,6 +527,8 @@ def cmd_evaluate(a: argparse.Namespace) -> int:
                 claim.release()
             raise
         print(card.to_json() if a.json else card.to_markdown())
+        if task.origin and not a.json:
+            print(f"\nTask defaults: {task.origin}.")
         if getattr(a, "profile", False):
             for line in _profile_lines(card):
                 print(line)
@@ -860,10 +865,17 @@ def cmd_envs(a: argparse.Namespace) -> int:
     import pandas as pd
 
     df = pd.DataFrame(rows)
+    bare = pd.DataFrame([{"family (no task file needed)": fam, "state written through": BARE_FAMILIES[fam],
+                          "ids": ", ".join(ids)} for fam, ids in bare_env_ids().items()])
     if a.quiet:
         print(df.to_string(index=False))
+        print(bare.to_string(index=False))
     else:
         print(markdown_table(df))
+        print("\nGymnasium ids that work as --task without a task file (defaults: a shipped task on another version "
+              "of the env with the same spaces, else the built-in spec, else derived from the env and stated in the "
+              "scorecard):\n")
+        print(markdown_table(bare))
     return 0
 
 

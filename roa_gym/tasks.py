@@ -66,6 +66,7 @@ from __future__ import annotations
 import ast
 import copy
 import difflib
+import math
 import os
 import sys
 import warnings
@@ -77,7 +78,7 @@ from typing import Any
 from roa_gym.config import FIELDS, AttackConfig, ConfigError
 from roa_gym.errors import SpecError, TaskError, check_keys
 from roa_gym.paths import shipped_dir
-from roa_gym.specs import StateSpec, get_spec, spec_from_dict
+from roa_gym.specs import StateSpec, get_spec, spec_from_dict, spec_to_dict
 from roa_gym.wrappers import (
     ActionRepeat,
     FlattenDictObservation,
@@ -129,6 +130,8 @@ class Task:
         flatten: state mode: flatten a Dict observation (dm_control) into one float vector.
         description: free text.
         action_repeat: env steps per agent step (1 = none); the horizon counts agent steps.
+        origin: where the defaults come from: "" for a task file; for a bare gymnasium id (no task file, see
+            :func:`bare_task`), one line stating them (also the spec's description, so the scorecard carries it).
     """
 
     name: str
@@ -146,6 +149,7 @@ class Task:
     flatten: bool = False
     description: str = ""
     action_repeat: int = 1
+    origin: str = ""
 
     # ---- envs -------------------------------------------------------------------------------
     def _gym_kwargs(self, render_mode: str | None) -> dict[str, Any]:
@@ -484,6 +488,9 @@ def parse_task_name(name: str) -> tuple[str, dict[str, Any]]:
 
 def _resolve_path(name_or_path: str) -> tuple[Path, dict[str, Any]]:
     p = Path(name_or_path).expanduser()
+    if name_or_path.startswith("dm_control/") and not p.is_file():
+        raise TaskError(f"expected a registered dm_control id (`roa-gym envs` lists those that work without a task "
+                        f"file) or an existing task file, actual value: {name_or_path!r}")
     if p.suffix == ".toml" or os.sep in name_or_path:
         if not p.is_file():
             raise TaskError(f"expected an existing task file, actual value: {name_or_path!r} (no such file)")
@@ -495,10 +502,11 @@ def _resolve_path(name_or_path: str) -> tuple[Path, dict[str, Any]]:
         close = difflib.get_close_matches(key, sorted(files), n=1, cutoff=0.6)
         if close:
             raise TaskError(f"unknown task {base!r}; did you mean {close[0]!r}? (`roa-gym envs` lists the "
-                            f"{len(files)} tasks)")
+                            f"{len(files)} tasks and the gymnasium ids that work without a task file)")
         known = ", ".join(sorted(files)) or "(none found)"
         raise TaskError(
-            f"unknown task {base!r}; known tasks: {known}. Give a task name, a path to a .toml file, add a "
+            f"unknown task {base!r}; known tasks: {known}. Give a task name, a path to a .toml file, the id of a "
+            f"{_families_text()} env (`roa-gym envs` lists them), add a "
             f"folder with task files to ${ENV_VAR}, or register one with roa_gym.tasks.register_task"
         )
     return files[key], over
@@ -527,7 +535,16 @@ def load_task(name_or_path: str, **overrides: Any) -> Task:
     """
     if isinstance(name_or_path, Task):
         return name_or_path if not overrides else _apply(name_or_path, overrides)
+    bare = _bare_request(str(name_or_path))
+    if bare is not None:
+        env_id, name_over = bare
+        return bare_task(env_id, **{**name_over, **overrides})
     path, name_over = _resolve_path(str(name_or_path))
+    return _build(_read_raw(path), path, {**name_over, **overrides})
+
+
+def _read_raw(path: Path) -> dict[str, dict[str, Any]]:
+    """The tables of a task file, checked against the keys the code reads (a missing table: {})."""
     try:
         data = tomllib.loads(path.read_text())
     except (OSError, tomllib.TOMLDecodeError, UnicodeDecodeError) as e:
@@ -536,7 +553,7 @@ def load_task(name_or_path: str, **overrides: Any) -> Task:
     check_keys(data, _TABLES, where="the top level (tables)", file=path, error=TaskError)
     raw = {k: copy.deepcopy(_require_table(data, k, path)) for k in _TABLES}
     _check_task_keys(raw, path)
-    return _build(raw, path, {**name_over, **overrides})
+    return raw
 
 
 #: Keys of a task's ``[attack]`` table: every estimator setting (:class:`~roa_gym.config.AttackConfig`) but the seed,
@@ -555,6 +572,8 @@ def _check_task_keys(raw: dict[str, dict[str, Any]], path: Path) -> None:
 
 
 def _apply(task: Task, overrides: dict[str, Any]) -> Task:
+    if task.origin and not task.path:  # a bare gymnasium id: derived again, with the overrides
+        return bare_task(task.env_id, **overrides)
     if not task.path:
         raise TaskError("expected a task loaded from a file to apply overrides to, actual value: no path")
     return load_task(task.path, **overrides)
@@ -575,7 +594,7 @@ def _check_render(render: dict[str, Any], path: Path) -> None:
                             f"({path})")
 
 
-def _build(raw: dict[str, dict[str, Any]], path: Path, overrides: dict[str, Any]) -> Task:
+def _build(raw: dict[str, dict[str, Any]], path: Path, overrides: dict[str, Any], *, file: bool = True) -> Task:
     params = dict(raw["params"])
     env = raw["env"]
     obs_t = raw["observation"]
@@ -632,7 +651,355 @@ def _build(raw: dict[str, dict[str, Any]], path: Path, overrides: dict[str, Any]
     name = raw["task"].get("name", path.stem)
     return Task(
         name=name, env_id=env_id, env_kwargs=env_kwargs, obs=fields["obs"], frame_stack=fs,
-        frame_pad=fields["frame_pad"], render=render, spec=spec, attack=dicts["attack"], path=str(path),
-        params=params, reset=dicts["reset"], flatten=bool(fields["flatten"]),
+        frame_pad=fields["frame_pad"], render=render, spec=spec, attack=dicts["attack"],
+        path=str(path) if file else "", params=params, reset=dicts["reset"], flatten=bool(fields["flatten"]),
         description=str(raw["task"].get("description", "")), action_repeat=ar,
     )
+
+
+# ---- bare gymnasium ids ------------------------------------------------------------------------
+#: The families of env ids that work as a task without a task file (:func:`bare_task`), and how roa_gym writes
+#: their state (:mod:`roa_gym.wrappers.adapters`).
+BARE_FAMILIES: dict[str, str] = {
+    "classic control": "env.unwrapped.state (gymnasium.envs.classic_control)",
+    "gymnasium MuJoCo": "set_state(qpos, qvel) (gymnasium.envs.mujoco)",
+    "dm_control": "physics qpos, qvel, then physics.forward() (the dm_control suite through shimmy)",
+}
+#: Where a user is sent for an env roa_gym cannot reset to a state.
+OWN_ENV_POINTER = ('write a task file for it and give the env get_state_vector() / set_state_vector(x) (README.md, '
+                   '"Your own env")')
+#: The defaults derived for an id with no shipped task and no built-in spec (stated in the spec's description).
+BARE_HORIZON = 200
+BARE_VELOCITY_BOX = 10.0
+BARE_RESETS = 16
+BARE_ATTACK = {"p": 2, "grad": "fd-forward", "restarts": 2, "steps": 10}
+
+
+def _families_text() -> str:
+    *head, last = BARE_FAMILIES
+    return f"{', '.join(head)} or {last} suite"
+
+
+def _registry():
+    import gymnasium as gym
+
+    return gym.registry
+
+
+def _entry_module(env_id: str) -> str:
+    ep = _registry()[env_id].entry_point
+    return ep.partition(":")[0] if isinstance(ep, str) else ""
+
+
+def _dm_suite_ids() -> set[str]:
+    from dm_control import suite
+
+    return {f"dm_control/{d}-{t}-v0" for d, t in suite.ALL_TASKS}
+
+
+def bare_family(env_id: str) -> str | None:
+    """The family in :data:`BARE_FAMILIES` of a registered gymnasium id, or None where roa_gym cannot reset it to a
+    state without a task file (Box2D, toy text, Atari, dm_control's composer envs, ...)."""
+    if env_id.startswith("dm_control/"):
+        return "dm_control" if env_id in _dm_suite_ids() else None
+    mod = _entry_module(env_id) if env_id in _registry() else ""
+    if mod.startswith("gymnasium.envs.classic_control"):
+        return "classic control"
+    if mod.startswith("gymnasium.envs.mujoco"):
+        return "gymnasium MuJoCo"
+    return None
+
+
+def bare_env_ids() -> dict[str, list[str]]:
+    """Every registered id that works as a bare task, by family (:data:`BARE_FAMILIES`); no env is made."""
+    ensure_env_registries("dm_control/")
+    out: dict[str, list[str]] = {f: [] for f in BARE_FAMILIES}
+    for env_id in sorted(_registry(), key=str.lower):
+        fam = bare_family(env_id)
+        if fam is not None:
+            out[fam].append(env_id)
+    return out
+
+
+def _canonical_id(name: str) -> str | None:
+    """The registered gymnasium id ``name`` spells (case-insensitively), or None."""
+    if name.startswith(("dm_control/", "roa_gym/")) or "/" not in name:
+        ensure_env_registries(name)
+    reg = _registry()
+    if name in reg:
+        return name
+    by_lower = {k.lower(): k for k in reg}
+    return by_lower.get(name.lower())
+
+
+def _bare_request(name_or_path: str) -> tuple[str, dict[str, Any]] | None:
+    """``(env id, overrides)`` where a task name is a gymnasium id and no task file or task name: a bare task."""
+    if name_or_path.endswith(".toml") or os.path.exists(name_or_path):
+        return None
+    base, over = parse_task_name(name_or_path)
+    if not base or base.lower() in _task_files() or base.startswith("roa_gym/"):
+        return None  # a task name (names come first), or roa_gym's own envs (each has its task files)
+    if os.sep in base and not base.startswith("dm_control/"):
+        return None  # a path
+    env_id = _canonical_id(base)
+    if env_id is None:
+        return None
+    return env_id, over
+
+
+def _strip_version(env_id: str) -> str:
+    base, sep, v = env_id.rpartition("-v")
+    return (base if sep and v.isdigit() else env_id).lower()
+
+
+def _shipped_candidates(env_id: str) -> list[tuple[str, Path]]:
+    """Shipped or registered state tasks on this env or another version of it: the exact id first, then
+    those without action repeat or frame stack, then by name."""
+    found = []
+    for name, path in _task_files().items():
+        try:
+            raw = _read_raw(path)
+        except TaskError:
+            continue
+        other = raw["env"].get("id")
+        if not isinstance(other, str) or _strip_version(other) != _strip_version(env_id):
+            continue
+        if raw["observation"].get("mode", "state") != "state":
+            continue
+        plain = raw["env"].get("action_repeat", 1) == 1 and raw["observation"].get("frame_stack", 1) == 1
+        found.append(((other != env_id, not plain, name), name, path))
+    return [(n, p) for _, n, p in sorted(found)]
+
+
+def _spaces(task: Task) -> tuple[Any, Any]:
+    env = task.make_env()
+    try:
+        return env.observation_space, env.action_space
+    finally:
+        env.close()
+
+
+def bare_task(env_id: str, **overrides: Any) -> Task:
+    """A task for a bare gymnasium id, with no task file: the same dict a task file would give, built here.
+
+    Its defaults are, in order: a shipped (or registered) state task on this env or another version of it whose
+    observation and action spaces are those of this id (``InvertedPendulum-v4`` takes ``invertedpendulum-v5``'s
+    spec, horizon, delta and attack settings); else the built-in state spec of this id
+    (:data:`roa_gym.builtin_specs.SPECS`); else a spec derived from the env (:func:`derived_spec`). ``Task.origin``
+    and the spec's description state which, so the scorecard carries it.
+
+    Args:
+        env_id: a gymnasium id of a family in :data:`BARE_FAMILIES` (case-insensitive).
+        **overrides: as for :func:`load_task` (``spec={...}``, ``attack={...}``, ...).
+
+    Raises:
+        TaskError: not a registered id, or one roa_gym cannot reset to a state (the message says what to do).
+    """
+    canon = _canonical_id(env_id)
+    if canon is None:
+        raise TaskError(f"expected a registered gymnasium id, actual value: {env_id!r}")
+    env_id = canon
+    family = bare_family(env_id)
+    if family is None:
+        where = _entry_module(env_id) or "a dm_control composer env" if env_id in _registry() else "unknown"
+        raise TaskError(f"cannot reset {env_id} ({where}) to a state without a task file: bare ids work for "
+                        f"{_families_text()} envs (`roa-gym envs` lists them); for another env, {OWN_ENV_POINTER}")
+    pseudo = Path(env_id)
+    obs = {"mode": "state", "flatten": True} if family == "dm_control" else {"mode": "state"}
+    for name, path in _shipped_candidates(env_id):
+        raw = _read_raw(path)
+        shipped = _build(copy.deepcopy(raw), path, {})
+        raw["env"]["id"] = env_id
+        raw["task"] = {"name": env_id}
+        raw["spec"] = spec_to_dict(shipped.spec)
+        raw["reset"] = {}
+        shipped_path = _display(path)
+        try:
+            task = _build(copy.deepcopy(raw), pseudo, {}, file=False)
+            same = env_id == shipped.env_id or _spaces(task) == _spaces(shipped)
+        except Exception:  # noqa: BLE001  (another state dimension, say: try the next, else derive and say why)
+            same = False
+        if not same:
+            continue
+        origin = (f"{env_id} given as a bare gymnasium id (no task file): the defaults of the shipped task {name} "
+                  f"({shipped_path}{', same observation and action spaces' if env_id != shipped.env_id else ''}): "
+                  f"T={shipped.spec.horizon}, delta={shipped.spec.delta:g}, its box and C, [attack] "
+                  f"{_attack_text(raw['attack'])}")
+        raw["spec"]["description"] = f"{origin}. {shipped.spec.description}".strip()
+        return _bare_build(raw, pseudo, overrides, origin)
+    try:
+        base = get_spec(env_id)
+    except SpecError:
+        base = None
+    if base is not None:
+        origin = (f"{env_id} given as a bare gymnasium id (no task file): roa_gym's built-in state spec for it "
+                  f"(roa_gym.builtin_specs): T={base.horizon}, delta={base.delta:g}, its box and C; [attack] "
+                  f"{_attack_text(BARE_ATTACK)}")
+        raw = _bare_raw(env_id, obs, {"description": f"{origin}. {base.description}"})
+        return _bare_build(raw, pseudo, overrides, origin)
+    spec_d, how = derived_spec(env_id, flatten=obs.get("flatten", False))
+    origin = (f"{env_id} given as a bare gymnasium id (no task file) with no shipped task or built-in spec: "
+              f"defaults derived from the env: {how}; [attack] {_attack_text(BARE_ATTACK)}")
+    spec_d["description"] = origin
+    return _bare_build(_bare_raw(env_id, obs, spec_d), pseudo, overrides, origin)
+
+
+def _display(path: Path) -> str:
+    try:
+        return path.resolve().relative_to(shipped_dir("envs").resolve().parent).as_posix()
+    except ValueError:
+        return str(path)
+
+
+def _attack_text(attack: dict[str, Any]) -> str:
+    return ", ".join(f"{k}={v}" for k, v in attack.items()) or "the estimator's defaults"
+
+
+def _bare_raw(env_id: str, obs: dict[str, Any], spec: dict[str, Any]) -> dict[str, dict[str, Any]]:
+    raw: dict[str, dict[str, Any]] = {k: {} for k in _TABLES}
+    raw["task"] = {"name": env_id}
+    raw["env"] = {"id": env_id}
+    raw["observation"] = dict(obs)
+    raw["spec"] = spec
+    raw["attack"] = dict(BARE_ATTACK)
+    return raw
+
+
+def _bare_build(raw: dict[str, dict[str, Any]], pseudo: Path, overrides: dict[str, Any], origin: str) -> Task:
+    task = _build(raw, pseudo, overrides, file=False)
+    task.origin = origin
+    task.description = origin
+    return task
+
+
+def _mujoco_layout(model: Any) -> list[tuple[str, str, bool, tuple[float, float] | None]]:
+    """Per qpos coordinate, then per qvel coordinate: (name, unit, periodic, range or None) from the model's
+    joints (a hinge without limits is an angle, periodic)."""
+    import mujoco
+
+    free = ("x", "y", "z", "qw", "qx", "qy", "qz")
+    pos: list[tuple[int, tuple]] = []
+    vel: list[tuple[int, tuple]] = []
+    for j in range(model.njnt):
+        name = mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_JOINT, j) or f"joint{j}"
+        kind, qa, da = int(model.jnt_type[j]), int(model.jnt_qposadr[j]), int(model.jnt_dofadr[j])
+        rng = tuple(float(v) for v in model.jnt_range[j]) if model.jnt_limited[j] else None
+        if kind == mujoco.mjtJoint.mjJNT_FREE:
+            pos += [(qa + i, (f"{name}_{c}", "m" if i < 3 else "", False, None)) for i, c in enumerate(free)]
+            vel += [(da + i, (f"{name}_{c}", "m/s" if i < 3 else "rad/s", False, None))
+                    for i, c in enumerate(("vx", "vy", "vz", "wx", "wy", "wz"))]
+        elif kind == mujoco.mjtJoint.mjJNT_BALL:
+            pos += [(qa + i, (f"{name}_{c}", "", False, None)) for i, c in enumerate(free[3:])]
+            vel += [(da + i, (f"{name}_{c}", "rad/s", False, None)) for i, c in enumerate(("wx", "wy", "wz"))]
+        else:
+            hinge = kind == mujoco.mjtJoint.mjJNT_HINGE
+            pos.append((qa, (name, "rad" if hinge else "m", hinge and rng is None, rng)))
+            vel.append((da, (f"{name}_dot", "rad/s" if hinge else "m/s", False, None)))
+    return [v for _, v in sorted(pos)] + [v for _, v in sorted(vel)]
+
+
+def derived_spec(env_id: str, *, flatten: bool = False) -> tuple[dict[str, Any], str]:
+    """A ``[spec]`` table for an id with no shipped task and no built-in spec, derived from the env, and the rules
+    in words (for the scorecard).
+
+    - coordinates: MuJoCo and dm_control: ``concat(qpos, qvel)`` named after the model's joints, a hinge without
+      limits periodic; classic control: ``env.unwrapped.state``, named ``x0, x1, ...``;
+    - equilibrium x_e: the model's reference state (gymnasium MuJoCo: ``init_qpos, init_qvel``; dm_control:
+      ``qpos0`` at rest); classic control: the middle of the states of 16 seeded resets, rounded at the decimal of
+      their spread (Acrobot: 0; MountainCar: position -0.5, velocity 0);
+    - box: a limited joint's range, +-pi about x_e for an angle, x_e +- 1 for other positions, +-10 for velocities;
+      classic control: the observation space's finite bounds where the observation is the state, else x_e +- 1;
+    - C maps the box to the unit cube; T = min(the env's time limit, 200); delta = (0.1 ||h||_2)^2 for the box's
+      half-widths h (the final state within a tenth of the box's half-diagonal); termination is failure for
+      gymnasium MuJoCo (its terminations are falls), not otherwise.
+    """
+    import gymnasium as gym
+    import numpy as np
+
+    ensure_env_registries(env_id)
+    family = bare_family(env_id)
+    try:
+        env = gym.make(env_id)
+    except Exception as e:  # noqa: BLE001  (gymnasium's own refusal, e.g. Pusher-v4 under mujoco >= 3)
+        raise TaskError(f"gymnasium could not make {env_id} ({type(e).__name__}: {' '.join(str(e).split())[:200]})"
+                        ) from None
+    try:
+        try:
+            wrapped = ResetToState(env)
+        except Exception as e:  # noqa: BLE001  (StateNotSettable, or an env that breaks on inspection)
+            raise TaskError(f"cannot reset {env_id} to a state ({' '.join(str(e).split())[:160]}); "
+                            f"{OWN_ENV_POINTER}") from None
+        states = []
+        for seed in range(BARE_RESETS):
+            wrapped.reset(seed=seed)
+            states.append(wrapped.get_state())
+        states_a = np.asarray(states, dtype=np.float64)
+        n = states_a.shape[1]
+        base = env.unwrapped
+        if family in ("gymnasium MuJoCo", "dm_control"):
+            model = base.model if family == "gymnasium MuJoCo" else base._env.physics.model.ptr
+            layout = _mujoco_layout(model)
+            if family == "gymnasium MuJoCo":
+                xe = np.concatenate([base.init_qpos, base.init_qvel]).astype(np.float64)
+                xe_how = "x_e = the model's init_qpos, init_qvel"
+            else:
+                xe = np.concatenate([np.asarray(model.qpos0), np.zeros(model.nv)]).astype(np.float64)
+                xe_how = "x_e = the model's qpos0 at rest"
+            nq = len(xe) - int(model.nv)
+            low, high = [], []
+            for i, (_, _, periodic, rng) in enumerate(layout):
+                if i >= nq:
+                    h = (xe[i] - BARE_VELOCITY_BOX, xe[i] + BARE_VELOCITY_BOX)
+                elif rng is not None and rng[0] < xe[i] < rng[1]:
+                    h = rng
+                elif periodic:
+                    h = (xe[i] - np.pi, xe[i] + np.pi)
+                else:
+                    h = (xe[i] - 1.0, xe[i] + 1.0)
+                low.append(h[0])
+                high.append(h[1])
+            names = [c[0] for c in layout]
+            units = [c[1] for c in layout]
+            periodic_idx = [i for i, c in enumerate(layout) if c[2]]
+            box_how = (f"box: joint ranges, +-pi for angles, +-1 for other positions, +-{BARE_VELOCITY_BOX:g} for "
+                       f"velocities")
+        else:
+            lo_s, hi_s = states_a.min(axis=0), states_a.max(axis=0)
+            mid, spread = (lo_s + hi_s) / 2, hi_s - lo_s
+            xe = np.array([round(float(m), -math.floor(math.log10(d))) if d > 0 else float(m)
+                           for m, d in zip(mid, spread)]) + 0.0
+            xe_how = f"x_e = the middle of {BARE_RESETS} seeded resets' states, rounded at the decimal of their spread"
+            space = env.observation_space
+            obs_lo = np.asarray(getattr(space, "low", np.full(n, -np.inf)), dtype=np.float64).reshape(-1)
+            obs_hi = np.asarray(getattr(space, "high", np.full(n, np.inf)), dtype=np.float64).reshape(-1)
+            if obs_lo.shape != (n,):
+                obs_lo, obs_hi = np.full(n, -np.inf), np.full(n, np.inf)
+            ok = np.isfinite(obs_lo) & np.isfinite(obs_hi) & (obs_lo < xe) & (xe < obs_hi)
+            low = np.where(ok, obs_lo, xe - 1.0).tolist()
+            high = np.where(ok, obs_hi, xe + 1.0).tolist()
+            names = [f"x{i}" for i in range(n)]
+            units, periodic_idx = None, []
+            box_how = ("box: the observation space's bounds (the observation is the state)" if ok.all() else
+                       "box: the observation space's finite bounds where the observation is the state, else x_e +- 1"
+                       if ok.any() else "box: x_e +- 1 (the env states no bounds of its state)")
+        if len(names) != n:
+            raise TaskError(f"cannot derive a state spec for {env_id}: its model names {len(names)} coordinates, its "
+                            f"state has {n}; {OWN_ENV_POINTER}")
+        low_a, high_a = np.asarray(low, dtype=np.float64), np.asarray(high, dtype=np.float64)
+        half = np.minimum(xe - low_a, high_a - xe)
+        delta = float(f"{(0.1 * float(np.linalg.norm(half))) ** 2:.3g}")
+        limit = getattr(env.spec, "max_episode_steps", None) or BARE_HORIZON
+        horizon = int(min(limit, BARE_HORIZON))
+        spec = {"names": names, "equilibrium": [float(v) for v in xe], "periodic": periodic_idx,
+                "low": [float(v) for v in low_a], "high": [float(v) for v in high_a],
+                "scale": [float(2.0 / (h - lo)) for lo, h in zip(low_a, high_a)], "horizon": horizon, "delta": delta,
+                "termination_is_failure": family == "gymnasium MuJoCo",
+                "slice_axes": [0, 1] if n > 1 else [0, 0]}
+        if units is not None:
+            spec["units"] = units
+    finally:
+        env.close()
+    how = (f"state {', '.join(names)}; {xe_how}; {box_how}; C maps the box to the unit cube; T = {horizon} "
+           f"(min of the time limit and {BARE_HORIZON}); delta = {delta:g} ((0.1 |half-widths|)^2); termination "
+           f"{'is' if spec['termination_is_failure'] else 'is not'} failure")
+    return spec, how
