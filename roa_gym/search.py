@@ -323,6 +323,10 @@ FLAT_LOSS = 1e-3
 #: search resolved, whatever the system's scale: the cap is the admissible box's).
 ISOLATED = 1e-4
 
+#: The largest cap the search takes: beyond it, the squared norm of a point on the sphere overflows float64 (n r^2 >
+#: 1.8e308) and the sphere's points collapse to x_e (measured: ``r_max=1e200`` returned radius 1e200, r_hi = inf).
+R_MAX_LIMIT = 1e150
+
 
 def estimate_roa(
     loop: ClosedLoop,
@@ -533,11 +537,19 @@ class ROASearch:
         cfg = self.config = config.resolved(spec)
         self.loop, self.spec, self.warm_start, self.progress = loop, spec, warm_start, progress
         self.C = spec.check_C(C)
-        self.cap = spec.r_max(self.C, cfg.p) if cfg.r_max is None else cfg.r_max
+        natural = spec.r_max(self.C, cfg.p)
+        self.cap = natural if cfg.r_max is None else cfg.r_max
         if not (self.cap > 0 and math.isfinite(self.cap)):
             raise ValueError(f"expected a finite r_max > 0 (give the spec an admissible box or pass r_max), "
                              f"actual value: {self.cap!r}")
-        self.r_floor = self.cap * 1e-6
+        if self.cap > R_MAX_LIMIT:
+            raise ValueError(f"expected r_max <= {R_MAX_LIMIT:g} (the squared norms of points that far out overflow "
+                             f"float64, and an overflowed norm is no radius), actual value: {self.cap!r}; pass a "
+                             f"smaller r_max" + ("" if cfg.r_max is not None else " or give the spec a smaller box"))
+        #: the scale the bracket's floor and the isolated-equilibrium flag are relative to: the cap, or the spec's own
+        #: admissible ball where a larger r_max was passed (an r_max of 1e100 must not make a failure at 1e5 "isolated")
+        self.r_scale = min(self.cap, natural) if math.isfinite(natural) and natural > 0 else self.cap
+        self.r_floor = self.r_scale * 1e-6
         self.invariant_options = _invariant_options(cfg.invariant, spec.n) if cfg.criterion != "survival" else None
         self.rng = np.random.default_rng(cfg.seed)
         self.criterion = make_criterion(cfg, spec)
@@ -640,6 +652,11 @@ class ROASearch:
         s, b = self.state, self.state.budget
         if b.verify is not None and b.verify < s.r_hi:
             radii, b.verify = [b.verify], None
+        elif s.r_lo == 0 and self.r_scale < s.r_hi < math.inf and not s.hints and s.pending is None:
+            # an r_max beyond the spec's own ball, and failures all the way down so far: halve the log-distance to
+            # that ball per level (FIRST_STEP alone would take ~60 levels from 1e100 to 1e5)
+            b.verify = None
+            radii = [math.sqrt(self.r_scale * s.r_hi)]
         else:
             b.verify = None
             radii = _next_radii(s.r_lo, s.r_hi, self.cap, s.hints, self.pick_k(), s.pending, self.config.bisection)
@@ -825,7 +842,7 @@ class ROASearch:
             s.flags.append("probes-beat-gradients")
         if _flat_last_levels(s.history, self.criterion.loss_scale):
             s.flags.append("flat-loss")
-        if "equilibrium-fails" not in s.flags and s.r_hi <= ISOLATED * self.cap:
+        if "equilibrium-fails" not in s.flags and s.r_hi <= ISOLATED * self.r_scale:
             s.flags.append("isolated-equilibrium")
 
     def profile(self, wall: float, timing0: dict | None) -> dict:

@@ -333,3 +333,23 @@ def test_check_budget_from_a_task_file_and_the_cli(tmp_path):
     out = subprocess.run([sys.executable, "-m", "roa_gym.cli", "evaluate", "--task", str(path), "--check-budget", "-1"],
                          capture_output=True, text=True)
     assert out.returncode == 2 and "--check-budget" in out.stderr.strip().splitlines()[-1]
+
+
+# ---- absurd caps (issue 34, "accepted nonsense" 4) ------------------------------------------------------------------
+def _half_loop() -> TorchClosedLoop:
+    """x' = x / 2: at T = 20, delta = 0.01 it fails beyond r* = 0.1 * 2^20 = 104857.6 (an r_max past the box)."""
+    return TorchClosedLoop(lambda x: 0.5 * x, _spec(2, box=2.0, horizon=20, delta=0.01))
+
+
+@pytest.mark.parametrize("r_max", [1e20, 1e100])
+def test_a_huge_r_max_finds_the_truth_and_no_isolated_equilibrium(r_max):
+    est = estimate_roa(_half_loop(), r_max=r_max, seed=0, restarts=1, steps=3, n_check=100)
+    truth = 0.1 * 2 ** 20
+    assert 0.99 * truth <= est.radius <= truth < est.r_hi
+    assert "isolated-equilibrium" not in est.flags
+    assert est.r_max == r_max
+
+
+def test_an_r_max_whose_square_overflows_is_refused_before_any_rollout():
+    with pytest.raises(ValueError, match=r"expected r_max <= 1e\+150 .*pass a smaller r_max"):
+        estimate_roa(_half_loop(), r_max=1e200)
