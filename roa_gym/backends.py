@@ -15,7 +15,8 @@ request.
   (killed, out of memory, a crash in the simulator) is not retried: the call raises
   :class:`~roa_gym.errors.RolloutWorkerDied`, one line naming the pid and its exit signal, and the next
   call starts a fresh pool. (A local process that dies usually dies again: the OOM killer or a crash
-  in native code; retrying would double the time to that error. Use Ray for fault tolerance.)
+  in native code; retrying would double the time to that error. Use Ray for fault tolerance.) A worker
+  whose parent dies (``kill -9``) exits within :data:`PARENT_POLL_S` seconds (:func:`exit_with_parent`).
 - :class:`RayBackend` (``backend="ray"``): ``workers`` Ray actors (one CPU each), placed by Ray over the
   cluster's nodes. An actor whose process dies is restarted (its host rebuilt from the same arguments)
   and the request it was serving runs again (``max_restarts`` / ``max_task_retries``); the answer is
@@ -28,6 +29,7 @@ from __future__ import annotations
 import os
 import pickle
 import signal
+import threading
 import time
 import traceback
 from collections.abc import Callable, Sequence
@@ -87,10 +89,31 @@ def _build_from(payload: bytes) -> Any:
     return build(*args)
 
 
-def _init_process(payload: bytes) -> None:
+#: How often a worker process looks whether the process that started it is still there (seconds).
+PARENT_POLL_S = 0.5
+
+
+def exit_with_parent(parent: int, every: float = PARENT_POLL_S) -> threading.Thread:
+    """In a worker process: a daemon thread that ends the process (``os._exit``) as soon as ``parent``, the process
+    that started it, is gone. A parent killed with ``kill -9`` cannot stop its workers; without this they (each
+    with its env copies and policy) and the pool's resource tracker lived on, orphaned."""
+
+    def watch() -> None:
+        while os.getppid() == parent:
+            time.sleep(every)
+        os._exit(1)
+
+    t = threading.Thread(target=watch, name="roa-gym-parent-watch", daemon=True)
+    t.start()
+    return t
+
+
+def _init_process(payload: bytes, parent: int | None = None) -> None:
     global _HOST
     import multiprocessing.util
 
+    if parent is not None:
+        exit_with_parent(parent)
     _HOST = _Host(_build_from, (payload,))  # never raises: a start error is the answer to every request
     multiprocessing.util.Finalize(_HOST, _HOST.close, exitpriority=10)  # close the env copies at the pool's end
 
@@ -127,7 +150,7 @@ class ProcessBackend:
         from concurrent.futures import ProcessPoolExecutor
 
         self._ex = ProcessPoolExecutor(max_workers=self.workers, mp_context=mp.get_context(self.start_method),
-                                       initializer=_init_process, initargs=(self._payload,))
+                                       initializer=_init_process, initargs=(self._payload, os.getpid()))
         # One call per worker starts them all now (the executor spawns a process per call while none is idle) and
         # reports a start error here, not at the first batch.
         try:

@@ -300,6 +300,8 @@ class ROACallback(EventCallback):
                                   file="ROACallback")  # every value checked now, not at the first estimate
         if target_radius is not None and not (float(target_radius) > 0):
             raise ValueError(f"expected target_radius > 0 or None, actual value: {target_radius!r}")
+        if isinstance(eval_task, (str, os.PathLike)):
+            load_task(str(eval_task))  # an unknown task or a bad file now (a TaskError), not after eval_freq steps
         self.eval_task = eval_task
         if n_eval_episodes and eval_env is None and self._is_factory():
             raise ValueError("expected eval_env= (a task or a zero-argument env factory) for the return episodes, "

@@ -29,7 +29,7 @@ from roa_gym.criteria import CRITERIA, box_text, default_settle_steps, default_t
 from roa_gym.criteria import label as criterion_label
 from roa_gym.errors import Error, check_keys
 from roa_gym.gradients import GRAD_MODES
-from roa_gym.specs import norm_label, parse_norm
+from roa_gym.specs import MAX_HORIZON, norm_label, parse_norm
 
 
 class ConfigError(Error, ValueError):
@@ -145,6 +145,9 @@ class AttackConfig:
             raise ConfigError(str(e)) from None
         if self.horizon is not None:
             set_(self, "horizon", _int_at_least(self.horizon, "horizon T", INT_AT_LEAST["horizon"]))
+            if self.horizon > MAX_HORIZON:  # a cost guard: each rollout takes T steps
+                raise ConfigError(f"expected horizon T <= {MAX_HORIZON} (roa_gym.specs.MAX_HORIZON: each rollout "
+                                  f"takes T steps), actual value: {self.horizon!r}; pass a shorter --horizon")
         if self.delta is not None:
             set_(self, "delta", _positive(self.delta, "delta"))
         if self.grad is not None and self.grad not in GRAD_MODES:
@@ -388,7 +391,7 @@ PRESETS: dict[str, dict[str, Any]] = _load_presets()
 #: types, so every setting is a flag with no second list to keep (``tests/test_plan.py`` checks both).
 HELP: dict[str, str] = {
     "p": "norm of the candidate ball: 1, 2 or inf (default: the task's)",
-    "horizon": "horizon T (default: the task's)",
+    "horizon": "horizon T, at most 100000 (default: the task's)",
     "delta": "failure threshold on L_T (default: the task's)",
     "grad": "gradient mode (default: autodiff where a torch model exists, else fd-forward)",
     "update": "the attack's update: boundary (closed-form step to the sphere) or pgd",

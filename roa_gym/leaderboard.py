@@ -35,14 +35,16 @@ import io
 import math
 import os
 import stat
-import tempfile
-from collections.abc import Iterable, Mapping, Sequence
+import time
+from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
 from roa_gym.config import ROW_FIELDS, AttackConfig
 from roa_gym.criteria import label
 from roa_gym.errors import LeaderboardError
+from roa_gym.paths import UnsafePathError, lock_holder, replace_problem, replace_text, write_target
 from roa_gym.plots import plot_leaderboard
 from roa_gym.report import ranking
 
@@ -166,12 +168,19 @@ class Leaderboard:
 
     Args:
         path: the CSV file (created on first write, with its parent folder).
-        timeout: seconds to wait for the lock before giving up with a :class:`LeaderboardError`.
+        timeout: seconds to wait for the lock before giving up with a :class:`LeaderboardError` (default:
+            ``$ROA_GYM_LOCK_TIMEOUT``, else :data:`LOCK_TIMEOUT_S`).
+        on_wait: called with one line (the lock file and who holds it) when a write has waited
+            :data:`LOCK_NOTICE_S` seconds for the lock; default: a warning on the ``roa_gym.leaderboard`` logger.
     """
 
-    def __init__(self, path: str | os.PathLike, *, timeout: float = 60.0) -> None:
+    def __init__(self, path: str | os.PathLike, *, timeout: float | None = None,
+                 on_wait: Callable[[str], None] | None = None) -> None:
         self.path = Path(path)
+        if timeout is None:
+            timeout = _env_timeout()
         self.timeout = float(timeout)
+        self.on_wait = on_wait
 
     # ---- reading ------------------------------------------------------------------------------
     def validate(self) -> None:
@@ -191,6 +200,9 @@ class Leaderboard:
                                        f"folder")
             if not stat.S_ISREG(st.st_mode):
                 raise self._not_a_regular_file()
+            if st.st_nlink > 1:
+                raise LeaderboardError(f"expected a leaderboard CSV with one name, actual value: {str(self.path)!r} "
+                                       f"{replace_problem(st.st_mode, st.st_nlink)} (it was left untouched)")
             if not st.st_mode & 0o222:
                 raise LeaderboardError(f"expected a writable leaderboard, actual value: {str(self.path)!r} is "
                                        f"read-only (mode {stat.S_IMODE(st.st_mode):04o}); chmod u+w it or pass "
@@ -230,11 +242,15 @@ class Leaderboard:
 
     def _target(self) -> Path:
         """Where a write lands: a symlink's final target (so a link to a shared CSV stays a link), else
-        the path itself."""
-        return Path(os.path.realpath(self.path)) if self.path.is_symlink() else self.path
+        the path itself; a symlink loop is a :class:`LeaderboardError`."""
+        try:
+            return write_target(self.path, what="leaderboard")
+        except UnsafePathError as e:
+            raise LeaderboardError(str(e)) from None
 
     def _read(self) -> list[dict[str, str]]:
         if not self.path.exists():
+            self._target()  # a symlink loop is an error, not an empty leaderboard
             return []
         if self.path.is_dir():
             raise LeaderboardError(f"expected a leaderboard CSV file, actual value: {str(self.path)!r} is a folder")
@@ -268,7 +284,8 @@ class Leaderboard:
                 f"({len(COLUMNS)} columns), actual header of {str(self.path)!r}: {shown!r}; "
                 f"pass another leaderboard path or move this file away (it was left untouched)"
             )
-        rows = []
+        rows: list[dict[str, str]] = []
+        seen: dict[str, int] = {}
         for i, cells in enumerate(body, start=2):
             if not cells:
                 continue
@@ -281,11 +298,30 @@ class Leaderboard:
                 raise LeaderboardError(f"expected line {i} of {str(self.path)!r} to carry the key of its fields "
                                        f"({want}), actual key: {row['key']!r}; the line was cut or edited: delete "
                                        f"it (its job is rerun) or restore it (the file was left untouched)")
+            self._check_numbers(row, i)
             if legacy:  # an earlier schema: today's columns, today's key
                 row = {c: row.get(c, "") for c in COLUMNS}
                 row["key"] = row_key(row)
+            if row["key"] in seen:  # a pasted copy: shown twice, both at rank 1
+                raise LeaderboardError(f"expected one row per key in {str(self.path)!r}, actual value: line {i} "
+                                       f"repeats line {seen[row['key']]} (key {row['key']}); delete one of them "
+                                       f"(the file was left untouched)")
+            seen[row["key"]] = i
             rows.append(row)
         return rows
+
+    def _check_numbers(self, row: Mapping[str, str], line: int) -> None:
+        """The :data:`NUMERIC` cells of a row read as numbers (or are empty), else an error naming the line."""
+        for c in NUMERIC:
+            v = row.get(c, "")
+            if not v:
+                continue
+            try:
+                float(v)
+            except ValueError:
+                raise LeaderboardError(f"expected a number in column {c!r} on line {line} of {str(self.path)!r}, "
+                                       f"actual value: {v!r}; fix the cell or delete the line (the file was left "
+                                       f"untouched)") from None
 
     def rows(self) -> list[dict[str, str]]:
         """All rows as dicts of strings, in file order."""
@@ -323,24 +359,49 @@ class Leaderboard:
         if not new:
             return []
         self.check_writable()
+        with self._locked():
+            old = self._read()
+            merged = _merge(old, new)
+            self._write_atomic(merged)
+        return [r["key"] for r in new]
+
+    @contextmanager
+    def _locked(self) -> Iterator[None]:
+        """Hold the lock; past :data:`LOCK_NOTICE_S` seconds of waiting say so (``on_wait``: the lock file and
+        its holder), past ``timeout`` give up with one line."""
         from filelock import Timeout
 
+        lock = self._lock()
+        t0 = time.monotonic()
         try:
-            with self._lock():
-                old = self._read()
-                merged = _merge(old, new)
-                self._write_atomic(merged)
+            lock.acquire(timeout=min(LOCK_NOTICE_S, self.timeout))
         except Timeout:
-            raise LeaderboardError(f"expected to lock {str(self.path)!r} within {self.timeout:g} s, actual "
-                                   f"value: another process holds {str(self.path)}.lock; retry or remove it "
-                                   f"if no writer is running") from None
-        return [r["key"] for r in new]
+            holder = lock_holder(lock.lock_file)
+            self._say(f"waiting up to {self.timeout:g} s for the leaderboard lock {lock.lock_file}, held by {holder}")
+            try:
+                lock.acquire(timeout=max(0.0, self.timeout - (time.monotonic() - t0)))
+            except Timeout:
+                raise LeaderboardError(f"expected to lock {str(self.path)!r} within {self.timeout:g} s, actual "
+                                       f"value: {holder} holds {lock.lock_file}; retry when it is done, or remove "
+                                       f"the lock file if that process is gone") from None
+        try:
+            yield
+        finally:
+            lock.release()
+
+    def _say(self, line: str) -> None:
+        if self.on_wait is not None:
+            self.on_wait(line)
+        else:
+            import logging
+
+            logging.getLogger(__name__).warning(line)
 
     def remove(self, keys: Iterable[str]) -> int:
         """Remove rows by key; returns how many were removed."""
         keys = set(keys)
         self.check_writable()
-        with self._lock():
+        with self._locked():
             old = self._read()
             kept = [r for r in old if r["key"] not in keys]
             if len(kept) != len(old):
@@ -352,31 +413,7 @@ class Leaderboard:
         w = csv.DictWriter(buf, fieldnames=list(COLUMNS), lineterminator="\n")
         w.writeheader()
         w.writerows(rows)
-        target = self._target()
-        st = os.stat(target) if target.exists() else None
-        if st is None:
-            umask = os.umask(0)
-            os.umask(umask)
-            mode = 0o666 & ~umask
-        else:
-            mode = stat.S_IMODE(st.st_mode)
-        fd, tmp = tempfile.mkstemp(prefix=f".{target.name}.", suffix=".tmp", dir=str(target.parent))
-        try:
-            with os.fdopen(fd, "w", encoding="utf-8", newline="") as f:
-                f.write(buf.getvalue())
-                f.flush()
-                os.fsync(f.fileno())
-            os.chmod(tmp, mode)  # mkstemp makes 0600: keep the file's mode (a new file gets the umask's)
-            if st is not None and hasattr(os, "chown"):
-                try:
-                    os.chown(tmp, st.st_uid, st.st_gid)
-                except PermissionError:
-                    pass  # only root may give a file away; the writer then owns the new version
-            os.replace(tmp, target)
-        except BaseException:
-            if os.path.exists(tmp):
-                os.unlink(tmp)
-            raise
+        replace_text(self._target(), buf.getvalue(), what="leaderboard")
 
     # ---- analysis -----------------------------------------------------------------------------
     def to_frame(self):
@@ -398,6 +435,22 @@ class Leaderboard:
         """Write the seaborn figures (radius per agent with [r_lo, r_hi] bars; radius vs return) as
         ``<prefix>-radius.png`` and ``<prefix>-radius-vs-return.png``; prefix: the CSV's stem."""
         return plot_leaderboard(self.to_frame(), outdir, prefix=prefix or self.path.stem)
+
+
+#: Seconds a write waits for the lock before it says that it waits (and for whom), and before it gives up.
+LOCK_NOTICE_S = 2.0
+LOCK_TIMEOUT_S = 60.0
+
+
+def _env_timeout() -> float:
+    text = os.environ.get("ROA_GYM_LOCK_TIMEOUT", "")
+    try:
+        v = float(text) if text else LOCK_TIMEOUT_S
+    except ValueError:
+        v = math.nan
+    if not (math.isfinite(v) and v >= 0):
+        raise LeaderboardError(f"expected $ROA_GYM_LOCK_TIMEOUT a number of seconds >= 0, actual value: {text!r}")
+    return v
 
 
 def _merge(old: list[dict[str, str]], new: list[dict[str, str]]) -> list[dict[str, str]]:

@@ -13,9 +13,11 @@ Example:
 from __future__ import annotations
 
 import datetime as _dt
+import fcntl
 import json
 import math
 import os
+import stat
 import tempfile
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field, replace
@@ -24,7 +26,7 @@ from pathlib import Path
 from typing import Any
 
 from roa_gym.criteria import describe_estimate, explain_equilibrium_failure
-from roa_gym.paths import file_sha256
+from roa_gym.paths import check_replaceable, file_sha256, replace_text
 from roa_gym.search import FLAGS, ROAEstimate, jsonable
 from roa_gym.specs import spec_from_dict
 
@@ -193,37 +195,40 @@ class Scorecard:
         return cls.from_dict(json.loads(text))
 
     def save(self, path: str | os.PathLike, *, overwrite: bool = False) -> Path:
-        """Write the JSON atomically. Refuses to replace an existing file unless ``overwrite``; the
-        refusal is atomic too (the file is linked into place, which fails if the path exists), so of two
-        saves to one new path exactly one succeeds."""
+        """Write the JSON whole or not at all (:func:`roa_gym.paths.replace_text`: a temporary file renamed into
+        place and removed on any failure). Refuses to replace an existing file unless ``overwrite``; the refusal
+        is atomic too (the file is linked into place, which fails if the path exists), so of two saves to one new
+        path exactly one succeeds. With ``overwrite`` a symlink is written through to its target and the file
+        keeps its mode; a FIFO, device, socket or hard-linked file is refused, untouched."""
         path = Path(path)
         check_out_path(path)
-        if path.exists() and not overwrite:
+        if os.path.lexists(path) and not overwrite:
             raise FileExistsError(f"expected a new scorecard path, actual value: {str(path)!r} exists; "
                                   f"pass another --out or remove it")
-        path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-        tmp.write_text(self.to_json() + "\n", encoding="utf-8")
         try:
-            if overwrite:
-                os.replace(tmp, path)
-                return path
-            try:
-                os.link(tmp, path)
-            except FileExistsError:
-                raise FileExistsError(f"expected a new scorecard path, actual value: {str(path)!r} exists (written "
-                                      f"meanwhile by another run); pass another --out or remove it") from None
-            except OSError:  # a filesystem without hard links: replace, after the check above
-                os.replace(tmp, path)
-        finally:
-            if tmp.exists():
-                tmp.unlink()
+            replace_text(path, self.to_json() + "\n", what="scorecard", exclusive=not overwrite)
+        except FileExistsError:
+            raise FileExistsError(f"expected a new scorecard path, actual value: {str(path)!r} exists (written "
+                                  f"meanwhile by another run); pass another --out or remove it") from None
         return path
 
     @classmethod
     def load(cls, path: str | os.PathLike) -> Scorecard:
-        """Read a scorecard JSON file."""
-        return cls.from_json(Path(path).read_text(encoding="utf-8"))
+        """Read a scorecard JSON file.
+
+        Raises:
+            ValueError: the file is empty (claimed by a run that was killed) or not a scorecard's JSON, one line.
+        """
+        text = Path(path).read_text(encoding="utf-8")
+        if not text.strip():
+            raise ValueError(f"expected a scorecard JSON file, actual value: {str(path)!r} is empty (claimed by an "
+                             f"evaluate run that was killed before it finished); rerun the evaluation with this "
+                             f"--out, which takes the empty file over")
+        try:
+            return cls.from_json(text)
+        except json.JSONDecodeError as e:
+            raise ValueError(f"expected a scorecard JSON file, actual value: {str(path)!r} is not JSON ({e})") \
+                from None
 
     def comparable(self) -> dict[str, Any]:
         """:meth:`to_dict` without what legitimately varies between identical runs (wall times,
@@ -319,24 +324,41 @@ def check_out_path(path: str | os.PathLike, *, what: str = "scorecard") -> None:
     if not mode & 0o222 or not os.access(folder, os.W_OK | os.X_OK):
         raise PermissionError(f"expected a writable folder for the {what} {str(path)!r}, actual value: "
                               f"{str(folder)!r} is read-only (mode {mode:04o}); chmod u+w it or pass another path")
+    if os.path.lexists(path):
+        check_replaceable(path, what=what)  # a FIFO, device, socket, hard-linked file or symlink loop: refused
 
 
 @dataclass
 class Claim:
-    """A new output path claimed before the work that fills it: an empty file created exclusively (so a second run
-    given the same path stops at once), and the folders made for it. :meth:`release` undoes it if the run fails."""
+    """A new output path claimed before the work that fills it: an empty file, made exclusively and locked
+    (``flock``) for as long as this process holds it, and the folders made for it. A second run given the same
+    path stops at once; a claim whose run was killed (``kill -9``: its lock is gone with it) is taken over by the
+    next run (:func:`claim_path`). :meth:`release` undoes it if the run fails."""
 
     path: Path
     made: list[Path] = field(default_factory=list)
+    fd: int | None = None
 
     def release(self) -> None:
-        """Remove the claim while it is still empty, and the folders made for it (the run failed)."""
+        """Remove the claim while it is still ours and empty, and the folders made for it (the run failed)."""
         try:
-            if self.path.is_file() and self.path.stat().st_size == 0:
+            if self.fd is not None and _same_file(self.fd, self.path) and self.path.stat().st_size == 0:
                 self.path.unlink()
         except OSError:
             pass
+        self.close()
         _remove_folders(self.made)
+
+    def close(self) -> None:
+        """Let go of the lock (the scorecard is saved: the claim's file was replaced)."""
+        fd, self.fd = self.fd, None
+        if fd is not None:
+            os.close(fd)
+
+
+def _same_file(fd: int, path: Path) -> bool:
+    a, b = os.fstat(fd), os.stat(path, follow_symlinks=False)
+    return (a.st_dev, a.st_ino) == (b.st_dev, b.st_ino)
 
 
 def _remove_folders(made: list[Path]) -> None:
@@ -348,11 +370,46 @@ def _remove_folders(made: list[Path]) -> None:
         pass
 
 
+def claim_state(path: str | os.PathLike) -> str:
+    """What is at an output path, for a run about to claim it: ``"free"`` (nothing), ``"stale"`` (an empty regular
+    file nobody holds: the claim of a run that was killed, or an empty file; a claim takes it over, losing
+    nothing), ``"held"`` (the claim of a run still going) or ``"taken"`` (anything else: a file with content, a
+    link, a special file)."""
+    path = Path(path)
+    if not os.path.lexists(path):
+        return "free"
+    fd = _open_empty(path)
+    if fd is None:
+        return "taken"
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        return "held"
+    finally:
+        os.close(fd)
+    return "stale"
+
+
+def _open_empty(path: Path) -> int | None:
+    """A read descriptor on ``path`` if it is an empty regular file with one name (not through a link; a FIFO is not
+    waited on), else None."""
+    try:
+        fd = os.open(path, os.O_RDONLY | os.O_NOFOLLOW | os.O_NONBLOCK)
+    except OSError:
+        return None
+    st = os.fstat(fd)
+    if not stat.S_ISREG(st.st_mode) or st.st_size or st.st_nlink != 1:
+        os.close(fd)
+        return None
+    return fd
+
+
 def claim_path(path: str | os.PathLike) -> Claim:
-    """Claim a new output path (:class:`Claim`).
+    """Claim a new output path (:class:`Claim`): a locked empty file is linked into place (atomic: it fails if
+    the name exists), or a stale claim found there (:func:`claim_state`) is locked and taken over.
 
     Raises:
-        FileExistsError: the path exists (created meanwhile by another run), with a one-line message.
+        FileExistsError: the path is taken, or held by a run still in progress, with a one-line message.
     """
     path = Path(path)
     made = []
@@ -363,12 +420,60 @@ def claim_path(path: str | os.PathLike) -> Claim:
     for d in reversed(made):
         d.mkdir(exist_ok=True)
     try:
-        os.close(os.open(path, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o666))
-    except FileExistsError:
+        fd = _new_claim(path)
+        if fd is None:
+            fd = _take_over(path)
+    except BaseException:
         _remove_folders(made)
+        raise
+    return Claim(path, made, fd)
+
+
+def _new_claim(path: Path) -> int | None:
+    """A locked empty file at the new name ``path`` (its descriptor), None if the name exists."""
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".claim", dir=str(path.parent))
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX)
+        umask = os.umask(0)
+        os.umask(umask)
+        os.fchmod(fd, 0o666 & ~umask)  # the scorecard later renamed over it keeps this mode
+        try:
+            os.link(tmp, path)
+        except FileExistsError:
+            os.close(fd)
+            return None
+        except OSError:  # a filesystem without hard links: create the name exclusively, then lock it
+            os.close(fd)
+            try:
+                fd = os.open(path, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o666)
+            except FileExistsError:
+                return None
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        return fd
+    except BaseException:
+        os.close(fd)
+        raise
+    finally:
+        os.unlink(tmp)
+
+
+def _take_over(path: Path) -> int:
+    """Lock the stale claim at ``path`` (an empty file whose run is gone) for this run; its descriptor."""
+    fd = _open_empty(path)
+    if fd is None:
         raise FileExistsError(f"expected a new --out path, actual value: {str(path)!r} was created meanwhile "
-                              f"(another run with the same --out?); pass another --out") from None
-    return Claim(path, made)
+                              f"(another run with the same --out?); pass another --out")
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        os.close(fd)
+        raise FileExistsError(f"expected a new --out path, actual value: {str(path)!r} exists, claimed by another "
+                              f"evaluate run still in progress; wait for it or pass another --out") from None
+    if not _same_file(fd, path) or os.fstat(fd).st_size:  # replaced or written meanwhile
+        os.close(fd)
+        raise FileExistsError(f"expected a new --out path, actual value: {str(path)!r} was written meanwhile by "
+                              f"another run; pass another --out")
+    return fd
 
 
 def save_new(card: Scorecard, base: str | os.PathLike, *, tries: int = 100) -> Path:
@@ -388,11 +493,19 @@ def save_new(card: Scorecard, base: str | os.PathLike, *, tries: int = 100) -> P
 
 
 def rescue(card: Scorecard) -> Path:
-    """Write a scorecard that could not be saved where asked into the temporary folder; its path (say it)."""
+    """Write a scorecard that could not be saved where asked into the temporary folder; its path (say it).
+
+    Raises:
+        OSError: that write failed too (a full disk, ``ulimit -f``); the partial file is removed.
+    """
     name = "".join(c if c.isalnum() or c in "-_." else "_" for c in card.agent.name)
     fd, path = tempfile.mkstemp(prefix=f"roa-gym-scorecard-{name}-", suffix=".json")
-    with os.fdopen(fd, "w", encoding="utf-8") as f:
-        f.write(card.to_json() + "\n")
+    try:
+        with os.fdopen(fd, "w", encoding="utf-8") as f:
+            f.write(card.to_json() + "\n")
+    except BaseException:
+        os.unlink(path)
+        raise
     return Path(path)
 
 

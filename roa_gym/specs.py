@@ -87,6 +87,33 @@ def wrap_angle(a: np.ndarray) -> np.ndarray:
     return np.where(w == -np.pi, np.pi, w)
 
 
+#: The longest horizon T a spec, a task file, a suite or ``--horizon`` may ask for: 200 times the longest of the
+#: shipped tasks (500). A rollout costs T steps per state, so ``--horizon 1e9`` sat at its first level for hours.
+MAX_HORIZON = 100_000
+
+
+def check_int(v: Any, name: str, lo: int, hi: int | None = None) -> int:
+    """An integer setting in ``[lo, hi]`` (``7.0`` reads as 7), or a one-line :class:`SpecError`: ``7.9``,
+    ``true``, ``"7"``, NaN and values out of range are refused, not rounded."""
+    ok = not isinstance(v, bool) and isinstance(v, (int, np.integer, float, np.floating))
+    f = float(v) if ok else math.nan
+    if not (math.isfinite(f) and f == int(f) and f >= lo):
+        raise SpecError(f"expected {name} >= {lo} (an integer), actual value: {v!r}")
+    if hi is not None and f > hi:
+        why = " (a cost guard: each rollout takes T steps)" if name.startswith("horizon") else ""
+        raise SpecError(f"expected {name} <= {hi}{why}, actual value: {v!r}")
+    return int(f)
+
+
+def _check_number(v: Any, name: str) -> float:
+    """A finite number > 0 (not a bool), or a one-line :class:`SpecError`."""
+    ok = not isinstance(v, bool) and isinstance(v, (int, np.integer, float, np.floating))
+    f = float(v) if ok else math.nan
+    if not (math.isfinite(f) and f > 0):
+        raise SpecError(f"expected {name} > 0 (a finite number), actual value: {v!r}")
+    return f
+
+
 def _as_tuple(x: Any, name: str, n: int | None = None) -> tuple[float, ...]:
     arr = np.asarray(x, dtype=float).reshape(-1)
     if n is not None and arr.shape[0] != n:
@@ -132,17 +159,22 @@ class StateSpec:
     _cache: dict = field(default_factory=dict, repr=False, compare=False, hash=False)
 
     def __post_init__(self) -> None:
-        names = tuple(str(s) for s in self.names)
+        if isinstance(self.names, str) or not all(isinstance(s, str) for s in self.names):
+            raise SpecError(f"expected names as a list of strings, one per coordinate, actual value: {self.names!r}")
+        names = tuple(self.names)
         n = len(names)
         if n == 0:
             raise SpecError("expected at least one state coordinate, actual value: names=()")
         set_ = object.__setattr__
         set_(self, "names", names)
         set_(self, "equilibrium", _as_tuple(self.equilibrium, "equilibrium", n))
-        periodic = tuple(int(i) for i in self.periodic)
-        for i in periodic:
-            if not 0 <= i < n:
-                raise SpecError(f"expected periodic indices in [0, {n}), actual value: {periodic!r}")
+        if isinstance(self.periodic, (str, bytes)):
+            raise SpecError(f"expected periodic as a list of coordinate indices, actual value: {self.periodic!r}")
+        try:
+            periodic = tuple(check_int(i, "periodic index", 0, n - 1) for i in self.periodic)
+        except SpecError:
+            raise SpecError(f"expected periodic indices in [0, {n}) (integers), actual value: "
+                            f"{list(self.periodic)!r}") from None
         set_(self, "periodic", periodic)
         low = _as_tuple(self.low, "low", n) if self.low is not None else (-math.inf,) * n
         high = _as_tuple(self.high, "high", n) if self.high is not None else (math.inf,) * n
@@ -151,6 +183,13 @@ class StateSpec:
             raise SpecError(
                 f"expected low < equilibrium < high, actual value: low={low}, equilibrium={xe}, high={high}"
             )
+        wide = [i for i, (lo, hi) in enumerate(zip(low, high)) if math.isfinite(lo) and math.isfinite(hi)
+                and not math.isfinite(hi - lo)]
+        if wide:
+            i = wide[0]
+            raise SpecError(f"expected a box whose width high - low is a finite number, actual value: {names[i]} in "
+                            f"[{low[i]:g}, {high[i]:g}] (the width overflows); give a smaller box, or 'inf' for an "
+                            f"unbounded coordinate")
         set_(self, "low", low)
         set_(self, "high", high)
         if self.scale is not None:
@@ -158,16 +197,15 @@ class StateSpec:
             if any(not (s > 0 and math.isfinite(s)) for s in scale):
                 raise SpecError(f"expected positive finite scale, actual value: {scale!r}")
             set_(self, "scale", scale)
-        if int(self.horizon) < 1:
-            raise ValueError(f"expected horizon T >= 1, actual value: {self.horizon!r}")
-        set_(self, "horizon", int(self.horizon))
-        if not (float(self.delta) > 0 and math.isfinite(self.delta)):
-            raise ValueError(f"expected delta > 0, actual value: {self.delta!r}")
-        set_(self, "delta", float(self.delta))
-        if not float(self.divergence_bound) > 0:
+        set_(self, "horizon", check_int(self.horizon, "horizon T", 1, MAX_HORIZON))
+        set_(self, "delta", _check_number(self.delta, "delta"))
+        if isinstance(self.divergence_bound, bool) or not float(self.divergence_bound) > 0:
             raise SpecError(f"expected divergence_bound > 0, actual value: {self.divergence_bound!r}")
         set_(self, "divergence_bound", float(self.divergence_bound))
-        axes = tuple(int(a) for a in self.slice_axes)
+        if not isinstance(self.termination_is_failure, (bool, np.bool_)):
+            raise SpecError(f"expected termination_is_failure true or false, actual value: "
+                            f"{self.termination_is_failure!r}")
+        axes = tuple(check_int(a, "slice axis", 0) for a in self.slice_axes)
         if len(axes) != 2 or axes[0] == axes[1] or not all(0 <= a < n for a in axes):
             if n == 1:
                 axes = (0, 0)
@@ -175,7 +213,7 @@ class StateSpec:
                 raise SpecError(f"expected two distinct slice axes in [0, {n}), actual value: {axes!r}")
         set_(self, "slice_axes", axes)
         if self.tail_from is not None:
-            set_(self, "tail_from", int(self.tail_from))
+            set_(self, "tail_from", check_int(self.tail_from, "tail_from", 1, MAX_HORIZON))
         if self.units is not None:
             units = self.units
             if isinstance(units, str) or len(tuple(units)) != n or not all(isinstance(u, str) for u in units):
@@ -449,7 +487,13 @@ def spec_from_dict(d: Mapping[str, Any], base: StateSpec | None = None) -> State
     kw: dict[str, Any] = {}
     for k, v in d.items():
         if k in ("low", "high", "scale", "equilibrium") and v is not None:
-            v = [_parse_float(e) for e in v]
+            if isinstance(v, (str, bytes)) or not isinstance(v, (list, tuple)):
+                raise SpecError(f"expected [spec] {k} as a list of numbers, one per coordinate, actual value: {v!r}")
+            try:
+                v = [_parse_float(e) for e in v]
+            except (TypeError, ValueError):
+                raise SpecError(f"expected [spec] {k} as a list of numbers ('inf', 'pi' allowed), actual value: "
+                                f"{v!r}") from None
         kw[k] = tuple(v) if isinstance(v, list) else v
     if base is None:
         return StateSpec(**kw)
@@ -478,6 +522,8 @@ def _parse_float(v: Any) -> float:
             return math.pi
         if s in ("-pi",):
             return -math.pi
+    if isinstance(v, bool):
+        raise ValueError(f"expected a number, actual value: {v!r}")
     return float(v)
 
 

@@ -157,13 +157,57 @@ def _check(raw: dict, path: Path) -> None:
                                    f"{'table' if kind is dict else 'list'} in {str(path)!r}, actual value: "
                                    f"{raw[key]!r}")
     check_keys(raw.get("suite", {}), _SUITE_KEYS, where="[suite]", file=path, error=LeaderboardError)
+    _check_head(raw.get("suite", {}), path)
     check_keys(raw.get("protocol", {}), SETTING_KEYS, where="[protocol]", file=path, error=LeaderboardError)
+    _check_seeds(raw.get("protocol", {}), "[protocol]", path)
     _check_settings_entries(raw, path)
+    _check_task_names(raw.get("tasks"), "the top-level tasks", path)
     for i, a in enumerate(raw.get("agents", []), start=1):
         if not isinstance(a, dict):
             raise LeaderboardError(f"expected [[agents]] entry {i} to be a table in {str(path)!r}, actual value: "
                                    f"{a!r}")
         check_keys(a, _AGENT_ENTRY_KEYS, where=f"[[agents]] entry {i}", file=path, error=LeaderboardError)
+        for key in ("path", "glob", "task"):
+            if key in a and not isinstance(a[key], str):
+                raise LeaderboardError(f"expected {key} in [[agents]] entry {i} of {str(path)!r} to be a string, "
+                                       f"actual value: {a[key]!r}")
+        _check_task_names(a.get("tasks"), f"tasks in [[agents]] entry {i}", path)
+
+
+def _check_head(head: dict, path: Path) -> None:
+    """The ``[suite]`` table's values: text (paths, names; figures may be "none"), slices true or false."""
+    for key in _SUITE_KEYS:
+        if key not in head:
+            continue
+        v = head[key]
+        if key == "slices" and not isinstance(v, bool):
+            raise LeaderboardError(f"expected slices in [suite] of {str(path)!r} to be true or false, actual "
+                                   f"value: {v!r}")
+        if key != "slices" and (not isinstance(v, str) or (key != "description" and not v.strip())):
+            what = "a folder path or \"none\"" if key == "figures" else "a path" if key in (
+                "root", "leaderboard", "scorecards") else "a string"
+            raise LeaderboardError(f"expected {key} in [suite] of {str(path)!r} to be {what}, actual value: {v!r}")
+
+
+def _check_task_names(tasks: object, where: str, path: Path) -> None:
+    """A list of task names (a string alone would be read letter by letter: unknown task 'p')."""
+    if tasks is None:
+        return
+    if not (isinstance(tasks, list) and all(isinstance(t, str) and t for t in tasks)):
+        hint = f" (write tasks = [{tasks!r}], or task = {tasks!r})" if isinstance(tasks, str) else ""
+        raise LeaderboardError(f"expected {where} of {str(path)!r} to be a list of task names, actual value: "
+                               f"{tasks!r}{hint}")
+
+
+def _check_seeds(table: dict, where: str, path: Path) -> None:
+    """``seeds``: an integer >= 0 or a list of them (0.5 used to run as seed 0; the CLI refuses --seed 1.5)."""
+    if not isinstance(table, dict) or "seeds" not in table:
+        return
+    seeds = table["seeds"]
+    items = seeds if isinstance(seeds, list) else [seeds]
+    if not items or not all(isinstance(v, int) and not isinstance(v, bool) and v >= 0 for v in items):
+        raise LeaderboardError(f"expected seeds in {where} of {str(path)!r} to be an integer >= 0 or a non-empty "
+                               f"list of them, actual value: {seeds!r}")
 
 
 def suite_from_raw(path: Path, raw: dict) -> Suite:
@@ -263,6 +307,7 @@ def _check_settings_entries(raw: dict, path: Path) -> None:
     for i, s in enumerate(raw.get("settings", []), start=1):
         where = f"[[settings]] entry {i}"
         check_keys(s, (*SETTING_KEYS, "tasks"), where=where, file=path, error=LeaderboardError)
+        _check_seeds(s, where, path)
         only = s.get("tasks")
         if only is not None and not (isinstance(only, list) and only and all(isinstance(t, str) for t in only)):
             raise LeaderboardError(f"expected tasks in {where} of {str(path)!r} to be a list of task names (the "
@@ -286,6 +331,7 @@ def protocol_cells(path: str | os.PathLike, task: str | None = None) -> tuple[li
     else:
         check_keys(raw, _SUITE_TABLES, where="the top level (tables)", file=path, error=LeaderboardError)
         check_keys(raw.get("protocol", {}), SETTING_KEYS, where="[protocol]", file=path, error=LeaderboardError)
+        _check_seeds(raw.get("protocol", {}), "[protocol]", path)
         _check_settings_entries(raw, path)
         tasks = []
     return _cells(dict(raw.get("protocol", {})), [dict(s) for s in raw.get("settings", [])], task), tasks

@@ -10,11 +10,27 @@ torch work (an SB3 training run around the callback) keeps its setting.
 
 from __future__ import annotations
 
+import os
 from collections.abc import Iterator
 from contextlib import contextmanager
 
 #: Torch threads of an evaluation unless told otherwise (measured: see the module's docstring).
 DEFAULT_THREADS = 1
+
+
+def cap_threads(n: int, *, what: str = "threads") -> tuple[int, str]:
+    """``n`` torch threads capped at this machine's CPU cores, and the warning to show when it was capped ("" if
+    not). Torch and OpenBLAS start a thread each: 100000 used up the process limit and crashed, 5000 crawled.
+
+    Example:
+        >>> cap_threads(1)
+        (1, '')
+    """
+    cores = os.cpu_count() or 1
+    if n <= cores:
+        return n, ""
+    return cores, (f"{what} {n} is more than the {cores} CPU cores here; using {cores} (more threads than cores only "
+                   f"wait on each other)")
 
 
 @contextmanager
@@ -35,6 +51,11 @@ def torch_threads(n: int | None = DEFAULT_THREADS) -> Iterator[None]:
         return
     if isinstance(n, bool) or not isinstance(n, int) or n < 1:
         raise ValueError(f"expected threads an int >= 1 or None, actual value: {n!r}")
+    n, warning = cap_threads(n)
+    if warning:
+        import logging
+
+        logging.getLogger(__name__).warning(warning)
     import torch  # deferred: `import roa_gym` stays light
     before = torch.get_num_threads()
     torch.set_num_threads(n)
@@ -44,4 +65,4 @@ def torch_threads(n: int | None = DEFAULT_THREADS) -> Iterator[None]:
         torch.set_num_threads(before)
 
 
-__all__ = ["DEFAULT_THREADS", "torch_threads"]
+__all__ = ["DEFAULT_THREADS", "cap_threads", "torch_threads"]

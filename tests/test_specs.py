@@ -70,9 +70,9 @@ def test_validation_messages():
         s.check_C(np.eye(3))
     with pytest.raises(ValueError, match=re.escape("expected an invertible C")):
         s.check_C(np.array([[1.0, 2.0], [2.0, 4.0]]))
-    with pytest.raises(ValueError, match=re.escape("expected delta > 0, actual value: 0")):
+    with pytest.raises(ValueError, match=re.escape("expected delta > 0 (a finite number), actual value: 0")):
         StateSpec(names=("a",), equilibrium=(0.0,), delta=0)
-    with pytest.raises(ValueError, match=re.escape("expected horizon T >= 1, actual value: 0")):
+    with pytest.raises(ValueError, match=re.escape("expected horizon T >= 1 (an integer), actual value: 0")):
         StateSpec(names=("a",), equilibrium=(0.0,), horizon=0)
 
 
