@@ -33,7 +33,9 @@ import json
 import math
 import os
 import re
+import signal
 import sys
+import threading
 import time
 from pathlib import Path
 from typing import Any
@@ -49,13 +51,14 @@ from roa_gym.paths import shipped_dir, write_text_atomic
 from roa_gym.report import markdown_table, render_table
 from roa_gym.reproduce import EXPERIMENTS
 from roa_gym.scaling import search_scaling
-from roa_gym.scorecard import Claim, Scorecard, check_out_path, claim_path, rescue, save_new
+from roa_gym.scorecard import Claim, Scorecard, check_out_path, claim_path, claim_state, rescue, save_new
 from roa_gym.search import estimate_roa
 from roa_gym.specs import norm_label
 from roa_gym.suite_file import cell_seeds, load_suite, protocol_cells
 from roa_gym.suites import run_suite
 from roa_gym.systems.pendulum import yin_nn_controller  # noqa: F401  (the name older sources give: roa_gym.cli:...)
 from roa_gym.tasks import BARE_FAMILIES, bare_env_ids, list_tasks, load_task
+from roa_gym.threads import cap_threads
 from roa_gym.train import train
 
 #: The embedded default main job: a shipped agent on its shipped task.
@@ -481,7 +484,11 @@ def cmd_evaluate(a: argparse.Namespace) -> int:
     task_name = a.task or _agent_task(agent) or DEFAULT_TASK
     if a.out is not None:
         out = Path(a.out)
-        if out.exists() and not a.overwrite:
+        state = claim_state(out)
+        if state == "held":
+            raise CLIError(f"expected a new --out path, actual value: {a.out!r} exists, claimed by another evaluate "
+                           f"run still in progress; wait for it or pass another --out")
+        if state == "taken" and not a.overwrite and os.path.lexists(out):
             raise CLIError(f"expected a new --out path, actual value: {a.out!r} exists; pass --overwrite or another "
                            f"--out")
         if out.is_dir():
@@ -517,7 +524,7 @@ def cmd_evaluate(a: argparse.Namespace) -> int:
                  f"restarts={st['restarts']}, seed={plan.seed}, {plan.episodes} episodes")
         # a new --out is claimed before the first rollout, so a second run given the same path stops here
         try:
-            claim = claim_path(a.out) if a.out is not None and not Path(a.out).exists() else None
+            claim = claim_path(a.out) if a.out is not None and claim_state(a.out) in ("free", "stale") else None
         except FileExistsError as e:
             raise CLIError(str(e)) from None
         try:
@@ -526,20 +533,20 @@ def cmd_evaluate(a: argparse.Namespace) -> int:
             if claim is not None:
                 claim.release()
             raise
-        print(card.to_json() if a.json else card.to_markdown())
-        if task.origin and not a.json:
-            print(f"\nTask defaults: {task.origin}.")
-        if getattr(a, "profile", False):
-            for line in _profile_lines(card):
-                print(line)
-        out, failed = _save_card(a, card, task, claim)
+        out, failed = _save_card(a, card, task, claim)  # saved before it is shown: a closed stdout loses nothing
         problems += failed
-        saved.append(out)
-        _info(a, f"saved scorecard: {out}")
+        if out is not None:  # else its JSON went to stdout, or nowhere: the problem line says so
+            problems += _show(card.to_json() if a.json else card.to_markdown(),
+                              *([f"\nTask defaults: {task.origin}."] if task.origin and not a.json else []),
+                              *(_profile_lines(card) if getattr(a, "profile", False) else []))
+            saved.append(out)
+            _info(a, f"saved scorecard: {out}")
         if a.leaderboard:
 
             try:
-                keys = Leaderboard(a.leaderboard).upsert(rows_from_scorecard(card, out))
+                keys = Leaderboard(a.leaderboard, on_wait=lambda m: print(f"roa-gym: {m}", file=sys.stderr,
+                                                                          flush=True)).upsert(
+                    rows_from_scorecard(card, out))
             except (LeaderboardError, OSError) as e:
                 problems.append(f"the leaderboard {a.leaderboard!r} was not updated ({' '.join(str(e).split())}); "
                                 f"fix it and rerun to add the rows")
@@ -547,9 +554,9 @@ def cmd_evaluate(a: argparse.Namespace) -> int:
                 _info(a, f"leaderboard {a.leaderboard}: upserted {len(keys)} row(s) ({', '.join(keys)})")
     _info(a, f"done in {time.perf_counter() - t0:.1f} s")
     if problems:
-        where = (f"the computed scorecard is saved at {saved[0]}" if len(saved) == 1 else
-                 f"the computed scorecards are saved at {', '.join(map(str, saved))}")
-        raise CLIError(f"{'; '.join(problems)}; {where}")
+        where = ("" if not saved else f"; the computed scorecard is saved at {saved[0]}" if len(saved) == 1 else
+                 f"; the computed scorecards are saved at {', '.join(map(str, saved))}")
+        raise CLIError(f"{'; '.join(problems)}{where}")
     return 0
 
 
@@ -615,13 +622,16 @@ def _check_out(path: Path, what: str) -> None:
         raise CLIError(str(e)) from None
 
 
-def _save_card(a: argparse.Namespace, card: Any, task: Any, claim: Claim | None) -> tuple[Path, list[str]]:
+def _save_card(a: argparse.Namespace, card: Any, task: Any, claim: Claim | None) -> tuple[Path | None, list[str]]:
     """Save the scorecard where asked (the claimed --out, else a new name under roa-gym-out/scorecards); if that
-    fails now, in the temporary folder, and say so."""
+    fails now, in the temporary folder, and say so; if that fails too (a full disk, ``ulimit -f``), print its JSON
+    on stdout. Nothing half-written is left behind."""
     try:
         if a.out is not None:
             out = Path(a.out)
             card.save(out, overwrite=a.overwrite or claim is not None)
+            if claim is not None:
+                claim.close()
             return out, []
         stamp = time.strftime("%Y%m%dT%H%M%S", time.gmtime())
         return save_new(card, DEFAULT_OUT_DIR / "scorecards" / (
@@ -629,8 +639,38 @@ def _save_card(a: argparse.Namespace, card: Any, task: Any, claim: Claim | None)
     except OSError as e:
         if claim is not None:
             claim.release()
-        return rescue(card), [f"could not write the scorecard to {a.out or DEFAULT_OUT_DIR} "
-                              f"({' '.join(str(e).split())})"]
+        problem = f"could not write the scorecard to {a.out or DEFAULT_OUT_DIR} ({_os_error_text(e)})"
+    try:
+        return rescue(card), [problem]
+    except OSError as e:
+        problem += f", nor to the temporary folder ({_os_error_text(e)})"
+    if _show(card.to_json()):
+        return None, [f"{problem}, nor on stdout: the result is lost"]
+    return None, [f"{problem}; its JSON is printed on stdout instead"]
+
+
+def _show(*lines: str) -> list[str]:
+    """Print the lines on stdout; a stdout that cannot take them (a closed pipe, a full disk, ``ulimit -f``) is a
+    problem line (the run's one error line says it), not a traceback."""
+    try:
+        for line in lines:
+            print(line)
+        sys.stdout.flush()
+    except OSError as e:
+        try:  # nothing more goes there, and the flush at exit does not fail again
+            os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        except (OSError, ValueError):
+            pass
+        return [f"could not print the scorecard on stdout ({_os_error_text(e)})"]
+    return []
+
+
+def _os_error_text(e: OSError) -> str:
+    """An OSError as a short line: its own message, or the system's text for its errno (``File too large``)."""
+    text = " ".join(str(e).split())
+    if e.errno and e.strerror and not getattr(e, "filename", None) and text.startswith("[Errno"):
+        return e.strerror
+    return text
 
 
 def _warn_workers(a: argparse.Namespace) -> None:
@@ -953,12 +993,16 @@ def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     prog = f"roa-gym {args.command}" + (f" {args.lb_command}" if args.command == "leaderboard" else "")
+    threads, warning = cap_threads(int(args.threads), what="--threads")
+    if warning:
+        print(f"roa-gym: warning: {warning}", file=sys.stderr)
     try:
         import torch
 
-        torch.set_num_threads(int(args.threads))
+        torch.set_num_threads(threads)
     except ImportError:  # pragma: no cover
         pass
+    _stop_on_signals()
 
     # User errors: the project's own error classes, the ValueErrors of the API's argument checks, and the
     # OSErrors of the paths given. A TypeError or KeyError is a bug in roa_gym: its traceback is shown.
@@ -971,9 +1015,29 @@ def main(argv: list[str] | None = None) -> int:
         msg = " ".join(str(e).split()) or type(e).__name__
         sys.stderr.write(f"{prog}: error: {msg}\n")
         return 2
-    except KeyboardInterrupt:
-        sys.stderr.write(f"{prog}: interrupted\n")
-        return 130
+    except KeyboardInterrupt as e:
+        signum = getattr(e, "signum", signal.SIGINT)
+        how = "interrupted" if signum == signal.SIGINT else f"stopped by {signal.Signals(signum).name}"
+        sys.stderr.write(f"{prog}: {how}; nothing half-written was left behind\n")
+        return 128 + signum
+
+
+class Stopped(KeyboardInterrupt):
+    """SIGTERM or SIGHUP, raised where the main thread is, so that it unwinds as Ctrl-C does: the claimed --out
+    released, the workers stopped, temporary files removed (exit status 128 + the signal's number)."""
+
+    def __init__(self, signum: int) -> None:
+        super().__init__(signal.Signals(signum).name)
+        self.signum = signum
+
+
+def _stop_on_signals() -> None:
+    def stop(signum: int, frame: Any) -> None:
+        raise Stopped(signum)
+
+    if threading.current_thread() is threading.main_thread():
+        for sig in (signal.SIGTERM, signal.SIGHUP):
+            signal.signal(sig, stop)
 
 
 if __name__ == "__main__":  # pragma: no cover
