@@ -23,7 +23,7 @@ system-deps:
 # any torch>=2.2 works.
 install: system-deps
 	$(PIP) install -q "torch==2.13.0"
-	$(PIP) install -q -e ".[dev,docs,ray,tensorboard,video]"
+	$(PIP) install -q -e ".[dev,docs,ray,tensorboard,video,hub,onnx]"
 
 # The docs site (mkdocs.yml, docs/) into roa-gym-out/site/; --strict fails on a broken link or reference.
 .PHONY: docs

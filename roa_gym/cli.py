@@ -158,7 +158,8 @@ def _add_evaluate(sub: Any, common: argparse.ArgumentParser) -> None:
     ev = sub.add_parser("evaluate", parents=[common], help="evaluate one agent on one task, print + save its scorecard",
                         description="Evaluate one agent on one task: return, ROA radius per norm, provenance. With "
                                     "no options: the shipped default agent on its task.")
-    ev.add_argument("--agent", help="agent bundle, SB3 zip, rl-zoo run folder, TorchScript file, module:callable, or "
+    ev.add_argument("--agent", help="agent bundle, SB3 zip, rl-zoo run folder, TorchScript file, ONNX file, "
+                                    "hf://ORG/REPO[/FILE] (Hugging Face Hub), module:callable, or "
                                     "'none' (autonomous). Default: the shipped Yin NN controller")
     ev.add_argument("--task", help=f"envs/NAME.toml, a task NAME (see `roa-gym envs`) or an env id "
                                    f"(default {DEFAULT_TASK}, or the agent bundle's task)")
@@ -407,9 +408,9 @@ def _agent_task(agent: str | None) -> str | None:
 
 
 def _check_agent_exists(agent: str | None) -> None:
-    if agent is None:
+    if agent is None or agent.startswith("hf://"):  # a Hugging Face Hub address: the loader fetches it
         return
-    looks_like_path = ("/" in agent or os.sep in agent or agent.endswith((".zip", ".pt", ".ts", ".toml"))
+    looks_like_path = ("/" in agent or os.sep in agent or agent.endswith((".zip", ".pt", ".ts", ".toml", ".onnx"))
                        or not re.match(r"^[A-Za-z_][\w.]*:[A-Za-z_][\w.]*$", agent))
     if looks_like_path and not os.path.exists(agent):
         raise CLIError(f"expected --agent to be an existing bundle folder, SB3 zip, rl-zoo run folder, TorchScript "

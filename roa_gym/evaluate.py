@@ -222,6 +222,8 @@ def _agent_name(path: str, card: Any) -> str:
 
 
 def _source_text(agent: Any) -> str:
+    if isinstance(agent, str) and agent.startswith("hf://"):
+        return agent  # a Hugging Face Hub address, not a path (Path would fold its "//")
     return "" if agent is None else (Path(agent).as_posix() if isinstance(agent, (str, os.PathLike)) else str(agent))
 
 
@@ -403,7 +405,8 @@ class EvaluationPlan:
         return Scorecard(agent=self.info, env=env, returns=returns, estimates=tuple(estimates),
                          versions=package_versions(), seed=self.seed, created_at=utc_now(),
                          task_path=_rel(str(getattr(task, "path", "") or "")), task_sha256=task_file_sha256(task),
-                         scales=tuple(sc for _, sc in self.jobs()), settings=resolved, wall_s=wall_s)
+                         scales=tuple(sc for _, sc in self.jobs()), settings=resolved, wall_s=wall_s,
+                         provenance=dict(getattr(self.policy, "provenance", None) or {}))  # a hub download's
 
 
 def _level_reporter(bar: Any) -> Callable[[Any], None]:

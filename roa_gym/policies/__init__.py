@@ -10,6 +10,10 @@ Sources :func:`load_policy` takes:
 - an agent bundle folder or its ``agent.toml`` (:mod:`roa_gym.bundles`): SB3 zip, TorchScript ``.pt`` or
   ``module:callable`` with the declared observation pipeline;
 - a TorchScript file (``.pt`` / ``.ts``; spaces from ``env=``);
+- an ONNX file (``.onnx``, run by onnxruntime; spaces from ``env=``; finite-difference gradients only: see
+  :mod:`roa_gym.policies.onnx_policy`);
+- a Hugging Face Hub address ``hf://ORG/REPO[@REVISION][/FILE]`` (downloaded into the hub client's cache; an
+  rl-zoo hub repo loads as an rl-zoo run folder: see :mod:`roa_gym.policies.hub`);
 - ``"pkg.module:callable"``: a function ``fn(obs_batch) -> actions``, a torch module, a Policy, or a zero-argument
   factory returning one of those;
 - an in-memory SB3 model, torch module, Policy or callable;
@@ -36,8 +40,18 @@ from typing import Any
 from roa_gym.bundles import CARD_NAME, AgentCard, load_bundle, save_bundle
 from roa_gym.errors import PolicyLoadError
 from roa_gym.policies.base import AutonomousPolicy, Policy, describe_space, file_sha256, spaces_match
+from roa_gym.policies.hub import fetch, is_hub_url
+from roa_gym.policies.onnx_policy import load_onnx
 from roa_gym.policies.sb3 import canonical_algo, sb3_policy_from_zip
-from roa_gym.policies.sources import load_torchscript, load_zoo_run, resolve_callable, wrap_object, zoo_run_paths
+from roa_gym.policies.sources import (
+    load_torchscript,
+    load_zoo_files,
+    load_zoo_run,
+    resolve_callable,
+    wrap_object,
+    zoo_config,
+    zoo_run_paths,
+)
 from roa_gym.preprocess import FrameStacker, ObsNormalizer, load_vecnormalize
 
 __all__ = [
@@ -133,6 +147,8 @@ def _load_bundle_policy(path: pathlib.Path, env: Any, *, algo: str | None, trust
         return policy
     if kind.lower() in ("torchscript", "torch"):
         return load_torchscript(card.checkpoint_path, card=card, env_spaces=_env_spaces(env))
+    if kind.lower() == "onnx":
+        return load_onnx(card.checkpoint_path, card=card, env_spaces=_env_spaces(env))
     name = canonical_algo(kind)
     policy = sb3_policy_from_zip(
         card.checkpoint_path,
@@ -173,6 +189,8 @@ def checkpoint_of(source: Any) -> tuple[pathlib.Path | None, Any]:
     """
     if source is None or not isinstance(source, (str, os.PathLike)):
         return None, None
+    if is_hub_url(source):
+        return fetch(source).path, None
     if isinstance(source, str) and _CALLABLE_SPEC.match(source) and not os.path.exists(source):
         return None, None
     path = pathlib.Path(source).expanduser()
@@ -203,9 +221,9 @@ def load_policy(source: Any, env: Any = None, *, algo: str | None = None, truste
     """Load a trained policy as a deterministic batched :class:`Policy`.
 
     Args:
-        source: path (SB3 zip, rl-zoo run folder, agent bundle folder / ``agent.toml``, TorchScript file),
-            ``"pkg.mod:callable"``, an in-memory SB3 model / torch module / callable / Policy, or None
-            (autonomous system).
+        source: path (SB3 zip, rl-zoo run folder, agent bundle folder / ``agent.toml``, TorchScript file, ONNX
+            file), a Hugging Face Hub address ``"hf://ORG/REPO[@REVISION][/FILE]"``, ``"pkg.mod:callable"``, an
+            in-memory SB3 model / torch module / callable / Policy, or None (autonomous system).
         env: optional gymnasium Env, observation Space or roa_gym Task: its spaces are checked against the
             policy's (and fill them in for sources that do not declare spaces).
         algo: optional algorithm name; needed only to tell apart algorithms that share a checkpoint layout
@@ -233,6 +251,8 @@ def load_policy(source: Any, env: Any = None, *, algo: str | None = None, truste
         return _check_env(AutonomousPolicy(), env)
     if isinstance(source, Policy):
         return _check_env(source, env)
+    if is_hub_url(source):
+        return _check_env(_load_hub(source, env, algo=algo, trusted=trusted), env)
     if isinstance(source, str) and _CALLABLE_SPEC.match(source) and not os.path.exists(source):
         obj = resolve_callable(source)
         return _check_env(wrap_object(obj, source=source, env_spaces=_env_spaces(env)), env)
@@ -263,11 +283,55 @@ def load_policy(source: Any, env: Any = None, *, algo: str | None = None, truste
             policy = sb3_policy_from_zip(path, algo=algo, trusted=trusted)
     elif path.suffix in _TORCHSCRIPT_SUFFIXES:
         policy = load_torchscript(path, env_spaces=_env_spaces(env))
+    elif path.suffix == ".onnx":
+        policy = load_onnx(path, env_spaces=_env_spaces(env))
     elif path.suffix in (".yml", ".yaml") and path.name == "config.yml":
         policy = load_zoo_run(path.parent.parent, algo=algo, trusted=trusted)
     else:
         raise PolicyLoadError(
-            f"expected an SB3 .zip, agent.toml, TorchScript .pt or run folder, actual value: {path.name!r}; "
-            "point at a checkpoint or its folder"
+            f"expected an SB3 .zip, agent.toml, TorchScript .pt, ONNX .onnx or run folder, actual value: "
+            f"{path.name!r}; point at a checkpoint or its folder"
         )
     return _check_env(policy, env)
+
+
+def _hub_names(repo: str) -> tuple[str | None, str]:
+    """(algorithm, env id) an rl-zoo hub repo's name gives: ``sb3/sac-Pendulum-v1`` -> ("sac", "Pendulum-v1")."""
+    name = repo.split("/", 1)[1]
+    algo, sep, env_id = name.partition("-")
+    return (algo, env_id) if sep and env_id else (None, name)
+
+
+def _load_hub(source: str, env: Any, *, algo: str | None, trusted: bool) -> Policy:
+    """An ``hf://`` agent: fetched (:func:`roa_gym.policies.hub.fetch`), then loaded as the local file would be."""
+    ck = fetch(source)
+    path, side = ck.path, ck.side_files
+    url = ck.address.url(ck.revision)
+    prov = ck.provenance()
+    if path.suffix == ".zip" and "config.yml" in side:
+        name_algo, name_env = _hub_names(ck.address.repo)
+        _, run_args = zoo_config(side["config.yml"], side.get("args.yml"))
+        env_id = str(run_args.get("env") or name_env)
+        policy = load_zoo_files(
+            path, side["config.yml"], args=side.get("args.yml"), vecnormalize=side.get("vec_normalize.pkl"),
+            env_id=env_id, algo=algo or name_algo, algo_given=algo is not None, folder=path.parent, trusted=trusted,
+            provenance={"source": "Hugging Face Hub (rl-zoo layout)", **prov}, normalize_name="vec_normalize.pkl",
+            source=url)
+        kwargs_file = side.get("env_kwargs.yml")
+        env_kwargs = zoo_config(kwargs_file)[0] if kwargs_file is not None else {}
+        if env_kwargs:
+            policy.notes = (*policy.notes, f"env_kwargs.yml: {env_kwargs} (the task's env must be made with them)")
+    elif path.suffix == ".zip":
+        policy = sb3_policy_from_zip(path, algo=algo, trusted=trusted, source=url)
+    elif path.suffix == ".onnx":
+        policy = load_onnx(path, env_spaces=_env_spaces(env))
+    elif path.suffix in _TORCHSCRIPT_SUFFIXES:
+        policy = load_torchscript(path, env_spaces=_env_spaces(env))
+    else:
+        raise PolicyLoadError(
+            f"expected an SB3 .zip, ONNX .onnx or TorchScript .pt on the hub, actual value: {ck.address.filename!r} "
+            f"in {ck.address.repo}; name the checkpoint: hf://{ck.address.repo}/FILE (an agent bundle: download the "
+            f"repo with `hf download {ck.address.repo}` and pass its folder)")
+    policy.source = url
+    policy.provenance = {"hub": prov}
+    return policy

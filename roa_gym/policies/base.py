@@ -76,6 +76,8 @@ class Policy:
         frame_stack: number of stacked frames (1 = none). frame_pad: ``"zero"`` or ``"reset"``.
         card: the :class:`roa_gym.bundles.AgentCard` it came with, or None.
         notes: what the loader replaced or worked around (e.g. ``"learning_rate: replaced (schedule)"``).
+        provenance: where the checkpoint was fetched from, for the scorecard's ``provenance`` (a Hugging Face Hub
+            download: ``{"hub": {"repo", "revision", "file", "sha256", ...}}``); ``{}`` for a local file.
     """
 
     algo: str = "unknown"
@@ -107,6 +109,7 @@ class Policy:
         self.frame_pad = frame_pad
         self.card = card
         self.notes = tuple(notes)
+        self.provenance: dict = {}
         self._stacker = FrameStacker(frame_stack, stack_axis, frame_pad) if int(frame_stack) > 1 else None
 
     # ------------------------------------------------------------------ public interface

@@ -265,37 +265,81 @@ def load_zoo_run(folder: pathlib.Path, *, algo: str | None = None, trusted: bool
             f"bundle with agent.toml, actual value: {folder} has neither; point at the run or bundle folder"
         )
     zip_path, cfg_dir, env_id = found
-    config = load_zoo_yaml(cfg_dir / "config.yml")
-    args = load_zoo_yaml(cfg_dir / "args.yml") if (cfg_dir / "args.yml").is_file() else {}
+    args_path = cfg_dir / "args.yml"
+    return load_zoo_files(
+        zip_path, cfg_dir / "config.yml", args=args_path if args_path.is_file() else None,
+        vecnormalize=cfg_dir / "vecnormalize.pkl" if (cfg_dir / "vecnormalize.pkl").is_file() else None,
+        env_id=env_id, algo=algo or folder.parent.name, folder=folder, trusted=trusted,
+        provenance={"source": "rl-zoo run folder", "path": str(folder)},
+        normalize_name=f"{cfg_dir.name}/vecnormalize.pkl", algo_given=algo is not None,
+    )
+
+
+def zoo_config(config_path: pathlib.Path, args_path: pathlib.Path | None = None) -> tuple[dict, dict]:
+    """An rl-zoo run's ``config.yml`` and ``args.yml`` (``{}`` where absent), read by the safe YAML loader."""
+    config = load_zoo_yaml(config_path)
+    args = load_zoo_yaml(args_path) if args_path is not None else {}
+    return config, args
+
+
+def load_zoo_files(
+    zip_path: pathlib.Path,
+    config_path: pathlib.Path,
+    *,
+    args: pathlib.Path | None = None,
+    vecnormalize: pathlib.Path | None = None,
+    env_id: str,
+    algo: str | None = None,
+    folder: pathlib.Path | None = None,
+    trusted: bool = False,
+    provenance: dict | None = None,
+    normalize_name: str = "vecnormalize.pkl",
+    algo_given: bool = False,
+    source: str | None = None,
+) -> Policy:
+    """An rl-zoo run from its files, wherever they lie (a run folder's ``<EnvId>/`` layout, or an rl-zoo Hugging
+    Face Hub repo's flat one, where the statistics are ``vec_normalize.pkl``): ``config.yml`` and ``args.yml`` by
+    the safe YAML loader, the statistics frozen, ``frame_stack`` applied, ``env_wrapper`` refused.
+
+    Args:
+        algo: the algorithm as the run names it (its folder, the hub repo's prefix); checked against the zip only
+            where ``algo_given`` (the caller's own), else a hint.
+        folder: what the card names as the run's folder (default: the zip's).
+        provenance: the card's ``[provenance]`` (where the files came from).
+
+    Raises:
+        PolicyLoadError: as :func:`load_zoo_run`.
+    """
+    config, run_args = zoo_config(config_path, args)
     wrapper = config.get("env_wrapper")
     if wrapper:
         raise PolicyLoadError(
             f"expected a zoo run without env_wrapper, actual value: env_wrapper = {wrapper!r} in "
-            f"{cfg_dir / 'config.yml'}, which roa_gym cannot reproduce; wrap the env yourself and load the .zip "
+            f"{config_path}, which roa_gym cannot reproduce; wrap the env yourself and load the .zip "
             "as an agent bundle"
         )
     for key in ("frame_stack",):
         if config.get(key) is not None and not isinstance(config.get(key), int):
             raise PolicyLoadError(
-                f"expected an integer {key} in {cfg_dir / 'config.yml'}, actual value: {config[key]!r}; fix the file"
+                f"expected an integer {key} in {config_path}, actual value: {config[key]!r}; fix the file"
             )
     frame_stack = int(config.get("frame_stack") or 1)
-    pkl = cfg_dir / "vecnormalize.pkl"
     normalizer = None
-    if pkl.is_file():
-        normalizer = load_vecnormalize(pkl)
+    if vecnormalize is not None:
+        normalizer = load_vecnormalize(vecnormalize)
     elif _truthy(config.get("normalize", False)):
         raise PolicyLoadError(
-            f"expected {pkl} (config.yml says normalize = {config.get('normalize')!r}), actual value: missing; "
-            "copy vecnormalize.pkl from the run"
+            f"expected {normalize_name} beside {config_path} (config.yml says normalize = "
+            f"{config.get('normalize')!r}), actual value: missing; copy {normalize_name} from the run"
         )
-    hint = algo or args.get("algo") or folder.parent.name
+    hint = (algo if algo_given else None) or run_args.get("algo") or algo
     try:
-        hint = canonical_algo(hint)
+        hint = canonical_algo(hint) if hint else None
     except PolicyLoadError:
-        if algo:
+        if algo_given:
             raise
         hint = None
+    folder = pathlib.Path(folder) if folder is not None else zip_path.parent
     card = AgentCard(
         folder=folder.resolve(),
         name=f"{(hint or 'sb3').lower()}-{env_id}",
@@ -309,18 +353,18 @@ def load_zoo_run(folder: pathlib.Path, *, algo: str | None = None, trusted: bool
             "mode": "state",
             "frame_stack": frame_stack,
             "frame_pad": "zero",
-            "normalize": f"{cfg_dir.name}/vecnormalize.pkl" if normalizer is not None else None,
+            "normalize": normalize_name if normalizer is not None else None,
         },
         spaces={},
         action={},
         training={
             "steps": config.get("n_timesteps"),
-            "seed": args.get("seed"),
+            "seed": run_args.get("seed"),
             "hyperparams": {k: v for k, v in config.items() if isinstance(v, (int, float, str, bool))},
         },
         evaluation={},
-        provenance={"source": "rl-zoo run folder", "path": str(folder)},
-        raw={"config": config, "args": args},
+        provenance=dict(provenance or {}),
+        raw={"config": config, "args": run_args},
     )
     policy = sb3_policy_from_zip(
         zip_path,
@@ -330,6 +374,6 @@ def load_zoo_run(folder: pathlib.Path, *, algo: str | None = None, trusted: bool
         frame_pad="zero",
         card=card,
         trusted=trusted,
-        source=str(folder),
+        source=source or str(folder),
     )
     return policy
