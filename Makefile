@@ -6,6 +6,8 @@ PIP := $(PYTHON) -m pip
 export MUJOCO_GL ?= egl
 export PYOPENGL_PLATFORM ?= egl
 APT_PACKAGES := libegl1 libegl-mesa0 libgl1-mesa-dri libgbm1
+# The headless browser that tests/test_leaderboard_site.py opens the leaderboard site in (`make test` only).
+TEST_APT_PACKAGES := chromium
 
 .PHONY: install system-deps demo test lint bench reproduce reproduce-quick
 
@@ -33,8 +35,12 @@ docs: install
 demo: install
 	roa-gym evaluate
 
+.PHONY: test-deps
+test-deps:
+	@$(MAKE) --no-print-directory system-deps APT_PACKAGES="$(TEST_APT_PACKAGES)"
+
 # The whole suite (the tests marked slow included) and the docstring examples of roa_gym/ (pyproject's addopts).
-test: install
+test: install test-deps
 	$(PYTHON) -m pytest -q -n 2 --dist loadgroup --durations=15
 
 # The edit loop (about 2 minutes on 2 cores): everything but the tests marked slow. It skips the install step, so

@@ -5,7 +5,7 @@ Subcommands::
     roa-gym evaluate [--agent PATH] [--task TASK] [--norm 2 inf] [--scale spec] [--horizon T] [--delta D]
                      [--grad autodiff|fd-forward|fd-central] [--restarts K] [--seed S] [--out FILE.json]
                      [--leaderboard FILE.csv] [--protocol SUITE.toml] [--group NAME] [--skip-env-check]
-    roa-gym leaderboard run SUITE.toml | show [--sort radius] [--markdown] | plot
+    roa-gym leaderboard run SUITE.toml | show [--sort radius] [--markdown] | plot | html OUT_DIR
     roa-gym plot TASK --agent PATH      ROA slice: grid truth, estimated ball, counterexample, trajectories
     roa-gym plot convergence            loss vs attack iteration, boundary vs pgd update, several T
     roa-gym plot counterexample --scorecard FILE.json [--video]   the failing rollout beside one from inside
@@ -47,6 +47,7 @@ from roa_gym.config import CHOICES, FIELDS, HELP, INT_AT_LEAST, PRESETS, AttackC
 from roa_gym.errors import Error, LeaderboardError
 from roa_gym.evaluate import build_loop, identify_agent, load_agent, plan_evaluation
 from roa_gym.leaderboard import Leaderboard, rows_from_scorecard
+from roa_gym.leaderboard_site import write_site
 from roa_gym.paths import shipped_dir, write_text_atomic
 from roa_gym.report import markdown_table, render_table
 from roa_gym.reproduce import EXPERIMENTS
@@ -188,7 +189,8 @@ def _add_evaluate(sub: Any, common: argparse.ArgumentParser) -> None:
 
 
 def _add_leaderboard(sub: Any, common: argparse.ArgumentParser) -> None:
-    lb = sub.add_parser("leaderboard", parents=[common], help="run a suite, show or plot the leaderboard")
+    lb = sub.add_parser("leaderboard", parents=[common], help="run a suite, show, plot or publish (html) the "
+                                                               "leaderboard")
     lbs = lb.add_subparsers(dest="lb_command", metavar="ACTION", parser_class=_Parser)
     lbs.required = True
     run = lbs.add_parser("run", parents=[common], help="evaluate a suite (agents x tasks x settings); resumes")
@@ -211,6 +213,11 @@ def _add_leaderboard(sub: Any, common: argparse.ArgumentParser) -> None:
     plot = lbs.add_parser("plot", parents=[common], help="seaborn figures of the leaderboard")
     plot.add_argument("--leaderboard", default=None, help=f"CSV (default {DEFAULT_LEADERBOARD})")
     plot.add_argument("--out", default=None, help="folder (default: figures/ beside the CSV, e.g. roa-gym-out/figures)")
+    site = lbs.add_parser("html", parents=[common], help="a static website of the leaderboard (sortable, filterable "
+                                                         "tables, the figures, a page per row); works from file://")
+    site.add_argument("out_dir", metavar="OUT_DIR", help="the site's folder (index.html, rows/, figures/, scorecards/)")
+    site.add_argument("--leaderboard", default=None, help=f"CSV (default {DEFAULT_LEADERBOARD})")
+    site.add_argument("--no-figures", action="store_true", help="do not draw the leaderboard figures (faster)")
 
 
 def _add_plot(sub: Any, common: argparse.ArgumentParser) -> None:
@@ -707,6 +714,9 @@ def cmd_leaderboard(a: argparse.Namespace) -> int:
                        f"rows with `roa-gym evaluate ... --leaderboard {DEFAULT_LEADERBOARD}` or `roa-gym leaderboard "
                        f"run SUITE.toml`, or pass --leaderboard (the shipped table: --leaderboard "
                        f"{SHIPPED_LEADERBOARD})")
+    if a.lb_command == "html":
+        print(write_site(path, a.out_dir, figures=not a.no_figures))
+        return 0
     if a.lb_command == "show":
 
         print(render_table(lb, sort=a.sort, task=a.task, markdown=a.markdown))

@@ -33,7 +33,7 @@ PKG = Path(roa_gym.__file__).resolve().parent
 LAYERS: list[set[str]] = [
     {"cli"},
     {"train", "distill", "drq", "asymmetric", "recipes", "reproduce"},
-    {"suites"},
+    {"suites", "leaderboard_site"},
     {"evaluate", "callbacks"},
     {"scorecard", "leaderboard"},
     {"report", "plots", "video"},
