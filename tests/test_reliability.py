@@ -8,6 +8,8 @@ from __future__ import annotations
 
 import os
 import shutil
+import signal
+import stat
 import subprocess
 import sys
 import time
@@ -382,3 +384,310 @@ def test_cli_shows_a_bug_as_a_traceback_not_a_user_error():
             cli.main(["envs"])
     finally:
         cli.COMMANDS["envs"] = old
+
+
+# ==== issue 34: data lost or corrupted ===============================================================
+def _card():
+    from roa_gym.scorecard import Scorecard
+
+    return Scorecard.load(next((REPO / "evaluations/scorecards/zoo-pendulum").glob("*.json")))
+
+
+@pytest.mark.parametrize(("mode", "nlink", "words"), [
+    (stat.S_IFCHR | 0o666, 1, "is a character device, not a regular file"),  # /dev/null, /dev/full: never written
+    (stat.S_IFBLK | 0o660, 1, "is a block device"),
+    (stat.S_IFIFO | 0o644, 1, "is a FIFO (named pipe)"),
+    (stat.S_IFSOCK | 0o755, 1, "is a socket"),
+    (stat.S_IFDIR | 0o755, 2, "is a folder"),
+    (stat.S_IFREG | 0o644, 2, "has 2 hard links"),
+    (stat.S_IFREG | 0o644, 1, ""),
+])
+def test_what_a_rename_would_damage_is_told_from_the_stat_mode(mode, nlink, words):
+    """The check a save runs before writing, as a function of the stat result: a stand-in for the devices a root
+    run with --out /dev/null --overwrite used to replace by a regular file."""
+    from roa_gym.paths import replace_problem
+
+    got = replace_problem(mode, nlink)
+    assert (words in got and got) if words else got == ""
+
+
+def test_overwrite_onto_a_fifo_a_symlink_or_a_hard_link(tmp_path):
+    from roa_gym.paths import UnsafePathError
+
+    card = _card()
+    os.mkfifo(tmp_path / "pipe")
+    with pytest.raises(UnsafePathError, match="is a FIFO"):
+        card.save(tmp_path / "pipe", overwrite=True)  # before: replaced by a regular 0644 file, exit 0
+    assert stat.S_ISFIFO(os.lstat(tmp_path / "pipe").st_mode)
+    target = tmp_path / "shared.json"
+    target.write_text("old")
+    os.chmod(target, 0o640)
+    (tmp_path / "link.json").symlink_to(target)
+    card.save(tmp_path / "link.json", overwrite=True)  # written through: the link stays a link, the mode stays
+    assert (tmp_path / "link.json").is_symlink() and stat.S_IMODE(target.stat().st_mode) == 0o640
+    assert type(card).load(target).comparable() == card.comparable()
+    os.link(target, tmp_path / "other.json")
+    before = target.read_bytes()
+    with pytest.raises(UnsafePathError, match="has 2 hard links"):
+        card.save(tmp_path / "other.json", overwrite=True)
+    assert (tmp_path / "other.json").read_bytes() == before and target.stat().st_nlink == 2
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["link.json", "other.json", "pipe", "shared.json"]
+
+
+@pytest.mark.slow
+def test_cli_refuses_out_onto_a_fifo_with_overwrite(tmp_path):
+    os.mkfifo(tmp_path / "o.json")
+    r = _cli("evaluate", *TINY, "--out", str(tmp_path / "o.json"), "--overwrite", cwd=tmp_path)
+    assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1 and "is a FIFO" in r.stderr, r.stderr
+    assert stat.S_ISFIFO(os.lstat(tmp_path / "o.json").st_mode) and len(list(tmp_path.iterdir())) == 1
+
+
+_CLAIM_AND_SLEEP = ("from roa_gym.scorecard import claim_path; import time; c = claim_path({!r}); "
+                    "print(1, flush=True); time.sleep(120)")
+
+
+def test_a_claim_left_by_a_killed_run_is_taken_over_and_a_live_one_is_not(tmp_path):
+    from roa_gym.scorecard import claim_path, claim_state
+
+    out = tmp_path / "o.json"
+    env = dict(os.environ, PYTHONPATH=str(CODE))
+    p = subprocess.Popen([sys.executable, "-c", _CLAIM_AND_SLEEP.format(str(out))], env=env, stdout=subprocess.PIPE)
+    try:
+        assert p.stdout.readline().strip() == b"1"
+        assert out.stat().st_size == 0 and claim_state(out) == "held"
+        with pytest.raises(FileExistsError, match="claimed by another evaluate run still in progress"):
+            claim_path(out)
+    finally:
+        p.kill()
+        p.wait()
+    assert claim_state(out) == "stale"  # kill -9: the empty file stays, its lock went with the process
+    c = claim_path(out)  # before: "expected a new --out path ... exists" for ever after
+    assert claim_state(out) == "held"
+    c.release()
+    assert not out.exists()
+    out.write_text("{}")
+    assert claim_state(out) == "taken"
+
+
+def test_an_empty_scorecard_is_one_line_not_a_json_traceback(tmp_path):
+    from roa_gym.scorecard import Scorecard
+
+    (tmp_path / "o.json").touch()
+    with pytest.raises(ValueError, match="is empty .* rerun the evaluation with this --out"):
+        Scorecard.load(tmp_path / "o.json")
+
+
+def _wait_for(cond, timeout: float = 120) -> bool:
+    deadline = time.time() + timeout
+    while time.time() < deadline:
+        if cond():
+            return True
+        time.sleep(0.05)
+    return False
+
+
+LONG = ["--horizon", "100", "--n-check", "3000", "--episodes", "1", "--quiet"]
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("sig", [signal.SIGKILL, signal.SIGTERM])
+def test_a_run_killed_or_terminated_does_not_block_its_rerun(tmp_path, sig):
+    out = tmp_path / "o.json"
+    env = dict(os.environ, MUJOCO_GL="egl", PYTHONPATH=str(CODE))
+    p = subprocess.Popen([sys.executable, "-m", "roa_gym.cli", "evaluate", "--out", str(out), *LONG], cwd=tmp_path,
+                         env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    assert _wait_for(out.exists) and p.poll() is None
+    p.send_signal(sig)
+    _, err = p.communicate(timeout=120)
+    if sig == signal.SIGTERM:  # handled as Ctrl-C is: the claim released, one line, exit 128 + 15
+        assert p.returncode == 143 and not out.exists(), err
+        assert err.strip().splitlines()[-1] == "roa-gym evaluate: stopped by SIGTERM; nothing half-written was left " \
+                                               "behind"
+    else:
+        assert p.returncode == -9 and out.stat().st_size == 0
+    r = _cli("evaluate", "--out", str(out), *TINY, cwd=tmp_path)  # before: "... 'o.json' exists"
+    assert r.returncode == 0, r.stderr
+    from roa_gym.scorecard import Scorecard
+
+    assert Scorecard.load(out).estimates
+
+
+@pytest.mark.slow
+def test_a_write_error_keeps_the_result_in_one_line_and_leaves_no_debris(tmp_path):
+    """``ulimit -f 8``: the save and the rescue both fail (File too large); before: two chained tracebacks, a
+    truncated .o.json.<pid>.tmp and /tmp/roa-gym-scorecard-*.json, no complete JSON anywhere."""
+    import json
+    import resource
+
+    work, tmp = tmp_path / "work", tmp_path / "tmp"
+    work.mkdir()
+    tmp.mkdir()
+    env = dict(os.environ, MUJOCO_GL="egl", PYTHONPATH=str(CODE), TMPDIR=str(tmp), PYTHONDONTWRITEBYTECODE="1")
+    env.pop("ROA_GYM_DEBUG", None)
+
+    def limit() -> None:
+        resource.setrlimit(resource.RLIMIT_FSIZE, (8192, 8192))
+
+    r = subprocess.run([sys.executable, "-m", "roa_gym.cli", "evaluate", *TINY, "--out", "o.json"], cwd=work, env=env,
+                       capture_output=True, text=True, timeout=300, preexec_fn=limit)
+    assert r.returncode == 2, r.stderr
+    line, = r.stderr.strip().splitlines()
+    assert "could not write the scorecard to o.json (File too large)" in line
+    assert "its JSON is printed on stdout" in line and "Traceback" not in r.stderr
+    assert not list(work.iterdir()) and not list(tmp.iterdir())  # no claim, no temp file, no partial rescue
+    card = json.loads(r.stdout)
+    assert card["schema"] == "roa_gym.scorecard/1" and card["estimates"]
+
+
+def test_a_hard_linked_leaderboard_is_refused_not_split(tmp_path):
+    lb = tmp_path / "lb.csv"
+    Leaderboard(lb).upsert([_row(1)])
+    os.link(lb, tmp_path / "other.csv")
+    before = lb.read_bytes()
+    with pytest.raises(LeaderboardError, match="has 2 hard links"):
+        Leaderboard(lb).upsert([_row(2)])  # before: lb.csv got a new inode, other.csv kept the old rows
+    assert lb.read_bytes() == before and lb.stat().st_nlink == 2
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["lb.csv", "lb.csv.lock", "other.csv"]
+
+
+# ==== issue 34: hangs ==================================================================================
+def test_an_absurd_horizon_is_refused_everywhere_it_can_be_given(tmp_path):
+    from roa_gym.config import AttackConfig, ConfigError
+    from roa_gym.specs import MAX_HORIZON, spec_from_dict
+    from roa_gym.tasks import load_task
+
+    with pytest.raises(ConfigError, match=rf"expected horizon T <= {MAX_HORIZON} .*actual value: 1000000000"):
+        AttackConfig(horizon=10**9)  # before: T = 10^9, the bar at level 0 for more than 5 minutes
+    assert AttackConfig(horizon=MAX_HORIZON).horizon == MAX_HORIZON
+    with pytest.raises(SpecError, match=rf"expected horizon T <= {MAX_HORIZON} \(a cost guard"):
+        spec_from_dict({"names": ["a"], "equilibrium": [0.0], "horizon": 1e9})
+    t = tmp_path / "t.toml"
+    t.write_text('[env]\nid = "Pendulum-v1"\n[spec]\nhorizon = 1e9\n')
+    with pytest.raises(ValueError, match=rf"<= {MAX_HORIZON}"):
+        load_task(str(t))
+
+
+@pytest.mark.slow
+def test_cli_and_suite_refuse_horizon_1e9_before_any_work(tmp_path):
+    t0 = time.perf_counter()
+    r = _cli("evaluate", *TINY, "--horizon", "1e9", "--out", str(tmp_path / "o.json"), cwd=tmp_path)
+    assert r.returncode == 2 and "expected horizon T <= 100000" in r.stderr and not any(tmp_path.iterdir()), r.stderr
+    p = tmp_path / "suite.toml"
+    p.write_text(SUITE.format(root=REPO, suite_extra=f'leaderboard = "{tmp_path / "lb.csv"}"', agent_extra="",
+                              protocol_extra="horizon = 1e9", settings_extra=""))
+    r = _cli("leaderboard", "run", str(p), "--quiet", "--figures", "none", cwd=tmp_path)
+    assert r.returncode == 2 and "100000" in r.stderr.strip().splitlines()[-1], r.stderr
+    assert sorted(x.name for x in tmp_path.iterdir()) == ["suite.toml"] and time.perf_counter() - t0 < 60
+
+
+def test_threads_are_capped_at_the_cores():
+    from roa_gym.threads import cap_threads, torch_threads
+
+    cores = os.cpu_count() or 1
+    n, warning = cap_threads(100_000, what="--threads")
+    assert n == cores and f"--threads 100000 is more than the {cores} CPU cores here; using {cores}" in warning
+    assert cap_threads(cores) == (cores, "")
+    import torch
+
+    with torch_threads(5000):  # before: 5000 torch threads, a run that did not finish in 5 minutes
+        assert torch.get_num_threads() == cores
+
+
+@pytest.mark.slow
+def test_cli_threads_100000_runs_capped_with_a_warning(tmp_path):
+    r = _cli("--threads", "100000", "evaluate", *TINY, "--out", str(tmp_path / "o.json"), cwd=tmp_path, timeout=120)
+    assert r.returncode == 0, r.stderr  # before: a segfault after using up the process limit
+    assert "warning: --threads 100000 is more than the" in r.stderr
+
+
+def _children(pid: int) -> list[int]:
+    """The live (not zombie) processes whose parent is ``pid``, from /proc."""
+    out = []
+    for d in os.listdir("/proc"):
+        if d.isdigit():
+            try:
+                text = Path(f"/proc/{d}/stat").read_text()
+            except OSError:
+                continue
+            state, ppid = text[text.rindex(")") + 2:].split()[:2]
+            if int(ppid) == pid and state != "Z":
+                out.append(int(d))
+    return out
+
+
+def _alive(pid: int) -> bool:
+    try:
+        text = Path(f"/proc/{pid}/stat").read_text()
+    except OSError:
+        return False
+    return text[text.rindex(")") + 2:].split()[0] != "Z"
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(not Path("/proc/self/stat").exists(), reason="reads the process table from /proc")
+def test_kill_9_of_evaluate_with_workers_leaves_no_process(tmp_path):
+    env = dict(os.environ, MUJOCO_GL="egl", PYTHONPATH=str(CODE))
+    p = subprocess.Popen([sys.executable, "-m", "roa_gym.cli", "evaluate", "--agent", SAC, "--task", "pendulum-v1",
+                          "--horizon", "30", "--workers", "2", "--episodes", "0", "--quiet", "--out",
+                          str(tmp_path / "o.json")], cwd=tmp_path, env=env, stdout=subprocess.DEVNULL,
+                         stderr=subprocess.DEVNULL)
+    try:
+        assert _wait_for(lambda: len(_children(p.pid)) >= 2, timeout=120), "the workers did not start"
+        kids = _children(p.pid)  # the 2 workers and the pool's resource tracker
+    finally:
+        p.kill()
+        p.wait()
+    # before: the workers (about 330 MB each) and the resource tracker were alive 5 minutes later
+    assert _wait_for(lambda: not any(_alive(k) for k in kids), timeout=15), [k for k in kids if _alive(k)]
+
+
+_HOLD_LOCK = ("import fcntl, os, sys, time; fd = os.open(sys.argv[1], os.O_RDWR | os.O_CREAT); "
+              "fcntl.flock(fd, fcntl.LOCK_EX); print(1, flush=True); time.sleep(120)")
+
+
+def _hold(lock: Path) -> subprocess.Popen:
+    p = subprocess.Popen([sys.executable, "-c", _HOLD_LOCK, str(lock)], stdout=subprocess.PIPE)
+    assert p.stdout.readline().strip() == b"1"
+    return p
+
+
+def test_a_held_leaderboard_lock_is_said_with_its_holder_and_times_out(tmp_path):
+    lb = tmp_path / "lb.csv"
+    Leaderboard(lb).upsert([_row(1)])
+    before = lb.read_bytes()
+    holder = _hold(Path(str(lb) + ".lock"))
+    said: list[str] = []
+    try:
+        t0 = time.perf_counter()
+        with pytest.raises(LeaderboardError, match=rf"within 3 s, actual value: pid {holder.pid} .*holds "):
+            Leaderboard(lb, timeout=3, on_wait=said.append).upsert([_row(2)])  # before: silent
+        assert 2.9 < time.perf_counter() - t0 < 10
+    finally:
+        holder.kill()
+        holder.wait()
+    assert len(said) == 1 and f"waiting up to 3 s for the leaderboard lock {lb}.lock, held by pid {holder.pid}" \
+        in said[0]
+    assert lb.read_bytes() == before
+    assert Leaderboard(lb, timeout=3).upsert([_row(2)])  # the holder gone: the lock is free again
+
+
+@pytest.mark.slow
+def test_evaluate_waiting_on_a_held_lock_says_so_and_keeps_the_scorecard(tmp_path):
+    lb = tmp_path / "lb.csv"
+    Leaderboard(lb).upsert([_row(1)])
+    holder = _hold(Path(str(lb) + ".lock"))
+    env = dict(os.environ, MUJOCO_GL="egl", PYTHONPATH=str(CODE), ROA_GYM_LOCK_TIMEOUT="3")
+    try:
+        r = subprocess.run([sys.executable, "-m", "roa_gym.cli", "evaluate", *TINY, "--leaderboard", str(lb), "--out",
+                            str(tmp_path / "o.json")], cwd=tmp_path, env=env, capture_output=True, text=True,
+                           timeout=300)
+    finally:
+        holder.kill()
+        holder.wait()
+    lines = r.stderr.strip().splitlines()
+    assert r.returncode == 2 and len(lines) == 2, r.stderr
+    assert f"waiting up to 3 s for the leaderboard lock {lb}.lock, held by pid {holder.pid}" in lines[0]
+    assert "was not updated" in lines[1] and f"the computed scorecard is saved at {tmp_path / 'o.json'}" in lines[1]
+    from roa_gym.scorecard import Scorecard
+
+    assert Scorecard.load(tmp_path / "o.json").estimates and len(Leaderboard(lb).rows()) == 1
