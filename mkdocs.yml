@@ -20,6 +20,8 @@ theme:
 nav:
   - Home: index.md
   - User guide: guide.md
+  - Bare gymnasium ids: bare-ids.md
+  - Leaderboard website: leaderboard-site.md
   - Method: method.md
   - Results:
       - results/index.md

@@ -46,11 +46,11 @@ from roa_gym.search import FLAGS
 COLUMNS: tuple[tuple[str, str, str], ...] = (
     ("agent", "agent", "text"), ("algo", "algo", "text"), ("norm", "norm", "text"), ("T", "T", "num"),
     ("delta", "δ", "num"), ("criterion", "criterion", "text"), ("radius", "radius [r_lo, r_hi]", "num"),
-    ("return", "return", "num"), ("flags", "flags", "text"), ("links", "row · scorecard", "none"),
+    ("return", "return", "num"), ("flags", "flags", "text"), ("links", "links", "none"),
 )
 
 #: The columns' widths in percent (every task's table aligned).
-_WIDTHS = (19, 6, 5, 5, 5, 17, 16, 9, 11, 7)
+_WIDTHS = (17, 5, 4, 4, 4, 15, 20, 10, 13, 8)
 
 _CSS = """
 body{font-family:system-ui,-apple-system,"Segoe UI",Roboto,sans-serif;margin:0;color:#1d2330;background:#f6f7f9}
