@@ -493,7 +493,9 @@ def _resolve_path(name_or_path: str) -> tuple[Path, dict[str, Any]]:
                         f"file) or an existing task file, actual value: {name_or_path!r}")
     if p.suffix == ".toml" or os.sep in name_or_path:
         if not p.is_file():
-            raise TaskError(f"expected an existing task file, actual value: {name_or_path!r} (no such file)")
+            why = ("a folder: pass the .toml file inside it" if p.is_dir() else "not a regular file" if p.exists()
+                   else "no such file")
+            raise TaskError(f"expected an existing task file, actual value: {name_or_path!r} ({why})")
         return p, {}
     base, over = parse_task_name(name_or_path)
     files = _task_files()
