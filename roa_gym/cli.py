@@ -136,7 +136,9 @@ def _common(suppress: bool) -> argparse.ArgumentParser:
     p.add_argument("--quiet", "-q", action="store_true", default=d if suppress else False,
                    help="no progress bars or info lines")
     p.add_argument("--threads", type=_int_at_least(1, "--threads"), default=d if suppress else 1,
-                   help="torch threads (default 1: faster for small nets on 2 cores)")
+                   help="torch threads (default 1: faster for small nets on 2 cores; at most the cores)")
+    p.add_argument("--debug", action="store_true", default=d if suppress else False,
+                   help="show the traceback of an error instead of its one line (as ROA_GYM_DEBUG=1)")
     return p
 
 
@@ -537,9 +539,13 @@ def cmd_evaluate(a: argparse.Namespace) -> int:
             raise CLIError(str(e)) from None
         try:
             card = dataclasses.replace(plan.run(progress=not a.quiet), env_check=env_check)
-        except BaseException:
+        except BaseException as e:
             if claim is not None:
                 claim.release()
+            line = (None if _debug(a) or not isinstance(e, Exception) else
+                    _agent_code_error(e, a.agent or plan.info.name))
+            if line:
+                raise CLIError(line) from None
             raise
         out, failed = _save_card(a, card, task, claim)  # saved before it is shown: a closed stdout loses nothing
         problems += failed
@@ -679,6 +685,55 @@ def _os_error_text(e: OSError) -> str:
     if e.errno and e.strerror and not getattr(e, "filename", None) and text.startswith("[Errno"):
         return e.strerror
     return text
+
+
+def _debug(a: argparse.Namespace) -> bool:
+    return bool(os.environ.get("ROA_GYM_DEBUG") or getattr(a, "debug", False))
+
+
+_PACKAGE_DIR = str(Path(__file__).resolve().parent)
+
+
+def _agent_code_error(e: Exception, agent: str) -> str | None:
+    """One line for an error raised by the agent's own code (a ``module:callable`` policy, a custom env), here or in
+    a worker process: the agent, the error, where it was raised and the first argument it was given (the
+    observation: the state the policy was asked about); None for an error raised inside roa_gym or a library
+    (a bug there keeps its traceback)."""
+    frames = []  # (file, line, function, first argument or None), innermost last
+    tb = e.__traceback__
+    while tb is not None:
+        code = tb.tb_frame.f_code
+        first = tb.tb_frame.f_locals.get(code.co_varnames[0]) if code.co_argcount else None
+        frames.append((code.co_filename, tb.tb_lineno, code.co_name, first))
+        tb = tb.tb_next
+    remote = getattr(e.__cause__, "tb", "") if e.__cause__ is not None else ""  # a worker's traceback, as text
+    frames += [(f, int(n), fn, None) for f, n, fn in re.findall(r'File "([^"]+)", line (\d+), in (\S+)', remote)]
+    if not frames or not _is_user_file(frames[-1][0]):
+        return None
+    user = next(f for f in frames if _is_user_file(f[0]))
+    arg = "" if user[3] is None else f", given {_short(user[3])}"
+    return (f"the agent {agent!r} raised {type(e).__name__}: {' '.join(str(e).split()) or '(no message)'} in "
+            f"{user[2]} ({user[0]}:{user[1]}){arg}; fix the agent's code (--debug shows the traceback)")
+
+
+def _is_user_file(path: str) -> bool:
+    return not (path.startswith(_PACKAGE_DIR) or path.startswith("<") or "site-packages" in path
+                or path.startswith(os.path.dirname(os.__file__)))
+
+
+def _short(v: Any) -> str:
+    """A policy's input as a short text: an array's shape and first row."""
+    try:
+        import numpy as np
+
+        arr = np.asarray(v, dtype=float)
+        if arr.ndim >= 2:
+            row = ", ".join(f"{x:.4g}" for x in arr[0].reshape(-1)[:8])
+            return f"observations of shape {arr.shape} (the first: [{row}{', ...' if arr[0].size > 8 else ''}])"
+        return f"the observation [{', '.join(f'{x:.4g}' for x in arr.reshape(-1)[:8])}]"
+    except (TypeError, ValueError):
+        text = repr(v)
+        return text if len(text) <= 80 else text[:77] + "..."
 
 
 def _warn_workers(a: argparse.Namespace) -> None:
@@ -1002,7 +1057,7 @@ def main(argv: list[str] | None = None) -> int:
     os.environ.setdefault("MUJOCO_GL", "egl")
     os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
     parser = build_parser()
-    args = parser.parse_args(argv)
+    args = parser.parse_args(_glue_negative_lists(sys.argv[1:] if argv is None else list(argv)))
     prog = f"roa-gym {args.command}" + (f" {args.lb_command}" if args.command == "leaderboard" else "")
     threads, warning = cap_threads(int(args.threads), what="--threads")
     if warning:
@@ -1021,7 +1076,7 @@ def main(argv: list[str] | None = None) -> int:
         return COMMANDS[args.command](args)
     except (CLIError, Error, ValueError, FileNotFoundError, FileExistsError, NotADirectoryError, IsADirectoryError,
             PermissionError, ModuleNotFoundError) as e:
-        if os.environ.get("ROA_GYM_DEBUG"):
+        if _debug(args):
             raise
         msg = " ".join(str(e).split()) or type(e).__name__
         sys.stderr.write(f"{prog}: error: {msg}\n")
@@ -1031,6 +1086,18 @@ def main(argv: list[str] | None = None) -> int:
         how = "interrupted" if signum == signal.SIGINT else f"stopped by {signal.Signals(signum).name}"
         sys.stderr.write(f"{prog}: {how}; nothing half-written was left behind\n")
         return 128 + signum
+
+
+def _glue_negative_lists(argv: list[str]) -> list[str]:
+    """``--scale -1,1`` as ``--scale=-1,1``: argparse takes a value that starts with '-' and is not a plain number for
+    a flag ("expected at least one argument"); glued, the value reaches --scale's own check, which names it."""
+    out: list[str] = []
+    for tok in argv:
+        if out and out[-1] == "--scale" and re.match(r"^-[\d.]", tok) and "," in tok:
+            out[-1] = f"--scale={tok}"
+        else:
+            out.append(tok)
+    return out
 
 
 class Stopped(KeyboardInterrupt):
