@@ -138,3 +138,20 @@ def test_envs_lists_the_ids_that_work_bare(capsys):
     bare = out[out.index("without a task file"):]
     assert "| gymnasium MuJoCo | set_state(qpos, qvel)" in bare and "InvertedPendulum-v4" in bare
     assert "dm_control/cartpole-swingup-v0" in bare and "Acrobot-v1" in bare
+
+
+def test_an_evaluation_on_derived_defaults_carries_them_in_its_scorecard_and_rows():
+    from roa_gym.evaluate import evaluate_agent
+    from roa_gym.leaderboard import rows_from_scorecard
+    from roa_gym.scorecard import Scorecard
+
+    card = evaluate_agent(lambda obs: np.zeros((len(obs), 1), np.float32), "MountainCarContinuous-v0", horizon=5,
+                          restarts=1, steps=1, n_check=0, episodes=1, progress=False)
+    card = Scorecard.from_json(card.to_json())  # what a saved scorecard says
+    assert card.env.id == card.env.task == "MountainCarContinuous-v0" and (card.task_path, card.task_sha256) == ("", "")
+    assert card.env.spec["description"].startswith("MountainCarContinuous-v0 given as a bare gymnasium id (no task "
+                                                   "file) with no shipped task or built-in spec: defaults derived")
+    assert card.env.spec["equilibrium"] == [-0.5, 0.0] and card.env.spec["delta"] == 0.00495  # 0.01 (0.7^2 + 0.07^2)
+    assert 0 < card.estimates[0].radius <= card.estimates[0].r_max
+    (row,) = rows_from_scorecard(card)
+    assert (row["task"], row["task_sha256"], row["env"]) == ("MountainCarContinuous-v0", "", "MountainCarContinuous-v0")
