@@ -764,6 +764,7 @@ def cmd_leaderboard(a: argparse.Namespace) -> int:
         return 0
     path = a.leaderboard or DEFAULT_LEADERBOARD
     lb = Leaderboard(path)
+    lb.validate()  # a symlink loop, a FIFO, another schema: named before "does not exist"
     if not Path(path).exists():
         raise CLIError(f"expected an existing leaderboard CSV, actual value: {str(path)!r} does not exist; write "
                        f"rows with `roa-gym evaluate ... --leaderboard {DEFAULT_LEADERBOARD}` or `roa-gym leaderboard "

@@ -331,3 +331,35 @@ def test_a_suites_agent_group_reaches_the_row(tmp_path, repo):
     bad.write_text('[[agents]]\npath = "x"\ntask = "pendulum-v1"\ngroup = 3\n')
     with pytest.raises(LeaderboardError, match="expected group to be a one-line string"):
         load_suite(bad)
+
+
+def test_a_non_numeric_cell_is_an_error_naming_the_line(tmp_path):
+    lb = tmp_path / "lb.csv"
+    Leaderboard(lb).upsert([_row(1), _row(2)])
+    rows = list(csv.reader(lb.open()))
+    rows[2][COLUMNS.index("radius")] = "abc"  # radius is not in the key: the key check passes
+    with lb.open("w", newline="") as f:
+        csv.writer(f, lineterminator="\n").writerows(rows)
+    before = lb.read_bytes()
+    for call in (lambda b: b.rows(), lambda b: b.to_frame(), lambda b: b.upsert([_row(3)])):
+        # before: kept by upsert; `show` failed with "cannot convert float NaN to integer", naming no line
+        with pytest.raises(LeaderboardError, match=r"expected a number in column 'radius' on line 3 of .*'abc'"):
+            call(Leaderboard(lb))
+    assert lb.read_bytes() == before
+
+
+def test_a_duplicated_row_is_an_error_naming_both_lines(tmp_path):
+    lb = tmp_path / "lb.csv"
+    Leaderboard(lb).upsert([_row(1), _row(2)])
+    lb.write_text(lb.read_text() + lb.read_text().splitlines()[-1] + "\n")  # tail -1 lb.csv >> lb.csv
+    with pytest.raises(LeaderboardError, match=r"line 4 repeats line 3 \(key [0-9a-f]{16}\); delete one of them"):
+        Leaderboard(lb).rows()  # before: shown twice by `show`, both at rank 1
+
+
+def test_a_symlink_loop_is_named_not_read_as_missing(tmp_path):
+    lb = tmp_path / "lb.csv"
+    lb.symlink_to(lb)
+    for call in (lambda b: b.rows(), lambda b: b.check_writable(), lambda b: b.upsert([_row(1)])):
+        with pytest.raises(LeaderboardError, match="a symlink loop"):  # before: an OSError; `show`: "does not exist"
+            call(Leaderboard(lb))
+    assert lb.is_symlink() and sorted(p.name for p in tmp_path.iterdir()) == ["lb.csv"]

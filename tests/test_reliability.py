@@ -691,3 +691,72 @@ def test_evaluate_waiting_on_a_held_lock_says_so_and_keeps_the_scorecard(tmp_pat
     from roa_gym.scorecard import Scorecard
 
     assert Scorecard.load(tmp_path / "o.json").estimates and len(Leaderboard(lb).rows()) == 1
+
+
+# ==== issue 34: accepted nonsense, tracebacks and misleading messages ==================================
+@pytest.mark.parametrize(("where", "line", "words"), [
+    ("protocol_extra", "seeds = [0.5, 0.7]", ("expected seeds in [protocol] of", "actual value: [0.5, 0.7]")),
+    ("settings_extra", "seeds = true", ("expected seeds in [[settings]] entry 1 of",)),  # ^ was one job, seed 0
+    ("settings_extra", "seeds = []", ("a non-empty list of them, actual value: []",)),
+    ("suite_extra", "leaderboard = 3", ("expected leaderboard in [suite] of", "to be a path, actual value: 3")),
+    ("suite_extra", "figures = true", ("expected figures in [suite] of", 'to be a folder path or "none"')),
+    ("suite_extra", "scorecards = ''", ("expected scorecards in [suite]", "to be a path, actual value: ''")),
+    ("suite_extra", 'slices = "yes"', ("expected slices in [suite] of", "to be true or false")),
+    ("agent_extra", 'tasks = "pendulum-yin-state"', ("write tasks = ['pendulum-yin-state']",)),  # was task 'p'
+    ("agent_extra", "task = 3", ("expected task in [[agents]] entry 1 of", "to be a string, actual value: 3")),
+])
+def test_suite_values_of_the_wrong_type_are_one_line(tmp_path, where, line, words):
+    fields = dict(root=REPO, suite_extra="", protocol_extra="", agent_extra="", settings_extra="")
+    fields[where] = line
+    p = tmp_path / "suite.toml"
+    p.write_text(SUITE.format(**fields).replace('task = "pendulum-yin-state"\n', "") if "task = 3" in line
+                 else SUITE.format(**fields))
+    with pytest.raises(LeaderboardError) as info:  # before: a TypeError for leaderboard = 3 and figures = true
+        load_suite(p)
+    msg = str(info.value)
+    assert all(w in msg for w in words) and "\n" not in msg, msg
+
+
+def test_roa_callback_checks_its_task_when_built():
+    from roa_gym.callbacks import ROACallback
+    from roa_gym.errors import TaskError
+
+    with pytest.raises(TaskError, match="unknown task 'no-such-task'"):
+        ROACallback("no-such-task", eval_freq=150, verbose=0)  # before: at the first evaluation, 150 steps later
+
+
+def raising_policy(obs):
+    """A module:callable policy whose own code raises."""
+    raise RuntimeError("boom")
+
+
+@pytest.mark.parametrize("workers", [1, 2])
+@pytest.mark.slow
+def test_a_policy_that_raises_is_one_line_naming_it(tmp_path, workers):
+    env = dict(os.environ, MUJOCO_GL="egl", PYTHONPATH=f"{CODE}{os.pathsep}{Path(__file__).parent}")
+    env.pop("ROA_GYM_DEBUG", None)
+    args = ["evaluate", "--agent", "test_reliability:raising_policy", "--task", "pendulum-v1", *TINY, "--workers",
+            str(workers), "--episodes", str(2 - workers), "--out", str(tmp_path / "o.json")]
+    r = subprocess.run([sys.executable, "-m", "roa_gym.cli", *args], cwd=tmp_path, env=env, capture_output=True,
+                       text=True, timeout=300)
+    assert r.returncode == 2, r.stderr
+    line, = r.stderr.strip().splitlines()  # before: a 25-line traceback
+    assert "the agent 'test_reliability:raising_policy' raised RuntimeError: boom in raising_policy" in line
+    assert "test_reliability.py:" in line and "--debug shows the traceback" in line
+    assert ("given observations of shape" in line) == (workers == 1) and not any(tmp_path.iterdir())
+    r = subprocess.run([sys.executable, "-m", "roa_gym.cli", "--debug", *args], cwd=tmp_path, env=env,
+                       capture_output=True, text=True, timeout=300)
+    assert r.returncode == 1 and "Traceback" in r.stderr
+
+
+@pytest.mark.slow
+def test_misleading_messages_of_the_cli(tmp_path):
+    (tmp_path / "adir").mkdir()
+    r = _cli("evaluate", "--task", str(tmp_path / "adir"), *TINY, cwd=tmp_path)
+    assert r.returncode == 2 and "(a folder: pass the .toml file inside it)" in r.stderr, r.stderr  # was no such file
+    r = _cli("evaluate", "--scale", "-1,1", *TINY, cwd=tmp_path)  # was argparse's "expected at least one argument"
+    assert r.returncode == 2 and "expected --scale 'spec', 'identity' or 2 comma-separated positive numbers" \
+        in r.stderr and "actual value: '-1,1'" in r.stderr, r.stderr
+    (tmp_path / "lb.csv").symlink_to(tmp_path / "lb.csv")
+    r = _cli("leaderboard", "show", "--leaderboard", str(tmp_path / "lb.csv"), cwd=tmp_path)
+    assert r.returncode == 2 and "a symlink loop" in r.stderr and "does not exist" not in r.stderr, r.stderr

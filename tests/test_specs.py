@@ -81,3 +81,33 @@ def test_spec_dict_round_trip_and_unknown_keys():
     assert spec_from_dict(spec_to_dict(s)) == s
     with pytest.raises(SpecError, match=re.escape("unknown spec keys ['horizn']")):
         spec_from_dict({"horizn": 3}, base=s)
+
+
+@pytest.mark.parametrize(("extra", "message"), [
+    ({"horizon": 7.9}, "expected horizon T >= 1 (an integer), actual value: 7.9"),  # was T = 7
+    ({"horizon": True}, "expected horizon T >= 1 (an integer), actual value: True"),  # was 1
+    ({"horizon": 1e9}, "expected horizon T <= 100000 (a cost guard"),
+    ({"delta": True}, "expected delta > 0 (a finite number), actual value: True"),  # was 1.0
+    ({"periodic": [0.7]}, "expected periodic indices in [0, 2) (integers), actual value: [0.7]"),  # was [0]
+    ({"periodic": "0"}, "expected periodic as a list of coordinate indices"),
+    ({"names": "ab"}, "expected names as a list of strings, one per coordinate, actual value: 'ab'"),  # was a, b
+    ({"tail_from": 2.5}, "expected tail_from >= 1 (an integer)"),
+    ({"termination_is_failure": "yes"}, "expected termination_is_failure true or false"),
+    ({"low": [-1e308, -1.0], "high": [1e308, 1.0]}, "expected a box whose width high - low is a finite number"),
+    ({"low": "-1,-1"}, "expected [spec] low as a list of numbers"),
+    ({"high": [True, 1]}, "expected [spec] high as a list of numbers"),
+])
+def test_spec_values_are_not_coerced(extra, message):
+    import warnings
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # the 1e308 box leaked a numpy overflow warning
+        with pytest.raises(SpecError, match=re.escape(message)):
+            spec_from_dict({"names": ["a", "b"], "equilibrium": [0.0, 0.0], **extra})
+
+
+def test_integral_floats_and_unbounded_boxes_still_read():
+    s = spec_from_dict({"names": ["a", "b"], "equilibrium": [0.0, 0.0], "horizon": 7.0, "periodic": [0],
+                        "low": ["-inf", -1e300], "high": ["inf", 1e300]})
+    assert s.horizon == 7 and isinstance(s.horizon, int) and s.periodic == (0,)
+    assert s.ball_box_fraction(1.0)[1] == "unbounded"
