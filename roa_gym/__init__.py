@@ -25,6 +25,7 @@ _LAZY = {
     "register_spec": "roa_gym.specs",
     "TorchClosedLoop": "roa_gym.closed_loop",
     "load_policy": "roa_gym.policies",
+    "load_model": "roa_gym.models",
     "load_task": "roa_gym.tasks",
     "register_task": "roa_gym.tasks",
     "ResetToState": "roa_gym.wrappers",

@@ -228,3 +228,18 @@ def test_address_parsing():
     assert b.url() == f"hf://me/agents@{COMMIT}/runs/policy.onnx"
     with pytest.raises(PolicyLoadError):
         parse("hf://me/agents/../../etc/passwd")
+
+
+def test_load_model_from_the_hub_comes_with_the_repos_vecnormalize(mirror):
+    from stable_baselines3.common.vec_env import VecNormalize
+
+    from roa_gym import load_model
+    from roa_gym.policies import load_vecnormalize
+
+    model = load_model("hf://sb3/a2c-Pendulum-v1", verbose=0)
+    vn = model.get_vec_normalize_env()
+    assert isinstance(vn, VecNormalize) and vn.envs[0].unwrapped.spec.id == "Pendulum-v1"
+    saved = load_vecnormalize(ZOO / "a2c/Pendulum-v1_1/Pendulum-v1/vecnormalize.pkl")
+    np.testing.assert_allclose(vn.obs_rms.mean, saved.mean)
+    model.learn(16)
+    assert model.num_timesteps >= 16

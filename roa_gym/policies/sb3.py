@@ -60,9 +60,21 @@ def algo_class(name: str) -> type:
     return getattr(importlib.import_module(pkg), cls)
 
 
-def _decode_entries(data: dict, algo: str, where: str, trusted: bool) -> tuple[dict, list[str]]:
+def decode_entries(data: dict, algo: str, where: str, trusted: bool, *, training: bool = False
+                   ) -> tuple[dict, list[str], list[str]]:
+    """SB3's ``custom_objects`` for a zip's ``data``: every serialized entry decoded by the allow-list unpickler.
+
+    For acting (``training=False``), entries that cannot be decoded safely are replaced as the module docstring
+    says and off-policy replay buffers get size 1. For training (:func:`roa_gym.models.load_model`), schedules that
+    cannot be decoded are left to the caller (returned as ``unresolved``: it must give them real values) and the
+    replay buffer keeps its size.
+
+    Returns:
+        ``(custom_objects, notes, unresolved schedule keys)``.
+    """
     custom: dict[str, Any] = {}
     notes: list[str] = []
+    unresolved: list[str] = []
     for key, item in data.items():
         if not (isinstance(item, dict) and ":serialized:" in item):
             continue
@@ -85,7 +97,9 @@ def _decode_entries(data: dict, algo: str, where: str, trusted: bool) -> tuple[d
         is_function = any(m.startswith("cloudpickle") for m, _ in pickle_globals(raw)) or item.get(
             ":type:", ""
         ).startswith("<class 'function")
-        if (is_function or key in _SCHEDULES) and key not in _CRITICAL:
+        if (is_function or key in _SCHEDULES) and key not in _CRITICAL and training:
+            unresolved.append(key)
+        elif (is_function or key in _SCHEDULES) and key not in _CRITICAL:
             custom[key] = 0.0 if key == "learning_rate" else _zero_schedule
             notes.append(f"{key}: replaced (schedule)")
         elif key in _CRITICAL:
@@ -96,10 +110,10 @@ def _decode_entries(data: dict, algo: str, where: str, trusted: bool) -> tuple[d
         else:
             custom[key] = None
             notes.append(f"{key}: dropped ({problem})")
-    if algo in _OFF_POLICY:
+    if algo in _OFF_POLICY and not training:
         custom["buffer_size"] = 1
         custom["optimize_memory_usage"] = False
-    return custom, notes
+    return custom, notes, unresolved
 
 
 def load_sb3_zip(path: str | pathlib.Path, *, algo: str | None = None, trusted: bool = False) -> tuple[Any, str, list]:
@@ -116,7 +130,7 @@ def load_sb3_zip(path: str | pathlib.Path, *, algo: str | None = None, trusted: 
     path = pathlib.Path(path)
     data = read_zip_data(path)
     algo = detect_algo(data, algo, where=str(path))
-    custom, notes = _decode_entries(data, algo, str(path), trusted)
+    custom, notes, _ = decode_entries(data, algo, str(path), trusted)
     cls = algo_class(algo)
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
