@@ -22,6 +22,7 @@ nav:
   - User guide: guide.md
   - Bare gymnasium ids: bare-ids.md
   - Leaderboard website: leaderboard-site.md
+  - Agents from anywhere: agents-from-anywhere.md
   - Method: method.md
   - Results:
       - results/index.md

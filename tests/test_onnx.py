@@ -137,3 +137,20 @@ def test_fixed_batch_of_one_runs_row_by_row_and_a_wrong_output_is_refused(tmp_pa
     wide = _export(torch.nn.Linear(3, 2), tmp_path / "wide.onnx", (torch.zeros(2, 3),), ["obs"])
     with pytest.raises(PolicyLoadError, match=r"expected an ONNX output of 1 action values per row"):
         load_policy(wide, env=env)
+
+
+def test_an_agent_bundle_of_an_onnx_graph_with_spaces_and_unscale(tmp_path):
+    lin = torch.nn.Sequential(torch.nn.Linear(3, 1), torch.nn.Tanh())
+    _export(lin, tmp_path / "policy.onnx", (torch.zeros(2, 3),), ["obs"])
+    (tmp_path / "agent.toml").write_text(
+        'format = 1\nname = "onnx-tanh"\ntask = "pendulum-v1"\nalgorithm = "ONNX"\ncheckpoint = "policy.onnx"\n'
+        '[spaces]\nobservation = { type = "Box", low = [-1.0, -1.0, -8.0], high = [1.0, 1.0, 8.0], '
+        'dtype = "float32" }\n'
+        'action = { type = "Box", low = [-2.0], high = [2.0], dtype = "float32" }\n'
+        '[action]\npostprocess = "unscale"\n')
+    policy = load_policy(tmp_path)
+    obs = _pendulum_obs(8)
+    with torch.no_grad():
+        want = 2.0 * lin(torch.as_tensor(obs)).numpy()  # [-1, 1] -> [-2, 2]
+    assert policy.algo == "ONNX" and policy.card.name == "onnx-tanh"
+    np.testing.assert_allclose(policy.act(obs), want, atol=1e-6)
