@@ -245,7 +245,7 @@ def _ray_job(job: SuiteJob, root: Path) -> dict:
     torch.set_num_threads(1)
     card = _job_plan(job, root, {}).run()
     where = {"ray_node_id": ray.get_runtime_context().get_node_id(), "host": socket.gethostname(), "pid": os.getpid()}
-    return dataclasses.replace(card, provenance=where).to_dict()
+    return dataclasses.replace(card, provenance={**card.provenance, **where}).to_dict()  # a hub agent's kept
 
 
 def _ray_jobs(todo: list, root: Path, address: str, log, total: int):
