@@ -145,9 +145,7 @@ class AttackConfig:
             raise ConfigError(str(e)) from None
         if self.horizon is not None:
             set_(self, "horizon", _int_at_least(self.horizon, "horizon T", INT_AT_LEAST["horizon"]))
-            if self.horizon > MAX_HORIZON:  # a cost guard: each rollout takes T steps
-                raise ConfigError(f"expected horizon T <= {MAX_HORIZON} (roa_gym.specs.MAX_HORIZON: each rollout "
-                                  f"takes T steps), actual value: {self.horizon!r}; pass a shorter --horizon")
+            _at_most(self.horizon, "horizon")
         if self.delta is not None:
             set_(self, "delta", _positive(self.delta, "delta"))
         if self.grad is not None and self.grad not in GRAD_MODES:
@@ -157,6 +155,7 @@ class AttackConfig:
         for k in ("restarts", "steps", "patience", "probes", "ray_points", "line_points", "n_check", "seed",
                   "max_levels"):
             set_(self, k, _int_at_least(getattr(self, k), k, INT_AT_LEAST[k]))
+            _at_most(getattr(self, k), k)
         if self.budget not in BUDGETS:
             raise ConfigError(f"expected budget one of {', '.join(map(repr, BUDGETS))}, actual value: {self.budget!r}")
         if self.bisection not in BISECTIONS:
@@ -175,6 +174,7 @@ class AttackConfig:
             set_(self, k, bool(v))
         if self.check_budget is not None:
             set_(self, "check_budget", _int_at_least(self.check_budget, "check_budget", INT_AT_LEAST["check_budget"]))
+            _at_most(self.check_budget, "check_budget")
         set_(self, "rtol", _positive(self.rtol, "rtol", 1.0))
         for k in ("eps", "alpha"):
             set_(self, k, _positive(getattr(self, k), k))
@@ -301,6 +301,23 @@ BISECTIONS = ("skewed", "plain")
 INT_AT_LEAST: dict[str, int] = {"horizon": 1, "restarts": 0, "steps": 0, "patience": 1, "probes": 0, "ray_points": 0,
                                 "line_points": 0, "tail_from": 1, "n_check": 0, "check_budget": 0, "seed": 0,
                                 "max_levels": 1, "settle_steps": 1}
+#: The largest value of the integer settings that set a run's cost (a cost guard, checked when a config is built:
+#: ``--horizon 1e9`` or ``restarts = 1e9`` ran for hours with no word). Each is 100x or more above any shipped use.
+INT_AT_MOST: dict[str, int] = {"horizon": MAX_HORIZON, "restarts": 10_000, "steps": 10_000, "patience": 10_000,
+                               "probes": 100_000, "ray_points": 100_000, "line_points": 100_000,
+                               "n_check": 10_000_000, "check_budget": 10_000_000, "max_levels": 1_000,
+                               "seed": 2**32 - 1, "episodes": 100_000, "n_envs": 10_000}
+
+
+def _at_most(v: int, name: str) -> None:
+    hi = INT_AT_MOST.get(name)
+    if hi is not None and v > hi:
+        what = "horizon T" if name == "horizon" else name
+        why = {"horizon": "each rollout takes T steps", "seed": "seeds are 32-bit"}.get(name, "a cost guard")
+        raise ConfigError(f"expected {what} <= {hi} (roa_gym.config.INT_AT_MOST: {why}), actual value: {v!r}; "
+                          f"pass a smaller value")
+
+
 #: The speed settings' values that reproduce the search from before they existed (full budget, bisection, no
 #: acceleration): a key text leaves them out, so rows computed then keep their keys.
 _LEGACY_SEARCH = {"budget": "full", "ksection": 1, "accelerate": False, "bisection": "skewed", "warm_levels": True}
@@ -505,6 +522,7 @@ class EvalSettings:
         set_ = object.__setattr__
         for k, lo in (("seed", 0), ("episodes", 0), ("n_envs", 1), ("workers", 1)):
             set_(self, k, _int_at_least(getattr(self, k), k, lo))
+            _at_most(getattr(self, k), k)
         if self.norms is not None:
             try:
                 labels = tuple(norm_label(parse_norm(p)) for p in _listed(self.norms))
@@ -622,6 +640,6 @@ COLUMN_OF: dict[str, str] = {"p": "norm", "horizon": "T"}
 
 
 __all__ = ["AttackConfig", "EvalSettings", "Resolved", "resolve", "parse_scale", "ConfigError", "FIELDS",
-           "EVAL_FIELDS", "LAYER_KEYS", "PROTOCOL_KEYS", "HELP", "INT_AT_LEAST", "ROW_FIELDS", "GROUP_FIELDS",
-           "COLUMN_OF", "GRAD_MODES", "UPDATES",
+           "EVAL_FIELDS", "LAYER_KEYS", "PROTOCOL_KEYS", "HELP", "INT_AT_LEAST", "INT_AT_MOST", "ROW_FIELDS",
+           "GROUP_FIELDS", "COLUMN_OF", "GRAD_MODES", "UPDATES",
            "CRITERIA"]
