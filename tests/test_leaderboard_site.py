@@ -102,3 +102,103 @@ def test_chromium_sorts_by_radius_and_filters(tmp_path):
     assert [r for _, r, _ in cart] == sorted((r for _, r, _ in cart), reverse=True)
     assert [a for a, _, hidden in cart if not hidden] == ["dqn/CartPole-v1_1", "dqn/CartPole-v1_1"]
     assert all(hidden for rows in (dom["pendulum-v1"], dom["invertedpendulum-v5"]) for _, _, hidden in rows)
+
+
+class _DevTools:
+    """Chromium driven over its DevTools protocol on a pipe (``--remote-debugging-pipe``: fds 3 and 4, messages
+    ended by NUL), so the page is clicked and typed into as a user would; nothing listens on a port."""
+
+    def __init__(self, url: str, profile: Path) -> None:
+        import os
+
+        r_in, self.w = os.pipe()
+        self.r, w_out = os.pipe()
+
+        def fds() -> None:  # the browser reads commands on fd 3 and writes replies on fd 4
+            a, b = os.dup(r_in), os.dup(w_out)
+            os.dup2(a, 3)
+            os.dup2(b, 4)
+
+        self.proc = subprocess.Popen([CHROMIUM, "--headless", "--no-sandbox", "--disable-gpu",
+                                      f"--user-data-dir={profile}", "--remote-debugging-pipe", url],
+                                     preexec_fn=fds, close_fds=False, stdout=subprocess.DEVNULL,
+                                     stderr=subprocess.DEVNULL)
+        os.close(r_in)
+        os.close(w_out)
+        self.buf, self.n = b"", 0
+        page = next(t for t in self.call("Target.getTargets")["targetInfos"] if t["type"] == "page")
+        self.session = self.call("Target.attachToTarget", {"targetId": page["targetId"], "flatten": True})["sessionId"]
+
+    def call(self, method: str, params: dict | None = None, session: str | None = None, timeout: float = 30) -> dict:
+        import json
+        import os
+        import select
+        import time
+
+        self.n += 1
+        msg = {"id": self.n, "method": method, "params": params or {}, **({"sessionId": session} if session else {})}
+        os.write(self.w, json.dumps(msg).encode() + b"\0")
+        end = time.monotonic() + timeout
+        while True:
+            while b"\0" in self.buf:
+                raw, self.buf = self.buf.split(b"\0", 1)
+                reply = json.loads(raw)
+                if reply.get("id") == self.n:
+                    assert "error" not in reply, reply
+                    return reply["result"]
+            ready, _, _ = select.select([self.r], [], [], max(0.0, end - time.monotonic()))
+            assert ready, f"no reply to {method} within {timeout} s"
+            chunk = os.read(self.r, 1 << 16)
+            assert chunk, "chromium closed the pipe"
+            self.buf += chunk
+
+    def js(self, expression: str):
+        return self.call("Runtime.evaluate", {"expression": expression, "returnByValue": True},
+                         self.session)["result"].get("value")
+
+    def close(self) -> None:
+        import os
+
+        try:
+            self.call("Browser.close", timeout=10)
+        finally:
+            try:
+                self.proc.wait(10)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+            os.close(self.w)
+            os.close(self.r)
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(CHROMIUM is None, reason="chromium is not installed (Debian: apt-get install chromium; the "
+                                             "Makefile's system-deps installs it)")
+def test_clicking_a_header_sorts_and_typing_filters_in_chromium(tmp_path):
+    import time
+
+    index = write_site(ZOO, tmp_path / "site", figures=False)
+    browser = _DevTools(index.as_uri(), tmp_path / "profile")
+    try:
+        for _ in range(200):
+            if browser.js("document.body && document.body.getAttribute('data-ready')") == "1":
+                break
+            time.sleep(0.05)
+        table = "document.querySelector('table[data-task=\"cartpole-v1\"]')"
+        radii = (f"Array.from({table}.tBodies[0].rows).map(r => parseFloat(r.querySelector('td.num b')"
+                 f".parentNode.getAttribute('data-v')))")
+        click = f"{table}.querySelector('th[data-key=radius]').click(); location.hash"
+        before = browser.js(radii)
+        assert before != sorted(before) and before != sorted(before, reverse=True)
+        assert browser.js(click) == "#sort=-radius"  # a number column: largest first on the first click
+        assert browser.js(radii) == sorted(before, reverse=True)
+        assert browser.js(f"{table}.querySelector('th[data-key=radius]').getAttribute('aria-sort')") == "descending"
+        assert browser.js(click) == "#sort=radius" and browser.js(radii) == sorted(before)  # a second click reverses
+        shown = ("Array.from(document.querySelectorAll('table.lb tbody tr:not(.hidden) td.agent'))"
+                 ".map(c => c.textContent)")
+        typed = ("(() => { const b = document.getElementById('filter'); b.value = 'ppo cartpole'; "
+                 "b.dispatchEvent(new Event('input')); return location.hash; })()")
+        assert browser.js(typed) == "#sort=radius&filter=ppo%20cartpole"
+        assert browser.js(shown) == ["ppo/CartPole-v1_1", "ppo/CartPole-v1_1"]
+        assert browser.js("document.getElementById('shown').textContent") == "2 of 9 rows"
+    finally:
+        browser.close()
