@@ -808,6 +808,7 @@ def bare_task(env_id: str, **overrides: Any) -> Task:
                         f"{_families_text()} envs (`roa-gym envs` lists them); for another env, {OWN_ENV_POINTER}")
     pseudo = Path(env_id)
     obs = {"mode": "state", "flatten": True} if family == "dm_control" else {"mode": "state"}
+    skipped: list[str] = []
     for name, path in _shipped_candidates(env_id):
         raw = _read_raw(path)
         shipped = _build(copy.deepcopy(raw), path, {})
@@ -822,6 +823,7 @@ def bare_task(env_id: str, **overrides: Any) -> Task:
         except Exception:  # noqa: BLE001  (another state dimension, say: try the next, else derive and say why)
             same = False
         if not same:
+            skipped.append(name)
             continue
         origin = (f"{env_id} given as a bare gymnasium id (no task file): the defaults of the shipped task {name} "
                   f"({shipped_path}{', same observation and action spaces' if env_id != shipped.env_id else ''}): "
@@ -829,18 +831,20 @@ def bare_task(env_id: str, **overrides: Any) -> Task:
                   f"{_attack_text(raw['attack'])}")
         raw["spec"]["description"] = f"{origin}. {shipped.spec.description}".strip()
         return _bare_build(raw, pseudo, overrides, origin)
+    other = (f" (the shipped task{'s' if len(skipped) > 1 else ''} {', '.join(skipped)}: another version of the env, "
+             f"with other observation or action spaces)" if skipped else "")
     try:
         base = get_spec(env_id)
     except SpecError:
         base = None
     if base is not None:
-        origin = (f"{env_id} given as a bare gymnasium id (no task file): roa_gym's built-in state spec for it "
+        origin = (f"{env_id} given as a bare gymnasium id (no task file){other}: roa_gym's built-in state spec for it "
                   f"(roa_gym.builtin_specs): T={base.horizon}, delta={base.delta:g}, its box and C; [attack] "
                   f"{_attack_text(BARE_ATTACK)}")
         raw = _bare_raw(env_id, obs, {"description": f"{origin}. {base.description}"})
         return _bare_build(raw, pseudo, overrides, origin)
     spec_d, how = derived_spec(env_id, flatten=obs.get("flatten", False))
-    origin = (f"{env_id} given as a bare gymnasium id (no task file) with no shipped task or built-in spec: "
+    origin = (f"{env_id} given as a bare gymnasium id (no task file) with no shipped task{other} or built-in spec: "
               f"defaults derived from the env: {how}; [attack] {_attack_text(BARE_ATTACK)}")
     spec_d["description"] = origin
     return _bare_build(_bare_raw(env_id, obs, spec_d), pseudo, overrides, origin)

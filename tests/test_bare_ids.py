@@ -34,6 +34,10 @@ def test_an_older_version_takes_the_shipped_tasks_defaults_when_the_spaces_match
            "and action spaces)" in v4.origin
     assert v4.origin in v4.spec.description  # what the scorecard's env.spec carries
     assert load_task("invertedpendulum-v4").env_id == "InvertedPendulum-v4"  # case-insensitive, as task names are
+    idp = load_task("InvertedDoublePendulum-v4")  # 11 observations where v5 has 9: derived, and said why
+    assert idp.spec.names == ("slider", "hinge", "hinge2", "slider_dot", "hinge_dot", "hinge2_dot")
+    assert "(the shipped task inverteddoublependulum-v5: another version of the env, with other observation or " \
+           "action spaces)" in idp.origin and "defaults derived from the env" in idp.origin
 
 
 def test_a_shipped_task_name_still_wins_case_insensitively(repo):
