@@ -234,7 +234,7 @@ def write_site(leaderboard: str | os.PathLike, out_dir: str | os.PathLike, *, fi
     Args:
         leaderboard: the CSV (read through :class:`~roa_gym.leaderboard.Leaderboard`, so a CSV of another schema is
             refused with its one-line error).
-        out_dir: the site's folder.
+        out_dir: the site's folder; a page of an earlier site there whose row is gone is removed.
         figures: also draw the leaderboard figures (:meth:`Leaderboard.plot`) into ``out_dir/figures``; the ROA
             slices found beside the CSV (``figures/slice-<agent>__<task>.png``) are copied either way.
         title: the page title (default: the CSV's file name).
@@ -280,6 +280,10 @@ def write_site(leaderboard: str | os.PathLike, out_dir: str | os.PathLike, *, fi
         if card is not None:
             shutil.copyfile(card, out / "scorecards" / card.name)
             cards[r["key"]] = card.name
+    keys = {r["key"] for r in rows}
+    for old in (out / "rows").glob("*.html"):  # an earlier site's pages of rows no longer on the board
+        if re.fullmatch(r"[0-9a-f]{16}", old.stem) and old.stem not in keys:
+            old.unlink()
     for r in rows:
         (out / "rows" / f"{r['key']}.html").write_text(_row_page(r, cards.get(r["key"]), slices.get(r["key"])),
                                                        encoding="utf-8")

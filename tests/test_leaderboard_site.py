@@ -65,6 +65,11 @@ def test_the_site_is_self_contained_with_a_page_per_row(tmp_path):
     assert f'href="../scorecards/{Path(row["scorecard"]).name}"' in page and 'href="../index.html"' in page
     assert "equilibrium-fails</dt><dd>" in page and (index.parent / "scorecards" / Path(row["scorecard"]).name
                                                      ).read_bytes() == (REPO / row["scorecard"]).read_bytes()
+    one = Leaderboard(tmp_path / "one.csv")
+    one.upsert([row])
+    write_site(one.path, tmp_path / "site", figures=False)  # the same folder, a board of one row
+    assert [p.stem for p in (index.parent / "rows").iterdir()] == [row["key"]]
+    assert len(_tables(index.read_text())["cartpole-v1"]) == 1
 
 
 def test_the_cli_writes_the_site_and_refuses_a_bad_csv_in_one_line(tmp_path, capsys):
