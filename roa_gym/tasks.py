@@ -48,7 +48,11 @@ Where names are looked up, in order (:func:`list_tasks` shows them all):
 1. names registered with :func:`register_task` (in code, or by a package's ``roa_gym.tasks`` entry point);
 2. the folders in ``$ROA_GYM_TASK_PATH`` (``os.pathsep``-separated, see :func:`task_dirs`);
 3. the shipped tasks: the repository's ``envs/`` folder, which a wheel carries as ``roa_gym/data/envs``
-   (:mod:`roa_gym.paths`).
+   (:mod:`roa_gym.paths`);
+4. a registered gymnasium id of a family roa_gym can reset to a state (:data:`BARE_FAMILIES`: classic control,
+   gymnasium MuJoCo, the dm_control suite through shimmy), with no task file: :func:`bare_task` builds the tables a
+   file would give, from a shipped task on another version of the env with the same spaces, the built-in spec, or
+   the env itself (:func:`derived_spec`), and ``Task.origin`` says which.
 
 A path to a ``.toml`` file works too.
 
@@ -59,6 +63,8 @@ Example:
     (5, 5, 'roa_gym/Cubic-v0')
     >>> load_task("cubic", n=3).spec.n
     3
+    >>> load_task("InvertedPendulum-v4").origin.split(":")[0]  # no task file: invertedpendulum-v5's defaults
+    'InvertedPendulum-v4 given as a bare gymnasium id (no task file)'
 """
 
 from __future__ import annotations
