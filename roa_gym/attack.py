@@ -146,6 +146,9 @@ class LevelResult:
         source: where the failing point came from: ``"probe"`` (the random probes) or ``"gradient"``
             (the starts and their gradient steps, finite-difference perturbations included); ``""``
             when nothing failed.
+        cycles: starts whose boundary update jumped downhill from their best point (by more than
+            :data:`RIDGE_DROP`, relative): the gradient pointed across a thin ridge of the loss (with ``ridge``, the
+            ridge search took over there).
     """
 
     r: float
@@ -159,6 +162,7 @@ class LevelResult:
     losses: tuple[float, ...]
     grad_max: float = 0.0
     source: str = ""
+    cycles: int = 0
 
 
 def attack_level(objective, r: float, p: float, rng: np.random.Generator, **kw) -> LevelResult:
@@ -171,7 +175,7 @@ def attack_radii(objective, radii, p: float, rng: np.random.Generator, *, restar
                  warm_starts: list[np.ndarray] | None = None, patience: int = 3,
                  stall_rtol: float = 1e-6, move_tol: float = 1e-3, probes: int = 0,
                  stop_on_failure: bool = True, line_points: int = 0, extend: int = 0,
-                 accelerate: bool = False) -> list[LevelResult]:
+                 accelerate: bool = False, ridge: int = 0) -> list[LevelResult]:
     """Search the balls ``{||z||_p <= r}`` for ``r`` in ``radii`` (k-section: all of them in the same batches)
     for failing initial states; one :class:`LevelResult` per radius, in ascending order of radius.
 
@@ -193,6 +197,13 @@ def attack_radii(objective, radii, p: float, rng: np.random.Generator, *, restar
     loss still accelerates is then extended only where the climb, kept up, would reach the failure threshold within
     another ``steps`` (see :func:`_accelerating`).
 
+    ``ridge``: where a boundary step lost more than :data:`RIDGE_DROP` of a start's best loss (the gradient at a
+    thin ridge of the loss points across it, and the step to the sphere jumps far past it: measured on the
+    survival criterion, where the excursion at one step overshoots a box face in a narrow window of directions),
+    that start goes back to its best point and from then on climbs by the ridge search: ``ridge`` points along the
+    sphere from its best point, tangent to the gradient there, at steps ``r / 2^j`` (j = 1 .. ridge), the best of
+    them next (one value-only batch per iteration; 0: off). Rows that never lose loss are untouched.
+
     The steps (:class:`_Attack`): the starts (:meth:`_Attack.start`), the probes' value-only batch
     (:meth:`_Attack.probe`), then gradient iterations (:meth:`_Attack.iterate`) until every row has stopped.
     """
@@ -200,7 +211,7 @@ def attack_radii(objective, radii, p: float, rng: np.random.Generator, *, restar
         raise ValueError(f"expected update in {UPDATES}, actual value: {update!r}")
     cfg = _Settings(restarts=restarts, steps=steps, update=update, alpha=alpha, patience=patience,
                     stall_rtol=stall_rtol, move_tol=move_tol, probes=probes, stop_on_failure=stop_on_failure,
-                    line_points=line_points, extend=extend, accelerate=accelerate)
+                    line_points=line_points, extend=extend, accelerate=accelerate, ridge=ridge)
     st, P, Pg = _Attack.start(objective, radii, parse_norm(p), rng, cfg, warm_starts)
     if P is not None and not st.probe(P, Pg):
         return st.results()
@@ -227,6 +238,12 @@ class _Settings:
     line_points: int
     extend: int
     accelerate: bool
+    ridge: int = 0
+
+
+#: A boundary step that loses more than this share of the start's best loss has jumped across a ridge (see
+#: ``attack_radii``'s ``ridge``).
+RIDGE_DROP = 0.02
 
 
 @dataclass
@@ -293,6 +310,9 @@ class _Attack:
     escalate: bool = field(init=False)
     extrapolate: bool = field(init=False)
     limit: int = field(init=False)
+    ridge_on: np.ndarray | None = field(init=False)
+    best_grad: np.ndarray | None = field(init=False)
+    cycles: np.ndarray = field(init=False)
 
     @property
     def K(self) -> int:
@@ -379,18 +399,24 @@ class _Attack:
                 out.append(LevelResult(float(self.radii[j]), True, self.found_z[j], float(self.found_l[j]),
                                        self.found_z[j], float(np.nanmax([bl, self.found_l[j]])),
                                        int(round(self.spent[j])), int(self.found_it[j]), tuple(self.curve),
-                                       self.grad_max, self.found_src[j]))
+                                       self.grad_max, self.found_src[j], self._cycles(j)))
             else:
                 sel = self.grp == j
                 zb = self.bestz_g[j]
                 if zb is None:
                     zb = self.Z[sel][0] if np.any(sel) else np.zeros(self.n)
                 out.append(LevelResult(float(self.radii[j]), False, None, float("nan"), np.array(zb, copy=True), bl,
-                                       int(round(self.spent[j])), self.it, tuple(self.curve), self.grad_max, ""))
+                                       int(round(self.spent[j])), self.it, tuple(self.curve), self.grad_max, "",
+                                       self._cycles(j)))
         total = self.objective.n_rollouts - self.start_rollouts
         if self.K == 1:
             out[0] = replace(out[0], n_rollouts=int(total))
         return out
+
+    def _cycles(self, j: int) -> int:
+        """Downhill boundary jumps of radius j's starts (0 before the gradient phase)."""
+        c = getattr(self, "cycles", None)
+        return int(c[j]) if isinstance(c, np.ndarray) and c.size > j else 0
 
     # ---- the probes ----------------------------------------------------------------------------
     def probe(self, P: np.ndarray, Pg: np.ndarray) -> bool:
@@ -452,6 +478,11 @@ class _Attack:
         self.acc = _Anderson(m, self.n) if anderson else None
         self.active = np.array([self.found_z[j] is None for j in self.grp], dtype=bool)
         self.limit = cfg.steps
+        # the ridge search's per-row state: which rows climb by it, the gradient at each row's best point
+        self.cycles = np.zeros(self.K, dtype=int)
+        on = cfg.ridge > 0 and cfg.update == "boundary"
+        self.ridge_on = np.zeros(m, dtype=bool) if on else None
+        self.best_grad = np.zeros((m, self.n)) if on else None
 
     def iterate(self) -> bool:
         """One gradient iteration of the rows still climbing; False once the attack ends."""
@@ -597,7 +628,49 @@ class _Attack:
             Znew = self.acc.step(rows, Za, Znew, Rr, self.p, b.rejected)
         if self.extrapolate and self.it >= 1:
             Znew = self.extrapolate_step(b, Znew, plain)
+            if Znew is None:
+                return None
+        if self.ridge_on is not None and not self.ridge(b, Znew, g):
+            return None
         return Znew
+
+    def ridge(self, b: _Batch, Znew: np.ndarray, g: np.ndarray) -> bool:
+        """The ridge search (``attack_radii``'s ``ridge``): rows whose last boundary step lost loss against their best
+        point switch to it; each switched row's next point is the best of ``ridge`` points along the sphere from its
+        best point, tangent to the gradient there, at steps ``r / 2^j``, where that beats the best (else it stays
+        there and stalls). Changes ``Znew`` in place; False once the attack ends."""
+        rows, loss = b.rows, b.loss
+        at_best = loss >= self.best[rows]
+        self.best_grad[rows[at_best]] = g[at_best]
+        drop = ~at_best & (loss < self.best[rows] - RIDGE_DROP * np.abs(self.best[rows])) & ~self.ridge_on[rows]
+        if np.any(drop):
+            np.add.at(self.cycles, self.grp[rows[drop]], 1)
+            self.ridge_on[rows[drop]] = True
+        on = self.ridge_on[rows]
+        if not np.any(on):
+            return True
+        obj, k, sel = self.objective, self.cfg.ridge, rows[on]
+        base, gb, Rr = self.best_z[sel], self.best_grad[sel], self.Rc[sel]
+        u = base / np.maximum(np.linalg.norm(base, axis=1, keepdims=True), 1e-300)
+        t = gb - np.sum(gb * u, axis=1, keepdims=True) * u
+        t = t / np.maximum(np.linalg.norm(t, axis=1, keepdims=True), 1e-300)
+        steps = Rr / 2.0 ** np.arange(1, k + 1)[None, :]
+        pts = to_sphere((base[:, None, :] + steps[:, :, None] * t[:, None, :]).reshape(-1, self.n),
+                        np.repeat(Rr, k, axis=0), self.p)
+        before = obj.n_rollouts
+        out = obj.value(pts)
+        lg = np.repeat(self.grp[sel], k)
+        self.charge(lg, before)
+        self.settle(pts, out.failed, out.loss, lg, "gradient")
+        if self.done():
+            return False
+        ll = out.loss.reshape(-1, k)
+        j = ll.argmax(axis=1)
+        better = ll[np.arange(len(sel)), j] > self.best[sel] * (1 + self.cfg.stall_rtol) + 1e-300
+        cand = pts.reshape(len(sel), k, -1)[np.arange(len(sel)), j]
+        idx = np.flatnonzero(on)
+        Znew[idx] = np.where(better[:, None], cand, base)
+        return True
 
     def line_search(self, b: _Batch, Znew: np.ndarray, g: np.ndarray, stuck: np.ndarray) -> bool:
         """Stuck rows (the gradient is almost normal to the sphere: the failing set is a thin cone the

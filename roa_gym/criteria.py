@@ -17,6 +17,10 @@ Every criterion is a running maximum over a window of steps of a per-state loss,
 Termination and divergence fail under every criterion (where the spec says termination is failure), with the
 loss :data:`~roa_gym.closed_loop.FAIL_LOSS`.
 
+Where the whole candidate ball lies inside the safe box, no start fails at step 0, and the estimate's surrogate runs
+over steps 1..T (:func:`inner_radius`; the start's own excursion only pulls the gradient to the axes, where a start
+touches the face and never crosses it).
+
 A :class:`Criterion` is what the closed loops need to score a rollout: it is made once per estimate
 (:func:`make_criterion`) from the resolved :class:`~roa_gym.config.AttackConfig`, and :class:`~roa_gym.gradients.
 Objective` is the one place that hands it to the loops. The distance criteria reach any closed loop through its
@@ -160,6 +164,20 @@ def box_offsets(spec: Any, safe_box: Any) -> tuple[tuple[float, ...], tuple[floa
     return tuple(float(v) for v in lo), tuple(float(v) for v in hi)
 
 
+def inner_radius(criterion: Criterion, C: Any, p: Any) -> float:
+    """The largest radius r with ``{x : ||C d(x, x_e)||_p <= r}`` inside a survival criterion's box (``inf`` for the
+    other criteria): coordinate i of ``C^-1 z`` reaches ``r ||row_i(C^-1)||_q`` (q the dual of p)."""
+    if criterion.lo is None or criterion.hi is None:
+        return math.inf
+    from roa_gym.specs import dual_norm, norm, parse_norm
+
+    h = np.minimum(-np.asarray(criterion.lo, float), np.asarray(criterion.hi, float))
+    rows = norm(np.linalg.inv(np.asarray(C, float)), dual_norm(parse_norm(p)), axis=1)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        caps = np.where(rows > 0, h / rows, np.inf)
+    return float(np.min(caps))
+
+
 def make_criterion(config: Any, spec: Any) -> Criterion:
     """The :class:`Criterion` of a resolved :class:`~roa_gym.config.AttackConfig` on a spec."""
     name, T, delta = config.criterion, int(config.horizon), float(config.delta)
@@ -219,5 +237,5 @@ def explain_equilibrium_failure(estimate: Any) -> str:
             f"{estimate.delta:g} {where}. Try " + ", or ".join(tips) + ".")
 
 
-__all__ = ["CRITERIA", "Criterion", "make_criterion", "default_settle_steps", "default_tail_from", "label",
-           "box_text", "box_offsets", "describe_estimate", "explain_equilibrium_failure"]
+__all__ = ["CRITERIA", "Criterion", "make_criterion", "inner_radius", "default_settle_steps", "default_tail_from",
+           "label", "box_text", "box_offsets", "describe_estimate", "explain_equilibrium_failure"]

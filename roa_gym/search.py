@@ -24,7 +24,7 @@ import numpy as np
 from roa_gym.attack import attack_radii, sample_ball, to_sphere
 from roa_gym.closed_loop import ClosedLoop, resolve_grad
 from roa_gym.config import AttackConfig
-from roa_gym.criteria import explain_equilibrium_failure, make_criterion
+from roa_gym.criteria import explain_equilibrium_failure, inner_radius, make_criterion
 from roa_gym.gradients import Objective
 from roa_gym.invariant import InvariantSet, find_invariant_sets
 from roa_gym.specs import norm, norm_label
@@ -296,14 +296,26 @@ FLAGS: dict[str, str] = {
                       "the radius was lowered below them without a new check",
     "probes-beat-gradients": "random points (probes or check samples) found failures inside a ball the gradient "
                              "attack had cleared: failures there are hard for gradients to reach",
-    "flat-loss": "the gradient vanished on the last clean levels (the loss moves by < 1e-3 delta across the ball): "
-                 "the horizon may be too long for a gradient attack",
+    "flat-loss": "the gradient vanished on the last clean levels (the loss moves by < 1e-3 delta across the ball). "
+                 "With nothing failing up to the cap (the whole box) that is what a loop converging well inside it "
+                 "looks like; next to a counterexample it means the gradients were blind there and only the probes "
+                 "and the check searched (a horizon too long for a gradient attack)",
     "stochastic-loop": "the same x0 rolled out twice gave different outcomes: the closed loop is not deterministic",
     "grad-modes-disagree": "autodiff and finite differences ran for the same cell, and one's counterexample lies "
                            "inside the other's ball",
     "isolated-equilibrium": "x_e holds, but a start within 1e-4 of the cap fails: the criterion holds at x_e and not "
                             "around it (x_e's own loss near delta, an unstable x_e, or a loop that jumps with the "
                             "state, as rendered frames do); radius 0 is 'not robust at x_e', not a measured ball",
+    "attack-cycled": "the boundary update jumped downhill from a start's best point (the gradient pointed across a "
+                     "thin ridge of the loss, as where one step overshoots a box face in a narrow window of "
+                     "directions); the ridge search took over there and the later levels ran twice the probes: the "
+                     "failing set is thin, and the estimate is fragile there",
+    "probes-only": "survival: the counterexample bounding the radius came from random points (probes or check "
+                   "samples), and the gradient attack alone, run again 2% beyond it, found no failure: a thin "
+                   "failing set that random points hit by chance, so r_hi and the radius depend on the seed. A clean "
+                   "sampling "
+                   "check does not rule such a set out: n samples miss a failing share f of the ball with "
+                   "probability (1 - f)^n (f = 3.5e-4, n = 1000: 0.70)",
 }
 
 #: What makes the adaptive budget spend the configured one (AttackConfig.budget), each with its meaning; an
@@ -326,6 +338,13 @@ ISOLATED = 1e-4
 #: The largest cap the search takes: beyond it, the squared norm of a point on the sphere overflows float64 (n r^2 >
 #: 1.8e308) and the sphere's points collapse to x_e (measured: ``r_max=1e200`` returned radius 1e200, r_hi = inf).
 R_MAX_LIMIT = 1e150
+
+#: Points of the attack's ridge search per start and iteration (attack_radii's ``ridge``: steps r/2 ... r/2^12 along
+#: the sphere), under the survival criterion, where the boundary update jumps across thin failing arcs.
+RIDGE_POINTS = 12
+
+#: ``probes-only``: the gradient attack alone finds no failure at ``(1 + PROBES_ONLY_GAP) r_hi``.
+PROBES_ONLY_GAP = 0.02
 
 
 def estimate_roa(
@@ -463,6 +482,8 @@ class SearchState:
         invariant_sets, invariant_rollouts, invariant_steps: the failing invariant sets and what finding them cost.
         extra: the estimate's ``extra``.
         check, budget: the sampling check's state and the budget's.
+        cycles: downhill boundary jumps so far (the attack's ``cycles``: the ``attack-cycled`` flag).
+        probes: the probes per level after an escalation (None: the configured number).
     """
 
     r_lo: float = 0.0
@@ -485,6 +506,8 @@ class SearchState:
     extra: dict = field(default_factory=dict)
     check: CheckState = field(default_factory=CheckState)
     budget: BudgetState = field(default_factory=BudgetState)
+    cycles: int = 0
+    probes: int | None = None
 
     def take(self, failure: tuple[float, np.ndarray, float, str] | None) -> None:
         """A failing point ``(radius, z, loss, source)`` below ``r_hi`` becomes the counterexample."""
@@ -553,8 +576,15 @@ class ROASearch:
         self.invariant_options = _invariant_options(cfg.invariant, spec.n) if cfg.criterion != "survival" else None
         self.rng = np.random.default_rng(cfg.seed)
         self.criterion = make_criterion(cfg, spec)
+        if self.criterion.box_fails and self.cap <= inner_radius(self.criterion, self.C, cfg.p) * (1 + 1e-12):
+            # the whole ball lies inside the safe box: no start fails at step 0, and the surrogate's step-0 term (the
+            # start's own excursion) only pulls the gradient to the axes, where the start touches the face but never
+            # crosses it (measured on the thin-arc cases: at the cap, every start ended there). Steps 1..T decide.
+            self.criterion = replace(self.criterion, start=1)
         self.obj = Objective(loop, self.C, cfg.horizon, cfg.delta, grad=cfg.grad, eps=cfg.eps, criterion=self.criterion)
         self.obj.track(cfg.p)
+        #: the attack's ridge search (attack_radii's ``ridge``), on under the max-type survival criterion only
+        self.ridge_points = RIDGE_POINTS if self.criterion.name == "survival" else 0
         #: rollouts per start and gradient step (finite differences perturb each coordinate)
         self.rows_per_start = {"autodiff": 1, "fd-forward": spec.n + 1, "fd-central": 2 * spec.n + 1}[cfg.grad]
         # a configured budget of at most CHEAP_RESTARTS_MAX restarts is already cheap: the cheap levels would save
@@ -674,9 +704,15 @@ class ROASearch:
         res_all = attack_radii(self.obj, radii, cfg.p, self.rng, restarts=cfg.restarts if b.full else
                                min(cfg.restarts, 1), steps=cfg.steps, update=cfg.update, alpha=cfg.alpha,
                                warm_starts=starts if cfg.warm_levels else None, patience=cfg.patience,
-                               probes=cfg.probes, line_points=cfg.line_points, extend=EXTEND,
-                               accelerate=cfg.accelerate)
+                               probes=cfg.probes if s.probes is None else s.probes, line_points=cfg.line_points,
+                               extend=EXTEND,
+                               accelerate=cfg.accelerate, ridge=self.ridge_points)
         reopens_before = s.reopens
+        cyc = sum(x.cycles for x in res_all)
+        if cyc:  # a thin ridge: more random points on the levels to come (AttackConfig's probes, doubled, once)
+            s.cycles += cyc
+            if s.probes is None and cfg.probes:
+                s.probes = 2 * cfg.probes
         self.take_levels(res_all, lt)
         found = [x for x in res_all if x.found]
         self.react(found, starts, reopens_before)
@@ -844,6 +880,28 @@ class ROASearch:
             s.flags.append("flat-loss")
         if "equilibrium-fails" not in s.flags and s.r_hi <= ISOLATED * self.r_scale:
             s.flags.append("isolated-equilibrium")
+        if s.cycles:
+            s.flags.append("attack-cycled")
+        if self.gradient_blind():
+            s.flags.append("probes-only")
+
+    def gradient_blind(self) -> bool:
+        """Under survival, where random points found the counterexample: the gradient attack alone (its random starts:
+        no probes, no warm start, whose points the probes found) at ``(1 + PROBES_ONLY_GAP) r_hi``; True
+        when it finds no failure there (``probes-only``). A failing level is most often answered by its probes before
+        any gradient step runs, so the levels alone cannot tell a broad failing set from one only probes can hit.
+        Its rollouts count in ``n_rollouts``; it moves neither the bracket nor the counterexample."""
+        s, cfg = self.state, self.config
+        if not (self.criterion.name == "survival" and s.cex_source in ("probe", "check") and 0 < s.r_hi < math.inf):
+            return False
+        self.obj.phase = "confirm"
+        r = s.r_hi * (1 + PROBES_ONLY_GAP)
+        res = attack_radii(self.obj, [r], cfg.p, self.rng, restarts=max(cfg.restarts, 1), steps=cfg.steps,
+                           update=cfg.update, alpha=cfg.alpha, warm_starts=None,
+                           patience=cfg.patience, probes=0, line_points=cfg.line_points, extend=EXTEND,
+                           accelerate=cfg.accelerate, ridge=self.ridge_points)[0]
+        s.extra["gradient_confirm"] = {"r": float(r), "found": bool(res.found), "n_rollouts": int(res.n_rollouts)}
+        return not res.found
 
     def profile(self, wall: float, timing0: dict | None) -> dict:
         """Where the rollouts and the time went: the objective's counts, the levels, k-section's passes, the budget,
