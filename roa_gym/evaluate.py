@@ -208,7 +208,7 @@ def _agent_name(path: str, card: Any) -> str:
     name = Path(path.rstrip("/")).name if path else "autonomous"
     if re.match(r"^[A-Za-z_][\w.]*:[A-Za-z_][\w.]*$", path) and not os.path.exists(path):
         name = path.split(":", 1)[1]  # module:callable
-    if name.endswith(".zip") or name.endswith(".pt"):
+    if name.endswith((".zip", ".pt", ".onnx")):
         name = name.rsplit(".", 1)[0]
     card_name = getattr(card, "name", None)
     folder = getattr(card, "folder", None)

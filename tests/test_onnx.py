@@ -82,7 +82,9 @@ def test_onnx_export_acts_as_the_zip_within_1e6_on_1000_observations(zoo_sac, sa
 @pytest.mark.slow
 def test_onnx_export_has_the_radius_of_the_zip(sac_onnx):
     budget = dict(horizon=60, delta=0.05, restarts=1, steps=2, n_check=0, rtol=0.05, grad="fd-forward")
-    r_onnx = evaluate_agent(str(sac_onnx), "pendulum-v1", episodes=0, **budget).estimates[0]
+    card = evaluate_agent(str(sac_onnx), "pendulum-v1", episodes=0, **budget)
+    assert (card.agent.name, card.agent.algorithm, card.settings["grad"]) == ("sac-pendulum", "ONNX", "fd-forward")
+    r_onnx = card.estimates[0]
     r_zip = evaluate_agent(str(ZOO_SAC), "pendulum-v1", episodes=0, **budget).estimates[0]
     assert r_zip.radius > 0.05  # a real estimate (x_e settles within this delta), not the radius-0 corner case
     assert r_onnx.radius == pytest.approx(r_zip.radius, rel=budget["rtol"])
