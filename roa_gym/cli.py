@@ -19,10 +19,12 @@ embedded main job). Before the first evaluation of a task file it runs the quick
 (:func:`roa_gym.check_env.ensure_checked`, cached). Bad input gets a one-line error on stderr and exit
 status 2; nothing is written then (an existing leaderboard CSV stays byte for byte as it was).
 
-Set ``ROA_GYM_DEBUG=1`` to get the traceback instead of the one-line error.
+Pass ``--debug`` (or set ``ROA_GYM_DEBUG=1``) to get the traceback instead of the one-line error. SIGTERM and
+SIGHUP stop a run as Ctrl-C does (exit status 128 + the signal's number, the claimed ``--out`` released).
 
 Global options (before or after the subcommand): ``--quiet`` (no progress bars or info lines),
-``--threads N`` (torch threads; 1 by default, measured faster for small nets on 2 cores).
+``--threads N`` (torch threads; 1 by default, measured faster for small nets on 2 cores; capped at the
+cores, with a warning), ``--debug``.
 """
 
 from __future__ import annotations
