@@ -255,7 +255,8 @@ class Scorecard:
         lines = [
             f"## Scorecard: {a.name or a.path} on {e.task}",
             "",
-            f"- agent: `{a.path}` ({a.algorithm}, sha256 {sha})" + (f", group {a.group}" if a.group else ""),
+            f"- agent: `{a.path}` ({a.algorithm}, sha256 {sha})" + (f", group {a.group}" if a.group else "")
+            + (f"; from the Hugging Face Hub: `{hub.get('url')}`" if (hub := self.provenance.get("hub")) else ""),
             f"- env: {e.id}, task {task}, obs {e.obs}" + (f" x{e.frame_stack} frames" if e.frame_stack > 1 else "")
             + (f", action repeat {e.action_repeat}" if e.action_repeat > 1 else ""),
             f"- return: {r.mean:.2f} +/- {r.std:.2f} over {r.episodes} episodes "

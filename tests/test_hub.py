@@ -139,7 +139,9 @@ def _obs(n: int = 64) -> np.ndarray:
 def test_cli_evaluates_a_hub_agent_and_the_scorecard_names_repo_revision_sha(mirror, tmp_path, capsys):
     out = tmp_path / "card.json"
     rc = main(["evaluate", "--agent", "hf://sb3/sac-Pendulum-v1", "--task", "pendulum-v1", *TINY, "--out", str(out)])
-    assert rc == 0, capsys.readouterr().err
+    printed = capsys.readouterr()
+    assert rc == 0, printed.err
+    assert f"from the Hugging Face Hub: `hf://sb3/sac-Pendulum-v1@{COMMIT}/sac-Pendulum-v1.zip`" in printed.out
     card = json.loads(out.read_text())
     zip_sha = _sha256((ZOO / "sac/Pendulum-v1_1/Pendulum-v1.zip").read_bytes())
     hub = card["provenance"]["hub"]
