@@ -74,9 +74,11 @@ def protocol_header(df) -> str:
         "not a certificate; [r_lo, r_hi] brackets it (r_hi: a counterexample in hand; inf: none up to r_max, the "
         "whole admissible box). check: failures among uniform samples in the ball (and the one-sided 95% upper "
         "bound on the failing fraction); a nonzero count means the attack missed failing states inside the ball, "
-        "so that radius overestimates. In state units: how far the ball reaches from x_e along each coordinate "
-        "(r / C_ii, each alone in l1 and l2, all at once in linf) and the fraction of the admissible box's volume "
-        "it covers.",
+        "so that radius overestimates; a zero count cannot see a failing set thinner than about 3/n of the ball "
+        "(n samples miss a share f with probability (1 - f)^n: 0.70 for f = 3.5e-4, n = 1000), which is what the "
+        "attack-cycled and probes-only flags warn of. In state units: how far the ball reaches from x_e along "
+        "each coordinate (r / C_ii, each alone in l1 and l2, all at once in linf) and the fraction of the "
+        "admissible box's volume it covers.",
     ]
     crits = sorted(set(df["criterion"])) if "criterion" in df else []
     if any(c != "terminal" for c in crits):
