@@ -119,11 +119,25 @@ def mirror(tmp_path, monkeypatch):
     server.root, server.log, server.blobs = root, [], {}
     thread = threading.Thread(target=server.serve_forever, daemon=True)
     thread.start()
-    monkeypatch.setenv("HF_ENDPOINT", f"http://127.0.0.1:{server.server_address[1]}")
-    monkeypatch.setenv("HF_HOME", str(tmp_path / "hf-home"))
+    url, home = f"http://127.0.0.1:{server.server_address[1]}", tmp_path / "hf-home"
+    monkeypatch.setenv("HF_ENDPOINT", url)
+    monkeypatch.setenv("HF_HOME", str(home))
     monkeypatch.delenv("HF_HUB_CACHE", raising=False)
     monkeypatch.delenv("HF_HUB_OFFLINE", raising=False)
     monkeypatch.setenv("HF_HUB_DISABLE_TELEMETRY", "1")
+    # The client reads these variables once, at import (which may have happened in an earlier test): its own
+    # requests beside the download (e.g. the agent-harness registry at {ENDPOINT}/api/agent-harnesses) and its
+    # token and registry files must use the mirror and the temporary home too, never huggingface.co or ~/.cache.
+    from huggingface_hub import constants
+
+    template = url + "/{repo_id}/resolve/{revision}/{filename}"
+    for name, value in {"ENDPOINT": url, "HUGGINGFACE_CO_URL_TEMPLATE": template,
+                        "HF_HOME": str(home), "HF_HUB_CACHE": str(home / "hub"),
+                        "AGENT_HARNESSES_PATH": str(home / ".agent_harnesses.json"),
+                        "HF_TOKEN_PATH": str(home / "token"), "HF_STORED_TOKENS_PATH": str(home / "stored_tokens"),
+                        "HF_HUB_OFFLINE": False, "HF_HUB_DISABLE_TELEMETRY": True}.items():
+        if hasattr(constants, name):
+            monkeypatch.setattr(constants, name, value)
     yield server
     server.shutdown()
     server.server_close()
@@ -153,6 +167,7 @@ def test_cli_evaluates_a_hub_agent_and_the_scorecard_names_repo_revision_sha(mir
     assert card["agent"]["path"] == "hf://sb3/sac-Pendulum-v1" and card["agent"]["name"] == "sac-Pendulum-v1"
     # the real download path ran: a HEAD on the hub, the 302 to the "CDN" followed, the file in the client's cache
     assert ("HEAD", "/sb3/sac-Pendulum-v1/resolve/main/sac-Pendulum-v1.zip") in mirror.log
+    assert not [p for _, p in mirror.log if not p.startswith(("/sb3/", "/cdn/", "/api/agent-harnesses"))]
     assert ("GET", f"/cdn/{zip_sha}") in mirror.log
     snap = tmp_path / "hf-home/hub/models--sb3--sac-Pendulum-v1/snapshots" / COMMIT / "sac-Pendulum-v1.zip"
     assert snap.is_file() and _sha256(snap.read_bytes()) == zip_sha
