@@ -199,6 +199,9 @@ def _worker_policy(agent: Any, task: Any, policy: Any) -> Any:
     if agent is None or not isinstance(agent, (str, os.PathLike)):
         return None
     src = os.path.abspath(agent) if os.path.exists(agent) else str(agent)
+    pinned = str(getattr(policy, "source", "") or "")
+    if src.startswith("hf://") and pinned.startswith("hf://"):
+        src = pinned  # hf://REPO@COMMIT/FILE, as the driver loaded it: each worker reads its cache, no request
     return PolicyLoader(load_worker_policy, (src, task, str(getattr(policy, "sha256", "") or "")))
 
 

@@ -39,6 +39,7 @@ from roa_gym.policies.sb3 import algo_class, decode_entries
 from roa_gym.policies.sources import zoo_config, zoo_run_paths
 from roa_gym.safe_pickle import UnsafeGlobal, load_zoo_yaml, restricted_loads
 from roa_gym.sb3_zip import canonical_algo, detect_algo, read_zip_data
+from roa_gym.tasks import ensure_env_registries
 
 _log = logging.getLogger(__name__)
 #: Schedules SB3's ``_setup_model`` rebuilds from plain hyper-parameters (learning_rate, exploration_*): never asked.
@@ -88,8 +89,10 @@ def _resolve(source: Any) -> _Run:
         raise _not_trainable(f"a {type(source).__name__}")
     if is_hub_url(source):
         ck = fetch(str(source))
+        if ck.path.name == CARD_NAME:  # an agent bundle on the hub: its snapshot folder is the bundle
+            return _resolve(ck.path)
         if ck.path.suffix != ".zip":
-            raise _not_trainable(f"{ck.address.filename} in {ck.address.repo}")
+            raise _not_trainable(f"{ck.filename} in {ck.address.repo}")
         side = ck.side_files
         config, run_args = ({}, {}) if "config.yml" not in side else zoo_config(side["config.yml"],
                                                                               side.get("args.yml"))
@@ -200,9 +203,11 @@ def _make_env(env: Any, run: _Run) -> Any:
 
     if env is None and run.env_id:
         env_id, kwargs = str(run.env_id), dict(run.env_kwargs or {})
+        ensure_env_registries(env_id)  # roa_gym/... and dm_control/... ids
         env = lambda: gym.make(env_id, **kwargs)  # noqa: E731
     elif isinstance(env, str):
         env_id = env
+        ensure_env_registries(env_id)
         env = lambda: gym.make(env_id)  # noqa: E731
     elif env is not None and hasattr(env, "make_env") and not hasattr(env, "step"):  # a roa_gym Task
         env = env.make_env

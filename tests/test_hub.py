@@ -33,6 +33,7 @@ from roa_gym.policies.hub import parse
 
 REPO = Path(__file__).resolve().parents[1]
 ZOO = REPO / "agents" / "rl-zoo"
+BUNDLE = REPO / "agents" / "sac-pendulum-yin-state"
 COMMIT = "0123456789abcdef0123456789abcdef01234567"
 TINY = ["--horizon", "5", "--n-check", "0", "--restarts", "1", "--steps", "1", "--episodes", "1", "--quiet"]
 _LFS = (".zip", ".pkl", ".onnx", ".pt")
@@ -115,6 +116,14 @@ def mirror(tmp_path, monkeypatch):
     root = tmp_path / "hub-repos"
     _zoo_repo(ZOO / "sac" / "Pendulum-v1_1", "sac", root)
     _zoo_repo(ZOO / "a2c" / "Pendulum-v1_1", "a2c", root)
+    bundle = root / "roa" / "sac-pendulum-yin-state"  # a roa_gym agent bundle, uploaded as its folder
+    bundle.mkdir(parents=True)
+    for name in ("agent.toml", "model.zip"):
+        (bundle / name).write_bytes((BUNDLE / name).read_bytes())
+    (root / "roa" / "code-agent").mkdir()
+    (root / "roa" / "code-agent" / "agent.toml").write_text(
+        'format = 1\nalgorithm = "callable"\ncheckpoint = "evil.module:policy"\n')
+    (root / "sb3" / "empty").mkdir()
     server = ThreadingHTTPServer(("127.0.0.1", 0), _Hub)
     server.root, server.log, server.blobs = root, [], {}
     thread = threading.Thread(target=server.serve_forever, daemon=True)
@@ -228,7 +237,9 @@ def test_unreachable_hub_without_a_cache_is_one_line(mirror, monkeypatch):
     ("hf://sb3/no-such-repo", r"expected a model repo sb3/no-such-repo .* not found"),
     ("hf://sb3/sac-Pendulum-v1/other.zip", r"expected other.zip in hf://sb3/sac-Pendulum-v1 .* no such file"),
     ("hf://sb3/sac-Pendulum-v1@v9", r"expected revision 'v9' of sb3/sac-Pendulum-v1 .* no such branch"),
-    ("hf://sb3/sac-Pendulum-v1/README.md", r"expected an SB3 .zip, ONNX .onnx or TorchScript .pt on the hub"),
+    ("hf://sb3/sac-Pendulum-v1/README.md", r"expected an SB3 .zip, ONNX .onnx, TorchScript .pt or agent.toml on the"),
+    ("hf://roa/code-agent", r"expected an agent bundle with a checkpoint file .* algorithm = \"callable\""),
+    ("hf://sb3/empty", r"expected empty.zip or agent.toml in hf://sb3/empty .* no such file"),
     ("hf://sac-Pendulum-v1", r"expected a Hugging Face Hub agent as hf://ORG/REPO"),
 ])
 def test_hub_errors_are_one_line(mirror, source, match):
@@ -260,3 +271,26 @@ def test_load_model_from_the_hub_comes_with_the_repos_vecnormalize(mirror):
     np.testing.assert_allclose(vn.obs_rms.mean, saved.mean)
     model.learn(16)
     assert model.num_timesteps >= 16
+
+
+def test_an_agent_bundle_on_the_hub_loads_as_its_folder_does(mirror):
+    local = load_policy(BUNDLE)
+    hub = load_policy("hf://roa/sac-pendulum-yin-state")  # no <REPO>.zip there: its agent.toml
+    obs = np.random.default_rng(0).uniform(-2, 2, (32, 2))
+    np.testing.assert_array_equal(hub.act(obs), local.act(obs))
+    prov = hub.provenance["hub"]
+    assert (prov["file"], prov["revision"], set(prov["side_files"])) == ("agent.toml", COMMIT, {"model.zip"})
+    assert prov["side_files"]["model.zip"] == hub.sha256 == local.sha256  # the checkpoint, as agent.toml's sha256
+    assert hub.card.name == "sac-pendulum-yin-state" and hub.source == prov["url"]
+    assert checkpoint_of("hf://roa/sac-pendulum-yin-state")[0].name == "model.zip"  # the suites' "done?" hash
+
+
+def test_load_model_of_an_agent_bundle_on_the_hub(mirror):
+    from stable_baselines3 import SAC
+
+    from roa_gym import load_model
+
+    model = load_model("hf://roa/sac-pendulum-yin-state", verbose=0)
+    assert isinstance(model, SAC) and model.get_env() is not None  # the card's env id, roa_gym/YinPendulum-v0
+    obs = np.random.default_rng(0).uniform(-2, 2, (8, 2))
+    np.testing.assert_array_equal(model.predict(obs, deterministic=True)[0], load_policy(BUNDLE).act(obs))

@@ -190,7 +190,8 @@ def checkpoint_of(source: Any) -> tuple[pathlib.Path | None, Any]:
     if source is None or not isinstance(source, (str, os.PathLike)):
         return None, None
     if is_hub_url(source):
-        return fetch(source).path, None
+        path = fetch(source).path
+        return checkpoint_of(path) if path.name == CARD_NAME else (path, None)  # a bundle: its checkpoint
     if isinstance(source, str) and _CALLABLE_SPEC.match(source) and not os.path.exists(source):
         return None, None
     path = pathlib.Path(source).expanduser()
@@ -306,9 +307,11 @@ def _load_hub(source: str, env: Any, *, algo: str | None, trusted: bool) -> Poli
     """An ``hf://`` agent: fetched (:func:`roa_gym.policies.hub.fetch`), then loaded as the local file would be."""
     ck = fetch(source)
     path, side = ck.path, ck.side_files
-    url = ck.address.url(ck.revision)
+    url = ck.url
     prov = ck.provenance()
-    if path.suffix == ".zip" and "config.yml" in side:
+    if path.name == CARD_NAME:  # a roa_gym agent bundle: its files lie in one snapshot folder of the cache
+        policy = _load_bundle_policy(path.parent, env, algo=algo, trusted=trusted)
+    elif path.suffix == ".zip" and "config.yml" in side:
         name_algo, name_env = _hub_names(ck.address.repo)
         _, run_args = zoo_config(side["config.yml"], side.get("args.yml"))
         env_id = str(run_args.get("env") or name_env)
@@ -329,9 +332,8 @@ def _load_hub(source: str, env: Any, *, algo: str | None, trusted: bool) -> Poli
         policy = load_torchscript(path, env_spaces=_env_spaces(env))
     else:
         raise PolicyLoadError(
-            f"expected an SB3 .zip, ONNX .onnx or TorchScript .pt on the hub, actual value: {ck.address.filename!r} "
-            f"in {ck.address.repo}; name the checkpoint: hf://{ck.address.repo}/FILE (an agent bundle: download the "
-            f"repo with `hf download {ck.address.repo}` and pass its folder)")
+            f"expected an SB3 .zip, ONNX .onnx, TorchScript .pt or agent.toml on the hub, actual value: "
+            f"{ck.filename!r} in {ck.address.repo}; name the checkpoint: hf://{ck.address.repo}/FILE")
     policy.source = url
     policy.provenance = {"hub": prov}
     return policy

@@ -9,7 +9,10 @@ loaders as local files:
 - a ``.zip`` beside a ``config.yml`` (an rl-zoo hub repo) is loaded as an rl-zoo run folder is: ``config.yml`` and
   ``args.yml`` through the safe YAML loader, ``vec_normalize.pkl`` (the hub's name for ``vecnormalize.pkl``) frozen;
   a ``.zip`` alone as an SB3 zip;
-- a ``.onnx`` or TorchScript FILE as the local file would be (spaces from the env).
+- a ``.onnx`` or TorchScript FILE as the local file would be (spaces from the env);
+- a roa_gym agent bundle (``agent.toml`` named as FILE, or at the top of a repo without ``REPO.zip``): the card, then
+  the checkpoint and the ``vecnormalize.pkl`` it names, all in one snapshot folder of the cache, which loads as the
+  local bundle folder does (its sha256 checked).
 
 Every file after the first is fetched at the commit the first one resolved to, so the checkpoint, its config and its
 statistics come from one revision. :func:`fetch` returns that revision and the files' sha256; the loaded policy
@@ -21,16 +24,24 @@ from __future__ import annotations
 import os
 import pathlib
 import re
+import sys
 from dataclasses import dataclass, field
 
 from roa_gym.errors import PolicyLoadError
 from roa_gym.paths import file_sha256
+
+if sys.version_info >= (3, 11):
+    import tomllib
+else:  # pragma: no cover
+    import tomli as tomllib
 
 PREFIX = "hf://"
 _URL = re.compile(r"^hf://(?P<org>[\w.-]+)/(?P<name>[\w.-]+)(?:@(?P<rev>[\w.-]+))?(?:/(?P<file>[^@]+))?$")
 _COMMIT = re.compile(r"^[0-9a-f]{40}$")
 #: An rl-zoo hub repo's side files (rl_zoo3's push_to_hub / load_from_hub), beside the checkpoint.
 ZOO_FILES = ("config.yml", "args.yml", "env_kwargs.yml", "vec_normalize.pkl")
+#: A roa_gym agent bundle's model card (roa_gym.bundles), at the top of a repo or named as FILE.
+BUNDLE_CARD = "agent.toml"
 DEFAULT_ENDPOINT = "https://huggingface.co"
 
 
@@ -81,7 +92,13 @@ class HubCheckpoint:
     path: pathlib.Path
     revision: str
     endpoint: str
+    filename: str = ""
     side_files: dict[str, pathlib.Path] = field(default_factory=dict)
+
+    @property
+    def url(self) -> str:
+        """The address pinned to the commit: ``hf://REPO@COMMIT/FILE`` (the cache answers it without a request)."""
+        return f"{PREFIX}{self.address.repo}@{self.revision}/{self.filename or self.address.filename}"
 
     def provenance(self) -> dict:
         """The scorecard's ``provenance["hub"]``: repo, revision (commit sha), file, its sha256, the side files'."""
@@ -89,9 +106,9 @@ class HubCheckpoint:
             "repo": self.address.repo,
             "revision": self.revision,
             "requested_revision": self.address.revision or "main",
-            "file": self.address.filename,
+            "file": self.filename or self.address.filename,
             "sha256": file_sha256(self.path),
-            "url": self.address.url(self.revision),
+            "url": self.url,
             "endpoint": self.endpoint,
             "side_files": {name: file_sha256(p) for name, p in sorted(self.side_files.items())},
         }
@@ -155,38 +172,84 @@ def fetch(source: str, *, endpoint: str | None = None, cache_dir: str | None = N
     cache_dir = cache_dir or env_cache
     shown = endpoint or DEFAULT_ENDPOINT
     kw = {"endpoint": endpoint, "cache_dir": cache_dir, "local_files_only": offline}
-    try:
-        main = hf.hf_hub_download(addr.repo, addr.filename, revision=addr.revision, **kw)
-    except errors.LocalEntryNotFoundError:
+    # no FILE: the rl-zoo's <REPO>.zip, else a roa_gym agent bundle's agent.toml at the repo's top
+    candidates = [addr.filename] if addr.file else [addr.filename, BUNDLE_CARD]
+    main, name, not_cached = None, addr.filename, False
+    for name in candidates:
+        try:
+            main = hf.hf_hub_download(addr.repo, name, revision=addr.revision, **kw)
+            break
+        except errors.LocalEntryNotFoundError:  # (a subclass of EntryNotFoundError: caught first)
+            not_cached = True
+        except errors.RepositoryNotFoundError:
+            raise PolicyLoadError(
+                f"expected a model repo {addr.repo} on {shown}, actual value: not found (or private / gated: log in "
+                "with `hf auth login`); check the name, e.g. hf://sb3/sac-Pendulum-v1") from None
+        except errors.RevisionNotFoundError:
+            raise PolicyLoadError(
+                f"expected revision {addr.revision!r} of {addr.repo} on {shown}, actual value: no such branch, tag "
+                "or commit; fix @REVISION or leave it out (main)") from None
+        except errors.EntryNotFoundError:
+            pass
+        except errors.HfHubHTTPError as e:
+            msg = " ".join(str(e).split())[:200]
+            raise PolicyLoadError(f"expected {addr.url()} from {shown}, actual value: {msg}; try again later, or "
+                                  f"{_predownload_hint(addr, cache_dir)}") from None
+    if main is None and not_cached:
         why = "offline (HF_HUB_OFFLINE=1)" if offline else f"{shown} could not be reached"
         raise PolicyLoadError(
             f"expected {addr.url()} in the hub cache ({cache_dir or 'the default cache'}) or from {shown}, actual "
-            f"value: not cached, and {why}; {_predownload_hint(addr, cache_dir)}") from None
-    except errors.RepositoryNotFoundError:
+            f"value: not cached, and {why}; {_predownload_hint(addr, cache_dir)}")
+    if main is None:
+        tried = " or ".join(candidates)
         raise PolicyLoadError(
-            f"expected a model repo {addr.repo} on {shown}, actual value: not found (or private / gated: log in with "
-            "`hf auth login`); check the name, e.g. hf://sb3/sac-Pendulum-v1") from None
-    except errors.RevisionNotFoundError:
-        raise PolicyLoadError(
-            f"expected revision {addr.revision!r} of {addr.repo} on {shown}, actual value: no such branch, tag or "
-            "commit; fix @REVISION or leave it out (main)") from None
-    except errors.EntryNotFoundError:
-        raise PolicyLoadError(
-            f"expected {addr.filename} in hf://{addr.repo} on {shown}, actual value: no such file; name the "
-            f"checkpoint: hf://{addr.repo}/FILE (an rl-zoo repo holds <algo>-<EnvId>.zip)") from None
-    except errors.HfHubHTTPError as e:
-        msg = " ".join(str(e).split())[:200]
-        raise PolicyLoadError(f"expected {addr.url()} from {shown}, actual value: {msg}; try again later, or "
-                              f"{_predownload_hint(addr, cache_dir)}") from None
-    commit = _commit_of(main, addr.filename)
-    out = HubCheckpoint(address=addr, path=pathlib.Path(main), revision=commit, endpoint=shown)
-    if addr.filename.endswith(".zip"):
-        folder = str(pathlib.PurePosixPath(addr.filename).parent)
-        for name in ZOO_FILES:
-            rel = name if folder in ("", ".") else f"{folder}/{name}"
-            found = _side_file(hf, errors, addr, rel, commit, kw, cache_dir)
+            f"expected {tried} in hf://{addr.repo} on {shown}, actual value: no such file; name the checkpoint: "
+            f"hf://{addr.repo}/FILE (an rl-zoo repo holds <algo>-<EnvId>.zip)")
+    commit = _commit_of(main, name)
+    out = HubCheckpoint(address=addr, path=pathlib.Path(main), revision=commit, endpoint=shown, filename=name)
+    folder = str(pathlib.PurePosixPath(name).parent)
+    if name.endswith(".zip"):
+        for side in ZOO_FILES:
+            found = _side_file(hf, errors, addr, _join(folder, side), commit, kw, cache_dir)
             if found is not None:
-                out.side_files[name] = found
+                out.side_files[side] = found
+    elif pathlib.PurePosixPath(name).name == BUNDLE_CARD:
+        for rel in _bundle_files(out.path, addr):
+            found = _side_file(hf, errors, addr, _join(folder, rel), commit, kw, cache_dir)
+            if found is None:
+                raise PolicyLoadError(
+                    f"expected {rel}, named in agent.toml of hf://{addr.repo}@{commit}, in the repo, actual value: "
+                    "no such file; upload it beside agent.toml")
+            out.side_files[rel] = found
+    return out
+
+
+def _join(folder: str, name: str) -> str:
+    return name if folder in ("", ".") else f"{folder}/{name}"
+
+
+def _bundle_files(card_path: pathlib.Path, addr: HubAddress) -> list[str]:
+    """The files an agent bundle's ``agent.toml`` names (its checkpoint, a ``vecnormalize.pkl``), relative to it."""
+    try:
+        raw = tomllib.loads(card_path.read_text(encoding="utf-8"))
+    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as e:
+        raise PolicyLoadError(f"expected valid TOML in agent.toml of hf://{addr.repo}, actual value: {e}; fix the "
+                              "file on the hub") from None
+    if str(raw.get("algorithm", "")).strip().lower() == "callable":
+        raise PolicyLoadError(
+            f"expected an agent bundle with a checkpoint file in hf://{addr.repo}, actual value: algorithm = "
+            f"\"callable\" ({raw.get('checkpoint')!r} is code, which is not downloaded); install its module and pass "
+            "--agent pkg.mod:fn")
+    names = [raw.get("checkpoint")]
+    norm = (raw.get("observation") or {}).get("normalize") if isinstance(raw.get("observation"), dict) else None
+    if isinstance(norm, str):
+        names.append(norm)
+    out = []
+    for rel in names:
+        if not isinstance(rel, str) or not rel or ".." in pathlib.PurePosixPath(rel).parts or rel.startswith("/"):
+            raise PolicyLoadError(f"expected file names inside the repo in agent.toml of hf://{addr.repo}, actual "
+                                  f"value: {rel!r}; fix checkpoint = / normalize =")
+        out.append(rel)
     return out
 
 
