@@ -29,7 +29,8 @@ DOCS = ROOT / "docs" / "results"
 
 #: block name -> the results file it copies (evaluations/results/)
 FILES = {
-    "quality": "estimate_quality.md", "cubic": "cubic_scaling.md", "search_speed": "search_speed.md",
+    "quality": "estimate_quality.md", "thin_arc": "estimate_quality_thin_arc.md",
+    "cubic": "cubic_scaling.md", "search_speed": "search_speed.md",
     "criteria": "criteria.md", "agents": "agents.md", "rollout": "rollout_batching.md", "render": "render_cost.md",
     "callback": "callback_warm_start.md", "suite_ray": "suite_ray.md", "rollout_backends": "rollout_backends.md",
     "pixel_agent_wall": "pixel_agent_wall.md", "scaling_model": "scaling_model.md", "reliability": "reliability.md",
@@ -37,7 +38,7 @@ FILES = {
 #: page (docs/results/) -> the blocks it holds
 PAGES = {
     "paper.md": ["paper"],
-    "estimate-quality.md": ["quality", "cubic", "search_speed"],
+    "estimate-quality.md": ["quality", "thin_arc", "cubic", "search_speed"],
     "leaderboards.md": ["leaderboard", "zoo_mujoco", "criteria"],
     "agents.md": ["agents"],
     "performance.md": ["rollout", "render", "callback", "suite_ray", "rollout_backends", "pixel_agent_wall",

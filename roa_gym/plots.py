@@ -567,7 +567,7 @@ def plot_convergence(path: str | os.PathLike | None = None, *, data: dict | None
 #: legend spells each used one out. A flag without a code is written in full.
 FLAG_CODES = {"equilibrium-fails": "E", "invariant-set-found": "I", "check-failures": "C",
               "probes-beat-gradients": "P", "flat-loss": "F", "stochastic-loop": "S", "grad-modes-disagree": "G",
-              "isolated-equilibrium": "Z"}
+              "isolated-equilibrium": "Z", "attack-cycled": "Y", "probes-only": "R"}
 
 #: The smallest drawn width of a finite [r_lo, r_hi] bracket, as a fraction of the radius axis.
 MIN_BRACKET_FRAC = 0.015

@@ -2,6 +2,9 @@
 
 Cases (C = I throughout):
 
+- three thin failing arcs of ``roa_gym.systems.thin_arc`` (2-D, 4-D, 6-D) under ``criterion="survival"``: a fast
+  start overshoots the box face at the first step in a narrow window of directions; truth by a 1-D maximisation
+  (checked by numpy rollouts); seeds 0..4, the default attack by autodiff and fd-forward, the paper's beside it;
 - four hard 2-D loops of ``roa_gym.systems.hard`` (narrow cone, saddle with a curved stable manifold,
   reversed Van der Pol, a second basin), l2; truth by their ``*_truth`` functions (a bisection on the
   growth ray, or a dense polar scan);
@@ -103,9 +106,11 @@ def git_state() -> dict:
 
 
 # ---- running one estimate ----------------------------------------------------------------------------------
-def run_attack(loop, attack: str, *, p, C, T: int, delta: float, grad: str | None = None, seed: int = 0) -> dict:
-    """One estimate; what the tables need from it."""
+def run_attack(loop, attack: str, *, p, C, T: int, delta: float, grad: str | None = None, seed: int = 0,
+               **criterion) -> dict:
+    """One estimate; what the tables need from it (``criterion``: the criterion's settings, default terminal)."""
     kw = dict(PAPER) if attack == "paper" else {"grad": grad, **NEW_SEARCH}
+    kw.update(criterion)
     t0 = time.perf_counter()
     est = estimate_roa(loop, p=p, C=C, horizon=T, delta=delta, seed=seed, **kw)
     wall = time.perf_counter() - t0
@@ -117,6 +122,11 @@ def run_attack(loop, attack: str, *, p, C, T: int, delta: float, grad: str | Non
             "counterexample": None if est.counterexample is None else list(est.counterexample),
             "check_failures": est.check_failures, "check_n": est.check_n,
             "invariant_sets": [s.describe() for s in est.invariant_sets]}
+
+
+#: The thin-arc cases' own requirement (issue 37): within 1% of the truth, every seed, never above it by more than 1%.
+THIN_TOL = 0.01
+THIN_SEEDS = (0, 1, 2, 3, 4)
 
 
 def verdict(r_hat: float, truth: float) -> bool:
@@ -269,6 +279,34 @@ class Bench:
                 for grad, seed in (("autodiff", 1), ("fd-forward", 0), ("fd-forward", 1)):
                     self.smooth_row(name, grad, seed, run_attack(loop, "default", p=p, C=np.eye(2), T=500, delta=0.1,
                                                                  grad=grad, seed=seed))
+
+    def thin_arc_cases(self) -> None:
+        from roa_gym.systems import thin_arc as ta
+
+        for name, (n, w, h) in ta.THIN_ARC_CASES.items():
+            if not self.selected(name, "thin-arc"):
+                continue
+            loop = ta.thin_arc_loop(n, w=w, h=h)
+            T = loop.spec.horizon
+            t0 = time.perf_counter()
+            val = ta.thin_arc_validate(n, w=w, h=h, horizon=T)
+            tr = val["r_star"]
+            how = (f"1-D maximisation in the plane of e_1 and the peak (scan + ternary search); checked by numpy "
+                   f"rollouts: {val['inside_failures']} of {val['samples']} uniform starts in 0.999 r* fail, the "
+                   f"first-failing ray holds at (1 - 1e-6) r* ({not val['ray_below_fails']}) and fails at "
+                   f"(1 + 1e-6) r* ({val['ray_above_fails']})")
+            self.truth(case=name, truth=tr, how=how, wall_s=time.perf_counter() - t0, T=T, delta=1e-2, p="2")
+            crit = {"criterion": "survival", "safe_box": ta.thin_arc_safe_box(n, h)}
+            for attack, grad, kind in self.attacks():
+                for seed in THIN_SEEDS if attack == "default" or not self.args.quick else (0,):
+                    case = {"case": name, "note": f"seed {seed}", "group": "thin-arc", "p": "2", "T": T,
+                            "delta": 1e-2, "truth": tr, "loop": kind}
+                    self.record(case, run_attack(loop, attack, p=2, C=np.eye(n), T=T, delta=1e-2, grad=grad,
+                                                 seed=seed, **crit))
+                    if attack == "default" and not self.args.quick:  # the model-free mode beside it
+                        self.record({**case, "loop": "torch"},
+                                    run_attack(loop, attack, p=2, C=np.eye(n), T=T, delta=1e-2, grad="fd-forward",
+                                               seed=seed, **crit))
 
     def cubic_cases(self) -> None:
         from roa_gym.systems import CubicSystem
@@ -433,6 +471,16 @@ def to_markdown(rows: list[dict], truths: list[dict], smooth: list[dict], meta: 
     n_pass = {a: (sum(r["pass"] for r in rows if r["attack"] == a), sum(r["attack"] == a for r in rows))
               for a in ("paper", "default")}
     lines += ["", "Passed: " + "; ".join(f"{a} {k} of {m}" for a, (k, m) in n_pass.items() if m) + ".", ""]
+    thin = [r for r in rows if r.get("group") == "thin-arc"]
+    if thin:
+        lines += ["Thin arcs (survival; issue 37's requirement: |r_hat / truth - 1| <= 1% on every seed): "
+                  + "; ".join(f"{a} {g} {sum(abs(r['ratio'] - 1) <= THIN_TOL for r in sel)} of {len(sel)}"
+                              f" (worst {max(sel, key=lambda r: abs(r['ratio'] - 1))['ratio']:.4f})"
+                              for a in ("paper", "default") for g in ("fd-central", "autodiff", "fd-forward")
+                              for sel in [[r for r in thin if r["attack"] == a and r["grad"] == g]] if sel)
+                  + ". Under survival the attack's ridge search and the step-0 rule (the start's own excursion left "
+                  "out where the ball lies inside the safe box) are not settings: the paper's attack runs with them "
+                  "too.", ""]
     lines += rollouts_against_paper(rows, smooth)
     misses = [r for r in rows if not r["pass"] and r["attack"] == "default"]
     if misses:
@@ -492,8 +540,9 @@ def to_markdown(rows: list[dict], truths: list[dict], smooth: list[dict], meta: 
 def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--only", nargs="+", default=None, metavar="NAME",
-                    help="cases or groups to run: hard, yin, cubic, zoo, or a case name (narrow-cone, "
-                         "saddle-manifold, reversed-vdp, island, yin-l2, yin-linf, cubic-n10, zoo-sac, ...)")
+                    help="cases or groups to run: hard, thin-arc, yin, cubic, zoo, or a case name (narrow-cone, "
+                         "saddle-manifold, reversed-vdp, island, thin-arc-2d, yin-l2, yin-linf, cubic-n10, zoo-sac, "
+                         "...)")
     ap.add_argument("--quick", action="store_true", help="cubic n <= 10, zoo T = 60 only, the default attack only")
     ap.add_argument("--cubic-seeds", type=int, nargs="+", default=[0, 1, 2],
                     help="seeds of M for the cubic cases (the baseline has 0, 1, 2)")
@@ -514,6 +563,7 @@ def main(argv=None) -> None:
     bench = Bench(args, meta, baseline)
     t0 = time.perf_counter()
     bench.hard_cases()
+    bench.thin_arc_cases()
     bench.yin_cases()
     bench.cubic_cases()
     bench.zoo_cases()
