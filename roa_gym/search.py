@@ -222,7 +222,7 @@ class ROAEstimate:
 
     def explain_flags(self) -> list[str]:
         """``"name: meaning"`` for each flag, with the invariant sets found."""
-        out = [f"{f}: {FLAGS.get(f, '')}" for f in self.flags]
+        out = [f"{f}: {FLAGS.get(f, '')}" + (_flat_reading(self) if f == "flat-loss" else "") for f in self.flags]
         out += [f"  {s.describe()}" for s in self.invariant_sets]
         why = explain_equilibrium_failure(self)
         return out + ([f"  {why}"] if why else [])
@@ -235,6 +235,16 @@ _JSON_KEYS = ("radius", "r_lo", "r_hi", "r_max", "at_cap", "counterexample", "co
               "tail_from", "seed", "n_rollouts", "wall_s", "history", "check_n", "check_failures", "check_upper95",
               "best_z", "check_r", "check_budget", "n_check", "flags", "counterexample_source", "invariant_sets",
               "invariant_rollouts", "invariant_steps", "config", "signals", "profile", "extra")
+
+
+def _flat_reading(est: ROAEstimate) -> str:
+    """Which reading of ``flat-loss`` this estimate's bracket gives: nothing failed up to the cap, or a counterexample
+    lies just past the radius, which only random points may have found."""
+    if est.at_cap:
+        return " (here: nothing failed up to the cap, so no sign of blindness: the loop converges well inside the box)"
+    src = est.counterexample_source or "none"
+    return (f" (here: a counterexample at r_hi = {est.r_hi:.4g}, found by {src}: the gradients were blind next to "
+            f"it)")
 
 
 def _legacy_config(flat: dict[str, Any]) -> AttackConfig:

@@ -90,3 +90,15 @@ def test_inner_radius_of_the_safe_box_and_the_step0_term():
     assert inner_radius(crit, np.eye(2), 2) == 1.0
     assert inner_radius(crit, np.diag([1.0, 0.25]), math.inf) == pytest.approx(0.75)  # x_2 = z_2 / 0.25
     assert inner_radius(Criterion(), np.eye(2), 2) == math.inf
+
+
+def test_flat_loss_reads_as_converging_at_the_cap_and_as_blind_next_to_a_counterexample():
+    from roa_gym.closed_loop import TorchClosedLoop
+    from roa_gym.specs import StateSpec
+
+    spec = StateSpec(names=("a", "b"), equilibrium=(0.0, 0.0), low=(-1.0, -1.0), high=(1.0, 1.0), horizon=60,
+                     delta=1e-2)
+    est = estimate_roa(TorchClosedLoop(lambda x: 0.5 * x, spec), seed=0, n_check=50, restarts=1, steps=2)
+    assert est.at_cap and "flat-loss" in est.flags  # x_T = 2^-60 x0: nothing fails, the gradient is ~1e-18
+    (line,) = [t for t in est.explain_flags() if t.startswith("flat-loss")]
+    assert "nothing failed up to the cap" in line and "blind next to" not in line
