@@ -176,8 +176,9 @@ def fetch(source: str, *, endpoint: str | None = None, cache_dir: str | None = N
     candidates = [addr.filename] if addr.file else [addr.filename, BUNDLE_CARD]
     main, name, not_cached = None, addr.filename, False
     for name in candidates:
-        try:
-            main = hf.hf_hub_download(addr.repo, name, revision=addr.revision, **kw)
+        try:  # once the hub proved unreachable, the next candidate is looked for in the cache only (no 2nd wait)
+            main = hf.hf_hub_download(addr.repo, name, revision=addr.revision,
+                                      **{**kw, "local_files_only": kw["local_files_only"] or not_cached})
             break
         except errors.LocalEntryNotFoundError:  # (a subclass of EntryNotFoundError: caught first)
             not_cached = True
