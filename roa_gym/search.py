@@ -586,10 +586,12 @@ class ROASearch:
         self.invariant_options = _invariant_options(cfg.invariant, spec.n) if cfg.criterion != "survival" else None
         self.rng = np.random.default_rng(cfg.seed)
         self.criterion = make_criterion(cfg, spec)
-        if self.criterion.box_fails and self.cap <= inner_radius(self.criterion, self.C, cfg.p) * (1 + 1e-12):
-            # the whole ball lies inside the safe box: no start fails at step 0, and the surrogate's step-0 term (the
-            # start's own excursion) only pulls the gradient to the axes, where the start touches the face but never
-            # crosses it (measured on the thin-arc cases: at the cap, every start ended there). Steps 1..T decide.
+        if self.criterion.name == "survival" and (not self.criterion.box_fails or self.cap <= inner_radius(
+                self.criterion, self.C, cfg.p) * (1 + 1e-12)):
+            # no start fails at step 0 (the whole ball lies inside the safe box; without one, only termination and
+            # divergence fail, which a rollout checks from step 1 on), and the surrogate's step-0 term (the start's own
+            # excursion) only pulls the gradient to the axes, where the start touches the face but never crosses it
+            # (measured on the thin-arc cases: at the cap, every start ended there). Steps 1..T decide.
             self.criterion = replace(self.criterion, start=1)
         self.obj = Objective(loop, self.C, cfg.horizon, cfg.delta, grad=cfg.grad, eps=cfg.eps, criterion=self.criterion)
         self.obj.track(cfg.p)

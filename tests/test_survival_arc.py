@@ -50,10 +50,11 @@ def test_the_ridge_search_finds_the_arc_that_the_boundary_update_jumps_past():
 
 @pytest.mark.parametrize("name", list(THIN_ARC_CASES))
 def test_thin_arcs_within_one_percent_and_flagged(name):
-    n, w, h = THIN_ARC_CASES[name]
+    n, w, h, term = THIN_ARC_CASES[name]
     r_star, _ = thin_arc_truth(n, w=w, h=h)
-    est = estimate_roa(thin_arc_loop(n, w=w, h=h), p=2, criterion="survival", safe_box=thin_arc_safe_box(n, h),
-                       seed=1, n_check=200)
+    box = {} if term else {"safe_box": thin_arc_safe_box(n, h)}  # the box as termination, or as the safe box
+    est = estimate_roa(thin_arc_loop(n, w=w, h=h, terminate=term), p=2, criterion="survival", seed=1, n_check=200,
+                       **box)
     assert abs(est.radius / r_star - 1) <= 0.01 and r_star * 0.99 < est.r_hi
     assert "attack-cycled" in est.flags  # the estimate is fragile there, and says so
     assert est.criterion == "survival" and est.r_max == 1.0

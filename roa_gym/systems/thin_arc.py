@@ -12,6 +12,10 @@ start near the peak is nearly tangent to the sphere (the cusp's slope), so the b
 sphere jumps far past the arc: the mechanism of issue 37 (a Lyapunov-certified neural pendulum controller under
 ``survival``, over-claimed by 1.3-2.9% on its arc of about 1e-3 rad).
 
+With ``terminate=True`` the box is the episode's termination (a failure) instead of a safe box given to the
+criterion: the failing starts are the same (a start inside the ball never leaves the box at step 0), and so is the
+truth.
+
 Truth (:func:`thin_arc_truth`, independent of the closed loop's torch code): for ``rho < 1`` and a first-step
 excursion at most ``rho + beta < 2`` times the start's, steps 2..T only contract further from where step 1 leaves
 the state (checked by :func:`thin_arc_validate`), so x0 = r u fails exactly when ``r E(u) > 1`` with
@@ -37,10 +41,12 @@ def _peak(n: int) -> np.ndarray:
     return u0 / np.linalg.norm(u0)
 
 
-def thin_arc_spec(n: int = 2, h: float = 1.0, horizon: int = 10) -> StateSpec:
-    """The spec: box ``|x_1| <= 1``, ``|x_j| <= h``; T = ``horizon``."""
-    return StateSpec(names=tuple(f"x{i}" for i in range(n)), equilibrium=(0.0,) * n, low=(-1.0,) + (-h,) * (n - 1),
-                     high=(1.0,) + (h,) * (n - 1), horizon=horizon, delta=1e-2,
+def thin_arc_spec(n: int = 2, h: float = 1.0, horizon: int = 10, *, terminate: bool = False) -> StateSpec:
+    """The spec: box ``|x_1| <= 1``, ``|x_j| <= h``; T = ``horizon``; with ``terminate``, leaving the box terminates
+    the episode, and termination is failure."""
+    return StateSpec(names=tuple(f"x{i}" for i in range(n)), equilibrium=(0.0,) * n,
+                     low=(-1.0,) + (-h,) * (n - 1), high=(1.0,) + (h,) * (n - 1), horizon=horizon, delta=1e-2,
+                     termination_is_failure=terminate,
                      description=f"thin failing arc: first-step overshoot of the face x_1 = 1 ({n}-D)")
 
 
@@ -60,8 +66,9 @@ def thin_arc_step_numpy(x: np.ndarray, *, rho: float = 0.5, beta: float = 1.5, w
 
 
 def thin_arc_loop(n: int = 2, *, rho: float = 0.5, beta: float = 1.5, w: float = 0.05, h: float = 1.0,
-                  horizon: int = 10, dtype=None) -> TorchClosedLoop:
-    """The closed loop as a differentiable torch loop (float64)."""
+                  horizon: int = 10, terminate: bool = False, dtype=None) -> TorchClosedLoop:
+    """The closed loop as a differentiable torch loop (float64). ``terminate``: the box is the episode's termination
+    (``terminated=``, a failure), the way an env ends an episode, instead of a safe box given to the criterion."""
     import torch
 
     u0 = torch.as_tensor(_peak(n), dtype=dtype or torch.float64)
@@ -73,7 +80,12 @@ def thin_arc_loop(n: int = 2, *, rho: float = 0.5, beta: float = 1.5, w: float =
         e1[0] = 1.0
         return rho * x + beta * r * s * e1
 
-    return TorchClosedLoop(step, thin_arc_spec(n, h, horizon), dtype=dtype, name=f"thin-arc-{n}d")
+    hw = torch.as_tensor(thin_arc_safe_box(n, h), dtype=dtype or torch.float64)
+    def left_box(x):
+        return (x.abs() > hw).any(dim=1)
+
+    return TorchClosedLoop(step, thin_arc_spec(n, h, horizon, terminate=terminate), dtype=dtype,
+                           name=f"thin-arc-{n}d", terminated=left_box if terminate else None)
 
 
 def _excursion(u: np.ndarray, rho: float, beta: float, w: float, h: float) -> np.ndarray:
@@ -131,12 +143,13 @@ def thin_arc_validate(n: int = 2, *, rho: float = 0.5, beta: float = 1.5, w: flo
             "ray_below_fails": bool(ray[0]), "ray_above_fails": bool(ray[1])}
 
 
-#: The benchmark's cases: name -> (n, w, h). 2-D with the thinnest cusp; 4-D and 6-D, where random points cover far
-#: less of the sphere.
-THIN_ARC_CASES: dict[str, tuple[int, float, float]] = {
-    "thin-arc-2d": (2, 0.05, 1.0),
-    "thin-arc-4d": (4, 0.3, 1.0),
-    "thin-arc-6d": (6, 0.3, 1.0),
+#: The benchmark's cases: name -> (n, w, h, terminate). 2-D with the thinnest cusp; 4-D and 6-D, where random points
+#: cover far less of the sphere; 6-D again with the box as the episode's termination (``survival`` without a safe box).
+THIN_ARC_CASES: dict[str, tuple[int, float, float, bool]] = {
+    "thin-arc-2d": (2, 0.05, 1.0, False),
+    "thin-arc-4d": (4, 0.3, 1.0, False),
+    "thin-arc-6d": (6, 0.3, 1.0, False),
+    "thin-arc-6d-term": (6, 0.3, 1.0, True),
 }
 
 __all__ = ["thin_arc_loop", "thin_arc_spec", "thin_arc_safe_box", "thin_arc_step_numpy", "thin_arc_truth",
