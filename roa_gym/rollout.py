@@ -239,8 +239,10 @@ class _EnvPool:
     """The env copies of one process, rolled out in lockstep (used in-process and by workers)."""
 
     def __init__(self, env_fn: Callable[[], Any], policy: Any, spec: StateSpec, n_envs: int, seed: int,
-                 first_env: Any = None, act_batch: int | str | None = "auto") -> None:
+                 first_env: Any = None, act_batch: int | str | None = "auto", batched: bool = True) -> None:
         self.env_fn = env_fn
+        self.batched = bool(batched)
+        self._stepper: Any = None  # a roa_gym.batched_mujoco.BatchedStepper over self.envs, or False: none fits
         self.policy = policy
         self.act = _act_fn(policy)
         self.act_batch = act_batch
@@ -268,6 +270,17 @@ class _EnvPool:
     def _grow(self, k: int) -> None:
         while len(self.envs) < k:
             self._add(self.env_fn())
+            self._stepper = None
+
+    def _batched(self) -> Any:
+        """The batched stepper of the pool's copies (:mod:`roa_gym.batched_mujoco`), or None."""
+        if not self.batched:
+            return None
+        if self._stepper is None:
+            from roa_gym.batched_mujoco import batched_stepper
+
+            self._stepper = batched_stepper(self.envs) or False
+        return self._stepper or None
 
     def close(self) -> None:
         for env in self.envs:
@@ -276,6 +289,7 @@ class _EnvPool:
             except Exception:  # pragma: no cover  (closing is best effort)
                 pass
         self.envs.clear()
+        self._stepper = None
         self._get_state.clear()
         self._unstable.clear()
 
@@ -329,6 +343,9 @@ class _EnvPool:
             self.policy.reset()
         all_rows = np.arange(b)
         bound = spec.divergence_bound
+        stepper = self._batched()
+        if stepper is not None:  # the observations as one array, stepped by the batched stepper
+            obs = stack_obs(obs)
         for t in range(1, horizon + 1):
             idx = np.flatnonzero(active)
             if idx.size == 0:  # everyone frozen: the state stays put until T
@@ -340,9 +357,9 @@ class _EnvPool:
             t_act = time.perf_counter()
             if self.act is not None:
                 if stateful:
-                    a = np.asarray(self._act([obs[i] for i in all_rows]))[idx]
+                    a = np.asarray(self._act(obs if stepper is not None else [obs[i] for i in all_rows]))[idx]
                 else:
-                    a = self._act_blocks([obs[i] for i in idx])
+                    a = self._act_blocks(obs[idx] if stepper is not None else [obs[i] for i in idx])
             else:
                 a = [zero] * idx.size
             t_env = time.perf_counter()
@@ -355,7 +372,14 @@ class _EnvPool:
             new = state[idx]  # a copy: rows stay at the old state where a step raised
             done_now = np.zeros(idx.size, bool)
             raised = np.zeros(idx.size, bool)
-            for j, i in enumerate(idx):
+            if stepper is not None:
+                o, r, term_now, raised, st = stepper.step(idx, a)
+                ok = ~raised
+                obs[idx[ok]] = o[ok]
+                ret[idx[ok]] += r[ok]
+                new[ok] = st[ok]
+                done_now[ok] = term_now[ok]
+            for j, i in enumerate(idx if stepper is None else ()):
                 try:
                     o, r, terminated, _truncated, _ = envs[i].step(a[j])
                 except self._div_errors:
@@ -390,8 +414,8 @@ class _EnvPool:
                        states=states, actions=actions)
 
 
-    def _act(self, obs: list[Any]) -> Any:
-        a = self.act(stack_obs(obs))
+    def _act(self, obs: list[Any] | np.ndarray) -> Any:
+        a = self.act(obs if isinstance(obs, np.ndarray) else stack_obs(obs))
         if len(a) != len(obs):
             raise ValueError(
                 f"expected the policy to return one action per observation ({len(obs)}), "
@@ -399,9 +423,10 @@ class _EnvPool:
             )
         return a
 
-    def _act_blocks(self, obs: list[Any]) -> Any:
+    def _act_blocks(self, obs: list[Any] | np.ndarray) -> Any:
         """Actions of a stateless policy, evaluated in blocks of exactly ``act_batch`` rows (padded), so that
-        a row's action does not depend on how many rows share its call."""
+        a row's action does not depend on how many rows share its call. ``obs``: a list of observations, or
+        their stacked array (the batched stepper's)."""
         m = self.act_batch
         if m == "auto":
             m = self.act_batch = auto_act_batch(obs[0])
@@ -411,7 +436,11 @@ class _EnvPool:
         for s in range(0, len(obs), m):
             block = obs[s:s + m]
             k = len(block)
-            out.append(np.asarray(self._act(block + [block[-1]] * (m - k)))[:k])
+            if isinstance(block, np.ndarray):
+                padded = block if k == m else np.concatenate([block, np.repeat(block[-1:], m - k, axis=0)])
+            else:
+                padded = block + [block[-1]] * (m - k)
+            out.append(np.asarray(self._act(padded))[:k])
         return out[0] if len(out) == 1 else np.concatenate(out, axis=0)
 
 
@@ -478,7 +507,7 @@ def _empty(n: int, horizon: int, tail: bool, record: bool) -> Rollout:
 
 # ---- worker processes -------------------------------------------------------------------------------
 def _worker_pool(env_fn: Callable[[], Any], policy_src: Any, spec: StateSpec, n_envs: int, seed: int,
-                 act_batch: int | None) -> _EnvPool:
+                 act_batch: int | None, batched: bool = True) -> _EnvPool:
     """One worker's env copies and policy, built once when the worker starts (a process or a Ray actor, see
     :mod:`roa_gym.backends`): the policy is loaded there from its source (a :class:`PolicyLoader` or a path)."""
     if "torch" in sys.modules:
@@ -486,7 +515,7 @@ def _worker_pool(env_fn: Callable[[], Any], policy_src: Any, spec: StateSpec, n_
     policy = _resolve_policy(policy_src)
     if "torch" in sys.modules:  # again: loading the policy may have imported torch
         sys.modules["torch"].set_num_threads(1)
-    return _EnvPool(env_fn, policy, spec, n_envs, seed, act_batch=act_batch)
+    return _EnvPool(env_fn, policy, spec, n_envs, seed, act_batch=act_batch, batched=batched)
 
 
 # ---- the closed loop --------------------------------------------------------------------------------
@@ -528,6 +557,10 @@ class GymClosedLoop:
             actors (one CPU each) anywhere on the Ray cluster; an actor that dies is restarted and its share
             rerun, with the same outcome. None (default): ``"inline"`` for one worker, else ``"process"``.
             Outcomes are the same bits on every backend (the seeds and policy blocks above).
+        batched: step MuJoCo copies whose step :mod:`roa_gym.batched_mujoco` reproduces (gymnasium's
+            InvertedPendulum-v5, dm_control's cartpole) through their ``MjData`` at once, with observations built
+            from the batch: the same bits as ``env.step`` row by row, several times faster (default True; False
+            steps every copy through its env, for comparison).
         ray_address: for ``backend="ray"`` when this process has not joined Ray yet: None (``ray.init()``'s
             choice: ``$RAY_ADDRESS``, the cluster ``ray start`` runs here, else a new local Ray), ``"auto"``
             or ``"host:port"``.
@@ -543,7 +576,8 @@ class GymClosedLoop:
 
     def __init__(self, env_fn_or_task: Any, policy: Any, spec: StateSpec | None = None, n_envs: int = 64,
                  workers: int = 1, seed: int = 0, *, start_method: str = "spawn", act_batch: int | str | None = "auto",
-                 backend: str | None = None, ray_address: str | None = None) -> None:
+                 backend: str | None = None, ray_address: str | None = None, batched: bool = True) -> None:
+        self.batched = bool(batched)
         if isinstance(n_envs, bool) or int(n_envs) != n_envs or int(n_envs) < 1:
             raise ValueError(f"expected n_envs >= 1, actual value: {n_envs!r}")
         if act_batch is not None and act_batch != "auto" and (
@@ -584,7 +618,7 @@ class GymClosedLoop:
         self._pool: _EnvPool | None = None
         if self.backend == "inline":
             self._pool = _EnvPool(env_fn, _resolve_policy(policy), spec, self.n_envs, self.seed, first_env,
-                                  act_batch=self.act_batch)
+                                  act_batch=self.act_batch, batched=self.batched)
         else:
             if first_env is not None:
                 _state_getter(first_env)  # fail early, here, rather than in a worker
@@ -656,7 +690,7 @@ class GymClosedLoop:
 
     # ---- workers --------------------------------------------------------------------------------
     def _start_workers(self) -> None:
-        args = (self.env_fn, self._policy_src, self.spec, self.n_envs, self.seed, self.act_batch)
+        args = (self.env_fn, self._policy_src, self.spec, self.n_envs, self.seed, self.act_batch, self.batched)
         self._workers = start_backend(self.backend, _worker_pool, args, self.workers, start_method=self.start_method,
                                       address=self.ray_address)
 

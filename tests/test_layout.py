@@ -37,7 +37,7 @@ LAYERS: list[set[str]] = [
     {"evaluate", "callbacks"},
     {"scorecard", "leaderboard"},
     {"report", "plots", "video"},
-    {"rollout", "backends", "policies", "models", "check_env", "suite_file"},
+    {"rollout", "backends", "policies", "models", "check_env", "suite_file", "batched_mujoco"},
     {"tasks", "bundles", "wrappers", "envs"},
     {"scaling"},
     {"search"},

@@ -188,6 +188,7 @@ class SB3Policy(Policy):
         self._recurrent = algo == "RecurrentPPO"
         self._rstate: Any = None
         self._rbatch = -1
+        self._forward: Any = None  # the direct forward of :meth:`_direct`, built on first use (False: none)
 
     @property
     def differentiable(self) -> bool:  # noqa: D102
@@ -212,8 +213,60 @@ class SB3Policy(Policy):
             actions, self._rstate = self.model.predict(obs, state=self._rstate, episode_start=start, deterministic=True)
             self._rbatch = n
             return actions
+        if self._forward is None:
+            self._forward = self._direct() or False
+        if self._forward and isinstance(obs, np.ndarray):
+            return self._forward(obs)
         actions, _ = self.model.predict(obs, deterministic=True)
         return actions
+
+    def _direct(self) -> Any:
+        """``predict(obs, deterministic=True)`` without its per-call overhead, for a vector observation: the same
+        operations in the same order (float64 -> float32 tensor, the network, then ``unscale_action`` or the clip
+        in numpy), so the same bits, under ``torch.inference_mode``; ``set_training_mode(False)`` (a walk over every
+        module, most of a small MLP's call) only when the policy is in training mode. A SAC actor without gSDE
+        skips the log-std head, which a deterministic action never reads (its action is ``tanh`` of the mean, as
+        ``SquashedDiagGaussianDistribution.mode``). None where the observation is not a 1-D Box (images and dicts
+        keep SB3's transposes and copies). Measured: ``evaluations/results/step_floor.md``."""
+        import torch
+        from gymnasium import spaces
+
+        policy = self.model.policy
+        space = policy.observation_space
+        if not isinstance(space, spaces.Box) or len(space.shape) != 1:
+            return None
+        act_space = policy.action_space
+        box = isinstance(act_space, spaces.Box)
+        act_shape = tuple(act_space.shape or ())
+        shape = tuple(space.shape)
+        net = policy._predict
+        try:
+            from stable_baselines3.common.torch_layers import FlattenExtractor
+            from stable_baselines3.sac.policies import Actor
+
+            actor = getattr(policy, "actor", None)
+            if (type(actor) is Actor and not actor.use_sde and type(actor.features_extractor) is FlattenExtractor
+                    and policy.squash_output):
+                latent, mu = actor.latent_pi, actor.mu
+
+                def net(x: Any, deterministic: bool = True) -> Any:
+                    return torch.tanh(mu(latent(x.float().flatten(1))))
+        except ImportError:  # pragma: no cover
+            pass
+
+        def forward(obs: np.ndarray) -> np.ndarray:
+            if policy.training:
+                policy.set_training_mode(False)
+            x = torch.as_tensor(np.asarray(obs).reshape((-1, *shape)), device=policy.device)
+            with torch.inference_mode():
+                actions = net(x, deterministic=True)
+            actions = actions.cpu().numpy().reshape((-1, *act_shape))
+            if box:
+                actions = policy.unscale_action(actions) if policy.squash_output else np.clip(
+                    actions, act_space.low, act_space.high)
+            return actions
+
+        return forward
 
     def torch_act(self, obs: Any) -> Any:
         """Differentiable deterministic action: normalisation op, actor, then unsquash or clip as ``predict``.

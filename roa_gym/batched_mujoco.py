@@ -1,0 +1,259 @@
+"""Batched MuJoCo stepping: one model, a pool of ``MjData``, no Python-level env per row.
+
+A rollout through a gymnasium MuJoCo env or a dm_control suite env pays, per row and per step, for the env's Python
+machinery (wrappers, ``TimeStep`` tuples, observation dicts, dm_control's named indexing, a reward built from
+``rewards.tolerance`` one row at a time) that costs many times the physics step itself (measured,
+``evaluations/results/step_floor.md``). :func:`batched_stepper` recognises an env whose step it can reproduce
+exactly and returns a :class:`BatchedStepper` that steps the rows' ``MjData`` with the raw ``mujoco`` calls the env
+makes, in the env's order, then builds the observations, rewards, terminations and physics-error flags of all rows
+from arrays at once. The outcome is the same bits as ``env.step`` one row at a time (``tests/test_batched_sim.py``
+checks states, observations, rewards and flags on both families).
+
+Supported (anything else returns None and the env is stepped as before):
+
+- gymnasium's ``InvertedPendulum-v5`` (``InvertedPendulumEnv``): ``ctrl = a``; ``mj_step(frame_skip)``;
+  ``mj_rnePostConstraint``; observation ``(qpos, qvel)``; terminated where not finite or ``|qpos[1]| > 0.2``;
+  reward ``1 - terminated``; a MuJoCo instability warning (``BADQPOS``/``BADQVEL``/``BADQACC``, cleared by every
+  reset) marks the row as raised, as the rollout's instability probe does.
+- dm_control's suite cartpole (``balance`` / ``swingup``, smooth or sparse reward, any number of poles) behind
+  shimmy: ``ctrl = a``; dm_control's legacy step (``mj_step2``, ``nstep - 1`` more ``mj_step``, ``mj_step1``);
+  a new warning count during the step is dm_control's ``PhysicsError``; observation ``position`` (cart, then per
+  pole ``zz``, ``xz`` of ``xmat``) and ``velocity`` (``qvel``), flattened as ``FlattenDictObservation`` does;
+  the task's reward, computed by ``rewards.tolerance`` on the batch; never terminated.
+
+The env copies themselves stay: resets still go through them (``ResetToState``), so a row starts from exactly the
+state the env would give. Wrappers between the base env and the outside must be ones that change nothing in a
+step (``TimeLimit`` lifted, ``OrderEnforcing``, ``PassiveEnvChecker``, ``ResetToState``, ``FlattenDictObservation``
+over a dm_control env), and ``render_mode`` must be None (pixels are rendered by the env's wrapper).
+
+Why a Python loop over the pool rather than ``mujoco.rollout``: its open-loop form fits one control step per call
+here (the policy closes the loop each step), and per call it packs and unpacks the full state of every row; the
+benchmark measures both (``step_floor.py``, the ``rollout`` column) and the loop was the faster for these models.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from typing import Any
+
+import numpy as np
+
+__all__ = ["BatchedStepper", "batched_stepper"]
+
+#: wrappers a batched step may bypass: they change nothing in a step of a copy the rollout pool built
+_STEP_NEUTRAL = ("TimeLimit", "OrderEnforcing", "PassiveEnvChecker", "ResetToState")
+
+
+class BatchedStepper:
+    """Steps rows of a pool of env copies through their ``MjData`` (see the module docstring).
+
+    Args:
+        model: the one ``MjModel`` every row steps with (all copies are built from the same file).
+        datas: one ``MjData`` per env copy, in the pool's order.
+
+    Subclasses give :meth:`step`.
+    """
+
+    kind = "mujoco"
+
+    def __init__(self, model: Any, datas: Sequence[Any]) -> None:
+        self.model = model
+        self.datas = list(datas)
+        self.nq, self.nv, self.nu = int(model.nq), int(model.nv), int(model.nu)
+        # views into each MjData, made once (the arrays live as long as the data)
+        self._qpos = [d.qpos for d in self.datas]
+        self._qvel = [d.qvel for d in self.datas]
+        self._ctrl = [d.ctrl for d in self.datas]
+        self._warn = [d.warning.number if hasattr(d.warning, "number") else None for d in self.datas]
+
+    def __len__(self) -> int:
+        return len(self.datas)
+
+    def states(self, rows: np.ndarray) -> np.ndarray:
+        """``(qpos, qvel)`` of the rows, float64 (k, nq + nv): what the env's ``get_state()`` gives."""
+        out = np.empty((rows.size, self.nq + self.nv))
+        nq = self.nq
+        for j, i in enumerate(rows):
+            out[j, :nq] = self._qpos[i]
+            out[j, nq:] = self._qvel[i]
+        return out
+
+    def step(self, rows: np.ndarray, actions: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray,
+                                                              np.ndarray]:
+        """Step the given rows once with their actions.
+
+        Returns:
+            ``(obs, reward, terminated, raised, state)``: the rows' observations (k, obs_dim), rewards (k,),
+            terminated (k,) bool, raised (k,) bool (a physics error or instability: the row's other values are
+            then meaningless), and states (k, nq + nv).
+        """
+        raise NotImplementedError  # pragma: no cover
+
+
+class _GymInvertedPendulum(BatchedStepper):
+    kind = "gymnasium InvertedPendulum"
+
+    def __init__(self, model: Any, datas: Sequence[Any], frame_skip: int) -> None:
+        super().__init__(model, datas)
+        import mujoco
+
+        self.frame_skip = int(frame_skip)
+        self._kinds = [int(w) for w in (mujoco.mjtWarning.mjWARN_BADQPOS, mujoco.mjtWarning.mjWARN_BADQVEL,
+                                        mujoco.mjtWarning.mjWARN_BADQACC)]
+
+    def step(self, rows, actions):  # noqa: D102
+        import mujoco
+
+        mj_step, post = mujoco.mj_step, mujoco.mj_rnePostConstraint
+        m, fs, nu, kinds = self.model, self.frame_skip, self.nu, self._kinds
+        k = rows.size
+        raised = np.zeros(k, bool)
+        for j, i in enumerate(rows):
+            a = actions[j]
+            if np.shape(a) != (nu,):
+                raise ValueError(f"Action dimension mismatch. Expected {(nu,)}, found {np.shape(a)}")
+            d = self.datas[i]
+            self._ctrl[i][:] = a
+            mj_step(m, d, nstep=fs)
+            post(m, d)
+            w = self._warn[i]
+            if w[kinds[0]] > 0 or w[kinds[1]] > 0 or w[kinds[2]] > 0:
+                raised[j] = True
+        state = self.states(rows)
+        with np.errstate(invalid="ignore"):
+            term = ~np.all(np.isfinite(state), axis=1) | (np.abs(state[:, 1]) > 0.2)
+        return state, (~term).astype(np.int64), term, raised, state
+
+
+class _DmCartpole(BatchedStepper):
+    kind = "dm_control cartpole"
+
+    def __init__(self, model: Any, datas: Sequence[Any], n_sub_steps: int, sparse: bool, rk4: bool) -> None:
+        super().__init__(model, datas)
+        self.n_sub_steps = int(n_sub_steps)
+        self.sparse = bool(sparse)
+        self.rk4 = bool(rk4)
+        self._xmat = [d.xmat for d in self.datas]
+        self.poles = self.nq - 1
+
+    def step(self, rows, actions):  # noqa: D102
+        import mujoco
+        from dm_control.utils import rewards
+
+        m, ns = self.model, self.n_sub_steps
+        k = rows.size
+        raised = np.zeros(k, bool)
+        p = self.poles
+        nq, nv = self.nq, self.nv
+        pos = np.empty((k, 1 + 2 * p))
+        vel = np.empty((k, nv))
+        ctrl = np.empty((k, self.nu))
+        for j, i in enumerate(rows):
+            d = self.datas[i]
+            np.copyto(self._ctrl[i], actions[j])
+            w = self._warn[i]
+            before = w.copy()
+            if not self.rk4:
+                mujoco.mj_step2(m, d)
+                if ns > 1:
+                    mujoco.mj_step(m, d, ns - 1)
+            else:
+                mujoco.mj_step(m, d, ns)
+            mujoco.mj_step1(m, d)
+            if np.any(w > before):
+                raised[j] = True
+            xm = self._xmat[i]
+            pos[j, 0] = self._qpos[i][0]
+            pos[j, 1::2] = xm[2:, 8]
+            pos[j, 2::2] = xm[2:, 2]
+            vel[j] = self._qvel[i]
+            ctrl[j] = self._ctrl[i]
+        cart = pos[:, 0]
+        cos = pos[:, 1::2]
+        if self.sparse:
+            cart_in = rewards.tolerance(cart, (-.25, .25))
+            angle_in = rewards.tolerance(cos, (.995, 1)).prod(axis=1)
+            reward = cart_in * angle_in
+        else:
+            upright = (cos + 1) / 2
+            centered = (1 + rewards.tolerance(cart, margin=2)) / 2
+            small_control = (4 + rewards.tolerance(ctrl, margin=1, value_at_margin=0, sigmoid="quadratic")[:, 0]) / 5
+            small_velocity = (1 + rewards.tolerance(vel[:, 1:], margin=5).min(axis=1)) / 2
+            reward = upright.mean(axis=1) * small_control * small_velocity * centered
+        state = np.empty((k, nq + nv))
+        state[:, 0] = cart
+        for j, i in enumerate(rows):
+            state[j, 1:nq] = self._qpos[i][1:]
+        state[:, nq:] = vel
+        return np.concatenate([pos, vel], axis=1), reward, np.zeros(k, bool), raised, state
+
+
+def _stack(env: Any) -> tuple[list[str], Any]:
+    names = []
+    e = env
+    while hasattr(e, "env") and e is not getattr(e, "unwrapped", None):
+        names.append(type(e).__name__)
+        e = e.env
+    return names, e
+
+
+def _check_same_model(models: Sequence[Any]) -> bool:
+    m0 = models[0]
+    return all(int(m.nq) == int(m0.nq) and int(m.nv) == int(m0.nv) and int(m.nu) == int(m0.nu)
+               and float(m.opt.timestep) == float(m0.opt.timestep) for m in models)
+
+
+def batched_stepper(envs: Sequence[Any]) -> BatchedStepper | None:
+    """A :class:`BatchedStepper` for these env copies (a rollout pool's), or None where their step is not one this
+    module reproduces (see the module docstring)."""
+    if not envs or "mujoco" not in __import__("sys").modules:
+        return None
+    try:
+        return _build(envs)
+    except Exception:  # noqa: BLE001 - anything unexpected: step the envs as before
+        return None
+
+
+def _build(envs: Sequence[Any]) -> BatchedStepper | None:
+    names, base = _stack(envs[0])
+    if getattr(envs[0], "render_mode", None) is not None or getattr(base, "render_mode", None) is not None:
+        return None
+    for env in envs[1:]:
+        if _stack(env)[0] != names or type(_stack(env)[1]) is not type(base):
+            return None
+    cls = type(base)
+    if cls.__name__ == "InvertedPendulumEnv" and cls.__module__ == "gymnasium.envs.mujoco.inverted_pendulum_v5":
+        if any(n not in _STEP_NEUTRAL for n in names):
+            return None
+        bases = [_stack(e)[1] for e in envs]
+        models = [b.model for b in bases]
+        if not _check_same_model(models) or len({int(b.frame_skip) for b in bases}) != 1:
+            return None
+        return _GymInvertedPendulum(models[0], [b.data for b in bases], bases[0].frame_skip)
+    if cls.__name__ == "DmControlCompatibilityV0":
+        from dm_control.suite import cartpole
+
+        if any(n not in (*_STEP_NEUTRAL, "FlattenDictObservation") for n in names):
+            return None
+        if names and names[0] != "FlattenDictObservation":
+            return None  # an unflattened dict observation: not built here
+        dms = [_stack(e)[1]._env for e in envs]
+        tasks = [d.task for d in dms]
+        if any(type(t) is not cartpole.Balance or type(d.physics) is not cartpole.Physics for t, d in zip(tasks, dms)):
+            return None
+        if any(getattr(t, "_visualize_reward", False) for t in tasks) or any(getattr(d, "_flat_observation", False)
+                                                                             for d in dms):
+            return None
+        phys = [d.physics for d in dms]
+        if any(not p.legacy_step or not p._warnings_cause_exception for p in phys):
+            return None
+        models = [p.model.ptr for p in phys]
+        if not _check_same_model(models) or len({int(d._n_sub_steps) for d in dms}) != 1:
+            return None
+        if len({bool(t._sparse) for t in tasks}) != 1:
+            return None
+        import mujoco
+
+        rk4 = int(models[0].opt.integrator) == int(mujoco.mjtIntegrator.mjINT_RK4)
+        return _DmCartpole(models[0], [p.data.ptr for p in phys], dms[0]._n_sub_steps, tasks[0]._sparse, rk4)
+    return None

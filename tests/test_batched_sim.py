@@ -1,0 +1,118 @@
+"""Batched MuJoCo stepping (roa_gym.batched_mujoco): the same bits as the env stepped one row at a time."""
+
+from __future__ import annotations
+
+import os
+
+import numpy as np
+import pytest
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+pytest.importorskip("mujoco")
+
+from roa_gym.batched_mujoco import batched_stepper  # noqa: E402
+from roa_gym.rollout import GymClosedLoop  # noqa: E402
+from roa_gym.tasks import load_task  # noqa: E402
+
+TASKS = ["invertedpendulum-v5", "cartpole-balance-state"]
+
+
+def _task(name):
+    if name.startswith("cartpole"):
+        pytest.importorskip("dm_control")
+        pytest.importorskip("shimmy")
+    return load_task(name)
+
+
+def _starts(spec, b, scale, seed=0):
+    rng = np.random.default_rng(seed)
+    return spec.xe + scale * rng.uniform(-1, 1, (b, spec.n))
+
+
+@pytest.mark.parametrize("name", TASKS)
+def test_stepper_matches_env_step_bit_for_bit(name):
+    """From the same states and actions, every row's observation, state, reward and termination after each step
+    equal those of env.step on a twin copy, bit for bit (actions include large ones, so rows leave the box)."""
+    task = _task(name)
+    b, steps = 6, 40
+    envs = [task.make_env() for _ in range(b)]
+    twins = [task.make_env() for _ in range(b)]
+    stepper = batched_stepper(envs)
+    assert stepper is not None and len(stepper) == b
+    x0 = _starts(task.spec, b, 0.1)
+    space = envs[0].action_space
+    rng = np.random.default_rng(1)
+    for i in range(b):
+        o1, _ = envs[i].reset(seed=i, options={"state": x0[i]})
+        o2, _ = twins[i].reset(seed=i, options={"state": x0[i]})
+        assert np.array_equal(o1, o2)
+    rows = np.arange(b)
+    for _ in range(steps):
+        a = rng.uniform(space.low, space.high, (b, *space.shape)).astype(space.dtype) * 1.5
+        a = np.clip(a, space.low, space.high)
+        obs, rew, term, raised, state = stepper.step(rows, a)
+        assert not raised.any()
+        for i in range(b):
+            o, r, t, _, _ = twins[i].step(a[i])
+            assert obs[i].dtype == np.asarray(o).dtype
+            assert obs[i].tobytes() == np.asarray(o).tobytes(), (i, obs[i], o)
+            assert state[i].tobytes() == twins[i].get_wrapper_attr("get_state")().tobytes()
+            assert float(rew[i]) == float(r) and bool(term[i]) == bool(t)
+    # something happened: the states moved away from the start
+    assert np.abs(state - x0).max() > 0.05
+
+
+@pytest.mark.parametrize("name", TASKS)
+def test_closed_loop_batched_equals_env_stepped(name):
+    """A closed loop with the batched stepper gives the same Rollout (finals, trajectories, actions, returns, steps,
+    flags) as with every copy stepped through its env, under a real policy; large starts terminate or fail."""
+    task = _task(name)
+    spec = task.spec
+
+    def policy(obs):  # a fixed linear feedback, batched
+        obs = np.asarray(obs, dtype=np.float64)
+        w = np.linspace(0.5, 2.0, obs.shape[1])
+        return np.clip((obs @ w)[:, None], -1.0, 1.0).astype(np.float32)
+
+    x0 = np.concatenate([_starts(spec, 5, 0.05), _starts(spec, 4, 1.5, seed=3)])
+    outs = []
+    for batched in (True, False):
+        with GymClosedLoop(task, policy, n_envs=4, batched=batched) as loop:
+            outs.append(loop.rollout(x0, 60, return_trajectories=True, tail_from=10))
+            assert (loop._pool._batched() is not None) == batched
+    a, b = outs
+    for f in ("final", "terminated", "diverged", "steps", "returns", "tail", "states", "actions"):
+        assert np.asarray(getattr(a, f)).tobytes() == np.asarray(getattr(b, f)).tobytes(), f
+    if name == "invertedpendulum-v5":
+        assert a.terminated.any() and not a.terminated.all()
+
+
+def test_unsupported_env_is_stepped_as_before():
+    """An env the module does not reproduce (classic control, or a MuJoCo env rendering pixels) gets no stepper."""
+    import gymnasium as gym
+
+    assert batched_stepper([load_task("pendulum-v1").make_env()]) is None
+    env = gym.make("InvertedPendulum-v5", render_mode="rgb_array")
+    assert batched_stepper([env]) is None
+    env.close()
+
+
+@pytest.mark.parametrize("agent", ["agents/rl-zoo/sac/Pendulum-v1_1", "agents/rl-zoo/ppo/CartPole-v1_1",
+                                   "agents/sac-invertedpendulum-v5"])
+def test_policy_direct_forward_same_bits_as_predict(agent):
+    """SB3Policy.act's direct forward (no per-call predict overhead) gives model.predict's actions bit for bit, at
+    every block size, and still after the policy was put in training mode (it is put back in eval mode)."""
+    from roa_gym.policies import load_policy
+
+    p = load_policy(agent)
+    rng = np.random.default_rng(0)
+    for b in (1, 5, 64):
+        obs = rng.standard_normal((b, *p.observation_space.shape)) * 2
+        fast = p.act(obs)
+        ref, _ = p.model.predict(p._preprocess(obs), deterministic=True)
+        assert fast.dtype == ref.dtype and fast.tobytes() == ref.tobytes()
+    assert p._forward  # the direct path was taken
+    p.model.policy.set_training_mode(True)
+    again = p.act(obs)
+    assert not p.model.policy.training and again.tobytes() == fast.tobytes()
