@@ -21,6 +21,9 @@ budget, optional ROA-callback settings and where the bundle goes::
     n_eval_episodes = 10                 # episodes of the evaluation return on the model card
     checkpoint_freq = 5000               # optional: every N env steps save the model (+ replay buffer) to
                                          # <log_dir>/checkpoints, keeping the latest; train(resume=True) goes on from it
+    init_from = "agents/sac-cartpole-double-state-r4"  # optional: start from this bundle's (or zip's) weights
+                                         # (actor, critic, learned temperature) with an empty replay buffer, the
+                                         # recipe's resumable hyperparameters and a step count from 0 (fine-tuning)
 
     [hyperparams]                        # keyword arguments of the algorithm's constructor
     learning_rate = 1e-3
@@ -204,6 +207,35 @@ def apply_resumed_hyperparams(model, hyperparams: dict[str, Any]) -> dict[str, t
     return changed
 
 
+def initial_model(algorithm: str, init_from: str | os.PathLike, env, hyperparams: dict[str, Any], seed: int,
+                  device: str, *, verbose: int = 0):
+    """The model a fine-tuning recipe starts from (``[train] init_from``): an agent bundle's checkpoint (or an SB3
+    zip), relative to :func:`project_root`, loaded on the training env with an empty replay buffer, the recipe's
+    :data:`RESUMABLE_HYPERPARAMS` (its ``learning_starts`` counted from this run's first step) and this run's seed.
+    Any other recipe hyperparameter that differs from the checkpoint's is refused, as on resume."""
+    from roa_gym.bundles import is_bundle, load_bundle
+
+    p = Path(init_from)
+    p = p if p.is_absolute() else project_root() / p
+    if is_bundle(p):
+        card = load_bundle(p)
+        if card.checkpoint_path is None:
+            raise ValueError(f"expected [train] init_from to name a bundle with a checkpoint, actual value: "
+                             f"{str(init_from)!r} (a callable bundle); name an SB3 bundle or zip")
+        p = card.checkpoint_path
+    if not p.is_file():
+        raise FileNotFoundError(f"expected [train] init_from to name an agent bundle or an SB3 zip, actual value: "
+                                f"{str(init_from)!r} (no such file: {p}); fix the path")
+    model = _algo_class(algorithm).load(p, env=env, device=device)  # SB3 makes a fresh, empty replay buffer
+    changed = apply_resumed_hyperparams(model, {k: v for k, v in hyperparams.items() if k != "ent_coef"
+                                                or not isinstance(v, str)})
+    model.set_random_seed(seed)
+    if verbose:
+        _log.info(f"roa_gym.train: starting from {relative_to_project(p)}" + "".join(
+            f"; {k} {a!r} -> {b!r}" for k, (a, b) in changed.items()))
+    return model
+
+
 # ---- checkpoints -----------------------------------------------------------------------------------
 CHECKPOINT_PREFIX = "model"
 
@@ -307,7 +339,11 @@ def train(recipe_path: str | os.PathLike, *, total_timesteps: int | None = None,
         model, wall0, done = _resumed_model(run, ckpt, env, device, fresh_buffer=fresh_buffer, verbose=verbose)
     else:
         wall0, done = 0.0, 0
-        model = build_model(run.algo, env, run.r.get("hyperparams", {}), run.r.get("drq", {}), run.seed, device)
+        if "init_from" in run.tr:
+            model = initial_model(run.algo, run.tr["init_from"], env, run.r.get("hyperparams", {}), run.seed, device,
+                                  verbose=verbose)
+        else:
+            model = build_model(run.algo, env, run.r.get("hyperparams", {}), run.r.get("drq", {}), run.seed, device)
     model.set_logger(configure(str(run.logs), ["csv"] + (["stdout"] if verbose > 1 else [])))
     callbacks = _callbacks(run, task, wall0=wall0, verbose=verbose)
     model.learn(max(0, run.steps - done), callback=callbacks or None, log_interval=int(run.tr.get("log_interval", 4)),
@@ -478,5 +514,5 @@ def _card_training(run: _TrainRun, overrides: dict[str, dict[str, Any]] | None, 
     return extra
 
 
-__all__ = ["train", "load_recipe", "find_recipe", "build_model", "make_train_env", "save_bundle", "evaluate_return",
-           "policy_return", "SampledReset", "StateCostReward", "latest_checkpoint"]
+__all__ = ["train", "load_recipe", "find_recipe", "build_model", "initial_model", "make_train_env", "save_bundle",
+           "evaluate_return", "policy_return", "SampledReset", "StateCostReward", "latest_checkpoint"]

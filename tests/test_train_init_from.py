@@ -1,0 +1,78 @@
+"""``[train] init_from``: a fine-tuning recipe starts from a bundle's weights with an empty buffer and its own
+resumable hyperparameters (issue 35: the settled two-pole agent is the r4 teacher fine-tuned)."""
+
+from __future__ import annotations
+
+import pathlib
+
+import numpy as np
+import pytest
+import torch
+
+from roa_gym.recipes import make_train_env
+from roa_gym.tasks import load_task
+from roa_gym.train import initial_model, train
+
+REPO = pathlib.Path(__file__).resolve().parents[1]
+BUNDLE = REPO / "agents" / "sac-pendulum-yin-state"
+HP = {"learning_rate": 3e-4, "buffer_size": 50000, "learning_starts": 100, "batch_size": 256, "gamma": 0.98,
+      "train_freq": 8, "gradient_steps": 8, "ent_coef": 0.02}
+
+
+def _env():
+    task = load_task("pendulum-yin-state")
+    return make_train_env(task, {"train": {"max_episode_steps": 50}}, 0)
+
+
+def test_initial_model_has_the_bundles_weights_an_empty_buffer_and_the_recipes_settings():
+    from stable_baselines3 import SAC
+
+    ref = SAC.load(BUNDLE / "model.zip", device="cpu")
+    env = _env()
+    model = initial_model("SAC", "agents/sac-pendulum-yin-state", env, HP, seed=3, device="cpu")
+    obs = np.random.default_rng(0).normal(size=(16, 2))
+    np.testing.assert_array_equal(model.predict(obs, deterministic=True)[0], ref.predict(obs, deterministic=True)[0])
+    assert model.replay_buffer.size() == 0
+    assert model.learning_rate == 3e-4 and model.learning_starts == 100
+    assert model.ent_coef_optimizer is None and float(model.ent_coef_tensor) == pytest.approx(0.02)
+    env.close()
+
+
+def test_init_from_refuses_a_missing_path_and_a_changed_buffer_size():
+    env = _env()
+    with pytest.raises(FileNotFoundError, match="init_from to name an agent bundle or an SB3 zip"):
+        initial_model("SAC", "agents/no-such-bundle", env, HP, seed=0, device="cpu")
+    with pytest.raises(ValueError, match="buffer_size"):
+        initial_model("SAC", BUNDLE, env, {**HP, "buffer_size": 1000}, seed=0, device="cpu")
+    env.close()
+
+
+def test_a_fine_tuning_recipe_trains_from_the_bundle_and_counts_its_own_steps(tmp_path):
+    torch.set_num_threads(1)
+    recipe = tmp_path / "ft.toml"
+    recipe.write_text(f'''[recipe]
+name = "ft"
+task = "pendulum-yin-state"
+algorithm = "SAC"
+total_timesteps = 60
+[train]
+init_from = "{BUNDLE.as_posix()}"
+max_episode_steps = 30
+n_eval_episodes = 1
+[hyperparams]
+learning_rate = 3e-4
+buffer_size = 50000
+learning_starts = 40
+batch_size = 32
+gamma = 0.98
+train_freq = 8
+gradient_steps = 1
+''')
+    out = train(recipe, out_dir=tmp_path / "b", verbose=0)
+    from stable_baselines3 import SAC
+
+    model, ref = SAC.load(out / "model.zip", device="cpu"), SAC.load(BUNDLE / "model.zip", device="cpu")
+    assert 60 <= model.num_timesteps < 70, "this run's steps (train_freq 8 rounds up), not the bundle's 20000 more"
+    moved = [not torch.equal(a, b) for a, b in zip(model.actor.parameters(), ref.actor.parameters())]
+    assert any(moved), "gradient steps after learning_starts changed the bundle's actor"
+    assert 'init_from = "' in (out / "agent.toml").read_text()
