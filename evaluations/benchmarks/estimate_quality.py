@@ -4,7 +4,8 @@ Cases (C = I throughout):
 
 - three thin failing arcs of ``roa_gym.systems.thin_arc`` (2-D, 4-D, 6-D) under ``criterion="survival"``: a fast
   start overshoots the box face at the first step in a narrow window of directions; truth by a 1-D maximisation
-  (checked by numpy rollouts); seeds 0..4, the default attack by autodiff and fd-forward, the paper's beside it;
+  (checked by numpy rollouts); seeds 0..4, the default attack by autodiff and fd-forward, the paper's beside it; the
+  6-D loop once more with the box as the episode's termination (a failure) instead of a safe box;
 - four hard 2-D loops of ``roa_gym.systems.hard`` (narrow cone, saddle with a curved stable manifold,
   reversed Van der Pol, a second basin), l2; truth by their ``*_truth`` functions (a bisection on the
   growth ray, or a dense polar scan);
@@ -283,10 +284,10 @@ class Bench:
     def thin_arc_cases(self) -> None:
         from roa_gym.systems import thin_arc as ta
 
-        for name, (n, w, h) in ta.THIN_ARC_CASES.items():
+        for name, (n, w, h, term) in ta.THIN_ARC_CASES.items():
             if not self.selected(name, "thin-arc"):
                 continue
-            loop = ta.thin_arc_loop(n, w=w, h=h)
+            loop = ta.thin_arc_loop(n, w=w, h=h, terminate=term)
             T = loop.spec.horizon
             t0 = time.perf_counter()
             val = ta.thin_arc_validate(n, w=w, h=h, horizon=T)
@@ -296,7 +297,7 @@ class Bench:
                    f"first-failing ray holds at (1 - 1e-6) r* ({not val['ray_below_fails']}) and fails at "
                    f"(1 + 1e-6) r* ({val['ray_above_fails']})")
             self.truth(case=name, truth=tr, how=how, wall_s=time.perf_counter() - t0, T=T, delta=1e-2, p="2")
-            crit = {"criterion": "survival", "safe_box": ta.thin_arc_safe_box(n, h)}
+            crit = {"criterion": "survival", **({} if term else {"safe_box": ta.thin_arc_safe_box(n, h)})}
             for attack, grad, kind in self.attacks():
                 for seed in THIN_SEEDS if attack == "default" or not self.args.quick else (0,):
                     case = {"case": name, "note": f"seed {seed}", "group": "thin-arc", "p": "2", "T": T,
@@ -479,8 +480,8 @@ def to_markdown(rows: list[dict], truths: list[dict], smooth: list[dict], meta: 
                               for a in ("paper", "default") for g in ("fd-central", "autodiff", "fd-forward")
                               for sel in [[r for r in thin if r["attack"] == a and r["grad"] == g]] if sel)
                   + ". Under survival the attack's ridge search and the step-0 rule (the start's own excursion left "
-                  "out where the ball lies inside the safe box) are not settings: the paper's attack runs with them "
-                  "too.", ""]
+                  "out where the ball lies inside the safe box, or where there is none) are not settings: the "
+                  "paper's attack runs with them too.", ""]
     lines += rollouts_against_paper(rows, smooth)
     misses = [r for r in rows if not r["pass"] and r["attack"] == "default"]
     if misses:
