@@ -355,6 +355,9 @@ RIDGE_POINTS = 12
 
 #: ``probes-only``: the gradient attack alone finds no failure at ``(1 + PROBES_ONLY_GAP) r_hi``.
 PROBES_ONLY_GAP = 0.02
+#: the confirmation's budget (at most: the configured restarts and steps where smaller); a broad failing set fails at
+#: its first batch (4 rollouts on the survival cases of estimate_identity.py)
+CONFIRM_RESTARTS, CONFIRM_STEPS = 4, 10
 
 
 def estimate_roa(
@@ -908,9 +911,10 @@ class ROASearch:
             return False
         self.obj.phase = "confirm"
         r = s.r_hi * (1 + PROBES_ONLY_GAP)
-        res = attack_radii(self.obj, [r], cfg.p, self.rng, restarts=max(cfg.restarts, 1), steps=cfg.steps,
+        res = attack_radii(self.obj, [r], cfg.p, self.rng, restarts=min(max(cfg.restarts, 1), CONFIRM_RESTARTS),
+                           steps=min(cfg.steps, CONFIRM_STEPS),
                            update=cfg.update, alpha=cfg.alpha, warm_starts=None,
-                           patience=cfg.patience, probes=0, line_points=cfg.line_points, extend=EXTEND,
+                           patience=cfg.patience, probes=0, line_points=cfg.line_points, extend=0,
                            accelerate=cfg.accelerate, ridge=self.ridge_points)[0]
         s.extra["gradient_confirm"] = {"r": float(r), "found": bool(res.found), "n_rollouts": int(res.n_rollouts)}
         return not res.found
