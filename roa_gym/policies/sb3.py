@@ -251,6 +251,7 @@ class SB3Policy(Policy):
 
                 def net(x: Any, deterministic: bool = True) -> Any:
                     return torch.tanh(mu(latent(x.float().flatten(1))))
+            net = _actor_critic_net(policy, box) or net
         except ImportError:  # pragma: no cover
             pass
 
@@ -321,3 +322,34 @@ def sb3_policy_from_zip(
     return SB3Policy(model, algo=algo, source=source or str(path), sha256=file_sha256(path), normalizer=normalizer,
                      frame_stack=frame_stack, frame_pad=frame_pad, stack_axis=stack_axis, card=card,
                      notes=tuple(notes))
+
+
+def _actor_critic_net(policy: Any, box: bool) -> Any:
+    """The deterministic action of an SB3 ``ActorCriticPolicy`` (PPO, A2C, TRPO) without building its distribution:
+    the mean (``DiagGaussianDistribution.mode``) for a Box, else the argmax of the categorical's probabilities (the
+    logits normalised by their logsumexp, then softmax: ``torch.distributions.Categorical``'s own steps), so the same
+    bits. None for anything else (gSDE, other distributions, other feature extractors)."""
+    import torch
+    from stable_baselines3.common.distributions import CategoricalDistribution, DiagGaussianDistribution
+    from stable_baselines3.common.policies import ActorCriticPolicy
+    from stable_baselines3.common.torch_layers import FlattenExtractor
+
+    if not isinstance(policy, ActorCriticPolicy) or type(policy).__name__ not in ("ActorCriticPolicy", "MlpPolicy"):
+        return None
+    if getattr(policy, "use_sde", False) or type(policy.pi_features_extractor) is not FlattenExtractor:
+        return None
+    dist = type(policy.action_dist)
+    ext, head = policy.mlp_extractor, policy.action_net
+    if box and dist is DiagGaussianDistribution:
+        def net(x: Any, deterministic: bool = True) -> Any:
+            return head(ext.forward_actor(x.float().flatten(1)))
+
+        return net
+    if not box and dist is CategoricalDistribution:
+        def net(x: Any, deterministic: bool = True) -> Any:
+            logits = head(ext.forward_actor(x.float().flatten(1)))
+            logits = logits - logits.logsumexp(dim=-1, keepdim=True)
+            return torch.argmax(torch.nn.functional.softmax(logits, dim=-1), dim=1)
+
+        return net
+    return None
