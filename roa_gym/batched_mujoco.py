@@ -78,16 +78,21 @@ class BatchedStepper:
             out[j, nq:] = self._qvel[i]
         return out
 
-    def step(self, rows: np.ndarray, actions: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray,
-                                                              np.ndarray]:
+    def step(self, rows: np.ndarray, actions: Any) -> tuple[np.ndarray, Any, np.ndarray, np.ndarray, np.ndarray]:
         """Step the given rows once with their actions.
 
         Returns:
-            ``(obs, reward, terminated, raised, state)``: the rows' observations (k, obs_dim), rewards (k,),
-            terminated (k,) bool, raised (k,) bool (a physics error or instability: the row's other values are
-            then meaningless), and states (k, nq + nv).
+            ``(obs, reward, terminated, raised, state)``: the rows' observations (k, obs_dim), rewards (k,) or what
+            :meth:`rewards` computes them from (its inputs, row-major), terminated (k,) bool, raised (k,) bool (a
+            physics error or instability: the row's other values are then meaningless), and states (k, nq + nv).
         """
         raise NotImplementedError  # pragma: no cover
+
+    def rewards(self, parts: Sequence[Any]) -> list[np.ndarray]:
+        """The rewards of the steps whose ``step`` gave ``parts`` (one array per step). Rewards enter no loss, only
+        :attr:`Rollout.returns`, so a stepper may compute them once per chunk, all steps together, element by element
+        (the same bits as step by step)."""
+        return [np.asarray(r) for r in parts]
 
 
 class _GymInvertedPendulum(BatchedStepper):
@@ -138,7 +143,6 @@ class _DmCartpole(BatchedStepper):
 
     def step(self, rows, actions):  # noqa: D102
         import mujoco
-        from dm_control.utils import rewards
 
         m, ns = self.model, self.n_sub_steps
         k = rows.size
@@ -168,8 +172,23 @@ class _DmCartpole(BatchedStepper):
             pos[j, 2::2] = xm[2:, 2]
             vel[j] = self._qvel[i]
             ctrl[j] = self._ctrl[i]
-        cart = pos[:, 0]
-        cos = pos[:, 1::2]
+        state = np.empty((k, nq + nv))
+        state[:, 0] = pos[:, 0]
+        for j, i in enumerate(rows):
+            state[j, 1:nq] = self._qpos[i][1:]
+        state[:, nq:] = vel
+        # the reward's inputs: the cart, the poles' cosines, the control and the poles' angular velocities
+        parts = np.concatenate([pos[:, :1], pos[:, 1::2], ctrl, vel[:, 1:]], axis=1)
+        return np.concatenate([pos, vel], axis=1), parts, np.zeros(k, bool), raised, state
+
+    def rewards(self, parts):  # noqa: D102
+        from dm_control.utils import rewards
+
+        if not parts:
+            return []
+        allp = np.concatenate(parts, axis=0)
+        p, nu = self.poles, self.nu
+        cart, cos, ctrl, angvel = allp[:, 0], allp[:, 1:1 + p], allp[:, 1 + p:1 + p + nu], allp[:, 1 + p + nu:]
         if self.sparse:
             cart_in = rewards.tolerance(cart, (-.25, .25))
             angle_in = rewards.tolerance(cos, (.995, 1)).prod(axis=1)
@@ -178,14 +197,9 @@ class _DmCartpole(BatchedStepper):
             upright = (cos + 1) / 2
             centered = (1 + rewards.tolerance(cart, margin=2)) / 2
             small_control = (4 + rewards.tolerance(ctrl, margin=1, value_at_margin=0, sigmoid="quadratic")[:, 0]) / 5
-            small_velocity = (1 + rewards.tolerance(vel[:, 1:], margin=5).min(axis=1)) / 2
+            small_velocity = (1 + rewards.tolerance(angvel, margin=5).min(axis=1)) / 2
             reward = upright.mean(axis=1) * small_control * small_velocity * centered
-        state = np.empty((k, nq + nv))
-        state[:, 0] = cart
-        for j, i in enumerate(rows):
-            state[j, 1:nq] = self._qpos[i][1:]
-        state[:, nq:] = vel
-        return np.concatenate([pos, vel], axis=1), reward, np.zeros(k, bool), raised, state
+        return np.split(reward, np.cumsum([len(q) for q in parts])[:-1])
 
 
 def _stack(env: Any) -> tuple[list[str], Any]:

@@ -251,6 +251,7 @@ class _EnvPool:
         self.seed = int(seed)
         self.envs: list[Any] = []
         self._get_state: list[Callable[[], np.ndarray]] = []
+        self._step: list[Callable[[Any], Any]] = []
         self._unstable: list[Callable[[], bool] | None] = []
         self._div_errors: tuple[type[BaseException], ...] | None = None
         self.env_steps = 0
@@ -264,6 +265,7 @@ class _EnvPool:
     def _add(self, env: Any) -> None:
         lift_time_limits(env)
         self.envs.append(env)
+        self._step.append(_step_fn(env) if self.batched else env.step)
         self._get_state.append(_state_getter(env))
         self._unstable.append(_instability_probe(env))
 
@@ -290,6 +292,7 @@ class _EnvPool:
                 pass
         self.envs.clear()
         self._stepper = None
+        self._step.clear()
         self._get_state.clear()
         self._unstable.clear()
 
@@ -313,6 +316,7 @@ class _EnvPool:
         if self._div_errors is None:
             self._div_errors = _divergence_errors()
         envs, getters, unstable, spec = self.envs[:b], self._get_state[:b], self._unstable[:b], self.spec
+        step_of = self._step[:b]
         crit = None
         if tail_from is not None and not isinstance(tail_from, (int, np.integer)):
             crit, tail_from = tail_from, tail_from.start
@@ -346,6 +350,7 @@ class _EnvPool:
         stepper = self._batched()
         if stepper is not None:  # the observations as one array, stepped by the batched stepper
             obs = stack_obs(obs)
+            pending: list[tuple[np.ndarray, Any]] = []  # (rows, reward inputs) per step: rewards once per chunk
         for t in range(1, horizon + 1):
             idx = np.flatnonzero(active)
             if idx.size == 0:  # everyone frozen: the state stays put until T
@@ -376,12 +381,12 @@ class _EnvPool:
                 o, r, term_now, raised, st = stepper.step(idx, a)
                 ok = ~raised
                 obs[idx[ok]] = o[ok]
-                ret[idx[ok]] += r[ok]
+                pending.append((idx[ok], r[ok]))
                 new[ok] = st[ok]
                 done_now[ok] = term_now[ok]
             for j, i in enumerate(idx if stepper is None else ()):
                 try:
-                    o, r, terminated, _truncated, _ = envs[i].step(a[j])
+                    o, r, terminated, _truncated, _ = step_of[i](a[j])
                 except self._div_errors:
                     raised[j] = True
                     continue
@@ -410,6 +415,9 @@ class _EnvPool:
                 np.maximum(tail, loss_of(state), out=tail)
             if record:
                 states[:, t] = state
+        if stepper is not None:  # the returns, step by step in order (the same sums as one step at a time)
+            for (rows, _), r in zip(pending, stepper.rewards([q for _, q in pending])):
+                ret[rows] += r
         return Rollout(final=state, terminated=term, diverged=div, steps=steps, returns=ret, tail=tail,
                        states=states, actions=actions)
 
@@ -455,6 +463,24 @@ def auto_act_batch(obs: Any) -> int:
     parts = obs.values() if isinstance(obs, dict) else (obs,)
     image = any(np.asarray(v).dtype == np.uint8 and np.ndim(v) >= 2 for v in parts)
     return AUTO_ACT_BATCH["image" if image else "vector"]
+
+
+def _step_fn(env: Any) -> Callable[[Any], Any]:
+    """``env.step``, or the base env's ``step`` where every wrapper above it changes nothing in a step of a pool's
+    copy: ``TimeLimit`` (lifted by the pool, its ``truncated`` ignored), ``OrderEnforcing`` (every copy is reset
+    first), ``PassiveEnvChecker`` (it only inspects a first step) and ``ResetToState`` (a reset wrapper). The same
+    outcome, without a Python call per wrapper per row per step."""
+    import gymnasium as gym
+
+    from roa_gym.wrappers import ResetToState
+
+    neutral = (gym.wrappers.TimeLimit, gym.wrappers.OrderEnforcing, gym.wrappers.PassiveEnvChecker, ResetToState)
+    e, seen = env, 0
+    while isinstance(e, gym.Wrapper) and seen < 100:
+        if type(e) not in neutral:
+            return env.step
+        e, seen = e.env, seen + 1
+    return e.step if e is not env and isinstance(e, gym.Env) else env.step
 
 
 def _state_getter(env: Any) -> Callable[[], np.ndarray]:

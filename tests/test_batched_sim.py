@@ -51,7 +51,8 @@ def test_stepper_matches_env_step_bit_for_bit(name):
     for _ in range(steps):
         a = rng.uniform(space.low, space.high, (b, *space.shape)).astype(space.dtype) * 1.5
         a = np.clip(a, space.low, space.high)
-        obs, rew, term, raised, state = stepper.step(rows, a)
+        obs, parts, term, raised, state = stepper.step(rows, a)
+        (rew,) = stepper.rewards([parts])
         assert not raised.any()
         for i in range(b):
             o, r, t, _, _ = twins[i].step(a[i])
@@ -116,3 +117,29 @@ def test_policy_direct_forward_same_bits_as_predict(agent):
     p.model.policy.set_training_mode(True)
     again = p.act(obs)
     assert not p.model.policy.training and again.tobytes() == fast.tobytes()
+
+
+@pytest.mark.parametrize("name", ["pendulum-v1", "cartpole-v1"])
+def test_classic_control_base_step_equals_wrapped_step(name):
+    """Copies under step-neutral wrappers only (ResetToState, TimeLimit, OrderEnforcing, PassiveEnvChecker) step
+    through the base env: the same Rollout as through the wrappers (CartPole's large starts terminate)."""
+    task = load_task(name)
+    spec = task.spec
+
+    def policy(obs):
+        obs = np.asarray(obs, dtype=np.float64)
+        if name == "cartpole-v1":
+            return (obs @ np.array([0.5, 1.0, 8.0, 1.5]) > 0).astype(np.int64)
+        return np.clip(-(obs @ np.array([1.0, 2.0, 0.5]))[:, None], -2, 2).astype(np.float32)
+
+    x0 = np.concatenate([_starts(spec, 4, 0.05), _starts(spec, 3, 0.6, seed=2)])
+    outs = []
+    for batched in (True, False):
+        with GymClosedLoop(task, policy, n_envs=4, batched=batched) as loop:
+            outs.append(loop.rollout(x0, 50, return_trajectories=True))
+            base = loop._pool._step[0].__self__
+            assert (base is loop._pool.envs[0].unwrapped) == batched
+    for f in ("final", "terminated", "diverged", "steps", "returns", "states", "actions"):
+        assert np.asarray(getattr(outs[0], f)).tobytes() == np.asarray(getattr(outs[1], f)).tobytes(), f
+    if name == "cartpole-v1":
+        assert outs[0].terminated.any() and not outs[0].terminated.all()

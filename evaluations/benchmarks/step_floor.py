@@ -246,12 +246,19 @@ def floor_of(task, policy, sizes, repeats: int) -> dict:
 
 
 def estimate_side(plan, side: str) -> dict:
+    """One estimate: ``before`` (env-stepped copies, SB3's predict), ``now`` (the default) or ``adaptive`` (the
+    default code with ``budget="adaptive", accelerate=True``, issue 33 item 3's candidate, measured only)."""
+    from dataclasses import replace
+
     policy = plan.policy
     policy._forward = False if side == "before" else None  # SB3's predict per call, or the direct forward
     loop = GymClosedLoop(plan.task, policy, n_envs=plan.n_envs, batched=side != "before")
     rec = Recorder(loop)
     t = time.perf_counter()
-    est = estimate_roa(loop, config=plan.job_config(plan.norms[0]))
+    cfg = plan.job_config(plan.norms[0])
+    if side == "adaptive":
+        cfg = replace(cfg, budget="adaptive", accelerate=True)
+    est = estimate_roa(loop, config=cfg)
     wall = time.perf_counter() - t
     timing = loop.timing()
     steps = loop.env_steps
@@ -268,11 +275,11 @@ def run_case(name: str, args) -> dict:
     plan = plan_evaluation(str(ROOT / agent), task, grad="fd-forward", **settings)
     row = {"case": name, "family": FAMILY[name], "agent": agent, "task": task, "algo": plan.policy.algo,
            "settings": {k: v for k, v in settings.items()}}
-    sides = ["now"] + (["before"] if args.before else [])
+    sides = ["now"] + (["before"] if args.before else []) + (["adaptive"] if name in args.adaptive else [])
     for side in sides:
         row[side] = estimate_side(plan, side)
         print(f"  {name} {side}: {row[side]['wall_s']:.1f} s, radius {row[side]['radius']:.6g}", flush=True)
-    sizes = {b for b, _ in row["now"]["calls"]}
+    sizes = {b for side in sides for b, _ in row[side]["calls"]}
     fl = floor_of(plan.task, plan.policy, sizes, args.repeats)
     row["floor_by_batch"] = {str(b): v for b, v in fl.items()}
     for side in sides:
@@ -285,13 +292,22 @@ def run_case(name: str, args) -> dict:
         s["floor_us_per_step"] = 1e6 * floor / s["env_steps"]
         del s["calls"]
     row["same_radius"] = all(row[s]["radius"] == row["now"]["radius"] and row[s]["r_hi"] == row["now"]["r_hi"]
-                             for s in sides)
+                             for s in sides if s != "adaptive")
+    if "adaptive" in row:
+        rt = plan.job_config(plan.norms[0]).rtol
+        row["adaptive_within_rtol"] = abs(row["adaptive"]["radius"] - row["now"]["radius"]) <= rt * row["now"]["radius"]
     if any("rollout_s" in v for v in fl.values()):
         bs = [b for b in fl if "rollout_s" in fl[b]]
         row["rollout_vs_loop"] = statistics.median(fl[b]["rollout_s"] / fl[b]["sim_s"] for b in bs)
     obs_dim = int(np.prod(plan.policy.observation_space.shape))
     row["act"] = {str(k): v for k, v in act_vs_bare(plan.policy, obs_dim, args.repeats).items()}
     return row
+
+
+def _same(r: dict, side: str) -> str:
+    if side == "adaptive":
+        return "within rtol" if r.get("adaptive_within_rtol") else "NO (beyond rtol)"
+    return "yes" if r["same_radius"] else "NO"
 
 
 def markdown(rows: list, meta: dict) -> str:
@@ -301,13 +317,15 @@ def markdown(rows: list, meta: dict) -> str:
              "`step`, `mujoco.mj_step`, dm_control's `physics.step`) plus the policy's bare torch forward on the same "
              f"rows (medians of {meta['repeats']}). **ratio** = wall / floor. **before** = every copy stepped through "
              "its env and SB3's `predict` per call; **now** = the batched MuJoCo stepper and the direct forward "
-             "(the default). " + f"{meta['created_at']}, {meta['machine']}, {meta['cpus']} CPUs, load average "
+             "(the default); **adaptive** = now with `budget=\"adaptive\", accelerate=True` (not the default; "
+             "measured for issue 33 item 3; same radius = within the estimate's rtol of now's). "
+             f"{meta['created_at']}, {meta['machine']}, {meta['cpus']} CPUs, load average "
              f"{meta['load_avg_start']} at the start. Regenerate: `{meta['command']}`.", "",
              "| task (family) | agent | side | wall (s) | rollouts | env steps | us / env step | floor us / step "
              "| **ratio** | policy | env | other | radius | same radius |",
              "|---|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---|"]
     for r in rows:
-        for side in ("before", "now"):
+        for side in ("before", "now", "adaptive"):
             if side not in r:
                 continue
             s = r[side]
@@ -316,7 +334,7 @@ def markdown(rows: list, meta: dict) -> str:
                          f"{s['wall_s']:.1f} | {s['rollouts']} | {s['env_steps']} | {s['us_per_step']:.0f} | "
                          f"{s['floor_us_per_step']:.0f} | **{s['ratio']:.2f}x** | {s['policy_s']:.1f} s | "
                          f"{s['env_s']:.1f} s | {other:.1f} s | {s['radius']:.6g} | "
-                         f"{'yes' if r['same_radius'] else 'NO'} |")
+                         f"{_same(r, side)} |")
     lines += ["", "The policy's `act` against the bare torch forward of the same network on the same batch "
               "(seconds per call, medians; interleaved):", "",
               "| agent | rows | bare forward (us) | act now (us) | **act / bare** | SB3 predict (us) "
@@ -340,6 +358,8 @@ def main(argv=None) -> int:
     ap.add_argument("--cases", nargs="+", default=list(CASES), choices=list(CASES))
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--no-before", dest="before", action="store_false", help="only today's code path")
+    ap.add_argument("--adaptive", nargs="*", default=["pendulum-v1", "cartpole-balance-state"], choices=list(CASES),
+                    help="cases that also run budget='adaptive', accelerate=True (none: --adaptive alone)")
     ap.add_argument("--out", default=str(OUT))
     args = ap.parse_args(argv)
     torch.set_num_threads(1)
