@@ -18,6 +18,9 @@ budget, optional ROA-callback settings and where the bundle goes::
     action_repeat = 4                    # optional: hold each action 4 env steps in training (rewards summed);
                                          # total_timesteps and checkpoint_freq then count agent decisions
     observation_noise = [0, 0, 0, 0.1]   # optional: Gaussian noise std per observation entry (training only)
+    settle_cost = [2.0, 1.0, 1.0, 0.5]  # optional shaping: reward - sum_i w_i |x_i - x_e,i| per agent step (after
+                                         # the action repeat; training only): unlike state_cost's square, its pull
+                                         # does not fade near x_e, where a small steady offset is left otherwise
     n_eval_episodes = 10                 # episodes of the evaluation return on the model card
     checkpoint_freq = 5000               # optional: every N env steps save the model (+ replay buffer) to
                                          # <log_dir>/checkpoints, keeping the latest; train(resume=True) goes on from it
@@ -59,6 +62,9 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
+
+import gymnasium as gym
+import numpy as np
 
 from roa_gym.distill import distill_from_recipe
 from roa_gym.log import enable
@@ -234,6 +240,32 @@ def initial_model(algorithm: str, init_from: str | os.PathLike, env, hyperparams
         _log.info(f"roa_gym.train: starting from {relative_to_project(p)}" + "".join(
             f"; {k} {a!r} -> {b!r}" for k, (a, b) in changed.items()))
     return model
+
+
+class SettleCost(gym.Wrapper):
+    """Training-time shaping ``[train] settle_cost``: ``r - sum_i w_i |d_i|`` with ``d = spec.diff(get_state())``,
+    once per agent step (outside the action repeat).
+
+    ``state_cost``'s quadratic pull vanishes at x_e: an agent trained with it may come to rest with the cart
+    0.3 m off centre (the two-pole r4 teacher), or still drift at the end of a short horizon; the absolute value
+    keeps a constant pull down to x_e, which is what L_T(x_e) at a finite T measures."""
+
+    def __init__(self, env: gym.Env, spec, weights) -> None:
+        super().__init__(env)
+        self.state_spec = spec
+        try:
+            self.w = np.broadcast_to(np.asarray(weights, dtype=np.float64), (spec.n,)).copy()
+        except ValueError:
+            raise ValueError(f"expected [train] settle_cost as one weight or {spec.n} (one per state coordinate), "
+                             f"actual value: {weights!r}") from None
+        if not np.all(self.w >= 0):
+            raise ValueError(f"expected [train] settle_cost >= 0, actual value: {weights!r}")
+        self._get_state = env.get_wrapper_attr("get_state")
+
+    def step(self, action):
+        obs, r, term, trunc, info = self.env.step(action)
+        d = self.state_spec.diff(np.asarray(self._get_state(), dtype=np.float64))
+        return obs, float(r) - float(np.sum(self.w * np.abs(d))), term, trunc, info
 
 
 # ---- checkpoints -----------------------------------------------------------------------------------
@@ -432,6 +464,8 @@ def _train_env(task, run: _TrainRun, *, append: bool, state_critic: bool):
     """The training env (monitor files in the log folder, appended to on resume); with the state critic, the
     simulator's state beside the frames."""
     env = make_train_env(task, run.r, run.seed, monitor_dir=str(run.logs), append=append)
+    if "settle_cost" in run.tr:
+        env = SettleCost(env, task.spec, run.tr["settle_cost"])
     if state_critic:  # the critic's state input, outermost: the frames the actor reads are the task's
         from roa_gym.asymmetric import StateInObservation  # deferred: imports SB3 and torch
 
@@ -515,4 +549,5 @@ def _card_training(run: _TrainRun, overrides: dict[str, dict[str, Any]] | None, 
 
 
 __all__ = ["train", "load_recipe", "find_recipe", "build_model", "initial_model", "make_train_env", "save_bundle",
-           "evaluate_return", "policy_return", "SampledReset", "StateCostReward", "latest_checkpoint"]
+           "evaluate_return", "policy_return", "SampledReset", "StateCostReward", "SettleCost",
+           "latest_checkpoint"]

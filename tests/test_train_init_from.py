@@ -76,3 +76,22 @@ gradient_steps = 1
     moved = [not torch.equal(a, b) for a, b in zip(model.actor.parameters(), ref.actor.parameters())]
     assert any(moved), "gradient steps after learning_starts changed the bundle's actor"
     assert 'init_from = "' in (out / "agent.toml").read_text()
+
+
+def test_settle_cost_subtracts_the_weighted_absolute_deviation_after_the_step():
+    from roa_gym.train import SettleCost
+
+    task = load_task("pendulum-yin-state")
+    plain, shaped = task.make_env(), SettleCost(task.make_env(), task.spec, [2.0, 0.5])
+    x0 = np.array([0.3, -0.2])
+    plain.reset(options={"state": x0})
+    shaped.reset(options={"state": x0})
+    _, r0, *_ = plain.step(np.array([0.1], dtype=plain.action_space.dtype))
+    _, r1, *_ = shaped.step(np.array([0.1], dtype=plain.action_space.dtype))
+    d = task.spec.diff(np.asarray(plain.get_wrapper_attr("get_state")(), dtype=float))
+    assert abs(d[0]) > 0.1, "the state after the step is away from x_e"
+    assert r1 == pytest.approx(r0 - 2.0 * abs(d[0]) - 0.5 * abs(d[1]))
+    with pytest.raises(ValueError, match="settle_cost as one weight or 2"):
+        SettleCost(task.make_env(), task.spec, [1.0, 2.0, 3.0])
+    plain.close()
+    shaped.close()
