@@ -143,3 +143,26 @@ def test_classic_control_base_step_equals_wrapped_step(name):
         assert np.asarray(getattr(outs[0], f)).tobytes() == np.asarray(getattr(outs[1], f)).tobytes(), f
     if name == "cartpole-v1":
         assert outs[0].terminated.any() and not outs[0].terminated.all()
+
+
+@pytest.mark.parametrize("name", TASKS)
+def test_blow_up_is_flagged_as_by_the_env(name):
+    """A start whose velocity makes MuJoCo blow up (its instability warning; dm_control's PhysicsError) is diverged
+    with the same final state and step count as when every copy steps through its env."""
+    task = _task(name)
+    spec = task.spec
+    x0 = np.tile(spec.xe, (3, 1))
+    x0[1, -1] = 1e15
+    x0[2, 0] = 0.01
+
+    def policy(obs):
+        return np.zeros((len(obs), 1), np.float32)
+
+    outs = []
+    for batched in (True, False):
+        with GymClosedLoop(task, policy, n_envs=3, batched=batched) as loop:
+            outs.append(loop.rollout(x0, 5))
+    a, b = outs
+    assert a.diverged.tolist() == b.diverged.tolist() and a.diverged[1] and not a.diverged[0]
+    for f in ("final", "steps", "returns", "terminated"):
+        assert np.asarray(getattr(a, f)).tobytes() == np.asarray(getattr(b, f)).tobytes(), f
