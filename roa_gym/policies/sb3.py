@@ -241,30 +241,48 @@ class SB3Policy(Policy):
         shape = tuple(space.shape)
         net = policy._predict
         try:
+            from stable_baselines3.common.distributions import StateDependentNoiseDistribution
             from stable_baselines3.common.torch_layers import FlattenExtractor
             from stable_baselines3.sac.policies import Actor
 
             actor = getattr(policy, "actor", None)
-            if (type(actor) is Actor and not actor.use_sde and type(actor.features_extractor) is FlattenExtractor
+            # the deterministic action is tanh of the mean without gSDE (SquashedDiagGaussianDistribution.mode) and
+            # with it (StateDependentNoiseDistribution.mode: its TanhBijector of the mean)
+            squashed = actor is not None and (not actor.use_sde or (
+                type(actor.action_dist) is StateDependentNoiseDistribution and actor.action_dist.bijector is not None))
+            if (type(actor) is Actor and squashed and type(actor.features_extractor) is FlattenExtractor
                     and policy.squash_output):
                 latent, mu = actor.latent_pi, actor.mu
 
                 def net(x: Any, deterministic: bool = True) -> Any:
-                    return torch.tanh(mu(latent(x.float().flatten(1))))
+                    return torch.tanh(mu(latent(x)))
             net = _actor_critic_net(policy, box) or net
         except ImportError:  # pragma: no cover
             pass
 
+        device = policy.device  # a walk over the parameters each time it is read: once
+
+        cpu = device.type == "cpu"
+        squash = bool(policy.squash_output)
+        if box:
+            low, high = act_space.low, act_space.high
+            span = high - low
+        direct = net is not policy._predict
+
         def forward(obs: np.ndarray) -> np.ndarray:
             if policy.training:
                 policy.set_training_mode(False)
-            x = torch.as_tensor(np.asarray(obs).reshape((-1, *shape)), device=policy.device)
+            obs = np.asarray(obs).reshape((-1, *shape))
+            if direct:  # float32 in numpy: the same rounding as predict's float64 tensor's .float(), one op fewer
+                obs = obs.astype(np.float32, copy=False)
+            x = torch.as_tensor(obs, device=device)
             with torch.inference_mode():
                 actions = net(x, deterministic=True)
-            actions = actions.cpu().numpy().reshape((-1, *act_shape))
+            actions = (actions.numpy() if cpu else actions.cpu().numpy()).reshape((-1, *act_shape))
+            if box and squash:  # BasePolicy.unscale_action, its high - low computed once (the same value)
+                return low + (0.5 * (actions + 1.0) * span)
             if box:
-                actions = policy.unscale_action(actions) if policy.squash_output else np.clip(
-                    actions, act_space.low, act_space.high)
+                return np.clip(actions, low, high)
             return actions
 
         return forward
@@ -328,26 +346,35 @@ def _actor_critic_net(policy: Any, box: bool) -> Any:
     """The deterministic action of an SB3 ``ActorCriticPolicy`` (PPO, A2C, TRPO) without building its distribution:
     the mean (``DiagGaussianDistribution.mode``) for a Box, else the argmax of the categorical's probabilities (the
     logits normalised by their logsumexp, then softmax: ``torch.distributions.Categorical``'s own steps), so the same
-    bits. None for anything else (gSDE, other distributions, other feature extractors)."""
+    bits; with gSDE the mean too (``StateDependentNoiseDistribution.mode``, tanh of it where the distribution squashes).
+    None for anything else (other distributions, other feature extractors)."""
     import torch
-    from stable_baselines3.common.distributions import CategoricalDistribution, DiagGaussianDistribution
+    from stable_baselines3.common.distributions import (
+        CategoricalDistribution,
+        DiagGaussianDistribution,
+        StateDependentNoiseDistribution,
+    )
     from stable_baselines3.common.policies import ActorCriticPolicy
     from stable_baselines3.common.torch_layers import FlattenExtractor
 
     if not isinstance(policy, ActorCriticPolicy) or type(policy).__name__ not in ("ActorCriticPolicy", "MlpPolicy"):
         return None
-    if getattr(policy, "use_sde", False) or type(policy.pi_features_extractor) is not FlattenExtractor:
+    if type(policy.pi_features_extractor) is not FlattenExtractor:
         return None
     dist = type(policy.action_dist)
     ext, head = policy.mlp_extractor, policy.action_net
-    if box and dist is DiagGaussianDistribution:
+    sde = dist is StateDependentNoiseDistribution and policy.use_sde
+    if box and (dist is DiagGaussianDistribution and not policy.use_sde or sde):
+        tanh = sde and policy.action_dist.bijector is not None  # StateDependentNoiseDistribution.mode
+
         def net(x: Any, deterministic: bool = True) -> Any:
-            return head(ext.forward_actor(x.float().flatten(1)))
+            mean = head(ext.forward_actor(x))
+            return torch.tanh(mean) if tanh else mean
 
         return net
     if not box and dist is CategoricalDistribution:
         def net(x: Any, deterministic: bool = True) -> Any:
-            logits = head(ext.forward_actor(x.float().flatten(1)))
+            logits = head(ext.forward_actor(x))
             logits = logits - logits.logsumexp(dim=-1, keepdim=True)
             return torch.argmax(torch.nn.functional.softmax(logits, dim=-1), dim=1)
 
