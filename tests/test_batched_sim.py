@@ -100,10 +100,11 @@ def test_unsupported_env_is_stepped_as_before():
 
 
 @pytest.mark.parametrize("agent", ["agents/rl-zoo/sac/Pendulum-v1_1", "agents/rl-zoo/ppo/CartPole-v1_1",
-                                   "agents/sac-invertedpendulum-v5"])
+                                   "agents/rl-zoo/ppo/Pendulum-v1_1", "agents/sac-invertedpendulum-v5"])
 def test_policy_direct_forward_same_bits_as_predict(agent):
     """SB3Policy.act's direct forward (no per-call predict overhead) gives model.predict's actions bit for bit, at
-    every block size, and still after the policy was put in training mode (it is put back in eval mode)."""
+    every block size (gSDE actors included: the zoo's SAC and PPO on Pendulum), and still after the policy was put in
+    training mode (it is put back in eval mode)."""
     from roa_gym.policies import load_policy
 
     p = load_policy(agent)
