@@ -146,9 +146,10 @@ class Recorder:
         loop.rollout = rollout
 
 
-def raw_stepper(task, b: int, policy):
-    """``step()`` of the raw simulator for b rows near the equilibrium, and what it is (for the table)."""
-    envs = [task.make_env() for _ in range(b)]
+def raw_stepper(task, b: int, policy, pool: list):
+    """``step()`` of the raw simulator for b rows near the equilibrium (the first b copies of ``pool``, reset), and
+    what it is (for the table)."""
+    envs = pool[:b]
     rng = np.random.default_rng(0)
     obs = []
     for i, env in enumerate(envs):
@@ -170,7 +171,7 @@ def raw_stepper(task, b: int, policy):
         def step_rollout():
             _rollout_step(m, ds, fs)
 
-        return step, step_rollout, "mujoco.mj_step", envs
+        return step, step_rollout, "mujoco.mj_step"
     if type(base[0]).__name__ == "DmControlCompatibilityV0":
         phys = [e._env.physics for e in base]
         nsub = int(base[0]._env._n_sub_steps)
@@ -186,13 +187,13 @@ def raw_stepper(task, b: int, policy):
         def step_rollout():
             _rollout_step(m, ds, nsub)
 
-        return step, step_rollout, "dm_control physics.step", envs
+        return step, step_rollout, "dm_control physics.step"
 
     def step():
         for e, a in zip(base, acts):
             e.step(a)
 
-    return step, None, "gymnasium base env step", envs
+    return step, None, "gymnasium base env step"
 
 
 _ROLL: dict = {}
@@ -223,8 +224,10 @@ def floor_of(task, policy, sizes, repeats: int) -> dict:
     bare = bare_forward(policy)
     obs_dim = int(np.prod(policy.observation_space.shape))
     out = {}
+    pool = [task.make_env() for _ in range(max(sizes))]
     for b in sorted(sizes):
-        step, step_rollout, what, envs = raw_stepper(task, b, policy)
+        _ROLL.clear()
+        step, step_rollout, what = raw_stepper(task, b, policy, pool)
         x = torch.as_tensor(policy._preprocess(np.zeros((b, obs_dim)))).float()
 
         def fwd(x=x):
@@ -240,8 +243,8 @@ def floor_of(task, policy, sizes, repeats: int) -> dict:
                 step_rollout()
             row["rollout_s"] = median_time(step_rollout, repeats, inner)
         out[b] = row
-        for env in envs:
-            env.close()
+    for env in pool:
+        env.close()
     return out
 
 
