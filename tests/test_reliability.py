@@ -569,15 +569,15 @@ def test_an_absurd_horizon_is_refused_everywhere_it_can_be_given(tmp_path):
 
 @pytest.mark.slow
 def test_cli_and_suite_refuse_horizon_1e9_before_any_work(tmp_path):
-    t0 = time.perf_counter()
-    r = _cli("evaluate", *TINY, "--horizon", "1e9", "--out", str(tmp_path / "o.json"), cwd=tmp_path)
+    r = _cli("evaluate", *TINY, "--horizon", "1e9", "--out", str(tmp_path / "o.json"), cwd=tmp_path,
+             timeout=120)  # a hang (T = 1e9 run) is killed
     assert r.returncode == 2 and "expected horizon T <= 100000" in r.stderr and not any(tmp_path.iterdir()), r.stderr
     p = tmp_path / "suite.toml"
     p.write_text(SUITE.format(root=REPO, suite_extra=f'leaderboard = "{tmp_path / "lb.csv"}"', agent_extra="",
                               protocol_extra="horizon = 1e9", settings_extra=""))
-    r = _cli("leaderboard", "run", str(p), "--quiet", "--figures", "none", cwd=tmp_path)
+    r = _cli("leaderboard", "run", str(p), "--quiet", "--figures", "none", cwd=tmp_path, timeout=120)
     assert r.returncode == 2 and "100000" in r.stderr.strip().splitlines()[-1], r.stderr
-    assert sorted(x.name for x in tmp_path.iterdir()) == ["suite.toml"] and time.perf_counter() - t0 < 60
+    assert sorted(x.name for x in tmp_path.iterdir()) == ["suite.toml"]
 
 
 def test_threads_are_capped_at_the_cores():

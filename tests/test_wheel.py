@@ -142,8 +142,10 @@ def test_wheel_installs_and_runs_the_cli_outside_the_checkout(tmp_path):
     exe = str(bindir / "roa-gym")
     r = _run([exe, "envs"], cwd=work)
     assert r.stdout.splitlines()[0] == "| task | env id | obs | n | T | delta | grad | box | C |"
-    listed = [line.split("|")[1].strip() for line in r.stdout.splitlines()[2:]]
+    table = r.stdout.split("\n\n")[0].splitlines()  # the shipped tasks' table (the bare ids' follows it)
+    listed = [line.split("|")[1].strip() for line in table[2:]]
     assert listed == TASKS
+    assert "InvertedPendulum-v4" in r.stdout  # and the ids that work without a task file
     assert "(error" not in r.stdout
 
     r = _run([exe, "evaluate", "--quiet", "--n-check", "0", "--horizon", "50", "--restarts", "1", "--steps", "5",
