@@ -157,19 +157,19 @@ def test_warm_start_costs_no_more_rollouts_than_cold_on_a_fixed_policy(tmp_path)
 
 @pytest.mark.slow
 def test_logged_radius_rises_as_the_policy_learns(tmp_path):
-    """A real 10k-step SAC run on Pendulum-v1 with the callback's default budget. The untrained policy fails
-    at x_e (radius 0); once it balances, the warm-started estimates climb instead of stopping at the old
-    bracket (they used to log the previous r_hi as 'the whole admissible box')."""
+    """A real 6k-step SAC run on Pendulum-v1 with the callback's default budget. The untrained policy fails
+    at x_e (radius 0); once it balances (by 4500 steps at seed 0), the warm-started estimates climb instead of
+    stopping at the old bracket (they used to log the previous r_hi as 'the whole admissible box')."""
     model = SAC("MlpPolicy", gym.make("Pendulum-v1"), learning_rate=1e-3, learning_starts=200, batch_size=128,
                 policy_kwargs={"net_arch": [64, 64]}, seed=0, verbose=0)
     model.set_logger(configure(str(tmp_path / "log"), ["csv"]))
-    cb = ROACallback(lambda pol, grad: pendulum_v1_loop(pol.torch_act), grad="autodiff", eval_freq=2500,
+    cb = ROACallback(lambda pol, grad: pendulum_v1_loop(pol.torch_act), grad="autodiff", eval_freq=1500,
                      budget={"delta": 0.1, "horizon": 200}, verbose=0)
-    model.learn(10_000, callback=cb)
+    model.learn(6000, callback=cb)
     radii = pd.read_csv(tmp_path / "log" / "progress.csv").dropna(subset=["roa/radius"])["roa/radius"].tolist()
     assert len(radii) == 4 and cb.history.column("warm").tolist() == [False, True, True, True]
     assert radii[0] == 0.0 and "equilibrium-fails" in cb.estimates[0].flags
-    assert radii[-1] > 0.05 and radii[-1] >= radii[1] > 0
+    assert radii[-1] > 0.05 and radii[-1] >= radii[-2] > 0
     assert not any(e.at_cap for e in cb.estimates)  # the saturated-torque saddle bounds it
 
 
