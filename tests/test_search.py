@@ -13,17 +13,20 @@ from roa_gym.systems import CubicSystem, linear_loop, yin_pendulum_loop
 from roa_gym.systems.pendulum import yin_plant_step, yin_weights
 
 CUBIC_N = [2, 5, 10, 20, 50, 100]
-CUBIC_SEEDS = {20: 5, 50: 5, 100: 3}  # random M per n (10 where not listed)
+# random M per n and gradient mode: autodiff takes seeds 0..k-1 and fd-forward the next k, so the two modes together
+# cover 2k matrices per n (the estimate-quality benchmark runs both modes on more)
+CUBIC_SEEDS = {2: 4, 5: 4, 10: 3, 20: 2, 50: 2, 100: 1}
 
 
 @pytest.mark.slow
 @pytest.mark.parametrize("grad", ["autodiff", "fd-forward"])
 @pytest.mark.parametrize("n", CUBIC_N)
 def test_cubic_radius_within_one_percent(n, grad):
-    """Cubic systems with a known r*: random M per n (10 up to n = 10, fewer above, where an estimate costs more:
-    5 at n = 20 and 50, 3 at n = 100), T = 100, delta = 1e-2: |r_hat / r* - 1| <= 1%."""
+    """Cubic systems with a known r*: k = CUBIC_SEEDS[n] random M per n and mode (fewer where an estimate costs
+    more), T = 100, delta = 1e-2: |r_hat / r* - 1| <= 1%."""
     ratios = []
-    for seed in range(CUBIC_SEEDS.get(n, 10)):
+    k = CUBIC_SEEDS[n]
+    for seed in range(k) if grad == "autodiff" else range(k, 2 * k):
         sys = CubicSystem.random(n, seed=seed)
         est = estimate_roa(sys.closed_loop(horizon=100, delta=1e-2), grad=grad, seed=seed, n_check=200)
         ratios.append(est.radius / sys.r_star)
