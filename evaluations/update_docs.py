@@ -33,7 +33,8 @@ FILES = {
     "cubic": "cubic_scaling.md", "search_speed": "search_speed.md",
     "criteria": "criteria.md", "agents": "agents.md", "rollout": "rollout_batching.md", "render": "render_cost.md",
     "callback": "callback_warm_start.md", "suite_ray": "suite_ray.md", "rollout_backends": "rollout_backends.md",
-    "pixel_agent_wall": "pixel_agent_wall.md", "scaling_model": "scaling_model.md", "reliability": "reliability.md",
+    "step_floor": "step_floor.md", "pixel_agent_wall": "pixel_agent_wall.md", "scaling_model": "scaling_model.md",
+    "reliability": "reliability.md",
 }
 #: page (docs/results/) -> the blocks it holds
 PAGES = {
@@ -41,8 +42,8 @@ PAGES = {
     "estimate-quality.md": ["quality", "thin_arc", "cubic", "search_speed"],
     "leaderboards.md": ["leaderboard", "zoo_mujoco", "criteria"],
     "agents.md": ["agents"],
-    "performance.md": ["rollout", "render", "callback", "suite_ray", "rollout_backends", "pixel_agent_wall",
-                       "scaling_model"],
+    "performance.md": ["rollout", "step_floor", "render", "callback", "suite_ray", "rollout_backends",
+                       "pixel_agent_wall", "scaling_model"],
     "reliability.md": ["reliability"],
 }
 #: the highest heading level a block may hold (the pages' sections are H2)

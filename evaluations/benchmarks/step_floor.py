@@ -350,9 +350,13 @@ def markdown(rows: list, meta: dict) -> str:
     mj = [r for r in rows if "rollout_vs_loop" in r]
     if mj:
         lines += ["", "`mujoco.rollout` (one control step of the batch per call, the full physics state in and out) "
-                  "against the Python loop over the pool's `MjData` (the raw step of the floor), median over the batch "
-                  "sizes: " + "; ".join(f"{r['task']} {r['rollout_vs_loop']:.2f}x the loop's time" for r in mj)
-                  + ". The batched stepper uses the loop."]
+                  "against the floor's raw step loop over the same `MjData` (`mujoco.mj_step` for gymnasium MuJoCo; "
+                  "dm_control's `physics.step`, with its Python-level warning check, for dm_control), median over the "
+                  "batch sizes: " + "; ".join(f"{r['task']} {r['rollout_vs_loop']:.2f}x the loop's time" for r in mj)
+                  + ". The batched stepper loops over the pool with the raw `mujoco` calls the env makes "
+                  "(`mj_step`; dm_control's `mj_step2` + `mj_step1`) and checks each row's warnings after its step: "
+                  "`mujoco.rollout` is slower than that loop for gymnasium MuJoCo, and for dm_control it takes whole "
+                  "`mj_step`s, not dm_control's legacy order (not checked for bit-identity here, so not used)."]
     return "\n".join(lines)
 
 
@@ -364,7 +368,14 @@ def main(argv=None) -> int:
     ap.add_argument("--adaptive", nargs="*", default=["pendulum-v1", "cartpole-balance-state"], choices=list(CASES),
                     help="cases that also run budget='adaptive', accelerate=True (none: --adaptive alone)")
     ap.add_argument("--out", default=str(OUT))
+    ap.add_argument("--markdown-only", action="store_true", help="rewrite OUT.md from OUT.json, run nothing")
     args = ap.parse_args(argv)
+    if args.markdown_only:
+        import json
+
+        payload = json.loads(Path(args.out).with_suffix(".json").read_text())
+        write_results(args.out, payload, markdown(payload["rows"], payload["meta"]))
+        return 0
     torch.set_num_threads(1)
     meta = machine_meta(repeats=args.repeats, command=" ".join(["python evaluations/benchmarks/step_floor.py",
                                                                 *sys.argv[1:]]).strip())
