@@ -248,7 +248,7 @@ class SB3Policy(Policy):
             actor = getattr(policy, "actor", None)
             # the deterministic action is tanh of the mean without gSDE (SquashedDiagGaussianDistribution.mode) and
             # with it (StateDependentNoiseDistribution.mode: its TanhBijector of the mean)
-            squashed = actor is not None and (not actor.use_sde or (
+            squashed = type(actor) is Actor and (not actor.use_sde or (
                 type(actor.action_dist) is StateDependentNoiseDistribution and actor.action_dist.bijector is not None))
             if (type(actor) is Actor and squashed and type(actor.features_extractor) is FlattenExtractor
                     and policy.squash_output):
