@@ -77,6 +77,10 @@ def test_quick_subset_table_figures_and_merge(tmp_path, monkeypatch):
         return save(fig, path)
 
     monkeypatch.setattr(plots, "_save", keep_titles)
+    # cartpole-double is here for its table (both agents, both metrics, the pixel agent's action repeat), not its
+    # numbers: a smaller budget than --quick's (its pixel rollouts render every frame: 180 s at --quick's)
+    small = {"restarts": 0, "steps": 2, "rtol": 0.25, "n_check": 0, "probes": 2, "patience": 1, "invariant": False}
+    monkeypatch.setitem(reproduce.BUDGETS["cartpole-double"], "quick", {"state": small, "pixels": small})
     out = tmp_path / "paper"
     payload = reproduce.run_reproduction(quick=True, only=["yin-l2", "cartpole-double", "convergence"], out=out)
     md = (out / "results" / "paper.md").read_text()
@@ -141,9 +145,12 @@ def test_quick_subset_table_figures_and_merge(tmp_path, monkeypatch):
 
 
 @pytest.mark.slow
-def test_two_runs_into_one_folder_at_once_keep_both_rows(tmp_path):
+def test_two_runs_into_one_folder_at_once_keep_both_rows(tmp_path, monkeypatch):
     """Run B starts and finishes inside run A (A's log line before its experiment starts B): A read paper.json
     before B wrote it, and A's write must still keep B's row and B's run record."""
+    # the rows' numbers are not what this checks: budgets below --quick's
+    monkeypatch.setitem(reproduce.BUDGETS["cubic-10000"], "quick", {"n": 50})
+    monkeypatch.setitem(reproduce.BUDGETS["convergence"], "quick", {"horizons": [50, 150], "steps": 5})
     out = tmp_path / "paper"
     inner: dict = {}
 
@@ -210,9 +217,13 @@ def test_a_cartpole_row_resumes_the_estimates_an_interrupted_run_finished(tmp_pa
 
 
 @pytest.mark.slow
-def test_the_pixel_pendulum_row_resumes_each_pixel_estimate_and_grid(tmp_path):
+def test_the_pixel_pendulum_row_resumes_each_pixel_estimate_and_grid(tmp_path, monkeypatch):
     """Each pixel agent's estimate and grid truth land in partial/ as they finish; a rerun reuses what is there
     (the kept estimate, not a recomputed one), recomputes the rest, draws the same figures and says so."""
+    # what is resumed, not the numbers: a budget below --quick's (every pixel rollout renders each frame)
+    small = {"restarts": 0, "steps": 1, "rtol": 0.25, "n_check": 0, "probes": 2, "patience": 1, "invariant": False}
+    monkeypatch.setitem(reproduce.BUDGETS["pendulum-pixels"], "quick",
+                        {"horizon": 20, "estimate": small, "state_estimate": small, "grid": 3, "n_traj": 1})
     ctx = reproduce.Context(mode="quick", root=tmp_path, pixel_grid=3)
     first = reproduce.exp_pendulum_pixels(ctx)
     lines = reproduce._read_partial(ctx.partial("pendulum-pixels"))

@@ -487,7 +487,8 @@ def test_estimator_pixel_task_with_frame_stack():
     """The estimator on pendulum-yin-pixels (84x84, 3 frames) with a controller that acts from pixels only.
 
     Its radius is close to the radius of the same PD law on the true state (torch model, autodiff).
-    Rendering costs ~10 ms per frame here, so the budget is tiny (T = 40, one restart, 2 steps, rtol 0.25).
+    Rendering costs ~10 ms per frame here, so the budget is tiny (T = 40, one restart, 2 steps, rtol 0.25, 4 probes
+    a level where the default's 32 each render a full rollout, no invariant-set search).
     """
     from roa_gym.search import estimate_roa
     from roa_gym.systems import yin_pendulum_loop
@@ -500,7 +501,8 @@ def test_estimator_pixel_task_with_frame_stack():
     x0 = np.array([[0.4, 0.0], [-0.3, 1.0], [2.5, 0.0]])
     ro = loop.rollout(x0, 40)
     assert task.spec.loss(ro.final)[:2].max() < 1e-2 and task.spec.loss(ro.final)[2] > 1.0  # real control
-    budget = dict(grad="fd-forward", restarts=1, steps=2, rtol=0.25, n_check=8, horizon=40, r_max=1.5)
+    budget = dict(grad="fd-forward", restarts=1, steps=2, rtol=0.25, n_check=8, horizon=40, r_max=1.5, probes=4,
+                  invariant=False)
     est = estimate_roa(loop, **budget)
     assert 0 < est.radius < 1.5 and est.check_failures <= 1 and est.counterexample is not None
     assert loop.simulate(np.array([est.counterexample]), 40, delta=est.delta).failed[0]
