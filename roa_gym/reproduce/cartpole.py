@@ -223,6 +223,6 @@ def exp_cartpole_double(ctx: Context) -> dict[str, Any]:
         The experiment's row.
     """
     res = _cartpole(ctx, "cartpole-double",
-                    [("state SAC", "sac-cartpole-double-state", "cartpole-double-state"),
+                    [("state SAC", "sac-cartpole-double-state-settled", "cartpole-double-state"),
                      ("pixel agent", "distill-cartpole-double-pixels", "cartpole-double-pixels")])
     return _cartpole_row(ctx, "cartpole-double", res, {"state": 0.034, "pixels": 0.077})
