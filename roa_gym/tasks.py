@@ -760,9 +760,9 @@ def _strip_version(env_id: str) -> str:
     return (base if sep and v.isdigit() else env_id).lower()
 
 
-def _shipped_candidates(env_id: str) -> list[tuple[str, Path]]:
-    """Shipped or registered state tasks on this env or another version of it: the exact id first, then
-    those without action repeat or frame stack, then by name."""
+def _shipped_candidates(env_id: str) -> list[tuple[str, Path, dict[str, dict[str, Any]]]]:
+    """Shipped or registered state tasks on this env or another version of it, with their tables (:func:`_read_raw`):
+    the exact id first, then those without action repeat or frame stack, then by name."""
     found = []
     for name, path in _task_files().items():
         try:
@@ -775,8 +775,8 @@ def _shipped_candidates(env_id: str) -> list[tuple[str, Path]]:
         if raw["observation"].get("mode", "state") != "state":
             continue
         plain = raw["env"].get("action_repeat", 1) == 1 and raw["observation"].get("frame_stack", 1) == 1
-        found.append(((other != env_id, not plain, name), name, path))
-    return [(n, p) for _, n, p in sorted(found)]
+        found.append(((other != env_id, not plain, name), name, path, raw))
+    return [(n, p, raw) for _, n, p, raw in sorted(found, key=lambda f: f[0])]
 
 
 def _spaces(task: Task) -> tuple[Any, Any]:
@@ -815,8 +815,7 @@ def bare_task(env_id: str, **overrides: Any) -> Task:
     pseudo = Path(env_id)
     obs = {"mode": "state", "flatten": True} if family == "dm_control" else {"mode": "state"}
     skipped: list[str] = []
-    for name, path in _shipped_candidates(env_id):
-        raw = _read_raw(path)
+    for name, path, raw in _shipped_candidates(env_id):
         shipped = _build(copy.deepcopy(raw), path, {})
         raw["env"]["id"] = env_id
         raw["task"] = {"name": env_id}
