@@ -37,6 +37,7 @@ from roa_gym.errors import PolicyLoadError, check_keys
 from roa_gym.leaderboard import row_identity, row_key
 from roa_gym.paths import file_sha256
 from roa_gym.policies import checkpoint_of, load_policy
+from roa_gym.policies.hub import is_hub_url
 from roa_gym.rollout import GymClosedLoop, PolicyLoader, stack_obs
 from roa_gym.scorecard import (
     AgentInfo,
@@ -200,7 +201,7 @@ def _worker_policy(agent: Any, task: Any, policy: Any) -> Any:
         return None
     src = os.path.abspath(agent) if os.path.exists(agent) else str(agent)
     pinned = str(getattr(policy, "source", "") or "")
-    if src.startswith("hf://") and pinned.startswith("hf://"):
+    if is_hub_url(src) and is_hub_url(pinned):
         src = pinned  # hf://REPO@COMMIT/FILE, as the driver loaded it: each worker reads its cache, no request
     return PolicyLoader(load_worker_policy, (src, task, str(getattr(policy, "sha256", "") or "")))
 
@@ -225,7 +226,7 @@ def _agent_name(path: str, card: Any) -> str:
 
 
 def _source_text(agent: Any) -> str:
-    if isinstance(agent, str) and agent.startswith("hf://"):
+    if is_hub_url(agent):
         return agent  # a Hugging Face Hub address, not a path (Path would fold its "//")
     return "" if agent is None else (Path(agent).as_posix() if isinstance(agent, (str, os.PathLike)) else str(agent))
 
