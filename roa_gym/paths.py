@@ -126,6 +126,13 @@ def check_replaceable(path: str | os.PathLike, *, what: str = "output") -> os.st
     return st
 
 
+def new_file_mode() -> int:
+    """The mode a new file gets from ``open()`` under this process's umask (``0o666 & ~umask``)."""
+    umask = os.umask(0)
+    os.umask(umask)
+    return 0o666 & ~umask
+
+
 def replace_text(path: str | os.PathLike, text: str, *, what: str = "output", exclusive: bool = False) -> Path:
     """Write ``text`` as the whole new content of ``path``, so that a reader or a crash sees the old file or the new
     one, never half of one, and a failure leaves nothing behind.
@@ -145,12 +152,7 @@ def replace_text(path: str | os.PathLike, text: str, *, what: str = "output", ex
     target = path if exclusive else write_target(path, what=what)
     st = None if exclusive else check_replaceable(path, what=what)
     target.parent.mkdir(parents=True, exist_ok=True)
-    if st is None:
-        umask = os.umask(0)
-        os.umask(umask)
-        mode = 0o666 & ~umask
-    else:
-        mode = stat.S_IMODE(st.st_mode)
+    mode = new_file_mode() if st is None else stat.S_IMODE(st.st_mode)
     fd, tmp = tempfile.mkstemp(prefix=f".{target.name}.", suffix=".tmp", dir=str(target.parent))
     try:
         with os.fdopen(fd, "w", encoding="utf-8", newline="") as f:

@@ -26,7 +26,7 @@ from pathlib import Path
 from typing import Any
 
 from roa_gym.criteria import describe_estimate, explain_equilibrium_failure
-from roa_gym.paths import check_replaceable, file_sha256, replace_text
+from roa_gym.paths import check_replaceable, file_sha256, new_file_mode, replace_text
 from roa_gym.search import FLAGS, ROAEstimate, jsonable
 from roa_gym.specs import spec_from_dict
 
@@ -435,9 +435,7 @@ def _new_claim(path: Path) -> int | None:
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".claim", dir=str(path.parent))
     try:
         fcntl.flock(fd, fcntl.LOCK_EX)
-        umask = os.umask(0)
-        os.umask(umask)
-        os.fchmod(fd, 0o666 & ~umask)  # the scorecard later renamed over it keeps this mode
+        os.fchmod(fd, new_file_mode())  # the scorecard later renamed over it keeps this mode
         try:
             os.link(tmp, path)
         except FileExistsError:
