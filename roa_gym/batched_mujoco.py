@@ -152,6 +152,7 @@ class _DmCartpole(BatchedStepper):
         pos = np.empty((k, 1 + 2 * p))
         vel = np.empty((k, nv))
         ctrl = np.empty((k, self.nu))
+        state = np.empty((k, nq + nv))
         for j, i in enumerate(rows):
             d = self.datas[i]
             np.copyto(self._ctrl[i], actions[j])
@@ -172,10 +173,7 @@ class _DmCartpole(BatchedStepper):
             pos[j, 2::2] = xm[2:, 2]
             vel[j] = self._qvel[i]
             ctrl[j] = self._ctrl[i]
-        state = np.empty((k, nq + nv))
-        state[:, 0] = pos[:, 0]
-        for j, i in enumerate(rows):
-            state[j, 1:nq] = self._qpos[i][1:]
+            state[j, :nq] = self._qpos[i]
         state[:, nq:] = vel
         # the reward's inputs: the cart, the poles' cosines, the control and the poles' angular velocities
         parts = np.concatenate([pos[:, :1], pos[:, 1::2], ctrl, vel[:, 1:]], axis=1)
