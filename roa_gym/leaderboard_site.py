@@ -316,7 +316,7 @@ def _index(rows: list[dict[str, str]], src: Path, cards: dict[str, str], figs: l
             f'</h2><table class="lb" data-task="{_e(task)}"><colgroup>{cols}</colgroup><thead><tr>{head}</tr></thead>'
             f"<tbody>{body}</tbody>"
             f"</table></section>")
-    used = [f for f in FLAGS if any(f in _flags(r) for r in rows)]
+    used = {f for r in rows for f in _flags(r)}
     flags = "".join(f'<dt id="flag-{_e(f)}">{_e(FLAG_CODES.get(f, ""))} {_e(f)}'
                     + (" <small>(on this board)</small>" if f in used else "") + f"</dt><dd>{_e(FLAGS[f])}</dd>"
                     for f in FLAGS)
