@@ -227,17 +227,17 @@ def batched_stepper(envs: Sequence[Any]) -> BatchedStepper | None:
 
 
 def _build(envs: Sequence[Any]) -> BatchedStepper | None:
-    names, base = _stack(envs[0])
+    stacks = [_stack(e) for e in envs]
+    names, base = stacks[0]
+    bases = [b for _, b in stacks]
     if getattr(envs[0], "render_mode", None) is not None or getattr(base, "render_mode", None) is not None:
         return None
-    for env in envs[1:]:
-        if _stack(env)[0] != names or type(_stack(env)[1]) is not type(base):
-            return None
+    if any(n != names or type(b) is not type(base) for n, b in stacks[1:]):
+        return None
     cls = type(base)
     if cls.__name__ == "InvertedPendulumEnv" and cls.__module__ == "gymnasium.envs.mujoco.inverted_pendulum_v5":
         if any(n not in _STEP_NEUTRAL for n in names):
             return None
-        bases = [_stack(e)[1] for e in envs]
         models = [b.model for b in bases]
         if not _check_same_model(models) or len({int(b.frame_skip) for b in bases}) != 1:
             return None
@@ -249,7 +249,7 @@ def _build(envs: Sequence[Any]) -> BatchedStepper | None:
             return None
         if names and names[0] != "FlattenDictObservation":
             return None  # an unflattened dict observation: not built here
-        dms = [_stack(e)[1]._env for e in envs]
+        dms = [b._env for b in bases]
         tasks = [d.task for d in dms]
         if any(type(t) is not cartpole.Balance or type(d.physics) is not cartpole.Physics for t, d in zip(tasks, dms)):
             return None
