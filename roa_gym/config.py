@@ -144,8 +144,7 @@ class AttackConfig:
         except (ValueError, TypeError) as e:
             raise ConfigError(str(e)) from None
         if self.horizon is not None:
-            set_(self, "horizon", _int_at_least(self.horizon, "horizon T", INT_AT_LEAST["horizon"]))
-            _at_most(self.horizon, "horizon")
+            set_(self, "horizon", _int_setting(self.horizon, "horizon", "horizon T"))
         if self.delta is not None:
             set_(self, "delta", _positive(self.delta, "delta"))
         if self.grad is not None and self.grad not in GRAD_MODES:
@@ -154,8 +153,7 @@ class AttackConfig:
             raise ConfigError(f"expected update in {UPDATES}, actual value: {self.update!r}")
         for k in ("restarts", "steps", "patience", "probes", "ray_points", "line_points", "n_check", "seed",
                   "max_levels"):
-            set_(self, k, _int_at_least(getattr(self, k), k, INT_AT_LEAST[k]))
-            _at_most(getattr(self, k), k)
+            set_(self, k, _int_setting(getattr(self, k), k))
         if self.budget not in BUDGETS:
             raise ConfigError(f"expected budget one of {', '.join(map(repr, BUDGETS))}, actual value: {self.budget!r}")
         if self.bisection not in BISECTIONS:
@@ -173,8 +171,7 @@ class AttackConfig:
                 raise ConfigError(f"expected {k} true or false, actual value: {v!r}")
             set_(self, k, bool(v))
         if self.check_budget is not None:
-            set_(self, "check_budget", _int_at_least(self.check_budget, "check_budget", INT_AT_LEAST["check_budget"]))
-            _at_most(self.check_budget, "check_budget")
+            set_(self, "check_budget", _int_setting(self.check_budget, "check_budget"))
         set_(self, "rtol", _positive(self.rtol, "rtol", 1.0))
         for k in ("eps", "alpha"):
             set_(self, k, _positive(getattr(self, k), k))
@@ -184,7 +181,7 @@ class AttackConfig:
             raise ConfigError(f"expected criterion one of {', '.join(map(repr, CRITERIA))}, actual value: "
                               f"{self.criterion!r}")
         if self.tail_from is not None:
-            set_(self, "tail_from", _int_at_least(self.tail_from, "tail_from", INT_AT_LEAST["tail_from"]))
+            set_(self, "tail_from", _int_setting(self.tail_from, "tail_from"))
             if self.horizon is not None and self.tail_from > self.horizon:
                 raise ConfigError(f"expected 1 <= tail_from <= T={self.horizon}, actual value: {self.tail_from!r}")
             if self.criterion == "terminal":
@@ -194,7 +191,7 @@ class AttackConfig:
                                   f"step), actual value: tail_from={self.tail_from} with criterion "
                                   f"{self.criterion!r}; drop tail_from or use criterion 'tail'")
         if self.settle_steps is not None:
-            set_(self, "settle_steps", _int_at_least(self.settle_steps, "settle_steps", INT_AT_LEAST["settle_steps"]))
+            set_(self, "settle_steps", _int_setting(self.settle_steps, "settle_steps"))
             if self.horizon is not None and self.settle_steps > self.horizon:
                 raise ConfigError(f"expected 1 <= settle_steps <= T={self.horizon}, actual value: "
                                   f"{self.settle_steps!r}")
@@ -307,6 +304,13 @@ INT_AT_MOST: dict[str, int] = {"horizon": MAX_HORIZON, "restarts": 10_000, "step
                                "probes": 100_000, "ray_points": 100_000, "line_points": 100_000,
                                "n_check": 10_000_000, "check_budget": 10_000_000, "max_levels": 1_000,
                                "seed": 2**32 - 1, "episodes": 100_000, "n_envs": 10_000}
+
+
+def _int_setting(v: Any, key: str, name: str | None = None) -> int:
+    """The integer setting ``key`` in [:data:`INT_AT_LEAST`, :data:`INT_AT_MOST`] (``name``: how errors call it)."""
+    v = _int_at_least(v, name or key, INT_AT_LEAST[key])
+    _at_most(v, key)
+    return v
 
 
 def _at_most(v: int, name: str) -> None:
