@@ -49,6 +49,9 @@ COLUMNS: tuple[tuple[str, str, str], ...] = (
     ("return", "return", "num"), ("flags", "flags", "text"), ("links", "links", "none"),
 )
 
+#: The columns that sort by number (their cells get class "num": tabular figures, no wrap).
+_NUM_COLUMNS = frozenset(k for k, _, t in COLUMNS if t == "num")
+
 #: The columns' widths in percent (every task's table aligned).
 _WIDTHS = (17, 5, 4, 4, 4, 15, 20, 10, 13, 8)
 
@@ -350,7 +353,7 @@ def _index_row(r: Mapping[str, str], card: str | None) -> str:
         ("radius", _radius_html(r), r["radius"]), ("return", _return_html(r), "" if m is None else repr(m)),
         ("flags", _flag_badges(_flags(r)), ";".join(_flags(r))), ("links", link, None),
     ]
-    tds = "".join(f'<td class="{"num" if k in ("T", "delta", "radius", "return") else k}"'
+    tds = "".join(f'<td class="{"num" if k in _NUM_COLUMNS else k}"'
                   + (f' data-v="{_e(v)}"' if v is not None else "") + f">{h}</td>" for k, h, v in cells)
     return f'<tr data-key="{_e(r["key"])}">{tds}</tr>'
 
