@@ -600,27 +600,24 @@ def test_cli_threads_100000_runs_capped_with_a_warning(tmp_path):
     assert "warning: --threads 100000 is more than the" in r.stderr
 
 
-def _children(pid: int) -> list[int]:
-    """The live (not zombie) processes whose parent is ``pid``, from /proc."""
-    out = []
-    for d in os.listdir("/proc"):
-        if d.isdigit():
-            try:
-                text = Path(f"/proc/{d}/stat").read_text()
-            except OSError:
-                continue
-            state, ppid = text[text.rindex(")") + 2:].split()[:2]
-            if int(ppid) == pid and state != "Z":
-                out.append(int(d))
-    return out
-
-
-def _alive(pid: int) -> bool:
+def _stat(pid: int | str) -> list[str] | None:
+    """The fields of ``/proc/<pid>/stat`` after the command name (state, ppid, ...), None if it is gone."""
     try:
         text = Path(f"/proc/{pid}/stat").read_text()
     except OSError:
-        return False
-    return text[text.rindex(")") + 2:].split()[0] != "Z"
+        return None
+    return text[text.rindex(")") + 2:].split()
+
+
+def _children(pid: int) -> list[int]:
+    """The live (not zombie) processes whose parent is ``pid``, from /proc."""
+    return [int(d) for d in os.listdir("/proc") if d.isdigit() and (f := _stat(d)) and int(f[1]) == pid
+            and f[0] != "Z"]
+
+
+def _alive(pid: int) -> bool:
+    f = _stat(pid)
+    return f is not None and f[0] != "Z"
 
 
 @pytest.mark.slow
