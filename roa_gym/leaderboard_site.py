@@ -263,20 +263,24 @@ def write_site(leaderboard: str | os.PathLike, out_dir: str | os.PathLike, *, fi
                                  f"another folder")
     for sub in ("rows", "figures", "scorecards"):
         (out / sub).mkdir(parents=True, exist_ok=True)
-    bases = [Path.cwd(), src.resolve().parent, src.resolve().parent.parent]
+    src_dir = src.resolve().parent
+    bases = [Path.cwd(), src_dir, src_dir.parent]
     figs: list[tuple[str, str]] = []
     if figures:
         for p in lb.plot(out / "figures"):
             figs.append((f"figures/{p.name}", p.name))
-    slices: dict[str, str] = {}
+    slices: dict[str, str] = {}  # row key -> its ROA slice's file name
+    copied: set[str] = set()
     for r in rows:
         name = f"slice-{_safe(r['agent'])}__{_safe(r['task'])}.png"
-        found = _find(f"figures/{name}", [src.resolve().parent])
-        if found is not None and name not in slices.values():
+        found = _find(f"figures/{name}", [src_dir])
+        if found is None:
+            continue
+        if name not in copied:
+            copied.add(name)
             shutil.copyfile(found, out / "figures" / name)
             figs.append((f"figures/{name}", f"ROA slice: {r['agent']} on {r['task']}"))
-        if found is not None:
-            slices[r["key"]] = name
+        slices[r["key"]] = name
     cards: dict[str, str] = {}
     for r in rows:
         card = _find(r.get("scorecard", ""), bases)
