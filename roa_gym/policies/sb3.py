@@ -97,11 +97,12 @@ def decode_entries(data: dict, algo: str, where: str, trusted: bool, *, training
         is_function = any(m.startswith("cloudpickle") for m, _ in pickle_globals(raw)) or item.get(
             ":type:", ""
         ).startswith("<class 'function")
-        if (is_function or key in _SCHEDULES) and key not in _CRITICAL and training:
-            unresolved.append(key)
-        elif (is_function or key in _SCHEDULES) and key not in _CRITICAL:
-            custom[key] = 0.0 if key == "learning_rate" else _zero_schedule
-            notes.append(f"{key}: replaced (schedule)")
+        if (is_function or key in _SCHEDULES) and key not in _CRITICAL:
+            if training:
+                unresolved.append(key)
+            else:
+                custom[key] = 0.0 if key == "learning_rate" else _zero_schedule
+                notes.append(f"{key}: replaced (schedule)")
         elif key in _CRITICAL:
             raise PolicyLoadError(
                 f"expected {key!r} in {where} to hold only plain data, SB3 classes and spaces, actual value: it "
