@@ -167,10 +167,8 @@ def load_onnx(path: pathlib.Path, *, card: Any = None, env_spaces: tuple = (None
     path = pathlib.Path(path)
     if not path.is_file():
         raise PolicyLoadError(f"expected an ONNX file at {path}, actual value: no such file; check the path")
-    obs_space = card.observation_space() if card is not None and card.observation_space() is not None else None
-    act_space = card.action_space() if card is not None and card.action_space() is not None else None
-    obs_space = obs_space or env_spaces[0]
-    act_space = act_space or env_spaces[1]
+    obs_space = (card.observation_space() if card is not None else None) or env_spaces[0]
+    act_space = (card.action_space() if card is not None else None) or env_spaces[1]
     if obs_space is None or act_space is None:
         raise PolicyLoadError(
             f"expected the observation and action spaces of the ONNX policy {path}, actual value: unknown (an ONNX "
