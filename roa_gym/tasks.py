@@ -809,7 +809,7 @@ def bare_task(env_id: str, **overrides: Any) -> Task:
     env_id = canon
     family = bare_family(env_id)
     if family is None:
-        where = _entry_module(env_id) or "a dm_control composer env" if env_id in _registry() else "unknown"
+        where = _entry_module(env_id) or "a dm_control composer env"  # registered: _canonical_id found it
         raise TaskError(f"cannot reset {env_id} ({where}) to a state without a task file: bare ids work for "
                         f"{_families_text()} envs (`roa-gym envs` lists them); for another env, {OWN_ENV_POINTER}")
     pseudo = Path(env_id)
