@@ -88,27 +88,36 @@ class SampledReset(gym.Wrapper):
         return self.env.reset(seed=seed, options=options)
 
 
-class _DeviationWrapper(gym.Wrapper):
+class DeviationWrapper(gym.Wrapper):
     """Base of the training wrappers that look at ``d = spec.diff(get_state())`` after each step, with
-    a per-coordinate parameter broadcast to the state dimension."""
+    a per-coordinate parameter broadcast to the state dimension (``setting`` names it in the error when it does
+    not broadcast)."""
+
+    setting, unit = "the wrapper's parameter", "value"
 
     def __init__(self, env: gym.Env, spec, values) -> None:
         super().__init__(env)
         self.state_spec = spec
-        self._per_coordinate = np.broadcast_to(np.asarray(values, dtype=np.float64), (spec.n,)).copy()
+        try:
+            self._per_coordinate = np.broadcast_to(np.asarray(values, dtype=np.float64), (spec.n,)).copy()
+        except ValueError:
+            raise ValueError(f"expected {self.setting} as one {self.unit} or {spec.n} (one per state coordinate), "
+                             f"actual value: {values!r}") from None
         self._get_state = env.get_wrapper_attr("get_state")
 
     def deviation(self) -> np.ndarray:
         return self.state_spec.diff(np.asarray(self._get_state(), dtype=np.float64))
 
 
-class StateCostReward(_DeviationWrapper):
+class StateCostReward(DeviationWrapper):
     """Training-time reward shaping: ``r - sum_i w_i d_i^2`` with ``d = spec.diff(get_state())``.
 
     dm_control's balance reward barely penalises an off-centre cart, so a SAC agent learns to keep
     the pole up while the cart wanders; the ROA spec asks for convergence to the equilibrium. The
     Monitor (and the model card's evaluation return) records the env's own reward, not this one.
     """
+
+    setting, unit = "[train] state_cost", "weight"
 
     def __init__(self, env: gym.Env, spec, weights) -> None:
         super().__init__(env, spec, weights)
@@ -120,7 +129,7 @@ class StateCostReward(_DeviationWrapper):
         return obs, float(r) - float(np.sum(self.w * d * d)), term, trunc, info
 
 
-class TerminateOutside(_DeviationWrapper):
+class TerminateOutside(DeviationWrapper):
     """Training-time early termination: ``terminated=True`` once any coordinate of
     ``spec.diff(get_state())`` leaves ``[-half_width, half_width]``.
 
@@ -129,6 +138,8 @@ class TerminateOutside(_DeviationWrapper):
     InvertedDoublePendulum does) keeps the data near the equilibrium and makes falling cost the
     rest of the episode's reward. The evaluation env and the ROA are unchanged.
     """
+
+    setting, unit = "[train] terminate_half_width", "half-width"
 
     def __init__(self, env: gym.Env, spec, half_width) -> None:
         super().__init__(env, spec, half_width)

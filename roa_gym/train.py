@@ -71,6 +71,7 @@ from roa_gym.log import enable
 from roa_gym.recipes import (  # noqa: F401  (re-exported: the training API lives here)
     RECIPE_DIR,
     SECTIONS,
+    DeviationWrapper,
     SampledReset,
     StateCostReward,
     TerminateOutside,
@@ -242,7 +243,7 @@ def initial_model(algorithm: str, init_from: str | os.PathLike, env, hyperparams
     return model
 
 
-class SettleCost(gym.Wrapper):
+class SettleCost(DeviationWrapper):
     """Training-time shaping ``[train] settle_cost``: ``r - sum_i w_i |d_i|`` with ``d = spec.diff(get_state())``,
     once per agent step (outside the action repeat).
 
@@ -250,22 +251,17 @@ class SettleCost(gym.Wrapper):
     0.3 m off centre (the two-pole r4 teacher), or still drift at the end of a short horizon; the absolute value
     keeps a constant pull down to x_e, which is what L_T(x_e) at a finite T measures."""
 
+    setting, unit = "[train] settle_cost", "weight"
+
     def __init__(self, env: gym.Env, spec, weights) -> None:
-        super().__init__(env)
-        self.state_spec = spec
-        try:
-            self.w = np.broadcast_to(np.asarray(weights, dtype=np.float64), (spec.n,)).copy()
-        except ValueError:
-            raise ValueError(f"expected [train] settle_cost as one weight or {spec.n} (one per state coordinate), "
-                             f"actual value: {weights!r}") from None
-        if not np.all(self.w >= 0):
+        super().__init__(env, spec, weights)
+        if not np.all(self._per_coordinate >= 0):
             raise ValueError(f"expected [train] settle_cost >= 0, actual value: {weights!r}")
-        self._get_state = env.get_wrapper_attr("get_state")
+        self.w = self._per_coordinate
 
     def step(self, action):
         obs, r, term, trunc, info = self.env.step(action)
-        d = self.state_spec.diff(np.asarray(self._get_state(), dtype=np.float64))
-        return obs, float(r) - float(np.sum(self.w * np.abs(d))), term, trunc, info
+        return obs, float(r) - float(np.sum(self.w * np.abs(self.deviation()))), term, trunc, info
 
 
 # ---- checkpoints -----------------------------------------------------------------------------------
