@@ -50,7 +50,7 @@ from roa_gym.errors import Error, LeaderboardError
 from roa_gym.evaluate import build_loop, identify_agent, load_agent, plan_evaluation
 from roa_gym.leaderboard import Leaderboard, rows_from_scorecard
 from roa_gym.leaderboard_site import write_site
-from roa_gym.paths import shipped_dir, write_text_atomic
+from roa_gym.paths import file_part, shipped_dir, write_text_atomic
 from roa_gym.report import markdown_table, render_table
 from roa_gym.reproduce import EXPERIMENTS
 from roa_gym.scaling import search_scaling
@@ -428,10 +428,6 @@ def _check_agent_exists(agent: str | None) -> None:
                        f"file or module:callable, actual value: {agent!r} (no such file or folder)")
 
 
-def _safe_name(s: str) -> str:
-    return re.sub(r"[^A-Za-z0-9._-]+", "-", s).strip("-") or "agent"
-
-
 def _check_leaderboard(path: str | os.PathLike | None) -> None:
     if path is None:
         return
@@ -651,7 +647,7 @@ def _save_card(a: argparse.Namespace, card: Any, task: Any, claim: Claim | None)
             return out, []
         stamp = time.strftime("%Y%m%dT%H%M%S", time.gmtime())
         return save_new(card, DEFAULT_OUT_DIR / "scorecards" / (
-            f"{_safe_name(card.agent.name)}__{_safe_name(task.name)}__{stamp}.json")), []
+            f"{file_part(card.agent.name, 'agent')}__{file_part(task.name, 'agent')}__{stamp}.json")), []
     except OSError as e:
         if claim is not None:
             claim.release()
@@ -845,7 +841,7 @@ def cmd_plot(a: argparse.Namespace) -> int:
         _info(a, f"roa-gym: dense grid {a.resolution}x{a.resolution} on the slice "
                  f"{task.spec.names[task.spec.slice_axes[0]]} x {task.spec.names[task.spec.slice_axes[1]]} ...")
         out = Path(a.out) if a.out else DEFAULT_OUT_DIR / "figures" / (
-            f"slice-{_safe_name(plan.info.name)}__{_safe_name(task.name)}.png")
+            f"slice-{file_part(plan.info.name, 'agent')}__{file_part(task.name, 'agent')}.png")
         _, grid = plots.plot_roa_slice(loop, est, out, resolution=a.resolution, seed=plan.seed,
                                        title=f"{plan.info.name} on {task.name}")
         frac = float(grid.failed.mean())
@@ -901,7 +897,7 @@ def _plot_counterexample(a: argparse.Namespace) -> int:
                "another checkpoint, or a stochastic env?")
         print(f"roa-gym: warning: the counterexample did not fail in this rollout ({why})", file=sys.stderr)
     if out is None:
-        stem = f"counterexample-{_safe_name(name)}__{_safe_name(task.name)}"
+        stem = f"counterexample-{file_part(name, 'agent')}__{file_part(task.name, 'agent')}"
         out = DEFAULT_OUT_DIR / "figures" / (stem + (".gif" if a.video else ".png"))
     if a.video:
         video.write_video(out, frames, fps=a.fps)

@@ -39,6 +39,7 @@ from typing import Any
 
 from roa_gym.errors import LeaderboardError
 from roa_gym.leaderboard import Leaderboard, criterion_of_settings
+from roa_gym.paths import file_part
 from roa_gym.plots import FLAG_CODES
 from roa_gym.search import FLAGS
 
@@ -188,11 +189,6 @@ def _g(v: Any, digits: int = 4) -> str:
     return f"{f:.{digits}g}"
 
 
-def _safe(s: str) -> str:
-    """A file-name part (the suites' figure names use the same rule)."""
-    return re.sub(r"[^A-Za-z0-9._-]+", "-", s).strip("-") or "x"
-
-
 def _page(title: str, body: str, *, script: bool = False) -> str:
     js = f"<script>{_JS}</script>" if script else ""
     return (f"<!DOCTYPE html>\n<html lang=\"en\"><head><meta charset=\"utf-8\">"
@@ -272,7 +268,7 @@ def write_site(leaderboard: str | os.PathLike, out_dir: str | os.PathLike, *, fi
     slices: dict[str, str] = {}  # row key -> its ROA slice's file name
     copied: set[str] = set()
     for r in rows:
-        name = f"slice-{_safe(r['agent'])}__{_safe(r['task'])}.png"
+        name = f"slice-{file_part(r['agent'])}__{file_part(r['task'])}.png"
         found = _find(f"figures/{name}", [src_dir])
         if found is None:
             continue
@@ -318,7 +314,7 @@ def _index(rows: list[dict[str, str]], src: Path, cards: dict[str, str], figs: l
         r_max = _g(trs[0].get("r_max"))
         body = "".join(_index_row(r, cards.get(r["key"])) for r in trs)
         sections.append(
-            f'<section><h2 id="task-{_e(_safe(task))}">{_e(task)} <small>{_e(env)} · {len(trs)} row(s) · radius in '
+            f'<section><h2 id="task-{_e(file_part(task))}">{_e(task)} <small>{_e(env)} · {len(trs)} row(s) · radius in '
             f'the task\'s C-metric (r_max = {r_max}; "(box)": no counterexample in the whole admissible box)</small>'
             f'</h2><table class="lb" data-task="{_e(task)}"><colgroup>{cols}</colgroup><thead><tr>{head}</tr></thead>'
             f"<tbody>{body}</tbody>"

@@ -12,6 +12,7 @@ from __future__ import annotations
 import errno
 import hashlib
 import os
+import re
 import stat
 import tempfile
 from pathlib import Path
@@ -219,3 +220,14 @@ def _command_of(pid: str) -> str:
     except OSError:
         return ""
     return f" ({cmd[:80]}{'...' if len(cmd) > 80 else ''})" if cmd else ""
+
+
+def file_part(s: str, empty: str = "x") -> str:
+    """``s`` as a part of a file name: each run of characters other than letters, digits, ``.``, ``_`` and ``-``
+    becomes one ``-`` (``empty`` where nothing is left). The suites', the CLI's and the leaderboard site's file
+    names all use it, so the same agent and task give the same name everywhere.
+
+    >>> file_part("rl-zoo/sac Pendulum-v1")
+    'rl-zoo-sac-Pendulum-v1'
+    """
+    return re.sub(r"[^A-Za-z0-9._-]+", "-", s).strip("-") or empty

@@ -18,6 +18,7 @@ from roa_gym.config import resolve
 from roa_gym.errors import LeaderboardError
 from roa_gym.evaluate import build_loop, check_protocol, describe_agent, identify_agent, plan_evaluation, row_keys
 from roa_gym.leaderboard import Leaderboard, rows_from_scorecard
+from roa_gym.paths import file_part
 from roa_gym.plots import plot_roa_slice
 from roa_gym.scorecard import Scorecard, check_out_path, rescue
 from roa_gym.suite_file import SETTING_KEYS, Suite, SuiteJob, load_suite, protocol_cells, relative_to_root
@@ -109,7 +110,7 @@ def run_suite(suite: Suite | str | os.PathLike, *, leaderboard: str | os.PathLik
     run.close()
     written = []
     if fig_dir is not None and not dry_run and len(lb) > 0:
-        written += lb.plot(fig_dir, prefix=_safe(lb.path.stem))
+        written += lb.plot(fig_dir, prefix=file_part(lb.path.stem))
         if suite.slices and run.remaining == 0:
             written += _suite_slices(suite, lb, fig_dir, run.tasks_cache, run.log)
     return run.summary(on_ray=ray is not None, figures=written)
@@ -161,7 +162,7 @@ class _SuiteRun:
 
     def write(self, job: SuiteJob, card: Any, keys: list[str]) -> None:
         """A finished job's scorecard, then its rows (locked, atomic); the scorecard's path in any error."""
-        out = self.sc_dir / f"{_safe(card.agent.name)}__{_safe(card.env.task)}__{keys[0][:10]}.json"
+        out = self.sc_dir / f"{file_part(card.agent.name)}__{file_part(card.env.task)}__{keys[0][:10]}.json"
         try:
             card.save(out, overwrite=True)
         except OSError as e:  # the computed result is kept, as the CLI keeps a scorecard it cannot write
@@ -282,12 +283,6 @@ def _ray_jobs(todo: list, root: Path, address: str, log, total: int):
             yield item, card, None
 
 
-def _safe(s: str) -> str:
-    import re
-
-    return re.sub(r"[^A-Za-z0-9._-]+", "-", s).strip("-") or "x"
-
-
 def _suite_slices(suite: Suite, lb: Leaderboard, fig_dir: Path, tasks_cache: dict, log) -> list[Path]:
     """One ROA slice per (agent, task) of the suite, for the first job's first estimate (from its
     scorecard: no new search)."""
@@ -311,7 +306,7 @@ def _suite_slices(suite: Suite, lb: Leaderboard, fig_dir: Path, tasks_cache: dic
         card = Scorecard.load(sc_path)
         est = card.estimates[0]
         loop, _ = build_loop(plan.task, plan.policy, est.grad if est.grad == "autodiff" else "fd-forward")
-        path = fig_dir / f"slice-{_safe(card.agent.name)}__{_safe(card.env.task)}.png"
+        path = fig_dir / f"slice-{file_part(card.agent.name)}__{file_part(card.env.task)}.png"
         log(f"slice figure: {path}")
         plot_roa_slice(loop, est, path, resolution=61, title=f"{card.agent.name} on {card.env.task}")
         if callable(getattr(loop, "close", None)) and loop is not plan.torch_loop:
