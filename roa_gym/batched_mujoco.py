@@ -38,10 +38,9 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["BatchedStepper", "batched_stepper"]
+from roa_gym.wrappers import step_neutral
 
-#: wrappers a batched step may bypass: they change nothing in a step of a copy the rollout pool built
-_STEP_NEUTRAL = ("TimeLimit", "OrderEnforcing", "PassiveEnvChecker", "ResetToState")
+__all__ = ["BatchedStepper", "batched_stepper"]
 
 
 class BatchedStepper:
@@ -200,13 +199,16 @@ class _DmCartpole(BatchedStepper):
         return np.split(reward, np.cumsum([len(q) for q in parts])[:-1])
 
 
-def _stack(env: Any) -> tuple[list[str], Any]:
-    names = []
+def _stack(env: Any) -> tuple[list[str], list[bool], Any]:
+    """The wrappers' class names, top down, whether each is step-neutral (:func:`~roa_gym.wrappers.step_neutral`),
+    and the base env."""
+    names, neutral = [], []
     e = env
     while hasattr(e, "env") and e is not getattr(e, "unwrapped", None):
         names.append(type(e).__name__)
+        neutral.append(step_neutral(e))
         e = e.env
-    return names, e
+    return names, neutral, e
 
 
 def _check_same_model(models: Sequence[Any]) -> bool:
@@ -228,15 +230,15 @@ def batched_stepper(envs: Sequence[Any]) -> BatchedStepper | None:
 
 def _build(envs: Sequence[Any]) -> BatchedStepper | None:
     stacks = [_stack(e) for e in envs]
-    names, base = stacks[0]
-    bases = [b for _, b in stacks]
+    names, neutral, base = stacks[0]
+    bases = [b for _, _, b in stacks]
     if getattr(envs[0], "render_mode", None) is not None or getattr(base, "render_mode", None) is not None:
         return None
-    if any(n != names or type(b) is not type(base) for n, b in stacks[1:]):
+    if any(n != names or f != neutral or type(b) is not type(base) for n, f, b in stacks[1:]):
         return None
     cls = type(base)
     if cls.__name__ == "InvertedPendulumEnv" and cls.__module__ == "gymnasium.envs.mujoco.inverted_pendulum_v5":
-        if any(n not in _STEP_NEUTRAL for n in names):
+        if not all(neutral):
             return None
         models = [b.model for b in bases]
         if not _check_same_model(models) or len({int(b.frame_skip) for b in bases}) != 1:
@@ -245,7 +247,7 @@ def _build(envs: Sequence[Any]) -> BatchedStepper | None:
     if cls.__name__ == "DmControlCompatibilityV0":
         from dm_control.suite import cartpole
 
-        if any(n not in (*_STEP_NEUTRAL, "FlattenDictObservation") for n in names):
+        if not all(f or n == "FlattenDictObservation" for n, f in zip(names, neutral)):
             return None
         if names and names[0] != "FlattenDictObservation":
             return None  # an unflattened dict observation: not built here

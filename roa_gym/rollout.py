@@ -76,6 +76,7 @@ from roa_gym.closed_loop import Outcome, score
 from roa_gym.errors import SpecError, StateNotSettable
 from roa_gym.policies import load_policy
 from roa_gym.specs import StateSpec, get_spec
+from roa_gym.wrappers import step_neutral
 
 __all__ = ["GymClosedLoop", "PolicyLoader", "Rollout", "lift_time_limits"]
 
@@ -467,17 +468,13 @@ def auto_act_batch(obs: Any) -> int:
 
 def _step_fn(env: Any) -> Callable[[Any], Any]:
     """``env.step``, or the base env's ``step`` where every wrapper above it changes nothing in a step of a pool's
-    copy: ``TimeLimit`` (lifted by the pool, its ``truncated`` ignored), ``OrderEnforcing`` (every copy is reset
-    first), ``PassiveEnvChecker`` (it only inspects a first step) and ``ResetToState`` (a reset wrapper). The same
-    outcome, without a Python call per wrapper per row per step."""
+    copy (:func:`roa_gym.wrappers.step_neutral`). The same outcome, without a Python call per wrapper per row per
+    step."""
     import gymnasium as gym
 
-    from roa_gym.wrappers import ResetToState
-
-    neutral = (gym.wrappers.TimeLimit, gym.wrappers.OrderEnforcing, gym.wrappers.PassiveEnvChecker, ResetToState)
     e, seen = env, 0
     while isinstance(e, gym.Wrapper) and seen < 100:
-        if type(e) not in neutral:
+        if not step_neutral(e):
             return env.step
         e, seen = e.env, seen + 1
     return e.step if e is not env and isinstance(e, gym.Env) else env.step

@@ -28,11 +28,17 @@ from roa_gym.wrappers.pixels import (
     fit_offscreen_buffer,
     set_shadowsize,
 )
-from roa_gym.wrappers.reset_to_state import ResetToState, box_sampler, near_equilibrium_sampler, resolve_spec
+from roa_gym.wrappers.reset_to_state import (
+    ResetToState,
+    box_sampler,
+    near_equilibrium_sampler,
+    resolve_spec,
+    step_neutral,
+)
 
 __all__ = [
     "ResetToState", "ActionRepeat", "PixelObservation", "FrameStack", "FlattenDictObservation",
-    "box_sampler", "near_equilibrium_sampler", "resolve_spec",
+    "box_sampler", "near_equilibrium_sampler", "resolve_spec", "step_neutral",
     "set_shadowsize", "fit_offscreen_buffer", "find_mujoco_model", "adapter_for", "StateAdapter", "ProtocolAdapter",
     "DmControlAdapter",
     "MujocoAdapter", "ClassicControlAdapter",

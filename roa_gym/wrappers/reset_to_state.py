@@ -196,3 +196,12 @@ def near_equilibrium_sampler(spec: StateSpec, half_width: Any) -> Callable[[np.r
     """A ``state_sampler`` uniform in ``x_e +/- half_width`` (scalar or per coordinate)."""
     hw = np.broadcast_to(np.asarray(half_width, dtype=np.float64), (spec.n,))
     return box_sampler(spec.xe - hw, spec.xe + hw)
+
+
+def step_neutral(wrapper: Any) -> bool:
+    """Whether ``wrapper`` changes nothing in a step of an env copy that a rollout pool built, so that a step may
+    go to the env below it: ``TimeLimit`` (the pool lifts it and ignores ``truncated``), ``OrderEnforcing`` (every
+    copy is reset first), ``PassiveEnvChecker`` (it only inspects a first step) and :class:`ResetToState` (a reset
+    wrapper). The exact classes only: a subclass may change the step."""
+    return type(wrapper) in (gym.wrappers.TimeLimit, gym.wrappers.OrderEnforcing, gym.wrappers.PassiveEnvChecker,
+                             ResetToState)
