@@ -37,7 +37,8 @@ from roa_gym.errors import PolicyLoadError
 from roa_gym.policies.hub import fetch, is_hub_url
 from roa_gym.policies.sb3 import algo_class, decode_entries
 from roa_gym.policies.sources import zoo_config, zoo_run_paths
-from roa_gym.safe_pickle import UnsafeGlobal, load_zoo_yaml, restricted_loads
+from roa_gym.preprocess import read_vecnormalize
+from roa_gym.safe_pickle import load_zoo_yaml
 from roa_gym.sb3_zip import canonical_algo, detect_algo, read_zip_data
 from roa_gym.tasks import ensure_env_registries
 
@@ -148,32 +149,17 @@ def _schedule_value(key: str, run: _Run, overrides: dict, where: str) -> Any:
     return value
 
 
-class _Bag:
-    """Plain state holder for a pickled VecNormalize / RunningMeanStd (nothing of theirs runs on unpickling)."""
-
-    def __setstate__(self, state: dict) -> None:
-        self.__dict__.update(state)
-
-
 def _vecnormalize(venv: Any, run: _Run) -> Any:
     """``venv`` in a VecNormalize with the run's statistics, updating as training goes on."""
     import numpy as np
     from stable_baselines3.common.vec_env import VecNormalize
 
     if run.vecnormalize is not None:
-        replace = {("stable_baselines3.common.vec_env.vec_normalize", "VecNormalize"): _Bag,
-                   ("stable_baselines3.common.running_mean_std", "RunningMeanStd"): _Bag}
-        try:
-            bag = restricted_loads(pathlib.Path(run.vecnormalize).read_bytes(), replace=replace)
-        except UnsafeGlobal as e:
-            raise PolicyLoadError(f"expected a VecNormalize pickle of arrays and spaces in {run.vecnormalize}, actual "
-                                  f"value: it refers to {e.module}.{e.name}, which roa_gym does not unpickle") from None
-        except Exception as e:  # noqa: BLE001 - any decoding failure of a corrupt file
-            raise PolicyLoadError(f"expected a readable VecNormalize pickle at {run.vecnormalize}, actual value: "
-                                  f"{type(e).__name__}: {e}; copy the file again from the run") from None
-        if not isinstance(bag, _Bag) or not isinstance(getattr(bag, "obs_rms", None), _Bag):
-            raise PolicyLoadError(f"expected a pickled VecNormalize in {run.vecnormalize}, actual value: "
-                                  f"{type(bag).__name__}; point at the run's vecnormalize.pkl")
+        bag = read_vecnormalize(run.vecnormalize)
+        if not hasattr(getattr(bag, "obs_rms", None), "mean"):  # None, or a dict observation's statistics
+            raise PolicyLoadError(f"expected one obs_rms (mean, var) in the VecNormalize statistics of "
+                                  f"{run.vecnormalize}, actual value: {type(getattr(bag, 'obs_rms', None)).__name__}; "
+                                  "load_model trains on flat observations: point at that run's vecnormalize.pkl")
         vn = VecNormalize(venv, training=True, norm_obs=bool(getattr(bag, "norm_obs", True)),
                           norm_reward=bool(getattr(bag, "norm_reward", True)),
                           clip_obs=float(getattr(bag, "clip_obs", 10.0)),
@@ -182,7 +168,7 @@ def _vecnormalize(venv: Any, run: _Run) -> Any:
                           epsilon=float(getattr(bag, "epsilon", 1e-8)))
         for name in ("obs_rms", "ret_rms"):
             src, dst = getattr(bag, name, None), getattr(vn, name, None)
-            if isinstance(src, _Bag) and dst is not None:
+            if hasattr(src, "mean") and dst is not None:
                 dst.mean = np.asarray(src.mean, dtype=np.float64)
                 dst.var = np.asarray(src.var, dtype=np.float64)
                 dst.count = float(src.count)

@@ -153,8 +153,10 @@ class _StateBag:
             self.__dict__.update(state)
 
 
-def load_vecnormalize(path: str | pathlib.Path) -> ObsNormalizer | None:
-    """Read the observation statistics of a ``vecnormalize.pkl`` without running code from it.
+def read_vecnormalize(path: str | pathlib.Path) -> Any:
+    """The state of a pickled ``VecNormalize`` (``vecnormalize.pkl``), read without running code from it: an
+    object whose attributes are the pickle's (``obs_rms``, ``ret_rms`` with ``mean``/``var``/``count``,
+    ``clip_obs``, ``gamma`` ...).
 
     The pickle is decoded by :class:`~roa_gym.safe_pickle.RestrictedUnpickler`, with the VecNormalize and
     RunningMeanStd classes replaced by plain state holders (so a missing ``gym`` module or a changed SB3
@@ -186,7 +188,17 @@ def load_vecnormalize(path: str | pathlib.Path) -> ObsNormalizer | None:
         raise PolicyLoadError(
             f"expected a pickled VecNormalize in {path}, actual value: {type(obj).__name__}; point at vecnormalize.pkl"
         )
-    return ObsNormalizer.from_vecnormalize(obj)
+    return obj
+
+
+def load_vecnormalize(path: str | pathlib.Path) -> ObsNormalizer | None:
+    """The observation statistics of a ``vecnormalize.pkl`` (:func:`read_vecnormalize`), as an
+    :class:`ObsNormalizer`; None where it does not normalise observations.
+
+    Raises:
+        PolicyLoadError: missing / unreadable file, or a pickle referring to a global outside the allow-list.
+    """
+    return ObsNormalizer.from_vecnormalize(read_vecnormalize(path))
 
 
 class FrameStacker:
