@@ -495,8 +495,8 @@ class SearchState:
         invariant_sets, invariant_rollouts, invariant_steps: the failing invariant sets and what finding them cost.
         extra: the estimate's ``extra``.
         check, budget: the sampling check's state and the budget's.
-        cycles: downhill boundary jumps so far (the attack's ``cycles``: the ``attack-cycled`` flag).
-        probes: the probes per level after an escalation (None: the configured number).
+        cycles: downhill boundary jumps so far (the attack's ``cycles``: the ``attack-cycled`` flag; once there
+            are any, each later level runs twice the configured probes).
     """
 
     r_lo: float = 0.0
@@ -520,7 +520,6 @@ class SearchState:
     check: CheckState = field(default_factory=CheckState)
     budget: BudgetState = field(default_factory=BudgetState)
     cycles: int = 0
-    probes: int | None = None
 
     def take(self, failure: tuple[float, np.ndarray, float, str] | None) -> None:
         """A failing point ``(radius, z, loss, source)`` below ``r_hi`` becomes the counterexample."""
@@ -719,15 +718,13 @@ class ROASearch:
         res_all = attack_radii(self.obj, radii, cfg.p, self.rng, restarts=cfg.restarts if b.full else
                                min(cfg.restarts, 1), steps=cfg.steps, update=cfg.update, alpha=cfg.alpha,
                                warm_starts=starts if cfg.warm_levels else None, patience=cfg.patience,
-                               probes=cfg.probes if s.probes is None else s.probes, line_points=cfg.line_points,
+                               probes=cfg.probes * (2 if s.cycles else 1), line_points=cfg.line_points,
                                extend=EXTEND,
                                accelerate=cfg.accelerate, ridge=self.ridge_points)
         reopens_before = s.reopens
         cyc = sum(x.cycles for x in res_all)
-        if cyc:  # a thin ridge: more random points on the levels to come (AttackConfig's probes, doubled, once)
+        if cyc:  # a thin ridge: the levels to come run twice AttackConfig's probes (the probes= above)
             s.cycles += cyc
-            if s.probes is None and cfg.probes:
-                s.probes = 2 * cfg.probes
         self.take_levels(res_all, lt)
         found = [x for x in res_all if x.found]
         self.react(found, starts, reopens_before)
