@@ -312,7 +312,8 @@ class _Attack:
     limit: int = field(init=False)
     ridge_on: np.ndarray | None = field(init=False)
     best_grad: np.ndarray | None = field(init=False)
-    cycles: np.ndarray = field(init=False)
+    #: downhill boundary jumps per radius (the ridge search's trigger; zeros until the gradient phase counts any)
+    cycles: np.ndarray | None = None
 
     @property
     def K(self) -> int:
@@ -345,7 +346,7 @@ class _Attack:
                                               sample_ball(rng, cfg.probes - k_s, n, p, r0)]), radii)
         st = cls(objective, radii, p, n, cfg, warm, start_rollouts, Z, grp, spent=np.zeros(K), found_z=[None] * K,
                  found_l=np.full(K, np.nan), found_src=[""] * K, found_it=np.zeros(K, dtype=int),
-                 best_g=np.full(K, -np.inf), bestz_g=[None] * K)
+                 best_g=np.full(K, -np.inf), bestz_g=[None] * K, cycles=np.zeros(K, dtype=int))
         return st, P, Pg
 
     # ---- bookkeeping ---------------------------------------------------------------------------
@@ -399,7 +400,7 @@ class _Attack:
                 out.append(LevelResult(float(self.radii[j]), True, self.found_z[j], float(self.found_l[j]),
                                        self.found_z[j], float(np.nanmax([bl, self.found_l[j]])),
                                        int(round(self.spent[j])), int(self.found_it[j]), tuple(self.curve),
-                                       self.grad_max, self.found_src[j], self._cycles(j)))
+                                       self.grad_max, self.found_src[j], int(self.cycles[j])))
             else:
                 sel = self.grp == j
                 zb = self.bestz_g[j]
@@ -407,16 +408,11 @@ class _Attack:
                     zb = self.Z[sel][0] if np.any(sel) else np.zeros(self.n)
                 out.append(LevelResult(float(self.radii[j]), False, None, float("nan"), np.array(zb, copy=True), bl,
                                        int(round(self.spent[j])), self.it, tuple(self.curve), self.grad_max, "",
-                                       self._cycles(j)))
+                                       int(self.cycles[j])))
         total = self.objective.n_rollouts - self.start_rollouts
         if self.K == 1:
             out[0] = replace(out[0], n_rollouts=int(total))
         return out
-
-    def _cycles(self, j: int) -> int:
-        """Downhill boundary jumps of radius j's starts (0 before the gradient phase)."""
-        c = getattr(self, "cycles", None)
-        return int(c[j]) if isinstance(c, np.ndarray) and c.size > j else 0
 
     # ---- the probes ----------------------------------------------------------------------------
     def probe(self, P: np.ndarray, Pg: np.ndarray) -> bool:
@@ -479,7 +475,6 @@ class _Attack:
         self.active = np.array([self.found_z[j] is None for j in self.grp], dtype=bool)
         self.limit = cfg.steps
         # the ridge search's per-row state: which rows climb by it, the gradient at each row's best point
-        self.cycles = np.zeros(self.K, dtype=int)
         on = cfg.ridge > 0 and cfg.update == "boundary"
         self.ridge_on = np.zeros(m, dtype=bool) if on else None
         self.best_grad = np.zeros((m, self.n)) if on else None
