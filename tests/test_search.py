@@ -16,6 +16,12 @@ CUBIC_N = [2, 5, 10, 20, 50, 100]
 # random M per n and gradient mode: autodiff takes seeds 0..k-1 and fd-forward the next k, so the two modes together
 # cover 2k matrices per n (the estimate-quality benchmark runs both modes on more)
 CUBIC_SEEDS = {2: 4, 5: 4, 10: 3, 20: 2, 50: 2, 100: 1}
+# gradient steps per level: 5 up to n = 10, where the invariant-set search and the probes find the failures above
+# r* (measured: within 0.2% of r* at 5 steps, as at 20) and the clean levels below r* are where the steps go (at
+# n = 2 the invariant-set search finds a failing fixed point at about r* first, so every level is clean and runs
+# all its steps: 578 rollout passes for the four n = 2 autodiff estimates at 20 steps, 203 at 5); the default 20
+# from n = 20 on, where 5 steps leave estimates 0.6-1.3% above r* (n = 20 seed 1, n = 50 seeds 0 and 1)
+CUBIC_STEPS = {2: 5, 5: 5, 10: 5}
 
 
 @pytest.mark.slow
@@ -23,12 +29,13 @@ CUBIC_SEEDS = {2: 4, 5: 4, 10: 3, 20: 2, 50: 2, 100: 1}
 @pytest.mark.parametrize("n", CUBIC_N)
 def test_cubic_radius_within_one_percent(n, grad):
     """Cubic systems with a known r*: k = CUBIC_SEEDS[n] random M per n and mode (fewer where an estimate costs
-    more), T = 100, delta = 1e-2: |r_hat / r* - 1| <= 1%."""
+    more), T = 100, delta = 1e-2, CUBIC_STEPS[n] gradient steps per level: |r_hat / r* - 1| <= 1%."""
     ratios = []
     k = CUBIC_SEEDS[n]
     for seed in range(k) if grad == "autodiff" else range(k, 2 * k):
         sys = CubicSystem.random(n, seed=seed)
-        est = estimate_roa(sys.closed_loop(horizon=100, delta=1e-2), grad=grad, seed=seed, n_check=200)
+        est = estimate_roa(sys.closed_loop(horizon=100, delta=1e-2), grad=grad, seed=seed, n_check=200,
+                           **({"steps": CUBIC_STEPS[n]} if n in CUBIC_STEPS else {}))
         ratios.append(est.radius / sys.r_star)
         assert est.counterexample is not None
         x = np.asarray(est.counterexample)
@@ -37,8 +44,15 @@ def test_cubic_radius_within_one_percent(n, grad):
     assert np.all(np.abs(ratios - 1) <= 0.01), ratios
 
 
-def _yin_grid_inscribed_radius(T=500, delta=0.1):
-    """Largest l2 ball free of failures on a dense polar grid (coarse grid, then refined along each ray)."""
+def _yin_grid_inscribed_radius(T=500, delta=0.1, block=10):
+    """Largest l2 ball free of failures on a dense polar grid (coarse grid, then refined along each ray).
+
+    The grid: 360 rays, radii h, 2h, ..., 2.4 (about twice the radius sought); on each ray that fails, the first
+    failing radius is refined on 20 points of the step below it, and the answer is the least refined radius. The
+    radii are rolled out in blocks from the centre out, and the scan stops at the first block where a ray fails:
+    with R0 the least first failing radius, a ray that first fails at R0 + h or beyond refines to above R0 (its
+    finest point is R0 + h/20), and the rays that fail at R0 refine to at most R0, so the least refined radius is
+    one of theirs. The same grid answer as rolling out all 360 x 240 points, for about half of them."""
     W1, W2, W3 = yin_weights()
 
     def fails(x):
@@ -51,16 +65,19 @@ def _yin_grid_inscribed_radius(T=500, delta=0.1):
     u = np.stack([np.cos(ang), np.sin(ang)], 1)
     h = 0.01
     radii = np.arange(1, 241) * h  # up to 2.4, about twice the radius sought
-    f = fails((radii[:, None, None] * u[None]).reshape(-1, 2)).reshape(len(radii), len(ang))
+    for start in range(0, len(radii), block):
+        rb = radii[start:start + block]
+        f = fails((rb[:, None, None] * u[None]).reshape(-1, 2)).reshape(len(rb), len(ang))
+        if f.any():
+            break
     assert f.any(), "grid too small: no ray fails"
-    hit = f.any(axis=0)
-    u, f = u[hit], f[:, hit]  # rays that never fail within the grid do not bound the inscribed ball
-    ang = ang[hit]
-    first = radii[np.argmax(f, axis=0)]
+    i0 = int(np.argmax(f.any(axis=1)))  # the least radius at which some ray fails
+    u = u[f[i0]]  # the rays that fail there
+    first = np.full(len(u), rb[i0])
     fine = np.linspace(-h, 0, 21)[1:]
     rr = first[None, :] + fine[:, None]
     ff = fails((rr[:, :, None] * u[None]).reshape(-1, 2)).reshape(rr.shape)
-    refined = np.where(ff.any(0), rr[np.argmax(ff, axis=0), np.arange(len(ang))], first)
+    refined = np.where(ff.any(0), rr[np.argmax(ff, axis=0), np.arange(len(u))], first)
     return float(refined.min())
 
 
