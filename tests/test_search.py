@@ -52,12 +52,18 @@ def _yin_grid_inscribed_radius(T=500, delta=0.1, block=10):
     radii are rolled out in blocks from the centre out, and the scan stops at the first block where a ray fails:
     with R0 the least first failing radius, a ray that first fails at R0 + h or beyond refines to above R0 (its
     finest point is R0 + h/20), and the rays that fail at R0 refine to at most R0, so the least refined radius is
-    one of theirs. The same grid answer as rolling out all 360 x 240 points, for about half of them."""
-    W1, W2, W3 = yin_weights()
+    one of theirs. The same grid answer as rolling out all 360 x 240 points, for about half of them. The rollouts
+    are float64 torch (the same map as numpy, about twice as fast on one thread; the same answer at T = 100 and
+    500)."""
+    import torch
+
+    W1, W2, W3 = (torch.as_tensor(W) for W in yin_weights())
 
     def fails(x):
+        x = torch.as_tensor(x)
         for _ in range(T):
-            x = yin_plant_step(x, np.tanh(np.tanh(x @ W1.T) @ W2.T) @ W3.T)
+            x = yin_plant_step(x, torch.tanh(torch.tanh(x @ W1.T) @ W2.T) @ W3.T)
+        x = x.numpy()
         d0 = wrap_angle(x[:, 0])
         return ~np.isfinite(x).all(1) | (d0**2 + x[:, 1] ** 2 > delta)
 
@@ -144,15 +150,17 @@ def test_norms_on_cubic(p):
 @pytest.mark.slow
 def test_pgd_update_agrees_with_boundary():
     sys = CubicSystem.random(4, seed=3)
-    e1 = estimate_roa(sys.closed_loop(), update="pgd", seed=0, n_check=0, steps=40)
+    # 10 pgd steps per level: the same estimate as 40 (measured: 46 gradient passes against 160)
+    e1 = estimate_roa(sys.closed_loop(), update="pgd", seed=0, n_check=0, steps=10)
     assert e1.radius / sys.r_star == pytest.approx(1.0, abs=0.01)
 
 
 @pytest.mark.slow
 def test_same_seed_same_estimate_and_dict_round_trip():
     sys = CubicSystem.random(5, seed=2)
-    a = estimate_roa(sys.closed_loop(), seed=3, n_check=100)
-    b = estimate_roa(sys.closed_loop(), seed=3, n_check=100)
+    # 5 steps per level (default 20): the random draws (probes, restarts, the check) and the dict are the same
+    a = estimate_roa(sys.closed_loop(), seed=3, n_check=100, steps=5)
+    b = estimate_roa(sys.closed_loop(), seed=3, n_check=100, steps=5)
     strip = {"wall_s", "history", "profile"}
     da, db = ({k: v for k, v in e.to_dict().items() if k not in strip} for e in (a, b))
     assert da == db
