@@ -1,8 +1,14 @@
-"""The ``roa-gym`` command end to end, as a user runs it: subprocesses on real agents and real envs,
-with small budgets. Bad input: one line on stderr, exit status 2, nothing written."""
+"""The ``roa-gym`` command end to end, as a user runs it: real agents and real envs, with small budgets. Bad input:
+one line on stderr, exit status 2, nothing written.
+
+Most runs call :func:`roa_gym.cli.main` (what the console script calls) in this process, through the ``cli``
+fixture: a fresh interpreter would only add the import of torch, SB3 and gymnasium to each run. A subprocess is kept
+where the test needs one: a run killed with SIGKILL, and one bad input as a user runs it (the same line, and no
+warning or traceback printed on the way)."""
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import shutil
@@ -33,9 +39,32 @@ def roa_gym(*args: str, cwd: Path | None = None, timeout: float = 300) -> subpro
     return subprocess.run([*cmd, *args], cwd=cwd or REPO, capture_output=True, text=True, timeout=timeout, env=env)
 
 
+@dataclasses.dataclass
+class Run:
+    """What a ``roa-gym`` run left: its exit status and what it printed."""
+
+    returncode: int
+    stdout: str
+    stderr: str
+
+
+@pytest.fixture
+def cli(capsys, monkeypatch):
+    """``cli(*ARGS, cwd=...)``: ``roa-gym ARGS`` through ``main()`` in this process, in the folder ``cwd`` (the
+    checkout by default, as :func:`roa_gym` runs it), without ``ROA_GYM_DEBUG``: a :class:`Run` like the
+    subprocess's (argparse's errors exit with status 2)."""
+    monkeypatch.delenv("ROA_GYM_DEBUG", raising=False)
+
+    def run(*args: str, cwd: Path | None = None) -> Run:
+        monkeypatch.chdir(cwd or REPO)
+        return Run(*_main_in_process(args, capsys))
+
+    return run
+
+
 @pytest.mark.slow
-def test_envs_lists_the_tasks():
-    r = roa_gym("envs")
+def test_envs_lists_the_tasks(cli):
+    r = cli("envs")
     assert r.returncode == 0, r.stderr
     lines = r.stdout.splitlines()
     assert lines[0] == "| task | env id | obs | n | T | delta | grad | box | C |"
@@ -45,8 +74,8 @@ def test_envs_lists_the_tasks():
 
 
 @pytest.mark.slow
-def test_evaluate_with_no_options_runs_the_default_job(tmp_path):
-    r = roa_gym("evaluate", "--quiet", cwd=tmp_path)
+def test_evaluate_with_no_options_runs_the_default_job(tmp_path, cli):
+    r = cli("evaluate", "--quiet", cwd=tmp_path)
     assert r.returncode == 0, r.stderr
     out = r.stdout
     assert out.startswith("## Scorecard: ")
@@ -61,11 +90,11 @@ def test_evaluate_with_no_options_runs_the_default_job(tmp_path):
 
 
 @pytest.mark.slow
-def test_evaluate_a_zoo_agent_into_a_leaderboard(tmp_path):
+def test_evaluate_a_zoo_agent_into_a_leaderboard(tmp_path, cli):
     lb, out = tmp_path / "lb.csv", tmp_path / "card.json"
     args = ["evaluate", "--agent", SAC, "--task", "pendulum-v1", "--norm", "2", "inf", *TINY, "--out", str(out),
             "--leaderboard", str(lb), "--quiet"]
-    r = roa_gym(*args)
+    r = cli(*args)
     assert r.returncode == 0, r.stderr
     assert "## Scorecard: sac/Pendulum-v1_1 on pendulum-v1" in r.stdout
     card = Scorecard.load(out)
@@ -74,7 +103,7 @@ def test_evaluate_a_zoo_agent_into_a_leaderboard(tmp_path):
     assert len(rows) == 2 and {r["norm"] for r in rows} == {"2", "inf"}
     assert rows[0]["agent_sha256"] == card.agent.sha256 and rows[0]["task"] == "pendulum-v1"
     # the same key again: the rows are replaced, not duplicated (--overwrite for the existing --out)
-    r = roa_gym(*args, "--overwrite", "--json")
+    r = cli(*args, "--overwrite", "--json")
     assert r.returncode == 0, r.stderr
     assert json.loads(r.stdout)["agent"]["algorithm"] == card.agent.algorithm
     again = Leaderboard(lb).rows()
@@ -142,7 +171,7 @@ def test_bad_input_is_one_line_and_writes_nothing(case, csvs, tmp_path, monkeypa
 
 
 @pytest.mark.slow
-def test_wrong_schema_csv_is_refused_untouched_everywhere(csvs, tmp_path):
+def test_wrong_schema_csv_is_refused_untouched_everywhere(csvs, tmp_path, cli):
     _, wrong = csvs
     before = wrong.read_bytes()
     suite = _write_suite(tmp_path, seeds=[0], leaderboard=wrong)
@@ -150,7 +179,7 @@ def test_wrong_schema_csv_is_refused_untouched_everywhere(csvs, tmp_path):
                  ["leaderboard", "show", "--leaderboard", str(wrong)],
                  ["leaderboard", "plot", "--leaderboard", str(wrong), "--out", str(tmp_path / "f")],
                  ["leaderboard", "run", str(suite)]):
-        r = roa_gym(*args, "--quiet", cwd=tmp_path)
+        r = cli(*args, "--quiet", cwd=tmp_path)
         assert r.returncode == 2, (args, r.stderr)
         line, = r.stderr.strip().splitlines()
         assert "expected a roa_gym leaderboard CSV with header agent,algo,env,obs" in line
@@ -191,10 +220,10 @@ norm = ["2"]
 
 
 @pytest.mark.slow
-def test_leaderboard_run_show_plot_and_resume(tmp_path):
+def test_leaderboard_run_show_plot_and_resume(tmp_path, cli):
     lb = tmp_path / "lb.csv"
     suite = _write_suite(tmp_path, seeds=[0], leaderboard=lb, extra_agent=True)
-    r = roa_gym("leaderboard", "run", str(suite), "--quiet")
+    r = cli("leaderboard", "run", str(suite), "--quiet")
     assert r.returncode == 0, r.stderr
     assert "2 jobs; 0 done before, 2 evaluated now, 0 remaining" in r.stdout
     assert (tmp_path / "figures" / "lb-radius.png").is_file()
@@ -203,25 +232,25 @@ def test_leaderboard_run_show_plot_and_resume(tmp_path):
     for row in rows:
         assert (REPO / row["scorecard"]).is_file() or Path(row["scorecard"]).is_file()
     # resume: nothing left to do
-    r = roa_gym("leaderboard", "run", str(suite), "--quiet", "--figures", "none")
+    r = cli("leaderboard", "run", str(suite), "--quiet", "--figures", "none")
     assert r.returncode == 0 and "2 done before, 0 evaluated now" in r.stdout, r.stderr
     assert Leaderboard(lb).rows() == rows
 
-    r = roa_gym("leaderboard", "show", "--leaderboard", str(lb), "--sort", "radius")
+    r = cli("leaderboard", "show", "--leaderboard", str(lb), "--sort", "radius")
     assert r.returncode == 0, r.stderr
     head = r.stdout.splitlines()[0].split()
     assert head[:4] == ["rank", "agent", "algo", "task"] and "yin_nn_controller" in r.stdout
-    r = roa_gym("leaderboard", "show", "--leaderboard", str(lb), "--markdown")
+    r = cli("leaderboard", "show", "--leaderboard", str(lb), "--markdown")
     assert r.stdout.startswith("Protocol: T = 60; delta = 0.1") and "seeds = 0" in r.stdout
     assert "| rank | agent | algo | task | norm | T | delta | grad | radius | [r_lo, r_hi] |" in r.stdout
-    r = roa_gym("leaderboard", "plot", "--leaderboard", str(lb), "--out", str(tmp_path / "figs"))
+    r = cli("leaderboard", "plot", "--leaderboard", str(lb), "--out", str(tmp_path / "figs"))
     assert r.returncode == 0, r.stderr
     made = sorted(p.name for p in (tmp_path / "figs").glob("*.png"))
     assert made == ["lb-radius-vs-return.png", "lb-radius.png"]
 
 
 @pytest.mark.slow
-def test_killed_leaderboard_run_leaves_a_valid_csv_and_resumes(tmp_path):
+def test_killed_leaderboard_run_leaves_a_valid_csv_and_resumes(tmp_path, cli):
     lb = tmp_path / "lb.csv"
     seeds = list(range(5))  # killed at 2 rows (each job takes seconds, the poll 50 ms): 3 left for the resume
     suite = _write_suite(tmp_path, seeds=seeds, leaderboard=lb, n_check=300)
@@ -242,7 +271,7 @@ def test_killed_leaderboard_run_leaves_a_valid_csv_and_resumes(tmp_path):
     assert 2 <= len(rows) < len(seeds), f"{len(rows)} rows when killed"
     with open(lb) as f:
         assert f.readline().rstrip("\n").split(",") == list(COLUMNS)
-    r = roa_gym("leaderboard", "run", str(suite), "--quiet", "--figures", "none")
+    r = cli("leaderboard", "run", str(suite), "--quiet", "--figures", "none")  # the resume: in this process
     assert r.returncode == 0, r.stderr
     assert f"{len(seeds)} jobs; {len(rows)} done before, {len(seeds) - len(rows)} evaluated now" in r.stdout
     after = Leaderboard(lb).rows()
@@ -252,57 +281,57 @@ def test_killed_leaderboard_run_leaves_a_valid_csv_and_resumes(tmp_path):
 
 
 @pytest.mark.slow
-def test_plot_slice_and_convergence(tmp_path):
+def test_plot_slice_and_convergence(tmp_path, cli):
     out = tmp_path / "slice.png"
-    r = roa_gym("plot", "pendulum-v1", "--agent", SAC, *TINY[:-2], "--resolution", "15", "--out", str(out), "--quiet")
+    r = cli("plot", "pendulum-v1", "--agent", SAC, *TINY[:-2], "--resolution", "15", "--out", str(out), "--quiet")
     assert r.returncode == 0, r.stderr
     assert "grid truth: 225 states" in r.stdout and out.is_file()
     out = tmp_path / "conv.png"
-    r = roa_gym("plot", "convergence", "--horizons", "20", "50", "--steps", "3", "--out", str(out), "--quiet")
+    r = cli("plot", "convergence", "--horizons", "20", "50", "--steps", "3", "--out", str(out), "--quiet")
     assert r.returncode == 0, r.stderr
     assert r.stdout.splitlines()[0].startswith("boundary T=20") and out.is_file()
     out = tmp_path / "conv-agent.png"  # any task and agent (at 1.1 x a quick estimate's radius)
-    r = roa_gym("plot", "convergence", "--task", "pendulum-yin-state", "--agent",
-                str(REPO / "agents/yin-nn-controller"), "--horizons", "50", "--steps", "3", "--out", str(out),
-                "--quiet")
+    r = cli("plot", "convergence", "--task", "pendulum-yin-state", "--agent",
+            str(REPO / "agents/yin-nn-controller"), "--horizons", "50", "--steps", "3", "--out", str(out), "--quiet")
     assert r.returncode == 0, r.stderr
     assert r.stdout.splitlines()[0].startswith("boundary T=50") and out.is_file()
 
 
 @pytest.mark.slow
-def test_check_env_and_train_are_wired(tmp_path):
-    r = roa_gym("check-env", "pendulum-v1", "--quiet")
+def test_check_env_and_train_are_wired(tmp_path, cli):
+    r = cli("check-env", "pendulum-v1", "--quiet")
     assert r.returncode == 0, r.stderr
     assert "all checks passed" in r.stdout
-    r = roa_gym("check-env", "no-such-task")
+    r = cli("check-env", "no-such-task")
     assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1
-    r = roa_gym("train", str(tmp_path / "missing.toml"))
+    r = cli("train", str(tmp_path / "missing.toml"))
     assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1, r.stderr
     assert r.stderr.startswith("roa-gym train: error: ")
 
 
 @pytest.mark.slow
-def test_evaluate_with_search_scale_adds_the_searched_scaling(tmp_path):
+def test_evaluate_with_search_scale_adds_the_searched_scaling(tmp_path, cli):
     out = tmp_path / "c.json"
-    r = roa_gym("evaluate", "--agent", "none", "--task", "cubic", "--search-scale", "8", "--n-check", "0",
-                "--restarts", "1", "--steps", "5", "--episodes", "0", "--out", str(out), "--quiet")
+    # the smallest search (C = I and one candidate) at a short horizon: the searched C is appended and used either way
+    r = cli("evaluate", "--agent", "none", "--task", "cubic", "--search-scale", "2", "--n-check", "0",
+            "--restarts", "1", "--steps", "3", "--horizon", "30", "--episodes", "0", "--out", str(out), "--quiet")
     assert r.returncode == 0, r.stderr
     card = Scorecard.load(out)
     assert [sc is None for sc in card.scales] == [True, False]  # the spec's C, then the searched one
     c = np.asarray(card.scales[1])
     assert c.shape == (2,) and np.prod(c) == pytest.approx(1.0)  # a diagonal with geometric mean 1
     assert card.estimates[1].C == ((c[0], 0.0), (0.0, c[1]))
-    bad = roa_gym("evaluate", "--agent", "none", "--task", "cubic", "--search-scale", "1", "--out",
-                  str(tmp_path / "d.json"))
+    bad = cli("evaluate", "--agent", "none", "--task", "cubic", "--search-scale", "1", "--out",
+              str(tmp_path / "d.json"))
     assert bad.returncode == 2 and "--search-scale" in bad.stderr and not (tmp_path / "d.json").exists()
 
 
 @pytest.mark.slow
-def test_evaluate_names_the_agent_as_asked_and_a_bundle_by_its_card(tmp_path):
+def test_evaluate_names_the_agent_as_asked_and_a_bundle_by_its_card(tmp_path, cli):
     lb = tmp_path / "lb.csv"
-    r = roa_gym("evaluate", "--agent", "agents/rl-zoo/sac/Pendulum-v1_1", "--task", "pendulum-v1", "--name",
-                "my-sac", "--horizon", "5", "--n-check", "0", "--restarts", "0", "--steps", "1", "--episodes", "1",
-                "--norm", "2", "--out", str(tmp_path / "c.json"), "--leaderboard", str(lb), "--quiet")
+    r = cli("evaluate", "--agent", "agents/rl-zoo/sac/Pendulum-v1_1", "--task", "pendulum-v1", "--name",
+            "my-sac", "--horizon", "5", "--n-check", "0", "--restarts", "0", "--steps", "1", "--episodes", "1",
+            "--norm", "2", "--out", str(tmp_path / "c.json"), "--leaderboard", str(lb), "--quiet")
     assert r.returncode == 0, r.stderr
     assert Scorecard.load(tmp_path / "c.json").agent.name == "my-sac"
     assert [row["agent"] for row in Leaderboard(lb).rows()] == ["my-sac"]

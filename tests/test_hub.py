@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import logging
 import threading
 from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 from pathlib import Path
@@ -220,17 +221,29 @@ def test_offline_without_a_cache_is_one_line_saying_what_was_tried_and_how_to_pr
     assert mirror.log == []  # offline: nothing asked
 
 
-@pytest.mark.slow  # ~23 s: the client retries a refused connection with backoff (1 + 2 + 4 + 8 + 8 s) first
-def test_unreachable_hub_without_a_cache_is_one_line(mirror, monkeypatch):
+@pytest.mark.slow
+def test_unreachable_hub_without_a_cache_is_one_line(mirror, monkeypatch, caplog):
+    """The client's whole path against a refused port: its HEAD, then (no cached file) its retries with backoff, then
+    roa_gym's one line. The backoff's waits (1 + 2 + 4 + 8 + 8 s by default, ``http_backoff``'s keyword defaults:
+    about 23 s) are cut to 1/100 of them; the retries still run, each a real connection attempt."""
     import socket
 
+    from huggingface_hub.utils import _http
+
+    waits = {"base_wait_time": 0.01, "max_wait_time": 0.08}
+    assert set(waits) <= set(_http.http_backoff.__kwdefaults__)  # the client's names for them
+    for k, v in waits.items():
+        monkeypatch.setitem(_http.http_backoff.__kwdefaults__, k, v)
     with socket.socket() as s:  # a port nothing listens on
         s.bind(("127.0.0.1", 0))
         port = s.getsockname()[1]
     monkeypatch.setenv("HF_ENDPOINT", f"http://127.0.0.1:{port}")
-    with pytest.raises(PolicyLoadError, match=r"could not be reached.*hf download sb3/sac-Pendulum-v1") as e:
+    with caplog.at_level(logging.WARNING, logger="huggingface_hub"), \
+            pytest.raises(PolicyLoadError, match=r"could not be reached.*hf download sb3/sac-Pendulum-v1") as e:
         load_policy("hf://sb3/sac-Pendulum-v1")
     assert "\n" not in str(e.value)
+    retries = [r for r in caplog.records if r.getMessage().startswith("Retrying in 0.0")]
+    assert len(retries) == _http.http_backoff.__kwdefaults__["max_retries"]  # the backoff ran, with the short waits
 
 
 @pytest.mark.parametrize("source, match", [

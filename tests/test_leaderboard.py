@@ -218,15 +218,18 @@ def test_read_only_csv_and_fifo_are_refused_untouched(tmp_path):
 
 
 @pytest.mark.slow
-def test_cli_refuses_a_read_only_leaderboard_before_any_work(tmp_path):
+def test_cli_refuses_a_read_only_leaderboard_before_any_work(tmp_path, capsys, monkeypatch):
+    """Through main() (what the console script calls), in this process."""
     import os
 
+    from roa_gym.cli import main
+
+    monkeypatch.delenv("ROA_GYM_DEBUG", raising=False)
     ro = tmp_path / "ro.csv"
     Leaderboard(ro).upsert([_row(1)])
     os.chmod(ro, 0o444)
-    out = subprocess.run([sys.executable, "-m", "roa_gym.cli", "evaluate", "--task", "pendulum-yin-state",
-                          "--leaderboard", str(ro), "--out", str(tmp_path / "sc")], capture_output=True, text=True)
-    assert out.returncode == 2 and "read-only" in out.stderr.strip().splitlines()[-1]
+    rc = main(["evaluate", "--task", "pendulum-yin-state", "--leaderboard", str(ro), "--out", str(tmp_path / "sc")])
+    assert rc == 2 and "read-only" in capsys.readouterr().err.strip().splitlines()[-1]
     assert not (tmp_path / "sc").exists()  # nothing was computed or written
 
 

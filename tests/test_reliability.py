@@ -2,10 +2,15 @@
 
 Real files only (tmp_path, symlinks, chmod, chattr where the filesystem allows it), real envs and agents,
 small budgets. Mode bits are what the checks read, so the read-only cases hold when the tests run as root.
+
+The CLI runs through :func:`roa_gym.cli.main` in this process (the ``cli`` fixture) unless the test needs a process
+of its own: one killed (SIGKILL, SIGTERM), one that holds a claim or a lock while another run tries, one under
+``ulimit -f``.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import os
 import shutil
 import signal
@@ -13,6 +18,7 @@ import stat
 import subprocess
 import sys
 import time
+import traceback
 from pathlib import Path
 
 import numpy as np
@@ -37,11 +43,38 @@ def _row(i: int, **kw) -> dict:
     return r
 
 
-def _cli(*args: str, cwd: Path, timeout: float = 300) -> subprocess.CompletedProcess:
-    env = dict(os.environ, MUJOCO_GL="egl", PYOPENGL_PLATFORM="egl", PYTHONPATH=str(CODE))
-    env.pop("ROA_GYM_DEBUG", None)
-    return subprocess.run([sys.executable, "-m", "roa_gym.cli", *args], cwd=cwd, capture_output=True, text=True,
-                          timeout=timeout, env=env)
+@dataclasses.dataclass
+class Run:
+    """What a ``roa-gym`` run left: its exit status and what it printed."""
+
+    returncode: int
+    stdout: str
+    stderr: str
+
+
+@pytest.fixture
+def cli(capsys, monkeypatch):
+    """``cli(*ARGS, cwd=FOLDER)``: ``roa-gym ARGS`` through ``main()`` (what the console script calls) in this process,
+    in FOLDER, without ``ROA_GYM_DEBUG``; argparse's errors exit with status 2. Torch's thread count is put back
+    afterwards (``--threads`` sets it for the process)."""
+    import torch
+
+    from roa_gym.cli import main
+
+    monkeypatch.delenv("ROA_GYM_DEBUG", raising=False)
+    threads = torch.get_num_threads()
+
+    def run(*args: str, cwd: Path) -> Run:
+        monkeypatch.chdir(cwd)
+        try:
+            rc = main(list(args))
+        except SystemExit as e:
+            rc = e.code
+        captured = capsys.readouterr()
+        return Run(rc, captured.out, captured.err)
+
+    yield run
+    torch.set_num_threads(threads)
 
 
 def _tree(root: Path) -> dict:
@@ -88,12 +121,12 @@ def test_suite_typos_name_the_file_table_and_nearest_key(tmp_path, where, line, 
 
 
 @pytest.mark.slow
-def test_suite_typo_is_refused_by_the_cli_before_any_work(tmp_path):
+def test_suite_typo_is_refused_by_the_cli_before_any_work(tmp_path, cli):
     p = tmp_path / "suite.toml"
     p.write_text(SUITE.format(root=REPO, suite_extra=f'leaderbord = "{tmp_path / "lb.csv"}"', protocol_extra="",
                               agent_extra="", settings_extra=""))
     before = _tree(tmp_path)
-    r = _cli("leaderboard", "run", str(p), "--quiet", cwd=tmp_path)
+    r = cli("leaderboard", "run", str(p), "--quiet", cwd=tmp_path)
     assert r.returncode == 2 and "did you mean 'leaderboard'?" in r.stderr.strip().splitlines()[-1]
     assert _tree(tmp_path) == before
 
@@ -152,10 +185,10 @@ def test_immutable_csv_is_refused_up_front(tmp_path):
 
 
 @pytest.mark.slow
-def test_out_below_a_file_is_one_line_before_any_work(tmp_path):
+def test_out_below_a_file_is_one_line_before_any_work(tmp_path, cli):
     (tmp_path / "afile").write_text("x")
     before = _tree(tmp_path)
-    r = _cli("evaluate", "--out", "afile/card.json", *TINY, cwd=tmp_path)
+    r = cli("evaluate", "--out", "afile/card.json", *TINY, cwd=tmp_path)
     assert r.returncode == 2, r.stderr
     line, = r.stderr.strip().splitlines()
     assert "expected the --out path 'afile/card.json' inside a folder, actual value: 'afile' is a file" in line
@@ -163,11 +196,13 @@ def test_out_below_a_file_is_one_line_before_any_work(tmp_path):
 
 
 @pytest.mark.slow
-def test_a_second_run_with_the_same_new_out_stops_before_computing(tmp_path):
+def test_a_second_run_with_the_same_new_out_stops_before_computing(tmp_path, cli):
+    """The first run in a process of its own (it holds the claim while it computes), the second in this one."""
     out = tmp_path / "card.json"
     env = dict(os.environ, MUJOCO_GL="egl", PYTHONPATH=str(CODE))
+    # one norm: seconds of computing after the claim (the second run, in this process, gives up in well under one)
     first = subprocess.Popen([sys.executable, "-m", "roa_gym.cli", "evaluate", "--out", str(out), "--horizon", "100",
-                              "--n-check", "3000", "--episodes", "1", "--quiet"], cwd=tmp_path, env=env,
+                              "--norm", "2", "--n-check", "3000", "--episodes", "1", "--quiet"], cwd=tmp_path, env=env,
                              stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
     try:
         deadline = time.time() + 120
@@ -175,7 +210,7 @@ def test_a_second_run_with_the_same_new_out_stops_before_computing(tmp_path):
             time.sleep(0.05)
         assert first.poll() is None and out.exists() and out.stat().st_size == 0  # claimed while it runs
         t0 = time.time()
-        second = _cli("evaluate", "--out", str(out), *TINY, cwd=tmp_path)
+        second = cli("evaluate", "--out", str(out), *TINY, cwd=tmp_path)
         assert second.returncode == 2 and "exists" in second.stderr and time.time() - t0 < 60
         assert first.poll() is None  # the second run gave up while the first was still computing
     finally:
@@ -243,14 +278,14 @@ def test_a_scorecard_that_cannot_be_saved_at_the_end_is_rescued(tmp_path):
 
 
 @pytest.mark.slow
-def test_suite_scorecards_below_a_file_are_refused_before_the_first_job(tmp_path):
+def test_suite_scorecards_below_a_file_are_refused_before_the_first_job(tmp_path, cli):
     (tmp_path / "afile").write_text("x")
     p = tmp_path / "suite.toml"
     p.write_text(SUITE.format(root=REPO, suite_extra=f'leaderboard = "{tmp_path / "lb.csv"}"\n'
                                                      f'scorecards = "{tmp_path / "afile" / "sc"}"',
                               protocol_extra="", agent_extra="", settings_extra=""))
     before = _tree(tmp_path)
-    r = _cli("leaderboard", "run", str(p), "--quiet", "--figures", "none", cwd=tmp_path)
+    r = cli("leaderboard", "run", str(p), "--quiet", "--figures", "none", cwd=tmp_path)
     assert r.returncode == 2 and "is a file" in r.stderr.strip().splitlines()[-1], r.stderr
     assert _tree(tmp_path) == before
 
@@ -269,8 +304,8 @@ def test_a_cut_key_is_an_error_naming_the_line(tmp_path):
 
 # ---- item 5: --agent none where the env needs an action -----------------------------------------------
 @pytest.mark.slow
-def test_agent_none_on_an_env_with_actions_is_one_line(tmp_path):
-    r = _cli("evaluate", "--agent", "none", "--task", "pendulum-v1", *TINY, cwd=tmp_path)
+def test_agent_none_on_an_env_with_actions_is_one_line(tmp_path, cli):
+    r = cli("evaluate", "--agent", "none", "--task", "pendulum-v1", *TINY, cwd=tmp_path)
     assert r.returncode == 2, r.stderr
     line, = r.stderr.strip().splitlines()
     assert "expected an env that takes no action for an autonomous run" in line and "Box(1,)" in line
@@ -279,10 +314,10 @@ def test_agent_none_on_an_env_with_actions_is_one_line(tmp_path):
 
 # ---- item 6: render sizes -----------------------------------------------------------------------------
 @pytest.mark.slow
-def test_check_env_names_a_zero_render_size(tmp_path):
+def test_check_env_names_a_zero_render_size(tmp_path, cli):
     t = tmp_path / "zero.toml"
     t.write_text((REPO / "envs/pendulum-yin-pixels.toml").read_text().replace("width = 84", "width = 0"))
-    r = _cli("check-env", str(t), cwd=tmp_path)
+    r = cli("check-env", str(t), cwd=tmp_path)
     assert r.returncode == 2 and "expected [render] width to be an integer in [1, 8192]" in r.stderr, r.stderr
 
 
@@ -354,8 +389,8 @@ def test_float32_policy_outcomes_do_not_depend_on_n_envs_or_workers():
     (["--delta", "inf"], "expected --delta to be a finite number > 0, actual value: 'inf' (infinite)"),
 ])
 @pytest.mark.slow
-def test_minor_flags(tmp_path, args, message):
-    r = _cli("evaluate", *args, *TINY, cwd=tmp_path)
+def test_minor_flags(tmp_path, args, message, cli):
+    r = cli("evaluate", *args, *TINY, cwd=tmp_path)
     assert r.returncode == 2 and message in r.stderr, r.stderr
     assert not any(tmp_path.iterdir())
 
@@ -435,9 +470,9 @@ def test_overwrite_onto_a_fifo_a_symlink_or_a_hard_link(tmp_path):
 
 
 @pytest.mark.slow
-def test_cli_refuses_out_onto_a_fifo_with_overwrite(tmp_path):
+def test_cli_refuses_out_onto_a_fifo_with_overwrite(tmp_path, cli):
     os.mkfifo(tmp_path / "o.json")
-    r = _cli("evaluate", *TINY, "--out", str(tmp_path / "o.json"), "--overwrite", cwd=tmp_path)
+    r = cli("evaluate", *TINY, "--out", str(tmp_path / "o.json"), "--overwrite", cwd=tmp_path)
     assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1 and "is a FIFO" in r.stderr, r.stderr
     assert stat.S_ISFIFO(os.lstat(tmp_path / "o.json").st_mode) and len(list(tmp_path.iterdir())) == 1
 
@@ -491,7 +526,7 @@ LONG = ["--horizon", "100", "--n-check", "3000", "--episodes", "1", "--quiet"]
 
 @pytest.mark.slow
 @pytest.mark.parametrize("sig", [signal.SIGKILL, signal.SIGTERM])
-def test_a_run_killed_or_terminated_does_not_block_its_rerun(tmp_path, sig):
+def test_a_run_killed_or_terminated_does_not_block_its_rerun(tmp_path, sig, cli):
     out = tmp_path / "o.json"
     env = dict(os.environ, MUJOCO_GL="egl", PYTHONPATH=str(CODE))
     p = subprocess.Popen([sys.executable, "-m", "roa_gym.cli", "evaluate", "--out", str(out), *LONG], cwd=tmp_path,
@@ -505,7 +540,7 @@ def test_a_run_killed_or_terminated_does_not_block_its_rerun(tmp_path, sig):
                                                "behind"
     else:
         assert p.returncode == -9 and out.stat().st_size == 0
-    r = _cli("evaluate", "--out", str(out), *TINY, cwd=tmp_path)  # before: "... 'o.json' exists"
+    r = cli("evaluate", "--out", str(out), *TINY, cwd=tmp_path)  # before: "... 'o.json' exists"
     assert r.returncode == 0, r.stderr
     from roa_gym.scorecard import Scorecard
 
@@ -568,14 +603,13 @@ def test_an_absurd_horizon_is_refused_everywhere_it_can_be_given(tmp_path):
 
 
 @pytest.mark.slow
-def test_cli_and_suite_refuse_horizon_1e9_before_any_work(tmp_path):
-    r = _cli("evaluate", *TINY, "--horizon", "1e9", "--out", str(tmp_path / "o.json"), cwd=tmp_path,
-             timeout=120)  # a hang (T = 1e9 run) is killed
+def test_cli_and_suite_refuse_horizon_1e9_before_any_work(tmp_path, cli):
+    r = cli("evaluate", *TINY, "--horizon", "1e9", "--out", str(tmp_path / "o.json"), cwd=tmp_path)
     assert r.returncode == 2 and "expected horizon T <= 100000" in r.stderr and not any(tmp_path.iterdir()), r.stderr
     p = tmp_path / "suite.toml"
     p.write_text(SUITE.format(root=REPO, suite_extra=f'leaderboard = "{tmp_path / "lb.csv"}"', agent_extra="",
                               protocol_extra="horizon = 1e9", settings_extra=""))
-    r = _cli("leaderboard", "run", str(p), "--quiet", "--figures", "none", cwd=tmp_path, timeout=120)
+    r = cli("leaderboard", "run", str(p), "--quiet", "--figures", "none", cwd=tmp_path)
     assert r.returncode == 2 and "100000" in r.stderr.strip().splitlines()[-1], r.stderr
     assert sorted(x.name for x in tmp_path.iterdir()) == ["suite.toml"]
 
@@ -594,8 +628,8 @@ def test_threads_are_capped_at_the_cores():
 
 
 @pytest.mark.slow
-def test_cli_threads_100000_runs_capped_with_a_warning(tmp_path):
-    r = _cli("--threads", "100000", "evaluate", *TINY, "--out", str(tmp_path / "o.json"), cwd=tmp_path, timeout=120)
+def test_cli_threads_100000_runs_capped_with_a_warning(tmp_path, cli):
+    r = cli("--threads", "100000", "evaluate", *TINY, "--out", str(tmp_path / "o.json"), cwd=tmp_path)
     assert r.returncode == 0, r.stderr  # before: a segfault after using up the process limit
     assert "warning: --threads 100000 is more than the" in r.stderr
 
@@ -669,15 +703,14 @@ def test_a_held_leaderboard_lock_is_said_with_its_holder_and_times_out(tmp_path)
 
 
 @pytest.mark.slow
-def test_evaluate_waiting_on_a_held_lock_says_so_and_keeps_the_scorecard(tmp_path):
+def test_evaluate_waiting_on_a_held_lock_says_so_and_keeps_the_scorecard(tmp_path, cli, monkeypatch):
+    """The lock held by another process; the evaluate in this one."""
     lb = tmp_path / "lb.csv"
     Leaderboard(lb).upsert([_row(1)])
     holder = _hold(Path(str(lb) + ".lock"))
-    env = dict(os.environ, MUJOCO_GL="egl", PYTHONPATH=str(CODE), ROA_GYM_LOCK_TIMEOUT="3")
+    monkeypatch.setenv("ROA_GYM_LOCK_TIMEOUT", "3")
     try:
-        r = subprocess.run([sys.executable, "-m", "roa_gym.cli", "evaluate", *TINY, "--leaderboard", str(lb), "--out",
-                            str(tmp_path / "o.json")], cwd=tmp_path, env=env, capture_output=True, text=True,
-                           timeout=300)
+        r = cli("evaluate", *TINY, "--leaderboard", str(lb), "--out", str(tmp_path / "o.json"), cwd=tmp_path)
     finally:
         holder.kill()
         holder.wait()
@@ -729,31 +762,33 @@ def raising_policy(obs):
 
 @pytest.mark.parametrize("workers", [1, 2])
 @pytest.mark.slow
-def test_a_policy_that_raises_is_one_line_naming_it(tmp_path, workers):
-    env = dict(os.environ, MUJOCO_GL="egl", PYTHONPATH=f"{CODE}{os.pathsep}{Path(__file__).parent}")
-    env.pop("ROA_GYM_DEBUG", None)
+def test_a_policy_that_raises_is_one_line_naming_it(tmp_path, workers, cli, monkeypatch):
+    """In this process (its workers started as any run starts them); with --debug the exception leaves main(), as the
+    console script's traceback and exit status 1."""
+    from roa_gym.cli import main
+
+    monkeypatch.syspath_prepend(str(Path(__file__).parent))  # test_reliability:raising_policy, for the workers too
     args = ["evaluate", "--agent", "test_reliability:raising_policy", "--task", "pendulum-v1", *TINY, "--workers",
             str(workers), "--episodes", str(2 - workers), "--out", str(tmp_path / "o.json")]
-    r = subprocess.run([sys.executable, "-m", "roa_gym.cli", *args], cwd=tmp_path, env=env, capture_output=True,
-                       text=True, timeout=300)
+    r = cli(*args, cwd=tmp_path)
     assert r.returncode == 2, r.stderr
     line, = r.stderr.strip().splitlines()  # before: a 25-line traceback
     assert "the agent 'test_reliability:raising_policy' raised RuntimeError: boom in raising_policy" in line
     assert "test_reliability.py:" in line and "--debug shows the traceback" in line
     assert ("given observations of shape" in line) == (workers == 1) and not any(tmp_path.iterdir())
-    r = subprocess.run([sys.executable, "-m", "roa_gym.cli", "--debug", *args], cwd=tmp_path, env=env,
-                       capture_output=True, text=True, timeout=300)
-    assert r.returncode == 1 and "Traceback" in r.stderr
+    with pytest.raises(Exception) as info:  # not SystemExit, not a return: the traceback is shown
+        main(["--debug", *args])
+    assert "boom" in "".join(traceback.format_exception(info.value))
 
 
 @pytest.mark.slow
-def test_misleading_messages_of_the_cli(tmp_path):
+def test_misleading_messages_of_the_cli(tmp_path, cli):
     (tmp_path / "adir").mkdir()
-    r = _cli("evaluate", "--task", str(tmp_path / "adir"), *TINY, cwd=tmp_path)
+    r = cli("evaluate", "--task", str(tmp_path / "adir"), *TINY, cwd=tmp_path)
     assert r.returncode == 2 and "(a folder: pass the .toml file inside it)" in r.stderr, r.stderr  # was no such file
-    r = _cli("evaluate", "--scale", "-1,1", *TINY, cwd=tmp_path)  # was argparse's "expected at least one argument"
+    r = cli("evaluate", "--scale", "-1,1", *TINY, cwd=tmp_path)  # was argparse's "expected at least one argument"
     assert r.returncode == 2 and "expected --scale 'spec', 'identity' or 2 comma-separated positive numbers" \
         in r.stderr and "actual value: '-1,1'" in r.stderr, r.stderr
     (tmp_path / "lb.csv").symlink_to(tmp_path / "lb.csv")
-    r = _cli("leaderboard", "show", "--leaderboard", str(tmp_path / "lb.csv"), cwd=tmp_path)
+    r = cli("leaderboard", "show", "--leaderboard", str(tmp_path / "lb.csv"), cwd=tmp_path)
     assert r.returncode == 2 and "a symlink loop" in r.stderr and "does not exist" not in r.stderr, r.stderr
