@@ -92,8 +92,9 @@ def test_evaluate_with_no_options_runs_the_default_job(tmp_path, cli):
 @pytest.mark.slow
 def test_evaluate_a_zoo_agent_into_a_leaderboard(tmp_path, cli):
     lb, out = tmp_path / "lb.csv", tmp_path / "card.json"
-    args = ["evaluate", "--agent", SAC, "--task", "pendulum-v1", "--norm", "2", "inf", *TINY, "--out", str(out),
-            "--leaderboard", str(lb), "--quiet"]
+    # below TINY (the later flags win): the rows and the card are the subject here, not the estimate's value
+    args = ["evaluate", "--agent", SAC, "--task", "pendulum-v1", "--norm", "2", "inf", *TINY, "--horizon", "20",
+            "--n-check", "0", "--episodes", "1", "--out", str(out), "--leaderboard", str(lb), "--quiet"]
     r = cli(*args)
     assert r.returncode == 0, r.stderr
     assert "## Scorecard: sac/Pendulum-v1_1 on pendulum-v1" in r.stdout
@@ -252,7 +253,7 @@ def test_leaderboard_run_show_plot_and_resume(tmp_path, cli):
 @pytest.mark.slow
 def test_killed_leaderboard_run_leaves_a_valid_csv_and_resumes(tmp_path, cli):
     lb = tmp_path / "lb.csv"
-    seeds = list(range(5))  # killed at 2 rows (each job takes seconds, the poll 50 ms): 3 left for the resume
+    seeds = list(range(4))  # killed at 2 rows (each job takes seconds, the poll 50 ms): 2 left for the resume
     suite = _write_suite(tmp_path, seeds=seeds, leaderboard=lb, n_check=300)
     exe = shutil.which("roa-gym")
     cmd = [exe] if exe else [sys.executable, "-m", "roa_gym.cli"]

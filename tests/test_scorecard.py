@@ -70,7 +70,10 @@ def test_same_seed_same_scorecard_except_wall_time(yin_card):
     again = evaluate_agent(YIN, "pendulum-yin-state", norms=["2", "inf"], seed=3, **TINY)
     assert again.comparable() == yin_card.comparable()
     assert again.to_dict() != yin_card.to_dict() or again.created_at == yin_card.created_at  # wall times differ
-    other = evaluate_agent(YIN, "pendulum-yin-state", norms=["2"], seed=4, **TINY)
+    # the episodes alone are compared: the smallest estimate beside them (the episodes do not depend on its budget)
+    other = evaluate_agent(YIN, "pendulum-yin-state", norms=["2"], seed=4,
+                           **{**TINY, "restarts": 0, "steps": 1, "n_check": 0})
+    assert other.returns.episodes == yin_card.returns.episodes
     assert other.returns.returns != yin_card.returns.returns  # episode seeds follow the seed
 
 
@@ -121,7 +124,9 @@ def test_action_repeat_is_on_the_scorecard(tmp_path):
 def test_plan_keys_match_the_rows_it_produces(tmp_path):
     from roa_gym.leaderboard import Leaderboard, rows_from_scorecard
 
-    plan = plan_evaluation(YIN, "pendulum-yin-state", norms=["2"], scales=["spec", "identity"], **TINY)
+    # the keys come from the settings, whatever the budget: the smallest one
+    plan = plan_evaluation(YIN, "pendulum-yin-state", norms=["2"], scales=["spec", "identity"],
+                           **{**TINY, "horizon": 20, "restarts": 0, "steps": 1, "n_check": 0, "episodes": 1})
     card = plan.run()
     lb = Leaderboard(tmp_path / "lb.csv")
     assert lb.upsert(rows_from_scorecard(card)) == plan.row_keys()
