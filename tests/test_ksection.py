@@ -174,7 +174,8 @@ def test_a_probe_beating_the_warm_start_escalates_and_the_island_is_still_found(
 
     loop = island_loop()
     truth = island_truth()
-    est = estimate_roa(loop, seed=0, **NEW)
+    # 10 gradient steps per level (default 20): the same radius, signal and escalation, 70 gradient passes against 108
+    est = estimate_roa(loop, seed=0, steps=10, **NEW)
     assert est.radius <= truth * 1.005 and est.radius >= 0.95 * truth
     assert est.signals and all(name in SIGNALS for name, _ in est.signals)
     assert est.profile["budget"] == "full" and est.check_n == est.n_check

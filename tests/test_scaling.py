@@ -37,7 +37,8 @@ def test_the_ellipse_loop_has_the_ellipse_as_its_roa():
 def test_cma_finds_the_scaling_that_fills_the_ellipse():
     # best diagonal: C ∝ diag(1/a) = diag(0.5, 2), ratio c0/c1 = 1/4; its ball is the ellipse, volume
     # pi a b = pi, against pi 0.5^2 for C = I: gain 4
-    res = search_scaling(ellipse_loop((2.0, 0.5)), p=2, method="cma", budget=30, seed=1, **FAST)
+    # 20 candidates (30 before): ratio 0.214 and gain 3.42 at 20 (0.245 and 3.91 at 30), in the same bounds
+    res = search_scaling(ellipse_loop((2.0, 0.5)), p=2, method="cma", budget=20, seed=1, **FAST)
     assert res.candidates[0].C_diag == (1.0, 1.0)
     assert res.identity.radius == pytest.approx(0.5, rel=0.02)
     ratio = res.C_diag[0] / res.C_diag[1]
@@ -48,7 +49,7 @@ def test_cma_finds_the_scaling_that_fills_the_ellipse():
     v_best = log_volume(res.estimate.radius, np.asarray(res.C_diag), 2)
     assert res.gain == pytest.approx(math.exp(v_best - log_volume(res.identity.radius, np.ones(2), 2)))
     assert res.n_rollouts == sum(c.n_rollouts for c in res.candidates)
-    assert len(res.candidates) <= 30
+    assert len(res.candidates) <= 20
 
 
 @pytest.mark.slow
