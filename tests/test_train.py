@@ -52,11 +52,14 @@ def test_sac_drq_recipe_trains_on_pixels_with_augmented_replay(tmp_path, recipe,
 
     from roa_gym.drq import DetachedActor, DrQEncoder, DrQSACPolicy
 
-    out = train(recipe, total_timesteps=160, out_dir=tmp_path / "drq", verbose=0,
+    # 20 augmented updates after 100 stored frames; the ROA estimate (black-box, from pixels, every rollout
+    # rendered) with 4 probes a level and no invariant-set search: the default 32 probes each render a rollout
+    out = train(recipe, total_timesteps=120, out_dir=tmp_path / "drq", verbose=0,
                 overrides={"hyperparams": {"learning_starts": 100, "batch_size": 16, "buffer_size": 500},
                            "train": {"n_eval_episodes": 1, "max_episode_steps": 40},
-                           "roa": {"eval_freq": 160, "n_envs": 4,
-                                   "budget": {"restarts": 1, "steps": 1, "rtol": 0.5, "n_check": 4, "horizon": 20}}})
+                           "roa": {"eval_freq": 120, "n_envs": 4,
+                                   "budget": {"restarts": 1, "steps": 1, "rtol": 0.5, "n_check": 4, "horizon": 20,
+                                              "probes": 4, "invariant": False}}})
     card = _card(out)
     assert card["observation"]["mode"] == "pixels"
     assert card["training"]["algorithm"] == "SAC-DrQ"
@@ -82,31 +85,32 @@ def test_a_sac_drq_run_resumes_from_its_checkpoint_with_its_pixel_policy_and_aug
     from roa_gym.train import latest_checkpoint
 
     out = tmp_path / "drq"
-    ov = {"hyperparams": {"learning_starts": 40, "batch_size": 8, "buffer_size": 200},
-          "train": {"n_eval_episodes": 1, "max_episode_steps": 20, "checkpoint_freq": 50}}
-    train("sac-drq-pendulum-yin-pixels-cpu", total_timesteps=50, out_dir=out, verbose=0, overrides=ov)
-    assert latest_checkpoint(out / "logs" / "checkpoints")["steps"] == 50
-    train("sac-drq-pendulum-yin-pixels-cpu", total_timesteps=100, out_dir=out, verbose=0, overrides=ov, resume=True)
+    # runs of 30 steps (a checkpoint at the end of each), the first 20 only stored: 10 + 30 + 30 augmented updates
+    ov = {"hyperparams": {"learning_starts": 20, "batch_size": 8, "buffer_size": 200},
+          "train": {"n_eval_episodes": 1, "max_episode_steps": 20, "checkpoint_freq": 30}}
+    train("sac-drq-pendulum-yin-pixels-cpu", total_timesteps=30, out_dir=out, verbose=0, overrides=ov)
+    assert latest_checkpoint(out / "logs" / "checkpoints")["steps"] == 30
+    train("sac-drq-pendulum-yin-pixels-cpu", total_timesteps=60, out_dir=out, verbose=0, overrides=ov, resume=True)
     card = _card(out)
-    assert card["training"]["algorithm"] == "SAC-DrQ" and card["training"]["resumed_from"] == 50
+    assert card["training"]["algorithm"] == "SAC-DrQ" and card["training"]["resumed_from"] == 30
     model = SAC.load(out / "model.zip")
-    assert model.num_timesteps == 100 and isinstance(model.policy, DrQSACPolicy)
+    assert model.num_timesteps == 60 and isinstance(model.policy, DrQSACPolicy)
     info = latest_checkpoint(out / "logs" / "checkpoints")
     model.load_replay_buffer(out / "logs" / "checkpoints" / info["replay_buffer"])
-    assert info["steps"] == 100 and isinstance(model.replay_buffer, DrQReplayBuffer)
-    # SB3 calls the checkpoint callback before it stores that step's transition: each run's buffer holds 49
-    assert model.replay_buffer.size() == 49 + 49  # the first run's came back, and the resumed run added its own
+    assert info["steps"] == 60 and isinstance(model.replay_buffer, DrQReplayBuffer)
+    # SB3 calls the checkpoint callback before it stores that step's transition: each run's buffer holds 29
+    assert model.replay_buffer.size() == 29 + 29  # the first run's came back, and the resumed run added its own
     assert not model.replay_buffer.mirror
     ov_mirror = {**ov, "drq": {"mirror": True}}  # the resumed recipe turns mirror augmentation on
-    train("sac-drq-pendulum-yin-pixels-cpu", total_timesteps=150, out_dir=out, verbose=0, overrides=ov_mirror,
+    train("sac-drq-pendulum-yin-pixels-cpu", total_timesteps=90, out_dir=out, verbose=0, overrides=ov_mirror,
           resume=True, fresh_buffer=True)
-    assert _card(out)["training"]["fresh_buffer"] is True and _card(out)["training"]["resumed_from"] == 100
+    assert _card(out)["training"]["fresh_buffer"] is True and _card(out)["training"]["resumed_from"] == 60
     info = latest_checkpoint(out / "logs" / "checkpoints")
     model.load_replay_buffer(out / "logs" / "checkpoints" / info["replay_buffer"])
-    assert info["steps"] == 150 and model.replay_buffer.size() == 49  # only the third run's own transitions
+    assert info["steps"] == 90 and model.replay_buffer.size() == 29  # only the third run's own transitions
     assert model.replay_buffer.mirror and SAC.load(out / "model.zip").replay_buffer_kwargs["mirror"] is True
     with pytest.raises(ValueError, match="add --resume, or drop --fresh-buffer"):
-        train("sac-drq-pendulum-yin-pixels-cpu", total_timesteps=150, out_dir=out, verbose=0, overrides=ov,
+        train("sac-drq-pendulum-yin-pixels-cpu", total_timesteps=90, out_dir=out, verbose=0, overrides=ov,
               fresh_buffer=True)
 
 
@@ -170,9 +174,9 @@ def test_a_state_critic_recipe_trains_its_actor_on_frames_and_ships_it_as_a_pixe
 
     recipe = "sac-drq-pendulum-yin-pixels-state-critic"
     out = tmp_path / "asym"
-    ov = {"hyperparams": {"learning_starts": 30, "batch_size": 8, "buffer_size": 200},
-          "train": {"n_eval_episodes": 1, "max_episode_steps": 20, "checkpoint_freq": 60}}
-    train(recipe, total_timesteps=60, out_dir=out, verbose=0, overrides=ov)
+    ov = {"hyperparams": {"learning_starts": 20, "batch_size": 8, "buffer_size": 200},
+          "train": {"n_eval_episodes": 1, "max_episode_steps": 20, "checkpoint_freq": 40}}
+    train(recipe, total_timesteps=40, out_dir=out, verbose=0, overrides=ov)
     ckpts = out / "logs" / "checkpoints"
     m = SAC.load(ckpts / latest_checkpoint(ckpts)["model"], device="cpu")
     assert isinstance(m.policy, AsymmetricSACPolicy)
@@ -199,13 +203,13 @@ def test_a_state_critic_recipe_trains_its_actor_on_frames_and_ships_it_as_a_pixe
     assert "asymmetric critic" in card["training"]["path"] and card["training"]["critic"].startswith("untrained")
     assert card["observation"]["mode"] == "pixels" and card["spaces"]["observation"]["shape"] == [84, 84, 9]
     assert load_policy(out).act(frames).shape == (3, 1)
-    train(recipe, total_timesteps=120, out_dir=out, verbose=0, overrides=ov, resume=True)
-    assert _card(out)["training"]["resumed_from"] == 60
+    train(recipe, total_timesteps=80, out_dir=out, verbose=0, overrides=ov, resume=True)
+    assert _card(out)["training"]["resumed_from"] == 40
     info = latest_checkpoint(ckpts)
     m2 = SAC.load(ckpts / info["model"], device="cpu")
     m2.load_replay_buffer(ckpts / info["replay_buffer"])
     assert isinstance(m2.replay_buffer, AsymmetricReplayBuffer) and m2.replay_buffer.mirror
-    assert info["steps"] == 120 and m2.replay_buffer.size() == 59 + 59  # both runs' (less each one's step in flight)
+    assert info["steps"] == 80 and m2.replay_buffer.size() == 39 + 39  # both runs' (less each one's step in flight)
 
 
 def test_the_state_critic_buffer_mirrors_frames_states_and_actions_of_the_same_samples():
