@@ -16,12 +16,14 @@ CUBIC_N = [2, 5, 10, 20, 50, 100]
 # random M per n and gradient mode: autodiff takes seeds 0..k-1 and fd-forward the next k, so the two modes together
 # cover 2k matrices per n (the estimate-quality benchmark runs both modes on more)
 CUBIC_SEEDS = {2: 4, 5: 4, 10: 3, 20: 2, 50: 2, 100: 1}
-# gradient steps per level: 5 up to n = 10, where the invariant-set search and the probes find the failures above
-# r* (measured: within 0.2% of r* at 5 steps, as at 20) and the clean levels below r* are where the steps go (at
-# n = 2 the invariant-set search finds a failing fixed point at about r* first, so every level is clean and runs
-# all its steps: 578 rollout passes for the four n = 2 autodiff estimates at 20 steps, 203 at 5); the default 20
-# from n = 20 on, where 5 steps leave estimates 0.6-1.3% above r* (n = 20 seed 1, n = 50 seeds 0 and 1)
-CUBIC_STEPS = {2: 5, 5: 5, 10: 5}
+# gradient steps per level (default 20): 5 up to n = 10, where the invariant-set search and the probes find the
+# failures above r* (measured: within 0.2% of r* at 5 steps, as at 20) and the clean levels below r* are where the
+# steps go (at n = 2 the invariant-set search finds a failing fixed point at about r* first, so every level is clean
+# and runs all its steps: 578 rollout passes for the four n = 2 autodiff estimates at 20 steps, 203 at 5); 10 at
+# n = 100, where fd-forward's clean levels cost 101 rollouts a point a step (57159 rollouts at 20 steps, 27095 at
+# 10; r/r* - 1 = +0.26% fd-forward, +0.13% autodiff at 10; +0.78% fd-forward at 5); the default at n = 20 and 50,
+# where 5 steps left estimates 0.6-1.3% above r* (n = 20 seed 1, n = 50 seeds 0 and 1)
+CUBIC_STEPS = {2: 5, 5: 5, 10: 5, 100: 10}
 
 
 @pytest.mark.slow
