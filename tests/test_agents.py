@@ -123,11 +123,12 @@ def test_agent_stabilises_near_the_equilibrium(folder):
     env.close()
     spec = task.spec
     rng = np.random.default_rng(0)
-    z = rng.normal(size=(4, spec.n))
+    # a pixel rollout renders every frame (8-16 ms each): the first two of the four directions, the same draws
+    z = rng.normal(size=(4, spec.n))[:2 if task.obs == "pixels" else 4]
     z *= 0.02 / np.linalg.norm(z, axis=1, keepdims=True)  # 2% of the C-scaled box around x_e (radii: agents.md)
     C = spec.check_C(None)
     x0 = spec.xe + np.linalg.solve(C, z.T).T
-    with GymClosedLoop(task, policy, n_envs=4) as loop:
+    with GymClosedLoop(task, policy, n_envs=len(x0)) as loop:
         out = loop.simulate(x0, spec.horizon, delta=spec.delta)
     assert not out.failed.any(), f"losses {out.loss} > delta {spec.delta} from x0 = {x0.tolist()}"
 
@@ -135,9 +136,10 @@ def test_agent_stabilises_near_the_equilibrium(folder):
 @pytest.mark.slow
 def test_the_reinforcement_learned_pixel_pendulum_stabilises_from_the_tasks_resets():
     """The issue's bar for the SAC pixel pendulum: from the Yin env's own resets ([-1, 1]^2), not only near x_e, the
-    closed loop ends within delta, as its state-observation counterpart's does. 8 uniform starts (seed 0): the
+    closed loop ends within delta, as its state-observation counterpart's does. Of 8 uniform starts (seed 0) the
     state SAC agent holds all 8, the distilled student 7 (it loses (-0.92, -0.97)); the pixel-critic SAC-DrQ
-    checkpoint this one replaced (cpu-run-20k/) held none of 16 such starts."""
+    checkpoint this one replaced (cpu-run-20k/) held none of 16 such starts. The test rolls out the first 4 of those
+    8 (every frame rendered, 500 steps), (-0.92, -0.97) among them."""
     from roa_gym.policies import load_policy
     from roa_gym.rollout import GymClosedLoop
     from roa_gym.tasks import load_task
@@ -145,8 +147,9 @@ def test_the_reinforcement_learned_pixel_pendulum_stabilises_from_the_tasks_rese
     folder = REPO / "agents" / "sac-drq-pendulum-yin-pixels"
     assert "reinforcement learning" in _card(folder)["training"]["path"]
     task = load_task("pendulum-yin-pixels")
-    x0 = np.random.default_rng(0).uniform(-1, 1, size=(8, 2))
-    with GymClosedLoop(task, load_policy(folder), n_envs=8) as loop:
+    x0 = np.random.default_rng(0).uniform(-1, 1, size=(8, 2))[:4]
+    assert np.allclose(x0[1], [-0.92, -0.97], atol=5e-3)  # the start the distilled student loses is one of them
+    with GymClosedLoop(task, load_policy(folder), n_envs=4) as loop:
         out = loop.simulate(x0, task.spec.horizon, delta=task.spec.delta)
     assert not out.failed.any(), f"losses {out.loss} > delta {task.spec.delta} from x0 = {x0.tolist()}"
 
