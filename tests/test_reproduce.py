@@ -53,20 +53,21 @@ def test_importing_the_package_for_the_names_does_not_import_torch():
     subprocess.run([sys.executable, "-c", code], check=True)
 
 
-def test_cli_refuses_unknown_name_in_one_line(tmp_path):
-    r = subprocess.run([sys.executable, "-m", "roa_gym.cli", "reproduce", "--only", "pendulum", "--out",
-                        str(tmp_path)], capture_output=True, text=True)
-    assert r.returncode == 2
-    lines = r.stderr.strip().splitlines()
+def test_cli_refuses_unknown_name_in_one_line(tmp_path, capsys):
+    from roa_gym.cli import main
+
+    assert main(["reproduce", "--only", "pendulum", "--out", str(tmp_path)]) == 2  # in process: a refusal only
+    lines = capsys.readouterr().err.strip().splitlines()
     assert len(lines) == 1 and "expected --only names among" in lines[0] and "'pendulum'" in lines[0]
     assert not any(tmp_path.iterdir())  # nothing written
 
 
 @pytest.mark.slow
-def test_quick_subset_table_figures_and_merge(tmp_path, monkeypatch):
+def test_quick_subset_table_figures_and_merge(tmp_path, monkeypatch, capsys):
     """--quick for the cheap experiments: one row per experiment with every column, each figure on disk, the
     numbers against truths computed here, then a second run (the CLI) that keeps the first run's rows."""
     from roa_gym import plots
+    from roa_gym.cli import main
 
     titles: dict[str, str] = {}
     save = plots._save
@@ -78,9 +79,12 @@ def test_quick_subset_table_figures_and_merge(tmp_path, monkeypatch):
 
     monkeypatch.setattr(plots, "_save", keep_titles)
     # cartpole-double is here for its table (both agents, both metrics, the pixel agent's action repeat), not its
-    # numbers: a smaller budget than --quick's (its pixel rollouts render every frame: 180 s at --quick's)
+    # numbers: a smaller budget than --quick's (its pixel rollouts render every frame: 180 s at --quick's); the pixel
+    # agent fails near x_e, so its bisection would go on descending to radius 0 (60 levels of rendered rollouts):
+    # one level bounds r_hi
     small = {"restarts": 0, "steps": 2, "rtol": 0.25, "n_check": 0, "probes": 2, "patience": 1, "invariant": False}
-    monkeypatch.setitem(reproduce.BUDGETS["cartpole-double"], "quick", {"state": small, "pixels": small})
+    monkeypatch.setitem(reproduce.BUDGETS["cartpole-double"], "quick",
+                        {"state": small, "pixels": {**small, "max_levels": 1}})
     out = tmp_path / "paper"
     payload = reproduce.run_reproduction(quick=True, only=["yin-l2", "cartpole-double", "convergence"], out=out)
     md = (out / "results" / "paper.md").read_text()
@@ -130,10 +134,11 @@ def test_quick_subset_table_figures_and_merge(tmp_path, monkeypatch):
     conv = data["rows"]["convergence"]["data"]["first_above_delta"]
     assert all(v is not None and v <= 1 for v in conv["boundary"].values())
     # a second run adds its row and keeps the others (same budget); the figure of the cubic rows is drawn
-    r = subprocess.run([sys.executable, "-m", "roa_gym.cli", "reproduce", "--quick", "--only", "cubic-10000",
-                        "--out", str(out), "--quiet"], capture_output=True, text=True)
-    assert r.returncode == 0, r.stderr
-    assert "cubic-10000: n = 500: r_hat / r* = " in r.stdout
+    capsys.readouterr()
+    rc = main(["reproduce", "--quick", "--only", "cubic-10000", "--out", str(out), "--quiet"])  # in process
+    r = capsys.readouterr()
+    assert rc == 0, r.err
+    assert "cubic-10000: n = 500: r_hat / r* = " in r.out
     data2 = json.loads((out / "results" / "paper.json").read_text())
     assert list(data2["rows"]) == ["yin-l2", "cartpole-double", "cubic-10000", "convergence"]
     assert data2["rows"]["yin-l2"] == data["rows"]["yin-l2"] and len(data2["runs"]) == 2
@@ -196,9 +201,13 @@ def test_cubic_resumes_the_cases_an_interrupted_run_finished(tmp_path, monkeypat
 
 
 @pytest.mark.slow
-def test_a_cartpole_row_resumes_the_estimates_an_interrupted_run_finished(tmp_path):
+def test_a_cartpole_row_resumes_the_estimates_an_interrupted_run_finished(tmp_path, monkeypatch):
     """Each finished (agent, C) estimate lands in partial/ at once; a rerun reuses it (same radius, its own
     wall time) and says so in the row's settings."""
+    # what is resumed, not the numbers: a state budget below --quick's (three estimates of 200-step rollouts)
+    small = {"restarts": 0, "steps": 2, "rtol": 0.25, "n_check": 0, "probes": 2, "patience": 1, "invariant": False}
+    monkeypatch.setitem(reproduce.BUDGETS["cartpole-balance"], "quick",
+                        {**reproduce.BUDGETS["cartpole-balance"]["quick"], "state": small})
     ctx = reproduce.Context(mode="quick", root=tmp_path)
     case = [("state SAC", "sac-cartpole-balance-state", "cartpole-balance-state")]
     first = reproduce._cartpole(ctx, "cartpole-balance", case)
@@ -221,9 +230,11 @@ def test_the_pixel_pendulum_row_resumes_each_pixel_estimate_and_grid(tmp_path, m
     """Each pixel agent's estimate and grid truth land in partial/ as they finish; a rerun reuses what is there
     (the kept estimate, not a recomputed one), recomputes the rest, draws the same figures and says so."""
     # what is resumed, not the numbers: a budget below --quick's (every pixel rollout renders each frame)
+    # (at most two bisection levels per pixel estimate: without the cap the student's took 32 rendered rollouts)
     small = {"restarts": 0, "steps": 1, "rtol": 0.25, "n_check": 0, "probes": 2, "patience": 1, "invariant": False}
     monkeypatch.setitem(reproduce.BUDGETS["pendulum-pixels"], "quick",
-                        {"horizon": 20, "estimate": small, "state_estimate": small, "grid": 3, "n_traj": 1})
+                        {"horizon": 20, "estimate": {**small, "max_levels": 2}, "state_estimate": small, "grid": 3,
+                         "n_traj": 1})
     ctx = reproduce.Context(mode="quick", root=tmp_path, pixel_grid=3)
     first = reproduce.exp_pendulum_pixels(ctx)
     lines = reproduce._read_partial(ctx.partial("pendulum-pixels"))
