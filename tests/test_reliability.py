@@ -64,12 +64,22 @@ def cli(capsys, monkeypatch):
     monkeypatch.delenv("ROA_GYM_DEBUG", raising=False)
     threads = torch.get_num_threads()
 
-    def run(*args: str, cwd: Path) -> Run:
+    def run(*args: str, cwd: Path, timeout: float = 300) -> Run:
+        """``timeout``: a run still going after that many seconds fails the test (the catalogue's hang kinds, e.g.
+        T = 1e9, would otherwise hang the suite), as the subprocess timeout did."""
+        def too_long(signum, frame):
+            pytest.fail(f"roa-gym {' '.join(args)} still ran after {timeout:g} s: a hang")
+
         monkeypatch.chdir(cwd)
+        old = signal.signal(signal.SIGALRM, too_long)
+        signal.setitimer(signal.ITIMER_REAL, timeout)
         try:
             rc = main(list(args))
         except SystemExit as e:
             rc = e.code
+        finally:
+            signal.setitimer(signal.ITIMER_REAL, 0)
+            signal.signal(signal.SIGALRM, old)
         captured = capsys.readouterr()
         return Run(rc, captured.out, captured.err)
 
@@ -604,12 +614,12 @@ def test_an_absurd_horizon_is_refused_everywhere_it_can_be_given(tmp_path):
 
 @pytest.mark.slow
 def test_cli_and_suite_refuse_horizon_1e9_before_any_work(tmp_path, cli):
-    r = cli("evaluate", *TINY, "--horizon", "1e9", "--out", str(tmp_path / "o.json"), cwd=tmp_path)
+    r = cli("evaluate", *TINY, "--horizon", "1e9", "--out", str(tmp_path / "o.json"), cwd=tmp_path, timeout=120)
     assert r.returncode == 2 and "expected horizon T <= 100000" in r.stderr and not any(tmp_path.iterdir()), r.stderr
     p = tmp_path / "suite.toml"
     p.write_text(SUITE.format(root=REPO, suite_extra=f'leaderboard = "{tmp_path / "lb.csv"}"', agent_extra="",
                               protocol_extra="horizon = 1e9", settings_extra=""))
-    r = cli("leaderboard", "run", str(p), "--quiet", "--figures", "none", cwd=tmp_path)
+    r = cli("leaderboard", "run", str(p), "--quiet", "--figures", "none", cwd=tmp_path, timeout=120)
     assert r.returncode == 2 and "100000" in r.stderr.strip().splitlines()[-1], r.stderr
     assert sorted(x.name for x in tmp_path.iterdir()) == ["suite.toml"]
 
