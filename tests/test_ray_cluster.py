@@ -12,25 +12,32 @@ ray = pytest.importorskip("ray")
 pytestmark = [pytest.mark.xdist_group("ray"), pytest.mark.slow]  # Ray clusters take seconds to start
 
 
-@contextlib.contextmanager
-def two_nodes():
-    """A head and one worker node, 1 CPU each, this process connected; yields (cluster, worker node)."""
+@pytest.fixture(scope="module")
+def head():
+    """A head node (1 CPU), this process connected, started once for the module: a Ray cluster takes seconds."""
     from ray.cluster_utils import Cluster
 
     if ray.is_initialized():
         ray.shutdown()
     cluster = Cluster(initialize_head=True, head_node_args={"num_cpus": 1, "include_dashboard": False})
     try:
-        worker = cluster.add_node(num_cpus=1)
-        cluster.wait_for_nodes()
         ray.init(address=cluster.address, log_to_driver=False)
-        yield cluster, worker
+        yield cluster
     finally:
         ray.shutdown()
         cluster.shutdown()
 
 
-def test_a_suite_on_two_nodes_places_jobs_on_both_and_matches_the_serial_run(tmp_path):
+@contextlib.contextmanager
+def two_nodes(cluster):
+    """The head and one worker node, 1 CPU each: the worker node is added here (one a test removed is gone for
+    good) and left as the test leaves it; yields (cluster, worker node)."""
+    worker = next(iter(cluster.worker_nodes), None) or cluster.add_node(num_cpus=1)
+    cluster.wait_for_nodes()
+    yield cluster, worker
+
+
+def test_a_suite_on_two_nodes_places_jobs_on_both_and_matches_the_serial_run(tmp_path, head):
     from test_suites_ray import SUITE, _rows
 
     from roa_gym.scorecard import Scorecard
@@ -39,7 +46,7 @@ def test_a_suite_on_two_nodes_places_jobs_on_both_and_matches_the_serial_run(tmp
         (tmp_path / sub).mkdir()
         (tmp_path / sub / "tiny.toml").write_text(SUITE)
     run_suite(load_suite(tmp_path / "serial" / "tiny.toml"))
-    with two_nodes() as (cluster, _):
+    with two_nodes(head) as (cluster, _):
         assert len([n for n in ray.nodes() if n["Alive"]]) == 2
         summary = run_suite(load_suite(tmp_path / "cluster" / "tiny.toml"), ray=cluster.address)
         assert "4 evaluated now, 0 remaining, 0 failed" in summary
@@ -48,7 +55,7 @@ def test_a_suite_on_two_nodes_places_jobs_on_both_and_matches_the_serial_run(tmp
         assert _rows(tmp_path / "serial" / "lb.csv") == _rows(tmp_path / "cluster" / "lb.csv")
 
 
-def test_a_node_that_leaves_mid_suite_loses_no_row_and_the_rerun_completes(tmp_path):
+def test_a_node_that_leaves_mid_suite_loses_no_row_and_the_rerun_completes(tmp_path, head):
     # a worker node removed while the suite runs: its jobs are retried elsewhere by Ray or reported failed; the
     # rest finish, the rerun evaluates only what is missing, and the rows end up those of the serial run
     import threading
@@ -61,7 +68,7 @@ def test_a_node_that_leaves_mid_suite_loses_no_row_and_the_rerun_completes(tmp_p
         (tmp_path / sub).mkdir()
         (tmp_path / sub / "tiny.toml").write_text(suite_text)
     run_suite(load_suite(tmp_path / "serial" / "tiny.toml"))
-    with two_nodes() as (cluster, worker):
+    with two_nodes(head) as (cluster, worker):
         lines: list[str] = []
         out: dict = {}
         suite = load_suite(tmp_path / "cluster" / "tiny.toml")
