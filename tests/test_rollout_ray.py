@@ -1,7 +1,7 @@
 """Rollout workers as Ray actors and as a process pool: the same bits as the in-process engine.
 
 Real envs and a real agent (the rl-zoo SAC actor on Pendulum-v1, float32), small batches. Ray is started
-small (2 CPUs, no dashboard) once for the module.
+small (2 CPUs, no dashboard) once for this module and test_suites_ray.py.
 """
 
 from __future__ import annotations
@@ -31,10 +31,10 @@ FIELDS = ("final", "terminated", "diverged", "steps", "returns", "actions")
 
 
 @pytest.fixture(scope="module")
-def local_ray():
-    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
-    yield
-    ray.shutdown()
+def local_ray(request):
+    from test_suites_ray import shared_local_ray
+
+    shared_local_ray(request.config)  # started once for this module and test_suites_ray.py
 
 
 @pytest.fixture(scope="module")
@@ -115,7 +115,7 @@ def _kill_when_busy(pid: int, running: threading.Thread, ticks: int = 30) -> boo
 @pytest.mark.slow
 def test_an_actor_killed_mid_call_is_restarted_and_the_outcome_is_unchanged(local_ray, task):
     x0 = np.random.default_rng(1).uniform([-3.0, -6.0], [3.0, 6.0], size=(48, 2))
-    T = 1000
+    T = 500  # each actor's share is ~1 s of CPU: killed after 0.1 s of it, well inside the call
     one = GymClosedLoop(task, load_policy(SAC, env=task.make_env()), n_envs=16)
     ref = one.simulate(x0, T, delta=task.spec.delta)
     with GymClosedLoop(task, PolicyLoader(load_policy, (SAC,)), n_envs=16, workers=2, backend="ray") as loop:
@@ -123,7 +123,7 @@ def test_an_actor_killed_mid_call_is_restarted_and_the_outcome_is_unchanged(loca
         got = []
         t = threading.Thread(target=lambda: got.append(loop.simulate(x0, T, delta=task.spec.delta)))
         t.start()
-        killed = _kill_when_busy(victim, t)
+        killed = _kill_when_busy(victim, t, ticks=10)
         t.join(timeout=600)
         assert killed, "the actor finished before it could be killed: give it more work"
         assert got, "simulate did not return"
