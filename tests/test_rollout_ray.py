@@ -23,7 +23,9 @@ from roa_gym.rollout import GymClosedLoop, PolicyLoader
 from roa_gym.tasks import load_task
 
 ray = pytest.importorskip("ray")
-pytestmark = pytest.mark.xdist_group("ray")
+# The tests that use Ray share one local Ray (and test_suites_ray.py's): one xdist worker runs them all. The
+# process-pool tests need no Ray, so they stay out of the group and the other worker can take them.
+RAY = pytest.mark.xdist_group("ray")
 
 REPO = Path(__file__).resolve().parents[1]
 SAC = str(REPO / "agents/rl-zoo/sac/Pendulum-v1_1")
@@ -62,27 +64,34 @@ def _same(a, b):
         np.testing.assert_array_equal(getattr(a, name), getattr(b, name), err_msg=name)
 
 
-@pytest.mark.parametrize("actors", [1, 2])
-@pytest.mark.slow
-def test_ray_actors_give_the_in_process_bits(local_ray, task, x0, reference, actors):
+def _ray_bits(loop, x0, reference, actors):
     ro, out, steps, delta = reference
-    with GymClosedLoop(task, PolicyLoader(load_policy, (SAC,)), n_envs=16, workers=actors, backend="ray") as loop:
-        got = loop.rollout(x0, 40, return_trajectories=True)
-        sim = loop.simulate(x0, 40, delta=delta)
-        assert loop.env_steps == steps  # the workers' steps, counted once
-        assert len(set(loop._workers.pids)) == actors and os.getpid() not in loop._workers.pids
-        timing = loop.timing()
-        assert timing["policy_s"] > 0 and timing["env_s"] > 0  # the actors' clocks come back
-        assert timing["render_s"] == 0  # a state task renders no frame
+    got = loop.rollout(x0, 40, return_trajectories=True)
+    sim = loop.simulate(x0, 40, delta=delta)
+    assert loop.env_steps == steps  # the workers' steps, counted once
+    assert len(set(loop._workers.pids)) == actors and os.getpid() not in loop._workers.pids
+    timing = loop.timing()
+    assert timing["policy_s"] > 0 and timing["env_s"] > 0  # the actors' clocks come back
+    assert timing["render_s"] == 0  # a state task renders no frame
     _same(ro, got)
     np.testing.assert_array_equal(out.failed, sim.failed)
     np.testing.assert_array_equal(out.loss, sim.loss)
     assert 0 < out.failed.sum() < len(x0)
 
 
+@RAY
 @pytest.mark.slow
-def test_process_pool_gives_the_in_process_bits(task, x0, reference):
+def test_one_ray_actor_gives_the_in_process_bits(local_ray, task, x0, reference):
+    with GymClosedLoop(task, PolicyLoader(load_policy, (SAC,)), n_envs=16, workers=1, backend="ray") as loop:
+        _ray_bits(loop, x0, reference, 1)
+
+
+@pytest.mark.slow
+def test_process_pool_gives_the_in_process_bits_and_a_killed_worker_is_one_clear_error(task, x0, reference):
+    """The same bits as in this process; then a worker SIGKILLed mid-call fails that call with one clear line,
+    and the next call starts a fresh pool, which gives the same bits again. (One pool start serves both halves.)"""
     ro, out, steps, delta = reference
+    x1 = np.random.default_rng(2).uniform([-3.0, -6.0], [3.0, 6.0], size=(32, 2))
     with GymClosedLoop(task, SAC, n_envs=16, workers=2) as loop:  # a path: loaded in each worker process
         assert loop.backend == "process"
         got = loop.rollout(x0, 40, return_trajectories=True)
@@ -90,8 +99,30 @@ def test_process_pool_gives_the_in_process_bits(task, x0, reference):
         assert loop.env_steps == steps
         pids = loop._workers.pids
         assert len(pids) == 2 and os.getpid() not in pids
-    _same(ro, got)
-    np.testing.assert_array_equal(out.loss, sim.loss)
+        _same(ro, got)
+        np.testing.assert_array_equal(out.loss, sim.loss)
+
+        victim = pids[0]
+        errors = []
+
+        def call():
+            try:
+                loop.simulate(x1, 2000, delta=task.spec.delta)
+            except RolloutWorkerDied as e:
+                errors.append(str(e))
+
+        t = threading.Thread(target=call)
+        t.start()
+        assert _kill_when_busy(victim, t)
+        t.join(timeout=600)
+        assert len(errors) == 1
+        msg = errors[0]
+        assert msg.startswith(f"a rollout worker died (pid {victim}, killed by SIGKILL)") and "\n" not in msg
+        assert "backend='ray'" in msg
+        again = loop.simulate(x0, 40, delta=delta)  # a fresh pool serves the next call, with the same bits
+        assert len(again.failed) == len(x0) and victim not in loop._workers.pids and len(loop._workers.pids) == 2
+        np.testing.assert_array_equal(out.loss, again.loss)
+        np.testing.assert_array_equal(out.failed, again.failed)
 
 
 def _cpu_ticks(pid: int) -> int:
@@ -112,16 +143,21 @@ def _kill_when_busy(pid: int, running: threading.Thread, ticks: int = 30) -> boo
     return False
 
 
+@RAY
 @pytest.mark.slow
-def test_an_actor_killed_mid_call_is_restarted_and_the_outcome_is_unchanged(local_ray, task):
-    x0 = np.random.default_rng(1).uniform([-3.0, -6.0], [3.0, 6.0], size=(48, 2))
+def test_two_ray_actors_give_the_in_process_bits_and_one_killed_mid_call_is_restarted(local_ray, task, x0, reference):
+    """Two actors give the in-process bits; then one SIGKILLed mid-call is restarted (a new process), its share is
+    rerun, and the outcome is that of this process. (One start of the two actors serves both halves.)"""
+    x1 = np.random.default_rng(1).uniform([-3.0, -6.0], [3.0, 6.0], size=(48, 2))
     T = 500  # each actor's share is ~1 s of CPU: killed after 0.1 s of it, well inside the call
     one = GymClosedLoop(task, load_policy(SAC, env=task.make_env()), n_envs=16)
-    ref = one.simulate(x0, T, delta=task.spec.delta)
+    ref = one.simulate(x1, T, delta=task.spec.delta)
     with GymClosedLoop(task, PolicyLoader(load_policy, (SAC,)), n_envs=16, workers=2, backend="ray") as loop:
+        _ray_bits(loop, x0, reference, 2)
+        before = loop.env_steps
         victim = loop._workers.pids[0]
         got = []
-        t = threading.Thread(target=lambda: got.append(loop.simulate(x0, T, delta=task.spec.delta)))
+        t = threading.Thread(target=lambda: got.append(loop.simulate(x1, T, delta=task.spec.delta)))
         t.start()
         killed = _kill_when_busy(victim, t, ticks=10)
         t.join(timeout=600)
@@ -129,37 +165,13 @@ def test_an_actor_killed_mid_call_is_restarted_and_the_outcome_is_unchanged(loca
         assert got, "simulate did not return"
         after = loop._workers.pids
         assert victim not in after and len(after) == 2  # restarted: a new process
-        assert loop.env_steps == one.env_steps  # the share lost with the actor is counted once
+        assert loop.env_steps - before == one.env_steps  # the share lost with the actor is counted once
     np.testing.assert_array_equal(ref.loss, got[0].loss)
     np.testing.assert_array_equal(ref.failed, got[0].failed)
     np.testing.assert_array_equal(ref.final, got[0].final)
 
 
-@pytest.mark.slow
-def test_a_killed_worker_process_is_one_clear_error_and_the_next_call_starts_afresh(task):
-    x0 = np.random.default_rng(2).uniform([-3.0, -6.0], [3.0, 6.0], size=(32, 2))
-    with GymClosedLoop(task, PolicyLoader(load_policy, (SAC,)), n_envs=16, workers=2) as loop:
-        victim = loop._workers.pids[0]
-        errors = []
-
-        def call():
-            try:
-                loop.simulate(x0, 2000, delta=task.spec.delta)
-            except RolloutWorkerDied as e:
-                errors.append(str(e))
-
-        t = threading.Thread(target=call)
-        t.start()
-        assert _kill_when_busy(victim, t)
-        t.join(timeout=600)
-        assert len(errors) == 1
-        msg = errors[0]
-        assert msg.startswith(f"a rollout worker died (pid {victim}, killed by SIGKILL)") and "\n" not in msg
-        assert "backend='ray'" in msg
-        out = loop.simulate(x0[:4], 5, delta=task.spec.delta)  # a fresh pool serves the next call
-        assert len(out.failed) == 4 and victim not in loop._workers.pids
-
-
+@RAY
 @pytest.mark.slow
 def test_fd_estimate_on_ray_matches_in_process(local_ray):
     """An fd-forward estimate (B x (n + 1) rollouts per gradient) through plan_evaluation: the same radius,
@@ -186,6 +198,7 @@ def test_bad_backend_is_a_clear_error(task):
         GymClosedLoop(task, None, workers=2, backend="inline")
 
 
+@RAY
 @pytest.mark.slow
 def test_a_worker_that_cannot_load_its_policy_says_so_at_start(local_ray, task, tmp_path):
     missing = str(tmp_path / "no-such-agent.zip")
@@ -211,6 +224,7 @@ def test_ray_is_imported_only_for_the_ray_backend():
     assert r.stdout.strip() == "False"
 
 
+@RAY
 @pytest.mark.slow
 def test_cli_evaluate_on_ray_actors_writes_the_in_process_radius(local_ray, tmp_path):
     from roa_gym.cli import main
@@ -224,6 +238,7 @@ def test_cli_evaluate_on_ray_actors_writes_the_in_process_radius(local_ray, tmp_
     assert (a.radius, a.r_lo, a.r_hi, a.n_rollouts) == (b.radius, b.r_lo, b.r_hi, b.n_rollouts)
 
 
+@RAY
 @pytest.mark.slow
 def test_a_suite_cell_can_ask_for_ray_workers(local_ray, tmp_path):
     """``backend = "ray"`` in a suite's settings: the rows (keys included) are those of the in-process run."""
