@@ -159,9 +159,11 @@ def test_warm_start_costs_no_more_rollouts_than_cold_on_a_fixed_policy(tmp_path)
 def test_logged_radius_rises_as_the_policy_learns(tmp_path):
     """A real 6k-step SAC run on Pendulum-v1 with the callback's default budget. The untrained policy fails
     at x_e (radius 0); once it balances (by 4500 steps at seed 0), the warm-started estimates climb instead of
-    stopping at the old bracket (they used to log the previous r_hi as 'the whole admissible box')."""
-    model = SAC("MlpPolicy", gym.make("Pendulum-v1"), learning_rate=1e-3, learning_starts=200, batch_size=128,
-                policy_kwargs={"net_arch": [64, 64]}, seed=0, verbose=0)
+    stopping at the old bracket (they used to log the previous r_hi as 'the whole admissible box'). One gradient
+    update every 2 steps at a learning rate of 3e-3 (the updates are what the run costs): measured radii
+    [0, 0, 0.098, 0.122], as [0, 0, 0.125, 0.128] with an update a step at 1e-3, in half the time."""
+    model = SAC("MlpPolicy", gym.make("Pendulum-v1"), learning_rate=3e-3, learning_starts=200, batch_size=128,
+                train_freq=2, policy_kwargs={"net_arch": [64, 64]}, seed=0, verbose=0)
     model.set_logger(configure(str(tmp_path / "log"), ["csv"]))
     cb = ROACallback(lambda pol, grad: pendulum_v1_loop(pol.torch_act), grad="autodiff", eval_freq=1500,
                      budget={"delta": 0.1, "horizon": 200}, verbose=0)
