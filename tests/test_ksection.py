@@ -170,12 +170,23 @@ def test_adaptive_budget_costs_less_on_a_smooth_system_at_the_same_radius():
 def test_a_probe_beating_the_warm_start_escalates_and_the_island_is_still_found():
     # an island of failure off the ray of the first counterexample: cheap levels clear balls the island lies in,
     # the check or a probe finds it, and the full budget takes over
-    from roa_gym.systems.hard import island_loop, island_truth
+    from roa_gym.systems.hard import fails_numpy, island_loop, island_step_numpy, island_truth, polar_scan_radius
 
     loop = island_loop()
-    truth = island_truth()
-    # 10 gradient steps per level (default 20): the same radius, signal and escalation, 70 gradient passes against 108
-    est = estimate_roa(loop, seed=0, steps=10, **NEW)
+    # island_truth()'s scan (2000 rays, radii 0.01, 0.02, ... up to 1.5, then refined) stopped at 0.62: the
+    # coarse points up to 0.62 are the same, a ray whose first failure is beyond 0.62 refines to above 0.62, and
+    # the least refined radius is below it, so the answer is the same float (0.6044904076625048 both ways,
+    # 128700 point rollouts against 307840); if nothing failed below 0.62 the full scan runs
+    def fails(x):  # island_truth()'s failure test: its default map, T = 200, delta = 0.01, bound 1e3
+        return fails_numpy(island_step_numpy, x, 200, 0.01, 1e3)
+
+    truth = polar_scan_radius(fails, 0.62)
+    if truth >= 0.62:
+        truth = island_truth()
+    # 10 gradient steps per level (default 20): the same radius, signal and escalation, 70 gradient passes against
+    # 108; n_check 200 (default 1000; the cheap check draws 20, not 100): the same radius 0.6037739426775632, signal
+    # (flat-loss) and escalation, 1369 rollouts against 2169
+    est = estimate_roa(loop, seed=0, steps=10, n_check=200, **NEW)
     assert est.radius <= truth * 1.005 and est.radius >= 0.95 * truth
     assert est.signals and all(name in SIGNALS for name, _ in est.signals)
     assert est.profile["budget"] == "full" and est.check_n == est.n_check
