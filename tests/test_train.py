@@ -415,7 +415,7 @@ def test_the_state_head_teaches_the_encoder_to_read_the_state_off_frames_it_has_
     student = make_student(envs[0])
     head = StateHead(50, st.spec.xe, states[train_i].std(0) + 1e-3)
     before = state_readout(student, head, frames[test_i], states[test_i])
-    fit(student, frames[train_i], labels[train_i], epochs=8, rng=rng, states=states[train_i], state_head=head,
+    fit(student, frames[train_i], labels[train_i], epochs=5, rng=rng, states=states[train_i], state_head=head,
         state_weight=1.0)
     after = state_readout(student, head, frames[test_i], states[test_i])
     assert before[0] < 0.2 and after[0] > 0.6, (before, after)
