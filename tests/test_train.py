@@ -519,7 +519,7 @@ def test_checkpoints_keep_the_latest_and_a_resumed_run_finishes_the_budget(tmp_p
     from roa_gym.train import latest_checkpoint
 
     out = tmp_path / "agent"
-    ov = {"hyperparams": {"learning_starts": 100}, "train": {"n_eval_episodes": 1, "checkpoint_freq": 100}}
+    ov = {"hyperparams": {"learning_starts": 250}, "train": {"n_eval_episodes": 1, "checkpoint_freq": 100}}
     train("sac-pendulum-yin-state", total_timesteps=300, out_dir=out, verbose=0, overrides=ov)
     ckpt = out / "logs" / "checkpoints"
     info = latest_checkpoint(ckpt)
