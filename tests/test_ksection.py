@@ -26,8 +26,11 @@ NEW = dict(budget="adaptive", accelerate=True)
 def test_ksection_and_bisection_give_the_same_bracket_on_the_cubic(n, seed, grad):
     s = CubicSystem.random(n, seed=seed)
     rtol = 5e-3
-    bis = estimate_roa(s.closed_loop(), grad=grad, ksection=1, n_check=0, rtol=rtol, seed=seed, **NEW)
-    kse = estimate_roa(s.closed_loop(), grad=grad, ksection=5, n_check=0, rtol=rtol, seed=seed, **NEW)
+    # 10 gradient steps per level (default 20): the same radii and levels (6 vs 5 at n = 2, 11 vs 6 at n = 5) in
+    # all four cases; bisection + k-section rollouts 4658 -> 3269 (n = 2 fd-forward), 11120 -> 6482 (n = 5
+    # fd-forward), gradient passes 126 -> 80 (n = 5 autodiff), 67 both ways at n = 2 autodiff
+    bis = estimate_roa(s.closed_loop(), grad=grad, ksection=1, n_check=0, rtol=rtol, seed=seed, steps=10, **NEW)
+    kse = estimate_roa(s.closed_loop(), grad=grad, ksection=5, n_check=0, rtol=rtol, seed=seed, steps=10, **NEW)
     assert kse.profile["radii_per_pass"].get("5", 0) >= 1  # five radii per pass did run
     for e in (bis, kse):
         assert e.r_hi - e.r_lo <= rtol * e.r_hi
@@ -159,8 +162,10 @@ def test_extension_only_where_the_climb_can_reach_the_threshold():
 @pytest.mark.slow
 def test_adaptive_budget_costs_less_on_a_smooth_system_at_the_same_radius():
     s = CubicSystem.random(10, seed=0)
-    full = estimate_roa(s.closed_loop(), **LEGACY)
-    cheap = estimate_roa(s.closed_loop(), **NEW)
+    # 10 gradient steps per level (default 20) in both: the same radius (0.72549542978721, to 1e-16) and cheap
+    # budget; rollouts 1776 full against 749 cheap (1895 against 855 at 20), gradient passes 50 + 50 against 80 + 94
+    full = estimate_roa(s.closed_loop(), steps=10, **LEGACY)
+    cheap = estimate_roa(s.closed_loop(), steps=10, **NEW)
     assert not cheap.signals and cheap.profile["budget"].startswith("cheap") and cheap.check_n == 100
     assert abs(cheap.radius - full.radius) <= 2 * full.rtol * s.r_star
     assert cheap.n_rollouts < full.n_rollouts / 2
@@ -196,8 +201,10 @@ def test_a_probe_beating_the_warm_start_escalates_and_the_island_is_still_found(
 def test_narrow_cone_and_saddle_still_found_under_the_adaptive_budget():
     from roa_gym.systems.hard import narrow_cone_loop, narrow_cone_truth, saddle_manifold_loop, saddle_manifold_truth
 
+    # 10 gradient steps per level (default 20): the same radii (0.4961574679972583 and 0.8652388301850571) and
+    # budget ("cheap, confirmed at the full budget"); gradient passes 32 -> 30 (cone) and 77 -> 50 (saddle)
     for loop, truth in ((narrow_cone_loop(), narrow_cone_truth()), (saddle_manifold_loop(), saddle_manifold_truth())):
-        est = estimate_roa(loop, seed=0, **NEW)
+        est = estimate_roa(loop, seed=0, steps=10, **NEW)
         assert 0.95 * truth <= est.radius <= 1.005 * truth, (loop, est.radius, truth)
 
 
