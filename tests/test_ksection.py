@@ -188,10 +188,10 @@ def test_a_probe_beating_the_warm_start_escalates_and_the_island_is_still_found(
     truth = polar_scan_radius(fails, 0.62)
     if truth >= 0.62:
         truth = island_truth()
-    # 10 gradient steps per level (default 20): the same radius, signal and escalation, 70 gradient passes against
-    # 108; n_check 200 (default 1000; the cheap check draws 20, not 100): the same radius 0.6037739426775632, signal
-    # (flat-loss) and escalation, 1369 rollouts against 2169
-    est = estimate_roa(loop, seed=0, steps=10, n_check=200, **NEW)
+    # 5 gradient steps per level (default 20) and n_check 200 (default 1000; the cheap check draws 20, not 100): the
+    # same radius 0.6037739426775632, signal (flat-loss) and escalation as at 20 or 10 steps and n_check 1000;
+    # 35 gradient passes and 927 rollouts against 108 / 70 passes and 2169 rollouts at (20 or 10, 1000)
+    est = estimate_roa(loop, seed=0, steps=5, n_check=200, **NEW)
     assert est.radius <= truth * 1.005 and est.radius >= 0.95 * truth
     assert est.signals and all(name in SIGNALS for name, _ in est.signals)
     assert est.profile["budget"] == "full" and est.check_n == est.n_check

@@ -177,8 +177,10 @@ def test_same_seed_same_estimate_and_dict_round_trip():
 @pytest.mark.slow
 def test_warm_start_from_previous_estimate_is_cheaper():
     sys = CubicSystem.random(20, seed=4)
-    cold = estimate_roa(sys.closed_loop(), seed=0, n_check=0)
-    warm = estimate_roa(sys.closed_loop(), seed=1, n_check=0, warm_start=cold)
+    # 10 gradient steps per level (default 20): the same radii (r/r* = 0.99967 cold and warm), rollouts 824 cold
+    # against 140 warm (984 against 200 at 20), gradient passes 52 + 10 against 82 + 20
+    cold = estimate_roa(sys.closed_loop(), seed=0, n_check=0, steps=10)
+    warm = estimate_roa(sys.closed_loop(), seed=1, n_check=0, warm_start=cold, steps=10)
     assert warm.radius / sys.r_star == pytest.approx(1.0, abs=0.01)
     assert warm.n_rollouts < cold.n_rollouts
 
