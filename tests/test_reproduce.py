@@ -85,6 +85,15 @@ def test_quick_subset_table_figures_and_merge(tmp_path, monkeypatch, capsys):
     small = {"restarts": 0, "steps": 2, "rtol": 0.25, "n_check": 0, "probes": 2, "patience": 1, "invariant": False}
     monkeypatch.setitem(reproduce.BUDGETS["cartpole-double"], "quick",
                         {"state": small, "pixels": {**small, "max_levels": 1}})
+    # yin-l2 keeps its 121^2 grid truth (the figure title says so) and is checked against it to 5%: a PGD budget
+    # below --quick's (one restart of 6 steps, rtol 2e-2, 50 check points, no invariant-set search) still brackets
+    # the radius to 2%; convergence keeps every T and checks the first iterate, so 5 iterations, not 25
+    monkeypatch.setitem(reproduce.BUDGETS["yin-l2"], "quick", {
+        **reproduce.BUDGETS["yin-l2"]["quick"],
+        "estimate": {"restarts": 1, "steps": 6, "rtol": 2e-2, "n_check": 50, "invariant": False}})
+    monkeypatch.setitem(reproduce.BUDGETS["convergence"], "quick",
+                        {**reproduce.BUDGETS["convergence"]["quick"], "steps": 5})
+    conv_steps = reproduce.BUDGETS["convergence"]["quick"]["steps"]
     out = tmp_path / "paper"
     payload = reproduce.run_reproduction(quick=True, only=["yin-l2", "cartpole-double", "convergence"], out=out)
     md = (out / "results" / "paper.md").read_text()
@@ -105,7 +114,7 @@ def test_quick_subset_table_figures_and_merge(tmp_path, monkeypatch, capsys):
     assert [len(data["rows"][k]["figures"]) for k in data["rows"]] == [1, 0, 1]
     # a quick run's figures say so in their titles, with the grid truth's size where there is one
     assert "quick budget; grid truth 121x121" in titles["fig3-left-yin.png"]
-    assert "quick budget: 25 iterations" in titles["appendix-b-convergence-yin.png"]
+    assert f"quick budget: {conv_steps} iterations" in titles["appendix-b-convergence-yin.png"]
     # the header: when, where, which budget, how to regenerate
     run = data["runs"][-1]
     assert run["mode"] == "quick" and run["cpus"] == os.cpu_count() and run["finished"]
