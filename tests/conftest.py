@@ -5,6 +5,7 @@ import os
 os.environ.setdefault("MUJOCO_GL", "egl")
 os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
 
+import dataclasses  # noqa: E402
 import pathlib  # noqa: E402
 
 import pytest  # noqa: E402
@@ -53,6 +54,16 @@ def _roa_gym_logger_restored():
     logger.handlers[:] = handlers
     logger.setLevel(level)
     logger.propagate = propagate
+
+
+@dataclasses.dataclass
+class Run:
+    """What a ``roa-gym`` run left, in process or in a subprocess (tests/test_cli.py, tests/test_reliability.py): its
+    exit status and what it printed."""
+
+    returncode: int
+    stdout: str
+    stderr: str
 
 
 @pytest.fixture

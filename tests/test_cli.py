@@ -8,7 +8,6 @@ warning or traceback printed on the way)."""
 
 from __future__ import annotations
 
-import dataclasses
 import json
 import os
 import shutil
@@ -20,6 +19,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import Run
 
 from roa_gym.leaderboard import COLUMNS, Leaderboard
 from roa_gym.scorecard import Scorecard
@@ -37,15 +37,6 @@ def roa_gym(*args: str, cwd: Path | None = None, timeout: float = 300) -> subpro
     env = dict(os.environ, MUJOCO_GL="egl", PYOPENGL_PLATFORM="egl")
     env.pop("ROA_GYM_DEBUG", None)
     return subprocess.run([*cmd, *args], cwd=cwd or REPO, capture_output=True, text=True, timeout=timeout, env=env)
-
-
-@dataclasses.dataclass
-class Run:
-    """What a ``roa-gym`` run left: its exit status and what it printed."""
-
-    returncode: int
-    stdout: str
-    stderr: str
 
 
 @pytest.fixture

@@ -10,7 +10,6 @@ of its own: one killed (SIGKILL, SIGTERM), one that holds a claim or a lock whil
 
 from __future__ import annotations
 
-import dataclasses
 import os
 import shutil
 import signal
@@ -23,6 +22,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import Run
 
 import roa_gym  # noqa: E402
 from roa_gym.errors import LeaderboardError, PolicyLoadError, SpecError
@@ -41,15 +41,6 @@ def _row(i: int, **kw) -> dict:
          "delta": 0.01, "radius": 0.1 * i, "r_lo": 0.1 * i, "r_hi": 0.1 * i + 0.01, "seed": 0}
     r.update(kw)
     return r
-
-
-@dataclasses.dataclass
-class Run:
-    """What a ``roa-gym`` run left: its exit status and what it printed."""
-
-    returncode: int
-    stdout: str
-    stderr: str
 
 
 @pytest.fixture
