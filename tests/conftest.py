@@ -66,6 +66,19 @@ class Run:
     stderr: str
 
 
+def run_main(args, capsys) -> Run:
+    """``roa-gym ARGS`` through ``main()`` (what the console script calls) in this process, its output captured by
+    ``capsys``; argparse's errors exit with status 2."""
+    from roa_gym.cli import main
+
+    try:
+        rc = main(list(args))
+    except SystemExit as e:
+        rc = e.code
+    captured = capsys.readouterr()
+    return Run(rc, captured.out, captured.err)
+
+
 @pytest.fixture
 def repo() -> pathlib.Path:
     """The repository root."""

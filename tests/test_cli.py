@@ -19,7 +19,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import Run
+from conftest import Run, run_main
 
 from roa_gym.leaderboard import COLUMNS, Leaderboard
 from roa_gym.scorecard import Scorecard
@@ -48,7 +48,7 @@ def cli(capsys, monkeypatch):
 
     def run(*args: str, cwd: Path | None = None) -> Run:
         monkeypatch.chdir(cwd or REPO)
-        return Run(*_main_in_process(args, capsys))
+        return run_main(args, capsys)
 
     return run
 
@@ -126,18 +126,6 @@ BAD = {
 }
 
 
-def _main_in_process(args, capsys) -> tuple[int, str, str]:
-    """``roa-gym ARGS`` in this process: (exit status, stdout, stderr); argparse's errors exit with status 2."""
-    from roa_gym.cli import main
-
-    try:
-        rc = main(list(args))
-    except SystemExit as e:
-        rc = e.code
-    captured = capsys.readouterr()
-    return rc, captured.out, captured.err
-
-
 @pytest.mark.parametrize("case", list(BAD))
 def test_bad_input_is_one_line_and_writes_nothing(case, csvs, tmp_path, monkeypatch, capsys):
     """Each bad input's message, through main() in this process; the first case also as a user runs it (a
@@ -149,11 +137,10 @@ def test_bad_input_is_one_line_and_writes_nothing(case, csvs, tmp_path, monkeypa
     argv = ["evaluate", *args, "--leaderboard", str(good), "--out", str(out), "--quiet"]
     monkeypatch.chdir(tmp_path)
     monkeypatch.delenv("ROA_GYM_DEBUG", raising=False)
-    runs = [_main_in_process(argv, capsys)]
+    runs = [run_main(argv, capsys)]
     if case == next(iter(BAD)):
-        r = roa_gym(*argv, cwd=tmp_path)
-        runs.append((r.returncode, r.stdout, r.stderr))
-    for rc, stdout, stderr in runs:
+        runs.append(roa_gym(*argv, cwd=tmp_path))
+    for rc, stdout, stderr in ((r.returncode, r.stdout, r.stderr) for r in runs):
         assert rc == 2, (stdout, stderr)
         lines = stderr.strip().splitlines()
         assert len(lines) == 1, stderr

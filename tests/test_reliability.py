@@ -22,7 +22,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import Run
+from conftest import Run, run_main
 
 import roa_gym  # noqa: E402
 from roa_gym.errors import LeaderboardError, PolicyLoadError, SpecError
@@ -50,8 +50,6 @@ def cli(capsys, monkeypatch):
     afterwards (``--threads`` sets it for the process)."""
     import torch
 
-    from roa_gym.cli import main
-
     monkeypatch.delenv("ROA_GYM_DEBUG", raising=False)
     threads = torch.get_num_threads()
 
@@ -65,14 +63,10 @@ def cli(capsys, monkeypatch):
         old = signal.signal(signal.SIGALRM, too_long)
         signal.setitimer(signal.ITIMER_REAL, timeout)
         try:
-            rc = main(list(args))
-        except SystemExit as e:
-            rc = e.code
+            return run_main(args, capsys)
         finally:
             signal.setitimer(signal.ITIMER_REAL, 0)
             signal.signal(signal.SIGALRM, old)
-        captured = capsys.readouterr()
-        return Run(rc, captured.out, captured.err)
 
     yield run
     torch.set_num_threads(threads)
