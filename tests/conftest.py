@@ -79,6 +79,18 @@ def run_main(args, capsys) -> Run:
     return Run(rc, captured.out, captured.err)
 
 
+@pytest.fixture(scope="module")
+def local_ray(request):
+    """A small local Ray (2 CPUs, no dashboard) for this process, started once and shared by the modules of the
+    "ray" xdist group (test_rollout_ray.py, test_suites_ray.py: one worker): each ray.init costs seconds. It stays up
+    to the end of the session (test_ray_cluster.py shuts it down for its own cluster; the next module starts it
+    again)."""
+    ray = pytest.importorskip("ray")
+    if not ray.is_initialized():
+        ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
+        request.config.add_cleanup(ray.shutdown)
+
+
 @pytest.fixture
 def repo() -> pathlib.Path:
     """The repository root."""

@@ -32,12 +32,6 @@ SAC = str(REPO / "agents/rl-zoo/sac/Pendulum-v1_1")
 FIELDS = ("final", "terminated", "diverged", "steps", "returns", "actions")
 
 
-@pytest.fixture(scope="module")
-def local_ray(request):
-    from test_suites_ray import shared_local_ray
-
-    shared_local_ray(request.config)  # started once for this module and test_suites_ray.py
-
 
 @pytest.fixture(scope="module")
 def task():

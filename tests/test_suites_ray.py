@@ -38,21 +38,6 @@ horizon = 40
 """
 
 
-def shared_local_ray(config) -> None:
-    """A small local Ray (2 CPUs, no dashboard) for this process, started once and shared by the modules of the
-    "ray" xdist group (this one and test_rollout_ray.py, on one worker): each ray.init costs seconds. It stays up
-    to the end of the session (test_ray_cluster.py shuts it down for its own cluster; the next module starts it
-    again)."""
-    if not ray.is_initialized():
-        ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
-        config.add_cleanup(ray.shutdown)
-
-
-@pytest.fixture(scope="module")
-def local_ray(request):
-    shared_local_ray(request.config)
-
-
 def _rows(path):
     return {r["key"]: (r["radius"], r["r_lo"], r["r_hi"], r["n_rollouts"]) for r in Leaderboard(path).rows()}
 
