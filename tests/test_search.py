@@ -9,7 +9,7 @@ import scipy.linalg
 
 from roa_gym.search import ROAEstimate, clopper_pearson_upper, estimate_roa
 from roa_gym.specs import wrap_angle
-from roa_gym.systems import CubicSystem, linear_loop, yin_pendulum_loop
+from roa_gym.systems import YIN_LMI_P, CubicSystem, linear_loop, yin_pendulum_loop
 from roa_gym.systems.pendulum import yin_plant_step, yin_weights
 
 CUBIC_N = [2, 5, 10, 20, 50, 100]
@@ -46,6 +46,13 @@ def test_cubic_radius_within_one_percent(n, grad):
     assert np.all(np.abs(ratios - 1) <= 0.01), ratios
 
 
+#: a sublevel set of Yin et al.'s Lyapunov function V(x) = x^T P x (``YIN_LMI_P``) on which the closed loop is
+#: contracting and which lies inside the delta = 0.1 ball: on a 1001^2 grid of it, max V(f(x)) / V(x) = 0.993 and
+#: max |x|^2 = 0.096 (|theta| < 0.31, so the angle's wrap is the identity there). A rollout that enters it stays
+#: there and ends within delta at any later T, so the grid truth stops rolling it out.
+V_IN = 0.12
+
+
 def _yin_grid_inscribed_radius(T=500, delta=0.1, block=10):
     """Largest l2 ball free of failures on a dense polar grid (coarse grid, then refined along each ray).
 
@@ -56,18 +63,26 @@ def _yin_grid_inscribed_radius(T=500, delta=0.1, block=10):
     finest point is R0 + h/20), and the rays that fail at R0 refine to at most R0, so the least refined radius is
     one of theirs. The same grid answer as rolling out all 360 x 240 points, for about half of them. The rollouts
     are float64 torch (the same map as numpy, about twice as fast on one thread; the same answer at T = 100 and
-    500)."""
+    500), and a row is dropped once it enters {V <= V_IN} (checked every 10 steps; half of them do within 33)."""
     import torch
 
     W1, W2, W3 = (torch.as_tensor(W) for W in yin_weights())
 
+    P = torch.as_tensor(YIN_LMI_P, dtype=torch.float64)
+
     def fails(x):
         x = torch.as_tensor(x)
-        for _ in range(T):
+        out = np.zeros(len(x), bool)
+        live = np.arange(len(x))
+        for t in range(T):
             x = yin_plant_step(x, torch.tanh(torch.tanh(x @ W1.T) @ W2.T) @ W3.T)
+            if t % 10 == 9:  # rows inside {V <= V_IN} stay there, within delta: they pass
+                keep = (((x @ P) * x).sum(1) > V_IN).numpy()
+                x, live = x[keep], live[keep]
         x = x.numpy()
         d0 = wrap_angle(x[:, 0])
-        return ~np.isfinite(x).all(1) | (d0**2 + x[:, 1] ** 2 > delta)
+        out[live] = ~np.isfinite(x).all(1) | (d0**2 + x[:, 1] ** 2 > delta)
+        return out
 
     ang = np.linspace(0, 2 * np.pi, 360, endpoint=False)
     u = np.stack([np.cos(ang), np.sin(ang)], 1)
@@ -105,7 +120,7 @@ def test_yin_pendulum_matches_grid_truth():
 @pytest.mark.slow
 def test_yin_pendulum_lmi_ellipse():
     """The LMI ellipse x^T P x <= 1 is an inner estimate, so in C = P^(1/2) coordinates the PGD radius is >= 1."""
-    P = np.array([[2.7358, 0.5736], [0.5736, 1.4734]])
+    P = np.asarray(YIN_LMI_P, dtype=float)
     C = scipy.linalg.sqrtm(P).real
     est = estimate_roa(yin_pendulum_loop(), C=C, horizon=500, delta=0.1, grad="fd-forward", seed=0, n_check=500)
     assert est.radius >= 1.0
