@@ -157,17 +157,18 @@ def test_warm_start_costs_no_more_rollouts_than_cold_on_a_fixed_policy(tmp_path)
 
 @pytest.mark.slow
 def test_logged_radius_rises_as_the_policy_learns(tmp_path):
-    """A real 6k-step SAC run on Pendulum-v1 with the callback's default budget. The untrained policy fails
-    at x_e (radius 0); once it balances (by 4500 steps at seed 0), the warm-started estimates climb instead of
-    stopping at the old bracket (they used to log the previous r_hi as 'the whole admissible box'). One gradient
-    update every 2 steps at a learning rate of 3e-3 (the updates are what the run costs): measured radii
-    [0, 0, 0.098, 0.122], as [0, 0, 0.125, 0.128] with an update a step at 1e-3, in half the time."""
+    """A real 4k-step SAC run on Pendulum-v1 with the callback's default budget. The untrained policy fails
+    at x_e (radius 0); once it balances (by 3000 steps at seed 0), the warm-started estimates climb instead of
+    stopping at the old bracket (they used to log the previous r_hi as 'the whole admissible box'). A [32, 32] net,
+    one gradient update every 2 steps at a learning rate of 3e-3 (the updates are what the run costs): measured
+    radii [0, 0, 0.0748, 0.0787]; [0, 0, 0.098, 0.122] with a [64, 64] net over 6k steps (2900 updates of the
+    larger net against 1900)."""
     model = SAC("MlpPolicy", gym.make("Pendulum-v1"), learning_rate=3e-3, learning_starts=200, batch_size=128,
-                train_freq=2, policy_kwargs={"net_arch": [64, 64]}, seed=0, verbose=0)
+                train_freq=2, policy_kwargs={"net_arch": [32, 32]}, seed=0, verbose=0)
     model.set_logger(configure(str(tmp_path / "log"), ["csv"]))
-    cb = ROACallback(lambda pol, grad: pendulum_v1_loop(pol.torch_act), grad="autodiff", eval_freq=1500,
+    cb = ROACallback(lambda pol, grad: pendulum_v1_loop(pol.torch_act), grad="autodiff", eval_freq=1000,
                      budget={"delta": 0.1, "horizon": 200}, verbose=0)
-    model.learn(6000, callback=cb)
+    model.learn(4000, callback=cb)
     radii = pd.read_csv(tmp_path / "log" / "progress.csv").dropna(subset=["roa/radius"])["roa/radius"].tolist()
     assert len(radii) == 4 and cb.history.column("warm").tolist() == [False, True, True, True]
     assert radii[0] == 0.0 and "equilibrium-fails" in cb.estimates[0].flags
