@@ -351,7 +351,10 @@ def test_stateful_policy_sees_a_fixed_batch():
 
 
 # ---- the estimator end to end, one env of each family ------------------------------------------------
-FD_BUDGET = dict(grad="fd-forward", restarts=1, steps=3, rtol=0.05, n_check=50)
+# The gradient attack alone: no probes (the default's 32 random points a level, each a full rollout) and no line
+# search; both are estimator features with tests of their own (test_search, test_attack), and without them every
+# level's failure is found by the fd gradient steps or their starts.
+FD_BUDGET = dict(grad="fd-forward", restarts=1, steps=3, rtol=0.05, n_check=50, probes=0, line_points=0)
 
 
 def _check_estimate(est, loop) -> None:
@@ -403,11 +406,14 @@ class DmCartpoleLQR:
     ("cartpole-balance-state", DmCartpoleLQR, 150),      # dm_control through shimmy
 ])
 def test_estimator_through_each_env_family(task, controller, horizon):
+    """8 copies, not 32: a dm_control copy costs ~85 ms to build and the check's 50 rows would build 32 (the chunks give
+    the same bits, test_chunking_matches_one_big_pool); the invariant-set search with 8 Newton starts a period, not 32
+    (its 1-step rollouts each reset a copy, 5.8 of the dm_control estimate's 10 s)."""
     from roa_gym.search import estimate_roa
     from roa_gym.tasks import load_task
 
-    loop = GymClosedLoop(load_task(task), controller(), n_envs=32)
-    est = estimate_roa(loop, horizon=horizon, **FD_BUDGET)
+    loop = GymClosedLoop(load_task(task), controller(), n_envs=8)
+    est = estimate_roa(loop, horizon=horizon, invariant={"newton_starts": 8}, **FD_BUDGET)
     _check_estimate(est, loop)
 
 
@@ -426,16 +432,26 @@ class YinNumpyController:
 
 @pytest.mark.slow
 def test_estimator_own_env_yin_fd_matches_autodiff():
-    """fd through the gym env and autodiff through the torch model find the same radius (same budgets)."""
+    """fd through the gym env and autodiff through the torch model find the same radius (same budgets), and their
+    attacks see the same gradients.
+
+    Both at T = 250, half the task's 500: the comparison needs the same T on both sides, not the task's; at T = 250 the
+    levels' gradient norms are 0.014 and 0.13 (at T = 500, 4e-5 and 4e-4, where fd-forward sits near its noise floor).
+    Measured: the largest gradient norm of each level agrees to 5e-5 (relative); an fd step of eps = 1e-2 instead
+    of 1e-4 puts it 5% and 16% off (the radius alone does not see it: the levels' failures come from their starts).
+    """
     from roa_gym.search import estimate_roa
     from roa_gym.tasks import load_task
 
     task = load_task("pendulum-yin-state")
     loop = GymClosedLoop(task, YinNumpyController(), n_envs=32)
-    est_fd = estimate_roa(loop, **FD_BUDGET)
-    est_ad = estimate_roa(task.torch_loop(), **{**FD_BUDGET, "grad": "autodiff"})
+    est_fd = estimate_roa(loop, horizon=250, **FD_BUDGET)
+    est_ad = estimate_roa(task.torch_loop(), horizon=250, **{**FD_BUDGET, "grad": "autodiff"})
     _check_estimate(est_fd, loop)
     assert abs(est_fd.radius - est_ad.radius) <= 0.05 * est_ad.radius
+    g_fd, g_ad = ([lv.grad_max for lv in e.history if lv.iterations] for e in (est_fd, est_ad))
+    assert len(g_fd) == len(g_ad) >= 1 and min(g_ad) > 1e-3
+    np.testing.assert_allclose(g_fd, g_ad, rtol=1e-3)
     assert est_fd.counterexample is not None
     x = np.array([est_fd.counterexample])
     model = task.torch_loop()
@@ -487,8 +503,10 @@ def test_estimator_pixel_task_with_frame_stack():
     """The estimator on pendulum-yin-pixels (84x84, 3 frames) with a controller that acts from pixels only.
 
     Its radius is close to the radius of the same PD law on the true state (torch model, autodiff).
-    Rendering costs ~10 ms per frame here, so the budget is tiny (T = 40, one restart, 2 steps, rtol 0.25, 4 probes
-    a level where the default's 32 each render a full rollout, no invariant-set search).
+    Rendering costs ~5-10 ms per frame here, so the budget is tiny (T = 40, rtol 0.25, 2 fd steps a level from the
+    warm start alone: no random restarts beside it and no probes, where each start costs its fd rollouts and each
+    probe a full one; no invariant-set search): the estimate renders 840 frames (with one restart and 4 probes a
+    level it rendered 1840 for the same bracket, 0.69 there, 0.77 here, within 30% of the state PD's either way).
     """
     from roa_gym.search import estimate_roa
     from roa_gym.systems import yin_pendulum_loop
@@ -501,7 +519,7 @@ def test_estimator_pixel_task_with_frame_stack():
     x0 = np.array([[0.4, 0.0], [-0.3, 1.0], [2.5, 0.0]])
     ro = loop.rollout(x0, 40)
     assert task.spec.loss(ro.final)[:2].max() < 1e-2 and task.spec.loss(ro.final)[2] > 1.0  # real control
-    budget = dict(grad="fd-forward", restarts=1, steps=2, rtol=0.25, n_check=8, horizon=40, r_max=1.5, probes=4,
+    budget = dict(grad="fd-forward", restarts=0, steps=2, rtol=0.25, n_check=8, horizon=40, r_max=1.5, probes=0,
                   invariant=False)
     est = estimate_roa(loop, **budget)
     assert 0 < est.radius < 1.5 and est.check_failures <= 1 and est.counterexample is not None
