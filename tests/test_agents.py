@@ -17,6 +17,12 @@ EXPECTED = {"yin-nn-controller", "sac-pendulum-yin-state", "sac-cartpole-balance
             "sac-drq-pendulum-yin-pixels", "distill-cartpole-double-pixels"}
 
 
+#: policy rows per call in the pixel rollouts below: 4, not the loop's default 16 for images. Every shipped policy gives
+#: the same bits in any block of 4 rows or more (roa_gym.rollout's note; measured for these rollouts: the same final
+#: states and losses as with 16), and a 16-row CNN call costs 10-15 ms a step where 4 rows cost 3.5 ms.
+PIXEL_ACT_BATCH = 4
+
+
 def _stab_params():
     return [pytest.param(b, id=b.name) for b in BUNDLES]
 
@@ -128,7 +134,8 @@ def test_agent_stabilises_near_the_equilibrium(folder):
     z *= 0.02 / np.linalg.norm(z, axis=1, keepdims=True)  # 2% of the C-scaled box around x_e (radii: agents.md)
     C = spec.check_C(None)
     x0 = spec.xe + np.linalg.solve(C, z.T).T
-    with GymClosedLoop(task, policy, n_envs=len(x0)) as loop:
+    act_batch = PIXEL_ACT_BATCH if task.obs == "pixels" else "auto"
+    with GymClosedLoop(task, policy, n_envs=len(x0), act_batch=act_batch) as loop:
         out = loop.simulate(x0, spec.horizon, delta=spec.delta)
     assert not out.failed.any(), f"losses {out.loss} > delta {spec.delta} from x0 = {x0.tolist()}"
 
@@ -138,8 +145,9 @@ def test_the_reinforcement_learned_pixel_pendulum_stabilises_from_the_tasks_rese
     """The issue's bar for the SAC pixel pendulum: from the Yin env's own resets ([-1, 1]^2), not only near x_e, the
     closed loop ends within delta, as its state-observation counterpart's does. Of 8 uniform starts (seed 0) the
     state SAC agent holds all 8, the distilled student 7 (it loses (-0.92, -0.97)); the pixel-critic SAC-DrQ
-    checkpoint this one replaced (cpu-run-20k/) held none of 16 such starts. The test rolls out the first 4 of those
-    8 (every frame rendered, 500 steps), (-0.92, -0.97) among them."""
+    checkpoint this one replaced (cpu-run-20k/) held none of 16 such starts. The test rolls out the first 2 of those
+    8 (every frame rendered, 500 steps), (-0.92, -0.97) the second: the one start of them that tells this agent from
+    the distilled student (the first 4 all ended within delta, losses 0.031, 0.008, 0.032, 0.032 of 0.1)."""
     from roa_gym.policies import load_policy
     from roa_gym.rollout import GymClosedLoop
     from roa_gym.tasks import load_task
@@ -147,9 +155,9 @@ def test_the_reinforcement_learned_pixel_pendulum_stabilises_from_the_tasks_rese
     folder = REPO / "agents" / "sac-drq-pendulum-yin-pixels"
     assert "reinforcement learning" in _card(folder)["training"]["path"]
     task = load_task("pendulum-yin-pixels")
-    x0 = np.random.default_rng(0).uniform(-1, 1, size=(8, 2))[:4]
+    x0 = np.random.default_rng(0).uniform(-1, 1, size=(8, 2))[:2]
     assert np.allclose(x0[1], [-0.92, -0.97], atol=5e-3)  # the start the distilled student loses is one of them
-    with GymClosedLoop(task, load_policy(folder), n_envs=4) as loop:
+    with GymClosedLoop(task, load_policy(folder), n_envs=len(x0), act_batch=PIXEL_ACT_BATCH) as loop:
         out = loop.simulate(x0, task.spec.horizon, delta=task.spec.delta)
     assert not out.failed.any(), f"losses {out.loss} > delta {task.spec.delta} from x0 = {x0.tolist()}"
 
