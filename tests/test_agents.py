@@ -145,9 +145,8 @@ def test_the_reinforcement_learned_pixel_pendulum_stabilises_from_the_tasks_rese
     """The issue's bar for the SAC pixel pendulum: from the Yin env's own resets ([-1, 1]^2), not only near x_e, the
     closed loop ends within delta, as its state-observation counterpart's does. Of 8 uniform starts (seed 0) the
     state SAC agent holds all 8, the distilled student 7 (it loses (-0.92, -0.97)); the pixel-critic SAC-DrQ
-    checkpoint this one replaced (cpu-run-20k/) held none of 16 such starts. The test rolls out the first 2 of those
-    8 (every frame rendered, 500 steps), (-0.92, -0.97) the second: the one start of them that tells this agent from
-    the distilled student (the first 4 all ended within delta, losses 0.031, 0.008, 0.032, 0.032 of 0.1)."""
+    checkpoint this one replaced (cpu-run-20k/) held none of 16 such starts. The test rolls out the first 4 of those
+    8 (every frame rendered, 500 steps; one 4-row policy call a step), (-0.92, -0.97) among them."""
     from roa_gym.policies import load_policy
     from roa_gym.rollout import GymClosedLoop
     from roa_gym.tasks import load_task
@@ -155,7 +154,7 @@ def test_the_reinforcement_learned_pixel_pendulum_stabilises_from_the_tasks_rese
     folder = REPO / "agents" / "sac-drq-pendulum-yin-pixels"
     assert "reinforcement learning" in _card(folder)["training"]["path"]
     task = load_task("pendulum-yin-pixels")
-    x0 = np.random.default_rng(0).uniform(-1, 1, size=(8, 2))[:2]
+    x0 = np.random.default_rng(0).uniform(-1, 1, size=(8, 2))[:4]
     assert np.allclose(x0[1], [-0.92, -0.97], atol=5e-3)  # the start the distilled student loses is one of them
     with GymClosedLoop(task, load_policy(folder), n_envs=len(x0), act_batch=PIXEL_ACT_BATCH) as loop:
         out = loop.simulate(x0, task.spec.horizon, delta=task.spec.delta)
