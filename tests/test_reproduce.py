@@ -81,16 +81,21 @@ def test_quick_subset_table_figures_and_merge(tmp_path, monkeypatch, capsys):
     # cartpole-double is here for its table (both agents, both metrics, the pixel agent's action repeat), not its
     # numbers: a smaller budget than --quick's (its pixel rollouts render every frame: 180 s at --quick's); the pixel
     # agent fails near x_e, so its bisection would go on descending to radius 0 (60 levels of rendered rollouts):
-    # one level bounds r_hi
+    # one level bounds r_hi, its warm starts alone (no probes, no gradient steps: each row renders 50 frames). The
+    # state agent's search starts at r_max = 0.1, not the box's 1.16: each level is a few sequential batches of
+    # 200-step rollouts, and 9 levels descended from 1.16 to its first failure near 0.05 (33 batches, 19 now)
     small = {"restarts": 0, "steps": 2, "rtol": 0.25, "n_check": 0, "probes": 2, "patience": 1, "invariant": False}
     monkeypatch.setitem(reproduce.BUDGETS["cartpole-double"], "quick",
-                        {"state": small, "pixels": {**small, "max_levels": 1}})
+                        {"state": {**small, "r_max": 0.1},
+                         "pixels": {**small, "steps": 0, "probes": 0, "max_levels": 1}})
     # yin-l2 keeps its 121^2 grid truth (the figure title says so) and is checked against it to 5%: a PGD budget
-    # below --quick's (one restart of 6 steps, rtol 2e-2, 50 check points, no invariant-set search) still brackets
-    # the radius to 2%; convergence keeps every T and checks the first iterate, so 5 iterations, not 25
+    # below --quick's (one restart of 2 steps, rtol 2e-2, 50 check points, no invariant-set search) still brackets
+    # the radius to 2% (the same brackets as at 6 steps: [1.146, 1.16] and [1.969, 1.988]; its failing levels fail
+    # at the probes, the clean ones took 5-6 gradient passes of T = 500 each: 42 passes, 14 now); convergence keeps
+    # every T and checks the first iterate, so 5 iterations, not 25
     monkeypatch.setitem(reproduce.BUDGETS["yin-l2"], "quick", {
         **reproduce.BUDGETS["yin-l2"]["quick"],
-        "estimate": {"restarts": 1, "steps": 6, "rtol": 2e-2, "n_check": 50, "invariant": False}})
+        "estimate": {"restarts": 1, "steps": 2, "rtol": 2e-2, "n_check": 50, "invariant": False}})
     monkeypatch.setitem(reproduce.BUDGETS["convergence"], "quick",
                         {**reproduce.BUDGETS["convergence"]["quick"], "steps": 5})
     conv_steps = reproduce.BUDGETS["convergence"]["quick"]["steps"]
@@ -186,15 +191,18 @@ def test_two_runs_into_one_folder_at_once_keep_both_rows(tmp_path, monkeypatch):
 def test_cubic_resumes_the_cases_an_interrupted_run_finished(tmp_path, monkeypatch):
     """A killed `reproduce --only cubic` leaves its finished cases in partial/; the next run reuses them (their
     own times kept), says so in the row, and removes the file once the row is written."""
-    monkeypatch.setitem(reproduce.BUDGETS["cubic"], "quick", {"ns": [2, 5], "M": 2, "modes": ["fd-forward"]})
+    # one n, three seeds: two cases in partial/ (one before the torn line, one after), one computed by the run; each
+    # case is an estimator-default estimate, and n = 4's three took 588 rollout batches where n = 2 and 5 at two
+    # seeds each took 1271 (counted): what is kept is told apart by seed here, as it would be by n
+    monkeypatch.setitem(reproduce.BUDGETS["cubic"], "quick", {"ns": [4], "M": 3, "modes": ["fd-forward"]})
     out = tmp_path / "paper"
     ctx = reproduce.Context(mode="quick", root=out)
-    first = reproduce._cubic_case(2, "fd-forward", 0)  # what the interrupted run had finished
+    first = reproduce._cubic_case(4, "fd-forward", 0)  # what the interrupted run had finished
     first["wall_s"] = 4321.0  # marks the reused case apart from a recomputed one
     reproduce._append_partial(ctx.partial("cubic"), first)
     with open(ctx.partial("cubic"), "a") as f:
-        f.write('{"n": 5, "mode": "fd-forw')  # the line the kill tore
-    second = reproduce._cubic_case(2, "fd-forward", 1)
+        f.write('{"n": 4, "mode": "fd-forw')  # the line the kill tore
+    second = reproduce._cubic_case(4, "fd-forward", 1)
     reproduce._append_partial(ctx.partial("cubic"), second)  # a run after the torn line: its case stays whole
     assert [c["seed"] for c in reproduce._read_partial(ctx.partial("cubic"))] == [0, 1]
     data = reproduce.run_reproduction(quick=True, only=["cubic"], out=out)
@@ -202,7 +210,7 @@ def test_cubic_resumes_the_cases_an_interrupted_run_finished(tmp_path, monkeypat
     cases = row["data"]["cases"]
     b = reproduce.BUDGETS["cubic"]["quick"]
     assert len(cases) == len(b["ns"]) * len(b["modes"]) * b["M"]
-    reused = [c for c in cases if (c["n"], c["mode"], c["seed"]) == (2, "fd-forward", 0)]
+    reused = [c for c in cases if (c["n"], c["mode"], c["seed"]) == (4, "fd-forward", 0)]
     assert len(reused) == 1 and reused[0]["wall_s"] == 4321.0
     assert all(c["wall_s"] < 4321.0 for c in cases if c is not reused[0])
     assert f"2 of {len(cases)} cases resumed from an interrupted run" in row["settings"]
@@ -213,8 +221,10 @@ def test_cubic_resumes_the_cases_an_interrupted_run_finished(tmp_path, monkeypat
 def test_a_cartpole_row_resumes_the_estimates_an_interrupted_run_finished(tmp_path, monkeypatch):
     """Each finished (agent, C) estimate lands in partial/ at once; a rerun reuses it (same radius, its own
     wall time) and says so in the row's settings."""
-    # what is resumed, not the numbers: a state budget below --quick's (three estimates of 200-step rollouts)
-    small = {"restarts": 0, "steps": 2, "rtol": 0.25, "n_check": 0, "probes": 2, "patience": 1, "invariant": False}
+    # what is resumed, not the numbers: a state budget below --quick's (three estimates of 200-step rollouts), one
+    # bisection level each (each level is a few sequential batches of 200-step rollouts)
+    small = {"restarts": 0, "steps": 2, "rtol": 0.25, "n_check": 0, "probes": 2, "patience": 1, "invariant": False,
+             "max_levels": 1}
     monkeypatch.setitem(reproduce.BUDGETS["cartpole-balance"], "quick",
                         {**reproduce.BUDGETS["cartpole-balance"]["quick"], "state": small})
     ctx = reproduce.Context(mode="quick", root=tmp_path)
@@ -239,11 +249,13 @@ def test_the_pixel_pendulum_row_resumes_each_pixel_estimate_and_grid(tmp_path, m
     """Each pixel agent's estimate and grid truth land in partial/ as they finish; a rerun reuses what is there
     (the kept estimate, not a recomputed one), recomputes the rest, draws the same figures and says so."""
     # what is resumed, not the numbers: a budget below --quick's (every pixel rollout renders each frame)
-    # (at most two bisection levels per pixel estimate: without the cap the student's took 32 rendered rollouts)
+    # (one bisection level per pixel estimate and no gradient steps: without a cap the student's took 32 rendered
+    # rollouts; T = 10: a rendered row costs its reset and T frames. 95 rendered rows of T = 20 at two levels, 63 of
+    # T = 10 now)
     small = {"restarts": 0, "steps": 1, "rtol": 0.25, "n_check": 0, "probes": 2, "patience": 1, "invariant": False}
     monkeypatch.setitem(reproduce.BUDGETS["pendulum-pixels"], "quick",
-                        {"horizon": 20, "estimate": {**small, "max_levels": 2}, "state_estimate": small, "grid": 3,
-                         "n_traj": 1})
+                        {"horizon": 10, "estimate": {**small, "steps": 0, "max_levels": 1}, "state_estimate": small,
+                         "grid": 3, "n_traj": 1})
     ctx = reproduce.Context(mode="quick", root=tmp_path, pixel_grid=3)
     first = reproduce.exp_pendulum_pixels(ctx)
     lines = reproduce._read_partial(ctx.partial("pendulum-pixels"))
