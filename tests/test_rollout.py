@@ -505,8 +505,8 @@ def test_estimator_pixel_task_with_frame_stack():
     Its radius is close to the radius of the same PD law on the true state (torch model, autodiff).
     Rendering costs ~5-10 ms per frame here, so the budget is tiny (T = 40, rtol 0.25, 2 fd steps a level from the
     warm start alone: no random restarts beside it and no probes, where each start costs its fd rollouts and each
-    probe a full one; no invariant-set search): the estimate renders 840 frames (with one restart and 4 probes a
-    level it rendered 1840 for the same bracket, 0.69 there, 0.77 here, within 30% of the state PD's either way).
+    probe a full one; no invariant-set search): the estimate renders 840 frames and gives 0.77 (with one restart
+    and 4 probes a level it rendered 1840 and gave 0.69; both within 30% of the state PD's).
     """
     from roa_gym.search import estimate_roa
     from roa_gym.systems import yin_pendulum_loop
