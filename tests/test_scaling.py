@@ -37,8 +37,10 @@ def test_the_ellipse_loop_has_the_ellipse_as_its_roa():
 def test_cma_finds_the_scaling_that_fills_the_ellipse():
     # best diagonal: C ∝ diag(1/a) = diag(0.5, 2), ratio c0/c1 = 1/4; its ball is the ellipse, volume
     # pi a b = pi, against pi 0.5^2 for C = I: gain 4
-    # 20 candidates (30 before): ratio 0.214 and gain 3.42 at 20 (0.245 and 3.91 at 30), in the same bounds
-    res = search_scaling(ellipse_loop((2.0, 0.5)), p=2, method="cma", budget=20, seed=1, **FAST)
+    # 20 candidates (30 before): ratio 0.214 and gain 3.42 at 20 (0.245 and 3.91 at 30), in the same bounds.
+    # T = 100, not the loop's 200: 1 - |x / a| grows 1.2x a step off the boundary, so the finite-T region is the
+    # ellipse to ~1e-6 either way (the same candidates, ratio and radii; the gain agrees to 1e-11), at half the steps
+    res = search_scaling(ellipse_loop((2.0, 0.5), horizon=100), p=2, method="cma", budget=20, seed=1, **FAST)
     assert res.candidates[0].C_diag == (1.0, 1.0)
     assert res.identity.radius == pytest.approx(0.5, rel=0.02)
     ratio = res.C_diag[0] / res.C_diag[1]
