@@ -19,11 +19,12 @@ CUBIC_SEEDS = {2: 4, 5: 4, 10: 3, 20: 2, 50: 2, 100: 1}
 # gradient steps per level (default 20): 5 up to n = 10, where the invariant-set search and the probes find the
 # failures above r* (measured: within 0.2% of r* at 5 steps, as at 20) and the clean levels below r* are where the
 # steps go (at n = 2 the invariant-set search finds a failing fixed point at about r* first, so every level is clean
-# and runs all its steps: 578 rollout passes for the four n = 2 autodiff estimates at 20 steps, 203 at 5); 10 at
-# n = 100, where fd-forward's clean levels cost 101 rollouts a point a step (57159 rollouts at 20 steps, 27095 at
-# 10; r/r* - 1 = +0.26% fd-forward, +0.13% autodiff at 10; +0.78% fd-forward at 5); the default at n = 20 and 50,
-# where 5 steps left estimates 0.6-1.3% above r* (n = 20 seed 1, n = 50 seeds 0 and 1)
-CUBIC_STEPS = {2: 5, 5: 5, 10: 5, 100: 10}
+# and runs all its steps: 578 rollout passes for the four n = 2 autodiff estimates at 20 steps, 203 at 5); 10 from
+# n = 20, where fd-forward's clean levels cost n + 1 rollouts a point a step (n = 100: 57159 rollouts at 20 steps,
+# 27095 at 10; r/r* - 1 = +0.26% fd-forward, +0.13% autodiff at 10; +0.78% fd-forward at 5; n = 20 and 50: every
+# case within 0.31% of r* at 10 steps, 0.14% at 20, where 5 steps left n = 20 seed 1 and n = 50 seeds 0 and 1
+# 0.6-1.3% above r*)
+CUBIC_STEPS = {2: 5, 5: 5, 10: 5, 20: 10, 50: 10, 100: 10}
 
 
 @pytest.mark.slow
@@ -37,7 +38,7 @@ def test_cubic_radius_within_one_percent(n, grad):
     for seed in range(k) if grad == "autodiff" else range(k, 2 * k):
         sys = CubicSystem.random(n, seed=seed)
         est = estimate_roa(sys.closed_loop(horizon=100, delta=1e-2), grad=grad, seed=seed, n_check=200,
-                           **({"steps": CUBIC_STEPS[n]} if n in CUBIC_STEPS else {}))
+                           steps=CUBIC_STEPS[n])
         ratios.append(est.radius / sys.r_star)
         assert est.counterexample is not None
         x = np.asarray(est.counterexample)
