@@ -685,13 +685,13 @@ def test_a_held_leaderboard_lock_is_said_with_its_holder_and_times_out(tmp_path)
     said: list[str] = []
     try:
         t0 = time.perf_counter()
-        with pytest.raises(LeaderboardError, match=rf"within 3 s, actual value: pid {holder.pid} .*holds "):
-            Leaderboard(lb, timeout=3, on_wait=said.append).upsert([_row(2)])  # before: silent
-        assert 2.9 < time.perf_counter() - t0 < 10
+        with pytest.raises(LeaderboardError, match=rf"within 1 s, actual value: pid {holder.pid} .*holds "):
+            Leaderboard(lb, timeout=1, on_wait=said.append).upsert([_row(2)])  # before: silent
+        assert 0.9 < time.perf_counter() - t0 < 8
     finally:
         holder.kill()
         holder.wait()
-    assert len(said) == 1 and f"waiting up to 3 s for the leaderboard lock {lb}.lock, held by pid {holder.pid}" \
+    assert len(said) == 1 and f"waiting up to 1 s for the leaderboard lock {lb}.lock, held by pid {holder.pid}" \
         in said[0]
     assert lb.read_bytes() == before
     assert Leaderboard(lb, timeout=3).upsert([_row(2)])  # the holder gone: the lock is free again
@@ -703,7 +703,7 @@ def test_evaluate_waiting_on_a_held_lock_says_so_and_keeps_the_scorecard(tmp_pat
     lb = tmp_path / "lb.csv"
     Leaderboard(lb).upsert([_row(1)])
     holder = _hold(Path(str(lb) + ".lock"))
-    monkeypatch.setenv("ROA_GYM_LOCK_TIMEOUT", "3")
+    monkeypatch.setenv("ROA_GYM_LOCK_TIMEOUT", "1")
     try:
         r = cli("evaluate", *TINY, "--leaderboard", str(lb), "--out", str(tmp_path / "o.json"), cwd=tmp_path)
     finally:
@@ -711,7 +711,7 @@ def test_evaluate_waiting_on_a_held_lock_says_so_and_keeps_the_scorecard(tmp_pat
         holder.wait()
     lines = r.stderr.strip().splitlines()
     assert r.returncode == 2 and len(lines) == 2, r.stderr
-    assert f"waiting up to 3 s for the leaderboard lock {lb}.lock, held by pid {holder.pid}" in lines[0]
+    assert f"waiting up to 1 s for the leaderboard lock {lb}.lock, held by pid {holder.pid}" in lines[0]
     assert "was not updated" in lines[1] and f"the computed scorecard is saved at {tmp_path / 'o.json'}" in lines[1]
     from roa_gym.scorecard import Scorecard
 
