@@ -81,8 +81,8 @@ def _setuptools_builds_wheels() -> bool:
     return version >= (77, 0)  # pyproject's build requirement: the SPDX license string, no wheel package
 
 
-def _build_wheel(tmp: Path) -> Path:
-    """The wheel, built from a copy of the build's inputs (the checkout gets no build/ or egg-info)."""
+def _copy_build_inputs(tmp: Path) -> Path:
+    """A copy of the build's inputs (the checkout gets no build/ or egg-info)."""
     src = tmp / "src"
     src.mkdir()
     for name in ("pyproject.toml", "README.md", "LICENSE"):
@@ -90,11 +90,44 @@ def _build_wheel(tmp: Path) -> Path:
     ignore = shutil.ignore_patterns("__pycache__", "*.pyc", "*.egg-info")
     for name in ("roa_gym", "envs", "agents"):
         shutil.copytree(REPO / name, src / name, ignore=ignore)
+    return src
+
+
+def _build_env() -> dict[str, str]:
+    return {k: v for k, v in _clean_env().items() if k != "PYTHONDONTWRITEBYTECODE"}  # build's own "skipping" warning
+
+
+def _can_python_m_build() -> bool:
+    try:
+        import build  # noqa: F401
+    except ImportError:  # pragma: no cover
+        return False
+    return _setuptools_builds_wheels()
+
+
+@pytest.fixture(scope="module")
+def built(tmp_path_factory) -> tuple[subprocess.CompletedProcess | None, Path]:
+    """One build for the module: ``python -m build --no-isolation`` (sdist, then the wheel from it: the same files,
+    byte for byte, as pip builds from the tree) where build and setuptools >= 77 are here, its result and the dist
+    folder; elsewhere ``pip wheel`` (None, the dist folder)."""
+    tmp = tmp_path_factory.mktemp("build")
+    src = _copy_build_inputs(tmp)
+    dist = tmp / "dist"
+    if _can_python_m_build():
+        r = subprocess.run([sys.executable, "-m", "build", "--no-isolation", "--outdir", str(dist), str(src)],
+                           cwd=tmp, env=_build_env(), capture_output=True, text=True, timeout=600)
+        return r, dist
     # offline: build with the setuptools installed here (the dev extra brings it, >= 77 as pyproject's
     # build requirement); otherwise pip fetches the build requirements
     isolation = ["--no-build-isolation"] if _setuptools_builds_wheels() else []
-    dist = tmp / "dist"
     _run([sys.executable, "-m", "pip", "wheel", "--no-deps", *isolation, "-q", "-w", str(dist), str(src)], cwd=tmp)
+    return None, dist
+
+
+def _wheel(built) -> Path:
+    r, dist = built
+    if r is not None:
+        assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-4000:]
     (wheel,) = dist.glob("roa_gym-*.whl")
     return wheel
 
@@ -119,8 +152,8 @@ def _make_venv(tmp: Path, wheel: Path) -> Path:
 
 
 @pytest.mark.slow
-def test_wheel_installs_and_runs_the_cli_outside_the_checkout(tmp_path):
-    wheel = _build_wheel(tmp_path)
+def test_wheel_installs_and_runs_the_cli_outside_the_checkout(tmp_path, built):
+    wheel = _wheel(built)
     names = set(zipfile.ZipFile(wheel).namelist())
     assert {f"roa_gym/data/envs/{t}.toml" for t in TASKS} <= names
     assert {n.removeprefix("roa_gym/data/agents/") for n in names if n.startswith("roa_gym/data/agents/")} == \
@@ -159,24 +192,15 @@ def test_wheel_installs_and_runs_the_cli_outside_the_checkout(tmp_path):
 
 
 @pytest.mark.slow
-def test_sdist_and_wheel_build_without_warnings(tmp_path):
+def test_sdist_and_wheel_build_without_warnings(tmp_path, built):
     """`python -m build` and `twine check --strict` pass and print no warning (the SPDX license string, the recipes
     as a package of their own); offline: build with the setuptools installed here."""
     pytest.importorskip("build")
     pytest.importorskip("twine")
     if not _setuptools_builds_wheels():  # pragma: no cover
         pytest.skip("setuptools < 77 here: python -m build would fetch the build requirements")
-    src = tmp_path / "src"
-    src.mkdir()
-    for name in ("pyproject.toml", "README.md", "LICENSE"):
-        shutil.copy2(REPO / name, src / name)
-    ignore = shutil.ignore_patterns("__pycache__", "*.pyc", "*.egg-info")
-    for name in ("roa_gym", "envs", "agents"):
-        shutil.copytree(REPO / name, src / name, ignore=ignore)
-    dist = tmp_path / "dist"
-    env = {k: v for k, v in _clean_env().items() if k != "PYTHONDONTWRITEBYTECODE"}  # its own "skipping" warning
-    r = subprocess.run([sys.executable, "-m", "build", "--no-isolation", "--outdir", str(dist), str(src)], cwd=tmp_path,
-                       env=env, capture_output=True, text=True, timeout=600)
+    r, dist = built
+    env = _build_env()
     assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-4000:]
     warned = [line for line in (r.stdout + r.stderr).splitlines() if "warn" in line.lower()]
     assert not warned, warned
