@@ -2,17 +2,14 @@
 
 from __future__ import annotations
 
-import os
 import re
-import shutil
-import subprocess
-import sys
 
 import numpy as np
 import pandas as pd
 import pytest
 import tomllib
 import torch
+from conftest import run_main
 
 from roa_gym.train import load_recipe, train
 
@@ -242,11 +239,10 @@ def test_the_state_critic_buffer_mirrors_frames_states_and_actions_of_the_same_s
 
 
 @pytest.mark.slow
-def test_cli_train_runs_a_recipe(tmp_path):
-    env = {**os.environ, "MUJOCO_GL": "egl", "OMP_NUM_THREADS": "1"}
-    exe = [shutil.which("roa-gym")] if shutil.which("roa-gym") else [sys.executable, "-m", "roa_gym.cli"]
-    cmd = [*exe, "train", "sac-pendulum-yin-state", "--timesteps", "200", "--out", str(tmp_path / "cli")]
-    res = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=600)
+def test_cli_train_runs_a_recipe(tmp_path, capsys):
+    """``roa-gym train`` through ``main()`` in this process (the card's command line comes from the parsed
+    arguments, not from sys.argv, so no separate interpreter is needed)."""
+    res = run_main(["train", "sac-pendulum-yin-state", "--timesteps", "200", "--out", str(tmp_path / "cli")], capsys)
     assert res.returncode == 0, res.stderr[-2000:]
     card = _card(tmp_path / "cli")
     assert card["training"]["steps"] == 200
