@@ -71,8 +71,8 @@ def test_same_seed_same_scorecard_except_wall_time(yin_card):
     assert again.comparable() == yin_card.comparable()
     assert again.to_dict() != yin_card.to_dict() or again.created_at == yin_card.created_at  # wall times differ
     # the episodes alone are compared: the smallest estimate beside them (the episodes do not depend on its budget)
-    other = evaluate_agent(YIN, "pendulum-yin-state", norms=["2"], seed=4,
-                           **{**TINY, "restarts": 0, "steps": 1, "n_check": 0})
+    other = evaluate_agent(YIN, "pendulum-yin-state", norms=["2"], seed=4, invariant=False, probes=0,
+                           **{**TINY, "horizon": 20, "restarts": 0, "steps": 1, "n_check": 0})
     assert other.returns.episodes == yin_card.returns.episodes
     assert other.returns.returns != yin_card.returns.returns  # episode seeds follow the seed
 
