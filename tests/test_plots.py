@@ -192,15 +192,26 @@ def _leaderboard_rows():
 
 
 @pytest.mark.slow
-def test_leaderboard_figures(tmp_path):
+def test_leaderboard_figures(tmp_path, monkeypatch):
     from matplotlib.patches import FancyArrowPatch
+
+    import roa_gym.leaderboard
 
     lb = Leaderboard(tmp_path / "lb.csv")
     lb.upsert(_leaderboard_rows())
+    # the figures Leaderboard.plot draws and saves, kept to inspect (the real plot_leaderboard, asked for its
+    # figures too: one drawing of the two figures, not a second one of the same frame to look at)
+    drawn = []
+
+    def keep_figures(df, outdir, **kw):
+        paths, figs = plots.plot_leaderboard(df, outdir, **kw, return_figures=True)
+        drawn.append(figs)
+        return paths
+
+    monkeypatch.setattr(roa_gym.leaderboard, "plot_leaderboard", keep_figures)
     paths = lb.plot(tmp_path / "figs", prefix="t")
     assert [p.name for p in paths] == ["t-radius.png", "t-radius-vs-return.png"]
-    df = lb.to_frame()
-    _, (bars, scatter) = plots.plot_leaderboard(df, tmp_path / "figs2", prefix="t", return_figures=True)
+    ((bars, scatter),) = drawn
     for p, fig in zip(paths, (bars, scatter)):
         w, h = (fig.get_size_inches() * plots.DPI).round().astype(int)
         assert_png(p, (w, h))
