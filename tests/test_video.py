@@ -20,6 +20,7 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 
 YIN = "agents/yin-nn-controller"
 TINY = ["--horizon", "60", "--restarts", "1", "--steps", "2", "--rtol", "0.2", "--n-check", "0"]
+SHORT = ["--horizon", "30", *TINY[2:]]
 
 
 @pytest.fixture(scope="module")
@@ -89,17 +90,19 @@ def test_pixel_task_frames_are_the_newest_frame_the_agent_saw(yin_estimate):
 
 @pytest.mark.slow
 def test_plot_counterexample_video_writes_a_gif_with_one_frame_per_shown_step(tmp_path, capsys):
+    """At T = 30 (every step of both rollouts is rendered, so the horizon is what it costs): x0* still fails
+    (L_T 0.101) and 0.9 r_lo converges (0.0523), measured."""
     gif = tmp_path / "cex.gif"
-    rc = main(["-q", "plot", "counterexample", "--task", "pendulum-yin-state", "--agent", YIN, *TINY, "--video",
+    rc = main(["-q", "plot", "counterexample", "--task", "pendulum-yin-state", "--agent", YIN, *SHORT, "--video",
                "--frame-every", "3", "--size", "84", "--out", str(gif)])
     assert rc == 0
     out = capsys.readouterr().out.splitlines()
-    assert out[-1] == str(gif) and out[-2].startswith("21 frames at 25 fps")
+    assert out[-1] == str(gif) and out[-2].startswith("11 frames at 25 fps")
     cex_line = next(line for line in out if line.startswith("x0*"))
     inside_line = next(line for line in out if line.startswith("0.9 r_lo"))
     assert "FAILS" in cex_line and "converges" in inside_line  # on the real env, beside the estimate's torch model
     with Image.open(gif) as im:
-        assert im.format == "GIF" and im.n_frames == len(range(0, 61, 3)) == 21
+        assert im.format == "GIF" and im.n_frames == len(range(0, 31, 3)) == 11
         assert im.info["duration"] == 40 and im.info["loop"] == 0
         assert im.width >= 2 * 84 and im.height > 84 and im.width % 2 == 0 == im.height % 2
     assert gif.stat().st_size < 2_000_000
