@@ -112,15 +112,15 @@ def test_plot_counterexample_video_writes_a_gif_with_one_frame_per_shown_step(tm
 def test_plot_counterexample_from_a_scorecard_writes_a_sheet_of_frames(tmp_path, capsys):
     card = tmp_path / "card.json"
     assert main(["-q", "evaluate", "--agent", YIN, "--task", "pendulum-yin-state", "--norm", "2", "--episodes", "0",
-                 *TINY, "--out", str(card)]) == 0
+                 *SHORT, "--out", str(card)]) == 0
     sheet = tmp_path / "sheet.png"
     capsys.readouterr()
-    assert main(["-q", "plot", "counterexample", "--scorecard", str(card), "--frame-every", "5", "--size", "84",
+    assert main(["-q", "plot", "counterexample", "--scorecard", str(card), "--frame-every", "3", "--size", "84",
                  "--out", str(sheet)]) == 0
-    assert capsys.readouterr().out.splitlines()[-2].startswith("13 frames, ")
+    assert capsys.readouterr().out.splitlines()[-2].startswith("11 frames, ")
     with Image.open(sheet) as im:
         frame_w = im.width // 4
-        assert im.width == 4 * frame_w and im.height % 2 == 0 and frame_w >= 2 * 84  # 8 of 13 frames, 4 a row
+        assert im.width == 4 * frame_w and im.height % 2 == 0 and frame_w >= 2 * 84  # 8 of 11 frames, 4 a row
 
 
 @pytest.mark.parametrize(("args", "msg"), [
