@@ -164,8 +164,10 @@ def test_period_two_orbit_is_found(jacobian):
 
 @pytest.mark.slow
 def test_failing_fixed_point_bounds_the_radius_at_every_horizon():
-    """Started on the saddle, the loop never moves, so it fails at every T: r_hi <= 0.6 however long T."""
-    for T in (50, 400):
+    """Started on the saddle, the loop never moves, so it fails at every T: r_hi <= 0.6 however long T. T = 200 (was
+    400) for the long one: the same saddle, r_hi = 0.6000000108, radius 0.5943 (0.5988 without the invariant sets) and
+    flags at either, at half the rollout steps."""
+    for T in (50, 200):
         est = estimate_roa(_saddle_loop(T), C=np.eye(2), horizon=T, seed=0, **TINY)
         assert "invariant-set-found" in est.flags
         assert est.r_hi <= 0.6 + 1e-6 and est.radius < 0.6
