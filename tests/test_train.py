@@ -281,7 +281,7 @@ def test_distill_recipe_makes_a_pixel_student_in_the_drq_checkpoint_format(tmp_p
     out = train("distill-pendulum-yin-pixels", total_timesteps=60, out_dir=tmp_path / "student", verbose=0,
                 overrides={"distill": {"teacher": "agents/yin-nn-controller", "iterations": 2, "episodes": 2,
                                        "n_envs": 2, "epochs": 1},
-                           "train": {"n_eval_episodes": 1}})
+                           "train": {"n_eval_episodes": 1, "max_episode_steps": 20}})
     card = _card(out)
     assert card["observation"]["mode"] == "pixels"
     assert card["training"]["path"].startswith("distillation (DAgger")
@@ -304,7 +304,8 @@ def test_a_warm_started_distillation_goes_on_from_the_earlier_student(tmp_path):
 
     earlier = train("distill-pendulum-yin-pixels", total_timesteps=40, out_dir=tmp_path / "earlier", verbose=0,
                     overrides={"distill": {"teacher": "agents/yin-nn-controller", "iterations": 1, "episodes": 2,
-                                           "n_envs": 2, "epochs": 2}, "train": {"n_eval_episodes": 1}})
+                                           "n_envs": 2, "epochs": 2},
+                               "train": {"n_eval_episodes": 1, "max_episode_steps": 20}})
     teacher, tt, st = "agents/yin-nn-controller", load_task("pendulum-yin-state"), load_task("pendulum-yin-pixels")
     kw = dict(iterations=2, episodes=2, episode_steps=10, n_envs=2, beta0=0.5, verbose=0)
     warm, rounds = distill(teacher, tt, st, epochs=0, init_student=earlier, first_round=2, state_weight=1.0, **kw)
