@@ -211,10 +211,12 @@ class _Recorder(BaseCallback):
 
 
 def _chained(tmp_path, **kwargs):
+    """The PD-set SAC (it never trains: learning_starts 10000) and a callback at TINY's horizon 40 (radius 0.0190 at
+    every evaluation, as 0.0161 at horizon 100: > 0, and the first evaluation the one new best, measured)."""
     model = _pd_pretrained_sac()
     model.set_logger(configure(str(tmp_path / "log"), ["csv"]))
     cb = ROACallback(lambda pol, grad: pendulum_v1_loop(pol.torch_act), grad="autodiff", eval_freq=50,
-                     budget={**TINY, "horizon": 100}, verbose=0, **kwargs)
+                     budget=TINY, verbose=0, **kwargs)
     return model, cb
 
 
