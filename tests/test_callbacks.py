@@ -115,7 +115,7 @@ def test_warm_start_reuses_the_previous_estimate(tmp_path):
     model = _pd_pretrained_sac()
     model.set_logger(configure(str(tmp_path / "log"), ["csv"]))
     cb = ROACallback(lambda pol, grad: pendulum_v1_loop(pol.torch_act), grad="autodiff", eval_freq=1,
-                     budget={**TINY, "horizon": 100}, verbose=0)
+                     budget=TINY, verbose=0)  # horizon 40: a counterexample, radius 0.0190 both times (measured)
     cb.init_callback(model)
     first = cb.evaluate()
     second = cb.evaluate()  # same policy: warm-started from `first`
