@@ -270,7 +270,11 @@ def test_plot_slice_and_convergence(tmp_path, cli):
     assert r.returncode == 0, r.stderr
     assert r.stdout.splitlines()[0].startswith("boundary T=20") and out.is_file()
     out = tmp_path / "conv-agent.png"  # any task and agent (at 1.1 x a quick estimate's radius)
-    r = cli("plot", "convergence", "--task", "pendulum-yin-state", "--agent",
+    # the shipped task file at T = 100, not the spec's 500: the quick estimate runs at the task's T (the plot's
+    # --horizons are the curves'), so 1/5 of its rollout steps; the same agent, the same path through the CLI
+    task = tmp_path / "pendulum-yin-state.toml"
+    task.write_text((REPO / "envs/pendulum-yin-state.toml").read_text() + "\n[spec]\nhorizon = 100\n")
+    r = cli("plot", "convergence", "--task", str(task), "--agent",
             str(REPO / "agents/yin-nn-controller"), "--horizons", "50", "--steps", "3", "--out", str(out), "--quiet")
     assert r.returncode == 0, r.stderr
     assert r.stdout.splitlines()[0].startswith("boundary T=50") and out.is_file()
