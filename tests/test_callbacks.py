@@ -252,7 +252,7 @@ def test_tensorboard_run_logs_finite_roa_scalars_the_return_and_the_slice_figure
     from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
     model = _pd_pretrained_sac(tensorboard_log=str(tmp_path / "tb"))
-    cb = ROACallback("pendulum-v1", eval_freq=100, budget={**TINY, "horizon": 100}, n_eval_episodes=2,
+    cb = ROACallback("pendulum-v1", eval_freq=100, budget=TINY, n_eval_episodes=2,
                      figure_every=2, figure_resolution=15, verbose=0)
     ev = EvalCallback(gym.make("Pendulum-v1"), eval_freq=150, n_eval_episodes=1, verbose=0, warn=False)
     model.learn(300, callback=[cb, ev], tb_log_name="run")
