@@ -139,10 +139,11 @@ def test_bad_arguments_give_one_line_errors(kwargs, msg):
 @pytest.mark.slow
 def test_warm_start_costs_no_more_rollouts_than_cold_on_a_fixed_policy(tmp_path):
     """Same policy, same seed: the warm-started estimate reuses the previous bracket and counterexample. One
-    restart (measured: rollouts 319 cold twice against 226 warm, the same radius 0.01773; 335/234 at two restarts)."""
+    restart at horizon 40 (measured: rollouts 329 cold twice against 191 warm, the same radius 0.02202; 319/226 and
+    0.01773 at horizon 100; 335/234 at two restarts)."""
     model = _pd_pretrained_sac()
     model.set_logger(configure(str(tmp_path / "log"), ["csv"]))
-    budget = {"restarts": 1, "steps": 5, "rtol": 0.05, "n_check": 64, "patience": 2, "horizon": 100}
+    budget = {"restarts": 1, "steps": 5, "rtol": 0.05, "n_check": 64, "patience": 2, "horizon": 40}
     warm = ROACallback(lambda pol, grad: pendulum_v1_loop(pol.torch_act), grad="autodiff", eval_freq=1,
                        budget=budget, verbose=0)
     cold = ROACallback(lambda pol, grad: pendulum_v1_loop(pol.torch_act), grad="autodiff", eval_freq=1,
