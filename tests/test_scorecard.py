@@ -15,7 +15,8 @@ from roa_gym.scorecard import SCHEMA, Scorecard, file_sha256
 
 YIN = "roa_gym.cli:yin_nn_controller"
 SAC = "agents/rl-zoo/sac/Pendulum-v1_1"
-TINY = dict(horizon=100, restarts=1, steps=4, rtol=0.05, n_check=50, episodes=3)
+# 2 gradient steps: radii 0.8379 (l2) and 0.7305 (linf), as at 4 (measured)
+TINY = dict(horizon=100, restarts=1, steps=2, rtol=0.05, n_check=50, episodes=3)
 
 
 @pytest.fixture(scope="module")
