@@ -272,16 +272,24 @@ def test_bad_recipes_give_one_line_errors(tmp_path):
             train(bad, total_timesteps=10, out_dir=tmp_path / "x", verbose=0)
 
 
+@pytest.fixture(scope="module")
+def distilled_student(tmp_path_factory):
+    """The distill recipe's bundle at a smoke budget (2 DAgger rounds), trained once for the two tests below (one
+    xdist group, so one worker trains it)."""
+    return train("distill-pendulum-yin-pixels", total_timesteps=60, out_dir=tmp_path_factory.mktemp("distill") / "s",
+                 verbose=0, overrides={"distill": {"teacher": "agents/yin-nn-controller", "iterations": 2,
+                                                   "episodes": 2, "n_envs": 2, "epochs": 1},
+                                       "train": {"n_eval_episodes": 1, "max_episode_steps": 20}})
+
+
 @pytest.mark.slow
-def test_distill_recipe_makes_a_pixel_student_in_the_drq_checkpoint_format(tmp_path):
+@pytest.mark.xdist_group("distilled-student")
+def test_distill_recipe_makes_a_pixel_student_in_the_drq_checkpoint_format(distilled_student):
     from stable_baselines3 import SAC
 
     from roa_gym.drq import DrQEncoder, DrQSACPolicy
 
-    out = train("distill-pendulum-yin-pixels", total_timesteps=60, out_dir=tmp_path / "student", verbose=0,
-                overrides={"distill": {"teacher": "agents/yin-nn-controller", "iterations": 2, "episodes": 2,
-                                       "n_envs": 2, "epochs": 1},
-                           "train": {"n_eval_episodes": 1, "max_episode_steps": 20}})
+    out = distilled_student
     card = _card(out)
     assert card["observation"]["mode"] == "pixels"
     assert card["training"]["path"].startswith("distillation (DAgger")
@@ -294,7 +302,8 @@ def test_distill_recipe_makes_a_pixel_student_in_the_drq_checkpoint_format(tmp_p
 
 
 @pytest.mark.slow
-def test_a_warm_started_distillation_goes_on_from_the_earlier_student(tmp_path):
+@pytest.mark.xdist_group("distilled-student")
+def test_a_warm_started_distillation_goes_on_from_the_earlier_student(tmp_path, distilled_student):
     """checkpoint: the latest student after each round, usable as an init_student. init_student: the new
     student starts with the earlier one's actor (same actions before any fit);
     first_round shifts the DAgger schedule; the state head starts from a least-squares readout (finite R^2 in
@@ -302,10 +311,7 @@ def test_a_warm_started_distillation_goes_on_from_the_earlier_student(tmp_path):
     from roa_gym.distill import SMALL_STUDENT, distill
     from roa_gym.tasks import load_task
 
-    earlier = train("distill-pendulum-yin-pixels", total_timesteps=40, out_dir=tmp_path / "earlier", verbose=0,
-                    overrides={"distill": {"teacher": "agents/yin-nn-controller", "iterations": 1, "episodes": 2,
-                                           "n_envs": 2, "epochs": 2},
-                               "train": {"n_eval_episodes": 1, "max_episode_steps": 20}})
+    earlier = distilled_student  # the recipe's student (2 rounds), as a run of the recipe left it
     teacher, tt, st = "agents/yin-nn-controller", load_task("pendulum-yin-state"), load_task("pendulum-yin-pixels")
     kw = dict(iterations=2, episodes=2, episode_steps=10, n_envs=2, beta0=0.5, verbose=0)
     warm, rounds = distill(teacher, tt, st, epochs=0, init_student=earlier, first_round=2, state_weight=1.0, **kw)
