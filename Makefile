@@ -45,7 +45,7 @@ test-deps:
 test: install test-deps
 	$(PYTHON) -m pytest -q -n 2 --dist loadgroup --durations=15
 
-# The edit loop (about 2 minutes on 2 cores): everything but the tests marked slow. It skips the install step, so
+# The edit loop (75 s on 2 cores): everything but the tests marked slow. It skips the install step, so
 # run `make install` (or `make test`) once first.
 .PHONY: test-fast
 test-fast:
