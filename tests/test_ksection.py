@@ -187,15 +187,7 @@ def test_a_probe_beating_the_warm_start_escalates_and_the_island_is_still_found(
     # term of the flow is below 2e-6, and x' = -x + that keeps the ball, inside delta's (radius 0.1), at any later T.
     # The same float as rolling every row out to T (0.6044904076625048), in 3.8 s against 29 s
     def fails(x):
-        x, out, live = np.asarray(x, dtype=np.float64), np.zeros(len(x), bool), np.arange(len(x))
-        with np.errstate(all="ignore"):
-            for t in range(200):
-                if t % 10 == 0:
-                    keep = ~(np.sum(x * x, axis=1) <= 0.09**2)  # a NaN row stays, and fails
-                    x, live = x[keep], live[keep]
-                x = island_step_numpy(x)
-        out[live] = fails_numpy(island_step_numpy, x, 0, 0.01, 1e3)  # horizon 0: the check on the last state
-        return out
+        return fails_numpy(island_step_numpy, x, 200, 0.01, 1e3, settled=lambda z: np.sum(z * z, axis=1) <= 0.09**2)
 
     truth = polar_scan_radius(fails, 0.62)
     if truth >= 0.62:

@@ -70,15 +70,26 @@ def _spec(box: float, horizon: int, delta: float, divergence_bound: float, descr
 
 
 def fails_numpy(step: Callable[[np.ndarray], np.ndarray], x0: np.ndarray, horizon: int, delta: float,
-                divergence_bound: float) -> np.ndarray:
-    """The failure flag of each start of a (B, 2) batch after ``horizon`` steps of the numpy map ``step``."""
+                divergence_bound: float, *, settled: Callable[[np.ndarray], np.ndarray] | None = None,
+                every: int = 10) -> np.ndarray:
+    """The failure flag of each start of a (B, 2) batch after ``horizon`` steps of the numpy map ``step``.
+
+    ``settled(x) -> bool (B,)``, optional: states known to pass at any later step (a set the map keeps, inside the
+    delta ball), checked every ``every`` steps; their rows stop being stepped and count as passing. It changes the
+    cost, not the answer, where that holds (a NaN row is never settled: ``settled`` sees it as it is).
+    """
     x = np.asarray(x0, dtype=np.float64)
+    out, live = np.zeros(len(x), dtype=bool), np.arange(len(x))
     with np.errstate(all="ignore"):
-        for _ in range(int(horizon)):
+        for t in range(int(horizon)):
+            if settled is not None and t % every == 0:
+                keep = ~np.asarray(settled(x), dtype=bool)
+                x, live = x[keep], live[keep]
             x = step(x)
         finite = np.all(np.isfinite(x), axis=1)
         xs = np.where(finite[:, None], x, 0.0)
-        return ~finite | (np.max(np.abs(xs), axis=1) > divergence_bound) | (np.sum(xs * xs, axis=1) > delta)
+        out[live] = ~finite | (np.max(np.abs(xs), axis=1) > divergence_bound) | (np.sum(xs * xs, axis=1) > delta)
+    return out
 
 
 def _unit_dirs(n_rays: int, p: float) -> np.ndarray:
