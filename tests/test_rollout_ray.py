@@ -32,7 +32,6 @@ SAC = str(REPO / "agents/rl-zoo/sac/Pendulum-v1_1")
 FIELDS = ("final", "terminated", "diverged", "steps", "returns", "actions")
 
 
-
 @pytest.fixture(scope="module")
 def task():
     return load_task("pendulum-v1")
@@ -58,12 +57,13 @@ def _same(a, b):
         np.testing.assert_array_equal(getattr(a, name), getattr(b, name), err_msg=name)
 
 
-def _ray_bits(loop, x0, reference, actors):
+def _in_process_bits(loop, x0, reference, workers):
+    """The loop's workers (Ray actors or processes) give the in-process rollout and outcome, bit for bit."""
     ro, out, steps, delta = reference
     got = loop.rollout(x0, 40, return_trajectories=True)
     sim = loop.simulate(x0, 40, delta=delta)
     assert loop.env_steps == steps  # the workers' steps, counted once
-    assert len(set(loop._workers.pids)) == actors and os.getpid() not in loop._workers.pids
+    assert len(set(loop._workers.pids)) == workers and os.getpid() not in loop._workers.pids
     timing = loop.timing()
     assert timing["policy_s"] > 0 and timing["env_s"] > 0  # the actors' clocks come back
     assert timing["render_s"] == 0  # a state task renders no frame
@@ -77,26 +77,20 @@ def _ray_bits(loop, x0, reference, actors):
 @pytest.mark.slow
 def test_one_ray_actor_gives_the_in_process_bits(local_ray, task, x0, reference):
     with GymClosedLoop(task, PolicyLoader(load_policy, (SAC,)), n_envs=16, workers=1, backend="ray") as loop:
-        _ray_bits(loop, x0, reference, 1)
+        _in_process_bits(loop, x0, reference, 1)
 
 
 @pytest.mark.slow
 def test_process_pool_gives_the_in_process_bits_and_a_killed_worker_is_one_clear_error(task, x0, reference):
     """The same bits as in this process; then a worker SIGKILLed mid-call fails that call with one clear line,
     and the next call starts a fresh pool, which gives the same bits again. (One pool start serves both halves.)"""
-    ro, out, steps, delta = reference
+    _, out, _, delta = reference
     x1 = np.random.default_rng(2).uniform([-3.0, -6.0], [3.0, 6.0], size=(32, 2))
     with GymClosedLoop(task, SAC, n_envs=16, workers=2) as loop:  # a path: loaded in each worker process
         assert loop.backend == "process"
-        got = loop.rollout(x0, 40, return_trajectories=True)
-        sim = loop.simulate(x0, 40, delta=delta)
-        assert loop.env_steps == steps
-        pids = loop._workers.pids
-        assert len(pids) == 2 and os.getpid() not in pids
-        _same(ro, got)
-        np.testing.assert_array_equal(out.loss, sim.loss)
+        _in_process_bits(loop, x0, reference, 2)
 
-        victim = pids[0]
+        victim = loop._workers.pids[0]
         errors = []
 
         def call():
@@ -147,7 +141,7 @@ def test_two_ray_actors_give_the_in_process_bits_and_one_killed_mid_call_is_rest
     one = GymClosedLoop(task, load_policy(SAC, env=task.make_env()), n_envs=16)
     ref = one.simulate(x1, T, delta=task.spec.delta)
     with GymClosedLoop(task, PolicyLoader(load_policy, (SAC,)), n_envs=16, workers=2, backend="ray") as loop:
-        _ray_bits(loop, x0, reference, 2)
+        _in_process_bits(loop, x0, reference, 2)
         before = loop.env_steps
         victim = loop._workers.pids[0]
         got = []
