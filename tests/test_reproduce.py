@@ -10,9 +10,13 @@ import sys
 
 import numpy as np
 import pytest
+from conftest import run_main
 
 from roa_gym import reproduce
 from roa_gym.systems import YIN_LMI_P
+
+#: a budget below --quick's, for the tests about a row's table, files or resumption rather than its numbers
+SMALL = {"restarts": 0, "steps": 2, "rtol": 0.25, "n_check": 0, "probes": 2, "patience": 1, "invariant": False}
 
 
 def test_select_names_and_errors():
@@ -54,10 +58,9 @@ def test_importing_the_package_for_the_names_does_not_import_torch():
 
 
 def test_cli_refuses_unknown_name_in_one_line(tmp_path, capsys):
-    from roa_gym.cli import main
-
-    assert main(["reproduce", "--only", "pendulum", "--out", str(tmp_path)]) == 2  # in process: a refusal only
-    lines = capsys.readouterr().err.strip().splitlines()
+    r = run_main(["reproduce", "--only", "pendulum", "--out", str(tmp_path)], capsys)  # in process: a refusal only
+    assert r.returncode == 2
+    lines = r.stderr.strip().splitlines()
     assert len(lines) == 1 and "expected --only names among" in lines[0] and "'pendulum'" in lines[0]
     assert not any(tmp_path.iterdir())  # nothing written
 
@@ -67,7 +70,6 @@ def test_quick_subset_table_figures_and_merge(tmp_path, monkeypatch, capsys):
     """--quick for the cheap experiments: one row per experiment with every column, each figure on disk, the
     numbers against truths computed here, then a second run (the CLI) that keeps the first run's rows."""
     from roa_gym import plots
-    from roa_gym.cli import main
 
     titles: dict[str, str] = {}
     save = plots._save
@@ -84,10 +86,9 @@ def test_quick_subset_table_figures_and_merge(tmp_path, monkeypatch, capsys):
     # one level bounds r_hi, its warm starts alone (no probes, no gradient steps: each row renders 50 frames). The
     # state agent's search starts at r_max = 0.1, not the box's 1.16: each level is a few sequential batches of
     # 200-step rollouts, and 9 levels descended from 1.16 to its first failure near 0.05 (33 batches, 19 now)
-    small = {"restarts": 0, "steps": 2, "rtol": 0.25, "n_check": 0, "probes": 2, "patience": 1, "invariant": False}
     monkeypatch.setitem(reproduce.BUDGETS["cartpole-double"], "quick",
-                        {"state": {**small, "r_max": 0.1},
-                         "pixels": {**small, "steps": 0, "probes": 0, "max_levels": 1}})
+                        {"state": {**SMALL, "r_max": 0.1},
+                         "pixels": {**SMALL, "steps": 0, "probes": 0, "max_levels": 1}})
     # yin-l2 keeps its 121^2 grid truth (the figure title says so) and is checked against it to 5%: a PGD budget
     # below --quick's (one restart of 2 steps, rtol 2e-2, 50 check points, no invariant-set search) still brackets
     # the radius to 2% (the same brackets as at 6 steps: [1.146, 1.16] and [1.969, 1.988]; its failing levels fail
@@ -149,10 +150,9 @@ def test_quick_subset_table_figures_and_merge(tmp_path, monkeypatch, capsys):
     assert all(v is not None and v <= 1 for v in conv["boundary"].values())
     # a second run adds its row and keeps the others (same budget); the figure of the cubic rows is drawn
     capsys.readouterr()
-    rc = main(["reproduce", "--quick", "--only", "cubic-10000", "--out", str(out), "--quiet"])  # in process
-    r = capsys.readouterr()
-    assert rc == 0, r.err
-    assert "cubic-10000: n = 500: r_hat / r* = " in r.out
+    r = run_main(["reproduce", "--quick", "--only", "cubic-10000", "--out", str(out), "--quiet"], capsys)  # in process
+    assert r.returncode == 0, r.stderr
+    assert "cubic-10000: n = 500: r_hat / r* = " in r.stdout
     data2 = json.loads((out / "results" / "paper.json").read_text())
     assert list(data2["rows"]) == ["yin-l2", "cartpole-double", "cubic-10000", "convergence"]
     assert data2["rows"]["yin-l2"] == data["rows"]["yin-l2"] and len(data2["runs"]) == 2
@@ -223,10 +223,8 @@ def test_a_cartpole_row_resumes_the_estimates_an_interrupted_run_finished(tmp_pa
     wall time) and says so in the row's settings."""
     # what is resumed, not the numbers: a state budget below --quick's (three estimates of 200-step rollouts), one
     # bisection level each (each level is a few sequential batches of 200-step rollouts)
-    small = {"restarts": 0, "steps": 2, "rtol": 0.25, "n_check": 0, "probes": 2, "patience": 1, "invariant": False,
-             "max_levels": 1}
     monkeypatch.setitem(reproduce.BUDGETS["cartpole-balance"], "quick",
-                        {**reproduce.BUDGETS["cartpole-balance"]["quick"], "state": small})
+                        {**reproduce.BUDGETS["cartpole-balance"]["quick"], "state": {**SMALL, "max_levels": 1}})
     ctx = reproduce.Context(mode="quick", root=tmp_path)
     case = [("state SAC", "sac-cartpole-balance-state", "cartpole-balance-state")]
     first = reproduce._cartpole(ctx, "cartpole-balance", case)
@@ -252,7 +250,7 @@ def test_the_pixel_pendulum_row_resumes_each_pixel_estimate_and_grid(tmp_path, m
     # (one bisection level per pixel estimate and no gradient steps: without a cap the student's took 32 rendered
     # rollouts; T = 10: a rendered row costs its reset and T frames. 95 rendered rows of T = 20 at two levels, 63 of
     # T = 10 now)
-    small = {"restarts": 0, "steps": 1, "rtol": 0.25, "n_check": 0, "probes": 2, "patience": 1, "invariant": False}
+    small = {**SMALL, "steps": 1}
     monkeypatch.setitem(reproduce.BUDGETS["pendulum-pixels"], "quick",
                         {"horizon": 10, "estimate": {**small, "steps": 0, "max_levels": 1}, "state_estimate": small,
                          "grid": 3, "n_traj": 1})
