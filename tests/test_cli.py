@@ -140,12 +140,12 @@ def test_bad_input_is_one_line_and_writes_nothing(case, csvs, tmp_path, monkeypa
     runs = [run_main(argv, capsys)]
     if case == next(iter(BAD)):
         runs.append(roa_gym(*argv, cwd=tmp_path))
-    for rc, stdout, stderr in ((r.returncode, r.stdout, r.stderr) for r in runs):
-        assert rc == 2, (stdout, stderr)
-        lines = stderr.strip().splitlines()
-        assert len(lines) == 1, stderr
+    for r in runs:
+        assert r.returncode == 2, (r.stdout, r.stderr)
+        lines = r.stderr.strip().splitlines()
+        assert len(lines) == 1, r.stderr
         assert lines[0].startswith("roa-gym evaluate: error: ") and msg in lines[0], lines[0]
-        assert stdout == ""
+        assert r.stdout == ""
         assert good.read_bytes() == before and not out.exists() and not (tmp_path / "roa-gym-out").exists()
 
 
