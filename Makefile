@@ -25,7 +25,8 @@ system-deps:
 # any torch>=2.2 works. One pip call resolves both. Where the interpreter already has the build backend that
 # pyproject's [build-system] asks for (setuptools >= 77), pip builds the editable wheel with it instead of
 # installing a fresh copy into an isolated build environment first (3 s against 7 s); elsewhere it isolates.
-BUILD_ISOLATION := $(shell $(PYTHON) -c "import setuptools, sys; sys.exit(int(setuptools.__version__.split('.')[0]) < 77)" 2>/dev/null && echo --no-build-isolation)
+# (`=`: the check runs only when `install` uses it, not on every make command.)
+BUILD_ISOLATION = $(shell $(PYTHON) -c "import setuptools, sys; sys.exit(int(setuptools.__version__.split('.')[0]) < 77)" 2>/dev/null && echo --no-build-isolation)
 install: system-deps
 	$(PIP) install -q $(BUILD_ISOLATION) "torch==2.13.0" -e ".[dev,docs,ray,tensorboard,video,hub,onnx]"
 
