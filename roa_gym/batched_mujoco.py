@@ -9,7 +9,8 @@ makes, in the env's order, then builds the observations, rewards, terminations a
 from arrays at once. The outcome is the same bits as ``env.step`` one row at a time (``tests/test_batched_sim.py``
 checks states, observations, rewards and flags on both families).
 
-Supported (anything else returns None and the env is stepped as before):
+Supported (anything else returns None and the env is stepped as before; gymnasium's classic-control Pendulum-v1 and
+CartPole-v1 are stepped in numpy by :mod:`roa_gym.batched_classic`, which :func:`batched_stepper` tries first):
 
 - gymnasium's ``InvertedPendulum-v5`` (``InvertedPendulumEnv``): ``ctrl = a``; ``mj_step(frame_skip)``;
   ``mj_rnePostConstraint``; observation ``(qpos, qvel)``; terminated where not finite or ``|qpos[1]| > 0.2``;
@@ -220,7 +221,17 @@ def _check_same_model(models: Sequence[Any]) -> bool:
 def batched_stepper(envs: Sequence[Any]) -> BatchedStepper | None:
     """A :class:`BatchedStepper` for these env copies (a rollout pool's), or None where their step is not one this
     module reproduces (see the module docstring)."""
-    if not envs or "mujoco" not in __import__("sys").modules:
+    if not envs:
+        return None
+    try:  # classic control first (roa_gym.batched_classic): it needs no mujoco
+        from roa_gym.batched_classic import classic_stepper
+
+        classic = classic_stepper(envs)
+    except Exception:  # noqa: BLE001 - anything unexpected: step the envs as before
+        classic = None
+    if classic is not None:
+        return classic
+    if "mujoco" not in __import__("sys").modules:
         return None
     try:
         return _build(envs)
