@@ -88,6 +88,15 @@ class BatchedStepper:
         """
         raise NotImplementedError  # pragma: no cover
 
+    #: whether :meth:`reset` reproduces the env's reset (else the rows are reset through their envs)
+    resets = False
+
+    def reset(self, rows: np.ndarray, x0: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
+        """Reset the given rows to the (validated) states ``x0`` (k, nq + nv), as the env's ``ResetToState`` reset
+        would, and return ``(obs, state)``; None where a row's reset raised a warning (the caller then resets those
+        rows through their envs, which raise what the env raises)."""
+        raise NotImplementedError  # pragma: no cover
+
     def rewards(self, parts: Sequence[Any]) -> list[np.ndarray]:
         """The rewards of the steps whose ``step`` gave ``parts`` (one array per step). Rewards enter no loss, only
         :attr:`Rollout.returns`, so a stepper may compute them once per chunk, all steps together, element by element
@@ -141,43 +150,72 @@ class _DmCartpole(BatchedStepper):
         self._xmat = [d.xmat for d in self.datas]
         self.poles = self.nq - 1
 
+    resets = True
+
+    def reset(self, rows, x0):  # noqa: D102
+        # dm_control's reset: mj_resetData, forwards with actuation off around the task's random initial state, then
+        # ResetToState writes (qpos, qvel) (act = 0) and calls forward. Every forward recomputes the same quantities
+        # from (qpos, qvel, act, ctrl = 0), and none reads what an earlier one wrote, so one mj_resetData, the write
+        # and one mj_forward leave the same MjData bits (tests/test_batched_sim.py checks whole rollouts).
+        import mujoco
+
+        m, nq, na = self.model, self.nq, self.model.na
+        for j, i in enumerate(rows.tolist()):
+            d = self.datas[i]
+            mujoco.mj_resetData(m, d)
+            self._qpos[i][:] = x0[j, :nq]
+            self._qvel[i][:] = x0[j, nq:]
+            if na:
+                d.act[:] = 0.0
+            mujoco.mj_forward(m, d)
+            if np.count_nonzero(self._warn[i]):
+                return None
+        obs, _, state = self._observe(rows)
+        return obs, state
+
+    def _observe(self, rows):
+        """The rows' observations (``position`` then ``velocity``, flattened), the reward's control inputs, and their
+        states."""
+        p, k, idx = self.poles, rows.size, rows.tolist()
+        # gathered by concatenating the rows' views (np.stack costs about 4 times as much at 64 rows)
+        qpos = np.concatenate([self._qpos[i] for i in idx]).reshape(k, self.nq)
+        qvel = np.concatenate([self._qvel[i] for i in idx]).reshape(k, self.nv)
+        xmat = np.array([self._xmat[i] for i in idx])
+        out = np.empty((k, 1 + 2 * p + self.nv))
+        out[:, 0] = qpos[:, 0]
+        out[:, 1:1 + 2 * p:2] = xmat[:, 2:, 8]
+        out[:, 2:1 + 2 * p:2] = xmat[:, 2:, 2]
+        out[:, 1 + 2 * p:] = qvel
+        ctrl = np.concatenate([self._ctrl[i] for i in idx]).reshape(k, self.nu)
+        return out, ctrl, np.concatenate([qpos, qvel], axis=1)
+
     def step(self, rows, actions):  # noqa: D102
         import mujoco
 
         m, ns = self.model, self.n_sub_steps
-        k = rows.size
-        raised = np.zeros(k, bool)
-        p = self.poles
-        nq, nv = self.nq, self.nv
-        pos = np.empty((k, 1 + 2 * p))
-        vel = np.empty((k, nv))
-        ctrl = np.empty((k, self.nu))
-        state = np.empty((k, nq + nv))
-        for j, i in enumerate(rows):
+        raised = np.zeros(rows.size, bool)
+        step1, step2, step = mujoco.mj_step1, mujoco.mj_step2, mujoco.mj_step
+        for j, i in enumerate(rows.tolist()):
             d = self.datas[i]
             np.copyto(self._ctrl[i], actions[j])
             w = self._warn[i]
-            before = w.copy()
+            # dm_control's PhysicsError: a warning count grew during the step (counts only grow between resets, so
+            # "grew" is "changed"; comparing the bytes costs a tenth of a numpy comparison)
+            before = w.tobytes()
             if not self.rk4:
-                mujoco.mj_step2(m, d)
+                step2(m, d)
                 if ns > 1:
-                    mujoco.mj_step(m, d, ns - 1)
+                    step(m, d, ns - 1)
             else:
-                mujoco.mj_step(m, d, ns)
-            mujoco.mj_step1(m, d)
-            if np.any(w > before):
+                step(m, d, ns)
+            step1(m, d)
+            if w.tobytes() != before:
                 raised[j] = True
-            xm = self._xmat[i]
-            pos[j, 0] = self._qpos[i][0]
-            pos[j, 1::2] = xm[2:, 8]
-            pos[j, 2::2] = xm[2:, 2]
-            vel[j] = self._qvel[i]
-            ctrl[j] = self._ctrl[i]
-            state[j, :nq] = self._qpos[i]
-        state[:, nq:] = vel
+        obs, ctrl, state = self._observe(rows)
+        p = self.poles
         # the reward's inputs: the cart, the poles' cosines, the control and the poles' angular velocities
-        parts = np.concatenate([pos[:, :1], pos[:, 1::2], ctrl, vel[:, 1:]], axis=1)
-        return np.concatenate([pos, vel], axis=1), parts, np.zeros(k, bool), raised, state
+        parts = np.concatenate([obs[:, :1], obs[:, 1:1 + 2 * p:2], ctrl, obs[:, 2 + 2 * p:]], axis=1)
+        return obs, parts, np.zeros(rows.size, bool), raised, state
 
     def rewards(self, parts):  # noqa: D102
         from dm_control.utils import rewards

@@ -60,6 +60,7 @@ Example:
 
 from __future__ import annotations
 
+import copy
 import math
 import os
 import sys
@@ -254,6 +255,7 @@ class _EnvPool:
         self._get_state: list[Callable[[], np.ndarray]] = []
         self._step: list[Callable[[Any], Any]] = []
         self._unstable: list[Callable[[], bool] | None] = []
+        self._validate: list[Callable[[Any], np.ndarray] | None] = []  # each copy's ResetToState.validate
         self._div_errors: tuple[type[BaseException], ...] | None = None
         self.env_steps = 0
         #: seconds in the policy's act calls, and in env.step (which renders, for pixel observations)
@@ -269,11 +271,20 @@ class _EnvPool:
         self._step.append(_step_fn(env) if self.batched else env.step)
         self._get_state.append(_state_getter(env))
         self._unstable.append(_instability_probe(env))
+        self._validate.append(_reset_validator(env))
 
     def _grow(self, k: int) -> None:
         while len(self.envs) < k:
-            self._add(self.env_fn())
+            self._add(self._new_env())
             self._stepper = None
+
+    def _new_env(self) -> Any:
+        """Another env copy: the factory's, or where that is known to give the same env for a fraction of the cost
+        (a dm_control env with no renderer, whose factory parses its model's XML again: about 95 ms against 18 ms),
+        a deep copy of the first (every rollout resets its copy with a seed and a state first)."""
+        if self.batched and self.envs and _clonable(self.envs[0]):
+            return copy.deepcopy(self.envs[0])
+        return self.env_fn()
 
     def _batched(self) -> Any:
         """The batched stepper of the pool's copies (:mod:`roa_gym.batched_mujoco`), or None."""
@@ -296,6 +307,7 @@ class _EnvPool:
         self._step.clear()
         self._get_state.clear()
         self._unstable.clear()
+        self._validate.clear()
 
     def run(self, x0: np.ndarray, horizon: int, *, tail_from: Any, record: bool,
             row0: int = 0) -> Rollout:
@@ -322,11 +334,7 @@ class _EnvPool:
         if tail_from is not None and not isinstance(tail_from, (int, np.integer)):
             crit, tail_from = tail_from, tail_from.start
         loss_of = spec.loss if crit is None else (lambda s: crit.state_loss(spec, s))
-        obs: list[Any] = [None] * b
-        state = np.empty((b, n))
-        for i, env in enumerate(envs):
-            obs[i], _ = env.reset(seed=self.seed + row0 + i, options={"state": x0[i]})
-            state[i] = _checked_state(getters[i](), n)
+        obs, state = self._reset(x0, row0)
         active = np.ones(b, bool)
         term = np.zeros(b, bool)
         div = np.zeros(b, bool)
@@ -350,7 +358,7 @@ class _EnvPool:
         bound = spec.divergence_bound
         stepper = self._batched()
         if stepper is not None:  # the observations as one array, stepped by the batched stepper
-            obs = stack_obs(obs)
+            obs = stack_obs(obs) if isinstance(obs, list) else obs
             pending: list[tuple[np.ndarray, Any]] = []  # (rows, reward inputs) per step: rewards once per chunk
         for t in range(1, horizon + 1):
             idx = np.flatnonzero(active)
@@ -423,6 +431,23 @@ class _EnvPool:
                        states=states, actions=actions)
 
 
+    def _reset(self, x0: np.ndarray, row0: int) -> tuple[list[Any] | np.ndarray, np.ndarray]:
+        """Reset the first ``len(x0)`` copies to x0 (row i seeded ``seed + row0 + i``): their observations (a list,
+        or one array where the batched stepper resets them) and states (b, n)."""
+        b, n = x0.shape
+        stepper = self._batched()
+        if stepper is not None and stepper.resets and all(v is not None for v in self._validate[:b]):
+            rows = np.arange(b)
+            done = stepper.reset(rows, np.stack([self._validate[i](x0[i]) for i in rows]))
+            if done is not None and done[1].shape == (b, n):
+                return done
+        obs: list[Any] = [None] * b
+        state = np.empty((b, n))
+        for i, env in enumerate(self.envs[:b]):
+            obs[i], _ = env.reset(seed=self.seed + row0 + i, options={"state": x0[i]})
+            state[i] = _checked_state(self._get_state[i](), n)
+        return obs, state
+
     def _act(self, obs: list[Any] | np.ndarray) -> Any:
         a = self.act(obs if isinstance(obs, np.ndarray) else stack_obs(obs))
         if len(a) != len(obs):
@@ -478,6 +503,36 @@ def _step_fn(env: Any) -> Callable[[Any], Any]:
             return env.step
         e, seen = e.env, seen + 1
     return e.step if e is not env and isinstance(e, gym.Env) else env.step
+
+
+def _clonable(env: Any) -> bool:
+    """Whether a deep copy of ``env`` is the env its factory would build: a dm_control env behind shimmy, with no
+    renderer, whose wrappers are step-neutral or flatten its observation (all of them hold no more than settings and
+    the episode's state, which every rollout's seeded reset overwrites)."""
+    import gymnasium as gym
+
+    from roa_gym.wrappers.pixels import FlattenDictObservation
+
+    e = env
+    while isinstance(e, gym.Wrapper):
+        if not (step_neutral(e) or type(e) is FlattenDictObservation):
+            return False
+        e = e.env
+    return (type(e).__name__ == "DmControlCompatibilityV0" and type(e).__module__.startswith("shimmy.")
+            and getattr(e, "render_mode", None) is None and getattr(env, "render_mode", None) is None)
+
+
+def _reset_validator(env: Any) -> Callable[[Any], np.ndarray] | None:
+    """The copy's :meth:`ResetToState.validate <roa_gym.wrappers.ResetToState.validate>` (what its reset writes for
+    x0: checked, angles wrapped), or None."""
+    from roa_gym.wrappers import ResetToState
+
+    e = env
+    while e is not None:
+        if type(e) is ResetToState:
+            return e.validate
+        e = getattr(e, "env", None)
+    return None
 
 
 def _state_getter(env: Any) -> Callable[[], np.ndarray]:

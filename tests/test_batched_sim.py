@@ -64,10 +64,12 @@ def test_stepper_matches_env_step_bit_for_bit(name):
     assert np.abs(state - x0).max() > 0.05
 
 
-@pytest.mark.parametrize("name", TASKS)
+@pytest.mark.parametrize("name", [*TASKS, "cartpole-double-state"])
 def test_closed_loop_batched_equals_env_stepped(name):
     """A closed loop with the batched stepper gives the same Rollout (finals, trajectories, actions, returns, steps,
-    flags) as with every copy stepped through its env, under a real policy; large starts terminate or fail."""
+    flags) as with every copy stepped through its env, under a real policy; large starts terminate or fail. On
+    dm_control the batched side also resets the rows in the stepper and builds its copies by deep copy, the other
+    through each env's reset and the task's factory."""
     task = _task(name)
     spec = task.spec
 
@@ -82,11 +84,42 @@ def test_closed_loop_batched_equals_env_stepped(name):
         with GymClosedLoop(task, policy, n_envs=4, batched=batched) as loop:
             outs.append(loop.rollout(x0, 60, return_trajectories=True, tail_from=10))
             assert (loop._pool._batched() is not None) == batched
+            if name.startswith("cartpole") and batched:
+                assert loop._pool._batched().resets
     a, b = outs
     for f in ("final", "terminated", "diverged", "steps", "returns", "tail", "states", "actions"):
         assert np.asarray(getattr(a, f)).tobytes() == np.asarray(getattr(b, f)).tobytes(), f
     if name == "invertedpendulum-v5":
         assert a.terminated.any() and not a.terminated.all()
+
+
+@pytest.mark.parametrize("name", ["cartpole-balance-state", "cartpole-double-state"])
+def test_stepper_reset_leaves_the_env_resets_data(name):
+    """dm_control's stepper resets a row itself (one mj_resetData, the state written, one mj_forward): every MjData
+    array and the observation are the bits the env's own reset (``ResetToState``, two more forwards around the task's
+    random initial state) leaves, after a history that dirtied the data."""
+    task = _task(name)
+    twin, env = task.make_env(), task.make_env()
+    for e in (twin, env):
+        e.reset(seed=0)
+        for k in range(30):
+            e.step(np.array([0.7 * np.sin(k)]))
+    stepper = batched_stepper([env])
+    assert stepper.resets
+    x0 = _starts(task.spec, 3, 0.3, seed=1)
+    for j in range(3):
+        o_env, _ = twin.reset(seed=5 + j, options={"state": x0[j]})
+        obs, state = stepper.reset(np.arange(1), x0[j:j + 1])
+        assert obs[0].tobytes() == np.asarray(o_env).tobytes()
+        assert state[0].tobytes() == twin.get_wrapper_attr("get_state")().tobytes()
+        da, db = twin.unwrapped._env.physics.data.ptr, stepper.datas[0]
+        fields = [f for f in dir(da) if not f.startswith("_") and isinstance(getattr(da, f, None), np.ndarray)]
+        assert len(fields) > 50
+        assert [f for f in fields if getattr(da, f).tobytes() != getattr(db, f).tobytes()] == []
+        for k in range(5):  # and the steps after it
+            a = np.array([[0.5 - 0.2 * k]])
+            o_env, *_ = twin.step(a[0])
+            assert stepper.step(np.arange(1), a)[0][0].tobytes() == np.asarray(o_env).tobytes()
 
 
 def test_unsupported_env_is_stepped_as_before():
