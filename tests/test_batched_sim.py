@@ -123,10 +123,11 @@ def test_stepper_reset_leaves_the_env_resets_data(name):
 
 
 def test_unsupported_env_is_stepped_as_before():
-    """An env the module does not reproduce (classic control, or a MuJoCo env rendering pixels) gets no stepper."""
+    """An env the modules do not reproduce (a classic-control env other than Pendulum-v1 and CartPole-v1, or a MuJoCo
+    env rendering pixels) gets no stepper."""
     import gymnasium as gym
 
-    assert batched_stepper([load_task("pendulum-v1").make_env()]) is None
+    assert batched_stepper([gym.make("MountainCarContinuous-v0")]) is None
     env = gym.make("InvertedPendulum-v5", render_mode="rgb_array")
     assert batched_stepper([env]) is None
     env.close()
