@@ -314,6 +314,8 @@ class _Attack:
     best_grad: np.ndarray | None = field(init=False)
     #: downhill boundary jumps per radius (the ridge search's trigger; zeros until the gradient phase counts any)
     cycles: np.ndarray | None = None
+    #: (rows, points, outcome) of the next points that :meth:`extrapolate_step` has already rolled out, or None
+    known: Any = None
 
     @property
     def K(self) -> int:
@@ -526,9 +528,32 @@ class _Attack:
             self.charge(self.grp[rows], before)
             return _Batch(rows, Za, out, None, pending, np.arange(len(rows)))
         ev = obj.evaluate(Za) if need_grad and self.autodiff else None
-        out = ev.outcome if ev is not None else obj.value(Za)
+        out = ev.outcome if ev is not None else self.known_outcome(rows, Za)
         self.charge(self.grp[rows], before)
         return _Batch(rows, Za, out, ev)
+
+    def known_outcome(self, rows: np.ndarray, Za: np.ndarray) -> Any:
+        """The value-only outcome of the rows' points: where the extrapolation rolled out exactly that point as its
+        pick, its outcome (the same rollout again would give the same bits on a deterministic loop: B rollouts of the
+        B (n + 5) an iteration costs), the others rolled out now."""
+        known, self.known = self.known, None
+        if known is None:
+            return self.objective.value(Za)
+        krows, kz, kout = known
+        pos = np.minimum(np.searchsorted(krows, rows), len(krows) - 1)
+        hit = (krows[pos] == rows) & np.all(kz[pos] == Za, axis=1)
+        if hit.all():
+            return kout.take(pos)
+        if not hit.any():
+            return self.objective.value(Za)
+        old, new = kout.take(pos[hit]), self.objective.value(Za[~hit])
+        fields = {}
+        for f in ("loss", "failed", "final", "steps", "diverged", "terminated"):
+            a, b = getattr(old, f), getattr(new, f)
+            v = np.empty((len(rows), *a.shape[1:]), dtype=np.result_type(a, b))
+            v[hit], v[~hit] = a, b
+            fields[f] = v
+        return type(old)(**fields)
 
     def record(self, b: _Batch) -> None:
         """The batch's losses: stall counters, best points, the curve, failures."""
@@ -710,6 +735,7 @@ class _Attack:
         cl = cout.loss.reshape(len(cands), m)
         pick = np.argmax(cl, axis=0)
         Znew = Zc.reshape(len(cands), m, -1)[pick, np.arange(m)]
+        self.known = (rows.copy(), Znew.copy(), cout.take(pick * m + np.arange(m)))
         if acc is not None:
             acc.picked(rows, pick == 0)
         return Znew

@@ -244,6 +244,32 @@ def test_forward_differences_jump_along_a_creeping_step(monkeypatch):
     assert not inside.found
 
 
+def test_extrapolated_pick_is_not_rolled_out_again(monkeypatch):
+    """fd: the point the extrapolation picked was rolled out in its candidate batch; the next iteration takes that
+    outcome instead of rolling it out again. The same path (losses, best point, iterations, to rounding) for B
+    rollouts fewer per iteration after the first extrapolation."""
+    import roa_gym.attack as attack
+    from roa_gym.gradients import Objective
+
+    s = _dense_top_cubic()
+    loop = s.closed_loop(horizon=60, delta=1e-2)
+    kw = dict(restarts=2, steps=6, probes=0, line_points=0)
+
+    def level():
+        return attack.attack_level(Objective(loop, np.eye(s.n), 60, 1e-2, grad="fd-forward"), 0.99 * s.r_star, 2,
+                                   np.random.default_rng(0), **kw)
+
+    reused = level()
+    monkeypatch.setattr(attack._Attack, "known_outcome", lambda self, rows, Za: self.objective.value(Za))
+    again = level()
+    assert not reused.found and reused.iterations == again.iterations == 6
+    # the torch loop's last bits depend on the batch a point is rolled out in, so the paths agree to rounding
+    np.testing.assert_allclose(reused.losses, again.losses, rtol=1e-9)
+    np.testing.assert_allclose(reused.z_best, again.z_best, rtol=1e-9)
+    # extrapolation from iteration 1 on: iterations 2..6 and the final value-only pass take the known outcome
+    assert again.n_rollouts - reused.n_rollouts == 2 * 5
+
+
 def test_forward_differences_turn_central_where_a_step_went_downhill():
     # near the failure boundary the loss curves so sharply that the O(eps) forward bias outweighs the part of
     # the gradient along the sphere: the step from a near-optimal start goes downhill, and the row is then
