@@ -70,7 +70,7 @@ def _vector_ops_exact() -> dict[str, bool]:
     for dt in (np.float64, np.float32):
         xs = x.astype(dt)
         two = np.full(xs.shape, 2, dt)
-        out[f"pow2_{np.dtype(dt).name}"] = (np.power(xs, two).tobytes()
+        out[f"pow2_{np.dtype(dt)}"] = (np.power(xs, two).tobytes()
                                             == np.array([v ** 2 for v in xs], dtype=dt).tobytes())
     return out
 
@@ -98,6 +98,8 @@ class ClassicStepper(BatchedStepper):
         self._seen: list[Any] = [_STALE] * size  # the state object each row's cache came from (or was written to)
         self._dirty = np.zeros(size, bool)  # stepped here since the last sync
         self._exact = _vector_ops_exact()
+        self._twos: dict[Any, np.ndarray] = {}
+        self._pow_exact = {np.dtype(d): self._exact[f"pow2_{d}"] for d in ("float64", "float32")}
 
     def __len__(self) -> int:
         return len(self.bases)
@@ -105,14 +107,17 @@ class ClassicStepper(BatchedStepper):
     # ---- the cache of the rows' states ------------------------------------------------------------
     def _refresh(self, rows: np.ndarray) -> np.ndarray:
         """Reload the rows whose env holds a state object this stepper has not seen (a reset); returns a mask of the
-        rows that must be stepped by their env (a state that is not a float64 vector of length n)."""
-        odd = np.zeros(rows.size, bool)
+        rows that must be stepped by their env (a state that is not a float64 vector of length n), None where there
+        are none."""
+        odd = None
         bases, seen, n = self.bases, self._seen, self.n
         for j, i in enumerate(rows.tolist()):
             st = bases[i].state
             if st is seen[i]:
                 continue
             if not (type(st) is np.ndarray and st.dtype == np.float64 and st.shape == (n,)) or not self._load_extra(i):
+                if odd is None:
+                    odd = np.zeros(rows.size, bool)
                 odd[j] = True
                 seen[i] = _STALE
                 continue
@@ -133,7 +138,7 @@ class ClassicStepper(BatchedStepper):
         rows = np.asarray(rows, dtype=np.int64)
         odd = self._refresh(rows)
         out = np.ascontiguousarray(self._s[:, rows].T)
-        for j in np.flatnonzero(odd):
+        for j in np.flatnonzero(odd) if odd is not None else ():
             out[j] = np.asarray(self.bases[rows[j]].state, dtype=np.float64)
         return out
 
@@ -169,53 +174,60 @@ class ClassicStepper(BatchedStepper):
         rows = np.asarray(rows, dtype=np.int64)
         k = rows.size
         odd = self._refresh(rows)
-        err = np.geterr()
-        a = self._actions(actions, k) if not any(v in ("raise", "call") for v in err.values()) else None
-        if a is None or not self._valid(a):
-            odd[:] = True
-        out = self._empty(k)
+        a = self._actions(actions, k)
+        if a is None or not self._valid(a) or any(v == "raise" or v == "call" for v in np.geterr().values()):
+            odd = np.ones(k, bool)  # an action batch or error state the vectorised step would treat otherwise
+        if odd is None:
+            self._dirty[rows] = True
+            return self._compute(rows, a)
         vec = ~odd
+        out = [np.empty((k, self.obs_dim), np.float32), None, np.zeros(k, bool), np.zeros(k, bool),
+               np.empty((k, self.n))]
+        rew: list[Any] = [None] * k
         if vec.any():
-            sel = rows if not odd.any() else rows[vec]
-            res = self._compute(sel, a if not odd.any() else a[vec])
-            for o, r in zip(out, res):
-                o[vec] = r
-            self._dirty[sel] = True
+            res = self._compute(rows[vec], a[vec])
+            out[0][vec], out[2][vec], out[4][vec] = res[0], res[2], res[4]
+            for j, r in zip(np.flatnonzero(vec).tolist(), res[1]):
+                rew[j] = r
+            self._dirty[rows[vec]] = True
         for j in np.flatnonzero(odd).tolist():  # the env's own step for these rows
             i = int(rows[j])
             if self._dirty[i]:  # the env first gets the state this stepper took it to
                 self._sync_row(i)
             o, r, t, _, _ = self.bases[i].step(actions[j])
-            st = self.bases[i].state
-            out[0][j], out[1][j], out[2][j] = o, r, t
-            out[4][j] = np.asarray(st, dtype=np.float64)
+            out[0][j], out[2][j] = o, t
+            rew[j] = self._known(r)
+            out[4][j] = np.asarray(self.bases[i].state, dtype=np.float64)
             self._seen[i] = _STALE
-        obs, rew, term, state = out[0], out[1], out[2], out[4]
-        return obs, rew, term, out[3], state
+        out[1] = np.array(rew) if k else np.zeros((0, *np.shape(self._known(0.0))))
+        return tuple(out)
 
-    def _empty(self, k: int) -> list[np.ndarray]:
-        return [np.empty((k, self.obs_dim), np.float32), np.empty(k), np.zeros(k, bool), np.zeros(k, bool),
-                np.empty((k, self.n))]
+    def _known(self, r: Any) -> Any:
+        """The reward part of a row stepped by its env, whose reward ``r`` is known."""
+        return float(r)
 
     def _valid(self, a: np.ndarray) -> bool:
         """Whether the vectorised step types these actions as the env does row by row (else: the env's step)."""
         return True
 
     def _compute(self, rows: np.ndarray, a: np.ndarray) -> tuple[np.ndarray, ...]:
-        """Step the (refreshed, ordinary) rows: update ``self._s[:, rows]`` and return (obs, reward, terminated,
-        raised, state)."""
+        """Step the (refreshed, ordinary) rows: update ``self._s[:, rows]`` and return (obs, reward parts,
+        terminated, raised, state)."""
         raise NotImplementedError  # pragma: no cover
 
     def _pow2(self, x: np.ndarray) -> np.ndarray:
         """``x ** 2`` as a numpy scalar computes it (libm's ``pow``), element by element."""
-        if self._exact.get(f"pow2_{x.dtype.name}", False):
-            return np.power(x, np.full(x.shape, 2, x.dtype))
+        two = self._twos.get(x.dtype)
+        if two is None:
+            two = self._twos[x.dtype] = np.full(max(1, len(self.bases)), 2, x.dtype)
+        if self._pow_exact.get(x.dtype, False) and x.size <= two.size:
+            return np.power(x, two[:x.size])
         return np.array([v ** 2 for v in x], dtype=x.dtype)
 
     def _trig(self, name: str, x: np.ndarray) -> np.ndarray:
-        fn = getattr(np, name)
         if self._exact[name]:
-            return fn(x)
+            return (np.sin if name == "sin" else np.cos)(x)
+        fn = getattr(np, name)
         return np.array([fn(v) for v in x], dtype=x.dtype)
 
 
@@ -234,29 +246,60 @@ class _Pendulum(ClassicStepper):
         self._udt = np.zeros(len(self.bases), np.int8)
 
     def _valid(self, a):
-        return a.ndim == 2 and a.shape[1] >= 1 and np.result_type(a.dtype, 1.0) in _FLOATS
+        return a.ndim == 2 and a.shape[1] >= 1 and a.dtype in _FLOATS
 
     def _compute(self, rows, a):
-        s = self._s
-        th, thdot = s[0, rows], s[1, rows]
-        mt = self.max_torque
-        u = np.ascontiguousarray(np.clip(a, -mt, mt)[:, 0])
-        costs = (self._pow2(((th + np.pi) % (2 * np.pi)) - np.pi) + 0.1 * self._pow2(thdot)
-                 + 0.001 * self._pow2(u))
-        newthdot = thdot + (self.c_g * self._trig("sin", th) + self.c_u * u) * self.dt
-        newthdot = np.clip(newthdot, -self.max_speed, self.max_speed)
-        newth = th + newthdot * self.dt
-        s[0, rows] = newth
-        s[1, rows] = newthdot
-        self._u[rows] = u  # exact: u is float16, float32 or float64
-        self._udt[rows] = _FLOATS.index(u.dtype)
-        obs = np.empty((rows.size, 3), np.float32)
-        obs[:, 0] = self._trig("cos", newth)
-        obs[:, 1] = self._trig("sin", newth)
-        obs[:, 2] = newthdot
-        state = np.empty((rows.size, 2))
-        state[:, 0], state[:, 1] = newth, newthdot
-        return obs, -costs, np.zeros(rows.size, bool), np.zeros(rows.size, bool), state
+        # the env's step, operation by operation; an in-place a += b is b + a, the same bits (+ and * commute)
+        k = rows.size
+        cur = self._s[:, rows]
+        th, thdot = cur[0], cur[1]
+        mt, ms, dt = self.max_torque, self.max_speed, self.dt
+        u = np.minimum(np.maximum(a[:, 0], -mt), mt)  # np.clip(a, -mt, mt)[0]: max then min, NaN kept
+        acc = self._trig("sin", th)
+        acc *= self.c_g
+        acc += self.c_u * u  # c_u * u in u's dtype (a Python float times a float32 is float32), then in float64
+        acc *= dt
+        new = np.empty((2, k))
+        nd = np.add(thdot, acc, out=new[1])
+        np.maximum(nd, -ms, out=nd)  # np.clip(newthdot, -max_speed, max_speed)
+        np.minimum(nd, ms, out=nd)
+        nt = np.multiply(nd, dt, out=new[0])
+        nt += th
+        self._s[:, rows] = new
+        code = _FLOATS.index(u.dtype)
+        self._u[rows] = u
+        self._udt[rows] = code
+        obs = np.empty((k, 3), np.float32)
+        obs[:, 0] = self._trig("cos", nt)
+        obs[:, 1] = self._trig("sin", nt)
+        obs[:, 2] = nd
+        parts = np.empty((k, 4))  # the reward's inputs (th, thdot, u, u's dtype): rewards() computes the costs
+        parts[:, :2] = cur.T
+        parts[:, 2] = u
+        parts[:, 3] = code
+        return obs, parts, np.zeros(k, bool), np.zeros(k, bool), new.T
+
+    def _known(self, r):
+        return np.array([float(r), 0.0, 0.0, -1.0])  # dtype code -1: the reward itself
+
+    def rewards(self, parts):  # noqa: D102 - see BatchedStepper.rewards
+        self.sync()  # the rollout's chunk ends here: the copies get their states
+        if not parts:
+            return []
+        allp = np.concatenate(parts, axis=0)
+        out = np.empty(allp.shape[0])
+        code = allp[:, 3]
+        for c in np.unique(code).tolist():
+            sel = code == c
+            p = allp[sel]
+            if c < 0:
+                out[sel] = p[:, 0]
+                continue
+            th, thdot, u = p[:, 0], p[:, 1], p[:, 2].astype(_FLOATS[int(c)])
+            costs = (self._pow2(((th + np.pi) % (2 * np.pi)) - np.pi) + 0.1 * self._pow2(thdot)
+                     + 0.001 * self._pow2(u))
+            out[sel] = -costs
+        return np.split(out, np.cumsum([len(q) for q in parts])[:-1])
 
     def _sync_extra(self, i):
         self.bases[i].last_u = _FLOATS[self._udt[i]].type(self._u[i])
@@ -273,6 +316,10 @@ class _CartPole(ClassicStepper):
         self.euler = p["kinematics_integrator"] == "euler"
         self.space = bases[0].action_space
         self._beyond = np.full(len(self.bases), -1, np.int64)  # steps_beyond_terminated, -1 for None
+        self._dtypes: dict[Any, bool] = {}
+        fm = p["force_mag"]
+        sp = self.space  # force_mag if action == 1 else -force_mag, by the action (0 or 1) as an index
+        self._force = np.array([-fm, fm]) if (int(sp.start), int(sp.n)) == (0, 2) else None
 
     def _load_extra(self, i):
         b = self.bases[i].steps_beyond_terminated
@@ -290,43 +337,69 @@ class _CartPole(ClassicStepper):
 
     def _valid(self, a):
         sp = self.space
-        if a.ndim != 1 or not np.issubdtype(a.dtype, np.integer) or not np.can_cast(a.dtype, sp.dtype):
+        ok = self._dtypes.get(a.dtype)
+        if ok is None:
+            ok = self._dtypes[a.dtype] = bool(np.issubdtype(a.dtype, np.integer) and np.can_cast(a.dtype, sp.dtype))
+        if a.ndim != 1 or not ok:
             return False
-        lo, hi = int(sp.start), int(sp.start) + int(sp.n)
-        if not bool(np.all((a >= lo) & (a < hi))):
-            bad = a[np.flatnonzero((a < lo) | (a >= hi))[0]]
+        lo, n = int(sp.start), int(sp.n)
+        if (lo, n) == (0, 2):
+            inside = not np.count_nonzero(a >> 1)  # 0 or 1 (a negative number shifted stays negative)
+        else:
+            inside = a.size == 0 or (lo <= int(a.min()) and int(a.max()) < lo + n)
+        if not inside:
+            bad = a[np.flatnonzero((a < lo) | (a >= lo + n))[0]]
             raise AssertionError(f"{bad!r} ({type(bad)}) invalid")  # the env's assertion
         return True
 
     def _compute(self, rows, a):
+        # the env's step, operation by operation; an in-place a += b is b + a, the same bits (+ and * commute)
         p = self.p
-        s = self._s
-        x, x_dot, theta, theta_dot = s[0, rows], s[1, rows], s[2, rows], s[3, rows]
-        fm = p["force_mag"]
-        force = np.where(a == 1, fm, -fm)
+        k = rows.size
+        cur = self._s[:, rows]
+        x, x_dot, theta, theta_dot = cur
+        fm, pml, tm, tau = p["force_mag"], p["polemass_length"], p["total_mass"], p["tau"]
+        force = self._force[a] if self._force is not None else np.where(a == 1, fm, -fm)
         costheta = self._trig("cos", theta)
         sintheta = self._trig("sin", theta)
-        pml, tm, tau = p["polemass_length"], p["total_mass"], p["tau"]
-        temp = (force + pml * np.square(theta_dot) * sintheta) / tm
-        thetaacc = (p["gravity"] * sintheta - costheta * temp) / (
-            p["length"] * (4.0 / 3.0 - p["masspole"] * np.square(costheta) / tm))
-        xacc = temp - pml * thetaacc * costheta / tm
-        if self.euler:
-            x = x + tau * x_dot
-            x_dot = x_dot + tau * xacc
-            theta = theta + tau * theta_dot
-            theta_dot = theta_dot + tau * thetaacc
-        else:
-            x_dot = x_dot + tau * xacc
-            x = x + tau * x_dot
-            theta_dot = theta_dot + tau * thetaacc
-            theta = theta + tau * theta_dot
-        s[0, rows], s[1, rows], s[2, rows], s[3, rows] = x, x_dot, theta, theta_dot
-        xt, tt = p["x_threshold"], p["theta_threshold_radians"]
-        term = (x < -xt) | (x > xt) | (theta < -tt) | (theta > tt)
+        temp = np.square(theta_dot)  # (force + polemass_length * theta_dot**2 * sintheta) / total_mass
+        temp *= pml
+        temp *= sintheta
+        temp += force
+        temp /= tm
+        num = p["gravity"] * sintheta  # (gravity * sintheta - costheta * temp) / (length * (4/3 - ...))
+        num -= costheta * temp
+        den = np.square(costheta)
+        den *= p["masspole"]
+        den /= tm
+        np.subtract(4.0 / 3.0, den, out=den)
+        den *= p["length"]
+        new = np.empty((4, k))  # (x_dot, xacc, theta_dot, thetaacc), then the new state in place
+        thetaacc = np.divide(num, den, out=new[3])
+        xacc = np.multiply(thetaacc, pml, out=new[1])  # temp - polemass_length * thetaacc * costheta / total_mass
+        xacc *= costheta
+        xacc /= tm
+        np.subtract(temp, xacc, out=xacc)
+        if self.euler:  # x + tau * x_dot, x_dot + tau * xacc, theta + tau * theta_dot, theta_dot + tau * thetaacc
+            new[0::2] = cur[1::2]
+            new *= tau
+            new += cur
+        else:  # semi-implicit euler
+            new[1] *= tau
+            new[1] += x_dot
+            np.multiply(new[1], tau, out=new[0])
+            new[0] += x
+            new[3] *= tau
+            new[3] += theta_dot
+            np.multiply(new[3], tau, out=new[2])
+            new[2] += theta
+        self._s[:, rows] = new
+        # x < -x_threshold or x > x_threshold (|x| is exact; NaN is neither), the same for theta
+        term = np.abs(new[0]) > p["x_threshold"]
+        term |= np.abs(new[2]) > p["theta_threshold_radians"]
         sb = p["_sutton_barto_reward"]
-        reward = np.full(rows.size, 0.0 if sb else 1.0)
-        if term.any():
+        reward = np.full(k, 0.0 if sb else 1.0)
+        if np.count_nonzero(term):
             beyond = self._beyond[rows]
             first = term & (beyond < 0)
             again = term & (beyond >= 0)
@@ -340,11 +413,8 @@ class _CartPole(ClassicStepper):
                         "You are calling 'step()' even though this environment has already returned terminated = "
                         "True. You should always call 'reset()' once you receive 'terminated = True' -- any further "
                         "steps are undefined behavior.")
-            beyond = np.where(first, 0, np.where(again, beyond + 1, beyond))
-            self._beyond[rows] = beyond
-        state = np.empty((rows.size, 4))
-        state[:, 0], state[:, 1], state[:, 2], state[:, 3] = x, x_dot, theta, theta_dot
-        return state.astype(np.float32), reward, term, np.zeros(rows.size, bool), state
+            self._beyond[rows] = np.where(first, 0, np.where(again, beyond + 1, beyond))
+        return new.T.astype(np.float32, order="C"), reward, term, np.zeros(k, bool), new.T
 
 
 _PENDULUM = ("g", "m", "l", "dt", "max_speed", "max_torque")

@@ -28,8 +28,10 @@ def _starts(name, b, rng):
 
 
 def _actions(name, k, rng):
-    if name == "pendulum-v1":  # out-of-range torques (clipped), float32 or float64 (the torque's dtype follows)
-        return rng.uniform(-4, 4, (k, 1)).astype(rng.choice([np.float32, np.float64]))
+    if name == "pendulum-v1":  # out-of-range torques (clipped), float32 or float64 (the torque's dtype follows),
+        a = rng.uniform(-4, 4, (k, 1))  # a few infinite, -0.0 or NaN (np.clip's NaN, not max/min's)
+        a[rng.random((k, 1)) < 0.004] = rng.choice([np.inf, -np.inf, -0.0, np.nan])
+        return a.astype(rng.choice([np.float32, np.float64]))
     return rng.integers(0, 2, k)
 
 
@@ -59,24 +61,30 @@ def test_stepper_matches_env_step_bit_for_bit(name):
             envs[i].unwrapped.state, twins[i].unwrapped.state = x0[i].copy(), x0[i].copy()
     alive = np.ones(b, bool)
     n_term = clipped = 0
+    parts, twin_rewards = [], []
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # CartPole's warning about stepping a terminated env (both sides)
         for _ in range(steps):
             rows = np.flatnonzero(alive)
             a = _actions(name, rows.size, rng)
-            obs, rew, term, raised, state = stepper.step(rows, a)
+            obs, part, term, raised, state = stepper.step(rows, a)
             assert not raised.any() and obs.dtype == np.float32
+            parts.append(part)
+            twin_rewards.append([])
             for j, i in enumerate(rows):
                 o, r, t, _, _ = twins[i].step(a[j])
                 assert _bits(obs[j]) == _bits(o), (i, obs[j], o)
                 assert _bits(state[j]) == _bits(twins[i].get_wrapper_attr("get_state")())
-                assert np.float64(rew[j]).tobytes() == np.float64(r).tobytes() and bool(term[j]) == t
+                assert bool(term[j]) == t
+                twin_rewards[-1].append(float(r))
             if name == "pendulum-v1":
                 clipped += int(np.count_nonzero(np.abs(state[:, 1]) == 8.0))
             if name == "cartpole-v1":  # most terminated rows go on a few steps (again terminated or not), then stop
                 n_term += int(term.sum())
                 alive[rows[term]] = rng.random(int(term.sum())) < 0.8
-    stepper.sync()
+    # the rewards of the whole chunk at once (as the rollout asks at a chunk's end), which also writes the states back
+    rewards = stepper.rewards(parts)
+    assert [_bits(r) for r in rewards] == [_bits(np.array(r)) for r in twin_rewards]
     for e, w in zip(envs, twins):
         u, v = e.unwrapped, w.unwrapped
         assert _bits(u.state) == _bits(v.state)
@@ -89,7 +97,9 @@ def test_stepper_matches_env_step_bit_for_bit(name):
         assert not all(beyond)  # and some never terminated
     else:
         assert clipped > b  # the speed clip was hit
-        assert np.abs(np.array([w.unwrapped.state[0] for w in twins])).max() > 300  # large angles, modulo 2 pi
+        th = np.array([w.unwrapped.state[0] for w in twins])
+        assert np.nanmax(np.abs(th)) > 300  # large angles, modulo 2 pi
+        assert 0 < np.isnan(th).sum() < b // 4  # a few NaN torques (the same NaN bits as np.clip's)
 
 
 @pytest.mark.parametrize("name", NAMES)
@@ -133,7 +143,8 @@ def test_odd_rows_are_stepped_by_their_env():
         e.unwrapped.state = e.unwrapped.state.astype(np.float32)
     rows = np.arange(2)
     for a in (np.array([[0.5], [-3.0]], np.float32), [np.array([1.0], np.float32), np.array([-1.5])]):
-        obs, rew, _, _, state = stepper.step(rows, a)
+        obs, part, _, _, state = stepper.step(rows, a)
+        (rew,) = stepper.rewards([part])
         for j in rows:
             o, r, _, _, _ = twins[j].step(a[j])
             assert _bits(obs[j]) == _bits(o) and float(rew[j]) == float(r)
@@ -219,7 +230,8 @@ def test_cartpole_integrators_match(integrator):
         warnings.simplefilter("always")
         for _ in range(30):
             a = _actions("cartpole-v1", 8, rng)
-            obs, rew, term, _, state = stepper.step(rows, a)
+            obs, part, term, _, state = stepper.step(rows, a)
+            (rew,) = stepper.rewards([part])
             for j in rows:
                 o, r, t, _, _ = twins[j].step(a[j])
                 assert _bits(obs[j]) == _bits(o) and _bits(state[j]) == _bits(twins[j].unwrapped.state)
