@@ -89,18 +89,21 @@ class AttackConfig:
             unbounded), or ``{"low": [...], "high": [...]}``; a text ``"a,b,..."`` is read as half-widths. None:
             no box (only termination and divergence fail; the spec's admissible box scales the surrogate).
             Ignored by the other criteria.
-        budget: ``"full"`` (the default: the configured budget on every level) or ``"adaptive"`` (each level starts
-            cheap: one restart beside the warm starts and the probes, a
-            first check of ``n_check // 10``; the configured restarts and check once a signal asks for them, see
-            :data:`roa_gym.search.SIGNALS`; the radius the cheap search closes on is attacked again at the
-            configured budget before it is reported). Opt-in for now: the shipped leaderboards were computed with
-            ``"full"``, and a new default changes every row key.
+        budget: ``"adaptive"`` (the default: each level starts cheap: one restart beside the warm starts and the
+            probes, a first check of ``n_check // 10``; the configured restarts and check once a signal asks for
+            them, see :data:`roa_gym.search.SIGNALS`; the radius the cheap search closes on is attacked again at
+            the configured budget before it is reported) or ``"full"`` (the configured budget on every level, as
+            before it was the default). With at most 2 restarts both are the same search (``CHEAP_RESTARTS_MAX``). A row
+            key names these settings where they differ from ``"full"`` / no acceleration, so rows computed with
+            the old search keep their keys and are never mistaken for the new one's.
         ksection: radii per batched pass (k-section: the bracket shrinks by k + 1 per level); 1 (the default) is
             bisection; ``"auto"`` chooses k before each pass from the measured cost of a batch against its size
             (faster where batches are cheap, but timing-dependent: two runs may choose differently, so the
             default stays 1 and estimates stay bit-reproducible).
         accelerate: Anderson acceleration of the boundary update's fixed-point iteration (a few previous steps
-            combined; no extra rollouts, a step that loses loss falls back to the plain one). Opt-in, as ``budget``.
+            combined; no extra rollouts, a step that loses loss falls back to the plain one). On by default; it acts
+            on l2 balls by autodiff, and by fd-forward where n >= 8 (there the extrapolation batch takes the
+            combined point as one more candidate).
         bisection: where a level splits the bracket: ``"skewed"`` (nearer r_hi, the project's) or ``"plain"``
             (the midpoint, the paper's).
         warm_levels: start each level from the last counterexample and the previous level's best point (False:
@@ -131,9 +134,9 @@ class AttackConfig:
     criterion: str = "terminal"
     settle_steps: int | None = None
     safe_box: Any = None
-    budget: str = "full"
+    budget: str = "adaptive"
     ksection: Any = 1
-    accelerate: bool = False
+    accelerate: bool = True
     bisection: str = "skewed"
     warm_levels: bool = True
 

@@ -248,8 +248,12 @@ def test_speed_settings_are_checked_and_legacy_keys_unchanged():
         AttackConfig(bisection="golden")
     legacy = AttackConfig(**LEGACY).key_text()
     assert ";budget=" not in legacy and "ksection" not in legacy and "accelerate" not in legacy
-    assert AttackConfig().key_text() == legacy  # the defaults are the search as it was
-    assert "budget=adaptive" in AttackConfig(budget="adaptive").key_text()
+    # the defaults are the adaptive budget with acceleration: their rows' keys say so, rows of the search as it
+    # was (the legacy values) keep theirs
+    default = AttackConfig().key_text()
+    assert default.endswith(";budget=adaptive;accelerate=true") and default.replace(
+        ";budget=adaptive;accelerate=true", "") == legacy
+    assert "budget=adaptive" not in AttackConfig(budget="full").key_text()
 
 
 @pytest.mark.slow

@@ -30,8 +30,8 @@ VALUES: dict[str, tuple[str, object]] = {
     "alpha": ("0.3", 0.3), "patience": ("2", 2), "probes": ("3", 3), "ray_points": ("2", 2),
     "line_points": ("1", 1), "tail_from": ("3", 3), "r_max": ("0.5", 0.5), "n_check": ("3", 3),
     "check_budget": ("5", 5), "invariant": ("true", True), "max_levels": ("4", 4), "criterion": ("settle", "settle"),
-    "settle_steps": ("2", 2), "safe_box": ("1,1", [1.0, 1.0]), "budget": ("adaptive", "adaptive"),
-    "ksection": ("2", 2), "accelerate": ("true", True), "bisection": ("plain", "plain"),
+    "settle_steps": ("2", 2), "safe_box": ("1,1", [1.0, 1.0]), "budget": ("full", "full"),
+    "ksection": ("2", 2), "accelerate": ("false", False), "bisection": ("plain", "plain"),
     "warm_levels": ("false", False),
 }
 SETTINGS = sorted(VALUES) + ["p", "seed"]

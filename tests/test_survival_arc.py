@@ -64,7 +64,8 @@ def test_probes_only_is_raised_when_random_points_alone_found_the_counterexample
     kw = dict(p=2, criterion="survival", safe_box=thin_arc_safe_box(2))
     est = estimate_roa(thin_arc_loop(2, w=0.05), seed=2, **kw)
     assert est.counterexample_source in ("probe", "check") and "probes-only" in est.flags
-    by_gradient = estimate_roa(thin_arc_loop(2, w=0.05), seed=0, n_check=200, **kw)
+    # the adaptive budget's cheap levels climb from one start: there the probes find the arc first at seeds 0-4
+    by_gradient = estimate_roa(thin_arc_loop(2, w=0.05), seed=5, n_check=200, **kw)
     assert by_gradient.counterexample_source == "gradient" and "probes-only" not in by_gradient.flags
     assert "1000: 0.70" in FLAGS["probes-only"] and "whole box" in FLAGS["flat-loss"]
 
