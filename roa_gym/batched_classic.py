@@ -111,10 +111,11 @@ class ClassicStepper(BatchedStepper):
         are none."""
         odd = None
         bases, seen, n = self.bases, self._seen, self.n
-        for j, i in enumerate(rows.tolist()):
+        idx = rows.tolist()
+        stale = [j for j, i in enumerate(idx) if bases[i].state is not seen[i]]
+        for j in stale:
+            i = idx[j]
             st = bases[i].state
-            if st is seen[i]:
-                continue
             if not (type(st) is np.ndarray and st.dtype == np.float64 and st.shape == (n,)) or not self._load_extra(i):
                 if odd is None:
                     odd = np.zeros(rows.size, bool)
@@ -319,7 +320,9 @@ class _CartPole(ClassicStepper):
         self._dtypes: dict[Any, bool] = {}
         fm = p["force_mag"]
         sp = self.space  # force_mag if action == 1 else -force_mag, by the action (0 or 1) as an index
-        self._force = np.array([-fm, fm]) if (int(sp.start), int(sp.n)) == (0, 2) else None
+        self._lo_n = (int(sp.start), int(sp.n))
+        self._force = np.array([-fm, fm]) if self._lo_n == (0, 2) else None
+        self._thresholds = np.array([[p["x_threshold"]], [p["theta_threshold_radians"]]])
 
     def _load_extra(self, i):
         b = self.bases[i].steps_beyond_terminated
@@ -336,14 +339,14 @@ class _CartPole(ClassicStepper):
         self.bases[i].steps_beyond_terminated = None if b < 0 else b
 
     def _valid(self, a):
-        sp = self.space
         ok = self._dtypes.get(a.dtype)
         if ok is None:
+            sp = self.space
             ok = self._dtypes[a.dtype] = bool(np.issubdtype(a.dtype, np.integer) and np.can_cast(a.dtype, sp.dtype))
         if a.ndim != 1 or not ok:
             return False
-        lo, n = int(sp.start), int(sp.n)
-        if (lo, n) == (0, 2):
+        lo, n = self._lo_n
+        if self._force is not None:  # Discrete(2) from 0
             inside = not np.count_nonzero(a >> 1)  # 0 or 1 (a negative number shifted stays negative)
         else:
             inside = a.size == 0 or (lo <= int(a.min()) and int(a.max()) < lo + n)
@@ -395,8 +398,7 @@ class _CartPole(ClassicStepper):
             new[2] += theta
         self._s[:, rows] = new
         # x < -x_threshold or x > x_threshold (|x| is exact; NaN is neither), the same for theta
-        term = np.abs(new[0]) > p["x_threshold"]
-        term |= np.abs(new[2]) > p["theta_threshold_radians"]
+        term = np.logical_or.reduce(np.abs(new[0::2]) > self._thresholds, axis=0)
         sb = p["_sutton_barto_reward"]
         reward = np.full(k, 0.0 if sb else 1.0)
         if np.count_nonzero(term):
