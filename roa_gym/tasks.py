@@ -24,6 +24,7 @@ overrides and attack defaults. Task files live in the repository's ``envs/`` fol
     height = 84
     camera_id = 0            # omitted: the env's default camera
     shadowsize = 256
+    offsamples = 0           # omitted: MuJoCo's 4 (anti-aliasing); 0 renders about 3x faster on a CPU
     channel_order = "hwc"
 
     [reset]                  # optional: default resets near the equilibrium (x_e +/- half_width)
@@ -93,7 +94,7 @@ from roa_gym.wrappers import (
     ResetToState,
     near_equilibrium_sampler,
 )
-from roa_gym.wrappers.pixels import set_shadowsize
+from roa_gym.wrappers.pixels import set_offsamples, set_shadowsize
 
 if sys.version_info >= (3, 11):
     import tomllib
@@ -104,7 +105,8 @@ ENV_VAR = "ROA_GYM_TASK_PATH"
 #: Entry-point group of packages that register tasks (a zero-argument callable calling register_task).
 ENTRY_POINT_GROUP = "roa_gym.tasks"
 OBS_MODES = ("state", "pixels")
-RENDER_DEFAULTS = {"width": 84, "height": 84, "camera_id": None, "shadowsize": None, "channel_order": "hwc"}
+RENDER_DEFAULTS = {"width": 84, "height": 84, "camera_id": None, "shadowsize": None, "offsamples": None,
+                   "channel_order": "hwc"}
 _TABLES = {"task", "env", "observation", "render", "reset", "params", "spec", "attack"}
 _DICT_OVERRIDES = ("env_kwargs", "render", "spec", "attack", "reset")
 _ENV_KEYS = ("id", "kwargs", "action_repeat")
@@ -126,8 +128,8 @@ class Task:
         obs: ``"state"`` or ``"pixels"``.
         frame_stack: frames stacked (1 = none).
         frame_pad: ``"reset"`` or ``"zero"``.
-        render: width, height, camera_id (None: the env's default camera), shadowsize (None: the
-            model's own), channel_order.
+        render: width, height, camera_id (None: the env's default camera), shadowsize and offsamples (None:
+            the model's own), channel_order.
         spec: the state spec (built-in spec of the env with the file's overrides).
         attack: defaults for :func:`roa_gym.estimate_roa`.
         path: the task file.
@@ -168,6 +170,8 @@ class Task:
             cam = {} if r["camera_id"] is None else {"camera_id": r["camera_id"]}
             if family == "roa_gym":
                 kw.update(width=r["width"], height=r["height"], shadowsize=r["shadowsize"], **cam)
+                if r["offsamples"] is not None:
+                    kw["offsamples"] = r["offsamples"]
                 if _native_pixels(self.env_id):
                     kw["channel_order"] = r["channel_order"]
                 else:
@@ -201,10 +205,11 @@ class Task:
         if self.obs == "pixels":
             if not getattr(env.unwrapped, "pixel_observation", False):
                 env = PixelObservation(env, width=r["width"], height=r["height"], channel_order=r["channel_order"],
-                                       shadowsize=r["shadowsize"])
+                                       shadowsize=r["shadowsize"], offsamples=r["offsamples"])
         else:
             if render_mode is not None:
                 set_shadowsize(env, r["shadowsize"])
+                set_offsamples(env, r["offsamples"])
             if self.flatten and isinstance(env.observation_space, gym.spaces.Dict):
                 env = FlattenDictObservation(env)
         if self.frame_stack > 1:
@@ -595,7 +600,7 @@ def _check_render(render: dict[str, Any], path: Path) -> None:
         if isinstance(v, bool) or not isinstance(v, int) or not 1 <= v <= 8192:
             raise TaskError(f"expected [render] {k} to be an integer in [1, 8192] (pixels), actual value: {v!r} "
                             f"({path})")
-    for k, lo in (("camera_id", -1), ("shadowsize", 0)):
+    for k, lo in (("camera_id", -1), ("shadowsize", 0), ("offsamples", 0)):
         v = render[k]
         if v is not None and (isinstance(v, bool) or not isinstance(v, int) or v < lo):
             raise TaskError(f"expected [render] {k} to be omitted or an integer >= {lo}, actual value: {v!r} "

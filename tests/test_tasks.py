@@ -229,6 +229,7 @@ BAD_TASK_FILES = [
      "expected [render] height to be an integer in [1, 8192] (pixels), actual value: -84"),
     ('[env]\nid = "Pendulum-v1"\n[render]\nwidth = 84.5\n', "expected [render] width to be an integer"),
     ('[env]\nid = "Pendulum-v1"\n[render]\nshadowsize = -1\n', "expected [render] shadowsize to be omitted"),
+    ('[env]\nid = "Pendulum-v1"\n[render]\noffsamples = 2.5\n', "expected [render] offsamples to be omitted"),
 ]
 
 

@@ -295,6 +295,27 @@ def test_shadowsize_is_part_of_the_pixels():
     assert (fa != fb).any(axis=-1).mean() < 0.02
 
 
+@pytest.mark.parametrize("name", ["pendulum-yin-pixels", "cartpole-balance-pixels"])
+def test_offsamples_reaches_the_model_and_changes_only_the_edges(name):
+    """``[render] offsamples = 0`` (no multisampling: about a third of a frame's cost on a software rasteriser) is
+    set on the env's model before its first render, through both ways a task renders (roa_gym's own env, dm_control
+    behind PixelObservation); the frames are nearly the same picture, not the same pixels."""
+    from roa_gym.tasks import load_task
+    from roa_gym.wrappers import find_mujoco_model
+
+    frames = {}
+    for off in (None, 0):
+        task = load_task(name, render={"offsamples": off})
+        env = task.make_env()
+        x = task.spec.xe + 0.2
+        obs, _ = env.reset(options={"state": x})
+        assert int(find_mujoco_model(env).vis.quality.offsamples) == (4 if off is None else 0)
+        frames[off] = np.asarray(obs)
+        env.close()
+    differ = (frames[None] != frames[0]).any(axis=-1).mean()
+    assert 0 < differ < 0.1
+
+
 def test_action_repeat_sums_rewards_and_stops_at_the_episode_end():
     env = ActionRepeat(gym.make("Pendulum-v1", max_episode_steps=5), 3)
     plain = gym.make("Pendulum-v1", max_episode_steps=5)

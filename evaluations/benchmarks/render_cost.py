@@ -1,18 +1,20 @@
-"""Benchmark: per-frame render cost at 84 x 84, default shadow map vs ``shadowsize = 256``, and pixel identity.
+"""Benchmark: per-frame render cost at 84 x 84: default shadow map, ``shadowsize = 256`` and ``shadowsize = 256`` with
+``offsamples = 0`` (no multisampling), and pixel identity.
 
 Protocol (one run, both settings side by side):
 
 - Tasks: ``cartpole-balance-pixels`` (dm_control cartpole through shimmy, camera 0) and
-  ``pendulum-yin-pixels`` (roa_gym's MuJoCo-rendered Yin pendulum, camera 0), each loaded twice
+  ``pendulum-yin-pixels`` (roa_gym's MuJoCo-rendered Yin pendulum, camera 0), each loaded three times
   through :func:`roa_gym.tasks.load_task` with ``render={"shadowsize": None}`` (the model's default,
-  2048 for both) and ``render={"shadowsize": 256}``.
+  2048 for both), ``render={"shadowsize": 256}`` (the shipped tasks') and ``render={"shadowsize": 256,
+  "offsamples": 0}`` (MuJoCo's default offscreen multisampling is 4).
 - The same K states (seeded, inside each spec's admissible box) are set with
   ``reset(options={"state": x})``; then one frame per state is rendered by the base env's ``render()``
   (the call the pixel wrapper makes once per step), timed alone. A round of K frames is repeated;
   the median per-frame time over rounds is reported, rounds of the two settings interleaved.
-- Pixel identity: the frames of the two settings at the same states are compared (max abs
-  difference, fraction of differing pixel values), and each setting is rendered twice at the same
-  state to check frames are deterministic.
+- Pixel identity: the frames of each setting are compared with the first's (max abs difference, fraction of
+  differing pixel values) at the same states, and each setting is rendered twice at the same state to check frames
+  are deterministic.
 
 Caveat: headless EGL on a shared 2-core machine; absolute times depend on the GL driver (software
 rasteriser here unless a GPU is present), the ratio is what carries over.
@@ -43,7 +45,9 @@ from roa_gym.wrappers.pixels import gl_renderer
 REPO = pathlib.Path(__file__).resolve().parents[2]
 RESULTS = REPO / "evaluations" / "results"
 TASKS = ("cartpole-balance-pixels", "pendulum-yin-pixels")
-SETTINGS = (("default", None), ("256", 256))
+#: label -> the task's render override (the first is the reference of the speed-ups and pixel comparisons)
+SETTINGS = (("default", {"shadowsize": None}), ("256", {"shadowsize": 256}),
+            ("256, offsamples 0", {"shadowsize": 256, "offsamples": 0}))
 
 
 def _states(spec: Any, k: int, seed: int) -> np.ndarray:
@@ -70,8 +74,8 @@ def bench(task_name: str, k: int, rounds: int, seed: int) -> dict[str, Any]:
     from roa_gym.wrappers import find_mujoco_model
 
     envs, shadow = {}, {}
-    for label, s in SETTINGS:
-        task = load_task(task_name, render={"shadowsize": s})
+    for label, r in SETTINGS:
+        task = load_task(task_name, render=r)
         envs[label] = task.make_env()
         envs[label].reset(options={"state": task.spec.xe})  # first render: GL context, shadow map
         shadow[label] = int(find_mujoco_model(envs[label]).vis.quality.shadowsize)
@@ -89,46 +93,51 @@ def bench(task_name: str, k: int, rounds: int, seed: int) -> dict[str, Any]:
     for label, _ in SETTINGS:
         _, again = _render_round(envs[label], states[:4])
         deterministic[label] = all(np.array_equal(a, b) for a, b in zip(again, frames[label][:4]))
-    a = np.stack(frames["default"]).astype(np.int16)
-    b = np.stack(frames["256"]).astype(np.int16)
-    diff = np.abs(a - b)
+    ref = SETTINGS[0][0]
+    a = np.stack(frames[ref]).astype(np.int16)
     h, w = a.shape[1:3]
     for env in envs.values():
         env.close()
     med = {label: 1e3 * statistics.median(v) for label, v in per_frame.items()}
+    vs = {}
+    for label, _ in SETTINGS[1:]:
+        diff = np.abs(a - np.stack(frames[label]).astype(np.int16))
+        vs[label] = {"speedup": med[ref] / med[label], "identical": bool(diff.max() == 0),
+                     "max_abs_diff": int(diff.max()), "frac_values_differ": float((diff > 0).mean()),
+                     "mean_abs_diff": float(diff.mean())}
     return {
         "task": task_name, "frame": f"{w}x{h}", "states": k, "rounds": rounds,
         "shadowsize": shadow, "ms_per_frame": med, "ms_per_frame_rounds": {k_: [1e3 * t for t in v]
                                                                             for k_, v in per_frame.items()},
-        "speedup_256": med["default"] / med["256"],
-        "identical": bool(diff.max() == 0), "max_abs_diff": int(diff.max()),
-        "frac_values_differ": float((diff > 0).mean()), "mean_abs_diff": float(diff.mean()),
-        "deterministic": deterministic,
+        "against_default": vs, "deterministic": deterministic,
     }
 
 
 def to_markdown(results: list[dict[str, Any]], meta: dict[str, Any]) -> str:
+    labels = [label for label, _ in SETTINGS]
     lines = [
-        "# Render cost per frame: default shadow map vs shadowsize 256",
+        "# Render cost per frame: default shadow map, shadowsize 256, and shadowsize 256 without multisampling",
         "",
         f"Generated by `python evaluations/benchmarks/render_cost.py{' --quick' if meta['quick'] else ''}` on "
         f"{meta['created_at']} ({meta['machine']}, {meta['cpus']} CPUs, shared; MUJOCO_GL={meta['mujoco_gl']}, "
         f"GL renderer {meta['gl_renderer']}, mujoco {meta['mujoco']}).",
         "",
         "One `render()` per state after `reset(options={\"state\": x})`, timed alone; median over "
-        f"{meta['states']} states per round, median over {meta['rounds']} interleaved rounds.",
+        f"{meta['states']} states per round, median over {meta['rounds']} interleaved rounds. The shipped pixel tasks "
+        "render at shadowsize 256 with MuJoCo's 4 offscreen multisamples; `offsamples = 0` in a task's `[render]` "
+        "turns multisampling off (an agent must be trained with the setting it is evaluated with).",
         "",
-        "| task | frame | ms/frame (default) | ms/frame (256) | speedup | pixels identical | max abs diff | "
-        "values differing |",
-        "|---|---|---|---|---|---|---|---|",
+        "| task | frame | " + " | ".join(f"ms/frame ({lb})" for lb in labels) + " | "
+        + " | ".join(f"{lb}: speedup, values differing, max abs diff" for lb in labels[1:]) + " |",
+        "|---|---|" + "---|" * (len(labels) + len(labels) - 1),
     ]
     for r in results:
-        m = r["ms_per_frame"]
-        lines.append(
-            f"| {r['task']} | {r['frame']} | {m['default']:.2f} (shadowsize {r['shadowsize']['default']}) | "
-            f"{m['256']:.2f} | **{r['speedup_256']:.2f}x** | {'yes' if r['identical'] else 'no'} | "
-            f"{r['max_abs_diff']} | {100 * r['frac_values_differ']:.2f}% |"
-        )
+        m, v = r["ms_per_frame"], r["against_default"]
+        cells = [f"{m[labels[0]]:.2f} (shadowsize {r['shadowsize'][labels[0]]})"]
+        cells += [f"{m[lb]:.2f}" for lb in labels[1:]]
+        cells += [f"**{v[lb]['speedup']:.2f}x**, {100 * v[lb]['frac_values_differ']:.2f}%, {v[lb]['max_abs_diff']}"
+                  for lb in labels[1:]]
+        lines.append(f"| {r['task']} | {r['frame']} | " + " | ".join(cells) + " |")
     lines += ["", "Frames are deterministic (same state, same pixels): " + ", ".join(
         f"{r['task']} {all(r['deterministic'].values())}" for r in results) + ".", ""]
     return "\n".join(lines)

@@ -42,8 +42,9 @@ from roa_gym.systems.pendulum import YIN_PARAMS, yin_plant_step
 ASSET = "yin_pendulum.xml"
 
 
-def load_model(shadowsize: int | None = None):
-    """The MuJoCo model of the pendulum (rendering only)."""
+def load_model(shadowsize: int | None = None, offsamples: int | None = None):
+    """The MuJoCo model of the pendulum (rendering only), with its shadow map size and offscreen multisamples where
+    given."""
     import mujoco
 
     path = resources.files("roa_gym.envs") / "assets" / ASSET
@@ -51,6 +52,8 @@ def load_model(shadowsize: int | None = None):
         model = mujoco.MjModel.from_xml_path(str(p))
     if shadowsize is not None:
         model.vis.quality.shadowsize = int(shadowsize)
+    if offsamples is not None:
+        model.vis.quality.offsamples = int(offsamples)
     return model
 
 
@@ -62,6 +65,8 @@ class YinPendulumEnv(gym.Env):
         render_mode: None or ``"rgb_array"`` (MuJoCo, see module docstring).
         width, height, camera_id: render settings.
         shadowsize: MuJoCo shadow map size (None: the MJCF's 2048).
+        offsamples: MuJoCo offscreen multisamples (None: MuJoCo's 4; see
+            :func:`roa_gym.wrappers.set_offsamples`).
         reset_low, reset_high: box of the default reset distribution.
     """
 
@@ -69,13 +74,15 @@ class YinPendulumEnv(gym.Env):
     state_dim = 2
 
     def __init__(self, render_mode: str | None = None, width: int = 84, height: int = 84, camera_id: int = 0,
-                 shadowsize: int | None = None, reset_low: Any = (-1.0, -1.0), reset_high: Any = (1.0, 1.0)) -> None:
+                 shadowsize: int | None = None, reset_low: Any = (-1.0, -1.0), reset_high: Any = (1.0, 1.0),
+                 offsamples: int | None = None) -> None:
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
             raise ValueError(f"expected render_mode in {self.metadata['render_modes']} or None, "
                              f"actual value: {render_mode!r}")
         self.render_mode = render_mode
         self.width, self.height, self.camera_id = int(width), int(height), int(camera_id)
         self.shadowsize = shadowsize
+        self.offsamples = offsamples
         self.params = dict(YIN_PARAMS)
         u = self.params["u_max"]
         self.action_space = spaces.Box(-u, u, shape=(1,), dtype=np.float64)
@@ -131,7 +138,7 @@ class YinPendulumEnv(gym.Env):
         import mujoco
 
         if self._renderer is None:
-            self._model = load_model(self.shadowsize)
+            self._model = load_model(self.shadowsize, self.offsamples)
             self._data = mujoco.MjData(self._model)
             self._renderer = mujoco.Renderer(self._model, height=self.height, width=self.width)
         self._data.qpos[0] = self._x[0]
@@ -146,7 +153,7 @@ class YinPendulumEnv(gym.Env):
     def model(self):
         """The MuJoCo model (loaded on first use; rendering only)."""
         if self._model is None:
-            self._model = load_model(self.shadowsize)
+            self._model = load_model(self.shadowsize, self.offsamples)
         return self._model
 
     def close(self) -> None:
@@ -171,11 +178,11 @@ class YinPendulumPixelsEnv(YinPendulumEnv):
 
     def __init__(self, render_mode: str | None = "rgb_array", width: int = 84, height: int = 84,
                  camera_id: int = 0, shadowsize: int | None = None, channel_order: str = "hwc",
-                 reset_low: Any = (-1.0, -1.0), reset_high: Any = (1.0, 1.0)) -> None:
+                 reset_low: Any = (-1.0, -1.0), reset_high: Any = (1.0, 1.0), offsamples: int | None = None) -> None:
         if channel_order not in ("hwc", "chw"):
             raise ValueError(f"expected channel_order in ('hwc', 'chw'), actual value: {channel_order!r}")
         self.channel_order = channel_order
-        super().__init__("rgb_array", width, height, camera_id, shadowsize, reset_low, reset_high)
+        super().__init__("rgb_array", width, height, camera_id, shadowsize, reset_low, reset_high, offsamples)
 
     def _make_observation_space(self) -> spaces.Space:
         hw = (self.height, self.width)

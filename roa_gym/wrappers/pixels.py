@@ -61,6 +61,22 @@ def set_shadowsize(env: gym.Env, shadowsize: int | None) -> bool:
     return True
 
 
+def set_offsamples(env: gym.Env, offsamples: int | None) -> bool:
+    """Set ``model.vis.quality.offsamples`` (the offscreen buffer's multisamples, 4 in MuJoCo's default) of a
+    MuJoCo-rendered env; True where it applied. 0 turns off anti-aliasing: on a software rasteriser (llvmpipe) an
+    84 x 84 cartpole frame then costs about a third (``evaluations/results/render_cost.md``), and the frames are not
+    the same, so train and evaluate an agent with the same setting. Must run before the first render."""
+    if offsamples is None:
+        return False
+    if int(offsamples) < 0:
+        raise ValueError(f"expected offsamples >= 0, actual value: {offsamples!r}")
+    model = find_mujoco_model(env)
+    if model is None:
+        return False
+    model.vis.quality.offsamples = int(offsamples)
+    return True
+
+
 def _dm_render_target(env: gym.Env) -> tuple[Any, dict] | None:
     """``(physics, render_kwargs)`` of a dm_control env behind shimmy in ``rgb_array`` mode, else None."""
     base = env.unwrapped
@@ -108,15 +124,16 @@ class PixelObservation(_StateKwarg, gym.ObservationWrapper, gym.utils.RecordCons
         width, height: frame size; a render of another size is resized (cv2, area interpolation).
         channel_order: ``"hwc"`` or ``"chw"``.
         shadowsize: optional MuJoCo shadow map size (see :func:`set_shadowsize`).
+        offsamples: optional MuJoCo offscreen multisamples (see :func:`set_offsamples`).
 
     Raises:
         ValueError: wrong render mode, size or channel order.
     """
 
     def __init__(self, env: gym.Env, width: int = 84, height: int = 84, channel_order: str = "hwc",
-                 shadowsize: int | None = None) -> None:
+                 shadowsize: int | None = None, offsamples: int | None = None) -> None:
         gym.utils.RecordConstructorArgs.__init__(self, width=width, height=height, channel_order=channel_order,
-                                                 shadowsize=shadowsize)
+                                                 shadowsize=shadowsize, offsamples=offsamples)
         gym.ObservationWrapper.__init__(self, env)
         if env.render_mode != "rgb_array":
             raise ValueError(
@@ -130,6 +147,7 @@ class PixelObservation(_StateKwarg, gym.ObservationWrapper, gym.utils.RecordCons
                 raise ValueError(f"expected a positive integer {name}, actual value: {v!r}")
         self.width, self.height, self.channel_order = int(width), int(height), channel_order
         set_shadowsize(env, shadowsize)
+        set_offsamples(env, offsamples)
         fit_offscreen_buffer(env)
         shape = (self.height, self.width, 3) if channel_order == "hwc" else (3, self.height, self.width)
         self.observation_space = spaces.Box(0, 255, shape=shape, dtype=np.uint8)
