@@ -10,9 +10,11 @@ rewards, terminations (``tests/test_batched_classic.py`` checks them, and the ro
 
 Supported (anything else returns None and the env is stepped as before):
 
-- gymnasium's ``Pendulum-v1`` (``PendulumEnv``): ``u = clip(a, -max_torque, max_torque)[0]`` in the action's dtype;
-  the cost ``angle_normalize(th)**2 + 0.1 * thdot**2 + 0.001 * u**2``; ``thdot += (3g/2l sin th + 3/(ml^2) u) dt``,
-  clipped to ``max_speed``; ``th += thdot dt``; observation ``(cos th, sin th, thdot)`` float32; never terminated.
+- gymnasium's ``Pendulum-v1`` (``PendulumEnv``): ``u = clip(a, -max_torque, max_torque)[0]`` in the action's dtype
+  (float16, 32 or 64; a Python float times a float32 stays float32, as in the env); ``thdot += (3g/2l sin th +
+  3/(ml^2) u) dt``, clipped to ``max_speed``; ``th += thdot dt``; observation ``(cos th, sin th, thdot)`` float32;
+  never terminated. The reward ``-(angle_normalize(th)**2 + 0.1 * thdot**2 + 0.001 * u**2)`` is computed by
+  :meth:`~BatchedStepper.rewards` for the whole chunk at once (element by element, the same bits).
 - gymnasium's ``CartPole-v1`` (``CartPoleEnv``), both integrators (``"euler"``, anything else semi-implicit), either
   reward (``sutton_barto_reward``): the env's ``temp``, ``thetaacc``, ``xacc``; terminated beyond ``x_threshold`` or
   ``theta_threshold_radians``; the reward of ``steps_beyond_terminated`` (kept per row, with the env's warning when a
@@ -22,9 +24,10 @@ Supported (anything else returns None and the env is stepped as before):
 Where the float operations need care (measured on many random states in the tests): a numpy scalar's ``x ** 2`` is
 libm's ``pow(x, 2)``, not the ``x * x`` that ``array ** 2`` computes (they differ in the last bit for about 0.1% of
 values), so the batch raises to an array of twos; ``np.sin``/``np.cos`` of a numpy scalar and of an array run the same
-ufunc loop. Once per process :func:`_vector_ops_exact` checks, on a few thousand values, that these vectorised
-calls give the scalar calls' bits on this machine (a SIMD build could differ); where one does not, that operation is
-computed row by row with the scalar call (still far cheaper than ``env.step``).
+ufunc loop; ``np.clip`` is its loop's max-then-min (NaN kept); an in-place ``a += b`` is the env's ``b + a`` (IEEE
+addition and multiplication commute). Once per process :func:`_vector_ops_exact` checks, on a few thousand values,
+that the vectorised sin, cos and power give the scalar calls' bits on this machine (a SIMD build could differ); where
+one does not, that operation is computed row by row with the scalar call (still far cheaper than ``env.step``).
 
 Wrappers between the base env and the outside must be step-neutral (:func:`roa_gym.wrappers.step_neutral`), and
 ``render_mode`` None; the class must be gymnasium's own (a subclass may change the step), with no ``step`` or
@@ -38,7 +41,8 @@ The env copies stay consistent: resets still go through them (``ResetToState``),
 any new ``state`` object written to a copy) by identity and reloads that row. Each stepped row's ``state`` (and
 Pendulum's ``last_u``, CartPole's ``steps_beyond_terminated``) are written back to the copy once per chunk, by
 :meth:`ClassicStepper.sync`, which :meth:`~ClassicStepper.rewards` calls: the rollout calls ``rewards`` once at the
-end of each chunk. (Writing back every step costs more than the vectorised step itself; measured.)
+end of each chunk. (Writing back every step would cost about as much again as the vectorised step itself, twice
+to three times its time on 16 to 64 rows; measured.)
 """
 
 from __future__ import annotations
