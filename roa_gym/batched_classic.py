@@ -37,8 +37,10 @@ thresholds) plain Python numbers equal across copies. A row whose ``state`` is n
 length, an action batch the vectorised step would type differently from one row at a time (not one array of one
 dtype), or numpy's error state set to raise or call, are stepped by the env's own ``step``.
 
-The env copies stay consistent: resets still go through them (``ResetToState``), and the stepper notices a reset (or
-any new ``state`` object written to a copy) by identity and reloads that row. Each stepped row's ``state`` (and
+The env copies stay consistent. A pool's resets write the rows' states as ``ResetToState`` does, and compute the
+observations at once (:meth:`ClassicStepper.reset`: the env's seeded reset is skipped, since x0 overwrites its draw;
+a copy's first reset still goes through the env); the stepper also notices a reset through the env (or any new
+``state`` object written to a copy) by identity and reloads that row. Each stepped row's ``state`` (and
 Pendulum's ``last_u``, CartPole's ``steps_beyond_terminated``) are written back to the copy once per chunk, by
 :meth:`ClassicStepper.sync`, which :meth:`~ClassicStepper.rewards` calls: the rollout calls ``rewards`` once at the
 end of each chunk. (Writing back every step would cost about as much again as the vectorised step itself, twice
@@ -92,8 +94,8 @@ class ClassicStepper(BatchedStepper):
     kind = "classic control"
     n = 0
     obs_dim = 0
-    #: resets go through the envs (``ResetToState``: their seeded reset, then the state written)
-    resets = False
+    #: :meth:`reset` writes the rows' states as ``ResetToState`` does, without the env's seeded reset (see there)
+    resets = True
 
     def __init__(self, bases: Sequence[Any]) -> None:  # no MjModel: BatchedStepper's own fields do not apply
         self.bases = list(bases)
@@ -116,10 +118,10 @@ class ClassicStepper(BatchedStepper):
         odd = None
         bases, seen, n = self.bases, self._seen, self.n
         idx = rows.tolist()
-        stale = [j for j, i in enumerate(idx) if bases[i].state is not seen[i]]
+        stale = [j for j, i in enumerate(idx) if getattr(bases[i], "state", None) is not seen[i]]
         for j in stale:
             i = idx[j]
-            st = bases[i].state
+            st = getattr(bases[i], "state", None)
             if not (type(st) is np.ndarray and st.dtype == np.float64 and st.shape == (n,)) or not self._load_extra(i):
                 if odd is None:
                     odd = np.zeros(rows.size, bool)
@@ -137,6 +139,36 @@ class ClassicStepper(BatchedStepper):
 
     def _sync_extra(self, i: int) -> None:
         """Write what else the env keeps for row i."""
+
+    def reset(self, rows: np.ndarray, x0: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
+        """Reset the rows to the states ``x0`` (k, n), already validated by the copies' ``ResetToState.validate``, and
+        return ``(obs, state)``: what ``env.reset(seed=..., options={"state": x0})`` returns and leaves in ``state``
+        (a new float64 array; Pendulum's ``last_u`` and CartPole's ``steps_beyond_terminated`` None, as the adapter
+        writes them). The env's own seeded reset is skipped: its draw is overwritten by x0 and nothing in these envs'
+        steps is random, so only the copies' ``np_random`` (re-seeded by the env's next seeded reset) is left as it
+        was. None (the caller resets through the envs) where a copy was never reset, so that its wrappers' first reset
+        (``OrderEnforcing``, ``TimeLimit``) is the env's."""
+        rows = np.asarray(rows, dtype=np.int64)
+        x0 = np.asarray(x0, dtype=np.float64)
+        idx = rows.tolist()
+        bases = self.bases
+        if x0.shape != (rows.size, self.n) or any(getattr(bases[i], "state", None) is None for i in idx):
+            return None
+        for j, i in enumerate(idx):
+            st = x0[j].copy()
+            bases[i].state = st
+            self._seen[i] = st
+            self._reset_extra(i)
+        self._s[:, rows] = x0.T
+        self._dirty[rows] = False
+        return self._observe(rows), x0.copy()
+
+    def _reset_extra(self, i: int) -> None:
+        """What the adapter's state write leaves besides ``state``."""
+
+    def _observe(self, rows: np.ndarray) -> np.ndarray:
+        """The observations of the rows' cached states (k, obs_dim), float32."""
+        raise NotImplementedError  # pragma: no cover
 
     def states(self, rows: np.ndarray) -> np.ndarray:
         """The rows' states, float64 (k, n): what the env's ``state`` holds (after the rows' pending steps)."""
@@ -309,6 +341,17 @@ class _Pendulum(ClassicStepper):
     def _sync_extra(self, i):
         self.bases[i].last_u = _FLOATS[self._udt[i]].type(self._u[i])
 
+    def _reset_extra(self, i):
+        self.bases[i].last_u = None
+
+    def _observe(self, rows):
+        th = self._s[0, rows]
+        obs = np.empty((rows.size, 3), np.float32)
+        obs[:, 0] = self._trig("cos", th)
+        obs[:, 1] = self._trig("sin", th)
+        obs[:, 2] = self._s[1, rows]
+        return obs
+
 
 class _CartPole(ClassicStepper):
     kind = "gymnasium CartPole"
@@ -341,6 +384,13 @@ class _CartPole(ClassicStepper):
     def _sync_extra(self, i):
         b = int(self._beyond[i])
         self.bases[i].steps_beyond_terminated = None if b < 0 else b
+
+    def _reset_extra(self, i):
+        self.bases[i].steps_beyond_terminated = None
+        self._beyond[i] = -1
+
+    def _observe(self, rows):
+        return self._s[:, rows].T.astype(np.float32, order="C")
 
     def _valid(self, a):
         ok = self._dtypes.get(a.dtype)

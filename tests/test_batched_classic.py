@@ -130,6 +130,45 @@ def test_reset_between_steps_is_noticed(name):
     assert _bits(stepper.states(rows)) == _bits(np.stack([t.unwrapped.state for t in twins]))
 
 
+@pytest.mark.parametrize("name", NAMES)
+def test_batched_reset_equals_env_reset(name):
+    """The stepper's reset (the pool's, from states its ResetToState validated) gives the observations and states of
+    the env's seeded reset bit for bit, leaves each copy's state, last_u / steps_beyond_terminated as the env's reset
+    does, and the steps after it match; a copy never reset is left to its env (None)."""
+    task = load_task(name)
+    b = 6
+    envs = [task.make_env() for _ in range(b)]
+    twins = [task.make_env() for _ in range(b)]
+    stepper = classic_stepper(envs)
+    rows = np.arange(b)
+    rng = np.random.default_rng(7)
+    x0 = _starts(name, b, rng)  # Pendulum angles beyond pi: validate wraps them, as the env's reset does
+    assert stepper.reset(rows, np.stack([envs[i].validate(x0[i]) for i in rows])) is None  # never reset
+    for i in rows:
+        envs[i].reset(seed=100 + int(i), options={"state": x0[i] * 0.5})
+        twins[i].reset(seed=100 + int(i), options={"state": x0[i] * 0.5})
+    for _ in range(3):  # steps before the reset, pending in the stepper (not written back): the reset discards them
+        a = _actions(name, b, rng)
+        stepper.step(rows, a)
+    obs, state = stepper.reset(rows, np.stack([envs[i].validate(x0[i]) for i in rows]))
+    for i in rows:
+        o, _ = twins[i].reset(seed=int(i), options={"state": x0[i]})
+        assert _bits(obs[i]) == _bits(o) and _bits(state[i]) == _bits(twins[i].get_wrapper_attr("get_state")())
+        u, v = envs[i].unwrapped, twins[i].unwrapped
+        assert _bits(u.state) == _bits(v.state)
+        for attr in ("last_u", "steps_beyond_terminated"):
+            if hasattr(v, attr):
+                assert getattr(u, attr) is None and getattr(v, attr) is None
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        for _ in range(20):
+            a = _actions(name, b, rng)
+            o, _, t, _, st = stepper.step(rows, a)
+            for i in rows:
+                o2, _, t2, _, _ = twins[i].step(a[i])
+                assert _bits(o[i]) == _bits(o2) and _bits(st[i]) == _bits(twins[i].unwrapped.state) and t[i] == t2
+
+
 def test_odd_rows_are_stepped_by_their_env():
     """A Pendulum row whose state is float32 (not what the env's reset writes), and an action list of mixed dtypes,
     go through the env's own step: the same bits as the twin's."""
@@ -262,14 +301,18 @@ def test_closed_loop_batched_equals_env_stepped(name):
     outs, finals = [], []
     for batched in (True, False):
         with GymClosedLoop(task, policy, n_envs=16, batched=batched) as loop:
-            outs.append(loop.rollout(x0, 80, return_trajectories=True, tail_from=20))
+            # twice: the second call's resets all go through the stepper (the first resets each copy through its env)
+            outs.append([loop.rollout(x0[::-1], 80, return_trajectories=True, tail_from=20),
+                         loop.rollout(x0, 80, return_trajectories=True, tail_from=20)])
             stepper = loop._pool._batched()
             assert (stepper is not None and type(stepper).__module__ == "roa_gym.batched_classic") == batched
-            finals.append([np.array(e.unwrapped.state).tobytes() for e in loop._pool.envs])
-    a, b = outs
-    for f in ("final", "terminated", "diverged", "steps", "returns", "tail", "states", "actions"):
-        assert _bits(getattr(a, f)) == _bits(getattr(b, f)), f
+            finals.append([(np.array(e.unwrapped.state).tobytes(), getattr(e.unwrapped, "last_u", 0),
+                            getattr(e.unwrapped, "steps_beyond_terminated", 0)) for e in loop._pool.envs])
+    for a, b in zip(*outs):
+        for f in ("final", "terminated", "diverged", "steps", "returns", "tail", "states", "actions"):
+            assert _bits(getattr(a, f)) == _bits(getattr(b, f)), f
     assert finals[0] == finals[1]
+    a = outs[0][1]
     if name == "cartpole-v1":
         assert a.terminated.any() and not a.terminated.all()
     else:
