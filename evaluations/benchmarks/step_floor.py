@@ -249,8 +249,9 @@ def floor_of(task, policy, sizes, repeats: int) -> dict:
 
 
 def estimate_side(plan, side: str) -> dict:
-    """One estimate: ``before`` (env-stepped copies, SB3's predict), ``now`` (the default) or ``adaptive`` (the
-    default code with ``budget="adaptive", accelerate=True``, issue 33 item 3's candidate, measured only)."""
+    """One estimate: ``before`` (env-stepped copies, SB3's predict), ``now`` (the default) or ``full`` (the default
+    code with the search as it was before the adaptive budget and acceleration were the defaults: ``budget="full",
+    accelerate=False``)."""
     from dataclasses import replace
 
     policy = plan.policy
@@ -259,8 +260,8 @@ def estimate_side(plan, side: str) -> dict:
     rec = Recorder(loop)
     t = time.perf_counter()
     cfg = plan.job_config(plan.norms[0])
-    if side == "adaptive":
-        cfg = replace(cfg, budget="adaptive", accelerate=True)
+    if side == "full":
+        cfg = replace(cfg, budget="full", accelerate=False)
     est = estimate_roa(loop, config=cfg)
     wall = time.perf_counter() - t
     timing = loop.timing()
@@ -278,7 +279,7 @@ def run_case(name: str, args) -> dict:
     plan = plan_evaluation(str(ROOT / agent), task, grad="fd-forward", **settings)
     row = {"case": name, "family": FAMILY[name], "agent": agent, "task": task, "algo": plan.policy.algo,
            "settings": {k: v for k, v in settings.items()}}
-    sides = ["now"] + (["before"] if args.before else []) + (["adaptive"] if name in args.adaptive else [])
+    sides = ["now"] + (["before"] if args.before else []) + (["full"] if name in args.full else [])
     for side in sides:
         row[side] = estimate_side(plan, side)
         print(f"  {name} {side}: {row[side]['wall_s']:.1f} s, radius {row[side]['radius']:.6g}", flush=True)
@@ -295,10 +296,10 @@ def run_case(name: str, args) -> dict:
         s["floor_us_per_step"] = 1e6 * floor / s["env_steps"]
         del s["calls"]
     row["same_radius"] = all(row[s]["radius"] == row["now"]["radius"] and row[s]["r_hi"] == row["now"]["r_hi"]
-                             for s in sides if s != "adaptive")
-    if "adaptive" in row:
+                             for s in sides if s != "full")
+    if "full" in row:
         rt = plan.job_config(plan.norms[0]).rtol
-        row["adaptive_within_rtol"] = abs(row["adaptive"]["radius"] - row["now"]["radius"]) <= rt * row["now"]["radius"]
+        row["full_within_rtol"] = abs(row["full"]["radius"] - row["now"]["radius"]) <= rt * row["now"]["radius"]
     if any("rollout_s" in v for v in fl.values()):
         bs = [b for b in fl if "rollout_s" in fl[b]]
         row["rollout_vs_loop"] = statistics.median(fl[b]["rollout_s"] / fl[b]["sim_s"] for b in bs)
@@ -308,8 +309,8 @@ def run_case(name: str, args) -> dict:
 
 
 def _same(r: dict, side: str) -> str:
-    if side == "adaptive":
-        return "within rtol" if r.get("adaptive_within_rtol") else "NO (beyond rtol)"
+    if side == "full":
+        return "within rtol" if r.get("full_within_rtol") else "NO (beyond rtol)"
     return "yes" if r["same_radius"] else "NO"
 
 
@@ -319,16 +320,17 @@ def markdown(rows: list, meta: dict) -> str:
              "process the floor of every batch size it used: the raw simulator step of the batch (the base env's "
              "`step`, `mujoco.mj_step`, dm_control's `physics.step`) plus the policy's bare torch forward on the same "
              f"rows (medians of {meta['repeats']}). **ratio** = wall / floor. **before** = every copy stepped through "
-             "its env and SB3's `predict` per call; **now** = the batched MuJoCo stepper and the direct forward "
-             "(the default); **adaptive** = now with `budget=\"adaptive\", accelerate=True` (not the default; "
-             "measured for issue 33 item 3; same radius = within the estimate's rtol of now's). "
+             "its env and SB3's `predict` per call; **now** = the batched steppers (MuJoCo, dm_control, classic "
+             "control) and the direct forward, with the default search (the adaptive budget, acceleration); "
+             "**full** = now with the search as it was before those were the defaults (`budget=\"full\", "
+             "accelerate=False`; same radius = within the estimate's rtol of now's). "
              f"{meta['created_at']}, {meta['machine']}, {meta['cpus']} CPUs, load average "
              f"{meta['load_avg_start']} at the start. Regenerate: `{meta['command']}`.", "",
              "| task (family) | agent | side | wall (s) | rollouts | env steps | us / env step | floor us / step "
              "| **ratio** | policy | env | other | radius | same radius |",
              "|---|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---|"]
     for r in rows:
-        for side in ("before", "now", "adaptive"):
+        for side in ("before", "now", "full"):
             if side not in r:
                 continue
             s = r[side]
@@ -365,8 +367,8 @@ def main(argv=None) -> int:
     ap.add_argument("--cases", nargs="+", default=list(CASES), choices=list(CASES))
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--no-before", dest="before", action="store_false", help="only today's code path")
-    ap.add_argument("--adaptive", nargs="*", default=["pendulum-v1", "cartpole-balance-state"], choices=list(CASES),
-                    help="cases that also run budget='adaptive', accelerate=True (none: --adaptive alone)")
+    ap.add_argument("--full", nargs="*", default=["pendulum-v1", "cartpole-balance-state"], choices=list(CASES),
+                    help="cases that also run budget='full', accelerate=False (none: --full alone)")
     ap.add_argument("--out", default=str(OUT))
     ap.add_argument("--markdown-only", action="store_true", help="rewrite OUT.md from OUT.json, run nothing")
     args = ap.parse_args(argv)
