@@ -188,6 +188,12 @@ def test_odd_rows_are_stepped_by_their_env():
             o, r, _, _, _ = twins[j].step(a[j])
             assert _bits(obs[j]) == _bits(o) and float(rew[j]) == float(r)
             assert _bits(state[j]) == _bits(np.asarray(twins[j].unwrapped.state, np.float64))
+    with np.errstate(all="raise"):  # numpy set to raise: every row through its env (a row's error is its own)
+        a = np.array([[0.25], [1.0]], np.float32)
+        obs, _, _, _, state = stepper.step(rows, a)
+        for j in rows:
+            o, _, _, _, _ = twins[j].step(a[j])
+            assert _bits(obs[j]) == _bits(o) and _bits(state[j]) == _bits(np.asarray(twins[j].unwrapped.state, float))
     stepper.sync()
     for e, w in zip(envs, twins):
         assert _bits(e.unwrapped.state) == _bits(w.unwrapped.state) and e.unwrapped.last_u == w.unwrapped.last_u
