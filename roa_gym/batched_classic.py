@@ -56,7 +56,7 @@ from typing import Any
 
 import numpy as np
 
-from roa_gym.batched_mujoco import BatchedStepper, _stack
+from roa_gym.batched_mujoco import BatchedStepper, wrapper_stack
 
 __all__ = ["ClassicStepper", "classic_stepper"]
 
@@ -508,7 +508,7 @@ def classic_stepper(envs: Sequence[Any]) -> ClassicStepper | None:
 def _build(envs: Sequence[Any]) -> ClassicStepper | None:
     pend = sys.modules.get("gymnasium.envs.classic_control.pendulum")
     cart = sys.modules.get("gymnasium.envs.classic_control.cartpole")
-    stacks = [_stack(e) for e in envs]
+    stacks = [wrapper_stack(e) for e in envs]
     names, neutral, base = stacks[0]
     bases = [b for _, _, b in stacks]
     cls = type(base)

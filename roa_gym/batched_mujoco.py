@@ -10,7 +10,7 @@ from arrays at once. The outcome is the same bits as ``env.step`` one row at a t
 checks states, observations, rewards and flags on both families).
 
 Supported (anything else returns None and the env is stepped as before; gymnasium's classic-control Pendulum-v1 and
-CartPole-v1 are stepped in numpy by :mod:`roa_gym.batched_classic`, which :func:`batched_stepper` tries first):
+CartPole-v1 are stepped in numpy by :mod:`roa_gym.batched_classic`, which a rollout pool tries first):
 
 - gymnasium's ``InvertedPendulum-v5`` (``InvertedPendulumEnv``): ``ctrl = a``; ``mj_step(frame_skip)``;
   ``mj_rnePostConstraint``; observation ``(qpos, qvel)``; terminated where not finite or ``|qpos[1]| > 0.2``;
@@ -41,7 +41,7 @@ import numpy as np
 
 from roa_gym.wrappers import step_neutral
 
-__all__ = ["BatchedStepper", "batched_stepper"]
+__all__ = ["BatchedStepper", "batched_stepper", "wrapper_stack"]
 
 
 class BatchedStepper:
@@ -238,7 +238,7 @@ class _DmCartpole(BatchedStepper):
         return np.split(reward, np.cumsum([len(q) for q in parts])[:-1])
 
 
-def _stack(env: Any) -> tuple[list[str], list[bool], Any]:
+def wrapper_stack(env: Any) -> tuple[list[str], list[bool], Any]:
     """The wrappers' class names, top down, whether each is step-neutral (:func:`~roa_gym.wrappers.step_neutral`),
     and the base env."""
     names, neutral = [], []
@@ -259,17 +259,7 @@ def _check_same_model(models: Sequence[Any]) -> bool:
 def batched_stepper(envs: Sequence[Any]) -> BatchedStepper | None:
     """A :class:`BatchedStepper` for these env copies (a rollout pool's), or None where their step is not one this
     module reproduces (see the module docstring)."""
-    if not envs:
-        return None
-    try:  # classic control first (roa_gym.batched_classic): it needs no mujoco
-        from roa_gym.batched_classic import classic_stepper
-
-        classic = classic_stepper(envs)
-    except Exception:  # noqa: BLE001 - anything unexpected: step the envs as before
-        classic = None
-    if classic is not None:
-        return classic
-    if "mujoco" not in __import__("sys").modules:
+    if not envs or "mujoco" not in __import__("sys").modules:
         return None
     try:
         return _build(envs)
@@ -278,7 +268,7 @@ def batched_stepper(envs: Sequence[Any]) -> BatchedStepper | None:
 
 
 def _build(envs: Sequence[Any]) -> BatchedStepper | None:
-    stacks = [_stack(e) for e in envs]
+    stacks = [wrapper_stack(e) for e in envs]
     names, neutral, base = stacks[0]
     bases = [b for _, _, b in stacks]
     if getattr(envs[0], "render_mode", None) is not None or getattr(base, "render_mode", None) is not None:

@@ -291,9 +291,14 @@ class _EnvPool:
         if not self.batched:
             return None
         if self._stepper is None:
+            from roa_gym.batched_classic import classic_stepper
             from roa_gym.batched_mujoco import batched_stepper
 
-            self._stepper = batched_stepper(self.envs) or False
+            try:  # classic control first: it needs no mujoco
+                classic = classic_stepper(self.envs)
+            except Exception:  # noqa: BLE001 - anything unexpected: step the envs as before
+                classic = None
+            self._stepper = classic or batched_stepper(self.envs) or False
         return self._stepper or None
 
     def close(self) -> None:

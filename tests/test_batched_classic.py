@@ -10,7 +10,6 @@ import pytest
 from gymnasium.envs.classic_control.pendulum import PendulumEnv
 
 from roa_gym.batched_classic import classic_stepper
-from roa_gym.batched_mujoco import batched_stepper
 from roa_gym.rollout import GymClosedLoop
 from roa_gym.tasks import load_task
 from roa_gym.wrappers import ResetToState
@@ -49,7 +48,7 @@ def test_stepper_matches_env_step_bit_for_bit(name):
     b, steps = 48, 150
     envs = [task.make_env() for _ in range(b)]
     twins = [task.make_env() for _ in range(b)]
-    stepper = batched_stepper(envs)  # the pool's entry point tries this module first
+    stepper = classic_stepper(envs)
     assert stepper is not None and type(stepper).__module__ == "roa_gym.batched_classic" and len(stepper) == b
     rng = np.random.default_rng(0)
     x0 = _starts(name, b, rng)
