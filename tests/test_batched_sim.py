@@ -154,6 +154,48 @@ def test_policy_direct_forward_same_bits_as_predict(agent):
     assert not p.model.policy.training and again.tobytes() == fast.tobytes()
 
 
+def test_discrete_direct_forward_near_a_tie_is_predicts_argmax():
+    """A discrete actor's act takes the argmax of its logits where the top two are far apart, and the categorical's own
+    steps near a tie: observations bisected onto the line where the zoo PPO's two CartPole logits cross (where the
+    plain argmax of the logits differs from predict's for some) give predict's actions bit for bit, alone and mixed
+    with far rows."""
+    import torch
+
+    from roa_gym.policies import load_policy
+    from roa_gym.policies.sb3 import _TIE_RTOL
+
+    p = load_policy("agents/rl-zoo/ppo/CartPole-v1_1")
+    pol = p.model.policy
+
+    def logits(o):
+        with torch.inference_mode():
+            x = torch.as_tensor(p._preprocess(np.atleast_2d(o)), dtype=torch.float32)
+            return pol.action_net(pol.mlp_extractor.forward_actor(x))
+
+    def side(o):
+        lg = logits(o)
+        return (lg[:, 0] > lg[:, 1]).numpy()
+
+    rng = np.random.default_rng(1)
+    a, b = rng.standard_normal((2, 200, 4)) * 0.5
+    cross = side(a) != side(b)
+    a, b = a[cross][:60], b[cross][:60]
+    for _ in range(60):  # bisect the crossings: both ends within an ulp or two of it
+        m = (a + b) / 2
+        same = side(m) == side(a)
+        a, b = np.where(same[:, None], m, a), np.where(same[:, None], b, m)
+    near = np.concatenate([a, b])
+    lg = logits(near)
+    top = torch.topk(lg, 2, dim=-1).values
+    assert bool(torch.all(top[:, 0] - top[:, 1] <= _TIE_RTOL * (1 + top[:, 0].abs())))  # the fallback's rows
+    ref, _ = p.model.predict(p._preprocess(near), deterministic=True)
+    assert (lg.argmax(dim=1).numpy() != ref).any()  # where the logits' own argmax would be wrong
+    far = rng.standard_normal((60, 4)) * 2
+    for obs in (near, np.concatenate([far[:30], near[:8], far[30:]]), far):
+        ref, _ = p.model.predict(p._preprocess(obs), deterministic=True)
+        assert p.act(obs).tobytes() == ref.tobytes()
+
+
 @pytest.mark.parametrize("name", ["pendulum-v1", "cartpole-v1"])
 def test_classic_control_base_step_equals_wrapped_step(name):
     """Copies under step-neutral wrappers only (ResetToState, TimeLimit, OrderEnforcing, PassiveEnvChecker) step

@@ -343,6 +343,11 @@ def sb3_policy_from_zip(
                      notes=tuple(notes))
 
 
+#: Top-two logits closer than this (relative to 1 + |top|) take the categorical's own steps to the argmax: float32
+#: rounding in them is about 1e-7 relative, so a margin of 1e-4 can neither tie nor invert.
+_TIE_RTOL = 1e-4
+
+
 def _actor_critic_net(policy: Any, box: bool) -> Any:
     """The deterministic action of an SB3 ``ActorCriticPolicy`` (PPO, A2C, TRPO) without building its distribution:
     the mean (``DiagGaussianDistribution.mode``) for a Box, else the argmax of the categorical's probabilities (the
@@ -376,6 +381,14 @@ def _actor_critic_net(policy: Any, box: bool) -> Any:
     if not box and dist is CategoricalDistribution:
         def net(x: Any, deterministic: bool = True) -> Any:
             logits = head(ext.forward_actor(x))
+            if logits.shape[-1] > 1:
+                # Every step from the logits to the probabilities (subtracting their logsumexp, softmax) keeps their
+                # order or makes a tie, never inverts it, and argmax takes the first of a tie. Where the top two
+                # logits of every row are apart by far more than those steps' rounding, the probabilities' argmax is
+                # the logits'; only a near-tie needs the distribution's own arithmetic.
+                top = torch.topk(logits, 2, dim=-1).values
+                if bool(torch.all(top[:, 0] - top[:, 1] > _TIE_RTOL * (1.0 + top[:, 0].abs()))):
+                    return torch.argmax(logits, dim=1)
             logits = logits - logits.logsumexp(dim=-1, keepdim=True)
             return torch.argmax(torch.nn.functional.softmax(logits, dim=-1), dim=1)
 
