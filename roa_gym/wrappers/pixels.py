@@ -50,15 +50,7 @@ def set_shadowsize(env: gym.Env, shadowsize: int | None) -> bool:
 
     Must run before the first render (the shadow map is allocated with the render context).
     """
-    if shadowsize is None:
-        return False
-    if int(shadowsize) < 0:
-        raise ValueError(f"expected shadowsize >= 0, actual value: {shadowsize!r}")
-    model = find_mujoco_model(env)
-    if model is None:
-        return False
-    model.vis.quality.shadowsize = int(shadowsize)
-    return True
+    return _set_quality(env, "shadowsize", shadowsize)
 
 
 def set_offsamples(env: gym.Env, offsamples: int | None) -> bool:
@@ -66,14 +58,19 @@ def set_offsamples(env: gym.Env, offsamples: int | None) -> bool:
     MuJoCo-rendered env; True where it applied. 0 turns off anti-aliasing: on a software rasteriser (llvmpipe) an
     84 x 84 cartpole frame then costs about a third (``evaluations/results/render_cost.md``), and the frames are not
     the same, so train and evaluate an agent with the same setting. Must run before the first render."""
-    if offsamples is None:
+    return _set_quality(env, "offsamples", offsamples)
+
+
+def _set_quality(env: gym.Env, field: str, value: int | None) -> bool:
+    """``model.vis.quality.<field> = value`` where the env renders through a MuJoCo model and value is not None."""
+    if value is None:
         return False
-    if int(offsamples) < 0:
-        raise ValueError(f"expected offsamples >= 0, actual value: {offsamples!r}")
+    if int(value) < 0:
+        raise ValueError(f"expected {field} >= 0, actual value: {value!r}")
     model = find_mujoco_model(env)
     if model is None:
         return False
-    model.vis.quality.offsamples = int(offsamples)
+    setattr(model.vis.quality, field, int(value))
     return True
 
 
