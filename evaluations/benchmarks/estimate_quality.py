@@ -70,8 +70,8 @@ RESULTS = Path(__file__).resolve().parents[1] / "results"
 #: the boundary update, plain bisection (the midpoint), no probes, no line search, no check, no invariant sets.
 PAPER = dict(restarts=1, probes=0, n_check=0, invariant=False, check_budget=0, line_points=0, grad="fd-central",
              update="boundary", bisection="plain", warm_levels=False, budget="full", ksection=1, accelerate=False)
-#: The "default" attack of this benchmark: estimate_roa's defaults with the new search (opt-in for now)
-NEW_SEARCH = dict(budget="adaptive", accelerate=True)
+#: The "default" attack of this benchmark: estimate_roa's defaults (the adaptive budget and Anderson acceleration)
+NEW_SEARCH: dict = {}
 PASS_LO, PASS_HI = 0.95, 1.005
 SMOOTH_RADIUS_TOL, SMOOTH_ROLLOUT_MAX = 0.005, 1.5
 CUBIC_NS = (2, 5, 10, 20, 50, 100)
@@ -441,8 +441,7 @@ def to_markdown(rows: list[dict], truths: list[dict], smooth: list[dict], meta: 
         f"attack as published, on the torch loop: one random start per level and no warm starts between levels, "
         f"central differences, the boundary update, plain bisection (the midpoint), no probes, line search, check or "
         f"invariant-set search (`{', '.join(f'{k}={v!r}' for k, v in PAPER.items())}`); **default** = estimate_roa's "
-        f"defaults with the new search (`budget=\"adaptive\", accelerate=True`: the adaptive budget, Anderson "
-        f"acceleration; opt-in settings), "
+        f"defaults (`budget=\"adaptive\", accelerate=True`: the adaptive budget, Anderson acceleration), "
         f"`grad=\"autodiff\"` on the torch loop, and for the zoo agents also `grad=\"fd-forward\"` on GymClosedLoop "
         f"(64 gymnasium copies). Seed 0 unless noted. A case **passes** when truth x {PASS_LO} <= r_hat <= "
         f"truth x {PASS_HI}. Zoo truths are upper bounds (min of the saddle fixed point's norm and a polar grid "
