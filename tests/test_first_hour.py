@@ -6,6 +6,8 @@ agent on a task it was not trained on, the leaderboard's default file.
 
 from __future__ import annotations
 
+import json
+
 from roa_gym.cli import DEFAULT_LEADERBOARD, main
 
 
@@ -57,7 +59,9 @@ def test_a_saddle_counterexample_says_why_its_rollout_does_not_fail(capsys, tmp_
     """The zoo SAC's counterexample on pendulum-v1 is a saddle fixed point (it bounds r_hi): replayed, it drifts off
     and settles. The command looks beside it for a failing start, and says what it found, not "another
     checkpoint, or a stochastic env?"."""
-    card = repo / "evaluations" / "scorecards" / "zoo-pendulum" / "sac-Pendulum-v1_1__pendulum-v1__6881e53f5f.json"
+    folder = repo / "evaluations" / "scorecards" / "zoo-pendulum"
+    cards = sorted(folder.glob("sac-Pendulum-v1_1__pendulum-v1__*.json"))
+    card = next(c for c in cards if json.loads(c.read_text())["estimates"][0]["config"]["horizon"] == 100)  # T = 100
     assert main(["plot", "counterexample", "--scorecard", str(card), "--out", str(tmp_path / "cx.png")]) == 0
     err = capsys.readouterr().err
     assert "x0* is a saddle fixed point" in err and "another checkpoint" not in err

@@ -99,8 +99,9 @@ def test_chromium_sorts_by_radius_and_filters(tmp_path):
     for task, rows in dom.items():
         radii = [r for _, r, _ in rows]
         assert radii == sorted(radii), task
-    assert [r for _, r, _ in dom["cartpole-v1"]] == [0.0, 0.02672761077156782, 0.08230707392259462,
-                                                    0.22369950021466195]
+    # every cartpole-v1 row of the CSV, in the browser's sorted order
+    assert [r for _, r, _ in dom["cartpole-v1"]] == sorted(
+        float(row["radius"]) for row in Leaderboard(ZOO).rows() if row["task"] == "cartpole-v1")
 
     dom = _tables(_chromium_dom(index, "sort=-radius&filter=dqn", tmp_path / "profile"))
     cart = dom["cartpole-v1"]

@@ -169,7 +169,7 @@ def test_the_shipped_scorecards_estimates_load_and_write_back_the_same_keys():
         for e in json.loads(path.read_text())["estimates"]:
             est = ROAEstimate.from_dict(e)
             back = est.to_dict()
-            assert [k for k in back if k != "signals"] == list(e)
+            assert [k for k in back if k != "signals" or "signals" in e] == list(e)  # older cards: no signals
             assert {k: back[k] for k in e if k != "config"} == {k: e[k] for k in e if k != "config"}
 
 
