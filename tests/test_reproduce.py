@@ -242,6 +242,30 @@ def test_a_cartpole_row_resumes_the_estimates_an_interrupted_run_finished(tmp_pa
     assert "1 of 2 estimates resumed from an interrupted run" in row["settings"]
 
 
+def test_the_cartpole_row_reads_images_against_states_only_where_both_agents_settle():
+    """The verdict on the paper's claim (the image-based agent's ROA as large as the state agent's, or larger) comes
+    from the run's C = I rows, and is withheld, saying why, where an agent has not settled at x_e within T."""
+    from roa_gym.reproduce.cartpole import SETTLED_SHARE, _ours
+
+    def row(obs, metric, radius, loss):
+        return {"obs": obs, "metric": metric, "radius": radius, "loss_at_xe": loss}
+
+    paper = {"state": 0.181, "pixels": 0.283}
+    settled = {"rows": [row("state", "I", 0.2, 1e-3), row("state", "task", 0.07, 1e-3),
+                        row("pixels", "I", 0.25, 3e-4), row("pixels", "task", 0.01, 3e-4)], "missing": []}
+    text = _ours(settled, paper)
+    assert "1.25x the state agent's (as large as the state agent's or larger), as the paper finds (1.56x)" in text
+    settled["rows"][2]["radius"] = 0.1
+    assert "0.50x the state agent's (smaller than the state agent's), unlike the paper's (1.56x)" in _ours(settled,
+                                                                                                        paper)
+    for r in settled["rows"][2:]:
+        r["loss_at_xe"] = 0.3 * 0.1
+    assert 0.3 > SETTLED_SHARE
+    text = _ours(settled, paper)
+    assert "no verdict, the pixels agent has not settled within T" in text and "x the state agent's" not in text
+    assert "Images against states" not in _ours({"rows": settled["rows"][:2], "missing": []}, {"state": 0.181})
+
+
 @pytest.mark.slow
 def test_the_pixel_pendulum_row_resumes_each_pixel_estimate_and_grid(tmp_path, monkeypatch):
     """Each pixel agent's estimate and grid truth land in partial/ as they finish; a rerun reuses what is there
