@@ -24,7 +24,7 @@ overrides and attack defaults. Task files live in the repository's ``envs/`` fol
     height = 84
     camera_id = 0            # omitted: the env's default camera
     shadowsize = 256
-    offsamples = 0           # omitted: MuJoCo's 4 (anti-aliasing); 0 renders 1.3-1.5x faster on a CPU
+    offsamples = 0           # omitted: MuJoCo's 4 (anti-aliasing); 0 renders about 1.5x faster on a CPU
     channel_order = "hwc"
 
     [reset]                  # optional: default resets near the equilibrium (x_e +/- half_width)

@@ -56,7 +56,7 @@ def set_shadowsize(env: gym.Env, shadowsize: int | None) -> bool:
 def set_offsamples(env: gym.Env, offsamples: int | None) -> bool:
     """Set ``model.vis.quality.offsamples`` (the offscreen buffer's multisamples, 4 in MuJoCo's default) of a
     MuJoCo-rendered env; True where it applied. 0 turns off anti-aliasing: on a software rasteriser (llvmpipe) an
-    84 x 84 frame at shadowsize 256 then costs 1.3-1.5x less (``evaluations/results/render_cost.md``), and the frames
+    84 x 84 frame at shadowsize 256 then costs about 1.5x less (``evaluations/results/render_cost.md``), and the frames
     are not the same, so train and evaluate an agent with the same setting. Must run before the first render."""
     return _set_quality(env, "offsamples", offsamples)
 
