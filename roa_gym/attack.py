@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field, replace
+from dataclasses import fields as dataclass_fields
 from typing import Any
 
 import numpy as np
@@ -547,13 +548,13 @@ class _Attack:
         if not hit.any():
             return self.objective.value(Za)
         old, new = kout.take(pos[hit]), self.objective.value(Za[~hit])
-        fields = {}
-        for f in ("loss", "failed", "final", "steps", "diverged", "terminated"):
-            a, b = getattr(old, f), getattr(new, f)
+        merged = {}
+        for f in dataclass_fields(old):
+            a, b = getattr(old, f.name), getattr(new, f.name)
             v = np.empty((len(rows), *a.shape[1:]), dtype=np.result_type(a, b))
             v[hit], v[~hit] = a, b
-            fields[f] = v
-        return type(old)(**fields)
+            merged[f.name] = v
+        return type(old)(**merged)
 
     def record(self, b: _Batch) -> None:
         """The batch's losses: stall counters, best points, the curve, failures."""

@@ -93,8 +93,8 @@ class BatchedStepper:
 
     def reset(self, rows: np.ndarray, x0: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
         """Reset the given rows to the (validated) states ``x0`` (k, nq + nv), as the env's ``ResetToState`` reset
-        would, and return ``(obs, state)``; None where a row's reset raised a warning (the caller then resets those
-        rows through their envs, which raise what the env raises)."""
+        would, and return ``(obs, state)``; None where a row's reset raised a warning (the caller then resets every
+        row through its env, which raises what the env raises)."""
         raise NotImplementedError  # pragma: no cover
 
     def rewards(self, parts: Sequence[Any]) -> list[np.ndarray]:

@@ -294,11 +294,8 @@ class _EnvPool:
             from roa_gym.batched_classic import classic_stepper
             from roa_gym.batched_mujoco import batched_stepper
 
-            try:  # classic control first: it needs no mujoco
-                classic = classic_stepper(self.envs)
-            except Exception:  # noqa: BLE001 - anything unexpected: step the envs as before
-                classic = None
-            self._stepper = classic or batched_stepper(self.envs) or False
+            # classic control first (it needs no mujoco); each returns None where it does not fit, or on any error
+            self._stepper = classic_stepper(self.envs) or batched_stepper(self.envs) or False
         return self._stepper or None
 
     def close(self) -> None:
