@@ -90,25 +90,29 @@ def test_anderson_acceleration_reaches_the_failure_in_fewer_steps():
 
 
 @pytest.mark.parametrize("dtype", ["float32", "float64"])
-def test_the_cubic_symmetric_product_is_y_m_and_its_own_gradient(dtype):
-    # every path of _sym_matmul (BLAS ?symv row by row, the thin product, y @ M) against the plain product
+def test_the_cubic_quadratic_form_and_its_gradient_on_every_product_path(dtype):
+    # every path of _sym_product (BLAS ?symv row by row, the thin product, y @ M) under _sym_quadratic, against
+    # autograd through the plain y @ M: the value y^T M y and the gradient (g y) M^T + g (y M), which the custom
+    # backward gives as 2 g (y M) without a second pass over M
     import torch
 
-    from roa_gym.systems.cubic import SYMV_MIN_N, SYMV_ROWS, THIN_BATCH, _sym_matmul, random_pd_matrix
+    from roa_gym.systems.cubic import SYMV_MIN_N, SYMV_ROWS, THIN_BATCH, _sym_quadratic, random_pd_matrix
 
     dt = getattr(torch, dtype)
     n = SYMV_MIN_N + 44
     M = torch.as_tensor(random_pd_matrix(n, 0), dtype=dt)
-    prod = _sym_matmul(M)
+    quad = _sym_quadratic(M)
     tol = 1e-4 if dtype == "float32" else 1e-10
     for b in (1, SYMV_ROWS, SYMV_ROWS + 1, THIN_BATCH + 3):
         y = torch.randn(b, n, dtype=dt, generator=torch.Generator().manual_seed(b), requires_grad=True)
-        out = prod(y)
-        assert out.dtype == dt and out.shape == (b, n)
-        torch.testing.assert_close(out, y.detach() @ M, rtol=tol, atol=tol)
-        w = torch.randn(b, n, dtype=dt)
+        y_ref = y.detach().clone().requires_grad_(True)
+        out, ref = quad(y), ((y_ref @ M) * y_ref).sum(dim=1, keepdim=True)
+        assert out.dtype == dt and out.shape == (b, 1)
+        torch.testing.assert_close(out, ref, rtol=tol, atol=tol)
+        w = torch.randn(b, 1, dtype=dt)
         (out * w).sum().backward()
-        torch.testing.assert_close(y.grad, w @ M.T, rtol=tol, atol=tol)
+        (ref * w).sum().backward()
+        torch.testing.assert_close(y.grad, y_ref.grad, rtol=tol, atol=tol)
 
 
 def test_a_diagonal_c_takes_no_n_by_n_work_and_gives_the_same_numbers():

@@ -132,10 +132,10 @@ class CubicSystem:
         Mt = torch.as_tensor(self.M, dtype=dtype)
         h = self.dt
         # below SYMV_MIN_N the product is cheap and torch's own matmul (no custom autograd Function) costs least
-        My = _sym_matmul(Mt) if self.n >= SYMV_MIN_N else (lambda y: y @ Mt)
+        quad = _sym_quadratic(Mt) if self.n >= SYMV_MIN_N else (lambda y: ((y @ Mt) * y).sum(dim=1, keepdim=True))
 
         def f(y):
-            return -(1.0 - (My(y) * y).sum(dim=1, keepdim=True)) * y
+            return -(1.0 - quad(y)) * y
 
         def step(x):
             k1 = f(x)
@@ -148,10 +148,10 @@ class CubicSystem:
         return TorchClosedLoop(step, spec, dtype=dtype, name=f"cubic-{self.n}")
 
 
-#: Batches up to this many rows take the thin-right-hand-side product ``(M y^T)^T`` (see _sym_matmul).
+#: Batches up to this many rows take the thin-right-hand-side product ``(M y^T)^T`` (see _sym_product).
 THIN_BATCH = 16
 #: Batches up to this many rows, on a CPU matrix of at least SYMV_MIN_N rows, take BLAS's symmetric product ?symv
-#: row by row (see _sym_matmul).
+#: row by row (see _sym_product).
 SYMV_ROWS = 3
 SYMV_MIN_N = 256
 
@@ -179,29 +179,17 @@ def _symv(M):
     return product
 
 
-def _sym_matmul(M):
-    """``y -> y M`` for a batch y (B, n) and a symmetric M, whose backward is the same product.
+def _sym_product(M):
+    """``y -> y M`` for a batch y (B, n) and a symmetric M, no autograd.
 
     The product is memory-bound at large n: it streams M once per call. On a CPU, a batch of up to SYMV_ROWS rows
     goes row by row through BLAS's symmetric matrix-vector product, which reads one triangle of M, half the matrix
     (measured at n = 10,000 in float32, 2 threads: 8-10 ms per row, against 24 ms for torch's ``M @ y``, MKL); a few
     rows more take ``(M y^T)^T``, for which BLAS streams M about once (34 ms for 4 rows, where ``y @ M`` packs M and
     costs about 3x); many rows (finite differences: n + 1 per start) take ``y @ M``, whose result is contiguous for
-    what follows (measured at n = 1000, 1001 rows: 43 ms against 73 ms). The gradient ``g M^T = g M`` is the same
-    product: no transposed pass over M.
+    what follows (measured at n = 1000, 1001 rows: 43 ms against 73 ms).
     """
-    import torch
-
     symv = _symv(M)
-
-    class SymMatmul(torch.autograd.Function):
-        @staticmethod
-        def forward(ctx, y):
-            return product(y)
-
-        @staticmethod
-        def backward(ctx, g):
-            return product(g)
 
     def product(y):
         b = y.shape[0]
@@ -209,4 +197,30 @@ def _sym_matmul(M):
             return symv(y)
         return (M @ y.T).T if 1 < b <= THIN_BATCH else y @ M
 
-    return SymMatmul.apply
+    return product
+
+
+def _sym_quadratic(M):
+    """``y -> (y^T M y)`` per row, shape (B, 1), for a symmetric M, whose backward streams M no more.
+
+    The gradient of ``y^T M y`` is ``2 M y``: the forward's own product, kept. Autograd through ``(y @ M * y).sum()``
+    would stream M a second time for ``(g y) M^T``; at large n, where every product is a pass over M, that halves the
+    passes of an autodiff rollout (4 per RK4 step, not 8).
+    """
+    import torch
+
+    product = _sym_product(M)
+
+    class SymQuadratic(torch.autograd.Function):
+        @staticmethod
+        def forward(ctx, y):
+            p = product(y)
+            ctx.save_for_backward(p)
+            return (p * y).sum(dim=1, keepdim=True)
+
+        @staticmethod
+        def backward(ctx, g):
+            (p,) = ctx.saved_tensors
+            return 2.0 * g * p
+
+    return SymQuadratic.apply
