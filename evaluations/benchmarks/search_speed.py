@@ -11,9 +11,8 @@ Parts:
   budget of ``cubic_scaling.py`` (warm starts only, no probes, 10 steps per level, no sampling check).
 - ``agents``: the shipped state agents' estimates on their tasks (the agents-table budget), by the gradient mode the
   evaluation picks (autodiff through a torch model, fd-forward through the black-box env).
-- ``big``: the cubic at n = ``--big`` (10,000) by autodiff, once each (the search as it was took 31 min there,
-  ``cubic_scaling.md``, before the cubic's product went through BLAS's symmetric ?symv and a diagonal C stopped
-  costing n x n work); r_hat / r* and the profile (rollouts, passes, simulate time).
+- ``big``: the cubic at n = ``--big`` (10,000) by autodiff, once each; r_hat / r* and the profile (rollouts,
+  passes, simulate time).
 
 Each pair runs the two searches alternately, ``--repeats`` times; the table gives medians, the ratio of medians and
 the radii (the same within rtol is the requirement). Writes ``evaluations/results/search_speed.{json,md}``.
@@ -127,18 +126,18 @@ def big_part(args, rows: list) -> None:
 
 
 def to_markdown(rows: list, meta: dict) -> str:
-    lines = ["# Wall time of an estimate: the search as it was (the default) against the new search (roa_gym)", "",
+    lines = ["# Wall time of an estimate: the search as it was against today's default (roa_gym)", "",
              f"Each row side by side in one run, alternating, {meta['repeats']} repeats (medians; fd estimates "
              "once). **as it was** = `budget=\"full\", ksection=1, accelerate=False` (every level at the configured "
-             "restarts and probes, the full sampling check, one radius per level, plain boundary steps); **new** = "
-             "`budget=\"adaptive\", accelerate=True` (opt-in settings; one radius per level, `ksection=1`). "
+             "restarts and probes, the full sampling check, one radius per level, plain boundary steps); **default** = "
+             "`budget=\"adaptive\", accelerate=True` (estimate_roa's defaults; one radius per level, `ksection=1`). "
              f"{meta['machine']}, {meta['cpus']} cores; " + (
                  f"load average {meta.get('load_avg_start')} at the start, {meta.get('load_avg_end')} at the end. "
                  f"Regenerate: `{meta['command']}`." if not meta.get("merged") else
                  "rows merged from the runs listed below the table. Regenerate all in one run: "
                  "`python evaluations/benchmarks/search_speed.py`."), "",
-             "| estimate | grad | as it was (s) | new (s) | speed-up | radius as it was | radius new | same "
-             "within rtol | rollouts as it was | rollouts new | passes as it was | passes new | radii per pass "
+             "| estimate | grad | as it was (s) | default (s) | speed-up | radius as it was | radius default | same "
+             "within rtol | rollouts as it was | rollouts default | passes as it was | passes default | radii per pass "
              "| signals |", "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
         if "before" not in r:
@@ -154,15 +153,14 @@ def to_markdown(rows: list, meta: dict) -> str:
         if not r.get("big"):
             continue
         b, d = r["before"][0], r["default"][0]
-        lines += ["", f"**{r['case']}, autodiff:** the new search {d['wall_s']:.0f} s ({d['wall_s'] / 60:.1f} min), "
+        lines += ["", f"**{r['case']}, autodiff:** the default search {d['wall_s']:.0f} s ({d['wall_s'] / 60:.1f} min), "
                   f"r_hat / r* = {r['ratio_to_truth']:.4f}, {d['rollouts']} rollouts in {d['passes']} batched passes "
                   f"({d['gradient_passes']} with a backward pass), {d['simulate_s']:.0f} s of it in the closed loop; "
                   f"the search as it was {b['wall_s']:.0f} s ({b['wall_s'] / 60:.1f} min), r_hat / r* = "
                   f"{r['ratio_before']:.4f}, {b['rollouts']} rollouts (making M, not included: {r['make_M_s']:.0f} s). "
-                  "Before the cubic's product went through BLAS's symmetric `?symv` (24 ms per row at this n with "
-                  "torch's `M @ y`, 8-10 ms now: 27 s for a forward and backward pass of one row, 7.6 s now) and a "
-                  "diagonal C stopped costing n x n work (an SVD and two inverses, about 500 s), the search as it "
-                  "was took 1860 s (31 min) here for 73 rollouts (`cubic_scaling.md`)."]
+                  "Both sides take the cubic's quadratic form through BLAS's symmetric `?symv` for a few rows, and "
+                  "its backward from the forward's own product: 4 passes over M per RK4 step "
+                  "(`roa_gym.systems.cubic`)."]
     runs = {}
     for r in rows:
         if "before" in r and r.get("run"):
