@@ -11,7 +11,8 @@ mean +/- std of r_hat / r*, median wall time and rollouts per estimate, for
 For n >= 500 the budget is one estimate per n (seed 0), repeated for timing (median of
 ``--repeats``), in float32, warm starts only (``restarts=0``: a random direction in R^500 is no
 better than any other), no probes, 10 steps per level, on ``--big-threads`` torch threads; n = 1000
-by autodiff is also timed on 1 thread beside it, so the threads ratio comes from one run.
+by autodiff is also timed on 1 thread beside it, so the threads ratio comes from one run, and with the quadratic
+form's backward through M (autograd's second pass over M per product) against the cubic's kept product.
 
 Writes ``evaluations/results/cubic_scaling.{json,md}``.
 
@@ -33,9 +34,10 @@ import numpy as np
 import torch
 from _results import machine_meta, write_results
 
-from roa_gym.closed_loop import Outcome
+from roa_gym.closed_loop import Outcome, TorchClosedLoop
 from roa_gym.search import estimate_roa
 from roa_gym.systems import CubicSystem
+from roa_gym.systems.cubic import _sym_product, cubic_spec, rk4_step
 
 RESULTS = Path(__file__).resolve().parents[1] / "results"
 
@@ -52,9 +54,31 @@ class SequentialLoop:
         return Outcome(**cat)
 
 
+def backward_through_m(system: CubicSystem, dtype) -> TorchClosedLoop:
+    """The cubic's loop with the quadratic form's backward through M, as autograd through ``(y M) . y`` takes it: a
+    second pass over M per product (the baseline of the kept product, ``roa_gym.systems.cubic._sym_quadratic``)."""
+    Mt = torch.as_tensor(system.M, dtype=dtype)
+    product = _sym_product(Mt)
+
+    class Through(torch.autograd.Function):
+        @staticmethod
+        def forward(ctx, y):
+            return product(y)
+
+        @staticmethod
+        def backward(ctx, g):
+            return product(g)
+
+    def quad(y):
+        return (Through.apply(y) * y).sum(dim=1, keepdim=True)
+
+    return TorchClosedLoop(rk4_step(quad, system.dt), cubic_spec(system.n), dtype=dtype, name=f"cubic-{system.n}")
+
+
 def run_case(n: int, mode: str, seeds: int, *, sequential: bool = False, restarts: int = 4, probes: int = 32,
-             steps: int = 20, dtype=torch.float64, repeats: int = 1, threads: int = 1) -> dict:
-    """Estimates for ``seeds`` random M (each run ``repeats`` times for timing) on ``threads`` threads."""
+             steps: int = 20, dtype=torch.float64, repeats: int = 1, threads: int = 1, through_m: bool = False) -> dict:
+    """Estimates for ``seeds`` random M (each run ``repeats`` times for timing) on ``threads`` threads
+    (``through_m``: the baseline loop of :func:`backward_through_m`)."""
     torch.set_num_threads(threads)
     ratios, walls, rolls, gen = [], [], [], []
     for seed in range(seeds):
@@ -62,7 +86,7 @@ def run_case(n: int, mode: str, seeds: int, *, sequential: bool = False, restart
         sys = CubicSystem.random(n, seed=seed)
         r_star = sys.r_star
         gen.append(time.perf_counter() - t0)
-        loop = sys.closed_loop(dtype=dtype)
+        loop = backward_through_m(sys, dtype) if through_m else sys.closed_loop(dtype=dtype)
         if sequential:
             loop = SequentialLoop(loop)
         for _ in range(repeats):
@@ -74,8 +98,9 @@ def run_case(n: int, mode: str, seeds: int, *, sequential: bool = False, restart
         rolls.append(est.n_rollouts)
         print(f"  n={n} {mode}{' seq' if sequential else ''} seed={seed}: r/r*={ratios[-1]:.4f} "
               f"{est.n_rollouts} rollouts, {walls[-repeats:]} s", flush=True)
-    return {"n": n, "mode": mode + (", sequential" if sequential else ""), "seeds": seeds, "restarts": restarts,
-            "probes": probes, "steps": steps, "threads": threads, "repeats": repeats,
+    label = mode + (", sequential" if sequential else "") + (", backward through M" if through_m else "")
+    return {"n": n, "mode": label, "seeds": seeds, "restarts": restarts, "probes": probes, "steps": steps,
+            "threads": threads, "repeats": repeats,
             "dtype": str(dtype).replace("torch.", ""),
             "ratio_mean": float(np.mean(ratios)), "ratio_std": float(np.std(ratios)),
             "max_abs_err": float(np.max(np.abs(np.array(ratios) - 1))),
@@ -168,6 +193,16 @@ def main(argv=None) -> None:
             speedups.append({"n": n, "mode": "autodiff", "baseline": "1 thread", "sequential_s": one["wall_median_s"],
                              "ours": f"{args.big_threads} threads", "batched_s": rows[-2]["wall_median_s"],
                              "speedup": one["wall_median_s"] / rows[-2]["wall_median_s"]})
+            _write(args.out, meta, rows, speedups)
+        if n == 1000:  # the quadratic form's kept product against a backward through M, side by side
+            thr = run_case(n, "autodiff", **{**budget, "through_m": True})
+            rows.append(thr)
+            ours = next(r for r in rows if r["n"] == n and r["mode"] == "autodiff"
+                        and r["threads"] == budget["threads"])
+            speedups.append({"n": n, "mode": "autodiff", "baseline": "backward through M",
+                             "sequential_s": thr["wall_median_s"], "ours": "backward from the kept product",
+                             "batched_s": ours["wall_median_s"],
+                             "speedup": thr["wall_median_s"] / ours["wall_median_s"]})
             _write(args.out, meta, rows, speedups)
         if n <= args.fd_max_n:
             rows.append(run_case(n, "fd-forward", **{**budget, "repeats": 1}))

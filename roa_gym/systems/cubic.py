@@ -133,19 +133,24 @@ class CubicSystem:
         h = self.dt
         # below SYMV_MIN_N the product is cheap and torch's own matmul (no custom autograd Function) costs least
         quad = _sym_quadratic(Mt) if self.n >= SYMV_MIN_N else (lambda y: ((y @ Mt) * y).sum(dim=1, keepdim=True))
-
-        def f(y):
-            return -(1.0 - quad(y)) * y
-
-        def step(x):
-            k1 = f(x)
-            k2 = f(x + 0.5 * h * k1)
-            k3 = f(x + 0.5 * h * k2)
-            k4 = f(x + h * k3)
-            return x + h / 6.0 * (k1 + 2 * k2 + 2 * k3 + k4)
-
         spec = cubic_spec(self.n, box=box, horizon=horizon, delta=delta)
-        return TorchClosedLoop(step, spec, dtype=dtype, name=f"cubic-{self.n}")
+        return TorchClosedLoop(rk4_step(quad, h), spec, dtype=dtype, name=f"cubic-{self.n}")
+
+
+def rk4_step(quad, h: float):
+    """One RK4 step of ``x' = (1 - q(x))(-x)`` for a batch, given the quadratic form ``q`` ((B, n) -> (B, 1))."""
+
+    def f(y):
+        return -(1.0 - quad(y)) * y
+
+    def step(x):
+        k1 = f(x)
+        k2 = f(x + 0.5 * h * k1)
+        k3 = f(x + 0.5 * h * k2)
+        k4 = f(x + h * k3)
+        return x + h / 6.0 * (k1 + 2 * k2 + 2 * k3 + k4)
+
+    return step
 
 
 #: Batches up to this many rows take the thin-right-hand-side product ``(M y^T)^T`` (see _sym_product).
