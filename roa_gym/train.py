@@ -234,6 +234,10 @@ def initial_model(algorithm: str, init_from: str | os.PathLike, env, hyperparams
         raise FileNotFoundError(f"expected [train] init_from to name an agent bundle or an SB3 zip, actual value: "
                                 f"{str(init_from)!r} (no such file: {p}); fix the path")
     model = _algo_class(algorithm).load(p, env=env, device=device)  # SB3 makes a fresh, empty replay buffer
+    if _critic_zeroed(model):
+        raise ValueError(f"expected [train] init_from to name a checkpoint that can be trained on, actual value: "
+                         f"{str(init_from)!r} has its critic zeroed (slimmed for shipping: roa_gym.sb3_zip."
+                         f"slim_sb3_zip, drop_critic=True); name the full checkpoint the bundle was made from")
     changed = apply_resumed_hyperparams(model, {k: v for k, v in hyperparams.items() if k != "ent_coef"
                                                 or not isinstance(v, str)})
     model.set_random_seed(seed)
@@ -241,6 +245,15 @@ def initial_model(algorithm: str, init_from: str | os.PathLike, env, hyperparams
         _log.info(f"roa_gym.train: starting from {relative_to_project(p)}" + "".join(
             f"; {k} {a!r} -> {b!r}" for k, (a, b) in changed.items()))
     return model
+
+
+def _critic_zeroed(model) -> bool:
+    """Whether an off-policy actor-critic's Q heads are all zeros (a bundle slimmed with ``drop_critic``): trained on,
+    the actor would follow a critic that knows nothing, and falls apart in a few thousand steps."""
+    heads = getattr(getattr(model, "critic", None), "q_networks", None)
+    if not heads:
+        return False
+    return all(not bool(param.any()) for q in heads for param in q.parameters())
 
 
 class SettleCost(DeviationWrapper):

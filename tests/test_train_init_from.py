@@ -47,6 +47,20 @@ def test_init_from_refuses_a_missing_path_and_a_changed_buffer_size():
     env.close()
 
 
+def test_init_from_refuses_a_bundle_slimmed_without_its_critic(tmp_path):
+    # a shipped bundle slimmed with drop_critic acts as trained but has zero Q heads: fine-tuning it would train the
+    # actor against a critic that knows nothing (the two-pole agent fell from return 993 to 206 in 12,000 steps)
+    from roa_gym.sb3_zip import slim_sb3_zip
+
+    slim_sb3_zip(BUNDLE / "model.zip", tmp_path / "lean.zip", drop_critic=True)
+    env = _env()
+    with pytest.raises(ValueError, match="has its critic zeroed .* name the full checkpoint"):
+        initial_model("SAC", tmp_path / "lean.zip", env, HP, seed=0, device="cpu")
+    slim_sb3_zip(BUNDLE / "model.zip", tmp_path / "slim.zip")  # moments dropped, the critic kept: still trainable
+    assert initial_model("SAC", tmp_path / "slim.zip", env, HP, seed=0, device="cpu").replay_buffer.size() == 0
+    env.close()
+
+
 def test_a_fine_tuning_recipe_trains_from_the_bundle_and_counts_its_own_steps(tmp_path):
     torch.set_num_threads(1)
     recipe = tmp_path / "ft.toml"
