@@ -627,3 +627,28 @@ def test_bundle_errors(tmp_path, tiny_zip):
         load_policy(tmp_path / "c")
     with pytest.raises(PolicyLoadError, match=r"expected an importable module in 'no_such_mod_xyz:f'"):
         load_policy("no_such_mod_xyz:f")
+
+
+def test_the_functional_chain_is_the_modules_bits_and_refuses_what_it_does_not_know():
+    # act's direct forward runs SB3's MLPs as their functional calls (no nn.Module.__call__): the same bits as the
+    # modules, the parameters read in place (a training step is seen), and None for a layer or a hook it cannot copy
+    import torch
+    from torch import nn
+
+    from roa_gym.policies.sb3 import _functional
+
+    torch.manual_seed(0)
+    body = nn.Sequential(nn.Linear(3, 16), nn.ReLU(inplace=True), nn.Linear(16, 16), nn.Tanh(), nn.Identity())
+    head = nn.Sequential(nn.Linear(16, 2), nn.Hardtanh(-0.5, 0.5))
+    chain = _functional(body, head)
+    x = torch.randn(64, 3)
+    with torch.inference_mode():
+        torch.testing.assert_close(chain(x), head(body(x)), rtol=0, atol=0)
+    with torch.no_grad():
+        body[0].weight.mul_(2.0)  # an optimizer step writes the same tensor
+    with torch.inference_mode():
+        torch.testing.assert_close(chain(x), head(body(x)), rtol=0, atol=0)
+    assert _functional(nn.Sequential(nn.Linear(3, 4), nn.ELU())) is None
+    hooked = nn.Linear(3, 4)
+    hooked.register_forward_hook(lambda m, i, o: o * 0)
+    assert _functional(nn.Sequential(hooked)) is None

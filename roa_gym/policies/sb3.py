@@ -253,11 +253,11 @@ class SB3Policy(Policy):
                 type(actor.action_dist) is StateDependentNoiseDistribution and actor.action_dist.bijector is not None))
             if (type(actor) is Actor and squashed and type(actor.features_extractor) is FlattenExtractor
                     and policy.squash_output):
-                latent, mu = actor.latent_pi, actor.mu
+                mean = _functional(actor.latent_pi, actor.mu) or (lambda x: actor.mu(actor.latent_pi(x)))
 
                 def net(x: Any, deterministic: bool = True) -> Any:
-                    return torch.tanh(mu(latent(x)))
-            net = _actor_critic_net(policy, box) or net
+                    return torch.tanh(mean(x))
+            net = _actor_critic_net(policy, box, cpu=policy.device.type == "cpu") or net
         except ImportError:  # pragma: no cover
             pass
 
@@ -348,7 +348,50 @@ def sb3_policy_from_zip(
 _TIE_RTOL = 1e-4
 
 
-def _actor_critic_net(policy: Any, box: bool) -> Any:
+def _functional(*modules: Any) -> Any:
+    """``x -> modules[-1](...modules[0](x))`` as the functional calls the modules' own ``forward`` makes, in the same
+    order on the same parameters (so the same bits), without ``nn.Module.__call__``'s hooks and dispatch: 3-5 us a
+    module, a third of a small MLP's forward on a 64-row batch. For ``Sequential`` chains of ``Linear``, ``ReLU``,
+    ``Tanh``, ``Hardtanh``, ``Identity`` (the SB3 MLPs); None for anything else, or a module with hooks. The
+    parameters are the modules' own tensors, so training in place (an optimizer step, ``load_state_dict``) is seen."""
+    import torch
+    from torch import nn
+    from torch.nn import functional as F
+
+    ops: list[Any] = []
+
+    def walk(m: Any) -> bool:
+        if m._forward_hooks or m._forward_pre_hooks:
+            return False
+        t = type(m)
+        if t is nn.Sequential:
+            return all(walk(c) for c in m)
+        if t is nn.Linear:
+            w, b = m.weight, m.bias
+            ops.append(lambda x: F.linear(x, w, b))
+        elif t is nn.ReLU:
+            ops.append((lambda x: F.relu(x, inplace=True)) if m.inplace else torch.relu)
+        elif t is nn.Tanh:
+            ops.append(torch.tanh)
+        elif t is nn.Hardtanh:
+            lo, hi, inplace = m.min_val, m.max_val, m.inplace
+            ops.append(lambda x: F.hardtanh(x, lo, hi, inplace))
+        elif t is not nn.Identity:
+            return False
+        return True
+
+    if not all(walk(m) for m in modules):
+        return None
+
+    def chain(x: Any) -> Any:
+        for op in ops:
+            x = op(x)
+        return x
+
+    return chain
+
+
+def _actor_critic_net(policy: Any, box: bool, *, cpu: bool = False) -> Any:
     """The deterministic action of an SB3 ``ActorCriticPolicy`` (PPO, A2C, TRPO) without building its distribution:
     the mean (``DiagGaussianDistribution.mode``) for a Box, else the argmax of the categorical's probabilities (the
     logits normalised by their logsumexp, then softmax: ``torch.distributions.Categorical``'s own steps), so the same
@@ -369,26 +412,40 @@ def _actor_critic_net(policy: Any, box: bool) -> Any:
         return None
     dist = type(policy.action_dist)
     ext, head = policy.mlp_extractor, policy.action_net
+    from stable_baselines3.common.torch_layers import MlpExtractor
+
+    # MlpExtractor.forward_actor is its policy_net on the features (the flatten of a 1-D observation is the identity)
+    chain = _functional(ext.policy_net, head) if type(ext) is MlpExtractor else None
+    if chain is None:
+        def chain(x: Any) -> Any:
+            return head(ext.forward_actor(x))
     sde = dist is StateDependentNoiseDistribution and policy.use_sde
     if box and (dist is DiagGaussianDistribution and not policy.use_sde or sde):
         tanh = sde and policy.action_dist.bijector is not None  # StateDependentNoiseDistribution.mode
 
         def net(x: Any, deterministic: bool = True) -> Any:
-            mean = head(ext.forward_actor(x))
+            mean = chain(x)
             return torch.tanh(mean) if tanh else mean
 
         return net
     if not box and dist is CategoricalDistribution:
         def net(x: Any, deterministic: bool = True) -> Any:
-            logits = head(ext.forward_actor(x))
+            logits = chain(x)
             if logits.shape[-1] > 1:
                 # Every step from the logits to the probabilities (subtracting their logsumexp, softmax) keeps their
                 # order or makes a tie, never inverts it, and argmax takes the first of a tie. Where the top two
                 # logits of every row are apart by far more than those steps' rounding, the probabilities' argmax is
-                # the logits'; only a near-tie needs the distribution's own arithmetic.
-                top = torch.topk(logits, 2, dim=-1).values
-                if bool(torch.all(top[:, 0] - top[:, 1] > _TIE_RTOL * (1.0 + top[:, 0].abs()))):
-                    return torch.argmax(logits, dim=1)
+                # the logits'; only a near-tie needs the distribution's own arithmetic. On a CPU the check runs in
+                # numpy on the logits' own memory (a handful of torch calls cost about 100 us, as much as the MLP).
+                if cpu:
+                    lg = logits.numpy()
+                    top2 = np.partition(lg, lg.shape[1] - 2, axis=1)[:, -2:]
+                    if bool(np.all(top2[:, 1] - top2[:, 0] > _TIE_RTOL * (1.0 + np.abs(top2[:, 1])))):
+                        return torch.from_numpy(lg.argmax(axis=1))
+                else:
+                    top = torch.topk(logits, 2, dim=-1).values
+                    if bool(torch.all(top[:, 0] - top[:, 1] > _TIE_RTOL * (1.0 + top[:, 0].abs()))):
+                        return torch.argmax(logits, dim=1)
             logits = logits - logits.logsumexp(dim=-1, keepdim=True)
             return torch.argmax(torch.nn.functional.softmax(logits, dim=-1), dim=1)
 
