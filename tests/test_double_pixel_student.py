@@ -1,8 +1,10 @@
 """The two-pole pixel student (issue 35): it loads through load_policy and, on the task's own protocol for
 cartpole-double-pixels (T = 125 agent steps, delta = 0.25, the task's C), brings back every one of the first 4 of the
-16 starts at 2% of the C-scaled box that its README reports (rng seed 0): it 16 of 16, at 0.002-0.189. The student
-before it (agents/warm-starts/distill-cartpole-double-pixels-phase6: 15 of 16) brings back these 4 too, at
-0.12-0.18; its failure is draw 14. Every frame is rendered: 4 rollouts of 125 steps, one 4-row policy call a step."""
+16 starts at 2% of the C-scaled box that its README reports (rng seed 0): it 16 of 16, at 0.002-0.189, these 4 at
+0.015-0.141 (median 0.056), and they end nearer x_e than delta asks: their median loss is at most 0.1. The student
+before it (agents/warm-starts/distill-cartpole-double-pixels-phase6: 15 of 16, its failure draw 14) brings these 4
+back too, but at 0.12-0.18 (median 0.138), so the median bound is what tells the two apart. Every frame is rendered:
+4 rollouts of 125 steps, one 4-row policy call a step."""
 
 from __future__ import annotations
 
@@ -37,8 +39,9 @@ def rollout_losses(folder: pathlib.Path, n_starts: int = 4):
 
 
 @pytest.mark.slow
-def test_it_brings_back_the_first_four_task_protocol_starts():
+def test_it_brings_back_the_first_four_task_protocol_starts_near_x_e():
     x0, out, spec = rollout_losses(BUNDLE)
     assert not out.failed.any() and np.all(out.loss <= spec.delta), (
         f"losses {out.loss} > delta {spec.delta} at T = {spec.horizon} from x0 = {x0.tolist()}"
     )
+    assert np.median(out.loss) <= 0.4 * spec.delta, f"losses {out.loss}: not nearer x_e than the old student's"
