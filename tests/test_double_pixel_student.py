@@ -1,10 +1,11 @@
 """The two-pole pixel student (issue 35): it loads through load_policy and, on the task's own protocol for
-cartpole-double-pixels (T = 125 agent steps, delta = 0.25, the task's C), brings back every one of the first 4 of the
-16 starts at 2% of the C-scaled box that its README reports (rng seed 0): it 16 of 16, at 0.002-0.189, these 4 at
-0.015-0.141 (median 0.056), and they end nearer x_e than delta asks: their median loss is at most 0.1. The student
-before it (agents/warm-starts/distill-cartpole-double-pixels-phase6: 15 of 16, its failure draw 14) brings these 4
-back too, but at 0.12-0.18 (median 0.138), so the median bound is what tells the two apart. Every frame is rendered:
-4 rollouts of 125 steps, one 4-row policy call a step."""
+cartpole-double-pixels (T = 125 agent steps, delta = 0.25, the task's C), brings back draws 3 and 4 of the 16 starts
+at 2% of the C-scaled box that its README reports (rng seed 0; draws 1 and 2 are tests/test_agents.py's
+test_agent_stabilises_near_the_equilibrium): it brings back 16 of 16, at 0.002-0.189, these two at 0.021 and 0.141,
+nearer x_e than delta asks (their median at most 0.4 delta). The student before it
+(agents/warm-starts/distill-cartpole-double-pixels-phase6: 15 of 16, its failure draw 14) brings them back too, but at
+0.155 and 0.119 (median 0.137), so the median bound is what tells the two apart. Every frame is rendered: 2
+rollouts of 125 steps, one 4-row policy call a step."""
 
 from __future__ import annotations
 
@@ -24,7 +25,7 @@ def task_protocol_starts(spec, n_draws: int = 16, radius: float = 0.02) -> np.nd
     return spec.xe + np.linalg.solve(spec.check_C(None), z.T).T
 
 
-def rollout_losses(folder: pathlib.Path, n_starts: int = 4):
+def rollout_losses(folder: pathlib.Path, draws: slice = slice(2, 4)):
     from roa_gym.policies import load_policy
     from roa_gym.rollout import GymClosedLoop
     from roa_gym.tasks import load_task
@@ -32,14 +33,14 @@ def rollout_losses(folder: pathlib.Path, n_starts: int = 4):
     task = load_task("cartpole-double-pixels")
     assert task.obs == "pixels"
     spec = task.spec
-    x0 = task_protocol_starts(spec)[:n_starts]
+    x0 = task_protocol_starts(spec)[draws]
     with GymClosedLoop(task, load_policy(folder), n_envs=len(x0), act_batch=4) as loop:
         out = loop.simulate(x0, spec.horizon, delta=spec.delta)
     return x0, out, spec
 
 
 @pytest.mark.slow
-def test_it_brings_back_the_first_four_task_protocol_starts_near_x_e():
+def test_it_brings_back_two_task_protocol_starts_near_x_e():
     x0, out, spec = rollout_losses(BUNDLE)
     assert not out.failed.any() and np.all(out.loss <= spec.delta), (
         f"losses {out.loss} > delta {spec.delta} at T = {spec.horizon} from x0 = {x0.tolist()}"
