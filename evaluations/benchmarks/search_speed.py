@@ -153,7 +153,8 @@ def to_markdown(rows: list, meta: dict) -> str:
         if not r.get("big"):
             continue
         b, d = r["before"][0], r["default"][0]
-        lines += ["", f"**{r['case']}, autodiff:** the default search {d['wall_s']:.0f} s ({d['wall_s'] / 60:.1f} min), "
+        lines += ["", f"**{r['case']}, autodiff:** the default search {d['wall_s']:.0f} s "
+                  f"({d['wall_s'] / 60:.1f} min), "
                   f"r_hat / r* = {r['ratio_to_truth']:.4f}, {d['rollouts']} rollouts in {d['passes']} batched passes "
                   f"({d['gradient_passes']} with a backward pass), {d['simulate_s']:.0f} s of it in the closed loop; "
                   f"the search as it was {b['wall_s']:.0f} s ({b['wall_s'] / 60:.1f} min), r_hat / r* = "
