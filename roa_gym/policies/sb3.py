@@ -404,7 +404,7 @@ def _actor_critic_net(policy: Any, box: bool, *, cpu: bool = False) -> Any:
         StateDependentNoiseDistribution,
     )
     from stable_baselines3.common.policies import ActorCriticPolicy
-    from stable_baselines3.common.torch_layers import FlattenExtractor
+    from stable_baselines3.common.torch_layers import FlattenExtractor, MlpExtractor
 
     if not isinstance(policy, ActorCriticPolicy) or type(policy).__name__ not in ("ActorCriticPolicy", "MlpPolicy"):
         return None
@@ -412,8 +412,6 @@ def _actor_critic_net(policy: Any, box: bool, *, cpu: bool = False) -> Any:
         return None
     dist = type(policy.action_dist)
     ext, head = policy.mlp_extractor, policy.action_net
-    from stable_baselines3.common.torch_layers import MlpExtractor
-
     # MlpExtractor.forward_actor is its policy_net on the features (the flatten of a 1-D observation is the identity)
     chain = _functional(ext.policy_net, head) if type(ext) is MlpExtractor else None
     if chain is None:

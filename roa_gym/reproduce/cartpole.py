@@ -154,7 +154,7 @@ def _ours(res: dict[str, Any], paper_kinds: dict[str, float]) -> str:
         settle = mine["I"]["loss_at_xe"]
         parts.append(f"{kind}: r = {mine['I']['radius']:.3g} in C = I (paper {paper_r}), {mine['task']['radius']:.3g} "
                      f"in the task's C" + (f" (L_T(x_e) = {settle:.2g} of delta {CARTPOLE_DELTA:g}: not settled within "
-                                           f"T)" if settle > SETTLED_SHARE * CARTPOLE_DELTA else ""))
+                                           f"T)" if _unsettled(mine["I"]) else ""))
     ours = "; ".join(parts)
     verdict = _images_vs_states(res, paper_kinds)
     if verdict:
@@ -168,13 +168,18 @@ def _ours(res: dict[str, Any], paper_kinds: dict[str, float]) -> str:
 SETTLED_SHARE = 0.25
 
 
+def _unsettled(row: dict[str, Any]) -> bool:
+    """Whether a row's controller has not settled at x_e within T (its L_T(x_e) above SETTLED_SHARE of delta)."""
+    return row["loss_at_xe"] > SETTLED_SHARE * CARTPOLE_DELTA
+
+
 def _images_vs_states(res: dict[str, Any], paper_kinds: dict[str, float]) -> str:
     """The paper's claim that the image-based agent's ROA estimate is as large as the state agent's, or larger, read
     from this run's C = I rows: a verdict where both agents settle at x_e within T, else why there is none."""
     mine = {r["obs"]: r for r in res["rows"] if r["metric"] == "I"}
     if "state" not in mine or "pixels" not in mine or not {"state", "pixels"} <= set(paper_kinds):
         return ""
-    unsettled = [k for k, r in mine.items() if r["loss_at_xe"] > SETTLED_SHARE * CARTPOLE_DELTA]
+    unsettled = [k for k, r in mine.items() if _unsettled(r)]
     if unsettled:
         return (f"Images against states: no verdict, the {' and '.join(unsettled)} agent has not settled within T")
     ours = mine["pixels"]["radius"] / mine["state"]["radius"] if mine["state"]["radius"] > 0 else math.inf
