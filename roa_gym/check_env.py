@@ -409,7 +409,8 @@ def task_check_key(task: Any) -> str:
     parts = {
         "file": file_sha256(path) if path and os.path.isfile(path) else "", "env_id": task.env_id,
         "env_kwargs": task.env_kwargs, "obs": task.obs, "frame_stack": task.frame_stack, "frame_pad": task.frame_pad,
-        "flatten": task.flatten, "action_repeat": task.action_repeat, "render": task.render, "reset": task.reset,
+        "flatten": task.flatten, "keys": list(getattr(task, "keys", ())), "action_repeat": task.action_repeat,
+        "render": task.render, "reset": task.reset,
         "spec": spec_to_dict(task.spec), "module": _module_sha256(task.env_id), "quick": QUICK,
         "versions": [metadata.version(d) for d in ("roa-gym", "gymnasium")],
     }

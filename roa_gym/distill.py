@@ -53,19 +53,46 @@ _log = logging.getLogger(__name__)
 
 
 class _Teacher:
-    """Teacher actions at given states: the teacher policy on its own task's observation there."""
+    """Teacher actions at given states: the teacher policy on its own task's observation there.
+
+    A teacher task with ``frame_stack`` k > 1 (e.g. the positions of the last k steps, as frames show them) is
+    fed the stack of its single-step observations at each env copy's last k states, padded at a reset as its
+    task's ``FrameStack`` pads: :meth:`act` takes the env copies' indices, and :meth:`start` begins a copy's
+    history at its reset state."""
 
     def __init__(self, policy, task) -> None:
+        from dataclasses import replace
+
         self.policy = policy
-        self.env = task.make_env()
+        self.stack, self.pad = int(task.frame_stack), task.frame_pad
+        self.env = (replace(task, frame_stack=1) if self.stack > 1 else task).make_env()
         self.env.reset(seed=0)
+        self._hist: dict[int, list[np.ndarray]] = {}
 
     def obs_at(self, x: np.ndarray):
         obs, _ = self.env.reset(options={"state": np.asarray(x, float)})
         return obs
 
-    def act(self, states: np.ndarray) -> np.ndarray:
+    def start(self, slots) -> None:
+        """Forget the histories of these env copies (they were reset)."""
+        for i in slots:
+            self._hist.pop(int(i), None)
+
+    def act(self, states: np.ndarray, slots=None) -> np.ndarray:
         obs = [self.obs_at(x) for x in states]
+        if self.stack > 1:
+            if slots is None:
+                raise ValueError("expected the env copies' indices (slots) for a frame-stacked teacher task, "
+                                 "actual value: None")
+            stacked = []
+            for i, o in zip(slots, obs):
+                h = self._hist.get(int(i))
+                if h is None:
+                    h = [o if self.pad == "reset" else np.zeros_like(o)] * (self.stack - 1)
+                h = (h + [o])[-self.stack:]
+                self._hist[int(i)] = h
+                stacked.append(np.concatenate(h, axis=-1))
+            obs = stacked
         if isinstance(obs[0], dict):
             batch = {k: np.stack([o[k] for o in obs]) for k in obs[0]}
         else:
@@ -114,6 +141,7 @@ def collect(envs, student, teacher: _Teacher, *, beta: float, episodes: int, epi
     while done_eps < episodes:
         k = min(len(envs), episodes - done_eps)
         obs = [envs[i].reset(options={"state": sampler(rng)})[0] for i in range(k)]
+        teacher.start(range(k))
         ret = np.zeros(k)
         length = np.zeros(k, int)
         alive = np.ones(k, bool)
@@ -122,7 +150,7 @@ def collect(envs, student, teacher: _Teacher, *, beta: float, episodes: int, epi
             if idx.size == 0:
                 break
             states = np.stack([_state_getter(envs[i])() for i in idx])
-            ta = teacher.act(states)
+            ta = teacher.act(states, idx)
             ob = np.stack([obs[i] for i in idx])
             frames.append(ob)
             labels.append(ta)

@@ -18,6 +18,7 @@ overrides and attack defaults. Task files live in the repository's ``envs/`` fol
     frame_stack = 3          # 1 = none
     padding = "reset"        # "reset" (repeat the first frame) | "zero" (SB3 VecFrameStack)
     flatten = false          # state mode: flatten a Dict observation into one vector
+    keys = ["position"]      # optional, state mode: keep only these entries of a Dict observation
 
     [render]                 # pixels: part of what the agent sees
     width = 84
@@ -112,9 +113,10 @@ _DICT_OVERRIDES = ("env_kwargs", "render", "spec", "attack", "reset")
 _ENV_KEYS = ("id", "kwargs", "action_repeat")
 _TASK_KEYS = ("name", "description")
 #: [observation] keys and the Task fields (and override names) they set.
-_OBS_KEYS = {"mode": "obs", "frame_stack": "frame_stack", "padding": "frame_pad", "flatten": "flatten"}
+_OBS_KEYS = {"mode": "obs", "frame_stack": "frame_stack", "padding": "frame_pad", "flatten": "flatten",
+             "keys": "keys"}
 _RESET_KEYS = ("half_width",)
-_FIELD_OVERRIDES = ("obs", "frame_stack", "frame_pad", "flatten", "action_repeat")
+_FIELD_OVERRIDES = ("obs", "frame_stack", "frame_pad", "flatten", "keys", "action_repeat")
 
 
 @dataclass
@@ -136,6 +138,9 @@ class Task:
         params: named parameters (cubic: ``n``, ``m_seed``).
         reset: default-reset settings (``half_width``: resets uniform in x_e +/- half_width).
         flatten: state mode: flatten a Dict observation (dm_control) into one float vector.
+        keys: state mode: the entries of a Dict observation the agent sees (``()``: all). dm_control's
+            ``("position",)`` hides the rates, so the agent sees what frames show: with ``frame_stack`` 3 it reads
+            the positions of its last three steps, as a pixel agent does (a distillation teacher for one).
         description: free text.
         action_repeat: env steps per agent step (1 = none); the horizon counts agent steps.
         origin: where the defaults come from: "" for a task file; for a bare gymnasium id (no task file, see
@@ -155,6 +160,7 @@ class Task:
     params: dict[str, Any] = field(default_factory=dict)
     reset: dict[str, Any] = field(default_factory=dict)
     flatten: bool = False
+    keys: tuple[str, ...] = ()
     description: str = ""
     action_repeat: int = 1
     origin: str = ""
@@ -210,6 +216,8 @@ class Task:
             if render_mode is not None:
                 set_shadowsize(env, r["shadowsize"])
                 set_offsamples(env, r["offsamples"])
+            if self.keys:
+                env = _filter_keys(env, self.keys, self.name)
             if self.flatten and isinstance(env.observation_space, gym.spaces.Dict):
                 env = FlattenDictObservation(env)
         if self.frame_stack > 1:
@@ -252,6 +260,8 @@ class Task:
         if self.obs == "pixels":
             r = self.render
             pipe += f" {r['width']}x{r['height']} {r['channel_order']}"
+        if self.keys:
+            pipe += " " + "+".join(self.keys)
         if self.frame_stack > 1:
             pipe += f" x{self.frame_stack} ({self.frame_pad})"
         if self.action_repeat > 1:
@@ -611,7 +621,7 @@ def _build(raw: dict[str, dict[str, Any]], path: Path, overrides: dict[str, Any]
     params = dict(raw["params"])
     env = raw["env"]
     obs_t = raw["observation"]
-    defaults = {"obs": "state", "frame_stack": 1, "frame_pad": "reset", "flatten": False}
+    defaults = {"obs": "state", "frame_stack": 1, "frame_pad": "reset", "flatten": False, "keys": ()}
     fields: dict[str, Any] = {f: obs_t.get(k, defaults[f]) for k, f in _OBS_KEYS.items()}
     fields["action_repeat"] = env.get("action_repeat", 1)
     dicts = {"env_kwargs": dict(env.get("kwargs", {})), "render": {**RENDER_DEFAULTS, **raw["render"]},
@@ -638,6 +648,14 @@ def _build(raw: dict[str, dict[str, Any]], path: Path, overrides: dict[str, Any]
         raise TaskError(f"expected frame_stack >= 1, actual value: {fs!r} ({path})")
     if fields["frame_pad"] not in ("reset", "zero"):
         raise TaskError(f"expected padding in ('reset', 'zero'), actual value: {fields['frame_pad']!r} ({path})")
+    keys = fields["keys"]
+    if isinstance(keys, str) or not isinstance(keys, (list, tuple)) or not all(
+            isinstance(k, str) and k for k in keys):
+        raise TaskError(f"expected [observation] keys to be a list of observation names, e.g. [\"position\"], "
+                        f"actual value: {keys!r} ({path})")
+    if keys and fields["obs"] != "state":
+        raise TaskError(f"expected [observation] keys only with mode = \"state\", actual value: mode = "
+                        f"{fields['obs']!r} ({path}); drop keys (pixels are the observation)")
     ar = fields["action_repeat"]
     if isinstance(ar, bool) or not isinstance(ar, int) or ar < 1:
         raise TaskError(f"expected [env] action_repeat to be an integer >= 1, actual value: {ar!r} ({path})")
@@ -666,8 +684,25 @@ def _build(raw: dict[str, dict[str, Any]], path: Path, overrides: dict[str, Any]
         name=name, env_id=env_id, env_kwargs=env_kwargs, obs=fields["obs"], frame_stack=fs,
         frame_pad=fields["frame_pad"], render=render, spec=spec, attack=dicts["attack"],
         path=str(path) if file else "", params=params, reset=dicts["reset"], flatten=bool(fields["flatten"]),
+        keys=tuple(keys),
         description=str(raw["task"].get("description", "")), action_repeat=ar,
     )
+
+
+def _filter_keys(env, keys: tuple[str, ...], name: str):
+    """Keep the named entries of a Dict observation (``[observation] keys``), or a one-line error naming the ones
+    the env has."""
+    import gymnasium as gym
+
+    space = env.observation_space
+    if not isinstance(space, gym.spaces.Dict):
+        raise TaskError(f"expected a Dict observation for [observation] keys in task {name!r}, actual value: "
+                        f"{type(space).__name__}; drop keys")
+    missing = [k for k in keys if k not in space.spaces]
+    if missing:
+        raise TaskError(f"expected [observation] keys among {sorted(space.spaces)} in task {name!r}, actual value: "
+                        f"{missing}")
+    return gym.wrappers.FilterObservation(env, list(keys))
 
 
 # ---- bare gymnasium ids ------------------------------------------------------------------------

@@ -10,9 +10,9 @@ from roa_gym import tasks
 from roa_gym.errors import SpecError, TaskError
 from roa_gym.tasks import list_tasks, load_task, parse_task_name, register_task
 
-TASKS = ["cartpole-balance-pixels", "cartpole-balance-state", "cartpole-double-pixels", "cartpole-double-state",
-         "cartpole-double-state-r4", "cartpole-v1", "cubic", "inverteddoublependulum-v5", "invertedpendulum-v5",
-         "pendulum-v1", "pendulum-yin-pixels", "pendulum-yin-state"]
+TASKS = ["cartpole-balance-pixels", "cartpole-balance-state", "cartpole-double-pixels", "cartpole-double-positions-r4",
+         "cartpole-double-state", "cartpole-double-state-r4", "cartpole-v1", "cubic", "inverteddoublependulum-v5",
+         "invertedpendulum-v5", "pendulum-v1", "pendulum-yin-pixels", "pendulum-yin-state"]
 
 
 def test_list_tasks():
@@ -32,7 +32,7 @@ def test_every_task_loads(name):
 
 STATE_SHAPES = {"cartpole-balance-state": (5,), "cartpole-double-state": (8,), "cartpole-v1": (4,), "cubic": (2,),
                 "inverteddoublependulum-v5": (9,), "invertedpendulum-v5": (4,), "pendulum-v1": (3,),
-                "pendulum-yin-state": (2,)}
+                "pendulum-yin-state": (2,), "cartpole-double-positions-r4": (15,)}
 
 
 @pytest.mark.parametrize("name", sorted(STATE_SHAPES))
@@ -45,6 +45,26 @@ def test_state_task_envs(name):
     assert env.observation_space.contains(obs)
     np.testing.assert_array_equal(env.get_wrapper_attr("get_state")(), x0)
     env.close()
+
+
+def test_position_keys_show_the_last_steps_positions_and_no_rates():
+    """[observation] keys = ["position"] with frame_stack 3: the agent sees the positions the full-state task shows,
+    at its last three agent steps (the reset's repeated), and nothing of the rates."""
+    pos, full = load_task("cartpole-double-positions-r4").make_env(), load_task("cartpole-double-state-r4").make_env()
+    x0 = np.array([0.05, 0.03, -0.02, 0.3, -0.4, 0.5])
+    seen = [full.reset(state=x0)[0][:5]] * 3
+    obs, _ = pos.reset(state=x0)
+    for a in (0.3, -0.5, 0.8, 0.0):
+        np.testing.assert_array_equal(obs, np.concatenate(seen[-3:]))
+        obs = pos.step(np.array([a]))[0]
+        seen.append(full.step(np.array([a]))[0][:5])
+    assert not np.array_equal(seen[-1], seen[-2])  # the poles moved: the stack's entries differ
+    with pytest.raises(TaskError, match=re.escape("expected [observation] keys among ['position', 'velocity']")):
+        load_task("cartpole-double-positions-r4", keys=["rates"]).make_env()
+    with pytest.raises(TaskError, match=re.escape("expected a Dict observation for [observation] keys")):
+        load_task("pendulum-v1", keys=["position"]).make_env()
+    pos.close()
+    full.close()
 
 
 def test_pixel_task_env():
@@ -223,6 +243,10 @@ BAD_TASK_FILES = [
     ('[env]\nid = "Pendulum-v1"\n[spec]\nhorizn = 9\n', "unknown key 'horizn' in [spec] of"),
     ('[env]\nid = "Pendulum-v1"\n[render]\nwidht = 9\n', "did you mean 'width'?"),
     # render sizes are checked when the task loads
+    ('[env]\nid = "Pendulum-v1"\n[observation]\nkeys = "position"\n',
+     "expected [observation] keys to be a list of observation names"),
+    ('[env]\nid = "Pendulum-v1"\n[observation]\nmode = "pixels"\nkeys = ["position"]\n',
+     "expected [observation] keys only with mode = \"state\""),
     ('[env]\nid = "Pendulum-v1"\n[render]\nwidth = 0\n',
      "expected [render] width to be an integer in [1, 8192] (pixels), actual value: 0"),
     ('[env]\nid = "Pendulum-v1"\n[render]\nheight = -84\n',

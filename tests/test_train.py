@@ -356,6 +356,41 @@ def test_distill_episodes_end_outside_terminate_half_width():
     assert cut[0]["samples"] == 2 and cut[0]["rollout_mean_steps"] == 1  # the first step leaves the box
 
 
+def test_a_frame_stacked_teacher_sees_the_stack_its_own_task_would_give():
+    """A teacher on cartpole-double-positions-r4 (the positions of the last 3 steps) is fed, per env copy, the stack
+    that task's own env shows along the same trajectory, the reset's positions repeated at the start; two copies'
+    histories stay apart, and start() begins a copy again."""
+    from roa_gym.distill import _Teacher
+    from roa_gym.tasks import load_task
+
+    class Seen:  # a policy that remembers what it was shown
+        def __init__(self):
+            self.batches = []
+
+        def act(self, obs):
+            self.batches.append(np.array(obs, copy=True))
+            return np.zeros((len(obs), 1), np.float32)
+
+    task = load_task("cartpole-double-positions-r4")
+    pol = Seen()
+    teacher = _Teacher(pol, task)
+    envs = [task.make_env() for _ in range(2)]
+    starts = [np.array([0.05, 0.03, -0.02, 0.3, -0.4, 0.5]), np.array([-0.1, -0.02, 0.04, 0.0, 0.2, -0.3])]
+    for _ in range(2):  # the second time from fresh resets
+        want = [e.reset(state=x)[0] for e, x in zip(envs, starts)]
+        teacher.start([0, 1])
+        for a in (0.4, -0.7, 0.2, 0.9):
+            states = np.stack([e.get_wrapper_attr("get_state")() for e in envs])
+            teacher.act(states[::-1], [1, 0])  # the rows in another order than the copies
+            got = pol.batches[-1][::-1]
+            np.testing.assert_allclose(got, np.stack(want), atol=1e-12)
+            want = [e.step(np.array([a]))[0] for e in envs]
+    with pytest.raises(ValueError, match="expected the env copies' indices"):
+        teacher.act(states)
+    for e in envs:
+        e.close()
+
+
 @pytest.mark.slow
 def test_dart_noise_perturbs_the_executed_teacher_actions_and_keeps_the_labels_clean():
     import gymnasium as gym
