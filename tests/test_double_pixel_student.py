@@ -5,7 +5,8 @@ test_agent_stabilises_near_the_equilibrium): it brings back 16 of 16, at 0.002-0
 nearer x_e than delta asks (their median at most 0.4 delta). The student before it
 (agents/warm-starts/distill-cartpole-double-pixels-phase6: 15 of 16, its failure draw 14) brings them back too, but at
 0.155 and 0.119 (median 0.137), so the median bound is what tells the two apart. Every frame is rendered: 2
-rollouts of 125 steps, one 4-row policy call a step."""
+rollouts of 125 steps, one 4-row policy call a step. The last test checks the linear teacher of the student's
+phase 9 (agents/warm-starts), agents/lqr-cartpole-double-positions."""
 
 from __future__ import annotations
 
@@ -46,3 +47,22 @@ def test_it_brings_back_two_task_protocol_starts_near_x_e():
         f"losses {out.loss} > delta {spec.delta} at T = {spec.horizon} from x0 = {x0.tolist()}"
     )
     assert np.median(out.loss) <= 0.4 * spec.delta, f"losses {out.loss}: not nearer x_e than the old student's"
+
+
+def test_the_positions_teacher_settles_from_small_starts_and_brings_back_the_tasks():
+    """agents/lqr-cartpole-double-positions, the linear teacher on the positions of the last 3 agent steps: from 15
+    starts at C = I radius 0.02 (the reproduce's protocol, T = 50, delta = 0.1) it ends within 0.1 delta at the
+    median and within delta for every one, and it brings back all 16 of the task-protocol starts."""
+    from roa_gym.policies import load_policy
+    from roa_gym.rollout import GymClosedLoop
+    from roa_gym.tasks import load_task
+
+    task = load_task("cartpole-double-positions-r4")
+    spec = task.spec
+    z = np.random.default_rng(0).normal(size=(15, spec.n))
+    near = spec.xe + 0.02 * z / np.linalg.norm(z, axis=1, keepdims=True)
+    with GymClosedLoop(task, load_policy(REPO / "agents" / "lqr-cartpole-double-positions"), n_envs=4) as loop:
+        small = loop.simulate(near, 50, delta=0.1)
+        own = loop.simulate(task_protocol_starts(spec), spec.horizon, delta=spec.delta)
+    assert np.median(small.loss) <= 0.01 and not small.failed.any(), f"losses {np.round(small.loss, 4)}"
+    assert not own.failed.any(), f"task-protocol losses {np.round(own.loss, 3)} (delta {spec.delta})"
