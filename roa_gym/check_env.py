@@ -409,11 +409,12 @@ def task_check_key(task: Any) -> str:
     parts = {
         "file": file_sha256(path) if path and os.path.isfile(path) else "", "env_id": task.env_id,
         "env_kwargs": task.env_kwargs, "obs": task.obs, "frame_stack": task.frame_stack, "frame_pad": task.frame_pad,
-        "flatten": task.flatten, "keys": list(getattr(task, "keys", ())), "action_repeat": task.action_repeat,
-        "render": task.render, "reset": task.reset,
+        "flatten": task.flatten, "action_repeat": task.action_repeat, "render": task.render, "reset": task.reset,
         "spec": spec_to_dict(task.spec), "module": _module_sha256(task.env_id), "quick": QUICK,
         "versions": [metadata.version(d) for d in ("roa-gym", "gymnasium")],
     }
+    if getattr(task, "keys", ()):  # only where set: the keys of tasks without it stay what they were
+        parts["keys"] = list(task.keys)
     return hashlib.sha256(json.dumps(parts, sort_keys=True, default=str).encode()).hexdigest()
 
 

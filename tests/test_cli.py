@@ -433,6 +433,8 @@ def test_evaluate_caches_a_passed_env_check(tmp_path, monkeypatch, capsys):
     assert Scorecard.load(tmp_path / "b.json").env_check == "passed (cached)"
     # another task file (or override) is another key: checked again
     assert task_check_key(load_task("cubic:n=3")) != key
+    full = load_task("cartpole-double-state-r4")
+    assert task_check_key(load_task("cartpole-double-state-r4", keys=["position"])) != task_check_key(full)
     monkeypatch.delenv("ROA_GYM_CACHE_DIR")
     monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "xdg"))
     assert cache_dir() == tmp_path / "xdg" / "roa_gym"
