@@ -413,7 +413,7 @@ def task_check_key(task: Any) -> str:
         "spec": spec_to_dict(task.spec), "module": _module_sha256(task.env_id), "quick": QUICK,
         "versions": [metadata.version(d) for d in ("roa-gym", "gymnasium")],
     }
-    if getattr(task, "keys", ()):  # only where set: the keys of tasks without it stay what they were
+    if task.keys:  # only where set: the keys of tasks without it stay what they were
         parts["keys"] = list(task.keys)
     return hashlib.sha256(json.dumps(parts, sort_keys=True, default=str).encode()).hexdigest()
 

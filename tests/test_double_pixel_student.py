@@ -19,11 +19,12 @@ REPO = pathlib.Path(__file__).resolve().parents[1]
 BUNDLE = REPO / "agents" / "distill-cartpole-double-pixels"
 
 
-def task_protocol_starts(spec, n_draws: int = 16, radius: float = 0.02) -> np.ndarray:
-    """The README's starts: n_draws directions (seed 0) at `radius` of the C-scaled box around x_e."""
+def task_protocol_starts(spec, n_draws: int = 16, radius: float = 0.02, C=None) -> np.ndarray:
+    """The README's starts: n_draws directions (seed 0) at `radius` of the C-scaled box around x_e (C: the task's
+    unless given)."""
     z = np.random.default_rng(0).normal(size=(n_draws, spec.n))
     z *= radius / np.linalg.norm(z, axis=1, keepdims=True)
-    return spec.xe + np.linalg.solve(spec.check_C(None), z.T).T
+    return spec.xe + np.linalg.solve(spec.check_C(C), z.T).T
 
 
 def rollout_losses(folder: pathlib.Path, draws: slice = slice(2, 4)):
@@ -59,8 +60,7 @@ def test_the_positions_teacher_settles_from_small_starts_and_brings_back_the_tas
 
     task = load_task("cartpole-double-positions-r4")
     spec = task.spec
-    z = np.random.default_rng(0).normal(size=(15, spec.n))
-    near = spec.xe + 0.02 * z / np.linalg.norm(z, axis=1, keepdims=True)
+    near = task_protocol_starts(spec, 15, C=np.eye(spec.n))
     with GymClosedLoop(task, load_policy(REPO / "agents" / "lqr-cartpole-double-positions"), n_envs=4) as loop:
         small = loop.simulate(near, 50, delta=0.1)
         own = loop.simulate(task_protocol_starts(spec), spec.horizon, delta=spec.delta)
