@@ -32,7 +32,7 @@ import csv
 import logging
 import os
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -61,8 +61,6 @@ class _Teacher:
     history at its reset state."""
 
     def __init__(self, policy, task) -> None:
-        from dataclasses import replace
-
         self.policy = policy
         self.stack, self.pad = int(task.frame_stack), task.frame_pad
         self.env = (replace(task, frame_stack=1) if self.stack > 1 else task).make_env()
