@@ -143,6 +143,7 @@ def test_quick_subset_table_figures_and_merge(tmp_path, monkeypatch, capsys):
     assert "pixels: r = " in c["ours"] and "paper 0.077" in c["ours"] and "no agent" not in c["flags"]
     for row in c["data"]["rows"]:  # each bracket is ordered; the state agent's rollout from x_e converges
         assert 0 <= row["radius"] <= row["r_hi"] and row["loss_at_xe"] >= 0
+        assert row["tail_at_xe"] >= row["loss_at_xe"] and row["settle_steps"] == -(-row["T"] // 10)  # T is in it
         if row["obs"] == "state":
             assert row["loss_at_xe"] <= 0.1 and row["radius"] > 0
     # convergence: the boundary update crosses delta at once at every T
@@ -238,17 +239,20 @@ def test_a_cartpole_row_resumes_the_estimates_an_interrupted_run_finished(tmp_pa
     assert by_c["I"]["wall_s"] == 4321.0 and by_c["task"]["wall_s"] < 4321.0
     assert [r["radius"] for r in again["rows"]] == [r["radius"] for r in first["rows"]]  # same seed, same budget
     assert by_c["I"]["loss_at_xe"] == first["rows"][0]["loss_at_xe"]
+    assert by_c["I"]["tail_at_xe"] == first["rows"][0]["tail_at_xe"]
     row = reproduce._cartpole_row(ctx, "cartpole-balance", again, {"state": 0.181})
     assert "1 of 2 estimates resumed from an interrupted run" in row["settings"]
 
 
 def test_the_cartpole_row_reads_images_against_states_only_where_both_agents_settle():
     """The verdict on the paper's claim (the image-based agent's ROA as large as the state agent's, or larger) comes
-    from the run's C = I rows, and is withheld, saying why, where an agent has not settled at x_e within T."""
+    from the run's C = I rows, and is withheld, saying why, where an agent has not settled at x_e within T: where its
+    loss from x_e is above SETTLED_SHARE of delta at any of the last k steps, though near x_e at T itself."""
     from roa_gym.reproduce.cartpole import SETTLED_SHARE, _ours
 
     def row(obs, metric, radius, loss):
-        return {"obs": obs, "metric": metric, "radius": radius, "loss_at_xe": loss}
+        return {"obs": obs, "metric": metric, "radius": radius, "loss_at_xe": loss, "tail_at_xe": loss,
+                "settle_steps": 20}
 
     paper = {"state": 0.181, "pixels": 0.283}
     settled = {"rows": [row("state", "I", 0.2, 1e-3), row("state", "task", 0.07, 1e-3),
@@ -258,11 +262,12 @@ def test_the_cartpole_row_reads_images_against_states_only_where_both_agents_set
     settled["rows"][2]["radius"] = 0.1
     assert "0.50x the state agent's (smaller than the state agent's), unlike the paper's (1.56x)" in _ours(settled,
                                                                                                         paper)
-    for r in settled["rows"][2:]:
-        r["loss_at_xe"] = 0.3 * 0.1
+    for r in settled["rows"][2:]:  # a jitter about x_e: near it at T, away at an earlier step of the last k
+        r["tail_at_xe"] = 0.3 * 0.1
     assert 0.3 > SETTLED_SHARE
     text = _ours(settled, paper)
     assert "no verdict, the pixels agent has not settled within T" in text and "x the state agent's" not in text
+    assert "pixels: r = 0.1 in C = I (paper 0.283), 0.01 in the task's C (L(x_e) up to 0.03 over the last 20 " in text
     assert "Images against states" not in _ours({"rows": settled["rows"][:2], "missing": []}, {"state": 0.181})
 
 

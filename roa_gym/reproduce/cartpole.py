@@ -10,6 +10,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from roa_gym.criteria import default_settle_steps
 from roa_gym.plots import plot_roa_slice, roa_slice_grid, slice_extent
 from roa_gym.reproduce.common import (
     _agent_path,
@@ -31,28 +32,38 @@ if TYPE_CHECKING:
     from roa_gym.reproduce.driver import Context
 
 
+def _xe_losses(loop: Any, task: Any, T: int) -> tuple[float, float]:
+    """The rollout from x_e itself: its loss at T, and the largest loss over its last ``default_settle_steps(T)``
+    steps (a controller that jitters about x_e can be near it at T alone)."""
+    xe = np.asarray(task.spec.xe, dtype=float)[None]
+    ro = loop.rollout(xe, T, tail_from=T - default_settle_steps(T) + 1)
+    return float(task.spec.loss(ro.final)[0]), float(ro.tail[0])
+
+
 def _one_estimate(ctx: Context, run: dict[str, Any], case: tuple[str, str, str], loaded: tuple[Any, ...],
-                  metric: tuple[str, np.ndarray], loss_xe: float | None) -> tuple[Any, float]:
+                  metric: tuple[str, np.ndarray], xe_losses: tuple[float, float] | None) -> tuple[Any, tuple]:
     """One (controller, C) estimate, kept from an interrupted run (``partial/``, its own wall time and rollouts
-    kept) or made and kept; with the loss of the rollout from x_e (made once per controller)."""
+    kept) or made and kept; with the losses of the rollout from x_e (:func:`_xe_losses`, made once per
+    controller)."""
     (label, folder, task_name), (task, plan, loop, grad, kind, T), (cname, C) = case, loaded, metric
     key = json.dumps([folder, plan.info.sha256, task_name, cname, T, ctx.seed, run["budget"][kind]], sort_keys=True)
-    if key in run["done"]:
-        est, loss_xe = ROAEstimate.from_dict(run["done"][key]["estimate"]), float(run["done"][key]["loss_at_xe"])
+    if key in run["done"] and "tail_at_xe" in run["done"][key]:
+        done = run["done"][key]
+        est, xe_losses = ROAEstimate.from_dict(done["estimate"]), (float(done["loss_at_xe"]), float(done["tail_at_xe"]))
         run["resumed"] += 1
         ctx.log(f"  {label}, C = {cname}: resumed from {run['partial']}: {est.summary()}")
-        return est, loss_xe
-    if loss_xe is None:
-        xe = np.asarray(task.spec.xe, dtype=float)[None]
-        loss_xe = float(loop.simulate(xe, T, delta=CARTPOLE_DELTA).loss[0])
+        return est, xe_losses
+    if xe_losses is None:
+        xe_losses = _xe_losses(loop, task, T)
         run["rollouts"] += 1
     # this controller's C = I estimate and the state controller's in the same C warm-start it
     warm = [e for (lab, cn), e in run["ests"].items() if lab == label or cn == cname] or None
     est = _estimate(loop, C=C, horizon=T, delta=CARTPOLE_DELTA, grad=grad, seed=ctx.seed, budget=run["budget"][kind],
                     warm_start=warm)
     ctx.log(f"  {label}, C = {cname}: {est.summary()}")
-    _append_partial(run["partial"], {"key": key, "estimate": est.to_dict(), "loss_at_xe": loss_xe})
-    return est, loss_xe
+    _append_partial(run["partial"], {"key": key, "estimate": est.to_dict(), "loss_at_xe": xe_losses[0],
+                                     "tail_at_xe": xe_losses[1]})
+    return est, xe_losses
 
 
 def _estimates(ctx: Context, run: dict[str, Any], case: tuple[str, str, str]) -> None:
@@ -67,14 +78,15 @@ def _estimates(ctx: Context, run: dict[str, Any], case: tuple[str, str, str]) ->
     task, plan, loop, grad = _load(agent, task_name, horizon=T, delta=CARTPOLE_DELTA, grad="fd-forward",
                                    n_envs=ctx.n_envs, workers=ctx.workers if kind == "pixels" else 1)
     run["loops"].append((label, task, plan, loop))
-    loss_xe = None
+    xe_losses = None
     for cname, C in (("I", np.eye(task.spec.n)), ("task", task.spec.default_C())):
-        est, loss_xe = _one_estimate(ctx, run, case, (task, plan, loop, grad, kind, T), (cname, C), loss_xe)
+        est, xe_losses = _one_estimate(ctx, run, case, (task, plan, loop, grad, kind, T), (cname, C), xe_losses)
         run["ests"][(label, cname)] = est
         run["rollouts"] += est.n_rollouts
         run["rows"].append({"controller": label, "agent": folder, "task": task.name, "obs": kind,
                             "action_repeat": int(task.action_repeat), **_est_record(est), "metric": cname, "T": T,
-                            "loss_at_xe": loss_xe, "budget": dict(run["budget"][kind])})
+                            "loss_at_xe": xe_losses[0], "tail_at_xe": xe_losses[1],
+                            "settle_steps": default_settle_steps(T), "budget": dict(run["budget"][kind])})
 
 
 def _slices(ctx: Context, run: dict[str, Any], fig_names: dict[str, str]) -> None:
@@ -133,12 +145,12 @@ def _cartpole(ctx: Context, name: str, cases: list[tuple[str, str, str]],
 
 
 def _cartpole_table(rows: list[dict[str, Any]]) -> list[str]:
-    out = ["| controller | task | C | T (agent steps) | L_T(x_e) | radius | [r_lo, r_hi] | counterexample x0* | check "
-           "| rollouts | wall (s) | flags |", "|---|---|---|---|---|---|---|---|---|---|---|---|"]
+    out = ["| controller | task | C | T (agent steps) | L_T(x_e) | max L(x_e), last k | radius | [r_lo, r_hi] | "
+           "counterexample x0* | check | rollouts | wall (s) | flags |", "|---" * 13 + "|"]
     for r in rows:
         cx = "-" if r["counterexample"] is None else "(" + ", ".join(f"{v:.3g}" for v in r["counterexample"]) + ")"
         out.append(f"| {r['controller']} | {r['task']} | {r['metric']} | {r['T']} | {r['loss_at_xe']:.3g} | "
-                   f"{r['radius']:.4g} | "
+                   f"{r['tail_at_xe']:.3g} (k = {r['settle_steps']}) | {r['radius']:.4g} | "
                    f"[{r['r_lo']:.4g}, {r['r_hi']:.4g}] | {cx} | {r['check']} | {r['n_rollouts']} | "
                    f"{r['wall_s']:.1f} | {', '.join(r['flags']) or '-'} |")
     return out
@@ -151,10 +163,11 @@ def _ours(res: dict[str, Any], paper_kinds: dict[str, float]) -> str:
         if not mine:
             parts.append(f"{kind}: not run (no agent; paper {paper_r})")
             continue
-        settle = mine["I"]["loss_at_xe"]
+        settle, k = mine["I"]["tail_at_xe"], mine["I"]["settle_steps"]
+        unsettled = (f" (L(x_e) up to {settle:.2g} over the last {k} steps, delta {CARTPOLE_DELTA:g}: not settled "
+                     f"within T)" if _unsettled(mine["I"]) else "")
         parts.append(f"{kind}: r = {mine['I']['radius']:.3g} in C = I (paper {paper_r}), {mine['task']['radius']:.3g} "
-                     f"in the task's C" + (f" (L_T(x_e) = {settle:.2g} of delta {CARTPOLE_DELTA:g}: not settled within "
-                                           f"T)" if _unsettled(mine["I"]) else ""))
+                     f"in the task's C" + unsettled)
     ours = "; ".join(parts)
     verdict = _images_vs_states(res, paper_kinds)
     if verdict:
@@ -164,13 +177,15 @@ def _ours(res: dict[str, Any], paper_kinds: dict[str, float]) -> str:
     return ours
 
 
-#: L_T(x_e) above this share of delta: the agent has not settled within T, and its radius says little
+#: the loss from x_e above this share of delta at any of the last k steps: the agent has not settled within T, and
+#: its radius says little
 SETTLED_SHARE = 0.25
 
 
 def _unsettled(row: dict[str, Any]) -> bool:
-    """Whether a row's controller has not settled at x_e within T (its L_T(x_e) above SETTLED_SHARE of delta)."""
-    return row["loss_at_xe"] > SETTLED_SHARE * CARTPOLE_DELTA
+    """Whether a row's controller has not settled at x_e within T: the loss of its rollout from x_e above
+    SETTLED_SHARE of delta at any of the last ``settle_steps`` steps (at T alone, a jittering controller can pass)."""
+    return row["tail_at_xe"] > SETTLED_SHARE * CARTPOLE_DELTA
 
 
 def _images_vs_states(res: dict[str, Any], paper_kinds: dict[str, float]) -> str:
@@ -196,8 +211,9 @@ def _details(rows: list[dict[str, Any]]) -> list[str]:
                     "the task's C scales the admissible box to the unit cube (radius = fraction of each half-range). "
                     f"T = {CARTPOLE_T_PHYSICS} physics steps (0.01 s each) is {CARTPOLE_T_PHYSICS} agent steps for "
                     "state and fewer where the task holds each action for several physics steps. L_T(x_e): the loss "
-                    f"of the rollout from x_e itself (x0 fails above delta = {CARTPOLE_DELTA:g}); near delta, small "
-                    "perturbations fail: the policy has not settled within T."]
+                    f"of the rollout from x_e itself (x0 fails above delta = {CARTPOLE_DELTA:g}); max L(x_e), last k: "
+                    "its largest loss over the last k = ceil(T / 10) steps (the settle criterion's window). Above "
+                    f"{SETTLED_SHARE:g} delta the policy has not settled within T, and small perturbations fail."]
     for r in rows:
         if "slice" in r:
             details.append(f"- slice of {r['controller']} (pole angle x angular velocity, cart at rest): grid "
