@@ -14,10 +14,16 @@ differences of the simulator at the agent rate, 0.04 s):
    already a stabilising static feedback of ``y``;
 3. that ``L`` refined (Nelder-Mead, then BFGS) to minimise the LQ cost of the loop that acts on ``y``, from resets
    whose three frames are one state, as the task's frame stack pads them.
+
+``--read-noise S`` adds to that cost the stationary LQ cost of i.i.d. Gaussian errors of std ``S`` on each of the 9
+reads (weighted by ``NOISE_WEIGHT``): the gain it gives is gentler and a pixel student's read errors move its loop
+less. ``--out DIR`` and ``--name`` write that bundle elsewhere (``lqr-cartpole-double-positions-robust`` is
+``--read-noise 0.003``).
 """
 
 from __future__ import annotations
 
+import argparse
 import pathlib
 
 import numpy as np
@@ -34,6 +40,7 @@ Q, R = np.diag([10.0, 10.0, 10.0, 1.0, 1.0, 1.0]), np.array([[100.0]])
 #: the entries of the stacked observation L reads: cart position, sin of pole 1, sin of pole 2, for each step
 READ = [0, 2, 4, 5, 7, 9, 10, 12, 14]
 RESET_SPREAD = np.diag([0.1, 0.05, 0.05, 0.1, 0.1, 0.1]) ** 2  # the task's reset half-widths, as a covariance
+NOISE_WEIGHT = 50.0  # the stationary read-noise cost against the reset cost, in --read-noise designs
 
 
 def linearisation(eps: float = 1e-5):
@@ -68,7 +75,9 @@ def closed_loop(L, A, B, G):
     return np.block([[A + B @ Lo[2], B @ Lo[1], B @ Lo[0]], [I, Z, Z], [Z, I, Z]]), np.hstack(Lo[::-1])
 
 
-def lq_cost(L, A, B, G) -> float:
+def lq_cost(L, A, B, G, read_noise: float = 0.0) -> float:
+    """The LQ cost of the loop from the reset spread, plus (read_noise > 0) NOISE_WEIGHT times its stationary cost
+    per step under i.i.d. errors of std read_noise on the 9 reads, which enter as action errors L w."""
     Acl, Lo = closed_loop(L, A, B, G)
     rho = np.max(np.abs(np.linalg.eigvals(Acl)))
     if rho >= 0.999:
@@ -76,17 +85,22 @@ def lq_cost(L, A, B, G) -> float:
     n = A.shape[0]
     Qs = sla.block_diag(Q, 1e-9 * np.eye(2 * n)) + Lo.T @ R @ Lo
     P = sla.solve_discrete_lyapunov(Acl.T, Qs)
-    return float(np.trace(P @ np.kron(np.ones((3, 3)), RESET_SPREAD)))
+    cost = float(np.trace(P @ np.kron(np.ones((3, 3)), RESET_SPREAD)))
+    if read_noise > 0:
+        W = read_noise**2 * float((L @ L.T)[0, 0])  # the action error's variance
+        Bs = np.vstack([B, np.zeros((2 * n, 1))])
+        cost += NOISE_WEIGHT * W * (float((Bs.T @ P @ Bs)[0, 0]) + float(R[0, 0]))
+    return cost
 
 
-def design() -> tuple[np.ndarray, float]:
+def design(read_noise: float = 0.0) -> tuple[np.ndarray, float]:
     """The gain L (1 x 9) and its loop's spectral radius."""
     A, B, G, dt = linearisation()
     P = sla.solve_discrete_are(A, B, Q, R)
     K = np.linalg.solve(R + B.T @ P @ B, B.T @ P @ A)
     Kq, Kv = K[:, :3] @ np.linalg.pinv(G[:, :3]), K[:, 3:] @ np.linalg.pinv(G[:, :3])
     L0 = -np.hstack([Kv / (2 * dt), -4 * Kv / (2 * dt), Kq + 3 * Kv / (2 * dt)])  # v = (3 q_t - 4 q_t-1 + q_t-2) / 2dt
-    cost = lambda v: lq_cost(v.reshape(1, -1), A, B, G)  # noqa: E731
+    cost = lambda v: lq_cost(v.reshape(1, -1), A, B, G, read_noise)  # noqa: E731
     res = minimize(cost, L0.ravel(), method="Nelder-Mead", options={"maxiter": 20000, "xatol": 1e-6, "fatol": 1e-9})
     res = minimize(cost, res.x, method="BFGS")
     L = res.x.reshape(1, -1)
@@ -105,25 +119,33 @@ class PositionsLQR(torch.nn.Module):
         return x.to(torch.float64)[:, self.read] @ self.L.T
 
 
-def main() -> None:
-    L, rho = design()
+def main(argv: list[str] | None = None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--read-noise", type=float, default=0.0, help="design for i.i.d. read errors of this std")
+    ap.add_argument("--out", type=pathlib.Path, default=HERE, help="the bundle's folder (default: this one)")
+    ap.add_argument("--name", default="lqr-cartpole-double-positions", help="the bundle's name")
+    args = ap.parse_args(argv)
+    L, rho = design(args.read_noise)
     task = load_task("cartpole-double-positions-r4")
     env = task.make_env()
     obs_space, act_space = env.observation_space, env.action_space
     env.close()
     module = torch.jit.script(PositionsLQR(L).eval())
-    kw = dict(task=task.name, env_id=task.env_id, name="lqr-cartpole-double-positions", observation_space=obs_space,
+    command = "python agents/lqr-cartpole-double-positions/build.py" + (
+        f" --read-noise {args.read_noise:g} --out agents/{args.name} --name {args.name}" if args.read_noise else "")
+    noise = f", designed for read errors of std {args.read_noise:g}" if args.read_noise else ""
+    kw = dict(task=task.name, env_id=task.env_id, name=args.name, observation_space=obs_space,
               action_space=act_space, postprocess="clip",
-              training={"command": "python agents/lqr-cartpole-double-positions/build.py", "steps": 0,
+              training={"command": command, "steps": 0,
                         "action_repeat": task.action_repeat,
                         "path": f"LQR on the loop's linearisation, refined as a static feedback of the last 3 steps' "
-                                f"positions (its build.py); linear loop's spectral radius {rho:.4f}"},
+                                f"positions (its build.py){noise}; linear loop's spectral radius {rho:.4f}"},
               provenance={"source": "designed here (agents/lqr-cartpole-double-positions/build.py)"}, overwrite=True)
-    save_bundle(HERE, module, **kw)
+    save_bundle(args.out, module, **kw)
     from roa_gym.policies import load_policy
 
-    mean, std = policy_return(load_policy(HERE), task, n_episodes=10)
-    save_bundle(HERE, module, evaluation={"mean_return": mean, "std_return": std, "episodes": 10,
+    mean, std = policy_return(load_policy(args.out), task, n_episodes=10)
+    save_bundle(args.out, module, evaluation={"mean_return": mean, "std_return": std, "episodes": 10,
                                           "protocol": "deterministic actions; the task env's default resets"}, **kw)
     print(f"L = {np.round(L, 3).tolist()}; spectral radius {rho:.4f}; return {mean:.1f} +/- {std:.1f}")
 
