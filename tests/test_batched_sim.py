@@ -191,9 +191,35 @@ def test_discrete_direct_forward_near_a_tie_is_predicts_argmax():
     ref, _ = p.model.predict(p._preprocess(near), deterministic=True)
     assert (lg.argmax(dim=1).numpy() != ref).any()  # where the logits' own argmax would be wrong
     far = rng.standard_normal((60, 4)) * 2
-    for obs in (near, np.concatenate([far[:30], near[:8], far[30:]]), far):
+    # large batches take the numpy check, a few rows (at most _SMALL_LOGITS logits) the Python one
+    for obs in (near, np.concatenate([far[:30], near[:8], far[30:]]), far, near[:1], near[-3:], far[:5],
+                np.concatenate([far[:4], near[:1]])):
         ref, _ = p.model.predict(p._preprocess(obs), deterministic=True)
         assert p.act(obs).tobytes() == ref.tobytes()
+
+
+@pytest.mark.parametrize("n", [2, 3, 7])
+def test_the_clear_argmax_of_few_rows_is_the_numpy_one(n):
+    """The Python path of the tie check (a few rows) gives numpy's argmax (the first of equal tops) where every row's
+    top two are apart, and None exactly where the numpy path says some row is a near-tie."""
+    from roa_gym.policies.sb3 import _SMALL_LOGITS, _TIE_RTOL, _clear_argmax
+
+    rng = np.random.default_rng(n)
+    rows = _SMALL_LOGITS // n
+    for trial in range(200):
+        lg = rng.standard_normal((rows, n)).astype(np.float32)
+        if trial % 3 == 1:  # a near-tie in one row, at a margin either side of the bar
+            r, (i, j) = rng.integers(rows), rng.choice(n, 2, replace=False)
+            lg[r, j] = lg[r, i] = lg[r].max() + 0.5
+            lg[r, j] += np.float32(rng.choice([0.3, 3.0]) * _TIE_RTOL * (1 + abs(float(lg[r, i]))))
+        elif trial % 3 == 2:
+            lg = np.round(lg, 1)  # exact ties, also below the top
+        top2 = np.sort(lg, axis=1)[:, -2:]
+        clear = bool(np.all(top2[:, 1] - top2[:, 0] > _TIE_RTOL * (1.0 + np.abs(top2[:, 1]))))
+        got = _clear_argmax(lg)
+        assert (got is not None) == clear
+        if clear:
+            assert got.dtype == np.intp and got.tolist() == lg.argmax(axis=1).tolist()
 
 
 @pytest.mark.parametrize("name", ["pendulum-v1", "cartpole-v1"])

@@ -269,14 +269,18 @@ class SB3Policy(Policy):
             low, high = act_space.low, act_space.high
             span = high - low
         direct = net is not policy._predict
+        batch_shape = (-1, *shape)
 
         def forward(obs: np.ndarray) -> np.ndarray:
             if policy.training:
                 policy.set_training_mode(False)
-            obs = np.asarray(obs).reshape((-1, *shape))
+            obs = np.asarray(obs).reshape(batch_shape)
             if direct:  # float32 in numpy: the same rounding as predict's float64 tensor's .float(), one op fewer
                 obs = obs.astype(np.float32, copy=False)
-            x = torch.as_tensor(obs, device=device)
+            if cpu and obs.flags.writeable and obs.flags.c_contiguous:
+                x = torch.from_numpy(obs)  # the same tensor as as_tensor's, at a third of its 13 us on 5 rows
+            else:
+                x = torch.as_tensor(obs, device=device)
             with torch.inference_mode():
                 actions = net(x, deterministic=True)
             actions = (actions.numpy() if cpu else actions.cpu().numpy()).reshape((-1, *act_shape))
@@ -391,6 +395,29 @@ def _functional(*modules: Any) -> Any:
     return chain
 
 
+#: Batches of at most this many logits take :func:`_clear_argmax`'s Python path: a dozen numpy calls on a few rows
+#: cost more than reading them as floats.
+_SMALL_LOGITS = 64
+
+
+def _clear_argmax(lg: np.ndarray) -> np.ndarray | None:
+    """The argmax of each row of ``lg`` (B, n) where every row's top two are apart by more than ``_TIE_RTOL`` (relative
+    to 1 + |top|); None where some row is within it (a near-tie, for the categorical's own steps)."""
+    if lg.size > _SMALL_LOGITS:
+        top2 = np.partition(lg, lg.shape[1] - 2, axis=1)[:, -2:]
+        if bool(np.all(top2[:, 1] - top2[:, 0] > _TIE_RTOL * (1.0 + np.abs(top2[:, 1])))):
+            return lg.argmax(axis=1)
+        return None
+    out = []
+    for row in lg.tolist():
+        i = max(range(len(row)), key=row.__getitem__)  # the first of the largest, as numpy's argmax
+        top = row[i]
+        if not top - max(row[:i] + row[i + 1:]) > _TIE_RTOL * (1.0 + abs(top)):
+            return None
+        out.append(i)
+    return np.array(out, dtype=np.intp)
+
+
 def _actor_critic_net(policy: Any, box: bool, *, cpu: bool = False) -> Any:
     """The deterministic action of an SB3 ``ActorCriticPolicy`` (PPO, A2C, TRPO) without building its distribution:
     the mean (``DiagGaussianDistribution.mode``) for a Box, else the argmax of the categorical's probabilities (the
@@ -436,10 +463,9 @@ def _actor_critic_net(policy: Any, box: bool, *, cpu: bool = False) -> Any:
                 # the logits'; only a near-tie needs the distribution's own arithmetic. On a CPU the check runs in
                 # numpy on the logits' own memory (a handful of torch calls cost about 100 us, as much as the MLP).
                 if cpu:
-                    lg = logits.numpy()
-                    top2 = np.partition(lg, lg.shape[1] - 2, axis=1)[:, -2:]
-                    if bool(np.all(top2[:, 1] - top2[:, 0] > _TIE_RTOL * (1.0 + np.abs(top2[:, 1])))):
-                        return torch.from_numpy(lg.argmax(axis=1))
+                    clear = _clear_argmax(logits.numpy())
+                    if clear is not None:
+                        return torch.from_numpy(clear)
                 else:
                     top = torch.topk(logits, 2, dim=-1).values
                     if bool(torch.all(top[:, 0] - top[:, 1] > _TIE_RTOL * (1.0 + top[:, 0].abs()))):
