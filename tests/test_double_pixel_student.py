@@ -5,8 +5,8 @@ test_agent_stabilises_near_the_equilibrium): it brings back 16 of 16, at 0.002-0
 nearer x_e than delta asks (their median at most 0.4 delta). The student before it
 (agents/warm-starts/distill-cartpole-double-pixels-phase6: 15 of 16, its failure draw 14) brings them back too, but at
 0.155 and 0.119 (median 0.137), so the median bound is what tells the two apart. Every frame is rendered: 2
-rollouts of 125 steps, one 4-row policy call a step. The last test checks the linear teacher of the student's
-phase 9 (agents/warm-starts), agents/lqr-cartpole-double-positions."""
+rollouts of 125 steps, one 4-row policy call a step. The last tests check the linear teachers on the positions:
+agents/lqr-cartpole-double-positions (of the student's phase 9, agents/warm-starts) and its read-noise design."""
 
 from __future__ import annotations
 
@@ -50,10 +50,12 @@ def test_it_brings_back_two_task_protocol_starts_near_x_e():
     assert np.median(out.loss) <= 0.4 * spec.delta, f"losses {out.loss}: not nearer x_e than the old student's"
 
 
-def test_the_positions_teacher_settles_from_small_starts_and_brings_back_the_tasks():
-    """agents/lqr-cartpole-double-positions, the linear teacher on the positions of the last 3 agent steps: from 15
-    starts at C = I radius 0.02 (the reproduce's protocol, T = 50, delta = 0.1) it ends within 0.1 delta at the
-    median and within delta for every one, and it brings back all 16 of the task-protocol starts."""
+@pytest.mark.parametrize("teacher", ["lqr-cartpole-double-positions", "lqr-cartpole-double-positions-robust"])
+def test_the_positions_teacher_settles_from_small_starts_and_brings_back_the_tasks(teacher):
+    """The linear teachers on the positions of the last 3 agent steps (agents/lqr-cartpole-double-positions and its
+    read-noise design, -robust): from 15 starts at C = I radius 0.02 (the reproduce's protocol, T = 50, delta = 0.1)
+    each ends within 0.1 delta at the median and within delta for every one, and brings back all 16 of the
+    task-protocol starts."""
     from roa_gym.policies import load_policy
     from roa_gym.rollout import GymClosedLoop
     from roa_gym.tasks import load_task
@@ -61,8 +63,37 @@ def test_the_positions_teacher_settles_from_small_starts_and_brings_back_the_tas
     task = load_task("cartpole-double-positions-r4")
     spec = task.spec
     near = task_protocol_starts(spec, 15, C=np.eye(spec.n))
-    with GymClosedLoop(task, load_policy(REPO / "agents" / "lqr-cartpole-double-positions"), n_envs=4) as loop:
+    with GymClosedLoop(task, load_policy(REPO / "agents" / teacher), n_envs=4) as loop:
         small = loop.simulate(near, 50, delta=0.1)
         own = loop.simulate(task_protocol_starts(spec), spec.horizon, delta=spec.delta)
     assert np.median(small.loss) <= 0.01 and not small.failed.any(), f"losses {np.round(small.loss, 4)}"
     assert not own.failed.any(), f"task-protocol losses {np.round(own.loss, 3)} (delta {spec.delta})"
+
+
+class _MisreadPositions:
+    """A policy that reads its observation with i.i.d. Gaussian errors of std `std` (seeded) and acts on that."""
+
+    def __init__(self, policy, std: float, seed: int = 1) -> None:
+        self.policy, self.std, self.rng = policy, std, np.random.default_rng(seed)
+        self.observation_space, self.action_space = policy.observation_space, policy.action_space
+
+    def act(self, obs):
+        obs = np.asarray(obs, float)
+        return self.policy.act(obs + self.std * self.rng.normal(size=obs.shape))
+
+
+def test_the_read_noise_design_keeps_its_loop_near_x_e_where_the_plain_one_wanders():
+    """Why the -robust teacher exists: with read errors of std 0.001 on every entry (about what the two-pole pixel
+    student's phase 9 misreads), the plain design's loss from x_e reaches past twice delta = 0.1 over 100 agent steps
+    (0.21-0.32 over noise seeds 1-6), the read-noise design's stays under delta (0.02-0.08)."""
+    from roa_gym.policies import load_policy
+    from roa_gym.rollout import GymClosedLoop
+    from roa_gym.tasks import load_task
+
+    task = load_task("cartpole-double-positions-r4")
+    xe = np.asarray(task.spec.xe, float)[None]
+    worst = {}
+    for teacher in ("lqr-cartpole-double-positions", "lqr-cartpole-double-positions-robust"):
+        with GymClosedLoop(task, _MisreadPositions(load_policy(REPO / "agents" / teacher), 0.001), n_envs=1) as loop:
+            worst[teacher] = float(loop.rollout(xe, 100, tail_from=1).tail[0])
+    assert worst["lqr-cartpole-double-positions"] > 0.2 and worst["lqr-cartpole-double-positions-robust"] < 0.1, worst
