@@ -242,6 +242,15 @@ def test_a_cartpole_row_resumes_the_estimates_an_interrupted_run_finished(tmp_pa
     assert by_c["I"]["tail_at_xe"] == first["rows"][0]["tail_at_xe"]
     row = reproduce._cartpole_row(ctx, "cartpole-balance", again, {"state": 0.181})
     assert "1 of 2 estimates resumed from an interrupted run" in row["settings"]
+    # a record kept by a run from before the window's maximum was recorded: its estimate is kept, the rollout from
+    # x_e made again
+    lines = reproduce._read_partial(ctx.partial("cartpole-balance"))
+    del lines[0]["tail_at_xe"]
+    ctx.partial("cartpole-balance").write_text("".join(json.dumps(c) + "\n" for c in lines))
+    third = reproduce._cartpole(ctx, "cartpole-balance", case)
+    assert third["resumed"] == (2, 2) and [r["wall_s"] for r in third["rows"]] == [r["wall_s"] for r in again["rows"]]
+    assert [(r["loss_at_xe"], r["tail_at_xe"]) for r in third["rows"]] == [
+        (r["loss_at_xe"], r["tail_at_xe"]) for r in first["rows"]]
 
 
 def test_the_cartpole_row_reads_images_against_states_only_where_both_agents_settle():

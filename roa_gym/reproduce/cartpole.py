@@ -47,15 +47,17 @@ def _one_estimate(ctx: Context, run: dict[str, Any], case: tuple[str, str, str],
     controller)."""
     (label, folder, task_name), (task, plan, loop, grad, kind, T), (cname, C) = case, loaded, metric
     key = json.dumps([folder, plan.info.sha256, task_name, cname, T, ctx.seed, run["budget"][kind]], sort_keys=True)
-    if key in run["done"] and "tail_at_xe" in run["done"][key]:
-        done = run["done"][key]
-        est, xe_losses = ROAEstimate.from_dict(done["estimate"]), (float(done["loss_at_xe"]), float(done["tail_at_xe"]))
+    done = run["done"].get(key)
+    if done is not None and "tail_at_xe" in done:
+        xe_losses = float(done["loss_at_xe"]), float(done["tail_at_xe"])
+    elif xe_losses is None:  # not made yet, or kept by a run from before the window's maximum was recorded
+        xe_losses = _xe_losses(loop, task, T)
+        run["rollouts"] += 1
+    if done is not None:
+        est = ROAEstimate.from_dict(done["estimate"])
         run["resumed"] += 1
         ctx.log(f"  {label}, C = {cname}: resumed from {run['partial']}: {est.summary()}")
         return est, xe_losses
-    if xe_losses is None:
-        xe_losses = _xe_losses(loop, task, T)
-        run["rollouts"] += 1
     # this controller's C = I estimate and the state controller's in the same C warm-start it
     warm = [e for (lab, cn), e in run["ests"].items() if lab == label or cn == cname] or None
     est = _estimate(loop, C=C, horizon=T, delta=CARTPOLE_DELTA, grad=grad, seed=ctx.seed, budget=run["budget"][kind],
