@@ -84,8 +84,8 @@ class _MisreadPositions:
 
 def test_the_read_noise_design_keeps_its_loop_near_x_e_where_the_plain_one_wanders():
     """Why the -robust teacher exists: with read errors of std 0.001 on every entry (about what the two-pole pixel
-    student's phase 9 misreads), the plain design's loss from x_e reaches past twice delta = 0.1 over 100 agent steps
-    (0.21-0.32 over noise seeds 1-6), the read-noise design's stays under delta (0.02-0.08)."""
+    student's phase 9 misreads), the plain design's loss from x_e reaches past 0.2 (twice the reproduce's delta, 0.1)
+    over 100 agent steps (0.21-0.32 over noise seeds 1-6), the read-noise design's stays under 0.1 (0.02-0.08)."""
     from roa_gym.policies import load_policy
     from roa_gym.rollout import GymClosedLoop
     from roa_gym.tasks import load_task
