@@ -40,6 +40,7 @@ import numpy as np
 
 from roa_gym.log import enable
 from roa_gym.policies import load_policy
+from roa_gym.preprocess import FrameStacker
 from roa_gym.recipes import TerminateOutside, card_return, project_root, save_bundle
 from roa_gym.tasks import load_task
 from roa_gym.wrappers import near_equilibrium_sampler
@@ -57,7 +58,8 @@ class _Teacher:
 
     A teacher task with ``frame_stack`` k > 1 (e.g. the positions of the last k steps, as frames show them) is
     fed the stack of its single-step observations at each env copy's last k states, padded at a reset as its
-    task's ``FrameStack`` pads: :meth:`act` takes the env copies' indices, and :meth:`start` begins a copy's
+    task's ``FrameStack`` pads (each copy's own :class:`~roa_gym.preprocess.FrameStacker`, the stacking a policy
+    with ``frame_stack`` does itself): :meth:`act` takes the env copies' indices, and :meth:`start` begins a copy's
     history at its reset state."""
 
     def __init__(self, policy, task) -> None:
@@ -65,7 +67,7 @@ class _Teacher:
         self.stack, self.pad = int(task.frame_stack), task.frame_pad
         self.env = (replace(task, frame_stack=1) if self.stack > 1 else task).make_env()
         self.env.reset(seed=0)
-        self._hist: dict[int, list[np.ndarray]] = {}
+        self._stackers: dict[int, FrameStacker] = {}
 
     def obs_at(self, x: np.ndarray):
         obs, _ = self.env.reset(options={"state": np.asarray(x, float)})
@@ -74,7 +76,7 @@ class _Teacher:
     def start(self, slots) -> None:
         """Forget the histories of these env copies (they were reset)."""
         for i in slots:
-            self._hist.pop(int(i), None)
+            self._stackers.pop(int(i), None)
 
     def act(self, states: np.ndarray, slots=None) -> np.ndarray:
         obs = [self.obs_at(x) for x in states]
@@ -82,15 +84,8 @@ class _Teacher:
             if slots is None:
                 raise ValueError("expected the env copies' indices (slots) for a frame-stacked teacher task, "
                                  "actual value: None")
-            stacked = []
-            for i, o in zip(slots, obs):
-                h = self._hist.get(int(i))
-                if h is None:
-                    h = [o if self.pad == "reset" else np.zeros_like(o)] * (self.stack - 1)
-                h = (h + [o])[-self.stack:]
-                self._hist[int(i)] = h
-                stacked.append(np.concatenate(h, axis=-1))
-            obs = stacked
+            stackers = [self._stackers.setdefault(int(i), FrameStacker(self.stack, -1, self.pad)) for i in slots]
+            obs = [st(np.asarray(o)[None])[0] for st, o in zip(stackers, obs)]
         if isinstance(obs[0], dict):
             batch = {k: np.stack([o[k] for o in obs]) for k in obs[0]}
         else:

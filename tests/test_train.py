@@ -356,10 +356,13 @@ def test_distill_episodes_end_outside_terminate_half_width():
     assert cut[0]["samples"] == 2 and cut[0]["rollout_mean_steps"] == 1  # the first step leaves the box
 
 
-def test_a_frame_stacked_teacher_sees_the_stack_its_own_task_would_give():
+@pytest.mark.parametrize("padding", ["reset", "zero"])
+def test_a_frame_stacked_teacher_sees_the_stack_its_own_task_would_give(padding):
     """A teacher on cartpole-double-positions-r4 (the positions of the last 3 steps) is fed, per env copy, the stack
-    that task's own env shows along the same trajectory, the reset's positions repeated at the start; two copies'
-    histories stay apart, and start() begins a copy again."""
+    that task's own env shows along the same trajectory, padded at the start as the task pads (the reset's positions
+    repeated, or zeros); two copies' histories stay apart, and start() begins a copy again."""
+    from dataclasses import replace
+
     from roa_gym.distill import _Teacher
     from roa_gym.tasks import load_task
 
@@ -371,7 +374,7 @@ def test_a_frame_stacked_teacher_sees_the_stack_its_own_task_would_give():
             self.batches.append(np.array(obs, copy=True))
             return np.zeros((len(obs), 1), np.float32)
 
-    task = load_task("cartpole-double-positions-r4")
+    task = replace(load_task("cartpole-double-positions-r4"), frame_pad=padding)
     pol = Seen()
     teacher = _Teacher(pol, task)
     envs = [task.make_env() for _ in range(2)]
