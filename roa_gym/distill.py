@@ -84,8 +84,10 @@ class _Teacher:
             if slots is None:
                 raise ValueError("expected the env copies' indices (slots) for a frame-stacked teacher task, "
                                  "actual value: None")
-            stackers = [self._stackers.setdefault(int(i), FrameStacker(self.stack, -1, self.pad)) for i in slots]
-            obs = [st(np.asarray(o)[None])[0] for st, o in zip(stackers, obs)]
+            for i in slots:  # a copy's stacker is made at its first step after start()
+                if int(i) not in self._stackers:
+                    self._stackers[int(i)] = FrameStacker(self.stack, -1, self.pad)
+            obs = [self._stackers[int(i)](np.asarray(o)[None])[0] for i, o in zip(slots, obs)]
         if isinstance(obs[0], dict):
             batch = {k: np.stack([o[k] for o in obs]) for k in obs[0]}
         else:
