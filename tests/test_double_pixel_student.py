@@ -70,23 +70,11 @@ def test_the_positions_teacher_settles_from_small_starts_and_brings_back_the_tas
     assert not own.failed.any(), f"task-protocol losses {np.round(own.loss, 3)} (delta {spec.delta})"
 
 
-class _MisreadPositions:
-    """A policy that reads its observation with i.i.d. Gaussian errors of std `std` (seeded) and acts on that."""
-
-    def __init__(self, policy, std: float, seed: int = 1) -> None:
-        self.policy, self.std, self.rng = policy, std, np.random.default_rng(seed)
-        self.observation_space, self.action_space = policy.observation_space, policy.action_space
-
-    def act(self, obs):
-        obs = np.asarray(obs, float)
-        return self.policy.act(obs + self.std * self.rng.normal(size=obs.shape))
-
-
 def test_the_read_noise_design_keeps_its_loop_near_x_e_where_the_plain_one_wanders():
     """Why the -robust teacher exists: with read errors of std 0.001 on every entry (about what the two-pole pixel
     student's phase 9 misreads), the plain design's loss from x_e reaches past 0.2 (twice the reproduce's delta, 0.1)
     over 100 agent steps (0.21-0.32 over noise seeds 1-6), the read-noise design's stays under 0.1 (0.02-0.08)."""
-    from roa_gym.policies import load_policy
+    from roa_gym.policies import ObservationNoise, load_policy
     from roa_gym.rollout import GymClosedLoop
     from roa_gym.tasks import load_task
 
@@ -94,6 +82,7 @@ def test_the_read_noise_design_keeps_its_loop_near_x_e_where_the_plain_one_wande
     xe = np.asarray(task.spec.xe, float)[None]
     worst = {}
     for teacher in ("lqr-cartpole-double-positions", "lqr-cartpole-double-positions-robust"):
-        with GymClosedLoop(task, _MisreadPositions(load_policy(REPO / "agents" / teacher), 0.001), n_envs=1) as loop:
+        noisy = ObservationNoise(load_policy(REPO / "agents" / teacher), 0.001, seed=1)
+        with GymClosedLoop(task, noisy, n_envs=1) as loop:
             worst[teacher] = float(loop.rollout(xe, 100, tail_from=1).tail[0])
     assert worst["lqr-cartpole-double-positions"] > 0.2 and worst["lqr-cartpole-double-positions-robust"] < 0.1, worst

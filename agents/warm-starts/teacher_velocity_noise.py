@@ -15,23 +15,9 @@ import argparse
 
 import numpy as np
 
-from roa_gym.policies import load_policy
+from roa_gym.policies import ObservationNoise, load_policy
 from roa_gym.rollout import GymClosedLoop
 from roa_gym.tasks import load_task
-
-
-class VelocityNoise:
-    """A policy that acts on its observation with Gaussian noise added to the last ``n_vel`` entries."""
-
-    def __init__(self, policy, std: float, n_vel: int, seed: int = 1):
-        self.policy, self.std, self.n_vel = policy, float(std), int(n_vel)
-        self.observation_space, self.action_space = policy.observation_space, policy.action_space
-        self.rng = np.random.default_rng(seed)
-
-    def act(self, obs: np.ndarray) -> np.ndarray:
-        obs = np.array(obs, dtype=float, copy=True)
-        obs[:, -self.n_vel:] += self.std * self.rng.normal(size=obs[:, -self.n_vel:].shape)
-        return self.policy.act(obs)
 
 
 def main() -> None:
@@ -49,7 +35,7 @@ def main() -> None:
     z *= a.frac / np.linalg.norm(z, axis=1, keepdims=True)
     x0 = spec.xe + np.linalg.solve(spec.check_C(None), z.T).T
     for std in a.noise:
-        with GymClosedLoop(task, VelocityNoise(policy, std, n_vel), n_envs=min(a.n, 8)) as loop:
+        with GymClosedLoop(task, ObservationNoise(policy, std, entries=n_vel, seed=1), n_envs=min(a.n, 8)) as loop:
             out = loop.simulate(x0, spec.horizon, delta=spec.delta)
         print(f"velocity noise std {std:g}: {int((~out.failed).sum())} of {a.n} within delta {spec.delta} at "
               f"T = {spec.horizon}; losses {np.round(out.loss, 3).tolist()}")

@@ -41,6 +41,7 @@ from roa_gym.bundles import CARD_NAME, AgentCard, load_bundle, save_bundle
 from roa_gym.errors import PolicyLoadError
 from roa_gym.policies.base import AutonomousPolicy, Policy, describe_space, file_sha256, spaces_match
 from roa_gym.policies.hub import fetch, is_hub_url
+from roa_gym.policies.noise import ObservationNoise
 from roa_gym.policies.onnx_policy import load_onnx
 from roa_gym.policies.sb3 import canonical_algo, sb3_policy_from_zip
 from roa_gym.policies.sources import (
@@ -59,6 +60,7 @@ __all__ = [
     "AutonomousPolicy",
     "FrameStacker",
     "ObsNormalizer",
+    "ObservationNoise",
     "Policy",
     "PolicyLoadError",
     "file_sha256",
