@@ -1,0 +1,132 @@
+"""How finely a two-pole cartpole pixel agent must read the positions off its frames to settle at x_e.
+
+A pixel agent that reads the cart's position and the poles' sines off each of its last k frames, with errors of std
+sigma, and acts linearly on the 3k reads, keeps its loop near x_e with a stationary spread E||x||^2 proportional to
+sigma^2. This computes, on the loop's linearisation at x_e (the one ``agents/lqr-cartpole-double-positions/build.py``
+designs on: central differences of the simulator at the agent rate, 0.04 s), for frame stacks k:
+
+- ``c*(k)``: the smallest E||x||^2 / sigma^2 over the stabilising linear controllers of the 3k reads (BFGS and
+  Powell from the best of the smaller stack, i.i.d. Gaussian errors on every read);
+- for k = 3 (the task's stack), the same for the two shipped position teachers;
+- the read error sigma at which the best controller's spread reaches a tenth of the reproduce's delta (0.01, the
+  settle bar of ``roa-gym reproduce``'s cartpole rows: its loss from x_e is ||x||^2), and the spread at the
+  frames' resolution (``evaluations/results/frame_resolution.md``: about 0.002 as shipped, 0.001 rendered at 3x).
+
+The spread is a stationary mean; the settle test takes the largest loss over the last k steps, which is larger.
+Read errors from frames are fixed by the state, not i.i.d., so this is a guide to the scale, not a bound.
+
+    python evaluations/read_error_budget.py            # writes evaluations/results/read_error_budget.{json,md}
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib.util
+import pathlib
+import sys
+
+import numpy as np
+import scipy.linalg as sla
+import torch
+from scipy.optimize import minimize
+
+ROOT = pathlib.Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "evaluations" / "benchmarks"))
+from _results import machine_meta, write_results  # noqa: E402
+
+RESULTS = ROOT / "evaluations" / "results"
+TEACHERS = ("lqr-cartpole-double-positions", "lqr-cartpole-double-positions-robust")
+BAR = 0.01  # a tenth of the reproduce's cartpole delta (0.1)
+RESOLUTIONS = (("as shipped", 0.002), ("rendered 3x", 0.001))
+
+
+def _build_module():
+    where = ROOT / "agents" / "lqr-cartpole-double-positions" / "build.py"
+    spec = importlib.util.spec_from_file_location("lqr_positions_build", where)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def loop_matrix(L: np.ndarray, k: int, A: np.ndarray, B: np.ndarray, G: np.ndarray) -> np.ndarray:
+    """The linear loop on (x_t, ..., x_{t-k+1}) with u_t = sum_j L_j G x_{t-j}, L's blocks of 3 newest first."""
+    n = A.shape[0]
+    M = np.zeros((n * k, n * k))
+    M[:n, :n] = A
+    for j in range(k):
+        M[:n, n * j:n * j + n] += B @ (L[3 * j:3 * j + 3][None] @ G)
+    for j in range(1, k):
+        M[n * j:n * j + n, n * (j - 1):n * j] = np.eye(n)
+    return M
+
+
+def spread(L: np.ndarray, k: int, A: np.ndarray, B: np.ndarray, G: np.ndarray) -> float:
+    """E||x||^2 / sigma^2 of the stationary loop under i.i.d. read errors of std sigma (inf where it is unstable)."""
+    M = loop_matrix(L, k, A, B, G)
+    if np.max(np.abs(np.linalg.eigvals(M))) >= 0.999:
+        return float("inf")
+    n = A.shape[0]
+    Bs = np.zeros((n * k, 1))
+    Bs[:n] = B
+    S = sla.solve_discrete_lyapunov(M, float(L @ L) * (Bs @ Bs.T))  # the action error L w has variance |L|^2
+    return float(np.trace(S[:n, :n]))
+
+
+def best(k: int, start: np.ndarray, A, B, G) -> tuple[float, np.ndarray]:
+    f = lambda v: min(spread(v, k, A, B, G), 1e12)  # noqa: E731
+    x = np.r_[start, np.zeros(max(0, 3 * k - len(start)))][:3 * k]
+    for method in ("BFGS", "Powell", "BFGS"):
+        x = minimize(f, x, method=method, options={"maxiter": 20000}).x
+    return f(x), x
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--stacks", type=int, nargs="+", default=[3, 4, 6, 8])
+    ap.add_argument("--out", default=str(RESULTS / "read_error_budget"), help="output path without extension")
+    args = ap.parse_args(argv)
+    if min(args.stacks) < 1:
+        ap.error(f"expected frame stacks >= 1, actual value: {args.stacks}")
+    build = _build_module()
+    A, B, G, dt = build.linearisation()
+    teachers, newest_first = {}, {}
+    for name in TEACHERS:
+        L = torch.jit.load(str(ROOT / "agents" / name / "model.pt")).L.detach().numpy().astype(float).ravel()
+        newest_first[name] = np.r_[L[6:9], L[3:6], L[0:3]]  # the bundles' L is oldest first
+        teachers[name] = spread(newest_first[name], 3, A, B, G)
+    start = newest_first[TEACHERS[1]]
+    rows = []
+    for k in sorted(set(args.stacks)):
+        c, start = best(k, start, A, B, G)
+        if not np.isfinite(c):  # no stabilising start found for this stack
+            start = np.r_[start, np.zeros(3)]
+            continue
+        rows.append({"frames": k, "c_star": c, "sigma_at_bar": float(np.sqrt(BAR / c)),
+                     "spread_at": {label: c * s**2 for label, s in RESOLUTIONS}})
+        print(f"k = {k}: c* = {c:.0f}", flush=True)
+    meta = machine_meta(bar=BAR, dt=dt)
+    md = [
+        "# Read-error budget of a two-pole cartpole pixel agent",
+        "",
+        f"Generated by `python evaluations/read_error_budget.py` on {meta['created_at']}. On the loop's linearisation "
+        f"at x_e (agent rate {dt:g} s): the smallest stationary spread E\\|\\|x\\|\\|^2 per sigma^2 of read error, "
+        "over linear controllers of the cart position and the poles' sines read off the last k frames (i.i.d. "
+        f"errors); the read error at which it reaches {BAR:g} (a tenth of the reproduce's delta, its settle bar); and "
+        "the spread at the frames' resolution (`frame_resolution.md`). A stationary mean, below the settle test's "
+        "largest loss over its window; frame errors are fixed by the state, not i.i.d.: a guide to the scale.",
+        "",
+        "| frames k | c* = min E\\|\\|x\\|\\|^2 / sigma^2 | sigma for " + f"{BAR:g} | "
+        + " | ".join(f"spread at sigma = {s:g} ({label})" for label, s in RESOLUTIONS) + " |",
+        "|---|---|---|" + "---|" * len(RESOLUTIONS),
+    ]
+    for r in rows:
+        md.append(f"| {r['frames']} | {r['c_star']:,.0f} | {r['sigma_at_bar']:.5f} | "
+                  + " | ".join(f"{r['spread_at'][label]:.4f}" for label, _ in RESOLUTIONS) + " |")
+    md += ["", "The shipped position teachers, on 3 frames: "
+           + "; ".join(f"`{n}` {c:,.0f} per sigma^2" for n, c in teachers.items()) + ".", ""]
+    print(write_results(args.out, {"meta": meta, "rows": rows, "teachers": teachers}, "\n".join(md)))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
