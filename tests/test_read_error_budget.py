@@ -1,0 +1,45 @@
+"""evaluations/read_error_budget.py: its stationary spread, computed on the loop's linearisation, is what the real
+simulator's loop does under the same read noise."""
+
+from __future__ import annotations
+
+import importlib.util
+import pathlib
+
+import numpy as np
+import torch
+
+ROOT = pathlib.Path(__file__).resolve().parents[1]
+AGENT = ROOT / "agents" / "lqr-cartpole-double-positions-robust"
+READ = [0, 2, 4, 5, 7, 9, 10, 12, 14]  # the stacked observation's cart position and sines
+
+
+def _script():
+    spec = importlib.util.spec_from_file_location("read_error_budget", ROOT / "evaluations" / "read_error_budget.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def test_the_linearised_spread_is_the_simulated_loops_under_read_noise():
+    """E||x||^2 / sigma^2 from the Lyapunov equation against the mean loss of 48 rollouts of the real dm_control loop
+    from x_e, 200 agent steps each (several of its time constants), with i.i.d. errors of std 0.0005 on the 9
+    reads."""
+    from roa_gym.policies import ObservationNoise, load_policy
+    from roa_gym.rollout import GymClosedLoop
+    from roa_gym.tasks import load_task
+
+    script = _script()
+    A, B, G, _ = script._build_module().linearisation()
+    L = torch.jit.load(str(AGENT / "model.pt")).L.detach().numpy().astype(float).ravel()
+    c = script.spread(np.r_[L[6:9], L[3:6], L[0:3]], 3, A, B, G)
+    assert 10_000 < c < 40_000, c  # the results file's 18,135 for this teacher
+    sigma, task = 0.0005, load_task("cartpole-double-positions-r4")
+    noisy = ObservationNoise(load_policy(AGENT), sigma, entries=READ, seed=0)
+    xe = np.repeat(np.asarray(task.spec.xe, float)[None], 48, axis=0)
+    with GymClosedLoop(task, noisy, n_envs=8) as loop:
+        final = loop.rollout(xe, 200).final
+    simulated = float(task.spec.loss(final).mean()) / sigma**2
+    assert 0.6 < simulated / c < 1.6, (simulated, c)
+    # a loop that is not stable has no spread
+    assert script.spread(np.zeros(9), 3, A, B, G) == float("inf")
