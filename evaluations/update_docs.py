@@ -35,13 +35,14 @@ FILES = {
     "callback": "callback_warm_start.md", "suite_ray": "suite_ray.md", "rollout_backends": "rollout_backends.md",
     "step_floor": "step_floor.md", "pixel_agent_wall": "pixel_agent_wall.md", "scaling_model": "scaling_model.md",
     "reliability": "reliability.md", "frame_resolution": "frame_resolution.md",
+    "read_error_budget": "read_error_budget.md",
 }
 #: page (docs/results/) -> the blocks it holds
 PAGES = {
     "paper.md": ["paper"],
     "estimate-quality.md": ["quality", "thin_arc", "cubic", "search_speed"],
     "leaderboards.md": ["leaderboard", "zoo_mujoco", "criteria"],
-    "agents.md": ["agents", "frame_resolution"],
+    "agents.md": ["agents", "frame_resolution", "read_error_budget"],
     "performance.md": ["rollout", "step_floor", "render", "callback", "suite_ray", "rollout_backends",
                        "pixel_agent_wall", "scaling_model"],
     "reliability.md": ["reliability"],
