@@ -5,9 +5,10 @@ sigma, and acts linearly on the 3k reads, keeps its loop near x_e with a station
 sigma^2. This computes, on the loop's linearisation at x_e (the one ``agents/lqr-cartpole-double-positions/build.py``
 designs on: central differences of the simulator at the agent rate, 0.04 s), for frame stacks k:
 
-- ``c*(k)``: the smallest E||x||^2 / sigma^2 over the stabilising linear controllers of the 3k reads (BFGS and
-  Powell from the best of the smaller stack, i.i.d. Gaussian errors on every read);
-- for k = 3 (the task's stack), the same for the two shipped position teachers;
+- ``c*(k)``: the smallest E||x||^2 / sigma^2 that a local search (BFGS, Powell, BFGS) finds over the linear
+  controllers of the 3k reads, i.i.d. Gaussian errors on every read; for the smallest stack the search starts
+  from each shipped position teacher (both results are reported), for the next from the last stack's best;
+- for k = 3 (the task's stack), E||x||^2 / sigma^2 of the two shipped position teachers;
 - the read error sigma at which the best controller's spread reaches a tenth of the reproduce's delta (0.01, the
   settle bar of ``roa-gym reproduce``'s cartpole rows: its loss from x_e is ||x||^2), and the spread at the
   frames' resolution (``evaluations/results/frame_resolution.md``: about 0.002 as shipped, 0.001 rendered at 3x).
@@ -94,13 +95,17 @@ def main(argv: list[str] | None = None) -> int:
         L = torch.jit.load(str(ROOT / "agents" / name / "model.pt")).L.detach().numpy().astype(float).ravel()
         newest_first[name] = np.r_[L[6:9], L[3:6], L[0:3]]  # the bundles' L is oldest first
         teachers[name] = spread(newest_first[name], 3, A, B, G)
-    start = newest_first[TEACHERS[1]]
-    rows = []
+    starts = list(newest_first.values())  # the smallest stack's search starts from each teacher
+    rows, none_found, first = [], [], {}
     for k in sorted(set(args.stacks)):
-        c, start = best(k, start, A, B, G)
-        if not np.isfinite(c):  # no stabilising start found for this stack
-            start = np.r_[start, np.zeros(3)]
+        found = [best(k, x0, A, B, G) for x0 in starts]
+        if not first:
+            first = {"frames": k, "c_star_from": {n: f[0] for n, f in zip(newest_first, found)}}
+        c, x = min(found, key=lambda f: f[0])
+        if not np.isfinite(c):  # the search found no stabilising controller of this stack
+            none_found.append(k)
             continue
+        starts = [x]
         rows.append({"frames": k, "c_star": c, "sigma_at_bar": float(np.sqrt(BAR / c)),
                      "spread_at": {label: c * s**2 for label, s in RESOLUTIONS}})
         print(f"k = {k}: c* = {c:.0f}", flush=True)
@@ -115,16 +120,21 @@ def main(argv: list[str] | None = None) -> int:
         "the spread at the frames' resolution (`frame_resolution.md`). A stationary mean, below the settle test's "
         "largest loss over its window; frame errors are fixed by the state, not i.i.d.: a guide to the scale.",
         "",
-        "| frames k | c* = min E\\|\\|x\\|\\|^2 / sigma^2 | sigma for " + f"{BAR:g} | "
+        "| frames k | c*: smallest E\\|\\|x\\|\\|^2 / sigma^2 found | sigma for " + f"{BAR:g} | "
         + " | ".join(f"spread at sigma = {s:g} ({label})" for label, s in RESOLUTIONS) + " |",
         "|---|---|---|" + "---|" * len(RESOLUTIONS),
     ]
     for r in rows:
         md.append(f"| {r['frames']} | {r['c_star']:,.0f} | {r['sigma_at_bar']:.5f} | "
                   + " | ".join(f"{r['spread_at'][label]:.4f}" for label, _ in RESOLUTIONS) + " |")
+    if none_found:
+        md += ["", f"No stabilising linear controller found for {none_found} frame(s)."]
+    md += ["", f"The search for {first['frames']} frames, from each shipped position teacher: "
+           + "; ".join(f"`{n}` {c:,.0f}" for n, c in first["c_star_from"].items()) + "."]
     md += ["", "The shipped position teachers, on 3 frames: "
            + "; ".join(f"`{n}` {c:,.0f} per sigma^2" for n, c in teachers.items()) + ".", ""]
-    print(write_results(args.out, {"meta": meta, "rows": rows, "teachers": teachers}, "\n".join(md)))
+    payload = {"meta": meta, "rows": rows, "teachers": teachers, "first_stack": first}
+    print(write_results(args.out, payload, "\n".join(md)))
     return 0
 
 
