@@ -61,3 +61,26 @@ def test_entries_beyond_the_observation_and_bad_batches_name_the_fix(policy):
         ObservationNoise(policy, 0.1).act(_obs()[0])
     with pytest.raises(TypeError, match="load one with roa_gym.policies.load_policy"):
         ObservationNoise(lambda x: x, 0.1)
+
+
+def test_a_stateful_policy_stays_stateful_and_is_reset_through_the_wrapper(tmp_path):
+    """A policy with an internal frame stack (stateful: the rollout engine resets it per rollout) keeps that through
+    the wrapper: without it the second rollout would start on the first one's history. An untrained SB3 PPO on 2
+    stacked Pendulum-v1 frames, in a bundle that stacks the env's single frames."""
+    import gymnasium as gym
+    from stable_baselines3 import PPO
+    from stable_baselines3.common.vec_env import DummyVecEnv, VecFrameStack
+
+    from roa_gym.bundles import save_bundle
+
+    venv = VecFrameStack(DummyVecEnv([lambda: gym.make("Pendulum-v1")]), 2)
+    save_bundle(tmp_path / "b", PPO("MlpPolicy", venv, seed=0), task="Pendulum-v1", frame_stack=2)
+    inner = load_policy(tmp_path / "b")
+    noisy = ObservationNoise(inner, 0.0)
+    assert inner.stateful and noisy.stateful
+    obs = np.array([[1.0, 0.0, 0.5], [0.0, 1.0, -0.5]])
+    first = noisy.act(obs)
+    assert not np.array_equal(noisy.act(obs), first)  # the stack now holds two frames, not a zero pad
+    noisy.reset()
+    np.testing.assert_array_equal(noisy.act(obs), first)
+    assert not ObservationNoise(load_policy(AGENT), 0.1).stateful

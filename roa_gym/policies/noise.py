@@ -72,5 +72,15 @@ class ObservationNoise:
         obs[:, self._index] += self.std * self.rng.normal(size=obs[:, self._index].shape)
         return self.policy.act(obs)
 
+    @property
+    def stateful(self) -> bool:
+        """The wrapped policy's: a policy with internal state (frame stack, recurrent state) is reset per rollout."""
+        return bool(getattr(self.policy, "stateful", False))
+
+    def reset(self) -> None:
+        """Reset the wrapped policy's internal state (the noise generator runs on)."""
+        if callable(getattr(self.policy, "reset", None)):
+            self.policy.reset()
+
     def __repr__(self) -> str:
         return f"ObservationNoise({self.policy!r}, std={self.std:g}, entries={self.entries!r})"
