@@ -48,7 +48,8 @@ MODES = [("in-process", "inline", 1), ("2 processes", "process", 2), ("1 Ray act
 
 
 def one(plan, backend: str, workers: int) -> dict:
-    plan = dataclasses.replace(plan, backend=backend, workers=workers)
+    evaluation = dataclasses.replace(plan.evaluation, backend=backend, workers=workers)
+    plan = dataclasses.replace(plan, resolved=dataclasses.replace(plan.resolved, evaluation=evaluation))
     t = time.perf_counter()
     loop = plan.loop()
     start_s = time.perf_counter() - t
