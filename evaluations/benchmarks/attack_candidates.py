@@ -15,6 +15,7 @@ Writes ``evaluations/results/attack_candidates.{json,md}``::
 
 from __future__ import annotations
 
+import argparse
 import os
 import sys
 import time
@@ -36,6 +37,7 @@ OUT = Path(__file__).resolve().parents[1] / "results" / "attack_candidates"
 
 
 def main() -> None:
+    argparse.ArgumentParser(description=__doc__.splitlines()[0]).parse_args()  # --help, and no stray arguments
     torch.set_num_threads(1)
     meta = machine_meta(command="python evaluations/benchmarks/attack_candidates.py")
     rows = []

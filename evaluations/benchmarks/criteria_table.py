@@ -10,6 +10,7 @@ under the task's budget (minutes on a busy machine). Writes ``evaluations/result
 
 from __future__ import annotations
 
+import argparse
 import sys
 import time
 from pathlib import Path
@@ -33,6 +34,7 @@ OUT = REPO / "evaluations" / "results" / "criteria"
 
 
 def main() -> None:
+    argparse.ArgumentParser(description=__doc__.splitlines()[0]).parse_args()  # --help, and no stray arguments
     torch.set_num_threads(1)
     t0 = time.perf_counter()
     task = load_task(str(REPO / "envs" / "cartpole-v1.toml"))

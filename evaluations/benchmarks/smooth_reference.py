@@ -14,9 +14,9 @@ Cases: Yin pendulum (C = I, T = 500, delta = 0.1), l2 and linf, autodiff and fd-
 
 from __future__ import annotations
 
+import argparse
 import json
 import subprocess
-import sys
 import time
 from pathlib import Path
 
@@ -39,9 +39,9 @@ def _commit() -> str | None:
 
 
 def main(argv=None) -> None:
-    argv = sys.argv[1:] if argv is None else argv
-    if len(argv) != 1:
-        raise SystemExit("usage: python evaluations/benchmarks/smooth_reference.py OUT.json")
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("out", help="the JSON file to write")
+    out_path = ap.parse_args(argv).out
     torch.set_num_threads(1)
     rows = []
 
@@ -63,7 +63,7 @@ def main(argv=None) -> None:
                 run(f"cubic-n{n}", sys_.closed_loop(horizon=100, delta=1e-2), grad=grad, seed=seed)
     out = {"commit": _commit(), "how": "python evaluations/benchmarks/smooth_reference.py OUT.json against that "
            "checkout (estimate_roa's defaults; one torch thread)", "rows": rows}
-    Path(argv[0]).write_text(json.dumps(out, indent=1) + "\n")
+    Path(out_path).write_text(json.dumps(out, indent=1) + "\n")
 
 
 if __name__ == "__main__":

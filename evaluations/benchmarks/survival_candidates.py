@@ -23,6 +23,7 @@ Writes ``evaluations/results/survival_candidates.{json,md}``::
 
 from __future__ import annotations
 
+import argparse
 import os
 
 os.environ.setdefault("OMP_NUM_THREADS", "1")
@@ -93,6 +94,7 @@ def run(n: int, w: float, cand: str, seed: int) -> dict:
 
 
 def main() -> None:
+    argparse.ArgumentParser(description=__doc__.splitlines()[0]).parse_args()  # --help, and no stray arguments
     torch.set_num_threads(1)
     rows = []
     lines = ["# Thin failing arcs under survival: the candidates measured (issue 37)", "",
