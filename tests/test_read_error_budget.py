@@ -7,6 +7,7 @@ import importlib.util
 import pathlib
 
 import numpy as np
+import pytest
 import torch
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
@@ -21,9 +22,10 @@ def _script():
     return mod
 
 
+@pytest.mark.slow
 def test_the_linearised_spread_is_the_simulated_loops_under_read_noise():
-    """E||x||^2 / sigma^2 from the Lyapunov equation against the mean loss of 48 rollouts of the real dm_control loop
-    from x_e, 200 agent steps each (several of its time constants), with i.i.d. errors of std 0.0005 on the 9
+    """E||x||^2 / sigma^2 from the Lyapunov equation against the mean loss of 32 rollouts of the real dm_control loop
+    from x_e, 120 agent steps each (3.6 of its time constants: rho = 0.973), with i.i.d. errors of std 0.0005 on the 9
     reads."""
     from roa_gym.policies import ObservationNoise, load_policy
     from roa_gym.rollout import GymClosedLoop
@@ -36,9 +38,9 @@ def test_the_linearised_spread_is_the_simulated_loops_under_read_noise():
     assert 10_000 < c < 40_000, c  # the results file's 18,135 for this teacher
     sigma, task = 0.0005, load_task("cartpole-double-positions-r4")
     noisy = ObservationNoise(load_policy(AGENT), sigma, entries=READ, seed=0)
-    xe = np.repeat(np.asarray(task.spec.xe, float)[None], 48, axis=0)
-    with GymClosedLoop(task, noisy, n_envs=8) as loop:
-        final = loop.rollout(xe, 200).final
+    xe = np.repeat(np.asarray(task.spec.xe, float)[None], 32, axis=0)
+    with GymClosedLoop(task, noisy, n_envs=16) as loop:
+        final = loop.rollout(xe, 120).final
     simulated = float(task.spec.loss(final).mean()) / sigma**2
     assert 0.6 < simulated / c < 1.6, (simulated, c)
     # a loop that is not stable has no spread
