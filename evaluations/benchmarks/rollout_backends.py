@@ -47,9 +47,15 @@ MODES = [("in-process", "inline", 1), ("2 processes", "process", 2), ("1 Ray act
          ("2 Ray actors", "ray", 2)]
 
 
-def one(plan, backend: str, workers: int) -> dict:
+def plan_for(plan, backend: str, workers: int):
+    """The plan with its rollouts on ``workers`` workers of ``backend``, the loaded policy and every other setting
+    kept (they live in the plan's one resolved store)."""
     evaluation = dataclasses.replace(plan.evaluation, backend=backend, workers=workers)
-    plan = dataclasses.replace(plan, resolved=dataclasses.replace(plan.resolved, evaluation=evaluation))
+    return dataclasses.replace(plan, resolved=dataclasses.replace(plan.resolved, evaluation=evaluation))
+
+
+def one(plan, backend: str, workers: int) -> dict:
+    plan = plan_for(plan, backend, workers)
     t = time.perf_counter()
     loop = plan.loop()
     start_s = time.perf_counter() - t
