@@ -49,33 +49,24 @@ def _build_module():
     return mod
 
 
-def loop_matrix(L: np.ndarray, k: int, A: np.ndarray, B: np.ndarray, G: np.ndarray) -> np.ndarray:
-    """The linear loop on (x_t, ..., x_{t-k+1}) with u_t = sum_j L_j G x_{t-j}, L's blocks of 3 newest first."""
-    n = A.shape[0]
-    M = np.zeros((n * k, n * k))
-    M[:n, :n] = A
-    for j in range(k):
-        M[:n, n * j:n * j + n] += B @ (L[3 * j:3 * j + 3][None] @ G)
-    for j in range(1, k):
-        M[n * j:n * j + n, n * (j - 1):n * j] = np.eye(n)
-    return M
-
-
-def spread(L: np.ndarray, k: int, A: np.ndarray, B: np.ndarray, G: np.ndarray) -> float:
-    """E||x||^2 / sigma^2 of the stationary loop under i.i.d. read errors of std sigma (inf where it is unstable)."""
-    M = loop_matrix(L, k, A, B, G)
+def spread(L: np.ndarray, A: np.ndarray, B: np.ndarray, G: np.ndarray, build) -> float:
+    """E||x||^2 / sigma^2 of the stationary loop under i.i.d. read errors of std sigma (inf where it is unstable),
+    for L of 3k reads, oldest first (the bundles' order); the loop is ``build.closed_loop``'s."""
+    M = build.closed_loop(np.asarray(L, float)[None], A, B, G)[0]
     if np.max(np.abs(np.linalg.eigvals(M))) >= 0.999:
         return float("inf")
     n = A.shape[0]
-    Bs = np.zeros((n * k, 1))
+    Bs = np.zeros((M.shape[0], 1))
     Bs[:n] = B
     S = sla.solve_discrete_lyapunov(M, float(L @ L) * (Bs @ Bs.T))  # the action error L w has variance |L|^2
     return float(np.trace(S[:n, :n]))
 
 
-def best(k: int, start: np.ndarray, A, B, G) -> tuple[float, np.ndarray]:
-    f = lambda v: min(spread(v, k, A, B, G), 1e12)  # noqa: E731
-    x = np.r_[start, np.zeros(max(0, 3 * k - len(start)))][:3 * k]
+def best(k: int, start: np.ndarray, A, B, G, build) -> tuple[float, np.ndarray]:
+    """The smallest spread a local search finds over 3k reads, from ``start`` (oldest first; a shorter one is
+    given zeros on the older frames)."""
+    f = lambda v: min(spread(v, A, B, G, build), 1e12)  # noqa: E731
+    x = np.r_[np.zeros(max(0, 3 * k - len(start))), start][-3 * k:]
     for method in ("BFGS", "Powell", "BFGS"):
         x = minimize(f, x, method=method, options={"maxiter": 20000}).x
     return f(x), x
@@ -90,17 +81,15 @@ def main(argv: list[str] | None = None) -> int:
         ap.error(f"expected frame stacks >= 1, actual value: {args.stacks}")
     build = _build_module()
     A, B, G, dt = build.linearisation()
-    teachers, newest_first = {}, {}
-    for name in TEACHERS:
-        L = torch.jit.load(str(ROOT / "agents" / name / "model.pt")).L.detach().numpy().astype(float).ravel()
-        newest_first[name] = np.r_[L[6:9], L[3:6], L[0:3]]  # the bundles' L is oldest first
-        teachers[name] = spread(newest_first[name], 3, A, B, G)
-    starts = list(newest_first.values())  # the smallest stack's search starts from each teacher
+    gains = {name: torch.jit.load(str(ROOT / "agents" / name / "model.pt")).L.detach().numpy().astype(float).ravel()
+             for name in TEACHERS}
+    teachers = {name: spread(L, A, B, G, build) for name, L in gains.items()}
+    starts = list(gains.values())  # the smallest stack's search starts from each teacher
     rows, none_found, first = [], [], {}
     for k in sorted(set(args.stacks)):
-        found = [best(k, x0, A, B, G) for x0 in starts]
+        found = [best(k, x0, A, B, G, build) for x0 in starts]
         if not first:
-            first = {"frames": k, "c_star_from": {n: f[0] for n, f in zip(newest_first, found)}}
+            first = {"frames": k, "c_star_from": {n: f[0] for n, f in zip(gains, found)}}
         c, x = min(found, key=lambda f: f[0])
         if not np.isfinite(c):  # the search found no stabilising controller of this stack
             none_found.append(k)

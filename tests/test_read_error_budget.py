@@ -32,9 +32,10 @@ def test_the_linearised_spread_is_the_simulated_loops_under_read_noise():
     from roa_gym.tasks import load_task
 
     script = _script()
-    A, B, G, _ = script._build_module().linearisation()
+    build = script._build_module()
+    A, B, G, _ = build.linearisation()
     L = torch.jit.load(str(AGENT / "model.pt")).L.detach().numpy().astype(float).ravel()
-    c = script.spread(np.r_[L[6:9], L[3:6], L[0:3]], 3, A, B, G)
+    c = script.spread(L, A, B, G, build)
     assert 10_000 < c < 40_000, c  # the results file's 18,135 for this teacher
     sigma, task = 0.0005, load_task("cartpole-double-positions-r4")
     noisy = ObservationNoise(load_policy(AGENT), sigma, entries=READ, seed=0)
@@ -44,4 +45,4 @@ def test_the_linearised_spread_is_the_simulated_loops_under_read_noise():
     simulated = float(task.spec.loss(final).mean()) / sigma**2
     assert 0.6 < simulated / c < 1.6, (simulated, c)
     # a loop that is not stable has no spread
-    assert script.spread(np.zeros(9), 3, A, B, G) == float("inf")
+    assert script.spread(np.zeros(9), A, B, G, build) == float("inf")

@@ -68,11 +68,16 @@ def linearisation(eps: float = 1e-5):
 
 
 def closed_loop(L, A, B, G):
-    """The linear loop on s_t = (x_t, x_{t-1}, x_{t-2}) with u_t = L (G x_{t-2}, G x_{t-1}, G x_t)."""
-    n = A.shape[0]
-    Z, I = np.zeros((n, n)), np.eye(n)
-    Lo = [L[:, 3 * k:3 * k + 3] @ G for k in range(3)]  # oldest first
-    return np.block([[A + B @ Lo[2], B @ Lo[1], B @ Lo[0]], [I, Z, Z], [Z, I, Z]]), np.hstack(Lo[::-1])
+    """The linear loop on s_t = (x_t, x_{t-1}, ..., x_{t-k+1}) with u_t = L (G x_{t-k+1}, ..., G x_t), for L of
+    1 x 3k (k frames' reads, oldest first; the bundles' k = 3), and the state feedback it is (newest first)."""
+    n, k = A.shape[0], L.shape[1] // 3
+    Lo = [L[:, 3 * j:3 * j + 3] @ G for j in range(k)]  # oldest first
+    M = np.zeros((n * k, n * k))
+    M[:n, :n] = A
+    for j, block in enumerate(Lo[::-1]):  # x_t, x_{t-1}, ...
+        M[:n, n * j:n * j + n] += B @ block
+    M[n:, :-n] = np.eye(n * (k - 1))
+    return M, np.hstack(Lo[::-1])
 
 
 def lq_cost(L, A, B, G, read_noise: float = 0.0) -> float:
