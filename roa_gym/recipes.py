@@ -187,7 +187,8 @@ class ObservationNoise(gym.ObservationWrapper):
     A state agent that is the teacher of a pixel student acts, through the student, on states read off frames,
     and velocities read off a few stacked frames are the noisiest part. A teacher trained on such readings
     learns a policy that tolerates them (``agents/warm-starts/teacher_velocity_noise.py`` measures it); the
-    evaluation env and the ROA see the clean observation."""
+    evaluation env and the ROA see the clean observation. To roll out a trained policy on noisy readings, wrap
+    the policy instead: :class:`roa_gym.policies.ObservationNoise`."""
 
     def __init__(self, env: gym.Env, std, seed: int | None = None) -> None:
         super().__init__(env)

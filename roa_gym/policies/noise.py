@@ -14,7 +14,9 @@ class ObservationNoise:
 
     Each ``act`` draws fresh noise from its own seeded generator, so its closed loop is random: roll it out
     (``GymClosedLoop.rollout`` / ``simulate``) to see how far from x_e the noise drives the loop. An ROA estimate on
-    it would carry the ``stochastic-loop`` flag.
+    it would carry the ``stochastic-loop`` flag. Noise on an env's observations while training (a recipe's
+    ``[train] observation_noise``) is the env wrapper :class:`roa_gym.recipes.ObservationNoise`; this one wraps the
+    policy, so the task's own envs (which ``GymClosedLoop`` makes) stay as they are.
 
     Args:
         policy: anything with ``act(obs_batch)`` and the two spaces (a :class:`~roa_gym.policies.Policy`).
