@@ -85,7 +85,9 @@ def test_process_pool_gives_the_in_process_bits_and_a_killed_worker_is_one_clear
     """The same bits as in this process; then a worker SIGKILLed mid-call fails that call with one clear line,
     and the next call starts a fresh pool, which gives the same bits again. (One pool start serves both halves.)"""
     _, out, _, delta = reference
-    x1 = np.random.default_rng(2).uniform([-3.0, -6.0], [3.0, 6.0], size=(32, 2))
+    # Long enough (256 rows of 20,000 steps: about a minute per worker) that the kill always lands mid-call, even
+    # on an idle machine where the batched stepper is fast.
+    x1 = np.random.default_rng(2).uniform([-3.0, -6.0], [3.0, 6.0], size=(256, 2))
     with GymClosedLoop(task, SAC, n_envs=16, workers=2) as loop:  # a path: loaded in each worker process
         assert loop.backend == "process"
         _in_process_bits(loop, x0, reference, 2)
@@ -95,7 +97,7 @@ def test_process_pool_gives_the_in_process_bits_and_a_killed_worker_is_one_clear
 
         def call():
             try:
-                loop.simulate(x1, 2000, delta=task.spec.delta)
+                loop.simulate(x1, 20_000, delta=task.spec.delta)
             except RolloutWorkerDied as e:
                 errors.append(str(e))
 
@@ -119,7 +121,7 @@ def _cpu_ticks(pid: int) -> int:
     return int(fields[11]) + int(fields[12])  # utime + stime
 
 
-def _kill_when_busy(pid: int, running: threading.Thread, ticks: int = 30) -> bool:
+def _kill_when_busy(pid: int, running: threading.Thread, ticks: int = 10) -> bool:
     """SIGKILL ``pid`` once it has spent ``ticks`` more CPU ticks (it is rolling out), while the call runs."""
     base = _cpu_ticks(pid)
     deadline = time.monotonic() + 120
