@@ -46,3 +46,30 @@ def test_the_linearised_spread_is_the_simulated_loops_under_read_noise():
     assert 0.6 < simulated / c < 1.6, (simulated, c)
     # a loop that is not stable has no spread
     assert script.spread(np.zeros(9), A, B, G, build) == float("inf")
+
+
+@pytest.mark.slow
+def test_the_observer_based_spread_is_the_simulated_loops_and_staircase_reads_exact_at_xe_hold_it():
+    """The Kalman filter + LQR loop's E||x||^2 / sigma^2 (the Lyapunov equation) against the real dm_control loop under
+    i.i.d. read errors of std 0.0005: the mean of ||x_t||^2 over steps 100-149 of 24 rollouts from x_e (a design with
+    a fast filter, spectral radius 0.96, so that 100 steps reach the stationary spread). Then the same controller
+    with the staircase, its reads made exact at x_e, stays at x_e bit for bit, and with the staircase as it falls
+    there it does not."""
+    script = _script()
+    build = script._build_module()
+    A, B, G, _ = build.linearisation()
+    c, K, M = script.lqg(A, B, G, (10.0, 10.0, 1.0, 1e-2))
+    assert 3_000 < c < 8_000, c
+    sigma, rng = 0.0005, np.random.default_rng(0)
+    clean = script.StaircaseLoop(A, B, G, K, M, np.zeros(3))
+    tail = [clean.losses(np.zeros(6), np.zeros(3), T=150, noise=rng.normal(0, sigma, (151, 3)))[100:].mean()
+            for _ in range(24)]
+    assert 0.6 < np.mean(tail) / sigma**2 / c < 1.6, (np.mean(tail) / sigma**2, c)
+    step = script.staircase_step()
+    assert np.all((0.004 < step) & (step < 0.012)), step  # rms 0.002 of the frames x sqrt(12)
+    stair = script.StaircaseLoop(A, B, G, K, M, step)
+    offset = 0.37 * step
+    assert np.all(stair.losses(np.zeros(6), offset, exact_at_xe=True, T=20) == 0.0)
+    assert stair.losses(np.zeros(6), offset, T=20).max() > 1e-4
+    # reads that see nothing give no filter, and no spread
+    assert script.lqg(A, B, 0 * G, (10.0, 10.0, 1.0, 1e-2))[0] == float("inf")
