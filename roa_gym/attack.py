@@ -13,6 +13,7 @@ from typing import Any
 
 import numpy as np
 
+from roa_gym.closed_loop import Outcome
 from roa_gym.specs import norm, parse_norm
 
 UPDATES = ("boundary", "pgd")
@@ -189,8 +190,10 @@ def attack_radii(objective, radii, p: float, rng: np.random.Generator, *, restar
 
     With ``probes > 0``, that many random points per radius (half uniform on the sphere, half uniform inside
     the ball: a (T, delta) ROA need not be star-shaped, so failures can hide inside) are rolled out in the
-    first value-only batch, beside the warm starts; the ``restarts`` highest-loss probes then replace the plain
-    random starts. A radius answered by a probe while its warm starts held says so (``source="probe"``).
+    first value-only pass, after the warm starts; the ``restarts`` highest-loss probes then replace the plain
+    random starts. A radius answered by a probe while its warm starts held says so (``source="probe"``). Where a
+    failing warm start answers every radius, only the probes nearer than it are rolled out: the others could
+    neither lower the nearest failure nor reopen a bracket, so the outcome is that of rolling out all of them.
 
     ``accelerate``: Anderson acceleration (depth :data:`ANDERSON_DEPTH`) of the boundary update's fixed-point
     iteration ``z <- r g(z) / ||g(z)||`` (l2 only): the next point combines the last few steps; a combined
@@ -419,17 +422,43 @@ class _Attack:
 
     # ---- the probes ----------------------------------------------------------------------------
     def probe(self, P: np.ndarray, Pg: np.ndarray) -> bool:
-        """The first, value-only batch: the starts beside the probes ``P`` (radius index ``Pg``). The highest-loss
+        """The first, value-only pass: the starts, then the probes ``P`` (radius index ``Pg``). The highest-loss
         probes join the starts (``first`` keeps their outcome); False when the attack ends here."""
         obj = self.objective
         obj.phase = "probe"
         pts = np.concatenate([self.Z, P])
-        before = obj.n_rollouts
-        pout = obj.value(pts)
-        self.charge(np.concatenate([self.grp, Pg]), before)
-        obj.phase = "gradient"
         m0 = self.Z.shape[0]
-        self.settle(self.Z, pout.failed[:m0], pout.loss[:m0], self.grp, "gradient")
+        if m0:
+            # The warm starts first. Where a failing one answers every radius, a probe can only matter if it is
+            # nearer than that failure (a nearer r_hi, or a reopened bracket): only those are rolled out, and the
+            # search goes on as if all had been (a single batch puts the warm starts first, and ties keep the first).
+            before = obj.n_rollouts
+            zout = obj.value(self.Z)
+            self.charge(self.grp, before)
+            self.settle(self.Z, zout.failed, zout.loss, self.grp, "gradient")
+            if self.done() or (self.K == 1 and self.found_z[0] is not None):
+                nearest = float(np.min(norm(self.Z[zout.failed], self.p, axis=1)))
+                near = np.flatnonzero(norm(P, self.p, axis=1) < nearest)
+                outs, groups, pts = [zout], [self.grp], [self.Z]
+                if near.size:
+                    before = obj.n_rollouts
+                    outs.append(obj.value(P[near]))
+                    self.charge(Pg[near], before)
+                    groups.append(Pg[near])
+                    pts.append(P[near])
+                obj.phase = "gradient"
+                out = Outcome.concat(outs)
+                self.keep_best(np.concatenate(groups), out.loss, np.concatenate(pts))
+                self.curve.append(float(np.max(out.loss)))
+                return False
+            before = obj.n_rollouts
+            pout = Outcome.concat([zout, obj.value(P)])
+            self.charge(Pg, before)
+        else:
+            before = obj.n_rollouts
+            pout = obj.value(pts)
+            self.charge(np.concatenate([self.grp, Pg]), before)
+        obj.phase = "gradient"
         self.settle(P, pout.failed[m0:] & np.array([self.found_z[j] is None for j in Pg], dtype=bool),
                     pout.loss[m0:], Pg, "probe")
         self.keep_best(np.concatenate([self.grp, Pg]), pout.loss, pts)  # best points per radius so far

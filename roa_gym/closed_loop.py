@@ -56,6 +56,12 @@ class Outcome:
         return Outcome(loss=self.loss[idx], failed=self.failed[idx], final=self.final[idx], steps=self.steps[idx],
                        diverged=self.diverged[idx], terminated=self.terminated[idx])
 
+    @staticmethod
+    def concat(parts: list[Outcome]) -> Outcome:
+        """The batches ``parts``, one after the other, as one batch."""
+        return Outcome(**{f: np.concatenate([getattr(o, f) for o in parts]) for f in
+                          ("loss", "failed", "final", "steps", "diverged", "terminated")})
+
 
 def score(
     spec: StateSpec,

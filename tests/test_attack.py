@@ -8,6 +8,7 @@ from scipy.optimize import minimize
 
 from roa_gym.attack import (
     attack_level,
+    attack_radii,
     boundary_update,
     project,
     project_l1,
@@ -290,3 +291,41 @@ def test_forward_differences_turn_central_where_a_step_went_downhill():
         assert not res.found
         central[fac] = obj.central_rows
     assert central[0.5] == 0 and central[0.99] > 0
+
+
+@pytest.mark.parametrize("radii", [[0.8], [0.7, 0.8, 0.9]])
+def test_a_failing_warm_start_rolls_out_only_the_probes_nearer_than_it_and_finds_what_all_would(radii):
+    """Failing set: ||x|| > 0.5 (x+ = x ||x||^2 / 0.25). A warm start that fails at every radius answers the level: of
+    the 32 probes (16 on the sphere, 16 inside the ball, as attack_radii draws them) only those nearer than that
+    failure are rolled out, and the nearest failure seen (the search's next r_hi and counterexample) is that of all
+    of them in one batch."""
+    torch = pytest.importorskip("torch")
+    from roa_gym.closed_loop import TorchClosedLoop
+    from roa_gym.gradients import Objective
+    from roa_gym.specs import StateSpec
+
+    spec = StateSpec(names=("a", "b"), equilibrium=(0.0, 0.0), low=(-2, -2), high=(2, 2), horizon=10, delta=1e-2)
+    loop = TorchClosedLoop(lambda x: x * (x * x).sum(-1, keepdim=True) / 0.25, spec)
+    obj = Objective(loop, np.eye(2), 10, 1e-2, grad="autodiff")
+    obj.track(2)  # the nearest failure seen, as the search keeps it
+    res = attack_radii(obj, radii, 2, np.random.default_rng(0), restarts=2, steps=5, probes=32,
+                       warm_starts=[np.array([[0.6, 0.0]])])
+    assert all(r.found and r.source == "gradient" for r in res)
+    # the probes attack_radii drew (its first draws: the warm start is given, so no random restarts before them)
+    rng = np.random.default_rng(0)
+    P = np.concatenate([sample_sphere(rng, 16, 2, 2, radii[0]), sample_ball(rng, 16, 2, 2, radii[0])])
+    P = np.concatenate([P * (r / radii[0]) for r in radii])
+    warm = to_sphere(np.array([[0.6, 0.0]]), radii[0], 2)
+    warm = np.concatenate([warm * (r / radii[0]) for r in radii])
+    # nearer than the warm start's failure at the smallest radius (the sphere's probes there, a rounding below it,
+    # count: in one batch they would have won the tie)
+    nearer = norm(P, 2, axis=1) < norm(warm, 2, axis=1).min()
+    assert obj.n_rollouts == len(warm) + int(nearer.sum()) < len(warm) + len(P)
+    every = np.concatenate([warm, P])
+    with torch.no_grad():
+        final = loop.simulate(every, 10, delta=1e-2)
+    nu = norm(every, 2, axis=1)
+    k = int(np.argmin(np.where(final.failed, nu, np.inf)))  # one batch's nearest failure: the first of the nearest
+    got = obj.nearest_failure()
+    assert got[0] == nu[k] and np.array_equal(got[1], every[k])
+    assert nu[final.failed].min() < radii[0]  # an inside probe did beat the warm start: the case is not vacuous
