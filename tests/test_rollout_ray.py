@@ -85,8 +85,8 @@ def test_process_pool_gives_the_in_process_bits_and_a_killed_worker_is_one_clear
     """The same bits as in this process; then a worker SIGKILLed mid-call fails that call with one clear line,
     and the next call starts a fresh pool, which gives the same bits again. (One pool start serves both halves.)"""
     _, out, _, delta = reference
-    # Long enough (256 rows of 20,000 steps: about a minute per worker) that the kill always lands mid-call, even
-    # on an idle machine where the batched stepper is fast.
+    # Long enough (256 rows of 20,000 steps: a minute or more per worker uninterrupted, against the 0.1 s of CPU the
+    # kill waits for) that the kill lands mid-call, even on an idle machine where the batched stepper is fast.
     x1 = np.random.default_rng(2).uniform([-3.0, -6.0], [3.0, 6.0], size=(256, 2))
     with GymClosedLoop(task, SAC, n_envs=16, workers=2) as loop:  # a path: loaded in each worker process
         assert loop.backend == "process"
