@@ -91,10 +91,13 @@ def main(argv=None) -> None:
     ap.add_argument("--backend", default="ray", choices=["ray", "process"])
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--inline", action="store_true", help="also run the estimate in this process, side by side")
-    ap.add_argument("--render-only", action="store_true", help="rewrite the table from the saved JSON, running nothing")
+    ap.add_argument("--render-only", action="store_true",
+                    help="rewrite the table from the saved runs, running nothing, against the agents table's row now "
+                         "(after `python evaluations/agents_table.py` has rerun it)")
     args = ap.parse_args(argv)
     if args.render_only:
         saved = json.loads(OUT.with_suffix(".json").read_text())
+        saved["reference"] = table_row()
         print(write_results(OUT, saved, to_markdown(saved["meta"], saved["reference"], saved["runs"])))
         return
     from roa_gym.policies import load_policy
