@@ -69,7 +69,8 @@ def main() -> None:
             same &= got["serial"] == got["ray"]
             n_rows = len(got["serial"])
     med = {m: statistics.median(v) for m, v in walls.items()}
-    meta = {**start, "command": "python evaluations/benchmarks/suite_ray.py", "repeats": a.repeats,
+    command = "python evaluations/benchmarks/suite_ray.py" + (f" --repeats {a.repeats}" if a.repeats != 1 else "")
+    meta = {**start, "command": command, "repeats": a.repeats,
             "load_avg_end": round(os.getloadavg()[0], 2)}
     md = "\n".join([
         "# The zoo-pendulum suite: serial against Ray (2 CPUs)",
@@ -78,7 +79,7 @@ def main() -> None:
         f"episodes), from scratch in temporary folders; the Ray time includes starting the local Ray. "
         f"{meta['created_at']}, "
         f"{meta['cpus']} CPUs, load average {meta['load_avg_start']} at the start, {meta['load_avg_end']} at the "
-        f"end; median of {a.repeats} run(s). Regenerate: `python evaluations/benchmarks/suite_ray.py`.",
+        f"end; median of {a.repeats} run(s). Regenerate: `{command}`.",
         "",
         "| run | wall (s) | ratio to serial | same rows as serial |",
         "|---|---|---|---|",
