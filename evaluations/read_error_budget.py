@@ -207,9 +207,7 @@ def main(argv: list[str] | None = None) -> int:
         rows.append({"frames": k, "c_star": c, "sigma_at_bar": float(np.sqrt(BAR / c)),
                      "spread_at": {label: c * s**2 for label, s in RESOLUTIONS}})
         print(f"k = {k}: c* = {c:.0f}", flush=True)
-    designs = [(lqg(A, B, G, d)[0], d) for d in LQG_GRID]
-    c_lqg, design = min(designs, key=lambda f: f[0])
-    _, K, M = lqg(A, B, G, design)
+    c_lqg, K, M, design = min(((*lqg(A, B, G, d), d) for d in LQG_GRID), key=lambda f: f[0])
     observer = {"design": dict(zip(("q", "qv", "r", "w"), design)), "c_star": c_lqg,
                 "sigma_at_bar": float(np.sqrt(BAR / c_lqg)),
                 "spread_at": {label: c_lqg * s**2 for label, s in RESOLUTIONS}}

@@ -426,39 +426,26 @@ class _Attack:
         probes join the starts (``first`` keeps their outcome); False when the attack ends here."""
         obj = self.objective
         obj.phase = "probe"
-        pts = np.concatenate([self.Z, P])
         m0 = self.Z.shape[0]
+        outs = []
         if m0:
             # The warm starts first. Where a failing one answers every radius, a probe can only matter if it is
             # nearer than that failure (a nearer r_hi, or a reopened bracket): only those are rolled out, and the
             # search goes on as if all had been (a single batch puts the warm starts first, and ties keep the first).
             before = obj.n_rollouts
-            zout = obj.value(self.Z)
+            outs.append(obj.value(self.Z))
             self.charge(self.grp, before)
-            self.settle(self.Z, zout.failed, zout.loss, self.grp, "gradient")
+            self.settle(self.Z, outs[0].failed, outs[0].loss, self.grp, "gradient")
             if self.done() or (self.K == 1 and self.found_z[0] is not None):
-                nearest = float(np.min(norm(self.Z[zout.failed], self.p, axis=1)))
-                near = np.flatnonzero(norm(P, self.p, axis=1) < nearest)
-                outs, groups, pts = [zout], [self.grp], [self.Z]
-                if near.size:
-                    before = obj.n_rollouts
-                    outs.append(obj.value(P[near]))
-                    self.charge(Pg[near], before)
-                    groups.append(Pg[near])
-                    pts.append(P[near])
-                obj.phase = "gradient"
-                out = Outcome.concat(outs)
-                self.keep_best(np.concatenate(groups), out.loss, np.concatenate(pts))
-                self.curve.append(float(np.max(out.loss)))
-                return False
+                near = norm(P, self.p, axis=1) < float(np.min(norm(self.Z[outs[0].failed], self.p, axis=1)))
+                P, Pg = P[near], Pg[near]
+        if P.shape[0]:
             before = obj.n_rollouts
-            pout = Outcome.concat([zout, obj.value(P)])
+            outs.append(obj.value(P))
             self.charge(Pg, before)
-        else:
-            before = obj.n_rollouts
-            pout = obj.value(pts)
-            self.charge(np.concatenate([self.grp, Pg]), before)
         obj.phase = "gradient"
+        pout = Outcome.concat(outs)
+        pts = np.concatenate([self.Z, P])
         self.settle(P, pout.failed[m0:] & np.array([self.found_z[j] is None for j in Pg], dtype=bool),
                     pout.loss[m0:], Pg, "probe")
         self.keep_best(np.concatenate([self.grp, Pg]), pout.loss, pts)  # best points per radius so far
