@@ -318,8 +318,9 @@ FLAGS: dict[str, str] = {
                             "state, as rendered frames do); radius 0 is 'not robust at x_e', not a measured ball",
     "attack-cycled": "the boundary update jumped downhill from a start's best point (the gradient pointed across a "
                      "thin ridge of the loss, as where one step overshoots a box face in a narrow window of "
-                     "directions); the ridge search took over there and the later levels ran twice the probes: the "
-                     "failing set is thin, and the estimate is fragile there",
+                     "directions, or across a narrow failing cone); the ridge search took over there (and, under "
+                     "survival, the later levels ran twice the probes): the failing set is thin, and the estimate "
+                     "is fragile there",
     "probes-only": "survival: the counterexample bounding the radius came from random points (probes or check "
                    "samples), and the gradient attack alone, run again 2% beyond it, found no failure: a thin "
                    "failing set that random points hit by chance, so r_hi and the radius depend on the seed. A clean "
@@ -350,8 +351,15 @@ ISOLATED = 1e-4
 R_MAX_LIMIT = 1e150
 
 #: Points of the attack's ridge search per start and iteration (attack_radii's ``ridge``: steps r/2 ... r/2^12 along
-#: the sphere), under the survival criterion, where the boundary update jumps across thin failing arcs.
+#: the sphere), where the boundary update jumps across a thin ridge of the loss.
 RIDGE_POINTS = 12
+#: The share of a start's best loss a boundary step must lose for the ridge search to take over (attack_radii's
+#: ``ridge_drop``). Survival: 0.02 (its max-type loss jumps at the thin arcs' box faces). The other criteria: 0.3,
+#: measured on the narrow failing cone over 10 seeds (evaluations/benchmarks/attack_candidates.py): off, 3 seeds end
+#: more than 1% above the truth (worst 1.116); at 0.3 none (worst 1.002), at 0.5 one (1.019); at 0.02 the smooth
+#: cubic loops' ordinary overshoots trigger it too (n = 20: up to 1.6x the rollouts, at the same radii).
+RIDGE_DROP_SURVIVAL = 0.02
+RIDGE_DROP_OTHER = 0.3
 
 #: ``probes-only``: the gradient attack alone finds no failure at ``(1 + PROBES_ONLY_GAP) r_hi``.
 PROBES_ONLY_GAP = 0.02
@@ -495,8 +503,8 @@ class SearchState:
         invariant_sets, invariant_rollouts, invariant_steps: the failing invariant sets and what finding them cost.
         extra: the estimate's ``extra``.
         check, budget: the sampling check's state and the budget's.
-        cycles: downhill boundary jumps so far (the attack's ``cycles``: the ``attack-cycled`` flag; once there
-            are any, each later level runs twice the configured probes).
+        cycles: downhill boundary jumps so far (the attack's ``cycles``: the ``attack-cycled`` flag; under survival,
+            once there are any, each later level runs twice the configured probes).
     """
 
     r_lo: float = 0.0
@@ -597,8 +605,9 @@ class ROASearch:
             self.criterion = replace(self.criterion, start=1)
         self.obj = Objective(loop, self.C, cfg.horizon, cfg.delta, grad=cfg.grad, eps=cfg.eps, criterion=self.criterion)
         self.obj.track(cfg.p)
-        #: the attack's ridge search (attack_radii's ``ridge``), on under the max-type survival criterion only
-        self.ridge_points = RIDGE_POINTS if self.criterion.name == "survival" else 0
+        #: the attack's ridge search (attack_radii's ``ridge``), and the loss drop that starts it (``ridge_drop``)
+        self.ridge_points = RIDGE_POINTS
+        self.ridge_drop = RIDGE_DROP_SURVIVAL if self.criterion.name == "survival" else RIDGE_DROP_OTHER
         #: rollouts per start and gradient step (finite differences perturb each coordinate)
         self.rows_per_start = {"autodiff": 1, "fd-forward": spec.n + 1, "fd-central": 2 * spec.n + 1}[cfg.grad]
         # a configured budget of at most CHEAP_RESTARTS_MAX restarts is already cheap: the cheap levels would save
@@ -718,12 +727,12 @@ class ROASearch:
         res_all = attack_radii(self.obj, radii, cfg.p, self.rng, restarts=cfg.restarts if b.full else
                                min(cfg.restarts, 1), steps=cfg.steps, update=cfg.update, alpha=cfg.alpha,
                                warm_starts=starts if cfg.warm_levels else None, patience=cfg.patience,
-                               probes=cfg.probes * (2 if s.cycles else 1), line_points=cfg.line_points,
-                               extend=EXTEND,
-                               accelerate=cfg.accelerate, ridge=self.ridge_points)
+                               probes=cfg.probes * (2 if s.cycles and self.criterion.name == "survival" else 1),
+                               line_points=cfg.line_points, extend=EXTEND, accelerate=cfg.accelerate,
+                               ridge=self.ridge_points, ridge_drop=self.ridge_drop)
         reopens_before = s.reopens
         cyc = sum(x.cycles for x in res_all)
-        if cyc:  # a thin ridge: the levels to come run twice AttackConfig's probes (the probes= above)
+        if cyc:  # a thin ridge; under survival the levels to come run twice AttackConfig's probes (the probes= above)
             s.cycles += cyc
         self.take_levels(res_all, lt)
         found = [x for x in res_all if x.found]
@@ -912,7 +921,7 @@ class ROASearch:
                            steps=min(cfg.steps, CONFIRM_STEPS),
                            update=cfg.update, alpha=cfg.alpha, warm_starts=None,
                            patience=cfg.patience, probes=0, line_points=cfg.line_points, extend=0,
-                           accelerate=cfg.accelerate, ridge=self.ridge_points)[0]
+                           accelerate=cfg.accelerate, ridge=self.ridge_points, ridge_drop=self.ridge_drop)[0]
         s.extra["gradient_confirm"] = {"r": float(r), "found": bool(res.found), "n_rollouts": int(res.n_rollouts)}
         return not res.found
 

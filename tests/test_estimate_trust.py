@@ -11,9 +11,11 @@ import torch
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
+from roa_gym.attack import attack_level
 from roa_gym.closed_loop import TorchClosedLoop
+from roa_gym.gradients import Objective
 from roa_gym.invariant import find_invariant_sets
-from roa_gym.search import FLAGS, estimate_roa, flag_disagreement
+from roa_gym.search import FLAGS, RIDGE_DROP_OTHER, RIDGE_POINTS, estimate_roa, flag_disagreement
 from roa_gym.specs import StateSpec, norm
 from roa_gym.systems import linear_loop
 
@@ -109,6 +111,38 @@ def test_a_failure_found_below_r_lo_reopens_the_bracket():
     _assert_bracket_invariant(est, rec, np.eye(2), 2)
     assert est.radius < 0.45  # the island, not the cone at 0.9
     assert "probes-beat-gradients" in est.flags
+
+
+def test_the_ridge_search_finds_the_narrow_cone_that_the_boundary_update_jumps_past():
+    """Terminal criterion, the narrow failing cone (half-width 0.02 rad): from a start 0.02 rad off its axis at
+    1.05 r*, the boundary step jumps across the cone and the start stalls clean. With the ridge search at the
+    estimate's drop for the non-survival criteria it steps back along the sphere, into the cone, and fails."""
+    from roa_gym.systems.hard import narrow_cone_loop, narrow_cone_truth
+
+    truth = narrow_cone_truth(width=0.02)
+    r = 1.05 * truth
+    start = r * np.array([[math.cos(0.72), math.sin(0.72)]])  # the cone's axis is at 0.7 rad
+    kw = dict(restarts=0, steps=20, warm_starts=[start], probes=0, line_points=4, accelerate=True)
+
+    def attack(**extra):
+        obj = Objective(narrow_cone_loop(width=0.02), np.eye(2), 60, 0.01, grad="autodiff")
+        return attack_level(obj, r, 2, np.random.default_rng(0), **kw, **extra)
+
+    plain, ridge = attack(), attack(ridge=RIDGE_POINTS, ridge_drop=RIDGE_DROP_OTHER)
+    assert not plain.found and plain.cycles == 0
+    assert ridge.found and ridge.cycles == 1
+
+
+def test_the_narrow_cone_is_found_where_the_probes_missed_it():
+    """Seed 8: a failing fixed point in the cone's direction (norm 0.603) sets the first level at 0.48, below the
+    cone, and no probe of the later levels lands in it. Without the ridge search under the terminal criterion this
+    estimate ended at 1.116 x the truth (no flag); with it, within 1% and flagged ``attack-cycled``."""
+    from roa_gym.systems.hard import narrow_cone_loop, narrow_cone_truth
+
+    truth = narrow_cone_truth(width=0.02)
+    est = estimate_roa(narrow_cone_loop(width=0.02), C=np.eye(2), seed=8)
+    assert 0.99 * truth <= est.radius <= 1.005 * truth
+    assert "attack-cycled" in est.flags
 
 
 # ---- invariant sets ---------------------------------------------------------------------------

@@ -5,7 +5,9 @@ seeds, and on Yin (T = 500, C = I, l2 and linf) for the cost, side by side in on
 
 - ``none``: estimate_roa's defaults without the sphere line search (``line_points=0``);
 - ``line``: the defaults (``line_points=4``: once per point where the boundary update is stuck, 4 points
-  uphill along the sphere);
+  uphill along the sphere; and the ridge search where a boundary step lost more than
+  ``roa_gym.search.RIDGE_DROP_OTHER`` of a start's best loss);
+- ``line, no ridge``: the defaults with the ridge search off (``roa_gym.search.RIDGE_POINTS = 0``);
 - ``probes x2``: no line search, 64 probes per level instead of 32.
 
 Writes ``evaluations/results/attack_candidates.{json,md}``::
@@ -28,11 +30,21 @@ import numpy as np  # noqa: E402
 import torch  # noqa: E402
 from _results import machine_meta, write_results  # noqa: E402
 
-from roa_gym import estimate_roa  # noqa: E402
+from roa_gym import estimate_roa, search  # noqa: E402
 from roa_gym.systems import yin_pendulum_loop  # noqa: E402
 from roa_gym.systems.hard import narrow_cone_loop, narrow_cone_truth  # noqa: E402
 
-VARIANTS = {"none": {"line_points": 0}, "line": {}, "probes x2": {"line_points": 0, "probes": 64}}
+VARIANTS = {"none": {"line_points": 0}, "line": {}, "line, no ridge": {}, "probes x2": {"line_points": 0, "probes": 64}}
+
+
+def estimate(variant: str, loop, **kw):
+    """One estimate of a variant (``line, no ridge``: the ridge search's points set to 0 for it alone)."""
+    ridge = search.RIDGE_POINTS
+    search.RIDGE_POINTS = 0 if variant == "line, no ridge" else ridge
+    try:
+        return estimate_roa(loop, **VARIANTS[variant], **kw)
+    finally:
+        search.RIDGE_POINTS = ridge
 OUT = Path(__file__).resolve().parents[1] / "results" / "attack_candidates"
 
 
@@ -43,18 +55,18 @@ def main() -> None:
     rows = []
     for w in (0.02, 0.05):
         loop, truth = narrow_cone_loop(width=w), narrow_cone_truth(width=w)
-        for name, kw in VARIANTS.items():
+        for name in VARIANTS:
             t0 = time.perf_counter()
-            ests = [estimate_roa(loop, C=np.eye(2), seed=s, **kw) for s in range(10)]
+            ests = [estimate(name, loop, C=np.eye(2), seed=s) for s in range(10)]
             ratios = [e.radius / truth for e in ests]
             rows.append({"case": f"narrow-cone w={w}", "variant": name, "worst": max(ratios),
                          "median": float(np.median(ratios)), "over_1pct": sum(r > 1.01 for r in ratios),
                          "rollouts": int(np.median([e.n_rollouts for e in ests])), "wall_s": time.perf_counter() - t0})
             print(rows[-1], flush=True)
     for p in ("2", "inf"):
-        for name, kw in VARIANTS.items():
+        for name in VARIANTS:
             t0 = time.perf_counter()
-            e = estimate_roa(yin_pendulum_loop(), p=p, C=np.eye(2), horizon=500, delta=0.1, seed=0, **kw)
+            e = estimate(name, yin_pendulum_loop(), p=p, C=np.eye(2), horizon=500, delta=0.1, seed=0)
             rows.append({"case": f"yin-l{p}", "variant": name, "radius": e.radius, "rollouts": e.n_rollouts,
                          "wall_s": time.perf_counter() - t0})
             print(rows[-1], flush=True)
