@@ -350,15 +350,17 @@ ISOLATED = 1e-4
 #: 1.8e308) and the sphere's points collapse to x_e (measured: ``r_max=1e200`` returned radius 1e200, r_hi = inf).
 R_MAX_LIMIT = 1e150
 
-#: Points of the attack's ridge search per start and iteration (attack_radii's ``ridge``: steps r/2 ... r/2^12 along
-#: the sphere), where the boundary update jumps across a thin ridge of the loss.
+#: The attack's ridge search, where the boundary update jumps across a thin ridge of the loss (attack_radii's
+#: ``ridge``: points per start and iteration, at steps r/2 ... r/2^points along the sphere; ``ridge_drop``: the share
+#: of a start's best loss a boundary step must lose for it to take over). Survival: 12 points and 0.02 (the thin
+#: arcs' windows are 2e-3 rad wide, and the max-type loss jumps at their box faces). The other criteria: 6 points and
+#: 0.3, measured on the narrow failing cone over 10 seeds (evaluations/benchmarks/attack_candidates.py): without the
+#: ridge search 3 seeds end more than 1% above the truth (worst 1.116); with 6 points at 0.3 none (worst 1.002), as
+#: with 12 points at 0.87x their rollouts (4 points, down to r/16 only: 3 seeds again); at 0.5, one seed (1.019); at
+#: 0.02 the smooth cubic loops' ordinary overshoots set it off too (n = 20: up to 1.6x the rollouts, same radii).
 RIDGE_POINTS = 12
-#: The share of a start's best loss a boundary step must lose for the ridge search to take over (attack_radii's
-#: ``ridge_drop``). Survival: 0.02 (its max-type loss jumps at the thin arcs' box faces). The other criteria: 0.3,
-#: measured on the narrow failing cone over 10 seeds (evaluations/benchmarks/attack_candidates.py): off, 3 seeds end
-#: more than 1% above the truth (worst 1.116); at 0.3 none (worst 1.002), at 0.5 one (1.019); at 0.02 the smooth
-#: cubic loops' ordinary overshoots trigger it too (n = 20: up to 1.6x the rollouts, at the same radii).
 RIDGE_DROP_SURVIVAL = 0.02
+RIDGE_POINTS_OTHER = 6
 RIDGE_DROP_OTHER = 0.3
 
 #: ``probes-only``: the gradient attack alone finds no failure at ``(1 + PROBES_ONLY_GAP) r_hi``.
@@ -606,8 +608,8 @@ class ROASearch:
         self.obj = Objective(loop, self.C, cfg.horizon, cfg.delta, grad=cfg.grad, eps=cfg.eps, criterion=self.criterion)
         self.obj.track(cfg.p)
         #: the attack's ridge search (attack_radii's ``ridge``), and the loss drop that starts it (``ridge_drop``)
-        self.ridge_points = RIDGE_POINTS
-        self.ridge_drop = RIDGE_DROP_SURVIVAL if self.criterion.name == "survival" else RIDGE_DROP_OTHER
+        self.ridge_points, self.ridge_drop = ((RIDGE_POINTS, RIDGE_DROP_SURVIVAL) if self.criterion.name == "survival"
+                                              else (RIDGE_POINTS_OTHER, RIDGE_DROP_OTHER))
         #: rollouts per start and gradient step (finite differences perturb each coordinate)
         self.rows_per_start = {"autodiff": 1, "fd-forward": spec.n + 1, "fd-central": 2 * spec.n + 1}[cfg.grad]
         # a configured budget of at most CHEAP_RESTARTS_MAX restarts is already cheap: the cheap levels would save

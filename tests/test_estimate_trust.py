@@ -15,7 +15,7 @@ from roa_gym.attack import attack_level
 from roa_gym.closed_loop import TorchClosedLoop
 from roa_gym.gradients import Objective
 from roa_gym.invariant import find_invariant_sets
-from roa_gym.search import FLAGS, RIDGE_DROP_OTHER, RIDGE_POINTS, estimate_roa, flag_disagreement
+from roa_gym.search import FLAGS, RIDGE_DROP_OTHER, RIDGE_POINTS_OTHER, estimate_roa, flag_disagreement
 from roa_gym.specs import StateSpec, norm
 from roa_gym.systems import linear_loop
 
@@ -128,7 +128,7 @@ def test_the_ridge_search_finds_the_narrow_cone_that_the_boundary_update_jumps_p
         obj = Objective(narrow_cone_loop(width=0.02), np.eye(2), 60, 0.01, grad="autodiff")
         return attack_level(obj, r, 2, np.random.default_rng(0), **kw, **extra)
 
-    plain, ridge = attack(), attack(ridge=RIDGE_POINTS, ridge_drop=RIDGE_DROP_OTHER)
+    plain, ridge = attack(), attack(ridge=RIDGE_POINTS_OTHER, ridge_drop=RIDGE_DROP_OTHER)
     assert not plain.found and plain.cycles == 0
     assert ridge.found and ridge.cycles == 1
 

@@ -209,8 +209,8 @@ def test_a_probe_beating_the_warm_start_escalates_and_the_island_is_still_found(
 def test_narrow_cone_and_saddle_still_found_under_the_adaptive_budget():
     from roa_gym.systems.hard import narrow_cone_loop, narrow_cone_truth, saddle_manifold_loop, saddle_manifold_truth
 
-    # 10 gradient steps per level (default 20): the same radii (0.4961574679972583 and 0.8652388301850571) and
-    # budget ("cheap, confirmed at the full budget"); gradient passes 32 -> 30 (cone) and 77 -> 50 (saddle)
+    # 10 gradient steps per level (default 20): radii 0.4956069978641905 and 0.8652388301850571, budget "cheap,
+    # confirmed at the full budget", both flagged attack-cycled (the ridge search took over), 31 and 50 gradient passes
     for loop, truth in ((narrow_cone_loop(), narrow_cone_truth()), (saddle_manifold_loop(), saddle_manifold_truth())):
         est = estimate_roa(loop, seed=0, steps=10, **NEW)
         assert 0.95 * truth <= est.radius <= 1.005 * truth, (loop, est.radius, truth)

@@ -7,7 +7,7 @@ seeds, and on Yin (T = 500, C = I, l2 and linf) for the cost, side by side in on
 - ``line``: the defaults (``line_points=4``: once per point where the boundary update is stuck, 4 points
   uphill along the sphere; and the ridge search where a boundary step lost more than
   ``roa_gym.search.RIDGE_DROP_OTHER`` of a start's best loss);
-- ``line, no ridge``: the defaults with the ridge search off (``roa_gym.search.RIDGE_POINTS = 0``);
+- ``line, no ridge``: the defaults with the ridge search off (``roa_gym.search.RIDGE_POINTS_OTHER = 0``);
 - ``probes x2``: no line search, 64 probes per level instead of 32.
 
 Writes ``evaluations/results/attack_candidates.{json,md}``::
@@ -39,12 +39,12 @@ VARIANTS = {"none": {"line_points": 0}, "line": {}, "line, no ridge": {}, "probe
 
 def estimate(variant: str, loop, **kw):
     """One estimate of a variant (``line, no ridge``: the ridge search's points set to 0 for it alone)."""
-    ridge = search.RIDGE_POINTS
-    search.RIDGE_POINTS = 0 if variant == "line, no ridge" else ridge
+    ridge = search.RIDGE_POINTS_OTHER
+    search.RIDGE_POINTS_OTHER = 0 if variant == "line, no ridge" else ridge
     try:
         return estimate_roa(loop, **VARIANTS[variant], **kw)
     finally:
-        search.RIDGE_POINTS = ridge
+        search.RIDGE_POINTS_OTHER = ridge
 OUT = Path(__file__).resolve().parents[1] / "results" / "attack_candidates"
 
 
