@@ -317,10 +317,10 @@ FLAGS: dict[str, str] = {
                             "around it (x_e's own loss near delta, an unstable x_e, or a loop that jumps with the "
                             "state, as rendered frames do); radius 0 is 'not robust at x_e', not a measured ball",
     "attack-cycled": "the boundary update jumped downhill from a start's best point (the gradient pointed across a "
-                     "thin ridge of the loss, as where one step overshoots a box face in a narrow window of "
-                     "directions, or across a narrow failing cone); the ridge search took over there (and, under "
-                     "survival, the later levels ran twice the probes): the failing set is thin, and the estimate "
-                     "is fragile there",
+                     "thin ridge of the loss: one step overshooting a box face in a narrow window of directions, a "
+                     "narrow failing cone, or a loss that jumps, as with discrete actions or rendered frames); the "
+                     "ridge search took over there (and, under survival, the later levels ran twice the probes): "
+                     "where the failing set is that thin, the estimate is fragile",
     "probes-only": "survival: the counterexample bounding the radius came from random points (probes or check "
                    "samples), and the gradient attack alone, run again 2% beyond it, found no failure: a thin "
                    "failing set that random points hit by chance, so r_hi and the radius depend on the seed. A clean "
