@@ -21,7 +21,7 @@ Attacks, each with ``estimate_roa``:
 
 - ``paper``: the attack as published, ``restarts=1, probes=0, n_check=0, invariant=False, check_budget=0,
   line_points=0, grad="fd-central"``, boundary update, on the torch loop (finite differences work on it as
-  on a black box);
+  on a black box), and no ridge search outside survival (``roa_gym.search.RIDGE_POINTS_OTHER = 0`` for it);
   ``restarts=1`` is one random start per level *plus* the project's warm starts (the last counterexample
   and the previous level's best point), which the published attack does not have;
 - ``default``: estimate_roa's defaults with ``grad="autodiff"`` on the torch loop; for the zoo agents also
@@ -61,6 +61,7 @@ import numpy as np  # noqa: E402
 import torch  # noqa: E402
 from _results import machine_meta, write_results  # noqa: E402
 
+from roa_gym import search  # noqa: E402
 from roa_gym.search import estimate_roa  # noqa: E402
 from roa_gym.specs import wrap_angle  # noqa: E402
 from roa_gym.systems import hard  # noqa: E402
@@ -112,9 +113,15 @@ def run_attack(loop, attack: str, *, p, C, T: int, delta: float, grad: str | Non
     """One estimate; what the tables need from it (``criterion``: the criterion's settings, default terminal)."""
     kw = dict(PAPER) if attack == "paper" else {"grad": grad, **NEW_SEARCH}
     kw.update(criterion)
-    t0 = time.perf_counter()
-    est = estimate_roa(loop, p=p, C=C, horizon=T, delta=delta, seed=seed, **kw)
-    wall = time.perf_counter() - t0
+    ridge = search.RIDGE_POINTS_OTHER
+    if attack == "paper":  # the published attack has no ridge search (survival's is not a setting: it keeps its own)
+        search.RIDGE_POINTS_OTHER = 0
+    try:
+        t0 = time.perf_counter()
+        est = estimate_roa(loop, p=p, C=C, horizon=T, delta=delta, seed=seed, **kw)
+        wall = time.perf_counter() - t0
+    finally:
+        search.RIDGE_POINTS_OTHER = ridge
     inv_eq = est.invariant_steps / T
     return {"attack": attack, "grad": est.grad, "seed": seed, "r_hat": est.radius, "r_lo": est.r_lo, "r_hi": est.r_hi,
             "at_cap": est.at_cap, "n_rollouts": est.n_rollouts, "invariant_rollout_equiv": inv_eq,
@@ -439,8 +446,9 @@ def to_markdown(rows: list[dict], truths: list[dict], smooth: list[dict], meta: 
         "",
         f"Protocol: `estimate_roa` on each case, C = I; attacks side by side in one run: **paper** = the paper's "
         f"attack as published, on the torch loop: one random start per level and no warm starts between levels, "
-        f"central differences, the boundary update, plain bisection (the midpoint), no probes, line search, check or "
-        f"invariant-set search (`{', '.join(f'{k}={v!r}' for k, v in PAPER.items())}`); **default** = estimate_roa's "
+        f"central differences, the boundary update, plain bisection (the midpoint), no probes, line search, ridge "
+        f"search (outside survival), check or invariant-set search "
+        f"(`{', '.join(f'{k}={v!r}' for k, v in PAPER.items())}`); **default** = estimate_roa's "
         f"defaults (`budget=\"adaptive\", accelerate=True`: the adaptive budget, Anderson acceleration), "
         f"`grad=\"autodiff\"` on the torch loop, and for the zoo agents also `grad=\"fd-forward\"` on GymClosedLoop "
         f"(64 gymnasium copies). Seed 0 unless noted. A case **passes** when truth x {PASS_LO} <= r_hat <= "
