@@ -17,6 +17,9 @@ from roa_gym.closed_loop import Outcome
 from roa_gym.specs import norm, parse_norm
 
 UPDATES = ("boundary", "pgd")
+#: A boundary step that loses more than this share of the start's best loss has jumped across a ridge (see
+#: ``attack_radii``'s ``ridge`` and ``ridge_drop``).
+RIDGE_DROP = 0.02
 
 
 # ---- sampling ---------------------------------------------------------------------------------
@@ -177,7 +180,7 @@ def attack_radii(objective, radii, p: float, rng: np.random.Generator, *, restar
                  warm_starts: list[np.ndarray] | None = None, patience: int = 3,
                  stall_rtol: float = 1e-6, move_tol: float = 1e-3, probes: int = 0,
                  stop_on_failure: bool = True, line_points: int = 0, extend: int = 0,
-                 accelerate: bool = False, ridge: int = 0, ridge_drop: float | None = None) -> list[LevelResult]:
+                 accelerate: bool = False, ridge: int = 0, ridge_drop: float = RIDGE_DROP) -> list[LevelResult]:
     """Search the balls ``{||z||_p <= r}`` for ``r`` in ``radii`` (k-section: all of them in the same batches)
     for failing initial states; one :class:`LevelResult` per radius, in ascending order of radius.
 
@@ -201,7 +204,7 @@ def attack_radii(objective, radii, p: float, rng: np.random.Generator, *, restar
     loss still accelerates is then extended only where the climb, kept up, would reach the failure threshold within
     another ``steps`` (see :func:`_accelerating`).
 
-    ``ridge``: where a boundary step lost more than ``ridge_drop`` (default :data:`RIDGE_DROP`) of a start's best
+    ``ridge``: where a boundary step lost more than ``ridge_drop`` (:data:`RIDGE_DROP` unless given) of a start's best
     loss (the gradient at a thin ridge of the loss points across it, and the step to the sphere jumps far past it:
     measured on the survival criterion, where the excursion at one step overshoots a box face in a narrow window of
     directions, and on the narrow failing cone, whose loss is a ridge a few hundredths of a radian wide),
@@ -217,7 +220,7 @@ def attack_radii(objective, radii, p: float, rng: np.random.Generator, *, restar
     cfg = _Settings(restarts=restarts, steps=steps, update=update, alpha=alpha, patience=patience,
                     stall_rtol=stall_rtol, move_tol=move_tol, probes=probes, stop_on_failure=stop_on_failure,
                     line_points=line_points, extend=extend, accelerate=accelerate, ridge=ridge,
-                    ridge_drop=RIDGE_DROP if ridge_drop is None else float(ridge_drop))
+                    ridge_drop=float(ridge_drop))
     st, P, Pg = _Attack.start(objective, radii, parse_norm(p), rng, cfg, warm_starts)
     if P is not None and not st.probe(P, Pg):
         return st.results()
@@ -245,12 +248,7 @@ class _Settings:
     extend: int
     accelerate: bool
     ridge: int = 0
-    ridge_drop: float = 0.02
-
-
-#: A boundary step that loses more than this share of the start's best loss has jumped across a ridge (see
-#: ``attack_radii``'s ``ridge`` and ``ridge_drop``).
-RIDGE_DROP = 0.02
+    ridge_drop: float = RIDGE_DROP
 
 
 @dataclass

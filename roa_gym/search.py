@@ -21,7 +21,7 @@ from typing import Any
 
 import numpy as np
 
-from roa_gym.attack import attack_radii, sample_ball, to_sphere
+from roa_gym.attack import RIDGE_DROP, attack_radii, sample_ball, to_sphere
 from roa_gym.closed_loop import ClosedLoop, resolve_grad
 from roa_gym.config import AttackConfig
 from roa_gym.criteria import explain_equilibrium_failure, inner_radius, make_criterion
@@ -359,7 +359,7 @@ R_MAX_LIMIT = 1e150
 #: with 12 points at 0.87x their rollouts (4 points, down to r/16 only: 3 seeds again); at 0.5, one seed (1.019); at
 #: 0.02 the smooth cubic loops' ordinary overshoots set it off too (n = 20: up to 1.6x the rollouts, same radii).
 RIDGE_POINTS = 12
-RIDGE_DROP_SURVIVAL = 0.02
+RIDGE_DROP_SURVIVAL = RIDGE_DROP
 RIDGE_POINTS_OTHER = 6
 RIDGE_DROP_OTHER = 0.3
 

@@ -28,23 +28,22 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
-from _results import machine_meta, write_results  # noqa: E402
+from _results import machine_meta, search_constants, write_results  # noqa: E402
 
-from roa_gym import estimate_roa, search  # noqa: E402
+from roa_gym import estimate_roa  # noqa: E402
 from roa_gym.systems import yin_pendulum_loop  # noqa: E402
 from roa_gym.systems.hard import narrow_cone_loop, narrow_cone_truth  # noqa: E402
 
-VARIANTS = {"none": {"line_points": 0}, "line": {}, "line, no ridge": {}, "probes x2": {"line_points": 0, "probes": 64}}
+#: Each variant: its estimate_roa settings, and the roa_gym.search constants it changes (no setting reaches them).
+VARIANTS = {"none": ({"line_points": 0}, {}), "line": ({}, {}), "line, no ridge": ({}, {"RIDGE_POINTS_OTHER": 0}),
+            "probes x2": ({"line_points": 0, "probes": 64}, {})}
 
 
 def estimate(variant: str, loop, **kw):
-    """One estimate of a variant (``line, no ridge``: the ridge search's points set to 0 for it alone)."""
-    ridge = search.RIDGE_POINTS_OTHER
-    search.RIDGE_POINTS_OTHER = 0 if variant == "line, no ridge" else ridge
-    try:
-        return estimate_roa(loop, **VARIANTS[variant], **kw)
-    finally:
-        search.RIDGE_POINTS_OTHER = ridge
+    """One estimate of a variant."""
+    settings, constants = VARIANTS[variant]
+    with search_constants(**constants):
+        return estimate_roa(loop, **settings, **kw)
 OUT = Path(__file__).resolve().parents[1] / "results" / "attack_candidates"
 
 

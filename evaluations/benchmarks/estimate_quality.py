@@ -59,9 +59,8 @@ from pathlib import Path  # noqa: E402
 
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
-from _results import machine_meta, write_results  # noqa: E402
+from _results import machine_meta, search_constants, write_results  # noqa: E402
 
-from roa_gym import search  # noqa: E402
 from roa_gym.search import estimate_roa  # noqa: E402
 from roa_gym.specs import wrap_angle  # noqa: E402
 from roa_gym.systems import hard  # noqa: E402
@@ -113,15 +112,11 @@ def run_attack(loop, attack: str, *, p, C, T: int, delta: float, grad: str | Non
     """One estimate; what the tables need from it (``criterion``: the criterion's settings, default terminal)."""
     kw = dict(PAPER) if attack == "paper" else {"grad": grad, **NEW_SEARCH}
     kw.update(criterion)
-    ridge = search.RIDGE_POINTS_OTHER
-    if attack == "paper":  # the published attack has no ridge search (survival's is not a setting: it keeps its own)
-        search.RIDGE_POINTS_OTHER = 0
-    try:
+    # the published attack has no ridge search (survival's is not a setting: it keeps its own)
+    with search_constants(**({"RIDGE_POINTS_OTHER": 0} if attack == "paper" else {})):
         t0 = time.perf_counter()
         est = estimate_roa(loop, p=p, C=C, horizon=T, delta=delta, seed=seed, **kw)
         wall = time.perf_counter() - t0
-    finally:
-        search.RIDGE_POINTS_OTHER = ridge
     inv_eq = est.invariant_steps / T
     return {"attack": attack, "grad": est.grad, "seed": seed, "r_hat": est.radius, "r_lo": est.r_lo, "r_hi": est.r_hi,
             "at_cap": est.at_cap, "n_rollouts": est.n_rollouts, "invariant_rollout_equiv": inv_eq,
