@@ -69,6 +69,9 @@ class AttackConfig:
         update: ``"boundary"`` or ``"pgd"``.
         restarts, steps, patience, probes, ray_points, line_points: the attack's budget per level
             (see :func:`roa_gym.search.estimate_roa`).
+        ridge_points: the ridge search's points per start and iteration, where a boundary step jumped across a thin
+            ridge of the loss (None: the criterion's, :data:`roa_gym.search.RIDGE_POINTS` under ``survival`` and
+            :data:`roa_gym.search.RIDGE_POINTS_OTHER` otherwise; 0: no ridge search, as the paper's attack).
         rtol: the bracket's relative tolerance, 0 < rtol < 1.
         eps: the finite-difference step (C-coordinates).
         alpha: the pgd step as a fraction of r.
@@ -124,6 +127,7 @@ class AttackConfig:
     probes: int = 32
     ray_points: int = 0
     line_points: int = 4
+    ridge_points: int | None = None
     tail_from: int | None = None
     r_max: float | None = None
     n_check: int = 1000
@@ -173,8 +177,9 @@ class AttackConfig:
             if not isinstance(v, (bool, np.bool_)):
                 raise ConfigError(f"expected {k} true or false, actual value: {v!r}")
             set_(self, k, bool(v))
-        if self.check_budget is not None:
-            set_(self, "check_budget", _int_setting(self.check_budget, "check_budget"))
+        for k in ("check_budget", "ridge_points"):
+            if getattr(self, k) is not None:
+                set_(self, k, _int_setting(getattr(self, k), k))
         set_(self, "rtol", _positive(self.rtol, "rtol", 1.0))
         for k in ("eps", "alpha"):
             set_(self, k, _positive(getattr(self, k), k))
@@ -299,14 +304,14 @@ BUDGETS = ("adaptive", "full")
 BISECTIONS = ("skewed", "plain")
 #: The least value of each integer setting (checked when a config is built; the CLI's flags check the same).
 INT_AT_LEAST: dict[str, int] = {"horizon": 1, "restarts": 0, "steps": 0, "patience": 1, "probes": 0, "ray_points": 0,
-                                "line_points": 0, "tail_from": 1, "n_check": 0, "check_budget": 0, "seed": 0,
-                                "max_levels": 1, "settle_steps": 1}
+                                "line_points": 0, "ridge_points": 0, "tail_from": 1, "n_check": 0, "check_budget": 0,
+                                "seed": 0, "max_levels": 1, "settle_steps": 1}
 #: The largest value of the integer settings that set a run's cost (a cost guard, checked when a config is built:
 #: ``--horizon 1e9`` or ``restarts = 1e9`` ran for hours with no word). Each is 100x or more above any shipped use.
 INT_AT_MOST: dict[str, int] = {"horizon": MAX_HORIZON, "restarts": 10_000, "steps": 10_000, "patience": 10_000,
                                "probes": 100_000, "ray_points": 100_000, "line_points": 100_000,
-                               "n_check": 10_000_000, "check_budget": 10_000_000, "max_levels": 1_000,
-                               "seed": 2**32 - 1, "episodes": 100_000, "n_envs": 10_000}
+                               "ridge_points": 100_000, "n_check": 10_000_000, "check_budget": 10_000_000,
+                               "max_levels": 1_000, "seed": 2**32 - 1, "episodes": 100_000, "n_envs": 10_000}
 
 
 def _int_setting(v: Any, key: str, name: str | None = None) -> int:
@@ -327,7 +332,8 @@ def _at_most(v: int, name: str) -> None:
 
 #: The speed settings' values that reproduce the search from before they existed (full budget, bisection, no
 #: acceleration): a key text leaves them out, so rows computed then keep their keys.
-_LEGACY_SEARCH = {"budget": "full", "ksection": 1, "accelerate": False, "bisection": "skewed", "warm_levels": True}
+_LEGACY_SEARCH = {"budget": "full", "ksection": 1, "accelerate": False, "bisection": "skewed", "warm_levels": True,
+                  "ridge_points": None}
 
 
 def _safe_box(v: Any) -> Any:
@@ -428,6 +434,8 @@ HELP: dict[str, str] = {
     "probes": "random points rolled out per level before the gradient steps",
     "ray_points": "after a failing level, points along the counterexample's ray (0: skip)",
     "line_points": "points uphill along the sphere where the update is stuck (0: skip)",
+    "ridge_points": "points along the sphere where a boundary step jumped across a thin ridge of the loss (default: "
+                    "12 under survival, 6 otherwise; 0: skip)",
     "tail_from": "tail: from step T0 on (default ceil(T/2))",
     "r_max": "the cap on the radius (default: the largest ball inside the spec's box)",
     "n_check": "sampling-check states (0: skip)",

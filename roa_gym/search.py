@@ -350,7 +350,8 @@ ISOLATED = 1e-4
 #: 1.8e308) and the sphere's points collapse to x_e (measured: ``r_max=1e200`` returned radius 1e200, r_hi = inf).
 R_MAX_LIMIT = 1e150
 
-#: The attack's ridge search, where the boundary update jumps across a thin ridge of the loss (attack_radii's
+#: The attack's ridge search (the defaults of AttackConfig's ``ridge_points``, and the drops that start it), where the
+#: boundary update jumps across a thin ridge of the loss (attack_radii's
 #: ``ridge``: points per start and iteration, at steps r/2 ... r/2^points along the sphere; ``ridge_drop``: the share
 #: of a start's best loss a boundary step must lose for it to take over). Survival: 12 points and 0.02 (the thin
 #: arcs' windows are 2e-3 rad wide, and the max-type loss jumps at their box faces). The other criteria: 6 points and
@@ -417,6 +418,10 @@ def estimate_roa(
         line_points: where the update is stuck at a point of the sphere that does not fail, roll out this
             many points uphill along the sphere from it (tangent to the gradient, steps r/4^j) and move to
             the best (0 to skip).
+        ridge_points: where a boundary step lost much of a start's best loss (it jumped across a thin ridge of the
+            loss), the start goes back to its best point and climbs by the best of this many points along the sphere
+            (None: the criterion's, :data:`RIDGE_POINTS` under ``survival``, :data:`RIDGE_POINTS_OTHER` otherwise;
+            0 to skip).
         tail_from: if set, the tail loss ``max_{t >= tail_from} ||d(x_t, x_e)||^2`` (criterion ``tail``).
         criterion, settle_steps, safe_box: the failure criterion and its parameters (:mod:`roa_gym.criteria`):
             ``"terminal"`` (default), ``"settle"``, ``"tail"`` or ``"survival"``.
@@ -608,8 +613,11 @@ class ROASearch:
         self.obj = Objective(loop, self.C, cfg.horizon, cfg.delta, grad=cfg.grad, eps=cfg.eps, criterion=self.criterion)
         self.obj.track(cfg.p)
         #: the attack's ridge search (attack_radii's ``ridge``), and the loss drop that starts it (``ridge_drop``)
-        self.ridge_points, self.ridge_drop = ((RIDGE_POINTS, RIDGE_DROP_SURVIVAL) if self.criterion.name == "survival"
-                                              else (RIDGE_POINTS_OTHER, RIDGE_DROP_OTHER))
+        #: (AttackConfig's ``ridge_points``, None: the criterion's)
+        survival = self.criterion.name == "survival"
+        self.ridge_points = cfg.ridge_points if cfg.ridge_points is not None else (
+            RIDGE_POINTS if survival else RIDGE_POINTS_OTHER)
+        self.ridge_drop = RIDGE_DROP_SURVIVAL if survival else RIDGE_DROP_OTHER
         #: rollouts per start and gradient step (finite differences perturb each coordinate)
         self.rows_per_start = {"autodiff": 1, "fd-forward": spec.n + 1, "fd-central": 2 * spec.n + 1}[cfg.grad]
         # a configured budget of at most CHEAP_RESTARTS_MAX restarts is already cheap: the cheap levels would save

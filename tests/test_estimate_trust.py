@@ -135,14 +135,16 @@ def test_the_ridge_search_finds_the_narrow_cone_that_the_boundary_update_jumps_p
 
 def test_the_narrow_cone_is_found_where_the_probes_missed_it():
     """Seed 8: a failing fixed point in the cone's direction (norm 0.603) sets the first level at 0.48, below the
-    cone, and no probe of the later levels lands in it. Without the ridge search under the terminal criterion this
-    estimate ended at 1.116 x the truth (no flag); with it, within 1% and flagged ``attack-cycled``."""
+    cone, and no probe of the later levels lands in it. Without the ridge search (``ridge_points=0``) the estimate
+    ends at 1.116 x the truth with no flag; with the default, within 1% and flagged ``attack-cycled``."""
     from roa_gym.systems.hard import narrow_cone_loop, narrow_cone_truth
 
-    truth = narrow_cone_truth(width=0.02)
-    est = estimate_roa(narrow_cone_loop(width=0.02), C=np.eye(2), seed=8)
+    truth, loop = narrow_cone_truth(width=0.02), narrow_cone_loop(width=0.02)
+    est = estimate_roa(loop, C=np.eye(2), seed=8)
     assert 0.99 * truth <= est.radius <= 1.005 * truth
     assert "attack-cycled" in est.flags
+    off = estimate_roa(loop, C=np.eye(2), seed=8, ridge_points=0)
+    assert off.radius > 1.1 * truth and "attack-cycled" not in off.flags
 
 
 # ---- invariant sets ---------------------------------------------------------------------------

@@ -258,6 +258,9 @@ def test_speed_settings_are_checked_and_legacy_keys_unchanged():
     assert default.endswith(";budget=adaptive;accelerate=true") and default.replace(
         ";budget=adaptive;accelerate=true", "") == legacy
     assert "budget=adaptive" not in AttackConfig(budget="full").key_text()
+    # the ridge search's default (the criterion's) keeps the keys; a count given is in them
+    off = AttackConfig(ridge_points=0).key_text()
+    assert "ridge_points" not in default and ";ridge_points=0;" in off and off.replace("ridge_points=0;", "") == default
 
 
 @pytest.mark.slow

@@ -229,6 +229,7 @@ BAD = [
     (dict(max_levels=0), "expected max_levels >= 1 (an integer), actual value: 0"),
     (dict(check_budget=-1), "expected check_budget >= 0 (an integer), actual value: -1"),
     (dict(line_points=True), "expected line_points >= 0 (an integer), actual value: True"),
+    (dict(ridge_points=-1), "expected ridge_points >= 0 (an integer), actual value: -1"),
     (dict(invariant="yes"), "expected invariant 'auto', True, False or a dict"),
 ]
 

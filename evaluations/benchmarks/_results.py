@@ -1,5 +1,4 @@
-"""What every benchmark script here writes: ``NAME.json`` (meta + results) and ``NAME.md`` side by side; and
-:func:`search_constants`, for variants of the search's defaults that no setting reaches.
+"""What every benchmark script here writes: ``NAME.json`` (meta + results) and ``NAME.md`` side by side.
 
 Imported by the scripts of this folder (run as ``python evaluations/benchmarks/SCRIPT.py``, which puts
 this folder on ``sys.path``).
@@ -11,8 +10,6 @@ import json
 import os
 import platform
 import time
-from collections.abc import Iterator
-from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
@@ -36,19 +33,3 @@ def write_results(out: str | Path, payload: dict[str, Any], md: str) -> str:
     out.with_suffix(".json").write_text(json.dumps(payload, indent=2) + "\n")
     out.with_suffix(".md").write_text(md if md.endswith("\n") else md + "\n")
     return md
-
-
-@contextmanager
-def search_constants(**values: Any) -> Iterator[None]:
-    """``roa_gym.search``'s module constants set to ``values`` inside the block (a variant of the defaults that no
-    setting reaches, e.g. ``RIDGE_POINTS_OTHER=0``: no ridge search outside survival), restored afterwards."""
-    from roa_gym import search
-
-    saved = {k: getattr(search, k) for k in values}
-    try:
-        for k, v in values.items():
-            setattr(search, k, v)
-        yield
-    finally:
-        for k, v in saved.items():
-            setattr(search, k, v)

@@ -7,7 +7,7 @@ seeds, and on Yin (T = 500, C = I, l2 and linf) for the cost, side by side in on
 - ``line``: the defaults (``line_points=4``: once per point where the boundary update is stuck, 4 points
   uphill along the sphere; and the ridge search where a boundary step lost more than
   ``roa_gym.search.RIDGE_DROP_OTHER`` of a start's best loss);
-- ``line, no ridge``: the defaults with the ridge search off (``roa_gym.search.RIDGE_POINTS_OTHER = 0``);
+- ``line, no ridge``: the defaults with the ridge search off (``ridge_points=0``);
 - ``probes x2``: no line search, 64 probes per level instead of 32.
 
 Writes ``evaluations/results/attack_candidates.{json,md}``::
@@ -28,22 +28,22 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
-from _results import machine_meta, search_constants, write_results  # noqa: E402
+from _results import machine_meta, write_results  # noqa: E402
 
 from roa_gym import estimate_roa  # noqa: E402
 from roa_gym.systems import yin_pendulum_loop  # noqa: E402
 from roa_gym.systems.hard import narrow_cone_loop, narrow_cone_truth  # noqa: E402
 
-#: Each variant: its estimate_roa settings, and the roa_gym.search constants it changes (no setting reaches them).
-VARIANTS = {"none": ({"line_points": 0}, {}), "line": ({}, {}), "line, no ridge": ({}, {"RIDGE_POINTS_OTHER": 0}),
-            "probes x2": ({"line_points": 0, "probes": 64}, {})}
+#: Each variant's estimate_roa settings.
+VARIANTS = {"none": {"line_points": 0}, "line": {}, "line, no ridge": {"ridge_points": 0},
+            "probes x2": {"line_points": 0, "probes": 64}}
 
 
 def estimate(variant: str, loop, **kw):
     """One estimate of a variant."""
-    settings, constants = VARIANTS[variant]
-    with search_constants(**constants):
-        return estimate_roa(loop, **settings, **kw)
+    return estimate_roa(loop, **VARIANTS[variant], **kw)
+
+
 OUT = Path(__file__).resolve().parents[1] / "results" / "attack_candidates"
 
 

@@ -21,7 +21,7 @@ Attacks, each with ``estimate_roa``:
 
 - ``paper``: the attack as published, ``restarts=1, probes=0, n_check=0, invariant=False, check_budget=0,
   line_points=0, grad="fd-central"``, boundary update, on the torch loop (finite differences work on it as
-  on a black box), and no ridge search outside survival (``roa_gym.search.RIDGE_POINTS_OTHER = 0`` for it);
+  on a black box), and no ridge search outside survival (``ridge_points=0``);
   ``restarts=1`` is one random start per level *plus* the project's warm starts (the last counterexample
   and the previous level's best point), which the published attack does not have;
 - ``default``: estimate_roa's defaults with ``grad="autodiff"`` on the torch loop; for the zoo agents also
@@ -59,7 +59,7 @@ from pathlib import Path  # noqa: E402
 
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
-from _results import machine_meta, search_constants, write_results  # noqa: E402
+from _results import machine_meta, write_results  # noqa: E402
 
 from roa_gym.search import estimate_roa  # noqa: E402
 from roa_gym.specs import wrap_angle  # noqa: E402
@@ -112,11 +112,11 @@ def run_attack(loop, attack: str, *, p, C, T: int, delta: float, grad: str | Non
     """One estimate; what the tables need from it (``criterion``: the criterion's settings, default terminal)."""
     kw = dict(PAPER) if attack == "paper" else {"grad": grad, **NEW_SEARCH}
     kw.update(criterion)
-    # the published attack has no ridge search (survival's is not a setting: it keeps its own)
-    with search_constants(**({"RIDGE_POINTS_OTHER": 0} if attack == "paper" else {})):
-        t0 = time.perf_counter()
-        est = estimate_roa(loop, p=p, C=C, horizon=T, delta=delta, seed=seed, **kw)
-        wall = time.perf_counter() - t0
+    if attack == "paper" and criterion.get("criterion") != "survival":
+        kw["ridge_points"] = 0  # the published attack has no ridge search (under survival it keeps the default's)
+    t0 = time.perf_counter()
+    est = estimate_roa(loop, p=p, C=C, horizon=T, delta=delta, seed=seed, **kw)
+    wall = time.perf_counter() - t0
     inv_eq = est.invariant_steps / T
     return {"attack": attack, "grad": est.grad, "seed": seed, "r_hat": est.radius, "r_lo": est.r_lo, "r_hi": est.r_hi,
             "at_cap": est.at_cap, "n_rollouts": est.n_rollouts, "invariant_rollout_equiv": inv_eq,

@@ -3,7 +3,7 @@
 On two loops of :mod:`roa_gym.systems.thin_arc` (2-D with the thinnest cusp, w = 0.05; 6-D, w = 0.3), seeds 0..4,
 ``estimate_roa(loop, p=2, criterion="survival", safe_box=...)`` by autodiff with estimate_roa's defaults, under:
 
-- ``baseline``: neither the ridge search nor the step-0 rule (``roa_gym.search.RIDGE_POINTS = 0``, and the step-0
+- ``baseline``: neither the ridge search nor the step-0 rule (``ridge_points=0``, and the step-0
   term kept: the search's ``inner_radius`` answers 0);
 - ``step0``: the step-0 rule alone (the start's own excursion left out where the ball lies inside the safe box);
 - ``ridge``: the ridge search alone (``attack_radii``'s ``ridge``);
@@ -65,15 +65,14 @@ class SoftMaxLoop(TorchClosedLoop):
 
 def run(n: int, w: float, cand: str, seed: int) -> dict:
     inner = search.inner_radius
-    ridge = search.RIDGE_POINTS
     try:
-        if cand not in ("ridge", "shipped"):
-            search.RIDGE_POINTS = 0
-        if cand not in ("step0", "shipped", "softmax"):
+        if cand not in ("step0", "shipped", "softmax"):  # the step-0 rule has no setting: patched for the variants
             search.inner_radius = lambda *a: 0.0
         loop = thin_arc_loop(n, w=w)
         box = thin_arc_safe_box(n)
         kw = dict(p=2, criterion="survival", safe_box=box, seed=seed, grad="autodiff")
+        if cand not in ("ridge", "shipped"):
+            kw["ridge_points"] = 0
         if cand == "softmax":
             loop = SoftMaxLoop(loop.step, loop.spec)
         if cand == "probes256":
@@ -90,7 +89,7 @@ def run(n: int, w: float, cand: str, seed: int) -> dict:
             nr = est.n_rollouts
         return {"radius": est.radius, "n_rollouts": nr, "wall_s": time.perf_counter() - t0, "flags": list(est.flags)}
     finally:
-        search.inner_radius, search.RIDGE_POINTS = inner, ridge
+        search.inner_radius = inner
 
 
 def main() -> None:
