@@ -254,10 +254,22 @@ def _entry_agents(entry: dict, default_tasks: list, root: Path, path: Path) -> l
         return [(None if p in ("none", None) else p, list(tasks), group)]
     if "glob" not in entry:
         raise LeaderboardError(f"expected path = ... or glob = ... in agent entry {entry!r} of {str(path)!r}")
+    pattern = entry["glob"]
+    if not isinstance(pattern, str) or not pattern.strip():
+        raise LeaderboardError(f"expected glob to be a pattern of bundle folders (e.g. 'agents/*') in agent entry "
+                               f"{entry!r} of {str(path)!r}, actual value: {pattern!r}")
+    if Path(pattern).is_absolute():  # pathlib globs relative patterns only
+        anchor = Path(Path(pattern).anchor)
+        folders = sorted(anchor.glob(str(Path(pattern).relative_to(anchor))))
+    else:
+        folders = sorted(root.glob(pattern))
+    bundles = [f for f in folders if is_bundle(f)]
+    if not bundles:
+        raise LeaderboardError(f"expected glob {pattern!r} of {str(path)!r} to match agent bundle folders (each with "
+                               f"an agent.toml) under {str(root)!r}, actual: {len(folders)} match(es), none a "
+                               f"bundle; fix the pattern, or set root = ... in [suite] to the folder it is relative to")
     out = []
-    for folder in sorted(root.glob(entry["glob"])):
-        if not is_bundle(folder):
-            continue
+    for folder in bundles:
         card = load_bundle(folder, verify=False)
         if tasks is None:
             if card.task:

@@ -143,3 +143,22 @@ criterion = "survival"
 
     with pytest.raises(LeaderboardError, match="to be a list of task names"):
         load_suite(bad)
+
+
+def test_a_glob_finds_the_same_bundles_relative_or_absolute_and_one_that_finds_none_is_an_error(tmp_path):
+    """An absolute pattern (pathlib globs relative ones only) and a pattern that finds no bundle: a shipped suite copied
+    elsewhere found none under its new root, and ran without those agents, silently."""
+    from roa_gym.errors import LeaderboardError
+
+    def jobs(pattern: str, root: Path = ROOT) -> list[tuple[str, str]]:
+        f = tmp_path / "suite.toml"
+        f.write_text(f'[suite]\nroot = "{root.as_posix()}"\nleaderboard = "{tmp_path.as_posix()}/lb.csv"\n\n'
+                     f'[[agents]]\nglob = "{pattern}"\n')
+        return sorted((j.agent, j.task) for j in load_suite(f).jobs)
+
+    relative = jobs("agents/sac-inverted*")
+    assert relative and {t for _, t in relative} == {"invertedpendulum-v5", "inverteddoublependulum-v5"}
+    assert jobs((ROOT / "agents").as_posix() + "/sac-inverted*") == relative
+    with pytest.raises(LeaderboardError, match=r"expected glob 'agents/sac-inverted\*' .* to match agent bundle "
+                                               r"folders .* actual: 0 match\(es\).*set root = "):
+        jobs("agents/sac-inverted*", root=tmp_path)
