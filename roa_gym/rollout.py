@@ -60,7 +60,9 @@ Example:
 
 from __future__ import annotations
 
+import contextlib
 import copy
+import logging
 import math
 import os
 import sys
@@ -79,7 +81,9 @@ from roa_gym.policies import load_policy
 from roa_gym.specs import StateSpec, get_spec
 from roa_gym.wrappers import step_neutral
 
-__all__ = ["GymClosedLoop", "PolicyLoader", "Rollout", "lift_time_limits"]
+__all__ = ["GymClosedLoop", "PolicyLoader", "Rollout", "lift_time_limits", "mujoco_warnings_logged"]
+
+log = logging.getLogger(__name__)
 
 
 # ---- results ----------------------------------------------------------------------------------------
@@ -193,6 +197,27 @@ def _divergence_errors() -> tuple[type[BaseException], ...]:
         except ImportError:  # pragma: no cover
             pass
     return tuple(errs)
+
+
+@contextlib.contextmanager
+def mujoco_warnings_logged():
+    """Within: MuJoCo's warnings go to this module's logger at DEBUG, not to stdout and a ``MUJOCO_LOG.TXT`` in the
+    working folder (MuJoCo's default). In an ROA search they are expected: a start outside the ROA blows up, and the
+    rollout counts it as diverged by MuJoCo's warning counters (see :func:`_instability_probe`), which count with any
+    handler. A handler the application installed (``mujoco.set_mju_user_warning``) is left in place."""
+    mujoco = sys.modules.get("mujoco")
+    if mujoco is None or not hasattr(mujoco, "set_mju_user_warning") or mujoco.get_mju_user_warning() is not None:
+        yield
+        return
+    mujoco.set_mju_user_warning(_log_mujoco_warning)
+    try:
+        yield
+    finally:
+        mujoco.set_mju_user_warning(None)
+
+
+def _log_mujoco_warning(msg: str) -> None:
+    log.debug("MuJoCo: %s", msg)
 
 
 def _instability_probe(env: Any) -> Callable[[], bool] | None:
@@ -319,8 +344,9 @@ class _EnvPool:
         :class:`~roa_gym.criteria.Criterion` (the running max of its per-state loss from its first step on).
         """
         r0 = render_seconds()
-        parts = [self._run_chunk(x0[s:s + self.n_envs], horizon, tail_from=tail_from, record=record,
-                                 row0=row0 + s) for s in range(0, x0.shape[0], self.n_envs)]
+        with mujoco_warnings_logged():
+            parts = [self._run_chunk(x0[s:s + self.n_envs], horizon, tail_from=tail_from, record=record,
+                                     row0=row0 + s) for s in range(0, x0.shape[0], self.n_envs)]
         self.render_s += render_seconds() - r0
         return _concat(parts)
 

@@ -239,13 +239,20 @@ def test_divergence_freezes_and_fails():
     assert out.failed.tolist() == [True, False] and out.loss[0] == FAIL_LOSS
 
 
-def test_mujoco_silent_reset_after_blow_up_is_divergence():
-    """MuJoCo resets the data to qpos0 after an unstable step (the state then looks upright); it must fail."""
+def test_mujoco_silent_reset_after_blow_up_is_divergence(tmp_path, monkeypatch, caplog, capfd):
+    """MuJoCo resets the data to qpos0 after an unstable step (the state then looks upright); it must fail. Its
+    warning goes to the log at DEBUG: not to stdout, nor to a MUJOCO_LOG.TXT in the user's working folder."""
+    import logging
+
     from roa_gym.tasks import load_task
 
+    monkeypatch.chdir(tmp_path)
     loop = GymClosedLoop(load_task("invertedpendulum-v5"), InvertedPendulumLQR(), n_envs=2)
     x0 = np.array([[0.0, 0.0, 0.0, 1e9], [0.0, 0.05, 0.0, 0.0]])
-    ro = loop.rollout(x0, 20, return_trajectories=True)
+    with caplog.at_level(logging.DEBUG, logger="roa_gym.rollout"):
+        ro = loop.rollout(x0, 20, return_trajectories=True)
+    assert not (tmp_path / "MUJOCO_LOG.TXT").exists() and "unstable" not in capfd.readouterr().out
+    assert any("simulation is unstable" in r.getMessage() for r in caplog.records)
     assert ro.diverged.tolist() == [True, False] and ro.steps.tolist() == [1, 20]
     assert np.all(ro.states[0] == ro.states[0, 0])  # frozen at x0, not at the reset pose
     out = loop.simulate(x0, 20, delta=0.25)
