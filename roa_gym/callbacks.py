@@ -11,9 +11,9 @@ by the tensorboard output format), and like ``EvalCallback`` it runs ``callback_
 improves and ``callback_after_eval`` after every evaluation. Each estimate warm-starts from the previous one:
 ``estimate_roa(warm_start=previous)``
 attacks the previous bracket's radii first and starts from its counterexample and best point. Measured
-in ``evaluations/benchmarks/callback_warm_start.py`` (SAC on pendulum-yin-state, 8 calls): 0.31x the
-rollouts of cold estimates at the same radii; the one call where the radius jumped (0 -> 1.08) cost
-1.8x cold, since the search climbs from the stale bracket.
+in ``evaluations/benchmarks/callback_warm_start.py`` (SAC on pendulum-yin-state, 8 calls): once the policy
+holds the pendulum, 0.79-0.85x the rollouts of cold estimates, at radii within rtol; the call where the radius
+first jumped (0 -> 1.1) cost the same as cold; while x_e itself fails, both stop after 5 rollouts.
 
 Gradients: ``grad="auto"`` (default) uses ``"autodiff"`` when the task has a torch closed loop and
 the actor is differentiable (SB3 SAC/TD3/DDPG actors on state observations), and ``"fd-forward"``
