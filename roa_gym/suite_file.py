@@ -258,16 +258,15 @@ def _entry_agents(entry: dict, default_tasks: list, root: Path, path: Path) -> l
     if not isinstance(pattern, str) or not pattern.strip():
         raise LeaderboardError(f"expected glob to be a pattern of bundle folders (e.g. 'agents/*') in agent entry "
                                f"{entry!r} of {str(path)!r}, actual value: {pattern!r}")
-    if Path(pattern).is_absolute():  # pathlib globs relative patterns only
-        anchor = Path(Path(pattern).anchor)
-        folders = sorted(anchor.glob(str(Path(pattern).relative_to(anchor))))
-    else:
-        folders = sorted(root.glob(pattern))
+    absolute = Path(pattern).is_absolute()  # pathlib globs relative patterns only: an absolute one from its anchor
+    base = Path(Path(pattern).anchor) if absolute else root
+    folders = sorted(base.glob(str(Path(pattern).relative_to(base)) if absolute else pattern))
     bundles = [f for f in folders if is_bundle(f)]
     if not bundles:
+        fix = "fix the pattern" + ("" if absolute else ", or set root = ... in [suite] to the folder it is relative to")
         raise LeaderboardError(f"expected glob {pattern!r} of {str(path)!r} to match agent bundle folders (each with "
-                               f"an agent.toml) under {str(root)!r}, actual: {len(folders)} match(es), none a "
-                               f"bundle; fix the pattern, or set root = ... in [suite] to the folder it is relative to")
+                               f"an agent.toml){'' if absolute else f' under {str(root)!r}'}, actual: {len(folders)} "
+                               f"match(es), none a bundle; {fix}")
     out = []
     for folder in bundles:
         card = load_bundle(folder, verify=False)

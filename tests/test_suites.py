@@ -162,3 +162,6 @@ def test_a_glob_finds_the_same_bundles_relative_or_absolute_and_one_that_finds_n
     with pytest.raises(LeaderboardError, match=r"expected glob 'agents/sac-inverted\*' .* to match agent bundle "
                                                r"folders .* actual: 0 match\(es\).*set root = "):
         jobs("agents/sac-inverted*", root=tmp_path)
+    with pytest.raises(LeaderboardError, match=r"to match agent bundle folders \(each with an agent.toml\), actual: 0 "
+                                               r"match\(es\), none a bundle; fix the pattern$"):
+        jobs(tmp_path.as_posix() + "/nothing*")
