@@ -32,7 +32,7 @@ FILES = {
     "quality": "estimate_quality.md", "thin_arc": "estimate_quality_thin_arc.md",
     "cubic": "cubic_scaling.md", "search_speed": "search_speed.md",
     "criteria": "criteria.md", "agents": "agents.md", "rollout": "rollout_batching.md", "render": "render_cost.md",
-    "render_batching": "render_batching.md",
+    "render_batching": "render_batching.md", "seed_spread": "seed_spread.md",
     "callback": "callback_warm_start.md", "suite_ray": "suite_ray.md", "rollout_backends": "rollout_backends.md",
     "step_floor": "step_floor.md", "pixel_agent_wall": "pixel_agent_wall.md", "scaling_model": "scaling_model.md",
     "reliability": "reliability.md", "frame_resolution": "frame_resolution.md",
@@ -42,7 +42,7 @@ FILES = {
 PAGES = {
     "paper.md": ["paper"],
     "estimate-quality.md": ["quality", "thin_arc", "cubic", "search_speed"],
-    "leaderboards.md": ["leaderboard", "zoo_mujoco", "criteria"],
+    "leaderboards.md": ["leaderboard", "zoo_mujoco", "criteria", "seed_spread"],
     "agents.md": ["agents", "frame_resolution", "read_error_budget"],
     "performance.md": ["rollout", "step_floor", "render", "render_batching", "callback", "suite_ray",
                        "rollout_backends", "pixel_agent_wall", "scaling_model"],
