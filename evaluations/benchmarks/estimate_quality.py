@@ -1,6 +1,6 @@
 """Estimate quality: r_hat against a known truth, the paper's attack beside estimate_roa's defaults, same run.
 
-Cases (C = I throughout):
+Cases (C = I throughout but for the zoo A2C linf row):
 
 - three thin failing arcs of ``roa_gym.systems.thin_arc`` (2-D, 4-D, 6-D) under ``criterion="survival"``: a fast
   start overshoots the box face at the first step in a narrow window of directions; truth by a 1-D maximisation
@@ -15,7 +15,11 @@ Cases (C = I throughout):
 - the rl-zoo Pendulum-v1 agents (SAC, PPO, A2C) at T = 60, 100, 200, delta = 0.1, l2; the truth is an
   upper bound: the smaller of the saddle fixed point's norm (where the saturated torque no longer holds
   gravity: the root of 15 sin(theta) + 3 u(theta, 0) in the torch loop's one-step map) and a dense polar
-  grid of the torch loop inside radius 0.45 ("grid").
+  grid of the torch loop inside radius 0.45 ("grid");
+- the zoo A2C agent's leaderboard row in linf (``zoo-a2c-linf``: T = 60, delta = 0.05, the spec's C, as the
+  zoo-pendulum suite runs it), seeds 0..4: its failing set near the linf sphere's corners is a thin band (the
+  corner fails at r = 0.0809-0.0810 and not just above), where single seeds closed 8-46% above the best; the truth
+  is an upper bound, the smaller of a polar scan along squares and a fine scan of the four corner rays.
 
 Attacks, each with ``estimate_roa``:
 
@@ -187,6 +191,25 @@ def zoo_grid(loop, T: int, delta: float) -> float:
         return loop.simulate(x, T, delta=delta).failed
 
     return hard.polar_scan_radius(fails, ZOO_GRID_R, n_rays=720, h=0.005, tol=1e-4, chunk=100_000)
+
+
+def zoo_linf_truth(loop, scale, T: int, delta: float) -> tuple[float, str]:
+    """An upper bound on a 2-D zoo loop's linf radius in C = diag(scale): the smaller of a polar scan along squares
+    (2000 rays, step 0.002 to 0.2, refined to 1e-5) and a scan of the four corner rays (step 1e-6 on [0.05, 0.1])."""
+    c, xe = np.asarray(scale, float), np.asarray(loop.spec.xe, float)
+
+    def fails(z):
+        return loop.simulate(xe + z / c, T, delta=delta).failed
+
+    polar = hard.polar_scan_radius(fails, 0.2, n_rays=2000, h=0.002, tol=1e-5, p=math.inf, chunk=100_000)
+    r = np.arange(0.05, 0.1, 1e-6)
+    corners = []
+    for sx, sy in ((1, 1), (1, -1), (-1, 1), (-1, -1)):
+        f = fails(np.stack([sx * r, sy * r], 1))
+        corners.append(float(r[np.argmax(f)]) if f.any() else math.inf)
+    how = (f"min(polar scan along squares {polar:.6f}: 2000 rays, step 0.002 to 0.2, refined to 1e-5; corner rays "
+           f"{', '.join(f'{v:.6f}' for v in corners)}: step 1e-6 on [0.05, 0.1]): an upper bound")
+    return min(polar, *corners), how
 
 
 # ---- the benchmark ----------------------------------------------------------------------------------------
@@ -371,6 +394,33 @@ class Bench:
                 if gl is not None:
                     gl.close()
 
+    def zoo_linf_cases(self) -> None:
+        from roa_gym import load_policy, load_task
+        from roa_gym.rollout import GymClosedLoop
+
+        name = "zoo-a2c-linf"
+        if not self.selected(name, "zoo"):
+            return
+        task = load_task("pendulum-v1")
+        policy = load_policy("agents/rl-zoo/a2c/Pendulum-v1_1")
+        tl = task.torch_loop(policy)
+        gl = None if self.args.quick else GymClosedLoop(task, policy, n_envs=64)
+        T, dl, C = 60, 0.05, np.diag(task.spec.scale)
+        t0 = time.perf_counter()
+        tr, how = zoo_linf_truth(tl, task.spec.scale, T, dl)
+        self.truth(case=name, note=f"T={T}", truth=tr, how=how, wall_s=time.perf_counter() - t0, T=T, delta=dl,
+                   p="inf")
+        try:
+            for attack, grad, kind in self.attacks(extra_fd_loop=gl):
+                for seed in THIN_SEEDS if attack == "default" else (0,):
+                    case = {"case": name, "note": f"T={T} seed {seed}", "group": "zoo", "p": "inf", "T": T,
+                            "delta": dl, "truth": tr, "loop": kind}
+                    self.record(case, run_attack(gl if kind == "gym" else tl, attack, p="inf", C=C, T=T, delta=dl,
+                                                 grad=grad, seed=seed))
+        finally:
+            if gl is not None:
+                gl.close()
+
 
 def _jsonable(v):
     """Plain JSON values: numpy scalars to Python, infinities as "inf" / "-inf", NaN as None."""
@@ -439,7 +489,8 @@ def to_markdown(rows: list[dict], truths: list[dict], smooth: list[dict], meta: 
     lines = [
         "# Estimate quality: r_hat against known truths (roa_gym)",
         "",
-        f"Protocol: `estimate_roa` on each case, C = I; attacks side by side in one run: **paper** = the paper's "
+        f"Protocol: `estimate_roa` on each case, C = I (the zoo A2C linf row: the spec's C, as its leaderboard "
+        f"row); attacks side by side in one run: **paper** = the paper's "
         f"attack as published, on the torch loop: one random start per level and no warm starts between levels, "
         f"central differences, the boundary update, plain bisection (the midpoint), no probes, line search, ridge "
         f"search (outside survival), check or invariant-set search "
@@ -448,7 +499,8 @@ def to_markdown(rows: list[dict], truths: list[dict], smooth: list[dict], meta: 
         f"`grad=\"autodiff\"` on the torch loop, and for the zoo agents also `grad=\"fd-forward\"` on GymClosedLoop "
         f"(64 gymnasium copies). Seed 0 unless noted. A case **passes** when truth x {PASS_LO} <= r_hat <= "
         f"truth x {PASS_HI}. Zoo truths are upper bounds (min of the saddle fixed point's norm and a polar grid "
-        f"of the torch loop inside radius {ZOO_GRID_R}), so a zoo r_hat below 0.95 x truth is not necessarily wrong. "
+        f"of the torch loop inside radius {ZOO_GRID_R}; for the linf row, a polar scan and the corner rays), so a "
+        f"zoo r_hat below 0.95 x truth is not necessarily wrong. "
         + (f"roa_gym at commit {meta['commit']}" + (f" (uncommitted: {', '.join(meta['uncommitted'])})"
                                                      if meta.get("uncommitted") else "") + ". "
            if meta.get("commit") else "")
@@ -545,6 +597,7 @@ def main(argv=None) -> None:
     ap.add_argument("--only", nargs="+", default=None, metavar="NAME",
                     help="cases or groups to run: hard, thin-arc, yin, cubic, zoo, or a case name (narrow-cone, "
                          "saddle-manifold, reversed-vdp, island, thin-arc-2d, yin-l2, yin-linf, cubic-n10, zoo-sac, "
+                         "zoo-a2c-linf, "
                          "...)")
     ap.add_argument("--quick", action="store_true", help="cubic n <= 10, zoo T = 60 only, the default attack only")
     ap.add_argument("--cubic-seeds", type=int, nargs="+", default=[0, 1, 2],
@@ -570,6 +623,7 @@ def main(argv=None) -> None:
     bench.yin_cases()
     bench.cubic_cases()
     bench.zoo_cases()
+    bench.zoo_linf_cases()
     bench.meta["wall_s"] = time.perf_counter() - t0
     print(bench.write(final=True))
 
