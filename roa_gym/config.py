@@ -31,6 +31,9 @@ from roa_gym.errors import Error, check_keys
 from roa_gym.gradients import GRAD_MODES
 from roa_gym.specs import MAX_HORIZON, norm_label, parse_norm
 
+#: The update setting's values: ``"auto"`` resolves by the norm (:attr:`AttackConfig.effective_update`).
+UPDATE_CHOICES = ("auto", *UPDATES)
+
 
 class ConfigError(Error, ValueError):
     """An estimator setting is invalid or unknown."""
@@ -66,7 +69,12 @@ class AttackConfig:
         delta: the failure threshold (None: the spec's).
         grad: ``"autodiff"``, ``"fd-forward"``, ``"fd-central"``, or None (an evaluation picks autodiff where the
             task has a torch model and the policy is differentiable, else fd-forward).
-        update: ``"boundary"`` or ``"pgd"``.
+        update: ``"auto"`` (the default: ``"pgd"`` for the linf ball, ``"boundary"`` otherwise), ``"boundary"`` or
+            ``"pgd"``. On the linf ball the boundary update's step is ``r sign(g)``, a vertex of the cube, so a start
+            only ever visits vertices; a thin failing band beside a vertex (the zoo A2C agent's linf row) was missed on
+            4 of 5 seeds, and found on 5 of 5 by pgd's steps along the faces (``evaluations/benchmarks/
+            estimate_quality.py``, ``zoo-a2c-linf``). :attr:`effective_update` is the one it runs (an estimate's
+            ``update`` and a row's column say that one; so do key texts, so l1 and l2 rows keep their keys).
         restarts, steps, patience, probes, ray_points, line_points: the attack's budget per level
             (see :func:`roa_gym.search.estimate_roa`).
         ridge_points: the ridge search's points per start and iteration, where a boundary step jumped across a thin
@@ -117,7 +125,7 @@ class AttackConfig:
     horizon: int | None = None
     delta: float | None = None
     grad: str | None = "autodiff"
-    update: str = "boundary"
+    update: str = "auto"
     restarts: int = 4
     steps: int = 20
     rtol: float = 2e-3
@@ -156,8 +164,8 @@ class AttackConfig:
             set_(self, "delta", _positive(self.delta, "delta"))
         if self.grad is not None and self.grad not in GRAD_MODES:
             raise ConfigError(f"expected grad in {GRAD_MODES}, actual value: {self.grad!r}")
-        if self.update not in UPDATES:
-            raise ConfigError(f"expected update in {UPDATES}, actual value: {self.update!r}")
+        if self.update not in UPDATE_CHOICES:
+            raise ConfigError(f"expected update in {UPDATE_CHOICES}, actual value: {self.update!r}")
         for k in ("restarts", "steps", "patience", "probes", "ray_points", "line_points", "n_check", "seed",
                   "max_levels"):
             set_(self, k, _int_setting(getattr(self, k), k))
@@ -250,6 +258,13 @@ class AttackConfig:
 
     # ---- views -----------------------------------------------------------------------------------
     @property
+    def effective_update(self) -> str:
+        """The update the attack runs: ``"auto"`` resolved by the norm (``"pgd"`` for linf, else ``"boundary"``)."""
+        if self.update != "auto":
+            return self.update
+        return "pgd" if math.isinf(self.p) else "boundary"
+
+    @property
     def norm_label(self) -> str:
         return norm_label(self.p)
 
@@ -285,6 +300,7 @@ class AttackConfig:
         """
         d = self.to_dict()
         d["check_budget"] = self.effective_check_budget
+        d["update"] = self.effective_update  # "auto" keys as what it runs: l1/l2 rows keep their keys
         skip = set(exclude)
         if self.criterion == ("tail" if self.tail_from is not None else "terminal"):
             skip.add("criterion")
@@ -424,7 +440,8 @@ HELP: dict[str, str] = {
     "horizon": "horizon T, at most 100000 (default: the task's)",
     "delta": "failure threshold on L_T (default: the task's)",
     "grad": "gradient mode (default: autodiff where a torch model exists, else fd-forward)",
-    "update": "the attack's update: boundary (closed-form step to the sphere) or pgd",
+    "update": "the attack's update: auto (default: pgd for the linf ball, boundary otherwise), boundary (closed-form "
+              "step to the sphere) or pgd",
     "restarts": "random starts per level, beside the warm starts",
     "steps": "gradient steps per level",
     "rtol": "relative bracket tolerance: stop when r_hi - r_lo <= rtol r_hi",
@@ -458,7 +475,7 @@ HELP: dict[str, str] = {
     "warm_levels": "start each level from the last counterexample and best point: true or false",
 }
 #: The choices of the settings that take one of a few words (the CLI lists them).
-CHOICES: dict[str, tuple[str, ...]] = {"grad": GRAD_MODES, "update": UPDATES, "criterion": CRITERIA,
+CHOICES: dict[str, tuple[str, ...]] = {"grad": GRAD_MODES, "update": UPDATE_CHOICES, "criterion": CRITERIA,
                                        "budget": BUDGETS, "bisection": BISECTIONS}
 
 

@@ -143,7 +143,7 @@ def row_identity(*, agent: str, agent_sha256: str, task: str, task_sha256: str, 
     """
     return {"agent": agent, "agent_sha256": agent_sha256, "task": task, "task_sha256": task_sha256,
             "norm": config.norm_label, "scale": scale_label(scale), "T": config.horizon, "delta": config.delta,
-            "grad": config.grad, "update": config.update, "restarts": config.restarts, "steps": config.steps,
+            "grad": config.grad, "update": config.effective_update, "restarts": config.restarts, "steps": config.steps,
             "rtol": config.rtol, "eps": config.eps, "seed": config.seed, "episodes": episodes,
             "settings": config.key_text(exclude=ROW_FIELDS)}
 

@@ -62,6 +62,9 @@ def _setting(name: str) -> property:
     if name == "check_budget":
         return property(lambda self: self.config.effective_check_budget,
                         doc="The check's budget (AttackConfig.effective_check_budget: 4 n_check unless set).")
+    if name == "update":
+        return property(lambda self: self.config.effective_update,
+                        doc="The update the attack ran (AttackConfig.effective_update: 'auto' resolved by the norm).")
     return property(lambda self: getattr(self.config, name), doc=f"The config's ``{name}`` (AttackConfig.{name}).")
 
 
@@ -735,7 +738,7 @@ class ROASearch:
         lt = time.perf_counter()
         starts = self.level_starts()
         res_all = attack_radii(self.obj, radii, cfg.p, self.rng, restarts=cfg.restarts if b.full else
-                               min(cfg.restarts, 1), steps=cfg.steps, update=cfg.update, alpha=cfg.alpha,
+                               min(cfg.restarts, 1), steps=cfg.steps, update=cfg.effective_update, alpha=cfg.alpha,
                                warm_starts=starts if cfg.warm_levels else None, patience=cfg.patience,
                                probes=cfg.probes * (2 if s.cycles and self.criterion.name == "survival" else 1),
                                line_points=cfg.line_points, extend=EXTEND, accelerate=cfg.accelerate,
@@ -929,7 +932,7 @@ class ROASearch:
         r = s.r_hi * (1 + PROBES_ONLY_GAP)
         res = attack_radii(self.obj, [r], cfg.p, self.rng, restarts=min(max(cfg.restarts, 1), CONFIRM_RESTARTS),
                            steps=min(cfg.steps, CONFIRM_STEPS),
-                           update=cfg.update, alpha=cfg.alpha, warm_starts=None,
+                           update=cfg.effective_update, alpha=cfg.alpha, warm_starts=None,
                            patience=cfg.patience, probes=0, line_points=cfg.line_points, extend=0,
                            accelerate=cfg.accelerate, ridge=self.ridge_points, ridge_drop=self.ridge_drop)[0]
         s.extra["gradient_confirm"] = {"r": float(r), "found": bool(res.found), "n_rollouts": int(res.n_rollouts)}

@@ -4,6 +4,7 @@ and the reliability flags, each on a system built for it (and absent on a clean 
 from __future__ import annotations
 
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -19,6 +20,7 @@ from roa_gym.search import FLAGS, RIDGE_DROP_OTHER, RIDGE_POINTS_OTHER, estimate
 from roa_gym.specs import StateSpec, norm
 from roa_gym.systems import linear_loop
 
+ROOT = Path(__file__).resolve().parents[1]
 TINY = {"restarts": 2, "steps": 5, "patience": 2, "rtol": 0.01, "n_check": 200}
 
 
@@ -391,3 +393,26 @@ def test_a_huge_r_max_finds_the_truth_and_no_isolated_equilibrium(r_max):
 def test_an_r_max_whose_square_overflows_is_refused_before_any_rollout():
     with pytest.raises(ValueError, match=r"expected r_max <= 1e\+150 .*pass a smaller r_max"):
         estimate_roa(_half_loop(), r_max=1e200)
+
+
+def test_the_linf_ball_is_attacked_along_its_faces_and_finds_the_band_beside_a_vertex():
+    """The zoo A2C agent's linf row (T = 60, delta = 0.05, the spec's C): a thin failing band beside the cube's vertex
+    (the corner fails at r = 0.0809-0.0810, not just above). The boundary update's step r sign(g) only visits
+    vertices: at seed 2 it closed at 1.45x the corner's failure. The default (update "auto": pgd for linf) steps along
+    the faces and ends within 0.5% below it; l2 configs keep the boundary update and their keys."""
+    from roa_gym import load_policy, load_task
+    from roa_gym.config import AttackConfig
+
+    task = load_task("pendulum-v1")
+    spec, c = task.spec, np.asarray(task.spec.scale, float)
+    loop = task.torch_loop(load_policy(ROOT / "agents/rl-zoo/a2c/Pendulum-v1_1"))
+    r = np.arange(0.0805, 0.0815, 1e-6)
+    fails = loop.simulate(spec.xe + np.stack([r, r], 1) / c, 60, delta=0.05).failed
+    assert fails.any()
+    corner = float(r[np.argmax(fails)])  # the first failing radius along the vertex's ray
+    kw = dict(p="inf", C=c, horizon=60, delta=0.05, seed=2, grad="autodiff")
+    est = estimate_roa(loop, **kw)
+    assert est.update == "pgd" and 0.99 * corner <= est.radius <= corner
+    assert estimate_roa(loop, update="boundary", **kw).radius > 1.3 * corner
+    assert AttackConfig().effective_update == "boundary" and "update=boundary" in AttackConfig().key_text()
+    assert AttackConfig().merged(p="inf").effective_update == "pgd"  # resolved by the norm where it is used

@@ -219,7 +219,7 @@ BAD = [
     (dict(restart=2), "unknown key 'restart' in the estimator settings of (arguments); did you mean 'restarts'?"),
     (dict(rtol=1.5), "expected 0 < rtol < 1, actual value: 1.5"),
     (dict(grad="sgd"), "expected grad in ('autodiff', 'fd-forward', 'fd-central'), actual value: 'sgd'"),
-    (dict(update="adam"), "expected update in ('boundary', 'pgd'), actual value: 'adam'"),
+    (dict(update="adam"), "expected update in ('auto', 'boundary', 'pgd'), actual value: 'adam'"),
     (dict(warm_start=[0.1, float("nan")]), "expected a finite initial state, actual value: [0.1, nan]"),
     (dict(warm_start=[0.1, 0.2, 0.3]), "expected a state of length 2 (x0, x1), actual shape: (3,)"),
     (dict(n_check=-5), "expected n_check >= 0 (an integer), actual value: -5"),

@@ -124,8 +124,10 @@ def test_the_settings_of_an_estimate_are_views_of_its_config():
     est = estimate_roa(_loop(), **SMALL, tail_from=20, p="inf")
     cfg = est.config
     for k in SETTING_VIEWS:
-        want = cfg.effective_check_budget if k == "check_budget" else getattr(cfg, k)
+        views = {"check_budget": cfg.effective_check_budget, "update": cfg.effective_update}
+        want = views[k] if k in views else getattr(cfg, k)
         assert getattr(est, k) == want, k
+    assert cfg.update == "auto" and est.update == "pgd"  # the update the attack ran, resolved by the norm
     assert est.check_budget == 4 * 20 and est.tail_from == 20 and est.p == math.inf and est.criterion == "tail"
     assert not {f.name for f in dataclasses.fields(est)} & set(SETTING_VIEWS)  # one store: the config
     with pytest.raises(dataclasses.FrozenInstanceError):
