@@ -406,7 +406,8 @@ def estimate_roa(
         horizon, delta: T and the failure threshold (defaults from the spec).
         grad: ``"autodiff"``, ``"fd-forward"`` or ``"fd-central"`` (None: autodiff where the loop is
             differentiable, else fd-forward).
-        update: ``"boundary"`` (closed-form step to the sphere) or ``"pgd"``.
+        update: ``"auto"`` (default: ``"pgd"`` for the linf ball, ``"boundary"`` otherwise), ``"boundary"``
+            (closed-form step to the sphere; on the linf ball always a vertex of the cube) or ``"pgd"``.
         restarts: random starts per level (uniform on the sphere), beside the warm starts.
         steps: gradient steps per level (the attack also stops early, see ``patience``).
         rtol: relative tolerance of the bracket: stop when ``r_hi - r_lo <= rtol * r_hi``.
