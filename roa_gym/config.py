@@ -33,6 +33,9 @@ from roa_gym.specs import MAX_HORIZON, norm_label, parse_norm
 
 #: The update setting's values: ``"auto"`` resolves by the norm (:attr:`AttackConfig.effective_update`).
 UPDATE_CHOICES = ("auto", *UPDATES)
+#: The settings whose default the search resolves (``AttackConfig.effective_<name>``): an estimate's view of each, and
+#: the key texts, hold the resolved value.
+EFFECTIVE = ("check_budget", "update")
 
 
 class ConfigError(Error, ValueError):
@@ -299,8 +302,8 @@ class AttackConfig:
         ``safe_box`` under ``survival`` only.
         """
         d = self.to_dict()
-        d["check_budget"] = self.effective_check_budget
-        d["update"] = self.effective_update  # "auto" keys as what it runs: l1/l2 rows keep their keys
+        # what the search runs (the check's budget, "auto"'s update): keys of rows from before "auto" are kept
+        d.update({k: getattr(self, "effective_" + k) for k in EFFECTIVE})
         skip = set(exclude)
         if self.criterion == ("tail" if self.tail_from is not None else "terminal"):
             skip.add("criterion")

@@ -23,7 +23,7 @@ import numpy as np
 
 from roa_gym.attack import RIDGE_DROP, attack_radii, sample_ball, to_sphere
 from roa_gym.closed_loop import ClosedLoop, resolve_grad
-from roa_gym.config import AttackConfig
+from roa_gym.config import EFFECTIVE, AttackConfig
 from roa_gym.criteria import explain_equilibrium_failure, inner_radius, make_criterion
 from roa_gym.gradients import Objective
 from roa_gym.invariant import InvariantSet, find_invariant_sets
@@ -59,12 +59,10 @@ SETTING_VIEWS = ("p", "horizon", "delta", "grad", "update", "restarts", "steps",
 
 def _setting(name: str) -> property:
     """A read-only attribute of :class:`ROAEstimate` that reads its config."""
-    if name == "check_budget":
-        return property(lambda self: self.config.effective_check_budget,
-                        doc="The check's budget (AttackConfig.effective_check_budget: 4 n_check unless set).")
-    if name == "update":
-        return property(lambda self: self.config.effective_update,
-                        doc="The update the attack ran (AttackConfig.effective_update: 'auto' resolved by the norm).")
+    if name in EFFECTIVE:
+        view = "effective_" + name
+        return property(lambda self: getattr(self.config, view),
+                        doc=f"The ``{name}`` the search ran (AttackConfig.{view}: its default resolved).")
     return property(lambda self: getattr(self.config, name), doc=f"The config's ``{name}`` (AttackConfig.{name}).")
 
 

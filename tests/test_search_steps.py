@@ -11,7 +11,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from roa_gym.config import AttackConfig
+from roa_gym.config import EFFECTIVE, AttackConfig
 from roa_gym.search import (
     SETTING_VIEWS,
     BudgetState,
@@ -124,8 +124,7 @@ def test_the_settings_of_an_estimate_are_views_of_its_config():
     est = estimate_roa(_loop(), **SMALL, tail_from=20, p="inf")
     cfg = est.config
     for k in SETTING_VIEWS:
-        views = {"check_budget": cfg.effective_check_budget, "update": cfg.effective_update}
-        want = views[k] if k in views else getattr(cfg, k)
+        want = getattr(cfg, "effective_" + k) if k in EFFECTIVE else getattr(cfg, k)
         assert getattr(est, k) == want, k
     assert cfg.update == "auto" and est.update == "pgd"  # the update the attack ran, resolved by the norm
     assert est.check_budget == 4 * 20 and est.tail_from == 20 and est.p == math.inf and est.criterion == "tail"
