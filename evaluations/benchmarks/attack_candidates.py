@@ -39,11 +39,6 @@ VARIANTS = {"none": {"line_points": 0}, "line": {}, "line, no ridge": {"ridge_po
             "probes x2": {"line_points": 0, "probes": 64}}
 
 
-def estimate(variant: str, loop, **kw):
-    """One estimate of a variant."""
-    return estimate_roa(loop, **VARIANTS[variant], **kw)
-
-
 OUT = Path(__file__).resolve().parents[1] / "results" / "attack_candidates"
 
 
@@ -56,7 +51,7 @@ def main() -> None:
         loop, truth = narrow_cone_loop(width=w), narrow_cone_truth(width=w)
         for name in VARIANTS:
             t0 = time.perf_counter()
-            ests = [estimate(name, loop, C=np.eye(2), seed=s) for s in range(10)]
+            ests = [estimate_roa(loop, C=np.eye(2), seed=s, **VARIANTS[name]) for s in range(10)]
             ratios = [e.radius / truth for e in ests]
             rows.append({"case": f"narrow-cone w={w}", "variant": name, "worst": max(ratios),
                          "median": float(np.median(ratios)), "over_1pct": sum(r > 1.01 for r in ratios),
@@ -65,7 +60,7 @@ def main() -> None:
     for p in ("2", "inf"):
         for name in VARIANTS:
             t0 = time.perf_counter()
-            e = estimate(name, yin_pendulum_loop(), p=p, C=np.eye(2), horizon=500, delta=0.1, seed=0)
+            e = estimate_roa(yin_pendulum_loop(), p=p, C=np.eye(2), horizon=500, delta=0.1, seed=0, **VARIANTS[name])
             rows.append({"case": f"yin-l{p}", "variant": name, "radius": e.radius, "rollouts": e.n_rollouts,
                          "wall_s": time.perf_counter() - t0})
             print(rows[-1], flush=True)

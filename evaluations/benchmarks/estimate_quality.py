@@ -59,6 +59,7 @@ import platform  # noqa: E402
 import subprocess  # noqa: E402
 import sys  # noqa: E402
 import time  # noqa: E402
+from contextlib import contextmanager  # noqa: E402
 from pathlib import Path  # noqa: E402
 
 import numpy as np  # noqa: E402
@@ -359,23 +360,32 @@ class Bench:
                                     run_attack(loop, "default", p=2, C=np.eye(n), T=100, delta=1e-2, grad="fd-forward",
                                                seed=seed))
 
-    def zoo_cases(self) -> None:
+    @contextmanager
+    def zoo_loops(self, algo: str):
+        """(task, torch loop, gymnasium loop or None under --quick) of a zoo agent on Pendulum-v1; the gymnasium
+        copies are closed after."""
         from roa_gym import load_policy, load_task
         from roa_gym.rollout import GymClosedLoop
 
-        Ts = [t for t in ZOO_TS if not self.args.quick or t == 60]
         task = load_task("pendulum-v1")
+        policy = load_policy(f"agents/rl-zoo/{algo}/Pendulum-v1_1")
+        gl = None if self.args.quick else GymClosedLoop(task, policy, n_envs=64)
+        try:
+            yield task, task.torch_loop(policy), gl
+        finally:
+            if gl is not None:
+                gl.close()
+
+    def zoo_cases(self) -> None:
+        Ts = [t for t in ZOO_TS if not self.args.quick or t == 60]
         for algo in ZOO_ALGOS:
             name = f"zoo-{algo}"
             if not self.selected(name, "zoo"):
                 continue
-            policy = load_policy(f"agents/rl-zoo/{algo}/Pendulum-v1_1")
-            tl = task.torch_loop(policy)
-            gl = None if self.args.quick else GymClosedLoop(task, policy, n_envs=64)
-            t0 = time.perf_counter()
-            sad = zoo_saddle(tl)
-            sad_s = time.perf_counter() - t0
-            try:
+            with self.zoo_loops(algo) as (_, tl, gl):
+                t0 = time.perf_counter()
+                sad = zoo_saddle(tl)
+                sad_s = time.perf_counter() - t0
                 for T in Ts:
                     t0 = time.perf_counter()
                     grid = zoo_grid(tl, T, 0.1)
@@ -390,36 +400,23 @@ class Bench:
                         loop = gl if kind == "gym" else tl
                         self.record({**case, "loop": kind}, run_attack(loop, attack, p=2, C=np.eye(2), T=T, delta=0.1,
                                                                         grad=grad))
-            finally:
-                if gl is not None:
-                    gl.close()
 
     def zoo_linf_cases(self) -> None:
-        from roa_gym import load_policy, load_task
-        from roa_gym.rollout import GymClosedLoop
-
         name = "zoo-a2c-linf"
         if not self.selected(name, "zoo"):
             return
-        task = load_task("pendulum-v1")
-        policy = load_policy("agents/rl-zoo/a2c/Pendulum-v1_1")
-        tl = task.torch_loop(policy)
-        gl = None if self.args.quick else GymClosedLoop(task, policy, n_envs=64)
-        T, dl, C = 60, 0.05, np.diag(task.spec.scale)
-        t0 = time.perf_counter()
-        tr, how = zoo_linf_truth(tl, task.spec.scale, T, dl)
-        self.truth(case=name, note=f"T={T}", truth=tr, how=how, wall_s=time.perf_counter() - t0, T=T, delta=dl,
-                   p="inf")
-        try:
+        with self.zoo_loops("a2c") as (task, tl, gl):
+            T, dl, C = 60, 0.05, np.diag(task.spec.scale)
+            t0 = time.perf_counter()
+            tr, how = zoo_linf_truth(tl, task.spec.scale, T, dl)
+            self.truth(case=name, note=f"T={T}", truth=tr, how=how, wall_s=time.perf_counter() - t0, T=T, delta=dl,
+                       p="inf")
             for attack, grad, kind in self.attacks(extra_fd_loop=gl):
                 for seed in THIN_SEEDS if attack == "default" else (0,):
                     case = {"case": name, "note": f"T={T} seed {seed}", "group": "zoo", "p": "inf", "T": T,
                             "delta": dl, "truth": tr, "loop": kind}
                     self.record(case, run_attack(gl if kind == "gym" else tl, attack, p="inf", C=C, T=T, delta=dl,
                                                  grad=grad, seed=seed))
-        finally:
-            if gl is not None:
-                gl.close()
 
 
 def _jsonable(v):
