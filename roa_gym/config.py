@@ -91,7 +91,8 @@ class AttackConfig:
         r_max: the cap (None: the largest ball inside the spec's box).
         n_check: samples of the sampling check (0: none).
         check_budget: rollouts after the first check (None: 4 n_check).
-        invariant: the invariant-set search: ``"auto"``, True, False or a dict of its options.
+        invariant: the invariant-set search: ``"auto"``, True, False or a dict of its options (what ``"auto"`` and
+            True search on a loop whose policy input remembers more than the state: ``estimate_roa``).
         seed: seeds every random draw.
         max_levels: bisection levels per round of the check.
         criterion: what "x0 fails" means (:mod:`roa_gym.criteria`, docs/method.md §1): ``"terminal"`` (x_T within

@@ -779,6 +779,35 @@ class GymClosedLoop:
             return self._pool.run(x0, horizon, tail_from=tail_from, record=return_trajectories)
         return self._run_workers(x0, horizon, tail_from, return_trajectories)
 
+    @property
+    def observation_memory(self) -> str | None:
+        """What the policy's input remembers beyond the current state: None (nothing: each step's action is a
+        function of the state), ``"repeat"`` (a frame stack that a reset fills with its first observation) or
+        ``"history"`` (a zero-padded stack, or a stateful policy: recurrent, or its own frame stack). The
+        invariant-set search reads it (:func:`roa_gym.search.estimate_roa`'s ``invariant``): a k-step map that
+        resets at its start is the closed loop's only where nothing is remembered, and for a repeated stack only
+        at k = 1 (:func:`roa_gym.wrappers.pixels.observation_memory`). From the task where the loop has one, else
+        from an env of the factory's; a policy given by path to workers is not loaded here, and counts as
+        stateless unless it says otherwise."""
+        if "_memory" not in self.__dict__:
+            policy = self._pool.policy if self._pool is not None else self._policy_src
+            if bool(getattr(policy, "stateful", False)):
+                self._memory = "history"
+            elif self.task is not None:
+                fs, pad = int(getattr(self.task, "frame_stack", 1)), getattr(self.task, "frame_pad", "reset")
+                self._memory = None if fs <= 1 else ("repeat" if pad == "reset" else "history")
+            else:
+                from roa_gym.wrappers.pixels import observation_memory
+
+                pool_envs = self._pool.envs if self._pool is not None else []
+                env = pool_envs[0] if pool_envs else self.env_fn()
+                try:
+                    self._memory = observation_memory(env)
+                finally:
+                    if not pool_envs:
+                        env.close()
+        return self._memory
+
     def timing(self) -> dict | None:
         """Seconds so far in the policy (``policy_s``), in env steps, rendering included (``env_s``), and rendering
         frames, resets included (``render_s``); with workers, their clocks summed (worker seconds, not wall time)."""

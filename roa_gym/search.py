@@ -437,7 +437,10 @@ def estimate_roa(
         invariant: the invariant-set search (:func:`roa_gym.invariant.find_invariant_sets`) for failing
             fixed points and period-2 orbits before the bisection: ``"auto"`` (on for n <= 100, off under
             ``survival``, where an orbit away from x_e does not fail), True, False, or a dict of that function's
-            keyword arguments (on).
+            keyword arguments (on, as given). Where the policy's input remembers more than the state (the loop's
+            ``observation_memory``), ``"auto"`` and True search only what the memory keeps: fixed points behind a
+            frame stack that a reset fills with its first frame (the pixel tasks'), nothing behind a zero-padded
+            stack or a stateful policy.
         seed: seeds every random draw.
         max_levels: a hard bound on bisection levels (per round of the check).
 
@@ -602,7 +605,11 @@ class ROASearch:
         #: admissible ball where a larger r_max was passed (an r_max of 1e100 must not make a failure at 1e5 "isolated")
         self.r_scale = min(self.cap, natural) if math.isfinite(natural) and natural > 0 else self.cap
         self.r_floor = self.r_scale * 1e-6
-        self.invariant_options = _invariant_options(cfg.invariant, spec.n) if cfg.criterion != "survival" else None
+        self.invariant_options = None  # off under survival (an orbit away from x_e survives)
+        if cfg.criterion != "survival" and cfg.invariant not in (False, None):
+            # what the policy's input remembers beyond the state decides which sets are the loop's (_invariant_options)
+            memory = getattr(loop, "observation_memory", None)
+            self.invariant_options = _invariant_options(cfg.invariant, spec.n, memory)
         self.rng = np.random.default_rng(cfg.seed)
         self.criterion = make_criterion(cfg, spec)
         if self.criterion.name == "survival" and (not self.criterion.box_fails or self.cap <= inner_radius(
@@ -966,18 +973,24 @@ def _differs(a: np.ndarray, b: np.ndarray) -> bool:
     return bool(np.any(np.abs(a - b) > 1e-3 * np.maximum(np.abs(a), np.abs(b)) + 1e-12))
 
 
-def _invariant_options(invariant: Any, n: int) -> dict | None:
-    """Keyword arguments for the invariant-set search, or None when it is off."""
+def _invariant_options(invariant: Any, n: int, memory: str | None = None) -> dict | None:
+    """Keyword arguments for the invariant-set search, or None when it is off.
+
+    ``memory``: the loop's ``observation_memory`` (None where its observation is a function of the state). The
+    search's k-step map resets the loop at its start, so its fixed points are the closed loop's only where the policy
+    sees nothing but the state: with a stack that a reset fills with its first frame (``"repeat"``) a fixed point
+    still is one (the stack it sees never changes), an orbit of period 2 is not, so ``"auto"`` and True search fixed
+    points only; with any other memory (``"history"``) they search nothing. A dict is searched as given."""
     if isinstance(invariant, dict):
         return dict(invariant)
-    if invariant == "auto":
-        return {} if n <= 100 else None
-    if invariant is True:
-        return {}
     if invariant is False or invariant is None:
         return None
-    raise ValueError(f"expected invariant 'auto', True, False or a dict of find_invariant_sets options, "
-                     f"actual value: {invariant!r}")
+    if invariant not in ("auto", True):
+        raise ValueError(f"expected invariant 'auto', True, False or a dict of find_invariant_sets options, "
+                         f"actual value: {invariant!r}")
+    if (invariant == "auto" and n > 100) or memory == "history":
+        return None
+    return {"periods": (1,)} if memory == "repeat" else {}
 
 
 def _ray_search(obj: Objective, z_fail: np.ndarray, r_lo: float, r_up: float, p: float,

@@ -200,6 +200,41 @@ def test_period_two_orbit_is_found(jacobian):
     np.testing.assert_allclose(res.sets[0].moduli, (4.0, 0.25), rtol=1e-4)  # (f^2)' = f'(1) f'(-1) = 4
 
 
+def _newest_frame_pd(obs):
+    """A PD law on the newest of a stack of Pendulum-v1 observations (cos, sin, rate): saturated at 2 N m, it holds
+    a saddle near theta = 0.41, as the zoo SAC does, and the hanging position."""
+    o = np.asarray(obs, float)[:, -3:]
+    return np.clip(-10 * o[:, 1:2] - 2 * o[:, 2:3], -2, 2)
+
+
+@pytest.mark.parametrize("stack, pad", [(1, "reset"), (3, "reset"), (3, "zero")])
+def test_a_frame_stacked_loop_searches_only_the_invariant_sets_it_keeps(stack, pad):
+    """The search's k-step map resets the env at its start. Behind a frame stack that a reset fills with its first
+    observation, a fixed point sees the same stack every step, so it is still the loop's (the saddle and the hanging
+    position are found, as without a stack), but a period-2 orbit's stack holds the other point: only k = 1 is
+    searched, every map one step. A zero-padded stack keeps no fixed point either: no search."""
+    from roa_gym import load_task
+    from roa_gym.rollout import GymClosedLoop
+
+    loop = GymClosedLoop(load_task("pendulum-v1", frame_stack=stack, frame_pad=pad), _newest_frame_pd, n_envs=16)
+    try:
+        assert loop.observation_memory == {1: None, 3: {"reset": "repeat", "zero": "history"}[pad]}[stack]
+        est = estimate_roa(loop, grad="fd-forward", horizon=30, delta=0.1, seed=0, restarts=1, steps=3, probes=4,
+                           rtol=0.05, n_check=0)
+    finally:
+        loop.close()
+    if pad == "zero":
+        assert est.invariant_rollouts == 0 and est.invariant_sets == () and "invariant-set-found" not in est.flags
+        return
+    kinds = [(s.period, s.kind) for s in est.invariant_sets]
+    assert (1, "saddle") in kinds and abs(abs(est.invariant_sets[0].x[0]) - 0.4115) < 1e-3
+    assert any(abs(abs(s.x[0]) - np.pi) < 1e-4 for s in est.invariant_sets)  # hanging down
+    if stack == 1:
+        assert est.invariant_steps > est.invariant_rollouts  # period-2 maps of 2 steps each
+    else:
+        assert est.invariant_steps == est.invariant_rollouts > 0 and {k for k, _ in kinds} == {1}
+
+
 @pytest.mark.slow
 def test_failing_fixed_point_bounds_the_radius_at_every_horizon():
     """Started on the saddle, the loop never moves, so it fails at every T: r_hi <= 0.6 however long T. T = 200 (was

@@ -285,6 +285,34 @@ def test_frame_stack_of_state_vectors():
     assert env2.observation_space.shape == (2, 3)
 
 
+def test_observation_memory_reads_the_frame_stacks_in_the_wrapper_chain():
+    from roa_gym.rollout import GymClosedLoop
+    from roa_gym.wrappers.pixels import observation_memory
+
+    def base():
+        return ResetToState(gym.make("Pendulum-v1"))
+
+    assert observation_memory(base()) is None
+    assert observation_memory(FrameStack(base(), 1)) is None  # a stack of one remembers nothing
+    assert observation_memory(FrameStack(base(), 3, padding="reset")) == "repeat"
+    assert observation_memory(FrameStack(base(), 3, padding="zero")) == "history"
+    assert observation_memory(gym.wrappers.FrameStackObservation(base(), 2)) == "repeat"
+    assert observation_memory(gym.wrappers.FrameStackObservation(base(), 2, padding_type="zero")) == "history"
+    # a zero-padded stack anywhere in the chain outweighs a repeated one
+    assert observation_memory(FrameStack(FrameStack(base(), 2, padding="zero"), 2)) == "history"
+    # a loop built from a factory reads its env's chain: its first copy's, or (a spec given, no copy made yet) an env
+    # made to look and closed
+    zero = lambda: FrameStack(base(), 2, padding="zero")  # noqa: E731
+    from roa_gym.specs import get_spec
+
+    for spec in (None, get_spec("Pendulum-v1")):
+        loop = GymClosedLoop(zero, None, spec=spec, n_envs=2)
+        try:
+            assert loop.observation_memory == "history"
+        finally:
+            loop.close()
+
+
 def test_shadowsize_is_part_of_the_pixels():
     a = _pixel_env("roa_gym/YinPendulum-v0", n=1)
     b = FrameStack(PixelObservation(ResetToState(gym.make("roa_gym/YinPendulum-v0", render_mode="rgb_array")),

@@ -293,6 +293,28 @@ class FrameStack(_StateKwarg, gym.Wrapper, gym.utils.RecordConstructorArgs):
         return [np.array(f) for f in self._frames]
 
 
+def observation_memory(env: gym.Env) -> str | None:
+    """What ``env``'s observation remembers beyond the current state, from its wrapper chain.
+
+    None: no frame stack (the observation is a function of the state alone). ``"repeat"``: a stack that a reset
+    fills with its first observation (:class:`FrameStack` ``"reset"``, gymnasium ``FrameStackObservation``
+    ``"reset"``): a state that maps to itself sees the same stack every step, so a fixed point of the
+    reset-then-step map is a fixed point of the closed loop, but an orbit of period 2 or more is not (its stack
+    holds the other orbit points). ``"history"``: any other stack (zero or custom padding): not even a fixed point
+    carries over. The invariant-set search reads it (``roa_gym.search``).
+    """
+    kinds = []
+    e = env
+    while e is not None:
+        if isinstance(e, FrameStack) and e.n > 1:
+            kinds.append("repeat" if e.padding == "reset" else "history")
+        elif isinstance(e, gym.wrappers.FrameStackObservation) and e.stack_size > 1:
+            pad = getattr(e, "padding_type", "reset")
+            kinds.append("repeat" if isinstance(pad, str) and pad == "reset" else "history")
+        e = getattr(e, "env", None)
+    return "history" if "history" in kinds else ("repeat" if kinds else None)
+
+
 class FlattenDictObservation(_StateKwarg, gym.wrappers.FlattenObservation):
     """gymnasium's ``FlattenObservation`` (a Dict observation as one vector) that also takes
     ``reset(state=x0)``. dm_control's observations are dicts; flattened, MLP policies take them."""
