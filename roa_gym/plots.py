@@ -567,7 +567,7 @@ def plot_convergence(path: str | os.PathLike | None = None, *, data: dict | None
 #: legend spells each used one out. A flag without a code is written in full.
 FLAG_CODES = {"equilibrium-fails": "E", "invariant-set-found": "I", "check-failures": "C",
               "probes-beat-gradients": "P", "flat-loss": "F", "stochastic-loop": "S", "grad-modes-disagree": "G",
-              "isolated-equilibrium": "Z", "attack-cycled": "Y", "probes-only": "R"}
+              "isolated-equilibrium": "Z", "attack-cycled": "Y", "probes-only": "R", "seeds-disagree": "D"}
 
 #: The smallest drawn width of a finite [r_lo, r_hi] bracket, as a fraction of the radius axis.
 MIN_BRACKET_FRAC = 0.015
@@ -663,7 +663,8 @@ def _agent_labels(rows: Any, agents: Sequence[str]) -> list[str]:
 
 
 def _aggregate(sub: Any) -> Any:
-    """One row per agent of a panel (several seeds: mean radius, the union of their brackets)."""
+    """One row per agent of a panel (several seeds: the smallest radius, each seed's r_hi being a failure of the same
+    agent, and the union of their brackets)."""
     import pandas as pd
 
     rows = []
@@ -673,7 +674,7 @@ def _aggregate(sub: Any) -> Any:
             flags += [f for f in _flag_list(v) if f not in flags]
         cf = pd.to_numeric(g["check_failures"], errors="coerce")
         cn = pd.to_numeric(g["check_n"], errors="coerce")
-        rows.append({"agent": agent, "radius": float(g["radius"].mean()), "r_lo": float(g["r_lo"].min()),
+        rows.append({"agent": agent, "radius": float(g["radius"].min()), "r_lo": float(g["r_lo"].min()),
                      "r_hi": float(g["r_hi"].max()), "r_max": float(g["r_max"].max()),
                      "at_cap": bool(g["at_cap"].fillna(False).astype(bool).any()),
                      "check_failures": float(cf.sum()) if cf.notna().any() else math.nan,

@@ -92,19 +92,27 @@ def flags_with_disagreement(df) -> list[str]:
     """Each row's ``flags`` cell, with ``grad-modes-disagree`` added where another row of the same cell
     (agent sha256, task, norm, scale, T, delta) ran under another gradient mode and their brackets conflict
     (one's r_lo above the other's r_hi beyond rtol: one mode cleared a ball holding the other's
-    counterexample)."""
+    counterexample), and ``seeds-disagree`` where another row of the same cell and gradient mode ran under
+    another seed and their brackets conflict (the radius depends on the seed)."""
     out = [str(f) if isinstance(f, str) else "" for f in df["flags"]]
     cell = ["agent_sha256", "task", "norm", "scale", "T", "delta"] + (["criterion"] if "criterion" in df else [])
+    seeds = list(df["seed"]) if "seed" in df else [0] * len(df)
     recs = df[cell + ["grad", "r_lo", "r_hi", "rtol"]].to_dict("records")
     for i, a in enumerate(recs):
         for j, b in enumerate(recs):
-            if j == i or a["grad"] == b["grad"] or any(a[c] != b[c] for c in cell):
+            if j == i or any(a[c] != b[c] for c in cell):
+                continue
+            if a["grad"] != b["grad"]:
+                flag = "grad-modes-disagree"
+            elif seeds[i] != seeds[j]:
+                flag = "seeds-disagree"
+            else:
                 continue
             rtol = max(a["rtol"] if a["rtol"] == a["rtol"] else 0, b["rtol"] if b["rtol"] == b["rtol"] else 0)
             if brackets_conflict(a["r_lo"], a["r_hi"], b["r_lo"], b["r_hi"], rtol):
                 parts = [f for f in out[i].split(";") if f]
-                if "grad-modes-disagree" not in parts:
-                    out[i] = ";".join(parts + ["grad-modes-disagree"])
+                if flag not in parts:
+                    out[i] = ";".join(parts + [flag])
     return [f.replace(";", ", ") or "-" for f in out]
 
 
@@ -223,14 +231,16 @@ def seed_interval(radii: Sequence[float], *, seed: int = 0) -> tuple[float, floa
 def seed_groups(df) -> list[tuple[Any, list[int], tuple[float, float, float] | None, int]]:
     """The agent families of a leaderboard frame: per (``group``, ranking cell: task, C, norm, T, delta, grad), the
     row indices, the seed interval (:func:`seed_interval` over the agents' radii; an agent evaluated under several
-    evaluation seeds counts once, with its mean radius), or None with one agent, and the number of agents."""
+    evaluation seeds counts once, with its smallest radius: each seed's r_hi holds a failing start of that agent,
+    so the smallest is its tightest estimate and the others over-estimate it), or None with one agent, and the
+    number of agents."""
     if "group" not in df.columns:
         return []
     out = []
     sub = df[df["group"].fillna("").astype(str) != ""]
     for key, g in sub.groupby(["group", *GROUP], dropna=False, sort=True):
         who = g["agent_sha256"].where(g["agent_sha256"].astype(str) != "", "path:" + g["agent"].astype(str))
-        per_agent = g.groupby(who, sort=False)["radius"].mean()
+        per_agent = g.groupby(who, sort=False)["radius"].min()
         ci = seed_interval(per_agent.to_numpy()) if len(per_agent) >= 2 else None
         out.append((key, list(g.index), ci, len(per_agent)))
     return out

@@ -314,6 +314,9 @@ FLAGS: dict[str, str] = {
     "stochastic-loop": "the same x0 rolled out twice gave different outcomes: the closed loop is not deterministic",
     "grad-modes-disagree": "autodiff and finite differences ran for the same cell, and one's counterexample lies "
                            "inside the other's ball",
+    "seeds-disagree": "the same agent and cell ran under other seeds, and one seed's counterexample lies inside "
+                      "another's ball: the radius depends on the seed (a thin, scattered failing set that each seed's "
+                      "attack reaches in a different place); the smallest r_hi of them bounds every seed's radius",
     "isolated-equilibrium": "x_e holds, but a start within 1e-4 of the cap fails: the criterion holds at x_e and not "
                             "around it (x_e's own loss near delta, an unstable x_e, or a loop that jumps with the "
                             "state, as rendered frames do); radius 0 is 'not robust at x_e', not a measured ball",

@@ -168,6 +168,29 @@ def test_grad_modes_disagree_is_flagged_across_rows(tmp_path):
     assert flags == ["grad-modes-disagree", "grad-modes-disagree", "-"]
 
 
+def test_seeds_disagree_is_flagged_across_rows_and_a_group_takes_each_agents_smallest_radius(tmp_path):
+    """One agent and cell under seeds 0, 1, 2: seed 1's counterexample at 0.21 lies inside the ball seed 0 cleared
+    (0.30), so both carry seeds-disagree; seed 2's wide bracket [0.19, 0.30] conflicts with neither. The same seeds
+    of another agent, and another gradient mode of the first, are other cells."""
+    from roa_gym.report import flags_with_disagreement, seed_groups
+
+    lb = Leaderboard(tmp_path / "lb.csv")
+    lb.upsert([_row(1, seed=0, radius=0.30, r_lo=0.30, r_hi=0.31), _row(1, seed=1, radius=0.20, r_lo=0.20, r_hi=0.21),
+               _row(1, seed=2, radius=0.19, r_lo=0.19, r_hi=0.30),
+               _row(2, seed=1, radius=0.5, r_lo=0.5, r_hi=0.51),
+               _row(1, seed=0, grad="fd-forward", radius=0.205, r_lo=0.205, r_hi=0.30)])
+    df = lb.to_frame()
+    got = dict(zip(zip(df["agent"], df["seed"], df["grad"]), flags_with_disagreement(df)))
+    assert got == {("agent-1", 0, "autodiff"): "seeds-disagree", ("agent-1", 1, "autodiff"): "seeds-disagree",
+                   ("agent-1", 2, "autodiff"): "-", ("agent-2", 1, "autodiff"): "-", ("agent-1", 0, "fd-forward"): "-"}
+    # a family of two agents, the first under three estimate seeds: it counts once, with its smallest radius
+    lb2 = Leaderboard(tmp_path / "family.csv")
+    lb2.upsert([_row(1, seed=k, radius=r, r_lo=r, r_hi=r + 0.01, group="sac") for k, r in enumerate((0.14, 0.10, 0.12))]
+               + [_row(2, radius=0.16, r_lo=0.16, r_hi=0.17, group="sac")])
+    [(_, rows, ci, k)] = seed_groups(lb2.to_frame())
+    assert (len(rows), k) == (4, 2) and ci[0] == pytest.approx((0.10 + 0.16) / 2)
+
+
 def test_write_goes_through_a_symlink_to_a_shared_csv(tmp_path):
     shared = tmp_path / "shared" / "lb.csv"
     shared.parent.mkdir()
