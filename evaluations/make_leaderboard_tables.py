@@ -34,9 +34,26 @@ def _cell(radius: float, r_hi: float, fails: float, n: float, flags: str) -> str
     return txt + (f" [{marks}]" if marks else "")
 
 
+def _seeds_cell(hit) -> str:
+    """The cell of one agent and setting: its row's, or under several estimate seeds the smallest radius (each
+    seed's r_hi is a failure of the same agent: the smallest is the tightest), with the seeds' range and every
+    flag any of them carries."""
+    if hit.empty:
+        return ""
+    cols = ["radius", "r_hi", "check_failures", "check_n", "flags"]
+    best = hit.loc[hit["radius"].idxmin()]
+    if len(hit) == 1:
+        return _cell(*best[cols])
+    flags = ";".join(str(f) for f in hit["flags"] if isinstance(f, str))
+    text = _cell(best["radius"], best["r_hi"], best["check_failures"], best["check_n"], flags)
+    num, _, marks = text.partition(" [")
+    return f"{num} (min of {len(hit)} seeds; max {hit['radius'].max():.3f})" + (f" [{marks}" if marks else "")
+
+
 def _units_note(sub, csv) -> str:
     """How the first column's best radius reads in the state's units (``roa-gym leaderboard show`` has every row's)."""
     first = sub[sub["setting"] == sub["setting"].iloc[0]] if "setting" in sub else sub
+    first = first.loc[first.groupby("agent", sort=False)["radius"].idxmin()]  # each agent's seeds: the tightest
     best = first.loc[first["radius"].idxmax()]
     cell = physical_cells(best.to_frame().T, csv)[0]
     if not cell:
@@ -69,9 +86,7 @@ def leaderboard_tables(csv: str | Path, task: str | None = None) -> str:
             row = {"agent": agent, "algo": a["algo"].iloc[0],
                    "return (mean +/- std)": f"{a['mean_return'].iloc[0]:.1f} +/- {a['std_return'].iloc[0]:.1f}"}
             for s in settings:
-                hit = a[a["setting"] == s]
-                cols = ["radius", "r_hi", "check_failures", "check_n", "flags"]
-                row[s] = "" if hit.empty else _cell(*hit[cols].iloc[0])
+                row[s] = _seeds_cell(a[a["setting"] == s])
             rows.append(row)
         import pandas as pd
 
