@@ -100,7 +100,12 @@ def score(
 
 @runtime_checkable
 class ClosedLoop(Protocol):
-    """What :func:`roa_gym.search.estimate_roa` needs from a closed loop."""
+    """What :func:`roa_gym.search.estimate_roa` needs from a closed loop.
+
+    Optional: ``observation_memory``, what the policy's input remembers beyond the state (None, ``"repeat"`` or
+    ``"history"``: :attr:`roa_gym.rollout.GymClosedLoop.observation_memory`), which limits the invariant-set search
+    to the sets such a loop keeps; a loop without it is taken to see the state alone.
+    """
 
     spec: StateSpec
 
