@@ -51,7 +51,7 @@ def test_the_site_is_self_contained_with_a_page_per_row(tmp_path):
     rows = Leaderboard(ZOO).rows()
     tables = _tables(text)
     assert set(tables) == {"pendulum-v1", "cartpole-v1", "inverteddoublependulum-v5", "invertedpendulum-v5"}
-    assert sum(len(v) for v in tables.values()) == len(rows) == 9
+    assert sum(len(v) for v in tables.values()) == len(rows) == 25  # CartPole-v1's two cells under 5 seeds
     assert [a for a, _, _ in tables["cartpole-v1"]] == [r["agent"] for r in rows if r["task"] == "cartpole-v1"]
     links = re.findall(r'(?:href|src)="([^"]+)"', text)
     assert links and not [u for u in links if re.match(r"[a-z]+:", u) or u.startswith("/")]  # relative, no network
@@ -106,7 +106,8 @@ def test_chromium_sorts_by_radius_and_filters(tmp_path):
     dom = _tables(_chromium_dom(index, "sort=-radius&filter=dqn", tmp_path / "profile"))
     cart = dom["cartpole-v1"]
     assert [r for _, r, _ in cart] == sorted((r for _, r, _ in cart), reverse=True)
-    assert [a for a, _, hidden in cart if not hidden] == ["dqn/CartPole-v1_1", "dqn/CartPole-v1_1"]
+    dqn = [row["agent"] for row in Leaderboard(ZOO).rows() if row["agent"].startswith("dqn/")]
+    assert [a for a, _, hidden in cart if not hidden] == dqn and len(dqn) == 10  # 2 cells x 5 seeds
     assert all(hidden for rows in (dom["pendulum-v1"], dom["invertedpendulum-v5"]) for _, _, hidden in rows)
 
 
@@ -204,7 +205,9 @@ def test_clicking_a_header_sorts_and_typing_filters_in_chromium(tmp_path):
         typed = ("(() => { const b = document.getElementById('filter'); b.value = 'ppo cartpole'; "
                  "b.dispatchEvent(new Event('input')); return location.hash; })()")
         assert browser.js(typed) == "#sort=radius&filter=ppo%20cartpole"
-        assert browser.js(shown) == ["ppo/CartPole-v1_1", "ppo/CartPole-v1_1"]
-        assert browser.js("document.getElementById('shown').textContent") == "2 of 9 rows"
+        rows = Leaderboard(ZOO).rows()
+        ppo = [r["agent"] for r in rows if r["agent"] == "ppo/CartPole-v1_1" and r["task"] == "cartpole-v1"]
+        assert browser.js(shown) == ppo and len(ppo) == 10  # 2 cells x 5 seeds
+        assert browser.js("document.getElementById('shown').textContent") == f"{len(ppo)} of {len(rows)} rows"
     finally:
         browser.close()
