@@ -182,7 +182,10 @@ def main(argv: list[str] | None = None) -> list[dict]:
         f"state {STATE_BUDGET}, pixels {PIXEL_BUDGET}; autodiff where the task has a torch model, else fd-forward "
         "through the real env. It is an estimate (a PGD attack found nothing inside the ball), not a certificate; "
         "`check` = failures among uniform samples inside the ball; `flags`: the estimate's reliability flags "
-        "(the user guide's flags table), with the nearest failing invariant sets in the notes.",
+        "(the user guide's flags table), with the nearest failing invariant sets in the notes. Each row is one "
+        "draw of the search (seed 0); where the loss is a staircase in the state (pixels, discrete actions) another "
+        "seed can find a failure inside the ball this one cleared, so the radius of such a row is an upper estimate "
+        "that depends on the seed (the leaderboards' `seeds-disagree`).",
         "",
         "| " + " | ".join(cols) + " |",
         "|" + "---|" * len(cols),
