@@ -168,7 +168,8 @@ def main(argv: list[str] | None = None) -> list[dict]:
         df = pd.concat([old, pd.DataFrame(rows)], ignore_index=True).sort_values("agent")
     else:
         df = pd.DataFrame(rows).sort_values("agent")
-    df.to_csv(out.with_suffix(".csv"), index=False)
+    if not a.render_only:  # a render reads the CSV and leaves it as it is (pandas would rewrite 2 as 2.0)
+        df.to_csv(out.with_suffix(".csv"), index=False)
     cols = ["agent", "task", "obs", "path", "steps", "return", "radius", "bracket", "norm", "T", "delta", "grad",
             "n_rollouts", "check", "flags", "size_kB"]
     lines = [
