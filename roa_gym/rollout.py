@@ -202,18 +202,34 @@ def _divergence_errors() -> tuple[type[BaseException], ...]:
 @contextlib.contextmanager
 def mujoco_warnings_logged():
     """Within: MuJoCo's warnings go to this module's logger at DEBUG, not to stdout and a ``MUJOCO_LOG.TXT`` in the
-    working folder (MuJoCo's default). In an ROA search they are expected: a start outside the ROA blows up, and the
-    rollout counts it as diverged by MuJoCo's warning counters (see :func:`_instability_probe`), which count with any
-    handler. A handler the application installed (``mujoco.set_mju_user_warning``) is left in place."""
+    working folder (MuJoCo's default), nor to stderr through absl (dm_control's handler, which importing dm_control
+    installs). In an ROA search they are expected: a start outside the ROA blows up, and the rollout counts it as
+    diverged by MuJoCo's warning counters (see :func:`_instability_probe`; dm_control raises ``PhysicsError``), which
+    count with any handler. A handler the application installed (``mujoco.set_mju_user_warning``) is left in place;
+    dm_control's is too, and only its records are rerouted while the rollouts run."""
     mujoco = sys.modules.get("mujoco")
-    if mujoco is None or not hasattr(mujoco, "set_mju_user_warning") or mujoco.get_mju_user_warning() is not None:
+    if mujoco is None or not hasattr(mujoco, "set_mju_user_warning"):
         yield
         return
-    mujoco.set_mju_user_warning(_log_mujoco_warning)
-    try:
+    with contextlib.ExitStack() as stack:
+        if "dm_control.mujoco.wrapper.core" in sys.modules:
+            absl = logging.getLogger("absl")
+            absl.addFilter(_dm_control_warning_to_debug)
+            stack.callback(absl.removeFilter, _dm_control_warning_to_debug)
+        if mujoco.get_mju_user_warning() is None:
+            mujoco.set_mju_user_warning(_log_mujoco_warning)
+            stack.callback(mujoco.set_mju_user_warning, None)
         yield
-    finally:
-        mujoco.set_mju_user_warning(None)
+
+
+def _dm_control_warning_to_debug(record: logging.LogRecord) -> bool:
+    """A filter on the ``absl`` logger: a record of dm_control's MuJoCo warning handler goes to this module's logger
+    at DEBUG instead (False: absl drops it); every other record passes."""
+    if record.funcName == "_warning_callback" and record.pathname.replace("\\", "/").endswith(
+            "dm_control/mujoco/wrapper/core.py"):
+        _log_mujoco_warning(record.getMessage())
+        return False
+    return True
 
 
 def _log_mujoco_warning(msg: str) -> None:
@@ -344,6 +360,8 @@ class _EnvPool:
         :class:`~roa_gym.criteria.Criterion` (the running max of its per-state loss from its first step on).
         """
         r0 = render_seconds()
+        # the copies first: a MuJoCo env imports mujoco as it is made, and the warnings' handler needs it imported
+        self._grow(min(self.n_envs, x0.shape[0]))
         with mujoco_warnings_logged():
             parts = [self._run_chunk(x0[s:s + self.n_envs], horizon, tail_from=tail_from, record=record,
                                      row0=row0 + s) for s in range(0, x0.shape[0], self.n_envs)]

@@ -257,9 +257,18 @@ def test_mujoco_silent_reset_after_blow_up_is_divergence(tmp_path, monkeypatch, 
     assert np.all(ro.states[0] == ro.states[0, 0])  # frozen at x0, not at the reset pose
     out = loop.simulate(x0, 20, delta=0.25)
     assert out.failed.tolist() == [True, False] and out.loss[0] == FAIL_LOSS
-    # dm_control raises PhysicsError instead; the copy is frozen as diverged as well
-    dm = GymClosedLoop(load_task("cartpole-balance-state"), DmCartpoleLQR(), n_envs=2).rollout(x0, 20)
+    # dm_control raises PhysicsError instead; the copy is frozen as diverged as well. Its own warning handler (absl,
+    # to stderr) is rerouted to the same DEBUG log while the rollouts run, and left in place
+    import mujoco
+
+    capfd.readouterr()
+    caplog.clear()
+    with caplog.at_level(logging.DEBUG, logger="roa_gym.rollout"):
+        dm = GymClosedLoop(load_task("cartpole-balance-state"), DmCartpoleLQR(), n_envs=2).rollout(x0, 20)
     assert dm.diverged.tolist() == [True, False] and dm.steps.tolist() == [1, 20]
+    assert "unstable" not in capfd.readouterr().err
+    assert any("simulation is unstable" in r.getMessage() for r in caplog.records if r.name == "roa_gym.rollout")
+    assert mujoco.get_mju_user_warning() is not None and logging.getLogger("absl").filters == []
 
 
 @pytest.mark.slow
