@@ -253,6 +253,31 @@ def test_a_cartpole_row_resumes_the_estimates_an_interrupted_run_finished(tmp_pa
         (r["loss_at_xe"], r["tail_at_xe"]) for r in first["rows"]]
 
 
+@pytest.mark.slow
+def test_the_verdict_seeds_draw_the_c_i_estimate_again_and_resume(tmp_path, monkeypatch):
+    """Under ``verdict_seeds`` a controller's C = I estimate is drawn again under the next estimate seeds: each draw
+    lands in partial/ (its seed in the key), the row keeps every draw, the settings say so, and a rerun resumes all."""
+    monkeypatch.setitem(reproduce.BUDGETS["cartpole-balance"], "quick",
+                        {**reproduce.BUDGETS["cartpole-balance"]["quick"], "state": {**SMALL, "max_levels": 1},
+                         "verdict_seeds": 2})
+    ctx = reproduce.Context(mode="quick", root=tmp_path)
+    case = [("state SAC", "sac-cartpole-balance-state", "cartpole-balance-state")]
+    first = reproduce._cartpole(ctx, "cartpole-balance", case)
+    lines = reproduce._read_partial(ctx.partial("cartpole-balance"))
+    assert len(lines) == 3 and first["resumed"] == (0, 3)
+    assert sorted(json.loads(c["key"])[5] for c in lines) == [0, 0, 1]  # seed 0 in both C, seed 1 in C = I
+    row_i = next(r for r in first["rows"] if r["metric"] == "I")
+    assert [s["seed"] for s in row_i["seeds"]] == [0, 1] and row_i["seeds"][0]["radius"] == row_i["radius"]
+    assert first["rollouts"] == sum(r["n_rollouts"] for r in first["rows"]) + row_i["seeds"][1]["n_rollouts"] + 1
+    row = reproduce._cartpole_row(ctx, "cartpole-balance", first, {"state": 0.181})
+    assert "C = I also under estimate seeds 1..1 (the verdict's draws)" in row["settings"]
+    assert any(d.startswith("- state SAC, C = I, by estimate seed") and "seed 1 r = " in d for d in row["details"])
+    again = reproduce._cartpole(ctx, "cartpole-balance", case)
+    assert again["resumed"] == (3, 3)
+    assert [s["radius"] for s in next(r for r in again["rows"] if r["metric"] == "I")["seeds"]] == [
+        s["radius"] for s in row_i["seeds"]]
+
+
 def test_the_cartpole_row_reads_images_against_states_only_where_both_agents_settle():
     """The verdict on the paper's claim (the image-based agent's ROA as large as the state agent's, or larger) comes
     from the run's C = I rows, and is withheld, saying why, where an agent has not settled at x_e within T: where its
@@ -278,6 +303,26 @@ def test_the_cartpole_row_reads_images_against_states_only_where_both_agents_set
     assert "no verdict, the pixels agent has not settled within T" in text and "x the state agent's" not in text
     assert "pixels: r = 0.1 in C = I (paper 0.283), 0.01 in the task's C (L(x_e) up to 0.03 over the last 20 " in text
     assert "Images against states" not in _ours({"rows": settled["rows"][:2], "missing": []}, {"state": 0.181})
+
+    # under several estimate seeds the verdict reads each agent's smallest C = I radius, and says where the single
+    # draws disagree on it
+    def seeds(*radii):
+        return [{"seed": k, "radius": r, "r_lo": r, "r_hi": r + 0.01, "flags": []} for k, r in enumerate(radii)]
+
+    for r in settled["rows"][2:]:
+        r["tail_at_xe"] = 3e-4
+    settled["rows"][0]["seeds"], settled["rows"][2]["seeds"] = seeds(0.2, 0.19, 0.22), seeds(0.25, 0.17, 0.21)
+    text = _ours(settled, paper)
+    assert ("each agent's smallest C = I radius over estimate seeds 0, 1, 2 (pixels 0.25, 0.17, 0.21; state 0.2, "
+            "0.19, 0.22): the pixel agent's radius is 0.89x the state agent's (smaller than the state agent's), unlike "
+            "the paper's (1.56x); seed by seed 1.25x, 0.89x, 0.95x: single draws disagree on the verdict") in text
+    settled["rows"][2]["seeds"] = seeds(0.25, 0.2, 0.23)
+    text = _ours(settled, paper)
+    assert "is 1.05x the state agent's (as large" in text and "seed by seed 1.25x, 1.05x, 1.05x" in text
+    assert "disagree" not in text
+    from roa_gym.reproduce.cartpole import _seeds_disagree
+
+    assert _seeds_disagree(settled["rows"][0]) and not _seeds_disagree({"seeds": seeds(0.2, 0.205)})
 
 
 @pytest.mark.slow

@@ -41,28 +41,33 @@ def _xe_losses(loop: Any, task: Any, T: int) -> tuple[float, float]:
 
 
 def _one_estimate(ctx: Context, run: dict[str, Any], case: tuple[str, str, str], loaded: tuple[Any, ...],
-                  metric: tuple[str, np.ndarray], xe_losses: tuple[float, float] | None) -> tuple[Any, tuple]:
+                  metric: tuple[str, np.ndarray], xe_losses: tuple[float, float] | None, seed: int | None = None,
+                  warm: list[Any] | None = None) -> tuple[Any, tuple]:
     """One (controller, C) estimate, kept from an interrupted run (``partial/``, its own wall time and rollouts
     kept) or made and kept; with the losses of the rollout from x_e (:func:`_xe_losses`, made once per
-    controller)."""
+    controller). ``seed``: the estimate's (default the run's); ``warm``: its warm starts (default this controller's
+    estimates so far and the other controllers' in the same C)."""
     (label, folder, task_name), (task, plan, loop, grad, kind, T), (cname, C) = case, loaded, metric
-    key = json.dumps([folder, plan.info.sha256, task_name, cname, T, ctx.seed, run["budget"][kind]], sort_keys=True)
+    seed = ctx.seed if seed is None else seed
+    run["n_estimates"] += 1
+    key = json.dumps([folder, plan.info.sha256, task_name, cname, T, seed, run["budget"][kind]], sort_keys=True)
     done = run["done"].get(key)
     if done is not None and "tail_at_xe" in done:
         xe_losses = float(done["loss_at_xe"]), float(done["tail_at_xe"])
     elif xe_losses is None:  # not made yet, or kept by a run from before the window's maximum was recorded
         xe_losses = _xe_losses(loop, task, T)
         run["rollouts"] += 1
+    at = f"{label}, C = {cname}" + (f", seed {seed}" if seed != ctx.seed else "")
     if done is not None:
         est = ROAEstimate.from_dict(done["estimate"])
         run["resumed"] += 1
-        ctx.log(f"  {label}, C = {cname}: resumed from {run['partial']}: {est.summary()}")
+        ctx.log(f"  {at}: resumed from {run['partial']}: {est.summary()}")
         return est, xe_losses
-    # this controller's C = I estimate and the state controller's in the same C warm-start it
-    warm = [e for (lab, cn), e in run["ests"].items() if lab == label or cn == cname] or None
-    est = _estimate(loop, C=C, horizon=T, delta=CARTPOLE_DELTA, grad=grad, seed=ctx.seed, budget=run["budget"][kind],
-                    warm_start=warm)
-    ctx.log(f"  {label}, C = {cname}: {est.summary()}")
+    if warm is None:  # this controller's C = I estimate and the state controller's in the same C warm-start it
+        warm = [e for (lab, cn), e in run["ests"].items() if lab == label or cn == cname]
+    est = _estimate(loop, C=C, horizon=T, delta=CARTPOLE_DELTA, grad=grad, seed=seed, budget=run["budget"][kind],
+                    warm_start=warm or None)
+    ctx.log(f"  {at}: {est.summary()}")
     _append_partial(run["partial"], {"key": key, "estimate": est.to_dict(), "loss_at_xe": xe_losses[0],
                                      "tail_at_xe": xe_losses[1]})
     return est, xe_losses
@@ -80,15 +85,26 @@ def _estimates(ctx: Context, run: dict[str, Any], case: tuple[str, str, str]) ->
     task, plan, loop, grad = _load(agent, task_name, horizon=T, delta=CARTPOLE_DELTA, grad="fd-forward",
                                    n_envs=ctx.n_envs, workers=ctx.workers if kind == "pixels" else 1)
     run["loops"].append((label, task, plan, loop))
-    xe_losses = None
+    loaded, xe_losses, warm_i = (task, plan, loop, grad, kind, T), None, None
     for cname, C in (("I", np.eye(task.spec.n)), ("task", task.spec.default_C())):
-        est, xe_losses = _one_estimate(ctx, run, case, (task, plan, loop, grad, kind, T), (cname, C), xe_losses)
+        if cname == "I":  # what the C = I estimate is warm-started by, for its other seeds' draws below
+            warm_i = [e for (lab, cn), e in run["ests"].items() if lab == label or cn == cname]
+        est, xe_losses = _one_estimate(ctx, run, case, loaded, (cname, C), xe_losses)
         run["ests"][(label, cname)] = est
         run["rollouts"] += est.n_rollouts
         run["rows"].append({"controller": label, "agent": folder, "task": task.name, "obs": kind,
                             "action_repeat": int(task.action_repeat), **_est_record(est), "metric": cname, "T": T,
                             "loss_at_xe": xe_losses[0], "tail_at_xe": xe_losses[1],
                             "settle_steps": default_settle_steps(T), "budget": dict(run["budget"][kind])})
+    n_seeds = int(run["budget"].get("verdict_seeds", 1))
+    if n_seeds > 1:  # the verdict's other draws: the C = I estimate under the next seeds, warm-started as the first
+        row = next(r for r in run["rows"] if r["controller"] == label and r["metric"] == "I")
+        row["seeds"] = [{"seed": ctx.seed, **_est_record(run["ests"][(label, "I")])}]
+        for seed in range(ctx.seed + 1, ctx.seed + n_seeds):
+            est, _ = _one_estimate(ctx, run, case, loaded, ("I", np.eye(task.spec.n)), xe_losses, seed=seed,
+                                   warm=warm_i)
+            run["rollouts"] += est.n_rollouts
+            row["seeds"].append({"seed": seed, **_est_record(est)})
 
 
 def _slices(ctx: Context, run: dict[str, Any], fig_names: dict[str, str]) -> None:
@@ -128,7 +144,7 @@ def _cartpole(ctx: Context, name: str, cases: list[tuple[str, str, str]],
     ``fig_names`` names a figure for its observation kind ("state", "pixels")."""
     partial = ctx.partial(name)  # each finished estimate, so a killed run (hours for pixel agents) resumes
     run: dict[str, Any] = {"budget": ctx.budget(name), "rows": [], "missing": [], "rollouts": 0, "grid_rollouts": 0,
-                           "figures": [], "ests": {}, "loops": [], "partial": partial, "resumed": 0,
+                           "figures": [], "ests": {}, "loops": [], "partial": partial, "resumed": 0, "n_estimates": 0,
                            "done": {c.get("key"): c for c in _read_partial(partial)}}
     try:
         for case in cases:
@@ -138,12 +154,27 @@ def _cartpole(ctx: Context, name: str, cases: list[tuple[str, str, str]],
     finally:
         for _, _, plan, loop in run["loops"]:
             _close(loop, keep=plan.torch_loop)
-    ests, resumed = run["ests"], run["resumed"]
+    ests, resumed, made = run["ests"], run["resumed"], run["n_estimates"]
     if resumed:
-        ctx.log(f"  {name}: {resumed} of {len(ests)} estimates came from {partial} (an interrupted run)")
+        ctx.log(f"  {name}: {resumed} of {made} estimates came from {partial} (an interrupted run)")
+    flags = _flags_of(*ests.values()) + [f for r in run["rows"] for s in r.get("seeds", [])[1:] for f in s["flags"]]
+    if any(_seeds_disagree(r) for r in run["rows"]):
+        flags.append("seeds-disagree")
     return {"rows": run["rows"], "missing": run["missing"], "rollouts": run["rollouts"],
-            "grid_rollouts": run["grid_rollouts"], "figures": run["figures"], "flags": _flags_of(*ests.values()),
-            "resumed": (resumed, len(ests))}
+            "grid_rollouts": run["grid_rollouts"], "figures": run["figures"], "flags": list(dict.fromkeys(flags)),
+            "resumed": (resumed, made)}
+
+
+def _seeds_disagree(row: dict[str, Any]) -> bool:
+    """Whether a row's draws under several estimate seeds conflict: one seed's failing start (its r_hi) inside the
+    ball another seed cleared (its r_lo)."""
+    seeds = row.get("seeds", [])
+    return len(seeds) > 1 and min(s["r_hi"] for s in seeds) < max(s["r_lo"] for s in seeds)
+
+
+def _seed_radii(row: dict[str, Any]) -> list[float]:
+    """A C = I row's radius under each estimate seed it was drawn under (its own alone where only one)."""
+    return [float(s["radius"]) for s in row.get("seeds", [])] or [float(row["radius"])]
 
 
 def _cartpole_table(rows: list[dict[str, Any]]) -> list[str]:
@@ -199,12 +230,25 @@ def _images_vs_states(res: dict[str, Any], paper_kinds: dict[str, float]) -> str
     unsettled = [k for k, r in mine.items() if _unsettled(r)]
     if unsettled:
         return (f"Images against states: no verdict, the {' and '.join(unsettled)} agent has not settled within T")
-    ours = mine["pixels"]["radius"] / mine["state"]["radius"] if mine["state"]["radius"] > 0 else math.inf
+    pix, state = _seed_radii(mine["pixels"]), _seed_radii(mine["state"])
+    ours = _ratio(min(pix), min(state))
     paper = paper_kinds["pixels"] / paper_kinds["state"]
     word = "as large as the state agent's or larger" if ours >= 1 else "smaller than the state agent's"
     agrees = "as the paper finds" if ours >= 1 else "unlike the paper's"
-    return (f"Images against states: the pixel agent's radius is {ours:.2f}x the state agent's ({word}), "
-            f"{agrees} ({paper:.2f}x)")
+    text = (f"the pixel agent's radius is {ours:.2f}x the state agent's ({word}), {agrees} ({paper:.2f}x)")
+    if len(pix) == 1 or len(pix) != len(state):
+        return "Images against states: " + text
+    seeds = ", ".join(str(s["seed"]) for s in mine["pixels"]["seeds"])
+    by_seed = [_ratio(a, b) for a, b in zip(pix, state)]
+    split = min(by_seed) < 1 <= max(by_seed)
+    return (f"Images against states, each agent's smallest C = I radius over estimate seeds {seeds} (pixels "
+            f"{', '.join(f'{r:.3g}' for r in pix)}; state {', '.join(f'{r:.3g}' for r in state)}): {text}; seed by "
+            f"seed {', '.join(f'{r:.2f}x' for r in by_seed)}"
+            + (": single draws disagree on the verdict" if split else ""))
+
+
+def _ratio(a: float, b: float) -> float:
+    return a / b if b > 0 else math.inf
 
 
 def _details(rows: list[dict[str, Any]]) -> list[str]:
@@ -216,6 +260,14 @@ def _details(rows: list[dict[str, Any]]) -> list[str]:
                     f"of the rollout from x_e itself (x0 fails above delta = {CARTPOLE_DELTA:g}); max L(x_e), last k: "
                     "its largest loss over the last k = ceil(T / 10) steps (the settle criterion's window). Above "
                     f"{SETTLED_SHARE:g} delta the policy has not settled within T, and small perturbations fail."]
+    for r in rows:
+        if len(r.get("seeds", [])) > 1:
+            details.append(f"- {r['controller']}, C = I, by estimate seed (the verdict's draws; each warm-started as "
+                           "the first): " + "; ".join(
+                               f"seed {s['seed']} r = {s['radius']:.4g} [{s['r_lo']:.4g}, {s['r_hi']:.4g}], "
+                               f"{s['n_rollouts']} rollouts, {s['wall_s']:.0f} s" for s in r["seeds"])
+                           + (" (seeds-disagree: one seed's failing start inside the ball another cleared)"
+                              if _seeds_disagree(r) else ""))
     for r in rows:
         if "slice" in r:
             details.append(f"- slice of {r['controller']} (pole angle x angular velocity, cart at rest): grid "
@@ -232,12 +284,15 @@ def _cartpole_row(ctx: Context, name: str, res: dict[str, Any], paper_kinds: dic
     Ts = ", ".join(sorted({f"{r['obs']} T = {r['T']}" + (f" (action repeat {r['action_repeat']})"
                                                          if r["action_repeat"] > 1 else "") for r in rows}))
     flags = list(res["flags"])
+    n_seeds = max((len(r.get("seeds", [])) for r in rows), default=1)
     if ctx.quick:
         flags.append("quick: invariant-set search off")
     flags += [m.split(":")[0] + ": no agent" for m in res["missing"]]
     return {"paper": PAPER[name], "ours": _ours(res, paper_kinds),
             "settings": f"l2; C = I and the task's C; {Ts}; delta = {CARTPOLE_DELTA}; fd-forward; "
                         + "; ".join(f"{k} {_budget_text(v)}" for k, v in budgets.items())
+                        + (f"; C = I also under estimate seeds {ctx.seed + 1}..{ctx.seed + n_seeds - 1} (the verdict's "
+                           "draws)" if n_seeds > 1 else "")
                         + (f"; {res['resumed'][0]} of {res['resumed'][1]} estimates resumed from an interrupted run "
                            "(wall: this run's part; each estimate keeps its own)" if res["resumed"][0] else ""),
             "rollouts": res["rollouts"], "grid_rollouts": res["grid_rollouts"], "flags": flags,
