@@ -3,6 +3,7 @@ task's C, T = 200 physics steps, delta = 0.1, l2, fd-forward), slices of the sin
 
 from __future__ import annotations
 
+import itertools
 import json
 import math
 import time
@@ -25,7 +26,7 @@ from roa_gym.reproduce.common import (
 )
 from roa_gym.reproduce.paper import CARTPOLE_DELTA, CARTPOLE_T_PHYSICS, PAPER
 from roa_gym.reproduce.store import _append_partial, _read_partial
-from roa_gym.search import ROAEstimate
+from roa_gym.search import ROAEstimate, brackets_conflict
 from roa_gym.tasks import load_task
 
 if TYPE_CHECKING:
@@ -49,7 +50,6 @@ def _one_estimate(ctx: Context, run: dict[str, Any], case: tuple[str, str, str],
     estimates so far and the other controllers' in the same C)."""
     (label, folder, task_name), (task, plan, loop, grad, kind, T), (cname, C) = case, loaded, metric
     seed = ctx.seed if seed is None else seed
-    run["n_estimates"] += 1
     key = json.dumps([folder, plan.info.sha256, task_name, cname, T, seed, run["budget"][kind]], sort_keys=True)
     done = run["done"].get(key)
     if done is not None and "tail_at_xe" in done:
@@ -63,14 +63,20 @@ def _one_estimate(ctx: Context, run: dict[str, Any], case: tuple[str, str, str],
         run["resumed"] += 1
         ctx.log(f"  {at}: resumed from {run['partial']}: {est.summary()}")
         return est, xe_losses
-    if warm is None:  # this controller's C = I estimate and the state controller's in the same C warm-start it
-        warm = [e for (lab, cn), e in run["ests"].items() if lab == label or cn == cname]
+    if warm is None:
+        warm = _warm_starts(run, label, cname)
     est = _estimate(loop, C=C, horizon=T, delta=CARTPOLE_DELTA, grad=grad, seed=seed, budget=run["budget"][kind],
                     warm_start=warm or None)
     ctx.log(f"  {at}: {est.summary()}")
     _append_partial(run["partial"], {"key": key, "estimate": est.to_dict(), "loss_at_xe": xe_losses[0],
                                      "tail_at_xe": xe_losses[1]})
     return est, xe_losses
+
+
+def _warm_starts(run: dict[str, Any], label: str, cname: str) -> list[Any]:
+    """What a controller's estimate in C ``cname`` is warm-started by: its own estimates so far (its C = I one) and
+    the other controllers' in the same C."""
+    return [e for (lab, cn), e in run["ests"].items() if lab == label or cn == cname]
 
 
 def _estimates(ctx: Context, run: dict[str, Any], case: tuple[str, str, str]) -> None:
@@ -88,7 +94,7 @@ def _estimates(ctx: Context, run: dict[str, Any], case: tuple[str, str, str]) ->
     loaded, xe_losses, warm_i = (task, plan, loop, grad, kind, T), None, None
     for cname, C in (("I", np.eye(task.spec.n)), ("task", task.spec.default_C())):
         if cname == "I":  # what the C = I estimate is warm-started by, for its other seeds' draws below
-            warm_i = [e for (lab, cn), e in run["ests"].items() if lab == label or cn == cname]
+            warm_i = _warm_starts(run, label, cname)
         est, xe_losses = _one_estimate(ctx, run, case, loaded, (cname, C), xe_losses)
         run["ests"][(label, cname)] = est
         run["rollouts"] += est.n_rollouts
@@ -104,6 +110,7 @@ def _estimates(ctx: Context, run: dict[str, Any], case: tuple[str, str, str]) ->
             est, _ = _one_estimate(ctx, run, case, loaded, ("I", np.eye(task.spec.n)), xe_losses, seed=seed,
                                    warm=warm_i)
             run["rollouts"] += est.n_rollouts
+            run["seed_ests"].append(est)
             row["seeds"].append({"seed": seed, **_est_record(est)})
 
 
@@ -144,7 +151,7 @@ def _cartpole(ctx: Context, name: str, cases: list[tuple[str, str, str]],
     ``fig_names`` names a figure for its observation kind ("state", "pixels")."""
     partial = ctx.partial(name)  # each finished estimate, so a killed run (hours for pixel agents) resumes
     run: dict[str, Any] = {"budget": ctx.budget(name), "rows": [], "missing": [], "rollouts": 0, "grid_rollouts": 0,
-                           "figures": [], "ests": {}, "loops": [], "partial": partial, "resumed": 0, "n_estimates": 0,
+                           "figures": [], "ests": {}, "loops": [], "partial": partial, "resumed": 0, "seed_ests": [],
                            "done": {c.get("key"): c for c in _read_partial(partial)}}
     try:
         for case in cases:
@@ -154,22 +161,22 @@ def _cartpole(ctx: Context, name: str, cases: list[tuple[str, str, str]],
     finally:
         for _, _, plan, loop in run["loops"]:
             _close(loop, keep=plan.torch_loop)
-    ests, resumed, made = run["ests"], run["resumed"], run["n_estimates"]
+    ests, resumed, made = run["ests"], run["resumed"], len(run["ests"]) + len(run["seed_ests"])
     if resumed:
         ctx.log(f"  {name}: {resumed} of {made} estimates came from {partial} (an interrupted run)")
-    flags = _flags_of(*ests.values()) + [f for r in run["rows"] for s in r.get("seeds", [])[1:] for f in s["flags"]]
+    flags = _flags_of(*ests.values(), *run["seed_ests"])
     if any(_seeds_disagree(r) for r in run["rows"]):
         flags.append("seeds-disagree")
     return {"rows": run["rows"], "missing": run["missing"], "rollouts": run["rollouts"],
-            "grid_rollouts": run["grid_rollouts"], "figures": run["figures"], "flags": list(dict.fromkeys(flags)),
+            "grid_rollouts": run["grid_rollouts"], "figures": run["figures"], "flags": flags,
             "resumed": (resumed, made)}
 
 
 def _seeds_disagree(row: dict[str, Any]) -> bool:
     """Whether a row's draws under several estimate seeds conflict: one seed's failing start (its r_hi) inside the
     ball another seed cleared (its r_lo)."""
-    seeds = row.get("seeds", [])
-    return len(seeds) > 1 and min(s["r_hi"] for s in seeds) < max(s["r_lo"] for s in seeds)
+    return any(brackets_conflict(a["r_lo"], a["r_hi"], b["r_lo"], b["r_hi"], 0.0)
+               for a, b in itertools.combinations(row.get("seeds", []), 2))
 
 
 def _seed_radii(row: dict[str, Any]) -> list[float]:
