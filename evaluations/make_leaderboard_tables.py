@@ -26,10 +26,11 @@ HERE = Path(__file__).resolve().parent
 MARKS = FLAG_CODES
 
 
-def _cell(radius: float, r_hi: float, fails: float, n: float, flags: str) -> str:
+def _cell(radius: float, r_hi: float, fails: float, n: float, flags: str, note: str = "") -> str:
     txt = "1 (box)" if math.isinf(r_hi) else f"{radius:.3f}"
     if n == n and n > 0 and fails > 0:
         txt += f" ({int(fails)}/{int(n)})"
+    txt += note
     marks = "".join(MARKS[f] for f in MARKS if f in str(flags))
     return txt + (f" [{marks}]" if marks else "")
 
@@ -40,14 +41,10 @@ def _seeds_cell(hit) -> str:
     flag any of them carries."""
     if hit.empty:
         return ""
-    cols = ["radius", "r_hi", "check_failures", "check_n", "flags"]
     best = hit.loc[hit["radius"].idxmin()]
-    if len(hit) == 1:
-        return _cell(*best[cols])
     flags = ";".join(str(f) for f in hit["flags"] if isinstance(f, str))
-    text = _cell(best["radius"], best["r_hi"], best["check_failures"], best["check_n"], flags)
-    num, _, marks = text.partition(" [")
-    return f"{num} (min of {len(hit)} seeds; max {hit['radius'].max():.3f})" + (f" [{marks}" if marks else "")
+    note = f" (min of {len(hit)} seeds; max {hit['radius'].max():.3f})" if len(hit) > 1 else ""
+    return _cell(best["radius"], best["r_hi"], best["check_failures"], best["check_n"], flags, note)
 
 
 def _units_note(sub, csv) -> str:
