@@ -24,8 +24,10 @@ overrides and attack defaults. Task files live in the repository's ``envs/`` fol
     width = 84
     height = 84
     camera_id = 0            # omitted: the env's default camera
-    shadowsize = 256
+    shadowsize = 256         # omitted: the model's; 0 = no shadows
     offsamples = 0           # omitted: MuJoCo's 4 (anti-aliasing); 0 renders about 1.5x faster on a CPU
+    skybox = false           # omitted: the model's; false = a black background (dm_control pixel tasks only)
+    reflection = false       # omitted: the model's; false = no planar reflections
     channel_order = "hwc"
 
     [reset]                  # optional: default resets near the equilibrium (x_e +/- half_width)
@@ -95,7 +97,7 @@ from roa_gym.wrappers import (
     ResetToState,
     near_equilibrium_sampler,
 )
-from roa_gym.wrappers.pixels import set_offsamples, set_shadowsize
+from roa_gym.wrappers.pixels import set_offsamples, set_reflection, set_shadowsize
 
 if sys.version_info >= (3, 11):
     import tomllib
@@ -107,7 +109,7 @@ ENV_VAR = "ROA_GYM_TASK_PATH"
 ENTRY_POINT_GROUP = "roa_gym.tasks"
 OBS_MODES = ("state", "pixels")
 RENDER_DEFAULTS = {"width": 84, "height": 84, "camera_id": None, "shadowsize": None, "offsamples": None,
-                   "channel_order": "hwc"}
+                   "skybox": None, "reflection": None, "channel_order": "hwc"}
 _TABLES = {"task", "env", "observation", "render", "reset", "params", "spec", "attack"}
 _DICT_OVERRIDES = ("env_kwargs", "render", "spec", "attack", "reset")
 _ENV_KEYS = ("id", "kwargs", "action_repeat")
@@ -131,7 +133,8 @@ class Task:
         frame_stack: frames stacked (1 = none).
         frame_pad: ``"reset"`` or ``"zero"``.
         render: width, height, camera_id (None: the env's default camera), shadowsize and offsamples (None:
-            the model's own), channel_order.
+            the model's own), skybox and reflection (None: the model's; false turns them off; skybox only for
+            dm_control pixel tasks), channel_order.
         spec: the state spec (built-in spec of the env with the file's overrides).
         attack: defaults for :func:`roa_gym.estimate_roa`.
         path: the task file.
@@ -211,11 +214,15 @@ class Task:
         if self.obs == "pixels":
             if not getattr(env.unwrapped, "pixel_observation", False):
                 env = PixelObservation(env, width=r["width"], height=r["height"], channel_order=r["channel_order"],
-                                       shadowsize=r["shadowsize"], offsamples=r["offsamples"])
+                                       shadowsize=r["shadowsize"], offsamples=r["offsamples"], skybox=r["skybox"],
+                                       reflection=r["reflection"])
+            else:
+                set_reflection(env, r["reflection"])
         else:
             if render_mode is not None:
                 set_shadowsize(env, r["shadowsize"])
                 set_offsamples(env, r["offsamples"])
+                set_reflection(env, r["reflection"])
             if self.keys:
                 env = _filter_keys(env, self.keys, self.name)
             if self.flatten and isinstance(env.observation_space, gym.spaces.Dict):
@@ -615,6 +622,9 @@ def _check_render(render: dict[str, Any], path: Path) -> None:
         if v is not None and (isinstance(v, bool) or not isinstance(v, int) or v < lo):
             raise TaskError(f"expected [render] {k} to be omitted or an integer >= {lo}, actual value: {v!r} "
                             f"({path})")
+    for k in ("skybox", "reflection"):
+        if render[k] is not None and not isinstance(render[k], bool):
+            raise TaskError(f"expected [render] {k} to be omitted, true or false, actual value: {render[k]!r} ({path})")
 
 
 def _build(raw: dict[str, dict[str, Any]], path: Path, overrides: dict[str, Any], *, file: bool = True) -> Task:
@@ -671,6 +681,10 @@ def _build(raw: dict[str, dict[str, Any]], path: Path, overrides: dict[str, Any]
         AttackConfig.from_mapping(dicts["attack"], where="[attack]", file=path)
     except ConfigError as e:
         raise TaskError(str(e)) from None
+    if render["skybox"] is not None and (fields["obs"] != "pixels" or env_family(env_id) != "dm_control"):
+        raise TaskError(f"expected [render] skybox only in a dm_control pixel task, actual value: skybox = "
+                        f"{str(render['skybox']).lower()} with mode = {fields['obs']!r} and id {env_id!r} ({path}); "
+                        "drop skybox")
     env_kwargs = {**dicts["env_kwargs"], **params}
     base = _base_spec(env_id, env_kwargs)
     if base is None and not dicts["spec"]:

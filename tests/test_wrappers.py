@@ -323,6 +323,70 @@ def test_shadowsize_is_part_of_the_pixels():
     assert (fa != fb).any(axis=-1).mean() < 0.02
 
 
+def test_shadowsize_0_renders_without_shadows():
+    """``[render] shadowsize = 0`` (cartpole-balance-pixels) leaves out the shadow map: the same bits as the model's
+    lights with ``castshadow`` off, not those of a 256 map."""
+    from roa_gym.tasks import load_task
+    from roa_gym.wrappers import find_mujoco_model
+
+    frames = {}
+    for label, shadowsize, cast in (("size 0", 0, True), ("castshadow off", 256, False), ("256", 256, True)):
+        task = load_task("cartpole-balance-pixels", render={"shadowsize": shadowsize})
+        env = task.make_env()
+        model = find_mujoco_model(env)
+        assert model.nlight >= 1
+        model.light_castshadow[:] = cast
+        frames[label] = np.asarray(env.reset(options={"state": task.spec.xe + 0.2})[0])
+        env.close()
+    assert np.array_equal(frames["size 0"], frames["castshadow off"])
+    assert (frames["size 0"] != frames["256"]).any()
+
+
+def test_reflection_off_is_the_scene_flag_and_skybox_off_leaves_black():
+    """``[render] reflection = false`` zeroes the materials' reflectance: the same bits as the scene's reflection flag
+    off, and not those of the reflective floor where a hanging pole is mirrored in it. ``skybox = false`` leaves the
+    background the clear colour (black) where the skybox was."""
+    import mujoco
+
+    from roa_gym.tasks import load_task
+    from roa_gym.wrappers import PixelObservation
+
+    x = np.array([0.0, np.pi, 0.0, 0.0])  # the pole hangs down, over the floor
+    frames = {}
+    for label, render in (("model", {"skybox": None, "reflection": None}), ("off", {"skybox": None, "reflection": False}),
+                          ("no sky", {"skybox": False, "reflection": None})):
+        task = load_task("cartpole-balance-pixels", render=render)
+        env = task.make_env()
+        frames[label] = np.asarray(env.reset(options={"state": x})[0])[..., :3]
+        if label == "model":  # the flag off, on the model's own frames
+            pix = env
+            while not isinstance(pix, PixelObservation):
+                pix = pix.env
+            pix._dm_camera()._scene.flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = 0
+            frames["flag off"] = pix.render_frame()
+        env.close()
+    assert np.array_equal(frames["off"], frames["flag off"])
+    assert (frames["off"] != frames["model"]).any()
+    assert frames["model"][0, 0].max() > 0 and frames["no sky"][0, 0].tolist() == [0, 0, 0]
+
+
+def test_skybox_off_needs_a_dm_control_pixel_task():
+    """skybox = false is a scene flag of the kept dm_control camera: anywhere else a one-line error names the fix."""
+    import gymnasium as gym
+
+    from roa_gym.tasks import TaskError, load_task
+    from roa_gym.wrappers import PixelObservation
+
+    with pytest.raises(TaskError, match="skybox only in a dm_control pixel task.*drop skybox"):
+        load_task("cartpole-balance-state", render={"skybox": False})
+    with pytest.raises(TaskError, match="skybox to be omitted, true or false"):
+        load_task("cartpole-balance-pixels", render={"skybox": 0})
+    env = gym.make("InvertedPendulum-v5", render_mode="rgb_array", width=84, height=84)
+    with pytest.raises(ValueError, match="leave skybox unset"):
+        PixelObservation(env, skybox=False)
+    env.close()
+
+
 @pytest.mark.parametrize("name", ["pendulum-yin-pixels", "cartpole-balance-pixels"])
 def test_offsamples_reaches_the_model_and_changes_only_the_edges(name):
     """``[render] offsamples = 0`` (no multisampling: about a third of a frame's cost on a software rasteriser) is

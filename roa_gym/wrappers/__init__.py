@@ -27,6 +27,7 @@ from roa_gym.wrappers.pixels import (
     find_mujoco_model,
     fit_offscreen_buffer,
     set_offsamples,
+    set_reflection,
     set_shadowsize,
 )
 from roa_gym.wrappers.reset_to_state import (
@@ -40,7 +41,8 @@ from roa_gym.wrappers.reset_to_state import (
 __all__ = [
     "ResetToState", "ActionRepeat", "PixelObservation", "FrameStack", "FlattenDictObservation",
     "box_sampler", "near_equilibrium_sampler", "resolve_spec", "step_neutral",
-    "set_shadowsize", "set_offsamples", "fit_offscreen_buffer", "find_mujoco_model", "adapter_for", "StateAdapter",
+    "set_shadowsize", "set_offsamples", "set_reflection", "fit_offscreen_buffer", "find_mujoco_model", "adapter_for",
+    "StateAdapter",
     "ProtocolAdapter",
     "DmControlAdapter",
     "MujocoAdapter", "ClassicControlAdapter",

@@ -61,6 +61,20 @@ def set_offsamples(env: gym.Env, offsamples: int | None) -> bool:
     return _set_quality(env, "offsamples", offsamples)
 
 
+def set_reflection(env: gym.Env, reflection: bool | None) -> bool:
+    """``reflection=False``: no planar reflections in a MuJoCo-rendered env's frames (every material's
+    ``mat_reflectance`` set to 0, so ``mjr_render`` skips the mirrored pass: the same bits as the scene's
+    ``mjRND_REFLECTION`` flag off, which the test compares); True where it applied. None or True leaves the model's.
+    The frames differ wherever a reflection is in view, so train and evaluate an agent with the same setting."""
+    if reflection is None or reflection:
+        return False
+    model = find_mujoco_model(env)
+    if model is None:
+        return False
+    model.mat_reflectance[:] = 0.0
+    return True
+
+
 def _set_quality(env: gym.Env, field: str, value: int | None) -> bool:
     """``model.vis.quality.<field> = value`` where the env renders through a MuJoCo model and value is not None."""
     if value is None:
@@ -106,6 +120,13 @@ def fit_offscreen_buffer(env: gym.Env) -> bool:
     return True
 
 
+def _keeps_camera(env: gym.Env) -> bool:
+    """Whether :class:`PixelObservation` renders ``env`` through a kept dm_control ``Camera`` (a dm_control env
+    behind shimmy in ``rgb_array`` mode whose render kwargs are width, height and camera_id alone)."""
+    target = _dm_render_target(env)
+    return target is not None and not set(target[1]) - {"width", "height", "camera_id"}
+
+
 class _StateKwarg:
     """Mixin: ``reset(state=x0)`` works on the outer wrappers too."""
 
@@ -122,15 +143,21 @@ class PixelObservation(_StateKwarg, gym.ObservationWrapper, gym.utils.RecordCons
         channel_order: ``"hwc"`` or ``"chw"``.
         shadowsize: optional MuJoCo shadow map size (see :func:`set_shadowsize`).
         offsamples: optional MuJoCo offscreen multisamples (see :func:`set_offsamples`).
+        skybox: False draws no skybox (the background is then the clear colour, black): a dm_control env behind
+            shimmy only (the kept camera's scene flag). None or True: the model's.
+        reflection: False draws no planar reflections (see :func:`set_reflection`). None or True: the model's.
 
     Raises:
-        ValueError: wrong render mode, size or channel order.
+        ValueError: wrong render mode, size or channel order; ``skybox=False`` on an env that does not render
+            through a kept dm_control camera.
     """
 
     def __init__(self, env: gym.Env, width: int = 84, height: int = 84, channel_order: str = "hwc",
-                 shadowsize: int | None = None, offsamples: int | None = None) -> None:
+                 shadowsize: int | None = None, offsamples: int | None = None, skybox: bool | None = None,
+                 reflection: bool | None = None) -> None:
         gym.utils.RecordConstructorArgs.__init__(self, width=width, height=height, channel_order=channel_order,
-                                                 shadowsize=shadowsize, offsamples=offsamples)
+                                                 shadowsize=shadowsize, offsamples=offsamples, skybox=skybox,
+                                                 reflection=reflection)
         gym.ObservationWrapper.__init__(self, env)
         if env.render_mode != "rgb_array":
             raise ValueError(
@@ -145,6 +172,12 @@ class PixelObservation(_StateKwarg, gym.ObservationWrapper, gym.utils.RecordCons
         self.width, self.height, self.channel_order = int(width), int(height), channel_order
         set_shadowsize(env, shadowsize)
         set_offsamples(env, offsamples)
+        set_reflection(env, reflection)
+        self._no_skybox = skybox is not None and not skybox
+        if self._no_skybox and not _keeps_camera(env):
+            raise ValueError("expected skybox=False only on a dm_control env behind shimmy rendered with width, height "
+                             "and camera_id alone (its kept camera's scene turns the skybox off), actual env: "
+                             f"{env.unwrapped!r}; leave skybox unset")
         fit_offscreen_buffer(env)
         shape = (self.height, self.width, 3) if channel_order == "hwc" else (3, self.height, self.width)
         self.observation_space = spaces.Box(0, 255, shape=shape, dtype=np.uint8)
@@ -176,10 +209,9 @@ class PixelObservation(_StateKwarg, gym.ObservationWrapper, gym.utils.RecordCons
         each frame; the test compares frames bit for bit). It is rebuilt when the physics or its model
         changes (a dm_control task that reloads its model).
         """
-        target = _dm_render_target(self.env)
-        if target is None or set(target[1]) - {"width", "height", "camera_id"}:
+        if not _keeps_camera(self.env):
             return None
-        physics, kwargs = target
+        physics, kwargs = _dm_render_target(self.env)
         key = (physics, physics.model.ptr)
         cached = self.__dict__.get("_camera")
         if cached is not None and cached[0][0] is key[0] and cached[0][1] is key[1]:
@@ -188,6 +220,10 @@ class PixelObservation(_StateKwarg, gym.ObservationWrapper, gym.utils.RecordCons
 
         camera = Camera(physics=physics, height=kwargs.get("height", 240), width=kwargs.get("width", 320),
                         camera_id=kwargs.get("camera_id", -1))
+        if self.__dict__.get("_no_skybox"):
+            import mujoco
+
+            camera._scene.flags[mujoco.mjtRndFlag.mjRND_SKYBOX] = 0  # noqa: SLF001
         if cached is not None:
             cached[1]._scene.free()  # noqa: SLF001  (what physics.render does with its per-frame camera)
         self._camera = (key, camera)
