@@ -27,7 +27,13 @@ def test_every_task_loads(name):
     assert task.attack["p"] == 2
     if task.obs == "pixels":
         assert task.frame_stack == 3 and task.frame_pad == "reset"
-        assert task.render["width"] == task.render["height"] == 84 and task.render["shadowsize"] == 256
+        assert task.render["width"] == task.render["height"] == 84
+        # the one-pole cartpole renders plain frames: no shadows, skybox or reflection (rendering is its estimate's
+        # cost); the others a 256 shadow map and the model's skybox and reflections
+        plain = name == "cartpole-balance-pixels"
+        assert task.render["shadowsize"] == (0 if plain else 256)
+        assert (task.render["skybox"], task.render["reflection"]) == ((False, False) if plain else (None, None))
+        assert task.render["offsamples"] is None
 
 
 STATE_SHAPES = {"cartpole-balance-state": (5,), "cartpole-double-state": (8,), "cartpole-v1": (4,), "cubic": (2,),
