@@ -21,11 +21,17 @@ CartPole-v1 are stepped in numpy by :mod:`roa_gym.batched_classic`, which a roll
   a new warning count during the step is dm_control's ``PhysicsError``; observation ``position`` (cart, then per
   pole ``zz``, ``xz`` of ``xmat``) and ``velocity`` (``qvel``), flattened as ``FlattenDictObservation`` does;
   the task's reward, computed by ``rewards.tolerance`` on the batch; never terminated.
+- The same cartpole seen in frames (a pixel task: ``FrameStack`` over ``PixelObservation`` over ``ActionRepeat``,
+  each optional but the pixels, rendered through the kept dm_control camera): the physics as above, ``k`` dm_control
+  steps per agent step, then each row's frame from its own ``PixelObservation`` pushed onto its own ``FrameStack``;
+  the reward is the sum of the ``k`` steps' rewards in order, as ``ActionRepeat`` adds them. Rendering is the frame's
+  cost either way; what this saves is the per-row env machinery around it (an agent step of cartpole-balance-pixels
+  5.1 -> 3.7 ms on the 2-CPU machine, ``evaluations/results/pixel_step.md``).
 
 The env copies themselves stay: resets still go through them (``ResetToState``), so a row starts from exactly the
-state the env would give. Wrappers between the base env and the outside must be ones that change nothing in a
-step (``TimeLimit`` lifted, ``OrderEnforcing``, ``PassiveEnvChecker``, ``ResetToState``, ``FlattenDictObservation``
-over a dm_control env), and ``render_mode`` must be None (pixels are rendered by the env's wrapper).
+state the env would give. Other wrappers between the base env and the outside must be ones that change nothing in
+a step (``TimeLimit`` lifted, ``OrderEnforcing``, ``PassiveEnvChecker``, ``ResetToState``, ``FlattenDictObservation``
+over a dm_control env), and ``render_mode`` must be None except under a ``PixelObservation``.
 
 Why a Python loop over the pool rather than ``mujoco.rollout``: its open-loop form fits one control step per call
 here (the policy closes the loop each step), and per call it packs and unpacks the full state of every row; the
@@ -189,7 +195,8 @@ class _DmCartpole(BatchedStepper):
         ctrl = np.concatenate([self._ctrl[i] for i in idx]).reshape(k, self.nu)
         return out, ctrl, np.concatenate([qpos, qvel], axis=1)
 
-    def step(self, rows, actions):  # noqa: D102
+    def _advance(self, rows, actions) -> np.ndarray:
+        """One dm_control step of the rows with their actions; which rows raised (dm_control's PhysicsError)."""
         import mujoco
 
         m, ns = self.model, self.n_sub_steps
@@ -211,31 +218,100 @@ class _DmCartpole(BatchedStepper):
             step1(m, d)
             if w.tobytes() != before:
                 raised[j] = True
-        obs, ctrl, state = self._observe(rows)
+        return raised
+
+    def _reward_parts(self, obs, ctrl) -> np.ndarray:
+        """The reward's inputs: the cart, the poles' cosines, the control and the poles' angular velocities."""
         p = self.poles
-        # the reward's inputs: the cart, the poles' cosines, the control and the poles' angular velocities
-        parts = np.concatenate([obs[:, :1], obs[:, 1:1 + 2 * p:2], ctrl, obs[:, 2 + 2 * p:]], axis=1)
-        return obs, parts, np.zeros(rows.size, bool), raised, state
+        return np.concatenate([obs[:, :1], obs[:, 1:1 + 2 * p:2], ctrl, obs[:, 2 + 2 * p:]], axis=1)
+
+    def step(self, rows, actions):  # noqa: D102
+        raised = self._advance(rows, actions)
+        obs, ctrl, state = self._observe(rows)
+        return obs, self._reward_parts(obs, ctrl), np.zeros(rows.size, bool), raised, state
 
     def rewards(self, parts):  # noqa: D102
-        from dm_control.utils import rewards
-
         if not parts:
             return []
-        allp = np.concatenate(parts, axis=0)
+        reward = self._reward(np.concatenate(parts, axis=0))
+        return np.split(reward, np.cumsum([len(q) for q in parts])[:-1])
+
+    def _reward(self, allp: np.ndarray) -> np.ndarray:
+        """The task's reward of each row of reward inputs (see :meth:`_reward_parts`)."""
+        from dm_control.utils import rewards
+
         p, nu = self.poles, self.nu
         cart, cos, ctrl, angvel = allp[:, 0], allp[:, 1:1 + p], allp[:, 1 + p:1 + p + nu], allp[:, 1 + p + nu:]
         if self.sparse:
             cart_in = rewards.tolerance(cart, (-.25, .25))
             angle_in = rewards.tolerance(cos, (.995, 1)).prod(axis=1)
-            reward = cart_in * angle_in
-        else:
-            upright = (cos + 1) / 2
-            centered = (1 + rewards.tolerance(cart, margin=2)) / 2
-            small_control = (4 + rewards.tolerance(ctrl, margin=1, value_at_margin=0, sigmoid="quadratic")[:, 0]) / 5
-            small_velocity = (1 + rewards.tolerance(angvel, margin=5).min(axis=1)) / 2
-            reward = upright.mean(axis=1) * small_control * small_velocity * centered
-        return np.split(reward, np.cumsum([len(q) for q in parts])[:-1])
+            return cart_in * angle_in
+        upright = (cos + 1) / 2
+        centered = (1 + rewards.tolerance(cart, margin=2)) / 2
+        small_control = (4 + rewards.tolerance(ctrl, margin=1, value_at_margin=0, sigmoid="quadratic")[:, 0]) / 5
+        small_velocity = (1 + rewards.tolerance(angvel, margin=5).min(axis=1)) / 2
+        return upright.mean(axis=1) * small_control * small_velocity * centered
+
+
+class _DmCartpolePixels(_DmCartpole):
+    """dm_control's cartpole seen in frames: ``FrameStack`` (optional) over ``PixelObservation`` over ``ActionRepeat``
+    (optional) over the env. Per agent step, each row takes ``repeat`` dm_control steps with its action (stopping
+    where one raises, as ``ActionRepeat`` stops where ``env.step`` raises), then its frame is rendered by the row's
+    own ``PixelObservation`` (its kept camera, on the ``MjData`` just stepped) and pushed onto the row's own
+    ``FrameStack``: the observation is the wrappers' own, built by their own code. The reward of an agent step is the
+    sum of its dm_control steps' rewards in order, as ``ActionRepeat`` adds them. Resets go through the envs (they
+    render the first frame and fill the stack)."""
+
+    kind = "dm_control cartpole, pixels"
+    resets = False
+
+    def __init__(self, model, datas, n_sub_steps, sparse, rk4, repeat: int, pixels: Sequence[Any],
+                 stacks: Sequence[Any]) -> None:
+        super().__init__(model, datas, n_sub_steps, sparse, rk4)
+        self.repeat = int(repeat)
+        self._pixels, self._stacks = list(pixels), list(stacks)
+
+    def step(self, rows, actions):  # noqa: D102
+        k = rows.size
+        raised = np.zeros(k, bool)
+        parts = None
+        for s in range(self.repeat):
+            live = np.flatnonzero(~raised)
+            if live.size == 0:
+                break
+            raised[live] = self._advance(rows[live], actions[live])
+            obs, ctrl, _ = self._observe(rows)
+            q = self._reward_parts(obs, ctrl)
+            if parts is None:
+                parts = np.full((k, self.repeat, q.shape[1]), np.nan)
+            parts[live, s] = q[live]
+        out = None
+        for j, i in enumerate(rows.tolist()):
+            if raised[j]:
+                continue
+            frame = self._pixels[i].observation(None)
+            stack = self._stacks[i]
+            if stack is not None:
+                stack._frames.append(frame)  # noqa: SLF001  (FrameStack.step's own append)
+                frame = stack._obs()  # noqa: SLF001
+            if out is None:
+                out = np.zeros((k, *frame.shape), frame.dtype)
+            out[j] = frame
+        if out is None:  # every row raised: the observations are meaningless
+            pix = self._stacks[rows[0]] or self._pixels[rows[0]]
+            out = np.zeros((k, *pix.observation_space.shape), pix.observation_space.dtype)
+        return out, parts, np.zeros(k, bool), raised, self.states(rows)
+
+    def rewards(self, parts):  # noqa: D102
+        if not parts:
+            return []
+        allp = np.concatenate(parts, axis=0)
+        n, r = allp.shape[:2]
+        each = self._reward(allp.reshape(n * r, -1)).reshape(n, r)
+        total = np.zeros(n)
+        for s in range(r):  # ActionRepeat's sum, step by step: 0.0 + r_1 + ... + r_k
+            total = total + each[:, s]
+        return np.split(total, np.cumsum([len(q) for q in parts])[:-1])
 
 
 def wrapper_stack(env: Any) -> tuple[list[str], list[bool], Any]:
@@ -271,9 +347,11 @@ def _build(envs: Sequence[Any]) -> BatchedStepper | None:
     stacks = [wrapper_stack(e) for e in envs]
     names, neutral, base = stacks[0]
     bases = [b for _, _, b in stacks]
-    if getattr(envs[0], "render_mode", None) is not None or getattr(base, "render_mode", None) is not None:
-        return None
     if any(n != names or f != neutral or type(b) is not type(base) for n, f, b in stacks[1:]):
+        return None
+    if "PixelObservation" in names:
+        return _build_pixels(envs, names, neutral, bases)
+    if getattr(envs[0], "render_mode", None) is not None or getattr(base, "render_mode", None) is not None:
         return None
     cls = type(base)
     if cls.__name__ == "InvertedPendulumEnv" and cls.__module__ == "gymnasium.envs.mujoco.inverted_pendulum_v5":
@@ -284,29 +362,65 @@ def _build(envs: Sequence[Any]) -> BatchedStepper | None:
             return None
         return _GymInvertedPendulum(models[0], [b.data for b in bases], bases[0].frame_skip)
     if cls.__name__ == "DmControlCompatibilityV0":
-        from dm_control.suite import cartpole
-
         if not all(f or n == "FlattenDictObservation" for n, f in zip(names, neutral)):
             return None
         if names and names[0] != "FlattenDictObservation":
             return None  # an unflattened dict observation: not built here
-        dms = [b._env for b in bases]
-        tasks = [d.task for d in dms]
-        if any(type(t) is not cartpole.Balance or type(d.physics) is not cartpole.Physics for t, d in zip(tasks, dms)):
-            return None
-        if any(getattr(t, "_visualize_reward", False) for t in tasks) or any(getattr(d, "_flat_observation", False)
-                                                                             for d in dms):
-            return None
-        phys = [d.physics for d in dms]
-        if any(not p.legacy_step or not p._warnings_cause_exception for p in phys):
-            return None
-        models = [p.model.ptr for p in phys]
-        if not _check_same_model(models) or len({int(d._n_sub_steps) for d in dms}) != 1:
-            return None
-        if len({bool(t._sparse) for t in tasks}) != 1:
-            return None
-        import mujoco
-
-        rk4 = int(models[0].opt.integrator) == int(mujoco.mjtIntegrator.mjINT_RK4)
-        return _DmCartpole(models[0], [p.data.ptr for p in phys], dms[0]._n_sub_steps, tasks[0]._sparse, rk4)
+        return _dm_cartpole(bases)
     return None
+
+
+def _dm_cartpole(bases: Sequence[Any], cls: type = _DmCartpole, **extra: Any) -> BatchedStepper | None:
+    """The stepper of dm_control suite cartpoles behind shimmy (the env copies' base envs), or None."""
+    if type(bases[0]).__name__ != "DmControlCompatibilityV0":
+        return None
+    from dm_control.suite import cartpole
+
+    dms = [b._env for b in bases]
+    tasks = [d.task for d in dms]
+    if any(type(t) is not cartpole.Balance or type(d.physics) is not cartpole.Physics for t, d in zip(tasks, dms)):
+        return None
+    if any(getattr(t, "_visualize_reward", False) for t in tasks) or any(getattr(d, "_flat_observation", False)
+                                                                         for d in dms):
+        return None
+    phys = [d.physics for d in dms]
+    if any(not p.legacy_step or not p._warnings_cause_exception for p in phys):
+        return None
+    models = [p.model.ptr for p in phys]
+    if not _check_same_model(models) or len({int(d._n_sub_steps) for d in dms}) != 1:
+        return None
+    if len({bool(t._sparse) for t in tasks}) != 1:
+        return None
+    import mujoco
+
+    rk4 = int(models[0].opt.integrator) == int(mujoco.mjtIntegrator.mjINT_RK4)
+    return cls(models[0], [p.data.ptr for p in phys], dms[0]._n_sub_steps, tasks[0]._sparse, rk4, **extra)
+
+
+def _build_pixels(envs: Sequence[Any], names: list[str], neutral: list[bool],
+                  bases: Sequence[Any]) -> BatchedStepper | None:
+    """A dm_control cartpole seen in frames (see :class:`_DmCartpolePixels`), or None."""
+    from roa_gym.wrappers import ActionRepeat, FrameStack, PixelObservation
+    from roa_gym.wrappers.pixels import _keeps_camera
+
+    moving = [n for n, f in zip(names, neutral) if not f]
+    if moving not in (["FrameStack", "PixelObservation", "ActionRepeat"], ["FrameStack", "PixelObservation"],
+                      ["PixelObservation", "ActionRepeat"], ["PixelObservation"]):
+        return None
+    pixels, frames, repeats = [], [], set()
+    for env in envs:
+        e, found = env, {}
+        while hasattr(e, "env") and e is not getattr(e, "unwrapped", None):
+            for cls in (FrameStack, PixelObservation, ActionRepeat):
+                if type(e) is cls:
+                    found.setdefault(cls, e)
+            e = e.env
+        pix = found.get(PixelObservation)
+        if pix is None or not _keeps_camera(pix.env):
+            return None
+        pixels.append(pix)
+        frames.append(found.get(FrameStack))
+        repeats.add(found[ActionRepeat].k if ActionRepeat in found else 1)
+    if len(repeats) != 1:
+        return None
+    return _dm_cartpole(bases, _DmCartpolePixels, repeat=repeats.pop(), pixels=pixels, stacks=frames)

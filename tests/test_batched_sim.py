@@ -122,6 +122,48 @@ def test_stepper_reset_leaves_the_env_resets_data(name):
             assert stepper.step(np.arange(1), a)[0][0].tobytes() == np.asarray(o_env).tobytes()
 
 
+def test_pixel_stepper_matches_the_wrapped_env_bit_for_bit():
+    """dm_control's cartpole seen in stacked frames with each action held 4 steps (cartpole-balance-pixels): the
+    stepper's observations (the rows' own PixelObservation and FrameStack), states and rewards (ActionRepeat's sums)
+    equal env.step's on twin copies, bit for bit; a closed loop under the shipped pixel agent gives the same Rollout
+    batched and not, large starts included."""
+    from roa_gym.policies import load_policy
+
+    task = _task("cartpole-balance-pixels")
+    b = 3
+    envs, twins = [task.make_env() for _ in range(b)], [task.make_env() for _ in range(b)]
+    stepper = batched_stepper(envs)
+    assert stepper is not None and stepper.repeat == 4 and not stepper.resets
+    x0 = _starts(task.spec, b, 0.1)
+    for i in range(b):
+        o1, _ = envs[i].reset(seed=i, options={"state": x0[i]})
+        o2, _ = twins[i].reset(seed=i, options={"state": x0[i]})
+        assert np.array_equal(o1, o2)
+    rng, rows = np.random.default_rng(1), np.arange(b)
+    for _ in range(12):
+        a = rng.uniform(-1, 1, (b, 1)).astype(np.float32)
+        obs, parts, _, raised, state = stepper.step(rows, a)
+        (rew,) = stepper.rewards([parts])
+        assert not raised.any()
+        for i in range(b):
+            o, r, *_ = twins[i].step(a[i])
+            assert obs[i].tobytes() == np.asarray(o).tobytes()
+            assert state[i].tobytes() == twins[i].get_wrapper_attr("get_state")().tobytes()
+            assert float(rew[i]) == float(r)
+    for e in envs + twins:
+        e.close()
+    policy = load_policy("agents/distill-cartpole-balance-pixels")
+    x0 = np.concatenate([_starts(task.spec, 3, 0.05), _starts(task.spec, 2, 1.5, seed=3)])
+    outs = []
+    for batched in (True, False):
+        with GymClosedLoop(task, policy, n_envs=5, batched=batched) as loop:
+            outs.append(loop.rollout(x0, 25, return_trajectories=True, tail_from=5))
+            assert (loop._pool._batched() is not None) == batched
+    for f in ("final", "terminated", "diverged", "steps", "returns", "tail", "states", "actions"):
+        assert np.asarray(getattr(outs[0], f)).tobytes() == np.asarray(getattr(outs[1], f)).tobytes(), f
+    assert np.abs(outs[0].states[3:, -1] - x0[3:]).max() > 0.1  # the large starts moved
+
+
 def test_unsupported_env_is_stepped_as_before():
     """An env the modules do not reproduce (a classic-control env other than Pendulum-v1 and CartPole-v1, or a MuJoCo
     env rendering pixels) gets no stepper."""
