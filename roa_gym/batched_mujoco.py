@@ -24,9 +24,11 @@ CartPole-v1 are stepped in numpy by :mod:`roa_gym.batched_classic`, which a roll
 - The same cartpole seen in frames (a pixel task: ``FrameStack`` over ``PixelObservation`` over ``ActionRepeat``,
   each optional but the pixels, rendered through the kept dm_control camera): the physics as above, ``k`` dm_control
   steps per agent step, then each row's frame from its own ``PixelObservation`` pushed onto its own ``FrameStack``;
-  the reward is the sum of the ``k`` steps' rewards in order, as ``ActionRepeat`` adds them. Rendering is the frame's
-  cost either way; what this saves is the per-row env machinery around it (an agent step of cartpole-balance-pixels
-  5.1 -> 3.7 ms on the 2-CPU machine, ``evaluations/results/pixel_step.md``).
+  the reward is the sum of the ``k`` steps' rewards in order, as ``ActionRepeat`` adds them; every row's frame is
+  rendered through the first copy's GL context (:class:`~roa_gym.wrappers.pixels.SharedFrameRenderer`, the same
+  bits). Rendering is most of an agent step either way; what this saves is the per-row env machinery around it and
+  the switches among the copies' GL contexts (an agent step of cartpole-balance-pixels 5.0 -> 3.2 ms on the 2-CPU
+  machine, ``evaluations/results/pixel_step.md``).
 
 The env copies themselves stay: resets still go through them (``ResetToState``), so a row starts from exactly the
 state the env would give. Other wrappers between the base env and the outside must be ones that change nothing in
@@ -102,6 +104,9 @@ class BatchedStepper:
         would, and return ``(obs, state)``; None where a row's reset raised a warning (the caller then resets every
         row through its env, which raises what the env raises)."""
         raise NotImplementedError  # pragma: no cover
+
+    def close(self) -> None:
+        """Free what the stepper holds beyond the envs' own (a GL context); the envs stay open."""
 
     def rewards(self, parts: Sequence[Any]) -> list[np.ndarray]:
         """The rewards of the steps whose ``step`` gave ``parts`` (one array per step). Rewards enter no loss, only
@@ -258,9 +263,11 @@ class _DmCartpolePixels(_DmCartpole):
     (optional) over the env. Per agent step, each row takes ``repeat`` dm_control steps with its action (stopping
     where one raises, as ``ActionRepeat`` stops where ``env.step`` raises), then its frame is rendered by the row's
     own ``PixelObservation`` (its kept camera, on the ``MjData`` just stepped) and pushed onto the row's own
-    ``FrameStack``: the observation is the wrappers' own, built by their own code. The reward of an agent step is the
-    sum of its dm_control steps' rewards in order, as ``ActionRepeat`` adds them. Resets go through the envs (they
-    render the first frame and fill the stack)."""
+    ``FrameStack``: the observation is the wrappers' own, built by their own code. Where the copies render a fixed
+    camera, one :class:`~roa_gym.wrappers.pixels.SharedFrameRenderer` renders every row's frame instead (the same
+    bits, no GL context switch per row). The reward of an agent step is the sum of its dm_control steps' rewards in
+    order, as ``ActionRepeat`` adds them. Resets go through the envs (they render the first frame and fill the
+    stack)."""
 
     kind = "dm_control cartpole, pixels"
     resets = False
@@ -270,6 +277,25 @@ class _DmCartpolePixels(_DmCartpole):
         super().__init__(model, datas, n_sub_steps, sparse, rk4)
         self.repeat = int(repeat)
         self._pixels, self._stacks = list(pixels), list(stacks)
+        self._renderer: Any = None  # a SharedFrameRenderer, made at the first step; False: each row renders itself
+
+    def _frame(self, i: int) -> np.ndarray:
+        """Row ``i``'s observation from its current ``MjData``, as its ``PixelObservation`` gives it."""
+        if self._renderer is None:
+            from roa_gym.wrappers.pixels import SharedFrameRenderer
+
+            try:
+                self._renderer = SharedFrameRenderer(self._pixels)
+            except ValueError:
+                self._renderer = False
+        if self._renderer:
+            return self._renderer.observation(i, self.datas[i])
+        return self._pixels[i].observation(None)
+
+    def close(self) -> None:  # noqa: D102
+        if self._renderer:
+            self._renderer.close()
+        self._renderer = None
 
     def step(self, rows, actions):  # noqa: D102
         k = rows.size
@@ -289,7 +315,7 @@ class _DmCartpolePixels(_DmCartpole):
         for j, i in enumerate(rows.tolist()):
             if raised[j]:
                 continue
-            frame = self._pixels[i].observation(None)
+            frame = self._frame(i)
             stack = self._stacks[i]
             if stack is not None:
                 stack._frames.append(frame)  # noqa: SLF001  (FrameStack.step's own append)

@@ -124,9 +124,9 @@ def test_stepper_reset_leaves_the_env_resets_data(name):
 
 def test_pixel_stepper_matches_the_wrapped_env_bit_for_bit():
     """dm_control's cartpole seen in stacked frames with each action held 4 steps (cartpole-balance-pixels): the
-    stepper's observations (the rows' own PixelObservation and FrameStack), states and rewards (ActionRepeat's sums)
-    equal env.step's on twin copies, bit for bit; a closed loop under the shipped pixel agent gives the same Rollout
-    batched and not, large starts included."""
+    stepper's observations (one renderer for all rows, each row's own PixelObservation and FrameStack), states and
+    rewards (ActionRepeat's sums) equal env.step's on twin copies, bit for bit; a closed loop under the shipped pixel
+    agent gives the same Rollout batched and not, large starts included."""
     from roa_gym.policies import load_policy
 
     task = _task("cartpole-balance-pixels")
@@ -150,6 +150,9 @@ def test_pixel_stepper_matches_the_wrapped_env_bit_for_bit():
             assert obs[i].tobytes() == np.asarray(o).tobytes()
             assert state[i].tobytes() == twins[i].get_wrapper_attr("get_state")().tobytes()
             assert float(rew[i]) == float(r)
+    # the frames came from one shared renderer (the first copy's GL context), not each copy's camera
+    assert type(stepper._renderer).__name__ == "SharedFrameRenderer"
+    stepper.close()
     for e in envs + twins:
         e.close()
     policy = load_policy("agents/distill-cartpole-balance-pixels")

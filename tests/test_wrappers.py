@@ -353,7 +353,8 @@ def test_reflection_off_is_the_scene_flag_and_skybox_off_leaves_black():
 
     x = np.array([0.0, np.pi, 0.0, 0.0])  # the pole hangs down, over the floor
     frames = {}
-    for label, render in (("model", {"skybox": None, "reflection": None}), ("off", {"skybox": None, "reflection": False}),
+    for label, render in (("model", {"skybox": None, "reflection": None}),
+                          ("off", {"skybox": None, "reflection": False}),
                           ("no sky", {"skybox": False, "reflection": None})):
         task = load_task("cartpole-balance-pixels", render=render)
         env = task.make_env()

@@ -188,9 +188,24 @@ class PixelObservation(_StateKwarg, gym.ObservationWrapper, gym.utils.RecordCons
 
     def render_frame(self) -> np.ndarray:
         """The current frame, H x W x 3 uint8 (before channel reordering)."""
+        return self.finish_frame(self._render())
+
+    def _render(self) -> np.ndarray:
+        """The env's render as it comes (the kept dm_control camera's, else ``env.render()``), timed as rendering."""
         with rendering():
             camera = self._dm_camera()
-            frame = np.asarray(self.env.render()) if camera is None else camera.render().copy()
+            return np.asarray(self.env.render()) if camera is None else camera.render().copy()
+
+    def to_observation(self, frame: np.ndarray) -> np.ndarray:
+        """A render of the env (H' x W' x 3+) as this wrapper's observation: :meth:`finish_frame`, then the channel
+        order. What :meth:`observation` does with the frame it renders (a batched renderer gives it its own)."""
+        frame = self.finish_frame(frame)
+        if self.channel_order == "chw":
+            frame = np.ascontiguousarray(frame.transpose(2, 0, 1))
+        return frame
+
+    def finish_frame(self, frame: np.ndarray) -> np.ndarray:
+        """A render as the H x W x 3 uint8 frame: RGB checked and kept, resized where the render has another size."""
         if frame.ndim != 3 or frame.shape[2] < 3:
             raise ValueError(f"expected an RGB render of shape (H, W, 3), actual shape: {frame.shape}")
         frame = frame[:, :, :3]
@@ -236,10 +251,64 @@ class PixelObservation(_StateKwarg, gym.ObservationWrapper, gym.utils.RecordCons
         super().close()
 
     def observation(self, observation: Any) -> np.ndarray:
-        frame = self.render_frame()
-        if self.channel_order == "chw":
-            frame = np.ascontiguousarray(frame.transpose(2, 0, 1))
-        return frame
+        return self.to_observation(self._render())
+
+
+class SharedFrameRenderer:
+    """Renders the frames of several dm_control env copies of one model through the first copy's GL context and
+    ``MjrContext``, as each copy's :class:`PixelObservation` renders them through its kept camera: the same bits (the
+    batched pixel stepper's test compares them), without switching among a GL context per copy (about 1.1-1.2x less
+    an 84 x 84 frame on llvmpipe, ``evaluations/results/render_batching.md``). The scene is its own, with the kept
+    camera's render flags (the task's skybox setting); the draw calls are the camera's (``mjv_updateScene``, then
+    ``mjr_render`` and ``mjr_readPixels`` on dm_control's GL thread).
+
+    Args:
+        pixels: the copies' pixel wrappers (each over a dm_control env behind shimmy, rendered through its kept camera
+            with a fixed camera id >= 0).
+
+    Raises:
+        ValueError: a wrapper that does not render a fixed camera through a kept camera.
+    """
+
+    def __init__(self, pixels: list[PixelObservation]) -> None:
+        import mujoco
+
+        first = pixels[0]
+        camera = first._dm_camera()  # noqa: SLF001
+        target = _dm_render_target(first.env)
+        cam_id = (target[1] if target else {}).get("camera_id", -1)
+        if camera is None or isinstance(cam_id, str) or int(cam_id) < 0:
+            raise ValueError("expected pixel wrappers that render a fixed camera (camera_id >= 0) of a dm_control env "
+                             f"through a kept camera, actual camera_id: {cam_id!r}; render each copy itself")
+        self.mj, self.pixels, self.physics = mujoco, list(pixels), target[0]
+        self.model = self.physics.model.ptr
+        h, w = camera.height, camera.width
+        self.scene = mujoco.MjvScene(self.model, maxgeom=int(camera.scene.maxgeom))
+        self.scene.flags[:] = camera.scene.flags  # the task's skybox and other render flags
+        self.opt, self.pert, self.cam = mujoco.MjvOption(), mujoco.MjvPerturb(), mujoco.MjvCamera()
+        self.cam.type, self.cam.fixedcamid = mujoco.mjtCamera.mjCAMERA_FIXED, int(cam_id)
+        self.rect = mujoco.MjrRect(0, 0, int(w), int(h))
+        self.buf = np.empty((int(h), int(w), 3), np.uint8)
+
+    def _draw(self) -> None:
+        ctx = self.physics.contexts.mujoco.ptr
+        self.mj.mjr_render(self.rect, self.scene, ctx)
+        self.mj.mjr_readPixels(self.buf, None, self.rect, ctx)
+
+    def observation(self, i: int, data: Any) -> np.ndarray:
+        """Copy ``i``'s observation from its ``MjData`` (its pixel wrapper's :meth:`~PixelObservation.to_observation`
+        of the frame)."""
+        mj = self.mj
+        with rendering():
+            mj.mjv_updateScene(self.model, data, self.opt, self.pert, self.cam, mj.mjtCatBit.mjCAT_ALL, self.scene)
+            gl = self.physics.contexts.gl
+            with gl.make_current() as ctx:
+                ctx.call(self._draw)
+            frame = gl.to_pixels(self.buf).copy()
+        return self.pixels[i].to_observation(frame)
+
+    def close(self) -> None:
+        """Nothing to free beyond the scene (the GL context is the first copy's)."""
 
 
 class FrameStack(_StateKwarg, gym.Wrapper, gym.utils.RecordConstructorArgs):
