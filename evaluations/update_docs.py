@@ -36,7 +36,7 @@ FILES = {
     "callback": "callback_warm_start.md", "suite_ray": "suite_ray.md", "rollout_backends": "rollout_backends.md",
     "step_floor": "step_floor.md", "pixel_agent_wall": "pixel_agent_wall.md", "scaling_model": "scaling_model.md",
     "reliability": "reliability.md", "frame_resolution": "frame_resolution.md",
-    "read_error_budget": "read_error_budget.md",
+    "read_error_budget": "read_error_budget.md", "pixel_step": "pixel_step.md",
 }
 #: page (docs/results/) -> the blocks it holds
 PAGES = {
@@ -44,7 +44,7 @@ PAGES = {
     "estimate-quality.md": ["quality", "thin_arc", "cubic", "search_speed"],
     "leaderboards.md": ["leaderboard", "zoo_mujoco", "criteria", "seed_spread"],
     "agents.md": ["agents", "frame_resolution", "read_error_budget"],
-    "performance.md": ["rollout", "step_floor", "render", "render_batching", "callback", "suite_ray",
+    "performance.md": ["rollout", "step_floor", "render", "render_batching", "pixel_step", "callback", "suite_ray",
                        "rollout_backends", "pixel_agent_wall", "scaling_model"],
     "reliability.md": ["reliability"],
 }

@@ -34,7 +34,7 @@ from agents_table import roa_settings  # noqa: E402
 
 OUT = ROOT / "evaluations" / "results" / "pixel_agent_wall"
 AGENT = "distill-cartpole-balance-pixels"
-GOAL_S = 600
+GOAL_S = 300  # issue 33: the estimate in at most 5 minutes in one process
 
 
 def table_row() -> dict:
@@ -50,16 +50,19 @@ def one(task, policy, settings: dict, backend: str, workers: int) -> dict:
     loop = GymClosedLoop(task, policy, n_envs=16, backend=backend, workers=workers)
     start_s = time.perf_counter() - t
     try:
-        t = time.perf_counter()
+        t, steps0 = time.perf_counter(), loop.env_steps
         est = estimate_roa(loop, grad="fd-forward", seed=0, **settings)
         wall = time.perf_counter() - t
+        steps = loop.env_steps - steps0
+        stepper = loop._pool._batched() if loop._pool is not None else None  # in this process only
     finally:
         loop.close()
     prof = est.profile
     return {"backend": backend, "workers": workers, "wall_s": wall, "start_s": start_s, "radius": est.radius,
             "r_lo": est.r_lo, "r_hi": est.r_hi, "rollouts": int(est.n_rollouts), "passes": int(prof["passes"]),
             "check": f"{est.check_failures}/{est.check_n}", "policy_s": float(prof.get("policy_s", 0.0)),
-            "env_s": float(prof.get("env_s", 0.0))}
+            "env_s": float(prof.get("env_s", 0.0)), "render_s": float(prof.get("render_s", 0.0)),
+            "steps": int(steps), "stepper": getattr(stepper, "kind", None)}
 
 
 def to_markdown(meta: dict, ref: dict, runs: list[dict]) -> str:
@@ -69,16 +72,21 @@ def to_markdown(meta: dict, ref: dict, runs: list[dict]) -> str:
              f"{meta['cpus']} CPUs, load average {meta['load_avg_start']} at the start, {meta['load_avg_end']} at the "
              f"end; Ray {meta.get('ray') or '-'} (started in {meta.get('ray_init_s', 0):.1f} s, in no row). "
              f"Regenerate: `{meta['command']}`.", "",
-             "| backend | workers | wall (s) | start (s) | under 10 min | rollouts (table's) | passes "
-             "| radius [r_lo, r_hi] | check | radius and bracket as the agents table |",
-             "|---|---|---|---|---|---|---|---|---|---|"]
+             "| backend | workers | wall (s) | start (s) | under 5 min | rollouts (table's) | passes "
+             "| radius [r_lo, r_hi] | check | radius and bracket as the agents table | env s (of which rendering) "
+             "| policy s | ms per agent step, env + policy |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in runs:
         same = (f"{r['radius']:.6g}", f"{r['r_lo']:.6g}", f"{r['r_hi']:.6g}") == (
             f"{float(ref['radius']):.6g}", f"{float(ref['r_lo']):.6g}", f"{float(ref['r_hi']):.6g}")
         lines.append(f"| {r['backend']} | {r['workers']} | {r['wall_s']:.1f} | {r['start_s']:.1f} | "
                      f"{'yes' if r['wall_s'] < GOAL_S else '**no**'} | {r['rollouts']} ({ref['n_rollouts']}) | "
                      f"{r['passes']} | {r['radius']:.6g} [{r['r_lo']:.6g}, {r['r_hi']:.6g}] | {r['check']} | "
-                     f"{'yes' if same else '**no**'} |")
+                     f"{'yes' if same else '**no**'} | {r['env_s']:.0f} ({r.get('render_s', 0):.0f}) | "
+                     f"{r['policy_s']:.0f} | {1e3 * (r['env_s'] + r['policy_s']) / max(1, r.get('steps', 0)):.2f} |")
+    lines += ["", "env s: the estimate's seconds in env steps (the frames' rendering included, and in brackets the "
+              "rendering alone, resets included), summed over the workers; policy s: in the policy's forward; the "
+              "last column divides their sum by the agent steps taken."]
     lines += ["", f"The agents table's row (one process, `python evaluations/agents_table.py`): radius "
               f"{float(ref['radius']):.6g} [{float(ref['r_lo']):.6g}, {float(ref['r_hi']):.6g}], {ref['n_rollouts']} "
               f"rollouts, check {ref['check']}, {float(ref['wall_s']) - float(ref['return_wall_s']):.0f} s for the "

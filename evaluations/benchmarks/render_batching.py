@@ -11,7 +11,7 @@ GL context and render thread. Two ways to batch them, side by side in one run:
   copy ``mjv_updateScene`` from its data, ``mjr_render``, ``mjr_readPixels`` (no context switch, no render thread);
 - ``tiled``: the same, but the copies render into the viewports of one 4 x 4 offscreen buffer, read back once.
 
-Protocol: ``cartpole-balance-pixels`` (the task's own render settings: 84 x 84, camera 0, shadowsize 256), 16 env
+Protocol: ``cartpole-balance-pixels`` (the task's own render settings: 84 x 84, camera 0, plain frames), 16 env
 copies made by the task; per round the copies are reset to 16 fresh states (seeded, inside the spec's admissible
 box) and each method renders the 16 frames, timed alone (the resets not included); methods interleaved, the median
 per-frame time over rounds. Pixel identity: each method's frames against the shipped path's, at the same states.
@@ -122,6 +122,7 @@ def bench(rounds: int, seed: int) -> dict[str, Any]:
     hi = np.minimum(np.asarray(spec.high), spec.xe + 0.5)
     for e in envs:
         e.reset(options={"state": spec.xe})  # first render: GL contexts, shadow maps
+    shared.scene.flags[:] = pix[0]._dm_camera()._scene.flags  # the task's render flags (its skybox setting)
     run["one context"](), run["tiled"]()
     per_frame = {m: [] for m in METHODS}
     differ = {m: [] for m in METHODS[1:]}
@@ -167,9 +168,9 @@ def to_markdown(r: dict[str, Any], meta: dict[str, Any]) -> str:
     lines += ["", "Pixel-identical to the shipped path: " + (", ".join(f"{m} ({r['speedup'][m]:.2f}x)" for m in same)
               if same else "neither") + ". " + (
         (f"The best of them saves {100 * (1 - 1 / r['speedup'][best]):.0f}% of a frame." if r["speedup"][best] >= 1.05
-         else "No pixel-identical method saves 5% of a frame: a frame costs its rasterisation (shadow map, "
-              "reflection, 4x multisampling on this renderer), not the per-copy context or read-back that batching "
-              "removes.")
+         else "No pixel-identical method saves 5% of a frame: a frame costs its rasterisation (4x "
+              "multisampling on this renderer, and the shadow map and reflections of a task that draws them), not the "
+              "per-copy context or read-back that batching removes.")
         if best else
         "A method whose pixels differ cannot replace the shipped path: an agent is evaluated on the pixels it was "
         "trained on."), ""]
