@@ -318,8 +318,7 @@ class _DmCartpolePixels(_DmCartpole):
             frame = self._frame(i)
             stack = self._stacks[i]
             if stack is not None:
-                stack._frames.append(frame)  # noqa: SLF001  (FrameStack.step's own append)
-                frame = stack._obs()  # noqa: SLF001
+                frame = stack.push(frame)
             if out is None:
                 out = np.zeros((k, *frame.shape), frame.dtype)
             out[j] = frame
@@ -427,7 +426,7 @@ def _build_pixels(envs: Sequence[Any], names: list[str], neutral: list[bool],
                   bases: Sequence[Any]) -> BatchedStepper | None:
     """A dm_control cartpole seen in frames (see :class:`_DmCartpolePixels`), or None."""
     from roa_gym.wrappers import ActionRepeat, FrameStack, PixelObservation
-    from roa_gym.wrappers.pixels import _keeps_camera
+    from roa_gym.wrappers.pixels import keeps_camera
 
     moving = [n for n, f in zip(names, neutral) if not f]
     if moving not in (["FrameStack", "PixelObservation", "ActionRepeat"], ["FrameStack", "PixelObservation"],
@@ -442,7 +441,7 @@ def _build_pixels(envs: Sequence[Any], names: list[str], neutral: list[bool],
                     found.setdefault(cls, e)
             e = e.env
         pix = found.get(PixelObservation)
-        if pix is None or not _keeps_camera(pix.env):
+        if pix is None or not keeps_camera(pix.env):
             return None
         pixels.append(pix)
         frames.append(found.get(FrameStack))

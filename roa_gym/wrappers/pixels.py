@@ -120,7 +120,7 @@ def fit_offscreen_buffer(env: gym.Env) -> bool:
     return True
 
 
-def _keeps_camera(env: gym.Env) -> bool:
+def keeps_camera(env: gym.Env) -> bool:
     """Whether :class:`PixelObservation` renders ``env`` through a kept dm_control ``Camera`` (a dm_control env
     behind shimmy in ``rgb_array`` mode whose render kwargs are width, height and camera_id alone)."""
     target = _dm_render_target(env)
@@ -174,7 +174,7 @@ class PixelObservation(_StateKwarg, gym.ObservationWrapper, gym.utils.RecordCons
         set_offsamples(env, offsamples)
         set_reflection(env, reflection)
         self._no_skybox = skybox is not None and not skybox
-        if self._no_skybox and not _keeps_camera(env):
+        if self._no_skybox and not keeps_camera(env):
             raise ValueError("expected skybox=False only on a dm_control env behind shimmy rendered with width, height "
                              "and camera_id alone (its kept camera's scene turns the skybox off), actual env: "
                              f"{env.unwrapped!r}; leave skybox unset")
@@ -224,7 +224,7 @@ class PixelObservation(_StateKwarg, gym.ObservationWrapper, gym.utils.RecordCons
         each frame; the test compares frames bit for bit). It is rebuilt when the physics or its model
         changes (a dm_control task that reloads its model).
         """
-        if not _keeps_camera(self.env):
+        if not keeps_camera(self.env):
             return None
         physics, kwargs = _dm_render_target(self.env)
         key = (physics, physics.model.ptr)
@@ -390,8 +390,13 @@ class FrameStack(_StateKwarg, gym.Wrapper, gym.utils.RecordConstructorArgs):
 
     def step(self, action):
         obs, reward, terminated, truncated, info = self.env.step(action)
+        return self.push(obs), reward, terminated, truncated, info
+
+    def push(self, obs: Any) -> np.ndarray:
+        """Append the inner env's next observation and return the stack: what :meth:`step` does with it (a batched
+        stepper that steps the inner env itself calls it)."""
         self._frames.append(np.asarray(obs))
-        return self._obs(), reward, terminated, truncated, info
+        return self._obs()
 
     def frames(self) -> list[np.ndarray]:
         """The stacked observations, oldest first (copies)."""
