@@ -167,6 +167,27 @@ def test_pixel_stepper_matches_the_wrapped_env_bit_for_bit():
     assert np.abs(outs[0].states[3:, -1] - x0[3:]).max() > 0.1  # the large starts moved
 
 
+def test_pixel_stepper_without_a_fixed_camera_renders_each_row_through_its_own_wrapper():
+    """With dm_control's free camera (no camera_id) the shared renderer does not apply: each row's PixelObservation
+    renders its frame, and the observations are still env.step's bit for bit."""
+    _task("cartpole-balance-pixels")  # skips without dm_control
+    task = load_task("cartpole-balance-pixels", render={"camera_id": None})
+    envs, twins = [task.make_env() for _ in range(2)], [task.make_env() for _ in range(2)]
+    stepper = batched_stepper(envs)
+    x0 = _starts(task.spec, 2, 0.1)
+    for i in range(2):
+        envs[i].reset(seed=i, options={"state": x0[i]})
+        twins[i].reset(seed=i, options={"state": x0[i]})
+    for k in range(3):
+        a = np.full((2, 1), 0.3 * k - 0.2, np.float32)
+        obs = stepper.step(np.arange(2), a)[0]
+        for i in range(2):
+            assert obs[i].tobytes() == np.asarray(twins[i].step(a[i])[0]).tobytes()
+    assert stepper._renderer is False
+    for e in envs + twins:
+        e.close()
+
+
 def test_unsupported_env_is_stepped_as_before():
     """An env the modules do not reproduce (a classic-control env other than Pendulum-v1 and CartPole-v1, or a MuJoCo
     env rendering pixels) gets no stepper."""
