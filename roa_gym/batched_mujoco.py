@@ -105,9 +105,6 @@ class BatchedStepper:
         row through its env, which raises what the env raises)."""
         raise NotImplementedError  # pragma: no cover
 
-    def close(self) -> None:
-        """Free what the stepper holds beyond the envs' own (a GL context); the envs stay open."""
-
     def rewards(self, parts: Sequence[Any]) -> list[np.ndarray]:
         """The rewards of the steps whose ``step`` gave ``parts`` (one array per step). Rewards enter no loss, only
         :attr:`Rollout.returns`, so a stepper may compute them once per chunk, all steps together, element by element
@@ -238,8 +235,12 @@ class _DmCartpole(BatchedStepper):
     def rewards(self, parts):  # noqa: D102
         if not parts:
             return []
-        reward = self._reward(np.concatenate(parts, axis=0))
+        reward = self._step_rewards(np.concatenate(parts, axis=0))
         return np.split(reward, np.cumsum([len(q) for q in parts])[:-1])
+
+    def _step_rewards(self, allp: np.ndarray) -> np.ndarray:
+        """The reward of each step's row of reward inputs (one dm_control step per row here)."""
+        return self._reward(allp)
 
     def _reward(self, allp: np.ndarray) -> np.ndarray:
         """The task's reward of each row of reward inputs (see :meth:`_reward_parts`)."""
@@ -292,11 +293,6 @@ class _DmCartpolePixels(_DmCartpole):
             return self._renderer.observation(i, self.datas[i])
         return self._pixels[i].observation(None)
 
-    def close(self) -> None:  # noqa: D102
-        if self._renderer:
-            self._renderer.close()
-        self._renderer = None
-
     def step(self, rows, actions):  # noqa: D102
         k = rows.size
         raised = np.zeros(k, bool)
@@ -306,7 +302,7 @@ class _DmCartpolePixels(_DmCartpole):
             if live.size == 0:
                 break
             raised[live] = self._advance(rows[live], actions[live])
-            obs, ctrl, _ = self._observe(rows)
+            obs, ctrl, state = self._observe(rows)
             q = self._reward_parts(obs, ctrl)
             if parts is None:
                 parts = np.full((k, self.repeat, q.shape[1]), np.nan)
@@ -325,30 +321,31 @@ class _DmCartpolePixels(_DmCartpole):
         if out is None:  # every row raised: the observations are meaningless
             pix = self._stacks[rows[0]] or self._pixels[rows[0]]
             out = np.zeros((k, *pix.observation_space.shape), pix.observation_space.dtype)
-        return out, parts, np.zeros(k, bool), raised, self.states(rows)
+        return out, parts, np.zeros(k, bool), raised, state
 
-    def rewards(self, parts):  # noqa: D102
-        if not parts:
-            return []
-        allp = np.concatenate(parts, axis=0)
-        n, r = allp.shape[:2]
+    def _step_rewards(self, allp: np.ndarray) -> np.ndarray:  # noqa: D102
+        n, r = allp.shape[:2]  # (rows, repeat, inputs): the reward inputs of each agent step's dm_control steps
         each = self._reward(allp.reshape(n * r, -1)).reshape(n, r)
         total = np.zeros(n)
         for s in range(r):  # ActionRepeat's sum, step by step: 0.0 + r_1 + ... + r_k
             total = total + each[:, s]
-        return np.split(total, np.cumsum([len(q) for q in parts])[:-1])
+        return total
+
+
+def _wrappers(env: Any) -> tuple[list[Any], Any]:
+    """The wrappers of ``env``, top down, and the base env."""
+    out, e = [], env
+    while hasattr(e, "env") and e is not getattr(e, "unwrapped", None):
+        out.append(e)
+        e = e.env
+    return out, e
 
 
 def wrapper_stack(env: Any) -> tuple[list[str], list[bool], Any]:
     """The wrappers' class names, top down, whether each is step-neutral (:func:`~roa_gym.wrappers.step_neutral`),
     and the base env."""
-    names, neutral = [], []
-    e = env
-    while hasattr(e, "env") and e is not getattr(e, "unwrapped", None):
-        names.append(type(e).__name__)
-        neutral.append(step_neutral(e))
-        e = e.env
-    return names, neutral, e
+    wrappers, base = _wrappers(env)
+    return [type(w).__name__ for w in wrappers], [step_neutral(w) for w in wrappers], base
 
 
 def _check_same_model(models: Sequence[Any]) -> bool:
@@ -434,12 +431,10 @@ def _build_pixels(envs: Sequence[Any], names: list[str], neutral: list[bool],
         return None
     pixels, frames, repeats = [], [], set()
     for env in envs:
-        e, found = env, {}
-        while hasattr(e, "env") and e is not getattr(e, "unwrapped", None):
-            for cls in (FrameStack, PixelObservation, ActionRepeat):
-                if type(e) is cls:
-                    found.setdefault(cls, e)
-            e = e.env
+        found: dict[type, Any] = {}
+        for w in _wrappers(env)[0]:
+            if type(w) in (FrameStack, PixelObservation, ActionRepeat):
+                found.setdefault(type(w), w)
         pix = found.get(PixelObservation)
         if pix is None or not keeps_camera(pix.env):
             return None

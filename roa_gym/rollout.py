@@ -317,13 +317,7 @@ class _EnvPool:
     def _grow(self, k: int) -> None:
         while len(self.envs) < k:
             self._add(self._new_env())
-            self._drop_stepper()
-
-    def _drop_stepper(self) -> None:
-        """Forget the batched stepper (the pool changed), freeing what it holds."""
-        if self._stepper:
-            self._stepper.close()
-        self._stepper = None
+            self._stepper = None
 
     def _new_env(self) -> Any:
         """Another env copy: the factory's, or where that is known to give the same env for a fraction of the cost
@@ -346,13 +340,13 @@ class _EnvPool:
         return self._stepper or None
 
     def close(self) -> None:
-        self._drop_stepper()
         for env in self.envs:
             try:
                 env.close()
             except Exception:  # pragma: no cover  (closing is best effort)
                 pass
         self.envs.clear()
+        self._stepper = None
         self._step.clear()
         self._get_state.clear()
         self._unstable.clear()

@@ -152,7 +152,6 @@ def test_pixel_stepper_matches_the_wrapped_env_bit_for_bit():
             assert float(rew[i]) == float(r)
     # the frames came from one shared renderer (the first copy's GL context), not each copy's camera
     assert type(stepper._renderer).__name__ == "SharedFrameRenderer"
-    stepper.close()
     for e in envs + twins:
         e.close()
     policy = load_policy("agents/distill-cartpole-balance-pixels")

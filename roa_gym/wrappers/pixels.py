@@ -307,9 +307,6 @@ class SharedFrameRenderer:
             frame = gl.to_pixels(self.buf).copy()
         return self.pixels[i].to_observation(frame)
 
-    def close(self) -> None:
-        """Nothing to free beyond the scene (the GL context is the first copy's)."""
-
 
 class FrameStack(_StateKwarg, gym.Wrapper, gym.utils.RecordConstructorArgs):
     """Stack the last ``n`` observations, refilled on every reset.
