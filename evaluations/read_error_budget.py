@@ -151,7 +151,7 @@ class StaircaseLoop:
 def staircase_step() -> np.ndarray:
     """The staircase step of the three reads: rms x sqrt(12) of the two-pole frames as shipped."""
     res = json.loads((RESULTS / "frame_resolution.json").read_text())["results"]
-    coords = next(r for r in res if r["task"] == "cartpole-double-pixels")["settings"]["as shipped"]["coordinates"]
+    coords = next(r for r in res if r["task"] == "cartpole-double-pixels")["settings"]["84 x 84"]["coordinates"]
     return np.array([coords[c]["rms"] for c in ("cart position (m)", "pole 1 angle (rad)", "pole 2 angle (rad)")]) \
         * np.sqrt(12.0)
 

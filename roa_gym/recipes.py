@@ -298,7 +298,7 @@ def save_bundle(model, out: str | os.PathLike, *, task, algorithm: str, command:
         r = dict(getattr(task, "render", {}) or {})
         tr["task_pixels"] = {"width": r.get("width"), "height": r.get("height"), "camera_id": r.get("camera_id"),
                              "frame_stack": int(task.frame_stack), "frame_pad": task.frame_pad,
-                             **{k: r[k] for k in ("shadowsize", "offsamples", "skybox", "reflection")
+                             **{k: r[k] for k in ("shadowsize", "offsamples", "skybox", "reflection", "supersample")
                                 if r.get(k) is not None}}
     tr.update(training or {})
     order = task.render.get("channel_order", "hwc") if pixels else None

@@ -28,6 +28,7 @@ overrides and attack defaults. Task files live in the repository's ``envs/`` fol
     offsamples = 0           # omitted: MuJoCo's 4 (anti-aliasing); 0 renders about 1.5x faster on a CPU
     skybox = false           # omitted: the model's; false = a black background (dm_control pixel tasks only)
     reflection = false       # omitted: the model's; false = no planar reflections
+    supersample = 3          # omitted: 1; renders at 3 width x 3 height, area-averaged to width x height (finer edges)
     channel_order = "hwc"
 
     [reset]                  # optional: default resets near the equilibrium (x_e +/- half_width)
@@ -109,7 +110,7 @@ ENV_VAR = "ROA_GYM_TASK_PATH"
 ENTRY_POINT_GROUP = "roa_gym.tasks"
 OBS_MODES = ("state", "pixels")
 RENDER_DEFAULTS = {"width": 84, "height": 84, "camera_id": None, "shadowsize": None, "offsamples": None,
-                   "skybox": None, "reflection": None, "channel_order": "hwc"}
+                   "skybox": None, "reflection": None, "supersample": None, "channel_order": "hwc"}
 _TABLES = {"task", "env", "observation", "render", "reset", "params", "spec", "attack"}
 _DICT_OVERRIDES = ("env_kwargs", "render", "spec", "attack", "reset")
 _ENV_KEYS = ("id", "kwargs", "action_repeat")
@@ -134,7 +135,8 @@ class Task:
         frame_pad: ``"reset"`` or ``"zero"``.
         render: width, height, camera_id (None: the env's default camera), shadowsize and offsamples (None:
             the model's own), skybox and reflection (None: the model's; false turns them off; skybox only for
-            dm_control pixel tasks), channel_order.
+            dm_control pixel tasks), supersample (None or 1: render at width x height; k: render k times larger
+            and area-average, dm_control and gymnasium MuJoCo pixel tasks), channel_order.
         spec: the state spec (built-in spec of the env with the file's overrides).
         attack: defaults for :func:`roa_gym.estimate_roa`.
         path: the task file.
@@ -177,6 +179,8 @@ class Task:
         if pixels or render_mode is not None:
             mode = "rgb_array" if pixels else render_mode
             cam = {} if r["camera_id"] is None else {"camera_id": r["camera_id"]}
+            k = int(r.get("supersample") or 1) if pixels else 1  # PixelObservation area-averages to the frame size
+            width, height = r["width"] * k, r["height"] * k
             if family == "roa_gym":
                 kw.update(width=r["width"], height=r["height"], shadowsize=r["shadowsize"], **cam)
                 if r["offsamples"] is not None:
@@ -187,9 +191,9 @@ class Task:
                     kw["render_mode"] = mode
             elif family == "dm_control":
                 kw["render_mode"] = mode
-                kw["render_kwargs"] = {"width": r["width"], "height": r["height"], **cam}
+                kw["render_kwargs"] = {"width": width, "height": height, **cam}
             elif family == "mujoco":
-                kw.update(render_mode=mode, width=r["width"], height=r["height"], **cam)
+                kw.update(render_mode=mode, width=width, height=height, **cam)
             else:
                 kw["render_mode"] = mode
         return kw
@@ -625,6 +629,11 @@ def _check_render(render: dict[str, Any], path: Path) -> None:
     for k in ("skybox", "reflection"):
         if render[k] is not None and not isinstance(render[k], bool):
             raise TaskError(f"expected [render] {k} to be omitted, true or false, actual value: {render[k]!r} ({path})")
+    k = render["supersample"]
+    if k is not None and (isinstance(k, bool) or not isinstance(k, int) or not 1 <= k <= 8
+                          or k * max(render["width"], render["height"]) > 8192):
+        raise TaskError(f"expected [render] supersample to be omitted or an integer in [1, 8] (the render is "
+                        f"supersample x width by supersample x height, at most 8192), actual value: {k!r} ({path})")
 
 
 def _build(raw: dict[str, dict[str, Any]], path: Path, overrides: dict[str, Any], *, file: bool = True) -> Task:
@@ -685,6 +694,11 @@ def _build(raw: dict[str, dict[str, Any]], path: Path, overrides: dict[str, Any]
         raise TaskError(f"expected [render] skybox only in a dm_control pixel task, actual value: skybox = "
                         f"{str(render['skybox']).lower()} with mode = {fields['obs']!r} and id {env_id!r} ({path}); "
                         "drop skybox")
+    if render["supersample"] not in (None, 1) and (fields["obs"] != "pixels"
+                                                   or env_family(env_id) not in ("dm_control", "mujoco")):
+        raise TaskError(f"expected [render] supersample only in a dm_control or gymnasium MuJoCo pixel task, actual "
+                        f"value: supersample = {render['supersample']} with mode = {fields['obs']!r} and id "
+                        f"{env_id!r} ({path}); drop supersample")
     env_kwargs = {**dicts["env_kwargs"], **params}
     base = _base_spec(env_id, env_kwargs)
     if base is None and not dicts["spec"]:

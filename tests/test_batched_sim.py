@@ -122,6 +122,32 @@ def test_stepper_reset_leaves_the_env_resets_data(name):
             assert stepper.step(np.arange(1), a)[0][0].tobytes() == np.asarray(o_env).tobytes()
 
 
+def test_pixel_stepper_matches_the_wrapped_env_with_a_supersampled_render():
+    """The two-pole cartpole rendered at 3x and area-averaged (``[render] supersample = 3``, as its finer-frame student
+    phases were trained): the batched stepper's shared renderer draws at the render's size, and each row's wrapper
+    averages it, so its frames are env.step's bit for bit."""
+    _task("cartpole-double-pixels")
+    task = load_task("cartpole-double-pixels", render={"supersample": 3})
+    b = 2
+    envs, twins = [task.make_env() for _ in range(b)], [task.make_env() for _ in range(b)]
+    stepper = batched_stepper(envs)
+    assert stepper is not None
+    x0 = _starts(task.spec, b, 0.1)
+    for i in range(b):
+        envs[i].reset(seed=i, options={"state": x0[i]})
+        twins[i].reset(seed=i, options={"state": x0[i]})
+    rng, rows = np.random.default_rng(2), np.arange(b)
+    for _ in range(4):
+        a = rng.uniform(-1, 1, (b, 1)).astype(np.float32)
+        obs, *_ = stepper.step(rows, a)
+        for i in range(b):
+            o, *_ = twins[i].step(a[i])
+            assert obs[i].shape == (84, 84, 9) and obs[i].tobytes() == np.asarray(o).tobytes()
+    assert type(stepper._renderer).__name__ == "SharedFrameRenderer"
+    for e in envs + twins:
+        e.close()
+
+
 def test_pixel_stepper_matches_the_wrapped_env_bit_for_bit():
     """dm_control's cartpole seen in stacked frames with each action held 4 steps (cartpole-balance-pixels): the
     stepper's observations (one renderer for all rows, each row's own PixelObservation and FrameStack), states and

@@ -34,6 +34,7 @@ def test_every_task_loads(name):
         assert task.render["shadowsize"] == (0 if plain else 256)
         assert (task.render["skybox"], task.render["reflection"]) == ((False, False) if plain else (None, None))
         assert task.render["offsamples"] is None
+        assert task.render["supersample"] is None  # rendered at the frame's own size
 
 
 STATE_SHAPES = {"cartpole-balance-state": (5,), "cartpole-double-state": (8,), "cartpole-v1": (4,), "cubic": (2,),

@@ -388,6 +388,40 @@ def test_skybox_off_needs_a_dm_control_pixel_task():
     env.close()
 
 
+def test_supersample_renders_larger_and_area_averages_to_the_frame():
+    """``[render] supersample = k``: the env renders k times the frame's width and height, and the observation is that
+    render area-averaged to the frame (cv2 INTER_AREA), the same bits as averaging it by hand; it is a finer picture
+    than the frame rendered at its own size. Elsewhere than a dm_control or MuJoCo pixel task, and for a value out of
+    range, a one-line error names the fix."""
+    import cv2
+
+    from roa_gym.tasks import TaskError, load_task
+    from roa_gym.wrappers import PixelObservation
+
+    x = np.array([0.05, 0.02, -0.03, 0.0, 0.0, 0.0])
+    task = load_task("cartpole-double-pixels", render={"supersample": 2})
+    env = task.make_env()
+    obs = np.asarray(env.reset(options={"state": x})[0])
+    pix = env
+    while not isinstance(pix, PixelObservation):
+        pix = pix.env
+    big = pix._render()
+    assert big.shape[:2] == (168, 168) and obs.shape == (84, 84, 9)
+    assert np.array_equal(obs[..., -3:], cv2.resize(big[:, :, :3], (84, 84), interpolation=cv2.INTER_AREA))
+    env.close()
+    env = load_task("cartpole-double-pixels", render={"supersample": None}).make_env()
+    plain = np.asarray(env.reset(options={"state": x})[0])
+    env.close()
+    assert plain.shape == obs.shape and (plain != obs).any()
+    with pytest.raises(TaskError, match="supersample only in a dm_control or gymnasium MuJoCo pixel task.*drop"):
+        load_task("cartpole-balance-state", render={"supersample": 2})
+    with pytest.raises(TaskError, match="supersample only in a dm_control or gymnasium MuJoCo pixel task"):
+        load_task("pendulum-yin-pixels", render={"supersample": 2})
+    for bad in (0, 9, 2.0, True):
+        with pytest.raises(TaskError, match=r"supersample to be omitted or an integer in \[1, 8\]"):
+            load_task("cartpole-double-pixels", render={"supersample": bad})
+
+
 @pytest.mark.parametrize("name", ["pendulum-yin-pixels", "cartpole-balance-pixels"])
 def test_offsamples_reaches_the_model_and_changes_only_the_edges(name):
     """``[render] offsamples = 0`` (no multisampling: about a third of a frame's cost on a software rasteriser) is

@@ -1,5 +1,5 @@
 """Benchmark: how finely an 84 x 84 frame of the cartpole pixel tasks resolves the cart's position and the poles'
-angles, as rendered for the shipped tasks, without multisampling, and rendered at 2x and 3x then area-averaged.
+angles: rendered at 84 x 84, without multisampling, and rendered at 2x and 3x then area-averaged.
 
 Why: a pixel agent can act on no finer a read of the state than its frames give. Anti-aliasing with MuJoCo's
 4 offscreen multisamples changes an edge's pixels only where the edge crosses a sample, so a body's image moves in
@@ -9,8 +9,9 @@ of all rows coincide.
 Protocol (one run, the settings side by side, on each task):
 
 - Tasks ``cartpole-double-pixels`` and ``cartpole-balance-pixels`` through :func:`roa_gym.tasks.load_task`, with
-  the render overrides of :data:`SETTINGS`. A render larger than 84 x 84 is area-averaged to 84 x 84 (cv2
-  ``INTER_AREA``, what :class:`roa_gym.wrappers.PixelObservation` does with a render of another size).
+  the render overrides of :data:`SETTINGS` (their other render keys as in their files); the frame is the newest of
+  the task env's own observation. 2x and 3x are the task's ``[render] supersample``: rendered that much larger and
+  area-averaged to 84 x 84 by :class:`roa_gym.wrappers.PixelObservation` (cv2 ``INTER_AREA``).
 - The background: the frame with the cart moved far out of view (x = 50). A frame's foreground weight is
   ``max(0, (F - B) . c)`` per pixel, ``c = (1, 0.4, 0)`` (the orange bodies against the blue background).
 - Each coordinate (the cart's position, each pole's angle from the vertical; the others at x_e, and the upper pole
@@ -19,7 +20,7 @@ Protocol (one run, the settings side by side, on each task):
   an image that moves smoothly, and a staircase where it moves in steps.
 - Reported per coordinate: the fitted slope (pixels per unit of the coordinate) and the rms and largest distance
   from the fitted line, in the coordinate's units: the resolution a reader of the frame's geometry meets. Also
-  the median time of one ``render()`` (with its resize) over the sweep.
+  the median time of one frame (a reset to the state: its render and average) over the sweep.
 
 Usage::
 
@@ -48,8 +49,8 @@ REPO = pathlib.Path(__file__).resolve().parents[2]
 RESULTS = REPO / "evaluations" / "results"
 TASKS = ("cartpole-double-pixels", "cartpole-balance-pixels")
 SIZE = 84
-#: label -> (render overrides, render size factor); the first is the shipped tasks' render
-SETTINGS = (("as shipped", {}, 1), ("offsamples 0", {"offsamples": 0}, 1),
+#: label -> (render overrides, render size factor); the others as each task's file has them
+SETTINGS = (("84 x 84", {}, 1), ("offsamples 0", {"offsamples": 0}, 1),
             ("rendered 2x, averaged", {}, 2), ("rendered 3x, averaged", {}, 3))
 SPAN = 0.06  # about one pixel of motion, for the cart (m) and for the poles' angles (rad), at camera 0
 WEIGHT = np.array([1.0, 0.4, 0.0], dtype=np.float32)
@@ -62,22 +63,18 @@ def _sweeps(n: int) -> list[tuple[str, int]]:
 
 
 def _renderer(task_name: str, render: dict[str, Any], factor: int):
-    """(env, frame(qpos) -> 84 x 84 x 3 float32)."""
-    import cv2
-
+    """(env, frame(qpos) -> 84 x 84 x 3 float32): the newest frame of the task's own observation, its render keys
+    overridden (the factor as the task's supersample: rendered that much larger, then area-averaged)."""
     from roa_gym.tasks import load_task
 
-    task = load_task(task_name, render={**render, "width": SIZE * factor, "height": SIZE * factor})
+    task = load_task(task_name, render={**render, "supersample": factor if factor > 1 else None})
     env = task.make_env()
-    base = env.unwrapped
     nq = task.spec.n // 2
 
     def frame(q: np.ndarray) -> tuple[np.ndarray, float]:
-        env.reset(options={"state": np.r_[q, np.zeros(nq)]})
         t = time.perf_counter()
-        f = np.asarray(base.render())[:, :, :3]
-        if factor > 1:
-            f = cv2.resize(f, (SIZE, SIZE), interpolation=cv2.INTER_AREA)
+        obs, _ = env.reset(options={"state": np.r_[q, np.zeros(nq)]})
+        f = np.asarray(obs)[:, :, -3:]
         return f.astype(np.float32), time.perf_counter() - t
 
     return env, nq, frame
@@ -129,9 +126,11 @@ def to_markdown(results: list[dict[str, Any]], meta: dict[str, Any]) -> str:
         "background frame). The table gives how far that read departs from the line fitted to it, rms and "
         "largest, in the coordinate's units (the slope is the whole foreground's: what does not move dilutes it, "
         "and the ratio is the same). A frame that moved smoothly with the state would give about 0. "
-        "The shipped tasks render at 84 x 84 with MuJoCo's 4 offscreen multisamples (anti-aliasing). "
-        "\"Rendered 2x/3x, averaged\" renders at 168/252 pixels and area-averages to 84 x 84. Time: one "
-        "`render()` and its resize, median over the sweep.",
+        "Every setting keeps the task file's other render keys (cartpole-balance-pixels: plain frames; "
+        "cartpole-double-pixels: a 256 shadow map) and MuJoCo's 4 offscreen multisamples (anti-aliasing) but "
+        "the one without. \"Rendered 2x/3x, averaged\" is `[render] supersample = 2/3`: rendered at 168/252 "
+        "pixels and area-averaged to 84 x 84; both tasks ship with 84 x 84. Time: one frame (a reset to the state: "
+        "its render and average), median over the sweep.",
         "",
         "| task | coordinate | read's slope (px per unit) | " + " | ".join(f"{lb}: rms, max" for lb in labels) + " |",
         "|---|---|---|" + "---|" * len(labels),
