@@ -300,12 +300,45 @@ def _warm_start(model, source: str | Path, device: str) -> None:
     model.policy.actor.load_state_dict(src)
 
 
+def calibrate_at_equilibrium(model, student_task, target: float | np.ndarray = 0.0) -> np.ndarray:
+    """Shift the student's deterministic action so that at x_e it is ``target`` (the teacher's action there).
+
+    The student's action at x_e's frames (the task env's reset to x_e: every frame of the stack x_e's) is moved to
+    ``target`` by adding the difference of their pre-tanh values to the bias of the actor's last layer: x_e is then a
+    fixed point of the student's loop where the teacher's is one, and its actions elsewhere move by about the same
+    amount (exactly so in the pre-tanh space). A BC fit leaves a small offset at x_e (a -0.013 action on the two-pole
+    pixel student), which the teacher's feedback turns into a standing offset of the state.
+
+    Args:
+        model: the SB3 SAC student (``roa_gym.drq.DrQSACPolicy``), changed in place.
+        student_task: its pixel task.
+        target: the action at x_e (the teacher's), in the env's action units, inside the action space's bounds.
+
+    Returns:
+        The added bias (the pre-tanh shift), one entry per action dimension.
+    """
+    import torch as th
+
+    env = student_task.make_env()
+    obs, _ = env.reset(options={"state": np.asarray(student_task.spec.xe, float)})
+    env.close()
+    actor = model.policy.actor
+    tgt = np.broadcast_to(np.asarray(target, np.float64), actor.mu.bias.shape)
+    tgt = np.clip(model.policy.scale_action(tgt), -1 + 1e-6, 1 - 1e-6)  # the policy's [-1, 1] (tanh) scale
+    with th.no_grad():
+        x, _ = model.policy.obs_to_tensor(np.asarray(obs)[None])
+        u0 = actor.mu(actor.latent_pi(actor.extract_features(x, actor.features_extractor)))[0]
+        shift = th.as_tensor(np.arctanh(tgt), dtype=u0.dtype) - u0
+        actor.mu.bias.add_(shift)
+    return shift.numpy().astype(np.float64)
+
+
 def distill(teacher: Any, teacher_task, student_task, *, iterations: int = 6, episodes: int = 8,
             episode_steps: int = 150, n_envs: int = 8, epochs: int = 4, beta0: float = 0.5, batch_size: int = 64,
             lr: float = 1e-3, pad: int = 4, reset_half_width: Any = None, terminate_half_width: Any = None,
             max_samples: int = 20_000, teacher_noise: float = 0.0, final_epochs: int = 0, state_weight: float = 0.0,
             student: dict[str, Any] | None = None, init_student: str | Path | None = None, first_round: int = 0,
-            checkpoint: str | Path | None = None,
+            checkpoint: str | Path | None = None, calibrate: bool = False,
             seed: int = 0, device: str = "cpu", verbose: int = 1, log_csv: str | Path | None = None):
     """DAgger distillation of a state agent into a pixel agent (an SB3 SAC zip with the DrQ policy).
 
@@ -346,6 +379,8 @@ def distill(teacher: Any, teacher_task, student_task, *, iterations: int = 6, ep
             passes), so a killed run leaves its latest student: ``init_student`` takes it, with ``first_round`` the
             next round's schedule.
         log_csv: per-round CSV (round, beta, samples, bc_loss, rollout mean return and steps, wall_s).
+        calibrate: after the last passes, shift the student's action at x_e to the teacher's there
+            (:func:`calibrate_at_equilibrium`); the shift is logged.
 
     Returns:
         ``(model, rounds)``: the SB3 SAC student and the per-round records.
@@ -376,6 +411,12 @@ def distill(teacher: Any, teacher_task, student_task, *, iterations: int = 6, ep
                   teacher_noise=float(teacher_noise), epochs=epochs)
     if int(final_epochs) > 0 and run.F is not None:
         run.final_passes(int(final_epochs), round_no=int(iterations))
+    if calibrate:
+        tch.start([-1])
+        shift = calibrate_at_equilibrium(model, student_task, tch.act(np.asarray(spec.xe, float)[None], [-1])[0])
+        if verbose:
+            _log.info(f"distill: calibrated at x_e, the actor's last bias moved by {np.round(shift, 6).tolist()}")
+        run.save()
     for e in envs:
         e.close()
     return model, run.rounds
@@ -548,6 +589,7 @@ def distill_from_recipe(r: dict[str, Any], task, *, out: Path, steps: int, seed:
                 "teacher": str(r["distill"]["teacher"]), "teacher_task": teacher_task.name,
                 "dagger_rounds": int(d.get("iterations", 6)), "frames": frames, "final_bc_loss": rounds[-1]["bc_loss"],
                 "critic": "untrained (never used to act)",
+                **({"calibrated_at_xe": True} if d.get("calibrate") else {}),
                 **({"init_student": str(r["distill"]["init_student"]),
                     "first_round": int(d.get("first_round", 0))} if "init_student" in d else {}),
                 "student": {k: str(v) for k, v in (d.get("student") or SMALL_STUDENT).items()}}
@@ -555,5 +597,6 @@ def distill_from_recipe(r: dict[str, Any], task, *, out: Path, steps: int, seed:
                        n_eval_episodes=n_ep, recipe_path=r["_path"], seed=seed, wall_s=wall, training=training)
 
 
-__all__ = ["distill", "distill_from_recipe", "make_student", "collect", "fit", "state_readout", "StateHead",
+__all__ = ["distill", "distill_from_recipe", "calibrate_at_equilibrium", "make_student", "collect", "fit",
+           "state_readout", "StateHead",
            "SMALL_STUDENT"]

@@ -340,6 +340,38 @@ def test_a_warm_started_distillation_goes_on_from_the_earlier_student(tmp_path, 
         distill(teacher, tt, st, epochs=0, init_student=earlier, student={**SMALL_STUDENT, "features_dim": 20}, **kw)
 
 
+@pytest.mark.xdist_group("distilled-student")
+def test_calibrating_a_student_moves_its_action_at_x_e_to_the_teachers(distilled_student):
+    """[distill] calibrate: after its last passes the student's action at x_e's frames is the teacher's there, by a
+    shift of the actor's last bias (the pre-tanh actions elsewhere move by that same shift); a target given by hand
+    is met too."""
+    from stable_baselines3 import SAC
+
+    from roa_gym.distill import calibrate_at_equilibrium, distill
+    from roa_gym.policies import load_policy
+    from roa_gym.tasks import load_task
+
+    teacher, tt, st = "agents/yin-nn-controller", load_task("pendulum-yin-state"), load_task("pendulum-yin-pixels")
+    kw = dict(iterations=1, episodes=1, episode_steps=5, n_envs=1, beta0=0.5, verbose=0)
+    env = st.make_env()
+    obs = np.stack([env.reset(options={"state": np.array([th, 0.0])})[0] for th in (0.0, 0.4)]).transpose(0, 3, 1, 2)
+    env.close()
+    before = SAC.load(distilled_student / "model.zip", device="cpu")
+    model, _ = distill(teacher, tt, st, epochs=0, init_student=distilled_student, first_round=2, calibrate=True, **kw)
+    want = float(load_policy(teacher).act(np.zeros((1, 2)))[0, 0])
+    got = model.predict(obs, deterministic=True)[0][:, 0]
+    old = before.predict(obs, deterministic=True)[0][:, 0]
+    assert abs(got[0] - want) < 1e-5 and abs(old[0] - want) > 1e-3  # it was off before, and is the teacher's now
+
+    def pre_tanh(m):
+        return np.arctanh(m.policy.scale_action(m.predict(obs, deterministic=True)[0]))[:, 0]
+
+    np.testing.assert_allclose(pre_tanh(model) - pre_tanh(before), pre_tanh(model)[0] - pre_tanh(before)[0],
+                               atol=1e-4)
+    shift = calibrate_at_equilibrium(model, st, 0.5)
+    assert shift.shape == (1,) and abs(model.predict(obs[:1], deterministic=True)[0][0, 0] - 0.5) < 1e-5
+
+
 @pytest.mark.slow
 def test_distill_episodes_end_outside_terminate_half_width():
     """DAgger keeps no frames of a fallen pole: an episode ends once the state leaves the box."""
