@@ -37,13 +37,14 @@ FILES = {
     "step_floor": "step_floor.md", "pixel_agent_wall": "pixel_agent_wall.md", "scaling_model": "scaling_model.md",
     "reliability": "reliability.md", "frame_resolution": "frame_resolution.md",
     "read_error_budget": "read_error_budget.md", "pixel_step": "pixel_step.md",
+    "frame_reader_loop": "frame_reader_loop.md",
 }
 #: page (docs/results/) -> the blocks it holds
 PAGES = {
     "paper.md": ["paper"],
     "estimate-quality.md": ["quality", "thin_arc", "cubic", "search_speed"],
     "leaderboards.md": ["leaderboard", "zoo_mujoco", "criteria", "seed_spread"],
-    "agents.md": ["agents", "frame_resolution", "read_error_budget"],
+    "agents.md": ["agents", "frame_resolution", "read_error_budget", "frame_reader_loop"],
     "performance.md": ["rollout", "step_floor", "render", "render_batching", "pixel_step", "callback", "suite_ray",
                        "rollout_backends", "pixel_agent_wall", "scaling_model"],
     "reliability.md": ["reliability"],
