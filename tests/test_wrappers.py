@@ -413,6 +413,10 @@ def test_supersample_renders_larger_and_area_averages_to_the_frame():
     plain = np.asarray(env.reset(options={"state": x})[0])
     env.close()
     assert plain.shape == obs.shape and (plain != obs).any()
+    env = load_task("invertedpendulum-v5", obs="pixels", render={"supersample": 2}).make_env()  # gymnasium MuJoCo
+    assert env.reset(options={"state": np.zeros(4)})[0].shape == (84, 84, 3)
+    assert (env.unwrapped.width, env.unwrapped.height) == (168, 168)
+    env.close()
     with pytest.raises(TaskError, match="supersample only in a dm_control or gymnasium MuJoCo pixel task.*drop"):
         load_task("cartpole-balance-state", render={"supersample": 2})
     with pytest.raises(TaskError, match="supersample only in a dm_control or gymnasium MuJoCo pixel task"):
