@@ -1,20 +1,22 @@
-"""Benchmark: can a batch of pixel rollouts render cheaper per frame? The shipped path against one GL context for
-the whole batch and against one tiled render of the batch, with pixel identity.
+"""Benchmark: can a batch of pixel rollouts render cheaper per frame? Each copy through its own wrapper against one
+GL context for the whole batch and against one tiled render of the batch, with pixel identity.
 
 Rendering is most of a pixel estimate's time (``roa_gym.search``'s profile of the cartpole pixel agent at the agents
 table's budget: 474 s of 618 s in ``render``). A lockstep batch of 16 env copies renders 16 frames per step, one per
 copy, each through its own dm_control ``Camera`` (the pixel wrapper keeps one per copy), whose physics has its own
 GL context and render thread. Two ways to batch them, side by side in one run:
 
-- ``per copy``: the shipped path, :meth:`roa_gym.wrappers.pixels.PixelObservation.render_frame` of each copy;
-- ``one context``: one MuJoCo GL context, ``MjrContext`` and ``MjvScene`` for all copies (the same model): per
-  copy ``mjv_updateScene`` from its data, ``mjr_render``, ``mjr_readPixels`` (no context switch, no render thread);
-- ``tiled``: the same, but the copies render into the viewports of one 4 x 4 offscreen buffer, read back once.
+- ``per copy``: each copy through its own wrapper, :meth:`roa_gym.wrappers.pixels.PixelObservation.render_frame`;
+- ``one context``: what the batched pixel stepper ships, :class:`roa_gym.wrappers.pixels.SharedFrameRenderer`: every
+  copy's frame through the first copy's GL context and ``MjrContext`` (per copy ``mjv_updateScene`` from its data,
+  ``mjr_render``, ``mjr_readPixels``; no switch among the copies' contexts);
+- ``tiled``: one MuJoCo GL context of its own, the copies rendered into the viewports of one 4 x 4 offscreen buffer
+  and read back once.
 
 Protocol: ``cartpole-balance-pixels`` (the task's own render settings: 84 x 84, camera 0, plain frames), 16 env
 copies made by the task; per round the copies are reset to 16 fresh states (seeded, inside the spec's admissible
 box) and each method renders the 16 frames, timed alone (the resets not included); methods interleaved, the median
-per-frame time over rounds. Pixel identity: each method's frames against the shipped path's, at the same states.
+per-frame time over rounds. Pixel identity: each method's frames against the per-copy ones, at the same states.
 
 Usage::
 
@@ -44,8 +46,8 @@ COPIES, COLS = 16, 4
 METHODS = ("per copy", "one context", "tiled")
 
 
-class SharedRenderer:
-    """One GL context, MjrContext and scene for copies of one model (``one context``, and ``tiled``)."""
+class TiledRenderer:
+    """One GL context, MjrContext and scene of its own for copies of one model, rendered into one buffer's tiles."""
 
     def __init__(self, model: Any, width: int, height: int, camera_id: int) -> None:
         import mujoco
@@ -62,22 +64,12 @@ class SharedRenderer:
         self.scene = mujoco.MjvScene(self.model, maxgeom=10_000)
         self.opt, self.pert, self.cam = mujoco.MjvOption(), mujoco.MjvPerturb(), mujoco.MjvCamera()
         self.cam.type, self.cam.fixedcamid = mujoco.mjtCamera.mjCAMERA_FIXED, camera_id
-        self.buf = np.empty((height, width, 3), np.uint8)
         self.big = np.empty((height * rows, width * COLS, 3), np.uint8)
 
     def _draw(self, data: Any, rect: Any) -> None:
         mj = self.mj
         mj.mjv_updateScene(self.model, data, self.opt, self.pert, self.cam, mj.mjtCatBit.mjCAT_ALL, self.scene)
         mj.mjr_render(rect, self.scene, self.ctx)
-
-    def one_context(self, datas: list[Any]) -> list[np.ndarray]:
-        self.gl.make_current()
-        rect, out = self.mj.MjrRect(0, 0, self.w, self.h), []
-        for d in datas:
-            self._draw(d, rect)
-            self.mj.mjr_readPixels(self.buf, None, rect, self.ctx)
-            out.append(np.flipud(self.buf).copy())
-        return out
 
     def tiled(self, datas: list[Any]) -> list[np.ndarray]:
         self.gl.make_current()
@@ -104,7 +96,7 @@ def _pixel_wrapper(env: Any) -> Any:
 
 def bench(rounds: int, seed: int) -> dict[str, Any]:
     from roa_gym.tasks import load_task
-    from roa_gym.wrappers.pixels import _dm_render_target
+    from roa_gym.wrappers.pixels import SharedFrameRenderer, _dm_render_target
 
     task = load_task(TASK)
     spec = task.spec
@@ -113,16 +105,17 @@ def bench(rounds: int, seed: int) -> dict[str, Any]:
     targets = [_dm_render_target(p.env) for p in pix]
     physics = [t[0] for t in targets]
     kw = targets[0][1]
-    shared = SharedRenderer(physics[0].model.ptr, pix[0].width, pix[0].height, kw.get("camera_id", 0))
+    tiles = TiledRenderer(physics[0].model.ptr, pix[0].width, pix[0].height, kw.get("camera_id", 0))
     datas = [p.data.ptr for p in physics]
-    run = {"per copy": lambda: [p.render_frame() for p in pix], "one context": lambda: shared.one_context(datas),
-           "tiled": lambda: shared.tiled(datas)}
+    run = {"per copy": lambda: [p.render_frame() for p in pix], "tiled": lambda: tiles.tiled(datas)}
     rng = np.random.default_rng(seed)
     lo = np.maximum(np.asarray(spec.low), spec.xe - 0.5)
     hi = np.minimum(np.asarray(spec.high), spec.xe + 0.5)
     for e in envs:
         e.reset(options={"state": spec.xe})  # first render: GL contexts, shadow maps
-    shared.scene.flags[:] = pix[0]._dm_camera()._scene.flags  # the task's render flags (its skybox setting)
+    tiles.scene.flags[:] = pix[0]._dm_camera()._scene.flags  # the task's render flags (its skybox setting)
+    shared = SharedFrameRenderer(pix)  # after the first render: it takes the first copy's GL context and camera
+    run["one context"] = lambda: [shared.observation(i, d) for i, d in enumerate(datas)]
     run["one context"](), run["tiled"]()
     per_frame = {m: [] for m in METHODS}
     differ = {m: [] for m in METHODS[1:]}
@@ -138,7 +131,7 @@ def bench(rounds: int, seed: int) -> dict[str, Any]:
         ref = np.stack(frames["per copy"]).astype(np.int16)
         for m in METHODS[1:]:
             differ[m].append(float((np.abs(ref - np.stack(frames[m]).astype(np.int16)) > 0).mean()))
-    shared.close()
+    tiles.close()
     for e in envs:
         e.close()
     med = {m: 1e3 * statistics.median(v) for m, v in per_frame.items()}
@@ -154,9 +147,11 @@ def to_markdown(r: dict[str, Any], meta: dict[str, Any]) -> str:
              f"shared; MUJOCO_GL={meta['mujoco_gl']}, GL renderer {meta['gl_renderer']}, mujoco {meta['mujoco']}).", "",
              f"`{r['task']}` ({r['frame']} frames, the task's render settings), {r['copies']} env copies; per round "
              "fresh states, every method renders the same 16 frames, timed alone; methods interleaved, the median "
-             f"over {r['rounds']} rounds. **per copy** = the shipped path (each copy's kept dm_control camera, its "
-             "own GL context and render thread); **one context** = one MuJoCo GL context, MjrContext and scene for "
-             "all copies, one read per frame; **tiled** = the same into the viewports of one 4 x 4 buffer, one read.",
+             f"over {r['rounds']} rounds. **per copy** = the unbatched path (each copy's kept dm_control camera, its "
+             "own GL context and render thread); **one context** = the batched pixel stepper's "
+             "`SharedFrameRenderer`: every copy's frame through the first copy's GL context and MjrContext, one read "
+             "per frame; **tiled** = one GL context of its own, the copies into the viewports of one 4 x 4 buffer, "
+             "one read.",
              "", "| method | ms/frame | speed-up against per copy | values differing from per copy (worst round) |",
              "|---|---|---|---|"]
     for m in METHODS:
@@ -165,14 +160,14 @@ def to_markdown(r: dict[str, Any], meta: dict[str, Any]) -> str:
         lines.append(f"| {m} | {r['ms_per_frame'][m]:.2f} | {sp} | {dif} |")
     same = [m for m in METHODS[1:] if r["frac_values_differ"][m] == 0]
     best = max(same, key=lambda m: r["speedup"][m]) if same else None
-    lines += ["", "Pixel-identical to the shipped path: " + (", ".join(f"{m} ({r['speedup'][m]:.2f}x)" for m in same)
+    lines += ["", "Pixel-identical to the per-copy path: " + (", ".join(f"{m} ({r['speedup'][m]:.2f}x)" for m in same)
               if same else "neither") + ". " + (
         (f"The best of them saves {100 * (1 - 1 / r['speedup'][best]):.0f}% of a frame." if r["speedup"][best] >= 1.05
          else "No pixel-identical method saves 5% of a frame: a frame costs its rasterisation (4x "
               "multisampling on this renderer, and the shadow map and reflections of a task that draws them), not the "
               "per-copy context or read-back that batching removes.")
         if best else
-        "A method whose pixels differ cannot replace the shipped path: an agent is evaluated on the pixels it was "
+        "A method whose pixels differ cannot replace the per-copy path: an agent is evaluated on the pixels it was "
         "trained on."), ""]
     return "\n".join(lines)
 
