@@ -349,7 +349,7 @@ def test_reflection_off_is_the_scene_flag_and_skybox_off_leaves_black():
     import mujoco
 
     from roa_gym.tasks import load_task
-    from roa_gym.wrappers import PixelObservation
+    from roa_gym.wrappers import pixel_wrapper
 
     x = np.array([0.0, np.pi, 0.0, 0.0])  # the pole hangs down, over the floor
     frames = {}
@@ -360,9 +360,7 @@ def test_reflection_off_is_the_scene_flag_and_skybox_off_leaves_black():
         env = task.make_env()
         frames[label] = np.asarray(env.reset(options={"state": x})[0])[..., :3]
         if label == "model":  # the flag off, on the model's own frames
-            pix = env
-            while not isinstance(pix, PixelObservation):
-                pix = pix.env
+            pix = pixel_wrapper(env)
             pix._dm_camera()._scene.flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = 0
             frames["flag off"] = pix.render_frame()
         env.close()
@@ -396,15 +394,13 @@ def test_supersample_renders_larger_and_area_averages_to_the_frame():
     import cv2
 
     from roa_gym.tasks import TaskError, load_task
-    from roa_gym.wrappers import PixelObservation
+    from roa_gym.wrappers import pixel_wrapper
 
     x = np.array([0.05, 0.02, -0.03, 0.0, 0.0, 0.0])
     task = load_task("cartpole-double-pixels", render={"supersample": 2})
     env = task.make_env()
     obs = np.asarray(env.reset(options={"state": x})[0])
-    pix = env
-    while not isinstance(pix, PixelObservation):
-        pix = pix.env
+    pix = pixel_wrapper(env)
     big = pix._render()
     assert big.shape[:2] == (168, 168) and obs.shape == (84, 84, 9)
     assert np.array_equal(obs[..., -3:], cv2.resize(big[:, :, :3], (84, 84), interpolation=cv2.INTER_AREA))

@@ -85,23 +85,14 @@ class TiledRenderer:
         self.gl.free()
 
 
-def _pixel_wrapper(env: Any) -> Any:
-    from roa_gym.wrappers.pixels import PixelObservation
-
-    e = env
-    while not isinstance(e, PixelObservation):
-        e = e.env
-    return e
-
-
 def bench(rounds: int, seed: int) -> dict[str, Any]:
     from roa_gym.tasks import load_task
-    from roa_gym.wrappers.pixels import SharedFrameRenderer, _dm_render_target
+    from roa_gym.wrappers.pixels import SharedFrameRenderer, _dm_render_target, pixel_wrapper
 
     task = load_task(TASK)
     spec = task.spec
     envs = [task.make_env() for _ in range(COPIES)]
-    pix = [_pixel_wrapper(e) for e in envs]
+    pix = [pixel_wrapper(e) for e in envs]
     targets = [_dm_render_target(p.env) for p in pix]
     physics = [t[0] for t in targets]
     kw = targets[0][1]

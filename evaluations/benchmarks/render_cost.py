@@ -84,14 +84,10 @@ def _states(spec: Any, k: int, seed: int) -> np.ndarray:
 def _frame_call(env: Any) -> Any:
     """What a rollout of the task env calls for a frame: its PixelObservation's ``render_frame`` (dm_control), else
     the base env's own ``render_frame`` (roa_gym's Yin pendulum renders its observation itself)."""
-    from roa_gym.wrappers import PixelObservation
+    from roa_gym.wrappers import pixel_wrapper
 
-    w = env
-    while not isinstance(w, PixelObservation):
-        if not hasattr(w, "env"):
-            return env.unwrapped.render_frame
-        w = w.env
-    return w.render_frame
+    w = pixel_wrapper(env)
+    return env.unwrapped.render_frame if w is None else w.render_frame
 
 
 def _render_round(env: Any, states: np.ndarray) -> tuple[list[float], list[np.ndarray]]:

@@ -26,6 +26,7 @@ from roa_gym.wrappers.pixels import (
     PixelObservation,
     find_mujoco_model,
     fit_offscreen_buffer,
+    pixel_wrapper,
     set_offsamples,
     set_reflection,
     set_shadowsize,
@@ -41,7 +42,8 @@ from roa_gym.wrappers.reset_to_state import (
 __all__ = [
     "ResetToState", "ActionRepeat", "PixelObservation", "FrameStack", "FlattenDictObservation",
     "box_sampler", "near_equilibrium_sampler", "resolve_spec", "step_neutral",
-    "set_shadowsize", "set_offsamples", "set_reflection", "fit_offscreen_buffer", "find_mujoco_model", "adapter_for",
+    "set_shadowsize", "set_offsamples", "set_reflection", "fit_offscreen_buffer", "find_mujoco_model", "pixel_wrapper",
+    "adapter_for",
     "StateAdapter",
     "ProtocolAdapter",
     "DmControlAdapter",

@@ -45,6 +45,17 @@ def find_mujoco_model(env: gym.Env) -> Any | None:
     return None
 
 
+def pixel_wrapper(env: gym.Env) -> PixelObservation | None:
+    """The outermost :class:`PixelObservation` in ``env``'s wrapper chain, or None (an env that renders its
+    observation itself, or a state env)."""
+    e = env
+    while not isinstance(e, PixelObservation):
+        if not hasattr(e, "env"):
+            return None
+        e = e.env
+    return e
+
+
 def set_shadowsize(env: gym.Env, shadowsize: int | None) -> bool:
     """Set ``model.vis.quality.shadowsize`` of a MuJoCo-rendered env; True where it applied.
 
