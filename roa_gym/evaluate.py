@@ -49,8 +49,8 @@ from roa_gym.scorecard import (
     task_file_sha256,
     utc_now,
 )
-from roa_gym.search import estimate_roa, flag_disagreement
-from roa_gym.specs import norm, spec_to_dict
+from roa_gym.search import estimate_roa, flag_disagreement, refuted_by
+from roa_gym.specs import spec_to_dict
 from roa_gym.tasks import load_task
 from roa_gym.threads import DEFAULT_THREADS, torch_threads
 
@@ -345,13 +345,9 @@ class EvaluationPlan:
         counterexample refutes.
         """
 
-        spec = loop.spec
         out = list(estimates)
         for i, (e, (p, sc)) in enumerate(zip(estimates, self.jobs())):
-            C = np.asarray(e.C, dtype=float)
-            cex = [np.asarray(o.counterexample, float) for j, o in enumerate(estimates)
-                   if j != i and o.counterexample is not None]
-            if not cex or min(float(norm(C @ spec.diff(x), e.p)) for x in cex) >= e.r_lo:
+            if not refuted_by(e, estimates, loop.spec):
                 continue
             out[i] = estimate_roa(loop, self.job_config(p),
                                   C=None if sc is None else np.diag(np.asarray(sc, dtype=float)),

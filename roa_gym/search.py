@@ -1171,13 +1171,34 @@ def _warm_starts(warm_start: Any, obj: Objective, Cm: np.ndarray, p: float,
 
 __all__ = ["ROAEstimate", "Level", "FLAGS", "SIGNALS", "SETTING_VIEWS", "choose_k", "estimate_roa", "ROASearch",
            "SearchState", "CheckState", "BudgetState", "clopper_pearson_upper", "to_sphere", "flag_disagreement",
-           "brackets_conflict"]
+           "refuted_by", "brackets_conflict"]
 
 
 def brackets_conflict(lo_a: float, hi_a: float, lo_b: float, hi_b: float, rtol: float) -> bool:
     """Two brackets of the same cell conflict when one's r_lo exceeds the other's r_hi beyond rtol: one
     estimate cleared a ball that holds the other's counterexample."""
     return lo_a > hi_b * (1 + rtol) or lo_b > hi_a * (1 + rtol)
+
+
+def refuted_by(est: ROAEstimate, others: list[ROAEstimate], spec: Any) -> list[ROAEstimate]:
+    """The estimates among ``others`` whose counterexample lies inside ``est``'s cleared ball.
+
+    A counterexample fails whatever the ball's norm and scaling, so one found in another C or norm (on the same
+    loop, T, delta and criterion) whose norm in ``est``'s C and p is below ``est.r_lo`` refutes ``est``'s radius.
+    Rerun ``est`` warm-started from them (the hint of their counterexample fails at once, and the bisection goes on
+    below it): ``roa_gym.evaluate`` and ``roa-gym reproduce`` do, so a table never shows a radius that another
+    column's counterexample refutes.
+
+    Args:
+        est: the estimate to test.
+        others: estimates of the same closed loop (``est`` itself among them is skipped).
+        spec: the loop's :class:`~roa_gym.specs.StateSpec` (x_e, and its periodic coordinates).
+    """
+    C = np.asarray(est.C, dtype=float)
+    cell = (est.horizon, est.delta, est.criterion_label)
+    return [o for o in others if o is not est and o.counterexample is not None
+            and (o.horizon, o.delta, o.criterion_label) == cell
+            and float(norm(C @ spec.diff(np.asarray(o.counterexample, dtype=float)), est.p)) < est.r_lo]
 
 
 def flag_disagreement(estimates: list[ROAEstimate]) -> list[ROAEstimate]:

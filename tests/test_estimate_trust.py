@@ -16,7 +16,7 @@ from roa_gym.attack import attack_level
 from roa_gym.closed_loop import TorchClosedLoop
 from roa_gym.gradients import Objective
 from roa_gym.invariant import find_invariant_sets
-from roa_gym.search import FLAGS, RIDGE_DROP_OTHER, RIDGE_POINTS_OTHER, estimate_roa, flag_disagreement
+from roa_gym.search import FLAGS, RIDGE_DROP_OTHER, RIDGE_POINTS_OTHER, estimate_roa, flag_disagreement, refuted_by
 from roa_gym.specs import StateSpec, norm
 from roa_gym.systems import linear_loop
 
@@ -371,6 +371,24 @@ def test_grad_modes_disagree_flag():
     fa, fb = flag_disagreement([a, b])
     assert "grad-modes-disagree" in fa.flags and "grad-modes-disagree" in fb.flags
     assert [e.flags for e in flag_disagreement([a, c])] == [(), ()]
+
+
+def test_a_counterexample_from_another_scaling_refutes_a_radius_and_the_rerun_ends_below_it():
+    """The narrow cone: the paper's attack (one start, no probes or check) clears the whole box in C = I; the default
+    search in another C finds the cone. Its counterexample lies inside the first ball, so it refutes that radius
+    (not the other way round), and the rerun warm-started from it ends below the counterexample's norm."""
+    from roa_gym.systems import hard
+
+    paper = dict(restarts=1, probes=0, n_check=0, invariant=False, check_budget=0, line_points=0, grad="fd-central",
+                 update="boundary", bisection="plain", budget="full", accelerate=False)
+    loop = hard.narrow_cone_loop()
+    a = estimate_roa(loop, seed=0, **paper)
+    b = estimate_roa(loop, C=np.diag([2.0, 1.0]), seed=0)
+    cx = float(norm(np.asarray(b.counterexample), 2))
+    assert a.r_lo > cx, (a.summary(), cx)  # the premise: the first ball holds b's failing start
+    assert refuted_by(a, [a, b], loop.spec) == [b] and refuted_by(b, [a, b], loop.spec) == []
+    rerun = estimate_roa(loop, seed=0, warm_start=[b], **paper)
+    assert rerun.r_hi <= cx and rerun.radius < cx and refuted_by(rerun, [b], loop.spec) == []
 
 
 def test_every_flag_has_a_one_line_explanation():

@@ -26,7 +26,8 @@ from roa_gym.reproduce.common import (
 )
 from roa_gym.reproduce.paper import CARTPOLE_DELTA, CARTPOLE_T_PHYSICS, PAPER
 from roa_gym.reproduce.store import _append_partial, _read_partial
-from roa_gym.search import ROAEstimate, brackets_conflict
+from roa_gym.search import ROAEstimate, brackets_conflict, refuted_by
+from roa_gym.specs import norm
 from roa_gym.tasks import load_task
 
 if TYPE_CHECKING:
@@ -43,14 +44,15 @@ def _xe_losses(loop: Any, task: Any, T: int) -> tuple[float, float]:
 
 def _one_estimate(ctx: Context, run: dict[str, Any], case: tuple[str, str, str], loaded: tuple[Any, ...],
                   metric: tuple[str, np.ndarray], xe_losses: tuple[float, float] | None, seed: int | None = None,
-                  warm: list[Any] | None = None) -> tuple[Any, tuple]:
+                  warm: list[Any] | None = None, tag: str | None = None) -> tuple[Any, tuple]:
     """One (controller, C) estimate, kept from an interrupted run (``partial/``, its own wall time and rollouts
     kept) or made and kept; with the losses of the rollout from x_e (:func:`_xe_losses`, made once per
     controller). ``seed``: the estimate's (default the run's); ``warm``: its warm starts (default this controller's
-    estimates so far and the other controllers' in the same C)."""
+    estimates so far and the other controllers' in the same C); ``tag``: what sets a rerun's key apart."""
     (label, folder, task_name), (task, plan, loop, grad, kind, T), (cname, C) = case, loaded, metric
     seed = ctx.seed if seed is None else seed
-    key = json.dumps([folder, plan.info.sha256, task_name, cname, T, seed, run["budget"][kind]], sort_keys=True)
+    key = json.dumps([folder, plan.info.sha256, task_name, cname, T, seed, run["budget"][kind]]
+                     + ([tag] if tag else []), sort_keys=True)
     done = run["done"].get(key)
     if done is not None and "tail_at_xe" in done:
         xe_losses = float(done["loss_at_xe"]), float(done["tail_at_xe"])
@@ -102,6 +104,7 @@ def _estimates(ctx: Context, run: dict[str, Any], case: tuple[str, str, str]) ->
                             "action_repeat": int(task.action_repeat), **_est_record(est), "metric": cname, "T": T,
                             "loss_at_xe": xe_losses[0], "tail_at_xe": xe_losses[1],
                             "settle_steps": default_settle_steps(T), "budget": dict(run["budget"][kind])})
+    _reconcile(ctx, run, case, loaded, xe_losses)
     n_seeds = int(run["budget"].get("verdict_seeds", 1))
     if n_seeds > 1:  # the verdict's other draws: the C = I estimate under the next seeds, warm-started as the first
         row = next(r for r in run["rows"] if r["controller"] == label and r["metric"] == "I")
@@ -112,6 +115,30 @@ def _estimates(ctx: Context, run: dict[str, Any], case: tuple[str, str, str]) ->
             run["rollouts"] += est.n_rollouts
             run["seed_ests"].append(est)
             row["seeds"].append({"seed": seed, **_est_record(est)})
+
+
+def _reconcile(ctx: Context, run: dict[str, Any], case: tuple[str, str, str], loaded: tuple[Any, ...],
+               xe_losses: tuple[float, float]) -> None:
+    """Rerun once each of a controller's estimates that its estimate in the other C refutes (that one's
+    counterexample inside this one's cleared ball: :func:`roa_gym.search.refuted_by`), warm-started from it, so the
+    table never shows a radius another row's counterexample refutes; the row says so (``rerun``)."""
+    label, task = case[0], loaded[0]
+    mine = {cn: e for (lab, cn), e in run["ests"].items() if lab == label}
+    for cname, est in list(mine.items()):
+        refuters = refuted_by(est, [e for cn, e in mine.items() if cn != cname], task.spec)
+        if not refuters:
+            continue
+        C = np.asarray(est.C, dtype=float)
+        why = "; ".join(f"the C = {cn} counterexample, of norm "
+                        f"{norm(C @ task.spec.diff(np.asarray(e.counterexample)), est.p):.4g} here, inside its ball "
+                        f"(r_lo {est.r_lo:.4g})" for cn, e in mine.items() if any(e is r for r in refuters))
+        ctx.log(f"  {label}, C = {cname}: rerun, warm-started from {why}")
+        new, _ = _one_estimate(ctx, run, case, loaded, (cname, C), xe_losses, warm=refuters, tag="reconciled")
+        run["ests"][(label, cname)] = new
+        run["rollouts"] += new.n_rollouts
+        row = next(r for r in run["rows"] if r["controller"] == label and r["metric"] == cname)
+        row.update(_est_record(new), rerun={"why": why, "first": _est_record(est),
+                                            "n_rollouts": int(est.n_rollouts + new.n_rollouts)})
 
 
 def _slices(ctx: Context, run: dict[str, Any], fig_names: dict[str, str]) -> None:
@@ -276,6 +303,12 @@ def _details(rows: list[dict[str, Any]]) -> list[str]:
                            + (" (seeds-disagree: one seed's failing start inside the ball another cleared)"
                               if _seeds_disagree(r) else ""))
     for r in rows:
+        if "rerun" in r:
+            f = r["rerun"]["first"]
+            details.append(f"- {r['controller']}, C = {r['metric']}: rerun, warm-started from {r['rerun']['why']}; "
+                           f"its first estimate r = {f['radius']:.4g} [{f['r_lo']:.4g}, {f['r_hi']:.4g}] "
+                           f"({f['n_rollouts']} rollouts, {f['wall_s']:.0f} s) is refuted, the row is the rerun's")
+    for r in rows:
         if "slice" in r:
             details.append(f"- slice of {r['controller']} (pole angle x angular velocity, cart at rest): grid "
                            f"{r['slice']['resolution']}^2, {r['slice']['fail_fraction']:.0%} fail, largest C = I disc "
@@ -323,7 +356,7 @@ def exp_cartpole_balance(ctx: Context) -> dict[str, Any]:
 
 
 def exp_cartpole_double(ctx: Context) -> dict[str, Any]:
-    """The cartpole with two poles: the shipped state agent (and a pixel agent, once one is shipped).
+    """The cartpole with two poles: the shipped state agent and the pixel reader agent (on the finer frames).
 
     Args:
         ctx: the run's context.
@@ -333,5 +366,5 @@ def exp_cartpole_double(ctx: Context) -> dict[str, Any]:
     """
     res = _cartpole(ctx, "cartpole-double",
                     [("state SAC", "sac-cartpole-double-state-settled", "cartpole-double-state"),
-                     ("pixel agent", "distill-cartpole-double-pixels", "cartpole-double-pixels")])
+                     ("pixel agent", "reader-cartpole-double-pixels", "cartpole-double-pixels-fine")])
     return _cartpole_row(ctx, "cartpole-double", res, {"state": 0.034, "pixels": 0.077})
