@@ -1,8 +1,6 @@
-"""The two-pole pixel reader agent (issue 35): it loads through load_policy; its reader reads the cart position and
-the poles' sines off frames the task renders, at states it was not fitted on; and on the reproduce's protocol for
-cartpole-double-pixels-fine (T = 200 physics steps = 50 agent steps at its action repeat 4, delta = 0.1, C = I) it
-settles at x_e (L_T(x_e) <= 0.1 delta) and brings back starts from a small box. Every frame is rendered (at 3x, as
-the task asks): 5 rollouts of 50 steps, one 4-row policy call a step."""
+"""The two-pole pixel reader agent (issue 35): it loads through load_policy, its task renders finer frames on the
+reproduce's protocol, and its reader reads the cart position and the poles' sines off frames the task renders, at
+states it was not fitted on. That it settles: tests/test_settled_agents.py."""
 
 from __future__ import annotations
 
@@ -55,26 +53,3 @@ def test_it_reads_positions_off_frames_it_was_not_fitted_on(policy):
         assert err.max() < 0.005, f"frame {j}: read errors {err.max(0)} (the card's rms: about 0.001)"
     act = policy.act(frames)
     assert act.shape == (6, 1) and np.all(np.abs(act) <= 1)
-
-
-@pytest.fixture(scope="module")
-def loop(policy):
-    from roa_gym.rollout import GymClosedLoop
-    from roa_gym.tasks import load_task
-
-    with GymClosedLoop(load_task(TASK), policy, n_envs=4, act_batch=4) as lp:
-        yield lp
-
-
-@pytest.mark.slow
-def test_it_settles_at_the_equilibrium_within_the_papers_horizon(loop):
-    out = loop.simulate(np.zeros((1, 6)), T, delta=DELTA)
-    assert out.loss[0] <= 0.1 * DELTA, f"L_T(x_e) = {out.loss[0]:.4g} > 0.1 delta: not settled within T"
-
-
-@pytest.mark.slow
-def test_it_brings_back_starts_from_a_small_box(loop):
-    z = np.random.default_rng(0).normal(size=(4, 6))
-    x0 = 0.01 * z / np.linalg.norm(z, axis=1, keepdims=True)  # C = I, radius 0.01
-    out = loop.simulate(x0, T, delta=DELTA)
-    assert not out.failed.any() and np.all(out.loss <= 0.5 * DELTA), f"losses {out.loss} from x0 = {x0.tolist()}"

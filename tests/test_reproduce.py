@@ -82,10 +82,11 @@ def test_quick_subset_table_figures_and_merge(tmp_path, monkeypatch, capsys):
     monkeypatch.setattr(plots, "_save", keep_titles)
     # cartpole-double is here for its table (both agents, both metrics, the pixel agent's action repeat), not its
     # numbers: a smaller budget than --quick's (its pixel rollouts render every frame: 180 s at --quick's); the pixel
-    # agent's failing set reaches near x_e, so its bisection would go on descending towards radius 0 (60 levels of rendered rollouts):
-    # one level bounds r_hi, its warm starts alone (no probes, no gradient steps: each row renders 50 frames). The
-    # state agent's search starts at r_max = 0.1, not the box's 1.16: each level is a few sequential batches of
-    # 200-step rollouts, and 9 levels descended from 1.16 to its first failure near 0.05 (33 batches, 19 now)
+    # agent's failing set reaches near x_e, so its bisection would go on descending towards radius 0 (60 levels of
+    # rendered rollouts): one level bounds r_hi, its warm starts alone (no probes, no gradient steps: each row
+    # renders 50 frames). The state agent's search starts at r_max = 0.1, not the box's 1.16: each level is a few
+    # sequential batches of 200-step rollouts, and 9 levels descended from 1.16 to its first failure near 0.05 (33
+    # batches, 19 now)
     monkeypatch.setitem(reproduce.BUDGETS["cartpole-double"], "quick",
                         {"state": {**SMALL, "r_max": 0.1},
                          "pixels": {**SMALL, "steps": 0, "probes": 0, "max_levels": 1}})

@@ -245,7 +245,7 @@ def _ours(res: dict[str, Any], paper_kinds: dict[str, float]) -> str:
 
 
 #: the loss from x_e above this share of delta at any of the last k steps: the agent has not settled within T, and
-#: its radius says little. A tenth, the bar the settled agents' own tests hold them to (tests/test_settled_agent.py)
+#: its radius says little. A tenth, the bar the settled agents' own tests hold them to (tests/test_settled_agents.py)
 SETTLED_SHARE = 0.1
 
 
