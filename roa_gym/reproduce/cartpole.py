@@ -104,8 +104,7 @@ def _estimates(ctx: Context, run: dict[str, Any], case: tuple[str, str, str]) ->
                             "action_repeat": int(task.action_repeat), **_est_record(est), "metric": cname, "T": T,
                             "loss_at_xe": xe_losses[0], "tail_at_xe": xe_losses[1],
                             "settle_steps": default_settle_steps(T), "budget": dict(run["budget"][kind])})
-    _reconcile(ctx, run, case, loaded, xe_losses)
-    n_seeds = int(run["budget"].get("verdict_seeds", 1))
+    n_seeds, seeds = int(run["budget"].get("verdict_seeds", 1)), []
     if n_seeds > 1:  # the verdict's other draws: the C = I estimate under the next seeds, warm-started as the first
         row = next(r for r in run["rows"] if r["controller"] == label and r["metric"] == "I")
         row["seeds"] = [{"seed": ctx.seed, **_est_record(run["ests"][(label, "I")])}]
@@ -114,24 +113,28 @@ def _estimates(ctx: Context, run: dict[str, Any], case: tuple[str, str, str]) ->
                                    warm=warm_i)
             run["rollouts"] += est.n_rollouts
             run["seed_ests"].append(est)
+            seeds.append((f"I (seed {seed})", est))
             row["seeds"].append({"seed": seed, **_est_record(est)})
+    _reconcile(ctx, run, case, loaded, xe_losses, seeds)
 
 
 def _reconcile(ctx: Context, run: dict[str, Any], case: tuple[str, str, str], loaded: tuple[Any, ...],
-               xe_losses: tuple[float, float]) -> None:
-    """Rerun once each of a controller's estimates that its estimate in the other C refutes (that one's
-    counterexample inside this one's cleared ball: :func:`roa_gym.search.refuted_by`), warm-started from it, so the
-    table never shows a radius another row's counterexample refutes; the row says so (``rerun``)."""
+               xe_losses: tuple[float, float], seeds: list[tuple[str, Any]]) -> None:
+    """Rerun once each of a controller's estimates that one of its estimates in the other C refutes (that one's
+    counterexample inside this one's cleared ball: :func:`roa_gym.search.refuted_by`; the verdict's other seeds in
+    C = I count), warm-started from them, so the table never shows a radius another row's counterexample refutes; the
+    row says so (``rerun``). Draws of the same C that disagree are ``seeds-disagree``, not a rerun."""
     label, task = case[0], loaded[0]
     mine = {cn: e for (lab, cn), e in run["ests"].items() if lab == label}
     for cname, est in list(mine.items()):
-        refuters = refuted_by(est, [e for cn, e in mine.items() if cn != cname], task.spec)
+        others = [(cn, e) for cn, e in mine.items() if cn != cname] + [(n, e) for n, e in seeds if cname != "I"]
+        refuters = refuted_by(est, [e for _, e in others], task.spec)
         if not refuters:
             continue
         C = np.asarray(est.C, dtype=float)
         why = "; ".join(f"the C = {cn} counterexample, of norm "
                         f"{norm(C @ task.spec.diff(np.asarray(e.counterexample)), est.p):.4g} here, inside its ball "
-                        f"(r_lo {est.r_lo:.4g})" for cn, e in mine.items() if any(e is r for r in refuters))
+                        f"(r_lo {est.r_lo:.4g})" for cn, e in others if any(e is r for r in refuters))
         ctx.log(f"  {label}, C = {cname}: rerun, warm-started from {why}")
         new, _ = _one_estimate(ctx, run, case, loaded, (cname, C), xe_losses, warm=refuters, tag="reconciled")
         run["ests"][(label, cname)] = new
@@ -139,6 +142,8 @@ def _reconcile(ctx: Context, run: dict[str, Any], case: tuple[str, str, str], lo
         row = next(r for r in run["rows"] if r["controller"] == label and r["metric"] == cname)
         row.update(_est_record(new), rerun={"why": why, "first": _est_record(est),
                                             "n_rollouts": int(est.n_rollouts + new.n_rollouts)})
+        if row.get("seeds"):  # the verdict's draw under the run's seed is this row's estimate
+            row["seeds"][0] = {"seed": ctx.seed, **_est_record(new)}
 
 
 def _slices(ctx: Context, run: dict[str, Any], fig_names: dict[str, str]) -> None:
