@@ -14,7 +14,8 @@ BUNDLES = sorted(p.parent for p in (REPO / "agents").glob("*/agent.toml"))
 EXPECTED = {"yin-nn-controller", "sac-pendulum-yin-state", "sac-cartpole-balance-state", "sac-cartpole-double-state",
             "distill-pendulum-yin-pixels", "distill-cartpole-balance-pixels", "sac-invertedpendulum-v5",
             "sac-inverteddoublependulum-v5", "sac-cartpole-double-state-r4",
-            "sac-drq-pendulum-yin-pixels", "distill-cartpole-double-pixels"}
+            "sac-drq-pendulum-yin-pixels", "distill-cartpole-double-pixels",
+            "sac-cartpole-double-state-settled", "reader-cartpole-double-pixels"}  # the last two: the reproduce's
 
 
 #: policy rows per call in the pixel rollouts below: 4, not the loop's default 16 for images. Every shipped policy gives

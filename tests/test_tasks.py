@@ -10,9 +10,9 @@ from roa_gym import tasks
 from roa_gym.errors import SpecError, TaskError
 from roa_gym.tasks import list_tasks, load_task, parse_task_name, register_task
 
-TASKS = ["cartpole-balance-pixels", "cartpole-balance-state", "cartpole-double-pixels", "cartpole-double-positions-r4",
-         "cartpole-double-state", "cartpole-double-state-r4", "cartpole-v1", "cubic", "inverteddoublependulum-v5",
-         "invertedpendulum-v5", "pendulum-v1", "pendulum-yin-pixels", "pendulum-yin-state"]
+TASKS = ["cartpole-balance-pixels", "cartpole-balance-state", "cartpole-double-pixels", "cartpole-double-pixels-fine",
+         "cartpole-double-positions-r4", "cartpole-double-state", "cartpole-double-state-r4", "cartpole-v1", "cubic",
+         "inverteddoublependulum-v5", "invertedpendulum-v5", "pendulum-v1", "pendulum-yin-pixels", "pendulum-yin-state"]
 
 
 def test_list_tasks():
@@ -34,7 +34,8 @@ def test_every_task_loads(name):
         assert task.render["shadowsize"] == (0 if plain else 256)
         assert (task.render["skybox"], task.render["reflection"]) == ((False, False) if plain else (None, None))
         assert task.render["offsamples"] is None
-        assert task.render["supersample"] is None  # rendered at the frame's own size
+        # rendered at the frame's own size, but for the two-pole task's finer twin (3x, area-averaged)
+        assert task.render["supersample"] == (3 if name == "cartpole-double-pixels-fine" else None)
 
 
 STATE_SHAPES = {"cartpole-balance-state": (5,), "cartpole-double-state": (8,), "cartpole-v1": (4,), "cubic": (2,),
