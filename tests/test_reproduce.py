@@ -255,6 +255,36 @@ def test_a_cartpole_row_resumes_the_estimates_an_interrupted_run_finished(tmp_pa
 
 
 @pytest.mark.slow
+def test_a_cartpole_estimate_the_other_cs_counterexample_refutes_is_rerun_below_it(tmp_path, monkeypatch):
+    """The task-C estimate of an interrupted run is kept with a ball that holds the C = I estimate's counterexample
+    (its r_lo raised past it: a stand-in for a search that missed it); the next run finds the refutation, reruns that
+    estimate warm-started from the C = I one, ends below the counterexample, says so, and keeps the rerun in
+    partial/ under its own key."""
+    from roa_gym.specs import norm
+    from roa_gym.tasks import load_task
+
+    monkeypatch.setitem(reproduce.BUDGETS["cartpole-balance"], "quick",
+                        {**reproduce.BUDGETS["cartpole-balance"]["quick"], "state": {**SMALL, "max_levels": 1}})
+    ctx = reproduce.Context(mode="quick", root=tmp_path)
+    case = [("state SAC", "sac-cartpole-balance-state", "cartpole-balance-state")]
+    reproduce._cartpole(ctx, "cartpole-balance", case)
+    lines = reproduce._read_partial(ctx.partial("cartpole-balance"))
+    spec = load_task("cartpole-balance-state").spec
+    cx = np.asarray(lines[0]["estimate"]["counterexample"])  # C = I's failing start
+    n = float(norm(spec.default_C() @ spec.diff(cx), 2))  # its norm in the task's C
+    e = lines[1]["estimate"]
+    e.update(radius=1.5 * n, r_lo=1.5 * n, r_hi=2 * n)
+    ctx.partial("cartpole-balance").write_text("".join(json.dumps(c) + "\n" for c in lines))
+    again = reproduce._cartpole(ctx, "cartpole-balance", case)
+    row = next(r for r in again["rows"] if r["metric"] == "task")
+    assert row["rerun"]["first"]["r_lo"] == 1.5 * n and f"of norm {n:.4g} here" in row["rerun"]["why"]
+    assert row["r_lo"] < n and row["r_hi"] <= n * (1 + 1e-9), (row["r_lo"], row["r_hi"], n)
+    assert "rerun" not in next(r for r in again["rows"] if r["metric"] == "I")
+    kept = reproduce._read_partial(ctx.partial("cartpole-balance"))
+    assert len(kept) == 3 and "reconciled" in kept[2]["key"]
+
+
+@pytest.mark.slow
 def test_the_verdict_seeds_draw_the_c_i_estimate_again_and_resume(tmp_path, monkeypatch):
     """Under ``verdict_seeds`` a controller's C = I estimate is drawn again under the next estimate seeds: each draw
     lands in partial/ (its seed in the key), the row keeps every draw, the settings say so, and a rerun resumes all."""
