@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import os
 import pathlib
 import time
@@ -30,12 +29,12 @@ REPO = pathlib.Path(__file__).resolve().parents[1]
 def settled_starts(agent: str, task_name: str, radii: list[float], starts: int, seed: int = 0,
                    render: dict | None = None) -> dict:
     from roa_gym.policies import load_policy
-    from roa_gym.reproduce.paper import CARTPOLE_DELTA, CARTPOLE_T_PHYSICS
+    from roa_gym.reproduce.paper import CARTPOLE_DELTA, cartpole_horizon
     from roa_gym.rollout import GymClosedLoop
     from roa_gym.tasks import load_task
 
     task = load_task(task_name, **({"render": render} if render else {}))
-    T, delta, n = math.ceil(CARTPOLE_T_PHYSICS / task.action_repeat), CARTPOLE_DELTA, task.spec.n
+    T, delta, n = cartpole_horizon(task), CARTPOLE_DELTA, task.spec.n
     rng = np.random.default_rng(seed)
     rows = []
     with GymClosedLoop(task, load_policy(agent), n_envs=starts, act_batch=starts) as loop:

@@ -1,10 +1,9 @@
-"""The two-pole pixel reader agent (issue 35): it loads through load_policy, its task renders finer frames on the
-reproduce's protocol, and its reader reads the cart position and the poles' sines off frames the task renders, at
-states it was not fitted on. That it settles: tests/test_settled_agents.py."""
+"""The two-pole pixel reader agent (issue 35): it loads through load_policy, its task renders finer frames, and its
+reader reads the cart position and the poles' sines off frames the task renders, at states it was not fitted on.
+That it settles: tests/test_settled_agents.py."""
 
 from __future__ import annotations
 
-import math
 import pathlib
 
 import numpy as np
@@ -13,8 +12,6 @@ import pytest
 REPO = pathlib.Path(__file__).resolve().parents[1]
 BUNDLE = REPO / "agents" / "reader-cartpole-double-pixels"
 TASK = "cartpole-double-pixels-fine"
-DELTA = 0.1
-T = math.ceil(200 / 4)  # the reproduce's CARTPOLE_T_PHYSICS over the task's action repeat
 
 
 @pytest.fixture(scope="module")
@@ -24,12 +21,10 @@ def policy():
     return load_policy(BUNDLE)
 
 
-def test_the_protocol_is_the_reproduces_and_the_task_renders_finer_frames():
-    from roa_gym.reproduce.paper import CARTPOLE_DELTA, CARTPOLE_T_PHYSICS
+def test_the_task_renders_finer_frames():
     from roa_gym.tasks import load_task
 
     task = load_task(TASK)
-    assert (DELTA, T) == (CARTPOLE_DELTA, math.ceil(CARTPOLE_T_PHYSICS / task.action_repeat))
     assert task.render["supersample"] == 3 and task.obs == "pixels"
 
 

@@ -6,7 +6,6 @@ policy call a step."""
 
 from __future__ import annotations
 
-import math
 import pathlib
 
 import numpy as np
@@ -24,13 +23,13 @@ AGENTS = [("sac-cartpole-double-state-settled", "cartpole-double-state", 0.002),
 def agent(request):
     from roa_gym.policies import load_policy
     from roa_gym.reproduce.cartpole import SETTLED_SHARE
-    from roa_gym.reproduce.paper import CARTPOLE_DELTA, CARTPOLE_T_PHYSICS
+    from roa_gym.reproduce.paper import CARTPOLE_DELTA, cartpole_horizon
     from roa_gym.rollout import GymClosedLoop
     from roa_gym.tasks import load_task
 
     bundle, task_name, r = request.param
     task = load_task(task_name)
-    T = math.ceil(CARTPOLE_T_PHYSICS / max(1, int(task.action_repeat)))
+    T = cartpole_horizon(task)
     with GymClosedLoop(task, load_policy(REPO / "agents" / bundle), n_envs=4, act_batch=4) as lp:
         yield lp, T, CARTPOLE_DELTA, SETTLED_SHARE * CARTPOLE_DELTA, r
 

@@ -24,7 +24,7 @@ from roa_gym.reproduce.common import (
     _odd,
     _quick_note,
 )
-from roa_gym.reproduce.paper import CARTPOLE_DELTA, CARTPOLE_T_PHYSICS, PAPER
+from roa_gym.reproduce.paper import CARTPOLE_DELTA, CARTPOLE_T_PHYSICS, PAPER, cartpole_horizon
 from roa_gym.reproduce.store import _append_partial, _read_partial
 from roa_gym.search import ROAEstimate, brackets_conflict, refuted_by
 from roa_gym.specs import norm
@@ -88,8 +88,8 @@ def _estimates(ctx: Context, run: dict[str, Any], case: tuple[str, str, str]) ->
     if agent is None:
         run["missing"].append(f"{label}: no agent bundle agents/{folder}")
         return
-    kind = "pixels" if load_task(task_name).obs == "pixels" else "state"
-    T = math.ceil(CARTPOLE_T_PHYSICS / max(1, int(load_task(task_name).action_repeat)))
+    task_file = load_task(task_name)
+    kind, T = ("pixels" if task_file.obs == "pixels" else "state"), cartpole_horizon(task_file)
     task, plan, loop, grad = _load(agent, task_name, horizon=T, delta=CARTPOLE_DELTA, grad="fd-forward",
                                    n_envs=ctx.n_envs, workers=ctx.workers if kind == "pixels" else 1)
     run["loops"].append((label, task, plan, loop))

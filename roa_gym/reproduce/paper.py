@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from typing import Any
 
 #: The experiments, in the order they run (and appear in the table).
 EXPERIMENTS = ("yin-l2", "yin-scaled", "pendulum-pixels", "cartpole-balance", "cartpole-double", "cubic",
@@ -59,6 +60,13 @@ TITLES = {
 #: The paper's cartpole protocol: T in physics steps (divided by a task's action repeat), delta, norm, gradient.
 CARTPOLE_T_PHYSICS = 200
 CARTPOLE_DELTA = 0.1
+
+
+def cartpole_horizon(task: Any) -> int:
+    """The cartpole protocol's T in a task's agent steps: CARTPOLE_T_PHYSICS over its action repeat, rounded up."""
+    return math.ceil(CARTPOLE_T_PHYSICS / max(1, int(task.action_repeat)))
+
+
 #: The Yin protocol (the task's own): T, delta.
 YIN_T, YIN_DELTA = 500, 0.1
 #: The view of the Yin figures (theta, theta_dot), equal scales: the box's theta range, |theta_dot| <= 4 of its 8
@@ -71,5 +79,5 @@ PAPER_CUBIC_1000_S = 4 * 3600.0
 
 COLUMNS = ("experiment", "paper", "ours", "settings", "rollouts", "wall (s)", "flags")
 
-__all__ = ["EXPERIMENTS", "PAPER_REF", "PAPER", "TITLES", "COLUMNS", "CARTPOLE_T_PHYSICS", "CARTPOLE_DELTA", "YIN_T",
-           "YIN_DELTA", "YIN_VIEW", "CUBIC_T", "CUBIC_DELTA", "PAPER_CUBIC_1000_S"]
+__all__ = ["EXPERIMENTS", "PAPER_REF", "PAPER", "TITLES", "COLUMNS", "CARTPOLE_T_PHYSICS", "CARTPOLE_DELTA",
+           "cartpole_horizon", "YIN_T", "YIN_DELTA", "YIN_VIEW", "CUBIC_T", "CUBIC_DELTA", "PAPER_CUBIC_1000_S"]
