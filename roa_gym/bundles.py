@@ -164,6 +164,24 @@ class AgentCard:
             f"actual value: {norm!r}; see roa_gym.bundles for the format"
         )
 
+    def frames_differ(self, task: Any) -> list[str]:
+        """Where ``task`` renders other frames than this pixel bundle was trained on: ``"key: trained X, task Y"``
+        for each render or stacking setting its ``[training] task_pixels`` records that the task sets otherwise
+        (settings the card does not record are not compared, except ``supersample``: a card without it was trained
+        at the frame's own size). Empty for a state bundle, a state task or a card without ``task_pixels``.
+
+        The same network on other frames is another closed loop (a finer render moves its reads), so
+        :func:`roa_gym.evaluate.plan_evaluation` warns of it.
+        """
+        trained = self.training.get("task_pixels")
+        if not isinstance(trained, dict) or getattr(task, "obs", "state") != "pixels":
+            return []
+        render = dict(getattr(task, "render", {}) or {})
+        now = {**render, "frame_stack": getattr(task, "frame_stack", None),
+               "frame_pad": getattr(task, "frame_pad", None)}
+        keys = [k for k in trained if k in now] + (["supersample"] if "supersample" not in trained else [])
+        return [f"{k}: trained {trained.get(k)}, task {now.get(k)}" for k in keys if trained.get(k) != now.get(k)]
+
     def observation_space(self):
         """The declared observation space, or None."""
         return space_from_dict(self.spaces.get("observation")) if self.spaces.get("observation") else None

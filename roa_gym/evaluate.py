@@ -469,6 +469,11 @@ def plan_evaluation(
         policy = load_agent(agent, task)
         worker_policy = _worker_policy(agent, task, policy)
     info = describe_agent(agent, policy)
+    card = getattr(policy, "card", None)
+    differ = card.frames_differ(task) if hasattr(card, "frames_differ") else []
+    if differ:
+        _log.warning(f"{info.name} was trained on other frames than task {task.name} renders ({'; '.join(differ)}): "
+                     f"its radius there is another closed loop's; its card's task is {card.task}")
     if name is not None:
         if not isinstance(name, str) or not name.strip() or "\n" in name:
             raise ValueError(f"expected a one-line agent name, actual value: {name!r}")

@@ -58,6 +58,15 @@ def test_agent_loads_through_load_policy(folder):
     env.close()
 
 
+@pytest.mark.parametrize("folder", BUNDLES, ids=[b.name for b in BUNDLES])
+def test_a_pixel_bundle_was_trained_on_the_frames_its_task_renders(folder):
+    from roa_gym.bundles import load_bundle
+    from roa_gym.tasks import load_task
+
+    card = load_bundle(folder)
+    assert card.frames_differ(load_task(card.task)) == []
+
+
 def test_the_expected_bundles_are_shipped_and_small():
     names = {b.name for b in BUNDLES}
     assert EXPECTED <= names, sorted(EXPECTED - names)

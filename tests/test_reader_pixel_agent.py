@@ -48,3 +48,20 @@ def test_it_reads_positions_off_frames_it_was_not_fitted_on(policy):
         assert err.max() < 0.005, f"frame {j}: read errors {err.max(0)} (the card's rms: about 0.001)"
     act = policy.act(frames)
     assert act.shape == (6, 1) and np.all(np.abs(act) <= 1)
+
+
+def test_evaluating_it_on_the_plain_frames_warns_that_they_are_not_its_own(caplog):
+    """The same observation shape on cartpole-double-pixels, but frames rendered at 1x: the plan says so in one line
+    naming the setting and the card's task; on its own task it says nothing."""
+    import logging
+
+    from roa_gym.evaluate import plan_evaluation
+
+    with caplog.at_level(logging.WARNING, logger="roa_gym.evaluate"):
+        plan_evaluation(str(BUNDLE), "cartpole-double-pixels")
+    lines = [r.getMessage() for r in caplog.records if r.levelno == logging.WARNING]
+    assert len(lines) == 1 and "supersample: trained 3, task None" in lines[0] and TASK in lines[0], lines
+    caplog.clear()
+    with caplog.at_level(logging.WARNING, logger="roa_gym.evaluate"):
+        plan_evaluation(str(BUNDLE), TASK)
+    assert not [r for r in caplog.records if r.levelno == logging.WARNING]
